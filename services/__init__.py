@@ -1,0 +1,1 @@
+"""The grasp-stabilizer services, one package each: a pure core, a thin node, and ``main()``."""

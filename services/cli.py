@@ -1,0 +1,126 @@
+"""The ``grasp-stabilizer`` command line.
+
+Subcommands so far: ``demo`` (the main job: the in-process pipeline until the services land),
+``pipeline`` (the same with its knobs), ``bench optimizer`` and ``bench train``, and ``config``
+(print the resolved configuration).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from shared.config import Config, ConfigError, load_config
+
+app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+console = Console(stderr=True)
+
+ConfigOpt = typer.Option(None, "--config", "-c", help="JSON config file; defaults are the paper's parameters.")
+SetOpt = typer.Option([], "--set", "-s", help="Override, e.g. --set stabilizer.c_epoch=5 (repeatable).")
+
+
+def _config(path: Optional[Path], sets: list[str]) -> Config:
+    try:
+        return load_config(path, sets)
+    except ConfigError as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+
+
+def _train_progress(progress: Progress, task: Any):  # type: ignore[no-untyped-def]
+    def cb(epoch: int, epochs: int, tr: float, te: float) -> None:
+        progress.update(task, completed=epoch, total=epochs, description=f"train  loss {tr:.4f} / test {te:.4f}")
+
+    return cb
+
+
+def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Path]) -> None:
+    from services.pipeline import run_pipeline
+
+    console.print(f"config: {cfg.model_dump_json()}")
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
+    ) as progress:
+        task = progress.add_task("train", total=cfg.train.epochs)
+        out = run_pipeline(cfg, eval_seconds=seconds, seed=seed, log=progress.console.print, train_progress=_train_progress(progress, task))
+    if json_path:
+        keep = {k: v for k, v in out.items() if k not in ("trials", "model")}
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(keep, indent=2) + "\n")
+        console.print(f"wrote {json_path}")
+
+
+@app.command()
+def demo(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    seed: int = typer.Option(0, help="Seed of search, training and trials."),
+    json_path: Optional[Path] = typer.Option(Path("runs/demo.json"), "--json", help="Where to write the figures."),
+) -> None:
+    """The main job: search 3 simulated minutes -> train -> hammer 60 s with and without the stabilizer."""
+    _run_pipeline(_config(config, set_), 60.0, seed, json_path)
+
+
+@app.command()
+def pipeline(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    seconds: float = typer.Option(60.0, help="Length of each tool-use trial, s."),
+    seed: int = typer.Option(0),
+    json_path: Optional[Path] = typer.Option(None, "--json"),
+) -> None:
+    """The in-process pipeline on the synthetic plant, with its knobs."""
+    _run_pipeline(_config(config, set_), seconds, seed, json_path)
+
+
+@app.command("config")
+def show_config(config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt) -> None:
+    """Print the resolved configuration as JSON."""
+    typer.echo(_config(config, set_).model_dump_json(indent=2))
+
+
+@bench_app.command("optimizer")
+def bench_optimizer_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    steps: int = typer.Option(2000, help="Timed steps."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """One stabilizer step at the paper's settings on one CPU thread, many times."""
+    from services.bench import bench_optimizer, write_json
+
+    out = bench_optimizer(_config(config, set_), steps=steps)
+    write_json(json_path, out)
+    typer.echo(json.dumps(out, indent=2))
+
+
+@bench_app.command("train")
+def bench_train_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """Training at the paper's settings (900 samples, batch 10, 300 epochs) on synthetic search data."""
+    from services.bench import bench_train, write_json
+
+    out = bench_train(_config(config, set_))
+    write_json(json_path, out)
+    typer.echo(json.dumps(out, indent=2))
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point."""
+    app(args=argv if argv is not None else sys.argv[1:], prog_name="grasp-stabilizer")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""The whole story in one process, no network: search -> train -> tool use with and without the
+stabilizer. Used by the tests and as the interim main job; the services run the same cores.
+
+The loop keeps the paper's one-step delay explicit: at step t the hand reports ``s_t``; the
+command ``u_t`` already in effect was chosen at step t-1; the controller now chooses ``u_{t+1}``
+while ``u_t`` is applied from t to t+1. A dataset row t is ``(s_t, i_t, u_t)``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.config import Config
+from shared.dataset import Episode
+from shared.losses import l_eval, moving_average
+from shared.sensing import RawSensors, contact_state, control_state, target_length_m
+from services.search_collector.core import RandomSearch
+from services.sim_hand.synthetic import HammerTask, SyntheticHand
+
+
+class Plant(Protocol):
+    """What the in-process pipeline needs of a simulated hand."""
+
+    l_target_0_m: NDArray[np.float64]
+
+    def grasp(self) -> RawSensors: ...
+    def step(self, target_length_m: NDArray[np.float64]) -> RawSensors: ...
+    def start_task(self) -> None: ...
+    @property
+    def tool_slide_mm(self) -> float: ...
+    @property
+    def tool_rot_deg(self) -> float: ...
+
+
+PlantFactory = Callable[[int, bool], Plant]  # (seed, with_task) -> plant
+
+
+def synthetic_plant(cfg: Config) -> PlantFactory:
+    """Factory of synthetic hands that hammer when ``with_task``."""
+
+    def make(seed: int, with_task: bool) -> Plant:
+        return SyntheticHand(task=HammerTask() if with_task else None, rate_hz=cfg.control.rate_hz, seed=seed)
+
+    return make
+
+
+def collect_search(
+    cfg: Config, plant_factory: PlantFactory, steps: int, episode_steps: int, seed: int,
+    on_step: Callable[[int], None] | None = None,
+) -> list[Episode]:
+    """Random search (cfg.search.mode) while holding the tool, re-grasping every ``episode_steps``.
+
+    (choice) Re-grasping between episodes keeps the search from spending its minutes on a tool
+    that has slid to the end of its travel; windows never cross episodes.
+    """
+    episodes: list[Episode] = []
+    search = RandomSearch(cfg.search, cfg.limits, cfg.hand.n_muscles, seed=seed)
+    done = 0
+    ep_k = 0
+    while done < steps:
+        n = min(episode_steps, steps - done)
+        plant = plant_factory(seed * 1000 + ep_k, False)
+        raw = plant.grasp()
+        search.u = np.zeros(cfg.hand.n_muscles)  # every episode starts at the feedforward posture
+        u_cur = np.zeros(cfg.hand.n_muscles)
+        s_rows, i_rows, u_rows = [], [], []
+        for _ in range(n):
+            s_rows.append(contact_state(raw))
+            i_rows.append(control_state(raw))
+            u_rows.append(u_cur)
+            u_next = search.next()
+            raw = plant.step(target_length_m(u_cur, plant.l_target_0_m))
+            u_cur = u_next
+            done += 1
+            if on_step:
+                on_step(done)
+        episodes.append(Episode(np.array(s_rows), np.array(i_rows), np.array(u_rows), {"seed": seed * 1000 + ep_k, "mode": cfg.search.mode}))
+        ep_k += 1
+    return episodes
+
+
+Controller = Callable[[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
+
+
+@dataclass
+class TrialResult:
+    """One tool-use trial: L_eval per step and ground truth."""
+
+    l_eval: NDArray[np.float64]
+    u: NDArray[np.float64]
+    tool_slide_mm: float
+    tool_rot_deg: float
+    step_ms: list[float] = field(default_factory=list)
+
+    def l_eval_ma_at(self, seconds: float, rate_hz: float, window_s: float = 2.0) -> float:
+        ma = moving_average(self.l_eval, max(1, round(window_s * rate_hz)))
+        return float(ma[min(len(ma) - 1, round(seconds * rate_hz))])
+
+
+def run_trial(cfg: Config, plant: Plant, seconds: float, controller: Controller | None) -> TrialResult:
+    """Grasp, capture ``s_keep``, run the task for ``seconds`` under ``controller`` (None: feedforward)."""
+    raw = plant.grasp()
+    s_keep = contact_state(raw)
+    plant.start_task()
+    n = round(seconds * cfg.control.rate_hz) + 1
+    u_cur = np.zeros(cfg.hand.n_muscles)
+    le, us, ms = [], [], []
+    for _ in range(n):
+        s_t, i_t = contact_state(raw), control_state(raw)
+        le.append(l_eval(s_t, s_keep, cfg.stabilizer.c_loss))
+        us.append(u_cur)
+        if controller is None:
+            u_next = u_cur
+        else:
+            t0 = time.perf_counter()
+            u_next = controller(s_t, i_t, s_keep, u_cur)
+            ms.append((time.perf_counter() - t0) * 1e3)
+        raw = plant.step(target_length_m(u_cur, plant.l_target_0_m))
+        u_cur = u_next
+    return TrialResult(np.array(le), np.array(us), plant.tool_slide_mm, plant.tool_rot_deg, ms)
+
+
+def stabilizer_controller(stab: Any) -> Controller:
+    """Adapter from :class:`services.optimizer.core.GraspStabilizer` to a :data:`Controller`."""
+
+    def control(s_t, i_t, s_keep, u_sent):  # type: ignore[no-untyped-def]
+        return stab.step(s_t, i_t, s_keep, u_sent=u_sent).u_next
+
+    return control
+
+
+def run_pipeline(
+    cfg: Config,
+    plant_factory: PlantFactory | None = None,
+    search_steps: int | None = None,
+    episode_steps: int = 180,
+    eval_seconds: float = 60.0,
+    seed: int = 0,
+    log: Callable[[str], None] = print,
+    train_progress: Callable[[int, int, float, float], None] | None = None,
+) -> dict[str, Any]:
+    """Search -> train -> a hammering trial with and without the stabilizer; returns the figures."""
+    from services.optimizer.core import GraspStabilizer
+    from services.trainer.core import train_model
+    from shared.predictive_model import ModelHeader
+    from shared.torch_model import fold
+
+    plant_factory = plant_factory or synthetic_plant(cfg)
+    steps = search_steps or cfg.search.steps
+    t0 = time.perf_counter()
+    episodes = collect_search(cfg, plant_factory, steps, episode_steps, seed)
+    t_search = time.perf_counter() - t0
+    log(f"search: {steps} steps of {cfg.search.mode} search in {len(episodes)} episodes ({t_search:.1f} s)")
+    result = train_model(episodes, cfg, progress=train_progress)
+    log(
+        f"train: {cfg.train.epochs} epochs on {result.n_train} windows in {result.seconds:.1f} s ({result.device}); "
+        f"test L_origin {result.test_loss[-1]:.4f} vs {result.hold_test_loss:.4f} for 'no change'"
+    )
+    header = ModelHeader.from_config(cfg, train_loss=result.train_loss[-1], test_loss=result.test_loss[-1])
+    net = fold(result.model, header, cfg.stabilizer.dtype)  # type: ignore[arg-type]
+    trials: dict[str, TrialResult] = {}
+    trials["none"] = run_trial(cfg, plant_factory(10_000 + seed, True), eval_seconds, None)
+    stab = GraspStabilizer(net, cfg, rng=seed)
+    trials["stabilizer"] = run_trial(cfg, plant_factory(10_000 + seed, True), eval_seconds, stabilizer_controller(stab))
+    rate = cfg.control.rate_hz
+    marks = [s for s in (0.0, 30.0, 60.0) if s <= eval_seconds]
+    table = {
+        name: {
+            **{f"l_eval_ma_{int(s)}s": tr.l_eval_ma_at(s, rate) for s in marks},
+            "tool_slide_mm": tr.tool_slide_mm,
+            "opt_median_ms": float(np.median(tr.step_ms)) if tr.step_ms else None,
+        }
+        for name, tr in trials.items()
+    }
+    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  opt_ms")
+    for name, row in table.items():
+        vals = "  ".join(f"{row[f'l_eval_ma_{int(s)}s']:10.3f}" for s in marks)
+        opt = f"{row['opt_median_ms']:.2f}" if row["opt_median_ms"] is not None else "-"
+        log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {opt}")
+    return {
+        "search_steps": steps,
+        "train_seconds": result.seconds,
+        "train_loss": result.train_loss,
+        "test_loss": result.test_loss,
+        "hold_test_loss": result.hold_test_loss,
+        "conditions": table,
+        "trials": trials,
+        "model": result.model,
+    }

@@ -1,0 +1,222 @@
+"""A small synthetic plant with the hand's dimensions: the stand-in for tests and quick pipelines.
+
+Not the MuJoCo hand: a lumped, quasi-physical model, cheap enough to run thousands of control
+steps in a unit test, but honest - nothing in it is scripted to degrade. Per muscle group j:
+
+* finger closure ``x_j`` (tendon excursion, m); muscle length ``l_j = l_rest - x_j``;
+* pull-only position servo on length: tension ``F_j = kp * max(0, l_j - l_target_j)``, capped;
+* finger spring ``k_s * x_j`` and, once the finger touches the tool handle at gap ``g_j``, a
+  contact force ``N_j = k_c * (x_j - g_j)``; closure relaxes to the force balance with time
+  constant ``tau``;
+* the handle is tapered: the tool's slide ``sigma`` along it (and its roll ``theta``) open or close
+  the gaps, so a tool that slips loses contact;
+* the tool is held by friction: it slides only while the load along the handle (gravity plus the
+  task's impacts) exceeds ``mu`` times the grip's normal force, at a rate set by a slip damping.
+
+So hammering loosens the grasp through the physics (slip -> larger gaps -> weaker grip -> more
+slip), and a firmer command (shorter target lengths) both restores contact and raises friction:
+the controller has something to work with. Load cells: five fingertips (index and middle share
+muscle 1 by a pulley, ring and little muscle 2, the thumb muscles 3 and 4) and four palm zones,
+averaged over the control period, with seeded Gaussian noise. Readings are SI
+(:class:`shared.sensing.RawSensors`); the plant never sees model units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.sensing import RawSensors
+
+N_MUSCLES = 4
+N_LOADCELLS = 9
+
+
+@dataclass(frozen=True)
+class SyntheticHandParams:
+    """Physical constants of the synthetic plant (SI)."""
+
+    l_rest_m: float = 0.10  # muscle length with the finger fully open
+    kp_n_per_m: float = 8000.0  # servo stiffness on length
+    f_max_n: float = 200.0  # tension limit
+    k_spring_n_per_m: float = 2000.0  # finger spring (the machined springs)
+    k_contact_n_per_m: float = 6000.0  # finger pad + handle compliance
+    tau_s: float = 0.08  # closure time constant
+    gap0_m: tuple[float, ...] = (0.008, 0.008, 0.007, 0.009)  # handle surface at the grasp
+    taper_per_m: tuple[float, ...] = (0.10, 0.14, 0.06, 0.04)  # gap opening per metre of slide
+    roll_m_per_rad: tuple[float, ...] = (0.004, -0.004, 0.003, -0.003)
+    closure0_m: float = 0.0133  # feedforward closure l_rest - l_target_0 (the tool's grasp posture)
+    mu: float = 0.9  # friction of pads on the handle
+    slip_damping_n_s_per_m: float = 4000.0
+    roll_damping_nm_s_per_rad: float = 4.0
+    roll_grip_m: float = 0.012  # lever of the grip against roll (handle radius)
+    tool_mass_kg: float = 0.35
+    gravity_m_s2: float = 9.81
+    gravity_axial_fraction: float = 0.3  # share of the tool's weight along the handle (arm pose)
+    slide_stop_m: float = 0.025  # the hammer head meets the hand: a hard stop
+    # loadcell noise, tension noise, length noise (1 sigma)
+    noise_loadcell_n: float = 0.2
+    noise_tension_n: float = 0.5
+    noise_length_m: float = 2e-5
+    substep_s: float = 0.005
+
+
+@dataclass(frozen=True)
+class HammerTask:
+    """Periodic impacts along the handle (a hammer hitting a plate), with seeded jitter."""
+
+    period_s: float = 1.0
+    impact_n: float = 140.0  # peak load along the handle during a hit
+    impact_duration_s: float = 0.02
+    roll_torque_nm: float = 0.6  # peak roll torque during a hit
+    jitter: float = 0.15  # relative jitter of period and amplitude
+
+
+class SyntheticHand:
+    """The synthetic plant; ``step(target_length_m)`` advances one control period."""
+
+    def __init__(
+        self,
+        params: SyntheticHandParams | None = None,
+        task: HammerTask | None = None,
+        rate_hz: float = 5.0,
+        seed: int = 0,
+    ):
+        self.p = params or SyntheticHandParams()
+        self.task = task
+        self.period_s = 1.0 / rate_hz
+        self.rng = np.random.default_rng(seed)
+        self.l_target_0_m = np.full(N_MUSCLES, self.p.l_rest_m - self.p.closure0_m)
+        self._gap0 = np.asarray(self.p.gap0_m)
+        self._taper = np.asarray(self.p.taper_per_m)
+        self._roll = np.asarray(self.p.roll_m_per_rad)
+        self.x = np.zeros(N_MUSCLES)  # closure starts open
+        self.x_dot = np.zeros(N_MUSCLES)
+        self.sigma_m = 0.0
+        self.theta_rad = 0.0
+        self.time_s = 0.0
+        self.tasks_active = False
+        self._next_hit_s = 0.0
+        self._hit_amp = 1.0
+
+    # --- physics -------------------------------------------------------------------------------
+    def _gaps(self) -> NDArray[np.float64]:
+        return self._gap0 + self._taper * self.sigma_m + self._roll * self.theta_rad
+
+    def _forces(self, x: NDArray[np.float64], l_target: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        p = self.p
+        tension = np.clip(p.kp_n_per_m * ((p.l_rest_m - x) - l_target), 0.0, p.f_max_n)
+        normal = p.k_contact_n_per_m * np.maximum(0.0, x - self._gaps())
+        return tension, normal
+
+    def _equilibrium(self, l_target: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Closure where tension balances spring and contact (piecewise linear, solved exactly)."""
+        p = self.p
+        e = p.l_rest_m - l_target  # closure the servo asks for
+        kp, ks, kc = p.kp_n_per_m, p.k_spring_n_per_m, p.k_contact_n_per_m
+        g = self._gaps()
+        free = kp * e / (kp + ks)
+        touch = (kp * e + kc * g) / (kp + ks + kc)
+        x = np.where(free > g, touch, free)
+        return np.maximum(0.0, x)
+
+    def _impact_load(self, t: float) -> tuple[float, float]:
+        task = self.task
+        if task is None or not self.tasks_active:
+            return 0.0, 0.0
+        if t >= self._next_hit_s + task.impact_duration_s:
+            self._next_hit_s += task.period_s * (1.0 + task.jitter * self.rng.uniform(-1, 1))
+            self._hit_amp = 1.0 + task.jitter * self.rng.uniform(-1, 1)
+        if self._next_hit_s <= t < self._next_hit_s + task.impact_duration_s:
+            # half-sine pulse
+            ph = (t - self._next_hit_s) / task.impact_duration_s
+            a = self._hit_amp * np.sin(np.pi * ph)
+            return task.impact_n * a, task.roll_torque_nm * a
+        return 0.0, 0.0
+
+    def step(self, target_length_m: NDArray[np.float64]) -> RawSensors:
+        """Hold ``target_length_m`` for one control period; return the period's readings."""
+        l_target = np.asarray(target_length_m, dtype=np.float64)
+        if l_target.shape != (N_MUSCLES,) or not np.all(np.isfinite(l_target)):
+            raise ValueError(f"target_length_m must be {N_MUSCLES} finite values, got {target_length_m!r}")
+        p = self.p
+        n_sub = max(1, round(self.period_s / p.substep_s))
+        dt = self.period_s / n_sub
+        decay = np.exp(-dt / p.tau_s)
+        acc_tension = np.zeros(N_MUSCLES)
+        acc_load = np.zeros(N_LOADCELLS)
+        x_start = self.x.copy()
+        for _ in range(n_sub):
+            x_eq = self._equilibrium(l_target)
+            self.x = x_eq + (self.x - x_eq) * decay
+            tension, normal = self._forces(self.x, l_target)
+            grip_n = float(normal.sum())
+            load_n, torque_nm = self._impact_load(self.time_s)
+            load_n += p.tool_mass_kg * p.gravity_m_s2 * p.gravity_axial_fraction
+            cap = p.mu * 2.0 * grip_n  # fingers and palm both hold the handle
+            excess = abs(load_n) - cap
+            if excess > 0:
+                self.sigma_m += np.sign(load_n) * excess / p.slip_damping_n_s_per_m * dt
+            cap_r = p.mu * 2.0 * grip_n * p.roll_grip_m
+            excess_r = abs(torque_nm) - cap_r
+            if excess_r > 0:
+                self.theta_rad += np.sign(torque_nm) * excess_r / p.roll_damping_nm_s_per_rad * dt
+            self.sigma_m = min(self.sigma_m, p.slide_stop_m)
+            acc_tension += tension
+            acc_load += self._loadcells(normal, load_n)
+            self.time_s += dt
+        self.x_dot = (self.x - x_start) / self.period_s
+        r = self.rng
+        return RawSensors(
+            muscle_length_m=(p.l_rest_m - self.x) + r.normal(0, p.noise_length_m, N_MUSCLES),
+            muscle_velocity_m_s=-self.x_dot + r.normal(0, p.noise_length_m / self.period_s * 0.1, N_MUSCLES),
+            muscle_tension_n=acc_tension / n_sub + r.normal(0, p.noise_tension_n, N_MUSCLES),
+            loadcell_n=np.maximum(0.0, acc_load / n_sub + r.normal(0, p.noise_loadcell_n, N_LOADCELLS)),
+            hand_time_s=self.time_s,
+        )
+
+    def _loadcells(self, normal: NDArray[np.float64], axial_n: float) -> NDArray[np.float64]:
+        """Fingertip and palm forces from the group normal forces and the tool's pose."""
+        th = np.tanh(self.theta_rad * 4.0)  # roll shifts load between paired fingers
+        tips = np.array(
+            [
+                normal[0] * (0.5 + 0.3 * th),  # index  (pulley branch of muscle 1)
+                normal[0] * (0.5 - 0.3 * th),  # middle
+                normal[1] * (0.5 + 0.3 * th),  # ring   (pulley branch of muscle 2)
+                normal[1] * (0.5 - 0.3 * th),  # little
+                normal[2] + 0.5 * normal[3],  # thumb
+            ]
+        )
+        # the palm presses back with the grip; the contact centre moves with the slide
+        palm_total = normal.sum()
+        centres = np.array([-0.015, -0.005, 0.005, 0.015])
+        w = np.exp(-(((centres - 0.5 * self.sigma_m) / 0.012) ** 2))
+        w /= w.sum()
+        palm = palm_total * w * 0.5 + 0.02 * abs(axial_n) * w
+        return np.concatenate([tips, palm])
+
+    # --- procedures ----------------------------------------------------------------------------
+    def grasp(self, settle_steps: int = 15) -> RawSensors:
+        """Close to the tool's feedforward posture ``l_target_0`` and let the tool settle."""
+        raw = None
+        for _ in range(settle_steps):
+            raw = self.step(self.l_target_0_m)
+        assert raw is not None
+        return raw
+
+    def start_task(self) -> None:
+        """Begin the task's motion (impacts) from now on."""
+        self.tasks_active = True
+        self._next_hit_s = self.time_s + 0.5 * (self.task.period_s if self.task else 1.0)
+
+    @property
+    def tool_slide_mm(self) -> float:
+        """Ground truth the real robot never has: slide of the tool along the handle, mm."""
+        return self.sigma_m * 1e3
+
+    @property
+    def tool_rot_deg(self) -> float:
+        """Ground truth: roll of the tool in the hand, degrees."""
+        return float(np.degrees(self.theta_rad))

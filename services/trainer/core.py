@@ -1,0 +1,187 @@
+"""Training of the predictive model f (paper §III-C): the pure core, no zenoh.
+
+Windows ``(s_t, i_t, u[t..t+T-1]) -> s[t+1..t+T]`` are cut from recorded episodes. (choice) The
+train/test split is by time block: the time axis of every episode is cut into blocks of
+``split_block_steps``, and of every 1/(1-train_fraction) consecutive blocks the last is held out
+(8:2 with the defaults); blocks run on across consecutive episodes. A window is kept only if all the steps it touches lie in one split, so
+overlapping windows never leak test data into training. Loss is ``L_origin`` (MSE), optimiser Adam
+(choice; the paper names none), batch 10, 300 epochs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.config import Config
+from shared.dataset import Episode
+
+
+class TrainingDataError(ValueError):
+    """The data cannot train a model (too short for one window, wrong dims)."""
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Model inputs ``x (n, 61)`` and targets ``y (n, 130)``, split into train and test."""
+
+    x_train: NDArray[np.float64]
+    y_train: NDArray[np.float64]
+    x_test: NDArray[np.float64]
+    y_test: NDArray[np.float64]
+    # s_t repeated T times for the test windows: the "no change" prediction, a baseline
+    y_test_hold: NDArray[np.float64]
+
+
+def split_labels(n_steps: int, block: int, train_fraction: float) -> NDArray[np.bool_]:
+    """True for the steps of an episode that belong to training."""
+    period = max(2, round(1.0 / (1.0 - train_fraction)))
+    blocks = np.arange(n_steps) // block
+    return (blocks % period) != period - 1
+
+
+def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
+    """Cut training and test windows from ``episodes`` (see the module doc for the split)."""
+    T = cfg.model.horizon_T
+    dims = (cfg.hand.contact_dim, cfg.hand.control_dim, cfg.hand.n_muscles)
+    xs: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
+    ys: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
+    hold: list[NDArray[np.float64]] = []
+    offset = 0  # blocks run on across episodes, so short episodes still feed the test split
+    for k, ep in enumerate(episodes):
+        got = (ep.s.shape[1], ep.i.shape[1], ep.u.shape[1])
+        if got != dims:
+            raise TrainingDataError(f"episode {k} has dims (s, i, u) = {got}, config wants {dims}")
+        n = len(ep) - T  # window starts t = 0..n-1 need steps t..t+T
+        label = split_labels(offset + len(ep), cfg.train.split_block_steps, cfg.train.train_fraction)[offset:]
+        offset += len(ep)
+        if n <= 0:
+            continue
+        starts = np.arange(n)
+        # a window touches steps t..t+T; keep it only if they all share one label
+        idx = starts[:, None] + np.arange(T + 1)[None, :]
+        lab = label[idx]
+        pure = lab.all(axis=1) | (~lab).all(axis=1)
+        for is_train in (True, False):
+            sel = starts[pure & (lab[:, 0] == is_train)]
+            if len(sel) == 0:
+                continue
+            u_win = ep.u[sel[:, None] + np.arange(T)[None, :]].reshape(len(sel), -1)
+            x = np.concatenate([ep.s[sel], ep.i[sel], u_win], axis=1)
+            y = ep.s[sel[:, None] + np.arange(1, T + 1)[None, :]].reshape(len(sel), -1)
+            xs[is_train].append(x)
+            ys[is_train].append(y)
+            if not is_train:
+                hold.append(np.tile(ep.s[sel], (1, T)))
+    n_tr = sum(len(a) for a in xs[True])
+    n_te = sum(len(a) for a in xs[False])
+    if n_tr < cfg.train.batch_size or n_te < 1:
+        total = sum(len(e) for e in episodes)
+        raise TrainingDataError(
+            f"data too short: {total} steps give {n_tr} training and {n_te} test windows of T={T}; "
+            f"need at least {cfg.train.batch_size} training windows and one test window"
+        )
+    cat = lambda parts, w: np.concatenate(parts, axis=0) if parts else np.empty((0, w))  # noqa: E731
+    return Windows(
+        x_train=cat(xs[True], cfg.model_input_dim),
+        y_train=cat(ys[True], cfg.model_output_dim),
+        x_test=cat(xs[False], cfg.model_input_dim),
+        y_test=cat(ys[False], cfg.model_output_dim),
+        y_test_hold=cat(hold, cfg.model_output_dim),
+    )
+
+
+@dataclass
+class TrainResult:
+    """A trained model and the curves a user plots."""
+
+    model: "object"  # shared.torch_model.PredictiveModel (typed loosely: torch is imported lazily)
+    train_loss: list[float]  # L_origin per epoch, model units^2
+    test_loss: list[float]
+    hold_test_loss: float  # L_origin of predicting "no change" on the test windows
+    n_train: int
+    n_test: int
+    seconds: float
+    device: str
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device {name!r} requested but CUDA is not available")
+    return name
+
+
+ProgressFn = Callable[[int, int, float, float], None]
+
+
+def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn | None = None) -> TrainResult:
+    """Train f on ``episodes``; ``progress(epoch, epochs, train_loss, test_loss)`` after each epoch."""
+    import torch
+
+    from shared.torch_model import PredictiveModel
+
+    t_start = time.perf_counter()
+    win = make_windows(episodes, cfg)
+    tc = cfg.train
+    device = resolve_device(tc.device)
+    if tc.torch_threads:
+        torch.set_num_threads(tc.torch_threads)
+    gen = torch.Generator().manual_seed(tc.seed)
+    torch.manual_seed(tc.seed)
+
+    x_tr = torch.as_tensor(win.x_train, dtype=torch.float32, device=device)
+    y_tr = torch.as_tensor(win.y_train, dtype=torch.float32, device=device)
+    x_te = torch.as_tensor(win.x_test, dtype=torch.float32, device=device)
+    y_te = torch.as_tensor(win.y_test, dtype=torch.float32, device=device)
+
+    model = PredictiveModel.from_config(cfg).to(device)
+    if cfg.model.normalise:
+        model.set_normalisation(x_tr, y_tr)
+    # Train in standardised output space (well-conditioned); report L_origin in model units.
+    y_tr_n = (y_tr - model.out_mean) / model.out_std
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
+    n = len(x_tr)
+    bs = tc.batch_size
+    # BatchNorm cannot train on a batch of one: a last batch of one sample is dropped.
+    n_batches = n // bs + (1 if n % bs >= 2 else 0)
+    train_curve: list[float] = []
+    test_curve: list[float] = []
+    for epoch in range(tc.epochs):
+        model.train()
+        perm = torch.randperm(n, generator=gen).to(device)
+        for k in range(n_batches):
+            idx = perm[k * bs : (k + 1) * bs]
+            loss = torch.nn.functional.mse_loss(model.forward_normalised(x_tr[idx]), y_tr_n[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        model.eval()
+        with torch.no_grad():
+            tr = float(torch.nn.functional.mse_loss(model(x_tr), y_tr))
+            te = float(torch.nn.functional.mse_loss(model(x_te), y_te))
+        train_curve.append(tr)
+        test_curve.append(te)
+        if progress is not None:
+            progress(epoch + 1, tc.epochs, tr, te)
+    model = model.cpu().eval()
+    hold = float(np.mean((win.y_test_hold - win.y_test) ** 2))
+    return TrainResult(
+        model=model,
+        train_loss=train_curve,
+        test_loss=test_curve,
+        hold_test_loss=hold,
+        n_train=n,
+        n_test=len(x_te),
+        seconds=time.perf_counter() - t_start,
+        device=device,
+        extra={"batches_per_epoch": float(n_batches)},
+    )

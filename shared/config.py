@@ -1,0 +1,246 @@
+"""Configuration: pydantic models whose defaults are exactly the paper's parameters.
+
+Every parameter of METHOD.md lives here, once. Values that cross a boundary carry their unit in
+the field name (``u_min_mm``); the model-unit form is a derived property (``u_min``). Choices
+the paper leaves open are marked "(choice)" in the field description.
+
+A config is loaded from an optional JSON file plus ``section.field=value`` overrides
+(:func:`load_config`); an out-of-range value is refused with a :class:`ConfigError` that names
+the field.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared import units
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, malformed or out of range; the message names the field."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+class HandDims(_Section):
+    """Sizes of the hand's signals (paper §II): 4 muscles, 4 tensions, 9 load cells."""
+
+    n_muscles: int = Field(4, ge=1, le=64, description="Controlled muscles (tendons): the size of u.")
+    n_loadcells: int = Field(9, ge=1, le=256, description="Load cells C: five fingertips and four palm zones.")
+
+    @property
+    def contact_dim(self) -> int:
+        """Size of the contact state s = (F, C): one tension per muscle plus the load cells."""
+        return self.n_muscles + self.n_loadcells
+
+    @property
+    def control_dim(self) -> int:
+        """Size of the control state i = (l, l_dot)."""
+        return 2 * self.n_muscles
+
+
+class LimitsConfig(_Section):
+    """Range of the control input u, the target muscle length relative to l_target_0."""
+
+    u_min_mm: float = Field(-5.0, description="Lowest target length difference, mm (paper: -5 mm).")
+    u_max_mm: float = Field(20.0, description="Highest target length difference, mm (paper: 20 mm).")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "LimitsConfig":
+        if not self.u_min_mm < self.u_max_mm:
+            raise ValueError(f"u_min_mm ({self.u_min_mm}) must be below u_max_mm ({self.u_max_mm})")
+        return self
+
+    @property
+    def u_min(self) -> float:
+        """u_min in model units (mm/10)."""
+        return float(units.length_mm_to_model(self.u_min_mm))
+
+    @property
+    def u_max(self) -> float:
+        """u_max in model units (mm/10)."""
+        return float(units.length_mm_to_model(self.u_max_mm))
+
+
+class ModelConfig(_Section):
+    """The predictive model f (paper §III-B)."""
+
+    horizon_T: int = Field(10, ge=1, le=200, description="Steps predicted ahead, T (paper: 10 = 2 s at 5 Hz).")
+    hidden: tuple[int, ...] = Field(
+        (100, 100, 100), min_length=1, description="Hidden units; with input and output, five layers (paper)."
+    )
+    normalise: bool = Field(
+        True,
+        description="(choice) Standardise inputs and outputs by the training data's mean/std; "
+        "folded into the first and last layers, so the model still takes and returns model units.",
+    )
+
+    @model_validator(mode="after")
+    def _positive_hidden(self) -> "ModelConfig":
+        if any(h < 1 for h in self.hidden):
+            raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+        return self
+
+
+class SearchConfig(_Section):
+    """Random search behaviour (paper §III-C)."""
+
+    mode: Literal["variable", "constant"] = Field("variable", description="Variable Search or Constant Search.")
+    c_rand_mm: float = Field(3.0, gt=0, description="C_rand: largest per-step random change of u, mm (paper: 3 mm).")
+    c_time_per_step: float = Field(0.02, ge=0, description="C_time in du = C_rand*sin(C_time*t), 1/step (paper: 0.02).")
+    steps: int = Field(900, ge=1, description="Search length in control steps (paper: 3 min at 5 Hz = 900).")
+    seed: int = Field(0, description="Seed of the search's random generator.")
+
+    @property
+    def c_rand(self) -> float:
+        """C_rand in model units (mm/10)."""
+        return float(units.length_mm_to_model(self.c_rand_mm))
+
+
+class TrainConfig(_Section):
+    """Training of f (paper §III-C)."""
+
+    batch_size: int = Field(10, ge=2, description="C_batch^train (paper: 10). At least 2 for BatchNorm.")
+    epochs: int = Field(300, ge=1, description="C_epoch^train (paper: 300).")
+    lr: float = Field(1e-3, gt=0, description="(choice) Adam learning rate; the paper names no optimiser.")
+    train_fraction: float = Field(0.8, gt=0, lt=1, description="Share of time blocks used for training (paper: 8:2).")
+    split_block_steps: int = Field(
+        50,
+        ge=1,
+        description="(choice) The split is by time blocks of this many steps, every fifth block (for 8:2) "
+        "held out, so overlapping windows never leak test data into training.",
+    )
+    seed: int = Field(0, description="Seed for weight init and batch shuffling.")
+    device: str = Field("auto", description="'auto' (CUDA when present), 'cpu' or 'cuda[:N]'.")
+    torch_threads: int = Field(0, ge=0, description="CPU threads for training; 0 keeps torch's default.")
+
+
+class StabilizerConfig(_Section):
+    """The grasping stabilizer optimiser (paper §III-D, §III-E)."""
+
+    c_opt: int = Field(13, ge=0, description="C_opt: shifted, noised copies of the previous solution (paper: 13).")
+    c_const: int = Field(13, ge=0, description="C_const: constant sequences from u_min to u_max (paper: 13).")
+    c_min: float = Field(0.1, ge=0, description="C_min: weight of ||u||^2 in L_opt (paper: 0.1).")
+    c_adj: float = Field(0.1, ge=0, description="C_adj: weight of the smoothness term in L_opt (paper: 0.1).")
+    gamma_max: float = Field(0.5, ge=0, description="gamma_max of the line search (paper: 0.5).")
+    c_batch: int = Field(13, ge=1, description="C_batch^opt: line-search candidates, gamma in [0, gamma_max] (paper: 13).")
+    c_epoch: int = Field(10, ge=0, description="C_epoch^opt: gradient steps per control step (paper: 10).")
+    c_loss: float = Field(10.0, ge=1, description="C_loss: weight where the prediction is below s_keep (paper: 10).")
+    init_noise: float = Field(0.1, ge=0, description="Half-width of the uniform noise on shifted candidates (paper: 0.1).")
+    fix_first_step: bool = Field(
+        True,
+        description="(choice) The first step of every candidate is the command already sent, and is "
+        "never changed by the optimiser: u_opt[t] went out the step before (paper §III-E).",
+    )
+    dtype: Literal["float32", "float64"] = Field("float32", description="Arithmetic of the fast optimiser.")
+
+    @model_validator(mode="after")
+    def _some_candidates(self) -> "StabilizerConfig":
+        if self.c_opt + self.c_const < 1:
+            raise ValueError("c_opt + c_const must be at least 1: the optimiser needs a candidate")
+        return self
+
+
+class ControlConfig(_Section):
+    """Timing of the control loop."""
+
+    rate_hz: float = Field(5.0, gt=0, le=1000, description="Control rate, Hz (paper: 5 Hz).")
+
+    @property
+    def period_s(self) -> float:
+        """Control period in seconds."""
+        return 1.0 / self.rate_hz
+
+
+class Config(_Section):
+    """The whole configuration; every default is the paper's value."""
+
+    hand: HandDims = Field(default_factory=HandDims, description="Signal sizes.")
+    limits: LimitsConfig = Field(default_factory=LimitsConfig, description="Range of u.")
+    model: ModelConfig = Field(default_factory=ModelConfig, description="The predictive model f.")
+    search: SearchConfig = Field(default_factory=SearchConfig, description="Random search.")
+    train: TrainConfig = Field(default_factory=TrainConfig, description="Training.")
+    stabilizer: StabilizerConfig = Field(default_factory=StabilizerConfig, description="The optimiser.")
+    control: ControlConfig = Field(default_factory=ControlConfig, description="Control loop timing.")
+
+    @property
+    def model_input_dim(self) -> int:
+        """13 + 8 + 4*T = 61 with the paper's dims."""
+        return self.hand.contact_dim + self.hand.control_dim + self.hand.n_muscles * self.model.horizon_T
+
+    @property
+    def model_output_dim(self) -> int:
+        """13*T = 130 with the paper's dims."""
+        return self.hand.contact_dim * self.model.horizon_T
+
+
+def _format_validation_error(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        parts.append(f"{loc}: {e['msg']}")
+    return "invalid configuration: " + "; ".join(parts)
+
+
+def _parse_value(text: str) -> Any:
+    """Parse an override value as JSON when it is JSON (numbers, bools, lists), else as a string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = tree
+    for k in keys[:-1]:
+        child = node.setdefault(k, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"invalid configuration: {dotted}: {k} is not a section")
+        node = child
+    node[keys[-1]] = value
+
+
+def build_config(data: Mapping[str, Any] | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> Config:
+    """Validate a config from a mapping plus overrides (``"stabilizer.c_epoch=5"`` or a dict).
+
+    Raises :class:`ConfigError` naming every offending field.
+    """
+    tree: dict[str, Any] = json.loads(json.dumps(dict(data or {})))  # deep copy, plain types
+    items = overrides.items() if isinstance(overrides, Mapping) else None
+    if items is None:
+        pairs = []
+        for ov in overrides:
+            if "=" not in ov:
+                raise ConfigError(f"invalid configuration: override {ov!r} is not section.field=value")
+            key, _, val = ov.partition("=")
+            pairs.append((key.strip(), _parse_value(val.strip())))
+        items = pairs
+    for key, val in items:
+        _set_dotted(tree, key, val)
+    try:
+        return Config.model_validate(tree)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err)) from None
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> Config:
+    """Load a JSON config file (optional) and apply overrides; defaults are the paper's."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {p}") from None
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"config file {p} is not valid JSON: {err}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {p} must hold a JSON object")
+    return build_config(data, overrides)

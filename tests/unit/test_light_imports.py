@@ -1,0 +1,15 @@
+"""The robot side stays light: the shared contracts import no torch, mujoco or rerun."""
+
+import subprocess
+import sys
+
+
+def test_shared_contracts_import_no_heavy_dependency():
+    code = (
+        "import sys; import shared, shared.config, shared.units, shared.losses, shared.sensing, "
+        "shared.dataset, shared.predictive_model, services.search_collector.core; "
+        "heavy = [m for m in ('torch', 'mujoco', 'rerun') if m in sys.modules]; "
+        "print(heavy); sys.exit(1 if heavy else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
