@@ -49,7 +49,42 @@ def sgemm_gflops(n: int = 256, seconds: float = 0.5) -> float:
     return 2.0 * n**3 * reps / (time.perf_counter() - t0) / 1e9
 
 
-def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int = 0) -> dict[str, Any]:
+def eager_torch_step(model: Any, cfg: Config, s_t: Any, i_t: Any, s_keep: Any, u_prev: Any, rng: np.random.Generator) -> Any:
+    """The same algorithm written the straightforward way in eager PyTorch (batched candidates,
+    autograd for the gradient, the unfolded model): the baseline the fast core is measured against."""
+    import torch
+
+    sc, T, m = cfg.stabilizer, cfg.model.horizon_T, cfg.hand.n_muscles
+    lo, hi = cfg.limits.u_min, cfg.limits.u_max
+    si = torch.as_tensor(np.concatenate([s_t, i_t]), dtype=torch.float32)
+    keep = torch.as_tensor(s_keep, dtype=torch.float32)
+
+    def loss(U: Any) -> Any:
+        x = torch.cat([si.expand(U.shape[0], -1), U.reshape(U.shape[0], -1)], 1)
+        d = model(x).reshape(-1, T, keep.shape[0]) - keep
+        w = torch.where(d >= 0, 1.0, sc.c_loss)
+        return (w * d * d).sum((1, 2)) / T + sc.c_min * (U * U).sum((1, 2)) + sc.c_adj * ((U[:, :-1] - U[:, 1:]) ** 2).sum((1, 2))
+
+    u_sent = torch.as_tensor(u_prev[1], dtype=torch.float32)
+    const = torch.linspace(lo, hi, sc.c_const)[:, None, None].expand(-1, T, m).clone()
+    shifted = torch.as_tensor(np.concatenate([u_prev[1:], u_prev[-1:]]), dtype=torch.float32)
+    noisy = shifted + torch.as_tensor(rng.uniform(-sc.init_noise, sc.init_noise, (sc.c_opt, T, m)), dtype=torch.float32)
+    U = torch.cat([const, noisy]).clamp(lo, hi)
+    U[:, 0] = u_sent
+    with torch.no_grad():
+        u_opt = U[int(torch.argmin(loss(U)))]
+    gammas = torch.linspace(0, sc.gamma_max, sc.c_batch)[:, None, None]
+    for _ in range(sc.c_epoch):
+        u = u_opt.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(loss(u[None]).sum(), u)
+        g[0] = 0.0
+        with torch.no_grad():
+            cand = (u_opt - gammas * g / g.norm().clamp_min(1e-12)).clamp(lo, hi)
+            u_opt = cand[int(torch.argmin(loss(cand)))]
+    return u_opt.numpy()
+
+
+def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int = 0, eager_steps: int = 200) -> dict[str, Any]:
     """Time ``steps`` stabilizer steps on one thread; returns the figures written as JSON."""
     from threadpoolctl import threadpool_limits
 
@@ -82,6 +117,14 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
             if k >= warmup:
                 times.append(dt)
                 flops.append(res.flops)
+        eager: list[float] = []
+        u_prev = np.zeros((cfg.model.horizon_T, cfg.hand.n_muscles))
+        for k in range(eager_steps + 10):
+            s_t, i_t = states[k % len(states)]
+            t0 = time.perf_counter()
+            u_prev = eager_torch_step(model, cfg, s_t, i_t, s_keep, u_prev, rng)
+            if k >= 10:
+                eager.append((time.perf_counter() - t0) * 1e3)
     arr = np.array(times)
     mean_flops = float(np.mean(flops))
     sc = cfg.stabilizer
@@ -89,6 +132,8 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
         "median_ms": float(np.median(arr)),
         "p99_ms": float(np.percentile(arr, 99)),
         "mean_ms": float(arr.mean()),
+        "eager_torch_median_ms": float(np.median(eager)) if eager else None,
+        "speedup_vs_eager_torch": float(np.median(eager) / np.median(arr)) if eager else None,
         "flop_limit_ms": mean_flops / (gflops * 1e9) * 1e3,
         "step_mflop": mean_flops / 1e6,
         "sgemm_gflops_1thread": gflops,
