@@ -156,13 +156,13 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
     }
 
 
-def bench_train(cfg: Config, seed: int = 0) -> dict[str, Any]:
+def bench_train(cfg: Config, seed: int = 0, progress: Any = None) -> dict[str, Any]:
     """Train at the paper's settings on synthetic-plant search data; returns the time and losses."""
     from services.pipeline import collect_search, synthetic_plant
     from services.trainer.core import train_model
 
     episodes = collect_search(cfg, synthetic_plant(cfg), cfg.search.steps, 180, seed)
-    res = train_model(episodes, cfg)
+    res = train_model(episodes, cfg, progress=progress)
     return {
         "seconds": res.seconds,
         "device": res.device,

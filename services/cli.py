@@ -35,6 +35,14 @@ def _config(path: Optional[Path], sets: list[str]) -> Config:
         raise typer.Exit(2) from None
 
 
+def _progress() -> Progress:
+    """A progress display on stderr, so that stdout stays clean for JSON."""
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+    )
+
+
 def _train_progress(progress: Progress, task: Any):  # type: ignore[no-untyped-def]
     def cb(epoch: int, epochs: int, tr: float, te: float) -> None:
         progress.update(task, completed=epoch, total=epochs, description=f"train  loss {tr:.4f} / test {te:.4f}")
@@ -46,10 +54,7 @@ def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Pa
     from services.pipeline import run_pipeline
 
     console.print(f"config: {cfg.model_dump_json()}")
-    with Progress(
-        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
-    ) as progress:
+    with _progress() as progress:
         task = progress.add_task("train", total=cfg.train.epochs)
         out = run_pipeline(cfg, eval_seconds=seconds, seed=seed, log=progress.console.print, train_progress=_train_progress(progress, task))
     if json_path:
@@ -112,7 +117,10 @@ def bench_train_cmd(
     """Training at the paper's settings (900 samples, batch 10, 300 epochs) on synthetic search data."""
     from services.bench import bench_train, write_json
 
-    out = bench_train(_config(config, set_))
+    cfg = _config(config, set_)
+    with _progress() as progress:
+        task = progress.add_task("train", total=cfg.train.epochs)
+        out = bench_train(cfg, progress=_train_progress(progress, task))
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
 

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from shared.config import Config
-from shared.predictive_model import FoldedNetwork, ModelHeader, read_artifact, tensor_shapes, write_artifact
+from shared.predictive_model import FoldedNetwork, ModelFormatError, ModelHeader, read_artifact, tensor_shapes, write_artifact
 
 
 class PredictiveModel(nn.Module):
@@ -83,7 +83,8 @@ def load_torch_model(path: str | Path | bytes, cfg: Config | None = None) -> tup
     wanted_missing = {k for k in missing if "num_batches" not in k} - (
         set() if header.normalised else {"in_mean", "in_std", "out_mean", "out_std"}
     )
-    assert not unexpected and not wanted_missing, (unexpected, wanted_missing)
+    if unexpected or wanted_missing:  # read_artifact checked the names; this guards a layout drift
+        raise ModelFormatError(f"model tensors do not fit the module: unexpected {unexpected}, missing {sorted(wanted_missing)}")
     model.eval()
     return model, header
 

@@ -30,15 +30,15 @@ class RandomSearch:
         self.u = np.zeros(n_muscles)  # starts at the feedforward posture l_target_0
         self.t = 0
 
-    def step_size(self, t: int | NDArray[np.int64]) -> float | NDArray[np.float64]:
+    def step_size(self, t: int) -> float:
         """The bound ``|du|`` on the per-step change at step ``t``."""
         if self.cfg.mode == "constant":
-            return self.cfg.c_rand * np.ones_like(np.asarray(t, dtype=np.float64)) if np.ndim(t) else self.cfg.c_rand
-        return self.cfg.c_rand * np.abs(np.sin(self.cfg.c_time_per_step * np.asarray(t, dtype=np.float64)))
+            return self.cfg.c_rand
+        return self.cfg.c_rand * abs(float(np.sin(self.cfg.c_time_per_step * t)))
 
     def next(self) -> NDArray[np.float64]:
         """The command for the current step; advances the step counter."""
-        du = float(self.step_size(self.t))
+        du = self.step_size(self.t)
         self.u = np.clip(self.u + self.rng.uniform(-du, du, size=self.n_muscles), self.u_min, self.u_max)
         self.t += 1
         return self.u.copy()

@@ -21,12 +21,16 @@ def _net(model, cfg, dtype="float64"):
     return fold(model, ModelHeader.from_config(cfg), dtype)
 
 
+def _objective(model, cfg, state, max_batch):
+    net = _net(model, cfg)
+    sc = cfg.stabilizer
+    obj = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch=max_batch)
+    obj.bind(*state)
+    return net, obj
+
+
 def test_input_gradient_equals_finite_differences(model, cfg64, state):
-    s_t, i_t, s_keep = state
-    net = _net(model, cfg64)
-    sc = cfg64.stabilizer
-    obj = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch=80)
-    obj.bind(s_t, i_t, s_keep)
+    _, obj = _objective(model, cfg64, state, 80)
     u = np.random.default_rng(1).uniform(-0.5, 2.0, 40)
     obj.evaluate(u[None].copy())
     g = obj.gradient(0).copy()
@@ -38,10 +42,8 @@ def test_input_gradient_equals_finite_differences(model, cfg64, state):
 
 def test_objective_equals_the_plain_loss(model, cfg64, state):
     s_t, i_t, s_keep = state
-    net = _net(model, cfg64)
     sc = cfg64.stabilizer
-    obj = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch=8)
-    obj.bind(s_t, i_t, s_keep)
+    net, obj = _objective(model, cfg64, state, 8)
     U = np.random.default_rng(2).uniform(-0.5, 2.0, (8, 10, 4))
     want = l_opt(net.predict(s_t, i_t, U), s_keep, U, sc.c_loss, sc.c_min, sc.c_adj)
     assert np.allclose(obj.evaluate(U.reshape(8, -1)), want, rtol=1e-10)
@@ -118,15 +120,13 @@ _MODEL_CACHE: dict = {}
 
 def test_same_seed_same_result_different_seed_differs(model, cfg, state):
     s_t, i_t, s_keep = state
-    run = lambda seed: [GraspStabilizer(_net(model, cfg, "float32"), cfg, rng=seed).step(s_t, i_t, s_keep).u_seq for _ in range(1)][0]  # noqa: E731
-    assert np.array_equal(run(11), run(11))
-    seqs = []
-    for seed in (11, 12):
+
+    def run(seed):
         stab = GraspStabilizer(_net(model, cfg, "float32"), cfg, rng=seed)
-        for _ in range(3):
-            r = stab.step(s_t, i_t, s_keep)
-        seqs.append(r.u_seq)
-    assert not np.array_equal(seqs[0], seqs[1])
+        return np.stack([stab.step(s_t, i_t, s_keep).u_seq for _ in range(3)])
+
+    assert np.array_equal(run(11), run(11))
+    assert not np.array_equal(run(11), run(12))
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
