@@ -1,0 +1,184 @@
+"""Tools and tasks for the MuJoCo hand: scene building through MjSpec, no simulation state.
+
+The hand (``assets/hand.xml``) is loaded into an ``MjSpec``; a tool (a handle along the tool's y
+axis plus a head), the task's fixtures (a plate, the floor's friction, a second hand) and a weld
+that holds the tool in place during the grasp are added here. Every physical parameter of a tool
+can be overridden (:class:`ToolParams`); values outside physical sense are refused with the field
+named.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+HAND_XML = Path(__file__).with_name("assets") / "hand.xml"
+TaskName = Literal["hammer", "vacuum", "broom"]
+TASKS: tuple[TaskName, ...] = ("hammer", "vacuum", "broom")
+
+#: How steeply a vacuum or broom stick points down to the floor from the hand, degrees.
+STICK_TILT_DEG = 35.0
+#: Where the handle's axis crosses the palm, in the hand frame (m): in front of the palm pads.
+GRIP_POINT_HAND = np.array([0.0295, 0.0, 0.060])
+
+
+class ToolError(ValueError):
+    """A tool parameter is outside physical sense; the message names the field."""
+
+
+class ToolParams(BaseModel):
+    """A tool's physical parameters (SI) and its task motion; every field can be overridden."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mass_kg: float = Field(..., gt=0, le=20, description="Total mass of the tool, kg.")
+    handle_radius_m: float = Field(..., gt=0.005, le=0.03, description="Radius of the handle, m.")
+    handle_length_m: float = Field(..., gt=0.1, le=2.0, description="Length of the handle, m.")
+    friction: float = Field(..., gt=0, le=3, description="Friction of the task's contact (plate, floor), Coulomb mu.")
+    speed: float = Field(1.0, gt=0, le=5, description="Speed of the task motion, x the default rate.")
+    amplitude_m: float = Field(..., gt=0, le=0.5, description="Amplitude of the arm motion, m.")
+    head_fraction: float = Field(..., ge=0, lt=1, description="Share of the mass in the tool's head.")
+    period_s: float = Field(..., gt=0.1, le=20, description="Period of the task motion at speed 1, s.")
+    grasp_tension_n: float = Field(45.0, gt=0, le=120, description="Muscle tension that defines the feedforward grasp l_target_0, N.")
+
+    def resolved(self) -> dict[str, float]:
+        """The keys reported by ``sim run`` and experiments."""
+        return {
+            "mass_kg": self.mass_kg,
+            "handle_radius_m": self.handle_radius_m,
+            "handle_length_m": self.handle_length_m,
+            "friction": self.friction,
+            "speed": self.speed,
+        }
+
+
+DEFAULT_TOOLS: dict[TaskName, dict[str, float]] = {
+    # a claw hammer: 0.35 kg, 70 % in the head, swung down onto a plate once a second
+    "hammer": dict(mass_kg=0.35, handle_radius_m=0.014, handle_length_m=0.30, friction=0.6, amplitude_m=0.08, head_fraction=0.7, period_s=1.0),
+    # a stick vacuum: the head drags on the floor, pushed and pulled every 2 s
+    "vacuum": dict(mass_kg=1.2, handle_radius_m=0.014, handle_length_m=0.95, friction=0.5, amplitude_m=0.04, head_fraction=0.75, period_s=2.0),
+    # a broom: its top held by the other hand, swept along the floor every 1.5 s
+    "broom": dict(mass_kg=0.6, handle_radius_m=0.013, handle_length_m=1.20, friction=0.7, amplitude_m=0.15, head_fraction=0.5, period_s=1.5),
+}
+
+
+def tool_params(task: TaskName, **overrides: float | None) -> ToolParams:
+    """The task's default tool with ``overrides`` (None values are ignored); refuses nonsense."""
+    if task not in DEFAULT_TOOLS:
+        raise ToolError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    data = {**DEFAULT_TOOLS[task], **{k: v for k, v in overrides.items() if v is not None}}
+    try:
+        return ToolParams(**data)
+    except ValidationError as err:
+        parts = [f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in err.errors()]
+        raise ToolError("invalid tool: " + "; ".join(parts)) from None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A compiled model and what the simulator needs to know about it."""
+
+    model: object  # mujoco.MjModel
+    task: TaskName
+    tool: ToolParams
+    hand_quat: np.ndarray  # orientation of the arm/hand in the world (w, x, y, z)
+    hand_pos: np.ndarray  # start position of the arm, world (m)
+    handle_axis_tool: np.ndarray  # the handle's axis in the tool frame
+    handle_span_m: tuple[float, float]  # where the handle starts and ends along that axis (m)
+
+
+def _quat_about_x(deg: float) -> np.ndarray:
+    a = np.radians(deg) / 2
+    return np.array([np.cos(a), np.sin(a), 0.0, 0.0])
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    out = np.zeros(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(v, dtype=np.float64), np.asarray(q, dtype=np.float64))
+    return out
+
+
+def build_scene(task: TaskName, tool: ToolParams) -> Scene:
+    """Compile the hand with ``tool`` for ``task``."""
+    import mujoco
+
+    spec = mujoco.MjSpec.from_file(str(HAND_XML))
+    r, L = tool.handle_radius_m, tool.handle_length_m
+    m_head = tool.mass_kg * tool.head_fraction
+    m_handle = tool.mass_kg - m_head
+    GEOM = mujoco.mjtGeom
+    # explicit: geoms added through the spec take the hand's default class (which never self-collides)
+    contact = dict(condim=4, solref=[0.004, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0], contype=1, conaffinity=1)
+
+    if task == "hammer":
+        hand_quat = np.array([1.0, 0, 0, 0])
+        y_lo, y_hi = -0.09, L - 0.09  # grip 9 cm from the butt
+    else:
+        # the stick points down and forward from the hand to the floor
+        hand_quat = _quat_about_x(-STICK_TILT_DEG)
+        y_lo, y_hi = (-0.15, L - 0.15) if task == "vacuum" else (-0.45, L - 0.45)
+    hand_pos = np.array([0.0, 0.0, 0.8])
+    grip_world = hand_pos + _rotate(hand_quat, GRIP_POINT_HAND)
+    if task != "hammer":
+        # lower the hand until the head's bottom rests on the floor
+        head_centre_tool = np.array([0.0, y_hi, 0.0])
+        head_world = grip_world + _rotate(hand_quat, head_centre_tool)
+        head_half_h = 0.02
+        drop = head_world[2] - head_half_h + 0.002
+        hand_pos = hand_pos - np.array([0.0, 0.0, drop])
+        grip_world = grip_world - np.array([0.0, 0.0, drop])
+    spec.worldbody.first_body().pos = hand_pos  # the mocap arm
+    spec.worldbody.first_body().quat = hand_quat
+    hand = spec.body("hand")
+    hand.pos, hand.quat = hand_pos, hand_quat
+
+    body = spec.worldbody.add_body(name="tool", pos=grip_world, quat=hand_quat)
+    body.add_freejoint(name="tool_free")
+    cyl_q = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]  # the cylinder's axis (z) along the tool's y
+    body.add_geom(
+        name="handle", type=GEOM.mjGEOM_CAPSULE, size=[r, (y_hi - y_lo) / 2 - r, 0], pos=[0, (y_hi + y_lo) / 2, 0],
+        quat=cyl_q, mass=m_handle, friction=[1.0, 0.01, 0.001], rgba=[0.55, 0.35, 0.2, 1], **contact,
+    )
+    body.add_site(name="tool_frame", pos=[0, 0, 0])
+    if task == "hammer":
+        body.add_geom(
+            name="head", type=GEOM.mjGEOM_BOX, size=[0.014, 0.016, 0.05], pos=[0, y_hi + 0.016, -0.015],
+            mass=m_head, friction=[tool.friction, 0.01, 0.001], rgba=[0.4, 0.4, 0.45, 1], **contact,
+        )
+        # the plate: its top 8 mm above the head's lowest point at the bottom of the stroke
+        head_bottom = grip_world[2] + (-0.015 - 0.05)
+        spec.worldbody.add_geom(
+            name="plate", type=GEOM.mjGEOM_BOX, size=[0.08, 0.08, 0.01],
+            pos=[grip_world[0], grip_world[1] + y_hi + 0.016, head_bottom + 0.008 - 0.01],
+            friction=[tool.friction, 0.01, 0.001], rgba=[0.6, 0.45, 0.3, 1], **contact,
+        )
+    else:
+        body.add_geom(
+            name="head", type=GEOM.mjGEOM_BOX, size=[0.12 if task == "broom" else 0.10, 0.03, 0.02],
+            pos=[0, y_hi, 0], quat=_quat_about_x(STICK_TILT_DEG),  # flat on the floor
+            mass=m_head, friction=[tool.friction, 0.01, 0.001], rgba=[0.3, 0.3, 0.35, 1], condim=3, contype=1, conaffinity=1,
+            solref=[0.004, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0],
+        )
+        floor = spec.geom("floor")
+        floor.friction = [tool.friction, 0.01, 0.001]
+    if task == "broom":
+        body.add_site(name="stick_top", pos=[0, y_lo, 0])
+        top_world = grip_world + _rotate(hand_quat, np.array([0.0, y_lo, 0.0]))
+        spec.worldbody.add_body(name="other_hand", mocap=True, pos=top_world)
+        spec.add_equality(
+            name="other_hand_grip", type=mujoco.mjtEq.mjEQ_CONNECT, name1="other_hand", name2="tool",
+            objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.03, 1.0],  # anchor: the other hand's origin
+        )
+    # holds the tool in place while the fingers close; switched off to release it into the grasp
+    spec.add_equality(name="placement", type=mujoco.mjtEq.mjEQ_WELD, name1="hand", name2="tool", objtype=mujoco.mjtObj.mjOBJ_BODY)
+    model = spec.compile()
+    return Scene(
+        model=model, task=task, tool=tool, hand_quat=hand_quat, hand_pos=hand_pos, handle_axis_tool=np.array([0.0, 1.0, 0.0]),
+        handle_span_m=(y_lo, y_hi),
+    )
