@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any, Optional
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -21,6 +22,8 @@ from shared.config import Config, ConfigError, load_config
 app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+sim_app = typer.Typer(help="The simulated (MuJoCo) hand.", no_args_is_help=True)
+app.add_typer(sim_app, name="sim")
 console = Console(stderr=True)
 
 ConfigOpt = typer.Option(None, "--config", "-c", help="JSON config file; defaults are the paper's parameters.")
@@ -50,13 +53,24 @@ def _train_progress(progress: Progress, task: Any):  # type: ignore[no-untyped-d
     return cb
 
 
-def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Path]) -> None:
-    from services.pipeline import run_pipeline
+def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Path], plant: str = "mujoco", task_name: str = "hammer") -> None:
+    from services.pipeline import mujoco_plant, run_pipeline, synthetic_plant
 
+    if plant not in ("mujoco", "synthetic"):
+        console.print(f"[red]error:[/red] --plant must be mujoco or synthetic, got {plant!r}")
+        raise typer.Exit(2)
+    if plant == "synthetic" and task_name != "hammer":
+        console.print("[red]error:[/red] the synthetic plant only hammers")
+        raise typer.Exit(2)
+    factory = mujoco_plant(cfg, task_name) if plant == "mujoco" else synthetic_plant(cfg)
     console.print(f"config: {cfg.model_dump_json()}")
+    console.print(f"plant: {plant}, task: {task_name}")
     with _progress() as progress:
         task = progress.add_task("train", total=cfg.train.epochs)
-        out = run_pipeline(cfg, eval_seconds=seconds, seed=seed, log=progress.console.print, train_progress=_train_progress(progress, task))
+        out = run_pipeline(
+            cfg, plant_factory=factory, eval_seconds=seconds, seed=seed, log=progress.console.print,
+            train_progress=_train_progress(progress, task),
+        )
     if json_path:
         keep = {k: v for k, v in out.items() if k not in ("trials", "model")}
         json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -71,8 +85,9 @@ def demo(
     seed: int = typer.Option(0, help="Seed of search, training and trials."),
     json_path: Optional[Path] = typer.Option(Path("runs/demo.json"), "--json", help="Where to write the figures."),
 ) -> None:
-    """The main job: search 3 simulated minutes -> train -> hammer 60 s with and without the stabilizer."""
-    _run_pipeline(_config(config, set_), 60.0, seed, json_path)
+    """The main job: on the MuJoCo hand, search 3 simulated minutes -> train -> hammer 60 s with and
+    without the stabilizer."""
+    _run_pipeline(_config(config, set_), 60.0, seed, json_path, "mujoco", "hammer")
 
 
 @app.command()
@@ -81,10 +96,54 @@ def pipeline(
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Length of each tool-use trial, s."),
     seed: int = typer.Option(0),
+    plant: str = typer.Option("mujoco", help="mujoco (the simulated hand) or synthetic (the quick stand-in)."),
+    task: str = typer.Option("hammer", help="hammer, vacuum or broom (MuJoCo only)."),
     json_path: Optional[Path] = typer.Option(None, "--json"),
 ) -> None:
-    """The in-process pipeline on the synthetic plant, with its knobs."""
-    _run_pipeline(_config(config, set_), seconds, seed, json_path)
+    """The in-process pipeline (search -> train -> trials with and without the stabilizer)."""
+    _run_pipeline(_config(config, set_), seconds, seed, json_path, plant, task)
+
+
+@sim_app.command("run")
+def sim_run(
+    task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
+    seconds: float = typer.Option(60.0, help="Length of the task, simulated seconds."),
+    seed: int = typer.Option(0, help="Seed of noise and motion jitter."),
+    tool_mass: Optional[float] = typer.Option(None, "--tool-mass", help="Tool mass, kg."),
+    handle_radius: Optional[float] = typer.Option(None, "--handle-radius", help="Handle radius, m."),
+    handle_length: Optional[float] = typer.Option(None, "--handle-length", help="Handle length, m."),
+    friction: Optional[float] = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor)."),
+    speed: Optional[float] = typer.Option(None, "--speed", help="Speed of the task motion, x default."),
+    u_mm: Optional[float] = typer.Option(None, "--u-mm", help="Hold l_target_0 + this (mm) on every muscle instead of the feedforward grasp."),
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """Run a task with the feedforward grasp only (lockstep clock) and print its figures."""
+    from services.sim_hand.run import run_feedforward
+    from services.sim_hand.scene import TASKS, ToolError
+    from services.sim_hand.sim import SimulationDiverged
+
+    from services.bench import write_json
+
+    cfg = _config(config, set_)
+    if task not in TASKS:
+        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(TASKS)}")
+        raise typer.Exit(2)
+    u = None if u_mm is None else np.full(cfg.hand.n_muscles, u_mm / 10.0)
+    try:
+        out = run_feedforward(
+            cfg, task, seconds, seed, u, mass_kg=tool_mass, handle_radius_m=handle_radius, handle_length_m=handle_length,
+            friction=friction, speed=speed,
+        )  # type: ignore[arg-type]
+    except ToolError as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+    except SimulationDiverged as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(3) from None
+    write_json(json_path, out)
+    typer.echo(json.dumps(out, indent=2))
 
 
 @app.command("config")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,33 +18,31 @@ from numpy.typing import NDArray
 from shared.config import Config
 from shared.dataset import Episode
 from shared.losses import l_eval, moving_average
-from shared.sensing import RawSensors, contact_state, control_state, target_length_m
+from shared.driver import SimulatedHand
+from shared.sensing import contact_state, control_state, target_length_m
 from services.search_collector.core import RandomSearch
-from services.sim_hand.synthetic import HammerTask, SyntheticHand
 
 
-class Plant(Protocol):
-    """What the in-process pipeline needs of a simulated hand."""
-
-    l_target_0_m: NDArray[np.float64]
-
-    def grasp(self) -> RawSensors: ...
-    def step(self, target_length_m: NDArray[np.float64]) -> RawSensors: ...
-    def start_task(self) -> None: ...
-    @property
-    def tool_slide_mm(self) -> float: ...
-    @property
-    def tool_rot_deg(self) -> float: ...
-
-
-PlantFactory = Callable[[int, bool], Plant]  # (seed, with_task) -> plant
+PlantFactory = Callable[[int, bool], SimulatedHand]  # (seed, with_task) -> a connected-on-demand hand
 
 
 def synthetic_plant(cfg: Config) -> PlantFactory:
     """Factory of synthetic hands that hammer when ``with_task``."""
+    from services.sim_hand.synthetic import HammerTask, SyntheticHandDriver
 
-    def make(seed: int, with_task: bool) -> Plant:
-        return SyntheticHand(task=HammerTask() if with_task else None, rate_hz=cfg.control.rate_hz, seed=seed)
+    def make(seed: int, with_task: bool) -> SimulatedHand:
+        return SyntheticHandDriver(task=HammerTask() if with_task else None, rate_hz=cfg.control.rate_hz, seed=seed)
+
+    return make
+
+
+def mujoco_plant(cfg: Config, task: str = "hammer", tool: Any = None) -> PlantFactory:
+    """Factory of MuJoCo hands (lockstep) holding ``tool`` for ``task``."""
+    from services.sim_hand.driver import SimHandDriver
+    from services.sim_hand.sim import SimParams
+
+    def make(seed: int, with_task: bool) -> SimulatedHand:
+        return SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))  # type: ignore[arg-type]
 
     return make
 
@@ -64,21 +62,26 @@ def collect_search(
     ep_k = 0
     while done < steps:
         n = min(episode_steps, steps - done)
-        plant = plant_factory(seed * 1000 + ep_k, False)
-        raw = plant.grasp()
+        hand = plant_factory(seed * 1000 + ep_k, False)
+        hand.connect()
+        l0 = hand.grasp_posture_m()
         search.u = np.zeros(cfg.hand.n_muscles)  # every episode starts at the feedforward posture
         u_cur = np.zeros(cfg.hand.n_muscles)
         s_rows, i_rows, u_rows = [], [], []
-        for _ in range(n):
-            s_rows.append(contact_state(raw))
-            i_rows.append(control_state(raw))
-            u_rows.append(u_cur)
-            u_next = search.next()
-            raw = plant.step(target_length_m(u_cur, plant.l_target_0_m))
-            u_cur = u_next
-            done += 1
-            if on_step:
-                on_step(done)
+        try:
+            for _ in range(n):
+                raw = hand.read()
+                s_rows.append(contact_state(raw))
+                i_rows.append(control_state(raw))
+                u_rows.append(u_cur)
+                u_next = search.next()
+                hand.write(target_length_m(u_cur, l0))
+                u_cur = u_next
+                done += 1
+                if on_step:
+                    on_step(done)
+        finally:
+            hand.close()
         episodes.append(Episode(np.array(s_rows), np.array(i_rows), np.array(u_rows), {"seed": seed * 1000 + ep_k, "mode": cfg.search.mode}))
         ep_k += 1
     return episodes
@@ -95,6 +98,7 @@ class TrialResult:
     u: NDArray[np.float64]
     tool_slide_mm: float
     tool_rot_deg: float
+    released_at_s: float | None = None
     step_ms: list[float] = field(default_factory=list)
 
     def l_eval_ma_at(self, seconds: float, rate_hz: float, window_s: float = 2.0) -> float:
@@ -102,27 +106,32 @@ class TrialResult:
         return float(ma[min(len(ma) - 1, round(seconds * rate_hz))])
 
 
-def run_trial(cfg: Config, plant: Plant, seconds: float, controller: Controller | None) -> TrialResult:
+def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Controller | None) -> TrialResult:
     """Grasp, capture ``s_keep``, run the task for ``seconds`` under ``controller`` (None: feedforward)."""
-    raw = plant.grasp()
-    s_keep = contact_state(raw)
-    plant.start_task()
+    hand.connect()
+    l0 = hand.grasp_posture_m()
+    s_keep = contact_state(hand.read())
+    hand.start_task()
     n = round(seconds * cfg.control.rate_hz) + 1
     u_cur = np.zeros(cfg.hand.n_muscles)
     le, us, ms = [], [], []
-    for _ in range(n):
-        s_t, i_t = contact_state(raw), control_state(raw)
-        le.append(l_eval(s_t, s_keep, cfg.stabilizer.c_loss))
-        us.append(u_cur)
-        if controller is None:
-            u_next = u_cur
-        else:
-            t0 = time.perf_counter()
-            u_next = controller(s_t, i_t, s_keep, u_cur)
-            ms.append((time.perf_counter() - t0) * 1e3)
-        raw = plant.step(target_length_m(u_cur, plant.l_target_0_m))
-        u_cur = u_next
-    return TrialResult(np.array(le), np.array(us), plant.tool_slide_mm, plant.tool_rot_deg, ms)
+    try:
+        for _ in range(n):
+            raw = hand.read()
+            s_t, i_t = contact_state(raw), control_state(raw)
+            le.append(l_eval(s_t, s_keep, cfg.stabilizer.c_loss))
+            us.append(u_cur)
+            if controller is None:
+                u_next = u_cur
+            else:
+                t0 = time.perf_counter()
+                u_next = controller(s_t, i_t, s_keep, u_cur)
+                ms.append((time.perf_counter() - t0) * 1e3)
+            hand.write(target_length_m(u_cur, l0))
+            u_cur = u_next
+    finally:
+        hand.close()
+    return TrialResult(np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms)
 
 
 def stabilizer_controller(stab: Any) -> Controller:
@@ -173,6 +182,8 @@ def run_pipeline(
         name: {
             **{f"l_eval_ma_{int(s)}s": tr.l_eval_ma_at(s, rate) for s in marks},
             "tool_slide_mm": tr.tool_slide_mm,
+            "tool_rot_deg": tr.tool_rot_deg,
+            "released_at_s": tr.released_at_s,
             "opt_median_ms": float(np.median(tr.step_ms)) if tr.step_ms else None,
         }
         for name, tr in trials.items()

@@ -43,6 +43,7 @@ class ToolParams(BaseModel):
     amplitude_m: float = Field(..., gt=0, le=0.5, description="Amplitude of the arm motion, m.")
     head_fraction: float = Field(..., ge=0, lt=1, description="Share of the mass in the tool's head.")
     period_s: float = Field(..., gt=0.1, le=20, description="Period of the task motion at speed 1, s.")
+    grip_friction: float = Field(0.7, gt=0, le=3, description="Friction of the handle's surface against the hand's pads.")
     grasp_tension_n: float = Field(45.0, gt=0, le=120, description="Muscle tension that defines the feedforward grasp l_target_0, N.")
 
     def resolved(self) -> dict[str, float]:
@@ -60,9 +61,9 @@ DEFAULT_TOOLS: dict[TaskName, dict[str, float]] = {
     # a claw hammer: 0.35 kg, 70 % in the head, swung down onto a plate once a second
     "hammer": dict(mass_kg=0.35, handle_radius_m=0.014, handle_length_m=0.30, friction=0.6, amplitude_m=0.08, head_fraction=0.7, period_s=1.0),
     # a stick vacuum: the head drags on the floor, pushed and pulled every 2 s
-    "vacuum": dict(mass_kg=1.2, handle_radius_m=0.014, handle_length_m=0.95, friction=0.5, amplitude_m=0.04, head_fraction=0.75, period_s=2.0),
+    "vacuum": dict(mass_kg=1.2, handle_radius_m=0.014, handle_length_m=0.95, friction=0.5, amplitude_m=0.04, head_fraction=0.75, period_s=2.0, grip_friction=1.0),
     # a broom: its top held by the other hand, swept along the floor every 1.5 s
-    "broom": dict(mass_kg=0.6, handle_radius_m=0.013, handle_length_m=1.20, friction=0.7, amplitude_m=0.15, head_fraction=0.5, period_s=1.5),
+    "broom": dict(mass_kg=0.6, handle_radius_m=0.013, handle_length_m=1.20, friction=0.7, amplitude_m=0.12, head_fraction=0.5, period_s=1.5),
 }
 
 
@@ -114,7 +115,7 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     m_handle = tool.mass_kg - m_head
     GEOM = mujoco.mjtGeom
     # explicit: geoms added through the spec take the hand's default class (which never self-collides)
-    contact = dict(condim=4, solref=[0.004, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0], contype=1, conaffinity=1)
+    contact = dict(condim=4, solref=[0.005, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0], contype=1, conaffinity=1)
 
     if task == "hammer":
         hand_quat = np.array([1.0, 0, 0, 0])
@@ -143,7 +144,7 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     cyl_q = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]  # the cylinder's axis (z) along the tool's y
     body.add_geom(
         name="handle", type=GEOM.mjGEOM_CAPSULE, size=[r, (y_hi - y_lo) / 2 - r, 0], pos=[0, (y_hi + y_lo) / 2, 0],
-        quat=cyl_q, mass=m_handle, friction=[1.0, 0.01, 0.001], rgba=[0.55, 0.35, 0.2, 1], **contact,
+        quat=cyl_q, mass=m_handle, friction=[tool.grip_friction, 0.01, 0.001], rgba=[0.55, 0.35, 0.2, 1], **contact,
     )
     body.add_site(name="tool_frame", pos=[0, 0, 0])
     if task == "hammer":
@@ -163,7 +164,7 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
             name="head", type=GEOM.mjGEOM_BOX, size=[0.12 if task == "broom" else 0.10, 0.03, 0.02],
             pos=[0, y_hi, 0], quat=_quat_about_x(STICK_TILT_DEG),  # flat on the floor
             mass=m_head, friction=[tool.friction, 0.01, 0.001], rgba=[0.3, 0.3, 0.35, 1], condim=3, contype=1, conaffinity=1,
-            solref=[0.004, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0],
+            solref=[0.005, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0],
         )
         floor = spec.geom("floor")
         floor.friction = [tool.friction, 0.01, 0.001]

@@ -109,6 +109,9 @@ class HandSim:
         self._rel0: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._lost_since: float | None = None
         self.released_at_s: float | None = None
+        W = mujoco.mjtWarning
+        self._bad_warnings = [W.mjWARN_BADQPOS, W.mjWARN_BADQVEL, W.mjWARN_BADQACC]
+        self._bad_counts = [0, 0, 0]
         self._targets = self._read_lengths()
         self.d.ctrl[:] = self._targets
         mujoco.mj_forward(m, self.d)
@@ -150,13 +153,25 @@ class HandSim:
             step(m, d)
             acc_c += d.sensordata[cells]
         self.step_index += 1
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
-            raise SimulationDiverged(
-                f"simulation diverged (non-finite state) at control step {self.step_index}, t = {d.time:.3f} s"
-            )
+        self._check_diverged()
         raw = self._reading(acc_c / self.n_sub)
         self._detect_release(raw)
         return raw
+
+    def _check_diverged(self) -> None:
+        """Raise :class:`SimulationDiverged` if the physics went non-finite this period.
+
+        MuJoCo answers a NaN/Inf/huge state by resetting mjData and counting a warning, which would
+        let a run go on silently from the initial pose; its counters are checked here, with qpos.
+        """
+        d = self.d
+        counts = [int(d.warning[w].number) for w in self._bad_warnings]
+        if counts != self._bad_counts or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            self._bad_counts = counts
+            raise SimulationDiverged(
+                f"simulation diverged (non-finite or huge state, MuJoCo warnings {counts}) at control step "
+                f"{self.step_index}, t = {d.time:.3f} s"
+            )
 
     def _read_lengths(self) -> NDArray[np.float64]:
         self.mj.mj_forward(self.m, self.d)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.driver import DriverLimits
 from shared.sensing import RawSensors
 
 N_MUSCLES = 4
@@ -220,3 +221,54 @@ class SyntheticHand:
     def tool_rot_deg(self) -> float:
         """Ground truth: roll of the tool in the hand, degrees."""
         return float(np.degrees(self.theta_rad))
+
+
+class SyntheticHandDriver:
+    """The synthetic plant behind the :class:`shared.driver.HandDriver` protocol (lockstep only)."""
+
+    def __init__(self, task: HammerTask | None = None, rate_hz: float = 5.0, seed: int = 0, params: SyntheticHandParams | None = None):
+        self.hand = SyntheticHand(params, task, rate_hz, seed)
+        self._last: RawSensors | None = None
+        self._lo = self.hand.l_target_0_m - 0.02
+        self._hi = self.hand.l_target_0_m + 0.03
+
+    def connect(self) -> DriverLimits:
+        if self._last is None:
+            self._last = self.hand.grasp()
+        return self.limits()
+
+    def limits(self) -> DriverLimits:
+        return DriverLimits(self._lo.copy(), self._hi.copy(), np.full(N_MUSCLES, self.hand.p.f_max_n), N_LOADCELLS, 1.0 / self.hand.period_s)
+
+    def grasp_posture_m(self) -> NDArray[np.float64]:
+        return self.hand.l_target_0_m.copy()
+
+    def read(self, timeout_s: float | None = None) -> RawSensors:
+        if self._last is None:
+            raise RuntimeError("driver is not connected: call connect() first")
+        return self._last
+
+    def write(self, target_length_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        t = np.asarray(target_length_m, dtype=np.float64)
+        if t.shape != (N_MUSCLES,) or not np.all(np.isfinite(t)) or np.any(t < self._lo) or np.any(t > self._hi):
+            raise ValueError(f"target lengths must be {N_MUSCLES} finite values within the muscle range, got {t!r}")
+        self._last = self.hand.step(t)
+        return t.copy()
+
+    def close(self) -> None:
+        pass
+
+    def start_task(self) -> None:
+        self.hand.start_task()
+
+    @property
+    def tool_slide_mm(self) -> float:
+        return self.hand.tool_slide_mm
+
+    @property
+    def tool_rot_deg(self) -> float:
+        return self.hand.tool_rot_deg
+
+    @property
+    def released_at_s(self) -> float | None:
+        return None  # the synthetic handle has a hard stop: it never leaves the hand

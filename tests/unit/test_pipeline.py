@@ -22,3 +22,18 @@ def test_stabilizer_keeps_the_grasp_better_than_feedforward():
     assert stab["l_eval_ma_60s"] < 0.5 * none["l_eval_ma_60s"]
     assert stab["tool_slide_mm"] < none["tool_slide_mm"]
     assert stab["opt_median_ms"] is not None and none["opt_median_ms"] is None
+
+
+def test_pipeline_runs_on_the_mujoco_hand():
+    from services.pipeline import mujoco_plant
+
+    cfg = build_config(overrides=["train.epochs=20"])
+    lines = []
+    out = run_pipeline(cfg, plant_factory=mujoco_plant(cfg, "hammer"), search_steps=400, eval_seconds=30.0, log=lines.append)
+    assert set(out["conditions"]) == {"none", "stabilizer"}
+    for row in out["conditions"].values():
+        assert {"l_eval_ma_0s", "l_eval_ma_30s", "tool_slide_mm", "tool_rot_deg", "released_at_s"} <= set(row)
+    assert out["test_loss"][-1] < out["hold_test_loss"]  # the model learned the hand, not noise
+    assert any(line.startswith("stabilizer") for line in lines)
+    # the feedforward trial on the MuJoCo hand degrades by itself
+    assert out["conditions"]["none"]["l_eval_ma_30s"] > 1.0

@@ -21,12 +21,14 @@
   <compiler angle="degree" autolimits="true"/>
   <!-- noslip iterations remove the slow creep of soft contacts under a static load: without
        them a tool at rest drifts and L_eval rises with nothing happening -->
-  <option timestep="0.002" cone="elliptic" impratio="10" jacobian="sparse" integrator="implicitfast" noslip_iterations="2"/>
+  <option timestep="0.0025" cone="elliptic" impratio="10" jacobian="sparse" integrator="implicitfast" noslip_iterations="2"/>
   <size memory="8M"/>
 
   <default>
+    <!-- MuJoCo takes the larger friction of two touching geoms: the hand's pads are low (0.3) so
+         that the tool's grip_friction decides the grip -->
     <!-- hand geoms touch the tool and the world, never each other (contype 1, conaffinity 0) -->
-    <geom condim="4" friction="1.0 0.01 0.001" solref="0.004 1" solimp="0.9 0.95 0.001" density="1000" contype="1" conaffinity="0"/>
+    <geom condim="4" friction="0.3 0.01 0.001" solref="0.005 1" solimp="0.9 0.95 0.001" density="1000" contype="1" conaffinity="0"/>
     <default class="finger_joint">
       <joint type="hinge" axis="0 1 0" range="0 95" stiffness="0.04" springref="-25" damping="0.01" armature="0.0002"/>
     </default>
@@ -34,10 +36,10 @@
       <geom type="capsule" size="0.0085" rgba="0.85 0.75 0.65 1" mass="0.012"/>
     </default>
     <default class="pad">
-      <geom type="capsule" size="0.0085" rgba="0.9 0.6 0.5 1" mass="0.008" friction="1.2 0.01 0.001"/>
+      <geom type="capsule" size="0.0085" rgba="0.9 0.6 0.5 1" mass="0.008" friction="0.3 0.01 0.001"/>
     </default>
     <default class="palm_pad">
-      <geom type="box" rgba="0.9 0.6 0.5 1" mass="0.005" friction="1.2 0.01 0.001"/>
+      <geom type="box" rgba="0.9 0.6 0.5 1" mass="0.005" friction="0.3 0.01 0.001"/>
     </default>
     <default class="loadcell">
       <site type="box" rgba="0.2 0.8 0.2 0.15" group="4"/>
@@ -220,10 +222,10 @@
   </tendon>
 
   <actuator>
-    <position name="m1" class="muscle" tendon="m1" ctrlrange="0.100 0.200"/>
-    <position name="m2" class="muscle" tendon="m2" ctrlrange="0.100 0.200"/>
-    <position name="m3" class="muscle" tendon="m3" ctrlrange="0.040 0.100"/>
-    <position name="m4" class="muscle" tendon="m4" ctrlrange="0.010 0.050"/>
+    <position name="m1" class="muscle" tendon="m1" ctrlrange="0.080 0.220"/>
+    <position name="m2" class="muscle" tendon="m2" ctrlrange="0.080 0.220"/>
+    <position name="m3" class="muscle" tendon="m3" ctrlrange="0.020 0.120"/>
+    <position name="m4" class="muscle" tendon="m4" ctrlrange="0.002 0.060"/>
   </actuator>
 
   <sensor>

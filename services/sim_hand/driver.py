@@ -1,0 +1,159 @@
+"""The simulated hand behind the :class:`shared.driver.HandDriver` protocol, with both clocks.
+
+* lockstep: ``write`` advances the physics one control period; deterministic, as fast as the CPU.
+* realtime: a worker thread advances one period per wall-clock period, holding the latest target;
+  ``read`` waits for the next period's reading. A late period is counted (``overruns``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.driver import ClockMode, DriverLimits
+from shared.sensing import RawSensors
+from services.sim_hand.scene import TaskName, ToolParams
+from services.sim_hand.sim import N_LOADCELLS, HandSim, SimParams, TargetError
+
+__all__ = ["SimHandDriver", "TargetError"]
+
+
+class SimHandDriver:
+    """MuJoCo hand + tool + task as a hand driver. ``connect`` grasps the tool."""
+
+    def __init__(
+        self,
+        task: TaskName = "hammer",
+        tool: ToolParams | None = None,
+        seed: int = 0,
+        clock: ClockMode = "lockstep",
+        params: SimParams | None = None,
+    ):
+        if clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+        self._args = (task, tool, seed, params)
+        self.clock = clock
+        self.sim: HandSim | None = None
+        self._last: RawSensors | None = None
+        self._lock = threading.Lock()
+        self._fresh = threading.Condition(self._lock)
+        self._target: NDArray[np.float64] | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self.overruns = 0
+
+    # --- HandDriver ---------------------------------------------------------------------------
+    def connect(self) -> DriverLimits:
+        if self.sim is None:
+            task, tool, seed, params = self._args
+            self.sim = HandSim(task, tool, seed, params)
+            self._last = self.sim.grasp()
+            self._target = self.sim.l_target_0_m.copy()
+            if self.clock == "realtime":
+                self._thread = threading.Thread(target=self._run, name="sim-hand-clock", daemon=True)
+                self._thread.start()
+        return self.limits()
+
+    def limits(self) -> DriverLimits:
+        sim = self._sim()
+        return DriverLimits(
+            min_length_m=sim.ctrl_min_m.copy(),
+            max_length_m=sim.ctrl_max_m.copy(),
+            max_tension_n=sim.max_tension_n.copy(),
+            n_loadcells=N_LOADCELLS,
+            rate_hz=sim.params.rate_hz,
+        )
+
+    def grasp_posture_m(self) -> NDArray[np.float64]:
+        return self._sim().l_target_0_m.copy()
+
+    def read(self, timeout_s: float | None = None) -> RawSensors:
+        self._sim()
+        if self.clock == "lockstep":
+            assert self._last is not None
+            return self._last
+        with self._fresh:
+            seen = self._last
+            if not self._fresh.wait_for(lambda: self._last is not seen or self._error is not None, timeout=timeout_s):
+                raise TimeoutError(f"no reading from the simulated hand within {timeout_s} s")
+            if self._error is not None:
+                raise self._error
+            assert self._last is not None
+            return self._last
+
+    def write(self, target_length_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        sim = self._sim()
+        t = sim.check_targets(target_length_m)
+        if self.clock == "lockstep":
+            self._last = sim.step(t)
+        else:
+            with self._lock:
+                if self._error is not None:
+                    raise self._error
+                self._target = t.copy()
+        return t.copy()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+
+    def __enter__(self) -> "SimHandDriver":
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- SimulatedHand -----------------------------------------------------------------------
+    def start_task(self) -> None:
+        with self._lock:
+            self._sim().start_task()
+
+    @property
+    def tool_slide_mm(self) -> float:
+        return self._sim().tool_pose().slide_mm
+
+    @property
+    def tool_rot_deg(self) -> float:
+        return self._sim().tool_pose().rot_deg
+
+    @property
+    def released_at_s(self) -> float | None:
+        return self._sim().released_at_s
+
+    @property
+    def l_target_0_m(self) -> NDArray[np.float64]:
+        return self.grasp_posture_m()
+
+    # --- internals ---------------------------------------------------------------------------
+    def _sim(self) -> HandSim:
+        if self.sim is None:
+            raise RuntimeError("driver is not connected: call connect() first")
+        return self.sim
+
+    def _run(self) -> None:
+        sim = self._sim()
+        period = 1.0 / sim.params.rate_hz
+        next_t = time.monotonic() + period
+        while not self._stop.is_set():
+            with self._fresh:  # one lock: the physics never runs beside start_task or a write
+                try:
+                    self._last = sim.step(self._target)
+                except BaseException as err:  # surfaced to the reader, never swallowed
+                    self._error = err
+                    self._fresh.notify_all()
+                    return
+                self._fresh.notify_all()
+            delay = next_t - time.monotonic()
+            if delay < 0:
+                self.overruns += 1
+                next_t = time.monotonic()
+            else:
+                self._stop.wait(delay)
+            next_t += period

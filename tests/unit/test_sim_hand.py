@@ -1,0 +1,121 @@
+"""The MuJoCo hand: it holds a tool at rest, hammering changes the grip through the physics,
+a firmer command helps, runs are deterministic, and bad input is refused."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from services.sim_hand.driver import SimHandDriver
+from services.sim_hand.run import run_feedforward
+from services.sim_hand.scene import HAND_XML, ToolError, tool_params
+from services.sim_hand.sim import HandSim, SimulationDiverged, TargetError
+from shared.config import build_config
+from shared.driver import HandDriver, SimulatedHand
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return build_config()
+
+
+def test_hand_model_loads_on_its_own():
+    m = mujoco.MjModel.from_xml_path(str(HAND_XML))
+    assert m.ntendon == 4 and m.nu == 4
+    assert [m.sensor(k).name for k in range(m.nsensor)][-9:] == [
+        "C_index", "C_middle", "C_ring", "C_little", "C_thumb", "C_palm0", "C_palm1", "C_palm2", "C_palm3",
+    ]
+    # a movable pulley: muscle 1's length is the mean of its index and middle branches
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    l_open = d.ten_length.copy()
+    for j in ("index_mcp", "index_pip"):
+        d.qpos[m.joint(j).qposadr[0]] = 0.6
+    mujoco.mj_forward(m, d)
+    one = l_open - d.ten_length
+    for j in ("middle_mcp", "middle_pip"):
+        d.qpos[m.joint(j).qposadr[0]] = 0.6
+    mujoco.mj_forward(m, d)
+    both = l_open - d.ten_length
+    assert one[0] > 0.002 and both[0] == pytest.approx(2 * one[0], rel=1e-6)
+    assert np.allclose(both[1:], 0.0)  # the other muscles do not see the index and middle
+
+
+def test_static_holding_moves_the_tool_less_than_1mm():
+    sim = HandSim("hammer", seed=0)
+    raw = sim.grasp()
+    assert np.all(raw.loadcell_n > 0.5), "every load cell touches the handle after the grasp"
+    for _ in range(50):  # 10 s at 5 Hz, no task motion
+        sim.step(sim.l_target_0_m)
+    pose = sim.tool_pose()
+    assert abs(pose.slide_mm) < 1.0 and pose.distance_m < 0.01
+    assert not sim.released
+
+
+def test_hammering_changes_the_grip_and_a_firmer_grasp_reduces_the_slide(cfg):
+    ff = run_feedforward(cfg, "hammer", 60.0, seed=0)
+    firm = run_feedforward(cfg, "hammer", 60.0, seed=0, u_model=np.full(4, -0.4))
+    assert ff["l_eval_ma_60s"] > 10 * max(ff["l_eval_ma_0s"], 0.05)
+    assert abs(ff["tool_slide_mm"]) > 2.0 or ff["tool_rot_deg"] > 5.0
+    assert abs(firm["tool_slide_mm"]) < 0.5 * abs(ff["tool_slide_mm"])
+    assert firm["tool_rot_deg"] < 0.5 * ff["tool_rot_deg"]
+
+
+def test_broom_is_released_within_60s_for_some_seeds(cfg):
+    released = [run_feedforward(cfg, "broom", 60.0, seed=s)["released_at_s"] for s in range(5)]
+    assert any(r is not None and r < 60.0 for r in released), released
+
+
+def _trajectory(seed, steps=15):
+    sim = HandSim("hammer", seed=seed)
+    sim.grasp()
+    sim.start_task()
+    out = []
+    for _ in range(steps):
+        raw = sim.step(sim.l_target_0_m)
+        out.append(np.concatenate([sim.d.qpos.copy(), raw.loadcell_n]))
+    return np.array(out)
+
+
+def test_same_seed_same_trajectory_bit_for_bit_different_seeds_differ():
+    a, b, c = _trajectory(3), _trajectory(3), _trajectory(4)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("field, value, name", [("mass_kg", -1.0, "mass_kg"), ("handle_radius_m", 0.0, "handle_radius_m"), ("friction", -0.1, "friction")])
+def test_unphysical_tool_overrides_are_refused_with_the_field_named(field, value, name):
+    with pytest.raises(ToolError, match=name):
+        tool_params("hammer", **{field: value})
+
+
+def test_invalid_targets_are_refused_by_the_driver():
+    with SimHandDriver("hammer", seed=0) as hand:
+        assert isinstance(hand, HandDriver) and isinstance(hand, SimulatedHand)
+        lim = hand.limits()
+        l0 = hand.grasp_posture_m()
+        assert np.all(lim.min_length_m < l0 - 0.005) and np.all(l0 + 0.02 < lim.max_length_m)
+        for bad in ([np.nan, 0.1, 0.05, 0.01], [np.inf, 0.1, 0.05, 0.01], [0.1, 0.1, 0.05], l0 + 1.0):
+            with pytest.raises(TargetError):
+                hand.write(np.array(bad, dtype=float))
+        applied = hand.write(l0)
+        assert np.array_equal(applied, l0)
+
+
+def test_a_diverged_simulation_stops_with_the_step_named():
+    sim = HandSim("hammer", seed=0)
+    sim.grasp()
+    sim.step(sim.l_target_0_m)
+    sim.d.qvel[:] = 1e12  # an explosion, as a bad model parameter would cause
+    with pytest.raises(SimulationDiverged, match=r"control step \d+"):
+        sim.step(sim.l_target_0_m)
+
+
+def test_realtime_clock_delivers_readings_at_the_control_rate():
+    import time
+
+    with SimHandDriver("hammer", seed=0, clock="realtime") as hand:
+        t0 = time.monotonic()
+        times = [hand.read(timeout_s=2.0).hand_time_s for _ in range(5)]
+        wall = time.monotonic() - t0
+    assert np.allclose(np.diff(times), 0.2, atol=1e-6)
+    assert 0.6 < wall < 2.0  # ~4-5 periods of 0.2 s on the wall clock
