@@ -146,6 +146,37 @@ def sim_run(
     typer.echo(json.dumps(out, indent=2))
 
 
+@sim_app.command("sweep")
+def sim_sweep(
+    task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
+    seeds: int = typer.Option(5, help="Seeds 0..N-1."),
+    seconds: float = typer.Option(60.0, help="Length of each run, simulated seconds."),
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write every run's figures here."),
+) -> None:
+    """The feedforward grasp over several seeds: a table of slide, turn, release and L_eval."""
+    from services.bench import write_json
+    from services.sim_hand.run import run_feedforward
+    from services.sim_hand.scene import TASKS
+
+    cfg = _config(config, set_)
+    if task not in TASKS:
+        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(TASKS)}")
+        raise typer.Exit(2)
+    runs = []
+    typer.echo("seed  slide_mm  rot_deg  released_at_s  L_eval@0s  @30s   @60s   rtf")
+    for seed in range(seeds):
+        r = run_feedforward(cfg, task, seconds, seed)  # type: ignore[arg-type]
+        runs.append(r)
+        rel = "-" if r["released_at_s"] is None else f"{r['released_at_s']:.1f}"
+        typer.echo(
+            f"{seed:4d}  {r['tool_slide_mm']:8.1f}  {r['tool_rot_deg']:7.1f}  {rel:>13}  {r['l_eval_ma_0s']:9.3f}  "
+            f"{r['l_eval_ma_30s']:5.2f}  {r['l_eval_ma_60s']:5.2f}  {r['rtf']:5.1f}"
+        )
+    write_json(json_path, {"task": task, "runs": runs})
+
+
 @app.command("config")
 def show_config(config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt) -> None:
     """Print the resolved configuration as JSON."""

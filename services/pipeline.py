@@ -106,11 +106,22 @@ class TrialResult:
         return float(ma[min(len(ma) - 1, round(seconds * rate_hz))])
 
 
+def capture_s_keep(hand: SimulatedHand, cfg: Config, seconds: float = 1.0) -> NDArray[np.float64]:
+    """``s_keep``: the contact state right after the feedforward grasp, averaged over ``seconds``
+    of holding ``l_target_0`` (choice: one reading would carry its sensor noise into every L_eval)."""
+    l0 = hand.grasp_posture_m()
+    rows = []
+    for _ in range(max(1, round(seconds * cfg.control.rate_hz))):
+        hand.write(l0)
+        rows.append(contact_state(hand.read()))
+    return np.mean(rows, axis=0)
+
+
 def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Controller | None) -> TrialResult:
     """Grasp, capture ``s_keep``, run the task for ``seconds`` under ``controller`` (None: feedforward)."""
     hand.connect()
     l0 = hand.grasp_posture_m()
-    s_keep = contact_state(hand.read())
+    s_keep = capture_s_keep(hand, cfg)
     hand.start_task()
     n = round(seconds * cfg.control.rate_hz) + 1
     u_cur = np.zeros(cfg.hand.n_muscles)

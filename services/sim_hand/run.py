@@ -10,6 +10,7 @@ import numpy as np
 from shared.config import Config
 from shared.losses import l_eval, moving_average
 from shared.sensing import contact_state, target_length_m
+from services.pipeline import capture_s_keep
 from services.sim_hand.driver import SimHandDriver
 from services.sim_hand.scene import TaskName, tool_params
 from services.sim_hand.sim import SimParams
@@ -23,7 +24,7 @@ def run_feedforward(
     hand = SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))
     hand.connect()
     target = target_length_m(np.zeros(cfg.hand.n_muscles) if u_model is None else np.asarray(u_model), hand.grasp_posture_m())
-    s_keep = contact_state(hand.read())
+    s_keep = capture_s_keep(hand, cfg)
     hand.start_task()
     n = round(seconds * cfg.control.rate_hz) + 1
     le = np.empty(n)

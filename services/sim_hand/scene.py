@@ -63,7 +63,7 @@ DEFAULT_TOOLS: dict[TaskName, dict[str, float]] = {
     # a stick vacuum: the head drags on the floor, pushed and pulled every 2 s
     "vacuum": dict(mass_kg=1.2, handle_radius_m=0.014, handle_length_m=0.95, friction=0.5, amplitude_m=0.04, head_fraction=0.75, period_s=2.0, grip_friction=1.0),
     # a broom: its top held by the other hand, swept along the floor every 1.5 s
-    "broom": dict(mass_kg=0.6, handle_radius_m=0.013, handle_length_m=1.20, friction=0.7, amplitude_m=0.12, head_fraction=0.5, period_s=1.5),
+    "broom": dict(mass_kg=0.6, handle_radius_m=0.013, handle_length_m=1.20, friction=0.7, amplitude_m=0.135, head_fraction=0.5, period_s=1.5),
 }
 
 
