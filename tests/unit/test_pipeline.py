@@ -17,7 +17,7 @@ def test_feedforward_hammering_degrades_and_firmer_grip_helps():
 
 def test_stabilizer_keeps_the_grasp_better_than_feedforward():
     cfg = build_config(overrides=["train.epochs=40"])
-    out = run_pipeline(cfg, eval_seconds=60.0, seed=0, log=lambda *_: None)
+    out = run_pipeline(cfg, plant_factory=synthetic_plant(cfg), eval_seconds=60.0, seed=0, log=lambda *_: None)
     none, stab = out["conditions"]["none"], out["conditions"]["stabilizer"]
     assert stab["l_eval_ma_60s"] < 0.5 * none["l_eval_ma_60s"]
     assert stab["tool_slide_mm"] < none["tool_slide_mm"]
