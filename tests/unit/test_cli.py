@@ -24,3 +24,20 @@ def test_bad_config_value_exits_with_the_field_named():
     r = _cli("config", "--set", "model.horizon_T=-1")
     assert r.returncode == 2
     assert "model.horizon_T" in r.stderr
+
+
+def test_sim_run_writes_the_documented_figures(tmp_path):
+    out = tmp_path / "s.json"
+    r = _cli("sim", "run", "--task", "vacuum", "--seconds", "2", "--seed", "1", "--tool-mass", "1.5", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    data = json.loads(out.read_text())
+    assert data["task"] == "vacuum" and data["seed"] == 1
+    assert data["tool"] == {"mass_kg": 1.5, "handle_radius_m": 0.014, "handle_length_m": 0.95, "friction": 0.5, "speed": 1.0}
+    for key in ("rtf", "tool_slide_mm", "tool_rot_deg", "released_at_s", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s"):
+        assert key in data
+    assert data["rtf"] > 0
+
+
+def test_sim_run_refuses_an_unphysical_tool():
+    r = _cli("sim", "run", "--task", "hammer", "--handle-radius", "0", "--seconds", "1")
+    assert r.returncode == 2 and "handle_radius_m" in r.stderr
