@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Any, Optional
 
@@ -78,16 +79,169 @@ def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Pa
         console.print(f"wrote {json_path}")
 
 
+def _overrides(config: Optional[Path], sets: list[str]) -> dict[str, Any]:
+    """The user's overrides as a flat dict, passed on to every service process."""
+    out: dict[str, Any] = {}
+    if config is not None:
+        def flat(prefix: str, tree: dict[str, Any]) -> None:
+            for k, v in tree.items():
+                if isinstance(v, dict):
+                    flat(f"{prefix}{k}.", v)
+                else:
+                    out[f"{prefix}{k}"] = v
+        flat("", json.loads(Path(config).read_text()))
+    for item in sets:
+        k, _, v = item.partition("=")
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
 @app.command()
 def demo(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     seed: int = typer.Option(0, help="Seed of search, training and trials."),
+    seconds: float = typer.Option(60.0, help="Length of each hammering trial, s."),
+    topology: str = typer.Option("peer", help="peer (every service a peer on loopback) or router (a router process, services as clients)."),
     json_path: Optional[Path] = typer.Option(Path("runs/demo.json"), "--json", help="Where to write the figures."),
 ) -> None:
-    """The main job: on the MuJoCo hand, search 3 simulated minutes -> train -> hammer 60 s with and
-    without the stabilizer."""
-    _run_pipeline(_config(config, set_), 60.0, seed, json_path, "mujoco", "hammer")
+    """The main job, over Zenoh: every service its own process on loopback (lockstep clock, MuJoCo
+    hand): search 3 simulated minutes -> train -> hammer 60 s with and without the stabilizer."""
+    from services.system import run_demo
+
+    cfg = _config(config, set_)
+    base = _overrides(config, set_)
+    base.setdefault("data_dir", f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    with _progress() as progress:
+        tasks: dict[str, Any] = {}
+
+        def on_progress(kind: str, p: Any) -> None:
+            key = (kind, p.job)
+            if key not in tasks:
+                tasks[key] = progress.add_task(f"{kind} {p.job}", total=p.total)
+            desc = f"{kind} {p.job}" + (f"  loss {p.train_loss:.4f} / test {p.test_loss:.4f}" if p.test_loss is not None else "")
+            progress.update(tasks[key], completed=p.done, total=p.total, description=desc)
+
+        out = run_demo(cfg, base, seed=seed, trial_seconds=seconds, log=progress.console.print, on_progress=on_progress,
+                       log_dir=Path(base["data_dir"]) / "logs", topology=topology)
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(out, indent=2) + "\n")
+        console.print(f"wrote {json_path}; service logs in {Path(base['data_dir']) / 'logs'}")
+
+
+@app.command()
+def up(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    topology: str = typer.Option("router", help="router (a router process at --router, services as clients) or peer."),
+    router: str = typer.Option("tcp/127.0.0.1:7447", help="The router's endpoint; other commands join with --set bus.mode=\"client\" --set 'bus.connect=[\"...\"]'."),
+    only: Optional[str] = typer.Option(None, help="Comma-separated services to start (default: all)."),
+) -> None:
+    """Start every service as its own process with one shared config; Ctrl-C stops them all."""
+    import signal as _signal
+    import threading
+
+    from shared.keys import SERVICES
+    from services.system import SystemClient, client_config, launch
+
+    base = _overrides(config, set_)
+    names = tuple(only.split(",")) if only else SERVICES
+    stop = threading.Event()
+    _signal.signal(_signal.SIGINT, lambda *_: stop.set())
+    _signal.signal(_signal.SIGTERM, lambda *_: stop.set())
+    with launch(base, services=names, topology=topology, log_dir=Path(base.get("data_dir", "runs/data")) / "logs",
+                router_endpoint=router) as sysp:
+        client = SystemClient(client_config(sysp, base))
+        try:
+            client.wait_up(names)
+            console.print(f"up: {', '.join(names)} ({topology}); client endpoints {sysp.client_overrides}")
+            stop.wait()
+        finally:
+            client.close()
+
+
+@app.command("run")
+def run_one(
+    service: str = typer.Argument(..., help="sim_hand, hand_io, search_collector, trainer or optimizer."),
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+) -> None:
+    """Run one service in this process (as ``python -m services.<service>``)."""
+    import importlib
+
+    from shared.keys import SERVICES
+
+    if service not in SERVICES:
+        console.print(f"[red]error:[/red] unknown service {service!r}; one of {', '.join(SERVICES)}")
+        raise typer.Exit(2)
+    args: list[str] = (["--config", str(config)] if config else []) + [a for s in set_ for a in ("--set", s)]
+    importlib.import_module(f"services.{service}.node").main(args)
+
+
+def _client(config: Optional[Path], set_: list[str]):  # type: ignore[no-untyped-def]
+    from services.system import SystemClient
+
+    return SystemClient(_config(config, set_))
+
+
+@app.command()
+def collect(
+    steps: int = typer.Option(900, help="Steps to record."),
+    mode: str = typer.Option("variable", help="variable or constant."),
+    seed: int = typer.Option(0),
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+) -> None:
+    """Ask a running system to record a random search; prints the dataset id."""
+    client = _client(config, set_)
+    try:
+        with _progress() as progress:
+            task = progress.add_task("search", total=steps)
+            ds = client.collect(steps, mode=mode, seed=seed, on_progress=lambda p: progress.update(task, completed=p.done))
+        typer.echo(ds)
+    finally:
+        client.close()
+
+
+@app.command()
+def train(
+    datasets: list[str] = typer.Argument(..., help="Dataset ids."),
+    epochs: Optional[int] = typer.Option(None),
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+) -> None:
+    """Ask a running system to train on datasets; prints the model version."""
+    client = _client(config, set_)
+    try:
+        with _progress() as progress:
+            task = progress.add_task("train", total=epochs or client.cfg.train.epochs)
+            version = client.train(datasets, epochs=epochs, on_progress=lambda p: progress.update(task, completed=p.done, total=p.total))
+        typer.echo(version)
+    finally:
+        client.close()
+
+
+@app.command()
+def stabilize(
+    seconds: float = typer.Option(60.0, help="How long to stabilize, s."),
+    seed: int = typer.Option(0, help="Seed of the simulated trial."),
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+) -> None:
+    """Run a stabilized trial on a running (simulated) system and print its figures."""
+    client = _client(config, set_)
+    try:
+        tr = client.trial(round(seconds * client.cfg.control.rate_hz) + 1, "optimizer", seed=seed)
+        rate = client.cfg.control.rate_hz
+        typer.echo(json.dumps({"l_eval_ma_0s": tr.l_eval_ma_at(0, rate), "l_eval_ma_30s": tr.l_eval_ma_at(30, rate),
+                               "l_eval_ma_60s": tr.l_eval_ma_at(60, rate), **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")},
+                               "model_versions": sorted(tr.model_versions)}, indent=2))
+    finally:
+        client.close()
 
 
 @app.command()

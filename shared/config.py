@@ -158,6 +158,39 @@ class ControlConfig(_Section):
         return 1.0 / self.rate_hz
 
 
+class BusConfig(_Section):
+    """How a service joins the Zenoh bus. Defaults: peer on loopback, multicast scouting off."""
+
+    mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode.")
+    listen: tuple[str, ...] = Field((), description="Endpoints to listen on, e.g. tcp/127.0.0.1:7447.")
+    connect: tuple[str, ...] = Field((), description="Endpoints to connect to (a router, or other peers).")
+    multicast_scouting: bool = Field(False, description="Zenoh multicast discovery; off so tests and demos stay on loopback.")
+    hand_id: str = Field("hand0", min_length=1, pattern=r"^[A-Za-z0-9_-]+$", description="Which hand: keys live under grasp/<hand_id>/.")
+    connect_timeout_ms: int = Field(5000, ge=0, description="How long a client waits for its router at open.")
+
+    @property
+    def prefix(self) -> str:
+        """The key prefix of this hand."""
+        return f"grasp/{self.hand_id}/"
+
+
+class HandIOConfig(_Section):
+    """The safety gate at the hand."""
+
+    max_du_per_step: float = Field(0.5, gt=0, description="Rate limit: largest change of u per control step, model units (0.5 = 5 mm).")
+    watchdog_periods: int = Field(3, ge=1, description="Periods without a valid command before the watchdog holds the last safe command.")
+    lockstep_timeout_s: float = Field(2.0, gt=0, description="Lockstep: how long to wait for the active controller's command before counting a miss.")
+    connect_timeout_s: float = Field(30.0, gt=0, description="How long to wait for the driver to appear.")
+
+
+class SimHandConfig(_Section):
+    """The simulated hand service."""
+
+    task: Literal["hammer", "vacuum", "broom"] = Field("hammer", description="The tool-use task.")
+    seed: int = Field(0, description="Seed of the simulation's noise and jitter.")
+    clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
+
+
 class Config(_Section):
     """The whole configuration; every default is the paper's value."""
 
@@ -168,6 +201,19 @@ class Config(_Section):
     train: TrainConfig = Field(default_factory=TrainConfig, description="Training.")
     stabilizer: StabilizerConfig = Field(default_factory=StabilizerConfig, description="The optimiser.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Control loop timing.")
+    bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
+    hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
+    sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")
+    data_dir: str = Field("runs/data", description="Where datasets and models are stored.")
+
+    @model_validator(mode="after")
+    def _blocks_hold_a_window(self) -> "Config":
+        if self.train.split_block_steps <= self.model.horizon_T:
+            raise ValueError(
+                f"train.split_block_steps ({self.train.split_block_steps}) must exceed model.horizon_T "
+                f"({self.model.horizon_T}): a window spans T+1 steps of one block"
+            )
+        return self
 
     @property
     def model_input_dim(self) -> int:

@@ -31,6 +31,7 @@ def test_defaults_are_the_papers_parameters():
         ("stabilizer.c_loss=0.5", "stabilizer.c_loss"),
         ("train.batch_size=1", "train.batch_size"),
         ("stabilizer.nonsense=1", "stabilizer.nonsense"),
+        ("train.split_block_steps=10", "train.split_block_steps"),
     ],
 )
 def test_out_of_range_values_are_refused_naming_the_field(override, field):

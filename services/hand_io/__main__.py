@@ -1,0 +1,3 @@
+from services.hand_io.node import main
+
+main()

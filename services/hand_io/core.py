@@ -1,0 +1,163 @@
+"""hand-IO's pure core: the one gate between controllers and the hand. No zenoh, no torch.
+
+Per control step: a raw reading (SI) becomes a :class:`shared.msgs.HandState` in model units; the
+active controller's command for that step is validated, clamped to [u_min, u_max], rate-limited
+to ``max_du_per_step`` and turned into target lengths inside the driver's limits. If no valid
+command comes for ``watchdog_periods`` steps while a controller is active, the watchdog holds the
+last safe command (the last one applied) and reports it. Every refusal is counted by reason.
+
+Arbitration: mode ``hold`` accepts no commands (the hand holds what it has); ``search`` and
+``stabilize`` accept commands only from the named controller.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.config import Config
+from shared.msgs import Command, ControlReply, ControlRequest, DriverInfo, HandState, Mode
+from shared.sensing import RawSensors, contact_state, control_state, target_length_m
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What became of a command: accepted (maybe clamped) or refused with a reason."""
+
+    accepted: bool
+    reason: str = ""
+
+
+class HandIOCore:
+    """State of the gate: mode, active controller, the command in effect, s_keep, counters."""
+
+    def __init__(self, cfg: Config, info: DriverInfo):
+        self.cfg = cfg
+        self.n = cfg.hand.n_muscles
+        self.counters: Counter[str] = Counter()
+        self.mode: Mode = "hold"
+        self.controller = ""
+        self.keep_id = 0
+        self.s_keep: NDArray[np.float64] | None = None
+        self._keep_rows: list[NDArray[np.float64]] = []
+        self._keep_target = 0
+        self.step = -1
+        self.set_driver(info)
+
+    def set_driver(self, info: DriverInfo) -> None:
+        """(Re)bind to a driver: new limits and feedforward posture; the command resets to u = 0."""
+        if len(info.grasp_posture_m) != self.n or len(info.min_length_m) != self.n or len(info.max_length_m) != self.n:
+            raise ValueError(f"driver reports {len(info.grasp_posture_m)} muscles, config has {self.n}")
+        self.info = info
+        self.l_target_0_m = np.array(info.grasp_posture_m)
+        self.min_length_m = np.array(info.min_length_m)
+        self.max_length_m = np.array(info.max_length_m)
+        self.u_cur = np.zeros(self.n)  # the command in effect: u = 0 is the feedforward grasp
+        self._pending: NDArray[np.float64] | None = None
+        self._quiet = 0  # steps without a valid command while a controller is active
+        self.watchdog_active = False
+
+    # --- readings ---------------------------------------------------------------------------------
+    def on_reading(self, raw: RawSensors, step: int) -> HandState:
+        """Turn a reading into the state to publish; feeds an s_keep capture in progress."""
+        self.step = step
+        s, i = contact_state(raw), control_state(raw)
+        if len(s) != self.cfg.hand.contact_dim or len(i) != self.cfg.hand.control_dim:
+            raise ValueError(f"reading has {len(s)} contact and {len(i)} control values; config wants "
+                             f"{self.cfg.hand.contact_dim} and {self.cfg.hand.control_dim}")
+        if self._keep_target:
+            self._keep_rows.append(s)
+            if len(self._keep_rows) >= self._keep_target:
+                self.s_keep = np.mean(self._keep_rows, axis=0)
+                self.keep_id += 1
+                self._keep_rows, self._keep_target = [], 0
+        return HandState(
+            step=step, hand_time_s=raw.hand_time_s, s=s.tolist(), i=i.tolist(), u_applied=self.u_cur.tolist(),
+            mode=self.mode, s_keep=None if self.s_keep is None else self.s_keep.tolist(), keep_id=self.keep_id,
+        )
+
+    # --- commands ---------------------------------------------------------------------------------
+    def on_command(self, cmd: Command) -> Verdict:
+        """Validate a command for the step just published; the accepted one is applied next."""
+        if self.mode == "hold":
+            return self._refuse("hold_mode")
+        if cmd.controller != self.controller:
+            return self._refuse("not_active")
+        if cmd.step > self.step:
+            return self._refuse("future_step")
+        if cmd.step < self.step - 1:
+            return self._refuse("old_step")
+        if len(cmd.u) != self.n:
+            return self._refuse("shape")
+        u = np.asarray(cmd.u, dtype=np.float64)
+        if not np.all(np.isfinite(u)):  # messages already refuse NaN; a second gate costs nothing
+            return self._refuse("non_finite")
+        lim = self.cfg.limits
+        clamped = np.clip(u, lim.u_min, lim.u_max)
+        if not np.array_equal(clamped, u):
+            self.counters["clamped"] += 1
+        du = self.cfg.hand_io.max_du_per_step
+        limited = np.clip(clamped, self.u_cur - du, self.u_cur + du)
+        if not np.array_equal(limited, clamped):
+            self.counters["rate_limited"] += 1
+        self._pending = limited
+        self.counters["accepted"] += 1
+        return Verdict(True)
+
+    def has_command(self) -> bool:
+        """Whether a valid command for the next step is waiting."""
+        return self._pending is not None
+
+    def advance(self) -> tuple[NDArray[np.float64], str | None]:
+        """The target lengths (m) to hold from now to the next step, and an event, if any."""
+        event = None
+        if self._pending is not None:
+            self.u_cur = self._pending
+            self._pending = None
+            self._quiet = 0
+            self.watchdog_active = False
+        elif self.mode != "hold":
+            self._quiet += 1
+            self.counters["missed"] += 1
+            if self._quiet >= self.cfg.hand_io.watchdog_periods and not self.watchdog_active:
+                # the controller went quiet: keep the last safe command, say so once
+                self.watchdog_active = True
+                self.counters["watchdog"] += 1
+                event = "watchdog"
+        target = np.clip(target_length_m(self.u_cur, self.l_target_0_m), self.min_length_m, self.max_length_m)
+        return target, event
+
+    def _refuse(self, reason: str) -> Verdict:
+        self.counters[f"refused:{reason}"] += 1
+        return Verdict(False, reason)
+
+    # --- control ----------------------------------------------------------------------------------
+    def control(self, req: ControlRequest) -> ControlReply:
+        """``set_mode``, ``capture_keep`` (starts averaging), ``status``."""
+        if req.op == "set_mode":
+            if req.mode is None:
+                return self.reply(False, "set_mode needs a mode")
+            if req.mode != "hold" and not req.controller:
+                return self.reply(False, f"mode {req.mode} needs a controller")
+            self.mode = req.mode
+            self.controller = req.controller or ""
+            self._pending = None
+            self._quiet = 0
+            self.watchdog_active = False
+        elif req.op == "capture_keep":
+            self._keep_rows = []
+            self._keep_target = max(1, round(req.keep_s * self.cfg.control.rate_hz))
+        return self.reply(True)
+
+    @property
+    def capturing(self) -> bool:
+        return self._keep_target > 0
+
+    def reply(self, ok: bool, error: str = "") -> ControlReply:
+        return ControlReply(
+            ok=ok, error=error, mode=self.mode, controller=self.controller, step=max(self.step, 0), keep_id=self.keep_id,
+            s_keep=None if self.s_keep is None else self.s_keep.tolist(), counters=dict(self.counters),
+        )

@@ -1,0 +1,104 @@
+"""hand-IO on the bus: reads the driver, publishes HandState, gates commands. ~Thin: the logic is
+in :mod:`services.hand_io.core`."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Callable
+
+from shared.bus import ZenohBus
+from shared.config import Config
+from shared.msgs import Command, ControlRequest, ControlReply, HandEvent
+from services.hand_io.core import HandIOCore
+from services.hand_io.link import BusHandDriver, to_raw
+
+log = logging.getLogger("grasp.hand_io")
+
+
+def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    driver = BusHandDriver(bus, cfg.hand_io.connect_timeout_s)
+    driver.connect()
+    assert driver.info is not None
+    core = HandIOCore(cfg, driver.info)
+    cv = threading.Condition()
+    reported: set[str] = set()
+    lockstep = driver.info.clock == "lockstep"
+    period = 1.0 / driver.info.rate_hz
+
+    def event(kind: str, detail: str = "") -> None:
+        bus.publish("hand/events", HandEvent(step=max(core.step, 0), kind=kind, detail=detail))
+
+    def once(kind: str, detail: str) -> None:
+        if kind not in reported:
+            reported.add(kind)
+            log.warning("%s: %s (further ones are counted, not logged)", kind, detail)
+            event(kind, detail)
+
+    bus._on_drop = lambda name, reason, detail: once(f"decode:{reason}", f"{name}: {detail}")
+
+    def on_command(cmd: Command) -> None:
+        with cv:
+            verdict = core.on_command(cmd)
+            cv.notify_all()
+        if not verdict.accepted:
+            once(f"refused:{verdict.reason}", f"command from {cmd.controller!r} for step {cmd.step}")
+
+    def on_control(req: ControlRequest) -> ControlReply:
+        with cv:
+            reply = core.control(req)
+            cv.notify_all()
+            if req.op == "capture_keep" and reply.ok:
+                # the loop averages the next readings; answer once s_keep is captured
+                if not cv.wait_for(lambda: not core.capturing or stop.is_set(), timeout=req.keep_s * 4 + 5 * period + 5):
+                    return core.reply(False, "capture of s_keep timed out: is the hand publishing?")
+                reply = core.reply(True)
+        return reply
+
+    bus.subscribe("hand/command", on_command)
+    bus.queryable("hand/control", on_control)
+
+    def loop() -> None:
+        episode = None
+        while not stop.is_set():
+            try:
+                msg = driver.read_msg(timeout_s=1.0)
+            except TimeoutError:
+                continue
+            if msg.episode != episode:
+                info = driver.refresh_info() if episode is not None else driver.info
+                assert info is not None
+                with cv:
+                    core.set_driver(info)
+                episode = msg.episode
+            with cv:
+                state = core.on_reading(to_raw(msg), msg.step)
+                cv.notify_all()
+            bus.publish("hand/state", state)
+            if lockstep:
+                # lockstep: the hand waits for the active controller (hold: one period of wall time)
+                wait = period if core.mode == "hold" else cfg.hand_io.lockstep_timeout_s
+                with cv:
+                    cv.wait_for(lambda: core.has_command() or stop.is_set(), timeout=wait)
+            with cv:
+                target, ev = core.advance()
+            if ev:
+                log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
+                event(ev, f"no valid command from {core.controller!r}; holding the last safe command")
+            driver.write(target)
+
+    worker = threading.Thread(target=loop, name="hand-io-loop", daemon=True)
+    worker.start()
+
+    def close() -> None:
+        stop.set()
+        worker.join(timeout=5)
+
+    return close
+
+
+def main(argv: list[str] | None = None) -> None:
+    from shared.service import parse_config, run_service
+
+    cfg = parse_config(argv, "hand-IO: the one gate to the hand")
+    run_service("hand_io", start, cfg)

@@ -1,0 +1,3 @@
+from services.optimizer.node import main
+
+main()

@@ -1,0 +1,3 @@
+from services.search_collector.node import main
+
+main()

@@ -1,0 +1,102 @@
+"""The search collector on the bus: runs Variable/Constant Search through hand-IO and records it.
+
+``collect`` starts a recording (one at a time) and answers at once with the dataset id; progress
+goes out on ``collect/progress``. Each HandState in search mode is recorded with the command in
+effect, and answered with the search's next command. ``dataset/list`` and ``dataset/get`` serve
+what is on disk.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from shared.bus import BusError, ZenohBus
+from shared.config import Config
+from shared.msgs import CollectReply, CollectRequest, Command, ControlRequest, DatasetQuery, DatasetReply, HandState, Progress
+from services.search_collector.core import RandomSearch
+from services.search_collector.store import DatasetError, DatasetWriter, dataset_bytes, list_datasets
+
+log = logging.getLogger("grasp.search_collector")
+CONTROLLER = "search_collector"
+
+
+def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    root = Path(cfg.data_dir) / "datasets"
+    root.mkdir(parents=True, exist_ok=True)
+    states: queue.Queue = queue.Queue()
+    busy = threading.Lock()
+
+    def on_state(st: HandState) -> None:
+        if busy.locked():
+            states.put(st)
+
+    def job(req: CollectRequest, dataset_id: str) -> None:
+        try:
+            search_cfg = cfg.search.model_copy(update={"mode": req.mode, "seed": req.seed})
+            search = RandomSearch(search_cfg, cfg.limits, cfg.hand.n_muscles)
+            writer = DatasetWriter(root, dataset_id, {
+                "tool": req.tool, "mode": req.mode, "seed": req.seed, "rate_hz": cfg.control.rate_hz, "steps": req.steps,
+                "hand_id": cfg.bus.hand_id, "started_unix_s": time.time(),
+            })
+            while not states.empty():
+                states.get_nowait()
+            bus.query("hand/control", ControlRequest(op="set_mode", mode="search", controller=CONTROLLER))
+            last_step = -1
+            while writer.rows < req.steps and not stop.is_set():
+                try:
+                    st: HandState = states.get(timeout=10.0)
+                except queue.Empty:
+                    raise BusError("no hand state for 10 s: is hand_io running?") from None
+                if st.mode != "search" or st.step <= last_step:
+                    continue
+                last_step = st.step
+                writer.add(st.step, st.hand_time_s, st.s, st.i, st.u_applied)
+                bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
+                if writer.rows % 10 == 0 or writer.rows == req.steps:
+                    bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))
+            writer.close()
+            bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
+            bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id))
+            log.info("recorded %d steps into %s", writer.rows, dataset_id)
+        except Exception as err:
+            log.exception("collection %s failed", dataset_id)
+            bus.publish("collect/progress", Progress(job=dataset_id, done=0, total=req.steps, finished=True, error=str(err)))
+        finally:
+            busy.release()
+
+    def on_collect(req: CollectRequest) -> CollectReply:
+        dataset_id = req.dataset_id or f"ds-{time.strftime('%Y%m%d-%H%M%S')}-{req.mode}-{req.seed}"
+        if (root / dataset_id).exists():
+            return CollectReply(ok=False, error=f"dataset {dataset_id!r} exists already", dataset_id=dataset_id)
+        if not busy.acquire(blocking=False):
+            return CollectReply(ok=False, error="a recording is already running")
+        threading.Thread(target=job, args=(req, dataset_id), name="collect", daemon=True).start()
+        return CollectReply(ok=True, dataset_id=dataset_id)
+
+    def on_list(_: DatasetQuery) -> DatasetReply:
+        return DatasetReply(ok=True, ids=list_datasets(root))
+
+    def on_get(q: DatasetQuery) -> DatasetReply:
+        try:
+            data, rows = dataset_bytes(root, q.dataset_id)
+        except DatasetError as err:
+            return DatasetReply(ok=False, error=str(err))
+        return DatasetReply(ok=True, ids=[q.dataset_id], rows=rows, parquet=data)
+
+    bus.subscribe("hand/state", on_state)
+    bus.queryable("collect", on_collect)
+    bus.queryable("dataset/list", on_list)
+    bus.queryable("dataset/get", on_get)
+    return lambda: stop.set()
+
+
+def main(argv: list[str] | None = None) -> None:
+    from shared.service import parse_config, run_service
+
+    cfg = parse_config(argv, "The search collector: random search through hand-IO, recorded to Parquet")
+    run_service("search_collector", start, cfg)

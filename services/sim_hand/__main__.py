@@ -1,0 +1,3 @@
+from services.sim_hand.node import main
+
+main()

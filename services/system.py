@@ -1,0 +1,311 @@
+"""Driving a running system: start the services as processes, and a client that collects, trains
+and runs trials over the bus. Used by the CLI (``up``, ``collect``, ``train``, ``stabilize``,
+``demo``) and by the end-to-end tests."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from shared.bus import BusError, ZenohBus
+from shared.config import Config, build_config
+from shared.keys import SERVICES
+from shared.losses import l_eval, moving_average
+from shared.msgs import (
+    CollectRequest, Command, ControlRequest, HandState, OptimizerQuery, Progress, SimRequest, TrainRequest,
+)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Launch:
+    """Processes of a running system, and the bus overrides a client needs to join it."""
+
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    client_overrides: dict[str, Any] = field(default_factory=dict)
+    logs: Path | None = None
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """SIGINT to every process group, then SIGKILL whatever is left."""
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + timeout_s
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+    def __enter__(self) -> "Launch":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def launch(
+    base: dict[str, Any] | None = None,
+    services: tuple[str, ...] = SERVICES,
+    topology: str = "peer",
+    log_dir: str | Path | None = None,
+    per_service: dict[str, dict[str, Any]] | None = None,
+    router_endpoint: str | None = None,
+) -> Launch:
+    """Start ``services`` as their own processes on loopback.
+
+    ``topology="peer"``: every process listens on its own free port and connects to all the others
+    (peers do not relay for each other). ``"router"``: a router process, every service a client.
+    """
+    base = dict(base or {})
+    out = Launch()
+    log_path = Path(log_dir) if log_dir else None
+    if log_path:
+        log_path.mkdir(parents=True, exist_ok=True)
+        out.logs = log_path
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    def spawn(name: str, argv: list[str]) -> None:
+        stdout = open(log_path / f"{name}.log", "w") if log_path else subprocess.DEVNULL
+        # a new session per process: its group can be signalled without touching ours
+        out.procs[name] = subprocess.Popen(argv, stdout=stdout, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+    def sets(over: dict[str, Any]) -> list[str]:
+        args: list[str] = []
+        for k, v in over.items():
+            args += ["--set", f"{k}={json.dumps(v)}"]
+        return args
+
+    if topology == "router":
+        ep = router_endpoint or f"tcp/127.0.0.1:{free_port()}"
+        spawn("router", [sys.executable, "-m", "shared.router", "--listen", ep])
+        bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
+        out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
+    else:
+        eps = {name: f"tcp/127.0.0.1:{free_port()}" for name in (*services, "client")}
+        bus_of = lambda name: {"bus.mode": "peer", "bus.listen": [eps[name]], "bus.connect": [e for n, e in eps.items() if n != name]}  # noqa: E731
+        out.client_overrides = bus_of("client")
+    for name in services:
+        over = {**base, **bus_of(name), **(per_service or {}).get(name, {})}
+        spawn(name, [sys.executable, "-m", f"services.{name}", *sets(over)])
+    return out
+
+
+@dataclass
+class TrialFigures:
+    """A trial seen from the bus: L_eval per step, the commands, ground truth."""
+
+    l_eval: np.ndarray
+    u: np.ndarray
+    steps: list[int]
+    truth: dict[str, Any]
+    command_steps_ok: bool
+    model_versions: set[str]
+
+    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
+        ma = moving_average(self.l_eval, max(1, round(2.0 * rate_hz)))
+        return float(ma[min(len(ma) - 1, round(seconds * rate_hz))])
+
+
+class SystemClient:
+    """The operator's side of a running system."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.bus = ZenohBus(cfg.bus)
+        self._progress: dict[str, Progress] = {}
+        self._pcv = threading.Condition()
+        self.bus.subscribe("collect/progress", self._on_progress)
+        self.bus.subscribe("train/progress", self._on_progress)
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def _on_progress(self, p: Progress) -> None:
+        with self._pcv:
+            self._progress[p.job] = p
+            self._pcv.notify_all()
+
+    def wait_up(self, services: tuple[str, ...] = SERVICES, timeout_s: float = 60.0) -> None:
+        self.bus.wait_alive(list(services), timeout_s)
+
+    def wait_job(self, job: str, on_progress: Callable[[Progress], None] | None = None, timeout_s: float = 3600) -> Progress:
+        deadline = time.monotonic() + timeout_s
+        seen = -1
+        with self._pcv:
+            while True:
+                p = self._progress.get(job)
+                if p is not None and p.done != seen:
+                    seen = p.done
+                    if on_progress:
+                        on_progress(p)
+                if p is not None and p.finished:
+                    if p.error:
+                        raise BusError(f"{job} failed: {p.error}")
+                    return p
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"{job} did not finish within {timeout_s} s")
+                self._pcv.wait(timeout=min(left, 1.0))
+
+    def sim(self, op: str, **kw: Any) -> Any:
+        rep = self.bus.query("sim/control", SimRequest(op=op, **kw), timeout_s=60.0)  # type: ignore[arg-type]
+        if not rep.ok:
+            raise BusError(rep.error)
+        return rep
+
+    def control(self, **kw: Any) -> Any:
+        rep = self.bus.query("hand/control", ControlRequest(**kw), timeout_s=60.0)
+        if not rep.ok:
+            raise BusError(rep.error)
+        return rep
+
+    def collect(self, steps: int, mode: str = "variable", seed: int = 0, dataset_id: str = "", tool: str = "",
+                on_progress: Callable[[Progress], None] | None = None) -> str:
+        rep = self.bus.query("collect", CollectRequest(steps=steps, mode=mode, seed=seed, dataset_id=dataset_id, tool=tool))  # type: ignore[arg-type]
+        if not rep.ok:
+            raise BusError(rep.error)
+        self.wait_job(rep.dataset_id, on_progress)
+        return rep.dataset_id
+
+    def train(self, dataset_ids: list[str], epochs: int | None = None, on_progress: Callable[[Progress], None] | None = None) -> str:
+        rep = self.bus.query("train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs), timeout_s=60.0)
+        if not rep.ok:
+            raise BusError(rep.error)
+        return self.wait_job(rep.run_id, on_progress).result
+
+    def wait_model(self, version: str, timeout_s: float = 60.0) -> None:
+        """Until the optimizer uses ``version`` (it fetches on announcement)."""
+        deadline = time.monotonic() + timeout_s
+        while self.bus.query("optimizer/status", OptimizerQuery(), timeout_s=5.0).model_version != version:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"optimizer did not load model {version} within {timeout_s} s")
+            time.sleep(0.05)
+
+    def trial(self, steps: int, controller: str, seed: int, task: str | None = None, tool: dict[str, float] | None = None) -> TrialFigures:
+        """Re-grasp, capture s_keep, start the task, run ``steps`` under ``controller``.
+
+        ``controller="feedforward"``: this client answers every state with u = 0 (so the lockstep
+        hand runs at full speed); ``"optimizer"``: the stabilizer service commands.
+        """
+        self.sim("reset", seed=seed, task=task, tool=tool or {})
+        self.control(op="set_mode", mode="hold")
+        keep = self.control(op="capture_keep", keep_s=1.0)
+        s_keep = np.array(keep.s_keep)
+        rows: list[HandState] = []
+        cmds: list[Command] = []
+        done = threading.Event()
+        own = controller == "feedforward"
+
+        def on_state(st: HandState) -> None:
+            if st.mode != "stabilize" or done.is_set():
+                return
+            rows.append(st)
+            if own:
+                self.bus.publish("hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.cfg.hand.n_muscles))
+            if len(rows) >= steps:
+                done.set()
+
+        def on_cmd(c: Command) -> None:
+            if not done.is_set():
+                cmds.append(c)
+
+        subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", on_cmd)]
+        try:
+            self.sim("start_task")
+            self.control(op="set_mode", mode="stabilize", controller=controller)
+            if not done.wait(timeout=max(60.0, steps * 2.0)):
+                raise TimeoutError(f"trial stalled after {len(rows)} of {steps} steps")
+            self.control(op="set_mode", mode="hold")
+        finally:
+            for sub in subs:
+                sub.undeclare()
+        truth = self.sim("truth")
+        c_loss = self.cfg.stabilizer.c_loss
+        le = np.array([l_eval(np.array(r.s), s_keep, c_loss) for r in rows])
+        by_step = {c.step for c in cmds if c.controller == controller}
+        ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
+        versions = {c.model_version for c in cmds if c.controller == controller}
+        return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth.model_dump(), ok, versions)
+
+
+def client_config(launch_: Launch, base: dict[str, Any] | None = None) -> Config:
+    return build_config(overrides={**(base or {}), **launch_.client_overrides})
+
+
+def run_demo(
+    cfg: Config,
+    base: dict[str, Any],
+    seed: int = 0,
+    episodes: int = 5,
+    episode_steps: int = 180,
+    trial_seconds: float = 60.0,
+    epochs: int | None = None,
+    log: Callable[[str], None] = print,
+    on_progress: Callable[[str, Progress], None] | None = None,
+    log_dir: str | Path | None = None,
+    topology: str = "peer",
+) -> dict[str, Any]:
+    """The whole story over the bus, each service its own process (lockstep clock)."""
+    t0 = time.perf_counter()
+    with launch(base, topology=topology, log_dir=log_dir) as sysp:
+        client = SystemClient(client_config(sysp, base))
+        try:
+            client.wait_up()
+            log(f"services up in {time.perf_counter() - t0:.1f} s: {', '.join(SERVICES)}")
+            ids = []
+            for k in range(episodes):
+                client.sim("reset", seed=seed * 1000 + k)
+                ids.append(client.collect(episode_steps, mode=cfg.search.mode, seed=seed * 1000 + k, tool=cfg.sim_hand.task,
+                                          on_progress=(lambda p: on_progress("search", p)) if on_progress else None))
+            log(f"search: {episodes} x {episode_steps} steps recorded ({time.perf_counter() - t0:.1f} s)")
+            version = client.train(ids, epochs=epochs, on_progress=(lambda p: on_progress("train", p)) if on_progress else None)
+            client.wait_model(version)
+            log(f"train: model {version} in use by the optimizer ({time.perf_counter() - t0:.1f} s)")
+            steps = round(trial_seconds * cfg.control.rate_hz) + 1
+            trials = {
+                "none": client.trial(steps, "feedforward", seed=10_000 + seed),
+                "stabilizer": client.trial(steps, "optimizer", seed=10_000 + seed),
+            }
+        finally:
+            client.close()
+    rate = cfg.control.rate_hz
+    marks = [s for s in (0.0, 30.0, 60.0) if s <= trial_seconds]
+    table = {
+        name: {
+            **{f"l_eval_ma_{int(s)}s": tr.l_eval_ma_at(s, rate) for s in marks},
+            "tool_slide_mm": tr.truth["tool_slide_mm"],
+            "tool_rot_deg": tr.truth["tool_rot_deg"],
+            "released_at_s": tr.truth["released_at_s"],
+            "commands_named_their_step": tr.command_steps_ok,
+        }
+        for name, tr in trials.items()
+    }
+    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg")
+    for name, row in table.items():
+        vals = "  ".join(f"{row[f'l_eval_ma_{int(s)}s']:10.3f}" for s in marks)
+        log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}")
+    wall = time.perf_counter() - t0
+    log(f"demo over the bus: {wall:.1f} s wall")
+    return {"model_version": version, "datasets": ids, "conditions": table, "wall_s": wall,
+            "model_versions_used": sorted(trials["stabilizer"].model_versions)}

@@ -1,0 +1,3 @@
+from services.trainer.node import main
+
+main()

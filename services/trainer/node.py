@@ -1,0 +1,91 @@
+"""The trainer on the bus: ``train`` starts a run on datasets fetched from the collector, progress
+goes out on ``train/progress``, the model is written atomically and versioned, served on
+``model/get`` (a version or ``latest``) and announced on ``model/announce``."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from shared.bus import ZenohBus
+from shared.config import Config
+from shared.msgs import DatasetQuery, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest
+from services.search_collector.store import DatasetError, episodes_from_parquet
+from services.trainer.core import TrainingDataError, make_windows, train_model
+
+log = logging.getLogger("grasp.trainer")
+
+
+def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    models = Path(cfg.data_dir) / "models"
+    models.mkdir(parents=True, exist_ok=True)
+    busy = threading.Lock()
+
+    def newest() -> Path | None:
+        files = sorted(models.glob("*.safetensors"), key=lambda p: p.stat().st_mtime_ns)
+        return files[-1] if files else None
+
+    def fetch(ids: list[str]):  # type: ignore[no-untyped-def]
+        episodes = []
+        for ds in ids:
+            rep = bus.query("dataset/get", DatasetQuery(dataset_id=ds), timeout_s=30.0)
+            if not rep.ok:
+                raise DatasetError(rep.error)
+            episodes.extend(episodes_from_parquet(rep.parquet))
+        return episodes
+
+    def run(req: TrainRequest, run_id: str, episodes: list, tcfg: Config) -> None:  # type: ignore[type-arg]
+        from shared.predictive_model import ModelHeader
+        from shared.torch_model import save_model
+
+        try:
+            def progress(epoch: int, epochs: int, tr: float, te: float) -> None:
+                bus.publish("train/progress", Progress(job=run_id, done=epoch, total=epochs, train_loss=tr, test_loss=te))
+
+            res = train_model(episodes, tcfg, progress=progress)
+            header = ModelHeader.from_config(
+                tcfg, data_id=",".join(req.dataset_ids), version=run_id, train_loss=res.train_loss[-1], test_loss=res.test_loss[-1],
+            )
+            save_model(models / f"{run_id}.safetensors", res.model, header)  # type: ignore[arg-type]
+            log.info("model %s: test L_origin %.4f (no change: %.4f), %.1f s on %s", run_id, res.test_loss[-1], res.hold_test_loss, res.seconds, res.device)
+            bus.publish("model/announce", ModelAnnouncement(version=run_id, data_id=header.data_id, test_loss=res.test_loss[-1]))
+            bus.publish("train/progress", Progress(job=run_id, done=tcfg.train.epochs, total=tcfg.train.epochs, finished=True,
+                                                   train_loss=res.train_loss[-1], test_loss=res.test_loss[-1], result=run_id))
+        except Exception as err:
+            log.exception("training %s failed", run_id)
+            bus.publish("train/progress", Progress(job=run_id, done=0, total=tcfg.train.epochs, finished=True, error=str(err)))
+        finally:
+            busy.release()
+
+    def on_train(req: TrainRequest) -> TrainReply:
+        tcfg = cfg if req.epochs is None else cfg.model_copy(update={"train": cfg.train.model_copy(update={"epochs": req.epochs, "seed": req.seed})})
+        try:
+            episodes = fetch(req.dataset_ids)
+            make_windows(episodes, tcfg)  # refuse data too short for one window before starting
+        except (DatasetError, TrainingDataError) as err:
+            return TrainReply(ok=False, error=str(err))
+        if not busy.acquire(blocking=False):
+            return TrainReply(ok=False, error="a training run is already in progress")
+        run_id = f"m-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}"
+        threading.Thread(target=run, args=(req, run_id, episodes, tcfg), name="train", daemon=True).start()
+        return TrainReply(ok=True, run_id=run_id)
+
+    def on_model(q: ModelQuery) -> ModelReply:
+        path = newest() if q.version == "latest" else models / f"{q.version}.safetensors"
+        if path is None or not path.exists() or "/" in q.version:
+            return ModelReply(ok=False, error=f"no model {q.version!r}")
+        return ModelReply(ok=True, version=path.stem, artifact=path.read_bytes())
+
+    bus.queryable("train", on_train)
+    bus.queryable("model/get", on_model)
+    return lambda: stop.set()
+
+
+def main(argv: list[str] | None = None) -> None:
+    from shared.service import parse_config, run_service
+
+    cfg = parse_config(argv, "The trainer: trains the predictive model on recorded search data")
+    run_service("trainer", start, cfg)

@@ -1,0 +1,242 @@
+"""The bus: typed publish/subscribe, queries and liveliness over Zenoh (or in memory for tests).
+
+Nodes speak key *names* from :mod:`shared.keys` and message objects; the bus encodes, decodes,
+validates and counts. What it guarantees, so that no node has to:
+
+* a payload that fails to decode (garbage, wrong schema, invalid fields) never reaches a callback:
+  it is dropped, counted per ``(key, reason)`` and reported once per kind through ``on_drop``;
+* a callback that raises is counted and reported, not silently swallowed by zenoh's thread;
+* every queryable finishes its query (a reply or an error reply), so ``get`` never waits out its
+  timeout on a bug;
+* commands, replies and large payloads go with congestion control BLOCK (never dropped);
+* ``close()`` undeclares everything and closes the session (a zenoh session left open hangs exit).
+
+Callbacks run on zenoh's threads: keep them short and hand work to a worker.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from typing import Any, Callable, TypeVar
+
+from shared.codec import DecodeError, decode, encode
+from shared.config import BusConfig
+from shared.keys import TABLE, alive_key, key
+from shared.msgs import Message
+
+log = logging.getLogger("grasp.bus")
+M = TypeVar("M", bound=Message)
+
+
+class BusError(RuntimeError):
+    """A query got no valid reply, or the bus could not be opened."""
+
+
+class _Base:
+    def __init__(self, prefix: str, on_drop: Callable[[str, str, str], None] | None = None):
+        self.prefix = prefix
+        self.dropped: Counter[tuple[str, str]] = Counter()
+        self.callback_errors: Counter[str] = Counter()
+        self._reported: set[tuple[str, str]] = set()
+        self._on_drop = on_drop
+        self._lock = threading.Lock()
+
+    def _drop(self, name: str, err: DecodeError) -> None:
+        with self._lock:
+            self.dropped[(name, err.reason)] += 1
+            first = (name, err.reason) not in self._reported
+            self._reported.add((name, err.reason))
+        if first:
+            log.warning("dropped a message on %s (%s); further ones of this kind are only counted", name, err)
+            if self._on_drop:
+                self._on_drop(name, err.reason, str(err))
+
+    def _guard(self, name: str, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception:
+            with self._lock:
+                self.callback_errors[name] += 1
+                first = self.callback_errors[name] == 1
+            if first:
+                log.exception("callback on %s raised; further errors are only counted", name)
+
+
+class ZenohBus(_Base):
+    """The bus over a Zenoh session opened from :class:`shared.config.BusConfig`."""
+
+    def __init__(self, cfg: BusConfig, on_drop: Callable[[str, str, str], None] | None = None):
+        import zenoh
+
+        super().__init__(cfg.prefix, on_drop)
+        self._z = zenoh
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(cfg.mode))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+        if cfg.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+        if cfg.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+        if cfg.mode == "client":
+            conf.insert_json5("connect/timeout_ms", json.dumps(cfg.connect_timeout_ms))
+        try:
+            self.session = zenoh.open(conf)
+        except Exception as err:
+            raise BusError(f"cannot open the zenoh session ({cfg.mode}, connect={list(cfg.connect)}): {err}") from None
+        self._decl: list[Any] = []
+        self._pubs: dict[str, Any] = {}
+        self._closed = False
+
+    # publish / subscribe -------------------------------------------------------------------------
+    def publish(self, name: str, msg: Message) -> None:
+        spec = TABLE[name]
+        if not isinstance(msg, spec.msg):
+            raise TypeError(f"{name} carries {spec.msg.__name__}, not {type(msg).__name__}")
+        pub = self._pubs.get(name)
+        if pub is None:
+            pub = self.session.declare_publisher(key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK)
+            self._pubs[name] = pub
+        pub.put(encode(msg))
+
+    def publish_raw(self, name: str, payload: bytes) -> None:
+        """Put arbitrary bytes on a key (tests of the refusal paths use it)."""
+        self.session.put(key(name, self.prefix), payload)
+
+    def subscribe(self, name: str, callback: Callable[[Any], None]) -> Any:
+        """Deliver every valid message on ``name`` to ``callback``; returns the subscriber (``undeclare()``)."""
+        cls = TABLE[name].msg
+
+        def on_sample(sample: Any) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), cls)
+            except DecodeError as err:
+                self._drop(name, err)
+                return
+            self._guard(name, lambda: callback(msg))
+
+        sub = self.session.declare_subscriber(key(name, self.prefix), on_sample)
+        self._decl.append(sub)
+        return sub
+
+    # queries ------------------------------------------------------------------------------------------
+    def queryable(self, name: str, handler: Callable[[Any], Message]) -> None:
+        spec = TABLE[name]
+        assert spec.kind == "query" and spec.reply is not None
+
+        def on_query(query: Any) -> None:
+            with query:  # always finishes the query
+                try:
+                    req = decode(query.payload.to_bytes() if query.payload is not None else b"", spec.msg)
+                except DecodeError as err:
+                    self._drop(name, err)
+                    query.reply_err(encode_error(str(err)))
+                    return
+                try:
+                    reply = handler(req)
+                except Exception as err:
+                    with self._lock:
+                        self.callback_errors[name] += 1
+                    log.exception("queryable %s raised", name)
+                    query.reply_err(encode_error(f"{type(err).__name__}: {err}"))
+                    return
+                query.reply(query.key_expr, encode(reply))
+
+        self._decl.append(self.session.declare_queryable(key(name, self.prefix), on_query))
+
+    def query(self, name: str, request: Message, timeout_s: float = 10.0) -> Any:
+        """Send ``request`` to the queryable ``name``; the first valid reply, else :class:`BusError`."""
+        spec = TABLE[name]
+        assert spec.kind == "query" and spec.reply is not None
+        errors = []
+        for r in self.session.get(key(name, self.prefix), payload=encode(request), timeout=timeout_s):
+            if r.ok is None:
+                errors.append(r.err.payload.to_bytes().decode("utf-8", "replace"))
+                continue
+            try:
+                return decode(r.ok.payload.to_bytes(), spec.reply)
+            except DecodeError as err:
+                errors.append(str(err))
+        raise BusError(f"no valid reply on {name} within {timeout_s} s" + (f": {'; '.join(errors)}" if errors else ""))
+
+    # liveliness -----------------------------------------------------------------------------------
+    def declare_alive(self, service: str) -> Any:
+        tok = self.session.liveliness().declare_token(alive_key(service, self.prefix))
+        self._decl.append(tok)
+        return tok
+
+    def alive(self, timeout_s: float = 1.0) -> set[str]:
+        """The services whose liveliness tokens are present now."""
+        out = set()
+        for r in self.session.liveliness().get(alive_key("**", self.prefix), timeout=timeout_s):
+            if r.ok is not None:
+                out.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        return out
+
+    def wait_alive(self, services: list[str] | tuple[str, ...], timeout_s: float = 30.0) -> None:
+        """Block until every service in ``services`` has its token up (a liveliness subscriber, not polling sleeps)."""
+        want = set(services)
+        seen: set[str] = set()
+        ev = threading.Event()
+
+        def on_token(sample: Any) -> None:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            if str(sample.kind).endswith("PUT"):
+                seen.add(name)
+            else:
+                seen.discard(name)
+            if want <= seen:
+                ev.set()
+
+        sub = self.session.liveliness().declare_subscriber(alive_key("**", self.prefix), on_token, history=True)
+        try:
+            if not ev.wait(timeout_s):
+                raise BusError(f"services not up within {timeout_s} s: {', '.join(sorted(want - seen))}")
+        finally:
+            sub.undeclare()
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
+        """Call ``callback(service, up)`` whenever a token appears or disappears."""
+
+        def on_token(sample: Any) -> None:
+            callback(str(sample.key_expr).rsplit("/", 1)[-1], str(sample.kind).endswith("PUT"))
+
+        self._decl.append(self.session.liveliness().declare_subscriber(alive_key("**", self.prefix), on_token, history=True))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self.session.close()
+
+    def __enter__(self) -> "ZenohBus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def encode_error(text: str) -> bytes:
+    return text.encode("utf-8")
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.005) -> None:
+    """Wait for a condition set by a callback (short polls on an in-process flag, not a fixed sleep)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)

@@ -1,0 +1,295 @@
+"""Every message on the bus: pydantic v2 models, frozen, strict, every field described.
+
+Each type carries a versioned schema name (``SCHEMA``); :mod:`shared.codec` writes it beside the
+data and checks it first on decode. Arrays travel as lists of floats, validated for finiteness
+(and, where the size is fixed by the hand, by the receiver against its config). Units are in the
+field names: SI on the raw driver link (``_m``, ``_n``), model units on the hand state.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+FloatList = list[float]
+
+
+class Message(BaseModel):
+    """Base of every bus message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    SCHEMA: ClassVar[str] = ""
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _finite(cls, v: object, info: object) -> object:
+        # every float anywhere in a message must be finite: NaN never reaches the hand
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError("must be finite")
+        if isinstance(v, list) and any(isinstance(x, float) and not math.isfinite(x) for x in v):
+            raise ValueError("must hold only finite values")
+        return v
+
+
+# --- the driver link (hand_io <-> sim_hand or a hardware bridge) ----------------------------------
+class RawSensorsMsg(Message):
+    """One reading of the hand's sensors, SI units, as a driver publishes it."""
+
+    SCHEMA: ClassVar[str] = "grasp.RawSensors/1"
+    step: int = Field(..., ge=0, description="Control step of the hand this reading ends.")
+    episode: int = Field(0, ge=0, description="Increments when the hand is re-grasped (sim reset): l_target_0 may change.")
+    hand_time_s: float = Field(..., ge=0, description="The hand's own clock, s.")
+    muscle_length_m: FloatList = Field(..., description="Muscle lengths l, m.")
+    muscle_velocity_m_s: FloatList = Field(..., description="Muscle length velocities l_dot, m/s.")
+    muscle_tension_n: FloatList = Field(..., description="Muscle tensions F, N, pulling positive.")
+    loadcell_n: FloatList = Field(..., description="Load cells C, N: fingertips, then palm zones.")
+
+
+class TargetsMsg(Message):
+    """Actuator targets from hand_io to the driver: held from ``step`` to ``step + 1``."""
+
+    SCHEMA: ClassVar[str] = "grasp.Targets/1"
+    step: int = Field(..., ge=0, description="The step these targets answer (the reading's step).")
+    target_length_m: FloatList = Field(..., description="Target muscle lengths, m.")
+
+
+class InfoQuery(Message):
+    """Ask a driver for its :class:`DriverInfo` (``hand/raw/info``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.InfoQuery/1"
+
+
+class DriverInfo(Message):
+    """What a driver tells hand_io at connect (reply on ``hand/raw/info``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.DriverInfo/1"
+    driver: str = Field(..., description="Which driver: 'sim' or a hardware bridge's name.")
+    min_length_m: FloatList = Field(..., description="Shortest target length per muscle, m.")
+    max_length_m: FloatList = Field(..., description="Longest target length per muscle, m.")
+    max_tension_n: FloatList = Field(..., description="Tension limit per muscle, N.")
+    n_loadcells: int = Field(..., ge=1, description="Number of load cells.")
+    rate_hz: float = Field(..., gt=0, description="Control rate of the hand, Hz.")
+    clock: Literal["lockstep", "realtime"] = Field(..., description="How the driver's time advances.")
+    grasp_posture_m: FloatList = Field(..., description="The tool's feedforward posture l_target_0, m.")
+    step: int = Field(..., ge=0, description="Step of the newest reading.")
+
+
+# --- the hand as the controllers see it ---------------------------------------------------------
+Mode = Literal["hold", "search", "stabilize"]
+
+
+class HandState(Message):
+    """The hand's state in model units, published by hand_io once per control step."""
+
+    SCHEMA: ClassVar[str] = "grasp.HandState/1"
+    step: int = Field(..., ge=0, description="Control step index; a command answering it names it.")
+    hand_time_s: float = Field(..., ge=0, description="The hand's clock, s.")
+    s: FloatList = Field(..., description="Contact state (F [N/200], C [N/10]).")
+    i: FloatList = Field(..., description="Control state (l [mm/10], l_dot [mm/10/s]).")
+    u_applied: FloatList = Field(..., description="The command in effect from this step to the next, model units.")
+    mode: Mode = Field(..., description="Which controller hand_io listens to.")
+    s_keep: FloatList | None = Field(None, description="The captured contact state to keep, model units; None before capture.")
+    keep_id: int = Field(0, ge=0, description="Increments on every s_keep capture: a new trial for the controllers.")
+
+
+class Command(Message):
+    """A controller's command for the next step, in model units (difference from l_target_0)."""
+
+    SCHEMA: ClassVar[str] = "grasp.Command/1"
+    step: int = Field(..., ge=0, description="The HandState step this command answers.")
+    controller: str = Field(..., min_length=1, description="Who sends it: must be hand_io's active controller.")
+    u: FloatList = Field(..., description="u[t+1], model units (mm/10 from l_target_0).")
+    model_version: str = Field("", description="Version of the model that produced it (optimizer).")
+
+
+class ControlRequest(Message):
+    """A request to hand_io's ``hand/control`` queryable."""
+
+    SCHEMA: ClassVar[str] = "grasp.ControlRequest/1"
+    op: Literal["set_mode", "capture_keep", "status"] = Field(..., description="What to do.")
+    mode: Mode | None = Field(None, description="For set_mode: the new mode.")
+    controller: str | None = Field(None, description="For set_mode: the controller to listen to.")
+    keep_s: float = Field(1.0, gt=0, le=30, description="For capture_keep: seconds to average s over.")
+
+
+class ControlReply(Message):
+    """hand_io's answer: the state of arbitration and the counters."""
+
+    SCHEMA: ClassVar[str] = "grasp.ControlReply/1"
+    ok: bool = Field(..., description="Whether the request was carried out.")
+    error: str = Field("", description="Why not, when not ok.")
+    mode: Mode = Field(..., description="Current mode.")
+    controller: str = Field("", description="Current active controller.")
+    step: int = Field(..., ge=0, description="Current step.")
+    keep_id: int = Field(0, ge=0, description="Current s_keep capture counter.")
+    s_keep: FloatList | None = Field(None, description="Current s_keep.")
+    counters: dict[str, int] = Field(default_factory=dict, description="Refused commands by reason, watchdog events, misses.")
+
+
+class HandEvent(Message):
+    """Something safety-relevant happened at hand_io (watchdog, refusals), published once per kind."""
+
+    SCHEMA: ClassVar[str] = "grasp.HandEvent/1"
+    step: int = Field(..., ge=0, description="Step at which it happened.")
+    kind: str = Field(..., description="watchdog | refused:<reason> | decode:<reason>.")
+    detail: str = Field("", description="Human-readable detail.")
+
+
+# --- the simulator's own control ------------------------------------------------------------------
+class SimRequest(Message):
+    """A request to sim_hand's ``sim/control`` queryable."""
+
+    SCHEMA: ClassVar[str] = "grasp.SimRequest/1"
+    op: Literal["reset", "start_task", "truth"] = Field(..., description="reset: new grasp; start_task; truth: ground truth.")
+    task: Literal["hammer", "vacuum", "broom"] | None = Field(None, description="For reset: the task.")
+    seed: int | None = Field(None, description="For reset: the seed.")
+    tool: dict[str, float] = Field(default_factory=dict, description="For reset: tool overrides (ToolParams fields).")
+
+
+class SimReply(Message):
+    """sim_hand's answer, with ground truth the real robot never has."""
+
+    SCHEMA: ClassVar[str] = "grasp.SimReply/1"
+    ok: bool = Field(..., description="Whether the request was carried out.")
+    error: str = Field("", description="Why not.")
+    step: int = Field(..., ge=0, description="The hand's current step.")
+    task: str = Field(..., description="Current task.")
+    tool_slide_mm: float = Field(0.0, description="Tool slide along the handle since the grasp, mm.")
+    tool_rot_deg: float = Field(0.0, description="Tool rotation since the grasp, deg.")
+    released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
+    tool: dict[str, float] = Field(default_factory=dict, description="The resolved tool parameters.")
+
+
+# --- search collection ------------------------------------------------------------------------------
+class CollectRequest(Message):
+    """Ask the search collector to run a random search through hand_io and record it."""
+
+    SCHEMA: ClassVar[str] = "grasp.CollectRequest/1"
+    steps: int = Field(..., ge=1, le=1_000_000, description="Control steps to record.")
+    mode: Literal["variable", "constant"] = Field("variable", description="Variable or Constant Search.")
+    seed: int = Field(0, description="Seed of the search.")
+    tool: str = Field("", description="Name of the tool in hand (metadata).")
+    dataset_id: str = Field("", description="Id to record under; empty: assigned.")
+
+
+class CollectReply(Message):
+    """The collector's answer: the dataset id, and whether it started."""
+
+    SCHEMA: ClassVar[str] = "grasp.CollectReply/1"
+    ok: bool = Field(..., description="Started.")
+    error: str = Field("", description="Why not.")
+    dataset_id: str = Field("", description="Where the data goes.")
+
+
+class Progress(Message):
+    """Progress of a long job (collection or training)."""
+
+    SCHEMA: ClassVar[str] = "grasp.Progress/1"
+    job: str = Field(..., description="Dataset id or training run id.")
+    done: int = Field(..., ge=0, description="Steps or epochs done.")
+    total: int = Field(..., ge=0, description="Steps or epochs in all.")
+    finished: bool = Field(False, description="The job ended (see error).")
+    error: str = Field("", description="Why it failed, if it did.")
+    train_loss: float | None = Field(None, description="Training L_origin at this epoch.")
+    test_loss: float | None = Field(None, description="Test L_origin at this epoch.")
+    result: str = Field("", description="What the job produced (model version).")
+
+
+class DatasetQuery(Message):
+    """List datasets (empty id) or fetch one (``dataset/get``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.DatasetQuery/1"
+    dataset_id: str = Field("", description="Which dataset; empty lists them all.")
+
+
+class DatasetReply(Message):
+    """Datasets known to the collector, or one dataset's Parquet bytes."""
+
+    SCHEMA: ClassVar[str] = "grasp.DatasetReply/1"
+    ok: bool = Field(..., description="Found.")
+    error: str = Field("", description="Why not.")
+    ids: list[str] = Field(default_factory=list, description="For a listing: every dataset id.")
+    rows: int = Field(0, ge=0, description="Rows of the fetched dataset.")
+    parquet: bytes = Field(b"", description="The dataset file (Parquet), for a fetch.")
+
+
+# --- training and models ------------------------------------------------------------------------------
+class TrainRequest(Message):
+    """Start training on datasets."""
+
+    SCHEMA: ClassVar[str] = "grasp.TrainRequest/1"
+    dataset_ids: list[str] = Field(..., min_length=1, description="Datasets to train on (their episodes).")
+    epochs: int | None = Field(None, ge=1, description="Override of train.epochs.")
+    seed: int = Field(0, description="Seed of initialisation and shuffling.")
+
+
+class TrainReply(Message):
+    """The trainer's answer to a start request."""
+
+    SCHEMA: ClassVar[str] = "grasp.TrainReply/1"
+    ok: bool = Field(..., description="Started.")
+    error: str = Field("", description="Why not (unknown dataset, too short).")
+    run_id: str = Field("", description="Id of the run; progress is published under it.")
+
+
+class ModelAnnouncement(Message):
+    """A new model version exists (published on ``model/announce``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.ModelAnnouncement/1"
+    version: str = Field(..., min_length=1, description="Model version.")
+    data_id: str = Field(..., description="Datasets it was trained on.")
+    test_loss: float = Field(..., description="Final test L_origin.")
+
+
+class ModelQuery(Message):
+    """Fetch a model by version, or ``latest``."""
+
+    SCHEMA: ClassVar[str] = "grasp.ModelQuery/1"
+    version: str = Field("latest", description="A version, or 'latest'.")
+
+
+class ModelReply(Message):
+    """A model artifact: safetensors bytes with the JSON header inside."""
+
+    SCHEMA: ClassVar[str] = "grasp.ModelReply/1"
+    ok: bool = Field(..., description="Found.")
+    error: str = Field("", description="Why not.")
+    version: str = Field("", description="The version sent.")
+    artifact: bytes = Field(b"", description="The safetensors file.")
+
+
+class OptimizerQuery(Message):
+    """Ask the optimizer for its status (``optimizer/status``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerQuery/1"
+
+
+class OptimizerReply(Message):
+    """The optimizer's status."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerReply/1"
+    model_version: str = Field("", description="The model in use; empty before one is loaded.")
+    steps: int = Field(0, ge=0, description="Commands sent.")
+    skipped: int = Field(0, ge=0, description="Stale states skipped.")
+    refused_models: int = Field(0, ge=0, description="Models refused (bad header or file).")
+
+
+class OptimizerStats(Message):
+    """Per-step figures of the optimizer."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerStats/1"
+    step: int = Field(..., ge=0, description="The state step optimised.")
+    latency_ms: float = Field(..., ge=0, description="State received -> command published, ms.")
+    opt_ms: float = Field(..., ge=0, description="The optimisation itself, ms.")
+    l_opt: float = Field(..., description="L_opt of the chosen sequence.")
+    skipped: int = Field(0, ge=0, description="Stale states skipped so far (latest-value semantics).")
+    model_version: str = Field("", description="The model in use.")
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    RawSensorsMsg, TargetsMsg, InfoQuery, DriverInfo, HandState, Command, ControlRequest, ControlReply, HandEvent,
+    SimRequest, SimReply, CollectRequest, CollectReply, Progress, DatasetQuery, DatasetReply,
+    TrainRequest, TrainReply, ModelAnnouncement, ModelQuery, ModelReply, OptimizerQuery, OptimizerReply, OptimizerStats,
+)

@@ -1,0 +1,51 @@
+"""Running a service: config from the command line, one bus, a liveliness token, clean shutdown.
+
+``run_service(name, start)`` opens the bus, calls ``start(bus, cfg, stop)`` (which declares the
+node's subscriptions and starts its workers, returning a closer), declares ``alive/<name>``, prints
+one clear line when up, and on SIGINT/SIGTERM (or ``stop``) closes the node and the session - a
+zenoh session left open would hang the process at exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from typing import Callable
+
+from shared.bus import ZenohBus
+from shared.config import Config, ConfigError, load_config
+
+StartFn = Callable[[ZenohBus, Config, threading.Event], Callable[[], None]]
+
+
+def parse_config(argv: list[str] | None, description: str) -> Config:
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--config", "-c", default=None, help="JSON config file (defaults: the paper's parameters)")
+    ap.add_argument("--set", "-s", action="append", default=[], help="override, e.g. bus.mode=\"client\"")
+    args = ap.parse_args(argv)
+    try:
+        return load_config(args.config, args.set)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str, ...] = ()) -> None:
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with ZenohBus(cfg.bus) as bus:
+        close = start(bus, cfg, stop)
+        try:
+            bus.declare_alive(name)
+            for tok in extra_tokens:
+                bus.declare_alive(tok)
+            print(f"{name} up (hand {cfg.bus.hand_id}, {cfg.bus.mode})", flush=True)
+            stop.wait()
+        finally:
+            close()
+    print(f"{name} stopped", flush=True)

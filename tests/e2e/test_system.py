@@ -1,0 +1,63 @@
+"""The system as deployed: every service its own process, clients of a router process on loopback.
+
+A short search, a short training run and 50 stabilized steps; the commands name their steps, the
+dataset has a row per step, the optimizer uses the trained model, bad requests get errors that
+name the problem, and no process is left behind.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.bus import BusError
+from shared.msgs import DatasetQuery, TrainRequest
+from services.search_collector.store import episodes_from_parquet
+from services.system import SystemClient, client_config, launch
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    base = {"data_dir": str(tmp_path_factory.mktemp("e2e")), "train.epochs": 5, "train.split_block_steps": 20, "bus.hand_id": "e2e"}
+    sysp = launch(base, topology="router", log_dir=tmp_path_factory.mktemp("logs"))
+    client = SystemClient(client_config(sysp, base))
+    try:
+        client.wait_up(timeout_s=60)
+        yield sysp, client
+    finally:
+        client.close()
+        sysp.stop()
+        for name, p in sysp.procs.items():
+            assert p.poll() is not None, f"{name} was left running"
+
+
+def test_search_train_stabilize_over_the_bus(system):
+    sysp, client = system
+    assert {"router", "sim_hand", "hand_io", "search_collector", "trainer", "optimizer"} == set(sysp.procs)
+    ds = client.collect(120, seed=1, dataset_id="e2e-search")
+    rep = client.bus.query("dataset/get", DatasetQuery(dataset_id=ds))
+    assert rep.ok and rep.rows == 120
+    episodes = episodes_from_parquet(rep.parquet)
+    assert sum(len(e) for e in episodes) == 120 and episodes[0].meta["mode"] == "variable"
+    assert episodes[0].s.shape[1] == 13 and episodes[0].u.shape[1] == 4
+
+    version = client.train([ds], epochs=5)
+    client.wait_model(version)
+    tr = client.trial(50, "optimizer", seed=2)
+    assert len(tr.steps) == 50 and tr.steps == list(range(tr.steps[0], tr.steps[0] + 50))
+    assert tr.command_steps_ok  # every stabilized step was answered by a command naming it
+    assert tr.model_versions == {version}
+    assert np.all(np.isfinite(tr.l_eval))
+    lim = client.cfg.limits
+    assert tr.u.min() >= lim.u_min - 1e-9 and tr.u.max() <= lim.u_max + 1e-9
+
+
+def test_bad_requests_get_errors_naming_the_problem(system):
+    _, client = system
+    rep = client.bus.query("train", TrainRequest(dataset_ids=["no-such-dataset"]))
+    assert not rep.ok and "no-such-dataset" in rep.error
+    short = client.collect(8, seed=3, dataset_id="e2e-short")
+    rep = client.bus.query("train", TrainRequest(dataset_ids=[short]))
+    assert not rep.ok and "too short" in rep.error
+    with pytest.raises(BusError, match="exists already"):
+        client.collect(8, seed=3, dataset_id="e2e-short")

@@ -1,0 +1,133 @@
+"""hand-IO's gate: arbitration, validation, clamping, rate limiting, watchdog, s_keep capture."""
+
+import numpy as np
+import pytest
+
+from services.hand_io.core import HandIOCore
+from shared.config import build_config
+from shared.msgs import Command, ControlRequest, DriverInfo
+from shared.sensing import RawSensors
+
+L0 = [0.12, 0.12, 0.056, 0.013]
+
+
+def _info(**kw):
+    base = dict(driver="sim", min_length_m=[0.08, 0.08, 0.02, 0.002], max_length_m=[0.22, 0.22, 0.12, 0.06],
+                max_tension_n=[120.0] * 4, n_loadcells=9, rate_hz=5.0, clock="lockstep", grasp_posture_m=L0, step=0)
+    return DriverInfo(**{**base, **kw})
+
+
+def _raw(t=0.0, c=1.0):
+    return RawSensors(np.array(L0), np.zeros(4), np.full(4, 45.0), np.full(9, c), t)
+
+
+@pytest.fixture
+def core():
+    c = HandIOCore(build_config(), _info())
+    c.on_reading(_raw(), 0)
+    return c
+
+
+def _activate(core, controller="optimizer"):
+    assert core.control(ControlRequest(op="set_mode", mode="stabilize", controller=controller)).ok
+
+
+def test_state_is_in_model_units(core):
+    st = core.on_reading(_raw(c=20.0), 1)
+    assert st.step == 1 and st.mode == "hold"
+    assert st.s[:4] == pytest.approx([45.0 / 200] * 4) and st.s[4:] == pytest.approx([2.0] * 9)
+    assert st.i[:4] == pytest.approx([x * 100 for x in L0])
+
+
+def test_hold_mode_refuses_every_command(core):
+    v = core.on_command(Command(step=0, controller="optimizer", u=[0.1] * 4))
+    assert not v.accepted and v.reason == "hold_mode"
+
+
+def test_only_the_active_controller_is_heard(core):
+    _activate(core)
+    assert core.on_command(Command(step=0, controller="search_collector", u=[0.1] * 4)).reason == "not_active"
+    assert core.on_command(Command(step=0, controller="optimizer", u=[0.1] * 4)).accepted
+    assert core.counters["refused:not_active"] == 1
+
+
+def test_commands_must_name_the_current_or_previous_step(core):
+    _activate(core)
+    for k in range(1, 5):
+        core.on_reading(_raw(), k)
+    assert core.on_command(Command(step=2, controller="optimizer", u=[0.0] * 4)).reason == "old_step"
+    assert core.on_command(Command(step=5, controller="optimizer", u=[0.0] * 4)).reason == "future_step"
+    assert core.on_command(Command(step=3, controller="optimizer", u=[0.0] * 4)).accepted  # one late step is fine
+    assert core.on_command(Command(step=4, controller="optimizer", u=[0.0] * 4)).accepted
+    assert core.on_command(Command(step=4, controller="optimizer", u=[0.0] * 3)).reason == "shape"
+
+
+def test_commands_are_clamped_and_rate_limited(core):
+    _activate(core)
+    cfg = core.cfg
+    core.on_command(Command(step=0, controller="optimizer", u=[-9.0, 9.0, 0.2, 0.0]))
+    target, _ = core.advance()
+    du = cfg.hand_io.max_du_per_step
+    # clamped to [u_min, u_max] = [-0.5, 2.0], then at most max_du_per_step from u = 0
+    assert core.u_cur.tolist() == pytest.approx([-du, du, 0.2, 0.0])
+    assert core.counters["clamped"] == 1 and core.counters["rate_limited"] == 1
+    assert target == pytest.approx(np.array(L0) + core.u_cur / 100.0)
+    for k in range(1, 10):
+        core.on_reading(_raw(), k)
+        core.on_command(Command(step=k, controller="optimizer", u=[-9.0, 9.0, 0.2, 0.0]))
+        core.advance()
+    assert core.u_cur.tolist() == pytest.approx([cfg.limits.u_min, cfg.limits.u_max, 0.2, 0.0])
+
+
+def test_targets_never_leave_the_driver_limits():
+    c = HandIOCore(build_config(overrides=["hand_io.max_du_per_step=5"]), _info(max_length_m=[0.125, 0.22, 0.12, 0.06]))
+    c.on_reading(_raw(), 0)
+    _activate(c)
+    c.on_command(Command(step=0, controller="optimizer", u=[2.0, 0.0, 0.0, 0.0]))
+    target, _ = c.advance()
+    assert target[0] == pytest.approx(0.125)
+
+
+def test_watchdog_holds_the_last_safe_command_when_the_controller_goes_quiet(core):
+    _activate(core)
+    core.on_command(Command(step=0, controller="optimizer", u=[-0.3] * 4))
+    core.advance()
+    events = []
+    for k in range(1, 8):
+        core.on_reading(_raw(), k)
+        _, ev = core.advance()  # nothing came
+        events.append(ev)
+        assert core.u_cur.tolist() == pytest.approx([-0.3] * 4)
+    n = core.cfg.hand_io.watchdog_periods
+    assert events.index("watchdog") == n - 1 and events.count("watchdog") == 1
+    assert core.counters["missed"] == 7
+    # a valid command ends the watchdog
+    core.on_command(Command(step=7, controller="optimizer", u=[-0.2] * 4))
+    core.advance()
+    assert not core.watchdog_active
+
+
+def test_capture_keep_averages_the_next_readings(core):
+    core.control(ControlRequest(op="capture_keep", keep_s=1.0))  # 5 steps at 5 Hz
+    assert core.capturing
+    for k, c in enumerate([1.0, 2.0, 3.0, 4.0, 5.0], start=1):
+        st = core.on_reading(_raw(c=c * 10), k)
+    assert not core.capturing and st.keep_id == 1
+    assert st.s_keep[4:] == pytest.approx([3.0] * 9)
+
+
+def test_a_driver_with_other_dims_is_refused():
+    with pytest.raises(ValueError, match="muscles"):
+        HandIOCore(build_config(), _info(grasp_posture_m=[0.1, 0.1]))
+
+
+def test_hand_io_imports_no_heavy_dependency():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import services.hand_io.node, services.hand_io.core, services.hand_io.link, shared.bus, shared.service; "
+        "heavy = [m for m in ('torch', 'mujoco', 'rerun', 'pyarrow') if m in sys.modules]; print(heavy); sys.exit(1 if heavy else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
