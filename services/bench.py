@@ -8,6 +8,7 @@ measured in the same run.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -183,3 +184,60 @@ def write_json(path: str | Path | None, data: dict[str, Any]) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds: float = 30.0, seed: int = 0,
+               log: Any = print) -> dict[str, Any]:
+    """The closed loop over Zenoh in real time: sim_hand (real-time clock) -> hand_io -> optimizer
+    -> hand_io, each its own process, at rising control rates. Latency is state published ->
+    command received by hand_io; a deadline miss is a step with no command in time."""
+    import tempfile
+    import threading
+
+    from services.system import SystemClient, client_config, launch
+    from shared.predictive_model import ModelHeader
+    from shared.torch_model import save_model
+
+    results = []
+    with tempfile.TemporaryDirectory(prefix="gs-bench-") as tmp_dir:
+        tmp = os.environ.get("GS_BENCH_DIR", tmp_dir)  # keep the service logs when asked
+        models = Path(tmp) / "models"
+        models.mkdir(parents=True)
+        save_model(models / "bench.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="bench"))
+        for rate in rates:
+            base = {"control.rate_hz": rate, "sim_hand.clock": "realtime", "data_dir": tmp, "bus.hand_id": f"bench{int(rate)}"}
+            with launch(base, services=("sim_hand", "hand_io", "optimizer", "trainer"), topology="peer", log_dir=Path(tmp) / f"logs{int(rate)}") as sysp:
+                client = SystemClient(client_config(sysp, base))
+                try:
+                    client.wait_up(("sim_hand", "hand_io", "optimizer", "trainer"))
+                    client.wait_model("bench")
+                    client.control(op="capture_keep", keep_s=1.0)
+                    client.sim("start_task")
+                    n = int(rate * seconds)
+                    count = [0]
+                    done = threading.Event()
+
+                    def on_state(st: Any) -> None:
+                        if st.mode == "stabilize":
+                            count[0] += 1
+                            if count[0] >= n:
+                                done.set()
+
+                    client.bus.subscribe("hand/state", on_state)
+                    client.control(op="set_mode", mode="stabilize", controller="optimizer")
+                    done.wait(timeout=seconds * 3 + 30)
+                    rep = client.control(op="status")
+                    client.control(op="set_mode", mode="hold")
+                finally:
+                    client.close()
+            row = {
+                "rate_hz": rate,
+                "steps": count[0],
+                "latency_median_ms": rep.latency_median_ms,
+                "latency_p99_ms": rep.latency_p99_ms,
+                "deadline_misses": int(rep.counters.get("missed", 0)),
+                "commands_accepted": int(rep.counters.get("accepted", 0)),
+            }
+            log(json.dumps(row))
+            results.append(row)
+    return {"seconds_per_rate": seconds, "rates": results, "machine": {"python": platform.python_version()}}

@@ -237,8 +237,8 @@ def stabilize(
     try:
         tr = client.trial(round(seconds * client.cfg.control.rate_hz) + 1, "optimizer", seed=seed)
         rate = client.cfg.control.rate_hz
-        typer.echo(json.dumps({"l_eval_ma_0s": tr.l_eval_ma_at(0, rate), "l_eval_ma_30s": tr.l_eval_ma_at(30, rate),
-                               "l_eval_ma_60s": tr.l_eval_ma_at(60, rate), **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")},
+        marks = {f"l_eval_ma_{m}s": tr.l_eval_ma_at(m, rate) for m in (0, 30, 60) if m <= seconds}
+        typer.echo(json.dumps({**marks, **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")},
                                "model_versions": sorted(tr.model_versions)}, indent=2))
     finally:
         client.close()
@@ -348,6 +348,22 @@ def bench_optimizer_cmd(
     from services.bench import bench_optimizer, write_json
 
     out = bench_optimizer(_config(config, set_), steps=steps)
+    write_json(json_path, out)
+    typer.echo(json.dumps(out, indent=2))
+
+
+@bench_app.command("loop")
+def bench_loop_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    rates: str = typer.Option("5,20,50,100", help="Control rates to try, Hz."),
+    seconds: float = typer.Option(30.0, help="Seconds at each rate."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
+    from services.bench import bench_loop, write_json
+
+    out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m))
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
 

@@ -240,3 +240,86 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, poll_s:
         if time.monotonic() > deadline:
             raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(poll_s)
+
+
+class InMemoryBus(_Base):
+    """The same interface in one process, for unit tests of nodes: messages go through the codec
+    (so refusals behave as on the wire) and are delivered synchronously on the publisher's thread."""
+
+    def __init__(self, prefix: str = "grasp/test/", on_drop: Callable[[str, str, str], None] | None = None):
+        super().__init__(prefix, on_drop)
+        self._subs: dict[str, list[Callable[[bytes], None]]] = {}
+        self._queryables: dict[str, Callable[[bytes], bytes]] = {}
+        self._alive: set[str] = set()
+        self._alive_cbs: list[Callable[[str, bool], None]] = []
+        self._cv = threading.Condition()
+
+    def publish(self, name: str, msg: Message) -> None:
+        if not isinstance(msg, TABLE[name].msg):
+            raise TypeError(f"{name} carries {TABLE[name].msg.__name__}, not {type(msg).__name__}")
+        self.publish_raw(name, encode(msg))
+
+    def publish_raw(self, name: str, payload: bytes) -> None:
+        for cb in list(self._subs.get(name, [])):
+            cb(payload)
+
+    def subscribe(self, name: str, callback: Callable[[Any], None]) -> Any:
+        cls = TABLE[name].msg
+
+        def on_payload(payload: bytes) -> None:
+            try:
+                msg = decode(payload, cls)
+            except DecodeError as err:
+                self._drop(name, err)
+                return
+            self._guard(name, lambda: callback(msg))
+
+        self._subs.setdefault(name, []).append(on_payload)
+        bus = self
+
+        class _Sub:
+            def undeclare(self) -> None:
+                bus._subs[name].remove(on_payload)
+
+        return _Sub()
+
+    def queryable(self, name: str, handler: Callable[[Any], Message]) -> None:
+        spec = TABLE[name]
+
+        def answer(payload: bytes) -> bytes:
+            return encode(handler(decode(payload, spec.msg)))
+
+        self._queryables[name] = answer
+
+    def query(self, name: str, request: Message, timeout_s: float = 10.0) -> Any:
+        spec = TABLE[name]
+        if name not in self._queryables:
+            raise BusError(f"no valid reply on {name} within {timeout_s} s")
+        try:
+            return decode(self._queryables[name](encode(request)), spec.reply)  # type: ignore[arg-type]
+        except Exception as err:
+            raise BusError(f"no valid reply on {name}: {type(err).__name__}: {err}") from None
+
+    def declare_alive(self, service: str) -> None:
+        with self._cv:
+            self._alive.add(service)
+            self._cv.notify_all()
+        for cb in self._alive_cbs:
+            cb(service, True)
+
+    def alive(self, timeout_s: float = 1.0) -> set[str]:
+        return set(self._alive)
+
+    def wait_alive(self, services: list[str] | tuple[str, ...], timeout_s: float = 30.0) -> None:
+        with self._cv:
+            if not self._cv.wait_for(lambda: set(services) <= self._alive, timeout=timeout_s):
+                raise BusError(f"services not up within {timeout_s} s: {', '.join(sorted(set(services) - self._alive))}")
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
+        self._alive_cbs.append(callback)
+        for s in self._alive:
+            callback(s, True)
+
+    def close(self) -> None:
+        self._subs.clear()
+        self._queryables.clear()

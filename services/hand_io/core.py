@@ -45,6 +45,7 @@ class HandIOCore:
         self._keep_rows: list[NDArray[np.float64]] = []
         self._keep_target = 0
         self.step = -1
+        self._mode_at: dict[int, Mode] = {}
         self.set_driver(info)
 
     def set_driver(self, info: DriverInfo) -> None:
@@ -64,6 +65,8 @@ class HandIOCore:
     def on_reading(self, raw: RawSensors, step: int) -> HandState:
         """Turn a reading into the state to publish; feeds an s_keep capture in progress."""
         self.step = step
+        self._mode_at[step] = self.mode  # the mode the controllers saw this state in
+        self._mode_at.pop(step - 8, None)
         s, i = contact_state(raw), control_state(raw)
         if len(s) != self.cfg.hand.contact_dim or len(i) != self.cfg.hand.control_dim:
             raise ValueError(f"reading has {len(s)} contact and {len(i)} control values; config wants "
@@ -111,15 +114,22 @@ class HandIOCore:
         """Whether a valid command for the next step is waiting."""
         return self._pending is not None
 
-    def advance(self) -> tuple[NDArray[np.float64], str | None]:
-        """The target lengths (m) to hold from now to the next step, and an event, if any."""
+    def advance(self, due_step: int | None = None) -> tuple[NDArray[np.float64], str | None]:
+        """The target lengths (m) to hold from now to the next step, and an event, if any.
+
+        ``due_step`` is the state whose command was due by now: the current step in lockstep, the
+        previous one in real time (a command has until the next reading).
+        """
+        due = self.step if due_step is None else due_step
         event = None
         if self._pending is not None:
             self.u_cur = self._pending
             self._pending = None
             self._quiet = 0
             self.watchdog_active = False
-        elif self.mode != "hold":
+        elif self.mode != "hold" and self._mode_at.get(due) == self.mode:
+            # a miss only if the controller saw this step's state in its mode (not a step that
+            # went out just before a mode switch)
             self._quiet += 1
             self.counters["missed"] += 1
             if self._quiet >= self.cfg.hand_io.watchdog_periods and not self.watchdog_active:

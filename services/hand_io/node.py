@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Callable
+
+import numpy as np
 
 from shared.bus import ZenohBus
 from shared.config import Config
@@ -37,22 +40,38 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
     bus._on_drop = lambda name, reason, detail: once(f"decode:{reason}", f"{name}: {detail}")
 
+    published: dict[int, float] = {}  # step -> when its state went out (perf_counter)
+    latencies: list[float] = []
+
     def on_command(cmd: Command) -> None:
+        t = time.perf_counter()
         with cv:
             verdict = core.on_command(cmd)
+            if verdict.accepted and cmd.step in published:
+                latencies.append((t - published[cmd.step]) * 1e3)
             cv.notify_all()
         if not verdict.accepted:
             once(f"refused:{verdict.reason}", f"command from {cmd.controller!r} for step {cmd.step}")
 
+    def with_latency(reply: ControlReply) -> ControlReply:
+        if not latencies:
+            return reply
+        arr = np.array(latencies)
+        return reply.model_copy(update={"latency_median_ms": float(np.median(arr)), "latency_p99_ms": float(np.percentile(arr, 99)),
+                                        "latency_samples": len(arr)})
+
     def on_control(req: ControlRequest) -> ControlReply:
         with cv:
-            reply = core.control(req)
+            if req.op == "set_mode":
+                latencies.clear()
+                core.counters.clear()
+            reply = with_latency(core.control(req))
             cv.notify_all()
             if req.op == "capture_keep" and reply.ok:
                 # the loop averages the next readings; answer once s_keep is captured
                 if not cv.wait_for(lambda: not core.capturing or stop.is_set(), timeout=req.keep_s * 4 + 5 * period + 5):
                     return core.reply(False, "capture of s_keep timed out: is the hand publishing?")
-                reply = core.reply(True)
+                reply = with_latency(core.reply(True))
         return reply
 
     bus.subscribe("hand/command", on_command)
@@ -74,6 +93,8 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             with cv:
                 state = core.on_reading(to_raw(msg), msg.step)
                 cv.notify_all()
+                published[msg.step] = time.perf_counter()
+                published.pop(msg.step - 50, None)
             bus.publish("hand/state", state)
             if lockstep:
                 # lockstep: the hand waits for the active controller (hold: one period of wall time)
@@ -81,7 +102,10 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 with cv:
                     cv.wait_for(lambda: core.has_command() or stop.is_set(), timeout=wait)
             with cv:
-                target, ev = core.advance()
+                missed = core.counters["missed"]
+                target, ev = core.advance(msg.step if lockstep else msg.step - 1)
+                if core.counters["missed"] > missed:
+                    log.info("deadline miss: no command for step %d by step %d", msg.step if lockstep else msg.step - 1, msg.step)
             if ev:
                 log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
                 event(ev, f"no valid command from {core.controller!r}; holding the last safe command")

@@ -89,7 +89,12 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     bus.subscribe("hand/state", on_state)
     bus.subscribe("model/announce", on_announce)
     bus.queryable("optimizer/status", on_status)
-    threading.Thread(target=load, args=("latest",), daemon=True).start()  # a model may exist already
+    def on_alive(service: str, up: bool) -> None:
+        # a trainer (re)appeared and we have no model yet: it may hold one already
+        if service == "trainer" and up and not model["version"]:
+            threading.Thread(target=load, args=("latest",), daemon=True).start()
+
+    bus.watch_alive(on_alive)
     th = threading.Thread(target=worker, name="optimizer", daemon=True)
     th.start()
 

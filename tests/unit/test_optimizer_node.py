@@ -1,0 +1,87 @@
+"""The optimizer node on an in-memory bus: hot swap only of valid models, commands tagged with
+their state's step and model, stale states skipped."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from shared.bus import InMemoryBus, wait_for
+from shared.config import build_config
+from shared.msgs import Command, HandState, ModelAnnouncement, ModelReply, OptimizerQuery
+from shared.predictive_model import ModelHeader
+from shared.torch_model import save_model
+from services.optimizer import node
+from tests.conftest import random_model
+
+
+@pytest.fixture
+def served(tmp_path):
+    cfg = build_config()
+    other = build_config(overrides=["hand.n_loadcells=5"])
+    files = {}
+    for version, c in (("v1", cfg), ("v2-bad-dims", other)):
+        files[version] = save_model(tmp_path / f"{version}.safetensors", random_model(c), ModelHeader.from_config(c, version=version)).read_bytes()
+    files["v3-garbage"] = b"definitely not safetensors"
+    return cfg, files
+
+
+def _status(bus):
+    return bus.query("optimizer/status", OptimizerQuery())
+
+
+def test_hot_swap_refuses_bad_models_and_keeps_the_old_one(served):
+    cfg, files = served
+    bus = InMemoryBus()
+    bus.queryable("model/get", lambda q: ModelReply(ok=q.version in files, version=q.version, artifact=files.get(q.version, b"")))
+    stop = threading.Event()
+    close = node.start(bus, cfg, stop)
+    try:
+        bus.publish("model/announce", ModelAnnouncement(version="v1", data_id="d", test_loss=0.1))
+        wait_for(lambda: _status(bus).model_version == "v1", 10, "model v1 in use")
+        for bad in ("v2-bad-dims", "v3-garbage"):
+            before = _status(bus).refused_models
+            bus.publish("model/announce", ModelAnnouncement(version=bad, data_id="d", test_loss=0.1))
+            wait_for(lambda: _status(bus).refused_models == before + 1, 10, f"{bad} refused")
+            assert _status(bus).model_version == "v1"
+
+        got: list[Command] = []
+        ev = threading.Event()
+        bus.subscribe("hand/command", lambda c: (got.append(c), ev.set()))
+        rng = np.random.default_rng(0)
+        s_keep = rng.uniform(0.2, 1.5, 13).tolist()
+        st = HandState(step=42, hand_time_s=8.4, s=s_keep, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s_keep, keep_id=1)
+        bus.publish("hand/state", st)
+        assert ev.wait(10)
+        c = got[0]
+        assert c.step == 42 and c.controller == "optimizer" and c.model_version == "v1"
+        assert all(cfg.limits.u_min <= x <= cfg.limits.u_max for x in c.u)
+        # states in hold mode, or before s_keep, get no command
+        ev.clear()
+        bus.publish("hand/state", st.model_copy(update={"step": 43, "mode": "hold"}))
+        bus.publish("hand/state", st.model_copy(update={"step": 44, "s_keep": None}))
+        assert not ev.wait(0.5)
+    finally:
+        close()
+        bus.close()
+
+
+def test_stale_states_are_skipped_not_queued(served):
+    cfg, files = served
+    bus = InMemoryBus()
+    bus.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
+    stop = threading.Event()
+    close = node.start(bus, cfg, stop)
+    try:
+        bus.declare_alive("trainer")  # a trainer appears: the optimizer asks it for its latest model
+        wait_for(lambda: _status(bus).model_version == "v1", 10, "model loaded when the trainer came up")
+        steps: list[int] = []
+        bus.subscribe("hand/command", lambda c: steps.append(c.step))
+        s = [0.5] * 13
+        for k in range(200):  # a burst far faster than one optimisation each
+            bus.publish("hand/state", HandState(step=k, hand_time_s=k * 0.2, s=s, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s, keep_id=1))
+        wait_for(lambda: 199 in steps, 10, "the newest state answered")
+        assert steps == sorted(steps) and len(steps) < 200 and _status(bus).skipped > 0
+    finally:
+        close()
+        bus.close()
