@@ -27,7 +27,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     cv = threading.Condition()
     reported: set[str] = set()
     lockstep = driver.info.clock == "lockstep"
-    period = 1.0 / driver.info.rate_hz
+    period = 1.0 / driver.info.rate_hz  # for timeouts only
 
     def event(kind: str, detail: str = "") -> None:
         bus.publish("hand/events", HandEvent(step=max(core.step, 0), kind=kind, detail=detail))
@@ -97,10 +97,16 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 published.pop(msg.step - 50, None)
             bus.publish("hand/state", state)
             if lockstep:
-                # lockstep: the hand waits for the active controller (hold: one period of wall time)
-                wait = period if core.mode == "hold" else cfg.hand_io.lockstep_timeout_s
+                # lockstep: the hand advances only for a reason - a command from the active
+                # controller (or its timeout, a miss), an s_keep capture, or a switch out of hold
+                # (one step at the held command, so that the controller sees a state in its mode).
+                # In hold, simulated time stands still: a trial's course never depends on wall time.
                 with cv:
-                    cv.wait_for(lambda: core.has_command() or stop.is_set(), timeout=wait)
+                    if core.mode == "hold" and not core.capturing:
+                        while not (core.capturing or core.mode != "hold" or stop.is_set()):
+                            cv.wait(timeout=0.5)
+                    elif core.mode != "hold":
+                        cv.wait_for(lambda: core.has_command() or stop.is_set(), timeout=cfg.hand_io.lockstep_timeout_s)
             with cv:
                 missed = core.counters["missed"]
                 target, ev = core.advance(msg.step if lockstep else msg.step - 1)

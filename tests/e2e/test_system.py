@@ -61,3 +61,12 @@ def test_bad_requests_get_errors_naming_the_problem(system):
     assert not rep.ok and "too short" in rep.error
     with pytest.raises(BusError, match="exists already"):
         client.collect(8, seed=3, dataset_id="e2e-short")
+
+
+def test_lockstep_trials_over_the_bus_are_deterministic(system):
+    _, client = system
+    a = client.trial(30, "feedforward", seed=7)
+    b = client.trial(30, "feedforward", seed=7)
+    c = client.trial(30, "feedforward", seed=8)
+    assert np.array_equal(a.l_eval, b.l_eval) and a.truth["tool_slide_mm"] == b.truth["tool_slide_mm"]
+    assert not np.array_equal(a.l_eval, c.l_eval)
