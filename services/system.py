@@ -23,7 +23,7 @@ from shared.config import Config, build_config
 from shared.keys import SERVICES
 from shared.losses import l_eval, moving_average
 from shared.msgs import (
-    CollectRequest, Command, ControlRequest, HandState, OptimizerQuery, Progress, SimRequest, TrainRequest,
+    CollectRequest, Command, ControlRequest, HandState, OptimizerQuery, Progress, SimRequest, SimTruth, TrainRequest,
 )
 
 
@@ -40,22 +40,29 @@ class Launch:
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     client_overrides: dict[str, Any] = field(default_factory=dict)
     logs: Path | None = None
+    killed: list[str] = field(default_factory=list)  # processes that ignored SIGINT and were killed
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """SIGINT to every process group, then SIGKILL whatever is left."""
-        for p in self.procs.values():
-            if p.poll() is None:
+        """SIGINT to the services, then to the router (so that their last words still have a
+        route); SIGKILL whatever is left after ``timeout_s`` (named in ``killed``)."""
+        services = [n for n in self.procs if n != "router"]
+        for group in (services, ["router"] if "router" in self.procs else []):
+            for name in group:
+                p = self.procs[name]
+                if p.poll() is None:
+                    try:
+                        os.killpg(p.pid, signal.SIGINT)
+                    except ProcessLookupError:
+                        pass
+            deadline = time.monotonic() + timeout_s
+            for name in group:
+                p = self.procs[name]
                 try:
-                    os.killpg(p.pid, signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        deadline = time.monotonic() + timeout_s
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+                    p.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.killed.append(name)
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait()
 
     def __enter__(self) -> "Launch":
         return self
@@ -208,8 +215,24 @@ class SystemClient:
         ``controller="feedforward"``: this client answers every state with u = 0 (so the lockstep
         hand runs at full speed); ``"optimizer"``: the stabilizer service commands.
         """
-        self.sim("reset", seed=seed, task=task, tool=tool or {})
-        self.control(op="set_mode", mode="hold")
+        episodes: set[int] = set()
+        ecv = threading.Condition()
+
+        def on_episode(st: HandState) -> None:
+            with ecv:
+                episodes.add(st.episode)
+                ecv.notify_all()
+
+        esub = self.bus.subscribe("hand/state", on_episode)
+        try:
+            self.control(op="set_mode", mode="hold")
+            ep = self.sim("reset", seed=seed, task=task, tool=tool or {}).episode
+            # hand-IO must have seen the new grasp before s_keep is captured from it
+            with ecv:
+                if not ecv.wait_for(lambda: ep in episodes, timeout=30.0):
+                    raise TimeoutError(f"hand-IO never published the re-grasp (episode {ep})")
+        finally:
+            esub.undeclare()
         keep = self.control(op="capture_keep", keep_s=1.0)
         s_keep = np.array(keep.s_keep)
         rows: list[HandState] = []
@@ -230,23 +253,37 @@ class SystemClient:
             if not done.is_set():
                 cmds.append(c)
 
-        subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", on_cmd)]
+        truths: dict[int, SimTruth] = {}
+        tcv = threading.Condition()
+
+        def on_truth(t: SimTruth) -> None:
+            with tcv:
+                truths[t.step] = t
+                tcv.notify_all()
+
+        subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", on_cmd),
+                self.bus.subscribe("sim/truth", on_truth)]
         try:
             self.sim("start_task")
             self.control(op="set_mode", mode="stabilize", controller=controller)
             if not done.wait(timeout=max(60.0, steps * 2.0)):
                 raise TimeoutError(f"trial stalled after {len(rows)} of {steps} steps")
             self.control(op="set_mode", mode="hold")
+            # ground truth at the trial's last step, not whenever the hold landed
+            last = rows[-1].step
+            with tcv:
+                if not tcv.wait_for(lambda: last in truths, timeout=10.0):
+                    raise TimeoutError(f"no ground truth for step {last}")
+            truth = truths[last].model_dump()
         finally:
             for sub in subs:
                 sub.undeclare()
-        truth = self.sim("truth")
         c_loss = self.cfg.stabilizer.c_loss
         le = np.array([l_eval(np.array(r.s), s_keep, c_loss) for r in rows])
         by_step = {c.step for c in cmds if c.controller == controller}
         ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
         versions = {c.model_version for c in cmds if c.controller == controller}
-        return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth.model_dump(), ok, versions)
+        return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions)
 
 
 def client_config(launch_: Launch, base: dict[str, Any] | None = None) -> Config:

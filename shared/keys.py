@@ -33,6 +33,7 @@ TABLE: dict[str, KeySpec] = {
         KeySpec("hand/control", "query", msgs.ControlRequest, msgs.ControlReply, owner="hand_io"),
         KeySpec("hand/events", "pub", msgs.HandEvent, owner="hand_io"),
         KeySpec("sim/control", "query", msgs.SimRequest, msgs.SimReply, owner="sim_hand"),
+        KeySpec("sim/truth", "pub", msgs.SimTruth, owner="sim_hand"),
         KeySpec("collect", "query", msgs.CollectRequest, msgs.CollectReply, owner="search_collector"),
         KeySpec("collect/progress", "pub", msgs.Progress, owner="search_collector"),
         KeySpec("dataset/list", "query", msgs.DatasetQuery, msgs.DatasetReply, owner="search_collector"),

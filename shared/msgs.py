@@ -92,6 +92,7 @@ class HandState(Message):
     mode: Mode = Field(..., description="Which controller hand_io listens to.")
     s_keep: FloatList | None = Field(None, description="The captured contact state to keep, model units; None before capture.")
     keep_id: int = Field(0, ge=0, description="Increments on every s_keep capture: a new trial for the controllers.")
+    episode: int = Field(0, ge=0, description="The driver's grasp episode (increments when the hand re-grasps).")
 
 
 class Command(Message):
@@ -159,10 +160,22 @@ class SimReply(Message):
     error: str = Field("", description="Why not.")
     step: int = Field(..., ge=0, description="The hand's current step.")
     task: str = Field(..., description="Current task.")
+    episode: int = Field(0, ge=0, description="Current grasp episode.")
     tool_slide_mm: float = Field(0.0, description="Tool slide along the handle since the grasp, mm.")
     tool_rot_deg: float = Field(0.0, description="Tool rotation since the grasp, deg.")
     released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
     tool: dict[str, float] = Field(default_factory=dict, description="The resolved tool parameters.")
+
+
+class SimTruth(Message):
+    """Ground truth of the simulated hand at a step (published with that step's reading)."""
+
+    SCHEMA: ClassVar[str] = "grasp.SimTruth/1"
+    step: int = Field(..., ge=0, description="The reading's step.")
+    episode: int = Field(..., ge=0, description="The grasp episode.")
+    tool_slide_mm: float = Field(..., description="Tool slide along the handle since the grasp, mm.")
+    tool_rot_deg: float = Field(..., description="Tool rotation since the grasp, deg.")
+    released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
 
 
 # --- search collection ------------------------------------------------------------------------------
@@ -293,6 +306,6 @@ class OptimizerStats(Message):
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
     RawSensorsMsg, TargetsMsg, InfoQuery, DriverInfo, HandState, Command, ControlRequest, ControlReply, HandEvent,
-    SimRequest, SimReply, CollectRequest, CollectReply, Progress, DatasetQuery, DatasetReply,
+    SimRequest, SimReply, SimTruth, CollectRequest, CollectReply, Progress, DatasetQuery, DatasetReply,
     TrainRequest, TrainReply, ModelAnnouncement, ModelQuery, ModelReply, OptimizerQuery, OptimizerReply, OptimizerStats,
 )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -47,5 +48,9 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
             print(f"{name} up (hand {cfg.bus.hand_id}, {cfg.bus.mode})", flush=True)
             stop.wait()
         finally:
+            # a shutdown that hangs (a callback stuck on a dead link) must not leave an orphan
+            timer = threading.Timer(15.0, lambda: (print(f"{name}: shutdown hung for 15 s, exiting hard", flush=True), os._exit(3)))
+            timer.daemon = True
+            timer.start()
             close()
     print(f"{name} stopped", flush=True)

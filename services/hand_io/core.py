@@ -62,7 +62,7 @@ class HandIOCore:
         self.watchdog_active = False
 
     # --- readings ---------------------------------------------------------------------------------
-    def on_reading(self, raw: RawSensors, step: int) -> HandState:
+    def on_reading(self, raw: RawSensors, step: int, episode: int = 0) -> HandState:
         """Turn a reading into the state to publish; feeds an s_keep capture in progress."""
         self.step = step
         self._mode_at[step] = self.mode  # the mode the controllers saw this state in
@@ -79,7 +79,7 @@ class HandIOCore:
                 self._keep_rows, self._keep_target = [], 0
         return HandState(
             step=step, hand_time_s=raw.hand_time_s, s=s.tolist(), i=i.tolist(), u_applied=self.u_cur.tolist(),
-            mode=self.mode, s_keep=None if self.s_keep is None else self.s_keep.tolist(), keep_id=self.keep_id,
+            mode=self.mode, s_keep=None if self.s_keep is None else self.s_keep.tolist(), keep_id=self.keep_id, episode=episode,
         )
 
     # --- commands ---------------------------------------------------------------------------------

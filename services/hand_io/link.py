@@ -25,13 +25,22 @@ class BusHandDriver:
         self._cv = threading.Condition()
         self._last: RawSensorsMsg | None = None
         self._read_step = -1
+        self.on_new = lambda: None  # called (on zenoh's thread) when a newer reading arrives
         bus.subscribe("hand/raw/sensors", self._on_sensors)
+
+    def has_new(self) -> bool:
+        """Whether a reading newer than the last one read is waiting."""
+        with self._cv:
+            return self._last is not None and self._last.step > self._read_step
 
     def _on_sensors(self, msg: RawSensorsMsg) -> None:
         with self._cv:
-            if self._last is None or msg.step > self._last.step:
+            newer = self._last is None or msg.step > self._last.step
+            if newer:
                 self._last = msg
                 self._cv.notify_all()
+        if newer:
+            self.on_new()
 
     def connect(self) -> DriverLimits:
         self.bus.wait_alive(["driver"], timeout_s=self.connect_timeout_s)

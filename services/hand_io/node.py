@@ -74,6 +74,11 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 reply = with_latency(core.reply(True))
         return reply
 
+    def wake() -> None:
+        with cv:
+            cv.notify_all()
+
+    driver.on_new = wake
     bus.subscribe("hand/command", on_command)
     bus.queryable("hand/control", on_control)
 
@@ -91,7 +96,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                     core.set_driver(info)
                 episode = msg.episode
             with cv:
-                state = core.on_reading(to_raw(msg), msg.step)
+                state = core.on_reading(to_raw(msg), msg.step, msg.episode)
                 cv.notify_all()
                 published[msg.step] = time.perf_counter()
                 published.pop(msg.step - 50, None)
@@ -103,10 +108,15 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 # In hold, simulated time stands still: a trial's course never depends on wall time.
                 with cv:
                     if core.mode == "hold" and not core.capturing:
-                        while not (core.capturing or core.mode != "hold" or stop.is_set()):
+                        # a reading that arrives unasked (a re-grasp) is published at once, so a
+                        # capture of s_keep requested after it always starts after it
+                        while not (core.capturing or core.mode != "hold" or driver.has_new() or stop.is_set()):
                             cv.wait(timeout=0.5)
+                        if driver.has_new() and not core.capturing and core.mode == "hold":
+                            continue
                     elif core.mode != "hold":
-                        cv.wait_for(lambda: core.has_command() or stop.is_set(), timeout=cfg.hand_io.lockstep_timeout_s)
+                        cv.wait_for(lambda: core.has_command() or core.mode == "hold" or stop.is_set(),
+                                    timeout=cfg.hand_io.lockstep_timeout_s)
             with cv:
                 missed = core.counters["missed"]
                 target, ev = core.advance(msg.step if lockstep else msg.step - 1)

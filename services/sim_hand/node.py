@@ -14,7 +14,7 @@ from typing import Callable
 
 from shared.bus import ZenohBus
 from shared.config import Config
-from shared.msgs import DriverInfo, InfoQuery, SimReply, SimRequest, TargetsMsg
+from shared.msgs import DriverInfo, InfoQuery, SimReply, SimRequest, SimTruth, TargetsMsg
 from services.hand_io.link import to_msg
 from services.sim_hand.driver import SimHandDriver
 from services.sim_hand.scene import ToolError, tool_params
@@ -37,6 +37,13 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     def publish_reading() -> None:
         drv: SimHandDriver = state["driver"]
         bus.publish("hand/raw/sensors", to_msg(drv.read(timeout_s=5.0) if sc.clock == "lockstep" else drv._last, state["step"], state["episode"]))  # type: ignore[arg-type]
+        publish_truth()
+
+    def publish_truth() -> None:
+        drv: SimHandDriver = state["driver"]
+        pose = drv.sim.tool_pose()  # type: ignore[union-attr]
+        bus.publish("sim/truth", SimTruth(step=state["step"], episode=state["episode"], tool_slide_mm=pose.slide_mm,
+                                          tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s))
 
     with lock:
         state["driver"] = make(sc.task, sc.seed, {})
@@ -58,7 +65,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     def truth(ok: bool = True, error: str = "") -> SimReply:
         drv: SimHandDriver = state["driver"]
         return SimReply(
-            ok=ok, error=error, step=state["step"], task=state["task"], tool_slide_mm=drv.tool_slide_mm,
+            ok=ok, error=error, step=state["step"], task=state["task"], episode=state["episode"], tool_slide_mm=drv.tool_slide_mm,
             tool_rot_deg=drv.tool_rot_deg, released_at_s=drv.released_at_s, tool=drv.sim.tool.resolved() if drv.sim else {},
         )
 
@@ -122,6 +129,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             with lock:
                 state["step"] += 1
                 bus.publish("hand/raw/sensors", to_msg(raw, state["step"], state["episode"]))
+                publish_truth()
 
     worker = threading.Thread(target=lockstep_loop if sc.clock == "lockstep" else realtime_loop, name="sim-hand", daemon=True)
     worker.start()

@@ -29,6 +29,7 @@ def system(tmp_path_factory):
         sysp.stop()
         for name, p in sysp.procs.items():
             assert p.poll() is not None, f"{name} was left running"
+        assert not sysp.killed, f"did not stop on SIGINT and had to be killed: {sysp.killed} (logs in {sysp.logs})"
 
 
 def test_search_train_stabilize_over_the_bus(system):

@@ -29,6 +29,7 @@ EXAMPLES: dict[type, msgs.Message] = {
     msgs.HandEvent: msgs.HandEvent(step=4, kind="watchdog", detail="quiet"),
     msgs.SimRequest: msgs.SimRequest(op="reset", task="broom", seed=3, tool={"mass_kg": 0.5}),
     msgs.SimReply: msgs.SimReply(ok=True, step=4, task="broom", tool_slide_mm=1.5, released_at_s=None),
+    msgs.SimTruth: msgs.SimTruth(step=4, episode=1, tool_slide_mm=-2.5, tool_rot_deg=3.0, released_at_s=12.5),
     msgs.CollectRequest: msgs.CollectRequest(steps=10, mode="constant", seed=1),
     msgs.CollectReply: msgs.CollectReply(ok=True, dataset_id="ds1"),
     msgs.Progress: msgs.Progress(job="ds1", done=5, total=10, train_loss=0.1, test_loss=0.2),
