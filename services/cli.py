@@ -258,6 +258,14 @@ def pipeline(
     _run_pipeline(_config(config, set_), seconds, seed, json_path, plant, task)
 
 
+def _check_task(task: str) -> None:
+    from services.sim_hand.scene import TASKS
+
+    if task not in TASKS:
+        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(TASKS)}")
+        raise typer.Exit(2)
+
+
 @sim_app.command("run")
 def sim_run(
     task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
@@ -275,15 +283,13 @@ def sim_run(
 ) -> None:
     """Run a task with the feedforward grasp only (lockstep clock) and print its figures."""
     from services.sim_hand.run import run_feedforward
-    from services.sim_hand.scene import TASKS, ToolError
+    from services.sim_hand.scene import ToolError
     from services.sim_hand.sim import SimulationDiverged
 
     from services.bench import write_json
 
     cfg = _config(config, set_)
-    if task not in TASKS:
-        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(TASKS)}")
-        raise typer.Exit(2)
+    _check_task(task)
     u = None if u_mm is None else np.full(cfg.hand.n_muscles, u_mm / 10.0)
     try:
         out = run_feedforward(
@@ -312,12 +318,9 @@ def sim_sweep(
     """The feedforward grasp over several seeds: a table of slide, turn, release and L_eval."""
     from services.bench import write_json
     from services.sim_hand.run import run_feedforward
-    from services.sim_hand.scene import TASKS
 
     cfg = _config(config, set_)
-    if task not in TASKS:
-        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(TASKS)}")
-        raise typer.Exit(2)
+    _check_task(task)
     runs = []
     typer.echo("seed  slide_mm  rot_deg  released_at_s  L_eval@0s  @30s   @60s   rtf")
     for seed in range(seeds):
