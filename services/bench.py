@@ -187,7 +187,7 @@ def write_json(path: str | Path | None, data: dict[str, Any]) -> None:
 
 
 def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds: float = 30.0, seed: int = 0,
-               log: Any = print) -> dict[str, Any]:
+               log: Any = print, monitor: bool = False) -> dict[str, Any]:
     """The closed loop over Zenoh in real time: sim_hand (real-time clock) -> hand_io -> optimizer
     -> hand_io, each its own process, at rising control rates. Latency is state published ->
     command received by hand_io; a deadline miss is a step with no command in time."""
@@ -205,7 +205,12 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
         models.mkdir(parents=True)
         save_model(models / "bench.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="bench"))
         for rate in rates:
-            base = {"control.rate_hz": rate, "sim_hand.clock": "realtime", "data_dir": tmp, "bus.hand_id": f"bench{int(rate)}"}
+            base: dict[str, Any] = {"control.rate_hz": rate, "sim_hand.clock": "realtime", "data_dir": tmp, "bus.hand_id": f"bench{int(rate)}"}
+            if monitor:  # every service records to a .rrd, as in a monitored run
+                from shared.monitor import new_recording_id
+
+                base.update({"monitor.sink": "file", "monitor.path": str(Path(tmp) / f"bench{int(rate)}.rrd"),
+                             "monitor.recording_id": new_recording_id()})
             with launch(base, services=("sim_hand", "hand_io", "optimizer", "trainer"), topology="peer", log_dir=Path(tmp) / f"logs{int(rate)}") as sysp:
                 client = SystemClient(client_config(sysp, base))
                 try:
@@ -240,4 +245,4 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
             }
             log(json.dumps(row))
             results.append(row)
-    return {"seconds_per_rate": seconds, "rates": results, "machine": {"python": platform.python_version()}}
+    return {"seconds_per_rate": seconds, "monitoring": monitor, "rates": results, "machine": {"python": platform.python_version()}}

@@ -106,6 +106,9 @@ def demo(
     seed: int = typer.Option(0, help="Seed of search, training and trials."),
     seconds: float = typer.Option(60.0, help="Length of each hammering trial, s."),
     topology: str = typer.Option("peer", help="peer (every service a peer on loopback) or router (a router process, services as clients)."),
+    record: Optional[Path] = typer.Option(None, "--record", help="Write the run's Rerun recording here (default: runs/demo-<time>/demo.rrd)."),
+    viewer: Optional[str] = typer.Option(None, "--viewer", help="Also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
+    no_record: bool = typer.Option(False, "--no-record", help="Record nothing."),
     json_path: Optional[Path] = typer.Option(Path("runs/demo.json"), "--json", help="Where to write the figures."),
 ) -> None:
     """The main job, over Zenoh: every service its own process on loopback (lockstep clock, MuJoCo
@@ -125,8 +128,9 @@ def demo(
             desc = f"{kind} {p.job}" + (f"  loss {p.train_loss:.4f} / test {p.test_loss:.4f}" if p.test_loss is not None else "")
             progress.update(tasks[key], completed=p.done, total=p.total, description=desc)
 
+        rec_path = None if no_record else (record or Path(base["data_dir"]) / "demo.rrd")
         out = run_demo(cfg, base, seed=seed, trial_seconds=seconds, log=progress.console.print, on_progress=on_progress,
-                       log_dir=Path(base["data_dir"]) / "logs", topology=topology)
+                       log_dir=Path(base["data_dir"]) / "logs", topology=topology, record=rec_path, viewer=viewer)
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(out, indent=2) + "\n")
@@ -334,6 +338,18 @@ def sim_sweep(
     write_json(json_path, {"task": task, "runs": runs})
 
 
+@app.command("plot-recording")
+def plot_recording_cmd(
+    recording: Path = typer.Argument(..., help="A .rrd recording (e.g. runs/demo-<time>/demo.rrd)."),
+    png: Path = typer.Option(Path("runs/recording.png"), "--png", help="Where to write the picture."),
+    last_steps: int = typer.Option(301, help="How many of the last control steps to show."),
+) -> None:
+    """A still picture of a recording (3D scene and time series) for where the viewer cannot run."""
+    from services.plots import plot_recording
+
+    typer.echo(plot_recording(recording, png, last_steps))
+
+
 @app.command("config")
 def show_config(config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt) -> None:
     """Print the resolved configuration as JSON."""
@@ -361,12 +377,13 @@ def bench_loop_cmd(
     set_: list[str] = SetOpt,
     rates: str = typer.Option("5,20,50,100", help="Control rates to try, Hz."),
     seconds: float = typer.Option(30.0, help="Seconds at each rate."),
+    monitor: bool = typer.Option(False, "--monitor", help="With every service recording to Rerun (.rrd files)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
     from services.bench import bench_loop, write_json
 
-    out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m))
+    out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m), monitor=monitor)
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
 

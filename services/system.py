@@ -302,8 +302,20 @@ def run_demo(
     on_progress: Callable[[str, Progress], None] | None = None,
     log_dir: str | Path | None = None,
     topology: str = "peer",
+    record: str | Path | None = None,
+    viewer: str | None = None,
 ) -> dict[str, Any]:
-    """The whole story over the bus, each service its own process (lockstep clock)."""
+    """The whole story over the bus, each service its own process (lockstep clock).
+
+    ``record``: write the run's Rerun recording there (every service's part, merged at the end);
+    ``viewer``: also stream it live to a Rerun viewer at that URL.
+    """
+    from shared.monitor import merge_parts, new_recording_id
+
+    base = dict(base)
+    if record or viewer:
+        base.update({"monitor.sink": "file" if record else "grpc", "monitor.path": str(record or ""),
+                     "monitor.url": viewer or "", "monitor.recording_id": new_recording_id()})
     t0 = time.perf_counter()
     with launch(base, topology=topology, log_dir=log_dir) as sysp:
         client = SystemClient(client_config(sysp, base))
@@ -344,5 +356,7 @@ def run_demo(
         log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}")
     wall = time.perf_counter() - t0
     log(f"demo over the bus: {wall:.1f} s wall")
+    if record:
+        log(f"recording: {merge_parts(record)} (open it with: rerun {record})")
     return {"model_version": version, "datasets": ids, "conditions": table, "wall_s": wall,
             "model_versions_used": sorted(trials["stabilizer"].model_versions)}

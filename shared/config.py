@@ -18,6 +18,7 @@ from typing import Any, Literal, Mapping, Sequence
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared import units
+from shared.monitor import MonitorConfig
 
 
 class ConfigError(ValueError):
@@ -205,6 +206,7 @@ class Config(_Section):
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
     sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")
     data_dir: str = Field("runs/data", description="Where datasets and models are stored.")
+    monitor: MonitorConfig = Field(default_factory=MonitorConfig, description="Live monitoring in Rerun.")
 
     @model_validator(mode="after")
     def _blocks_hold_a_window(self) -> "Config":

@@ -6,12 +6,14 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
 from shared.bus import ZenohBus
 from shared.config import Config
+from shared.losses import l_eval
+from shared.monitor import Monitor, blueprint
 from shared.msgs import Command, ControlRequest, ControlReply, HandEvent
 from services.hand_io.core import HandIOCore
 from services.hand_io.link import BusHandDriver, to_raw
@@ -20,6 +22,9 @@ log = logging.getLogger("grasp.hand_io")
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    mon = Monitor(cfg.monitor, "hand_io")
+    if mon.rec is not None:
+        mon.submit(lambda rr, rec: rec.send_blueprint(blueprint()))
     driver = BusHandDriver(bus, cfg.hand_io.connect_timeout_s)
     driver.connect()
     assert driver.info is not None
@@ -31,6 +36,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
     def event(kind: str, detail: str = "") -> None:
         bus.publish("hand/events", HandEvent(step=max(core.step, 0), kind=kind, detail=detail))
+        mon.text("events", f"hand_io {kind}: {detail}", level="WARN", step=max(core.step, 0))
 
     def once(kind: str, detail: str) -> None:
         if kind not in reported:
@@ -65,6 +71,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             if req.op == "set_mode":
                 latencies.clear()
                 core.counters.clear()
+                mon.text("events", f"mode {req.mode} ({req.controller or 'no controller'})", step=max(core.step, 0))
             reply = with_latency(core.control(req))
             cv.notify_all()
             if req.op == "capture_keep" and reply.ok:
@@ -73,6 +80,22 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                     return core.reply(False, "capture of s_keep timed out: is the hand publishing?")
                 reply = with_latency(core.reply(True))
         return reply
+
+    def log_state(st: Any) -> None:
+        if not mon.enabled:
+            return
+        n = cfg.hand.n_muscles
+        k, t = st.step, st.hand_time_s
+        mon.row("hand/F", k, t, st.s[:n])
+        mon.row("hand/C", k, t, st.s[n:])
+        mon.row("hand/l", k, t, st.i[:n])
+        mon.row("hand/l_dot", k, t, st.i[n:])
+        mon.row("command/u", k, t, st.u_applied)
+        mon.row("timing/deadline_misses", k, t, core.counters.get("missed", 0))
+        if st.s_keep is not None:
+            mon.row("keep/F", k, t, st.s_keep[:n])
+            mon.row("keep/C", k, t, st.s_keep[n:])
+            mon.row("loss/L_eval", k, t, l_eval(np.array(st.s), np.array(st.s_keep), cfg.stabilizer.c_loss))
 
     def wake() -> None:
         with cv:
@@ -101,6 +124,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 published[msg.step] = time.perf_counter()
                 published.pop(msg.step - 50, None)
             bus.publish("hand/state", state)
+            log_state(state)
             if lockstep:
                 # lockstep: the hand advances only for a reason - a command from the active
                 # controller (or its timeout, a miss), an s_keep capture, or a switch out of hold
@@ -126,6 +150,8 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
                 event(ev, f"no valid command from {core.controller!r}; holding the last safe command")
             driver.write(target)
+            if mon.enabled and msg.step % 25 == 0:
+                mon.flush_rows()  # now: the command is out, the next state is a period away
 
     worker = threading.Thread(target=loop, name="hand-io-loop", daemon=True)
     worker.start()
@@ -133,6 +159,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     def close() -> None:
         stop.set()
         worker.join(timeout=5)
+        mon.close()
 
     return close
 

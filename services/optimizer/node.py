@@ -17,6 +17,7 @@ import numpy as np
 
 from shared.bus import BusError, ZenohBus
 from shared.config import Config
+from shared.monitor import Monitor
 from shared.msgs import Command, HandState, ModelAnnouncement, ModelQuery, OptimizerQuery, OptimizerReply, OptimizerStats
 from shared.predictive_model import FoldedNetwork, ModelFormatError
 from services.optimizer.core import GraspStabilizer
@@ -26,6 +27,7 @@ CONTROLLER = "optimizer"
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    mon = Monitor(cfg.monitor, "optimizer")
     cv = threading.Condition()
     slot: dict = {"state": None, "recv": 0.0}
     model = {"stab": None, "version": ""}
@@ -45,11 +47,13 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
         except ModelFormatError as err:
             counts["refused"] += 1
             log.error("refused model %s, keeping %s: %s", rep.version, model["version"] or "none", err)
+            mon.text("events", f"optimizer: refused model {rep.version}: {err}", level="ERROR")
             return
         stab = GraspStabilizer(net, cfg, rng=0)
         with cv:
             model.update(stab=stab, version=rep.version, keep_id=None)
         log.info("using model %s", rep.version)
+        mon.text("events", f"optimizer: using model {rep.version}")
 
     def on_state(st: HandState) -> None:
         with cv:
@@ -81,10 +85,22 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             res = stab.step(np.array(st.s), np.array(st.i), np.array(st.s_keep), u_sent=np.array(st.u_applied))
             bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=res.u_next.tolist(), model_version=version))
             counts["steps"] += 1
+            latency_ms = (time.perf_counter() - recv) * 1e3
             bus.publish("optimizer/stats", OptimizerStats(
-                step=st.step, latency_ms=(time.perf_counter() - recv) * 1e3, opt_ms=res.elapsed_ms, l_opt=res.l_opt,
+                step=st.step, latency_ms=latency_ms, opt_ms=res.elapsed_ms, l_opt=res.l_opt,
                 skipped=counts["skipped"], model_version=version,
             ))
+            if mon.enabled:  # after the command went out: off the latency path
+                k, t, plan = st.step, st.hand_time_s, res.u_seq.copy()
+                mon.row("loss/L_opt", k, t, res.l_opt)
+                mon.row("timing/opt_ms", k, t, res.elapsed_ms)
+                mon.row("timing/latency_ms", k, t, latency_ms)
+                if k % 5 == 0:
+                    # the planned sequence u[t..t+T-1], one strip per muscle, x = steps ahead
+                    mon.submit(lambda rr, rec: rec.log("optimizer/plan", rr.LineStrips2D(
+                        [[[j, float(plan[j, m])] for j in range(len(plan))] for m in range(plan.shape[1])])), k, t)
+                if k % 25 == 0:
+                    mon.flush_rows()
 
     bus.subscribe("hand/state", on_state)
     bus.subscribe("model/announce", on_announce)
@@ -101,6 +117,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     def close() -> None:
         stop.set()
         th.join(timeout=5)
+        mon.close()
 
     return close
 

@@ -14,17 +14,21 @@ from typing import Callable
 
 from shared.bus import ZenohBus
 from shared.config import Config
+from shared.monitor import Monitor
 from shared.msgs import DriverInfo, InfoQuery, SimReply, SimRequest, SimTruth, TargetsMsg
 from services.hand_io.link import to_msg
 from services.sim_hand.driver import SimHandDriver
 from services.sim_hand.scene import ToolError, tool_params
 from services.sim_hand.sim import SimParams
+from services.sim_hand.viz import log_scene, scene_arrays
 
 log = logging.getLogger("grasp.sim_hand")
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
     sc = cfg.sim_hand
+    mon = Monitor(cfg.monitor, "sim_hand")
+    scene_every = max(1, round(cfg.control.rate_hz / 10.0))
     lock = threading.RLock()
     state = {"step": 0, "episode": 0, "task": sc.task, "driver": None}
     todo: queue.Queue = queue.Queue()
@@ -42,8 +46,21 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     def publish_truth() -> None:
         drv: SimHandDriver = state["driver"]
         pose = drv.sim.tool_pose()  # type: ignore[union-attr]
-        bus.publish("sim/truth", SimTruth(step=state["step"], episode=state["episode"], tool_slide_mm=pose.slide_mm,
+        k = state["step"]
+        bus.publish("sim/truth", SimTruth(step=k, episode=state["episode"], tool_slide_mm=pose.slide_mm,
                                           tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s))
+        if mon.enabled:
+            t = drv.sim.time_s  # type: ignore[union-attr]
+            if k % scene_every == 0:  # the 3D scene at <= 10 Hz: enough to watch, cheap to log
+                arrays = scene_arrays(drv.sim.m, drv.sim.d)  # type: ignore[union-attr]
+                mon.submit(lambda rr, rec: log_scene(rr, rec, arrays), k, t)
+            mon.row("truth/tool_slide_mm", k, t, pose.slide_mm)
+            mon.row("truth/tool_rot_deg", k, t, pose.rot_deg)
+            if k % 25 == 0:
+                mon.flush_rows()
+            if drv.released_at_s is not None and not state.get("release_logged"):
+                state["release_logged"] = True
+                mon.text("events", f"sim_hand: tool released at {drv.released_at_s:.1f} s", level="WARN", step=k, hand_time_s=t)
 
     with lock:
         state["driver"] = make(sc.task, sc.seed, {})
@@ -78,10 +95,12 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 except ToolError as err:
                     return truth(False, str(err))
                 state["driver"].close()
-                state.update(driver=new, task=task, step=state["step"] + 1, episode=state["episode"] + 1)
+                state.update(driver=new, task=task, step=state["step"] + 1, episode=state["episode"] + 1, release_logged=False)
+                mon.text("events", f"sim_hand: re-grasp, task {task}, episode {state['episode']}", step=state["step"])
                 publish_reading()
             elif req.op == "start_task":
                 state["driver"].start_task()
+                mon.text("events", "sim_hand: task started", step=state["step"])
             return truth()
 
     bus.subscribe("hand/raw/targets", on_targets)
@@ -138,6 +157,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
         stop.set()
         worker.join(timeout=5)
         state["driver"].close()
+        mon.close()
 
     return close
 

@@ -12,6 +12,7 @@ from typing import Callable
 
 from shared.bus import ZenohBus
 from shared.config import Config
+from shared.monitor import Monitor
 from shared.msgs import DatasetQuery, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest
 from services.search_collector.store import DatasetError, episodes_from_parquet
 from services.trainer.core import TrainingDataError, make_windows, train_model
@@ -20,6 +21,7 @@ log = logging.getLogger("grasp.trainer")
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    mon = Monitor(cfg.monitor, "trainer")
     models = Path(cfg.data_dir) / "models"
     models.mkdir(parents=True, exist_ok=True)
     busy = threading.Lock()
@@ -51,6 +53,17 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             )
             save_model(models / f"{run_id}.safetensors", res.model, header)  # type: ignore[arg-type]
             log.info("model %s: test L_origin %.4f (no change: %.4f), %.1f s on %s", run_id, res.test_loss[-1], res.hold_test_loss, res.seconds, res.device)
+            if mon.enabled:
+                epochs = list(range(1, len(res.train_loss) + 1))
+                tr_l, te_l = list(res.train_loss), list(res.test_loss)
+
+                def curves(rr, rec):  # type: ignore[no-untyped-def]
+                    # the whole curve at once, on its own timeline (send_columns, not one log per epoch)
+                    for name, vals in (("train/L_origin/train", tr_l), ("train/L_origin/test", te_l)):
+                        rec.send_columns(name, indexes=[rr.TimeColumn("epoch", sequence=epochs)], columns=rr.Scalars.columns(scalars=vals))
+                    rec.log("events", rr.TextLog(f"trainer: model {run_id}, test L_origin {te_l[-1]:.4f}"))
+
+                mon.submit(curves)
             bus.publish("model/announce", ModelAnnouncement(version=run_id, data_id=header.data_id, test_loss=res.test_loss[-1]))
             bus.publish("train/progress", Progress(job=run_id, done=tcfg.train.epochs, total=tcfg.train.epochs, finished=True,
                                                    train_loss=res.train_loss[-1], test_loss=res.test_loss[-1], result=run_id))
@@ -81,7 +94,12 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
     bus.queryable("train", on_train)
     bus.queryable("model/get", on_model)
-    return lambda: stop.set()
+
+    def close() -> None:
+        stop.set()
+        mon.close()
+
+    return close
 
 
 def main(argv: list[str] | None = None) -> None:
