@@ -1,5 +1,6 @@
 """The whole story in one process, no network: search -> train -> tool use with and without the
-stabilizer. Used by the tests and as the interim main job; the services run the same cores.
+stabilizer (``grasp-stabilizer pipeline``, and the tests). The services run the same cores over
+Zenoh (``grasp-stabilizer demo``).
 
 The loop keeps the paper's one-step delay explicit: at step t the hand reports ``s_t``; the
 command ``u_t`` already in effect was chosen at step t-1; the controller now chooses ``u_{t+1}``

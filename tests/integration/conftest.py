@@ -21,3 +21,36 @@ def bus_pair():
     finally:
         b.close()
         a.close()
+
+
+def start_hand(overrides: dict | None = None):
+    """sim_hand and hand_io started in this process on separate real Zenoh sessions (peers on
+    loopback), plus a client session; returns (client_bus, stop) where stop() closes everything."""
+    import threading
+
+    from services.hand_io import node as hand_io
+    from services.sim_hand import node as sim_hand
+
+    eps = [f"tcp/127.0.0.1:{free_port()}" for _ in range(3)]
+    hid = f"hand{free_port()}"
+
+    def cfg(k):
+        return build_config(overrides={"bus.listen": [eps[k]], "bus.connect": [e for j, e in enumerate(eps) if j != k],
+                                       "bus.hand_id": hid, **(overrides or {})})
+
+    stop = threading.Event()
+    buses = [ZenohBus(cfg(k).bus) for k in range(3)]
+    closers = [sim_hand.start(buses[0], cfg(0), stop)]
+    buses[0].declare_alive("driver")
+    closers.append(hand_io.start(buses[1], cfg(1), stop))
+    buses[1].declare_alive("hand_io")
+    buses[2].wait_alive(["hand_io", "driver"], 20)
+
+    def close() -> None:
+        stop.set()
+        for c in reversed(closers):
+            c()  # closing a service also flushes its monitor
+        for b in buses:
+            b.close()
+
+    return buses[2], close

@@ -109,7 +109,7 @@ def test_malformed_and_wrong_schema_payloads_are_dropped_and_counted(bus_pair):
     assert drops == [("hand/command", "malformed"), ("hand/command", "schema")]  # reported once per kind
 
 
-def test_liveliness_token_appears_and_disappears_with_its_service(bus_pair):
+def test_liveliness_token_appears_and_disappears_with_its_service(bus_pair, tmp_path):
     a, _, ep, hand = bus_pair
     events: list = []
     up, down = threading.Event(), threading.Event()
@@ -122,7 +122,7 @@ def test_liveliness_token_appears_and_disappears_with_its_service(bus_pair):
     a.watch_alive(on)
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.search_collector", "--set", f'bus.connect=["{ep}"]', "--set", f'bus.hand_id="{hand}"',
-         "--set", 'data_dir="/tmp/gs-it-data"'],
+         "--set", f'data_dir="{tmp_path}"'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
     )
     try:

@@ -7,38 +7,17 @@ import threading
 
 import pytest
 
-from shared.bus import ZenohBus
-from shared.config import build_config
 from shared.msgs import Command, ControlRequest, HandEvent, HandState
-from services.hand_io import node as hand_io
-from services.sim_hand import node as sim_hand
-from services.system import free_port
+from tests.integration.conftest import start_hand
 
 
 @pytest.fixture
-def hand(tmp_path):
-    eps = [f"tcp/127.0.0.1:{free_port()}" for _ in range(3)]
-    hid = f"loop{free_port()}"
-
-    def cfg(k):
-        return build_config(overrides={"bus.listen": [eps[k]], "bus.connect": [e for j, e in enumerate(eps) if j != k],
-                                       "bus.hand_id": hid, "hand_io.lockstep_timeout_s": 0.2})
-
-    stop = threading.Event()
-    buses = [ZenohBus(cfg(k).bus) for k in range(3)]
-    closers = [sim_hand.start(buses[0], cfg(0), stop)]
-    buses[0].declare_alive("driver")
-    closers.append(hand_io.start(buses[1], cfg(1), stop))
-    buses[1].declare_alive("hand_io")
-    buses[2].wait_alive(["hand_io", "driver"], 20)
+def hand():
+    bus, close = start_hand({"hand_io.lockstep_timeout_s": 0.2})
     try:
-        yield buses[2]
+        yield bus
     finally:
-        stop.set()
-        for c in reversed(closers):
-            c()
-        for b in buses:
-            b.close()
+        close()
 
 
 def test_commands_are_gated_and_the_watchdog_holds_when_the_controller_goes_quiet(hand):
