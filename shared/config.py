@@ -148,6 +148,17 @@ class StabilizerConfig(_Section):
         return self
 
 
+class BaselineConfig(_Section):
+    """The obvious alternatives a roboticist would try (choices: the paper has none)."""
+
+    reactive_kp: float = Field(0.05, ge=0, description="Reactive PI: proportional gain, u (mm/10) per unit of summed load-cell shortfall (N/10).")
+    reactive_ki: float = Field(0.02, ge=0, description="Reactive PI: integral gain per control step.")
+    mppi_samples: int = Field(40, ge=1, description="MPPI: sampled sequences per iteration.")
+    mppi_iters: int = Field(4, ge=1, description="MPPI: iterations per control step (samples x iters ~ the stabilizer's 156 candidate evaluations).")
+    mppi_lambda: float = Field(0.5, gt=0, description="MPPI: temperature of the exponential weights, in L_opt units.")
+    mppi_sigma: float = Field(0.15, gt=0, description="MPPI: std of the sampling noise, model units (1.5 mm).")
+
+
 class ControlConfig(_Section):
     """Timing of the control loop."""
 
@@ -202,6 +213,7 @@ class Config(_Section):
     train: TrainConfig = Field(default_factory=TrainConfig, description="Training.")
     stabilizer: StabilizerConfig = Field(default_factory=StabilizerConfig, description="The optimiser.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Control loop timing.")
+    baselines: BaselineConfig = Field(default_factory=BaselineConfig, description="Reactive and MPPI baselines.")
     bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
     sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")

@@ -1,0 +1,107 @@
+"""Baselines against which the stabilizer is judged (pure cores, no zenoh).
+
+* :class:`ReactiveGrip` - what a roboticist would try first without a model: a PI controller that
+  regulates the summed load-cell force to its value in ``s_keep`` through a common tightening of
+  all muscles (negative u is a shorter target length, a firmer grip).
+* :class:`MPPI` - a sampling optimiser (model-predictive path integral) over the same learned
+  model and the same ``L_opt`` as the stabilizer, with a comparable per-step budget of candidate
+  evaluations (``mppi_samples * mppi_iters`` against the stabilizer's 26 + 10 * 13 = 156), and the
+  same rule that the first step is the command already sent.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.config import Config
+from shared.predictive_model import FoldedNetwork
+from services.optimizer.core import LOptObjective, StepResult, _check_vector
+
+
+class ReactiveGrip:
+    """PI on the summed load cells; one command for every muscle, clamped to [u_min, u_max]."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.kp, self.ki = cfg.baselines.reactive_kp, cfg.baselines.reactive_ki
+        self.u_min, self.u_max = cfg.limits.u_min, cfg.limits.u_max
+        self.n_m = cfg.hand.n_muscles
+        self.integral = 0.0
+
+    def reset(self) -> None:
+        self.integral = 0.0
+
+    def step(self, s_t: NDArray[np.float64], s_keep: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The next command: squeeze when the grip force falls below its value at the grasp."""
+        m = self.n_m
+        s_t = _check_vector("s_t", s_t, self.cfg.hand.contact_dim)
+        s_keep = _check_vector("s_keep", s_keep, self.cfg.hand.contact_dim)
+        shortfall = float(np.sum(s_keep[m:]) - np.sum(s_t[m:]))  # > 0: less force than at the grasp
+        u_raw = -(self.kp * shortfall + self.ki * (self.integral + shortfall))
+        u = float(np.clip(u_raw, self.u_min, self.u_max))
+        if u == u_raw:  # anti-windup: integrate only while the output is not saturated
+            self.integral += shortfall
+        return np.full(m, u)
+
+
+class MPPI:
+    """Sampling optimiser over ``L_opt``; keeps its mean sequence between steps (shifted)."""
+
+    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0):
+        sc, bc = cfg.stabilizer, cfg.baselines
+        h = net.header
+        self.cfg = cfg
+        self.T, self.m = h.horizon_T, h.n_muscles
+        self.u_min, self.u_max = cfg.limits.u_min, cfg.limits.u_max
+        self.K, self.iters, self.lam, self.sigma = bc.mppi_samples, bc.mppi_iters, bc.mppi_lambda, bc.mppi_sigma
+        self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        self.objective = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
+        self.dtype = net.A_u.dtype
+        self.mean = np.zeros((self.T, self.m))
+        self.step_index = 0
+
+    def reset(self) -> None:
+        self.mean = np.zeros((self.T, self.m))
+        self.step_index = 0
+
+    def step(self, s_t, i_t, s_keep, u_sent=None) -> StepResult:  # type: ignore[no-untyped-def]
+        t0 = time.perf_counter()
+        hd = self.objective.net.header
+        s_t = _check_vector("s_t", s_t, hd.contact_dim)
+        i_t = _check_vector("i_t", i_t, hd.control_dim)
+        s_keep = _check_vector("s_keep", s_keep, hd.contact_dim)
+        if u_sent is None:
+            u_sent = self.mean[1] if self.step_index > 0 else np.zeros(self.m)
+        u_sent = np.clip(_check_vector("u_sent", u_sent, self.m), self.u_min, self.u_max)
+        obj = self.objective
+        obj.n_forward_rows = obj.n_backward = 0
+        obj.bind(s_t, i_t, s_keep)
+        mean = np.concatenate([self.mean[1:], self.mean[-1:]])  # warm start, shifted one step
+        mean[0] = u_sent
+        l_initial = float(obj.evaluate(mean.reshape(1, -1).astype(self.dtype))[0])
+        best_u, best_l = mean.copy(), l_initial
+        for _ in range(self.iters):
+            noise = self.rng.normal(0.0, self.sigma, size=(self.K, self.T, self.m))
+            noise[:, 0, :] = 0.0  # the first step is already on its way
+            U = np.clip(mean[None] + noise, self.u_min, self.u_max)
+            U[0] = mean  # the current mean is always a candidate
+            losses = obj.evaluate(U.reshape(self.K, -1).astype(self.dtype)).astype(np.float64)
+            k = int(np.argmin(losses))
+            if losses[k] < best_l:
+                best_l, best_u = float(losses[k]), U[k].copy()
+            w = np.exp(-(losses - losses.min()) / self.lam)
+            mean = np.clip(np.tensordot(w / w.sum(), U, axes=1), self.u_min, self.u_max)
+            mean[0] = u_sent
+        l_mean = float(obj.evaluate(mean.reshape(1, -1).astype(self.dtype))[0])
+        if l_mean <= best_l:
+            best_u, best_l = mean, l_mean
+        self.mean = best_u
+        self.step_index += 1
+        return StepResult(
+            u_next=best_u[1].copy(), u_seq=best_u.copy(), l_opt=best_l, l_opt_initial=l_initial, epochs_run=self.iters,
+            elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=obj.flops_per_row() * obj.n_forward_rows,
+            info={"candidates": obj.n_forward_rows},
+        )
