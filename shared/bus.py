@@ -45,6 +45,10 @@ class _Base:
         self._on_drop = on_drop
         self._lock = threading.Lock()
 
+    def on_drop(self, handler: Callable[[str, str, str], None] | None) -> None:
+        """Be told ``(key, reason, detail)`` the first time each kind of bad payload is dropped."""
+        self._on_drop = handler
+
     def _drop(self, name: str, err: DecodeError) -> None:
         with self._lock:
             self.dropped[(name, err.reason)] += 1

@@ -44,7 +44,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             log.warning("%s: %s (further ones are counted, not logged)", kind, detail)
             event(kind, detail)
 
-    bus._on_drop = lambda name, reason, detail: once(f"decode:{reason}", f"{name}: {detail}")
+    bus.on_drop(lambda name, reason, detail: once(f"decode:{reason}", f"{name}: {detail}"))
 
     published: dict[int, float] = {}  # step -> when its state went out (perf_counter)
     latencies: list[float] = []

@@ -93,7 +93,7 @@ def test_malformed_and_wrong_schema_payloads_are_dropped_and_counted(bus_pair):
     good = threading.Event()
     got: list = []
     drops: list = []
-    b._on_drop = lambda name, reason, detail: drops.append((name, reason))
+    b.on_drop(lambda name, reason, detail: drops.append((name, reason)))
     b.subscribe("hand/command", lambda m: (got.append(m), good.set()))
     b.declare_alive("listener")
     a.wait_alive(["listener"], timeout_s=10)
