@@ -16,7 +16,7 @@ import sys
 import threading
 from typing import Callable
 
-from shared.bus import ZenohBus
+from shared.bus import BusError, ZenohBus
 from shared.config import Config, ConfigError, load_config
 
 StartFn = Callable[[ZenohBus, Config, threading.Event], Callable[[], None]]
@@ -39,8 +39,18 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with ZenohBus(cfg.bus) as bus:
-        close = start(bus, cfg, stop)
+    try:
+        bus = ZenohBus(cfg.bus)
+    except BusError as err:
+        print(f"{name}: error: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
+    with bus:
+        try:
+            close = start(bus, cfg, stop)
+        except (BusError, TimeoutError) as err:
+            # e.g. hand_io with no driver on the bus: one clear line, not a traceback
+            print(f"{name}: error: {err}", file=sys.stderr, flush=True)
+            raise SystemExit(1) from None
         try:
             bus.declare_alive(name)
             for tok in extra_tokens:

@@ -71,3 +71,14 @@ def test_lockstep_trials_over_the_bus_are_deterministic(system):
     c = client.trial(30, "feedforward", seed=8)
     assert np.array_equal(a.l_eval, b.l_eval) and a.truth["tool_slide_mm"] == b.truth["tool_slide_mm"]
     assert not np.array_equal(a.l_eval, c.l_eval)
+
+
+def test_hand_io_without_a_driver_says_so_and_exits():
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "services.hand_io", "--set", "hand_io.connect_timeout_s=1", "--set", 'bus.hand_id="nodriver"'],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert r.returncode == 1 and "driver" in r.stderr and "Traceback" not in r.stderr
