@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from shared.config import Config
 from shared.dataset import Episode
-from shared.losses import l_eval, moving_average
+from shared.losses import l_eval, l_eval_ma_at
 from shared.driver import SimulatedHand
 from shared.sensing import contact_state, control_state, target_length_m
 from services.search_collector.core import RandomSearch
@@ -102,9 +102,8 @@ class TrialResult:
     released_at_s: float | None = None
     step_ms: list[float] = field(default_factory=list)
 
-    def l_eval_ma_at(self, seconds: float, rate_hz: float, window_s: float = 2.0) -> float:
-        ma = moving_average(self.l_eval, max(1, round(window_s * rate_hz)))
-        return float(ma[min(len(ma) - 1, round(seconds * rate_hz))])
+    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
+        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
 
 
 def capture_s_keep(hand: SimulatedHand, cfg: Config, seconds: float = 1.0) -> NDArray[np.float64]:
@@ -155,6 +154,18 @@ def stabilizer_controller(stab: Any) -> Controller:
     return control
 
 
+EVAL_MARKS_S = (0.0, 30.0, 60.0)  # the paper reports the 2 s average of L_eval 0, 30 and 60 s in
+
+
+def log_conditions(table: dict[str, dict[str, Any]], marks: list[float], log: Callable[[str], None]) -> None:
+    """Print a condition table (L_eval at the marks, slide, turn, and optimiser time when known)."""
+    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg  opt_ms")
+    for name, row in table.items():
+        vals = "  ".join(f"{row[f'l_eval_ma_{int(s)}s']:10.3f}" for s in marks)
+        opt = row.get("opt_median_ms")
+        log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}  {'-' if opt is None else f'{opt:.2f}'}")
+
+
 def run_pipeline(
     cfg: Config,
     plant_factory: PlantFactory | None = None,
@@ -189,7 +200,7 @@ def run_pipeline(
     stab = GraspStabilizer(net, cfg, rng=seed)
     trials["stabilizer"] = run_trial(cfg, plant_factory(10_000 + seed, True), eval_seconds, stabilizer_controller(stab))
     rate = cfg.control.rate_hz
-    marks = [s for s in (0.0, 30.0, 60.0) if s <= eval_seconds]
+    marks = [s for s in EVAL_MARKS_S if s <= eval_seconds]
     table = {
         name: {
             **{f"l_eval_ma_{int(s)}s": tr.l_eval_ma_at(s, rate) for s in marks},
@@ -200,11 +211,7 @@ def run_pipeline(
         }
         for name, tr in trials.items()
     }
-    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  opt_ms")
-    for name, row in table.items():
-        vals = "  ".join(f"{row[f'l_eval_ma_{int(s)}s']:10.3f}" for s in marks)
-        opt = f"{row['opt_median_ms']:.2f}" if row["opt_median_ms"] is not None else "-"
-        log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {opt}")
+    log_conditions(table, marks, log)
     return {
         "search_steps": steps,
         "train_seconds": result.seconds,

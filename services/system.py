@@ -21,7 +21,7 @@ import numpy as np
 from shared.bus import BusError, ZenohBus
 from shared.config import Config, build_config
 from shared.keys import SERVICES
-from shared.losses import l_eval, moving_average
+from shared.losses import l_eval, l_eval_ma_at
 from shared.msgs import (
     CollectRequest, Command, ControlRequest, HandState, OptimizerQuery, Progress, SimRequest, SimTruth, TrainRequest,
 )
@@ -130,8 +130,7 @@ class TrialFigures:
     model_versions: set[str]
 
     def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
-        ma = moving_average(self.l_eval, max(1, round(2.0 * rate_hz)))
-        return float(ma[min(len(ma) - 1, round(seconds * rate_hz))])
+        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
 
 
 class SystemClient:
@@ -310,6 +309,7 @@ def run_demo(
     ``record``: write the run's Rerun recording there (every service's part, merged at the end);
     ``viewer``: also stream it live to a Rerun viewer at that URL.
     """
+    from services.pipeline import EVAL_MARKS_S, log_conditions
     from shared.monitor import merge_parts, new_recording_id
 
     base = dict(base)
@@ -339,7 +339,7 @@ def run_demo(
         finally:
             client.close()
     rate = cfg.control.rate_hz
-    marks = [s for s in (0.0, 30.0, 60.0) if s <= trial_seconds]
+    marks = [s for s in EVAL_MARKS_S if s <= trial_seconds]
     table = {
         name: {
             **{f"l_eval_ma_{int(s)}s": tr.l_eval_ma_at(s, rate) for s in marks},
@@ -350,10 +350,7 @@ def run_demo(
         }
         for name, tr in trials.items()
     }
-    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg")
-    for name, row in table.items():
-        vals = "  ".join(f"{row[f'l_eval_ma_{int(s)}s']:10.3f}" for s in marks)
-        log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}")
+    log_conditions(table, marks, log)
     wall = time.perf_counter() - t0
     log(f"demo over the bus: {wall:.1f} s wall")
     if record:

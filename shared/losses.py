@@ -73,3 +73,10 @@ def moving_average(x: ArrayLike, window: int) -> NDArray[np.float64]:
     idx = np.arange(1, len(x) + 1)
     lo = np.maximum(idx - window, 0)
     return (c[idx] - c[lo]) / (idx - lo)
+
+
+def l_eval_ma_at(l_eval_series: ArrayLike, seconds: float, rate_hz: float, window_s: float = 2.0) -> float:
+    """The paper's figure: the ``window_s`` moving average of L_eval, ``seconds`` after the start
+    (index ``seconds * rate_hz``; the last value when the series is shorter)."""
+    ma = moving_average(l_eval_series, max(1, round(window_s * rate_hz)))
+    return float(ma[min(len(ma) - 1, round(seconds * rate_hz))])

@@ -69,16 +69,10 @@ class MPPI:
 
     def step(self, s_t, i_t, s_keep, u_sent=None) -> StepResult:  # type: ignore[no-untyped-def]
         t0 = time.perf_counter()
-        hd = self.objective.net.header
-        s_t = _check_vector("s_t", s_t, hd.contact_dim)
-        i_t = _check_vector("i_t", i_t, hd.control_dim)
-        s_keep = _check_vector("s_keep", s_keep, hd.contact_dim)
         if u_sent is None:
             u_sent = self.mean[1] if self.step_index > 0 else np.zeros(self.m)
-        u_sent = np.clip(_check_vector("u_sent", u_sent, self.m), self.u_min, self.u_max)
         obj = self.objective
-        obj.n_forward_rows = obj.n_backward = 0
-        obj.bind(s_t, i_t, s_keep)
+        u_sent = obj.begin_step(s_t, i_t, s_keep, u_sent, self.u_min, self.u_max)
         mean = np.concatenate([self.mean[1:], self.mean[-1:]])  # warm start, shifted one step
         mean[0] = u_sent
         l_initial = float(obj.evaluate(mean.reshape(1, -1).astype(self.dtype))[0])

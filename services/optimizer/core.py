@@ -137,6 +137,19 @@ class LOptObjective:
         self.n_backward += 1
         return g_t
 
+    def begin_step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> NDArray[np.float64]:
+        """Validate a step's inputs (non-finite or misshapen state raises), bind the state, reset the
+        work counters; returns ``u_sent`` clipped to the limits. Every optimiser over this
+        objective starts its step here."""
+        h = self.net.header
+        s_t = _check_vector("s_t", s_t, h.contact_dim)
+        i_t = _check_vector("i_t", i_t, h.control_dim)
+        s_keep = _check_vector("s_keep", s_keep, h.contact_dim)
+        u = np.clip(_check_vector("u_sent", u_sent, self.m), u_min, u_max)
+        self.n_forward_rows = self.n_backward = 0
+        self.bind(s_t, i_t, s_keep)
+        return u
+
     def flops_per_row(self) -> int:
         """Multiply-add FLOPs of one candidate's forward pass (the backward costs the same)."""
         n = self.net
@@ -227,18 +240,12 @@ class GraspStabilizer:
         ``noise`` overrides the random draw (tests use it to compare implementations).
         """
         t0 = time.perf_counter()
-        hd = self.objective.net.header
-        s_t = _check_vector("s_t", s_t, hd.contact_dim)
-        i_t = _check_vector("i_t", i_t, hd.control_dim)
-        s_keep = _check_vector("s_keep", s_keep, hd.contact_dim)
         if u_sent is None:
             u_sent = self.u_prev[1] if self.step_index > 0 else np.zeros(self.m)
-        u_sent = np.clip(_check_vector("u_sent", u_sent, self.m), self.u_min, self.u_max)
+        obj = self.objective
+        u_sent = obj.begin_step(s_t, i_t, s_keep, u_sent, self.u_min, self.u_max)
         if noise is None:
             noise = self.draw_noise()
-        obj = self.objective
-        obj.n_forward_rows = obj.n_backward = 0
-        obj.bind(s_t, i_t, s_keep)
 
         U0 = self.initial_candidates(u_sent, noise).reshape(self._U0.shape)
         losses = obj.evaluate(U0)

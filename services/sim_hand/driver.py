@@ -127,10 +127,6 @@ class SimHandDriver:
     def released_at_s(self) -> float | None:
         return self._sim().released_at_s
 
-    @property
-    def l_target_0_m(self) -> NDArray[np.float64]:
-        return self.grasp_posture_m()
-
     # --- internals ---------------------------------------------------------------------------
     def _sim(self) -> HandSim:
         if self.sim is None:

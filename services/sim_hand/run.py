@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from shared.config import Config
-from shared.losses import l_eval, moving_average
+from shared.losses import l_eval, l_eval_ma_at
 from shared.sensing import contact_state, target_length_m
 from services.pipeline import capture_s_keep
 from services.sim_hand.driver import SimHandDriver
@@ -34,8 +34,7 @@ def run_feedforward(
         hand.write(target)
     wall = time.perf_counter() - t0
     hand.close()
-    ma = moving_average(le, max(1, round(2.0 * cfg.control.rate_hz)))
-    at = lambda s: float(ma[min(n - 1, round(s * cfg.control.rate_hz))])  # noqa: E731
+    at = lambda s: l_eval_ma_at(le, s, cfg.control.rate_hz)  # noqa: E731
     return {
         "task": task,
         "seed": seed,
