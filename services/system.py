@@ -180,6 +180,31 @@ class SystemClient:
             raise BusError(rep.error)
         return rep
 
+    def reset(self, seed: int, task: str | None = None, tool: dict[str, float] | None = None) -> Any:
+        """Re-grasp the simulated hand and return once hand-IO has published the new grasp.
+
+        Without the wait, whatever is asked of hand-IO next (a mode switch, an s_keep capture) could
+        reach it before or after the new grasp's first reading, and the run would start one step
+        earlier or later depending on timing.
+        """
+        episodes: set[int] = set()
+        ecv = threading.Condition()
+
+        def on_state(st: HandState) -> None:
+            with ecv:
+                episodes.add(st.episode)
+                ecv.notify_all()
+
+        sub = self.bus.subscribe("hand/state", on_state)
+        try:
+            rep = self.sim("reset", seed=seed, task=task, tool=tool or {})
+            with ecv:
+                if not ecv.wait_for(lambda: rep.episode in episodes, timeout=30.0):
+                    raise TimeoutError(f"hand-IO never published the re-grasp (episode {rep.episode})")
+        finally:
+            sub.undeclare()
+        return rep
+
     def control(self, **kw: Any) -> Any:
         rep = self.bus.query("hand/control", ControlRequest(**kw), timeout_s=60.0)
         if not rep.ok:
@@ -214,24 +239,8 @@ class SystemClient:
         ``controller="feedforward"``: this client answers every state with u = 0 (so the lockstep
         hand runs at full speed); ``"optimizer"``: the stabilizer service commands.
         """
-        episodes: set[int] = set()
-        ecv = threading.Condition()
-
-        def on_episode(st: HandState) -> None:
-            with ecv:
-                episodes.add(st.episode)
-                ecv.notify_all()
-
-        esub = self.bus.subscribe("hand/state", on_episode)
-        try:
-            self.control(op="set_mode", mode="hold")
-            ep = self.sim("reset", seed=seed, task=task, tool=tool or {}).episode
-            # hand-IO must have seen the new grasp before s_keep is captured from it
-            with ecv:
-                if not ecv.wait_for(lambda: ep in episodes, timeout=30.0):
-                    raise TimeoutError(f"hand-IO never published the re-grasp (episode {ep})")
-        finally:
-            esub.undeclare()
+        self.control(op="set_mode", mode="hold")
+        self.reset(seed=seed, task=task, tool=tool)
         keep = self.control(op="capture_keep", keep_s=1.0)
         s_keep = np.array(keep.s_keep)
         rows: list[HandState] = []
@@ -324,7 +333,7 @@ def run_demo(
             log(f"services up in {time.perf_counter() - t0:.1f} s: {', '.join(SERVICES)}")
             ids = []
             for k in range(episodes):
-                client.sim("reset", seed=seed * 1000 + k)
+                client.reset(seed=seed * 1000 + k)
                 ids.append(client.collect(episode_steps, mode=cfg.search.mode, seed=seed * 1000 + k, tool=cfg.sim_hand.task,
                                           on_progress=(lambda p: on_progress("search", p)) if on_progress else None))
             log(f"search: {episodes} x {episode_steps} steps recorded ({time.perf_counter() - t0:.1f} s)")

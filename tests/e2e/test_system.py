@@ -82,3 +82,14 @@ def test_hand_io_without_a_driver_says_so_and_exits():
         capture_output=True, text=True, timeout=60,
     )
     assert r.returncode == 1 and "driver" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_recordings_after_the_same_regrasp_are_identical(system):
+    _, client = system
+    data = []
+    for k in range(2):
+        client.reset(seed=5)
+        ds = client.collect(30, seed=9, dataset_id=f"e2e-repeat-{k}")
+        data.append(episodes_from_parquet(client.bus.query("dataset/get", DatasetQuery(dataset_id=ds)).parquet))
+    (a,), (b,) = data
+    assert np.array_equal(a.s, b.s) and np.array_equal(a.u, b.u)
