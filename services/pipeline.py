@@ -159,11 +159,13 @@ EVAL_MARKS_S = (0.0, 30.0, 60.0)  # the paper reports the 2 s average of L_eval 
 
 def log_conditions(table: dict[str, dict[str, Any]], marks: list[float], log: Callable[[str], None]) -> None:
     """Print a condition table (L_eval at the marks, slide, turn, and optimiser time when known)."""
-    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg  opt_ms")
+    with_opt = any("opt_median_ms" in row for row in table.values())
+    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg" + ("  opt_ms" if with_opt else ""))
     for name, row in table.items():
         vals = "  ".join(f"{row[f'l_eval_ma_{int(s)}s']:10.3f}" for s in marks)
         opt = row.get("opt_median_ms")
-        log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}  {'-' if opt is None else f'{opt:.2f}'}")
+        tail = ("  -" if opt is None else f"  {opt:.2f}") if with_opt else ""
+        log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}{tail}")
 
 
 def run_pipeline(
