@@ -338,6 +338,89 @@ def sim_sweep(
     write_json(json_path, {"task": task, "runs": runs})
 
 
+@app.command("experiment")
+def experiment_cmd(
+    name: str = typer.Argument(..., help="hammer, vacuum, broom, training, or all (every task, two tool variants, the training curves)."),
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    trials: int = typer.Option(5, help="Trials per condition (the paper: 5)."),
+    seconds: Optional[float] = typer.Option(None, help="Length of each trial, s (default: the paper's, 60 s; vacuum 70 s)."),
+    seed: int = typer.Option(0, help="Seed of search data, training and trials."),
+    conditions: Optional[str] = typer.Option(None, help="Comma-separated subset of: none, stabilizer, stabilizer-constant, reactive, mppi."),
+    tool_mass: Optional[float] = typer.Option(None, "--tool-mass", help="Tool mass, kg."),
+    handle_radius: Optional[float] = typer.Option(None, "--handle-radius", help="Handle radius, m."),
+    handle_length: Optional[float] = typer.Option(None, "--handle-length", help="Handle length, m."),
+    friction: Optional[float] = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor)."),
+    grip_friction: Optional[float] = typer.Option(None, "--grip-friction", help="Friction of the handle against the hand's pads (slicker: lower)."),
+    speed: Optional[float] = typer.Option(None, "--speed", help="Speed of the task motion, x default."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write every figure here (default: runs/experiment-<name>.json)."),
+    plots: Optional[Path] = typer.Option(None, "--plots", help="Write the PNG plots into this folder (all: docs/results)."),
+    doc: Optional[Path] = typer.Option(None, "--doc", help="Write the results page here (all: docs/results.md)."),
+    quick: bool = typer.Option(False, "--quick", help="One short trial per condition, tiny search and training: checks the harness, not the science."),
+    training_seeds: int = typer.Option(3, "--training-seeds", help="Seeds of the training-curve experiment."),
+    epochs: Optional[int] = typer.Option(None, help="Training epochs (default: train.epochs, the paper's 300)."),
+    cache: Path = typer.Option(Path("runs/experiments"), help="Where search data, models and the cache index live (reused across runs)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Ignore the cache: search and train again."),
+    record: Optional[Path] = typer.Option(None, "--record", help="Write a Rerun recording of the whole run here."),
+    topology: str = typer.Option("peer", help="peer or router."),
+) -> None:
+    """The paper's experiments in simulation, over the running services, against the baselines."""
+    from services.experiment import ExperimentError, make_plan, run_experiment
+    from services.experiment_report import write_plots, write_results_md
+
+    cfg = _config(config, set_)
+    base = _overrides(config, set_)
+    tool = {"mass_kg": tool_mass, "handle_radius_m": handle_radius, "handle_length_m": handle_length, "friction": friction,
+            "grip_friction": grip_friction, "speed": speed}
+    try:
+        plan = make_plan(name, trials=trials, seconds=seconds, seed=seed, conditions=conditions, tool=tool, quick=quick,
+                         training_seeds=training_seeds, epochs=epochs)
+    except ExperimentError as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+    if topology not in ("peer", "router"):
+        console.print(f"[red]error:[/red] --topology must be peer or router, got {topology!r}")
+        raise typer.Exit(2)
+    if name == "all" and not quick:
+        plots = plots or Path("docs/results")
+        doc = doc or Path("docs/results.md")
+    json_path = json_path or Path(f"runs/experiment-{name}{'-quick' if quick else ''}.json")
+    command = "grasp-stabilizer experiment " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "experiment" else [name])
+    out = run_experiment(plan, cfg, base, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(out, indent=1) + "\n")
+    console.print(f"wrote {json_path} ({out['wall_s']:.0f} s)")
+    files = write_plots(out, plots) if plots else []
+    for f in files:
+        console.print(f"plot: {f}")
+    if doc:
+        write_results_md(out, doc, files, json_path)
+        console.print(f"wrote {doc}")
+    for run_name, res in out["experiments"].items():
+        _print_summary(run_name, res)
+    if out.get("training"):
+        fin = out["training"]["final_test_loss"]
+        console.print("training: final test L_origin " + ", ".join(
+            f"{m} {v['mean']:.4f} ± {v['std']:.4f} (n={v['n']})" for m, v in fin.items() if v))
+
+
+def _print_summary(run_name: str, res: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"{run_name}: {res['task']['seconds']:g} s, mean ± sd over trials")
+    for col in ("condition", "L_eval@0s", "L_eval@30s", "L_eval@60s", "slide mm", "held", "opt ms"):
+        t.add_column(col, no_wrap=True)
+
+    def ms(v: Any, f: str = ".2f") -> str:
+        return "-" if v is None else f"{v['mean']:{f}}±{v['std']:{f}}"
+
+    for cond, sm in res["summary"].items():
+        t.add_row(cond, ms(sm["l_eval_ma_0s"], ".3f"), ms(sm["l_eval_ma_30s"]), ms(sm["l_eval_ma_60s"]), ms(sm["tool_slide_mm"], ".1f"),
+                  f"{sm['held_full']}/{sm['trials'] - sm['failed']}" + (f" ({sm['failed']} failed)" if sm["failed"] else ""),
+                  "-" if sm["opt_median_ms"] is None else f"{sm['opt_median_ms']['mean']:.2f}")
+    console.print(t)
+
+
 @app.command("plot-recording")
 def plot_recording_cmd(
     recording: Path = typer.Argument(..., help="A .rrd recording (e.g. runs/demo-<time>/demo.rrd)."),

@@ -23,7 +23,8 @@ from shared.config import Config, build_config
 from shared.keys import SERVICES
 from shared.losses import l_eval, l_eval_ma_at
 from shared.msgs import (
-    CollectRequest, Command, ControlRequest, HandState, OptimizerQuery, Progress, SimRequest, SimTruth, TrainRequest,
+    CollectRequest, Command, ControlRequest, HandState, OptimizerControl, OptimizerQuery, OptimizerStats, Progress, SimRequest,
+    SimTruth, TrainRequest,
 )
 
 
@@ -41,6 +42,23 @@ class Launch:
     client_overrides: dict[str, Any] = field(default_factory=dict)
     logs: Path | None = None
     killed: list[str] = field(default_factory=list)  # processes that ignored SIGINT and were killed
+    argv: dict[str, list[str]] = field(default_factory=dict)
+    restarts: dict[str, int] = field(default_factory=dict)
+    _spawn: Callable[[str, list[str]], None] | None = None
+
+    def dead(self) -> list[str]:
+        """The processes that have exited."""
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def revive(self) -> list[str]:
+        """Start again, with the same arguments, every process that has exited; their names.
+        (The caller waits for their liveliness tokens.)"""
+        names = self.dead()
+        for name in names:
+            assert self._spawn is not None
+            self._spawn(name, self.argv[name])
+            self.restarts[name] = self.restarts.get(name, 0) + 1
+        return names
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """SIGINT to the services, then to the router (so that their last words still have a
@@ -93,7 +111,8 @@ def launch(
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
     def spawn(name: str, argv: list[str]) -> None:
-        stdout = open(log_path / f"{name}.log", "w") if log_path else subprocess.DEVNULL
+        out.argv[name] = argv
+        stdout = open(log_path / f"{name}.log", "a") if log_path else subprocess.DEVNULL
         # a new session per process: its group can be signalled without touching ours
         out.procs[name] = subprocess.Popen(argv, stdout=stdout, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
@@ -103,6 +122,7 @@ def launch(
             args += ["--set", f"{k}={json.dumps(v)}"]
         return args
 
+    out._spawn = spawn
     if topology == "router":
         ep = router_endpoint or f"tcp/127.0.0.1:{free_port()}"
         spawn("router", [sys.executable, "-m", "shared.router", "--listen", ep])
@@ -118,6 +138,10 @@ def launch(
     return out
 
 
+class TrialFailed(RuntimeError):
+    """A trial could not run to its end (a service died, the simulation diverged, it stalled)."""
+
+
 @dataclass
 class TrialFigures:
     """A trial seen from the bus: L_eval per step, the commands, ground truth."""
@@ -128,6 +152,9 @@ class TrialFigures:
     truth: dict[str, Any]
     command_steps_ok: bool
     model_versions: set[str]
+    tool_slide_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ground truth per step of the trial
+    tool_rot_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    opt_ms: list[float] = field(default_factory=list)  # the optimiser's time per step, when it commanded
 
     def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
         return l_eval_ma_at(self.l_eval, seconds, rate_hz)
@@ -141,11 +168,18 @@ class SystemClient:
         self.bus = ZenohBus(cfg.bus)
         self._progress: dict[str, Progress] = {}
         self._pcv = threading.Condition()
+        self._up: set[str] = set()
         self.bus.subscribe("collect/progress", self._on_progress)
         self.bus.subscribe("train/progress", self._on_progress)
+        self.bus.watch_alive(self._on_alive)
 
     def close(self) -> None:
         self.bus.close()
+
+    def _on_alive(self, service: str, up: bool) -> None:
+        with self._pcv:
+            (self._up.add if up else self._up.discard)(service)
+            self._pcv.notify_all()
 
     def _on_progress(self, p: Progress) -> None:
         with self._pcv:
@@ -155,7 +189,10 @@ class SystemClient:
     def wait_up(self, services: tuple[str, ...] = SERVICES, timeout_s: float = 60.0) -> None:
         self.bus.wait_alive(list(services), timeout_s)
 
-    def wait_job(self, job: str, on_progress: Callable[[Progress], None] | None = None, timeout_s: float = 3600) -> Progress:
+    def wait_job(self, job: str, on_progress: Callable[[Progress], None] | None = None, timeout_s: float = 3600,
+                 needs: str | None = None) -> Progress:
+        """Until ``job`` reports finished; :class:`BusError` if it failed, or if the service
+        ``needs`` (the one running it) loses its liveliness token meanwhile."""
         deadline = time.monotonic() + timeout_s
         seen = -1
         with self._pcv:
@@ -169,6 +206,8 @@ class SystemClient:
                     if p.error:
                         raise BusError(f"{job} failed: {p.error}")
                     return p
+                if needs is not None and needs not in self._up:
+                    raise BusError(f"{job}: the {needs} service went away")
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise TimeoutError(f"{job} did not finish within {timeout_s} s")
@@ -216,42 +255,67 @@ class SystemClient:
         rep = self.bus.query("collect", CollectRequest(steps=steps, mode=mode, seed=seed, dataset_id=dataset_id, tool=tool))  # type: ignore[arg-type]
         if not rep.ok:
             raise BusError(rep.error)
-        self.wait_job(rep.dataset_id, on_progress)
+        self.wait_job(rep.dataset_id, on_progress, needs="search_collector")
         return rep.dataset_id
 
-    def train(self, dataset_ids: list[str], epochs: int | None = None, on_progress: Callable[[Progress], None] | None = None) -> str:
-        rep = self.bus.query("train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs), timeout_s=60.0)
+    def train(self, dataset_ids: list[str], epochs: int | None = None, on_progress: Callable[[Progress], None] | None = None,
+              seed: int | None = None) -> str:
+        rep = self.bus.query("train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs, seed=seed), timeout_s=60.0)
         if not rep.ok:
             raise BusError(rep.error)
-        return self.wait_job(rep.run_id, on_progress).result
+        return self.wait_job(rep.run_id, on_progress, needs="trainer").result
+
+    def optimizer_status(self) -> Any:
+        return self.bus.query("optimizer/status", OptimizerQuery(), timeout_s=5.0)
 
     def wait_model(self, version: str, timeout_s: float = 60.0) -> None:
-        """Until the optimizer uses ``version`` (it fetches on announcement)."""
+        """Until the optimizer uses ``version`` (it fetches on announcement, or when told to)."""
         deadline = time.monotonic() + timeout_s
-        while self.bus.query("optimizer/status", OptimizerQuery(), timeout_s=5.0).model_version != version:
+        while (st := self.optimizer_status()).model_version != version:
+            if version in st.error:
+                raise BusError(f"the optimizer cannot use model {version}: {st.error}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"optimizer did not load model {version} within {timeout_s} s")
             time.sleep(0.05)
 
-    def trial(self, steps: int, controller: str, seed: int, task: str | None = None, tool: dict[str, float] | None = None) -> TrialFigures:
+    def configure_optimizer(self, algorithm: str | None = None, model_version: str | None = None, seed: int | None = None) -> Any:
+        """Pick the optimizer's algorithm, model and seed; returns once the model is in use."""
+        rep = self.bus.query("optimizer/control", OptimizerControl(algorithm=algorithm, model_version=model_version, seed=seed), timeout_s=10.0)  # type: ignore[arg-type]
+        if not rep.ok:
+            raise BusError(rep.error)
+        if model_version is not None:
+            self.wait_model(model_version)
+        return rep
+
+    def trial(self, steps: int, controller: str, seed: int, task: str | None = None, tool: dict[str, float] | None = None,
+              stall_s: float = 20.0) -> TrialFigures:
         """Re-grasp, capture s_keep, start the task, run ``steps`` under ``controller``.
 
         ``controller="feedforward"``: this client answers every state with u = 0 (so the lockstep
-        hand runs at full speed); ``"optimizer"``: the stabilizer service commands.
+        hand runs at full speed); ``"optimizer"``: the optimizer service commands. Raises
+        :class:`TrialFailed` as soon as the simulation reports a failure, a service the trial
+        needs loses its liveliness token, or no new state arrives for ``stall_s``.
         """
+        needs = ("sim_hand", "hand_io") + (("optimizer",) if controller == "optimizer" else ())
         self.control(op="set_mode", mode="hold")
         self.reset(seed=seed, task=task, tool=tool)
         keep = self.control(op="capture_keep", keep_s=1.0)
         s_keep = np.array(keep.s_keep)
         rows: list[HandState] = []
         cmds: list[Command] = []
+        opt_ms: list[float] = []
         done = threading.Event()
         own = controller == "feedforward"
+        cv = threading.Condition()
+        failure: list[str] = []
+        truths: dict[int, SimTruth] = {}
 
         def on_state(st: HandState) -> None:
             if st.mode != "stabilize" or done.is_set():
                 return
-            rows.append(st)
+            with cv:
+                rows.append(st)
+                cv.notify_all()
             if own:
                 self.bus.publish("hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.cfg.hand.n_muscles))
             if len(rows) >= steps:
@@ -261,28 +325,50 @@ class SystemClient:
             if not done.is_set():
                 cmds.append(c)
 
-        truths: dict[int, SimTruth] = {}
-        tcv = threading.Condition()
+        def on_stats(s: OptimizerStats) -> None:
+            if not done.is_set():
+                opt_ms.append(s.opt_ms)
 
         def on_truth(t: SimTruth) -> None:
-            with tcv:
+            with cv:
                 truths[t.step] = t
-                tcv.notify_all()
+                if t.error and not failure:
+                    failure.append(f"simulation failed at step {t.step}: {t.error}")
+                cv.notify_all()
 
         subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", on_cmd),
-                self.bus.subscribe("sim/truth", on_truth)]
+                self.bus.subscribe("sim/truth", on_truth), self.bus.subscribe("optimizer/stats", on_stats)]
         try:
             self.sim("start_task")
             self.control(op="set_mode", mode="stabilize", controller=controller)
-            if not done.wait(timeout=max(60.0, steps * 2.0)):
-                raise TimeoutError(f"trial stalled after {len(rows)} of {steps} steps")
+            with cv:
+                last_n, last_t = -1, time.monotonic()
+                while not done.is_set():
+                    if failure:
+                        raise TrialFailed(failure[0])
+                    with self._pcv:
+                        gone = [n for n in needs if n not in self._up]
+                    if gone:
+                        raise TrialFailed(f"service {', '.join(gone)} went away after {len(rows)} of {steps} steps")
+                    if len(rows) != last_n:
+                        last_n, last_t = len(rows), time.monotonic()
+                    elif time.monotonic() - last_t > stall_s:
+                        raise TrialFailed(f"trial stalled after {len(rows)} of {steps} steps (no new state for {stall_s:.0f} s)")
+                    cv.wait(timeout=0.25)
             self.control(op="set_mode", mode="hold")
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
-            with tcv:
-                if not tcv.wait_for(lambda: last in truths, timeout=10.0):
-                    raise TimeoutError(f"no ground truth for step {last}")
+            with cv:
+                if not cv.wait_for(lambda: last in truths, timeout=10.0):
+                    raise TrialFailed(f"no ground truth for step {last}")
+                if failure:
+                    raise TrialFailed(failure[0])
             truth = truths[last].model_dump()
+            missing = [r.step for r in rows if r.step not in truths]
+            if missing:
+                raise TrialFailed(f"no ground truth for {len(missing)} steps (first {missing[0]})")
+            slide = np.array([truths[r.step].tool_slide_mm for r in rows])
+            rot = np.array([truths[r.step].tool_rot_deg for r in rows])
         finally:
             for sub in subs:
                 sub.undeclare()
@@ -291,7 +377,8 @@ class SystemClient:
         by_step = {c.step for c in cmds if c.controller == controller}
         ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
         versions = {c.model_version for c in cmds if c.controller == controller}
-        return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions)
+        return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
+                            slide, rot, opt_ms if not own else [])
 
 
 def client_config(launch_: Launch, base: dict[str, Any] | None = None) -> Config:

@@ -44,6 +44,7 @@ TABLE: dict[str, KeySpec] = {
         KeySpec("model/get", "query", msgs.ModelQuery, msgs.ModelReply, owner="trainer"),
         KeySpec("optimizer/stats", "pub", msgs.OptimizerStats, owner="optimizer"),
         KeySpec("optimizer/status", "query", msgs.OptimizerQuery, msgs.OptimizerReply, owner="optimizer"),
+        KeySpec("optimizer/control", "query", msgs.OptimizerControl, msgs.OptimizerReply, owner="optimizer"),
     ]
 }
 

@@ -176,6 +176,7 @@ class SimTruth(Message):
     tool_slide_mm: float = Field(..., description="Tool slide along the handle since the grasp, mm.")
     tool_rot_deg: float = Field(..., description="Tool rotation since the grasp, deg.")
     released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
+    error: str = Field("", description="Non-empty when the simulation failed at this step (diverged): the trial is lost.")
 
 
 # --- search collection ------------------------------------------------------------------------------
@@ -238,7 +239,7 @@ class TrainRequest(Message):
     SCHEMA: ClassVar[str] = "grasp.TrainRequest/1"
     dataset_ids: list[str] = Field(..., min_length=1, description="Datasets to train on (their episodes).")
     epochs: int | None = Field(None, ge=1, description="Override of train.epochs.")
-    seed: int = Field(0, description="Seed of initialisation and shuffling.")
+    seed: int | None = Field(None, description="Seed of initialisation and shuffling; None: train.seed of the trainer's config.")
 
 
 class TrainReply(Message):
@@ -282,11 +283,29 @@ class OptimizerQuery(Message):
     SCHEMA: ClassVar[str] = "grasp.OptimizerQuery/1"
 
 
+Algorithm = Literal["stabilizer", "mppi", "reactive"]
+
+
+class OptimizerControl(Message):
+    """Configure the optimizer (``optimizer/control``): which algorithm commands, over which model,
+    from which seed. Takes effect at the next trial (the next ``s_keep`` capture); a model that is
+    not loaded yet is fetched in the background: wait until the status names it."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerControl/1"
+    algorithm: Algorithm | None = Field(None, description="stabilizer (the paper's), mppi (sampling, same model and loss) or reactive (PI, no model); None: unchanged.")
+    model_version: str | None = Field(None, min_length=1, description="Model to use (a version or 'latest'); None: unchanged.")
+    seed: int | None = Field(None, ge=0, description="Seed of the candidates' noise, re-applied at every trial; None: unchanged.")
+
+
 class OptimizerReply(Message):
     """The optimizer's status."""
 
     SCHEMA: ClassVar[str] = "grasp.OptimizerReply/1"
+    ok: bool = Field(True, description="Whether a control request was carried out.")
+    error: str = Field("", description="Why not; or the last model that failed to load.")
     model_version: str = Field("", description="The model in use; empty before one is loaded.")
+    algorithm: Algorithm = Field("stabilizer", description="Which algorithm commands.")
+    seed: int = Field(0, ge=0, description="The seed re-applied at every trial.")
     steps: int = Field(0, ge=0, description="Commands sent.")
     skipped: int = Field(0, ge=0, description="Stale states skipped.")
     refused_models: int = Field(0, ge=0, description="Models refused (bad header or file).")
@@ -299,7 +318,8 @@ class OptimizerStats(Message):
     step: int = Field(..., ge=0, description="The state step optimised.")
     latency_ms: float = Field(..., ge=0, description="State received -> command published, ms.")
     opt_ms: float = Field(..., ge=0, description="The optimisation itself, ms.")
-    l_opt: float = Field(..., description="L_opt of the chosen sequence.")
+    l_opt: float | None = Field(..., description="L_opt of the chosen sequence; None for a controller without a model (reactive).")
+    algorithm: Algorithm = Field("stabilizer", description="Which algorithm produced the command.")
     skipped: int = Field(0, ge=0, description="Stale states skipped so far (latest-value semantics).")
     model_version: str = Field("", description="The model in use.")
 
@@ -307,5 +327,5 @@ class OptimizerStats(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     RawSensorsMsg, TargetsMsg, InfoQuery, DriverInfo, HandState, Command, ControlRequest, ControlReply, HandEvent,
     SimRequest, SimReply, SimTruth, CollectRequest, CollectReply, Progress, DatasetQuery, DatasetReply,
-    TrainRequest, TrainReply, ModelAnnouncement, ModelQuery, ModelReply, OptimizerQuery, OptimizerReply, OptimizerStats,
+    TrainRequest, TrainReply, ModelAnnouncement, ModelQuery, ModelReply, OptimizerQuery, OptimizerControl, OptimizerReply, OptimizerStats,
 )

@@ -54,6 +54,9 @@ class ModelHeader(BaseModel):
     version: str = Field("", description="Model version (assigned by the trainer).")
     train_loss: float | None = Field(None, description="Final training L_origin (model units^2).")
     test_loss: float | None = Field(None, description="Final test L_origin (model units^2).")
+    hold_test_loss: float | None = Field(None, description="Test L_origin of predicting 'no change' (the bar to beat), model units^2.")
+    train_curve: list[float] = Field(default_factory=list, description="Training L_origin per epoch.")
+    test_curve: list[float] = Field(default_factory=list, description="Test L_origin per epoch.")
 
     @property
     def input_dim(self) -> int:

@@ -4,6 +4,11 @@ HandState arrives on zenoh's thread and goes into a latest-value slot; a worker 
 state, optimises, and publishes the command tagged with that state's step (a state that went
 stale while the worker was busy is skipped, never queued). Models are fetched on announcement
 and hot-swapped only once validated against the hand's dims; the old one runs until then.
+
+``optimizer/control`` picks the algorithm (the paper's stabilizer, or the baselines MPPI and
+reactive PI, so that experiments compare them through the same service and bus), the model
+version and the seed. Every trial (a new ``s_keep`` capture) starts a fresh controller from that
+seed: the same seed gives the same commands.
 """
 
 from __future__ import annotations
@@ -18,8 +23,11 @@ import numpy as np
 from shared.bus import BusError, ZenohBus
 from shared.config import Config
 from shared.monitor import Monitor
-from shared.msgs import Command, HandState, ModelAnnouncement, ModelQuery, OptimizerQuery, OptimizerReply, OptimizerStats
+from shared.msgs import (
+    Command, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
+)
 from shared.predictive_model import FoldedNetwork, ModelFormatError
+from services.optimizer.baselines import MPPI, ReactiveGrip
 from services.optimizer.core import GraspStabilizer
 
 log = logging.getLogger("grasp.optimizer")
@@ -30,30 +38,68 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     mon = Monitor(cfg.monitor, "optimizer")
     cv = threading.Condition()
     slot: dict = {"state": None, "recv": 0.0}
-    model = {"stab": None, "version": ""}
+    # net: the loaded model; ctrl: the controller of the current trial (rebuilt at every new
+    # s_keep, or when the algorithm, model or seed changes); gen counts configuration changes
+    model: dict = {"net": None, "version": "", "algorithm": "stabilizer", "seed": 0, "want": None, "error": "",
+                   "ctrl": None, "keep_id": None, "gen": 0, "ctrl_gen": -1}
     counts = {"steps": 0, "skipped": 0, "refused": 0}
 
     def load(version: str) -> None:
+        def fail(why: str) -> None:
+            log.warning("model %s: %s", version, why)
+            with cv:
+                model["error"] = f"model {version}: {why}"
+
         try:
             rep = bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
         except BusError as err:
-            log.warning("cannot fetch model %s: %s", version, err)
-            return
+            return fail(f"cannot fetch: {err}")
         if not rep.ok:
-            log.warning("model %s: %s", version, rep.error)
-            return
+            return fail(rep.error)
         try:
             net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype)
         except ModelFormatError as err:
             counts["refused"] += 1
             log.error("refused model %s, keeping %s: %s", rep.version, model["version"] or "none", err)
             mon.text("events", f"optimizer: refused model {rep.version}: {err}", level="ERROR")
-            return
-        stab = GraspStabilizer(net, cfg, rng=0)
+            return fail(f"refused: {err}")
         with cv:
-            model.update(stab=stab, version=rep.version, keep_id=None)
+            if model["want"] not in (None, "latest", version, rep.version):
+                return  # asked for another model meanwhile
+            model.update(net=net, version=rep.version, error="", gen=model["gen"] + 1)
         log.info("using model %s", rep.version)
         mon.text("events", f"optimizer: using model {rep.version}")
+
+    def build() -> object | None:
+        """A fresh controller for the configured algorithm (called with ``cv`` held)."""
+        alg, net, seed = model["algorithm"], model["net"], model["seed"]
+        if alg == "reactive":
+            return ReactiveGrip(cfg)
+        if net is None:
+            return None
+        return MPPI(net, cfg, rng=seed) if alg == "mppi" else GraspStabilizer(net, cfg, rng=seed)
+
+    def on_control(req: OptimizerControl) -> OptimizerReply:
+        with cv:
+            if req.algorithm is not None:
+                model["algorithm"] = req.algorithm
+            if req.seed is not None:
+                model["seed"] = req.seed
+            model["gen"] += 1
+            fetch = req.model_version is not None and req.model_version != model["version"]
+            if req.model_version is not None:
+                model["want"] = req.model_version
+        if fetch:
+            # never a nested query on zenoh's callback thread: fetch in the background, the
+            # caller waits until the status names the version
+            threading.Thread(target=load, args=(req.model_version,), daemon=True).start()
+        return status()
+
+    def status() -> OptimizerReply:
+        return OptimizerReply(
+            model_version=model["version"], algorithm=model["algorithm"], seed=model["seed"], error=model["error"],
+            steps=counts["steps"], skipped=counts["skipped"], refused_models=counts["refused"],
+        )
 
     def on_state(st: HandState) -> None:
         with cv:
@@ -66,7 +112,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
         threading.Thread(target=load, args=(a.version,), daemon=True).start()
 
     def on_status(_: OptimizerQuery) -> OptimizerReply:
-        return OptimizerReply(model_version=model["version"], steps=counts["steps"], skipped=counts["skipped"], refused_models=counts["refused"])
+        return status()
 
     def worker() -> None:
         while not stop.is_set():
@@ -74,30 +120,38 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 cv.wait_for(lambda: slot["state"] is not None or stop.is_set(), timeout=0.5)
                 st, recv = slot["state"], slot["recv"]
                 slot["state"] = None
-                stab, version = model["stab"], model["version"]
-                new_trial = st is not None and model.get("keep_id") != st.keep_id
-                if new_trial and st is not None:
-                    model["keep_id"] = st.keep_id
-            if st is None or stab is None or st.mode != "stabilize" or st.s_keep is None:
-                continue
-            if new_trial:
-                stab.reset()  # a new s_keep: a new trial, forget the previous solution
-            res = stab.step(np.array(st.s), np.array(st.i), np.array(st.s_keep), u_sent=np.array(st.u_applied))
-            bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=res.u_next.tolist(), model_version=version))
+                if st is None or st.mode != "stabilize" or st.s_keep is None:
+                    continue
+                if model["keep_id"] != st.keep_id or model["ctrl_gen"] != model["gen"] or model["ctrl"] is None:
+                    # a new s_keep is a new trial: a fresh controller from the seed, no memory
+                    model.update(ctrl=build(), keep_id=st.keep_id, ctrl_gen=model["gen"])
+                ctrl, version, alg = model["ctrl"], model["version"], model["algorithm"]
+            if ctrl is None:
+                continue  # no model yet: hand_io's watchdog holds the grasp
+            s_t, s_keep = np.array(st.s), np.array(st.s_keep)
+            if alg == "reactive":
+                t0 = time.perf_counter()
+                u_next = ctrl.step(s_t, s_keep)
+                opt_ms, l_opt, plan, version = (time.perf_counter() - t0) * 1e3, None, None, ""
+            else:
+                res = ctrl.step(s_t, np.array(st.i), s_keep, u_sent=np.array(st.u_applied))
+                u_next, opt_ms, l_opt, plan = res.u_next, res.elapsed_ms, res.l_opt, res.u_seq.copy()
+            bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=u_next.tolist(), model_version=version))
             counts["steps"] += 1
             latency_ms = (time.perf_counter() - recv) * 1e3
             bus.publish("optimizer/stats", OptimizerStats(
-                step=st.step, latency_ms=latency_ms, opt_ms=res.elapsed_ms, l_opt=res.l_opt,
+                step=st.step, latency_ms=latency_ms, opt_ms=opt_ms, l_opt=l_opt, algorithm=alg,
                 skipped=counts["skipped"], model_version=version,
             ))
             if mon.enabled:  # after the command went out: off the latency path
-                k, t, plan = st.step, st.hand_time_s, res.u_seq.copy()
-                mon.row("loss/L_opt", k, t, res.l_opt)
-                mon.row("timing/opt_ms", k, t, res.elapsed_ms)
+                k, t = st.step, st.hand_time_s
+                if l_opt is not None:
+                    mon.row("loss/L_opt", k, t, l_opt)
+                mon.row("timing/opt_ms", k, t, opt_ms)
                 mon.row("timing/latency_ms", k, t, latency_ms)
-                if k % 5 == 0:
+                if plan is not None and k % 5 == 0:
                     # the planned sequence u[t..t+T-1], one strip per muscle, x = steps ahead
-                    mon.submit(lambda rr, rec: rec.log("optimizer/plan", rr.LineStrips2D(
+                    mon.submit(lambda rr, rec, plan=plan: rec.log("optimizer/plan", rr.LineStrips2D(
                         [[[j, float(plan[j, m])] for j in range(len(plan))] for m in range(plan.shape[1])])), k, t)
                 if k % 25 == 0:
                     mon.flush_rows()
@@ -105,6 +159,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     bus.subscribe("hand/state", on_state)
     bus.subscribe("model/announce", on_announce)
     bus.queryable("optimizer/status", on_status)
+    bus.queryable("optimizer/control", on_control)
     def on_alive(service: str, up: bool) -> None:
         # a trainer (re)appeared and we have no model yet: it may hold one already
         if service == "trainer" and up and not model["version"]:

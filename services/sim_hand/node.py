@@ -47,6 +47,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
         drv: SimHandDriver = state["driver"]
         pose = drv.sim.tool_pose()  # type: ignore[union-attr]
         k = state["step"]
+        state["pose"] = (pose.slide_mm, pose.rot_deg)
         bus.publish("sim/truth", SimTruth(step=k, episode=state["episode"], tool_slide_mm=pose.slide_mm,
                                           tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s))
         if mon.enabled:
@@ -125,6 +126,11 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                     state["driver"].write(msg.target_length_m)
                 except Exception as err:  # invalid targets or a diverged simulation: say so, stay up
                     log.error("step %d: %s", state["step"], err)
+                    # whoever runs a trial learns at once that it is lost, and why (the last good
+                    # pose, not the broken state's, which may not even be finite)
+                    slide, rot = state.get("pose", (0.0, 0.0))
+                    bus.publish("sim/truth", SimTruth(step=state["step"], episode=state["episode"], tool_slide_mm=slide,
+                                                      tool_rot_deg=rot, error=f"{type(err).__name__}: {err}"))
                     continue
                 state["step"] += 1
                 publish_reading()

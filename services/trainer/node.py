@@ -50,6 +50,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             res = train_model(episodes, tcfg, progress=progress)
             header = ModelHeader.from_config(
                 tcfg, data_id=",".join(req.dataset_ids), version=run_id, train_loss=res.train_loss[-1], test_loss=res.test_loss[-1],
+                hold_test_loss=res.hold_test_loss, train_curve=list(res.train_loss), test_curve=list(res.test_loss),
             )
             save_model(models / f"{run_id}.safetensors", res.model, header)  # type: ignore[arg-type]
             log.info("model %s: test L_origin %.4f (no change: %.4f), %.1f s on %s", run_id, res.test_loss[-1], res.hold_test_loss, res.seconds, res.device)
@@ -74,7 +75,8 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             busy.release()
 
     def on_train(req: TrainRequest) -> TrainReply:
-        tcfg = cfg if req.epochs is None else cfg.model_copy(update={"train": cfg.train.model_copy(update={"epochs": req.epochs, "seed": req.seed})})
+        train_over = {k: v for k, v in (("seed", req.seed), ("epochs", req.epochs)) if v is not None}
+        tcfg = cfg.model_copy(update={"train": cfg.train.model_copy(update=train_over)})
         try:
             episodes = fetch(req.dataset_ids)
             make_windows(episodes, tcfg)  # refuse data too short for one window before starting

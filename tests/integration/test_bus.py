@@ -41,6 +41,7 @@ EXAMPLES: dict[type, msgs.Message] = {
     msgs.ModelQuery: msgs.ModelQuery(version="latest"),
     msgs.ModelReply: msgs.ModelReply(ok=True, version="m1", artifact=b"\x08" * 1000),
     msgs.OptimizerQuery: msgs.OptimizerQuery(),
+    msgs.OptimizerControl: msgs.OptimizerControl(algorithm="mppi", model_version="m1", seed=3),
     msgs.OptimizerReply: msgs.OptimizerReply(model_version="m1", steps=3),
     msgs.OptimizerStats: msgs.OptimizerStats(step=4, latency_ms=0.5, opt_ms=0.4, l_opt=1.2, model_version="m1"),
 }

@@ -85,3 +85,67 @@ def test_stale_states_are_skipped_not_queued(served):
     finally:
         close()
         bus.close()
+
+
+def _commands_for_trial(bus, keep_id, n=3):
+    """Publish ``n`` stabilize states of trial ``keep_id`` one at a time; the commands' u."""
+    got: list[Command] = []
+    cv = threading.Condition()
+
+    def on_cmd(c):
+        with cv:
+            got.append(c)
+            cv.notify_all()
+
+    sub = bus.subscribe("hand/command", on_cmd)
+    s_keep = [0.6] * 13
+    try:
+        for k in range(n):
+            s = [0.6 - 0.05 * k] * 13
+            bus.publish("hand/state", HandState(step=100 * keep_id + k, hand_time_s=k * 0.2, s=s, i=[9.0] * 8, u_applied=[0.0] * 4,
+                                                mode="stabilize", s_keep=s_keep, keep_id=keep_id))
+            with cv:
+                assert cv.wait_for(lambda: len(got) == k + 1, timeout=10), f"no command for step {k}"
+    finally:
+        sub.undeclare()
+    return got
+
+
+def test_control_picks_algorithm_model_and_seed(served):
+    from shared.msgs import OptimizerControl
+
+    cfg, files = served
+    files = {**files, "v4": files["v1"]}
+    bus = InMemoryBus()
+    bus.queryable("model/get", lambda q: ModelReply(ok=q.version in files, error=f"no model {q.version!r}", version=q.version,
+                                                     artifact=files.get(q.version, b"")))
+    stop = threading.Event()
+    close = node.start(bus, cfg, stop)
+    try:
+        # reactive needs no model: it commands at once, one value for every muscle
+        rep = bus.query("optimizer/control", OptimizerControl(algorithm="reactive"))
+        assert rep.ok and rep.algorithm == "reactive"
+        cmds = _commands_for_trial(bus, keep_id=1)
+        assert all(len(set(c.u)) == 1 and c.model_version == "" for c in cmds)
+
+        bus.query("optimizer/control", OptimizerControl(algorithm="stabilizer", model_version="v1", seed=5))
+        wait_for(lambda: _status(bus).model_version == "v1", 10, "v1 pinned")
+        a = [c.u for c in _commands_for_trial(bus, keep_id=2)]
+        b = [c.u for c in _commands_for_trial(bus, keep_id=3)]
+        assert a == b  # every trial restarts from the seed: same states, same commands
+        bus.query("optimizer/control", OptimizerControl(seed=6))
+        assert [c.u for c in _commands_for_trial(bus, keep_id=4)] != a
+
+        # a pinned model is not swapped for an announced one
+        bus.publish("model/announce", ModelAnnouncement(version="v4", data_id="d", test_loss=0.1))
+        bus.query("optimizer/control", OptimizerControl(algorithm="mppi", seed=5))
+        cmds = _commands_for_trial(bus, keep_id=5)
+        assert _status(bus).algorithm == "mppi" and all(c.model_version == "v1" for c in cmds)
+
+        # a model that does not exist: the old one stays, the status says why
+        bus.query("optimizer/control", OptimizerControl(model_version="nope"))
+        wait_for(lambda: "nope" in _status(bus).error, 10, "the missing model reported")
+        assert _status(bus).model_version == "v1"
+    finally:
+        close()
+        bus.close()

@@ -1,0 +1,450 @@
+"""The paper's experiments, redone in simulation over the running services (lockstep clock).
+
+``grasp-stabilizer experiment {hammer,vacuum,broom,training,all}``: for every tool, Variable and
+Constant Search data are collected through hand-IO and a model is trained on each (made once per
+tool and cached on disk by everything they depend on); then every trial grasps, captures
+``s_keep`` and runs the task under each condition from the same seed:
+
+* ``none`` - feedforward only (the grasp posture ``l_target_0``, u = 0);
+* ``stabilizer`` - the paper's optimiser over the model trained on Variable Search data;
+* ``stabilizer-constant`` - the same over the model trained on Constant Search data;
+* ``reactive`` - PI on the summed load cells, one common tightening (no model);
+* ``mppi`` - a sampling optimiser over the Variable model and the same loss, same budget.
+
+Every condition runs through the optimizer service (``optimizer/control`` picks the algorithm,
+model and seed), so every figure is measured through the same bus, gate and clock.
+
+The plan (:func:`make_plan`) is validated before any service starts; a trial that fails is
+reported with its reason and the others still run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from shared.config import Config
+from shared.losses import moving_average
+from services.pipeline import EVAL_MARKS_S
+
+CONDITIONS: tuple[str, ...] = ("none", "stabilizer", "stabilizer-constant", "reactive", "mppi")
+EXPERIMENTS: tuple[str, ...] = ("hammer", "vacuum", "broom", "training", "all")
+#: The paper's trial lengths: hammering and brooming 60 s, vacuuming 70 s.
+TASK_SECONDS: dict[str, float] = {"hammer": 60.0, "vacuum": 70.0, "broom": 60.0}
+#: Tools the stabilizer was not tuned for, run by ``experiment all`` on the hammer task.
+VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
+    "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
+    "hammer-slick": ("hammer", {"grip_friction": 0.5}),  # a smoother handle (0.7 by default)
+}
+#: Controller on the bus, optimizer algorithm, and which model, for each condition.
+_RECIPES: dict[str, tuple[str, str | None, str | None]] = {
+    "none": ("feedforward", None, None),
+    "stabilizer": ("optimizer", "stabilizer", "variable"),
+    "stabilizer-constant": ("optimizer", "stabilizer", "constant"),
+    "reactive": ("optimizer", "reactive", None),
+    "mppi": ("optimizer", "mppi", "variable"),
+}
+CACHE_FORMAT = 1  # bump when what a cached dataset or model means changes
+
+
+class ExperimentError(ValueError):
+    """The experiment asked for cannot run; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class TaskRun:
+    """One tool on one task: its name in the results, the task, the tool overrides, the trial length."""
+
+    name: str
+    task: str
+    tool: dict[str, float]
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A validated experiment: what runs, how often, from which seed."""
+
+    experiment: str
+    runs: tuple[TaskRun, ...]
+    training: bool
+    trials: int
+    seed: int
+    conditions: tuple[str, ...]
+    search_episodes: int = 5  # 5 x 180 steps = 900 samples = the paper's 3 minutes at 5 Hz; quick: 2 x 120 (the least that holds a test block)
+    episode_steps: int = 180
+    epochs: int | None = None  # None: train.epochs of the config (the paper's 300)
+    training_seeds: int = 3
+    quick: bool = False
+
+    def describe(self) -> str:
+        what = ", ".join(f"{r.name} ({r.seconds:g} s)" for r in self.runs) or "-"
+        return (f"{self.experiment}: {what}; {self.trials} trial(s) x {len(self.conditions)} conditions"
+                + (f"; training curves over {self.training_seeds} seed(s)" if self.training else "")
+                + (" [quick]" if self.quick else ""))
+
+
+def make_plan(
+    experiment: str,
+    trials: int = 5,
+    seconds: float | None = None,
+    seed: int = 0,
+    conditions: str | list[str] | tuple[str, ...] | None = None,
+    tool: dict[str, float | None] | None = None,
+    quick: bool = False,
+    training_seeds: int = 3,
+    epochs: int | None = None,
+) -> Plan:
+    """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
+    with a clear message otherwise (before any service starts or any simulation runs)."""
+    from services.sim_hand.scene import ToolError, tool_params
+
+    if experiment not in EXPERIMENTS:
+        raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(EXPERIMENTS)}")
+    if isinstance(conditions, str):
+        conditions = [c.strip() for c in conditions.split(",") if c.strip()]
+    conds = tuple(conditions) if conditions else CONDITIONS
+    unknown = [c for c in conds if c not in CONDITIONS]
+    if unknown:
+        raise ExperimentError(f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(CONDITIONS)}")
+    if len(set(conds)) != len(conds):
+        raise ExperimentError(f"a condition is named twice: {', '.join(conds)}")
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ExperimentError(f"--trials must be a whole number >= 1, got {trials!r}")
+    if seconds is not None and not (0 < seconds <= 600):
+        raise ExperimentError(f"--seconds must be in (0, 600], got {seconds!r}")
+    if seed < 0:
+        raise ExperimentError(f"--seed must be >= 0, got {seed}")
+    if training_seeds < 1:
+        raise ExperimentError(f"--training-seeds must be >= 1, got {training_seeds}")
+    if epochs is not None and epochs < 1:
+        raise ExperimentError(f"--epochs must be >= 1, got {epochs}")
+    overrides = {k: v for k, v in (tool or {}).items() if v is not None}
+    if overrides and experiment == "all":
+        raise ExperimentError("tool overrides go with one task (e.g. `experiment hammer --tool-mass 0.5`); `all` runs its own variants")
+
+    if quick:
+        trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
+    tasks = {"all": ["hammer", "vacuum", "broom"], "training": []}.get(experiment, [experiment])
+    runs = []
+    for task in tasks:
+        runs.append(TaskRun(task, task, dict(overrides), float(seconds or TASK_SECONDS[task])))
+    if experiment == "all":
+        for name, (task, over) in VARIANTS.items():
+            runs.append(TaskRun(name, task, dict(over), float(seconds or TASK_SECONDS[task])))
+    for r in runs:
+        try:
+            tool_params(r.task, **r.tool)  # type: ignore[arg-type]
+        except (ToolError, TypeError) as err:
+            raise ExperimentError(f"{r.name}: {err}") from None
+    return Plan(
+        experiment=experiment, runs=tuple(runs), training=experiment in ("training", "all"), trials=trials, seed=seed,
+        conditions=conds, search_episodes=2 if quick else 5, episode_steps=120 if quick else 180, epochs=epochs,
+        training_seeds=training_seeds, quick=quick,
+    )
+
+
+# --- the cache of datasets and models -------------------------------------------------------------
+def cache_key(cfg: Config, task: str, tool: dict[str, float], mode: str, search_seed: int, episodes: int,
+              episode_steps: int, train_seed: int, epochs: int | None) -> str:
+    """A digest of everything a trained model depends on: the resolved tool, the search, the data's
+    size and seeds, and the hand, limits, model and training configuration."""
+    from services.sim_hand.scene import tool_params
+
+    tp = tool_params(task, **tool).model_dump()  # type: ignore[arg-type]
+    material = {
+        "format": CACHE_FORMAT, "task": task, "tool": tp, "mode": mode, "search_seed": search_seed, "episodes": episodes,
+        "episode_steps": episode_steps, "train_seed": train_seed, "epochs": epochs or cfg.train.epochs,
+        "cfg": {k: getattr(cfg, k).model_dump(mode="json") for k in ("hand", "limits", "model", "search", "train", "control")},
+    }
+    return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()[:16]
+
+
+class ModelCache:
+    """``index.json`` beside the services' data: cache key -> datasets, model version, curves."""
+
+    def __init__(self, root: str | Path):
+        self.path = Path(root) / "experiment-cache.json"
+        self.entries: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def get(self, k: str) -> dict[str, Any] | None:
+        return self.entries.get(k)
+
+    def put(self, k: str, entry: dict[str, Any]) -> None:
+        self.entries[k] = entry
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.entries, indent=1))
+        os.replace(tmp, self.path)  # atomic: an interrupted run never leaves half an index
+
+
+# --- figures of one trial ---------------------------------------------------------------------------
+def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any], opt_ms: list[float], seconds: float,
+              rate_hz: float) -> dict[str, Any]:
+    """The per-trial object of the JSON. ``smoothness`` is mean |u[t+1] - u[t]| over steps and
+    muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s."""
+    from shared.losses import l_eval_ma_at
+
+    row: dict[str, Any] = {"seed": seed}
+    for s in EVAL_MARKS_S:
+        row[f"l_eval_ma_{int(s)}s"] = l_eval_ma_at(l_eval, s, rate_hz) if s <= seconds + 1e-9 else None
+    row["tool_slide_mm"] = float(truth["tool_slide_mm"])
+    row["tool_rot_deg"] = float(truth["tool_rot_deg"])
+    row["released_at_s"] = truth.get("released_at_s")
+    # u is in model units (mm/10 from l_target_0): x10 for mm
+    row["smoothness"] = float(np.mean(np.abs(np.diff(u, axis=0)))) * 10.0 if len(u) > 1 else 0.0
+    row["opt_median_ms"] = float(np.median(opt_ms)) if opt_ms else None
+    row["opt_p99_ms"] = float(np.percentile(opt_ms, 99)) if opt_ms else None
+    row["error"] = None
+    return row
+
+
+def failed_row(seed: int, error: str) -> dict[str, Any]:
+    row: dict[str, Any] = {"seed": seed, **{f"l_eval_ma_{int(s)}s": None for s in EVAL_MARKS_S}}
+    row.update(tool_slide_mm=None, tool_rot_deg=None, released_at_s=None, smoothness=None, opt_median_ms=None,
+               opt_p99_ms=None, error=error)
+    return row
+
+
+def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float) -> dict[str, dict[str, Any]]:
+    """Per condition: mean and standard deviation of each figure over the trials that ran, and
+    how many trials kept the tool for the whole run."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, rows in conditions.items():
+        ok = [r for r in rows if r["error"] is None]
+        s: dict[str, Any] = {"trials": len(rows), "failed": len(rows) - len(ok),
+                             "held_full": sum(1 for r in ok if r["released_at_s"] is None)}
+        for k in [f"l_eval_ma_{int(m)}s" for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "opt_median_ms", "opt_p99_ms"]:
+            vals = [r[k] for r in ok if r[k] is not None]
+            s[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
+        s["released_at_s"] = [r["released_at_s"] for r in ok if r["released_at_s"] is not None]
+        out[name] = s
+    return out
+
+
+# --- running it over the bus ------------------------------------------------------------------------
+@dataclass
+class Harness:
+    """What a running experiment needs: the processes, the client, the cache, where to log."""
+
+    launch: Any
+    client: Any
+    cfg: Config
+    cache: ModelCache
+    log: Callable[[str], None] = print
+    fresh: bool = False
+    before_trial: Callable[["Harness", str, str, int], None] | None = None  # (self, run name, condition, trial): a test hook
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def revive(self) -> None:
+        """Restart whatever service died (a failed trial must not take the next ones with it)."""
+        names = self.launch.revive()
+        if names:
+            self.log(f"restarting {', '.join(names)} (exited)")
+            self.client.wait_up(timeout_s=60.0)
+
+    def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:
+        """Search data and a trained model for ``run``'s tool (from the cache when it has them)."""
+        from shared.msgs import ModelQuery
+
+        k = cache_key(self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs)
+        hit = None if self.fresh else self.cache.get(k)
+        if hit is not None:
+            try:
+                rep = self.client.bus.query("model/get", ModelQuery(version=hit["model_version"]), timeout_s=30.0)
+                if rep.ok:
+                    self.log(f"{run.name}: {mode} model {hit['model_version']} from the cache ({k})")
+                    return hit
+            except Exception:  # noqa: BLE001 - a stale cache entry: make it again
+                pass
+        t0 = time.perf_counter()
+        self.revive()
+        ids = []
+        for e in range(plan.search_episodes):
+            sim_seed = search_seed * 1000 + e
+            self.client.control(op="set_mode", mode="hold")
+            self.client.reset(seed=sim_seed, task=run.task, tool=run.tool)
+            ids.append(self.client.collect(plan.episode_steps, mode=mode, seed=sim_seed, tool=run.name))
+        t_search = time.perf_counter() - t0
+        version = self.client.train(ids, epochs=plan.epochs, seed=train_seed)
+        # the curves from the artifact itself (progress messages may be coalesced on the way)
+        from shared.predictive_model import read_artifact
+
+        rep = self.client.bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
+        header, _ = read_artifact(rep.artifact)
+        curves = {"train_loss": header.train_curve, "test_loss": header.test_curve, "hold_test_loss": header.hold_test_loss}
+        t_train = time.perf_counter() - t0 - t_search
+        entry = {"model_version": version, "datasets": ids, "mode": mode, "task": run.task, "tool": run.tool,
+                 "search_seed": search_seed, "train_seed": train_seed, **curves, "search_s": t_search, "train_s": t_train}
+        self.cache.put(k, entry)
+        self.log(f"{run.name}: {mode} search {plan.search_episodes} x {plan.episode_steps} steps in {t_search:.1f} s, "
+                 f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})")
+        return entry
+
+    def trial(self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        """One trial of ``condition``: (the JSON row, the time series for the plots)."""
+        from services.system import TrialFailed
+
+        controller, algorithm, which = _RECIPES[condition]
+        rate = self.cfg.control.rate_hz
+        try:
+            self.revive()
+            if algorithm is not None:
+                version = None
+                if which is not None:
+                    entry = models.get(which)
+                    if isinstance(entry, Exception) or entry is None:
+                        raise TrialFailed(f"no {which} model: {entry}")
+                    version = entry["model_version"]
+                self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31)
+            steps = round(run.seconds * rate) + 1
+            tr = self.client.trial(steps, controller, seed=trial_seed, task=run.task, tool=run.tool)
+        except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
+            return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
+        row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms, run.seconds, rate)
+        ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
+        series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
+        return row, series
+
+    def run_task(self, plan: Plan, run: TaskRun) -> dict[str, Any]:
+        """Every trial of every condition on one tool."""
+        from services.sim_hand.scene import tool_params
+
+        t0 = time.perf_counter()
+        tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
+        models: dict[str, Any] = {}
+        for mode in sorted({_RECIPES[c][2] for c in plan.conditions} - {None}):  # type: ignore[type-var]
+            try:
+                models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
+            except Exception as err:  # noqa: BLE001 - the trials that need it report it
+                self.log(f"[red]{run.name}: {mode} model failed: {err}[/red]")
+                models[mode] = err
+        conditions: dict[str, list[dict[str, Any]]] = {c: [] for c in plan.conditions}
+        series: dict[str, list[dict[str, Any]]] = {c: [] for c in plan.conditions}
+        for j in range(plan.trials):
+            trial_seed = 10_000 + plan.seed * 100 + j
+            for cond in plan.conditions:
+                if self.before_trial:
+                    self.before_trial(self, run.name, cond, j)
+                t1 = time.perf_counter()
+                row, ser = self.trial(run, cond, trial_seed, models)
+                conditions[cond].append(row)
+                series[cond].append(ser)
+                if row["error"]:
+                    self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} [red]failed: {row['error']}[/red]")
+                else:
+                    last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
+                    rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
+                    self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
+                             f"{row[f'l_eval_ma_{int(last)}s']:6.3f}  slide {row['tool_slide_mm']:7.2f} mm{rel}  "
+                             f"({time.perf_counter() - t1:.1f} s)")
+        models_out = {m: ({"error": str(e)} if isinstance(e, Exception) else
+                          {k: e[k] for k in ("model_version", "datasets", "search_s", "train_s")} | {"final_test_loss": e["test_loss"][-1] if e["test_loss"] else None})
+                      for m, e in models.items()}
+        return {
+            "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
+            "tool": tp.resolved(), "tool_overrides": run.tool, "conditions": conditions,
+            "summary": summarize(conditions, run.seconds), "models": models_out, "series": series,
+            "wall_s": time.perf_counter() - t0,
+        }
+
+    def run_training(self, plan: Plan) -> dict[str, Any]:
+        """Test L_origin per epoch, Variable vs Constant Search data, over seeds (hammer)."""
+        from services.sim_hand.scene import tool_params
+
+        t0 = time.perf_counter()
+        run = TaskRun("hammer", "hammer", {}, TASK_SECONDS["hammer"])
+        curves: dict[str, list[dict[str, Any]]] = {"variable": [], "constant": []}
+        for k in range(plan.training_seeds):
+            for mode in curves:
+                try:
+                    e = self.model(plan, run, mode, search_seed=plan.seed + k, train_seed=k)
+                    curves[mode].append({"seed": plan.seed + k, "train_loss": e["train_loss"], "test_loss": e["test_loss"], "error": None})
+                except Exception as err:  # noqa: BLE001
+                    curves[mode].append({"seed": plan.seed + k, "train_loss": [], "test_loss": [], "error": f"{type(err).__name__}: {err}"})
+        final = {}
+        for mode, rs in curves.items():
+            vals = [r["test_loss"][-1] for r in rs if r["test_loss"]]
+            final[mode] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
+        return {"task": "hammer", "tool": tool_params("hammer").resolved(), "epochs": plan.epochs or self.cfg.train.epochs,
+                "curves": curves, "final_test_loss": final, "wall_s": time.perf_counter() - t0}
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        mem_gib = None
+    versions = {}
+    for mod in ("torch", "mujoco", "zenoh", "numpy"):
+        try:
+            from importlib.metadata import version as _v
+
+            versions[mod] = _v({"zenoh": "eclipse-zenoh"}.get(mod, mod))
+        except Exception:  # noqa: BLE001
+            versions[mod] = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gib": round(mem_gib, 1) if mem_gib else None,
+            "platform": platform.platform(), "python": platform.python_version(), "versions": versions,
+            "date": time.strftime("%Y-%m-%d %H:%M %Z")}
+
+
+def run_experiment(
+    plan: Plan,
+    cfg: Config,
+    base: dict[str, Any],
+    cache_dir: str | Path,
+    log: Callable[[str], None] = print,
+    topology: str = "peer",
+    fresh: bool = False,
+    record: str | Path | None = None,
+    before_trial: Callable[[Harness, str, str, int], None] | None = None,
+    command: str = "",
+) -> dict[str, Any]:
+    """Start the services (lockstep), run ``plan``, stop them; the results object."""
+    from shared.monitor import merge_parts, new_recording_id
+    from services.system import SystemClient, client_config, launch
+
+    t0 = time.perf_counter()
+    base = {**base, "data_dir": str(cache_dir), "sim_hand.clock": "lockstep"}
+    if record:
+        base.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
+    log(plan.describe())
+    results: dict[str, Any] = {"experiment": plan.experiment, "plan": {**asdict(plan), "runs": [asdict(r) for r in plan.runs]},
+                               "command": command, "machine": machine(), "experiments": {}, "training": None}
+    with launch(base, topology=topology, log_dir=Path(cache_dir) / "logs") as sysp:
+        client = SystemClient(client_config(sysp, base))
+        try:
+            client.wait_up()
+            h = Harness(sysp, client, cfg, ModelCache(cache_dir), log=log, fresh=fresh, before_trial=before_trial)
+            log(f"services up in {time.perf_counter() - t0:.1f} s")
+            for run in plan.runs:
+                results["experiments"][run.name] = h.run_task(plan, run)
+            if plan.training:
+                results["training"] = h.run_training(plan)
+            results["restarts"] = dict(sysp.restarts)
+        finally:
+            client.close()
+    results["wall_s"] = time.perf_counter() - t0
+    if record:
+        merge_parts(record)
+    if plan.experiment != "all" and len(plan.runs) == 1:
+        # one task: its figures at the top level too (the shape `sim run` users expect)
+        results.update({k: results["experiments"][plan.runs[0].name][k] for k in ("task", "tool", "conditions", "summary")})
+    return results

@@ -1,0 +1,356 @@
+"""Plots (matplotlib, PNG) and the results page (Markdown) of an experiment's results object.
+
+Everything here reads only the JSON that :func:`services.experiment.run_experiment` returns, so
+a page can be made again from a saved run without simulating anything.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+COLOURS = {"none": "#7f7f7f", "stabilizer": "#d62728", "stabilizer-constant": "#1f77b4", "reactive": "#2ca02c", "mppi": "#9467bd"}
+MARKS = (0, 30, 60)
+
+
+def _plt():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(ax, t, rows, colour, label):  # type: ignore[no-untyped-def]
+    """Mean line and min-max band of equally long series."""
+    n = min(len(r) for r in rows)
+    a = np.array([r[:n] for r in rows], dtype=float)
+    ax.plot(t[:n], a.mean(axis=0), color=colour, label=f"{label} (n={len(rows)})", lw=1.6)
+    if len(rows) > 1:
+        ax.fill_between(t[:n], a.min(axis=0), a.max(axis=0), color=colour, alpha=0.15, lw=0)
+
+
+def _series(res: dict[str, Any], cond: str, key: str) -> list[list[float]]:
+    return [s[key] for s, row in zip(res["series"][cond], res["conditions"][cond]) if row["error"] is None and s.get(key)]
+
+
+def plot_over_time(res: dict[str, Any], key: str, ylabel: str, title: str, path: Path) -> Path:
+    plt = _plt()
+    rate = res["task"]["rate_hz"]
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    for cond in res["conditions"]:
+        rows = _series(res, cond, key)
+        if rows:
+            t = np.arange(max(len(r) for r in rows)) / rate
+            _band(ax, t, rows, COLOURS.get(cond, "k"), cond)
+    if key == "l_eval_ma":
+        for cond, rows in res["conditions"].items():  # a release is where the curve stops meaning anything
+            for r in rows:
+                if r["error"] is None and r["released_at_s"] is not None:
+                    ax.axvline(r["released_at_s"], color=COLOURS.get(cond, "k"), ls=":", lw=0.8)
+    ax.set_xlabel("time since the task started, s")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_bars(res: dict[str, Any], title: str, path: Path) -> Path:
+    """The paper's bar chart: the 2 s average of L_eval 0, 30 and 60 s in, mean and sd."""
+    plt = _plt()
+    conds = list(res["conditions"])
+    marks = [m for m in MARKS if m <= res["task"]["seconds"] + 1e-9]
+    fig, ax = plt.subplots(figsize=(7.5, 3.4))
+    w = 0.8 / max(1, len(conds))
+    for k, cond in enumerate(conds):
+        sm = res["summary"][cond]
+        means = [sm[f"l_eval_ma_{m}s"]["mean"] if sm[f"l_eval_ma_{m}s"] else np.nan for m in marks]
+        sds = [sm[f"l_eval_ma_{m}s"]["std"] if sm[f"l_eval_ma_{m}s"] else 0.0 for m in marks]
+        x = np.arange(len(marks)) + (k - (len(conds) - 1) / 2) * w
+        ax.bar(x, means, w, yerr=sds, capsize=3, color=COLOURS.get(cond, "k"), label=cond)
+    ax.set_xticks(np.arange(len(marks)), [f"{m} s" for m in marks])
+    ax.set_ylabel("L_eval, 2 s moving average")
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_training(tr: dict[str, Any], path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.0, 3.4))
+    for mode, colour in (("variable", COLOURS["stabilizer"]), ("constant", COLOURS["stabilizer-constant"])):
+        rows = [r["test_loss"] for r in tr["curves"][mode] if r["test_loss"]]
+        if not rows:
+            continue
+        for r in rows:
+            ax.plot(np.arange(1, len(r) + 1), r, color=colour, alpha=0.25, lw=0.8)
+        n = min(len(r) for r in rows)
+        ax.plot(np.arange(1, n + 1), np.mean([r[:n] for r in rows], axis=0), color=colour, lw=1.8,
+                label=f"{mode.capitalize()} Search data (mean of {len(rows)} seeds)")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("test L_origin")
+    ax.set_title("Test loss during training (hammer), Variable vs Constant Search data", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_success(res: dict[str, Any], title: str, path: Path) -> Path:
+    """How long each trial kept the tool (the paper's brooming table, as a picture)."""
+    plt = _plt()
+    conds = list(res["conditions"])
+    secs = res["task"]["seconds"]
+    fig, ax = plt.subplots(figsize=(7.0, 0.6 + 0.45 * len(conds)))
+    for k, cond in enumerate(conds):
+        for j, r in enumerate(res["conditions"][cond]):
+            if r["error"] is not None:
+                ax.plot([0], [k + 0.12 * j], "x", color="k")
+                continue
+            kept = secs if r["released_at_s"] is None else r["released_at_s"]
+            ax.plot([0, kept], [k + 0.12 * j] * 2, color=COLOURS.get(cond, "k"), lw=2)
+            if r["released_at_s"] is not None:
+                ax.plot([kept], [k + 0.12 * j], "v", color="k", ms=4)
+    ax.set_yticks(np.arange(len(conds)) + 0.12 * (max(len(v) for v in res["conditions"].values()) - 1) / 2, conds)
+    ax.set_xlim(0, secs * 1.02)
+    ax.set_xlabel("time the tool was kept, s (triangle: released)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def spearman(x: list[float], y: list[float]) -> float | None:
+    """Rank correlation (no scipy needed for one number); None below 3 points."""
+    if len(x) < 3:
+        return None
+    rx, ry = np.argsort(np.argsort(x)).astype(float), np.argsort(np.argsort(y)).astype(float)
+    if rx.std() == 0 or ry.std() == 0:
+        return None
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def grip_pairs(results: dict[str, Any]) -> list[tuple[str, str, float, float]]:
+    """(run, condition, L_eval 2 s average at the end, |tool slide| at the end in mm), every held trial."""
+    out = []
+    for name, res in results["experiments"].items():
+        for cond in res["conditions"]:
+            for row, ser in zip(res["conditions"][cond], res["series"][cond]):
+                if row["error"] is None and row["released_at_s"] is None and ser.get("l_eval_ma"):
+                    out.append((name, cond, float(ser["l_eval_ma"][-1]), abs(float(row["tool_slide_mm"]))))
+    return out
+
+
+def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, float | None]:
+    """L_eval against the tool's real slide: does the grip metric track the grip?"""
+    plt = _plt()
+    pairs = grip_pairs(results)
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    markers = dict(zip(results["experiments"], "os^Dvp<>"))
+    for name, cond, le, sl in pairs:
+        ax.scatter(sl, le, s=18, color=COLOURS.get(cond, "k"), marker=markers.get(name, "o"), alpha=0.8)
+    for cond, c in COLOURS.items():
+        ax.scatter([], [], color=c, label=cond, s=18)
+    for name, m in markers.items():
+        ax.scatter([], [], color="k", marker=m, label=name, s=18)
+    rho = spearman([p[3] for p in pairs], [p[2] for p in pairs])
+    ax.set_xlabel("|tool slide| at the end of the trial, mm (ground truth)")
+    ax.set_ylabel("L_eval, 2 s average at the end")
+    ax.set_title(f"L_eval against real grip change (held trials; Spearman rho = {rho:.2f})" if rho is not None else "L_eval against real grip change", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path, rho
+
+
+def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """Every plot of ``results`` into ``out_dir``; the files written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    for name, res in results["experiments"].items():
+        tool = ", ".join(f"{k}={v:g}" for k, v in res["tool_overrides"].items()) or "default tool"
+        files.append(plot_over_time(res, "l_eval_ma", "L_eval, 2 s moving average", f"{name} ({tool}): L_eval over time", out / f"l_eval_{name}.png"))
+        files.append(plot_over_time(res, "tool_slide_mm", "tool slide along the handle, mm", f"{name}: tool slide (simulation ground truth)", out / f"slide_{name}.png"))
+        files.append(plot_bars(res, f"{name}: L_eval 0, 30 and 60 s after the start (mean, sd)", out / f"bars_{name}.png"))
+        if res["task"]["name"] == "broom":
+            files.append(plot_success(res, f"{name}: how long the broom was kept", out / f"success_{name}.png"))
+    if results.get("training"):
+        files.append(plot_training(results["training"], out / "training.png"))
+    if results["experiments"]:
+        files.append(plot_scatter(results, out / "l_eval_vs_slide.png")[0])
+    return files
+
+
+# --- the page ----------------------------------------------------------------------------------------
+def _ms(v: dict[str, Any] | None, f: str = ".2f") -> str:
+    return "-" if v is None else f"{v['mean']:{f}} ± {v['std']:{f}}"
+
+
+def condition_table(res: dict[str, Any]) -> list[str]:
+    marks = [m for m in MARKS if m <= res["task"]["seconds"] + 1e-9]
+    head = ["condition", *[f"L_eval @{m} s" for m in marks], "slide mm", "turn deg", "kept full run", "smoothness mm/step", "opt median / p99 ms"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for cond, sm in res["summary"].items():
+        ok = sm["trials"] - sm["failed"]
+        kept = f"{sm['held_full']}/{ok}" + (f" ({sm['failed']} failed)" if sm["failed"] else "")
+        opt = "-" if sm["opt_median_ms"] is None else f"{sm['opt_median_ms']['mean']:.2f} / {sm['opt_p99_ms']['mean']:.2f}"
+        cells = [f"`{cond}`", *[_ms(sm[f"l_eval_ma_{m}s"], ".3f" if m == 0 else ".2f") for m in marks], _ms(sm["tool_slide_mm"], ".1f"),
+                 _ms(sm["tool_rot_deg"], ".1f"), kept, _ms(sm["smoothness"], ".3f"), opt]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _mean(res: dict[str, Any] | None, cond: str, key: str) -> float | None:
+    if res is None or cond not in res["summary"] or res["summary"][cond].get(key) is None:
+        return None
+    return float(res["summary"][cond][key]["mean"])
+
+
+def checks(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
+    """The paper's claims, each checked against these figures: (claim, held?, the numbers)."""
+    out: list[tuple[str, bool | None, str]] = []
+    ex = results["experiments"]
+    for name, res in ex.items():
+        if res["task"]["name"] != "hammer" or res["task"]["seconds"] < 60:
+            continue
+        s, n, c = (_mean(res, k, "l_eval_ma_60s") for k in ("stabilizer", "none", "stabilizer-constant"))
+        if s is not None and n is not None:
+            out.append((f"{name}: stabilizer's mean L_eval at 60 s below none's", s < n, f"{s:.2f} vs {n:.2f}"))
+        if s is not None and c is not None:
+            out.append((f"{name}: stabilizer's mean L_eval at 60 s below stabilizer-constant's", s < c, f"{s:.2f} vs {c:.2f}"))
+        if name == "hammer":
+            n0, c0 = _mean(res, "none", "l_eval_ma_0s"), _mean(res, "stabilizer-constant", "l_eval_ma_0s")
+            s0 = _mean(res, "stabilizer", "l_eval_ma_0s")
+            if None not in (n0, c0, s0):
+                out.append(("hammer: at 0 s none is best and Constant Search worst (the paper's shape)",
+                            bool(n0 <= min(s0, c0) and c0 >= max(n0, s0)), f"none {n0:.3f}, stabilizer {s0:.3f}, constant {c0:.3f}"))  # type: ignore[operator,type-var]
+    for name, res in ex.items():
+        if res["task"]["name"] != "broom":
+            continue
+        sm = res["summary"]
+        if "stabilizer" in sm and "none" in sm:
+            a, b = sm["stabilizer"]["held_full"], sm["none"]["held_full"]
+            out.append((f"{name}: the stabilizer keeps the broom the full run in more trials than none", a > b,
+                        f"{a}/{sm['stabilizer']['trials']} vs {b}/{sm['none']['trials']} (paper: 3/5 vs 0/5)"))
+    vac = ex.get("vacuum")
+    if vac is not None and "stabilizer" in vac["series"] and "none" in vac["series"]:
+        def spread(cond: str) -> float | None:
+            rows = _series(vac, cond, "l_eval_ma")
+            return float(np.mean([np.std(r[len(r) // 4:]) for r in rows])) if rows else None
+        a, b = spread("stabilizer"), spread("none")
+        if a is not None and b is not None:
+            out.append(("vacuum: L_eval oscillates less with the stabilizer (sd over the run after 25 %)", a < b, f"{a:.3f} vs {b:.3f}"))
+    tr = results.get("training")
+    if tr and tr["final_test_loss"].get("variable") and tr["final_test_loss"].get("constant"):
+        v, c = tr["final_test_loss"]["variable"]["mean"], tr["final_test_loss"]["constant"]["mean"]
+        out.append(("training: final test L_origin on Variable Search data at or below Constant's", v <= c, f"{v:.4f} vs {c:.4f}"))
+    return out
+
+
+def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path], json_path: str | Path | None = None,
+                     notes: str | Path | None = None) -> Path:
+    """``docs/results.md``: the command, the machine, the checks, the tables, the plots.
+
+    ``notes``: a hand-written discussion (Markdown) to include; by default ``results-notes.md``
+    beside ``path`` when it exists.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rel = {p.name: Path(p).resolve().relative_to(path.parent.resolve()) if Path(p).resolve().is_relative_to(path.parent.resolve()) else Path(p)
+           for p in plots}
+
+    def img(name: str, alt: str) -> list[str]:
+        return [f"![{alt}]({rel[name].as_posix()})", ""] if name in rel else []
+
+    m = results["machine"]
+    plan = results["plan"]
+    L = ["# Results: the paper's experiments in simulation", "",
+         "_Generated by `grasp-stabilizer experiment all`; do not edit by hand (the discussion comes from "
+         "`docs/results-notes.md`)._", "",
+         f"- Command: `{results.get('command') or 'grasp-stabilizer experiment ' + results['experiment']}`",
+         f"- Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; {m['platform']}; Python {m['python']}; "
+         + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v),
+         f"- Date: {m['date']}; wall time {results['wall_s'] / 60:.1f} min"
+         + (f"; services restarted: {results['restarts']}" if results.get("restarts") else ""),
+         f"- {plan['trials']} trial(s) per condition, seed {plan['seed']}; search {plan['search_episodes']} x {plan['episode_steps']} "
+         f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand."
+         + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else ""), ""]
+    L += ["## The paper's claims, checked", "", "| claim | holds here | figures |", "|---|---|---|"]
+    for claim, ok, figs in checks(results):
+        L.append(f"| {claim} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |")
+    L.append("")
+    if notes is None:
+        cand = path.parent / "results-notes.md"
+        notes = cand if cand.exists() else None
+    if notes is not None and Path(notes).exists():
+        L += [Path(notes).read_text().rstrip(), ""]
+    L += ["## Conditions", "",
+          "- `none`: feedforward only (the grasp posture, u = 0).",
+          "- `stabilizer`: the paper's optimiser, model trained on Variable Search data.",
+          "- `stabilizer-constant`: the same optimiser, model trained on Constant Search data.",
+          "- `reactive`: PI on the summed load cells towards their value in `s_keep`, one common tightening of every muscle (no model).",
+          "- `mppi`: MPPI over the Variable model and the same `L_opt`, with a like budget of candidate evaluations per step.",
+          "", "L_eval is the 2 s moving average; slide is along the handle (negative: towards the head); "
+          "'kept full run' counts trials in which the tool never left the hand; smoothness is mean |u[t+1] - u[t]|.", ""]
+    for name, res in results["experiments"].items():
+        tool = ", ".join(f"{k} = {v:g}" for k, v in res["tool"].items())
+        over = ", ".join(f"{k} = {v:g}" for k, v in res["tool_overrides"].items())
+        L += [f"## {name}", "", f"Task `{res['task']['name']}`, {res['task']['seconds']:g} s per trial; tool: {tool}"
+              + (f" (changed from the default: {over})" if over else "") + ".", ""]
+        models = ", ".join(f"{k} `{v.get('model_version', '-')}` (test L_origin {v['final_test_loss']:.4f})" if v.get("final_test_loss") is not None
+                           else f"{k}: {v.get('error', '-')}" for k, v in res["models"].items())
+        if models:
+            L += [f"Models: {models}.", ""]
+        L += condition_table(res) + [""]
+        failed = [(c, r) for c, rows in res["conditions"].items() for r in rows if r["error"]]
+        for c, r in failed:
+            L.append(f"- failed: `{c}` seed {r['seed']}: {r['error']}")
+        if failed:
+            L.append("")
+        if res["task"]["name"] == "broom":
+            L += ["Release times (s after the start; '-' kept the broom the whole run):", "",
+                  "| condition | " + " | ".join(f"trial {j + 1}" for j in range(len(next(iter(res["conditions"].values()))))) + " |",
+                  "|---|" + "---|" * len(next(iter(res["conditions"].values())))]
+            for c, rows in res["conditions"].items():
+                cells = ["failed" if r["error"] else "-" if r["released_at_s"] is None else f"{r['released_at_s']:.1f}" for r in rows]
+                L.append(f"| `{c}` | " + " | ".join(cells) + " |")
+            L.append("")
+            L += img(f"success_{name}.png", f"{name} success")
+        L += img(f"l_eval_{name}.png", f"{name} L_eval") + img(f"bars_{name}.png", f"{name} bars") + img(f"slide_{name}.png", f"{name} slide")
+    tr = results.get("training")
+    if tr:
+        L += ["## Training: test L_origin, Variable vs Constant Search data", "",
+              f"Hammer, {tr['epochs']} epochs, {len(tr['curves']['variable'])} seed(s) (search and initialisation).", "",
+              "| data | final test L_origin (mean ± sd) | seeds |", "|---|---|---|"]
+        for mode, v in tr["final_test_loss"].items():
+            L.append(f"| {mode} | {_ms(v, '.4f')} | {v['n'] if v else 0} |")
+        L += [""] + img("training.png", "training curves")
+    if results["experiments"]:
+        pairs = grip_pairs(results)
+        rho = spearman([p[3] for p in pairs], [p[2] for p in pairs])
+        L += ["## Does L_eval track the real grip?", "",
+              "The paper checks L_eval against the sound of the tool hitting; here the simulation's ground truth is at hand. "
+              f"Over {len(pairs)} held trials, the rank correlation between L_eval at the end and the tool's slide is "
+              + (f"**{rho:.2f}**." if rho is not None else "not defined (too few trials)."), ""]
+        L += img("l_eval_vs_slide.png", "L_eval against slide")
+    path.write_text("\n".join(L) + "\n")
+    return path

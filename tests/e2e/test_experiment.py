@@ -1,0 +1,99 @@
+"""The experiment harness end to end, as deployed (every service its own process): ``--quick``
+runs every task, tool variant and condition once, short, and writes the JSON, plots and page;
+a trial whose service dies is reported failed with the reason and the next trials still run.
+This checks the harness, not the science (docs/results.md has that)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+
+from shared.config import build_config
+from services.experiment import CONDITIONS, VARIANTS, make_plan, run_experiment
+
+FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_mm", "tool_rot_deg", "released_at_s",
+          "smoothness", "opt_median_ms", "opt_p99_ms", "error"}
+
+
+def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
+    out = tmp_path / "all.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "services.cli", "experiment", "all", "--quick", "--cache", str(tmp_path / "cache"),
+         "--json", str(out), "--plots", str(tmp_path / "plots"), "--doc", str(tmp_path / "results.md")],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert set(res["experiments"]) == {"hammer", "vacuum", "broom", *VARIANTS}
+    for name, ex in res["experiments"].items():
+        assert set(ex["conditions"]) == set(CONDITIONS)
+        assert {"mass_kg", "handle_radius_m", "handle_length_m", "friction", "speed"} <= set(ex["tool"])
+        for cond, rows in ex["conditions"].items():
+            assert len(rows) == 1 and set(rows[0]) == FIELDS, (name, cond)
+            assert rows[0]["error"] is None, (name, cond, rows[0]["error"])
+            assert rows[0]["l_eval_ma_0s"] is not None and rows[0]["l_eval_ma_60s"] is None  # 3 s trials
+            assert (rows[0]["opt_median_ms"] is None) == (cond == "none")
+    assert res["experiments"]["hammer-heavy"]["tool"]["mass_kg"] == 0.5
+    assert res["training"]["curves"]["variable"][0]["test_loss"] and res["training"]["curves"]["constant"][0]["test_loss"]
+    pngs = {p.name for p in (tmp_path / "plots").iterdir()}
+    assert {"l_eval_hammer.png", "bars_vacuum.png", "success_broom.png", "training.png", "l_eval_vs_slide.png"} <= pngs
+    page = (tmp_path / "results.md").read_text()
+    assert "## hammer-slick" in page and "](plots/training.png)" in page
+    err = " ".join(r.stderr.split())  # rich wraps long lines
+    # a fresh cache: Variable and Constant data and models made once per tool (5 tools); the
+    # training curves' first seed is the hammer's own pair, reused within the run
+    assert err.count("search 2 x 120 steps") == 10 and err.count("from the cache") == 2
+
+    # again: the models come from the cache, nothing is searched or trained twice
+    r2 = subprocess.run(
+        [sys.executable, "-m", "services.cli", "experiment", "hammer", "--quick", "--conditions", "none,stabilizer",
+         "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "h.json")],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    err2 = " ".join(r2.stderr.split())
+    assert "variable model" in err2 and err2.count("from the cache") == 1 and "search 2 x" not in err2
+    h = json.loads((tmp_path / "h.json").read_text())
+    assert set(h["conditions"]) == {"none", "stabilizer"} and h["task"]["name"] == "hammer"
+
+
+def test_bad_input_is_refused_before_anything_starts(tmp_path):
+    for args, msg in ((["experiment", "hamer"], "unknown experiment"), (["experiment", "hammer", "--trials", "0"], "--trials"),
+                      (["experiment", "hammer", "--conditions", "none,pid"], "unknown condition"),
+                      (["experiment", "hammer", "--tool-mass", "-2"], "mass_kg")):
+        r = subprocess.run([sys.executable, "-m", "services.cli", *args, "--cache", str(tmp_path / "c")],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
+        assert not (tmp_path / "c").exists()  # nothing was started or written
+
+
+def test_a_trial_whose_service_dies_is_reported_and_the_rest_run(tmp_path):
+    plan = make_plan("hammer", quick=True, conditions="none,stabilizer,reactive", seconds=8.0)
+
+    def kill_optimizer_mid_trial(h, run, cond, j):
+        if cond != "stabilizer":
+            return
+        # once the optimizer has commanded this trial, kill it: the trial must fail, saying why
+        p = h.launch.procs["optimizer"]
+        first = threading.Event()
+        sub = h.client.bus.subscribe("optimizer/stats", lambda _: first.set())
+
+        def kill():
+            if first.wait(60):
+                os.killpg(p.pid, signal.SIGKILL)
+            sub.undeclare()
+
+        threading.Thread(target=kill, daemon=True).start()
+
+    res = run_experiment(plan, build_config(), {}, tmp_path / "cache", log=lambda *_: None, before_trial=kill_optimizer_mid_trial)
+    rows = res["conditions"]
+    assert rows["none"][0]["error"] is None
+    err = rows["stabilizer"][0]["error"]
+    assert err is not None and "optimizer" in err and rows["stabilizer"][0]["l_eval_ma_0s"] is None
+    assert rows["reactive"][0]["error"] is None  # the optimizer was restarted and the next trial ran
+    assert rows["reactive"][0]["opt_median_ms"] is not None
+    assert res["restarts"] == {"optimizer": 1}

@@ -1,0 +1,124 @@
+"""The experiment harness's pure parts: the plan refuses bad input before anything runs, the cache
+key follows what a model depends on, the per-trial figures and their summary, the report."""
+
+import json
+
+import numpy as np
+import pytest
+
+from shared.config import build_config
+from services.experiment import (
+    CONDITIONS, ExperimentError, VARIANTS, cache_key, failed_row, make_plan, summarize, trial_row,
+)
+from services import experiment_report as report
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(experiment="hamer"), "unknown experiment 'hamer'"),
+    (dict(experiment="hammer", conditions="none,stabiliser"), "unknown condition.*'stabiliser'"),
+    (dict(experiment="hammer", conditions="none,none"), "named twice"),
+    (dict(experiment="hammer", trials=0), "--trials must be a whole number >= 1"),
+    (dict(experiment="hammer", trials=-3), "--trials"),
+    (dict(experiment="hammer", seconds=0.0), "--seconds"),
+    (dict(experiment="hammer", tool={"mass_kg": -1.0}), "mass_kg"),
+    (dict(experiment="vacuum", tool={"handle_radius_m": 0.5}), "handle_radius_m"),
+    (dict(experiment="broom", tool={"friction": 0.0}), "friction"),
+    (dict(experiment="hammer", tool={"speed": 50.0}), "speed"),
+    (dict(experiment="all", tool={"mass_kg": 0.5}), "tool overrides go with one task"),
+])
+def test_bad_input_is_refused_with_a_clear_message(kwargs, match):
+    with pytest.raises(ExperimentError, match=match):
+        make_plan(**kwargs)
+
+
+def test_plans():
+    p = make_plan("all")
+    assert [r.name for r in p.runs] == ["hammer", "vacuum", "broom", *VARIANTS]
+    assert p.training and p.trials == 5 and p.conditions == CONDITIONS
+    assert {r.name: r.seconds for r in p.runs}["vacuum"] == 70.0  # the paper's vacuuming length
+    assert all(len(r.tool) > 0 for r in p.runs[3:])  # the variants change the tool
+    h = make_plan("hammer", trials=2, seconds=20, conditions="none, mppi", tool={"mass_kg": 0.5, "speed": None})
+    assert h.runs[0].tool == {"mass_kg": 0.5} and h.conditions == ("none", "mppi") and not h.training
+    q = make_plan("all", trials=5, quick=True)
+    assert q.trials == 1 and q.quick and all(r.seconds <= 5 for r in q.runs) and q.training_seeds == 1
+    assert make_plan("training").runs == ()
+
+
+def test_cache_key_follows_what_the_model_depends_on():
+    cfg = build_config()
+    k = lambda **kw: cache_key(cfg, **{**dict(task="hammer", tool={}, mode="variable", search_seed=0, episodes=5,  # noqa: E731
+                                          episode_steps=180, train_seed=0, epochs=None), **kw})
+    assert k() == k()
+    assert k(tool={"mass_kg": 0.35}) == k()  # the default, spelled out, is the same tool
+    for change in (dict(tool={"mass_kg": 0.5}), dict(mode="constant"), dict(search_seed=1), dict(train_seed=1),
+                   dict(episodes=4), dict(epochs=30), dict(task="broom")):
+        assert k(**change) != k(), change
+    other = build_config(overrides=["model.hidden=[50,50]"])
+    assert cache_key(other, "hammer", {}, "variable", 0, 5, 180, 0, None) != k()
+
+
+def test_trial_row_and_summary():
+    rate = 5.0
+    le = np.linspace(0.0, 3.0, 16)
+    u = np.zeros((16, 4))
+    u[1::2] = 0.1  # alternating by 0.1 model units = 1 mm each step
+    row = trial_row(7, le, u, {"tool_slide_mm": -2.0, "tool_rot_deg": 3.0, "released_at_s": None}, [1.0, 2.0, 3.0], 3.0, rate)
+    assert row["seed"] == 7 and row["error"] is None
+    assert row["l_eval_ma_30s"] is None and row["l_eval_ma_60s"] is None  # a 3 s trial has no 30 s figure
+    assert row["l_eval_ma_0s"] == pytest.approx(0.0)
+    assert row["smoothness"] == pytest.approx(1.0)
+    assert row["opt_median_ms"] == 2.0 and row["opt_p99_ms"] == pytest.approx(2.98)
+    none = trial_row(8, le, u, {"tool_slide_mm": -4.0, "tool_rot_deg": 1.0, "released_at_s": 2.5}, [], 3.0, rate)
+    assert none["opt_median_ms"] is None
+    s = summarize({"a": [row, none, failed_row(9, "service optimizer went away")]}, 3.0)["a"]
+    assert s["trials"] == 3 and s["failed"] == 1 and s["held_full"] == 1 and s["released_at_s"] == [2.5]
+    assert s["tool_slide_mm"] == {"mean": -3.0, "std": 1.0, "n": 2}
+    json.dumps(s)  # plain JSON
+
+
+def _fake_results(tmp_path):
+    """A results object with the shape run_experiment returns (two conditions, hammer and broom)."""
+    rng = np.random.default_rng(0)
+
+    def task(name, seconds):
+        conds, series = {}, {}
+        for c, lvl in (("none", 8.0), ("stabilizer", 7.0)):
+            rows, ser = [], []
+            for j in range(3):
+                le = np.abs(rng.normal(lvl, 0.5, int(seconds * 5) + 1))
+                released = 20.0 + j if (name == "broom" and c == "none") else None
+                rows.append(trial_row(j, le, np.zeros((len(le), 4)), {"tool_slide_mm": -lvl, "tool_rot_deg": 1.0, "released_at_s": released},
+                                      [0.6] if c != "none" else [], seconds, 5.0))
+                ser.append({"l_eval_ma": le.tolist(), "tool_slide_mm": np.linspace(0, -lvl, len(le)).tolist()})
+            conds[c], series[c] = rows, ser
+        return {"task": {"name": name, "seconds": seconds, "rate_hz": 5.0}, "tool": {"mass_kg": 0.35}, "tool_overrides": {},
+                "conditions": conds, "summary": summarize(conds, seconds), "series": series, "models": {}}
+
+    curves = {m: [{"seed": 0, "train_loss": [0.1, 0.05], "test_loss": [0.1, v], "error": None}] for m, v in (("variable", 0.01), ("constant", 0.02))}
+    return {"experiment": "all", "command": "grasp-stabilizer experiment all", "wall_s": 60.0, "restarts": {},
+            "machine": {"cpu": "x", "cores": 2, "memory_gib": 1, "platform": "p", "python": "3", "versions": {}, "date": "d"},
+            "plan": {"trials": 3, "seed": 0, "search_episodes": 5, "episode_steps": 180},
+            "experiments": {"hammer": task("hammer", 60.0), "broom": task("broom", 60.0)},
+            "training": {"epochs": 2, "curves": curves, "final_test_loss": {"variable": {"mean": 0.01, "std": 0.0, "n": 1},
+                                                                              "constant": {"mean": 0.02, "std": 0.0, "n": 1}}}}
+
+
+def test_report_checks_plots_and_page(tmp_path):
+    res = _fake_results(tmp_path)
+    got = {c: ok for c, ok, _ in report.checks(res)}
+    assert got["hammer: stabilizer's mean L_eval at 60 s below none's"] is True
+    assert got["broom: the stabilizer keeps the broom the full run in more trials than none"] is True
+    assert got["training: final test L_origin on Variable Search data at or below Constant's"] is True
+    files = report.write_plots(res, tmp_path / "plots")
+    names = {f.name for f in files}
+    assert {"l_eval_hammer.png", "bars_hammer.png", "slide_hammer.png", "success_broom.png", "training.png", "l_eval_vs_slide.png"} <= names
+    assert all(f.stat().st_size > 5000 for f in files)
+    page = report.write_results_md(res, tmp_path / "results.md", files, tmp_path / "r.json").read_text()
+    assert "| `stabilizer` |" in page and "plots/l_eval_hammer.png" in page and "Release times" in page
+    assert "| hammer: stabilizer's mean L_eval at 60 s below none's | yes |" in page
+
+
+def test_spearman():
+    assert report.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert report.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert report.spearman([1, 2], [1, 2]) is None
