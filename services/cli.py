@@ -421,6 +421,25 @@ def _print_summary(run_name: str, res: dict[str, Any]) -> None:
     console.print(t)
 
 
+@app.command("report")
+def report_cmd(
+    json_path: Path = typer.Argument(..., help="The JSON an `experiment` run wrote."),
+    plots: Path = typer.Option(Path("docs/results"), "--plots", help="Folder for the PNG plots."),
+    doc: Path = typer.Option(Path("docs/results.md"), "--doc", help="The results page to write."),
+) -> None:
+    """Make the plots and the results page again from a saved experiment (no simulation)."""
+    from services.experiment_report import write_plots, write_results_md
+
+    try:
+        out = json.loads(json_path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        console.print(f"[red]error:[/red] cannot read {json_path}: {err}")
+        raise typer.Exit(2) from None
+    files = write_plots(out, plots)
+    write_results_md(out, doc, files, json_path)
+    console.print(f"wrote {doc} and {len(files)} plots in {plots}")
+
+
 @app.command("plot-recording")
 def plot_recording_cmd(
     recording: Path = typer.Argument(..., help="A .rrd recording (e.g. runs/demo-<time>/demo.rrd)."),

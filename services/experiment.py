@@ -242,7 +242,7 @@ class Harness:
     log: Callable[[str], None] = print
     fresh: bool = False
     before_trial: Callable[["Harness", str, str, int], None] | None = None  # (self, run name, condition, trial): a test hook
-    timings: dict[str, float] = field(default_factory=dict)
+    made: set[str] = field(default_factory=set)  # cache keys made by this run
 
     def revive(self) -> None:
         """Restart whatever service died (a failed trial must not take the next ones with it)."""
@@ -256,7 +256,8 @@ class Harness:
         from shared.msgs import ModelQuery
 
         k = cache_key(self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs)
-        hit = None if self.fresh else self.cache.get(k)
+        # --fresh ignores what earlier runs made, not what this run made a moment ago
+        hit = self.cache.get(k) if (not self.fresh or k in self.made) else None
         if hit is not None:
             try:
                 rep = self.client.bus.query("model/get", ModelQuery(version=hit["model_version"]), timeout_s=30.0)
@@ -285,6 +286,7 @@ class Harness:
         entry = {"model_version": version, "datasets": ids, "mode": mode, "task": run.task, "tool": run.tool,
                  "search_seed": search_seed, "train_seed": train_seed, **curves, "search_s": t_search, "train_s": t_train}
         self.cache.put(k, entry)
+        self.made.add(k)
         self.log(f"{run.name}: {mode} search {plan.search_episodes} x {plan.episode_steps} steps in {t_search:.1f} s, "
                  f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})")
         return entry

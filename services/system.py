@@ -96,11 +96,17 @@ def launch(
     log_dir: str | Path | None = None,
     per_service: dict[str, dict[str, Any]] | None = None,
     router_endpoint: str | None = None,
+    router_args: list[str] | None = None,
+    env_of: dict[str, dict[str, str]] | None = None,
+    prefix_of: dict[str, list[str]] | None = None,
 ) -> Launch:
     """Start ``services`` as their own processes on loopback.
 
     ``topology="peer"``: every process listens on its own free port and connects to all the others
     (peers do not relay for each other). ``"router"``: a router process, every service a client.
+    ``router_args``: more arguments for the router (e.g. ``--config deploy/zenoh/router.json5``);
+    ``env_of``: extra environment per process (a password); ``prefix_of``: a command to run a
+    process under (e.g. ``ip netns exec robot``).
     """
     base = dict(base or {})
     out = Launch()
@@ -113,8 +119,10 @@ def launch(
     def spawn(name: str, argv: list[str]) -> None:
         out.argv[name] = argv
         stdout = open(log_path / f"{name}.log", "a") if log_path else subprocess.DEVNULL
+        full = [*(prefix_of or {}).get(name, []), *argv]
         # a new session per process: its group can be signalled without touching ours
-        out.procs[name] = subprocess.Popen(argv, stdout=stdout, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        out.procs[name] = subprocess.Popen(full, stdout=stdout, stderr=subprocess.STDOUT, env={**env, **(env_of or {}).get(name, {})},
+                                           start_new_session=True)
 
     def sets(over: dict[str, Any]) -> list[str]:
         args: list[str] = []
@@ -125,7 +133,7 @@ def launch(
     out._spawn = spawn
     if topology == "router":
         ep = router_endpoint or f"tcp/127.0.0.1:{free_port()}"
-        spawn("router", [sys.executable, "-m", "shared.router", "--listen", ep])
+        spawn("router", [sys.executable, "-m", "shared.router", "--listen", ep, *(router_args or [])])
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
     else:

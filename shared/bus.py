@@ -70,6 +70,93 @@ class _Base:
                 log.exception("callback on %s raised; further errors are only counted", name)
 
 
+def zenoh_config(cfg: BusConfig) -> Any:
+    """The Zenoh config of a session: ``cfg.zenoh_config`` (a JSON5 file) first, then every field of
+    ``cfg`` over it; the password from the environment variable ``cfg.password_env``."""
+    import os
+
+    import zenoh
+
+    if cfg.zenoh_config:
+        try:
+            conf = zenoh.Config.from_file(cfg.zenoh_config)
+        except Exception as err:
+            raise BusError(f"cannot read the zenoh config {cfg.zenoh_config}: {err}") from None
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.mode == "client":
+        conf.insert_json5("connect/timeout_ms", json.dumps(cfg.connect_timeout_ms))
+    if cfg.user:
+        password = os.environ.get(cfg.password_env)
+        if not password:
+            raise BusError(f"bus.user is {cfg.user!r} but the environment variable {cfg.password_env} holding its password is not set")
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(cfg.user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return conf
+
+
+class RouterUnreachable(BusError):
+    """No router answered at any connect endpoint (worth retrying: it may be starting)."""
+
+
+def _tcp_reachable(endpoint: str, timeout_s: float = 1.0) -> bool | None:
+    """Whether a TCP (or TLS) connect to ``endpoint`` succeeds; None for other transports."""
+    import socket
+
+    proto, _, addr = endpoint.partition("/")
+    if proto not in ("tcp", "tls") or ":" not in addr:
+        return None
+    host, _, port = addr.split("#")[0].rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+def describe_open_failure(cfg: BusConfig, err: Exception) -> BusError:
+    """Say why a session would not open: the router unreachable (retry), or reachable but refusing
+    us (wrong or missing credentials: retrying will not help) - zenoh reports both the same way."""
+    where = f"({cfg.mode}, connect={list(cfg.connect)})"
+    if cfg.mode != "client" or not cfg.connect:
+        return BusError(f"cannot open the zenoh session {where}: {err}")
+    reach = [_tcp_reachable(ep) for ep in cfg.connect]
+    if any(r is True for r in reach):
+        who = f"user {cfg.user!r}" if cfg.user else "no credentials (bus.user is empty)"
+        return BusError(f"the router at {', '.join(cfg.connect)} is reachable but refused the session: wrong or missing "
+                        f"credentials ({who}), or a TLS/transport mismatch - retrying will not help")
+    return RouterUnreachable(f"no router reachable at {', '.join(cfg.connect)} {where}")
+
+
+def open_bus(cfg: BusConfig, log_fn: Callable[[str], None] | None = None,
+             on_drop: Callable[[str, str, str], None] | None = None, stop: threading.Event | None = None) -> "ZenohBus":
+    """Open a :class:`ZenohBus`, retrying an unreachable router with exponential backoff (0.5 s
+    doubling to 8 s) for ``cfg.open_retry_s``; any other failure is raised at once. ``stop`` (a
+    shutdown signal) ends the waiting."""
+    deadline = time.monotonic() + cfg.open_retry_s
+    wait, attempt = 0.5, 1
+    while True:
+        try:
+            return ZenohBus(cfg, on_drop)
+        except RouterUnreachable as err:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise BusError(f"{err}; gave up after {attempt} attempt(s) over {cfg.open_retry_s:g} s (bus.open_retry_s)") from None
+            pause = min(wait, left)
+            (log_fn or log.warning)(f"{err}; retrying in {pause:.1f} s (attempt {attempt + 1})")
+            if stop is not None and stop.wait(pause):
+                raise BusError(f"{err}; stopped while waiting for it") from None
+            if stop is None:
+                time.sleep(pause)
+            wait, attempt = min(wait * 2, 8.0), attempt + 1
+
+
 class ZenohBus(_Base):
     """The bus over a Zenoh session opened from :class:`shared.config.BusConfig`."""
 
@@ -78,19 +165,11 @@ class ZenohBus(_Base):
 
         super().__init__(cfg.prefix, on_drop)
         self._z = zenoh
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps(cfg.mode))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-        if cfg.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-        if cfg.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-        if cfg.mode == "client":
-            conf.insert_json5("connect/timeout_ms", json.dumps(cfg.connect_timeout_ms))
+        conf = zenoh_config(cfg)
         try:
             self.session = zenoh.open(conf)
         except Exception as err:
-            raise BusError(f"cannot open the zenoh session ({cfg.mode}, connect={list(cfg.connect)}): {err}") from None
+            raise describe_open_failure(cfg, err) from None
         self._decl: list[Any] = []
         self._pubs: dict[str, Any] = {}
         self._closed = False

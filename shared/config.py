@@ -140,6 +140,8 @@ class StabilizerConfig(_Section):
         "never changed by the optimiser: u_opt[t] went out the step before (paper §III-E).",
     )
     dtype: Literal["float32", "float64"] = Field("float32", description="Arithmetic of the fast optimiser.")
+    device: str = Field("auto", min_length=1, description="'auto' (a CUDA GPU when torch sees one, else the numpy core), "
+                        "'numpy' (the fast single-thread CPU core), or a torch device ('cuda', 'cuda:1', 'cpu').")
 
     @model_validator(mode="after")
     def _some_candidates(self) -> "StabilizerConfig":
@@ -179,6 +181,10 @@ class BusConfig(_Section):
     multicast_scouting: bool = Field(False, description="Zenoh multicast discovery; off so tests and demos stay on loopback.")
     hand_id: str = Field("hand0", min_length=1, pattern=r"^[A-Za-z0-9_-]+$", description="Which hand: keys live under grasp/<hand_id>/.")
     connect_timeout_ms: int = Field(5000, ge=0, description="How long a client waits for its router at open.")
+    open_retry_s: float = Field(30.0, ge=0, description="A router that cannot be reached at start is retried with backoff for this long, s (0: fail at once).")
+    zenoh_config: str = Field("", description="A Zenoh JSON5 config file applied first (TLS, anything not set here); the fields above override it.")
+    user: str = Field("", description="Zenoh user/password authentication: the user name (empty: none).")
+    password_env: str = Field("GRASP_ZENOH_PASSWORD", pattern=r"^[A-Z_][A-Z0-9_]*$", description="Environment variable holding the password (never the config file).")
 
     @property
     def prefix(self) -> str:

@@ -1,4 +1,7 @@
-"""A Zenoh router as a process (there is no zenohd on PyPI): ``python -m shared.router --listen tcp/127.0.0.1:7447``.
+"""A Zenoh router as a process (there is no zenohd on PyPI):
+``python -m shared.router --listen tcp/127.0.0.1:7447`` or, as deployed,
+``python -m shared.router --config deploy/zenoh/router.json5`` (authentication, access control,
+TLS: the same file the ``eclipse/zenoh`` container reads).
 
 Services in client mode connect to it; it relays between them and across machines."""
 
@@ -7,26 +10,53 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 import threading
+
+
+def router_config(config: str | None, listen: list[str], multicast: bool, sets: list[str]):  # type: ignore[no-untyped-def]
+    """The router's zenoh config: the file, then ``--listen`` and ``--set key=json5`` over it."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(config) if config else zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    if not config or multicast:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if listen or not config:
+        conf.insert_json5("listen/endpoints", json.dumps(listen or ["tcp/127.0.0.1:7447"]))
+    for item in sets:
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set wants key=json5, got {item!r}")
+        conf.insert_json5(k.strip(), v)
+    return conf
 
 
 def main(argv: list[str] | None = None) -> None:
     import zenoh
 
     ap = argparse.ArgumentParser(description="A Zenoh router for grasp-stabilizer")
-    ap.add_argument("--listen", action="append", default=[], help="endpoint, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    ap.add_argument("--config", default=None, help="zenoh JSON5 config file (e.g. deploy/zenoh/router.json5)")
+    ap.add_argument("--listen", action="append", default=[], help="endpoint, e.g. tcp/0.0.0.0:7447 (repeatable; overrides the file's)")
     ap.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+    ap.add_argument("--set", action="append", default=[], help="override a config key, e.g. transport/auth/usrpwd/dictionary_file='\"users.txt\"'")
     args = ap.parse_args(argv)
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast)))
-    conf.insert_json5("listen/endpoints", json.dumps(args.listen or ["tcp/127.0.0.1:7447"]))
+    try:
+        conf = router_config(args.config, args.listen, args.multicast, args.set)
+    except Exception as err:  # a bad file or key: one line, not a traceback
+        print(f"router: error: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    session = zenoh.open(conf)
     try:
-        print(f"router up on {', '.join(args.listen or ['tcp/127.0.0.1:7447'])}", flush=True)
+        session = zenoh.open(conf)
+    except Exception as err:
+        print(f"router: error: cannot start: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
+    try:
+        eps = json.loads(conf.get_json("listen/endpoints"))
+        print(f"router up on {', '.join(eps) if isinstance(eps, list) else eps}", flush=True)
         stop.wait()
     finally:
         session.close()

@@ -16,7 +16,7 @@ import sys
 import threading
 from typing import Callable
 
-from shared.bus import BusError, ZenohBus
+from shared.bus import BusError, ZenohBus, open_bus
 from shared.config import Config, ConfigError, load_config
 
 StartFn = Callable[[ZenohBus, Config, threading.Event], Callable[[], None]]
@@ -40,7 +40,7 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        bus = ZenohBus(cfg.bus)
+        bus = open_bus(cfg.bus, log_fn=lambda m: print(f"{name}: {m}", file=sys.stderr, flush=True), stop=stop)
     except BusError as err:
         print(f"{name}: error: {err}", file=sys.stderr, flush=True)
         raise SystemExit(1) from None

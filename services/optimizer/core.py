@@ -192,7 +192,13 @@ class GraspStabilizer:
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.dtype = np.dtype(sc.dtype)
         n_init = sc.c_const + sc.c_opt
-        self.objective = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max(n_init, sc.c_batch))
+        from services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+
+        self.device = resolve_device(sc.device)
+        if self.device == "numpy":
+            self.objective: Any = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max(n_init, sc.c_batch))
+        else:  # the same objective on a torch device (a GPU): the algorithm below is unchanged
+            self.objective = TorchLOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max(n_init, sc.c_batch), self.device)
         self._gammas = np.linspace(0.0, sc.gamma_max, sc.c_batch).astype(self.dtype)[:, None]
         self._const_levels = np.linspace(self.u_min, self.u_max, sc.c_const)
         self._U0 = np.empty((n_init, self.T * self.m), self.dtype)

@@ -1,0 +1,31 @@
+#!/bin/sh
+# Make the secrets of a deployment (never committed): one random password per Zenoh user, the
+# router's user dictionary, and a CA plus a router certificate for TLS between machines.
+#   deploy/make-secrets.sh [ROUTER_HOSTNAME ...]     (default: router localhost)
+# Writes deploy/secrets/{users.txt,ca.crt,ca.key,router.crt,router.key} and .env (the passwords,
+# read by docker compose). Run it again to rotate everything.
+set -eu
+here=$(cd "$(dirname "$0")" && pwd)
+out="$here/secrets"
+env_file="$here/../.env"
+mkdir -p "$out"
+umask 077
+: > "$out/users.txt"
+printf "COMPOSE_PROJECT_NAME=grasp-stabilizer\nCOMPOSE_PROFILES=cpu\n" > "$env_file"  # cpu by default; COMPOSE_PROFILES=gpu in the shell wins
+for user in hand_io sim_hand bridge search_collector trainer optimizer operator; do
+  pw=$(openssl rand -hex 16)
+  echo "$user:$pw" >> "$out/users.txt"
+  echo "GS_PW_$(echo "$user" | tr a-z A-Z)=$pw" >> "$env_file"
+done
+[ $# -gt 0 ] || set -- router localhost
+san=""
+for h in "$@"; do san="${san:+$san,}DNS:$h"; done
+openssl req -x509 -newkey rsa:2048 -nodes -days 825 -subj "/CN=grasp-stabilizer CA" \
+  -keyout "$out/ca.key" -out "$out/ca.crt" 2>/dev/null
+openssl req -newkey rsa:2048 -nodes -subj "/CN=$1" -keyout "$out/router.key" -out "$out/router.csr" 2>/dev/null
+printf "subjectAltName=%s,IP:127.0.0.1\n" "$san" > "$out/router.ext"
+openssl x509 -req -in "$out/router.csr" -CA "$out/ca.crt" -CAkey "$out/ca.key" -CAcreateserial -days 825 \
+  -extfile "$out/router.ext" -out "$out/router.crt" 2>/dev/null
+rm -f "$out/router.csr" "$out/router.ext" "$out/ca.srl"
+chmod 644 "$out/ca.crt" "$out/router.crt" "$out/users.txt" "$out/router.key"  # read by the containers' users
+echo "secrets in $out, passwords in $env_file (router certificate for: $*)"

@@ -1,0 +1,128 @@
+# grasp-stabilizer on one machine, or split between a robot and a compute box.
+#
+#   deploy/make-secrets.sh                       # once: passwords (.env), users, TLS certificates
+#   docker compose up -d                         # everything here: router, the five services (CPU)
+#   COMPOSE_PROFILES=gpu docker compose up -d    # ... with trainer and optimizer on an NVIDIA GPU
+#   docker compose --profile viewer up -d        # ... and a Rerun viewer on :9876 / :9090
+#
+# Robot side only (router, hand_io; a real hand's bridge joins as user "bridge"):
+#   docker compose up -d router hand_io
+# Compute side only, against the robot's router (TLS across machines):
+#   GS_ROUTER=tls/robot.local:7448 docker compose up -d --no-deps trainer optimizer search_collector
+#
+# Every service is a client of the router with an explicit endpoint (no multicast across
+# containers), authenticates as its own user, and the router's access control lets only hand_io
+# publish the hand state and only the controllers publish commands (deploy/zenoh/router.json5).
+
+x-service: &service
+  restart: unless-stopped
+  volumes:
+    - grasp-data:/data
+    - ./deploy/secrets/ca.crt:/etc/grasp/secrets/ca.crt:ro
+  environment: &env
+    PYTHONUNBUFFERED: "1"
+  healthcheck: &health
+    interval: 10s
+    timeout: 8s
+    retries: 3
+    start_period: 30s
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2  # the eclipse-zenoh version of pyproject.toml
+    restart: unless-stopped
+    command: ["-c", "/etc/zenoh/router.json5"]
+    ports:
+      - "7447:7447"  # tcp, this machine
+      - "7448:7448"  # tls, between machines
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - ./deploy/secrets:/etc/zenoh/secrets:ro
+
+  hand_io:
+    <<: *service
+    image: grasp-stabilizer-robot:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: robot }
+    command: ["python", "-m", "services.hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_HAND_IO:?run deploy/make-secrets.sh first}" }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""] }
+    depends_on: [router]
+
+  sim_hand:
+    <<: *service
+    image: grasp-stabilizer-sim:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: sim }
+    command: ["python", "-m", "services.sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SIM_HAND:?run deploy/make-secrets.sh first}" }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""] }
+    depends_on: [router]
+
+  search_collector:
+    <<: *service
+    image: grasp-stabilizer-compute:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
+    command: ["python", "-m", "services.search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SEARCH_COLLECTOR:?run deploy/make-secrets.sh first}" }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""] }
+    depends_on: [router]
+
+  trainer:
+    <<: *service
+    image: grasp-stabilizer-compute:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
+    profiles: ["cpu"]
+    command: ["python", "-m", "services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
+    depends_on: [router]
+
+  optimizer:
+    <<: *service
+    image: grasp-stabilizer-compute:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
+    profiles: ["cpu"]
+    command: ["python", "-m", "services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
+    depends_on: [router]
+
+  # the same two on an NVIDIA GPU (COMPOSE_PROFILES=gpu instead of the default cpu)
+  trainer-gpu:
+    <<: *service
+    image: grasp-stabilizer-compute-cuda:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { TORCH_INDEX: "https://download.pytorch.org/whl/cu124" } }
+    profiles: ["gpu"]
+    command: ["python", "-m", "services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "train.device=\"cuda\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
+    deploy: &gpu
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    depends_on: [router]
+
+  optimizer-gpu:
+    <<: *service
+    image: grasp-stabilizer-compute-cuda:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { TORCH_INDEX: "https://download.pytorch.org/whl/cu124" } }
+    profiles: ["gpu"]
+    command: ["python", "-m", "services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "stabilizer.device=\"cuda\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
+    deploy: *gpu
+    depends_on: [router]
+
+  viewer:
+    image: grasp-stabilizer-compute:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
+    profiles: ["viewer"]
+    # the Rerun server: services stream to rerun+http://viewer:9876/proxy (monitor.sink=grpc),
+    # a browser or a desktop viewer connects to it
+    command: ["python", "-m", "rerun", "--serve-web", "--web-viewer-port", "9090", "--port", "9876"]
+    ports: ["9876:9876", "9090:9090"]
+
+volumes:
+  grasp-data: {}

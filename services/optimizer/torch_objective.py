@@ -1,0 +1,126 @@
+"""``L_opt`` and its input gradient in torch, on any torch device (a CUDA GPU on the compute box).
+
+The same objective as :class:`services.optimizer.core.LOptObjective` and the same interface
+(``begin_step``, ``evaluate``, ``gradient``), so :class:`GraspStabilizer` runs its unchanged
+algorithm with the network on the GPU: candidates are built on the host (they are tiny), each
+batch goes to the device once, and the gradient is the same analytic backward pass through the
+folded tanh layers. At the paper's sizes (26 candidates, a 61-100-100-100-130 network) the numpy
+core on one CPU thread is faster than a round trip to a GPU; the GPU pays off for larger batches
+and networks, and when the CPU is needed for other things.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.predictive_model import FoldedNetwork
+from services.optimizer.core import _check_vector
+
+
+@lru_cache(maxsize=None)
+def resolve_device(device: str) -> str:
+    """``auto``: ``cuda`` when torch sees a GPU, else ``numpy`` (the fast CPU core); ``numpy`` as
+    is; any other string must be a torch device that exists."""
+    if device == "numpy":
+        return device
+    try:
+        import torch
+    except ImportError:
+        if device == "auto":
+            return "numpy"
+        raise ValueError(f"stabilizer.device={device!r} needs torch, which is not installed") from None
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "numpy"
+    try:
+        dev = torch.device(device)
+    except RuntimeError as err:
+        raise ValueError(f"stabilizer.device={device!r} is not a torch device: {err}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"stabilizer.device={device!r} but torch sees no CUDA device (use 'auto' to fall back to the CPU)")
+    return str(dev)
+
+
+class TorchLOptObjective:
+    """:class:`LOptObjective` on a torch device (see the module doc)."""
+
+    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, device: str):
+        import torch
+
+        self.torch = torch
+        h = net.header
+        self.net = net
+        self.device = torch.device(device)
+        self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
+        self.c_loss = float(c_loss)
+        self.dtype = net.A_u.dtype
+        tdt = torch.float32 if self.dtype == np.float32 else torch.float64
+        self.tdt = tdt
+        on = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=tdt, device=self.device)  # noqa: E731
+        self.A_si, self.A_u, self.c_first = on(net.A_si), on(net.A_u), on(net.c_first)
+        self.hidden = [(on(a), on(c)) for a, c in zip(net.hidden_AT, net.hidden_c)]
+        self.out_AT = on(net.out_AT / np.sqrt(self.T))
+        n_u = self.T * self.m
+        D = np.zeros(((self.T - 1) * self.m, n_u))
+        for k in range((self.T - 1) * self.m):
+            D[k, k], D[k, k + self.m] = 1.0, -1.0
+        self.Q = on(c_min * np.eye(n_u) + c_adj * D.T @ D)
+        self._c1: Any = None
+        self._out_c: Any = None
+        self._acts: list[Any] = []
+        self._d: Any = None
+        self._uq: Any = None
+        self._B = 0
+        self.n_forward_rows = 0
+        self.n_backward = 0
+
+    def begin_step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> NDArray[np.float64]:
+        h = self.net.header
+        s_t = _check_vector("s_t", s_t, h.contact_dim)
+        i_t = _check_vector("i_t", i_t, h.control_dim)
+        s_keep = _check_vector("s_keep", s_keep, h.contact_dim)
+        u = np.clip(_check_vector("u_sent", u_sent, self.m), u_min, u_max)
+        self.n_forward_rows = self.n_backward = 0
+        torch = self.torch
+        si = torch.as_tensor(np.concatenate([s_t, i_t]), dtype=self.tdt, device=self.device)
+        self._c1 = si @ self.A_si + self.c_first
+        keep = torch.as_tensor(np.tile(s_keep, self.T), dtype=self.tdt, device=self.device)
+        self._out_c = (torch.as_tensor(self.net.out_c, dtype=self.tdt, device=self.device) - keep) / float(np.sqrt(self.T))
+        return u
+
+    def evaluate(self, U: NDArray[Any]) -> NDArray[Any]:
+        torch = self.torch
+        Ut = torch.as_tensor(np.ascontiguousarray(U), dtype=self.tdt, device=self.device)
+        t = torch.tanh(Ut @ self.A_u + self._c1)
+        acts = [t]
+        for A, c in self.hidden:
+            t = torch.tanh(t @ A + c)
+            acts.append(t)
+        d = t @ self.out_AT + self._out_c
+        neg = torch.clamp(d, max=0.0)
+        uq = Ut @ self.Q
+        loss = (d * d).sum(1) + (self.c_loss - 1.0) * (neg * neg).sum(1) + (uq * Ut).sum(1)
+        self._acts, self._d, self._uq, self._B = acts, d, uq, U.shape[0]
+        self.n_forward_rows += U.shape[0]
+        return loss.cpu().numpy().astype(self.dtype)
+
+    def gradient(self, b: int) -> NDArray[Any]:
+        assert 0 <= b < self._B
+        d = self._d[b]
+        delta = d + (self.c_loss - 1.0) * self.torch.clamp(d, max=0.0)
+        g_t = self.out_AT @ delta
+        for k in range(len(self.hidden), -1, -1):
+            tk = self._acts[k][b]
+            g_a = g_t - (g_t * tk) * tk
+            g_t = (self.hidden[k - 1][0] if k > 0 else self.A_u) @ g_a
+        g = 2.0 * (g_t + self._uq[b])
+        self.n_backward += 1
+        return g.cpu().numpy().astype(self.dtype)
+
+    def flops_per_row(self) -> int:
+        n = self.net
+        mats = [n.A_u, *n.hidden_AT, n.out_AT, np.empty(tuple(self.Q.shape))]
+        return int(sum(2 * a.shape[0] * a.shape[1] for a in mats))

@@ -1,0 +1,136 @@
+"""The deployment files: docker-compose.yml checked by a real parser of the compose format
+(docker-compose 1.29, which `make test` installs; there is no Docker engine here), every service it
+runs is a real entry point with a valid config, the images' extras fit each side, and the Zenoh
+configs load."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import importlib.util
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from shared.config import load_config
+
+ROOT = Path(__file__).resolve().parents[2]
+SECRETS = {f"GS_PW_{u}": "x" for u in ("HAND_IO", "SIM_HAND", "SEARCH_COLLECTOR", "TRAINER", "OPTIMIZER")}
+
+
+def _compose() -> list[str]:
+    exe = os.environ.get("GS_COMPOSE") or str(ROOT / ".venv-compose/bin/docker-compose")
+    if Path(exe).exists():
+        return [exe]
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    pytest.skip("no compose parser: run `make test` (it installs docker-compose 1.29 into .venv-compose)")
+
+
+def _config(profiles: str = "cpu", env: dict[str, str] | None = None) -> dict:
+    exe = _compose()
+    e = {**{k: v for k, v in os.environ.items() if not k.startswith(("GS_PW_", "COMPOSE_"))}, **SECRETS, "COMPOSE_PROFILES": profiles, **(env or {})}
+    r = subprocess.run([*exe, "-f", str(ROOT / "docker-compose.yml"), "--project-directory", str(ROOT), "config"],
+                       capture_output=True, text=True, env=e, timeout=120)
+    assert r.returncode == 0, r.stderr
+    py = Path(exe[0]).with_name("python")
+    if not py.exists():
+        pytest.skip("the compose parser's python is needed to read its output")
+    out = subprocess.run([str(py), "-c", "import sys, json, yaml; print(json.dumps(yaml.safe_load(sys.stdin)))"],
+                         input=r.stdout, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def test_compose_file_is_valid_and_has_every_service():
+    cfg = _config()
+    names = set(cfg["services"])
+    assert {"router", "hand_io", "sim_hand", "search_collector", "trainer", "optimizer"} <= names
+    assert cfg["services"]["router"]["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
+    svc = cfg["services"]
+    # the CPU pair runs by default (.env: COMPOSE_PROFILES=cpu), the GPU pair instead with gpu
+    assert svc["trainer"]["profiles"] == ["cpu"] and svc["optimizer"]["profiles"] == ["cpu"]
+    for name in ("trainer-gpu", "optimizer-gpu"):
+        assert svc[name]["profiles"] == ["gpu"]
+        dev = svc[name]["deploy"]["resources"]["reservations"]["devices"][0]
+        assert dev["driver"] == "nvidia" and "gpu" in dev["capabilities"]
+    assert svc["viewer"]["profiles"] == ["viewer"]
+    always = {n for n, s in svc.items() if not s.get("profiles")}
+    assert always == {"router", "hand_io", "sim_hand", "search_collector"}
+
+
+def test_compose_refuses_to_run_without_secrets():
+    exe = _compose()
+    e = {k: v for k, v in os.environ.items() if not k.startswith("GS_PW_")}
+    r = subprocess.run([*exe, "-f", str(ROOT / "docker-compose.yml"), "--project-directory", str(ROOT), "config"],
+                       capture_output=True, text=True, env=e, timeout=120)
+    assert r.returncode != 0 and "make-secrets" in r.stderr
+
+
+def _entry(argv: list[str]) -> tuple[str, Config]:  # type: ignore[name-defined]  # noqa: F821
+    """``python -m <module> [--config F] [--set k=v ...]`` -> (module, the config it would run with)."""
+    assert argv[:2] == ["python", "-m"], argv
+    module, rest = argv[2], argv[3:]
+    path, sets = None, []
+    while rest:
+        flag, value, rest = rest[0], rest[1], rest[2:]
+        if flag == "--config":
+            assert value.startswith("/app/"), value  # the image's copy of this repository
+            path = ROOT / value.removeprefix("/app/")
+            assert path.exists(), path
+        elif flag == "--set":
+            sets.append(value)
+        else:
+            raise AssertionError(f"unexpected argument {flag}")
+    return module, load_config(path, sets)
+
+
+def test_every_service_is_an_entry_point_with_a_valid_config():
+    for profiles in ("cpu", "gpu"):
+        for name, svc in _config(profiles)["services"].items():
+            if name in ("router", "viewer"):
+                continue
+            module, cfg = _entry(svc["command"])
+            # `python -m services.<name>` runs services/<name>/__main__.py, which calls node.main
+            assert importlib.util.find_spec(f"{module}.__main__") is not None, f"{module} has no __main__"
+            assert "node import main" in Path(importlib.util.find_spec(f"{module}.__main__").origin).read_text()
+            assert callable(importlib.import_module(f"{module}.node").main)
+            assert module == f"services.{name.removesuffix('-gpu')}"
+            assert cfg.bus.mode == "client" and cfg.bus.connect == ("tcp/router:7447",) and not cfg.bus.multicast_scouting
+            assert cfg.bus.user == name.removesuffix("-gpu")  # its own credentials
+            assert svc["environment"]["GRASP_ZENOH_PASSWORD"] == "x"
+            health = svc["healthcheck"]["test"]
+            assert health[:4] == ["CMD", "python", "-m", "shared.health"] and health[4] == cfg.bus.user
+            h_module, h_cfg = _entry(health[1:4] + health[5:])
+            assert h_module == "shared.health" and callable(importlib.import_module(h_module).main) and h_cfg.bus == cfg.bus
+            assert any(v.endswith(":/data:rw") or v.endswith(":/data") for v in svc["volumes"])
+
+
+def test_the_router_endpoint_can_point_elsewhere():
+    svc = _config(env={"GS_ROUTER": "tls/robot.local:7448"})["services"]["optimizer"]
+    _, cfg = _entry(svc["command"])
+    assert cfg.bus.connect == ("tls/robot.local:7448",)
+
+
+def test_images_fit_their_side():
+    text = (ROOT / "deploy/Dockerfile").read_text()
+    stages = dict(re.findall(r"FROM \S+ AS (\w+)\n(.*?)(?=\nFROM |\Z)", text, re.S))
+    assert re.search(r"pip install \.\n", stages["robot"]), "the robot image installs the base dependencies only"
+    assert "torch" not in stages["robot"] and "[" not in stages["robot"].split("pip install", 1)[1].split("\n")[0]
+    assert "sim" in stages["sim"] and "ml" in stages["compute"]
+    targets = {n: s["build"]["target"] for n, s in _config()["services"].items() if "build" in s}
+    assert targets["hand_io"] == "robot" and targets["sim_hand"] == "sim"
+    assert all(t == "compute" for n, t in targets.items() if n not in ("hand_io", "sim_hand"))
+
+
+def test_zenoh_configs_load():
+    import zenoh
+
+    for f in ("router.json5", "client.json5"):
+        zenoh.Config.from_file(str(ROOT / "deploy/zenoh" / f))
+    router = (ROOT / "deploy/zenoh/router.json5").read_text()
+    assert 'default_permission: "deny"' in router and "usrpwd" in router and "tls/0.0.0.0:7448" in router

@@ -1,0 +1,59 @@
+"""The optimiser on a torch device: the same objective, gradient and choices as the numpy core
+(checked on torch's CPU device here; the compute box runs the same code on CUDA)."""
+
+import numpy as np
+import pytest
+
+from shared.config import build_config
+from shared.predictive_model import ModelHeader
+from shared.torch_model import fold
+from services.optimizer.core import GraspStabilizer, LOptObjective
+from services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+from tests.conftest import random_model
+
+pytest.importorskip("torch")
+
+
+def _net(cfg, dtype):
+    return fold(random_model(cfg), ModelHeader.from_config(cfg), dtype)
+
+
+def test_same_losses_and_gradients_as_the_numpy_core():
+    cfg = build_config()
+    net = _net(cfg, "float64")
+    rng = np.random.default_rng(1)
+    s, i, keep = rng.uniform(0.2, 1.5, 13), rng.uniform(5, 12, 8), rng.uniform(0.2, 1.5, 13)
+    U = rng.uniform(-0.5, 2.0, (26, 40))
+    a, b = LOptObjective(net, 10, 0.1, 0.1, 26), TorchLOptObjective(net, 10, 0.1, 0.1, 26, "cpu")
+    for obj in (a, b):
+        obj.begin_step(s, i, keep, np.zeros(4), -0.5, 2.0)
+    np.testing.assert_allclose(b.evaluate(U), a.evaluate(U), rtol=1e-10, atol=1e-10)
+    for k in (0, 7, 25):
+        np.testing.assert_allclose(b.gradient(k), a.gradient(k), rtol=1e-9, atol=1e-10)
+
+
+def test_the_stabilizer_makes_the_same_choices_on_a_torch_device():
+    cfg_np = build_config(overrides=["stabilizer.dtype=\"float64\"", "stabilizer.device=\"numpy\""])
+    cfg_t = build_config(overrides=["stabilizer.dtype=\"float64\"", "stabilizer.device=\"cpu\""])
+    net = _net(cfg_np, "float64")
+    a, b = GraspStabilizer(net, cfg_np, rng=3), GraspStabilizer(net, cfg_t, rng=3)
+    assert a.device == "numpy" and b.device == "cpu"
+    rng = np.random.default_rng(2)
+    keep = rng.uniform(0.2, 1.5, 13)
+    for _ in range(4):
+        s, i = keep + rng.normal(0, 0.1, 13), rng.uniform(5, 12, 8)
+        ra, rb = a.step(s, i, keep), b.step(s, i, keep)
+        np.testing.assert_allclose(rb.u_seq, ra.u_seq, atol=1e-9)
+        assert rb.l_opt == pytest.approx(ra.l_opt, rel=1e-9)
+
+
+def test_device_choice():
+    assert resolve_device("numpy") == "numpy"
+    import torch
+
+    assert resolve_device("auto") == ("cuda" if torch.cuda.is_available() else "numpy")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            resolve_device("cuda")
+    with pytest.raises(ValueError, match="not a torch device"):
+        resolve_device("warp-drive")
