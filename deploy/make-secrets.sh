@@ -1,13 +1,14 @@
 #!/bin/sh
 # Make the secrets of a deployment (never committed): one random password per Zenoh user, the
 # router's user dictionary, and a CA plus a router certificate for TLS between machines.
-#   deploy/make-secrets.sh [ROUTER_HOSTNAME ...]     (default: router localhost)
+#   deploy/make-secrets.sh [ROUTER_HOSTNAME_OR_IP ...]     (default: router localhost)
+# GS_SECRETS_DIR and GS_ENV_FILE choose where they go (default deploy/secrets and .env).
 # Writes deploy/secrets/{users.txt,ca.crt,ca.key,router.crt,router.key} and .env (the passwords,
 # read by docker compose). Run it again to rotate everything.
 set -eu
 here=$(cd "$(dirname "$0")" && pwd)
-out="$here/secrets"
-env_file="$here/../.env"
+out="${GS_SECRETS_DIR:-$here/secrets}"
+env_file="${GS_ENV_FILE:-$here/../.env}"
 mkdir -p "$out"
 umask 077
 : > "$out/users.txt"
@@ -19,7 +20,12 @@ for user in hand_io sim_hand bridge search_collector trainer optimizer operator;
 done
 [ $# -gt 0 ] || set -- router localhost
 san=""
-for h in "$@"; do san="${san:+$san,}DNS:$h"; done
+for h in "$@"; do
+  case "$h" in
+    *[!0-9.]*) san="${san:+$san,}DNS:$h" ;;  # a host name
+    *) san="${san:+$san,}IP:$h" ;;           # an IPv4 address
+  esac
+done
 openssl req -x509 -newkey rsa:2048 -nodes -days 825 -subj "/CN=grasp-stabilizer CA" \
   -keyout "$out/ca.key" -out "$out/ca.crt" 2>/dev/null
 openssl req -newkey rsa:2048 -nodes -subj "/CN=$1" -keyout "$out/router.key" -out "$out/router.csr" 2>/dev/null

@@ -246,3 +246,39 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
             log(json.dumps(row))
             results.append(row)
     return {"seconds_per_rate": seconds, "monitoring": monitor, "rates": results, "machine": {"python": platform.python_version()}}
+
+
+def measure_stabilized(client: Any, steps: int, timeout_s: float) -> dict[str, Any]:
+    """On a running system (real-time clock): ``steps`` stabilized steps from a fresh ``set_mode``;
+    hand_io's own figures - latency state published -> accepted command, deadline misses."""
+    import threading
+
+    count = [0]
+    done = threading.Event()
+
+    def on_state(st: Any) -> None:
+        if st.mode == "stabilize":
+            count[0] += 1
+            if count[0] >= steps:
+                done.set()
+
+    sub = client.bus.subscribe("hand/state", on_state)
+    try:
+        client.control(op="set_mode", mode="hold")
+        client.control(op="capture_keep", keep_s=1.0)
+        c0 = client.control(op="status").counters  # hand_io's counters run from its start
+        client.control(op="set_mode", mode="stabilize", controller="optimizer")
+        if not done.wait(timeout=timeout_s):
+            raise TimeoutError(f"only {count[0]} of {steps} stabilized steps within {timeout_s:.0f} s")
+        rep = client.control(op="status")
+        client.control(op="set_mode", mode="hold")
+    finally:
+        sub.undeclare()
+    return {
+        "steps": count[0],
+        "latency_median_ms": rep.latency_median_ms,
+        "latency_p99_ms": rep.latency_p99_ms,
+        "deadline_misses": int(rep.counters.get("missed", 0) - c0.get("missed", 0)),
+        "commands_accepted": int(rep.counters.get("accepted", 0) - c0.get("accepted", 0)),
+        "late_commands_refused": int(rep.counters.get("refused:old_step", 0) - c0.get("refused:old_step", 0)),
+    }

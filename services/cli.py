@@ -490,6 +490,28 @@ def bench_loop_cmd(
     typer.echo(json.dumps(out, indent=2))
 
 
+@bench_app.command("joined")
+def bench_joined_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    seconds: float = typer.Option(10.0, help="Seconds of stabilized control."),
+) -> None:
+    """Join a running system (the bus settings in --config/--set) and measure its loop: latency
+    and deadline misses as hand_io sees them, one JSON line."""
+    from services.bench import measure_stabilized
+    from services.system import SystemClient
+
+    cfg = _config(config, set_)
+    client = SystemClient(cfg)
+    try:
+        client.wait_up(("sim_hand", "hand_io", "optimizer"), timeout_s=60.0)
+        client.wait_model_any(timeout_s=60.0)
+        row = measure_stabilized(client, round(seconds * cfg.control.rate_hz), timeout_s=seconds * 3 + 30)
+    finally:
+        client.close()
+    typer.echo(json.dumps({"rate_hz": cfg.control.rate_hz, **row}))
+
+
 @bench_app.command("train")
 def bench_train_cmd(
     config: Optional[Path] = ConfigOpt,

@@ -157,7 +157,13 @@ def grip_pairs(results: dict[str, Any]) -> list[tuple[str, str, float, float]]:
     return out
 
 
-def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, float | None]:
+def per_run_spearman(results: dict[str, Any]) -> dict[str, float | None]:
+    """Rank correlation of L_eval and |slide| within each tool (pooling tools mixes scales)."""
+    pairs = grip_pairs(results)
+    return {name: spearman([p[3] for p in pairs if p[0] == name], [p[2] for p in pairs if p[0] == name]) for name in results["experiments"]}
+
+
+def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, float | None]]:
     """L_eval against the tool's real slide: does the grip metric track the grip?"""
     plt = _plt()
     pairs = grip_pairs(results)
@@ -169,10 +175,12 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, float | Non
         ax.scatter([], [], color=c, label=cond, s=18)
     for name, m in markers.items():
         ax.scatter([], [], color="k", marker=m, label=name, s=18)
-    rho = spearman([p[3] for p in pairs], [p[2] for p in pairs])
+    rho = per_run_spearman(results)
+    ax.set_xscale("symlog", linthresh=1.0)
     ax.set_xlabel("|tool slide| at the end of the trial, mm (ground truth)")
     ax.set_ylabel("L_eval, 2 s average at the end")
-    ax.set_title(f"L_eval against real grip change (held trials; Spearman rho = {rho:.2f})" if rho is not None else "L_eval against real grip change", fontsize=10)
+    txt = ", ".join(f"{k} {v:+.2f}" for k, v in rho.items() if v is not None)
+    ax.set_title("L_eval against real grip change, held trials" + (f"\nrank correlation within each tool: {txt}" if txt else ""), fontsize=8)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
@@ -241,8 +249,13 @@ def checks(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
             n0, c0 = _mean(res, "none", "l_eval_ma_0s"), _mean(res, "stabilizer-constant", "l_eval_ma_0s")
             s0 = _mean(res, "stabilizer", "l_eval_ma_0s")
             if None not in (n0, c0, s0):
-                out.append(("hammer: at 0 s none is best and Constant Search worst (the paper's shape)",
-                            bool(n0 <= min(s0, c0) and c0 >= max(n0, s0)), f"none {n0:.3f}, stabilizer {s0:.3f}, constant {c0:.3f}"))  # type: ignore[operator,type-var]
+                claim = "hammer: at 0 s none is best and Constant Search worst (the paper's shape)"
+                figs = f"none {n0:.3f}, stabilizer {s0:.3f}, constant {c0:.3f}"
+                if max(n0, c0, s0) - min(n0, c0, s0) < 1e-9:  # type: ignore[type-var,operator]
+                    # the controllers and the task start on the same step: at 0 s nothing has acted yet
+                    out.append((claim, None, figs + " - identical: control starts with the task here, so 0 s cannot tell them apart"))
+                else:
+                    out.append((claim, bool(n0 <= min(s0, c0) and c0 >= max(n0, s0)), figs))  # type: ignore[operator,type-var]
     for name, res in ex.items():
         if res["task"]["name"] != "broom":
             continue
@@ -346,11 +359,16 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
         L += [""] + img("training.png", "training curves")
     if results["experiments"]:
         pairs = grip_pairs(results)
-        rho = spearman([p[3] for p in pairs], [p[2] for p in pairs])
+        rho = per_run_spearman(results)
         L += ["## Does L_eval track the real grip?", "",
               "The paper checks L_eval against the sound of the tool hitting; here the simulation's ground truth is at hand. "
-              f"Over {len(pairs)} held trials, the rank correlation between L_eval at the end and the tool's slide is "
-              + (f"**{rho:.2f}**." if rho is not None else "not defined (too few trials)."), ""]
+              f"Rank correlation (Spearman) between L_eval at the end of a trial and the tool's |slide| then, over the "
+              f"{len(pairs)} trials that kept the tool, within each tool (all conditions together):", "",
+              "| tool | trials | rho |", "|---|---|---|"]
+        for name, r in rho.items():
+            n = sum(1 for p in pairs if p[0] == name)
+            L.append(f"| {name} | {n} | {'-' if r is None else f'{r:+.2f}'} |")
+        L.append("")
         L += img("l_eval_vs_slide.png", "L_eval against slide")
     path.write_text("\n".join(L) + "\n")
     return path

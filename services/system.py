@@ -286,6 +286,15 @@ class SystemClient:
                 raise TimeoutError(f"optimizer did not load model {version} within {timeout_s} s")
             time.sleep(0.05)
 
+    def wait_model_any(self, timeout_s: float = 60.0) -> str:
+        """Until the optimizer has some model; its version."""
+        deadline = time.monotonic() + timeout_s
+        while not (st := self.optimizer_status()).model_version:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"optimizer has no model after {timeout_s} s" + (f" ({st.error})" if st.error else ""))
+            time.sleep(0.05)
+        return st.model_version
+
     def configure_optimizer(self, algorithm: str | None = None, model_version: str | None = None, seed: int | None = None) -> Any:
         """Pick the optimizer's algorithm, model and seed; returns once the model is in use."""
         rep = self.bus.query("optimizer/control", OptimizerControl(algorithm=algorithm, model_version=model_version, seed=seed), timeout_s=10.0)  # type: ignore[arg-type]

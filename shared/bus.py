@@ -92,6 +92,8 @@ def zenoh_config(cfg: BusConfig) -> Any:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     if cfg.mode == "client":
         conf.insert_json5("connect/timeout_ms", json.dumps(cfg.connect_timeout_ms))
+    if cfg.tls_root_ca:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(cfg.tls_root_ca))
     if cfg.user:
         password = os.environ.get(cfg.password_env)
         if not password:

@@ -183,6 +183,7 @@ class BusConfig(_Section):
     connect_timeout_ms: int = Field(5000, ge=0, description="How long a client waits for its router at open.")
     open_retry_s: float = Field(30.0, ge=0, description="A router that cannot be reached at start is retried with backoff for this long, s (0: fail at once).")
     zenoh_config: str = Field("", description="A Zenoh JSON5 config file applied first (TLS, anything not set here); the fields above override it.")
+    tls_root_ca: str = Field("", description="CA certificate that signed the router's (tls/ endpoints); empty: the zenoh config file's.")
     user: str = Field("", description="Zenoh user/password authentication: the user name (empty: none).")
     password_env: str = Field("GRASP_ZENOH_PASSWORD", pattern=r"^[A-Z_][A-Z0-9_]*$", description="Environment variable holding the password (never the config file).")
 

@@ -43,6 +43,10 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     model: dict = {"net": None, "version": "", "algorithm": "stabilizer", "seed": 0, "want": None, "error": "",
                    "ctrl": None, "keep_id": None, "gen": 0, "ctrl_gen": -1}
     counts = {"steps": 0, "skipped": 0, "refused": 0}
+    # choose the device now (it may import torch, ~1 s): never on the first control step
+    from services.optimizer.torch_objective import resolve_device
+
+    log.info("optimizer device: %s", resolve_device(cfg.stabilizer.device))
 
     def load(version: str) -> None:
         def fail(why: str) -> None:
