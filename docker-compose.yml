@@ -121,7 +121,7 @@ services:
     profiles: ["viewer"]
     # the Rerun server: services stream to rerun+http://viewer:9876/proxy (monitor.sink=grpc),
     # a browser or a desktop viewer connects to it
-    command: ["python", "-m", "rerun", "--serve-web", "--web-viewer-port", "9090", "--port", "9876"]
+    command: ["python", "-m", "rerun", "--serve-web", "--bind", "0.0.0.0", "--web-viewer-port", "9090", "--port", "9876"]
     ports: ["9876:9876", "9090:9090"]
 
 volumes:

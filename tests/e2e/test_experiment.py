@@ -51,7 +51,7 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     # again: the models come from the cache, nothing is searched or trained twice
     r2 = subprocess.run(
         [sys.executable, "-m", "services.cli", "experiment", "hammer", "--quick", "--conditions", "none,stabilizer",
-         "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "h.json")],
+         "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "h.json"), "--record", str(tmp_path / "h.rrd")],
         capture_output=True, text=True, timeout=300,
     )
     assert r2.returncode == 0, r2.stderr[-3000:]
@@ -59,6 +59,10 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     assert "variable model" in err2 and err2.count("from the cache") == 1 and "search 2 x" not in err2
     h = json.loads((tmp_path / "h.json").read_text())
     assert set(h["conditions"]) == {"none", "stabilizer"} and h["task"]["name"] == "hammer"
+    from services.plots import read_recording
+
+    rec = read_recording(tmp_path / "h.rrd")  # every service's part, merged into one recording
+    assert {"/hand/C", "/command/u", "/truth/tool_slide_mm"} <= set(rec)
 
 
 def test_bad_input_is_refused_before_anything_starts(tmp_path):
