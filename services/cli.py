@@ -164,8 +164,16 @@ def up(
             client.wait_up(names)
             console.print(f"up: {', '.join(names)} ({topology}); client endpoints {sysp.client_overrides}")
             stop.wait()
+            console.print("up: stopping")
         finally:
             client.close()
+    if sysp.killed:
+        console.print(f"[red]up: {', '.join(sysp.killed)} did not stop on SIGINT and were killed[/red]")
+    if base.get("monitor.sink") == "file" and base.get("monitor.path"):
+        from shared.monitor import merge_parts
+
+        console.print(f"up: recording {merge_parts(base['monitor.path'])}")
+    console.print("up: stopped")
 
 
 @app.command("run")
@@ -197,15 +205,21 @@ def collect(
     steps: int = typer.Option(900, help="Steps to record."),
     mode: str = typer.Option("variable", help="variable or constant."),
     seed: int = typer.Option(0),
+    dataset: str = typer.Option("", "--dataset", help="Dataset id (default: assigned)."),
+    resume: bool = typer.Option(False, "--resume", help="Go on with the unfinished recording --dataset until it holds --steps rows."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
 ) -> None:
     """Ask a running system to record a random search; prints the dataset id."""
+    if resume and not dataset:
+        console.print("[red]error:[/red] --resume needs --dataset (the recording to go on with)")
+        raise typer.Exit(2)
     client = _client(config, set_)
     try:
         with _progress() as progress:
             task = progress.add_task("search", total=steps)
-            ds = client.collect(steps, mode=mode, seed=seed, on_progress=lambda p: progress.update(task, completed=p.done))
+            ds = client.collect(steps, mode=mode, seed=seed, dataset_id=dataset, resume=resume,
+                                on_progress=lambda p: progress.update(task, completed=p.done))
         typer.echo(ds)
     finally:
         client.close()
@@ -510,6 +524,23 @@ def bench_joined_cmd(
     finally:
         client.close()
     typer.echo(json.dumps({"rate_hz": cfg.control.rate_hz, **row}))
+
+
+@bench_app.command("soak")
+def bench_soak_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    minutes: float = typer.Option(10.0, help="How long to run."),
+    rate: float = typer.Option(50.0, help="Control rate, Hz."),
+    sample: float = typer.Option(30.0, help="Seconds between samples."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """The closed loop in real time for minutes: deadline misses, memory of every service, queues."""
+    from services.bench import bench_soak, write_json
+
+    out = bench_soak(_config(config, set_), minutes, rate, sample, log=lambda m: console.print(m))
+    write_json(json_path, out)
+    typer.echo(json.dumps({k: v for k, v in out.items() if k != "samples"}, indent=2))
 
 
 @bench_app.command("train")

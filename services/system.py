@@ -259,8 +259,8 @@ class SystemClient:
         return rep
 
     def collect(self, steps: int, mode: str = "variable", seed: int = 0, dataset_id: str = "", tool: str = "",
-                on_progress: Callable[[Progress], None] | None = None) -> str:
-        rep = self.bus.query("collect", CollectRequest(steps=steps, mode=mode, seed=seed, dataset_id=dataset_id, tool=tool))  # type: ignore[arg-type]
+                on_progress: Callable[[Progress], None] | None = None, resume: bool = False) -> str:
+        rep = self.bus.query("collect", CollectRequest(steps=steps, mode=mode, seed=seed, dataset_id=dataset_id, tool=tool, resume=resume))  # type: ignore[arg-type]
         if not rep.ok:
             raise BusError(rep.error)
         self.wait_job(rep.dataset_id, on_progress, needs="search_collector")

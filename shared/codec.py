@@ -15,6 +15,8 @@ from pydantic import ValidationError
 from shared.msgs import Message
 
 M = TypeVar("M", bound=Message)
+#: The largest payload any receiver decodes (a dataset or a model artifact is a few MB).
+MAX_PAYLOAD = 256 * 2**20
 
 
 class DecodeError(ValueError):
@@ -31,7 +33,9 @@ def encode(msg: Message) -> bytes:
 
 
 def decode(payload: bytes, cls: type[M]) -> M:
-    """Parse ``payload`` as a ``cls``; raises :class:`DecodeError` (reason: malformed, schema, invalid)."""
+    """Parse ``payload`` as a ``cls``; raises :class:`DecodeError` (reason: too_large, malformed, schema, invalid)."""
+    if len(payload) > MAX_PAYLOAD:
+        raise DecodeError("too_large", f"{len(payload)} bytes, more than {MAX_PAYLOAD}")
     try:
         obj = msgpack.unpackb(payload, raw=False)
     except Exception as err:  # msgpack raises several types for garbage

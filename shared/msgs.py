@@ -9,11 +9,14 @@ field names: SI on the raw driver link (``_m``, ``_n``), model units on the hand
 from __future__ import annotations
 
 import math
-from typing import ClassVar, Literal
+from typing import Annotated, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-FloatList = list[float]
+#: Every vector on the bus; bounded so that a hostile payload cannot make a receiver allocate
+#: without limit (the largest real one is a model's 130 outputs).
+MAX_VECTOR = 4096
+FloatList = Annotated[list[float], Field(max_length=MAX_VECTOR)]
 
 
 class Message(BaseModel):
@@ -189,6 +192,7 @@ class CollectRequest(Message):
     seed: int = Field(0, description="Seed of the search.")
     tool: str = Field("", description="Name of the tool in hand (metadata).")
     dataset_id: str = Field("", description="Id to record under; empty: assigned.")
+    resume: bool = Field(False, description="Go on with an unfinished recording of this id (new parts after the old ones) until it holds `steps` rows.")
 
 
 class CollectReply(Message):

@@ -30,6 +30,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     root.mkdir(parents=True, exist_ok=True)
     states: queue.Queue = queue.Queue()
     busy = threading.Lock()
+    jobs: dict = {}
 
     def on_state(st: HandState) -> None:
         if busy.locked():
@@ -42,7 +43,8 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             writer = DatasetWriter(root, dataset_id, {
                 "tool": req.tool, "mode": req.mode, "seed": req.seed, "rate_hz": cfg.control.rate_hz, "steps": req.steps,
                 "hand_id": cfg.bus.hand_id, "started_unix_s": time.time(),
-            })
+            }, resume=req.resume)
+            jobs["writer"] = writer
             while not states.empty():
                 states.get_nowait()
             bus.query("hand/control", ControlRequest(op="set_mode", mode="search", controller=CONTROLLER))
@@ -59,6 +61,14 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
                 if writer.rows % 10 == 0 or writer.rows == req.steps:
                     bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))
+            if stop.is_set() and writer.rows < req.steps:
+                # shutting down mid-recording: the rows so far go to disk, but it is not complete
+                # (no `done`): `collect --resume` goes on with it
+                writer.flush()
+                log.info("interrupted: %d of %d steps of %s on disk", writer.rows, req.steps, dataset_id)
+                bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True,
+                                                         error="interrupted (service stopping); resume it with resume=true"))
+                return
             writer.close()
             bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
             bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id))
@@ -71,11 +81,18 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
     def on_collect(req: CollectRequest) -> CollectReply:
         dataset_id = req.dataset_id or f"ds-{time.strftime('%Y%m%d-%H%M%S')}-{req.mode}-{req.seed}"
-        if (root / dataset_id).exists():
+        if req.resume:
+            if not (root / dataset_id / "meta.json").exists():
+                return CollectReply(ok=False, error=f"no dataset {dataset_id!r} to resume", dataset_id=dataset_id)
+            if (root / dataset_id / "done").exists():
+                return CollectReply(ok=False, error=f"dataset {dataset_id!r} is complete; nothing to resume", dataset_id=dataset_id)
+        elif (root / dataset_id).exists():
             return CollectReply(ok=False, error=f"dataset {dataset_id!r} exists already", dataset_id=dataset_id)
         if not busy.acquire(blocking=False):
             return CollectReply(ok=False, error="a recording is already running")
-        threading.Thread(target=job, args=(req, dataset_id), name="collect", daemon=True).start()
+        th = threading.Thread(target=job, args=(req, dataset_id), name="collect", daemon=True)
+        jobs["thread"] = th
+        th.start()
         return CollectReply(ok=True, dataset_id=dataset_id)
 
     def on_list(_: DatasetQuery) -> DatasetReply:
@@ -92,7 +109,13 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     bus.queryable("collect", on_collect)
     bus.queryable("dataset/list", on_list)
     bus.queryable("dataset/get", on_get)
-    return lambda: stop.set()
+    def close() -> None:
+        stop.set()
+        th = jobs.get("thread")
+        if th is not None:
+            th.join(timeout=5.0)  # the recording's last rows go to disk before the process ends
+
+    return close
 
 
 def main(argv: list[str] | None = None) -> None:

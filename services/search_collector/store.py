@@ -38,19 +38,35 @@ def check_id(dataset_id: str) -> str:
 class DatasetWriter:
     """Appends rows and flushes a Parquet part every ``group_steps`` rows."""
 
-    def __init__(self, root: str | Path, dataset_id: str, meta: dict[str, Any], group_steps: int = 50):
+    def __init__(self, root: str | Path, dataset_id: str, meta: dict[str, Any], group_steps: int = 50, resume: bool = False):
         import pyarrow  # noqa: F401  (fail early if the extra is missing)
+        import pyarrow.parquet as pq
 
         self.dir = Path(root) / check_id(dataset_id)
-        if self.dir.exists():
-            raise DatasetError(f"dataset {dataset_id!r} exists already")
-        self.dir.mkdir(parents=True)
-        self.meta = {"schema": DATASET_SCHEMA, "units": MODEL_UNITS, **meta}
-        (self.dir / "meta.json").write_text(json.dumps(self.meta, indent=2))
         self.group_steps = group_steps
         self._rows: list[tuple[int, float, list[float], list[float], list[float]]] = []
         self._parts = 0
         self.rows = 0
+        if resume and (self.dir / "meta.json").exists():
+            # a recording that was cut short: keep every whole part, drop a half-written one,
+            # and go on with new parts after them (the old ones are never rewritten)
+            if (self.dir / "done").exists():
+                raise DatasetError(f"dataset {dataset_id!r} is complete; nothing to resume")
+            for tmp in self.dir.glob("part-*.tmp"):
+                tmp.unlink()
+            parts = sorted(self.dir.glob("part-*.parquet"))
+            self._parts = int(parts[-1].stem.split("-")[1]) + 1 if parts else 0
+            self.rows = sum(pq.read_metadata(p).num_rows for p in parts)
+            self.meta = json.loads((self.dir / "meta.json").read_text())
+            self.meta.setdefault("resumed_at_rows", []).append(self.rows)
+        else:
+            if self.dir.exists():
+                raise DatasetError(f"dataset {dataset_id!r} exists already")
+            self.dir.mkdir(parents=True)
+            self.meta = {"schema": DATASET_SCHEMA, "units": MODEL_UNITS, **meta}
+        tmp_meta = self.dir / "meta.json.tmp"
+        tmp_meta.write_text(json.dumps(self.meta, indent=2))
+        tmp_meta.replace(self.dir / "meta.json")
 
     def add(self, step: int, hand_time_s: float, s: list[float], i: list[float], u: list[float]) -> None:
         self._rows.append((step, hand_time_s, list(s), list(i), list(u)))

@@ -30,6 +30,7 @@ def _status(bus):
     return bus.query("optimizer/status", OptimizerQuery())
 
 
+@pytest.mark.fault
 def test_hot_swap_refuses_bad_models_and_keeps_the_old_one(served):
     cfg, files = served
     bus = InMemoryBus()
