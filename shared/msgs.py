@@ -130,7 +130,7 @@ class ControlReply(Message):
     keep_id: int = Field(0, ge=0, description="Current s_keep capture counter.")
     s_keep: FloatList | None = Field(None, description="Current s_keep.")
     counters: dict[str, int] = Field(default_factory=dict, description="Refused commands by reason, watchdog events, misses.")
-    latency_median_ms: float | None = Field(None, description="State published -> accepted command received, median since the last set_mode, ms.")
+    latency_median_ms: float | None = Field(None, description="State published -> accepted command received, median over the last 10,000 accepted commands since the last set_mode, ms.")
     latency_p99_ms: float | None = Field(None, description="The same, 99th percentile, ms.")
     latency_samples: int = Field(0, ge=0, description="Commands the latency figures are over.")
 

@@ -4,6 +4,7 @@ in :mod:`services.hand_io.core`."""
 from __future__ import annotations
 
 import logging
+from collections import deque
 import threading
 import time
 from typing import Any, Callable
@@ -19,6 +20,7 @@ from services.hand_io.core import HandIOCore
 from services.hand_io.link import BusHandDriver, to_raw
 
 log = logging.getLogger("grasp.hand_io")
+LATENCY_WINDOW = 10_000
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
@@ -47,7 +49,9 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     bus.on_drop(lambda name, reason, detail: once(f"decode:{reason}", f"{name}: {detail}"))
 
     published: dict[int, float] = {}  # step -> when its state went out (perf_counter)
-    latencies: list[float] = []
+    # the latency figures are over the last LATENCY_WINDOW commands since the last set_mode:
+    # bounded, so that a robot running for days does not grow a list without end
+    latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
 
     def on_command(cmd: Command) -> None:
         t = time.perf_counter()
