@@ -28,6 +28,12 @@ app.add_typer(sim_app, name="sim")
 console = Console(stderr=True)
 
 ConfigOpt = typer.Option(None, "--config", "-c", help="JSON config file; defaults are the paper's parameters.")
+# tool overrides, the same for `sim run` and `experiment` (ToolParams fields, SI)
+ToolMassOpt = typer.Option(None, "--tool-mass", help="Tool mass, kg.")
+HandleRadiusOpt = typer.Option(None, "--handle-radius", help="Handle radius, m.")
+HandleLengthOpt = typer.Option(None, "--handle-length", help="Handle length, m.")
+FrictionOpt = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor).")
+SpeedOpt = typer.Option(None, "--speed", help="Speed of the task motion, x default.")
 SetOpt = typer.Option([], "--set", "-s", help="Override, e.g. --set stabilizer.c_epoch=5 (repeatable).")
 
 
@@ -289,11 +295,11 @@ def sim_run(
     task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
     seconds: float = typer.Option(60.0, help="Length of the task, simulated seconds."),
     seed: int = typer.Option(0, help="Seed of noise and motion jitter."),
-    tool_mass: Optional[float] = typer.Option(None, "--tool-mass", help="Tool mass, kg."),
-    handle_radius: Optional[float] = typer.Option(None, "--handle-radius", help="Handle radius, m."),
-    handle_length: Optional[float] = typer.Option(None, "--handle-length", help="Handle length, m."),
-    friction: Optional[float] = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor)."),
-    speed: Optional[float] = typer.Option(None, "--speed", help="Speed of the task motion, x default."),
+    tool_mass: Optional[float] = ToolMassOpt,
+    handle_radius: Optional[float] = HandleRadiusOpt,
+    handle_length: Optional[float] = HandleLengthOpt,
+    friction: Optional[float] = FrictionOpt,
+    speed: Optional[float] = SpeedOpt,
     u_mm: Optional[float] = typer.Option(None, "--u-mm", help="Hold l_target_0 + this (mm) on every muscle instead of the feedforward grasp."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
@@ -361,12 +367,12 @@ def experiment_cmd(
     seconds: Optional[float] = typer.Option(None, help="Length of each trial, s (default: the paper's, 60 s; vacuum 70 s)."),
     seed: int = typer.Option(0, help="Seed of search data, training and trials."),
     conditions: Optional[str] = typer.Option(None, help="Comma-separated subset of: none, stabilizer, stabilizer-constant, reactive, mppi."),
-    tool_mass: Optional[float] = typer.Option(None, "--tool-mass", help="Tool mass, kg."),
-    handle_radius: Optional[float] = typer.Option(None, "--handle-radius", help="Handle radius, m."),
-    handle_length: Optional[float] = typer.Option(None, "--handle-length", help="Handle length, m."),
-    friction: Optional[float] = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor)."),
+    tool_mass: Optional[float] = ToolMassOpt,
+    handle_radius: Optional[float] = HandleRadiusOpt,
+    handle_length: Optional[float] = HandleLengthOpt,
+    friction: Optional[float] = FrictionOpt,
     grip_friction: Optional[float] = typer.Option(None, "--grip-friction", help="Friction of the handle against the hand's pads (slicker: lower)."),
-    speed: Optional[float] = typer.Option(None, "--speed", help="Speed of the task motion, x default."),
+    speed: Optional[float] = SpeedOpt,
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write every figure here (default: runs/experiment-<name>.json)."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write the PNG plots into this folder (all: docs/results)."),
     doc: Optional[Path] = typer.Option(None, "--doc", help="Write the results page here (all: docs/results.md)."),

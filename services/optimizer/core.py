@@ -46,6 +46,13 @@ def _check_vector(name: str, x: Any, dim: int) -> NDArray[np.float64]:
     return a
 
 
+def check_step_inputs(h: Any, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> tuple[NDArray[np.float64], ...]:
+    """A step's inputs validated against the model header ``h`` (misshapen or non-finite raises
+    :class:`StabilizerInputError`); ``u_sent`` clipped to the limits."""
+    return (_check_vector("s_t", s_t, h.contact_dim), _check_vector("i_t", i_t, h.control_dim),
+            _check_vector("s_keep", s_keep, h.contact_dim), np.clip(_check_vector("u_sent", u_sent, h.n_muscles), u_min, u_max))
+
+
 class LOptObjective:
     """``L_opt`` over candidate sequences, with its input gradient, for one bound state.
 
@@ -141,11 +148,7 @@ class LOptObjective:
         """Validate a step's inputs (non-finite or misshapen state raises), bind the state, reset the
         work counters; returns ``u_sent`` clipped to the limits. Every optimiser over this
         objective starts its step here."""
-        h = self.net.header
-        s_t = _check_vector("s_t", s_t, h.contact_dim)
-        i_t = _check_vector("i_t", i_t, h.control_dim)
-        s_keep = _check_vector("s_keep", s_keep, h.contact_dim)
-        u = np.clip(_check_vector("u_sent", u_sent, self.m), u_min, u_max)
+        s_t, i_t, s_keep, u = check_step_inputs(self.net.header, s_t, i_t, s_keep, u_sent, u_min, u_max)
         self.n_forward_rows = self.n_backward = 0
         self.bind(s_t, i_t, s_keep)
         return u

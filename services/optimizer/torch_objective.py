@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.predictive_model import FoldedNetwork
-from services.optimizer.core import _check_vector
+from services.optimizer.core import check_step_inputs
 
 
 @lru_cache(maxsize=None)
@@ -78,11 +78,7 @@ class TorchLOptObjective:
         self.n_backward = 0
 
     def begin_step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> NDArray[np.float64]:
-        h = self.net.header
-        s_t = _check_vector("s_t", s_t, h.contact_dim)
-        i_t = _check_vector("i_t", i_t, h.control_dim)
-        s_keep = _check_vector("s_keep", s_keep, h.contact_dim)
-        u = np.clip(_check_vector("u_sent", u_sent, self.m), u_min, u_max)
+        s_t, i_t, s_keep, u = check_step_inputs(self.net.header, s_t, i_t, s_keep, u_sent, u_min, u_max)
         self.n_forward_rows = self.n_backward = 0
         torch = self.torch
         si = torch.as_tensor(np.concatenate([s_t, i_t]), dtype=self.tdt, device=self.device)
