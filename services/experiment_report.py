@@ -167,7 +167,7 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, f
     """L_eval against the tool's real slide: does the grip metric track the grip?"""
     plt = _plt()
     pairs = grip_pairs(results)
-    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    fig, ax = plt.subplots(figsize=(7.0, 4.4))
     markers = dict(zip(results["experiments"], "os^Dvp<>"))
     for name, cond, le, sl in pairs:
         ax.scatter(sl, le, s=18, color=COLOURS.get(cond, "k"), marker=markers.get(name, "o"), alpha=0.8)
@@ -180,7 +180,10 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, f
     ax.set_xlabel("|tool slide| at the end of the trial, mm (ground truth)")
     ax.set_ylabel("L_eval, 2 s average at the end")
     txt = ", ".join(f"{k} {v:+.2f}" for k, v in rho.items() if v is not None)
-    ax.set_title("L_eval against real grip change, held trials" + (f"\nrank correlation within each tool: {txt}" if txt else ""), fontsize=8)
+    import textwrap
+
+    ax.set_title("\n".join(["L_eval against real grip change, held trials",
+                             *textwrap.wrap(f"rank correlation within each tool: {txt}", 80)]) if txt else "L_eval against real grip change", fontsize=8)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
