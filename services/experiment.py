@@ -246,9 +246,14 @@ class Harness:
 
     def revive(self) -> None:
         """Restart whatever service died (a failed trial must not take the next ones with it)."""
-        names = self.launch.revive()
-        if names:
-            self.log(f"restarting {', '.join(names)} (exited)")
+        dead = self.launch.dead()
+        if dead:
+            self.log(f"restarting {', '.join(dead)} (exited)")
+            try:
+                self.client.wait_gone(tuple(dead), timeout_s=15.0)  # so that "up" below is the new process
+            except TimeoutError:
+                pass
+            self.launch.revive()
             self.client.wait_up(timeout_s=60.0)
 
     def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:

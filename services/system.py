@@ -197,6 +197,13 @@ class SystemClient:
     def wait_up(self, services: tuple[str, ...] = SERVICES, timeout_s: float = 60.0) -> None:
         self.bus.wait_alive(list(services), timeout_s)
 
+    def wait_gone(self, services: tuple[str, ...], timeout_s: float = 30.0) -> None:
+        """Until none of ``services`` has its liveliness token up (a killed process's token can
+        outlive it briefly: wait for this before waiting for its successor to come up)."""
+        with self._pcv:
+            if not self._pcv.wait_for(lambda: not (set(services) & self._up), timeout=timeout_s):
+                raise TimeoutError(f"{', '.join(sorted(set(services) & self._up))} still up after {timeout_s} s")
+
     def wait_job(self, job: str, on_progress: Callable[[Progress], None] | None = None, timeout_s: float = 3600,
                  needs: str | None = None) -> Progress:
         """Until ``job`` reports finished; :class:`BusError` if it failed, or if the service

@@ -49,11 +49,16 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 states.get_nowait()
             bus.query("hand/control", ControlRequest(op="set_mode", mode="search", controller=CONTROLLER))
             last_step = -1
+            quiet_since = time.monotonic()
             while writer.rows < req.steps and not stop.is_set():
                 try:
-                    st: HandState = states.get(timeout=10.0)
+                    # short waits: a shutdown must reach the flush below at once, not after 10 s
+                    st: HandState = states.get(timeout=0.2)
                 except queue.Empty:
-                    raise BusError("no hand state for 10 s: is hand_io running?") from None
+                    if time.monotonic() - quiet_since > 10.0:
+                        raise BusError("no hand state for 10 s: is hand_io running?") from None
+                    continue
+                quiet_since = time.monotonic()
                 if st.mode != "search" or st.step <= last_step:
                     continue
                 last_step = st.step

@@ -158,6 +158,7 @@ def test_search_collector_killed_mid_search_keeps_its_rows_and_resumes(tmp_path)
         _, rows = dataset_bytes(root, "cut")  # readable as it was left
         assert rows % 50 == 0 and 100 <= rows <= seen_at_kill + 50 and not (root / "cut" / "done").exists()
         parts = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (root / "cut").glob("part-*.parquet")}
+        client.wait_gone(("search_collector",))
         sysp.revive()
         client.wait_up(("search_collector",))
         client.collect(400, dataset_id="cut", resume=True)
@@ -194,6 +195,7 @@ def test_trainer_killed_mid_training_never_serves_a_partial_model(tmp_path):
         rep = client.bus.query("train", TrainRequest(dataset_ids=["d1"], epochs=5000))
         assert rep.ok and started.wait(60)
         _kill(sysp, "trainer")
+        client.wait_gone(("trainer",))
         sysp.revive()
         client.wait_up(("trainer",))
         latest = client.bus.query("model/get", ModelQuery(version="latest"))
