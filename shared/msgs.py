@@ -93,6 +93,7 @@ class HandState(Message):
     i: FloatList = Field(..., description="Control state (l [mm/10], l_dot [mm/10/s]).")
     u_applied: FloatList = Field(..., description="The command in effect from this step to the next, model units.")
     mode: Mode = Field(..., description="Which controller hand_io listens to.")
+    controller: str = Field("", description="The active controller (the only one whose command for this step counts); empty in hold.")
     s_keep: FloatList | None = Field(None, description="The captured contact state to keep, model units; None before capture.")
     keep_id: int = Field(0, ge=0, description="Increments on every s_keep capture: a new trial for the controllers.")
     episode: int = Field(0, ge=0, description="The driver's grasp episode (increments when the hand re-grasps).")

@@ -124,8 +124,8 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 cv.wait_for(lambda: slot["state"] is not None or stop.is_set(), timeout=0.5)
                 st, recv = slot["state"], slot["recv"]
                 slot["state"] = None
-                if st is None or st.mode != "stabilize" or st.s_keep is None:
-                    continue
+                if st is None or st.mode != "stabilize" or st.s_keep is None or st.controller not in ("", CONTROLLER):
+                    continue  # not ours to answer (another controller is active): no work, no command
                 if model["keep_id"] != st.keep_id or model["ctrl_gen"] != model["gen"] or model["ctrl"] is None:
                     # a new s_keep is a new trial: a fresh controller from the seed, no memory
                     model.update(ctrl=build(), keep_id=st.keep_id, ctrl_gen=model["gen"])
