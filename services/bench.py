@@ -11,8 +11,9 @@ import json
 import os
 import platform
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -186,71 +187,59 @@ def write_json(path: str | Path | None, data: dict[str, Any]) -> None:
     p.write_text(json.dumps(data, indent=2) + "\n")
 
 
+@contextmanager
+def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_dir: Path, seed: int = 0) -> Iterator[Any]:
+    """sim_hand (real-time clock), hand_io, optimizer and trainer as processes on loopback, with a
+    model like a trained one in ``data_dir``; yields a client once the optimizer uses it."""
+    from services.system import SystemClient, client_config, launch
+    from shared.predictive_model import ModelHeader
+    from shared.torch_model import save_model
+
+    models = Path(data_dir) / "models"
+    if not (models / "bench.safetensors").exists():
+        models.mkdir(parents=True, exist_ok=True)
+        save_model(models / "bench.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="bench"))
+    base = {"sim_hand.clock": "realtime", "data_dir": str(data_dir), **base}
+    names = ("sim_hand", "hand_io", "optimizer", "trainer")
+    with launch(base, services=names, topology="peer", log_dir=log_dir) as sysp:
+        client = SystemClient(client_config(sysp, base))
+        try:
+            client.wait_up(names)
+            client.wait_model("bench")
+            yield sysp, client
+        finally:
+            client.close()
+
+
 def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds: float = 30.0, seed: int = 0,
                log: Any = print, monitor: bool = False) -> dict[str, Any]:
     """The closed loop over Zenoh in real time: sim_hand (real-time clock) -> hand_io -> optimizer
     -> hand_io, each its own process, at rising control rates. Latency is state published ->
     command received by hand_io; a deadline miss is a step with no command in time."""
     import tempfile
-    import threading
-
-    from services.system import SystemClient, client_config, launch
-    from shared.predictive_model import ModelHeader
-    from shared.torch_model import save_model
 
     results = []
     with tempfile.TemporaryDirectory(prefix="gs-bench-") as tmp_dir:
         tmp = os.environ.get("GS_BENCH_DIR", tmp_dir)  # keep the service logs when asked
-        models = Path(tmp) / "models"
-        models.mkdir(parents=True)
-        save_model(models / "bench.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="bench"))
         for rate in rates:
-            base: dict[str, Any] = {"control.rate_hz": rate, "sim_hand.clock": "realtime", "data_dir": tmp, "bus.hand_id": f"bench{int(rate)}"}
+            base: dict[str, Any] = {"control.rate_hz": rate, "bus.hand_id": f"bench{int(rate)}"}
             if monitor:  # every service records to a .rrd, as in a monitored run
                 from shared.monitor import new_recording_id
 
                 base.update({"monitor.sink": "file", "monitor.path": str(Path(tmp) / f"bench{int(rate)}.rrd"),
                              "monitor.recording_id": new_recording_id()})
-            with launch(base, services=("sim_hand", "hand_io", "optimizer", "trainer"), topology="peer", log_dir=Path(tmp) / f"logs{int(rate)}") as sysp:
-                client = SystemClient(client_config(sysp, base))
-                try:
-                    client.wait_up(("sim_hand", "hand_io", "optimizer", "trainer"))
-                    client.wait_model("bench")
-                    client.control(op="capture_keep", keep_s=1.0)
-                    client.sim("start_task")
-                    n = int(rate * seconds)
-                    count = [0]
-                    done = threading.Event()
-
-                    def on_state(st: Any) -> None:
-                        if st.mode == "stabilize":
-                            count[0] += 1
-                            if count[0] >= n:
-                                done.set()
-
-                    client.bus.subscribe("hand/state", on_state)
-                    client.control(op="set_mode", mode="stabilize", controller="optimizer")
-                    done.wait(timeout=seconds * 3 + 30)
-                    rep = client.control(op="status")
-                    client.control(op="set_mode", mode="hold")
-                finally:
-                    client.close()
-            row = {
-                "rate_hz": rate,
-                "steps": count[0],
-                "latency_median_ms": rep.latency_median_ms,
-                "latency_p99_ms": rep.latency_p99_ms,
-                "deadline_misses": int(rep.counters.get("missed", 0)),
-                "commands_accepted": int(rep.counters.get("accepted", 0)),
-            }
+            with _realtime_system(cfg, tmp, base, Path(tmp) / f"logs{int(rate)}", seed) as (_, client):
+                row = measure_stabilized(client, int(rate * seconds), timeout_s=seconds * 3 + 30, start_task=True)
+            row = {"rate_hz": rate, **row}
             log(json.dumps(row))
             results.append(row)
     return {"seconds_per_rate": seconds, "monitoring": monitor, "rates": results, "machine": {"python": platform.python_version()}}
 
 
-def measure_stabilized(client: Any, steps: int, timeout_s: float) -> dict[str, Any]:
-    """On a running system (real-time clock): ``steps`` stabilized steps from a fresh ``set_mode``;
-    hand_io's own figures - latency state published -> accepted command, deadline misses."""
+def measure_stabilized(client: Any, steps: int, timeout_s: float, start_task: bool = False) -> dict[str, Any]:
+    """On a running system (real-time clock): ``steps`` stabilized steps from a fresh ``set_mode``
+    (after an ``s_keep`` capture, and the task's start when ``start_task``); hand_io's own figures -
+    latency state published -> accepted command, deadline misses, late commands refused."""
     import threading
 
     count = [0]
@@ -266,6 +255,8 @@ def measure_stabilized(client: Any, steps: int, timeout_s: float) -> dict[str, A
     try:
         client.control(op="set_mode", mode="hold")
         client.control(op="capture_keep", keep_s=1.0)
+        if start_task:
+            client.sim("start_task")
         c0 = client.control(op="status").counters  # hand_io's counters run from its start
         client.control(op="set_mode", mode="stabilize", controller="optimizer")
         if not done.wait(timeout=timeout_s):
@@ -303,44 +294,30 @@ def bench_soak(cfg: Config, minutes: float = 10.0, rate_hz: float = 50.0, sample
     import tempfile
     import threading
 
-    from services.system import SystemClient, client_config, launch
-    from shared.msgs import OptimizerQuery
-    from shared.predictive_model import ModelHeader
-    from shared.torch_model import save_model
-
     names = ("sim_hand", "hand_io", "optimizer", "trainer")
     with tempfile.TemporaryDirectory(prefix="gs-soak-") as tmp:
-        (Path(tmp) / "models").mkdir()
-        save_model(Path(tmp) / "models" / "soak.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="soak"))
-        base: dict[str, Any] = {"control.rate_hz": rate_hz, "sim_hand.clock": "realtime", "data_dir": tmp, "bus.hand_id": "soak"}
-        with launch(base, services=names, topology="peer", log_dir=Path(tmp) / "logs") as sysp:
-            client = SystemClient(client_config(sysp, base))
-            try:
-                client.wait_up(names)
-                client.wait_model("soak")
-                client.control(op="capture_keep", keep_s=1.0)
-                client.sim("start_task")
-                c0 = client.control(op="status").counters
-                client.control(op="set_mode", mode="stabilize", controller="optimizer")
-                stop = threading.Event()
-                samples = []
-                t0 = time.perf_counter()
-                rss0 = {n: _rss_mib(sysp.procs[n].pid) for n in names}
-                while not stop.wait(sample_s):
-                    st = client.control(op="status")
-                    opt = client.bus.query("optimizer/status", OptimizerQuery(), timeout_s=5.0)
-                    row = {"t_s": round(time.perf_counter() - t0, 1), "step": st.step,
-                           "missed": st.counters.get("missed", 0) - c0.get("missed", 0),
-                           "accepted": st.counters.get("accepted", 0) - c0.get("accepted", 0),
-                           "latency_median_ms": st.latency_median_ms, "latency_p99_ms": st.latency_p99_ms,
-                           "optimizer_skipped": opt.skipped, "rss_mib": {n: _rss_mib(sysp.procs[n].pid) for n in names}}
-                    samples.append(row)
-                    log(json.dumps(row))
-                    if row["t_s"] >= minutes * 60:
-                        stop.set()
-                client.control(op="set_mode", mode="hold")
-            finally:
-                client.close()
+        with _realtime_system(cfg, tmp, {"control.rate_hz": rate_hz, "bus.hand_id": "soak"}, Path(tmp) / "logs", seed) as (sysp, client):
+            client.control(op="capture_keep", keep_s=1.0)
+            client.sim("start_task")
+            c0 = client.control(op="status").counters
+            client.control(op="set_mode", mode="stabilize", controller="optimizer")
+            stop = threading.Event()
+            samples = []
+            t0 = time.perf_counter()
+            rss0 = {n: _rss_mib(sysp.procs[n].pid) for n in names}
+            while not stop.wait(sample_s):
+                st = client.control(op="status")
+                opt = client.optimizer_status()
+                row = {"t_s": round(time.perf_counter() - t0, 1), "step": st.step,
+                       "missed": st.counters.get("missed", 0) - c0.get("missed", 0),
+                       "accepted": st.counters.get("accepted", 0) - c0.get("accepted", 0),
+                       "latency_median_ms": st.latency_median_ms, "latency_p99_ms": st.latency_p99_ms,
+                       "optimizer_skipped": opt.skipped, "rss_mib": {n: _rss_mib(sysp.procs[n].pid) for n in names}}
+                samples.append(row)
+                log(json.dumps(row))
+                if row["t_s"] >= minutes * 60:
+                    stop.set()
+            client.control(op="set_mode", mode="hold")
     rss1 = samples[-1]["rss_mib"] if samples else {}
     growth = {n: (rss1[n] - rss0[n]) / rss0[n] * 100 for n in names if rss0.get(n) and rss1.get(n)}
     # the first sample is after start-up allocations settled; growth from there is the leak figure

@@ -24,6 +24,15 @@ def _plt():  # type: ignore[no-untyped-def]
     return plt
 
 
+def _save(fig, path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Every plot ends the same way: laid out, written as PNG, closed (matplotlib keeps figures)."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _band(ax, t, rows, colour, label):  # type: ignore[no-untyped-def]
     """Mean line and min-max band of equally long series."""
     n = min(len(r) for r in rows)
@@ -56,9 +65,7 @@ def plot_over_time(res: dict[str, Any], key: str, ylabel: str, title: str, path:
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -80,9 +87,7 @@ def plot_bars(res: dict[str, Any], title: str, path: Path) -> Path:
     ax.set_title(title, fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=7, ncol=3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -104,9 +109,7 @@ def plot_training(tr: dict[str, Any], path: Path) -> Path:
     ax.set_title("Test loss during training (hammer), Variable vs Constant Search data", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -130,9 +133,7 @@ def plot_success(res: dict[str, Any], title: str, path: Path) -> Path:
     ax.set_xlabel("time the tool was kept, s (triangle: released)")
     ax.set_title(title, fontsize=10)
     ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -186,9 +187,7 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, f
                              *textwrap.wrap(f"rank correlation within each tool: {txt}", 80)]) if txt else "L_eval against real grip change", fontsize=8)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path, rho
 
 

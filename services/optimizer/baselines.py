@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,7 +35,15 @@ class ReactiveGrip:
     def reset(self) -> None:
         self.integral = 0.0
 
-    def step(self, s_t: NDArray[np.float64], s_keep: NDArray[np.float64]) -> NDArray[np.float64]:
+    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult:
+        """The optimisers' interface: the next command as a :class:`StepResult` (no model, so no
+        ``L_opt`` and no planned sequence; ``i_t`` and ``u_sent`` are not needed)."""
+        t0 = time.perf_counter()
+        u = self.command(s_t, s_keep)
+        return StepResult(u_next=u, u_seq=None, l_opt=None, l_opt_initial=None, epochs_run=0,
+                          elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=0)
+
+    def command(self, s_t: NDArray[np.float64], s_keep: NDArray[np.float64]) -> NDArray[np.float64]:
         """The next command: squeeze when the grip force falls below its value at the grasp."""
         m = self.n_m
         s_t = _check_vector("s_t", s_t, self.cfg.hand.contact_dim)

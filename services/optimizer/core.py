@@ -165,9 +165,9 @@ class StepResult:
     """One stabilizer step: the command to send and what the optimiser saw."""
 
     u_next: NDArray[np.float64]  # u_opt[t+1], model units, the command to send now
-    u_seq: NDArray[np.float64]  # u_opt[t..t+T-1], (T, n_muscles)
-    l_opt: float  # L_opt of u_seq
-    l_opt_initial: float  # best L_opt among the initial candidates
+    u_seq: NDArray[np.float64] | None  # u_opt[t..t+T-1], (T, n_muscles); None for a controller without a plan
+    l_opt: float | None  # L_opt of u_seq; None for a controller without a model (reactive)
+    l_opt_initial: float | None  # best L_opt among the initial candidates
     epochs_run: int
     elapsed_ms: float
     flops: int  # floating-point work of this step (matmuls, forward and backward)

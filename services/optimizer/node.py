@@ -132,14 +132,11 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 ctrl, version, alg = model["ctrl"], model["version"], model["algorithm"]
             if ctrl is None:
                 continue  # no model yet: hand_io's watchdog holds the grasp
-            s_t, s_keep = np.array(st.s), np.array(st.s_keep)
-            if alg == "reactive":
-                t0 = time.perf_counter()
-                u_next = ctrl.step(s_t, s_keep)
-                opt_ms, l_opt, plan, version = (time.perf_counter() - t0) * 1e3, None, None, ""
-            else:
-                res = ctrl.step(s_t, np.array(st.i), s_keep, u_sent=np.array(st.u_applied))
-                u_next, opt_ms, l_opt, plan = res.u_next, res.elapsed_ms, res.l_opt, res.u_seq.copy()
+            res = ctrl.step(np.array(st.s), np.array(st.i), np.array(st.s_keep), u_sent=np.array(st.u_applied))
+            u_next, opt_ms, l_opt = res.u_next, res.elapsed_ms, res.l_opt
+            plan = None if res.u_seq is None else res.u_seq.copy()
+            if l_opt is None:
+                version = ""  # no model behind this command
             bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=u_next.tolist(), model_version=version))
             counts["steps"] += 1
             latency_ms = (time.perf_counter() - recv) * 1e3

@@ -18,22 +18,22 @@ def test_reactive_squeezes_when_load_falls_and_eases_when_it_rises():
     keep = np.r_[np.full(4, 0.2), np.full(9, 0.5)]
     weak = keep.copy()
     weak[4:] -= 0.2
-    u1 = pi.step(weak, keep)
-    u2 = pi.step(weak, keep)
+    u1 = pi.command(weak, keep)
+    u2 = pi.command(weak, keep)
     assert np.all(u1 < 0) and np.all(u2 < u1)  # tighter, and tighter still as the error persists
     assert np.ptp(u1) == 0  # one common tightening
     pi.reset()
     strong = keep.copy()
     strong[4:] += 0.2
-    assert np.all(pi.step(strong, keep) > 0)
+    assert np.all(pi.command(strong, keep) > 0)
     pi.reset()
     for _ in range(500):  # saturates at u_min without winding up
-        u = pi.step(weak - 1.0, keep)
+        u = pi.command(weak - 1.0, keep)
     assert np.allclose(u, cfg.limits.u_min)
     # no wind-up: once the error is gone the output leaves the limit at once
-    assert np.all(pi.step(keep, keep) > cfg.limits.u_min + 0.1)
+    assert np.all(pi.command(keep, keep) > cfg.limits.u_min + 0.1)
     with pytest.raises(StabilizerInputError):
-        pi.step(np.full(13, np.nan), keep)
+        pi.command(np.full(13, np.nan), keep)
 
 
 def test_mppi_keeps_the_rules_and_the_budget(state):
