@@ -45,6 +45,14 @@ class _Base:
         self._on_drop = on_drop
         self._lock = threading.Lock()
 
+    def counters(self) -> dict[str, int]:
+        """What the bus refused or saw fail, for a status reply: ``dropped:<key>:<reason>`` per bad
+        payload, ``callback_error:<key>`` per handler that raised."""
+        with self._lock:
+            out = {f"dropped:{k}:{r}": n for (k, r), n in self.dropped.items()}
+            out.update({f"callback_error:{k}": n for k, n in self.callback_errors.items()})
+        return out
+
     def on_drop(self, handler: Callable[[str, str, str], None] | None) -> None:
         """Be told ``(key, reason, detail)`` the first time each kind of bad payload is dropped."""
         self._on_drop = handler
@@ -233,10 +241,12 @@ class ZenohBus(_Base):
         self._decl.append(self.session.declare_queryable(key(name, self.prefix), on_query))
 
     def query(self, name: str, request: Message, timeout_s: float = 10.0) -> Any:
-        """Send ``request`` to the queryable ``name``; the first valid reply, else :class:`BusError`."""
+        """Send ``request`` to the queryable ``name``; the first valid reply, else :class:`BusError`
+        saying what came back and after how long (an error reply is reported the moment it arrives)."""
         spec = TABLE[name]
         assert spec.kind == "query" and spec.reply is not None
         errors = []
+        t0 = time.monotonic()
         for r in self.session.get(key(name, self.prefix), payload=encode(request), timeout=timeout_s):
             if r.ok is None:
                 errors.append(r.err.payload.to_bytes().decode("utf-8", "replace"))
@@ -245,7 +255,7 @@ class ZenohBus(_Base):
                 return decode(r.ok.payload.to_bytes(), spec.reply)
             except DecodeError as err:
                 errors.append(str(err))
-        raise BusError(f"no valid reply on {name} within {timeout_s} s" + (f": {'; '.join(errors)}" if errors else ""))
+        raise query_failure(name, errors, time.monotonic() - t0, timeout_s)
 
     # liveliness -----------------------------------------------------------------------------------
     def declare_alive(self, service: str) -> Any:
@@ -261,8 +271,9 @@ class ZenohBus(_Base):
                 out.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
         return out
 
-    def wait_alive(self, services: list[str] | tuple[str, ...], timeout_s: float = 30.0) -> None:
-        """Block until every service in ``services`` has its token up (a liveliness subscriber, not polling sleeps)."""
+    def wait_alive(self, services: list[str] | tuple[str, ...], timeout_s: float = 30.0, setting: str = "") -> None:
+        """Block until every service in ``services`` has its token up (a liveliness subscriber, not
+        polling sleeps); ``setting`` names the config field that sets ``timeout_s``, for the error."""
         want = set(services)
         seen: set[str] = set()
         ev = threading.Event()
@@ -279,7 +290,7 @@ class ZenohBus(_Base):
         sub = self.session.liveliness().declare_subscriber(alive_key("**", self.prefix), on_token, history=True)
         try:
             if not ev.wait(timeout_s):
-                raise BusError(f"services not up within {timeout_s} s: {', '.join(sorted(want - seen))}")
+                raise alive_timeout(want - seen, timeout_s, self.prefix, setting)
         finally:
             sub.undeclare()
 
@@ -312,6 +323,24 @@ class ZenohBus(_Base):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def query_failure(name: str, errors: list[str], elapsed_s: float, timeout_s: float) -> BusError:
+    """The error of a query that got no valid reply: the replies' errors, or that nobody serves the
+    key (the reply stream ended early), or a time-out - with the real elapsed time."""
+    if errors:
+        return BusError(f"{name} answered with an error after {elapsed_s:.2f} s: {'; '.join(errors)}")
+    if elapsed_s < timeout_s * 0.9:
+        return BusError(f"no reply on {name} after {elapsed_s:.2f} s: nothing serves it (is {TABLE[name].owner} up, "
+                        f"and allowed to serve it?)")
+    return BusError(f"no reply on {name} within {timeout_s:g} s (is {TABLE[name].owner} up, and is it busy?)")
+
+
+def alive_timeout(services: set[str], timeout_s: float, prefix: str, setting: str = "") -> BusError:
+    """A wait for liveliness tokens that timed out, naming the tokens and the setting that changes the wait."""
+    keys = ", ".join(alive_key(s, prefix) for s in sorted(services))
+    return BusError(f"services not up within {timeout_s:g} s: {', '.join(sorted(services))} (waited for the liveliness "
+                    f"token {keys}" + (f"; {setting} sets how long to wait" if setting else "") + ")")
 
 
 def encode_error(text: str) -> bytes:
@@ -379,11 +408,11 @@ class InMemoryBus(_Base):
     def query(self, name: str, request: Message, timeout_s: float = 10.0) -> Any:
         spec = TABLE[name]
         if name not in self._queryables:
-            raise BusError(f"no valid reply on {name} within {timeout_s} s")
+            raise query_failure(name, [], 0.0, timeout_s)
         try:
             return decode(self._queryables[name](encode(request)), spec.reply)  # type: ignore[arg-type]
         except Exception as err:
-            raise BusError(f"no valid reply on {name}: {type(err).__name__}: {err}") from None
+            raise query_failure(name, [f"{type(err).__name__}: {err}"], 0.0, timeout_s) from None
 
     def declare_alive(self, service: str) -> None:
         with self._cv:
@@ -395,10 +424,10 @@ class InMemoryBus(_Base):
     def alive(self, timeout_s: float = 1.0) -> set[str]:
         return set(self._alive)
 
-    def wait_alive(self, services: list[str] | tuple[str, ...], timeout_s: float = 30.0) -> None:
+    def wait_alive(self, services: list[str] | tuple[str, ...], timeout_s: float = 30.0, setting: str = "") -> None:
         with self._cv:
             if not self._cv.wait_for(lambda: set(services) <= self._alive, timeout=timeout_s):
-                raise BusError(f"services not up within {timeout_s} s: {', '.join(sorted(set(services) - self._alive))}")
+                raise alive_timeout(set(services) - self._alive, timeout_s, self.prefix, setting)
 
     def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
         self._alive_cbs.append(callback)

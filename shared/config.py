@@ -199,7 +199,8 @@ class HandIOConfig(_Section):
     max_du_per_step: float = Field(0.5, gt=0, description="Rate limit: largest change of u per control step, model units (0.5 = 5 mm).")
     watchdog_periods: int = Field(3, ge=1, description="Periods without a valid command before the watchdog holds the last safe command.")
     lockstep_timeout_s: float = Field(2.0, gt=0, description="Lockstep: how long to wait for the active controller's command before counting a miss.")
-    connect_timeout_s: float = Field(30.0, gt=0, description="How long to wait for the driver to appear.")
+    connect_timeout_s: float = Field(30.0, gt=0, description="How long to wait at start for the driver's liveliness token (alive/driver).")
+    driver_timeout_periods: int = Field(10, ge=2, description="Periods without any reading before the driver counts as gone (an event, driver_present=false; hand-IO holds and waits for it). Lockstep: at least 2.5 s, since an idle simulator repeats its reading every 0.5 s.")
 
 
 class SimHandConfig(_Section):

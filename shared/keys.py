@@ -11,44 +11,69 @@ from dataclasses import dataclass
 from shared import msgs
 
 
+#: Every user a deployment's router knows (one per service, the hardware bridge, the operator's
+#: tools). Each key below names which of them may do what with it; the router's access control is
+#: generated from this table (:mod:`shared.acl`), so the table is the one place least privilege lives.
+USERS = ("hand_io", "sim_hand", "bridge", "search_collector", "trainer", "optimizer", "operator")
+DRIVERS = ("sim_hand", "bridge")  # whoever plays the hand on the raw driver link
+CONTROLLERS = ("search_collector", "optimizer")  # who may command the hand through hand-IO
+
+
 @dataclass(frozen=True)
 class KeySpec:
-    """A key: its pattern below the prefix, what travels on it, and how."""
+    """A key: its pattern below the prefix, what travels on it, and who may use it how.
+
+    ``owners`` alone may publish it (kind ``pub``) or declare its queryable (kind ``query``);
+    ``queriers`` alone may send it queries. Everyone authenticated may subscribe (watching is
+    harmless; steering is not).
+    """
 
     name: str
     kind: str  # "pub" or "query"
     msg: type[msgs.Message]  # published type, or the request type of a queryable
     reply: type[msgs.Message] | None = None
-    owner: str = ""
+    owners: tuple[str, ...] = ()
+    queriers: tuple[str, ...] = ()
+
+    @property
+    def owner(self) -> str:
+        """Who owns it, for messages: ``sim_hand or bridge``."""
+        return " or ".join(self.owners)
 
 
 TABLE: dict[str, KeySpec] = {
     k.name: k
     for k in [
-        KeySpec("hand/raw/sensors", "pub", msgs.RawSensorsMsg, owner="sim_hand (or a hardware bridge)"),
-        KeySpec("hand/raw/targets", "pub", msgs.TargetsMsg, owner="hand_io"),
-        KeySpec("hand/raw/info", "query", msgs.InfoQuery, msgs.DriverInfo, owner="sim_hand (or a hardware bridge)"),
-        KeySpec("hand/state", "pub", msgs.HandState, owner="hand_io"),
-        KeySpec("hand/command", "pub", msgs.Command, owner="controllers"),
-        KeySpec("hand/control", "query", msgs.ControlRequest, msgs.ControlReply, owner="hand_io"),
-        KeySpec("hand/events", "pub", msgs.HandEvent, owner="hand_io"),
-        KeySpec("sim/control", "query", msgs.SimRequest, msgs.SimReply, owner="sim_hand"),
-        KeySpec("sim/truth", "pub", msgs.SimTruth, owner="sim_hand"),
-        KeySpec("collect", "query", msgs.CollectRequest, msgs.CollectReply, owner="search_collector"),
-        KeySpec("collect/progress", "pub", msgs.Progress, owner="search_collector"),
-        KeySpec("dataset/list", "query", msgs.DatasetQuery, msgs.DatasetReply, owner="search_collector"),
-        KeySpec("dataset/get", "query", msgs.DatasetQuery, msgs.DatasetReply, owner="search_collector"),
-        KeySpec("train", "query", msgs.TrainRequest, msgs.TrainReply, owner="trainer"),
-        KeySpec("train/progress", "pub", msgs.Progress, owner="trainer"),
-        KeySpec("model/announce", "pub", msgs.ModelAnnouncement, owner="trainer"),
-        KeySpec("model/get", "query", msgs.ModelQuery, msgs.ModelReply, owner="trainer"),
-        KeySpec("optimizer/stats", "pub", msgs.OptimizerStats, owner="optimizer"),
-        KeySpec("optimizer/status", "query", msgs.OptimizerQuery, msgs.OptimizerReply, owner="optimizer"),
-        KeySpec("optimizer/control", "query", msgs.OptimizerControl, msgs.OptimizerReply, owner="optimizer"),
+        KeySpec("hand/raw/sensors", "pub", msgs.RawSensorsMsg, owners=DRIVERS),
+        KeySpec("hand/raw/targets", "pub", msgs.TargetsMsg, owners=("hand_io",)),
+        KeySpec("hand/raw/info", "query", msgs.InfoQuery, msgs.DriverInfo, owners=DRIVERS, queriers=("hand_io",)),
+        KeySpec("hand/state", "pub", msgs.HandState, owners=("hand_io",)),
+        KeySpec("hand/command", "pub", msgs.Command, owners=CONTROLLERS),
+        KeySpec("hand/control", "query", msgs.ControlRequest, msgs.ControlReply, owners=("hand_io",), queriers=("operator",) + CONTROLLERS),
+        KeySpec("hand/events", "pub", msgs.HandEvent, owners=("hand_io",)),
+        KeySpec("sim/control", "query", msgs.SimRequest, msgs.SimReply, owners=("sim_hand",), queriers=("operator",)),
+        KeySpec("sim/truth", "pub", msgs.SimTruth, owners=("sim_hand",)),
+        KeySpec("collect", "query", msgs.CollectRequest, msgs.CollectReply, owners=("search_collector",), queriers=("operator",)),
+        KeySpec("collect/progress", "pub", msgs.Progress, owners=("search_collector",)),
+        KeySpec("dataset/list", "query", msgs.DatasetQuery, msgs.DatasetReply, owners=("search_collector",), queriers=("operator", "trainer")),
+        KeySpec("dataset/get", "query", msgs.DatasetQuery, msgs.DatasetReply, owners=("search_collector",), queriers=("operator", "trainer")),
+        KeySpec("train", "query", msgs.TrainRequest, msgs.TrainReply, owners=("trainer",), queriers=("operator",)),
+        KeySpec("train/progress", "pub", msgs.Progress, owners=("trainer",)),
+        KeySpec("model/announce", "pub", msgs.ModelAnnouncement, owners=("trainer",)),
+        KeySpec("model/get", "query", msgs.ModelQuery, msgs.ModelReply, owners=("trainer",), queriers=("optimizer", "operator")),
+        KeySpec("optimizer/stats", "pub", msgs.OptimizerStats, owners=("optimizer",)),
+        KeySpec("optimizer/status", "query", msgs.OptimizerQuery, msgs.OptimizerReply, owners=("optimizer",), queriers=("operator",)),
+        KeySpec("optimizer/control", "query", msgs.OptimizerControl, msgs.OptimizerReply, owners=("optimizer",), queriers=("operator",)),
     ]
 }
 
 SERVICES = ("sim_hand", "hand_io", "search_collector", "trainer", "optimizer")
+
+#: The liveliness tokens each user may declare: its own, and ``driver`` for whoever plays the hand.
+TOKENS: dict[str, tuple[str, ...]] = {
+    "hand_io": ("hand_io",), "sim_hand": ("sim_hand", "driver"), "bridge": ("bridge", "driver"),
+    "search_collector": ("search_collector",), "trainer": ("trainer",), "optimizer": ("optimizer",), "operator": (),
+}
 
 
 def key(name: str, prefix: str) -> str:

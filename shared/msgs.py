@@ -130,10 +130,13 @@ class ControlReply(Message):
     step: int = Field(..., ge=0, description="Current step.")
     keep_id: int = Field(0, ge=0, description="Current s_keep capture counter.")
     s_keep: FloatList | None = Field(None, description="Current s_keep.")
-    counters: dict[str, int] = Field(default_factory=dict, description="Refused commands by reason, watchdog events, misses.")
+    counters: dict[str, int] = Field(default_factory=dict, description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), callback_error:<key>, loop_error.")
     latency_median_ms: float | None = Field(None, description="State published -> accepted command received, median over the last 10,000 accepted commands since the last set_mode, ms.")
     latency_p99_ms: float | None = Field(None, description="The same, 99th percentile, ms.")
     latency_samples: int = Field(0, ge=0, description="Commands the latency figures are over.")
+    driver_present: bool = Field(True, description="Whether a driver that fits the hand is publishing readings now (false: gone silent, or refused).")
+    driver: str = Field("", description="The driver's name, from its DriverInfo.")
+    driver_error: str = Field("", description="Why the driver is not in use, when driver_present is false (silence, or the DriverInfo field that does not fit).")
 
 
 class HandEvent(Message):
@@ -141,7 +144,7 @@ class HandEvent(Message):
 
     SCHEMA: ClassVar[str] = "grasp.HandEvent/1"
     step: int = Field(..., ge=0, description="Step at which it happened.")
-    kind: str = Field(..., description="watchdog | refused:<reason> | decode:<reason>.")
+    kind: str = Field(..., description="watchdog | refused:<reason> | decode:<reason> | reading:<reason> | driver_lost | driver_back | driver_restart | driver_refused | loop_error.")
     detail: str = Field("", description="Human-readable detail.")
 
 

@@ -22,6 +22,21 @@ from shared.config import Config, ConfigError, load_config
 StartFn = Callable[[ZenohBus, Config, threading.Event], Callable[[], None]]
 
 
+class ServiceStop(threading.Event):
+    """The stop signal a node gets: ``set()`` for a clean stop, ``fail(reason)`` when the node can
+    no longer do its job (a worker thread died): the process then exits non-zero, its liveliness
+    token goes, and a supervisor restarts it - never a process that looks alive but does nothing."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.failure: str | None = None
+
+    def fail(self, reason: str) -> None:
+        if self.failure is None:
+            self.failure = reason
+        self.set()
+
+
 def parse_config(argv: list[str] | None, description: str) -> Config:
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--config", "-c", default=None, help="JSON config file (defaults: the paper's parameters)")
@@ -36,7 +51,7 @@ def parse_config(argv: list[str] | None, description: str) -> Config:
 
 def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str, ...] = ()) -> None:
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
-    stop = threading.Event()
+    stop = ServiceStop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
@@ -63,4 +78,7 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
             timer.daemon = True
             timer.start()
             close()
+    if stop.failure is not None:
+        print(f"{name}: error: {stop.failure}; exiting so that a supervisor restarts it", file=sys.stderr, flush=True)
+        raise SystemExit(1)
     print(f"{name} stopped", flush=True)

@@ -19,8 +19,52 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.config import Config
-from shared.msgs import Command, ControlReply, ControlRequest, DriverInfo, HandState, Mode
+from shared.msgs import Command, ControlReply, ControlRequest, DriverInfo, HandState, Mode, RawSensorsMsg
 from shared.sensing import RawSensors, contact_state, control_state, target_length_m
+
+
+class DriverMismatch(ValueError):
+    """A driver whose ``DriverInfo`` does not fit the configured hand; the message names the field."""
+
+
+def check_info(cfg: Config, info: DriverInfo) -> None:
+    """Refuse a driver that does not fit the configured hand, naming the first field that does not.
+
+    The model was trained on the configured sizes and control rate; a driver with other sizes
+    would feed it misshapen states, and one at another rate would make its predictions wrong.
+    """
+    n = cfg.hand.n_muscles
+    n_cells = cfg.hand.contact_dim - n
+    for name in ("min_length_m", "max_length_m", "max_tension_n", "grasp_posture_m"):
+        if len(getattr(info, name)) != n:
+            raise DriverMismatch(f"DriverInfo.{name}: the driver declares {len(getattr(info, name))} muscles, "
+                                 f"the configured hand has {n} (hand.n_muscles)")
+    if info.n_loadcells != n_cells:
+        raise DriverMismatch(f"DriverInfo.n_loadcells: the driver declares {info.n_loadcells} load cells, the configured "
+                             f"hand has {n_cells} (hand.contact_dim - hand.n_muscles)")
+    if abs(info.rate_hz - cfg.control.rate_hz) > 1e-6 * cfg.control.rate_hz:
+        raise DriverMismatch(f"DriverInfo.rate_hz: the driver runs at {info.rate_hz:g} Hz, the configured control rate is "
+                             f"{cfg.control.rate_hz:g} Hz (control.rate_hz; the model predicts steps of that period)")
+    lo, hi, l0 = np.array(info.min_length_m), np.array(info.max_length_m), np.array(info.grasp_posture_m)
+    if np.any(lo <= 0) or np.any(hi <= lo):
+        raise DriverMismatch("DriverInfo.min_length_m/max_length_m: every muscle needs 0 < min_length_m < max_length_m")
+    if np.any(l0 < lo) or np.any(l0 > hi):
+        raise DriverMismatch("DriverInfo.grasp_posture_m: the grasp posture lies outside [min_length_m, max_length_m]")
+    if any(t <= 0 for t in info.max_tension_n):
+        raise DriverMismatch("DriverInfo.max_tension_n: every tension limit must be > 0 N")
+
+
+def check_reading(cfg: Config, msg: RawSensorsMsg) -> str | None:
+    """Why a reading cannot become a hand state (``shape``, ``non_finite``), or None if it can."""
+    n = cfg.hand.n_muscles
+    n_cells = cfg.hand.contact_dim - n
+    for name, want in (("muscle_length_m", n), ("muscle_velocity_m_s", n), ("muscle_tension_n", n), ("loadcell_n", n_cells)):
+        if len(getattr(msg, name)) != want:
+            return "shape"
+    vals = np.array(msg.muscle_length_m + msg.muscle_velocity_m_s + msg.muscle_tension_n + msg.loadcell_n + [msg.hand_time_s])
+    if not np.all(np.isfinite(vals)):  # the decoder refuses these already; a second gate costs nothing
+        return "non_finite"
+    return None
 
 
 @dataclass(frozen=True)
@@ -49,9 +93,9 @@ class HandIOCore:
         self.set_driver(info)
 
     def set_driver(self, info: DriverInfo) -> None:
-        """(Re)bind to a driver: new limits and feedforward posture; the command resets to u = 0."""
-        if len(info.grasp_posture_m) != self.n or len(info.min_length_m) != self.n or len(info.max_length_m) != self.n:
-            raise ValueError(f"driver reports {len(info.grasp_posture_m)} muscles, config has {self.n}")
+        """(Re)bind to a driver: new limits and feedforward posture; the command resets to u = 0.
+        Raises :class:`DriverMismatch` (naming the field) for a driver that does not fit."""
+        check_info(self.cfg, info)
         self.info = info
         self.l_target_0_m = np.array(info.grasp_posture_m)
         self.min_length_m = np.array(info.min_length_m)

@@ -1,171 +1,338 @@
-"""hand-IO on the bus: reads the driver, publishes HandState, gates commands. ~Thin: the logic is
-in :mod:`services.hand_io.core`."""
+"""hand-IO on the bus: reads the driver, publishes HandState, gates commands. The gate's logic is in
+:mod:`services.hand_io.core`; this node adds what the link needs to be trusted:
+
+* a reading that is misshapen, non-finite or out of order is refused, counted by reason
+  (``reading:<reason>``), reported once per kind, and the loop goes on with the next good one;
+* a driver restart (its step counter going back, a new grasp episode, or its liveliness token
+  coming back) is detected: its ``DriverInfo`` is read again and checked, and control resumes;
+* a driver that goes silent for ``hand_io.driver_timeout_periods`` (or whose token goes) is an
+  event, a log line and ``driver_present=false`` in the status; hand-IO holds and waits for it;
+* an exception in the loop is counted and the loop goes on; if it keeps failing, the process
+  exits non-zero (its token goes, a supervisor restarts it) - it never looks alive while it does
+  not control.
+"""
 
 from __future__ import annotations
 
 import logging
-from collections import deque
 import threading
 import time
+from collections import Counter, deque
 from typing import Any, Callable
 
 import numpy as np
 
-from shared.bus import ZenohBus
+from shared.bus import BusError, ZenohBus
 from shared.config import Config
 from shared.losses import l_eval
 from shared.monitor import Monitor, blueprint
-from shared.msgs import Command, ControlRequest, ControlReply, HandEvent
-from services.hand_io.core import HandIOCore
-from services.hand_io.link import BusHandDriver, to_raw
+from shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
+from shared.wire import to_raw
+from services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
+from services.hand_io.link import BusHandDriver
 
 log = logging.getLogger("grasp.hand_io")
 LATENCY_WINDOW = 10_000
+#: Consecutive loop failures after which the process gives up and exits non-zero.
+MAX_LOOP_ERRORS = 20
 
 
-def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
-    mon = Monitor(cfg.monitor, "hand_io")
-    if mon.rec is not None:
-        mon.submit(lambda rr, rec: rec.send_blueprint(blueprint()))
-    driver = BusHandDriver(bus, cfg.hand_io.connect_timeout_s)
-    driver.connect()
-    assert driver.info is not None
-    core = HandIOCore(cfg, driver.info)
-    cv = threading.Condition()
-    reported: set[str] = set()
-    lockstep = driver.info.clock == "lockstep"
-    period = 1.0 / driver.info.rate_hz  # for timeouts only
+class HandIONode:
+    """hand-IO's wiring: the link, the gate, the control queryable, the loop thread."""
 
-    def event(kind: str, detail: str = "") -> None:
-        bus.publish("hand/events", HandEvent(step=max(core.step, 0), kind=kind, detail=detail))
-        mon.text("events", f"hand_io {kind}: {detail}", level="WARN", step=max(core.step, 0))
+    def __init__(self, bus: ZenohBus, cfg: Config, stop: threading.Event):
+        self.bus, self.cfg, self.stop = bus, cfg, stop
+        self.mon = Monitor(cfg.monitor, "hand_io")
+        if self.mon.rec is not None:
+            self.mon.submit(lambda rr, rec: rec.send_blueprint(blueprint()))
+        self.driver = BusHandDriver(bus, cfg.hand_io.connect_timeout_s)
+        info = self.driver.connect()
+        try:
+            check_info(cfg, info)
+        except DriverMismatch as err:  # at start a driver that does not fit is an error: the service exits, naming the field
+            raise BusError(f"the driver does not fit the configured hand: {err}") from None
+        self.core = HandIOCore(cfg, info)
+        self.cv = threading.Condition()
+        self.reported: set[str] = set()
+        self.lockstep = info.clock == "lockstep"
+        self.period_s = 1.0 / cfg.control.rate_hz
+        silence = cfg.hand_io.driver_timeout_periods * self.period_s
+        self.silence_s = max(silence, 2.5) if self.lockstep else silence
+        self.link_counters: Counter[str] = Counter()  # since start: never cleared by set_mode
+        self.driver_present = True
+        self.driver_error = ""
+        self.next_info_at = 0.0
+        self.needs_info = False  # re-read (and check) the driver's info before the next reading counts
+        self.token_lost = False
+        self.lost_at: float | None = None
+        self.recovery_s: list[float] = []
+        self.published: dict[int, float] = {}  # step -> when its state went out (perf_counter)
+        # the latency figures are over the last LATENCY_WINDOW commands since the last set_mode:
+        # bounded, so that a robot running for days does not grow a list without end
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.loop_errors = 0
+        bus.on_drop(lambda name, reason, detail: self.once(f"decode:{reason}", f"{name}: {detail}"))
+        self.driver.on_new = self.wake
+        bus.subscribe("hand/command", self.on_command)
+        bus.queryable("hand/control", self.on_control)
+        bus.watch_alive(self.on_token)
+        self.worker = threading.Thread(target=self.run, name="hand-io-loop", daemon=True)
 
-    def once(kind: str, detail: str) -> None:
-        if kind not in reported:
-            reported.add(kind)
+    def start(self) -> "HandIONode":
+        self.worker.start()
+        return self
+
+    def close(self) -> None:
+        self.stop.set()
+        self.worker.join(timeout=5)
+        self.mon.close()
+
+    # --- reporting ---------------------------------------------------------------------------------
+    def event(self, kind: str, detail: str = "") -> None:
+        self.bus.publish("hand/events", HandEvent(step=max(self.core.step, 0), kind=kind, detail=detail))
+        self.mon.text("events", f"hand_io {kind}: {detail}", level="WARN", step=max(self.core.step, 0))
+
+    def once(self, kind: str, detail: str) -> None:
+        """Log and publish the first of each kind; the rest are only counted."""
+        if kind not in self.reported:
+            self.reported.add(kind)
             log.warning("%s: %s (further ones are counted, not logged)", kind, detail)
-            event(kind, detail)
+            self.event(kind, detail)
 
-    bus.on_drop(lambda name, reason, detail: once(f"decode:{reason}", f"{name}: {detail}"))
+    def counters(self) -> dict[str, int]:
+        return {**self.core.counters, **self.link_counters, **self.bus.counters()}
 
-    published: dict[int, float] = {}  # step -> when its state went out (perf_counter)
-    # the latency figures are over the last LATENCY_WINDOW commands since the last set_mode:
-    # bounded, so that a robot running for days does not grow a list without end
-    latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+    def reply(self, reply: ControlReply) -> ControlReply:
+        """A control reply with everything the status has to say: counters, latency, the driver."""
+        extra: dict[str, Any] = {"counters": self.counters(), "driver_present": self.driver_present,
+                                 "driver": self.core.info.driver, "driver_error": self.driver_error}
+        if self.latencies:
+            arr = np.array(self.latencies)
+            extra.update(latency_median_ms=float(np.median(arr)), latency_p99_ms=float(np.percentile(arr, 99)), latency_samples=len(arr))
+        return reply.model_copy(update=extra)
 
-    def on_command(cmd: Command) -> None:
+    # --- bus callbacks (zenoh's threads: short) -----------------------------------------------------
+    def wake(self) -> None:
+        with self.cv:
+            self.cv.notify_all()
+
+    def on_token(self, service: str, up: bool) -> None:
+        if service != "driver":
+            return
+        with self.cv:
+            if not up:
+                self.token_lost = True
+                self._lost("its liveliness token alive/driver went away")
+            elif self.token_lost:
+                self.token_lost = False
+                self.needs_info = True  # a driver came (back): what it is must be read again
+            self.cv.notify_all()
+
+    def on_command(self, cmd: Command) -> None:
         t = time.perf_counter()
-        with cv:
-            verdict = core.on_command(cmd)
-            if verdict.accepted and cmd.step in published:
-                latencies.append((t - published[cmd.step]) * 1e3)
-            cv.notify_all()
+        with self.cv:
+            verdict = self.core.on_command(cmd)
+            if verdict.accepted and cmd.step in self.published:
+                self.latencies.append((t - self.published[cmd.step]) * 1e3)
+            self.cv.notify_all()
         if not verdict.accepted:
-            once(f"refused:{verdict.reason}", f"command from {cmd.controller!r} for step {cmd.step}")
+            self.once(f"refused:{verdict.reason}", f"command from {cmd.controller!r} for step {cmd.step}")
 
-    def with_latency(reply: ControlReply) -> ControlReply:
-        if not latencies:
-            return reply
-        arr = np.array(latencies)
-        return reply.model_copy(update={"latency_median_ms": float(np.median(arr)), "latency_p99_ms": float(np.percentile(arr, 99)),
-                                        "latency_samples": len(arr)})
-
-    def on_control(req: ControlRequest) -> ControlReply:
+    def on_control(self, req: ControlRequest) -> ControlReply:
+        core, cv = self.core, self.cv
         with cv:
             if req.op == "set_mode":
-                latencies.clear()
+                self.latencies.clear()
                 core.counters.clear()
-                mon.text("events", f"mode {req.mode} ({req.controller or 'no controller'})", step=max(core.step, 0))
-            reply = with_latency(core.control(req))
+                self.mon.text("events", f"mode {req.mode} ({req.controller or 'no controller'})", step=max(core.step, 0))
+            reply = self.reply(core.control(req))
             cv.notify_all()
             if req.op == "capture_keep" and reply.ok:
                 # the loop averages the next readings; answer once s_keep is captured
-                if not cv.wait_for(lambda: not core.capturing or stop.is_set(), timeout=req.keep_s * 4 + 5 * period + 5):
-                    return core.reply(False, "capture of s_keep timed out: is the hand publishing?")
-                reply = with_latency(core.reply(True))
+                if not cv.wait_for(lambda: not core.capturing or self.stop.is_set(), timeout=req.keep_s * 4 + 5 * self.period_s + 5):
+                    why = f" ({self.driver_error})" if self.driver_error else ""
+                    return self.reply(core.reply(False, f"capture of s_keep timed out: is the hand publishing?{why}"))
+                reply = self.reply(core.reply(True))
         return reply
 
-    def log_state(st: Any) -> None:
-        if not mon.enabled:
+    # --- the driver's health -----------------------------------------------------------------------
+    def _lost(self, why: str) -> None:
+        """The driver is gone (called under ``cv``): hold - nothing is written - and wait for it."""
+        if not self.driver_present and self.driver_error.startswith("driver lost"):
             return
-        n = cfg.hand.n_muscles
+        self.driver_present = False
+        self.driver_error = f"driver lost: {why}"
+        self.lost_at = time.monotonic()
+        self.needs_info = True
+        self.link_counters["driver:lost"] += 1
+        log.warning("driver lost: %s; holding, waiting for it to come back", why)
+        self.event("driver_lost", f"{why}; holding, waiting for it to come back")
+
+    def _rebind(self, why: str, announce: bool = True) -> bool:
+        """Read the driver's info again and bind to it if it fits; False (hold, reported) if not."""
+        self.next_info_at = time.monotonic() + 1.0  # while refused, ask again at most once a second
+        try:
+            info = self.driver.read_info()
+            check_info(self.cfg, info)
+        except DriverMismatch as err:
+            with self.cv:
+                self.link_counters["driver:refused"] += 1
+                first = self.driver_error != str(err)
+                self.driver_present, self.driver_error, self.needs_info = False, str(err), True
+            if first:
+                log.error("driver refused: %s; holding", err)
+                self.event("driver_refused", str(err))
+            return False
+        except BusError as err:
+            with self.cv:
+                self.driver_present, self.driver_error, self.needs_info = False, f"driver info unreadable: {err}", True
+            return False
+        with self.cv:
+            was_lost = self.lost_at
+            self.core.set_driver(info)
+            self.lockstep = info.clock == "lockstep"
+            self.driver.accepted = None
+            self.driver_present, self.driver_error, self.needs_info = True, "", False
+            self.lost_at = None
+        if was_lost is not None:
+            self.recovery_s.append(time.monotonic() - was_lost)
+        if not announce:
+            return True
+        self.link_counters[f"driver:{why}"] += 1
+        log.info("driver %s: %s (%s), control resumes", why, info.driver, "info read again")
+        self.event(f"driver_{why}", f"driver {info.driver!r}: info read again, control resumes")
+        return True
+
+    def _refuse_reading(self, reason: str, msg: RawSensorsMsg, detail: str) -> None:
+        self.link_counters[f"reading:{reason}"] += 1
+        self.once(f"reading:{reason}", f"reading of step {msg.step}: {detail}")
+
+    # --- the loop ----------------------------------------------------------------------------------
+    def run(self) -> None:
+        try:
+            while not self.stop.is_set():
+                try:
+                    self.step_once()
+                    self.loop_errors = 0
+                except Exception as err:  # never a silent dead loop: count, report, go on - or exit
+                    self.loop_errors += 1
+                    self.link_counters["loop_error"] += 1
+                    if self.loop_errors == 1:
+                        log.exception("hand-IO loop failed; going on with the next reading")
+                    self.once("loop_error", f"{type(err).__name__}: {err}")
+                    if self.loop_errors >= MAX_LOOP_ERRORS:
+                        raise
+                    self.stop.wait(self.period_s)
+        except BaseException as err:
+            fail = getattr(self.stop, "fail", None)
+            if fail is not None:
+                fail(f"hand-IO loop died: {type(err).__name__}: {err}")
+            else:
+                self.stop.set()
+
+    def step_once(self) -> None:
+        """One reading through the gate: check it, publish the state, wait for and apply the command."""
+        core, cv, driver, cfg = self.core, self.cv, self.driver, self.cfg
+        try:
+            msg = driver.read_msg(timeout_s=min(1.0, self.silence_s / 2))
+        except TimeoutError:
+            if driver.silent_for_s() > self.silence_s:
+                with cv:
+                    self._lost(f"no reading for {driver.silent_for_s():.1f} s "
+                               f"({cfg.hand_io.driver_timeout_periods} periods: hand_io.driver_timeout_periods)")
+            return
+        reason = check_reading(cfg, msg)
+        if reason is not None:
+            self._refuse_reading(reason, msg, f"{len(msg.muscle_tension_n)} tensions, {len(msg.loadcell_n)} load cells; "
+                                 f"the configured hand has {cfg.hand.n_muscles} and {cfg.hand.contact_dim - cfg.hand.n_muscles}")
+            return
+        acc = driver.accepted
+        if self.needs_info or not self.driver_present:
+            if time.monotonic() < self.next_info_at or not self._rebind("back" if self.lost_at is not None else "restart"):
+                return
+        elif acc is not None and msg.episode > acc[0]:
+            # a new grasp episode (a re-grasp): the feedforward posture may have changed
+            if not self._rebind("regrasp", announce=False):
+                return
+        elif acc is not None and (msg.episode < acc[0] or msg.step < acc[1]):
+            if not self._restarted():
+                what = f"step {msg.step} after step {acc[1]}" if msg.episode == acc[0] else f"episode {msg.episode} after {acc[0]}"
+                self._refuse_reading("step_backwards" if msg.episode == acc[0] else "old_episode", msg, what)
+                return
+        self._publish_and_apply(msg)
+
+    def _restarted(self) -> bool:
+        """A step (or episode) that went back: a restarted driver if its own info says its counter
+        is back there too (then bound again), else a stray old reading (refused)."""
+        acc = self.driver.accepted
+        try:
+            info = self.driver.read_info()
+        except BusError:
+            return False
+        if acc is not None and info.step < acc[1]:
+            return self._rebind("restart")
+        return False
+
+    def _publish_and_apply(self, msg: RawSensorsMsg) -> None:
+        core, cv, driver, cfg = self.core, self.cv, self.driver, self.cfg
+        with cv:
+            driver.accept(msg)
+            state = core.on_reading(to_raw(msg), msg.step, msg.episode)
+            cv.notify_all()
+            self.published[msg.step] = time.perf_counter()
+            self.published.pop(msg.step - 50, None)
+        self.bus.publish("hand/state", state)
+        self.log_state(state)
+        if self.lockstep:
+            # lockstep: the hand advances only for a reason - a command from the active
+            # controller (or its timeout, a miss), an s_keep capture, or a switch out of hold
+            # (one step at the held command, so that the controller sees a state in its mode).
+            # In hold, simulated time stands still: a trial's course never depends on wall time.
+            with cv:
+                if core.mode == "hold" and not core.capturing:
+                    # a reading that arrives unasked (a re-grasp) is published at once, so a
+                    # capture of s_keep requested after it always starts after it
+                    while not (core.capturing or core.mode != "hold" or driver.has_new() or self.stop.is_set()):
+                        cv.wait(timeout=0.5)
+                    if driver.has_new() and not core.capturing and core.mode == "hold":
+                        return
+                elif core.mode != "hold":
+                    cv.wait_for(lambda: core.has_command() or core.mode == "hold" or self.stop.is_set() or not self.driver_present,
+                                timeout=cfg.hand_io.lockstep_timeout_s)
+        with cv:
+            if not self.driver_present:
+                return  # gone while we waited: nothing to write to
+            missed = core.counters["missed"]
+            target, ev = core.advance(msg.step if self.lockstep else msg.step - 1)
+            if core.counters["missed"] > missed:
+                log.info("deadline miss: no command for step %d by step %d", msg.step if self.lockstep else msg.step - 1, msg.step)
+        if ev:
+            log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
+            self.event(ev, f"no valid command from {core.controller!r}; holding the last safe command")
+        driver.write(target)
+        if self.mon.enabled and msg.step % 25 == 0:
+            self.mon.flush_rows()  # now: the command is out, the next state is a period away
+
+    def log_state(self, st: HandState) -> None:
+        if not self.mon.enabled:
+            return
+        mon, n = self.mon, self.cfg.hand.n_muscles
         k, t = st.step, st.hand_time_s
         mon.row("hand/F", k, t, st.s[:n])
         mon.row("hand/C", k, t, st.s[n:])
         mon.row("hand/l", k, t, st.i[:n])
         mon.row("hand/l_dot", k, t, st.i[n:])
         mon.row("command/u", k, t, st.u_applied)
-        mon.row("timing/deadline_misses", k, t, core.counters.get("missed", 0))
+        mon.row("timing/deadline_misses", k, t, self.core.counters.get("missed", 0))
         if st.s_keep is not None:
             mon.row("keep/F", k, t, st.s_keep[:n])
             mon.row("keep/C", k, t, st.s_keep[n:])
-            mon.row("loss/L_eval", k, t, l_eval(np.array(st.s), np.array(st.s_keep), cfg.stabilizer.c_loss))
+            mon.row("loss/L_eval", k, t, l_eval(np.array(st.s), np.array(st.s_keep), self.cfg.stabilizer.c_loss))
 
-    def wake() -> None:
-        with cv:
-            cv.notify_all()
 
-    driver.on_new = wake
-    bus.subscribe("hand/command", on_command)
-    bus.queryable("hand/control", on_control)
-
-    def loop() -> None:
-        episode = None
-        while not stop.is_set():
-            try:
-                msg = driver.read_msg(timeout_s=1.0)
-            except TimeoutError:
-                continue
-            if msg.episode != episode:
-                info = driver.refresh_info() if episode is not None else driver.info
-                assert info is not None
-                with cv:
-                    core.set_driver(info)
-                episode = msg.episode
-            with cv:
-                state = core.on_reading(to_raw(msg), msg.step, msg.episode)
-                cv.notify_all()
-                published[msg.step] = time.perf_counter()
-                published.pop(msg.step - 50, None)
-            bus.publish("hand/state", state)
-            log_state(state)
-            if lockstep:
-                # lockstep: the hand advances only for a reason - a command from the active
-                # controller (or its timeout, a miss), an s_keep capture, or a switch out of hold
-                # (one step at the held command, so that the controller sees a state in its mode).
-                # In hold, simulated time stands still: a trial's course never depends on wall time.
-                with cv:
-                    if core.mode == "hold" and not core.capturing:
-                        # a reading that arrives unasked (a re-grasp) is published at once, so a
-                        # capture of s_keep requested after it always starts after it
-                        while not (core.capturing or core.mode != "hold" or driver.has_new() or stop.is_set()):
-                            cv.wait(timeout=0.5)
-                        if driver.has_new() and not core.capturing and core.mode == "hold":
-                            continue
-                    elif core.mode != "hold":
-                        cv.wait_for(lambda: core.has_command() or core.mode == "hold" or stop.is_set(),
-                                    timeout=cfg.hand_io.lockstep_timeout_s)
-            with cv:
-                missed = core.counters["missed"]
-                target, ev = core.advance(msg.step if lockstep else msg.step - 1)
-                if core.counters["missed"] > missed:
-                    log.info("deadline miss: no command for step %d by step %d", msg.step if lockstep else msg.step - 1, msg.step)
-            if ev:
-                log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
-                event(ev, f"no valid command from {core.controller!r}; holding the last safe command")
-            driver.write(target)
-            if mon.enabled and msg.step % 25 == 0:
-                mon.flush_rows()  # now: the command is out, the next state is a period away
-
-    worker = threading.Thread(target=loop, name="hand-io-loop", daemon=True)
-    worker.start()
-
-    def close() -> None:
-        stop.set()
-        worker.join(timeout=5)
-        mon.close()
-
-    return close
+def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    node = HandIONode(bus, cfg, stop).start()
+    return node.close
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from shared.bus import BusError, ZenohBus
 from shared.config import Config
 from shared.msgs import CollectReply, CollectRequest, Command, ControlRequest, DatasetQuery, DatasetReply, HandState, Progress
@@ -35,6 +37,31 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
     def on_state(st: HandState) -> None:
         if busy.locked():
             states.put(st)
+
+    def home(last_step: int) -> None:
+        """Bring the hand back to its grasp posture (u = 0) before letting go: hold keeps whatever
+        was applied last, and the search's last random command may be ~20 mm looser than the grasp
+        (on a real hand that can drop the tool). At the rate limit, one step at a time."""
+        du = cfg.hand_io.max_du_per_step
+        budget = int(np.ceil(max(abs(cfg.limits.u_min), abs(cfg.limits.u_max)) / du)) + 5
+        quiet_since = time.monotonic()
+        while budget > 0 and not stop.is_set():
+            try:
+                st: HandState = states.get(timeout=0.2)
+            except queue.Empty:
+                if time.monotonic() - quiet_since > 10.0:
+                    raise BusError("no hand state for 10 s while returning to the grasp posture: is hand_io running?") from None
+                continue
+            quiet_since = time.monotonic()
+            if st.mode != "search" or st.step <= last_step:
+                continue
+            last_step = st.step
+            u = np.asarray(st.u_applied, dtype=np.float64)
+            if not np.any(u):
+                return
+            budget -= 1
+            bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=(u - np.clip(u, -du, du)).tolist()))
+        log.warning("the hand did not reach u = 0 before hold")
 
     def job(req: CollectRequest, dataset_id: str) -> None:
         try:
@@ -75,6 +102,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                                                          error="interrupted (service stopping); resume it with resume=true"))
                 return
             writer.close()
+            home(last_step)
             bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
             bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id))
             log.info("recorded %d steps into %s", writer.rows, dataset_id)

@@ -41,7 +41,6 @@ def start_hand(overrides: dict | None = None):
     stop = threading.Event()
     buses = [ZenohBus(cfg(k).bus) for k in range(3)]
     closers = [sim_hand.start(buses[0], cfg(0), stop)]
-    buses[0].declare_alive("driver")
     closers.append(hand_io.start(buses[1], cfg(1), stop))
     buses[1].declare_alive("hand_io")
     buses[2].wait_alive(["hand_io", "driver"], 20)
