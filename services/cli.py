@@ -18,6 +18,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from shared.bus import BusError
 from shared.config import Config, ConfigError, load_config
 
 app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
@@ -227,6 +228,9 @@ def collect(
             ds = client.collect(steps, mode=mode, seed=seed, dataset_id=dataset, resume=resume,
                                 on_progress=lambda p: progress.update(task, completed=p.done))
         typer.echo(ds)
+    except (BusError, TimeoutError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(1)
     finally:
         client.close()
 
@@ -245,6 +249,9 @@ def train(
             task = progress.add_task("train", total=epochs or client.cfg.train.epochs)
             version = client.train(datasets, epochs=epochs, on_progress=lambda p: progress.update(task, completed=p.done, total=p.total))
         typer.echo(version)
+    except (BusError, TimeoutError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(1)
     finally:
         client.close()
 
@@ -252,18 +259,37 @@ def train(
 @app.command()
 def stabilize(
     seconds: float = typer.Option(60.0, help="How long to stabilize, s."),
-    seed: int = typer.Option(0, help="Seed of the simulated trial."),
+    seed: int = typer.Option(0, help="Seed of the simulated trial (simulator only)."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
 ) -> None:
-    """Run a stabilized trial on a running (simulated) system and print its figures."""
+    """Stabilize the hand for SECONDS and print the figures.
+
+    With a simulator on the bus: a re-grasp, the task motion, ground truth. On a real hand (no
+    simulator): s_keep is captured from the grasp as it is, the optimizer takes over, and the
+    figures come from the hand state alone - start the tool use yourself once it prints 'stabilizing'.
+    """
     client = _client(config, set_)
     try:
-        tr = client.trial(round(seconds * client.cfg.control.rate_hz) + 1, "optimizer", seed=seed)
         rate = client.cfg.control.rate_hz
-        marks = {f"l_eval_ma_{m}s": tr.l_eval_ma_at(m, rate) for m in (0, 30, 60) if m <= seconds}
-        typer.echo(json.dumps({**marks, **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")},
-                               "model_versions": sorted(tr.model_versions)}, indent=2))
+        steps = round(seconds * rate) + 1
+        marks_s = [m for m in (0, 30, 60) if m <= seconds]
+        if client.has_simulator():
+            tr = client.trial(steps, "optimizer", seed=seed)
+            marks = {f"l_eval_ma_{m}s": tr.l_eval_ma_at(m, rate) for m in marks_s}
+            typer.echo(json.dumps({"hand": "simulated", **marks, **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")},
+                                   "model_versions": sorted(tr.model_versions)}, indent=2))
+        else:
+            console.print(f"no simulator on the bus: stabilizing the hand as it is for {seconds:g} s (capturing s_keep first)")
+            ht = client.hand_trial(steps)
+            marks = {f"l_eval_ma_{m}s": ht.l_eval_ma_at(m, rate) for m in marks_s}
+            typer.echo(json.dumps({"hand": "real", **marks, "mean_tension_n": float(ht.tension_n.mean()),
+                                   "peak_tension_n": float(ht.tension_n.max()), "steps": len(ht.steps),
+                                   "counters": {k: v for k, v in ht.counters.items() if v},
+                                   "model_versions": sorted(ht.model_versions)}, indent=2))
+    except (BusError, TimeoutError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(1)
     finally:
         client.close()
 

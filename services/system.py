@@ -311,6 +311,51 @@ class SystemClient:
             self.wait_model(model_version)
         return rep
 
+    def has_simulator(self) -> bool:
+        """Whether a simulated hand answers (``sim_hand``'s token): only then are re-grasps, the
+        task motion and ground truth there; a real hand has none of them."""
+        return "sim_hand" in self.bus.alive()
+
+    def hand_trial(self, steps: int, controller: str = "optimizer", keep_s: float = 1.0, stall_s: float = 20.0) -> HandTrialFigures:
+        """Stabilize a real hand (no simulator): hold, capture ``s_keep`` from the grasp as it is,
+        hand control to ``controller`` for ``steps`` states, hold again. The operator starts the
+        tool use; figures come from the hand state alone (L_eval, tensions, hand-IO's counters)."""
+        self.control(op="set_mode", mode="hold")
+        keep = self.control(op="capture_keep", keep_s=keep_s)
+        s_keep = np.array(keep.s_keep)
+        rows: list[HandState] = []
+        cmds: list[Command] = []
+        cv = threading.Condition()
+
+        def on_state(st: HandState) -> None:
+            if st.mode == "stabilize" and st.controller == controller:
+                with cv:
+                    rows.append(st)
+                    cv.notify_all()
+
+        subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", cmds.append)]
+        try:
+            self.control(op="set_mode", mode="stabilize", controller=controller)
+            with cv:
+                while len(rows) < steps:
+                    n = len(rows)
+                    if not cv.wait_for(lambda: len(rows) > n, timeout=stall_s):
+                        raise TrialFailed(f"no hand state for {stall_s:.0f} s after {len(rows)} of {steps} steps "
+                                          f"({self.control(op='status').driver_error or 'is hand_io running?'})")
+            status = self.control(op="status")
+        finally:
+            self.control(op="set_mode", mode="hold")
+            for sub in subs:
+                sub.undeclare()
+        rows = rows[:steps]
+        n = self.cfg.hand.n_muscles
+        le = np.array([l_eval(np.array(r.s), s_keep, self.cfg.stabilizer.c_loss) for r in rows])
+        from shared.units import tension_model_to_n
+
+        tension = np.array([tension_model_to_n(np.array(r.s[:n])).sum() for r in rows])
+        versions = {c.model_version for c in cmds if c.controller == controller}
+        return HandTrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], tension, status.counters, versions)
+
     def trial(self, steps: int, controller: str, seed: int, task: str | None = None, tool: dict[str, float] | None = None,
               stall_s: float = 20.0) -> TrialFigures:
         """Re-grasp, capture s_keep, start the task, run ``steps`` under ``controller``.
@@ -403,6 +448,21 @@ class SystemClient:
         versions = {c.model_version for c in cmds if c.controller == controller}
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
                             slide, rot, opt_ms if not own else [])
+
+
+@dataclass
+class HandTrialFigures:
+    """A stabilized run on a hand without a simulator: what the hand state alone tells."""
+
+    l_eval: np.ndarray
+    u: np.ndarray
+    steps: list[int]
+    tension_n: np.ndarray  # summed muscle tension per step, N
+    counters: dict[str, int]
+    model_versions: set[str]
+
+    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
+        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
 
 
 def client_config(launch_: Launch, base: dict[str, Any] | None = None) -> Config:

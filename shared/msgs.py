@@ -134,6 +134,7 @@ class ControlReply(Message):
     latency_median_ms: float | None = Field(None, description="State published -> accepted command received, median over the last 10,000 accepted commands since the last set_mode, ms.")
     latency_p99_ms: float | None = Field(None, description="The same, 99th percentile, ms.")
     latency_samples: int = Field(0, ge=0, description="Commands the latency figures are over.")
+    u_applied: FloatList = Field(default_factory=list, description="The command in effect now, model units (u = 0: the grasp posture).")
     driver_present: bool = Field(True, description="Whether a driver that fits the hand is publishing readings now (false: gone silent, or refused).")
     driver: str = Field("", description="The driver's name, from its DriverInfo.")
     driver_error: str = Field("", description="Why the driver is not in use, when driver_present is false (silence, or the DriverInfo field that does not fit).")

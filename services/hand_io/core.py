@@ -34,14 +34,14 @@ def check_info(cfg: Config, info: DriverInfo) -> None:
     would feed it misshapen states, and one at another rate would make its predictions wrong.
     """
     n = cfg.hand.n_muscles
-    n_cells = cfg.hand.contact_dim - n
+    n_cells = cfg.hand.n_loadcells
     for name in ("min_length_m", "max_length_m", "max_tension_n", "grasp_posture_m"):
         if len(getattr(info, name)) != n:
             raise DriverMismatch(f"DriverInfo.{name}: the driver declares {len(getattr(info, name))} muscles, "
                                  f"the configured hand has {n} (hand.n_muscles)")
     if info.n_loadcells != n_cells:
         raise DriverMismatch(f"DriverInfo.n_loadcells: the driver declares {info.n_loadcells} load cells, the configured "
-                             f"hand has {n_cells} (hand.contact_dim - hand.n_muscles)")
+                             f"hand has {n_cells} (hand.n_loadcells)")
     if abs(info.rate_hz - cfg.control.rate_hz) > 1e-6 * cfg.control.rate_hz:
         raise DriverMismatch(f"DriverInfo.rate_hz: the driver runs at {info.rate_hz:g} Hz, the configured control rate is "
                              f"{cfg.control.rate_hz:g} Hz (control.rate_hz; the model predicts steps of that period)")
@@ -57,7 +57,7 @@ def check_info(cfg: Config, info: DriverInfo) -> None:
 def check_reading(cfg: Config, msg: RawSensorsMsg) -> str | None:
     """Why a reading cannot become a hand state (``shape``, ``non_finite``), or None if it can."""
     n = cfg.hand.n_muscles
-    n_cells = cfg.hand.contact_dim - n
+    n_cells = cfg.hand.n_loadcells
     for name, want in (("muscle_length_m", n), ("muscle_velocity_m_s", n), ("muscle_tension_n", n), ("loadcell_n", n_cells)):
         if len(getattr(msg, name)) != want:
             return "shape"
@@ -214,5 +214,5 @@ class HandIOCore:
     def reply(self, ok: bool, error: str = "") -> ControlReply:
         return ControlReply(
             ok=ok, error=error, mode=self.mode, controller=self.controller, step=max(self.step, 0), keep_id=self.keep_id,
-            s_keep=None if self.s_keep is None else self.s_keep.tolist(), counters=dict(self.counters),
+            s_keep=None if self.s_keep is None else self.s_keep.tolist(), counters=dict(self.counters), u_applied=self.u_cur.tolist(),
         )

@@ -35,6 +35,8 @@ log = logging.getLogger("grasp.hand_io")
 LATENCY_WINDOW = 10_000
 #: Consecutive loop failures after which the process gives up and exits non-zero.
 MAX_LOOP_ERRORS = 20
+#: While a driver is refused (or its readings are misshapen), its info is asked again at most this often, s.
+INFO_RETRY_S = 0.25
 
 
 class HandIONode:
@@ -62,6 +64,7 @@ class HandIONode:
         self.driver_present = True
         self.driver_error = ""
         self.next_info_at = 0.0
+        self.bad_in_a_row = 0  # misshapen readings in a row
         self.needs_info = False  # re-read (and check) the driver's info before the next reading counts
         self.token_lost = False
         self.lost_at: float | None = None
@@ -170,7 +173,7 @@ class HandIONode:
 
     def _rebind(self, why: str, announce: bool = True) -> bool:
         """Read the driver's info again and bind to it if it fits; False (hold, reported) if not."""
-        self.next_info_at = time.monotonic() + 1.0  # while refused, ask again at most once a second
+        self.next_info_at = time.monotonic() + INFO_RETRY_S  # while refused, ask again at most this often
         try:
             info = self.driver.read_info()
             check_info(self.cfg, info)
@@ -241,24 +244,38 @@ class HandIONode:
                     self._lost(f"no reading for {driver.silent_for_s():.1f} s "
                                f"({cfg.hand_io.driver_timeout_periods} periods: hand_io.driver_timeout_periods)")
             return
-        reason = check_reading(cfg, msg)
-        if reason is not None:
-            self._refuse_reading(reason, msg, f"{len(msg.muscle_tension_n)} tensions, {len(msg.loadcell_n)} load cells; "
-                                 f"the configured hand has {cfg.hand.n_muscles} and {cfg.hand.contact_dim - cfg.hand.n_muscles}")
-            return
         acc = driver.accepted
         if self.needs_info or not self.driver_present:
             if time.monotonic() < self.next_info_at or not self._rebind("back" if self.lost_at is not None else "restart"):
                 return
+            acc = None
         elif acc is not None and msg.episode > acc[0]:
             # a new grasp episode (a re-grasp): the feedforward posture may have changed
             if not self._rebind("regrasp", announce=False):
                 return
+            acc = None
         elif acc is not None and (msg.episode < acc[0] or msg.step < acc[1]):
+            # checked before the reading's shape: a restarted driver may have come back different
             if not self._restarted():
                 what = f"step {msg.step} after step {acc[1]}" if msg.episode == acc[0] else f"episode {msg.episode} after {acc[0]}"
                 self._refuse_reading("step_backwards" if msg.episode == acc[0] else "old_episode", msg, what)
                 return
+        reason = check_reading(cfg, msg)
+        if reason is not None:
+            self._refuse_reading(reason, msg, f"{len(msg.muscle_tension_n)} tensions, {len(msg.loadcell_n)} load cells; "
+                                 f"the configured hand has {cfg.hand.n_muscles} and {cfg.hand.n_loadcells}")
+            self.bad_in_a_row += 1
+            if self.bad_in_a_row >= 3 and time.monotonic() >= self.next_info_at:
+                # not one stray reading: has the driver changed under us? (then it is refused, naming the field)
+                self.next_info_at = time.monotonic() + INFO_RETRY_S
+                try:
+                    check_info(cfg, driver.read_info())
+                except DriverMismatch:
+                    self._rebind("restart")  # refuses it, and says why
+                except BusError:
+                    pass
+            return
+        self.bad_in_a_row = 0
         self._publish_and_apply(msg)
 
     def _restarted(self) -> bool:

@@ -44,6 +44,33 @@ def split_labels(n_steps: int, block: int, train_fraction: float) -> NDArray[np.
     return (blocks % period) != period - 1
 
 
+def _window_counts(n_steps: int, cfg: Config) -> tuple[int, int]:
+    """(training, test) windows that one episode of ``n_steps`` gives."""
+    T = cfg.model.horizon_T
+    n = n_steps - T
+    if n <= 0:
+        return 0, 0
+    label = split_labels(n_steps, cfg.train.split_block_steps, cfg.train.train_fraction)
+    lab = label[np.arange(n)[:, None] + np.arange(T + 1)[None, :]]
+    return int(lab.all(axis=1).sum()), int((~lab).all(axis=1).sum())
+
+
+def steps_needed(cfg: Config) -> int:
+    """The fewest steps one recorded episode needs to train (enough training windows for a batch,
+    and one test window, under the configured split); found by bisection, the counts only grow."""
+    def enough(n: int) -> bool:
+        tr, te = _window_counts(n, cfg)
+        return tr >= cfg.train.batch_size and te >= 1
+
+    lo, hi = cfg.model.horizon_T, cfg.model.horizon_T + 1
+    while not enough(hi):
+        lo, hi = hi, hi * 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if enough(mid) else (mid, hi)
+    return hi
+
+
 def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
     """Cut training and test windows from ``episodes`` (see the module doc for the split)."""
     T = cfg.model.horizon_T
@@ -83,7 +110,8 @@ def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
         total = sum(len(e) for e in episodes)
         raise TrainingDataError(
             f"data too short: {total} steps give {n_tr} training and {n_te} test windows of T={T}; "
-            f"need at least {cfg.train.batch_size} training windows and one test window"
+            f"need at least {cfg.train.batch_size} training windows and one test window: record at least "
+            f"{steps_needed(cfg)} steps in one episode (collect --steps {steps_needed(cfg)})"
         )
     cat = lambda parts, w: np.concatenate(parts, axis=0) if parts else np.empty((0, w))  # noqa: E731
     return Windows(

@@ -41,6 +41,10 @@ def test_search_train_stabilize_over_the_bus(system):
     episodes = episodes_from_parquet(rep.parquet)
     assert sum(len(e) for e in episodes) == 120 and episodes[0].meta["mode"] == "variable"
     assert episodes[0].s.shape[1] == 13 and episodes[0].u.shape[1] == 4
+    # the search ends at the grasp posture, not at its last random command (which could drop the tool)
+    assert np.abs(episodes[0].u[-1]).max() > 0.5
+    st = client.control(op="status")
+    assert st.mode == "hold" and st.u_applied == [0.0] * 4
 
     version = client.train([ds], epochs=5)
     client.wait_model(version)
@@ -59,7 +63,7 @@ def test_bad_requests_get_errors_naming_the_problem(system):
     assert not rep.ok and "no-such-dataset" in rep.error
     short = client.collect(8, seed=3, dataset_id="e2e-short")
     rep = client.bus.query("train", TrainRequest(dataset_ids=[short]))
-    assert not rep.ok and "too short" in rep.error
+    assert not rep.ok and "too short" in rep.error and "record at least" in rep.error
     with pytest.raises(BusError, match="exists already"):
         client.collect(8, seed=3, dataset_id="e2e-short")
 
@@ -81,7 +85,9 @@ def test_hand_io_without_a_driver_says_so_and_exits():
         [sys.executable, "-m", "services.hand_io", "--set", "hand_io.connect_timeout_s=1", "--set", 'bus.hand_id="nodriver"'],
         capture_output=True, text=True, timeout=60,
     )
-    assert r.returncode == 1 and "driver" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    # it names what it waited for and the setting that changes the wait
+    assert "grasp/nodriver/alive/driver" in r.stderr and "hand_io.connect_timeout_s" in r.stderr, r.stderr
 
 
 def test_recordings_after_the_same_regrasp_are_identical(system):
