@@ -18,7 +18,7 @@ from shared.msgs import Command, ControlRequest, HandState
 from services.system import free_port, launch
 
 ROOT = Path(__file__).resolve().parents[2]
-USERS = ("hand_io", "sim_hand", "search_collector", "trainer", "optimizer", "operator")
+from shared.keys import USERS
 
 
 @pytest.fixture(scope="module")
@@ -82,13 +82,17 @@ def test_an_unauthorised_users_commands_and_states_never_arrive(secured):
             k = [s for s in states if s.mode == "stabilize"][0].step
         before = ctrl.query("hand/control", ControlRequest(op="status"))
         assert before.step == k
-        # the intruder claims to be the optimizer, for the very step hand_io waits on; then asks
-        # for the status over the same session: the router keeps its order, so the status is
-        # answered after any of these commands would have been delivered
+        # the intruder claims to be the optimizer, for the very step hand_io waits on; then a
+        # round trip to the router over the same session (it takes a session's messages in order,
+        # so it has dealt with the commands by then), then the status over the router's link to
+        # hand_io, which would carry any command it let through before the status query
         for _ in range(20):
             intruder.publish("hand/command", Command(step=k, controller="optimizer", u=[2.0] * 4))
-        after = intruder.query("hand/control", ControlRequest(op="status"))
+        intruder.alive()
+        after = ctrl.query("hand/control", ControlRequest(op="status"))
         assert after.step == k and after.counters.get("accepted", 0) == before.counters.get("accepted", 0)
+        with pytest.raises(BusError, match="nothing serves it"):  # a trainer may not even ask hand_io
+            intruder.query("hand/control", ControlRequest(op="status"))
 
         # the same command from the optimizer's own session is accepted and moves the hand
         ctrl.publish("hand/command", Command(step=k, controller="optimizer", u=[0.2] * 4))
@@ -122,3 +126,103 @@ def test_an_unreachable_router_is_retried_with_backoff_then_reported():
     assert time.monotonic() - t0 >= 1.0
     with pytest.raises(RouterUnreachable):
         ZenohBus(cfg.bus)
+
+
+def test_least_privilege_on_every_key_for_every_user(secured):
+    """For every key and every user that is not its owner: publishing it, declaring its queryable,
+    querying it where not allowed, and declaring another's liveliness token reach nobody; the
+    owners' own traffic still flows. (Raw zenoh sessions, under a hand id of their own.)"""
+    import zenoh
+
+    from shared.keys import TABLE, TOKENS
+
+    session, _ = secured
+    hand = "perkey"
+    k = lambda name: f"grasp/{hand}/{name}"  # noqa: E731
+    sessions = {u: session(u) for u in USERS}
+    listener = session("operator")  # a session of its own: a session sees its own puts locally
+    got: dict[str, list[bytes]] = {}
+    cv = threading.Condition()
+
+    def keep(name):  # type: ignore[no-untyped-def]
+        def on(sample):  # type: ignore[no-untyped-def]
+            with cv:
+                got.setdefault(name, []).append(sample.payload.to_bytes())
+                cv.notify_all()
+        return on
+
+    zs = {u: b.session for u, b in sessions.items()}
+    decl = []
+    refused = {"publish": 0, "serve": 0, "query": 0, "token": 0}
+    pubs = [s for s in TABLE.values() if s.kind == "pub"]
+    queries = [s for s in TABLE.values() if s.kind == "query"]
+    try:
+        for spec in pubs:
+            decl.append(listener.session.declare_subscriber(k(spec.name), keep(spec.name)))
+        asked: dict[str, list[bytes]] = {}
+
+        def serve(name, who):  # type: ignore[no-untyped-def]
+            def on(query):  # type: ignore[no-untyped-def]
+                with query:
+                    with cv:
+                        asked.setdefault(f"{who}:{name}", []).append(query.payload.to_bytes() if query.payload else b"")
+                    query.reply(query.key_expr, f"{who}:{name}".encode())
+            return on
+
+        for spec in queries:
+            for u in USERS:  # owners serve; everyone else tries to
+                decl.append(zs[u].declare_queryable(k(spec.name), serve(spec.name, "owner" if u in spec.owners else f"forged:{u}")))
+                refused["serve"] += u not in spec.owners
+        tokens = {t for ts in TOKENS.values() for t in ts}
+        for u in USERS:
+            for t in tokens:
+                decl.append(zs[u].liveliness().declare_token(k(f"alive/{t}")))
+                refused["token"] += t not in TOKENS[u]
+        for spec in pubs:
+            for u in USERS:
+                if u not in spec.owners:
+                    zs[u].put(k(spec.name), f"forged:{u}".encode())
+                    refused["publish"] += 1
+        for spec in queries:
+            for u in USERS:
+                if u not in spec.queriers and u not in spec.owners:
+                    replies = list(zs[u].get(k(spec.name), payload=f"from:{u}".encode(), target=zenoh.QueryTarget.ALL,
+                                             consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0))
+                    # its own (forged) queryable answers it locally, inside its own session: nothing else may
+                    others = [r.ok.payload.to_bytes() for r in replies if r.ok is not None and r.ok.payload.to_bytes() != f"forged:{u}:{spec.name}".encode()]
+                    assert not others, f"{u} got replies on {spec.name}: {others}"
+                    refused["query"] += 1
+        for b in sessions.values():
+            b.alive()  # a round trip through the router: it has dealt with each session's attempts
+
+        # the owners' own traffic flows, and only theirs arrives
+        for spec in pubs:
+            for u in spec.owners:
+                zs[u].put(k(spec.name), f"owner:{u}".encode())
+        with cv:
+            assert cv.wait_for(lambda: all(len(got.get(s.name, [])) >= len(s.owners) for s in pubs), timeout=20), got
+        for spec in queries:
+            q = spec.queriers[0]
+            replies = [r.ok.payload.to_bytes() for r in zs[q].get(k(spec.name), payload=f"from:{q}".encode(), target=zenoh.QueryTarget.ALL,
+                                                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0) if r.ok is not None]
+            replies = [r for r in replies if r != f"forged:{q}:{spec.name}".encode()]  # its own, answered inside its session
+            assert f"owner:{spec.name}".encode() in replies and all(r == f"owner:{spec.name}".encode() for r in replies), (spec.name, replies)
+        with cv:
+            for spec in pubs:
+                assert all(p.startswith(b"owner:") for p in got[spec.name]), (spec.name, got[spec.name])
+            for spec in queries:  # only the allowed queriers' queries reached the owner's queryable
+                mine = asked.get(f"owner:{spec.name}", [])
+                assert mine and all(p.decode().split(":")[1] in spec.queriers for p in mine), (spec.name, mine)
+        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in listener.session.liveliness().get(k("alive/**"), timeout=5.0) if r.ok is not None}
+        assert alive == tokens  # each declared by its owner; the forged declarations never arrived
+        total = sum(refused.values())
+        print(f"least privilege: {total} refused attempts {refused} over {len(TABLE)} keys x {len(USERS)} users")
+        assert total > 0
+    finally:
+        for d in decl:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        for b in [*sessions.values(), listener]:
+            b.close()

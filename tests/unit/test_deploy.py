@@ -133,4 +133,10 @@ def test_zenoh_configs_load():
     for f in ("router.json5", "client.json5"):
         zenoh.Config.from_file(str(ROOT / "deploy/zenoh" / f))
     router = (ROOT / "deploy/zenoh/router.json5").read_text()
-    assert 'default_permission: "deny"' in router and "usrpwd" in router and "tls/0.0.0.0:7448" in router
+    assert '"default_permission": "deny"' in router and "usrpwd" in router and "tls/0.0.0.0:7448" in router
+
+
+def test_the_router_config_is_the_one_generated_from_the_key_table():
+    from shared.acl import render
+
+    assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), "run `python -m shared.acl > deploy/zenoh/router.json5`"
