@@ -293,8 +293,9 @@ class HandIONode:
     def _publish_and_apply(self, msg: RawSensorsMsg) -> None:
         core, cv, driver, cfg = self.core, self.cv, self.driver, self.cfg
         with cv:
-            driver.accept(msg)
             state = core.on_reading(to_raw(msg), msg.step, msg.episode)
+            # accepted only once it became a state: if that failed, its repeat (lockstep) is tried again
+            driver.accept(msg)
             cv.notify_all()
             self.published[msg.step] = time.perf_counter()
             self.published.pop(msg.step - 50, None)

@@ -1,0 +1,122 @@
+"""The bridge kit and hand-IO's loop on the in-memory bus: a fake lockstep hand served by
+DriverServer, hand-IO reading it through the very same link it uses on Zenoh."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from shared.bridge import DriverServer
+from shared.bus import InMemoryBus, wait_for
+from shared.config import build_config
+from shared.driver import DriverLimits
+from shared.msgs import Command, ControlRequest, DriverInfo, HandState, InfoQuery, RawSensorsMsg, TargetsMsg
+from shared.sensing import RawSensors
+from shared.service import ServiceStop
+
+L0 = np.array([0.12, 0.12, 0.056, 0.013])
+
+
+class FakeHand:
+    """Lockstep: ``write`` advances one period; the reading's tensions follow the targets."""
+
+    clock = "lockstep"
+
+    def __init__(self):
+        self.t = 0.0
+        self.last = L0.copy()
+        self.writes: list[np.ndarray] = []
+
+    def connect(self) -> DriverLimits:
+        return self.limits()
+
+    def limits(self) -> DriverLimits:
+        return DriverLimits(L0 - 0.01, L0 + 0.03, np.full(4, 100.0), 9, 5.0)
+
+    def grasp_posture_m(self):
+        return L0.copy()
+
+    def read(self, timeout_s=None) -> RawSensors:
+        return RawSensors(self.last, np.zeros(4), 40.0 + 1000.0 * (L0 - self.last), np.ones(9), self.t)
+
+    def write(self, target):
+        self.writes.append(np.asarray(target))
+        self.last, self.t = np.asarray(target), self.t + 0.2
+        return target
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_served_driver_speaks_the_contract():
+    bus = InMemoryBus()
+    readings: list[RawSensorsMsg] = []
+    bus.subscribe("hand/raw/sensors", readings.append)
+    hand = FakeHand()
+    server = DriverServer(bus, hand, name="fake").start()
+    try:
+        assert "driver" in bus.alive()
+        wait_for(lambda: readings, 5, "the first reading")
+        info = bus.query("hand/raw/info", InfoQuery())
+        assert isinstance(info, DriverInfo) and info.driver == "fake" and info.n_loadcells == 9 and info.clock == "lockstep"
+        assert info.grasp_posture_m == pytest.approx(L0.tolist())
+        bus.publish("hand/raw/targets", TargetsMsg(step=readings[-1].step + 7, target_length_m=L0.tolist()))  # not the current step
+        bus.publish("hand/raw/targets", TargetsMsg(step=0, target_length_m=(L0 - 0.005).tolist()))
+        wait_for(lambda: any(r.step == 1 for r in readings), 5, "step 1")
+        assert len(hand.writes) == 1 and hand.writes[0] == pytest.approx(L0 - 0.005)  # only the one naming the step advanced
+        server.replace(FakeHand())  # a re-grasp: a new episode, published at once
+        assert readings[-1].episode == 1 and readings[-1].step == 2
+    finally:
+        server.close()
+
+
+def _hand_io(bus, stop, **over):
+    from services.hand_io.node import HandIONode
+
+    cfg = build_config(overrides=over)  # monitoring is off by default
+    return HandIONode(bus, cfg, stop).start()
+
+
+def test_hand_io_recovers_from_a_failing_step_and_exits_when_it_keeps_failing(monkeypatch):
+    from services.hand_io import node as hand_io_node
+
+    monkeypatch.setattr(hand_io_node, "MAX_LOOP_ERRORS", 4)  # the same rule, sooner
+    bus = InMemoryBus()
+    server = DriverServer(bus, FakeHand(), name="fake").start()
+    stop = ServiceStop()
+    states: list[HandState] = []
+    bus.subscribe("hand/state", states.append)
+    node = _hand_io(bus, stop)
+    try:
+        def answer(st: HandState) -> None:
+            if st.mode == "stabilize":
+                threading.Thread(target=bus.publish, args=("hand/command", Command(step=st.step, controller="optimizer", u=[-0.1] * 4))).start()
+
+        bus.subscribe("hand/state", answer)
+        bus.query("hand/control", ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
+        wait_for(lambda: len(states) > 5, 10, "states")
+        real = node.core.on_reading
+        fails = {"left": 1}
+
+        def flaky(*a, **kw):  # type: ignore[no-untyped-def]
+            if fails["left"] > 0:
+                fails["left"] -= 1
+                raise RuntimeError("injected")
+            return real(*a, **kw)
+
+        node.core.on_reading = flaky  # type: ignore[method-assign]
+        n = len(states)
+        wait_for(lambda: len(states) > n + 5, 10, "states after one failure")  # one failure: it goes on
+        st = bus.query("hand/control", ControlRequest(op="status"))
+        assert st.counters.get("loop_error") == 1 and not stop.is_set()
+
+        fails["left"] = 10**6  # it keeps failing: the process must not look alive - it fails its stop
+        wait_for(lambda: stop.is_set(), 30, "the node to give up")
+        assert stop.failure and "hand-IO loop died" in stop.failure and "injected" in stop.failure
+        assert node.link_counters["loop_error"] >= hand_io_node.MAX_LOOP_ERRORS
+    finally:
+        stop.set()
+        node.close()
+        server.close()
