@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -85,8 +86,20 @@ def test_a_failing_handler_answers_with_an_error_not_a_timeout(bus_pair):
     a.queryable("train", boom)
     a.declare_alive("server")
     b.wait_alive(["server"], timeout_s=10)
-    with pytest.raises(BusError, match="kaput"):
-        b.query("train", EXAMPLES[msgs.TrainRequest], timeout_s=5)
+    t0 = time.monotonic()
+    with pytest.raises(BusError, match=r"train answered with an error after 0\.\d\d s: RuntimeError: kaput"):
+        b.query("train", EXAMPLES[msgs.TrainRequest], timeout_s=30)
+    assert time.monotonic() - t0 < 10  # at once, not after the time-out
+
+
+def test_a_query_nobody_serves_says_so_at_once_with_the_owner(bus_pair):
+    _, b, *_ = bus_pair
+    t0 = time.monotonic()
+    with pytest.raises(BusError, match=r"no reply on sim/control after \d+\.\d\d s: nothing serves it \(is sim_hand up"):
+        b.query("sim/control", EXAMPLES[msgs.SimRequest], timeout_s=30)
+    assert time.monotonic() - t0 < 10
+    with pytest.raises(BusError, match=r"services not up within 0.3 s: nobody \(waited for the liveliness token grasp/.*/alive/nobody; x.y sets"):
+        b.wait_alive(["nobody"], timeout_s=0.3, setting="x.y")
 
 
 def test_malformed_and_wrong_schema_payloads_are_dropped_and_counted(bus_pair):
