@@ -98,6 +98,14 @@ def test_a_misbehaving_bridge_never_stops_or_steers_hand_io(tmp_path):
         client.bus.subscribe("hand/state", on_state)
         client.bus.subscribe("hand/events", on_event)
         client.bus.subscribe("hand/raw/targets", lambda m: targets.append(m))
+        raw_at: list[float] = []
+
+        def on_raw(_m) -> None:  # type: ignore[no-untyped-def]
+            with cv:
+                raw_at.append(time.monotonic())
+                cv.notify_all()
+
+        client.bus.subscribe("hand/raw/sensors", on_raw)
         client.wait_up(("hand_io",), timeout_s=60)
         client.control(op="set_mode", mode="stabilize", controller="optimizer")
         before = wait_states(40)
@@ -131,6 +139,8 @@ def test_a_misbehaving_bridge_never_stops_or_steers_hand_io(tmp_path):
         t_refused = wait_event("driver_refused", t0)
         st = status()
         assert not st.driver_present and "n_loadcells" in st.driver_error, st
+        with cv:  # the refused bridge goes on publishing: 20 of its readings (1 s) go by unanswered
+            assert cv.wait_for(lambda: sum(t > t_refused for t in raw_at) >= 20, timeout=20)
         t0 = time.monotonic()
         with cv:  # hand-IO published nothing while it held (a state in flight at the refusal aside)
             held = [ts for ts, _ in states if t_refused + 2 / RATE < ts < t0]
