@@ -43,27 +43,27 @@ services:
     <<: *service
     image: grasp-stabilizer-robot:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: robot }
-    command: ["python", "-m", "services.hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""]
+    command: ["python", "-m", "grasp_stabilizer.services.hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_HAND_IO:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""] }
     depends_on: [router]
 
   sim_hand:
     <<: *service
     image: grasp-stabilizer-sim:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: sim }
-    command: ["python", "-m", "services.sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""]
+    command: ["python", "-m", "grasp_stabilizer.services.sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SIM_HAND:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""] }
     depends_on: [router]
 
   search_collector:
     <<: *service
     image: grasp-stabilizer-compute:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
-    command: ["python", "-m", "services.search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""]
+    command: ["python", "-m", "grasp_stabilizer.services.search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SEARCH_COLLECTOR:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""] }
     depends_on: [router]
 
   trainer:
@@ -71,9 +71,9 @@ services:
     image: grasp-stabilizer-compute:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
     profiles: ["cpu"]
-    command: ["python", "-m", "services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""]
+    command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
     depends_on: [router]
 
   optimizer:
@@ -81,9 +81,9 @@ services:
     image: grasp-stabilizer-compute:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
     profiles: ["cpu"]
-    command: ["python", "-m", "services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""]
+    command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
     depends_on: [router]
 
   # the same two on an NVIDIA GPU (COMPOSE_PROFILES=gpu instead of the default cpu)
@@ -92,9 +92,9 @@ services:
     image: grasp-stabilizer-compute-cuda:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { TORCH_INDEX: "https://download.pytorch.org/whl/cu124" } }
     profiles: ["gpu"]
-    command: ["python", "-m", "services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "train.device=\"cuda\""]
+    command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "train.device=\"cuda\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
     deploy: &gpu
       resources:
         reservations:
@@ -109,9 +109,9 @@ services:
     image: grasp-stabilizer-compute-cuda:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { TORCH_INDEX: "https://download.pytorch.org/whl/cu124" } }
     profiles: ["gpu"]
-    command: ["python", "-m", "services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "stabilizer.device=\"cuda\""]
+    command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "stabilizer.device=\"cuda\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
     deploy: *gpu
     depends_on: [router]
 

@@ -11,6 +11,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY services ./services
+COPY apps ./apps
 COPY deploy/config ./deploy/config
 COPY deploy/zenoh ./deploy/zenoh
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONUNBUFFERED=1
@@ -19,16 +20,16 @@ RUN useradd --create-home --uid 10001 grasp && mkdir -p /data && chown grasp /da
 FROM source AS robot
 RUN pip install .
 USER grasp
-CMD ["python", "-m", "services.hand_io", "--config", "/app/deploy/config/compose.json"]
+CMD ["python", "-m", "grasp_stabilizer.services.hand_io", "--config", "/app/deploy/config/compose.json"]
 
 FROM source AS sim
 # MuJoCo's software renderer needs no GPU; the simulation itself needs no display
 RUN pip install ".[sim,viz]"
 USER grasp
-CMD ["python", "-m", "services.sim_hand", "--config", "/app/deploy/config/compose.json"]
+CMD ["python", "-m", "grasp_stabilizer.services.sim_hand", "--config", "/app/deploy/config/compose.json"]
 
 FROM source AS compute
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 RUN pip install --index-url "${TORCH_INDEX}" torch && pip install ".[ml,viz]"
 USER grasp
-CMD ["python", "-m", "services.optimizer", "--config", "/app/deploy/config/compose.json"]
+CMD ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json"]

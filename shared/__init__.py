@@ -1,5 +1,5 @@
 """Contracts shared by every service: units, config, losses and the predictive model's format.
 
 Importing this package is light (numpy and pydantic only); torch is imported only by
-``shared.torch_model``.
+``grasp_stabilizer.shared.torch_model``.
 """

@@ -1,7 +1,7 @@
-"""The bridge kit: serve any :class:`shared.driver.HandDriver` on the bus as the raw driver link.
+"""The bridge kit: serve any :class:`grasp_stabilizer.shared.driver.HandDriver` on the bus as the raw driver link.
 
 Writing a real hand's bridge is writing one driver class - ``connect`` (open the link, return the
-:class:`~shared.driver.DriverLimits`), ``read`` (the next reading, SI units), ``write`` (target
+:class:`~grasp_stabilizer.shared.driver.DriverLimits`), ``read`` (the next reading, SI units), ``write`` (target
 muscle lengths, m), ``grasp_posture_m`` (what ``u = 0`` means), ``close`` - and calling
 :func:`run_bridge` on it. The kit does the rest, exactly as ``docs/bridge.md`` writes the wire
 contract down:
@@ -28,9 +28,9 @@ from typing import Callable
 
 import numpy as np
 
-from shared.driver import ClockMode, HandDriver
-from shared.msgs import DriverInfo, InfoQuery, TargetsMsg
-from shared.wire import to_msg
+from grasp_stabilizer.shared.driver import ClockMode, HandDriver
+from grasp_stabilizer.shared.msgs import DriverInfo, InfoQuery, TargetsMsg
+from grasp_stabilizer.shared.wire import to_msg
 
 log = logging.getLogger("grasp.bridge")
 
@@ -181,7 +181,7 @@ def run_bridge(make_driver: Callable[[], HandDriver], argv: list[str] | None = N
                description: str = "A hardware bridge for grasp-stabilizer") -> None:
     """A bridge's ``main()``: config from the command line (``--config``, ``--set``), the bus (as
     user ``bridge`` where the deployment authenticates), the driver served until SIGINT/SIGTERM."""
-    from shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, description)
 

@@ -1,6 +1,6 @@
 """The bus: typed publish/subscribe, queries and liveliness over Zenoh (or in memory for tests).
 
-Nodes speak key *names* from :mod:`shared.keys` and message objects; the bus encodes, decodes,
+Nodes speak key *names* from :mod:`grasp_stabilizer.shared.keys` and message objects; the bus encodes, decodes,
 validates and counts. What it guarantees, so that no node has to:
 
 * a payload that fails to decode (garbage, wrong schema, invalid fields) never reaches a callback:
@@ -23,10 +23,10 @@ import time
 from collections import Counter
 from typing import Any, Callable, TypeVar
 
-from shared.codec import DecodeError, decode, encode
-from shared.config import BusConfig
-from shared.keys import TABLE, alive_key, key
-from shared.msgs import Message
+from grasp_stabilizer.shared.codec import DecodeError, decode, encode
+from grasp_stabilizer.shared.config import BusConfig
+from grasp_stabilizer.shared.keys import TABLE, alive_key, key
+from grasp_stabilizer.shared.msgs import Message
 
 log = logging.getLogger("grasp.bus")
 M = TypeVar("M", bound=Message)
@@ -168,7 +168,7 @@ def open_bus(cfg: BusConfig, log_fn: Callable[[str], None] | None = None,
 
 
 class ZenohBus(_Base):
-    """The bus over a Zenoh session opened from :class:`shared.config.BusConfig`."""
+    """The bus over a Zenoh session opened from :class:`grasp_stabilizer.shared.config.BusConfig`."""
 
     def __init__(self, cfg: BusConfig, on_drop: Callable[[str, str, str], None] | None = None):
         import zenoh

@@ -12,7 +12,7 @@ from typing import TypeVar
 import msgpack
 from pydantic import ValidationError
 
-from shared.msgs import Message
+from grasp_stabilizer.shared.msgs import Message
 
 M = TypeVar("M", bound=Message)
 #: The largest payload any receiver decodes (a dataset or a model artifact is a few MB).

@@ -17,8 +17,8 @@ from typing import Any, Literal, Mapping, Sequence
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from shared import units
-from shared.monitor import MonitorConfig
+from grasp_stabilizer.shared import units
+from grasp_stabilizer.shared.monitor import MonitorConfig
 
 
 class ConfigError(ValueError):

@@ -1,7 +1,7 @@
 """Health check of a service (the containers' ``healthcheck``): exit 0 when its liveliness token
 is on the bus, 1 otherwise, with one line saying which.
 
-``python -m shared.health <service> [--config FILE] [--set ...]`` - the same config and user as
+``python -m grasp_stabilizer.shared.health <service> [--config FILE] [--set ...]`` - the same config and user as
 the service itself, so the check proves the service's own route through the router is up.
 """
 
@@ -11,12 +11,12 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> None:
-    from shared.bus import BusError, ZenohBus
-    from shared.service import parse_config
+    from grasp_stabilizer.shared.bus import BusError, ZenohBus
+    from grasp_stabilizer.shared.service import parse_config
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0].startswith("-"):
-        print("usage: python -m shared.health <service> [--config FILE] [--set key=value ...]", file=sys.stderr)
+        print("usage: python -m grasp_stabilizer.shared.health <service> [--config FILE] [--set key=value ...]", file=sys.stderr)
         raise SystemExit(2)
     service, rest = argv[0], argv[1:]
     cfg = parse_config(rest, f"Health check of {service}")

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from shared import msgs
+from grasp_stabilizer.shared import msgs
 
 
 #: Every user a deployment's router knows (one per service, the hardware bridge, the operator's
 #: tools). Each key below names which of them may do what with it; the router's access control is
-#: generated from this table (:mod:`shared.acl`), so the table is the one place least privilege lives.
+#: generated from this table (:mod:`grasp_stabilizer.shared.acl`), so the table is the one place least privilege lives.
 USERS = ("hand_io", "sim_hand", "bridge", "search_collector", "trainer", "optimizer", "operator")
 DRIVERS = ("sim_hand", "bridge")  # whoever plays the hand on the raw driver link
 CONTROLLERS = ("search_collector", "optimizer")  # who may command the hand through hand-IO

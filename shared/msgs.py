@@ -1,6 +1,6 @@
 """Every message on the bus: pydantic v2 models, frozen, strict, every field described.
 
-Each type carries a versioned schema name (``SCHEMA``); :mod:`shared.codec` writes it beside the
+Each type carries a versioned schema name (``SCHEMA``); :mod:`grasp_stabilizer.shared.codec` writes it beside the
 data and checks it first on decode. Arrays travel as lists of floats, validated for finiteness
 (and, where the size is fixed by the hand, by the receiver against its config). Units are in the
 field names: SI on the raw driver link (``_m``, ``_n``), model units on the hand state.

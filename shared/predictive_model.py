@@ -8,7 +8,7 @@ This module needs no torch: the optimiser loads weights with ``safetensors.numpy
 :class:`FoldedNetwork`, in which BatchNorm and the input/output normalisation are folded into the
 linear layers and ``sigmoid(x) = 0.5*tanh(x/2) + 0.5`` is folded too, so that inference is
 ``t_k = tanh(t_{k-1} @ A_k + c_k)`` with a final affine layer. Torch training lives in
-:mod:`shared.torch_model`.
+:mod:`grasp_stabilizer.shared.torch_model`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from shared.config import Config
-from shared.units import MODEL_UNITS
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.units import MODEL_UNITS
 
 #: Key under which the JSON header is stored in the safetensors metadata.
 HEADER_KEY = "grasp_stabilizer.header"

@@ -1,6 +1,6 @@
 """A Zenoh router as a process (there is no zenohd on PyPI):
-``python -m shared.router --listen tcp/127.0.0.1:7447`` or, as deployed,
-``python -m shared.router --config deploy/zenoh/router.json5`` (authentication, access control,
+``python -m grasp_stabilizer.shared.router --listen tcp/127.0.0.1:7447`` or, as deployed,
+``python -m grasp_stabilizer.shared.router --config deploy/zenoh/router.json5`` (authentication, access control,
 TLS: the same file the ``eclipse/zenoh`` container reads).
 
 Services in client mode connect to it; it relays between them and across machines."""

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from shared import units
+from grasp_stabilizer.shared import units
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ import sys
 import threading
 from typing import Callable
 
-from shared.bus import BusError, ZenohBus, open_bus
-from shared.config import Config, ConfigError, load_config
+from grasp_stabilizer.shared.bus import BusError, ZenohBus, open_bus
+from grasp_stabilizer.shared.config import Config, ConfigError, load_config
 
 StartFn = Callable[[ZenohBus, Config, threading.Event], Callable[[], None]]
 

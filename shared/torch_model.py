@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from shared.config import Config
-from shared.predictive_model import FoldedNetwork, ModelFormatError, ModelHeader, read_artifact, tensor_shapes, write_artifact
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError, ModelHeader, read_artifact, tensor_shapes, write_artifact
 
 
 class PredictiveModel(nn.Module):
@@ -57,7 +57,7 @@ class PredictiveModel(nn.Module):
         return self.forward_normalised(x) * self.out_std + self.out_mean
 
     def artifact_tensors(self, normalised: bool = True) -> dict[str, np.ndarray]:
-        """The named tensors an artifact stores (see :func:`shared.predictive_model.tensor_shapes`)."""
+        """The named tensors an artifact stores (see :func:`grasp_stabilizer.shared.predictive_model.tensor_shapes`)."""
         sd = {k: v.detach().cpu().double().numpy() for k, v in self.state_dict().items() if "num_batches" not in k}
         if not normalised:
             for k in ("in_mean", "in_std", "out_mean", "out_std"):

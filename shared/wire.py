@@ -1,4 +1,4 @@
-"""The driver link's wire conversion: :class:`shared.sensing.RawSensors` <-> ``RawSensorsMsg``.
+"""The driver link's wire conversion: :class:`grasp_stabilizer.shared.sensing.RawSensors` <-> ``RawSensorsMsg``.
 
 One place for both directions, used by the bridge kit (the sending side) and hand-IO (the
 receiving side). Light: numpy and the message types only.
@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.msgs import RawSensorsMsg
-from shared.sensing import RawSensors
+from grasp_stabilizer.shared.msgs import RawSensorsMsg
+from grasp_stabilizer.shared.sensing import RawSensors
 
 
 def to_raw(msg: RawSensorsMsg) -> RawSensors:

@@ -1,3 +1,3 @@
-from services.hand_io.node import main
+from grasp_stabilizer.services.hand_io.node import main
 
 main()

@@ -1,5 +1,5 @@
 """hand-IO on the bus: reads the driver, publishes HandState, gates commands. The gate's logic is in
-:mod:`services.hand_io.core`; this node adds what the link needs to be trusted:
+:mod:`grasp_stabilizer.services.hand_io.core`; this node adds what the link needs to be trusted:
 
 * a reading that is misshapen, non-finite or out of order is refused, counted by reason
   (``reading:<reason>``), reported once per kind, and the loop goes on with the next good one;
@@ -22,14 +22,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from shared.bus import BusError, ZenohBus
-from shared.config import Config
-from shared.losses import l_eval
-from shared.monitor import Monitor, blueprint
-from shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
-from shared.wire import to_raw
-from services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
-from services.hand_io.link import BusHandDriver
+from grasp_stabilizer.shared.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.losses import l_eval
+from grasp_stabilizer.shared.monitor import Monitor, blueprint
+from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
+from grasp_stabilizer.shared.wire import to_raw
+from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
+from grasp_stabilizer.services.hand_io.link import BusHandDriver
 
 log = logging.getLogger("grasp.hand_io")
 LATENCY_WINDOW = 10_000
@@ -354,7 +354,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "hand-IO: the one gate to the hand")
     run_service("hand_io", start, cfg)

@@ -1,3 +1,3 @@
-from services.optimizer.node import main
+from grasp_stabilizer.services.optimizer.node import main
 
 main()

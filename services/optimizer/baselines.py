@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.config import Config
-from shared.predictive_model import FoldedNetwork
-from services.optimizer.core import LOptObjective, StepResult, _check_vector
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.services.optimizer.core import LOptObjective, StepResult, _check_vector
 
 
 class ReactiveGrip:

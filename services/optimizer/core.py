@@ -1,7 +1,7 @@
 """The grasping stabilizer (paper §III-E) as a fast, pure numpy core: no zenoh, no rerun, no torch.
 
 Per control step, with the predictive model f folded into a few matrices
-(:class:`shared.predictive_model.FoldedNetwork`):
+(:class:`grasp_stabilizer.shared.predictive_model.FoldedNetwork`):
 
 1. Initial batch: ``C_const`` constant sequences evenly spaced in [u_min, u_max] and ``C_opt``
    copies of the previous solution shifted one step (last step repeated) plus uniform noise in
@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.config import Config
-from shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 
 class StabilizerInputError(ValueError):
@@ -195,7 +195,7 @@ class GraspStabilizer:
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.dtype = np.dtype(sc.dtype)
         n_init = sc.c_const + sc.c_opt
-        from services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+        from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
 
         self.device = resolve_device(sc.device)
         if self.device == "numpy":

@@ -20,15 +20,15 @@ from typing import Callable
 
 import numpy as np
 
-from shared.bus import BusError, ZenohBus
-from shared.config import Config
-from shared.monitor import Monitor
-from shared.msgs import (
+from grasp_stabilizer.shared.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.monitor import Monitor
+from grasp_stabilizer.shared.msgs import (
     Command, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
 )
-from shared.predictive_model import FoldedNetwork, ModelFormatError
-from services.optimizer.baselines import MPPI, ReactiveGrip
-from services.optimizer.core import GraspStabilizer
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.services.optimizer.baselines import MPPI, ReactiveGrip
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer
 
 log = logging.getLogger("grasp.optimizer")
 CONTROLLER = "optimizer"
@@ -44,7 +44,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                    "ctrl": None, "keep_id": None, "gen": 0, "ctrl_gen": -1}
     counts = {"steps": 0, "skipped": 0, "refused": 0}
     # choose the device now (it may import torch, ~1 s): never on the first control step
-    from services.optimizer.torch_objective import resolve_device
+    from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
 
     log.info("optimizer device: %s", resolve_device(cfg.stabilizer.device))
 
@@ -179,7 +179,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The optimizer: the grasping stabilizer")
     run_service("optimizer", start, cfg)

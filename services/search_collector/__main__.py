@@ -1,3 +1,3 @@
-from services.search_collector.node import main
+from grasp_stabilizer.services.search_collector.node import main
 
 main()

@@ -17,11 +17,11 @@ from typing import Callable
 
 import numpy as np
 
-from shared.bus import BusError, ZenohBus
-from shared.config import Config
-from shared.msgs import CollectReply, CollectRequest, Command, ControlRequest, DatasetQuery, DatasetReply, HandState, Progress
-from services.search_collector.core import RandomSearch
-from services.search_collector.store import DatasetError, DatasetWriter, dataset_bytes, list_datasets
+from grasp_stabilizer.shared.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.msgs import CollectReply, CollectRequest, Command, ControlRequest, DatasetQuery, DatasetReply, HandState, Progress
+from grasp_stabilizer.services.search_collector.core import RandomSearch
+from grasp_stabilizer.shared.dataset import DatasetError, DatasetWriter, dataset_bytes, list_datasets
 
 log = logging.getLogger("grasp.search_collector")
 CONTROLLER = "search_collector"
@@ -152,7 +152,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The search collector: random search through hand-IO, recorded to Parquet")
     run_service("search_collector", start, cfg)

@@ -1,3 +1,3 @@
-from services.sim_hand.node import main
+from grasp_stabilizer.services.sim_hand.node import main
 
 main()

@@ -1,4 +1,4 @@
-"""The simulated hand behind the :class:`shared.driver.HandDriver` protocol, with both clocks.
+"""The simulated hand behind the :class:`grasp_stabilizer.shared.driver.HandDriver` protocol, with both clocks.
 
 * lockstep: ``write`` advances the physics one control period; deterministic, as fast as the CPU.
 * realtime: a worker thread advances one period per wall-clock period, holding the latest target;
@@ -13,10 +13,10 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.driver import ClockMode, DriverLimits
-from shared.sensing import RawSensors
-from services.sim_hand.scene import TaskName, ToolParams
-from services.sim_hand.sim import N_LOADCELLS, HandSim, SimParams, TargetError
+from grasp_stabilizer.shared.driver import ClockMode, DriverLimits
+from grasp_stabilizer.shared.sensing import RawSensors
+from grasp_stabilizer.services.sim_hand.scene import TaskName, ToolParams
+from grasp_stabilizer.services.sim_hand.sim import N_LOADCELLS, HandSim, SimParams, TargetError
 
 __all__ = ["SimHandDriver", "TargetError"]
 

@@ -11,15 +11,15 @@ import logging
 import threading
 from typing import Callable
 
-from shared.bridge import DriverServer
-from shared.bus import ZenohBus
-from shared.config import Config
-from shared.monitor import Monitor
-from shared.msgs import SimReply, SimRequest, SimTruth
-from services.sim_hand.driver import SimHandDriver
-from services.sim_hand.scene import ToolError, tool_params
-from services.sim_hand.sim import SimParams
-from services.sim_hand.viz import log_scene, scene_arrays
+from grasp_stabilizer.shared.bridge import DriverServer
+from grasp_stabilizer.shared.bus import ZenohBus
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.monitor import Monitor
+from grasp_stabilizer.shared.msgs import SimReply, SimRequest, SimTruth
+from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
+from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
+from grasp_stabilizer.services.sim_hand.sim import SimParams
+from grasp_stabilizer.services.sim_hand.viz import log_scene, scene_arrays
 
 log = logging.getLogger("grasp.sim_hand")
 
@@ -117,7 +117,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The simulated (MuJoCo) hand")
     run_service("sim_hand", start, cfg)

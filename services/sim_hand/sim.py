@@ -5,7 +5,7 @@ per :meth:`HandSim.step`, scripting the arm (the mocap body the wrist is complia
 and, for the broom, the other hand. Nothing in it injects force, slip or release: whatever happens
 to the grip comes from contacts, friction and the tendons.
 
-Readings are SI (:class:`shared.sensing.RawSensors`): tendon length (m), length velocity (m/s),
+Readings are SI (:class:`grasp_stabilizer.shared.sensing.RawSensors`): tendon length (m), length velocity (m/s),
 tension (N, pulling positive) and nine touch sensors (N), the touch sensors averaged over the
 control period (they chatter at impacts), all with seeded Gaussian noise.
 """
@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.sensing import RawSensors
-from services.sim_hand.scene import GRIP_POINT_HAND, Scene, TaskName, ToolParams, build_scene, tool_params
+from grasp_stabilizer.shared.sensing import RawSensors
+from grasp_stabilizer.services.sim_hand.scene import GRIP_POINT_HAND, Scene, TaskName, ToolParams, build_scene, tool_params
 
 N_MUSCLES = 4
 N_LOADCELLS = 9

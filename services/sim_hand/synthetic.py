@@ -18,7 +18,7 @@ slip), and a firmer command (shorter target lengths) both restores contact and r
 the controller has something to work with. Load cells: five fingertips (index and middle share
 muscle 1 by a pulley, ring and little muscle 2, the thumb muscles 3 and 4) and four palm zones,
 averaged over the control period, with seeded Gaussian noise. Readings are SI
-(:class:`shared.sensing.RawSensors`); the plant never sees model units.
+(:class:`grasp_stabilizer.shared.sensing.RawSensors`); the plant never sees model units.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.driver import DriverLimits
-from shared.sensing import RawSensors
+from grasp_stabilizer.shared.driver import DriverLimits
+from grasp_stabilizer.shared.sensing import RawSensors
 
 N_MUSCLES = 4
 N_LOADCELLS = 9
@@ -224,7 +224,7 @@ class SyntheticHand:
 
 
 class SyntheticHandDriver:
-    """The synthetic plant behind the :class:`shared.driver.HandDriver` protocol (lockstep only)."""
+    """The synthetic plant behind the :class:`grasp_stabilizer.shared.driver.HandDriver` protocol (lockstep only)."""
 
     def __init__(self, task: HammerTask | None = None, rate_hz: float = 5.0, seed: int = 0, params: SyntheticHandParams | None = None):
         self.hand = SyntheticHand(params, task, rate_hz, seed)

@@ -1,3 +1,3 @@
-from services.trainer.node import main
+from grasp_stabilizer.services.trainer.node import main
 
 main()

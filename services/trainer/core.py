@@ -17,8 +17,8 @@ from typing import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.config import Config
-from shared.dataset import Episode
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.dataset import Episode
 
 
 class TrainingDataError(ValueError):
@@ -127,7 +127,7 @@ def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
 class TrainResult:
     """A trained model and the curves a user plots."""
 
-    model: "object"  # shared.torch_model.PredictiveModel (typed loosely: torch is imported lazily)
+    model: "object"  # grasp_stabilizer.shared.torch_model.PredictiveModel (typed loosely: torch is imported lazily)
     train_loss: list[float]  # L_origin per epoch, model units^2
     test_loss: list[float]
     hold_test_loss: float  # L_origin of predicting "no change" on the test windows
@@ -155,7 +155,7 @@ def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn |
     """Train f on ``episodes``; ``progress(epoch, epochs, train_loss, test_loss)`` after each epoch."""
     import torch
 
-    from shared.torch_model import PredictiveModel
+    from grasp_stabilizer.shared.torch_model import PredictiveModel
 
     t_start = time.perf_counter()
     win = make_windows(episodes, cfg)

@@ -10,12 +10,12 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from shared.bus import ZenohBus
-from shared.config import Config
-from shared.monitor import Monitor
-from shared.msgs import DatasetQuery, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest
-from services.search_collector.store import DatasetError, episodes_from_parquet
-from services.trainer.core import TrainingDataError, make_windows, train_model
+from grasp_stabilizer.shared.bus import ZenohBus
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.monitor import Monitor
+from grasp_stabilizer.shared.msgs import DatasetQuery, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest
+from grasp_stabilizer.shared.dataset import DatasetError, episodes_from_parquet
+from grasp_stabilizer.services.trainer.core import TrainingDataError, make_windows, train_model
 
 log = logging.getLogger("grasp.trainer")
 
@@ -40,8 +40,8 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
         return episodes
 
     def run(req: TrainRequest, run_id: str, episodes: list, tcfg: Config) -> None:  # type: ignore[type-arg]
-        from shared.predictive_model import ModelHeader
-        from shared.torch_model import save_model
+        from grasp_stabilizer.shared.predictive_model import ModelHeader
+        from grasp_stabilizer.shared.torch_model import save_model
 
         try:
             def progress(epoch: int, epochs: int, tr: float, te: float) -> None:
@@ -105,7 +105,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The trainer: trains the predictive model on recorded search data")
     run_service("trainer", start, cfg)

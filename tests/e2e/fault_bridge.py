@@ -22,10 +22,10 @@ import msgpack
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples"))
 
 from fake_serial_bridge import SerialTendonHand  # noqa: E402
-from shared.bridge import DriverServer  # noqa: E402
-from shared.msgs import RawSensorsMsg  # noqa: E402
-from shared.service import parse_config, run_service  # noqa: E402
-from shared.wire import to_msg  # noqa: E402
+from grasp_stabilizer.shared.bridge import DriverServer  # noqa: E402
+from grasp_stabilizer.shared.msgs import RawSensorsMsg  # noqa: E402
+from grasp_stabilizer.shared.service import parse_config, run_service  # noqa: E402
+from grasp_stabilizer.shared.wire import to_msg  # noqa: E402
 
 
 class FaultyServer(DriverServer):

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.msgs import HandState
-from services.system import SystemClient, client_config, launch
+from grasp_stabilizer.shared.msgs import HandState
+from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 
 ROOT = Path(__file__).resolve().parents[2]
 RATE = 50.0
@@ -23,7 +23,7 @@ RATE = 50.0
 
 def test_a_bridge_from_the_documented_contract_runs_collect_train_stabilize(tmp_path):
     src = (ROOT / "tests/e2e/contract_bridge.py").read_text()
-    assert "from shared" not in src and "import shared" not in src and "services" not in src  # the contract alone
+    assert "from shared" not in src and "import grasp_stabilizer.shared" not in src and "services" not in src  # the contract alone
     base = {"control.rate_hz": RATE, "bus.hand_id": "contract", "data_dir": str(tmp_path), "train.epochs": 10,
             "bus.open_retry_s": 30}
     sysp = launch(base, services=("hand_io", "search_collector", "trainer", "optimizer"), topology="router", log_dir=tmp_path / "logs")
@@ -49,7 +49,7 @@ def test_a_bridge_from_the_documented_contract_runs_collect_train_stabilize(tmp_
         version = client.train([ds], epochs=10)
         client.wait_model(version)
         sets = [a for k, v in {**base, **sysp.client_overrides}.items() for a in ("--set", f"{k}={json.dumps(v)}")]
-        r = subprocess.run([sys.executable, "-m", "services.cli", "stabilize", "--seconds", "4", *sets],
+        r = subprocess.run([sys.executable, "-m", "grasp_stabilizer.apps.cli", "stabilize", "--seconds", "4", *sets],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr + r.stdout
         assert "no simulator on the bus" in r.stderr  # said to the operator; stdout stays the JSON

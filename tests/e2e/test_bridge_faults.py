@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.msgs import Command, HandEvent, HandState, TargetsMsg
-from services.system import SystemClient, client_config, launch
+from grasp_stabilizer.shared.msgs import Command, HandEvent, HandState, TargetsMsg
+from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 from tests.e2e.test_faults import _report
 
 pytestmark = pytest.mark.fault

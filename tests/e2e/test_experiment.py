@@ -12,8 +12,8 @@ import subprocess
 import sys
 import threading
 
-from shared.config import build_config
-from services.experiment import CONDITIONS, VARIANTS, make_plan, run_experiment
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.apps.experiment import CONDITIONS, VARIANTS, make_plan, run_experiment
 
 FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_mm", "tool_rot_deg", "released_at_s",
           "smoothness", "opt_median_ms", "opt_p99_ms", "error"}
@@ -22,7 +22,7 @@ FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_
 def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     out = tmp_path / "all.json"
     r = subprocess.run(
-        [sys.executable, "-m", "services.cli", "experiment", "all", "--quick", "--cache", str(tmp_path / "cache"),
+        [sys.executable, "-m", "grasp_stabilizer.apps.cli", "experiment", "all", "--quick", "--cache", str(tmp_path / "cache"),
          "--json", str(out), "--plots", str(tmp_path / "plots"), "--doc", str(tmp_path / "results.md")],
         capture_output=True, text=True, timeout=600,
     )
@@ -50,7 +50,7 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
 
     # again: the models come from the cache, nothing is searched or trained twice
     r2 = subprocess.run(
-        [sys.executable, "-m", "services.cli", "experiment", "hammer", "--quick", "--conditions", "none,stabilizer",
+        [sys.executable, "-m", "grasp_stabilizer.apps.cli", "experiment", "hammer", "--quick", "--conditions", "none,stabilizer",
          "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "h.json"), "--record", str(tmp_path / "h.rrd")],
         capture_output=True, text=True, timeout=300,
     )
@@ -59,7 +59,7 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     assert "variable model" in err2 and err2.count("from the cache") == 1 and "search 2 x" not in err2
     h = json.loads((tmp_path / "h.json").read_text())
     assert set(h["conditions"]) == {"none", "stabilizer"} and h["task"]["name"] == "hammer"
-    from services.plots import read_recording
+    from grasp_stabilizer.apps.plots import read_recording
 
     rec = read_recording(tmp_path / "h.rrd")  # every service's part, merged into one recording
     assert {"/hand/C", "/command/u", "/truth/tool_slide_mm"} <= set(rec)
@@ -69,7 +69,7 @@ def test_bad_input_is_refused_before_anything_starts(tmp_path):
     for args, msg in ((["experiment", "hamer"], "unknown experiment"), (["experiment", "hammer", "--trials", "0"], "--trials"),
                       (["experiment", "hammer", "--conditions", "none,pid"], "unknown condition"),
                       (["experiment", "hammer", "--tool-mass", "-2"], "mass_kg")):
-        r = subprocess.run([sys.executable, "-m", "services.cli", *args, "--cache", str(tmp_path / "c")],
+        r = subprocess.run([sys.executable, "-m", "grasp_stabilizer.apps.cli", *args, "--cache", str(tmp_path / "c")],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
         assert not (tmp_path / "c").exists()  # nothing was started or written

@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.bus import ZenohBus
-from shared.config import build_config
-from shared.msgs import Command, HandEvent, InfoQuery, ModelQuery, TargetsMsg
-from shared.predictive_model import ModelHeader
-from shared.torch_model import save_model
-from services.search_collector.store import DatasetWriter, dataset_bytes
-from services.system import SystemClient, client_config, free_port, launch
+from grasp_stabilizer.shared.bus import ZenohBus
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.msgs import Command, HandEvent, InfoQuery, ModelQuery, TargetsMsg
+from grasp_stabilizer.shared.predictive_model import ModelHeader
+from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.shared.dataset import DatasetWriter, dataset_bytes
+from grasp_stabilizer.apps.system import SystemClient, client_config, free_port, launch
 from tests.conftest import random_model
 
 pytestmark = pytest.mark.fault
@@ -113,7 +113,7 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
         client.close()
         sysp.stop()
     lim = cfg.limits
-    from shared.units import length_m_to_model
+    from grasp_stabilizer.shared.units import length_m_to_model
 
     u = np.array([length_m_to_model(np.array(m.target_length_m) - l0) for _, m in targets])  # what reached the driver
     assert u.min() >= lim.u_min - 1e-6 and u.max() <= lim.u_max + 1e-6, "a target outside [u_min, u_max] reached the driver"
@@ -148,7 +148,7 @@ def test_search_collector_killed_mid_search_keeps_its_rows_and_resumes(tmp_path)
                 ev.set()
 
         client.bus.subscribe("collect/progress", lambda p: on_progress(p) if p.job == "cut" else None)
-        from shared.msgs import CollectRequest
+        from grasp_stabilizer.shared.msgs import CollectRequest
 
         assert client.bus.query("collect", CollectRequest(steps=400, dataset_id="cut")).ok
         assert ev.wait(120)
@@ -190,7 +190,7 @@ def test_trainer_killed_mid_training_never_serves_a_partial_model(tmp_path):
         v1 = client.train(["d1"], epochs=2)
         started = threading.Event()
         client.bus.subscribe("train/progress", lambda p: started.set() if p.job != v1 and p.done >= 1 else None)
-        from shared.msgs import TrainRequest
+        from grasp_stabilizer.shared.msgs import TrainRequest
 
         rep = client.bus.query("train", TrainRequest(dataset_ids=["d1"], epochs=5000))
         assert rep.ok and started.wait(60)
@@ -216,7 +216,7 @@ def test_up_stops_cleanly_and_flushes(tmp_path, sig):
     rec = tmp_path / "up.rrd"
     sets = [f"data_dir={json.dumps(str(tmp_path))}", f'bus.hand_id="{hand}"', 'monitor.sink="file"', f"monitor.path={json.dumps(str(rec))}",
             'monitor.recording_id="fault8"']
-    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--router", f"tcp/127.0.0.1:{port}",
+    up = subprocess.Popen([sys.executable, "-m", "grasp_stabilizer.apps.cli", "up", "--router", f"tcp/127.0.0.1:{port}",
                            *[a for s in sets for a in ("--set", s)]], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                           start_new_session=True)
     cfg = build_config(overrides={"bus.mode": "client", "bus.connect": [f"tcp/127.0.0.1:{port}"], "bus.hand_id": hand, "bus.open_retry_s": 60})
@@ -226,7 +226,7 @@ def test_up_stops_cleanly_and_flushes(tmp_path, sig):
         client = SystemClient(cfg)
         try:
             client.wait_up(timeout_s=90)
-            from shared.msgs import CollectRequest
+            from grasp_stabilizer.shared.msgs import CollectRequest
 
             def on_progress(p):
                 seen[0] = max(seen[0], p.done)
@@ -251,7 +251,7 @@ def test_up_stops_cleanly_and_flushes(tmp_path, sig):
     assert not left, f"processes left behind: {left}"
     _, rows = dataset_bytes(tmp_path / "datasets", "sd")
     assert rows >= seen[0], (rows, seen[0])  # every row reported recorded is on disk: the last group was flushed
-    from services.plots import read_recording
+    from grasp_stabilizer.apps.plots import read_recording
 
     recd = read_recording(rec)
     assert "/hand/C" in recd and len(recd["/hand/C"]) >= rows

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
-from shared.config import build_config
-from shared.predictive_model import ModelHeader
-from shared.torch_model import save_model
-from services.system import launch
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.predictive_model import ModelHeader
+from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.apps.system import launch
 from tests.conftest import random_model
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -107,7 +107,7 @@ def test_loop_across_a_real_link_with_delay(link, tmp_path):
         try:
             seconds = 10.0 if rate == 5.0 else 6.0
             r = subprocess.run(
-                ["ip", "netns", "exec", ns["robot"], sys.executable, "-m", "services.cli", "bench", "joined", "--seconds", str(seconds),
+                ["ip", "netns", "exec", ns["robot"], sys.executable, "-m", "grasp_stabilizer.apps.cli", "bench", "joined", "--seconds", str(seconds),
                  "--set", f"control.rate_hz={rate}", "--set", 'bus.mode="client"', "--set", f'bus.connect=["{tcp}"]',
                  "--set", 'bus.hand_id="netns"', "--set", f'bus.zenoh_config="{client_cfg}"', "--set", 'bus.user="operator"'],
                 capture_output=True, text=True, timeout=180, env={**os.environ, "GRASP_ZENOH_PASSWORD": pw["GS_PW_OPERATOR"]},

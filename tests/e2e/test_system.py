@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.bus import BusError
-from shared.msgs import DatasetQuery, TrainRequest
-from services.search_collector.store import episodes_from_parquet
-from services.system import SystemClient, client_config, launch
+from grasp_stabilizer.shared.bus import BusError
+from grasp_stabilizer.shared.msgs import DatasetQuery, TrainRequest
+from grasp_stabilizer.shared.dataset import episodes_from_parquet
+from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_hand_io_without_a_driver_says_so_and_exits():
     import sys
 
     r = subprocess.run(
-        [sys.executable, "-m", "services.hand_io", "--set", "hand_io.connect_timeout_s=1", "--set", 'bus.hand_id="nodriver"'],
+        [sys.executable, "-m", "grasp_stabilizer.services.hand_io", "--set", "hand_io.connect_timeout_s=1", "--set", 'bus.hand_id="nodriver"'],
         capture_output=True, text=True, timeout=60,
     )
     assert r.returncode == 1 and "Traceback" not in r.stderr

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from shared.bus import ZenohBus
-from shared.config import build_config
-from services.system import free_port
+from grasp_stabilizer.shared.bus import ZenohBus
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.apps.system import free_port
 
 
 @pytest.fixture
@@ -28,8 +28,8 @@ def start_hand(overrides: dict | None = None):
     loopback), plus a client session; returns (client_bus, stop) where stop() closes everything."""
     import threading
 
-    from services.hand_io import node as hand_io
-    from services.sim_hand import node as sim_hand
+    from grasp_stabilizer.services.hand_io import node as hand_io
+    from grasp_stabilizer.services.sim_hand import node as sim_hand
 
     eps = [f"tcp/127.0.0.1:{free_port()}" for _ in range(3)]
     hid = f"hand{free_port()}"

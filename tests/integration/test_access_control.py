@@ -12,13 +12,13 @@ from pathlib import Path
 
 import pytest
 
-from shared.bus import BusError, RouterUnreachable, ZenohBus, open_bus
-from shared.config import build_config
-from shared.msgs import Command, ControlRequest, HandState
-from services.system import free_port, launch
+from grasp_stabilizer.shared.bus import BusError, RouterUnreachable, ZenohBus, open_bus
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.msgs import Command, ControlRequest, HandState
+from grasp_stabilizer.apps.system import free_port, launch
 
 ROOT = Path(__file__).resolve().parents[2]
-from shared.keys import USERS
+from grasp_stabilizer.shared.keys import USERS
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +134,7 @@ def test_least_privilege_on_every_key_for_every_user(secured):
     owners' own traffic still flows. (Raw zenoh sessions, under a hand id of their own.)"""
     import zenoh
 
-    from shared.keys import TABLE, TOKENS
+    from grasp_stabilizer.shared.keys import TABLE, TOKENS
 
     session, _ = secured
     hand = "perkey"

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from shared import msgs
-from shared.bus import BusError
-from shared.keys import TABLE
+from grasp_stabilizer.shared import msgs
+from grasp_stabilizer.shared.bus import BusError
+from grasp_stabilizer.shared.keys import TABLE
 
 F4 = [0.1, -0.2, 0.3, 0.0]
 
@@ -111,7 +111,7 @@ def test_malformed_and_wrong_schema_payloads_are_dropped_and_counted(bus_pair):
     b.subscribe("hand/command", lambda m: (got.append(m), good.set()))
     b.declare_alive("listener")
     a.wait_alive(["listener"], timeout_s=10)
-    from shared.codec import encode
+    from grasp_stabilizer.shared.codec import encode
 
     for _ in range(3):
         a.publish_raw("hand/command", b"\x00garbage")
@@ -135,7 +135,7 @@ def test_liveliness_token_appears_and_disappears_with_its_service(bus_pair, tmp_
 
     a.watch_alive(on)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.search_collector", "--set", f'bus.connect=["{ep}"]', "--set", f'bus.hand_id="{hand}"',
+        [sys.executable, "-m", "grasp_stabilizer.services.search_collector", "--set", f'bus.connect=["{ep}"]', "--set", f'bus.hand_id="{hand}"',
          "--set", f'data_dir="{tmp_path}"'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
     )

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import threading
 
-from shared.monitor import merge_parts, new_recording_id
-from shared.msgs import Command, ControlRequest, HandState
-from services.plots import read_recording
+from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
+from grasp_stabilizer.shared.msgs import Command, ControlRequest, HandState
+from grasp_stabilizer.apps.plots import read_recording
 from tests.integration.conftest import start_hand
 
 
@@ -49,7 +49,7 @@ def test_a_run_is_recorded_into_one_rrd_with_a_row_per_step(tmp_path):
     assert len(rows["/command/u"]) == len(state_steps)
     assert set(rows["/sim/boxes"]) & set(seen)  # the 3D scene on the same step timeline (at <= 10 Hz)
 
-    from services.plots import plot_recording  # the still picture reads the same file
+    from grasp_stabilizer.apps.plots import plot_recording  # the still picture reads the same file
 
     png = plot_recording(rrd, tmp_path / "r.png", last_steps=30)
     assert png.stat().st_size > 10_000

@@ -4,11 +4,11 @@ the stabilizer (limits, first step, budget) and improves on its warm start."""
 import numpy as np
 import pytest
 
-from services.optimizer.baselines import MPPI, ReactiveGrip
-from services.optimizer.core import GraspStabilizer, StabilizerInputError
-from shared.config import build_config
-from shared.predictive_model import ModelHeader
-from shared.torch_model import fold
+from grasp_stabilizer.services.optimizer.baselines import MPPI, ReactiveGrip
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StabilizerInputError
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.predictive_model import ModelHeader
+from grasp_stabilizer.shared.torch_model import fold
 from tests.conftest import random_model
 
 

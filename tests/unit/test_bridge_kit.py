@@ -8,13 +8,13 @@ import threading
 import numpy as np
 import pytest
 
-from shared.bridge import DriverServer
-from shared.bus import InMemoryBus, wait_for
-from shared.config import build_config
-from shared.driver import DriverLimits
-from shared.msgs import Command, ControlRequest, DriverInfo, HandState, InfoQuery, RawSensorsMsg, TargetsMsg
-from shared.sensing import RawSensors
-from shared.service import ServiceStop
+from grasp_stabilizer.shared.bridge import DriverServer
+from grasp_stabilizer.shared.bus import InMemoryBus, wait_for
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.driver import DriverLimits
+from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo, HandState, InfoQuery, RawSensorsMsg, TargetsMsg
+from grasp_stabilizer.shared.sensing import RawSensors
+from grasp_stabilizer.shared.service import ServiceStop
 
 L0 = np.array([0.12, 0.12, 0.056, 0.013])
 
@@ -73,14 +73,14 @@ def test_a_served_driver_speaks_the_contract():
 
 
 def _hand_io(bus, stop, **over):
-    from services.hand_io.node import HandIONode
+    from grasp_stabilizer.services.hand_io.node import HandIONode
 
     cfg = build_config(overrides=over)  # monitoring is off by default
     return HandIONode(bus, cfg, stop).start()
 
 
 def test_hand_io_recovers_from_a_failing_step_and_exits_when_it_keeps_failing(monkeypatch):
-    from services.hand_io import node as hand_io_node
+    from grasp_stabilizer.services.hand_io import node as hand_io_node
 
     monkeypatch.setattr(hand_io_node, "MAX_LOOP_ERRORS", 4)  # the same rule, sooner
     bus = InMemoryBus()

@@ -6,7 +6,7 @@ import sys
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "grasp_stabilizer.apps.cli", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_bench_optimizer_writes_its_figures(tmp_path):

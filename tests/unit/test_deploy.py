@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.config import load_config
+from grasp_stabilizer.shared.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SECRETS = {f"GS_PW_{u}": "x" for u in ("HAND_IO", "SIM_HAND", "SEARCH_COLLECTOR", "TRAINER", "OPTIMIZER")}
@@ -95,18 +95,18 @@ def test_every_service_is_an_entry_point_with_a_valid_config():
             if name in ("router", "viewer"):
                 continue
             module, cfg = _entry(svc["command"])
-            # `python -m services.<name>` runs services/<name>/__main__.py, which calls node.main
+            # `python -m grasp_stabilizer.services.<name>` runs services/<name>/__main__.py, which calls node.main
             assert importlib.util.find_spec(f"{module}.__main__") is not None, f"{module} has no __main__"
             assert "node import main" in Path(importlib.util.find_spec(f"{module}.__main__").origin).read_text()
             assert callable(importlib.import_module(f"{module}.node").main)
-            assert module == f"services.{name.removesuffix('-gpu')}"
+            assert module == f"grasp_stabilizer.services.{name.removesuffix('-gpu')}"
             assert cfg.bus.mode == "client" and cfg.bus.connect == ("tcp/router:7447",) and not cfg.bus.multicast_scouting
             assert cfg.bus.user == name.removesuffix("-gpu")  # its own credentials
             assert svc["environment"]["GRASP_ZENOH_PASSWORD"] == "x"
             health = svc["healthcheck"]["test"]
-            assert health[:4] == ["CMD", "python", "-m", "shared.health"] and health[4] == cfg.bus.user
+            assert health[:4] == ["CMD", "python", "-m", "grasp_stabilizer.shared.health"] and health[4] == cfg.bus.user
             h_module, h_cfg = _entry(health[1:4] + health[5:])
-            assert h_module == "shared.health" and callable(importlib.import_module(h_module).main) and h_cfg.bus == cfg.bus
+            assert h_module == "grasp_stabilizer.shared.health" and callable(importlib.import_module(h_module).main) and h_cfg.bus == cfg.bus
             assert any(v.endswith(":/data:rw") or v.endswith(":/data") for v in svc["volumes"])
 
 
@@ -137,6 +137,6 @@ def test_zenoh_configs_load():
 
 
 def test_the_router_config_is_the_one_generated_from_the_key_table():
-    from shared.acl import render
+    from grasp_stabilizer.shared.acl import render
 
-    assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), "run `python -m shared.acl > deploy/zenoh/router.json5`"
+    assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), "run `python -m grasp_stabilizer.shared.acl > deploy/zenoh/router.json5`"

@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from shared.config import build_config
-from services.experiment import (
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.apps.experiment import (
     CONDITIONS, ExperimentError, VARIANTS, cache_key, failed_row, make_plan, summarize, trial_row,
 )
-from services import experiment_report as report
+from grasp_stabilizer.apps import experiment_report as report
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -18,11 +18,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shared import msgs
-from shared.codec import DecodeError, decode, encode
-from shared.config import build_config
-from shared.msgs import Command, ControlRequest, DriverInfo
-from services.hand_io.core import HandIOCore
+from grasp_stabilizer.shared import msgs
+from grasp_stabilizer.shared.codec import DecodeError, decode, encode
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo
+from grasp_stabilizer.services.hand_io.core import HandIOCore
 
 pytestmark = pytest.mark.fault
 ROOT = Path(__file__).resolve().parents[2]
@@ -95,7 +95,7 @@ def test_bad_fields_are_refused(cls, data):
 
 
 def test_huge_payload_is_refused_before_parsing():
-    from shared.codec import MAX_PAYLOAD
+    from grasp_stabilizer.shared.codec import MAX_PAYLOAD
 
     TRIED["huge_payload"] += 1
     with pytest.raises(DecodeError) as e:
@@ -118,7 +118,7 @@ def _core():
 def test_what_decodes_but_does_not_fit_never_reaches_the_hand(u, step_offset, controller):
     TRIED["gate"] += 1
     cfg, core = _core()
-    from shared.sensing import RawSensors
+    from grasp_stabilizer.shared.sensing import RawSensors
 
     raw = RawSensors(muscle_length_m=np.full(4, 0.15), muscle_velocity_m_s=np.zeros(4), muscle_tension_n=np.full(4, 40.0),
                      loadcell_n=np.full(9, 2.0), hand_time_s=1.0)

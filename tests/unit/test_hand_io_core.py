@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
-from shared.wire import to_msg
-from shared.config import build_config
-from shared.msgs import Command, ControlRequest, DriverInfo
-from shared.sensing import RawSensors
+from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
+from grasp_stabilizer.shared.wire import to_msg
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo
+from grasp_stabilizer.shared.sensing import RawSensors
 
 L0 = [0.12, 0.12, 0.056, 0.013]
 
@@ -152,8 +152,8 @@ def test_hand_io_imports_no_heavy_dependency():
     import sys
 
     code = (
-        "import sys; import services.hand_io.node, services.hand_io.core, services.hand_io.link, shared.bus, shared.service, "
-        "shared.bridge, shared.wire, shared.acl; "
+        "import sys; import grasp_stabilizer.services.hand_io.node, grasp_stabilizer.services.hand_io.core, grasp_stabilizer.services.hand_io.link, grasp_stabilizer.shared.bus, grasp_stabilizer.shared.service, "
+        "grasp_stabilizer.shared.bridge, grasp_stabilizer.shared.wire, grasp_stabilizer.shared.acl; "
         "heavy = [m for m in ('torch', 'mujoco', 'rerun', 'pyarrow') if m in sys.modules]; print(heavy); sys.exit(1 if heavy else 0)"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

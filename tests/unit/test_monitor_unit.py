@@ -4,8 +4,8 @@ a full queue drops monitoring data (counted) instead of blocking."""
 import logging
 import time
 
-from shared.monitor import Monitor, MonitorConfig
-from services.system import free_port
+from grasp_stabilizer.shared.monitor import Monitor, MonitorConfig
+from grasp_stabilizer.apps.system import free_port
 
 
 def test_off_is_a_no_op_and_imports_nothing():
@@ -48,7 +48,7 @@ def test_scene_quaternions_match_mujoco():
     import mujoco
     import numpy as np
 
-    from services.sim_hand.viz import _quats_xyzw
+    from grasp_stabilizer.services.sim_hand.viz import _quats_xyzw
 
     rng = np.random.default_rng(0)
     for _ in range(200):

@@ -5,9 +5,9 @@ import math
 import msgpack
 import pytest
 
-from shared.codec import DecodeError, decode, encode
-from shared.keys import TABLE, key
-from shared.msgs import ALL_MESSAGES, Command, HandState, Message
+from grasp_stabilizer.shared.codec import DecodeError, decode, encode
+from grasp_stabilizer.shared.keys import TABLE, key
+from grasp_stabilizer.shared.msgs import ALL_MESSAGES, Command, HandState, Message
 
 
 def test_every_message_field_is_described():

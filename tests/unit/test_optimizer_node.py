@@ -6,12 +6,12 @@ import threading
 import numpy as np
 import pytest
 
-from shared.bus import InMemoryBus, wait_for
-from shared.config import build_config
-from shared.msgs import Command, HandState, ModelAnnouncement, ModelReply, OptimizerQuery
-from shared.predictive_model import ModelHeader
-from shared.torch_model import save_model
-from services.optimizer import node
+from grasp_stabilizer.shared.bus import InMemoryBus, wait_for
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.msgs import Command, HandState, ModelAnnouncement, ModelReply, OptimizerQuery
+from grasp_stabilizer.shared.predictive_model import ModelHeader
+from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.services.optimizer import node
 from tests.conftest import random_model
 
 
@@ -113,7 +113,7 @@ def _commands_for_trial(bus, keep_id, n=3):
 
 
 def test_control_picks_algorithm_model_and_seed(served):
-    from shared.msgs import OptimizerControl
+    from grasp_stabilizer.shared.msgs import OptimizerControl
 
     cfg, files = served
     files = {**files, "v4": files["v1"]}

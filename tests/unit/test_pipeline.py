@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from services.pipeline import run_pipeline, run_trial, synthetic_plant
-from shared.config import build_config
+from grasp_stabilizer.apps.pipeline import run_pipeline, run_trial, synthetic_plant
+from grasp_stabilizer.shared.config import build_config
 
 
 def test_feedforward_hammering_degrades_and_firmer_grip_helps():
@@ -25,7 +25,7 @@ def test_stabilizer_keeps_the_grasp_better_than_feedforward():
 
 
 def test_pipeline_runs_on_the_mujoco_hand():
-    from services.pipeline import mujoco_plant
+    from grasp_stabilizer.apps.pipeline import mujoco_plant
 
     cfg = build_config(overrides=["train.epochs=20"])
     lines = []

@@ -4,11 +4,11 @@
 import numpy as np
 import pytest
 
-from shared.config import build_config
-from shared.predictive_model import ModelHeader
-from shared.torch_model import fold
-from services.optimizer.core import GraspStabilizer, LOptObjective
-from services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.predictive_model import ModelHeader
+from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, LOptObjective
+from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
 from tests.conftest import random_model
 
 pytest.importorskip("torch")

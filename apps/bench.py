@@ -17,14 +17,14 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from shared.config import Config
+from grasp_stabilizer.shared.config import Config
 
 
 def _random_trained_like_model(cfg: Config, seed: int = 0) -> Any:
     """A model at the paper's sizes with non-trivial BatchNorm statistics (timing needs no training)."""
     import torch
 
-    from shared.torch_model import PredictiveModel
+    from grasp_stabilizer.shared.torch_model import PredictiveModel
 
     torch.manual_seed(seed)
     model = PredictiveModel.from_config(cfg)
@@ -92,9 +92,9 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
 
     import torch
 
-    from services.optimizer.core import GraspStabilizer
-    from shared.predictive_model import ModelHeader
-    from shared.torch_model import fold
+    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+    from grasp_stabilizer.shared.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.torch_model import fold
 
     torch.set_num_threads(1)
     model = _random_trained_like_model(cfg, seed)
@@ -160,8 +160,8 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
 
 def bench_train(cfg: Config, seed: int = 0, progress: Any = None) -> dict[str, Any]:
     """Train at the paper's settings on synthetic-plant search data; returns the time and losses."""
-    from services.pipeline import collect_search, synthetic_plant
-    from services.trainer.core import train_model
+    from grasp_stabilizer.apps.pipeline import collect_search, synthetic_plant
+    from grasp_stabilizer.services.trainer.core import train_model
 
     episodes = collect_search(cfg, synthetic_plant(cfg), cfg.search.steps, 180, seed)
     res = train_model(episodes, cfg, progress=progress)
@@ -191,9 +191,9 @@ def write_json(path: str | Path | None, data: dict[str, Any]) -> None:
 def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_dir: Path, seed: int = 0) -> Iterator[Any]:
     """sim_hand (real-time clock), hand_io, optimizer and trainer as processes on loopback, with a
     model like a trained one in ``data_dir``; yields a client once the optimizer uses it."""
-    from services.system import SystemClient, client_config, launch
-    from shared.predictive_model import ModelHeader
-    from shared.torch_model import save_model
+    from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+    from grasp_stabilizer.shared.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.torch_model import save_model
 
     models = Path(data_dir) / "models"
     if not (models / "bench.safetensors").exists():
@@ -224,7 +224,7 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
         for rate in rates:
             base: dict[str, Any] = {"control.rate_hz": rate, "bus.hand_id": f"bench{int(rate)}"}
             if monitor:  # every service records to a .rrd, as in a monitored run
-                from shared.monitor import new_recording_id
+                from grasp_stabilizer.shared.monitor import new_recording_id
 
                 base.update({"monitor.sink": "file", "monitor.path": str(Path(tmp) / f"bench{int(rate)}.rrd"),
                              "monitor.recording_id": new_recording_id()})

@@ -7,13 +7,13 @@ from typing import Any
 
 import numpy as np
 
-from shared.config import Config
-from shared.losses import l_eval, l_eval_ma_at
-from shared.sensing import contact_state, target_length_m
-from services.pipeline import capture_s_keep
-from services.sim_hand.driver import SimHandDriver
-from services.sim_hand.scene import TaskName, tool_params
-from services.sim_hand.sim import SimParams
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
+from grasp_stabilizer.shared.sensing import contact_state, target_length_m
+from grasp_stabilizer.apps.pipeline import capture_s_keep
+from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
+from grasp_stabilizer.services.sim_hand.scene import TaskName, tool_params
+from grasp_stabilizer.services.sim_hand.sim import SimParams
 
 
 def run_feedforward(

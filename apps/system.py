@@ -18,11 +18,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from shared.bus import BusError, ZenohBus
-from shared.config import Config, build_config
-from shared.keys import SERVICES
-from shared.losses import l_eval, l_eval_ma_at
-from shared.msgs import (
+from grasp_stabilizer.shared.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.config import Config, build_config
+from grasp_stabilizer.shared.keys import SERVICES
+from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
+from grasp_stabilizer.shared.msgs import (
     CollectRequest, Command, ControlRequest, HandState, OptimizerControl, OptimizerQuery, OptimizerStats, Progress, SimRequest,
     SimTruth, TrainRequest,
 )
@@ -133,7 +133,7 @@ def launch(
     out._spawn = spawn
     if topology == "router":
         ep = router_endpoint or f"tcp/127.0.0.1:{free_port()}"
-        spawn("router", [sys.executable, "-m", "shared.router", "--listen", ep, *(router_args or [])])
+        spawn("router", [sys.executable, "-m", "grasp_stabilizer.shared.router", "--listen", ep, *(router_args or [])])
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
     else:
@@ -142,7 +142,7 @@ def launch(
         out.client_overrides = bus_of("client")
     for name in services:
         over = {**base, **bus_of(name), **(per_service or {}).get(name, {})}
-        spawn(name, [sys.executable, "-m", f"services.{name}", *sets(over)])
+        spawn(name, [sys.executable, "-m", f"grasp_stabilizer.services.{name}", *sets(over)])
     return out
 
 
@@ -350,7 +350,7 @@ class SystemClient:
         rows = rows[:steps]
         n = self.cfg.hand.n_muscles
         le = np.array([l_eval(np.array(r.s), s_keep, self.cfg.stabilizer.c_loss) for r in rows])
-        from shared.units import tension_model_to_n
+        from grasp_stabilizer.shared.units import tension_model_to_n
 
         tension = np.array([tension_model_to_n(np.array(r.s[:n])).sum() for r in rows])
         versions = {c.model_version for c in cmds if c.controller == controller}
@@ -489,8 +489,8 @@ def run_demo(
     ``record``: write the run's Rerun recording there (every service's part, merged at the end);
     ``viewer``: also stream it live to a Rerun viewer at that URL.
     """
-    from services.pipeline import EVAL_MARKS_S, log_conditions
-    from shared.monitor import merge_parts, new_recording_id
+    from grasp_stabilizer.apps.pipeline import EVAL_MARKS_S, log_conditions
+    from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 
     base = dict(base)
     if record or viewer:

@@ -1,6 +1,6 @@
 """Plots (matplotlib, PNG) and the results page (Markdown) of an experiment's results object.
 
-Everything here reads only the JSON that :func:`services.experiment.run_experiment` returns, so
+Everything here reads only the JSON that :func:`grasp_stabilizer.apps.experiment.run_experiment` returns, so
 a page can be made again from a saved run without simulating anything.
 """
 

@@ -1,8 +1,10 @@
-"""The ``grasp-stabilizer`` command line.
+"""The ``grasp-stabilizer`` command line: ``demo`` (the main job over the services), ``up`` and
+``run`` (start services), ``collect``, ``train``, ``stabilize`` (drive a running system),
+``pipeline`` (the story in one process), ``sim``, ``experiment``, ``report``, ``plot-recording``,
+``bench ...`` and ``config``.
 
-Subcommands so far: ``demo`` (the main job: the in-process pipeline until the services land),
-``pipeline`` (the same with its knobs), ``bench optimizer`` and ``bench train``, and ``config``
-(print the resolved configuration).
+It works from the robot install (``pip install .``: no torch, mujoco or rerun); a command that
+needs an extra says which one to install instead of failing on an import.
 """
 
 from __future__ import annotations
@@ -18,15 +20,15 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from shared.bus import BusError
-from shared.config import Config, ConfigError, load_config
+from grasp_stabilizer.shared.bus import BusError
+from grasp_stabilizer.shared.config import Config, ConfigError, load_config
 
 app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 sim_app = typer.Typer(help="The simulated (MuJoCo) hand.", no_args_is_help=True)
 app.add_typer(sim_app, name="sim")
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # an error line is one line, even in a log
 
 ConfigOpt = typer.Option(None, "--config", "-c", help="JSON config file; defaults are the paper's parameters.")
 # tool overrides, the same for `sim run` and `experiment` (ToolParams fields, SI)
@@ -36,6 +38,26 @@ HandleLengthOpt = typer.Option(None, "--handle-length", help="Handle length, m."
 FrictionOpt = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor).")
 SpeedOpt = typer.Option(None, "--speed", help="Speed of the task motion, x default.")
 SetOpt = typer.Option([], "--set", "-s", help="Override, e.g. --set stabilizer.c_epoch=5 (repeatable).")
+
+
+#: What each extra brings, by the module a command imports from it.
+EXTRAS = {"ml": ("torch", "safetensors", "pyarrow"), "sim": ("mujoco",), "viz": ("rerun", "matplotlib")}
+#: The extras each service needs to run.
+SERVICE_EXTRAS = {"sim_hand": ("sim",), "hand_io": (), "search_collector": ("ml",), "trainer": ("ml",), "optimizer": ("ml",)}
+
+
+def _needs(*extras: str) -> None:
+    """Exit with one line naming the extra to install if a module of ``extras`` is missing."""
+    import importlib.util
+
+    missing = [e for e in extras if any(importlib.util.find_spec(m) is None for m in EXTRAS[e])]
+    if missing:
+        spec = ",".join(missing)
+        from rich.markup import escape
+
+        console.print("[red]error:[/red] " + escape(f"this command needs the {spec} extra{'s' if len(missing) > 1 else ''} "
+                      f"({', '.join(m for e in missing for m in EXTRAS[e])}): pip install 'grasp-stabilizer[{spec}]'"))
+        raise typer.Exit(1)
 
 
 def _config(path: Optional[Path], sets: list[str]) -> Config:
@@ -62,7 +84,7 @@ def _train_progress(progress: Progress, task: Any):  # type: ignore[no-untyped-d
 
 
 def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Path], plant: str = "mujoco", task_name: str = "hammer") -> None:
-    from services.pipeline import mujoco_plant, run_pipeline, synthetic_plant
+    from grasp_stabilizer.apps.pipeline import mujoco_plant, run_pipeline, synthetic_plant
 
     if plant not in ("mujoco", "synthetic"):
         console.print(f"[red]error:[/red] --plant must be mujoco or synthetic, got {plant!r}")
@@ -120,7 +142,8 @@ def demo(
 ) -> None:
     """The main job, over Zenoh: every service its own process on loopback (lockstep clock, MuJoCo
     hand): search 3 simulated minutes -> train -> hammer 60 s with and without the stabilizer."""
-    from services.system import run_demo
+    _needs("ml", "sim")
+    from grasp_stabilizer.apps.system import run_demo
 
     cfg = _config(config, set_)
     base = _overrides(config, set_)
@@ -153,11 +176,12 @@ def up(
     only: Optional[str] = typer.Option(None, help="Comma-separated services to start (default: all)."),
 ) -> None:
     """Start every service as its own process with one shared config; Ctrl-C stops them all."""
+    _needs(*sorted({e for n in (only.split(",") if only else SERVICE_EXTRAS) for e in SERVICE_EXTRAS.get(n, ())}))
     import signal as _signal
     import threading
 
-    from shared.keys import SERVICES
-    from services.system import SystemClient, client_config, launch
+    from grasp_stabilizer.shared.keys import SERVICES
+    from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 
     base = _overrides(config, set_)
     names = tuple(only.split(",")) if only else SERVICES
@@ -177,7 +201,7 @@ def up(
     if sysp.killed:
         console.print(f"[red]up: {', '.join(sysp.killed)} did not stop on SIGINT and were killed[/red]")
     if base.get("monitor.sink") == "file" and base.get("monitor.path"):
-        from shared.monitor import merge_parts
+        from grasp_stabilizer.shared.monitor import merge_parts
 
         console.print(f"up: recording {merge_parts(base['monitor.path'])}")
     console.print("up: stopped")
@@ -189,20 +213,21 @@ def run_one(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
 ) -> None:
-    """Run one service in this process (as ``python -m services.<service>``)."""
+    """Run one service in this process (as ``python -m grasp_stabilizer.services.<service>``)."""
+    _needs(*SERVICE_EXTRAS.get(service, ()))
     import importlib
 
-    from shared.keys import SERVICES
+    from grasp_stabilizer.shared.keys import SERVICES
 
     if service not in SERVICES:
         console.print(f"[red]error:[/red] unknown service {service!r}; one of {', '.join(SERVICES)}")
         raise typer.Exit(2)
     args: list[str] = (["--config", str(config)] if config else []) + [a for s in set_ for a in ("--set", s)]
-    importlib.import_module(f"services.{service}.node").main(args)
+    importlib.import_module(f"grasp_stabilizer.services.{service}.node").main(args)
 
 
 def _client(config: Optional[Path], set_: list[str]):  # type: ignore[no-untyped-def]
-    from services.system import SystemClient
+    from grasp_stabilizer.apps.system import SystemClient
 
     return SystemClient(_config(config, set_))
 
@@ -305,11 +330,12 @@ def pipeline(
     json_path: Optional[Path] = typer.Option(None, "--json"),
 ) -> None:
     """The in-process pipeline (search -> train -> trials with and without the stabilizer)."""
+    _needs("ml", "sim")
     _run_pipeline(_config(config, set_), seconds, seed, json_path, plant, task)
 
 
 def _check_task(task: str) -> None:
-    from services.sim_hand.scene import TASKS
+    from grasp_stabilizer.services.sim_hand.scene import TASKS
 
     if task not in TASKS:
         console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(TASKS)}")
@@ -332,11 +358,12 @@ def sim_run(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """Run a task with the feedforward grasp only (lockstep clock) and print its figures."""
-    from services.sim_hand.run import run_feedforward
-    from services.sim_hand.scene import ToolError
-    from services.sim_hand.sim import SimulationDiverged
+    _needs("sim")
+    from grasp_stabilizer.apps.sim_run import run_feedforward
+    from grasp_stabilizer.services.sim_hand.scene import ToolError
+    from grasp_stabilizer.services.sim_hand.sim import SimulationDiverged
 
-    from services.bench import write_json
+    from grasp_stabilizer.apps.bench import write_json
 
     cfg = _config(config, set_)
     _check_task(task)
@@ -366,8 +393,9 @@ def sim_sweep(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write every run's figures here."),
 ) -> None:
     """The feedforward grasp over several seeds: a table of slide, turn, release and L_eval."""
-    from services.bench import write_json
-    from services.sim_hand.run import run_feedforward
+    _needs("sim")
+    from grasp_stabilizer.apps.bench import write_json
+    from grasp_stabilizer.apps.sim_run import run_feedforward
 
     cfg = _config(config, set_)
     _check_task(task)
@@ -411,8 +439,9 @@ def experiment_cmd(
     topology: str = typer.Option("peer", help="peer or router."),
 ) -> None:
     """The paper's experiments in simulation, over the running services, against the baselines."""
-    from services.experiment import ExperimentError, make_plan, run_experiment
-    from services.experiment_report import write_plots, write_results_md
+    _needs("ml", "sim", "viz")
+    from grasp_stabilizer.apps.experiment import ExperimentError, make_plan, run_experiment
+    from grasp_stabilizer.apps.experiment_report import write_plots, write_results_md
 
     cfg = _config(config, set_)
     base = _overrides(config, set_)
@@ -474,7 +503,8 @@ def report_cmd(
     doc: Path = typer.Option(Path("docs/results.md"), "--doc", help="The results page to write."),
 ) -> None:
     """Make the plots and the results page again from a saved experiment (no simulation)."""
-    from services.experiment_report import write_plots, write_results_md
+    _needs("viz")
+    from grasp_stabilizer.apps.experiment_report import write_plots, write_results_md
 
     try:
         out = json.loads(json_path.read_text())
@@ -493,7 +523,8 @@ def plot_recording_cmd(
     last_steps: int = typer.Option(301, help="How many of the last control steps to show."),
 ) -> None:
     """A still picture of a recording (3D scene and time series) for where the viewer cannot run."""
-    from services.plots import plot_recording
+    _needs("viz")
+    from grasp_stabilizer.apps.plots import plot_recording
 
     typer.echo(plot_recording(recording, png, last_steps))
 
@@ -512,7 +543,8 @@ def bench_optimizer_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """One stabilizer step at the paper's settings on one CPU thread, many times."""
-    from services.bench import bench_optimizer, write_json
+    _needs("ml")
+    from grasp_stabilizer.apps.bench import bench_optimizer, write_json
 
     out = bench_optimizer(_config(config, set_), steps=steps)
     write_json(json_path, out)
@@ -529,7 +561,8 @@ def bench_loop_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
-    from services.bench import bench_loop, write_json
+    _needs("ml", "sim")
+    from grasp_stabilizer.apps.bench import bench_loop, write_json
 
     out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m), monitor=monitor)
     write_json(json_path, out)
@@ -544,8 +577,9 @@ def bench_joined_cmd(
 ) -> None:
     """Join a running system (the bus settings in --config/--set) and measure its loop: latency
     and deadline misses as hand_io sees them, one JSON line."""
-    from services.bench import measure_stabilized
-    from services.system import SystemClient
+    _needs("ml", "sim")
+    from grasp_stabilizer.apps.bench import measure_stabilized
+    from grasp_stabilizer.apps.system import SystemClient
 
     cfg = _config(config, set_)
     client = SystemClient(cfg)
@@ -568,7 +602,8 @@ def bench_soak_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The closed loop in real time for minutes: deadline misses, memory of every service, queues."""
-    from services.bench import bench_soak, write_json
+    _needs("ml", "sim")
+    from grasp_stabilizer.apps.bench import bench_soak, write_json
 
     out = bench_soak(_config(config, set_), minutes, rate, sample, log=lambda m: console.print(m))
     write_json(json_path, out)
@@ -582,7 +617,8 @@ def bench_train_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """Training at the paper's settings (900 samples, batch 10, 300 epochs) on synthetic search data."""
-    from services.bench import bench_train, write_json
+    _needs("ml")
+    from grasp_stabilizer.apps.bench import bench_train, write_json
 
     cfg = _config(config, set_)
     with _progress() as progress:

@@ -31,9 +31,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from shared.config import Config
-from shared.losses import moving_average
-from services.pipeline import EVAL_MARKS_S
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.losses import moving_average
+from grasp_stabilizer.apps.pipeline import EVAL_MARKS_S
 
 CONDITIONS: tuple[str, ...] = ("none", "stabilizer", "stabilizer-constant", "reactive", "mppi")
 EXPERIMENTS: tuple[str, ...] = ("hammer", "vacuum", "broom", "training", "all")
@@ -105,7 +105,7 @@ def make_plan(
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
-    from services.sim_hand.scene import ToolError, tool_params
+    from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 
     if experiment not in EXPERIMENTS:
         raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(EXPERIMENTS)}")
@@ -157,7 +157,7 @@ def cache_key(cfg: Config, task: str, tool: dict[str, float], mode: str, search_
               episode_steps: int, train_seed: int, epochs: int | None) -> str:
     """A digest of everything a trained model depends on: the resolved tool, the search, the data's
     size and seeds, and the hand, limits, model and training configuration."""
-    from services.sim_hand.scene import tool_params
+    from grasp_stabilizer.services.sim_hand.scene import tool_params
 
     tp = tool_params(task, **tool).model_dump()  # type: ignore[arg-type]
     material = {
@@ -191,7 +191,7 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
               rate_hz: float) -> dict[str, Any]:
     """The per-trial object of the JSON. ``smoothness`` is mean |u[t+1] - u[t]| over steps and
     muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s."""
-    from shared.losses import l_eval_ma_at
+    from grasp_stabilizer.shared.losses import l_eval_ma_at
 
     row: dict[str, Any] = {"seed": seed}
     for s in EVAL_MARKS_S:
@@ -258,7 +258,7 @@ class Harness:
 
     def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:
         """Search data and a trained model for ``run``'s tool (from the cache when it has them)."""
-        from shared.msgs import ModelQuery
+        from grasp_stabilizer.shared.msgs import ModelQuery
 
         k = cache_key(self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs)
         # --fresh ignores what earlier runs made, not what this run made a moment ago
@@ -282,7 +282,7 @@ class Harness:
         t_search = time.perf_counter() - t0
         version = self.client.train(ids, epochs=plan.epochs, seed=train_seed)
         # the curves from the artifact itself (progress messages may be coalesced on the way)
-        from shared.predictive_model import read_artifact
+        from grasp_stabilizer.shared.predictive_model import read_artifact
 
         rep = self.client.bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
         header, _ = read_artifact(rep.artifact)
@@ -298,7 +298,7 @@ class Harness:
 
     def trial(self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
         """One trial of ``condition``: (the JSON row, the time series for the plots)."""
-        from services.system import TrialFailed
+        from grasp_stabilizer.apps.system import TrialFailed
 
         controller, algorithm, which = _RECIPES[condition]
         rate = self.cfg.control.rate_hz
@@ -323,7 +323,7 @@ class Harness:
 
     def run_task(self, plan: Plan, run: TaskRun) -> dict[str, Any]:
         """Every trial of every condition on one tool."""
-        from services.sim_hand.scene import tool_params
+        from grasp_stabilizer.services.sim_hand.scene import tool_params
 
         t0 = time.perf_counter()
         tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
@@ -365,7 +365,7 @@ class Harness:
 
     def run_training(self, plan: Plan) -> dict[str, Any]:
         """Test L_origin per epoch, Variable vs Constant Search data, over seeds (hammer)."""
-        from services.sim_hand.scene import tool_params
+        from grasp_stabilizer.services.sim_hand.scene import tool_params
 
         t0 = time.perf_counter()
         run = TaskRun("hammer", "hammer", {}, TASK_SECONDS["hammer"])
@@ -425,8 +425,8 @@ def run_experiment(
     command: str = "",
 ) -> dict[str, Any]:
     """Start the services (lockstep), run ``plan``, stop them; the results object."""
-    from shared.monitor import merge_parts, new_recording_id
-    from services.system import SystemClient, client_config, launch
+    from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
+    from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 
     t0 = time.perf_counter()
     base = {**base, "data_dir": str(cache_dir), "sim_hand.clock": "lockstep"}

@@ -16,12 +16,12 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.config import Config
-from shared.dataset import Episode
-from shared.losses import l_eval, l_eval_ma_at
-from shared.driver import SimulatedHand
-from shared.sensing import contact_state, control_state, target_length_m
-from services.search_collector.core import RandomSearch
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.dataset import Episode
+from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
+from grasp_stabilizer.shared.driver import SimulatedHand
+from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
+from grasp_stabilizer.services.search_collector.core import RandomSearch
 
 
 PlantFactory = Callable[[int, bool], SimulatedHand]  # (seed, with_task) -> a connected-on-demand hand
@@ -29,7 +29,7 @@ PlantFactory = Callable[[int, bool], SimulatedHand]  # (seed, with_task) -> a co
 
 def synthetic_plant(cfg: Config) -> PlantFactory:
     """Factory of synthetic hands that hammer when ``with_task``."""
-    from services.sim_hand.synthetic import HammerTask, SyntheticHandDriver
+    from grasp_stabilizer.services.sim_hand.synthetic import HammerTask, SyntheticHandDriver
 
     def make(seed: int, with_task: bool) -> SimulatedHand:
         return SyntheticHandDriver(task=HammerTask() if with_task else None, rate_hz=cfg.control.rate_hz, seed=seed)
@@ -39,8 +39,8 @@ def synthetic_plant(cfg: Config) -> PlantFactory:
 
 def mujoco_plant(cfg: Config, task: str = "hammer", tool: Any = None) -> PlantFactory:
     """Factory of MuJoCo hands (lockstep) holding ``tool`` for ``task``."""
-    from services.sim_hand.driver import SimHandDriver
-    from services.sim_hand.sim import SimParams
+    from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
+    from grasp_stabilizer.services.sim_hand.sim import SimParams
 
     def make(seed: int, with_task: bool) -> SimulatedHand:
         return SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))  # type: ignore[arg-type]
@@ -146,7 +146,7 @@ def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Cont
 
 
 def stabilizer_controller(stab: Any) -> Controller:
-    """Adapter from :class:`services.optimizer.core.GraspStabilizer` to a :data:`Controller`."""
+    """Adapter from :class:`grasp_stabilizer.services.optimizer.core.GraspStabilizer` to a :data:`Controller`."""
 
     def control(s_t, i_t, s_keep, u_sent):  # type: ignore[no-untyped-def]
         return stab.step(s_t, i_t, s_keep, u_sent=u_sent).u_next
@@ -179,10 +179,10 @@ def run_pipeline(
     train_progress: Callable[[int, int, float, float], None] | None = None,
 ) -> dict[str, Any]:
     """Search -> train -> a hammering trial with and without the stabilizer; returns the figures."""
-    from services.optimizer.core import GraspStabilizer
-    from services.trainer.core import train_model
-    from shared.predictive_model import ModelHeader
-    from shared.torch_model import fold
+    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+    from grasp_stabilizer.services.trainer.core import train_model
+    from grasp_stabilizer.shared.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.torch_model import fold
 
     plant_factory = plant_factory or synthetic_plant(cfg)
     steps = search_steps or cfg.search.steps
