@@ -20,6 +20,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from grasp_stabilizer.shared import controllers as _controllers
 from grasp_stabilizer.shared.bus import BusError
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config
 
@@ -420,7 +421,7 @@ def experiment_cmd(
     trials: int = typer.Option(5, help="Trials per condition (the paper: 5)."),
     seconds: Optional[float] = typer.Option(None, help="Length of each trial, s (default: the paper's, 60 s; vacuum 70 s)."),
     seed: int = typer.Option(0, help="Seed of search data, training and trials."),
-    conditions: Optional[str] = typer.Option(None, help="Comma-separated subset of: none, stabilizer, stabilizer-constant, reactive, mppi."),
+    conditions: Optional[str] = typer.Option(None, help="Comma-separated subset of the conditions: " + ", ".join(_controllers.conditions()) + "."),
     tool_mass: Optional[float] = ToolMassOpt,
     handle_radius: Optional[float] = HandleRadiusOpt,
     handle_length: Optional[float] = HandleLengthOpt,

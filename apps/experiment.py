@@ -31,11 +31,18 @@ from typing import Any, Callable
 
 import numpy as np
 
+from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.losses import moving_average
 from grasp_stabilizer.apps.pipeline import EVAL_MARKS_S
 
-CONDITIONS: tuple[str, ...] = ("none", "stabilizer", "stabilizer-constant", "reactive", "mppi")
+#: Every condition, from the controller registry (a controller may give several, e.g. the stabilizer
+#: over a model from Variable or from Constant Search); plug-ins' conditions are added when loaded.
+def conditions_all() -> tuple[str, ...]:
+    return tuple(controllers.conditions())
+
+
+CONDITIONS: tuple[str, ...] = conditions_all()
 EXPERIMENTS: tuple[str, ...] = ("hammer", "vacuum", "broom", "training", "all")
 #: The paper's trial lengths: hammering and brooming 60 s, vacuuming 70 s.
 TASK_SECONDS: dict[str, float] = {"hammer": 60.0, "vacuum": 70.0, "broom": 60.0}
@@ -43,14 +50,6 @@ TASK_SECONDS: dict[str, float] = {"hammer": 60.0, "vacuum": 70.0, "broom": 60.0}
 VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
     "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
     "hammer-slick": ("hammer", {"grip_friction": 0.5}),  # a smoother handle (0.7 by default)
-}
-#: Controller on the bus, optimizer algorithm, and which model, for each condition.
-_RECIPES: dict[str, tuple[str, str | None, str | None]] = {
-    "none": ("feedforward", None, None),
-    "stabilizer": ("optimizer", "stabilizer", "variable"),
-    "stabilizer-constant": ("optimizer", "stabilizer", "constant"),
-    "reactive": ("optimizer", "reactive", None),
-    "mppi": ("optimizer", "mppi", "variable"),
 }
 CACHE_FORMAT = 1  # bump when what a cached dataset or model means changes
 
@@ -111,10 +110,11 @@ def make_plan(
         raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(EXPERIMENTS)}")
     if isinstance(conditions, str):
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
-    conds = tuple(conditions) if conditions else CONDITIONS
-    unknown = [c for c in conds if c not in CONDITIONS]
+    known = conditions_all()
+    conds = tuple(conditions) if conditions else known
+    unknown = [c for c in conds if c not in known]
     if unknown:
-        raise ExperimentError(f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(CONDITIONS)}")
+        raise ExperimentError(f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(known)}")
     if len(set(conds)) != len(conds):
         raise ExperimentError(f"a condition is named twice: {', '.join(conds)}")
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
@@ -300,23 +300,24 @@ class Harness:
         """One trial of ``condition``: (the JSON row, the time series for the plots)."""
         from grasp_stabilizer.apps.system import TrialFailed
 
-        controller, algorithm, which = _RECIPES[condition]
+        algorithm, which = controllers.conditions()[condition]
         rate = self.cfg.control.rate_hz
         try:
             self.revive()
-            if algorithm is not None:
-                version = None
-                if which is not None:
-                    entry = models.get(which)
-                    if isinstance(entry, Exception) or entry is None:
-                        raise TrialFailed(f"no {which} model: {entry}")
-                    version = entry["model_version"]
-                self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31)
+            # every condition runs through the optimizer service, its registered controller over
+            # the model its condition names (if any)
+            version = None
+            if which is not None:
+                entry = models.get(which)
+                if isinstance(entry, Exception) or entry is None:
+                    raise TrialFailed(f"no {which} model: {entry}")
+                version = entry["model_version"]
+            self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31)
             steps = round(run.seconds * rate) + 1
-            tr = self.client.trial(steps, controller, seed=trial_seed, task=run.task, tool=run.tool)
+            tr = self.client.trial(steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool)
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
-        row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms, run.seconds, rate)
+        row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms if controllers.get(algorithm).timed else [], run.seconds, rate)
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
@@ -328,7 +329,7 @@ class Harness:
         t0 = time.perf_counter()
         tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
         models: dict[str, Any] = {}
-        for mode in sorted({_RECIPES[c][2] for c in plan.conditions} - {None}):  # type: ignore[type-var]
+        for mode in sorted({controllers.conditions()[c][1] for c in plan.conditions} - {None}):  # type: ignore[type-var]
             try:
                 models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
             except Exception as err:  # noqa: BLE001 - the trials that need it report it

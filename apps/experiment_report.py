@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-COLOURS = {"none": "#7f7f7f", "stabilizer": "#d62728", "stabilizer-constant": "#1f77b4", "reactive": "#2ca02c", "mppi": "#9467bd"}
+from grasp_stabilizer.shared import controllers
+
 MARKS = (0, 30, 60)
 
 
@@ -54,12 +55,12 @@ def plot_over_time(res: dict[str, Any], key: str, ylabel: str, title: str, path:
         rows = _series(res, cond, key)
         if rows:
             t = np.arange(max(len(r) for r in rows)) / rate
-            _band(ax, t, rows, COLOURS.get(cond, "k"), cond)
+            _band(ax, t, rows, controllers.colour(cond), cond)
     if key == "l_eval_ma":
         for cond, rows in res["conditions"].items():  # a release is where the curve stops meaning anything
             for r in rows:
                 if r["error"] is None and r["released_at_s"] is not None:
-                    ax.axvline(r["released_at_s"], color=COLOURS.get(cond, "k"), ls=":", lw=0.8)
+                    ax.axvline(r["released_at_s"], color=controllers.colour(cond), ls=":", lw=0.8)
     ax.set_xlabel("time since the task started, s")
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
@@ -81,7 +82,7 @@ def plot_bars(res: dict[str, Any], title: str, path: Path) -> Path:
         means = [sm[f"l_eval_ma_{m}s"]["mean"] if sm[f"l_eval_ma_{m}s"] else np.nan for m in marks]
         sds = [sm[f"l_eval_ma_{m}s"]["std"] if sm[f"l_eval_ma_{m}s"] else 0.0 for m in marks]
         x = np.arange(len(marks)) + (k - (len(conds) - 1) / 2) * w
-        ax.bar(x, means, w, yerr=sds, capsize=3, color=COLOURS.get(cond, "k"), label=cond)
+        ax.bar(x, means, w, yerr=sds, capsize=3, color=controllers.colour(cond), label=cond)
     ax.set_xticks(np.arange(len(marks)), [f"{m} s" for m in marks])
     ax.set_ylabel("L_eval, 2 s moving average")
     ax.set_title(title, fontsize=10)
@@ -94,7 +95,7 @@ def plot_bars(res: dict[str, Any], title: str, path: Path) -> Path:
 def plot_training(tr: dict[str, Any], path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7.0, 3.4))
-    for mode, colour in (("variable", COLOURS["stabilizer"]), ("constant", COLOURS["stabilizer-constant"])):
+    for mode, colour in (("variable", controllers.colour("stabilizer")), ("constant", controllers.colour("stabilizer-constant"))):
         rows = [r["test_loss"] for r in tr["curves"][mode] if r["test_loss"]]
         if not rows:
             continue
@@ -125,7 +126,7 @@ def plot_success(res: dict[str, Any], title: str, path: Path) -> Path:
                 ax.plot([0], [k + 0.12 * j], "x", color="k")
                 continue
             kept = secs if r["released_at_s"] is None else r["released_at_s"]
-            ax.plot([0, kept], [k + 0.12 * j] * 2, color=COLOURS.get(cond, "k"), lw=2)
+            ax.plot([0, kept], [k + 0.12 * j] * 2, color=controllers.colour(cond), lw=2)
             if r["released_at_s"] is not None:
                 ax.plot([kept], [k + 0.12 * j], "v", color="k", ms=4)
     ax.set_yticks(np.arange(len(conds)) + 0.12 * (max(len(v) for v in res["conditions"].values()) - 1) / 2, conds)
@@ -171,9 +172,9 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, f
     fig, ax = plt.subplots(figsize=(7.0, 4.4))
     markers = dict(zip(results["experiments"], "os^Dvp<>"))
     for name, cond, le, sl in pairs:
-        ax.scatter(sl, le, s=18, color=COLOURS.get(cond, "k"), marker=markers.get(name, "o"), alpha=0.8)
-    for cond, c in COLOURS.items():
-        ax.scatter([], [], color=c, label=cond, s=18)
+        ax.scatter(sl, le, s=18, color=controllers.colour(cond), marker=markers.get(name, "o"), alpha=0.8)
+    for cond in sorted({c for _, c, _, _ in pairs}, key=list(controllers.conditions()).index):
+        ax.scatter([], [], color=controllers.colour(cond), label=cond, s=18)
     for name, m in markers.items():
         ax.scatter([], [], color="k", marker=m, label=name, s=18)
     rho = per_run_spearman(results)

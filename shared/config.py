@@ -226,6 +226,7 @@ class Config(_Section):
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
     sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")
     data_dir: str = Field("runs/data", description="Where datasets and models are stored.")
+    plugins: list[str] = Field(default_factory=list, description="Python modules imported by every process at start: each registers controllers or tasks (docs/extending.md).")
     monitor: MonitorConfig = Field(default_factory=MonitorConfig, description="Live monitoring in Rerun.")
 
     @model_validator(mode="after")
@@ -293,9 +294,17 @@ def build_config(data: Mapping[str, Any] | None = None, overrides: Sequence[str]
     for key, val in items:
         _set_dotted(tree, key, val)
     try:
-        return Config.model_validate(tree)
+        cfg = Config.model_validate(tree)
     except ValidationError as err:
         raise ConfigError(_format_validation_error(err)) from None
+    if cfg.plugins:  # every process builds its config first: so every process knows the plug-ins' names
+        from grasp_stabilizer.shared.controllers import load_plugins
+
+        try:
+            load_plugins(cfg.plugins)
+        except ImportError as err:
+            raise ConfigError(f"invalid configuration: {err}") from None
+    return cfg
 
 
 def load_config(path: str | Path | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> Config:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
 #: Every vector on the bus; bounded so that a hostile payload cannot make a receiver allocate
 #: without limit (the largest real one is a model's 130 outputs).
@@ -292,7 +292,16 @@ class OptimizerQuery(Message):
     SCHEMA: ClassVar[str] = "grasp.OptimizerQuery/1"
 
 
-Algorithm = Literal["stabilizer", "mppi", "reactive"]
+def _registered(name: str | None) -> str | None:
+    """An algorithm name must be a registered controller (shared.controllers; plug-ins included)."""
+    from grasp_stabilizer.shared import controllers
+
+    if name is not None and name not in controllers.REGISTRY:
+        raise ValueError(f"unknown algorithm {name!r}; registered: {', '.join(controllers.names())}")
+    return name
+
+
+Algorithm = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_registered)]
 
 
 class OptimizerControl(Message):
@@ -301,7 +310,7 @@ class OptimizerControl(Message):
     not loaded yet is fetched in the background: wait until the status names it."""
 
     SCHEMA: ClassVar[str] = "grasp.OptimizerControl/1"
-    algorithm: Algorithm | None = Field(None, description="stabilizer (the paper's), mppi (sampling, same model and loss) or reactive (PI, no model); None: unchanged.")
+    algorithm: Algorithm | None = Field(None, description="A registered controller (shared.controllers: feedforward, stabilizer, reactive, mppi, plug-ins); None: unchanged.")
     model_version: str | None = Field(None, min_length=1, description="Model to use (a version or 'latest'); None: unchanged.")
     seed: int | None = Field(None, ge=0, description="Seed of the candidates' noise, re-applied at every trial; None: unchanged.")
 

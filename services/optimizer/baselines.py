@@ -12,14 +12,16 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.services.optimizer.core import LOptObjective, StepResult, _check_vector
+from grasp_stabilizer.services.optimizer.checks import check_vector
+from grasp_stabilizer.services.optimizer.core import StepResult
+from grasp_stabilizer.services.optimizer.objective import LOptObjective
 
 
 class ReactiveGrip:
@@ -46,8 +48,8 @@ class ReactiveGrip:
     def command(self, s_t: NDArray[np.float64], s_keep: NDArray[np.float64]) -> NDArray[np.float64]:
         """The next command: squeeze when the grip force falls below its value at the grasp."""
         m = self.n_m
-        s_t = _check_vector("s_t", s_t, self.cfg.hand.contact_dim)
-        s_keep = _check_vector("s_keep", s_keep, self.cfg.hand.contact_dim)
+        s_t = check_vector("s_t", s_t, self.cfg.hand.contact_dim)
+        s_keep = check_vector("s_keep", s_keep, self.cfg.hand.contact_dim)
         shortfall = float(np.sum(s_keep[m:]) - np.sum(s_t[m:]))  # > 0: less force than at the grasp
         u_raw = -(self.kp * shortfall + self.ki * (self.integral + shortfall))
         u = float(np.clip(u_raw, self.u_min, self.u_max))
@@ -59,7 +61,8 @@ class ReactiveGrip:
 class MPPI:
     """Sampling optimiser over ``L_opt``; keeps its mean sequence between steps (shifted)."""
 
-    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0):
+    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
+                 objective_factory: Callable[[int], Any] | None = None):
         sc, bc = cfg.stabilizer, cfg.baselines
         h = net.header
         self.cfg = cfg
@@ -67,7 +70,8 @@ class MPPI:
         self.u_min, self.u_max = cfg.limits.u_min, cfg.limits.u_max
         self.K, self.iters, self.lam, self.sigma = bc.mppi_samples, bc.mppi_iters, bc.mppi_lambda, bc.mppi_sigma
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        self.objective = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
+        # from the one factory in the service: on the configured device, as the stabilizer's
+        self.objective = objective_factory(self.K + 1) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
         self.dtype = net.A_u.dtype
         self.mean = np.zeros((self.T, self.m))
         self.step_index = 0

@@ -23,141 +23,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.services.optimizer.checks import StabilizerInputError, check_step_inputs, check_vector
+from grasp_stabilizer.services.optimizer.objective import LOptObjective
 
-
-class StabilizerInputError(ValueError):
-    """A state passed to the stabilizer is malformed or not finite; no command is produced."""
-
-
-def _check_vector(name: str, x: Any, dim: int) -> NDArray[np.float64]:
-    a = np.asarray(x, dtype=np.float64)
-    if a.shape != (dim,):
-        raise StabilizerInputError(f"{name} must have shape ({dim},), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        bad = np.flatnonzero(~np.isfinite(a)).tolist()
-        raise StabilizerInputError(f"{name} holds non-finite values at indices {bad}; refusing to command the hand")
-    return a
-
-
-def check_step_inputs(h: Any, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> tuple[NDArray[np.float64], ...]:
-    """A step's inputs validated against the model header ``h`` (misshapen or non-finite raises
-    :class:`StabilizerInputError`); ``u_sent`` clipped to the limits."""
-    return (_check_vector("s_t", s_t, h.contact_dim), _check_vector("i_t", i_t, h.control_dim),
-            _check_vector("s_keep", s_keep, h.contact_dim), np.clip(_check_vector("u_sent", u_sent, h.n_muscles), u_min, u_max))
-
-
-class LOptObjective:
-    """``L_opt`` over candidate sequences, with its input gradient, for one bound state.
-
-    ``bind(s_t, i_t, s_keep)`` fixes the state; ``evaluate(U)`` takes ``U (B, T*m)`` (flattened
-    step-major ``u_seq``) and returns ``L_opt (B,)``, keeping activations so that
-    ``gradient(b)`` can backpropagate candidate ``b`` without another forward pass.
-
-    Folded for speed: the output layer is pre-scaled by 1/sqrt(T) and shifted by ``s_keep`` at
-    bind time, so the network emits ``d = (s_pred - s_keep)/sqrt(T)`` directly, and
-    ``L_grasp = sum(d^2) + (C_loss - 1) * sum(min(d, 0)^2)``; the two ``u`` penalties are one
-    quadratic form ``u^T Q u`` with ``Q = C_min I + C_adj D^T D`` (D: step differences).
-    """
-
-    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int):
-        h = net.header
-        self.net = net
-        self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
-        self.c_loss, self.c_min, self.c_adj = float(c_loss), float(c_min), float(c_adj)
-        dt = net.A_u.dtype
-        self.dtype = dt
-        n_u = self.T * self.m
-        widths = [net.A_u.shape[1]] + [a.shape[1] for a in net.hidden_AT]
-        self._t = [np.empty((max_batch, w), dt) for w in widths]  # tanh activations per layer
-        self._d = np.empty((max_batch, h.output_dim), dt)
-        self._neg = np.empty((max_batch, h.output_dim), dt)
-        self._uq = np.empty((max_batch, n_u), dt)
-        self._c1 = np.empty(widths[0], dt)
-        scale = 1.0 / np.sqrt(self.T)
-        self._out_AT = np.ascontiguousarray(net.out_AT * scale, dtype=dt)
-        self._out_c = np.empty(h.output_dim, dt)
-        D = np.zeros(((self.T - 1) * self.m, n_u))
-        for k in range((self.T - 1) * self.m):
-            D[k, k], D[k, k + self.m] = 1.0, -1.0
-        self.Q = np.ascontiguousarray(self.c_min * np.eye(n_u) + self.c_adj * D.T @ D, dtype=dt)
-        self._U: NDArray[Any] | None = None
-        self._B = 0
-        self.n_forward_rows = 0  # candidates evaluated since the last reset (for FLOP accounting)
-        self.n_backward = 0
-
-    def bind(self, s_t: NDArray[Any], i_t: NDArray[Any], s_keep: NDArray[Any]) -> None:
-        si = np.concatenate([s_t, i_t]).astype(self.dtype)
-        # The (s_t, i_t) part of the first layer is the same for every candidate: once per step.
-        np.add(si @ self.net.A_si, self.net.c_first, out=self._c1)
-        keep = np.tile(np.asarray(s_keep, dtype=np.float64), self.T)
-        self._out_c[:] = (self.net.out_c - keep) / np.sqrt(self.T)
-
-    def evaluate(self, U: NDArray[Any]) -> NDArray[Any]:
-        """``L_opt`` for each row of ``U (B, T*m)``."""
-        B = U.shape[0]
-        net = self.net
-        t = self._t[0][:B]
-        np.dot(U, net.A_u, out=t)
-        t += self._c1
-        np.tanh(t, out=t)
-        for k, (A, c) in enumerate(zip(net.hidden_AT, net.hidden_c)):
-            nxt = self._t[k + 1][:B]
-            np.dot(t, A, out=nxt)
-            nxt += c
-            np.tanh(nxt, out=nxt)
-            t = nxt
-        d = self._d[:B]
-        np.dot(t, self._out_AT, out=d)
-        d += self._out_c
-        neg = self._neg[:B]
-        np.minimum(d, 0.0, out=neg)
-        loss = np.einsum("ij,ij->i", d, d)
-        loss += (self.c_loss - 1.0) * np.einsum("ij,ij->i", neg, neg)
-        uq = self._uq[:B]
-        np.dot(U, self.Q, out=uq)
-        loss += np.einsum("ij,ij->i", uq, U)
-        self._U, self._B = U, B
-        self.n_forward_rows += B
-        return loss
-
-    def gradient(self, b: int) -> NDArray[Any]:
-        """``dL_opt/du`` (flattened) at candidate ``b`` of the last :meth:`evaluate`."""
-        assert self._U is not None and 0 <= b < self._B
-        net = self.net
-        # dL/dd = 2 (d + (C_loss - 1) min(d, 0)); the factor 2 is applied once at the end
-        delta = self._neg[b] * (self.c_loss - 1.0)
-        delta += self._d[b]
-        g_t = self._out_AT @ delta
-        for k in range(len(net.hidden_AT), -1, -1):
-            tk = self._t[k][b]
-            g_a = g_t - (g_t * tk) * tk  # tanh' = 1 - t^2
-            g_t = (net.hidden_AT[k - 1] if k > 0 else net.A_u) @ g_a
-        g_t += self._uq[b]  # Q u, from the forward pass
-        g_t *= 2.0
-        self.n_backward += 1
-        return g_t
-
-    def begin_step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> NDArray[np.float64]:
-        """Validate a step's inputs (non-finite or misshapen state raises), bind the state, reset the
-        work counters; returns ``u_sent`` clipped to the limits. Every optimiser over this
-        objective starts its step here."""
-        s_t, i_t, s_keep, u = check_step_inputs(self.net.header, s_t, i_t, s_keep, u_sent, u_min, u_max)
-        self.n_forward_rows = self.n_backward = 0
-        self.bind(s_t, i_t, s_keep)
-        return u
-
-    def flops_per_row(self) -> int:
-        """Multiply-add FLOPs of one candidate's forward pass (the backward costs the same)."""
-        n = self.net
-        mats = [n.A_u, *n.hidden_AT, n.out_AT, self.Q]
-        return int(sum(2 * a.shape[0] * a.shape[1] for a in mats))
+__all__ = ["GraspStabilizer", "LOptObjective", "StabilizerInputError", "StepResult", "check_step_inputs", "check_vector"]
 
 
 @dataclass
@@ -181,7 +57,10 @@ class GraspStabilizer:
     ``rng`` draws the candidates' noise; the same seed gives the same commands.
     """
 
-    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0):
+    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
+                 objective_factory: Callable[[int], Any] | None = None):
+        """``objective_factory(max_batch)`` gives the objective (the optimizer service passes the
+        one factory's, on the configured device); by default the numpy core's."""
         h = net.header
         if h.n_muscles != cfg.hand.n_muscles or h.contact_dim != cfg.hand.contact_dim or h.horizon_T != cfg.model.horizon_T:
             raise ValueError("model does not match the configured hand (n_muscles, contact_dim, T)")
@@ -195,13 +74,10 @@ class GraspStabilizer:
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.dtype = np.dtype(sc.dtype)
         n_init = sc.c_const + sc.c_opt
-        from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
-
-        self.device = resolve_device(sc.device)
-        if self.device == "numpy":
-            self.objective: Any = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max(n_init, sc.c_batch))
-        else:  # the same objective on a torch device (a GPU): the algorithm below is unchanged
-            self.objective = TorchLOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max(n_init, sc.c_batch), self.device)
+        batch = max(n_init, sc.c_batch)
+        # on any device the algorithm below is unchanged: only the objective moves
+        self.objective: Any = objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+        self.device = getattr(self.objective, "device_name", "numpy")
         self._gammas = np.linspace(0.0, sc.gamma_max, sc.c_batch).astype(self.dtype)[:, None]
         self._const_levels = np.linspace(self.u_min, self.u_max, sc.c_const)
         self._U0 = np.empty((n_init, self.T * self.m), self.dtype)

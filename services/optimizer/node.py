@@ -5,9 +5,9 @@ state, optimises, and publishes the command tagged with that state's step (a sta
 stale while the worker was busy is skipped, never queued). Models are fetched on announcement
 and hot-swapped only once validated against the hand's dims; the old one runs until then.
 
-``optimizer/control`` picks the algorithm (the paper's stabilizer, or the baselines MPPI and
-reactive PI, so that experiments compare them through the same service and bus), the model
-version and the seed. Every trial (a new ``s_keep`` capture) starts a fresh controller from that
+``optimizer/control`` picks the algorithm (any registered controller, :mod:`grasp_stabilizer.shared.controllers`:
+the paper's stabilizer, feedforward, the baselines MPPI and reactive PI, plug-ins - so that
+experiments compare them through the same service and bus), the model version and the seed. Every trial (a new ``s_keep`` capture) starts a fresh controller from that
 seed: the same seed gives the same commands.
 """
 
@@ -16,10 +16,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
+from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import Monitor
@@ -27,35 +29,73 @@ from grasp_stabilizer.shared.msgs import (
     Command, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
 )
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
-from grasp_stabilizer.services.optimizer.baselines import MPPI, ReactiveGrip
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+from grasp_stabilizer.services.optimizer.factory import Controller, make_controller
+from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
 
 log = logging.getLogger("grasp.optimizer")
 CONTROLLER = "optimizer"
 
 
-def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
-    mon = Monitor(cfg.monitor, "optimizer")
-    cv = threading.Condition()
-    slot: dict = {"state": None, "recv": 0.0}
-    # net: the loaded model; ctrl: the controller of the current trial (rebuilt at every new
-    # s_keep, or when the algorithm, model or seed changes); gen counts configuration changes
-    model: dict = {"net": None, "version": "", "algorithm": "stabilizer", "seed": 0, "want": None, "error": "",
-                   "ctrl": None, "keep_id": None, "gen": 0, "ctrl_gen": -1}
-    counts = {"steps": 0, "skipped": 0, "refused": 0}
-    # choose the device now (it may import torch, ~1 s): never on the first control step
-    from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
+@dataclass
+class OptimizerState:
+    """What the node knows, all under one lock: the model, the configured algorithm and seed, and
+    the controller of the current trial (rebuilt at every new ``s_keep``, or when the algorithm,
+    model or seed changes: ``gen`` counts configuration changes, ``ctrl_gen`` the one it was built at)."""
 
-    log.info("optimizer device: %s", resolve_device(cfg.stabilizer.device))
+    net: FoldedNetwork | None = None
+    version: str = ""
+    want: str | None = None  # the model asked for (optimizer/control), if any
+    error: str = ""  # the last model that failed to load, and why
+    algorithm: str = "stabilizer"
+    seed: int = 0
+    ctrl: Controller | None = None
+    keep_id: int | None = None
+    gen: int = 0
+    ctrl_gen: int = -1
+    steps: int = 0
+    skipped: int = 0
+    refused: int = 0
 
-    def load(version: str) -> None:
+
+class OptimizerNode:
+    """The optimizer's wiring: a latest-value slot for hand states, a worker thread, model loading."""
+
+    def __init__(self, bus: ZenohBus, cfg: Config, stop: threading.Event):
+        self.bus, self.cfg, self.stop = bus, cfg, stop
+        self.mon = Monitor(cfg.monitor, "optimizer")
+        self.cv = threading.Condition()
+        self.st = OptimizerState()
+        self.slot: HandState | None = None
+        self.recv = 0.0
+        # choose the device now (it may import torch, ~1 s): never on the first control step
+        log.info("optimizer device: %s", resolve_device(cfg.stabilizer.device))
+        bus.subscribe("hand/state", self.on_state)
+        bus.subscribe("model/announce", self.on_announce)
+        bus.queryable("optimizer/status", self.on_status)
+        bus.queryable("optimizer/control", self.on_control)
+        bus.watch_alive(self.on_alive)
+        self.worker = threading.Thread(target=self.run, name="optimizer", daemon=True)
+
+    def start(self) -> "OptimizerNode":
+        self.worker.start()
+        return self
+
+    def close(self) -> None:
+        self.stop.set()
+        self.worker.join(timeout=5)
+        self.mon.close()
+
+    # --- models --------------------------------------------------------------------------------------
+    def load(self, version: str) -> None:
+        st, cfg = self.st, self.cfg
+
         def fail(why: str) -> None:
             log.warning("model %s: %s", version, why)
-            with cv:
-                model["error"] = f"model {version}: {why}"
+            with self.cv:
+                st.error = f"model {version}: {why}"
 
         try:
-            rep = bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
+            rep = self.bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
         except BusError as err:
             return fail(f"cannot fetch: {err}")
         if not rep.ok:
@@ -63,89 +103,91 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
         try:
             net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype)
         except ModelFormatError as err:
-            counts["refused"] += 1
-            log.error("refused model %s, keeping %s: %s", rep.version, model["version"] or "none", err)
-            mon.text("events", f"optimizer: refused model {rep.version}: {err}", level="ERROR")
+            with self.cv:
+                st.refused += 1
+            log.error("refused model %s, keeping %s: %s", rep.version, st.version or "none", err)
+            self.mon.text("events", f"optimizer: refused model {rep.version}: {err}", level="ERROR")
             return fail(f"refused: {err}")
-        with cv:
-            if model["want"] not in (None, "latest", version, rep.version):
+        with self.cv:
+            if st.want not in (None, "latest", version, rep.version):
                 return  # asked for another model meanwhile
-            model.update(net=net, version=rep.version, error="", gen=model["gen"] + 1)
+            st.net, st.version, st.error, st.gen = net, rep.version, "", st.gen + 1
         log.info("using model %s", rep.version)
-        mon.text("events", f"optimizer: using model {rep.version}")
+        self.mon.text("events", f"optimizer: using model {rep.version}")
 
-    def build() -> object | None:
-        """A fresh controller for the configured algorithm (called with ``cv`` held)."""
-        alg, net, seed = model["algorithm"], model["net"], model["seed"]
-        if alg == "reactive":
-            return ReactiveGrip(cfg)
-        if net is None:
-            return None
-        return MPPI(net, cfg, rng=seed) if alg == "mppi" else GraspStabilizer(net, cfg, rng=seed)
+    def load_in_background(self, version: str) -> None:
+        # never a nested query on zenoh's callback thread
+        threading.Thread(target=self.load, args=(version,), daemon=True).start()
 
-    def on_control(req: OptimizerControl) -> OptimizerReply:
-        with cv:
+    # --- bus callbacks --------------------------------------------------------------------------------
+    def on_control(self, req: OptimizerControl) -> OptimizerReply:
+        st = self.st
+        with self.cv:
             if req.algorithm is not None:
-                model["algorithm"] = req.algorithm
+                st.algorithm = req.algorithm
             if req.seed is not None:
-                model["seed"] = req.seed
-            model["gen"] += 1
-            fetch = req.model_version is not None and req.model_version != model["version"]
+                st.seed = req.seed
+            st.gen += 1
+            fetch = req.model_version is not None and req.model_version != st.version
             if req.model_version is not None:
-                model["want"] = req.model_version
-        if fetch:
-            # never a nested query on zenoh's callback thread: fetch in the background, the
-            # caller waits until the status names the version
-            threading.Thread(target=load, args=(req.model_version,), daemon=True).start()
-        return status()
+                st.want = req.model_version
+        if fetch:  # the caller waits until the status names the version
+            self.load_in_background(req.model_version)  # type: ignore[arg-type]
+        return self.status()
 
-    def status() -> OptimizerReply:
-        return OptimizerReply(
-            model_version=model["version"], algorithm=model["algorithm"], seed=model["seed"], error=model["error"],
-            steps=counts["steps"], skipped=counts["skipped"], refused_models=counts["refused"],
-        )
+    def status(self) -> OptimizerReply:
+        st = self.st
+        return OptimizerReply(model_version=st.version, algorithm=st.algorithm, seed=st.seed, error=st.error,
+                              steps=st.steps, skipped=st.skipped, refused_models=st.refused)
 
-    def on_state(st: HandState) -> None:
-        with cv:
-            if slot["state"] is not None:
-                counts["skipped"] += 1  # the worker never got to it: latest value wins
-            slot["state"], slot["recv"] = st, time.perf_counter()
-            cv.notify()
+    def on_status(self, _: OptimizerQuery) -> OptimizerReply:
+        return self.status()
 
-    def on_announce(a: ModelAnnouncement) -> None:
-        threading.Thread(target=load, args=(a.version,), daemon=True).start()
+    def on_state(self, state: HandState) -> None:
+        with self.cv:
+            if self.slot is not None:
+                self.st.skipped += 1  # the worker never got to it: latest value wins
+            self.slot, self.recv = state, time.perf_counter()
+            self.cv.notify()
 
-    def on_status(_: OptimizerQuery) -> OptimizerReply:
-        return status()
+    def on_announce(self, a: ModelAnnouncement) -> None:
+        self.load_in_background(a.version)
 
-    def worker() -> None:
-        while not stop.is_set():
-            with cv:
-                cv.wait_for(lambda: slot["state"] is not None or stop.is_set(), timeout=0.5)
-                st, recv = slot["state"], slot["recv"]
-                slot["state"] = None
-                if st is None or st.mode != "stabilize" or st.s_keep is None or st.controller not in ("", CONTROLLER):
+    def on_alive(self, service: str, up: bool) -> None:
+        # a trainer (re)appeared and we have no model yet: it may hold one already
+        if service == "trainer" and up and not self.st.version:
+            self.load_in_background("latest")
+
+    # --- the worker -----------------------------------------------------------------------------------
+    def run(self) -> None:
+        st, cfg, bus, mon = self.st, self.cfg, self.bus, self.mon
+        while not self.stop.is_set():
+            with self.cv:
+                self.cv.wait_for(lambda: self.slot is not None or self.stop.is_set(), timeout=0.5)
+                hs, recv = self.slot, self.recv
+                self.slot = None
+                if hs is None or hs.mode != "stabilize" or hs.s_keep is None or hs.controller not in ("", CONTROLLER):
                     continue  # not ours to answer (another controller is active): no work, no command
-                if model["keep_id"] != st.keep_id or model["ctrl_gen"] != model["gen"] or model["ctrl"] is None:
+                if st.keep_id != hs.keep_id or st.ctrl_gen != st.gen or st.ctrl is None:
                     # a new s_keep is a new trial: a fresh controller from the seed, no memory
-                    model.update(ctrl=build(), keep_id=st.keep_id, ctrl_gen=model["gen"])
-                ctrl, version, alg = model["ctrl"], model["version"], model["algorithm"]
+                    st.ctrl, st.keep_id, st.ctrl_gen = make_controller(st.algorithm, cfg, st.net, st.seed), hs.keep_id, st.gen
+                ctrl, version, alg = st.ctrl, st.version, st.algorithm
             if ctrl is None:
                 continue  # no model yet: hand_io's watchdog holds the grasp
-            res = ctrl.step(np.array(st.s), np.array(st.i), np.array(st.s_keep), u_sent=np.array(st.u_applied))
+            res = ctrl.step(np.array(hs.s), np.array(hs.i), np.array(hs.s_keep), u_sent=np.array(hs.u_applied))
             u_next, opt_ms, l_opt = res.u_next, res.elapsed_ms, res.l_opt
             plan = None if res.u_seq is None else res.u_seq.copy()
-            if l_opt is None:
+            if not controllers.get(alg).needs_model:
                 version = ""  # no model behind this command
-            bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=u_next.tolist(), model_version=version))
-            counts["steps"] += 1
+            bus.publish("hand/command", Command(step=hs.step, controller=CONTROLLER, u=u_next.tolist(), model_version=version))
+            st.steps += 1
             latency_ms = (time.perf_counter() - recv) * 1e3
             bus.publish("optimizer/stats", OptimizerStats(
-                step=st.step, latency_ms=latency_ms, opt_ms=opt_ms, l_opt=l_opt, algorithm=alg,
-                skipped=counts["skipped"], model_version=version,
+                step=hs.step, latency_ms=latency_ms, opt_ms=opt_ms, l_opt=l_opt, algorithm=alg,
+                skipped=st.skipped, model_version=version,
             ))
             if mon.enabled:  # after the command went out: off the latency path
-                k, t = st.step, st.hand_time_s
+                k, t = hs.step, hs.hand_time_s
                 if l_opt is not None:
                     mon.row("loss/L_opt", k, t, l_opt)
                 mon.row("timing/opt_ms", k, t, opt_ms)
@@ -157,25 +199,9 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 if k % 25 == 0:
                     mon.flush_rows()
 
-    bus.subscribe("hand/state", on_state)
-    bus.subscribe("model/announce", on_announce)
-    bus.queryable("optimizer/status", on_status)
-    bus.queryable("optimizer/control", on_control)
-    def on_alive(service: str, up: bool) -> None:
-        # a trainer (re)appeared and we have no model yet: it may hold one already
-        if service == "trainer" and up and not model["version"]:
-            threading.Thread(target=load, args=("latest",), daemon=True).start()
 
-    bus.watch_alive(on_alive)
-    th = threading.Thread(target=worker, name="optimizer", daemon=True)
-    th.start()
-
-    def close() -> None:
-        stop.set()
-        th.join(timeout=5)
-        mon.close()
-
-    return close
+def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    return OptimizerNode(bus, cfg, stop).start().close
 
 
 def main(argv: list[str] | None = None) -> None:

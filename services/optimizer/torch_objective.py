@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.services.optimizer.core import check_step_inputs
+from grasp_stabilizer.services.optimizer.checks import check_step_inputs, penalty_matrix
 
 
 @lru_cache(maxsize=None)
@@ -54,6 +54,7 @@ class TorchLOptObjective:
         h = net.header
         self.net = net
         self.device = torch.device(device)
+        self.device_name = str(self.device)
         self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
         self.c_loss = float(c_loss)
         self.dtype = net.A_u.dtype
@@ -63,11 +64,7 @@ class TorchLOptObjective:
         self.A_si, self.A_u, self.c_first = on(net.A_si), on(net.A_u), on(net.c_first)
         self.hidden = [(on(a), on(c)) for a, c in zip(net.hidden_AT, net.hidden_c)]
         self.out_AT = on(net.out_AT / np.sqrt(self.T))
-        n_u = self.T * self.m
-        D = np.zeros(((self.T - 1) * self.m, n_u))
-        for k in range((self.T - 1) * self.m):
-            D[k, k], D[k, k + self.m] = 1.0, -1.0
-        self.Q = on(c_min * np.eye(n_u) + c_adj * D.T @ D)
+        self.Q = on(penalty_matrix(self.T, self.m, c_min, c_adj))
         self._c1: Any = None
         self._out_c: Any = None
         self._acts: list[Any] = []

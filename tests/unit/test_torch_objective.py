@@ -32,12 +32,17 @@ def test_same_losses_and_gradients_as_the_numpy_core():
         np.testing.assert_allclose(b.gradient(k), a.gradient(k), rtol=1e-9, atol=1e-10)
 
 
-def test_the_stabilizer_makes_the_same_choices_on_a_torch_device():
+@pytest.mark.parametrize("name", ["stabilizer", "mppi"])
+def test_every_model_based_controller_makes_the_same_choices_on_a_torch_device(name):
+    from grasp_stabilizer.services.optimizer.factory import make_controller
+
     cfg_np = build_config(overrides=["stabilizer.dtype=\"float64\"", "stabilizer.device=\"numpy\""])
     cfg_t = build_config(overrides=["stabilizer.dtype=\"float64\"", "stabilizer.device=\"cpu\""])
     net = _net(cfg_np, "float64")
-    a, b = GraspStabilizer(net, cfg_np, rng=3), GraspStabilizer(net, cfg_t, rng=3)
-    assert a.device == "numpy" and b.device == "cpu"
+    a, b = make_controller(name, cfg_np, net, seed=3), make_controller(name, cfg_t, net, seed=3)
+    # the objective comes from the one factory: stabilizer.device reaches MPPI too
+    assert type(a.objective).__name__ == "LOptObjective" and type(b.objective).__name__ == "TorchLOptObjective"
+    assert GraspStabilizer(net, cfg_np, rng=3).device == "numpy"
     rng = np.random.default_rng(2)
     keep = rng.uniform(0.2, 1.5, 13)
     for _ in range(4):

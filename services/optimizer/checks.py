@@ -1,0 +1,42 @@
+"""What every controller's step checks first, and the penalty matrix every objective shares.
+
+No torch here: the numpy objective, the torch one and the model-free controllers import it alike.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+class StabilizerInputError(ValueError):
+    """A state passed to the stabilizer is malformed or not finite; no command is produced."""
+
+
+def check_vector(name: str, x: Any, dim: int) -> NDArray[np.float64]:
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != (dim,):
+        raise StabilizerInputError(f"{name} must have shape ({dim},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        bad = np.flatnonzero(~np.isfinite(a)).tolist()
+        raise StabilizerInputError(f"{name} holds non-finite values at indices {bad}; refusing to command the hand")
+    return a
+
+
+def check_step_inputs(h: Any, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> tuple[NDArray[np.float64], ...]:
+    """A step's inputs validated against the model header ``h`` (misshapen or non-finite raises
+    :class:`StabilizerInputError`); ``u_sent`` clipped to the limits."""
+    return (check_vector("s_t", s_t, h.contact_dim), check_vector("i_t", i_t, h.control_dim),
+            check_vector("s_keep", s_keep, h.contact_dim), np.clip(check_vector("u_sent", u_sent, h.n_muscles), u_min, u_max))
+
+
+def penalty_matrix(T: int, m: int, c_min: float, c_adj: float) -> NDArray[np.float64]:
+    """``Q = C_min I + C_adj D^T D`` over a flattened step-major ``u_seq`` (D: step differences):
+    ``u^T Q u`` is L_opt's two command penalties in one quadratic form."""
+    n_u = T * m
+    D = np.zeros(((T - 1) * m, n_u))
+    for k in range((T - 1) * m):
+        D[k, k], D[k, k + m] = 1.0, -1.0
+    return c_min * np.eye(n_u) + c_adj * D.T @ D

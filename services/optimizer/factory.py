@@ -1,0 +1,52 @@
+"""The one place controllers and objectives are made: every model-based controller gets its
+objective from :func:`make_objective`, so ``stabilizer.device`` applies to all of them alike.
+
+A controller is any class registered in :mod:`grasp_stabilizer.shared.controllers` with
+``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()``; a model-based one is built as
+``cls(net, cfg, rng=seed, objective_factory=...)``, a model-free one as ``cls(cfg)``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Protocol
+
+from grasp_stabilizer.shared import controllers
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.services.optimizer.core import StepResult
+from grasp_stabilizer.services.optimizer.objective import LOptObjective
+from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+
+
+class Controller(Protocol):
+    """What the optimizer service runs: one command per hand state."""
+
+    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult: ...
+
+    def reset(self) -> None: ...
+
+
+def make_objective(net: FoldedNetwork, cfg: Config, max_batch: int) -> Any:
+    """``L_opt`` over ``net`` on the configured device (``stabilizer.device``: numpy, or a torch device)."""
+    sc = cfg.stabilizer
+    device = resolve_device(sc.device)
+    if device == "numpy":
+        return LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch)
+    return TorchLOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch, device)
+
+
+def controller_class(name: str) -> type:
+    module, _, cls = controllers.get(name).impl.partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def make_controller(name: str, cfg: Config, net: FoldedNetwork | None, seed: int = 0) -> Controller | None:
+    """A fresh controller ``name`` (None while a model-based one has no model yet)."""
+    spec = controllers.get(name)
+    cls = controller_class(name)
+    if not spec.needs_model:
+        return cls(cfg)  # type: ignore[no-any-return]
+    if net is None:
+        return None
+    return cls(net, cfg, rng=seed, objective_factory=lambda batch: make_objective(net, cfg, batch))  # type: ignore[no-any-return]

@@ -1,0 +1,29 @@
+"""The feedforward grasp as a controller: u = 0 (the grasp posture) at every step, no model.
+
+The experiments' ``none`` condition; it runs through the optimizer service like every other
+controller, so a deployment with access control needs no operator commanding the hand."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.services.optimizer.core import StepResult
+
+
+class Feedforward:
+    """Holds the grasp posture: the command is always zero."""
+
+    def __init__(self, cfg: Config):
+        self.m = cfg.hand.n_muscles
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult:
+        t0 = time.perf_counter()
+        return StepResult(u_next=np.zeros(self.m), u_seq=None, l_opt=None, l_opt_initial=None, epochs_run=0,
+                          elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=0)

@@ -1,0 +1,104 @@
+"""The controller registry: every controller the optimizer service can run, registered once.
+
+What else knows about controllers is derived from here: the names ``OptimizerControl.algorithm``
+accepts, the experiment's conditions (a controller may give several, e.g. the stabilizer over a
+model from Variable or from Constant Search), the plots' colours and the CLI's help. The
+implementation lives in the optimizer service and is imported only there (``impl``), so the
+registry is light: hand-IO and the clients read it without importing numpy-heavy code or torch.
+
+Adding a controller (docs/extending.md): one file in ``services/optimizer/`` with a class that
+has ``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()``, plus one ``register(...)``
+call - here, or in a plug-in module named in the config's ``plugins`` (imported by every process
+at start, so that every process knows the name).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A registered controller."""
+
+    name: str  # the algorithm's name on the bus (optimizer/control)
+    impl: str  # "module:Class", imported by the optimizer service only
+    summary: str  # one line, for help texts and docs
+    needs_model: bool = True  # model-based: built over the predictive model, with an objective from the one factory
+    timed: bool = True  # its step time is reported as the optimiser's time (not for a controller that computes nothing)
+    #: experiment conditions it gives: condition name -> the search mode of the model it runs over
+    #: (None: no model), and each condition's colour in the plots
+    conditions: dict[str, str | None] = field(default_factory=dict)
+    colours: dict[str, str] = field(default_factory=dict)
+
+
+REGISTRY: dict[str, ControllerSpec] = {}
+
+
+def register(spec: ControllerSpec) -> ControllerSpec:
+    """Add a controller (a name registered twice is an error, unless it is the same spec)."""
+    old = REGISTRY.get(spec.name)
+    if old is not None and old != spec:
+        raise ValueError(f"controller {spec.name!r} is registered already ({old.impl})")
+    clash = {c for c in spec.conditions for s in REGISTRY.values() if s.name != spec.name and c in s.conditions}
+    if clash:
+        raise ValueError(f"condition(s) {', '.join(sorted(clash))} of {spec.name!r} belong to another controller")
+    REGISTRY[spec.name] = spec
+    return spec
+
+
+def get(name: str) -> ControllerSpec:
+    if name not in REGISTRY:
+        raise KeyError(f"unknown controller {name!r}; registered: {', '.join(REGISTRY)}")
+    return REGISTRY[name]
+
+
+def names() -> tuple[str, ...]:
+    return tuple(REGISTRY)
+
+
+def conditions() -> dict[str, tuple[str, str | None]]:
+    """Every experiment condition: name -> (controller, search mode of its model or None)."""
+    return {c: (s.name, mode) for s in REGISTRY.values() for c, mode in s.conditions.items()}
+
+
+def colour(condition: str) -> str:
+    for s in REGISTRY.values():
+        if condition in s.colours:
+            return s.colours[condition]
+    return "#000000"
+
+
+def help_text() -> str:
+    return "; ".join(f"{s.name}: {s.summary}" for s in REGISTRY.values())
+
+
+# --- the controllers that ship ----------------------------------------------------------------------
+register(ControllerSpec(
+    "feedforward", "grasp_stabilizer.services.optimizer.feedforward:Feedforward",
+    "the grasp posture only (u = 0), no model", needs_model=False, timed=False,
+    conditions={"none": None}, colours={"none": "#7f7f7f"}))
+register(ControllerSpec(
+    "stabilizer", "grasp_stabilizer.services.optimizer.core:GraspStabilizer",
+    "the paper's grasping stabilizer (gradient search over L_opt)",
+    conditions={"stabilizer": "variable", "stabilizer-constant": "constant"},
+    colours={"stabilizer": "#d62728", "stabilizer-constant": "#1f77b4"}))
+register(ControllerSpec(
+    "reactive", "grasp_stabilizer.services.optimizer.baselines:ReactiveGrip",
+    "PI on the summed load cells, no model", needs_model=False,
+    conditions={"reactive": None}, colours={"reactive": "#2ca02c"}))
+register(ControllerSpec(
+    "mppi", "grasp_stabilizer.services.optimizer.baselines:MPPI",
+    "sampling (MPPI) over the same model and L_opt",
+    conditions={"mppi": "variable"}, colours={"mppi": "#9467bd"}))
+
+
+def load_plugins(modules: list[str] | tuple[str, ...]) -> None:
+    """Import plug-in modules (each registers its controllers or tasks when imported)."""
+    import importlib
+
+    for m in modules:
+        try:
+            importlib.import_module(m)
+        except ImportError as err:
+            raise ImportError(f"plug-in module {m!r} (config plugins) cannot be imported: {err}") from None

@@ -1,0 +1,86 @@
+"""The package's shape, checked by walking its imports (every import, lazy ones too): no cycles,
+no service importing another or an app, the contracts in shared/ importing no service, and
+services/ holding the five services only."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PKG = "grasp_stabilizer"
+DIRS = {"shared": "shared", "services": "services", "apps": "apps"}
+SERVICES = {"hand_io", "optimizer", "search_collector", "sim_hand", "trainer"}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for sub, d in DIRS.items():
+        for p in (ROOT / d).rglob("*.py"):
+            rel = p.relative_to(ROOT / d).with_suffix("")
+            parts = [x for x in rel.parts if x != "__init__"]
+            out[".".join([PKG, sub, *parts])] = p
+    return out
+
+
+def _imports(mods: dict[str, Path]) -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for name, path in mods.items():
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            for t in targets:
+                assert not t.split(".")[0] in ("shared", "services", "apps"), f"{name} imports {t!r}: use {PKG}.{t}"
+                while t and t not in mods:
+                    t = t.rpartition(".")[0]
+                if t and t != name and t.startswith(PKG + "."):
+                    deps.add(t)
+        graph[name] = deps
+    return graph
+
+
+def test_no_import_cycles():
+    graph = _imports(_modules())
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> None:
+        state[n] = 1
+        stack.append(n)
+        for d in sorted(graph[n]):
+            if d.rsplit(".", 1)[0] == n or n.startswith(d + "."):
+                continue  # a package and its own modules
+            if state.get(d) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d):] + [d]))
+            if d not in state:
+                visit(d)
+        stack.pop()
+        state[n] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n)
+
+
+def test_services_import_no_other_service_and_no_app_and_shared_imports_neither():
+    for name, deps in _imports(_modules()).items():
+        parts = name.split(".")
+        for d in deps:
+            dp = d.split(".")
+            if parts[1] == "shared":
+                assert dp[1] == "shared", f"{name} (a contract) imports {d}"
+            if parts[1] == "services" and len(parts) > 2:
+                assert dp[1] != "apps", f"{name} imports the app {d}"
+                if dp[1] == "services" and len(dp) > 2:
+                    assert dp[2] == parts[2], f"service {parts[2]} imports service {dp[2]} ({name} -> {d})"
+
+
+def test_services_holds_the_five_services_only():
+    entries = {p.name for p in (ROOT / "services").iterdir() if p.name != "__pycache__"}
+    assert entries == SERVICES | {"__init__.py"}, entries - SERVICES
+    for s in SERVICES:  # each: a core or the service's own modules, a node, and a __main__
+        assert (ROOT / "services" / s / "node.py").exists() and (ROOT / "services" / s / "__main__.py").exists()
