@@ -336,10 +336,10 @@ def pipeline(
 
 
 def _check_task(task: str) -> None:
-    from grasp_stabilizer.services.sim_hand.scene import TASKS
+    from grasp_stabilizer.services.sim_hand import tasks
 
-    if task not in TASKS:
-        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    if task not in tasks.TASKS:
+        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(tasks.names())}")
         raise typer.Exit(2)
 
 

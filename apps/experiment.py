@@ -32,6 +32,7 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.shared import controllers
+from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.losses import moving_average
 from grasp_stabilizer.apps.pipeline import EVAL_MARKS_S
@@ -43,9 +44,17 @@ def conditions_all() -> tuple[str, ...]:
 
 
 CONDITIONS: tuple[str, ...] = conditions_all()
-EXPERIMENTS: tuple[str, ...] = ("hammer", "vacuum", "broom", "training", "all")
-#: The paper's trial lengths: hammering and brooming 60 s, vacuuming 70 s.
-TASK_SECONDS: dict[str, float] = {"hammer": 60.0, "vacuum": 70.0, "broom": 60.0}
+def experiments_all() -> tuple[str, ...]:
+    """One experiment per registered task (plug-ins' too), ``training`` and ``all``."""
+    return (*sim_tasks.names(), "training", "all")
+
+
+def task_seconds(task: str) -> float:
+    """The paper's trial length of a task (hammering and brooming 60 s, vacuuming 70 s): the task's own."""
+    return sim_tasks.get(task).trial_s
+
+
+EXPERIMENTS: tuple[str, ...] = experiments_all()
 #: Tools the stabilizer was not tuned for, run by ``experiment all`` on the hammer task.
 VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
     "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
@@ -106,8 +115,8 @@ def make_plan(
     with a clear message otherwise (before any service starts or any simulation runs)."""
     from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 
-    if experiment not in EXPERIMENTS:
-        raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(EXPERIMENTS)}")
+    if experiment not in experiments_all():
+        raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(experiments_all())}")
     if isinstance(conditions, str):
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
     known = conditions_all()
@@ -133,13 +142,13 @@ def make_plan(
 
     if quick:
         trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
-    tasks = {"all": ["hammer", "vacuum", "broom"], "training": []}.get(experiment, [experiment])
+    tasks = {"all": list(sim_tasks.names()), "training": []}.get(experiment, [experiment])
     runs = []
     for task in tasks:
-        runs.append(TaskRun(task, task, dict(overrides), float(seconds or TASK_SECONDS[task])))
+        runs.append(TaskRun(task, task, dict(overrides), float(seconds or task_seconds(task))))
     if experiment == "all":
         for name, (task, over) in VARIANTS.items():
-            runs.append(TaskRun(name, task, dict(over), float(seconds or TASK_SECONDS[task])))
+            runs.append(TaskRun(name, task, dict(over), float(seconds or task_seconds(task))))
     for r in runs:
         try:
             tool_params(r.task, **r.tool)  # type: ignore[arg-type]
@@ -369,7 +378,7 @@ class Harness:
         from grasp_stabilizer.services.sim_hand.scene import tool_params
 
         t0 = time.perf_counter()
-        run = TaskRun("hammer", "hammer", {}, TASK_SECONDS["hammer"])
+        run = TaskRun("hammer", "hammer", {}, task_seconds("hammer"))
         curves: dict[str, list[dict[str, Any]]] = {"variable": [], "constant": []}
         for k in range(plan.training_seeds):
             for mode in curves:

@@ -206,7 +206,7 @@ class HandIOConfig(_Section):
 class SimHandConfig(_Section):
     """The simulated hand service."""
 
-    task: Literal["hammer", "vacuum", "broom"] = Field("hammer", description="The tool-use task.")
+    task: str = Field("hammer", min_length=1, description="The tool-use task: a task registered in the simulator (hammer, vacuum, broom, plug-ins).")
     seed: int = Field(0, description="Seed of the simulation's noise and jitter.")
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
 

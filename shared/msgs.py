@@ -155,7 +155,7 @@ class SimRequest(Message):
 
     SCHEMA: ClassVar[str] = "grasp.SimRequest/1"
     op: Literal["reset", "start_task", "truth"] = Field(..., description="reset: new grasp; start_task; truth: ground truth.")
-    task: Literal["hammer", "vacuum", "broom"] | None = Field(None, description="For reset: the task.")
+    task: str | None = Field(None, min_length=1, max_length=64, description="For reset: a task registered in the simulator (hammer, vacuum, broom, plug-ins); it refuses an unknown one.")
     seed: int | None = Field(None, description="For reset: the seed.")
     tool: dict[str, float] = Field(default_factory=dict, description="For reset: tool overrides (ToolParams fields).")
 

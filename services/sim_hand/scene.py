@@ -11,17 +11,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-HAND_XML = Path(__file__).with_name("assets") / "hand.xml"
-TaskName = Literal["hammer", "vacuum", "broom"]
-TASKS: tuple[TaskName, ...] = ("hammer", "vacuum", "broom")
+from grasp_stabilizer.services.sim_hand import tasks
+from grasp_stabilizer.services.sim_hand.tasks import STICK_TILT_DEG  # noqa: F401 - re-exported
+from grasp_stabilizer.services.sim_hand.tasks._geometry import quat_about_x as _quat_about_x, rotate as _rotate
 
-#: How steeply a vacuum or broom stick points down to the floor from the hand, degrees.
-STICK_TILT_DEG = 35.0
+HAND_XML = Path(__file__).with_name("assets") / "hand.xml"
+TaskName = str  # a registered task's name (grasp_stabilizer.services.sim_hand.tasks)
 #: Where the handle's axis crosses the palm, in the hand frame (m): in front of the palm pads.
 GRIP_POINT_HAND = np.array([0.0295, 0.0, 0.060])
 
@@ -57,21 +56,11 @@ class ToolParams(BaseModel):
         }
 
 
-DEFAULT_TOOLS: dict[TaskName, dict[str, float]] = {
-    # a claw hammer: 0.35 kg, 70 % in the head, swung down onto a plate once a second
-    "hammer": dict(mass_kg=0.35, handle_radius_m=0.014, handle_length_m=0.30, friction=0.6, amplitude_m=0.08, head_fraction=0.7, period_s=1.0),
-    # a stick vacuum: the head drags on the floor, pushed and pulled every 2 s
-    "vacuum": dict(mass_kg=1.2, handle_radius_m=0.014, handle_length_m=0.95, friction=0.5, amplitude_m=0.04, head_fraction=0.75, period_s=2.0, grip_friction=1.0),
-    # a broom: its top held by the other hand, swept along the floor every 1.5 s
-    "broom": dict(mass_kg=0.6, handle_radius_m=0.013, handle_length_m=1.20, friction=0.7, amplitude_m=0.135, head_fraction=0.5, period_s=1.5),
-}
-
-
 def tool_params(task: TaskName, **overrides: float | None) -> ToolParams:
     """The task's default tool with ``overrides`` (None values are ignored); refuses nonsense."""
-    if task not in DEFAULT_TOOLS:
-        raise ToolError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
-    data = {**DEFAULT_TOOLS[task], **{k: v for k, v in overrides.items() if v is not None}}
+    if task not in tasks.TASKS:
+        raise ToolError(f"unknown task {task!r}; choose one of {', '.join(tasks.names())}")
+    data = {**tasks.get(task).tool, **{k: v for k, v in overrides.items() if v is not None}}
     try:
         return ToolParams(**data)
     except ValidationError as err:
@@ -92,19 +81,6 @@ class Scene:
     handle_span_m: tuple[float, float]  # where the handle starts and ends along that axis (m)
 
 
-def _quat_about_x(deg: float) -> np.ndarray:
-    a = np.radians(deg) / 2
-    return np.array([np.cos(a), np.sin(a), 0.0, 0.0])
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    import mujoco
-
-    out = np.zeros(3)
-    mujoco.mju_rotVecQuat(out, np.asarray(v, dtype=np.float64), np.asarray(q, dtype=np.float64))
-    return out
-
-
 def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     """Compile the hand with ``tool`` for ``task``."""
     import mujoco
@@ -117,16 +93,11 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     # explicit: geoms added through the spec take the hand's default class (which never self-collides)
     contact = dict(condim=4, solref=[0.005, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0], contype=1, conaffinity=1)
 
-    if task == "hammer":
-        hand_quat = np.array([1.0, 0, 0, 0])
-        y_lo, y_hi = -0.09, L - 0.09  # grip 9 cm from the butt
-    else:
-        # the stick points down and forward from the hand to the floor
-        hand_quat = _quat_about_x(-STICK_TILT_DEG)
-        y_lo, y_hi = (-0.15, L - 0.15) if task == "vacuum" else (-0.45, L - 0.45)
+    the_task = tasks.get(task)
+    hand_quat, (y_lo, y_hi), on_floor = the_task.layout(tool)
     hand_pos = np.array([0.0, 0.0, 0.8])
     grip_world = hand_pos + _rotate(hand_quat, GRIP_POINT_HAND)
-    if task != "hammer":
+    if on_floor:
         # lower the hand until the head's bottom rests on the floor
         head_centre_tool = np.array([0.0, y_hi, 0.0])
         head_world = grip_world + _rotate(hand_quat, head_centre_tool)
@@ -147,35 +118,7 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
         quat=cyl_q, mass=m_handle, friction=[tool.grip_friction, 0.01, 0.001], rgba=[0.55, 0.35, 0.2, 1], **contact,
     )
     body.add_site(name="tool_frame", pos=[0, 0, 0])
-    if task == "hammer":
-        body.add_geom(
-            name="head", type=GEOM.mjGEOM_BOX, size=[0.014, 0.016, 0.05], pos=[0, y_hi + 0.016, -0.015],
-            mass=m_head, friction=[tool.friction, 0.01, 0.001], rgba=[0.4, 0.4, 0.45, 1], **contact,
-        )
-        # the plate: its top 8 mm above the head's lowest point at the bottom of the stroke
-        head_bottom = grip_world[2] + (-0.015 - 0.05)
-        spec.worldbody.add_geom(
-            name="plate", type=GEOM.mjGEOM_BOX, size=[0.08, 0.08, 0.01],
-            pos=[grip_world[0], grip_world[1] + y_hi + 0.016, head_bottom + 0.008 - 0.01],
-            friction=[tool.friction, 0.01, 0.001], rgba=[0.6, 0.45, 0.3, 1], **contact,
-        )
-    else:
-        body.add_geom(
-            name="head", type=GEOM.mjGEOM_BOX, size=[0.12 if task == "broom" else 0.10, 0.03, 0.02],
-            pos=[0, y_hi, 0], quat=_quat_about_x(STICK_TILT_DEG),  # flat on the floor
-            mass=m_head, friction=[tool.friction, 0.01, 0.001], rgba=[0.3, 0.3, 0.35, 1], condim=3, contype=1, conaffinity=1,
-            solref=[0.005, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0],
-        )
-        floor = spec.geom("floor")
-        floor.friction = [tool.friction, 0.01, 0.001]
-    if task == "broom":
-        body.add_site(name="stick_top", pos=[0, y_lo, 0])
-        top_world = grip_world + _rotate(hand_quat, np.array([0.0, y_lo, 0.0]))
-        spec.worldbody.add_body(name="other_hand", mocap=True, pos=top_world)
-        spec.add_equality(
-            name="other_hand_grip", type=mujoco.mjtEq.mjEQ_CONNECT, name1="other_hand", name2="tool",
-            objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.03, 1.0],  # anchor: the other hand's origin
-        )
+    the_task.build(spec, body, tool, grip_world, hand_quat, (y_lo, y_hi), contact)
     # holds the tool in place while the fingers close; switched off to release it into the grasp
     spec.add_equality(name="placement", type=mujoco.mjtEq.mjEQ_WELD, name1="hand", name2="tool", objtype=mujoco.mjtObj.mjOBJ_BODY)
     model = spec.compile()

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.sensing import RawSensors
+from grasp_stabilizer.services.sim_hand import tasks
 from grasp_stabilizer.services.sim_hand.scene import GRIP_POINT_HAND, Scene, TaskName, ToolParams, build_scene, tool_params
 
 N_MUSCLES = 4
@@ -66,6 +67,7 @@ class HandSim:
 
         self.mj = mujoco
         self.task = task
+        self.task_spec = tasks.get(task)  # the task's motion and release rule
         self.tool = tool or tool_params(task)
         self.params = params or SimParams()
         self.scene: Scene = build_scene(task, self.tool)
@@ -212,19 +214,10 @@ class HandSim:
             ramp = min(1.0, (t - self.task_started_at_s) / (self.tool.period_s / self.tool.speed))
             amp[k] = self._cycle_amp * ramp
         arm = np.tile(self._arm_home, (self.n_sub, 1))
-        if self.task == "hammer":
-            # raise and bring down: the bottom of the stroke (phase = pi) is the strike
-            arm[:, 2] += amp * 0.5 * (1 + np.cos(phase))
-        else:
-            # push and pull along the floor, in the stick's forward direction (world y)
-            arm[:, 1] += amp * np.sin(phase)
         other = None
         if self._other_mocap >= 0 and self._other_home is not None:
-            # the other hand sweeps in phase with a smaller stroke and a sideways wobble: the stick
-            # pivots about it and levers in the grip
             other = np.tile(self._other_home, (self.n_sub, 1))
-            other[:, 1] += 0.6 * amp * np.sin(phase)
-            other[:, 0] += 0.3 * amp * np.sin(phase + 0.5)
+        self.task_spec.motion(arm, other, amp, phase)
         return arm, other
 
     # --- procedures -------------------------------------------------------------------------
@@ -296,7 +289,7 @@ class HandSim:
             return
         p = self.params
         t = raw.hand_time_s
-        lost = bool(np.all(raw.loadcell_n < p.release_force_n)) or self.tool_pose().distance_m > p.release_distance_m
+        lost = self.task_spec.released(self, raw)
         if not lost:
             self._lost_since = None
             return
