@@ -186,7 +186,9 @@ def run_bridge(make_driver: Callable[[], HandDriver], argv: list[str] | None = N
     cfg = parse_config(argv, description)
 
     def start(bus, cfg, stop):  # type: ignore[no-untyped-def]
-        server = serve_driver(bus, make_driver(), name=name)
+        driver = make_driver()
+        # the DriverInfo names the driver (its ``name`` attribute), the process is the service ``name``
+        server = serve_driver(bus, driver, name=getattr(driver, "name", name))
         return server.close
 
     run_service(name, start, cfg)
