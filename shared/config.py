@@ -18,7 +18,6 @@ from typing import Any, Literal, Mapping, Sequence
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from grasp_stabilizer.shared import units
-from grasp_stabilizer.shared.monitor import MonitorConfig
 
 
 class ConfigError(ValueError):
@@ -209,6 +208,19 @@ class SimHandConfig(_Section):
     task: str = Field("hammer", min_length=1, description="The tool-use task: a task registered in the simulator (hammer, vacuum, broom, plug-ins).")
     seed: int = Field(0, description="Seed of the simulation's noise and jitter.")
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
+
+
+class MonitorConfig(BaseModel):
+    """Where monitoring goes. Off unless a sink is chosen."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sink: Literal["none", "file", "grpc", "serve"] = Field("none", description="none, a .rrd file, a viewer (grpc), or serve for a viewer to connect.")
+    path: str = Field("", description="For file: the recording's path; each service writes <path>.<service>.rrd beside it.")
+    url: str = Field("", description="Viewer URL (rerun+http://HOST:9876/proxy); with sink=file, logged to both.")
+    recording_id: str = Field("", description="One id for every process of a run; empty: a fresh one per process.")
+    queue_size: int = Field(4096, ge=16, description="Bounded queue of pending log calls; beyond it data is dropped and counted.")
+    serve_port: int = Field(9876, ge=1, le=65535, description="Port for sink=serve.")
 
 
 class Config(_Section):

@@ -24,23 +24,12 @@ from pathlib import Path
 from typing import Any, Callable, Literal
 from urllib.parse import urlparse
 
-from pydantic import BaseModel, ConfigDict, Field
+from grasp_stabilizer.shared.config import MonitorConfig
+
+__all__ = ["Monitor", "MonitorConfig", "blueprint", "merge_parts", "new_recording_id"]
 
 log = logging.getLogger("grasp.monitor")
 APPLICATION_ID = "grasp-stabilizer"
-
-
-class MonitorConfig(BaseModel):
-    """Where monitoring goes. Off unless a sink is chosen."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    sink: Literal["none", "file", "grpc", "serve"] = Field("none", description="none, a .rrd file, a viewer (grpc), or serve for a viewer to connect.")
-    path: str = Field("", description="For file: the recording's path; each service writes <path>.<service>.rrd beside it.")
-    url: str = Field("", description="Viewer URL (rerun+http://HOST:9876/proxy); with sink=file, logged to both.")
-    recording_id: str = Field("", description="One id for every process of a run; empty: a fresh one per process.")
-    queue_size: int = Field(4096, ge=16, description="Bounded queue of pending log calls; beyond it data is dropped and counted.")
-    serve_port: int = Field(9876, ge=1, le=65535, description="Port for sink=serve.")
 
 
 def new_recording_id() -> str:

@@ -17,31 +17,27 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.shared.devices import torch_device
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.services.optimizer.checks import check_step_inputs, penalty_matrix
 
 
 @lru_cache(maxsize=None)
 def resolve_device(device: str) -> str:
-    """``auto``: ``cuda`` when torch sees a GPU, else ``numpy`` (the fast CPU core); ``numpy`` as
-    is; any other string must be a torch device that exists."""
+    """The optimizer's device (``stabilizer.device``): ``numpy`` (the fast CPU core) as is;
+    ``auto``: ``cuda`` when torch sees a GPU, else ``numpy``; any other string must be a torch
+    device that exists (:func:`grasp_stabilizer.shared.devices.torch_device`)."""
     if device == "numpy":
         return device
-    try:
-        import torch
-    except ImportError:
-        if device == "auto":
-            return "numpy"
-        raise ValueError(f"stabilizer.device={device!r} needs torch, which is not installed") from None
     if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "numpy"
+        try:
+            return "cuda" if torch_device("auto") == "cuda" else "numpy"
+        except ValueError:  # no torch at all: the numpy core needs none
+            return "numpy"
     try:
-        dev = torch.device(device)
-    except RuntimeError as err:
-        raise ValueError(f"stabilizer.device={device!r} is not a torch device: {err}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"stabilizer.device={device!r} but torch sees no CUDA device (use 'auto' to fall back to the CPU)")
-    return str(dev)
+        return torch_device(device)
+    except ValueError as err:
+        raise ValueError(f"stabilizer.device={device!r}: {err}") from None
 
 
 class TorchLOptObjective:

@@ -27,92 +27,34 @@ log = logging.getLogger("grasp.search_collector")
 CONTROLLER = "search_collector"
 
 
-def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
-    root = Path(cfg.data_dir) / "datasets"
-    root.mkdir(parents=True, exist_ok=True)
-    states: queue.Queue = queue.Queue()
-    busy = threading.Lock()
-    jobs: dict = {}
+class SearchCollectorNode:
+    """The collector's wiring: ``collect`` starts one recording at a time on a worker thread, fed
+    the hand states through a queue; ``dataset/list`` and ``dataset/get`` serve what is on disk."""
 
-    def on_state(st: HandState) -> None:
-        if busy.locked():
-            states.put(st)
+    def __init__(self, bus: ZenohBus, cfg: Config, stop: threading.Event):
+        self.bus, self.cfg, self.stop = bus, cfg, stop
+        self.root = Path(cfg.data_dir) / "datasets"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.states: queue.Queue[HandState] = queue.Queue()
+        self.busy = threading.Lock()  # held while a recording runs
+        self.thread: threading.Thread | None = None
+        bus.subscribe("hand/state", self.on_state)
+        bus.queryable("collect", self.on_collect)
+        bus.queryable("dataset/list", self.on_list)
+        bus.queryable("dataset/get", self.on_get)
 
-    def home(last_step: int) -> None:
-        """Bring the hand back to its grasp posture (u = 0) before letting go: hold keeps whatever
-        was applied last, and the search's last random command may be ~20 mm looser than the grasp
-        (on a real hand that can drop the tool). At the rate limit, one step at a time."""
-        du = cfg.hand_io.max_du_per_step
-        budget = int(np.ceil(max(abs(cfg.limits.u_min), abs(cfg.limits.u_max)) / du)) + 5
-        quiet_since = time.monotonic()
-        while budget > 0 and not stop.is_set():
-            try:
-                st: HandState = states.get(timeout=0.2)
-            except queue.Empty:
-                if time.monotonic() - quiet_since > 10.0:
-                    raise BusError("no hand state for 10 s while returning to the grasp posture: is hand_io running?") from None
-                continue
-            quiet_since = time.monotonic()
-            if st.mode != "search" or st.step <= last_step:
-                continue
-            last_step = st.step
-            u = np.asarray(st.u_applied, dtype=np.float64)
-            if not np.any(u):
-                return
-            budget -= 1
-            bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=(u - np.clip(u, -du, du)).tolist()))
-        log.warning("the hand did not reach u = 0 before hold")
+    def close(self) -> None:
+        self.stop.set()
+        if self.thread is not None:
+            self.thread.join(timeout=5.0)  # the recording's last rows go to disk before the process ends
 
-    def job(req: CollectRequest, dataset_id: str) -> None:
-        try:
-            search_cfg = cfg.search.model_copy(update={"mode": req.mode, "seed": req.seed})
-            search = RandomSearch(search_cfg, cfg.limits, cfg.hand.n_muscles)
-            writer = DatasetWriter(root, dataset_id, {
-                "tool": req.tool, "mode": req.mode, "seed": req.seed, "rate_hz": cfg.control.rate_hz, "steps": req.steps,
-                "hand_id": cfg.bus.hand_id, "started_unix_s": time.time(),
-            }, resume=req.resume)
-            jobs["writer"] = writer
-            while not states.empty():
-                states.get_nowait()
-            bus.query("hand/control", ControlRequest(op="set_mode", mode="search", controller=CONTROLLER))
-            last_step = -1
-            quiet_since = time.monotonic()
-            while writer.rows < req.steps and not stop.is_set():
-                try:
-                    # short waits: a shutdown must reach the flush below at once, not after 10 s
-                    st: HandState = states.get(timeout=0.2)
-                except queue.Empty:
-                    if time.monotonic() - quiet_since > 10.0:
-                        raise BusError("no hand state for 10 s: is hand_io running?") from None
-                    continue
-                quiet_since = time.monotonic()
-                if st.mode != "search" or st.step <= last_step:
-                    continue
-                last_step = st.step
-                writer.add(st.step, st.hand_time_s, st.s, st.i, st.u_applied)
-                bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
-                if writer.rows % 10 == 0 or writer.rows == req.steps:
-                    bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))
-            if stop.is_set() and writer.rows < req.steps:
-                # shutting down mid-recording: the rows so far go to disk, but it is not complete
-                # (no `done`): `collect --resume` goes on with it
-                writer.flush()
-                log.info("interrupted: %d of %d steps of %s on disk", writer.rows, req.steps, dataset_id)
-                bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True,
-                                                         error="interrupted (service stopping); resume it with resume=true"))
-                return
-            writer.close()
-            home(last_step)
-            bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
-            bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id))
-            log.info("recorded %d steps into %s", writer.rows, dataset_id)
-        except Exception as err:
-            log.exception("collection %s failed", dataset_id)
-            bus.publish("collect/progress", Progress(job=dataset_id, done=0, total=req.steps, finished=True, error=str(err)))
-        finally:
-            busy.release()
+    # --- bus callbacks --------------------------------------------------------------------------------
+    def on_state(self, st: HandState) -> None:
+        if self.busy.locked():
+            self.states.put(st)
 
-    def on_collect(req: CollectRequest) -> CollectReply:
+    def on_collect(self, req: CollectRequest) -> CollectReply:
+        root = self.root
         dataset_id = req.dataset_id or f"ds-{time.strftime('%Y%m%d-%H%M%S')}-{req.mode}-{req.seed}"
         if req.resume:
             if not (root / dataset_id / "meta.json").exists():
@@ -121,34 +63,102 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 return CollectReply(ok=False, error=f"dataset {dataset_id!r} is complete; nothing to resume", dataset_id=dataset_id)
         elif (root / dataset_id).exists():
             return CollectReply(ok=False, error=f"dataset {dataset_id!r} exists already", dataset_id=dataset_id)
-        if not busy.acquire(blocking=False):
+        if not self.busy.acquire(blocking=False):
             return CollectReply(ok=False, error="a recording is already running")
-        th = threading.Thread(target=job, args=(req, dataset_id), name="collect", daemon=True)
-        jobs["thread"] = th
-        th.start()
+        self.thread = threading.Thread(target=self.job, args=(req, dataset_id), name="collect", daemon=True)
+        self.thread.start()
         return CollectReply(ok=True, dataset_id=dataset_id)
 
-    def on_list(_: DatasetQuery) -> DatasetReply:
-        return DatasetReply(ok=True, ids=list_datasets(root))
+    def on_list(self, _: DatasetQuery) -> DatasetReply:
+        return DatasetReply(ok=True, ids=list_datasets(self.root))
 
-    def on_get(q: DatasetQuery) -> DatasetReply:
+    def on_get(self, q: DatasetQuery) -> DatasetReply:
         try:
-            data, rows = dataset_bytes(root, q.dataset_id)
+            data, rows = dataset_bytes(self.root, q.dataset_id)
         except DatasetError as err:
             return DatasetReply(ok=False, error=str(err))
         return DatasetReply(ok=True, ids=[q.dataset_id], rows=rows, parquet=data)
 
-    bus.subscribe("hand/state", on_state)
-    bus.queryable("collect", on_collect)
-    bus.queryable("dataset/list", on_list)
-    bus.queryable("dataset/get", on_get)
-    def close() -> None:
-        stop.set()
-        th = jobs.get("thread")
-        if th is not None:
-            th.join(timeout=5.0)  # the recording's last rows go to disk before the process ends
+    # --- the recording ---------------------------------------------------------------------------------
+    def next_state(self, last_step: int, what: str) -> HandState | None:
+        """The next search-mode state after ``last_step``; None when stopping. Short waits: a
+        shutdown must reach the flush at once, not after 10 s."""
+        quiet_since = time.monotonic()
+        while not self.stop.is_set():
+            try:
+                st = self.states.get(timeout=0.2)
+            except queue.Empty:
+                if time.monotonic() - quiet_since > 10.0:
+                    raise BusError(f"no hand state for 10 s{what}: is hand_io running?") from None
+                continue
+            quiet_since = time.monotonic()
+            if st.mode == "search" and st.step > last_step:
+                return st
+        return None
 
-    return close
+    def home(self, last_step: int) -> None:
+        """Bring the hand back to its grasp posture (u = 0) before letting go: hold keeps whatever
+        was applied last, and the search's last random command may be ~20 mm looser than the grasp
+        (on a real hand that can drop the tool). At the rate limit, one step at a time."""
+        cfg = self.cfg
+        du = cfg.hand_io.max_du_per_step
+        budget = int(np.ceil(max(abs(cfg.limits.u_min), abs(cfg.limits.u_max)) / du)) + 5
+        while budget > 0:
+            st = self.next_state(last_step, " while returning to the grasp posture")
+            if st is None:
+                return
+            last_step = st.step
+            u = np.asarray(st.u_applied, dtype=np.float64)
+            if not np.any(u):
+                return
+            budget -= 1
+            self.bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=(u - np.clip(u, -du, du)).tolist()))
+        log.warning("the hand did not reach u = 0 before hold")
+
+    def job(self, req: CollectRequest, dataset_id: str) -> None:
+        bus, cfg = self.bus, self.cfg
+        try:
+            search_cfg = cfg.search.model_copy(update={"mode": req.mode, "seed": req.seed})
+            search = RandomSearch(search_cfg, cfg.limits, cfg.hand.n_muscles)
+            writer = DatasetWriter(self.root, dataset_id, {
+                "tool": req.tool, "mode": req.mode, "seed": req.seed, "rate_hz": cfg.control.rate_hz, "steps": req.steps,
+                "hand_id": cfg.bus.hand_id, "started_unix_s": time.time(),
+            }, resume=req.resume)
+            while not self.states.empty():
+                self.states.get_nowait()
+            bus.query("hand/control", ControlRequest(op="set_mode", mode="search", controller=CONTROLLER))
+            last_step = -1
+            while writer.rows < req.steps:
+                st = self.next_state(last_step, "")
+                if st is None:
+                    break
+                last_step = st.step
+                writer.add(st.step, st.hand_time_s, st.s, st.i, st.u_applied)
+                bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
+                if writer.rows % 10 == 0 or writer.rows == req.steps:
+                    bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))
+            if self.stop.is_set() and writer.rows < req.steps:
+                # shutting down mid-recording: the rows so far go to disk, but it is not complete
+                # (no `done`): `collect --resume` goes on with it
+                writer.flush()
+                log.info("interrupted: %d of %d steps of %s on disk", writer.rows, req.steps, dataset_id)
+                bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True,
+                                                         error="interrupted (service stopping); resume it with resume=true"))
+                return
+            writer.close()
+            self.home(last_step)
+            bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
+            bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id))
+            log.info("recorded %d steps into %s", writer.rows, dataset_id)
+        except Exception as err:
+            log.exception("collection %s failed", dataset_id)
+            bus.publish("collect/progress", Progress(job=dataset_id, done=0, total=req.steps, finished=True, error=str(err)))
+        finally:
+            self.busy.release()
+
+
+def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    return SearchCollectorNode(bus, cfg, stop).close
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.devices import torch_device
 from grasp_stabilizer.shared.dataset import Episode
 
 
@@ -139,13 +140,8 @@ class TrainResult:
 
 
 def resolve_device(name: str) -> str:
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"device {name!r} requested but CUDA is not available")
-    return name
+    """The torch device training runs on (``train.device``; ``auto`` as everywhere: CUDA if there, else CPU)."""
+    return torch_device(name)
 
 
 ProgressFn = Callable[[int, int, float, float], None]

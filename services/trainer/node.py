@@ -14,35 +14,48 @@ from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import Monitor
 from grasp_stabilizer.shared.msgs import DatasetQuery, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest
-from grasp_stabilizer.shared.dataset import DatasetError, episodes_from_parquet
+from grasp_stabilizer.shared.dataset import DatasetError, Episode, episodes_from_parquet
 from grasp_stabilizer.services.trainer.core import TrainingDataError, make_windows, train_model
 
 log = logging.getLogger("grasp.trainer")
 
 
-def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
-    mon = Monitor(cfg.monitor, "trainer")
-    models = Path(cfg.data_dir) / "models"
-    models.mkdir(parents=True, exist_ok=True)
-    busy = threading.Lock()
+class TrainerNode:
+    """The trainer's wiring: ``train`` starts one run at a time on a worker thread (datasets fetched
+    from the collector first, so that bad data is refused in the reply); ``model/get`` serves the
+    versioned artifacts; each new model is announced."""
 
-    def newest() -> Path | None:
-        files = sorted(models.glob("*.safetensors"), key=lambda p: p.stat().st_mtime_ns)
+    def __init__(self, bus: ZenohBus, cfg: Config, stop: threading.Event):
+        self.bus, self.cfg, self.stop = bus, cfg, stop
+        self.mon = Monitor(cfg.monitor, "trainer")
+        self.models = Path(cfg.data_dir) / "models"
+        self.models.mkdir(parents=True, exist_ok=True)
+        self.busy = threading.Lock()  # held while a run trains
+        bus.queryable("train", self.on_train)
+        bus.queryable("model/get", self.on_model)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.mon.close()
+
+    def newest(self) -> Path | None:
+        files = sorted(self.models.glob("*.safetensors"), key=lambda p: p.stat().st_mtime_ns)
         return files[-1] if files else None
 
-    def fetch(ids: list[str]):  # type: ignore[no-untyped-def]
-        episodes = []
+    def fetch(self, ids: list[str]) -> list[Episode]:
+        episodes: list[Episode] = []
         for ds in ids:
-            rep = bus.query("dataset/get", DatasetQuery(dataset_id=ds), timeout_s=30.0)
+            rep = self.bus.query("dataset/get", DatasetQuery(dataset_id=ds), timeout_s=30.0)
             if not rep.ok:
                 raise DatasetError(rep.error)
             episodes.extend(episodes_from_parquet(rep.parquet))
         return episodes
 
-    def run(req: TrainRequest, run_id: str, episodes: list, tcfg: Config) -> None:  # type: ignore[type-arg]
+    def run(self, req: TrainRequest, run_id: str, episodes: list[Episode], tcfg: Config) -> None:
         from grasp_stabilizer.shared.predictive_model import ModelHeader
         from grasp_stabilizer.shared.torch_model import save_model
 
+        bus, mon = self.bus, self.mon
         try:
             def progress(epoch: int, epochs: int, tr: float, te: float) -> None:
                 bus.publish("train/progress", Progress(job=run_id, done=epoch, total=epochs, train_loss=tr, test_loss=te))
@@ -52,7 +65,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
                 tcfg, data_id=",".join(req.dataset_ids), version=run_id, train_loss=res.train_loss[-1], test_loss=res.test_loss[-1],
                 hold_test_loss=res.hold_test_loss, train_curve=list(res.train_loss), test_curve=list(res.test_loss),
             )
-            save_model(models / f"{run_id}.safetensors", res.model, header)  # type: ignore[arg-type]
+            save_model(self.models / f"{run_id}.safetensors", res.model, header)  # type: ignore[arg-type]
             log.info("model %s: test L_origin %.4f (no change: %.4f), %.1f s on %s", run_id, res.test_loss[-1], res.hold_test_loss, res.seconds, res.device)
             if mon.enabled:
                 epochs = list(range(1, len(res.train_loss) + 1))
@@ -72,36 +85,32 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
             log.exception("training %s failed", run_id)
             bus.publish("train/progress", Progress(job=run_id, done=0, total=tcfg.train.epochs, finished=True, error=str(err)))
         finally:
-            busy.release()
+            self.busy.release()
 
-    def on_train(req: TrainRequest) -> TrainReply:
+    def on_train(self, req: TrainRequest) -> TrainReply:
+        cfg = self.cfg
         train_over = {k: v for k, v in (("seed", req.seed), ("epochs", req.epochs)) if v is not None}
         tcfg = cfg.model_copy(update={"train": cfg.train.model_copy(update=train_over)})
         try:
-            episodes = fetch(req.dataset_ids)
+            episodes = self.fetch(req.dataset_ids)
             make_windows(episodes, tcfg)  # refuse data too short for one window before starting
         except (DatasetError, TrainingDataError) as err:
             return TrainReply(ok=False, error=str(err))
-        if not busy.acquire(blocking=False):
+        if not self.busy.acquire(blocking=False):
             return TrainReply(ok=False, error="a training run is already in progress")
         run_id = f"m-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}"
-        threading.Thread(target=run, args=(req, run_id, episodes, tcfg), name="train", daemon=True).start()
+        threading.Thread(target=self.run, args=(req, run_id, episodes, tcfg), name="train", daemon=True).start()
         return TrainReply(ok=True, run_id=run_id)
 
-    def on_model(q: ModelQuery) -> ModelReply:
-        path = newest() if q.version == "latest" else models / f"{q.version}.safetensors"
+    def on_model(self, q: ModelQuery) -> ModelReply:
+        path = self.newest() if q.version == "latest" else self.models / f"{q.version}.safetensors"
         if path is None or not path.exists() or "/" in q.version:
             return ModelReply(ok=False, error=f"no model {q.version!r}")
         return ModelReply(ok=True, version=path.stem, artifact=path.read_bytes())
 
-    bus.queryable("train", on_train)
-    bus.queryable("model/get", on_model)
 
-    def close() -> None:
-        stop.set()
-        mon.close()
-
-    return close
+def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    return TrainerNode(bus, cfg, stop).close
 
 
 def main(argv: list[str] | None = None) -> None:

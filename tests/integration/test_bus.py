@@ -137,13 +137,14 @@ def test_liveliness_token_appears_and_disappears_with_its_service(bus_pair, tmp_
     proc = subprocess.Popen(
         [sys.executable, "-m", "grasp_stabilizer.services.search_collector", "--set", f'bus.connect=["{ep}"]', "--set", f'bus.hand_id="{hand}"',
          "--set", f'data_dir="{tmp_path}"'],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+        # to a file: a pipe nobody reads fills up and blocks the service's writes (and its shutdown)
+        stdout=open(tmp_path / "collector.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
     )
     try:
         assert up.wait(30), "token never appeared"
         assert "search_collector" in a.alive()
         os.killpg(proc.pid, signal.SIGINT)
-        assert down.wait(30), "token never went away"
+        assert down.wait(30), "token never went away; its log: " + (tmp_path / "collector.log").read_text()[-2000:]
         assert proc.wait(timeout=15) == 0
     finally:
         if proc.poll() is None:
