@@ -20,6 +20,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from grasp_stabilizer.shared.evaluation import mark_key, marks_within, trial_steps
 from grasp_stabilizer.shared import controllers as _controllers
 from grasp_stabilizer.shared.bus import BusError
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config
@@ -298,17 +299,17 @@ def stabilize(
     client = _client(config, set_)
     try:
         rate = client.cfg.control.rate_hz
-        steps = round(seconds * rate) + 1
-        marks_s = [m for m in (0, 30, 60) if m <= seconds]
+        steps = trial_steps(seconds, rate)
+        marks_s = marks_within(seconds)
         if client.has_simulator():
             tr = client.trial(steps, "optimizer", seed=seed)
-            marks = {f"l_eval_ma_{m}s": tr.l_eval_ma_at(m, rate) for m in marks_s}
+            marks = {mark_key(m): tr.l_eval_ma_at(m, rate) for m in marks_s}
             typer.echo(json.dumps({"hand": "simulated", **marks, **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")},
                                    "model_versions": sorted(tr.model_versions)}, indent=2))
         else:
             console.print(f"no simulator on the bus: stabilizing the hand as it is for {seconds:g} s (capturing s_keep first)")
             ht = client.hand_trial(steps)
-            marks = {f"l_eval_ma_{m}s": ht.l_eval_ma_at(m, rate) for m in marks_s}
+            marks = {mark_key(m): ht.l_eval_ma_at(m, rate) for m in marks_s}
             typer.echo(json.dumps({"hand": "real", **marks, "mean_tension_n": float(ht.tension_n.mean()),
                                    "peak_tension_n": float(ht.tension_n.max()), "steps": len(ht.steps),
                                    "counters": {k: v for k, v in ht.counters.items() if v},

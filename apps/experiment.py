@@ -35,7 +35,7 @@ from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.losses import moving_average
-from grasp_stabilizer.apps.pipeline import EVAL_MARKS_S
+from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key, trial_steps
 
 #: Every condition, from the controller registry (a controller may give several, e.g. the stabilizer
 #: over a model from Variable or from Constant Search); plug-ins' conditions are added when loaded.
@@ -204,7 +204,7 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
 
     row: dict[str, Any] = {"seed": seed}
     for s in EVAL_MARKS_S:
-        row[f"l_eval_ma_{int(s)}s"] = l_eval_ma_at(l_eval, s, rate_hz) if s <= seconds + 1e-9 else None
+        row[mark_key(s)] = l_eval_ma_at(l_eval, s, rate_hz) if s <= seconds + 1e-9 else None
     row["tool_slide_mm"] = float(truth["tool_slide_mm"])
     row["tool_rot_deg"] = float(truth["tool_rot_deg"])
     row["released_at_s"] = truth.get("released_at_s")
@@ -217,7 +217,7 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
 
 
 def failed_row(seed: int, error: str) -> dict[str, Any]:
-    row: dict[str, Any] = {"seed": seed, **{f"l_eval_ma_{int(s)}s": None for s in EVAL_MARKS_S}}
+    row: dict[str, Any] = {"seed": seed, **{mark_key(s): None for s in EVAL_MARKS_S}}
     row.update(tool_slide_mm=None, tool_rot_deg=None, released_at_s=None, smoothness=None, opt_median_ms=None,
                opt_p99_ms=None, error=error)
     return row
@@ -231,7 +231,7 @@ def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float) -> di
         ok = [r for r in rows if r["error"] is None]
         s: dict[str, Any] = {"trials": len(rows), "failed": len(rows) - len(ok),
                              "held_full": sum(1 for r in ok if r["released_at_s"] is None)}
-        for k in [f"l_eval_ma_{int(m)}s" for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "opt_median_ms", "opt_p99_ms"]:
+        for k in [mark_key(m) for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "opt_median_ms", "opt_p99_ms"]:
             vals = [r[k] for r in ok if r[k] is not None]
             s[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
         s["released_at_s"] = [r["released_at_s"] for r in ok if r["released_at_s"] is not None]
@@ -322,7 +322,7 @@ class Harness:
                     raise TrialFailed(f"no {which} model: {entry}")
                 version = entry["model_version"]
             self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31)
-            steps = round(run.seconds * rate) + 1
+            steps = trial_steps(run.seconds, rate)
             tr = self.client.trial(steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool)
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
@@ -361,7 +361,7 @@ class Harness:
                     last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
                     rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
                     self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
-                             f"{row[f'l_eval_ma_{int(last)}s']:6.3f}  slide {row['tool_slide_mm']:7.2f} mm{rel}  "
+                             f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm{rel}  "
                              f"({time.perf_counter() - t1:.1f} s)")
         models_out = {m: ({"error": str(e)} if isinstance(e, Exception) else
                           {k: e[k] for k in ("model_version", "datasets", "search_s", "train_s")} | {"final_test_loss": e["test_loss"][-1] if e["test_loss"] else None})

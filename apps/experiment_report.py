@@ -11,9 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key
 from grasp_stabilizer.shared import controllers
 
-MARKS = (0, 30, 60)
+MARKS = tuple(int(m) for m in EVAL_MARKS_S)  # the marks, as the tables print them
 
 
 def _plt():  # type: ignore[no-untyped-def]
@@ -79,8 +80,8 @@ def plot_bars(res: dict[str, Any], title: str, path: Path) -> Path:
     w = 0.8 / max(1, len(conds))
     for k, cond in enumerate(conds):
         sm = res["summary"][cond]
-        means = [sm[f"l_eval_ma_{m}s"]["mean"] if sm[f"l_eval_ma_{m}s"] else np.nan for m in marks]
-        sds = [sm[f"l_eval_ma_{m}s"]["std"] if sm[f"l_eval_ma_{m}s"] else 0.0 for m in marks]
+        means = [sm[mark_key(m)]["mean"] if sm[mark_key(m)] else np.nan for m in marks]
+        sds = [sm[mark_key(m)]["std"] if sm[mark_key(m)] else 0.0 for m in marks]
         x = np.arange(len(marks)) + (k - (len(conds) - 1) / 2) * w
         ax.bar(x, means, w, yerr=sds, capsize=3, color=controllers.colour(cond), label=cond)
     ax.set_xticks(np.arange(len(marks)), [f"{m} s" for m in marks])
@@ -224,7 +225,7 @@ def condition_table(res: dict[str, Any]) -> list[str]:
         ok = sm["trials"] - sm["failed"]
         kept = f"{sm['held_full']}/{ok}" + (f" ({sm['failed']} failed)" if sm["failed"] else "")
         opt = "-" if sm["opt_median_ms"] is None else f"{sm['opt_median_ms']['mean']:.2f} / {sm['opt_p99_ms']['mean']:.2f}"
-        cells = [f"`{cond}`", *[_ms(sm[f"l_eval_ma_{m}s"], ".3f" if m == 0 else ".2f") for m in marks], _ms(sm["tool_slide_mm"], ".1f"),
+        cells = [f"`{cond}`", *[_ms(sm[mark_key(m)], ".3f" if m == 0 else ".2f") for m in marks], _ms(sm["tool_slide_mm"], ".1f"),
                  _ms(sm["tool_rot_deg"], ".1f"), kept, _ms(sm["smoothness"], ".3f"), opt]
         lines.append("| " + " | ".join(cells) + " |")
     return lines

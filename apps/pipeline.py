@@ -20,6 +20,9 @@ from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.dataset import Episode
 from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
 from grasp_stabilizer.shared.driver import SimulatedHand
+from grasp_stabilizer.shared.evaluation import (  # noqa: F401 - EVAL_MARKS_S is re-exported for the apps
+    EVAL_MARKS_S, KEEP_S, TrialSummary, keep_steps, mark_key, marks_within, one_step_delay, s_keep_of, trial_steps,
+)
 from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.services.search_collector.core import RandomSearch
 
@@ -67,17 +70,14 @@ def collect_search(
         hand.connect()
         l0 = hand.grasp_posture_m()
         search.u = np.zeros(cfg.hand.n_muscles)  # every episode starts at the feedforward posture
-        u_cur = np.zeros(cfg.hand.n_muscles)
         s_rows, i_rows, u_rows = [], [], []
         try:
-            for _ in range(n):
-                raw = hand.read()
+            loop = one_step_delay(hand.read, lambda u, l0=l0, hand=hand: hand.write(target_length_m(u, l0)), n,
+                                  lambda raw, u: search.next(), np.zeros(cfg.hand.n_muscles))
+            for raw, u_cur in loop:
                 s_rows.append(contact_state(raw))
                 i_rows.append(control_state(raw))
                 u_rows.append(u_cur)
-                u_next = search.next()
-                hand.write(target_length_m(u_cur, l0))
-                u_cur = u_next
                 done += 1
                 if on_step:
                     on_step(done)
@@ -101,48 +101,52 @@ class TrialResult:
     tool_rot_deg: float
     released_at_s: float | None = None
     step_ms: list[float] = field(default_factory=list)
+    loop_s: float = 0.0  # wall time of the task's steps (not the grasp): for the real-time factor
 
     def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
         return l_eval_ma_at(self.l_eval, seconds, rate_hz)
 
 
-def capture_s_keep(hand: SimulatedHand, cfg: Config, seconds: float = 1.0) -> NDArray[np.float64]:
+def capture_s_keep(hand: SimulatedHand, cfg: Config, seconds: float = KEEP_S) -> NDArray[np.float64]:
     """``s_keep``: the contact state right after the feedforward grasp, averaged over ``seconds``
-    of holding ``l_target_0`` (choice: one reading would carry its sensor noise into every L_eval)."""
+    of holding ``l_target_0`` (as hand-IO captures it on the bus)."""
     l0 = hand.grasp_posture_m()
     rows = []
-    for _ in range(max(1, round(seconds * cfg.control.rate_hz))):
+    for _ in range(keep_steps(seconds, cfg.control.rate_hz)):
         hand.write(l0)
         rows.append(contact_state(hand.read()))
-    return np.mean(rows, axis=0)
+    return s_keep_of(rows)
 
 
-def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Controller | None) -> TrialResult:
-    """Grasp, capture ``s_keep``, run the task for ``seconds`` under ``controller`` (None: feedforward)."""
+def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Controller | None,
+              u_hold: NDArray[np.float64] | None = None) -> TrialResult:
+    """Grasp, capture ``s_keep``, run the task for ``seconds`` under ``controller`` (None: hold
+    ``u_hold``, the feedforward grasp u = 0 by default)."""
     hand.connect()
     l0 = hand.grasp_posture_m()
     s_keep = capture_s_keep(hand, cfg)
     hand.start_task()
-    n = round(seconds * cfg.control.rate_hz) + 1
-    u_cur = np.zeros(cfg.hand.n_muscles)
     le, us, ms = [], [], []
+
+    def choose(raw: Any, u_cur: NDArray[np.float64]) -> NDArray[np.float64]:
+        if controller is None:
+            return u_cur
+        t0 = time.perf_counter()
+        u_next = controller(contact_state(raw), control_state(raw), s_keep, u_cur)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        return u_next
+
+    u0 = np.zeros(cfg.hand.n_muscles) if u_hold is None else np.asarray(u_hold, dtype=np.float64)
+    t_loop = time.perf_counter()
     try:
-        for _ in range(n):
-            raw = hand.read()
-            s_t, i_t = contact_state(raw), control_state(raw)
-            le.append(l_eval(s_t, s_keep, cfg.stabilizer.c_loss))
+        for raw, u_cur in one_step_delay(hand.read, lambda u: hand.write(target_length_m(u, l0)),
+                                         trial_steps(seconds, cfg.control.rate_hz), choose, u0):
+            le.append(l_eval(contact_state(raw), s_keep, cfg.stabilizer.c_loss))
             us.append(u_cur)
-            if controller is None:
-                u_next = u_cur
-            else:
-                t0 = time.perf_counter()
-                u_next = controller(s_t, i_t, s_keep, u_cur)
-                ms.append((time.perf_counter() - t0) * 1e3)
-            hand.write(target_length_m(u_cur, l0))
-            u_cur = u_next
+        loop_s = time.perf_counter() - t_loop
     finally:
         hand.close()
-    return TrialResult(np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms)
+    return TrialResult(np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms, loop_s)
 
 
 def stabilizer_controller(stab: Any) -> Controller:
@@ -154,7 +158,6 @@ def stabilizer_controller(stab: Any) -> Controller:
     return control
 
 
-EVAL_MARKS_S = (0.0, 30.0, 60.0)  # the paper reports the 2 s average of L_eval 0, 30 and 60 s in
 
 
 def log_conditions(table: dict[str, dict[str, Any]], marks: list[float], log: Callable[[str], None]) -> None:
@@ -162,7 +165,7 @@ def log_conditions(table: dict[str, dict[str, Any]], marks: list[float], log: Ca
     with_opt = any("opt_median_ms" in row for row in table.values())
     log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg" + ("  opt_ms" if with_opt else ""))
     for name, row in table.items():
-        vals = "  ".join(f"{row[f'l_eval_ma_{int(s)}s']:10.3f}" for s in marks)
+        vals = "  ".join(f"{row[mark_key(s)]:10.3f}" for s in marks)
         opt = row.get("opt_median_ms")
         tail = ("  -" if opt is None else f"  {opt:.2f}") if with_opt else ""
         log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}{tail}")
@@ -202,15 +205,11 @@ def run_pipeline(
     stab = GraspStabilizer(net, cfg, rng=seed)
     trials["stabilizer"] = run_trial(cfg, plant_factory(10_000 + seed, True), eval_seconds, stabilizer_controller(stab))
     rate = cfg.control.rate_hz
-    marks = [s for s in EVAL_MARKS_S if s <= eval_seconds]
+    marks = list(marks_within(eval_seconds))
     table = {
-        name: {
-            **{f"l_eval_ma_{int(s)}s": tr.l_eval_ma_at(s, rate) for s in marks},
-            "tool_slide_mm": tr.tool_slide_mm,
-            "tool_rot_deg": tr.tool_rot_deg,
-            "released_at_s": tr.released_at_s,
-            "opt_median_ms": float(np.median(tr.step_ms)) if tr.step_ms else None,
-        }
+        name: TrialSummary.of(tr.l_eval, eval_seconds, rate, tool_slide_mm=tr.tool_slide_mm, tool_rot_deg=tr.tool_rot_deg,
+                              released_at_s=tr.released_at_s,
+                              extra={"opt_median_ms": float(np.median(tr.step_ms)) if tr.step_ms else None}).row(eval_seconds)
         for name, tr in trials.items()
     }
     log_conditions(table, marks, log)

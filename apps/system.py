@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, trial_steps
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config, build_config
 from grasp_stabilizer.shared.keys import SERVICES
@@ -316,7 +317,7 @@ class SystemClient:
         task motion and ground truth there; a real hand has none of them."""
         return "sim_hand" in self.bus.alive()
 
-    def hand_trial(self, steps: int, controller: str = "optimizer", keep_s: float = 1.0, stall_s: float = 20.0) -> HandTrialFigures:
+    def hand_trial(self, steps: int, controller: str = "optimizer", keep_s: float = KEEP_S, stall_s: float = 20.0) -> HandTrialFigures:
         """Stabilize a real hand (no simulator): hold, capture ``s_keep`` from the grasp as it is,
         hand control to ``controller`` for ``steps`` states, hold again. The operator starts the
         tool use; figures come from the hand state alone (L_eval, tensions, hand-IO's counters)."""
@@ -368,7 +369,7 @@ class SystemClient:
         needs = ("sim_hand", "hand_io") + (("optimizer",) if controller == "optimizer" else ())
         self.control(op="set_mode", mode="hold")
         self.reset(seed=seed, task=task, tool=tool)
-        keep = self.control(op="capture_keep", keep_s=1.0)
+        keep = self.control(op="capture_keep", keep_s=KEEP_S)
         s_keep = np.array(keep.s_keep)
         rows: list[HandState] = []
         cmds: list[Command] = []
@@ -489,7 +490,7 @@ def run_demo(
     ``record``: write the run's Rerun recording there (every service's part, merged at the end);
     ``viewer``: also stream it live to a Rerun viewer at that URL.
     """
-    from grasp_stabilizer.apps.pipeline import EVAL_MARKS_S, log_conditions
+    from grasp_stabilizer.apps.pipeline import log_conditions
     from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 
     base = dict(base)
@@ -511,7 +512,7 @@ def run_demo(
             version = client.train(ids, epochs=epochs, on_progress=(lambda p: on_progress("train", p)) if on_progress else None)
             client.wait_model(version)
             log(f"train: model {version} in use by the optimizer ({time.perf_counter() - t0:.1f} s)")
-            steps = round(trial_seconds * cfg.control.rate_hz) + 1
+            steps = trial_steps(trial_seconds, cfg.control.rate_hz)
             trials = {
                 "none": client.trial(steps, "feedforward", seed=10_000 + seed),
                 "stabilizer": client.trial(steps, "optimizer", seed=10_000 + seed),
@@ -519,10 +520,10 @@ def run_demo(
         finally:
             client.close()
     rate = cfg.control.rate_hz
-    marks = [s for s in EVAL_MARKS_S if s <= trial_seconds]
+    marks = list(marks_within(trial_seconds))
     table = {
         name: {
-            **{f"l_eval_ma_{int(s)}s": tr.l_eval_ma_at(s, rate) for s in marks},
+            **{mark_key(s): tr.l_eval_ma_at(s, rate) for s in marks},
             "tool_slide_mm": tr.truth["tool_slide_mm"],
             "tool_rot_deg": tr.truth["tool_rot_deg"],
             "released_at_s": tr.truth["released_at_s"],

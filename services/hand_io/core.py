@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.evaluation import keep_steps, s_keep_of
 from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, DriverInfo, HandState, Mode, RawSensorsMsg
 from grasp_stabilizer.shared.sensing import RawSensors, contact_state, control_state, target_length_m
 
@@ -118,7 +119,7 @@ class HandIOCore:
         if self._keep_target:
             self._keep_rows.append(s)
             if len(self._keep_rows) >= self._keep_target:
-                self.s_keep = np.mean(self._keep_rows, axis=0)
+                self.s_keep = s_keep_of(self._keep_rows)
                 self.keep_id += 1
                 self._keep_rows, self._keep_target = [], 0
         return HandState(
@@ -204,7 +205,7 @@ class HandIOCore:
             self.watchdog_active = False
         elif req.op == "capture_keep":
             self._keep_rows = []
-            self._keep_target = max(1, round(req.keep_s * self.cfg.control.rate_hz))
+            self._keep_target = keep_steps(req.keep_s, self.cfg.control.rate_hz)
         return self.reply(True)
 
     @property

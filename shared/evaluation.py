@@ -1,0 +1,86 @@
+"""How a trial is measured, once for everyone: the marks, the trial length in steps, the figure
+names, ``s_keep``, the summary of a trial, and the one-step-delay loop of an in-process trial.
+
+The JSON the experiments and the demo write keeps its names (``l_eval_ma_0s``, ...): they are
+made here, by :func:`mark_key`, from :data:`EVAL_MARKS_S`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+import numpy as np
+from numpy.typing import NDArray
+
+from grasp_stabilizer.shared.losses import l_eval_ma_at
+
+#: The paper reports the 2 s moving average of L_eval 0, 30 and 60 s into a trial.
+EVAL_MARKS_S: tuple[float, ...] = (0.0, 30.0, 60.0)
+#: How long s_keep is averaged over after the grasp (choice: one reading would carry its noise into every L_eval).
+KEEP_S = 1.0
+
+
+def trial_steps(seconds: float, rate_hz: float) -> int:
+    """The states a trial of ``seconds`` sees: both ends included (0 s and ``seconds``)."""
+    return round(seconds * rate_hz) + 1
+
+
+def keep_steps(keep_s: float, rate_hz: float) -> int:
+    """Readings averaged into ``s_keep`` over ``keep_s``."""
+    return max(1, round(keep_s * rate_hz))
+
+
+def mark_key(seconds: float) -> str:
+    """The figure's name at a mark: ``l_eval_ma_30s``."""
+    return f"l_eval_ma_{int(seconds)}s"
+
+
+def marks_within(seconds: float) -> tuple[float, ...]:
+    """The marks a trial of ``seconds`` reaches."""
+    return tuple(m for m in EVAL_MARKS_S if m <= seconds + 1e-9)
+
+
+def l_eval_marks(l_eval: Any, seconds: float, rate_hz: float) -> dict[str, float | None]:
+    """Every mark's figure (None for a mark past the trial's end)."""
+    return {mark_key(m): (l_eval_ma_at(l_eval, m, rate_hz) if m <= seconds + 1e-9 else None) for m in EVAL_MARKS_S}
+
+
+def s_keep_of(contact_states: Any) -> NDArray[np.float64]:
+    """``s_keep``: the mean of the contact states captured after the grasp."""
+    return np.mean(np.asarray(contact_states, dtype=np.float64), axis=0)
+
+
+@dataclass
+class TrialSummary:
+    """A trial's figures, as the tables and the JSON name them."""
+
+    l_eval: dict[str, float | None]  # mark_key -> 2 s average of L_eval
+    tool_slide_mm: float | None = None
+    tool_rot_deg: float | None = None
+    released_at_s: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, l_eval: Any, seconds: float, rate_hz: float, **kw: Any) -> "TrialSummary":
+        return cls(l_eval_marks(l_eval, seconds, rate_hz), **kw)
+
+    def row(self, seconds: float | None = None) -> dict[str, Any]:
+        """The flat row; with ``seconds``, only the marks that trial reaches."""
+        marks = {k: v for k, v in self.l_eval.items() if seconds is None or k in {mark_key(m) for m in marks_within(seconds)}}
+        return {**marks, "tool_slide_mm": self.tool_slide_mm, "tool_rot_deg": self.tool_rot_deg, "released_at_s": self.released_at_s, **self.extra}
+
+
+def one_step_delay(read: Callable[[], Any], write: Callable[[NDArray[np.float64]], None], steps: int,
+                   choose: Callable[[Any, NDArray[np.float64]], NDArray[np.float64]], u0: NDArray[np.float64]
+                   ) -> Iterator[tuple[Any, NDArray[np.float64]]]:
+    """The paper's loop, in one place: at step t the hand reports a reading; the command ``u_t``
+    in effect was chosen at t-1; ``choose(reading, u_t)`` picks ``u_{t+1}`` while ``u_t`` is
+    applied from t to t+1. Yields ``(reading_t, u_t)``."""
+    u_cur = np.asarray(u0, dtype=np.float64)
+    for _ in range(steps):
+        raw = read()
+        u_next = choose(raw, u_cur)
+        yield raw, u_cur
+        write(u_cur)
+        u_cur = u_next
