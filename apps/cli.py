@@ -70,8 +70,38 @@ def _config(path: Optional[Path], sets: list[str]) -> Config:
         raise typer.Exit(2) from None
 
 
-def _progress() -> Progress:
-    """A progress display on stderr, so that stdout stays clean for JSON."""
+class _LineProgress:
+    """Progress for a log that is not a terminal: one plain line when a job ends (no live bars,
+    which a log file would get all at the end, cut to its width)."""
+
+    def __init__(self) -> None:
+        self.console = console
+        self._tasks: dict[int, dict[str, Any]] = {}
+
+    def __enter__(self) -> "_LineProgress":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def add_task(self, description: str, total: float | None = None) -> int:
+        k = len(self._tasks)
+        self._tasks[k] = {"description": description, "total": total, "completed": 0, "t0": time.monotonic(), "done": False}
+        return k
+
+    def update(self, task: int, completed: float | None = None, total: float | None = None, description: str | None = None) -> None:
+        t = self._tasks[task]
+        t.update({k: v for k, v in (("completed", completed), ("total", total), ("description", description)) if v is not None})
+        if not t["done"] and t["total"] and t["completed"] >= t["total"]:
+            t["done"] = True
+            console.print(f"{t['description']}: {t['completed']:g}/{t['total']:g} in {time.monotonic() - t['t0']:.1f} s")
+
+
+def _progress() -> Any:
+    """A progress display on stderr, so that stdout stays clean for JSON: live bars on a terminal,
+    one line per finished job in a log."""
+    if not console.is_terminal:
+        return _LineProgress()
     return Progress(
         TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
         TimeElapsedColumn(), TimeRemainingColumn(), console=console,
