@@ -23,7 +23,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from grasp_stabilizer.shared.evaluation import mark_key, marks_within, trial_steps
 from grasp_stabilizer.shared import controllers as _controllers
 from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.config import Config, ConfigError, load_config
+from grasp_stabilizer.shared.config import Config, ConfigError, load_config, with_overrides
 
 app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
@@ -140,26 +140,6 @@ def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Pa
         console.print(f"wrote {json_path}")
 
 
-def _overrides(config: Optional[Path], sets: list[str]) -> dict[str, Any]:
-    """The user's overrides as a flat dict, passed on to every service process."""
-    out: dict[str, Any] = {}
-    if config is not None:
-        def flat(prefix: str, tree: dict[str, Any]) -> None:
-            for k, v in tree.items():
-                if isinstance(v, dict):
-                    flat(f"{prefix}{k}.", v)
-                else:
-                    out[f"{prefix}{k}"] = v
-        flat("", json.loads(Path(config).read_text()))
-    for item in sets:
-        k, _, v = item.partition("=")
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
-
-
 @app.command()
 def demo(
     config: Optional[Path] = ConfigOpt,
@@ -178,8 +158,9 @@ def demo(
     from grasp_stabilizer.apps.system import run_demo
 
     cfg = _config(config, set_)
-    base = _overrides(config, set_)
-    base.setdefault("data_dir", f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    if "data_dir" not in cfg.model_fields_set:  # a fresh folder per demo, unless one was asked for
+        cfg = with_overrides(cfg, {"data_dir": f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}"})
+    data_dir = Path(cfg.data_dir)
     with _progress() as progress:
         tasks: dict[str, Any] = {}
 
@@ -190,13 +171,13 @@ def demo(
             desc = f"{kind} {p.job}" + (f"  loss {p.train_loss:.4f} / test {p.test_loss:.4f}" if p.test_loss is not None else "")
             progress.update(tasks[key], completed=p.done, total=p.total, description=desc)
 
-        rec_path = None if no_record else (record or Path(base["data_dir"]) / "demo.rrd")
-        out = run_demo(cfg, base, seed=seed, trial_seconds=seconds, log=progress.console.print, on_progress=on_progress,
-                       log_dir=Path(base["data_dir"]) / "logs", topology=topology, record=rec_path, viewer=viewer)
+        rec_path = None if no_record else (record or data_dir / "demo.rrd")
+        out = run_demo(cfg, seed=seed, trial_seconds=seconds, log=progress.console.print, on_progress=on_progress,
+                       log_dir=data_dir / "logs", topology=topology, record=rec_path, viewer=viewer)
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(out, indent=2) + "\n")
-        console.print(f"wrote {json_path}; service logs in {Path(base['data_dir']) / 'logs'}")
+        console.print(f"wrote {json_path}; service logs in {data_dir / 'logs'}")
 
 
 @app.command()
@@ -215,14 +196,14 @@ def up(
     from grasp_stabilizer.shared.keys import SERVICES
     from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 
-    base = _overrides(config, set_)
+    cfg = _config(config, set_)
     names = tuple(only.split(",")) if only else SERVICES
     stop = threading.Event()
     _signal.signal(_signal.SIGINT, lambda *_: stop.set())
     _signal.signal(_signal.SIGTERM, lambda *_: stop.set())
-    with launch(base, services=names, topology=topology, log_dir=Path(base.get("data_dir", "runs/data")) / "logs",
+    with launch(cfg, services=names, topology=topology, log_dir=Path(cfg.data_dir) / "logs",
                 router_endpoint=router) as sysp:
-        client = SystemClient(client_config(sysp, base))
+        client = SystemClient(client_config(sysp))
         try:
             client.wait_up(names)
             console.print(f"up: {', '.join(names)} ({topology}); client endpoints {sysp.client_overrides}")
@@ -232,10 +213,10 @@ def up(
             client.close()
     if sysp.killed:
         console.print(f"[red]up: {', '.join(sysp.killed)} did not stop on SIGINT and were killed[/red]")
-    if base.get("monitor.sink") == "file" and base.get("monitor.path"):
+    if cfg.monitor.sink == "file" and cfg.monitor.path:
         from grasp_stabilizer.shared.monitor import merge_parts
 
-        console.print(f"up: recording {merge_parts(base['monitor.path'])}")
+        console.print(f"up: recording {merge_parts(cfg.monitor.path)}")
     console.print("up: stopped")
 
 
@@ -476,7 +457,6 @@ def experiment_cmd(
     from grasp_stabilizer.apps.experiment_report import write_plots, write_results_md
 
     cfg = _config(config, set_)
-    base = _overrides(config, set_)
     tool = {"mass_kg": tool_mass, "handle_radius_m": handle_radius, "handle_length_m": handle_length, "friction": friction,
             "grip_friction": grip_friction, "speed": speed}
     try:
@@ -493,7 +473,7 @@ def experiment_cmd(
         doc = doc or Path("docs/results.md")
     json_path = json_path or Path(f"runs/experiment-{name}{'-quick' if quick else ''}.json")
     command = "grasp-stabilizer experiment " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "experiment" else [name])
-    out = run_experiment(plan, cfg, base, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command)
+    out = run_experiment(plan, cfg, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(out, indent=1) + "\n")
     console.print(f"wrote {json_path} ({out['wall_s']:.0f} s)")

@@ -33,7 +33,7 @@ import numpy as np
 
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.losses import moving_average
 from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key, trial_steps
 
@@ -425,7 +425,6 @@ def machine() -> dict[str, Any]:
 def run_experiment(
     plan: Plan,
     cfg: Config,
-    base: dict[str, Any],
     cache_dir: str | Path,
     log: Callable[[str], None] = print,
     topology: str = "peer",
@@ -439,14 +438,15 @@ def run_experiment(
     from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 
     t0 = time.perf_counter()
-    base = {**base, "data_dir": str(cache_dir), "sim_hand.clock": "lockstep"}
+    over: dict[str, Any] = {"data_dir": str(cache_dir), "sim_hand.clock": "lockstep"}
     if record:
-        base.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
+        over.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
+    cfg = with_overrides(cfg, over)
     log(plan.describe())
     results: dict[str, Any] = {"experiment": plan.experiment, "plan": {**asdict(plan), "runs": [asdict(r) for r in plan.runs]},
                                "command": command, "machine": machine(), "experiments": {}, "training": None}
-    with launch(base, topology=topology, log_dir=Path(cache_dir) / "logs") as sysp:
-        client = SystemClient(client_config(sysp, base))
+    with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs") as sysp:
+        client = SystemClient(client_config(sysp))
         try:
             client.wait_up()
             h = Harness(sysp, client, cfg, ModelCache(cache_dir), log=log, fresh=fresh, before_trial=before_trial)

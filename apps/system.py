@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ import numpy as np
 
 from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, trial_steps
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import Config, build_config
+from grasp_stabilizer.shared.config import Config, build_config, save_config, with_overrides
 from grasp_stabilizer.shared.keys import SERVICES
 from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
 from grasp_stabilizer.shared.msgs import (
@@ -41,6 +42,7 @@ class Launch:
 
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     client_overrides: dict[str, Any] = field(default_factory=dict)
+    config: Config | None = None  # the resolved config every process was started from
     logs: Path | None = None
     killed: list[str] = field(default_factory=list)  # processes that ignored SIGINT and were killed
     argv: dict[str, list[str]] = field(default_factory=dict)
@@ -91,7 +93,7 @@ class Launch:
 
 
 def launch(
-    base: dict[str, Any] | None = None,
+    base: Config | dict[str, Any] | None = None,
     services: tuple[str, ...] = SERVICES,
     topology: str = "peer",
     log_dir: str | Path | None = None,
@@ -109,8 +111,10 @@ def launch(
     ``env_of``: extra environment per process (a password); ``prefix_of``: a command to run a
     process under (e.g. ``ip netns exec robot``).
     """
-    base = dict(base or {})
-    out = Launch()
+    # one config path: the resolved config, with each process's bus settings, goes to that
+    # process as one file (--config); nothing travels as a second set of overrides
+    cfg = base if isinstance(base, Config) else build_config(overrides=dict(base or {}))
+    out = Launch(config=cfg)
     log_path = Path(log_dir) if log_dir else None
     if log_path:
         log_path.mkdir(parents=True, exist_ok=True)
@@ -125,12 +129,6 @@ def launch(
         out.procs[name] = subprocess.Popen(full, stdout=stdout, stderr=subprocess.STDOUT, env={**env, **(env_of or {}).get(name, {})},
                                            start_new_session=True)
 
-    def sets(over: dict[str, Any]) -> list[str]:
-        args: list[str] = []
-        for k, v in over.items():
-            args += ["--set", f"{k}={json.dumps(v)}"]
-        return args
-
     out._spawn = spawn
     if topology == "router":
         ep = router_endpoint or f"tcp/127.0.0.1:{free_port()}"
@@ -141,9 +139,10 @@ def launch(
         eps = {name: f"tcp/127.0.0.1:{free_port()}" for name in (*services, "client")}
         bus_of = lambda name: {"bus.mode": "peer", "bus.listen": [eps[name]], "bus.connect": [e for n, e in eps.items() if n != name]}  # noqa: E731
         out.client_overrides = bus_of("client")
+    conf_dir = (log_path or Path(tempfile.mkdtemp(prefix="grasp-config-"))) / "config"
     for name in services:
-        over = {**base, **bus_of(name), **(per_service or {}).get(name, {})}
-        spawn(name, [sys.executable, "-m", f"grasp_stabilizer.services.{name}", *sets(over)])
+        path = save_config(with_overrides(cfg, {**bus_of(name), **(per_service or {}).get(name, {})}), conf_dir / f"{name}.json")
+        spawn(name, [sys.executable, "-m", f"grasp_stabilizer.services.{name}", "--config", str(path)])
     return out
 
 
@@ -466,13 +465,15 @@ class HandTrialFigures:
         return l_eval_ma_at(self.l_eval, seconds, rate_hz)
 
 
-def client_config(launch_: Launch, base: dict[str, Any] | None = None) -> Config:
-    return build_config(overrides={**(base or {}), **launch_.client_overrides})
+def client_config(launch_: Launch, base: Config | dict[str, Any] | None = None) -> Config:
+    """The config of a client joining ``launch_``: its config (or ``base``) with the client's bus settings."""
+    cfg = base if isinstance(base, Config) else (build_config(overrides=dict(base)) if base else launch_.config)
+    assert cfg is not None
+    return with_overrides(cfg, launch_.client_overrides)
 
 
 def run_demo(
     cfg: Config,
-    base: dict[str, Any],
     seed: int = 0,
     episodes: int = 5,
     episode_steps: int = 180,
@@ -493,13 +494,12 @@ def run_demo(
     from grasp_stabilizer.apps.pipeline import log_conditions
     from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 
-    base = dict(base)
     if record or viewer:
-        base.update({"monitor.sink": "file" if record else "grpc", "monitor.path": str(record or ""),
-                     "monitor.url": viewer or "", "monitor.recording_id": new_recording_id()})
+        cfg = with_overrides(cfg, {"monitor.sink": "file" if record else "grpc", "monitor.path": str(record or ""),
+                                   "monitor.url": viewer or "", "monitor.recording_id": new_recording_id()})
     t0 = time.perf_counter()
-    with launch(base, topology=topology, log_dir=log_dir) as sysp:
-        client = SystemClient(client_config(sysp, base))
+    with launch(cfg, topology=topology, log_dir=log_dir) as sysp:
+        client = SystemClient(client_config(sysp))
         try:
             client.wait_up()
             log(f"services up in {time.perf_counter() - t0:.1f} s: {', '.join(SERVICES)}")

@@ -319,6 +319,19 @@ def build_config(data: Mapping[str, Any] | None = None, overrides: Sequence[str]
     return cfg
 
 
+def with_overrides(cfg: Config, overrides: Sequence[str] | Mapping[str, Any] = ()) -> Config:
+    """``cfg`` with ``overrides`` applied (dotted keys), validated again."""
+    return build_config(cfg.model_dump(mode="json"), overrides)
+
+
+def save_config(cfg: Config, path: str | Path) -> Path:
+    """Write the resolved config as one JSON file (what every launched process reads)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(cfg.model_dump_json(indent=1) + "\n")
+    return p
+
+
 def load_config(path: str | Path | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> Config:
     """Load a JSON config file (optional) and apply overrides; defaults are the paper's."""
     data: dict[str, Any] = {}

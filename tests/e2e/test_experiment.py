@@ -93,7 +93,7 @@ def test_a_trial_whose_service_dies_is_reported_and_the_rest_run(tmp_path):
 
         threading.Thread(target=kill, daemon=True).start()
 
-    res = run_experiment(plan, build_config(), {}, tmp_path / "cache", log=lambda *_: None, before_trial=kill_optimizer_mid_trial)
+    res = run_experiment(plan, build_config(), tmp_path / "cache", log=lambda *_: None, before_trial=kill_optimizer_mid_trial)
     rows = res["conditions"]
     assert rows["none"][0]["error"] is None
     err = rows["stabilizer"][0]["error"]

@@ -24,7 +24,7 @@ def test_a_plugin_controller_and_task_run_through_the_experiment_harness(tmp_pat
     base = {"plugins": ["tests.plugins.toy"], "bus.hand_id": "extending"}
     cfg = build_config(overrides=base)  # loads the plug-in here too: this process knows its names
     plan = make_plan("tap", trials=1, seconds=3.0, seed=0, conditions="none,squeeze,reactive", quick=True)
-    res = run_experiment(plan, cfg, base, tmp_path / "cache", log=lambda *_: None)
+    res = run_experiment(plan, cfg, tmp_path / "cache", log=lambda *_: None)
     rows = res["experiments"]["tap"]["conditions"]
     assert set(rows) == {"none", "squeeze", "reactive"}
     for cond, (row,) in rows.items():
