@@ -450,6 +450,7 @@ def experiment_cmd(
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the cache: search and train again."),
     record: Optional[Path] = typer.Option(None, "--record", help="Write a Rerun recording of the whole run here."),
     topology: str = typer.Option("peer", help="peer or router."),
+    pre_roll: float = typer.Option(0.0, "--pre-roll", help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control, as docs/results.md was measured)."),
 ) -> None:
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")
@@ -461,7 +462,7 @@ def experiment_cmd(
             "grip_friction": grip_friction, "speed": speed}
     try:
         plan = make_plan(name, trials=trials, seconds=seconds, seed=seed, conditions=conditions, tool=tool, quick=quick,
-                         training_seeds=training_seeds, epochs=epochs)
+                         training_seeds=training_seeds, epochs=epochs, pre_roll_s=pre_roll)
     except ExperimentError as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None

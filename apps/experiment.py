@@ -35,7 +35,7 @@ from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.losses import moving_average
-from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key, trial_steps
+from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, l_eval_phase, mark_key, tension_figures_n, trial_steps
 
 #: Every condition, from the controller registry (a controller may give several, e.g. the stabilizer
 #: over a model from Variable or from Constant Search); plug-ins' conditions are added when loaded.
@@ -92,6 +92,7 @@ class Plan:
     epochs: int | None = None  # None: train.epochs of the config (the paper's 300)
     training_seeds: int = 3
     quick: bool = False
+    pre_roll_s: float = 0.0  # control runs this long from the grasp before the task motion starts
 
     def describe(self) -> str:
         what = ", ".join(f"{r.name} ({r.seconds:g} s)" for r in self.runs) or "-"
@@ -110,9 +111,12 @@ def make_plan(
     quick: bool = False,
     training_seeds: int = 3,
     epochs: int | None = None,
+    pre_roll_s: float = 0.0,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
+    if not (0.0 <= pre_roll_s <= 60.0):
+        raise ExperimentError(f"--pre-roll must be between 0 and 60 s, got {pre_roll_s:g}")
     from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 
     if experiment not in experiments_all():
@@ -157,7 +161,7 @@ def make_plan(
     return Plan(
         experiment=experiment, runs=tuple(runs), training=experiment in ("training", "all"), trials=trials, seed=seed,
         conditions=conds, search_episodes=2 if quick else 5, episode_steps=120 if quick else 180, epochs=epochs,
-        training_seeds=training_seeds, quick=quick,
+        training_seeds=training_seeds, quick=quick, pre_roll_s=float(pre_roll_s),
     )
 
 
@@ -197,9 +201,13 @@ class ModelCache:
 
 # --- figures of one trial ---------------------------------------------------------------------------
 def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any], opt_ms: list[float], seconds: float,
-              rate_hz: float) -> dict[str, Any]:
+              rate_hz: float, phase_rad: list[float | None] | None = None, phase_mark_rad: float = 0.0,
+              tension_n: np.ndarray | None = None) -> dict[str, Any]:
     """The per-trial object of the JSON. ``smoothness`` is mean |u[t+1] - u[t]| over steps and
-    muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s."""
+    muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s;
+    ``l_eval_phase`` is L_eval at the task's phase mark averaged over the cycles of the last 30 s
+    (None without a complete cycle); ``mean_tension_n`` / ``peak_tension_n`` the summed muscle
+    tension over the trial (the grip effort)."""
     from grasp_stabilizer.shared.losses import l_eval_ma_at
 
     row: dict[str, Any] = {"seed": seed}
@@ -212,13 +220,16 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
     row["smoothness"] = float(np.mean(np.abs(np.diff(u, axis=0)))) * 10.0 if len(u) > 1 else 0.0
     row["opt_median_ms"] = float(np.median(opt_ms)) if opt_ms else None
     row["opt_p99_ms"] = float(np.percentile(opt_ms, 99)) if opt_ms else None
+    row["l_eval_phase"] = l_eval_phase(l_eval, phase_rad, phase_mark_rad, rate_hz) if phase_rad else None
+    row["mean_tension_n"], row["peak_tension_n"] = tension_figures_n(tension_n if tension_n is not None else [])
     row["error"] = None
     return row
 
 
 def failed_row(seed: int, error: str) -> dict[str, Any]:
     row: dict[str, Any] = {"seed": seed, **{mark_key(s): None for s in EVAL_MARKS_S}}
-    row.update(tool_slide_mm=None, tool_rot_deg=None, released_at_s=None, smoothness=None, opt_median_ms=None,
+    row.update(tool_slide_mm=None, tool_rot_deg=None, released_at_s=None, smoothness=None, l_eval_phase=None,
+               mean_tension_n=None, peak_tension_n=None, opt_median_ms=None,
                opt_p99_ms=None, error=error)
     return row
 
@@ -231,7 +242,7 @@ def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float) -> di
         ok = [r for r in rows if r["error"] is None]
         s: dict[str, Any] = {"trials": len(rows), "failed": len(rows) - len(ok),
                              "held_full": sum(1 for r in ok if r["released_at_s"] is None)}
-        for k in [mark_key(m) for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "opt_median_ms", "opt_p99_ms"]:
+        for k in [mark_key(m) for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "l_eval_phase", "mean_tension_n", "peak_tension_n", "opt_median_ms", "opt_p99_ms"]:
             vals = [r[k] for r in ok if r[k] is not None]
             s[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
         s["released_at_s"] = [r["released_at_s"] for r in ok if r["released_at_s"] is not None]
@@ -252,6 +263,7 @@ class Harness:
     fresh: bool = False
     before_trial: Callable[["Harness", str, str, int], None] | None = None  # (self, run name, condition, trial): a test hook
     made: set[str] = field(default_factory=set)  # cache keys made by this run
+    pre_roll_s: float = 0.0  # control from the grasp this long before the task motion
 
     def revive(self) -> None:
         """Restart whatever service died (a failed trial must not take the next ones with it)."""
@@ -323,10 +335,12 @@ class Harness:
                 version = entry["model_version"]
             self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31)
             steps = trial_steps(run.seconds, rate)
-            tr = self.client.trial(steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool)
+            tr = self.client.trial(steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool,
+                                   pre_roll_steps=round(self.pre_roll_s * rate))
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
-        row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms if controllers.get(algorithm).timed else [], run.seconds, rate)
+        row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms if controllers.get(algorithm).timed else [], run.seconds, rate,
+                        phase_rad=tr.phase_rad, phase_mark_rad=sim_tasks.get(run.task).phase_mark, tension_n=tr.tension_n)
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
@@ -449,7 +463,8 @@ def run_experiment(
         client = SystemClient(client_config(sysp))
         try:
             client.wait_up()
-            h = Harness(sysp, client, cfg, ModelCache(cache_dir), log=log, fresh=fresh, before_trial=before_trial)
+            h = Harness(sysp, client, cfg, ModelCache(cache_dir), log=log, fresh=fresh, before_trial=before_trial,
+                        pre_roll_s=plan.pre_roll_s)
             log(f"services up in {time.perf_counter() - t0:.1f} s")
             for run in plan.runs:
                 results["experiments"][run.name] = h.run_task(plan, run)

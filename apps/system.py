@@ -24,6 +24,7 @@ from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config, build_config, save_config, with_overrides
 from grasp_stabilizer.shared.keys import SERVICES
 from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
+from grasp_stabilizer.shared.units import tension_model_to_n
 from grasp_stabilizer.shared.msgs import (
     CollectRequest, Command, ControlRequest, HandState, OptimizerControl, OptimizerQuery, OptimizerStats, Progress, SimRequest,
     SimTruth, TrainRequest,
@@ -163,6 +164,8 @@ class TrialFigures:
     tool_slide_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ground truth per step of the trial
     tool_rot_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
     opt_ms: list[float] = field(default_factory=list)  # the optimiser's time per step, when it commanded
+    phase_rad: list[float | None] = field(default_factory=list)  # the task motion's phase per step (ground truth)
+    tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
 
     def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
         return l_eval_ma_at(self.l_eval, seconds, rate_hz)
@@ -350,15 +353,17 @@ class SystemClient:
         rows = rows[:steps]
         n = self.cfg.hand.n_muscles
         le = np.array([l_eval(np.array(r.s), s_keep, self.cfg.stabilizer.c_loss) for r in rows])
-        from grasp_stabilizer.shared.units import tension_model_to_n
-
         tension = np.array([tension_model_to_n(np.array(r.s[:n])).sum() for r in rows])
         versions = {c.model_version for c in cmds if c.controller == controller}
         return HandTrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], tension, status.counters, versions)
 
     def trial(self, steps: int, controller: str, seed: int, task: str | None = None, tool: dict[str, float] | None = None,
-              stall_s: float = 20.0) -> TrialFigures:
+              stall_s: float = 20.0, pre_roll_steps: int = 0) -> TrialFigures:
         """Re-grasp, capture s_keep, start the task, run ``steps`` under ``controller``.
+
+        ``pre_roll_steps``: control runs from the grasp that many steps before the task motion
+        starts (the simulator starts it on that step: deterministic in lockstep); the figures are
+        of the ``steps`` from the motion's start.
 
         ``controller="feedforward"``: this client answers every state with u = 0 (so the lockstep
         hand runs at full speed); ``"optimizer"``: the optimizer service commands. Raises
@@ -387,7 +392,7 @@ class SystemClient:
                 cv.notify_all()
             if own:
                 self.bus.publish("hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.cfg.hand.n_muscles))
-            if len(rows) >= steps:
+            if len(rows) >= pre_roll_steps + steps:
                 done.set()
 
         def on_cmd(c: Command) -> None:
@@ -408,7 +413,11 @@ class SystemClient:
         subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", on_cmd),
                 self.bus.subscribe("sim/truth", on_truth), self.bus.subscribe("optimizer/stats", on_stats)]
         try:
-            self.sim("start_task")
+            if pre_roll_steps > 0:
+                # the hand holds at step keep.step; the first controlled state is the next one
+                self.sim("start_task", at_step=keep.step + pre_roll_steps)
+            else:
+                self.sim("start_task")
             self.control(op="set_mode", mode="stabilize", controller=controller)
             with cv:
                 last_n, last_t = -1, time.monotonic()
@@ -425,6 +434,7 @@ class SystemClient:
                         raise TrialFailed(f"trial stalled after {len(rows)} of {steps} steps (no new state for {stall_s:.0f} s)")
                     cv.wait(timeout=0.25)
             self.control(op="set_mode", mode="hold")
+            rows = rows[pre_roll_steps:pre_roll_steps + steps]  # from the task motion's start
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
             with cv:
@@ -438,6 +448,7 @@ class SystemClient:
                 raise TrialFailed(f"no ground truth for {len(missing)} steps (first {missing[0]})")
             slide = np.array([truths[r.step].tool_slide_mm for r in rows])
             rot = np.array([truths[r.step].tool_rot_deg for r in rows])
+            phase = [truths[r.step].phase_rad for r in rows]
         finally:
             for sub in subs:
                 sub.undeclare()
@@ -446,8 +457,10 @@ class SystemClient:
         by_step = {c.step for c in cmds if c.controller == controller}
         ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
         versions = {c.model_version for c in cmds if c.controller == controller}
+        n = self.cfg.hand.n_muscles
+        tension = np.array([float(np.sum(tension_model_to_n(np.array(r.s[:n])))) for r in rows])
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
-                            slide, rot, opt_ms if not own else [])
+                            slide, rot, opt_ms if not own else [], phase, tension)
 
 
 @dataclass

@@ -152,6 +152,7 @@ class StabilizerConfig(_Section):
 class BaselineConfig(_Section):
     """The obvious alternatives a roboticist would try (choices: the paper has none)."""
 
+    firm_squeeze_mm: float = Field(4.0, ge=0, le=20, description="Firm grasp: every muscle this much shorter than the grasp posture for the whole trial, mm (the 'firm' condition).")
     reactive_kp: float = Field(0.05, ge=0, description="Reactive PI: proportional gain, u (mm/10) per unit of summed load-cell shortfall (N/10).")
     reactive_ki: float = Field(0.02, ge=0, description="Reactive PI: integral gain per control step.")
     mppi_samples: int = Field(40, ge=1, description="MPPI: sampled sequences per iteration.")

@@ -84,6 +84,10 @@ register(ControllerSpec(
     conditions={"stabilizer": "variable", "stabilizer-constant": "constant"},
     colours={"stabilizer": "#d62728", "stabilizer-constant": "#1f77b4"}))
 register(ControllerSpec(
+    "firm", "grasp_stabilizer.services.optimizer.firm:Firm",
+    "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm) throughout, no model", needs_model=False, timed=False,
+    conditions={"firm": None}, colours={"firm": "#8c564b"}))
+register(ControllerSpec(
     "reactive", "grasp_stabilizer.services.optimizer.baselines:ReactiveGrip",
     "PI on the summed load cells, no model", needs_model=False,
     conditions={"reactive": None}, colours={"reactive": "#2ca02c"}))

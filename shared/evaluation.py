@@ -46,6 +46,39 @@ def l_eval_marks(l_eval: Any, seconds: float, rate_hz: float) -> dict[str, float
     return {mark_key(m): (l_eval_ma_at(l_eval, m, rate_hz) if m <= seconds + 1e-9 else None) for m in EVAL_MARKS_S}
 
 
+#: ``l_eval_phase`` averages over the motion cycles of a trial's last this many seconds.
+PHASE_WINDOW_S = 30.0
+
+
+def l_eval_phase(l_eval: Any, phase_rad: Any, mark_rad: float, rate_hz: float, window_s: float = PHASE_WINDOW_S) -> float | None:
+    """L_eval at one fixed phase of the task's motion, averaged over the complete cycles of the
+    last ``window_s``: the grip compared at the same moment of every stroke, so that the loading
+    within a stroke does not count as a change of grip. In each cycle (the phase wraps from 2 pi
+    to 0 between cycles) the reading nearest to ``mark_rad`` is taken. None without a complete cycle.
+    """
+    le = np.asarray(l_eval, dtype=np.float64)
+    ph = np.array([np.nan if p is None else p for p in phase_rad], dtype=np.float64)
+    n = len(le)
+    if len(ph) != n:
+        raise ValueError(f"l_eval has {n} steps, phase {len(ph)}")
+    valid = np.isfinite(ph)
+    wraps = [k for k in range(1, n) if valid[k] and valid[k - 1] and ph[k] < ph[k - 1]]
+    start = n - round(window_s * rate_hz)
+    picks = []
+    for a, b in zip(wraps[:-1], wraps[1:]):  # complete cycles only: from one wrap to the next
+        if a < start:
+            continue
+        d = np.abs(np.angle(np.exp(1j * (ph[a:b] - mark_rad))))
+        picks.append(le[a + int(np.argmin(d))])
+    return float(np.mean(picks)) if picks else None
+
+
+def tension_figures_n(tension_n: Any) -> tuple[float | None, float | None]:
+    """(mean, peak) of the summed muscle tension per step, N: the grip effort of a trial."""
+    t = np.asarray(tension_n, dtype=np.float64)
+    return (float(t.mean()), float(t.max())) if t.size else (None, None)
+
+
 def s_keep_of(contact_states: Any) -> NDArray[np.float64]:
     """``s_keep``: the mean of the contact states captured after the grasp."""
     return np.mean(np.asarray(contact_states, dtype=np.float64), axis=0)

@@ -158,6 +158,7 @@ class SimRequest(Message):
     task: str | None = Field(None, min_length=1, max_length=64, description="For reset: a task registered in the simulator (hammer, vacuum, broom, plug-ins); it refuses an unknown one.")
     seed: int | None = Field(None, description="For reset: the seed.")
     tool: dict[str, float] = Field(default_factory=dict, description="For reset: tool overrides (ToolParams fields).")
+    at_step: int | None = Field(None, ge=0, description="For start_task: start when the hand reaches this step (deterministic in lockstep); None: now.")
 
 
 class SimReply(Message):
@@ -184,6 +185,7 @@ class SimTruth(Message):
     tool_slide_mm: float = Field(..., description="Tool slide along the handle since the grasp, mm.")
     tool_rot_deg: float = Field(..., description="Tool rotation since the grasp, deg.")
     released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
+    phase_rad: float | None = Field(None, ge=0, description="The task motion's phase at this reading, radians in [0, 2 pi); None before the task starts.")
     error: str = Field("", description="Non-empty when the simulation failed at this step (diverged): the trial is lost.")
 
 

@@ -127,6 +127,10 @@ class SimHandDriver:
     def released_at_s(self) -> float | None:
         return self._sim().released_at_s
 
+    @property
+    def phase_rad(self) -> float | None:
+        return self._sim().phase_rad
+
     # --- internals ---------------------------------------------------------------------------
     def _sim(self) -> HandSim:
         if self.sim is None:

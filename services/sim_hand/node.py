@@ -36,6 +36,7 @@ class SimHandNode:
         self.task: str = self.sc.task
         self.pose = (0.0, 0.0)  # the last good (slide mm, rot deg): reported when a step fails
         self.release_logged = False
+        self.start_at: int | None = None  # the step at which the task motion starts (start_task at_step)
         self.server = DriverServer(bus, self._make(self.task, self.sc.seed, {}), name="sim", clock=self.sc.clock,
                                    on_published=self._publish_truth, on_write_error=self._on_write_error)
 
@@ -58,10 +59,15 @@ class SimHandNode:
     # --- ground truth ------------------------------------------------------------------------------
     def _publish_truth(self, k: int, episode: int) -> None:
         drv = self.driver
+        if self.start_at is not None and k >= self.start_at:
+            # the reading of step k is out: the motion begins with the next period, on the step asked
+            self.start_at = None
+            drv.start_task()
+            self.mon.text("events", "sim_hand: task started", step=k)
         pose = drv.sim.tool_pose()  # type: ignore[union-attr]
         self.pose = (pose.slide_mm, pose.rot_deg)
         self.bus.publish("sim/truth", SimTruth(step=k, episode=episode, tool_slide_mm=pose.slide_mm,
-                                               tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s))
+                                               tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s, phase_rad=drv.phase_rad))
         mon = self.mon
         if mon.enabled:
             t = drv.sim.time_s  # type: ignore[union-attr]
@@ -101,10 +107,13 @@ class SimHandNode:
                     new.connect()
                 except ToolError as err:
                     return self.truth(False, str(err))
-                self.task, self.release_logged = task, False
+                self.task, self.release_logged, self.start_at = task, False, None
                 self.server.replace(new)
                 self.mon.text("events", f"sim_hand: re-grasp, task {task}, episode {self.server.episode}", step=self.server.step)
+            elif req.op == "start_task" and req.at_step is not None and req.at_step > self.server.step:
+                self.start_at = req.at_step
             elif req.op == "start_task":
+                self.start_at = None
                 self.driver.start_task()
                 self.mon.text("events", "sim_hand: task started", step=self.server.step)
             return self.truth()

@@ -251,6 +251,14 @@ class HandSim:
         self.released_at_s = None
         return raw
 
+    @property
+    def phase_rad(self) -> float | None:
+        """Where the task's motion is in its cycle now, radians in [0, 2 pi) (the hammer's stroke
+        top is 0, its strike pi); None before the task starts. Read only: no random draw."""
+        if self.task_started_at_s is None:
+            return None
+        return float((2 * np.pi * (float(self.d.time) - self._cycle_start) / self._cycle_period) % (2 * np.pi))
+
     def start_task(self) -> None:
         """Begin the task's scripted motion from now."""
         self.task_started_at_s = self._cycle_start = float(self.d.time)

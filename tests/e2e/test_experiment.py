@@ -12,10 +12,12 @@ import subprocess
 import sys
 import threading
 
+from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.apps.experiment import CONDITIONS, VARIANTS, make_plan, run_experiment
 
 FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_mm", "tool_rot_deg", "released_at_s",
+          "l_eval_phase", "mean_tension_n", "peak_tension_n",
           "smoothness", "opt_median_ms", "opt_p99_ms", "error"}
 
 
@@ -36,7 +38,9 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
             assert len(rows) == 1 and set(rows[0]) == FIELDS, (name, cond)
             assert rows[0]["error"] is None, (name, cond, rows[0]["error"])
             assert rows[0]["l_eval_ma_0s"] is not None and rows[0]["l_eval_ma_60s"] is None  # 3 s trials
-            assert (rows[0]["opt_median_ms"] is None) == (cond == "none")
+            # the optimiser's time only for a controller that computes (not feedforward, not firm)
+            assert (rows[0]["opt_median_ms"] is None) == (not controllers.get(controllers.conditions()[cond][0]).timed)
+            assert rows[0]["mean_tension_n"] > 0 and rows[0]["peak_tension_n"] >= rows[0]["mean_tension_n"]
     assert res["experiments"]["hammer-heavy"]["tool"]["mass_kg"] == 0.5
     assert res["training"]["curves"]["variable"][0]["test_loss"] and res["training"]["curves"]["constant"][0]["test_loss"]
     pngs = {p.name for p in (tmp_path / "plots").iterdir()}

@@ -99,3 +99,15 @@ def test_recordings_after_the_same_regrasp_are_identical(system):
         data.append(episodes_from_parquet(client.bus.query("dataset/get", DatasetQuery(dataset_id=ds)).parquet))
     (a,), (b,) = data
     assert np.array_equal(a.s, b.s) and np.array_equal(a.u, b.u)
+
+
+def test_a_pre_roll_runs_control_before_the_task_motion_and_stays_deterministic(system):
+    _, client = system
+    a = client.trial(20, "feedforward", seed=7, pre_roll_steps=10)
+    b = client.trial(20, "feedforward", seed=7, pre_roll_steps=10)
+    assert len(a.l_eval) == 20 and np.array_equal(a.l_eval, b.l_eval) and a.truth["tool_slide_mm"] == b.truth["tool_slide_mm"]
+    assert a.steps == list(range(a.steps[0], a.steps[0] + 20))  # consecutive: the 20 states after the pre-roll's 10
+    # the simulator started the motion on the step asked: one period in at the first recorded state, as without a pre-roll
+    c = client.trial(20, "feedforward", seed=7)
+    assert all(p is not None for p in a.phase_rad)
+    assert a.phase_rad[0] == pytest.approx(c.phase_rad[0]) and a.phase_rad[0] > 0
