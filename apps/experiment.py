@@ -202,12 +202,13 @@ class ModelCache:
 # --- figures of one trial ---------------------------------------------------------------------------
 def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any], opt_ms: list[float], seconds: float,
               rate_hz: float, phase_rad: list[float | None] | None = None, phase_mark_rad: float = 0.0,
-              tension_n: np.ndarray | None = None) -> dict[str, Any]:
+              tension_n: np.ndarray | None = None, pred_error: list[tuple[int, float, float]] | None = None) -> dict[str, Any]:
     """The per-trial object of the JSON. ``smoothness`` is mean |u[t+1] - u[t]| over steps and
     muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s;
     ``l_eval_phase`` is L_eval at the task's phase mark averaged over the cycles of the last 30 s
     (None without a complete cycle); ``mean_tension_n`` / ``peak_tension_n`` the summed muscle
-    tension over the trial (the grip effort)."""
+    tension over the trial (the grip effort); ``pred_error`` / ``pred_error_T`` the model's mean
+    error predicting the states that came, 1 and T steps ahead (None without a model)."""
     from grasp_stabilizer.shared.losses import l_eval_ma_at
 
     row: dict[str, Any] = {"seed": seed}
@@ -222,6 +223,8 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
     row["opt_p99_ms"] = float(np.percentile(opt_ms, 99)) if opt_ms else None
     row["l_eval_phase"] = l_eval_phase(l_eval, phase_rad, phase_mark_rad, rate_hz) if phase_rad else None
     row["mean_tension_n"], row["peak_tension_n"] = tension_figures_n(tension_n if tension_n is not None else [])
+    row["pred_error"] = float(np.mean([p[1] for p in pred_error])) if pred_error else None
+    row["pred_error_T"] = float(np.mean([p[2] for p in pred_error])) if pred_error else None
     row["error"] = None
     return row
 
@@ -229,7 +232,7 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
 def failed_row(seed: int, error: str) -> dict[str, Any]:
     row: dict[str, Any] = {"seed": seed, **{mark_key(s): None for s in EVAL_MARKS_S}}
     row.update(tool_slide_mm=None, tool_rot_deg=None, released_at_s=None, smoothness=None, l_eval_phase=None,
-               mean_tension_n=None, peak_tension_n=None, opt_median_ms=None,
+               mean_tension_n=None, peak_tension_n=None, pred_error=None, pred_error_T=None, opt_median_ms=None,
                opt_p99_ms=None, error=error)
     return row
 
@@ -242,7 +245,7 @@ def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float) -> di
         ok = [r for r in rows if r["error"] is None]
         s: dict[str, Any] = {"trials": len(rows), "failed": len(rows) - len(ok),
                              "held_full": sum(1 for r in ok if r["released_at_s"] is None)}
-        for k in [mark_key(m) for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "l_eval_phase", "mean_tension_n", "peak_tension_n", "opt_median_ms", "opt_p99_ms"]:
+        for k in [mark_key(m) for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "l_eval_phase", "mean_tension_n", "peak_tension_n", "pred_error", "pred_error_T", "opt_median_ms", "opt_p99_ms"]:
             vals = [r[k] for r in ok if r[k] is not None]
             s[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
         s["released_at_s"] = [r["released_at_s"] for r in ok if r["released_at_s"] is not None]
@@ -340,7 +343,8 @@ class Harness:
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
         row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms if controllers.get(algorithm).timed else [], run.seconds, rate,
-                        phase_rad=tr.phase_rad, phase_mark_rad=sim_tasks.get(run.task).phase_mark, tension_n=tr.tension_n)
+                        phase_rad=tr.phase_rad, phase_mark_rad=sim_tasks.get(run.task).phase_mark, tension_n=tr.tension_n,
+                        pred_error=tr.pred_error)
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series

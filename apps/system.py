@@ -166,6 +166,7 @@ class TrialFigures:
     opt_ms: list[float] = field(default_factory=list)  # the optimiser's time per step, when it commanded
     phase_rad: list[float | None] = field(default_factory=list)  # the task motion's phase per step (ground truth)
     tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
+    pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
 
     def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
         return l_eval_ma_at(self.l_eval, seconds, rate_hz)
@@ -378,6 +379,7 @@ class SystemClient:
         rows: list[HandState] = []
         cmds: list[Command] = []
         opt_ms: list[float] = []
+        pred: list[tuple[int, float, float]] = []  # (step, error 1 step ahead, T steps ahead) from the optimizer
         done = threading.Event()
         own = controller == "feedforward"
         cv = threading.Condition()
@@ -402,6 +404,8 @@ class SystemClient:
         def on_stats(s: OptimizerStats) -> None:
             if not done.is_set():
                 opt_ms.append(s.opt_ms)
+                if s.pred_error_1 is not None and s.pred_error_T is not None:
+                    pred.append((s.step, s.pred_error_1, s.pred_error_T))
 
         def on_truth(t: SimTruth) -> None:
             with cv:
@@ -460,7 +464,8 @@ class SystemClient:
         n = self.cfg.hand.n_muscles
         tension = np.array([float(np.sum(tension_model_to_n(np.array(r.s[:n])))) for r in rows])
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
-                            slide, rot, opt_ms if not own else [], phase, tension)
+                            slide, rot, opt_ms if not own else [], phase, tension,
+                            [p for p in pred if p[0] >= rows[0].step])
 
 
 @dataclass

@@ -342,6 +342,8 @@ class OptimizerStats(Message):
     algorithm: Algorithm = Field("stabilizer", description="Which algorithm produced the command.")
     skipped: int = Field(0, ge=0, description="Stale states skipped so far (latest-value semantics).")
     model_version: str = Field("", description="The model in use.")
+    pred_error_1: float | None = Field(None, ge=0, description="The model's error predicting this state from the state 1 step back under the commands applied, RMS over s, model units; None without a model or history.")
+    pred_error_T: float | None = Field(None, ge=0, description="The same, predicting this state T steps ahead (from the state T steps back).")
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

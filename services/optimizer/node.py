@@ -30,6 +30,7 @@ from grasp_stabilizer.shared.msgs import (
 )
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
 from grasp_stabilizer.services.optimizer.factory import Controller, make_controller
+from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
 from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
 
 log = logging.getLogger("grasp.optimizer")
@@ -55,6 +56,7 @@ class OptimizerState:
     steps: int = 0
     skipped: int = 0
     refused: int = 0
+    tracker: PredictionTracker | None = None  # the model's prediction error over the current trial
 
 
 class OptimizerNode:
@@ -171,7 +173,8 @@ class OptimizerNode:
                 if st.keep_id != hs.keep_id or st.ctrl_gen != st.gen or st.ctrl is None:
                     # a new s_keep is a new trial: a fresh controller from the seed, no memory
                     st.ctrl, st.keep_id, st.ctrl_gen = make_controller(st.algorithm, cfg, st.net, st.seed), hs.keep_id, st.gen
-                ctrl, version, alg = st.ctrl, st.version, st.algorithm
+                    st.tracker = PredictionTracker(cfg.model.horizon_T)
+                ctrl, version, alg, net, tracker = st.ctrl, st.version, st.algorithm, st.net, st.tracker
             if ctrl is None:
                 continue  # no model yet: hand_io's watchdog holds the grasp
             res = ctrl.step(np.array(hs.s), np.array(hs.i), np.array(hs.s_keep), u_sent=np.array(hs.u_applied))
@@ -182,9 +185,12 @@ class OptimizerNode:
             bus.publish("hand/command", Command(step=hs.step, controller=CONTROLLER, u=u_next.tolist(), model_version=version))
             st.steps += 1
             latency_ms = (time.perf_counter() - recv) * 1e3
+            # after the command is out: how well the model predicted the state that just came
+            errs = tracker.add(hs.step, hs.s, hs.i, hs.u_applied, net) if tracker is not None else None
             bus.publish("optimizer/stats", OptimizerStats(
                 step=hs.step, latency_ms=latency_ms, opt_ms=opt_ms, l_opt=l_opt, algorithm=alg,
                 skipped=st.skipped, model_version=version,
+                pred_error_1=None if errs is None else errs[0], pred_error_T=None if errs is None else errs[1],
             ))
             if mon.enabled:  # after the command went out: off the latency path
                 k, t = hs.step, hs.hand_time_s
@@ -192,6 +198,9 @@ class OptimizerNode:
                     mon.row("loss/L_opt", k, t, l_opt)
                 mon.row("timing/opt_ms", k, t, opt_ms)
                 mon.row("timing/latency_ms", k, t, latency_ms)
+                if errs is not None:
+                    mon.row("model/pred_error_1", k, t, errs[0])
+                    mon.row("model/pred_error_T", k, t, errs[1])
                 if plan is not None and k % 5 == 0:
                     # the planned sequence u[t..t+T-1], one strip per muscle, x = steps ahead
                     mon.submit(lambda rr, rec, plan=plan: rec.log("optimizer/plan", rr.LineStrips2D(

@@ -17,7 +17,7 @@ from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.apps.experiment import CONDITIONS, VARIANTS, make_plan, run_experiment
 
 FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_mm", "tool_rot_deg", "released_at_s",
-          "l_eval_phase", "mean_tension_n", "peak_tension_n",
+          "l_eval_phase", "mean_tension_n", "peak_tension_n", "pred_error", "pred_error_T",
           "smoothness", "opt_median_ms", "opt_p99_ms", "error"}
 
 
@@ -41,6 +41,8 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
             # the optimiser's time only for a controller that computes (not feedforward, not firm)
             assert (rows[0]["opt_median_ms"] is None) == (not controllers.get(controllers.conditions()[cond][0]).timed)
             assert rows[0]["mean_tension_n"] > 0 and rows[0]["peak_tension_n"] >= rows[0]["mean_tension_n"]
+            # the model's error is measured wherever a model is loaded, whichever controller commands
+            assert rows[0]["pred_error"] is not None and rows[0]["pred_error_T"] >= 0
     assert res["experiments"]["hammer-heavy"]["tool"]["mass_kg"] == 0.5
     assert res["training"]["curves"]["variable"][0]["test_loss"] and res["training"]["curves"]["constant"][0]["test_loss"]
     pngs = {p.name for p in (tmp_path / "plots").iterdir()}
