@@ -29,7 +29,16 @@ conf = zenoh.Config()
 conf.insert_json5("mode", '"client"')
 conf.insert_json5("connect/endpoints", f'["{ENDPOINT}"]')
 conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
+# the router may come up after us (boot order is nobody's promise): retry the open for a while
+deadline = time.monotonic() + 60.0
+while True:
+    try:
+        session = zenoh.open(conf)
+        break
+    except Exception as err:  # zenoh raises a plain error when no router answers
+        if time.monotonic() > deadline:
+            raise SystemExit(f"no router at {ENDPOINT} within 60 s: {err}")
+        time.sleep(0.5)
 
 lock = threading.Lock()
 hand = {"length": [GRASP] * N, "target": [GRASP] * N, "step": 0}

@@ -12,6 +12,8 @@ import sys
 import threading
 from pathlib import Path
 
+import pytest
+
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.msgs import HandState
 from grasp_stabilizer.apps.experiment import make_plan, run_experiment
@@ -20,7 +22,25 @@ from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_a_plugin_controller_and_task_run_through_the_experiment_harness(tmp_path):
+@pytest.fixture
+def clean_registries():
+    """A plug-in registers into process-wide registries: put them back as they were, so that no
+    later test in this process sees the toy controller or task."""
+    import sys
+
+    from grasp_stabilizer.shared import controllers
+    from grasp_stabilizer.services.sim_hand import tasks
+
+    saved = dict(controllers.REGISTRY), dict(tasks.TASKS)
+    yield
+    controllers.REGISTRY.clear()
+    controllers.REGISTRY.update(saved[0])
+    tasks.TASKS.clear()
+    tasks.TASKS.update(saved[1])
+    sys.modules.pop("tests.plugins.toy", None)  # imported again (and registered again) by the next test that asks
+
+
+def test_a_plugin_controller_and_task_run_through_the_experiment_harness(tmp_path, clean_registries):
     base = {"plugins": ["tests.plugins.toy"], "bus.hand_id": "extending"}
     cfg = build_config(overrides=base)  # loads the plug-in here too: this process knows its names
     plan = make_plan("tap", trials=1, seconds=3.0, seed=0, conditions="none,squeeze,reactive", quick=True)
