@@ -8,6 +8,7 @@ muscle shortens, nine load cells that feel the tendons. Real time, at ``rate_hz`
 
 import math
 import random
+import signal
 import sys
 import threading
 import time
@@ -70,10 +71,16 @@ qbl = session.declare_queryable(PREFIX + "hand/raw/info", on_info)
 pub = session.declare_publisher(PREFIX + "hand/raw/sensors")
 token = session.liveliness().declare_token(PREFIX + "alive/driver")  # after the queryable
 
+# SIGINT/SIGTERM end the loop; the session is then closed in order (never an exception thrown
+# into the middle of a zenoh call)
+stopping = threading.Event()
+for sig in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, lambda *_: stopping.set())
+
 period = 1.0 / RATE
 t0 = next_t = time.monotonic()
 try:
-    while True:
+    while not stopping.is_set():
         next_t += period
         time.sleep(max(0.0, next_t - time.monotonic()))
         with lock:
@@ -88,8 +95,8 @@ try:
             "step": step, "episode": 0, "hand_time_s": time.monotonic() - t0, "muscle_length_m": new,
             "muscle_velocity_m_s": [(a - b) / period for a, b in zip(new, old)], "muscle_tension_n": tension,
             "loadcell_n": cells}))
-except KeyboardInterrupt:
-    pass
 finally:
-    token.undeclare()
+    # undeclare first: no callback may run while the session closes
+    for d in (token, sub, qbl, pub):
+        d.undeclare()
     session.close()
