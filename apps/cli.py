@@ -12,15 +12,16 @@ from __future__ import annotations
 import json
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Iterator, Optional
 
 import numpy as np
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from grasp_stabilizer.shared.evaluation import mark_key, marks_within, trial_steps
+from grasp_stabilizer.shared.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
 from grasp_stabilizer.shared import controllers as _controllers
 from grasp_stabilizer.shared.bus import BusError
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config, with_overrides
@@ -239,10 +240,20 @@ def run_one(
     importlib.import_module(f"grasp_stabilizer.services.{service}.node").main(args)
 
 
-def _client(config: Optional[Path], set_: list[str]):  # type: ignore[no-untyped-def]
+@contextmanager
+def _client(config: Optional[Path], set_: list[str]) -> Iterator[Any]:
+    """A client of the running system for one command: closed after it; a bus error or a time-out
+    is one red line and exit 1, not a traceback."""
     from grasp_stabilizer.apps.system import SystemClient
 
-    return SystemClient(_config(config, set_))
+    client = SystemClient(_config(config, set_))
+    try:
+        yield client
+    except (BusError, TimeoutError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(1) from None
+    finally:
+        client.close()
 
 
 @app.command()
@@ -259,18 +270,11 @@ def collect(
     if resume and not dataset:
         console.print("[red]error:[/red] --resume needs --dataset (the recording to go on with)")
         raise typer.Exit(2)
-    client = _client(config, set_)
-    try:
-        with _progress() as progress:
-            task = progress.add_task("search", total=steps)
-            ds = client.collect(steps, mode=mode, seed=seed, dataset_id=dataset, resume=resume,
-                                on_progress=lambda p: progress.update(task, completed=p.done))
-        typer.echo(ds)
-    except (BusError, TimeoutError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(1)
-    finally:
-        client.close()
+    with _client(config, set_) as client, _progress() as progress:
+        task = progress.add_task("search", total=steps)
+        ds = client.collect(steps, mode=mode, seed=seed, dataset_id=dataset, resume=resume,
+                            on_progress=lambda p: progress.update(task, completed=p.done))
+    typer.echo(ds)
 
 
 @app.command()
@@ -281,17 +285,10 @@ def train(
     set_: list[str] = SetOpt,
 ) -> None:
     """Ask a running system to train on datasets; prints the model version."""
-    client = _client(config, set_)
-    try:
-        with _progress() as progress:
-            task = progress.add_task("train", total=epochs or client.cfg.train.epochs)
-            version = client.train(datasets, epochs=epochs, on_progress=lambda p: progress.update(task, completed=p.done, total=p.total))
-        typer.echo(version)
-    except (BusError, TimeoutError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(1)
-    finally:
-        client.close()
+    with _client(config, set_) as client, _progress() as progress:
+        task = progress.add_task("train", total=epochs or client.cfg.train.epochs)
+        version = client.train(datasets, epochs=epochs, on_progress=lambda p: progress.update(task, completed=p.done, total=p.total))
+    typer.echo(version)
 
 
 @app.command()
@@ -307,29 +304,21 @@ def stabilize(
     simulator): s_keep is captured from the grasp as it is, the optimizer takes over, and the
     figures come from the hand state alone - start the tool use yourself once it prints 'stabilizing'.
     """
-    client = _client(config, set_)
-    try:
+    with _client(config, set_) as client:
         rate = client.cfg.control.rate_hz
         steps = trial_steps(seconds, rate)
-        marks_s = marks_within(seconds)
         if client.has_simulator():
             tr = client.trial(steps, "optimizer", seed=seed)
-            marks = {mark_key(m): tr.l_eval_ma_at(m, rate) for m in marks_s}
-            typer.echo(json.dumps({"hand": "simulated", **marks, **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")},
-                                   "model_versions": sorted(tr.model_versions)}, indent=2))
+            extra = {"hand": "simulated", **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")}}
         else:
             console.print(f"no simulator on the bus: stabilizing the hand as it is for {seconds:g} s (capturing s_keep first)")
-            ht = client.hand_trial(steps)
-            marks = {mark_key(m): ht.l_eval_ma_at(m, rate) for m in marks_s}
-            typer.echo(json.dumps({"hand": "real", **marks, "mean_tension_n": float(ht.tension_n.mean()),
-                                   "peak_tension_n": float(ht.tension_n.max()), "steps": len(ht.steps),
-                                   "counters": {k: v for k, v in ht.counters.items() if v},
-                                   "model_versions": sorted(ht.model_versions)}, indent=2))
-    except (BusError, TimeoutError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(1)
-    finally:
-        client.close()
+            tr = client.hand_trial(steps)
+            mean_n, peak_n = tension_figures_n(tr.tension_n)
+            extra = {"hand": "real", "mean_tension_n": mean_n, "peak_tension_n": peak_n, "steps": len(tr.steps),
+                     "counters": {k: v for k, v in tr.counters.items() if v}}
+        marks = {mark_key(m): tr.l_eval_ma_at(m, rate) for m in marks_within(seconds)}
+        out = {"hand": extra.pop("hand"), **marks, **extra, "model_versions": sorted(tr.model_versions)}
+    typer.echo(json.dumps(out, indent=2))
 
 
 @app.command()

@@ -35,7 +35,7 @@ from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.losses import moving_average
-from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, l_eval_phase, mark_key, tension_figures_n, trial_steps
+from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, l_eval_marks, l_eval_phase, mark_key, tension_figures_n, trial_steps
 
 #: Every condition, from the controller registry (a controller may give several, e.g. the stabilizer
 #: over a model from Variable or from Constant Search); plug-ins' conditions are added when loaded.
@@ -209,11 +209,7 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
     (None without a complete cycle); ``mean_tension_n`` / ``peak_tension_n`` the summed muscle
     tension over the trial (the grip effort); ``pred_error`` / ``pred_error_T`` the model's mean
     error predicting the states that came, 1 and T steps ahead (None without a model)."""
-    from grasp_stabilizer.shared.losses import l_eval_ma_at
-
-    row: dict[str, Any] = {"seed": seed}
-    for s in EVAL_MARKS_S:
-        row[mark_key(s)] = l_eval_ma_at(l_eval, s, rate_hz) if s <= seconds + 1e-9 else None
+    row: dict[str, Any] = {"seed": seed, **l_eval_marks(l_eval, seconds, rate_hz)}
     row["tool_slide_mm"] = float(truth["tool_slide_mm"])
     row["tool_rot_deg"] = float(truth["tool_rot_deg"])
     row["released_at_s"] = truth.get("released_at_s")

@@ -151,8 +151,22 @@ class TrialFailed(RuntimeError):
     """A trial could not run to its end (a service died, the simulation diverged, it stalled)."""
 
 
+class _LEvalSeries:
+    """What a trial's L_eval series answers: its 2 s average at a mark."""
+
+    l_eval: np.ndarray
+
+    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
+        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
+
+
+def summed_tension_n(states: list[HandState], n_muscles: int) -> np.ndarray:
+    """The summed muscle tension of each state, N (the grip effort)."""
+    return np.array([float(np.sum(tension_model_to_n(np.array(r.s[:n_muscles])))) for r in states])
+
+
 @dataclass
-class TrialFigures:
+class TrialFigures(_LEvalSeries):
     """A trial seen from the bus: L_eval per step, the commands, ground truth."""
 
     l_eval: np.ndarray
@@ -167,9 +181,6 @@ class TrialFigures:
     phase_rad: list[float | None] = field(default_factory=list)  # the task motion's phase per step (ground truth)
     tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
     pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
-
-    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
-        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
 
 
 class SystemClient:
@@ -352,9 +363,8 @@ class SystemClient:
             for sub in subs:
                 sub.undeclare()
         rows = rows[:steps]
-        n = self.cfg.hand.n_muscles
         le = np.array([l_eval(np.array(r.s), s_keep, self.cfg.stabilizer.c_loss) for r in rows])
-        tension = np.array([tension_model_to_n(np.array(r.s[:n])).sum() for r in rows])
+        tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
         versions = {c.model_version for c in cmds if c.controller == controller}
         return HandTrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], tension, status.counters, versions)
 
@@ -461,15 +471,14 @@ class SystemClient:
         by_step = {c.step for c in cmds if c.controller == controller}
         ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
         versions = {c.model_version for c in cmds if c.controller == controller}
-        n = self.cfg.hand.n_muscles
-        tension = np.array([float(np.sum(tension_model_to_n(np.array(r.s[:n])))) for r in rows])
+        tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
                             slide, rot, opt_ms if not own else [], phase, tension,
                             [p for p in pred if p[0] >= rows[0].step])
 
 
 @dataclass
-class HandTrialFigures:
+class HandTrialFigures(_LEvalSeries):
     """A stabilized run on a hand without a simulator: what the hand state alone tells."""
 
     l_eval: np.ndarray
@@ -478,9 +487,6 @@ class HandTrialFigures:
     tension_n: np.ndarray  # summed muscle tension per step, N
     counters: dict[str, int]
     model_versions: set[str]
-
-    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
-        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
 
 
 def client_config(launch_: Launch, base: Config | dict[str, Any] | None = None) -> Config:

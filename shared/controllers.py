@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from grasp_stabilizer.shared.registry import Registry
+
 
 @dataclass(frozen=True)
 class ControllerSpec:
@@ -32,29 +34,18 @@ class ControllerSpec:
     colours: dict[str, str] = field(default_factory=dict)
 
 
-REGISTRY: dict[str, ControllerSpec] = {}
+_CONTROLLERS: Registry[ControllerSpec] = Registry("controller", lambda a, b: a == b)
+REGISTRY = _CONTROLLERS.items  # name -> spec, for reading
+get, names = _CONTROLLERS.get, _CONTROLLERS.names
 
 
 def register(spec: ControllerSpec) -> ControllerSpec:
-    """Add a controller (a name registered twice is an error, unless it is the same spec)."""
-    old = REGISTRY.get(spec.name)
-    if old is not None and old != spec:
-        raise ValueError(f"controller {spec.name!r} is registered already ({old.impl})")
+    """Add a controller (a name registered twice is an error, unless it is the same spec; so is a
+    condition another controller gives already)."""
     clash = {c for c in spec.conditions for s in REGISTRY.values() if s.name != spec.name and c in s.conditions}
     if clash:
         raise ValueError(f"condition(s) {', '.join(sorted(clash))} of {spec.name!r} belong to another controller")
-    REGISTRY[spec.name] = spec
-    return spec
-
-
-def get(name: str) -> ControllerSpec:
-    if name not in REGISTRY:
-        raise KeyError(f"unknown controller {name!r}; registered: {', '.join(REGISTRY)}")
-    return REGISTRY[name]
-
-
-def names() -> tuple[str, ...]:
-    return tuple(REGISTRY)
+    return _CONTROLLERS.register(spec)
 
 
 def conditions() -> dict[str, tuple[str, str | None]]:

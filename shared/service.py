@@ -14,7 +14,7 @@ import os
 import signal
 import sys
 import threading
-from typing import Callable
+from typing import Any, Callable
 
 from grasp_stabilizer.shared.bus import BusError, ZenohBus, open_bus
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config
@@ -35,6 +35,28 @@ class ServiceStop(threading.Event):
         if self.failure is None:
             self.failure = reason
         self.set()
+
+
+class WorkerNode:
+    """A node whose work runs on one worker thread (``run``): ``start()`` starts it, ``close()``
+    stops it and closes the node's monitor. Subclasses set ``self.worker_name`` and ``self.mon``."""
+
+    worker_name = "worker"
+    stop: threading.Event
+    mon: Any
+
+    def run(self) -> None:
+        raise NotImplementedError
+
+    def start(self) -> "WorkerNode":
+        self.worker = threading.Thread(target=self.run, name=self.worker_name, daemon=True)
+        self.worker.start()
+        return self
+
+    def close(self) -> None:
+        self.stop.set()
+        self.worker.join(timeout=5)
+        self.mon.close()
 
 
 def parse_config(argv: list[str] | None, description: str) -> Config:

@@ -14,7 +14,7 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.msgs import DriverInfo, InfoQuery, RawSensorsMsg, TargetsMsg
 
 
@@ -62,11 +62,6 @@ class BusHandDriver:
         self.info = info
         return info
 
-    def grasp_posture_m(self) -> NDArray[np.float64]:
-        if self.info is None:
-            raise BusError("driver is not connected: call connect() first")
-        return np.array(self.info.grasp_posture_m)
-
     def read_msg(self, timeout_s: float | None = None) -> RawSensorsMsg:
         """The newest reading that arrived since the last call and is not the accepted one
         (a lockstep driver's idle repeats of it are skipped); :class:`TimeoutError` if none."""
@@ -91,6 +86,3 @@ class BusHandDriver:
         step = self.accepted[1] if self.accepted else 0
         self.bus.publish("hand/raw/targets", TargetsMsg(step=step, target_length_m=t.tolist()))
         return t
-
-    def close(self) -> None:
-        pass

@@ -26,6 +26,7 @@ from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.losses import l_eval
 from grasp_stabilizer.shared.monitor import Monitor, blueprint
+from grasp_stabilizer.shared.service import WorkerNode
 from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
 from grasp_stabilizer.shared.wire import to_raw
 from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
@@ -39,8 +40,10 @@ MAX_LOOP_ERRORS = 20
 INFO_RETRY_S = 0.25
 
 
-class HandIONode:
+class HandIONode(WorkerNode):
     """hand-IO's wiring: the link, the gate, the control queryable, the loop thread."""
+
+    worker_name = "hand-io-loop"
 
     def __init__(self, bus: ZenohBus, cfg: Config, stop: threading.Event):
         self.bus, self.cfg, self.stop = bus, cfg, stop
@@ -68,7 +71,6 @@ class HandIONode:
         self.needs_info = False  # re-read (and check) the driver's info before the next reading counts
         self.token_lost = False
         self.lost_at: float | None = None
-        self.recovery_s: list[float] = []
         self.published: dict[int, float] = {}  # step -> when its state went out (perf_counter)
         # the latency figures are over the last LATENCY_WINDOW commands since the last set_mode:
         # bounded, so that a robot running for days does not grow a list without end
@@ -79,16 +81,6 @@ class HandIONode:
         bus.subscribe("hand/command", self.on_command)
         bus.queryable("hand/control", self.on_control)
         bus.watch_alive(self.on_token)
-        self.worker = threading.Thread(target=self.run, name="hand-io-loop", daemon=True)
-
-    def start(self) -> "HandIONode":
-        self.worker.start()
-        return self
-
-    def close(self) -> None:
-        self.stop.set()
-        self.worker.join(timeout=5)
-        self.mon.close()
 
     # --- reporting ---------------------------------------------------------------------------------
     def event(self, kind: str, detail: str = "") -> None:
@@ -191,14 +183,11 @@ class HandIONode:
                 self.driver_present, self.driver_error, self.needs_info = False, f"driver info unreadable: {err}", True
             return False
         with self.cv:
-            was_lost = self.lost_at
             self.core.set_driver(info)
             self.lockstep = info.clock == "lockstep"
             self.driver.accepted = None
             self.driver_present, self.driver_error, self.needs_info = True, "", False
             self.lost_at = None
-        if was_lost is not None:
-            self.recovery_s.append(time.monotonic() - was_lost)
         if not announce:
             return True
         self.link_counters[f"driver:{why}"] += 1
@@ -349,8 +338,7 @@ class HandIONode:
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
-    node = HandIONode(bus, cfg, stop).start()
-    return node.close
+    return HandIONode(bus, cfg, stop).start().close
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -29,6 +29,7 @@ from grasp_stabilizer.shared.msgs import (
     Command, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
 )
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.service import WorkerNode
 from grasp_stabilizer.services.optimizer.factory import Controller, make_controller
 from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
 from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
@@ -59,8 +60,10 @@ class OptimizerState:
     tracker: PredictionTracker | None = None  # the model's prediction error over the current trial
 
 
-class OptimizerNode:
+class OptimizerNode(WorkerNode):
     """The optimizer's wiring: a latest-value slot for hand states, a worker thread, model loading."""
+
+    worker_name = "optimizer"
 
     def __init__(self, bus: ZenohBus, cfg: Config, stop: threading.Event):
         self.bus, self.cfg, self.stop = bus, cfg, stop
@@ -76,16 +79,6 @@ class OptimizerNode:
         bus.queryable("optimizer/status", self.on_status)
         bus.queryable("optimizer/control", self.on_control)
         bus.watch_alive(self.on_alive)
-        self.worker = threading.Thread(target=self.run, name="optimizer", daemon=True)
-
-    def start(self) -> "OptimizerNode":
-        self.worker.start()
-        return self
-
-    def close(self) -> None:
-        self.stop.set()
-        self.worker.join(timeout=5)
-        self.mon.close()
 
     # --- models --------------------------------------------------------------------------------------
     def load(self, version: str) -> None:

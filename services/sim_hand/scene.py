@@ -16,8 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from grasp_stabilizer.services.sim_hand import tasks
-from grasp_stabilizer.services.sim_hand.tasks import STICK_TILT_DEG  # noqa: F401 - re-exported
-from grasp_stabilizer.services.sim_hand.tasks._geometry import quat_about_x as _quat_about_x, rotate as _rotate
+from grasp_stabilizer.services.sim_hand.tasks._geometry import rotate as _rotate
 
 HAND_XML = Path(__file__).with_name("assets") / "hand.xml"
 TaskName = str  # a registered task's name (grasp_stabilizer.services.sim_hand.tasks)

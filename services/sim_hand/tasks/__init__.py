@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from grasp_stabilizer.shared.registry import Registry
+
 STICK_TILT_DEG = 35.0  # how steeply a stick (vacuum, broom) points down to the floor from the hand, degrees
 
 
@@ -56,27 +58,9 @@ class Task:
         return bool(np.all(raw.loadcell_n < p.release_force_n)) or sim.tool_pose().distance_m > p.release_distance_m
 
 
-TASKS: dict[str, Task] = {}
-
-
-def register(task: Task) -> Task:
-    """Add a task (its name must be new)."""
-    if not task.name:
-        raise ValueError("a task needs a name")
-    if task.name in TASKS and type(TASKS[task.name]) is not type(task):
-        raise ValueError(f"task {task.name!r} is registered already")
-    TASKS[task.name] = task
-    return task
-
-
-def get(name: str) -> Task:
-    if name not in TASKS:
-        raise KeyError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
-    return TASKS[name]
-
-
-def names() -> tuple[str, ...]:
-    return tuple(sorted(TASKS, key=lambda n: (TASKS[n].order, n)))
+_TASKS: Registry[Task] = Registry("task", lambda a, b: type(a) is type(b), order=lambda t: (t.order, t.name))
+TASKS = _TASKS.items  # name -> task, for reading
+register, get, names = _TASKS.register, _TASKS.get, _TASKS.names
 
 
 # every module of this package is a task file: importing it registers its task
