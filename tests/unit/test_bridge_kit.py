@@ -120,3 +120,20 @@ def test_hand_io_recovers_from_a_failing_step_and_exits_when_it_keeps_failing(mo
         stop.set()
         node.close()
         server.close()
+
+
+def test_a_driver_that_does_not_fit_is_refused_at_connect_naming_the_field():
+    from grasp_stabilizer.services.hand_io.node import HandIONode
+    from grasp_stabilizer.shared.bus import BusError
+
+    class FiveCells(FakeHand):
+        def limits(self) -> DriverLimits:
+            return DriverLimits(L0 - 0.01, L0 + 0.03, np.full(4, 100.0), 5, 5.0)
+
+    bus = InMemoryBus()
+    server = DriverServer(bus, FiveCells(), name="five").start()
+    try:
+        with pytest.raises(BusError, match=r"does not fit the configured hand: DriverInfo\.n_loadcells: the driver declares 5 load cells"):
+            HandIONode(bus, build_config(), ServiceStop())
+    finally:
+        server.close()
