@@ -439,7 +439,7 @@ def experiment_cmd(
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the cache: search and train again."),
     record: Optional[Path] = typer.Option(None, "--record", help="Write a Rerun recording of the whole run here."),
     topology: str = typer.Option("peer", help="peer or router."),
-    pre_roll: float = typer.Option(0.0, "--pre-roll", help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control, as docs/results.md was measured)."),
+    pre_roll: float = typer.Option(3.0, "--pre-roll", help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control)."),
 ) -> None:
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")

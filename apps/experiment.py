@@ -9,7 +9,11 @@ tool and cached on disk by everything they depend on); then every trial grasps, 
 * ``stabilizer`` - the paper's optimiser over the model trained on Variable Search data;
 * ``stabilizer-constant`` - the same over the model trained on Constant Search data;
 * ``reactive`` - PI on the summed load cells, one common tightening (no model);
-* ``mppi`` - a sampling optimiser over the Variable model and the same loss, same budget.
+* ``mppi`` - a sampling optimiser over the Variable model and the same loss, same budget;
+* ``firm`` - the grasp posture squeezed by ``baselines.firm_squeeze_mm`` throughout (no model);
+* ``adaptive`` - the project's stabilizer (:mod:`grasp_stabilizer.services.optimizer.adaptive`)
+  over a model trained on the static Variable Search mixed with search during the task motion
+  (``task`` models), fine-tuned online while it runs.
 
 Every condition runs through the optimizer service (``optimizer/control`` picks the algorithm,
 model and seed), so every figure is measured through the same bus, gate and clock.
@@ -60,7 +64,7 @@ VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
     "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
     "hammer-slick": ("hammer", {"grip_friction": 0.5}),  # a smoother handle (0.7 by default)
 }
-CACHE_FORMAT = 1  # bump when what a cached dataset or model means changes
+CACHE_FORMAT = 2  # bump when what a cached dataset or model means changes
 
 
 class ExperimentError(ValueError):
@@ -92,7 +96,7 @@ class Plan:
     epochs: int | None = None  # None: train.epochs of the config (the paper's 300)
     training_seeds: int = 3
     quick: bool = False
-    pre_roll_s: float = 0.0  # control runs this long from the grasp before the task motion starts
+    pre_roll_s: float = 3.0  # control runs this long from the grasp before the task motion starts
 
     def describe(self) -> str:
         what = ", ".join(f"{r.name} ({r.seconds:g} s)" for r in self.runs) or "-"
@@ -111,7 +115,7 @@ def make_plan(
     quick: bool = False,
     training_seeds: int = 3,
     epochs: int | None = None,
-    pre_roll_s: float = 0.0,
+    pre_roll_s: float = 3.0,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
@@ -294,11 +298,16 @@ class Harness:
         t0 = time.perf_counter()
         self.revive()
         ids = []
+        # "task": the static Variable Search mixed with search during the task motion (the adaptive model)
+        static_mode = "variable" if mode == "task" else mode
         for e in range(plan.search_episodes):
             sim_seed = search_seed * 1000 + e
             self.client.control(op="set_mode", mode="hold")
             self.client.reset(seed=sim_seed, task=run.task, tool=run.tool)
-            ids.append(self.client.collect(plan.episode_steps, mode=mode, seed=sim_seed, tool=run.name))
+            ids.append(self.client.collect(plan.episode_steps, mode=static_mode, seed=sim_seed, tool=run.name))
+        if mode == "task":
+            n_task = 2 if plan.quick else self.cfg.search.task_episodes
+            ids += self.client.collect_during_task(n_task, plan.episode_steps, search_seed, run.task, run.tool, run.name)
         t_search = time.perf_counter() - t0
         version = self.client.train(ids, epochs=plan.epochs, seed=train_seed)
         # the curves from the artifact itself (progress messages may be coalesced on the way)
@@ -312,7 +321,9 @@ class Harness:
                  "search_seed": search_seed, "train_seed": train_seed, **curves, "search_s": t_search, "train_s": t_train}
         self.cache.put(k, entry)
         self.made.add(k)
-        self.log(f"{run.name}: {mode} search {plan.search_episodes} x {plan.episode_steps} steps in {t_search:.1f} s, "
+        searched = (f"variable search {plan.search_episodes} x {plan.episode_steps} steps + {len(ids) - plan.search_episodes} "
+                    f"episodes during the task motion" if mode == "task" else f"{mode} search {plan.search_episodes} x {plan.episode_steps} steps")
+        self.log(f"{run.name}: {searched} in {t_search:.1f} s, "
                  f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})")
         return entry
 

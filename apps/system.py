@@ -93,6 +93,19 @@ class Launch:
         self.stop()
 
 
+def _stop_with_parent() -> None:
+    """In the child before exec (Linux): SIGINT when the launching process dies, so that a killed
+    experiment or test never leaves services behind. Elsewhere a no-op."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGINT))  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+
 def launch(
     base: Config | dict[str, Any] | None = None,
     services: tuple[str, ...] = SERVICES,
@@ -126,9 +139,10 @@ def launch(
         out.argv[name] = argv
         stdout = open(log_path / f"{name}.log", "a") if log_path else subprocess.DEVNULL
         full = [*(prefix_of or {}).get(name, []), *argv]
-        # a new session per process: its group can be signalled without touching ours
+        # a new session per process: its group can be signalled without touching ours; and it is
+        # told to stop (SIGINT: its orderly shutdown) if this process dies without stopping it
         out.procs[name] = subprocess.Popen(full, stdout=stdout, stderr=subprocess.STDOUT, env={**env, **(env_of or {}).get(name, {})},
-                                           start_new_session=True)
+                                           start_new_session=True, preexec_fn=_stop_with_parent)
 
     out._spawn = spawn
     if topology == "router":
@@ -181,6 +195,7 @@ class TrialFigures(_LEvalSeries):
     phase_rad: list[float | None] = field(default_factory=list)  # the task motion's phase per step (ground truth)
     tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
     pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
+    version_per_step: list[str] = field(default_factory=list)  # the model behind each step's command (online adaptation swaps it)
 
 
 class SystemClient:
@@ -274,6 +289,21 @@ class SystemClient:
             sub.undeclare()
         return rep
 
+    def collect_during_task(self, episodes: int, steps: int, seed: int, task: str, tool: dict[str, float] | None = None,
+                            name: str = "") -> list[str]:
+        """Search while the task motion runs (simulator only): per episode a fresh grasp, the motion
+        started, then a ``during_task`` recording that ends at ``steps`` or when the grip is lost;
+        every episode its own dataset, so no training window spans a re-grasp."""
+        ids = []
+        for e in range(episodes):
+            sim_seed = seed * 1000 + 500 + e
+            self.control(op="set_mode", mode="hold")
+            self.reset(seed=sim_seed, task=task, tool=tool)
+            self.sim("start_task")
+            ids.append(self.collect(steps, mode="variable", seed=sim_seed, tool=name or task, during_task=True))
+        self.control(op="set_mode", mode="hold")
+        return ids
+
     def control(self, **kw: Any) -> Any:
         rep = self.bus.query("hand/control", ControlRequest(**kw), timeout_s=60.0)
         if not rep.ok:
@@ -281,8 +311,9 @@ class SystemClient:
         return rep
 
     def collect(self, steps: int, mode: str = "variable", seed: int = 0, dataset_id: str = "", tool: str = "",
-                on_progress: Callable[[Progress], None] | None = None, resume: bool = False) -> str:
-        rep = self.bus.query("collect", CollectRequest(steps=steps, mode=mode, seed=seed, dataset_id=dataset_id, tool=tool, resume=resume))  # type: ignore[arg-type]
+                on_progress: Callable[[Progress], None] | None = None, resume: bool = False, during_task: bool = False) -> str:
+        rep = self.bus.query("collect", CollectRequest(steps=steps, mode=mode, seed=seed, dataset_id=dataset_id, tool=tool, resume=resume,  # type: ignore[arg-type]
+                                                       during_task=during_task))
         if not rep.ok:
             raise BusError(rep.error)
         self.wait_job(rep.dataset_id, on_progress, needs="search_collector")
@@ -471,10 +502,11 @@ class SystemClient:
         by_step = {c.step for c in cmds if c.controller == controller}
         ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
         versions = {c.model_version for c in cmds if c.controller == controller}
+        by_version = {c.step: c.model_version for c in cmds if c.controller == controller}
         tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
                             slide, rot, opt_ms if not own else [], phase, tension,
-                            [p for p in pred if p[0] >= rows[0].step])
+                            [p for p in pred if p[0] >= rows[0].step], [by_version.get(r.step, "") for r in rows])
 
 
 @dataclass

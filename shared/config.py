@@ -96,6 +96,11 @@ class SearchConfig(_Section):
     c_time_per_step: float = Field(0.02, ge=0, description="C_time in du = C_rand*sin(C_time*t), 1/step (paper: 0.02).")
     steps: int = Field(900, ge=1, description="Search length in control steps (paper: 3 min at 5 Hz = 900).")
     seed: int = Field(0, description="Seed of the search's random generator.")
+    task_u_min: float = Field(-0.5, description="Search during the task motion: lowest u, model units (-5 mm: u_min, the tightest).")
+    task_u_max: float = Field(0.5, description="Search during the task motion: highest u, model units (+5 mm, not the static 20 mm: a loose grip drops a moving tool).")
+    release_fraction: float = Field(0.3, gt=0, lt=1, description="Search during the task: the recording ends (a re-grasp follows) once the summed load cells fall below this share of their value at its start.")
+    release_window_steps: int = Field(5, ge=1, description="Search during the task: the load cells are averaged over this many steps (one hammer stroke at 5 Hz) before the release test.")
+    task_episodes: int = Field(6, ge=0, description="Episodes of search during the task motion mixed into the adaptive model's data (each ends at a release or after the episode's steps).")
 
     @property
     def c_rand(self) -> float:
@@ -161,6 +166,27 @@ class BaselineConfig(_Section):
     mppi_sigma: float = Field(0.15, gt=0, description="MPPI: std of the sampling noise, model units (1.5 mm).")
 
 
+class AdaptConfig(_Section):
+    """Online adaptation (the paper's future work; the ``adaptive`` condition): while stabilizing,
+    the optimizer keeps a rolling window of what the hand did and asks the trainer to fine-tune the
+    model on it; the new version replaces the current one only if it predicts the most recent
+    held-out steps better. Lockstep: the hand waits for each fine-tune (deterministic swaps at fixed
+    steps; ``hand_io.lockstep_timeout_s`` must exceed a fine-tune's time). Real time: the fine-tune
+    runs beside the control loop and the swap lands when it is ready."""
+
+    every_steps: int = Field(50, ge=1, description="A fine-tune every this many stabilized steps (10 s at 5 Hz).")
+    window_steps: int = Field(300, ge=20, description="The rolling window fine-tuned on, newest steps (60 s at 5 Hz).")
+    holdout_steps: int = Field(40, ge=11, description="The newest steps of the window held out to validate a fine-tune (never trained on).")
+    min_steps: int = Field(100, ge=20, description="No fine-tune before the trial has this many steps.")
+    epochs: int = Field(15, ge=1, description="Fine-tune epochs over the window's training part.")
+    lr: float = Field(3e-4, gt=0, description="Adam learning rate of a fine-tune (below training's: a nudge, not a retrain).")
+    margin: float = Field(0.02, ge=0, lt=1, description="A fine-tune is kept only if its held-out error is below (1 - margin) x the current model's.")
+    timeout_s: float = Field(60.0, gt=0, description="How long the optimizer waits for a fine-tune's reply.")
+    robust_target: bool = Field(True, description="Aim the adaptive stabilizer at the risk-aware target: s_keep shifted, per element, by the offset that minimises the asymmetric L_grasp under the model's recent prediction errors (where the model errs, aim where an error costs less).")
+    residual_steps: int = Field(100, ge=10, description="Recent prediction errors (T-step windows) the risk-aware target is computed from.")
+    c_min: float = Field(0.0, ge=0, description="C_min of the adaptive stabilizer (the paper's 0.1 taxes every squeeze; settled by measurement, docs/results.md).")
+
+
 class ControlConfig(_Section):
     """Timing of the control loop."""
 
@@ -198,7 +224,7 @@ class HandIOConfig(_Section):
 
     max_du_per_step: float = Field(0.5, gt=0, description="Rate limit: largest change of u per control step, model units (0.5 = 5 mm).")
     watchdog_periods: int = Field(3, ge=1, description="Periods without a valid command before the watchdog holds the last safe command.")
-    lockstep_timeout_s: float = Field(2.0, gt=0, description="Lockstep: how long to wait for the active controller's command before counting a miss.")
+    lockstep_timeout_s: float = Field(10.0, gt=0, description="Lockstep: how long to wait for the active controller's command before counting a miss (an online fine-tune, ~1 s, runs within it).")
     connect_timeout_s: float = Field(30.0, gt=0, description="How long to wait at start for the driver's liveliness token (alive/driver).")
     driver_timeout_periods: int = Field(10, ge=2, description="Periods without any reading before the driver counts as gone (an event, driver_present=false; hand-IO holds and waits for it). Lockstep: at least 2.5 s, since an idle simulator repeats its reading every 0.5 s.")
 
@@ -235,6 +261,7 @@ class Config(_Section):
     stabilizer: StabilizerConfig = Field(default_factory=StabilizerConfig, description="The optimiser.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Control loop timing.")
     baselines: BaselineConfig = Field(default_factory=BaselineConfig, description="Reactive and MPPI baselines.")
+    adapt: AdaptConfig = Field(default_factory=AdaptConfig, description="Online adaptation of the model while stabilizing (the adaptive condition).")
     bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
     sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")

@@ -75,6 +75,14 @@ register(ControllerSpec(
     conditions={"stabilizer": "variable", "stabilizer-constant": "constant"},
     colours={"stabilizer": "#d62728", "stabilizer-constant": "#1f77b4"}))
 register(ControllerSpec(
+    "adaptive", "grasp_stabilizer.services.optimizer.adaptive:AdaptiveStabilizer",
+    "the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
+    conditions={"adaptive": "task"}, colours={"adaptive": "#ff7f0e"}))
+register(ControllerSpec(
+    "adaptive-frozen", "grasp_stabilizer.services.optimizer.adaptive:FrozenAdaptive",
+    "the adaptive stabilizer without its online fine-tunes (the ablation)",
+    conditions={"adaptive-frozen": "task"}, colours={"adaptive-frozen": "#e6b800"}))
+register(ControllerSpec(
     "firm", "grasp_stabilizer.services.optimizer.firm:Firm",
     "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm) throughout, no model", needs_model=False, timed=False,
     conditions={"firm": None}, colours={"firm": "#8c564b"}))

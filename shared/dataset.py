@@ -129,6 +129,9 @@ class DatasetWriter:
 
     def close(self) -> None:
         self.flush()
+        tmp_meta = self.dir / "meta.json.tmp"  # what was learnt while recording (e.g. a release)
+        tmp_meta.write_text(json.dumps(self.meta, indent=2))
+        tmp_meta.replace(self.dir / "meta.json")
         (self.dir / "done").write_text(str(self.rows))
 
 

@@ -58,6 +58,7 @@ TABLE: dict[str, KeySpec] = {
         KeySpec("dataset/list", "query", msgs.DatasetQuery, msgs.DatasetReply, owners=("search_collector",), queriers=("operator", "trainer")),
         KeySpec("dataset/get", "query", msgs.DatasetQuery, msgs.DatasetReply, owners=("search_collector",), queriers=("operator", "trainer")),
         KeySpec("train", "query", msgs.TrainRequest, msgs.TrainReply, owners=("trainer",), queriers=("operator",)),
+        KeySpec("train/finetune", "query", msgs.FinetuneRequest, msgs.FinetuneReply, owners=("trainer",), queriers=("optimizer", "operator")),
         KeySpec("train/progress", "pub", msgs.Progress, owners=("trainer",)),
         KeySpec("model/announce", "pub", msgs.ModelAnnouncement, owners=("trainer",)),
         KeySpec("model/get", "query", msgs.ModelQuery, msgs.ModelReply, owners=("trainer",), queriers=("optimizer", "operator")),

@@ -97,6 +97,7 @@ class HandState(Message):
     s_keep: FloatList | None = Field(None, description="The captured contact state to keep, model units; None before capture.")
     keep_id: int = Field(0, ge=0, description="Increments on every s_keep capture: a new trial for the controllers.")
     episode: int = Field(0, ge=0, description="The driver's grasp episode (increments when the hand re-grasps).")
+    lockstep: bool = Field(False, description="The hand advances only when answered (lockstep clock): a controller may take its time, deterministically.")
 
 
 class Command(Message):
@@ -200,6 +201,7 @@ class CollectRequest(Message):
     tool: str = Field("", description="Name of the tool in hand (metadata).")
     dataset_id: str = Field("", description="Id to record under; empty: assigned.")
     resume: bool = Field(False, description="Go on with an unfinished recording of this id (new parts after the old ones) until it holds `steps` rows.")
+    during_task: bool = Field(False, description="The tool is in use (the task motion runs): search in the narrower range search.task_u_min..task_u_max, and end the recording when the grip is lost (summed load cells below search.release_fraction of their start), so that a re-grasp follows and no window spans it.")
 
 
 class CollectReply(Message):
@@ -260,6 +262,34 @@ class TrainReply(Message):
     ok: bool = Field(..., description="Started.")
     error: str = Field("", description="Why not (unknown dataset, too short).")
     run_id: str = Field("", description="Id of the run; progress is published under it.")
+
+
+class FinetuneRequest(Message):
+    """Fine-tune a model on a rolling window of the task's own steps (``train/finetune``, online
+    adaptation): the newest ``holdout_steps`` are held out and the fine-tuned model is kept only
+    if it predicts them better than ``base_version``. Rows are consecutive steps, oldest first."""
+
+    SCHEMA: ClassVar[str] = "grasp.FinetuneRequest/1"
+    base_version: str = Field(..., min_length=1, description="The model in use, fine-tuned from.")
+    s: list[FloatList] = Field(..., min_length=1, description="Contact states of the window, model units.")
+    i: list[FloatList] = Field(..., min_length=1, description="Control states of the window, model units.")
+    u: list[FloatList] = Field(..., min_length=1, description="u_applied of each step (in effect from it to the next), model units.")
+    seed: int = Field(0, ge=0, description="Seed of the fine-tune's shuffling (the same window and seed give the same model).")
+    holdout_steps: int | None = Field(None, ge=11, description="Newest steps held out for validation; None: adapt.holdout_steps of the trainer.")
+
+
+class FinetuneReply(Message):
+    """The outcome of a fine-tune: the new version and its artifact if accepted, both held-out errors either way."""
+
+    SCHEMA: ClassVar[str] = "grasp.FinetuneReply/1"
+    ok: bool = Field(..., description="The fine-tune ran (accepted or not).")
+    error: str = Field("", description="Why it could not run.")
+    accepted: bool = Field(False, description="The new model predicts the held-out steps better than the base (by adapt.margin).")
+    version: str = Field("", description="The new model's version (accepted only; stored and served on model/get).")
+    artifact: bytes = Field(b"", description="The new model's safetensors file (accepted only).")
+    base_error: float | None = Field(None, description="L_origin of the base model on the held-out steps, model units^2.")
+    new_error: float | None = Field(None, description="L_origin of the fine-tuned model on them, model units^2.")
+    seconds: float = Field(0.0, ge=0, description="Wall time of the fine-tune, s.")
 
 
 class ModelAnnouncement(Message):
@@ -329,6 +359,8 @@ class OptimizerReply(Message):
     steps: int = Field(0, ge=0, description="Commands sent.")
     skipped: int = Field(0, ge=0, description="Stale states skipped.")
     refused_models: int = Field(0, ge=0, description="Models refused (bad header or file).")
+    adapt_swaps: int = Field(0, ge=0, description="Online adaptation: fine-tuned models swapped in (since start).")
+    adapt_refused: int = Field(0, ge=0, description="Online adaptation: fine-tunes refused (no better on the held-out steps) or failed.")
 
 
 class OptimizerStats(Message):

@@ -125,7 +125,7 @@ class HandIOCore:
         return HandState(
             step=step, hand_time_s=raw.hand_time_s, s=s.tolist(), i=i.tolist(), u_applied=self.u_cur.tolist(),
             mode=self.mode, s_keep=None if self.s_keep is None else self.s_keep.tolist(), keep_id=self.keep_id, episode=episode,
-            controller=self.controller,
+            controller=self.controller, lockstep=self.info.clock == "lockstep",
         )
 
     # --- commands ---------------------------------------------------------------------------------

@@ -85,6 +85,16 @@ class GraspStabilizer:
         self.u_prev = np.zeros((self.T, self.m))
         self.step_index = 0
 
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+        """Swap the model under a running controller (online adaptation): the previous solution,
+        the step count and the random stream go on, so a swap does not restart the plan."""
+        h = net.header
+        if h.n_muscles != self.m or h.horizon_T != self.T or h.contact_dim != self.cfg.hand.contact_dim:
+            raise ValueError("the new model does not match the running one (n_muscles, contact_dim, T)")
+        sc = self.sc
+        batch = max(sc.c_const + sc.c_opt, sc.c_batch)
+        self.objective = objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+
     def reset(self, u_prev: NDArray[Any] | None = None) -> None:
         """Forget the previous solution (start of a new trial)."""
         self.u_prev = np.zeros((self.T, self.m)) if u_prev is None else np.array(u_prev, dtype=np.float64)

@@ -49,4 +49,6 @@ def make_controller(name: str, cfg: Config, net: FoldedNetwork | None, seed: int
         return cls(cfg)  # type: ignore[no-any-return]
     if net is None:
         return None
+    # a controller may run under its own settings (the adaptive one: its C_min): its objective too
+    cfg = getattr(cls, "configure", lambda c: c)(cfg)
     return cls(net, cfg, rng=seed, objective_factory=lambda batch: make_objective(net, cfg, batch))  # type: ignore[no-any-return]

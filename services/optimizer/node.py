@@ -17,7 +17,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -26,11 +26,11 @@ from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import Monitor
 from grasp_stabilizer.shared.msgs import (
-    Command, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
+    Command, FinetuneRequest, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
 )
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
 from grasp_stabilizer.shared.service import WorkerNode
-from grasp_stabilizer.services.optimizer.factory import Controller, make_controller
+from grasp_stabilizer.services.optimizer.factory import Controller, make_controller, make_objective
 from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
 from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
 
@@ -58,6 +58,9 @@ class OptimizerState:
     skipped: int = 0
     refused: int = 0
     tracker: PredictionTracker | None = None  # the model's prediction error over the current trial
+    adapt_swaps: int = 0
+    adapt_refused: int = 0
+    adapting: bool = False  # a fine-tune is in flight (real time: beside the loop)
 
 
 class OptimizerNode(WorkerNode):
@@ -133,7 +136,8 @@ class OptimizerNode(WorkerNode):
     def status(self) -> OptimizerReply:
         st = self.st
         return OptimizerReply(model_version=st.version, algorithm=st.algorithm, seed=st.seed, error=st.error,
-                              steps=st.steps, skipped=st.skipped, refused_models=st.refused)
+                              steps=st.steps, skipped=st.skipped, refused_models=st.refused,
+                              adapt_swaps=st.adapt_swaps, adapt_refused=st.adapt_refused)
 
     def on_status(self, _: OptimizerQuery) -> OptimizerReply:
         return self.status()
@@ -153,6 +157,54 @@ class OptimizerNode(WorkerNode):
         if service == "trainer" and up and not self.st.version:
             self.load_in_background("latest")
 
+    # --- online adaptation ------------------------------------------------------------------------------
+    def adapt(self, ctrl: Any, base: str, window: tuple[list[list[float]], list[list[float]], list[list[float]]], seed: int) -> None:
+        """One fine-tune of the running model on ``window`` (the trainer validates it); swap it in
+        under ``ctrl`` if it was kept and ``ctrl`` is still the trial's controller. Lockstep: called
+        on the worker, the hand waits for it; real time: on its own thread, the loop goes on."""
+        st, cfg = self.st, self.cfg
+        s, i, u = window
+        try:
+            rep = self.bus.query("train/finetune", FinetuneRequest(base_version=base, s=s, i=i, u=u, seed=seed),
+                                 timeout_s=cfg.adapt.timeout_s)
+            if not rep.ok:
+                raise BusError(rep.error)
+            net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype) if rep.accepted else None
+        except (BusError, ModelFormatError) as err:
+            log.warning("fine-tune of %s failed: %s", base, err)
+            with self.cv:
+                st.adapt_refused += 1
+                st.adapting = False
+            return
+        with self.cv:
+            st.adapting = False
+            if net is None:
+                st.adapt_refused += 1
+            elif st.ctrl is ctrl and st.version == base:
+                ctrl.use_model(net, lambda batch: make_objective(net, ctrl.cfg, batch))
+                st.net, st.version = net, rep.version
+                st.adapt_swaps += 1
+        verdict = f"swapped in {rep.version}" if net is not None else "refused"
+        fmt = lambda x: "nan" if x is None else f"{x:.5f}"  # noqa: E731 - a diverged fine-tune has no error
+        log.info("fine-tune of %s: held-out L_origin %s -> %s, %s", base, fmt(rep.base_error), fmt(rep.new_error), verdict)
+        self.mon.text("events", f"optimizer: fine-tune of {base}: held-out L_origin {fmt(rep.base_error)} -> {fmt(rep.new_error)}, {verdict}")
+
+    def maybe_adapt(self, ctrl: Any, hs: HandState) -> None:
+        """Start the fine-tune that is due (controllers with ``adapts``), one at a time."""
+        st = self.st
+        if not getattr(ctrl, "adapts", False) or not ctrl.due():
+            return
+        with self.cv:
+            if st.adapting or not st.version:
+                return
+            st.adapting = True
+            base = st.version
+        args = (ctrl, base, ctrl.window(), ctrl.step_index)
+        if hs.lockstep:
+            self.adapt(*args)  # deterministic: the swap lands at this step, the hand waits
+        else:
+            threading.Thread(target=self.adapt, args=args, name="finetune", daemon=True).start()
+
     # --- the worker -----------------------------------------------------------------------------------
     def run(self) -> None:
         st, cfg, bus, mon = self.st, self.cfg, self.bus, self.mon
@@ -170,6 +222,9 @@ class OptimizerNode(WorkerNode):
                 ctrl, version, alg, net, tracker = st.ctrl, st.version, st.algorithm, st.net, st.tracker
             if ctrl is None:
                 continue  # no model yet: hand_io's watchdog holds the grasp
+            self.maybe_adapt(ctrl, hs)
+            with self.cv:
+                version, net = st.version, st.net  # a swap just now counts from this step
             res = ctrl.step(np.array(hs.s), np.array(hs.i), np.array(hs.s_keep), u_sent=np.array(hs.u_applied))
             u_next, opt_ms, l_opt = res.u_next, res.elapsed_ms, res.l_opt
             plan = None if res.u_seq is None else res.u_seq.copy()

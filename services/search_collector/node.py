@@ -96,7 +96,7 @@ class SearchCollectorNode:
                 return st
         return None
 
-    def home(self, last_step: int) -> None:
+    def home(self, last_step: int, answer: HandState | None = None) -> None:
         """Bring the hand back to its grasp posture (u = 0) before letting go: hold keeps whatever
         was applied last, and the search's last random command may be ~20 mm looser than the grasp
         (on a real hand that can drop the tool). At the rate limit, one step at a time."""
@@ -104,7 +104,8 @@ class SearchCollectorNode:
         du = cfg.hand_io.max_du_per_step
         budget = int(np.ceil(max(abs(cfg.limits.u_min), abs(cfg.limits.u_max)) / du)) + 5
         while budget > 0:
-            st = self.next_state(last_step, " while returning to the grasp posture")
+            # ``answer``: a state read but not answered yet (in lockstep the hand waits for it)
+            st, answer = (answer, None) if answer is not None else (self.next_state(last_step, " while returning to the grasp posture"), None)
             if st is None:
                 return
             last_step = st.step
@@ -119,11 +120,18 @@ class SearchCollectorNode:
         bus, cfg = self.bus, self.cfg
         try:
             search_cfg = cfg.search.model_copy(update={"mode": req.mode, "seed": req.seed})
-            search = RandomSearch(search_cfg, cfg.limits, cfg.hand.n_muscles)
+            limits = cfg.limits
+            if req.during_task:
+                # a moving tool: no 20 mm loosening (it drops), the same tightening
+                limits = limits.model_copy(update={"u_min": max(limits.u_min, cfg.search.task_u_min), "u_max": min(limits.u_max, cfg.search.task_u_max)})
+            search = RandomSearch(search_cfg, limits, cfg.hand.n_muscles)
             writer = DatasetWriter(self.root, dataset_id, {
                 "tool": req.tool, "mode": req.mode, "seed": req.seed, "rate_hz": cfg.control.rate_hz, "steps": req.steps,
-                "hand_id": cfg.bus.hand_id, "started_unix_s": time.time(),
+                "hand_id": cfg.bus.hand_id, "started_unix_s": time.time(), "during_task": req.during_task,
             }, resume=req.resume)
+            grip_ref: float | None = None  # the summed load cells at the recording's start (during_task)
+            grips: list[float] = []
+            released: HandState | None = None
             while not self.states.empty():
                 self.states.get_nowait()
             bus.query("hand/control", ControlRequest(op="set_mode", mode="search", controller=CONTROLLER))
@@ -133,11 +141,22 @@ class SearchCollectorNode:
                 if st is None:
                     break
                 last_step = st.step
+                if req.during_task:
+                    # s = (F, C): the load cells; over one stroke-long window, so that a hit's
+                    # momentary unloading is not taken for a release
+                    grips.append(float(np.sum(st.s[cfg.hand.n_muscles:])))
+                    grip_ref = grips[0] if grip_ref is None else grip_ref
+                    grip = float(np.mean(grips[-cfg.search.release_window_steps:]))
+                    if grip_ref > 0 and grip < cfg.search.release_fraction * grip_ref:
+                        released = st  # the grip is lost: this state is not a grasp any more
+                        log.info("%s: grip lost at step %d (load cells %.2f of %.2f): the recording ends for a re-grasp",
+                                 dataset_id, st.step, grip, grip_ref)
+                        break
                 writer.add(st.step, st.hand_time_s, st.s, st.i, st.u_applied)
                 bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
                 if writer.rows % 10 == 0 or writer.rows == req.steps:
                     bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))
-            if self.stop.is_set() and writer.rows < req.steps:
+            if self.stop.is_set() and writer.rows < req.steps and not released:
                 # shutting down mid-recording: the rows so far go to disk, but it is not complete
                 # (no `done`): `collect --resume` goes on with it
                 writer.flush()
@@ -145,8 +164,10 @@ class SearchCollectorNode:
                 bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True,
                                                          error="interrupted (service stopping); resume it with resume=true"))
                 return
+            if released is not None:
+                writer.meta["released_at_row"] = writer.rows
             writer.close()
-            self.home(last_step)
+            self.home(last_step, answer=released)
             bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
             bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id))
             log.info("recorded %d steps into %s", writer.rows, dataset_id)

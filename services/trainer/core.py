@@ -209,3 +209,94 @@ def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn |
         device=device,
         extra={"batches_per_epoch": float(n_batches)},
     )
+
+
+# --- online adaptation: fine-tune on what the hand did, keep it only if it predicts better ---------
+@dataclass
+class FinetuneResult:
+    """One fine-tune of the current model on a rolling window of the task's own steps.
+
+    ``base_error`` / ``new_error``: ``L_origin`` (MSE, model units^2) of the current and the
+    fine-tuned model on the held-out windows - the newest steps, never trained on. ``accepted``:
+    the fine-tuned model predicts them better by the configured margin (only then is it kept)."""
+
+    model: "object"
+    base_error: float
+    new_error: float
+    accepted: bool
+    n_train: int
+    n_holdout: int
+    seconds: float
+
+
+def split_recent(episode: Episode, T: int, holdout_steps: int) -> tuple[Windows, int]:
+    """Windows of one rolling window: training windows lie wholly in the older steps, held-out
+    windows wholly in the newest ``holdout_steps`` (so validation never sees a trained-on step)."""
+    n = len(episode)
+    cut = n - holdout_steps
+    if cut < T + 2 or holdout_steps < T + 1:
+        raise TrainingDataError(f"a window of {n} steps with {holdout_steps} held out leaves no training or held-out window of T={T}")
+
+    def cut_windows(lo: int, hi: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        starts = np.arange(lo, hi - T)  # windows touch t..t+T, all inside [lo, hi)
+        u_win = episode.u[starts[:, None] + np.arange(T)[None, :]].reshape(len(starts), -1)
+        x = np.concatenate([episode.s[starts], episode.i[starts], u_win], axis=1)
+        y = episode.s[starts[:, None] + np.arange(1, T + 1)[None, :]].reshape(len(starts), -1)
+        return x, y
+
+    x_tr, y_tr = cut_windows(0, cut)
+    x_te, y_te = cut_windows(cut, n)
+    hold = np.tile(episode.s[np.arange(cut, n - T)], (1, T))
+    return Windows(x_tr, y_tr, x_te, y_te, hold), cut
+
+
+def finetune(base: "object", episode: Episode, cfg: Config, seed: int = 0, holdout_steps: int | None = None,
+             epochs: int | None = None, lr: float | None = None, margin: float | None = None) -> FinetuneResult:
+    """Fine-tune a copy of ``base`` (a :class:`~grasp_stabilizer.shared.torch_model.PredictiveModel`)
+    on ``episode`` (one rolling window, oldest step first) and validate it against ``base`` on the
+    newest ``holdout_steps``. Defaults from ``cfg.adapt``.
+
+    (choices) The normalisation and BatchNorm statistics of ``base`` are kept (frozen): a window of
+    a few hundred steps is too little to re-estimate them, and the optimizer's folded network stays
+    comparable. The loss is training's (MSE in standardised output space); errors are reported in
+    model units. Deterministic for a given seed on one device."""
+    import copy
+
+    import torch
+
+    ac = cfg.adapt
+    holdout_steps = ac.holdout_steps if holdout_steps is None else holdout_steps
+    epochs = ac.epochs if epochs is None else epochs
+    lr = ac.lr if lr is None else lr
+    margin = ac.margin if margin is None else margin
+    t0 = time.perf_counter()
+    T = cfg.model.horizon_T
+    win, _ = split_recent(episode, T, holdout_steps)
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    model = copy.deepcopy(base).cpu()
+    f32 = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    x_tr, y_tr, x_te, y_te = f32(win.x_train), f32(win.y_train), f32(win.x_test), f32(win.y_test)
+    with torch.no_grad():
+        base.eval()  # type: ignore[attr-defined]
+        base_err = float(torch.nn.functional.mse_loss(base(x_te), y_te))  # type: ignore[operator]
+    y_tr_n = (y_tr - model.out_mean) / model.out_std
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    bs = cfg.train.batch_size
+    n = len(x_tr)
+    for _ in range(epochs):
+        model.train()
+        for bn in model.norms:
+            bn.eval()  # frozen statistics (see above)
+        perm = torch.randperm(n, generator=gen)
+        for k in range(0, n, bs):
+            idx = perm[k:k + bs]
+            loss = torch.nn.functional.mse_loss(model.forward_normalised(x_tr[idx]), y_tr_n[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    model.eval()
+    with torch.no_grad():
+        new_err = float(torch.nn.functional.mse_loss(model(x_te), y_te))
+    accepted = bool(np.isfinite(new_err) and new_err < (1.0 - margin) * base_err)
+    return FinetuneResult(model, base_err, new_err, accepted, n, len(x_te), time.perf_counter() - t0)

@@ -1,6 +1,11 @@
 """The trainer on the bus: ``train`` starts a run on datasets fetched from the collector, progress
 goes out on ``train/progress``, the model is written atomically and versioned, served on
-``model/get`` (a version or ``latest``) and announced on ``model/announce``."""
+``model/get`` (a version or ``latest``) and announced on ``model/announce``.
+
+``train/finetune`` (online adaptation) fine-tunes a model on the rolling window the optimizer
+sends and answers when done (about a second on a CPU): the new version is stored and returned only
+if it predicts the window's newest, held-out steps better than the base. It is not announced: the
+optimizer that asked swaps it in under its running controller; the other users keep theirs."""
 
 from __future__ import annotations
 
@@ -13,9 +18,11 @@ from typing import Callable
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import Monitor
-from grasp_stabilizer.shared.msgs import DatasetQuery, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest
+from grasp_stabilizer.shared.msgs import (
+    DatasetQuery, FinetuneReply, FinetuneRequest, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest,
+)
 from grasp_stabilizer.shared.dataset import DatasetError, Episode, episodes_from_parquet
-from grasp_stabilizer.services.trainer.core import TrainingDataError, make_windows, train_model
+from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, make_windows, train_model
 
 log = logging.getLogger("grasp.trainer")
 
@@ -31,7 +38,10 @@ class TrainerNode:
         self.models = Path(cfg.data_dir) / "models"
         self.models.mkdir(parents=True, exist_ok=True)
         self.busy = threading.Lock()  # held while a run trains
+        self.tuning = threading.Lock()  # one fine-tune at a time
+        self._torch_cache: tuple[str, object] | None = None  # the last base model, as a torch module
         bus.queryable("train", self.on_train)
+        bus.queryable("train/finetune", self.on_finetune)
         bus.queryable("model/get", self.on_model)
 
     def close(self) -> None:
@@ -39,7 +49,8 @@ class TrainerNode:
         self.mon.close()
 
     def newest(self) -> Path | None:
-        files = sorted(self.models.glob("*.safetensors"), key=lambda p: p.stat().st_mtime_ns)
+        # fine-tunes ("<base>+a<n>") are one optimizer's, never "latest" for everyone
+        files = sorted((p for p in self.models.glob("*.safetensors") if "+a" not in p.stem), key=lambda p: p.stat().st_mtime_ns)
         return files[-1] if files else None
 
     def fetch(self, ids: list[str]) -> list[Episode]:
@@ -101,6 +112,59 @@ class TrainerNode:
         run_id = f"m-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}"
         threading.Thread(target=self.run, args=(req, run_id, episodes, tcfg), name="train", daemon=True).start()
         return TrainReply(ok=True, run_id=run_id)
+
+    def base_model(self, version: str) -> object:
+        """The torch module of a stored version (the last one is kept: it is usually the next base)."""
+        from grasp_stabilizer.shared.torch_model import load_torch_model
+
+        if self._torch_cache is not None and self._torch_cache[0] == version:
+            return self._torch_cache[1]
+        path = self.models / f"{version}.safetensors"
+        if "/" in version or not path.exists():
+            raise FileNotFoundError(f"no model {version!r}")
+        model, _ = load_torch_model(path.read_bytes(), self.cfg)
+        self._torch_cache = (version, model)
+        return model
+
+    def prune_finetunes(self, keep: int = 50) -> None:
+        """Fine-tunes pile up (one every few seconds of stabilizing): keep the newest ``keep``."""
+        tuned = sorted(self.models.glob("*+a*.safetensors"), key=lambda p: p.stat().st_mtime_ns)
+        for p in tuned[:-keep]:
+            p.unlink(missing_ok=True)
+
+    def on_finetune(self, req: FinetuneRequest) -> FinetuneReply:
+        import numpy as np
+
+        from grasp_stabilizer.shared.predictive_model import ModelHeader
+        from grasp_stabilizer.shared.torch_model import save_model
+
+        cfg = self.cfg
+        with self.tuning:
+            try:
+                base = self.base_model(req.base_version)
+                ep = Episode(np.asarray(req.s, np.float64), np.asarray(req.i, np.float64), np.asarray(req.u, np.float64), {})
+                dims = (ep.s.shape[1], ep.i.shape[1], ep.u.shape[1])
+                want = (cfg.hand.contact_dim, cfg.hand.control_dim, cfg.hand.n_muscles)
+                if dims != want or not (len(ep.s) == len(ep.i) == len(ep.u)):
+                    raise TrainingDataError(f"window has dims (s, i, u) = {dims} over {len(ep.s)}/{len(ep.i)}/{len(ep.u)} rows; config wants {want}")
+                if not (np.all(np.isfinite(ep.s)) and np.all(np.isfinite(ep.i)) and np.all(np.isfinite(ep.u))):
+                    raise TrainingDataError("window holds non-finite values")
+                res = finetune(base, ep, cfg, seed=req.seed, holdout_steps=req.holdout_steps)
+            except (FileNotFoundError, TrainingDataError, ValueError) as err:
+                return FinetuneReply(ok=False, error=str(err))
+            version, artifact = "", b""
+            if res.accepted:
+                version = f"{req.base_version.split('+')[0]}+a{time.time_ns() % 10**9:09d}"
+                header = ModelHeader.from_config(cfg, data_id=f"finetune:{req.base_version}:{len(ep)} steps", version=version,
+                                                 test_loss=res.new_error)
+                path = save_model(self.models / f"{version}.safetensors", res.model, header)  # type: ignore[arg-type]
+                self._torch_cache = (version, res.model)
+                artifact = path.read_bytes()
+                self.prune_finetunes()
+            log.info("fine-tune of %s on %d steps: held-out L_origin %.5f -> %.5f, %s (%.2f s)", req.base_version, len(ep),
+                     res.base_error, res.new_error, f"kept as {version}" if res.accepted else "refused", res.seconds)
+            return FinetuneReply(ok=True, accepted=res.accepted, version=version, artifact=artifact, seconds=res.seconds,
+                                 base_error=res.base_error, new_error=res.new_error if np.isfinite(res.new_error) else None)
 
     def on_model(self, q: ModelQuery) -> ModelReply:
         path = self.newest() if q.version == "latest" else self.models / f"{q.version}.safetensors"

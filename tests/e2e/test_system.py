@@ -18,7 +18,9 @@ from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
-    base = {"data_dir": str(tmp_path_factory.mktemp("e2e")), "train.epochs": 5, "train.split_block_steps": 20, "bus.hand_id": "e2e"}
+    base = {"data_dir": str(tmp_path_factory.mktemp("e2e")), "train.epochs": 5, "train.split_block_steps": 20, "bus.hand_id": "e2e",
+            # online adaptation within a short trial: a fine-tune after 30 steps, then every 15
+            "adapt.min_steps": 30, "adapt.every_steps": 15, "adapt.window_steps": 60, "adapt.holdout_steps": 15, "adapt.epochs": 5}
     sysp = launch(base, topology="router", log_dir=tmp_path_factory.mktemp("logs"))
     client = SystemClient(client_config(sysp, base))
     try:
@@ -111,3 +113,26 @@ def test_a_pre_roll_runs_control_before_the_task_motion_and_stays_deterministic(
     c = client.trial(20, "feedforward", seed=7)
     assert all(p is not None for p in a.phase_rad)
     assert a.phase_rad[0] == pytest.approx(c.phase_rad[0]) and a.phase_rad[0] > 0
+
+
+def test_online_adaptation_in_lockstep_is_deterministic_and_swaps_at_fixed_steps(system):
+    """The adaptive stabilizer asks the trainer for a fine-tune every 15 steps after 30; the hand
+    waits for each (lockstep), so the same seed gives the same commands and the same swaps."""
+    _, client = system
+    ds = client.collect(120, seed=11, dataset_id="e2e-adapt")
+    version = client.train([ds], epochs=5, seed=0)
+    runs = []
+    for _ in range(2):
+        client.configure_optimizer(algorithm="adaptive", model_version=version, seed=4)
+        before = client.optimizer_status()
+        tr = client.trial(75, "optimizer", seed=6, pre_roll_steps=5)
+        after = client.optimizer_status()
+        runs.append((tr, after.adapt_swaps - before.adapt_swaps, after.adapt_refused - before.adapt_refused))
+    (a, swaps_a, refused_a), (b, swaps_b, refused_b) = runs
+    assert a.command_steps_ok and b.command_steps_ok
+    # due after 30, 45, 60 and 75 controlled steps (the pre-roll counts): 3 within these 80 steps
+    assert swaps_a + refused_a == 3 and (swaps_a, refused_a) == (swaps_b, refused_b)
+    assert np.array_equal(a.u, b.u) and np.array_equal(a.l_eval, b.l_eval)
+    changes = lambda tr: [k for k in range(1, len(tr.version_per_step)) if tr.version_per_step[k] != tr.version_per_step[k - 1]]  # noqa: E731
+    assert changes(a) == changes(b) and len(changes(a)) == swaps_a  # every swap at the same step in both
+    assert a.version_per_step[0] == version and all(v.startswith(version) for v in a.version_per_step)

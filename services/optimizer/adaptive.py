@@ -1,0 +1,115 @@
+"""The adaptive stabilizer: the project's best, built on the paper's optimiser (``adaptive``).
+
+Three things beyond the paper, each chosen by measurement (docs/results.md):
+
+* its model has seen the task: the experiment trains it on the static Variable Search mixed with
+  search during the task motion (``search.task_*``);
+* it adapts online: it keeps a rolling window of what the hand did (``adapt.window_steps``) and,
+  every ``adapt.every_steps``, the optimizer node asks the trainer to fine-tune the model on it;
+  the fine-tune is kept only if it predicts the newest held-out steps better, and is swapped in
+  under the running controller (:meth:`use_model`: the plan and the random stream go on);
+* it aims at a risk-aware target: the model's recent prediction errors ``r`` (what came minus what
+  it predicted, T steps back) show how far the contact state strays from the prediction. Under
+  the asymmetric ``L_grasp`` (``C_loss`` x where the state falls below ``s_keep``), the best
+  prediction to aim at is not ``s_keep`` but ``s_keep + mu``, per element
+  ``mu = argmin_mu sum_k w(mu + r_k) (mu + r_k)^2``: the expected ``L_grasp`` under those errors is
+  lowest there. Where the model is sure, ``mu ~ 0`` and this is the paper's stabilizer; where the
+  task shakes the contact state, it aims higher, i.e. grips before the loss comes.
+
+``C_min`` is ``adapt.c_min`` (0 by default: the paper's 0.1 taxes every squeeze).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepResult
+
+
+def risk_offset(residuals: NDArray[np.float64], c_loss: float, iters: int = 40) -> NDArray[np.float64]:
+    """Per element, ``mu = argmin sum_k w(mu + r_k)(mu + r_k)^2`` with ``w = C_loss`` below zero,
+    1 above (an expectile of ``-r``). ``residuals (K, dim)``; bisection on the monotone derivative."""
+    r = np.asarray(residuals, dtype=np.float64)
+    span = float(np.max(np.abs(r))) + 1e-9 if r.size else 0.0
+    lo, hi = np.full(r.shape[1], -span), np.full(r.shape[1], span)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        d = mid + r
+        g = np.sum(np.where(d < 0.0, c_loss, 1.0) * d, axis=0)  # half the derivative; rises with mu
+        below = g < 0.0
+        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+class AdaptiveStabilizer(GraspStabilizer):
+    """The paper's optimiser with online adaptation and a risk-aware target (see the module doc)."""
+
+    adapts = True  # the optimizer node runs the fine-tune loop for controllers that say so
+
+    @staticmethod
+    def configure(cfg: Config) -> Config:
+        """The config this controller (and its objective) runs under: ``C_min`` from ``adapt.c_min``."""
+        return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": cfg.adapt.c_min})})
+
+    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
+                 objective_factory: Callable[[int], Any] | None = None):
+        cfg = self.configure(cfg)
+        super().__init__(net, cfg, rng, objective_factory)
+        self.net = net
+        ac = cfg.adapt
+        self.ac = ac
+        self.history: deque[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = deque(maxlen=ac.window_steps)
+        self.residuals: deque[NDArray[np.float64]] = deque(maxlen=ac.residual_steps)
+        self.offset = np.zeros(cfg.hand.contact_dim)
+
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+        super().use_model(net, objective_factory)
+        self.net = net
+
+    def reset(self, u_prev: NDArray[Any] | None = None) -> None:
+        super().reset(u_prev)
+        self.history.clear()
+        self.residuals.clear()
+        self.offset = np.zeros_like(self.offset)
+
+    def due(self) -> bool:
+        """Whether a fine-tune is due now (every ``adapt.every_steps`` once ``adapt.min_steps`` are in)."""
+        k = self.step_index
+        return k >= self.ac.min_steps and k % self.ac.every_steps == 0 and len(self.history) >= self.ac.min_steps
+
+    def window(self) -> tuple[list[list[float]], list[list[float]], list[list[float]]]:
+        """The rolling window (s, i, u_applied rows, oldest first) a fine-tune learns from."""
+        rows = list(self.history)
+        return [r[0].tolist() for r in rows], [r[1].tolist() for r in rows], [r[2].tolist() for r in rows]
+
+    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None, noise: NDArray[np.float64] | None = None) -> StepResult:
+        s = np.asarray(s_t, dtype=np.float64)
+        i = np.asarray(i_t, dtype=np.float64)
+        u = np.zeros(self.m) if u_sent is None else np.asarray(u_sent, dtype=np.float64)
+        self.history.append((s, i, u))
+        T = self.T
+        if len(self.history) > T:
+            # the prediction made T steps back, with the commands that were then applied, against what came
+            h = list(self.history)[-(T + 1):]
+            pred = np.asarray(self.net.predict(h[0][0], h[0][1], np.stack([x[2] for x in h[:-1]])), dtype=np.float64)
+            self.residuals.append(np.stack([x[0] for x in h[1:]]) - pred)
+        target = np.asarray(s_keep, dtype=np.float64)
+        if self.ac.robust_target and len(self.residuals) >= 10:
+            self.offset = risk_offset(np.concatenate(list(self.residuals)), self.sc.c_loss)
+            target = target + self.offset
+        res = super().step(s, i, target, u_sent=u_sent, noise=noise)
+        res.info["target_offset_l1"] = float(np.sum(np.abs(self.offset)))
+        return res
+
+
+class FrozenAdaptive(AdaptiveStabilizer):
+    """The adaptive stabilizer with online adaptation off (its model stays the one it started
+    with): the ablation that shows what the fine-tunes themselves add (``adaptive-frozen``)."""
+
+    adapts = False
