@@ -440,6 +440,7 @@ def experiment_cmd(
     record: Optional[Path] = typer.Option(None, "--record", help="Write a Rerun recording of the whole run here."),
     topology: str = typer.Option("peer", help="peer or router."),
     pre_roll: float = typer.Option(3.0, "--pre-roll", help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control)."),
+    long: Optional[float] = typer.Option(None, "--long", help="Seconds of a long stabilized hammer run, adaptive with and without its online fine-tunes (default: 300 for all, else none; 0: none)."),
 ) -> None:
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")
@@ -451,7 +452,7 @@ def experiment_cmd(
             "grip_friction": grip_friction, "speed": speed}
     try:
         plan = make_plan(name, trials=trials, seconds=seconds, seed=seed, conditions=conditions, tool=tool, quick=quick,
-                         training_seeds=training_seeds, epochs=epochs, pre_roll_s=pre_roll)
+                         training_seeds=training_seeds, epochs=epochs, pre_roll_s=pre_roll, long_s=long)
     except ExperimentError as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None

@@ -64,6 +64,7 @@ VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
     "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
     "hammer-slick": ("hammer", {"grip_friction": 0.5}),  # a smoother handle (0.7 by default)
 }
+LONG_RUN_S = 300.0  # the long hammer run of `experiment all`: does online adaptation keep improving the model?
 CACHE_FORMAT = 2  # bump when what a cached dataset or model means changes
 
 
@@ -97,11 +98,13 @@ class Plan:
     training_seeds: int = 3
     quick: bool = False
     pre_roll_s: float = 3.0  # control runs this long from the grasp before the task motion starts
+    long_s: float = 0.0  # > 0: a long stabilized hammer run, adaptive with and without its online fine-tunes (all: 300 s)
 
     def describe(self) -> str:
         what = ", ".join(f"{r.name} ({r.seconds:g} s)" for r in self.runs) or "-"
         return (f"{self.experiment}: {what}; {self.trials} trial(s) x {len(self.conditions)} conditions"
                 + (f"; training curves over {self.training_seeds} seed(s)" if self.training else "")
+                + (f"; a {self.long_s:g} s hammer run with and without online adaptation" if self.long_s else "")
                 + (" [quick]" if self.quick else ""))
 
 
@@ -116,9 +119,12 @@ def make_plan(
     training_seeds: int = 3,
     epochs: int | None = None,
     pre_roll_s: float = 3.0,
+    long_s: float | None = None,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
+    if long_s is not None and not (0.0 <= long_s <= 3600.0):
+        raise ExperimentError(f"--long must be between 0 and 3600 s, got {long_s:g}")
     if not (0.0 <= pre_roll_s <= 60.0):
         raise ExperimentError(f"--pre-roll must be between 0 and 60 s, got {pre_roll_s:g}")
     from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
@@ -166,6 +172,7 @@ def make_plan(
         experiment=experiment, runs=tuple(runs), training=experiment in ("training", "all"), trials=trials, seed=seed,
         conditions=conds, search_episodes=2 if quick else 5, episode_steps=120 if quick else 180, epochs=epochs,
         training_seeds=training_seeds, quick=quick, pre_roll_s=float(pre_roll_s),
+        long_s=float(long_s) if long_s is not None else (LONG_RUN_S if experiment == "all" and not quick and {"adaptive", "adaptive-frozen"} <= set(conds) else 0.0),
     )
 
 
@@ -398,6 +405,48 @@ class Harness:
             "wall_s": time.perf_counter() - t0,
         }
 
+    def run_long(self, plan: Plan) -> dict[str, Any]:
+        """A ``plan.long_s`` stabilized hammer run, ``adaptive`` and ``adaptive-frozen`` from the same
+        seed over the same task model: the prediction error and L_eval over time, with and without
+        the online fine-tunes."""
+        from grasp_stabilizer.apps.system import TrialFailed
+
+        t0 = time.perf_counter()
+        run = TaskRun("hammer", "hammer", {}, plan.long_s)
+        rate = self.cfg.control.rate_hz
+        out: dict[str, Any] = {"task": "hammer", "seconds": plan.long_s, "rate_hz": rate, "conditions": {}}
+        try:
+            entry = self.model(plan, run, "task", search_seed=plan.seed)
+        except Exception as err:  # noqa: BLE001
+            out["error"] = f"no task model: {err}"
+            return out
+        seed = 10_000 + plan.seed * 100
+        for cond in ("adaptive", "adaptive-frozen"):
+            algorithm, _ = controllers.conditions()[cond]
+            try:
+                self.revive()
+                self.client.configure_optimizer(algorithm=algorithm, model_version=entry["model_version"], seed=seed % 2**31)
+                tr = self.client.trial(trial_steps(plan.long_s, rate), "optimizer", seed=seed, task="hammer",
+                                       pre_roll_steps=round(self.pre_roll_s * rate))
+            except (TrialFailed, Exception) as err:  # noqa: BLE001 - reported, the page says so
+                out["conditions"][cond] = {"error": f"{type(err).__name__}: {err}"}
+                continue
+            named = [v for v in tr.version_per_step if v]  # a state answered after the trial ended has no command
+            swaps = sum(1 for a, b in zip(named, named[1:]) if a != b)
+            ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
+            first = tr.steps[0]
+            out["conditions"][cond] = {
+                "error": None, "swaps": swaps, "tool_slide_mm": float(tr.truth["tool_slide_mm"]), "tool_rot_deg": float(tr.truth["tool_rot_deg"]),
+                "released_at_s": tr.truth.get("released_at_s"),
+                "l_eval_ma": [round(float(x), 5) for x in ma],
+                # (seconds since the motion started, error T steps ahead), from the optimizer's live figures
+                "pred_error_T": [[round((k - first) / rate, 2), round(float(eT), 6)] for k, _, eT in tr.pred_error],
+            }
+            self.log(f"long run {cond}: {plan.long_s:g} s, {swaps} model swaps, slide {tr.truth['tool_slide_mm']:.2f} mm, "
+                     f"L_eval (2 s avg) at the end {ma[-1]:.3f}")
+        out["wall_s"] = time.perf_counter() - t0
+        return out
+
     def run_training(self, plan: Plan) -> dict[str, Any]:
         """Test L_origin per epoch, Variable vs Constant Search data, over seeds (hammer)."""
         from grasp_stabilizer.services.sim_hand.scene import tool_params
@@ -481,6 +530,8 @@ def run_experiment(
                 results["experiments"][run.name] = h.run_task(plan, run)
             if plan.training:
                 results["training"] = h.run_training(plan)
+            if plan.long_s:
+                results["long_run"] = h.run_long(plan)
             results["restarts"] = dict(sysp.restarts)
         finally:
             client.close()

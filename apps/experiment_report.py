@@ -205,6 +205,11 @@ def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
         files.append(plot_bars(res, f"{name}: L_eval 0, 30 and 60 s after the start (mean, sd)", out / f"bars_{name}.png"))
         if res["task"]["name"] == "broom":
             files.append(plot_success(res, f"{name}: how long the broom was kept", out / f"success_{name}.png"))
+        if effort_pairs(res):
+            files.append(plot_effort(res, f"{name}: slide against grip effort, every trial (+: the mean)", out / f"effort_{name}.png"))
+    lr = results.get("long_run")
+    if lr and any(not r.get("error") for r in lr.get("conditions", {}).values()):
+        files.append(plot_long_run(lr, out / "long_run_hammer.png"))
     if results.get("training"):
         files.append(plot_training(results["training"], out / "training.png"))
     if results["experiments"]:
@@ -217,18 +222,164 @@ def _ms(v: dict[str, Any] | None, f: str = ".2f") -> str:
     return "-" if v is None else f"{v['mean']:{f}} ± {v['std']:{f}}"
 
 
+#: the columns of a tool's table: (summary key, header, format); lower |mean| is better for each
+TABLE_FIGURES: tuple[tuple[str, str, str], ...] = (
+    ("l_eval_phase", "L_eval at phase (last 30 s)", ".2f"),
+    ("tool_slide_mm", "slide mm", ".1f"),
+    ("tool_rot_deg", "turn deg", ".1f"),
+    ("mean_tension_n", "mean tension N", ".0f"),
+    ("peak_tension_n", "peak tension N", ".0f"),
+    ("pred_error_T", "pred. error T ahead", ".3f"),
+    ("smoothness", "smoothness mm/step", ".3f"),
+)
+
+
+def _best(values: dict[str, float | None], higher: bool = False) -> set[str]:
+    """The conditions with the best value (ties included); none where fewer than two have one."""
+    have = {k: v for k, v in values.items() if v is not None}
+    if len(have) < 2:
+        return set()
+    b = max(have.values()) if higher else min(have.values())
+    return {k for k, v in have.items() if abs(v - b) <= 1e-12 * max(1.0, abs(b))}
+
+
 def condition_table(res: dict[str, Any]) -> list[str]:
+    """One row per condition; the best figure of each column in bold, whichever condition has it."""
     marks = [m for m in MARKS if m <= res["task"]["seconds"] + 1e-9]
-    head = ["condition", *[f"L_eval @{m} s" for m in marks], "slide mm", "turn deg", "kept full run", "smoothness mm/step", "opt median / p99 ms"]
+    cols = [(mark_key(m), f"L_eval @{m} s", ".3f" if m == 0 else ".2f") for m in marks] + list(TABLE_FIGURES)
+    head = ["condition", *[h for _, h, _ in cols], "kept full run", "opt median / p99 ms"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for cond, sm in res["summary"].items():
+    summ = res["summary"]
+    best = {k: _best({c: (abs(sm[k]["mean"]) if sm.get(k) else None) for c, sm in summ.items()}) for k, _, _ in cols}
+    best_kept = _best({c: float(sm["held_full"]) for c, sm in summ.items()}, higher=True)
+    for cond, sm in summ.items():
         ok = sm["trials"] - sm["failed"]
         kept = f"{sm['held_full']}/{ok}" + (f" ({sm['failed']} failed)" if sm["failed"] else "")
         opt = "-" if sm["opt_median_ms"] is None else f"{sm['opt_median_ms']['mean']:.2f} / {sm['opt_p99_ms']['mean']:.2f}"
-        cells = [f"`{cond}`", *[_ms(sm[mark_key(m)], ".3f" if m == 0 else ".2f") for m in marks], _ms(sm["tool_slide_mm"], ".1f"),
-                 _ms(sm["tool_rot_deg"], ".1f"), kept, _ms(sm["smoothness"], ".3f"), opt]
+        cells = [f"`{cond}`"]
+        for k, _, f in cols:
+            v = _ms(sm.get(k), f)
+            cells.append(f"**{v}**" if cond in best[k] else v)
+        cells += [f"**{kept}**" if cond in best_kept else kept, opt]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+def effort_pairs(res: dict[str, Any]) -> list[tuple[str, float, float]]:
+    """(condition, mean summed tension N, |slide| mm) of every trial that ran."""
+    return [(c, float(r["mean_tension_n"]), abs(float(r["tool_slide_mm"]))) for c, rows in res["conditions"].items()
+            for r in rows if r["error"] is None and r.get("mean_tension_n") is not None]
+
+
+def plot_effort(res: dict[str, Any], title: str, path: Path) -> Path:
+    """The tool's slide against the grip effort, every trial: down and left is better."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for cond in res["conditions"]:
+        pts = [(t, sl) for c, t, sl in effort_pairs(res) if c == cond]
+        if pts:
+            ax.scatter([p[0] for p in pts], [p[1] for p in pts], s=22, color=controllers.colour(cond), label=cond, alpha=0.85)
+            m = np.mean(np.array(pts), axis=0)
+            ax.scatter([m[0]], [m[1]], s=90, marker="+", color=controllers.colour(cond), lw=2)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_xlabel("grip effort: mean summed muscle tension over the trial, N")
+    ax.set_ylabel("|tool slide| at the end, mm")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    _save(fig, path)
+    return path
+
+
+def plot_long_run(long_run: dict[str, Any], path: Path) -> Path:
+    """The long hammer run: the model's error T steps ahead and L_eval, with and without online adaptation."""
+    plt = _plt()
+    rate = long_run["rate_hz"]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 5.4), sharex=True)
+    for cond, r in long_run["conditions"].items():
+        if r.get("error"):
+            continue
+        col = controllers.colour(cond)
+        pe = np.array(r["pred_error_T"], dtype=float)
+        if len(pe):
+            w = max(1, round(10.0 * rate))
+            a1.plot(pe[:, 0], pe[:, 1], color=col, alpha=0.2, lw=0.6)
+            a1.plot(pe[w - 1:, 0], np.convolve(pe[:, 1], np.ones(w) / w, mode="valid"), color=col, lw=1.6,
+                    label=f"{cond} ({r['swaps']} swaps)" if cond == "adaptive" else cond)
+        le = np.array(r["l_eval_ma"], dtype=float)
+        a2.plot(np.arange(len(le)) / rate, le, color=col, lw=1.2, label=cond)
+    a1.set_ylabel("prediction error T steps ahead\n(RMS, model units; 10 s mean)")
+    a1.set_yscale("log")
+    a1.grid(alpha=0.3, which="both")
+    a1.legend(fontsize=8)
+    a2.set_ylabel("L_eval, 2 s moving average")
+    a2.set_xlabel("time since the hammering started, s")
+    a2.grid(alpha=0.3)
+    a1.set_title(f"{long_run['seconds']:g} s of hammering: online adaptation against the same model frozen", fontsize=10)
+    _save(fig, path)
+    return path
+
+
+def long_run_figures(long_run: dict[str, Any]) -> dict[str, dict[str, float | None]]:
+    """Per condition: mean prediction error T ahead over the first and the last 60 s, mean L_eval
+    over the 60-120 s window and the last 60 s (drift), the final slide."""
+    out: dict[str, dict[str, float | None]] = {}
+    T_s = long_run["seconds"]
+    rate = long_run["rate_hz"]
+    for cond, r in long_run["conditions"].items():
+        if r.get("error"):
+            continue
+        pe = np.array(r["pred_error_T"], dtype=float).reshape(-1, 2)
+        le = np.array(r["l_eval_ma"], dtype=float)
+        win = lambda a, lo, hi: float(np.mean(a[(pe[:, 0] >= lo) & (pe[:, 0] < hi), 1])) if len(pe) and np.any((pe[:, 0] >= lo) & (pe[:, 0] < hi)) else None  # noqa: E731
+        out[cond] = {
+            "pred_error_first_60s": win(pe, 0, 60), "pred_error_last_60s": win(pe, T_s - 60, T_s + 1),
+            "l_eval_60_120s": float(np.mean(le[int(60 * rate):int(120 * rate)])) if len(le) > 120 * rate else None,
+            "l_eval_last_60s": float(np.mean(le[-int(60 * rate):])) if len(le) else None,
+            "swaps": r["swaps"], "tool_slide_mm": r["tool_slide_mm"],
+        }
+    return out
+
+
+def goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
+    """The project's own goals for ``adaptive`` (beyond the paper), each checked against these figures."""
+    out: list[tuple[str, bool | None, str]] = []
+    for name, res in results["experiments"].items():
+        sm = res["summary"]
+        if "adaptive" not in sm:
+            continue
+        ph = {c: _mean(res, c, "l_eval_phase") for c in sm}
+        a = ph.get("adaptive")
+        if a is not None:
+            others = {c: v for c, v in ph.items() if c != "adaptive" and v is not None}
+            best_other = min(others, key=lambda c: others[c]) if others else None
+            out.append((f"{name}: adaptive has the lowest mean L_eval at phase", bool(best_other is None or a < others[best_other]),
+                        f"{a:.2f}; best other {best_other} {others[best_other]:.2f}" if best_other else f"{a:.2f}"))
+        for key, what in (("tool_slide_mm", "absolute slide"), ("tool_rot_deg", "absolute turn")):
+            va = _mean(res, "adaptive", key)
+            rivals = {c: _mean(res, c, key) for c in ("none", "stabilizer", "reactive", "mppi") if c in sm}
+            rivals = {c: v for c, v in rivals.items() if v is not None}
+            if va is not None and rivals:
+                ok = all(abs(va) <= abs(v) for v in rivals.values())
+                out.append((f"{name}: adaptive's mean {what} at most none's, stabilizer's, reactive's, mppi's", ok,
+                            f"{abs(va):.1f} vs " + ", ".join(f"{c} {abs(v):.1f}" for c, v in rivals.items())))
+        ta, tf = _mean(res, "adaptive", "mean_tension_n"), _mean(res, "firm", "mean_tension_n")
+        if ta is not None and tf is not None:
+            out.append((f"{name}: adaptive's mean tension below firm's", ta < tf, f"{ta:.0f} N vs {tf:.0f} N"))
+        if res["task"]["name"] == "broom":
+            out.append((f"{name}: adaptive keeps the broom 5/5", sm["adaptive"]["held_full"] == sm["adaptive"]["trials"],
+                        f"{sm['adaptive']['held_full']}/{sm['adaptive']['trials']}"))
+    lr = results.get("long_run")
+    if lr and not lr.get("error"):
+        f = long_run_figures(lr)
+        a, z = f.get("adaptive"), f.get("adaptive-frozen")
+        if a and z and a["pred_error_last_60s"] is not None and z["pred_error_last_60s"] is not None:
+            out.append((f"long hammer run: the adapted model's prediction error over the last 60 s below the frozen model's",
+                        a["pred_error_last_60s"] < z["pred_error_last_60s"], f"{a['pred_error_last_60s']:.4f} vs {z['pred_error_last_60s']:.4f}"))
+        if a and a["l_eval_60_120s"] is not None and a["l_eval_last_60s"] is not None:
+            out.append(("long hammer run: adaptive's L_eval does not drift upward (last 60 s at most the 60-120 s window)",
+                        a["l_eval_last_60s"] <= a["l_eval_60_120s"], f"{a['l_eval_last_60s']:.2f} vs {a['l_eval_60_120s']:.2f}"))
+    return out
 
 
 def _mean(res: dict[str, Any] | None, cond: str, key: str) -> float | None:
@@ -320,14 +471,23 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
         notes = cand if cand.exists() else None
     if notes is not None and Path(notes).exists():
         L += [Path(notes).read_text().rstrip(), ""]
-    L += ["## Conditions", "",
-          "- `none`: feedforward only (the grasp posture, u = 0).",
-          "- `stabilizer`: the paper's optimiser, model trained on Variable Search data.",
-          "- `stabilizer-constant`: the same optimiser, model trained on Constant Search data.",
-          "- `reactive`: PI on the summed load cells towards their value in `s_keep`, one common tightening of every muscle (no model).",
-          "- `mppi`: MPPI over the Variable model and the same `L_opt`, with a like budget of candidate evaluations per step.",
-          "", "L_eval is the 2 s moving average; slide is along the handle (negative: towards the head); "
-          "'kept full run' counts trials in which the tool never left the hand; smoothness is mean |u[t+1] - u[t]|.", ""]
+    gl = goals(results)
+    if gl:
+        L += ["## The adaptive stabilizer's goals, checked", "", "| goal | reached | figures |", "|---|---|---|"]
+        L += [f"| {g} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |" for g, ok, figs in gl] + [""]
+    models_of = {"variable": "a model trained on Variable Search data", "constant": "a model trained on Constant Search data",
+                 "task": "a model trained on Variable Search data mixed with search during the task motion"}
+    L += ["## Conditions", ""]
+    for cond, (alg, mode) in controllers.conditions().items():
+        if any(cond in r["conditions"] for r in results["experiments"].values()):
+            L.append(f"- `{cond}`: {controllers.get(alg).summary}" + (f"; over {models_of.get(mode, mode)}." if mode else "."))
+    L += ["", f"Control runs from the grasp {plan.get('pre_roll_s', 0):g} s before the task motion starts (the pre-roll); the figures are "
+          "of the trial from the motion's start. L_eval is the 2 s moving average; L_eval at phase is L_eval at one fixed phase of "
+          "the motion cycle (the top of each hammer stroke, each broom and vacuum reversal), averaged over the cycles of the last "
+          "30 s; slide is along the handle (negative: towards the head); tension is the summed muscle tension (the grip effort); "
+          "prediction error is the model's RMS error T steps ahead on the trial's own states; "
+          "'kept full run' counts trials in which the tool never left the hand; smoothness is mean |u[t+1] - u[t]|. "
+          "The best figure of each column is in bold.", ""]
     for name, res in results["experiments"].items():
         tool = ", ".join(f"{k} = {v:g}" for k, v in res["tool"].items())
         over = ", ".join(f"{k} = {v:g}" for k, v in res["tool_overrides"].items())
@@ -353,6 +513,26 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
             L.append("")
             L += img(f"success_{name}.png", f"{name} success")
         L += img(f"l_eval_{name}.png", f"{name} L_eval") + img(f"bars_{name}.png", f"{name} bars") + img(f"slide_{name}.png", f"{name} slide")
+        L += img(f"effort_{name}.png", f"{name} slide against effort")
+    lr = results.get("long_run")
+    if lr:
+        L += [f"## A {lr['seconds']:g} s hammer run: online adaptation against the same model frozen", ""]
+        if lr.get("error"):
+            L += [f"Did not run: {lr['error']}", ""]
+        else:
+            L += ["`adaptive` and `adaptive-frozen` from the same seed over the same task model; the prediction error is the "
+                  "optimizer's live figure (what the model in use predicted T steps back against what came).", "",
+                  "| condition | model swaps | pred. error, first 60 s | pred. error, last 60 s | L_eval 60-120 s | L_eval last 60 s | slide mm |",
+                  "|---|---|---|---|---|---|---|"]
+            f4 = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+            f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+            for cond, f in long_run_figures(lr).items():
+                L.append(f"| `{cond}` | {f['swaps']} | {f4(f['pred_error_first_60s'])} | {f4(f['pred_error_last_60s'])} | "
+                         f"{f2(f['l_eval_60_120s'])} | {f2(f['l_eval_last_60s'])} | {f2(f['tool_slide_mm'])} |")
+            for cond, r in lr["conditions"].items():
+                if r.get("error"):
+                    L.append(f"- `{cond}` failed: {r['error']}")
+            L += [""] + img("long_run_hammer.png", "long run")
     tr = results.get("training")
     if tr:
         L += ["## Training: test L_origin, Variable vs Constant Search data", "",

@@ -130,9 +130,14 @@ def test_online_adaptation_in_lockstep_is_deterministic_and_swaps_at_fixed_steps
         runs.append((tr, after.adapt_swaps - before.adapt_swaps, after.adapt_refused - before.adapt_refused))
     (a, swaps_a, refused_a), (b, swaps_b, refused_b) = runs
     assert a.command_steps_ok and b.command_steps_ok
-    # due after 30, 45, 60 and 75 controlled steps (the pre-roll counts): 3 within these 80 steps
-    assert swaps_a + refused_a == 3 and (swaps_a, refused_a) == (swaps_b, refused_b)
+    # due at 30, 45, 60 and 75 controlled steps (the pre-roll counts): 4 within these 80 states
+    assert swaps_a >= 1  # a fine-tune of a 5-epoch model on the task's own steps is kept
+    assert swaps_a + refused_a == 4 and (swaps_a, refused_a) == (swaps_b, refused_b)
     assert np.array_equal(a.u, b.u) and np.array_equal(a.l_eval, b.l_eval)
-    changes = lambda tr: [k for k in range(1, len(tr.version_per_step)) if tr.version_per_step[k] != tr.version_per_step[k - 1]]  # noqa: E731
-    assert changes(a) == changes(b) and len(changes(a)) == swaps_a  # every swap at the same step in both
-    assert a.version_per_step[0] == version and all(v.startswith(version) for v in a.version_per_step)
+    # the model behind each command (the trial's last state is answered after it ended: no command in it)
+    seen = lambda tr: tr.version_per_step[:-1]  # noqa: E731
+    changes = lambda v: [k for k in range(1, len(v)) if v[k] != v[k - 1]]  # noqa: E731
+    assert changes(seen(a)) == changes(seen(b)) and len(changes(seen(a))) == swaps_a  # every swap at the same step in both
+    # fine-tunes are due at controller steps 30, 45, ...: after the 5-step pre-roll, at trial rows 25, 40, ...
+    assert set(changes(seen(a))) <= {25, 40, 55, 70}
+    assert seen(a)[0] == version and all(v.startswith(version) for v in seen(a))
