@@ -152,9 +152,11 @@ def demo(
     viewer: Optional[str] = typer.Option(None, "--viewer", help="Also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
     no_record: bool = typer.Option(False, "--no-record", help="Record nothing."),
     json_path: Optional[Path] = typer.Option(Path("runs/demo.json"), "--json", help="Where to write the figures."),
+    pre_roll: float = typer.Option(3.0, "--pre-roll", help="Control runs this many seconds from the grasp before the hammering starts."),
 ) -> None:
     """The main job, over Zenoh: every service its own process on loopback (lockstep clock, MuJoCo
-    hand): search 3 simulated minutes -> train -> hammer 60 s with and without the stabilizer."""
+    hand): search 3 simulated minutes -> train -> search during the hammering -> train again ->
+    hammer 60 s with feedforward only, the paper's stabilizer and the adaptive one."""
     _needs("ml", "sim")
     from grasp_stabilizer.apps.system import run_demo
 
@@ -174,7 +176,7 @@ def demo(
 
         rec_path = None if no_record else (record or data_dir / "demo.rrd")
         out = run_demo(cfg, seed=seed, trial_seconds=seconds, log=progress.console.print, on_progress=on_progress,
-                       log_dir=data_dir / "logs", topology=topology, record=rec_path, viewer=viewer)
+                       log_dir=data_dir / "logs", topology=topology, record=rec_path, viewer=viewer, pre_roll_s=pre_roll)
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(out, indent=2) + "\n")

@@ -163,11 +163,16 @@ def stabilizer_controller(stab: Any) -> Controller:
 def log_conditions(table: dict[str, dict[str, Any]], marks: list[float], log: Callable[[str], None]) -> None:
     """Print a condition table (L_eval at the marks, slide, turn, and optimiser time when known)."""
     with_opt = any("opt_median_ms" in row for row in table.values())
-    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg" + ("  opt_ms" if with_opt else ""))
+    with_effort = any("mean_tension_n" in row for row in table.values())
+    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg" + ("  opt_ms" if with_opt else "")
+        + ("  tension_N  pred_err_T" if with_effort else ""))
     for name, row in table.items():
         vals = "  ".join(f"{row[mark_key(s)]:10.3f}" for s in marks)
         opt = row.get("opt_median_ms")
         tail = ("  -" if opt is None else f"  {opt:.2f}") if with_opt else ""
+        if with_effort:
+            t, pe = row.get("mean_tension_n"), row.get("pred_error_T")
+            tail += f"  {'-' if t is None else f'{t:9.0f}'}  {'-' if pe is None else f'{pe:10.4f}'}"
         log(f"{name:<12} {vals}  {row['tool_slide_mm']:8.2f}  {row['tool_rot_deg']:7.1f}{tail}")
 
 

@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, trial_steps
+from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, tension_figures_n, trial_steps
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config, build_config, save_config, with_overrides
 from grasp_stabilizer.shared.keys import SERVICES
@@ -541,8 +541,12 @@ def run_demo(
     topology: str = "peer",
     record: str | Path | None = None,
     viewer: str | None = None,
+    pre_roll_s: float = 3.0,
 ) -> dict[str, Any]:
-    """The whole story over the bus, each service its own process (lockstep clock).
+    """The whole story over the bus, each service its own process (lockstep clock): search, train,
+    search during the task and train again, then the task with feedforward only (``none``), the
+    paper's stabilizer and the adaptive one (online fine-tunes), control running ``pre_roll_s``
+    before the motion.
 
     ``record``: write the run's Rerun recording there (every service's part, merged at the end);
     ``viewer``: also stream it live to a Rerun viewer at that URL.
@@ -565,14 +569,22 @@ def run_demo(
                 ids.append(client.collect(episode_steps, mode=cfg.search.mode, seed=seed * 1000 + k, tool=cfg.sim_hand.task,
                                           on_progress=(lambda p: on_progress("search", p)) if on_progress else None))
             log(f"search: {episodes} x {episode_steps} steps recorded ({time.perf_counter() - t0:.1f} s)")
-            version = client.train(ids, epochs=epochs, on_progress=(lambda p: on_progress("train", p)) if on_progress else None)
+            prog = lambda what: (lambda p: on_progress(what, p)) if on_progress else None  # noqa: E731
+            version = client.train(ids, epochs=epochs, on_progress=prog("train"))
             client.wait_model(version)
             log(f"train: model {version} in use by the optimizer ({time.perf_counter() - t0:.1f} s)")
+            # the adaptive stabilizer's model has also seen the task: search while the tool is in use
+            task_ids = client.collect_during_task(cfg.search.task_episodes, episode_steps, seed, cfg.sim_hand.task)
+            task_version = client.train(ids + task_ids, epochs=epochs, on_progress=prog("train (with the task)"))
+            log(f"search during the task: {len(task_ids)} episodes; model {task_version} trained on both ({time.perf_counter() - t0:.1f} s)")
             steps = trial_steps(trial_seconds, cfg.control.rate_hz)
-            trials = {
-                "none": client.trial(steps, "feedforward", seed=10_000 + seed),
-                "stabilizer": client.trial(steps, "optimizer", seed=10_000 + seed),
-            }
+            pre = round(pre_roll_s * cfg.control.rate_hz)
+            trials = {"none": client.trial(steps, "feedforward", seed=10_000 + seed, pre_roll_steps=pre)}
+            client.configure_optimizer(algorithm="stabilizer", model_version=version, seed=seed)
+            trials["stabilizer"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
+            client.configure_optimizer(algorithm="adaptive", model_version=task_version, seed=seed)
+            trials["adaptive"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
+            swaps = client.optimizer_status().adapt_swaps
         finally:
             client.close()
     rate = cfg.control.rate_hz
@@ -583,6 +595,8 @@ def run_demo(
             "tool_slide_mm": tr.truth["tool_slide_mm"],
             "tool_rot_deg": tr.truth["tool_rot_deg"],
             "released_at_s": tr.truth["released_at_s"],
+            "mean_tension_n": tension_figures_n(tr.tension_n)[0],
+            "pred_error_T": float(np.mean([p[2] for p in tr.pred_error])) if tr.pred_error else None,
             "commands_named_their_step": tr.command_steps_ok,
         }
         for name, tr in trials.items()
@@ -592,5 +606,7 @@ def run_demo(
     log(f"demo over the bus: {wall:.1f} s wall")
     if record:
         log(f"recording: {merge_parts(record)} (open it with: rerun {record})")
-    return {"model_version": version, "datasets": ids, "conditions": table, "wall_s": wall,
-            "model_versions_used": sorted(trials["stabilizer"].model_versions)}
+    return {"model_version": version, "task_model_version": task_version, "datasets": ids, "task_datasets": task_ids,
+            "conditions": table, "wall_s": wall, "adapt_swaps": swaps,
+            "model_versions_used": sorted(trials["stabilizer"].model_versions),
+            "adaptive_model_versions": sorted(trials["adaptive"].model_versions)}

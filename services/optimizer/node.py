@@ -246,6 +246,8 @@ class OptimizerNode(WorkerNode):
                     mon.row("loss/L_opt", k, t, l_opt)
                 mon.row("timing/opt_ms", k, t, opt_ms)
                 mon.row("timing/latency_ms", k, t, latency_ms)
+                if "target_offset_l1" in res.info:  # the adaptive stabilizer's risk-aware target, off s_keep
+                    mon.row("adapt/target_offset_l1", k, t, res.info["target_offset_l1"])
                 if errs is not None:
                     mon.row("model/pred_error_1", k, t, errs[0])
                     mon.row("model/pred_error_T", k, t, errs[1])
