@@ -265,6 +265,7 @@ def collect(
     seed: int = typer.Option(0),
     dataset: str = typer.Option("", "--dataset", help="Dataset id (default: assigned)."),
     resume: bool = typer.Option(False, "--resume", help="Go on with the unfinished recording --dataset until it holds --steps rows."),
+    during_task: bool = typer.Option(False, "--during-task", help="The tool is in use while it records (start the motion first): the narrower search range search.task_u_min..task_u_max, and the recording ends when the grip is lost (re-grasp, then record another)."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
 ) -> None:
@@ -274,7 +275,7 @@ def collect(
         raise typer.Exit(2)
     with _client(config, set_) as client, _progress() as progress:
         task = progress.add_task("search", total=steps)
-        ds = client.collect(steps, mode=mode, seed=seed, dataset_id=dataset, resume=resume,
+        ds = client.collect(steps, mode=mode, seed=seed, dataset_id=dataset, resume=resume, during_task=during_task,
                             on_progress=lambda p: progress.update(task, completed=p.done))
     typer.echo(ds)
 
@@ -297,6 +298,9 @@ def train(
 def stabilize(
     seconds: float = typer.Option(60.0, help="How long to stabilize, s."),
     seed: int = typer.Option(0, help="Seed of the simulated trial (simulator only)."),
+    algorithm: Optional[str] = typer.Option(None, "--algorithm", help="The controller to run (adaptive, stabilizer, ...; default: the optimizer's current one)."),
+    model: Optional[str] = typer.Option(None, "--model", help="The model version to run over (default: the optimizer's current one)."),
+    pre_roll: float = typer.Option(3.0, "--pre-roll", help="Simulator: control runs this long from the grasp before the task motion starts."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
 ) -> None:
@@ -309,8 +313,10 @@ def stabilize(
     with _client(config, set_) as client:
         rate = client.cfg.control.rate_hz
         steps = trial_steps(seconds, rate)
+        if algorithm is not None or model is not None:
+            client.configure_optimizer(algorithm=algorithm, model_version=model)
         if client.has_simulator():
-            tr = client.trial(steps, "optimizer", seed=seed)
+            tr = client.trial(steps, "optimizer", seed=seed, pre_roll_steps=round(pre_roll * rate))
             extra = {"hand": "simulated", **{k: tr.truth[k] for k in ("tool_slide_mm", "tool_rot_deg", "released_at_s")}}
         else:
             console.print(f"no simulator on the bus: stabilizing the hand as it is for {seconds:g} s (capturing s_keep first)")

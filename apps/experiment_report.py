@@ -434,6 +434,36 @@ def checks(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
     return out
 
 
+def summary_table(results: dict[str, Any]) -> list[str]:
+    """One table over every tool: rows are conditions; per tool the mean L_eval at phase (and the
+    hammer's slide and grip effort, the broom's trials kept); the best of each column in bold."""
+    ex = results["experiments"]
+    conds = list(dict.fromkeys(c for r in ex.values() for c in r["summary"]))
+    cols: list[tuple[str, str, Any, bool]] = []  # (header, run, getter(summary) -> value, higher is better)
+    for name, res in ex.items():
+        cols.append((f"{name} L_eval at phase", name, lambda sm: sm["l_eval_phase"]["mean"] if sm.get("l_eval_phase") else None, False))
+        if name == "hammer":
+            cols.append(("hammer slide mm", name, lambda sm: abs(sm["tool_slide_mm"]["mean"]) if sm.get("tool_slide_mm") else None, False))
+            cols.append(("hammer turn deg", name, lambda sm: abs(sm["tool_rot_deg"]["mean"]) if sm.get("tool_rot_deg") else None, False))
+            cols.append(("hammer tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False))
+        if ex[name]["task"]["name"] == "broom":
+            cols.append((f"{name} kept", name, lambda sm: float(sm["held_full"]), True))
+    fmt = lambda h, v: "-" if v is None else (f"{int(v)}/5" if h.endswith("kept") else f"{v:.0f}" if "tension" in h else f"{v:.2f}" if "L_eval" in h else f"{v:.1f}")  # noqa: E731
+    lines = ["| condition | " + " | ".join(h for h, _, _, _ in cols) + " |", "|---|" + "---|" * len(cols)]
+    vals = {(c, k): (get(ex[run]["summary"][c]) if c in ex[run]["summary"] else None) for c in conds for k, (_, run, get, _) in enumerate(cols)}
+    best = {k: _best({c: vals[(c, k)] for c in conds}, higher=hi) for k, (_, _, _, hi) in enumerate(cols)}
+    for c in conds:
+        cells = []
+        for k, (h, run, _, _) in enumerate(cols):
+            v = vals[(c, k)]
+            txt = fmt(h, v)
+            if h.endswith("kept") and v is not None:
+                txt = f"{int(v)}/{ex[run]['summary'][c]['trials']}"
+            cells.append(f"**{txt}**" if c in best[k] else txt)
+        lines.append(f"| `{c}` | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path], json_path: str | Path | None = None,
                      notes: str | Path | None = None) -> Path:
     """``docs/results.md``: the command, the machine, the checks, the tables, the plots.
@@ -462,6 +492,9 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
          f"- {plan['trials']} trial(s) per condition, seed {plan['seed']}; search {plan['search_episodes']} x {plan['episode_steps']} "
          f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand."
          + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else ""), ""]
+    if results["experiments"]:
+        L += ["## At a glance", "", "Mean over the trials; L_eval at phase over the last 30 s; the best figure of each column in bold.", ""]
+        L += summary_table(results) + [""]
     L += ["## The paper's claims, checked", "", "| claim | holds here | figures |", "|---|---|---|"]
     for claim, ok, figs in checks(results):
         L.append(f"| {claim} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |")

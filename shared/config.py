@@ -123,7 +123,7 @@ class TrainConfig(_Section):
     )
     seed: int = Field(0, description="Seed for weight init and batch shuffling.")
     device: str = Field("auto", description="'auto' (CUDA when present), 'cpu' or 'cuda[:N]'.")
-    torch_threads: int = Field(0, ge=0, description="CPU threads for training; 0 keeps torch's default.")
+    torch_threads: int = Field(1, ge=0, description="CPU threads for training and fine-tunes; 0 keeps torch's default (all cores). 1 by default: batches of 10 rows gain nothing from more, and on a machine whose cores other processes use, OpenMP's spinning threads made training 20-60x slower (measured on 2 cores: 20 epochs in 42-126 s with 2 threads, 2.0-3.7 s with 1).")
 
 
 class StabilizerConfig(_Section):
@@ -137,6 +137,7 @@ class StabilizerConfig(_Section):
     c_batch: int = Field(13, ge=1, description="C_batch^opt: line-search candidates, gamma in [0, gamma_max] (paper: 13).")
     c_epoch: int = Field(10, ge=0, description="C_epoch^opt: gradient steps per control step (paper: 10).")
     c_loss: float = Field(10.0, ge=1, description="C_loss: weight where the prediction is below s_keep (paper: 10).")
+    weight_per: Literal["element", "step"] = Field("element", description="(choice) Where C_loss applies: each sensor element below s_keep (default), or a whole predicted step whose summed deviation is below (the paper writes w_i per time step).")
     init_noise: float = Field(0.1, ge=0, description="Half-width of the uniform noise on shifted candidates (paper: 0.1).")
     fix_first_step: bool = Field(
         True,

@@ -32,8 +32,8 @@ def make_objective(net: FoldedNetwork, cfg: Config, max_batch: int) -> Any:
     sc = cfg.stabilizer
     device = resolve_device(sc.device)
     if device == "numpy":
-        return LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch)
-    return TorchLOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch, device)
+        return LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch, sc.weight_per)
+    return TorchLOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch, device, sc.weight_per)
 
 
 def controller_class(name: str) -> type:

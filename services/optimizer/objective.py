@@ -29,7 +29,13 @@ class LOptObjective:
     quadratic form ``u^T Q u`` with ``Q = C_min I + C_adj D^T D`` (D: step differences).
     """
 
-    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int):
+    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, weight_per: str = "element"):
+        """``weight_per``: where ``L_grasp``'s ``C_loss`` applies - ``element`` (each sensor below
+        ``s_keep``: the project's reading) or ``step`` (a whole predicted step, when its summed
+        deviation is below: the paper's text, ``w_i`` per time step)."""
+        if weight_per not in ("element", "step"):
+            raise ValueError(f"weight_per must be 'element' or 'step', got {weight_per!r}")
+        self.per_step = weight_per == "step"
         h = net.header
         self.net = net
         self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
@@ -77,7 +83,11 @@ class LOptObjective:
         np.dot(t, self._out_AT, out=d)
         d += self._out_c
         neg = self._neg[:B]
-        np.minimum(d, 0.0, out=neg)
+        if self.per_step:  # the whole step counts as below when its summed deviation is
+            dv = d.reshape(B, self.T, self.n_s)
+            np.multiply(dv, dv.sum(axis=2, keepdims=True) < 0.0, out=neg.reshape(B, self.T, self.n_s))
+        else:
+            np.minimum(d, 0.0, out=neg)
         loss = np.einsum("ij,ij->i", d, d)
         loss += (self.c_loss - 1.0) * np.einsum("ij,ij->i", neg, neg)
         uq = self._uq[:B]

@@ -43,7 +43,8 @@ def resolve_device(device: str) -> str:
 class TorchLOptObjective:
     """:class:`LOptObjective` on a torch device (see the module doc)."""
 
-    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, device: str):
+    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, device: str,
+                 weight_per: str = "element"):
         import torch
 
         self.torch = torch
@@ -53,6 +54,9 @@ class TorchLOptObjective:
         self.device_name = str(self.device)
         self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
         self.c_loss = float(c_loss)
+        if weight_per not in ("element", "step"):
+            raise ValueError(f"weight_per must be 'element' or 'step', got {weight_per!r}")
+        self.per_step = weight_per == "step"
         self.dtype = net.A_u.dtype
         tdt = torch.float32 if self.dtype == np.float32 else torch.float64
         self.tdt = tdt
@@ -89,17 +93,24 @@ class TorchLOptObjective:
             t = torch.tanh(t @ A + c)
             acts.append(t)
         d = t @ self.out_AT + self._out_c
-        neg = torch.clamp(d, max=0.0)
+        neg = self._below(d)
         uq = Ut @ self.Q
         loss = (d * d).sum(1) + (self.c_loss - 1.0) * (neg * neg).sum(1) + (uq * Ut).sum(1)
         self._acts, self._d, self._uq, self._B = acts, d, uq, U.shape[0]
         self.n_forward_rows += U.shape[0]
         return loss.cpu().numpy().astype(self.dtype)
 
+    def _below(self, d: Any) -> Any:
+        """The part of ``d (B, T*n_s)`` that ``C_loss`` weighs (see the numpy objective)."""
+        if not self.per_step:
+            return self.torch.clamp(d, max=0.0)
+        dv = d.reshape(d.shape[0], self.T, -1)
+        return (dv * (dv.sum(2, keepdim=True) < 0.0)).reshape(d.shape)
+
     def gradient(self, b: int) -> NDArray[Any]:
         assert 0 <= b < self._B
         d = self._d[b]
-        delta = d + (self.c_loss - 1.0) * self.torch.clamp(d, max=0.0)
+        delta = d + (self.c_loss - 1.0) * self._below(d[None])[0]
         g_t = self.out_AT @ delta
         for k in range(len(self.hidden), -1, -1):
             tk = self._acts[k][b]

@@ -270,6 +270,8 @@ def finetune(base: "object", episode: Episode, cfg: Config, seed: int = 0, holdo
     lr = ac.lr if lr is None else lr
     margin = ac.margin if margin is None else margin
     t0 = time.perf_counter()
+    if cfg.train.torch_threads:
+        torch.set_num_threads(cfg.train.torch_threads)
     T = cfg.model.horizon_T
     win, _ = split_recent(episode, T, holdout_steps)
     torch.manual_seed(seed)

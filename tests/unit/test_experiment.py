@@ -122,3 +122,44 @@ def test_spearman():
     assert report.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
     assert report.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
     assert report.spearman([1, 2], [1, 2]) is None
+
+
+def _row(seed, slide, turn, phase, tension, released=None):
+    r = failed_row(seed, "")
+    r.update(error=None, tool_slide_mm=slide, tool_rot_deg=turn, released_at_s=released, l_eval_phase=phase, mean_tension_n=tension,
+             l_eval_ma_60s=phase)
+    return r
+
+
+def test_goals_summary_table_and_long_run_have_known_answers():
+    """The adaptive goals, the at-a-glance table's bold and the long run's windows, on made-up rows."""
+    def run(name, rows_of):
+        conds = {c: [_row(j, *v) for j in range(2)] for c, v in rows_of.items()}
+        return {"task": {"name": name, "seconds": 60.0, "rate_hz": 5.0}, "summary": summarize(conds, 60.0), "conditions": conds}
+
+    hammer = run("hammer", {"none": (-10, 50, 8.0, 170), "stabilizer": (-6, 40, 7.0, 180), "firm": (-0.5, 1, 0.3, 240),
+                            "adaptive": (-5, 30, 5.0, 200), "reactive": (-4, 45, 9.0, 190), "mppi": (-7, 42, 6.0, 185)})
+    broom = run("broom", {"none": (-80, 15, 11.0, 150, 20.0), "adaptive": (-70, 14, 10.0, 160)})
+    lr = {"seconds": 180.0, "rate_hz": 5.0, "conditions": {
+        "adaptive": {"swaps": 9, "tool_slide_mm": -3.0, "l_eval_ma": [5.0] * 300 + [4.0] * 600,
+                     "pred_error_T": [[t / 5, 0.2 if t < 300 else 0.1] for t in range(900)]},
+        "adaptive-frozen": {"swaps": 0, "tool_slide_mm": -4.0, "l_eval_ma": [5.0] * 900, "pred_error_T": [[t / 5, 0.2] for t in range(900)]}}}
+    res = {"experiments": {"hammer": hammer, "broom": broom}, "long_run": lr}
+    got = {g: (ok, figs) for g, ok, figs in report.goals(res)}
+    assert got["hammer: adaptive has the lowest mean L_eval at phase"][0] is False  # firm's 0.3 is lower
+    assert "firm 0.30" in got["hammer: adaptive has the lowest mean L_eval at phase"][1]
+    assert got["hammer: adaptive's mean absolute slide at most none's, stabilizer's, reactive's, mppi's"][0] is False  # reactive 4 < 5
+    assert got["hammer: adaptive's mean absolute turn at most none's, stabilizer's, reactive's, mppi's"][0] is True
+    assert got["hammer: adaptive's mean tension below firm's"][0] is True
+    assert got["broom: adaptive keeps the broom 5/5"] == (True, "2/2")
+    assert got["broom: adaptive has the lowest mean L_eval at phase"][0] is True
+    f = report.long_run_figures(lr)
+    assert f["adaptive"]["pred_error_first_60s"] == pytest.approx(0.2) and f["adaptive"]["pred_error_last_60s"] == pytest.approx(0.1)
+    assert f["adaptive"]["l_eval_60_120s"] == pytest.approx(4.0) and f["adaptive"]["l_eval_last_60s"] == pytest.approx(4.0)
+    long_goals = {g: ok for g, ok, _ in report.goals(res) if g.startswith("long")}
+    assert all(long_goals.values()) and len(long_goals) == 2
+    table = report.summary_table(res)
+    firm = next(line for line in table if line.startswith("| `firm`"))
+    assert "**0.30**" in firm and "**0.5**" in firm  # the lowest L_eval at phase and slide of the hammer columns
+    assert "**170**" in next(line for line in table if line.startswith("| `none`"))  # the least effort
+    assert "**2/2**" in next(line for line in table if line.startswith("| `adaptive`"))  # kept the broom

@@ -62,3 +62,37 @@ def test_device_choice():
             resolve_device("cuda")
     with pytest.raises(ValueError, match="not a torch device"):
         resolve_device("warp-drive")
+
+
+def test_per_step_weight_is_the_plain_loss_with_its_gradient_on_both_devices():
+    """``stabilizer.weight_per = "step"`` (the paper's w_i per time step): a step whose summed
+    deviation from s_keep is negative is weighted C_loss as a whole; numpy and torch agree, and the
+    gradient is the loss's (finite differences, away from a step's sign change)."""
+    cfg = build_config()
+    net = _net(cfg, "float64")
+    rng = np.random.default_rng(4)
+    s, i, keep = rng.uniform(0.2, 1.5, 13), rng.uniform(5, 12, 8), rng.uniform(0.2, 1.5, 13)
+    U = rng.uniform(-0.5, 2.0, (8, 40))
+    a = LOptObjective(net, 10, 0.1, 0.1, 81, weight_per="step")
+    b = TorchLOptObjective(net, 10, 0.1, 0.1, 81, "cpu", weight_per="step")
+    for obj in (a, b):
+        obj.begin_step(s, i, keep, np.zeros(4), -0.5, 2.0)
+    pred = net.predict(s, i, U.reshape(8, 10, 4))  # (8, T, 13)
+    d = pred - keep
+    w = np.where(d.sum(axis=2, keepdims=True) < 0, 10.0, 1.0)
+    uu = U.reshape(8, 10, 4)
+    want = (w * d * d).sum(axis=(1, 2)) / 10 + 0.1 * (uu * uu).sum(axis=(1, 2)) + 0.1 * (np.diff(uu, axis=1) ** 2).sum(axis=(1, 2))
+    np.testing.assert_allclose(a.evaluate(U), want, rtol=1e-10)
+    np.testing.assert_allclose(b.evaluate(U), want, rtol=1e-10)
+    assert not np.allclose(LOptObjective(net, 10, 0.1, 0.1, 8).evaluate(U), want)  # per element is another loss
+    u = U[0]
+    a.evaluate(u[None].copy())
+    g = a.gradient(0).copy()
+    b.evaluate(u[None].copy())
+    np.testing.assert_allclose(b.gradient(0), g, rtol=1e-9, atol=1e-10)
+    eps = 1e-6
+    E = np.eye(40) * eps
+    fd = (a.evaluate(u + E) - a.evaluate(u - E)) / (2 * eps)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="weight_per"):
+        LOptObjective(net, 10, 0.1, 0.1, 8, weight_per="vector")
