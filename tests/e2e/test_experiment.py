@@ -50,9 +50,11 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     page = (tmp_path / "results.md").read_text()
     assert "## hammer-slick" in page and "](plots/training.png)" in page
     err = " ".join(r.stderr.split())  # rich wraps long lines
-    # a fresh cache: Variable and Constant data and models made once per tool (5 tools); the
-    # training curves' first seed is the hammer's own pair, reused within the run
-    assert err.count("search 2 x 120 steps") == 10 and err.count("from the cache") == 2
+    # a fresh cache: Variable, Constant and task data and models made once per tool (5 tools; the
+    # task model's data is the Variable search plus episodes during the motion); the training
+    # curves' first seed is the hammer's own pair, reused within the run
+    assert err.count("search 2 x 120 steps") == 15 and err.count("episodes during the task motion") == 5
+    assert err.count("from the cache") == 2
 
     # again: the models come from the cache, nothing is searched or trained twice
     r2 = subprocess.run(
