@@ -381,5 +381,6 @@ class OptimizerStats(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     RawSensorsMsg, TargetsMsg, InfoQuery, DriverInfo, HandState, Command, ControlRequest, ControlReply, HandEvent,
     SimRequest, SimReply, SimTruth, CollectRequest, CollectReply, Progress, DatasetQuery, DatasetReply,
-    TrainRequest, TrainReply, ModelAnnouncement, ModelQuery, ModelReply, OptimizerQuery, OptimizerControl, OptimizerReply, OptimizerStats,
+    TrainRequest, TrainReply, FinetuneRequest, FinetuneReply, ModelAnnouncement, ModelQuery, ModelReply, OptimizerQuery,
+    OptimizerControl, OptimizerReply, OptimizerStats,
 )

@@ -38,6 +38,8 @@ EXAMPLES: dict[type, msgs.Message] = {
     msgs.DatasetReply: msgs.DatasetReply(ok=True, ids=["ds1"], rows=3, parquet=b"\x00\x01PAR1"),
     msgs.TrainRequest: msgs.TrainRequest(dataset_ids=["ds1", "ds2"], epochs=3),
     msgs.TrainReply: msgs.TrainReply(ok=True, run_id="m1"),
+    msgs.FinetuneRequest: msgs.FinetuneRequest(base_version="m1", s=[[0.5] * 13] * 3, i=[[9.0] * 8] * 3, u=[F4] * 3, seed=2),
+    msgs.FinetuneReply: msgs.FinetuneReply(ok=True, accepted=True, version="m1+a1", artifact=b"\x08" * 100, base_error=0.02, new_error=0.01, seconds=0.4),
     msgs.ModelAnnouncement: msgs.ModelAnnouncement(version="m1", data_id="ds1", test_loss=0.01),
     msgs.ModelQuery: msgs.ModelQuery(version="latest"),
     msgs.ModelReply: msgs.ModelReply(ok=True, version="m1", artifact=b"\x08" * 1000),
