@@ -96,7 +96,7 @@ class AdaptiveStabilizer(GraspStabilizer):
         T = self.T
         if len(self.history) > T:
             # the prediction made T steps back, with the commands that were then applied, against what came
-            h = list(self.history)[-(T + 1):]
+            h = [self.history[k] for k in range(-T - 1, 0)]  # no copy of the whole window per step
             pred = np.asarray(self.net.predict(h[0][0], h[0][1], np.stack([x[2] for x in h[:-1]])), dtype=np.float64)
             self.residuals.append(np.stack([x[0] for x in h[1:]]) - pred)
         target = np.asarray(s_keep, dtype=np.float64)

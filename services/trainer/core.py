@@ -147,6 +147,25 @@ def resolve_device(name: str) -> str:
 ProgressFn = Callable[[int, int, float, float], None]
 
 
+def train_epoch(model: "object", x: "object", y_n: "object", opt: "object", batch_size: int, n_batches: int, gen: "object",
+                freeze_bn: bool = False) -> None:
+    """One epoch of minibatch Adam on standardised targets ``y_n``, shuffled by ``gen`` (training
+    and fine-tunes alike); ``freeze_bn`` keeps BatchNorm on its running statistics."""
+    import torch
+
+    model.train()  # type: ignore[attr-defined]
+    if freeze_bn:
+        for bn in model.norms:  # type: ignore[attr-defined]
+            bn.eval()
+    perm = torch.randperm(len(x), generator=gen).to(x.device)  # type: ignore[arg-type, attr-defined]
+    for k in range(n_batches):
+        idx = perm[k * batch_size : (k + 1) * batch_size]
+        loss = torch.nn.functional.mse_loss(model.forward_normalised(x[idx]), y_n[idx])  # type: ignore[attr-defined, index]
+        opt.zero_grad(set_to_none=True)  # type: ignore[attr-defined]
+        loss.backward()
+        opt.step()  # type: ignore[attr-defined]
+
+
 def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn | None = None) -> TrainResult:
     """Train f on ``episodes``; ``progress(epoch, epochs, train_loss, test_loss)`` after each epoch."""
     import torch
@@ -180,14 +199,7 @@ def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn |
     train_curve: list[float] = []
     test_curve: list[float] = []
     for epoch in range(tc.epochs):
-        model.train()
-        perm = torch.randperm(n, generator=gen).to(device)
-        for k in range(n_batches):
-            idx = perm[k * bs : (k + 1) * bs]
-            loss = torch.nn.functional.mse_loss(model.forward_normalised(x_tr[idx]), y_tr_n[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        train_epoch(model, x_tr, y_tr_n, opt, bs, n_batches, gen)
         model.eval()
         with torch.no_grad():
             tr = float(torch.nn.functional.mse_loss(model(x_tr), y_tr))
@@ -287,16 +299,8 @@ def finetune(base: "object", episode: Episode, cfg: Config, seed: int = 0, holdo
     bs = cfg.train.batch_size
     n = len(x_tr)
     for _ in range(epochs):
-        model.train()
-        for bn in model.norms:
-            bn.eval()  # frozen statistics (see above)
-        perm = torch.randperm(n, generator=gen)
-        for k in range(0, n, bs):
-            idx = perm[k:k + bs]
-            loss = torch.nn.functional.mse_loss(model.forward_normalised(x_tr[idx]), y_tr_n[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        # frozen BatchNorm statistics (see above): a last batch of one is fine here
+        train_epoch(model, x_tr, y_tr_n, opt, bs, -(-n // bs), gen, freeze_bn=True)
     model.eval()
     with torch.no_grad():
         new_err = float(torch.nn.functional.mse_loss(model(x_te), y_te))
