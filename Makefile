@@ -8,11 +8,27 @@ PY     := $(VENV)/bin/python
 TORCH_PIN ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 # A real parser of the compose format for the deployment tests (no Docker engine or compose plugin
-# on CI machines): docker-compose 1.29, in its own venv; its PyYAML 5.4 needs Cython < 3 to build.
+# on CI machines): docker-compose 1.29, in its own venv; its PyYAML 5.4 needs Cython < 3 to build, and
+# it talks to an engine (make deploy-test) only with docker-py < 7 and requests < 2.32.
 COMPOSE_VENV ?= .venv-compose
 COMPOSE := $(COMPOSE_VENV)/bin/docker-compose
 
-.PHONY: env test demo bench clean
+# make deploy-test: the compose deployment built and driven on a Docker engine (not part of make
+# test). Every machine-specific input is a variable with the public default:
+#   DEPLOY_BASE        a Python 3.11 base image (default python:3.11-slim; without a registry:
+#                      deploy/make-base-image.sh makes local/python:3.11-bookworm from Debian)
+#   DEPLOY_TORCH_INDEX where torch comes from (default the CPU index)
+#   DEPLOY_TORCH_SPEC  which torch (default "torch")
+#   DEPLOY_WHEELHOUSE  a folder of wheels preferred over the index (default none)
+#   DEPLOY_ROUTER      auto | official | python (auto: eclipse/zenoh if it can be pulled)
+DEPLOY_BASE ?=
+DEPLOY_TORCH_INDEX ?=
+DEPLOY_TORCH_SPEC ?=
+DEPLOY_WHEELHOUSE ?=
+DEPLOY_ROUTER ?= auto
+DEPLOY_SCREENSHOT ?= runs/deploy-test/viewer.png
+
+.PHONY: env test demo bench deploy-test clean
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,7 +41,7 @@ $(COMPOSE):
 	@test -x $(COMPOSE_VENV)/bin/python || $(PYTHON) -m venv $(COMPOSE_VENV)
 	$(COMPOSE_VENV)/bin/python -m pip install -q --upgrade pip "cython<3" wheel setuptools
 	$(COMPOSE_VENV)/bin/python -m pip install -q --no-build-isolation "pyyaml==5.4.1"
-	$(COMPOSE_VENV)/bin/python -m pip install -q "docker-compose==1.29.2"
+	$(COMPOSE_VENV)/bin/python -m pip install -q "docker-compose==1.29.2" "docker<7" "requests<2.32"
 
 env: $(STAMP)
 
@@ -37,6 +53,11 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/grasp-stabilizer bench optimizer --json runs/bench_optimizer.json
+
+deploy-test: $(STAMP) $(COMPOSE)
+	$(VENV)/bin/grasp-stabilizer deploy-test --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
+	  --base "$(DEPLOY_BASE)" --torch-index "$(DEPLOY_TORCH_INDEX)" --torch-spec "$(DEPLOY_TORCH_SPEC)" \
+	  --wheelhouse "$(DEPLOY_WHEELHOUSE)" --screenshot "$(DEPLOY_SCREENSHOT)"
 
 clean:
 	rm -rf $(VENV) $(COMPOSE_VENV) runs

@@ -14,11 +14,19 @@
 # containers), authenticates as its own user, and the router's access control lets only hand_io
 # publish the hand state and only the controllers publish commands (deploy/zenoh/router.json5).
 
+# Image builds take their base and torch from GS_* variables (deploy/Dockerfile): the defaults are
+# python:3.11-slim and the CPU index; e.g. GS_PYTHON_IMAGE=local/python:3.11-bookworm from
+# deploy/make-base-image.sh on a machine without a registry.
+x-build-args: &build_args
+  PYTHON_IMAGE: "${GS_PYTHON_IMAGE:-python:3.11-slim}"
+  TORCH_INDEX: "${GS_TORCH_INDEX:-https://download.pytorch.org/whl/cpu}"
+  TORCH_SPEC: "${GS_TORCH_SPEC:-torch}"
+
 x-service: &service
   restart: unless-stopped
   volumes:
     - grasp-data:/data
-    - ./deploy/secrets/ca.crt:/etc/grasp/secrets/ca.crt:ro
+    - ${GS_SECRETS_DIR:-./deploy/secrets}/ca.crt:/etc/grasp/secrets/ca.crt:ro
   environment: &env
     PYTHONUNBUFFERED: "1"
   healthcheck: &health
@@ -33,16 +41,16 @@ services:
     restart: unless-stopped
     command: ["-c", "/etc/zenoh/router.json5"]
     ports:
-      - "7447:7447"  # tcp, this machine
-      - "7448:7448"  # tls, between machines
+      - "${GS_ROUTER_PORT:-7447}:7447"  # tcp, this machine
+      - "${GS_ROUTER_TLS_PORT:-7448}:7448"  # tls, between machines
     volumes:
       - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
-      - ./deploy/secrets:/etc/zenoh/secrets:ro
+      - ${GS_SECRETS_DIR:-./deploy/secrets}:/etc/zenoh/secrets:ro
 
   hand_io:
     <<: *service
     image: grasp-stabilizer-robot:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: robot }
+    build: { context: ., dockerfile: deploy/Dockerfile, target: robot, args: *build_args }
     command: ["python", "-m", "grasp_stabilizer.services.hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_HAND_IO:?run deploy/make-secrets.sh first}" }
     healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""] }
@@ -51,8 +59,8 @@ services:
   sim_hand:
     <<: *service
     image: grasp-stabilizer-sim:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: sim }
-    command: ["python", "-m", "grasp_stabilizer.services.sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""]
+    build: { context: ., dockerfile: deploy/Dockerfile, target: sim, args: *build_args }
+    command: ["python", "-m", "grasp_stabilizer.services.sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SIM_HAND:?run deploy/make-secrets.sh first}" }
     healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""] }
     depends_on: [router]
@@ -60,8 +68,8 @@ services:
   search_collector:
     <<: *service
     image: grasp-stabilizer-compute:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
-    command: ["python", "-m", "grasp_stabilizer.services.search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""]
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
+    command: ["python", "-m", "grasp_stabilizer.services.search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SEARCH_COLLECTOR:?run deploy/make-secrets.sh first}" }
     healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""] }
     depends_on: [router]
@@ -69,9 +77,9 @@ services:
   trainer:
     <<: *service
     image: grasp-stabilizer-compute:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["cpu"]
-    command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""]
+    command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
     healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
     depends_on: [router]
@@ -79,9 +87,9 @@ services:
   optimizer:
     <<: *service
     image: grasp-stabilizer-compute:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["cpu"]
-    command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""]
+    command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
     healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
     depends_on: [router]
@@ -90,9 +98,9 @@ services:
   trainer-gpu:
     <<: *service
     image: grasp-stabilizer-compute-cuda:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { TORCH_INDEX: "https://download.pytorch.org/whl/cu124" } }
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { <<: *build_args, TORCH_INDEX: "${GS_TORCH_CUDA_INDEX:-https://download.pytorch.org/whl/cu126}" } }
     profiles: ["gpu"]
-    command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "train.device=\"cuda\""]
+    command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "train.device=\"cuda\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
     healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
     deploy: &gpu
@@ -107,22 +115,35 @@ services:
   optimizer-gpu:
     <<: *service
     image: grasp-stabilizer-compute-cuda:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { TORCH_INDEX: "https://download.pytorch.org/whl/cu124" } }
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { <<: *build_args, TORCH_INDEX: "${GS_TORCH_CUDA_INDEX:-https://download.pytorch.org/whl/cu126}" } }
     profiles: ["gpu"]
-    command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "stabilizer.device=\"cuda\""]
+    command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "stabilizer.device=\"cuda\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
     healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
     deploy: *gpu
     depends_on: [router]
 
+  # live monitoring (GS_MONITOR_SINK=grpc docker compose --profile viewer up -d): sim_hand,
+  # trainer and optimizer stream to this viewer; monitor_relay logs the robot's hand state from the
+  # bus, since the robot image carries no rerun
   viewer:
     image: grasp-stabilizer-compute:0.1.0
-    build: { context: ., dockerfile: deploy/Dockerfile, target: compute }
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["viewer"]
     # the Rerun server: services stream to rerun+http://viewer:9876/proxy (monitor.sink=grpc),
     # a browser or a desktop viewer connects to it
-    command: ["python", "-m", "rerun", "--serve-web", "--bind", "0.0.0.0", "--web-viewer-port", "9090", "--port", "9876"]
-    ports: ["9876:9876", "9090:9090"]
+    command: ["python", "-m", "rerun", "--serve-web", "--bind", "0.0.0.0", "--web-viewer-port", "9090", "--port", "9876", "--server-memory-limit", "25%"]
+    ports: ["${GS_VIEWER_PORT:-9876}:9876", "${GS_VIEWER_WEB_PORT:-9090}:9090"]
+
+  monitor_relay:
+    <<: *service
+    image: grasp-stabilizer-compute:0.1.0
+    build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
+    profiles: ["viewer"]
+    command: ["grasp-stabilizer", "monitor-relay", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"monitor_relay\"", "--set", "monitor.sink=\"grpc\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
+    environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_MONITOR_RELAY:?run deploy/make-secrets.sh first}" }
+    healthcheck: { disable: true }
+    depends_on: [router, viewer]
 
 volumes:
   grasp-data: {}

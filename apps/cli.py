@@ -242,6 +242,26 @@ def run_one(
     importlib.import_module(f"grasp_stabilizer.services.{service}.node").main(args)
 
 
+@app.command("monitor-relay")
+def monitor_relay(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+) -> None:
+    """Log the hand state seen on the bus into the Rerun recording (for a robot whose hand_io runs without rerun)."""
+    _needs("viz")
+    from grasp_stabilizer.apps.monitor_relay import main as relay_main
+
+    relay_main((["--config", str(config)] if config else []) + [a for s in set_ for a in ("--set", s)])
+
+
+@app.command("deploy-test", context_settings={"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []})
+def deploy_test(ctx: typer.Context) -> None:
+    """Build the images and drive the compose deployment on a Docker engine, stage by stage (make deploy-test; --help for its options)."""
+    from grasp_stabilizer.apps.deploy_test import main as deploy_main
+
+    raise typer.Exit(deploy_main(list(ctx.args)))
+
+
 @contextmanager
 def _client(config: Optional[Path], set_: list[str]) -> Iterator[Any]:
     """A client of the running system for one command: closed after it; a bus error or a time-out

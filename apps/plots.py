@@ -61,17 +61,23 @@ def plot_recording(path: str | Path, png: str | Path, last_steps: int = 301) -> 
     fig = plt.figure(figsize=(15, 8.5))
     gs = fig.add_gridspec(4, 2, width_ratios=[1.0, 1.3])
     ax3 = fig.add_subplot(gs[:, 0], projection="3d")
-    scene_rows = [r for r in rec.get("/sim/capsules", []) if lo <= r[0] <= hi]
+    scene_rows = [r for r in rec.get("/sim/hand/capsules", []) if lo <= r[0] <= hi]
     if scene_rows:
-        step, caps = scene_rows[-1]
-        t = np.array(caps["translations"])
-        ends = t + _z_axis(np.array(caps["quaternions"])) * np.array(caps["lengths"])[:, None]
-        for a, b, r in zip(t, ends, caps["radii"]):
-            ax3.plot(*zip(a, b), color="#c9a27e" if r < 0.0095 else "#7a4a2a", linewidth=max(2.0, r * 900), solid_capstyle="round")
-        boxes = dict(rec.get("/sim/boxes", []))
-        if step in boxes:
-            c = np.array(boxes[step]["centers"])
-            ax3.scatter(*c.T, marker="s", s=40, color="#888888")
+        step = scene_rows[-1][0]
+        t = np.zeros((0, 3))
+        for part, colour in (("hand", "#7aa0d7"), ("tool", "#7a4a2a")):
+            caps = dict(rec.get(f"/sim/{part}/capsules", [])).get(step)
+            if caps is None:
+                continue
+            tp = np.array(caps["translations"])
+            ends = tp + _z_axis(np.array(caps["quaternions"])) * np.array(caps["lengths"])[:, None]
+            for a, b, r in zip(tp, ends, caps["radii"]):
+                ax3.plot(*zip(a, b), color=colour, linewidth=max(2.0, r * 900), solid_capstyle="round")
+            t = np.vstack([t, tp])
+        for part, colour in (("hand", "#7aa0d7"), ("tool", "#666670"), ("world", "#a08060")):
+            boxes = dict(rec.get(f"/sim/{part}/boxes", [])).get(step)
+            if boxes is not None:
+                ax3.scatter(*np.array(boxes["centers"]).T, marker="s", s=40, color=colour)
         arrows = dict(rec.get("/sim/contact_forces", []))
         if step in arrows and arrows[step].get("origins"):
             o, v = np.array(arrows[step]["origins"]), np.array(arrows[step]["vectors"])

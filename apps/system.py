@@ -4,6 +4,7 @@ and runs trials over the bus. Used by the CLI (``up``, ``collect``, ``train``, `
 
 from __future__ import annotations
 
+from collections import Counter
 import json
 import os
 import signal
@@ -207,6 +208,10 @@ class SystemClient:
         self._progress: dict[str, Progress] = {}
         self._pcv = threading.Condition()
         self._up: set[str] = set()
+        # tokens seen withdrawn, per service: "went away" means withdrawn since a job began, not
+        # "not yet seen" (the subscriber's history of present tokens arrives asynchronously, and
+        # through a router it can come after a quick first reply)
+        self._downs: Counter[str] = Counter()
         self.bus.subscribe("collect/progress", self._on_progress)
         self.bus.subscribe("train/progress", self._on_progress)
         self.bus.watch_alive(self._on_alive)
@@ -217,6 +222,8 @@ class SystemClient:
     def _on_alive(self, service: str, up: bool) -> None:
         with self._pcv:
             (self._up.add if up else self._up.discard)(service)
+            if not up:
+                self._downs[service] += 1
             self._pcv.notify_all()
 
     def _on_progress(self, p: Progress) -> None:
@@ -241,6 +248,7 @@ class SystemClient:
         deadline = time.monotonic() + timeout_s
         seen = -1
         with self._pcv:
+            downs0 = self._downs[needs] if needs is not None else 0
             while True:
                 p = self._progress.get(job)
                 if p is not None and p.done != seen:
@@ -251,7 +259,7 @@ class SystemClient:
                     if p.error:
                         raise BusError(f"{job} failed: {p.error}")
                     return p
-                if needs is not None and needs not in self._up:
+                if needs is not None and needs not in self._up and self._downs[needs] > downs0:
                     raise BusError(f"{job}: the {needs} service went away")
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -360,7 +368,13 @@ class SystemClient:
     def has_simulator(self) -> bool:
         """Whether a simulated hand answers (``sim_hand``'s token): only then are re-grasps, the
         task motion and ground truth there; a real hand has none of them."""
-        return "sim_hand" in self.bus.alive()
+        # the watcher's view first; else ask: the query returns once the router has answered, so a
+        # generous time-out costs nothing when it is quick and keeps a loaded machine from
+        # mistaking the simulator for a real hand
+        with self._pcv:
+            if "sim_hand" in self._up:
+                return True
+        return "sim_hand" in self.bus.alive(timeout_s=5.0)
 
     def hand_trial(self, steps: int, controller: str = "optimizer", keep_s: float = KEEP_S, stall_s: float = 20.0) -> HandTrialFigures:
         """Stabilize a real hand (no simulator): hold, capture ``s_keep`` from the grasp as it is,
@@ -413,6 +427,8 @@ class SystemClient:
         needs loses its liveliness token, or no new state arrives for ``stall_s``.
         """
         needs = ("sim_hand", "hand_io") + (("optimizer",) if controller == "optimizer" else ())
+        with self._pcv:
+            downs0 = {n: self._downs[n] for n in needs}
         self.control(op="set_mode", mode="hold")
         self.reset(seed=seed, task=task, tool=tool)
         keep = self.control(op="capture_keep", keep_s=KEEP_S)
@@ -470,7 +486,7 @@ class SystemClient:
                     if failure:
                         raise TrialFailed(failure[0])
                     with self._pcv:
-                        gone = [n for n in needs if n not in self._up]
+                        gone = [n for n in needs if n not in self._up and self._downs[n] > downs0[n]]
                     if gone:
                         raise TrialFailed(f"service {', '.join(gone)} went away after {len(rows)} of {steps} steps")
                     if len(rows) != last_n:

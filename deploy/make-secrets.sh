@@ -13,7 +13,9 @@ mkdir -p "$out"
 umask 077
 : > "$out/users.txt"
 printf "COMPOSE_PROJECT_NAME=grasp-stabilizer\nCOMPOSE_PROFILES=cpu\n" > "$env_file"  # cpu by default; COMPOSE_PROFILES=gpu in the shell wins
-for user in hand_io sim_hand bridge search_collector trainer optimizer operator; do
+# secrets elsewhere than deploy/secrets: docker-compose.yml mounts them from GS_SECRETS_DIR
+[ -z "${GS_SECRETS_DIR:-}" ] || echo "GS_SECRETS_DIR=$(cd "$out" && pwd)" >> "$env_file"
+for user in hand_io sim_hand bridge search_collector trainer optimizer operator monitor_relay; do
   pw=$(openssl rand -hex 16)
   echo "$user:$pw" >> "$out/users.txt"
   echo "GS_PW_$(echo "$user" | tr a-z A-Z)=$pw" >> "$env_file"

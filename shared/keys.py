@@ -14,7 +14,7 @@ from grasp_stabilizer.shared import msgs
 #: Every user a deployment's router knows (one per service, the hardware bridge, the operator's
 #: tools). Each key below names which of them may do what with it; the router's access control is
 #: generated from this table (:mod:`grasp_stabilizer.shared.acl`), so the table is the one place least privilege lives.
-USERS = ("hand_io", "sim_hand", "bridge", "search_collector", "trainer", "optimizer", "operator")
+USERS = ("hand_io", "sim_hand", "bridge", "search_collector", "trainer", "optimizer", "operator", "monitor_relay")
 DRIVERS = ("sim_hand", "bridge")  # whoever plays the hand on the raw driver link
 CONTROLLERS = ("search_collector", "optimizer")  # who may command the hand through hand-IO
 
@@ -74,6 +74,7 @@ SERVICES = ("sim_hand", "hand_io", "search_collector", "trainer", "optimizer")
 TOKENS: dict[str, tuple[str, ...]] = {
     "hand_io": ("hand_io",), "sim_hand": ("sim_hand", "driver"), "bridge": ("bridge", "driver"),
     "search_collector": ("search_collector",), "trainer": ("trainer",), "optimizer": ("optimizer",), "operator": (),
+    "monitor_relay": ("monitor_relay",),
 }
 
 

@@ -26,7 +26,7 @@ from urllib.parse import urlparse
 
 from grasp_stabilizer.shared.config import MonitorConfig
 
-__all__ = ["Monitor", "MonitorConfig", "blueprint", "merge_parts", "new_recording_id"]
+__all__ = ["Monitor", "MonitorConfig", "blueprint", "log_hand_state", "merge_parts", "new_recording_id"]
 
 log = logging.getLogger("grasp.monitor")
 APPLICATION_ID = "grasp-stabilizer"
@@ -66,7 +66,15 @@ class Monitor:
             self._open()
 
     def _open(self) -> None:
-        import rerun as rr
+        try:
+            import rerun as rr
+        except ImportError:
+            # e.g. the robot image (no rerun by design): the service runs, unmonitored, and says so;
+            # the compute side's monitor relay logs the hand state from the bus instead
+            log.warning("monitor.sink=%s but rerun is not installed here (the viz extra); %s runs unmonitored",
+                        self.cfg.sink, self.service)
+            self.enabled = False
+            return
 
         cfg = self.cfg
         rid = cfg.recording_id or new_recording_id()
@@ -185,6 +193,32 @@ class Monitor:
             log.warning("monitor %s dropped %d log calls (the worker fell behind)", self.service, self.dropped)
 
 
+def log_hand_state(mon: Monitor, st: Any, n_muscles: int, c_loss: float, missed: int | None = None) -> None:
+    """Buffer one hand state's rows (sensors, command, target, ``L_eval``) in the blueprint's entities.
+
+    hand_io logs each state it publishes; the monitor relay logs the same rows from the bus for a
+    robot whose hand_io runs without rerun. ``missed``: hand_io's deadline-miss count, when known.
+    """
+    if not mon.enabled:
+        return
+    import numpy as np
+
+    from grasp_stabilizer.shared.losses import l_eval
+
+    n, k, t = n_muscles, st.step, st.hand_time_s
+    mon.row("hand/F", k, t, st.s[:n])
+    mon.row("hand/C", k, t, st.s[n:])
+    mon.row("hand/l", k, t, st.i[:n])
+    mon.row("hand/l_dot", k, t, st.i[n:])
+    mon.row("command/u", k, t, st.u_applied)
+    if missed is not None:
+        mon.row("timing/deadline_misses", k, t, missed)
+    if st.s_keep is not None:
+        mon.row("keep/F", k, t, st.s_keep[:n])
+        mon.row("keep/C", k, t, st.s_keep[n:])
+        mon.row("loss/L_eval", k, t, l_eval(np.array(st.s), np.array(st.s_keep), c_loss))
+
+
 def part_path(path: str | Path, service: str) -> Path:
     p = Path(path)
     return p.with_name(f"{p.stem}.{service}.rrd")
@@ -222,5 +256,7 @@ def blueprint() -> Any:
             column_shares=[1, 1],
         ),
         rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),  # the play bar stays: live data at a glance, the streams on a click
         collapse_panels=False,
     )

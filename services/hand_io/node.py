@@ -24,8 +24,7 @@ import numpy as np
 
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.losses import l_eval
-from grasp_stabilizer.shared.monitor import Monitor, blueprint
+from grasp_stabilizer.shared.monitor import Monitor, blueprint, log_hand_state
 from grasp_stabilizer.shared.service import WorkerNode
 from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
 from grasp_stabilizer.shared.wire import to_raw
@@ -321,20 +320,7 @@ class HandIONode(WorkerNode):
             self.mon.flush_rows()  # now: the command is out, the next state is a period away
 
     def log_state(self, st: HandState) -> None:
-        if not self.mon.enabled:
-            return
-        mon, n = self.mon, self.cfg.hand.n_muscles
-        k, t = st.step, st.hand_time_s
-        mon.row("hand/F", k, t, st.s[:n])
-        mon.row("hand/C", k, t, st.s[n:])
-        mon.row("hand/l", k, t, st.i[:n])
-        mon.row("hand/l_dot", k, t, st.i[n:])
-        mon.row("command/u", k, t, st.u_applied)
-        mon.row("timing/deadline_misses", k, t, self.core.counters.get("missed", 0))
-        if st.s_keep is not None:
-            mon.row("keep/F", k, t, st.s_keep[:n])
-            mon.row("keep/C", k, t, st.s_keep[n:])
-            mon.row("loss/L_eval", k, t, l_eval(np.array(st.s), np.array(st.s_keep), self.cfg.stabilizer.c_loss))
+        log_hand_state(self.mon, st, self.cfg.hand.n_muscles, self.cfg.stabilizer.c_loss, self.core.counters.get("missed", 0))
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Callable
+from typing import Any, Callable
 
 from grasp_stabilizer.shared.bridge import DriverServer
 from grasp_stabilizer.shared.bus import ZenohBus
@@ -19,7 +19,7 @@ from grasp_stabilizer.shared.msgs import SimReply, SimRequest, SimTruth
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
-from grasp_stabilizer.services.sim_hand.viz import log_scene, scene_arrays
+from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
 
 log = logging.getLogger("grasp.sim_hand")
 
@@ -33,6 +33,7 @@ class SimHandNode:
         self.sc = cfg.sim_hand
         self.mon = Monitor(cfg.monitor, "sim_hand")
         self.scene_every = max(1, round(cfg.control.rate_hz / 10.0))
+        self._parts: tuple[Any, Any] | None = None  # (model, part of each geom) for the 3D view
         self.task: str = self.sc.task
         self.pose = (0.0, 0.0)  # the last good (slide mm, rot deg): reported when a step fails
         self.release_logged = False
@@ -72,7 +73,10 @@ class SimHandNode:
         if mon.enabled:
             t = drv.sim.time_s  # type: ignore[union-attr]
             if k % self.scene_every == 0:  # the 3D scene at <= 10 Hz: enough to watch, cheap to log
-                arrays = scene_arrays(drv.sim.m, drv.sim.d)  # type: ignore[union-attr]
+                m = drv.sim.m  # type: ignore[union-attr]
+                if self._parts is None or self._parts[0] is not m:  # once per model (a re-grasp may build a new one)
+                    self._parts = (m, part_of_geoms(m))
+                arrays = scene_arrays(m, drv.sim.d, self._parts[1])  # type: ignore[union-attr]
                 mon.submit(lambda rr, rec: log_scene(rr, rec, arrays), k, t)
             mon.row("truth/tool_slide_mm", k, t, pose.slide_mm)
             mon.row("truth/tool_rot_deg", k, t, pose.rot_deg)

@@ -40,14 +40,14 @@ def test_a_run_is_recorded_into_one_rrd_with_a_row_per_step(tmp_path):
     assert rrd.exists() and not list(tmp_path.glob("run.*.rrd"))
     rows = _rows_by_entity(rrd)
     for entity in ("/hand/F", "/hand/C", "/hand/l", "/hand/l_dot", "/command/u", "/keep/C", "/loss/L_eval",
-                   "/sim/boxes", "/sim/capsules", "/sim/contact_forces", "/truth/tool_slide_mm", "/events"):
+                   "/sim/hand/boxes", "/sim/hand/capsules", "/sim/tool/capsules", "/sim/tool/boxes", "/sim/contact_forces", "/truth/tool_slide_mm", "/events"):
         assert entity in rows, f"{entity} missing; recorded: {sorted(rows)}"
     state_steps = rows["/hand/C"]
     assert len(state_steps) == len(set(state_steps))  # one row per control step
     assert state_steps == list(range(state_steps[0], state_steps[0] + len(state_steps)))
     assert set(seen) <= set(state_steps)
     assert len(rows["/command/u"]) == len(state_steps)
-    assert set(rows["/sim/boxes"]) & set(seen)  # the 3D scene on the same step timeline (at <= 10 Hz)
+    assert set(rows["/sim/tool/capsules"]) & set(seen)  # the 3D scene on the same step timeline (at <= 10 Hz)
 
     from grasp_stabilizer.apps.plots import plot_recording  # the still picture reads the same file
 

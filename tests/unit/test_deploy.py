@@ -20,7 +20,7 @@ import pytest
 from grasp_stabilizer.shared.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
-SECRETS = {f"GS_PW_{u}": "x" for u in ("HAND_IO", "SIM_HAND", "SEARCH_COLLECTOR", "TRAINER", "OPTIMIZER")}
+SECRETS = {f"GS_PW_{u}": "x" for u in ("HAND_IO", "SIM_HAND", "SEARCH_COLLECTOR", "TRAINER", "OPTIMIZER", "MONITOR_RELAY")}
 
 
 def _compose() -> list[str]:
@@ -58,7 +58,7 @@ def test_compose_file_is_valid_and_has_every_service():
         assert svc[name]["profiles"] == ["gpu"]
         dev = svc[name]["deploy"]["resources"]["reservations"]["devices"][0]
         assert dev["driver"] == "nvidia" and "gpu" in dev["capabilities"]
-    assert svc["viewer"]["profiles"] == ["viewer"]
+    assert svc["viewer"]["profiles"] == ["viewer"] and svc["monitor_relay"]["profiles"] == ["viewer"]
     always = {n for n, s in svc.items() if not s.get("profiles")}
     assert always == {"router", "hand_io", "sim_hand", "search_collector"}
 
@@ -92,7 +92,7 @@ def _entry(argv: list[str]) -> tuple[str, Config]:  # type: ignore[name-defined]
 def test_every_service_is_an_entry_point_with_a_valid_config():
     for profiles in ("cpu", "gpu"):
         for name, svc in _config(profiles)["services"].items():
-            if name in ("router", "viewer"):
+            if name in ("router", "viewer", "monitor_relay"):
                 continue
             module, cfg = _entry(svc["command"])
             # `python -m grasp_stabilizer.services.<name>` runs services/<name>/__main__.py, which calls node.main
@@ -110,6 +110,35 @@ def test_every_service_is_an_entry_point_with_a_valid_config():
             assert any(v.endswith(":/data:rw") or v.endswith(":/data") for v in svc["volumes"])
 
 
+def test_monitoring_streams_to_the_viewer_and_the_relay_logs_the_robots_hand_state():
+    svc = _config(env={"GS_MONITOR_SINK": "grpc"})["services"]
+    for name in ("sim_hand", "search_collector", "trainer", "optimizer"):
+        _, cfg = _entry(svc[name]["command"])
+        assert cfg.monitor.sink == "grpc" and cfg.monitor.url == "rerun+http://viewer:9876/proxy"
+        assert cfg.monitor.recording_id == "grasp-stabilizer"  # one recording for the deployment
+    _, hand_io = _entry(svc["hand_io"]["command"])
+    assert hand_io.monitor.sink == "none"  # the robot image has no rerun: the relay logs its state
+    relay = svc["monitor_relay"]["command"]
+    assert relay[:2] == ["grasp-stabilizer", "monitor-relay"]
+    relay_cfg = load_config(ROOT / relay[3].removeprefix("/app/"), [v for f, v in zip(relay[4::2], relay[5::2]) if f == "--set"])
+    assert relay_cfg.bus.user == "monitor_relay" and relay_cfg.monitor.sink == "grpc" and relay_cfg.monitor.recording_id == "grasp-stabilizer"
+    off = _config()["services"]
+    assert all(_entry(off[n]["command"])[1].monitor.sink == "none" for n in ("sim_hand", "optimizer"))  # off unless asked
+
+
+def test_builds_take_base_and_torch_from_the_environment():
+    svc = _config(env={"GS_PYTHON_IMAGE": "local/py:3.11", "GS_TORCH_INDEX": "https://example.org/simple", "GS_TORCH_SPEC": "torch==2.13.0"})["services"]
+    for name in ("hand_io", "sim_hand", "optimizer"):
+        args = svc[name]["build"]["args"]
+        assert args["PYTHON_IMAGE"] == "local/py:3.11" and args["TORCH_INDEX"] == "https://example.org/simple" and args["TORCH_SPEC"] == "torch==2.13.0"
+    default = _config()["services"]["optimizer"]["build"]["args"]
+    assert default == {"PYTHON_IMAGE": "python:3.11-slim", "TORCH_INDEX": "https://download.pytorch.org/whl/cpu", "TORCH_SPEC": "torch"}
+    gpu = _config("gpu")["services"]["optimizer-gpu"]["build"]["args"]
+    assert gpu["TORCH_INDEX"].startswith("https://download.pytorch.org/whl/cu")
+    ports = _config(env={"GS_ROUTER_PORT": "17447"})["services"]["router"]["ports"]
+    assert any(str(p.get("published", "")) == "17447" or "17447" in str(p) for p in ports)
+
+
 def test_the_router_endpoint_can_point_elsewhere():
     svc = _config(env={"GS_ROUTER": "tls/robot.local:7448"})["services"]["optimizer"]
     _, cfg = _entry(svc["command"])
@@ -119,9 +148,15 @@ def test_the_router_endpoint_can_point_elsewhere():
 def test_images_fit_their_side():
     text = (ROOT / "deploy/Dockerfile").read_text()
     stages = dict(re.findall(r"FROM \S+ AS (\w+)\n(.*?)(?=\nFROM |\Z)", text, re.S))
-    assert re.search(r"pip install \.\n", stages["robot"]), "the robot image installs the base dependencies only"
-    assert "torch" not in stages["robot"] and "[" not in stages["robot"].split("pip install", 1)[1].split("\n")[0]
-    assert "sim" in stages["sim"] and "ml" in stages["compute"]
+    # the robot image installs the base dependencies only (no extra named), then the source without deps
+    assert "requirements.py > robot.txt" in stages["reqs"] and "requirements.py sim viz > sim.txt" in stages["reqs"]
+    assert "requirements.py ml viz > compute.txt" in stages["reqs"]
+    assert "/req/robot.txt" in stages["robot"], "the robot image installs the base dependencies only"
+    pips = [line for line in stages["robot"].splitlines() if "pip install" in line]
+    assert pips and not any("torch" in p or "[" in p for p in pips)
+    assert "--no-deps ." in stages["robot"] and "torch" not in stages["robot"].split("CMD")[0]
+    assert "/req/sim.txt" in stages["sim"] and "/req/compute.txt" in stages["compute"]
+    assert "COPY --from=torch" in stages["compute"] and "/wheels" not in stages["compute"]  # the wheelhouse stays in its stage
     targets = {n: s["build"]["target"] for n, s in _config()["services"].items() if "build" in s}
     assert targets["hand_io"] == "robot" and targets["sim_hand"] == "sim"
     assert all(t == "compute" for n, t in targets.items() if n not in ("hand_io", "sim_hand"))
@@ -140,3 +175,4 @@ def test_the_router_config_is_the_one_generated_from_the_key_table():
     from grasp_stabilizer.shared.acl import render
 
     assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), "run `python -m grasp_stabilizer.shared.acl > deploy/zenoh/router.json5`"
+
