@@ -37,7 +37,7 @@ class MonitorRelayNode(WorkerNode):
         self.bus, self.cfg, self.stop = bus, cfg, stop
         self.mon = Monitor(cfg.monitor, "monitor_relay")
         if self.mon.rec is not None:
-            self.mon.submit(lambda rr, rec: rec.send_blueprint(blueprint()))
+            self.mon.submit(lambda rr, rec: rec.send_blueprint(blueprint()), sticky=True)
         # bounded: a relay that falls behind drops monitoring data, never blocks the bus
         self.states: queue.Queue[HandState] = queue.Queue(maxsize=1000)
         self.relayed = 0

@@ -199,6 +199,10 @@ class TrialFigures(_LEvalSeries):
     version_per_step: list[str] = field(default_factory=list)  # the model behind each step's command (online adaptation swaps it)
 
 
+#: How long a client waits for the liveliness history of the running services, s.
+HISTORY_WAIT_S = 10.0
+
+
 class SystemClient:
     """The operator's side of a running system."""
 
@@ -368,13 +372,14 @@ class SystemClient:
     def has_simulator(self) -> bool:
         """Whether a simulated hand answers (``sim_hand``'s token): only then are re-grasps, the
         task motion and ground truth there; a real hand has none of them."""
-        # the watcher's view first; else ask: the query returns once the router has answered, so a
-        # generous time-out costs nothing when it is quick and keeps a loaded machine from
-        # mistaking the simulator for a real hand
+        # From the liveliness watcher's history, not a liveliness query: a query sent right after
+        # the session opened, with its subscribers, was answered empty through a router (seen in the
+        # compose deployment: the simulator was taken for a real hand). The present tokens come
+        # in one batch, so once hand_io's is there, a missing sim_hand's means there is none.
         with self._pcv:
-            if "sim_hand" in self._up:
-                return True
-        return "sim_hand" in self.bus.alive(timeout_s=5.0)
+            self._pcv.wait_for(lambda: "hand_io" in self._up, timeout=HISTORY_WAIT_S)
+            self._pcv.wait_for(lambda: "sim_hand" in self._up, timeout=0.5)
+            return "sim_hand" in self._up
 
     def hand_trial(self, steps: int, controller: str = "optimizer", keep_s: float = KEEP_S, stall_s: float = 20.0) -> HandTrialFigures:
         """Stabilize a real hand (no simulator): hold, capture ``s_keep`` from the grasp as it is,

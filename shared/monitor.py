@@ -30,6 +30,8 @@ __all__ = ["Monitor", "MonitorConfig", "blueprint", "log_hand_state", "merge_par
 
 log = logging.getLogger("grasp.monitor")
 APPLICATION_ID = "grasp-stabilizer"
+#: How often a service looks again for a viewer that was not up when it started, s.
+VIEWER_RETRY_S = 5.0
 
 
 def new_recording_id() -> str:
@@ -62,6 +64,10 @@ class Monitor:
         self._thread: threading.Thread | None = None
         self.rec: Any = None
         self.part_path: Path | None = None
+        self._pending_url: str | None = None  # a viewer to attach to once it is reachable
+        self._sticky: list[Callable[[Any, Any], None]] = []  # sent again on attach (the blueprint)
+        self._next_try = 0.0
+        self.attached_late = False
         if self.enabled:
             self._open()
 
@@ -89,25 +95,34 @@ class Monitor:
         if cfg.sink == "grpc" or (cfg.url and cfg.sink == "file"):
             if _reachable(cfg.url):
                 sinks.append(rr.GrpcSink(cfg.url))
-            else:
+            elif sinks:
                 # an unreachable viewer never stops or slows the loop: say so once, go on
-                log.warning("viewer %s is unreachable; %s", cfg.url,
-                            "logging to the file only" if sinks else "monitoring data will be dropped")
+                log.warning("viewer %s is unreachable; logging to the file only", cfg.url)
+            else:
+                # a viewer started after the services (a deployment's viewer profile, a viewer
+                # opened later on a desk): the worker looks again every VIEWER_RETRY_S and
+                # attaches then; until it does, data is dropped (counted), never buffered
+                log.warning("viewer %s is unreachable; monitoring data is dropped until it comes up", cfg.url)
+                self._pending_url = cfg.url
         if cfg.sink == "serve":
             self.rec.serve_grpc(grpc_port=cfg.serve_port)
         elif sinks:
             self.rec.set_sinks(*sinks)
-        else:
+        elif self._pending_url is None:
             self.enabled = False
             return
         self._thread = threading.Thread(target=self._work, name=f"monitor-{self.service}", daemon=True)
         self._thread.start()
 
     # --- producer side: cheap, never blocks -----------------------------------------------------------
-    def submit(self, fn: Callable[[Any, Any], None], step: int | None = None, hand_time_s: float | None = None) -> None:
-        """Queue ``fn(rr, rec)`` to run on the worker at the given time point."""
+    def submit(self, fn: Callable[[Any, Any], None], step: int | None = None, hand_time_s: float | None = None,
+               sticky: bool = False) -> None:
+        """Queue ``fn(rr, rec)`` to run on the worker at the given time point. ``sticky``: also run
+        it again when a viewer that was down at start is attached (the blueprint)."""
         if not self.enabled:
             return
+        if sticky:
+            self._sticky.append(fn)
         try:
             self._q.put_nowait((step, hand_time_s, fn))
         except queue.Full:
@@ -166,6 +181,9 @@ class Monitor:
             if item is None:
                 break
             step, t, fn = item
+            if self._pending_url is not None and not self._attach(rr, rec):
+                self.dropped += 1
+                continue
             try:
                 if step is not None:
                     rec.set_time("step", sequence=int(step))
@@ -175,6 +193,28 @@ class Monitor:
                 self.logged += 1
             except Exception:  # a monitoring bug must never take a service down
                 log.exception("monitoring call failed")
+
+    def _attach(self, rr: Any, rec: Any) -> bool:
+        """On the worker: connect to the pending viewer if it is up now (looked at every VIEWER_RETRY_S)."""
+        import time
+
+        now = time.monotonic()
+        if now < self._next_try:
+            return False
+        self._next_try = now + VIEWER_RETRY_S
+        url = self._pending_url
+        if url is None or not _reachable(url):
+            return False
+        rec.set_sinks(rr.GrpcSink(url))
+        self._pending_url = None
+        self.attached_late = True
+        log.warning("viewer %s is up: monitoring %s from now on", url, self.service)
+        for fn in self._sticky:
+            try:
+                fn(rr, rec)
+            except Exception:
+                log.exception("monitoring call failed")
+        return True
 
     def close(self) -> None:
         """Send what is buffered, drain the queue and flush the sinks."""

@@ -48,7 +48,7 @@ class HandIONode(WorkerNode):
         self.bus, self.cfg, self.stop = bus, cfg, stop
         self.mon = Monitor(cfg.monitor, "hand_io")
         if self.mon.rec is not None:
-            self.mon.submit(lambda rr, rec: rec.send_blueprint(blueprint()))
+            self.mon.submit(lambda rr, rec: rec.send_blueprint(blueprint()), sticky=True)
         self.driver = BusHandDriver(bus, cfg.hand_io.connect_timeout_s)
         info = self.driver.connect()
         try:

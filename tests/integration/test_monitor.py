@@ -53,3 +53,39 @@ def test_a_run_is_recorded_into_one_rrd_with_a_row_per_step(tmp_path):
 
     png = plot_recording(rrd, tmp_path / "r.png", last_steps=30)
     assert png.stat().st_size > 10_000
+
+
+def test_a_viewer_that_comes_up_later_is_attached_and_gets_the_blueprint_again(monkeypatch):
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import grasp_stabilizer.shared.monitor as monitor
+    from grasp_stabilizer.apps.system import free_port
+    from grasp_stabilizer.shared.monitor import Monitor, MonitorConfig
+
+    monkeypatch.setattr(monitor, "VIEWER_RETRY_S", 0.05)
+    port = free_port()
+    m = Monitor(MonitorConfig(sink="grpc", url=f"rerun+http://127.0.0.1:{port}/proxy"), "x")
+    sent = []
+    m.submit(lambda rr, rec: sent.append("blueprint"), sticky=True)
+    m.scalars("a", [0.0], 0)
+    # the viewer comes up: a real Rerun gRPC server (the viewer's proxy), started after the service
+    srv = subprocess.Popen([str(Path(sys.executable).with_name("rerun")), "--serve-grpc", "--port", str(port)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        k = 1
+        while not m.attached_late and time.monotonic() < deadline:
+            m.scalars("a", [float(k)], k)
+            k += 1
+            time.sleep(0.01)
+        assert m.attached_late, "the monitor never attached to the viewer that came up"
+        m.close()
+    finally:
+        srv.terminate()
+        srv.wait(timeout=30)
+    assert sent == ["blueprint"]  # dropped while the viewer was down, sent again on attach
+    assert m.dropped >= 1 and m.logged >= 1
+

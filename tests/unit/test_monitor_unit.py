@@ -28,8 +28,8 @@ def test_unreachable_viewer_warns_once_and_falls_back_to_the_file(tmp_path, capl
         both.scalars("a", [1.0], 0)
         both.close()
     warnings = [r for r in caplog.records if "unreachable" in r.getMessage()]
-    assert len(warnings) == 2 and "file only" in warnings[1].getMessage()
-    assert not only_viewer.enabled
+    assert len(warnings) == 2 and "until it comes up" in warnings[0].getMessage() and "file only" in warnings[1].getMessage()
+    assert only_viewer.dropped == 1000 and only_viewer.logged == 0 and not only_viewer.attached_late  # dropped, not buffered
     assert both.logged == 1 and (tmp_path / "r.x.rrd").stat().st_size > 0
 
 
