@@ -44,8 +44,8 @@ HEALTHY = ("hand_io", "sim_hand", "search_collector", "trainer", "optimizer")
 BUILD = ("hand_io", "sim_hand", "optimizer")
 IMAGES = {"robot": "grasp-stabilizer-robot:0.1.0", "sim": "grasp-stabilizer-sim:0.1.0", "compute": "grasp-stabilizer-compute:0.1.0"}
 OFFICIAL_ROUTER = "eclipse/zenoh"
-#: When the viewer is photographed: this long into the 60 s stabilized trial, s.
-SHOT_INTO_TRIAL_S = 50.0
+#: The longest the browser may take to draw the stabilized trial, s.
+SHOT_TIMEOUT_S = 420.0
 
 
 class StageFailed(RuntimeError):
@@ -237,20 +237,17 @@ class DeployTest:
         return "healthy: " + ", ".join(f"{k} {v:.0f} s" for k, v in healthy.items())
 
     def s_drive(self) -> str:
-        # the browser opens on the viewer before the run starts, so it keeps up with the stream
-        # (a viewer opened late replays the whole backlog first, minutes behind on a software
-        # rasteriser); the picture is taken SHOT_INTO_TRIAL_S into the stabilized trial
-        trial_started = threading.Event()
-        shot = self._screenshot(trial_started)
+        ds = self.operator("collect", "--steps", "900").strip().splitlines()[-1]
+        version = self.operator("train", ds).strip().splitlines()[-1]
+        # a browser on the deployment's viewer while the trial streams: on a software rasteriser
+        # the wasm viewer ingests slower than the run logs, so the picture is taken once it draws
+        # the stabilized trial (its loss panel), which can be after the trial ends
+        shot = self._screenshot()
         try:
-            ds = self.operator("collect", "--steps", "900").strip().splitlines()[-1]
-            version = self.operator("train", ds).strip().splitlines()[-1]
-            trial_started.set()
             trial = json.loads(self.operator("stabilize", "--seconds", "60"))
         finally:
-            trial_started.set()
             if shot is not None:
-                shot.join(timeout=180)
+                shot.join(timeout=SHOT_TIMEOUT_S + 60)
         self.summary["trial"] = {"dataset": ds, "model": version, **trial}
         problems = []
         if trial.get("hand") != "simulated":
@@ -268,11 +265,11 @@ class DeployTest:
         figs = ", ".join(f"{k} {trial[k]:.3f}" for k in ("l_eval_ma_30s", "l_eval_ma_60s"))
         return f"dataset {ds}, model {version}; {figs}, slide {trial['tool_slide_mm']:.1f} mm, turn {trial['tool_rot_deg']:.1f} deg"
 
-    def _screenshot(self, trial_started: threading.Event) -> threading.Thread | None:
-        """A thread with a browser on the deployment's viewer that photographs it during the trial."""
+    def _screenshot(self) -> threading.Thread | None:
+        """A thread with a browser on the deployment's viewer that photographs the trial."""
         if not self.args.screenshot:
             return None
-        from grasp_stabilizer.apps.viewer_shot import DRAWS_DATA, ViewerPage, browser_available, viewer_url
+        from grasp_stabilizer.apps.viewer_shot import DRAWS_STABILIZING, ViewerPage, browser_available, viewer_url
 
         why = browser_available()
         if why:
@@ -282,18 +279,16 @@ class DeployTest:
         url = viewer_url(self.ports["GS_VIEWER_WEB_PORT"], self.ports["GS_VIEWER_PORT"])
 
         def shoot() -> None:
+            t0 = time.monotonic()
             try:
                 with ViewerPage(url) as page:
-                    trial_started.wait()
-                    t0 = time.monotonic()
-                    page.wait_for_data(SHOT_INTO_TRIAL_S + 120, DRAWS_DATA)
-                    rest = SHOT_INTO_TRIAL_S - (time.monotonic() - t0)
-                    if rest > 0:
-                        time.sleep(rest)  # the moment of the picture, not a wait for a condition
+                    page.wait_for_data(SHOT_TIMEOUT_S, DRAWS_STABILIZING, poll_s=5.0)
                     out.parent.mkdir(parents=True, exist_ok=True)
                     _, stats = page.shot(out)
-                self.summary["viewer_screenshot"] = {"path": str(out), "panels": stats}
-                self.log(f"[deploy-test] viewer   screenshot {out} (coloured share: 3D {stats['3d']:.3f}, series {stats['series']:.3f})")
+                wall = round(time.monotonic() - t0, 1)
+                self.summary["viewer_screenshot"] = {"path": str(out), "panels": stats, "after_s": wall}
+                self.log(f"[deploy-test] viewer   screenshot {out} after {wall:.0f} s (coloured share: 3D {stats['3d']:.3f}, "
+                         f"series {stats['series']:.3f}, loss {stats['loss']:.4f})")
             except Exception as err:  # a picture that fails is reported; the deployment's figures stand
                 self.summary["viewer_screenshot"] = {"error": str(err)}
                 self.log(f"[deploy-test] note: viewer screenshot failed: {err}")

@@ -26,7 +26,9 @@ CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swi
 #: A pixel is "coloured" when its channels spread by more than this (0-255): grey UI spreads by ~0.
 COLOUR_SPREAD = 60
 #: The blueprint's panels as fractions of the picture (x0, y0, x1, y1), below the top bar and above the timeline.
-PANELS = {"3d": (0.02, 0.08, 0.48, 0.80), "series": (0.52, 0.08, 0.98, 0.80)}
+PANELS = {"3d": (0.02, 0.08, 0.48, 0.80), "series": (0.52, 0.08, 0.98, 0.80),
+          # the fourth of the five series panels: L_eval and L_opt, drawn only while stabilizing
+          "loss": (0.52, 0.63, 0.98, 0.75)}
 
 
 def chromium_path() -> str | None:
@@ -120,6 +122,8 @@ class ViewerPage:
 
 #: What "the panels draw data" means for a screenshot of the project's blueprint.
 DRAWS_DATA = {"3d": 0.01, "series": 0.005}
+#: ... and that it draws a stabilized trial (the loss panel has lines).
+DRAWS_STABILIZING = {**DRAWS_DATA, "loss": 0.001}
 
 
 def screenshot_viewer(web_port: int, grpc_port: int, out: str | Path, host: str = "127.0.0.1",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 import time
 
+from typing import Any, Callable, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
@@ -17,6 +18,8 @@ from grasp_stabilizer.shared.driver import ClockMode, DriverLimits
 from grasp_stabilizer.shared.sensing import RawSensors
 from grasp_stabilizer.services.sim_hand.scene import TaskName, ToolParams
 from grasp_stabilizer.services.sim_hand.sim import N_LOADCELLS, HandSim, SimParams, TargetError
+
+T = TypeVar("T")
 
 __all__ = ["SimHandDriver", "TargetError"]
 
@@ -114,6 +117,14 @@ class SimHandDriver:
     def start_task(self) -> None:
         with self._lock:
             self._sim().start_task()
+
+    def with_physics(self, fn: Callable[[Any, Any], T]) -> T:
+        """``fn(model, data)`` while the physics stands still: in real time the clock thread steps
+        ``data`` concurrently, and a reader beside it sees it half-updated (a contact count
+        that no longer matches the contact array)."""
+        with self._lock:
+            sim = self._sim()
+            return fn(sim.m, sim.d)
 
     @property
     def tool_slide_mm(self) -> float:

@@ -34,6 +34,7 @@ class SimHandNode:
         self.mon = Monitor(cfg.monitor, "sim_hand")
         self.scene_every = max(1, round(cfg.control.rate_hz / 10.0))
         self._parts: tuple[Any, Any] | None = None  # (model, part of each geom) for the 3D view
+        self._scene_failed = False
         self.task: str = self.sc.task
         self.pose = (0.0, 0.0)  # the last good (slide mm, rot deg): reported when a step fails
         self.release_logged = False
@@ -73,11 +74,14 @@ class SimHandNode:
         if mon.enabled:
             t = drv.sim.time_s  # type: ignore[union-attr]
             if k % self.scene_every == 0:  # the 3D scene at <= 10 Hz: enough to watch, cheap to log
-                m = drv.sim.m  # type: ignore[union-attr]
-                if self._parts is None or self._parts[0] is not m:  # once per model (a re-grasp may build a new one)
-                    self._parts = (m, part_of_geoms(m))
-                arrays = scene_arrays(m, drv.sim.d, self._parts[1])  # type: ignore[union-attr]
-                mon.submit(lambda rr, rec: log_scene(rr, rec, arrays), k, t)
+                try:
+                    arrays = drv.with_physics(self._scene)
+                except Exception:  # monitoring never takes the hand's loop down: say so once
+                    if not self._scene_failed:
+                        log.exception("sim_hand: the 3D scene could not be read; monitoring goes on without it")
+                    self._scene_failed = True
+                else:
+                    mon.submit(lambda rr, rec: log_scene(rr, rec, arrays), k, t)
             mon.row("truth/tool_slide_mm", k, t, pose.slide_mm)
             mon.row("truth/tool_rot_deg", k, t, pose.rot_deg)
             if k % 25 == 0:
@@ -85,6 +89,12 @@ class SimHandNode:
             if drv.released_at_s is not None and not self.release_logged:
                 self.release_logged = True
                 mon.text("events", f"sim_hand: tool released at {drv.released_at_s:.1f} s", level="WARN", step=k, hand_time_s=t)
+
+    def _scene(self, m: Any, d: Any) -> dict[str, Any]:
+        """The 3D scene now (called with the physics standing still)."""
+        if self._parts is None or self._parts[0] is not m:  # once per model (a re-grasp may build a new one)
+            self._parts = (m, part_of_geoms(m))
+        return scene_arrays(m, d, self._parts[1])
 
     def _on_write_error(self, step: int, err: Exception) -> None:
         # invalid targets or a diverged simulation: whoever runs a trial learns at once that it is
