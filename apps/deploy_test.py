@@ -28,7 +28,6 @@ import json
 import math
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,8 @@ import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
+
+from grasp_stabilizer.apps.system import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The services `compose up -d` starts with the cpu and viewer profiles, each with a health check.
@@ -50,12 +51,6 @@ SHOT_TIMEOUT_S = 420.0
 
 class StageFailed(RuntimeError):
     """A stage did not do what it must; the message says what."""
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _run(cmd: list[str], env: dict[str, str] | None = None, timeout_s: float = 600, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -109,8 +104,8 @@ class DeployTest:
         self.project = args.project
         self.work = Path(tempfile.mkdtemp(prefix="gs-deploy-test-"))
         self.env_file = self.work / ".env"
-        self.ports = {"GS_ROUTER_PORT": _free_port(), "GS_ROUTER_TLS_PORT": _free_port(),
-                      "GS_VIEWER_PORT": _free_port(), "GS_VIEWER_WEB_PORT": _free_port()}
+        self.ports = {"GS_ROUTER_PORT": free_port(), "GS_ROUTER_TLS_PORT": free_port(),
+                      "GS_VIEWER_PORT": free_port(), "GS_VIEWER_WEB_PORT": free_port()}
         self.summary: dict[str, Any] = {"stages": [], "project": self.project, "ports": self.ports}
         self.compose: list[str] = []
         self.router = args.router
@@ -153,13 +148,14 @@ class DeployTest:
     def wait_healthy(self, services: tuple[str, ...], timeout_s: float) -> dict[str, float]:
         """Poll each container's health until all are healthy; the time each one became so."""
         t0, seen = time.monotonic(), {}
+        ids = {svc: self.dc("ps", "-q", svc).stdout.strip() for svc in services}  # a compose call costs ~1 s
+        for svc, cid in ids.items():
+            if not cid:
+                raise StageFailed(f"{svc}: no container")
         while True:
-            for svc in services:
+            for svc, cid in ids.items():
                 if svc in seen:
                     continue
-                cid = self.dc("ps", "-q", svc).stdout.strip()
-                if not cid:
-                    raise StageFailed(f"{svc}: no container")
                 state = json.loads(_run(["docker", "inspect", "-f", "{{json .State}}", cid]).stdout)
                 if state.get("Status") in ("exited", "dead") or state.get("Restarting"):
                     logs = _run(["docker", "logs", "--tail", "15", cid], check=False)

@@ -18,13 +18,9 @@ from typing import Any, Callable
 
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.monitor import Monitor, blueprint, log_hand_state
+from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor, blueprint, log_hand_state
 from grasp_stabilizer.shared.msgs import HandState
 from grasp_stabilizer.shared.service import WorkerNode
-
-#: Rows are sent in bulk this often (steps), as hand_io does.
-FLUSH_EVERY_STEPS = 25
-
 
 class MonitorRelayNode(WorkerNode):
     """Subscribes to the hand state; a worker logs each state (the zenoh callback only queues it)."""

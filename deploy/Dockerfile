@@ -33,15 +33,20 @@ RUN python3 -m venv /opt/venv \
     && useradd --create-home --uid 10001 grasp && mkdir -p /data && chown grasp /data
 WORKDIR /app
 
-FROM base AS robot
-COPY --from=reqs /req/robot.txt /tmp/req.txt
-RUN pip install -r /tmp/req.txt
+# the source, once: every image copies it from here, then installs it without dependencies
+FROM ${PYTHON_IMAGE} AS src
+WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY services ./services
 COPY apps ./apps
 COPY deploy/config ./deploy/config
 COPY deploy/zenoh ./deploy/zenoh
+
+FROM base AS robot
+COPY --from=reqs /req/robot.txt /tmp/req.txt
+RUN pip install -r /tmp/req.txt
+COPY --from=src /app /app
 RUN pip install --no-deps . && rm -rf build
 USER grasp
 CMD ["python", "-m", "grasp_stabilizer.services.hand_io", "--config", "/app/deploy/config/compose.json"]
@@ -50,12 +55,7 @@ FROM base AS sim
 # MuJoCo simulates on the CPU; the simulation needs no display or GPU
 COPY --from=reqs /req/sim.txt /tmp/req.txt
 RUN pip install -r /tmp/req.txt
-COPY pyproject.toml README.md ./
-COPY shared ./shared
-COPY services ./services
-COPY apps ./apps
-COPY deploy/config ./deploy/config
-COPY deploy/zenoh ./deploy/zenoh
+COPY --from=src /app /app
 RUN pip install --no-deps . && rm -rf build
 USER grasp
 CMD ["python", "-m", "grasp_stabilizer.services.sim_hand", "--config", "/app/deploy/config/compose.json"]
@@ -73,12 +73,7 @@ COPY --from=torch /opt/venv /opt/venv
 # torch is already there, so the ml extra's "torch" range is met and pip leaves it alone
 COPY --from=reqs /req/compute.txt /tmp/req.txt
 RUN pip install -r /tmp/req.txt
-COPY pyproject.toml README.md ./
-COPY shared ./shared
-COPY services ./services
-COPY apps ./apps
-COPY deploy/config ./deploy/config
-COPY deploy/zenoh ./deploy/zenoh
+COPY --from=src /app /app
 RUN pip install --no-deps . && rm -rf build
 USER grasp
 CMD ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json"]

@@ -30,6 +30,8 @@ __all__ = ["Monitor", "MonitorConfig", "blueprint", "log_hand_state", "merge_par
 
 log = logging.getLogger("grasp.monitor")
 APPLICATION_ID = "grasp-stabilizer"
+#: Per-step rows are sent in bulk every this many control steps (after the command went out).
+FLUSH_EVERY_STEPS = 25
 #: How often a service looks again for a viewer that was not up when it started, s.
 VIEWER_RETRY_S = 5.0
 

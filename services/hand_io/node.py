@@ -24,7 +24,7 @@ import numpy as np
 
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.monitor import Monitor, blueprint, log_hand_state
+from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor, blueprint, log_hand_state
 from grasp_stabilizer.shared.service import WorkerNode
 from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
 from grasp_stabilizer.shared.wire import to_raw
@@ -316,7 +316,7 @@ class HandIONode(WorkerNode):
             log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
             self.event(ev, f"no valid command from {core.controller!r}; holding the last safe command")
         driver.write(target)
-        if self.mon.enabled and msg.step % 25 == 0:
+        if self.mon.enabled and msg.step % FLUSH_EVERY_STEPS == 0:
             self.mon.flush_rows()  # now: the command is out, the next state is a period away
 
     def log_state(self, st: HandState) -> None:

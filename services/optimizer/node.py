@@ -24,7 +24,7 @@ import numpy as np
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.monitor import Monitor
+from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.msgs import (
     Command, FinetuneRequest, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
 )
@@ -255,7 +255,7 @@ class OptimizerNode(WorkerNode):
                     # the planned sequence u[t..t+T-1], one strip per muscle, x = steps ahead
                     mon.submit(lambda rr, rec, plan=plan: rec.log("optimizer/plan", rr.LineStrips2D(
                         [[[j, float(plan[j, m])] for j in range(len(plan))] for m in range(plan.shape[1])])), k, t)
-                if k % 25 == 0:
+                if k % FLUSH_EVERY_STEPS == 0:
                     mon.flush_rows()
 
 

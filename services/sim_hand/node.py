@@ -14,7 +14,7 @@ from typing import Any, Callable
 from grasp_stabilizer.shared.bridge import DriverServer
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.monitor import Monitor
+from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.msgs import SimReply, SimRequest, SimTruth
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
@@ -84,7 +84,7 @@ class SimHandNode:
                     mon.submit(lambda rr, rec: log_scene(rr, rec, arrays), k, t)
             mon.row("truth/tool_slide_mm", k, t, pose.slide_mm)
             mon.row("truth/tool_rot_deg", k, t, pose.rot_deg)
-            if k % 25 == 0:
+            if k % FLUSH_EVERY_STEPS == 0:
                 mon.flush_rows()
             if drv.released_at_s is not None and not self.release_logged:
                 self.release_logged = True

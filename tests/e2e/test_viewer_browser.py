@@ -19,15 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from grasp_stabilizer.apps.system import free_port
 from grasp_stabilizer.apps.viewer_shot import DRAWS_DATA, ViewerPage, browser_available, panel_stats, viewer_url
 
 WHY = browser_available()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
@@ -69,7 +64,7 @@ def test_the_viewer_draws_the_live_run_in_a_real_browser(tmp_path):
     from grasp_stabilizer.apps.system import SystemClient, client_config, launch
     from grasp_stabilizer.shared.monitor import new_recording_id
 
-    web, grpc = _free_port(), _free_port()
+    web, grpc = free_port(), free_port()
     rerun = Path(sys.executable).with_name("rerun")
     server = subprocess.Popen([str(rerun), "--serve-web", "--web-viewer-port", str(web), "--port", str(grpc)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
