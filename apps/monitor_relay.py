@@ -14,7 +14,7 @@ from __future__ import annotations
 import queue
 import sys
 import threading
-from typing import Any, Callable
+from typing import Callable
 
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
