@@ -35,6 +35,8 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_PIN)"
 	$(PY) -m pip install -q -e ".[ml,sim,viz,dev]"
+	@# compile the stabilizer's kernel once into numba's cache (~10 s), not on a service's first start
+	$(PY) -m grasp_stabilizer.services.optimizer.fused
 	@touch $(STAMP)
 
 $(COMPOSE):

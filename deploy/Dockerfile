@@ -75,5 +75,9 @@ COPY --from=reqs /req/compute.txt /tmp/req.txt
 RUN pip install -r /tmp/req.txt
 COPY --from=src /app /app
 RUN pip install --no-deps . && rm -rf build
+# the stabilizer's compiled kernel, built into the image (site-packages is not the service user's
+# to write: numba's cache lives apart)
+ENV NUMBA_CACHE_DIR=/var/cache/grasp-numba
+RUN mkdir -p "$NUMBA_CACHE_DIR" && python -m grasp_stabilizer.services.optimizer.fused && chown -R grasp "$NUMBA_CACHE_DIR"
 USER grasp
 CMD ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json"]

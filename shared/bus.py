@@ -16,6 +16,7 @@ Callbacks run on zenoh's threads: keep them short and hand work to a worker.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import threading
@@ -44,6 +45,11 @@ class _Base:
         self._reported: set[tuple[str, str]] = set()
         self._on_drop = on_drop
         self._lock = threading.Lock()
+
+    @property
+    def hand_id(self) -> str:
+        """The hand this bus speaks for (its prefix is ``grasp/<hand_id>/``)."""
+        return self.prefix.rstrip("/").rsplit("/", 1)[-1]
 
     def counters(self) -> dict[str, int]:
         """What the bus refused or saw fail, for a status reply: ``dropped:<key>:<reason>`` per bad
@@ -182,7 +188,25 @@ class ZenohBus(_Base):
             raise describe_open_failure(cfg, err) from None
         self._decl: list[Any] = []
         self._pubs: dict[str, Any] = {}
+        self._views: dict[str, ZenohBus] = {}
         self._closed = False
+        self._is_view = False
+
+    def view(self, hand_id: str) -> "ZenohBus":
+        """The same session under another hand's prefix (``grasp/<hand_id>/``): a service that serves
+        several hands (the optimizer) speaks to each through its view. Declarations made through a
+        view are undeclared when this bus closes; a view's own ``close()`` does nothing."""
+        if self._is_view:
+            raise ValueError("view() of a view: ask the bus the session was opened with")
+        prefix = f"grasp/{hand_id}/"
+        if prefix == self.prefix:
+            return self
+        v = self._views.get(prefix)
+        if v is None:
+            v = copy.copy(self)  # shares the session, the declaration list and the counters
+            v.prefix, v._pubs, v._views, v._is_view = prefix, {}, {}, True
+            self._views[prefix] = v
+        return v
 
     # publish / subscribe -------------------------------------------------------------------------
     def publish(self, name: str, msg: Message) -> None:
@@ -303,7 +327,7 @@ class ZenohBus(_Base):
         self._decl.append(self.session.liveliness().declare_subscriber(alive_key("**", self.prefix), on_token, history=True))
 
     def close(self) -> None:
-        if self._closed:
+        if self._closed or self._is_view:
             return
         self._closed = True
         for d in reversed(self._decl):
@@ -311,7 +335,7 @@ class ZenohBus(_Base):
                 d.undeclare()
             except Exception:
                 pass
-        for p in self._pubs.values():
+        for p in [*self._pubs.values(), *(q for v in self._views.values() for q in v._pubs.values())]:
             try:
                 p.undeclare()
             except Exception:
@@ -358,15 +382,29 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, poll_s:
 
 class InMemoryBus(_Base):
     """The same interface in one process, for unit tests of nodes: messages go through the codec
-    (so refusals behave as on the wire) and are delivered synchronously on the publisher's thread."""
+    (so refusals behave as on the wire) and are delivered synchronously on the publisher's thread.
+    Everything is keyed by the full key, so views of other hands (:meth:`view`) stay apart."""
 
     def __init__(self, prefix: str = "grasp/test/", on_drop: Callable[[str, str, str], None] | None = None):
         super().__init__(prefix, on_drop)
         self._subs: dict[str, list[Callable[[bytes], None]]] = {}
         self._queryables: dict[str, Callable[[bytes], bytes]] = {}
-        self._alive: set[str] = set()
-        self._alive_cbs: list[Callable[[str, bool], None]] = []
+        self._alive: set[str] = set()  # full liveliness keys
+        self._alive_cbs: list[tuple[str, Callable[[str, bool], None]]] = []  # (prefix, callback)
         self._cv = threading.Condition()
+        self._views: dict[str, InMemoryBus] = {}
+
+    def view(self, hand_id: str) -> "InMemoryBus":
+        """This bus under another hand's prefix (see :meth:`ZenohBus.view`)."""
+        prefix = f"grasp/{hand_id}/"
+        if prefix == self.prefix:
+            return self
+        v = self._views.get(prefix)
+        if v is None:
+            v = copy.copy(self)  # shares the registries
+            v.prefix, v._views = prefix, {}
+            self._views[prefix] = v
+        return v
 
     def publish(self, name: str, msg: Message) -> None:
         if not isinstance(msg, TABLE[name].msg):
@@ -374,7 +412,7 @@ class InMemoryBus(_Base):
         self.publish_raw(name, encode(msg))
 
     def publish_raw(self, name: str, payload: bytes) -> None:
-        for cb in list(self._subs.get(name, [])):
+        for cb in list(self._subs.get(key(name, self.prefix), [])):
             cb(payload)
 
     def subscribe(self, name: str, callback: Callable[[Any], None]) -> Any:
@@ -388,12 +426,13 @@ class InMemoryBus(_Base):
                 return
             self._guard(name, lambda: callback(msg))
 
-        self._subs.setdefault(name, []).append(on_payload)
-        bus = self
+        k = key(name, self.prefix)
+        self._subs.setdefault(k, []).append(on_payload)
+        subs = self._subs
 
         class _Sub:
             def undeclare(self) -> None:
-                bus._subs[name].remove(on_payload)
+                subs[k].remove(on_payload)
 
         return _Sub()
 
@@ -403,35 +442,40 @@ class InMemoryBus(_Base):
         def answer(payload: bytes) -> bytes:
             return encode(handler(decode(payload, spec.msg)))
 
-        self._queryables[name] = answer
+        self._queryables[key(name, self.prefix)] = answer
 
     def query(self, name: str, request: Message, timeout_s: float = 10.0) -> Any:
         spec = TABLE[name]
-        if name not in self._queryables:
+        k = key(name, self.prefix)
+        if k not in self._queryables:
             raise query_failure(name, [], 0.0, timeout_s)
         try:
-            return decode(self._queryables[name](encode(request)), spec.reply)  # type: ignore[arg-type]
+            return decode(self._queryables[k](encode(request)), spec.reply)  # type: ignore[arg-type]
         except Exception as err:
             raise query_failure(name, [f"{type(err).__name__}: {err}"], 0.0, timeout_s) from None
 
+    def _here(self) -> set[str]:
+        return {k.rsplit("/", 1)[-1] for k in self._alive if k.startswith(self.prefix.rstrip("/") + "/alive/")}
+
     def declare_alive(self, service: str) -> None:
         with self._cv:
-            self._alive.add(service)
+            self._alive.add(alive_key(service, self.prefix))
             self._cv.notify_all()
-        for cb in self._alive_cbs:
-            cb(service, True)
+        for prefix, cb in list(self._alive_cbs):
+            if prefix == self.prefix:
+                cb(service, True)
 
     def alive(self, timeout_s: float = 1.0) -> set[str]:
-        return set(self._alive)
+        return self._here()
 
     def wait_alive(self, services: list[str] | tuple[str, ...], timeout_s: float = 30.0, setting: str = "") -> None:
         with self._cv:
-            if not self._cv.wait_for(lambda: set(services) <= self._alive, timeout=timeout_s):
-                raise alive_timeout(set(services) - self._alive, timeout_s, self.prefix, setting)
+            if not self._cv.wait_for(lambda: set(services) <= self._here(), timeout=timeout_s):
+                raise alive_timeout(set(services) - self._here(), timeout_s, self.prefix, setting)
 
     def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
-        self._alive_cbs.append(callback)
-        for s in self._alive:
+        self._alive_cbs.append((self.prefix, callback))
+        for s in self._here():
             callback(s, True)
 
     def close(self) -> None:

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from grasp_stabilizer.shared import units
 
@@ -148,6 +148,11 @@ class StabilizerConfig(_Section):
     device: str = Field("auto", min_length=1, description="'auto' (a CUDA GPU when torch sees one, else the numpy core), "
                         "'numpy' (the fast single-thread CPU core), or a torch device ('cuda', 'cuda:1', 'cpu').")
 
+    cpu_kernel: Literal["auto", "fused", "numpy"] = Field(
+        "auto", description="How the numpy core runs a step: 'fused' (the whole search compiled into one "
+        "call, numba; hands served together share it), 'numpy' (one numpy call per array operation), or "
+        "'auto' (fused when numba is installed and dtype is float32).")
+
     @model_validator(mode="after")
     def _some_candidates(self) -> "StabilizerConfig":
         if self.c_opt + self.c_const < 1:
@@ -251,6 +256,26 @@ class MonitorConfig(BaseModel):
     serve_port: int = Field(9876, ge=1, le=65535, description="Port for sink=serve.")
 
 
+class OptimizerServiceConfig(_Section):
+    """The optimizer service's wiring: which hands one optimizer serves."""
+
+    hands: tuple[str, ...] = Field((), description="The hands this optimizer serves, by hand_id (each its own keys under "
+                                   "grasp/<hand_id>/, controller, seed, s_keep and stats); empty: bus.hand_id alone. Models "
+                                   "come from each hand's own trainer, else from the trainer of bus.hand_id.")
+
+    @field_validator("hands")
+    @classmethod
+    def _valid_ids(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        import re
+
+        bad = [h for h in v if not re.fullmatch(r"[A-Za-z0-9_-]+", h)]
+        if bad:
+            raise ValueError(f"hand ids may hold letters, digits, '_' and '-' only: {bad}")
+        if len(set(v)) != len(v):
+            raise ValueError(f"a hand is listed twice: {sorted(h for h in set(v) if v.count(h) > 1)}")
+        return v
+
+
 class Config(_Section):
     """The whole configuration; every default is the paper's value."""
 
@@ -266,6 +291,7 @@ class Config(_Section):
     bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
     sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")
+    optimizer: OptimizerServiceConfig = Field(default_factory=OptimizerServiceConfig, description="The optimizer service: the hands it serves.")
     data_dir: str = Field("runs/data", description="Where datasets and models are stored.")
     plugins: list[str] = Field(default_factory=list, description="Python modules imported by every process at start: each registers controllers or tasks (docs/extending.md).")
     monitor: MonitorConfig = Field(default_factory=MonitorConfig, description="Live monitoring in Rerun.")

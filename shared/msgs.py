@@ -361,6 +361,7 @@ class OptimizerReply(Message):
     refused_models: int = Field(0, ge=0, description="Models refused (bad header or file).")
     adapt_swaps: int = Field(0, ge=0, description="Online adaptation: fine-tuned models swapped in (since start).")
     adapt_refused: int = Field(0, ge=0, description="Online adaptation: fine-tunes refused (no better on the held-out steps) or failed.")
+    hands: list[str] = Field(default_factory=list, description="Every hand this optimizer serves (hand_id); the figures above are this hand's.")
 
 
 class OptimizerStats(Message):
@@ -376,6 +377,7 @@ class OptimizerStats(Message):
     model_version: str = Field("", description="The model in use.")
     pred_error_1: float | None = Field(None, ge=0, description="The model's error predicting this state from the state 1 step back under the commands applied, RMS over s, model units; None without a model or history.")
     pred_error_T: float | None = Field(None, ge=0, description="The same, predicting this state T steps ahead (from the state T steps back).")
+    batch_hands: int = Field(1, ge=1, description="How many hands' steps shared this step's computation (one optimizer serving several hands).")
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

@@ -17,6 +17,12 @@ Per control step, with the predictive model f folded into a few matrices
 The objective (:class:`LOptObjective`) and the search over it (:class:`GraspStabilizer`) are
 separate, so other optimisers (sampling baselines) can share the same model and loss.
 Buffers are preallocated and reused: at the paper's sizes a step is a few dozen small BLAS calls.
+
+Two ways to run the same search (``stabilizer.cpu_kernel``): as numpy calls over the objective
+(:meth:`GraspStabilizer.search`; any objective, any device), or compiled whole into one call
+(:mod:`grasp_stabilizer.services.optimizer.fused`, the default where numba is installed: ~5x
+faster at the paper's sizes). :func:`step_batch` steps many hands' controllers together, one kernel
+call per shared model, each hand's result exactly what it gets alone.
 """
 
 from __future__ import annotations
@@ -31,9 +37,10 @@ from numpy.typing import NDArray
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.services.optimizer.checks import StabilizerInputError, check_step_inputs, check_vector
+from grasp_stabilizer.services.optimizer.fused import FusedNetwork, FusedSearch, available as fused_available, fused_step
 from grasp_stabilizer.services.optimizer.objective import LOptObjective
 
-__all__ = ["GraspStabilizer", "LOptObjective", "StabilizerInputError", "StepResult", "check_step_inputs", "check_vector"]
+__all__ = ["GraspStabilizer", "StepJob", "step_batch", "search_fused", "LOptObjective", "StabilizerInputError", "StepResult", "check_step_inputs", "check_vector"]
 
 
 @dataclass
@@ -47,7 +54,47 @@ class StepResult:
     epochs_run: int
     elapsed_ms: float
     flops: int  # floating-point work of this step (matmuls, forward and backward)
+    rows_evaluated: int = 0  # candidate rows through the model: forward passes plus backward passes
     info: dict[str, Any] = field(default_factory=dict)
+
+
+_FUSED_NETS: dict[int, tuple[FoldedNetwork, FusedNetwork]] = {}
+_FUSED_SEARCH: dict[tuple[Any, ...], FusedSearch] = {}
+
+
+def fused_network_for(net: FoldedNetwork, objective: Any, sc: Any) -> FusedNetwork | None:
+    """The fused kernel's copy of ``net`` when this stabilizer runs on it (``stabilizer.cpu_kernel``:
+    ``auto`` - when numba is installed and the objective is the numpy core's in float32 - or
+    ``fused``, which raises where it cannot run), else None (the search runs as numpy calls).
+    One copy per model, shared by every hand on it (a few recent models are kept)."""
+    if sc.cpu_kernel == "numpy" or type(objective) is not LOptObjective:
+        return None
+    ok, why = fused_available()
+    if ok and sc.dtype != "float32":
+        ok, why = False, f"it runs float32, stabilizer.dtype is {sc.dtype}"
+    if ok and (not net.hidden_AT or objective.per_step != (sc.weight_per == "step")):
+        ok, why = False, "the model has a single hidden layer" if not net.hidden_AT else "objective settings differ"
+    if not ok:
+        if sc.cpu_kernel == "fused":
+            raise ValueError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
+        return None
+    hit = _FUSED_NETS.get(id(net))
+    if hit is None or hit[0] is not net:
+        while len(_FUSED_NETS) >= 8:
+            _FUSED_NETS.pop(next(iter(_FUSED_NETS)))
+        hit = _FUSED_NETS[id(net)] = (net, FusedNetwork(net))
+    return hit[1]
+
+
+def fused_search_for(cfg: Config) -> FusedSearch:
+    """The kernel's search settings of ``cfg`` (one object per distinct setting: hands on the same
+    settings and model share a kernel call)."""
+    sc = cfg.stabilizer
+    k = (sc.c_const, sc.c_opt, sc.c_batch, sc.c_epoch, sc.gamma_max, sc.c_loss, sc.c_min, sc.c_adj, sc.fix_first_step,
+         sc.weight_per, cfg.limits.u_min, cfg.limits.u_max)
+    if k not in _FUSED_SEARCH:
+        _FUSED_SEARCH[k] = FusedSearch(sc, cfg.limits.u_min, cfg.limits.u_max)
+    return _FUSED_SEARCH[k]
 
 
 class GraspStabilizer:
@@ -84,6 +131,8 @@ class GraspStabilizer:
         self._Ug = np.empty((sc.c_batch, self.T * self.m), self.dtype)
         self.u_prev = np.zeros((self.T, self.m))
         self.step_index = 0
+        self.fused_search = fused_search_for(cfg)
+        self.fused = fused_network_for(net, self.objective, sc)
 
     def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
         """Swap the model under a running controller (online adaptation): the previous solution,
@@ -94,6 +143,7 @@ class GraspStabilizer:
         sc = self.sc
         batch = max(sc.c_const + sc.c_opt, sc.c_batch)
         self.objective = objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+        self.fused = fused_network_for(net, self.objective, sc)
 
     def reset(self, u_prev: NDArray[Any] | None = None) -> None:
         """Forget the previous solution (start of a new trial)."""
@@ -120,29 +170,28 @@ class GraspStabilizer:
             noise[:, 0, :] = 0.0
         return noise
 
-    def step(
-        self,
-        s_t: Any,
-        i_t: Any,
-        s_keep: Any,
-        u_sent: Any | None = None,
-        noise: NDArray[np.float64] | None = None,
-    ) -> StepResult:
-        """Optimise ``u[t..t+T-1]`` for state ``(s_t, i_t)`` and return ``u_opt[t+1]``.
-
-        ``u_sent`` is the command already in effect for this step (default: the previous
-        solution's ``u[t]``); pass what the hand really applied when it was clamped on the way.
-        ``noise`` overrides the random draw (tests use it to compare implementations).
-        """
+    # --- one step: prepare (validate, draw), search (numpy calls or the fused kernel), finish ------------
+    def prepare(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None,
+                noise: NDArray[np.float64] | None = None) -> StepJob:
+        """Validate a step's inputs (malformed or non-finite raises :class:`StabilizerInputError`)
+        and draw its noise: everything of a step but the search, so that a batch of hands can be
+        searched in one call (:func:`step_batch`)."""
         t0 = time.perf_counter()
         if u_sent is None:
             u_sent = self.u_prev[1] if self.step_index > 0 else np.zeros(self.m)
-        obj = self.objective
-        u_sent = obj.begin_step(s_t, i_t, s_keep, u_sent, self.u_min, self.u_max)
+        if self.fused is None:
+            u_sent = self.objective.begin_step(s_t, i_t, s_keep, u_sent, self.u_min, self.u_max)
+            s_t = i_t = s_keep = None  # bound into the objective
+        else:
+            s_t, i_t, s_keep, u_sent = check_step_inputs(self.fused.net.header, s_t, i_t, s_keep, u_sent, self.u_min, self.u_max)
         if noise is None:
             noise = self.draw_noise()
+        return StepJob(t0=t0, s_t=s_t, i_t=i_t, s_keep=s_keep, u_sent=u_sent, noise=noise)
 
-        U0 = self.initial_candidates(u_sent, noise).reshape(self._U0.shape)
+    def search(self, job: StepJob) -> None:
+        """The search over the numpy (or torch) objective, one call per array operation."""
+        obj = self.objective
+        U0 = self.initial_candidates(job.u_sent, job.noise).reshape(self._U0.shape)
         losses = obj.evaluate(U0)
         b = int(np.argmin(losses))
         best_l = float(losses[b])
@@ -171,17 +220,115 @@ class GraspStabilizer:
             u_opt = Ug[b].copy()
             if epoch + 1 < self.sc.c_epoch:
                 g = obj.gradient(b)
+        job.u_opt, job.l_opt, job.l_initial, job.epochs = u_opt, best_l, l_initial, epochs
+        job.rows = obj.n_forward_rows + obj.n_backward
+        job.flops = obj.flops_per_row() * job.rows
 
-        u_seq = u_opt.astype(np.float64).reshape(self.T, self.m)
+    def finish(self, job: StepJob) -> StepResult:
+        """The step's result from a searched job; the solution becomes the next step's start."""
+        assert job.u_opt is not None, "finish() before the job was searched"
+        u_seq = np.asarray(job.u_opt, dtype=np.float64).reshape(self.T, self.m)
         self.u_prev = u_seq
         self.step_index += 1
-        flops = obj.flops_per_row() * (obj.n_forward_rows + obj.n_backward)
+        info = {"batch_hands": job.batch} if job.batch > 1 else {}
         return StepResult(
             u_next=u_seq[1].copy() if self.T > 1 else u_seq[0].copy(),
             u_seq=u_seq,
-            l_opt=best_l,
-            l_opt_initial=l_initial,
-            epochs_run=epochs,
-            elapsed_ms=(time.perf_counter() - t0) * 1e3,
-            flops=flops,
+            l_opt=job.l_opt,
+            l_opt_initial=job.l_initial,
+            epochs_run=job.epochs,
+            elapsed_ms=(time.perf_counter() - job.t0) * 1e3,
+            flops=job.flops,
+            rows_evaluated=job.rows,
+            info=info,
         )
+
+    def step(
+        self,
+        s_t: Any,
+        i_t: Any,
+        s_keep: Any,
+        u_sent: Any | None = None,
+        noise: NDArray[np.float64] | None = None,
+    ) -> StepResult:
+        """Optimise ``u[t..t+T-1]`` for state ``(s_t, i_t)`` and return ``u_opt[t+1]``.
+
+        ``u_sent`` is the command already in effect for this step (default: the previous
+        solution's ``u[t]``); pass what the hand really applied when it was clamped on the way.
+        ``noise`` overrides the random draw (tests use it to compare implementations).
+        """
+        job = self.prepare(s_t, i_t, s_keep, u_sent, noise)
+        if self.fused is None:
+            self.search(job)
+        else:
+            search_fused([(self, job)])
+        return self.finish(job)
+
+
+@dataclass
+class StepJob:
+    """One hand's step between :meth:`GraspStabilizer.prepare` and :meth:`GraspStabilizer.finish`:
+    its validated inputs (model units, float64), then what the search found."""
+
+    t0: float  # perf_counter at prepare: elapsed_ms counts from here
+    s_t: NDArray[np.float64] | None
+    i_t: NDArray[np.float64] | None
+    s_keep: NDArray[np.float64] | None
+    u_sent: NDArray[np.float64]
+    noise: NDArray[np.float64]  # (C_opt, T, m)
+    u_opt: NDArray[Any] | None = None  # (T*m,) the best sequence found
+    l_opt: float | None = None
+    l_initial: float | None = None
+    epochs: int = 0
+    flops: int = 0
+    rows: int = 0  # forward + backward rows
+    batch: int = 1  # how many hands shared the kernel call
+
+
+def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
+    """Search every job in one kernel call per (model, settings) group; each hand's result is the
+    one it would get alone (see :mod:`grasp_stabilizer.services.optimizer.fused`)."""
+    groups: dict[tuple[int, int], list[tuple[GraspStabilizer, StepJob]]] = {}
+    for st, job in pairs:
+        assert st.fused is not None and st.fused_search is not None
+        groups.setdefault((id(st.fused), id(st.fused_search)), []).append((st, job))
+    for group in groups.values():
+        fn, fs = group[0][0].fused, group[0][0].fused_search
+        assert fn is not None and fs is not None
+        si = np.stack([np.concatenate([j.s_t, j.i_t]) for _, j in group])  # type: ignore[list-item]
+        keep = np.stack([j.s_keep for _, j in group])  # type: ignore[misc]
+        u_prev = np.stack([st.u_prev.reshape(-1) for st, _ in group])
+        u_sent = np.stack([j.u_sent for _, j in group])
+        noise = np.stack([j.noise.reshape(j.noise.shape[0], -1) for _, j in group])
+        u_out, l_out, l0_out, counts = fused_step(fn, fs, si, keep, u_prev, u_sent, noise)
+        for k, (_, job) in enumerate(group):
+            job.u_opt, job.l_opt, job.l_initial = u_out[k], float(l_out[k]), float(l0_out[k])
+            job.epochs, job.rows, job.batch = int(counts[k, 0]), int(counts[k, 1] + counts[k, 2]), len(group)
+            job.flops = fn.flops_per_row * job.rows
+
+
+def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | BaseException]:
+    """Step many controllers at once: ``items`` are ``(controller, (s_t, i_t, s_keep, u_sent))``.
+    Stabilizers on the fused kernel are searched together (one call per shared model); any other
+    controller steps on its own. A controller whose inputs are refused gets its exception in its
+    place in the returned list; the others are unaffected."""
+    out: list[StepResult | BaseException | None] = [None] * len(items)
+    fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
+    fused_idx: list[int] = []
+    for k, (ctrl, args) in enumerate(items):
+        if isinstance(ctrl, GraspStabilizer) and ctrl.fused is not None:
+            try:
+                fused_pairs.append((ctrl, ctrl.prepare(*args)))
+                fused_idx.append(k)
+            except StabilizerInputError as err:
+                out[k] = err
+            continue
+        try:
+            out[k] = ctrl.step(*args)
+        except StabilizerInputError as err:
+            out[k] = err
+    if fused_pairs:
+        search_fused(fused_pairs)
+        for k, (ctrl, job) in zip(fused_idx, fused_pairs):
+            out[k] = ctrl.finish(job)
+    return out  # type: ignore[return-value]

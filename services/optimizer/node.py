@@ -1,8 +1,12 @@
 """The optimizer on the bus: the grasping stabilizer as a service.
 
-HandState arrives on zenoh's thread and goes into a latest-value slot; a worker takes the newest
-state, optimises, and publishes the command tagged with that state's step (a state that went
-stale while the worker was busy is skipped, never queued). Models are fetched on announcement
+One optimizer serves one hand or many (``optimizer.hands``): each hand speaks on its own keys
+(``grasp/<hand_id>/``) and has its own controller, seed, ``s_keep``, model version and stats.
+HandState arrives on zenoh's thread and goes into that hand's latest-value slot; a worker takes
+every hand's newest state at once, steps them together (the fused kernel: one call per shared
+model, each hand's commands exactly what it would get alone), and publishes each command tagged
+with its state's step. A state that went stale while the worker was busy is skipped, never
+queued; a hand that is slow or silent is simply absent from a tick, so it never delays the others. Models are fetched on announcement
 and hot-swapped only once validated against the hand's dims; the old one runs until then.
 
 ``optimizer/control`` picks the algorithm (any registered controller, :mod:`grasp_stabilizer.shared.controllers`:
@@ -26,10 +30,12 @@ from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.msgs import (
-    Command, FinetuneRequest, HandState, ModelAnnouncement, ModelQuery, OptimizerControl, OptimizerQuery, OptimizerReply, OptimizerStats,
+    Command, FinetuneRequest, HandState, ModelQuery, OptimizerControl, OptimizerReply, OptimizerStats,
 )
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
 from grasp_stabilizer.shared.service import WorkerNode
+from grasp_stabilizer.services.optimizer import fused
+from grasp_stabilizer.services.optimizer.core import step_batch
 from grasp_stabilizer.services.optimizer.factory import Controller, make_controller, make_objective
 from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
 from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
@@ -63,8 +69,22 @@ class OptimizerState:
     adapting: bool = False  # a fine-tune is in flight (real time: beside the loop)
 
 
+@dataclass
+class ServedHand:
+    """One hand the optimizer serves: its view of the bus (keys under ``grasp/<hand_id>/``), its
+    latest-value slot and its controller state. Guarded by the node's one lock."""
+
+    hand_id: str
+    bus: Any
+    st: OptimizerState
+    slot: HandState | None = None
+    recv: float = 0.0
+    own_trainer: bool = False  # a trainer is up under this hand's prefix: its models come from there
+
+
 class OptimizerNode(WorkerNode):
-    """The optimizer's wiring: a latest-value slot for hand states, a worker thread, model loading."""
+    """The optimizer's wiring: per served hand a latest-value slot, one worker that steps every hand
+    with a fresh state together (one batched computation per tick), model loading."""
 
     worker_name = "optimizer"
 
@@ -72,28 +92,57 @@ class OptimizerNode(WorkerNode):
         self.bus, self.cfg, self.stop = bus, cfg, stop
         self.mon = Monitor(cfg.monitor, "optimizer")
         self.cv = threading.Condition()
-        self.st = OptimizerState()
-        self.slot: HandState | None = None
-        self.recv = 0.0
-        # choose the device now (it may import torch, ~1 s): never on the first control step
-        log.info("optimizer device: %s", resolve_device(cfg.stabilizer.device))
-        bus.subscribe("hand/state", self.on_state)
-        bus.subscribe("model/announce", self.on_announce)
-        bus.queryable("optimizer/status", self.on_status)
-        bus.queryable("optimizer/control", self.on_control)
-        bus.watch_alive(self.on_alive)
+        self.home = bus.hand_id  # (cfg.bus.hand_id) where models come from for a hand without a trainer of its own
+        ids = cfg.optimizer.hands or (self.home,)
+        self.hands = {h: ServedHand(h, bus.view(h), OptimizerState()) for h in ids}
+        self.multi = len(self.hands) > 1
+        # choose the device now (it may import torch, ~1 s) and compile the kernel (or load it from
+        # the cache): never on the first control step
+        log.info("optimizer device: %s; serving %s", resolve_device(cfg.stabilizer.device), ", ".join(self.hands))
+        ok, why = fused.available()
+        if ok and cfg.stabilizer.cpu_kernel != "numpy":
+            log.info("fused kernel ready in %.1f s", fused.warm_up(len(cfg.model.hidden)))
+        elif cfg.stabilizer.cpu_kernel == "fused":
+            raise RuntimeError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
+        for h, hs in self.hands.items():
+            hs.bus.subscribe("hand/state", lambda m, hs=hs: self.on_state(hs, m))
+            hs.bus.queryable("optimizer/status", lambda q, hs=hs: self.status(hs))
+            hs.bus.queryable("optimizer/control", lambda r, hs=hs: self.on_control(hs, r))
+        for src in {*self.hands, self.home}:
+            view = bus.view(src)
+            view.subscribe("model/announce", lambda a, src=src: self.load_in_background(src, a.version))
+            view.watch_alive(lambda service, up, src=src: self.on_alive(src, service, up))
+
+    def start(self) -> "OptimizerNode":
+        super().start()
+        for h, hs in self.hands.items():  # run_service declares the home hand's token
+            if h != self.home:
+                hs.bus.declare_alive("optimizer")
+        return self
 
     # --- models --------------------------------------------------------------------------------------
-    def load(self, version: str) -> None:
-        st, cfg = self.st, self.cfg
+    def source(self, hs: ServedHand) -> str:
+        """Where this hand's models come from: its own trainer, else the home hand's."""
+        return hs.hand_id if hs.own_trainer else self.home
 
-        def fail(why: str) -> None:
-            log.warning("model %s: %s", version, why)
+    def load(self, src: str, version: str, only: ServedHand | None = None) -> None:
+        """Fetch ``version`` from the trainer under ``src`` and give it to every hand that takes its
+        models from there and wants it (or to ``only``). One fetch and fold per model, shared."""
+        cfg = self.cfg
+        with self.cv:
+            takers = [only] if only is not None else [hs for hs in self.hands.values() if self.source(hs) == src]
+
+        def fail(why: str, refused: bool = False) -> None:
+            log.warning("model %s (from %s): %s", version, src, why)
             with self.cv:
-                st.error = f"model {version}: {why}"
+                for hs in takers:
+                    hs.st.error = f"model {version}: {why}"
+                    hs.st.refused += int(refused)
 
+        if not takers:
+            return
         try:
-            rep = self.bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
+            rep = self.bus.view(src).query("model/get", ModelQuery(version=version), timeout_s=30.0)
         except BusError as err:
             return fail(f"cannot fetch: {err}")
         if not rep.ok:
@@ -101,25 +150,28 @@ class OptimizerNode(WorkerNode):
         try:
             net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype)
         except ModelFormatError as err:
-            with self.cv:
-                st.refused += 1
-            log.error("refused model %s, keeping %s: %s", rep.version, st.version or "none", err)
+            log.error("refused model %s, keeping the one in use: %s", rep.version, err)
             self.mon.text("events", f"optimizer: refused model {rep.version}: {err}", level="ERROR")
-            return fail(f"refused: {err}")
+            return fail(f"refused: {err}", refused=True)
+        took = []
         with self.cv:
-            if st.want not in (None, "latest", version, rep.version):
-                return  # asked for another model meanwhile
-            st.net, st.version, st.error, st.gen = net, rep.version, "", st.gen + 1
-        log.info("using model %s", rep.version)
-        self.mon.text("events", f"optimizer: using model {rep.version}")
+            for hs in takers:
+                st = hs.st
+                if st.want not in (None, "latest", version, rep.version) or self.source(hs) != src:
+                    continue  # asked for another model meanwhile, or its source changed
+                st.net, st.version, st.error, st.gen = net, rep.version, "", st.gen + 1
+                took.append(hs.hand_id)
+        if took:
+            log.info("using model %s for %s", rep.version, ", ".join(took))
+            self.mon.text("events", f"optimizer: using model {rep.version}" + (f" for {', '.join(took)}" if self.multi else ""))
 
-    def load_in_background(self, version: str) -> None:
+    def load_in_background(self, src: str, version: str, only: ServedHand | None = None) -> None:
         # never a nested query on zenoh's callback thread
-        threading.Thread(target=self.load, args=(version,), daemon=True).start()
+        threading.Thread(target=self.load, args=(src, version, only), daemon=True).start()
 
     # --- bus callbacks --------------------------------------------------------------------------------
-    def on_control(self, req: OptimizerControl) -> OptimizerReply:
-        st = self.st
+    def on_control(self, hs: ServedHand, req: OptimizerControl) -> OptimizerReply:
+        st = hs.st
         with self.cv:
             if req.algorithm is not None:
                 st.algorithm = req.algorithm
@@ -130,43 +182,45 @@ class OptimizerNode(WorkerNode):
             if req.model_version is not None:
                 st.want = req.model_version
         if fetch:  # the caller waits until the status names the version
-            self.load_in_background(req.model_version)  # type: ignore[arg-type]
-        return self.status()
+            self.load_in_background(self.source(hs), req.model_version, only=hs)  # type: ignore[arg-type]
+        return self.status(hs)
 
-    def status(self) -> OptimizerReply:
-        st = self.st
+    def status(self, hs: ServedHand) -> OptimizerReply:
+        st = hs.st
         return OptimizerReply(model_version=st.version, algorithm=st.algorithm, seed=st.seed, error=st.error,
                               steps=st.steps, skipped=st.skipped, refused_models=st.refused,
-                              adapt_swaps=st.adapt_swaps, adapt_refused=st.adapt_refused)
+                              adapt_swaps=st.adapt_swaps, adapt_refused=st.adapt_refused, hands=list(self.hands))
 
-    def on_status(self, _: OptimizerQuery) -> OptimizerReply:
-        return self.status()
-
-    def on_state(self, state: HandState) -> None:
+    def on_state(self, hs: ServedHand, state: HandState) -> None:
         with self.cv:
-            if self.slot is not None:
-                self.st.skipped += 1  # the worker never got to it: latest value wins
-            self.slot, self.recv = state, time.perf_counter()
+            if hs.slot is not None:
+                hs.st.skipped += 1  # the worker never got to it: latest value wins
+            hs.slot, hs.recv = state, time.perf_counter()
             self.cv.notify()
 
-    def on_announce(self, a: ModelAnnouncement) -> None:
-        self.load_in_background(a.version)
-
-    def on_alive(self, service: str, up: bool) -> None:
-        # a trainer (re)appeared and we have no model yet: it may hold one already
-        if service == "trainer" and up and not self.st.version:
-            self.load_in_background("latest")
+    def on_alive(self, src: str, service: str, up: bool) -> None:
+        if service != "trainer" or not up:
+            return
+        with self.cv:
+            hs = self.hands.get(src)
+            if hs is not None and src != self.home and not hs.own_trainer:
+                hs.own_trainer = True  # this hand has its trainer: its models come from there now
+                hs.st.version, hs.st.net = "", None
+            need = any(self.source(h) == src and not h.st.version for h in self.hands.values())
+        if need:  # a trainer (re)appeared and a hand it serves has no model yet: it may hold one
+            self.load_in_background(src, "latest")
 
     # --- online adaptation ------------------------------------------------------------------------------
-    def adapt(self, ctrl: Any, base: str, window: tuple[list[list[float]], list[list[float]], list[list[float]]], seed: int) -> None:
-        """One fine-tune of the running model on ``window`` (the trainer validates it); swap it in
-        under ``ctrl`` if it was kept and ``ctrl`` is still the trial's controller. Lockstep: called
-        on the worker, the hand waits for it; real time: on its own thread, the loop goes on."""
-        st, cfg = self.st, self.cfg
+    def adapt(self, hs: ServedHand, ctrl: Any, base: str, window: tuple[list[list[float]], list[list[float]], list[list[float]]],
+              seed: int) -> None:
+        """One fine-tune of the hand's running model on ``window`` (the trainer validates it); swap
+        it in under ``ctrl`` if it was kept and ``ctrl`` is still the trial's controller. Lockstep:
+        called on the worker, the hand waits for it; real time: on its own thread, the loop goes on."""
+        st, cfg = hs.st, self.cfg
         s, i, u = window
         try:
-            rep = self.bus.query("train/finetune", FinetuneRequest(base_version=base, s=s, i=i, u=u, seed=seed),
-                                 timeout_s=cfg.adapt.timeout_s)
+            rep = self.bus.view(self.source(hs)).query("train/finetune", FinetuneRequest(base_version=base, s=s, i=i, u=u, seed=seed),
+                                                       timeout_s=cfg.adapt.timeout_s)
             if not rep.ok:
                 raise BusError(rep.error)
             net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype) if rep.accepted else None
@@ -189,9 +243,9 @@ class OptimizerNode(WorkerNode):
         log.info("fine-tune of %s: held-out L_origin %s -> %s, %s", base, fmt(rep.base_error), fmt(rep.new_error), verdict)
         self.mon.text("events", f"optimizer: fine-tune of {base}: held-out L_origin {fmt(rep.base_error)} -> {fmt(rep.new_error)}, {verdict}")
 
-    def maybe_adapt(self, ctrl: Any, hs: HandState) -> None:
-        """Start the fine-tune that is due (controllers with ``adapts``), one at a time."""
-        st = self.st
+    def maybe_adapt(self, hs: ServedHand, ctrl: Any, state: HandState) -> None:
+        """Start the fine-tune that is due (controllers with ``adapts``), one at a time per hand."""
+        st = hs.st
         if not getattr(ctrl, "adapts", False) or not ctrl.due():
             return
         with self.cv:
@@ -199,64 +253,88 @@ class OptimizerNode(WorkerNode):
                 return
             st.adapting = True
             base = st.version
-        args = (ctrl, base, ctrl.window(), ctrl.step_index)
-        if hs.lockstep:
+        args = (hs, ctrl, base, ctrl.window(), ctrl.step_index)
+        if state.lockstep:
             self.adapt(*args)  # deterministic: the swap lands at this step, the hand waits
         else:
             threading.Thread(target=self.adapt, args=args, name="finetune", daemon=True).start()
 
     # --- the worker -----------------------------------------------------------------------------------
+    def take(self) -> list[tuple[ServedHand, HandState, float, Controller]]:
+        """Under the lock: every hand's fresh state that is ours to answer, with its controller (a
+        new ``s_keep`` is a new trial: a fresh controller from the seed, no memory)."""
+        cfg, ready = self.cfg, []
+        for hs in self.hands.values():
+            state, recv, st = hs.slot, hs.recv, hs.st
+            hs.slot = None
+            if state is None or state.mode != "stabilize" or state.s_keep is None or state.controller not in ("", CONTROLLER):
+                continue  # not ours to answer (another controller is active): no work, no command
+            if st.keep_id != state.keep_id or st.ctrl_gen != st.gen or st.ctrl is None:
+                st.ctrl, st.keep_id, st.ctrl_gen = make_controller(st.algorithm, cfg, st.net, st.seed), state.keep_id, st.gen
+                st.tracker = PredictionTracker(cfg.model.horizon_T)
+            if st.ctrl is not None:  # else no model yet: hand_io's watchdog holds the grasp
+                ready.append((hs, state, recv, st.ctrl))
+        return ready
+
     def run(self) -> None:
-        st, cfg, bus, mon = self.st, self.cfg, self.bus, self.mon
         while not self.stop.is_set():
             with self.cv:
-                self.cv.wait_for(lambda: self.slot is not None or self.stop.is_set(), timeout=0.5)
-                hs, recv = self.slot, self.recv
-                self.slot = None
-                if hs is None or hs.mode != "stabilize" or hs.s_keep is None or hs.controller not in ("", CONTROLLER):
-                    continue  # not ours to answer (another controller is active): no work, no command
-                if st.keep_id != hs.keep_id or st.ctrl_gen != st.gen or st.ctrl is None:
-                    # a new s_keep is a new trial: a fresh controller from the seed, no memory
-                    st.ctrl, st.keep_id, st.ctrl_gen = make_controller(st.algorithm, cfg, st.net, st.seed), hs.keep_id, st.gen
-                    st.tracker = PredictionTracker(cfg.model.horizon_T)
-                ctrl, version, alg, net, tracker = st.ctrl, st.version, st.algorithm, st.net, st.tracker
-            if ctrl is None:
-                continue  # no model yet: hand_io's watchdog holds the grasp
-            self.maybe_adapt(ctrl, hs)
-            with self.cv:
-                version, net = st.version, st.net  # a swap just now counts from this step
-            res = ctrl.step(np.array(hs.s), np.array(hs.i), np.array(hs.s_keep), u_sent=np.array(hs.u_applied))
-            u_next, opt_ms, l_opt = res.u_next, res.elapsed_ms, res.l_opt
-            plan = None if res.u_seq is None else res.u_seq.copy()
-            if not controllers.get(alg).needs_model:
-                version = ""  # no model behind this command
-            bus.publish("hand/command", Command(step=hs.step, controller=CONTROLLER, u=u_next.tolist(), model_version=version))
-            st.steps += 1
-            latency_ms = (time.perf_counter() - recv) * 1e3
-            # after the command is out: how well the model predicted the state that just came
-            errs = tracker.add(hs.step, hs.s, hs.i, hs.u_applied, net) if tracker is not None else None
-            bus.publish("optimizer/stats", OptimizerStats(
-                step=hs.step, latency_ms=latency_ms, opt_ms=opt_ms, l_opt=l_opt, algorithm=alg,
-                skipped=st.skipped, model_version=version,
-                pred_error_1=None if errs is None else errs[0], pred_error_T=None if errs is None else errs[1],
-            ))
-            if mon.enabled:  # after the command went out: off the latency path
-                k, t = hs.step, hs.hand_time_s
-                if l_opt is not None:
-                    mon.row("loss/L_opt", k, t, l_opt)
-                mon.row("timing/opt_ms", k, t, opt_ms)
-                mon.row("timing/latency_ms", k, t, latency_ms)
-                if "target_offset_l1" in res.info:  # the adaptive stabilizer's risk-aware target, off s_keep
-                    mon.row("adapt/target_offset_l1", k, t, res.info["target_offset_l1"])
-                if errs is not None:
-                    mon.row("model/pred_error_1", k, t, errs[0])
-                    mon.row("model/pred_error_T", k, t, errs[1])
-                if plan is not None and k % 5 == 0:
-                    # the planned sequence u[t..t+T-1], one strip per muscle, x = steps ahead
-                    mon.submit(lambda rr, rec, plan=plan: rec.log("optimizer/plan", rr.LineStrips2D(
-                        [[[j, float(plan[j, m])] for j in range(len(plan))] for m in range(plan.shape[1])])), k, t)
-                if k % FLUSH_EVERY_STEPS == 0:
-                    mon.flush_rows()
+                self.cv.wait_for(lambda: any(h.slot is not None for h in self.hands.values()) or self.stop.is_set(), timeout=0.5)
+                ready = self.take()
+            if not ready:
+                continue
+            for hs, state, _, ctrl in ready:
+                self.maybe_adapt(hs, ctrl, state)
+            with self.cv:  # a swap just now counts from this step
+                meta = [(hs.st.version, hs.st.net, hs.st.algorithm, hs.st.tracker) for hs, *_ in ready]
+            # every hand with a fresh state in one computation (the fused kernel: one call per model)
+            results = step_batch([(ctrl, (np.array(s.s), np.array(s.i), np.array(s.s_keep), np.array(s.u_applied)))
+                                  for _, s, _, ctrl in ready])
+            sent = []
+            for (hs, state, recv, _), res, (version, net, alg, tracker) in zip(ready, results, meta):
+                if isinstance(res, BaseException):  # this hand's state was refused: no command, its watchdog holds
+                    log.warning("hand %s step %d: no command: %s", hs.hand_id, state.step, res)
+                    continue
+                if not controllers.get(alg).needs_model:
+                    version = ""  # no model behind this command
+                hs.bus.publish("hand/command", Command(step=state.step, controller=CONTROLLER, u=res.u_next.tolist(), model_version=version))
+                hs.st.steps += 1
+                sent.append((hs, state, recv, res, version, net, alg, tracker, (time.perf_counter() - recv) * 1e3))
+            # every command is out: now the figures, off the latency path
+            for hs, state, recv, res, version, net, alg, tracker, latency_ms in sent:
+                self.report(hs, state, res, version, net, alg, tracker, latency_ms, len(ready))
+
+    def report(self, hs: ServedHand, state: HandState, res: Any, version: str, net: Any, alg: str, tracker: Any,
+               latency_ms: float, batch: int) -> None:
+        """A step's stats on the bus and in the monitor, after the command went out."""
+        mon, st = self.mon, hs.st
+        # how well the model predicted the state that just came
+        errs = tracker.add(state.step, state.s, state.i, state.u_applied, net) if tracker is not None else None
+        hs.bus.publish("optimizer/stats", OptimizerStats(
+            step=state.step, latency_ms=latency_ms, opt_ms=res.elapsed_ms, l_opt=res.l_opt, algorithm=alg,
+            skipped=st.skipped, model_version=version, batch_hands=batch,
+            pred_error_1=None if errs is None else errs[0], pred_error_T=None if errs is None else errs[1],
+        ))
+        if not mon.enabled:
+            return
+        k, t = state.step, state.hand_time_s
+        path = (lambda p: f"{hs.hand_id}/{p}") if self.multi else (lambda p: p)  # noqa: E731 - one entity tree per hand
+        if res.l_opt is not None:
+            mon.row(path("loss/L_opt"), k, t, res.l_opt)
+        mon.row(path("timing/opt_ms"), k, t, res.elapsed_ms)
+        mon.row(path("timing/latency_ms"), k, t, latency_ms)
+        if "target_offset_l1" in res.info:  # the adaptive stabilizer's risk-aware target, off s_keep
+            mon.row(path("adapt/target_offset_l1"), k, t, res.info["target_offset_l1"])
+        if errs is not None:
+            mon.row(path("model/pred_error_1"), k, t, errs[0])
+            mon.row(path("model/pred_error_T"), k, t, errs[1])
+        plan = None if res.u_seq is None else res.u_seq.copy()
+        if plan is not None and k % 5 == 0:
+            # the planned sequence u[t..t+T-1], one strip per muscle, x = steps ahead
+            mon.submit(lambda rr, rec, plan=plan, p=path("optimizer/plan"): rec.log(p, rr.LineStrips2D(
+                [[[j, float(plan[j, m])] for j in range(len(plan))] for m in range(plan.shape[1])])), k, t)
+        if k % FLUSH_EVERY_STEPS == 0:
+            mon.flush_rows()
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:

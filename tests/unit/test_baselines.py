@@ -50,7 +50,7 @@ def test_mppi_keeps_the_rules_and_the_budget(state):
         assert r.l_opt <= r.l_opt_initial + 1e-6
         u_sent = r.u_next
     s = stab.step(s_t, i_t, s_keep)
-    stab_rows = stab.objective.n_forward_rows + stab.objective.n_backward
+    stab_rows = s.rows_evaluated
     assert r.info["candidates"] <= stab_rows + 10  # the same order of compute per step
     a = MPPI(net, cfg, rng=5).step(s_t, i_t, s_keep)
     b = MPPI(net, cfg, rng=5).step(s_t, i_t, s_keep)

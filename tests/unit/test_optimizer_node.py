@@ -150,3 +150,62 @@ def test_control_picks_algorithm_model_and_seed(served):
     finally:
         close()
         bus.close()
+
+
+def test_one_optimizer_serves_several_hands_each_on_its_own_keys(served):
+    """Three hands (the home hand and two more) through one node: each hand's commands on its own
+    prefix, equal to what a single-hand optimizer gives it; per-hand seed and status; a refused
+    state on one hand leaves the others answered; a hand with its own trainer takes its models."""
+    from grasp_stabilizer.shared.msgs import OptimizerControl
+
+    cfg, files = served
+    home = InMemoryBus("grasp/h0/")
+    home.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
+    multi = cfg.model_copy(update={"optimizer": cfg.optimizer.model_copy(update={"hands": ("h0", "h1", "h2")})})
+    stop = threading.Event()
+    close = node.start(home, multi, stop)
+    views = {h: home.view(h) for h in ("h0", "h1", "h2")}
+    try:
+        # its token on every other served prefix (the home hand's is run_service's, as for any service)
+        assert all("optimizer" in views[h].alive() for h in ("h1", "h2"))
+        home.declare_alive("trainer")
+        for h, v in views.items():
+            wait_for(lambda v=v: _status(v).model_version == "v1", 10, f"{h} uses the home trainer's model")
+            assert _status(v).hands == ["h0", "h1", "h2"]
+        views["h2"].query("optimizer/control", OptimizerControl(seed=9))
+        got = {h: [c.u for c in _commands_for_trial(v, keep_id=7)] for h, v in views.items()}
+        assert got["h0"] == got["h1"] != got["h2"]  # same seed, same states: same commands; h2 has its own seed
+        assert _status(views["h1"]).steps == 3 and _status(views["h2"]).seed == 9
+
+        # alone: a single-hand optimizer on the same model and seed gives the same commands
+        solo_bus = InMemoryBus("grasp/solo/")
+        solo_bus.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
+        solo_stop = threading.Event()
+        solo = node.start(solo_bus, cfg, solo_stop)
+        try:
+            solo_bus.declare_alive("trainer")
+            wait_for(lambda: _status(solo_bus).model_version == "v1", 10, "solo model")
+            assert [c.u for c in _commands_for_trial(solo_bus, keep_id=7)] == got["h0"]
+        finally:
+            solo()
+
+        # a hand whose state is refused gets no command; the others' go out
+        cmds: dict[str, list[Command]] = {h: [] for h in views}
+        for h, v in views.items():
+            v.subscribe("hand/command", lambda c, h=h: cmds[h].append(c))
+        s = [0.5] * 13
+        good = HandState(step=900, hand_time_s=1.0, s=s, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s, keep_id=8)
+        views["h1"].publish("hand/state", good.model_copy(update={"s_keep": [0.5] * 12}))  # wrong size: refused by the stabilizer
+        views["h0"].publish("hand/state", good)
+        views["h2"].publish("hand/state", good)
+        wait_for(lambda: cmds["h0"] and cmds["h2"], 10, "h0 and h2 answered")
+        assert not cmds["h1"]
+
+        # h1's own trainer comes up: its models come from there from now on
+        views["h1"].queryable("model/get", lambda q: ModelReply(ok=True, version="own-v1", artifact=files["v1"]))
+        views["h1"].declare_alive("trainer")
+        wait_for(lambda: _status(views["h1"]).model_version == "own-v1", 10, "h1 on its own trainer's model")
+        assert _status(views["h0"]).model_version == "v1"
+    finally:
+        close()
+        home.close()
