@@ -190,6 +190,7 @@ def up(
     topology: str = typer.Option("router", help="router (a router process at --router, services as clients) or peer."),
     router: str = typer.Option("tcp/127.0.0.1:7447", help="The router's endpoint; other commands join with --set bus.mode=\"client\" --set 'bus.connect=[\"...\"]'."),
     only: Optional[str] = typer.Option(None, help="Comma-separated services to start (default: all)."),
+    hands: int = typer.Option(1, min=1, help="Simulated hands: a sim_hand and a hand_io per hand (hand ids numbered from bus.hand_id: hand0, hand1, ...), one optimizer serving them all."),
 ) -> None:
     """Start every service as its own process with one shared config; Ctrl-C stops them all."""
     _needs(*sorted({e for n in (only.split(",") if only else SERVICE_EXTRAS) for e in SERVICE_EXTRAS.get(n, ())}))
@@ -197,23 +198,25 @@ def up(
     import threading
 
     from grasp_stabilizer.shared.keys import SERVICES
-    from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+    from grasp_stabilizer.apps.system import hand_clients, hand_ids, launch
 
     cfg = _config(config, set_)
     names = tuple(only.split(",")) if only else SERVICES
+    ids = hand_ids(cfg.bus.hand_id, hands)
     stop = threading.Event()
     _signal.signal(_signal.SIGINT, lambda *_: stop.set())
     _signal.signal(_signal.SIGTERM, lambda *_: stop.set())
     with launch(cfg, services=names, topology=topology, log_dir=Path(cfg.data_dir) / "logs",
-                router_endpoint=router) as sysp:
-        client = SystemClient(client_config(sysp))
+                router_endpoint=router, hands=ids if hands > 1 else ()) as sysp:
+        clients = hand_clients(sysp, ids, names)
         try:
-            client.wait_up(names)
-            console.print(f"up: {', '.join(names)} ({topology}); client endpoints {sysp.client_overrides}")
+            console.print(f"up: {', '.join(names)} ({topology})" + (f" for hands {', '.join(ids)}" if hands > 1 else "")
+                          + f"; client endpoints {sysp.client_overrides}")
             stop.wait()
             console.print("up: stopping")
         finally:
-            client.close()
+            for c in clients.values():
+                c.close()
     if sysp.killed:
         console.print(f"[red]up: {', '.join(sysp.killed)} did not stop on SIGINT and were killed[/red]")
     if cfg.monitor.sink == "file" and cfg.monitor.path:

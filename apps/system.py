@@ -5,7 +5,6 @@ and runs trials over the bus. Used by the CLI (``up``, ``collect``, ``train``, `
 from __future__ import annotations
 
 from collections import Counter
-import json
 import os
 import signal
 import socket
@@ -117,8 +116,14 @@ def launch(
     router_args: list[str] | None = None,
     env_of: dict[str, dict[str, str]] | None = None,
     prefix_of: dict[str, list[str]] | None = None,
+    hands: tuple[str, ...] = (),
 ) -> Launch:
     """Start ``services`` as their own processes on loopback.
+
+    ``hands``: several hands (hand ids, see :func:`hand_ids`): the robot-side services (sim_hand,
+    hand_io) run once per hand, each under its own ``bus.hand_id`` (process ``sim_hand`` for the
+    first hand, ``sim_hand@<hand_id>`` for the others), and the optimizer serves them all
+    (``optimizer.hands``); the rest run once, for the first hand (where models come from).
 
     ``topology="peer"``: every process listens on its own free port and connects to all the others
     (peers do not relay for each other). ``"router"``: a router process, every service a client.
@@ -152,13 +157,56 @@ def launch(
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
     else:
-        eps = {name: f"tcp/127.0.0.1:{free_port()}" for name in (*services, "client")}
+        eps = {proc: f"tcp/127.0.0.1:{free_port()}" for proc in (*(p for p, _, _ in _processes(services, hands)), "client")}
         bus_of = lambda name: {"bus.mode": "peer", "bus.listen": [eps[name]], "bus.connect": [e for n, e in eps.items() if n != name]}  # noqa: E731
         out.client_overrides = bus_of("client")
     conf_dir = (log_path or Path(tempfile.mkdtemp(prefix="grasp-config-"))) / "config"
-    for name in services:
-        path = save_config(with_overrides(cfg, {**bus_of(name), **(per_service or {}).get(name, {})}), conf_dir / f"{name}.json")
-        spawn(name, [sys.executable, "-m", f"grasp_stabilizer.services.{name}", "--config", str(path)])
+    for proc, service, over in _processes(services, hands):
+        path = save_config(with_overrides(cfg, {**over, **bus_of(proc), **(per_service or {}).get(proc, {})}), conf_dir / f"{proc}.json")
+        spawn(proc, [sys.executable, "-m", f"grasp_stabilizer.services.{service}", "--config", str(path)])
+    return out
+
+
+#: The services that run once per hand, on the robot side of each (the rest serve every hand).
+PER_HAND = ("sim_hand", "hand_io")
+
+
+def hand_ids(first: str, n: int) -> tuple[str, ...]:
+    """``n`` hand ids numbered from ``first``'s stem: ``hand0`` -> hand0, hand1, ...; ``left`` ->
+    left, left1, left2, ..."""
+    if n < 1:
+        raise ValueError(f"at least one hand, got {n}")
+    stem = first.rstrip("0123456789")
+    base = int(first[len(stem):]) if first != stem else 0
+    return (first, *(f"{stem}{base + k}" for k in range(1, n)))
+
+
+def hand_clients(launch_: Launch, hands: tuple[str, ...], services: tuple[str, ...] = SERVICES,
+                 timeout_s: float = 60.0) -> dict[str, "SystemClient"]:
+    """One client per hand of a multi-hand launch, each returned once the services it sees are up
+    (on a hand's own keys: its sim_hand and hand_io, and the optimizer; on the first hand's: all)."""
+    clients: dict[str, SystemClient] = {}
+    try:
+        for k, h in enumerate(hands):
+            c = clients[h] = SystemClient(client_config(launch_, {"bus.hand_id": h}))
+            c.wait_up(services if k == 0 else tuple(n for n in services if n in (*PER_HAND, "optimizer")), timeout_s)
+    except BaseException:
+        for c in clients.values():
+            c.close()
+        raise
+    return clients
+
+
+def _processes(services: tuple[str, ...], hands: tuple[str, ...]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(process name, service, config overrides) of every process of a launch."""
+    if len(hands) <= 1:
+        return [(n, n, {"bus.hand_id": hands[0]} if hands else {}) for n in services]
+    out: list[tuple[str, str, dict[str, Any]]] = []
+    for n in services:
+        if n in PER_HAND:
+            out += [(n if k == 0 else f"{n}@{h}", n, {"bus.hand_id": h}) for k, h in enumerate(hands)]
+        else:
+            out.append((n, n, {"bus.hand_id": hands[0], **({"optimizer.hands": list(hands)} if n == "optimizer" else {})}))
     return out
 
 
@@ -197,6 +245,7 @@ class TrialFigures(_LEvalSeries):
     tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
     pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
     version_per_step: list[str] = field(default_factory=list)  # the model behind each step's command (online adaptation swaps it)
+    commands: list[list[float] | None] = field(default_factory=list)  # the controller's command answering each step (None: none came)
 
 
 #: How long a client waits for the liveliness history of the running services, s.
@@ -525,9 +574,11 @@ class SystemClient:
         versions = {c.model_version for c in cmds if c.controller == controller}
         by_version = {c.step: c.model_version for c in cmds if c.controller == controller}
         tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
+        by_u = {c.step: list(c.u) for c in cmds if c.controller == controller}
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
                             slide, rot, opt_ms if not own else [], phase, tension,
-                            [p for p in pred if p[0] >= rows[0].step], [by_version.get(r.step, "") for r in rows])
+                            [p for p in pred if p[0] >= rows[0].step], [by_version.get(r.step, "") for r in rows],
+                            [by_u.get(r.step) for r in rows])
 
 
 @dataclass
