@@ -86,13 +86,44 @@ def eager_torch_step(model: Any, cfg: Config, s_t: Any, i_t: Any, s_keep: Any, u
     return u_opt.numpy()
 
 
-def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int = 0, eager_steps: int = 200) -> dict[str, Any]:
-    """Time ``steps`` stabilizer steps on one thread; returns the figures written as JSON."""
+def _bench_states(cfg: Config, rng: np.random.Generator, n: int = 64) -> tuple[Any, list[tuple[Any, Any]]]:
+    s_keep = rng.uniform(0.2, 1.5, cfg.hand.contact_dim)
+    return s_keep, [(s_keep + rng.normal(0, 0.1, cfg.hand.contact_dim), rng.normal(9.0, 0.3, cfg.hand.control_dim)) for _ in range(n)]
+
+
+def time_ticks(cfg: Config, net: Any, hands: int, steps: int, warmup: int, seed: int = 0) -> tuple[list[float], float]:
+    """``steps`` ticks of ``hands`` stabilizers on one model, each tick all hands stepped together
+    (as the optimizer service does); the tick times in ms and the mean FLOPs of one hand's step.
+    Call under a 1-thread BLAS limit."""
+    from grasp_stabilizer.services.optimizer.core import GraspStabilizer, step_batch
+
+    stabs = [GraspStabilizer(net, cfg, rng=seed + h) for h in range(hands)]
+    s_keep, states = _bench_states(cfg, np.random.default_rng(seed + 1))
+    times: list[float] = []
+    flops: list[int] = []
+    for k in range(warmup + steps):
+        items = [(st, (*states[(k + 7 * h) % len(states)], s_keep, None)) for h, st in enumerate(stabs)]
+        t0 = time.perf_counter()
+        res = step_batch(items)
+        dt = (time.perf_counter() - t0) * 1e3
+        if k >= warmup:
+            times.append(dt)
+            flops.append(res[0].flops)  # type: ignore[union-attr]
+    return times, float(np.mean(flops))
+
+
+def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int = 0, eager_steps: int = 200,
+                    hands: int = 1, numpy_steps: int = 300) -> dict[str, Any]:
+    """Time ``steps`` stabilizer ticks of ``hands`` hands on one thread, beside the same step in
+    eager PyTorch and as numpy calls (``stabilizer.cpu_kernel=numpy``), in the same run; returns the
+    figures written as JSON."""
     from threadpoolctl import threadpool_limits
 
     import torch
 
-    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+    from grasp_stabilizer.services.optimizer.core import fused_network_for
+    from grasp_stabilizer.services.optimizer.objective import LOptObjective
+    from grasp_stabilizer.shared.config import with_overrides
     from grasp_stabilizer.shared.predictive_model import ModelHeader
     from grasp_stabilizer.shared.torch_model import fold
 
@@ -100,25 +131,17 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
     model = _random_trained_like_model(cfg, seed)
     header = ModelHeader.from_config(cfg)
     net = fold(model, header, cfg.stabilizer.dtype)
-    stab = GraspStabilizer(net, cfg, rng=seed)
+    sc = cfg.stabilizer
+    probe = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, 1, sc.weight_per)
+    kernel = "fused" if fused_network_for(net, probe, sc) is not None else "numpy"
     rng = np.random.default_rng(seed + 1)
-    s_keep = rng.uniform(0.2, 1.5, cfg.hand.contact_dim)
-    states = [
-        (s_keep + rng.normal(0, 0.1, cfg.hand.contact_dim), rng.normal(9.0, 0.3, cfg.hand.control_dim))
-        for _ in range(64)
-    ]
-    times: list[float] = []
-    flops: list[int] = []
+    s_keep, states = _bench_states(cfg, rng)
     with threadpool_limits(limits=1):
         gflops = sgemm_gflops()
-        for k in range(warmup + steps):
-            s_t, i_t = states[k % len(states)]
-            t0 = time.perf_counter()
-            res = stab.step(s_t, i_t, s_keep)
-            dt = (time.perf_counter() - t0) * 1e3
-            if k >= warmup:
-                times.append(dt)
-                flops.append(res.flops)
+        times, mean_flops = time_ticks(cfg, net, hands, steps, warmup, seed)
+        numpy_times: list[float] = []
+        if kernel == "fused" and numpy_steps > 0:  # the same step as one numpy call per array operation
+            numpy_times, _ = time_ticks(with_overrides(cfg, {"stabilizer.cpu_kernel": "numpy"}), net, 1, numpy_steps, 20, seed)
         eager: list[float] = []
         u_prev = np.zeros((cfg.model.horizon_T, cfg.hand.n_muscles))
         for k in range(eager_steps + 10):
@@ -128,15 +151,20 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
             if k >= 10:
                 eager.append((time.perf_counter() - t0) * 1e3)
     arr = np.array(times)
-    mean_flops = float(np.mean(flops))
-    sc = cfg.stabilizer
+    per_hand = float(np.median(arr)) / hands
+    limit_ms = mean_flops / (gflops * 1e9) * 1e3
     return {
         "median_ms": float(np.median(arr)),
         "p99_ms": float(np.percentile(arr, 99)),
         "mean_ms": float(arr.mean()),
+        "hands": hands,
+        "per_hand_ms": per_hand,
+        "per_hand_vs_flop_limit": per_hand / limit_ms,
+        "kernel": kernel,
+        "numpy_calls_median_ms": float(np.median(numpy_times)) if numpy_times else None,
         "eager_torch_median_ms": float(np.median(eager)) if eager else None,
-        "speedup_vs_eager_torch": float(np.median(eager) / np.median(arr)) if eager else None,
-        "flop_limit_ms": mean_flops / (gflops * 1e9) * 1e3,
+        "speedup_vs_eager_torch": float(np.median(eager) / per_hand) if eager else None,
+        "flop_limit_ms": limit_ms,
         "step_mflop": mean_flops / 1e6,
         "sgemm_gflops_1thread": gflops,
         "steps": steps,
@@ -156,6 +184,96 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
         },
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
     }
+
+
+#: The sweeps of ``bench scaling``: one factor at a time from the paper's settings (hands 1, T 10, width 100).
+SCALING_HANDS = (1, 4, 16, 64)
+SCALING_T = (5, 10, 20, 40)
+SCALING_WIDTH = (100, 200, 400)
+
+
+def bench_scaling(cfg: Config, seed: int = 0, target_s: float = 1.5, log: Any = print,
+                  hands: tuple[int, ...] = SCALING_HANDS, horizons: tuple[int, ...] = SCALING_T,
+                  widths: tuple[int, ...] = SCALING_WIDTH) -> dict[str, Any]:
+    """The stabilizer step on one thread against the number of hands, the horizon T and the hidden
+    width (one at a time from the paper's settings), each beside its FLOP limit (the step's FLOPs at
+    the single-thread sgemm rate measured in the same run). ~``target_s`` of timing per point."""
+    from threadpoolctl import threadpool_limits
+
+    import torch
+
+    from grasp_stabilizer.shared.config import with_overrides
+    from grasp_stabilizer.shared.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.torch_model import fold
+
+    torch.set_num_threads(1)
+    rows: list[dict[str, Any]] = []
+    nets: dict[tuple[int, int], Any] = {}
+
+    def point(sweep: str, H: int, T: int, width: int, gflops: float) -> None:
+        c = with_overrides(cfg, {"model.horizon_T": T, "model.hidden": [width] * len(cfg.model.hidden),
+                                 "train.split_block_steps": max(cfg.train.split_block_steps, 2 * T)})
+        if (T, width) not in nets:
+            nets[(T, width)] = fold(_random_trained_like_model(c, seed), ModelHeader.from_config(c), c.stabilizer.dtype)
+        probe, flops = time_ticks(c, nets[(T, width)], H, 5, 3, seed)
+        steps = int(np.clip(target_s * 1e3 / max(np.median(probe), 1e-3), 20, 2000))
+        times, flops = time_ticks(c, nets[(T, width)], H, steps, 5, seed)
+        per_hand = float(np.median(times)) / H
+        limit = flops / (gflops * 1e9) * 1e3
+        row = {"sweep": sweep, "hands": H, "T": T, "width": width, "per_hand_ms": per_hand, "tick_ms": float(np.median(times)),
+               "flop_limit_ms": limit, "ratio_to_limit": per_hand / limit, "step_mflop": flops / 1e6, "ticks": steps}
+        rows.append(row)
+        log(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
+
+    T0, W0 = cfg.model.horizon_T, cfg.model.hidden[0]
+    with threadpool_limits(limits=1):
+        gflops = sgemm_gflops()
+        for H in hands:
+            point("hands", H, T0, W0, gflops)
+        for T in horizons:
+            point("T", 1, T, W0, gflops)
+        for w in widths:
+            point("width", 1, T0, w, gflops)
+    from grasp_stabilizer.services.optimizer.fused import available
+
+    kernel = "fused" if available()[0] and cfg.stabilizer.cpu_kernel != "numpy" else "numpy calls"
+    return {"sgemm_gflops_1thread": gflops, "threads": 1, "device": f"CPU, {kernel}", "rows": rows,
+            "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(), "cores": os.cpu_count()}}
+
+
+def plot_scaling(result: dict[str, Any], path: str | Path) -> Path:
+    """Three panels (hands, T, width): the measured per-hand step beside its FLOP limit, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FormatStrFormatter
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
+    for ax, (sweep, key, label) in zip(axes, (("hands", "hands", "hands served by one optimizer"),
+                                              ("T", "T", "horizon T (control steps)"), ("width", "width", "hidden width"))):
+        rows = [r for r in result["rows"] if r["sweep"] == sweep]
+        x = [r[key] for r in rows]
+        ax.plot(x, [r["per_hand_ms"] for r in rows], "o-", color="tab:blue", label="measured, per hand")
+        ax.plot(x, [r["flop_limit_ms"] for r in rows], "s--", color="tab:grey", label="FLOP limit (1-thread sgemm rate)")
+        for r in rows:
+            ax.annotate(f"{r['ratio_to_limit']:.1f}x", (r[key], r["per_hand_ms"]), textcoords="offset points", xytext=(4, 6), fontsize=8)
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xticks(x, [str(v) for v in x])
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%.2g"))
+        ax.yaxis.set_minor_formatter(FormatStrFormatter("%.2g"))
+        ax.set_xlabel(label)
+        ax.set_ylabel("ms per hand per step")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"Stabilizer step on one CPU thread, {result.get('device', 'numpy')} (sgemm {result['sgemm_gflops_1thread']:.0f} GFLOP/s); "
+                 "one factor at a time, the others at the paper's (1 hand, T = 10, width 100)", fontsize=10)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
 
 
 def bench_train(cfg: Config, seed: int = 0, progress: Any = None) -> dict[str, Any]:

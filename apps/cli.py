@@ -574,15 +574,35 @@ def bench_optimizer_cmd(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     steps: int = typer.Option(2000, help="Timed steps."),
+    hands: int = typer.Option(1, min=1, help="Hands stepped together each tick (as one optimizer serving them); per_hand_ms is the tick over this."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
-    """One stabilizer step at the paper's settings on one CPU thread, many times."""
+    """The stabilizer step at the paper's settings on one CPU thread, many times, beside eager PyTorch."""
     _needs("ml")
     from grasp_stabilizer.apps.bench import bench_optimizer, write_json
 
-    out = bench_optimizer(_config(config, set_), steps=steps)
+    out = bench_optimizer(_config(config, set_), steps=steps, hands=hands)
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
+
+
+@bench_app.command("scaling")
+def bench_scaling_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+    plot: Optional[Path] = typer.Option(Path("docs/img/bench-scaling.png"), help="Write the plot here (empty: none)."),
+    seconds: float = typer.Option(1.5, help="Timing per point, s."),
+) -> None:
+    """The step against hands (1, 4, 16, 64), horizon T (5, 10, 20, 40) and hidden width (100, 200,
+    400), one at a time, on one thread, each beside its FLOP limit."""
+    _needs("ml", "viz")
+    from grasp_stabilizer.apps.bench import bench_scaling, plot_scaling, write_json
+
+    out = bench_scaling(_config(config, set_), target_s=seconds, log=lambda m: console.print(m))
+    write_json(json_path, out)
+    if plot is not None and str(plot):
+        console.print(f"plot: {plot_scaling(out, plot)}")
 
 
 @bench_app.command("loop")

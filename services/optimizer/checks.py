@@ -5,10 +5,14 @@ No torch here: the numpy objective, the torch one and the model-free controllers
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+
+_add_reduce = np.add.reduce
 
 
 class StabilizerInputError(ValueError):
@@ -19,7 +23,9 @@ def check_vector(name: str, x: Any, dim: int) -> NDArray[np.float64]:
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (dim,):
         raise StabilizerInputError(f"{name} must have shape ({dim},), got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    # one reduction first (a NaN or inf anywhere makes the sum non-finite; this runs per hand per
+    # step); only then the element-wise look, which also clears a sum that merely overflowed
+    if not math.isfinite(_add_reduce(a)) and not np.all(np.isfinite(a)):
         bad = np.flatnonzero(~np.isfinite(a)).tolist()
         raise StabilizerInputError(f"{name} holds non-finite values at indices {bad}; refusing to command the hand")
     return a

@@ -82,20 +82,20 @@ if _nb is not None:
     @_jit
     def _forward(U, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj,
                  m, n_s, per_step):  # pragma: no cover - compiled
-        """L_opt of every row of U; keeps each layer's tanh output in acts[k], d and neg."""
+        """L_opt of every row of U; keeps each layer's tanh output in acts[k] (for the gradient), d and neg."""
         B = U.shape[0]
         t = np.dot(U, A_u)
         for i in range(B):
             for j in range(t.shape[1]):
                 t[i, j] = _tanh(t[i, j] + c1[j])
-        acts[0][:B] = t
+        acts[0] = t  # np.dot made a fresh array: keep it, no copy
         for k in range(len(hidden_AT)):
             c = hidden_c[k]
             t = np.dot(t, hidden_AT[k])
             for i in range(B):
                 for j in range(t.shape[1]):
                     t[i, j] = _tanh(t[i, j] + c[j])
-            acts[k + 1][:B] = t
+            acts[k + 1] = t
         y = np.dot(t, out_AT)
         n_out = y.shape[1]
         n_u = U.shape[1]
@@ -178,9 +178,9 @@ if _nb is not None:
         out_c = np.empty(out_c0.shape[0], dt)
         for j in range(out_c.shape[0]):
             out_c[j] = out_c0[j] - keep[j % n_s] * np.float32(1.0 / np.sqrt(T))
-        acts = [np.empty((rows, A_u.shape[1]), dt)]
+        acts = [np.empty((0, A_u.shape[1]), dt)]  # per layer, replaced by each _forward
         for k in range(len(hidden_AT)):
-            acts.append(np.empty((rows, hidden_AT[k].shape[1]), dt))
+            acts.append(np.empty((0, hidden_AT[k].shape[1]), dt))
         d = np.empty((rows, out_AT.shape[1]), dt)
         neg = np.empty_like(d)
         loss = np.empty(rows, dt)
