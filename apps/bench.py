@@ -306,10 +306,13 @@ def write_json(path: str | Path | None, data: dict[str, Any]) -> None:
 
 
 @contextmanager
-def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_dir: Path, seed: int = 0) -> Iterator[Any]:
-    """sim_hand (real-time clock), hand_io, optimizer and trainer as processes on loopback, with a
-    model like a trained one in ``data_dir``; yields a client once the optimizer uses it."""
-    from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+def _bench_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_dir: Path, seed: int = 0,
+                  hands: tuple[str, ...] = (), topology: str = "peer") -> Iterator[Any]:
+    """sim_hand, hand_io, optimizer and trainer as processes on loopback (``hands``: a sim_hand and
+    a hand_io per hand, one optimizer for all), with a model like a trained one in ``data_dir``;
+    yields the launch and a client per hand once every optimizer hand uses that model."""
+    from grasp_stabilizer.apps.system import hand_clients, launch
+    from grasp_stabilizer.shared.config import with_overrides
     from grasp_stabilizer.shared.predictive_model import ModelHeader
     from grasp_stabilizer.shared.torch_model import save_model
 
@@ -317,41 +320,117 @@ def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], lo
     if not (models / "bench.safetensors").exists():
         models.mkdir(parents=True, exist_ok=True)
         save_model(models / "bench.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="bench"))
-    base = {"sim_hand.clock": "realtime", "data_dir": str(data_dir), **base}
+    run_cfg = with_overrides(cfg, {"data_dir": str(data_dir), **base})
     names = ("sim_hand", "hand_io", "optimizer", "trainer")
-    with launch(base, services=names, topology="peer", log_dir=log_dir) as sysp:
-        client = SystemClient(client_config(sysp, base))
+    ids = hands or (run_cfg.bus.hand_id,)
+    with launch(run_cfg, services=names, topology=topology, log_dir=log_dir, hands=hands) as sysp:
+        clients = hand_clients(sysp, ids, names)
         try:
-            client.wait_up(names)
-            client.wait_model("bench")
-            yield sysp, client
+            for c in clients.values():
+                c.wait_model("bench")
+            yield sysp, clients
         finally:
-            client.close()
+            for c in clients.values():
+                c.close()
+
+
+@contextmanager
+def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_dir: Path, seed: int = 0) -> Iterator[Any]:
+    """:func:`_bench_system` of one hand on the real-time clock; yields the launch and its client."""
+    with _bench_system(cfg, data_dir, {"sim_hand.clock": "realtime", **base}, log_dir, seed) as (sysp, clients):
+        yield sysp, next(iter(clients.values()))
 
 
 def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds: float = 30.0, seed: int = 0,
-               log: Any = print, monitor: bool = False) -> dict[str, Any]:
+               log: Any = print, monitor: bool = False, hands: int = 1) -> dict[str, Any]:
     """The closed loop over Zenoh in real time: sim_hand (real-time clock) -> hand_io -> optimizer
     -> hand_io, each its own process, at rising control rates. Latency is state published ->
-    command received by hand_io; a deadline miss is a step with no command in time."""
+    command received by hand_io; a deadline miss is a step with no command in time. ``hands``: that
+    many simulated hands (a sim_hand and a hand_io each) through one optimizer, all at once; the
+    figures per hand."""
     import tempfile
+    import threading
+
+    from grasp_stabilizer.apps.system import hand_ids
 
     results = []
     with tempfile.TemporaryDirectory(prefix="gs-bench-") as tmp_dir:
         tmp = os.environ.get("GS_BENCH_DIR", tmp_dir)  # keep the service logs when asked
         for rate in rates:
-            base: dict[str, Any] = {"control.rate_hz": rate, "bus.hand_id": f"bench{int(rate)}"}
+            first = f"bench{int(rate)}"
+            ids = hand_ids(f"{first}h0", hands) if hands > 1 else (first,)
+            base: dict[str, Any] = {"control.rate_hz": rate, "bus.hand_id": ids[0], "sim_hand.clock": "realtime"}
             if monitor:  # every service records to a .rrd, as in a monitored run
                 from grasp_stabilizer.shared.monitor import new_recording_id
 
                 base.update({"monitor.sink": "file", "monitor.path": str(Path(tmp) / f"bench{int(rate)}.rrd"),
                              "monitor.recording_id": new_recording_id()})
-            with _realtime_system(cfg, tmp, base, Path(tmp) / f"logs{int(rate)}", seed) as (_, client):
-                row = measure_stabilized(client, int(rate * seconds), timeout_s=seconds * 3 + 30, start_task=True)
-            row = {"rate_hz": rate, **row}
+            # many hands: through a router (one link per process; a full mesh of 19 peers measured
+            # worse tails here), one hand: peers
+            with _bench_system(cfg, tmp, base, Path(tmp) / f"logs{int(rate)}", seed, ids if hands > 1 else (),
+                               topology="router" if hands > 1 else "peer") as (_, clients):
+                rows: dict[str, Any] = {}
+                errors: list[str] = []
+
+                def one(h: str) -> None:
+                    try:
+                        rows[h] = measure_stabilized(clients[h], int(rate * seconds), timeout_s=seconds * 3 + 30, start_task=True)
+                    except Exception as err:  # reported with the hand's name
+                        errors.append(f"hand {h}: {err}")
+
+                threads = [threading.Thread(target=one, args=(h,)) for h in ids]
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    t.join()
+                if errors:
+                    raise RuntimeError("; ".join(errors))
+            if hands == 1:
+                row = {"rate_hz": rate, **rows[ids[0]]}
+            else:
+                per = [rows[h] for h in ids]
+                row = {"rate_hz": rate, "hands": hands, "deadline_misses": sum(r["deadline_misses"] for r in per),
+                       "steps": sum(r["steps"] for r in per),
+                       "latency_median_ms_worst_hand": max(r["latency_median_ms"] or 0.0 for r in per),
+                       "latency_p99_ms_worst_hand": max(r["latency_p99_ms"] or 0.0 for r in per),
+                       "per_hand": {h: rows[h] for h in ids}}
             log(json.dumps(row))
             results.append(row)
-    return {"seconds_per_rate": seconds, "monitoring": monitor, "rates": results, "machine": {"python": platform.python_version()}}
+    return {"seconds_per_rate": seconds, "hands": hands, "monitoring": monitor, "rates": results,
+            "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
+
+
+def bench_trial(cfg: Config, seconds: float = 60.0, task: str = "hammer", seed: int = 0, runs: int = 1,
+                log: Any = print) -> dict[str, Any]:
+    """``runs`` lockstep trials of ``task`` over the services (sim_hand, hand_io, optimizer with the
+    stabilizer, as processes on loopback), each ``seconds`` of simulated time: the wall time of each
+    trial (re-grasp, s_keep capture and the task, the system already up) and its real-time factor;
+    beside them the simulator alone on the same task (``sim run``'s rtf) in the same run."""
+    import tempfile
+
+    from grasp_stabilizer.apps.sim_run import run_feedforward
+
+    steps = round(seconds * cfg.control.rate_hz)
+    sim_alone = run_feedforward(cfg, task, seconds, seed)["rtf"]  # type: ignore[arg-type]
+    walls: list[float] = []
+    opt_ms: list[float] = []
+    with tempfile.TemporaryDirectory(prefix="gs-trial-") as tmp:
+        t0 = time.perf_counter()
+        with _bench_system(cfg, tmp, {"bus.hand_id": "trial", "sim_hand.clock": "lockstep"}, Path(tmp) / "logs", seed) as (_, clients):
+            startup_s = time.perf_counter() - t0
+            client = next(iter(clients.values()))
+            for k in range(runs):
+                t1 = time.perf_counter()
+                tr = client.trial(steps, "optimizer", seed=seed + k, task=task)
+                walls.append(time.perf_counter() - t1)
+                opt_ms += tr.opt_ms
+                log(json.dumps({"run": k + 1, "wall_s": round(walls[-1], 3), "rtf": round(seconds / walls[-1], 1),
+                                "l_eval_ma_60s": round(tr.l_eval_ma_at(min(60.0, seconds), cfg.control.rate_hz), 4)}))
+    wall = float(np.median(walls))
+    return {"task": task, "seconds": seconds, "steps": steps, "runs": runs, "wall_s": wall, "rtf": seconds / wall,
+            "wall_s_each": walls, "startup_s": startup_s, "sim_alone_rtf": sim_alone,
+            "opt_ms_median": float(np.median(opt_ms)) if opt_ms else None,
+            "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
 
 
 def measure_stabilized(client: Any, steps: int, timeout_s: float, start_task: bool = False) -> dict[str, Any]:

@@ -612,13 +612,34 @@ def bench_loop_cmd(
     rates: str = typer.Option("5,20,50,100", help="Control rates to try, Hz."),
     seconds: float = typer.Option(30.0, help="Seconds at each rate."),
     monitor: bool = typer.Option(False, "--monitor", help="With every service recording to Rerun (.rrd files)."),
+    hands: int = typer.Option(1, min=1, help="Simulated hands at once (a sim_hand and a hand_io each) through one optimizer; figures per hand."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
     _needs("ml", "sim")
     from grasp_stabilizer.apps.bench import bench_loop, write_json
 
-    out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m), monitor=monitor)
+    out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m),
+                     monitor=monitor, hands=hands)
+    write_json(json_path, out)
+    typer.echo(json.dumps(out, indent=2))
+
+
+@bench_app.command("trial")
+def bench_trial_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    seconds: float = typer.Option(60.0, help="Simulated seconds of the task."),
+    task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
+    runs: int = typer.Option(1, min=1, help="Trials on the same running system (the wall time reported is their median)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """One lockstep trial over the services (sim_hand, hand_io, optimizer): its wall time and real-time factor."""
+    _needs("ml", "sim")
+    from grasp_stabilizer.apps.bench import bench_trial, write_json
+
+    _check_task(task)
+    out = bench_trial(_config(config, set_), seconds, task, runs=runs, log=lambda m: console.print(m))
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
 

@@ -37,6 +37,26 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def listen_port(taken: tuple[int, ...] | list[int] = ()) -> int:
+    """A free port for a service to listen on, below Linux's ephemeral range (32768-60999): a port
+    from :func:`free_port` lies in that range, and between choosing it and the service binding it,
+    any process's outgoing connection may be given it (the service then fails: address in use)."""
+    import random
+
+    rng = random.Random()
+    for _ in range(200):
+        port = rng.randrange(20000, 32768)
+        if port in taken:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    return free_port()  # pragma: no cover - everything below the range taken
+
+
 @dataclass
 class Launch:
     """Processes of a running system, and the bus overrides a client needs to join it."""
@@ -152,12 +172,16 @@ def launch(
 
     out._spawn = spawn
     if topology == "router":
-        ep = router_endpoint or f"tcp/127.0.0.1:{free_port()}"
+        ep = router_endpoint or f"tcp/127.0.0.1:{listen_port()}"
         spawn("router", [sys.executable, "-m", "grasp_stabilizer.shared.router", "--listen", ep, *(router_args or [])])
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
     else:
-        eps = {proc: f"tcp/127.0.0.1:{free_port()}" for proc in (*(p for p, _, _ in _processes(services, hands)), "client")}
+        procs = [*(p for p, _, _ in _processes(services, hands)), "client"]
+        ports: list[int] = []
+        while len(ports) < len(procs):
+            ports.append(listen_port(ports))
+        eps = {proc: f"tcp/127.0.0.1:{port}" for proc, port in zip(procs, ports)}
         bus_of = lambda name: {"bus.mode": "peer", "bus.listen": [eps[name]], "bus.connect": [e for n, e in eps.items() if n != name]}  # noqa: E731
         out.client_overrides = bus_of("client")
     conf_dir = (log_path or Path(tempfile.mkdtemp(prefix="grasp-config-"))) / "config"
@@ -188,7 +212,11 @@ def hand_clients(launch_: Launch, hands: tuple[str, ...], services: tuple[str, .
     clients: dict[str, SystemClient] = {}
     try:
         for k, h in enumerate(hands):
-            c = clients[h] = SystemClient(client_config(launch_, {"bus.hand_id": h}))
+            # peers: only the first client listens on the launch's client endpoint (one port, one
+            # listener); the others connect out
+            assert launch_.config is not None
+            over = {**launch_.client_overrides, "bus.hand_id": h, **({"bus.listen": []} if k > 0 else {})}
+            c = clients[h] = SystemClient(with_overrides(launch_.config, over))
             c.wait_up(services if k == 0 else tuple(n for n in services if n in (*PER_HAND, "optimizer")), timeout_s)
     except BaseException:
         for c in clients.values():
@@ -204,7 +232,9 @@ def _processes(services: tuple[str, ...], hands: tuple[str, ...]) -> list[tuple[
     out: list[tuple[str, str, dict[str, Any]]] = []
     for n in services:
         if n in PER_HAND:
-            out += [(n if k == 0 else f"{n}@{h}", n, {"bus.hand_id": h}) for k, h in enumerate(hands)]
+            # simulated hands on one machine tick at staggered phases (sim_hand.clock_phase)
+            out += [(n if k == 0 else f"{n}@{h}", n, {"bus.hand_id": h, **({"sim_hand.clock_phase": k / len(hands)} if n == "sim_hand" else {})})
+                    for k, h in enumerate(hands)]
         else:
             out.append((n, n, {"bus.hand_id": hands[0], **({"optimizer.hands": list(hands)} if n == "optimizer" else {})}))
     return out

@@ -215,7 +215,11 @@ class ZenohBus(_Base):
             raise TypeError(f"{name} carries {spec.msg.__name__}, not {type(msg).__name__}")
         pub = self._pubs.get(name)
         if pub is None:
-            pub = self.session.declare_publisher(key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK)
+            # express: sent at once, never held back to be batched with later messages - every
+            # message here is small and on a control loop's path (a batch can wait up to a
+            # millisecond per hop, and a lockstep step crosses six hops)
+            pub = self.session.declare_publisher(key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK,
+                                                 express=True)
             self._pubs[name] = pub
         pub.put(encode(msg))
 

@@ -241,6 +241,10 @@ class SimHandConfig(_Section):
     task: str = Field("hammer", min_length=1, description="The tool-use task: a task registered in the simulator (hammer, vacuum, broom, plug-ins).")
     seed: int = Field(0, description="Seed of the simulation's noise and jitter.")
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
+    clock_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Real time: where in the control period this hand's ticks fall, "
+                               "as a fraction of the period on the machine's monotonic clock. Several simulated hands on one "
+                               "machine tick at staggered phases (up --hands sets k/N) so their physics never all runs at once; "
+                               "the simulation itself is unchanged.")
 
 
 class MonitorConfig(BaseModel):

@@ -9,6 +9,7 @@ zenoh session left open would hang the process at exit.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import signal
@@ -88,6 +89,11 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
             # e.g. hand_io with no driver on the bus: one clear line, not a traceback
             print(f"{name}: error: {err}", file=sys.stderr, flush=True)
             raise SystemExit(1) from None
+        # everything imported and built at start (torch alone is ~200k objects) out of the cyclic
+        # garbage collector's reach: a full collection over it stalls the process for ~0.1 s,
+        # two control periods at 20 Hz - a deadline miss that has nothing to do with the work
+        gc.collect()
+        gc.freeze()
         try:
             bus.declare_alive(name)
             for tok in extra_tokens:

@@ -311,7 +311,10 @@ class HandIONode(WorkerNode):
             missed = core.counters["missed"]
             target, ev = core.advance(msg.step if self.lockstep else msg.step - 1)
             if core.counters["missed"] > missed:
-                log.info("deadline miss: no command for step %d by step %d", msg.step if self.lockstep else msg.step - 1, msg.step)
+                due = msg.step if self.lockstep else msg.step - 1
+                t_pub = self.published.get(due)
+                log.info("deadline miss: no command for step %d by step %d (its state went out %.1f ms ago)", due, msg.step,
+                         (time.perf_counter() - t_pub) * 1e3 if t_pub is not None else float("nan"))
         if ev:
             log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
             self.event(ev, f"no valid command from {core.controller!r}; holding the last safe command")

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -24,6 +25,13 @@ T = TypeVar("T")
 __all__ = ["SimHandDriver", "TargetError"]
 
 
+def next_tick(after_s: float, period_s: float, phase: float) -> float:
+    """The first tick after ``after_s`` on the grid ``k * period_s + phase * period_s`` of the
+    monotonic clock: hands on one machine with different phases never tick together."""
+    offset = phase * period_s
+    return (math.floor((after_s - offset) / period_s) + 1) * period_s + offset
+
+
 class SimHandDriver:
     """MuJoCo hand + tool + task as a hand driver. ``connect`` grasps the tool."""
 
@@ -34,9 +42,15 @@ class SimHandDriver:
         seed: int = 0,
         clock: ClockMode = "lockstep",
         params: SimParams | None = None,
+        phase: float = 0.0,
     ):
+        """``phase``: real time, where in each period the ticks fall (a fraction of the period on the
+        monotonic clock; see ``sim_hand.clock_phase``)."""
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+        if not 0.0 <= phase < 1.0:
+            raise ValueError(f"phase must be in [0, 1), got {phase}")
+        self.phase = phase
         self._args = (task, tool, seed, params)
         self.clock = clock
         self.sim: HandSim | None = None
@@ -151,7 +165,7 @@ class SimHandDriver:
     def _run(self) -> None:
         sim = self._sim()
         period = 1.0 / sim.params.rate_hz
-        next_t = time.monotonic() + period
+        next_t = next_tick(time.monotonic(), period, self.phase)
         while not self._stop.is_set():
             with self._fresh:  # one lock: the physics never runs beside start_task or a write
                 try:
@@ -162,9 +176,9 @@ class SimHandDriver:
                     return
                 self._fresh.notify_all()
             delay = next_t - time.monotonic()
-            if delay < 0:
+            if delay < 0:  # late: on to the next tick of the grid, no burst of catch-up steps
                 self.overruns += 1
-                next_t = time.monotonic()
-            else:
-                self._stop.wait(delay)
+                next_t = next_tick(time.monotonic(), period, self.phase)
+                delay = next_t - time.monotonic()
+            self._stop.wait(max(0.0, delay))
             next_t += period

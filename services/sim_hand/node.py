@@ -44,7 +44,7 @@ class SimHandNode:
 
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
         return SimHandDriver(task, tool_params(task, **tool), seed=seed, clock=self.sc.clock,  # type: ignore[arg-type]
-                             params=SimParams(rate_hz=self.cfg.control.rate_hz))
+                             params=SimParams(rate_hz=self.cfg.control.rate_hz), phase=self.sc.clock_phase)
 
     @property
     def driver(self) -> SimHandDriver:

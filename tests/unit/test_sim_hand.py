@@ -4,6 +4,7 @@ a firmer command helps, runs are deterministic, and bad input is refused."""
 import mujoco
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.apps.sim_run import run_feedforward
@@ -119,3 +120,14 @@ def test_realtime_clock_delivers_readings_at_the_control_rate():
         wall = time.monotonic() - t0
     assert np.allclose(np.diff(times), 0.2, atol=1e-6)
     assert 0.6 < wall < 2.0  # ~4-5 periods of 0.2 s on the wall clock
+
+
+@settings(max_examples=200, deadline=None)
+@given(after=st.floats(0.0, 1e6), period=st.floats(0.001, 1.0), phase=st.floats(0.0, 0.999))
+def test_real_time_ticks_fall_on_the_hands_phase_grid(after, period, phase):
+    from grasp_stabilizer.services.sim_hand.driver import next_tick
+
+    t = next_tick(after, period, phase)
+    assert after < t <= after + period * (1 + 1e-9) + 1e-9
+    k = (t - phase * period) / period
+    assert abs(k - round(k)) < 1e-6 * max(1.0, abs(k))
