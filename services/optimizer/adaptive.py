@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepResult
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepJob, StepResult
 
 
 def risk_offset(residuals: NDArray[np.float64], c_loss: float, iters: int = 40) -> NDArray[np.float64]:
@@ -88,7 +88,11 @@ class AdaptiveStabilizer(GraspStabilizer):
         rows = list(self.history)
         return [r[0].tolist() for r in rows], [r[1].tolist() for r in rows], [r[2].tolist() for r in rows]
 
-    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None, noise: NDArray[np.float64] | None = None) -> StepResult:
+    def prepare(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None,
+                noise: NDArray[np.float64] | None = None) -> StepJob:
+        """The window and the model's recent errors grow by this step; the search aims at the
+        risk-aware target (``s_keep`` + offset) instead of ``s_keep``. (A hook of the base step, so
+        that this controller is batched with other hands like the plain stabilizer.)"""
         s = np.asarray(s_t, dtype=np.float64)
         i = np.asarray(i_t, dtype=np.float64)
         u = np.zeros(self.m) if u_sent is None else np.asarray(u_sent, dtype=np.float64)
@@ -103,7 +107,10 @@ class AdaptiveStabilizer(GraspStabilizer):
         if self.ac.robust_target and len(self.residuals) >= 10:
             self.offset = risk_offset(np.concatenate(list(self.residuals)), self.sc.c_loss)
             target = target + self.offset
-        res = super().step(s, i, target, u_sent=u_sent, noise=noise)
+        return super().prepare(s, i, target, u_sent=u_sent, noise=noise)
+
+    def finish(self, job: StepJob) -> StepResult:
+        res = super().finish(job)
         res.info["target_offset_l1"] = float(np.sum(np.abs(self.offset)))
         return res
 

@@ -316,7 +316,9 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
     fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
     fused_idx: list[int] = []
     for k, (ctrl, args) in enumerate(items):
-        if isinstance(ctrl, GraspStabilizer) and ctrl.fused is not None:
+        # batched: a stabilizer on the fused kernel whose step is the base one (a subclass adds its
+        # work in the prepare/finish hooks); anything else steps on its own
+        if isinstance(ctrl, GraspStabilizer) and ctrl.fused is not None and type(ctrl).step is GraspStabilizer.step:
             try:
                 fused_pairs.append((ctrl, ctrl.prepare(*args)))
                 fused_idx.append(k)

@@ -143,3 +143,20 @@ def test_a_diverged_model_stops_the_search_as_the_numpy_core_does(model, cfg):
     res = st.step(s_t, i_t, s_keep)
     assert res.epochs_run == 1  # no finite gradient: the search ends at once
     assert res.u_seq.min() >= cfg.limits.u_min and res.u_seq.max() <= cfg.limits.u_max
+
+
+def test_the_adaptive_stabilizer_batched_keeps_its_window_and_target(model, cfg):
+    """A subclass adds its work in the step's hooks: stepped in a batch it keeps its window, its
+    model's errors and its risk-aware target, exactly as stepped alone."""
+    from grasp_stabilizer.services.optimizer.adaptive import AdaptiveStabilizer
+
+    net = _stab(model, cfg).fused.net
+    a, b = AdaptiveStabilizer(net, cfg, rng=3), AdaptiveStabilizer(net, cfg, rng=3)
+    other = _stab(model, cfg, seed=8)
+    assert a.fused is not None
+    for s_t, i_t, s_keep in _states(cfg, 25, seed=4):
+        ra = a.step(s_t, i_t, s_keep)
+        rb, _ = step_batch([(b, (s_t, i_t, s_keep, None)), (other, (s_t, i_t, s_keep, None))])
+        assert np.array_equal(ra.u_seq, rb.u_seq) and ra.info["target_offset_l1"] == rb.info["target_offset_l1"]
+    assert len(b.history) == 25 and len(b.residuals) == 25 - cfg.model.horizon_T
+    assert rb.info["target_offset_l1"] > 0  # the risk-aware target moved off s_keep
