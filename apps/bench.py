@@ -305,9 +305,25 @@ def write_json(path: str | Path | None, data: dict[str, Any]) -> None:
     p.write_text(json.dumps(data, indent=2) + "\n")
 
 
+def _pinning(names: tuple[str, ...], hands: tuple[str, ...], pin: bool) -> dict[str, list[str]]:
+    """``pin``: the simulated hands on the machine's last core, every other process on the rest
+    (``taskset``). The simulators stand in for hardware that runs on its own; on one box their
+    physics bursts (~5 ms a step each) would otherwise land on the cores of the system under test.
+    Empty when not asked, on one core, or without ``taskset``."""
+    import shutil
+
+    from grasp_stabilizer.apps.system import _processes
+
+    n = os.cpu_count() or 1
+    if not pin or n < 2 or shutil.which("taskset") is None:
+        return {}
+    sims, rest = str(n - 1), f"0-{n - 2}"
+    return {p: ["taskset", "-c", sims if svc == "sim_hand" else rest] for p, svc, _ in _processes(names, hands)} | {"router": ["taskset", "-c", rest]}
+
+
 @contextmanager
 def _bench_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_dir: Path, seed: int = 0,
-                  hands: tuple[str, ...] = (), topology: str = "peer") -> Iterator[Any]:
+                  hands: tuple[str, ...] = (), topology: str = "peer", pin: bool = False) -> Iterator[Any]:
     """sim_hand, hand_io, optimizer and trainer as processes on loopback (``hands``: a sim_hand and
     a hand_io per hand, one optimizer for all), with a model like a trained one in ``data_dir``;
     yields the launch and a client per hand once every optimizer hand uses that model."""
@@ -323,7 +339,7 @@ def _bench_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_d
     run_cfg = with_overrides(cfg, {"data_dir": str(data_dir), **base})
     names = ("sim_hand", "hand_io", "optimizer", "trainer")
     ids = hands or (run_cfg.bus.hand_id,)
-    with launch(run_cfg, services=names, topology=topology, log_dir=log_dir, hands=hands) as sysp:
+    with launch(run_cfg, services=names, topology=topology, log_dir=log_dir, hands=hands, prefix_of=_pinning(names, hands, pin)) as sysp:
         clients = hand_clients(sysp, ids, names)
         try:
             for c in clients.values():
@@ -342,7 +358,7 @@ def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], lo
 
 
 def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds: float = 30.0, seed: int = 0,
-               log: Any = print, monitor: bool = False, hands: int = 1) -> dict[str, Any]:
+               log: Any = print, monitor: bool = False, hands: int = 1, pin: bool = False) -> dict[str, Any]:
     """The closed loop over Zenoh in real time: sim_hand (real-time clock) -> hand_io -> optimizer
     -> hand_io, each its own process, at rising control rates. Latency is state published ->
     command received by hand_io; a deadline miss is a step with no command in time. ``hands``: that
@@ -368,7 +384,7 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
             # many hands: through a router (one link per process; a full mesh of 19 peers measured
             # worse tails here), one hand: peers
             with _bench_system(cfg, tmp, base, Path(tmp) / f"logs{int(rate)}", seed, ids if hands > 1 else (),
-                               topology="router" if hands > 1 else "peer") as (_, clients):
+                               topology="router" if hands > 1 else "peer", pin=pin) as (_, clients):
                 rows: dict[str, Any] = {}
                 errors: list[str] = []
 
@@ -396,7 +412,7 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
                        "per_hand": {h: rows[h] for h in ids}}
             log(json.dumps(row))
             results.append(row)
-    return {"seconds_per_rate": seconds, "hands": hands, "monitoring": monitor, "rates": results,
+    return {"seconds_per_rate": seconds, "hands": hands, "monitoring": monitor, "pinned": bool(_pinning(("sim_hand",), (), pin)), "rates": results,
             "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
 
 

@@ -613,6 +613,7 @@ def bench_loop_cmd(
     seconds: float = typer.Option(30.0, help="Seconds at each rate."),
     monitor: bool = typer.Option(False, "--monitor", help="With every service recording to Rerun (.rrd files)."),
     hands: int = typer.Option(1, min=1, help="Simulated hands at once (a sim_hand and a hand_io each) through one optimizer; figures per hand."),
+    pin: bool = typer.Option(False, "--pin", help="The simulated hands on the last CPU core, the system under test on the others (taskset): the simulators stand in for hardware that runs on its own."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
@@ -620,7 +621,7 @@ def bench_loop_cmd(
     from grasp_stabilizer.apps.bench import bench_loop, write_json
 
     out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m),
-                     monitor=monitor, hands=hands)
+                     monitor=monitor, hands=hands, pin=pin)
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
 
