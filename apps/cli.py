@@ -396,8 +396,6 @@ def sim_run(
     from grasp_stabilizer.services.sim_hand.scene import ToolError
     from grasp_stabilizer.services.sim_hand.sim import SimulationDiverged
 
-    from grasp_stabilizer.apps.bench import write_json
-
     cfg = _config(config, set_)
     _check_task(task)
     u = None if u_mm is None else np.full(cfg.hand.n_muscles, u_mm / 10.0)
@@ -412,8 +410,7 @@ def sim_run(
     except SimulationDiverged as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(3) from None
-    write_json(json_path, out)
-    typer.echo(json.dumps(out, indent=2))
+    _emit(out, json_path)
 
 
 @sim_app.command("sweep")
@@ -579,11 +576,10 @@ def bench_optimizer_cmd(
 ) -> None:
     """The stabilizer step at the paper's settings on one CPU thread, many times, beside eager PyTorch."""
     _needs("ml")
-    from grasp_stabilizer.apps.bench import bench_optimizer, write_json
+    from grasp_stabilizer.apps.bench import bench_optimizer
 
     out = bench_optimizer(_config(config, set_), steps=steps, hands=hands)
-    write_json(json_path, out)
-    typer.echo(json.dumps(out, indent=2))
+    _emit(out, json_path)
 
 
 @bench_app.command("scaling")
@@ -618,12 +614,11 @@ def bench_loop_cmd(
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
     _needs("ml", "sim")
-    from grasp_stabilizer.apps.bench import bench_loop, write_json
+    from grasp_stabilizer.apps.bench import bench_loop
 
     out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m),
                      monitor=monitor, hands=hands, pin=pin)
-    write_json(json_path, out)
-    typer.echo(json.dumps(out, indent=2))
+    _emit(out, json_path)
 
 
 @bench_app.command("trial")
@@ -637,12 +632,11 @@ def bench_trial_cmd(
 ) -> None:
     """One lockstep trial over the services (sim_hand, hand_io, optimizer): its wall time and real-time factor."""
     _needs("ml", "sim")
-    from grasp_stabilizer.apps.bench import bench_trial, write_json
+    from grasp_stabilizer.apps.bench import bench_trial
 
     _check_task(task)
     out = bench_trial(_config(config, set_), seconds, task, runs=runs, log=lambda m: console.print(m))
-    write_json(json_path, out)
-    typer.echo(json.dumps(out, indent=2))
+    _emit(out, json_path)
 
 
 @bench_app.command("joined")
@@ -694,12 +688,19 @@ def bench_train_cmd(
 ) -> None:
     """Training at the paper's settings (900 samples, batch 10, 300 epochs) on synthetic search data."""
     _needs("ml")
-    from grasp_stabilizer.apps.bench import bench_train, write_json
+    from grasp_stabilizer.apps.bench import bench_train
 
     cfg = _config(config, set_)
     with _progress() as progress:
         task = progress.add_task("train", total=cfg.train.epochs)
         out = bench_train(cfg, progress=_train_progress(progress, task))
+    _emit(out, json_path)
+
+
+def _emit(out: dict, json_path: Optional[Path]) -> None:
+    """A command's figures: to ``--json`` when given, and to stdout."""
+    from grasp_stabilizer.apps.bench import write_json
+
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
 
