@@ -91,6 +91,13 @@ def _bench_states(cfg: Config, rng: np.random.Generator, n: int = 64) -> tuple[A
     return s_keep, [(s_keep + rng.normal(0, 0.1, cfg.hand.contact_dim), rng.normal(9.0, 0.3, cfg.hand.control_dim)) for _ in range(n)]
 
 
+def _kernel_of(cfg: Config, net: Any) -> str:
+    """How a stabilizer on ``net`` under ``cfg`` runs its step: ``fused`` or ``numpy`` (calls)."""
+    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+
+    return "fused" if GraspStabilizer(net, cfg).fused is not None else "numpy"
+
+
 def time_ticks(cfg: Config, net: Any, hands: int, steps: int, warmup: int, seed: int = 0) -> tuple[list[float], float]:
     """``steps`` ticks of ``hands`` stabilizers on one model, each tick all hands stepped together
     (as the optimizer service does); the tick times in ms and the mean FLOPs of one hand's step.
@@ -121,8 +128,6 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
 
     import torch
 
-    from grasp_stabilizer.services.optimizer.core import fused_network_for
-    from grasp_stabilizer.services.optimizer.objective import LOptObjective
     from grasp_stabilizer.shared.config import with_overrides
     from grasp_stabilizer.shared.predictive_model import ModelHeader
     from grasp_stabilizer.shared.torch_model import fold
@@ -132,8 +137,7 @@ def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int
     header = ModelHeader.from_config(cfg)
     net = fold(model, header, cfg.stabilizer.dtype)
     sc = cfg.stabilizer
-    probe = LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, 1, sc.weight_per)
-    kernel = "fused" if fused_network_for(net, probe, sc) is not None else "numpy"
+    kernel = _kernel_of(cfg, net)
     rng = np.random.default_rng(seed + 1)
     s_keep, states = _bench_states(cfg, rng)
     with threadpool_limits(limits=1):
@@ -234,9 +238,7 @@ def bench_scaling(cfg: Config, seed: int = 0, target_s: float = 1.5, log: Any = 
             point("T", 1, T, W0, gflops)
         for w in widths:
             point("width", 1, T0, w, gflops)
-    from grasp_stabilizer.services.optimizer.fused import available
-
-    kernel = "fused" if available()[0] and cfg.stabilizer.cpu_kernel != "numpy" else "numpy calls"
+    kernel = _kernel_of(cfg, nets[(T0, W0)])
     return {"sgemm_gflops_1thread": gflops, "threads": 1, "device": f"CPU, {kernel}", "rows": rows,
             "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(), "cores": os.cpu_count()}}
 

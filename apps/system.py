@@ -155,6 +155,7 @@ def launch(
     # process as one file (--config); nothing travels as a second set of overrides
     cfg = base if isinstance(base, Config) else build_config(overrides=dict(base or {}))
     out = Launch(config=cfg)
+    processes = _processes(services, hands)
     log_path = Path(log_dir) if log_dir else None
     if log_path:
         log_path.mkdir(parents=True, exist_ok=True)
@@ -177,7 +178,7 @@ def launch(
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
     else:
-        procs = [*(p for p, _, _ in _processes(services, hands)), "client"]
+        procs = [*(p for p, _, _ in processes), "client"]
         ports: list[int] = []
         while len(ports) < len(procs):
             ports.append(listen_port(ports))
@@ -185,7 +186,7 @@ def launch(
         bus_of = lambda name: {"bus.mode": "peer", "bus.listen": [eps[name]], "bus.connect": [e for n, e in eps.items() if n != name]}  # noqa: E731
         out.client_overrides = bus_of("client")
     conf_dir = (log_path or Path(tempfile.mkdtemp(prefix="grasp-config-"))) / "config"
-    for proc, service, over in _processes(services, hands):
+    for proc, service, over in processes:
         path = save_config(with_overrides(cfg, {**over, **bus_of(proc), **(per_service or {}).get(proc, {})}), conf_dir / f"{proc}.json")
         spawn(proc, [sys.executable, "-m", f"grasp_stabilizer.services.{service}", "--config", str(path)])
     return out

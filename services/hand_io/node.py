@@ -223,7 +223,7 @@ class HandIONode(WorkerNode):
 
     def step_once(self) -> None:
         """One reading through the gate: check it, publish the state, wait for and apply the command."""
-        core, cv, driver, cfg = self.core, self.cv, self.driver, self.cfg
+        cv, driver, cfg = self.cv, self.driver, self.cfg
         try:
             msg = driver.read_msg(timeout_s=min(1.0, self.silence_s / 2))
         except TimeoutError:
@@ -309,9 +309,9 @@ class HandIONode(WorkerNode):
             if not self.driver_present:
                 return  # gone while we waited: nothing to write to
             missed = core.counters["missed"]
-            target, ev = core.advance(msg.step if self.lockstep else msg.step - 1)
+            due = msg.step if self.lockstep else msg.step - 1
+            target, ev = core.advance(due)
             if core.counters["missed"] > missed:
-                due = msg.step if self.lockstep else msg.step - 1
                 t_pub = self.published.get(due)
                 log.info("deadline miss: no command for step %d by step %d (its state went out %.1f ms ago)", due, msg.step,
                          (time.perf_counter() - t_pub) * 1e3 if t_pub is not None else float("nan"))
