@@ -359,6 +359,19 @@ def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], lo
         yield sysp, next(iter(clients.values()))
 
 
+def _realtime_processes(procs: dict[str, Any]) -> list[str]:
+    """Which of a launch's processes run at ``SCHED_FIFO`` (their main thread, which every other
+    thread inherits from); empty where the platform has no such policy."""
+    out = []
+    for name, p in procs.items():
+        try:
+            if hasattr(os, "SCHED_FIFO") and os.sched_getscheduler(p.pid) == os.SCHED_FIFO:
+                out.append(name)
+        except OSError:  # gone
+            pass
+    return sorted(out)
+
+
 def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds: float = 30.0, seed: int = 0,
                log: Any = print, monitor: bool = False, hands: int = 1, pin: bool = False) -> dict[str, Any]:
     """The closed loop over Zenoh in real time: sim_hand (real-time clock) -> hand_io -> optimizer
@@ -386,7 +399,8 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
             # many hands: through a router (one link per process; a full mesh of 19 peers measured
             # worse tails here), one hand: peers
             with _bench_system(cfg, tmp, base, Path(tmp) / f"logs{int(rate)}", seed, ids if hands > 1 else (),
-                               topology="router" if hands > 1 else "peer", pin=pin) as (_, clients):
+                               topology="router" if hands > 1 else "peer", pin=pin) as (sysp, clients):
+                fifo = _realtime_processes(sysp.procs)
                 rows: dict[str, Any] = {}
                 errors: list[str] = []
 
@@ -412,9 +426,11 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
                        "latency_median_ms_worst_hand": max(r["latency_median_ms"] or 0.0 for r in per),
                        "latency_p99_ms_worst_hand": max(r["latency_p99_ms"] or 0.0 for r in per),
                        "per_hand": {h: rows[h] for h in ids}}
+            row["realtime_processes"] = fifo  # the processes that did run at SCHED_FIFO (asked is not got)
             log(json.dumps(row))
             results.append(row)
-    return {"seconds_per_rate": seconds, "hands": hands, "monitoring": monitor, "pinned": bool(_pinning(("sim_hand",), (), pin)), "rates": results,
+    return {"seconds_per_rate": seconds, "hands": hands, "monitoring": monitor, "pinned": bool(_pinning(("sim_hand",), (), pin)),
+            "realtime_priority": cfg.control.realtime_priority, "rates": results,
             "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
 
 

@@ -610,12 +610,16 @@ def bench_loop_cmd(
     monitor: bool = typer.Option(False, "--monitor", help="With every service recording to Rerun (.rrd files)."),
     hands: int = typer.Option(1, min=1, help="Simulated hands at once (a sim_hand and a hand_io each) through one optimizer; figures per hand."),
     pin: bool = typer.Option(False, "--pin", help="The simulated hands on the last CPU core, the system under test on the others (taskset): the simulators stand in for hardware that runs on its own."),
+    realtime: int = typer.Option(0, "--realtime", min=0, max=98, metavar="PRIO",
+                                 help="The control path (hand-IO, optimizer, router) at SCHED_FIFO priority PRIO (control.realtime_priority; needs CAP_SYS_NICE); 0: normal scheduling."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
     _needs("ml", "sim")
     from grasp_stabilizer.apps.bench import bench_loop
 
+    if realtime:
+        set_ = [*set_, f"control.realtime_priority={realtime}"]
     out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m),
                      monitor=monitor, hands=hands, pin=pin)
     _emit(out, json_path)

@@ -174,7 +174,8 @@ def launch(
     out._spawn = spawn
     if topology == "router":
         ep = router_endpoint or f"tcp/127.0.0.1:{listen_port()}"
-        spawn("router", [sys.executable, "-m", "grasp_stabilizer.shared.router", "--listen", ep, *(router_args or [])])
+        rt = ["--realtime-priority", str(cfg.control.realtime_priority)] if cfg.control.realtime_priority else []  # on the control path
+        spawn("router", [sys.executable, "-m", "grasp_stabilizer.shared.router", "--listen", ep, *rt, *(router_args or [])])
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
     else:

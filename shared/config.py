@@ -197,6 +197,12 @@ class ControlConfig(_Section):
     """Timing of the control loop."""
 
     rate_hz: float = Field(5.0, gt=0, le=1000, description="Control rate, Hz (paper: 5 Hz).")
+    realtime_priority: int = Field(
+        0, ge=0, le=98,
+        description="SCHED_FIFO priority (1-98) of the control path: hand-IO, the optimizer and the router run every "
+                    "thread at it, ahead of all normal work on their computer (shared/realtime.py). 0: the OS's normal "
+                    "scheduling. Needs CAP_SYS_NICE or an rtprio limit; refused, a service says so and runs normally.",
+    )
 
     @property
     def period_s(self) -> float:

@@ -13,6 +13,8 @@ import signal
 import sys
 import threading
 
+from grasp_stabilizer.shared.realtime import MAX_PRIORITY, enter_realtime
+
 
 def router_config(config: str | None, listen: list[str], multicast: bool, sets: list[str]):  # type: ignore[no-untyped-def]
     """The router's zenoh config: the file, then ``--listen`` and ``--set key=json5`` over it."""
@@ -40,7 +42,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--listen", action="append", default=[], help="endpoint, e.g. tcp/0.0.0.0:7447 (repeatable; overrides the file's)")
     ap.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
     ap.add_argument("--set", action="append", default=[], help="override a config key, e.g. transport/auth/usrpwd/dictionary_file='\"users.txt\"'")
+    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                    help="run every thread at SCHED_FIFO priority N (1-98; a router relays the control loop: "
+                         "control.realtime_priority); 0, the default: normal scheduling")
     args = ap.parse_args(argv)
+    if not 0 <= args.realtime_priority <= MAX_PRIORITY:
+        ap.error(f"--realtime-priority is 0..{MAX_PRIORITY}")
+    # before the session: its threads inherit the policy
+    if enter_realtime(args.realtime_priority, "router", warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)):
+        print(f"router: real-time priority {args.realtime_priority} (SCHED_FIFO)", flush=True)
     try:
         conf = router_config(args.config, args.listen, args.multicast, args.set)
     except Exception as err:  # a bad file or key: one line, not a traceback

@@ -334,4 +334,4 @@ def main(argv: list[str] | None = None) -> None:
     from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "hand-IO: the one gate to the hand")
-    run_service("hand_io", start, cfg)
+    run_service("hand_io", start, cfg, realtime_priority=cfg.control.realtime_priority)

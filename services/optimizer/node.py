@@ -338,6 +338,12 @@ class OptimizerNode(WorkerNode):
 
 
 def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], None]:
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread, as every figure of `bench optimizer` is measured: the step's products are
+    # small (a pool's hand-offs cost more than they save) and an idle pool thread spins, on a
+    # machine whose other cores run the hands - at a real-time priority it would hold a core
+    threadpool_limits(limits=1, user_api="blas")
     return OptimizerNode(bus, cfg, stop).start().close
 
 
@@ -345,4 +351,4 @@ def main(argv: list[str] | None = None) -> None:
     from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The optimizer: the grasping stabilizer")
-    run_service("optimizer", start, cfg)
+    run_service("optimizer", start, cfg, realtime_priority=cfg.control.realtime_priority)
