@@ -9,7 +9,10 @@ contract down:
 * ``hand/raw/sensors``: every reading as a ``RawSensorsMsg`` with a step counter that rises by one
   per reading (real time: at the hand's rate; lockstep: one per accepted targets message);
 * ``hand/raw/targets``: the newest ``TargetsMsg`` is written to the driver (lockstep: only one
-  naming the current step advances the hand);
+  naming the current step advances the hand). Real time: before the next ``read``, or - for a
+  driver whose ``concurrent_write`` attribute is true (``write`` may run while ``read`` waits) -
+  as soon as it arrives, from a writer thread of the kit's own: a target then acts from the
+  hand's next tick instead of a period later;
 * ``hand/raw/info``: answered with a ``DriverInfo`` built from the driver's limits;
 * the liveliness token ``alive/driver`` while served, gone on close (or when the process dies);
 * a clean shutdown on SIGINT/SIGTERM.
@@ -63,6 +66,10 @@ class DriverServer:
         self._todo: queue.Queue[TargetsMsg] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._writer: threading.Thread | None = None
+        # real time, a driver that takes a write while a read waits: targets go out on arrival
+        self.write_on_arrival = self.clock == "realtime" and bool(getattr(driver, "concurrent_write", False))
+        self._episode_from_step = 0  # the first step of the current episode: older targets are the old grasp's
 
     # --- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> "DriverServer":
@@ -74,6 +81,9 @@ class DriverServer:
         loop = self._lockstep_loop if self.clock == "lockstep" else self._realtime_loop
         self._thread = threading.Thread(target=loop, name=f"{self.name}-link", daemon=True)
         self._thread.start()
+        if self.write_on_arrival:
+            self._writer = threading.Thread(target=self._writer_loop, name=f"{self.name}-write", daemon=True)
+            self._writer.start()
         self.bus.declare_alive("driver")
         return self
 
@@ -85,6 +95,7 @@ class DriverServer:
             old.close()
             self.step += 1
             self.episode += 1
+            self._episode_from_step = self.step
             while not self._todo.empty():  # targets meant for the old grasp never reach the new one
                 self._todo.get_nowait()
             if self.clock == "lockstep":
@@ -92,8 +103,9 @@ class DriverServer:
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+        for t in (self._thread, self._writer):
+            if t is not None:
+                t.join(timeout=5)
         with self.lock:
             self.driver.close()
 
@@ -119,6 +131,8 @@ class DriverServer:
         self.on_published(self.step, self.episode)
 
     def _write(self, msg: TargetsMsg) -> bool:
+        if msg.step < self._episode_from_step:
+            return False  # answers a reading of the grasp before a re-grasp: never for this one
         try:
             self.driver.write(np.asarray(msg.target_length_m, dtype=np.float64))
             return True
@@ -144,17 +158,35 @@ class DriverServer:
                 self.step += 1
                 self._publish(self.driver.read(timeout_s=5.0))
 
-    def _realtime_loop(self) -> None:
+    def _newest(self, first: TargetsMsg | None) -> TargetsMsg | None:
+        """``first`` or any targets queued after it, the newest: an older one is already out of date."""
+        newest = first
+        while True:
+            try:
+                newest = self._todo.get_nowait()
+            except queue.Empty:
+                return newest
+
+    def _writer_loop(self) -> None:
+        """Real time, ``write_on_arrival``: each target to the driver as it comes (not on zenoh's
+        thread, which must never wait for the hardware)."""
         while not self._stop.is_set():
-            newest = None
-            while True:  # only the newest targets matter: an older one is already out of date
-                try:
-                    newest = self._todo.get_nowait()
-                except queue.Empty:
-                    break
+            try:
+                first = self._todo.get(timeout=IDLE_REPEAT_S)
+            except queue.Empty:
+                continue
+            newest = self._newest(first)
             if newest is not None:
                 with self.lock:
                     self._write(newest)
+
+    def _realtime_loop(self) -> None:
+        while not self._stop.is_set():
+            if not self.write_on_arrival:  # the driver is never written while it reads
+                newest = self._newest(None)
+                if newest is not None:
+                    with self.lock:
+                        self._write(newest)
             with self.lock:
                 drv = self.driver
             try:

@@ -53,6 +53,9 @@ class SimHandDriver:
         self.phase = phase
         self._args = (task, tool, seed, params)
         self.clock = clock
+        # a write only swaps the held target under the clock's lock: it may come while a read waits
+        # (the bridge kit then writes each target as it arrives, acting from the next tick)
+        self.concurrent_write = True
         self.sim: HandSim | None = None
         self._last: RawSensors | None = None
         self._lock = threading.Lock()

@@ -137,3 +137,102 @@ def test_a_driver_that_does_not_fit_is_refused_at_connect_naming_the_field():
             HandIONode(bus, build_config(), ServiceStop())
     finally:
         server.close()
+
+
+class RealtimeHand:
+    """Real time: ``read`` returns once per period (on the hand's own clock, waiting on a
+    condition, as the simulated hand does); ``write`` only swaps the held target."""
+
+    clock = "realtime"
+
+    def __init__(self, period_s: float = 0.4, concurrent_write: bool = True):
+        self.period_s = period_s
+        self.concurrent_write = concurrent_write
+        self.cv = threading.Condition()
+        self.readings = 0  # how many readings read() has handed out
+        self.writes: list[tuple[int, np.ndarray]] = []  # (readings handed out by then, target)
+        self.stop = threading.Event()
+        self.target = L0.copy()
+        self.clock_thread = threading.Thread(target=self._tick, daemon=True)
+
+    def connect(self) -> DriverLimits:
+        if not self.clock_thread.is_alive():
+            self.clock_thread.start()
+        return self.limits()
+
+    def limits(self) -> DriverLimits:
+        return DriverLimits(L0 - 0.01, L0 + 0.03, np.full(4, 100.0), 9, 1.0 / self.period_s)
+
+    def grasp_posture_m(self):
+        return L0.copy()
+
+    def _tick(self) -> None:
+        self.ticks = 0
+        while not self.stop.wait(self.period_s):
+            with self.cv:
+                self.ticks += 1
+                self.cv.notify_all()
+
+    def read(self, timeout_s=None) -> RawSensors:
+        with self.cv:
+            seen = getattr(self, "ticks", 0)
+            if not self.cv.wait_for(lambda: getattr(self, "ticks", 0) > seen, timeout=timeout_s):
+                raise TimeoutError("no tick")
+            self.readings += 1
+            return RawSensors(self.target, np.zeros(4), np.full(4, 40.0), np.ones(9), self.ticks * self.period_s)
+
+    def write(self, target):
+        with self.cv:
+            self.writes.append((self.readings, np.asarray(target)))
+            self.target = np.asarray(target)
+        return target
+
+    def close(self) -> None:
+        self.stop.set()
+
+
+@pytest.mark.parametrize("concurrent", [True, False])
+def test_real_time_targets_reach_a_concurrent_driver_at_once_others_before_the_next_read(concurrent):
+    """A target that answers reading k reaches a ``concurrent_write`` driver while the hand is
+    still in period k (it acts from the next tick); any other driver gets it before the read after
+    the next reading - never while it reads."""
+    bus = InMemoryBus()
+    readings: list[RawSensorsMsg] = []
+    bus.subscribe("hand/raw/sensors", readings.append)
+    hand = RealtimeHand(concurrent_write=concurrent)
+    server = DriverServer(bus, hand, name="rt").start()
+    try:
+        assert server.write_on_arrival is concurrent
+        wait_for(lambda: readings, 10, "the first reading")
+        with hand.cv:
+            k, handed = readings[-1].step, hand.readings
+        bus.publish("hand/raw/targets", TargetsMsg(step=k, target_length_m=(L0 - 0.004).tolist()))
+        wait_for(lambda: hand.writes, 10, "the targets written")
+        at, target = hand.writes[0]
+        assert target == pytest.approx(L0 - 0.004)
+        if concurrent:
+            # no reading was handed out between the publish and the write (the next comes a period later)
+            assert at == handed
+        else:
+            assert at == handed + 1
+    finally:
+        server.close()
+
+
+def test_real_time_targets_for_the_grasp_before_a_regrasp_never_reach_the_new_one():
+    bus = InMemoryBus()
+    readings: list[RawSensorsMsg] = []
+    bus.subscribe("hand/raw/sensors", readings.append)
+    server = DriverServer(bus, RealtimeHand(period_s=0.2), name="rt").start()
+    new = RealtimeHand(period_s=0.2)
+    try:
+        wait_for(lambda: readings, 10, "the first reading")
+        old_step = readings[-1].step
+        server.replace(new)
+        wait_for(lambda: readings[-1].episode == 1, 10, "a reading of the new grasp")
+        bus.publish("hand/raw/targets", TargetsMsg(step=old_step, target_length_m=(L0 - 0.004).tolist()))  # late, for the old grasp
+        bus.publish("hand/raw/targets", TargetsMsg(step=readings[-1].step, target_length_m=(L0 - 0.002).tolist()))
+        wait_for(lambda: new.writes, 10, "the new grasp's targets")
+        assert [w for _, w in new.writes] == [pytest.approx(L0 - 0.002)]
+    finally:
+        server.close()
