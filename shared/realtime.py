@@ -8,7 +8,7 @@ path are light - hand-IO, the optimizer (~0.2 ms a hand a step), the router - so
 heavy work (simulators, training) must not run at it: real-time threads that fill a core are
 throttled by the kernel for 50 ms of every second (``kernel.sched_rt_runtime_us``), and CPU-bound
 threads at it delay the light ones (measured with eight simulated hands on two cores: the control
-path alone at it, 0 deadline misses in a minute; the simulators at it too, 1 to 50).
+path alone at it, 0-2 deadline misses a minute; the simulators at it too, 1 to 50).
 
 Threads inherit the policy of the thread that starts them, so a service asks at the very start of
 its process, before its bus (zenoh's runtime threads) exists. Needs ``CAP_SYS_NICE`` or an ``rtprio`` limit
