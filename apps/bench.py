@@ -362,10 +362,14 @@ def _realtime_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], lo
 def _realtime_processes(procs: dict[str, Any]) -> list[str]:
     """Which of a launch's processes run at ``SCHED_FIFO`` (their main thread, which every other
     thread inherits from); empty where the platform has no such policy."""
+    from grasp_stabilizer.shared.realtime import supported
+
+    if not supported():
+        return []
     out = []
     for name, p in procs.items():
         try:
-            if hasattr(os, "SCHED_FIFO") and os.sched_getscheduler(p.pid) == os.SCHED_FIFO:
+            if os.sched_getscheduler(p.pid) == os.SCHED_FIFO:
                 out.append(name)
         except OSError:  # gone
             pass

@@ -7,7 +7,9 @@ units is hand-IO's job. Light: numpy only, no torch, mujoco or rerun.
 Clocks (DESIGN.md, "Time"): a driver runs either in **lockstep** - ``write`` advances the hand one
 control period, deterministically, and the next ``read`` is that period's reading - or in **real
 time** - the hand runs at its own rate, ``write`` sets the target held from now on, and ``read``
-waits for the next period's reading.
+waits for the next period's reading. A real-time driver may declare a class attribute
+``concurrent_write = True`` when ``write`` may be called while a ``read`` waits: the bridge kit
+then writes each target the moment it arrives instead of before the next ``read`` (a period sooner).
 """
 
 from __future__ import annotations

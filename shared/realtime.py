@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 from typing import Callable
 
@@ -84,3 +85,11 @@ def _other_threads() -> list[int]:
     me = threading.get_native_id()
     return [t for t in tids if t != me]
 
+
+def enter_realtime_and_say(priority: int, who: str) -> bool:
+    """A process's start: :func:`enter_realtime` (its whole process), the outcome told - one line
+    on stdout when it took, the reason as a warning on stderr when refused."""
+    took = enter_realtime(priority, who, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True))
+    if took:
+        print(f"{who}: real-time priority {priority} (SCHED_FIFO)", flush=True)
+    return took

@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 
-from grasp_stabilizer.shared.realtime import MAX_PRIORITY, enter_realtime
+from grasp_stabilizer.shared.realtime import MAX_PRIORITY, enter_realtime_and_say
 
 
 def router_config(config: str | None, listen: list[str], multicast: bool, sets: list[str]):  # type: ignore[no-untyped-def]
@@ -49,8 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     if not 0 <= args.realtime_priority <= MAX_PRIORITY:
         ap.error(f"--realtime-priority is 0..{MAX_PRIORITY}")
     # before the session: its threads inherit the policy
-    if enter_realtime(args.realtime_priority, "router", warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)):
-        print(f"router: real-time priority {args.realtime_priority} (SCHED_FIFO)", flush=True)
+    enter_realtime_and_say(args.realtime_priority, "router")
     try:
         conf = router_config(args.config, args.listen, args.multicast, args.set)
     except Exception as err:  # a bad file or key: one line, not a traceback

@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from grasp_stabilizer.shared.bus import BusError, ZenohBus, open_bus
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config
-from grasp_stabilizer.shared.realtime import enter_realtime
+from grasp_stabilizer.shared.realtime import enter_realtime_and_say
 
 StartFn = Callable[[ZenohBus, Config, threading.Event], Callable[[], None]]
 
@@ -78,8 +78,7 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
     the process's threads at that ``SCHED_FIFO`` priority (0: normal scheduling), asked before the
     bus opens so that zenoh's threads inherit it (:mod:`grasp_stabilizer.shared.realtime`)."""
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
-    if enter_realtime(realtime_priority, name, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)):
-        print(f"{name}: real-time priority {realtime_priority} (SCHED_FIFO)", flush=True)
+    enter_realtime_and_say(realtime_priority, name)
     stop = ServiceStop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -35,6 +35,10 @@ def next_tick(after_s: float, period_s: float, phase: float) -> float:
 class SimHandDriver:
     """MuJoCo hand + tool + task as a hand driver. ``connect`` grasps the tool."""
 
+    #: a write only swaps the held target under the clock's lock, so it may come while a read
+    #: waits: the bridge kit then writes each target as it arrives, acting from the next tick
+    concurrent_write = True
+
     def __init__(
         self,
         task: TaskName = "hammer",
@@ -53,9 +57,6 @@ class SimHandDriver:
         self.phase = phase
         self._args = (task, tool, seed, params)
         self.clock = clock
-        # a write only swaps the held target under the clock's lock: it may come while a read waits
-        # (the bridge kit then writes each target as it arrives, acting from the next tick)
-        self.concurrent_write = True
         self.sim: HandSim | None = None
         self._last: RawSensors | None = None
         self._lock = threading.Lock()
