@@ -180,12 +180,13 @@ def make_plan(
 def cache_key(cfg: Config, task: str, tool: dict[str, float], mode: str, search_seed: int, episodes: int,
               episode_steps: int, train_seed: int, epochs: int | None) -> str:
     """A digest of everything a trained model depends on: the resolved tool, the search, the data's
-    size and seeds, and the hand, limits, model and training configuration."""
-    from grasp_stabilizer.services.sim_hand.scene import tool_params
+    size and seeds, the hand, limits, model and training configuration, and the simulated physics
+    itself (:func:`physics_digest`: the hand model, the task code, MuJoCo's version)."""
+    from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 
     tp = tool_params(task, **tool).model_dump()  # type: ignore[arg-type]
     material = {
-        "format": CACHE_FORMAT, "task": task, "tool": tp, "mode": mode, "search_seed": search_seed, "episodes": episodes,
+        "format": CACHE_FORMAT, "physics": physics_digest(), "task": task, "tool": tp, "mode": mode, "search_seed": search_seed, "episodes": episodes,
         "episode_steps": episode_steps, "train_seed": train_seed, "epochs": epochs or cfg.train.epochs,
         "cfg": {k: getattr(cfg, k).model_dump(mode="json") for k in ("hand", "limits", "model", "search", "train", "control")},
     }

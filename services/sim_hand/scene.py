@@ -9,6 +9,7 @@ named.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +23,26 @@ HAND_XML = Path(__file__).with_name("assets") / "hand.xml"
 TaskName = str  # a registered task's name (grasp_stabilizer.services.sim_hand.tasks)
 #: Where the handle's axis crosses the palm, in the hand frame (m): in front of the palm pads.
 GRIP_POINT_HAND = np.array([0.0295, 0.0, 0.060])
+
+
+def physics_digest() -> str:
+    """A digest of what the simulated physics is: the hand model, the scene, task and simulation
+    code and the MuJoCo version. Data collected on the simulated hand is only valid for the
+    physics that made it; caches of such data key on this (a contact setting changed in
+    ``hand.xml`` must not reuse datasets recorded before)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    here = Path(__file__).parent
+    files = [HAND_XML, here / "scene.py", here / "sim.py", *sorted((here / "tasks").glob("*.py"))]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    try:
+        h.update(version("mujoco").encode())
+    except PackageNotFoundError:  # a source tree without the package metadata: the files decide
+        pass
+    return h.hexdigest()[:16]
 
 
 class ToolError(ValueError):

@@ -57,6 +57,21 @@ def test_cache_key_follows_what_the_model_depends_on():
     assert cache_key(other, "hammer", {}, "variable", 0, 5, 180, 0, None) != k()
 
 
+def test_cache_key_follows_the_simulated_physics(tmp_path, monkeypatch):
+    """Data recorded on one contact model must not be reused on another: a change of hand.xml
+    alone (here: its friction impedance ratio) gives another key."""
+    from grasp_stabilizer.services.sim_hand import scene
+
+    cfg = build_config()
+    before = cache_key(cfg, "hammer", {}, "variable", 0, 5, 180, 0, None)
+    xml = scene.HAND_XML.read_text()
+    assert 'impratio="100"' in xml
+    changed = tmp_path / "hand.xml"
+    changed.write_text(xml.replace('impratio="100"', 'impratio="10"'))
+    monkeypatch.setattr(scene, "HAND_XML", changed)
+    assert cache_key(cfg, "hammer", {}, "variable", 0, 5, 180, 0, None) != before
+
+
 def test_trial_row_and_summary():
     rate = 5.0
     le = np.linspace(0.0, 3.0, 16)

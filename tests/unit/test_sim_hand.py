@@ -52,6 +52,22 @@ def test_static_holding_moves_the_tool_less_than_1mm():
     assert not sim.released
 
 
+def test_a_tool_at_rest_does_not_creep():
+    """Soft contacts let a loaded grip creep (friction is a regularised constraint); the hand model
+    holds friction stiff (impratio) so that a head-heavy hammer at rest stops turning once it has
+    settled. Measured 0.27 deg at 10 s and 0.29 at 30 s; the contact model before (impratio 10 with
+    two noslip iterations) turned 0.66 and 1.11 deg, and impratio 10 alone 1.31 and 1.70."""
+    sim = HandSim("hammer", seed=0)
+    sim.grasp()
+    turn = []
+    for k in range(150):  # 30 s at 5 Hz, no task motion
+        sim.step(sim.l_target_0_m)
+        if k + 1 in (50, 150):
+            turn.append(sim.tool_pose().rot_deg)
+    assert turn[1] < 0.6, f"the tool turned {turn[1]:.2f} deg in 30 s at rest"
+    assert abs(turn[1] - turn[0]) < 0.2, f"still turning after 10 s at rest: {turn}"
+
+
 def test_hammering_changes_the_grip_and_a_firmer_grasp_reduces_the_slide(cfg):
     ff = run_feedforward(cfg, "hammer", 60.0, seed=0)
     firm = run_feedforward(cfg, "hammer", 60.0, seed=0, u_model=np.full(4, -0.4))

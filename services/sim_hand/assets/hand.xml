@@ -19,9 +19,14 @@
 -->
 <mujoco model="flexible_hand">
   <compiler angle="degree" autolimits="true"/>
-  <!-- noslip iterations remove the slow creep of soft contacts under a static load: without
-       them a tool at rest drifts and L_eval rises with nothing happening -->
-  <option timestep="0.0025" cone="elliptic" impratio="10" jacobian="sparse" integrator="implicitfast" noslip_iterations="2"/>
+  <!-- Soft contacts creep under a static load: friction is a regularised constraint, so a held
+       tool slides at a speed proportional to the force it bears, and with nothing happening the
+       tool drifts and L_eval rises. impratio 100 makes friction 100x stiffer than the normal
+       direction, which holds a tool at rest better than the noslip pass once used here (60 s at
+       rest, hammer: 0.3 deg of turn against 1.4 deg with impratio 10 and noslip 2) at 60% of its
+       cost a physics step: noslip needs the whole constraint projection and leaves the next
+       Newton solve a warm start it has to repair (docs/scaling.md) -->
+  <option timestep="0.0025" cone="elliptic" impratio="100" jacobian="sparse" integrator="implicitfast"/>
   <size memory="8M"/>
 
   <default>
