@@ -541,8 +541,11 @@ class SystemClient:
                 done.set()
 
         def on_cmd(c: Command) -> None:
-            if not done.is_set():
+            # kept after the last state too: the command answering the last-but-one state reaches
+            # this subscriber on its own path, and may come after the state it caused
+            with cv:
                 cmds.append(c)
+                cv.notify_all()
 
         def on_stats(s: OptimizerStats) -> None:
             if not done.is_set():
@@ -589,6 +592,10 @@ class SystemClient:
                     raise TrialFailed(f"no ground truth for step {last}")
                 if failure:
                     raise TrialFailed(failure[0])
+            answered = {r.step for r in rows[1:-1]}
+            with cv:  # every controlled step's command, or as many as come within a few seconds
+                cv.wait_for(lambda: answered <= {c.step for c in cmds if c.controller == controller}, timeout=5.0)
+                mine = [c for c in cmds if c.controller == controller and c.step < last]  # the trial's, not the hold's
             truth = truths[last].model_dump()
             missing = [r.step for r in rows if r.step not in truths]
             if missing:
@@ -601,12 +608,12 @@ class SystemClient:
                 sub.undeclare()
         c_loss = self.cfg.stabilizer.c_loss
         le = np.array([l_eval(np.array(r.s), s_keep, c_loss) for r in rows])
-        by_step = {c.step for c in cmds if c.controller == controller}
+        by_step = {c.step for c in mine}
         ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
-        versions = {c.model_version for c in cmds if c.controller == controller}
-        by_version = {c.step: c.model_version for c in cmds if c.controller == controller}
+        versions = {c.model_version for c in mine}
+        by_version = {c.step: c.model_version for c in mine}
         tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
-        by_u = {c.step: list(c.u) for c in cmds if c.controller == controller}
+        by_u = {c.step: list(c.u) for c in mine}
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
                             slide, rot, opt_ms if not own else [], phase, tension,
                             [p for p in pred if p[0] >= rows[0].step], [by_version.get(r.step, "") for r in rows],
