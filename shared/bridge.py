@@ -167,6 +167,13 @@ class DriverServer:
             except queue.Empty:
                 return newest
 
+    def _write_newest(self, first: TargetsMsg | None) -> None:
+        """The newest of ``first`` and what is queued after it, written to the driver (if any)."""
+        newest = self._newest(first)
+        if newest is not None:
+            with self.lock:
+                self._write(newest)
+
     def _writer_loop(self) -> None:
         """Real time, ``write_on_arrival``: each target to the driver as it comes (not on zenoh's
         thread, which must never wait for the hardware)."""
@@ -175,18 +182,12 @@ class DriverServer:
                 first = self._todo.get(timeout=IDLE_REPEAT_S)
             except queue.Empty:
                 continue
-            newest = self._newest(first)
-            if newest is not None:
-                with self.lock:
-                    self._write(newest)
+            self._write_newest(first)
 
     def _realtime_loop(self) -> None:
         while not self._stop.is_set():
             if not self.write_on_arrival:  # the driver is never written while it reads
-                newest = self._newest(None)
-                if newest is not None:
-                    with self.lock:
-                        self._write(newest)
+                self._write_newest(None)
             with self.lock:
                 drv = self.driver
             try:
