@@ -4,8 +4,9 @@ start or some seconds after it, in the MuJoCo hand, in one process (no bus).
     python examples/grip_timing.py [--squeeze-mm 3] [--delays 0,5,15] [--seeds 2]
 
 It prints, per delay, the hammer's slide and turn in the palm and L_eval at the end (mean over
-seeds). docs/results.md quotes its output: the grasp is decided in the first strokes, which is
-why no feedback controller that starts squeezing once it sees trouble can match a firm grip.
+seeds). docs/results.md quotes its output: the same squeeze holds the worse the later it comes
+(the first strokes do damage that stays), which is why a feedback controller that starts
+squeezing once it sees trouble stays behind a grip that was firm from the start.
 """
 
 from __future__ import annotations

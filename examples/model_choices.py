@@ -5,7 +5,7 @@
 * the loss's units: training minimises MSE on standardised outputs; the paper's ``L_origin`` is
   MSE in model units. Trained on model units instead?
 
-    python examples/model_choices.py [--task hammer] [--epochs 300]
+    python examples/model_choices.py [--task hammer] [--epochs 300] [--seed 0]
 
 Data: 900 steps of static Variable Search plus search during the task motion (as the adaptive
 model's); held out: two more episodes during the motion and one static episode, never trained on.
@@ -75,13 +75,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="hammer")
     ap.add_argument("--epochs", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=0, help="Another set of seeds for every recording (0: the set docs/adaptive.md quotes).")
     a = ap.parse_args()
+    base = 10 * a.seed
     cfg = build_config(overrides={"train.epochs": a.epochs})
     T = cfg.model.horizon_T
-    static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 900, 180, seed=0)
-    task = during_task(cfg, a.task, 5, 180, seed=0)
-    hold_task = during_task(cfg, a.task, 2, 180, seed=7)
-    hold_static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 180, 180, seed=9)
+    static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 900, 180, seed=base)
+    task = during_task(cfg, a.task, 5, 180, seed=base)
+    hold_task = during_task(cfg, a.task, 2, 180, seed=base + 7)
+    hold_static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 180, 180, seed=base + 9)
     print(f"data: static {sum(map(len, static))} steps, during the task {sum(map(len, task))}; held out: task {sum(map(len, hold_task))}, static {sum(map(len, hold_static))}")
     header = ModelHeader.from_config(cfg)
     out = {}
