@@ -449,7 +449,7 @@ def bench_trial(cfg: Config, seconds: float = 60.0, task: str = "hammer", seed: 
     from grasp_stabilizer.apps.sim_run import run_feedforward
 
     steps = round(seconds * cfg.control.rate_hz)
-    sim_alone = run_feedforward(cfg, task, seconds, seed)["rtf"]  # type: ignore[arg-type]
+    alone = run_feedforward(cfg, task, seconds, seed)  # type: ignore[arg-type]
     walls: list[float] = []
     opt_ms: list[float] = []
     with tempfile.TemporaryDirectory(prefix="gs-trial-") as tmp:
@@ -466,8 +466,45 @@ def bench_trial(cfg: Config, seconds: float = 60.0, task: str = "hammer", seed: 
                                 "l_eval_ma_60s": round(tr.l_eval_ma_at(min(60.0, seconds), cfg.control.rate_hz), 4)}))
     wall = float(np.median(walls))
     return {"task": task, "seconds": seconds, "steps": steps, "runs": runs, "wall_s": wall, "rtf": seconds / wall,
-            "wall_s_each": walls, "startup_s": startup_s, "sim_alone_rtf": sim_alone,
+            "wall_s_each": walls, "startup_s": startup_s, "sim_alone_rtf": alone["rtf"], "sim_alone_rtf_cpu": alone["rtf_cpu"],
             "opt_ms_median": float(np.median(opt_ms)) if opt_ms else None,
+            "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
+
+
+def _steal_ticks() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from ``/proc/stat`` (Linux); None elsewhere. Steal is
+    time the hypervisor ran something else while this VM's CPU wanted to run."""
+    try:
+        f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return None
+    return (f[7] if len(f) > 7 else 0), sum(f[:8])
+
+
+def bench_sim(cfg: Config, seconds: float = 60.0, tasks: tuple[str, ...] = ("hammer",), runs: int = 5, seed: int = 0,
+              log: Any = print) -> dict[str, Any]:
+    """The simulated hand alone (``sim run``, feedforward grasp, lockstep, one thread), ``runs``
+    times per task: the median real-time factor over wall time (``rtf``) and over this thread's CPU
+    time (``rtf_cpu``), the share of the wall time the thread had a core, and the machine's steal
+    time over each run - what tells a slow machine from slow code on a shared VM."""
+    from grasp_stabilizer.apps.sim_run import run_feedforward
+
+    out: dict[str, Any] = {}
+    for task in tasks:
+        each = []
+        for k in range(runs):
+            before = _steal_ticks()
+            r = run_feedforward(cfg, task, seconds, seed)  # type: ignore[arg-type]
+            after = _steal_ticks()
+            steal = (after[0] - before[0]) / max(1, after[1] - before[1]) if before and after else None
+            row = {"run": k + 1, "rtf": round(r["rtf"], 2), "rtf_cpu": round(r["rtf_cpu"], 2),
+                   "cpu_share": round(r["cpu_share"], 3), "steal_share": None if steal is None else round(steal, 3)}
+            log(json.dumps({"task": task, **row}))
+            each.append(row)
+        med = lambda key: float(np.median([e[key] for e in each]))  # noqa: E731
+        out[task] = {"rtf_median": med("rtf"), "rtf_cpu_median": med("rtf_cpu"), "rtf_min": min(e["rtf"] for e in each),
+                     "rtf_max": max(e["rtf"] for e in each), "runs": each}
+    return {"seconds": seconds, "seed": seed, "tasks": out,
             "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
 
 

@@ -643,6 +643,26 @@ def bench_trial_cmd(
     _emit(out, json_path)
 
 
+@bench_app.command("sim")
+def bench_sim_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    seconds: float = typer.Option(60.0, help="Simulated seconds of each run."),
+    task: list[str] = typer.Option(["hammer"], help="hammer, vacuum or broom (repeatable)."),
+    runs: int = typer.Option(5, min=1, help="Runs per task (the figures are their medians)."),
+    seed: int = typer.Option(0, help="The simulation's seed (the same in every run)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """The simulated hand alone on one core: real-time factor over wall and CPU time, and the VM's steal time."""
+    _needs("sim")
+    from grasp_stabilizer.apps.bench import bench_sim
+
+    for t in task:
+        _check_task(t)
+    out = bench_sim(_config(config, set_), seconds, tuple(task), runs, seed, log=lambda m: console.print(m))
+    _emit(out, json_path)
+
+
 @bench_app.command("joined")
 def bench_joined_cmd(
     config: Optional[Path] = ConfigOpt,

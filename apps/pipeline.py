@@ -102,6 +102,7 @@ class TrialResult:
     released_at_s: float | None = None
     step_ms: list[float] = field(default_factory=list)
     loop_s: float = 0.0  # wall time of the task's steps (not the grasp): for the real-time factor
+    loop_cpu_s: float = 0.0  # this thread's CPU time over the same steps: what the steps cost on one core
 
     def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
         return l_eval_ma_at(self.l_eval, seconds, rate_hz)
@@ -137,16 +138,16 @@ def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Cont
         return u_next
 
     u0 = np.zeros(cfg.hand.n_muscles) if u_hold is None else np.asarray(u_hold, dtype=np.float64)
-    t_loop = time.perf_counter()
+    t_loop, cpu_loop = time.perf_counter(), time.thread_time()
     try:
         for raw, u_cur in one_step_delay(hand.read, lambda u: hand.write(target_length_m(u, l0)),
                                          trial_steps(seconds, cfg.control.rate_hz), choose, u0):
             le.append(l_eval(contact_state(raw), s_keep, cfg.stabilizer.c_loss))
             us.append(u_cur)
-        loop_s = time.perf_counter() - t_loop
+        loop_s, loop_cpu_s = time.perf_counter() - t_loop, time.thread_time() - cpu_loop
     finally:
         hand.close()
-    return TrialResult(np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms, loop_s)
+    return TrialResult(np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms, loop_s, loop_cpu_s)
 
 
 def stabilizer_controller(stab: Any) -> Controller:

@@ -20,6 +20,19 @@ def test_bench_optimizer_writes_its_figures(tmp_path):
     assert 0 < data["flop_limit_ms"] < data["median_ms"]
 
 
+def test_bench_sim_writes_medians_of_its_runs(tmp_path):
+    out = tmp_path / "s.json"
+    r = _cli("bench", "sim", "--seconds", "1", "--runs", "3", "--task", "broom", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    broom = json.loads(out.read_text())["tasks"]["broom"]
+    rtfs = sorted(e["rtf"] for e in broom["runs"])
+    assert len(rtfs) == 3 and broom["rtf_median"] == rtfs[1]
+    assert broom["rtf_min"] == rtfs[0] and broom["rtf_max"] == rtfs[2]
+    for e in broom["runs"]:
+        assert 0 < e["cpu_share"] <= 1.001 and e["rtf_cpu"] >= e["rtf"] * 0.999
+        assert e["steal_share"] is None or 0 <= e["steal_share"] <= 1
+
+
 def test_bad_config_value_exits_with_the_field_named():
     r = _cli("config", "--set", "model.horizon_T=-1")
     assert r.returncode == 2
@@ -33,9 +46,11 @@ def test_sim_run_writes_the_documented_figures(tmp_path):
     data = json.loads(out.read_text())
     assert data["task"] == "vacuum" and data["seed"] == 1
     assert data["tool"] == {"mass_kg": 1.5, "handle_radius_m": 0.014, "handle_length_m": 0.95, "friction": 0.5, "speed": 1.0}
-    for key in ("rtf", "tool_slide_mm", "tool_rot_deg", "released_at_s", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s"):
+    for key in ("rtf", "rtf_cpu", "cpu_share", "tool_slide_mm", "tool_rot_deg", "released_at_s", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s"):
         assert key in data
     assert data["rtf"] > 0
+    # CPU time can't exceed the wall time it was measured in (one thread), so rtf_cpu >= rtf
+    assert 0 < data["cpu_share"] <= 1.0 + 1e-6 and data["rtf_cpu"] >= data["rtf"] * (1 - 1e-6)
 
 
 def test_sim_run_refuses_an_unphysical_tool():
