@@ -144,7 +144,10 @@ def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Cont
                                          trial_steps(seconds, cfg.control.rate_hz), choose, u0):
             le.append(l_eval(contact_state(raw), s_keep, cfg.stabilizer.c_loss))
             us.append(u_cur)
-        loop_s, loop_cpu_s = time.perf_counter() - t_loop, time.thread_time() - cpu_loop
+        # CPU clock read first here and last at the start, so that the CPU interval lies inside
+        # the wall one (read the other way round, cpu_share came out above 1 by microseconds)
+        loop_cpu_s = time.thread_time() - cpu_loop
+        loop_s = time.perf_counter() - t_loop
     finally:
         hand.close()
     return TrialResult(np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms, loop_s, loop_cpu_s)

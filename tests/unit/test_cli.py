@@ -29,7 +29,7 @@ def test_bench_sim_writes_medians_of_its_runs(tmp_path):
     assert len(rtfs) == 3 and broom["rtf_median"] == rtfs[1]
     assert broom["rtf_min"] == rtfs[0] and broom["rtf_max"] == rtfs[2]
     for e in broom["runs"]:
-        assert 0 < e["cpu_share"] <= 1.001 and e["rtf_cpu"] >= e["rtf"] * 0.999
+        assert 0 < e["cpu_share"] <= 1.001 and e["rtf_cpu"] >= e["rtf"] * 0.999  # rounded to 3 and 2 places
         assert e["steal_share"] is None or 0 <= e["steal_share"] <= 1
 
 
@@ -49,8 +49,10 @@ def test_sim_run_writes_the_documented_figures(tmp_path):
     for key in ("rtf", "rtf_cpu", "cpu_share", "tool_slide_mm", "tool_rot_deg", "released_at_s", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s"):
         assert key in data
     assert data["rtf"] > 0
-    # CPU time can't exceed the wall time it was measured in (one thread), so rtf_cpu >= rtf
-    assert 0 < data["cpu_share"] <= 1.0 + 1e-6 and data["rtf_cpu"] >= data["rtf"] * (1 - 1e-6)
+    # CPU time can't exceed the wall time it was measured in (one thread), so rtf_cpu >= rtf, to
+    # within how well two clocks agree: the wall clock (CLOCK_MONOTONIC) is slewed by NTP by up
+    # to 500 ppm and the thread's CPU clock is not (a run measured cpu_share 1 + 6.4e-6)
+    assert 0 < data["cpu_share"] <= 1.0 + 5e-4 and data["rtf_cpu"] >= data["rtf"] * (1 - 5e-4)
 
 
 def test_sim_run_refuses_an_unphysical_tool():
