@@ -32,8 +32,8 @@ def run_feedforward(
         # it got a core: on a shared machine rtf falls when the process waits for a core
         # (cpu_share < 1) and when the core it has runs slower (both fall together); rtf_cpu
         # separates the first from the code's own cost
-        "rtf_cpu": (n / cfg.control.rate_hz) / tr.loop_cpu_s if tr.loop_cpu_s > 0 else None,
-        "cpu_share": tr.loop_cpu_s / tr.loop_s if tr.loop_s > 0 else None,
+        "rtf_cpu": (n / cfg.control.rate_hz) / tr.loop_cpu_s,  # a trial has >= 1 step: both times > 0
+        "cpu_share": tr.loop_cpu_s / tr.loop_s,
         **TrialSummary(l_eval_marks(tr.l_eval, 60.0, cfg.control.rate_hz), tool_slide_mm=tr.tool_slide_mm, tool_rot_deg=tr.tool_rot_deg,
                        released_at_s=tr.released_at_s).row(),
     }
