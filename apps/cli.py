@@ -40,6 +40,24 @@ HandleRadiusOpt = typer.Option(None, "--handle-radius", help="Handle radius, m."
 HandleLengthOpt = typer.Option(None, "--handle-length", help="Handle length, m.")
 FrictionOpt = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor).")
 SpeedOpt = typer.Option(None, "--speed", help="Speed of the task motion, x default.")
+BoutsOpt = typer.Option(None, "--bouts", help="Work in bouts: WORK,REST seconds (e.g. 10,10), each drawn +-20 % from the seed (default: continuous work).")
+TempoJitterOpt = typer.Option(None, "--tempo-jitter", help="Relative jitter of each motion cycle's period (default 0.05).")
+AmplitudeJitterOpt = typer.Option(None, "--amplitude-jitter", help="Relative jitter of each motion cycle's amplitude (default 0.15).")
+
+
+def _motion(bouts: Optional[str], tempo_jitter: Optional[float], amplitude_jitter: Optional[float]) -> dict[str, Optional[float]]:
+    """The motion options as tool overrides (refused with one clear line)."""
+    out: dict[str, Optional[float]] = {"tempo_jitter": tempo_jitter, "amplitude_jitter": amplitude_jitter}
+    if bouts:
+        try:
+            work, rest = (float(x) for x in bouts.split(","))
+        except ValueError:
+            console.print(f"[red]error:[/red] --bouts takes WORK,REST seconds, e.g. 10,10; got {bouts!r}")
+            raise typer.Exit(2) from None
+        out.update(bout_work_s=work, bout_rest_s=rest)
+    return out
+
+
 SetOpt = typer.Option([], "--set", "-s", help="Override, e.g. --set stabilizer.c_epoch=5 (repeatable).")
 
 
@@ -385,6 +403,9 @@ def sim_run(
     handle_length: Optional[float] = HandleLengthOpt,
     friction: Optional[float] = FrictionOpt,
     speed: Optional[float] = SpeedOpt,
+    bouts: Optional[str] = BoutsOpt,
+    tempo_jitter: Optional[float] = TempoJitterOpt,
+    amplitude_jitter: Optional[float] = AmplitudeJitterOpt,
     u_mm: Optional[float] = typer.Option(None, "--u-mm", help="Hold l_target_0 + this (mm) on every muscle instead of the feedforward grasp."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
@@ -402,7 +423,7 @@ def sim_run(
     try:
         out = run_feedforward(
             cfg, task, seconds, seed, u, mass_kg=tool_mass, handle_radius_m=handle_radius, handle_length_m=handle_length,
-            friction=friction, speed=speed,
+            friction=friction, speed=speed, **_motion(bouts, tempo_jitter, amplitude_jitter),
         )  # type: ignore[arg-type]
     except ToolError as err:
         console.print(f"[red]error:[/red] {err}")
@@ -444,7 +465,9 @@ def sim_sweep(
 
 @app.command("experiment")
 def experiment_cmd(
-    name: str = typer.Argument(..., help="hammer, vacuum, broom, training, or all (every task, two tool variants, the training curves)."),
+    name: str = typer.Argument(..., help="A task (hammer, vacuum, broom, or a plug-in's), frontier TASK (the firm curve and T_min), training, "
+                               "or all (every task, the tool variants, the firm curves, the training curves)."),
+    target: Optional[str] = typer.Argument(None, help="For frontier: the task whose firm curve to measure."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     trials: int = typer.Option(5, help="Trials per condition (the paper: 5)."),
@@ -457,6 +480,9 @@ def experiment_cmd(
     friction: Optional[float] = FrictionOpt,
     grip_friction: Optional[float] = typer.Option(None, "--grip-friction", help="Friction of the handle against the hand's pads (slicker: lower)."),
     speed: Optional[float] = SpeedOpt,
+    bouts: Optional[str] = BoutsOpt,
+    tempo_jitter: Optional[float] = TempoJitterOpt,
+    amplitude_jitter: Optional[float] = AmplitudeJitterOpt,
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write every figure here (default: runs/experiment-<name>.json)."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write the PNG plots into this folder (all: docs/results)."),
     doc: Optional[Path] = typer.Option(None, "--doc", help="Write the results page here (all: docs/results.md)."),
@@ -477,10 +503,10 @@ def experiment_cmd(
 
     cfg = _config(config, set_)
     tool = {"mass_kg": tool_mass, "handle_radius_m": handle_radius, "handle_length_m": handle_length, "friction": friction,
-            "grip_friction": grip_friction, "speed": speed}
+            "grip_friction": grip_friction, "speed": speed, **_motion(bouts, tempo_jitter, amplitude_jitter)}
     try:
         plan = make_plan(name, trials=trials, seconds=seconds, seed=seed, conditions=conditions, tool=tool, quick=quick,
-                         training_seeds=training_seeds, epochs=epochs, pre_roll_s=pre_roll, long_s=long)
+                         training_seeds=training_seeds, epochs=epochs, pre_roll_s=pre_roll, long_s=long, task=target)
     except ExperimentError as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
@@ -490,7 +516,7 @@ def experiment_cmd(
     if name == "all" and not quick:
         plots = plots or Path("docs/results")
         doc = doc or Path("docs/results.md")
-    json_path = json_path or Path(f"runs/experiment-{name}{'-quick' if quick else ''}.json")
+    json_path = json_path or Path(f"runs/experiment-{name}{'-' + target if target else ''}{'-quick' if quick else ''}.json")
     command = "grasp-stabilizer experiment " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "experiment" else [name])
     out = run_experiment(plan, cfg, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command)
     json_path.parent.mkdir(parents=True, exist_ok=True)

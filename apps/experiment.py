@@ -39,7 +39,9 @@ from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.losses import moving_average
-from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, l_eval_marks, l_eval_phase, mark_key, tension_figures_n, trial_steps
+from grasp_stabilizer.shared.evaluation import (
+    EVAL_MARKS_S, HoldingRule, effort_figures_n, l_eval_marks, l_eval_phase, load_coupling, mark_key, t_min, tension_figures_n, trial_steps,
+)
 
 #: Every condition, from the controller registry (a controller may give several, e.g. the stabilizer
 #: over a model from Variable or from Constant Search); plug-ins' conditions are added when loaded.
@@ -50,7 +52,16 @@ def conditions_all() -> tuple[str, ...]:
 CONDITIONS: tuple[str, ...] = conditions_all()
 def experiments_all() -> tuple[str, ...]:
     """One experiment per registered task (plug-ins' too), ``training`` and ``all``."""
-    return (*sim_tasks.names(), "training", "all")
+    return (*sim_tasks.names(), "frontier", "training", "all")
+
+
+#: The firm curve's levels: a constant squeeze from 0 to 5 mm (u_min is -5 mm) in 0.5 mm steps.
+FRONTIER_LEVELS_MM: tuple[float, ...] = tuple(round(0.5 * k, 1) for k in range(11))
+
+
+def frontier_conditions(levels: tuple[float, ...] = FRONTIER_LEVELS_MM) -> tuple[str, ...]:
+    """``firm:<level>`` for every level of the firm curve."""
+    return tuple(f"firm:{lv:g}" for lv in levels)
 
 
 def task_seconds(task: str) -> float:
@@ -63,6 +74,11 @@ EXPERIMENTS: tuple[str, ...] = experiments_all()
 VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
     "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
     "hammer-slick": ("hammer", {"grip_friction": 0.5}),  # a smoother handle (0.7 by default)
+    # tool use in bouts, and an irregular rhythm (no controller can win by learning one)
+    "hammer-bouts": ("hammer", {"bout_work_s": 10.0, "bout_rest_s": 10.0}),
+    "hammer-irregular": ("hammer", {"tempo_jitter": 0.2, "amplitude_jitter": 0.2}),
+    "broom-bouts": ("broom", {"bout_work_s": 10.0, "bout_rest_s": 10.0}),
+    "broom-irregular": ("broom", {"tempo_jitter": 0.2, "amplitude_jitter": 0.2}),
 }
 LONG_RUN_S = 300.0  # the long hammer run of `experiment all`: does online adaptation keep improving the model?
 CACHE_FORMAT = 2  # bump when what a cached dataset or model means changes
@@ -120,6 +136,7 @@ def make_plan(
     epochs: int | None = None,
     pre_roll_s: float = 3.0,
     long_s: float | None = None,
+    task: str | None = None,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
@@ -131,13 +148,29 @@ def make_plan(
 
     if experiment not in experiments_all():
         raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(experiments_all())}")
+    if experiment == "frontier":
+        if task not in sim_tasks.names():
+            raise ExperimentError(f"experiment frontier needs a task: `experiment frontier TASK`, one of {', '.join(sim_tasks.names())}"
+                                  + (f" (got {task!r})" if task else ""))
+        conditions = conditions or list(frontier_conditions())
+    elif task is not None:
+        raise ExperimentError(f"a second argument ({task!r}) is only for `experiment frontier TASK`")
     if isinstance(conditions, str):
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
     known = conditions_all()
-    conds = tuple(conditions) if conditions else known
-    unknown = [c for c in conds if c not in known]
+    # `all` runs the firm curve on every tool beside the conditions, so each gets its tension_ratio
+    conds = tuple(conditions) if conditions else (known + frontier_conditions() if experiment == "all" else known)
+    unknown = []
+    for c in conds:
+        try:
+            controllers.condition(c)
+        except KeyError:
+            unknown.append(c)
+        except ValueError as err:
+            raise ExperimentError(str(err)) from None
     if unknown:
-        raise ExperimentError(f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(known)}")
+        raise ExperimentError(f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(known)} "
+                              f"(a controller with a parameter also as NAME:VALUE, e.g. firm:2.5)")
     if len(set(conds)) != len(conds):
         raise ExperimentError(f"a condition is named twice: {', '.join(conds)}")
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
@@ -156,7 +189,7 @@ def make_plan(
 
     if quick:
         trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
-    tasks = {"all": list(sim_tasks.names()), "training": []}.get(experiment, [experiment])
+    tasks = {"all": list(sim_tasks.names()), "training": [], "frontier": [task]}.get(experiment, [experiment])
     runs = []
     for task in tasks:
         runs.append(TaskRun(task, task, dict(overrides), float(seconds or task_seconds(task))))
@@ -214,13 +247,17 @@ class ModelCache:
 # --- figures of one trial ---------------------------------------------------------------------------
 def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any], opt_ms: list[float], seconds: float,
               rate_hz: float, phase_rad: list[float | None] | None = None, phase_mark_rad: float = 0.0,
-              tension_n: np.ndarray | None = None, pred_error: list[tuple[int, float, float]] | None = None) -> dict[str, Any]:
+              tension_n: np.ndarray | None = None, pred_error: list[tuple[int, float, float]] | None = None,
+              effort_tension_n: np.ndarray | None = None, coupling: dict[str, float | None] | None = None) -> dict[str, Any]:
     """The per-trial object of the JSON. ``smoothness`` is mean |u[t+1] - u[t]| over steps and
     muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s;
     ``l_eval_phase`` is L_eval at the task's phase mark averaged over the cycles of the last 30 s
     (None without a complete cycle); ``mean_tension_n`` / ``peak_tension_n`` the summed muscle
-    tension over the trial (the grip effort); ``pred_error`` / ``pred_error_T`` the model's mean
-    error predicting the states that came, 1 and T steps ahead (None without a model)."""
+    tension over all the time the controller was in charge, the pre-roll included, and its peak;
+    ``rms_tension_n`` its RMS; ``tool_slide_abs_mm`` |slide|; ``load_lag_s`` / ``load_corr`` how
+    the tension follows the tool's load (:func:`~grasp_stabilizer.shared.evaluation.load_coupling`;
+    None without load samples); ``pred_error`` / ``pred_error_T`` the model's mean error predicting
+    the states that came, 1 and T steps ahead (None without a model, or for a controller without one)."""
     row: dict[str, Any] = {"seed": seed, **l_eval_marks(l_eval, seconds, rate_hz)}
     row["tool_slide_mm"] = float(truth["tool_slide_mm"])
     row["tool_rot_deg"] = float(truth["tool_rot_deg"])
@@ -230,7 +267,12 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
     row["opt_median_ms"] = float(np.median(opt_ms)) if opt_ms else None
     row["opt_p99_ms"] = float(np.percentile(opt_ms, 99)) if opt_ms else None
     row["l_eval_phase"] = l_eval_phase(l_eval, phase_rad, phase_mark_rad, rate_hz) if phase_rad else None
-    row["mean_tension_n"], row["peak_tension_n"] = tension_figures_n(tension_n if tension_n is not None else [])
+    row["tool_slide_abs_mm"] = abs(row["tool_slide_mm"])
+    effort = effort_tension_n if effort_tension_n is not None and len(effort_tension_n) else tension_n
+    row["mean_tension_n"], row["rms_tension_n"] = effort_figures_n(effort if effort is not None else [])
+    row["peak_tension_n"] = tension_figures_n(effort if effort is not None else [])[1]
+    row["load_lag_s"] = (coupling or {}).get("lag_s")
+    row["load_corr"] = (coupling or {}).get("corr")
     row["pred_error"] = float(np.mean([p[1] for p in pred_error])) if pred_error else None
     row["pred_error_T"] = float(np.mean([p[2] for p in pred_error])) if pred_error else None
     row["error"] = None
@@ -240,25 +282,54 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
 def failed_row(seed: int, error: str) -> dict[str, Any]:
     row: dict[str, Any] = {"seed": seed, **{mark_key(s): None for s in EVAL_MARKS_S}}
     row.update(tool_slide_mm=None, tool_rot_deg=None, released_at_s=None, smoothness=None, l_eval_phase=None,
-               mean_tension_n=None, peak_tension_n=None, pred_error=None, pred_error_T=None, opt_median_ms=None,
+               mean_tension_n=None, rms_tension_n=None, peak_tension_n=None, tool_slide_abs_mm=None, load_lag_s=None, load_corr=None, pred_error=None, pred_error_T=None, opt_median_ms=None,
                opt_p99_ms=None, error=error)
     return row
 
 
-def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float) -> dict[str, dict[str, Any]]:
-    """Per condition: mean and standard deviation of each figure over the trials that ran, and
-    how many trials kept the tool for the whole run."""
+#: figures averaged over the trials that kept the tool only: a released tool's pose means nothing
+HELD_ONLY = ("tool_slide_mm", "tool_slide_abs_mm", "tool_rot_deg", "l_eval_phase")
+SUMMARY_FIGURES = [mark_key(m) for m in EVAL_MARKS_S] + [
+    "tool_slide_mm", "tool_slide_abs_mm", "tool_rot_deg", "smoothness", "l_eval_phase", "mean_tension_n", "rms_tension_n",
+    "peak_tension_n", "load_lag_s", "load_corr", "pred_error", "pred_error_T", "opt_median_ms", "opt_p99_ms"]
+
+
+def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float, rule: HoldingRule | None = None) -> dict[str, dict[str, Any]]:
+    """Per condition: mean and standard deviation of each figure over the trials that ran (the
+    tool's pose over the trials that kept it), how many kept the tool for the whole run, how many
+    dropped it, and whether it holds under the task's ``rule``."""
+    rule = rule or HoldingRule()
     out: dict[str, dict[str, Any]] = {}
     for name, rows in conditions.items():
         ok = [r for r in rows if r["error"] is None]
-        s: dict[str, Any] = {"trials": len(rows), "failed": len(rows) - len(ok),
-                             "held_full": sum(1 for r in ok if r["released_at_s"] is None)}
-        for k in [mark_key(m) for m in EVAL_MARKS_S] + ["tool_slide_mm", "tool_rot_deg", "smoothness", "l_eval_phase", "mean_tension_n", "peak_tension_n", "pred_error", "pred_error_T", "opt_median_ms", "opt_p99_ms"]:
-            vals = [r[k] for r in ok if r[k] is not None]
+        kept = [r for r in ok if r["released_at_s"] is None]
+        s: dict[str, Any] = {"trials": len(rows), "failed": len(rows) - len(ok), "held_full": len(kept), "dropped": len(ok) - len(kept)}
+        for k in SUMMARY_FIGURES:
+            vals = [r.get(k) for r in (kept if k in HELD_ONLY else ok) if r.get(k) is not None]
             s[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
         s["released_at_s"] = [r["released_at_s"] for r in ok if r["released_at_s"] is not None]
+        mean = lambda k: None if s[k] is None else s[k]["mean"]  # noqa: E731
+        s["holds"] = rule.holds(len(kept), len(rows), mean("tool_slide_abs_mm"), mean("tool_rot_deg"))
         out[name] = s
     return out
+
+
+def frontier_of(summary: dict[str, dict[str, Any]], rule: HoldingRule) -> dict[str, Any]:
+    """The firm curve in ``summary`` (its ``firm:<mm>`` conditions): the points, T_min, and every
+    condition's ``tension_ratio`` = mean tension / T_min (None where T_min is None)."""
+    points = []
+    for cond, s in summary.items():
+        base, _, level = cond.partition(":")
+        if base != "firm" or not level:
+            continue
+        mean = lambda k: None if s[k] is None else s[k]["mean"]  # noqa: E731
+        points.append({"level_mm": float(level), "mean_tension_n": mean("mean_tension_n"), "rms_tension_n": mean("rms_tension_n"),
+                       "tool_slide_mm": mean("tool_slide_abs_mm"), "tool_rot_deg": mean("tool_rot_deg"),
+                       "kept": s["held_full"], "trials": s["trials"], "holds": s["holds"], "condition": cond})
+    points.sort(key=lambda p: p["level_mm"])
+    tn, tl = t_min(points, rule)
+    ratios = {c: (None if tn is None or s["mean_tension_n"] is None else s["mean_tension_n"]["mean"] / tn) for c, s in summary.items()}
+    return {"points": points, "t_min_n": tn, "t_min_level_mm": tl, "rule": rule.describe(), "tension_ratio": ratios}
 
 
 # --- running it over the bus ------------------------------------------------------------------------
@@ -292,6 +363,18 @@ class Harness:
         """Search data and a trained model for ``run``'s tool (from the cache when it has them)."""
         from grasp_stabilizer.shared.msgs import ModelQuery
 
+        if mode == "plan-blind":  # the motion-aware model's very data, trained without the plan: the ablation
+            base = self.model(plan, run, "plan", search_seed, train_seed)
+            k = cache_key(self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs)
+            hit = self.cache.get(k) if (not self.fresh or k in self.made) else None
+            if hit is None:
+                t0 = time.perf_counter()
+                version = self.client.train(base["datasets"], epochs=plan.epochs, seed=train_seed, plan_features=[])
+                hit = {**base, "model_version": version, "mode": mode, "train_s": time.perf_counter() - t0, "search_s": 0.0}
+                self.cache.put(k, hit)
+                self.made.add(k)
+                self.log(f"{run.name}: {mode} model {version} on the plan model's data, without the plan")
+            return hit
         k = cache_key(self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs)
         # --fresh ignores what earlier runs made, not what this run made a moment ago
         hit = self.cache.get(k) if (not self.fresh or k in self.made) else None
@@ -307,17 +390,23 @@ class Harness:
         self.revive()
         ids = []
         # "task": the static Variable Search mixed with search during the task motion (the adaptive model)
-        static_mode = "variable" if mode == "task" else mode
+        static_mode = "variable" if mode in ("task", "plan") else mode
         for e in range(plan.search_episodes):
             sim_seed = search_seed * 1000 + e
             self.client.control(op="set_mode", mode="hold")
             self.client.reset(seed=sim_seed, task=run.task, tool=run.tool)
             ids.append(self.client.collect(plan.episode_steps, mode=static_mode, seed=sim_seed, tool=run.name))
-        if mode == "task":
+        if mode in ("task", "plan"):
             n_task = 2 if plan.quick else self.cfg.search.task_episodes
-            ids += self.client.collect_during_task(n_task, plan.episode_steps, search_seed, run.task, run.tool, run.name)
+            tool = dict(run.tool)
+            if mode == "plan" and not tool.get("bout_work_s"):  # the plan model's search runs in bouts
+                tool.update(bout_work_s=self.cfg.search.plan_bouts_s[0], bout_rest_s=self.cfg.search.plan_bouts_s[1])
+            ids += self.client.collect_during_task(n_task, plan.episode_steps, search_seed, run.task, tool, run.name)
         t_search = time.perf_counter() - t0
-        version = self.client.train(ids, epochs=plan.epochs, seed=train_seed)
+        from grasp_stabilizer.services.sim_hand.sim import HandSim
+
+        version = self.client.train(ids, epochs=plan.epochs, seed=train_seed,
+                                    plan_features=list(HandSim.PLAN_FEATURES) if mode == "plan" else [])
         # the curves from the artifact itself (progress messages may be coalesced on the way)
         from grasp_stabilizer.shared.predictive_model import read_artifact
 
@@ -339,7 +428,7 @@ class Harness:
         """One trial of ``condition``: (the JSON row, the time series for the plots)."""
         from grasp_stabilizer.apps.system import TrialFailed
 
-        algorithm, which = controllers.conditions()[condition]
+        algorithm, which, settings = controllers.condition(condition)
         rate = self.cfg.control.rate_hz
         try:
             self.revive()
@@ -351,7 +440,7 @@ class Harness:
                 if isinstance(entry, Exception) or entry is None:
                     raise TrialFailed(f"no {which} model: {entry}")
                 version = entry["model_version"]
-            self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31)
+            self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings)
             steps = trial_steps(run.seconds, rate)
             tr = self.client.trial(steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool,
                                    pre_roll_steps=round(self.pre_roll_s * rate))
@@ -359,7 +448,8 @@ class Harness:
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
         row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms if controllers.get(algorithm).timed else [], run.seconds, rate,
                         phase_rad=tr.phase_rad, phase_mark_rad=sim_tasks.get(run.task).phase_mark, tension_n=tr.tension_n,
-                        pred_error=tr.pred_error)
+                        pred_error=tr.pred_error if which is not None else None, effort_tension_n=tr.effort_tension_n,
+                        coupling=load_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s))
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
@@ -371,7 +461,7 @@ class Harness:
         t0 = time.perf_counter()
         tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
         models: dict[str, Any] = {}
-        for mode in sorted({controllers.conditions()[c][1] for c in plan.conditions} - {None}):  # type: ignore[type-var]
+        for mode in sorted({controllers.condition(c)[1] for c in plan.conditions} - {None}):  # type: ignore[type-var]
             try:
                 models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
             except Exception as err:  # noqa: BLE001 - the trials that need it report it
@@ -402,7 +492,8 @@ class Harness:
         return {
             "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
             "tool": tp.resolved(), "tool_overrides": run.tool, "conditions": conditions,
-            "summary": summarize(conditions, run.seconds), "models": models_out, "series": series,
+            "summary": (summary := summarize(conditions, run.seconds, sim_tasks.get(run.task).holding)),
+            "frontier": frontier_of(summary, sim_tasks.get(run.task).holding), "models": models_out, "series": series,
             "wall_s": time.perf_counter() - t0,
         }
 

@@ -278,6 +278,10 @@ class TrialFigures(_LEvalSeries):
     pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
     version_per_step: list[str] = field(default_factory=list)  # the model behind each step's command (online adaptation swaps it)
     commands: list[list[float] | None] = field(default_factory=list)  # the controller's command answering each step (None: none came)
+    effort_tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed tension per step over all controlled steps (pre-roll included), N
+    load_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the tool's load on the hand over the trial, every load_dt_s (ground truth)
+    load_tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the summed tension at the same samples (no sensor noise)
+    load_dt_s: float = 0.0
 
 
 #: How long a client waits for the liveliness history of the running services, s.
@@ -413,8 +417,8 @@ class SystemClient:
         return rep.dataset_id
 
     def train(self, dataset_ids: list[str], epochs: int | None = None, on_progress: Callable[[Progress], None] | None = None,
-              seed: int | None = None) -> str:
-        rep = self.bus.query("train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs, seed=seed), timeout_s=60.0)
+              seed: int | None = None, plan_features: list[str] | None = None) -> str:
+        rep = self.bus.query("train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs, seed=seed, plan_features=plan_features), timeout_s=60.0)
         if not rep.ok:
             raise BusError(rep.error)
         return self.wait_job(rep.run_id, on_progress, needs="trainer").result
@@ -441,9 +445,12 @@ class SystemClient:
             time.sleep(0.05)
         return st.model_version
 
-    def configure_optimizer(self, algorithm: str | None = None, model_version: str | None = None, seed: int | None = None) -> Any:
-        """Pick the optimizer's algorithm, model and seed; returns once the model is in use."""
-        rep = self.bus.query("optimizer/control", OptimizerControl(algorithm=algorithm, model_version=model_version, seed=seed), timeout_s=10.0)  # type: ignore[arg-type]
+    def configure_optimizer(self, algorithm: str | None = None, model_version: str | None = None, seed: int | None = None,
+                            settings: dict[str, float] | None = None) -> Any:
+        """Pick the optimizer's algorithm, model, seed and the controller's config overrides
+        (``settings``: a condition's parameter; ``{}`` clears them); returns once the model is in use."""
+        rep = self.bus.query("optimizer/control", OptimizerControl(algorithm=algorithm, model_version=model_version, seed=seed,  # type: ignore[arg-type]
+                                                                   settings=settings), timeout_s=10.0)
         if not rep.ok:
             raise BusError(rep.error)
         if model_version is not None:
@@ -584,6 +591,7 @@ class SystemClient:
                         raise TrialFailed(f"trial stalled after {len(rows)} of {steps} steps (no new state for {stall_s:.0f} s)")
                     cv.wait(timeout=0.25)
             self.control(op="set_mode", mode="hold")
+            controlled = rows[:pre_roll_steps + steps]  # all the time the controller was in charge: its effort
             rows = rows[pre_roll_steps:pre_roll_steps + steps]  # from the task motion's start
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
@@ -603,6 +611,10 @@ class SystemClient:
             slide = np.array([truths[r.step].tool_slide_mm for r in rows])
             rot = np.array([truths[r.step].tool_rot_deg for r in rows])
             phase = [truths[r.step].phase_rad for r in rows]
+            # the load samples of the trial's periods: reading k's truth holds the period ending at k
+            load = np.concatenate([truths[r.step].load_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
+            load_t = np.concatenate([truths[r.step].tension_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
+            load_dt = truths[last].load_dt_s
         finally:
             for sub in subs:
                 sub.undeclare()
@@ -617,7 +629,8 @@ class SystemClient:
         return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
                             slide, rot, opt_ms if not own else [], phase, tension,
                             [p for p in pred if p[0] >= rows[0].step], [by_version.get(r.step, "") for r in rows],
-                            [by_u.get(r.step) for r in rows])
+                            [by_u.get(r.step) for r in rows], summed_tension_n(controlled, self.cfg.hand.n_muscles),
+                            load, load_t, load_dt)
 
 
 @dataclass

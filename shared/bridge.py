@@ -48,17 +48,20 @@ class DriverServer:
     ``clock``: ``"realtime"`` for a real hand (the default, or the driver's ``clock`` attribute);
     ``"lockstep"`` for a simulator that advances one period per targets message. ``on_published``
     is called after every reading goes out (under :attr:`lock`: the simulator adds its ground
-    truth there); ``on_write_error`` when the driver refuses targets or fails.
+    truth there), ``before_published`` just before it (the arm's plan for the step goes out there,
+    ahead of the reading it belongs to); ``on_write_error`` when the driver refuses targets or fails.
     """
 
     def __init__(self, bus, driver: HandDriver, *, name: str = "bridge", clock: ClockMode | None = None,  # type: ignore[no-untyped-def]
                  on_published: Callable[[int, int], None] | None = None,
+                 before_published: Callable[[int, int], None] | None = None,
                  on_write_error: Callable[[int, Exception], None] | None = None):
         self.bus = bus
         self.driver = driver
         self.name = name
         self.clock: ClockMode = clock or getattr(driver, "clock", "realtime")
         self.on_published = on_published or (lambda step, episode: None)
+        self.before_published = before_published or (lambda step, episode: None)
         self.on_write_error = on_write_error or (lambda step, err: log.error("step %d: targets refused: %s", step, err))
         self.lock = threading.RLock()  # one lock: the driver is never read, written or replaced at once
         self.step = 0
@@ -127,6 +130,7 @@ class DriverServer:
         self._todo.put(msg)  # never touch the hardware (or step the physics) on zenoh's thread
 
     def _publish(self, raw) -> None:  # type: ignore[no-untyped-def]
+        self.before_published(self.step, self.episode)
         self.bus.publish("hand/raw/sensors", to_msg(raw, self.step, self.episode))
         self.on_published(self.step, self.episode)
 

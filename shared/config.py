@@ -72,6 +72,9 @@ class ModelConfig(_Section):
     """The predictive model f (paper §III-B)."""
 
     horizon_T: int = Field(10, ge=1, le=200, description="Steps predicted ahead, T (paper: 10 = 2 s at 5 Hz).")
+    plan_features: tuple[str, ...] = Field(
+        (), max_length=16, description="The arm's plan features a newly trained model takes per step (arm/plan's names, e.g. "
+        "amplitude_m, offset_m): a motion-aware model f(s, i, u[t..t+T-1], plan[t..t+T-1]). Empty: the paper's model.")
     hidden: tuple[int, ...] = Field(
         (100, 100, 100), min_length=1, description="Hidden units; with input and output, five layers (paper)."
     )
@@ -100,6 +103,9 @@ class SearchConfig(_Section):
     task_u_max: float = Field(0.5, description="Search during the task motion: highest u, model units (+5 mm, not the static 20 mm: a loose grip drops a moving tool).")
     release_fraction: float = Field(0.3, gt=0, lt=1, description="Search during the task: the recording ends (a re-grasp follows) once the summed load cells fall below this share of their value at its start.")
     release_window_steps: int = Field(5, ge=1, description="Search during the task: the load cells are averaged over this many steps (one hammer stroke at 5 Hz) before the release test.")
+    plan_bouts_s: tuple[float, float] = Field((6.0, 4.0), description="Search for a motion-aware model (the 'plan' models): the "
+                                              "task motion runs in bouts of this (work, rest), s, unless the tool has bouts of its own, so that "
+                                              "the data holds onsets, pauses and the plan that announces them.")
     task_episodes: int = Field(6, ge=0, description="Episodes of search during the task motion mixed into the adaptive model's data (each ends at a release or after the episode's steps).")
 
     @property
@@ -170,6 +176,27 @@ class BaselineConfig(_Section):
     mppi_iters: int = Field(4, ge=1, description="MPPI: iterations per control step (samples x iters ~ the stabilizer's 156 candidate evaluations).")
     mppi_lambda: float = Field(0.5, gt=0, description="MPPI: temperature of the exponential weights, in L_opt units.")
     mppi_sigma: float = Field(0.15, gt=0, description="MPPI: std of the sampling noise, model units (1.5 mm).")
+
+
+class AnticipationConfig(_Section):
+    """The anticipatory stabilizer (``anticipatory``, METHOD.md "Anticipation"): the paper's search
+    over a motion-aware model that takes the arm's plan, with an effort term on the predicted
+    tension and a reflex on the load cells for what the model did not predict."""
+
+    c_min: float = Field(0.0, ge=0, description="C_min of its L_opt (the paper's 0.1 taxes every squeeze; the effort term below prices tension instead).")
+    effort_n: float = Field(20.0, ge=0, le=200, description="Effort term: the search aims every muscle's predicted tension this far below its s_keep value, N; tension above that aim costs as L_grasp does (0: no effort term).")
+    reflex_gain: float = Field(0.04, ge=0, le=1, description="Reflex: extra squeeze, u (mm/10) per N/10 of summed load-cell force the model over-predicted the step before (0: no reflex).")
+    reflex_decay: float = Field(0.6, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")
+    reflex_max_mm: float = Field(3.0, ge=0, le=20, description="Reflex: the most extra squeeze, mm.")
+
+
+class ScheduledConfig(_Section):
+    """The scripted squeeze a user who knows the arm's plan would write (``scheduled``, no model):
+    ``level_mm`` while the arm works, from ``lead_s`` before each bout; ``rest_mm`` at rest."""
+
+    level_mm: float = Field(3.0, ge=0, le=20, description="Squeeze while the arm works, mm (the tool's T_min level where the frontier was measured on it).")
+    rest_mm: float = Field(0.0, ge=-5, le=20, description="Squeeze at rest, mm (negative: looser than the grasp posture).")
+    lead_s: float = Field(0.6, ge=0, le=10, description="How long before the arm moves the squeeze comes, s.")
 
 
 class AdaptConfig(_Section):
@@ -247,6 +274,10 @@ class SimHandConfig(_Section):
     task: str = Field("hammer", min_length=1, description="The tool-use task: a task registered in the simulator (hammer, vacuum, broom, plug-ins).")
     seed: int = Field(0, description="Seed of the simulation's noise and jitter.")
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
+    plan_steps: int = Field(20, ge=0, le=200, description="Rows of the arm's plan published on arm/plan with every reading "
+                            "(control periods ahead; at least model.horizon_T for a motion-aware model; 0: no plan).")
+    record_load: bool = Field(True, description="Record the tool's load on the hand and the summed tension every 10 ms "
+                              "(ground truth on sim/truth, for the tension-load coupling; ~10 % of a physics step's time).")
     clock_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Real time: where in the control period this hand's ticks fall, "
                                "as a fraction of the period on the machine's monotonic clock. Several simulated hands on one "
                                "machine tick at staggered phases (up --hands sets k/N) so their physics never all runs at once; "
@@ -272,6 +303,9 @@ class OptimizerServiceConfig(_Section):
     hands: tuple[str, ...] = Field((), description="The hands this optimizer serves, by hand_id (each its own keys under "
                                    "grasp/<hand_id>/, controller, seed, s_keep and stats); empty: bus.hand_id alone. Models "
                                    "come from each hand's own trainer, else from the trainer of bus.hand_id.")
+    plan_wait_ms: float = Field(200.0, ge=0, le=5000, description="Lockstep: how long a controller that takes the arm's plan "
+                                "waits for the plan of its state's step (it goes out ahead of the reading, on another path); "
+                                "real time never waits: a late plan is a missing one.")
 
     @field_validator("hands")
     @classmethod
@@ -298,6 +332,8 @@ class Config(_Section):
     control: ControlConfig = Field(default_factory=ControlConfig, description="Control loop timing.")
     baselines: BaselineConfig = Field(default_factory=BaselineConfig, description="Reactive and MPPI baselines.")
     adapt: AdaptConfig = Field(default_factory=AdaptConfig, description="Online adaptation of the model while stabilizing (the adaptive condition).")
+    anticipation: AnticipationConfig = Field(default_factory=AnticipationConfig, description="The anticipatory stabilizer: plan, effort term, reflex.")
+    scheduled: ScheduledConfig = Field(default_factory=ScheduledConfig, description="The scripted squeeze on the arm's plan (the scheduled condition).")
     bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
     sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")
@@ -318,7 +354,7 @@ class Config(_Section):
     @property
     def model_input_dim(self) -> int:
         """13 + 8 + 4*T = 61 with the paper's dims."""
-        return self.hand.contact_dim + self.hand.control_dim + self.hand.n_muscles * self.model.horizon_T
+        return self.hand.contact_dim + self.hand.control_dim + (len(self.model.plan_features) + self.hand.n_muscles) * self.model.horizon_T
 
     @property
     def model_output_dim(self) -> int:

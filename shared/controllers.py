@@ -32,6 +32,11 @@ class ControllerSpec:
     #: (None: no model), and each condition's colour in the plots
     conditions: dict[str, str | None] = field(default_factory=dict)
     colours: dict[str, str] = field(default_factory=dict)
+    #: the config key a condition's parameter sets: ``firm:2.5`` is the condition ``firm`` built
+    #: with ``baselines.firm_squeeze_mm = 2.5`` (None: the controller takes no parameter)
+    param: str | None = None
+    #: whether it takes the arm's plan (``arm/plan``) before each step
+    uses_plan: bool = False
 
 
 _CONTROLLERS: Registry[ControllerSpec] = Registry("controller", lambda a, b: a == b)
@@ -53,7 +58,29 @@ def conditions() -> dict[str, tuple[str, str | None]]:
     return {c: (s.name, mode) for s in REGISTRY.values() for c, mode in s.conditions.items()}
 
 
+def condition(name: str) -> tuple[str, str | None, dict[str, float]]:
+    """A condition by name: (controller, search mode of its model or None, config overrides). A
+    name ``base:value`` is the condition ``base`` of a controller with a ``param``, built with
+    that parameter (``firm:3.5``). KeyError for an unknown condition, ValueError for a bad value."""
+    base, sep, value = name.partition(":")
+    known = conditions()
+    if base not in known:
+        raise KeyError(name)
+    ctrl, mode = known[base]
+    if not sep:
+        return ctrl, mode, {}
+    spec = get(ctrl)
+    if spec.param is None:
+        raise ValueError(f"condition {base!r} takes no parameter (got {name!r})")
+    try:
+        v = float(value)
+    except ValueError:
+        raise ValueError(f"condition {name!r}: {value!r} is not a number") from None
+    return ctrl, mode, {spec.param: v}
+
+
 def colour(condition: str) -> str:
+    condition = condition.partition(":")[0]
     for s in REGISTRY.values():
         if condition in s.colours:
             return s.colours[condition]
@@ -84,8 +111,26 @@ register(ControllerSpec(
     conditions={"adaptive-frozen": "task"}, colours={"adaptive-frozen": "#e6b800"}))
 register(ControllerSpec(
     "firm", "grasp_stabilizer.services.optimizer.firm:Firm",
-    "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm) throughout, no model", needs_model=False, timed=False,
-    conditions={"firm": None}, colours={"firm": "#8c564b"}))
+    "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm; firm:K for K mm) throughout, no model", needs_model=False, timed=False,
+    conditions={"firm": None}, colours={"firm": "#8c564b"}, param="baselines.firm_squeeze_mm"))
+register(ControllerSpec(
+    "scheduled", "grasp_stabilizer.services.optimizer.scheduled:Scheduled",
+    "the firm squeeze (scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
+    needs_model=False, timed=False, conditions={"scheduled": None}, colours={"scheduled": "#17becf"},
+    param="scheduled.level_mm", uses_plan=True))
+register(ControllerSpec(
+    "anticipatory", "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryStabilizer",
+    "the paper's search over a motion-aware model (the arm's plan as input), an effort term on the predicted tension, a reflex on the load cells",
+    conditions={"anticipatory": "plan", "anticipatory-noplan": "plan-blind"},
+    colours={"anticipatory": "#e377c2", "anticipatory-noplan": "#c5b0d5"}, uses_plan=True))
+register(ControllerSpec(
+    "anticipatory-noreflex", "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoReflex",
+    "the anticipatory stabilizer without its reflex (the ablation)",
+    conditions={"anticipatory-noreflex": "plan"}, colours={"anticipatory-noreflex": "#f7b6d2"}, uses_plan=True))
+register(ControllerSpec(
+    "anticipatory-noeffort", "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoEffort",
+    "the anticipatory stabilizer without its effort term (the ablation)",
+    conditions={"anticipatory-noeffort": "plan"}, colours={"anticipatory-noeffort": "#bcbd22"}, uses_plan=True))
 register(ControllerSpec(
     "reactive", "grasp_stabilizer.services.optimizer.baselines:ReactiveGrip",
     "PI on the summed load cells, no model", needs_model=False,

@@ -37,12 +37,17 @@ class Episode:
     i: NDArray[np.float64]
     u: NDArray[np.float64]
     meta: dict[str, Any] = field(default_factory=dict)
+    #: the arm's plan per step ``(N, plan features)``: row t describes the period t -> t+1 (the
+    #: first row of the plan published with reading t); None where none was recorded (no motion)
+    plan: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.s)
         if not (len(self.i) == len(self.u) == n):
             raise ValueError(f"episode arrays differ in length: s {len(self.s)}, i {len(self.i)}, u {len(self.u)}")
-        for name in ("s", "i", "u"):
+        if self.plan is not None and len(self.plan) != n:
+            raise ValueError(f"episode plan has {len(self.plan)} rows for {n} steps")
+        for name in ("s", "i", "u") + (("plan",) if self.plan is not None else ()):
             a = getattr(self, name)
             if a.ndim != 2:
                 raise ValueError(f"episode {name} must be 2-D (steps, dim), got shape {a.shape}")
@@ -76,7 +81,7 @@ class DatasetWriter:
 
         self.dir = Path(root) / check_id(dataset_id)
         self.group_steps = group_steps
-        self._rows: list[tuple[int, float, list[float], list[float], list[float]]] = []
+        self._rows: list[tuple[int, float, list[float], list[float], list[float], list[float]]] = []
         self._parts = 0
         self.rows = 0
         if resume and (self.dir / "meta.json").exists():
@@ -100,8 +105,11 @@ class DatasetWriter:
         tmp_meta.write_text(json.dumps(self.meta, indent=2))
         tmp_meta.replace(self.dir / "meta.json")
 
-    def add(self, step: int, hand_time_s: float, s: list[float], i: list[float], u: list[float]) -> None:
-        self._rows.append((step, hand_time_s, list(s), list(i), list(u)))
+    def add(self, step: int, hand_time_s: float, s: list[float], i: list[float], u: list[float],
+            plan: list[float] | None = None) -> None:
+        """One row; ``plan``: the arm's plan for the period this row's ``u`` is in effect (the first
+        row of ``arm/plan`` at this step), or None (no plan came: the reader takes no motion)."""
+        self._rows.append((step, hand_time_s, list(s), list(i), list(u), [] if plan is None else list(plan)))
         self.rows += 1
         if len(self._rows) >= self.group_steps:
             self.flush()
@@ -119,6 +127,7 @@ class DatasetWriter:
             "s": pa.array(cols[2], pa.list_(pa.float64())),
             "i": pa.array(cols[3], pa.list_(pa.float64())),
             "u": pa.array(cols[4], pa.list_(pa.float64())),
+            "plan": pa.array(cols[5], pa.list_(pa.float64())),
         })
         path = self.dir / f"part-{self._parts:05d}.parquet"
         tmp = path.with_suffix(".tmp")
@@ -181,9 +190,15 @@ def episodes_from_parquet(data: bytes) -> list[Episode]:
     steps = np.array(table.column("step").to_pylist())
     as2d = lambda name: np.array(table.column(name).to_pylist(), dtype=np.float64)  # noqa: E731
     s, i, u = as2d("s"), as2d("i"), as2d("u")
+    plan = None
+    names = meta.get("plan_features") or []
+    if names and "plan" in table.column_names:  # rows without a plan (none came) are taken as no motion
+        rows = table.column("plan").to_pylist()
+        plan = np.array([r if r and len(r) == len(names) else [0.0] * len(names) for r in rows], dtype=np.float64)
     cuts = np.flatnonzero(np.diff(steps) != 1) + 1
     bounds = [0, *cuts.tolist(), len(steps)]
-    return [Episode(s=s[a:b], i=i[a:b], u=u[a:b], meta={**meta, "first_step": int(steps[a])}) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    return [Episode(s=s[a:b], i=i[a:b], u=u[a:b], meta={**meta, "first_step": int(steps[a])}, plan=None if plan is None else plan[a:b])
+            for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
 def load_episodes(root: str | Path, dataset_id: str) -> list[Episode]:

@@ -117,3 +117,80 @@ def one_step_delay(read: Callable[[], Any], write: Callable[[NDArray[np.float64]
         yield raw, u_cur
         write(u_cur)
         u_cur = u_next
+
+
+# --- holding, effort and the firm curve (docs/anticipation.md) ----------------------------------------
+#: The one rule of holding, unless a task declares its own (with the reason, in its task file):
+#: mean |slide| <= 1 mm, mean |turn| <= 15 deg, and the tool kept in every trial.
+HOLD_SLIDE_MM = 1.0
+HOLD_TURN_DEG = 15.0
+
+
+@dataclass(frozen=True)
+class HoldingRule:
+    """When a condition holds the tool: every trial kept, and (where set) the mean |slide| and
+    mean |turn| over the trials within bounds. A task may declare its own (``why`` says why)."""
+
+    slide_mm: float | None = HOLD_SLIDE_MM
+    turn_deg: float | None = HOLD_TURN_DEG
+    why: str = ""
+
+    def holds(self, kept: int, trials: int, slide_abs_mm: float | None, turn_deg: float | None) -> bool:
+        if trials == 0 or kept < trials:
+            return False
+        if self.slide_mm is not None and (slide_abs_mm is None or slide_abs_mm > self.slide_mm):
+            return False
+        return not (self.turn_deg is not None and (turn_deg is None or turn_deg > self.turn_deg))
+
+    def describe(self) -> str:
+        parts = [f"mean |slide| <= {self.slide_mm:g} mm"] if self.slide_mm is not None else []
+        parts += [f"mean |turn| <= {self.turn_deg:g} deg"] if self.turn_deg is not None else []
+        return ", ".join(parts + ["kept in every trial"]) + (f" ({self.why})" if self.why else "")
+
+
+def effort_figures_n(tension_n: Any) -> tuple[float | None, float | None]:
+    """(mean, RMS) of the summed muscle tension per step, N: the effort, over all the time a
+    controller was in charge (the pre-roll included). RMS weighs peaks as motor heating does."""
+    t = np.asarray(tension_n, dtype=np.float64)
+    return (float(t.mean()), float(np.sqrt(np.mean(t * t)))) if t.size else (None, None)
+
+
+def t_min(points: list[dict[str, Any]], rule: HoldingRule) -> tuple[float | None, float | None]:
+    """T_min of a firm curve: (mean tension N, level mm) of the lightest constant squeeze that holds
+    under ``rule``; (None, None) when none holds. ``points``: per level ``level_mm``,
+    ``mean_tension_n``, ``tool_slide_mm`` (mean |slide|), ``tool_rot_deg``, ``kept``, ``trials``."""
+    ok = [p for p in points if p.get("mean_tension_n") is not None
+          and rule.holds(p["kept"], p["trials"], p.get("tool_slide_mm"), p.get("tool_rot_deg"))]
+    if not ok:
+        return None, None
+    best = min(ok, key=lambda p: (p["mean_tension_n"], p["level_mm"]))
+    return float(best["mean_tension_n"]), float(best["level_mm"])
+
+
+#: The window of lags the tension-load coupling is searched over, s.
+COUPLING_WINDOW_S = 0.5
+
+
+def load_coupling(tension_n: Any, load_n: Any, dt_s: float, window_s: float = COUPLING_WINDOW_S) -> dict[str, float | None]:
+    """How the summed tension follows the tool's load on the hand, sampled every ``dt_s``: the lag
+    (s) within +-``window_s`` at which their correlation peaks, and that correlation. A negative
+    lag means the tension leads the load (it rises before the load does), 0 that it meets it,
+    positive that it follows. Both series are taken about their means; None when either is flat."""
+    t = np.asarray(tension_n, dtype=np.float64)
+    x = np.asarray(load_n, dtype=np.float64)
+    n = min(len(t), len(x))
+    if n < 3 or dt_s <= 0:
+        return {"lag_s": None, "corr": None}
+    t, x = t[:n] - t[:n].mean(), x[:n] - x[:n].mean()
+    st, sx = float(np.sqrt(np.dot(t, t))), float(np.sqrt(np.dot(x, x)))
+    if st == 0 or sx == 0:
+        return {"lag_s": None, "corr": None}
+    K = min(n - 2, int(round(window_s / dt_s)))
+    best_k, best_c = 0, -np.inf
+    for k in range(-K, K + 1):
+        # tension at time i + k against load at time i: k > 0, the tension comes later
+        c = float(np.dot(t[k:], x[: n - k])) if k >= 0 else float(np.dot(t[: n + k], x[-k:]))
+        c /= st * sx
+        if c > best_c:
+            best_k, best_c = k, c
+    return {"lag_s": best_k * dt_s, "corr": best_c}

@@ -53,6 +53,7 @@ TABLE: dict[str, KeySpec] = {
         KeySpec("hand/events", "pub", msgs.HandEvent, owners=("hand_io",)),
         KeySpec("sim/control", "query", msgs.SimRequest, msgs.SimReply, owners=("sim_hand",), queriers=("operator",)),
         KeySpec("sim/truth", "pub", msgs.SimTruth, owners=("sim_hand",)),
+        KeySpec("arm/plan", "pub", msgs.ArmPlan, owners=DRIVERS),
         KeySpec("collect", "query", msgs.CollectRequest, msgs.CollectReply, owners=("search_collector",), queriers=("operator",)),
         KeySpec("collect/progress", "pub", msgs.Progress, owners=("search_collector",)),
         KeySpec("dataset/list", "query", msgs.DatasetQuery, msgs.DatasetReply, owners=("search_collector",), queriers=("operator", "trainer")),

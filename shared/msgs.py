@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 #: Every vector on the bus; bounded so that a hostile payload cannot make a receiver allocate
 #: without limit (the largest real one is a model's 130 outputs).
@@ -188,6 +188,35 @@ class SimTruth(Message):
     released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
     phase_rad: float | None = Field(None, ge=0, description="The task motion's phase at this reading, radians in [0, 2 pi); None before the task starts.")
     error: str = Field("", description="Non-empty when the simulation failed at this step (diverged): the trial is lost.")
+    load_n: FloatList = Field(default_factory=list, description="The tool's load on the hand (|net force of the hand's contacts on the tool|) within the period this reading ends, sampled every load_dt_s, N; empty when not recorded.")
+    tension_n: FloatList = Field(default_factory=list, description="The summed muscle tension at the same samples (no sensor noise), N.")
+    load_dt_s: float = Field(0.0, ge=0, description="The interval between those samples, s (0: not recorded).")
+
+
+class ArmPlan(Message):
+    """The arm's planned motion ahead (``arm/plan``), published by whoever moves the arm (the
+    simulated task, or a real robot's arm controller through its bridge) once per control step,
+    before or with that step's reading. Row k describes the control period that starts k periods
+    after the reading of ``step`` (row 0: from that reading to the next). Only what the robot
+    knows in advance: its own plan, nothing of the tool. docs/bridge.md has the contract."""
+
+    SCHEMA: ClassVar[str] = "grasp.ArmPlan/1"
+    step: int = Field(..., ge=0, description="The reading (control step) the plan starts at.")
+    episode: int = Field(0, ge=0, description="The grasp episode (as the raw readings').")
+    hand_time_s: float = Field(..., ge=0, description="The hand's clock at that reading, s.")
+    period_s: float = Field(..., gt=0, description="The control period each row covers, s.")
+    features: list[str] = Field(..., min_length=1, max_length=16, description="The name (with its unit) of each column, e.g. amplitude_m, offset_m.")
+    values: FloatList = Field(..., description="The rows, flattened row-major: len = rows x len(features).")
+
+    @model_validator(mode="after")
+    def _whole_rows(self) -> "ArmPlan":
+        if len(self.values) % len(self.features):
+            raise ValueError(f"values ({len(self.values)}) are not whole rows of {len(self.features)} features")
+        return self
+
+    @property
+    def rows(self) -> int:
+        return len(self.values) // len(self.features)
 
 
 # --- search collection ------------------------------------------------------------------------------
@@ -253,6 +282,7 @@ class TrainRequest(Message):
     dataset_ids: list[str] = Field(..., min_length=1, description="Datasets to train on (their episodes).")
     epochs: int | None = Field(None, ge=1, description="Override of train.epochs.")
     seed: int | None = Field(None, description="Seed of initialisation and shuffling; None: train.seed of the trainer's config.")
+    plan_features: list[str] | None = Field(None, max_length=16, description="Train a motion-aware model on these features of the arm's plan (as recorded with the datasets); None: model.plan_features of the trainer's config.")
 
 
 class TrainReply(Message):
@@ -345,6 +375,7 @@ class OptimizerControl(Message):
     algorithm: Algorithm | None = Field(None, description="A registered controller (shared.controllers: feedforward, stabilizer, reactive, mppi, plug-ins); None: unchanged.")
     model_version: str | None = Field(None, min_length=1, description="Model to use (a version or 'latest'); None: unchanged.")
     seed: int | None = Field(None, ge=0, description="Seed of the candidates' noise, re-applied at every trial; None: unchanged.")
+    settings: dict[str, float] | None = Field(None, description="Config overrides the controller is built under (a condition's parameter, e.g. {'baselines.firm_squeeze_mm': 2.5} for firm:2.5); None: unchanged, {}: none.")
 
 
 class OptimizerReply(Message):

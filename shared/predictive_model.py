@@ -45,6 +45,8 @@ class ModelHeader(BaseModel):
     control_dim: int = Field(..., ge=1, description="Size of i = (l, l_dot).")
     n_muscles: int = Field(..., ge=1, description="Size of u per step.")
     horizon_T: int = Field(..., ge=1, description="Prediction horizon T in control steps.")
+    plan_dim: int = Field(0, ge=0, le=16, description="Features per step of the arm's plan the model takes (0: the paper's model, no plan).")
+    plan_features: tuple[str, ...] = Field((), description="Their names, with units (arm/plan's features), in order.")
     hidden: tuple[int, ...] = Field(..., min_length=1, description="Hidden layer widths.")
     bn_eps: float = Field(1e-5, gt=0, description="BatchNorm epsilon used in training.")
     normalised: bool = Field(..., description="Whether norm.* tensors standardise inputs/outputs.")
@@ -60,7 +62,18 @@ class ModelHeader(BaseModel):
 
     @property
     def input_dim(self) -> int:
-        return self.contact_dim + self.control_dim + self.n_muscles * self.horizon_T
+        """``s, i, plan[t..t+T-1], u[t..t+T-1]`` (the plan only in a motion-aware model)."""
+        return self.context_dim + self.n_muscles * self.horizon_T
+
+    @property
+    def context_control_dim(self) -> int:
+        """What the search binds besides ``s_t``: ``i_t`` and the flattened plan."""
+        return self.control_dim + self.plan_dim * self.horizon_T
+
+    @property
+    def context_dim(self) -> int:
+        """The part of the input that is the same for every candidate sequence: ``s_t``, ``i_t``, the plan."""
+        return self.contact_dim + self.context_control_dim
 
     @property
     def output_dim(self) -> int:
@@ -77,6 +90,8 @@ class ModelHeader(BaseModel):
             hidden=tuple(cfg.model.hidden),
             normalised=cfg.model.normalise,
             rate_hz=cfg.control.rate_hz,
+            plan_dim=len(cfg.model.plan_features),
+            plan_features=tuple(cfg.model.plan_features),
             **extra,
         )
 
@@ -197,7 +212,7 @@ class FoldedNetwork:
     """
 
     header: ModelHeader
-    A_si: NDArray[Any]  # (contact_dim + control_dim, h1)
+    A_si: NDArray[Any]  # (context_dim, h1): s_t, i_t and (a motion-aware model) the plan
     A_u: NDArray[Any]  # (n_muscles * T, h1)
     c_first: NDArray[Any]  # (h1,)
     hidden_AT: tuple[NDArray[Any], ...]  # (h_k, h_{k+1}) for the tanh layers after the first
@@ -240,7 +255,7 @@ class FoldedNetwork:
                 b = out_s * b + out_m
             As.append(W.T)
             cs.append(b)
-        n_si = header.contact_dim + header.control_dim
+        n_si = header.context_dim
         dt = np.dtype(dtype)
         c = lambda a: np.ascontiguousarray(a, dtype=dt)  # noqa: E731
         return cls(
@@ -260,13 +275,31 @@ class FoldedNetwork:
         header, w = read_artifact(path, cfg)
         return cls.from_weights(header, w, dtype)
 
-    def predict(self, s_t: NDArray[Any], i_t: NDArray[Any], u_seq: NDArray[Any]) -> NDArray[Any]:
-        """s[t+1..t+T] as ``(..., T, contact_dim)`` for ``u_seq (..., T, n_muscles)``; plain, not fast."""
+    def context(self, i_t: NDArray[Any], plan: NDArray[Any] | None = None) -> NDArray[np.float64]:
+        """``i_t`` as the search binds it: followed by the plan ``(T, plan_dim)`` in a motion-aware
+        model (a plan is required there, and refused by a model without one)."""
+        h = self.header
+        i = np.asarray(i_t, dtype=np.float64).ravel()
+        if h.plan_dim == 0:
+            if plan is not None:
+                raise ValueError("this model takes no plan")
+            return i
+        if plan is None:
+            raise ValueError(f"this motion-aware model needs the arm's plan ({h.horizon_T} x {h.plan_dim})")
+        p = np.asarray(plan, dtype=np.float64)
+        if p.shape != (h.horizon_T, h.plan_dim):
+            raise ValueError(f"plan must be ({h.horizon_T}, {h.plan_dim}), got {p.shape}")
+        return np.concatenate([i, p.ravel()])
+
+    def predict(self, s_t: NDArray[Any], i_t: NDArray[Any], u_seq: NDArray[Any], plan: NDArray[Any] | None = None) -> NDArray[Any]:
+        """s[t+1..t+T] as ``(..., T, contact_dim)`` for ``u_seq (..., T, n_muscles)``; plain, not fast.
+        ``plan (T, plan_dim)``: the arm's plan, for a motion-aware model."""
         h = self.header
         u = np.asarray(u_seq, dtype=self.A_u.dtype)
         lead = u.shape[:-2]
         flat = u.reshape(-1, h.horizon_T * h.n_muscles)
-        si = np.concatenate([np.asarray(s_t).ravel(), np.asarray(i_t).ravel()]).astype(self.A_u.dtype)
+        ctx = np.asarray(i_t).ravel() if len(np.asarray(i_t).ravel()) == h.context_control_dim else self.context(i_t, plan)
+        si = np.concatenate([np.asarray(s_t).ravel(), ctx]).astype(self.A_u.dtype)
         t = np.tanh(flat @ self.A_u + (si @ self.A_si + self.c_first))
         for A, c in zip(self.hidden_AT, self.hidden_c):
             t = np.tanh(t @ A + c)

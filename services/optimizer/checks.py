@@ -33,8 +33,9 @@ def check_vector(name: str, x: Any, dim: int) -> NDArray[np.float64]:
 
 def check_step_inputs(h: Any, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> tuple[NDArray[np.float64], ...]:
     """A step's inputs validated against the model header ``h`` (misshapen or non-finite raises
-    :class:`StabilizerInputError`); ``u_sent`` clipped to the limits."""
-    return (check_vector("s_t", s_t, h.contact_dim), check_vector("i_t", i_t, h.control_dim),
+    :class:`StabilizerInputError`); ``u_sent`` clipped to the limits. For a motion-aware model
+    ``i_t`` is the control state followed by the arm's plan over the horizon (``plan_dim * T``)."""
+    return (check_vector("s_t", s_t, h.contact_dim), check_vector("i_t", i_t, h.context_control_dim),
             check_vector("s_keep", s_keep, h.contact_dim), np.clip(check_vector("u_sent", u_sent, h.n_muscles), u_min, u_max))
 
 

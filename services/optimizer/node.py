@@ -27,10 +27,10 @@ import numpy as np
 
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.msgs import (
-    Command, FinetuneRequest, HandState, ModelQuery, OptimizerControl, OptimizerReply, OptimizerStats,
+    ArmPlan, Command, FinetuneRequest, HandState, ModelQuery, OptimizerControl, OptimizerReply, OptimizerStats,
 )
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
 from grasp_stabilizer.shared.service import WorkerNode
@@ -56,6 +56,7 @@ class OptimizerState:
     error: str = ""  # the last model that failed to load, and why
     algorithm: str = "stabilizer"
     seed: int = 0
+    settings: dict[str, float] | None = None  # config overrides the controller is built under
     ctrl: Controller | None = None
     keep_id: int | None = None
     gen: int = 0
@@ -80,6 +81,7 @@ class ServedHand:
     slot: HandState | None = None
     recv: float = 0.0
     own_trainer: bool = False  # a trainer is up under this hand's prefix: its models come from there
+    plan: ArmPlan | None = None  # the newest arm/plan of this hand
 
 
 class OptimizerNode(WorkerNode):
@@ -106,6 +108,7 @@ class OptimizerNode(WorkerNode):
             raise RuntimeError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
         for h, hs in self.hands.items():
             hs.bus.subscribe("hand/state", lambda m, hs=hs: self.on_state(hs, m))
+            hs.bus.subscribe("arm/plan", lambda m, hs=hs: self.on_plan(hs, m))
             hs.bus.queryable("optimizer/status", lambda q, hs=hs: self.status(hs))
             hs.bus.queryable("optimizer/control", lambda r, hs=hs: self.on_control(hs, r))
         for src in {*self.hands, self.home}:
@@ -177,6 +180,8 @@ class OptimizerNode(WorkerNode):
                 st.algorithm = req.algorithm
             if req.seed is not None:
                 st.seed = req.seed
+            if req.settings is not None:
+                st.settings = dict(req.settings) or None
             st.gen += 1
             fetch = req.model_version is not None and req.model_version != st.version
             if req.model_version is not None:
@@ -197,6 +202,33 @@ class OptimizerNode(WorkerNode):
                 hs.st.skipped += 1  # the worker never got to it: latest value wins
             hs.slot, hs.recv = state, time.perf_counter()
             self.cv.notify()
+
+    def on_plan(self, hs: ServedHand, plan: ArmPlan) -> None:
+        with self.cv:
+            hs.plan = plan
+            self.cv.notify_all()
+
+    def plan_rows(self, hs: ServedHand, state: HandState) -> tuple[np.ndarray | None, list[str] | None]:
+        """The arm's plan from ``state``'s step on (rows, features), from the newest plan of the same
+        grasp that covers the step; (None, None) without one. Under the lock."""
+        p = hs.plan
+        if p is None or p.episode != state.episode or p.step > state.step or state.step - p.step >= p.rows:
+            return None, None
+        rows = np.asarray(p.values, dtype=np.float64).reshape(p.rows, len(p.features))
+        return rows[state.step - p.step:], list(p.features)
+
+    def await_plans(self, ready: list[tuple[ServedHand, HandState, float, Controller]]) -> None:
+        """Lockstep: a controller that takes the arm's plan waits (<= optimizer.plan_wait_ms) for
+        the plan of its state's step, when the hand publishes plans at all; it goes out ahead of the
+        reading but on another path. In real time a late plan is not waited for: the controller
+        falls back (dead reckoning on the last plan)."""
+        wait_s = self.cfg.optimizer.plan_wait_ms / 1e3
+        want = [(hs, s) for hs, s, _, c in ready if getattr(c, "uses_plan", False) and s.lockstep and hs.plan is not None]
+        if not want or wait_s <= 0:
+            return
+        with self.cv:
+            self.cv.wait_for(lambda: all(hs.plan is not None and (hs.plan.step >= s.step or hs.plan.episode != s.episode)
+                                         for hs, s in want) or self.stop.is_set(), timeout=wait_s)
 
     def on_alive(self, src: str, service: str, up: bool) -> None:
         if service != "trainer" or not up:
@@ -270,7 +302,8 @@ class OptimizerNode(WorkerNode):
             if state is None or state.mode != "stabilize" or state.s_keep is None or state.controller not in ("", CONTROLLER):
                 continue  # not ours to answer (another controller is active): no work, no command
             if st.keep_id != state.keep_id or st.ctrl_gen != st.gen or st.ctrl is None:
-                st.ctrl, st.keep_id, st.ctrl_gen = make_controller(st.algorithm, cfg, st.net, st.seed), state.keep_id, st.gen
+                ccfg = with_overrides(cfg, st.settings) if st.settings else cfg
+                st.ctrl, st.keep_id, st.ctrl_gen = make_controller(st.algorithm, ccfg, st.net, st.seed), state.keep_id, st.gen
                 st.tracker = PredictionTracker(cfg.model.horizon_T)
             if st.ctrl is not None:  # else no model yet: hand_io's watchdog holds the grasp
                 ready.append((hs, state, recv, st.ctrl))
@@ -285,6 +318,11 @@ class OptimizerNode(WorkerNode):
                 continue
             for hs, state, _, ctrl in ready:
                 self.maybe_adapt(hs, ctrl, state)
+            self.await_plans(ready)
+            with self.cv:
+                for hs, state, _, ctrl in ready:
+                    if getattr(ctrl, "uses_plan", False):
+                        ctrl.set_plan(*self.plan_rows(hs, state))  # type: ignore[attr-defined]
             with self.cv:  # a swap just now counts from this step
                 meta = [(hs.st.version, hs.st.net, hs.st.algorithm, hs.st.tracker) for hs, *_ in ready]
             # every hand with a fresh state in one computation (the fused kernel: one call per model)

@@ -19,7 +19,7 @@ import numpy as np
 
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.msgs import CollectReply, CollectRequest, Command, ControlRequest, DatasetQuery, DatasetReply, HandState, Progress
+from grasp_stabilizer.shared.msgs import ArmPlan, CollectReply, CollectRequest, Command, ControlRequest, DatasetQuery, DatasetReply, HandState, Progress
 from grasp_stabilizer.services.search_collector.core import RandomSearch
 from grasp_stabilizer.shared.dataset import DatasetError, DatasetWriter, dataset_bytes, list_datasets
 
@@ -39,6 +39,9 @@ class SearchCollectorNode:
         self.busy = threading.Lock()  # held while a recording runs
         self.thread: threading.Thread | None = None
         bus.subscribe("hand/state", self.on_state)
+        bus.subscribe("arm/plan", self.on_plan)
+        self.plans: dict[tuple[int, int], tuple[list[str], list[float]]] = {}  # (episode, step) -> the plan's first row
+        self.plan_cv = threading.Condition()
         bus.queryable("collect", self.on_collect)
         bus.queryable("dataset/list", self.on_list)
         bus.queryable("dataset/get", self.on_get)
@@ -52,6 +55,22 @@ class SearchCollectorNode:
     def on_state(self, st: HandState) -> None:
         if self.busy.locked():
             self.states.put(st)
+
+    def on_plan(self, p: ArmPlan) -> None:
+        with self.plan_cv:
+            self.plans[(p.episode, p.step)] = (list(p.features), list(p.values[: len(p.features)]))
+            while len(self.plans) > 64:  # only the recent ones are ever asked for
+                self.plans.pop(next(iter(self.plans)))
+            self.plan_cv.notify_all()
+
+    def plan_for(self, st: HandState) -> tuple[list[str], list[float]] | None:
+        """The plan row recorded with state ``st``: it goes out ahead of the reading but on another
+        path, so wait for it briefly (lockstep) when the hand publishes plans at all."""
+        key = (st.episode, st.step)
+        with self.plan_cv:
+            if self.plans and st.lockstep:
+                self.plan_cv.wait_for(lambda: key in self.plans, timeout=self.cfg.optimizer.plan_wait_ms / 1e3)
+            return self.plans.get(key)
 
     def on_collect(self, req: CollectRequest) -> CollectReply:
         root = self.root
@@ -152,7 +171,11 @@ class SearchCollectorNode:
                         log.info("%s: grip lost at step %d (load cells %.2f of %.2f): the recording ends for a re-grasp",
                                  dataset_id, st.step, grip, grip_ref)
                         break
-                writer.add(st.step, st.hand_time_s, st.s, st.i, st.u_applied)
+                plan = self.plan_for(st)
+                if plan is not None and "plan_features" not in writer.meta:
+                    writer.meta["plan_features"] = plan[0]
+                writer.add(st.step, st.hand_time_s, st.s, st.i, st.u_applied,
+                           plan[1] if plan is not None and plan[0] == writer.meta.get("plan_features") else None)
                 bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
                 if writer.rows % 10 == 0 or writer.rows == req.steps:
                     bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))

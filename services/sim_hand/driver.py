@@ -160,6 +160,15 @@ class SimHandDriver:
     def phase_rad(self) -> float | None:
         return self._sim().phase_rad
 
+    def plan(self, steps: int) -> Any:
+        """The arm's planned motion over the next ``steps`` periods (:meth:`HandSim.plan`)."""
+        with self._lock:
+            return self._sim().plan(steps)
+
+    @property
+    def plan_features(self) -> tuple[str, ...]:
+        return HandSim.PLAN_FEATURES
+
     # --- internals ---------------------------------------------------------------------------
     def _sim(self) -> HandSim:
         if self.sim is None:

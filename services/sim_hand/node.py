@@ -15,7 +15,7 @@ from grasp_stabilizer.shared.bridge import DriverServer
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
-from grasp_stabilizer.shared.msgs import SimReply, SimRequest, SimTruth
+from grasp_stabilizer.shared.msgs import ArmPlan, SimReply, SimRequest, SimTruth
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
@@ -40,11 +40,12 @@ class SimHandNode:
         self.release_logged = False
         self.start_at: int | None = None  # the step at which the task motion starts (start_task at_step)
         self.server = DriverServer(bus, self._make(self.task, self.sc.seed, {}), name="sim", clock=self.sc.clock,
-                                   on_published=self._publish_truth, on_write_error=self._on_write_error)
+                                   on_published=self._publish_truth, before_published=self._before_reading,
+                                   on_write_error=self._on_write_error)
 
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
         return SimHandDriver(task, tool_params(task, **tool), seed=seed, clock=self.sc.clock,  # type: ignore[arg-type]
-                             params=SimParams(rate_hz=self.cfg.control.rate_hz), phase=self.sc.clock_phase)
+                             params=SimParams(rate_hz=self.cfg.control.rate_hz, record_load=self.sc.record_load), phase=self.sc.clock_phase)
 
     @property
     def driver(self) -> SimHandDriver:
@@ -58,18 +59,33 @@ class SimHandNode:
         self.server.close()
         self.mon.close()
 
-    # --- ground truth ------------------------------------------------------------------------------
-    def _publish_truth(self, k: int, episode: int) -> None:
+    # --- the arm's plan and ground truth -------------------------------------------------------------
+    def _before_reading(self, k: int, episode: int) -> None:
+        """Just before reading k goes out: the task starts if asked for this step (the motion begins
+        with the next period), and the arm's plan from this reading on goes out ahead of it - as a
+        real arm controller publishes its plan before it moves."""
         drv = self.driver
         if self.start_at is not None and k >= self.start_at:
-            # the reading of step k is out: the motion begins with the next period, on the step asked
             self.start_at = None
             drv.start_task()
             self.mon.text("events", "sim_hand: task started", step=k)
-        pose = drv.sim.tool_pose()  # type: ignore[union-attr]
+        if self.sc.plan_steps > 0:
+            rows = drv.plan(self.sc.plan_steps)
+            self.bus.publish("arm/plan", ArmPlan(step=k, episode=episode, hand_time_s=drv.sim.time_s,  # type: ignore[union-attr]
+                                                 period_s=1.0 / self.cfg.control.rate_hz, features=list(drv.plan_features),
+                                                 values=[float(x) for x in rows.ravel()]))
+
+    def _publish_truth(self, k: int, episode: int) -> None:
+        drv = self.driver
+        sim = drv.sim
+        assert sim is not None
+        pose = sim.tool_pose()
         self.pose = (pose.slide_mm, pose.rot_deg)
+        rec = sim.params.record_load
         self.bus.publish("sim/truth", SimTruth(step=k, episode=episode, tool_slide_mm=pose.slide_mm,
-                                               tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s, phase_rad=drv.phase_rad))
+                                               tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s, phase_rad=drv.phase_rad,
+                                               load_n=sim.load_n.tolist() if rec else [], tension_n=sim.truth_tension_n.tolist() if rec else [],
+                                               load_dt_s=sim.params.load_every * float(sim.m.opt.timestep) if rec else 0.0))
         mon = self.mon
         if mon.enabled:
             t = drv.sim.time_s  # type: ignore[union-attr]

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from grasp_stabilizer.services.sim_hand import tasks
 from grasp_stabilizer.services.sim_hand.tasks._geometry import rotate as _rotate
@@ -64,6 +64,21 @@ class ToolParams(BaseModel):
     period_s: float = Field(..., gt=0.1, le=20, description="Period of the task motion at speed 1, s.")
     grip_friction: float = Field(0.7, gt=0, le=3, description="Friction of the handle's surface against the hand's pads.")
     grasp_tension_n: float = Field(45.0, gt=0, le=120, description="Muscle tension that defines the feedforward grasp l_target_0, N.")
+    # the motion's schedule and irregularity: work in bouts, and each cycle's seeded jitter
+    bout_work_s: float = Field(0.0, ge=0, le=600, description="Work in bouts: seconds of motion per bout (0: continuous work).")
+    bout_rest_s: float = Field(0.0, ge=0, le=600, description="Work in bouts: seconds at rest between bouts.")
+    tempo_jitter: float = Field(0.05, ge=0, lt=0.5, description="Relative jitter of each motion cycle's period (uniform +-).")
+    amplitude_jitter: float = Field(0.15, ge=0, lt=1, description="Relative jitter of each motion cycle's amplitude (uniform +-).")
+
+    @model_validator(mode="after")
+    def _bouts_whole(self) -> "ToolParams":
+        if (self.bout_work_s > 0) != (self.bout_rest_s > 0):
+            raise ValueError("bouts need both a work and a rest time (--bouts WORK,REST), or neither")
+        return self
+
+    @property
+    def in_bouts(self) -> bool:
+        return self.bout_work_s > 0 and self.bout_rest_s > 0
 
     def resolved(self) -> dict[str, float]:
         """The keys reported by ``sim run`` and experiments."""
@@ -73,6 +88,10 @@ class ToolParams(BaseModel):
             "handle_length_m": self.handle_length_m,
             "friction": self.friction,
             "speed": self.speed,
+            "bout_work_s": self.bout_work_s,
+            "bout_rest_s": self.bout_rest_s,
+            "tempo_jitter": self.tempo_jitter,
+            "amplitude_jitter": self.amplitude_jitter,
         }
 
 

@@ -42,8 +42,9 @@ class SimParams:
     noise_velocity_m_s: float = 2e-4
     noise_tension_n: float = 0.3
     noise_loadcell_n: float = 0.15
-    timing_jitter: float = 0.05  # relative jitter of each motion cycle's period
-    amplitude_jitter: float = 0.15  # relative jitter of each cycle's amplitude
+    record_load: bool = False  # record the tool's load on the hand and the summed tension within each period (ground truth)
+    load_every: int = 5  # ... every this many physics steps (10 ms at dt 2 ms; reading the contacts costs ~50 us)
+    bout_jitter: float = 0.2  # relative jitter of each bout's work and rest time (the tool gives their means)
     release_force_n: float = 0.3  # all load cells below this ...
     release_hold_s: float = 0.5  # ... for this long, or
     release_distance_m: float = 0.05  # the handle this far from the grip point: released
@@ -92,6 +93,14 @@ class HandSim:
         self._eq_place = name(OBJ.mjOBJ_EQUALITY, "placement")
         self._tool_body = name(OBJ.mjOBJ_BODY, "tool")
         self._hand_body = name(OBJ.mjOBJ_BODY, "hand")
+        # +1 / -1 for a contact pair (geom1, geom2) of the hand on the tool / the tool on the hand
+        on_tool = m.geom_bodyid == self._tool_body
+        on_hand = m.body_rootid[m.geom_bodyid] == self._hand_body
+        self._pair_sign = np.zeros((m.ngeom, m.ngeom))
+        self._pair_sign[np.ix_(on_hand, on_tool)] = 1.0
+        self._pair_sign[np.ix_(on_tool, on_hand)] = -1.0
+        self.load_n = np.zeros(0)  # the last period's load samples (record_load), N
+        self.truth_tension_n = np.zeros(0)  # ... and summed muscle tension, N (no sensor noise)
         self._arm_mocap = m.body_mocapid[name(OBJ.mjOBJ_BODY, "arm")]
         other = name(OBJ.mjOBJ_BODY, "other_hand")
         self._other_mocap = m.body_mocapid[other] if other >= 0 else -1
@@ -103,9 +112,11 @@ class HandSim:
         self.l_target_0_m = np.zeros(N_MUSCLES)
         self.step_index = 0
         self.task_started_at_s: float | None = None
-        self._cycle_start = 0.0
-        self._cycle_period = self.tool.period_s / self.tool.speed
-        self._cycle_amp = self.tool.amplitude_m
+        # the motion's own seeded streams: the sensor noise (self.rng) never depends on them
+        self._motion_rng = np.random.default_rng([seed, 1])
+        self._bout_rng = np.random.default_rng([seed, 2])
+        self._cycles: list[tuple[float, float, float]] = []  # (start s, period s, amplitude m), the current first
+        self._bouts: list[tuple[float, float]] = []  # work windows (start s, end s)
         self._arm_home = self.scene.hand_pos.copy()
         self._other_home = self.d.mocap_pos[self._other_mocap].copy() if self._other_mocap >= 0 else None
         self._rel0: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
@@ -147,6 +158,8 @@ class HandSim:
         cells = self._c_slice
         arm, other = self._motion_for_period()
         mocap = d.mocap_pos
+        every = self.params.load_every if self.params.record_load else 0
+        loads, tensions = [], []
         for k in range(self.n_sub):
             if arm is not None:
                 mocap[self._arm_mocap] = arm[k]
@@ -154,11 +167,36 @@ class HandSim:
                     mocap[self._other_mocap] = other[k]
             step(m, d)
             acc_c += d.sensordata[cells]
+            if every and k % every == every - 1:
+                loads.append(float(np.linalg.norm(self.hand_force_on_tool_n())))
+                tensions.append(float(-np.sum(d.sensordata[self._f_adr])))
+        if every:
+            self.load_n, self.truth_tension_n = np.array(loads), np.array(tensions)
         self.step_index += 1
         self._check_diverged()
         raw = self._reading(acc_c / self.n_sub)
         self._detect_release(raw)
         return raw
+
+    def hand_force_on_tool_n(self) -> NDArray[np.float64]:
+        """The net force the hand's contacts exert on the tool now, world frame, N: the tool's
+        load on the hand. The squeeze's opposing normal forces cancel in the sum; what remains
+        carries the tool's weight, its inertia and the impacts it takes (at rest in the air: m g
+        upwards)."""
+        d = self.d
+        n = d.ncon
+        if n == 0:
+            return np.zeros(3)
+        c = d.contact
+        g = c.geom[:n]
+        sign = self._pair_sign[g[:, 0], g[:, 1]]
+        k = np.flatnonzero(sign)
+        if not len(k):
+            return np.zeros(3)
+        # elliptic cones: a contact's first three constraint forces are its normal and two tangential
+        # forces in the contact frame (whose rows are the normal, from geom1 to geom2, and the tangents)
+        f = d.efc_force[c.efc_address[k][:, None] + np.arange(3)]
+        return np.einsum("n,ni,nij->j", sign[k], f, c.frame[k].reshape(-1, 3, 3))
 
     def _check_diverged(self) -> None:
         """Raise :class:`SimulationDiverged` if the physics went non-finite this period.
@@ -190,35 +228,121 @@ class HandSim:
         )
 
     # --- scripted motion -------------------------------------------------------------------
+    # Each motion cycle has its own period and amplitude, drawn with seeded jitter from a stream of
+    # its own (not the sensor noise's) one cycle before it starts, so that the arm's plan
+    # (:meth:`plan`) can carry it. Work may come in bouts: a seeded schedule of motion and rest.
+    def _nominal_cycle_s(self) -> float:
+        return self.tool.period_s / self.tool.speed
+
+    def _draw_cycle(self, start_s: float) -> tuple[float, float, float]:
+        """The cycle that starts at ``start_s``: (start, period, amplitude), jittered."""
+        tl, r = self.tool, self._motion_rng
+        period = self._nominal_cycle_s() * (1 + tl.tempo_jitter * r.uniform(-1, 1))
+        amp = tl.amplitude_m * (1 + tl.amplitude_jitter * r.uniform(-1, 1))
+        return (start_s, period, amp)
+
+    def _advance_cycles(self, until_s: float) -> None:
+        """Forget the cycles that ended before the period now starting, and know every cycle that
+        begins before ``until_s`` plus the one after it (drawn one cycle ahead)."""
+        cy = self._cycles
+        now = float(self.d.time)
+        while len(cy) > 1 and cy[1][0] <= now:
+            cy.pop(0)
+        while cy[-1][0] <= until_s:
+            last = cy[-1]
+            cy.append(self._draw_cycle(last[0] + last[1]))
+
+    def _bout_windows(self, until_s: float) -> list[tuple[float, float]]:
+        """The work windows (start, end) of the bout schedule up to ``until_s``, each work and rest
+        time drawn +-bout_jitter around the tool's from the bouts' own seeded stream."""
+        tl, bw, p = self.tool, self._bouts, self.params
+        while not bw or bw[-1][1] <= until_s:
+            if bw:
+                start = bw[-1][1] + tl.bout_rest_s * (1 + p.bout_jitter * self._bout_rng.uniform(-1, 1))
+            else:
+                assert self.task_started_at_s is not None
+                start = self.task_started_at_s
+            bw.append((start, start + tl.bout_work_s * (1 + p.bout_jitter * self._bout_rng.uniform(-1, 1))))
+        return bw
+
+    def envelope(self, times: NDArray[np.float64]) -> NDArray[np.float64]:
+        """How much of each cycle's amplitude the arm moves with at ``times`` (0..1): the motion
+        fades in over one nominal cycle from the task's start (no jump of the arm), and in bouts
+        fades in and out over one cycle at each bout's ends and stands still at rest."""
+        t0 = self.task_started_at_s
+        env = np.zeros(len(times))
+        if t0 is None:
+            return env
+        ramp = self._nominal_cycle_s()
+        if not self.tool.in_bouts:
+            return np.clip((times - t0) / ramp, 0.0, 1.0)
+        for a, b in self._bout_windows(float(times[-1])):
+            inside = (times >= a) & (times < b)
+            env[inside] = np.minimum(1.0, np.minimum((times[inside] - a) / ramp, (b - times[inside]) / ramp))
+        return np.clip(env, 0.0, 1.0)
+
+    def _phase_amp(self, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Phase (rad) and amplitude (m) of the motion at ``times``; read only. Past the cycles
+        known so far the nominal cycle is assumed (what a plan that far ahead can know)."""
+        cy = self._cycles
+        starts = np.array([c[0] for c in cy])
+        periods = np.array([c[1] for c in cy])
+        amps = np.array([c[2] for c in cy])
+        end_known = starts[-1] + periods[-1]
+        k = np.clip(np.searchsorted(starts, times, side="right") - 1, 0, len(cy) - 1)
+        phase = 2 * np.pi * (times - starts[k]) / periods[k]
+        amp = amps[k].copy()
+        beyond = times >= end_known
+        if np.any(beyond):
+            nominal = self._nominal_cycle_s()
+            phase[beyond] = 2 * np.pi * ((times[beyond] - end_known) / nominal % 1.0)
+            amp[beyond] = self.tool.amplitude_m
+        return phase, amp * self.envelope(times)
+
+    def _arm_positions(self, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        phase, amp = self._phase_amp(times)
+        arm = np.tile(self._arm_home, (len(times), 1))
+        other = None
+        if self._other_mocap >= 0 and self._other_home is not None:
+            other = np.tile(self._other_home, (len(times), 1))
+        self.task_spec.motion(arm, other, amp, phase)
+        return arm, other
+
     def _motion_for_period(self) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
         """Mocap positions of the arm (and the other hand) for each physics step of this period.
 
         Computed once per control period, vectorised: the physics loop only copies rows.
-        A motion cycle lasts at least 0.1 s / speed; each new cycle draws seeded jitter of its
-        period and amplitude.
         """
         if self.task_started_at_s is None:
             return None, None
-        dt = self.m.opt.timestep
-        times = self.d.time + dt * np.arange(self.n_sub)
-        phase = np.empty(self.n_sub)
-        amp = np.empty(self.n_sub)
-        p = self.params
-        for k, t in enumerate(times):  # cheap scalar bookkeeping; the geometry below is vectorised
-            if t - self._cycle_start >= self._cycle_period:
-                self._cycle_start += self._cycle_period
-                self._cycle_period = self.tool.period_s / self.tool.speed * (1 + p.timing_jitter * self.rng.uniform(-1, 1))
-                self._cycle_amp = self.tool.amplitude_m * (1 + p.amplitude_jitter * self.rng.uniform(-1, 1))
-            phase[k] = 2 * np.pi * (t - self._cycle_start) / self._cycle_period
-            # the motion fades in over its first cycle: no jump of the arm at the start
-            ramp = min(1.0, (t - self.task_started_at_s) / (self.tool.period_s / self.tool.speed))
-            amp[k] = self._cycle_amp * ramp
-        arm = np.tile(self._arm_home, (self.n_sub, 1))
-        other = None
-        if self._other_mocap >= 0 and self._other_home is not None:
-            other = np.tile(self._other_home, (self.n_sub, 1))
-        self.task_spec.motion(arm, other, amp, phase)
-        return arm, other
+        times = self.d.time + self.m.opt.timestep * np.arange(self.n_sub)
+        self._advance_cycles(float(times[-1]))
+        return self._arm_positions(times)
+
+    #: the features of the arm's plan, per control period (see :meth:`plan`)
+    PLAN_FEATURES = ("amplitude_m", "offset_m")
+
+    def plan(self, steps: int) -> NDArray[np.float64]:
+        """The arm's planned motion over the next ``steps`` control periods, ``(steps, 2)``: per
+        period the mean planned stroke amplitude (m; 0 at rest, faded at a bout's ends) and the
+        mean distance of the planned wrist position from its rest pose (m: where in the stroke the
+        arm will be). From the trajectory the task will command - its schedule, and each cycle's
+        jitter as far as it is drawn, the nominal cycle beyond - so only what the robot knows in
+        advance, nothing of the tool. Zero before the task starts.
+
+        (Why not the planned acceleration: the scripted arm jumps where one cycle's amplitude
+        meets the next's, and a finite-difference acceleration there is a spike of ~100 m/s^2
+        that swamps the rest; position and amplitude carry the same timing without it.)"""
+        out = np.zeros((steps, len(self.PLAN_FEATURES)))
+        if self.task_started_at_s is None:
+            return out
+        times = self.d.time + self.m.opt.timestep * np.arange(steps * self.n_sub)
+        self._advance_cycles(float(self.d.time))
+        _, amp = self._phase_amp(times)
+        arm, _ = self._arm_positions(times)
+        out[:, 0] = amp.reshape(steps, self.n_sub).mean(axis=1)
+        out[:, 1] = np.linalg.norm(arm - self._arm_home, axis=1).reshape(steps, self.n_sub).mean(axis=1)
+        return out
 
     # --- procedures -------------------------------------------------------------------------
     def grasp(self) -> RawSensors:
@@ -257,11 +381,16 @@ class HandSim:
         top is 0, its strike pi); None before the task starts. Read only: no random draw."""
         if self.task_started_at_s is None:
             return None
-        return float((2 * np.pi * (float(self.d.time) - self._cycle_start) / self._cycle_period) % (2 * np.pi))
+        phase, _ = self._phase_amp(np.array([float(self.d.time)]))
+        return float(phase[0] % (2 * np.pi))
 
     def start_task(self) -> None:
-        """Begin the task's scripted motion from now."""
-        self.task_started_at_s = self._cycle_start = float(self.d.time)
+        """Begin the task's scripted motion from now: the first cycle is the nominal one, the next
+        is drawn (one cycle ahead), and so is the bout schedule's first bout."""
+        t0 = self.task_started_at_s = float(self.d.time)
+        self._cycles = [(t0, self._nominal_cycle_s(), self.tool.amplitude_m)]
+        self._bouts = []
+        self._advance_cycles(t0)
 
     # --- ground truth -----------------------------------------------------------------------
     def _relative_pose(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -76,6 +76,7 @@ def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
     """Cut training and test windows from ``episodes`` (see the module doc for the split)."""
     T = cfg.model.horizon_T
     dims = (cfg.hand.contact_dim, cfg.hand.control_dim, cfg.hand.n_muscles)
+    n_plan = len(cfg.model.plan_features)
     xs: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
     ys: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
     hold: list[NDArray[np.float64]] = []
@@ -99,7 +100,13 @@ def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
             if len(sel) == 0:
                 continue
             u_win = ep.u[sel[:, None] + np.arange(T)[None, :]].reshape(len(sel), -1)
-            x = np.concatenate([ep.s[sel], ep.i[sel], u_win], axis=1)
+            parts = [ep.s[sel], ep.i[sel]]
+            if n_plan:  # the motion-aware model: the arm's plan over the window, before u
+                plan = ep.plan if ep.plan is not None else np.zeros((len(ep), n_plan))  # no record: no motion
+                if plan.shape[1] != n_plan:
+                    raise TrainingDataError(f"episode {k} has {plan.shape[1]} plan features, model.plan_features names {n_plan}")
+                parts.append(plan[sel[:, None] + np.arange(T)[None, :]].reshape(len(sel), -1))
+            x = np.concatenate([*parts, u_win], axis=1)
             y = ep.s[sel[:, None] + np.arange(1, T + 1)[None, :]].reshape(len(sel), -1)
             xs[is_train].append(x)
             ys[is_train].append(y)

@@ -102,8 +102,14 @@ class TrainerNode:
         cfg = self.cfg
         train_over = {k: v for k, v in (("seed", req.seed), ("epochs", req.epochs)) if v is not None}
         tcfg = cfg.model_copy(update={"train": cfg.train.model_copy(update=train_over)})
+        if req.plan_features is not None:
+            tcfg = tcfg.model_copy(update={"model": tcfg.model.model_copy(update={"plan_features": tuple(req.plan_features)})})
         try:
             episodes = self.fetch(req.dataset_ids)
+            names = tuple(tcfg.model.plan_features)
+            bad = [e.meta.get("plan_features") for e in episodes if names and e.plan is not None and tuple(e.meta.get("plan_features") or ()) != names]
+            if bad:
+                raise TrainingDataError(f"the datasets recorded plan features {bad[0]}, the model is to take {list(names)}")
             make_windows(episodes, tcfg)  # refuse data too short for one window before starting
         except (DatasetError, TrainingDataError) as err:
             return TrainReply(ok=False, error=str(err))

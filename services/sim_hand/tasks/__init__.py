@@ -13,6 +13,8 @@ A :class:`Task` answers, for the simulator:
   cycles (the top of a hammer stroke, a reversal of a sweep);
 * ``released(sim, raw)``: whether the tool has left the hand (default: every load cell near zero,
   or the handle out of the fist);
+* ``holding``: when a condition holds this tool (default: mean |slide| <= 1 mm, mean |turn| <=
+  15 deg, kept in every trial); a task may declare its own, with the reason;
 
 and for the experiments: ``trial_s``, the paper's trial length.
 """
@@ -25,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from grasp_stabilizer.shared.evaluation import HoldingRule
 from grasp_stabilizer.shared.registry import Registry
 
 STICK_TILT_DEG = 35.0  # how steeply a stick (vacuum, broom) points down to the floor from the hand, degrees
@@ -38,6 +41,7 @@ class Task:
     trial_s: float = 60.0
     phase_mark: float = 0.0  # radians in the motion cycle
     order: int = 100  # where it is listed (the paper's tasks first, in the paper's order)
+    holding: HoldingRule = HoldingRule()  # when a condition holds this tool (one rule for every condition)
 
     def layout(self, tool: Any) -> tuple[np.ndarray, tuple[float, float], bool]:
         """(hand quaternion (w, x, y, z), handle span (y_lo, y_hi) along the tool's axis, m, head on the floor)."""

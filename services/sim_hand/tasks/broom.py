@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from grasp_stabilizer.services.sim_hand.tasks import register
+from grasp_stabilizer.services.sim_hand.tasks import HoldingRule, register
 from grasp_stabilizer.services.sim_hand.tasks._geometry import rotate
 from grasp_stabilizer.services.sim_hand.tasks._stick import StickTask
 
@@ -16,6 +16,9 @@ class Broom(StickTask):
     trial_s = 60.0
     grip_from_butt_m = 0.45
     head_half_width_m = 0.12
+    # the other hand holds the stick's top, so the stick pivots in the grip with every sweep: its
+    # turn there is the motion itself, not a loss of grip. Holding the broom is keeping it (the paper's measure).
+    holding = HoldingRule(slide_mm=None, turn_deg=None, why="the broom pivots in the grip with every sweep: keeping it is holding it, as in the paper")
 
     def build(self, spec, body, tool, grip_world, hand_quat, span, contact) -> None:  # type: ignore[no-untyped-def]
         import mujoco

@@ -1,0 +1,163 @@
+"""The anticipatory stabilizer (``anticipatory``): hold like a squeeze, with less effort, by knowing
+the motion that is coming (METHOD.md, "Anticipation").
+
+People set their grip from the motion they plan, without lag, and correct an unexpected slip by
+reflex 60-90 ms later. This controller does the same with what a robot knows:
+
+* **the plan**: the paper's search over a *motion-aware* model
+  ``s[t+1..t+T] = f(s_t, i_t, plan[t..t+T-1], u[t..t+T-1])``, where ``plan`` is the arm's planned
+  motion (``arm/plan``: the stroke amplitude and the wrist's offset per control period). The plan
+  is part of the state the search binds once per step, so it folds into the first layer's constant
+  term and the fused search costs nothing more. The model predicts the loss of contact a stroke
+  will cause before it comes, and the search squeezes ahead of it - and not at rest;
+* **an effort term** on the *predicted tension*: the search aims each muscle's tension
+  ``anticipation.effort_n`` below its value in ``s_keep``, so tension above that costs as
+  ``L_grasp`` does and a squeeze is only bought where the predicted loss of contact is worse.
+  (It is a shifted target, not a new term in the kernel: the same fused search runs it.)
+* **a reflex** on the load cells, for what the model did not predict: when the summed load-cell
+  force falls below what the model predicted for this step, an extra common squeeze proportional
+  to the shortfall goes out at once, decaying over the next steps.
+
+Without a plan (none published, late, or not for this model) it goes on with the last plan it
+had, shifted by the steps since (dead reckoning), and with none ever, a plan of no motion: the
+commands stay the search's, inside ``[u_min, u_max]``; hand-IO clamps and rate-limits them as every
+command.
+
+Ablations are conditions too (docs/results.md): ``anticipatory-noplan`` (the same over a model
+without the plan), ``anticipatory-noreflex`` and ``anticipatory-noeffort``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.units import length_mm_to_model, tension_n_to_model
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepJob, StepResult
+
+
+class PlanInput:
+    """The arm's plan as a controller sees it at a step: ``set(rows, features)`` before each step
+    (rows from this step on; None when no plan came in time), ``window(T)`` the ``(T, P)`` rows it
+    acts on. A plan whose features are not the model's is refused (as absent)."""
+
+    def __init__(self, features: tuple[str, ...]):
+        self.features = tuple(features)
+        self.rows: NDArray[np.float64] | None = None  # the last good plan ...
+        self.age = 0  # ... and how many steps ago it came
+        self.used_fallback = 0  # steps that ran without a fresh plan
+        self.refused = 0  # plans refused (wrong features or shape, non-finite)
+
+    def reset(self) -> None:
+        self.rows, self.age, self.used_fallback, self.refused = None, 0, 0, 0
+
+    def set(self, rows: Any | None, features: tuple[str, ...] | list[str] | None = None) -> None:
+        ok = rows is not None
+        if ok:
+            r = np.asarray(rows, dtype=np.float64)
+            ok = (r.ndim == 2 and r.shape[1] == len(self.features) and len(r) >= 1 and bool(np.all(np.isfinite(r)))
+                  and (features is None or tuple(features) == self.features))
+            if not ok:
+                self.refused += 1
+        if ok:
+            self.rows, self.age = r, 0
+        else:
+            self.age += 1
+            self.used_fallback += 1
+
+    def window(self, T: int) -> NDArray[np.float64]:
+        """The plan over the horizon: the fresh rows, or the last plan shifted by its age, the last
+        row repeated past its end; zeros (no motion) before any plan."""
+        P = len(self.features)
+        if self.rows is None:
+            return np.zeros((T, P))
+        idx = np.minimum(np.arange(self.age, self.age + T), len(self.rows) - 1)
+        return self.rows[idx]
+
+
+class AnticipatoryStabilizer(GraspStabilizer):
+    """The paper's search over a motion-aware model, with an effort term and a reflex (module doc)."""
+
+    uses_plan = True  # the optimizer node hands it the arm's plan before each step
+
+    @staticmethod
+    def configure(cfg: Config) -> Config:
+        """Its objective's ``C_min`` is ``anticipation.c_min``."""
+        return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": cfg.anticipation.c_min})})
+
+    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
+                 objective_factory: Callable[[int], Any] | None = None):
+        cfg = self.configure(cfg)
+        super().__init__(net, cfg, rng, objective_factory)
+        self.net = net
+        self.ac = cfg.anticipation
+        self.plan = PlanInput(net.header.plan_features)
+        self.n_m = cfg.hand.n_muscles
+        self._effort = np.zeros(cfg.hand.contact_dim)
+        self._effort[: self.n_m] = float(tension_n_to_model(self.ac.effort_n))
+        self._reflex_max = float(length_mm_to_model(self.ac.reflex_max_mm))
+        self.reflex = 0.0  # the extra common squeeze now, model units (>= 0 tightens)
+        self._c_pred: float | None = None  # the summed load cells the model predicted for this step
+        self._s: NDArray[np.float64] | None = None
+        self._ctx: NDArray[np.float64] | None = None
+
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+        super().use_model(net, objective_factory)
+        self.net = net
+
+    def reset(self, u_prev: NDArray[Any] | None = None) -> None:
+        super().reset(u_prev)
+        self.plan.reset()
+        self.reflex, self._c_pred, self._ctx = 0.0, None, None
+
+    def set_plan(self, rows: Any | None, features: Any = None) -> None:
+        """The arm's plan for this step (rows from this step on), or None: none came in time."""
+        self.plan.set(rows, features)
+
+    def prepare(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None,
+                noise: NDArray[np.float64] | None = None) -> StepJob:
+        s = np.asarray(s_t, dtype=np.float64)
+        h = self.net.header
+        ctx = np.asarray(i_t, dtype=np.float64)
+        if h.plan_dim:
+            ctx = np.concatenate([ctx, self.plan.window(self.T).ravel()])
+        self._s, self._ctx = s, ctx
+        # the reflex: the load cells fell short of what the model predicted for this step
+        if self._c_pred is not None and self.ac.reflex_gain > 0:
+            shortfall = max(0.0, self._c_pred - float(np.sum(s[self.n_m:])))
+            self.reflex = min(self._reflex_max, self.ac.reflex_decay * self.reflex + self.ac.reflex_gain * shortfall)
+        target = np.asarray(s_keep, dtype=np.float64) - self._effort
+        return super().prepare(s, ctx, target, u_sent=u_sent, noise=noise)
+
+    def finish(self, job: StepJob) -> StepResult:
+        res = super().finish(job)
+        # what the model expects at the next step under the plan just made: the reflex's reference
+        if self.ac.reflex_gain > 0 and self._s is not None and self._ctx is not None:
+            pred = np.asarray(self.net.predict(self._s, self._ctx, res.u_seq), dtype=np.float64)[0]
+            self._c_pred = float(np.sum(pred[self.n_m:]))
+        if self.reflex > 0:
+            res.u_next = np.clip(res.u_next - self.reflex, self.u_min, self.u_max)
+        res.info.update(reflex_mm=float(self.reflex * 10.0), plan_fallback=int(self.plan.age > 0 or self.plan.rows is None))
+        return res
+
+
+class AnticipatoryNoReflex(AnticipatoryStabilizer):
+    """The ablation without the reflex (``anticipatory-noreflex``)."""
+
+    @staticmethod
+    def configure(cfg: Config) -> Config:
+        cfg = AnticipatoryStabilizer.configure(cfg)
+        return cfg.model_copy(update={"anticipation": cfg.anticipation.model_copy(update={"reflex_gain": 0.0})})
+
+
+class AnticipatoryNoEffort(AnticipatoryStabilizer):
+    """The ablation without the effort term (``anticipatory-noeffort``)."""
+
+    @staticmethod
+    def configure(cfg: Config) -> Config:
+        cfg = AnticipatoryStabilizer.configure(cfg)
+        return cfg.model_copy(update={"anticipation": cfg.anticipation.model_copy(update={"effort_n": 0.0})})

@@ -1,0 +1,51 @@
+"""The scripted squeeze a user who knows the arm's plan would write by hand (``scheduled``, no model).
+
+``scheduled.level_mm`` on every muscle while the arm works, from ``scheduled.lead_s`` before each
+bout, and ``scheduled.rest_mm`` at rest: the baseline the anticipatory stabilizer must beat
+without being told the tool's level. "Works" means the plan's first feature (the planned stroke
+amplitude) is above zero at some step within the lead time. Without a plan it holds the working
+level: never looser than the script would be while working.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.units import length_mm_to_model
+from grasp_stabilizer.services.optimizer.core import StepResult
+
+
+class Scheduled:
+    """``u = -level`` while the plan says the arm works within the lead time, ``u = -rest`` otherwise."""
+
+    uses_plan = True
+
+    def __init__(self, cfg: Config):
+        sc = cfg.scheduled
+        m = cfg.hand.n_muscles
+        clip = lambda mm: np.clip(np.full(m, float(length_mm_to_model(-mm))), cfg.limits.u_min, cfg.limits.u_max)  # noqa: E731
+        self.u_work, self.u_rest = clip(sc.level_mm), clip(sc.rest_mm)
+        # the command chosen now acts from the next step: look one step further than the lead
+        self.lead_steps = round(sc.lead_s * cfg.control.rate_hz) + 1
+        self.rows: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.rows = None
+
+    def set_plan(self, rows: Any | None, features: Any = None) -> None:
+        self.rows = None if rows is None else np.asarray(rows, dtype=np.float64)
+
+    def working(self) -> bool:
+        if self.rows is None or not len(self.rows):
+            return True  # no plan: hold as if working
+        return bool(np.any(self.rows[: self.lead_steps + 1, 0] > 0.0))
+
+    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult:
+        t0 = time.perf_counter()
+        u = (self.u_work if self.working() else self.u_rest).copy()
+        return StepResult(u_next=u, u_seq=None, l_opt=None, l_opt_initial=None, epochs_run=0,
+                          elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=0)
