@@ -88,6 +88,44 @@ def collect_search(
     return episodes
 
 
+def collect_task_search(cfg: Config, task: str, tool: Any, episodes: int, steps: int, seed: int) -> list[Episode]:
+    """Variable Search while the task motion runs (MuJoCo hand, in the task range ``search.task_*``),
+    the arm's plan recorded with every step (row t: the plan's first row at step t); an episode
+    ends after ``steps`` or when the tool is let go. The in-process twin of the collector's
+    ``during_task`` recordings."""
+    from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
+    from grasp_stabilizer.services.sim_hand.sim import SimParams
+
+    lim = cfg.limits.model_copy(update={"u_min": cfg.search.task_u_min, "u_max": cfg.search.task_u_max})
+    out = []
+    for e in range(episodes):
+        ep_seed = seed * 1000 + 500 + e
+        hand = SimHandDriver(task, tool, seed=ep_seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))  # type: ignore[arg-type]
+        hand.connect()
+        l0 = hand.grasp_posture_m()
+        search = RandomSearch(cfg.search, lim, cfg.hand.n_muscles, seed=ep_seed)
+        for _ in range(10):  # settle, as the collector's re-grasp does
+            hand.write(l0)
+            hand.read()
+        hand.start_task()
+        S, I, U, P, u = [], [], [], [], np.zeros(cfg.hand.n_muscles)
+        for _ in range(steps):
+            raw = hand.read()
+            if hand.released_at_s is not None:
+                break
+            S.append(contact_state(raw))
+            I.append(control_state(raw))
+            U.append(u)
+            P.append(hand.plan(1)[0])
+            u_next = search.next()
+            hand.write(target_length_m(u, l0))
+            u = u_next
+        hand.close()
+        out.append(Episode(np.array(S), np.array(I), np.array(U), {"seed": ep_seed, "during_task": True,
+                                                                   "plan_features": list(hand.plan_features)}, plan=np.array(P)))
+    return out
+
+
 Controller = Callable[[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
 
 

@@ -282,6 +282,8 @@ class TrialFigures(_LEvalSeries):
     load_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the tool's load on the hand over the trial, every load_dt_s (ground truth)
     load_tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the summed tension at the same samples (no sensor noise)
     load_dt_s: float = 0.0
+    plan_steps: int = 0  # steps answered by a controller that takes the arm's plan ...
+    plan_fallbacks: int = 0  # ... of which without a fresh plan
 
 
 #: How long a client waits for the liveliness history of the running services, s.
@@ -554,9 +556,14 @@ class SystemClient:
                 cmds.append(c)
                 cv.notify_all()
 
+        plan_use = [0, 0]
+
         def on_stats(s: OptimizerStats) -> None:
             if not done.is_set():
                 opt_ms.append(s.opt_ms)
+                if s.plan_fallback is not None:
+                    plan_use[0] += 1
+                    plan_use[1] += int(s.plan_fallback)
                 if s.pred_error_1 is not None and s.pred_error_T is not None:
                     pred.append((s.step, s.pred_error_1, s.pred_error_T))
 
@@ -630,7 +637,7 @@ class SystemClient:
                             slide, rot, opt_ms if not own else [], phase, tension,
                             [p for p in pred if p[0] >= rows[0].step], [by_version.get(r.step, "") for r in rows],
                             [by_u.get(r.step) for r in rows], summed_tension_n(controlled, self.cfg.hand.n_muscles),
-                            load, load_t, load_dt)
+                            load, load_t, load_dt, plan_use[0], plan_use[1])
 
 
 @dataclass

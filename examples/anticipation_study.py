@@ -16,49 +16,22 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
-from grasp_stabilizer.apps.pipeline import capture_s_keep, collect_search, mujoco_plant
+from grasp_stabilizer.apps.pipeline import capture_s_keep, collect_search, collect_task_search, mujoco_plant
 from grasp_stabilizer.services.optimizer.factory import make_controller
-from grasp_stabilizer.services.search_collector.core import RandomSearch
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
 from grasp_stabilizer.services.trainer.core import train_model
 from grasp_stabilizer.shared.config import Config, build_config, with_overrides
-from grasp_stabilizer.shared.dataset import Episode
 from grasp_stabilizer.shared.evaluation import one_step_delay
-from grasp_stabilizer.shared.predictive_model import ModelHeader
+from grasp_stabilizer.services.sim_hand.scene import physics_digest
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelHeader
 from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
-from grasp_stabilizer.shared.torch_model import fold
-
-
-def task_search(cfg: Config, task: str, tool, episodes: int, steps: int, seed: int) -> list[Episode]:  # type: ignore[no-untyped-def]
-    """Variable search during the task motion (in the task range), the plan recorded per step."""
-    lim = cfg.limits.model_copy(update={"u_min": cfg.search.task_u_min, "u_max": cfg.search.task_u_max})
-    out = []
-    for e in range(episodes):
-        hand = SimHandDriver(task, tool, seed=seed * 1000 + 500 + e, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))
-        hand.connect()
-        l0 = hand.grasp_posture_m()
-        search = RandomSearch(cfg.search, lim, cfg.hand.n_muscles, seed=seed * 1000 + 500 + e)
-        for _ in range(10):
-            hand.write(l0)
-            hand.read()
-        hand.start_task()
-        S, I, U, P, u = [], [], [], [], np.zeros(cfg.hand.n_muscles)
-        for _ in range(steps):
-            raw = hand.read()
-            if hand.released_at_s is not None:
-                break
-            S.append(contact_state(raw)); I.append(control_state(raw)); U.append(u); P.append(hand.plan(1)[0])  # noqa: E702
-            u_next = search.next()
-            hand.write(target_length_m(u, l0))
-            u = u_next
-        hand.close()
-        out.append(Episode(np.array(S), np.array(I), np.array(U), {}, plan=np.array(P)))
-    return out
+from grasp_stabilizer.shared.torch_model import save_model
 
 
 def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_roll_s: float = 3.0) -> dict[str, float]:  # type: ignore[no-untyped-def]
@@ -102,6 +75,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], help="A config override KEY=VALUE for the anticipatory conditions.")
     ap.add_argument("--epochs", type=int, default=300)
     ap.add_argument("--only", default="", help="Comma-separated subset of conditions.")
+    ap.add_argument("--cache", default="runs/anticipation-study", help="Where the two models are kept between runs.")
     a = ap.parse_args()
     cfg = build_config(overrides={"train.epochs": a.epochs})
     over = {}
@@ -111,15 +85,19 @@ def main() -> None:
     bw = [float(x) for x in a.bouts.split(",")] if a.bouts else [0.0, 0.0]
     tool = tool_params(a.task, bout_work_s=bw[0], bout_rest_s=bw[1])
     t0 = time.time()
-    static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 900, 180, seed=0)
-    during = task_search(cfg, a.task, tool_params(a.task, bout_work_s=6.0, bout_rest_s=4.0), 5, 180, seed=0)
     pcfg = with_overrides(cfg, {"model.plan_features": list(HandSim.PLAN_FEATURES)})
+    cache = Path(a.cache) / f"{a.task}-{physics_digest()}-{a.epochs}"
     nets = {}
-    for name, c in (("plan", pcfg), ("task", cfg)):
-        res = train_model(static + during, c)
-        nets[name] = fold(res.model, ModelHeader.from_config(c), cfg.stabilizer.dtype)  # type: ignore[arg-type]
-        print(f"model {name}: test L_origin {res.test_loss[-1]:.5f} (hold {res.hold_test_loss:.5f})", flush=True)
-    print(f"data and models in {time.time() - t0:.0f} s", flush=True)
+    if not all((cache / f"{n}.safetensors").exists() for n in ("plan", "task")):
+        static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 900, 180, seed=0)
+        during = collect_task_search(cfg, a.task, tool_params(a.task, bout_work_s=6.0, bout_rest_s=4.0), 5, 180, seed=0)
+        for name, c in (("plan", pcfg), ("task", cfg)):
+            res = train_model(static + during, c)
+            save_model(cache / f"{name}.safetensors", res.model, ModelHeader.from_config(c))  # type: ignore[arg-type]
+            print(f"model {name}: test L_origin {res.test_loss[-1]:.5f} (hold {res.hold_test_loss:.5f})", flush=True)
+    for name in ("plan", "task"):
+        nets[name] = FoldedNetwork.load(cache / f"{name}.safetensors", dtype=cfg.stabilizer.dtype)
+    print(f"data and models in {time.time() - t0:.0f} s ({cache})", flush=True)
     acfg = with_overrides(cfg, over) if over else cfg
     conds: dict[str, object] = {}
     for lv in [float(x) for x in a.levels.split(",")]:

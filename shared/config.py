@@ -276,7 +276,7 @@ class SimHandConfig(_Section):
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
     plan_steps: int = Field(20, ge=0, le=200, description="Rows of the arm's plan published on arm/plan with every reading "
                             "(control periods ahead; at least model.horizon_T for a motion-aware model; 0: no plan).")
-    record_load: bool = Field(True, description="Record the tool's load on the hand and the summed tension every 10 ms "
+    record_load: bool = Field(True, description="Record the tool's load on the hand and the summed tension every 5th physics step (12.5 ms) "
                               "(ground truth on sim/truth, for the tension-load coupling; ~10 % of a physics step's time).")
     clock_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Real time: where in the control period this hand's ticks fall, "
                                "as a fraction of the period on the machine's monotonic clock. Several simulated hands on one "

@@ -409,6 +409,7 @@ class OptimizerStats(Message):
     pred_error_1: float | None = Field(None, ge=0, description="The model's error predicting this state from the state 1 step back under the commands applied, RMS over s, model units; None without a model or history.")
     pred_error_T: float | None = Field(None, ge=0, description="The same, predicting this state T steps ahead (from the state T steps back).")
     batch_hands: int = Field(1, ge=1, description="How many hands' steps shared this step's computation (one optimizer serving several hands).")
+    plan_fallback: bool | None = Field(None, description="For a controller that takes the arm's plan: whether this step ran without a fresh one (none came in time, or it was refused); None for the others.")
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

@@ -310,8 +310,8 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
 def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | BaseException]:
     """Step many controllers at once: ``items`` are ``(controller, (s_t, i_t, s_keep, u_sent))``.
     Stabilizers on the fused kernel are searched together (one call per shared model); any other
-    controller steps on its own. A controller whose inputs are refused gets its exception in its
-    place in the returned list; the others are unaffected."""
+    controller steps on its own. A controller whose inputs are refused, or that raises, gets its
+    exception in its place in the returned list; the others are unaffected."""
     out: list[StepResult | BaseException | None] = [None] * len(items)
     fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
     fused_idx: list[int] = []
@@ -322,12 +322,12 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
             try:
                 fused_pairs.append((ctrl, ctrl.prepare(*args)))
                 fused_idx.append(k)
-            except StabilizerInputError as err:
+            except Exception as err:  # noqa: BLE001 - refused input or a faulty controller: this hand's step alone fails
                 out[k] = err
             continue
         try:
             out[k] = ctrl.step(*args)
-        except StabilizerInputError as err:
+        except Exception as err:  # noqa: BLE001 - this hand's step alone fails; the others go on
             out[k] = err
     if fused_pairs:
         search_fused(fused_pairs)

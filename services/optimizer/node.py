@@ -98,6 +98,7 @@ class OptimizerNode(WorkerNode):
         ids = cfg.optimizer.hands or (self.home,)
         self.hands = {h: ServedHand(h, bus.view(h), OptimizerState()) for h in ids}
         self.multi = len(self.hands) > 1
+        self.report_errors = 0  # steps whose figures could not be reported (logged, counted)
         # choose the device now (it may import torch, ~1 s) and compile the kernel (or load it from
         # the cache): never on the first control step
         log.info("optimizer device: %s; serving %s", resolve_device(cfg.stabilizer.device), ", ".join(self.hands))
@@ -338,20 +339,29 @@ class OptimizerNode(WorkerNode):
                 hs.bus.publish("hand/command", Command(step=state.step, controller=CONTROLLER, u=res.u_next.tolist(), model_version=version))
                 hs.st.steps += 1
                 sent.append((hs, state, recv, res, version, net, alg, tracker, (time.perf_counter() - recv) * 1e3))
-            # every command is out: now the figures, off the latency path
+            # every command is out: now the figures, off the latency path (a fault there is logged
+            # and counted, never the end of the worker: the hands' commands must go on)
             for hs, state, recv, res, version, net, alg, tracker, latency_ms in sent:
-                self.report(hs, state, res, version, net, alg, tracker, latency_ms, len(ready))
+                try:
+                    self.report(hs, state, res, version, net, alg, tracker, latency_ms, len(ready))
+                except Exception:  # noqa: BLE001
+                    self.report_errors += 1
+                    if self.report_errors in (1, 10, 100) or self.report_errors % 1000 == 0:
+                        log.exception("hand %s step %d: its figures could not be reported (%d so far)", hs.hand_id, state.step, self.report_errors)
 
     def report(self, hs: ServedHand, state: HandState, res: Any, version: str, net: Any, alg: str, tracker: Any,
                latency_ms: float, batch: int) -> None:
         """A step's stats on the bus and in the monitor, after the command went out."""
         mon, st = self.mon, hs.st
         # how well the model predicted the state that just came
-        errs = tracker.add(state.step, state.s, state.i, state.u_applied, net) if tracker is not None else None
+        plan_in = getattr(hs.st.ctrl, "plan", None)  # a motion-aware controller's plan at this step
+        plan_w = plan_in.window(self.cfg.model.horizon_T) if hasattr(plan_in, "window") else None
+        errs = tracker.add(state.step, state.s, state.i, state.u_applied, net, plan_w) if tracker is not None else None
         hs.bus.publish("optimizer/stats", OptimizerStats(
             step=state.step, latency_ms=latency_ms, opt_ms=res.elapsed_ms, l_opt=res.l_opt, algorithm=alg,
             skipped=st.skipped, model_version=version, batch_hands=batch,
             pred_error_1=None if errs is None else errs[0], pred_error_T=None if errs is None else errs[1],
+            plan_fallback=None if "plan_fallback" not in res.info else bool(res.info["plan_fallback"]),
         ))
         if not mon.enabled:
             return

@@ -43,7 +43,7 @@ class SimParams:
     noise_tension_n: float = 0.3
     noise_loadcell_n: float = 0.15
     record_load: bool = False  # record the tool's load on the hand and the summed tension within each period (ground truth)
-    load_every: int = 5  # ... every this many physics steps (10 ms at dt 2 ms; reading the contacts costs ~50 us)
+    load_every: int = 5  # ... every this many physics steps (12.5 ms at the hand's 2.5 ms step; reading the contacts costs ~50 us)
     bout_jitter: float = 0.2  # relative jitter of each bout's work and rest time (the tool gives their means)
     release_force_n: float = 0.3  # all load cells below this ...
     release_hold_s: float = 0.5  # ... for this long, or

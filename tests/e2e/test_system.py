@@ -141,3 +141,34 @@ def test_online_adaptation_in_lockstep_is_deterministic_and_swaps_at_fixed_steps
     # fine-tunes are due at controller steps 30, 45, ...: after the 5-step pre-roll, at trial rows 25, 40, ...
     assert set(changes(seen(a))) <= {25, 40, 55, 70}
     assert seen(a)[0] == version and all(v.startswith(version) for v in seen(a))
+
+
+def test_the_arms_plan_reaches_the_recordings_and_the_optimizer_and_anticipatory_trials_are_deterministic(system):
+    """arm/plan from the simulated task: recorded with every row of a search during the task (in
+    bouts: motion and rest), a motion-aware model trained on it, and the anticipatory stabilizer
+    over that model given the plan at every step (no fallback) - deterministic in lockstep."""
+    from grasp_stabilizer.services.sim_hand.sim import HandSim
+    from grasp_stabilizer.shared.msgs import ModelQuery
+    from grasp_stabilizer.shared.predictive_model import read_artifact
+
+    _, client = system
+    tool = {"bout_work_s": 3.0, "bout_rest_s": 2.0}
+    during = client.collect_during_task(1, 80, seed=13, task="hammer", tool=tool)
+    (ep,) = episodes_from_parquet(client.bus.query("dataset/get", DatasetQuery(dataset_id=during[0])).parquet)
+    assert ep.meta["plan_features"] == list(HandSim.PLAN_FEATURES) and ep.plan.shape == (len(ep), 2)
+    assert (ep.plan[:, 0] > 0).any() and (ep.plan[:, 0] == 0).any()  # work and rest
+    static = client.collect(60, seed=14, dataset_id="e2e-plan-static")
+    version = client.train(during + [static], epochs=5, seed=0, plan_features=list(HandSim.PLAN_FEATURES))
+    header, _ = read_artifact(client.bus.query("model/get", ModelQuery(version=version)).artifact)
+    assert header.plan_dim == 2 and header.plan_features == HandSim.PLAN_FEATURES
+    runs = []
+    for _ in range(2):
+        client.configure_optimizer(algorithm="anticipatory", model_version=version, seed=4)
+        runs.append(client.trial(40, "optimizer", seed=6, tool=tool, pre_roll_steps=5))
+    a, b = runs
+    assert a.command_steps_ok and a.model_versions == {version}
+    assert a.plan_steps >= 40 and a.plan_fallbacks == 0, (a.plan_steps, a.plan_fallbacks)
+    assert a.commands == b.commands and np.array_equal(a.l_eval, b.l_eval)
+    lim = client.cfg.limits
+    assert a.u.min() >= lim.u_min - 1e-9 and a.u.max() <= lim.u_max + 1e-9
+    assert len(a.load_n) == 39 * 80 // 5 and a.load_dt_s == pytest.approx(5 * 0.0025)  # every 5th physics step of 2.5 ms
