@@ -518,8 +518,15 @@ def experiment_cmd(
         doc = doc or Path("docs/results.md")
     json_path = json_path or Path(f"runs/experiment-{name}{'-' + target if target else ''}{'-quick' if quick else ''}.json")
     command = "grasp-stabilizer experiment " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "experiment" else [name])
-    out = run_experiment(plan, cfg, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command)
     json_path.parent.mkdir(parents=True, exist_ok=True)
+    partial = json_path.with_name(json_path.stem + ".partial.json")
+
+    def checkpoint(res: dict[str, Any]) -> None:
+        partial.write_text(json.dumps(res, indent=1) + "\n")
+
+    out = run_experiment(plan, cfg, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command,
+                         checkpoint=checkpoint)
+    partial.unlink(missing_ok=True)
     json_path.write_text(json.dumps(out, indent=1) + "\n")
     console.print(f"wrote {json_path} ({out['wall_s']:.0f} s)")
     files = write_plots(out, plots) if plots else []

@@ -71,7 +71,7 @@ def task_seconds(task: str) -> float:
 
 EXPERIMENTS: tuple[str, ...] = experiments_all()
 #: Tools the stabilizer was not tuned for, run by ``experiment all`` on the hammer task.
-VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
+VARIANTS: dict[str, tuple[str, dict[str, float]]] = {  # name -> (task, tool overrides)
     "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
     "hammer-slick": ("hammer", {"grip_friction": 0.5}),  # a smoother handle (0.7 by default)
     # tool use in bouts, and an irregular rhythm (no controller can win by learning one)
@@ -80,6 +80,15 @@ VARIANTS: dict[str, tuple[str, dict[str, float]]] = {
     "broom-bouts": ("broom", {"bout_work_s": 10.0, "bout_rest_s": 10.0}),
     "broom-irregular": ("broom", {"tempo_jitter": 0.2, "amplitude_jitter": 0.2}),
 }
+#: What the variants of `all` are there to show, beside the firm curve (the paper's tools run every condition):
+#: the stabilizers and the baselines a user would try first; in bouts also the anticipatory stabilizer's ablations.
+VARIANT_CONDITIONS = ("none", "reactive", "scheduled", "adaptive", "anticipatory")
+BOUT_CONDITIONS = VARIANT_CONDITIONS + ("anticipatory-noplan", "anticipatory-noreflex", "anticipatory-noeffort")
+#: The firm curve `all` measures at first (whole mm), refined below the lightest level that holds.
+COARSE_FRONTIER = frontier_conditions(tuple(float(k) for k in range(6)))
+
+#: The tool fields that describe the motion, not the tool: models are shared across them.
+MOTION_FIELDS = ("bout_work_s", "bout_rest_s", "tempo_jitter", "amplitude_jitter")
 LONG_RUN_S = 300.0  # the long hammer run of `experiment all`: does online adaptation keep improving the model?
 CACHE_FORMAT = 2  # bump when what a cached dataset or model means changes
 
@@ -96,6 +105,7 @@ class TaskRun:
     task: str
     tool: dict[str, float]
     seconds: float
+    conditions: tuple[str, ...] | None = None  # None: the plan's; a variant of `all` runs the ones it is there for
 
 
 @dataclass(frozen=True)
@@ -114,6 +124,7 @@ class Plan:
     training_seeds: int = 3
     quick: bool = False
     pre_roll_s: float = 3.0  # control runs this long from the grasp before the task motion starts
+    refine_frontier: bool = False  # the firm curve at whole mm, refined by the half level below T_min's (all)
     long_s: float = 0.0  # > 0: a long stabilized hammer run, adaptive with and without its online fine-tunes (all: 300 s)
 
     def describe(self) -> str:
@@ -159,7 +170,10 @@ def make_plan(
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
     known = conditions_all()
     # `all` runs the firm curve on every tool beside the conditions, so each gets its tension_ratio
-    conds = tuple(conditions) if conditions else (known + frontier_conditions() if experiment == "all" else known)
+    # `all` runs the firm curve on every tool beside the conditions (firm:4 stands for the 4 mm `firm`),
+    # so each gets its tension_ratio
+    conds = tuple(conditions) if conditions else (
+        tuple(c for c in known if c != "firm") + COARSE_FRONTIER if experiment == "all" else known)
     unknown = []
     for c in conds:
         try:
@@ -195,7 +209,11 @@ def make_plan(
         runs.append(TaskRun(task, task, dict(overrides), float(seconds or task_seconds(task))))
     if experiment == "all":
         for name, (task, over) in VARIANTS.items():
-            runs.append(TaskRun(name, task, dict(over), float(seconds or task_seconds(task))))
+            mine = BOUT_CONDITIONS if "bout_work_s" in over else VARIANT_CONDITIONS
+            if name in ("hammer-heavy", "hammer-slick"):
+                mine = mine + ("stabilizer",)
+            mine = tuple(c for c in conds if c in mine or c.startswith("firm:"))
+            runs.append(TaskRun(name, task, dict(over), float(seconds or task_seconds(task)), mine))
     for r in runs:
         try:
             tool_params(r.task, **r.tool)  # type: ignore[arg-type]
@@ -205,6 +223,7 @@ def make_plan(
         experiment=experiment, runs=tuple(runs), training=experiment in ("training", "all"), trials=trials, seed=seed,
         conditions=conds, search_episodes=2 if quick else 5, episode_steps=120 if quick else 180, epochs=epochs,
         training_seeds=training_seeds, quick=quick, pre_roll_s=float(pre_roll_s),
+        refine_frontier=experiment == "all" and not conditions,
         long_s=float(long_s) if long_s is not None else (LONG_RUN_S if experiment == "all" and not quick and {"adaptive", "adaptive-frozen"} <= set(conds) else 0.0),
     )
 
@@ -360,7 +379,13 @@ class Harness:
             self.client.wait_up(timeout_s=60.0)
 
     def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:
-        """Search data and a trained model for ``run``'s tool (from the cache when it has them)."""
+        """Search data and a trained model for ``run``'s tool (from the cache when it has them).
+        Models are per tool, not per motion schedule: a tool's motion fields (bouts, jitter) are
+        left out of the search and the cache key, so the tool used in bouts or at an irregular
+        tempo runs over the very models of the tool (a user trains once per tool)."""
+        if any(k in MOTION_FIELDS for k in run.tool):
+            run = TaskRun(run.task, run.task if not {k for k in run.tool if k not in MOTION_FIELDS} else run.name,
+                          {k: v for k, v in run.tool.items() if k not in MOTION_FIELDS}, run.seconds)
         from grasp_stabilizer.shared.msgs import ModelQuery
 
         if mode == "plan-blind":  # the motion-aware model's very data, trained without the plan: the ablation
@@ -419,7 +444,7 @@ class Harness:
         self.cache.put(k, entry)
         self.made.add(k)
         searched = (f"variable search {plan.search_episodes} x {plan.episode_steps} steps + {len(ids) - plan.search_episodes} "
-                    f"episodes during the task motion" if mode == "task" else f"{mode} search {plan.search_episodes} x {plan.episode_steps} steps")
+                    f"episodes during the task motion" + (" (in bouts, the arm's plan recorded)" if mode == "plan" else "") if mode in ("task", "plan") else f"{mode} search {plan.search_episodes} x {plan.episode_steps} steps")
         self.log(f"{run.name}: {searched} in {t_search:.1f} s, "
                  f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})")
         return entry
@@ -461,17 +486,44 @@ class Harness:
         t0 = time.perf_counter()
         tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
         models: dict[str, Any] = {}
-        for mode in sorted({controllers.condition(c)[1] for c in plan.conditions} - {None}):  # type: ignore[type-var]
+        for mode in sorted({controllers.condition(c)[1] for c in (run.conditions or plan.conditions)} - {None}):  # type: ignore[type-var]
             try:
                 models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
             except Exception as err:  # noqa: BLE001 - the trials that need it report it
                 self.log(f"[red]{run.name}: {mode} model failed: {err}[/red]")
                 models[mode] = err
-        conditions: dict[str, list[dict[str, Any]]] = {c: [] for c in plan.conditions}
-        series: dict[str, list[dict[str, Any]]] = {c: [] for c in plan.conditions}
+        conditions: dict[str, list[dict[str, Any]]] = {}
+        series: dict[str, list[dict[str, Any]]] = {}
+        self.run_trials(plan, run, run.conditions or plan.conditions, models, conditions, series)
+        rule = sim_tasks.get(run.task).holding
+        if plan.refine_frontier:
+            # the firm curve at 1 mm, then the half level below the lightest that holds: T_min to
+            # 0.5 mm for 7 levels' trials instead of 11 (the curve falls with the level)
+            tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"]
+            extra = f"firm:{tl - 0.5:g}" if tl is not None and tl >= 0.5 and f"firm:{tl - 0.5:g}" not in conditions else None
+            if extra:
+                self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
+                self.run_trials(plan, run, (extra,), models, conditions, series)
+        models_out = {m: ({"error": str(e)} if isinstance(e, Exception) else
+                          {k: e[k] for k in ("model_version", "datasets", "search_s", "train_s")} | {"final_test_loss": e["test_loss"][-1] if e["test_loss"] else None})
+                      for m, e in models.items()}
+        summary = summarize(conditions, run.seconds, rule)
+        return {
+            "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
+            "tool": tp.resolved(), "tool_overrides": run.tool, "conditions": conditions,
+            "summary": summary, "frontier": frontier_of(summary, rule), "holding_rule": rule.describe(), "models": models_out, "series": series,
+            "wall_s": time.perf_counter() - t0,
+        }
+
+    def run_trials(self, plan: Plan, run: TaskRun, conds: tuple[str, ...], models: dict[str, Any],
+                   conditions: dict[str, list[dict[str, Any]]], series: dict[str, list[dict[str, Any]]]) -> None:
+        """Every trial of ``conds`` on one tool, trial-major (each trial seed runs every condition)."""
+        for c in conds:
+            conditions.setdefault(c, [])
+            series.setdefault(c, [])
         for j in range(plan.trials):
             trial_seed = 10_000 + plan.seed * 100 + j
-            for cond in plan.conditions:
+            for cond in conds:
                 if self.before_trial:
                     self.before_trial(self, run.name, cond, j)
                 t1 = time.perf_counter()
@@ -484,18 +536,8 @@ class Harness:
                     last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
                     rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
                     self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
-                             f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm{rel}  "
-                             f"({time.perf_counter() - t1:.1f} s)")
-        models_out = {m: ({"error": str(e)} if isinstance(e, Exception) else
-                          {k: e[k] for k in ("model_version", "datasets", "search_s", "train_s")} | {"final_test_loss": e["test_loss"][-1] if e["test_loss"] else None})
-                      for m, e in models.items()}
-        return {
-            "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
-            "tool": tp.resolved(), "tool_overrides": run.tool, "conditions": conditions,
-            "summary": (summary := summarize(conditions, run.seconds, sim_tasks.get(run.task).holding)),
-            "frontier": frontier_of(summary, sim_tasks.get(run.task).holding), "models": models_out, "series": series,
-            "wall_s": time.perf_counter() - t0,
-        }
+                             f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm  turn {row['tool_rot_deg']:5.1f} deg  "
+                             f"tension {row['mean_tension_n']:5.0f} N{rel}  ({time.perf_counter() - t1:.1f} s)")
 
     def run_long(self, plan: Plan) -> dict[str, Any]:
         """A ``plan.long_s`` stabilized hammer run, ``adaptive`` and ``adaptive-frozen`` from the same
@@ -598,6 +640,7 @@ def run_experiment(
     record: str | Path | None = None,
     before_trial: Callable[[Harness, str, str, int], None] | None = None,
     command: str = "",
+    checkpoint: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Start the services (lockstep), run ``plan``, stop them; the results object."""
     from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
@@ -620,6 +663,8 @@ def run_experiment(
             log(f"services up in {time.perf_counter() - t0:.1f} s")
             for run in plan.runs:
                 results["experiments"][run.name] = h.run_task(plan, run)
+                if checkpoint:  # what is done so far, in case the run is cut short
+                    checkpoint({**results, "wall_s": time.perf_counter() - t0, "partial": True})
             if plan.training:
                 results["training"] = h.run_training(plan)
             if plan.long_s:

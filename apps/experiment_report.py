@@ -174,7 +174,8 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, f
     markers = dict(zip(results["experiments"], "os^Dvp<>"))
     for name, cond, le, sl in pairs:
         ax.scatter(sl, le, s=18, color=controllers.colour(cond), marker=markers.get(name, "o"), alpha=0.8)
-    for cond in sorted({c for _, c, _, _ in pairs}, key=list(controllers.conditions()).index):
+    order = list(controllers.conditions())
+    for cond in sorted({c for _, c, _, _ in pairs}, key=lambda c: (order.index(c.partition(":")[0]) if c.partition(":")[0] in order else len(order), c)):
         ax.scatter([], [], color=controllers.colour(cond), label=cond, s=18)
     for name, m in markers.items():
         ax.scatter([], [], color="k", marker=m, label=name, s=18)
@@ -207,6 +208,8 @@ def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
             files.append(plot_success(res, f"{name}: how long the broom was kept", out / f"success_{name}.png"))
         if effort_pairs(res):
             files.append(plot_effort(res, f"{name}: slide against grip effort, every trial (+: the mean)", out / f"effort_{name}.png"))
+        if (res.get("frontier") or {}).get("points"):
+            files.append(plot_frontier(res, f"{name}: holding against effort", out / f"frontier_{name}.png"))
     lr = results.get("long_run")
     if lr and any(not r.get("error") for r in lr.get("conditions", {}).values()):
         files.append(plot_long_run(lr, out / "long_run_hammer.png"))
@@ -215,6 +218,106 @@ def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
     if results["experiments"]:
         files.append(plot_scatter(results, out / "l_eval_vs_slide.png")[0])
     return files
+
+
+def plot_frontier(res: dict[str, Any], title: str, path: Path) -> Path:
+    """Slide and turn against the mean tension: the firm curve a line, every other condition a
+    point; down and left is better, and a point below the curve holds better for the same effort."""
+    plt = _plt()
+    fr = res.get("frontier") or {}
+    pts = [p for p in fr.get("points", []) if p["mean_tension_n"] is not None]
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0))
+    for ax, key, sm_key, label in ((axes[0], "tool_slide_mm", "tool_slide_abs_mm", "mean |slide|, mm"),
+                                   (axes[1], "tool_rot_deg", "tool_rot_deg", "mean turn, deg")):
+        if pts:
+            ax.plot([p["mean_tension_n"] for p in pts], [p[key] for p in pts], "-o", color=controllers.colour("firm"), ms=3, label="firm curve")
+            for p in pts:
+                ax.annotate(f"{p['level_mm']:g}", (p["mean_tension_n"], p[key]), fontsize=6, xytext=(2, 2), textcoords="offset points")
+        for cond, s in res["summary"].items():
+            if cond.startswith("firm:") or s.get("mean_tension_n") is None or s.get(sm_key) is None:
+                continue
+            ax.scatter([s["mean_tension_n"]["mean"]], [s[sm_key]["mean"]], s=40, color=controllers.colour(cond), label=cond,
+                       marker="o" if s["holds"] else "x")
+        if fr.get("t_min_n"):
+            ax.axvline(fr["t_min_n"], color="k", lw=0.6, ls=":", label="T_min")
+        ax.set_xlabel("effort: mean summed tension, pre-roll included, N")
+        ax.set_ylabel(label)
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=6, ncol=2)
+    fig.suptitle(title + " (o holds, x does not; numbers: squeeze mm)", fontsize=9)
+    _save(fig, path)
+    return path
+
+
+# --- holding and effort: the measures in the field's terms -------------------------------------------
+def holding_table(res: dict[str, Any]) -> list[str]:
+    """Per condition: kept, dropped, |slide|, turn (over the kept trials), effort (mean, RMS), the
+    tension_ratio against T_min, the tension-load coupling, and whether it holds. Only figures of
+    conditions that hold are bolded: the least slide, turn and effort among them."""
+    summ, fr = res["summary"], res.get("frontier") or {}
+    ratio = fr.get("tension_ratio", {})
+    head = ["condition", "holds", "kept / dropped", "|slide| mm", "turn deg", "mean tension N", "RMS tension N", "tension_ratio", "load lag s / corr"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    holders = [c for c, s in summ.items() if s["holds"]]
+    best = {k: _best({c: (summ[c][k]["mean"] if summ[c].get(k) else None) for c in holders}) if len(holders) > 1 else set(holders)
+            for k in ("tool_slide_abs_mm", "tool_rot_deg", "mean_tension_n")}
+    for cond, s in summ.items():
+        def fig(k: str, f: str) -> str:
+            v = _ms(s.get(k), f)
+            return f"**{v}**" if cond in best.get(k, set()) else v
+        r = ratio.get(cond)
+        lag = s.get("load_lag_s")
+        corr = s.get("load_corr")
+        cells = [f"`{cond}`", "yes" if s["holds"] else "no", f"{s['held_full']} / {s['dropped']}",
+                 fig("tool_slide_abs_mm", ".2f"), fig("tool_rot_deg", ".1f"), fig("mean_tension_n", ".0f"), _ms(s.get("rms_tension_n"), ".0f"),
+                 "-" if r is None else f"{r:.2f}",
+                 "-" if lag is None else f"{lag['mean']:+.3f} / {corr['mean']:.2f}" if corr else f"{lag['mean']:+.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
+    """The anticipatory stabilizer's goals (docs/anticipation.md) on every tool and variant."""
+    out: list[tuple[str, bool | None, str]] = []
+    for name, res in results["experiments"].items():
+        sm, fr = res["summary"], res.get("frontier") or {}
+        a = sm.get("anticipatory")
+        if a is None or not fr.get("points"):
+            continue
+        rule_kept_only = res["task"]["name"] == "broom"
+        m = lambda s, k: None if s is None or s.get(k) is None else s[k]["mean"]  # noqa: E731
+        tn, tl = fr.get("t_min_n"), fr.get("t_min_level_mm")
+        ratio = fr["tension_ratio"].get("anticipatory")
+        bouts = bool(res["tool_overrides"].get("bout_work_s"))
+        kept = a["held_full"] == a["trials"]
+        if tn is not None:
+            t = sm[f"firm:{tl:g}"]
+            sl_ok = rule_kept_only or (m(a, "tool_slide_abs_mm") is not None and m(a, "tool_slide_abs_mm") <= m(t, "tool_slide_abs_mm") + 0.5)
+            tu_ok = rule_kept_only or (m(a, "tool_rot_deg") is not None and m(a, "tool_rot_deg") <= m(t, "tool_rot_deg") + 5.0)
+            cap = 0.85 if bouts else 1.0
+            figs = (f"ratio {ratio:.2f} (goal <= {cap:g}); |slide| {m(a, 'tool_slide_abs_mm'):.2f} vs {m(t, 'tool_slide_abs_mm'):.2f} mm, "
+                    f"turn {m(a, 'tool_rot_deg'):.1f} vs {m(t, 'tool_rot_deg'):.1f} deg at T_min ({tl:g} mm, {tn:.0f} N); kept {a['held_full']}/{a['trials']}"
+                    if m(a, "tool_slide_abs_mm") is not None else f"ratio {ratio}; kept {a['held_full']}/{a['trials']}")
+            out.append((f"{name}: holds as well as the T_min squeeze at tension_ratio <= {cap:g}",
+                        bool(kept and sl_ok and tu_ok and ratio is not None and ratio <= cap), figs))
+            sch = sm.get("scheduled")
+            if bouts and sch is not None and sch["holds"] and a["holds"]:
+                out.append((f"{name}: no more tension than scheduled (both hold)", m(a, "mean_tension_n") <= m(sch, "mean_tension_n"),
+                            f"{m(a, 'mean_tension_n'):.0f} N vs {m(sch, 'mean_tension_n'):.0f} N"))
+        else:
+            pts = fr["points"]
+            sl, tu = m(a, "tool_slide_abs_mm"), m(a, "tool_rot_deg")
+            ok = sl is not None and tu is not None and all(sl < p["tool_slide_mm"] and tu < p["tool_rot_deg"] for p in pts if p["tool_slide_mm"] is not None)
+            out.append((f"{name}: no squeeze holds; slide and turn below every level of the firm curve", bool(ok and kept),
+                        f"|slide| {sl if sl is None else round(sl, 2)} mm, turn {tu if tu is None else round(tu, 1)} deg; the curve's least: "
+                        f"{min(p['tool_slide_mm'] for p in pts):.2f} mm, {min(p['tool_rot_deg'] for p in pts):.1f} deg"))
+        if rule_kept_only:
+            out.append((f"{name}: anticipatory keeps the broom every trial", kept, f"{a['held_full']}/{a['trials']}"))
+        if res["task"]["name"] == "hammer" and a.get("load_lag_s"):
+            lag = a["load_lag_s"]["mean"]
+            out.append((f"{name}: the tension leads or meets the load (lag <= 0)", lag <= 0.0, f"lag {lag:+.3f} s (corr {a['load_corr']['mean']:.2f})"))
+    return out
 
 
 # --- the page ----------------------------------------------------------------------------------------
@@ -495,6 +598,29 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
          f"- {plan['trials']} trial(s) per condition, seed {plan['seed']}; search {plan['search_episodes']} x {plan['episode_steps']} "
          f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand."
          + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else ""), ""]
+    ex = results["experiments"]
+    if any((r.get("frontier") or {}).get("points") for r in ex.values()):
+        L += ["## Holding and effort: the firm curve", "",
+              "Holding is the tool's slide and turn in the palm and whether it was kept (simulation ground truth); a dropped trial "
+              "is counted apart and its pose is not averaged with the held ones. Effort is the summed muscle tension over all the "
+              "time a controller is in charge, the pre-roll included (mean, and RMS for motor heating). The firm curve is a constant "
+              "squeeze of every muscle (`firm:K`, K mm); **T_min** is the mean tension of the lightest squeeze that holds, and "
+              "`tension_ratio` = mean tension / T_min. The load lag is where the summed tension's correlation with the tool's load on "
+              "the hand peaks within +-0.5 s (negative: the tension leads). Only holding figures are bolded.", ""]
+        L += ["| tool | holding rule | T_min | T_min level |", "|---|---|---|---|"]
+        for name, res in ex.items():
+            fr = res.get("frontier") or {}
+            if fr.get("points"):
+                tn, tl = fr["t_min_n"], fr["t_min_level_mm"]
+                L.append(f"| {name} | {fr['rule']} | {'none holds' if tn is None else f'{tn:.0f} N'} | {'-' if tl is None else f'{tl:g} mm'} |")
+        L.append("")
+        ag = anticipation_goals(results)
+        if ag:
+            L += ["### The anticipatory stabilizer's goals, checked", "", "| goal | reached | figures |", "|---|---|---|"]
+            L += [f"| {g} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |" for g, ok, figs in ag] + [""]
+        for name, res in ex.items():
+            if (res.get("frontier") or {}).get("points"):
+                L += [f"### {name}: holding and effort", ""] + holding_table(res) + [""] + img(f"frontier_{name}.png", f"{name} holding against effort")
     if results["experiments"]:
         L += ["## At a glance", "", "Mean over the trials; L_eval at phase over the last 30 s; the best figure of each column in bold.", ""]
         L += summary_table(results) + [""]
@@ -511,9 +637,13 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
     models_of = {"variable": "a model trained on Variable Search data", "constant": "a model trained on Constant Search data",
                  "task": "a model trained on Variable Search data mixed with search during the task motion"}
     L += ["## Conditions", ""]
+    models_of.update(plan="a motion-aware model (the arm's plan as input) trained on Variable Search data mixed with search during the task motion in bouts",
+                     **{"plan-blind": "the motion-aware model's data, trained without the plan"})
     for cond, (alg, mode) in controllers.conditions().items():
-        if any(cond in r["conditions"] for r in results["experiments"].values()):
-            L.append(f"- `{cond}`: {controllers.get(alg).summary}" + (f"; over {models_of.get(mode, mode)}." if mode else "."))
+        ran = sorted({c for r in results["experiments"].values() for c in r["conditions"] if c == cond or c.startswith(cond + ":")})
+        if ran:
+            L.append(f"- `{cond}`" + (f" (as {', '.join(f'`{c}`' for c in ran if c != cond)})" if ran != [cond] else "")
+                     + f": {controllers.get(alg).summary}" + (f"; over {models_of.get(mode, mode)}." if mode else "."))
     L += ["", f"Control runs from the grasp {plan.get('pre_roll_s', 0):g} s before the task motion starts (the pre-roll); the figures are "
           "of the trial from the motion's start. L_eval is the 2 s moving average; L_eval at phase is L_eval at one fixed phase of "
           "the motion cycle (the top of each hammer stroke, each broom and vacuum reversal), averaged over the cycles of the last "

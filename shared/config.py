@@ -184,6 +184,11 @@ class AnticipationConfig(_Section):
     tension and a reflex on the load cells for what the model did not predict."""
 
     c_min: float = Field(0.0, ge=0, description="C_min of its L_opt (the paper's 0.1 taxes every squeeze; the effort term below prices tension instead).")
+    margin: float = Field(0.2, ge=0, le=2, description="Grip margin while the arm works: the search aims the load cells this fraction above their s_keep values "
+                          "whenever the plan has motion within the horizon (scaled by its amplitude against the largest planned so far), and at s_keep at rest; "
+                          "a model without the plan cannot tell rest, so it keeps the margin throughout.")
+    rest_relax: float = Field(0.3, ge=0, lt=1, description="Relax at rest: the search aims the load cells this fraction below their s_keep values when the "
+                              "plan has no motion within the horizon (scaled by 1 - the work level); a model without the plan never relaxes.")
     effort_n: float = Field(20.0, ge=0, le=200, description="Effort term: the search aims every muscle's predicted tension this far below its s_keep value, N; tension above that aim costs as L_grasp does (0: no effort term).")
     reflex_gain: float = Field(0.04, ge=0, le=1, description="Reflex: extra squeeze, u (mm/10) per N/10 of summed load-cell force the model over-predicted the step before (0: no reflex).")
     reflex_decay: float = Field(0.6, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")

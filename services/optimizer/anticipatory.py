@@ -103,6 +103,7 @@ class AnticipatoryStabilizer(GraspStabilizer):
         self.reflex = 0.0  # the extra common squeeze now, model units (>= 0 tightens)
         self._c_pred: float | None = None  # the summed load cells the model predicted for this step
         self._s: NDArray[np.float64] | None = None
+        self._amp_ref = 0.0  # the largest stroke amplitude planned so far this trial
         self._ctx: NDArray[np.float64] | None = None
 
     def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
@@ -113,6 +114,7 @@ class AnticipatoryStabilizer(GraspStabilizer):
         super().reset(u_prev)
         self.plan.reset()
         self.reflex, self._c_pred, self._ctx = 0.0, None, None
+        self._amp_ref = 0.0
 
     def set_plan(self, rows: Any | None, features: Any = None) -> None:
         """The arm's plan for this step (rows from this step on), or None: none came in time."""
@@ -131,7 +133,20 @@ class AnticipatoryStabilizer(GraspStabilizer):
             shortfall = max(0.0, self._c_pred - float(np.sum(s[self.n_m:])))
             self.reflex = min(self._reflex_max, self.ac.reflex_decay * self.reflex + self.ac.reflex_gain * shortfall)
         target = np.asarray(s_keep, dtype=np.float64) - self._effort
+        if self.ac.margin > 0 or self.ac.rest_relax > 0:
+            w = self.work_level()
+            target[self.n_m:] *= 1.0 + self.ac.margin * w - self.ac.rest_relax * (1.0 - w)
         return super().prepare(s, ctx, target, u_sent=u_sent, noise=noise)
+
+    def work_level(self) -> float:
+        """How much work the plan announces within the horizon, 0..1: its largest planned stroke
+        amplitude against the largest planned so far this trial (1 without a plan model: it
+        cannot know a pause)."""
+        if not self.net.header.plan_dim:
+            return 1.0
+        amp = float(np.max(self.plan.window(self.T)[:, 0]))
+        self._amp_ref = max(self._amp_ref, amp)
+        return amp / self._amp_ref if self._amp_ref > 0 else 0.0
 
     def finish(self, job: StepJob) -> StepResult:
         res = super().finish(job)

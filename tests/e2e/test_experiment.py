@@ -14,10 +14,10 @@ import threading
 
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.apps.experiment import CONDITIONS, VARIANTS, make_plan, run_experiment
+from grasp_stabilizer.apps.experiment import VARIANTS, make_plan, run_experiment
 
-FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_mm", "tool_rot_deg", "released_at_s",
-          "l_eval_phase", "mean_tension_n", "peak_tension_n", "pred_error", "pred_error_T",
+FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_mm", "tool_slide_abs_mm", "tool_rot_deg", "released_at_s",
+          "l_eval_phase", "mean_tension_n", "rms_tension_n", "peak_tension_n", "load_lag_s", "load_corr", "pred_error", "pred_error_T",
           "smoothness", "opt_median_ms", "opt_p99_ms", "error"}
 
 
@@ -31,18 +31,26 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert set(res["experiments"]) == {"hammer", "vacuum", "broom", *VARIANTS}
-    for name, ex in res["experiments"].items():
-        assert set(ex["conditions"]) == set(CONDITIONS)
+    plan = make_plan("all", quick=True)
+    for run in plan.runs:
+        ex = res["experiments"][run.name]
+        name = run.name
+        # the run's conditions, and at most the firm curve's refinement below its T_min
+        assert set(run.conditions or plan.conditions) <= set(ex["conditions"]), name
+        assert len(set(ex["conditions"]) - set(run.conditions or plan.conditions)) <= 1, name
+        assert ex["frontier"]["points"] and "tension_ratio" in ex["frontier"], name
         assert {"mass_kg", "handle_radius_m", "handle_length_m", "friction", "speed"} <= set(ex["tool"])
         for cond, rows in ex["conditions"].items():
             assert len(rows) == 1 and set(rows[0]) == FIELDS, (name, cond)
             assert rows[0]["error"] is None, (name, cond, rows[0]["error"])
             assert rows[0]["l_eval_ma_0s"] is not None and rows[0]["l_eval_ma_60s"] is None  # 3 s trials
             # the optimiser's time only for a controller that computes (not feedforward, not firm)
-            assert (rows[0]["opt_median_ms"] is None) == (not controllers.get(controllers.conditions()[cond][0]).timed)
+            alg, mode, _ = controllers.condition(cond)
+            assert (rows[0]["opt_median_ms"] is None) == (not controllers.get(alg).timed)
             assert rows[0]["mean_tension_n"] > 0 and rows[0]["peak_tension_n"] >= rows[0]["mean_tension_n"]
-            # the model's error is measured wherever a model is loaded, whichever controller commands
-            assert rows[0]["pred_error"] is not None and rows[0]["pred_error_T"] >= 0
+            assert rows[0]["rms_tension_n"] >= rows[0]["mean_tension_n"] and rows[0]["load_lag_s"] is not None
+            # the model's error is scored for a condition that runs over a model, never for one without
+            assert (rows[0]["pred_error"] is not None) == (mode is not None), (name, cond)
     assert res["experiments"]["hammer-heavy"]["tool"]["mass_kg"] == 0.5
     assert res["training"]["curves"]["variable"][0]["test_loss"] and res["training"]["curves"]["constant"][0]["test_loss"]
     pngs = {p.name for p in (tmp_path / "plots").iterdir()}
@@ -50,11 +58,14 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     page = (tmp_path / "results.md").read_text()
     assert "## hammer-slick" in page and "](plots/training.png)" in page
     err = " ".join(r.stderr.split())  # rich wraps long lines
-    # a fresh cache: Variable, Constant and task data and models made once per tool (5 tools; the
-    # task model's data is the Variable search plus episodes during the motion); the training
-    # curves' first seed is the hammer's own pair, reused within the run
-    assert err.count("search 2 x 120 steps") == 15 and err.count("episodes during the task motion") == 5
-    assert err.count("from the cache") == 2
+    # a fresh cache: per tool of its own (5: the variants in bouts or at an irregular tempo share their
+    # tool's models) Variable, Constant, task and plan data and models for the paper's tools, Variable,
+    # task and plan for the changed hammers (what their conditions need): 3 x 4 + 2 x 3 = 18 searches,
+    # the task and plan models' with episodes during the motion (10); the plan-blind ablation trains
+    # on the plan model's data (3 + 2 bout variants' from the cache); the training curves' first
+    # seed is the hammer's own pair, reused within the run
+    assert err.count("search 2 x 120 steps") == 18 and err.count("episodes during the task motion") == 10
+    assert err.count("without the plan") == 3 and err.count("from the cache") == 15
 
     # again: the models come from the cache, nothing is searched or trained twice
     r2 = subprocess.run(

@@ -173,7 +173,10 @@ def test_the_frontier_plan_sweeps_0_to_5_mm_and_names_its_task():
         make_plan("hammer", task="broom")
     with pytest.raises(ExperimentError, match="not a number"):
         make_plan("hammer", conditions="firm:abc")
-    assert "firm:3.5" in make_plan("all").conditions
+    p = make_plan("all")
+    assert "firm:3" in p.conditions and "firm" not in p.conditions and p.refine_frontier
+    bouts = next(r for r in p.runs if r.name == "hammer-bouts")
+    assert "anticipatory-noplan" in bouts.conditions and "mppi" not in bouts.conditions and "firm:0" in bouts.conditions
 
 
 # --- the controllers that use the plan ---------------------------------------------------------------

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.apps.experiment import (
+from grasp_stabilizer.apps.experiment import (  # noqa: I001
+    COARSE_FRONTIER,
     CONDITIONS, ExperimentError, VARIANTS, cache_key, failed_row, make_plan, summarize, trial_row,
 )
 from grasp_stabilizer.apps import experiment_report as report
@@ -34,7 +35,8 @@ def test_bad_input_is_refused_with_a_clear_message(kwargs, match):
 def test_plans():
     p = make_plan("all")
     assert [r.name for r in p.runs] == ["hammer", "vacuum", "broom", *VARIANTS]
-    assert p.training and p.trials == 5 and p.conditions == CONDITIONS
+    # every condition but the 4 mm `firm` (firm:4 of the firm curve is the same), and the curve at whole mm
+    assert p.training and p.trials == 5 and p.conditions == tuple(c for c in CONDITIONS if c != "firm") + COARSE_FRONTIER
     assert {r.name: r.seconds for r in p.runs}["vacuum"] == 70.0  # the paper's vacuuming length
     assert all(len(r.tool) > 0 for r in p.runs[3:])  # the variants change the tool
     h = make_plan("hammer", trials=2, seconds=20, conditions="none, mppi", tool={"mass_kg": 0.5, "speed": None})
