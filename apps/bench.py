@@ -88,7 +88,9 @@ def eager_torch_step(model: Any, cfg: Config, s_t: Any, i_t: Any, s_keep: Any, u
 
 def _bench_states(cfg: Config, rng: np.random.Generator, n: int = 64) -> tuple[Any, list[tuple[Any, Any]]]:
     s_keep = rng.uniform(0.2, 1.5, cfg.hand.contact_dim)
-    return s_keep, [(s_keep + rng.normal(0, 0.1, cfg.hand.contact_dim), rng.normal(9.0, 0.3, cfg.hand.control_dim)) for _ in range(n)]
+    return s_keep, [
+        (s_keep + rng.normal(0, 0.1, cfg.hand.contact_dim), rng.normal(9.0, 0.3, cfg.hand.control_dim)) for _ in range(n)
+    ]
 
 
 def _kernel_of(cfg: Config, net: Any) -> str:
@@ -119,14 +121,20 @@ def time_ticks(cfg: Config, net: Any, hands: int, steps: int, warmup: int, seed:
     return times, float(np.mean(flops))
 
 
-def bench_optimizer(cfg: Config, steps: int = 2000, warmup: int = 100, seed: int = 0, eager_steps: int = 200,
-                    hands: int = 1, numpy_steps: int = 300) -> dict[str, Any]:
+def bench_optimizer(
+    cfg: Config,
+    steps: int = 2000,
+    warmup: int = 100,
+    seed: int = 0,
+    eager_steps: int = 200,
+    hands: int = 1,
+    numpy_steps: int = 300,
+) -> dict[str, Any]:
     """Time ``steps`` stabilizer ticks of ``hands`` hands on one thread, beside the same step in
     eager PyTorch and as numpy calls (``stabilizer.cpu_kernel=numpy``), in the same run; returns the
     figures written as JSON."""
-    from threadpoolctl import threadpool_limits
-
     import torch
+    from threadpoolctl import threadpool_limits
 
     from grasp_stabilizer.shared.config import with_overrides
     from grasp_stabilizer.shared.predictive_model import ModelHeader
@@ -196,15 +204,20 @@ SCALING_T = (5, 10, 20, 40)
 SCALING_WIDTH = (100, 200, 400)
 
 
-def bench_scaling(cfg: Config, seed: int = 0, target_s: float = 1.5, log: Any = print,
-                  hands: tuple[int, ...] = SCALING_HANDS, horizons: tuple[int, ...] = SCALING_T,
-                  widths: tuple[int, ...] = SCALING_WIDTH) -> dict[str, Any]:
+def bench_scaling(
+    cfg: Config,
+    seed: int = 0,
+    target_s: float = 1.5,
+    log: Any = print,
+    hands: tuple[int, ...] = SCALING_HANDS,
+    horizons: tuple[int, ...] = SCALING_T,
+    widths: tuple[int, ...] = SCALING_WIDTH,
+) -> dict[str, Any]:
     """The stabilizer step on one thread against the number of hands, the horizon T and the hidden
     width (one at a time from the paper's settings), each beside its FLOP limit (the step's FLOPs at
     the single-thread sgemm rate measured in the same run). ~``target_s`` of timing per point."""
-    from threadpoolctl import threadpool_limits
-
     import torch
+    from threadpoolctl import threadpool_limits
 
     from grasp_stabilizer.shared.config import with_overrides
     from grasp_stabilizer.shared.predictive_model import ModelHeader
@@ -215,8 +228,14 @@ def bench_scaling(cfg: Config, seed: int = 0, target_s: float = 1.5, log: Any = 
     nets: dict[tuple[int, int], Any] = {}
 
     def point(sweep: str, H: int, T: int, width: int, gflops: float) -> None:
-        c = with_overrides(cfg, {"model.horizon_T": T, "model.hidden": [width] * len(cfg.model.hidden),
-                                 "train.split_block_steps": max(cfg.train.split_block_steps, 2 * T)})
+        c = with_overrides(
+            cfg,
+            {
+                "model.horizon_T": T,
+                "model.hidden": [width] * len(cfg.model.hidden),
+                "train.split_block_steps": max(cfg.train.split_block_steps, 2 * T),
+            },
+        )
         if (T, width) not in nets:
             nets[(T, width)] = fold(_random_trained_like_model(c, seed), ModelHeader.from_config(c), c.stabilizer.dtype)
         probe, flops = time_ticks(c, nets[(T, width)], H, 5, 3, seed)
@@ -224,8 +243,18 @@ def bench_scaling(cfg: Config, seed: int = 0, target_s: float = 1.5, log: Any = 
         times, flops = time_ticks(c, nets[(T, width)], H, steps, 5, seed)
         per_hand = float(np.median(times)) / H
         limit = flops / (gflops * 1e9) * 1e3
-        row = {"sweep": sweep, "hands": H, "T": T, "width": width, "per_hand_ms": per_hand, "tick_ms": float(np.median(times)),
-               "flop_limit_ms": limit, "ratio_to_limit": per_hand / limit, "step_mflop": flops / 1e6, "ticks": steps}
+        row = {
+            "sweep": sweep,
+            "hands": H,
+            "T": T,
+            "width": width,
+            "per_hand_ms": per_hand,
+            "tick_ms": float(np.median(times)),
+            "flop_limit_ms": limit,
+            "ratio_to_limit": per_hand / limit,
+            "step_mflop": flops / 1e6,
+            "ticks": steps,
+        }
         rows.append(row)
         log(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
 
@@ -239,8 +268,17 @@ def bench_scaling(cfg: Config, seed: int = 0, target_s: float = 1.5, log: Any = 
         for w in widths:
             point("width", 1, T0, w, gflops)
     kernel = _kernel_of(cfg, nets[(T0, W0)])
-    return {"sgemm_gflops_1thread": gflops, "threads": 1, "device": f"CPU, {kernel}", "rows": rows,
-            "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(), "cores": os.cpu_count()}}
+    return {
+        "sgemm_gflops_1thread": gflops,
+        "threads": 1,
+        "device": f"CPU, {kernel}",
+        "rows": rows,
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+        },
+    }
 
 
 def plot_scaling(result: dict[str, Any], path: str | Path) -> Path:
@@ -252,14 +290,22 @@ def plot_scaling(result: dict[str, Any], path: str | Path) -> Path:
     from matplotlib.ticker import FormatStrFormatter
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
-    for ax, (sweep, key, label) in zip(axes, (("hands", "hands", "hands served by one optimizer"),
-                                              ("T", "T", "horizon T (control steps)"), ("width", "width", "hidden width"))):
+    for ax, (sweep, key, label) in zip(
+        axes,
+        (
+            ("hands", "hands", "hands served by one optimizer"),
+            ("T", "T", "horizon T (control steps)"),
+            ("width", "width", "hidden width"),
+        ),
+    ):
         rows = [r for r in result["rows"] if r["sweep"] == sweep]
         x = [r[key] for r in rows]
         ax.plot(x, [r["per_hand_ms"] for r in rows], "o-", color="tab:blue", label="measured, per hand")
         ax.plot(x, [r["flop_limit_ms"] for r in rows], "s--", color="tab:grey", label="FLOP limit (1-thread sgemm rate)")
         for r in rows:
-            ax.annotate(f"{r['ratio_to_limit']:.1f}x", (r[key], r["per_hand_ms"]), textcoords="offset points", xytext=(4, 6), fontsize=8)
+            ax.annotate(
+                f"{r['ratio_to_limit']:.1f}x", (r[key], r["per_hand_ms"]), textcoords="offset points", xytext=(4, 6), fontsize=8
+            )
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
         ax.set_xticks(x, [str(v) for v in x])
@@ -269,8 +315,11 @@ def plot_scaling(result: dict[str, Any], path: str | Path) -> Path:
         ax.set_ylabel("ms per hand per step")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"Stabilizer step on one CPU thread, {result.get('device', 'numpy')} (sgemm {result['sgemm_gflops_1thread']:.0f} GFLOP/s); "
-                 "one factor at a time, the others at the paper's (1 hand, T = 10, width 100)", fontsize=10)
+    fig.suptitle(
+        f"Stabilizer step on one CPU thread, {result.get('device', 'numpy')} (sgemm {result['sgemm_gflops_1thread']:.0f} GFLOP/s); "
+        "one factor at a time, the others at the paper's (1 hand, T = 10, width 100)",
+        fontsize=10,
+    )
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(p, dpi=110)
@@ -320,12 +369,22 @@ def _pinning(names: tuple[str, ...], hands: tuple[str, ...], pin: bool) -> dict[
     if not pin or n < 2 or shutil.which("taskset") is None:
         return {}
     sims, rest = str(n - 1), f"0-{n - 2}"
-    return {p: ["taskset", "-c", sims if svc == "sim_hand" else rest] for p, svc, _ in _processes(names, hands)} | {"router": ["taskset", "-c", rest]}
+    return {p: ["taskset", "-c", sims if svc == "sim_hand" else rest] for p, svc, _ in _processes(names, hands)} | {
+        "router": ["taskset", "-c", rest]
+    }
 
 
 @contextmanager
-def _bench_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_dir: Path, seed: int = 0,
-                  hands: tuple[str, ...] = (), topology: str = "peer", pin: bool = False) -> Iterator[Any]:
+def _bench_system(
+    cfg: Config,
+    data_dir: str | Path,
+    base: dict[str, Any],
+    log_dir: Path,
+    seed: int = 0,
+    hands: tuple[str, ...] = (),
+    topology: str = "peer",
+    pin: bool = False,
+) -> Iterator[Any]:
     """sim_hand, hand_io, optimizer and trainer as processes on loopback (``hands``: a sim_hand and
     a hand_io per hand, one optimizer for all), with a model like a trained one in ``data_dir``;
     yields the launch and a client per hand once every optimizer hand uses that model."""
@@ -337,11 +396,15 @@ def _bench_system(cfg: Config, data_dir: str | Path, base: dict[str, Any], log_d
     models = Path(data_dir) / "models"
     if not (models / "bench.safetensors").exists():
         models.mkdir(parents=True, exist_ok=True)
-        save_model(models / "bench.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="bench"))
+        save_model(
+            models / "bench.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version="bench")
+        )
     run_cfg = with_overrides(cfg, {"data_dir": str(data_dir), **base})
     names = ("sim_hand", "hand_io", "optimizer", "trainer")
     ids = hands or (run_cfg.bus.hand_id,)
-    with launch(run_cfg, services=names, topology=topology, log_dir=log_dir, hands=hands, prefix_of=_pinning(names, hands, pin)) as sysp:
+    with launch(
+        run_cfg, services=names, topology=topology, log_dir=log_dir, hands=hands, prefix_of=_pinning(names, hands, pin)
+    ) as sysp:
         clients = hand_clients(sysp, ids, names)
         try:
             for c in clients.values():
@@ -376,8 +439,16 @@ def _realtime_processes(procs: dict[str, Any]) -> list[str]:
     return sorted(out)
 
 
-def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds: float = 30.0, seed: int = 0,
-               log: Any = print, monitor: bool = False, hands: int = 1, pin: bool = False) -> dict[str, Any]:
+def bench_loop(
+    cfg: Config,
+    rates: tuple[float, ...] = (5, 20, 50, 100),
+    seconds: float = 30.0,
+    seed: int = 0,
+    log: Any = print,
+    monitor: bool = False,
+    hands: int = 1,
+    pin: bool = False,
+) -> dict[str, Any]:
     """The closed loop over Zenoh in real time: sim_hand (real-time clock) -> hand_io -> optimizer
     -> hand_io, each its own process, at rising control rates. Latency is state published ->
     command received by hand_io; a deadline miss is a step with no command in time. ``hands``: that
@@ -398,12 +469,25 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
             if monitor:  # every service records to a .rrd, as in a monitored run
                 from grasp_stabilizer.shared.monitor import new_recording_id
 
-                base.update({"monitor.sink": "file", "monitor.path": str(Path(tmp) / f"bench{int(rate)}.rrd"),
-                             "monitor.recording_id": new_recording_id()})
+                base.update(
+                    {
+                        "monitor.sink": "file",
+                        "monitor.path": str(Path(tmp) / f"bench{int(rate)}.rrd"),
+                        "monitor.recording_id": new_recording_id(),
+                    }
+                )
             # many hands: through a router (one link per process; a full mesh of 19 peers measured
             # worse tails here), one hand: peers
-            with _bench_system(cfg, tmp, base, Path(tmp) / f"logs{int(rate)}", seed, ids if hands > 1 else (),
-                               topology="router" if hands > 1 else "peer", pin=pin) as (sysp, clients):
+            with _bench_system(
+                cfg,
+                tmp,
+                base,
+                Path(tmp) / f"logs{int(rate)}",
+                seed,
+                ids if hands > 1 else (),
+                topology="router" if hands > 1 else "peer",
+                pin=pin,
+            ) as (sysp, clients):
                 fifo = _realtime_processes(sysp.procs)
                 rows: dict[str, Any] = {}
                 errors: list[str] = []
@@ -425,21 +509,32 @@ def bench_loop(cfg: Config, rates: tuple[float, ...] = (5, 20, 50, 100), seconds
                 row = {"rate_hz": rate, **rows[ids[0]]}
             else:
                 per = [rows[h] for h in ids]
-                row = {"rate_hz": rate, "hands": hands, "deadline_misses": sum(r["deadline_misses"] for r in per),
-                       "steps": sum(r["steps"] for r in per),
-                       "latency_median_ms_worst_hand": max(r["latency_median_ms"] or 0.0 for r in per),
-                       "latency_p99_ms_worst_hand": max(r["latency_p99_ms"] or 0.0 for r in per),
-                       "per_hand": {h: rows[h] for h in ids}}
+                row = {
+                    "rate_hz": rate,
+                    "hands": hands,
+                    "deadline_misses": sum(r["deadline_misses"] for r in per),
+                    "steps": sum(r["steps"] for r in per),
+                    "latency_median_ms_worst_hand": max(r["latency_median_ms"] or 0.0 for r in per),
+                    "latency_p99_ms_worst_hand": max(r["latency_p99_ms"] or 0.0 for r in per),
+                    "per_hand": {h: rows[h] for h in ids},
+                }
             row["realtime_processes"] = fifo  # the processes that did run at SCHED_FIFO (asked is not got)
             log(json.dumps(row))
             results.append(row)
-    return {"seconds_per_rate": seconds, "hands": hands, "monitoring": monitor, "pinned": bool(_pinning(("sim_hand",), (), pin)),
-            "realtime_priority": cfg.control.realtime_priority, "rates": results,
-            "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
+    return {
+        "seconds_per_rate": seconds,
+        "hands": hands,
+        "monitoring": monitor,
+        "pinned": bool(_pinning(("sim_hand",), (), pin)),
+        "realtime_priority": cfg.control.realtime_priority,
+        "rates": results,
+        "machine": {"python": platform.python_version(), "cores": os.cpu_count()},
+    }
 
 
-def bench_trial(cfg: Config, seconds: float = 60.0, task: str = "hammer", seed: int = 0, runs: int = 1,
-                log: Any = print) -> dict[str, Any]:
+def bench_trial(
+    cfg: Config, seconds: float = 60.0, task: str = "hammer", seed: int = 0, runs: int = 1, log: Any = print
+) -> dict[str, Any]:
     """``runs`` lockstep trials of ``task`` over the services (sim_hand, hand_io, optimizer with the
     stabilizer, as processes on loopback), each ``seconds`` of simulated time: the wall time of each
     trial (re-grasp, s_keep capture and the task, the system already up) and its real-time factor;
@@ -454,7 +549,10 @@ def bench_trial(cfg: Config, seconds: float = 60.0, task: str = "hammer", seed: 
     opt_ms: list[float] = []
     with tempfile.TemporaryDirectory(prefix="gs-trial-") as tmp:
         t0 = time.perf_counter()
-        with _bench_system(cfg, tmp, {"bus.hand_id": "trial", "sim_hand.clock": "lockstep"}, Path(tmp) / "logs", seed) as (_, clients):
+        with _bench_system(cfg, tmp, {"bus.hand_id": "trial", "sim_hand.clock": "lockstep"}, Path(tmp) / "logs", seed) as (
+            _,
+            clients,
+        ):
             startup_s = time.perf_counter() - t0
             client = next(iter(clients.values()))
             for k in range(runs):
@@ -462,13 +560,31 @@ def bench_trial(cfg: Config, seconds: float = 60.0, task: str = "hammer", seed: 
                 tr = client.trial(steps, "optimizer", seed=seed + k, task=task)
                 walls.append(time.perf_counter() - t1)
                 opt_ms += tr.opt_ms
-                log(json.dumps({"run": k + 1, "wall_s": round(walls[-1], 3), "rtf": round(seconds / walls[-1], 1),
-                                "l_eval_ma_60s": round(tr.l_eval_ma_at(min(60.0, seconds), cfg.control.rate_hz), 4)}))
+                log(
+                    json.dumps(
+                        {
+                            "run": k + 1,
+                            "wall_s": round(walls[-1], 3),
+                            "rtf": round(seconds / walls[-1], 1),
+                            "l_eval_ma_60s": round(tr.l_eval_ma_at(min(60.0, seconds), cfg.control.rate_hz), 4),
+                        }
+                    )
+                )
     wall = float(np.median(walls))
-    return {"task": task, "seconds": seconds, "steps": steps, "runs": runs, "wall_s": wall, "rtf": seconds / wall,
-            "wall_s_each": walls, "startup_s": startup_s, "sim_alone_rtf": alone["rtf"], "sim_alone_rtf_cpu": alone["rtf_cpu"],
-            "opt_ms_median": float(np.median(opt_ms)) if opt_ms else None,
-            "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
+    return {
+        "task": task,
+        "seconds": seconds,
+        "steps": steps,
+        "runs": runs,
+        "wall_s": wall,
+        "rtf": seconds / wall,
+        "wall_s_each": walls,
+        "startup_s": startup_s,
+        "sim_alone_rtf": alone["rtf"],
+        "sim_alone_rtf_cpu": alone["rtf_cpu"],
+        "opt_ms_median": float(np.median(opt_ms)) if opt_ms else None,
+        "machine": {"python": platform.python_version(), "cores": os.cpu_count()},
+    }
 
 
 def _steal_ticks() -> tuple[int, int] | None:
@@ -481,8 +597,9 @@ def _steal_ticks() -> tuple[int, int] | None:
     return (f[7] if len(f) > 7 else 0), sum(f[:8])
 
 
-def bench_sim(cfg: Config, seconds: float = 60.0, tasks: tuple[str, ...] = ("hammer",), runs: int = 5, seed: int = 0,
-              log: Any = print) -> dict[str, Any]:
+def bench_sim(
+    cfg: Config, seconds: float = 60.0, tasks: tuple[str, ...] = ("hammer",), runs: int = 5, seed: int = 0, log: Any = print
+) -> dict[str, Any]:
     """The simulated hand alone (``sim run``, feedforward grasp, lockstep, one thread), ``runs``
     times per task: the median real-time factor over wall time (``rtf``) and over this thread's CPU
     time (``rtf_cpu``), the share of the wall time the thread had a core, and the machine's steal
@@ -497,15 +614,29 @@ def bench_sim(cfg: Config, seconds: float = 60.0, tasks: tuple[str, ...] = ("ham
             r = run_feedforward(cfg, task, seconds, seed)  # type: ignore[arg-type]
             after = _steal_ticks()
             steal = (after[0] - before[0]) / max(1, after[1] - before[1]) if before and after else None
-            row = {"run": k + 1, "rtf": round(r["rtf"], 2), "rtf_cpu": round(r["rtf_cpu"], 2),
-                   "cpu_share": round(r["cpu_share"], 3), "steal_share": None if steal is None else round(steal, 3)}
+            row = {
+                "run": k + 1,
+                "rtf": round(r["rtf"], 2),
+                "rtf_cpu": round(r["rtf_cpu"], 2),
+                "cpu_share": round(r["cpu_share"], 3),
+                "steal_share": None if steal is None else round(steal, 3),
+            }
             log(json.dumps({"task": task, **row}))
             each.append(row)
         med = lambda key: float(np.median([e[key] for e in each]))  # noqa: E731
-        out[task] = {"rtf_median": med("rtf"), "rtf_cpu_median": med("rtf_cpu"), "rtf_min": min(e["rtf"] for e in each),
-                     "rtf_max": max(e["rtf"] for e in each), "runs": each}
-    return {"seconds": seconds, "seed": seed, "tasks": out,
-            "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
+        out[task] = {
+            "rtf_median": med("rtf"),
+            "rtf_cpu_median": med("rtf_cpu"),
+            "rtf_min": min(e["rtf"] for e in each),
+            "rtf_max": max(e["rtf"] for e in each),
+            "runs": each,
+        }
+    return {
+        "seconds": seconds,
+        "seed": seed,
+        "tasks": out,
+        "machine": {"python": platform.python_version(), "cores": os.cpu_count()},
+    }
 
 
 def measure_stabilized(client: Any, steps: int, timeout_s: float, start_task: bool = False) -> dict[str, Any]:
@@ -558,8 +689,9 @@ def _rss_mib(pid: int) -> float | None:
     return None
 
 
-def bench_soak(cfg: Config, minutes: float = 10.0, rate_hz: float = 50.0, sample_s: float = 30.0, seed: int = 0,
-               log: Any = print) -> dict[str, Any]:
+def bench_soak(
+    cfg: Config, minutes: float = 10.0, rate_hz: float = 50.0, sample_s: float = 30.0, seed: int = 0, log: Any = print
+) -> dict[str, Any]:
     """The closed loop over Zenoh in real time for ``minutes``: deadline misses per sample, the
     resident memory of every service at the start and the end, and the optimizer's skipped states
     (its only buffer is a one-state latest-value slot; hand_io keeps none)."""
@@ -568,7 +700,10 @@ def bench_soak(cfg: Config, minutes: float = 10.0, rate_hz: float = 50.0, sample
 
     names = ("sim_hand", "hand_io", "optimizer", "trainer")
     with tempfile.TemporaryDirectory(prefix="gs-soak-") as tmp:
-        with _realtime_system(cfg, tmp, {"control.rate_hz": rate_hz, "bus.hand_id": "soak"}, Path(tmp) / "logs", seed) as (sysp, client):
+        with _realtime_system(cfg, tmp, {"control.rate_hz": rate_hz, "bus.hand_id": "soak"}, Path(tmp) / "logs", seed) as (
+            sysp,
+            client,
+        ):
             client.control(op="capture_keep", keep_s=1.0)
             client.sim("start_task")
             c0 = client.control(op="status").counters
@@ -580,11 +715,16 @@ def bench_soak(cfg: Config, minutes: float = 10.0, rate_hz: float = 50.0, sample
             while not stop.wait(sample_s):
                 st = client.control(op="status")
                 opt = client.optimizer_status()
-                row = {"t_s": round(time.perf_counter() - t0, 1), "step": st.step,
-                       "missed": st.counters.get("missed", 0) - c0.get("missed", 0),
-                       "accepted": st.counters.get("accepted", 0) - c0.get("accepted", 0),
-                       "latency_median_ms": st.latency_median_ms, "latency_p99_ms": st.latency_p99_ms,
-                       "optimizer_skipped": opt.skipped, "rss_mib": {n: _rss_mib(sysp.procs[n].pid) for n in names}}
+                row = {
+                    "t_s": round(time.perf_counter() - t0, 1),
+                    "step": st.step,
+                    "missed": st.counters.get("missed", 0) - c0.get("missed", 0),
+                    "accepted": st.counters.get("accepted", 0) - c0.get("accepted", 0),
+                    "latency_median_ms": st.latency_median_ms,
+                    "latency_p99_ms": st.latency_p99_ms,
+                    "optimizer_skipped": opt.skipped,
+                    "rss_mib": {n: _rss_mib(sysp.procs[n].pid) for n in names},
+                }
                 samples.append(row)
                 log(json.dumps(row))
                 if row["t_s"] >= minutes * 60:
@@ -595,7 +735,15 @@ def bench_soak(cfg: Config, minutes: float = 10.0, rate_hz: float = 50.0, sample
     # the first sample is after start-up allocations settled; growth from there is the leak figure
     first = samples[0]["rss_mib"] if samples else {}
     growth_after_first = {n: (rss1[n] - first[n]) / first[n] * 100 for n in names if first.get(n) and rss1.get(n)}
-    return {"minutes": minutes, "rate_hz": rate_hz, "steps": samples[-1]["accepted"] if samples else 0,
-            "deadline_misses": samples[-1]["missed"] if samples else None, "rss_mib_start": rss0, "rss_mib_end": rss1,
-            "rss_growth_pct": growth, "rss_growth_after_first_sample_pct": growth_after_first, "samples": samples,
-            "machine": {"python": platform.python_version(), "cores": os.cpu_count()}}
+    return {
+        "minutes": minutes,
+        "rate_hz": rate_hz,
+        "steps": samples[-1]["accepted"] if samples else 0,
+        "deadline_misses": samples[-1]["missed"] if samples else None,
+        "rss_mib_start": rss0,
+        "rss_mib_end": rss1,
+        "rss_growth_pct": growth,
+        "rss_growth_after_first_sample_pct": growth_after_first,
+        "samples": samples,
+        "machine": {"python": platform.python_version(), "cores": os.cpu_count()},
+    }

@@ -21,10 +21,10 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from grasp_stabilizer.shared.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
 from grasp_stabilizer.shared import controllers as _controllers
 from grasp_stabilizer.shared.bus import BusError
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config, with_overrides
+from grasp_stabilizer.shared.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
 
 app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
@@ -40,9 +40,15 @@ HandleRadiusOpt = typer.Option(None, "--handle-radius", help="Handle radius, m."
 HandleLengthOpt = typer.Option(None, "--handle-length", help="Handle length, m.")
 FrictionOpt = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor).")
 SpeedOpt = typer.Option(None, "--speed", help="Speed of the task motion, x default.")
-BoutsOpt = typer.Option(None, "--bouts", help="Work in bouts: WORK,REST seconds (e.g. 10,10), each drawn +-20 % from the seed (default: continuous work).")
+BoutsOpt = typer.Option(
+    None,
+    "--bouts",
+    help="Work in bouts: WORK,REST seconds (e.g. 10,10), each drawn +-20 % from the seed (default: continuous work).",
+)
 TempoJitterOpt = typer.Option(None, "--tempo-jitter", help="Relative jitter of each motion cycle's period (default 0.05).")
-AmplitudeJitterOpt = typer.Option(None, "--amplitude-jitter", help="Relative jitter of each motion cycle's amplitude (default 0.15).")
+AmplitudeJitterOpt = typer.Option(
+    None, "--amplitude-jitter", help="Relative jitter of each motion cycle's amplitude (default 0.15)."
+)
 
 
 def _motion(bouts: Optional[str], tempo_jitter: Optional[float], amplitude_jitter: Optional[float]) -> dict[str, Optional[float]]:
@@ -76,8 +82,13 @@ def _needs(*extras: str) -> None:
         spec = ",".join(missing)
         from rich.markup import escape
 
-        console.print("[red]error:[/red] " + escape(f"this command needs the {spec} extra{'s' if len(missing) > 1 else ''} "
-                      f"({', '.join(m for e in missing for m in EXTRAS[e])}): pip install 'grasp-stabilizer[{spec}]'"))
+        console.print(
+            "[red]error:[/red] "
+            + escape(
+                f"this command needs the {spec} extra{'s' if len(missing) > 1 else ''} "
+                f"({', '.join(m for e in missing for m in EXTRAS[e])}): pip install 'grasp-stabilizer[{spec}]'"
+            )
+        )
         raise typer.Exit(1)
 
 
@@ -108,7 +119,9 @@ class _LineProgress:
         self._tasks[k] = {"description": description, "total": total, "completed": 0, "t0": time.monotonic(), "done": False}
         return k
 
-    def update(self, task: int, completed: float | None = None, total: float | None = None, description: str | None = None) -> None:
+    def update(
+        self, task: int, completed: float | None = None, total: float | None = None, description: str | None = None
+    ) -> None:
         t = self._tasks[task]
         t.update({k: v for k, v in (("completed", completed), ("total", total), ("description", description)) if v is not None})
         if not t["done"] and t["total"] and t["completed"] >= t["total"]:
@@ -122,8 +135,12 @@ def _progress() -> Any:
     if not console.is_terminal:
         return _LineProgress()
     return Progress(
-        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-        TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
     )
 
 
@@ -134,7 +151,9 @@ def _train_progress(progress: Progress, task: Any):  # type: ignore[no-untyped-d
     return cb
 
 
-def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Path], plant: str = "mujoco", task_name: str = "hammer") -> None:
+def _run_pipeline(
+    cfg: Config, seconds: float, seed: int, json_path: Optional[Path], plant: str = "mujoco", task_name: str = "hammer"
+) -> None:
     from grasp_stabilizer.apps.pipeline import mujoco_plant, run_pipeline, synthetic_plant
 
     if plant not in ("mujoco", "synthetic"):
@@ -149,7 +168,11 @@ def _run_pipeline(cfg: Config, seconds: float, seed: int, json_path: Optional[Pa
     with _progress() as progress:
         task = progress.add_task("train", total=cfg.train.epochs)
         out = run_pipeline(
-            cfg, plant_factory=factory, eval_seconds=seconds, seed=seed, log=progress.console.print,
+            cfg,
+            plant_factory=factory,
+            eval_seconds=seconds,
+            seed=seed,
+            log=progress.console.print,
             train_progress=_train_progress(progress, task),
         )
     if json_path:
@@ -165,16 +188,24 @@ def demo(
     set_: list[str] = SetOpt,
     seed: int = typer.Option(0, help="Seed of search, training and trials."),
     seconds: float = typer.Option(60.0, help="Length of each hammering trial, s."),
-    topology: str = typer.Option("peer", help="peer (every service a peer on loopback) or router (a router process, services as clients)."),
-    record: Optional[Path] = typer.Option(None, "--record", help="Write the run's Rerun recording here (default: runs/demo-<time>/demo.rrd)."),
-    viewer: Optional[str] = typer.Option(None, "--viewer", help="Also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
+    topology: str = typer.Option(
+        "peer", help="peer (every service a peer on loopback) or router (a router process, services as clients)."
+    ),
+    record: Optional[Path] = typer.Option(
+        None, "--record", help="Write the run's Rerun recording here (default: runs/demo-<time>/demo.rrd)."
+    ),
+    viewer: Optional[str] = typer.Option(
+        None, "--viewer", help="Also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."
+    ),
     no_record: bool = typer.Option(False, "--no-record", help="Record nothing."),
     json_path: Optional[Path] = typer.Option(Path("runs/demo.json"), "--json", help="Where to write the figures."),
-    pre_roll: float = typer.Option(3.0, "--pre-roll", help="Control runs this many seconds from the grasp before the hammering starts."),
+    pre_roll: float = typer.Option(
+        3.0, "--pre-roll", help="Control runs this many seconds from the grasp before the hammering starts."
+    ),
 ) -> None:
     """The main job, over Zenoh: every service its own process on loopback (lockstep clock, MuJoCo
     hand): search 3 simulated minutes -> train -> search during the hammering -> train again ->
-    hammer 60 s with feedforward only, the paper's stabilizer and the adaptive one."""
+    hammer 60 s with feedforward only, the paper's stabilizer, the adaptive one and the anticipatory one (the arm's plan as input)."""
     _needs("ml", "sim")
     from grasp_stabilizer.apps.system import run_demo
 
@@ -193,8 +224,18 @@ def demo(
             progress.update(tasks[key], completed=p.done, total=p.total, description=desc)
 
         rec_path = None if no_record else (record or data_dir / "demo.rrd")
-        out = run_demo(cfg, seed=seed, trial_seconds=seconds, log=progress.console.print, on_progress=on_progress,
-                       log_dir=data_dir / "logs", topology=topology, record=rec_path, viewer=viewer, pre_roll_s=pre_roll)
+        out = run_demo(
+            cfg,
+            seed=seed,
+            trial_seconds=seconds,
+            log=progress.console.print,
+            on_progress=on_progress,
+            log_dir=data_dir / "logs",
+            topology=topology,
+            record=rec_path,
+            viewer=viewer,
+            pre_roll_s=pre_roll,
+        )
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(out, indent=2) + "\n")
@@ -206,17 +247,24 @@ def up(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     topology: str = typer.Option("router", help="router (a router process at --router, services as clients) or peer."),
-    router: str = typer.Option("tcp/127.0.0.1:7447", help="The router's endpoint; other commands join with --set bus.mode=\"client\" --set 'bus.connect=[\"...\"]'."),
+    router: str = typer.Option(
+        "tcp/127.0.0.1:7447",
+        help='The router\'s endpoint; other commands join with --set bus.mode="client" --set \'bus.connect=["..."]\'.',
+    ),
     only: Optional[str] = typer.Option(None, help="Comma-separated services to start (default: all)."),
-    hands: int = typer.Option(1, min=1, help="Simulated hands: a sim_hand and a hand_io per hand (hand ids numbered from bus.hand_id: hand0, hand1, ...), one optimizer serving them all."),
+    hands: int = typer.Option(
+        1,
+        min=1,
+        help="Simulated hands: a sim_hand and a hand_io per hand (hand ids numbered from bus.hand_id: hand0, hand1, ...), one optimizer serving them all.",
+    ),
 ) -> None:
     """Start every service as its own process with one shared config; Ctrl-C stops them all."""
     _needs(*sorted({e for n in (only.split(",") if only else SERVICE_EXTRAS) for e in SERVICE_EXTRAS.get(n, ())}))
     import signal as _signal
     import threading
 
-    from grasp_stabilizer.shared.keys import SERVICES
     from grasp_stabilizer.apps.system import hand_clients, hand_ids, launch
+    from grasp_stabilizer.shared.keys import SERVICES
 
     cfg = _config(config, set_)
     names = tuple(only.split(",")) if only else SERVICES
@@ -224,12 +272,21 @@ def up(
     stop = threading.Event()
     _signal.signal(_signal.SIGINT, lambda *_: stop.set())
     _signal.signal(_signal.SIGTERM, lambda *_: stop.set())
-    with launch(cfg, services=names, topology=topology, log_dir=Path(cfg.data_dir) / "logs",
-                router_endpoint=router, hands=ids if hands > 1 else ()) as sysp:
+    with launch(
+        cfg,
+        services=names,
+        topology=topology,
+        log_dir=Path(cfg.data_dir) / "logs",
+        router_endpoint=router,
+        hands=ids if hands > 1 else (),
+    ) as sysp:
         clients = hand_clients(sysp, ids, names)
         try:
-            console.print(f"up: {', '.join(names)} ({topology})" + (f" for hands {', '.join(ids)}" if hands > 1 else "")
-                          + f"; client endpoints {sysp.client_overrides}")
+            console.print(
+                f"up: {', '.join(names)} ({topology})"
+                + (f" for hands {', '.join(ids)}" if hands > 1 else "")
+                + f"; client endpoints {sysp.client_overrides}"
+            )
             stop.wait()
             console.print("up: stopping")
         finally:
@@ -305,8 +362,14 @@ def collect(
     mode: str = typer.Option("variable", help="variable or constant."),
     seed: int = typer.Option(0),
     dataset: str = typer.Option("", "--dataset", help="Dataset id (default: assigned)."),
-    resume: bool = typer.Option(False, "--resume", help="Go on with the unfinished recording --dataset until it holds --steps rows."),
-    during_task: bool = typer.Option(False, "--during-task", help="The tool is in use while it records (start the motion first): the narrower search range search.task_u_min..task_u_max, and the recording ends when the grip is lost (re-grasp, then record another)."),
+    resume: bool = typer.Option(
+        False, "--resume", help="Go on with the unfinished recording --dataset until it holds --steps rows."
+    ),
+    during_task: bool = typer.Option(
+        False,
+        "--during-task",
+        help="The tool is in use while it records (start the motion first): the narrower search range search.task_u_min..task_u_max, and the recording ends when the grip is lost (re-grasp, then record another).",
+    ),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
 ) -> None:
@@ -316,8 +379,15 @@ def collect(
         raise typer.Exit(2)
     with _client(config, set_) as client, _progress() as progress:
         task = progress.add_task("search", total=steps)
-        ds = client.collect(steps, mode=mode, seed=seed, dataset_id=dataset, resume=resume, during_task=during_task,
-                            on_progress=lambda p: progress.update(task, completed=p.done))
+        ds = client.collect(
+            steps,
+            mode=mode,
+            seed=seed,
+            dataset_id=dataset,
+            resume=resume,
+            during_task=during_task,
+            on_progress=lambda p: progress.update(task, completed=p.done),
+        )
     typer.echo(ds)
 
 
@@ -331,7 +401,9 @@ def train(
     """Ask a running system to train on datasets; prints the model version."""
     with _client(config, set_) as client, _progress() as progress:
         task = progress.add_task("train", total=epochs or client.cfg.train.epochs)
-        version = client.train(datasets, epochs=epochs, on_progress=lambda p: progress.update(task, completed=p.done, total=p.total))
+        version = client.train(
+            datasets, epochs=epochs, on_progress=lambda p: progress.update(task, completed=p.done, total=p.total)
+        )
     typer.echo(version)
 
 
@@ -339,9 +411,15 @@ def train(
 def stabilize(
     seconds: float = typer.Option(60.0, help="How long to stabilize, s."),
     seed: int = typer.Option(0, help="Seed of the simulated trial (simulator only)."),
-    algorithm: Optional[str] = typer.Option(None, "--algorithm", help="The controller to run (adaptive, stabilizer, ...; default: the optimizer's current one)."),
-    model: Optional[str] = typer.Option(None, "--model", help="The model version to run over (default: the optimizer's current one)."),
-    pre_roll: float = typer.Option(3.0, "--pre-roll", help="Simulator: control runs this long from the grasp before the task motion starts."),
+    algorithm: Optional[str] = typer.Option(
+        None, "--algorithm", help="The controller to run (adaptive, stabilizer, ...; default: the optimizer's current one)."
+    ),
+    model: Optional[str] = typer.Option(
+        None, "--model", help="The model version to run over (default: the optimizer's current one)."
+    ),
+    pre_roll: float = typer.Option(
+        3.0, "--pre-roll", help="Simulator: control runs this long from the grasp before the task motion starts."
+    ),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
 ) -> None:
@@ -363,8 +441,13 @@ def stabilize(
             console.print(f"no simulator on the bus: stabilizing the hand as it is for {seconds:g} s (capturing s_keep first)")
             tr = client.hand_trial(steps)
             mean_n, peak_n = tension_figures_n(tr.tension_n)
-            extra = {"hand": "real", "mean_tension_n": mean_n, "peak_tension_n": peak_n, "steps": len(tr.steps),
-                     "counters": {k: v for k, v in tr.counters.items() if v}}
+            extra = {
+                "hand": "real",
+                "mean_tension_n": mean_n,
+                "peak_tension_n": peak_n,
+                "steps": len(tr.steps),
+                "counters": {k: v for k, v in tr.counters.items() if v},
+            }
         marks = {mark_key(m): tr.l_eval_ma_at(m, rate) for m in marks_within(seconds)}
         out = {"hand": extra.pop("hand"), **marks, **extra, "model_versions": sorted(tr.model_versions)}
     typer.echo(json.dumps(out, indent=2))
@@ -406,7 +489,9 @@ def sim_run(
     bouts: Optional[str] = BoutsOpt,
     tempo_jitter: Optional[float] = TempoJitterOpt,
     amplitude_jitter: Optional[float] = AmplitudeJitterOpt,
-    u_mm: Optional[float] = typer.Option(None, "--u-mm", help="Hold l_target_0 + this (mm) on every muscle instead of the feedforward grasp."),
+    u_mm: Optional[float] = typer.Option(
+        None, "--u-mm", help="Hold l_target_0 + this (mm) on every muscle instead of the feedforward grasp."
+    ),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
@@ -422,8 +507,17 @@ def sim_run(
     u = None if u_mm is None else np.full(cfg.hand.n_muscles, u_mm / 10.0)
     try:
         out = run_feedforward(
-            cfg, task, seconds, seed, u, mass_kg=tool_mass, handle_radius_m=handle_radius, handle_length_m=handle_length,
-            friction=friction, speed=speed, **_motion(bouts, tempo_jitter, amplitude_jitter),
+            cfg,
+            task,
+            seconds,
+            seed,
+            u,
+            mass_kg=tool_mass,
+            handle_radius_m=handle_radius,
+            handle_length_m=handle_length,
+            friction=friction,
+            speed=speed,
+            **_motion(bouts, tempo_jitter, amplitude_jitter),
         )  # type: ignore[arg-type]
     except ToolError as err:
         console.print(f"[red]error:[/red] {err}")
@@ -465,36 +559,57 @@ def sim_sweep(
 
 @app.command("experiment")
 def experiment_cmd(
-    name: str = typer.Argument(..., help="A task (hammer, vacuum, broom, or a plug-in's), frontier TASK (the firm curve and T_min), training, "
-                               "or all (every task, the tool variants, the firm curves, the training curves)."),
+    name: str = typer.Argument(
+        ...,
+        help="A task (hammer, vacuum, broom, or a plug-in's), frontier TASK (the firm curve and T_min), training, "
+        "or all (every task, the tool variants, the firm curves, the training curves).",
+    ),
     target: Optional[str] = typer.Argument(None, help="For frontier: the task whose firm curve to measure."),
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     trials: int = typer.Option(5, help="Trials per condition (the paper: 5)."),
     seconds: Optional[float] = typer.Option(None, help="Length of each trial, s (default: the paper's, 60 s; vacuum 70 s)."),
     seed: int = typer.Option(0, help="Seed of search data, training and trials."),
-    conditions: Optional[str] = typer.Option(None, help="Comma-separated subset of the conditions: " + ", ".join(_controllers.conditions()) + "."),
+    conditions: Optional[str] = typer.Option(
+        None, help="Comma-separated subset of the conditions: " + ", ".join(_controllers.conditions()) + "."
+    ),
     tool_mass: Optional[float] = ToolMassOpt,
     handle_radius: Optional[float] = HandleRadiusOpt,
     handle_length: Optional[float] = HandleLengthOpt,
     friction: Optional[float] = FrictionOpt,
-    grip_friction: Optional[float] = typer.Option(None, "--grip-friction", help="Friction of the handle against the hand's pads (slicker: lower)."),
+    grip_friction: Optional[float] = typer.Option(
+        None, "--grip-friction", help="Friction of the handle against the hand's pads (slicker: lower)."
+    ),
     speed: Optional[float] = SpeedOpt,
     bouts: Optional[str] = BoutsOpt,
     tempo_jitter: Optional[float] = TempoJitterOpt,
     amplitude_jitter: Optional[float] = AmplitudeJitterOpt,
-    json_path: Optional[Path] = typer.Option(None, "--json", help="Write every figure here (default: runs/experiment-<name>.json)."),
+    json_path: Optional[Path] = typer.Option(
+        None, "--json", help="Write every figure here (default: runs/experiment-<name>.json)."
+    ),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write the PNG plots into this folder (all: docs/results)."),
     doc: Optional[Path] = typer.Option(None, "--doc", help="Write the results page here (all: docs/results.md)."),
-    quick: bool = typer.Option(False, "--quick", help="One short trial per condition, tiny search and training: checks the harness, not the science."),
+    quick: bool = typer.Option(
+        False, "--quick", help="One short trial per condition, tiny search and training: checks the harness, not the science."
+    ),
     training_seeds: int = typer.Option(3, "--training-seeds", help="Seeds of the training-curve experiment."),
     epochs: Optional[int] = typer.Option(None, help="Training epochs (default: train.epochs, the paper's 300)."),
-    cache: Path = typer.Option(Path("runs/experiments"), help="Where search data, models and the cache index live (reused across runs)."),
+    cache: Path = typer.Option(
+        Path("runs/experiments"), help="Where search data, models and the cache index live (reused across runs)."
+    ),
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the cache: search and train again."),
     record: Optional[Path] = typer.Option(None, "--record", help="Write a Rerun recording of the whole run here."),
     topology: str = typer.Option("peer", help="peer or router."),
-    pre_roll: float = typer.Option(3.0, "--pre-roll", help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control)."),
-    long: Optional[float] = typer.Option(None, "--long", help="Seconds of a long stabilized hammer run, adaptive with and without its online fine-tunes (default: 300 for all, else none; 0: none)."),
+    pre_roll: float = typer.Option(
+        3.0,
+        "--pre-roll",
+        help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control).",
+    ),
+    long: Optional[float] = typer.Option(
+        None,
+        "--long",
+        help="Seconds of a long stabilized hammer run, adaptive with and without its online fine-tunes (default: 300 for all, else none; 0: none).",
+    ),
 ) -> None:
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")
@@ -502,11 +617,30 @@ def experiment_cmd(
     from grasp_stabilizer.apps.experiment_report import write_plots, write_results_md
 
     cfg = _config(config, set_)
-    tool = {"mass_kg": tool_mass, "handle_radius_m": handle_radius, "handle_length_m": handle_length, "friction": friction,
-            "grip_friction": grip_friction, "speed": speed, **_motion(bouts, tempo_jitter, amplitude_jitter)}
+    tool = {
+        "mass_kg": tool_mass,
+        "handle_radius_m": handle_radius,
+        "handle_length_m": handle_length,
+        "friction": friction,
+        "grip_friction": grip_friction,
+        "speed": speed,
+        **_motion(bouts, tempo_jitter, amplitude_jitter),
+    }
     try:
-        plan = make_plan(name, trials=trials, seconds=seconds, seed=seed, conditions=conditions, tool=tool, quick=quick,
-                         training_seeds=training_seeds, epochs=epochs, pre_roll_s=pre_roll, long_s=long, task=target)
+        plan = make_plan(
+            name,
+            trials=trials,
+            seconds=seconds,
+            seed=seed,
+            conditions=conditions,
+            tool=tool,
+            quick=quick,
+            training_seeds=training_seeds,
+            epochs=epochs,
+            pre_roll_s=pre_roll,
+            long_s=long,
+            task=target,
+        )
     except ExperimentError as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
@@ -517,15 +651,18 @@ def experiment_cmd(
         plots = plots or Path("docs/results")
         doc = doc or Path("docs/results.md")
     json_path = json_path or Path(f"runs/experiment-{name}{'-' + target if target else ''}{'-quick' if quick else ''}.json")
-    command = "grasp-stabilizer experiment " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "experiment" else [name])
+    command = "grasp-stabilizer experiment " + " ".join(
+        sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "experiment" else [name]
+    )
     json_path.parent.mkdir(parents=True, exist_ok=True)
     partial = json_path.with_name(json_path.stem + ".partial.json")
 
     def checkpoint(res: dict[str, Any]) -> None:
         partial.write_text(json.dumps(res, indent=1) + "\n")
 
-    out = run_experiment(plan, cfg, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command,
-                         checkpoint=checkpoint)
+    out = run_experiment(
+        plan, cfg, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command, checkpoint=checkpoint
+    )
     partial.unlink(missing_ok=True)
     json_path.write_text(json.dumps(out, indent=1) + "\n")
     console.print(f"wrote {json_path} ({out['wall_s']:.0f} s)")
@@ -539,8 +676,10 @@ def experiment_cmd(
         _print_summary(run_name, res)
     if out.get("training"):
         fin = out["training"]["final_test_loss"]
-        console.print("training: final test L_origin " + ", ".join(
-            f"{m} {v['mean']:.4f} ± {v['std']:.4f} (n={v['n']})" for m, v in fin.items() if v))
+        console.print(
+            "training: final test L_origin "
+            + ", ".join(f"{m} {v['mean']:.4f} ± {v['std']:.4f} (n={v['n']})" for m, v in fin.items() if v)
+        )
 
 
 def _print_summary(run_name: str, res: dict[str, Any]) -> None:
@@ -554,9 +693,15 @@ def _print_summary(run_name: str, res: dict[str, Any]) -> None:
         return "-" if v is None else f"{v['mean']:{f}}±{v['std']:{f}}"
 
     for cond, sm in res["summary"].items():
-        t.add_row(cond, ms(sm["l_eval_ma_0s"], ".3f"), ms(sm["l_eval_ma_30s"]), ms(sm["l_eval_ma_60s"]), ms(sm["tool_slide_mm"], ".1f"),
-                  f"{sm['held_full']}/{sm['trials'] - sm['failed']}" + (f" ({sm['failed']} failed)" if sm["failed"] else ""),
-                  "-" if sm["opt_median_ms"] is None else f"{sm['opt_median_ms']['mean']:.2f}")
+        t.add_row(
+            cond,
+            ms(sm["l_eval_ma_0s"], ".3f"),
+            ms(sm["l_eval_ma_30s"]),
+            ms(sm["l_eval_ma_60s"]),
+            ms(sm["tool_slide_mm"], ".1f"),
+            f"{sm['held_full']}/{sm['trials'] - sm['failed']}" + (f" ({sm['failed']} failed)" if sm["failed"] else ""),
+            "-" if sm["opt_median_ms"] is None else f"{sm['opt_median_ms']['mean']:.2f}",
+        )
     console.print(t)
 
 
@@ -604,7 +749,9 @@ def bench_optimizer_cmd(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     steps: int = typer.Option(2000, help="Timed steps."),
-    hands: int = typer.Option(1, min=1, help="Hands stepped together each tick (as one optimizer serving them); per_hand_ms is the tick over this."),
+    hands: int = typer.Option(
+        1, min=1, help="Hands stepped together each tick (as one optimizer serving them); per_hand_ms is the tick over this."
+    ),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The stabilizer step at the paper's settings on one CPU thread, many times, beside eager PyTorch."""
@@ -641,10 +788,22 @@ def bench_loop_cmd(
     rates: str = typer.Option("5,20,50,100", help="Control rates to try, Hz."),
     seconds: float = typer.Option(30.0, help="Seconds at each rate."),
     monitor: bool = typer.Option(False, "--monitor", help="With every service recording to Rerun (.rrd files)."),
-    hands: int = typer.Option(1, min=1, help="Simulated hands at once (a sim_hand and a hand_io each) through one optimizer; figures per hand."),
-    pin: bool = typer.Option(False, "--pin", help="The simulated hands on the last CPU core, the system under test on the others (taskset): the simulators stand in for hardware that runs on its own."),
-    realtime: int = typer.Option(0, "--realtime", min=0, max=98, metavar="PRIO",
-                                 help="The control path (hand-IO, optimizer, router) at SCHED_FIFO priority PRIO (control.realtime_priority; needs CAP_SYS_NICE); 0: normal scheduling."),
+    hands: int = typer.Option(
+        1, min=1, help="Simulated hands at once (a sim_hand and a hand_io each) through one optimizer; figures per hand."
+    ),
+    pin: bool = typer.Option(
+        False,
+        "--pin",
+        help="The simulated hands on the last CPU core, the system under test on the others (taskset): the simulators stand in for hardware that runs on its own.",
+    ),
+    realtime: int = typer.Option(
+        0,
+        "--realtime",
+        min=0,
+        max=98,
+        metavar="PRIO",
+        help="The control path (hand-IO, optimizer, router) at SCHED_FIFO priority PRIO (control.realtime_priority; needs CAP_SYS_NICE); 0: normal scheduling.",
+    ),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
@@ -653,8 +812,15 @@ def bench_loop_cmd(
 
     if realtime:
         set_ = [*set_, f"control.realtime_priority={realtime}"]
-    out = bench_loop(_config(config, set_), tuple(float(r) for r in rates.split(",")), seconds, log=lambda m: console.print(m),
-                     monitor=monitor, hands=hands, pin=pin)
+    out = bench_loop(
+        _config(config, set_),
+        tuple(float(r) for r in rates.split(",")),
+        seconds,
+        log=lambda m: console.print(m),
+        monitor=monitor,
+        hands=hands,
+        pin=pin,
+    )
     _emit(out, json_path)
 
 
@@ -762,9 +928,38 @@ def _emit(out: dict, json_path: Optional[Path]) -> None:
     typer.echo(json.dumps(out, indent=2))
 
 
+def _expected_failure(err: BaseException) -> int | None:
+    """The exit code of a failure a user can act on (one clear line, no traceback), or None for a
+    fault of the software (its traceback is what a bug report needs): a router that is not there,
+    refused credentials, no reply, bad input."""
+    from grasp_stabilizer.shared.dataset import DatasetError
+    from grasp_stabilizer.shared.predictive_model import ModelFormatError
+
+    if isinstance(err, (ConfigError, DatasetError, ModelFormatError)):
+        return 2
+    if isinstance(err, (BusError, TimeoutError, ConnectionError)):
+        return 1
+    try:
+        from grasp_stabilizer.apps.experiment import ExperimentError
+        from grasp_stabilizer.services.sim_hand.scene import ToolError
+    except ImportError:  # the sim extra is not installed: then neither error can arise
+        return None
+    return 2 if isinstance(err, (ExperimentError, ToolError)) else None
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Console-script entry point."""
-    app(args=argv if argv is not None else sys.argv[1:], prog_name="grasp-stabilizer")
+    """Console-script entry point: every expected failure of any command is one red line and a
+    non-zero exit (1: the system did not answer; 2: the input was refused)."""
+    try:
+        app(args=argv if argv is not None else sys.argv[1:], prog_name="grasp-stabilizer")
+    except Exception as err:  # noqa: BLE001 - sorted below: expected, or re-raised with its traceback
+        code = _expected_failure(err)
+        if code is None:
+            raise
+        from rich.markup import escape
+
+        console.print(f"[red]error:[/red] {escape(str(err))}")
+        raise SystemExit(code) from None
 
 
 if __name__ == "__main__":

@@ -43,7 +43,11 @@ ROOT = Path(__file__).resolve().parents[1]
 HEALTHY = ("hand_io", "sim_hand", "search_collector", "trainer", "optimizer")
 #: One service per image: building these builds every image.
 BUILD = ("hand_io", "sim_hand", "optimizer")
-IMAGES = {"robot": "grasp-stabilizer-robot:0.1.0", "sim": "grasp-stabilizer-sim:0.1.0", "compute": "grasp-stabilizer-compute:0.1.0"}
+IMAGES = {
+    "robot": "grasp-stabilizer-robot:0.1.0",
+    "sim": "grasp-stabilizer-sim:0.1.0",
+    "compute": "grasp-stabilizer-compute:0.1.0",
+}
 OFFICIAL_ROUTER = "eclipse/zenoh"
 #: The longest the browser may take to draw the stabilized trial, s.
 SHOT_TIMEOUT_S = 420.0
@@ -53,7 +57,9 @@ class StageFailed(RuntimeError):
     """A stage did not do what it must; the message says what."""
 
 
-def _run(cmd: list[str], env: dict[str, str] | None = None, timeout_s: float = 600, check: bool = True) -> subprocess.CompletedProcess[str]:
+def _run(
+    cmd: list[str], env: dict[str, str] | None = None, timeout_s: float = 600, check: bool = True
+) -> subprocess.CompletedProcess[str]:
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout_s, cwd=ROOT)
     except subprocess.TimeoutExpired as err:
@@ -104,8 +110,12 @@ class DeployTest:
         self.project = args.project
         self.work = Path(tempfile.mkdtemp(prefix="gs-deploy-test-"))
         self.env_file = self.work / ".env"
-        self.ports = {"GS_ROUTER_PORT": free_port(), "GS_ROUTER_TLS_PORT": free_port(),
-                      "GS_VIEWER_PORT": free_port(), "GS_VIEWER_WEB_PORT": free_port()}
+        self.ports = {
+            "GS_ROUTER_PORT": free_port(),
+            "GS_ROUTER_TLS_PORT": free_port(),
+            "GS_VIEWER_PORT": free_port(),
+            "GS_VIEWER_WEB_PORT": free_port(),
+        }
         self.summary: dict[str, Any] = {"stages": [], "project": self.project, "ports": self.ports}
         self.compose: list[str] = []
         self.router = args.router
@@ -124,12 +134,27 @@ class DeployTest:
         e.update(extra)
         return e
 
-    def dc(self, *argv: str, env: dict[str, str] | None = None, timeout_s: float = 600, check: bool = True) -> subprocess.CompletedProcess[str]:
+    def dc(
+        self, *argv: str, env: dict[str, str] | None = None, timeout_s: float = 600, check: bool = True
+    ) -> subprocess.CompletedProcess[str]:
         files = ["-f", str(ROOT / "docker-compose.yml")]
         if self.router == "python":
             files += ["-f", str(ROOT / "deploy/compose.router-python.yml")]
-        cmd = [*self.compose, *files, "--project-directory", str(ROOT), "--env-file", str(self.env_file),
-               "-p", self.project, "--profile", "cpu", "--profile", "viewer", *argv]
+        cmd = [
+            *self.compose,
+            *files,
+            "--project-directory",
+            str(ROOT),
+            "--env-file",
+            str(self.env_file),
+            "-p",
+            self.project,
+            "--profile",
+            "cpu",
+            "--profile",
+            "viewer",
+            *argv,
+        ]
         return _run(cmd, env=env or self.env(), timeout_s=timeout_s, check=check)
 
     def stage(self, name: str, fn: Callable[[], str | None]) -> None:
@@ -159,7 +184,9 @@ class DeployTest:
                 state = json.loads(_run(["docker", "inspect", "-f", "{{json .State}}", cid]).stdout)
                 if state.get("Status") in ("exited", "dead") or state.get("Restarting"):
                     logs = _run(["docker", "logs", "--tail", "15", cid], check=False)
-                    raise StageFailed(f"{svc} is {state.get('Status')} (restarting: {state.get('Restarting')}):\n{(logs.stdout + logs.stderr)[-1500:]}")
+                    raise StageFailed(
+                        f"{svc} is {state.get('Status')} (restarting: {state.get('Restarting')}):\n{(logs.stdout + logs.stderr)[-1500:]}"
+                    )
                 if (state.get("Health") or {}).get("Status") == "healthy":
                     seen[svc] = round(time.monotonic() - t0, 1)
             if len(seen) == len(services):
@@ -173,8 +200,14 @@ class DeployTest:
         """A ``grasp-stabilizer`` command from the host as the operator, as the README shows."""
         pw = dict(line.split("=", 1) for line in self.env_file.read_text().splitlines() if "=" in line)["GS_PW_OPERATOR"]
         exe = Path(sys.executable).with_name("grasp-stabilizer")
-        j = ["--set", 'bus.mode="client"', "--set", f'bus.connect=["tcp/127.0.0.1:{self.ports["GS_ROUTER_PORT"]}"]',
-             "--set", 'bus.user="operator"']
+        j = [
+            "--set",
+            'bus.mode="client"',
+            "--set",
+            f'bus.connect=["tcp/127.0.0.1:{self.ports["GS_ROUTER_PORT"]}"]',
+            "--set",
+            'bus.user="operator"',
+        ]
         env = {**os.environ, "GRASP_ZENOH_PASSWORD": pw}
         try:
             r = subprocess.run([str(exe), *argv, *j], capture_output=True, text=True, env=env, timeout=timeout_s, cwd=ROOT)
@@ -204,8 +237,10 @@ class DeployTest:
             sizes[side] = round(int(r.stdout.strip()) / 1e6)
         self.summary["image_mb"] = sizes
         # the robot side stays light: checked inside the built image
-        probe = ("import importlib.util as u, json; "
-                 "print(json.dumps({m: u.find_spec(m) is not None for m in ('torch', 'mujoco', 'rerun')}))")
+        probe = (
+            "import importlib.util as u, json; "
+            "print(json.dumps({m: u.find_spec(m) is not None for m in ('torch', 'mujoco', 'rerun')}))"
+        )
         found = json.loads(_run(["docker", "run", "--rm", IMAGES["robot"], "python", "-c", probe]).stdout)
         if any(found.values()):
             raise StageFailed(f"the robot image holds {', '.join(m for m, v in found.items() if v)}")
@@ -223,7 +258,9 @@ class DeployTest:
             return True
         ok = _run(["docker", "pull", ref], check=False, timeout_s=300).returncode == 0
         if not ok:
-            self.log(f"[deploy-test] note: {ref} cannot be pulled here; the project's Python router stands in (deploy/compose.router-python.yml)")
+            self.log(
+                f"[deploy-test] note: {ref} cannot be pulled here; the project's Python router stands in (deploy/compose.router-python.yml)"
+            )
         return ok
 
     def s_up(self) -> str:
@@ -259,7 +296,9 @@ class DeployTest:
         if problems:
             raise StageFailed("; ".join(problems))
         figs = ", ".join(f"{k} {trial[k]:.3f}" for k in ("l_eval_ma_30s", "l_eval_ma_60s"))
-        return f"dataset {ds}, model {version}; {figs}, slide {trial['tool_slide_mm']:.1f} mm, turn {trial['tool_rot_deg']:.1f} deg"
+        return (
+            f"dataset {ds}, model {version}; {figs}, slide {trial['tool_slide_mm']:.1f} mm, turn {trial['tool_rot_deg']:.1f} deg"
+        )
 
     def _screenshot(self) -> threading.Thread | None:
         """A thread with a browser on the deployment's viewer that photographs the trial."""
@@ -283,8 +322,10 @@ class DeployTest:
                     _, stats = page.shot(out)
                 wall = round(time.monotonic() - t0, 1)
                 self.summary["viewer_screenshot"] = {"path": str(out), "panels": stats, "after_s": wall}
-                self.log(f"[deploy-test] viewer   screenshot {out} after {wall:.0f} s (coloured share: 3D {stats['3d']:.3f}, "
-                         f"series {stats['series']:.3f}, loss {stats['loss']:.4f})")
+                self.log(
+                    f"[deploy-test] viewer   screenshot {out} after {wall:.0f} s (coloured share: 3D {stats['3d']:.3f}, "
+                    f"series {stats['series']:.3f}, loss {stats['loss']:.4f})"
+                )
             except Exception as err:  # a picture that fails is reported; the deployment's figures stand
                 self.summary["viewer_screenshot"] = {"error": str(err)}
                 self.log(f"[deploy-test] note: viewer screenshot failed: {err}")
@@ -308,14 +349,18 @@ class DeployTest:
             raise StageFailed(f"the optimizer does not use the TLS endpoint: {args}")
         trial = json.loads(self.operator("stabilize", "--seconds", "30"))
         self.summary["split"] = {"robot_healthy_s": robot, "compute_healthy_s": compute, "trial": trial}
-        return (f"robot side healthy in {max(robot.values()):.0f} s, compute side over TLS in {max(compute.values()):.0f} s; "
-                f"30 s trial L_eval_ma@30 {trial['l_eval_ma_30s']:.3f}")
+        return (
+            f"robot side healthy in {max(robot.values()):.0f} s, compute side over TLS in {max(compute.values()):.0f} s; "
+            f"30 s trial L_eval_ma@30 {trial['l_eval_ma_30s']:.3f}"
+        )
 
     def s_down(self) -> str:
         self.dc("down", "-v", "--remove-orphans", timeout_s=300)
         label = f"label=com.docker.compose.project={self.project}"
-        left = {what: _run(["docker", what, "ls", "-q", "--filter", label] + (["-a"] if what == "container" else [])).stdout.split()
-                for what in ("container", "network", "volume")}
+        left = {
+            what: _run(["docker", what, "ls", "-q", "--filter", label] + (["-a"] if what == "container" else [])).stdout.split()
+            for what in ("container", "network", "volume")
+        }
         if any(left.values()):
             raise StageFailed("left behind: " + ", ".join(f"{len(v)} {k}(s)" for k, v in left.items() if v))
         return "no container, network or volume left"
@@ -328,8 +373,10 @@ class DeployTest:
         if engine is False:
             self.log("[deploy-test] skipped: no Docker engine (install docker.io and start dockerd, or run where one runs)")
             return 0
-        self.log(f"[deploy-test] engine   ok (project {self.project}, router port {self.ports['GS_ROUTER_PORT']}, "
-                 f"viewer http://127.0.0.1:{self.ports['GS_VIEWER_WEB_PORT']})")
+        self.log(
+            f"[deploy-test] engine   ok (project {self.project}, router port {self.ports['GS_ROUTER_PORT']}, "
+            f"viewer http://127.0.0.1:{self.ports['GS_VIEWER_WEB_PORT']})"
+        )
         up = False
         rc = 0
         try:
@@ -374,12 +421,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--torch-index", default="", help="where torch comes from (default: the CPU index)")
     ap.add_argument("--torch-spec", default="", help='which torch, e.g. "torch==2.13.0" (default: "torch")')
     ap.add_argument("--wheelhouse", default="", help="a folder of wheels preferred over the index (copied into deploy/wheels/)")
-    ap.add_argument("--router", choices=("auto", "official", "python"), default="auto",
-                    help="the eclipse/zenoh image, or the project's Python router where it cannot be pulled (auto: try the official one)")
+    ap.add_argument(
+        "--router",
+        choices=("auto", "official", "python"),
+        default="auto",
+        help="the eclipse/zenoh image, or the project's Python router where it cannot be pulled (auto: try the official one)",
+    )
     ap.add_argument("--compose", default="", help="the compose command (default: docker compose, else docker-compose)")
     ap.add_argument("--project", default="gs-deploy-test", help="compose project name (kept apart from a running deployment)")
     ap.add_argument("--health-timeout", type=float, default=240.0, help="s to wait for every health check")
-    ap.add_argument("--screenshot", default="", help="save a browser screenshot of the viewer during the trial here (needs Chromium)")
+    ap.add_argument(
+        "--screenshot", default="", help="save a browser screenshot of the viewer during the trial here (needs Chromium)"
+    )
     ap.add_argument("--no-start-engine", dest="start_engine", action="store_false", help="never start dockerd")
     ap.add_argument("--json", default=str(ROOT / "runs" / "deploy-test" / "summary.json"), help="the summary's path")
     args = ap.parse_args(argv)

@@ -35,13 +35,23 @@ from typing import Any, Callable
 
 import numpy as np
 
-from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
+from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import Config, with_overrides
-from grasp_stabilizer.shared.losses import moving_average
 from grasp_stabilizer.shared.evaluation import (
-    EVAL_MARKS_S, HoldingRule, effort_figures_n, l_eval_marks, l_eval_phase, load_coupling, mark_key, t_min, tension_figures_n, trial_steps,
+    EVAL_MARKS_S,
+    HoldingRule,
+    effort_figures_n,
+    l_eval_marks,
+    l_eval_phase,
+    load_coupling,
+    mark_key,
+    t_min,
+    tension_figures_n,
+    trial_steps,
 )
+from grasp_stabilizer.shared.losses import moving_average
+
 
 #: Every condition, from the controller registry (a controller may give several, e.g. the stabilizer
 #: over a model from Variable or from Constant Search); plug-ins' conditions are added when loaded.
@@ -50,6 +60,8 @@ def conditions_all() -> tuple[str, ...]:
 
 
 CONDITIONS: tuple[str, ...] = conditions_all()
+
+
 def experiments_all() -> tuple[str, ...]:
     """One experiment per registered task (plug-ins' too), ``training`` and ``all``."""
     return (*sim_tasks.names(), "frontier", "training", "all")
@@ -118,7 +130,9 @@ class Plan:
     trials: int
     seed: int
     conditions: tuple[str, ...]
-    search_episodes: int = 5  # 5 x 180 steps = 900 samples = the paper's 3 minutes at 5 Hz; quick: 2 x 120 (the least that holds a test block)
+    search_episodes: int = (
+        5  # 5 x 180 steps = 900 samples = the paper's 3 minutes at 5 Hz; quick: 2 x 120 (the least that holds a test block)
+    )
     episode_steps: int = 180
     epochs: int | None = None  # None: train.epochs of the config (the paper's 300)
     training_seeds: int = 3
@@ -129,10 +143,12 @@ class Plan:
 
     def describe(self) -> str:
         what = ", ".join(f"{r.name} ({r.seconds:g} s)" for r in self.runs) or "-"
-        return (f"{self.experiment}: {what}; {self.trials} trial(s) x {len(self.conditions)} conditions"
-                + (f"; training curves over {self.training_seeds} seed(s)" if self.training else "")
-                + (f"; a {self.long_s:g} s hammer run with and without online adaptation" if self.long_s else "")
-                + (" [quick]" if self.quick else ""))
+        return (
+            f"{self.experiment}: {what}; {self.trials} trial(s) x {len(self.conditions)} conditions"
+            + (f"; training curves over {self.training_seeds} seed(s)" if self.training else "")
+            + (f"; a {self.long_s:g} s hammer run with and without online adaptation" if self.long_s else "")
+            + (" [quick]" if self.quick else "")
+        )
 
 
 def make_plan(
@@ -161,8 +177,10 @@ def make_plan(
         raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(experiments_all())}")
     if experiment == "frontier":
         if task not in sim_tasks.names():
-            raise ExperimentError(f"experiment frontier needs a task: `experiment frontier TASK`, one of {', '.join(sim_tasks.names())}"
-                                  + (f" (got {task!r})" if task else ""))
+            raise ExperimentError(
+                f"experiment frontier needs a task: `experiment frontier TASK`, one of {', '.join(sim_tasks.names())}"
+                + (f" (got {task!r})" if task else "")
+            )
         conditions = conditions or list(frontier_conditions())
     elif task is not None:
         raise ExperimentError(f"a second argument ({task!r}) is only for `experiment frontier TASK`")
@@ -172,8 +190,11 @@ def make_plan(
     # `all` runs the firm curve on every tool beside the conditions, so each gets its tension_ratio
     # `all` runs the firm curve on every tool beside the conditions (firm:4 stands for the 4 mm `firm`),
     # so each gets its tension_ratio
-    conds = tuple(conditions) if conditions else (
-        tuple(c for c in known if c != "firm") + COARSE_FRONTIER if experiment == "all" else known)
+    conds = (
+        tuple(conditions)
+        if conditions
+        else (tuple(c for c in known if c != "firm") + COARSE_FRONTIER if experiment == "all" else known)
+    )
     unknown = []
     for c in conds:
         try:
@@ -183,8 +204,10 @@ def make_plan(
         except ValueError as err:
             raise ExperimentError(str(err)) from None
     if unknown:
-        raise ExperimentError(f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(known)} "
-                              f"(a controller with a parameter also as NAME:VALUE, e.g. firm:2.5)")
+        raise ExperimentError(
+            f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(known)} "
+            f"(a controller with a parameter also as NAME:VALUE, e.g. firm:2.5)"
+        )
     if len(set(conds)) != len(conds):
         raise ExperimentError(f"a condition is named twice: {', '.join(conds)}")
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
@@ -199,7 +222,9 @@ def make_plan(
         raise ExperimentError(f"--epochs must be >= 1, got {epochs}")
     overrides = {k: v for k, v in (tool or {}).items() if v is not None}
     if overrides and experiment == "all":
-        raise ExperimentError("tool overrides go with one task (e.g. `experiment hammer --tool-mass 0.5`); `all` runs its own variants")
+        raise ExperimentError(
+            "tool overrides go with one task (e.g. `experiment hammer --tool-mass 0.5`); `all` runs its own variants"
+        )
 
     if quick:
         trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
@@ -220,17 +245,37 @@ def make_plan(
         except (ToolError, TypeError) as err:
             raise ExperimentError(f"{r.name}: {err}") from None
     return Plan(
-        experiment=experiment, runs=tuple(runs), training=experiment in ("training", "all"), trials=trials, seed=seed,
-        conditions=conds, search_episodes=2 if quick else 5, episode_steps=120 if quick else 180, epochs=epochs,
-        training_seeds=training_seeds, quick=quick, pre_roll_s=float(pre_roll_s),
+        experiment=experiment,
+        runs=tuple(runs),
+        training=experiment in ("training", "all"),
+        trials=trials,
+        seed=seed,
+        conditions=conds,
+        search_episodes=2 if quick else 5,
+        episode_steps=120 if quick else 180,
+        epochs=epochs,
+        training_seeds=training_seeds,
+        quick=quick,
+        pre_roll_s=float(pre_roll_s),
         refine_frontier=experiment == "all" and not conditions,
-        long_s=float(long_s) if long_s is not None else (LONG_RUN_S if experiment == "all" and not quick and {"adaptive", "adaptive-frozen"} <= set(conds) else 0.0),
+        long_s=float(long_s)
+        if long_s is not None
+        else (LONG_RUN_S if experiment == "all" and not quick and {"adaptive", "adaptive-frozen"} <= set(conds) else 0.0),
     )
 
 
 # --- the cache of datasets and models -------------------------------------------------------------
-def cache_key(cfg: Config, task: str, tool: dict[str, float], mode: str, search_seed: int, episodes: int,
-              episode_steps: int, train_seed: int, epochs: int | None) -> str:
+def cache_key(
+    cfg: Config,
+    task: str,
+    tool: dict[str, float],
+    mode: str,
+    search_seed: int,
+    episodes: int,
+    episode_steps: int,
+    train_seed: int,
+    epochs: int | None,
+) -> str:
     """A digest of everything a trained model depends on: the resolved tool, the search, the data's
     size and seeds, the hand, limits, model and training configuration, and the simulated physics
     itself (:func:`physics_digest`: the hand model, the task code, MuJoCo's version)."""
@@ -238,8 +283,16 @@ def cache_key(cfg: Config, task: str, tool: dict[str, float], mode: str, search_
 
     tp = tool_params(task, **tool).model_dump()  # type: ignore[arg-type]
     material = {
-        "format": CACHE_FORMAT, "physics": physics_digest(), "task": task, "tool": tp, "mode": mode, "search_seed": search_seed, "episodes": episodes,
-        "episode_steps": episode_steps, "train_seed": train_seed, "epochs": epochs or cfg.train.epochs,
+        "format": CACHE_FORMAT,
+        "physics": physics_digest(),
+        "task": task,
+        "tool": tp,
+        "mode": mode,
+        "search_seed": search_seed,
+        "episodes": episodes,
+        "episode_steps": episode_steps,
+        "train_seed": train_seed,
+        "epochs": epochs or cfg.train.epochs,
         "cfg": {k: getattr(cfg, k).model_dump(mode="json") for k in ("hand", "limits", "model", "search", "train", "control")},
     }
     return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()[:16]
@@ -264,10 +317,21 @@ class ModelCache:
 
 
 # --- figures of one trial ---------------------------------------------------------------------------
-def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any], opt_ms: list[float], seconds: float,
-              rate_hz: float, phase_rad: list[float | None] | None = None, phase_mark_rad: float = 0.0,
-              tension_n: np.ndarray | None = None, pred_error: list[tuple[int, float, float]] | None = None,
-              effort_tension_n: np.ndarray | None = None, coupling: dict[str, float | None] | None = None) -> dict[str, Any]:
+def trial_row(
+    seed: int,
+    l_eval: np.ndarray,
+    u: np.ndarray,
+    truth: dict[str, Any],
+    opt_ms: list[float],
+    seconds: float,
+    rate_hz: float,
+    phase_rad: list[float | None] | None = None,
+    phase_mark_rad: float = 0.0,
+    tension_n: np.ndarray | None = None,
+    pred_error: list[tuple[int, float, float]] | None = None,
+    effort_tension_n: np.ndarray | None = None,
+    coupling: dict[str, float | None] | None = None,
+) -> dict[str, Any]:
     """The per-trial object of the JSON. ``smoothness`` is mean |u[t+1] - u[t]| over steps and
     muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s;
     ``l_eval_phase`` is L_eval at the task's phase mark averaged over the cycles of the last 30 s
@@ -300,20 +364,50 @@ def trial_row(seed: int, l_eval: np.ndarray, u: np.ndarray, truth: dict[str, Any
 
 def failed_row(seed: int, error: str) -> dict[str, Any]:
     row: dict[str, Any] = {"seed": seed, **{mark_key(s): None for s in EVAL_MARKS_S}}
-    row.update(tool_slide_mm=None, tool_rot_deg=None, released_at_s=None, smoothness=None, l_eval_phase=None,
-               mean_tension_n=None, rms_tension_n=None, peak_tension_n=None, tool_slide_abs_mm=None, load_lag_s=None, load_corr=None, pred_error=None, pred_error_T=None, opt_median_ms=None,
-               opt_p99_ms=None, error=error)
+    row.update(
+        tool_slide_mm=None,
+        tool_rot_deg=None,
+        released_at_s=None,
+        smoothness=None,
+        l_eval_phase=None,
+        mean_tension_n=None,
+        rms_tension_n=None,
+        peak_tension_n=None,
+        tool_slide_abs_mm=None,
+        load_lag_s=None,
+        load_corr=None,
+        pred_error=None,
+        pred_error_T=None,
+        opt_median_ms=None,
+        opt_p99_ms=None,
+        error=error,
+    )
     return row
 
 
 #: figures averaged over the trials that kept the tool only: a released tool's pose means nothing
 HELD_ONLY = ("tool_slide_mm", "tool_slide_abs_mm", "tool_rot_deg", "l_eval_phase")
 SUMMARY_FIGURES = [mark_key(m) for m in EVAL_MARKS_S] + [
-    "tool_slide_mm", "tool_slide_abs_mm", "tool_rot_deg", "smoothness", "l_eval_phase", "mean_tension_n", "rms_tension_n",
-    "peak_tension_n", "load_lag_s", "load_corr", "pred_error", "pred_error_T", "opt_median_ms", "opt_p99_ms"]
+    "tool_slide_mm",
+    "tool_slide_abs_mm",
+    "tool_rot_deg",
+    "smoothness",
+    "l_eval_phase",
+    "mean_tension_n",
+    "rms_tension_n",
+    "peak_tension_n",
+    "load_lag_s",
+    "load_corr",
+    "pred_error",
+    "pred_error_T",
+    "opt_median_ms",
+    "opt_p99_ms",
+]
 
 
-def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float, rule: HoldingRule | None = None) -> dict[str, dict[str, Any]]:
+def summarize(
+    conditions: dict[str, list[dict[str, Any]]], seconds: float, rule: HoldingRule | None = None
+) -> dict[str, dict[str, Any]]:
     """Per condition: mean and standard deviation of each figure over the trials that ran (the
     tool's pose over the trials that kept it), how many kept the tool for the whole run, how many
     dropped it, and whether it holds under the task's ``rule``."""
@@ -322,7 +416,12 @@ def summarize(conditions: dict[str, list[dict[str, Any]]], seconds: float, rule:
     for name, rows in conditions.items():
         ok = [r for r in rows if r["error"] is None]
         kept = [r for r in ok if r["released_at_s"] is None]
-        s: dict[str, Any] = {"trials": len(rows), "failed": len(rows) - len(ok), "held_full": len(kept), "dropped": len(ok) - len(kept)}
+        s: dict[str, Any] = {
+            "trials": len(rows),
+            "failed": len(rows) - len(ok),
+            "held_full": len(kept),
+            "dropped": len(ok) - len(kept),
+        }
         for k in SUMMARY_FIGURES:
             vals = [r.get(k) for r in (kept if k in HELD_ONLY else ok) if r.get(k) is not None]
             s[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
@@ -342,12 +441,24 @@ def frontier_of(summary: dict[str, dict[str, Any]], rule: HoldingRule) -> dict[s
         if base != "firm" or not level:
             continue
         mean = lambda k: None if s[k] is None else s[k]["mean"]  # noqa: E731
-        points.append({"level_mm": float(level), "mean_tension_n": mean("mean_tension_n"), "rms_tension_n": mean("rms_tension_n"),
-                       "tool_slide_mm": mean("tool_slide_abs_mm"), "tool_rot_deg": mean("tool_rot_deg"),
-                       "kept": s["held_full"], "trials": s["trials"], "holds": s["holds"], "condition": cond})
+        points.append(
+            {
+                "level_mm": float(level),
+                "mean_tension_n": mean("mean_tension_n"),
+                "rms_tension_n": mean("rms_tension_n"),
+                "tool_slide_mm": mean("tool_slide_abs_mm"),
+                "tool_rot_deg": mean("tool_rot_deg"),
+                "kept": s["held_full"],
+                "trials": s["trials"],
+                "holds": s["holds"],
+                "condition": cond,
+            }
+        )
     points.sort(key=lambda p: p["level_mm"])
     tn, tl = t_min(points, rule)
-    ratios = {c: (None if tn is None or s["mean_tension_n"] is None else s["mean_tension_n"]["mean"] / tn) for c, s in summary.items()}
+    ratios = {
+        c: (None if tn is None or s["mean_tension_n"] is None else s["mean_tension_n"]["mean"] / tn) for c, s in summary.items()
+    }
     return {"points": points, "t_min_n": tn, "t_min_level_mm": tl, "rule": rule.describe(), "tension_ratio": ratios}
 
 
@@ -384,13 +495,19 @@ class Harness:
         left out of the search and the cache key, so the tool used in bouts or at an irregular
         tempo runs over the very models of the tool (a user trains once per tool)."""
         if any(k in MOTION_FIELDS for k in run.tool):
-            run = TaskRun(run.task, run.task if not {k for k in run.tool if k not in MOTION_FIELDS} else run.name,
-                          {k: v for k, v in run.tool.items() if k not in MOTION_FIELDS}, run.seconds)
+            run = TaskRun(
+                run.task,
+                run.task if not {k for k in run.tool if k not in MOTION_FIELDS} else run.name,
+                {k: v for k, v in run.tool.items() if k not in MOTION_FIELDS},
+                run.seconds,
+            )
         from grasp_stabilizer.shared.msgs import ModelQuery
 
         if mode == "plan-blind":  # the motion-aware model's very data, trained without the plan: the ablation
             base = self.model(plan, run, "plan", search_seed, train_seed)
-            k = cache_key(self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs)
+            k = cache_key(
+                self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs
+            )
             hit = self.cache.get(k) if (not self.fresh or k in self.made) else None
             if hit is None:
                 t0 = time.perf_counter()
@@ -400,7 +517,9 @@ class Harness:
                 self.made.add(k)
                 self.log(f"{run.name}: {mode} model {version} on the plan model's data, without the plan")
             return hit
-        k = cache_key(self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs)
+        k = cache_key(
+            self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs
+        )
         # --fresh ignores what earlier runs made, not what this run made a moment ago
         hit = self.cache.get(k) if (not self.fresh or k in self.made) else None
         if hit is not None:
@@ -430,8 +549,9 @@ class Harness:
         t_search = time.perf_counter() - t0
         from grasp_stabilizer.services.sim_hand.sim import HandSim
 
-        version = self.client.train(ids, epochs=plan.epochs, seed=train_seed,
-                                    plan_features=list(HandSim.PLAN_FEATURES) if mode == "plan" else [])
+        version = self.client.train(
+            ids, epochs=plan.epochs, seed=train_seed, plan_features=list(HandSim.PLAN_FEATURES) if mode == "plan" else []
+        )
         # the curves from the artifact itself (progress messages may be coalesced on the way)
         from grasp_stabilizer.shared.predictive_model import read_artifact
 
@@ -439,17 +559,35 @@ class Harness:
         header, _ = read_artifact(rep.artifact)
         curves = {"train_loss": header.train_curve, "test_loss": header.test_curve, "hold_test_loss": header.hold_test_loss}
         t_train = time.perf_counter() - t0 - t_search
-        entry = {"model_version": version, "datasets": ids, "mode": mode, "task": run.task, "tool": run.tool,
-                 "search_seed": search_seed, "train_seed": train_seed, **curves, "search_s": t_search, "train_s": t_train}
+        entry = {
+            "model_version": version,
+            "datasets": ids,
+            "mode": mode,
+            "task": run.task,
+            "tool": run.tool,
+            "search_seed": search_seed,
+            "train_seed": train_seed,
+            **curves,
+            "search_s": t_search,
+            "train_s": t_train,
+        }
         self.cache.put(k, entry)
         self.made.add(k)
-        searched = (f"variable search {plan.search_episodes} x {plan.episode_steps} steps + {len(ids) - plan.search_episodes} "
-                    f"episodes during the task motion" + (" (in bouts, the arm's plan recorded)" if mode == "plan" else "") if mode in ("task", "plan") else f"{mode} search {plan.search_episodes} x {plan.episode_steps} steps")
-        self.log(f"{run.name}: {searched} in {t_search:.1f} s, "
-                 f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})")
+        searched = (
+            f"variable search {plan.search_episodes} x {plan.episode_steps} steps + {len(ids) - plan.search_episodes} "
+            f"episodes during the task motion" + (" (in bouts, the arm's plan recorded)" if mode == "plan" else "")
+            if mode in ("task", "plan")
+            else f"{mode} search {plan.search_episodes} x {plan.episode_steps} steps"
+        )
+        self.log(
+            f"{run.name}: {searched} in {t_search:.1f} s, "
+            f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})"
+        )
         return entry
 
-    def trial(self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    def trial(
+        self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any]
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
         """One trial of ``condition``: (the JSON row, the time series for the plots)."""
         from grasp_stabilizer.apps.system import TrialFailed
 
@@ -465,16 +603,30 @@ class Harness:
                 if isinstance(entry, Exception) or entry is None:
                     raise TrialFailed(f"no {which} model: {entry}")
                 version = entry["model_version"]
-            self.client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings)
+            self.client.configure_optimizer(
+                algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings
+            )
             steps = trial_steps(run.seconds, rate)
-            tr = self.client.trial(steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool,
-                                   pre_roll_steps=round(self.pre_roll_s * rate))
+            tr = self.client.trial(
+                steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool, pre_roll_steps=round(self.pre_roll_s * rate)
+            )
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
-        row = trial_row(trial_seed, tr.l_eval, tr.u, tr.truth, tr.opt_ms if controllers.get(algorithm).timed else [], run.seconds, rate,
-                        phase_rad=tr.phase_rad, phase_mark_rad=sim_tasks.get(run.task).phase_mark, tension_n=tr.tension_n,
-                        pred_error=tr.pred_error if which is not None else None, effort_tension_n=tr.effort_tension_n,
-                        coupling=load_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s))
+        row = trial_row(
+            trial_seed,
+            tr.l_eval,
+            tr.u,
+            tr.truth,
+            tr.opt_ms if controllers.get(algorithm).timed else [],
+            run.seconds,
+            rate,
+            phase_rad=tr.phase_rad,
+            phase_mark_rad=sim_tasks.get(run.task).phase_mark,
+            tension_n=tr.tension_n,
+            pred_error=tr.pred_error if which is not None else None,
+            effort_tension_n=tr.effort_tension_n,
+            coupling=load_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s),
+        )
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
@@ -504,19 +656,38 @@ class Harness:
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
                 self.run_trials(plan, run, (extra,), models, conditions, series)
-        models_out = {m: ({"error": str(e)} if isinstance(e, Exception) else
-                          {k: e[k] for k in ("model_version", "datasets", "search_s", "train_s")} | {"final_test_loss": e["test_loss"][-1] if e["test_loss"] else None})
-                      for m, e in models.items()}
+        models_out = {
+            m: (
+                {"error": str(e)}
+                if isinstance(e, Exception)
+                else {k: e[k] for k in ("model_version", "datasets", "search_s", "train_s")}
+                | {"final_test_loss": e["test_loss"][-1] if e["test_loss"] else None}
+            )
+            for m, e in models.items()
+        }
         summary = summarize(conditions, run.seconds, rule)
         return {
             "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
-            "tool": tp.resolved(), "tool_overrides": run.tool, "conditions": conditions,
-            "summary": summary, "frontier": frontier_of(summary, rule), "holding_rule": rule.describe(), "models": models_out, "series": series,
+            "tool": tp.resolved(),
+            "tool_overrides": run.tool,
+            "conditions": conditions,
+            "summary": summary,
+            "frontier": frontier_of(summary, rule),
+            "holding_rule": rule.describe(),
+            "models": models_out,
+            "series": series,
             "wall_s": time.perf_counter() - t0,
         }
 
-    def run_trials(self, plan: Plan, run: TaskRun, conds: tuple[str, ...], models: dict[str, Any],
-                   conditions: dict[str, list[dict[str, Any]]], series: dict[str, list[dict[str, Any]]]) -> None:
+    def run_trials(
+        self,
+        plan: Plan,
+        run: TaskRun,
+        conds: tuple[str, ...],
+        models: dict[str, Any],
+        conditions: dict[str, list[dict[str, Any]]],
+        series: dict[str, list[dict[str, Any]]],
+    ) -> None:
         """Every trial of ``conds`` on one tool, trial-major (each trial seed runs every condition)."""
         for c in conds:
             conditions.setdefault(c, [])
@@ -535,9 +706,11 @@ class Harness:
                 else:
                     last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
                     rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
-                    self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
-                             f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm  turn {row['tool_rot_deg']:5.1f} deg  "
-                             f"tension {row['mean_tension_n']:5.0f} N{rel}  ({time.perf_counter() - t1:.1f} s)")
+                    self.log(
+                        f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
+                        f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm  turn {row['tool_rot_deg']:5.1f} deg  "
+                        f"tension {row['mean_tension_n']:5.0f} N{rel}  ({time.perf_counter() - t1:.1f} s)"
+                    )
 
     def run_long(self, plan: Plan) -> dict[str, Any]:
         """A ``plan.long_s`` stabilized hammer run, ``adaptive`` and ``adaptive-frozen`` from the same
@@ -560,8 +733,13 @@ class Harness:
             try:
                 self.revive()
                 self.client.configure_optimizer(algorithm=algorithm, model_version=entry["model_version"], seed=seed % 2**31)
-                tr = self.client.trial(trial_steps(plan.long_s, rate), "optimizer", seed=seed, task="hammer",
-                                       pre_roll_steps=round(self.pre_roll_s * rate))
+                tr = self.client.trial(
+                    trial_steps(plan.long_s, rate),
+                    "optimizer",
+                    seed=seed,
+                    task="hammer",
+                    pre_roll_steps=round(self.pre_roll_s * rate),
+                )
             except (TrialFailed, Exception) as err:  # noqa: BLE001 - reported, the page says so
                 out["conditions"][cond] = {"error": f"{type(err).__name__}: {err}"}
                 continue
@@ -570,14 +748,19 @@ class Harness:
             ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
             first = tr.steps[0]
             out["conditions"][cond] = {
-                "error": None, "swaps": swaps, "tool_slide_mm": float(tr.truth["tool_slide_mm"]), "tool_rot_deg": float(tr.truth["tool_rot_deg"]),
+                "error": None,
+                "swaps": swaps,
+                "tool_slide_mm": float(tr.truth["tool_slide_mm"]),
+                "tool_rot_deg": float(tr.truth["tool_rot_deg"]),
                 "released_at_s": tr.truth.get("released_at_s"),
                 "l_eval_ma": [round(float(x), 5) for x in ma],
                 # (seconds since the motion started, error T steps ahead), from the optimizer's live figures
                 "pred_error_T": [[round((k - first) / rate, 2), round(float(eT), 6)] for k, _, eT in tr.pred_error],
             }
-            self.log(f"long run {cond}: {plan.long_s:g} s, {swaps} model swaps, slide {tr.truth['tool_slide_mm']:.2f} mm, "
-                     f"L_eval (2 s avg) at the end {ma[-1]:.3f}")
+            self.log(
+                f"long run {cond}: {plan.long_s:g} s, {swaps} model swaps, slide {tr.truth['tool_slide_mm']:.2f} mm, "
+                f"L_eval (2 s avg) at the end {ma[-1]:.3f}"
+            )
         out["wall_s"] = time.perf_counter() - t0
         return out
 
@@ -592,15 +775,25 @@ class Harness:
             for mode in curves:
                 try:
                     e = self.model(plan, run, mode, search_seed=plan.seed + k, train_seed=k)
-                    curves[mode].append({"seed": plan.seed + k, "train_loss": e["train_loss"], "test_loss": e["test_loss"], "error": None})
+                    curves[mode].append(
+                        {"seed": plan.seed + k, "train_loss": e["train_loss"], "test_loss": e["test_loss"], "error": None}
+                    )
                 except Exception as err:  # noqa: BLE001
-                    curves[mode].append({"seed": plan.seed + k, "train_loss": [], "test_loss": [], "error": f"{type(err).__name__}: {err}"})
+                    curves[mode].append(
+                        {"seed": plan.seed + k, "train_loss": [], "test_loss": [], "error": f"{type(err).__name__}: {err}"}
+                    )
         final = {}
         for mode, rs in curves.items():
             vals = [r["test_loss"][-1] for r in rs if r["test_loss"]]
             final[mode] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
-        return {"task": "hammer", "tool": tool_params("hammer").resolved(), "epochs": plan.epochs or self.cfg.train.epochs,
-                "curves": curves, "final_test_loss": final, "wall_s": time.perf_counter() - t0}
+        return {
+            "task": "hammer",
+            "tool": tool_params("hammer").resolved(),
+            "epochs": plan.epochs or self.cfg.train.epochs,
+            "curves": curves,
+            "final_test_loss": final,
+            "wall_s": time.perf_counter() - t0,
+        }
 
 
 def machine() -> dict[str, Any]:
@@ -625,9 +818,15 @@ def machine() -> dict[str, Any]:
             versions[mod] = _v({"zenoh": "eclipse-zenoh"}.get(mod, mod))
         except Exception:  # noqa: BLE001
             versions[mod] = None
-    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gib": round(mem_gib, 1) if mem_gib else None,
-            "platform": platform.platform(), "python": platform.python_version(), "versions": versions,
-            "date": time.strftime("%Y-%m-%d %H:%M %Z")}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "memory_gib": round(mem_gib, 1) if mem_gib else None,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "versions": versions,
+        "date": time.strftime("%Y-%m-%d %H:%M %Z"),
+    }
 
 
 def run_experiment(
@@ -643,8 +842,8 @@ def run_experiment(
     checkpoint: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Start the services (lockstep), run ``plan``, stop them; the results object."""
-    from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
     from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+    from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 
     t0 = time.perf_counter()
     over: dict[str, Any] = {"data_dir": str(cache_dir), "sim_hand.clock": "lockstep"}
@@ -652,14 +851,28 @@ def run_experiment(
         over.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
     cfg = with_overrides(cfg, over)
     log(plan.describe())
-    results: dict[str, Any] = {"experiment": plan.experiment, "plan": {**asdict(plan), "runs": [asdict(r) for r in plan.runs]},
-                               "command": command, "machine": machine(), "experiments": {}, "training": None}
+    results: dict[str, Any] = {
+        "experiment": plan.experiment,
+        "plan": {**asdict(plan), "runs": [asdict(r) for r in plan.runs]},
+        "command": command,
+        "machine": machine(),
+        "experiments": {},
+        "training": None,
+    }
     with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs") as sysp:
         client = SystemClient(client_config(sysp))
         try:
             client.wait_up()
-            h = Harness(sysp, client, cfg, ModelCache(cache_dir), log=log, fresh=fresh, before_trial=before_trial,
-                        pre_roll_s=plan.pre_roll_s)
+            h = Harness(
+                sysp,
+                client,
+                cfg,
+                ModelCache(cache_dir),
+                log=log,
+                fresh=fresh,
+                before_trial=before_trial,
+                pre_roll_s=plan.pre_roll_s,
+            )
             log(f"services up in {time.perf_counter() - t0:.1f} s")
             for run in plan.runs:
                 results["experiments"][run.name] = h.run_task(plan, run)

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key
 from grasp_stabilizer.shared import controllers
+from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key
 
 MARKS = tuple(int(m) for m in EVAL_MARKS_S)  # the marks, as the tables print them
 
@@ -103,8 +103,13 @@ def plot_training(tr: dict[str, Any], path: Path) -> Path:
         for r in rows:
             ax.plot(np.arange(1, len(r) + 1), r, color=colour, alpha=0.25, lw=0.8)
         n = min(len(r) for r in rows)
-        ax.plot(np.arange(1, n + 1), np.mean([r[:n] for r in rows], axis=0), color=colour, lw=1.8,
-                label=f"{mode.capitalize()} Search data (mean of {len(rows)} seeds)")
+        ax.plot(
+            np.arange(1, n + 1),
+            np.mean([r[:n] for r in rows], axis=0),
+            color=colour,
+            lw=1.8,
+            label=f"{mode.capitalize()} Search data (mean of {len(rows)} seeds)",
+        )
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("test L_origin")
@@ -163,7 +168,10 @@ def grip_pairs(results: dict[str, Any]) -> list[tuple[str, str, float, float]]:
 def per_run_spearman(results: dict[str, Any]) -> dict[str, float | None]:
     """Rank correlation of L_eval and |slide| within each tool (pooling tools mixes scales)."""
     pairs = grip_pairs(results)
-    return {name: spearman([p[3] for p in pairs if p[0] == name], [p[2] for p in pairs if p[0] == name]) for name in results["experiments"]}
+    return {
+        name: spearman([p[3] for p in pairs if p[0] == name], [p[2] for p in pairs if p[0] == name])
+        for name in results["experiments"]
+    }
 
 
 def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, float | None]]:
@@ -175,7 +183,10 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, f
     for name, cond, le, sl in pairs:
         ax.scatter(sl, le, s=18, color=controllers.colour(cond), marker=markers.get(name, "o"), alpha=0.8)
     order = list(controllers.conditions())
-    for cond in sorted({c for _, c, _, _ in pairs}, key=lambda c: (order.index(c.partition(":")[0]) if c.partition(":")[0] in order else len(order), c)):
+    for cond in sorted(
+        {c for _, c, _, _ in pairs},
+        key=lambda c: (order.index(c.partition(":")[0]) if c.partition(":")[0] in order else len(order), c),
+    ):
         ax.scatter([], [], color=controllers.colour(cond), label=cond, s=18)
     for name, m in markers.items():
         ax.scatter([], [], color="k", marker=m, label=name, s=18)
@@ -186,8 +197,14 @@ def plot_scatter(results: dict[str, Any], path: Path) -> tuple[Path, dict[str, f
     txt = ", ".join(f"{k} {v:+.2f}" for k, v in rho.items() if v is not None)
     import textwrap
 
-    ax.set_title("\n".join(["L_eval against real grip change, held trials",
-                             *textwrap.wrap(f"rank correlation within each tool: {txt}", 80)]) if txt else "L_eval against real grip change", fontsize=8)
+    ax.set_title(
+        "\n".join(
+            ["L_eval against real grip change, held trials", *textwrap.wrap(f"rank correlation within each tool: {txt}", 80)]
+        )
+        if txt
+        else "L_eval against real grip change",
+        fontsize=8,
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
     _save(fig, path)
@@ -201,13 +218,27 @@ def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
     files: list[Path] = []
     for name, res in results["experiments"].items():
         tool = ", ".join(f"{k}={v:g}" for k, v in res["tool_overrides"].items()) or "default tool"
-        files.append(plot_over_time(res, "l_eval_ma", "L_eval, 2 s moving average", f"{name} ({tool}): L_eval over time", out / f"l_eval_{name}.png"))
-        files.append(plot_over_time(res, "tool_slide_mm", "tool slide along the handle, mm", f"{name}: tool slide (simulation ground truth)", out / f"slide_{name}.png"))
+        files.append(
+            plot_over_time(
+                res, "l_eval_ma", "L_eval, 2 s moving average", f"{name} ({tool}): L_eval over time", out / f"l_eval_{name}.png"
+            )
+        )
+        files.append(
+            plot_over_time(
+                res,
+                "tool_slide_mm",
+                "tool slide along the handle, mm",
+                f"{name}: tool slide (simulation ground truth)",
+                out / f"slide_{name}.png",
+            )
+        )
         files.append(plot_bars(res, f"{name}: L_eval 0, 30 and 60 s after the start (mean, sd)", out / f"bars_{name}.png"))
         if res["task"]["name"] == "broom":
             files.append(plot_success(res, f"{name}: how long the broom was kept", out / f"success_{name}.png"))
         if effort_pairs(res):
-            files.append(plot_effort(res, f"{name}: slide against grip effort, every trial (+: the mean)", out / f"effort_{name}.png"))
+            files.append(
+                plot_effort(res, f"{name}: slide against grip effort, every trial (+: the mean)", out / f"effort_{name}.png")
+            )
         if (res.get("frontier") or {}).get("points"):
             files.append(plot_frontier(res, f"{name}: holding against effort", out / f"frontier_{name}.png"))
     lr = results.get("long_run")
@@ -227,17 +258,34 @@ def plot_frontier(res: dict[str, Any], title: str, path: Path) -> Path:
     fr = res.get("frontier") or {}
     pts = [p for p in fr.get("points", []) if p["mean_tension_n"] is not None]
     fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0))
-    for ax, key, sm_key, label in ((axes[0], "tool_slide_mm", "tool_slide_abs_mm", "mean |slide|, mm"),
-                                   (axes[1], "tool_rot_deg", "tool_rot_deg", "mean turn, deg")):
+    for ax, key, sm_key, label in (
+        (axes[0], "tool_slide_mm", "tool_slide_abs_mm", "mean |slide|, mm"),
+        (axes[1], "tool_rot_deg", "tool_rot_deg", "mean turn, deg"),
+    ):
         if pts:
-            ax.plot([p["mean_tension_n"] for p in pts], [p[key] for p in pts], "-o", color=controllers.colour("firm"), ms=3, label="firm curve")
+            ax.plot(
+                [p["mean_tension_n"] for p in pts],
+                [p[key] for p in pts],
+                "-o",
+                color=controllers.colour("firm"),
+                ms=3,
+                label="firm curve",
+            )
             for p in pts:
-                ax.annotate(f"{p['level_mm']:g}", (p["mean_tension_n"], p[key]), fontsize=6, xytext=(2, 2), textcoords="offset points")
+                ax.annotate(
+                    f"{p['level_mm']:g}", (p["mean_tension_n"], p[key]), fontsize=6, xytext=(2, 2), textcoords="offset points"
+                )
         for cond, s in res["summary"].items():
             if cond.startswith("firm:") or s.get("mean_tension_n") is None or s.get(sm_key) is None:
                 continue
-            ax.scatter([s["mean_tension_n"]["mean"]], [s[sm_key]["mean"]], s=40, color=controllers.colour(cond), label=cond,
-                       marker="o" if s["holds"] else "x")
+            ax.scatter(
+                [s["mean_tension_n"]["mean"]],
+                [s[sm_key]["mean"]],
+                s=40,
+                color=controllers.colour(cond),
+                label=cond,
+                marker="o" if s["holds"] else "x",
+            )
         if fr.get("t_min_n"):
             ax.axvline(fr["t_min_n"], color="k", lw=0.6, ls=":", label="T_min")
         ax.set_xlabel("effort: mean summed tension, pre-roll included, N")
@@ -257,22 +305,43 @@ def holding_table(res: dict[str, Any]) -> list[str]:
     conditions that hold are bolded: the least slide, turn and effort among them."""
     summ, fr = res["summary"], res.get("frontier") or {}
     ratio = fr.get("tension_ratio", {})
-    head = ["condition", "holds", "kept / dropped", "|slide| mm", "turn deg", "mean tension N", "RMS tension N", "tension_ratio", "load lag s / corr"]
+    head = [
+        "condition",
+        "holds",
+        "kept / dropped",
+        "|slide| mm",
+        "turn deg",
+        "mean tension N",
+        "RMS tension N",
+        "tension_ratio",
+        "load lag s / corr",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     holders = [c for c, s in summ.items() if s["holds"]]
-    best = {k: _best({c: (summ[c][k]["mean"] if summ[c].get(k) else None) for c in holders}) if len(holders) > 1 else set(holders)
-            for k in ("tool_slide_abs_mm", "tool_rot_deg", "mean_tension_n")}
+    best = {
+        k: _best({c: (summ[c][k]["mean"] if summ[c].get(k) else None) for c in holders}) if len(holders) > 1 else set(holders)
+        for k in ("tool_slide_abs_mm", "tool_rot_deg", "mean_tension_n")
+    }
     for cond, s in summ.items():
+
         def fig(k: str, f: str) -> str:
             v = _ms(s.get(k), f)
             return f"**{v}**" if cond in best.get(k, set()) else v
+
         r = ratio.get(cond)
         lag = s.get("load_lag_s")
         corr = s.get("load_corr")
-        cells = [f"`{cond}`", "yes" if s["holds"] else "no", f"{s['held_full']} / {s['dropped']}",
-                 fig("tool_slide_abs_mm", ".2f"), fig("tool_rot_deg", ".1f"), fig("mean_tension_n", ".0f"), _ms(s.get("rms_tension_n"), ".0f"),
-                 "-" if r is None else f"{r:.2f}",
-                 "-" if lag is None else f"{lag['mean']:+.3f} / {corr['mean']:.2f}" if corr else f"{lag['mean']:+.3f}"]
+        cells = [
+            f"`{cond}`",
+            "yes" if s["holds"] else "no",
+            f"{s['held_full']} / {s['dropped']}",
+            fig("tool_slide_abs_mm", ".2f"),
+            fig("tool_rot_deg", ".1f"),
+            fig("mean_tension_n", ".0f"),
+            _ms(s.get("rms_tension_n"), ".0f"),
+            "-" if r is None else f"{r:.2f}",
+            "-" if lag is None else f"{lag['mean']:+.3f} / {corr['mean']:.2f}" if corr else f"{lag['mean']:+.3f}",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -293,30 +362,60 @@ def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, 
         kept = a["held_full"] == a["trials"]
         if tn is not None:
             t = sm[f"firm:{tl:g}"]
-            sl_ok = rule_kept_only or (m(a, "tool_slide_abs_mm") is not None and m(a, "tool_slide_abs_mm") <= m(t, "tool_slide_abs_mm") + 0.5)
+            sl_ok = rule_kept_only or (
+                m(a, "tool_slide_abs_mm") is not None and m(a, "tool_slide_abs_mm") <= m(t, "tool_slide_abs_mm") + 0.5
+            )
             tu_ok = rule_kept_only or (m(a, "tool_rot_deg") is not None and m(a, "tool_rot_deg") <= m(t, "tool_rot_deg") + 5.0)
             cap = 0.85 if bouts else 1.0
-            figs = (f"ratio {ratio:.2f} (goal <= {cap:g}); |slide| {m(a, 'tool_slide_abs_mm'):.2f} vs {m(t, 'tool_slide_abs_mm'):.2f} mm, "
-                    f"turn {m(a, 'tool_rot_deg'):.1f} vs {m(t, 'tool_rot_deg'):.1f} deg at T_min ({tl:g} mm, {tn:.0f} N); kept {a['held_full']}/{a['trials']}"
-                    if m(a, "tool_slide_abs_mm") is not None else f"ratio {ratio}; kept {a['held_full']}/{a['trials']}")
-            out.append((f"{name}: holds as well as the T_min squeeze at tension_ratio <= {cap:g}",
-                        bool(kept and sl_ok and tu_ok and ratio is not None and ratio <= cap), figs))
+            figs = (
+                f"ratio {ratio:.2f} (goal <= {cap:g}); |slide| {m(a, 'tool_slide_abs_mm'):.2f} vs {m(t, 'tool_slide_abs_mm'):.2f} mm, "
+                f"turn {m(a, 'tool_rot_deg'):.1f} vs {m(t, 'tool_rot_deg'):.1f} deg at T_min ({tl:g} mm, {tn:.0f} N); kept {a['held_full']}/{a['trials']}"
+                if m(a, "tool_slide_abs_mm") is not None
+                else f"ratio {ratio}; kept {a['held_full']}/{a['trials']}"
+            )
+            out.append(
+                (
+                    f"{name}: holds as well as the T_min squeeze at tension_ratio <= {cap:g}",
+                    bool(kept and sl_ok and tu_ok and ratio is not None and ratio <= cap),
+                    figs,
+                )
+            )
             sch = sm.get("scheduled")
             if bouts and sch is not None and sch["holds"] and a["holds"]:
-                out.append((f"{name}: no more tension than scheduled (both hold)", m(a, "mean_tension_n") <= m(sch, "mean_tension_n"),
-                            f"{m(a, 'mean_tension_n'):.0f} N vs {m(sch, 'mean_tension_n'):.0f} N"))
+                out.append(
+                    (
+                        f"{name}: no more tension than scheduled (both hold)",
+                        m(a, "mean_tension_n") <= m(sch, "mean_tension_n"),
+                        f"{m(a, 'mean_tension_n'):.0f} N vs {m(sch, 'mean_tension_n'):.0f} N",
+                    )
+                )
         else:
             pts = fr["points"]
             sl, tu = m(a, "tool_slide_abs_mm"), m(a, "tool_rot_deg")
-            ok = sl is not None and tu is not None and all(sl < p["tool_slide_mm"] and tu < p["tool_rot_deg"] for p in pts if p["tool_slide_mm"] is not None)
-            out.append((f"{name}: no squeeze holds; slide and turn below every level of the firm curve", bool(ok and kept),
-                        f"|slide| {sl if sl is None else round(sl, 2)} mm, turn {tu if tu is None else round(tu, 1)} deg; the curve's least: "
-                        f"{min(p['tool_slide_mm'] for p in pts):.2f} mm, {min(p['tool_rot_deg'] for p in pts):.1f} deg"))
+            ok = (
+                sl is not None
+                and tu is not None
+                and all(sl < p["tool_slide_mm"] and tu < p["tool_rot_deg"] for p in pts if p["tool_slide_mm"] is not None)
+            )
+            out.append(
+                (
+                    f"{name}: no squeeze holds; slide and turn below every level of the firm curve",
+                    bool(ok and kept),
+                    f"|slide| {sl if sl is None else round(sl, 2)} mm, turn {tu if tu is None else round(tu, 1)} deg; the curve's least: "
+                    f"{min(p['tool_slide_mm'] for p in pts):.2f} mm, {min(p['tool_rot_deg'] for p in pts):.1f} deg",
+                )
+            )
         if rule_kept_only:
             out.append((f"{name}: anticipatory keeps the broom every trial", kept, f"{a['held_full']}/{a['trials']}"))
         if res["task"]["name"] == "hammer" and a.get("load_lag_s"):
             lag = a["load_lag_s"]["mean"]
-            out.append((f"{name}: the tension leads or meets the load (lag <= 0)", lag <= 0.0, f"lag {lag:+.3f} s (corr {a['load_corr']['mean']:.2f})"))
+            out.append(
+                (
+                    f"{name}: the tension leads or meets the load (lag <= 0)",
+                    lag <= 0.0,
+                    f"lag {lag:+.3f} s (corr {a['load_corr']['mean']:.2f})",
+                )
+            )
     return out
 
 
@@ -370,8 +469,12 @@ def condition_table(res: dict[str, Any]) -> list[str]:
 
 def effort_pairs(res: dict[str, Any]) -> list[tuple[str, float, float]]:
     """(condition, mean summed tension N, |slide| mm) of every trial that ran."""
-    return [(c, float(r["mean_tension_n"]), abs(float(r["tool_slide_mm"]))) for c, rows in res["conditions"].items()
-            for r in rows if r["error"] is None and r.get("mean_tension_n") is not None]
+    return [
+        (c, float(r["mean_tension_n"]), abs(float(r["tool_slide_mm"])))
+        for c, rows in res["conditions"].items()
+        for r in rows
+        if r["error"] is None and r.get("mean_tension_n") is not None
+    ]
 
 
 def plot_effort(res: dict[str, Any], title: str, path: Path) -> Path:
@@ -407,8 +510,13 @@ def plot_long_run(long_run: dict[str, Any], path: Path) -> Path:
         if len(pe):
             w = max(1, round(10.0 * rate))
             a1.plot(pe[:, 0], pe[:, 1], color=col, alpha=0.2, lw=0.6)
-            a1.plot(pe[w - 1:, 0], np.convolve(pe[:, 1], np.ones(w) / w, mode="valid"), color=col, lw=1.6,
-                    label=f"{cond} ({r['swaps']} swaps)" if cond == "adaptive" else cond)
+            a1.plot(
+                pe[w - 1 :, 0],
+                np.convolve(pe[:, 1], np.ones(w) / w, mode="valid"),
+                color=col,
+                lw=1.6,
+                label=f"{cond} ({r['swaps']} swaps)" if cond == "adaptive" else cond,
+            )
         le = np.array(r["l_eval_ma"], dtype=float)
         a2.plot(np.arange(len(le)) / rate, le, color=col, lw=1.2, label=cond)
     a1.set_ylabel("prediction error T steps ahead\n(RMS, model units; 10 s mean)")
@@ -434,12 +542,18 @@ def long_run_figures(long_run: dict[str, Any]) -> dict[str, dict[str, float | No
             continue
         pe = np.array(r["pred_error_T"], dtype=float).reshape(-1, 2)
         le = np.array(r["l_eval_ma"], dtype=float)
-        win = lambda a, lo, hi: float(np.mean(a[(pe[:, 0] >= lo) & (pe[:, 0] < hi), 1])) if len(pe) and np.any((pe[:, 0] >= lo) & (pe[:, 0] < hi)) else None  # noqa: E731
+        win = lambda a, lo, hi: (
+            float(np.mean(a[(pe[:, 0] >= lo) & (pe[:, 0] < hi), 1]))
+            if len(pe) and np.any((pe[:, 0] >= lo) & (pe[:, 0] < hi))
+            else None
+        )  # noqa: E731
         out[cond] = {
-            "pred_error_first_60s": win(pe, 0, 60), "pred_error_last_60s": win(pe, T_s - 60, T_s + 1),
-            "l_eval_60_120s": float(np.mean(le[int(60 * rate):int(120 * rate)])) if len(le) > 120 * rate else None,
-            "l_eval_last_60s": float(np.mean(le[-int(60 * rate):])) if len(le) else None,
-            "swaps": r["swaps"], "tool_slide_mm": r["tool_slide_mm"],
+            "pred_error_first_60s": win(pe, 0, 60),
+            "pred_error_last_60s": win(pe, T_s - 60, T_s + 1),
+            "l_eval_60_120s": float(np.mean(le[int(60 * rate) : int(120 * rate)])) if len(le) > 120 * rate else None,
+            "l_eval_last_60s": float(np.mean(le[-int(60 * rate) :])) if len(le) else None,
+            "swaps": r["swaps"],
+            "tool_slide_mm": r["tool_slide_mm"],
         }
     return out
 
@@ -456,32 +570,57 @@ def goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
         if a is not None:
             others = {c: v for c, v in ph.items() if c != "adaptive" and v is not None}
             best_other = min(others, key=lambda c: others[c]) if others else None
-            out.append((f"{name}: adaptive has the lowest mean L_eval at phase", bool(best_other is None or a < others[best_other]),
-                        f"{a:.2f}; best other {best_other} {others[best_other]:.2f}" if best_other else f"{a:.2f}"))
+            out.append(
+                (
+                    f"{name}: adaptive has the lowest mean L_eval at phase",
+                    bool(best_other is None or a < others[best_other]),
+                    f"{a:.2f}; best other {best_other} {others[best_other]:.2f}" if best_other else f"{a:.2f}",
+                )
+            )
         for key, what in (("tool_slide_mm", "absolute slide"), ("tool_rot_deg", "absolute turn")):
             va = _mean(res, "adaptive", key)
             rivals = {c: _mean(res, c, key) for c in ("none", "stabilizer", "reactive", "mppi") if c in sm}
             rivals = {c: v for c, v in rivals.items() if v is not None}
             if va is not None and rivals:
                 ok = all(abs(va) <= abs(v) for v in rivals.values())
-                out.append((f"{name}: adaptive's mean {what} at most none's, stabilizer's, reactive's, mppi's", ok,
-                            f"{abs(va):.1f} vs " + ", ".join(f"{c} {abs(v):.1f}" for c, v in rivals.items())))
+                out.append(
+                    (
+                        f"{name}: adaptive's mean {what} at most none's, stabilizer's, reactive's, mppi's",
+                        ok,
+                        f"{abs(va):.1f} vs " + ", ".join(f"{c} {abs(v):.1f}" for c, v in rivals.items()),
+                    )
+                )
         ta, tf = _mean(res, "adaptive", "mean_tension_n"), _mean(res, "firm", "mean_tension_n")
         if ta is not None and tf is not None:
             out.append((f"{name}: adaptive's mean tension below firm's", ta < tf, f"{ta:.0f} N vs {tf:.0f} N"))
         if res["task"]["name"] == "broom":
-            out.append((f"{name}: adaptive keeps the broom 5/5", sm["adaptive"]["held_full"] == sm["adaptive"]["trials"],
-                        f"{sm['adaptive']['held_full']}/{sm['adaptive']['trials']}"))
+            out.append(
+                (
+                    f"{name}: adaptive keeps the broom 5/5",
+                    sm["adaptive"]["held_full"] == sm["adaptive"]["trials"],
+                    f"{sm['adaptive']['held_full']}/{sm['adaptive']['trials']}",
+                )
+            )
     lr = results.get("long_run")
     if lr and not lr.get("error"):
         f = long_run_figures(lr)
         a, z = f.get("adaptive"), f.get("adaptive-frozen")
         if a and z and a["pred_error_last_60s"] is not None and z["pred_error_last_60s"] is not None:
-            out.append((f"long hammer run: the adapted model's prediction error over the last 60 s below the frozen model's",
-                        a["pred_error_last_60s"] < z["pred_error_last_60s"], f"{a['pred_error_last_60s']:.4f} vs {z['pred_error_last_60s']:.4f}"))
+            out.append(
+                (
+                    "long hammer run: the adapted model's prediction error over the last 60 s below the frozen model's",
+                    a["pred_error_last_60s"] < z["pred_error_last_60s"],
+                    f"{a['pred_error_last_60s']:.4f} vs {z['pred_error_last_60s']:.4f}",
+                )
+            )
         if a and a["l_eval_60_120s"] is not None and a["l_eval_last_60s"] is not None:
-            out.append(("long hammer run: adaptive's L_eval does not drift upward (last 60 s at most the 60-120 s window)",
-                        a["l_eval_last_60s"] <= a["l_eval_60_120s"], f"{a['l_eval_last_60s']:.2f} vs {a['l_eval_60_120s']:.2f}"))
+            out.append(
+                (
+                    "long hammer run: adaptive's L_eval does not drift upward (last 60 s at most the 60-120 s window)",
+                    a["l_eval_last_60s"] <= a["l_eval_60_120s"],
+                    f"{a['l_eval_last_60s']:.2f} vs {a['l_eval_60_120s']:.2f}",
+                )
+            )
     return out
 
 
@@ -511,7 +650,9 @@ def checks(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
                 figs = f"none {n0:.3f}, stabilizer {s0:.3f}, constant {c0:.3f}"
                 if max(n0, c0, s0) - min(n0, c0, s0) < 1e-9:  # type: ignore[type-var,operator]
                     # the controllers and the task start on the same step: at 0 s nothing has acted yet
-                    out.append((claim, None, figs + " - identical: control starts with the task here, so 0 s cannot tell them apart"))
+                    out.append(
+                        (claim, None, figs + " - identical: control starts with the task here, so 0 s cannot tell them apart")
+                    )
                 else:
                     out.append((claim, bool(n0 <= min(s0, c0) and c0 >= max(n0, s0)), figs))  # type: ignore[operator,type-var]
     for name, res in ex.items():
@@ -520,20 +661,31 @@ def checks(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
         sm = res["summary"]
         if "stabilizer" in sm and "none" in sm:
             a, b = sm["stabilizer"]["held_full"], sm["none"]["held_full"]
-            out.append((f"{name}: the stabilizer keeps the broom the full run in more trials than none", a > b,
-                        f"{a}/{sm['stabilizer']['trials']} vs {b}/{sm['none']['trials']} (paper: 3/5 vs 0/5)"))
+            out.append(
+                (
+                    f"{name}: the stabilizer keeps the broom the full run in more trials than none",
+                    a > b,
+                    f"{a}/{sm['stabilizer']['trials']} vs {b}/{sm['none']['trials']} (paper: 3/5 vs 0/5)",
+                )
+            )
     vac = ex.get("vacuum")
     if vac is not None and "stabilizer" in vac["series"] and "none" in vac["series"]:
+
         def spread(cond: str) -> float | None:
             rows = _series(vac, cond, "l_eval_ma")
-            return float(np.mean([np.std(r[len(r) // 4:]) for r in rows])) if rows else None
+            return float(np.mean([np.std(r[len(r) // 4 :]) for r in rows])) if rows else None
+
         a, b = spread("stabilizer"), spread("none")
         if a is not None and b is not None:
-            out.append(("vacuum: L_eval oscillates less with the stabilizer (sd over the run after 25 %)", a < b, f"{a:.3f} vs {b:.3f}"))
+            out.append(
+                ("vacuum: L_eval oscillates less with the stabilizer (sd over the run after 25 %)", a < b, f"{a:.3f} vs {b:.3f}")
+            )
     tr = results.get("training")
     if tr and tr["final_test_loss"].get("variable") and tr["final_test_loss"].get("constant"):
         v, c = tr["final_test_loss"]["variable"]["mean"], tr["final_test_loss"]["constant"]["mean"]
-        out.append(("training: final test L_origin on Variable Search data at or below Constant's", v <= c, f"{v:.4f} vs {c:.4f}"))
+        out.append(
+            ("training: final test L_origin on Variable Search data at or below Constant's", v <= c, f"{v:.4f} vs {c:.4f}")
+        )
     return out
 
 
@@ -543,17 +695,35 @@ def summary_table(results: dict[str, Any]) -> list[str]:
     ex = results["experiments"]
     conds = list(dict.fromkeys(c for r in ex.values() for c in r["summary"]))
     cols: list[tuple[str, str, Any, bool]] = []  # (header, run, getter(summary) -> value, higher is better)
-    for name, res in ex.items():
-        cols.append((f"{name} L_eval at phase", name, lambda sm: sm["l_eval_phase"]["mean"] if sm.get("l_eval_phase") else None, False))
+    for name in ex:
+        cols.append(
+            (f"{name} L_eval at phase", name, lambda sm: sm["l_eval_phase"]["mean"] if sm.get("l_eval_phase") else None, False)
+        )
         if name == "hammer":
-            cols.append(("hammer slide mm", name, lambda sm: abs(sm["tool_slide_mm"]["mean"]) if sm.get("tool_slide_mm") else None, False))
-            cols.append(("hammer turn deg", name, lambda sm: abs(sm["tool_rot_deg"]["mean"]) if sm.get("tool_rot_deg") else None, False))
-            cols.append(("hammer tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False))
+            cols.append(
+                ("hammer slide mm", name, lambda sm: abs(sm["tool_slide_mm"]["mean"]) if sm.get("tool_slide_mm") else None, False)
+            )
+            cols.append(
+                ("hammer turn deg", name, lambda sm: abs(sm["tool_rot_deg"]["mean"]) if sm.get("tool_rot_deg") else None, False)
+            )
+            cols.append(
+                ("hammer tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False)
+            )
         if ex[name]["task"]["name"] == "broom":
             cols.append((f"{name} kept", name, lambda sm: float(sm["held_full"]), True))
-    fmt = lambda h, v: "-" if v is None else (f"{int(v)}/5" if h.endswith("kept") else f"{v:.0f}" if "tension" in h else f"{v:.2f}" if "L_eval" in h else f"{v:.1f}")  # noqa: E731
+    fmt = lambda h, v: (
+        "-"
+        if v is None
+        else (
+            f"{int(v)}/5" if h.endswith("kept") else f"{v:.0f}" if "tension" in h else f"{v:.2f}" if "L_eval" in h else f"{v:.1f}"
+        )
+    )  # noqa: E731
     lines = ["| condition | " + " | ".join(h for h, _, _, _ in cols) + " |", "|---|" + "---|" * len(cols)]
-    vals = {(c, k): (get(ex[run]["summary"][c]) if c in ex[run]["summary"] else None) for c in conds for k, (_, run, get, _) in enumerate(cols)}
+    vals = {
+        (c, k): (get(ex[run]["summary"][c]) if c in ex[run]["summary"] else None)
+        for c in conds
+        for k, (_, run, get, _) in enumerate(cols)
+    }
     best = {k: _best({c: vals[(c, k)] for c in conds}, higher=hi) for k, (_, _, _, hi) in enumerate(cols)}
     for c in conds:
         cells = []
@@ -567,8 +737,13 @@ def summary_table(results: dict[str, Any]) -> list[str]:
     return lines
 
 
-def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path], json_path: str | Path | None = None,
-                     notes: str | Path | None = None) -> Path:
+def write_results_md(
+    results: dict[str, Any],
+    path: str | Path,
+    plots: list[Path],
+    json_path: str | Path | None = None,
+    notes: str | Path | None = None,
+) -> Path:
     """``docs/results.md``: the command, the machine, the checks, the tables, the plots.
 
     ``notes``: a hand-written discussion (Markdown) to include; by default ``results-notes.md``
@@ -576,8 +751,12 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rel = {p.name: Path(p).resolve().relative_to(path.parent.resolve()) if Path(p).resolve().is_relative_to(path.parent.resolve()) else Path(p)
-           for p in plots}
+    rel = {
+        p.name: Path(p).resolve().relative_to(path.parent.resolve())
+        if Path(p).resolve().is_relative_to(path.parent.resolve())
+        else Path(p)
+        for p in plots
+    }
 
     def img(name: str, alt: str) -> list[str]:
         return [f"![{alt}]({rel[name].as_posix()})", ""] if name in rel else []
@@ -587,32 +766,43 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
     notes_path: Path | None = Path(notes) if notes is not None else path.parent / "results-notes.md"
     if not notes_path.exists():
         notes_path = None
-    L = ["# Results: the paper's experiments in simulation", "",
-         f"_Generated by `grasp-stabilizer experiment {results['experiment']}`; do not edit by hand"
-         + (f" (the discussion comes from `{notes_path.name}` beside this page)._" if notes_path else "._"), "",
-         f"- Command: `{results.get('command') or 'grasp-stabilizer experiment ' + results['experiment']}`",
-         f"- Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; {m['platform']}; Python {m['python']}; "
-         + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v),
-         f"- Date: {m['date']}; wall time {results['wall_s'] / 60:.1f} min"
-         + (f"; services restarted: {results['restarts']}" if results.get("restarts") else ""),
-         f"- {plan['trials']} trial(s) per condition, seed {plan['seed']}; search {plan['search_episodes']} x {plan['episode_steps']} "
-         f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand."
-         + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else ""), ""]
+    L = [
+        "# Results: the paper's experiments in simulation",
+        "",
+        f"_Generated by `grasp-stabilizer experiment {results['experiment']}`; do not edit by hand"
+        + (f" (the discussion comes from `{notes_path.name}` beside this page)._" if notes_path else "._"),
+        "",
+        f"- Command: `{results.get('command') or 'grasp-stabilizer experiment ' + results['experiment']}`",
+        f"- Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; {m['platform']}; Python {m['python']}; "
+        + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v),
+        f"- Date: {m['date']}; wall time {results['wall_s'] / 60:.1f} min"
+        + (f"; services restarted: {results['restarts']}" if results.get("restarts") else ""),
+        f"- {plan['trials']} trial(s) per condition, seed {plan['seed']}; search {plan['search_episodes']} x {plan['episode_steps']} "
+        f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand."
+        + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else ""),
+        "",
+    ]
     ex = results["experiments"]
     if any((r.get("frontier") or {}).get("points") for r in ex.values()):
-        L += ["## Holding and effort: the firm curve", "",
-              "Holding is the tool's slide and turn in the palm and whether it was kept (simulation ground truth); a dropped trial "
-              "is counted apart and its pose is not averaged with the held ones. Effort is the summed muscle tension over all the "
-              "time a controller is in charge, the pre-roll included (mean, and RMS for motor heating). The firm curve is a constant "
-              "squeeze of every muscle (`firm:K`, K mm); **T_min** is the mean tension of the lightest squeeze that holds, and "
-              "`tension_ratio` = mean tension / T_min. The load lag is where the summed tension's correlation with the tool's load on "
-              "the hand peaks within +-0.5 s (negative: the tension leads). Only holding figures are bolded.", ""]
+        L += [
+            "## Holding and effort: the firm curve",
+            "",
+            "Holding is the tool's slide and turn in the palm and whether it was kept (simulation ground truth); a dropped trial "
+            "is counted apart and its pose is not averaged with the held ones. Effort is the summed muscle tension over all the "
+            "time a controller is in charge, the pre-roll included (mean, and RMS for motor heating). The firm curve is a constant "
+            "squeeze of every muscle (`firm:K`, K mm); **T_min** is the mean tension of the lightest squeeze that holds, and "
+            "`tension_ratio` = mean tension / T_min. The load lag is where the summed tension's correlation with the tool's load on "
+            "the hand peaks within +-0.5 s (negative: the tension leads). Only holding figures are bolded.",
+            "",
+        ]
         L += ["| tool | holding rule | T_min | T_min level |", "|---|---|---|---|"]
         for name, res in ex.items():
             fr = res.get("frontier") or {}
             if fr.get("points"):
                 tn, tl = fr["t_min_n"], fr["t_min_level_mm"]
-                L.append(f"| {name} | {fr['rule']} | {'none holds' if tn is None else f'{tn:.0f} N'} | {'-' if tl is None else f'{tl:g} mm'} |")
+                L.append(
+                    f"| {name} | {fr['rule']} | {'none holds' if tn is None else f'{tn:.0f} N'} | {'-' if tl is None else f'{tl:g} mm'} |"
+                )
         L.append("")
         ag = anticipation_goals(results)
         if ag:
@@ -620,9 +810,19 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
             L += [f"| {g} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |" for g, ok, figs in ag] + [""]
         for name, res in ex.items():
             if (res.get("frontier") or {}).get("points"):
-                L += [f"### {name}: holding and effort", ""] + holding_table(res) + [""] + img(f"frontier_{name}.png", f"{name} holding against effort")
+                L += (
+                    [f"### {name}: holding and effort", ""]
+                    + holding_table(res)
+                    + [""]
+                    + img(f"frontier_{name}.png", f"{name} holding against effort")
+                )
     if results["experiments"]:
-        L += ["## At a glance", "", "Mean over the trials; L_eval at phase over the last 30 s; the best figure of each column in bold.", ""]
+        L += [
+            "## At a glance",
+            "",
+            "Mean over the trials; L_eval at phase over the last 30 s; the best figure of each column in bold.",
+            "",
+        ]
         L += summary_table(results) + [""]
     L += ["## The paper's claims, checked", "", "| claim | holds here | figures |", "|---|---|---|"]
     for claim, ok, figs in checks(results):
@@ -634,30 +834,55 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
     if gl:
         L += ["## The adaptive stabilizer's goals, checked", "", "| goal | reached | figures |", "|---|---|---|"]
         L += [f"| {g} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |" for g, ok, figs in gl] + [""]
-    models_of = {"variable": "a model trained on Variable Search data", "constant": "a model trained on Constant Search data",
-                 "task": "a model trained on Variable Search data mixed with search during the task motion"}
+    models_of = {
+        "variable": "a model trained on Variable Search data",
+        "constant": "a model trained on Constant Search data",
+        "task": "a model trained on Variable Search data mixed with search during the task motion",
+    }
     L += ["## Conditions", ""]
-    models_of.update(plan="a motion-aware model (the arm's plan as input) trained on Variable Search data mixed with search during the task motion in bouts",
-                     **{"plan-blind": "the motion-aware model's data, trained without the plan"})
+    models_of.update(
+        plan="a motion-aware model (the arm's plan as input) trained on Variable Search data mixed with search during the task motion in bouts",
+        **{"plan-blind": "the motion-aware model's data, trained without the plan"},
+    )
     for cond, (alg, mode) in controllers.conditions().items():
-        ran = sorted({c for r in results["experiments"].values() for c in r["conditions"] if c == cond or c.startswith(cond + ":")})
+        ran = sorted(
+            {c for r in results["experiments"].values() for c in r["conditions"] if c == cond or c.startswith(cond + ":")}
+        )
         if ran:
-            L.append(f"- `{cond}`" + (f" (as {', '.join(f'`{c}`' for c in ran if c != cond)})" if ran != [cond] else "")
-                     + f": {controllers.get(alg).summary}" + (f"; over {models_of.get(mode, mode)}." if mode else "."))
-    L += ["", f"Control runs from the grasp {plan.get('pre_roll_s', 0):g} s before the task motion starts (the pre-roll); the figures are "
-          "of the trial from the motion's start. L_eval is the 2 s moving average; L_eval at phase is L_eval at one fixed phase of "
-          "the motion cycle (the top of each hammer stroke, each broom and vacuum reversal), averaged over the cycles of the last "
-          "30 s; slide is along the handle (negative: towards the head); tension is the summed muscle tension (the grip effort); "
-          "prediction error is the model's RMS error T steps ahead on the trial's own states; "
-          "'kept full run' counts trials in which the tool never left the hand; smoothness is mean |u[t+1] - u[t]|. "
-          "The best figure of each column is in bold.", ""]
+            L.append(
+                f"- `{cond}`"
+                + (f" (as {', '.join(f'`{c}`' for c in ran if c != cond)})" if ran != [cond] else "")
+                + f": {controllers.get(alg).summary}"
+                + (f"; over {models_of.get(mode, mode)}." if mode else ".")
+            )
+    L += [
+        "",
+        f"Control runs from the grasp {plan.get('pre_roll_s', 0):g} s before the task motion starts (the pre-roll); the figures are "
+        "of the trial from the motion's start. L_eval is the 2 s moving average; L_eval at phase is L_eval at one fixed phase of "
+        "the motion cycle (the top of each hammer stroke, each broom and vacuum reversal), averaged over the cycles of the last "
+        "30 s; slide is along the handle (negative: towards the head); tension is the summed muscle tension (the grip effort); "
+        "prediction error is the model's RMS error T steps ahead on the trial's own states; "
+        "'kept full run' counts trials in which the tool never left the hand; smoothness is mean |u[t+1] - u[t]|. "
+        "The best figure of each column is in bold.",
+        "",
+    ]
     for name, res in results["experiments"].items():
         tool = ", ".join(f"{k} = {v:g}" for k, v in res["tool"].items())
         over = ", ".join(f"{k} = {v:g}" for k, v in res["tool_overrides"].items())
-        L += [f"## {name}", "", f"Task `{res['task']['name']}`, {res['task']['seconds']:g} s per trial; tool: {tool}"
-              + (f" (changed from the default: {over})" if over else "") + ".", ""]
-        models = ", ".join(f"{k} `{v.get('model_version', '-')}` (test L_origin {v['final_test_loss']:.4f})" if v.get("final_test_loss") is not None
-                           else f"{k}: {v.get('error', '-')}" for k, v in res["models"].items())
+        L += [
+            f"## {name}",
+            "",
+            f"Task `{res['task']['name']}`, {res['task']['seconds']:g} s per trial; tool: {tool}"
+            + (f" (changed from the default: {over})" if over else "")
+            + ".",
+            "",
+        ]
+        models = ", ".join(
+            f"{k} `{v.get('model_version', '-')}` (test L_origin {v['final_test_loss']:.4f})"
+            if v.get("final_test_loss") is not None
+            else f"{k}: {v.get('error', '-')}"
+            for k, v in res["models"].items()
+        )
         if models:
             L += [f"Models: {models}.", ""]
         L += condition_table(res) + [""]
@@ -667,15 +892,26 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
         if failed:
             L.append("")
         if res["task"]["name"] == "broom":
-            L += ["Release times (s after the start; '-' kept the broom the whole run):", "",
-                  "| condition | " + " | ".join(f"trial {j + 1}" for j in range(len(next(iter(res["conditions"].values()))))) + " |",
-                  "|---|" + "---|" * len(next(iter(res["conditions"].values())))]
+            L += [
+                "Release times (s after the start; '-' kept the broom the whole run):",
+                "",
+                "| condition | "
+                + " | ".join(f"trial {j + 1}" for j in range(len(next(iter(res["conditions"].values())))))
+                + " |",
+                "|---|" + "---|" * len(next(iter(res["conditions"].values()))),
+            ]
             for c, rows in res["conditions"].items():
-                cells = ["failed" if r["error"] else "-" if r["released_at_s"] is None else f"{r['released_at_s']:.1f}" for r in rows]
+                cells = [
+                    "failed" if r["error"] else "-" if r["released_at_s"] is None else f"{r['released_at_s']:.1f}" for r in rows
+                ]
                 L.append(f"| `{c}` | " + " | ".join(cells) + " |")
             L.append("")
             L += img(f"success_{name}.png", f"{name} success")
-        L += img(f"l_eval_{name}.png", f"{name} L_eval") + img(f"bars_{name}.png", f"{name} bars") + img(f"slide_{name}.png", f"{name} slide")
+        L += (
+            img(f"l_eval_{name}.png", f"{name} L_eval")
+            + img(f"bars_{name}.png", f"{name} bars")
+            + img(f"slide_{name}.png", f"{name} slide")
+        )
         L += img(f"effort_{name}.png", f"{name} slide against effort")
     lr = results.get("long_run")
     if lr:
@@ -683,35 +919,50 @@ def write_results_md(results: dict[str, Any], path: str | Path, plots: list[Path
         if lr.get("error"):
             L += [f"Did not run: {lr['error']}", ""]
         else:
-            L += ["`adaptive` and `adaptive-frozen` from the same seed over the same task model; the prediction error is the "
-                  "optimizer's live figure (what the model in use predicted T steps back against what came).", "",
-                  "| condition | model swaps | pred. error, first 60 s | pred. error, last 60 s | L_eval 60-120 s | L_eval last 60 s | slide mm |",
-                  "|---|---|---|---|---|---|---|"]
+            L += [
+                "`adaptive` and `adaptive-frozen` from the same seed over the same task model; the prediction error is the "
+                "optimizer's live figure (what the model in use predicted T steps back against what came).",
+                "",
+                "| condition | model swaps | pred. error, first 60 s | pred. error, last 60 s | L_eval 60-120 s | L_eval last 60 s | slide mm |",
+                "|---|---|---|---|---|---|---|",
+            ]
             f4 = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
             f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
             for cond, f in long_run_figures(lr).items():
-                L.append(f"| `{cond}` | {f['swaps']} | {f4(f['pred_error_first_60s'])} | {f4(f['pred_error_last_60s'])} | "
-                         f"{f2(f['l_eval_60_120s'])} | {f2(f['l_eval_last_60s'])} | {f2(f['tool_slide_mm'])} |")
+                L.append(
+                    f"| `{cond}` | {f['swaps']} | {f4(f['pred_error_first_60s'])} | {f4(f['pred_error_last_60s'])} | "
+                    f"{f2(f['l_eval_60_120s'])} | {f2(f['l_eval_last_60s'])} | {f2(f['tool_slide_mm'])} |"
+                )
             for cond, r in lr["conditions"].items():
                 if r.get("error"):
                     L.append(f"- `{cond}` failed: {r['error']}")
             L += [""] + img("long_run_hammer.png", "long run")
     tr = results.get("training")
     if tr:
-        L += ["## Training: test L_origin, Variable vs Constant Search data", "",
-              f"Hammer, {tr['epochs']} epochs, {len(tr['curves']['variable'])} seed(s) (search and initialisation).", "",
-              "| data | final test L_origin (mean ± sd) | seeds |", "|---|---|---|"]
+        L += [
+            "## Training: test L_origin, Variable vs Constant Search data",
+            "",
+            f"Hammer, {tr['epochs']} epochs, {len(tr['curves']['variable'])} seed(s) (search and initialisation).",
+            "",
+            "| data | final test L_origin (mean ± sd) | seeds |",
+            "|---|---|---|",
+        ]
         for mode, v in tr["final_test_loss"].items():
             L.append(f"| {mode} | {_ms(v, '.4f')} | {v['n'] if v else 0} |")
         L += [""] + img("training.png", "training curves")
     if results["experiments"]:
         pairs = grip_pairs(results)
         rho = per_run_spearman(results)
-        L += ["## Does L_eval track the real grip?", "",
-              "The paper checks L_eval against the sound of the tool hitting; here the simulation's ground truth is at hand. "
-              f"Rank correlation (Spearman) between L_eval at the end of a trial and the tool's |slide| then, over the "
-              f"{len(pairs)} trials that kept the tool, within each tool (all conditions together):", "",
-              "| tool | trials | rho |", "|---|---|---|"]
+        L += [
+            "## Does L_eval track the real grip?",
+            "",
+            "The paper checks L_eval against the sound of the tool hitting; here the simulation's ground truth is at hand. "
+            f"Rank correlation (Spearman) between L_eval at the end of a trial and the tool's |slide| then, over the "
+            f"{len(pairs)} trials that kept the tool, within each tool (all conditions together):",
+            "",
+            "| tool | trials | rho |",
+            "|---|---|---|",
+        ]
         for name, r in rho.items():
             n = sum(1 for p in pairs if p[0] == name)
             L.append(f"| {name} | {n} | {'-' if r is None else f'{r:+.2f}'} |")

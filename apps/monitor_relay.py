@@ -22,6 +22,7 @@ from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor, blueprin
 from grasp_stabilizer.shared.msgs import HandState
 from grasp_stabilizer.shared.service import WorkerNode
 
+
 class MonitorRelayNode(WorkerNode):
     """Subscribes to the hand state; a worker logs each state (the zenoh callback only queues it)."""
 
@@ -69,8 +70,10 @@ def main(argv: list[str] | None = None) -> None:
 
     cfg = parse_config(argv, "grasp-stabilizer monitor relay: the hand state from the bus into Rerun")
     if cfg.monitor.sink == "none":
-        print("monitor_relay: error: it needs a sink, e.g. --set monitor.sink='\"grpc\"' --set monitor.url='\"rerun+http://HOST:9876/proxy\"'",
-              file=sys.stderr)
+        print(
+            "monitor_relay: error: it needs a sink, e.g. --set monitor.sink='\"grpc\"' --set monitor.url='\"rerun+http://HOST:9876/proxy\"'",
+            file=sys.stderr,
+        )
         raise SystemExit(2)
     run_service("monitor_relay", start, cfg)
 

@@ -16,16 +16,23 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.services.search_collector.core import RandomSearch
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.dataset import Episode
-from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
 from grasp_stabilizer.shared.driver import SimulatedHand
 from grasp_stabilizer.shared.evaluation import (  # noqa: F401 - EVAL_MARKS_S is re-exported for the apps
-    EVAL_MARKS_S, KEEP_S, TrialSummary, keep_steps, mark_key, marks_within, one_step_delay, s_keep_of, trial_steps,
+    EVAL_MARKS_S,
+    KEEP_S,
+    TrialSummary,
+    keep_steps,
+    mark_key,
+    marks_within,
+    one_step_delay,
+    s_keep_of,
+    trial_steps,
 )
+from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
 from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
-from grasp_stabilizer.services.search_collector.core import RandomSearch
-
 
 PlantFactory = Callable[[int, bool], SimulatedHand]  # (seed, with_task) -> a connected-on-demand hand
 
@@ -52,7 +59,11 @@ def mujoco_plant(cfg: Config, task: str = "hammer", tool: Any = None) -> PlantFa
 
 
 def collect_search(
-    cfg: Config, plant_factory: PlantFactory, steps: int, episode_steps: int, seed: int,
+    cfg: Config,
+    plant_factory: PlantFactory,
+    steps: int,
+    episode_steps: int,
+    seed: int,
     on_step: Callable[[int], None] | None = None,
 ) -> list[Episode]:
     """Random search (cfg.search.mode) while holding the tool, re-grasping every ``episode_steps``.
@@ -72,8 +83,13 @@ def collect_search(
         search.u = np.zeros(cfg.hand.n_muscles)  # every episode starts at the feedforward posture
         s_rows, i_rows, u_rows = [], [], []
         try:
-            loop = one_step_delay(hand.read, lambda u, l0=l0, hand=hand: hand.write(target_length_m(u, l0)), n,
-                                  lambda raw, u: search.next(), np.zeros(cfg.hand.n_muscles))
+            loop = one_step_delay(
+                hand.read,
+                lambda u, l0=l0, hand=hand: hand.write(target_length_m(u, l0)),
+                n,
+                lambda raw, u: search.next(),
+                np.zeros(cfg.hand.n_muscles),
+            )
             for raw, u_cur in loop:
                 s_rows.append(contact_state(raw))
                 i_rows.append(control_state(raw))
@@ -83,7 +99,9 @@ def collect_search(
                     on_step(done)
         finally:
             hand.close()
-        episodes.append(Episode(np.array(s_rows), np.array(i_rows), np.array(u_rows), {"seed": seed * 1000 + ep_k, "mode": cfg.search.mode}))
+        episodes.append(
+            Episode(np.array(s_rows), np.array(i_rows), np.array(u_rows), {"seed": seed * 1000 + ep_k, "mode": cfg.search.mode})
+        )
         ep_k += 1
     return episodes
 
@@ -108,21 +126,28 @@ def collect_task_search(cfg: Config, task: str, tool: Any, episodes: int, steps:
             hand.write(l0)
             hand.read()
         hand.start_task()
-        S, I, U, P, u = [], [], [], [], np.zeros(cfg.hand.n_muscles)
+        s_rows, i_rows, u_rows, plan_rows, u = [], [], [], [], np.zeros(cfg.hand.n_muscles)
         for _ in range(steps):
             raw = hand.read()
             if hand.released_at_s is not None:
                 break
-            S.append(contact_state(raw))
-            I.append(control_state(raw))
-            U.append(u)
-            P.append(hand.plan(1)[0])
+            s_rows.append(contact_state(raw))
+            i_rows.append(control_state(raw))
+            u_rows.append(u)
+            plan_rows.append(hand.plan(1)[0])
             u_next = search.next()
             hand.write(target_length_m(u, l0))
             u = u_next
         hand.close()
-        out.append(Episode(np.array(S), np.array(I), np.array(U), {"seed": ep_seed, "during_task": True,
-                                                                   "plan_features": list(hand.plan_features)}, plan=np.array(P)))
+        out.append(
+            Episode(
+                np.array(s_rows),
+                np.array(i_rows),
+                np.array(u_rows),
+                {"seed": ep_seed, "during_task": True, "plan_features": list(hand.plan_features)},
+                plan=np.array(plan_rows),
+            )
+        )
     return out
 
 
@@ -157,8 +182,9 @@ def capture_s_keep(hand: SimulatedHand, cfg: Config, seconds: float = KEEP_S) ->
     return s_keep_of(rows)
 
 
-def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Controller | None,
-              u_hold: NDArray[np.float64] | None = None) -> TrialResult:
+def run_trial(
+    cfg: Config, hand: SimulatedHand, seconds: float, controller: Controller | None, u_hold: NDArray[np.float64] | None = None
+) -> TrialResult:
     """Grasp, capture ``s_keep``, run the task for ``seconds`` under ``controller`` (None: hold
     ``u_hold``, the feedforward grasp u = 0 by default)."""
     hand.connect()
@@ -178,8 +204,9 @@ def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Cont
     u0 = np.zeros(cfg.hand.n_muscles) if u_hold is None else np.asarray(u_hold, dtype=np.float64)
     t_loop, cpu_loop = time.perf_counter(), time.thread_time()
     try:
-        for raw, u_cur in one_step_delay(hand.read, lambda u: hand.write(target_length_m(u, l0)),
-                                         trial_steps(seconds, cfg.control.rate_hz), choose, u0):
+        for raw, u_cur in one_step_delay(
+            hand.read, lambda u: hand.write(target_length_m(u, l0)), trial_steps(seconds, cfg.control.rate_hz), choose, u0
+        ):
             le.append(l_eval(contact_state(raw), s_keep, cfg.stabilizer.c_loss))
             us.append(u_cur)
         # CPU clock read first here and last at the start, so that the CPU interval lies inside
@@ -188,7 +215,9 @@ def run_trial(cfg: Config, hand: SimulatedHand, seconds: float, controller: Cont
         loop_s = time.perf_counter() - t_loop
     finally:
         hand.close()
-    return TrialResult(np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms, loop_s, loop_cpu_s)
+    return TrialResult(
+        np.array(le), np.array(us), hand.tool_slide_mm, hand.tool_rot_deg, hand.released_at_s, ms, loop_s, loop_cpu_s
+    )
 
 
 def stabilizer_controller(stab: Any) -> Controller:
@@ -200,14 +229,17 @@ def stabilizer_controller(stab: Any) -> Controller:
     return control
 
 
-
-
 def log_conditions(table: dict[str, dict[str, Any]], marks: list[float], log: Callable[[str], None]) -> None:
     """Print a condition table (L_eval at the marks, slide, turn, and optimiser time when known)."""
     with_opt = any("opt_median_ms" in row for row in table.values())
     with_effort = any("mean_tension_n" in row for row in table.values())
-    log("condition    " + "  ".join(f"L_eval@{int(s)}s" for s in marks) + "  slide_mm  rot_deg" + ("  opt_ms" if with_opt else "")
-        + ("  tension_N  pred_err_T" if with_effort else ""))
+    log(
+        "condition    "
+        + "  ".join(f"L_eval@{int(s)}s" for s in marks)
+        + "  slide_mm  rot_deg"
+        + ("  opt_ms" if with_opt else "")
+        + ("  tension_N  pred_err_T" if with_effort else "")
+    )
     for name, row in table.items():
         vals = "  ".join(f"{row[mark_key(s)]:10.3f}" for s in marks)
         opt = row.get("opt_median_ms")
@@ -254,9 +286,15 @@ def run_pipeline(
     rate = cfg.control.rate_hz
     marks = list(marks_within(eval_seconds))
     table = {
-        name: TrialSummary.of(tr.l_eval, eval_seconds, rate, tool_slide_mm=tr.tool_slide_mm, tool_rot_deg=tr.tool_rot_deg,
-                              released_at_s=tr.released_at_s,
-                              extra={"opt_median_ms": float(np.median(tr.step_ms)) if tr.step_ms else None}).row(eval_seconds)
+        name: TrialSummary.of(
+            tr.l_eval,
+            eval_seconds,
+            rate,
+            tool_slide_mm=tr.tool_slide_mm,
+            tool_rot_deg=tr.tool_rot_deg,
+            released_at_s=tr.released_at_s,
+            extra={"opt_median_ms": float(np.median(tr.step_ms)) if tr.step_ms else None},
+        ).row(eval_seconds)
         for name, tr in trials.items()
     }
     log_conditions(table, marks, log)

@@ -6,12 +6,12 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.evaluation import TrialSummary, l_eval_marks
 from grasp_stabilizer.apps.pipeline import run_trial
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import TaskName, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.evaluation import TrialSummary, l_eval_marks
 
 
 def run_feedforward(
@@ -34,6 +34,10 @@ def run_feedforward(
         # separates the first from the code's own cost
         "rtf_cpu": (n / cfg.control.rate_hz) / tr.loop_cpu_s,  # a trial has >= 1 step: both times > 0
         "cpu_share": tr.loop_cpu_s / tr.loop_s,
-        **TrialSummary(l_eval_marks(tr.l_eval, 60.0, cfg.control.rate_hz), tool_slide_mm=tr.tool_slide_mm, tool_rot_deg=tr.tool_rot_deg,
-                       released_at_s=tr.released_at_s).row(),
+        **TrialSummary(
+            l_eval_marks(tr.l_eval, 60.0, cfg.control.rate_hz),
+            tool_slide_mm=tr.tool_slide_mm,
+            tool_rot_deg=tr.tool_rot_deg,
+            released_at_s=tr.released_at_s,
+        ).row(),
     }

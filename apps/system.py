@@ -4,7 +4,6 @@ and runs trials over the bus. Used by the CLI (``up``, ``collect``, ``train``, `
 
 from __future__ import annotations
 
-from collections import Counter
 import os
 import signal
 import socket
@@ -13,22 +12,32 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, tension_figures_n, trial_steps
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config, build_config, save_config, with_overrides
+from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, tension_figures_n, trial_steps
 from grasp_stabilizer.shared.keys import SERVICES
 from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
-from grasp_stabilizer.shared.units import tension_model_to_n
 from grasp_stabilizer.shared.msgs import (
-    CollectRequest, Command, ControlRequest, HandState, OptimizerControl, OptimizerQuery, OptimizerStats, Progress, SimRequest,
-    SimTruth, TrainRequest,
+    CollectRequest,
+    Command,
+    ControlRequest,
+    HandState,
+    OptimizerControl,
+    OptimizerQuery,
+    OptimizerStats,
+    Progress,
+    SimRequest,
+    SimTruth,
+    TrainRequest,
 )
+from grasp_stabilizer.shared.units import tension_model_to_n
 
 
 def free_port() -> int:
@@ -168,13 +177,21 @@ def launch(
         full = [*(prefix_of or {}).get(name, []), *argv]
         # a new session per process: its group can be signalled without touching ours; and it is
         # told to stop (SIGINT: its orderly shutdown) if this process dies without stopping it
-        out.procs[name] = subprocess.Popen(full, stdout=stdout, stderr=subprocess.STDOUT, env={**env, **(env_of or {}).get(name, {})},
-                                           start_new_session=True, preexec_fn=_stop_with_parent)
+        out.procs[name] = subprocess.Popen(
+            full,
+            stdout=stdout,
+            stderr=subprocess.STDOUT,
+            env={**env, **(env_of or {}).get(name, {})},
+            start_new_session=True,
+            preexec_fn=_stop_with_parent,
+        )
 
     out._spawn = spawn
     if topology == "router":
         ep = router_endpoint or f"tcp/127.0.0.1:{listen_port()}"
-        rt = ["--realtime-priority", str(cfg.control.realtime_priority)] if cfg.control.realtime_priority else []  # on the control path
+        rt = (
+            ["--realtime-priority", str(cfg.control.realtime_priority)] if cfg.control.realtime_priority else []
+        )  # on the control path
         spawn("router", [sys.executable, "-m", "grasp_stabilizer.shared.router", "--listen", ep, *rt, *(router_args or [])])
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
@@ -184,11 +201,17 @@ def launch(
         while len(ports) < len(procs):
             ports.append(listen_port(ports))
         eps = {proc: f"tcp/127.0.0.1:{port}" for proc, port in zip(procs, ports)}
-        bus_of = lambda name: {"bus.mode": "peer", "bus.listen": [eps[name]], "bus.connect": [e for n, e in eps.items() if n != name]}  # noqa: E731
+        bus_of = lambda name: {
+            "bus.mode": "peer",
+            "bus.listen": [eps[name]],
+            "bus.connect": [e for n, e in eps.items() if n != name],
+        }  # noqa: E731
         out.client_overrides = bus_of("client")
     conf_dir = (log_path or Path(tempfile.mkdtemp(prefix="grasp-config-"))) / "config"
     for proc, service, over in processes:
-        path = save_config(with_overrides(cfg, {**over, **bus_of(proc), **(per_service or {}).get(proc, {})}), conf_dir / f"{proc}.json")
+        path = save_config(
+            with_overrides(cfg, {**over, **bus_of(proc), **(per_service or {}).get(proc, {})}), conf_dir / f"{proc}.json"
+        )
         spawn(proc, [sys.executable, "-m", f"grasp_stabilizer.services.{service}", "--config", str(path)])
     return out
 
@@ -203,12 +226,13 @@ def hand_ids(first: str, n: int) -> tuple[str, ...]:
     if n < 1:
         raise ValueError(f"at least one hand, got {n}")
     stem = first.rstrip("0123456789")
-    base = int(first[len(stem):]) if first != stem else 0
+    base = int(first[len(stem) :]) if first != stem else 0
     return (first, *(f"{stem}{base + k}" for k in range(1, n)))
 
 
-def hand_clients(launch_: Launch, hands: tuple[str, ...], services: tuple[str, ...] = SERVICES,
-                 timeout_s: float = 60.0) -> dict[str, "SystemClient"]:
+def hand_clients(
+    launch_: Launch, hands: tuple[str, ...], services: tuple[str, ...] = SERVICES, timeout_s: float = 60.0
+) -> dict[str, "SystemClient"]:
     """One client per hand of a multi-hand launch, each returned once the services it sees are up
     (on a hand's own keys: its sim_hand and hand_io, and the optimizer; on the first hand's: all)."""
     clients: dict[str, SystemClient] = {}
@@ -235,8 +259,14 @@ def _processes(services: tuple[str, ...], hands: tuple[str, ...]) -> list[tuple[
     for n in services:
         if n in PER_HAND:
             # simulated hands on one machine tick at staggered phases (sim_hand.clock_phase)
-            out += [(n if k == 0 else f"{n}@{h}", n, {"bus.hand_id": h, **({"sim_hand.clock_phase": k / len(hands)} if n == "sim_hand" else {})})
-                    for k, h in enumerate(hands)]
+            out += [
+                (
+                    n if k == 0 else f"{n}@{h}",
+                    n,
+                    {"bus.hand_id": h, **({"sim_hand.clock_phase": k / len(hands)} if n == "sim_hand" else {})},
+                )
+                for k, h in enumerate(hands)
+            ]
         else:
             out.append((n, n, {"bus.hand_id": hands[0], **({"optimizer.hands": list(hands)} if n == "optimizer" else {})}))
     return out
@@ -277,10 +307,18 @@ class TrialFigures(_LEvalSeries):
     tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
     pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
     version_per_step: list[str] = field(default_factory=list)  # the model behind each step's command (online adaptation swaps it)
-    commands: list[list[float] | None] = field(default_factory=list)  # the controller's command answering each step (None: none came)
-    effort_tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed tension per step over all controlled steps (pre-roll included), N
-    load_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the tool's load on the hand over the trial, every load_dt_s (ground truth)
-    load_tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the summed tension at the same samples (no sensor noise)
+    commands: list[list[float] | None] = field(
+        default_factory=list
+    )  # the controller's command answering each step (None: none came)
+    effort_tension_n: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # summed tension per step over all controlled steps (pre-roll included), N
+    load_n: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # the tool's load on the hand over the trial, every load_dt_s (ground truth)
+    load_tension_n: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # the summed tension at the same samples (no sensor noise)
     load_dt_s: float = 0.0
     plan_steps: int = 0  # steps answered by a controller that takes the arm's plan ...
     plan_fallbacks: int = 0  # ... of which without a fresh plan
@@ -332,8 +370,9 @@ class SystemClient:
             if not self._pcv.wait_for(lambda: not (set(services) & self._up), timeout=timeout_s):
                 raise TimeoutError(f"{', '.join(sorted(set(services) & self._up))} still up after {timeout_s} s")
 
-    def wait_job(self, job: str, on_progress: Callable[[Progress], None] | None = None, timeout_s: float = 3600,
-                 needs: str | None = None) -> Progress:
+    def wait_job(
+        self, job: str, on_progress: Callable[[Progress], None] | None = None, timeout_s: float = 3600, needs: str | None = None
+    ) -> Progress:
         """Until ``job`` reports finished; :class:`BusError` if it failed, or if the service
         ``needs`` (the one running it) loses its liveliness token meanwhile."""
         deadline = time.monotonic() + timeout_s
@@ -388,8 +427,9 @@ class SystemClient:
             sub.undeclare()
         return rep
 
-    def collect_during_task(self, episodes: int, steps: int, seed: int, task: str, tool: dict[str, float] | None = None,
-                            name: str = "") -> list[str]:
+    def collect_during_task(
+        self, episodes: int, steps: int, seed: int, task: str, tool: dict[str, float] | None = None, name: str = ""
+    ) -> list[str]:
         """Search while the task motion runs (simulator only): per episode a fresh grasp, the motion
         started, then a ``during_task`` recording that ends at ``steps`` or when the grip is lost;
         every episode its own dataset, so no training window spans a re-grasp."""
@@ -409,18 +449,45 @@ class SystemClient:
             raise BusError(rep.error)
         return rep
 
-    def collect(self, steps: int, mode: str = "variable", seed: int = 0, dataset_id: str = "", tool: str = "",
-                on_progress: Callable[[Progress], None] | None = None, resume: bool = False, during_task: bool = False) -> str:
-        rep = self.bus.query("collect", CollectRequest(steps=steps, mode=mode, seed=seed, dataset_id=dataset_id, tool=tool, resume=resume,  # type: ignore[arg-type]
-                                                       during_task=during_task))
+    def collect(
+        self,
+        steps: int,
+        mode: str = "variable",
+        seed: int = 0,
+        dataset_id: str = "",
+        tool: str = "",
+        on_progress: Callable[[Progress], None] | None = None,
+        resume: bool = False,
+        during_task: bool = False,
+    ) -> str:
+        rep = self.bus.query(
+            "collect",
+            CollectRequest(
+                steps=steps,
+                mode=mode,
+                seed=seed,
+                dataset_id=dataset_id,
+                tool=tool,
+                resume=resume,  # type: ignore[arg-type]
+                during_task=during_task,
+            ),
+        )
         if not rep.ok:
             raise BusError(rep.error)
         self.wait_job(rep.dataset_id, on_progress, needs="search_collector")
         return rep.dataset_id
 
-    def train(self, dataset_ids: list[str], epochs: int | None = None, on_progress: Callable[[Progress], None] | None = None,
-              seed: int | None = None, plan_features: list[str] | None = None) -> str:
-        rep = self.bus.query("train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs, seed=seed, plan_features=plan_features), timeout_s=60.0)
+    def train(
+        self,
+        dataset_ids: list[str],
+        epochs: int | None = None,
+        on_progress: Callable[[Progress], None] | None = None,
+        seed: int | None = None,
+        plan_features: list[str] | None = None,
+    ) -> str:
+        rep = self.bus.query(
+            "train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs, seed=seed, plan_features=plan_features), timeout_s=60.0
+        )
         if not rep.ok:
             raise BusError(rep.error)
         return self.wait_job(rep.run_id, on_progress, needs="trainer").result
@@ -447,12 +514,25 @@ class SystemClient:
             time.sleep(0.05)
         return st.model_version
 
-    def configure_optimizer(self, algorithm: str | None = None, model_version: str | None = None, seed: int | None = None,
-                            settings: dict[str, float] | None = None) -> Any:
+    def configure_optimizer(
+        self,
+        algorithm: str | None = None,
+        model_version: str | None = None,
+        seed: int | None = None,
+        settings: dict[str, float] | None = None,
+    ) -> Any:
         """Pick the optimizer's algorithm, model, seed and the controller's config overrides
         (``settings``: a condition's parameter; ``{}`` clears them); returns once the model is in use."""
-        rep = self.bus.query("optimizer/control", OptimizerControl(algorithm=algorithm, model_version=model_version, seed=seed,  # type: ignore[arg-type]
-                                                                   settings=settings), timeout_s=10.0)
+        rep = self.bus.query(
+            "optimizer/control",
+            OptimizerControl(
+                algorithm=algorithm,
+                model_version=model_version,
+                seed=seed,  # type: ignore[arg-type]
+                settings=settings,
+            ),
+            timeout_s=10.0,
+        )
         if not rep.ok:
             raise BusError(rep.error)
         if model_version is not None:
@@ -471,7 +551,9 @@ class SystemClient:
             self._pcv.wait_for(lambda: "sim_hand" in self._up, timeout=0.5)
             return "sim_hand" in self._up
 
-    def hand_trial(self, steps: int, controller: str = "optimizer", keep_s: float = KEEP_S, stall_s: float = 20.0) -> HandTrialFigures:
+    def hand_trial(
+        self, steps: int, controller: str = "optimizer", keep_s: float = KEEP_S, stall_s: float = 20.0
+    ) -> HandTrialFigures:
         """Stabilize a real hand (no simulator): hold, capture ``s_keep`` from the grasp as it is,
         hand control to ``controller`` for ``steps`` states, hold again. The operator starts the
         tool use; figures come from the hand state alone (L_eval, tensions, hand-IO's counters)."""
@@ -495,8 +577,10 @@ class SystemClient:
                 while len(rows) < steps:
                     n = len(rows)
                     if not cv.wait_for(lambda: len(rows) > n, timeout=stall_s):
-                        raise TrialFailed(f"no hand state for {stall_s:.0f} s after {len(rows)} of {steps} steps "
-                                          f"({self.control(op='status').driver_error or 'is hand_io running?'})")
+                        raise TrialFailed(
+                            f"no hand state for {stall_s:.0f} s after {len(rows)} of {steps} steps "
+                            f"({self.control(op='status').driver_error or 'is hand_io running?'})"
+                        )
             status = self.control(op="status")
         finally:
             self.control(op="set_mode", mode="hold")
@@ -506,10 +590,20 @@ class SystemClient:
         le = np.array([l_eval(np.array(r.s), s_keep, self.cfg.stabilizer.c_loss) for r in rows])
         tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
         versions = {c.model_version for c in cmds if c.controller == controller}
-        return HandTrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], tension, status.counters, versions)
+        return HandTrialFigures(
+            le, np.array([r.u_applied for r in rows]), [r.step for r in rows], tension, status.counters, versions
+        )
 
-    def trial(self, steps: int, controller: str, seed: int, task: str | None = None, tool: dict[str, float] | None = None,
-              stall_s: float = 20.0, pre_roll_steps: int = 0) -> TrialFigures:
+    def trial(
+        self,
+        steps: int,
+        controller: str,
+        seed: int,
+        task: str | None = None,
+        tool: dict[str, float] | None = None,
+        stall_s: float = 20.0,
+        pre_roll_steps: int = 0,
+    ) -> TrialFigures:
         """Re-grasp, capture s_keep, start the task, run ``steps`` under ``controller``.
 
         ``pre_roll_steps``: control runs from the grasp that many steps before the task motion
@@ -545,7 +639,9 @@ class SystemClient:
                 rows.append(st)
                 cv.notify_all()
             if own:
-                self.bus.publish("hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.cfg.hand.n_muscles))
+                self.bus.publish(
+                    "hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.cfg.hand.n_muscles)
+                )
             if len(rows) >= pre_roll_steps + steps:
                 done.set()
 
@@ -574,8 +670,12 @@ class SystemClient:
                     failure.append(f"simulation failed at step {t.step}: {t.error}")
                 cv.notify_all()
 
-        subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", on_cmd),
-                self.bus.subscribe("sim/truth", on_truth), self.bus.subscribe("optimizer/stats", on_stats)]
+        subs = [
+            self.bus.subscribe("hand/state", on_state),
+            self.bus.subscribe("hand/command", on_cmd),
+            self.bus.subscribe("sim/truth", on_truth),
+            self.bus.subscribe("optimizer/stats", on_stats),
+        ]
         try:
             if pre_roll_steps > 0:
                 # the hand holds at step keep.step; the first controlled state is the next one
@@ -598,8 +698,8 @@ class SystemClient:
                         raise TrialFailed(f"trial stalled after {len(rows)} of {steps} steps (no new state for {stall_s:.0f} s)")
                     cv.wait(timeout=0.25)
             self.control(op="set_mode", mode="hold")
-            controlled = rows[:pre_roll_steps + steps]  # all the time the controller was in charge: its effort
-            rows = rows[pre_roll_steps:pre_roll_steps + steps]  # from the task motion's start
+            controlled = rows[: pre_roll_steps + steps]  # all the time the controller was in charge: its effort
+            rows = rows[pre_roll_steps : pre_roll_steps + steps]  # from the task motion's start
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
             with cv:
@@ -633,11 +733,28 @@ class SystemClient:
         by_version = {c.step: c.model_version for c in mine}
         tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
         by_u = {c.step: list(c.u) for c in mine}
-        return TrialFigures(le, np.array([r.u_applied for r in rows]), [r.step for r in rows], truth, ok, versions,
-                            slide, rot, opt_ms if not own else [], phase, tension,
-                            [p for p in pred if p[0] >= rows[0].step], [by_version.get(r.step, "") for r in rows],
-                            [by_u.get(r.step) for r in rows], summed_tension_n(controlled, self.cfg.hand.n_muscles),
-                            load, load_t, load_dt, plan_use[0], plan_use[1])
+        return TrialFigures(
+            le,
+            np.array([r.u_applied for r in rows]),
+            [r.step for r in rows],
+            truth,
+            ok,
+            versions,
+            slide,
+            rot,
+            opt_ms if not own else [],
+            phase,
+            tension,
+            [p for p in pred if p[0] >= rows[0].step],
+            [by_version.get(r.step, "") for r in rows],
+            [by_u.get(r.step) for r in rows],
+            summed_tension_n(controlled, self.cfg.hand.n_muscles),
+            load,
+            load_t,
+            load_dt,
+            plan_use[0],
+            plan_use[1],
+        )
 
 
 @dataclass
@@ -686,8 +803,15 @@ def run_demo(
     from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 
     if record or viewer:
-        cfg = with_overrides(cfg, {"monitor.sink": "file" if record else "grpc", "monitor.path": str(record or ""),
-                                   "monitor.url": viewer or "", "monitor.recording_id": new_recording_id()})
+        cfg = with_overrides(
+            cfg,
+            {
+                "monitor.sink": "file" if record else "grpc",
+                "monitor.path": str(record or ""),
+                "monitor.url": viewer or "",
+                "monitor.recording_id": new_recording_id(),
+            },
+        )
     t0 = time.perf_counter()
     with launch(cfg, topology=topology, log_dir=log_dir) as sysp:
         client = SystemClient(client_config(sysp))
@@ -697,8 +821,15 @@ def run_demo(
             ids = []
             for k in range(episodes):
                 client.reset(seed=seed * 1000 + k)
-                ids.append(client.collect(episode_steps, mode=cfg.search.mode, seed=seed * 1000 + k, tool=cfg.sim_hand.task,
-                                          on_progress=(lambda p: on_progress("search", p)) if on_progress else None))
+                ids.append(
+                    client.collect(
+                        episode_steps,
+                        mode=cfg.search.mode,
+                        seed=seed * 1000 + k,
+                        tool=cfg.sim_hand.task,
+                        on_progress=(lambda p: on_progress("search", p)) if on_progress else None,
+                    )
+                )
             log(f"search: {episodes} x {episode_steps} steps recorded ({time.perf_counter() - t0:.1f} s)")
             prog = lambda what: (lambda p: on_progress(what, p)) if on_progress else None  # noqa: E731
             version = client.train(ids, epochs=epochs, on_progress=prog("train"))
@@ -707,7 +838,26 @@ def run_demo(
             # the adaptive stabilizer's model has also seen the task: search while the tool is in use
             task_ids = client.collect_during_task(cfg.search.task_episodes, episode_steps, seed, cfg.sim_hand.task)
             task_version = client.train(ids + task_ids, epochs=epochs, on_progress=prog("train (with the task)"))
-            log(f"search during the task: {len(task_ids)} episodes; model {task_version} trained on both ({time.perf_counter() - t0:.1f} s)")
+            log(
+                f"search during the task: {len(task_ids)} episodes; model {task_version} trained on both ({time.perf_counter() - t0:.1f} s)"
+            )
+            # the anticipatory stabilizer's model takes the arm's plan: search during the task in bouts
+            # (onsets and pauses, the plan recorded with every step), trained with the plan as input
+            from grasp_stabilizer.services.sim_hand.sim import HandSim
+
+            work, rest = cfg.search.plan_bouts_s
+            plan_ids = client.collect_during_task(
+                cfg.search.task_episodes, episode_steps, seed + 1, cfg.sim_hand.task, {"bout_work_s": work, "bout_rest_s": rest}
+            )
+            plan_version = client.train(
+                ids + plan_ids,
+                epochs=epochs,
+                on_progress=prog("train (with the plan)"),
+                plan_features=list(HandSim.PLAN_FEATURES),
+            )
+            log(
+                f"search during the task in bouts: {len(plan_ids)} episodes; motion-aware model {plan_version} ({time.perf_counter() - t0:.1f} s)"
+            )
             steps = trial_steps(trial_seconds, cfg.control.rate_hz)
             pre = round(pre_roll_s * cfg.control.rate_hz)
             trials = {"none": client.trial(steps, "feedforward", seed=10_000 + seed, pre_roll_steps=pre)}
@@ -716,6 +866,8 @@ def run_demo(
             client.configure_optimizer(algorithm="adaptive", model_version=task_version, seed=seed)
             trials["adaptive"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
             swaps = client.optimizer_status().adapt_swaps
+            client.configure_optimizer(algorithm="anticipatory", model_version=plan_version, seed=seed)
+            trials["anticipatory"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
         finally:
             client.close()
     rate = cfg.control.rate_hz
@@ -726,7 +878,9 @@ def run_demo(
             "tool_slide_mm": tr.truth["tool_slide_mm"],
             "tool_rot_deg": tr.truth["tool_rot_deg"],
             "released_at_s": tr.truth["released_at_s"],
-            "mean_tension_n": tension_figures_n(tr.tension_n)[0],
+            "mean_tension_n": tension_figures_n(tr.effort_tension_n)[
+                0
+            ],  # over all the time it was in charge, the pre-roll included
             "pred_error_T": float(np.mean([p[2] for p in tr.pred_error])) if tr.pred_error else None,
             "commands_named_their_step": tr.command_steps_ok,
         }
@@ -737,7 +891,16 @@ def run_demo(
     log(f"demo over the bus: {wall:.1f} s wall")
     if record:
         log(f"recording: {merge_parts(record)} (open it with: rerun {record})")
-    return {"model_version": version, "task_model_version": task_version, "datasets": ids, "task_datasets": task_ids,
-            "conditions": table, "wall_s": wall, "adapt_swaps": swaps,
-            "model_versions_used": sorted(trials["stabilizer"].model_versions),
-            "adaptive_model_versions": sorted(trials["adaptive"].model_versions)}
+    return {
+        "model_version": version,
+        "task_model_version": task_version,
+        "plan_model_version": plan_version,
+        "datasets": ids,
+        "task_datasets": task_ids,
+        "plan_datasets": plan_ids,
+        "conditions": table,
+        "wall_s": wall,
+        "adapt_swaps": swaps,
+        "model_versions_used": sorted(trials["stabilizer"].model_versions),
+        "adaptive_model_versions": sorted(trials["adaptive"].model_versions),
+    }

@@ -26,9 +26,12 @@ CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swi
 #: A pixel is "coloured" when its channels spread by more than this (0-255): grey UI spreads by ~0.
 COLOUR_SPREAD = 60
 #: The blueprint's panels as fractions of the picture (x0, y0, x1, y1), below the top bar and above the timeline.
-PANELS = {"3d": (0.02, 0.08, 0.48, 0.80), "series": (0.52, 0.08, 0.98, 0.80),
-          # the fourth of the five series panels: L_eval and L_opt, drawn only while stabilizing
-          "loss": (0.52, 0.63, 0.98, 0.75)}
+PANELS = {
+    "3d": (0.02, 0.08, 0.48, 0.80),
+    "series": (0.52, 0.08, 0.98, 0.80),
+    # the fourth of the five series panels: L_eval and L_opt, drawn only while stabilizing
+    "loss": (0.52, 0.63, 0.98, 0.75),
+}
 
 
 def chromium_path() -> str | None:
@@ -71,7 +74,7 @@ def panel_stats(png: bytes) -> dict[str, float]:
     spread = rgb.max(axis=2) - rgb.min(axis=2)
     out = {}
     for name, (x0, y0, x1, y1) in PANELS.items():
-        region = spread[int(y0 * h):int(y1 * h), int(x0 * w):int(x1 * w)]
+        region = spread[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w)]
         out[name] = float((region > COLOUR_SPREAD).mean())
     out["all"] = float((spread > COLOUR_SPREAD).mean())
     return out
@@ -126,8 +129,9 @@ DRAWS_DATA = {"3d": 0.01, "series": 0.005}
 DRAWS_STABILIZING = {**DRAWS_DATA, "loss": 0.001}
 
 
-def screenshot_viewer(web_port: int, grpc_port: int, out: str | Path, host: str = "127.0.0.1",
-                      settle_s: float = 40.0, timeout_s: float = 150.0) -> dict[str, Any]:
+def screenshot_viewer(
+    web_port: int, grpc_port: int, out: str | Path, host: str = "127.0.0.1", settle_s: float = 40.0, timeout_s: float = 150.0
+) -> dict[str, Any]:
     """Open the viewer, wait until its panels draw data (at least ``settle_s`` for the wasm to
     start and the data to stream), save the screenshot at ``out``; its figures."""
     t0 = time.monotonic()

@@ -23,12 +23,11 @@ import numpy as np
 from grasp_stabilizer.apps.pipeline import capture_s_keep, collect_search, collect_task_search, mujoco_plant
 from grasp_stabilizer.services.optimizer.factory import make_controller
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
-from grasp_stabilizer.services.sim_hand.scene import tool_params
+from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
 from grasp_stabilizer.services.trainer.core import train_model
 from grasp_stabilizer.shared.config import Config, build_config, with_overrides
 from grasp_stabilizer.shared.evaluation import one_step_delay
-from grasp_stabilizer.services.sim_hand.scene import physics_digest
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelHeader
 from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.torch_model import save_model
@@ -55,11 +54,20 @@ def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_rol
             ctrl.set_plan(hand.plan(2 * T), HandSim.PLAN_FEATURES)
         return ctrl.step(contact_state(raw), control_state(raw), s_keep, u_cur).u_next
 
-    for raw, _ in one_step_delay(hand.read, lambda u: hand.write(target_length_m(u, l0)), pre + round(seconds * rate) + 1, choose,
-                                 np.zeros(cfg.hand.n_muscles)):
+    for raw, _ in one_step_delay(
+        hand.read,
+        lambda u: hand.write(target_length_m(u, l0)),
+        pre + round(seconds * rate) + 1,
+        choose,
+        np.zeros(cfg.hand.n_muscles),
+    ):
         tension.append(float(np.sum(raw.muscle_tension_n)))
-    out = {"tension_n": float(np.mean(tension)), "slide_mm": abs(hand.tool_slide_mm), "turn_deg": hand.tool_rot_deg,
-           "kept": float(hand.released_at_s is None)}
+    out = {
+        "tension_n": float(np.mean(tension)),
+        "slide_mm": abs(hand.tool_slide_mm),
+        "turn_deg": hand.tool_rot_deg,
+        "kept": float(hand.released_at_s is None),
+    }
     hand.close()
     return out
 
@@ -101,10 +109,18 @@ def main() -> None:
     acfg = with_overrides(cfg, over) if over else cfg
     conds: dict[str, object] = {}
     for lv in [float(x) for x in a.levels.split(",")]:
-        conds[f"firm:{lv:g}"] = lambda lv=lv: make_controller("firm", with_overrides(cfg, {"baselines.firm_squeeze_mm": lv}), None)
-    conds[f"scheduled:{a.scheduled:g}"] = lambda: make_controller("scheduled", with_overrides(cfg, {"scheduled.level_mm": a.scheduled}), None)
-    for name, alg, net in (("anticipatory", "anticipatory", "plan"), ("anticipatory-noplan", "anticipatory", "task"),
-                           ("anticipatory-noreflex", "anticipatory-noreflex", "plan"), ("anticipatory-noeffort", "anticipatory-noeffort", "plan")):
+        conds[f"firm:{lv:g}"] = lambda lv=lv: make_controller(
+            "firm", with_overrides(cfg, {"baselines.firm_squeeze_mm": lv}), None
+        )
+    conds[f"scheduled:{a.scheduled:g}"] = lambda: make_controller(
+        "scheduled", with_overrides(cfg, {"scheduled.level_mm": a.scheduled}), None
+    )
+    for name, alg, net in (
+        ("anticipatory", "anticipatory", "plan"),
+        ("anticipatory-noplan", "anticipatory", "task"),
+        ("anticipatory-noreflex", "anticipatory-noreflex", "plan"),
+        ("anticipatory-noeffort", "anticipatory-noeffort", "plan"),
+    ):
         conds[name] = lambda alg=alg, net=net: make_controller(alg, acfg, nets[net], 0)
     only = [c for c in a.only.split(",") if c]
     rows = {}
@@ -114,7 +130,10 @@ def main() -> None:
         rs = [trial(cfg, a.task, tool, 10_000 + s, make(), a.seconds) for s in range(a.seeds)]  # type: ignore[operator]
         m = {k: float(np.mean([r[k] for r in rs])) for k in rs[0]}
         rows[name] = m
-        print(f"{name:<24} tension {m['tension_n']:6.1f} N  slide {m['slide_mm']:6.2f} mm  turn {m['turn_deg']:5.1f} deg  kept {m['kept']:.2f}", flush=True)
+        print(
+            f"{name:<24} tension {m['tension_n']:6.1f} N  slide {m['slide_mm']:6.2f} mm  turn {m['turn_deg']:5.1f} deg  kept {m['kept']:.2f}",
+            flush=True,
+        )
     print(json.dumps(rows))
 
 

@@ -91,7 +91,7 @@ class SerialTendonHand:
         time.sleep(max(0.0, self._next_t - time.monotonic()))
         v = np.array([float(x) for x in self.port.transact("R").split()])
         n = N_MUSCLES
-        return RawSensors(v[:n], v[n:2 * n], v[2 * n:3 * n], v[3 * n:], time.monotonic() - self._t0)
+        return RawSensors(v[:n], v[n : 2 * n], v[2 * n : 3 * n], v[3 * n :], time.monotonic() - self._t0)
 
     def write(self, target_length_m: np.ndarray) -> np.ndarray:
         lim = self.connect()

@@ -45,11 +45,15 @@ def trial(squeeze_mm: float, delay_s: float, seed: int, seconds: float = 60.0, p
             hand.start_task()
         return squeeze if k >= start else np.zeros(cfg.hand.n_muscles)
 
-    for raw, _ in one_step_delay(hand.read, lambda u: hand.write(target_length_m(u, l0)), pre + round(seconds * rate), choose,
-                                 np.zeros(cfg.hand.n_muscles)):
+    for raw, _ in one_step_delay(
+        hand.read, lambda u: hand.write(target_length_m(u, l0)), pre + round(seconds * rate), choose, np.zeros(cfg.hand.n_muscles)
+    ):
         le.append(l_eval(contact_state(raw), s_keep, cfg.stabilizer.c_loss))
-    out = {"slide_mm": hand.tool_slide_mm, "turn_deg": hand.tool_rot_deg,
-           "l_eval_end": float(moving_average(np.array(le), round(2 * rate))[-1])}
+    out = {
+        "slide_mm": hand.tool_slide_mm,
+        "turn_deg": hand.tool_rot_deg,
+        "l_eval_end": float(moving_average(np.array(le), round(2 * rate))[-1]),
+    }
     hand.close()
     return out
 

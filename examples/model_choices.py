@@ -19,44 +19,18 @@ import json
 
 import numpy as np
 
-from grasp_stabilizer.apps.pipeline import collect_search, mujoco_plant
-from grasp_stabilizer.services.search_collector.core import RandomSearch
-from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
+from grasp_stabilizer.apps.pipeline import collect_search, collect_task_search, mujoco_plant
 from grasp_stabilizer.services.sim_hand.scene import tool_params
-from grasp_stabilizer.services.sim_hand.sim import SimParams
 from grasp_stabilizer.services.trainer.core import train_model
 from grasp_stabilizer.shared.config import Config, build_config
 from grasp_stabilizer.shared.dataset import Episode
 from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.torch_model import fold
 
 
 def during_task(cfg: Config, task: str, episodes: int, steps: int, seed: int) -> list[Episode]:
     """Search while the task motion runs, in the task range; an episode ends when the tool is let go."""
-    lim = cfg.limits.model_copy(update={"u_min": cfg.search.task_u_min, "u_max": cfg.search.task_u_max})
-    out = []
-    for e in range(episodes):
-        hand = SimHandDriver(task, tool_params(task), seed=seed * 1000 + 500 + e, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))
-        hand.connect()
-        l0 = hand.grasp_posture_m()
-        search = RandomSearch(cfg.search, lim, cfg.hand.n_muscles, seed=seed * 1000 + 500 + e)
-        for _ in range(10):
-            hand.write(l0)
-            hand.read()
-        hand.start_task()
-        S, I, U, u = [], [], [], np.zeros(cfg.hand.n_muscles)
-        for _ in range(steps):
-            raw = hand.read()
-            if hand.released_at_s is not None:
-                break
-            S.append(contact_state(raw)); I.append(control_state(raw)); U.append(u)  # noqa: E702
-            u_next = search.next()
-            hand.write(target_length_m(u, l0))
-            u = u_next
-        hand.close()
-        out.append(Episode(np.array(S), np.array(I), np.array(U), {}))
-    return out
+    return collect_task_search(cfg, task, tool_params(task), episodes, steps, seed)
 
 
 def shifted(eps: list[Episode], k: int) -> list[Episode]:
@@ -67,7 +41,11 @@ def shifted(eps: list[Episode], k: int) -> list[Episode]:
 
 
 def held_out_error(net, eps: list[Episode], T: int) -> float:  # type: ignore[no-untyped-def]
-    errs = [np.mean((net.predict(e.s[t], e.i[t], e.u[t:t + T]) - e.s[t + 1:t + T + 1]) ** 2) for e in eps for t in range(len(e) - T)]
+    errs = [
+        np.mean((net.predict(e.s[t], e.i[t], e.u[t : t + T]) - e.s[t + 1 : t + T + 1]) ** 2)
+        for e in eps
+        for t in range(len(e) - T)
+    ]
     return float(np.mean(errs))
 
 
@@ -75,7 +53,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="hammer")
     ap.add_argument("--epochs", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=0, help="Another set of seeds for every recording (0: the set docs/adaptive.md quotes).")
+    ap.add_argument(
+        "--seed", type=int, default=0, help="Another set of seeds for every recording (0: the set docs/adaptive.md quotes)."
+    )
     a = ap.parse_args()
     base = 10 * a.seed
     cfg = build_config(overrides={"train.epochs": a.epochs})
@@ -84,7 +64,9 @@ def main() -> None:
     task = during_task(cfg, a.task, 5, 180, seed=base)
     hold_task = during_task(cfg, a.task, 2, 180, seed=base + 7)
     hold_static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 180, 180, seed=base + 9)
-    print(f"data: static {sum(map(len, static))} steps, during the task {sum(map(len, task))}; held out: task {sum(map(len, hold_task))}, static {sum(map(len, hold_static))}")
+    print(
+        f"data: static {sum(map(len, static))} steps, during the task {sum(map(len, task))}; held out: task {sum(map(len, hold_task))}, static {sum(map(len, hold_static))}"
+    )
     header = ModelHeader.from_config(cfg)
     out = {}
     for name, k in (("u as recorded (u[t] in effect t -> t+1)", 0), ("u one step later", 1), ("u one step earlier", -1)):

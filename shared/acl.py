@@ -23,8 +23,17 @@ from typing import Any
 
 from grasp_stabilizer.shared.keys import TABLE, TOKENS, USERS
 
-ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
-                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
 PREFIX = "grasp/*/"  # every hand: bus.prefix is grasp/<hand_id>/
 DEFAULT_PATH = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "router.json5"
 
@@ -47,8 +56,13 @@ def access_control() -> dict[str, Any]:
     """The ``access_control`` section, from the key table."""
     rules: list[dict[str, Any]] = [
         {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": ALL_MESSAGES, "key_exprs": ["grasp/**"]},
-        {"id": "watch", "permission": "allow", "flows": ["ingress"],
-         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], "key_exprs": ["grasp/**"]},
+        {
+            "id": "watch",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+            "key_exprs": ["grasp/**"],
+        },
     ]
     subjects: list[dict[str, Any]] = [{"id": "everyone", "usernames": list(USERS)}]
     policies: list[dict[str, Any]] = [{"id": "everyone-watches", "rules": ["deliver", "watch"], "subjects": ["everyone"]}]
@@ -63,8 +77,15 @@ def access_control() -> dict[str, Any]:
         for what, (messages, names) in grants.items():
             if names:
                 rid = f"{user}-{what}"
-                rules.append({"id": rid, "permission": "allow", "flows": ["ingress"], "messages": messages,
-                              "key_exprs": [PREFIX + n for n in names]})
+                rules.append(
+                    {
+                        "id": rid,
+                        "permission": "allow",
+                        "flows": ["ingress"],
+                        "messages": messages,
+                        "key_exprs": [PREFIX + n for n in names],
+                    }
+                )
                 mine.append(rid)
         subjects.append({"id": f"user-{user}", "usernames": [user]})
         if mine:
@@ -80,8 +101,12 @@ def router_config() -> dict[str, Any]:
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
             "auth": {"usrpwd": {"dictionary_file": "/etc/zenoh/secrets/users.txt"}},
-            "link": {"tls": {"listen_private_key": "/etc/zenoh/secrets/router.key",
-                             "listen_certificate": "/etc/zenoh/secrets/router.crt"}},
+            "link": {
+                "tls": {
+                    "listen_private_key": "/etc/zenoh/secrets/router.key",
+                    "listen_certificate": "/etc/zenoh/secrets/router.crt",
+                }
+            },
         },
         "access_control": access_control(),
     }
@@ -94,8 +119,14 @@ def render() -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Print the router config generated from the key table")
-    ap.add_argument("--check", nargs="?", const=str(DEFAULT_PATH), default=None, metavar="PATH",
-                    help="exit 1 if PATH (default deploy/zenoh/router.json5) is not the generated config")
+    ap.add_argument(
+        "--check",
+        nargs="?",
+        const=str(DEFAULT_PATH),
+        default=None,
+        metavar="PATH",
+        help="exit 1 if PATH (default deploy/zenoh/router.json5) is not the generated config",
+    )
     args = ap.parse_args(argv)
     if args.check is None:
         sys.stdout.write(render())

@@ -52,10 +52,17 @@ class DriverServer:
     ahead of the reading it belongs to); ``on_write_error`` when the driver refuses targets or fails.
     """
 
-    def __init__(self, bus, driver: HandDriver, *, name: str = "bridge", clock: ClockMode | None = None,  # type: ignore[no-untyped-def]
-                 on_published: Callable[[int, int], None] | None = None,
-                 before_published: Callable[[int, int], None] | None = None,
-                 on_write_error: Callable[[int, Exception], None] | None = None):
+    def __init__(
+        self,
+        bus,
+        driver: HandDriver,
+        *,
+        name: str = "bridge",
+        clock: ClockMode | None = None,  # type: ignore[no-untyped-def]
+        on_published: Callable[[int, int], None] | None = None,
+        before_published: Callable[[int, int], None] | None = None,
+        on_write_error: Callable[[int, Exception], None] | None = None,
+    ):
         self.bus = bus
         self.driver = driver
         self.name = name
@@ -118,9 +125,15 @@ class DriverServer:
         with self.lock:
             lim = self.driver.limits()
             return DriverInfo(
-                driver=self.name, min_length_m=lim.min_length_m.tolist(), max_length_m=lim.max_length_m.tolist(),
-                max_tension_n=lim.max_tension_n.tolist(), n_loadcells=lim.n_loadcells, rate_hz=float(lim.rate_hz),
-                clock=self.clock, grasp_posture_m=np.asarray(self.driver.grasp_posture_m(), float).tolist(), step=self.step,
+                driver=self.name,
+                min_length_m=lim.min_length_m.tolist(),
+                max_length_m=lim.max_length_m.tolist(),
+                max_tension_n=lim.max_tension_n.tolist(),
+                n_loadcells=lim.n_loadcells,
+                rate_hz=float(lim.rate_hz),
+                clock=self.clock,
+                grasp_posture_m=np.asarray(self.driver.grasp_posture_m(), float).tolist(),
+                step=self.step,
             )
 
     def _on_info(self, _: InfoQuery) -> DriverInfo:
@@ -214,8 +227,12 @@ def serve_driver(bus, driver: HandDriver, **kw) -> DriverServer:  # type: ignore
     return DriverServer(bus, driver, **kw).start()
 
 
-def run_bridge(make_driver: Callable[[], HandDriver], argv: list[str] | None = None, name: str = "bridge",
-               description: str = "A hardware bridge for grasp-stabilizer") -> None:
+def run_bridge(
+    make_driver: Callable[[], HandDriver],
+    argv: list[str] | None = None,
+    name: str = "bridge",
+    description: str = "A hardware bridge for grasp-stabilizer",
+) -> None:
     """A bridge's ``main()``: config from the command line (``--config``, ``--set``), the bus (as
     user ``bridge`` where the deployment authenticates), the driver served until SIGINT/SIGTERM."""
     from grasp_stabilizer.shared.service import parse_config, run_service

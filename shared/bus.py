@@ -111,7 +111,9 @@ def zenoh_config(cfg: BusConfig) -> Any:
     if cfg.user:
         password = os.environ.get(cfg.password_env)
         if not password:
-            raise BusError(f"bus.user is {cfg.user!r} but the environment variable {cfg.password_env} holding its password is not set")
+            raise BusError(
+                f"bus.user is {cfg.user!r} but the environment variable {cfg.password_env} holding its password is not set"
+            )
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(cfg.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return conf
@@ -145,13 +147,19 @@ def describe_open_failure(cfg: BusConfig, err: Exception) -> BusError:
     reach = [_tcp_reachable(ep) for ep in cfg.connect]
     if any(r is True for r in reach):
         who = f"user {cfg.user!r}" if cfg.user else "no credentials (bus.user is empty)"
-        return BusError(f"the router at {', '.join(cfg.connect)} is reachable but refused the session: wrong or missing "
-                        f"credentials ({who}), or a TLS/transport mismatch - retrying will not help")
+        return BusError(
+            f"the router at {', '.join(cfg.connect)} is reachable but refused the session: wrong or missing "
+            f"credentials ({who}), or a TLS/transport mismatch - retrying will not help"
+        )
     return RouterUnreachable(f"no router reachable at {', '.join(cfg.connect)} {where}")
 
 
-def open_bus(cfg: BusConfig, log_fn: Callable[[str], None] | None = None,
-             on_drop: Callable[[str, str, str], None] | None = None, stop: threading.Event | None = None) -> "ZenohBus":
+def open_bus(
+    cfg: BusConfig,
+    log_fn: Callable[[str], None] | None = None,
+    on_drop: Callable[[str, str, str], None] | None = None,
+    stop: threading.Event | None = None,
+) -> "ZenohBus":
     """Open a :class:`ZenohBus`, retrying an unreachable router with exponential backoff (0.5 s
     doubling to 8 s) for ``cfg.open_retry_s``; any other failure is raised at once. ``stop`` (a
     shutdown signal) ends the waiting."""
@@ -163,7 +171,9 @@ def open_bus(cfg: BusConfig, log_fn: Callable[[str], None] | None = None,
         except RouterUnreachable as err:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise BusError(f"{err}; gave up after {attempt} attempt(s) over {cfg.open_retry_s:g} s (bus.open_retry_s)") from None
+                raise BusError(
+                    f"{err}; gave up after {attempt} attempt(s) over {cfg.open_retry_s:g} s (bus.open_retry_s)"
+                ) from None
             pause = min(wait, left)
             (log_fn or log.warning)(f"{err}; retrying in {pause:.1f} s (attempt {attempt + 1})")
             if stop is not None and stop.wait(pause):
@@ -218,8 +228,9 @@ class ZenohBus(_Base):
             # express: sent at once, never held back to be batched with later messages - every
             # message here is small and on a control loop's path (a batch can wait up to a
             # millisecond per hop, and a lockstep step crosses six hops)
-            pub = self.session.declare_publisher(key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK,
-                                                 express=True)
+            pub = self.session.declare_publisher(
+                key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK, express=True
+            )
             self._pubs[name] = pub
         pub.put(encode(msg))
 
@@ -359,16 +370,19 @@ def query_failure(name: str, errors: list[str], elapsed_s: float, timeout_s: flo
     if errors:
         return BusError(f"{name} answered with an error after {elapsed_s:.2f} s: {'; '.join(errors)}")
     if elapsed_s < timeout_s * 0.9:
-        return BusError(f"no reply on {name} after {elapsed_s:.2f} s: nothing serves it (is {TABLE[name].owner} up, "
-                        f"and allowed to serve it?)")
+        return BusError(
+            f"no reply on {name} after {elapsed_s:.2f} s: nothing serves it (is {TABLE[name].owner} up, and allowed to serve it?)"
+        )
     return BusError(f"no reply on {name} within {timeout_s:g} s (is {TABLE[name].owner} up, and is it busy?)")
 
 
 def alive_timeout(services: set[str], timeout_s: float, prefix: str, setting: str = "") -> BusError:
     """A wait for liveliness tokens that timed out, naming the tokens and the setting that changes the wait."""
     keys = ", ".join(alive_key(s, prefix) for s in sorted(services))
-    return BusError(f"services not up within {timeout_s:g} s: {', '.join(sorted(services))} (waited for the liveliness "
-                    f"token {keys}" + (f"; {setting} sets how long to wait" if setting else "") + ")")
+    return BusError(
+        f"services not up within {timeout_s:g} s: {', '.join(sorted(services))} (waited for the liveliness "
+        f"token {keys}" + (f"; {setting} sets how long to wait" if setting else "") + ")"
+    )
 
 
 def encode_error(text: str) -> bytes:

@@ -73,8 +73,11 @@ class ModelConfig(_Section):
 
     horizon_T: int = Field(10, ge=1, le=200, description="Steps predicted ahead, T (paper: 10 = 2 s at 5 Hz).")
     plan_features: tuple[str, ...] = Field(
-        (), max_length=16, description="The arm's plan features a newly trained model takes per step (arm/plan's names, e.g. "
-        "amplitude_m, offset_m): a motion-aware model f(s, i, u[t..t+T-1], plan[t..t+T-1]). Empty: the paper's model.")
+        (),
+        max_length=16,
+        description="The arm's plan features a newly trained model takes per step (arm/plan's names, e.g. "
+        "amplitude_m, offset_m): a motion-aware model f(s, i, u[t..t+T-1], plan[t..t+T-1]). Empty: the paper's model.",
+    )
     hidden: tuple[int, ...] = Field(
         (100, 100, 100), min_length=1, description="Hidden units; with input and output, five layers (paper)."
     )
@@ -99,14 +102,35 @@ class SearchConfig(_Section):
     c_time_per_step: float = Field(0.02, ge=0, description="C_time in du = C_rand*sin(C_time*t), 1/step (paper: 0.02).")
     steps: int = Field(900, ge=1, description="Search length in control steps (paper: 3 min at 5 Hz = 900).")
     seed: int = Field(0, description="Seed of the search's random generator.")
-    task_u_min: float = Field(-0.5, description="Search during the task motion: lowest u, model units (-5 mm: u_min, the tightest).")
-    task_u_max: float = Field(0.5, description="Search during the task motion: highest u, model units (+5 mm, not the static 20 mm: a loose grip drops a moving tool).")
-    release_fraction: float = Field(0.3, gt=0, lt=1, description="Search during the task: the recording ends (a re-grasp follows) once the summed load cells fall below this share of their value at its start.")
-    release_window_steps: int = Field(5, ge=1, description="Search during the task: the load cells are averaged over this many steps (one hammer stroke at 5 Hz) before the release test.")
-    plan_bouts_s: tuple[float, float] = Field((6.0, 4.0), description="Search for a motion-aware model (the 'plan' models): the "
-                                              "task motion runs in bouts of this (work, rest), s, unless the tool has bouts of its own, so that "
-                                              "the data holds onsets, pauses and the plan that announces them.")
-    task_episodes: int = Field(6, ge=0, description="Episodes of search during the task motion mixed into the adaptive model's data (each ends at a release or after the episode's steps).")
+    task_u_min: float = Field(
+        -0.5, description="Search during the task motion: lowest u, model units (-5 mm: u_min, the tightest)."
+    )
+    task_u_max: float = Field(
+        0.5,
+        description="Search during the task motion: highest u, model units (+5 mm, not the static 20 mm: a loose grip drops a moving tool).",
+    )
+    release_fraction: float = Field(
+        0.3,
+        gt=0,
+        lt=1,
+        description="Search during the task: the recording ends (a re-grasp follows) once the summed load cells fall below this share of their value at its start.",
+    )
+    release_window_steps: int = Field(
+        5,
+        ge=1,
+        description="Search during the task: the load cells are averaged over this many steps (one hammer stroke at 5 Hz) before the release test.",
+    )
+    plan_bouts_s: tuple[float, float] = Field(
+        (6.0, 4.0),
+        description="Search for a motion-aware model (the 'plan' models): the "
+        "task motion runs in bouts of this (work, rest), s, unless the tool has bouts of its own, so that "
+        "the data holds onsets, pauses and the plan that announces them.",
+    )
+    task_episodes: int = Field(
+        6,
+        ge=0,
+        description="Episodes of search during the task motion mixed into the adaptive model's data (each ends at a release or after the episode's steps).",
+    )
 
     @property
     def c_rand(self) -> float:
@@ -129,7 +153,11 @@ class TrainConfig(_Section):
     )
     seed: int = Field(0, description="Seed for weight init and batch shuffling.")
     device: str = Field("auto", description="'auto' (CUDA when present), 'cpu' or 'cuda[:N]'.")
-    torch_threads: int = Field(1, ge=0, description="CPU threads for training and fine-tunes; 0 keeps torch's default (all cores). 1 by default: batches of 10 rows gain nothing from more, and on a machine whose cores other processes use, OpenMP's spinning threads made training 20-60x slower (measured on 2 cores: 20 epochs in 42-126 s with 2 threads, 2.0-3.7 s with 1).")
+    torch_threads: int = Field(
+        1,
+        ge=0,
+        description="CPU threads for training and fine-tunes; 0 keeps torch's default (all cores). 1 by default: batches of 10 rows gain nothing from more, and on a machine whose cores other processes use, OpenMP's spinning threads made training 20-60x slower (measured on 2 cores: 20 epochs in 42-126 s with 2 threads, 2.0-3.7 s with 1).",
+    )
 
 
 class StabilizerConfig(_Section):
@@ -143,7 +171,10 @@ class StabilizerConfig(_Section):
     c_batch: int = Field(13, ge=1, description="C_batch^opt: line-search candidates, gamma in [0, gamma_max] (paper: 13).")
     c_epoch: int = Field(10, ge=0, description="C_epoch^opt: gradient steps per control step (paper: 10).")
     c_loss: float = Field(10.0, ge=1, description="C_loss: weight where the prediction is below s_keep (paper: 10).")
-    weight_per: Literal["element", "step"] = Field("element", description="(choice) Where C_loss applies: each sensor element below s_keep (default), or a whole predicted step whose summed deviation is below (the paper writes w_i per time step).")
+    weight_per: Literal["element", "step"] = Field(
+        "element",
+        description="(choice) Where C_loss applies: each sensor element below s_keep (default), or a whole predicted step whose summed deviation is below (the paper writes w_i per time step).",
+    )
     init_noise: float = Field(0.1, ge=0, description="Half-width of the uniform noise on shifted candidates (paper: 0.1).")
     fix_first_step: bool = Field(
         True,
@@ -151,13 +182,19 @@ class StabilizerConfig(_Section):
         "never changed by the optimiser: u_opt[t] went out the step before (paper §III-E).",
     )
     dtype: Literal["float32", "float64"] = Field("float32", description="Arithmetic of the fast optimiser.")
-    device: str = Field("auto", min_length=1, description="'auto' (a CUDA GPU when torch sees one, else the numpy core), "
-                        "'numpy' (the fast single-thread CPU core), or a torch device ('cuda', 'cuda:1', 'cpu').")
+    device: str = Field(
+        "auto",
+        min_length=1,
+        description="'auto' (a CUDA GPU when torch sees one, else the numpy core), "
+        "'numpy' (the fast single-thread CPU core), or a torch device ('cuda', 'cuda:1', 'cpu').",
+    )
 
     cpu_kernel: Literal["auto", "fused", "numpy"] = Field(
-        "auto", description="How the numpy core runs a step: 'fused' (the whole search compiled into one "
+        "auto",
+        description="How the numpy core runs a step: 'fused' (the whole search compiled into one "
         "call, numba; hands served together share it), 'numpy' (one numpy call per array operation), or "
-        "'auto' (fused when numba is installed and dtype is float32).")
+        "'auto' (fused when numba is installed and dtype is float32).",
+    )
 
     @model_validator(mode="after")
     def _some_candidates(self) -> "StabilizerConfig":
@@ -169,11 +206,20 @@ class StabilizerConfig(_Section):
 class BaselineConfig(_Section):
     """The obvious alternatives a roboticist would try (choices: the paper has none)."""
 
-    firm_squeeze_mm: float = Field(4.0, ge=0, le=20, description="Firm grasp: every muscle this much shorter than the grasp posture for the whole trial, mm (the 'firm' condition).")
-    reactive_kp: float = Field(0.05, ge=0, description="Reactive PI: proportional gain, u (mm/10) per unit of summed load-cell shortfall (N/10).")
+    firm_squeeze_mm: float = Field(
+        4.0,
+        ge=0,
+        le=20,
+        description="Firm grasp: every muscle this much shorter than the grasp posture for the whole trial, mm (the 'firm' condition).",
+    )
+    reactive_kp: float = Field(
+        0.05, ge=0, description="Reactive PI: proportional gain, u (mm/10) per unit of summed load-cell shortfall (N/10)."
+    )
     reactive_ki: float = Field(0.02, ge=0, description="Reactive PI: integral gain per control step.")
     mppi_samples: int = Field(40, ge=1, description="MPPI: sampled sequences per iteration.")
-    mppi_iters: int = Field(4, ge=1, description="MPPI: iterations per control step (samples x iters ~ the stabilizer's 156 candidate evaluations).")
+    mppi_iters: int = Field(
+        4, ge=1, description="MPPI: iterations per control step (samples x iters ~ the stabilizer's 156 candidate evaluations)."
+    )
     mppi_lambda: float = Field(0.5, gt=0, description="MPPI: temperature of the exponential weights, in L_opt units.")
     mppi_sigma: float = Field(0.15, gt=0, description="MPPI: std of the sampling noise, model units (1.5 mm).")
 
@@ -183,15 +229,39 @@ class AnticipationConfig(_Section):
     over a motion-aware model that takes the arm's plan, with an effort term on the predicted
     tension and a reflex on the load cells for what the model did not predict."""
 
-    c_min: float = Field(0.0, ge=0, description="C_min of its L_opt (the paper's 0.1 taxes every squeeze; the effort term below prices tension instead).")
-    margin: float = Field(0.2, ge=0, le=2, description="Grip margin while the arm works: the search aims the load cells this fraction above their s_keep values "
-                          "whenever the plan has motion within the horizon (scaled by its amplitude against the largest planned so far), and at s_keep at rest; "
-                          "a model without the plan cannot tell rest, so it keeps the margin throughout.")
-    rest_relax: float = Field(0.3, ge=0, lt=1, description="Relax at rest: the search aims the load cells this fraction below their s_keep values when the "
-                              "plan has no motion within the horizon (scaled by 1 - the work level); a model without the plan never relaxes.")
-    effort_n: float = Field(20.0, ge=0, le=200, description="Effort term: the search aims every muscle's predicted tension this far below its s_keep value, N; tension above that aim costs as L_grasp does (0: no effort term).")
-    reflex_gain: float = Field(0.04, ge=0, le=1, description="Reflex: extra squeeze, u (mm/10) per N/10 of summed load-cell force the model over-predicted the step before (0: no reflex).")
-    reflex_decay: float = Field(0.6, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")
+    c_min: float = Field(
+        0.0,
+        ge=0,
+        description="C_min of its L_opt (the paper's 0.1 taxes every squeeze; the effort term below prices tension instead).",
+    )
+    margin: float = Field(
+        0.2,
+        ge=0,
+        le=2,
+        description="Grip margin while the arm works: the search aims the load cells this fraction above their s_keep values "
+        "whenever the plan has motion within the horizon (scaled by its amplitude against the largest planned so far), and at s_keep at rest; "
+        "a model without the plan cannot tell rest, so it keeps the margin throughout.",
+    )
+    rest_relax: float = Field(
+        0.3,
+        ge=0,
+        lt=1,
+        description="Relax at rest: the search aims the load cells this fraction below their s_keep values when the "
+        "plan has no motion within the horizon (scaled by 1 - the work level); a model without the plan never relaxes.",
+    )
+    effort_n: float = Field(
+        20.0,
+        ge=0,
+        le=200,
+        description="Effort term: the search aims every muscle's predicted tension this far below its s_keep value, N; tension above that aim costs as L_grasp does (0: no effort term).",
+    )
+    reflex_gain: float = Field(
+        0.1,
+        ge=0,
+        le=1,
+        description="Reflex: extra squeeze, u (mm/10) per N/10 of summed load-cell force the model over-predicted the step before (0: no reflex).",
+    )
+    reflex_decay: float = Field(0.9, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")
     reflex_max_mm: float = Field(3.0, ge=0, le=20, description="Reflex: the most extra squeeze, mm.")
 
 
@@ -199,7 +269,12 @@ class ScheduledConfig(_Section):
     """The scripted squeeze a user who knows the arm's plan would write (``scheduled``, no model):
     ``level_mm`` while the arm works, from ``lead_s`` before each bout; ``rest_mm`` at rest."""
 
-    level_mm: float = Field(3.0, ge=0, le=20, description="Squeeze while the arm works, mm (the tool's T_min level where the frontier was measured on it).")
+    level_mm: float = Field(
+        3.0,
+        ge=0,
+        le=20,
+        description="Squeeze while the arm works, mm (the tool's T_min level where the frontier was measured on it).",
+    )
     rest_mm: float = Field(0.0, ge=-5, le=20, description="Squeeze at rest, mm (negative: looser than the grasp posture).")
     lead_s: float = Field(0.6, ge=0, le=10, description="How long before the arm moves the squeeze comes, s.")
 
@@ -214,15 +289,31 @@ class AdaptConfig(_Section):
 
     every_steps: int = Field(50, ge=1, description="A fine-tune every this many stabilized steps (10 s at 5 Hz).")
     window_steps: int = Field(300, ge=20, description="The rolling window fine-tuned on, newest steps (60 s at 5 Hz).")
-    holdout_steps: int = Field(40, ge=11, description="The newest steps of the window held out to validate a fine-tune (never trained on).")
+    holdout_steps: int = Field(
+        40, ge=11, description="The newest steps of the window held out to validate a fine-tune (never trained on)."
+    )
     min_steps: int = Field(100, ge=20, description="No fine-tune before the trial has this many steps.")
     epochs: int = Field(15, ge=1, description="Fine-tune epochs over the window's training part.")
     lr: float = Field(3e-4, gt=0, description="Adam learning rate of a fine-tune (below training's: a nudge, not a retrain).")
-    margin: float = Field(0.02, ge=0, lt=1, description="A fine-tune is kept only if its held-out error is below (1 - margin) x the current model's.")
+    margin: float = Field(
+        0.02,
+        ge=0,
+        lt=1,
+        description="A fine-tune is kept only if its held-out error is below (1 - margin) x the current model's.",
+    )
     timeout_s: float = Field(60.0, gt=0, description="How long the optimizer waits for a fine-tune's reply.")
-    robust_target: bool = Field(True, description="Aim the adaptive stabilizer at the risk-aware target: s_keep shifted, per element, by the offset that minimises the asymmetric L_grasp under the model's recent prediction errors (where the model errs, aim where an error costs less).")
-    residual_steps: int = Field(100, ge=10, description="Recent prediction errors (T-step windows) the risk-aware target is computed from.")
-    c_min: float = Field(0.0, ge=0, description="C_min of the adaptive stabilizer (the paper's 0.1 taxes every squeeze; settled by measurement, docs/results.md).")
+    robust_target: bool = Field(
+        True,
+        description="Aim the adaptive stabilizer at the risk-aware target: s_keep shifted, per element, by the offset that minimises the asymmetric L_grasp under the model's recent prediction errors (where the model errs, aim where an error costs less).",
+    )
+    residual_steps: int = Field(
+        100, ge=10, description="Recent prediction errors (T-step windows) the risk-aware target is computed from."
+    )
+    c_min: float = Field(
+        0.0,
+        ge=0,
+        description="C_min of the adaptive stabilizer (the paper's 0.1 taxes every squeeze; settled by measurement, docs/results.md).",
+    )
 
 
 class ControlConfig(_Section):
@@ -230,10 +321,12 @@ class ControlConfig(_Section):
 
     rate_hz: float = Field(5.0, gt=0, le=1000, description="Control rate, Hz (paper: 5 Hz).")
     realtime_priority: int = Field(
-        0, ge=0, le=98,
+        0,
+        ge=0,
+        le=98,
         description="SCHED_FIFO priority (1-98) of the control path: hand-IO, the optimizer and the router run every "
-                    "thread at it, ahead of all normal work on their computer (shared/realtime.py). 0: the OS's normal "
-                    "scheduling. Needs CAP_SYS_NICE or an rtprio limit; refused, a service says so and runs normally.",
+        "thread at it, ahead of all normal work on their computer (shared/realtime.py). 0: the OS's normal "
+        "scheduling. Needs CAP_SYS_NICE or an rtprio limit; refused, a service says so and runs normally.",
     )
 
     @property
@@ -249,13 +342,27 @@ class BusConfig(_Section):
     listen: tuple[str, ...] = Field((), description="Endpoints to listen on, e.g. tcp/127.0.0.1:7447.")
     connect: tuple[str, ...] = Field((), description="Endpoints to connect to (a router, or other peers).")
     multicast_scouting: bool = Field(False, description="Zenoh multicast discovery; off so tests and demos stay on loopback.")
-    hand_id: str = Field("hand0", min_length=1, pattern=r"^[A-Za-z0-9_-]+$", description="Which hand: keys live under grasp/<hand_id>/.")
+    hand_id: str = Field(
+        "hand0", min_length=1, pattern=r"^[A-Za-z0-9_-]+$", description="Which hand: keys live under grasp/<hand_id>/."
+    )
     connect_timeout_ms: int = Field(5000, ge=0, description="How long a client waits for its router at open.")
-    open_retry_s: float = Field(30.0, ge=0, description="A router that cannot be reached at start is retried with backoff for this long, s (0: fail at once).")
-    zenoh_config: str = Field("", description="A Zenoh JSON5 config file applied first (TLS, anything not set here); the fields above override it.")
-    tls_root_ca: str = Field("", description="CA certificate that signed the router's (tls/ endpoints); empty: the zenoh config file's.")
+    open_retry_s: float = Field(
+        30.0,
+        ge=0,
+        description="A router that cannot be reached at start is retried with backoff for this long, s (0: fail at once).",
+    )
+    zenoh_config: str = Field(
+        "", description="A Zenoh JSON5 config file applied first (TLS, anything not set here); the fields above override it."
+    )
+    tls_root_ca: str = Field(
+        "", description="CA certificate that signed the router's (tls/ endpoints); empty: the zenoh config file's."
+    )
     user: str = Field("", description="Zenoh user/password authentication: the user name (empty: none).")
-    password_env: str = Field("GRASP_ZENOH_PASSWORD", pattern=r"^[A-Z_][A-Z0-9_]*$", description="Environment variable holding the password (never the config file).")
+    password_env: str = Field(
+        "GRASP_ZENOH_PASSWORD",
+        pattern=r"^[A-Z_][A-Z0-9_]*$",
+        description="Environment variable holding the password (never the config file).",
+    )
 
     @property
     def prefix(self) -> str:
@@ -266,27 +373,58 @@ class BusConfig(_Section):
 class HandIOConfig(_Section):
     """The safety gate at the hand."""
 
-    max_du_per_step: float = Field(0.5, gt=0, description="Rate limit: largest change of u per control step, model units (0.5 = 5 mm).")
-    watchdog_periods: int = Field(3, ge=1, description="Periods without a valid command before the watchdog holds the last safe command.")
-    lockstep_timeout_s: float = Field(10.0, gt=0, description="Lockstep: how long to wait for the active controller's command before counting a miss (an online fine-tune, ~1 s, runs within it).")
-    connect_timeout_s: float = Field(30.0, gt=0, description="How long to wait at start for the driver's liveliness token (alive/driver).")
-    driver_timeout_periods: int = Field(10, ge=2, description="Periods without any reading before the driver counts as gone (an event, driver_present=false; hand-IO holds and waits for it). Lockstep: at least 2.5 s, since an idle simulator repeats its reading every 0.5 s.")
+    max_du_per_step: float = Field(
+        0.5, gt=0, description="Rate limit: largest change of u per control step, model units (0.5 = 5 mm)."
+    )
+    watchdog_periods: int = Field(
+        3, ge=1, description="Periods without a valid command before the watchdog holds the last safe command."
+    )
+    lockstep_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="Lockstep: how long to wait for the active controller's command before counting a miss (an online fine-tune, ~1 s, runs within it).",
+    )
+    connect_timeout_s: float = Field(
+        30.0, gt=0, description="How long to wait at start for the driver's liveliness token (alive/driver)."
+    )
+    driver_timeout_periods: int = Field(
+        10,
+        ge=2,
+        description="Periods without any reading before the driver counts as gone (an event, driver_present=false; hand-IO holds and waits for it). Lockstep: at least 2.5 s, since an idle simulator repeats its reading every 0.5 s.",
+    )
 
 
 class SimHandConfig(_Section):
     """The simulated hand service."""
 
-    task: str = Field("hammer", min_length=1, description="The tool-use task: a task registered in the simulator (hammer, vacuum, broom, plug-ins).")
+    task: str = Field(
+        "hammer",
+        min_length=1,
+        description="The tool-use task: a task registered in the simulator (hammer, vacuum, broom, plug-ins).",
+    )
     seed: int = Field(0, description="Seed of the simulation's noise and jitter.")
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
-    plan_steps: int = Field(20, ge=0, le=200, description="Rows of the arm's plan published on arm/plan with every reading "
-                            "(control periods ahead; at least model.horizon_T for a motion-aware model; 0: no plan).")
-    record_load: bool = Field(True, description="Record the tool's load on the hand and the summed tension every 5th physics step (12.5 ms) "
-                              "(ground truth on sim/truth, for the tension-load coupling; ~10 % of a physics step's time).")
-    clock_phase: float = Field(0.0, ge=0.0, lt=1.0, description="Real time: where in the control period this hand's ticks fall, "
-                               "as a fraction of the period on the machine's monotonic clock. Several simulated hands on one "
-                               "machine tick at staggered phases (up --hands sets k/N) so their physics never all runs at once; "
-                               "the simulation itself is unchanged.")
+    plan_steps: int = Field(
+        20,
+        ge=0,
+        le=200,
+        description="Rows of the arm's plan published on arm/plan with every reading "
+        "(control periods ahead; at least model.horizon_T for a motion-aware model; 0: no plan).",
+    )
+    record_load: bool = Field(
+        True,
+        description="Record the tool's load on the hand and the summed tension every 5th physics step (12.5 ms) "
+        "(ground truth on sim/truth, for the tension-load coupling; ~10 % of a physics step's time).",
+    )
+    clock_phase: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="Real time: where in the control period this hand's ticks fall, "
+        "as a fraction of the period on the machine's monotonic clock. Several simulated hands on one "
+        "machine tick at staggered phases (up --hands sets k/N) so their physics never all runs at once; "
+        "the simulation itself is unchanged.",
+    )
 
 
 class MonitorConfig(BaseModel):
@@ -294,7 +432,9 @@ class MonitorConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    sink: Literal["none", "file", "grpc", "serve"] = Field("none", description="none, a .rrd file, a viewer (grpc), or serve for a viewer to connect.")
+    sink: Literal["none", "file", "grpc", "serve"] = Field(
+        "none", description="none, a .rrd file, a viewer (grpc), or serve for a viewer to connect."
+    )
     path: str = Field("", description="For file: the recording's path; each service writes <path>.<service>.rrd beside it.")
     url: str = Field("", description="Viewer URL (rerun+http://HOST:9876/proxy); with sink=file, logged to both.")
     recording_id: str = Field("", description="One id for every process of a run; empty: a fresh one per process.")
@@ -305,12 +445,20 @@ class MonitorConfig(BaseModel):
 class OptimizerServiceConfig(_Section):
     """The optimizer service's wiring: which hands one optimizer serves."""
 
-    hands: tuple[str, ...] = Field((), description="The hands this optimizer serves, by hand_id (each its own keys under "
-                                   "grasp/<hand_id>/, controller, seed, s_keep and stats); empty: bus.hand_id alone. Models "
-                                   "come from each hand's own trainer, else from the trainer of bus.hand_id.")
-    plan_wait_ms: float = Field(200.0, ge=0, le=5000, description="Lockstep: how long a controller that takes the arm's plan "
-                                "waits for the plan of its state's step (it goes out ahead of the reading, on another path); "
-                                "real time never waits: a late plan is a missing one.")
+    hands: tuple[str, ...] = Field(
+        (),
+        description="The hands this optimizer serves, by hand_id (each its own keys under "
+        "grasp/<hand_id>/, controller, seed, s_keep and stats); empty: bus.hand_id alone. Models "
+        "come from each hand's own trainer, else from the trainer of bus.hand_id.",
+    )
+    plan_wait_ms: float = Field(
+        200.0,
+        ge=0,
+        le=5000,
+        description="Lockstep: how long a controller that takes the arm's plan "
+        "waits for the plan of its state's step (it goes out ahead of the reading, on another path); "
+        "real time never waits: a late plan is a missing one.",
+    )
 
     @field_validator("hands")
     @classmethod
@@ -336,15 +484,26 @@ class Config(_Section):
     stabilizer: StabilizerConfig = Field(default_factory=StabilizerConfig, description="The optimiser.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Control loop timing.")
     baselines: BaselineConfig = Field(default_factory=BaselineConfig, description="Reactive and MPPI baselines.")
-    adapt: AdaptConfig = Field(default_factory=AdaptConfig, description="Online adaptation of the model while stabilizing (the adaptive condition).")
-    anticipation: AnticipationConfig = Field(default_factory=AnticipationConfig, description="The anticipatory stabilizer: plan, effort term, reflex.")
-    scheduled: ScheduledConfig = Field(default_factory=ScheduledConfig, description="The scripted squeeze on the arm's plan (the scheduled condition).")
+    adapt: AdaptConfig = Field(
+        default_factory=AdaptConfig, description="Online adaptation of the model while stabilizing (the adaptive condition)."
+    )
+    anticipation: AnticipationConfig = Field(
+        default_factory=AnticipationConfig, description="The anticipatory stabilizer: plan, effort term, reflex."
+    )
+    scheduled: ScheduledConfig = Field(
+        default_factory=ScheduledConfig, description="The scripted squeeze on the arm's plan (the scheduled condition)."
+    )
     bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
     sim_hand: SimHandConfig = Field(default_factory=SimHandConfig, description="The simulated hand service.")
-    optimizer: OptimizerServiceConfig = Field(default_factory=OptimizerServiceConfig, description="The optimizer service: the hands it serves.")
+    optimizer: OptimizerServiceConfig = Field(
+        default_factory=OptimizerServiceConfig, description="The optimizer service: the hands it serves."
+    )
     data_dir: str = Field("runs/data", description="Where datasets and models are stored.")
-    plugins: list[str] = Field(default_factory=list, description="Python modules imported by every process at start: each registers controllers or tasks (docs/extending.md).")
+    plugins: list[str] = Field(
+        default_factory=list,
+        description="Python modules imported by every process at start: each registers controllers or tasks (docs/extending.md).",
+    )
     monitor: MonitorConfig = Field(default_factory=MonitorConfig, description="Live monitoring in Rerun.")
 
     @model_validator(mode="after")
@@ -359,7 +518,11 @@ class Config(_Section):
     @property
     def model_input_dim(self) -> int:
         """13 + 8 + 4*T = 61 with the paper's dims."""
-        return self.hand.contact_dim + self.hand.control_dim + (len(self.model.plan_features) + self.hand.n_muscles) * self.model.horizon_T
+        return (
+            self.hand.contact_dim
+            + self.hand.control_dim
+            + (len(self.model.plan_features) + self.hand.n_muscles) * self.model.horizon_T
+        )
 
     @property
     def model_output_dim(self) -> int:

@@ -92,53 +92,118 @@ def help_text() -> str:
 
 
 # --- the controllers that ship ----------------------------------------------------------------------
-register(ControllerSpec(
-    "feedforward", "grasp_stabilizer.services.optimizer.feedforward:Feedforward",
-    "the grasp posture only (u = 0), no model", needs_model=False, timed=False,
-    conditions={"none": None}, colours={"none": "#7f7f7f"}))
-register(ControllerSpec(
-    "stabilizer", "grasp_stabilizer.services.optimizer.core:GraspStabilizer",
-    "the paper's grasping stabilizer (gradient search over L_opt)",
-    conditions={"stabilizer": "variable", "stabilizer-constant": "constant"},
-    colours={"stabilizer": "#d62728", "stabilizer-constant": "#1f77b4"}))
-register(ControllerSpec(
-    "adaptive", "grasp_stabilizer.services.optimizer.adaptive:AdaptiveStabilizer",
-    "the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
-    conditions={"adaptive": "task"}, colours={"adaptive": "#ff7f0e"}))
-register(ControllerSpec(
-    "adaptive-frozen", "grasp_stabilizer.services.optimizer.adaptive:FrozenAdaptive",
-    "the adaptive stabilizer without its online fine-tunes (the ablation)",
-    conditions={"adaptive-frozen": "task"}, colours={"adaptive-frozen": "#e6b800"}))
-register(ControllerSpec(
-    "firm", "grasp_stabilizer.services.optimizer.firm:Firm",
-    "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm; firm:K for K mm) throughout, no model", needs_model=False, timed=False,
-    conditions={"firm": None}, colours={"firm": "#8c564b"}, param="baselines.firm_squeeze_mm"))
-register(ControllerSpec(
-    "scheduled", "grasp_stabilizer.services.optimizer.scheduled:Scheduled",
-    "the firm squeeze (scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
-    needs_model=False, timed=False, conditions={"scheduled": None}, colours={"scheduled": "#17becf"},
-    param="scheduled.level_mm", uses_plan=True))
-register(ControllerSpec(
-    "anticipatory", "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryStabilizer",
-    "the paper's search over a motion-aware model (the arm's plan as input), an effort term on the predicted tension, a reflex on the load cells",
-    conditions={"anticipatory": "plan", "anticipatory-noplan": "plan-blind"},
-    colours={"anticipatory": "#e377c2", "anticipatory-noplan": "#c5b0d5"}, uses_plan=True))
-register(ControllerSpec(
-    "anticipatory-noreflex", "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoReflex",
-    "the anticipatory stabilizer without its reflex (the ablation)",
-    conditions={"anticipatory-noreflex": "plan"}, colours={"anticipatory-noreflex": "#f7b6d2"}, uses_plan=True))
-register(ControllerSpec(
-    "anticipatory-noeffort", "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoEffort",
-    "the anticipatory stabilizer without its effort term (the ablation)",
-    conditions={"anticipatory-noeffort": "plan"}, colours={"anticipatory-noeffort": "#bcbd22"}, uses_plan=True))
-register(ControllerSpec(
-    "reactive", "grasp_stabilizer.services.optimizer.baselines:ReactiveGrip",
-    "PI on the summed load cells, no model", needs_model=False,
-    conditions={"reactive": None}, colours={"reactive": "#2ca02c"}))
-register(ControllerSpec(
-    "mppi", "grasp_stabilizer.services.optimizer.baselines:MPPI",
-    "sampling (MPPI) over the same model and L_opt",
-    conditions={"mppi": "variable"}, colours={"mppi": "#9467bd"}))
+register(
+    ControllerSpec(
+        "feedforward",
+        "grasp_stabilizer.services.optimizer.feedforward:Feedforward",
+        "the grasp posture only (u = 0), no model",
+        needs_model=False,
+        timed=False,
+        conditions={"none": None},
+        colours={"none": "#7f7f7f"},
+    )
+)
+register(
+    ControllerSpec(
+        "stabilizer",
+        "grasp_stabilizer.services.optimizer.core:GraspStabilizer",
+        "the paper's grasping stabilizer (gradient search over L_opt)",
+        conditions={"stabilizer": "variable", "stabilizer-constant": "constant"},
+        colours={"stabilizer": "#d62728", "stabilizer-constant": "#1f77b4"},
+    )
+)
+register(
+    ControllerSpec(
+        "adaptive",
+        "grasp_stabilizer.services.optimizer.adaptive:AdaptiveStabilizer",
+        "the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
+        conditions={"adaptive": "task"},
+        colours={"adaptive": "#ff7f0e"},
+    )
+)
+register(
+    ControllerSpec(
+        "adaptive-frozen",
+        "grasp_stabilizer.services.optimizer.adaptive:FrozenAdaptive",
+        "the adaptive stabilizer without its online fine-tunes (the ablation)",
+        conditions={"adaptive-frozen": "task"},
+        colours={"adaptive-frozen": "#e6b800"},
+    )
+)
+register(
+    ControllerSpec(
+        "firm",
+        "grasp_stabilizer.services.optimizer.firm:Firm",
+        "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm; firm:K for K mm) throughout, no model",
+        needs_model=False,
+        timed=False,
+        conditions={"firm": None},
+        colours={"firm": "#8c564b"},
+        param="baselines.firm_squeeze_mm",
+    )
+)
+register(
+    ControllerSpec(
+        "scheduled",
+        "grasp_stabilizer.services.optimizer.scheduled:Scheduled",
+        "the firm squeeze (scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
+        needs_model=False,
+        timed=False,
+        conditions={"scheduled": None},
+        colours={"scheduled": "#17becf"},
+        param="scheduled.level_mm",
+        uses_plan=True,
+    )
+)
+register(
+    ControllerSpec(
+        "anticipatory",
+        "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryStabilizer",
+        "the paper's search over a motion-aware model (the arm's plan as input), an effort term on the predicted tension, a reflex on the load cells",
+        conditions={"anticipatory": "plan", "anticipatory-noplan": "plan-blind"},
+        colours={"anticipatory": "#e377c2", "anticipatory-noplan": "#c5b0d5"},
+        uses_plan=True,
+    )
+)
+register(
+    ControllerSpec(
+        "anticipatory-noreflex",
+        "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoReflex",
+        "the anticipatory stabilizer without its reflex (the ablation)",
+        conditions={"anticipatory-noreflex": "plan"},
+        colours={"anticipatory-noreflex": "#f7b6d2"},
+        uses_plan=True,
+    )
+)
+register(
+    ControllerSpec(
+        "anticipatory-noeffort",
+        "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoEffort",
+        "the anticipatory stabilizer without its effort term (the ablation)",
+        conditions={"anticipatory-noeffort": "plan"},
+        colours={"anticipatory-noeffort": "#bcbd22"},
+        uses_plan=True,
+    )
+)
+register(
+    ControllerSpec(
+        "reactive",
+        "grasp_stabilizer.services.optimizer.baselines:ReactiveGrip",
+        "PI on the summed load cells, no model",
+        needs_model=False,
+        conditions={"reactive": None},
+        colours={"reactive": "#2ca02c"},
+    )
+)
+register(
+    ControllerSpec(
+        "mppi",
+        "grasp_stabilizer.services.optimizer.baselines:MPPI",
+        "sampling (MPPI) over the same model and L_opt",
+        conditions={"mppi": "variable"},
+        colours={"mppi": "#9467bd"},
+    )
+)
 
 
 def load_plugins(modules: list[str] | tuple[str, ...]) -> None:

@@ -105,8 +105,9 @@ class DatasetWriter:
         tmp_meta.write_text(json.dumps(self.meta, indent=2))
         tmp_meta.replace(self.dir / "meta.json")
 
-    def add(self, step: int, hand_time_s: float, s: list[float], i: list[float], u: list[float],
-            plan: list[float] | None = None) -> None:
+    def add(
+        self, step: int, hand_time_s: float, s: list[float], i: list[float], u: list[float], plan: list[float] | None = None
+    ) -> None:
         """One row; ``plan``: the arm's plan for the period this row's ``u`` is in effect (the first
         row of ``arm/plan`` at this step), or None (no plan came: the reader takes no motion)."""
         self._rows.append((step, hand_time_s, list(s), list(i), list(u), [] if plan is None else list(plan)))
@@ -121,14 +122,16 @@ class DatasetWriter:
         if not self._rows:
             return
         cols = list(zip(*self._rows))
-        table = pa.table({
-            "step": pa.array(cols[0], pa.int64()),
-            "hand_time_s": pa.array(cols[1], pa.float64()),
-            "s": pa.array(cols[2], pa.list_(pa.float64())),
-            "i": pa.array(cols[3], pa.list_(pa.float64())),
-            "u": pa.array(cols[4], pa.list_(pa.float64())),
-            "plan": pa.array(cols[5], pa.list_(pa.float64())),
-        })
+        table = pa.table(
+            {
+                "step": pa.array(cols[0], pa.int64()),
+                "hand_time_s": pa.array(cols[1], pa.float64()),
+                "s": pa.array(cols[2], pa.list_(pa.float64())),
+                "i": pa.array(cols[3], pa.list_(pa.float64())),
+                "u": pa.array(cols[4], pa.list_(pa.float64())),
+                "plan": pa.array(cols[5], pa.list_(pa.float64())),
+            }
+        )
         path = self.dir / f"part-{self._parts:05d}.parquet"
         tmp = path.with_suffix(".tmp")
         pq.write_table(table, tmp)
@@ -197,12 +200,15 @@ def episodes_from_parquet(data: bytes) -> list[Episode]:
         plan = np.array([r if r and len(r) == len(names) else [0.0] * len(names) for r in rows], dtype=np.float64)
     cuts = np.flatnonzero(np.diff(steps) != 1) + 1
     bounds = [0, *cuts.tolist(), len(steps)]
-    return [Episode(s=s[a:b], i=i[a:b], u=u[a:b], meta={**meta, "first_step": int(steps[a])}, plan=None if plan is None else plan[a:b])
-            for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    return [
+        Episode(
+            s=s[a:b], i=i[a:b], u=u[a:b], meta={**meta, "first_step": int(steps[a])}, plan=None if plan is None else plan[a:b]
+        )
+        for a, b in zip(bounds[:-1], bounds[1:])
+        if b > a
+    ]
 
 
 def load_episodes(root: str | Path, dataset_id: str) -> list[Episode]:
     data, _ = dataset_bytes(root, dataset_id)
     return episodes_from_parquet(data)
-
-

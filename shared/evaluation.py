@@ -101,12 +101,22 @@ class TrialSummary:
     def row(self, seconds: float | None = None) -> dict[str, Any]:
         """The flat row; with ``seconds``, only the marks that trial reaches."""
         marks = {k: v for k, v in self.l_eval.items() if seconds is None or k in {mark_key(m) for m in marks_within(seconds)}}
-        return {**marks, "tool_slide_mm": self.tool_slide_mm, "tool_rot_deg": self.tool_rot_deg, "released_at_s": self.released_at_s, **self.extra}
+        return {
+            **marks,
+            "tool_slide_mm": self.tool_slide_mm,
+            "tool_rot_deg": self.tool_rot_deg,
+            "released_at_s": self.released_at_s,
+            **self.extra,
+        }
 
 
-def one_step_delay(read: Callable[[], Any], write: Callable[[NDArray[np.float64]], None], steps: int,
-                   choose: Callable[[Any, NDArray[np.float64]], NDArray[np.float64]], u0: NDArray[np.float64]
-                   ) -> Iterator[tuple[Any, NDArray[np.float64]]]:
+def one_step_delay(
+    read: Callable[[], Any],
+    write: Callable[[NDArray[np.float64]], None],
+    steps: int,
+    choose: Callable[[Any, NDArray[np.float64]], NDArray[np.float64]],
+    u0: NDArray[np.float64],
+) -> Iterator[tuple[Any, NDArray[np.float64]]]:
     """The paper's loop, in one place: at step t the hand reports a reading; the command ``u_t``
     in effect was chosen at t-1; ``choose(reading, u_t)`` picks ``u_{t+1}`` while ``u_t`` is
     applied from t to t+1. Yields ``(reading_t, u_t)``."""
@@ -159,8 +169,12 @@ def t_min(points: list[dict[str, Any]], rule: HoldingRule) -> tuple[float | None
     """T_min of a firm curve: (mean tension N, level mm) of the lightest constant squeeze that holds
     under ``rule``; (None, None) when none holds. ``points``: per level ``level_mm``,
     ``mean_tension_n``, ``tool_slide_mm`` (mean |slide|), ``tool_rot_deg``, ``kept``, ``trials``."""
-    ok = [p for p in points if p.get("mean_tension_n") is not None
-          and rule.holds(p["kept"], p["trials"], p.get("tool_slide_mm"), p.get("tool_rot_deg"))]
+    ok = [
+        p
+        for p in points
+        if p.get("mean_tension_n") is not None
+        and rule.holds(p["kept"], p["trials"], p.get("tool_slide_mm"), p.get("tool_rot_deg"))
+    ]
     if not ok:
         return None, None
     best = min(ok, key=lambda p: (p["mean_tension_n"], p["level_mm"]))

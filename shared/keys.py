@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 from grasp_stabilizer.shared import msgs
 
-
 #: Every user a deployment's router knows (one per service, the hardware bridge, the operator's
 #: tools). Each key below names which of them may do what with it; the router's access control is
 #: generated from this table (:mod:`grasp_stabilizer.shared.acl`), so the table is the one place least privilege lives.
@@ -49,23 +48,60 @@ TABLE: dict[str, KeySpec] = {
         KeySpec("hand/raw/info", "query", msgs.InfoQuery, msgs.DriverInfo, owners=DRIVERS, queriers=("hand_io",)),
         KeySpec("hand/state", "pub", msgs.HandState, owners=("hand_io",)),
         KeySpec("hand/command", "pub", msgs.Command, owners=CONTROLLERS),
-        KeySpec("hand/control", "query", msgs.ControlRequest, msgs.ControlReply, owners=("hand_io",), queriers=("operator",) + CONTROLLERS),
+        KeySpec(
+            "hand/control",
+            "query",
+            msgs.ControlRequest,
+            msgs.ControlReply,
+            owners=("hand_io",),
+            queriers=("operator",) + CONTROLLERS,
+        ),
         KeySpec("hand/events", "pub", msgs.HandEvent, owners=("hand_io",)),
         KeySpec("sim/control", "query", msgs.SimRequest, msgs.SimReply, owners=("sim_hand",), queriers=("operator",)),
         KeySpec("sim/truth", "pub", msgs.SimTruth, owners=("sim_hand",)),
         KeySpec("arm/plan", "pub", msgs.ArmPlan, owners=DRIVERS),
         KeySpec("collect", "query", msgs.CollectRequest, msgs.CollectReply, owners=("search_collector",), queriers=("operator",)),
         KeySpec("collect/progress", "pub", msgs.Progress, owners=("search_collector",)),
-        KeySpec("dataset/list", "query", msgs.DatasetQuery, msgs.DatasetReply, owners=("search_collector",), queriers=("operator", "trainer")),
-        KeySpec("dataset/get", "query", msgs.DatasetQuery, msgs.DatasetReply, owners=("search_collector",), queriers=("operator", "trainer")),
+        KeySpec(
+            "dataset/list",
+            "query",
+            msgs.DatasetQuery,
+            msgs.DatasetReply,
+            owners=("search_collector",),
+            queriers=("operator", "trainer"),
+        ),
+        KeySpec(
+            "dataset/get",
+            "query",
+            msgs.DatasetQuery,
+            msgs.DatasetReply,
+            owners=("search_collector",),
+            queriers=("operator", "trainer"),
+        ),
         KeySpec("train", "query", msgs.TrainRequest, msgs.TrainReply, owners=("trainer",), queriers=("operator",)),
-        KeySpec("train/finetune", "query", msgs.FinetuneRequest, msgs.FinetuneReply, owners=("trainer",), queriers=("optimizer", "operator")),
+        KeySpec(
+            "train/finetune",
+            "query",
+            msgs.FinetuneRequest,
+            msgs.FinetuneReply,
+            owners=("trainer",),
+            queriers=("optimizer", "operator"),
+        ),
         KeySpec("train/progress", "pub", msgs.Progress, owners=("trainer",)),
         KeySpec("model/announce", "pub", msgs.ModelAnnouncement, owners=("trainer",)),
         KeySpec("model/get", "query", msgs.ModelQuery, msgs.ModelReply, owners=("trainer",), queriers=("optimizer", "operator")),
         KeySpec("optimizer/stats", "pub", msgs.OptimizerStats, owners=("optimizer",)),
-        KeySpec("optimizer/status", "query", msgs.OptimizerQuery, msgs.OptimizerReply, owners=("optimizer",), queriers=("operator",)),
-        KeySpec("optimizer/control", "query", msgs.OptimizerControl, msgs.OptimizerReply, owners=("optimizer",), queriers=("operator",)),
+        KeySpec(
+            "optimizer/status", "query", msgs.OptimizerQuery, msgs.OptimizerReply, owners=("optimizer",), queriers=("operator",)
+        ),
+        KeySpec(
+            "optimizer/control",
+            "query",
+            msgs.OptimizerControl,
+            msgs.OptimizerReply,
+            owners=("optimizer",),
+            queriers=("operator",),
+        ),
     ]
 }
 
@@ -73,8 +109,13 @@ SERVICES = ("sim_hand", "hand_io", "search_collector", "trainer", "optimizer")
 
 #: The liveliness tokens each user may declare: its own, and ``driver`` for whoever plays the hand.
 TOKENS: dict[str, tuple[str, ...]] = {
-    "hand_io": ("hand_io",), "sim_hand": ("sim_hand", "driver"), "bridge": ("bridge", "driver"),
-    "search_collector": ("search_collector",), "trainer": ("trainer",), "optimizer": ("optimizer",), "operator": (),
+    "hand_io": ("hand_io",),
+    "sim_hand": ("sim_hand", "driver"),
+    "bridge": ("bridge", "driver"),
+    "search_collector": ("search_collector",),
+    "trainer": ("trainer",),
+    "optimizer": ("optimizer",),
+    "operator": (),
     "monitor_relay": ("monitor_relay",),
 }
 

@@ -21,7 +21,7 @@ import sys
 import threading
 import uuid
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable
 from urllib.parse import urlparse
 
 from grasp_stabilizer.shared.config import MonitorConfig
@@ -79,8 +79,11 @@ class Monitor:
         except ImportError:
             # e.g. the robot image (no rerun by design): the service runs, unmonitored, and says so;
             # the compute side's monitor relay logs the hand state from the bus instead
-            log.warning("monitor.sink=%s but rerun is not installed here (the viz extra); %s runs unmonitored",
-                        self.cfg.sink, self.service)
+            log.warning(
+                "monitor.sink=%s but rerun is not installed here (the viz extra); %s runs unmonitored",
+                self.cfg.sink,
+                self.service,
+            )
             self.enabled = False
             return
 
@@ -117,8 +120,9 @@ class Monitor:
         self._thread.start()
 
     # --- producer side: cheap, never blocks -----------------------------------------------------------
-    def submit(self, fn: Callable[[Any, Any], None], step: int | None = None, hand_time_s: float | None = None,
-               sticky: bool = False) -> None:
+    def submit(
+        self, fn: Callable[[Any, Any], None], step: int | None = None, hand_time_s: float | None = None, sticky: bool = False
+    ) -> None:
         """Queue ``fn(rr, rec)`` to run on the worker at the given time point. ``sticky``: also run
         it again when a viewer that was down at start is attached (the blueprint)."""
         if not self.enabled:
@@ -170,7 +174,9 @@ class Monitor:
 
         self.submit(send)
 
-    def text(self, entity: str, message: str, level: str = "INFO", step: int | None = None, hand_time_s: float | None = None) -> None:
+    def text(
+        self, entity: str, message: str, level: str = "INFO", step: int | None = None, hand_time_s: float | None = None
+    ) -> None:
         self.submit(lambda rr, rec: rec.log(entity, rr.TextLog(message, level=level)), step, hand_time_s)
 
     # --- worker ------------------------------------------------------------------------------------------

@@ -93,11 +93,16 @@ class HandState(Message):
     i: FloatList = Field(..., description="Control state (l [mm/10], l_dot [mm/10/s]).")
     u_applied: FloatList = Field(..., description="The command in effect from this step to the next, model units.")
     mode: Mode = Field(..., description="Which controller hand_io listens to.")
-    controller: str = Field("", description="The active controller (the only one whose command for this step counts); empty in hold.")
+    controller: str = Field(
+        "", description="The active controller (the only one whose command for this step counts); empty in hold."
+    )
     s_keep: FloatList | None = Field(None, description="The captured contact state to keep, model units; None before capture.")
     keep_id: int = Field(0, ge=0, description="Increments on every s_keep capture: a new trial for the controllers.")
     episode: int = Field(0, ge=0, description="The driver's grasp episode (increments when the hand re-grasps).")
-    lockstep: bool = Field(False, description="The hand advances only when answered (lockstep clock): a controller may take its time, deterministically.")
+    lockstep: bool = Field(
+        False,
+        description="The hand advances only when answered (lockstep clock): a controller may take its time, deterministically.",
+    )
 
 
 class Command(Message):
@@ -131,14 +136,27 @@ class ControlReply(Message):
     step: int = Field(..., ge=0, description="Current step.")
     keep_id: int = Field(0, ge=0, description="Current s_keep capture counter.")
     s_keep: FloatList | None = Field(None, description="Current s_keep.")
-    counters: dict[str, int] = Field(default_factory=dict, description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), callback_error:<key>, loop_error.")
-    latency_median_ms: float | None = Field(None, description="State published -> accepted command received, median over the last 10,000 accepted commands since the last set_mode, ms.")
+    counters: dict[str, int] = Field(
+        default_factory=dict,
+        description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), callback_error:<key>, loop_error.",
+    )
+    latency_median_ms: float | None = Field(
+        None,
+        description="State published -> accepted command received, median over the last 10,000 accepted commands since the last set_mode, ms.",
+    )
     latency_p99_ms: float | None = Field(None, description="The same, 99th percentile, ms.")
     latency_samples: int = Field(0, ge=0, description="Commands the latency figures are over.")
-    u_applied: FloatList = Field(default_factory=list, description="The command in effect now, model units (u = 0: the grasp posture).")
-    driver_present: bool = Field(True, description="Whether a driver that fits the hand is publishing readings now (false: gone silent, or refused).")
+    u_applied: FloatList = Field(
+        default_factory=list, description="The command in effect now, model units (u = 0: the grasp posture)."
+    )
+    driver_present: bool = Field(
+        True, description="Whether a driver that fits the hand is publishing readings now (false: gone silent, or refused)."
+    )
     driver: str = Field("", description="The driver's name, from its DriverInfo.")
-    driver_error: str = Field("", description="Why the driver is not in use, when driver_present is false (silence, or the DriverInfo field that does not fit).")
+    driver_error: str = Field(
+        "",
+        description="Why the driver is not in use, when driver_present is false (silence, or the DriverInfo field that does not fit).",
+    )
 
 
 class HandEvent(Message):
@@ -146,7 +164,10 @@ class HandEvent(Message):
 
     SCHEMA: ClassVar[str] = "grasp.HandEvent/1"
     step: int = Field(..., ge=0, description="Step at which it happened.")
-    kind: str = Field(..., description="watchdog | refused:<reason> | decode:<reason> | reading:<reason> | driver_lost | driver_back | driver_restart | driver_refused | loop_error.")
+    kind: str = Field(
+        ...,
+        description="watchdog | refused:<reason> | decode:<reason> | reading:<reason> | driver_lost | driver_back | driver_restart | driver_refused | loop_error.",
+    )
     detail: str = Field("", description="Human-readable detail.")
 
 
@@ -156,10 +177,17 @@ class SimRequest(Message):
 
     SCHEMA: ClassVar[str] = "grasp.SimRequest/1"
     op: Literal["reset", "start_task", "truth"] = Field(..., description="reset: new grasp; start_task; truth: ground truth.")
-    task: str | None = Field(None, min_length=1, max_length=64, description="For reset: a task registered in the simulator (hammer, vacuum, broom, plug-ins); it refuses an unknown one.")
+    task: str | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        description="For reset: a task registered in the simulator (hammer, vacuum, broom, plug-ins); it refuses an unknown one.",
+    )
     seed: int | None = Field(None, description="For reset: the seed.")
     tool: dict[str, float] = Field(default_factory=dict, description="For reset: tool overrides (ToolParams fields).")
-    at_step: int | None = Field(None, ge=0, description="For start_task: start when the hand reaches this step (deterministic in lockstep); None: now.")
+    at_step: int | None = Field(
+        None, ge=0, description="For start_task: start when the hand reaches this step (deterministic in lockstep); None: now."
+    )
 
 
 class SimReply(Message):
@@ -186,10 +214,17 @@ class SimTruth(Message):
     tool_slide_mm: float = Field(..., description="Tool slide along the handle since the grasp, mm.")
     tool_rot_deg: float = Field(..., description="Tool rotation since the grasp, deg.")
     released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
-    phase_rad: float | None = Field(None, ge=0, description="The task motion's phase at this reading, radians in [0, 2 pi); None before the task starts.")
+    phase_rad: float | None = Field(
+        None, ge=0, description="The task motion's phase at this reading, radians in [0, 2 pi); None before the task starts."
+    )
     error: str = Field("", description="Non-empty when the simulation failed at this step (diverged): the trial is lost.")
-    load_n: FloatList = Field(default_factory=list, description="The tool's load on the hand (|net force of the hand's contacts on the tool|) within the period this reading ends, sampled every load_dt_s, N; empty when not recorded.")
-    tension_n: FloatList = Field(default_factory=list, description="The summed muscle tension at the same samples (no sensor noise), N.")
+    load_n: FloatList = Field(
+        default_factory=list,
+        description="The tool's load on the hand (|net force of the hand's contacts on the tool|) within the period this reading ends, sampled every load_dt_s, N; empty when not recorded.",
+    )
+    tension_n: FloatList = Field(
+        default_factory=list, description="The summed muscle tension at the same samples (no sensor noise), N."
+    )
     load_dt_s: float = Field(0.0, ge=0, description="The interval between those samples, s (0: not recorded).")
 
 
@@ -205,7 +240,9 @@ class ArmPlan(Message):
     episode: int = Field(0, ge=0, description="The grasp episode (as the raw readings').")
     hand_time_s: float = Field(..., ge=0, description="The hand's clock at that reading, s.")
     period_s: float = Field(..., gt=0, description="The control period each row covers, s.")
-    features: list[str] = Field(..., min_length=1, max_length=16, description="The name (with its unit) of each column, e.g. amplitude_m, offset_m.")
+    features: list[str] = Field(
+        ..., min_length=1, max_length=16, description="The name (with its unit) of each column, e.g. amplitude_m, offset_m."
+    )
     values: FloatList = Field(..., description="The rows, flattened row-major: len = rows x len(features).")
 
     @model_validator(mode="after")
@@ -229,8 +266,14 @@ class CollectRequest(Message):
     seed: int = Field(0, description="Seed of the search.")
     tool: str = Field("", description="Name of the tool in hand (metadata).")
     dataset_id: str = Field("", description="Id to record under; empty: assigned.")
-    resume: bool = Field(False, description="Go on with an unfinished recording of this id (new parts after the old ones) until it holds `steps` rows.")
-    during_task: bool = Field(False, description="The tool is in use (the task motion runs): search in the narrower range search.task_u_min..task_u_max, and end the recording when the grip is lost (summed load cells below search.release_fraction of their start), so that a re-grasp follows and no window spans it.")
+    resume: bool = Field(
+        False,
+        description="Go on with an unfinished recording of this id (new parts after the old ones) until it holds `steps` rows.",
+    )
+    during_task: bool = Field(
+        False,
+        description="The tool is in use (the task motion runs): search in the narrower range search.task_u_min..task_u_max, and end the recording when the grip is lost (summed load cells below search.release_fraction of their start), so that a re-grasp follows and no window spans it.",
+    )
 
 
 class CollectReply(Message):
@@ -282,7 +325,11 @@ class TrainRequest(Message):
     dataset_ids: list[str] = Field(..., min_length=1, description="Datasets to train on (their episodes).")
     epochs: int | None = Field(None, ge=1, description="Override of train.epochs.")
     seed: int | None = Field(None, description="Seed of initialisation and shuffling; None: train.seed of the trainer's config.")
-    plan_features: list[str] | None = Field(None, max_length=16, description="Train a motion-aware model on these features of the arm's plan (as recorded with the datasets); None: model.plan_features of the trainer's config.")
+    plan_features: list[str] | None = Field(
+        None,
+        max_length=16,
+        description="Train a motion-aware model on these features of the arm's plan (as recorded with the datasets); None: model.plan_features of the trainer's config.",
+    )
 
 
 class TrainReply(Message):
@@ -303,9 +350,13 @@ class FinetuneRequest(Message):
     base_version: str = Field(..., min_length=1, description="The model in use, fine-tuned from.")
     s: list[FloatList] = Field(..., min_length=1, description="Contact states of the window, model units.")
     i: list[FloatList] = Field(..., min_length=1, description="Control states of the window, model units.")
-    u: list[FloatList] = Field(..., min_length=1, description="u_applied of each step (in effect from it to the next), model units.")
+    u: list[FloatList] = Field(
+        ..., min_length=1, description="u_applied of each step (in effect from it to the next), model units."
+    )
     seed: int = Field(0, ge=0, description="Seed of the fine-tune's shuffling (the same window and seed give the same model).")
-    holdout_steps: int | None = Field(None, ge=11, description="Newest steps held out for validation; None: adapt.holdout_steps of the trainer.")
+    holdout_steps: int | None = Field(
+        None, ge=11, description="Newest steps held out for validation; None: adapt.holdout_steps of the trainer."
+    )
 
 
 class FinetuneReply(Message):
@@ -372,10 +423,16 @@ class OptimizerControl(Message):
     not loaded yet is fetched in the background: wait until the status names it."""
 
     SCHEMA: ClassVar[str] = "grasp.OptimizerControl/1"
-    algorithm: Algorithm | None = Field(None, description="A registered controller (shared.controllers: feedforward, stabilizer, reactive, mppi, plug-ins); None: unchanged.")
+    algorithm: Algorithm | None = Field(
+        None,
+        description="A registered controller (shared.controllers: feedforward, stabilizer, reactive, mppi, plug-ins); None: unchanged.",
+    )
     model_version: str | None = Field(None, min_length=1, description="Model to use (a version or 'latest'); None: unchanged.")
     seed: int | None = Field(None, ge=0, description="Seed of the candidates' noise, re-applied at every trial; None: unchanged.")
-    settings: dict[str, float] | None = Field(None, description="Config overrides the controller is built under (a condition's parameter, e.g. {'baselines.firm_squeeze_mm': 2.5} for firm:2.5); None: unchanged, {}: none.")
+    settings: dict[str, float] | None = Field(
+        None,
+        description="Config overrides the controller is built under (a condition's parameter, e.g. {'baselines.firm_squeeze_mm': 2.5} for firm:2.5); None: unchanged, {}: none.",
+    )
 
 
 class OptimizerReply(Message):
@@ -391,8 +448,12 @@ class OptimizerReply(Message):
     skipped: int = Field(0, ge=0, description="Stale states skipped.")
     refused_models: int = Field(0, ge=0, description="Models refused (bad header or file).")
     adapt_swaps: int = Field(0, ge=0, description="Online adaptation: fine-tuned models swapped in (since start).")
-    adapt_refused: int = Field(0, ge=0, description="Online adaptation: fine-tunes refused (no better on the held-out steps) or failed.")
-    hands: list[str] = Field(default_factory=list, description="Every hand this optimizer serves (hand_id); the figures above are this hand's.")
+    adapt_refused: int = Field(
+        0, ge=0, description="Online adaptation: fine-tunes refused (no better on the held-out steps) or failed."
+    )
+    hands: list[str] = Field(
+        default_factory=list, description="Every hand this optimizer serves (hand_id); the figures above are this hand's."
+    )
 
 
 class OptimizerStats(Message):
@@ -402,19 +463,56 @@ class OptimizerStats(Message):
     step: int = Field(..., ge=0, description="The state step optimised.")
     latency_ms: float = Field(..., ge=0, description="State received -> command published, ms.")
     opt_ms: float = Field(..., ge=0, description="The optimisation itself, ms.")
-    l_opt: float | None = Field(..., description="L_opt of the chosen sequence; None for a controller without a model (reactive).")
+    l_opt: float | None = Field(
+        ..., description="L_opt of the chosen sequence; None for a controller without a model (reactive)."
+    )
     algorithm: Algorithm = Field("stabilizer", description="Which algorithm produced the command.")
     skipped: int = Field(0, ge=0, description="Stale states skipped so far (latest-value semantics).")
     model_version: str = Field("", description="The model in use.")
-    pred_error_1: float | None = Field(None, ge=0, description="The model's error predicting this state from the state 1 step back under the commands applied, RMS over s, model units; None without a model or history.")
-    pred_error_T: float | None = Field(None, ge=0, description="The same, predicting this state T steps ahead (from the state T steps back).")
-    batch_hands: int = Field(1, ge=1, description="How many hands' steps shared this step's computation (one optimizer serving several hands).")
-    plan_fallback: bool | None = Field(None, description="For a controller that takes the arm's plan: whether this step ran without a fresh one (none came in time, or it was refused); None for the others.")
+    pred_error_1: float | None = Field(
+        None,
+        ge=0,
+        description="The model's error predicting this state from the state 1 step back under the commands applied, RMS over s, model units; None without a model or history.",
+    )
+    pred_error_T: float | None = Field(
+        None, ge=0, description="The same, predicting this state T steps ahead (from the state T steps back)."
+    )
+    batch_hands: int = Field(
+        1, ge=1, description="How many hands' steps shared this step's computation (one optimizer serving several hands)."
+    )
+    plan_fallback: bool | None = Field(
+        None,
+        description="For a controller that takes the arm's plan: whether this step ran without a fresh one (none came in time, or it was refused); None for the others.",
+    )
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    RawSensorsMsg, TargetsMsg, InfoQuery, DriverInfo, HandState, Command, ControlRequest, ControlReply, HandEvent,
-    SimRequest, SimReply, SimTruth, CollectRequest, CollectReply, Progress, DatasetQuery, DatasetReply,
-    TrainRequest, TrainReply, FinetuneRequest, FinetuneReply, ModelAnnouncement, ModelQuery, ModelReply, OptimizerQuery,
-    OptimizerControl, OptimizerReply, OptimizerStats,
+    RawSensorsMsg,
+    TargetsMsg,
+    InfoQuery,
+    DriverInfo,
+    HandState,
+    Command,
+    ControlRequest,
+    ControlReply,
+    HandEvent,
+    SimRequest,
+    SimReply,
+    SimTruth,
+    CollectRequest,
+    CollectReply,
+    Progress,
+    DatasetQuery,
+    DatasetReply,
+    TrainRequest,
+    TrainReply,
+    FinetuneRequest,
+    FinetuneReply,
+    ModelAnnouncement,
+    ModelQuery,
+    ModelReply,
+    OptimizerQuery,
+    OptimizerControl,
+    OptimizerReply,
+    OptimizerStats,
 )

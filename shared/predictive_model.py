@@ -45,7 +45,9 @@ class ModelHeader(BaseModel):
     control_dim: int = Field(..., ge=1, description="Size of i = (l, l_dot).")
     n_muscles: int = Field(..., ge=1, description="Size of u per step.")
     horizon_T: int = Field(..., ge=1, description="Prediction horizon T in control steps.")
-    plan_dim: int = Field(0, ge=0, le=16, description="Features per step of the arm's plan the model takes (0: the paper's model, no plan).")
+    plan_dim: int = Field(
+        0, ge=0, le=16, description="Features per step of the arm's plan the model takes (0: the paper's model, no plan)."
+    )
     plan_features: tuple[str, ...] = Field((), description="Their names, with units (arm/plan's features), in order.")
     hidden: tuple[int, ...] = Field(..., min_length=1, description="Hidden layer widths.")
     bn_eps: float = Field(1e-5, gt=0, description="BatchNorm epsilon used in training.")
@@ -56,7 +58,9 @@ class ModelHeader(BaseModel):
     version: str = Field("", description="Model version (assigned by the trainer).")
     train_loss: float | None = Field(None, description="Final training L_origin (model units^2).")
     test_loss: float | None = Field(None, description="Final test L_origin (model units^2).")
-    hold_test_loss: float | None = Field(None, description="Test L_origin of predicting 'no change' (the bar to beat), model units^2.")
+    hold_test_loss: float | None = Field(
+        None, description="Test L_origin of predicting 'no change' (the bar to beat), model units^2."
+    )
     train_curve: list[float] = Field(default_factory=list, description="Training L_origin per epoch.")
     test_curve: list[float] = Field(default_factory=list, description="Test L_origin per epoch.")
 
@@ -291,7 +295,9 @@ class FoldedNetwork:
             raise ValueError(f"plan must be ({h.horizon_T}, {h.plan_dim}), got {p.shape}")
         return np.concatenate([i, p.ravel()])
 
-    def predict(self, s_t: NDArray[Any], i_t: NDArray[Any], u_seq: NDArray[Any], plan: NDArray[Any] | None = None) -> NDArray[Any]:
+    def predict(
+        self, s_t: NDArray[Any], i_t: NDArray[Any], u_seq: NDArray[Any], plan: NDArray[Any] | None = None
+    ) -> NDArray[Any]:
         """s[t+1..t+T] as ``(..., T, contact_dim)`` for ``u_seq (..., T, n_muscles)``; plain, not fast.
         ``plan (T, plan_dim)``: the arm's plan, for a motion-aware model."""
         h = self.header

@@ -29,8 +29,7 @@ log = logging.getLogger("grasp.realtime")
 #: Highest priority we hand out: 99 is left to the kernel's own watchdogs and migration threads.
 MAX_PRIORITY = 98
 
-HOW_TO_ALLOW = ("needs CAP_SYS_NICE or an rtprio limit (`ulimit -r 98`; Docker: cap_add: [SYS_NICE] "
-                "with ulimits: rtprio: 98)")
+HOW_TO_ALLOW = "needs CAP_SYS_NICE or an rtprio limit (`ulimit -r 98`; Docker: cap_add: [SYS_NICE] with ulimits: rtprio: 98)"
 
 
 def supported() -> bool:

@@ -39,12 +39,24 @@ def main(argv: list[str] | None = None) -> None:
 
     ap = argparse.ArgumentParser(description="A Zenoh router for grasp-stabilizer")
     ap.add_argument("--config", default=None, help="zenoh JSON5 config file (e.g. deploy/zenoh/router.json5)")
-    ap.add_argument("--listen", action="append", default=[], help="endpoint, e.g. tcp/0.0.0.0:7447 (repeatable; overrides the file's)")
+    ap.add_argument(
+        "--listen", action="append", default=[], help="endpoint, e.g. tcp/0.0.0.0:7447 (repeatable; overrides the file's)"
+    )
     ap.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
-    ap.add_argument("--set", action="append", default=[], help="override a config key, e.g. transport/auth/usrpwd/dictionary_file='\"users.txt\"'")
-    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N",
-                    help="run every thread at SCHED_FIFO priority N (1-98; a router relays the control loop: "
-                         "control.realtime_priority); 0, the default: normal scheduling")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        help="override a config key, e.g. transport/auth/usrpwd/dictionary_file='\"users.txt\"'",
+    )
+    ap.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run every thread at SCHED_FIFO priority N (1-98; a router relays the control loop: "
+        "control.realtime_priority); 0, the default: normal scheduling",
+    )
     args = ap.parse_args(argv)
     if not 0 <= args.realtime_priority <= MAX_PRIORITY:
         ap.error(f"--realtime-priority is 0..{MAX_PRIORITY}")

@@ -64,7 +64,7 @@ class WorkerNode:
 def parse_config(argv: list[str] | None, description: str) -> Config:
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--config", "-c", default=None, help="JSON config file (defaults: the paper's parameters)")
-    ap.add_argument("--set", "-s", action="append", default=[], help="override, e.g. bus.mode=\"client\"")
+    ap.add_argument("--set", "-s", action="append", default=[], help='override, e.g. bus.mode="client"')
     args = ap.parse_args(argv)
     try:
         return load_config(args.config, args.set)
@@ -107,7 +107,9 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
             stop.wait()
         finally:
             # a shutdown that hangs (a callback stuck on a dead link) must not leave an orphan
-            timer = threading.Timer(15.0, lambda: (print(f"{name}: shutdown hung for 15 s, exiting hard", flush=True), os._exit(3)))
+            timer = threading.Timer(
+                15.0, lambda: (print(f"{name}: shutdown hung for 15 s, exiting hard", flush=True), os._exit(3))
+            )
             timer.daemon = True
             timer.start()
             close()

@@ -16,7 +16,14 @@ import torch
 from torch import nn
 
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError, ModelHeader, read_artifact, tensor_shapes, write_artifact
+from grasp_stabilizer.shared.predictive_model import (
+    FoldedNetwork,
+    ModelFormatError,
+    ModelHeader,
+    read_artifact,
+    tensor_shapes,
+    write_artifact,
+)
 
 
 class PredictiveModel(nn.Module):

@@ -38,14 +38,20 @@ def check_info(cfg: Config, info: DriverInfo) -> None:
     n_cells = cfg.hand.n_loadcells
     for name in ("min_length_m", "max_length_m", "max_tension_n", "grasp_posture_m"):
         if len(getattr(info, name)) != n:
-            raise DriverMismatch(f"DriverInfo.{name}: the driver declares {len(getattr(info, name))} muscles, "
-                                 f"the configured hand has {n} (hand.n_muscles)")
+            raise DriverMismatch(
+                f"DriverInfo.{name}: the driver declares {len(getattr(info, name))} muscles, "
+                f"the configured hand has {n} (hand.n_muscles)"
+            )
     if info.n_loadcells != n_cells:
-        raise DriverMismatch(f"DriverInfo.n_loadcells: the driver declares {info.n_loadcells} load cells, the configured "
-                             f"hand has {n_cells} (hand.n_loadcells)")
+        raise DriverMismatch(
+            f"DriverInfo.n_loadcells: the driver declares {info.n_loadcells} load cells, the configured "
+            f"hand has {n_cells} (hand.n_loadcells)"
+        )
     if abs(info.rate_hz - cfg.control.rate_hz) > 1e-6 * cfg.control.rate_hz:
-        raise DriverMismatch(f"DriverInfo.rate_hz: the driver runs at {info.rate_hz:g} Hz, the configured control rate is "
-                             f"{cfg.control.rate_hz:g} Hz (control.rate_hz; the model predicts steps of that period)")
+        raise DriverMismatch(
+            f"DriverInfo.rate_hz: the driver runs at {info.rate_hz:g} Hz, the configured control rate is "
+            f"{cfg.control.rate_hz:g} Hz (control.rate_hz; the model predicts steps of that period)"
+        )
     lo, hi, l0 = np.array(info.min_length_m), np.array(info.max_length_m), np.array(info.grasp_posture_m)
     if np.any(lo <= 0) or np.any(hi <= lo):
         raise DriverMismatch("DriverInfo.min_length_m/max_length_m: every muscle needs 0 < min_length_m < max_length_m")
@@ -114,8 +120,10 @@ class HandIOCore:
         self._mode_at.pop(step - 8, None)
         s, i = contact_state(raw), control_state(raw)
         if len(s) != self.cfg.hand.contact_dim or len(i) != self.cfg.hand.control_dim:
-            raise ValueError(f"reading has {len(s)} contact and {len(i)} control values; config wants "
-                             f"{self.cfg.hand.contact_dim} and {self.cfg.hand.control_dim}")
+            raise ValueError(
+                f"reading has {len(s)} contact and {len(i)} control values; config wants "
+                f"{self.cfg.hand.contact_dim} and {self.cfg.hand.control_dim}"
+            )
         if self._keep_target:
             self._keep_rows.append(s)
             if len(self._keep_rows) >= self._keep_target:
@@ -123,9 +131,17 @@ class HandIOCore:
                 self.keep_id += 1
                 self._keep_rows, self._keep_target = [], 0
         return HandState(
-            step=step, hand_time_s=raw.hand_time_s, s=s.tolist(), i=i.tolist(), u_applied=self.u_cur.tolist(),
-            mode=self.mode, s_keep=None if self.s_keep is None else self.s_keep.tolist(), keep_id=self.keep_id, episode=episode,
-            controller=self.controller, lockstep=self.info.clock == "lockstep",
+            step=step,
+            hand_time_s=raw.hand_time_s,
+            s=s.tolist(),
+            i=i.tolist(),
+            u_applied=self.u_cur.tolist(),
+            mode=self.mode,
+            s_keep=None if self.s_keep is None else self.s_keep.tolist(),
+            keep_id=self.keep_id,
+            episode=episode,
+            controller=self.controller,
+            lockstep=self.info.clock == "lockstep",
         )
 
     # --- commands ---------------------------------------------------------------------------------
@@ -214,6 +230,13 @@ class HandIOCore:
 
     def reply(self, ok: bool, error: str = "") -> ControlReply:
         return ControlReply(
-            ok=ok, error=error, mode=self.mode, controller=self.controller, step=max(self.step, 0), keep_id=self.keep_id,
-            s_keep=None if self.s_keep is None else self.s_keep.tolist(), counters=dict(self.counters), u_applied=self.u_cur.tolist(),
+            ok=ok,
+            error=error,
+            mode=self.mode,
+            controller=self.controller,
+            step=max(self.step, 0),
+            keep_id=self.keep_id,
+            s_keep=None if self.s_keep is None else self.s_keep.tolist(),
+            counters=dict(self.counters),
+            u_applied=self.u_cur.tolist(),
         )

@@ -22,14 +22,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
+from grasp_stabilizer.services.hand_io.link import BusHandDriver
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor, blueprint, log_hand_state
-from grasp_stabilizer.shared.service import WorkerNode
 from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
+from grasp_stabilizer.shared.service import WorkerNode
 from grasp_stabilizer.shared.wire import to_raw
-from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
-from grasp_stabilizer.services.hand_io.link import BusHandDriver
 
 log = logging.getLogger("grasp.hand_io")
 LATENCY_WINDOW = 10_000
@@ -98,11 +98,17 @@ class HandIONode(WorkerNode):
 
     def reply(self, reply: ControlReply) -> ControlReply:
         """A control reply with everything the status has to say: counters, latency, the driver."""
-        extra: dict[str, Any] = {"counters": self.counters(), "driver_present": self.driver_present,
-                                 "driver": self.core.info.driver, "driver_error": self.driver_error}
+        extra: dict[str, Any] = {
+            "counters": self.counters(),
+            "driver_present": self.driver_present,
+            "driver": self.core.info.driver,
+            "driver_error": self.driver_error,
+        }
         if self.latencies:
             arr = np.array(self.latencies)
-            extra.update(latency_median_ms=float(np.median(arr)), latency_p99_ms=float(np.percentile(arr, 99)), latency_samples=len(arr))
+            extra.update(
+                latency_median_ms=float(np.median(arr)), latency_p99_ms=float(np.percentile(arr, 99)), latency_samples=len(arr)
+            )
         return reply.model_copy(update=extra)
 
     # --- bus callbacks (zenoh's threads: short) -----------------------------------------------------
@@ -143,7 +149,9 @@ class HandIONode(WorkerNode):
             cv.notify_all()
             if req.op == "capture_keep" and reply.ok:
                 # the loop averages the next readings; answer once s_keep is captured
-                if not cv.wait_for(lambda: not core.capturing or self.stop.is_set(), timeout=req.keep_s * 4 + 5 * self.period_s + 5):
+                if not cv.wait_for(
+                    lambda: not core.capturing or self.stop.is_set(), timeout=req.keep_s * 4 + 5 * self.period_s + 5
+                ):
                     why = f" ({self.driver_error})" if self.driver_error else ""
                     return self.reply(core.reply(False, f"capture of s_keep timed out: is the hand publishing?{why}"))
                 reply = self.reply(core.reply(True))
@@ -229,8 +237,10 @@ class HandIONode(WorkerNode):
         except TimeoutError:
             if driver.silent_for_s() > self.silence_s:
                 with cv:
-                    self._lost(f"no reading for {driver.silent_for_s():.1f} s "
-                               f"({cfg.hand_io.driver_timeout_periods} periods: hand_io.driver_timeout_periods)")
+                    self._lost(
+                        f"no reading for {driver.silent_for_s():.1f} s "
+                        f"({cfg.hand_io.driver_timeout_periods} periods: hand_io.driver_timeout_periods)"
+                    )
             return
         acc = driver.accepted
         if self.needs_info or not self.driver_present:
@@ -245,13 +255,19 @@ class HandIONode(WorkerNode):
         elif acc is not None and (msg.episode < acc[0] or msg.step < acc[1]):
             # checked before the reading's shape: a restarted driver may have come back different
             if not self._restarted():
-                what = f"step {msg.step} after step {acc[1]}" if msg.episode == acc[0] else f"episode {msg.episode} after {acc[0]}"
+                what = (
+                    f"step {msg.step} after step {acc[1]}" if msg.episode == acc[0] else f"episode {msg.episode} after {acc[0]}"
+                )
                 self._refuse_reading("step_backwards" if msg.episode == acc[0] else "old_episode", msg, what)
                 return
         reason = check_reading(cfg, msg)
         if reason is not None:
-            self._refuse_reading(reason, msg, f"{len(msg.muscle_tension_n)} tensions, {len(msg.loadcell_n)} load cells; "
-                                 f"the configured hand has {cfg.hand.n_muscles} and {cfg.hand.n_loadcells}")
+            self._refuse_reading(
+                reason,
+                msg,
+                f"{len(msg.muscle_tension_n)} tensions, {len(msg.loadcell_n)} load cells; "
+                f"the configured hand has {cfg.hand.n_muscles} and {cfg.hand.n_loadcells}",
+            )
             self.bad_in_a_row += 1
             if self.bad_in_a_row >= 3 and time.monotonic() >= self.next_info_at:
                 # not one stray reading: has the driver changed under us? (then it is refused, naming the field)
@@ -303,8 +319,10 @@ class HandIONode(WorkerNode):
                     if driver.has_new() and not core.capturing and core.mode == "hold":
                         return
                 elif core.mode != "hold":
-                    cv.wait_for(lambda: core.has_command() or core.mode == "hold" or self.stop.is_set() or not self.driver_present,
-                                timeout=cfg.hand_io.lockstep_timeout_s)
+                    cv.wait_for(
+                        lambda: core.has_command() or core.mode == "hold" or self.stop.is_set() or not self.driver_present,
+                        timeout=cfg.hand_io.lockstep_timeout_s,
+                    )
         with cv:
             if not self.driver_present:
                 return  # gone while we waited: nothing to write to
@@ -313,8 +331,12 @@ class HandIONode(WorkerNode):
             target, ev = core.advance(due)
             if core.counters["missed"] > missed:
                 t_pub = self.published.get(due)
-                log.info("deadline miss: no command for step %d by step %d (its state went out %.1f ms ago)", due, msg.step,
-                         (time.perf_counter() - t_pub) * 1e3 if t_pub is not None else float("nan"))
+                log.info(
+                    "deadline miss: no command for step %d by step %d (its state went out %.1f ms ago)",
+                    due,
+                    msg.step,
+                    (time.perf_counter() - t_pub) * 1e3 if t_pub is not None else float("nan"),
+                )
         if ev:
             log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
             self.event(ev, f"no valid command from {core.controller!r}; holding the last safe command")

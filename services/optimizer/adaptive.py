@@ -27,9 +27,9 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepJob, StepResult
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepJob, StepResult
 
 
 def risk_offset(residuals: NDArray[np.float64], c_loss: float, iters: int = 40) -> NDArray[np.float64]:
@@ -57,8 +57,13 @@ class AdaptiveStabilizer(GraspStabilizer):
         """The config this controller (and its objective) runs under: ``C_min`` from ``adapt.c_min``."""
         return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": cfg.adapt.c_min})})
 
-    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
-                 objective_factory: Callable[[int], Any] | None = None):
+    def __init__(
+        self,
+        net: FoldedNetwork,
+        cfg: Config,
+        rng: np.random.Generator | int | None = 0,
+        objective_factory: Callable[[int], Any] | None = None,
+    ):
         cfg = self.configure(cfg)
         super().__init__(net, cfg, rng, objective_factory)
         self.net = net
@@ -88,8 +93,9 @@ class AdaptiveStabilizer(GraspStabilizer):
         rows = list(self.history)
         return [r[0].tolist() for r in rows], [r[1].tolist() for r in rows], [r[2].tolist() for r in rows]
 
-    def prepare(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None,
-                noise: NDArray[np.float64] | None = None) -> StepJob:
+    def prepare(
+        self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None, noise: NDArray[np.float64] | None = None
+    ) -> StepJob:
         """The window and the model's recent errors grow by this step; the search aims at the
         risk-aware target (``s_keep`` + offset) instead of ``s_keep``. (A hook of the base step, so
         that this controller is batched with other hands like the plain stabilizer.)"""

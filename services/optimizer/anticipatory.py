@@ -34,10 +34,10 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepJob, StepResult
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.shared.units import length_mm_to_model, tension_n_to_model
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepJob, StepResult
 
 
 class PlanInput:
@@ -59,8 +59,13 @@ class PlanInput:
         ok = rows is not None
         if ok:
             r = np.asarray(rows, dtype=np.float64)
-            ok = (r.ndim == 2 and r.shape[1] == len(self.features) and len(r) >= 1 and bool(np.all(np.isfinite(r)))
-                  and (features is None or tuple(features) == self.features))
+            ok = (
+                r.ndim == 2
+                and r.shape[1] == len(self.features)
+                and len(r) >= 1
+                and bool(np.all(np.isfinite(r)))
+                and (features is None or tuple(features) == self.features)
+            )
             if not ok:
                 self.refused += 1
         if ok:
@@ -89,8 +94,13 @@ class AnticipatoryStabilizer(GraspStabilizer):
         """Its objective's ``C_min`` is ``anticipation.c_min``."""
         return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": cfg.anticipation.c_min})})
 
-    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
-                 objective_factory: Callable[[int], Any] | None = None):
+    def __init__(
+        self,
+        net: FoldedNetwork,
+        cfg: Config,
+        rng: np.random.Generator | int | None = 0,
+        objective_factory: Callable[[int], Any] | None = None,
+    ):
         cfg = self.configure(cfg)
         super().__init__(net, cfg, rng, objective_factory)
         self.net = net
@@ -120,8 +130,9 @@ class AnticipatoryStabilizer(GraspStabilizer):
         """The arm's plan for this step (rows from this step on), or None: none came in time."""
         self.plan.set(rows, features)
 
-    def prepare(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None,
-                noise: NDArray[np.float64] | None = None) -> StepJob:
+    def prepare(
+        self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None, noise: NDArray[np.float64] | None = None
+    ) -> StepJob:
         s = np.asarray(s_t, dtype=np.float64)
         h = self.net.header
         ctx = np.asarray(i_t, dtype=np.float64)
@@ -130,12 +141,12 @@ class AnticipatoryStabilizer(GraspStabilizer):
         self._s, self._ctx = s, ctx
         # the reflex: the load cells fell short of what the model predicted for this step
         if self._c_pred is not None and self.ac.reflex_gain > 0:
-            shortfall = max(0.0, self._c_pred - float(np.sum(s[self.n_m:])))
+            shortfall = max(0.0, self._c_pred - float(np.sum(s[self.n_m :])))
             self.reflex = min(self._reflex_max, self.ac.reflex_decay * self.reflex + self.ac.reflex_gain * shortfall)
         target = np.asarray(s_keep, dtype=np.float64) - self._effort
         if self.ac.margin > 0 or self.ac.rest_relax > 0:
             w = self.work_level()
-            target[self.n_m:] *= 1.0 + self.ac.margin * w - self.ac.rest_relax * (1.0 - w)
+            target[self.n_m :] *= 1.0 + self.ac.margin * w - self.ac.rest_relax * (1.0 - w)
         return super().prepare(s, ctx, target, u_sent=u_sent, noise=noise)
 
     def work_level(self) -> float:
@@ -153,7 +164,7 @@ class AnticipatoryStabilizer(GraspStabilizer):
         # what the model expects at the next step under the plan just made: the reflex's reference
         if self.ac.reflex_gain > 0 and self._s is not None and self._ctx is not None:
             pred = np.asarray(self.net.predict(self._s, self._ctx, res.u_seq), dtype=np.float64)[0]
-            self._c_pred = float(np.sum(pred[self.n_m:]))
+            self._c_pred = float(np.sum(pred[self.n_m :]))
         if self.reflex > 0:
             res.u_next = np.clip(res.u_next - self.reflex, self.u_min, self.u_max)
         res.info.update(reflex_mm=float(self.reflex * 10.0), plan_fallback=int(self.plan.age > 0 or self.plan.rows is None))

@@ -17,11 +17,11 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.services.optimizer.checks import check_vector
 from grasp_stabilizer.services.optimizer.core import StepResult
 from grasp_stabilizer.services.optimizer.objective import LOptObjective
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 
 class ReactiveGrip:
@@ -42,8 +42,15 @@ class ReactiveGrip:
         ``L_opt`` and no planned sequence; ``i_t`` and ``u_sent`` are not needed)."""
         t0 = time.perf_counter()
         u = self.command(s_t, s_keep)
-        return StepResult(u_next=u, u_seq=None, l_opt=None, l_opt_initial=None, epochs_run=0,
-                          elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=0)
+        return StepResult(
+            u_next=u,
+            u_seq=None,
+            l_opt=None,
+            l_opt_initial=None,
+            epochs_run=0,
+            elapsed_ms=(time.perf_counter() - t0) * 1e3,
+            flops=0,
+        )
 
     def command(self, s_t: NDArray[np.float64], s_keep: NDArray[np.float64]) -> NDArray[np.float64]:
         """The next command: squeeze when the grip force falls below its value at the grasp."""
@@ -61,8 +68,13 @@ class ReactiveGrip:
 class MPPI:
     """Sampling optimiser over ``L_opt``; keeps its mean sequence between steps (shifted)."""
 
-    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
-                 objective_factory: Callable[[int], Any] | None = None):
+    def __init__(
+        self,
+        net: FoldedNetwork,
+        cfg: Config,
+        rng: np.random.Generator | int | None = 0,
+        objective_factory: Callable[[int], Any] | None = None,
+    ):
         sc, bc = cfg.stabilizer, cfg.baselines
         h = net.header
         self.cfg = cfg
@@ -71,7 +83,9 @@ class MPPI:
         self.K, self.iters, self.lam, self.sigma = bc.mppi_samples, bc.mppi_iters, bc.mppi_lambda, bc.mppi_sigma
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         # from the one factory in the service: on the configured device, as the stabilizer's
-        self.objective = objective_factory(self.K + 1) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
+        self.objective = (
+            objective_factory(self.K + 1) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
+        )
         self.dtype = net.A_u.dtype
         self.mean = np.zeros((self.T, self.m))
         self.step_index = 0
@@ -108,7 +122,12 @@ class MPPI:
         self.mean = best_u
         self.step_index += 1
         return StepResult(
-            u_next=best_u[1].copy(), u_seq=best_u.copy(), l_opt=best_l, l_opt_initial=l_initial, epochs_run=self.iters,
-            elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=obj.flops_per_row() * obj.n_forward_rows,
+            u_next=best_u[1].copy(),
+            u_seq=best_u.copy(),
+            l_opt=best_l,
+            l_opt_initial=l_initial,
+            epochs_run=self.iters,
+            elapsed_ms=(time.perf_counter() - t0) * 1e3,
+            flops=obj.flops_per_row() * obj.n_forward_rows,
             info={"candidates": obj.n_forward_rows},
         )

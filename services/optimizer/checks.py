@@ -11,7 +11,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-
 _add_reduce = np.add.reduce
 
 
@@ -31,12 +30,18 @@ def check_vector(name: str, x: Any, dim: int) -> NDArray[np.float64]:
     return a
 
 
-def check_step_inputs(h: Any, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float) -> tuple[NDArray[np.float64], ...]:
+def check_step_inputs(
+    h: Any, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any, u_min: float, u_max: float
+) -> tuple[NDArray[np.float64], ...]:
     """A step's inputs validated against the model header ``h`` (misshapen or non-finite raises
     :class:`StabilizerInputError`); ``u_sent`` clipped to the limits. For a motion-aware model
     ``i_t`` is the control state followed by the arm's plan over the horizon (``plan_dim * T``)."""
-    return (check_vector("s_t", s_t, h.contact_dim), check_vector("i_t", i_t, h.context_control_dim),
-            check_vector("s_keep", s_keep, h.contact_dim), np.clip(check_vector("u_sent", u_sent, h.n_muscles), u_min, u_max))
+    return (
+        check_vector("s_t", s_t, h.contact_dim),
+        check_vector("i_t", i_t, h.context_control_dim),
+        check_vector("s_keep", s_keep, h.contact_dim),
+        np.clip(check_vector("u_sent", u_sent, h.n_muscles), u_min, u_max),
+    )
 
 
 def penalty_matrix(T: int, m: int, c_min: float, c_adj: float) -> NDArray[np.float64]:

@@ -34,13 +34,24 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.services.optimizer.checks import StabilizerInputError, check_step_inputs, check_vector
+from grasp_stabilizer.services.optimizer.fused import FusedNetwork, FusedSearch, fused_step
+from grasp_stabilizer.services.optimizer.fused import available as fused_available
+from grasp_stabilizer.services.optimizer.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.services.optimizer.checks import StabilizerInputError, check_step_inputs, check_vector
-from grasp_stabilizer.services.optimizer.fused import FusedNetwork, FusedSearch, available as fused_available, fused_step
-from grasp_stabilizer.services.optimizer.objective import LOptObjective
 
-__all__ = ["GraspStabilizer", "StepJob", "step_batch", "search_fused", "LOptObjective", "StabilizerInputError", "StepResult", "check_step_inputs", "check_vector"]
+__all__ = [
+    "GraspStabilizer",
+    "StepJob",
+    "step_batch",
+    "search_fused",
+    "LOptObjective",
+    "StabilizerInputError",
+    "StepResult",
+    "check_step_inputs",
+    "check_vector",
+]
 
 
 @dataclass
@@ -90,8 +101,20 @@ def fused_search_for(cfg: Config) -> FusedSearch:
     """The kernel's search settings of ``cfg`` (one object per distinct setting: hands on the same
     settings and model share a kernel call)."""
     sc = cfg.stabilizer
-    k = (sc.c_const, sc.c_opt, sc.c_batch, sc.c_epoch, sc.gamma_max, sc.c_loss, sc.c_min, sc.c_adj, sc.fix_first_step,
-         sc.weight_per, cfg.limits.u_min, cfg.limits.u_max)
+    k = (
+        sc.c_const,
+        sc.c_opt,
+        sc.c_batch,
+        sc.c_epoch,
+        sc.gamma_max,
+        sc.c_loss,
+        sc.c_min,
+        sc.c_adj,
+        sc.fix_first_step,
+        sc.weight_per,
+        cfg.limits.u_min,
+        cfg.limits.u_max,
+    )
     if k not in _FUSED_SEARCH:
         _FUSED_SEARCH[k] = FusedSearch(sc, cfg.limits.u_min, cfg.limits.u_max)
     return _FUSED_SEARCH[k]
@@ -104,8 +127,13 @@ class GraspStabilizer:
     ``rng`` draws the candidates' noise; the same seed gives the same commands.
     """
 
-    def __init__(self, net: FoldedNetwork, cfg: Config, rng: np.random.Generator | int | None = 0,
-                 objective_factory: Callable[[int], Any] | None = None):
+    def __init__(
+        self,
+        net: FoldedNetwork,
+        cfg: Config,
+        rng: np.random.Generator | int | None = 0,
+        objective_factory: Callable[[int], Any] | None = None,
+    ):
         """``objective_factory(max_batch)`` gives the objective (the optimizer service passes the
         one factory's, on the configured device); by default the numpy core's."""
         h = net.header
@@ -123,7 +151,9 @@ class GraspStabilizer:
         n_init = sc.c_const + sc.c_opt
         batch = max(n_init, sc.c_batch)
         # on any device the algorithm below is unchanged: only the objective moves
-        self.objective: Any = objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+        self.objective: Any = (
+            objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+        )
         self.device = getattr(self.objective, "device_name", "numpy")
         self._gammas = np.linspace(0.0, sc.gamma_max, sc.c_batch).astype(self.dtype)[:, None]
         self._const_levels = np.linspace(self.u_min, self.u_max, sc.c_const)
@@ -142,7 +172,9 @@ class GraspStabilizer:
             raise ValueError("the new model does not match the running one (n_muscles, contact_dim, T)")
         sc = self.sc
         batch = max(sc.c_const + sc.c_opt, sc.c_batch)
-        self.objective = objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+        self.objective = (
+            objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+        )
         self.fused = fused_network_for(net, self.objective, sc)
 
     def reset(self, u_prev: NDArray[Any] | None = None) -> None:
@@ -171,8 +203,9 @@ class GraspStabilizer:
         return noise
 
     # --- one step: prepare (validate, draw), search (numpy calls or the fused kernel), finish ------------
-    def prepare(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None,
-                noise: NDArray[np.float64] | None = None) -> StepJob:
+    def prepare(
+        self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any | None = None, noise: NDArray[np.float64] | None = None
+    ) -> StepJob:
         """Validate a step's inputs (malformed or non-finite raises :class:`StabilizerInputError`)
         and draw its noise: everything of a step but the search, so that a batch of hands can be
         searched in one call (:func:`step_batch`)."""

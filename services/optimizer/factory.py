@@ -11,12 +11,12 @@ from __future__ import annotations
 import importlib
 from typing import Any, Protocol
 
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.services.optimizer.core import StepResult
 from grasp_stabilizer.services.optimizer.objective import LOptObjective
 from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+from grasp_stabilizer.shared import controllers
+from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 
 class Controller(Protocol):

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
+from grasp_stabilizer.services.optimizer.core import StepResult
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.units import length_mm_to_model
-from grasp_stabilizer.services.optimizer.core import StepResult
 
 
 class Firm:
@@ -26,5 +26,12 @@ class Firm:
 
     def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult:
         t0 = time.perf_counter()
-        return StepResult(u_next=self.u.copy(), u_seq=None, l_opt=None, l_opt_initial=None, epochs_run=0,
-                          elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=0)
+        return StepResult(
+            u_next=self.u.copy(),
+            u_seq=None,
+            l_opt=None,
+            l_opt_initial=None,
+            epochs_run=0,
+            elapsed_ms=(time.perf_counter() - t0) * 1e3,
+            flops=0,
+        )

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 try:  # numba (and scipy, whose BLAS numba calls for np.dot) are in the `ml` extra
     import numba as _nb
     import scipy.linalg.cython_blas  # noqa: F401 - numba's np.dot needs it loaded
+
     _IMPORT_ERROR = ""
 except ImportError as _err:  # pragma: no cover - exercised where the extra is absent
     _nb = None
@@ -80,8 +81,9 @@ if _nb is not None:
         return (p * x) / q
 
     @_jit
-    def _forward(U, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj,
-                 m, n_s, per_step):  # pragma: no cover - compiled
+    def _forward(
+        U, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step
+    ):  # pragma: no cover - compiled
         """L_opt of every row of U; keeps each layer's tanh output in acts[k] (for the gradient), d and neg."""
         B = U.shape[0]
         t = np.dot(U, A_u)
@@ -160,9 +162,36 @@ if _nb is not None:
             g[j] = np.float32(2.0) * (g_t[j] + q)
 
     @_jit
-    def _search(A_si, A_u, c_first, hidden_AT, hidden_c, out_AT, out_c0, si, keep, u_prev, u_sent, noise,
-                const_levels, gammas, u_min, u_max, c_loss, c_min, c_adj, c_epoch, m, n_s, fix_first, per_step,
-                u_out, l_out, l0_out, counts):  # pragma: no cover - compiled
+    def _search(
+        A_si,
+        A_u,
+        c_first,
+        hidden_AT,
+        hidden_c,
+        out_AT,
+        out_c0,
+        si,
+        keep,
+        u_prev,
+        u_sent,
+        noise,
+        const_levels,
+        gammas,
+        u_min,
+        u_max,
+        c_loss,
+        c_min,
+        c_adj,
+        c_epoch,
+        m,
+        n_s,
+        fix_first,
+        per_step,
+        u_out,
+        l_out,
+        l0_out,
+        counts,
+    ):  # pragma: no cover - compiled
         """One hand's step (see core.GraspStabilizer.step); counts: epochs, forward rows, backward rows."""
         n_u = u_prev.shape[0]
         T = n_u // m
@@ -228,7 +257,25 @@ if _nb is not None:
                 for j in range(n_u):
                     v = u_opt[j] - gammas[r] * (g[j] * inv)
                     Ug[r, j] = u_min if v < u_min else (u_max if v > u_max else v)
-            _forward(Ug, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss[:c_batch], c_loss, c_min, c_adj, m, n_s, per_step)
+            _forward(
+                Ug,
+                A_u,
+                c1,
+                hidden_AT,
+                hidden_c,
+                out_AT,
+                out_c,
+                acts,
+                d,
+                neg,
+                loss[:c_batch],
+                c_loss,
+                c_min,
+                c_adj,
+                m,
+                n_s,
+                per_step,
+            )
             n_fwd += c_batch
             b = 0
             for r in range(1, c_batch):  # gamma = 0 wins ties: L_opt never rises
@@ -244,13 +291,67 @@ if _nb is not None:
         counts[0], counts[1], counts[2] = epochs, n_fwd, n_bwd
 
     @_jit
-    def _search_many(A_si, A_u, c_first, hidden_AT, hidden_c, out_AT, out_c0, si, keep, u_prev, u_sent, noise,
-                     const_levels, gammas, u_min, u_max, c_loss, c_min, c_adj, c_epoch, m, n_s, fix_first, per_step,
-                     u_out, l_out, l0_out, counts):  # pragma: no cover - compiled
+    def _search_many(
+        A_si,
+        A_u,
+        c_first,
+        hidden_AT,
+        hidden_c,
+        out_AT,
+        out_c0,
+        si,
+        keep,
+        u_prev,
+        u_sent,
+        noise,
+        const_levels,
+        gammas,
+        u_min,
+        u_max,
+        c_loss,
+        c_min,
+        c_adj,
+        c_epoch,
+        m,
+        n_s,
+        fix_first,
+        per_step,
+        u_out,
+        l_out,
+        l0_out,
+        counts,
+    ):  # pragma: no cover - compiled
         for h in range(si.shape[0]):
-            _search(A_si, A_u, c_first, hidden_AT, hidden_c, out_AT, out_c0, si[h], keep[h], u_prev[h], u_sent[h], noise[h],
-                    const_levels, gammas, u_min, u_max, c_loss, c_min, c_adj, c_epoch, m, n_s, fix_first, per_step,
-                    u_out[h], l_out[h:h + 1], l0_out[h:h + 1], counts[h])
+            _search(
+                A_si,
+                A_u,
+                c_first,
+                hidden_AT,
+                hidden_c,
+                out_AT,
+                out_c0,
+                si[h],
+                keep[h],
+                u_prev[h],
+                u_sent[h],
+                noise[h],
+                const_levels,
+                gammas,
+                u_min,
+                u_max,
+                c_loss,
+                c_min,
+                c_adj,
+                c_epoch,
+                m,
+                n_s,
+                fix_first,
+                per_step,
+                u_out[h],
+                l_out[h : h + 1],
+                l0_out[h : h + 1],
+                counts[h],
+            )
 
 
 class FusedNetwork:
@@ -283,8 +384,15 @@ class FusedSearch:
         self.fix_first, self.per_step = bool(sc.fix_first_step), sc.weight_per == "step"
 
 
-def fused_step(fn: FusedNetwork, fs: FusedSearch, si: NDArray[Any], keep: NDArray[Any], u_prev: NDArray[Any],
-               u_sent: NDArray[Any], noise: NDArray[Any]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
+def fused_step(
+    fn: FusedNetwork,
+    fs: FusedSearch,
+    si: NDArray[Any],
+    keep: NDArray[Any],
+    u_prev: NDArray[Any],
+    u_sent: NDArray[Any],
+    noise: NDArray[Any],
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
     """H hands' steps in one call, all on the model ``fn``: ``si (H, n_s + n_i)`` the states,
     ``keep (H, n_s)`` their ``s_keep``, ``u_prev (H, T*m)`` the previous solutions, ``u_sent (H, m)``,
     ``noise (H, C_opt, T*m)``. Returns ``u_opt (H, T*m)``, ``L_opt (H,)``, the best initial
@@ -295,9 +403,36 @@ def fused_step(fn: FusedNetwork, fs: FusedSearch, si: NDArray[Any], keep: NDArra
     l_out = np.empty(H, np.float32)
     l0_out = np.empty(H, np.float32)
     counts = np.zeros((H, 3), np.int64)
-    _search_many(fn.A_si, fn.A_u, fn.c_first, fn.hidden_AT, fn.hidden_c, fn.out_AT, fn.out_c, f(si), f(keep), f(u_prev),
-                 f(u_sent), f(noise), fs.const_levels, fs.gammas, fs.u_min, fs.u_max, fs.c_loss, fs.c_min, fs.c_adj,
-                 fs.c_epoch, fn.m, fn.n_s, fs.fix_first, fs.per_step, u_out, l_out, l0_out, counts)
+    _search_many(
+        fn.A_si,
+        fn.A_u,
+        fn.c_first,
+        fn.hidden_AT,
+        fn.hidden_c,
+        fn.out_AT,
+        fn.out_c,
+        f(si),
+        f(keep),
+        f(u_prev),
+        f(u_sent),
+        f(noise),
+        fs.const_levels,
+        fs.gammas,
+        fs.u_min,
+        fs.u_max,
+        fs.c_loss,
+        fs.c_min,
+        fs.c_adj,
+        fs.c_epoch,
+        fn.m,
+        fn.n_s,
+        fs.fix_first,
+        fs.per_step,
+        u_out,
+        l_out,
+        l0_out,
+        counts,
+    )
     return u_out, l_out, l0_out, counts
 
 
@@ -315,10 +450,36 @@ def warm_up(n_hidden_layers: int = 3) -> float:
     T, m, n_s, n_i, w = 2, 1, 1, 1, 3
     A = lambda *s: rng.normal(0, 0.1, s).astype(np.float32)  # noqa: E731
     hidden = tuple(A(w, w) for _ in range(n_hidden_layers - 1))
-    _search_many(A(n_s + n_i, w), A(T * m, w), A(w), hidden, tuple(A(w) for _ in hidden), A(w, T * n_s), A(T * n_s),
-                 A(1, n_s + n_i), A(1, n_s), A(1, T * m), A(1, m), A(1, 1, T * m), np.zeros(1, np.float32),
-                 np.zeros(1, np.float32), np.float32(-1), np.float32(1), 10.0, 0.1, 0.1, 1, m, n_s, True, False,
-                 np.empty((1, T * m), np.float32), np.empty(1, np.float32), np.empty(1, np.float32), np.zeros((1, 3), np.int64))
+    _search_many(
+        A(n_s + n_i, w),
+        A(T * m, w),
+        A(w),
+        hidden,
+        tuple(A(w) for _ in hidden),
+        A(w, T * n_s),
+        A(T * n_s),
+        A(1, n_s + n_i),
+        A(1, n_s),
+        A(1, T * m),
+        A(1, m),
+        A(1, 1, T * m),
+        np.zeros(1, np.float32),
+        np.zeros(1, np.float32),
+        np.float32(-1),
+        np.float32(1),
+        10.0,
+        0.1,
+        0.1,
+        1,
+        m,
+        n_s,
+        True,
+        False,
+        np.empty((1, T * m), np.float32),
+        np.empty(1, np.float32),
+        np.empty(1, np.float32),
+        np.zeros((1, 3), np.int64),
+    )
     return time.perf_counter() - t0
 
 

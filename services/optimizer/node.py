@@ -25,20 +25,27 @@ from typing import Any, Callable
 
 import numpy as np
 
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import Config, with_overrides
-from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
-from grasp_stabilizer.shared.msgs import (
-    ArmPlan, Command, FinetuneRequest, HandState, ModelQuery, OptimizerControl, OptimizerReply, OptimizerStats,
-)
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
-from grasp_stabilizer.shared.service import WorkerNode
 from grasp_stabilizer.services.optimizer import fused
 from grasp_stabilizer.services.optimizer.core import step_batch
 from grasp_stabilizer.services.optimizer.factory import Controller, make_controller, make_objective
 from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
 from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
+from grasp_stabilizer.shared import controllers
+from grasp_stabilizer.shared.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.config import Config, with_overrides
+from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
+from grasp_stabilizer.shared.msgs import (
+    ArmPlan,
+    Command,
+    FinetuneRequest,
+    HandState,
+    ModelQuery,
+    OptimizerControl,
+    OptimizerReply,
+    OptimizerStats,
+)
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.service import WorkerNode
 
 log = logging.getLogger("grasp.optimizer")
 CONTROLLER = "optimizer"
@@ -107,7 +114,7 @@ class OptimizerNode(WorkerNode):
             log.info("fused kernel ready in %.1f s", fused.warm_up(len(cfg.model.hidden)))
         elif cfg.stabilizer.cpu_kernel == "fused":
             raise RuntimeError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
-        for h, hs in self.hands.items():
+        for hs in self.hands.values():
             hs.bus.subscribe("hand/state", lambda m, hs=hs: self.on_state(hs, m))
             hs.bus.subscribe("arm/plan", lambda m, hs=hs: self.on_plan(hs, m))
             hs.bus.queryable("optimizer/status", lambda q, hs=hs: self.status(hs))
@@ -193,9 +200,18 @@ class OptimizerNode(WorkerNode):
 
     def status(self, hs: ServedHand) -> OptimizerReply:
         st = hs.st
-        return OptimizerReply(model_version=st.version, algorithm=st.algorithm, seed=st.seed, error=st.error,
-                              steps=st.steps, skipped=st.skipped, refused_models=st.refused,
-                              adapt_swaps=st.adapt_swaps, adapt_refused=st.adapt_refused, hands=list(self.hands))
+        return OptimizerReply(
+            model_version=st.version,
+            algorithm=st.algorithm,
+            seed=st.seed,
+            error=st.error,
+            steps=st.steps,
+            skipped=st.skipped,
+            refused_models=st.refused,
+            adapt_swaps=st.adapt_swaps,
+            adapt_refused=st.adapt_refused,
+            hands=list(self.hands),
+        )
 
     def on_state(self, hs: ServedHand, state: HandState) -> None:
         with self.cv:
@@ -216,7 +232,7 @@ class OptimizerNode(WorkerNode):
         if p is None or p.episode != state.episode or p.step > state.step or state.step - p.step >= p.rows:
             return None, None
         rows = np.asarray(p.values, dtype=np.float64).reshape(p.rows, len(p.features))
-        return rows[state.step - p.step:], list(p.features)
+        return rows[state.step - p.step :], list(p.features)
 
     def await_plans(self, ready: list[tuple[ServedHand, HandState, float, Controller]]) -> None:
         """Lockstep: a controller that takes the arm's plan waits (<= optimizer.plan_wait_ms) for
@@ -228,8 +244,13 @@ class OptimizerNode(WorkerNode):
         if not want or wait_s <= 0:
             return
         with self.cv:
-            self.cv.wait_for(lambda: all(hs.plan is not None and (hs.plan.step >= s.step or hs.plan.episode != s.episode)
-                                         for hs, s in want) or self.stop.is_set(), timeout=wait_s)
+            self.cv.wait_for(
+                lambda: (
+                    all(hs.plan is not None and (hs.plan.step >= s.step or hs.plan.episode != s.episode) for hs, s in want)
+                    or self.stop.is_set()
+                ),
+                timeout=wait_s,
+            )
 
     def on_alive(self, src: str, service: str, up: bool) -> None:
         if service != "trainer" or not up:
@@ -244,16 +265,23 @@ class OptimizerNode(WorkerNode):
             self.load_in_background(src, "latest")
 
     # --- online adaptation ------------------------------------------------------------------------------
-    def adapt(self, hs: ServedHand, ctrl: Any, base: str, window: tuple[list[list[float]], list[list[float]], list[list[float]]],
-              seed: int) -> None:
+    def adapt(
+        self,
+        hs: ServedHand,
+        ctrl: Any,
+        base: str,
+        window: tuple[list[list[float]], list[list[float]], list[list[float]]],
+        seed: int,
+    ) -> None:
         """One fine-tune of the hand's running model on ``window`` (the trainer validates it); swap
         it in under ``ctrl`` if it was kept and ``ctrl`` is still the trial's controller. Lockstep:
         called on the worker, the hand waits for it; real time: on its own thread, the loop goes on."""
         st, cfg = hs.st, self.cfg
         s, i, u = window
         try:
-            rep = self.bus.view(self.source(hs)).query("train/finetune", FinetuneRequest(base_version=base, s=s, i=i, u=u, seed=seed),
-                                                       timeout_s=cfg.adapt.timeout_s)
+            rep = self.bus.view(self.source(hs)).query(
+                "train/finetune", FinetuneRequest(base_version=base, s=s, i=i, u=u, seed=seed), timeout_s=cfg.adapt.timeout_s
+            )
             if not rep.ok:
                 raise BusError(rep.error)
             net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype) if rep.accepted else None
@@ -274,7 +302,10 @@ class OptimizerNode(WorkerNode):
         verdict = f"swapped in {rep.version}" if net is not None else "refused"
         fmt = lambda x: "nan" if x is None else f"{x:.5f}"  # noqa: E731 - a diverged fine-tune has no error
         log.info("fine-tune of %s: held-out L_origin %s -> %s, %s", base, fmt(rep.base_error), fmt(rep.new_error), verdict)
-        self.mon.text("events", f"optimizer: fine-tune of {base}: held-out L_origin {fmt(rep.base_error)} -> {fmt(rep.new_error)}, {verdict}")
+        self.mon.text(
+            "events",
+            f"optimizer: fine-tune of {base}: held-out L_origin {fmt(rep.base_error)} -> {fmt(rep.new_error)}, {verdict}",
+        )
 
     def maybe_adapt(self, hs: ServedHand, ctrl: Any, state: HandState) -> None:
         """Start the fine-tune that is due (controllers with ``adapts``), one at a time per hand."""
@@ -327,8 +358,9 @@ class OptimizerNode(WorkerNode):
             with self.cv:  # a swap just now counts from this step
                 meta = [(hs.st.version, hs.st.net, hs.st.algorithm, hs.st.tracker) for hs, *_ in ready]
             # every hand with a fresh state in one computation (the fused kernel: one call per model)
-            results = step_batch([(ctrl, (np.array(s.s), np.array(s.i), np.array(s.s_keep), np.array(s.u_applied)))
-                                  for _, s, _, ctrl in ready])
+            results = step_batch(
+                [(ctrl, (np.array(s.s), np.array(s.i), np.array(s.s_keep), np.array(s.u_applied))) for _, s, _, ctrl in ready]
+            )
             sent = []
             for (hs, state, recv, _), res, (version, net, alg, tracker) in zip(ready, results, meta):
                 if isinstance(res, BaseException):  # this hand's state was refused: no command, its watchdog holds
@@ -336,33 +368,60 @@ class OptimizerNode(WorkerNode):
                     continue
                 if not controllers.get(alg).needs_model:
                     version = ""  # no model behind this command
-                hs.bus.publish("hand/command", Command(step=state.step, controller=CONTROLLER, u=res.u_next.tolist(), model_version=version))
+                hs.bus.publish(
+                    "hand/command", Command(step=state.step, controller=CONTROLLER, u=res.u_next.tolist(), model_version=version)
+                )
                 hs.st.steps += 1
                 sent.append((hs, state, recv, res, version, net, alg, tracker, (time.perf_counter() - recv) * 1e3))
             # every command is out: now the figures, off the latency path (a fault there is logged
             # and counted, never the end of the worker: the hands' commands must go on)
-            for hs, state, recv, res, version, net, alg, tracker, latency_ms in sent:
+            for hs, state, _recv, res, version, net, alg, tracker, latency_ms in sent:
                 try:
                     self.report(hs, state, res, version, net, alg, tracker, latency_ms, len(ready))
                 except Exception:  # noqa: BLE001
                     self.report_errors += 1
                     if self.report_errors in (1, 10, 100) or self.report_errors % 1000 == 0:
-                        log.exception("hand %s step %d: its figures could not be reported (%d so far)", hs.hand_id, state.step, self.report_errors)
+                        log.exception(
+                            "hand %s step %d: its figures could not be reported (%d so far)",
+                            hs.hand_id,
+                            state.step,
+                            self.report_errors,
+                        )
 
-    def report(self, hs: ServedHand, state: HandState, res: Any, version: str, net: Any, alg: str, tracker: Any,
-               latency_ms: float, batch: int) -> None:
+    def report(
+        self,
+        hs: ServedHand,
+        state: HandState,
+        res: Any,
+        version: str,
+        net: Any,
+        alg: str,
+        tracker: Any,
+        latency_ms: float,
+        batch: int,
+    ) -> None:
         """A step's stats on the bus and in the monitor, after the command went out."""
         mon, st = self.mon, hs.st
         # how well the model predicted the state that just came
         plan_in = getattr(hs.st.ctrl, "plan", None)  # a motion-aware controller's plan at this step
         plan_w = plan_in.window(self.cfg.model.horizon_T) if hasattr(plan_in, "window") else None
         errs = tracker.add(state.step, state.s, state.i, state.u_applied, net, plan_w) if tracker is not None else None
-        hs.bus.publish("optimizer/stats", OptimizerStats(
-            step=state.step, latency_ms=latency_ms, opt_ms=res.elapsed_ms, l_opt=res.l_opt, algorithm=alg,
-            skipped=st.skipped, model_version=version, batch_hands=batch,
-            pred_error_1=None if errs is None else errs[0], pred_error_T=None if errs is None else errs[1],
-            plan_fallback=None if "plan_fallback" not in res.info else bool(res.info["plan_fallback"]),
-        ))
+        hs.bus.publish(
+            "optimizer/stats",
+            OptimizerStats(
+                step=state.step,
+                latency_ms=latency_ms,
+                opt_ms=res.elapsed_ms,
+                l_opt=res.l_opt,
+                algorithm=alg,
+                skipped=st.skipped,
+                model_version=version,
+                batch_hands=batch,
+                pred_error_1=None if errs is None else errs[0],
+                pred_error_T=None if errs is None else errs[1],
+                plan_fallback=None if "plan_fallback" not in res.info else bool(res.info["plan_fallback"]),
+            ),
+        )
         if not mon.enabled:
             return
         k, t = state.step, state.hand_time_s
@@ -379,8 +438,13 @@ class OptimizerNode(WorkerNode):
         plan = None if res.u_seq is None else res.u_seq.copy()
         if plan is not None and k % 5 == 0:
             # the planned sequence u[t..t+T-1], one strip per muscle, x = steps ahead
-            mon.submit(lambda rr, rec, plan=plan, p=path("optimizer/plan"): rec.log(p, rr.LineStrips2D(
-                [[[j, float(plan[j, m])] for j in range(len(plan))] for m in range(plan.shape[1])])), k, t)
+            mon.submit(
+                lambda rr, rec, plan=plan, p=path("optimizer/plan"): rec.log(
+                    p, rr.LineStrips2D([[[j, float(plan[j, m])] for j in range(len(plan))] for m in range(plan.shape[1])])
+                ),
+                k,
+                t,
+            )
         if k % FLUSH_EVERY_STEPS == 0:
             mon.flush_rows()
 

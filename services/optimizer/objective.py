@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.services.optimizer.checks import check_step_inputs, penalty_matrix
+from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 
 class LOptObjective:
@@ -29,7 +29,9 @@ class LOptObjective:
     quadratic form ``u^T Q u`` with ``Q = C_min I + C_adj D^T D`` (D: step differences).
     """
 
-    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, weight_per: str = "element"):
+    def __init__(
+        self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, weight_per: str = "element"
+    ):
         """``weight_per``: where ``L_grasp``'s ``C_loss`` applies - ``element`` (each sensor below
         ``s_keep``: the project's reading) or ``step`` (a whole predicted step, when its summed
         deviation is below: the paper's text, ``w_i`` per time step)."""

@@ -32,8 +32,15 @@ class PredictionTracker:
         a prediction from a step without one is not scored)."""
         if self.history and step != self.history[-1][0] + 1:
             self.history.clear()  # a gap (a skipped state, a new trial): windows never span it
-        self.history.append((step, np.asarray(s, np.float64), np.asarray(i, np.float64), np.asarray(u_applied, np.float64),
-                             None if plan is None else np.asarray(plan, np.float64)))
+        self.history.append(
+            (
+                step,
+                np.asarray(s, np.float64),
+                np.asarray(i, np.float64),
+                np.asarray(u_applied, np.float64),
+                None if plan is None else np.asarray(plan, np.float64),
+            )
+        )
         if net is None or len(self.history) < self.T + 1:
             return None
         h = list(self.history)

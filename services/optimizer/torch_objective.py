@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.services.optimizer.checks import check_step_inputs, penalty_matrix
 from grasp_stabilizer.shared.devices import torch_device
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.services.optimizer.checks import check_step_inputs, penalty_matrix
 
 
 @lru_cache(maxsize=None)
@@ -43,8 +43,16 @@ def resolve_device(device: str) -> str:
 class TorchLOptObjective:
     """:class:`LOptObjective` on a torch device (see the module doc)."""
 
-    def __init__(self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, device: str,
-                 weight_per: str = "element"):
+    def __init__(
+        self,
+        net: FoldedNetwork,
+        c_loss: float,
+        c_min: float,
+        c_adj: float,
+        max_batch: int,
+        device: str,
+        weight_per: str = "element",
+    ):
         import torch
 
         self.torch = torch

@@ -17,11 +17,21 @@ from typing import Callable
 
 import numpy as np
 
+from grasp_stabilizer.services.search_collector.core import RandomSearch
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.msgs import ArmPlan, CollectReply, CollectRequest, Command, ControlRequest, DatasetQuery, DatasetReply, HandState, Progress
-from grasp_stabilizer.services.search_collector.core import RandomSearch
 from grasp_stabilizer.shared.dataset import DatasetError, DatasetWriter, dataset_bytes, list_datasets
+from grasp_stabilizer.shared.msgs import (
+    ArmPlan,
+    CollectReply,
+    CollectRequest,
+    Command,
+    ControlRequest,
+    DatasetQuery,
+    DatasetReply,
+    HandState,
+    Progress,
+)
 
 log = logging.getLogger("grasp.search_collector")
 CONTROLLER = "search_collector"
@@ -79,7 +89,9 @@ class SearchCollectorNode:
             if not (root / dataset_id / "meta.json").exists():
                 return CollectReply(ok=False, error=f"no dataset {dataset_id!r} to resume", dataset_id=dataset_id)
             if (root / dataset_id / "done").exists():
-                return CollectReply(ok=False, error=f"dataset {dataset_id!r} is complete; nothing to resume", dataset_id=dataset_id)
+                return CollectReply(
+                    ok=False, error=f"dataset {dataset_id!r} is complete; nothing to resume", dataset_id=dataset_id
+                )
         elif (root / dataset_id).exists():
             return CollectReply(ok=False, error=f"dataset {dataset_id!r} exists already", dataset_id=dataset_id)
         if not self.busy.acquire(blocking=False):
@@ -124,7 +136,11 @@ class SearchCollectorNode:
         budget = int(np.ceil(max(abs(cfg.limits.u_min), abs(cfg.limits.u_max)) / du)) + 5
         while budget > 0:
             # ``answer``: a state read but not answered yet (in lockstep the hand waits for it)
-            st, answer = (answer, None) if answer is not None else (self.next_state(last_step, " while returning to the grasp posture"), None)
+            st, answer = (
+                (answer, None)
+                if answer is not None
+                else (self.next_state(last_step, " while returning to the grasp posture"), None)
+            )
             if st is None:
                 return
             last_step = st.step
@@ -142,12 +158,25 @@ class SearchCollectorNode:
             limits = cfg.limits
             if req.during_task:
                 # a moving tool: no 20 mm loosening (it drops), the same tightening
-                limits = limits.model_copy(update={"u_min": max(limits.u_min, cfg.search.task_u_min), "u_max": min(limits.u_max, cfg.search.task_u_max)})
+                limits = limits.model_copy(
+                    update={"u_min": max(limits.u_min, cfg.search.task_u_min), "u_max": min(limits.u_max, cfg.search.task_u_max)}
+                )
             search = RandomSearch(search_cfg, limits, cfg.hand.n_muscles)
-            writer = DatasetWriter(self.root, dataset_id, {
-                "tool": req.tool, "mode": req.mode, "seed": req.seed, "rate_hz": cfg.control.rate_hz, "steps": req.steps,
-                "hand_id": cfg.bus.hand_id, "started_unix_s": time.time(), "during_task": req.during_task,
-            }, resume=req.resume)
+            writer = DatasetWriter(
+                self.root,
+                dataset_id,
+                {
+                    "tool": req.tool,
+                    "mode": req.mode,
+                    "seed": req.seed,
+                    "rate_hz": cfg.control.rate_hz,
+                    "steps": req.steps,
+                    "hand_id": cfg.bus.hand_id,
+                    "started_unix_s": time.time(),
+                    "during_task": req.during_task,
+                },
+                resume=req.resume,
+            )
             grip_ref: float | None = None  # the summed load cells at the recording's start (during_task)
             grips: list[float] = []
             released: HandState | None = None
@@ -163,19 +192,30 @@ class SearchCollectorNode:
                 if req.during_task:
                     # s = (F, C): the load cells; over one stroke-long window, so that a hit's
                     # momentary unloading is not taken for a release
-                    grips.append(float(np.sum(st.s[cfg.hand.n_muscles:])))
+                    grips.append(float(np.sum(st.s[cfg.hand.n_muscles :])))
                     grip_ref = grips[0] if grip_ref is None else grip_ref
-                    grip = float(np.mean(grips[-cfg.search.release_window_steps:]))
+                    grip = float(np.mean(grips[-cfg.search.release_window_steps :]))
                     if grip_ref > 0 and grip < cfg.search.release_fraction * grip_ref:
                         released = st  # the grip is lost: this state is not a grasp any more
-                        log.info("%s: grip lost at step %d (load cells %.2f of %.2f): the recording ends for a re-grasp",
-                                 dataset_id, st.step, grip, grip_ref)
+                        log.info(
+                            "%s: grip lost at step %d (load cells %.2f of %.2f): the recording ends for a re-grasp",
+                            dataset_id,
+                            st.step,
+                            grip,
+                            grip_ref,
+                        )
                         break
                 plan = self.plan_for(st)
                 if plan is not None and "plan_features" not in writer.meta:
                     writer.meta["plan_features"] = plan[0]
-                writer.add(st.step, st.hand_time_s, st.s, st.i, st.u_applied,
-                           plan[1] if plan is not None and plan[0] == writer.meta.get("plan_features") else None)
+                writer.add(
+                    st.step,
+                    st.hand_time_s,
+                    st.s,
+                    st.i,
+                    st.u_applied,
+                    plan[1] if plan is not None and plan[0] == writer.meta.get("plan_features") else None,
+                )
                 bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
                 if writer.rows % 10 == 0 or writer.rows == req.steps:
                     bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))
@@ -184,15 +224,25 @@ class SearchCollectorNode:
                 # (no `done`): `collect --resume` goes on with it
                 writer.flush()
                 log.info("interrupted: %d of %d steps of %s on disk", writer.rows, req.steps, dataset_id)
-                bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True,
-                                                         error="interrupted (service stopping); resume it with resume=true"))
+                bus.publish(
+                    "collect/progress",
+                    Progress(
+                        job=dataset_id,
+                        done=writer.rows,
+                        total=req.steps,
+                        finished=True,
+                        error="interrupted (service stopping); resume it with resume=true",
+                    ),
+                )
                 return
             if released is not None:
                 writer.meta["released_at_row"] = writer.rows
             writer.close()
             self.home(last_step, answer=released)
             bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
-            bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id))
+            bus.publish(
+                "collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id)
+            )
             log.info("recorded %d steps into %s", writer.rows, dataset_id)
         except Exception as err:
             log.exception("collection %s failed", dataset_id)

@@ -10,15 +10,15 @@ from __future__ import annotations
 import math
 import threading
 import time
-
 from typing import Any, Callable, TypeVar
+
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.driver import ClockMode, DriverLimits
-from grasp_stabilizer.shared.sensing import RawSensors
 from grasp_stabilizer.services.sim_hand.scene import TaskName, ToolParams
 from grasp_stabilizer.services.sim_hand.sim import N_LOADCELLS, HandSim, SimParams, TargetError
+from grasp_stabilizer.shared.driver import ClockMode, DriverLimits
+from grasp_stabilizer.shared.sensing import RawSensors
 
 T = TypeVar("T")
 

@@ -11,15 +11,15 @@ import logging
 import threading
 from typing import Any, Callable
 
+from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
+from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
+from grasp_stabilizer.services.sim_hand.sim import SimParams
+from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
 from grasp_stabilizer.shared.bridge import DriverServer
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.msgs import ArmPlan, SimReply, SimRequest, SimTruth
-from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
-from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
-from grasp_stabilizer.services.sim_hand.sim import SimParams
-from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
 
 log = logging.getLogger("grasp.sim_hand")
 
@@ -39,13 +39,25 @@ class SimHandNode:
         self.pose = (0.0, 0.0)  # the last good (slide mm, rot deg): reported when a step fails
         self.release_logged = False
         self.start_at: int | None = None  # the step at which the task motion starts (start_task at_step)
-        self.server = DriverServer(bus, self._make(self.task, self.sc.seed, {}), name="sim", clock=self.sc.clock,
-                                   on_published=self._publish_truth, before_published=self._before_reading,
-                                   on_write_error=self._on_write_error)
+        self.server = DriverServer(
+            bus,
+            self._make(self.task, self.sc.seed, {}),
+            name="sim",
+            clock=self.sc.clock,
+            on_published=self._publish_truth,
+            before_published=self._before_reading,
+            on_write_error=self._on_write_error,
+        )
 
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
-        return SimHandDriver(task, tool_params(task, **tool), seed=seed, clock=self.sc.clock,  # type: ignore[arg-type]
-                             params=SimParams(rate_hz=self.cfg.control.rate_hz, record_load=self.sc.record_load), phase=self.sc.clock_phase)
+        return SimHandDriver(
+            task,
+            tool_params(task, **tool),
+            seed=seed,
+            clock=self.sc.clock,  # type: ignore[arg-type]
+            params=SimParams(rate_hz=self.cfg.control.rate_hz, record_load=self.sc.record_load),
+            phase=self.sc.clock_phase,
+        )
 
     @property
     def driver(self) -> SimHandDriver:
@@ -71,9 +83,17 @@ class SimHandNode:
             self.mon.text("events", "sim_hand: task started", step=k)
         if self.sc.plan_steps > 0:
             rows = drv.plan(self.sc.plan_steps)
-            self.bus.publish("arm/plan", ArmPlan(step=k, episode=episode, hand_time_s=drv.sim.time_s,  # type: ignore[union-attr]
-                                                 period_s=1.0 / self.cfg.control.rate_hz, features=list(drv.plan_features),
-                                                 values=[float(x) for x in rows.ravel()]))
+            self.bus.publish(
+                "arm/plan",
+                ArmPlan(
+                    step=k,
+                    episode=episode,
+                    hand_time_s=drv.sim.time_s,  # type: ignore[union-attr]
+                    period_s=1.0 / self.cfg.control.rate_hz,
+                    features=list(drv.plan_features),
+                    values=[float(x) for x in rows.ravel()],
+                ),
+            )
 
     def _publish_truth(self, k: int, episode: int) -> None:
         drv = self.driver
@@ -82,10 +102,20 @@ class SimHandNode:
         pose = sim.tool_pose()
         self.pose = (pose.slide_mm, pose.rot_deg)
         rec = sim.params.record_load
-        self.bus.publish("sim/truth", SimTruth(step=k, episode=episode, tool_slide_mm=pose.slide_mm,
-                                               tool_rot_deg=pose.rot_deg, released_at_s=drv.released_at_s, phase_rad=drv.phase_rad,
-                                               load_n=sim.load_n.tolist() if rec else [], tension_n=sim.truth_tension_n.tolist() if rec else [],
-                                               load_dt_s=sim.params.load_every * float(sim.m.opt.timestep) if rec else 0.0))
+        self.bus.publish(
+            "sim/truth",
+            SimTruth(
+                step=k,
+                episode=episode,
+                tool_slide_mm=pose.slide_mm,
+                tool_rot_deg=pose.rot_deg,
+                released_at_s=drv.released_at_s,
+                phase_rad=drv.phase_rad,
+                load_n=sim.load_n.tolist() if rec else [],
+                tension_n=sim.truth_tension_n.tolist() if rec else [],
+                load_dt_s=sim.params.load_every * float(sim.m.opt.timestep) if rec else 0.0,
+            ),
+        )
         mon = self.mon
         if mon.enabled:
             t = drv.sim.time_s  # type: ignore[union-attr]
@@ -117,15 +147,30 @@ class SimHandNode:
         # lost, and why (the last good pose, not the broken state's, which may not even be finite)
         log.error("step %d: %s", step, err)
         slide, rot = self.pose
-        self.bus.publish("sim/truth", SimTruth(step=step, episode=self.server.episode, tool_slide_mm=slide,
-                                               tool_rot_deg=rot, error=f"{type(err).__name__}: {err}"))
+        self.bus.publish(
+            "sim/truth",
+            SimTruth(
+                step=step,
+                episode=self.server.episode,
+                tool_slide_mm=slide,
+                tool_rot_deg=rot,
+                error=f"{type(err).__name__}: {err}",
+            ),
+        )
 
     # --- sim/control -------------------------------------------------------------------------------
     def truth(self, ok: bool = True, error: str = "") -> SimReply:
         drv = self.driver
         return SimReply(
-            ok=ok, error=error, step=self.server.step, task=self.task, episode=self.server.episode, tool_slide_mm=drv.tool_slide_mm,
-            tool_rot_deg=drv.tool_rot_deg, released_at_s=drv.released_at_s, tool=drv.sim.tool.resolved() if drv.sim else {},
+            ok=ok,
+            error=error,
+            step=self.server.step,
+            task=self.task,
+            episode=self.server.episode,
+            tool_slide_mm=drv.tool_slide_mm,
+            tool_rot_deg=drv.tool_rot_deg,
+            released_at_s=drv.released_at_s,
+            tool=drv.sim.tool.resolved() if drv.sim else {},
         )
 
     def on_control(self, req: SimRequest) -> SimReply:

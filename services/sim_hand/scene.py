@@ -63,12 +63,16 @@ class ToolParams(BaseModel):
     head_fraction: float = Field(..., ge=0, lt=1, description="Share of the mass in the tool's head.")
     period_s: float = Field(..., gt=0.1, le=20, description="Period of the task motion at speed 1, s.")
     grip_friction: float = Field(0.7, gt=0, le=3, description="Friction of the handle's surface against the hand's pads.")
-    grasp_tension_n: float = Field(45.0, gt=0, le=120, description="Muscle tension that defines the feedforward grasp l_target_0, N.")
+    grasp_tension_n: float = Field(
+        45.0, gt=0, le=120, description="Muscle tension that defines the feedforward grasp l_target_0, N."
+    )
     # the motion's schedule and irregularity: work in bouts, and each cycle's seeded jitter
     bout_work_s: float = Field(0.0, ge=0, le=600, description="Work in bouts: seconds of motion per bout (0: continuous work).")
     bout_rest_s: float = Field(0.0, ge=0, le=600, description="Work in bouts: seconds at rest between bouts.")
     tempo_jitter: float = Field(0.05, ge=0, lt=0.5, description="Relative jitter of each motion cycle's period (uniform +-).")
-    amplitude_jitter: float = Field(0.15, ge=0, lt=1, description="Relative jitter of each motion cycle's amplitude (uniform +-).")
+    amplitude_jitter: float = Field(
+        0.15, ge=0, lt=1, description="Relative jitter of each motion cycle's amplitude (uniform +-)."
+    )
 
     @model_validator(mode="after")
     def _bouts_whole(self) -> "ToolParams":
@@ -125,7 +129,7 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     import mujoco
 
     spec = mujoco.MjSpec.from_file(str(HAND_XML))
-    r, L = tool.handle_radius_m, tool.handle_length_m
+    r = tool.handle_radius_m
     m_head = tool.mass_kg * tool.head_fraction
     m_handle = tool.mass_kg - m_head
     GEOM = mujoco.mjtGeom
@@ -153,8 +157,15 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     body.add_freejoint(name="tool_free")
     cyl_q = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]  # the cylinder's axis (z) along the tool's y
     body.add_geom(
-        name="handle", type=GEOM.mjGEOM_CAPSULE, size=[r, (y_hi - y_lo) / 2 - r, 0], pos=[0, (y_hi + y_lo) / 2, 0],
-        quat=cyl_q, mass=m_handle, friction=[tool.grip_friction, 0.01, 0.001], rgba=[0.55, 0.35, 0.2, 1], **contact,
+        name="handle",
+        type=GEOM.mjGEOM_CAPSULE,
+        size=[r, (y_hi - y_lo) / 2 - r, 0],
+        pos=[0, (y_hi + y_lo) / 2, 0],
+        quat=cyl_q,
+        mass=m_handle,
+        friction=[tool.grip_friction, 0.01, 0.001],
+        rgba=[0.55, 0.35, 0.2, 1],
+        **contact,
     )
     body.add_site(name="tool_frame", pos=[0, 0, 0])
     the_task.build(spec, body, tool, grip_world, hand_quat, (y_lo, y_hi), contact)
@@ -162,6 +173,11 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     spec.add_equality(name="placement", type=mujoco.mjtEq.mjEQ_WELD, name1="hand", name2="tool", objtype=mujoco.mjtObj.mjOBJ_BODY)
     model = spec.compile()
     return Scene(
-        model=model, task=task, tool=tool, hand_quat=hand_quat, hand_pos=hand_pos, handle_axis_tool=np.array([0.0, 1.0, 0.0]),
+        model=model,
+        task=task,
+        tool=tool,
+        hand_quat=hand_quat,
+        hand_pos=hand_pos,
+        handle_axis_tool=np.array([0.0, 1.0, 0.0]),
         handle_span_m=(y_lo, y_hi),
     )

@@ -12,14 +12,14 @@ control period (they chatter at impacts), all with seeded Gaussian noise.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.sensing import RawSensors
 from grasp_stabilizer.services.sim_hand import tasks
 from grasp_stabilizer.services.sim_hand.scene import GRIP_POINT_HAND, Scene, TaskName, ToolParams, build_scene, tool_params
+from grasp_stabilizer.shared.sensing import RawSensors
 
 N_MUSCLES = 4
 N_LOADCELLS = 9
@@ -43,7 +43,9 @@ class SimParams:
     noise_tension_n: float = 0.3
     noise_loadcell_n: float = 0.15
     record_load: bool = False  # record the tool's load on the hand and the summed tension within each period (ground truth)
-    load_every: int = 5  # ... every this many physics steps (12.5 ms at the hand's 2.5 ms step; reading the contacts costs ~50 us)
+    load_every: int = (
+        5  # ... every this many physics steps (12.5 ms at the hand's 2.5 ms step; reading the contacts costs ~50 us)
+    )
     bout_jitter: float = 0.2  # relative jitter of each bout's work and rest time (the tool gives their means)
     release_force_n: float = 0.3  # all load cells below this ...
     release_hold_s: float = 0.5  # ... for this long, or

@@ -226,7 +226,9 @@ class SyntheticHand:
 class SyntheticHandDriver:
     """The synthetic plant behind the :class:`grasp_stabilizer.shared.driver.HandDriver` protocol (lockstep only)."""
 
-    def __init__(self, task: HammerTask | None = None, rate_hz: float = 5.0, seed: int = 0, params: SyntheticHandParams | None = None):
+    def __init__(
+        self, task: HammerTask | None = None, rate_hz: float = 5.0, seed: int = 0, params: SyntheticHandParams | None = None
+    ):
         self.hand = SyntheticHand(params, task, rate_hz, seed)
         self._last: RawSensors | None = None
         self._lo = self.hand.l_target_0_m - 0.02
@@ -238,7 +240,9 @@ class SyntheticHandDriver:
         return self.limits()
 
     def limits(self) -> DriverLimits:
-        return DriverLimits(self._lo.copy(), self._hi.copy(), np.full(N_MUSCLES, self.hand.p.f_max_n), N_LOADCELLS, 1.0 / self.hand.period_s)
+        return DriverLimits(
+            self._lo.copy(), self._hi.copy(), np.full(N_MUSCLES, self.hand.p.f_max_n), N_LOADCELLS, 1.0 / self.hand.period_s
+        )
 
     def grasp_posture_m(self) -> NDArray[np.float64]:
         return self.hand.l_target_0_m.copy()

@@ -64,12 +64,20 @@ def scene_arrays(m: Any, d: Any, parts: np.ndarray | None = None) -> dict[str, A
         cap = np.flatnonzero((m.geom_type == G.mjGEOM_CAPSULE) & (parts == part))
         half = m.geom_size[cap, 1]
         out[part] = {
-            "boxes": {"centers": d.geom_xpos[box].copy(), "half_sizes": m.geom_size[box].copy(),
-                      "quaternions": _quats_xyzw(R[box]), "colors": _colours(m, box, part)},
+            "boxes": {
+                "centers": d.geom_xpos[box].copy(),
+                "half_sizes": m.geom_size[box].copy(),
+                "quaternions": _quats_xyzw(R[box]),
+                "colors": _colours(m, box, part),
+            },
             # Rerun's capsule starts at its translation and runs +z for its length
-            "capsules": {"translations": d.geom_xpos[cap] - R[cap][:, :, 2] * half[:, None], "lengths": 2 * half,
-                         "radii": m.geom_size[cap, 0].copy(), "quaternions": _quats_xyzw(R[cap]),
-                         "colors": _colours(m, cap, part)},
+            "capsules": {
+                "translations": d.geom_xpos[cap] - R[cap][:, :, 2] * half[:, None],
+                "lengths": 2 * half,
+                "radii": m.geom_size[cap, 0].copy(),
+                "quaternions": _quats_xyzw(R[cap]),
+                "colors": _colours(m, cap, part),
+            },
         }
     origins, vectors = [], []
     f6 = np.zeros(6)
@@ -87,11 +95,35 @@ def log_scene(rr: Any, rec: Any, arrays: dict[str, Any]) -> None:
     for part in PARTS:
         b, c = arrays[part]["boxes"], arrays[part]["capsules"]
         if len(b["centers"]):
-            rec.log(f"sim/{part}/boxes", rr.Boxes3D(centers=b["centers"], half_sizes=b["half_sizes"], quaternions=b["quaternions"],
-                                                   colors=b["colors"], fill_mode="solid"))
+            rec.log(
+                f"sim/{part}/boxes",
+                rr.Boxes3D(
+                    centers=b["centers"],
+                    half_sizes=b["half_sizes"],
+                    quaternions=b["quaternions"],
+                    colors=b["colors"],
+                    fill_mode="solid",
+                ),
+            )
         if len(c["translations"]):
-            rec.log(f"sim/{part}/capsules", rr.Capsules3D(translations=c["translations"], lengths=c["lengths"], radii=c["radii"],
-                                                         quaternions=c["quaternions"], colors=c["colors"], fill_mode="solid"))
+            rec.log(
+                f"sim/{part}/capsules",
+                rr.Capsules3D(
+                    translations=c["translations"],
+                    lengths=c["lengths"],
+                    radii=c["radii"],
+                    quaternions=c["quaternions"],
+                    colors=c["colors"],
+                    fill_mode="solid",
+                ),
+            )
     origins, vectors = arrays["contacts"]
-    rec.log("sim/contact_forces", rr.Arrows3D(origins=origins or np.zeros((0, 3)), vectors=vectors or np.zeros((0, 3)),
-                                              colors=[CONTACT_RGBA], radii=[CONTACT_RADIUS_M]))
+    rec.log(
+        "sim/contact_forces",
+        rr.Arrows3D(
+            origins=origins or np.zeros((0, 3)),
+            vectors=vectors or np.zeros((0, 3)),
+            colors=[CONTACT_RGBA],
+            radii=[CONTACT_RADIUS_M],
+        ),
+    )

@@ -18,8 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.devices import torch_device
 from grasp_stabilizer.shared.dataset import Episode
+from grasp_stabilizer.shared.devices import torch_device
 
 
 class TrainingDataError(ValueError):
@@ -59,6 +59,7 @@ def _window_counts(n_steps: int, cfg: Config) -> tuple[int, int]:
 def steps_needed(cfg: Config) -> int:
     """The fewest steps one recorded episode needs to train (enough training windows for a batch,
     and one test window, under the configured split); found by bisection, the counts only grow."""
+
     def enough(n: int) -> bool:
         tr, te = _window_counts(n, cfg)
         return tr >= cfg.train.batch_size and te >= 1
@@ -154,8 +155,16 @@ def resolve_device(name: str) -> str:
 ProgressFn = Callable[[int, int, float, float], None]
 
 
-def train_epoch(model: "object", x: "object", y_n: "object", opt: "object", batch_size: int, n_batches: int, gen: "object",
-                freeze_bn: bool = False) -> None:
+def train_epoch(
+    model: "object",
+    x: "object",
+    y_n: "object",
+    opt: "object",
+    batch_size: int,
+    n_batches: int,
+    gen: "object",
+    freeze_bn: bool = False,
+) -> None:
     """One epoch of minibatch Adam on standardised targets ``y_n``, shuffled by ``gen`` (training
     and fine-tunes alike); ``freeze_bn`` keeps BatchNorm on its running statistics."""
     import torch
@@ -254,7 +263,9 @@ def split_recent(episode: Episode, T: int, holdout_steps: int) -> tuple[Windows,
     n = len(episode)
     cut = n - holdout_steps
     if cut < T + 2 or holdout_steps < T + 1:
-        raise TrainingDataError(f"a window of {n} steps with {holdout_steps} held out leaves no training or held-out window of T={T}")
+        raise TrainingDataError(
+            f"a window of {n} steps with {holdout_steps} held out leaves no training or held-out window of T={T}"
+        )
 
     def cut_windows(lo: int, hi: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         starts = np.arange(lo, hi - T)  # windows touch t..t+T, all inside [lo, hi)
@@ -269,8 +280,16 @@ def split_recent(episode: Episode, T: int, holdout_steps: int) -> tuple[Windows,
     return Windows(x_tr, y_tr, x_te, y_te, hold), cut
 
 
-def finetune(base: "object", episode: Episode, cfg: Config, seed: int = 0, holdout_steps: int | None = None,
-             epochs: int | None = None, lr: float | None = None, margin: float | None = None) -> FinetuneResult:
+def finetune(
+    base: "object",
+    episode: Episode,
+    cfg: Config,
+    seed: int = 0,
+    holdout_steps: int | None = None,
+    epochs: int | None = None,
+    lr: float | None = None,
+    margin: float | None = None,
+) -> FinetuneResult:
     """Fine-tune a copy of ``base`` (a :class:`~grasp_stabilizer.shared.torch_model.PredictiveModel`)
     on ``episode`` (one rolling window, oldest step first) and validate it against ``base`` on the
     newest ``holdout_steps``. Defaults from ``cfg.adapt``.

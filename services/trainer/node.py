@@ -15,14 +15,22 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, make_windows, train_model
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.dataset import DatasetError, Episode, episodes_from_parquet
 from grasp_stabilizer.shared.monitor import Monitor
 from grasp_stabilizer.shared.msgs import (
-    DatasetQuery, FinetuneReply, FinetuneRequest, ModelAnnouncement, ModelQuery, ModelReply, Progress, TrainReply, TrainRequest,
+    DatasetQuery,
+    FinetuneReply,
+    FinetuneRequest,
+    ModelAnnouncement,
+    ModelQuery,
+    ModelReply,
+    Progress,
+    TrainReply,
+    TrainRequest,
 )
-from grasp_stabilizer.shared.dataset import DatasetError, Episode, episodes_from_parquet
-from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, make_windows, train_model
 
 log = logging.getLogger("grasp.trainer")
 
@@ -68,16 +76,30 @@ class TrainerNode:
 
         bus, mon = self.bus, self.mon
         try:
+
             def progress(epoch: int, epochs: int, tr: float, te: float) -> None:
                 bus.publish("train/progress", Progress(job=run_id, done=epoch, total=epochs, train_loss=tr, test_loss=te))
 
             res = train_model(episodes, tcfg, progress=progress)
             header = ModelHeader.from_config(
-                tcfg, data_id=",".join(req.dataset_ids), version=run_id, train_loss=res.train_loss[-1], test_loss=res.test_loss[-1],
-                hold_test_loss=res.hold_test_loss, train_curve=list(res.train_loss), test_curve=list(res.test_loss),
+                tcfg,
+                data_id=",".join(req.dataset_ids),
+                version=run_id,
+                train_loss=res.train_loss[-1],
+                test_loss=res.test_loss[-1],
+                hold_test_loss=res.hold_test_loss,
+                train_curve=list(res.train_loss),
+                test_curve=list(res.test_loss),
             )
             save_model(self.models / f"{run_id}.safetensors", res.model, header)  # type: ignore[arg-type]
-            log.info("model %s: test L_origin %.4f (no change: %.4f), %.1f s on %s", run_id, res.test_loss[-1], res.hold_test_loss, res.seconds, res.device)
+            log.info(
+                "model %s: test L_origin %.4f (no change: %.4f), %.1f s on %s",
+                run_id,
+                res.test_loss[-1],
+                res.hold_test_loss,
+                res.seconds,
+                res.device,
+            )
             if mon.enabled:
                 epochs = list(range(1, len(res.train_loss) + 1))
                 tr_l, te_l = list(res.train_loss), list(res.test_loss)
@@ -85,13 +107,25 @@ class TrainerNode:
                 def curves(rr, rec):  # type: ignore[no-untyped-def]
                     # the whole curve at once, on its own timeline (send_columns, not one log per epoch)
                     for name, vals in (("train/L_origin/train", tr_l), ("train/L_origin/test", te_l)):
-                        rec.send_columns(name, indexes=[rr.TimeColumn("epoch", sequence=epochs)], columns=rr.Scalars.columns(scalars=vals))
+                        rec.send_columns(
+                            name, indexes=[rr.TimeColumn("epoch", sequence=epochs)], columns=rr.Scalars.columns(scalars=vals)
+                        )
                     rec.log("events", rr.TextLog(f"trainer: model {run_id}, test L_origin {te_l[-1]:.4f}"))
 
                 mon.submit(curves)
             bus.publish("model/announce", ModelAnnouncement(version=run_id, data_id=header.data_id, test_loss=res.test_loss[-1]))
-            bus.publish("train/progress", Progress(job=run_id, done=tcfg.train.epochs, total=tcfg.train.epochs, finished=True,
-                                                   train_loss=res.train_loss[-1], test_loss=res.test_loss[-1], result=run_id))
+            bus.publish(
+                "train/progress",
+                Progress(
+                    job=run_id,
+                    done=tcfg.train.epochs,
+                    total=tcfg.train.epochs,
+                    finished=True,
+                    train_loss=res.train_loss[-1],
+                    test_loss=res.test_loss[-1],
+                    result=run_id,
+                ),
+            )
         except Exception as err:
             log.exception("training %s failed", run_id)
             bus.publish("train/progress", Progress(job=run_id, done=0, total=tcfg.train.epochs, finished=True, error=str(err)))
@@ -107,7 +141,11 @@ class TrainerNode:
         try:
             episodes = self.fetch(req.dataset_ids)
             names = tuple(tcfg.model.plan_features)
-            bad = [e.meta.get("plan_features") for e in episodes if names and e.plan is not None and tuple(e.meta.get("plan_features") or ()) != names]
+            bad = [
+                e.meta.get("plan_features")
+                for e in episodes
+                if names and e.plan is not None and tuple(e.meta.get("plan_features") or ()) != names
+            ]
             if bad:
                 raise TrainingDataError(f"the datasets recorded plan features {bad[0]}, the model is to take {list(names)}")
             make_windows(episodes, tcfg)  # refuse data too short for one window before starting
@@ -152,7 +190,9 @@ class TrainerNode:
                 dims = (ep.s.shape[1], ep.i.shape[1], ep.u.shape[1])
                 want = (cfg.hand.contact_dim, cfg.hand.control_dim, cfg.hand.n_muscles)
                 if dims != want or not (len(ep.s) == len(ep.i) == len(ep.u)):
-                    raise TrainingDataError(f"window has dims (s, i, u) = {dims} over {len(ep.s)}/{len(ep.i)}/{len(ep.u)} rows; config wants {want}")
+                    raise TrainingDataError(
+                        f"window has dims (s, i, u) = {dims} over {len(ep.s)}/{len(ep.i)}/{len(ep.u)} rows; config wants {want}"
+                    )
                 if not (np.all(np.isfinite(ep.s)) and np.all(np.isfinite(ep.i)) and np.all(np.isfinite(ep.u))):
                     raise TrainingDataError("window holds non-finite values")
                 res = finetune(base, ep, cfg, seed=req.seed, holdout_steps=req.holdout_steps)
@@ -161,16 +201,31 @@ class TrainerNode:
             version, artifact = "", b""
             if res.accepted:
                 version = f"{req.base_version.split('+')[0]}+a{time.time_ns() % 10**9:09d}"
-                header = ModelHeader.from_config(cfg, data_id=f"finetune:{req.base_version}:{len(ep)} steps", version=version,
-                                                 test_loss=res.new_error)
+                header = ModelHeader.from_config(
+                    cfg, data_id=f"finetune:{req.base_version}:{len(ep)} steps", version=version, test_loss=res.new_error
+                )
                 path = save_model(self.models / f"{version}.safetensors", res.model, header)  # type: ignore[arg-type]
                 self._torch_cache = (version, res.model)
                 artifact = path.read_bytes()
                 self.prune_finetunes()
-            log.info("fine-tune of %s on %d steps: held-out L_origin %.5f -> %.5f, %s (%.2f s)", req.base_version, len(ep),
-                     res.base_error, res.new_error, f"kept as {version}" if res.accepted else "refused", res.seconds)
-            return FinetuneReply(ok=True, accepted=res.accepted, version=version, artifact=artifact, seconds=res.seconds,
-                                 base_error=res.base_error, new_error=res.new_error if np.isfinite(res.new_error) else None)
+            log.info(
+                "fine-tune of %s on %d steps: held-out L_origin %.5f -> %.5f, %s (%.2f s)",
+                req.base_version,
+                len(ep),
+                res.base_error,
+                res.new_error,
+                f"kept as {version}" if res.accepted else "refused",
+                res.seconds,
+            )
+            return FinetuneReply(
+                ok=True,
+                accepted=res.accepted,
+                version=version,
+                artifact=artifact,
+                seconds=res.seconds,
+                base_error=res.base_error,
+                new_error=res.new_error if np.isfinite(res.new_error) else None,
+            )
 
     def on_model(self, q: ModelQuery) -> ModelReply:
         path = self.newest() if q.version == "latest" else self.models / f"{q.version}.safetensors"

@@ -38,7 +38,7 @@ while True:
         break
     except Exception as err:  # zenoh raises a plain error when no router answers
         if time.monotonic() > deadline:
-            raise SystemExit(f"no router at {ENDPOINT} within 60 s: {err}")
+            raise SystemExit(f"no router at {ENDPOINT} within 60 s: {err}") from None
         time.sleep(0.5)
 
 lock = threading.Lock()
@@ -61,9 +61,23 @@ def on_info(query):
     with query:
         with lock:
             step = hand["step"]
-        query.reply(query.key_expr, pack("grasp.DriverInfo/1", {
-            "driver": "contract", "min_length_m": [LO] * N, "max_length_m": [HI] * N, "max_tension_n": [80.0] * N,
-            "n_loadcells": CELLS, "rate_hz": RATE, "clock": "realtime", "grasp_posture_m": [GRASP] * N, "step": step}))
+        query.reply(
+            query.key_expr,
+            pack(
+                "grasp.DriverInfo/1",
+                {
+                    "driver": "contract",
+                    "min_length_m": [LO] * N,
+                    "max_length_m": [HI] * N,
+                    "max_tension_n": [80.0] * N,
+                    "n_loadcells": CELLS,
+                    "rate_hz": RATE,
+                    "clock": "realtime",
+                    "grasp_posture_m": [GRASP] * N,
+                    "step": step,
+                },
+            ),
+        )
 
 
 sub = session.declare_subscriber(PREFIX + "hand/raw/targets", on_targets)
@@ -85,16 +99,26 @@ try:
         time.sleep(max(0.0, next_t - time.monotonic()))
         with lock:
             old = hand["length"]
-            new = [l + (t - l) * (1 - math.exp(-period / 0.15)) for l, t in zip(old, hand["target"])]
+            new = [x + (t - x) * (1 - math.exp(-period / 0.15)) for x, t in zip(old, hand["target"])]
             hand["length"] = new
             hand["step"] += 1
             step = hand["step"]
-        tension = [min(80.0, max(0.0, 20.0 + 1500.0 * (GRASP + 0.005 - l))) for l in new]
+        tension = [min(80.0, max(0.0, 20.0 + 1500.0 * (GRASP + 0.005 - x))) for x in new]
         cells = [max(0.0, sum(m * f for m, f in zip(row, tension)) / N + rng.gauss(0, 0.05)) for row in mix]
-        pub.put(pack("grasp.RawSensors/1", {
-            "step": step, "episode": 0, "hand_time_s": time.monotonic() - t0, "muscle_length_m": new,
-            "muscle_velocity_m_s": [(a - b) / period for a, b in zip(new, old)], "muscle_tension_n": tension,
-            "loadcell_n": cells}))
+        pub.put(
+            pack(
+                "grasp.RawSensors/1",
+                {
+                    "step": step,
+                    "episode": 0,
+                    "hand_time_s": time.monotonic() - t0,
+                    "muscle_length_m": new,
+                    "muscle_velocity_m_s": [(a - b) / period for a, b in zip(new, old)],
+                    "muscle_tension_n": tension,
+                    "loadcell_n": cells,
+                },
+            )
+        )
 finally:
     # undeclare first: no callback may run while the session closes
     for d in (token, sub, qbl, pub):

@@ -22,6 +22,7 @@ import msgpack
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples"))
 
 from fake_serial_bridge import SerialTendonHand  # noqa: E402
+
 from grasp_stabilizer.shared.bridge import DriverServer  # noqa: E402
 from grasp_stabilizer.shared.msgs import RawSensorsMsg  # noqa: E402
 from grasp_stabilizer.shared.service import parse_config, run_service  # noqa: E402

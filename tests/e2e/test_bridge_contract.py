@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from grasp_stabilizer.shared.msgs import HandState
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+from grasp_stabilizer.shared.msgs import HandState
 
 ROOT = Path(__file__).resolve().parents[2]
 RATE = 50.0
@@ -23,13 +23,26 @@ RATE = 50.0
 
 def test_a_bridge_from_the_documented_contract_runs_collect_train_stabilize(tmp_path):
     src = (ROOT / "tests/e2e/contract_bridge.py").read_text()
-    assert "from shared" not in src and "import grasp_stabilizer.shared" not in src and "services" not in src  # the contract alone
-    base = {"control.rate_hz": RATE, "bus.hand_id": "contract", "data_dir": str(tmp_path), "train.epochs": 10,
-            "bus.open_retry_s": 30}
-    sysp = launch(base, services=("hand_io", "search_collector", "trainer", "optimizer"), topology="router", log_dir=tmp_path / "logs")
+    assert (
+        "from shared" not in src and "import grasp_stabilizer.shared" not in src and "services" not in src
+    )  # the contract alone
+    base = {
+        "control.rate_hz": RATE,
+        "bus.hand_id": "contract",
+        "data_dir": str(tmp_path),
+        "train.epochs": 10,
+        "bus.open_retry_s": 30,
+    }
+    sysp = launch(
+        base, services=("hand_io", "search_collector", "trainer", "optimizer"), topology="router", log_dir=tmp_path / "logs"
+    )
     ep = sysp.client_overrides["bus.connect"][0]
-    bridge = subprocess.Popen([sys.executable, str(ROOT / "tests/e2e/contract_bridge.py"), ep, "contract", str(RATE)],
-                              stdout=open(tmp_path / "logs" / "bridge.log", "w"), stderr=subprocess.STDOUT, start_new_session=True)
+    bridge = subprocess.Popen(
+        [sys.executable, str(ROOT / "tests/e2e/contract_bridge.py"), ep, "contract", str(RATE)],
+        stdout=open(tmp_path / "logs" / "bridge.log", "w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     client = SystemClient(client_config(sysp, base))
     try:
         client.wait_up(("hand_io", "search_collector", "trainer", "optimizer"), timeout_s=90)
@@ -49,8 +62,12 @@ def test_a_bridge_from_the_documented_contract_runs_collect_train_stabilize(tmp_
         version = client.train([ds], epochs=10)
         client.wait_model(version)
         sets = [a for k, v in {**base, **sysp.client_overrides}.items() for a in ("--set", f"{k}={json.dumps(v)}")]
-        r = subprocess.run([sys.executable, "-m", "grasp_stabilizer.apps.cli", "stabilize", "--seconds", "4", *sets],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "grasp_stabilizer.apps.cli", "stabilize", "--seconds", "4", *sets],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode == 0, r.stderr + r.stdout
         assert "no simulator on the bus" in r.stderr  # said to the operator; stdout stays the JSON
         out = json.loads(r.stdout)

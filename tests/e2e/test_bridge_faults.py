@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.msgs import Command, HandEvent, HandState, TargetsMsg
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+from grasp_stabilizer.shared.msgs import Command, HandEvent, HandState, TargetsMsg
 from tests.e2e.test_faults import _report
 
 pytestmark = pytest.mark.fault
@@ -31,8 +31,14 @@ class Bridge:
     def __init__(self, over: dict, log: Path):
         args = [a for k, v in over.items() for a in ("--set", f"{k}={json.dumps(v)}")]
         self.log = open(log, "a")
-        self.proc = subprocess.Popen([sys.executable, str(ROOT / "tests/e2e/fault_bridge.py"), *args], stdin=subprocess.PIPE,
-                                     stdout=self.log, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "tests/e2e/fault_bridge.py"), *args],
+            stdin=subprocess.PIPE,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
 
     def send(self, word: str) -> None:
         assert self.proc.stdin is not None
@@ -76,13 +82,14 @@ def test_a_misbehaving_bridge_never_stops_or_steers_hand_io(tmp_path):
         with cv:
             k = len(states)
             assert cv.wait_for(lambda: len(states) >= k + n, timeout=timeout_s), f"only {len(states) - k} of {n} states"
-            window = states[k + 1: k + n]
+            window = states[k + 1 : k + n]
         return (len(window) - 1) / (window[-1][0] - window[0][0])
 
     def wait_event(kind: str, after: float, timeout_s: float = 20.0) -> float:
         with cv:
-            assert cv.wait_for(lambda: any(e.kind == kind and t > after for t, e in events), timeout=timeout_s), \
+            assert cv.wait_for(lambda: any(e.kind == kind and t > after for t, e in events), timeout=timeout_s), (
                 f"no {kind} event; got {[e.kind for _, e in events]}"
+            )
             return next(t for t, e in events if e.kind == kind and t > after)
 
     def first_state_after(t: float, timeout_s: float = 20.0) -> float:
@@ -111,9 +118,11 @@ def test_a_misbehaving_bridge_never_stops_or_steers_hand_io(tmp_path):
         before = wait_states(40)
 
         # one bad reading of each kind: refused, counted, reported; the loop goes on at the rate
-        for word, kind, counter in (("shape5", "reading:shape", "reading:shape"),
-                                    ("nan", "decode:invalid", "dropped:hand/raw/sensors:invalid"),
-                                    ("backwards", "reading:step_backwards", "reading:step_backwards")):
+        for word, kind, counter in (
+            ("shape5", "reading:shape", "reading:shape"),
+            ("nan", "decode:invalid", "dropped:hand/raw/sensors:invalid"),
+            ("backwards", "reading:step_backwards", "reading:step_backwards"),
+        ):
             t0 = time.monotonic()
             bridges[-1].send(word)
             t_ev = wait_event(kind, t0)
@@ -121,8 +130,11 @@ def test_a_misbehaving_bridge_never_stops_or_steers_hand_io(tmp_path):
             st = status()
             assert st.counters.get(counter) == 1, st.counters
             assert st.driver_present
-            figures[word] = {"states_per_s_before": round(before, 2), "states_per_s_after": round(after, 2),
-                             "recovery_s": round(first_state_after(t_ev) - t0, 3)}
+            figures[word] = {
+                "states_per_s_before": round(before, 2),
+                "states_per_s_after": round(after, 2),
+                "recovery_s": round(first_state_after(t_ev) - t0, 3),
+            }
             assert after > 0.8 * RATE
 
         # a restart in place, counter at 0: detected, info read again, control resumes
@@ -149,8 +161,13 @@ def test_a_misbehaving_bridge_never_stops_or_steers_hand_io(tmp_path):
         wait_event("driver_restart", t0)
         after = wait_states(40)
         assert status().driver_present
-        figures["info5"] = {"driver_error": st.driver_error, "held_s": round(t0 - t_refused, 3), "states_while_refused": len(held),
-                            "states_per_s_after_fix": round(after, 2), "recovery_s": round(first_state_after(t0) - t0, 3)}
+        figures["info5"] = {
+            "driver_error": st.driver_error,
+            "held_s": round(t0 - t_refused, 3),
+            "states_while_refused": len(held),
+            "states_per_s_after_fix": round(after, 2),
+            "recovery_s": round(first_state_after(t0) - t0, 3),
+        }
 
         # silence: the bridge killed - an event, driver_present=false; a new bridge process: resumes
         t_kill = time.monotonic()
@@ -164,8 +181,11 @@ def test_a_misbehaving_bridge_never_stops_or_steers_hand_io(tmp_path):
         wait_event("driver_back", t_new, timeout_s=60)
         after = wait_states(40)
         assert status().driver_present
-        figures["silence"] = {"lost_reported_after_s": round(t_lost - t_kill, 3), "states_per_s_after": round(after, 2),
-                              "recovery_s_after_new_bridge": round(first_state_after(t_new) - t_new, 3)}
+        figures["silence"] = {
+            "lost_reported_after_s": round(t_lost - t_kill, 3),
+            "states_per_s_after": round(after, 2),
+            "recovery_s_after_new_bridge": round(first_state_after(t_new) - t_new, 3),
+        }
 
         # nothing outside the bridge's limits ever reached it (the fake hand's: 0.100 .. 0.140 m)
         assert targets and all(0.100 - 1e-9 <= t <= 0.140 + 1e-9 for m in targets for t in m.target_length_m)

@@ -50,24 +50,54 @@ def test_the_robot_image_is_light_and_its_hand_io_cli_works():
         pytest.skip(why)
     base = _base()
     if base is None:
-        pytest.skip("no Python base image: python:3.11-slim cannot be pulled; make one with deploy/make-base-image.sh or set GS_PYTHON_IMAGE")
-    r = subprocess.run(["docker", "build", "-q", "-f", "deploy/Dockerfile", "--target", "robot", "-t", TAG,
-                        "--build-arg", f"PYTHON_IMAGE={base}", "."], cwd=ROOT, capture_output=True, text=True, timeout=1200)
+        pytest.skip(
+            "no Python base image: python:3.11-slim cannot be pulled; make one with deploy/make-base-image.sh or set GS_PYTHON_IMAGE"
+        )
+    r = subprocess.run(
+        [
+            "docker",
+            "build",
+            "-q",
+            "-f",
+            "deploy/Dockerfile",
+            "--target",
+            "robot",
+            "-t",
+            TAG,
+            "--build-arg",
+            f"PYTHON_IMAGE={base}",
+            ".",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     try:
-        probe = ("import importlib.util as u, json; "
-                 "print(json.dumps({m: u.find_spec(m) is not None for m in ('torch', 'mujoco', 'rerun', 'zenoh', 'numpy')}))")
+        probe = (
+            "import importlib.util as u, json; "
+            "print(json.dumps({m: u.find_spec(m) is not None for m in ('torch', 'mujoco', 'rerun', 'zenoh', 'numpy')}))"
+        )
         r = subprocess.run(["docker", "run", "--rm", TAG, "python", "-c", probe], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         found = json.loads(r.stdout)
         assert not found["torch"] and not found["mujoco"] and not found["rerun"], found
         assert found["zenoh"] and found["numpy"], found  # and it does hold what hand_io needs
-        r = subprocess.run(["docker", "run", "--rm", TAG, "grasp-stabilizer", "run", "hand_io", "--help"],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            ["docker", "run", "--rm", TAG, "grasp-stabilizer", "run", "hand_io", "--help"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
         assert "Usage" in r.stdout and "service" in r.stdout, r.stdout
-        r = subprocess.run(["docker", "run", "--rm", TAG, "python", "-m", "grasp_stabilizer.services.hand_io", "--help"],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            ["docker", "run", "--rm", TAG, "python", "-m", "grasp_stabilizer.services.hand_io", "--help"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode == 0 and "hand-IO" in r.stdout, (r.stdout, r.stderr)
         r = subprocess.run(["docker", "run", "--rm", TAG, "id", "-u"], capture_output=True, text=True, timeout=60)
         assert r.stdout.strip() == "10001", "the services run as an unprivileged user"

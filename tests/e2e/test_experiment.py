@@ -12,21 +12,56 @@ import subprocess
 import sys
 import threading
 
+from grasp_stabilizer.apps.experiment import VARIANTS, make_plan, run_experiment
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.apps.experiment import VARIANTS, make_plan, run_experiment
 
-FIELDS = {"seed", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s", "tool_slide_mm", "tool_slide_abs_mm", "tool_rot_deg", "released_at_s",
-          "l_eval_phase", "mean_tension_n", "rms_tension_n", "peak_tension_n", "load_lag_s", "load_corr", "pred_error", "pred_error_T",
-          "smoothness", "opt_median_ms", "opt_p99_ms", "error"}
+FIELDS = {
+    "seed",
+    "l_eval_ma_0s",
+    "l_eval_ma_30s",
+    "l_eval_ma_60s",
+    "tool_slide_mm",
+    "tool_slide_abs_mm",
+    "tool_rot_deg",
+    "released_at_s",
+    "l_eval_phase",
+    "mean_tension_n",
+    "rms_tension_n",
+    "peak_tension_n",
+    "load_lag_s",
+    "load_corr",
+    "pred_error",
+    "pred_error_T",
+    "smoothness",
+    "opt_median_ms",
+    "opt_p99_ms",
+    "error",
+}
 
 
 def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
     out = tmp_path / "all.json"
     r = subprocess.run(
-        [sys.executable, "-m", "grasp_stabilizer.apps.cli", "experiment", "all", "--quick", "--cache", str(tmp_path / "cache"),
-         "--json", str(out), "--plots", str(tmp_path / "plots"), "--doc", str(tmp_path / "results.md")],
-        capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "grasp_stabilizer.apps.cli",
+            "experiment",
+            "all",
+            "--quick",
+            "--cache",
+            str(tmp_path / "cache"),
+            "--json",
+            str(out),
+            "--plots",
+            str(tmp_path / "plots"),
+            "--doc",
+            str(tmp_path / "results.md"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads(out.read_text())
@@ -69,9 +104,25 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
 
     # again: the models come from the cache, nothing is searched or trained twice
     r2 = subprocess.run(
-        [sys.executable, "-m", "grasp_stabilizer.apps.cli", "experiment", "hammer", "--quick", "--conditions", "none,stabilizer",
-         "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "h.json"), "--record", str(tmp_path / "h.rrd")],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "grasp_stabilizer.apps.cli",
+            "experiment",
+            "hammer",
+            "--quick",
+            "--conditions",
+            "none,stabilizer",
+            "--cache",
+            str(tmp_path / "cache"),
+            "--json",
+            str(tmp_path / "h.json"),
+            "--record",
+            str(tmp_path / "h.rrd"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert r2.returncode == 0, r2.stderr[-3000:]
     err2 = " ".join(r2.stderr.split())
@@ -85,11 +136,18 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
 
 
 def test_bad_input_is_refused_before_anything_starts(tmp_path):
-    for args, msg in ((["experiment", "hamer"], "unknown experiment"), (["experiment", "hammer", "--trials", "0"], "--trials"),
-                      (["experiment", "hammer", "--conditions", "none,pid"], "unknown condition"),
-                      (["experiment", "hammer", "--tool-mass", "-2"], "mass_kg")):
-        r = subprocess.run([sys.executable, "-m", "grasp_stabilizer.apps.cli", *args, "--cache", str(tmp_path / "c")],
-                           capture_output=True, text=True, timeout=60)
+    for args, msg in (
+        (["experiment", "hamer"], "unknown experiment"),
+        (["experiment", "hammer", "--trials", "0"], "--trials"),
+        (["experiment", "hammer", "--conditions", "none,pid"], "unknown condition"),
+        (["experiment", "hammer", "--tool-mass", "-2"], "mass_kg"),
+    ):
+        r = subprocess.run(
+            [sys.executable, "-m", "grasp_stabilizer.apps.cli", *args, "--cache", str(tmp_path / "c")],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
         assert not (tmp_path / "c").exists()  # nothing was started or written
 

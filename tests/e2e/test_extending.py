@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.msgs import HandState
 from grasp_stabilizer.apps.experiment import make_plan, run_experiment
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.msgs import HandState
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -28,8 +28,8 @@ def clean_registries():
     later test in this process sees the toy controller or task."""
     import sys
 
-    from grasp_stabilizer.shared import controllers
     from grasp_stabilizer.services.sim_hand import tasks
+    from grasp_stabilizer.shared import controllers
 
     saved = dict(controllers.REGISTRY), dict(tasks.TASKS)
     yield
@@ -60,8 +60,12 @@ def test_a_hand_is_one_driver_file_served_by_the_kit(tmp_path):
     base = {"bus.hand_id": "onefile", "control.rate_hz": 20.0, "bus.open_retry_s": 30}
     sysp = launch(base, services=("hand_io",), topology="router", log_dir=tmp_path / "logs")
     sets = [a for k, v in {**base, **sysp.client_overrides}.items() for a in ("--set", f"{k}={json.dumps(v)}")]
-    bridge = subprocess.Popen([sys.executable, str(ROOT / "examples/fake_serial_bridge.py"), *sets], start_new_session=True,
-                              stdout=open(tmp_path / "logs" / "bridge.log", "w"), stderr=subprocess.STDOUT)
+    bridge = subprocess.Popen(
+        [sys.executable, str(ROOT / "examples/fake_serial_bridge.py"), *sets],
+        start_new_session=True,
+        stdout=open(tmp_path / "logs" / "bridge.log", "w"),
+        stderr=subprocess.STDOUT,
+    )
     client = SystemClient(client_config(sysp, base))
     try:
         client.wait_up(("hand_io",), timeout_s=60)

@@ -18,13 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.bus import ZenohBus
+from grasp_stabilizer.apps.system import SystemClient, client_config, free_port, launch
 from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.dataset import DatasetWriter, dataset_bytes
 from grasp_stabilizer.shared.msgs import Command, HandEvent, InfoQuery, ModelQuery, TargetsMsg
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import save_model
-from grasp_stabilizer.shared.dataset import DatasetWriter, dataset_bytes
-from grasp_stabilizer.apps.system import SystemClient, client_config, free_port, launch
 from tests.conftest import random_model
 
 pytestmark = pytest.mark.fault
@@ -63,6 +62,7 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
             with cv:
                 store.append((time.monotonic(), m))
                 cv.notify_all()
+
         return cb
 
     try:
@@ -102,7 +102,9 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
         t_restart = time.monotonic()
         sysp.revive()
         with cv:
-            assert cv.wait_for(lambda: any(t > t_restart for t, _ in cmds), timeout=60), "the restarted optimizer never took control"
+            assert cv.wait_for(lambda: any(t > t_restart for t, _ in cmds), timeout=60), (
+                "the restarted optimizer never took control"
+            )
             t_control = next(t for t, _ in cmds if t > t_restart)
         with cv:
             n = len(cmds)
@@ -119,18 +121,26 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
     assert u.min() >= lim.u_min - 1e-6 and u.max() <= lim.u_max + 1e-6, "a target outside [u_min, u_max] reached the driver"
     du = np.abs(np.diff(u, axis=0)).max()
     assert du <= cfg.hand_io.max_du_per_step + 1e-6, f"a step of {du} model units reached the driver"
-    assert np.ptp(u[held_from - 1:held_to], axis=0).max() < 1e-9, "the held command moved"
-    w = u[held_to:held_to + 9]
+    assert np.ptp(u[held_from - 1 : held_to], axis=0).max() < 1e-9, "the held command moved"
+    w = u[held_to : held_to + 9]
     assert np.isclose(w.max(), lim.u_max) and np.isclose(w.min(), lim.u_min), "the wild commands were not clamped to the limits"
     assert np.isclose(du, cfg.hand_io.max_du_per_step), "the wild commands were not rate-limited"
     periods_to_hold = ev.step - last_cmd
     assert periods_to_hold <= cfg.hand_io.watchdog_periods + 1
     assert status.mode == "stabilize" and status.controller == "optimizer"  # no operator action in between
-    _report("optimizer_killed", {
-        "rate_hz": rate, "kill_to_hold_s": round(t_hold - t_kill, 3), "kill_to_hold_periods": periods_to_hold,
-        "watchdog_periods": cfg.hand_io.watchdog_periods, "restart_to_control_s": round(t_control - t_restart, 3),
-        "targets_checked": len(targets), "wild_commands": wild["n"], "max_du_model_units": round(float(du), 4),
-    })
+    _report(
+        "optimizer_killed",
+        {
+            "rate_hz": rate,
+            "kill_to_hold_s": round(t_hold - t_kill, 3),
+            "kill_to_hold_periods": periods_to_hold,
+            "watchdog_periods": cfg.hand_io.watchdog_periods,
+            "restart_to_control_s": round(t_control - t_restart, 3),
+            "targets_checked": len(targets),
+            "wild_commands": wild["n"],
+            "max_du_model_units": round(float(du), 4),
+        },
+    )
 
 
 def test_search_collector_killed_mid_search_keeps_its_rows_and_resumes(tmp_path):
@@ -171,12 +181,18 @@ def test_search_collector_killed_mid_search_keeps_its_rows_and_resumes(tmp_path)
     finally:
         client.close()
         sysp.stop()
-    _report("search_collector_killed", {"rows_reported_before_kill": seen_at_kill, "rows_on_disk_after_kill": rows,
-                                        "rows_after_resume": total, "old_parts_unchanged": len(parts)})
+    _report(
+        "search_collector_killed",
+        {
+            "rows_reported_before_kill": seen_at_kill,
+            "rows_on_disk_after_kill": rows,
+            "rows_after_resume": total,
+            "old_parts_unchanged": len(parts),
+        },
+    )
 
 
 def test_trainer_killed_mid_training_never_serves_a_partial_model(tmp_path):
-    cfg = build_config()
     w = DatasetWriter(tmp_path / "datasets", "d1", {"mode": "variable", "tool": "synthetic"})
     rng = np.random.default_rng(0)
     for k in range(300):
@@ -214,12 +230,31 @@ def test_up_stops_cleanly_and_flushes(tmp_path, sig):
     port = free_port()
     hand = f"fault8{os.getpid()}{int(sig)}"
     rec = tmp_path / "up.rrd"
-    sets = [f"data_dir={json.dumps(str(tmp_path))}", f'bus.hand_id="{hand}"', 'monitor.sink="file"', f"monitor.path={json.dumps(str(rec))}",
-            'monitor.recording_id="fault8"']
-    up = subprocess.Popen([sys.executable, "-m", "grasp_stabilizer.apps.cli", "up", "--router", f"tcp/127.0.0.1:{port}",
-                           *[a for s in sets for a in ("--set", s)]], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                          start_new_session=True)
-    cfg = build_config(overrides={"bus.mode": "client", "bus.connect": [f"tcp/127.0.0.1:{port}"], "bus.hand_id": hand, "bus.open_retry_s": 60})
+    sets = [
+        f"data_dir={json.dumps(str(tmp_path))}",
+        f'bus.hand_id="{hand}"',
+        'monitor.sink="file"',
+        f"monitor.path={json.dumps(str(rec))}",
+        'monitor.recording_id="fault8"',
+    ]
+    up = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "grasp_stabilizer.apps.cli",
+            "up",
+            "--router",
+            f"tcp/127.0.0.1:{port}",
+            *[a for s in sets for a in ("--set", s)],
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    cfg = build_config(
+        overrides={"bus.mode": "client", "bus.connect": [f"tcp/127.0.0.1:{port}"], "bus.hand_id": hand, "bus.open_retry_s": 60}
+    )
     seen = [0]
     ev = threading.Event()
     try:
@@ -255,8 +290,15 @@ def test_up_stops_cleanly_and_flushes(tmp_path, sig):
 
     recd = read_recording(rec)
     assert "/hand/C" in recd and len(recd["/hand/C"]) >= rows
-    _report(f"clean_shutdown_{sig.name}", {"stop_s": round(t_stop, 2), "rows_reported": seen[0], "rows_on_disk": rows,
-                               "recording_state_rows": len(recd["/hand/C"])})
+    _report(
+        f"clean_shutdown_{sig.name}",
+        {
+            "stop_s": round(t_stop, 2),
+            "rows_reported": seen[0],
+            "rows_on_disk": rows,
+            "recording_state_rows": len(recd["/hand/C"]),
+        },
+    )
     assert t_stop <= 5.0 + 1.0, f"stopping took {t_stop:.1f} s"  # 5 s, plus the merge of the recording
 
 
@@ -305,6 +347,13 @@ def test_router_restarted_mid_run_everything_reconnects(tmp_path):
         sysp.stop()
     assert not [n for n in sysp.dead() if n != "router" and sysp.procs[n].returncode not in (0, None)], "a service crashed"
     # the hand's steps went on (real time) while no reading reached hand_io: the outage in steps
-    _report("router_restarted", {"rate_hz": rate, "outage_s": round(t_resume - t_kill, 2), "steps_without_control": first_after - last_before - 1,
-                                 "missed_counted_by_hand_io": missed})
+    _report(
+        "router_restarted",
+        {
+            "rate_hz": rate,
+            "outage_s": round(t_resume - t_kill, 2),
+            "steps_without_control": first_after - last_before - 1,
+            "missed_counted_by_hand_io": missed,
+        },
+    )
     assert first_after - last_before - 1 <= (t_resume - t_kill) * rate + 2

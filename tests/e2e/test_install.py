@@ -35,8 +35,12 @@ def test_the_wheel_has_one_import_name_and_the_robot_install_has_a_working_cli(t
     assert "grasp_stabilizer/services/hand_io/node.py" in names and "grasp_stabilizer/apps/cli.py" in names
     # every module and data file of the source is in the wheel (an editable install would hide a
     # missing subpackage or asset; the images install the wheel)
-    source = {f"grasp_stabilizer/{p.relative_to(ROOT).as_posix()}" for top in ("shared", "services", "apps")
-              for p in (ROOT / top).rglob("*") if p.suffix in (".py", ".xml", ".json") and "__pycache__" not in p.parts}
+    source = {
+        f"grasp_stabilizer/{p.relative_to(ROOT).as_posix()}"
+        for top in ("shared", "services", "apps")
+        for p in (ROOT / top).rglob("*")
+        if p.suffix in (".py", ".xml", ".json") and "__pycache__" not in p.parts
+    }
     assert source - set(names) == set(), f"not in the wheel: {sorted(source - set(names))}"
 
     venv = tmp_path / "robot"
@@ -46,7 +50,11 @@ def test_the_wheel_has_one_import_name_and_the_robot_install_has_a_working_cli(t
     assert r.returncode == 0, r.stderr
     heavy = _run(str(py), "-c", "import importlib.util as u; print([m for m in ('torch', 'mujoco', 'rerun') if u.find_spec(m)])")
     assert heavy.stdout.strip() == "[]", heavy.stdout
-    for argv in ([str(cli), "--help"], [str(cli), "run", "hand_io", "--help"], [str(py), "-m", "grasp_stabilizer.services.hand_io", "--help"]):
+    for argv in (
+        [str(cli), "--help"],
+        [str(cli), "run", "hand_io", "--help"],
+        [str(py), "-m", "grasp_stabilizer.services.hand_io", "--help"],
+    ):
         r = _run(*argv, cwd=tmp_path)  # not the checkout: only what was installed
         assert r.returncode == 0 and "Traceback" not in r.stderr, (argv, r.stdout, r.stderr)
     assert "hand-IO" in r.stdout

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.system import hand_clients, hand_ids, launch
+from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import save_model
-from grasp_stabilizer.shared.config import build_config
 from tests.conftest import random_model
 
 HANDS = hand_ids("mh0", 4)

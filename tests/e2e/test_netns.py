@@ -11,17 +11,16 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from grasp_stabilizer.apps.system import launch
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import save_model
-from grasp_stabilizer.apps.system import launch
 from tests.conftest import random_model
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,7 +49,22 @@ def link():
             _sh("ip", "netns", "exec", ns[side], "ip", "addr", "add", f"{ip}/24", "dev", dev[side])
             _sh("ip", "netns", "exec", ns[side], "ip", "link", "set", dev[side], "up")
             _sh("ip", "netns", "exec", ns[side], "ip", "link", "set", "lo", "up")
-        r = _sh("ip", "netns", "exec", ns["robot"], "tc", "qdisc", "replace", "dev", dev["robot"], "root", "netem", "delay", "0ms", check=False)
+        r = _sh(
+            "ip",
+            "netns",
+            "exec",
+            ns["robot"],
+            "tc",
+            "qdisc",
+            "replace",
+            "dev",
+            dev["robot"],
+            "root",
+            "netem",
+            "delay",
+            "0ms",
+            check=False,
+        )
         netem = r.returncode == 0
         yield ns, dev, (None if netem else r.stderr.strip())
     finally:
@@ -67,8 +81,12 @@ def test_loop_across_a_real_link_with_delay(link, tmp_path):
     ns, dev, netem_error = link
     secrets_dir = tmp_path / "secrets"
     env_file = tmp_path / "env"
-    r = subprocess.run([str(ROOT / "deploy/make-secrets.sh"), ROBOT_IP], env={**os.environ, "GS_SECRETS_DIR": str(secrets_dir),
-                                                                               "GS_ENV_FILE": str(env_file)}, capture_output=True, text=True)
+    r = subprocess.run(
+        [str(ROOT / "deploy/make-secrets.sh"), ROBOT_IP],
+        env={**os.environ, "GS_SECRETS_DIR": str(secrets_dir), "GS_ENV_FILE": str(env_file)},
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     pw = dict(line.split("=", 1) for line in env_file.read_text().split() if line.startswith("GS_PW_"))
     data = tmp_path / "data"
@@ -88,32 +106,102 @@ def test_loop_across_a_real_link_with_delay(link, tmp_path):
             _delay(ns, dev, ms)
         elif ms:
             port = 17000 + ms
-            proxy = subprocess.Popen(["ip", "netns", "exec", ns["compute"], sys.executable, str(Path(__file__).with_name("delay_proxy.py")),
-                                      str(port), ROBOT_IP, "7448", str(ms)], stdout=subprocess.PIPE, text=True)
+            proxy = subprocess.Popen(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    ns["compute"],
+                    sys.executable,
+                    str(Path(__file__).with_name("delay_proxy.py")),
+                    str(port),
+                    ROBOT_IP,
+                    "7448",
+                    str(ms),
+                ],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
             assert "delay proxy" in proxy.stdout.readline()  # listening
             compute_ep = f"tls/127.0.0.1:{port}"  # the router's certificate names 127.0.0.1 too
-        base = {"control.rate_hz": rate, "sim_hand.clock": "realtime", "data_dir": str(data), "bus.hand_id": "netns",
-                "bus.zenoh_config": client_cfg, "bus.open_retry_s": 30}
-        per = {n: {"bus.user": n, "bus.connect": [tcp if s == "robot" else compute_ep],
-                   **({"bus.tls_root_ca": str(secrets_dir / "ca.crt")} if s == "compute" else {})} for n, s in side.items()}
+        base = {
+            "control.rate_hz": rate,
+            "sim_hand.clock": "realtime",
+            "data_dir": str(data),
+            "bus.hand_id": "netns",
+            "bus.zenoh_config": client_cfg,
+            "bus.open_retry_s": 30,
+        }
+        per = {
+            n: {
+                "bus.user": n,
+                "bus.connect": [tcp if s == "robot" else compute_ep],
+                **({"bus.tls_root_ca": str(secrets_dir / "ca.crt")} if s == "compute" else {}),
+            }
+            for n, s in side.items()
+        }
         logs = tmp_path / f"logs{int(rate)}-{ms}"
-        sysp = launch(base, services=tuple(side), topology="router", router_endpoint=tcp, log_dir=logs,
-                      router_args=["--config", str(ROOT / "deploy/zenoh/router.json5"), "--listen", tls,
-                                   "--set", f'transport/auth/usrpwd/dictionary_file="{secrets_dir / "users.txt"}"',
-                                   "--set", f'transport/link/tls/listen_private_key="{secrets_dir / "router.key"}"',
-                                   "--set", f'transport/link/tls/listen_certificate="{secrets_dir / "router.crt"}"'],
-                      per_service=per, env_of={n: {"GRASP_ZENOH_PASSWORD": pw[f"GS_PW_{n.upper()}"]} for n in side},
-                      prefix_of={n: ["ip", "netns", "exec", ns[s]] for n, s in {**side, "router": "robot"}.items()})
+        sysp = launch(
+            base,
+            services=tuple(side),
+            topology="router",
+            router_endpoint=tcp,
+            log_dir=logs,
+            router_args=[
+                "--config",
+                str(ROOT / "deploy/zenoh/router.json5"),
+                "--listen",
+                tls,
+                "--set",
+                f'transport/auth/usrpwd/dictionary_file="{secrets_dir / "users.txt"}"',
+                "--set",
+                f'transport/link/tls/listen_private_key="{secrets_dir / "router.key"}"',
+                "--set",
+                f'transport/link/tls/listen_certificate="{secrets_dir / "router.crt"}"',
+            ],
+            per_service=per,
+            env_of={n: {"GRASP_ZENOH_PASSWORD": pw[f"GS_PW_{n.upper()}"]} for n in side},
+            prefix_of={n: ["ip", "netns", "exec", ns[s]] for n, s in {**side, "router": "robot"}.items()},
+        )
         try:
             seconds = 10.0 if rate == 5.0 else 6.0
             r = subprocess.run(
-                ["ip", "netns", "exec", ns["robot"], sys.executable, "-m", "grasp_stabilizer.apps.cli", "bench", "joined", "--seconds", str(seconds),
-                 "--set", f"control.rate_hz={rate}", "--set", 'bus.mode="client"', "--set", f'bus.connect=["{tcp}"]',
-                 "--set", 'bus.hand_id="netns"', "--set", f'bus.zenoh_config="{client_cfg}"', "--set", 'bus.user="operator"'],
-                capture_output=True, text=True, timeout=180, env={**os.environ, "GRASP_ZENOH_PASSWORD": pw["GS_PW_OPERATOR"]},
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    ns["robot"],
+                    sys.executable,
+                    "-m",
+                    "grasp_stabilizer.apps.cli",
+                    "bench",
+                    "joined",
+                    "--seconds",
+                    str(seconds),
+                    "--set",
+                    f"control.rate_hz={rate}",
+                    "--set",
+                    'bus.mode="client"',
+                    "--set",
+                    f'bus.connect=["{tcp}"]',
+                    "--set",
+                    'bus.hand_id="netns"',
+                    "--set",
+                    f'bus.zenoh_config="{client_cfg}"',
+                    "--set",
+                    'bus.user="operator"',
+                ],
+                capture_output=True,
+                text=True,
+                timeout=180,
+                env={**os.environ, "GRASP_ZENOH_PASSWORD": pw["GS_PW_OPERATOR"]},
             )
             assert r.returncode == 0, r.stderr[-3000:] + "".join(p.read_text()[-1500:] for p in logs.glob("*.log"))
-            row = {"delay_each_way_ms": ms, "delay_by": "netem" if netem_error is None else "proxy", **json.loads(r.stdout.strip().splitlines()[-1])}
+            row = {
+                "delay_each_way_ms": ms,
+                "delay_by": "netem" if netem_error is None else "proxy",
+                **json.loads(r.stdout.strip().splitlines()[-1]),
+            }
             assert row["steps"] >= seconds * rate
             if 2 * ms + 5 < 1000.0 / rate:  # the round trip fits in a period: the loop runs across the link
                 assert row["commands_accepted"] >= 0.9 * row["steps"], row

@@ -46,8 +46,13 @@ def _policies(pid: int) -> dict[int, tuple[int, int]]:
 def test_control_path_runs_real_time_and_the_loop_closes(tmp_path: Path):
     if not _may_use_fifo():
         pytest.skip("this user may not use SCHED_FIFO (no CAP_SYS_NICE, rtprio limit 0)")
-    base = {"control.rate_hz": 20.0, "sim_hand.clock": "realtime", "data_dir": str(tmp_path), "bus.hand_id": "rt1",
-            "control.realtime_priority": PRIO}
+    base = {
+        "control.rate_hz": 20.0,
+        "sim_hand.clock": "realtime",
+        "data_dir": str(tmp_path),
+        "bus.hand_id": "rt1",
+        "control.realtime_priority": PRIO,
+    }
     cfg = build_config(overrides=base)
     save_model(tmp_path / "models" / "rt.safetensors", random_model(cfg), ModelHeader.from_config(cfg, version="rt"))
     with launch(base, services=SERVICES, topology="router", log_dir=tmp_path / "logs") as sysp:

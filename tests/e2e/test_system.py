@@ -10,17 +10,26 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.msgs import DatasetQuery, TrainRequest
-from grasp_stabilizer.shared.dataset import episodes_from_parquet
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+from grasp_stabilizer.shared.bus import BusError
+from grasp_stabilizer.shared.dataset import episodes_from_parquet
+from grasp_stabilizer.shared.msgs import DatasetQuery, TrainRequest
 
 
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
-    base = {"data_dir": str(tmp_path_factory.mktemp("e2e")), "train.epochs": 5, "train.split_block_steps": 20, "bus.hand_id": "e2e",
-            # online adaptation within a short trial: a fine-tune after 30 steps, then every 15
-            "adapt.min_steps": 30, "adapt.every_steps": 15, "adapt.window_steps": 60, "adapt.holdout_steps": 15, "adapt.epochs": 5}
+    base = {
+        "data_dir": str(tmp_path_factory.mktemp("e2e")),
+        "train.epochs": 5,
+        "train.split_block_steps": 20,
+        "bus.hand_id": "e2e",
+        # online adaptation within a short trial: a fine-tune after 30 steps, then every 15
+        "adapt.min_steps": 30,
+        "adapt.every_steps": 15,
+        "adapt.window_steps": 60,
+        "adapt.holdout_steps": 15,
+        "adapt.epochs": 5,
+    }
     sysp = launch(base, topology="router", log_dir=tmp_path_factory.mktemp("logs"))
     client = SystemClient(client_config(sysp, base))
     try:
@@ -84,8 +93,18 @@ def test_hand_io_without_a_driver_says_so_and_exits():
     import sys
 
     r = subprocess.run(
-        [sys.executable, "-m", "grasp_stabilizer.services.hand_io", "--set", "hand_io.connect_timeout_s=1", "--set", 'bus.hand_id="nodriver"'],
-        capture_output=True, text=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "grasp_stabilizer.services.hand_io",
+            "--set",
+            "hand_io.connect_timeout_s=1",
+            "--set",
+            'bus.hand_id="nodriver"',
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert r.returncode == 1 and "Traceback" not in r.stderr
     # it names what it waited for and the setting that changes the wait

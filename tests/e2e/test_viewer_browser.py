@@ -21,6 +21,7 @@ import pytest
 
 from grasp_stabilizer.apps.system import free_port
 from grasp_stabilizer.apps.viewer_shot import DRAWS_DATA, ViewerPage, browser_available, panel_stats, viewer_url
+from tests.conftest import start_process_group, stop_process_group
 
 WHY = browser_available()
 
@@ -66,13 +67,21 @@ def test_the_viewer_draws_the_live_run_in_a_real_browser(tmp_path):
 
     web, grpc = free_port(), free_port()
     rerun = Path(sys.executable).with_name("rerun")
-    server = subprocess.Popen([str(rerun), "--serve-web", "--web-viewer-port", str(web), "--port", str(grpc)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = start_process_group(
+        [str(rerun), "--serve-web", "--web-viewer-port", str(web), "--port", str(grpc)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         _wait_listening(grpc, server)
         _wait_listening(web, server)
-        base = {"data_dir": str(tmp_path / "data"), "bus.hand_id": "viewer", "monitor.sink": "grpc",
-                "monitor.url": f"rerun+http://127.0.0.1:{grpc}/proxy", "monitor.recording_id": new_recording_id()}
+        base = {
+            "data_dir": str(tmp_path / "data"),
+            "bus.hand_id": "viewer",
+            "monitor.sink": "grpc",
+            "monitor.url": f"rerun+http://127.0.0.1:{grpc}/proxy",
+            "monitor.recording_id": new_recording_id(),
+        }
         sysp = launch(base, topology="router", log_dir=tmp_path / "logs")
         client = SystemClient(client_config(sysp, base))
         stop, errors = threading.Event(), []
@@ -106,13 +115,13 @@ def test_the_viewer_draws_the_live_run_in_a_real_browser(tmp_path):
         assert not errors, errors
         assert first["3d"] >= DRAWS_DATA["3d"] and first["series"] >= DRAWS_DATA["series"], first
         assert second["3d"] >= DRAWS_DATA["3d"] and second["series"] >= DRAWS_DATA["series"], second
-        from matplotlib import image as mpimg
         import io
+
+        from matplotlib import image as mpimg
 
         a = mpimg.imread(io.BytesIO(png_a), format="png")
         b = mpimg.imread(io.BytesIO(png_b), format="png")
         changed = float((np.abs(a - b).max(axis=2) > 0.05).mean())
         assert changed > 0.001, f"the viewer did not move while the run streamed ({changed:.5f} of the pixels changed)"
     finally:
-        server.terminate()
-        server.wait(timeout=30)
+        stop_process_group(server)  # the script and the server it started

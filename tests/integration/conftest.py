@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from grasp_stabilizer.apps.system import free_port
 from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.apps.system import free_port
 
 
 @pytest.fixture
@@ -35,8 +35,14 @@ def start_hand(overrides: dict | None = None):
     hid = f"hand{free_port()}"
 
     def cfg(k):
-        return build_config(overrides={"bus.listen": [eps[k]], "bus.connect": [e for j, e in enumerate(eps) if j != k],
-                                       "bus.hand_id": hid, **(overrides or {})})
+        return build_config(
+            overrides={
+                "bus.listen": [eps[k]],
+                "bus.connect": [e for j, e in enumerate(eps) if j != k],
+                "bus.hand_id": hid,
+                **(overrides or {}),
+            }
+        )
 
     stop = threading.Event()
     buses = [ZenohBus(cfg(k).bus) for k in range(3)]

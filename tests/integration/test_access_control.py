@@ -12,13 +12,13 @@ from pathlib import Path
 
 import pytest
 
+from grasp_stabilizer.apps.system import free_port, launch
 from grasp_stabilizer.shared.bus import BusError, RouterUnreachable, ZenohBus, open_bus
 from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.keys import USERS
 from grasp_stabilizer.shared.msgs import Command, ControlRequest, HandState
-from grasp_stabilizer.apps.system import free_port, launch
 
 ROOT = Path(__file__).resolve().parents[2]
-from grasp_stabilizer.shared.keys import USERS
 
 
 @pytest.fixture(scope="module")
@@ -29,14 +29,34 @@ def secured(tmp_path_factory):
     ep = f"tcp/127.0.0.1:{free_port()}"
     base = {"bus.hand_id": "acl", "bus.open_retry_s": 20, "data_dir": str(tmp)}
     per = {name: {"bus.user": name} for name in ("sim_hand", "hand_io")}
-    sysp = launch(base, services=("sim_hand", "hand_io"), topology="router", router_endpoint=ep, log_dir=tmp / "logs",
-                  router_args=["--config", str(ROOT / "deploy/zenoh/router.json5"),
-                               "--set", f'transport/auth/usrpwd/dictionary_file="{tmp / "users.txt"}"'],
-                  per_service=per, env_of={n: {"GRASP_ZENOH_PASSWORD": pw[n]} for n in per})
+    sysp = launch(
+        base,
+        services=("sim_hand", "hand_io"),
+        topology="router",
+        router_endpoint=ep,
+        log_dir=tmp / "logs",
+        router_args=[
+            "--config",
+            str(ROOT / "deploy/zenoh/router.json5"),
+            "--set",
+            f'transport/auth/usrpwd/dictionary_file="{tmp / "users.txt"}"',
+        ],
+        per_service=per,
+        env_of={n: {"GRASP_ZENOH_PASSWORD": pw[n]} for n in per},
+    )
 
     def session(user: str | None, password: str | None = None, **over):
-        cfg = build_config(overrides={"bus.mode": "client", "bus.connect": [ep], "bus.hand_id": "acl", "bus.open_retry_s": 0,
-                                      "bus.user": user or "", "bus.password_env": "GS_TEST_PW", **over})
+        cfg = build_config(
+            overrides={
+                "bus.mode": "client",
+                "bus.connect": [ep],
+                "bus.hand_id": "acl",
+                "bus.open_retry_s": 0,
+                "bus.user": user or "",
+                "bus.password_env": "GS_TEST_PW",
+                **over,
+            }
+        )
         import os
 
         os.environ["GS_TEST_PW"] = password if password is not None else pw.get(user or "", "")
@@ -99,15 +119,24 @@ def test_an_unauthorised_users_commands_and_states_never_arrive(secured):
         with cv:
             assert cv.wait_for(lambda: any(s.step == k + 1 for s in states), timeout=20)
         assert [s for s in states if s.step == k + 1][0].u_applied == [0.2] * 4
-        assert ctrl.query("hand/control", ControlRequest(op="status")).counters.get("accepted", 0) == before.counters.get("accepted", 0) + 1
+        assert (
+            ctrl.query("hand/control", ControlRequest(op="status")).counters.get("accepted", 0)
+            == before.counters.get("accepted", 0) + 1
+        )
 
         # a forged hand state from the intruder never reaches a controller; hand_io's do
         n0 = len(states)
-        intruder.publish("hand/state", HandState(step=999_999, hand_time_s=0.0, s=[0.0] * 13, i=[0.0] * 8, u_applied=[0.0] * 4, mode="stabilize"))
+        intruder.publish(
+            "hand/state",
+            HandState(step=999_999, hand_time_s=0.0, s=[0.0] * 13, i=[0.0] * 8, u_applied=[0.0] * 4, mode="stabilize"),
+        )
         ctrl.publish("hand/command", Command(step=k + 1, controller="optimizer", u=[0.2] * 4))
         with cv:
             assert cv.wait_for(lambda: any(s.step == k + 2 for s in states[n0:]), timeout=20)
-        intruder.publish("hand/state", HandState(step=999_998, hand_time_s=0.0, s=[0.0] * 13, i=[0.0] * 8, u_applied=[0.0] * 4, mode="stabilize"))
+        intruder.publish(
+            "hand/state",
+            HandState(step=999_998, hand_time_s=0.0, s=[0.0] * 13, i=[0.0] * 8, u_applied=[0.0] * 4, mode="stabilize"),
+        )
         ctrl.publish("hand/command", Command(step=k + 2, controller="optimizer", u=[0.2] * 4))
         with cv:
             assert cv.wait_for(lambda: any(s.step == k + 3 for s in states[n0:]), timeout=20)
@@ -116,8 +145,14 @@ def test_an_unauthorised_users_commands_and_states_never_arrive(secured):
 
 
 def test_an_unreachable_router_is_retried_with_backoff_then_reported():
-    cfg = build_config(overrides={"bus.mode": "client", "bus.connect": [f"tcp/127.0.0.1:{free_port()}"], "bus.open_retry_s": 1.2,
-                                  "bus.connect_timeout_ms": 200})
+    cfg = build_config(
+        overrides={
+            "bus.mode": "client",
+            "bus.connect": [f"tcp/127.0.0.1:{free_port()}"],
+            "bus.open_retry_s": 1.2,
+            "bus.connect_timeout_ms": 200,
+        }
+    )
     lines: list[str] = []
     t0 = time.monotonic()
     with pytest.raises(BusError, match=r"no router reachable .* gave up after \d attempt"):
@@ -149,6 +184,7 @@ def test_least_privilege_on_every_key_for_every_user(secured):
             with cv:
                 got.setdefault(name, []).append(sample.payload.to_bytes())
                 cv.notify_all()
+
         return on
 
     zs = {u: b.session for u, b in sessions.items()}
@@ -167,11 +203,14 @@ def test_least_privilege_on_every_key_for_every_user(secured):
                     with cv:
                         asked.setdefault(f"{who}:{name}", []).append(query.payload.to_bytes() if query.payload else b"")
                     query.reply(query.key_expr, f"{who}:{name}".encode())
+
             return on
 
         for spec in queries:
             for u in USERS:  # owners serve; everyone else tries to
-                decl.append(zs[u].declare_queryable(k(spec.name), serve(spec.name, "owner" if u in spec.owners else f"forged:{u}")))
+                decl.append(
+                    zs[u].declare_queryable(k(spec.name), serve(spec.name, "owner" if u in spec.owners else f"forged:{u}"))
+                )
                 refused["serve"] += u not in spec.owners
         tokens = {t for ts in TOKENS.values() for t in ts}
         for u in USERS:
@@ -186,10 +225,21 @@ def test_least_privilege_on_every_key_for_every_user(secured):
         for spec in queries:
             for u in USERS:
                 if u not in spec.queriers and u not in spec.owners:
-                    replies = list(zs[u].get(k(spec.name), payload=f"from:{u}".encode(), target=zenoh.QueryTarget.ALL,
-                                             consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0))
+                    replies = list(
+                        zs[u].get(
+                            k(spec.name),
+                            payload=f"from:{u}".encode(),
+                            target=zenoh.QueryTarget.ALL,
+                            consolidation=zenoh.ConsolidationMode.NONE,
+                            timeout=5.0,
+                        )
+                    )
                     # its own (forged) queryable answers it locally, inside its own session: nothing else may
-                    others = [r.ok.payload.to_bytes() for r in replies if r.ok is not None and r.ok.payload.to_bytes() != f"forged:{u}:{spec.name}".encode()]
+                    others = [
+                        r.ok.payload.to_bytes()
+                        for r in replies
+                        if r.ok is not None and r.ok.payload.to_bytes() != f"forged:{u}:{spec.name}".encode()
+                    ]
                     assert not others, f"{u} got replies on {spec.name}: {others}"
                     refused["query"] += 1
         for b in sessions.values():
@@ -203,17 +253,33 @@ def test_least_privilege_on_every_key_for_every_user(secured):
             assert cv.wait_for(lambda: all(len(got.get(s.name, [])) >= len(s.owners) for s in pubs), timeout=20), got
         for spec in queries:
             q = spec.queriers[0]
-            replies = [r.ok.payload.to_bytes() for r in zs[q].get(k(spec.name), payload=f"from:{q}".encode(), target=zenoh.QueryTarget.ALL,
-                                                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0) if r.ok is not None]
+            replies = [
+                r.ok.payload.to_bytes()
+                for r in zs[q].get(
+                    k(spec.name),
+                    payload=f"from:{q}".encode(),
+                    target=zenoh.QueryTarget.ALL,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    timeout=5.0,
+                )
+                if r.ok is not None
+            ]
             replies = [r for r in replies if r != f"forged:{q}:{spec.name}".encode()]  # its own, answered inside its session
-            assert f"owner:{spec.name}".encode() in replies and all(r == f"owner:{spec.name}".encode() for r in replies), (spec.name, replies)
+            assert f"owner:{spec.name}".encode() in replies and all(r == f"owner:{spec.name}".encode() for r in replies), (
+                spec.name,
+                replies,
+            )
         with cv:
             for spec in pubs:
                 assert all(p.startswith(b"owner:") for p in got[spec.name]), (spec.name, got[spec.name])
             for spec in queries:  # only the allowed queriers' queries reached the owner's queryable
                 mine = asked.get(f"owner:{spec.name}", [])
                 assert mine and all(p.decode().split(":")[1] in spec.queriers for p in mine), (spec.name, mine)
-        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in listener.session.liveliness().get(k("alive/**"), timeout=5.0) if r.ok is not None}
+        alive = {
+            str(r.ok.key_expr).rsplit("/", 1)[-1]
+            for r in listener.session.liveliness().get(k("alive/**"), timeout=5.0)
+            if r.ok is not None
+        }
         assert alive == tokens  # each declared by its owner; the forged declarations never arrived
         total = sum(refused.values())
         print(f"least privilege: {total} refused attempts {refused} over {len(TABLE)} keys x {len(USERS)} users")

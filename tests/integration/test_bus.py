@@ -19,11 +19,25 @@ from grasp_stabilizer.shared.keys import TABLE
 F4 = [0.1, -0.2, 0.3, 0.0]
 
 EXAMPLES: dict[type, msgs.Message] = {
-    msgs.RawSensorsMsg: msgs.RawSensorsMsg(step=1, episode=2, hand_time_s=0.2, muscle_length_m=F4, muscle_velocity_m_s=F4, muscle_tension_n=F4, loadcell_n=[1.0] * 9),
+    msgs.RawSensorsMsg: msgs.RawSensorsMsg(
+        step=1, episode=2, hand_time_s=0.2, muscle_length_m=F4, muscle_velocity_m_s=F4, muscle_tension_n=F4, loadcell_n=[1.0] * 9
+    ),
     msgs.TargetsMsg: msgs.TargetsMsg(step=1, target_length_m=F4),
     msgs.InfoQuery: msgs.InfoQuery(),
-    msgs.DriverInfo: msgs.DriverInfo(driver="sim", min_length_m=F4, max_length_m=F4, max_tension_n=F4, n_loadcells=9, rate_hz=5.0, clock="lockstep", grasp_posture_m=F4, step=3),
-    msgs.HandState: msgs.HandState(step=4, hand_time_s=0.8, s=[0.5] * 13, i=[9.0] * 8, u_applied=F4, mode="stabilize", s_keep=[0.5] * 13, keep_id=1),
+    msgs.DriverInfo: msgs.DriverInfo(
+        driver="sim",
+        min_length_m=F4,
+        max_length_m=F4,
+        max_tension_n=F4,
+        n_loadcells=9,
+        rate_hz=5.0,
+        clock="lockstep",
+        grasp_posture_m=F4,
+        step=3,
+    ),
+    msgs.HandState: msgs.HandState(
+        step=4, hand_time_s=0.8, s=[0.5] * 13, i=[9.0] * 8, u_applied=F4, mode="stabilize", s_keep=[0.5] * 13, keep_id=1
+    ),
     msgs.Command: msgs.Command(step=4, controller="optimizer", u=F4, model_version="m1"),
     msgs.ControlRequest: msgs.ControlRequest(op="set_mode", mode="search", controller="search_collector"),
     msgs.ControlReply: msgs.ControlReply(ok=True, mode="search", controller="search_collector", step=4, counters={"accepted": 3}),
@@ -39,7 +53,9 @@ EXAMPLES: dict[type, msgs.Message] = {
     msgs.TrainRequest: msgs.TrainRequest(dataset_ids=["ds1", "ds2"], epochs=3),
     msgs.TrainReply: msgs.TrainReply(ok=True, run_id="m1"),
     msgs.FinetuneRequest: msgs.FinetuneRequest(base_version="m1", s=[[0.5] * 13] * 3, i=[[9.0] * 8] * 3, u=[F4] * 3, seed=2),
-    msgs.FinetuneReply: msgs.FinetuneReply(ok=True, accepted=True, version="m1+a1", artifact=b"\x08" * 100, base_error=0.02, new_error=0.01, seconds=0.4),
+    msgs.FinetuneReply: msgs.FinetuneReply(
+        ok=True, accepted=True, version="m1+a1", artifact=b"\x08" * 100, base_error=0.02, new_error=0.01, seconds=0.4
+    ),
     msgs.ModelAnnouncement: msgs.ModelAnnouncement(version="m1", data_id="ds1", test_loss=0.01),
     msgs.ModelQuery: msgs.ModelQuery(version="latest"),
     msgs.ModelReply: msgs.ModelReply(ok=True, version="m1", artifact=b"\x08" * 1000),
@@ -100,7 +116,9 @@ def test_a_query_nobody_serves_says_so_at_once_with_the_owner(bus_pair):
     with pytest.raises(BusError, match=r"no reply on sim/control after \d+\.\d\d s: nothing serves it \(is sim_hand up"):
         b.query("sim/control", EXAMPLES[msgs.SimRequest], timeout_s=30)
     assert time.monotonic() - t0 < 10
-    with pytest.raises(BusError, match=r"services not up within 0.3 s: nobody \(waited for the liveliness token grasp/.*/alive/nobody; x.y sets"):
+    with pytest.raises(
+        BusError, match=r"services not up within 0.3 s: nobody \(waited for the liveliness token grasp/.*/alive/nobody; x.y sets"
+    ):
         b.wait_alive(["nobody"], timeout_s=0.3, setting="x.y")
 
 
@@ -137,10 +155,21 @@ def test_liveliness_token_appears_and_disappears_with_its_service(bus_pair, tmp_
 
     a.watch_alive(on)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "grasp_stabilizer.services.search_collector", "--set", f'bus.connect=["{ep}"]', "--set", f'bus.hand_id="{hand}"',
-         "--set", f'data_dir="{tmp_path}"'],
+        [
+            sys.executable,
+            "-m",
+            "grasp_stabilizer.services.search_collector",
+            "--set",
+            f'bus.connect=["{ep}"]',
+            "--set",
+            f'bus.hand_id="{hand}"',
+            "--set",
+            f'data_dir="{tmp_path}"',
+        ],
         # to a file: a pipe nobody reads fills up and blocks the service's writes (and its shutdown)
-        stdout=open(tmp_path / "collector.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
+        stdout=open(tmp_path / "collector.log", "w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
     )
     try:
         assert up.wait(30), "token never appeared"

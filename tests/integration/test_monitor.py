@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import threading
 
+from grasp_stabilizer.apps.plots import read_recording
 from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 from grasp_stabilizer.shared.msgs import Command, ControlRequest, HandState
-from grasp_stabilizer.apps.plots import read_recording
+from tests.conftest import start_process_group, stop_process_group
 from tests.integration.conftest import start_hand
 
 
@@ -39,8 +40,22 @@ def test_a_run_is_recorded_into_one_rrd_with_a_row_per_step(tmp_path):
     merge_parts(rrd)
     assert rrd.exists() and not list(tmp_path.glob("run.*.rrd"))
     rows = _rows_by_entity(rrd)
-    for entity in ("/hand/F", "/hand/C", "/hand/l", "/hand/l_dot", "/command/u", "/keep/C", "/loss/L_eval",
-                   "/sim/hand/boxes", "/sim/hand/capsules", "/sim/tool/capsules", "/sim/tool/boxes", "/sim/contact_forces", "/truth/tool_slide_mm", "/events"):
+    for entity in (
+        "/hand/F",
+        "/hand/C",
+        "/hand/l",
+        "/hand/l_dot",
+        "/command/u",
+        "/keep/C",
+        "/loss/L_eval",
+        "/sim/hand/boxes",
+        "/sim/hand/capsules",
+        "/sim/tool/capsules",
+        "/sim/tool/boxes",
+        "/sim/contact_forces",
+        "/truth/tool_slide_mm",
+        "/events",
+    ):
         assert entity in rows, f"{entity} missing; recorded: {sorted(rows)}"
     state_steps = rows["/hand/C"]
     assert len(state_steps) == len(set(state_steps))  # one row per control step
@@ -72,8 +87,11 @@ def test_a_viewer_that_comes_up_later_is_attached_and_gets_the_blueprint_again(m
     m.submit(lambda rr, rec: sent.append("blueprint"), sticky=True)
     m.scalars("a", [0.0], 0)
     # the viewer comes up: a real Rerun gRPC server (the viewer's proxy), started after the service
-    srv = subprocess.Popen([str(Path(sys.executable).with_name("rerun")), "--serve-grpc", "--port", str(port)],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    srv = start_process_group(
+        [str(Path(sys.executable).with_name("rerun")), "--serve-grpc", "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 60
         k = 1
@@ -84,8 +102,6 @@ def test_a_viewer_that_comes_up_later_is_attached_and_gets_the_blueprint_again(m
         assert m.attached_late, "the monitor never attached to the viewer that came up"
         m.close()
     finally:
-        srv.terminate()
-        srv.wait(timeout=30)
+        stop_process_group(srv)  # the script and the server it started
     assert sent == ["blueprint"]  # dropped while the viewer was down, sent again on attach
     assert m.dropped >= 1 and m.logged >= 1
-

@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
-from grasp_stabilizer.shared.controllers import ControllerSpec, register
 from grasp_stabilizer.services.optimizer.core import StepResult
 from grasp_stabilizer.services.sim_hand.tasks import register as register_task
 from grasp_stabilizer.services.sim_hand.tasks.hammer import Hammer
+from grasp_stabilizer.shared.controllers import ControllerSpec, register
 
 
 class Squeeze:
@@ -24,12 +24,27 @@ class Squeeze:
 
     def step(self, s_t, i_t, s_keep, u_sent=None) -> StepResult:  # type: ignore[no-untyped-def]
         t0 = time.perf_counter()
-        return StepResult(u_next=np.full(self.m, -0.2), u_seq=None, l_opt=None, l_opt_initial=None, epochs_run=0,
-                          elapsed_ms=(time.perf_counter() - t0) * 1e3, flops=0)
+        return StepResult(
+            u_next=np.full(self.m, -0.2),
+            u_seq=None,
+            l_opt=None,
+            l_opt_initial=None,
+            epochs_run=0,
+            elapsed_ms=(time.perf_counter() - t0) * 1e3,
+            flops=0,
+        )
 
 
-register(ControllerSpec("squeeze", "tests.plugins.toy:Squeeze", "2 mm tighter than the grasp, always", needs_model=False,
-                        conditions={"squeeze": None}, colours={"squeeze": "#ff7f0e"}))
+register(
+    ControllerSpec(
+        "squeeze",
+        "tests.plugins.toy:Squeeze",
+        "2 mm tighter than the grasp, always",
+        needs_model=False,
+        conditions={"squeeze": None},
+        colours={"squeeze": "#ff7f0e"},
+    )
+)
 
 
 class Tap(Hammer):

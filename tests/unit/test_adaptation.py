@@ -24,7 +24,9 @@ def base_and_task():
     cfg = build_config(overrides=["train.epochs=20"])
     static = collect_search(cfg, synthetic_plant(cfg), 600, 150, seed=0)
     base = train_model(static, cfg).model
-    hammering = collect_search(cfg, lambda seed, _: SyntheticHandDriver(task=HammerTask(), rate_hz=5.0, seed=seed), 200, 200, seed=5)
+    hammering = collect_search(
+        cfg, lambda seed, _: SyntheticHandDriver(task=HammerTask(), rate_hz=5.0, seed=seed), 200, 200, seed=5
+    )
     return cfg, base, hammering[0]
 
 
@@ -103,7 +105,7 @@ def test_the_adaptive_stabilizer_swaps_models_without_restarting_its_plan(cfg, s
     assert ctrl.sc.c_min == cfg.adapt.c_min  # its own C_min, the paper's stays in cfg.stabilizer
     s_t, i_t, s_keep = state
     due = []
-    for k in range(25):
+    for _ in range(25):
         ctrl.step(s_t, i_t, s_keep)
         due.append(ctrl.due())
     assert [k + 1 for k, d in enumerate(due) if d] == [20]  # after 20 steps, then every 10

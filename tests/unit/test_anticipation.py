@@ -101,7 +101,7 @@ def test_the_coupling_finds_a_known_lag(shift_s):
     dt = 0.01
     rng = np.random.default_rng(0)
     t = np.arange(0, 40, dt)
-    load = np.convolve(rng.normal(size=len(t) + 400), np.ones(20) / 20, mode="same")[200:200 + len(t)]  # smooth, not periodic
+    load = np.convolve(rng.normal(size=len(t) + 400), np.ones(20) / 20, mode="same")[200 : 200 + len(t)]  # smooth, not periodic
     k = int(round(shift_s / dt))
     tension = 200 + 5 * np.roll(load, k)  # the tension k samples after the load (k < 0: before)
     out = load_coupling(tension, load, dt)
@@ -111,8 +111,16 @@ def test_the_coupling_finds_a_known_lag(shift_s):
 
 # --- holding, effort, the firm curve ----------------------------------------------------------------
 def _rows(slide, turn, tension, released=None):  # type: ignore[no-untyped-def]
-    return {"error": None, "released_at_s": released, "tool_slide_mm": -slide, "tool_slide_abs_mm": slide, "tool_rot_deg": turn,
-            "mean_tension_n": tension, "rms_tension_n": tension, "peak_tension_n": tension}
+    return {
+        "error": None,
+        "released_at_s": released,
+        "tool_slide_mm": -slide,
+        "tool_slide_abs_mm": slide,
+        "tool_rot_deg": turn,
+        "mean_tension_n": tension,
+        "rms_tension_n": tension,
+        "peak_tension_n": tension,
+    }
 
 
 def test_t_min_on_a_scripted_plant_with_a_known_answer():
@@ -142,7 +150,9 @@ def test_a_task_may_declare_its_own_holding_rule():
     broom = tasks.get("broom").holding
     assert broom.slide_mm is None and broom.why and broom.holds(5, 5, 40.0, 60.0) and not broom.holds(4, 5, 0.0, 0.0)
     assert tasks.get("hammer").holding == HoldingRule()
-    assert t_min([{"level_mm": 1.0, "mean_tension_n": 150.0, "tool_slide_mm": 9.0, "tool_rot_deg": 50.0, "kept": 5, "trials": 5}], broom) == (150.0, 1.0)
+    assert t_min(
+        [{"level_mm": 1.0, "mean_tension_n": 150.0, "tool_slide_mm": 9.0, "tool_rot_deg": 50.0, "kept": 5, "trials": 5}], broom
+    ) == (150.0, 1.0)
 
 
 def test_effort_is_mean_and_rms():
@@ -182,9 +192,10 @@ def test_the_frontier_plan_sweeps_0_to_5_mm_and_names_its_task():
 # --- the controllers that use the plan ---------------------------------------------------------------
 @pytest.fixture(scope="module")
 def plan_net():
+    import torch
+
     from grasp_stabilizer.shared.predictive_model import ModelHeader
     from grasp_stabilizer.shared.torch_model import PredictiveModel, fold
-    import torch
 
     cfg = with_overrides(build_config(), {"model.plan_features": list(HandSim.PLAN_FEATURES)})
     torch.manual_seed(0)
@@ -261,13 +272,24 @@ def test_a_motion_aware_model_predicts_held_out_bouts_better_than_the_same_model
     cfg = with_overrides(build_config(), {"train.epochs": 60})
     pcfg = with_overrides(cfg, {"model.plan_features": list(HandSim.PLAN_FEATURES)})
     tool = tool_params("hammer", bout_work_s=4.0, bout_rest_s=3.0)
-    data = collect_search(cfg, mujoco_plant(cfg, "hammer", tool_params("hammer")), 300, 150, seed=0) + collect_task_search(cfg, "hammer", tool, 3, 150, seed=0)
+    data = collect_search(cfg, mujoco_plant(cfg, "hammer", tool_params("hammer")), 300, 150, seed=0) + collect_task_search(
+        cfg, "hammer", tool, 3, 150, seed=0
+    )
     held = collect_task_search(cfg, "hammer", tool, 2, 150, seed=7)
     T = cfg.model.horizon_T
     err = {}
     for name, c in (("plan", pcfg), ("blind", cfg)):
         net = fold(train_model(data, c).model, ModelHeader.from_config(c))
-        e = [np.mean((net.predict(ep.s[t], ep.i[t], ep.u[t:t + T], plan=ep.plan[t:t + T] if name == "plan" else None) - ep.s[t + 1:t + T + 1]) ** 2)
-             for ep in held for t in range(len(ep) - T)]
+        e = [
+            np.mean(
+                (
+                    net.predict(ep.s[t], ep.i[t], ep.u[t : t + T], plan=ep.plan[t : t + T] if name == "plan" else None)
+                    - ep.s[t + 1 : t + T + 1]
+                )
+                ** 2
+            )
+            for ep in held
+            for t in range(len(ep) - T)
+        ]
         err[name] = float(np.mean(e))
     assert err["plan"] < 0.95 * err["blind"], err

@@ -62,7 +62,9 @@ def test_a_served_driver_speaks_the_contract():
         info = bus.query("hand/raw/info", InfoQuery())
         assert isinstance(info, DriverInfo) and info.driver == "fake" and info.n_loadcells == 9 and info.clock == "lockstep"
         assert info.grasp_posture_m == pytest.approx(L0.tolist())
-        bus.publish("hand/raw/targets", TargetsMsg(step=readings[-1].step + 7, target_length_m=L0.tolist()))  # not the current step
+        bus.publish(
+            "hand/raw/targets", TargetsMsg(step=readings[-1].step + 7, target_length_m=L0.tolist())
+        )  # not the current step
         bus.publish("hand/raw/targets", TargetsMsg(step=0, target_length_m=(L0 - 0.005).tolist()))
         wait_for(lambda: any(r.step == 1 for r in readings), 5, "step 1")
         assert len(hand.writes) == 1 and hand.writes[0] == pytest.approx(L0 - 0.005)  # only the one naming the step advanced
@@ -90,9 +92,12 @@ def test_hand_io_recovers_from_a_failing_step_and_exits_when_it_keeps_failing(mo
     bus.subscribe("hand/state", states.append)
     node = _hand_io(bus, stop)
     try:
+
         def answer(st: HandState) -> None:
             if st.mode == "stabilize":
-                threading.Thread(target=bus.publish, args=("hand/command", Command(step=st.step, controller="optimizer", u=[-0.1] * 4))).start()
+                threading.Thread(
+                    target=bus.publish, args=("hand/command", Command(step=st.step, controller="optimizer", u=[-0.1] * 4))
+                ).start()
 
         bus.subscribe("hand/state", answer)
         bus.query("hand/control", ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
@@ -133,7 +138,9 @@ def test_a_driver_that_does_not_fit_is_refused_at_connect_naming_the_field():
     bus = InMemoryBus()
     server = DriverServer(bus, FiveCells(), name="five").start()
     try:
-        with pytest.raises(BusError, match=r"does not fit the configured hand: DriverInfo\.n_loadcells: the driver declares 5 load cells"):
+        with pytest.raises(
+            BusError, match=r"does not fit the configured hand: DriverInfo\.n_loadcells: the driver declares 5 load cells"
+        ):
             HandIONode(bus, build_config(), ServiceStop())
     finally:
         server.close()
@@ -230,7 +237,9 @@ def test_real_time_targets_for_the_grasp_before_a_regrasp_never_reach_the_new_on
         old_step = readings[-1].step
         server.replace(new)
         wait_for(lambda: readings[-1].episode == 1, 10, "a reading of the new grasp")
-        bus.publish("hand/raw/targets", TargetsMsg(step=old_step, target_length_m=(L0 - 0.004).tolist()))  # late, for the old grasp
+        bus.publish(
+            "hand/raw/targets", TargetsMsg(step=old_step, target_length_m=(L0 - 0.004).tolist())
+        )  # late, for the old grasp
         bus.publish("hand/raw/targets", TargetsMsg(step=readings[-1].step, target_length_m=(L0 - 0.002).tolist()))
         wait_for(lambda: new.writes, 10, "the new grasp's targets")
         assert [w for _, w in new.writes] == [pytest.approx(L0 - 0.002)]

@@ -45,8 +45,28 @@ def test_sim_run_writes_the_documented_figures(tmp_path):
     assert r.returncode == 0, r.stderr
     data = json.loads(out.read_text())
     assert data["task"] == "vacuum" and data["seed"] == 1
-    assert data["tool"] == {"mass_kg": 1.5, "handle_radius_m": 0.014, "handle_length_m": 0.95, "friction": 0.5, "speed": 1.0}
-    for key in ("rtf", "rtf_cpu", "cpu_share", "tool_slide_mm", "tool_rot_deg", "released_at_s", "l_eval_ma_0s", "l_eval_ma_30s", "l_eval_ma_60s"):
+    assert data["tool"] == {
+        "mass_kg": 1.5,
+        "handle_radius_m": 0.014,
+        "handle_length_m": 0.95,
+        "friction": 0.5,
+        "speed": 1.0,
+        "bout_work_s": 0.0,
+        "bout_rest_s": 0.0,
+        "tempo_jitter": 0.05,
+        "amplitude_jitter": 0.15,
+    }
+    for key in (
+        "rtf",
+        "rtf_cpu",
+        "cpu_share",
+        "tool_slide_mm",
+        "tool_rot_deg",
+        "released_at_s",
+        "l_eval_ma_0s",
+        "l_eval_ma_30s",
+        "l_eval_ma_60s",
+    ):
         assert key in data
     assert data["rtf"] > 0
     # CPU time can't exceed the wall time it was measured in (one thread), so rtf_cpu >= rtf, to

@@ -34,15 +34,30 @@ def _compose() -> list[str]:
 
 def _config(profiles: str = "cpu", env: dict[str, str] | None = None) -> dict:
     exe = _compose()
-    e = {**{k: v for k, v in os.environ.items() if not k.startswith(("GS_PW_", "COMPOSE_"))}, **SECRETS, "COMPOSE_PROFILES": profiles, **(env or {})}
-    r = subprocess.run([*exe, "-f", str(ROOT / "docker-compose.yml"), "--project-directory", str(ROOT), "config"],
-                       capture_output=True, text=True, env=e, timeout=120)
+    e = {
+        **{k: v for k, v in os.environ.items() if not k.startswith(("GS_PW_", "COMPOSE_"))},
+        **SECRETS,
+        "COMPOSE_PROFILES": profiles,
+        **(env or {}),
+    }
+    r = subprocess.run(
+        [*exe, "-f", str(ROOT / "docker-compose.yml"), "--project-directory", str(ROOT), "config"],
+        capture_output=True,
+        text=True,
+        env=e,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     py = Path(exe[0]).with_name("python")
     if not py.exists():
         pytest.skip("the compose parser's python is needed to read its output")
-    out = subprocess.run([str(py), "-c", "import sys, json, yaml; print(json.dumps(yaml.safe_load(sys.stdin)))"],
-                         input=r.stdout, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [str(py), "-c", "import sys, json, yaml; print(json.dumps(yaml.safe_load(sys.stdin)))"],
+        input=r.stdout,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return json.loads(out.stdout)
 
 
@@ -66,8 +81,13 @@ def test_compose_file_is_valid_and_has_every_service():
 def test_compose_refuses_to_run_without_secrets():
     exe = _compose()
     e = {k: v for k, v in os.environ.items() if not k.startswith("GS_PW_")}
-    r = subprocess.run([*exe, "-f", str(ROOT / "docker-compose.yml"), "--project-directory", str(ROOT), "config"],
-                       capture_output=True, text=True, env=e, timeout=120)
+    r = subprocess.run(
+        [*exe, "-f", str(ROOT / "docker-compose.yml"), "--project-directory", str(ROOT), "config"],
+        capture_output=True,
+        text=True,
+        env=e,
+        timeout=120,
+    )
     assert r.returncode != 0 and "make-secrets" in r.stderr
 
 
@@ -106,7 +126,11 @@ def test_every_service_is_an_entry_point_with_a_valid_config():
             health = svc["healthcheck"]["test"]
             assert health[:4] == ["CMD", "python", "-m", "grasp_stabilizer.shared.health"] and health[4] == cfg.bus.user
             h_module, h_cfg = _entry(health[1:4] + health[5:])
-            assert h_module == "grasp_stabilizer.shared.health" and callable(importlib.import_module(h_module).main) and h_cfg.bus == cfg.bus
+            assert (
+                h_module == "grasp_stabilizer.shared.health"
+                and callable(importlib.import_module(h_module).main)
+                and h_cfg.bus == cfg.bus
+            )
             assert any(v.endswith(":/data:rw") or v.endswith(":/data") for v in svc["volumes"])
 
 
@@ -121,18 +145,32 @@ def test_monitoring_streams_to_the_viewer_and_the_relay_logs_the_robots_hand_sta
     relay = svc["monitor_relay"]["command"]
     assert relay[:2] == ["grasp-stabilizer", "monitor-relay"]
     relay_cfg = load_config(ROOT / relay[3].removeprefix("/app/"), [v for f, v in zip(relay[4::2], relay[5::2]) if f == "--set"])
-    assert relay_cfg.bus.user == "monitor_relay" and relay_cfg.monitor.sink == "grpc" and relay_cfg.monitor.recording_id == "grasp-stabilizer"
+    assert (
+        relay_cfg.bus.user == "monitor_relay"
+        and relay_cfg.monitor.sink == "grpc"
+        and relay_cfg.monitor.recording_id == "grasp-stabilizer"
+    )
     off = _config()["services"]
     assert all(_entry(off[n]["command"])[1].monitor.sink == "none" for n in ("sim_hand", "optimizer"))  # off unless asked
 
 
 def test_builds_take_base_and_torch_from_the_environment():
-    svc = _config(env={"GS_PYTHON_IMAGE": "local/py:3.11", "GS_TORCH_INDEX": "https://example.org/simple", "GS_TORCH_SPEC": "torch==2.13.0"})["services"]
+    svc = _config(
+        env={"GS_PYTHON_IMAGE": "local/py:3.11", "GS_TORCH_INDEX": "https://example.org/simple", "GS_TORCH_SPEC": "torch==2.13.0"}
+    )["services"]
     for name in ("hand_io", "sim_hand", "optimizer"):
         args = svc[name]["build"]["args"]
-        assert args["PYTHON_IMAGE"] == "local/py:3.11" and args["TORCH_INDEX"] == "https://example.org/simple" and args["TORCH_SPEC"] == "torch==2.13.0"
+        assert (
+            args["PYTHON_IMAGE"] == "local/py:3.11"
+            and args["TORCH_INDEX"] == "https://example.org/simple"
+            and args["TORCH_SPEC"] == "torch==2.13.0"
+        )
     default = _config()["services"]["optimizer"]["build"]["args"]
-    assert default == {"PYTHON_IMAGE": "python:3.11-slim", "TORCH_INDEX": "https://download.pytorch.org/whl/cpu", "TORCH_SPEC": "torch"}
+    assert default == {
+        "PYTHON_IMAGE": "python:3.11-slim",
+        "TORCH_INDEX": "https://download.pytorch.org/whl/cpu",
+        "TORCH_SPEC": "torch",
+    }
     gpu = _config("gpu")["services"]["optimizer-gpu"]["build"]["args"]
     assert gpu["TORCH_INDEX"].startswith("https://download.pytorch.org/whl/cu")
     ports = _config(env={"GS_ROUTER_PORT": "17447"})["services"]["router"]["ports"]
@@ -174,5 +212,6 @@ def test_zenoh_configs_load():
 def test_the_router_config_is_the_one_generated_from_the_key_table():
     from grasp_stabilizer.shared.acl import render
 
-    assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), "run `python -m grasp_stabilizer.shared.acl > deploy/zenoh/router.json5`"
-
+    assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), (
+        "run `python -m grasp_stabilizer.shared.acl > deploy/zenoh/router.json5`"
+    )

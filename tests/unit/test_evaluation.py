@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.shared.evaluation import (
-    EVAL_MARKS_S, l_eval_marks, l_eval_phase, mark_key, marks_within, tension_figures_n, trial_steps,
+    EVAL_MARKS_S,
+    l_eval_marks,
+    l_eval_phase,
+    mark_key,
+    marks_within,
+    tension_figures_n,
+    trial_steps,
 )
 
 

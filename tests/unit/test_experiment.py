@@ -6,27 +6,37 @@ import json
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.apps import experiment_report as report
 from grasp_stabilizer.apps.experiment import (  # noqa: I001
     COARSE_FRONTIER,
-    CONDITIONS, ExperimentError, VARIANTS, cache_key, failed_row, make_plan, summarize, trial_row,
+    CONDITIONS,
+    VARIANTS,
+    ExperimentError,
+    cache_key,
+    failed_row,
+    make_plan,
+    summarize,
+    trial_row,
 )
-from grasp_stabilizer.apps import experiment_report as report
+from grasp_stabilizer.shared.config import build_config
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(experiment="hamer"), "unknown experiment 'hamer'"),
-    (dict(experiment="hammer", conditions="none,stabiliser"), "unknown condition.*'stabiliser'"),
-    (dict(experiment="hammer", conditions="none,none"), "named twice"),
-    (dict(experiment="hammer", trials=0), "--trials must be a whole number >= 1"),
-    (dict(experiment="hammer", trials=-3), "--trials"),
-    (dict(experiment="hammer", seconds=0.0), "--seconds"),
-    (dict(experiment="hammer", tool={"mass_kg": -1.0}), "mass_kg"),
-    (dict(experiment="vacuum", tool={"handle_radius_m": 0.5}), "handle_radius_m"),
-    (dict(experiment="broom", tool={"friction": 0.0}), "friction"),
-    (dict(experiment="hammer", tool={"speed": 50.0}), "speed"),
-    (dict(experiment="all", tool={"mass_kg": 0.5}), "tool overrides go with one task"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(experiment="hamer"), "unknown experiment 'hamer'"),
+        (dict(experiment="hammer", conditions="none,stabiliser"), "unknown condition.*'stabiliser'"),
+        (dict(experiment="hammer", conditions="none,none"), "named twice"),
+        (dict(experiment="hammer", trials=0), "--trials must be a whole number >= 1"),
+        (dict(experiment="hammer", trials=-3), "--trials"),
+        (dict(experiment="hammer", seconds=0.0), "--seconds"),
+        (dict(experiment="hammer", tool={"mass_kg": -1.0}), "mass_kg"),
+        (dict(experiment="vacuum", tool={"handle_radius_m": 0.5}), "handle_radius_m"),
+        (dict(experiment="broom", tool={"friction": 0.0}), "friction"),
+        (dict(experiment="hammer", tool={"speed": 50.0}), "speed"),
+        (dict(experiment="all", tool={"mass_kg": 0.5}), "tool overrides go with one task"),
+    ],
+)
 def test_bad_input_is_refused_with_a_clear_message(kwargs, match):
     with pytest.raises(ExperimentError, match=match):
         make_plan(**kwargs)
@@ -48,12 +58,33 @@ def test_plans():
 
 def test_cache_key_follows_what_the_model_depends_on():
     cfg = build_config()
-    k = lambda **kw: cache_key(cfg, **{**dict(task="hammer", tool={}, mode="variable", search_seed=0, episodes=5,  # noqa: E731
-                                          episode_steps=180, train_seed=0, epochs=None), **kw})
+    k = lambda **kw: cache_key(
+        cfg,
+        **{
+            **dict(
+                task="hammer",
+                tool={},
+                mode="variable",
+                search_seed=0,
+                episodes=5,  # noqa: E731
+                episode_steps=180,
+                train_seed=0,
+                epochs=None,
+            ),
+            **kw,
+        },
+    )
     assert k() == k()
     assert k(tool={"mass_kg": 0.35}) == k()  # the default, spelled out, is the same tool
-    for change in (dict(tool={"mass_kg": 0.5}), dict(mode="constant"), dict(search_seed=1), dict(train_seed=1),
-                   dict(episodes=4), dict(epochs=30), dict(task="broom")):
+    for change in (
+        dict(tool={"mass_kg": 0.5}),
+        dict(mode="constant"),
+        dict(search_seed=1),
+        dict(train_seed=1),
+        dict(episodes=4),
+        dict(epochs=30),
+        dict(task="broom"),
+    ):
         assert k(**change) != k(), change
     other = build_config(overrides=["model.hidden=[50,50]"])
     assert cache_key(other, "hammer", {}, "variable", 0, 5, 180, 0, None) != k()
@@ -89,7 +120,8 @@ def test_trial_row_and_summary():
     assert none["opt_median_ms"] is None
     s = summarize({"a": [row, none, failed_row(9, "service optimizer went away")]}, 3.0)["a"]
     assert s["trials"] == 3 and s["failed"] == 1 and s["held_full"] == 1 and s["released_at_s"] == [2.5]
-    assert s["tool_slide_mm"] == {"mean": -3.0, "std": 1.0, "n": 2}
+    # the tool's pose over the trials that kept it: the released one's -4 mm is not averaged in; it is counted as a drop
+    assert s["tool_slide_mm"] == {"mean": -2.0, "std": 0.0, "n": 1} and s["dropped"] == 1 and not s["holds"]
     json.dumps(s)  # plain JSON
 
 
@@ -104,20 +136,47 @@ def _fake_results(tmp_path):
             for j in range(3):
                 le = np.abs(rng.normal(lvl, 0.5, int(seconds * 5) + 1))
                 released = 20.0 + j if (name == "broom" and c == "none") else None
-                rows.append(trial_row(j, le, np.zeros((len(le), 4)), {"tool_slide_mm": -lvl, "tool_rot_deg": 1.0, "released_at_s": released},
-                                      [0.6] if c != "none" else [], seconds, 5.0))
+                rows.append(
+                    trial_row(
+                        j,
+                        le,
+                        np.zeros((len(le), 4)),
+                        {"tool_slide_mm": -lvl, "tool_rot_deg": 1.0, "released_at_s": released},
+                        [0.6] if c != "none" else [],
+                        seconds,
+                        5.0,
+                    )
+                )
                 ser.append({"l_eval_ma": le.tolist(), "tool_slide_mm": np.linspace(0, -lvl, len(le)).tolist()})
             conds[c], series[c] = rows, ser
-        return {"task": {"name": name, "seconds": seconds, "rate_hz": 5.0}, "tool": {"mass_kg": 0.35}, "tool_overrides": {},
-                "conditions": conds, "summary": summarize(conds, seconds), "series": series, "models": {}}
+        return {
+            "task": {"name": name, "seconds": seconds, "rate_hz": 5.0},
+            "tool": {"mass_kg": 0.35},
+            "tool_overrides": {},
+            "conditions": conds,
+            "summary": summarize(conds, seconds),
+            "series": series,
+            "models": {},
+        }
 
-    curves = {m: [{"seed": 0, "train_loss": [0.1, 0.05], "test_loss": [0.1, v], "error": None}] for m, v in (("variable", 0.01), ("constant", 0.02))}
-    return {"experiment": "all", "command": "grasp-stabilizer experiment all", "wall_s": 60.0, "restarts": {},
-            "machine": {"cpu": "x", "cores": 2, "memory_gib": 1, "platform": "p", "python": "3", "versions": {}, "date": "d"},
-            "plan": {"trials": 3, "seed": 0, "search_episodes": 5, "episode_steps": 180},
-            "experiments": {"hammer": task("hammer", 60.0), "broom": task("broom", 60.0)},
-            "training": {"epochs": 2, "curves": curves, "final_test_loss": {"variable": {"mean": 0.01, "std": 0.0, "n": 1},
-                                                                              "constant": {"mean": 0.02, "std": 0.0, "n": 1}}}}
+    curves = {
+        m: [{"seed": 0, "train_loss": [0.1, 0.05], "test_loss": [0.1, v], "error": None}]
+        for m, v in (("variable", 0.01), ("constant", 0.02))
+    }
+    return {
+        "experiment": "all",
+        "command": "grasp-stabilizer experiment all",
+        "wall_s": 60.0,
+        "restarts": {},
+        "machine": {"cpu": "x", "cores": 2, "memory_gib": 1, "platform": "p", "python": "3", "versions": {}, "date": "d"},
+        "plan": {"trials": 3, "seed": 0, "search_episodes": 5, "episode_steps": 180},
+        "experiments": {"hammer": task("hammer", 60.0), "broom": task("broom", 60.0)},
+        "training": {
+            "epochs": 2,
+            "curves": curves,
+            "final_test_loss": {"variable": {"mean": 0.01, "std": 0.0, "n": 1}, "constant": {"mean": 0.02, "std": 0.0, "n": 1}},
+        },
+    }
 
 
 def test_report_checks_plots_and_page(tmp_path):
@@ -128,7 +187,14 @@ def test_report_checks_plots_and_page(tmp_path):
     assert got["training: final test L_origin on Variable Search data at or below Constant's"] is True
     files = report.write_plots(res, tmp_path / "plots")
     names = {f.name for f in files}
-    assert {"l_eval_hammer.png", "bars_hammer.png", "slide_hammer.png", "success_broom.png", "training.png", "l_eval_vs_slide.png"} <= names
+    assert {
+        "l_eval_hammer.png",
+        "bars_hammer.png",
+        "slide_hammer.png",
+        "success_broom.png",
+        "training.png",
+        "l_eval_vs_slide.png",
+    } <= names
     assert all(f.stat().st_size > 5000 for f in files)
     page = report.write_results_md(res, tmp_path / "results.md", files, tmp_path / "r.json").read_text()
     assert "| `stabilizer` |" in page and "plots/l_eval_hammer.png" in page and "Release times" in page
@@ -150,35 +216,70 @@ def test_spearman():
 
 def _row(seed, slide, turn, phase, tension, released=None):
     r = failed_row(seed, "")
-    r.update(error=None, tool_slide_mm=slide, tool_rot_deg=turn, released_at_s=released, l_eval_phase=phase, mean_tension_n=tension,
-             l_eval_ma_60s=phase)
+    r.update(
+        error=None,
+        tool_slide_mm=slide,
+        tool_rot_deg=turn,
+        released_at_s=released,
+        l_eval_phase=phase,
+        mean_tension_n=tension,
+        l_eval_ma_60s=phase,
+    )
     return r
 
 
 def test_goals_summary_table_and_long_run_have_known_answers():
     """The adaptive goals, the at-a-glance table's bold and the long run's windows, on made-up rows."""
+
     def run(name, rows_of):
         conds = {c: [_row(j, *v) for j in range(2)] for c, v in rows_of.items()}
         return {"task": {"name": name, "seconds": 60.0, "rate_hz": 5.0}, "summary": summarize(conds, 60.0), "conditions": conds}
 
-    hammer = run("hammer", {"none": (-10, 50, 8.0, 170), "stabilizer": (-6, 40, 7.0, 180), "firm": (-0.5, 1, 0.3, 240),
-                            "adaptive": (-5, 30, 5.0, 200), "reactive": (-4, 45, 9.0, 190), "mppi": (-7, 42, 6.0, 185)})
+    hammer = run(
+        "hammer",
+        {
+            "none": (-10, 50, 8.0, 170),
+            "stabilizer": (-6, 40, 7.0, 180),
+            "firm": (-0.5, 1, 0.3, 240),
+            "adaptive": (-5, 30, 5.0, 200),
+            "reactive": (-4, 45, 9.0, 190),
+            "mppi": (-7, 42, 6.0, 185),
+        },
+    )
     broom = run("broom", {"none": (-80, 15, 11.0, 150, 20.0), "adaptive": (-70, 14, 10.0, 160)})
-    lr = {"seconds": 180.0, "rate_hz": 5.0, "conditions": {
-        "adaptive": {"swaps": 9, "tool_slide_mm": -3.0, "l_eval_ma": [5.0] * 300 + [4.0] * 600,
-                     "pred_error_T": [[t / 5, 0.2 if t < 300 else 0.1] for t in range(900)]},
-        "adaptive-frozen": {"swaps": 0, "tool_slide_mm": -4.0, "l_eval_ma": [5.0] * 900, "pred_error_T": [[t / 5, 0.2] for t in range(900)]}}}
+    lr = {
+        "seconds": 180.0,
+        "rate_hz": 5.0,
+        "conditions": {
+            "adaptive": {
+                "swaps": 9,
+                "tool_slide_mm": -3.0,
+                "l_eval_ma": [5.0] * 300 + [4.0] * 600,
+                "pred_error_T": [[t / 5, 0.2 if t < 300 else 0.1] for t in range(900)],
+            },
+            "adaptive-frozen": {
+                "swaps": 0,
+                "tool_slide_mm": -4.0,
+                "l_eval_ma": [5.0] * 900,
+                "pred_error_T": [[t / 5, 0.2] for t in range(900)],
+            },
+        },
+    }
     res = {"experiments": {"hammer": hammer, "broom": broom}, "long_run": lr}
     got = {g: (ok, figs) for g, ok, figs in report.goals(res)}
     assert got["hammer: adaptive has the lowest mean L_eval at phase"][0] is False  # firm's 0.3 is lower
     assert "firm 0.30" in got["hammer: adaptive has the lowest mean L_eval at phase"][1]
-    assert got["hammer: adaptive's mean absolute slide at most none's, stabilizer's, reactive's, mppi's"][0] is False  # reactive 4 < 5
+    assert (
+        got["hammer: adaptive's mean absolute slide at most none's, stabilizer's, reactive's, mppi's"][0] is False
+    )  # reactive 4 < 5
     assert got["hammer: adaptive's mean absolute turn at most none's, stabilizer's, reactive's, mppi's"][0] is True
     assert got["hammer: adaptive's mean tension below firm's"][0] is True
     assert got["broom: adaptive keeps the broom 5/5"] == (True, "2/2")
     assert got["broom: adaptive has the lowest mean L_eval at phase"][0] is True
     f = report.long_run_figures(lr)
-    assert f["adaptive"]["pred_error_first_60s"] == pytest.approx(0.2) and f["adaptive"]["pred_error_last_60s"] == pytest.approx(0.1)
+    assert f["adaptive"]["pred_error_first_60s"] == pytest.approx(0.2) and f["adaptive"]["pred_error_last_60s"] == pytest.approx(
+        0.1
+    )
     assert f["adaptive"]["l_eval_60_120s"] == pytest.approx(4.0) and f["adaptive"]["l_eval_last_60s"] == pytest.approx(4.0)
     long_goals = {g: ok for g, ok, _ in report.goals(res) if g.startswith("long")}
     assert all(long_goals.values()) and len(long_goals) == 2

@@ -18,11 +18,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from grasp_stabilizer.services.hand_io.core import HandIOCore
 from grasp_stabilizer.shared import msgs
 from grasp_stabilizer.shared.codec import DecodeError, decode, encode
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo
-from grasp_stabilizer.services.hand_io.core import HandIOCore
 
 pytestmark = pytest.mark.fault
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,8 +54,11 @@ def test_random_bytes_are_refused(cls, payload):
 
 
 I64 = st.integers(-(2**63), 2**63 - 1)  # what msgpack can carry
-json_values = st.recursive(st.none() | st.booleans() | I64 | st.floats() | st.text(max_size=20) | st.binary(max_size=20),
-                           lambda c: st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=8), c, max_size=5), max_leaves=20)
+json_values = st.recursive(
+    st.none() | st.booleans() | I64 | st.floats() | st.text(max_size=20) | st.binary(max_size=20),
+    lambda c: st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=8), c, max_size=5),
+    max_leaves=20,
+)
 
 
 @SETTINGS
@@ -64,19 +67,31 @@ def test_wrong_schemas_and_envelopes_are_refused(cls, schema, data):
     if schema == cls.SCHEMA:
         schema = cls.SCHEMA + "x"
     _refused(msgpack.packb({"schema": schema, "data": data}, use_bin_type=True), cls, "wrong_schema")
-    _refused(msgpack.packb(data, use_bin_type=True), cls, "no_envelope") if not (isinstance(data, dict) and "schema" in data) else None
+    _refused(msgpack.packb(data, use_bin_type=True), cls, "no_envelope") if not (
+        isinstance(data, dict) and "schema" in data
+    ) else None
 
 
 EXAMPLES = {
-    msgs.HandState: msgs.HandState(step=3, hand_time_s=0.6, s=[0.5] * 13, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=[0.5] * 13),
+    msgs.HandState: msgs.HandState(
+        step=3, hand_time_s=0.6, s=[0.5] * 13, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=[0.5] * 13
+    ),
     msgs.Command: msgs.Command(step=3, controller="optimizer", u=[0.1] * 4),
-    msgs.RawSensorsMsg: msgs.RawSensorsMsg(step=3, hand_time_s=0.6, muscle_length_m=[0.1] * 4, muscle_velocity_m_s=[0.0] * 4,
-                                           muscle_tension_n=[40.0] * 4, loadcell_n=[2.0] * 9),
+    msgs.RawSensorsMsg: msgs.RawSensorsMsg(
+        step=3,
+        hand_time_s=0.6,
+        muscle_length_m=[0.1] * 4,
+        muscle_velocity_m_s=[0.0] * 4,
+        muscle_tension_n=[40.0] * 4,
+        loadcell_n=[2.0] * 9,
+    ),
     msgs.TargetsMsg: msgs.TargetsMsg(step=3, target_length_m=[0.1] * 4),
     msgs.ControlRequest: msgs.ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"),
     msgs.OptimizerControl: msgs.OptimizerControl(algorithm="mppi", model_version="m1", seed=1),
 }
-BAD_VALUES = st.sampled_from([math.nan, math.inf, -math.inf, "x", None, [1.0] * 5000, {"a": 1}, [math.nan], [[1.0]], -1, 2**63 - 1, -(2**63), True])
+BAD_VALUES = st.sampled_from(
+    [math.nan, math.inf, -math.inf, "x", None, [1.0] * 5000, {"a": 1}, [math.nan], [[1.0]], -1, 2**63 - 1, -(2**63), True]
+)
 
 
 @SETTINGS
@@ -91,7 +106,10 @@ def test_bad_fields_are_refused(cls, data):
         return
     except Exception:
         pass
-    assert _refused(msgpack.packb({"schema": cls.SCHEMA, "data": mutated}, use_bin_type=True, default=str), cls, "bad_field") == "invalid"
+    assert (
+        _refused(msgpack.packb({"schema": cls.SCHEMA, "data": mutated}, use_bin_type=True, default=str), cls, "bad_field")
+        == "invalid"
+    )
 
 
 def test_huge_payload_is_refused_before_parsing():
@@ -105,23 +123,40 @@ def test_huge_payload_is_refused_before_parsing():
 
 def _core():
     cfg = build_config()
-    info = DriverInfo(driver="sim", min_length_m=[0.05] * 4, max_length_m=[0.3] * 4, max_tension_n=[100.0] * 4, n_loadcells=9,
-                      rate_hz=5.0, clock="lockstep", grasp_posture_m=[0.15] * 4, step=0)
+    info = DriverInfo(
+        driver="sim",
+        min_length_m=[0.05] * 4,
+        max_length_m=[0.3] * 4,
+        max_tension_n=[100.0] * 4,
+        n_loadcells=9,
+        rate_hz=5.0,
+        clock="lockstep",
+        grasp_posture_m=[0.15] * 4,
+        step=0,
+    )
     core = HandIOCore(cfg, info)
     core.control(ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
     return cfg, core
 
 
 @SETTINGS
-@given(u=st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=0, max_size=12),
-       step_offset=st.integers(-5, 5), controller=st.sampled_from(["optimizer", "intruder", "search_collector"]))
+@given(
+    u=st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=0, max_size=12),
+    step_offset=st.integers(-5, 5),
+    controller=st.sampled_from(["optimizer", "intruder", "search_collector"]),
+)
 def test_what_decodes_but_does_not_fit_never_reaches_the_hand(u, step_offset, controller):
     TRIED["gate"] += 1
     cfg, core = _core()
     from grasp_stabilizer.shared.sensing import RawSensors
 
-    raw = RawSensors(muscle_length_m=np.full(4, 0.15), muscle_velocity_m_s=np.zeros(4), muscle_tension_n=np.full(4, 40.0),
-                     loadcell_n=np.full(9, 2.0), hand_time_s=1.0)
+    raw = RawSensors(
+        muscle_length_m=np.full(4, 0.15),
+        muscle_velocity_m_s=np.zeros(4),
+        muscle_tension_n=np.full(4, 40.0),
+        loadcell_n=np.full(9, 2.0),
+        hand_time_s=1.0,
+    )
     core.on_reading(raw, 10)
     cmd = decode(encode(Command(step=max(0, 10 + step_offset), controller=controller, u=u)), Command)
     verdict = core.on_command(cmd)

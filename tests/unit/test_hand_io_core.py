@@ -4,17 +4,26 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
-from grasp_stabilizer.shared.wire import to_msg
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo
 from grasp_stabilizer.shared.sensing import RawSensors
+from grasp_stabilizer.shared.wire import to_msg
 
 L0 = [0.12, 0.12, 0.056, 0.013]
 
 
 def _info(**kw):
-    base = dict(driver="sim", min_length_m=[0.08, 0.08, 0.02, 0.002], max_length_m=[0.22, 0.22, 0.12, 0.06],
-                max_tension_n=[120.0] * 4, n_loadcells=9, rate_hz=5.0, clock="lockstep", grasp_posture_m=L0, step=0)
+    base = dict(
+        driver="sim",
+        min_length_m=[0.08, 0.08, 0.02, 0.002],
+        max_length_m=[0.22, 0.22, 0.12, 0.06],
+        max_tension_n=[120.0] * 4,
+        n_loadcells=9,
+        rate_hz=5.0,
+        clock="lockstep",
+        grasp_posture_m=L0,
+        step=0,
+    )
     return DriverInfo(**{**base, **kw})
 
 
@@ -122,14 +131,17 @@ def test_a_driver_with_other_dims_is_refused():
         HandIOCore(build_config(), _info(grasp_posture_m=[0.1, 0.1]))
 
 
-@pytest.mark.parametrize("field, value, says", [
-    ("n_loadcells", 5, "DriverInfo.n_loadcells: the driver declares 5 load cells, the configured hand has 9"),
-    ("rate_hz", 10.0, "DriverInfo.rate_hz: the driver runs at 10 Hz, the configured control rate is 5 Hz"),
-    ("max_length_m", [0.22, 0.22, 0.12], "DriverInfo.max_length_m: the driver declares 3 muscles"),
-    ("grasp_posture_m", [0.30, 0.12, 0.056, 0.013], "DriverInfo.grasp_posture_m"),
-    ("min_length_m", [0.3, 0.08, 0.02, 0.002], "DriverInfo.min_length_m/max_length_m"),
-    ("max_tension_n", [120.0, 0.0, 120.0, 120.0], "DriverInfo.max_tension_n"),
-])
+@pytest.mark.parametrize(
+    "field, value, says",
+    [
+        ("n_loadcells", 5, "DriverInfo.n_loadcells: the driver declares 5 load cells, the configured hand has 9"),
+        ("rate_hz", 10.0, "DriverInfo.rate_hz: the driver runs at 10 Hz, the configured control rate is 5 Hz"),
+        ("max_length_m", [0.22, 0.22, 0.12], "DriverInfo.max_length_m: the driver declares 3 muscles"),
+        ("grasp_posture_m", [0.30, 0.12, 0.056, 0.013], "DriverInfo.grasp_posture_m"),
+        ("min_length_m", [0.3, 0.08, 0.02, 0.002], "DriverInfo.min_length_m/max_length_m"),
+        ("max_tension_n", [120.0, 0.0, 120.0, 120.0], "DriverInfo.max_tension_n"),
+    ],
+)
 def test_a_driver_that_does_not_fit_is_refused_naming_the_field(field, value, says):
     with pytest.raises(DriverMismatch) as err:
         check_info(build_config(), _info(**{field: value}))
@@ -144,7 +156,10 @@ def test_readings_of_the_wrong_shape_are_refused_by_reason():
     assert check_reading(cfg, good.model_copy(update={"loadcell_n": [1.0] * 5})) == "shape"
     assert check_reading(cfg, good.model_copy(update={"muscle_tension_n": [1.0] * 3})) == "shape"
     # a non-finite value never passes the decoder; the gate refuses it all the same
-    assert check_reading(cfg, good.model_construct(**{**good.__dict__, "muscle_tension_n": [1.0, float("nan"), 1.0, 1.0]})) == "non_finite"
+    assert (
+        check_reading(cfg, good.model_construct(**{**good.__dict__, "muscle_tension_n": [1.0, float("nan"), 1.0, 1.0]}))
+        == "non_finite"
+    )
 
 
 def test_hand_io_imports_no_heavy_dependency():

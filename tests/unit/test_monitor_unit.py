@@ -4,8 +4,8 @@ a full queue drops monitoring data (counted) instead of blocking."""
 import logging
 import time
 
-from grasp_stabilizer.shared.monitor import Monitor, MonitorConfig
 from grasp_stabilizer.apps.system import free_port
+from grasp_stabilizer.shared.monitor import Monitor, MonitorConfig
 
 
 def test_off_is_a_no_op_and_imports_nothing():

@@ -4,6 +4,7 @@ import math
 
 import msgpack
 import pytest
+from pydantic import ValidationError
 
 from grasp_stabilizer.shared.codec import DecodeError, decode, encode
 from grasp_stabilizer.shared.keys import TABLE, key
@@ -20,7 +21,7 @@ def test_every_message_field_is_described():
 def test_round_trip_and_frozen():
     c = Command(step=3, controller="optimizer", u=[0.1, -0.2, 0.0, 1.5], model_version="m1")
     assert decode(encode(c), Command) == c
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):  # frozen
         c.step = 4  # type: ignore[misc]
 
 
@@ -28,7 +29,9 @@ def test_round_trip_and_frozen():
 def test_non_finite_values_are_refused(bad):
     with pytest.raises(ValueError):
         Command(step=1, controller="x", u=[0.0, bad, 0.0, 0.0])
-    raw = msgpack.packb({"schema": Command.SCHEMA, "data": {"step": 1, "controller": "x", "u": [0.0, bad, 0.0, 0.0], "model_version": ""}})
+    raw = msgpack.packb(
+        {"schema": Command.SCHEMA, "data": {"step": 1, "controller": "x", "u": [0.0, bad, 0.0, 0.0], "model_version": ""}}
+    )
     with pytest.raises(DecodeError) as err:
         decode(raw, Command)
     assert err.value.reason == "invalid"

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from grasp_stabilizer.services.optimizer.core import GraspStabilizer, LOptObjective, StabilizerInputError
 from grasp_stabilizer.shared.losses import l_opt

@@ -6,12 +6,12 @@ import threading
 import numpy as np
 import pytest
 
+from grasp_stabilizer.services.optimizer import node
 from grasp_stabilizer.shared.bus import InMemoryBus, wait_for
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.msgs import Command, HandState, ModelAnnouncement, ModelReply, OptimizerQuery
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import save_model
-from grasp_stabilizer.services.optimizer import node
 from tests.conftest import random_model
 
 
@@ -21,7 +21,9 @@ def served(tmp_path):
     other = build_config(overrides=["hand.n_loadcells=5"])
     files = {}
     for version, c in (("v1", cfg), ("v2-bad-dims", other)):
-        files[version] = save_model(tmp_path / f"{version}.safetensors", random_model(c), ModelHeader.from_config(c, version=version)).read_bytes()
+        files[version] = save_model(
+            tmp_path / f"{version}.safetensors", random_model(c), ModelHeader.from_config(c, version=version)
+        ).read_bytes()
     files["v3-garbage"] = b"definitely not safetensors"
     return cfg, files
 
@@ -51,7 +53,9 @@ def test_hot_swap_refuses_bad_models_and_keeps_the_old_one(served):
         bus.subscribe("hand/command", lambda c: (got.append(c), ev.set()))
         rng = np.random.default_rng(0)
         s_keep = rng.uniform(0.2, 1.5, 13).tolist()
-        st = HandState(step=42, hand_time_s=8.4, s=s_keep, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s_keep, keep_id=1)
+        st = HandState(
+            step=42, hand_time_s=8.4, s=s_keep, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s_keep, keep_id=1
+        )
         bus.publish("hand/state", st)
         assert ev.wait(10)
         c = got[0]
@@ -80,7 +84,12 @@ def test_stale_states_are_skipped_not_queued(served):
         bus.subscribe("hand/command", lambda c: steps.append(c.step))
         s = [0.5] * 13
         for k in range(200):  # a burst far faster than one optimisation each
-            bus.publish("hand/state", HandState(step=k, hand_time_s=k * 0.2, s=s, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s, keep_id=1))
+            bus.publish(
+                "hand/state",
+                HandState(
+                    step=k, hand_time_s=k * 0.2, s=s, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s, keep_id=1
+                ),
+            )
         wait_for(lambda: 199 in steps, 10, "the newest state answered")
         assert steps == sorted(steps) and len(steps) < 200 and _status(bus).skipped > 0
     finally:
@@ -103,8 +112,19 @@ def _commands_for_trial(bus, keep_id, n=3):
     try:
         for k in range(n):
             s = [0.6 - 0.05 * k] * 13
-            bus.publish("hand/state", HandState(step=100 * keep_id + k, hand_time_s=k * 0.2, s=s, i=[9.0] * 8, u_applied=[0.0] * 4,
-                                                mode="stabilize", s_keep=s_keep, keep_id=keep_id))
+            bus.publish(
+                "hand/state",
+                HandState(
+                    step=100 * keep_id + k,
+                    hand_time_s=k * 0.2,
+                    s=s,
+                    i=[9.0] * 8,
+                    u_applied=[0.0] * 4,
+                    mode="stabilize",
+                    s_keep=s_keep,
+                    keep_id=keep_id,
+                ),
+            )
             with cv:
                 assert cv.wait_for(lambda: len(got) == k + 1, timeout=10), f"no command for step {k}"
     finally:
@@ -118,8 +138,12 @@ def test_control_picks_algorithm_model_and_seed(served):
     cfg, files = served
     files = {**files, "v4": files["v1"]}
     bus = InMemoryBus()
-    bus.queryable("model/get", lambda q: ModelReply(ok=q.version in files, error=f"no model {q.version!r}", version=q.version,
-                                                     artifact=files.get(q.version, b"")))
+    bus.queryable(
+        "model/get",
+        lambda q: ModelReply(
+            ok=q.version in files, error=f"no model {q.version!r}", version=q.version, artifact=files.get(q.version, b"")
+        ),
+    )
     stop = threading.Event()
     close = node.start(bus, cfg, stop)
     try:

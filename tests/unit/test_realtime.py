@@ -92,8 +92,12 @@ def test_config_bounds():
 
 
 def test_router_refuses_a_priority_out_of_range():
-    r = subprocess.run([sys.executable, "-m", "grasp_stabilizer.shared.router", "--realtime-priority", "99"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "grasp_stabilizer.shared.router", "--realtime-priority", "99"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     assert "--realtime-priority is 0..98" in r.stderr
 

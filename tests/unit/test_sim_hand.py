@@ -4,10 +4,11 @@ a firmer command helps, runs are deterministic, and bad input is refused."""
 import mujoco
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.apps.sim_run import run_feedforward
+from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import HAND_XML, ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimulationDiverged, TargetError
 from grasp_stabilizer.shared.config import build_config
@@ -23,7 +24,15 @@ def test_hand_model_loads_on_its_own():
     m = mujoco.MjModel.from_xml_path(str(HAND_XML))
     assert m.ntendon == 4 and m.nu == 4
     assert [m.sensor(k).name for k in range(m.nsensor)][-9:] == [
-        "C_index", "C_middle", "C_ring", "C_little", "C_thumb", "C_palm0", "C_palm1", "C_palm2", "C_palm3",
+        "C_index",
+        "C_middle",
+        "C_ring",
+        "C_little",
+        "C_thumb",
+        "C_palm0",
+        "C_palm1",
+        "C_palm2",
+        "C_palm3",
     ]
     # a movable pulley: muscle 1's length is the mean of its index and middle branches
     d = mujoco.MjData(m)
@@ -99,7 +108,10 @@ def test_same_seed_same_trajectory_bit_for_bit_different_seeds_differ():
     assert not np.array_equal(a, c)
 
 
-@pytest.mark.parametrize("field, value, name", [("mass_kg", -1.0, "mass_kg"), ("handle_radius_m", 0.0, "handle_radius_m"), ("friction", -0.1, "friction")])
+@pytest.mark.parametrize(
+    "field, value, name",
+    [("mass_kg", -1.0, "mass_kg"), ("handle_radius_m", 0.0, "handle_radius_m"), ("friction", -0.1, "friction")],
+)
 def test_unphysical_tool_overrides_are_refused_with_the_field_named(field, value, name):
     with pytest.raises(ToolError, match=name):
         tool_params("hammer", **{field: value})

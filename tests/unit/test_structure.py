@@ -34,7 +34,7 @@ def _imports(mods: dict[str, Path]) -> dict[str, set[str]]:
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
             for t in targets:
-                assert not t.split(".")[0] in ("shared", "services", "apps"), f"{name} imports {t!r}: use {PKG}.{t}"
+                assert t.split(".")[0] not in ("shared", "services", "apps"), f"{name} imports {t!r}: use {PKG}.{t}"
                 while t and t not in mods:
                     t = t.rpartition(".")[0]
                 if t and t != name and t.startswith(PKG + "."):
@@ -55,7 +55,7 @@ def test_no_import_cycles():
             if d.rsplit(".", 1)[0] == n or n.startswith(d + "."):
                 continue  # a package and its own modules
             if state.get(d) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d):] + [d]))
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d) :] + [d]))
             if d not in state:
                 visit(d)
         stack.pop()

@@ -4,11 +4,11 @@
 import numpy as np
 import pytest
 
+from grasp_stabilizer.services.optimizer.core import GraspStabilizer, LOptObjective
+from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import fold
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, LOptObjective
-from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
 from tests.conftest import random_model
 
 pytest.importorskip("torch")
@@ -36,8 +36,8 @@ def test_same_losses_and_gradients_as_the_numpy_core():
 def test_every_model_based_controller_makes_the_same_choices_on_a_torch_device(name):
     from grasp_stabilizer.services.optimizer.factory import make_controller
 
-    cfg_np = build_config(overrides=["stabilizer.dtype=\"float64\"", "stabilizer.device=\"numpy\""])
-    cfg_t = build_config(overrides=["stabilizer.dtype=\"float64\"", "stabilizer.device=\"cpu\""])
+    cfg_np = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="numpy"'])
+    cfg_t = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="cpu"'])
     net = _net(cfg_np, "float64")
     a, b = make_controller(name, cfg_np, net, seed=3), make_controller(name, cfg_t, net, seed=3)
     # the objective comes from the one factory: stabilizer.device reaches MPPI too
@@ -81,7 +81,9 @@ def test_per_step_weight_is_the_plain_loss_with_its_gradient_on_both_devices():
     d = pred - keep
     w = np.where(d.sum(axis=2, keepdims=True) < 0, 10.0, 1.0)
     uu = U.reshape(8, 10, 4)
-    want = (w * d * d).sum(axis=(1, 2)) / 10 + 0.1 * (uu * uu).sum(axis=(1, 2)) + 0.1 * (np.diff(uu, axis=1) ** 2).sum(axis=(1, 2))
+    want = (
+        (w * d * d).sum(axis=(1, 2)) / 10 + 0.1 * (uu * uu).sum(axis=(1, 2)) + 0.1 * (np.diff(uu, axis=1) ** 2).sum(axis=(1, 2))
+    )
     np.testing.assert_allclose(a.evaluate(U), want, rtol=1e-10)
     np.testing.assert_allclose(b.evaluate(U), want, rtol=1e-10)
     assert not np.allclose(LOptObjective(net, 10, 0.1, 0.1, 8).evaluate(U), want)  # per element is another loss

@@ -47,8 +47,16 @@ class Task:
         """(hand quaternion (w, x, y, z), handle span (y_lo, y_hi) along the tool's axis, m, head on the floor)."""
         raise NotImplementedError
 
-    def build(self, spec: Any, body: Any, tool: Any, grip_world: np.ndarray, hand_quat: np.ndarray,
-              span: tuple[float, float], contact: dict[str, Any]) -> None:
+    def build(
+        self,
+        spec: Any,
+        body: Any,
+        tool: Any,
+        grip_world: np.ndarray,
+        hand_quat: np.ndarray,
+        span: tuple[float, float],
+        contact: dict[str, Any],
+    ) -> None:
         """Add the tool's head and the task's fixtures to the MjSpec."""
         raise NotImplementedError
 

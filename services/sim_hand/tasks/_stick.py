@@ -25,10 +25,19 @@ class StickTask(Task):
 
         m_head = tool.mass_kg * tool.head_fraction
         body.add_geom(
-            name="head", type=mujoco.mjtGeom.mjGEOM_BOX, size=[self.head_half_width_m, 0.03, 0.02],
-            pos=[0, span[1], 0], quat=quat_about_x(STICK_TILT_DEG),  # flat on the floor
-            mass=m_head, friction=[tool.friction, 0.01, 0.001], rgba=[0.3, 0.3, 0.35, 1], condim=3, contype=1, conaffinity=1,
-            solref=[0.005, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0],
+            name="head",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[self.head_half_width_m, 0.03, 0.02],
+            pos=[0, span[1], 0],
+            quat=quat_about_x(STICK_TILT_DEG),  # flat on the floor
+            mass=m_head,
+            friction=[tool.friction, 0.01, 0.001],
+            rgba=[0.3, 0.3, 0.35, 1],
+            condim=3,
+            contype=1,
+            conaffinity=1,
+            solref=[0.005, 1.0],
+            solimp=[0.9, 0.95, 0.001, 0.5, 2.0],
         )
         spec.geom("floor").friction = [tool.friction, 0.01, 0.001]
 
