@@ -48,6 +48,8 @@ $(COMPOSE):
 env: $(STAMP)
 
 test: $(STAMP) $(COMPOSE)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	GS_COMPOSE=$(COMPOSE) $(PY) -m pytest -q tests
 
 demo: $(STAMP)

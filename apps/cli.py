@@ -605,6 +605,9 @@ def experiment_cmd(
         "--pre-roll",
         help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control).",
     ),
+    readme: Optional[Path] = typer.Option(
+        Path("README.md"), "--readme", help="all: write the headline table between this file's results markers (if it has them)."
+    ),
     long: Optional[float] = typer.Option(
         None,
         "--long",
@@ -614,7 +617,7 @@ def experiment_cmd(
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")
     from grasp_stabilizer.apps.experiment import ExperimentError, make_plan, run_experiment
-    from grasp_stabilizer.apps.experiment_report import write_plots, write_results_md
+    from grasp_stabilizer.apps.experiment_report import update_readme, write_plots, write_results_md
 
     cfg = _config(config, set_)
     tool = {
@@ -672,6 +675,8 @@ def experiment_cmd(
     if doc:
         write_results_md(out, doc, files, json_path)
         console.print(f"wrote {doc}")
+    if name == "all" and not quick and readme is not None and update_readme(readme, out):
+        console.print(f"wrote the results table of {readme}")
     for run_name, res in out["experiments"].items():
         _print_summary(run_name, res)
     if out.get("training"):
@@ -710,10 +715,13 @@ def report_cmd(
     json_path: Path = typer.Argument(..., help="The JSON an `experiment` run wrote."),
     plots: Path = typer.Option(Path("docs/results"), "--plots", help="Folder for the PNG plots."),
     doc: Path = typer.Option(Path("docs/results.md"), "--doc", help="The results page to write."),
+    readme: Optional[Path] = typer.Option(
+        None, "--readme", help="Also write the headline table between this file's results markers (e.g. README.md)."
+    ),
 ) -> None:
     """Make the plots and the results page again from a saved experiment (no simulation)."""
     _needs("viz")
-    from grasp_stabilizer.apps.experiment_report import write_plots, write_results_md
+    from grasp_stabilizer.apps.experiment_report import update_readme, write_plots, write_results_md
 
     try:
         out = json.loads(json_path.read_text())
@@ -723,6 +731,13 @@ def report_cmd(
     files = write_plots(out, plots)
     write_results_md(out, doc, files, json_path)
     console.print(f"wrote {doc} and {len(files)} plots in {plots}")
+    if readme is not None:
+        if not update_readme(readme, out):
+            console.print(
+                f"[red]error:[/red] {readme} has no results markers ({'<!-- results:begin -->'} ... {'<!-- results:end -->'})"
+            )
+            raise typer.Exit(2)
+        console.print(f"wrote the results table of {readme}")
 
 
 @app.command("plot-recording")

@@ -476,6 +476,7 @@ class Harness:
     before_trial: Callable[["Harness", str, str, int], None] | None = None  # (self, run name, condition, trial): a test hook
     made: set[str] = field(default_factory=set)  # cache keys made by this run
     pre_roll_s: float = 0.0  # control from the grasp this long before the task motion
+    scheduled_level_mm: float | None = None  # the running tool's T_min level, once its firm curve is measured
 
     def revive(self) -> None:
         """Restart whatever service died (a failed trial must not take the next ones with it)."""
@@ -592,6 +593,8 @@ class Harness:
         from grasp_stabilizer.apps.system import TrialFailed
 
         algorithm, which, settings = controllers.condition(condition)
+        if condition == "scheduled" and self.scheduled_level_mm is not None:
+            settings = {"scheduled.level_mm": self.scheduled_level_mm}  # the tool's T_min level, measured just before
         rate = self.cfg.control.rate_hz
         try:
             self.revive()
@@ -646,8 +649,10 @@ class Harness:
                 models[mode] = err
         conditions: dict[str, list[dict[str, Any]]] = {}
         series: dict[str, list[dict[str, Any]]] = {}
-        self.run_trials(plan, run, run.conditions or plan.conditions, models, conditions, series)
+        conds = run.conditions or plan.conditions
         rule = sim_tasks.get(run.task).holding
+        # the firm curve first: T_min's level is then the level of the `scheduled` script on this tool
+        self.run_trials(plan, run, tuple(c for c in conds if c.startswith("firm:")), models, conditions, series)
         if plan.refine_frontier:
             # the firm curve at 1 mm, then the half level below the lightest that holds: T_min to
             # 0.5 mm for 7 levels' trials instead of 11 (the curve falls with the level)
@@ -656,6 +661,13 @@ class Harness:
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
                 self.run_trials(plan, run, (extra,), models, conditions, series)
+        tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"] if conditions else None
+        self.scheduled_level_mm = tl  # None: no squeeze holds (or no curve measured): scheduled.level_mm
+        if tl is not None and "scheduled" in conds:
+            self.log(f"{run.name}: T_min's level is {tl:g} mm: scheduled squeezes that much")
+        self.run_trials(plan, run, tuple(c for c in conds if not c.startswith("firm:")), models, conditions, series)
+        conditions = {c: conditions[c] for c in [*conds, *[c for c in conditions if c not in conds]] if c in conditions}
+        series = {c: series[c] for c in conditions}
         models_out = {
             m: (
                 {"error": str(e)}
@@ -676,6 +688,7 @@ class Harness:
             "holding_rule": rule.describe(),
             "models": models_out,
             "series": series,
+            "scheduled_level_mm": self.scheduled_level_mm if "scheduled" in conditions else None,
             "wall_s": time.perf_counter() - t0,
         }
 

@@ -436,23 +436,37 @@ TABLE_FIGURES: tuple[tuple[str, str, str], ...] = (
 )
 
 
-def _best(values: dict[str, float | None], higher: bool = False) -> set[str]:
-    """The conditions with the best value (ties included); none where fewer than two have one."""
+def _best(values: dict[str, float | None], higher: bool = False, single: bool = False) -> set[str]:
+    """The conditions with the best value (ties included); none where fewer than two have one,
+    unless ``single`` (a column of holding figures: the one condition that holds is the best)."""
     have = {k: v for k, v in values.items() if v is not None}
-    if len(have) < 2:
+    if len(have) < (1 if single else 2):
         return set()
     b = max(have.values()) if higher else min(have.values())
     return {k for k, v in have.items() if abs(v - b) <= 1e-12 * max(1.0, abs(b))}
 
 
 def condition_table(res: dict[str, Any]) -> list[str]:
-    """One row per condition; the best figure of each column in bold, whichever condition has it."""
+    """One row per condition; the best figure of each column in bold. The holding and effort figures
+    (slide, turn, tension) are bolded among the conditions that hold only: the least tension of a
+    condition that drops or slides the tool is no achievement."""
     marks = [m for m in MARKS if m <= res["task"]["seconds"] + 1e-9]
     cols = [(mark_key(m), f"L_eval @{m} s", ".3f" if m == 0 else ".2f") for m in marks] + list(TABLE_FIGURES)
     head = ["condition", *[h for _, h, _ in cols], "kept full run", "opt median / p99 ms"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     summ = res["summary"]
-    best = {k: _best({c: (abs(sm[k]["mean"]) if sm.get(k) else None) for c, sm in summ.items()}) for k, _, _ in cols}
+    holding_only = {"tool_slide_mm", "tool_rot_deg", "mean_tension_n", "peak_tension_n"}
+    best = {
+        k: _best(
+            {
+                c: (abs(sm[k]["mean"]) if sm.get(k) else None)
+                for c, sm in summ.items()
+                if sm.get("holds", True) or k not in holding_only
+            },
+            single=k in holding_only,
+        )
+        for k, _, _ in cols
+    }
     best_kept = _best({c: float(sm["held_full"]) for c, sm in summ.items()}, higher=True)
     for cond, sm in summ.items():
         ok = sm["trials"] - sm["failed"]
@@ -724,7 +738,17 @@ def summary_table(results: dict[str, Any]) -> list[str]:
         for c in conds
         for k, (_, run, get, _) in enumerate(cols)
     }
-    best = {k: _best({c: vals[(c, k)] for c in conds}, higher=hi) for k, (_, _, _, hi) in enumerate(cols)}
+
+    def holding_col(h: str) -> bool:
+        return any(w in h for w in ("slide", "turn", "tension"))
+
+    def eligible(c: str, h: str, run: str) -> bool:  # slide, turn and effort count only where the tool is held
+        return not holding_col(h) or bool(ex[run]["summary"].get(c, {}).get("holds", True))
+
+    best = {
+        k: _best({c: vals[(c, k)] for c in conds if eligible(c, h, run)}, higher=hi, single=holding_col(h))
+        for k, (h, run, _, hi) in enumerate(cols)
+    }
     for c in conds:
         cells = []
         for k, (h, run, _, _) in enumerate(cols):
@@ -795,14 +819,21 @@ def write_results_md(
             "the hand peaks within +-0.5 s (negative: the tension leads). Only holding figures are bolded.",
             "",
         ]
-        L += ["| tool | holding rule | T_min | T_min level |", "|---|---|---|---|"]
+        L += ["| tool | holding rule | T_min | T_min level | `scheduled` squeezes |", "|---|---|---|---|---|"]
         for name, res in ex.items():
             fr = res.get("frontier") or {}
             if fr.get("points"):
                 tn, tl = fr["t_min_n"], fr["t_min_level_mm"]
-                L.append(
-                    f"| {name} | {fr['rule']} | {'none holds' if tn is None else f'{tn:.0f} N'} | {'-' if tl is None else f'{tl:g} mm'} |"
+                sl = res.get("scheduled_level_mm")
+                sch = (
+                    "-"
+                    if "scheduled" not in res["summary"]
+                    else "its setting (no T_min)"
+                    if sl is None
+                    else f"{sl:g} mm (T_min's level)"
                 )
+                t_min_txt = "none holds" if tn is None else f"{tn:.0f} N"
+                L.append(f"| {name} | {fr['rule']} | {t_min_txt} | {'-' if tl is None else f'{tl:g} mm'} | {sch} |")
         L.append("")
         ag = anticipation_goals(results)
         if ag:
@@ -970,3 +1001,52 @@ def write_results_md(
         L += img("l_eval_vs_slide.png", "L_eval against slide")
     path.write_text("\n".join(L) + "\n")
     return path
+
+
+# --- the README's headline table -------------------------------------------------------------------
+README_CONDITIONS = ("none", "stabilizer", "adaptive", "reactive", "scheduled", "anticipatory")
+README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+def readme_table(results: dict[str, Any]) -> list[str]:
+    """Per tool: T_min, and for the main conditions the tension_ratio and whether they hold (where no
+    squeeze holds: whether they do, with their slide and turn)."""
+    ex = results["experiments"]
+    conds = [c for c in README_CONDITIONS if any(c in r["summary"] for r in ex.values())]
+    lines = [
+        "| tool | T_min (level) | " + " | ".join(f"`{c}`" for c in conds) + " |",
+        "|---|---|" + "---|" * len(conds),
+    ]
+    for name, res in ex.items():
+        fr, sm = res.get("frontier") or {}, res["summary"]
+        tn, tl = fr.get("t_min_n"), fr.get("t_min_level_mm")
+        cells = [name, "none holds" if tn is None else f"{tn:.0f} N ({tl:g} mm)"]
+        for c in conds:
+            s = sm.get(c)
+            if s is None:
+                cells.append("-")
+                continue
+            verdict = "holds" if s["holds"] else ("drops" if s["dropped"] else "slides")
+            r = (fr.get("tension_ratio") or {}).get(c)
+            cells.append(f"{r:.2f}, {verdict}" if r is not None else verdict)
+        lines.append("| " + " | ".join(cells) + " |")
+    m = results["machine"]
+    lines += [
+        "",
+        f"Each cell: `tension_ratio` (mean tension / T_min, the pre-roll included) and whether the condition holds the tool "
+        f"(mean |slide| <= 1 mm, mean turn <= 15 deg, kept every trial; the broom: kept). {results['plan']['trials']} trials; "
+        f"{m['cpu']}, {m['date']}; `{results.get('command') or 'grasp-stabilizer experiment ' + results['experiment']}`.",
+    ]
+    return lines
+
+
+def update_readme(path: str | Path, results: dict[str, Any]) -> bool:
+    """Write the headline table between the README's markers; False when it has none."""
+    p = Path(path)
+    text = p.read_text() if p.exists() else ""
+    if README_BEGIN not in text or README_END not in text:
+        return False
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    p.write_text(head + README_BEGIN + "\n" + "\n".join(readme_table(results)) + "\n" + README_END + tail)
+    return True

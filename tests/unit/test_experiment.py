@@ -219,6 +219,7 @@ def _row(seed, slide, turn, phase, tension, released=None):
     r.update(
         error=None,
         tool_slide_mm=slide,
+        tool_slide_abs_mm=abs(slide),
         tool_rot_deg=turn,
         released_at_s=released,
         l_eval_phase=phase,
@@ -286,5 +287,6 @@ def test_goals_summary_table_and_long_run_have_known_answers():
     table = report.summary_table(res)
     firm = next(line for line in table if line.startswith("| `firm`"))
     assert "**0.30**" in firm and "**0.5**" in firm  # the lowest L_eval at phase and slide of the hammer columns
-    assert "**170**" in next(line for line in table if line.startswith("| `none`"))  # the least effort
+    # the least effort among the conditions that hold (firm alone): none's 170 N slides the hammer 10 mm
+    assert "**240**" in firm and "**170**" not in next(line for line in table if line.startswith("| `none`"))
     assert "**2/2**" in next(line for line in table if line.startswith("| `adaptive`"))  # kept the broom
