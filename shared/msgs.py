@@ -454,6 +454,11 @@ class OptimizerReply(Message):
     hands: list[str] = Field(
         default_factory=list, description="Every hand this optimizer serves (hand_id); the figures above are this hand's."
     )
+    step_errors: int = Field(
+        0,
+        ge=0,
+        description="Steps of this hand that got no command: its state was refused or its controller raised (the others' go on).",
+    )
 
 
 class OptimizerStats(Message):

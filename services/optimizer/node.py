@@ -75,6 +75,7 @@ class OptimizerState:
     adapt_swaps: int = 0
     adapt_refused: int = 0
     adapting: bool = False  # a fine-tune is in flight (real time: beside the loop)
+    step_errors: int = 0  # steps whose controller raised or refused the state: no command, the watchdog holds
 
 
 @dataclass
@@ -209,6 +210,7 @@ class OptimizerNode(WorkerNode):
             skipped=st.skipped,
             refused_models=st.refused,
             adapt_swaps=st.adapt_swaps,
+            step_errors=st.step_errors,
             adapt_refused=st.adapt_refused,
             hands=list(self.hands),
         )
@@ -363,8 +365,13 @@ class OptimizerNode(WorkerNode):
             )
             sent = []
             for (hs, state, recv, _), res, (version, net, alg, tracker) in zip(ready, results, meta):
-                if isinstance(res, BaseException):  # this hand's state was refused: no command, its watchdog holds
-                    log.warning("hand %s step %d: no command: %s", hs.hand_id, state.step, res)
+                if isinstance(res, BaseException):  # refused, or its controller failed: no command, its watchdog holds
+                    hs.st.step_errors += 1
+                    n = hs.st.step_errors
+                    if n <= 3 or n in (10, 100) or n % 1000 == 0:  # said, not a log line per step of a broken plug-in
+                        log.warning(
+                            "hand %s step %d: no command (%d so far): %s: %s", hs.hand_id, state.step, n, type(res).__name__, res
+                        )
                     continue
                 if not controllers.get(alg).needs_model:
                     version = ""  # no model behind this command

@@ -233,3 +233,73 @@ def test_one_optimizer_serves_several_hands_each_on_its_own_keys(served):
     finally:
         close()
         home.close()
+
+
+class Exploding:
+    """A plug-in controller with a bug: it raises on every step."""
+
+    def __init__(self, cfg):  # type: ignore[no-untyped-def]
+        self.cfg = cfg
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, s_t, i_t, s_keep, u_sent=None):  # type: ignore[no-untyped-def]
+        raise RuntimeError("a bug in a plug-in")
+
+
+def _exploding_registered() -> None:
+    from grasp_stabilizer.shared import controllers
+
+    if "exploding" not in controllers.names():
+        controllers.register(
+            controllers.ControllerSpec(
+                "exploding", f"{__name__}:Exploding", "raises on every step (a test plug-in)", needs_model=False, timed=False
+            )
+        )
+
+
+def test_a_plug_in_that_raises_fails_its_own_hand_alone(served):
+    """Two hands through one optimizer: h1 runs a plug-in that raises on every step. h0's commands
+    are the ones it gets alone (the batching path's promise); h1 gets none, its failures counted."""
+    from grasp_stabilizer.shared.msgs import OptimizerControl
+
+    _exploding_registered()
+    cfg, files = served
+    home = InMemoryBus("grasp/h0/")
+    home.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
+    multi = cfg.model_copy(update={"optimizer": cfg.optimizer.model_copy(update={"hands": ("h0", "h1")})})
+    stop = threading.Event()
+    close = node.start(home, multi, stop)
+    views = {h: home.view(h) for h in ("h0", "h1")}
+    try:
+        home.declare_alive("trainer")
+        for v in views.values():
+            wait_for(lambda v=v: _status(v).model_version == "v1", 10, "the model in use")
+        assert views["h1"].query("optimizer/control", OptimizerControl(algorithm="exploding")).ok
+        cmds: list[Command] = []
+        views["h1"].subscribe("hand/command", cmds.append)
+        s = [0.5] * 13
+        for k in range(3):  # one state at a time (a stale state is skipped, never queued)
+            views["h1"].publish(
+                "hand/state",
+                HandState(
+                    step=k, hand_time_s=k * 0.2, s=s, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s, keep_id=7
+                ),
+            )
+            wait_for(lambda k=k: _status(views["h1"]).step_errors == k + 1, 10, f"h1's failure {k + 1} counted")
+        got = [c.u for c in _commands_for_trial(views["h0"], keep_id=7)]
+        assert not cmds and _status(views["h1"]).steps == 0 and _status(views["h0"]).step_errors == 0
+
+        solo_bus = InMemoryBus("grasp/solo/")
+        solo_bus.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
+        solo = node.start(solo_bus, cfg, threading.Event())
+        try:
+            solo_bus.declare_alive("trainer")
+            wait_for(lambda: _status(solo_bus).model_version == "v1", 10, "solo model")
+            assert [c.u for c in _commands_for_trial(solo_bus, keep_id=7)] == got
+        finally:
+            solo()
+    finally:
+        close()
+        home.close()
