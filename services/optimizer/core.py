@@ -125,7 +125,17 @@ class GraspStabilizer:
 
     State between steps is the previous solution ``u_opt[t-1..t+T-2]`` (zeros at t = 0).
     ``rng`` draws the candidates' noise; the same seed gives the same commands.
+
+    ``batchable``: the optimizer node may search this controller with other hands in one kernel
+    call (``prepare``/``finish``); a subclass that overrides ``step`` is not, unless it declares it.
     """
+
+    batchable = True
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        if "step" in cls.__dict__ and "batchable" not in cls.__dict__:
+            cls.batchable = False  # its own step would be skipped by a batched search
 
     def __init__(
         self,
@@ -349,9 +359,9 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
     fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
     fused_idx: list[int] = []
     for k, (ctrl, args) in enumerate(items):
-        # batched: a stabilizer on the fused kernel whose step is the base one (a subclass adds its
-        # work in the prepare/finish hooks); anything else steps on its own
-        if isinstance(ctrl, GraspStabilizer) and ctrl.fused is not None and type(ctrl).step is GraspStabilizer.step:
+        # batched: a controller that declares it (the stabilizer and its subclasses that add their work
+        # in the prepare/finish hooks) and runs on the fused kernel; anything else steps on its own
+        if getattr(ctrl, "batchable", False) and getattr(ctrl, "fused", None) is not None:
             try:
                 fused_pairs.append((ctrl, ctrl.prepare(*args)))
                 fused_idx.append(k)

@@ -2,29 +2,22 @@
 objective from :func:`make_objective`, so ``stabilizer.device`` applies to all of them alike.
 
 A controller is any class registered in :mod:`grasp_stabilizer.shared.controllers` with
-``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()``; a model-based one is built as
+``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()`` (the whole contract, the
+capabilities a controller may declare included: :mod:`grasp_stabilizer.services.optimizer.api`); a model-based one is built as
 ``cls(net, cfg, rng=seed, objective_factory=...)``, a model-free one as ``cls(cfg)``.
 """
 
 from __future__ import annotations
 
 import importlib
-from typing import Any, Protocol
+from typing import Any
 
-from grasp_stabilizer.services.optimizer.core import StepResult
+from grasp_stabilizer.services.optimizer.api import Controller
 from grasp_stabilizer.services.optimizer.objective import LOptObjective
 from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-
-
-class Controller(Protocol):
-    """What the optimizer service runs: one command per hand state."""
-
-    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult: ...
-
-    def reset(self) -> None: ...
 
 
 def make_objective(net: FoldedNetwork, cfg: Config, max_batch: int) -> Any:

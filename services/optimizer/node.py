@@ -26,8 +26,9 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.services.optimizer import fused
+from grasp_stabilizer.services.optimizer.api import Controller
 from grasp_stabilizer.services.optimizer.core import step_batch
-from grasp_stabilizer.services.optimizer.factory import Controller, make_controller, make_objective
+from grasp_stabilizer.services.optimizer.factory import make_controller, make_objective
 from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
 from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
 from grasp_stabilizer.shared import controllers

@@ -293,3 +293,21 @@ def test_a_motion_aware_model_predicts_held_out_bouts_better_than_the_same_model
         ]
         err[name] = float(np.mean(e))
     assert err["plan"] < 0.95 * err["blind"], err
+
+
+def test_batching_is_a_capability_a_controller_declares():
+    from grasp_stabilizer.services.optimizer.adaptive import AdaptiveStabilizer
+    from grasp_stabilizer.services.optimizer.api import Controller
+    from grasp_stabilizer.services.optimizer.baselines import MPPI
+    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+
+    class OwnStep(GraspStabilizer):
+        def step(self, *a, **kw):  # type: ignore[no-untyped-def]
+            return super().step(*a, **kw)
+
+    class OwnStepBatched(OwnStep):
+        batchable = True
+
+    assert GraspStabilizer.batchable and AdaptiveStabilizer.batchable and AnticipatoryStabilizer.batchable
+    assert not OwnStep.batchable and OwnStepBatched.batchable and not getattr(MPPI, "batchable", False)
+    assert issubclass(AnticipatoryStabilizer, Controller) and issubclass(MPPI, Controller)
