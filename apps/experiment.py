@@ -39,6 +39,7 @@ from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.evaluation import (
+    COUPLING_DETREND_S,
     EVAL_MARKS_S,
     HoldingRule,
     effort_figures_n,
@@ -356,6 +357,7 @@ def trial_row(
     row["peak_tension_n"] = tension_figures_n(effort if effort is not None else [])[1]
     row["load_lag_s"] = (coupling or {}).get("lag_s")
     row["load_corr"] = (coupling or {}).get("corr")
+    row["load_detrend_s"] = COUPLING_DETREND_S  # the coupling's series taken about their moving mean over this (0: plain means)
     row["pred_error"] = float(np.mean([p[1] for p in pred_error])) if pred_error else None
     row["pred_error_T"] = float(np.mean([p[2] for p in pred_error])) if pred_error else None
     row["error"] = None
@@ -376,6 +378,7 @@ def failed_row(seed: int, error: str) -> dict[str, Any]:
         tool_slide_abs_mm=None,
         load_lag_s=None,
         load_corr=None,
+        load_detrend_s=None,
         pred_error=None,
         pred_error_T=None,
         opt_median_ms=None,

@@ -346,6 +346,19 @@ def holding_table(res: dict[str, Any]) -> list[str]:
     return lines
 
 
+def coupling_basis(results: dict[str, Any]) -> str:
+    """How the run took the tension-load coupling: about the series' moving mean (the trial rows
+    say over how long), or, in a run from before that, about their plain means."""
+    d = {r.get("load_detrend_s") for res in results["experiments"].values() for rows in res["conditions"].values() for r in rows}
+    d.discard(None)
+    if d:
+        return "both series taken about their moving mean over " + ", ".join(f"{x:g} s" for x in sorted(d))
+    return (
+        "both series taken about their plain means (this run predates the moving mean over one stroke the code now "
+        "takes: about plain means the slow drift of a squeeze swamps the strokes, and the correlation stays near 0)"
+    )
+
+
 def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
     """The anticipatory stabilizer's goals (docs/anticipation.md) on every tool and variant."""
     out: list[tuple[str, bool | None, str]] = []
@@ -816,7 +829,9 @@ def write_results_md(
             "time a controller is in charge, the pre-roll included (mean, and RMS for motor heating). The firm curve is a constant "
             "squeeze of every muscle (`firm:K`, K mm); **T_min** is the mean tension of the lightest squeeze that holds, and "
             "`tension_ratio` = mean tension / T_min. The load lag is where the summed tension's correlation with the tool's load on "
-            "the hand peaks within +-0.5 s (negative: the tension leads). Only holding figures are bolded.",
+            "the hand peaks within +-0.5 s (negative: the tension leads), "
+            + coupling_basis(results)
+            + ". Only holding figures are bolded.",
             "",
         ]
         L += ["| tool | holding rule | T_min | T_min level | `scheduled` squeezes |", "|---|---|---|---|---|"]

@@ -183,19 +183,35 @@ def t_min(points: list[dict[str, Any]], rule: HoldingRule) -> tuple[float | None
 
 #: The window of lags the tension-load coupling is searched over, s.
 COUPLING_WINDOW_S = 0.5
+#: Both series are taken about their moving mean over this long (one hammer stroke): the coupling
+#: within the motion, not the slow drift of a squeeze level, which is uncorrelated with the strokes.
+COUPLING_DETREND_S = 1.0
 
 
-def load_coupling(tension_n: Any, load_n: Any, dt_s: float, window_s: float = COUPLING_WINDOW_S) -> dict[str, float | None]:
+def _detrended(a: NDArray[np.float64], k: int) -> NDArray[np.float64]:
+    if k < 2 or len(a) < k:
+        return a - a.mean()
+    c = np.cumsum(np.concatenate([[0.0], a]))
+    lo = np.clip(np.arange(len(a)) - k // 2, 0, len(a))
+    hi = np.clip(np.arange(len(a)) + k - k // 2, 0, len(a))
+    return a - (c[hi] - c[lo]) / (hi - lo)
+
+
+def load_coupling(
+    tension_n: Any, load_n: Any, dt_s: float, window_s: float = COUPLING_WINDOW_S, detrend_s: float = COUPLING_DETREND_S
+) -> dict[str, float | None]:
     """How the summed tension follows the tool's load on the hand, sampled every ``dt_s``: the lag
     (s) within +-``window_s`` at which their correlation peaks, and that correlation. A negative
     lag means the tension leads the load (it rises before the load does), 0 that it meets it,
-    positive that it follows. Both series are taken about their means; None when either is flat."""
+    positive that it follows. Both series are taken about their moving mean over ``detrend_s``
+    (0: their plain means); None when either is flat."""
     t = np.asarray(tension_n, dtype=np.float64)
     x = np.asarray(load_n, dtype=np.float64)
     n = min(len(t), len(x))
     if n < 3 or dt_s <= 0:
         return {"lag_s": None, "corr": None}
-    t, x = t[:n] - t[:n].mean(), x[:n] - x[:n].mean()
+    k = int(round(detrend_s / dt_s)) if detrend_s > 0 else 0
+    t, x = _detrended(t[:n], k), _detrended(x[:n], k)
     st, sx = float(np.sqrt(np.dot(t, t))), float(np.sqrt(np.dot(x, x)))
     if st == 0 or sx == 0:
         return {"lag_s": None, "corr": None}

@@ -31,6 +31,7 @@ FIELDS = {
     "peak_tension_n",
     "load_lag_s",
     "load_corr",
+    "load_detrend_s",
     "pred_error",
     "pred_error_T",
     "smoothness",
