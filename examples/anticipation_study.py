@@ -27,7 +27,7 @@ from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
 from grasp_stabilizer.services.trainer.core import train_model
 from grasp_stabilizer.shared.config import Config, build_config, with_overrides
-from grasp_stabilizer.shared.evaluation import one_step_delay
+from grasp_stabilizer.shared.evaluation import load_coupling, one_step_delay
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelHeader
 from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.torch_model import save_model
@@ -35,7 +35,7 @@ from grasp_stabilizer.shared.torch_model import save_model
 
 def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_roll_s: float = 3.0) -> dict[str, float]:  # type: ignore[no-untyped-def]
     rate = cfg.control.rate_hz
-    hand = SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=rate, record_load=False))
+    hand = SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=rate, record_load=True))
     hand.connect()
     l0 = hand.grasp_posture_m()
     s_keep = capture_s_keep(hand, cfg)
@@ -43,12 +43,16 @@ def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_rol
     T = cfg.model.horizon_T
     k = 0
     tension = []
+    load, load_tension = [], []  # the tool's load on the hand and the summed tension, every 12.5 ms, during the motion
     ctrl.reset()
 
     def choose(raw, u_cur):  # type: ignore[no-untyped-def]
         nonlocal k
         if k == pre:
             hand.start_task()
+        if k > pre:
+            load.append(hand.sim.load_n.copy())
+            load_tension.append(hand.sim.truth_tension_n.copy())
         k += 1
         if getattr(ctrl, "uses_plan", False):
             ctrl.set_plan(hand.plan(2 * T), HandSim.PLAN_FEATURES)
@@ -68,6 +72,10 @@ def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_rol
         "turn_deg": hand.tool_rot_deg,
         "kept": float(hand.released_at_s is None),
     }
+    c = load_coupling(np.concatenate(load_tension), np.concatenate(load), hand.sim.params.load_every * hand.sim.m.opt.timestep)
+    out.update(
+        lag_s=c["lag_s"] if c["lag_s"] is not None else float("nan"), corr=c["corr"] if c["corr"] is not None else float("nan")
+    )
     hand.close()
     return out
 
@@ -131,7 +139,8 @@ def main() -> None:
         m = {k: float(np.mean([r[k] for r in rs])) for k in rs[0]}
         rows[name] = m
         print(
-            f"{name:<24} tension {m['tension_n']:6.1f} N  slide {m['slide_mm']:6.2f} mm  turn {m['turn_deg']:5.1f} deg  kept {m['kept']:.2f}",
+            f"{name:<24} tension {m['tension_n']:6.1f} N  slide {m['slide_mm']:6.2f} mm  turn {m['turn_deg']:5.1f} deg  kept {m['kept']:.2f}"
+            f"  load lag {m['lag_s']:+.3f} s (corr {m['corr']:.2f})",
             flush=True,
         )
     print(json.dumps(rows))
