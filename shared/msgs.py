@@ -504,6 +504,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     SimRequest,
     SimReply,
     SimTruth,
+    ArmPlan,
     CollectRequest,
     CollectReply,
     Progress,

@@ -45,10 +45,11 @@ class PredictionTracker:
             return None
         h = list(self.history)
         _, s0, i0, _, p0 = h[0]
-        if getattr(net.header, "plan_dim", 0) and p0 is None:
+        plan_dim = getattr(getattr(net, "header", None), "plan_dim", 0)
+        if plan_dim and p0 is None:
             return None
         u_seq = np.stack([x[3] for x in h[:-1]])  # u[t..t+T-1]
         actual = np.stack([x[1] for x in h[1:]])  # s[t+1..t+T]
-        pred = np.asarray(net.predict(s0, i0, u_seq, plan=p0 if getattr(net.header, "plan_dim", 0) else None), dtype=np.float64)
+        pred = np.asarray(net.predict(s0, i0, u_seq, plan=p0) if plan_dim else net.predict(s0, i0, u_seq), dtype=np.float64)
         err = np.sqrt(np.mean((pred - actual) ** 2, axis=-1))
         return float(err[0]), float(err[-1])

@@ -45,6 +45,9 @@ EXAMPLES: dict[type, msgs.Message] = {
     msgs.SimRequest: msgs.SimRequest(op="reset", task="broom", seed=3, tool={"mass_kg": 0.5}),
     msgs.SimReply: msgs.SimReply(ok=True, step=4, task="broom", tool_slide_mm=1.5, released_at_s=None),
     msgs.SimTruth: msgs.SimTruth(step=4, episode=1, tool_slide_mm=-2.5, tool_rot_deg=3.0, released_at_s=12.5),
+    msgs.ArmPlan: msgs.ArmPlan(
+        step=4, episode=1, hand_time_s=0.8, period_s=0.2, features=["amplitude_m", "offset_m"], values=[0.08, 0.02, 0.0, 0.0]
+    ),
     msgs.CollectRequest: msgs.CollectRequest(steps=10, mode="constant", seed=1),
     msgs.CollectReply: msgs.CollectReply(ok=True, dataset_id="ds1"),
     msgs.Progress: msgs.Progress(job="ds1", done=5, total=10, train_loss=0.1, test_loss=0.2),
