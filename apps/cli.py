@@ -605,6 +605,11 @@ def experiment_cmd(
         "--pre-roll",
         help="Control runs this many seconds from the grasp before the task motion starts, as on the paper's robot (0: the motion starts with control).",
     ),
+    refine_frontier: Optional[bool] = typer.Option(
+        None,
+        "--refine-frontier/--no-refine-frontier",
+        help="After the firm:K conditions ran, also measure the half level below the lightest that holds (default: on for all).",
+    ),
     readme: Optional[Path] = typer.Option(
         Path("README.md"), "--readme", help="all: write the headline table between this file's results markers (if it has them)."
     ),
@@ -643,6 +648,7 @@ def experiment_cmd(
             pre_roll_s=pre_roll,
             long_s=long,
             task=target,
+            refine_frontier=refine_frontier,
         )
     except ExperimentError as err:
         console.print(f"[red]error:[/red] {err}")

@@ -165,6 +165,7 @@ def make_plan(
     pre_roll_s: float = 3.0,
     long_s: float | None = None,
     task: str | None = None,
+    refine_frontier: bool | None = None,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
@@ -258,7 +259,7 @@ def make_plan(
         training_seeds=training_seeds,
         quick=quick,
         pre_roll_s=float(pre_roll_s),
-        refine_frontier=experiment == "all" and not conditions,
+        refine_frontier=(experiment == "all" and not conditions) if refine_frontier is None else refine_frontier,
         long_s=float(long_s)
         if long_s is not None
         else (LONG_RUN_S if experiment == "all" and not quick and {"adaptive", "adaptive-frozen"} <= set(conds) else 0.0),
