@@ -73,6 +73,7 @@ class DriverServer:
         self.lock = threading.RLock()  # one lock: the driver is never read, written or replaced at once
         self.step = 0
         self.episode = 0
+        self.hook_errors = 0  # faults of before_published / on_published (logged, counted)
         self._todo: queue.Queue[TargetsMsg] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -143,9 +144,19 @@ class DriverServer:
         self._todo.put(msg)  # never touch the hardware (or step the physics) on zenoh's thread
 
     def _publish(self, raw) -> None:  # type: ignore[no-untyped-def]
-        self.before_published(self.step, self.episode)
+        self._hook(self.before_published)
         self.bus.publish("hand/raw/sensors", to_msg(raw, self.step, self.episode))
-        self.on_published(self.step, self.episode)
+        self._hook(self.on_published)
+
+    def _hook(self, fn: Callable[[int, int], None]) -> None:
+        """A hook's fault (the simulator's plan or ground truth) is logged and counted, never the end
+        of the loop that serves the hand's readings."""
+        try:
+            fn(self.step, self.episode)
+        except Exception:  # noqa: BLE001
+            self.hook_errors += 1
+            if self.hook_errors <= 3 or self.hook_errors % 1000 == 0:
+                log.exception("step %d: a reading's hook failed (%d so far); the readings go on", self.step, self.hook_errors)
 
     def _write(self, msg: TargetsMsg) -> bool:
         if msg.step < self._episode_from_step:
