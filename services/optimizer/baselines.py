@@ -42,15 +42,7 @@ class ReactiveGrip:
         ``L_opt`` and no planned sequence; ``i_t`` and ``u_sent`` are not needed)."""
         t0 = time.perf_counter()
         u = self.command(s_t, s_keep)
-        return StepResult(
-            u_next=u,
-            u_seq=None,
-            l_opt=None,
-            l_opt_initial=None,
-            epochs_run=0,
-            elapsed_ms=(time.perf_counter() - t0) * 1e3,
-            flops=0,
-        )
+        return StepResult.model_free(u, t0)
 
     def command(self, s_t: NDArray[np.float64], s_keep: NDArray[np.float64]) -> NDArray[np.float64]:
         """The next command: squeeze when the grip force falls below its value at the grasp."""

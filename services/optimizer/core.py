@@ -68,6 +68,20 @@ class StepResult:
     rows_evaluated: int = 0  # candidate rows through the model: forward passes plus backward passes
     info: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def model_free(cls, u_next: NDArray[np.float64], t0: float, **info: Any) -> "StepResult":
+        """The result of a controller without a model (no plan, no L_opt), timed from ``t0`` (perf_counter)."""
+        return cls(
+            u_next=u_next,
+            u_seq=None,
+            l_opt=None,
+            l_opt_initial=None,
+            epochs_run=0,
+            elapsed_ms=(time.perf_counter() - t0) * 1e3,
+            flops=0,
+            info=info,
+        )
+
 
 _FUSED_NETS: dict[int, tuple[FoldedNetwork, FusedNetwork]] = {}
 _FUSED_SEARCH: dict[tuple[Any, ...], FusedSearch] = {}

@@ -25,12 +25,4 @@ class Feedforward:
 
     def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult:
         t0 = time.perf_counter()
-        return StepResult(
-            u_next=np.zeros(self.m),
-            u_seq=None,
-            l_opt=None,
-            l_opt_initial=None,
-            epochs_run=0,
-            elapsed_ms=(time.perf_counter() - t0) * 1e3,
-            flops=0,
-        )
+        return StepResult.model_free(np.zeros(self.m), t0)

@@ -47,13 +47,4 @@ class Scheduled:
     def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult:
         t0 = time.perf_counter()
         u = (self.u_work if self.working() else self.u_rest).copy()
-        return StepResult(
-            u_next=u,
-            u_seq=None,
-            l_opt=None,
-            l_opt_initial=None,
-            epochs_run=0,
-            elapsed_ms=(time.perf_counter() - t0) * 1e3,
-            flops=0,
-            info={"plan_fallback": int(self.rows is None)},
-        )
+        return StepResult.model_free(u, t0, plan_fallback=int(self.rows is None))
