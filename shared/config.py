@@ -263,6 +263,14 @@ class AnticipationConfig(_Section):
     )
     reflex_decay: float = Field(0.9, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")
     reflex_max_mm: float = Field(3.0, ge=0, le=20, description="Reflex: the most extra squeeze, mm.")
+    slew_mm_per_s: float = Field(
+        2.5,
+        ge=0,
+        le=1000,
+        description="The fastest the search may change a channel's command, mm/s (0: no limit): a sudden re-grip of a tool "
+        "that levers in the fist pumps it out (the broom), and a human grip's force changes smoothly too. "
+        "The reflex comes on top, unlimited.",
+    )
 
 
 class ScheduledConfig(_Section):

@@ -110,7 +110,13 @@ class AnticipatoryStabilizer(GraspStabilizer):
         self._effort = np.zeros(cfg.hand.contact_dim)
         self._effort[: self.n_m] = float(tension_n_to_model(self.ac.effort_n))
         self._reflex_max = float(length_mm_to_model(self.ac.reflex_max_mm))
+        # the most a channel's command may move in one step (model units; inf: no limit)
+        self._slew = (
+            float(length_mm_to_model(self.ac.slew_mm_per_s / cfg.control.rate_hz)) if self.ac.slew_mm_per_s > 0 else np.inf
+        )
         self.reflex = 0.0  # the extra common squeeze now, model units (>= 0 tightens)
+        self._reflex_sent = 0.0  # ... and in the last command sent
+        self._u_search: NDArray[np.float64] | None = None  # the search's last command, before the reflex
         self._c_pred: float | None = None  # the summed load cells the model predicted for this step
         self._s: NDArray[np.float64] | None = None
         self._amp_ref = 0.0  # the largest stroke amplitude planned so far this trial
@@ -124,6 +130,7 @@ class AnticipatoryStabilizer(GraspStabilizer):
         super().reset(u_prev)
         self.plan.reset()
         self.reflex, self._c_pred, self._ctx = 0.0, None, None
+        self._reflex_sent, self._u_search = 0.0, None
         self._amp_ref = 0.0
 
     def set_plan(self, rows: Any | None, features: Any = None) -> None:
@@ -165,6 +172,13 @@ class AnticipatoryStabilizer(GraspStabilizer):
         if self.ac.reflex_gain > 0 and self._s is not None and self._ctx is not None:
             pred = np.asarray(self.net.predict(self._s, self._ctx, res.u_seq), dtype=np.float64)[0]
             self._c_pred = float(np.sum(pred[self.n_m :]))
+        if np.isfinite(self._slew):
+            # the search's grip changes smoothly, from its own last command (the reflex's squeeze
+            # is on top of that, not part of it); only the sequence's first move is cut short
+            ref = job.u_sent + self._reflex_sent if self._u_search is None else self._u_search
+            res.u_next = np.clip(res.u_next, ref - self._slew, ref + self._slew)
+            self._u_search = np.array(res.u_next, dtype=np.float64)
+        self._reflex_sent = self.reflex
         if self.reflex > 0:
             res.u_next = np.clip(res.u_next - self.reflex, self.u_min, self.u_max)
         res.info.update(reflex_mm=float(self.reflex * 10.0), plan_fallback=int(self.plan.age > 0 or self.plan.rows is None))

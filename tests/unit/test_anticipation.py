@@ -221,6 +221,35 @@ def test_without_a_plan_the_controller_falls_back_and_stays_inside_the_limits(pl
     assert ctrl.plan.refused == 2 and ctrl.plan.used_fallback == 4
 
 
+def test_the_search_changes_the_grip_no_faster_than_its_slew_limit_and_the_reflex_comes_on_top(plan_net):
+    cfg, net = plan_net
+    cfg = with_overrides(cfg, {"anticipation.slew_mm_per_s": 0.5})  # tighter than the default, for an untrained net's small moves
+    per_step = cfg.anticipation.slew_mm_per_s / cfg.control.rate_hz / 10.0  # model units (mm/10)
+    rng = np.random.default_rng(2)
+    s_keep = rng.uniform(0, 1, 13)
+
+    def run(c):  # type: ignore[no-untyped-def]
+        ctrl = make_controller("anticipatory", c, net, seed=0)
+        ctrl.set_plan(np.tile([0.08, 0.05], (20, 1)), HandSim.PLAN_FEATURES)
+        m = c.hand.n_muscles
+        u, searched, reflex = np.zeros(m), [], []
+        for k in range(25):
+            s_t = s_keep + rng.normal(0, 0.3, 13)
+            if k % 3 == 2:
+                s_t[m:] = -10.0  # the load cells fall far short of any prediction: the reflex fires
+            res = ctrl.step(s_t, rng.normal(0, 0.1, 8), s_keep, u)
+            u = res.u_next
+            searched.append(ctrl._u_search if ctrl._u_search is not None else u)  # before the reflex's squeeze
+            reflex.append(ctrl.reflex)
+        return np.array(searched), np.array(reflex)
+
+    limited, reflex = run(cfg)
+    assert np.max(np.abs(np.diff(limited, axis=0))) <= per_step + 1e-9
+    assert np.max(reflex) > per_step  # the reflex fired, by more than the slew limit allows a step
+    free, _ = run(with_overrides(cfg, {"anticipation.slew_mm_per_s": 0.0, "anticipation.reflex_gain": 0.0}))
+    assert np.max(np.abs(np.diff(free, axis=0))) > 2 * per_step  # the limit is what held it
+
+
 def test_the_fallback_plan_is_the_last_one_shifted_by_its_age():
     p = PlanInput(("a", "b"))
     assert not p.window(3).any()  # no plan ever: no motion
