@@ -104,6 +104,8 @@ COARSE_FRONTIER = frontier_conditions(tuple(float(k) for k in range(6)))
 MOTION_FIELDS = ("bout_work_s", "bout_rest_s", "tempo_jitter", "amplitude_jitter")
 LONG_RUN_S = 300.0  # the long hammer run of `experiment all`: does online adaptation keep improving the model?
 CACHE_FORMAT = 2  # bump when what a cached dataset or model means changes
+TASK_MODES = ("task", "plan", "plan-blind")  # the models whose data include a search during the task ...
+TASK_SEARCH_FORMAT = 2  # ... and what that search records (2: filled to its rows over re-grasps); bump as CACHE_FORMAT
 
 
 class ExperimentError(ValueError):
@@ -297,6 +299,9 @@ def cache_key(
         "epochs": epochs or cfg.train.epochs,
         "cfg": {k: getattr(cfg, k).model_dump(mode="json") for k in ("hand", "limits", "model", "search", "train", "control")},
     }
+    if mode in TASK_MODES:
+        # a search during the task fills its rows over several recordings (TASK_SEARCH_MAX_RECORDINGS)
+        material["task_search"] = TASK_SEARCH_FORMAT
     return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()[:16]
 
 

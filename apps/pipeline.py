@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.search_collector.core import RandomSearch
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS, Config
 from grasp_stabilizer.shared.dataset import Episode
 from grasp_stabilizer.shared.driver import SimulatedHand
 from grasp_stabilizer.shared.evaluation import (  # noqa: F401 - EVAL_MARKS_S is re-exported for the apps
@@ -109,14 +109,17 @@ def collect_search(
 def collect_task_search(cfg: Config, task: str, tool: Any, episodes: int, steps: int, seed: int) -> list[Episode]:
     """Variable Search while the task motion runs (MuJoCo hand, in the task range ``search.task_*``),
     the arm's plan recorded with every step (row t: the plan's first row at step t); an episode
-    ends after ``steps`` or when the tool is let go. The in-process twin of the collector's
-    ``during_task`` recordings."""
+    ends after ``steps`` or when the tool is let go, and episodes go on until ``episodes * steps``
+    rows are in (at most ``TASK_SEARCH_MAX_RECORDINGS * episodes``). The in-process twin of the
+    collector's ``during_task`` recordings (``SystemClient.collect_during_task``)."""
     from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
     from grasp_stabilizer.services.sim_hand.sim import SimParams
 
     lim = cfg.limits.model_copy(update={"u_min": cfg.search.task_u_min, "u_max": cfg.search.task_u_max})
-    out = []
-    for e in range(episodes):
+    out: list[Episode] = []
+    for e in range(TASK_SEARCH_MAX_RECORDINGS * episodes):
+        if sum(len(ep.s) for ep in out) >= episodes * steps:
+            break
         ep_seed = seed * 1000 + 500 + e
         hand = SimHandDriver(task, tool, seed=ep_seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))  # type: ignore[arg-type]
         hand.connect()

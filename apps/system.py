@@ -20,7 +20,7 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import Config, build_config, save_config, with_overrides
+from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS, Config, build_config, save_config, with_overrides
 from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, tension_figures_n, trial_steps
 from grasp_stabilizer.shared.keys import SERVICES
 from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
@@ -430,16 +430,26 @@ class SystemClient:
     def collect_during_task(
         self, episodes: int, steps: int, seed: int, task: str, tool: dict[str, float] | None = None, name: str = ""
     ) -> list[str]:
-        """Search while the task motion runs (simulator only): per episode a fresh grasp, the motion
+        """Search while the task motion runs (simulator only): per recording a fresh grasp, the motion
         started, then a ``during_task`` recording that ends at ``steps`` or when the grip is lost;
-        every episode its own dataset, so no training window spans a re-grasp."""
-        ids = []
-        for e in range(episodes):
+        every recording its own dataset, so no training window spans a re-grasp.
+
+        It records until ``episodes * steps`` rows are in (at most ``TASK_SEARCH_MAX_RECORDINGS``
+        times ``episodes`` recordings): a search that loses the grip early is the data that shows
+        what loses it, and ending the episode there would leave a tool that is lost easily (the
+        broom: 15-58 rows a recording) with a fifth of the task data of one that is not."""
+        ids: list[str] = []
+        rows = 0
+        for e in range(TASK_SEARCH_MAX_RECORDINGS * episodes):  # noqa: B007 - e names the recording's seed
+            if rows >= episodes * steps:
+                break
             sim_seed = seed * 1000 + 500 + e
             self.control(op="set_mode", mode="hold")
             self.reset(seed=sim_seed, task=task, tool=tool)
             self.sim("start_task")
-            ids.append(self.collect(steps, mode="variable", seed=sim_seed, tool=name or task, during_task=True))
+            ds, n = self.collect_rows(steps, mode="variable", seed=sim_seed, tool=name or task, during_task=True)
+            ids.append(ds)
+            rows += n
         self.control(op="set_mode", mode="hold")
         return ids
 
@@ -449,7 +459,11 @@ class SystemClient:
             raise BusError(rep.error)
         return rep
 
-    def collect(
+    def collect(self, steps: int, **kw: Any) -> str:
+        """Record ``steps`` states of a search (``mode``) on the hand; returns the dataset's id."""
+        return self.collect_rows(steps, **kw)[0]
+
+    def collect_rows(
         self,
         steps: int,
         mode: str = "variable",
@@ -459,7 +473,9 @@ class SystemClient:
         on_progress: Callable[[Progress], None] | None = None,
         resume: bool = False,
         during_task: bool = False,
-    ) -> str:
+    ) -> tuple[str, int]:
+        """:meth:`collect`, and how many rows the recording holds (fewer than ``steps`` when a
+        search during the task lost the grip)."""
         rep = self.bus.query(
             "collect",
             CollectRequest(
@@ -474,8 +490,8 @@ class SystemClient:
         )
         if not rep.ok:
             raise BusError(rep.error)
-        self.wait_job(rep.dataset_id, on_progress, needs="search_collector")
-        return rep.dataset_id
+        done = self.wait_job(rep.dataset_id, on_progress, needs="search_collector")
+        return rep.dataset_id, done.done
 
     def train(
         self,

@@ -102,7 +102,7 @@ def main() -> None:
     tool = tool_params(a.task, bout_work_s=bw[0], bout_rest_s=bw[1])
     t0 = time.time()
     pcfg = with_overrides(cfg, {"model.plan_features": list(HandSim.PLAN_FEATURES)})
-    cache = Path(a.cache) / f"{a.task}-{physics_digest()}-{a.epochs}"
+    cache = Path(a.cache) / f"{a.task}-{physics_digest()}-{a.epochs}-ts2"  # ts2: the task search filled to its rows
     nets = {}
     if not all((cache / f"{n}.safetensors").exists() for n in ("plan", "task")):
         static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 900, 180, seed=0)

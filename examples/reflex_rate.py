@@ -93,7 +93,7 @@ def main() -> None:
     ap.add_argument("--rates", default="5,25")
     ap.add_argument("--cache", default="runs/anticipation-study")
     a = ap.parse_args()
-    cache = Path(a.cache) / f"{a.task}-{physics_digest()}-300"
+    cache = Path(a.cache) / f"{a.task}-{physics_digest()}-300-ts2"  # the study's models (examples/anticipation_study.py)
     net = FoldedNetwork.load(cache / "plan.safetensors", dtype="float32")
     bw = [float(x) for x in a.bouts.split(",")] if a.bouts else [0.0, 0.0]
     tool = tool_params(a.task, bout_work_s=bw[0], bout_rest_s=bw[1])

@@ -138,6 +138,13 @@ class SearchConfig(_Section):
         return float(units.length_mm_to_model(self.c_rand_mm))
 
 
+#: A search during the task records until ``task_episodes * episode steps`` rows are in, in at
+#: most this many times ``task_episodes`` recordings: a recording ends when the grip is lost, and
+#: a tool that is lost easily would otherwise give a fraction of the task data (the broom: 15-58
+#: of 180 rows a recording). Not a setting: changing it changes what a cached dataset means.
+TASK_SEARCH_MAX_RECORDINGS = 3
+
+
 class TrainConfig(_Section):
     """Training of f (paper §III-C)."""
 

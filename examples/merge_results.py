@@ -1,0 +1,66 @@
+"""Merge the figures of single-tool experiments into a saved ``experiment all`` JSON.
+
+    python examples/merge_results.py BASE.json PART.json [PART.json ...] --out MERGED.json [--name TOOL=NAME ...]
+
+Each part is the JSON of one ``grasp-stabilizer experiment TASK ...`` run. Its conditions replace
+the same conditions of the same tool in the base (a tool the base lacks is added whole), each
+tool's firm curve and ``tension_ratio`` are worked out again from the merged summary, and the
+part's command and wall time are recorded in ``merged_commands`` / ``merged_from``, which the
+results page prints. Use it to re-run some conditions after a change that touches only them
+(the other conditions' figures then still come from the same code and seeds); the page says so.
+``--name`` names a part's tool in the base (default: the part's own name, e.g. ``hammer``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from grasp_stabilizer.apps.experiment import frontier_of
+from grasp_stabilizer.services.sim_hand import tasks
+
+PER_CONDITION = ("conditions", "summary", "series")
+
+
+def merge(base: dict, part: dict, name: str | None = None) -> str:  # type: ignore[type-arg]
+    """Merge ``part``'s single tool into ``base`` in place; returns the tool's name in the base."""
+    (pname, exp), *more = part["experiments"].items()
+    if more:
+        raise SystemExit(f"a part holds one tool; this one holds {len(more) + 1}")
+    name = name or pname
+    into = base["experiments"].get(name)
+    if into is None:
+        base["experiments"][name] = exp
+        into = exp
+    else:
+        if into["task"]["name"] != exp["task"]["name"] or into["tool"] != exp["tool"]:
+            raise SystemExit(f"{name}: the part's task or tool differs from the base's ({exp['task']} {exp['tool']})")
+        for key in PER_CONDITION:
+            into.setdefault(key, {}).update(exp.get(key, {}))
+        into.setdefault("models", {}).update(exp.get("models", {}))
+    into["frontier"] = frontier_of(into["summary"], tasks.get(into["task"]["name"]).holding)
+    base.setdefault("merged_from", {})[f"{name} ({', '.join(exp['conditions'])})"] = part.get("wall_s")
+    base.setdefault("merged_commands", []).append(part.get("command", "?"))
+    return name
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("base", type=Path)
+    ap.add_argument("parts", type=Path, nargs="+")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--name", action="append", default=[], help="PART_TOOL=BASE_TOOL")
+    a = ap.parse_args()
+    names = dict(kv.split("=", 1) for kv in a.name)
+    base = json.loads(a.base.read_text())
+    for p in a.parts:
+        part = json.loads(p.read_text())
+        pname = next(iter(part["experiments"]))
+        print(f"{p}: {merge(base, part, names.get(pname))}")
+    a.out.write_text(json.dumps(base, indent=1))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
