@@ -36,7 +36,7 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install -q "$(TORCH_PIN)"
 	$(PY) -m pip install -q -e ".[ml,sim,viz,dev]"
 	@# compile the stabilizer's kernel once into numba's cache (~10 s), not on a service's first start
-	$(PY) -m grasp_stabilizer.services.optimizer.fused
+	$(PY) -m grasp_stabilizer.services.optimizer.engine.fused
 	@touch $(STAMP)
 
 $(COMPOSE):

@@ -95,7 +95,7 @@ def _bench_states(cfg: Config, rng: np.random.Generator, n: int = 64) -> tuple[A
 
 def _kernel_of(cfg: Config, net: Any) -> str:
     """How a stabilizer on ``net`` under ``cfg`` runs its step: ``fused`` or ``numpy`` (calls)."""
-    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+    from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer
 
     return "fused" if GraspStabilizer(net, cfg).fused is not None else "numpy"
 
@@ -104,7 +104,7 @@ def time_ticks(cfg: Config, net: Any, hands: int, steps: int, warmup: int, seed:
     """``steps`` ticks of ``hands`` stabilizers on one model, each tick all hands stepped together
     (as the optimizer service does); the tick times in ms and the mean FLOPs of one hand's step.
     Call under a 1-thread BLAS limit."""
-    from grasp_stabilizer.services.optimizer.core import GraspStabilizer, step_batch
+    from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, step_batch
 
     stabs = [GraspStabilizer(net, cfg, rng=seed + h) for h in range(hands)]
     s_keep, states = _bench_states(cfg, np.random.default_rng(seed + 1))

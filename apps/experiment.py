@@ -11,7 +11,7 @@ tool and cached on disk by everything they depend on); then every trial grasps, 
 * ``reactive`` - PI on the summed load cells, one common tightening (no model);
 * ``mppi`` - a sampling optimiser over the Variable model and the same loss, same budget;
 * ``firm`` - the grasp posture squeezed by ``baselines.firm_squeeze_mm`` throughout (no model);
-* ``adaptive`` - the project's stabilizer (:mod:`grasp_stabilizer.services.optimizer.adaptive`)
+* ``adaptive`` - the project's stabilizer (:mod:`grasp_stabilizer.services.optimizer.controllers.adaptive`)
   over a model trained on the static Variable Search mixed with search during the task motion
   (``task`` models), fine-tuned online while it runs.
 

@@ -224,7 +224,7 @@ def run_trial(
 
 
 def stabilizer_controller(stab: Any) -> Controller:
-    """Adapter from :class:`grasp_stabilizer.services.optimizer.core.GraspStabilizer` to a :data:`Controller`."""
+    """Adapter from :class:`grasp_stabilizer.services.optimizer.engine.core.GraspStabilizer` to a :data:`Controller`."""
 
     def control(s_t, i_t, s_keep, u_sent):  # type: ignore[no-untyped-def]
         return stab.step(s_t, i_t, s_keep, u_sent=u_sent).u_next
@@ -264,7 +264,7 @@ def run_pipeline(
     train_progress: Callable[[int, int, float, float], None] | None = None,
 ) -> dict[str, Any]:
     """Search -> train -> a hammering trial with and without the stabilizer; returns the figures."""
-    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+    from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer
     from grasp_stabilizer.services.trainer.core import train_model
     from grasp_stabilizer.shared.predictive_model import ModelHeader
     from grasp_stabilizer.shared.torch_model import fold

@@ -78,6 +78,6 @@ RUN pip install --no-deps . && rm -rf build
 # the stabilizer's compiled kernel, built into the image (site-packages is not the service user's
 # to write: numba's cache lives apart)
 ENV NUMBA_CACHE_DIR=/var/cache/grasp-numba
-RUN mkdir -p "$NUMBA_CACHE_DIR" && python -m grasp_stabilizer.services.optimizer.fused && chown -R grasp "$NUMBA_CACHE_DIR"
+RUN mkdir -p "$NUMBA_CACHE_DIR" && python -m grasp_stabilizer.services.optimizer.engine.fused && chown -R grasp "$NUMBA_CACHE_DIR"
 USER grasp
 CMD ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json"]

@@ -22,7 +22,7 @@ def main() -> None:
     import torch
     from threadpoolctl import threadpool_limits
 
-    from grasp_stabilizer.services.optimizer.factory import make_controller
+    from grasp_stabilizer.services.optimizer.service.factory import make_controller
     from grasp_stabilizer.services.sim_hand.sim import HandSim
     from grasp_stabilizer.shared.config import build_config, with_overrides
     from grasp_stabilizer.shared.predictive_model import ModelHeader

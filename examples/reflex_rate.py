@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from grasp_stabilizer.apps.pipeline import capture_s_keep
-from grasp_stabilizer.services.optimizer.factory import make_controller
+from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams

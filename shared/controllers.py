@@ -95,7 +95,7 @@ def help_text() -> str:
 register(
     ControllerSpec(
         "feedforward",
-        "grasp_stabilizer.services.optimizer.feedforward:Feedforward",
+        "grasp_stabilizer.services.optimizer.controllers.feedforward:Feedforward",
         "the grasp posture only (u = 0), no model",
         needs_model=False,
         timed=False,
@@ -106,7 +106,7 @@ register(
 register(
     ControllerSpec(
         "stabilizer",
-        "grasp_stabilizer.services.optimizer.core:GraspStabilizer",
+        "grasp_stabilizer.services.optimizer.engine.core:GraspStabilizer",
         "the paper's grasping stabilizer (gradient search over L_opt)",
         conditions={"stabilizer": "variable", "stabilizer-constant": "constant"},
         colours={"stabilizer": "#d62728", "stabilizer-constant": "#1f77b4"},
@@ -115,7 +115,7 @@ register(
 register(
     ControllerSpec(
         "adaptive",
-        "grasp_stabilizer.services.optimizer.adaptive:AdaptiveStabilizer",
+        "grasp_stabilizer.services.optimizer.controllers.adaptive:AdaptiveStabilizer",
         "the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
         conditions={"adaptive": "task"},
         colours={"adaptive": "#ff7f0e"},
@@ -124,7 +124,7 @@ register(
 register(
     ControllerSpec(
         "adaptive-frozen",
-        "grasp_stabilizer.services.optimizer.adaptive:FrozenAdaptive",
+        "grasp_stabilizer.services.optimizer.controllers.adaptive:FrozenAdaptive",
         "the adaptive stabilizer without its online fine-tunes (the ablation)",
         conditions={"adaptive-frozen": "task"},
         colours={"adaptive-frozen": "#e6b800"},
@@ -133,7 +133,7 @@ register(
 register(
     ControllerSpec(
         "firm",
-        "grasp_stabilizer.services.optimizer.firm:Firm",
+        "grasp_stabilizer.services.optimizer.controllers.firm:Firm",
         "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm; firm:K for K mm) throughout, no model",
         needs_model=False,
         timed=False,
@@ -145,7 +145,7 @@ register(
 register(
     ControllerSpec(
         "scheduled",
-        "grasp_stabilizer.services.optimizer.scheduled:Scheduled",
+        "grasp_stabilizer.services.optimizer.controllers.scheduled:Scheduled",
         "the firm squeeze (scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
         needs_model=False,
         timed=False,
@@ -158,7 +158,7 @@ register(
 register(
     ControllerSpec(
         "anticipatory",
-        "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryStabilizer",
+        "grasp_stabilizer.services.optimizer.controllers.anticipatory:AnticipatoryStabilizer",
         "the paper's search over a motion-aware model (the arm's plan as input), an effort term on the predicted tension, a reflex on the load cells",
         conditions={"anticipatory": "plan", "anticipatory-noplan": "plan-blind"},
         colours={"anticipatory": "#e377c2", "anticipatory-noplan": "#c5b0d5"},
@@ -168,7 +168,7 @@ register(
 register(
     ControllerSpec(
         "anticipatory-noreflex",
-        "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoReflex",
+        "grasp_stabilizer.services.optimizer.controllers.anticipatory:AnticipatoryNoReflex",
         "the anticipatory stabilizer without its reflex (the ablation)",
         conditions={"anticipatory-noreflex": "plan"},
         colours={"anticipatory-noreflex": "#f7b6d2"},
@@ -178,7 +178,7 @@ register(
 register(
     ControllerSpec(
         "anticipatory-noeffort",
-        "grasp_stabilizer.services.optimizer.anticipatory:AnticipatoryNoEffort",
+        "grasp_stabilizer.services.optimizer.controllers.anticipatory:AnticipatoryNoEffort",
         "the anticipatory stabilizer without its effort term (the ablation)",
         conditions={"anticipatory-noeffort": "plan"},
         colours={"anticipatory-noeffort": "#bcbd22"},
@@ -188,7 +188,7 @@ register(
 register(
     ControllerSpec(
         "reactive",
-        "grasp_stabilizer.services.optimizer.baselines:ReactiveGrip",
+        "grasp_stabilizer.services.optimizer.controllers.baselines:ReactiveGrip",
         "PI on the summed load cells, no model",
         needs_model=False,
         conditions={"reactive": None},
@@ -198,7 +198,7 @@ register(
 register(
     ControllerSpec(
         "mppi",
-        "grasp_stabilizer.services.optimizer.baselines:MPPI",
+        "grasp_stabilizer.services.optimizer.controllers.baselines:MPPI",
         "sampling (MPPI) over the same model and L_opt",
         conditions={"mppi": "variable"},
         colours={"mppi": "#9467bd"},

@@ -8,7 +8,7 @@
 * ``L_eval``: ``L_grasp`` of the current measured state alone, the stability metric.
 
 The torch training loop uses ``torch.nn.functional.mse_loss`` for ``L_origin``; the fast optimiser
-inlines ``L_opt`` with its gradient (grasp_stabilizer.services.optimizer.core) and is checked against these.
+inlines ``L_opt`` with its gradient (grasp_stabilizer.services.optimizer.engine.core) and is checked against these.
 """
 
 from __future__ import annotations

@@ -1,3 +1,3 @@
-from grasp_stabilizer.services.optimizer.node import main
+from grasp_stabilizer.services.optimizer.service.node import main
 
 main()

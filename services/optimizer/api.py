@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from typing import Any, Protocol, runtime_checkable
 
-from grasp_stabilizer.services.optimizer.core import StepJob, StepResult
+from grasp_stabilizer.services.optimizer.engine.core import StepJob, StepResult
 
 __all__ = ["Adapting", "Batchable", "Controller", "PlanTaker", "StepJob", "StepResult", "capabilities"]
 

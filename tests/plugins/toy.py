@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from grasp_stabilizer.services.optimizer.core import StepResult
+from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.sim_hand.tasks import register as register_task
 from grasp_stabilizer.services.sim_hand.tasks.hammer import Hammer
 from grasp_stabilizer.shared.controllers import ControllerSpec, register

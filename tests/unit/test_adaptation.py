@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.pipeline import collect_search, synthetic_plant
-from grasp_stabilizer.services.optimizer.adaptive import AdaptiveStabilizer, risk_offset
+from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer, risk_offset
 from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, split_recent, train_model
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.dataset import Episode

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.experiment import ExperimentError, frontier_of, make_plan, summarize
-from grasp_stabilizer.services.optimizer.anticipatory import AnticipatoryStabilizer, PlanInput
-from grasp_stabilizer.services.optimizer.factory import make_controller
+from grasp_stabilizer.services.optimizer.controllers.anticipatory import AnticipatoryStabilizer, PlanInput
+from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.sim_hand import tasks
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
@@ -325,10 +325,10 @@ def test_a_motion_aware_model_predicts_held_out_bouts_better_than_the_same_model
 
 
 def test_batching_is_a_capability_a_controller_declares():
-    from grasp_stabilizer.services.optimizer.adaptive import AdaptiveStabilizer
     from grasp_stabilizer.services.optimizer.api import Controller
-    from grasp_stabilizer.services.optimizer.baselines import MPPI
-    from grasp_stabilizer.services.optimizer.core import GraspStabilizer
+    from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer
+    from grasp_stabilizer.services.optimizer.controllers.baselines import MPPI
+    from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer
 
     class OwnStep(GraspStabilizer):
         def step(self, *a, **kw):  # type: ignore[no-untyped-def]

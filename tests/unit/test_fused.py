@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.services.optimizer import fused
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StabilizerInputError, step_batch
+from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StabilizerInputError, step_batch
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import fold
@@ -77,7 +77,7 @@ def test_fused_steps_match_the_autograd_reference(model, cfg, state):
 def test_fused_equals_the_numpy_core_in_float32(model, weight_per):
     a_cfg = build_config(overrides=[f"stabilizer.weight_per={weight_per}"])
     b_cfg = build_config(overrides=[f"stabilizer.weight_per={weight_per}", "stabilizer.cpu_kernel=numpy"])
-    from grasp_stabilizer.services.optimizer.factory import make_controller
+    from grasp_stabilizer.services.optimizer.service.factory import make_controller
 
     net = fold(model, ModelHeader.from_config(a_cfg), "float32")
     a, b = make_controller("stabilizer", a_cfg, net, 4), make_controller("stabilizer", b_cfg, net, 4)
@@ -148,7 +148,7 @@ def test_a_diverged_model_stops_the_search_as_the_numpy_core_does(model, cfg):
 def test_the_adaptive_stabilizer_batched_keeps_its_window_and_target(model, cfg):
     """A subclass adds its work in the step's hooks: stepped in a batch it keeps its window, its
     model's errors and its risk-aware target, exactly as stepped alone."""
-    from grasp_stabilizer.services.optimizer.adaptive import AdaptiveStabilizer
+    from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer
 
     net = _stab(model, cfg).fused.net
     a, b = AdaptiveStabilizer(net, cfg, rng=3), AdaptiveStabilizer(net, cfg, rng=3)

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, LOptObjective, StabilizerInputError
+from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, LOptObjective, StabilizerInputError
 from grasp_stabilizer.shared.losses import l_opt
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import fold

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
+from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
 
 
 class Exact:

@@ -4,8 +4,8 @@
 import numpy as np
 import pytest
 
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, LOptObjective
-from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, LOptObjective
+from grasp_stabilizer.services.optimizer.engine.torch_objective import TorchLOptObjective, resolve_device
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.predictive_model import ModelHeader
 from grasp_stabilizer.shared.torch_model import fold
@@ -34,7 +34,7 @@ def test_same_losses_and_gradients_as_the_numpy_core():
 
 @pytest.mark.parametrize("name", ["stabilizer", "mppi"])
 def test_every_model_based_controller_makes_the_same_choices_on_a_torch_device(name):
-    from grasp_stabilizer.services.optimizer.factory import make_controller
+    from grasp_stabilizer.services.optimizer.service.factory import make_controller
 
     cfg_np = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="numpy"'])
     cfg_t = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="cpu"'])

@@ -1,8 +1,8 @@
 """``L_opt`` as a numpy objective over candidate sequences (the fast single-thread CPU core).
 
 :class:`LOptObjective` is what the model-based controllers optimise; the same interface runs on a
-torch device in :mod:`grasp_stabilizer.services.optimizer.torch_objective`, and
-:func:`grasp_stabilizer.services.optimizer.factory.make_objective` picks one of the two.
+torch device in :mod:`grasp_stabilizer.services.optimizer.engine.torch_objective`, and
+:func:`grasp_stabilizer.services.optimizer.service.factory.make_objective` picks one of the two.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.services.optimizer.checks import check_step_inputs, penalty_matrix
+from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, penalty_matrix
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 

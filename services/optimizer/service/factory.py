@@ -13,8 +13,8 @@ import importlib
 from typing import Any
 
 from grasp_stabilizer.services.optimizer.api import Controller
-from grasp_stabilizer.services.optimizer.objective import LOptObjective
-from grasp_stabilizer.services.optimizer.torch_objective import TorchLOptObjective, resolve_device
+from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
+from grasp_stabilizer.services.optimizer.engine.torch_objective import TorchLOptObjective, resolve_device
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork

@@ -1,6 +1,6 @@
 """``L_opt`` and its input gradient in torch, on any torch device (a CUDA GPU on the compute box).
 
-The same objective as :class:`grasp_stabilizer.services.optimizer.core.LOptObjective` and the same interface
+The same objective as :class:`grasp_stabilizer.services.optimizer.engine.core.LOptObjective` and the same interface
 (``begin_step``, ``evaluate``, ``gradient``), so :class:`GraspStabilizer` runs its unchanged
 algorithm with the network on the GPU: candidates are built on the host (they are tiny), each
 batch goes to the device once, and the gradient is the same analytic backward pass through the
@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.services.optimizer.checks import check_step_inputs, penalty_matrix
+from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, penalty_matrix
 from grasp_stabilizer.shared.devices import torch_device
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.services.optimizer.core import StepResult
+from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.config import Config
 
 

@@ -2,7 +2,7 @@
 
 Why: at the paper's sizes a step is ~12.8 MFLOP in ~250 small array operations; as numpy calls the
 interpreter's per-call overhead (a few microseconds each) costs several times the arithmetic. Here
-the search of :class:`grasp_stabilizer.services.optimizer.core.GraspStabilizer` (initial batch,
+the search of :class:`grasp_stabilizer.services.optimizer.engine.core.GraspStabilizer` (initial batch,
 ``C_epoch`` gradient steps with a line search each) runs in one call: the matrix products go to
 BLAS (sgemm/sgemv through scipy's BLAS, which numba uses for ``np.dot``), everything between them
 is compiled loops, and ``tanh`` is a rational approximation the compiler vectorises (Eigen's float
@@ -483,6 +483,6 @@ def warm_up(n_hidden_layers: int = 3) -> float:
     return time.perf_counter() - t0
 
 
-if __name__ == "__main__":  # python -m grasp_stabilizer.services.optimizer.fused: fill numba's cache
+if __name__ == "__main__":  # python -m grasp_stabilizer.services.optimizer.engine.fused: fill numba's cache
     ok, why = available()
     print(f"fused kernel compiled in {warm_up():.1f} s" if ok else f"fused kernel unavailable: {why}")

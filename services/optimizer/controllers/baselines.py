@@ -17,9 +17,9 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.services.optimizer.checks import check_vector
-from grasp_stabilizer.services.optimizer.core import StepResult
-from grasp_stabilizer.services.optimizer.objective import LOptObjective
+from grasp_stabilizer.services.optimizer.engine.checks import check_vector
+from grasp_stabilizer.services.optimizer.engine.core import StepResult
+from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 

@@ -27,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.services.optimizer.core import GraspStabilizer, StepJob, StepResult
+from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 

@@ -27,10 +27,10 @@ import numpy as np
 
 from grasp_stabilizer.services.optimizer import fused
 from grasp_stabilizer.services.optimizer.api import Controller
-from grasp_stabilizer.services.optimizer.core import step_batch
-from grasp_stabilizer.services.optimizer.factory import make_controller, make_objective
-from grasp_stabilizer.services.optimizer.prediction import PredictionTracker
-from grasp_stabilizer.services.optimizer.torch_objective import resolve_device
+from grasp_stabilizer.services.optimizer.engine.core import step_batch
+from grasp_stabilizer.services.optimizer.engine.torch_objective import resolve_device
+from grasp_stabilizer.services.optimizer.service.factory import make_controller, make_objective
+from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
 from grasp_stabilizer.shared.config import Config, with_overrides

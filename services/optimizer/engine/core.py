@@ -20,7 +20,7 @@ Buffers are preallocated and reused: at the paper's sizes a step is a few dozen 
 
 Two ways to run the same search (``stabilizer.cpu_kernel``): as numpy calls over the objective
 (:meth:`GraspStabilizer.search`; any objective, any device), or compiled whole into one call
-(:mod:`grasp_stabilizer.services.optimizer.fused`, the default where numba is installed: ~5x
+(:mod:`grasp_stabilizer.services.optimizer.engine.fused`, the default where numba is installed: ~5x
 faster at the paper's sizes). :func:`step_batch` steps many hands' controllers together, one kernel
 call per shared model, each hand's result exactly what it gets alone.
 """
@@ -34,10 +34,10 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.services.optimizer.checks import StabilizerInputError, check_step_inputs, check_vector
-from grasp_stabilizer.services.optimizer.fused import FusedNetwork, FusedSearch, fused_step
-from grasp_stabilizer.services.optimizer.fused import available as fused_available
-from grasp_stabilizer.services.optimizer.objective import LOptObjective
+from grasp_stabilizer.services.optimizer.engine.checks import StabilizerInputError, check_step_inputs, check_vector
+from grasp_stabilizer.services.optimizer.engine.fused import FusedNetwork, FusedSearch, fused_step
+from grasp_stabilizer.services.optimizer.engine.fused import available as fused_available
+from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
@@ -344,7 +344,7 @@ class StepJob:
 
 def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
     """Search every job in one kernel call per (model, settings) group; each hand's result is the
-    one it would get alone (see :mod:`grasp_stabilizer.services.optimizer.fused`)."""
+    one it would get alone (see :mod:`grasp_stabilizer.services.optimizer.engine.fused`)."""
     groups: dict[tuple[int, int], list[tuple[GraspStabilizer, StepJob]]] = {}
     for st, job in pairs:
         assert st.fused is not None and st.fused_search is not None

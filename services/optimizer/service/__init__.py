@@ -1,0 +1,1 @@
+"""The optimizer service: its node (bus wiring), the controller factory, the prediction tracker."""
