@@ -21,10 +21,14 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from grasp_stabilizer.services.sim_hand import tasks as _tasks
 from grasp_stabilizer.shared import controllers as _controllers
 from grasp_stabilizer.shared.bus import BusError
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config, with_overrides
 from grasp_stabilizer.shared.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
+
+#: the tasks this install ships, for the help texts (a plug-in's tasks are known once its config is read)
+TASKS_HELP = ", ".join(_tasks.names()) + ", or a plug-in's"
 
 app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
@@ -460,7 +464,7 @@ def pipeline(
     seconds: float = typer.Option(60.0, help="Length of each tool-use trial, s."),
     seed: int = typer.Option(0),
     plant: str = typer.Option("mujoco", help="mujoco (the simulated hand) or synthetic (the quick stand-in)."),
-    task: str = typer.Option("hammer", help="hammer, vacuum or broom (MuJoCo only)."),
+    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + " (MuJoCo only)."),
     json_path: Optional[Path] = typer.Option(None, "--json"),
 ) -> None:
     """The in-process pipeline (search -> train -> trials with and without the stabilizer)."""
@@ -478,7 +482,7 @@ def _check_task(task: str) -> None:
 
 @sim_app.command("run")
 def sim_run(
-    task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
+    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + "."),
     seconds: float = typer.Option(60.0, help="Length of the task, simulated seconds."),
     seed: int = typer.Option(0, help="Seed of noise and motion jitter."),
     tool_mass: Optional[float] = ToolMassOpt,
@@ -530,7 +534,7 @@ def sim_run(
 
 @sim_app.command("sweep")
 def sim_sweep(
-    task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
+    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + "."),
     seeds: int = typer.Option(5, help="Seeds 0..N-1."),
     seconds: float = typer.Option(60.0, help="Length of each run, simulated seconds."),
     config: Optional[Path] = ConfigOpt,
@@ -561,7 +565,7 @@ def sim_sweep(
 def experiment_cmd(
     name: str = typer.Argument(
         ...,
-        help="A task (hammer, vacuum, broom, or a plug-in's), frontier TASK (the firm curve and T_min), training, "
+        help="A task (" + TASKS_HELP + "), frontier TASK (the firm curve and T_min), training, "
         "or all (every task, the tool variants, the firm curves, the training curves).",
     ),
     target: Optional[str] = typer.Argument(None, help="For frontier: the task whose firm curve to measure."),
@@ -761,8 +765,23 @@ def plot_recording_cmd(
 
 @app.command("config")
 def show_config(config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt) -> None:
-    """Print the resolved configuration as JSON."""
-    typer.echo(_config(config, set_).model_dump_json(indent=2))
+    """Print the resolved configuration as JSON, every controller's settings with their defaults."""
+    from grasp_stabilizer.shared import controllers
+
+    cfg = _config(config, set_)
+    out = cfg.model_dump(mode="json")
+    try:
+        out["controllers"] = {
+            sec: controllers.settings_for(cfg, sec).model_dump(mode="json")
+            for sec, ref in sorted(controllers.sections().items())
+            if ref is not None
+        }
+    except ImportError as err:  # the controllers need the ml extra; without it, the sections as given
+        console.print(f"[yellow]note:[/yellow] controller settings shown as given, not with their defaults ({err})")
+    except ConfigError as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps(out, indent=2))
 
 
 @bench_app.command("optimizer")
@@ -850,7 +869,7 @@ def bench_trial_cmd(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Simulated seconds of the task."),
-    task: str = typer.Option("hammer", help="hammer, vacuum or broom."),
+    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + "."),
     runs: int = typer.Option(1, min=1, help="Trials on the same running system (the wall time reported is their median)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
@@ -868,7 +887,7 @@ def bench_sim_cmd(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Simulated seconds of each run."),
-    task: list[str] = typer.Option(["hammer"], help="hammer, vacuum or broom (repeatable)."),
+    task: list[str] = typer.Option(["hammer"], help="The task: " + TASKS_HELP + " (repeatable)."),
     runs: int = typer.Option(5, min=1, help="Runs per task (the figures are their medians)."),
     seed: int = typer.Option(0, help="The simulation's seed (the same in every run)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),

@@ -10,7 +10,7 @@ tool and cached on disk by everything they depend on); then every trial grasps, 
 * ``stabilizer-constant`` - the same over the model trained on Constant Search data;
 * ``reactive`` - PI on the summed load cells, one common tightening (no model);
 * ``mppi`` - a sampling optimiser over the Variable model and the same loss, same budget;
-* ``firm`` - the grasp posture squeezed by ``baselines.firm_squeeze_mm`` throughout (no model);
+* ``firm`` - the grasp posture squeezed by ``controllers.firm.squeeze_mm`` throughout (no model);
 * ``adaptive`` - the project's stabilizer (:mod:`grasp_stabilizer.services.optimizer.controllers.adaptive`)
   over a model trained on the static Variable Search mixed with search during the task motion
   (``task`` models), fine-tuned online while it runs.
@@ -603,7 +603,7 @@ class Harness:
 
         algorithm, which, settings = controllers.condition(condition)
         if condition == "scheduled" and self.scheduled_level_mm is not None:
-            settings = {"scheduled.level_mm": self.scheduled_level_mm}  # the tool's T_min level, measured just before
+            settings = {"controllers.scheduled.level_mm": self.scheduled_level_mm}  # the tool's T_min level, measured just before
         rate = self.cfg.control.rate_hz
         try:
             self.revive()
@@ -671,7 +671,7 @@ class Harness:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
                 self.run_trials(plan, run, (extra,), models, conditions, series)
         tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"] if conditions else None
-        self.scheduled_level_mm = tl  # None: no squeeze holds (or no curve measured): scheduled.level_mm
+        self.scheduled_level_mm = tl  # None: no squeeze holds (or no curve measured): controllers.scheduled.level_mm
         if tl is not None and "scheduled" in conds:
             self.log(f"{run.name}: T_min's level is {tl:g} mm: scheduled squeezes that much")
         self.run_trials(plan, run, tuple(c for c in conds if not c.startswith("firm:")), models, conditions, series)

@@ -17,6 +17,17 @@ from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key
 MARKS = tuple(int(m) for m in EVAL_MARKS_S)  # the marks, as the tables print them
 
 
+def _kept_only(res: dict[str, Any]) -> bool:
+    """Whether the tool's task holds by keeping alone (its own rule in its task file, e.g. the broom's)."""
+    from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
+
+    try:
+        rule = sim_tasks.get(res["task"]["name"]).holding
+    except KeyError:  # a plug-in's task this process does not know: the rule the results name
+        return str(res.get("holding_rule", "")).startswith("kept")
+    return rule.slide_mm is None and rule.turn_deg is None
+
+
 def _plt():  # type: ignore[no-untyped-def]
     import matplotlib
 
@@ -233,8 +244,8 @@ def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
             )
         )
         files.append(plot_bars(res, f"{name}: L_eval 0, 30 and 60 s after the start (mean, sd)", out / f"bars_{name}.png"))
-        if res["task"]["name"] == "broom":
-            files.append(plot_success(res, f"{name}: how long the broom was kept", out / f"success_{name}.png"))
+        if _kept_only(res):
+            files.append(plot_success(res, f"{name}: how long the tool was kept", out / f"success_{name}.png"))
         if effort_pairs(res):
             files.append(
                 plot_effort(res, f"{name}: slide against grip effort, every trial (+: the mean)", out / f"effort_{name}.png")
@@ -379,7 +390,7 @@ def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, 
         a = sm.get("anticipatory")
         if a is None or not fr.get("points"):
             continue
-        rule_kept_only = res["task"]["name"] == "broom"
+        rule_kept_only = _kept_only(res)
         m = lambda s, k: None if s is None or s.get(k) is None else s[k]["mean"]  # noqa: E731
         tn, tl = fr.get("t_min_n"), fr.get("t_min_level_mm")
         ratio = fr["tension_ratio"].get("anticipatory")
@@ -431,8 +442,8 @@ def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, 
                 )
             )
         if rule_kept_only:
-            out.append((f"{name}: anticipatory keeps the broom every trial", kept, f"{a['held_full']}/{a['trials']}"))
-        if res["task"]["name"] == "hammer" and a.get("load_lag_s"):
+            out.append((f"{name}: anticipatory keeps the tool every trial", kept, f"{a['held_full']}/{a['trials']}"))
+        if not rule_kept_only and not bouts and a.get("load_lag_s"):
             lag = a["load_lag_s"]["mean"]
             out.append(
                 (
@@ -632,10 +643,10 @@ def goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
         ta, tf = _mean(res, "adaptive", "mean_tension_n"), _mean(res, "firm", "mean_tension_n")
         if ta is not None and tf is not None:
             out.append((f"{name}: adaptive's mean tension below firm's", ta < tf, f"{ta:.0f} N vs {tf:.0f} N"))
-        if res["task"]["name"] == "broom":
+        if _kept_only(res):
             out.append(
                 (
-                    f"{name}: adaptive keeps the broom 5/5",
+                    f"{name}: adaptive keeps the tool 5/5",
                     sm["adaptive"]["held_full"] == sm["adaptive"]["trials"],
                     f"{sm['adaptive']['held_full']}/{sm['adaptive']['trials']}",
                 )
@@ -738,17 +749,22 @@ def summary_table(results: dict[str, Any]) -> list[str]:
         cols.append(
             (f"{name} L_eval at phase", name, lambda sm: sm["l_eval_phase"]["mean"] if sm.get("l_eval_phase") else None, False)
         )
-        if name == "hammer":
+        if not _kept_only(ex[name]) and name == ex[name]["task"]["name"]:
             cols.append(
-                ("hammer slide mm", name, lambda sm: abs(sm["tool_slide_mm"]["mean"]) if sm.get("tool_slide_mm") else None, False)
+                (
+                    f"{name} slide mm",
+                    name,
+                    lambda sm: abs(sm["tool_slide_mm"]["mean"]) if sm.get("tool_slide_mm") else None,
+                    False,
+                )
             )
             cols.append(
                 ("hammer turn deg", name, lambda sm: abs(sm["tool_rot_deg"]["mean"]) if sm.get("tool_rot_deg") else None, False)
             )
             cols.append(
-                ("hammer tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False)
+                (f"{name} tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False)
             )
-        if ex[name]["task"]["name"] == "broom":
+        if _kept_only(ex[name]):
             cols.append((f"{name} kept", name, lambda sm: float(sm["held_full"]), True))
     fmt = lambda h, v: (
         "-"
@@ -952,9 +968,9 @@ def write_results_md(
             L.append(f"- failed: `{c}` seed {r['seed']}: {r['error']}")
         if failed:
             L.append("")
-        if res["task"]["name"] == "broom":
+        if _kept_only(res):
             L += [
-                "Release times (s after the start; '-' kept the broom the whole run):",
+                "Release times (s after the start; '-' kept the tool the whole run):",
                 "",
                 "| condition | "
                 + " | ".join(f"trial {j + 1}" for j in range(len(next(iter(res["conditions"].values())))))

@@ -118,10 +118,10 @@ def main() -> None:
     conds: dict[str, object] = {}
     for lv in [float(x) for x in a.levels.split(",")]:
         conds[f"firm:{lv:g}"] = lambda lv=lv: make_controller(
-            "firm", with_overrides(cfg, {"baselines.firm_squeeze_mm": lv}), None
+            "firm", with_overrides(cfg, {"controllers.firm.squeeze_mm": lv}), None
         )
     conds[f"scheduled:{a.scheduled:g}"] = lambda: make_controller(
-        "scheduled", with_overrides(cfg, {"scheduled.level_mm": a.scheduled}), None
+        "scheduled", with_overrides(cfg, {"controllers.scheduled.level_mm": a.scheduled}), None
     )
     for name, alg, net in (
         ("anticipatory", "anticipatory", "plan"),

@@ -8,7 +8,7 @@ lengths of the newest reading, the load cells averaged over the model's period, 
 averages them) and predicts the summed load cells of the next period; at every reading the reflex
 compares the load cells with that prediction and squeezes by the shortfall at once, acting from
 the next reading. Its steady gain and its time constant are the 5 Hz reflex's
-(``anticipation.reflex_gain`` / ``reflex_decay`` per 200 ms), so the runs differ only in how soon
+(``controllers.anticipatory.reflex_gain`` / ``reflex_decay`` per 200 ms), so the runs differ only in how soon
 it acts: 200 ms at 5 Hz, 40 ms at 25 Hz (people correct an unexpected slip in 60-90 ms). Uses
 the models ``examples/anticipation_study.py`` trained (run it first for the task).
 """
@@ -39,7 +39,7 @@ def trial(task: str, tool, seed: int, net, rate_hz: float, seconds: float = 60.0
     # the reflex runs here, not in the controller; the same steady gain and time constant per tick
     decay = ac.reflex_decay ** (1.0 / k)
     gain = ac.reflex_gain * (1 - decay) / (1 - ac.reflex_decay)
-    ctrl = make_controller("anticipatory", with_overrides(base, {"anticipation.reflex_gain": 0.0}), net, 0)
+    ctrl = make_controller("anticipatory", with_overrides(base, {"controllers.anticipatory.reflex_gain": 0.0}), net, 0)
     hand = SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=model_hz))
     hand.connect()
     l0 = hand.grasp_posture_m()

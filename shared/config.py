@@ -18,10 +18,7 @@ from typing import Any, Literal, Mapping, Sequence
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from grasp_stabilizer.shared import units
-
-
-class ConfigError(ValueError):
-    """A configuration value is missing, malformed or out of range; the message names the field."""
+from grasp_stabilizer.shared.errors import ConfigError
 
 
 class _Section(BaseModel):
@@ -210,90 +207,6 @@ class StabilizerConfig(_Section):
         return self
 
 
-class BaselineConfig(_Section):
-    """The obvious alternatives a roboticist would try (choices: the paper has none)."""
-
-    firm_squeeze_mm: float = Field(
-        4.0,
-        ge=0,
-        le=20,
-        description="Firm grasp: every muscle this much shorter than the grasp posture for the whole trial, mm (the 'firm' condition).",
-    )
-    reactive_kp: float = Field(
-        0.05, ge=0, description="Reactive PI: proportional gain, u (mm/10) per unit of summed load-cell shortfall (N/10)."
-    )
-    reactive_ki: float = Field(0.02, ge=0, description="Reactive PI: integral gain per control step.")
-    mppi_samples: int = Field(40, ge=1, description="MPPI: sampled sequences per iteration.")
-    mppi_iters: int = Field(
-        4, ge=1, description="MPPI: iterations per control step (samples x iters ~ the stabilizer's 156 candidate evaluations)."
-    )
-    mppi_lambda: float = Field(0.5, gt=0, description="MPPI: temperature of the exponential weights, in L_opt units.")
-    mppi_sigma: float = Field(0.15, gt=0, description="MPPI: std of the sampling noise, model units (1.5 mm).")
-
-
-class AnticipationConfig(_Section):
-    """The anticipatory stabilizer (``anticipatory``, METHOD.md "Anticipation"): the paper's search
-    over a motion-aware model that takes the arm's plan, with an effort term on the predicted
-    tension and a reflex on the load cells for what the model did not predict."""
-
-    c_min: float = Field(
-        0.0,
-        ge=0,
-        description="C_min of its L_opt (the paper's 0.1 taxes every squeeze; the effort term below prices tension instead).",
-    )
-    margin: float = Field(
-        0.2,
-        ge=0,
-        le=2,
-        description="Grip margin while the arm works: the search aims the load cells this fraction above their s_keep values "
-        "whenever the plan has motion within the horizon (scaled by its amplitude against the largest planned so far), and at s_keep at rest; "
-        "a model without the plan cannot tell rest, so it keeps the margin throughout.",
-    )
-    rest_relax: float = Field(
-        0.3,
-        ge=0,
-        lt=1,
-        description="Relax at rest: the search aims the load cells this fraction below their s_keep values when the "
-        "plan has no motion within the horizon (scaled by 1 - the work level); a model without the plan never relaxes.",
-    )
-    effort_n: float = Field(
-        20.0,
-        ge=0,
-        le=200,
-        description="Effort term: the search aims every muscle's predicted tension this far below its s_keep value, N; tension above that aim costs as L_grasp does (0: no effort term).",
-    )
-    reflex_gain: float = Field(
-        0.1,
-        ge=0,
-        le=1,
-        description="Reflex: extra squeeze, u (mm/10) per N/10 of summed load-cell force the model over-predicted the step before (0: no reflex).",
-    )
-    reflex_decay: float = Field(0.9, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")
-    reflex_max_mm: float = Field(3.0, ge=0, le=20, description="Reflex: the most extra squeeze, mm.")
-    slew_mm_per_s: float = Field(
-        2.5,
-        ge=0,
-        le=1000,
-        description="The fastest the search may change a channel's command, mm/s (0: no limit): a sudden re-grip of a tool "
-        "that levers in the fist pumps it out (the broom), and a human grip's force changes smoothly too. "
-        "The reflex comes on top, unlimited.",
-    )
-
-
-class ScheduledConfig(_Section):
-    """The scripted squeeze a user who knows the arm's plan would write (``scheduled``, no model):
-    ``level_mm`` while the arm works, from ``lead_s`` before each bout; ``rest_mm`` at rest."""
-
-    level_mm: float = Field(
-        3.0,
-        ge=0,
-        le=20,
-        description="Squeeze while the arm works, mm (the tool's T_min level where the frontier was measured on it).",
-    )
-    rest_mm: float = Field(0.0, ge=-5, le=20, description="Squeeze at rest, mm (negative: looser than the grasp posture).")
-    lead_s: float = Field(0.6, ge=0, le=10, description="How long before the arm moves the squeeze comes, s.")
-
-
 class AdaptConfig(_Section):
     """Online adaptation (the paper's future work; the ``adaptive`` condition): while stabilizing,
     the optimizer keeps a rolling window of what the hand did and asks the trainer to fine-tune the
@@ -317,18 +230,6 @@ class AdaptConfig(_Section):
         description="A fine-tune is kept only if its held-out error is below (1 - margin) x the current model's.",
     )
     timeout_s: float = Field(60.0, gt=0, description="How long the optimizer waits for a fine-tune's reply.")
-    robust_target: bool = Field(
-        True,
-        description="Aim the adaptive stabilizer at the risk-aware target: s_keep shifted, per element, by the offset that minimises the asymmetric L_grasp under the model's recent prediction errors (where the model errs, aim where an error costs less).",
-    )
-    residual_steps: int = Field(
-        100, ge=10, description="Recent prediction errors (T-step windows) the risk-aware target is computed from."
-    )
-    c_min: float = Field(
-        0.0,
-        ge=0,
-        description="C_min of the adaptive stabilizer (the paper's 0.1 taxes every squeeze; settled by measurement, docs/results.md).",
-    )
 
 
 class ControlConfig(_Section):
@@ -498,15 +399,14 @@ class Config(_Section):
     train: TrainConfig = Field(default_factory=TrainConfig, description="Training.")
     stabilizer: StabilizerConfig = Field(default_factory=StabilizerConfig, description="The optimiser.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Control loop timing.")
-    baselines: BaselineConfig = Field(default_factory=BaselineConfig, description="Reactive and MPPI baselines.")
     adapt: AdaptConfig = Field(
-        default_factory=AdaptConfig, description="Online adaptation of the model while stabilizing (the adaptive condition)."
+        default_factory=AdaptConfig,
+        description="Online adaptation: the optimizer's fine-tune loop and the trainer's fine-tunes, for a controller that adapts (adaptive).",
     )
-    anticipation: AnticipationConfig = Field(
-        default_factory=AnticipationConfig, description="The anticipatory stabilizer: plan, effort term, reflex."
-    )
-    scheduled: ScheduledConfig = Field(
-        default_factory=ScheduledConfig, description="The scripted squeeze on the arm's plan (the scheduled condition)."
+    controllers: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
+        description="Each controller's own settings, a section per controller (controllers.firm.squeeze_mm ...): "
+        "its file declares them, `grasp-stabilizer config` prints them with their defaults.",
     )
     bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")
@@ -561,6 +461,44 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+#: Settings that moved: the old dotted name -> the new one (refused under the old name, with the
+#: new one in the message). A whole old section maps by its prefix.
+MOVED: dict[str, str] = {
+    "baselines.firm_squeeze_mm": "controllers.firm.squeeze_mm",
+    "baselines.reactive_kp": "controllers.reactive.kp",
+    "baselines.reactive_ki": "controllers.reactive.ki",
+    "baselines.mppi_samples": "controllers.mppi.samples",
+    "baselines.mppi_iters": "controllers.mppi.iters",
+    "baselines.mppi_lambda": "controllers.mppi.temperature",
+    "baselines.mppi_sigma": "controllers.mppi.sigma",
+    "adapt.robust_target": "controllers.adaptive.robust_target",
+    "adapt.residual_steps": "controllers.adaptive.residual_steps",
+    "adapt.c_min": "controllers.adaptive.c_min",
+    "anticipation.": "controllers.anticipatory.",
+    "scheduled.": "controllers.scheduled.",
+}
+
+
+def _moved(tree: Mapping[str, Any]) -> list[str]:
+    """The moved settings that ``tree`` still names, as "old -> new" (leaf keys only)."""
+    out = []
+
+    def walk(node: Mapping[str, Any], prefix: str) -> None:
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, Mapping) and v and key not in MOVED:
+                walk(v, key + ".")
+                continue
+            new = MOVED.get(key) or next(
+                (n + key[len(o) :] for o, n in MOVED.items() if o.endswith(".") and key.startswith(o)), None
+            )
+            if new is not None:
+                out.append(f"{key} is now {new}")
+
+    walk(tree, "")
+    return out
+
+
 def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
     keys = dotted.split(".")
     node = tree
@@ -589,6 +527,9 @@ def build_config(data: Mapping[str, Any] | None = None, overrides: Sequence[str]
         items = pairs
     for key, val in items:
         _set_dotted(tree, key, val)
+    moved = _moved(tree)
+    if moved:
+        raise ConfigError("invalid configuration: moved settings: " + "; ".join(moved))
     try:
         cfg = Config.model_validate(tree)
     except ValidationError as err:
@@ -600,6 +541,12 @@ def build_config(data: Mapping[str, Any] | None = None, overrides: Sequence[str]
             load_plugins(cfg.plugins)
         except ImportError as err:
             raise ConfigError(f"invalid configuration: {err}") from None
+    if cfg.controllers:
+        # the section names only: their values are checked against each controller's settings
+        # model where it is built (the optimizer), so light processes import no controller
+        from grasp_stabilizer.shared.controllers import check_sections
+
+        check_sections(cfg)
     return cfg
 
 

@@ -6,17 +6,33 @@ model from Variable or from Constant Search), the plots' colours and the CLI's h
 implementation lives in the optimizer service and is imported only there (``impl``), so the
 registry is light: hand-IO and the clients read it without importing numpy-heavy code or torch.
 
-Adding a controller (docs/extending.md): one file in ``services/optimizer/`` with a class that
-has ``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()``, plus one ``register(...)``
-call - here, or in a plug-in module named in the config's ``plugins`` (imported by every process
-at start, so that every process knows the name).
+Adding a controller (docs/extending.md): one file in ``services/optimizer/controllers/`` with a
+class that has ``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()`` and, if it has
+settings, a pydantic model of them (a :class:`ControllerSettings`); plus one ``register(...)`` call
+that names both - here, or in a plug-in module named in the config's ``plugins`` (imported by every
+process at start, so that every process knows the name). Its settings are the config's
+``controllers.<name>`` section, validated against its model where the controller is built (the
+optimizer, at start) and printed by ``grasp-stabilizer config``; the light processes (hand-IO, the
+clients) check only that the section names a registered controller.
 """
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
+from typing import Any
 
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from grasp_stabilizer.shared.errors import ConfigError
 from grasp_stabilizer.shared.registry import Registry
+
+
+class ControllerSettings(BaseModel):
+    """The base of a controller's settings model: unknown keys are refused, every field has a
+    default and a description (``grasp-stabilizer config`` prints them)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 @dataclass(frozen=True)
@@ -33,10 +49,18 @@ class ControllerSpec:
     conditions: dict[str, str | None] = field(default_factory=dict)
     colours: dict[str, str] = field(default_factory=dict)
     #: the config key a condition's parameter sets: ``firm:2.5`` is the condition ``firm`` built
-    #: with ``baselines.firm_squeeze_mm = 2.5`` (None: the controller takes no parameter)
+    #: with ``controllers.firm.squeeze_mm = 2.5`` (None: the controller takes no parameter)
     param: str | None = None
     #: whether it takes the arm's plan (``arm/plan``) before each step
     uses_plan: bool = False
+    #: "module:Class" of its settings model (a ControllerSettings), imported only where it is built
+    settings: str | None = None
+    #: its section under the config's ``controllers`` (default: its name; an ablation shares its parent's)
+    section: str = ""
+
+    @property
+    def settings_section(self) -> str:
+        return self.section or self.name
 
 
 _CONTROLLERS: Registry[ControllerSpec] = Registry("controller", lambda a, b: a == b)
@@ -91,6 +115,53 @@ def help_text() -> str:
     return "; ".join(f"{s.name}: {s.summary}" for s in REGISTRY.values())
 
 
+def sections() -> dict[str, str | None]:
+    """Every controller settings section: name -> "module:Class" of its model (None: no settings)."""
+    out: dict[str, str | None] = {}
+    for spec in REGISTRY.values():
+        sec = spec.settings_section
+        out[sec] = out.get(sec) or spec.settings
+    return out
+
+
+def settings_model(section: str) -> type[ControllerSettings] | None:
+    """The settings model of a controller section (imports the controller's file)."""
+    ref = sections().get(section)
+    if ref is None:
+        return None
+    mod, _, cls = ref.partition(":")
+    return getattr(importlib.import_module(mod), cls)  # type: ignore[no-any-return]
+
+
+def settings_for(cfg: Any, name: str) -> Any:
+    """Controller ``name``'s settings from ``cfg.controllers`` (its section), validated against its
+    model; raises ``ConfigError`` naming the field (``controllers.firm.squeeze_mm: ...``)."""
+    sec = get(name).settings_section if name in REGISTRY else name
+    model = settings_model(sec)
+    raw = dict(cfg.controllers.get(sec, {}))
+    if model is None:
+        if raw:
+            raise ConfigError(f"invalid configuration: controllers.{sec}: {name} has no settings, got {sorted(raw)}")
+        return None
+    try:
+        return model.model_validate(raw)
+    except ValidationError as err:
+        parts = [f"controllers.{sec}.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors()]
+        raise ConfigError("invalid configuration: " + "; ".join(parts)) from None
+
+
+def check_sections(cfg: Any, validate: bool = False) -> None:
+    """Every section of ``cfg.controllers`` names a registered controller; with ``validate``, its
+    values are checked against the controller's settings model too (that imports the controller)."""
+    known = sections()
+    bad = sorted(k for k in cfg.controllers if k not in known)
+    if bad:
+        raise ConfigError(f"invalid configuration: controllers.{bad[0]}: no such controller (known: {', '.join(sorted(known))})")
+    if validate:
+        for sec in cfg.controllers:
+            settings_for(cfg, sec)
+
+
 # --- the controllers that ship ----------------------------------------------------------------------
 register(
     ControllerSpec(
@@ -118,6 +189,7 @@ register(
         "grasp_stabilizer.services.optimizer.controllers.adaptive:AdaptiveStabilizer",
         "the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
         conditions={"adaptive": "task"},
+        settings="grasp_stabilizer.services.optimizer.controllers.adaptive:Settings",
         colours={"adaptive": "#ff7f0e"},
     )
 )
@@ -127,6 +199,8 @@ register(
         "grasp_stabilizer.services.optimizer.controllers.adaptive:FrozenAdaptive",
         "the adaptive stabilizer without its online fine-tunes (the ablation)",
         conditions={"adaptive-frozen": "task"},
+        settings="grasp_stabilizer.services.optimizer.controllers.adaptive:Settings",
+        section="adaptive",
         colours={"adaptive-frozen": "#e6b800"},
     )
 )
@@ -134,25 +208,27 @@ register(
     ControllerSpec(
         "firm",
         "grasp_stabilizer.services.optimizer.controllers.firm:Firm",
-        "the grasp posture squeezed by baselines.firm_squeeze_mm (4 mm; firm:K for K mm) throughout, no model",
+        "the grasp posture squeezed by controllers.firm.squeeze_mm (4 mm; firm:K for K mm) throughout, no model",
         needs_model=False,
         timed=False,
         conditions={"firm": None},
         colours={"firm": "#8c564b"},
-        param="baselines.firm_squeeze_mm",
+        param="controllers.firm.squeeze_mm",
+        settings="grasp_stabilizer.services.optimizer.controllers.firm:Settings",
     )
 )
 register(
     ControllerSpec(
         "scheduled",
         "grasp_stabilizer.services.optimizer.controllers.scheduled:Scheduled",
-        "the firm squeeze (scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
+        "the firm squeeze (controllers.scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
         needs_model=False,
         timed=False,
         conditions={"scheduled": None},
         colours={"scheduled": "#17becf"},
-        param="scheduled.level_mm",
+        param="controllers.scheduled.level_mm",
         uses_plan=True,
+        settings="grasp_stabilizer.services.optimizer.controllers.scheduled:Settings",
     )
 )
 register(
@@ -163,6 +239,7 @@ register(
         conditions={"anticipatory": "plan", "anticipatory-noplan": "plan-blind"},
         colours={"anticipatory": "#e377c2", "anticipatory-noplan": "#c5b0d5"},
         uses_plan=True,
+        settings="grasp_stabilizer.services.optimizer.controllers.anticipatory:Settings",
     )
 )
 register(
@@ -173,6 +250,8 @@ register(
         conditions={"anticipatory-noreflex": "plan"},
         colours={"anticipatory-noreflex": "#f7b6d2"},
         uses_plan=True,
+        settings="grasp_stabilizer.services.optimizer.controllers.anticipatory:Settings",
+        section="anticipatory",
     )
 )
 register(
@@ -183,24 +262,28 @@ register(
         conditions={"anticipatory-noeffort": "plan"},
         colours={"anticipatory-noeffort": "#bcbd22"},
         uses_plan=True,
+        settings="grasp_stabilizer.services.optimizer.controllers.anticipatory:Settings",
+        section="anticipatory",
     )
 )
 register(
     ControllerSpec(
         "reactive",
-        "grasp_stabilizer.services.optimizer.controllers.baselines:ReactiveGrip",
+        "grasp_stabilizer.services.optimizer.controllers.reactive:ReactiveGrip",
         "PI on the summed load cells, no model",
         needs_model=False,
         conditions={"reactive": None},
+        settings="grasp_stabilizer.services.optimizer.controllers.reactive:Settings",
         colours={"reactive": "#2ca02c"},
     )
 )
 register(
     ControllerSpec(
         "mppi",
-        "grasp_stabilizer.services.optimizer.controllers.baselines:MPPI",
+        "grasp_stabilizer.services.optimizer.controllers.mppi:MPPI",
         "sampling (MPPI) over the same model and L_opt",
         conditions={"mppi": "variable"},
+        settings="grasp_stabilizer.services.optimizer.controllers.mppi:Settings",
         colours={"mppi": "#9467bd"},
     )
 )

@@ -431,7 +431,7 @@ class OptimizerControl(Message):
     seed: int | None = Field(None, ge=0, description="Seed of the candidates' noise, re-applied at every trial; None: unchanged.")
     settings: dict[str, float] | None = Field(
         None,
-        description="Config overrides the controller is built under (a condition's parameter, e.g. {'baselines.firm_squeeze_mm': 2.5} for firm:2.5); None: unchanged, {}: none.",
+        description="Config overrides the controller is built under (a condition's parameter, e.g. {'controllers.firm.squeeze_mm': 2.5} for firm:2.5); None: unchanged, {}: none.",
     )
 
 

@@ -43,10 +43,10 @@ def clean_registries():
 def test_a_plugin_controller_and_task_run_through_the_experiment_harness(tmp_path, clean_registries):
     base = {"plugins": ["tests.plugins.toy"], "bus.hand_id": "extending"}
     cfg = build_config(overrides=base)  # loads the plug-in here too: this process knows its names
-    plan = make_plan("tap", trials=1, seconds=3.0, seed=0, conditions="none,squeeze,reactive", quick=True)
+    plan = make_plan("tap", trials=1, seconds=3.0, seed=0, conditions="none,squeeze,squeeze:4,reactive", quick=True)
     res = run_experiment(plan, cfg, tmp_path / "cache", log=lambda *_: None)
     rows = res["experiments"]["tap"]["conditions"]
-    assert set(rows) == {"none", "squeeze", "reactive"}
+    assert set(rows) == {"none", "squeeze", "squeeze:4", "reactive"}
     for cond, (row,) in rows.items():
         assert row["error"] is None, (cond, row["error"])
     # the toy controller really commanded: 2 mm tighter throughout, where feedforward held u = 0
@@ -54,6 +54,8 @@ def test_a_plugin_controller_and_task_run_through_the_experiment_harness(tmp_pat
     series = res["experiments"]["tap"]["series"]
     assert series["squeeze"][0]["l_eval_ma"][-1] != series["none"][0]["l_eval_ma"][-1]
     assert rows["squeeze"][0]["tool_slide_mm"] != rows["none"][0]["tool_slide_mm"]
+    # its settings reached it: squeeze:4 (controllers.squeeze.squeeze_mm = 4) pulls harder than the default 2 mm
+    assert rows["squeeze:4"][0]["mean_tension_n"] > rows["squeeze"][0]["mean_tension_n"] > rows["none"][0]["mean_tension_n"]
 
 
 def test_a_hand_is_one_driver_file_served_by_the_kit(tmp_path):

@@ -6,43 +6,49 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.sim_hand.tasks import register as register_task
 from grasp_stabilizer.services.sim_hand.tasks.hammer import Hammer
-from grasp_stabilizer.shared.controllers import ControllerSpec, register
+from grasp_stabilizer.shared.controllers import ControllerSettings, ControllerSpec, register, settings_for
+
+
+class Settings(ControllerSettings):
+    """``controllers.squeeze``."""
+
+    squeeze_mm: float = Field(2.0, ge=0, le=20, description="How much tighter than the grasp posture, mm.")
+    ramp_steps: int = Field(0, ge=0, description="Steps over which the squeeze comes on (0: at once).")
 
 
 class Squeeze:
-    """A controller: always 2 mm tighter than the grasp posture (u = -0.2), no model."""
+    """A controller: ``squeeze_mm`` tighter than the grasp posture, ramped over ``ramp_steps``, no model."""
 
     def __init__(self, cfg):  # type: ignore[no-untyped-def]
         self.m = cfg.hand.n_muscles
+        self.st: Settings = settings_for(cfg, "squeeze")
+        self.k = 0
 
     def reset(self) -> None:
-        pass
+        self.k = 0  # a new trial (a new s_keep)
 
     def step(self, s_t, i_t, s_keep, u_sent=None) -> StepResult:  # type: ignore[no-untyped-def]
         t0 = time.perf_counter()
-        return StepResult(
-            u_next=np.full(self.m, -0.2),
-            u_seq=None,
-            l_opt=None,
-            l_opt_initial=None,
-            epochs_run=0,
-            elapsed_ms=(time.perf_counter() - t0) * 1e3,
-            flops=0,
-        )
+        self.k += 1
+        share = min(1.0, self.k / self.st.ramp_steps) if self.st.ramp_steps else 1.0
+        return StepResult.model_free(np.full(self.m, -self.st.squeeze_mm / 10.0 * share), t0)
 
 
 register(
     ControllerSpec(
         "squeeze",
         "tests.plugins.toy:Squeeze",
-        "2 mm tighter than the grasp, always",
+        "controllers.squeeze.squeeze_mm tighter than the grasp (squeeze:K for K mm)",
         needs_model=False,
         conditions={"squeeze": None},
         colours={"squeeze": "#ff7f0e"},
+        param="controllers.squeeze.squeeze_mm",
+        settings="tests.plugins.toy:Settings",
     )
 )
 

@@ -102,7 +102,7 @@ def test_the_adaptive_stabilizer_swaps_models_without_restarting_its_plan(cfg, s
     net_a = fold(random_model(cfg, seed=1), ModelHeader.from_config(cfg), cfg.stabilizer.dtype)
     net_b = fold(random_model(cfg, seed=2), ModelHeader.from_config(cfg), cfg.stabilizer.dtype)
     ctrl = AdaptiveStabilizer(net_a, cfg, rng=0)
-    assert ctrl.sc.c_min == cfg.adapt.c_min  # its own C_min, the paper's stays in cfg.stabilizer
+    assert ctrl.sc.c_min == ctrl.settings.c_min  # its own C_min, the paper's stays in cfg.stabilizer
     s_t, i_t, s_keep = state
     due = []
     for _ in range(25):

@@ -163,7 +163,7 @@ def test_effort_is_mean_and_rms():
 
 # --- conditions with a parameter, the frontier plan -----------------------------------------------------
 def test_a_condition_may_carry_its_controllers_parameter():
-    assert controllers.condition("firm:2.5") == ("firm", None, {"baselines.firm_squeeze_mm": 2.5})
+    assert controllers.condition("firm:2.5") == ("firm", None, {"controllers.firm.squeeze_mm": 2.5})
     assert controllers.condition("anticipatory") == ("anticipatory", "plan", {})
     with pytest.raises(ValueError, match="takes no parameter"):
         controllers.condition("stabilizer:3")
@@ -223,8 +223,10 @@ def test_without_a_plan_the_controller_falls_back_and_stays_inside_the_limits(pl
 
 def test_the_search_changes_the_grip_no_faster_than_its_slew_limit_and_the_reflex_comes_on_top(plan_net):
     cfg, net = plan_net
-    cfg = with_overrides(cfg, {"anticipation.slew_mm_per_s": 0.5})  # tighter than the default, for an untrained net's small moves
-    per_step = cfg.anticipation.slew_mm_per_s / cfg.control.rate_hz / 10.0  # model units (mm/10)
+    cfg = with_overrides(
+        cfg, {"controllers.anticipatory.slew_mm_per_s": 0.5}
+    )  # tighter than the default, for an untrained net's small moves
+    per_step = 0.5 / cfg.control.rate_hz / 10.0  # model units (mm/10)
     rng = np.random.default_rng(2)
     s_keep = rng.uniform(0, 1, 13)
 
@@ -246,7 +248,9 @@ def test_the_search_changes_the_grip_no_faster_than_its_slew_limit_and_the_refle
     limited, reflex = run(cfg)
     assert np.max(np.abs(np.diff(limited, axis=0))) <= per_step + 1e-9
     assert np.max(reflex) > per_step  # the reflex fired, by more than the slew limit allows a step
-    free, _ = run(with_overrides(cfg, {"anticipation.slew_mm_per_s": 0.0, "anticipation.reflex_gain": 0.0}))
+    free, _ = run(
+        with_overrides(cfg, {"controllers.anticipatory.slew_mm_per_s": 0.0, "controllers.anticipatory.reflex_gain": 0.0})
+    )
     assert np.max(np.abs(np.diff(free, axis=0))) > 2 * per_step  # the limit is what held it
 
 
@@ -275,7 +279,7 @@ def test_the_plan_enters_the_constant_term_only(plan_net):
 
 
 def test_scheduled_squeezes_from_the_lead_time_and_relaxes_at_rest():
-    cfg = with_overrides(build_config(), {"scheduled.level_mm": 3.0, "scheduled.lead_s": 0.6})
+    cfg = with_overrides(build_config(), {"controllers.scheduled.level_mm": 3.0, "controllers.scheduled.lead_s": 0.6})
     ctrl = make_controller("scheduled", cfg, None)
     rest = np.zeros((20, 2))
     soon = rest.copy()
@@ -327,7 +331,7 @@ def test_a_motion_aware_model_predicts_held_out_bouts_better_than_the_same_model
 def test_batching_is_a_capability_a_controller_declares():
     from grasp_stabilizer.services.optimizer.api import Controller
     from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer
-    from grasp_stabilizer.services.optimizer.controllers.baselines import MPPI
+    from grasp_stabilizer.services.optimizer.controllers.mppi import MPPI
     from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer
 
     class OwnStep(GraspStabilizer):

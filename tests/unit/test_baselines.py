@@ -4,7 +4,8 @@ the stabilizer (limits, first step, budget) and improves on its warm start."""
 import numpy as np
 import pytest
 
-from grasp_stabilizer.services.optimizer.controllers.baselines import MPPI, ReactiveGrip
+from grasp_stabilizer.services.optimizer.controllers.mppi import MPPI
+from grasp_stabilizer.services.optimizer.controllers.reactive import ReactiveGrip
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StabilizerInputError
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.predictive_model import ModelHeader

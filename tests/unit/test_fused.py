@@ -4,7 +4,7 @@ the numpy core, and the promise batching makes: a hand's commands are the same a
 import numpy as np
 import pytest
 
-from grasp_stabilizer.services.optimizer import fused
+from grasp_stabilizer.services.optimizer.engine import fused
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StabilizerInputError, step_batch
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.predictive_model import ModelHeader

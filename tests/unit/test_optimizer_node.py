@@ -6,7 +6,7 @@ import threading
 import numpy as np
 import pytest
 
-from grasp_stabilizer.services.optimizer import node
+from grasp_stabilizer.services.optimizer.service import node
 from grasp_stabilizer.shared.bus import InMemoryBus, wait_for
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.msgs import Command, HandState, ModelAnnouncement, ModelReply, OptimizerQuery

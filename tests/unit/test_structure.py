@@ -82,5 +82,6 @@ def test_services_import_no_other_service_and_no_app_and_shared_imports_neither(
 def test_services_holds_the_five_services_only():
     entries = {p.name for p in (ROOT / "services").iterdir() if p.name != "__pycache__"}
     assert entries == SERVICES | {"__init__.py"}, entries - SERVICES
-    for s in SERVICES:  # each: a core or the service's own modules, a node, and a __main__
-        assert (ROOT / "services" / s / "node.py").exists() and (ROOT / "services" / s / "__main__.py").exists()
+    for s in SERVICES:  # each: a core or the service's own modules, a node (the optimizer's in its service/ room), and a __main__
+        d = ROOT / "services" / s
+        assert ((d / "node.py").exists() or (d / "service" / "node.py").exists()) and (d / "__main__.py").exists(), s

@@ -16,7 +16,7 @@ Three things beyond the paper, each chosen by measurement (docs/results.md):
   lowest there. Where the model is sure, ``mu ~ 0`` and this is the paper's stabilizer; where the
   task shakes the contact state, it aims higher, i.e. grips before the loss comes.
 
-``C_min`` is ``adapt.c_min`` (0 by default: the paper's 0.1 taxes every squeeze).
+``C_min`` is ``controllers.adaptive.c_min`` (0 by default: the paper's 0.1 taxes every squeeze).
 """
 
 from __future__ import annotations
@@ -26,9 +26,11 @@ from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
 from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 
@@ -47,6 +49,24 @@ def risk_offset(residuals: NDArray[np.float64], c_loss: float, iters: int = 40) 
     return 0.5 * (lo + hi)
 
 
+class Settings(ControllerSettings):
+    """``controllers.adaptive``: its risk-aware target and its objective (the fine-tunes' schedule and
+    training are the service's ``adapt`` section: any controller that adapts gets them)."""
+
+    robust_target: bool = Field(
+        True,
+        description="Aim the adaptive stabilizer at the risk-aware target: s_keep shifted, per element, by the offset that minimises the asymmetric L_grasp under the model's recent prediction errors (where the model errs, aim where an error costs less).",
+    )
+    residual_steps: int = Field(
+        100, ge=10, description="Recent prediction errors (T-step windows) the risk-aware target is computed from."
+    )
+    c_min: float = Field(
+        0.0,
+        ge=0,
+        description="C_min of the adaptive stabilizer (the paper's 0.1 taxes every squeeze; settled by measurement, docs/results.md).",
+    )
+
+
 class AdaptiveStabilizer(GraspStabilizer):
     """The paper's optimiser with online adaptation and a risk-aware target (see the module doc)."""
 
@@ -54,8 +74,9 @@ class AdaptiveStabilizer(GraspStabilizer):
 
     @staticmethod
     def configure(cfg: Config) -> Config:
-        """The config this controller (and its objective) runs under: ``C_min`` from ``adapt.c_min``."""
-        return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": cfg.adapt.c_min})})
+        """The config this controller (and its objective) runs under: ``C_min`` from its settings."""
+        c_min = settings_for(cfg, "adaptive").c_min
+        return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": c_min})})
 
     def __init__(
         self,
@@ -69,8 +90,9 @@ class AdaptiveStabilizer(GraspStabilizer):
         self.net = net
         ac = cfg.adapt
         self.ac = ac
+        self.settings: Settings = settings_for(cfg, "adaptive")
         self.history: deque[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = deque(maxlen=ac.window_steps)
-        self.residuals: deque[NDArray[np.float64]] = deque(maxlen=ac.residual_steps)
+        self.residuals: deque[NDArray[np.float64]] = deque(maxlen=self.settings.residual_steps)
         self.offset = np.zeros(cfg.hand.contact_dim)
 
     def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
@@ -110,7 +132,7 @@ class AdaptiveStabilizer(GraspStabilizer):
             pred = np.asarray(self.net.predict(h[0][0], h[0][1], np.stack([x[2] for x in h[:-1]])), dtype=np.float64)
             self.residuals.append(np.stack([x[0] for x in h[1:]]) - pred)
         target = np.asarray(s_keep, dtype=np.float64)
-        if self.ac.robust_target and len(self.residuals) >= 10:
+        if self.settings.robust_target and len(self.residuals) >= 10:
             self.offset = risk_offset(np.concatenate(list(self.residuals)), self.sc.c_loss)
             target = target + self.offset
         return super().prepare(s, i, target, u_sent=u_sent, noise=noise)

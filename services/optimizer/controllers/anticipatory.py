@@ -11,7 +11,7 @@ reflex 60-90 ms later. This controller does the same with what a robot knows:
   term and the fused search costs nothing more. The model predicts the loss of contact a stroke
   will cause before it comes, and the search squeezes ahead of it - and not at rest;
 * **an effort term** on the *predicted tension*: the search aims each muscle's tension
-  ``anticipation.effort_n`` below its value in ``s_keep``, so tension above that costs as
+  ``effort_n`` below its value in ``s_keep``, so tension above that costs as
   ``L_grasp`` does and a squeeze is only bought where the predicted loss of contact is worse.
   (It is a shifted target, not a new term in the kernel: the same fused search runs it.)
 * **a reflex** on the load cells, for what the model did not predict: when the summed load-cell
@@ -33,11 +33,60 @@ from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.config import Config, with_overrides
+from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.shared.units import length_mm_to_model, tension_n_to_model
+
+
+class Settings(ControllerSettings):
+    """``controllers.anticipatory`` (METHOD.md "Anticipation"; the ablations share it)."""
+
+    c_min: float = Field(
+        0.0,
+        ge=0,
+        description="C_min of its L_opt (the paper's 0.1 taxes every squeeze; the effort term below prices tension instead).",
+    )
+    margin: float = Field(
+        0.2,
+        ge=0,
+        le=2,
+        description="Grip margin while the arm works: the search aims the load cells this fraction above their s_keep values "
+        "whenever the plan has motion within the horizon (scaled by its amplitude against the largest planned so far), and at s_keep at rest; "
+        "a model without the plan cannot tell rest, so it keeps the margin throughout.",
+    )
+    rest_relax: float = Field(
+        0.3,
+        ge=0,
+        lt=1,
+        description="Relax at rest: the search aims the load cells this fraction below their s_keep values when the "
+        "plan has no motion within the horizon (scaled by 1 - the work level); a model without the plan never relaxes.",
+    )
+    effort_n: float = Field(
+        20.0,
+        ge=0,
+        le=200,
+        description="Effort term: the search aims every muscle's predicted tension this far below its s_keep value, N; tension above that aim costs as L_grasp does (0: no effort term).",
+    )
+    reflex_gain: float = Field(
+        0.1,
+        ge=0,
+        le=1,
+        description="Reflex: extra squeeze, u (mm/10) per N/10 of summed load-cell force the model over-predicted the step before (0: no reflex).",
+    )
+    reflex_decay: float = Field(0.9, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")
+    reflex_max_mm: float = Field(3.0, ge=0, le=20, description="Reflex: the most extra squeeze, mm.")
+    slew_mm_per_s: float = Field(
+        2.5,
+        ge=0,
+        le=1000,
+        description="The fastest the search may change a channel's command, mm/s (0: no limit): a sudden re-grip of a tool "
+        "that levers in the fist pumps it out (the broom), and a human grip's force changes smoothly too. "
+        "The reflex comes on top, unlimited.",
+    )
 
 
 class PlanInput:
@@ -91,8 +140,9 @@ class AnticipatoryStabilizer(GraspStabilizer):
 
     @staticmethod
     def configure(cfg: Config) -> Config:
-        """Its objective's ``C_min`` is ``anticipation.c_min``."""
-        return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": cfg.anticipation.c_min})})
+        """Its objective's ``C_min`` is its settings' ``c_min``."""
+        c_min = settings_for(cfg, "anticipatory").c_min
+        return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": c_min})})
 
     def __init__(
         self,
@@ -104,7 +154,7 @@ class AnticipatoryStabilizer(GraspStabilizer):
         cfg = self.configure(cfg)
         super().__init__(net, cfg, rng, objective_factory)
         self.net = net
-        self.ac = cfg.anticipation
+        self.ac: Settings = settings_for(cfg, "anticipatory")
         self.plan = PlanInput(net.header.plan_features)
         self.n_m = cfg.hand.n_muscles
         self._effort = np.zeros(cfg.hand.contact_dim)
@@ -191,7 +241,7 @@ class AnticipatoryNoReflex(AnticipatoryStabilizer):
     @staticmethod
     def configure(cfg: Config) -> Config:
         cfg = AnticipatoryStabilizer.configure(cfg)
-        return cfg.model_copy(update={"anticipation": cfg.anticipation.model_copy(update={"reflex_gain": 0.0})})
+        return with_overrides(cfg, {"controllers.anticipatory.reflex_gain": 0.0})
 
 
 class AnticipatoryNoEffort(AnticipatoryStabilizer):
@@ -200,4 +250,4 @@ class AnticipatoryNoEffort(AnticipatoryStabilizer):
     @staticmethod
     def configure(cfg: Config) -> Config:
         cfg = AnticipatoryStabilizer.configure(cfg)
-        return cfg.model_copy(update={"anticipation": cfg.anticipation.model_copy(update={"effort_n": 0.0})})
+        return with_overrides(cfg, {"controllers.anticipatory.effort_n": 0.0})

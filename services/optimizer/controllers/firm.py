@@ -1,5 +1,5 @@
 """A firmer grasp as a controller: the grasp posture with every muscle shortened by a constant
-``baselines.firm_squeeze_mm`` (4 mm by default), no model. The honest baseline for a stabilizer:
+``controllers.firm.squeeze_mm`` (4 mm by default; the condition ``firm:K`` sets it to K), no model. The honest baseline for a stabilizer:
 simply squeezing harder from the start holds many tools better - at the price of grip effort."""
 
 from __future__ import annotations
@@ -8,17 +8,28 @@ import time
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
 from grasp_stabilizer.shared.units import length_mm_to_model
 
 
+class Settings(ControllerSettings):
+    """``controllers.firm``: how hard it squeezes."""
+
+    squeeze_mm: float = Field(
+        4.0, ge=0, le=20, description="Every muscle this much shorter than the grasp posture for the whole trial, mm."
+    )
+
+
 class Firm:
-    """Holds ``u = -firm_squeeze_mm`` (model units: negative = shorter = tighter) on every muscle."""
+    """Holds ``u = -squeeze_mm`` (model units: negative = shorter = tighter) on every muscle."""
 
     def __init__(self, cfg: Config):
-        u = float(length_mm_to_model(-cfg.baselines.firm_squeeze_mm))
+        st: Settings = settings_for(cfg, "firm")
+        u = float(length_mm_to_model(-st.squeeze_mm))
         self.u = np.clip(np.full(cfg.hand.n_muscles, u), cfg.limits.u_min, cfg.limits.u_max)
 
     def reset(self) -> None:

@@ -1,7 +1,7 @@
 """The scripted squeeze a user who knows the arm's plan would write by hand (``scheduled``, no model).
 
-``scheduled.level_mm`` on every muscle while the arm works, from ``scheduled.lead_s`` before each
-bout, and ``scheduled.rest_mm`` at rest: the baseline the anticipatory stabilizer must beat
+``level_mm`` on every muscle while the arm works, from ``lead_s`` before each bout, and
+``rest_mm`` at rest (its settings, ``controllers.scheduled``): the baseline the anticipatory stabilizer must beat
 without being told the tool's level. "Works" means the plan's first feature (the planned stroke
 amplitude) is above zero at some step within the lead time. Without a plan it holds the working
 level: never looser than the script would be while working.
@@ -13,10 +13,25 @@ import time
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
 from grasp_stabilizer.shared.units import length_mm_to_model
+
+
+class Settings(ControllerSettings):
+    """``controllers.scheduled``: the script's levels and lead."""
+
+    level_mm: float = Field(
+        3.0,
+        ge=0,
+        le=20,
+        description="Squeeze while the arm works, mm (the tool's T_min level where the frontier was measured on it).",
+    )
+    rest_mm: float = Field(0.0, ge=-5, le=20, description="Squeeze at rest, mm (negative: looser than the grasp posture).")
+    lead_s: float = Field(0.6, ge=0, le=10, description="How long before the arm moves the squeeze comes, s.")
 
 
 class Scheduled:
@@ -25,7 +40,7 @@ class Scheduled:
     uses_plan = True
 
     def __init__(self, cfg: Config):
-        sc = cfg.scheduled
+        sc: Settings = settings_for(cfg, "scheduled")
         m = cfg.hand.n_muscles
         clip = lambda mm: np.clip(np.full(m, float(length_mm_to_model(-mm))), cfg.limits.u_min, cfg.limits.u_max)  # noqa: E731
         self.u_work, self.u_rest = clip(sc.level_mm), clip(sc.rest_mm)

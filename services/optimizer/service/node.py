@@ -18,6 +18,7 @@ seed: the same seed gives the same commands.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -25,8 +26,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from grasp_stabilizer.services.optimizer import fused
 from grasp_stabilizer.services.optimizer.api import Controller
+from grasp_stabilizer.services.optimizer.engine import fused
 from grasp_stabilizer.services.optimizer.engine.core import step_batch
 from grasp_stabilizer.services.optimizer.engine.torch_objective import resolve_device
 from grasp_stabilizer.services.optimizer.service.factory import make_controller, make_objective
@@ -471,4 +472,12 @@ def main(argv: list[str] | None = None) -> None:
     from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The optimizer: the grasping stabilizer")
+    from grasp_stabilizer.shared.config import ConfigError
+    from grasp_stabilizer.shared.controllers import check_sections
+
+    try:  # every controller's settings, checked at start (a bad one would otherwise fail at its first use)
+        check_sections(cfg, validate=True)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     run_service("optimizer", start, cfg, realtime_priority=cfg.control.realtime_priority)

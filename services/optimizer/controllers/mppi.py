@@ -1,13 +1,7 @@
-"""Baselines against which the stabilizer is judged (pure cores, no zenoh).
-
-* :class:`ReactiveGrip` - what a roboticist would try first without a model: a PI controller that
-  regulates the summed load-cell force to its value in ``s_keep`` through a common tightening of
-  all muscles (negative u is a shorter target length, a firmer grip).
-* :class:`MPPI` - a sampling optimiser (model-predictive path integral) over the same learned
-  model and the same ``L_opt`` as the stabilizer, with a comparable per-step budget of candidate
-  evaluations (``mppi_samples * mppi_iters`` against the stabilizer's 26 + 10 * 13 = 156), and the
-  same rule that the first step is the command already sent.
-"""
+"""The sampling baseline (``mppi``): a model-predictive path integral optimiser over the same
+learned model and the same ``L_opt`` as the stabilizer, with a comparable per-step budget of
+candidate evaluations (``samples * iters`` against the stabilizer's 26 + 10 * 13 = 156), and the
+same rule that the first step is the command already sent."""
 
 from __future__ import annotations
 
@@ -15,46 +9,24 @@ import time
 from typing import Any, Callable
 
 import numpy as np
-from numpy.typing import NDArray
+from pydantic import Field
 
-from grasp_stabilizer.services.optimizer.engine.checks import check_vector
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 
-class ReactiveGrip:
-    """PI on the summed load cells; one command for every muscle, clamped to [u_min, u_max]."""
+class Settings(ControllerSettings):
+    """``controllers.mppi``: the sampler's budget and shape."""
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
-        self.kp, self.ki = cfg.baselines.reactive_kp, cfg.baselines.reactive_ki
-        self.u_min, self.u_max = cfg.limits.u_min, cfg.limits.u_max
-        self.n_m = cfg.hand.n_muscles
-        self.integral = 0.0
-
-    def reset(self) -> None:
-        self.integral = 0.0
-
-    def step(self, s_t: Any, i_t: Any, s_keep: Any, u_sent: Any = None) -> StepResult:
-        """The optimisers' interface: the next command as a :class:`StepResult` (no model, so no
-        ``L_opt`` and no planned sequence; ``i_t`` and ``u_sent`` are not needed)."""
-        t0 = time.perf_counter()
-        u = self.command(s_t, s_keep)
-        return StepResult.model_free(u, t0)
-
-    def command(self, s_t: NDArray[np.float64], s_keep: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The next command: squeeze when the grip force falls below its value at the grasp."""
-        m = self.n_m
-        s_t = check_vector("s_t", s_t, self.cfg.hand.contact_dim)
-        s_keep = check_vector("s_keep", s_keep, self.cfg.hand.contact_dim)
-        shortfall = float(np.sum(s_keep[m:]) - np.sum(s_t[m:]))  # > 0: less force than at the grasp
-        u_raw = -(self.kp * shortfall + self.ki * (self.integral + shortfall))
-        u = float(np.clip(u_raw, self.u_min, self.u_max))
-        if u == u_raw:  # anti-windup: integrate only while the output is not saturated
-            self.integral += shortfall
-        return np.full(m, u)
+    samples: int = Field(40, ge=1, description="Sampled sequences per iteration.")
+    iters: int = Field(
+        4, ge=1, description="Iterations per control step (samples x iters ~ the stabilizer's 156 candidate evaluations)."
+    )
+    temperature: float = Field(0.5, gt=0, description="Temperature of the exponential weights, in L_opt units.")
+    sigma: float = Field(0.15, gt=0, description="Std of the sampling noise, model units (1.5 mm).")
 
 
 class MPPI:
@@ -67,12 +39,12 @@ class MPPI:
         rng: np.random.Generator | int | None = 0,
         objective_factory: Callable[[int], Any] | None = None,
     ):
-        sc, bc = cfg.stabilizer, cfg.baselines
+        sc, st = cfg.stabilizer, settings_for(cfg, "mppi")
         h = net.header
         self.cfg = cfg
         self.T, self.m = h.horizon_T, h.n_muscles
         self.u_min, self.u_max = cfg.limits.u_min, cfg.limits.u_max
-        self.K, self.iters, self.lam, self.sigma = bc.mppi_samples, bc.mppi_iters, bc.mppi_lambda, bc.mppi_sigma
+        self.K, self.iters, self.lam, self.sigma = st.samples, st.iters, st.temperature, st.sigma
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         # from the one factory in the service: on the configured device, as the stabilizer's
         self.objective = (
