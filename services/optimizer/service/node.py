@@ -21,7 +21,6 @@ import logging
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -30,68 +29,27 @@ from grasp_stabilizer.services.optimizer.api import Controller
 from grasp_stabilizer.services.optimizer.engine import fused
 from grasp_stabilizer.services.optimizer.engine.core import step_batch
 from grasp_stabilizer.services.optimizer.engine.torch_objective import resolve_device
-from grasp_stabilizer.services.optimizer.service.factory import make_controller, make_objective
+from grasp_stabilizer.services.optimizer.service.factory import make_controller
+from grasp_stabilizer.services.optimizer.service.finetune import FineTuneLoop
+from grasp_stabilizer.services.optimizer.service.hands import OptimizerState, ServedHand
+from grasp_stabilizer.services.optimizer.service.models import ModelSource
 from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
 from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.bus import ZenohBus
 from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.msgs import (
     ArmPlan,
     Command,
-    FinetuneRequest,
     HandState,
-    ModelQuery,
     OptimizerControl,
     OptimizerReply,
     OptimizerStats,
 )
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
 from grasp_stabilizer.shared.service import WorkerNode
 
 log = logging.getLogger("grasp.optimizer")
 CONTROLLER = "optimizer"
-
-
-@dataclass
-class OptimizerState:
-    """What the node knows, all under one lock: the model, the configured algorithm and seed, and
-    the controller of the current trial (rebuilt at every new ``s_keep``, or when the algorithm,
-    model or seed changes: ``gen`` counts configuration changes, ``ctrl_gen`` the one it was built at)."""
-
-    net: FoldedNetwork | None = None
-    version: str = ""
-    want: str | None = None  # the model asked for (optimizer/control), if any
-    error: str = ""  # the last model that failed to load, and why
-    algorithm: str = "stabilizer"
-    seed: int = 0
-    settings: dict[str, float] | None = None  # config overrides the controller is built under
-    ctrl: Controller | None = None
-    keep_id: int | None = None
-    gen: int = 0
-    ctrl_gen: int = -1
-    steps: int = 0
-    skipped: int = 0
-    refused: int = 0
-    tracker: PredictionTracker | None = None  # the model's prediction error over the current trial
-    adapt_swaps: int = 0
-    adapt_refused: int = 0
-    adapting: bool = False  # a fine-tune is in flight (real time: beside the loop)
-    step_errors: int = 0  # steps whose controller raised or refused the state: no command, the watchdog holds
-
-
-@dataclass
-class ServedHand:
-    """One hand the optimizer serves: its view of the bus (keys under ``grasp/<hand_id>/``), its
-    latest-value slot and its controller state. Guarded by the node's one lock."""
-
-    hand_id: str
-    bus: Any
-    st: OptimizerState
-    slot: HandState | None = None
-    recv: float = 0.0
-    own_trainer: bool = False  # a trainer is up under this hand's prefix: its models come from there
-    plan: ArmPlan | None = None  # the newest arm/plan of this hand
 
 
 class OptimizerNode(WorkerNode):
@@ -108,6 +66,8 @@ class OptimizerNode(WorkerNode):
         ids = cfg.optimizer.hands or (self.home,)
         self.hands = {h: ServedHand(h, bus.view(h), OptimizerState()) for h in ids}
         self.multi = len(self.hands) > 1
+        self.models = ModelSource(bus, cfg, self.hands, self.home, self.cv, self.mon)
+        self.finetune = FineTuneLoop(bus, cfg, self.cv, self.mon, self.models.source)
         self.report_errors = 0  # steps whose figures could not be reported (logged, counted)
         # choose the device now (it may import torch, ~1 s) and compile the kernel (or load it from
         # the cache): never on the first control step
@@ -124,8 +84,8 @@ class OptimizerNode(WorkerNode):
             hs.bus.queryable("optimizer/control", lambda r, hs=hs: self.on_control(hs, r))
         for src in {*self.hands, self.home}:
             view = bus.view(src)
-            view.subscribe("model/announce", lambda a, src=src: self.load_in_background(src, a.version))
-            view.watch_alive(lambda service, up, src=src: self.on_alive(src, service, up))
+            view.subscribe("model/announce", lambda a, src=src: self.models.load_in_background(src, a.version))
+            view.watch_alive(lambda service, up, src=src: self.models.on_alive(src, service, up))
 
     def start(self) -> "OptimizerNode":
         super().start()
@@ -133,55 +93,6 @@ class OptimizerNode(WorkerNode):
             if h != self.home:
                 hs.bus.declare_alive("optimizer")
         return self
-
-    # --- models --------------------------------------------------------------------------------------
-    def source(self, hs: ServedHand) -> str:
-        """Where this hand's models come from: its own trainer, else the home hand's."""
-        return hs.hand_id if hs.own_trainer else self.home
-
-    def load(self, src: str, version: str, only: ServedHand | None = None) -> None:
-        """Fetch ``version`` from the trainer under ``src`` and give it to every hand that takes its
-        models from there and wants it (or to ``only``). One fetch and fold per model, shared."""
-        cfg = self.cfg
-        with self.cv:
-            takers = [only] if only is not None else [hs for hs in self.hands.values() if self.source(hs) == src]
-
-        def fail(why: str, refused: bool = False) -> None:
-            log.warning("model %s (from %s): %s", version, src, why)
-            with self.cv:
-                for hs in takers:
-                    hs.st.error = f"model {version}: {why}"
-                    hs.st.refused += int(refused)
-
-        if not takers:
-            return
-        try:
-            rep = self.bus.view(src).query("model/get", ModelQuery(version=version), timeout_s=30.0)
-        except BusError as err:
-            return fail(f"cannot fetch: {err}")
-        if not rep.ok:
-            return fail(rep.error)
-        try:
-            net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype)
-        except ModelFormatError as err:
-            log.error("refused model %s, keeping the one in use: %s", rep.version, err)
-            self.mon.text("events", f"optimizer: refused model {rep.version}: {err}", level="ERROR")
-            return fail(f"refused: {err}", refused=True)
-        took = []
-        with self.cv:
-            for hs in takers:
-                st = hs.st
-                if st.want not in (None, "latest", version, rep.version) or self.source(hs) != src:
-                    continue  # asked for another model meanwhile, or its source changed
-                st.net, st.version, st.error, st.gen = net, rep.version, "", st.gen + 1
-                took.append(hs.hand_id)
-        if took:
-            log.info("using model %s for %s", rep.version, ", ".join(took))
-            self.mon.text("events", f"optimizer: using model {rep.version}" + (f" for {', '.join(took)}" if self.multi else ""))
-
-    def load_in_background(self, src: str, version: str, only: ServedHand | None = None) -> None:
-        # never a nested query on zenoh's callback thread
-        threading.Thread(target=self.load, args=(src, version, only), daemon=True).start()
 
     # --- bus callbacks --------------------------------------------------------------------------------
     def on_control(self, hs: ServedHand, req: OptimizerControl) -> OptimizerReply:
@@ -198,7 +109,7 @@ class OptimizerNode(WorkerNode):
             if req.model_version is not None:
                 st.want = req.model_version
         if fetch:  # the caller waits until the status names the version
-            self.load_in_background(self.source(hs), req.model_version, only=hs)  # type: ignore[arg-type]
+            self.models.load_in_background(self.models.source(hs), req.model_version, only=hs)  # type: ignore[arg-type]
         return self.status(hs)
 
     def status(self, hs: ServedHand) -> OptimizerReply:
@@ -256,77 +167,6 @@ class OptimizerNode(WorkerNode):
                 timeout=wait_s,
             )
 
-    def on_alive(self, src: str, service: str, up: bool) -> None:
-        if service != "trainer" or not up:
-            return
-        with self.cv:
-            hs = self.hands.get(src)
-            if hs is not None and src != self.home and not hs.own_trainer:
-                hs.own_trainer = True  # this hand has its trainer: its models come from there now
-                hs.st.version, hs.st.net = "", None
-            need = any(self.source(h) == src and not h.st.version for h in self.hands.values())
-        if need:  # a trainer (re)appeared and a hand it serves has no model yet: it may hold one
-            self.load_in_background(src, "latest")
-
-    # --- online adaptation ------------------------------------------------------------------------------
-    def adapt(
-        self,
-        hs: ServedHand,
-        ctrl: Any,
-        base: str,
-        window: tuple[list[list[float]], list[list[float]], list[list[float]]],
-        seed: int,
-    ) -> None:
-        """One fine-tune of the hand's running model on ``window`` (the trainer validates it); swap
-        it in under ``ctrl`` if it was kept and ``ctrl`` is still the trial's controller. Lockstep:
-        called on the worker, the hand waits for it; real time: on its own thread, the loop goes on."""
-        st, cfg = hs.st, self.cfg
-        s, i, u = window
-        try:
-            rep = self.bus.view(self.source(hs)).query(
-                "train/finetune", FinetuneRequest(base_version=base, s=s, i=i, u=u, seed=seed), timeout_s=cfg.adapt.timeout_s
-            )
-            if not rep.ok:
-                raise BusError(rep.error)
-            net = FoldedNetwork.load(rep.artifact, cfg, dtype=cfg.stabilizer.dtype) if rep.accepted else None
-        except (BusError, ModelFormatError) as err:
-            log.warning("fine-tune of %s failed: %s", base, err)
-            with self.cv:
-                st.adapt_refused += 1
-                st.adapting = False
-            return
-        with self.cv:
-            st.adapting = False
-            if net is None:
-                st.adapt_refused += 1
-            elif st.ctrl is ctrl and st.version == base:
-                ctrl.use_model(net, lambda batch: make_objective(net, ctrl.cfg, batch))
-                st.net, st.version = net, rep.version
-                st.adapt_swaps += 1
-        verdict = f"swapped in {rep.version}" if net is not None else "refused"
-        fmt = lambda x: "nan" if x is None else f"{x:.5f}"  # noqa: E731 - a diverged fine-tune has no error
-        log.info("fine-tune of %s: held-out L_origin %s -> %s, %s", base, fmt(rep.base_error), fmt(rep.new_error), verdict)
-        self.mon.text(
-            "events",
-            f"optimizer: fine-tune of {base}: held-out L_origin {fmt(rep.base_error)} -> {fmt(rep.new_error)}, {verdict}",
-        )
-
-    def maybe_adapt(self, hs: ServedHand, ctrl: Any, state: HandState) -> None:
-        """Start the fine-tune that is due (controllers with ``adapts``), one at a time per hand."""
-        st = hs.st
-        if not getattr(ctrl, "adapts", False) or not ctrl.due():
-            return
-        with self.cv:
-            if st.adapting or not st.version:
-                return
-            st.adapting = True
-            base = st.version
-        args = (hs, ctrl, base, ctrl.window(), ctrl.step_index)
-        if state.lockstep:
-            self.adapt(*args)  # deterministic: the swap lands at this step, the hand waits
-        else:
-            threading.Thread(target=self.adapt, args=args, name="finetune", daemon=True).start()
-
     # --- the worker -----------------------------------------------------------------------------------
     def take(self) -> list[tuple[ServedHand, HandState, float, Controller]]:
         """Under the lock: every hand's fresh state that is ours to answer, with its controller (a
@@ -353,7 +193,7 @@ class OptimizerNode(WorkerNode):
             if not ready:
                 continue
             for hs, state, _, ctrl in ready:
-                self.maybe_adapt(hs, ctrl, state)
+                self.finetune.maybe_adapt(hs, ctrl, state)
             self.await_plans(ready)
             with self.cv:
                 for hs, state, _, ctrl in ready:
