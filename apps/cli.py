@@ -626,7 +626,7 @@ def experiment_cmd(
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")
     from grasp_stabilizer.apps.experiment import ExperimentError, make_plan, run_experiment
-    from grasp_stabilizer.apps.experiment_report import update_readme, write_plots, write_results_md
+    from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
 
     cfg = _config(config, set_)
     tool = {
@@ -731,7 +731,7 @@ def report_cmd(
 ) -> None:
     """Make the plots and the results page again from a saved experiment (no simulation)."""
     _needs("viz")
-    from grasp_stabilizer.apps.experiment_report import update_readme, write_plots, write_results_md
+    from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
 
     try:
         out = json.loads(json_path.read_text())

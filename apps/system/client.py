@@ -1,27 +1,19 @@
-"""Driving a running system: start the services as processes, and a client that collects, trains
-and runs trials over the bus. Used by the CLI (``up``, ``collect``, ``train``, ``stabilize``,
-``demo``) and by the end-to-end tests."""
+"""The operator's side of a running system: a client that collects, trains, configures the optimizer and runs trials over the bus, and the figures of a trial."""
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from grasp_stabilizer.apps.system.launch import PER_HAND, Launch
 from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS, Config, build_config, save_config, with_overrides
-from grasp_stabilizer.shared.evaluation import KEEP_S, mark_key, marks_within, tension_figures_n, trial_steps
+from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS, Config, build_config, with_overrides
+from grasp_stabilizer.shared.evaluation import KEEP_S
 from grasp_stabilizer.shared.keys import SERVICES
 from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
 from grasp_stabilizer.shared.msgs import (
@@ -38,238 +30,6 @@ from grasp_stabilizer.shared.msgs import (
     TrainRequest,
 )
 from grasp_stabilizer.shared.units import tension_model_to_n
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def listen_port(taken: tuple[int, ...] | list[int] = ()) -> int:
-    """A free port for a service to listen on, below Linux's ephemeral range (32768-60999): a port
-    from :func:`free_port` lies in that range, and between choosing it and the service binding it,
-    any process's outgoing connection may be given it (the service then fails: address in use)."""
-    import random
-
-    rng = random.Random()
-    for _ in range(200):
-        port = rng.randrange(20000, 32768)
-        if port in taken:
-            continue
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        return port
-    return free_port()  # pragma: no cover - everything below the range taken
-
-
-@dataclass
-class Launch:
-    """Processes of a running system, and the bus overrides a client needs to join it."""
-
-    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
-    client_overrides: dict[str, Any] = field(default_factory=dict)
-    config: Config | None = None  # the resolved config every process was started from
-    logs: Path | None = None
-    killed: list[str] = field(default_factory=list)  # processes that ignored SIGINT and were killed
-    argv: dict[str, list[str]] = field(default_factory=dict)
-    restarts: dict[str, int] = field(default_factory=dict)
-    _spawn: Callable[[str, list[str]], None] | None = None
-
-    def dead(self) -> list[str]:
-        """The processes that have exited."""
-        return [n for n, p in self.procs.items() if p.poll() is not None]
-
-    def revive(self) -> list[str]:
-        """Start again, with the same arguments, every process that has exited; their names.
-        (The caller waits for their liveliness tokens.)"""
-        names = self.dead()
-        for name in names:
-            assert self._spawn is not None
-            self._spawn(name, self.argv[name])
-            self.restarts[name] = self.restarts.get(name, 0) + 1
-        return names
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        """SIGINT to the services, then to the router (so that their last words still have a
-        route); SIGKILL whatever is left after ``timeout_s`` (named in ``killed``)."""
-        services = [n for n in self.procs if n != "router"]
-        for group in (services, ["router"] if "router" in self.procs else []):
-            for name in group:
-                p = self.procs[name]
-                if p.poll() is None:
-                    try:
-                        os.killpg(p.pid, signal.SIGINT)
-                    except ProcessLookupError:
-                        pass
-            deadline = time.monotonic() + timeout_s
-            for name in group:
-                p = self.procs[name]
-                try:
-                    p.wait(timeout=max(0.1, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    self.killed.append(name)
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait()
-
-    def __enter__(self) -> "Launch":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-
-def _stop_with_parent() -> None:
-    """In the child before exec (Linux): SIGINT when the launching process dies, so that a killed
-    experiment or test never leaves services behind. Elsewhere a no-op."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import signal
-
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGINT))  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-
-
-def launch(
-    base: Config | dict[str, Any] | None = None,
-    services: tuple[str, ...] = SERVICES,
-    topology: str = "peer",
-    log_dir: str | Path | None = None,
-    per_service: dict[str, dict[str, Any]] | None = None,
-    router_endpoint: str | None = None,
-    router_args: list[str] | None = None,
-    env_of: dict[str, dict[str, str]] | None = None,
-    prefix_of: dict[str, list[str]] | None = None,
-    hands: tuple[str, ...] = (),
-) -> Launch:
-    """Start ``services`` as their own processes on loopback.
-
-    ``hands``: several hands (hand ids, see :func:`hand_ids`): the robot-side services (sim_hand,
-    hand_io) run once per hand, each under its own ``bus.hand_id`` (process ``sim_hand`` for the
-    first hand, ``sim_hand@<hand_id>`` for the others), and the optimizer serves them all
-    (``optimizer.hands``); the rest run once, for the first hand (where models come from).
-
-    ``topology="peer"``: every process listens on its own free port and connects to all the others
-    (peers do not relay for each other). ``"router"``: a router process, every service a client.
-    ``router_args``: more arguments for the router (e.g. ``--config deploy/zenoh/router.json5``);
-    ``env_of``: extra environment per process (a password); ``prefix_of``: a command to run a
-    process under (e.g. ``ip netns exec robot``).
-    """
-    # one config path: the resolved config, with each process's bus settings, goes to that
-    # process as one file (--config); nothing travels as a second set of overrides
-    cfg = base if isinstance(base, Config) else build_config(overrides=dict(base or {}))
-    out = Launch(config=cfg)
-    processes = _processes(services, hands)
-    log_path = Path(log_dir) if log_dir else None
-    if log_path:
-        log_path.mkdir(parents=True, exist_ok=True)
-        out.logs = log_path
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-    def spawn(name: str, argv: list[str]) -> None:
-        out.argv[name] = argv
-        stdout = open(log_path / f"{name}.log", "a") if log_path else subprocess.DEVNULL
-        full = [*(prefix_of or {}).get(name, []), *argv]
-        # a new session per process: its group can be signalled without touching ours; and it is
-        # told to stop (SIGINT: its orderly shutdown) if this process dies without stopping it
-        out.procs[name] = subprocess.Popen(
-            full,
-            stdout=stdout,
-            stderr=subprocess.STDOUT,
-            env={**env, **(env_of or {}).get(name, {})},
-            start_new_session=True,
-            preexec_fn=_stop_with_parent,
-        )
-
-    out._spawn = spawn
-    if topology == "router":
-        ep = router_endpoint or f"tcp/127.0.0.1:{listen_port()}"
-        rt = (
-            ["--realtime-priority", str(cfg.control.realtime_priority)] if cfg.control.realtime_priority else []
-        )  # on the control path
-        spawn("router", [sys.executable, "-m", "grasp_stabilizer.shared.router", "--listen", ep, *rt, *(router_args or [])])
-        bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
-        out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
-    else:
-        procs = [*(p for p, _, _ in processes), "client"]
-        ports: list[int] = []
-        while len(ports) < len(procs):
-            ports.append(listen_port(ports))
-        eps = {proc: f"tcp/127.0.0.1:{port}" for proc, port in zip(procs, ports)}
-        bus_of = lambda name: {
-            "bus.mode": "peer",
-            "bus.listen": [eps[name]],
-            "bus.connect": [e for n, e in eps.items() if n != name],
-        }  # noqa: E731
-        out.client_overrides = bus_of("client")
-    conf_dir = (log_path or Path(tempfile.mkdtemp(prefix="grasp-config-"))) / "config"
-    for proc, service, over in processes:
-        path = save_config(
-            with_overrides(cfg, {**over, **bus_of(proc), **(per_service or {}).get(proc, {})}), conf_dir / f"{proc}.json"
-        )
-        spawn(proc, [sys.executable, "-m", f"grasp_stabilizer.services.{service}", "--config", str(path)])
-    return out
-
-
-#: The services that run once per hand, on the robot side of each (the rest serve every hand).
-PER_HAND = ("sim_hand", "hand_io")
-
-
-def hand_ids(first: str, n: int) -> tuple[str, ...]:
-    """``n`` hand ids numbered from ``first``'s stem: ``hand0`` -> hand0, hand1, ...; ``left`` ->
-    left, left1, left2, ..."""
-    if n < 1:
-        raise ValueError(f"at least one hand, got {n}")
-    stem = first.rstrip("0123456789")
-    base = int(first[len(stem) :]) if first != stem else 0
-    return (first, *(f"{stem}{base + k}" for k in range(1, n)))
-
-
-def hand_clients(
-    launch_: Launch, hands: tuple[str, ...], services: tuple[str, ...] = SERVICES, timeout_s: float = 60.0
-) -> dict[str, "SystemClient"]:
-    """One client per hand of a multi-hand launch, each returned once the services it sees are up
-    (on a hand's own keys: its sim_hand and hand_io, and the optimizer; on the first hand's: all)."""
-    clients: dict[str, SystemClient] = {}
-    try:
-        for k, h in enumerate(hands):
-            # peers: only the first client listens on the launch's client endpoint (one port, one
-            # listener); the others connect out
-            assert launch_.config is not None
-            over = {**launch_.client_overrides, "bus.hand_id": h, **({"bus.listen": []} if k > 0 else {})}
-            c = clients[h] = SystemClient(with_overrides(launch_.config, over))
-            c.wait_up(services if k == 0 else tuple(n for n in services if n in (*PER_HAND, "optimizer")), timeout_s)
-    except BaseException:
-        for c in clients.values():
-            c.close()
-        raise
-    return clients
-
-
-def _processes(services: tuple[str, ...], hands: tuple[str, ...]) -> list[tuple[str, str, dict[str, Any]]]:
-    """(process name, service, config overrides) of every process of a launch."""
-    if len(hands) <= 1:
-        return [(n, n, {"bus.hand_id": hands[0]} if hands else {}) for n in services]
-    out: list[tuple[str, str, dict[str, Any]]] = []
-    for n in services:
-        if n in PER_HAND:
-            # simulated hands on one machine tick at staggered phases (sim_hand.clock_phase)
-            out += [
-                (
-                    n if k == 0 else f"{n}@{h}",
-                    n,
-                    {"bus.hand_id": h, **({"sim_hand.clock_phase": k / len(hands)} if n == "sim_hand" else {})},
-                )
-                for k, h in enumerate(hands)
-            ]
-        else:
-            out.append((n, n, {"bus.hand_id": hands[0], **({"optimizer.hands": list(hands)} if n == "optimizer" else {})}))
-    return out
 
 
 class TrialFailed(RuntimeError):
@@ -792,131 +552,22 @@ def client_config(launch_: Launch, base: Config | dict[str, Any] | None = None) 
     return with_overrides(cfg, launch_.client_overrides)
 
 
-def run_demo(
-    cfg: Config,
-    seed: int = 0,
-    episodes: int = 5,
-    episode_steps: int = 180,
-    trial_seconds: float = 60.0,
-    epochs: int | None = None,
-    log: Callable[[str], None] = print,
-    on_progress: Callable[[str, Progress], None] | None = None,
-    log_dir: str | Path | None = None,
-    topology: str = "peer",
-    record: str | Path | None = None,
-    viewer: str | None = None,
-    pre_roll_s: float = 3.0,
-) -> dict[str, Any]:
-    """The whole story over the bus, each service its own process (lockstep clock): search, train,
-    search during the task and train again, then the task with feedforward only (``none``), the
-    paper's stabilizer and the adaptive one (online fine-tunes), control running ``pre_roll_s``
-    before the motion.
-
-    ``record``: write the run's Rerun recording there (every service's part, merged at the end);
-    ``viewer``: also stream it live to a Rerun viewer at that URL.
-    """
-    from grasp_stabilizer.apps.pipeline import log_conditions
-    from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
-
-    if record or viewer:
-        cfg = with_overrides(
-            cfg,
-            {
-                "monitor.sink": "file" if record else "grpc",
-                "monitor.path": str(record or ""),
-                "monitor.url": viewer or "",
-                "monitor.recording_id": new_recording_id(),
-            },
-        )
-    t0 = time.perf_counter()
-    with launch(cfg, topology=topology, log_dir=log_dir) as sysp:
-        client = SystemClient(client_config(sysp))
-        try:
-            client.wait_up()
-            log(f"services up in {time.perf_counter() - t0:.1f} s: {', '.join(SERVICES)}")
-            ids = []
-            for k in range(episodes):
-                client.reset(seed=seed * 1000 + k)
-                ids.append(
-                    client.collect(
-                        episode_steps,
-                        mode=cfg.search.mode,
-                        seed=seed * 1000 + k,
-                        tool=cfg.sim_hand.task,
-                        on_progress=(lambda p: on_progress("search", p)) if on_progress else None,
-                    )
-                )
-            log(f"search: {episodes} x {episode_steps} steps recorded ({time.perf_counter() - t0:.1f} s)")
-            prog = lambda what: (lambda p: on_progress(what, p)) if on_progress else None  # noqa: E731
-            version = client.train(ids, epochs=epochs, on_progress=prog("train"))
-            client.wait_model(version)
-            log(f"train: model {version} in use by the optimizer ({time.perf_counter() - t0:.1f} s)")
-            # the adaptive stabilizer's model has also seen the task: search while the tool is in use
-            task_ids = client.collect_during_task(cfg.search.task_episodes, episode_steps, seed, cfg.sim_hand.task)
-            task_version = client.train(ids + task_ids, epochs=epochs, on_progress=prog("train (with the task)"))
-            log(
-                f"search during the task: {len(task_ids)} episodes; model {task_version} trained on both ({time.perf_counter() - t0:.1f} s)"
-            )
-            # the anticipatory stabilizer's model takes the arm's plan: search during the task in bouts
-            # (onsets and pauses, the plan recorded with every step), trained with the plan as input
-            from grasp_stabilizer.services.sim_hand.sim import HandSim
-
-            work, rest = cfg.search.plan_bouts_s
-            plan_ids = client.collect_during_task(
-                cfg.search.task_episodes, episode_steps, seed + 1, cfg.sim_hand.task, {"bout_work_s": work, "bout_rest_s": rest}
-            )
-            plan_version = client.train(
-                ids + plan_ids,
-                epochs=epochs,
-                on_progress=prog("train (with the plan)"),
-                plan_features=list(HandSim.PLAN_FEATURES),
-            )
-            log(
-                f"search during the task in bouts: {len(plan_ids)} episodes; motion-aware model {plan_version} ({time.perf_counter() - t0:.1f} s)"
-            )
-            steps = trial_steps(trial_seconds, cfg.control.rate_hz)
-            pre = round(pre_roll_s * cfg.control.rate_hz)
-            trials = {"none": client.trial(steps, "feedforward", seed=10_000 + seed, pre_roll_steps=pre)}
-            client.configure_optimizer(algorithm="stabilizer", model_version=version, seed=seed)
-            trials["stabilizer"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
-            client.configure_optimizer(algorithm="adaptive", model_version=task_version, seed=seed)
-            trials["adaptive"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
-            swaps = client.optimizer_status().adapt_swaps
-            client.configure_optimizer(algorithm="anticipatory", model_version=plan_version, seed=seed)
-            trials["anticipatory"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
-        finally:
-            client.close()
-    rate = cfg.control.rate_hz
-    marks = list(marks_within(trial_seconds))
-    table = {
-        name: {
-            **{mark_key(s): tr.l_eval_ma_at(s, rate) for s in marks},
-            "tool_slide_mm": tr.truth["tool_slide_mm"],
-            "tool_rot_deg": tr.truth["tool_rot_deg"],
-            "released_at_s": tr.truth["released_at_s"],
-            "mean_tension_n": tension_figures_n(tr.effort_tension_n)[
-                0
-            ],  # over all the time it was in charge, the pre-roll included
-            "pred_error_T": float(np.mean([p[2] for p in tr.pred_error])) if tr.pred_error else None,
-            "commands_named_their_step": tr.command_steps_ok,
-        }
-        for name, tr in trials.items()
-    }
-    log_conditions(table, marks, log)
-    wall = time.perf_counter() - t0
-    log(f"demo over the bus: {wall:.1f} s wall")
-    if record:
-        log(f"recording: {merge_parts(record)} (open it with: rerun {record})")
-    return {
-        "model_version": version,
-        "task_model_version": task_version,
-        "plan_model_version": plan_version,
-        "datasets": ids,
-        "task_datasets": task_ids,
-        "plan_datasets": plan_ids,
-        "conditions": table,
-        "wall_s": wall,
-        "adapt_swaps": swaps,
-        "model_versions_used": sorted(trials["stabilizer"].model_versions),
-        "adaptive_model_versions": sorted(trials["adaptive"].model_versions),
-    }
+def hand_clients(
+    launch_: Launch, hands: tuple[str, ...], services: tuple[str, ...] = SERVICES, timeout_s: float = 60.0
+) -> dict[str, "SystemClient"]:
+    """One client per hand of a multi-hand launch, each returned once the services it sees are up
+    (on a hand's own keys: its sim_hand and hand_io, and the optimizer; on the first hand's: all)."""
+    clients: dict[str, SystemClient] = {}
+    try:
+        for k, h in enumerate(hands):
+            # peers: only the first client listens on the launch's client endpoint (one port, one
+            # listener); the others connect out
+            assert launch_.config is not None
+            over = {**launch_.client_overrides, "bus.hand_id": h, **({"bus.listen": []} if k > 0 else {})}
+            c = clients[h] = SystemClient(with_overrides(launch_.config, over))
+            c.wait_up(services if k == 0 else tuple(n for n in services if n in (*PER_HAND, "optimizer")), timeout_s)
+    except BaseException:
+        for c in clients.values():
+            c.close()
+        raise
+    return clients
