@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from grasp_stabilizer.apps import experiment_report as report
+from grasp_stabilizer.apps.experiment import report
 from grasp_stabilizer.apps.experiment import (  # noqa: I001
     COARSE_FRONTIER,
     CONDITIONS,
@@ -275,7 +275,7 @@ def test_goals_summary_table_and_long_run_have_known_answers():
     )  # reactive 4 < 5
     assert got["hammer: adaptive's mean absolute turn at most none's, stabilizer's, reactive's, mppi's"][0] is True
     assert got["hammer: adaptive's mean tension below firm's"][0] is True
-    assert got["broom: adaptive keeps the broom 5/5"] == (True, "2/2")
+    assert got["broom: adaptive keeps the tool 5/5"] == (True, "2/2")
     assert got["broom: adaptive has the lowest mean L_eval at phase"][0] is True
     f = report.long_run_figures(lr)
     assert f["adaptive"]["pred_error_first_60s"] == pytest.approx(0.2) and f["adaptive"]["pred_error_last_60s"] == pytest.approx(
