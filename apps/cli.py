@@ -987,9 +987,19 @@ def _expected_failure(err: BaseException) -> int | None:
     return 2 if isinstance(err, (ExperimentError, ToolError)) else None
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: every expected failure of any command is one red line and a
-    non-zero exit (1: the system did not answer; 2: the input was refused)."""
+    non-zero exit (1: the system did not answer; 2: the input was refused). SIGTERM ends a command
+    as Ctrl-C does, so that what it launched (``experiment``, ``demo``, ``pipeline``) is stopped
+    with it, never left running."""
+    import signal as _sig
+
+    if _sig.getsignal(_sig.SIGTERM) in (_sig.SIG_DFL, None):
+        _sig.signal(_sig.SIGTERM, _terminate)
     try:
         app(args=argv if argv is not None else sys.argv[1:], prog_name="grasp-stabilizer")
     except Exception as err:  # noqa: BLE001 - sorted below: expected, or re-raised with its traceback

@@ -357,3 +357,49 @@ def test_router_restarted_mid_run_everything_reconnects(tmp_path):
         },
     )
     assert first_after - last_before - 1 <= (t_resume - t_kill) * rate + 2
+
+
+def test_sigterm_to_an_experiment_stops_the_services_it_launched(tmp_path):
+    """A job scheduler or `timeout` ends a command with SIGTERM: the services an experiment
+    launched go with it (as on Ctrl-C), none is left running."""
+    import uuid
+
+    mark = uuid.uuid4().hex
+    env = {**os.environ, "GS_SIGTERM_TEST": mark}
+
+    def ours() -> list[int]:
+        out = []
+        for d in os.listdir("/proc"):
+            if d.isdigit() and int(d) != exp.pid:
+                try:
+                    with open(f"/proc/{d}/environ", "rb") as f:
+                        if f"GS_SIGTERM_TEST={mark}".encode() in f.read().split(b"\0"):
+                            with open(f"/proc/{d}/stat") as g:
+                                if g.read().rsplit(")", 1)[1].split()[0] != "Z":
+                                    out.append(int(d))
+                except OSError:
+                    continue
+        return out
+
+    exp = subprocess.Popen(
+        [sys.executable, "-m", "grasp_stabilizer.apps.cli", "experiment", "hammer", "--quick", "--trials", "1",
+         "--conditions", "none", "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "out.json"),
+         "--set", f'bus.hand_id="sigterm{os.getpid()}"'],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while len(ours()) < 3 and exp.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)  # until its services are up (the router and at least two services)
+        assert exp.poll() is None and len(ours()) >= 3, "the experiment did not launch its services"
+        exp.send_signal(signal.SIGTERM)  # the command alone, not its process group
+        exp.wait(timeout=60)
+        deadline = time.monotonic() + 20
+        while ours() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not ours(), f"left running after SIGTERM: {ours()}"
+    finally:
+        if exp.poll() is None:
+            exp.kill()
+        for pid in ours():
+            os.kill(pid, signal.SIGKILL)
