@@ -8,7 +8,9 @@ tool's firm curve and ``tension_ratio`` are worked out again from the merged sum
 part's command and wall time are recorded in ``merged_commands`` / ``merged_from``, which the
 results page prints. Use it to re-run some conditions after a change that touches only them
 (the other conditions' figures then still come from the same code and seeds); the page says so.
-``--name`` names a part's tool in the base (default: the part's own name, e.g. ``hammer``).
+A part goes to the base's tool of the same task and tool, else to the variant of ``all`` its tool
+overrides are (``broom --tempo-jitter 0.2 --amplitude-jitter 0.2``: ``broom-irregular``); ``--name
+PART_TOOL=BASE_TOOL`` names it outright.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
-from grasp_stabilizer.apps.experiment import frontier_of
+from grasp_stabilizer.apps.experiment import VARIANTS, frontier_of
 from grasp_stabilizer.services.sim_hand import tasks
 
 PER_CONDITION = ("conditions", "summary", "series")
@@ -28,13 +30,25 @@ def merge(base: dict, part: dict, name: str | None = None) -> str:  # type: igno
     (pname, exp), *more = part["experiments"].items()
     if more:
         raise SystemExit(f"a part holds one tool; this one holds {len(more) + 1}")
-    name = name or pname
+    if name is None:  # the base's tool with the same task and tool, else the variant of `all` it is
+        over = exp.get("tool_overrides", {})
+        same = [
+            n
+            for n, e in base["experiments"].items()
+            if e["task"] == exp["task"] and e["tool"] == exp["tool"] and e.get("tool_overrides", {}) == over
+        ]
+        variant = [n for n, (t, o) in VARIANTS.items() if t == exp["task"]["name"] and o == over]
+        name = same[0] if same else (variant[0] if variant else pname)
     into = base["experiments"].get(name)
     if into is None:
         base["experiments"][name] = exp
         into = exp
     else:
-        if into["task"]["name"] != exp["task"]["name"] or into["tool"] != exp["tool"]:
+        if (into["task"], into["tool"], into.get("tool_overrides", {})) != (
+            exp["task"],
+            exp["tool"],
+            exp.get("tool_overrides", {}),
+        ):
             raise SystemExit(f"{name}: the part's task or tool differs from the base's ({exp['task']} {exp['tool']})")
         for key in PER_CONDITION:
             into.setdefault(key, {}).update(exp.get(key, {}))
