@@ -6,7 +6,6 @@ import json
 import numpy as np
 import pytest
 
-from grasp_stabilizer.apps.experiment import report
 from grasp_stabilizer.apps.experiment import (  # noqa: I001
     COARSE_FRONTIER,
     CONDITIONS,
@@ -15,6 +14,7 @@ from grasp_stabilizer.apps.experiment import (  # noqa: I001
     cache_key,
     failed_row,
     make_plan,
+    report,
     summarize,
     trial_row,
 )
