@@ -44,6 +44,11 @@ HandleRadiusOpt = typer.Option(None, "--handle-radius", help="Handle radius, m."
 HandleLengthOpt = typer.Option(None, "--handle-length", help="Handle length, m.")
 FrictionOpt = typer.Option(None, "--friction", help="Friction of the task contact (plate or floor).")
 SpeedOpt = typer.Option(None, "--speed", help="Speed of the task motion, x default.")
+ToolOpt = typer.Option(
+    [],
+    "--tool",
+    help="A tool parameter NAME=VALUE, the task's own included (a plug-in task's, e.g. plate_gap_m=0.02; repeatable).",
+)
 BoutsOpt = typer.Option(
     None,
     "--bouts",
@@ -493,6 +498,7 @@ def sim_run(
     bouts: Optional[str] = BoutsOpt,
     tempo_jitter: Optional[float] = TempoJitterOpt,
     amplitude_jitter: Optional[float] = AmplitudeJitterOpt,
+    tool: list[str] = ToolOpt,
     u_mm: Optional[float] = typer.Option(
         None, "--u-mm", help="Hold l_target_0 + this (mm) on every muscle instead of the feedforward grasp."
     ),
@@ -522,6 +528,7 @@ def sim_run(
             friction=friction,
             speed=speed,
             **_motion(bouts, tempo_jitter, amplitude_jitter),
+            **_tool_pairs(tool),
         )  # type: ignore[arg-type]
     except ToolError as err:
         console.print(f"[red]error:[/red] {err}")
@@ -588,6 +595,7 @@ def experiment_cmd(
     bouts: Optional[str] = BoutsOpt,
     tempo_jitter: Optional[float] = TempoJitterOpt,
     amplitude_jitter: Optional[float] = AmplitudeJitterOpt,
+    tool_opt: list[str] = ToolOpt,
     json_path: Optional[Path] = typer.Option(
         None, "--json", help="Write every figure here (default: runs/experiment-<name>.json)."
     ),
@@ -637,6 +645,7 @@ def experiment_cmd(
         "grip_friction": grip_friction,
         "speed": speed,
         **_motion(bouts, tempo_jitter, amplitude_jitter),
+        **_tool_pairs(tool_opt),
     }
     try:
         plan = make_plan(
@@ -985,6 +994,21 @@ def _expected_failure(err: BaseException) -> int | None:
     except ImportError:  # the sim extra is not installed: then neither error can arise
         return None
     return 2 if isinstance(err, (ExperimentError, ToolError)) else None
+
+
+def _tool_pairs(pairs: list[str]) -> dict[str, float]:
+    """``--tool NAME=VALUE`` options as a dict of floats; a malformed one is refused, named."""
+    out: dict[str, float] = {}
+    for kv in pairs:
+        name, sep, val = kv.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip()] = float(val)
+        except ValueError:
+            console.print(f"[red]error:[/red] --tool {kv!r} is not NAME=NUMBER")
+            raise typer.Exit(2) from None
+    return out
 
 
 def _terminate(signum: int, frame: Any) -> None:

@@ -73,6 +73,10 @@ class ToolParams(BaseModel):
     amplitude_jitter: float = Field(
         0.15, ge=0, lt=1, description="Relative jitter of each motion cycle's amplitude (uniform +-)."
     )
+    task_params: dict[str, float] = Field(
+        default_factory=dict,
+        description="The task's own tool parameters, with their defaults (its task file declares them: Task.own_tool).",
+    )
 
     @model_validator(mode="after")
     def _bouts_whole(self) -> "ToolParams":
@@ -96,6 +100,7 @@ class ToolParams(BaseModel):
             "bout_rest_s": self.bout_rest_s,
             "tempo_jitter": self.tempo_jitter,
             "amplitude_jitter": self.amplitude_jitter,
+            **self.task_params,
         }
 
 
@@ -103,8 +108,15 @@ def tool_params(task: TaskName, **overrides: float | None) -> ToolParams:
     """The task's default tool with ``overrides`` (None values are ignored); refuses nonsense."""
     if task not in tasks.TASKS:
         raise ToolError(f"unknown task {task!r}; choose one of {', '.join(tasks.names())}")
-    data = {**tasks.get(task).tool, **{k: v for k, v in overrides.items() if v is not None}}
+    t = tasks.get(task)
+    data = {**t.tool, **{k: v for k, v in overrides.items() if v is not None}}
+    own = {k: data.pop(k) for k in list(data) if k not in ToolParams.model_fields}
     try:
+        if t.own_tool is not None:
+            data["task_params"] = t.own_tool(**own).model_dump()
+        elif own:
+            known = ", ".join(k for k in ToolParams.model_fields if k != "task_params")
+            raise ToolError(f"invalid tool: {', '.join(sorted(own))}: not a parameter of the {task}'s tool (it has: {known})")
         return ToolParams(**data)
     except ValidationError as err:
         parts = [f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in err.errors()]

@@ -43,7 +43,9 @@ def clean_registries():
 def test_a_plugin_controller_and_task_run_through_the_experiment_harness(tmp_path, clean_registries):
     base = {"plugins": ["tests.plugins.toy"], "bus.hand_id": "extending"}
     cfg = build_config(overrides=base)  # loads the plug-in here too: this process knows its names
-    plan = make_plan("tap", trials=1, seconds=3.0, seed=0, conditions="none,squeeze,squeeze:4,reactive", quick=True)
+    plan = make_plan(
+        "tap", trials=1, seconds=3.0, seed=0, conditions="none,squeeze,squeeze:4,reactive", quick=True, tool={"plate_gap_m": 0.03}
+    )
     res = run_experiment(plan, cfg, tmp_path / "cache", log=lambda *_: None)
     rows = res["experiments"]["tap"]["conditions"]
     assert set(rows) == {"none", "squeeze", "squeeze:4", "reactive"}
@@ -51,6 +53,7 @@ def test_a_plugin_controller_and_task_run_through_the_experiment_harness(tmp_pat
         assert row["error"] is None, (cond, row["error"])
     # the toy controller really commanded: 2 mm tighter throughout, where feedforward held u = 0
     assert res["experiments"]["tap"]["task"]["name"] == "tap"
+    assert res["experiments"]["tap"]["tool"]["plate_gap_m"] == 0.03  # the task's own tool parameter reached the simulator
     series = res["experiments"]["tap"]["series"]
     assert series["squeeze"][0]["l_eval_ma"][-1] != series["none"][0]["l_eval_ma"][-1]
     assert rows["squeeze"][0]["tool_slide_mm"] != rows["none"][0]["tool_slide_mm"]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.sim_hand.tasks import register as register_task
@@ -53,13 +53,24 @@ register(
 )
 
 
+class TapTool(BaseModel):
+    """The tap's own tool parameter (beyond every tool's)."""
+
+    model_config = ConfigDict(extra="forbid")
+    plate_gap_m: float = Field(0.02, ge=0.0, le=0.1, description="The plate's top above the head's lowest point, m.")
+
+
 class Tap(Hammer):
-    """A task: light taps - the hammer's scene, a short quick stroke."""
+    """A task: light taps - the hammer's scene, a short quick stroke, the plate as high as its tool says."""
 
     name = "tap"
     tool = {**Hammer.tool, "amplitude_m": 0.03, "period_s": 0.5}
+    own_tool = TapTool
     trial_s = 20.0
     order = 50
+
+    def plate_gap_m(self, tool) -> float:  # type: ignore[no-untyped-def]
+        return tool.task_params["plate_gap_m"]
 
 
 register_task(Tap())

@@ -42,6 +42,9 @@ class Task:
     phase_mark: float = 0.0  # radians in the motion cycle
     order: int = 100  # where it is listed (the paper's tasks first, in the paper's order)
     holding: HoldingRule = HoldingRule()  # when a condition holds this tool (one rule for every condition)
+    #: the task's own tool parameters beyond ToolParams' (a pydantic model with defaults, in its
+    #: task file): given like any tool field (``--tool NAME=VALUE``), found in ``tool.task_params``
+    own_tool: Any = None
 
     def layout(self, tool: Any) -> tuple[np.ndarray, tuple[float, float], bool]:
         """(hand quaternion (w, x, y, z), handle span (y_lo, y_hi) along the tool's axis, m, head on the floor)."""

@@ -39,17 +39,21 @@ class Hammer(Task):
             rgba=[0.4, 0.4, 0.45, 1],
             **contact,
         )
-        # the plate: its top 8 mm above the head's lowest point at the bottom of the stroke
+        # the plate: its top plate_gap_m (8 mm) above the head's lowest point at the bottom of the stroke
         head_bottom = grip_world[2] + (-0.015 - 0.05)
         spec.worldbody.add_geom(
             name="plate",
             type=GEOM.mjGEOM_BOX,
             size=[0.08, 0.08, 0.01],
-            pos=[grip_world[0], grip_world[1] + y_hi + 0.016, head_bottom + 0.008 - 0.01],
+            pos=[grip_world[0], grip_world[1] + y_hi + 0.016, head_bottom + self.plate_gap_m(tool) - 0.01],
             friction=[tool.friction, 0.01, 0.001],
             rgba=[0.6, 0.45, 0.3, 1],
             **contact,
         )
+
+    def plate_gap_m(self, tool: Any) -> float:
+        """How far the plate's top sits above the head's lowest point at the bottom of the stroke, m."""
+        return 0.008
 
     def motion(self, arm, other, amp, phase) -> None:  # type: ignore[no-untyped-def]
         # raise and bring down: the bottom of the stroke (phase = pi) is the strike
