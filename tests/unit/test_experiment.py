@@ -90,6 +90,53 @@ def test_cache_key_follows_what_the_model_depends_on():
     assert cache_key(other, "hammer", {}, "variable", 0, 5, 180, 0, None) != k()
 
 
+def test_the_task_search_format_keys_the_task_models_only(monkeypatch):
+    """A change to what the search during the task records (its rows filled over re-grasps) makes
+    the task, plan and plan-blind models anew; the static Variable and Constant models stay."""
+    from grasp_stabilizer.apps.experiment import cache as cache_mod
+
+    cfg = build_config()
+    k = {m: cache_key(cfg, "broom", {}, m, 0, 5, 180, 0, None) for m in ("variable", "constant", "task", "plan", "plan-blind")}
+    monkeypatch.setattr(cache_mod, "TASK_SEARCH_FORMAT", cache_mod.TASK_SEARCH_FORMAT + 1)
+    for m, key in k.items():
+        again = cache_key(cfg, "broom", {}, m, 0, 5, 180, 0, None)
+        assert (again != key) == (m in ("task", "plan", "plan-blind")), m
+
+
+@pytest.mark.parametrize(("lost_after", "recordings"), [((20, 10**6, 10**6), 3), ((20,) * 6, 6)])
+def test_the_search_during_the_task_fills_its_rows_over_re_grasps(monkeypatch, lost_after, recordings):
+    """A recording that loses the grip is followed by another until the rows asked for are in, at
+    most TASK_SEARCH_MAX_RECORDINGS times as many recordings. The hand here "loses" the tool after a
+    set number of readings (the simulated hammer otherwise), so the count does not hang on chaos."""
+    from grasp_stabilizer.apps.pipeline import collect_task_search
+    from grasp_stabilizer.services.sim_hand import driver
+    from grasp_stabilizer.services.sim_hand.scene import tool_params
+    from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS
+
+    left = iter(lost_after)
+
+    class LosesIt(driver.SimHandDriver):
+        def __init__(self, *a, **kw):  # type: ignore[no-untyped-def]
+            super().__init__(*a, **kw)
+            self.reads, self.lost_after = 0, next(left)
+
+        def read(self):  # type: ignore[no-untyped-def]
+            self.reads += 1
+            return super().read()
+
+        @property
+        def released_at_s(self):  # type: ignore[no-untyped-def]
+            return 1.0 if self.reads > self.lost_after else None
+
+    monkeypatch.setattr(driver, "SimHandDriver", LosesIt)
+    eps = collect_task_search(build_config(), "hammer", tool_params("hammer"), 2, 40, seed=0)
+    rows = [len(e.s) for e in eps]
+    assert len(eps) == recordings <= TASK_SEARCH_MAX_RECORDINGS * 2, rows
+    assert rows[0] < 40  # the first lost the grip (after the 10 settling readings)
+    if recordings == 3:
+        assert rows[1:] == [40, 40] and sum(rows) >= 2 * 40
+
+
 def test_cache_key_follows_the_simulated_physics(tmp_path, monkeypatch):
     """Data recorded on one contact model must not be reused on another: a change of hand.xml
     alone (here: its friction impedance ratio) gives another key."""
