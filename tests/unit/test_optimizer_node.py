@@ -303,3 +303,27 @@ def test_a_plug_in_that_raises_fails_its_own_hand_alone(served):
     finally:
         close()
         home.close()
+
+
+def test_a_controls_bad_or_moved_settings_are_refused_with_the_field_named(served):
+    """optimizer/control with settings that do not validate is refused at once (the field named),
+    and the controller in use is unchanged; good settings are taken."""
+    from grasp_stabilizer.shared.msgs import OptimizerControl
+
+    cfg, _ = served
+    bus = InMemoryBus()
+    stop = threading.Event()
+    close = node.start(bus, cfg, stop)
+    try:
+        for bad, why in (
+            ({"controllers.firm.squeeze_mm": 50.0}, "controllers.firm.squeeze_mm: Input should be less than or equal to 20"),
+            ({"baselines.firm_squeeze_mm": 2.0}, "baselines.firm_squeeze_mm is now controllers.firm.squeeze_mm"),
+        ):
+            rep = bus.query("optimizer/control", OptimizerControl(algorithm="firm", settings=bad))
+            assert not rep.ok and why in rep.error, rep.error
+            assert _status(bus).algorithm == "stabilizer"  # nothing taken
+        rep = bus.query("optimizer/control", OptimizerControl(algorithm="firm", settings={"controllers.firm.squeeze_mm": 2.0}))
+        assert rep.ok and rep.algorithm == "firm"
+    finally:
+        stop.set()
+        close()

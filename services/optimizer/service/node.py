@@ -36,7 +36,7 @@ from grasp_stabilizer.services.optimizer.service.models import ModelSource
 from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import Config, with_overrides
+from grasp_stabilizer.shared.config import Config, ConfigError, with_overrides
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.msgs import (
     ArmPlan,
@@ -97,6 +97,12 @@ class OptimizerNode(WorkerNode):
     # --- bus callbacks --------------------------------------------------------------------------------
     def on_control(self, hs: ServedHand, req: OptimizerControl) -> OptimizerReply:
         st = hs.st
+        if req.settings:  # refused here, with the field named, never on the worker at the next trial
+            try:
+                ccfg = with_overrides(self.cfg, req.settings)
+                controllers.settings_for(ccfg, req.algorithm or st.algorithm)
+            except ConfigError as err:
+                return self.status(hs).model_copy(update={"ok": False, "error": f"settings {req.settings}: {err}"})
         with self.cv:
             if req.algorithm is not None:
                 st.algorithm = req.algorithm
@@ -312,7 +318,6 @@ def main(argv: list[str] | None = None) -> None:
     from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The optimizer: the grasping stabilizer")
-    from grasp_stabilizer.shared.config import ConfigError
     from grasp_stabilizer.shared.controllers import check_sections
 
     try:  # every controller's settings, checked at start (a bad one would otherwise fail at its first use)
