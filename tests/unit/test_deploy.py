@@ -115,10 +115,12 @@ def test_every_service_is_an_entry_point_with_a_valid_config():
             if name in ("router", "viewer", "monitor_relay"):
                 continue
             module, cfg = _entry(svc["command"])
-            # `python -m grasp_stabilizer.services.<name>` runs services/<name>/__main__.py, which calls node.main
+            # `python -m grasp_stabilizer.services.<name>` runs services/<name>/__main__.py, which calls
+            # its node's main (the optimizer's node lives in its service/ room)
             assert importlib.util.find_spec(f"{module}.__main__") is not None, f"{module} has no __main__"
-            assert "node import main" in Path(importlib.util.find_spec(f"{module}.__main__").origin).read_text()
-            assert callable(importlib.import_module(f"{module}.node").main)
+            main_src = Path(importlib.util.find_spec(f"{module}.__main__").origin).read_text()
+            node_mod = next(m for m in (f"{module}.node", f"{module}.service.node") if f"from {m} import main" in main_src)
+            assert callable(importlib.import_module(node_mod).main)
             assert module == f"grasp_stabilizer.services.{name.removesuffix('-gpu')}"
             assert cfg.bus.mode == "client" and cfg.bus.connect == ("tcp/router:7447",) and not cfg.bus.multicast_scouting
             assert cfg.bus.user == name.removesuffix("-gpu")  # its own credentials
