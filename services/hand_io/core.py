@@ -189,9 +189,8 @@ class HandIOCore:
             self._pending = None
             self._quiet = 0
             self.watchdog_active = False
-        elif self.mode != "hold" and self._mode_at.get(due) == self.mode:
-            # a miss only if the controller saw this step's state in its mode (not a step that
-            # went out just before a mode switch)
+        elif self.awaits_command(due):
+            # a miss only if the controller saw this step's state in its mode
             self._quiet += 1
             self.counters["missed"] += 1
             if self._quiet >= self.cfg.hand_io.watchdog_periods and not self.watchdog_active:
@@ -201,6 +200,11 @@ class HandIOCore:
                 event = "watchdog"
         target = np.clip(target_length_m(self.u_cur, self.l_target_0_m), self.min_length_m, self.max_length_m)
         return target, event
+
+    def awaits_command(self, step: int) -> bool:
+        """Whether a command for ``step`` is due from the active controller: only if it saw that
+        state in its mode (a state that went out just before a mode switch is answered by no one)."""
+        return self.mode != "hold" and self._mode_at.get(step) == self.mode
 
     def _refuse(self, reason: str) -> Verdict:
         self.counters[f"refused:{reason}"] += 1

@@ -318,9 +318,16 @@ class HandIONode(WorkerNode):
                         cv.wait(timeout=0.5)
                     if driver.has_new() and not core.capturing and core.mode == "hold":
                         return
-                elif core.mode != "hold":
+                elif core.awaits_command(msg.step):
+                    # not for a state stamped in another mode (set_mode landed after it went out):
+                    # no one answers it, so that step is taken at the held command at once
                     cv.wait_for(
-                        lambda: core.has_command() or core.mode == "hold" or self.stop.is_set() or not self.driver_present,
+                        lambda: (
+                            core.has_command()
+                            or not core.awaits_command(msg.step)  # a switch meanwhile (hold, or another controller)
+                            or self.stop.is_set()
+                            or not self.driver_present
+                        ),
                         timeout=cfg.hand_io.lockstep_timeout_s,
                     )
         with cv:

@@ -245,3 +245,44 @@ def test_real_time_targets_for_the_grasp_before_a_regrasp_never_reach_the_new_on
         assert [w for _, w in new.writes] == [pytest.approx(L0 - 0.002)]
     finally:
         server.close()
+
+
+def test_a_mode_switch_right_after_a_hold_state_went_out_does_not_stall_the_lockstep_hand():
+    """set_mode can land between a state going out (stamped hold) and the loop's lockstep wait.
+    The new controller never answers a state it did not see in its mode, so hand-IO must take that
+    step at the held command at once, as out of the hold wait, and not wait
+    ``hand_io.lockstep_timeout_s`` for it (the e2e suite's search collector gave up after 10 s)."""
+    bus = InMemoryBus()
+    server = DriverServer(bus, FakeHand(), name="fake").start()
+    stop = ServiceStop()
+    searched: list[HandState] = []
+
+    def answer(st: HandState) -> None:  # a controller: answers only the states it saw in its mode
+        if st.mode == "search":
+            searched.append(st)
+            threading.Thread(
+                target=bus.publish, args=("hand/command", Command(step=st.step, controller="collector", u=[0.0] * 4))
+            ).start()
+
+    bus.subscribe("hand/state", answer)
+    node = _hand_io(bus, stop, **{"hand_io.lockstep_timeout_s": 60.0})
+    try:
+        real = node.core.on_reading
+        switch = {"armed": True}
+
+        def then_switch(*a, **kw):  # type: ignore[no-untyped-def]
+            state = real(*a, **kw)
+            if switch["armed"] and state.mode == "hold":
+                switch["armed"] = False  # the request lands now: after the stamp, before the wait
+                node.core.control(ControlRequest(op="set_mode", mode="search", controller="collector"))
+            return state
+
+        node.core.on_reading = then_switch  # type: ignore[method-assign]
+        bus.publish("hand/raw/targets", TargetsMsg(step=0, target_length_m=L0.tolist()))  # one more hold reading
+        wait_for(lambda: len(searched) >= 3, 5, "the search's states (hand-IO waited on a hold state's command)")
+        assert not switch["armed"]
+        assert bus.query("hand/control", ControlRequest(op="status")).counters.get("missed", 0) == 0
+    finally:
+        stop.set()
+        node.close()
+        server.close()
