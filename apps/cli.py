@@ -612,6 +612,13 @@ def experiment_cmd(
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the cache: search and train again."),
     record: Optional[Path] = typer.Option(None, "--record", help="Write a Rerun recording of the whole run here."),
     topology: str = typer.Option("peer", help="peer or router."),
+    hands: int = typer.Option(
+        2,
+        "--hands",
+        min=1,
+        help="Simulated hands the trials are dealt to, at once (one trial keeps about one core busy; "
+        "the figures do not depend on it; --record runs on one).",
+    ),
     pre_roll: float = typer.Option(
         3.0,
         "--pre-roll",
@@ -683,7 +690,16 @@ def experiment_cmd(
         partial.write_text(json.dumps(res, indent=1) + "\n")
 
     out = run_experiment(
-        plan, cfg, cache, log=console.print, topology=topology, fresh=fresh, record=record, command=command, checkpoint=checkpoint
+        plan,
+        cfg,
+        cache,
+        log=console.print,
+        topology=topology,
+        fresh=fresh,
+        record=record,
+        command=command,
+        checkpoint=checkpoint,
+        hands=hands,
     )
     partial.unlink(missing_ok=True)
     json_path.write_text(json.dumps(out, indent=1) + "\n")

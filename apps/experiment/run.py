@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import platform
+import queue
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,7 +36,13 @@ from grasp_stabilizer.shared.losses import moving_average
 # --- running it over the bus ------------------------------------------------------------------------
 @dataclass
 class Harness:
-    """What a running experiment needs: the processes, the client, the cache, where to log."""
+    """What a running experiment needs: the processes, the client, the cache, where to log.
+
+    ``lanes``: one client per simulated hand of the launch (``client`` is the first). Searches
+    and training run on the first; trials are dealt to every lane at once. A lockstep trial's
+    course depends on its seed alone (the optimizer serves each hand on its own, and its batched
+    path equals the unbatched one), so lanes change the wall time, not a figure.
+    """
 
     launch: Any
     client: Any
@@ -46,18 +54,32 @@ class Harness:
     made: set[str] = field(default_factory=set)  # cache keys made by this run
     pre_roll_s: float = 0.0  # control from the grasp this long before the task motion
     scheduled_level_mm: float | None = None  # the running tool's T_min level, once its firm curve is measured
+    lanes: list[Any] = field(default_factory=list)  # one client per hand; [client] when empty
+    _revive_lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.lanes = self.lanes or [self.client]
 
     def revive(self) -> None:
         """Restart whatever service died (a failed trial must not take the next ones with it)."""
-        dead = self.launch.dead()
-        if dead:
+        from grasp_stabilizer.apps.system.launch import PER_HAND
+
+        with self._revive_lock:  # lanes: one restart, the others wait for it
+            dead = self.launch.dead()
+            if not dead:
+                return
             self.log(f"restarting {', '.join(dead)} (exited)")
-            try:
-                self.client.wait_gone(tuple(dead), timeout_s=15.0)  # so that "up" below is the new process
-            except TimeoutError:
-                pass
+            for k, lane in enumerate(self.lanes):
+                # process "sim_hand@hand1" is hand1's sim_hand: its token is on that lane's keys
+                h = lane.cfg.bus.hand_id
+                mine = tuple(n.split("@")[0] for n in dead if (k == 0 and "@" not in n) or n.endswith("@" + h))
+                try:
+                    lane.wait_gone(mine, timeout_s=15.0)  # so that "up" below is the new process
+                except TimeoutError:
+                    pass
             self.launch.revive()
-            self.client.wait_up(timeout_s=60.0)
+            for k, lane in enumerate(self.lanes):
+                lane.wait_up(timeout_s=60.0) if k == 0 else lane.wait_up((*PER_HAND, "optimizer"), timeout_s=60.0)
 
     def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:
         """Search data and a trained model for ``run``'s tool (from the cache when it has them).
@@ -156,10 +178,13 @@ class Harness:
         return entry
 
     def trial(
-        self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any]
+        self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any], client: Any = None
     ) -> tuple[dict[str, Any], dict[str, Any]]:
-        """One trial of ``condition``: (the JSON row, the time series for the plots)."""
+        """One trial of ``condition`` on the hand of ``client`` (default: the first): (the JSON
+        row, the time series for the plots)."""
         from grasp_stabilizer.apps.system import TrialFailed
+
+        client = client or self.client
 
         algorithm, which, settings = controllers.condition(condition)
         if condition == "scheduled" and self.scheduled_level_mm is not None:
@@ -175,11 +200,9 @@ class Harness:
                 if isinstance(entry, Exception) or entry is None:
                     raise TrialFailed(f"no {which} model: {entry}")
                 version = entry["model_version"]
-            self.client.configure_optimizer(
-                algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings
-            )
+            client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings)
             steps = trial_steps(run.seconds, rate)
-            tr = self.client.trial(
+            tr = client.trial(
                 steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool, pre_roll_steps=round(self.pre_roll_s * rate)
             )
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
@@ -270,29 +293,56 @@ class Harness:
         conditions: dict[str, list[dict[str, Any]]],
         series: dict[str, list[dict[str, Any]]],
     ) -> None:
-        """Every trial of ``conds`` on one tool, trial-major (each trial seed runs every condition)."""
+        """Every trial of ``conds`` on one tool, trial-major (each trial seed runs every condition),
+        dealt to the lanes in that order; the rows go in trial order whichever lane ran them."""
         for c in conds:
             conditions.setdefault(c, [])
             series.setdefault(c, [])
-        for j in range(plan.trials):
-            trial_seed = 10_000 + plan.seed * 100 + j
-            for cond in conds:
+        jobs = [(j, cond) for j in range(plan.trials) for cond in conds]
+        done: dict[tuple[int, str], tuple[dict[str, Any], dict[str, Any]]] = {}
+        todo: queue.Queue[tuple[int, str]] = queue.Queue()
+        for job in jobs:
+            todo.put(job)
+
+        def lane(client: Any) -> None:
+            while True:
+                try:
+                    j, cond = todo.get_nowait()
+                except queue.Empty:
+                    return
+                trial_seed = 10_000 + plan.seed * 100 + j
                 if self.before_trial:
                     self.before_trial(self, run.name, cond, j)
                 t1 = time.perf_counter()
-                row, ser = self.trial(run, cond, trial_seed, models)
-                conditions[cond].append(row)
-                series[cond].append(ser)
-                if row["error"]:
-                    self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} [red]failed: {row['error']}[/red]")
-                else:
-                    last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
-                    rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
-                    self.log(
-                        f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
-                        f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm  turn {row['tool_rot_deg']:5.1f} deg  "
-                        f"tension {row['mean_tension_n']:5.0f} N{rel}  ({time.perf_counter() - t1:.1f} s)"
-                    )
+                row, ser = self.trial(run, cond, trial_seed, models, client)
+                done[(j, cond)] = (row, ser)
+                self._log_trial(plan, run, j, cond, row, time.perf_counter() - t1)
+
+        lanes = self.lanes[: max(1, min(len(self.lanes), len(jobs)))]
+        if len(lanes) == 1:
+            lane(lanes[0])
+        else:
+            threads = [threading.Thread(target=lane, args=(c,), name=f"lane-{k}", daemon=True) for k, c in enumerate(lanes)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+        for job in jobs:
+            row, ser = done[job]
+            conditions[job[1]].append(row)
+            series[job[1]].append(ser)
+
+    def _log_trial(self, plan: Plan, run: TaskRun, j: int, cond: str, row: dict[str, Any], wall_s: float) -> None:
+        if row["error"]:
+            self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} [red]failed: {row['error']}[/red]")
+            return
+        last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
+        rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
+        self.log(
+            f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
+            f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm  turn {row['tool_rot_deg']:5.1f} deg  "
+            f"tension {row['mean_tension_n']:5.0f} N{rel}  ({wall_s:.1f} s)"
+        )
 
     def run_long(self, plan: Plan) -> dict[str, Any]:
         """A ``plan.long_s`` stabilized hammer run, ``adaptive`` and ``adaptive-frozen`` from the same
@@ -422,9 +472,15 @@ def run_experiment(
     before_trial: Callable[[Harness, str, str, int], None] | None = None,
     command: str = "",
     checkpoint: Callable[[dict[str, Any]], None] | None = None,
+    hands: int = 1,
 ) -> dict[str, Any]:
-    """Start the services (lockstep), run ``plan``, stop them; the results object."""
-    from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+    """Start the services (lockstep), run ``plan``, stop them; the results object.
+
+    ``hands``: simulated hands to deal the trials to (each its own sim_hand and hand_io, one
+    optimizer serving them all); one trial keeps about one core busy."""
+    from grasp_stabilizer.apps.system import launch
+    from grasp_stabilizer.apps.system.client import hand_clients
+    from grasp_stabilizer.apps.system.launch import hand_ids
     from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 
     t0 = time.perf_counter()
@@ -438,13 +494,19 @@ def run_experiment(
         "plan": {**asdict(plan), "runs": [asdict(r) for r in plan.runs]},
         "command": command,
         "machine": machine(),
+        "hands": hands,
         "experiments": {},
         "training": None,
     }
-    with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs") as sysp:
-        client = SystemClient(client_config(sysp))
+    if record and hands > 1:
+        # a recording holds one hand's entity tree (a second hand's hand_io would log onto the same paths)
+        log(f"--record: the trials run on one hand, not {hands}")
+        hands = 1
+    ids = hand_ids(cfg.bus.hand_id, hands)
+    with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs", hands=ids if hands > 1 else ()) as sysp:
+        lanes = list(hand_clients(sysp, ids).values())
+        client = lanes[0]
         try:
-            client.wait_up()
             h = Harness(
                 sysp,
                 client,
@@ -454,6 +516,7 @@ def run_experiment(
                 fresh=fresh,
                 before_trial=before_trial,
                 pre_roll_s=plan.pre_roll_s,
+                lanes=lanes,
             )
             log(f"services up in {time.perf_counter() - t0:.1f} s")
             for run in plan.runs:
@@ -466,7 +529,8 @@ def run_experiment(
                 results["long_run"] = h.run_long(plan)
             results["restarts"] = dict(sysp.restarts)
         finally:
-            client.close()
+            for c in lanes:
+                c.close()
     results["wall_s"] = time.perf_counter() - t0
     if record:
         merge_parts(record)

@@ -5,6 +5,7 @@ This checks the harness, not the science (docs/results.md has that)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -179,3 +180,19 @@ def test_a_trial_whose_service_dies_is_reported_and_the_rest_run(tmp_path):
     assert rows["reactive"][0]["error"] is None  # the optimizer was restarted and the next trial ran
     assert rows["reactive"][0]["opt_median_ms"] is not None
     assert res["restarts"] == {"optimizer": 1}
+
+
+def test_trials_dealt_to_two_hands_give_the_rows_of_one(tmp_path):
+    """``--hands 2``: the trials run on two simulated hands at once, through one optimizer; each
+    lockstep trial's course depends on its seed alone, so every row is the one hand's row."""
+    plan = dataclasses.replace(make_plan("hammer", quick=True, conditions="none,firm:2,stabilizer", seconds=4.0), trials=2)
+    one = run_experiment(plan, build_config(), tmp_path / "cache", log=lambda *_: None, hands=1)
+    lines: list[str] = []
+    two = run_experiment(plan, build_config(), tmp_path / "cache", log=lines.append, hands=2)
+    assert two["hands"] == 2 and any("from the cache" in x for x in lines)  # the same model, not a new one
+    timed = {"opt_median_ms", "opt_p99_ms"}  # wall-clock figures
+    for cond, rows in one["conditions"].items():
+        assert [r["seed"] for r in two["conditions"][cond]] == [r["seed"] for r in rows] == [10_000, 10_001]
+        for a, b in zip(rows, two["conditions"][cond]):
+            assert a["error"] is None and b["error"] is None, (cond, a["error"], b["error"])
+            assert {k: v for k, v in a.items() if k not in timed} == {k: v for k, v in b.items() if k not in timed}, cond
