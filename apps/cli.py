@@ -9,12 +9,13 @@ needs an extra says which one to install instead of failing on an import.
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional
 
 import numpy as np
 import typer
@@ -30,12 +31,65 @@ from grasp_stabilizer.shared.evaluation import mark_key, marks_within, tension_f
 #: the tasks this install ships, for the help texts (a plug-in's tasks are known once its config is read)
 TASKS_HELP = ", ".join(_tasks.names()) + ", or a plug-in's"
 
-app = typer.Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
-bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
-app.add_typer(bench_app, name="bench")
-sim_app = typer.Typer(help="The simulated (MuJoCo) hand.", no_args_is_help=True)
-app.add_typer(sim_app, name="sim")
 console = Console(stderr=True, soft_wrap=True)  # an error line is one line, even in a log
+
+
+class CliError(Exception):
+    """A failure the user can act on, raised by a command: one red line and exit ``code``
+    (2: the input was refused; 1: the system did not answer or a needed part is missing)."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+def expected_failures(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """The CLI's one error handler, on every command: an expected failure (:class:`CliError`,
+    bad config or tool, a router that is not there, refused credentials, no reply, an unreadable
+    dataset or model) is one red line and a non-zero exit; anything else is a fault of the
+    software and keeps its traceback (what a bug report needs)."""
+
+    @functools.wraps(fn)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except Exception as err:  # noqa: BLE001 - sorted below: expected, or re-raised with its traceback
+            code = _one_line(err)
+            if code is None:
+                raise
+            raise typer.Exit(code) from None
+
+    return run
+
+
+def _one_line(err: BaseException) -> int | None:
+    """Print an expected failure as one red line and return its exit code; None for a fault."""
+    code = _expected_failure(err)
+    if code is not None:
+        from rich.markup import escape
+
+        console.print(f"[red]error:[/red] {escape(str(err))}")
+    return code
+
+
+class _Typer(typer.Typer):
+    """A Typer whose every command runs under :func:`expected_failures`."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+        register = super().command(*args, **kwargs)
+
+        def deco(fn: Callable[..., Any]) -> Callable[..., Any]:
+            register(expected_failures(fn))
+            return fn
+
+        return deco
+
+
+app = _Typer(help="Stable tool use for flexible tendon-driven hands (Kawaharazuka et al., ICRA 2020).", no_args_is_help=True)
+bench_app = _Typer(help="Benchmarks that print figures.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+sim_app = _Typer(help="The simulated (MuJoCo) hand.", no_args_is_help=True)
+app.add_typer(sim_app, name="sim")
 
 ConfigOpt = typer.Option(None, "--config", "-c", help="JSON config file; defaults are the paper's parameters.")
 # tool overrides, the same for `sim run` and `experiment` (ToolParams fields, SI)
@@ -67,8 +121,7 @@ def _motion(bouts: Optional[str], tempo_jitter: Optional[float], amplitude_jitte
         try:
             work, rest = (float(x) for x in bouts.split(","))
         except ValueError:
-            console.print(f"[red]error:[/red] --bouts takes WORK,REST seconds, e.g. 10,10; got {bouts!r}")
-            raise typer.Exit(2) from None
+            raise CliError(f"--bouts takes WORK,REST seconds, e.g. 10,10; got {bouts!r}") from None
         out.update(bout_work_s=work, bout_rest_s=rest)
     return out
 
@@ -89,24 +142,15 @@ def _needs(*extras: str) -> None:
     missing = [e for e in extras if any(importlib.util.find_spec(m) is None for m in EXTRAS[e])]
     if missing:
         spec = ",".join(missing)
-        from rich.markup import escape
-
-        console.print(
-            "[red]error:[/red] "
-            + escape(
-                f"this command needs the {spec} extra{'s' if len(missing) > 1 else ''} "
-                f"({', '.join(m for e in missing for m in EXTRAS[e])}): pip install 'grasp-stabilizer[{spec}]'"
-            )
+        raise CliError(
+            f"this command needs the {spec} extra{'s' if len(missing) > 1 else ''} "
+            f"({', '.join(m for e in missing for m in EXTRAS[e])}): pip install 'grasp-stabilizer[{spec}]'",
+            code=1,
         )
-        raise typer.Exit(1)
 
 
 def _config(path: Optional[Path], sets: list[str]) -> Config:
-    try:
-        return load_config(path, sets)
-    except ConfigError as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
+    return load_config(path, sets)  # a ConfigError is one line (expected_failures)
 
 
 class _LineProgress:
@@ -161,16 +205,15 @@ def _train_progress(progress: Progress, task: Any):  # type: ignore[no-untyped-d
 
 
 def _run_pipeline(
-    cfg: Config, seconds: float, seed: int, json_path: Optional[Path], plant: str = "mujoco", task_name: str = "hammer"
+    cfg: Config, seconds: float, seed: int, json_path: Optional[Path], plant: str = "mujoco", task_name: str = ""
 ) -> None:
-    from grasp_stabilizer.apps.pipeline import mujoco_plant, run_pipeline, synthetic_plant
+    from grasp_stabilizer.apps.pipeline import SYNTHETIC_TASKS, mujoco_plant, run_pipeline, synthetic_plant
 
     if plant not in ("mujoco", "synthetic"):
-        console.print(f"[red]error:[/red] --plant must be mujoco or synthetic, got {plant!r}")
-        raise typer.Exit(2)
-    if plant == "synthetic" and task_name != "hammer":
-        console.print("[red]error:[/red] the synthetic plant only hammers")
-        raise typer.Exit(2)
+        raise CliError(f"--plant must be mujoco or synthetic, got {plant!r}")
+    task_name = task_name or _tasks.default()
+    if plant == "synthetic" and task_name not in SYNTHETIC_TASKS:
+        raise CliError(f"the synthetic plant does only {', '.join(SYNTHETIC_TASKS)}; got {task_name!r}")
     factory = mujoco_plant(cfg, task_name) if plant == "mujoco" else synthetic_plant(cfg)
     console.print(f"config: {cfg.model_dump_json()}")
     console.print(f"plant: {plant}, task: {task_name}")
@@ -323,8 +366,7 @@ def run_one(
     from grasp_stabilizer.shared.keys import SERVICES
 
     if service not in SERVICES:
-        console.print(f"[red]error:[/red] unknown service {service!r}; one of {', '.join(SERVICES)}")
-        raise typer.Exit(2)
+        raise CliError(f"unknown service {service!r}; one of {', '.join(SERVICES)}")
     args: list[str] = (["--config", str(config)] if config else []) + [a for s in set_ for a in ("--set", s)]
     importlib.import_module(f"grasp_stabilizer.services.{service}.node").main(args)
 
@@ -351,16 +393,13 @@ def deploy_test(ctx: typer.Context) -> None:
 
 @contextmanager
 def _client(config: Optional[Path], set_: list[str]) -> Iterator[Any]:
-    """A client of the running system for one command: closed after it; a bus error or a time-out
-    is one red line and exit 1, not a traceback."""
+    """A client of the running system for one command, closed after it (a bus error or a
+    time-out is one red line and exit 1: expected_failures)."""
     from grasp_stabilizer.apps.system import SystemClient
 
     client = SystemClient(_config(config, set_))
     try:
         yield client
-    except (BusError, TimeoutError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(1) from None
     finally:
         client.close()
 
@@ -384,8 +423,7 @@ def collect(
 ) -> None:
     """Ask a running system to record a random search; prints the dataset id."""
     if resume and not dataset:
-        console.print("[red]error:[/red] --resume needs --dataset (the recording to go on with)")
-        raise typer.Exit(2)
+        raise CliError("--resume needs --dataset (the recording to go on with)")
     with _client(config, set_) as client, _progress() as progress:
         task = progress.add_task("search", total=steps)
         ds = client.collect(
@@ -469,7 +507,7 @@ def pipeline(
     seconds: float = typer.Option(60.0, help="Length of each tool-use trial, s."),
     seed: int = typer.Option(0),
     plant: str = typer.Option("mujoco", help="mujoco (the simulated hand) or synthetic (the quick stand-in)."),
-    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + " (MuJoCo only)."),
+    task: str = typer.Option(_tasks.default(), help="The task: " + TASKS_HELP + " (MuJoCo only)."),
     json_path: Optional[Path] = typer.Option(None, "--json"),
 ) -> None:
     """The in-process pipeline (search -> train -> trials with and without the stabilizer)."""
@@ -481,13 +519,12 @@ def _check_task(task: str) -> None:
     from grasp_stabilizer.services.sim_hand import tasks
 
     if task not in tasks.TASKS:
-        console.print(f"[red]error:[/red] unknown task {task!r}; choose one of {', '.join(tasks.names())}")
-        raise typer.Exit(2)
+        raise CliError(f"unknown task {task!r}; choose one of {', '.join(tasks.names())}")
 
 
 @sim_app.command("run")
 def sim_run(
-    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + "."),
+    task: str = typer.Option(_tasks.default(), help="The task: " + TASKS_HELP + "."),
     seconds: float = typer.Option(60.0, help="Length of the task, simulated seconds."),
     seed: int = typer.Option(0, help="Seed of noise and motion jitter."),
     tool_mass: Optional[float] = ToolMassOpt,
@@ -509,39 +546,30 @@ def sim_run(
     """Run a task with the feedforward grasp only (lockstep clock) and print its figures."""
     _needs("sim")
     from grasp_stabilizer.apps.sim_run import run_feedforward
-    from grasp_stabilizer.services.sim_hand.scene import ToolError
-    from grasp_stabilizer.services.sim_hand.sim import SimulationDiverged
 
     cfg = _config(config, set_)
     _check_task(task)
     u = None if u_mm is None else np.full(cfg.hand.n_muscles, u_mm / 10.0)
-    try:
-        out = run_feedforward(
-            cfg,
-            task,
-            seconds,
-            seed,
-            u,
-            mass_kg=tool_mass,
-            handle_radius_m=handle_radius,
-            handle_length_m=handle_length,
-            friction=friction,
-            speed=speed,
-            **_motion(bouts, tempo_jitter, amplitude_jitter),
-            **_tool_pairs(tool),
-        )  # type: ignore[arg-type]
-    except ToolError as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
-    except SimulationDiverged as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(3) from None
+    out = run_feedforward(
+        cfg,
+        task,
+        seconds,
+        seed,
+        u,
+        mass_kg=tool_mass,
+        handle_radius_m=handle_radius,
+        handle_length_m=handle_length,
+        friction=friction,
+        speed=speed,
+        **_motion(bouts, tempo_jitter, amplitude_jitter),
+        **_tool_pairs(tool),
+    )  # type: ignore[arg-type]  (a bad tool: 2, a diverged simulation: 3, by expected_failures)
     _emit(out, json_path)
 
 
 @sim_app.command("sweep")
 def sim_sweep(
-    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + "."),
+    task: str = typer.Option(_tasks.default(), help="The task: " + TASKS_HELP + "."),
     seeds: int = typer.Option(5, help="Seeds 0..N-1."),
     seconds: float = typer.Option(60.0, help="Length of each run, simulated seconds."),
     config: Optional[Path] = ConfigOpt,
@@ -640,7 +668,7 @@ def experiment_cmd(
 ) -> None:
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")
-    from grasp_stabilizer.apps.experiment import ExperimentError, make_plan, run_experiment
+    from grasp_stabilizer.apps.experiment import make_plan, run_experiment
     from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
 
     cfg = _config(config, set_)
@@ -654,28 +682,23 @@ def experiment_cmd(
         **_motion(bouts, tempo_jitter, amplitude_jitter),
         **_tool_pairs(tool_opt),
     }
-    try:
-        plan = make_plan(
-            name,
-            trials=trials,
-            seconds=seconds,
-            seed=seed,
-            conditions=conditions,
-            tool=tool,
-            quick=quick,
-            training_seeds=training_seeds,
-            epochs=epochs,
-            pre_roll_s=pre_roll,
-            long_s=long,
-            task=target,
-            refine_frontier=refine_frontier,
-        )
-    except ExperimentError as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
+    plan = make_plan(  # bad input: an ExperimentError, one line (expected_failures)
+        name,
+        trials=trials,
+        seconds=seconds,
+        seed=seed,
+        conditions=conditions,
+        tool=tool,
+        quick=quick,
+        training_seeds=training_seeds,
+        epochs=epochs,
+        pre_roll_s=pre_roll,
+        long_s=long,
+        task=target,
+        refine_frontier=refine_frontier,
+    )
     if topology not in ("peer", "router"):
-        console.print(f"[red]error:[/red] --topology must be peer or router, got {topology!r}")
-        raise typer.Exit(2)
+        raise CliError(f"--topology must be peer or router, got {topology!r}")
     if name == "all" and not quick:
         plots = plots or Path("docs/results")
         doc = doc or Path("docs/results.md")
@@ -761,17 +784,13 @@ def report_cmd(
     try:
         out = json.loads(json_path.read_text())
     except (OSError, json.JSONDecodeError) as err:
-        console.print(f"[red]error:[/red] cannot read {json_path}: {err}")
-        raise typer.Exit(2) from None
+        raise CliError(f"cannot read {json_path}: {err}") from None
     files = write_plots(out, plots)
     write_results_md(out, doc, files, json_path)
     console.print(f"wrote {doc} and {len(files)} plots in {plots}")
     if readme is not None:
         if not update_readme(readme, out):
-            console.print(
-                f"[red]error:[/red] {readme} has no results markers ({'<!-- results:begin -->'} ... {'<!-- results:end -->'})"
-            )
-            raise typer.Exit(2)
+            raise CliError(f"{readme} has no results markers ({'<!-- results:begin -->'} ... {'<!-- results:end -->'})")
         console.print(f"wrote the results table of {readme}")
 
 
@@ -803,9 +822,6 @@ def show_config(config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt) ->
         }
     except ImportError as err:  # the controllers need the ml extra; without it, the sections as given
         console.print(f"[yellow]note:[/yellow] controller settings shown as given, not with their defaults ({err})")
-    except ConfigError as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
     typer.echo(json.dumps(out, indent=2))
 
 
@@ -894,7 +910,7 @@ def bench_trial_cmd(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Simulated seconds of the task."),
-    task: str = typer.Option("hammer", help="The task: " + TASKS_HELP + "."),
+    task: str = typer.Option(_tasks.default(), help="The task: " + TASKS_HELP + "."),
     runs: int = typer.Option(1, min=1, help="Trials on the same running system (the wall time reported is their median)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
@@ -912,7 +928,7 @@ def bench_sim_cmd(
     config: Optional[Path] = ConfigOpt,
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Simulated seconds of each run."),
-    task: list[str] = typer.Option(["hammer"], help="The task: " + TASKS_HELP + " (repeatable)."),
+    task: list[str] = typer.Option([_tasks.default()], help="The task: " + TASKS_HELP + " (repeatable)."),
     runs: int = typer.Option(5, min=1, help="Runs per task (the figures are their medians)."),
     seed: int = typer.Option(0, help="The simulation's seed (the same in every run)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
@@ -1000,6 +1016,8 @@ def _expected_failure(err: BaseException) -> int | None:
     from grasp_stabilizer.shared.dataset import DatasetError
     from grasp_stabilizer.shared.predictive_model import ModelFormatError
 
+    if isinstance(err, CliError):
+        return err.code
     if isinstance(err, (ConfigError, DatasetError, ModelFormatError)):
         return 2
     if isinstance(err, (BusError, TimeoutError, ConnectionError)):
@@ -1007,8 +1025,11 @@ def _expected_failure(err: BaseException) -> int | None:
     try:
         from grasp_stabilizer.apps.experiment import ExperimentError
         from grasp_stabilizer.services.sim_hand.scene import ToolError
-    except ImportError:  # the sim extra is not installed: then neither error can arise
+        from grasp_stabilizer.services.sim_hand.sim import SimulationDiverged
+    except ImportError:  # the sim extra is not installed: then none of them can arise
         return None
+    if isinstance(err, SimulationDiverged):
+        return 3
     return 2 if isinstance(err, (ExperimentError, ToolError)) else None
 
 
@@ -1022,8 +1043,7 @@ def _tool_pairs(pairs: list[str]) -> dict[str, float]:
                 raise ValueError
             out[name.strip()] = float(val)
         except ValueError:
-            console.print(f"[red]error:[/red] --tool {kv!r} is not NAME=NUMBER")
-            raise typer.Exit(2) from None
+            raise CliError(f"--tool {kv!r} is not NAME=NUMBER") from None
     return out
 
 
@@ -1042,13 +1062,10 @@ def main(argv: list[str] | None = None) -> None:
         _sig.signal(_sig.SIGTERM, _terminate)
     try:
         app(args=argv if argv is not None else sys.argv[1:], prog_name="grasp-stabilizer")
-    except Exception as err:  # noqa: BLE001 - sorted below: expected, or re-raised with its traceback
-        code = _expected_failure(err)
+    except Exception as err:  # noqa: BLE001 - outside a command (e.g. while parsing): the same rule
+        code = _one_line(err)
         if code is None:
             raise
-        from rich.markup import escape
-
-        console.print(f"[red]error:[/red] {escape(str(err))}")
         raise SystemExit(code) from None
 
 

@@ -37,6 +37,10 @@ from grasp_stabilizer.shared.sensing import contact_state, control_state, target
 PlantFactory = Callable[[int, bool], SimulatedHand]  # (seed, with_task) -> a connected-on-demand hand
 
 
+#: The tasks the synthetic plant can do (its HammerTask).
+SYNTHETIC_TASKS = ("hammer",)
+
+
 def synthetic_plant(cfg: Config) -> PlantFactory:
     """Factory of synthetic hands that hammer when ``with_task``."""
     from grasp_stabilizer.services.sim_hand.synthetic import HammerTask, SyntheticHandDriver

@@ -57,6 +57,9 @@ class ControllerSpec:
     settings: str | None = None
     #: its section under the config's ``controllers`` (default: its name; an ablation shares its parent's)
     section: str = ""
+    #: its levels (``firm:K``, through ``param``) make the firm curve, against which the results
+    #: page measures every other condition's effort (T_min, ``tension_ratio``); one controller is
+    frontier: bool = False
 
     @property
     def settings_section(self) -> str:
@@ -101,6 +104,14 @@ def condition(name: str) -> tuple[str, str | None, dict[str, float]]:
     except ValueError:
         raise ValueError(f"condition {name!r}: {value!r} is not a number") from None
     return ctrl, mode, {spec.param: v}
+
+
+def frontier() -> str:
+    """The condition whose levels make the firm curve (the controller registered with ``frontier``)."""
+    found = [c for s in REGISTRY.values() if s.frontier for c in s.conditions]
+    if len(found) != 1:
+        raise LookupError(f"one controller condition must make the firm curve (frontier=True); found {found or 'none'}")
+    return found[0]
 
 
 def colour(condition: str) -> str:
@@ -215,6 +226,7 @@ register(
         colours={"firm": "#8c564b"},
         param="controllers.firm.squeeze_mm",
         settings="grasp_stabilizer.services.optimizer.controllers.firm:Settings",
+        frontier=True,
     )
 )
 register(

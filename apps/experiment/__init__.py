@@ -22,8 +22,9 @@ The plan (:func:`make_plan`) is validated before any service starts; a trial tha
 reported with its reason and the others still run.
 
 The package: :mod:`.plan` (conditions, tools, the plan), :mod:`.cache` (datasets and models),
-:mod:`.figures` (a trial's figures, summaries, the firm curve), :mod:`.run` (over the bus) and
-:mod:`.report` (the results page and plots, from the saved JSON alone).
+:mod:`.figures` (a trial's figures, summaries, the firm curve), :mod:`.run` (over the bus),
+:mod:`.report` (the results page and plots, from the saved JSON alone) and :mod:`.claims` (this
+study's claims and goals: the one part of the page that names conditions and tools).
 """
 
 from grasp_stabilizer.apps.experiment.cache import ModelCache, cache_key

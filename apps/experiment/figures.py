@@ -140,10 +140,13 @@ def summarize(
 def frontier_of(summary: dict[str, dict[str, Any]], rule: HoldingRule) -> dict[str, Any]:
     """The firm curve in ``summary`` (its ``firm:<mm>`` conditions): the points, T_min, and every
     condition's ``tension_ratio`` = mean tension / T_min (None where T_min is None)."""
+    from grasp_stabilizer.shared import controllers
+
     points = []
+    curve = controllers.frontier()
     for cond, s in summary.items():
         base, _, level = cond.partition(":")
-        if base != "firm" or not level:
+        if base != curve or not level:
             continue
         mean = lambda k: None if s[k] is None else s[k]["mean"]  # noqa: E731
         points.append(
@@ -165,3 +168,52 @@ def frontier_of(summary: dict[str, dict[str, Any]], rule: HoldingRule) -> dict[s
         c: (None if tn is None or s["mean_tension_n"] is None else s["mean_tension_n"]["mean"] / tn) for c, s in summary.items()
     }
     return {"points": points, "t_min_n": tn, "t_min_level_mm": tl, "rule": rule.describe(), "tension_ratio": ratios}
+
+
+# --- reading a saved results object -----------------------------------------------------------------
+def kept_only(res: dict[str, Any]) -> bool:
+    """Whether the tool's task holds by keeping alone (its own rule in its task file, e.g. the broom's)."""
+    from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
+
+    try:
+        rule = sim_tasks.get(res["task"]["name"]).holding
+    except KeyError:  # a plug-in's task this process does not know: the rule the results name
+        return str(res.get("holding_rule", "")).startswith("kept")
+    return rule.slide_mm is None and rule.turn_deg is None
+
+
+def series_of(res: dict[str, Any], cond: str, key: str) -> list[list[float]]:
+    return [s[key] for s, row in zip(res["series"][cond], res["conditions"][cond]) if row["error"] is None and s.get(key)]
+
+
+def mean_of(res: dict[str, Any] | None, cond: str, key: str) -> float | None:
+    if res is None or cond not in res["summary"] or res["summary"][cond].get(key) is None:
+        return None
+    return float(res["summary"][cond][key]["mean"])
+
+
+def long_run_figures(long_run: dict[str, Any]) -> dict[str, dict[str, float | None]]:
+    """Per condition: mean prediction error T ahead over the first and the last 60 s, mean L_eval
+    over the 60-120 s window and the last 60 s (drift), the final slide."""
+    out: dict[str, dict[str, float | None]] = {}
+    T_s = long_run["seconds"]
+    rate = long_run["rate_hz"]
+    for cond, r in long_run["conditions"].items():
+        if r.get("error"):
+            continue
+        pe = np.array(r["pred_error_T"], dtype=float).reshape(-1, 2)
+        le = np.array(r["l_eval_ma"], dtype=float)
+        win = lambda a, lo, hi: (
+            float(np.mean(a[(pe[:, 0] >= lo) & (pe[:, 0] < hi), 1]))
+            if len(pe) and np.any((pe[:, 0] >= lo) & (pe[:, 0] < hi))
+            else None
+        )  # noqa: E731
+        out[cond] = {
+            "pred_error_first_60s": win(pe, 0, 60),
+            "pred_error_last_60s": win(pe, T_s - 60, T_s + 1),
+            "l_eval_60_120s": float(np.mean(le[int(60 * rate) : int(120 * rate)])) if len(le) > 120 * rate else None,
+            "l_eval_last_60s": float(np.mean(le[-int(60 * rate) :])) if len(le) else None,
+            "swaps": r["swaps"],
+            "tool_slide_mm": r["tool_slide_mm"],
+        }
+    return out

@@ -22,13 +22,19 @@ def experiments_all() -> tuple[str, ...]:
     return (*sim_tasks.names(), "frontier", "training", "all")
 
 
+#: The hand-scripted baseline: it squeezes at the tool's T_min level, measured on that tool just before.
+SCRIPTED = "scheduled"
+#: The long run (online fine-tunes against the same model frozen) and the training curves: their task.
+LONG_RUN_TASK, LONG_RUN_CONDITIONS = "hammer", ("adaptive", "adaptive-frozen")
+TRAINING_TASK = "hammer"
+
 #: The firm curve's levels: a constant squeeze from 0 to 5 mm (u_min is -5 mm) in 0.5 mm steps.
 FRONTIER_LEVELS_MM: tuple[float, ...] = tuple(round(0.5 * k, 1) for k in range(11))
 
 
 def frontier_conditions(levels: tuple[float, ...] = FRONTIER_LEVELS_MM) -> tuple[str, ...]:
     """``firm:<level>`` for every level of the firm curve."""
-    return tuple(f"firm:{lv:g}" for lv in levels)
+    return tuple(f"{controllers.frontier()}:{lv:g}" for lv in levels)
 
 
 def task_seconds(task: str) -> float:
@@ -218,5 +224,5 @@ def make_plan(
         refine_frontier=(experiment == "all" and not conditions) if refine_frontier is None else refine_frontier,
         long_s=float(long_s)
         if long_s is not None
-        else (LONG_RUN_S if experiment == "all" and not quick and {"adaptive", "adaptive-frozen"} <= set(conds) else 0.0),
+        else (LONG_RUN_S if experiment == "all" and not quick and set(LONG_RUN_CONDITIONS) <= set(conds) else 0.0),
     )

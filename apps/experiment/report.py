@@ -11,21 +11,13 @@ from typing import Any
 
 import numpy as np
 
+from grasp_stabilizer.apps.experiment import claims
+from grasp_stabilizer.apps.experiment.figures import kept_only, long_run_figures, series_of
+from grasp_stabilizer.apps.experiment.plan import SCRIPTED, TRAINING_TASK
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key
 
 MARKS = tuple(int(m) for m in EVAL_MARKS_S)  # the marks, as the tables print them
-
-
-def _kept_only(res: dict[str, Any]) -> bool:
-    """Whether the tool's task holds by keeping alone (its own rule in its task file, e.g. the broom's)."""
-    from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
-
-    try:
-        rule = sim_tasks.get(res["task"]["name"]).holding
-    except KeyError:  # a plug-in's task this process does not know: the rule the results name
-        return str(res.get("holding_rule", "")).startswith("kept")
-    return rule.slide_mm is None and rule.turn_deg is None
 
 
 def _plt():  # type: ignore[no-untyped-def]
@@ -55,16 +47,12 @@ def _band(ax, t, rows, colour, label):  # type: ignore[no-untyped-def]
         ax.fill_between(t[:n], a.min(axis=0), a.max(axis=0), color=colour, alpha=0.15, lw=0)
 
 
-def _series(res: dict[str, Any], cond: str, key: str) -> list[list[float]]:
-    return [s[key] for s, row in zip(res["series"][cond], res["conditions"][cond]) if row["error"] is None and s.get(key)]
-
-
 def plot_over_time(res: dict[str, Any], key: str, ylabel: str, title: str, path: Path) -> Path:
     plt = _plt()
     rate = res["task"]["rate_hz"]
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
     for cond in res["conditions"]:
-        rows = _series(res, cond, key)
+        rows = series_of(res, cond, key)
         if rows:
             t = np.arange(max(len(r) for r in rows)) / rate
             _band(ax, t, rows, controllers.colour(cond), cond)
@@ -107,7 +95,9 @@ def plot_bars(res: dict[str, Any], title: str, path: Path) -> Path:
 def plot_training(tr: dict[str, Any], path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7.0, 3.4))
-    for mode, colour in (("variable", controllers.colour("stabilizer")), ("constant", controllers.colour("stabilizer-constant"))):
+    # each search mode in the colour of the first condition that runs over its model
+    of_mode = {m: c for c, (_, m) in reversed(list(controllers.conditions().items())) if m is not None}
+    for mode, colour in ((m, controllers.colour(of_mode.get(m, ""))) for m in ("variable", "constant")):
         rows = [r["test_loss"] for r in tr["curves"][mode] if r["test_loss"]]
         if not rows:
             continue
@@ -124,7 +114,7 @@ def plot_training(tr: dict[str, Any], path: Path) -> Path:
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("test L_origin")
-    ax.set_title("Test loss during training (hammer), Variable vs Constant Search data", fontsize=10)
+    ax.set_title(f"Test loss during training ({tr.get('task', TRAINING_TASK)}), Variable vs Constant Search data", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     _save(fig, path)
@@ -244,7 +234,7 @@ def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
             )
         )
         files.append(plot_bars(res, f"{name}: L_eval 0, 30 and 60 s after the start (mean, sd)", out / f"bars_{name}.png"))
-        if _kept_only(res):
+        if kept_only(res):
             files.append(plot_success(res, f"{name}: how long the tool was kept", out / f"success_{name}.png"))
         if effort_pairs(res):
             files.append(
@@ -279,7 +269,7 @@ def plot_frontier(res: dict[str, Any], title: str, path: Path) -> Path:
                 [p["mean_tension_n"] for p in held],
                 [p[key] for p in held],
                 "-o",
-                color=controllers.colour("firm"),
+                color=controllers.colour(controllers.frontier()),
                 ms=3,
                 label="firm curve",
             )
@@ -288,7 +278,7 @@ def plot_frontier(res: dict[str, Any], title: str, path: Path) -> Path:
                     f"{p['level_mm']:g}", (p["mean_tension_n"], p[key]), fontsize=6, xytext=(2, 2), textcoords="offset points"
                 )
         for cond, s in res["summary"].items():
-            if cond.startswith("firm:") or s.get("mean_tension_n") is None or s.get(sm_key) is None:
+            if cond.startswith(controllers.frontier() + ":") or s.get("mean_tension_n") is None or s.get(sm_key) is None:
                 continue
             ax.scatter(
                 [s["mean_tension_n"]["mean"]],
@@ -382,80 +372,6 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
-def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
-    """The anticipatory stabilizer's goals (docs/anticipation.md) on every tool and variant."""
-    out: list[tuple[str, bool | None, str]] = []
-    for name, res in results["experiments"].items():
-        sm, fr = res["summary"], res.get("frontier") or {}
-        a = sm.get("anticipatory")
-        if a is None or not fr.get("points"):
-            continue
-        rule_kept_only = _kept_only(res)
-        m = lambda s, k: None if s is None or s.get(k) is None else s[k]["mean"]  # noqa: E731
-        tn, tl = fr.get("t_min_n"), fr.get("t_min_level_mm")
-        ratio = fr["tension_ratio"].get("anticipatory")
-        bouts = bool(res["tool_overrides"].get("bout_work_s"))
-        kept = a["held_full"] == a["trials"]
-        if tn is not None:
-            t = sm[f"firm:{tl:g}"]
-            sl_ok = rule_kept_only or (
-                m(a, "tool_slide_abs_mm") is not None and m(a, "tool_slide_abs_mm") <= m(t, "tool_slide_abs_mm") + 0.5
-            )
-            tu_ok = rule_kept_only or (m(a, "tool_rot_deg") is not None and m(a, "tool_rot_deg") <= m(t, "tool_rot_deg") + 5.0)
-            cap = 0.85 if bouts else 1.0
-            figs = (
-                f"ratio {ratio:.2f} (goal <= {cap:g}); |slide| {m(a, 'tool_slide_abs_mm'):.2f} vs {m(t, 'tool_slide_abs_mm'):.2f} mm, "
-                f"turn {m(a, 'tool_rot_deg'):.1f} vs {m(t, 'tool_rot_deg'):.1f} deg at T_min ({tl:g} mm, {tn:.0f} N); kept {a['held_full']}/{a['trials']}"
-                if m(a, "tool_slide_abs_mm") is not None
-                else f"ratio {ratio:.2f}; kept {a['held_full']}/{a['trials']}, the pose not averaged over drops"
-            )
-            out.append(
-                (
-                    f"{name}: holds as well as the T_min squeeze at tension_ratio <= {cap:g}",
-                    bool(kept and sl_ok and tu_ok and ratio is not None and ratio <= cap),
-                    figs,
-                )
-            )
-            sch = sm.get("scheduled")
-            if bouts and sch is not None and sch["holds"] and a["holds"]:
-                out.append(
-                    (
-                        f"{name}: no more tension than scheduled (both hold)",
-                        m(a, "mean_tension_n") <= m(sch, "mean_tension_n"),
-                        f"{m(a, 'mean_tension_n'):.0f} N vs {m(sch, 'mean_tension_n'):.0f} N",
-                    )
-                )
-        else:
-            pts = fr["points"]
-            sl, tu = m(a, "tool_slide_abs_mm"), m(a, "tool_rot_deg")
-            ok = (
-                sl is not None
-                and tu is not None
-                and all(sl < p["tool_slide_mm"] and tu < p["tool_rot_deg"] for p in pts if p["tool_slide_mm"] is not None)
-            )
-            out.append(
-                (
-                    f"{name}: no squeeze holds; slide and turn below every level of the firm curve",
-                    bool(ok and kept),
-                    f"|slide| {sl if sl is None else round(sl, 2)} mm, turn {tu if tu is None else round(tu, 1)} deg; the curve's least: "
-                    f"{min(p['tool_slide_mm'] for p in pts):.2f} mm, {min(p['tool_rot_deg'] for p in pts):.1f} deg",
-                )
-            )
-        if rule_kept_only:
-            out.append((f"{name}: anticipatory keeps the tool every trial", kept, f"{a['held_full']}/{a['trials']}"))
-        if not rule_kept_only and not bouts and a.get("load_lag_s"):
-            lag = a["load_lag_s"]["mean"]
-            out.append(
-                (
-                    f"{name}: the tension leads or meets the load (lag <= 0)",
-                    lag <= 0.0,
-                    f"lag {lag:+.3f} s (corr {a['load_corr']['mean']:.2f})",
-                )
-            )
-    return out
-
-
-# --- the page ----------------------------------------------------------------------------------------
 def _ms(v: dict[str, Any] | None, f: str = ".2f") -> str:
     return "-" if v is None else f"{v['mean']:{f}} ± {v['std']:{f}}"
 
@@ -565,7 +481,7 @@ def plot_long_run(long_run: dict[str, Any], path: Path) -> Path:
                 np.convolve(pe[:, 1], np.ones(w) / w, mode="valid"),
                 color=col,
                 lw=1.6,
-                label=f"{cond} ({r['swaps']} swaps)" if cond == "adaptive" else cond,
+                label=f"{cond} ({r['swaps']} swaps)" if r.get("swaps") else cond,
             )
         le = np.array(r["l_eval_ma"], dtype=float)
         a2.plot(np.arange(len(le)) / rate, le, color=col, lw=1.2, label=cond)
@@ -581,162 +497,20 @@ def plot_long_run(long_run: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def long_run_figures(long_run: dict[str, Any]) -> dict[str, dict[str, float | None]]:
-    """Per condition: mean prediction error T ahead over the first and the last 60 s, mean L_eval
-    over the 60-120 s window and the last 60 s (drift), the final slide."""
-    out: dict[str, dict[str, float | None]] = {}
-    T_s = long_run["seconds"]
-    rate = long_run["rate_hz"]
-    for cond, r in long_run["conditions"].items():
-        if r.get("error"):
+def _claim_tables(results: dict[str, Any], place: str, always: bool = False) -> list[str]:
+    """The page's tables of the study's claims (:mod:`.claims`) that go at ``place``; a table
+    with no claim to check is left out unless ``always``."""
+    L: list[str] = []
+    for sec in claims.SECTIONS:
+        if sec.place != place:
             continue
-        pe = np.array(r["pred_error_T"], dtype=float).reshape(-1, 2)
-        le = np.array(r["l_eval_ma"], dtype=float)
-        win = lambda a, lo, hi: (
-            float(np.mean(a[(pe[:, 0] >= lo) & (pe[:, 0] < hi), 1]))
-            if len(pe) and np.any((pe[:, 0] >= lo) & (pe[:, 0] < hi))
-            else None
-        )  # noqa: E731
-        out[cond] = {
-            "pred_error_first_60s": win(pe, 0, 60),
-            "pred_error_last_60s": win(pe, T_s - 60, T_s + 1),
-            "l_eval_60_120s": float(np.mean(le[int(60 * rate) : int(120 * rate)])) if len(le) > 120 * rate else None,
-            "l_eval_last_60s": float(np.mean(le[-int(60 * rate) :])) if len(le) else None,
-            "swaps": r["swaps"],
-            "tool_slide_mm": r["tool_slide_mm"],
-        }
-    return out
-
-
-def goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
-    """The project's own goals for ``adaptive`` (beyond the paper), each checked against these figures."""
-    out: list[tuple[str, bool | None, str]] = []
-    for name, res in results["experiments"].items():
-        sm = res["summary"]
-        if "adaptive" not in sm:
+        rows = sec.check(results)
+        if not rows and not always:
             continue
-        ph = {c: _mean(res, c, "l_eval_phase") for c in sm}
-        a = ph.get("adaptive")
-        if a is not None:
-            others = {c: v for c, v in ph.items() if c != "adaptive" and v is not None}
-            best_other = min(others, key=lambda c: others[c]) if others else None
-            out.append(
-                (
-                    f"{name}: adaptive has the lowest mean L_eval at phase",
-                    bool(best_other is None or a < others[best_other]),
-                    f"{a:.2f}; best other {best_other} {others[best_other]:.2f}" if best_other else f"{a:.2f}",
-                )
-            )
-        for key, what in (("tool_slide_mm", "absolute slide"), ("tool_rot_deg", "absolute turn")):
-            va = _mean(res, "adaptive", key)
-            rivals = {c: _mean(res, c, key) for c in ("none", "stabilizer", "reactive", "mppi") if c in sm}
-            rivals = {c: v for c, v in rivals.items() if v is not None}
-            if va is not None and rivals:
-                ok = all(abs(va) <= abs(v) for v in rivals.values())
-                out.append(
-                    (
-                        f"{name}: adaptive's mean {what} at most none's, stabilizer's, reactive's, mppi's",
-                        ok,
-                        f"{abs(va):.1f} vs " + ", ".join(f"{c} {abs(v):.1f}" for c, v in rivals.items()),
-                    )
-                )
-        ta, tf = _mean(res, "adaptive", "mean_tension_n"), _mean(res, "firm", "mean_tension_n")
-        if ta is not None and tf is not None:
-            out.append((f"{name}: adaptive's mean tension below firm's", ta < tf, f"{ta:.0f} N vs {tf:.0f} N"))
-        if _kept_only(res):
-            out.append(
-                (
-                    f"{name}: adaptive keeps the tool 5/5",
-                    sm["adaptive"]["held_full"] == sm["adaptive"]["trials"],
-                    f"{sm['adaptive']['held_full']}/{sm['adaptive']['trials']}",
-                )
-            )
-    lr = results.get("long_run")
-    if lr and not lr.get("error"):
-        f = long_run_figures(lr)
-        a, z = f.get("adaptive"), f.get("adaptive-frozen")
-        if a and z and a["pred_error_last_60s"] is not None and z["pred_error_last_60s"] is not None:
-            out.append(
-                (
-                    "long hammer run: the adapted model's prediction error over the last 60 s below the frozen model's",
-                    a["pred_error_last_60s"] < z["pred_error_last_60s"],
-                    f"{a['pred_error_last_60s']:.4f} vs {z['pred_error_last_60s']:.4f}",
-                )
-            )
-        if a and a["l_eval_60_120s"] is not None and a["l_eval_last_60s"] is not None:
-            out.append(
-                (
-                    "long hammer run: adaptive's L_eval does not drift upward (last 60 s at most the 60-120 s window)",
-                    a["l_eval_last_60s"] <= a["l_eval_60_120s"],
-                    f"{a['l_eval_last_60s']:.2f} vs {a['l_eval_60_120s']:.2f}",
-                )
-            )
-    return out
-
-
-def _mean(res: dict[str, Any] | None, cond: str, key: str) -> float | None:
-    if res is None or cond not in res["summary"] or res["summary"][cond].get(key) is None:
-        return None
-    return float(res["summary"][cond][key]["mean"])
-
-
-def checks(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
-    """The paper's claims, each checked against these figures: (claim, held?, the numbers)."""
-    out: list[tuple[str, bool | None, str]] = []
-    ex = results["experiments"]
-    for name, res in ex.items():
-        if res["task"]["name"] != "hammer" or res["task"]["seconds"] < 60:
-            continue
-        s, n, c = (_mean(res, k, "l_eval_ma_60s") for k in ("stabilizer", "none", "stabilizer-constant"))
-        if s is not None and n is not None:
-            out.append((f"{name}: stabilizer's mean L_eval at 60 s below none's", s < n, f"{s:.2f} vs {n:.2f}"))
-        if s is not None and c is not None:
-            out.append((f"{name}: stabilizer's mean L_eval at 60 s below stabilizer-constant's", s < c, f"{s:.2f} vs {c:.2f}"))
-        if name == "hammer":
-            n0, c0 = _mean(res, "none", "l_eval_ma_0s"), _mean(res, "stabilizer-constant", "l_eval_ma_0s")
-            s0 = _mean(res, "stabilizer", "l_eval_ma_0s")
-            if None not in (n0, c0, s0):
-                claim = "hammer: at 0 s none is best and Constant Search worst (the paper's shape)"
-                figs = f"none {n0:.3f}, stabilizer {s0:.3f}, constant {c0:.3f}"
-                if max(n0, c0, s0) - min(n0, c0, s0) < 1e-9:  # type: ignore[type-var,operator]
-                    # the controllers and the task start on the same step: at 0 s nothing has acted yet
-                    out.append(
-                        (claim, None, figs + " - identical: control starts with the task here, so 0 s cannot tell them apart")
-                    )
-                else:
-                    out.append((claim, bool(n0 <= min(s0, c0) and c0 >= max(n0, s0)), figs))  # type: ignore[operator,type-var]
-    for name, res in ex.items():
-        if res["task"]["name"] != "broom":
-            continue
-        sm = res["summary"]
-        if "stabilizer" in sm and "none" in sm:
-            a, b = sm["stabilizer"]["held_full"], sm["none"]["held_full"]
-            out.append(
-                (
-                    f"{name}: the stabilizer keeps the broom the full run in more trials than none",
-                    a > b,
-                    f"{a}/{sm['stabilizer']['trials']} vs {b}/{sm['none']['trials']} (paper: 3/5 vs 0/5)",
-                )
-            )
-    vac = ex.get("vacuum")
-    if vac is not None and "stabilizer" in vac["series"] and "none" in vac["series"]:
-
-        def spread(cond: str) -> float | None:
-            rows = _series(vac, cond, "l_eval_ma")
-            return float(np.mean([np.std(r[len(r) // 4 :]) for r in rows])) if rows else None
-
-        a, b = spread("stabilizer"), spread("none")
-        if a is not None and b is not None:
-            out.append(
-                ("vacuum: L_eval oscillates less with the stabilizer (sd over the run after 25 %)", a < b, f"{a:.3f} vs {b:.3f}")
-            )
-    tr = results.get("training")
-    if tr and tr["final_test_loss"].get("variable") and tr["final_test_loss"].get("constant"):
-        v, c = tr["final_test_loss"]["variable"]["mean"], tr["final_test_loss"]["constant"]["mean"]
-        out.append(
-            ("training: final test L_origin on Variable Search data at or below Constant's", v <= c, f"{v:.4f} vs {c:.4f}")
-        )
-    return out
+        L += [sec.heading, "", f"| {sec.kind} | {sec.verdict} | figures |", "|---|---|---|"]
+        L += [f"| {_cell(c)} | {'yes' if ok else 'no' if ok is not None else '-'} | {_cell(figs)} |" for c, ok, figs in rows]
+        L.append("")
+    return L
 
 
 def summary_table(results: dict[str, Any]) -> list[str]:
@@ -749,7 +523,7 @@ def summary_table(results: dict[str, Any]) -> list[str]:
         cols.append(
             (f"{name} L_eval at phase", name, lambda sm: sm["l_eval_phase"]["mean"] if sm.get("l_eval_phase") else None, False)
         )
-        if not _kept_only(ex[name]) and name == ex[name]["task"]["name"]:
+        if not kept_only(ex[name]) and name == ex[name]["task"]["name"]:
             cols.append(
                 (
                     f"{name} slide mm",
@@ -764,7 +538,7 @@ def summary_table(results: dict[str, Any]) -> list[str]:
             cols.append(
                 (f"{name} tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False)
             )
-        if _kept_only(ex[name]):
+        if kept_only(ex[name]):
             cols.append((f"{name} kept", name, lambda sm: float(sm["held_full"]), True))
     fmt = lambda h, v: (
         "-"
@@ -856,14 +630,14 @@ def write_results_md(
             "Holding is the tool's slide and turn in the palm and whether it was kept (simulation ground truth); a dropped trial "
             "is counted apart and its pose is not averaged with the held ones. Effort is the summed muscle tension over all the "
             "time a controller is in charge, the pre-roll included (mean, and RMS for motor heating). The firm curve is a constant "
-            "squeeze of every muscle (`firm:K`, K mm); **T_min** is the mean tension of the lightest squeeze that holds, and "
+            f"squeeze of every muscle (`{controllers.frontier()}:K`, K mm); **T_min** is the mean tension of the lightest squeeze that holds, and "
             "`tension_ratio` = mean tension / T_min. The load lag is where the summed tension's correlation with the tool's load on "
             "the hand peaks within +-0.5 s (negative: the tension leads), "
             + coupling_basis(results)
             + ". Only holding figures are bolded.",
             "",
         ]
-        L += ["| tool | holding rule | T_min | T_min level | `scheduled` squeezes |", "|---|---|---|---|---|"]
+        L += [f"| tool | holding rule | T_min | T_min level | `{SCRIPTED}` squeezes |", "|---|---|---|---|---|"]
         for name, res in ex.items():
             fr = res.get("frontier") or {}
             if fr.get("points"):
@@ -871,7 +645,7 @@ def write_results_md(
                 sl = res.get("scheduled_level_mm")
                 sch = (
                     "-"
-                    if "scheduled" not in res["summary"]
+                    if SCRIPTED not in res["summary"]
                     else "its setting (no T_min)"
                     if sl is None
                     else f"{sl:g} mm (T_min's level)"
@@ -879,12 +653,7 @@ def write_results_md(
                 t_min_txt = "none holds" if tn is None else f"{tn:.0f} N"
                 L.append(f"| {name} | {_cell(fr['rule'])} | {t_min_txt} | {'-' if tl is None else f'{tl:g} mm'} | {sch} |")
         L.append("")
-        ag = anticipation_goals(results)
-        if ag:
-            L += ["### The anticipatory stabilizer's goals, checked", "", "| goal | reached | figures |", "|---|---|---|"]
-            L += [
-                f"| {_cell(g)} | {'yes' if ok else 'no' if ok is not None else '-'} | {_cell(figs)} |" for g, ok, figs in ag
-            ] + [""]
+        L += _claim_tables(results, "frontier")
         for name, res in ex.items():
             if (res.get("frontier") or {}).get("points"):
                 L += (
@@ -901,16 +670,10 @@ def write_results_md(
             "",
         ]
         L += summary_table(results) + [""]
-    L += ["## The paper's claims, checked", "", "| claim | holds here | figures |", "|---|---|---|"]
-    for claim, ok, figs in checks(results):
-        L.append(f"| {claim} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |")
-    L.append("")
+    L += _claim_tables(results, "claims", always=True)
     if notes_path:
         L += [notes_path.read_text().rstrip(), ""]
-    gl = goals(results)
-    if gl:
-        L += ["## The adaptive stabilizer's goals, checked", "", "| goal | reached | figures |", "|---|---|---|"]
-        L += [f"| {g} | {'yes' if ok else 'no' if ok is not None else '-'} | {figs} |" for g, ok, figs in gl] + [""]
+    L += _claim_tables(results, "goals")
     models_of = {
         "variable": "a model trained on Variable Search data",
         "constant": "a model trained on Constant Search data",
@@ -968,7 +731,7 @@ def write_results_md(
             L.append(f"- failed: `{c}` seed {r['seed']}: {r['error']}")
         if failed:
             L.append("")
-        if _kept_only(res):
+        if kept_only(res):
             L += [
                 "Release times (s after the start; '-' kept the tool the whole run):",
                 "",
@@ -1050,7 +813,6 @@ def write_results_md(
 
 
 # --- the README's headline table -------------------------------------------------------------------
-README_CONDITIONS = ("none", "stabilizer", "adaptive", "reactive", "scheduled", "anticipatory")
 README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
 
 
@@ -1058,7 +820,7 @@ def readme_table(results: dict[str, Any]) -> list[str]:
     """Per tool: T_min, and for the main conditions the tension_ratio and whether they hold (where no
     squeeze holds: whether they do, with their slide and turn)."""
     ex = results["experiments"]
-    conds = [c for c in README_CONDITIONS if any(c in r["summary"] for r in ex.values())]
+    conds = [c for c in claims.HEADLINE_CONDITIONS if any(c in r["summary"] for r in ex.values())]
     lines = [
         "| tool | T_min (level) | " + " | ".join(f"`{c}`" for c in conds) + " |",
         "|---|---|" + "---|" * len(conds),
@@ -1080,10 +842,25 @@ def readme_table(results: dict[str, Any]) -> list[str]:
     lines += [
         "",
         f"Each cell: `tension_ratio` (mean tension / T_min, the pre-roll included) and whether the condition holds the tool "
-        f"(mean |slide| <= 1 mm, mean turn <= 15 deg, kept every trial; the broom: kept). {results['plan']['trials']} trials; "
+        f"({_rules(ex)}). {results['plan']['trials']} trials; "
         f"{m['cpu']}, {m['date']}; `{results.get('command') or 'grasp-stabilizer experiment ' + results['experiment']}`.",
     ]
     return lines
+
+
+def _rules(ex: dict[str, Any]) -> str:
+    """The holding rules of the tools in ``ex``: the common one, then each task's own."""
+    by: dict[str, list[str]] = {}
+    for res in ex.values():
+        rule = (res.get("frontier") or {}).get("rule") or res.get("holding_rule")
+        if rule:
+            by.setdefault(rule, [])
+            if res["task"]["name"] not in by[rule]:
+                by[rule].append(res["task"]["name"])
+    if not by:
+        return "the holding rule of each task"
+    common = max(by, key=lambda k: len(by[k]))
+    return "; ".join([common, *(f"the {', '.join(t)}: {k}" for k, t in by.items() if k != common)])
 
 
 def update_readme(path: str | Path, results: dict[str, Any]) -> bool:

@@ -16,7 +16,11 @@ import numpy as np
 from grasp_stabilizer.apps.experiment.cache import ModelCache, cache_key
 from grasp_stabilizer.apps.experiment.figures import failed_row, frontier_of, summarize, trial_row
 from grasp_stabilizer.apps.experiment.plan import (
+    LONG_RUN_CONDITIONS,
+    LONG_RUN_TASK,
     MOTION_FIELDS,
+    SCRIPTED,
+    TRAINING_TASK,
     Plan,
     TaskRun,
     task_seconds,
@@ -187,7 +191,7 @@ class Harness:
         client = client or self.client
 
         algorithm, which, settings = controllers.condition(condition)
-        if condition == "scheduled" and self.scheduled_level_mm is not None:
+        if condition == SCRIPTED and self.scheduled_level_mm is not None:
             settings = {"controllers.scheduled.level_mm": self.scheduled_level_mm}  # the tool's T_min level, measured just before
         rate = self.cfg.control.rate_hz
         try:
@@ -244,20 +248,21 @@ class Harness:
         conds = run.conditions or plan.conditions
         rule = sim_tasks.get(run.task).holding
         # the firm curve first: T_min's level is then the level of the `scheduled` script on this tool
-        self.run_trials(plan, run, tuple(c for c in conds if c.startswith("firm:")), models, conditions, series)
+        curve = controllers.frontier() + ":"
+        self.run_trials(plan, run, tuple(c for c in conds if c.startswith(curve)), models, conditions, series)
         if plan.refine_frontier:
             # the firm curve at 1 mm, then the half level below the lightest that holds: T_min to
             # 0.5 mm for 7 levels' trials instead of 11 (the curve falls with the level)
             tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"]
-            extra = f"firm:{tl - 0.5:g}" if tl is not None and tl >= 0.5 and f"firm:{tl - 0.5:g}" not in conditions else None
+            extra = f"{curve}{tl - 0.5:g}" if tl is not None and tl >= 0.5 and f"{curve}{tl - 0.5:g}" not in conditions else None
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
                 self.run_trials(plan, run, (extra,), models, conditions, series)
         tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"] if conditions else None
         self.scheduled_level_mm = tl  # None: no squeeze holds (or no curve measured): controllers.scheduled.level_mm
-        if tl is not None and "scheduled" in conds:
-            self.log(f"{run.name}: T_min's level is {tl:g} mm: scheduled squeezes that much")
-        self.run_trials(plan, run, tuple(c for c in conds if not c.startswith("firm:")), models, conditions, series)
+        if tl is not None and SCRIPTED in conds:
+            self.log(f"{run.name}: T_min's level is {tl:g} mm: {SCRIPTED} squeezes that much")
+        self.run_trials(plan, run, tuple(c for c in conds if not c.startswith(curve)), models, conditions, series)
         conditions = {c: conditions[c] for c in [*conds, *[c for c in conditions if c not in conds]] if c in conditions}
         series = {c: series[c] for c in conditions}
         models_out = {
@@ -280,7 +285,7 @@ class Harness:
             "holding_rule": rule.describe(),
             "models": models_out,
             "series": series,
-            "scheduled_level_mm": self.scheduled_level_mm if "scheduled" in conditions else None,
+            "scheduled_level_mm": self.scheduled_level_mm if SCRIPTED in conditions else None,
             "wall_s": time.perf_counter() - t0,
         }
 
@@ -345,22 +350,22 @@ class Harness:
         )
 
     def run_long(self, plan: Plan) -> dict[str, Any]:
-        """A ``plan.long_s`` stabilized hammer run, ``adaptive`` and ``adaptive-frozen`` from the same
-        seed over the same task model: the prediction error and L_eval over time, with and without
-        the online fine-tunes."""
+        """A ``plan.long_s`` stabilized run of ``LONG_RUN_TASK`` (the hammer), ``adaptive`` and
+        ``adaptive-frozen`` from the same seed over the same task model: the prediction error and
+        L_eval over time, with and without the online fine-tunes."""
         from grasp_stabilizer.apps.system import TrialFailed
 
         t0 = time.perf_counter()
-        run = TaskRun("hammer", "hammer", {}, plan.long_s)
+        run = TaskRun(LONG_RUN_TASK, LONG_RUN_TASK, {}, plan.long_s)
         rate = self.cfg.control.rate_hz
-        out: dict[str, Any] = {"task": "hammer", "seconds": plan.long_s, "rate_hz": rate, "conditions": {}}
+        out: dict[str, Any] = {"task": LONG_RUN_TASK, "seconds": plan.long_s, "rate_hz": rate, "conditions": {}}
         try:
             entry = self.model(plan, run, "task", search_seed=plan.seed)
         except Exception as err:  # noqa: BLE001
             out["error"] = f"no task model: {err}"
             return out
         seed = 10_000 + plan.seed * 100
-        for cond in ("adaptive", "adaptive-frozen"):
+        for cond in LONG_RUN_CONDITIONS:
             algorithm, _ = controllers.conditions()[cond]
             try:
                 self.revive()
@@ -369,7 +374,7 @@ class Harness:
                     trial_steps(plan.long_s, rate),
                     "optimizer",
                     seed=seed,
-                    task="hammer",
+                    task=LONG_RUN_TASK,
                     pre_roll_steps=round(self.pre_roll_s * rate),
                 )
             except (TrialFailed, Exception) as err:  # noqa: BLE001 - reported, the page says so
@@ -397,11 +402,11 @@ class Harness:
         return out
 
     def run_training(self, plan: Plan) -> dict[str, Any]:
-        """Test L_origin per epoch, Variable vs Constant Search data, over seeds (hammer)."""
+        """Test L_origin per epoch, Variable vs Constant Search data, over seeds (on ``TRAINING_TASK``)."""
         from grasp_stabilizer.services.sim_hand.scene import tool_params
 
         t0 = time.perf_counter()
-        run = TaskRun("hammer", "hammer", {}, task_seconds("hammer"))
+        run = TaskRun(TRAINING_TASK, TRAINING_TASK, {}, task_seconds(TRAINING_TASK))
         curves: dict[str, list[dict[str, Any]]] = {"variable": [], "constant": []}
         for k in range(plan.training_seeds):
             for mode in curves:
@@ -419,8 +424,8 @@ class Harness:
             vals = [r["test_loss"][-1] for r in rs if r["test_loss"]]
             final[mode] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
         return {
-            "task": "hammer",
-            "tool": tool_params("hammer").resolved(),
+            "task": TRAINING_TASK,
+            "tool": tool_params(TRAINING_TASK).resolved(),
             "epochs": plan.epochs or self.cfg.train.epochs,
             "curves": curves,
             "final_test_loss": final,

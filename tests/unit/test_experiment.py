@@ -12,7 +12,9 @@ from grasp_stabilizer.apps.experiment import (  # noqa: I001
     VARIANTS,
     ExperimentError,
     cache_key,
+    claims,
     failed_row,
+    figures,
     make_plan,
     report,
     summarize,
@@ -228,7 +230,7 @@ def _fake_results(tmp_path):
 
 def test_report_checks_plots_and_page(tmp_path):
     res = _fake_results(tmp_path)
-    got = {c: ok for c, ok, _ in report.checks(res)}
+    got = {c: ok for c, ok, _ in claims.paper_claims(res)}
     assert got["hammer: stabilizer's mean L_eval at 60 s below none's"] is True
     assert got["broom: the stabilizer keeps the broom the full run in more trials than none"] is True
     assert got["training: final test L_origin on Variable Search data at or below Constant's"] is True
@@ -314,7 +316,7 @@ def test_goals_summary_table_and_long_run_have_known_answers():
         },
     }
     res = {"experiments": {"hammer": hammer, "broom": broom}, "long_run": lr}
-    got = {g: (ok, figs) for g, ok, figs in report.goals(res)}
+    got = {g: (ok, figs) for g, ok, figs in claims.adaptive_goals(res)}
     assert got["hammer: adaptive has the lowest mean L_eval at phase"][0] is False  # firm's 0.3 is lower
     assert "firm 0.30" in got["hammer: adaptive has the lowest mean L_eval at phase"][1]
     assert (
@@ -324,12 +326,12 @@ def test_goals_summary_table_and_long_run_have_known_answers():
     assert got["hammer: adaptive's mean tension below firm's"][0] is True
     assert got["broom: adaptive keeps the tool 5/5"] == (True, "2/2")
     assert got["broom: adaptive has the lowest mean L_eval at phase"][0] is True
-    f = report.long_run_figures(lr)
+    f = figures.long_run_figures(lr)
     assert f["adaptive"]["pred_error_first_60s"] == pytest.approx(0.2) and f["adaptive"]["pred_error_last_60s"] == pytest.approx(
         0.1
     )
     assert f["adaptive"]["l_eval_60_120s"] == pytest.approx(4.0) and f["adaptive"]["l_eval_last_60s"] == pytest.approx(4.0)
-    long_goals = {g: ok for g, ok, _ in report.goals(res) if g.startswith("long")}
+    long_goals = {g: ok for g, ok, _ in claims.adaptive_goals(res) if g.startswith("long")}
     assert all(long_goals.values()) and len(long_goals) == 2
     table = report.summary_table(res)
     firm = next(line for line in table if line.startswith("| `firm`"))

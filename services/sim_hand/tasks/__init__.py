@@ -78,6 +78,11 @@ TASKS = _TASKS.items  # name -> task, for reading
 register, get, names = _TASKS.register, _TASKS.get, _TASKS.names
 
 
+def default() -> str:
+    """The task a command runs when none is named: the first by order (the paper's hammering)."""
+    return names()[0]
+
+
 # every module of this package is a task file: importing it registers its task
 for _mod in sorted(m.name for m in pkgutil.iter_modules(__path__)):
     importlib.import_module(f"{__name__}.{_mod}")
