@@ -231,25 +231,41 @@ class Harness:
         return row, series
 
     def run_task(self, plan: Plan, run: TaskRun) -> dict[str, Any]:
-        """Every trial of every condition on one tool."""
+        """Every trial of every condition on one tool.
+
+        With several lanes, the tool's models are made on the first (its search, then training:
+        about one core) while the conditions that need no model - the firm curve first, then the
+        others - run on the rest; then every lane runs the conditions over the models."""
         from grasp_stabilizer.services.sim_hand.scene import tool_params
 
         t0 = time.perf_counter()
         tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
+        conds = run.conditions or plan.conditions
         models: dict[str, Any] = {}
-        for mode in sorted({controllers.condition(c)[1] for c in (run.conditions or plan.conditions)} - {None}):  # type: ignore[type-var]
-            try:
-                models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
-            except Exception as err:  # noqa: BLE001 - the trials that need it report it
-                self.log(f"[red]{run.name}: {mode} model failed: {err}[/red]")
-                models[mode] = err
+
+        def make_models() -> None:
+            for mode in sorted({controllers.condition(c)[1] for c in conds} - {None}):  # type: ignore[type-var]
+                try:
+                    models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
+                except Exception as err:  # noqa: BLE001 - the trials that need it report it
+                    self.log(f"[red]{run.name}: {mode} model failed: {err}[/red]")
+                    models[mode] = err
+
+        needs_model = {c for c in conds if controllers.condition(c)[1] is not None}
+        maker = None
+        free_lanes = self.lanes
+        if len(self.lanes) > 1 and needs_model and len(needs_model) < len(conds):
+            maker = threading.Thread(target=make_models, name="models", daemon=True)
+            maker.start()
+            free_lanes = self.lanes[1:]  # the first searches and trains meanwhile
+        else:
+            make_models()
         conditions: dict[str, list[dict[str, Any]]] = {}
         series: dict[str, list[dict[str, Any]]] = {}
-        conds = run.conditions or plan.conditions
         rule = sim_tasks.get(run.task).holding
         # the firm curve first: T_min's level is then the level of the `scheduled` script on this tool
         curve = controllers.frontier() + ":"
-        self.run_trials(plan, run, tuple(c for c in conds if c.startswith(curve)), models, conditions, series)
+        self.run_trials(plan, run, tuple(c for c in conds if c.startswith(curve)), models, conditions, series, lanes=free_lanes)
         if plan.refine_frontier:
             # the firm curve at 1 mm, then the half level below the lightest that holds: T_min to
             # 0.5 mm for 7 levels' trials instead of 11 (the curve falls with the level)
@@ -257,12 +273,19 @@ class Harness:
             extra = f"{curve}{tl - 0.5:g}" if tl is not None and tl >= 0.5 and f"{curve}{tl - 0.5:g}" not in conditions else None
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
-                self.run_trials(plan, run, (extra,), models, conditions, series)
+                self.run_trials(plan, run, (extra,), models, conditions, series, lanes=free_lanes)
         tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"] if conditions else None
         self.scheduled_level_mm = tl  # None: no squeeze holds (or no curve measured): controllers.scheduled.level_mm
         if tl is not None and SCRIPTED in conds:
             self.log(f"{run.name}: T_min's level is {tl:g} mm: {SCRIPTED} squeezes that much")
-        self.run_trials(plan, run, tuple(c for c in conds if not c.startswith(curve)), models, conditions, series)
+        rest = tuple(c for c in conds if not c.startswith(curve))
+        if maker is None:  # one lane, or nothing to overlap: trial-major over every condition
+            self.run_trials(plan, run, rest, models, conditions, series)
+        else:
+            free = tuple(c for c in rest if c not in needs_model)
+            self.run_trials(plan, run, free, models, conditions, series, lanes=free_lanes)
+            maker.join()
+            self.run_trials(plan, run, tuple(c for c in rest if c in needs_model), models, conditions, series)
         conditions = {c: conditions[c] for c in [*conds, *[c for c in conditions if c not in conds]] if c in conditions}
         series = {c: series[c] for c in conditions}
         models_out = {
@@ -297,9 +320,11 @@ class Harness:
         models: dict[str, Any],
         conditions: dict[str, list[dict[str, Any]]],
         series: dict[str, list[dict[str, Any]]],
+        lanes: list[Any] | None = None,
     ) -> None:
         """Every trial of ``conds`` on one tool, trial-major (each trial seed runs every condition),
-        dealt to the lanes in that order; the rows go in trial order whichever lane ran them."""
+        dealt to ``lanes`` (default: all) in that order; the rows go in trial order whichever lane
+        ran them."""
         for c in conds:
             conditions.setdefault(c, [])
             series.setdefault(c, [])
@@ -323,7 +348,9 @@ class Harness:
                 done[(j, cond)] = (row, ser)
                 self._log_trial(plan, run, j, cond, row, time.perf_counter() - t1)
 
-        lanes = self.lanes[: max(1, min(len(self.lanes), len(jobs)))]
+        lanes = (lanes or self.lanes)[: max(1, len(jobs))]
+        if not jobs:
+            return
         if len(lanes) == 1:
             lane(lanes[0])
         else:

@@ -400,8 +400,6 @@ class SystemClient:
         s_keep = np.array(keep.s_keep)
         rows: list[HandState] = []
         cmds: list[Command] = []
-        opt_ms: list[float] = []
-        pred: list[tuple[int, float, float]] = []  # (step, error 1 step ahead, T steps ahead) from the optimizer
         done = threading.Event()
         own = controller == "feedforward"
         cv = threading.Condition()
@@ -428,16 +426,14 @@ class SystemClient:
                 cmds.append(c)
                 cv.notify_all()
 
-        plan_use = [0, 0]
+        stats: dict[int, OptimizerStats] = {}
 
         def on_stats(s: OptimizerStats) -> None:
-            if not done.is_set():
-                opt_ms.append(s.opt_ms)
-                if s.plan_fallback is not None:
-                    plan_use[0] += 1
-                    plan_use[1] += int(s.plan_fallback)
-                if s.pred_error_1 is not None and s.pred_error_T is not None:
-                    pred.append((s.step, s.pred_error_1, s.pred_error_T))
+            # by step, kept after the last state too (they come on their own path, after the
+            # command): the trial's figures are then those of its steps, whenever each arrived
+            with cv:
+                stats[s.step] = s
+                cv.notify_all()
 
         def on_truth(t: SimTruth) -> None:
             with cv:
@@ -487,6 +483,17 @@ class SystemClient:
             with cv:  # every controlled step's command, or as many as come within a few seconds
                 cv.wait_for(lambda: answered <= {c.step for c in cmds if c.controller == controller}, timeout=5.0)
                 mine = [c for c in cmds if c.controller == controller and c.step < last]  # the trial's, not the hold's
+                if controller == "optimizer":  # and the stats the optimizer sent after each of them
+                    cv.wait_for(lambda: {c.step for c in mine} <= set(stats), timeout=5.0)
+                first_controlled = controlled[0].step if controlled else last
+                ours = [stats[k] for k in sorted(stats) if first_controlled <= k < last]
+            opt_ms: list[float] = [x.opt_ms for x in ours]
+            plan_use = [sum(x.plan_fallback is not None for x in ours), sum(bool(x.plan_fallback) for x in ours)]
+            pred: list[tuple[int, float, float]] = [  # (step, error 1 step ahead, T steps ahead)
+                (x.step, x.pred_error_1, x.pred_error_T)
+                for x in ours
+                if x.pred_error_1 is not None and x.pred_error_T is not None
+            ]
             truth = truths[last].model_dump()
             missing = [r.step for r in rows if r.step not in truths]
             if missing:
