@@ -59,6 +59,8 @@ class Harness:
     pre_roll_s: float = 0.0  # control from the grasp this long before the task motion
     scheduled_level_mm: float | None = None  # the running tool's T_min level, once its firm curve is measured
     lanes: list[Any] = field(default_factory=list)  # one client per hand; [client] when empty
+    #: set when the run ends (done, failed, Ctrl-C): lanes take no more trials, nothing is restarted
+    closing: threading.Event = field(default_factory=threading.Event)
     _revive_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
@@ -70,7 +72,7 @@ class Harness:
 
         with self._revive_lock:  # lanes: one restart, the others wait for it
             dead = self.launch.dead()
-            if not dead:
+            if not dead or self.closing.is_set():  # (while the run stops, its services go: not a death)
                 return
             self.log(f"restarting {', '.join(dead)} (exited)")
             for k, lane in enumerate(self.lanes):
@@ -245,6 +247,8 @@ class Harness:
 
         def make_models() -> None:
             for mode in sorted({controllers.condition(c)[1] for c in conds} - {None}):  # type: ignore[type-var]
+                if self.closing.is_set():
+                    return
                 try:
                     models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
                 except Exception as err:  # noqa: BLE001 - the trials that need it report it
@@ -333,20 +337,25 @@ class Harness:
         todo: queue.Queue[tuple[int, str]] = queue.Queue()
         for job in jobs:
             todo.put(job)
+        failed: list[BaseException] = []  # a fault of the harness itself (a trial's failure is its row)
 
         def lane(client: Any) -> None:
-            while True:
+            while not (failed or self.closing.is_set()):
                 try:
                     j, cond = todo.get_nowait()
                 except queue.Empty:
                     return
-                trial_seed = 10_000 + plan.seed * 100 + j
-                if self.before_trial:
-                    self.before_trial(self, run.name, cond, j)
-                t1 = time.perf_counter()
-                row, ser = self.trial(run, cond, trial_seed, models, client)
-                done[(j, cond)] = (row, ser)
-                self._log_trial(plan, run, j, cond, row, time.perf_counter() - t1)
+                try:
+                    trial_seed = 10_000 + plan.seed * 100 + j
+                    if self.before_trial:
+                        self.before_trial(self, run.name, cond, j)
+                    t1 = time.perf_counter()
+                    row, ser = self.trial(run, cond, trial_seed, models, client)
+                    done[(j, cond)] = (row, ser)
+                    self._log_trial(plan, run, j, cond, row, time.perf_counter() - t1)
+                except BaseException as err:  # noqa: BLE001 - the other lanes stop, the run raises it
+                    failed.append(err)
+                    return
 
         lanes = (lanes or self.lanes)[: max(1, len(jobs))]
         if not jobs:
@@ -357,8 +366,16 @@ class Harness:
             threads = [threading.Thread(target=lane, args=(c,), name=f"lane-{k}", daemon=True) for k, c in enumerate(lanes)]
             for t in threads:
                 t.start()
-            for t in threads:
-                t.join()
+            try:
+                for t in threads:
+                    t.join()
+            except BaseException:  # Ctrl-C: the lanes finish the trial they are in, take no more
+                self.closing.set()
+                raise
+        if failed:
+            raise failed[0]
+        if self.closing.is_set():
+            raise KeyboardInterrupt("the experiment is stopping")
         for job in jobs:
             row, ser = done[job]
             conditions[job[1]].append(row)
@@ -520,6 +537,10 @@ def run_experiment(
     if record:
         over.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
     cfg = with_overrides(cfg, over)
+    if record and hands > 1:
+        # a recording holds one hand's entity tree (a second hand's hand_io would log onto the same paths)
+        log(f"--record: the trials run on one hand, not {hands}")
+        hands = 1
     log(plan.describe())
     results: dict[str, Any] = {
         "experiment": plan.experiment,
@@ -530,14 +551,11 @@ def run_experiment(
         "experiments": {},
         "training": None,
     }
-    if record and hands > 1:
-        # a recording holds one hand's entity tree (a second hand's hand_io would log onto the same paths)
-        log(f"--record: the trials run on one hand, not {hands}")
-        hands = 1
     ids = hand_ids(cfg.bus.hand_id, hands)
     with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs", hands=ids if hands > 1 else ()) as sysp:
         lanes = list(hand_clients(sysp, ids).values())
         client = lanes[0]
+        h: Harness | None = None
         try:
             h = Harness(
                 sysp,
@@ -561,6 +579,8 @@ def run_experiment(
                 results["long_run"] = h.run_long(plan)
             results["restarts"] = dict(sysp.restarts)
         finally:
+            if h is not None:
+                h.closing.set()  # before the clients go: no lane takes a trial, nothing is restarted
             for c in lanes:
                 c.close()
     results["wall_s"] = time.perf_counter() - t0

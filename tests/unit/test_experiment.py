@@ -339,3 +339,28 @@ def test_goals_summary_table_and_long_run_have_known_answers():
     # the least effort among the conditions that hold (firm alone): none's 170 N slides the hammer 10 mm
     assert "**240**" in firm and "**170**" not in next(line for line in table if line.startswith("| `none`"))
     assert "**2/2**" in next(line for line in table if line.startswith("| `adaptive`"))  # kept the broom
+
+
+def test_a_fault_of_the_harness_in_one_lane_stops_the_lanes_and_is_raised():
+    """A trial's failure is its row; an exception of the harness itself in a lane thread must not
+    be lost (the run would end on a KeyError for the missing row): the lanes stop, it is raised."""
+    from types import SimpleNamespace
+
+    from grasp_stabilizer.apps.experiment.run import Harness
+
+    class HarnessFault(Exception):
+        pass
+
+    calls: list[tuple[str, int, str]] = []
+
+    def trial(run, cond, seed, models, client=None):  # type: ignore[no-untyped-def]
+        calls.append((cond, seed, client))
+        if (cond, seed) == ("b", 10_001):
+            raise HarnessFault("a fault of the harness")
+        return failed_row(seed, "a trial that failed: a row"), {}
+
+    h = Harness(launch=None, client="hand0", cfg=build_config(), cache=None, log=lambda *_: None, lanes=["hand0", "hand1"])
+    h.trial = trial  # type: ignore[method-assign]
+    with pytest.raises(HarnessFault):
+        h.run_trials(SimpleNamespace(trials=5, seed=0), SimpleNamespace(name="t", seconds=1.0), ("a", "b"), {}, {}, {})
+    assert len(calls) < 10 and {c for _, _, c in calls} <= {"hand0", "hand1"}  # the lanes took no more trials

@@ -327,3 +327,58 @@ def test_a_controls_bad_or_moved_settings_are_refused_with_the_field_named(serve
     finally:
         stop.set()
         close()
+
+
+def test_a_model_announced_mid_trial_leaves_a_controller_that_uses_none_as_it_is(served):
+    """A trainer's announcement reaches every hand that takes its models; a model-free controller
+    (``reactive``: a PI loop, with state) must go on as it is, not be rebuilt mid-trial - else its
+    commands would depend on when another hand's training ended."""
+    from grasp_stabilizer.shared.msgs import OptimizerControl
+
+    cfg, files = served
+
+    def commands(announce_at: int | None) -> dict[int, list[float]]:
+        bus = InMemoryBus()
+        bus.queryable(
+            "model/get", lambda q: ModelReply(ok=q.version in files, version=q.version, artifact=files.get(q.version, b""))
+        )
+        stop = threading.Event()
+        close = node.start(bus, cfg, stop)
+        got: dict[int, list[float]] = {}
+        cv = threading.Condition()
+
+        def on_cmd(c: Command) -> None:
+            with cv:
+                got[c.step] = list(c.u)
+                cv.notify_all()
+
+        try:
+            assert bus.query("optimizer/control", OptimizerControl(algorithm="reactive", seed=1)).ok
+            bus.subscribe("hand/command", on_cmd)
+            s_keep = np.random.default_rng(0).uniform(0.2, 1.5, 13)
+            for k in range(12):
+                if k == announce_at:
+                    bus.publish("model/announce", ModelAnnouncement(version="v1", data_id="d", test_loss=0.1))
+                    wait_for(lambda: _status(bus).model_version == "v1", 10, "model v1 taken")
+                s = s_keep * (1.0 - 0.04 * k)  # the grip's load falls: the PI's integral grows
+                st = HandState(
+                    step=100 + k,
+                    hand_time_s=20.0 + 0.2 * k,
+                    s=s.tolist(),
+                    i=[9.0] * 8,
+                    u_applied=got.get(99 + k, [0.0] * 4),
+                    mode="stabilize",
+                    s_keep=s_keep.tolist(),
+                    keep_id=1,
+                )
+                bus.publish("hand/state", st)
+                with cv:
+                    assert cv.wait_for(lambda: 100 + k in got, 10), f"no command for step {100 + k}"
+            return got
+        finally:
+            close()
+            bus.close()
+
+    alone = commands(None)
+    assert len({tuple(u) for u in alone.values()}) > 2  # the PI moved: its state matters
+    assert commands(6) == alone

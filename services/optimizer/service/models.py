@@ -9,6 +9,7 @@ import threading
 from typing import Any
 
 from grasp_stabilizer.services.optimizer.service.hands import ServedHand
+from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.bus import BusError
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.msgs import ModelQuery
@@ -62,7 +63,12 @@ class ModelSource:
                 st = hs.st
                 if st.want not in (None, "latest", version, rep.version) or self.source(hs) != src:
                     continue  # asked for another model meanwhile, or its source changed
-                st.net, st.version, st.error, st.gen = net, rep.version, "", st.gen + 1
+                st.net, st.version, st.error = net, rep.version, ""
+                if st.algorithm not in controllers.REGISTRY or controllers.get(st.algorithm).needs_model:
+                    # rebuilt over the new model at its next step; a controller that uses none
+                    # goes on as it is (rebuilt, it would lose its state mid-trial: a figure that
+                    # would depend on when another hand's training ended)
+                    st.gen += 1
                 took.append(hs.hand_id)
         if took:
             log.info("using model %s for %s", rep.version, ", ".join(took))
