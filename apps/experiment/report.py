@@ -618,7 +618,8 @@ def write_results_md(
         f"- Date: {m['date']}; wall time {results['wall_s'] / 60:.1f} min"
         + (f"; services restarted: {results['restarts']}" if results.get("restarts") else ""),
         f"- {plan['trials']} trial(s) per condition, seed {plan['seed']}; search {plan['search_episodes']} x {plan['episode_steps']} "
-        f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand."
+        f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand"
+        + (f"; the trials on {results['hands']} simulated hands at once." if results.get("hands", 1) > 1 else ".")
         + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else ""),
         "",
     ]
