@@ -96,7 +96,7 @@ class HandIOCore:
         self._keep_rows: list[NDArray[np.float64]] = []
         self._keep_target = 0
         self.step = -1
-        self._mode_at: dict[int, Mode] = {}
+        self._mode_at: dict[int, tuple[Mode, str]] = {}
         self.set_driver(info)
 
     def set_driver(self, info: DriverInfo) -> None:
@@ -116,7 +116,7 @@ class HandIOCore:
     def on_reading(self, raw: RawSensors, step: int, episode: int = 0) -> HandState:
         """Turn a reading into the state to publish; feeds an s_keep capture in progress."""
         self.step = step
-        self._mode_at[step] = self.mode  # the mode the controllers saw this state in
+        self._mode_at[step] = (self.mode, self.controller)  # the mode (and controller) the state went out in
         self._mode_at.pop(step - 8, None)
         s, i = contact_state(raw), control_state(raw)
         if len(s) != self.cfg.hand.contact_dim or len(i) != self.cfg.hand.control_dim:
@@ -202,9 +202,10 @@ class HandIOCore:
         return target, event
 
     def awaits_command(self, step: int) -> bool:
-        """Whether a command for ``step`` is due from the active controller: only if it saw that
-        state in its mode (a state that went out just before a mode switch is answered by no one)."""
-        return self.mode != "hold" and self._mode_at.get(step) == self.mode
+        """Whether a command for ``step`` is due from the active controller: only if that state
+        went out in its mode and under it (a state that went out just before a switch of mode or
+        controller is answered by no one)."""
+        return self.mode != "hold" and self._mode_at.get(step) == (self.mode, self.controller)
 
     def _refuse(self, reason: str) -> Verdict:
         self.counters[f"refused:{reason}"] += 1

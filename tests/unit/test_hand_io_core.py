@@ -173,3 +173,17 @@ def test_hand_io_imports_no_heavy_dependency():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_state_that_went_out_under_another_controller_is_awaited_from_no_one(core):
+    """A switch of controller within a mode (stabilize under "a", then under "b"): "b" never saw
+    that state under it, so no command is due for it - no lockstep wait, and no miss counted."""
+    _activate(core, "a")
+    core.on_reading(_raw(), 1)
+    assert core.awaits_command(1)
+    _activate(core, "b")
+    assert not core.awaits_command(1)
+    core.advance(1)
+    assert core.counters.get("missed", 0) == 0
+    core.on_reading(_raw(), 2)
+    assert core.awaits_command(2)  # from the next state on, "b" is in charge
