@@ -68,7 +68,7 @@ class Harness:
 
     def revive(self) -> None:
         """Restart whatever service died (a failed trial must not take the next ones with it)."""
-        from grasp_stabilizer.apps.system.launch import PER_HAND
+        from grasp_stabilizer.apps.system.client import lane_services
 
         with self._revive_lock:  # lanes: one restart, the others wait for it
             dead = self.launch.dead()
@@ -85,7 +85,7 @@ class Harness:
                     pass
             self.launch.revive()
             for k, lane in enumerate(self.lanes):
-                lane.wait_up(timeout_s=60.0) if k == 0 else lane.wait_up((*PER_HAND, "optimizer"), timeout_s=60.0)
+                lane.wait_up(lane_services(k), timeout_s=60.0)
 
     def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:
         """Search data and a trained model for ``run``'s tool (from the cache when it has them).

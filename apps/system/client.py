@@ -559,6 +559,12 @@ def client_config(launch_: Launch, base: Config | dict[str, Any] | None = None) 
     return with_overrides(cfg, launch_.client_overrides)
 
 
+def lane_services(k: int, services: tuple[str, ...] = SERVICES) -> tuple[str, ...]:
+    """The services the client of a launch's ``k``-th hand sees on its own keys: all of them on
+    the first hand's; on another's, its sim_hand and hand_io, and the optimizer that serves it."""
+    return services if k == 0 else tuple(n for n in services if n in (*PER_HAND, "optimizer"))
+
+
 def hand_clients(
     launch_: Launch, hands: tuple[str, ...], services: tuple[str, ...] = SERVICES, timeout_s: float = 60.0
 ) -> dict[str, "SystemClient"]:
@@ -572,7 +578,7 @@ def hand_clients(
             assert launch_.config is not None
             over = {**launch_.client_overrides, "bus.hand_id": h, **({"bus.listen": []} if k > 0 else {})}
             c = clients[h] = SystemClient(with_overrides(launch_.config, over))
-            c.wait_up(services if k == 0 else tuple(n for n in services if n in (*PER_HAND, "optimizer")), timeout_s)
+            c.wait_up(lane_services(k, services), timeout_s)
     except BaseException:
         for c in clients.values():
             c.close()
