@@ -92,6 +92,11 @@ sim_app = _Typer(help="The simulated (MuJoCo) hand.", no_args_is_help=True)
 app.add_typer(sim_app, name="sim")
 
 ConfigOpt = typer.Option(None, "--config", "-c", help="JSON config file; defaults are the paper's parameters.")
+HandOpt = typer.Option(
+    None,
+    "--hand",
+    help="The simulated hand: flexible (the project's, default) or myohand (MyoSuite's MyoHand); sets its preset (docs/hands.md).",
+)
 # tool overrides, the same for `sim run` and `experiment` (ToolParams fields, SI)
 ToolMassOpt = typer.Option(None, "--tool-mass", help="Tool mass, kg.")
 HandleRadiusOpt = typer.Option(None, "--handle-radius", help="Handle radius, m.")
@@ -149,8 +154,18 @@ def _needs(*extras: str) -> None:
         )
 
 
-def _config(path: Optional[Path], sets: list[str]) -> Config:
-    return load_config(path, sets)  # a ConfigError is one line (expected_failures)
+def _config(path: Optional[Path], sets: list[str], hand: Optional[str] = None) -> Config:
+    """The config of the file and ``--set``s (a ConfigError is one line: expected_failures). The
+    simulated hand (``--hand``, else ``sim_hand.hand``) brings its preset (its sizes): over the
+    file, under the ``--set``s."""
+    from grasp_stabilizer.services.sim_hand import hands
+
+    cfg = load_config(path, sets)
+    name = hand or cfg.sim_hand.hand
+    if name not in hands.HANDS:
+        raise CliError(f"unknown hand {name!r}; choose one of {', '.join(hands.names())}")
+    preset = [f"{k}={json.dumps(v)}" for k, v in hands.preset(name).items()]
+    return load_config(path, [*preset, *sets])
 
 
 class _LineProgress:
@@ -237,6 +252,7 @@ def _run_pipeline(
 @app.command()
 def demo(
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     seed: int = typer.Option(0, help="Seed of search, training and trials."),
     seconds: float = typer.Option(60.0, help="Length of each hammering trial, s."),
@@ -261,7 +277,7 @@ def demo(
     _needs("ml", "sim")
     from grasp_stabilizer.apps.system import run_demo
 
-    cfg = _config(config, set_)
+    cfg = _config(config, set_, hand)
     if "data_dir" not in cfg.model_fields_set:  # a fresh folder per demo, unless one was asked for
         cfg = with_overrides(cfg, {"data_dir": f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}"})
     data_dir = Path(cfg.data_dir)
@@ -297,6 +313,7 @@ def demo(
 @app.command()
 def up(
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     topology: str = typer.Option("router", help="router (a router process at --router, services as clients) or peer."),
     router: str = typer.Option(
@@ -318,7 +335,7 @@ def up(
     from grasp_stabilizer.apps.system import hand_clients, hand_ids, launch
     from grasp_stabilizer.shared.keys import SERVICES
 
-    cfg = _config(config, set_)
+    cfg = _config(config, set_, hand)
     names = tuple(only.split(",")) if only else SERVICES
     ids = hand_ids(cfg.bus.hand_id, hands)
     stop = threading.Event()
@@ -503,6 +520,7 @@ def stabilize(
 @app.command()
 def pipeline(
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Length of each tool-use trial, s."),
     seed: int = typer.Option(0),
@@ -512,7 +530,7 @@ def pipeline(
 ) -> None:
     """The in-process pipeline (search -> train -> trials with and without the stabilizer)."""
     _needs("ml", "sim")
-    _run_pipeline(_config(config, set_), seconds, seed, json_path, plant, task)
+    _run_pipeline(_config(config, set_, hand), seconds, seed, json_path, plant, task)
 
 
 def _check_task(task: str) -> None:
@@ -540,6 +558,7 @@ def sim_run(
         None, "--u-mm", help="Hold l_target_0 + this (mm) on every muscle instead of the feedforward grasp."
     ),
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
@@ -547,7 +566,7 @@ def sim_run(
     _needs("sim")
     from grasp_stabilizer.apps.sim_run import run_feedforward
 
-    cfg = _config(config, set_)
+    cfg = _config(config, set_, hand)
     _check_task(task)
     u = None if u_mm is None else np.full(cfg.hand.n_muscles, u_mm / 10.0)
     out = run_feedforward(
@@ -573,6 +592,7 @@ def sim_sweep(
     seeds: int = typer.Option(5, help="Seeds 0..N-1."),
     seconds: float = typer.Option(60.0, help="Length of each run, simulated seconds."),
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write every run's figures here."),
 ) -> None:
@@ -581,7 +601,7 @@ def sim_sweep(
     from grasp_stabilizer.apps.bench import write_json
     from grasp_stabilizer.apps.sim_run import run_feedforward
 
-    cfg = _config(config, set_)
+    cfg = _config(config, set_, hand)
     _check_task(task)
     runs = []
     typer.echo("seed  slide_mm  rot_deg  released_at_s  L_eval@0s  @30s   @60s   rtf")
@@ -605,6 +625,7 @@ def experiment_cmd(
     ),
     target: Optional[str] = typer.Argument(None, help="For frontier: the task whose firm curve to measure."),
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     trials: int = typer.Option(5, help="Trials per condition (the paper: 5)."),
     seconds: Optional[float] = typer.Option(None, help="Length of each trial, s (default: the paper's, 60 s; vacuum 70 s)."),
@@ -671,7 +692,7 @@ def experiment_cmd(
     from grasp_stabilizer.apps.experiment import make_plan, run_experiment
     from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
 
-    cfg = _config(config, set_)
+    cfg = _config(config, set_, hand)
     tool = {
         "mass_kg": tool_mass,
         "handle_radius_m": handle_radius,
@@ -908,6 +929,7 @@ def bench_loop_cmd(
 @bench_app.command("trial")
 def bench_trial_cmd(
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Simulated seconds of the task."),
     task: str = typer.Option(_tasks.default(), help="The task: " + TASKS_HELP + "."),
@@ -919,13 +941,14 @@ def bench_trial_cmd(
     from grasp_stabilizer.apps.bench import bench_trial
 
     _check_task(task)
-    out = bench_trial(_config(config, set_), seconds, task, runs=runs, log=lambda m: console.print(m))
+    out = bench_trial(_config(config, set_, hand), seconds, task, runs=runs, log=lambda m: console.print(m))
     _emit(out, json_path)
 
 
 @bench_app.command("sim")
 def bench_sim_cmd(
     config: Optional[Path] = ConfigOpt,
+    hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
     seconds: float = typer.Option(60.0, help="Simulated seconds of each run."),
     task: list[str] = typer.Option([_tasks.default()], help="The task: " + TASKS_HELP + " (repeatable)."),
@@ -939,7 +962,7 @@ def bench_sim_cmd(
 
     for t in task:
         _check_task(t)
-    out = bench_sim(_config(config, set_), seconds, tuple(task), runs, seed, log=lambda m: console.print(m))
+    out = bench_sim(_config(config, set_, hand), seconds, tuple(task), runs, seed, log=lambda m: console.print(m))
     _emit(out, json_path)
 
 

@@ -57,7 +57,15 @@ def mujoco_plant(cfg: Config, task: str = "hammer", tool: Any = None) -> PlantFa
     from grasp_stabilizer.services.sim_hand.sim import SimParams
 
     def make(seed: int, with_task: bool) -> SimulatedHand:
-        return SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))  # type: ignore[arg-type]
+        return SimHandDriver(
+            task,
+            tool,
+            seed=seed,
+            clock="lockstep",
+            params=SimParams(rate_hz=cfg.control.rate_hz),
+            hand=cfg.sim_hand.hand,
+            hand_settings=cfg.hands.get(cfg.sim_hand.hand),
+        )  # type: ignore[arg-type]
 
     return make
 
@@ -125,7 +133,15 @@ def collect_task_search(cfg: Config, task: str, tool: Any, episodes: int, steps:
         if sum(len(ep.s) for ep in out) >= episodes * steps:
             break
         ep_seed = seed * 1000 + 500 + e
-        hand = SimHandDriver(task, tool, seed=ep_seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))  # type: ignore[arg-type]
+        hand = SimHandDriver(
+            task,
+            tool,
+            seed=ep_seed,
+            clock="lockstep",
+            params=SimParams(rate_hz=cfg.control.rate_hz),
+            hand=cfg.sim_hand.hand,
+            hand_settings=cfg.hands.get(cfg.sim_hand.hand),
+        )  # type: ignore[arg-type]
         hand.connect()
         l0 = hand.grasp_posture_m()
         search = RandomSearch(cfg.search, lim, cfg.hand.n_muscles, seed=ep_seed)

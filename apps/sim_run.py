@@ -19,7 +19,15 @@ def run_feedforward(
 ) -> dict[str, Any]:
     """Grasp, then run ``task`` for ``seconds`` holding ``l_target_0 + u`` (u = 0 by default)."""
     tool = tool_params(task, **tool_overrides)
-    hand = SimHandDriver(task, tool, seed=seed, clock="lockstep", params=SimParams(rate_hz=cfg.control.rate_hz))
+    hand = SimHandDriver(
+        task,
+        tool,
+        seed=seed,
+        clock="lockstep",
+        params=SimParams(rate_hz=cfg.control.rate_hz),
+        hand=cfg.sim_hand.hand,
+        hand_settings=cfg.hands.get(cfg.sim_hand.hand),
+    )
     tr = run_trial(cfg, hand, seconds, None, u_hold=None if u_model is None else np.asarray(u_model))  # the one trial loop
     n = len(tr.l_eval)
     return {

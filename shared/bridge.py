@@ -135,6 +135,8 @@ class DriverServer:
                 clock=self.clock,
                 grasp_posture_m=np.asarray(self.driver.grasp_posture_m(), float).tolist(),
                 step=self.step,
+                channel_names=list(getattr(lim, "channel_names", ())),
+                loadcell_names=list(getattr(lim, "loadcell_names", ())),
             )
 
     def _on_info(self, _: InfoQuery) -> DriverInfo:

@@ -318,6 +318,12 @@ class SimHandConfig(_Section):
         min_length=1,
         description="The tool-use task: a task registered in the simulator (hammer, vacuum, broom, plug-ins).",
     )
+    hand: str = Field(
+        "flexible",
+        min_length=1,
+        description="Which simulated hand: a hand registered in the simulator (flexible: the project's; myohand: MyoSuite's "
+        "MyoHand; plug-ins). `--hand NAME` also applies the hand's preset (its sizes); docs/hands.md.",
+    )
     seed: int = Field(0, description="Seed of the simulation's noise and jitter.")
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Lockstep (deterministic) or real time.")
     plan_steps: int = Field(
@@ -407,6 +413,11 @@ class Config(_Section):
         default_factory=dict,
         description="Each controller's own settings, a section per controller (controllers.firm.squeeze_mm ...): "
         "its file declares them, `grasp-stabilizer config` prints them with their defaults.",
+    )
+    hands: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
+        description="Each simulated hand's own settings, a section per hand (hands.myohand.channels ...): its file "
+        "declares them (services/sim_hand/hands/).",
     )
     bus: BusConfig = Field(default_factory=BusConfig, description="The Zenoh bus.")
     hand_io: HandIOConfig = Field(default_factory=HandIOConfig, description="The safety gate at the hand.")

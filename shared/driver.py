@@ -34,6 +34,8 @@ class DriverLimits:
     max_tension_n: NDArray[np.float64]  # tension limit of each muscle
     n_loadcells: int
     rate_hz: float  # the hand's control rate
+    channel_names: tuple[str, ...] = ()  # each channel's name (a muscle, or a group of muscles); () unnamed
+    loadcell_names: tuple[str, ...] = ()  # each load cell's name; () unnamed
 
     @property
     def n_muscles(self) -> int:

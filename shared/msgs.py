@@ -77,6 +77,11 @@ class DriverInfo(Message):
     clock: Literal["lockstep", "realtime"] = Field(..., description="How the driver's time advances.")
     grasp_posture_m: FloatList = Field(..., description="The tool's feedforward posture l_target_0, m.")
     step: int = Field(..., ge=0, description="Step of the newest reading.")
+    # added after the first bridges: optional, so a DriverInfo/1 without them still decodes
+    channel_names: list[str] = Field(
+        default_factory=list, description="The name of each channel (muscle or muscle group) of u, in order; empty: unnamed."
+    )
+    loadcell_names: list[str] = Field(default_factory=list, description="The name of each load cell, in order; empty: unnamed.")
 
 
 # --- the hand as the controllers see it ---------------------------------------------------------

@@ -32,7 +32,8 @@ def cache_key(
     tp = tool_params(task, **tool).model_dump()  # type: ignore[arg-type]
     material = {
         "format": CACHE_FORMAT,
-        "physics": physics_digest(),
+        "physics": physics_digest(cfg.sim_hand.hand),
+        "hand_settings": cfg.hands.get(cfg.sim_hand.hand, {}),
         "task": task,
         "tool": tp,
         "mode": mode,

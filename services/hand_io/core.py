@@ -47,6 +47,13 @@ def check_info(cfg: Config, info: DriverInfo) -> None:
             f"DriverInfo.n_loadcells: the driver declares {info.n_loadcells} load cells, the configured "
             f"hand has {n_cells} (hand.n_loadcells)"
         )
+    # names are optional (older bridges send none); given, there is one per channel and load cell
+    if info.channel_names and len(info.channel_names) != n:
+        raise DriverMismatch(f"DriverInfo.channel_names: {len(info.channel_names)} names for {n} channels (hand.n_muscles)")
+    if info.loadcell_names and len(info.loadcell_names) != n_cells:
+        raise DriverMismatch(
+            f"DriverInfo.loadcell_names: {len(info.loadcell_names)} names for {n_cells} load cells (hand.n_loadcells)"
+        )
     if abs(info.rate_hz - cfg.control.rate_hz) > 1e-6 * cfg.control.rate_hz:
         raise DriverMismatch(
             f"DriverInfo.rate_hz: the driver runs at {info.rate_hz:g} Hz, the configured control rate is "

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.sim_hand.scene import TaskName, ToolParams
-from grasp_stabilizer.services.sim_hand.sim import N_LOADCELLS, HandSim, SimParams, TargetError
+from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams, TargetError
 from grasp_stabilizer.shared.driver import ClockMode, DriverLimits
 from grasp_stabilizer.shared.sensing import RawSensors
 
@@ -47,15 +47,19 @@ class SimHandDriver:
         clock: ClockMode = "lockstep",
         params: SimParams | None = None,
         phase: float = 0.0,
+        hand: str | None = None,
+        hand_settings: dict | None = None,
     ):
         """``phase``: real time, where in each period the ticks fall (a fraction of the period on the
-        monotonic clock; see ``sim_hand.clock_phase``)."""
+        monotonic clock; see ``sim_hand.clock_phase``). ``hand``: which simulated hand (default: the
+        project's), ``hand_settings``: its ``hands.<name>`` config section."""
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
         if not 0.0 <= phase < 1.0:
             raise ValueError(f"phase must be in [0, 1), got {phase}")
         self.phase = phase
         self._args = (task, tool, seed, params)
+        self._hand = (hand, hand_settings)
         self.clock = clock
         self.sim: HandSim | None = None
         self._last: RawSensors | None = None
@@ -71,7 +75,7 @@ class SimHandDriver:
     def connect(self) -> DriverLimits:
         if self.sim is None:
             task, tool, seed, params = self._args
-            self.sim = HandSim(task, tool, seed, params)
+            self.sim = HandSim(task, tool, seed, params, *self._hand)
             self._last = self.sim.grasp()
             self._target = self.sim.l_target_0_m.copy()
             if self.clock == "realtime":
@@ -85,8 +89,10 @@ class SimHandDriver:
             min_length_m=sim.ctrl_min_m.copy(),
             max_length_m=sim.ctrl_max_m.copy(),
             max_tension_n=sim.max_tension_n.copy(),
-            n_loadcells=N_LOADCELLS,
+            n_loadcells=sim.n_loadcells,
             rate_hz=sim.params.rate_hz,
+            channel_names=sim.io.channels,
+            loadcell_names=sim.io.loadcells,
         )
 
     def grasp_posture_m(self) -> NDArray[np.float64]:

@@ -57,6 +57,8 @@ class SimHandNode:
             clock=self.sc.clock,  # type: ignore[arg-type]
             params=SimParams(rate_hz=self.cfg.control.rate_hz, record_load=self.sc.record_load),
             phase=self.sc.clock_phase,
+            hand=self.sc.hand,
+            hand_settings=self.cfg.hands.get(self.sc.hand),
         )
 
     @property

@@ -16,25 +16,28 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from grasp_stabilizer.services.sim_hand import tasks
+from grasp_stabilizer.services.sim_hand import hands, tasks
+from grasp_stabilizer.services.sim_hand.hands.flexible import HAND_XML  # noqa: F401 - the project's hand, re-exported
 from grasp_stabilizer.services.sim_hand.tasks._geometry import rotate as _rotate
 
-HAND_XML = Path(__file__).with_name("assets") / "hand.xml"
 TaskName = str  # a registered task's name (grasp_stabilizer.services.sim_hand.tasks)
-#: Where the handle's axis crosses the palm, in the hand frame (m): in front of the palm pads.
-GRIP_POINT_HAND = np.array([0.0295, 0.0, 0.060])
+HandName = str  # a registered hand's name (grasp_stabilizer.services.sim_hand.hands)
 
 
-def physics_digest() -> str:
-    """A digest of what the simulated physics is: the hand model, the scene, task and simulation
-    code and the MuJoCo version. Data collected on the simulated hand is only valid for the
-    physics that made it; caches of such data key on this (a contact setting changed in
-    ``hand.xml`` must not reuse datasets recorded before)."""
+def physics_digest(hand: str | None = None) -> str:
+    """A digest of what the simulated physics is: the hand (its model and settings' code, its
+    source model's version), the scene, task and simulation code and the MuJoCo version. Data
+    collected on the simulated hand is only valid for the physics that made it; caches of such data
+    key on this (a contact setting changed in ``hand.xml`` must not reuse datasets recorded
+    before). ``hand``: a registered hand's name (default: the default hand)."""
     from importlib.metadata import PackageNotFoundError, version
 
     here = Path(__file__).parent
-    files = [HAND_XML, here / "scene.py", here / "sim.py", *sorted((here / "tasks").glob("*.py"))]
+    files = [here / "scene.py", here / "sim.py", here / "hands" / "__init__.py", *sorted((here / "tasks").glob("*.py"))]
     h = hashlib.sha256()
+    chosen = hands.get(hand or hands.default())
+    h.update(chosen.name.encode())
+    h.update(chosen.digest())
     for f in files:
         h.update(f.name.encode())
         h.update(f.read_bytes())
@@ -134,24 +137,31 @@ class Scene:
     hand_pos: np.ndarray  # start position of the arm, world (m)
     handle_axis_tool: np.ndarray  # the handle's axis in the tool frame
     handle_span_m: tuple[float, float]  # where the handle starts and ends along that axis (m)
+    hand: hands.SimHandModel  # the simulated hand
+    grip_point_hand: np.ndarray  # where the handle's axis crosses the palm, hand frame (m)
 
 
-def build_scene(task: TaskName, tool: ToolParams) -> Scene:
-    """Compile the hand with ``tool`` for ``task``."""
+def build_scene(task: TaskName, tool: ToolParams, hand: HandName | None = None, hand_settings: object = None) -> Scene:
+    """Compile ``hand`` (default: the project's) with ``tool`` for ``task``; ``hand_settings``: the
+    hand's own settings (its ``settings()``; None: its defaults)."""
     import mujoco
 
-    spec = mujoco.MjSpec.from_file(str(HAND_XML))
+    the_hand = hands.get(hand or hands.default())
+    spec = the_hand.spec(hand_settings)
     r = tool.handle_radius_m
     m_head = tool.mass_kg * tool.head_fraction
     m_handle = tool.mass_kg - m_head
     GEOM = mujoco.mjtGeom
     # explicit: geoms added through the spec take the hand's default class (which never self-collides)
-    contact = dict(condim=4, solref=[0.005, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0], contype=1, conaffinity=1)
+    contact = dict(
+        condim=4, solref=[0.005, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0], contype=1, conaffinity=1, **the_hand.tool_contact
+    )
+    grip_point = the_hand.grip_point_hand
 
     the_task = tasks.get(task)
     hand_quat, (y_lo, y_hi), on_floor = the_task.layout(tool)
     hand_pos = np.array([0.0, 0.0, 0.8])
-    grip_world = hand_pos + _rotate(hand_quat, GRIP_POINT_HAND)
+    grip_world = hand_pos + _rotate(hand_quat, grip_point)
     if on_floor:
         # lower the hand until the head's bottom rests on the floor
         head_centre_tool = np.array([0.0, y_hi, 0.0])
@@ -160,10 +170,10 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
         drop = head_world[2] - head_half_h + 0.002
         hand_pos = hand_pos - np.array([0.0, 0.0, drop])
         grip_world = grip_world - np.array([0.0, 0.0, drop])
-    spec.worldbody.first_body().pos = hand_pos  # the mocap arm
-    spec.worldbody.first_body().quat = hand_quat
-    hand = spec.body("hand")
-    hand.pos, hand.quat = hand_pos, hand_quat
+    arm = spec.body("arm")  # the mocap arm
+    arm.pos, arm.quat = hand_pos, hand_quat
+    hand_body = spec.body("hand")
+    hand_body.pos, hand_body.quat = hand_pos, hand_quat
 
     body = spec.worldbody.add_body(name="tool", pos=grip_world, quat=hand_quat)
     body.add_freejoint(name="tool_free")
@@ -182,7 +192,10 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
     body.add_site(name="tool_frame", pos=[0, 0, 0])
     the_task.build(spec, body, tool, grip_world, hand_quat, (y_lo, y_hi), contact)
     # holds the tool in place while the fingers close; switched off to release it into the grasp
-    spec.add_equality(name="placement", type=mujoco.mjtEq.mjEQ_WELD, name1="hand", name2="tool", objtype=mujoco.mjtObj.mjOBJ_BODY)
+    place = spec.add_equality(
+        name="placement", type=mujoco.mjtEq.mjEQ_WELD, name1="hand", name2="tool", objtype=mujoco.mjtObj.mjOBJ_BODY
+    )
+    the_hand.placement_weld(place)
     model = spec.compile()
     return Scene(
         model=model,
@@ -192,4 +205,6 @@ def build_scene(task: TaskName, tool: ToolParams) -> Scene:
         hand_pos=hand_pos,
         handle_axis_tool=np.array([0.0, 1.0, 0.0]),
         handle_span_m=(y_lo, y_hi),
+        hand=the_hand,
+        grip_point_hand=grip_point,
     )

@@ -5,9 +5,11 @@ per :meth:`HandSim.step`, scripting the arm (the mocap body the wrist is complia
 and, for the broom, the other hand. Nothing in it injects force, slip or release: whatever happens
 to the grip comes from contacts, friction and the tendons.
 
-Readings are SI (:class:`grasp_stabilizer.shared.sensing.RawSensors`): tendon length (m), length velocity (m/s),
-tension (N, pulling positive) and nine touch sensors (N), the touch sensors averaged over the
-control period (they chatter at impacts), all with seeded Gaussian noise.
+The hand is a plug-in (:mod:`grasp_stabilizer.services.sim_hand.hands`): the project's hand by
+default, or another (MyoHand). Readings are SI (:class:`grasp_stabilizer.shared.sensing.RawSensors`),
+per channel: length (m), length velocity (m/s), tension (N, pulling positive), and the hand's touch
+sensors (N), the touch sensors averaged over the control period (they chatter at impacts), all with
+seeded Gaussian noise.
 """
 
 from __future__ import annotations
@@ -18,11 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.sim_hand import tasks
-from grasp_stabilizer.services.sim_hand.scene import GRIP_POINT_HAND, Scene, TaskName, ToolParams, build_scene, tool_params
+from grasp_stabilizer.services.sim_hand.scene import HandName, Scene, TaskName, ToolParams, build_scene, tool_params
 from grasp_stabilizer.shared.sensing import RawSensors
-
-N_MUSCLES = 4
-N_LOADCELLS = 9
 
 
 class SimulationDiverged(RuntimeError):
@@ -63,17 +62,32 @@ class ToolPose:
 
 
 class HandSim:
-    """The hand, a tool and a task; ``step(target_length_m)`` advances one control period."""
+    """The hand, a tool and a task; ``step(target_length_m)`` advances one control period.
 
-    def __init__(self, task: TaskName = "hammer", tool: ToolParams | None = None, seed: int = 0, params: SimParams | None = None):
+    ``hand``: a registered hand (default: the project's); ``hand_settings``: its ``hands.<name>``
+    config section (None: its defaults)."""
+
+    def __init__(
+        self,
+        task: TaskName = "hammer",
+        tool: ToolParams | None = None,
+        seed: int = 0,
+        params: SimParams | None = None,
+        hand: HandName | None = None,
+        hand_settings: dict | None = None,
+    ):
         import mujoco
+
+        from grasp_stabilizer.services.sim_hand import hands
 
         self.mj = mujoco
         self.task = task
         self.task_spec = tasks.get(task)  # the task's motion and release rule
         self.tool = tool or tool_params(task)
         self.params = params or SimParams()
-        self.scene: Scene = build_scene(task, self.tool)
+        self.hand = hands.get(hand or hands.default())
+        self.hand_settings = self.hand.settings({self.hand.name: hand_settings or {}})
+        self.scene: Scene = build_scene(task, self.tool, self.hand.name, self.hand_settings)
         self.m = self.scene.model
         self.d = mujoco.MjData(self.m)
         self.rng = np.random.default_rng(seed)
@@ -81,17 +95,10 @@ class HandSim:
         m = self.m
         name = lambda t, n: mujoco.mj_name2id(m, t, n)  # noqa: E731
         OBJ = mujoco.mjtObj
-        self._sid = {
-            k: m.sensor_adr[name(OBJ.mjOBJ_SENSOR, k)]
-            for k in ["l_m1", "l_m2", "l_m3", "l_m4", "ldot_m1", "ldot_m2", "ldot_m3", "ldot_m4", "F_m1", "F_m2", "F_m3", "F_m4"]
-        }
-        self._l_adr = np.array([self._sid[f"l_m{k}"] for k in range(1, 5)])
-        self._v_adr = np.array([self._sid[f"ldot_m{k}"] for k in range(1, 5)])
-        self._f_adr = np.array([self._sid[f"F_m{k}"] for k in range(1, 5)])
-        cells = ["C_index", "C_middle", "C_ring", "C_little", "C_thumb", "C_palm0", "C_palm1", "C_palm2", "C_palm3"]
-        c_adr = np.array([m.sensor_adr[name(OBJ.mjOBJ_SENSOR, c)] for c in cells])
-        assert np.all(np.diff(c_adr) == 1), "hand.xml must declare the nine touch sensors consecutively"
-        self._c_slice = slice(int(c_adr[0]), int(c_adr[-1]) + 1)
+        self.io = self.hand.bind(m, self.hand_settings)  # the hand's channels and load cells
+        self.n_channels = len(self.io.channels)
+        self.n_loadcells = len(self.io.loadcells)
+        self._c_slice = self.io.loadcell_slice
         self._eq_place = name(OBJ.mjOBJ_EQUALITY, "placement")
         self._tool_body = name(OBJ.mjOBJ_BODY, "tool")
         self._hand_body = name(OBJ.mjOBJ_BODY, "hand")
@@ -106,12 +113,12 @@ class HandSim:
         self._arm_mocap = m.body_mocapid[name(OBJ.mjOBJ_BODY, "arm")]
         other = name(OBJ.mjOBJ_BODY, "other_hand")
         self._other_mocap = m.body_mocapid[other] if other >= 0 else -1
-        self.ctrl_min_m = m.actuator_ctrlrange[:, 0].copy()
-        self.ctrl_max_m = m.actuator_ctrlrange[:, 1].copy()
-        self.max_tension_n = -m.actuator_forcerange[:, 0].copy()
+        self.ctrl_min_m = self.io.ctrl_min_m.copy()
+        self.ctrl_max_m = self.io.ctrl_max_m.copy()
+        self.max_tension_n = self.io.max_tension_n.copy()
         self.period_s = 1.0 / self.params.rate_hz
         self.n_sub = max(1, round(self.period_s / m.opt.timestep))
-        self.l_target_0_m = np.zeros(N_MUSCLES)
+        self.l_target_0_m = np.zeros(self.n_channels)
         self.step_index = 0
         self.task_started_at_s: float | None = None
         # the motion's own seeded streams: the sensor noise (self.rng) never depends on them
@@ -128,7 +135,7 @@ class HandSim:
         self._bad_warnings = [W.mjWARN_BADQPOS, W.mjWARN_BADQVEL, W.mjWARN_BADQACC]
         self._bad_counts = [0, 0, 0]
         self._targets = self._read_lengths()
-        self.d.ctrl[:] = self._targets
+        self.io.apply(self.d, self._targets)
         mujoco.mj_forward(m, self.d)
 
     # --- the driver-facing surface ----------------------------------------------------------
@@ -139,24 +146,28 @@ class HandSim:
     def check_targets(self, target_length_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """Validate actuator targets; raise :class:`TargetError` naming what is wrong."""
         t = np.asarray(target_length_m, dtype=np.float64)
-        if t.shape != (N_MUSCLES,):
-            raise TargetError(f"expected {N_MUSCLES} target lengths, got shape {t.shape}")
+        if t.shape != (self.n_channels,):
+            raise TargetError(f"expected {self.n_channels} target lengths, got shape {t.shape}")
         if not np.all(np.isfinite(t)):
             raise TargetError(f"target lengths must be finite, got {t.tolist()}")
         bad = np.flatnonzero((t < self.ctrl_min_m) | (t > self.ctrl_max_m))
         if len(bad):
             k = int(bad[0])
             raise TargetError(
-                f"target length of muscle {k + 1} = {t[k]:.4f} m is outside its range "
+                f"target length of {self._channel_name(k)} = {t[k]:.4f} m is outside its range "
                 f"[{self.ctrl_min_m[k]:.3f}, {self.ctrl_max_m[k]:.3f}] m"
             )
         return t
 
     def step(self, target_length_m: NDArray[np.float64]) -> RawSensors:
         """Hold ``target_length_m`` for one control period; the period's readings."""
-        self.d.ctrl[:] = self._targets = self.check_targets(target_length_m)
+        targets = self._targets = self.check_targets(target_length_m)
         m, d, step = self.m, self.d, self.mj.mj_step
-        acc_c = np.zeros(N_LOADCELLS)
+        apply = self.io.apply
+        servo = apply if self.io.servo_each_step else None
+        if servo is None:
+            apply(d, targets)
+        acc_c = np.zeros(self.n_loadcells)
         cells = self._c_slice
         arm, other = self._motion_for_period()
         mocap = d.mocap_pos
@@ -167,11 +178,13 @@ class HandSim:
                 mocap[self._arm_mocap] = arm[k]
                 if other is not None:
                     mocap[self._other_mocap] = other[k]
+            if servo is not None:
+                servo(d, targets)
             step(m, d)
             acc_c += d.sensordata[cells]
             if every and k % every == every - 1:
                 loads.append(float(np.linalg.norm(self.hand_force_on_tool_n())))
-                tensions.append(float(-np.sum(d.sensordata[self._f_adr])))
+                tensions.append(float(np.sum(self.io.tensions(d))))
         if every:
             self.load_n, self.truth_tension_n = np.array(loads), np.array(tensions)
         self.step_index += 1
@@ -215,17 +228,21 @@ class HandSim:
                 f"{self.step_index}, t = {d.time:.3f} s"
             )
 
+    def _channel_name(self, k: int) -> str:
+        return f"channel {k + 1} ({self.io.channels[k]})" if self.hand.name != "flexible" else f"muscle {k + 1}"
+
     def _read_lengths(self) -> NDArray[np.float64]:
         self.mj.mj_forward(self.m, self.d)
-        return self.d.sensordata[self._l_adr].copy()
+        return np.array(self.io.lengths(self.d), dtype=np.float64)
 
     def _reading(self, loadcell_n: NDArray[np.float64]) -> RawSensors:
-        p, r, sd = self.params, self.rng, self.d.sensordata
+        p, r, d, io = self.params, self.rng, self.d, self.io
+        n, n_c = self.n_channels, self.n_loadcells
         return RawSensors(
-            muscle_length_m=sd[self._l_adr] + r.normal(0, p.noise_length_m, N_MUSCLES),
-            muscle_velocity_m_s=sd[self._v_adr] + r.normal(0, p.noise_velocity_m_s, N_MUSCLES),
-            muscle_tension_n=-sd[self._f_adr] + r.normal(0, p.noise_tension_n, N_MUSCLES),
-            loadcell_n=np.maximum(0.0, loadcell_n + r.normal(0, p.noise_loadcell_n, N_LOADCELLS)),
+            muscle_length_m=io.lengths(d) + r.normal(0, p.noise_length_m, n),
+            muscle_velocity_m_s=io.velocities(d) + r.normal(0, p.noise_velocity_m_s, n),
+            muscle_tension_n=io.tensions(d) + r.normal(0, p.noise_tension_n, n),
+            loadcell_n=np.maximum(0.0, loadcell_n + r.normal(0, p.noise_loadcell_n, n_c)),
             hand_time_s=float(self.d.time),
         )
 
@@ -348,25 +365,30 @@ class HandSim:
 
     # --- procedures -------------------------------------------------------------------------
     def grasp(self) -> RawSensors:
-        """Close on the placed tool until each muscle pulls ``grasp_tension_n``; that posture is
-        ``l_target_0``. Then switch the placement weld off and let the tool settle."""
-        m, d = self.m, self.d
+        """Close on the placed tool until each channel pulls ``grasp_tension_n`` (for the hand's
+        ``grasp_hold_s``); that posture is ``l_target_0``. Then switch the placement weld off and
+        let the tool settle."""
+        m, d, hand, io = self.m, self.d, self.hand, self.io
+        hand.before_grasp(m, d, self.hand_settings)
         d.eq_active[self._eq_place] = 1
         F_grasp = self.tool.grasp_tension_n
         targets = self._read_lengths()
-        done = np.zeros(N_MUSCLES, dtype=bool)
-        rate = 0.05 * m.opt.timestep  # 5 cm/s of target motion: slow enough to be quasi-static
+        done = np.zeros(self.n_channels, dtype=bool)
+        held = np.zeros(self.n_channels, dtype=int)
+        hold_steps = max(1, round(hand.grasp_hold_s / m.opt.timestep))
+        rate = hand.grasp_rate_m_s * m.opt.timestep  # slow enough to be quasi-static
         for _ in range(int(4.0 / m.opt.timestep)):
-            tension = -d.sensordata[self._f_adr]
-            # a muscle is closed when it pulls F_grasp, or when its target reaches the range's end
-            done |= (tension >= F_grasp) | (targets - rate < self.ctrl_min_m)
+            tension = io.tensions(d)
+            # a channel is closed when it pulls F_grasp (long enough), or its target reaches the range's end
+            held = np.where(tension >= F_grasp, held + 1, 0)
+            done |= (held >= hold_steps) | (targets - rate < self.ctrl_min_m)
             targets = np.where(done, targets, targets - rate)
-            d.ctrl[:] = targets
+            io.apply(d, targets)
             self.mj.mj_step(m, d)
             if done.all():
                 break
         self.l_target_0_m = targets.copy()
-        d.ctrl[:] = targets
+        io.apply(d, targets)
         d.eq_active[self._eq_place] = 0
         raw = None
         for _ in range(max(1, round(self.params.settle_s / self.period_s))):
@@ -414,8 +436,9 @@ class HandSim:
         # far from it (off the axis, or past an end), not when it merely slid along it
         axis_now = R @ self.scene.handle_axis_tool
         lo, hi = self.scene.handle_span_m
-        s_proj = float(np.clip(np.dot(GRIP_POINT_HAND - p, axis_now), lo, hi))
-        distance = float(np.linalg.norm(GRIP_POINT_HAND - (p + s_proj * axis_now)))
+        grip = self.scene.grip_point_hand
+        s_proj = float(np.clip(np.dot(grip - p, axis_now), lo, hi))
+        distance = float(np.linalg.norm(grip - (p + s_proj * axis_now)))
         return ToolPose(slide_mm=slide * 1e3, rot_deg=angle, distance_m=distance)
 
     def _detect_release(self, raw: RawSensors) -> None:

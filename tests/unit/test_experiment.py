@@ -141,16 +141,18 @@ def test_the_search_during_the_task_fills_its_rows_over_re_grasps(monkeypatch, l
 
 def test_cache_key_follows_the_simulated_physics(tmp_path, monkeypatch):
     """Data recorded on one contact model must not be reused on another: a change of hand.xml
-    alone (here: its friction impedance ratio) gives another key."""
-    from grasp_stabilizer.services.sim_hand import scene
+    alone (here: its friction impedance ratio) gives another key, and so does another hand."""
+    from grasp_stabilizer.services.sim_hand.hands import flexible
 
     cfg = build_config()
     before = cache_key(cfg, "hammer", {}, "variable", 0, 5, 180, 0, None)
-    xml = scene.HAND_XML.read_text()
+    other_hand = cache_key(build_config(None, ["sim_hand.hand=myohand"]), "hammer", {}, "variable", 0, 5, 180, 0, None)
+    assert other_hand != before
+    xml = flexible.HAND_XML.read_text()
     assert 'impratio="100"' in xml
     changed = tmp_path / "hand.xml"
     changed.write_text(xml.replace('impratio="100"', 'impratio="10"'))
-    monkeypatch.setattr(scene, "HAND_XML", changed)
+    monkeypatch.setattr(flexible, "HAND_XML", changed)
     assert cache_key(cfg, "hammer", {}, "variable", 0, 5, 180, 0, None) != before
 
 

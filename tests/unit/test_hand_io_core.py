@@ -140,6 +140,8 @@ def test_a_driver_with_other_dims_is_refused():
         ("grasp_posture_m", [0.30, 0.12, 0.056, 0.013], "DriverInfo.grasp_posture_m"),
         ("min_length_m", [0.3, 0.08, 0.02, 0.002], "DriverInfo.min_length_m/max_length_m"),
         ("max_tension_n", [120.0, 0.0, 120.0, 120.0], "DriverInfo.max_tension_n"),
+        ("channel_names", ["a", "b", "c"], "DriverInfo.channel_names: 3 names for 4 channels"),
+        ("loadcell_names", ["tip"], "DriverInfo.loadcell_names: 1 names for 9 load cells"),
     ],
 )
 def test_a_driver_that_does_not_fit_is_refused_naming_the_field(field, value, says):
@@ -147,6 +149,23 @@ def test_a_driver_that_does_not_fit_is_refused_naming_the_field(field, value, sa
         check_info(build_config(), _info(**{field: value}))
     assert says in str(err.value)
     check_info(build_config(), _info())  # the fitting one passes
+
+
+def test_a_driver_info_of_an_older_bridge_without_names_still_decodes_and_fits():
+    """DriverInfo/1 gained channel_names and loadcell_names; a bridge written before sends neither
+    (the payload below is what it sends) and is still accepted."""
+    import msgpack
+
+    from grasp_stabilizer.shared.codec import decode, encode
+
+    old = _info().model_dump(mode="python")
+    del old["channel_names"], old["loadcell_names"]
+    info = decode(msgpack.packb({"schema": "grasp.DriverInfo/1", "data": old}, use_bin_type=True), DriverInfo)
+    assert info.channel_names == [] and info.loadcell_names == []
+    check_info(build_config(), info)
+    named = _info(channel_names=["m1", "m2", "m3", "m4"], loadcell_names=[f"c{k}" for k in range(9)])
+    assert decode(encode(named), DriverInfo).channel_names == ["m1", "m2", "m3", "m4"]
+    check_info(build_config(), named)
 
 
 def test_readings_of_the_wrong_shape_are_refused_by_reason():
