@@ -42,11 +42,17 @@ SYNTHETIC_TASKS = ("hammer",)
 
 
 def synthetic_plant(cfg: Config) -> PlantFactory:
-    """Factory of synthetic hands that hammer when ``with_task``."""
+    """Factory of synthetic hands of the configured sizes (``hand``) that hammer when ``with_task``."""
     from grasp_stabilizer.services.sim_hand.synthetic import HammerTask, SyntheticHandDriver
 
     def make(seed: int, with_task: bool) -> SimulatedHand:
-        return SyntheticHandDriver(task=HammerTask() if with_task else None, rate_hz=cfg.control.rate_hz, seed=seed)
+        return SyntheticHandDriver(
+            task=HammerTask() if with_task else None,
+            rate_hz=cfg.control.rate_hz,
+            seed=seed,
+            n_muscles=cfg.hand.n_muscles,
+            n_loadcells=cfg.hand.n_loadcells,
+        )
 
     return make
 

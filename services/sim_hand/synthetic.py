@@ -19,6 +19,11 @@ the controller has something to work with. Load cells: five fingertips (index an
 muscle 1 by a pulley, ring and little muscle 2, the thumb muscles 3 and 4) and four palm zones,
 averaged over the control period, with seeded Gaussian noise. Readings are SI
 (:class:`grasp_stabilizer.shared.sensing.RawSensors`); the plant never sees model units.
+
+Other sizes (``n_muscles``, ``n_loadcells``: a hand of another shape, for the tests that every size
+comes from the hand): the per-muscle constants repeat in order, each muscle drives two finger
+cells by a pulley as muscle 1 does, the rest are palm zones (at least one), and the grip's friction
+is scaled to the same total as four muscles give.
 """
 
 from __future__ import annotations
@@ -84,17 +89,24 @@ class SyntheticHand:
         task: HammerTask | None = None,
         rate_hz: float = 5.0,
         seed: int = 0,
+        n_muscles: int = N_MUSCLES,
+        n_loadcells: int = N_LOADCELLS,
     ):
+        if n_muscles < 1 or n_loadcells < 2:
+            raise ValueError(f"the synthetic hand needs >= 1 muscle and >= 2 load cells, got {n_muscles} and {n_loadcells}")
+        self.n, self.n_cells = n_muscles, n_loadcells
         self.p = params or SyntheticHandParams()
         self.task = task
         self.period_s = 1.0 / rate_hz
         self.rng = np.random.default_rng(seed)
-        self.l_target_0_m = np.full(N_MUSCLES, self.p.l_rest_m - self.p.closure0_m)
-        self._gap0 = np.asarray(self.p.gap0_m)
-        self._taper = np.asarray(self.p.taper_per_m)
-        self._roll = np.asarray(self.p.roll_m_per_rad)
-        self.x = np.zeros(N_MUSCLES)  # closure starts open
-        self.x_dot = np.zeros(N_MUSCLES)
+        n = n_muscles
+        self.l_target_0_m = np.full(n, self.p.l_rest_m - self.p.closure0_m)
+        self._gap0 = np.resize(np.asarray(self.p.gap0_m), n)
+        self._taper = np.resize(np.asarray(self.p.taper_per_m), n)
+        self._roll = np.resize(np.asarray(self.p.roll_m_per_rad), n)
+        self._grip_scale = N_MUSCLES / n  # the same grip of all muscles together as four give
+        self.x = np.zeros(n)  # closure starts open
+        self.x_dot = np.zeros(n)
         self.sigma_m = 0.0
         self.theta_rad = 0.0
         self.time_s = 0.0
@@ -140,20 +152,22 @@ class SyntheticHand:
     def step(self, target_length_m: NDArray[np.float64]) -> RawSensors:
         """Hold ``target_length_m`` for one control period; return the period's readings."""
         l_target = np.asarray(target_length_m, dtype=np.float64)
-        if l_target.shape != (N_MUSCLES,) or not np.all(np.isfinite(l_target)):
-            raise ValueError(f"target_length_m must be {N_MUSCLES} finite values, got {target_length_m!r}")
+        if l_target.shape != (self.n,) or not np.all(np.isfinite(l_target)):
+            raise ValueError(f"target_length_m must be {self.n} finite values, got {target_length_m!r}")
         p = self.p
         n_sub = max(1, round(self.period_s / p.substep_s))
         dt = self.period_s / n_sub
         decay = np.exp(-dt / p.tau_s)
-        acc_tension = np.zeros(N_MUSCLES)
-        acc_load = np.zeros(N_LOADCELLS)
+        acc_tension = np.zeros(self.n)
+        acc_load = np.zeros(self.n_cells)
         x_start = self.x.copy()
         for _ in range(n_sub):
             x_eq = self._equilibrium(l_target)
             self.x = x_eq + (self.x - x_eq) * decay
             tension, normal = self._forces(self.x, l_target)
             grip_n = float(normal.sum())
+            if self.n != N_MUSCLES:
+                grip_n *= self._grip_scale
             load_n, torque_nm = self._impact_load(self.time_s)
             load_n += p.tool_mass_kg * p.gravity_m_s2 * p.gravity_axial_fraction
             cap = p.mu * 2.0 * grip_n  # fingers and palm both hold the handle
@@ -171,16 +185,18 @@ class SyntheticHand:
         self.x_dot = (self.x - x_start) / self.period_s
         r = self.rng
         return RawSensors(
-            muscle_length_m=(p.l_rest_m - self.x) + r.normal(0, p.noise_length_m, N_MUSCLES),
-            muscle_velocity_m_s=-self.x_dot + r.normal(0, p.noise_length_m / self.period_s * 0.1, N_MUSCLES),
-            muscle_tension_n=acc_tension / n_sub + r.normal(0, p.noise_tension_n, N_MUSCLES),
-            loadcell_n=np.maximum(0.0, acc_load / n_sub + r.normal(0, p.noise_loadcell_n, N_LOADCELLS)),
+            muscle_length_m=(p.l_rest_m - self.x) + r.normal(0, p.noise_length_m, self.n),
+            muscle_velocity_m_s=-self.x_dot + r.normal(0, p.noise_length_m / self.period_s * 0.1, self.n),
+            muscle_tension_n=acc_tension / n_sub + r.normal(0, p.noise_tension_n, self.n),
+            loadcell_n=np.maximum(0.0, acc_load / n_sub + r.normal(0, p.noise_loadcell_n, self.n_cells)),
             hand_time_s=self.time_s,
         )
 
     def _loadcells(self, normal: NDArray[np.float64], axial_n: float) -> NDArray[np.float64]:
         """Fingertip and palm forces from the group normal forces and the tool's pose."""
         th = np.tanh(self.theta_rad * 4.0)  # roll shifts load between paired fingers
+        if (self.n, self.n_cells) != (N_MUSCLES, N_LOADCELLS):
+            return self._loadcells_any(normal, axial_n, th)
         tips = np.array(
             [
                 normal[0] * (0.5 + 0.3 * th),  # index  (pulley branch of muscle 1)
@@ -196,6 +212,18 @@ class SyntheticHand:
         w = np.exp(-(((centres - 0.5 * self.sigma_m) / 0.012) ** 2))
         w /= w.sum()
         palm = palm_total * w * 0.5 + 0.02 * abs(axial_n) * w
+        return np.concatenate([tips, palm])
+
+    def _loadcells_any(self, normal: NDArray[np.float64], axial_n: float, th: float) -> NDArray[np.float64]:
+        """Another size: each muscle's two pulley branches are finger cells (in order, as many as
+        fit), the rest palm zones; the palm as above."""
+        n_palm = max(1, self.n_cells - 2 * self.n)
+        k = np.arange(self.n_cells - n_palm)
+        tips = normal[(k // 2) % self.n] * np.where(k % 2 == 0, 0.5 + 0.3 * th, 0.5 - 0.3 * th)
+        centres = np.linspace(-0.015, 0.015, n_palm)
+        w = np.exp(-(((centres - 0.5 * self.sigma_m) / 0.012) ** 2))
+        w /= w.sum()
+        palm = normal.sum() * self._grip_scale * w * 0.5 + 0.02 * abs(axial_n) * w
         return np.concatenate([tips, palm])
 
     # --- procedures ----------------------------------------------------------------------------
@@ -227,9 +255,15 @@ class SyntheticHandDriver:
     """The synthetic plant behind the :class:`grasp_stabilizer.shared.driver.HandDriver` protocol (lockstep only)."""
 
     def __init__(
-        self, task: HammerTask | None = None, rate_hz: float = 5.0, seed: int = 0, params: SyntheticHandParams | None = None
+        self,
+        task: HammerTask | None = None,
+        rate_hz: float = 5.0,
+        seed: int = 0,
+        params: SyntheticHandParams | None = None,
+        n_muscles: int = N_MUSCLES,
+        n_loadcells: int = N_LOADCELLS,
     ):
-        self.hand = SyntheticHand(params, task, rate_hz, seed)
+        self.hand = SyntheticHand(params, task, rate_hz, seed, n_muscles, n_loadcells)
         self._last: RawSensors | None = None
         self._lo = self.hand.l_target_0_m - 0.02
         self._hi = self.hand.l_target_0_m + 0.03
@@ -240,9 +274,8 @@ class SyntheticHandDriver:
         return self.limits()
 
     def limits(self) -> DriverLimits:
-        return DriverLimits(
-            self._lo.copy(), self._hi.copy(), np.full(N_MUSCLES, self.hand.p.f_max_n), N_LOADCELLS, 1.0 / self.hand.period_s
-        )
+        h = self.hand
+        return DriverLimits(self._lo.copy(), self._hi.copy(), np.full(h.n, h.p.f_max_n), h.n_cells, 1.0 / h.period_s)
 
     def grasp_posture_m(self) -> NDArray[np.float64]:
         return self.hand.l_target_0_m.copy()
@@ -254,8 +287,9 @@ class SyntheticHandDriver:
 
     def write(self, target_length_m: NDArray[np.float64]) -> NDArray[np.float64]:
         t = np.asarray(target_length_m, dtype=np.float64)
-        if t.shape != (N_MUSCLES,) or not np.all(np.isfinite(t)) or np.any(t < self._lo) or np.any(t > self._hi):
-            raise ValueError(f"target lengths must be {N_MUSCLES} finite values within the muscle range, got {t!r}")
+        n = self.hand.n
+        if t.shape != (n,) or not np.all(np.isfinite(t)) or np.any(t < self._lo) or np.any(t > self._hi):
+            raise ValueError(f"target lengths must be {n} finite values within the muscle range, got {t!r}")
         self._last = self.hand.step(t)
         return t.copy()
 

@@ -79,6 +79,12 @@ class Settings(BaseModel):
         description="How far below its muscles' shortest length a channel's target may go, m (the servo then pulls "
         "that far times its stiffness).",
     )
+    servo_range_above_m: float = Field(
+        0.03,
+        gt=0,
+        description="How far above its muscles' longest length a channel's target may go, m (a target above the "
+        "channel's length pulls nothing: room for the paper's u_max of +20 mm over any grasp posture).",
+    )
     loadcells: list[str] = Field(
         default_factory=lambda: [
             *(f"{seg}{k}_coll_r" for k in (2, 3, 4) for seg in ("proxph", "midph", "distph")),
@@ -272,7 +278,7 @@ class MyoHand(SimHandModel):
             channels=names,
             loadcells=tuple(st.loadcells),
             ctrl_min_m=np.maximum(lo - st.servo_range_below_m, 0.25 * lo),  # a length stays > 0
-            ctrl_max_m=hi,
+            ctrl_max_m=hi + st.servo_range_above_m,
             max_tension_n=f_max,
             loadcell_slice=slice(int(c_adr[0]), int(c_adr[-1]) + 1),
             lengths=lengths,
