@@ -52,8 +52,10 @@ test: $(STAMP) $(COMPOSE)
 	$(VENV)/bin/ruff format --check .
 	GS_COMPOSE=$(COMPOSE) $(PY) -m pytest -q tests
 
+# make demo HAND=myohand: the same story on another simulated hand (docs/hands.md)
+HAND ?=
 demo: $(STAMP)
-	$(VENV)/bin/grasp-stabilizer demo
+	$(VENV)/bin/grasp-stabilizer demo $(if $(HAND),--hand $(HAND))
 
 bench: $(STAMP)
 	$(VENV)/bin/grasp-stabilizer bench optimizer --json runs/bench_optimizer.json

@@ -791,23 +791,31 @@ def _print_summary(run_name: str, res: dict[str, Any]) -> None:
 
 @app.command("report")
 def report_cmd(
-    json_path: Path = typer.Argument(..., help="The JSON an `experiment` run wrote."),
+    json_paths: list[Path] = typer.Argument(
+        ..., help="The JSON an `experiment` run wrote; several (runs on the same hand): one page of all their experiments."
+    ),
     plots: Path = typer.Option(Path("docs/results"), "--plots", help="Folder for the PNG plots."),
     doc: Path = typer.Option(Path("docs/results.md"), "--doc", help="The results page to write."),
     readme: Optional[Path] = typer.Option(
         None, "--readme", help="Also write the headline table between this file's results markers (e.g. README.md)."
     ),
 ) -> None:
-    """Make the plots and the results page again from a saved experiment (no simulation)."""
+    """Make the plots and the results page again from saved experiments (no simulation)."""
     _needs("viz")
-    from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
+    from grasp_stabilizer.apps.experiment.report import merge_results, update_readme, write_plots, write_results_md
 
+    runs = []
+    for p in json_paths:
+        try:
+            runs.append(json.loads(p.read_text()))
+        except (OSError, json.JSONDecodeError) as err:
+            raise CliError(f"cannot read {p}: {err}") from None
     try:
-        out = json.loads(json_path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise CliError(f"cannot read {json_path}: {err}") from None
+        out = merge_results(runs)
+    except ValueError as err:
+        raise CliError(str(err)) from None
     files = write_plots(out, plots)
-    write_results_md(out, doc, files, json_path)
+    write_results_md(out, doc, files, json_paths[0] if len(json_paths) == 1 else None, sources=json_paths)
     console.print(f"wrote {doc} and {len(files)} plots in {plots}")
     if readme is not None:
         if not update_readme(readme, out):

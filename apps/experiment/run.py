@@ -548,6 +548,8 @@ def run_experiment(
         "command": command,
         "machine": machine(),
         "hands": hands,
+        # which simulated hand, and its sizes (the results of one hand are never merged with another's)
+        "sim_hand": {"name": cfg.sim_hand.hand, "n_muscles": cfg.hand.n_muscles, "n_loadcells": cfg.hand.n_loadcells},
         "experiments": {},
         "training": None,
     }
