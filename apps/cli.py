@@ -156,15 +156,30 @@ def _needs(*extras: str) -> None:
 
 def _config(path: Optional[Path], sets: list[str], hand: Optional[str] = None) -> Config:
     """The config of the file and ``--set``s (a ConfigError is one line: expected_failures). The
-    simulated hand (``--hand``, else ``sim_hand.hand``) brings its preset (its sizes): over the
-    file, under the ``--set``s."""
+    simulated hand (``--hand``, else ``sim_hand.hand``) brings its preset (its sizes, from its
+    ``hands.NAME`` settings): over the file, under the ``--set``s."""
+    import importlib.util
+
     from grasp_stabilizer.services.sim_hand import hands
 
     cfg = load_config(path, sets)
     name = hand or cfg.sim_hand.hand
     if name not in hands.HANDS:
         raise CliError(f"unknown hand {name!r}; choose one of {', '.join(hands.names())}")
-    preset = [f"{k}={json.dumps(v)}" for k, v in hands.preset(name).items()]
+    missing = [m for m in hands.get(name).needs if importlib.util.find_spec(m) is None]
+    if missing:
+        raise CliError(f"the hand {name} needs {', '.join(missing)}: pip install 'grasp-stabilizer[sim]'", code=1)
+    try:
+        preset = [f"{k}={json.dumps(v)}" for k, v in hands.preset(name, cfg.hands).items()]
+    except ValueError as err:  # the hand's own settings (hands.NAME) are refused, each field named
+        from pydantic import ValidationError
+
+        why = (
+            "; ".join(f"hands.{name}.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors())
+            if isinstance(err, ValidationError)
+            else f"hands.{name}: {err}"
+        )
+        raise CliError(f"invalid configuration: {why}") from None
     return load_config(path, [*preset, *sets])
 
 
@@ -679,7 +694,9 @@ def experiment_cmd(
         help="After the firm:K conditions ran, also measure the half level below the lightest that holds (default: on for all).",
     ),
     readme: Optional[Path] = typer.Option(
-        Path("README.md"), "--readme", help="all: write the headline table between this file's results markers (if it has them)."
+        Path("README.md"),
+        "--readme",
+        help="all: write the headline table between this file's results markers (if it has them; the default hand only).",
     ),
     long: Optional[float] = typer.Option(
         None,
@@ -720,10 +737,16 @@ def experiment_cmd(
     )
     if topology not in ("peer", "router"):
         raise CliError(f"--topology must be peer or router, got {topology!r}")
+    from grasp_stabilizer.services.sim_hand import hands as _hands
+
+    own_hand = cfg.sim_hand.hand == _hands.default()  # another hand's page never overwrites the project hand's
     if name == "all" and not quick:
-        plots = plots or Path("docs/results")
-        doc = doc or Path("docs/results.md")
-    json_path = json_path or Path(f"runs/experiment-{name}{'-' + target if target else ''}{'-quick' if quick else ''}.json")
+        plots = plots or Path("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}")
+        doc = doc or Path("docs/results.md" if own_hand else f"docs/results-{cfg.sim_hand.hand}.md")
+    on_hand = "" if own_hand else f"-{cfg.sim_hand.hand}"
+    json_path = json_path or Path(
+        f"runs/experiment-{name}{'-' + target if target else ''}{on_hand}{'-quick' if quick else ''}.json"
+    )
     command = "grasp-stabilizer experiment " + " ".join(
         sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "experiment" else [name]
     )
@@ -754,7 +777,7 @@ def experiment_cmd(
     if doc:
         write_results_md(out, doc, files, json_path)
         console.print(f"wrote {doc}")
-    if name == "all" and not quick and readme is not None and update_readme(readme, out):
+    if name == "all" and not quick and own_hand and readme is not None and update_readme(readme, out):
         console.print(f"wrote the results table of {readme}")
     for run_name, res in out["experiments"].items():
         _print_summary(run_name, res)
@@ -791,31 +814,23 @@ def _print_summary(run_name: str, res: dict[str, Any]) -> None:
 
 @app.command("report")
 def report_cmd(
-    json_paths: list[Path] = typer.Argument(
-        ..., help="The JSON an `experiment` run wrote; several (runs on the same hand): one page of all their experiments."
-    ),
+    json_path: Path = typer.Argument(..., help="The JSON an `experiment` run wrote."),
     plots: Path = typer.Option(Path("docs/results"), "--plots", help="Folder for the PNG plots."),
     doc: Path = typer.Option(Path("docs/results.md"), "--doc", help="The results page to write."),
     readme: Optional[Path] = typer.Option(
         None, "--readme", help="Also write the headline table between this file's results markers (e.g. README.md)."
     ),
 ) -> None:
-    """Make the plots and the results page again from saved experiments (no simulation)."""
+    """Make the plots and the results page again from a saved experiment (no simulation)."""
     _needs("viz")
-    from grasp_stabilizer.apps.experiment.report import merge_results, update_readme, write_plots, write_results_md
+    from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
 
-    runs = []
-    for p in json_paths:
-        try:
-            runs.append(json.loads(p.read_text()))
-        except (OSError, json.JSONDecodeError) as err:
-            raise CliError(f"cannot read {p}: {err}") from None
     try:
-        out = merge_results(runs)
-    except ValueError as err:
-        raise CliError(str(err)) from None
+        out = json.loads(json_path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CliError(f"cannot read {json_path}: {err}") from None
     files = write_plots(out, plots)
-    write_results_md(out, doc, files, json_paths[0] if len(json_paths) == 1 else None, sources=json_paths)
+    write_results_md(out, doc, files, json_path)
     console.print(f"wrote {doc} and {len(files)} plots in {plots}")
     if readme is not None:
         if not update_readme(readme, out):
@@ -837,12 +852,18 @@ def plot_recording_cmd(
 
 
 @app.command("config")
-def show_config(config: Optional[Path] = ConfigOpt, set_: list[str] = SetOpt) -> None:
-    """Print the resolved configuration as JSON, every controller's settings with their defaults."""
+def show_config(config: Optional[Path] = ConfigOpt, hand: Optional[str] = HandOpt, set_: list[str] = SetOpt) -> None:
+    """Print the resolved configuration as JSON, every controller's settings with their defaults,
+    and the simulated hand's."""
+    from grasp_stabilizer.services.sim_hand import hands
     from grasp_stabilizer.shared import controllers
 
-    cfg = _config(config, set_)
+    cfg = _config(config, set_, hand)
     out = cfg.model_dump(mode="json")
+    the_hand = hands.get(cfg.sim_hand.hand)
+    st = the_hand.settings(cfg.hands)
+    if st is not None:
+        out["hands"] = {**out["hands"], the_hand.name: st.model_dump(mode="json")}
     try:
         out["controllers"] = {
             sec: controllers.settings_for(cfg, sec).model_dump(mode="json")

@@ -27,6 +27,9 @@ PER_CONDITION = ("conditions", "summary", "series")
 
 def merge(base: dict, part: dict, name: str | None = None) -> str:  # type: ignore[type-arg]
     """Merge ``part``'s single tool into ``base`` in place; returns the tool's name in the base."""
+    hand = lambda r: r.get("sim_hand", {"name": "flexible"})  # noqa: E731 - runs before the hand plug-ins: the project's
+    if hand(part) != hand(base):
+        raise SystemExit(f"the part ran on another hand ({hand(part)}) than the base ({hand(base)}): one page per hand")
     (pname, exp), *more = part["experiments"].items()
     if more:
         raise SystemExit(f"a part holds one tool; this one holds {len(more) + 1}")

@@ -6,7 +6,6 @@ a page can be made again from a saved run without simulating anything.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -577,27 +576,8 @@ def summary_table(results: dict[str, Any]) -> list[str]:
     return lines
 
 
-def merge_results(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Several experiment runs as one (their experiments side by side, the first run's plan and
-    machine, the others' commands as ``merged_commands``, the wall times summed). Runs on
-    different simulated hands are refused: one page is one hand's."""
-    if not runs:
-        raise ValueError("no experiment to report")
-    out = json.loads(json.dumps(runs[0]))  # a deep copy
-    hand = out.get("sim_hand", {}).get("name", "flexible")
-    for other in runs[1:]:
-        other_hand = other.get("sim_hand", {}).get("name", "flexible")
-        if other_hand != hand:
-            raise ValueError(f"these experiments ran on different hands ({hand}, {other_hand}): one results page per hand")
-        clash = sorted(set(other["experiments"]) & set(out["experiments"]))
-        if clash:
-            raise ValueError(f"two runs hold the same experiment: {', '.join(clash)}")
-        out["experiments"].update(other["experiments"])
-        out.setdefault("merged_commands", []).append(other.get("command") or f"grasp-stabilizer experiment {other['experiment']}")
-        out["wall_s"] = out.get("wall_s", 0.0) + other.get("wall_s", 0.0)
-        if out.get("training") is None:
-            out["training"] = other.get("training")
-    return out
+#: results written before the simulated hands were plug-ins ran on the project's hand
+_DEFAULT_HAND = "flexible"
 
 
 def write_results_md(
@@ -606,12 +586,11 @@ def write_results_md(
     plots: list[Path],
     json_path: str | Path | None = None,
     notes: str | Path | None = None,
-    sources: list[Path] | None = None,
 ) -> Path:
     """``docs/results.md``: the command, the machine, the checks, the tables, the plots.
 
-    ``notes``: a hand-written discussion (Markdown) to include; by default ``results-notes.md``
-    beside ``path`` when it exists.
+    ``notes``: a hand-written discussion (Markdown) to include; by default ``<page>-notes.md``
+    beside ``path`` (``results-notes.md`` for ``results.md``) when it exists.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -627,11 +606,12 @@ def write_results_md(
 
     m = results["machine"]
     plan = results["plan"]
-    notes_path: Path | None = Path(notes) if notes is not None else path.parent / "results-notes.md"
+    # the discussion beside the page: results.md's is results-notes.md, results-myohand.md's results-myohand-notes.md
+    notes_path: Path | None = Path(notes) if notes is not None else path.with_name(f"{path.stem}-notes.md")
     if not notes_path.exists():
         notes_path = None
-    hand = results.get("sim_hand") or {"name": "flexible", "n_muscles": 4, "n_loadcells": 9}
-    on_hand = "" if hand["name"] == "flexible" else f" on {hand['name']}"
+    hand = results.get("sim_hand") or {"name": _DEFAULT_HAND, "n_muscles": 4, "n_loadcells": 9}  # runs before hands
+    on_hand = "" if hand["name"] == _DEFAULT_HAND else f" on {hand['name']}"
     L = [
         f"# Results{on_hand}: the paper's experiments in simulation",
         "",
@@ -648,10 +628,7 @@ def write_results_md(
         f"steps per model; every service its own process over Zenoh, lockstep clock, MuJoCo hand `{hand['name']}` "
         f"({hand['n_muscles']} channels, {hand['n_loadcells']} load cells)"
         + (f"; the trials on {results['hands']} simulated hands at once." if results.get("hands", 1) > 1 else ".")
-        + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else "")
-        + (
-            " Raw figures: " + ", ".join(f"`{Path(p).as_posix()}`" for p in sources) + "." if sources and len(sources) > 1 else ""
-        ),
+        + (f" Raw figures: `{Path(json_path).as_posix()}`." if json_path else ""),
         "",
     ]
     ex = results["experiments"]

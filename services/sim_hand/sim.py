@@ -229,7 +229,7 @@ class HandSim:
             )
 
     def _channel_name(self, k: int) -> str:
-        return f"channel {k + 1} ({self.io.channels[k]})" if self.hand.name != "flexible" else f"muscle {k + 1}"
+        return f"muscle {k + 1}" if self.io.channels[k] == f"m{k + 1}" else f"channel {k + 1} ({self.io.channels[k]})"
 
     def _read_lengths(self) -> NDArray[np.float64]:
         self.mj.mj_forward(self.m, self.d)

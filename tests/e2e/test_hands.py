@@ -34,10 +34,10 @@ def test_the_page_shows_the_recipes_plugin_verbatim():
     assert (ROOT / "tests/plugins/toy_hand.py").read_text() in blocks
 
 
-def _run(cfg, tmp_path, conditions):
+def _run(cfg, tmp_path, conditions, sizes):
     plan = make_plan("hammer", trials=1, seconds=3.0, seed=0, conditions=conditions, quick=True)
     res = run_experiment(plan, cfg, tmp_path / "cache", log=lambda *_: None)
-    assert res["sim_hand"] == {"name": cfg.sim_hand.hand, "n_muscles": cfg.hand.n_muscles, "n_loadcells": cfg.hand.n_loadcells}
+    assert res["sim_hand"] == {"name": cfg.sim_hand.hand, "n_muscles": sizes[0], "n_loadcells": sizes[1]}
     rows = res["experiments"]["hammer"]["conditions"]
     assert set(rows) == set(conditions.split(","))
     for cond, (row,) in rows.items():
@@ -52,7 +52,7 @@ def test_the_recipes_hand_runs_through_the_experiment_harness(tmp_path, clean_ha
     build_config(overrides=base)  # loads the plug-in here too: this process knows its name
     cfg = build_config(overrides={**base, **hands.preset("pincer")})
     assert (cfg.hand.n_muscles, cfg.hand.n_loadcells) == (2, 3)
-    ex = _run(cfg, tmp_path, "none,firm,stabilizer")
+    ex = _run(cfg, tmp_path, "none,firm,stabilizer", (2, 3))
     assert ex["summary"]["stabilizer"]["opt_median_ms"] is not None
     (none,), (firm,) = ex["conditions"]["none"], ex["conditions"]["firm"]
     assert firm["mean_tension_n"] > none["mean_tension_n"]  # the firm squeeze reached both channels' servos
@@ -61,5 +61,5 @@ def test_the_recipes_hand_runs_through_the_experiment_harness(tmp_path, clean_ha
 
 def test_myohand_runs_through_the_experiment_harness(tmp_path):
     cfg = build_config(overrides={"bus.hand_id": "myohand", **hands.preset("myohand")})
-    ex = _run(cfg, tmp_path, "none,stabilizer")
+    ex = _run(cfg, tmp_path, "none,stabilizer", (4, 19))
     assert ex["summary"]["stabilizer"]["opt_median_ms"] is not None

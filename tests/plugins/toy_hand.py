@@ -74,6 +74,8 @@ MJCF = """
 
 
 class Pincer(SimHandModel):
+    """A two-finger gripper as a simulated hand."""
+
     name = "pincer"
     description = "a two-finger gripper (docs/hands.md's recipe): 2 tendons, 3 load cells"
     grip_point_hand = np.array([0.0295, 0.0, 0.085])  # Step 4: where a handle sits in the grasp

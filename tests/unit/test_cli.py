@@ -78,3 +78,30 @@ def test_sim_run_writes_the_documented_figures(tmp_path):
 def test_sim_run_refuses_an_unphysical_tool():
     r = _cli("sim", "run", "--task", "hammer", "--handle-radius", "0", "--seconds", "1")
     assert r.returncode == 2 and "handle_radius_m" in r.stderr
+
+
+def test_hand_brings_its_preset_over_the_file_and_under_the_sets(tmp_path):
+    """--hand applies the hand's sizes (from its settings in the file), the file's other values
+    stay, a --set wins over the preset; an unknown hand and bad hand settings are one line each."""
+
+    def cfg(*args):
+        r = _cli("config", *args)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)
+
+    f = tmp_path / "c.json"
+    f.write_text(
+        json.dumps(
+            {"hand": {"n_loadcells": 9}, "stabilizer": {"c_epoch": 3}, "hands": {"myohand": {"loadcells": ["3mcskin_coll_r"]}}}
+        )
+    )
+    got = cfg("--config", str(f), "--hand", "myohand")
+    assert got["sim_hand"]["hand"] == "myohand" and got["hand"] == {"n_muscles": 4, "n_loadcells": 1}
+    assert got["stabilizer"]["c_epoch"] == 3
+    assert cfg("--hand", "myohand", "--set", "hand.n_loadcells=7")["hand"]["n_loadcells"] == 7
+    assert cfg("--set", "sim_hand.hand=myohand")["hand"] == {"n_muscles": 4, "n_loadcells": 19}  # named in the config
+    assert cfg("--hand", "flexible")["hand"] == {"n_muscles": 4, "n_loadcells": 9}
+    r = _cli("config", "--hand", "nope")
+    assert r.returncode == 2 and "unknown hand 'nope'; choose one of flexible, myohand" in r.stderr
+    r = _cli("config", "--hand", "myohand", "--set", 'hands.myohand.tone={"EPL_r": 2}')
+    assert r.returncode == 2 and "hands.myohand.tone" in r.stderr and len(r.stderr.strip().splitlines()) == 1

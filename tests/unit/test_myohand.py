@@ -42,13 +42,36 @@ def test_the_driver_declares_the_sizes_and_names_of_the_hands_settings(cfg):
 
 
 def test_other_channels_change_every_size():
-    """Five channels (the thumb's extensor as its own): the driver, the readings and the limits follow."""
+    """Five channels (the thumb's extensor as its own): the preset's sizes, the driver's readings
+    and limits follow, and hand-IO accepts the driver under the config the preset made."""
+    from grasp_stabilizer.services.hand_io.core import check_info
+    from grasp_stabilizer.shared.msgs import DriverInfo
+
     settings = hands.get("myohand").settings({}).model_dump()
     settings["channels"]["thumb_extension"] = ["EPL_r"]
     del settings["tone"]["EPL_r"]
-    sim = HandSim("hammer", seed=0, hand="myohand", hand_settings=settings)
-    raw = sim.grasp()
-    assert sim.n_channels == 5 and raw.muscle_tension_n.shape == (5,) and sim.ctrl_min_m.shape == (5,)
+    cfg = build_config(None, {"hands.myohand": settings})
+    cfg = build_config(None, {"hands.myohand": settings, **hands.preset("myohand", cfg.hands)})
+    assert (cfg.hand.n_muscles, cfg.hand.n_loadcells) == (5, 19)
+    with SimHandDriver("hammer", seed=0, hand="myohand", hand_settings=cfg.hands["myohand"]) as hand:
+        lim, raw = hand.limits(), hand.read()
+        assert (
+            raw.muscle_tension_n.shape == (5,) and lim.min_length_m.shape == (5,) and lim.channel_names[-1] == "thumb_extension"
+        )
+        info = DriverInfo(
+            driver="sim",
+            min_length_m=lim.min_length_m.tolist(),
+            max_length_m=lim.max_length_m.tolist(),
+            max_tension_n=lim.max_tension_n.tolist(),
+            n_loadcells=lim.n_loadcells,
+            rate_hz=lim.rate_hz,
+            clock="lockstep",
+            grasp_posture_m=hand.grasp_posture_m().tolist(),
+            step=0,
+            channel_names=list(lim.channel_names),
+            loadcell_names=list(lim.loadcell_names),
+        )
+        check_info(cfg, info)
 
 
 @pytest.mark.parametrize(
@@ -58,6 +81,8 @@ def test_other_channels_change_every_size():
         ({"channels": {"a": ["FPL_r"], "b": ["FPL_r"]}}, "muscle 'FPL_r' is in two channels"),
         ({"loadcells": ["no_such_geom"]}, "hands.myohand.loadcells: MyoHand has no geom 'no_such_geom'"),
         ({"servo_stiffness_n_per_m": -1}, "servo_stiffness_n_per_m"),
+        ({"tone": {"EPL_r": 1.5}}, "an excitation lies in [0, 1]"),
+        ({"channels": {}}, "channels"),
     ],
 )
 def test_bad_settings_are_refused_naming_the_setting(change, says):

@@ -12,8 +12,9 @@ A :class:`SimHandModel` gives the simulator the hand in its world and how to tal
   velocity, tension, SI), the load cells (touch sensors, declared consecutively), the target range,
   and how a channel's target length becomes actuator controls (once a control period for a
   position actuator, or every physics step for a muscle servo).
-* ``preset``: the config overrides ``--hand NAME`` applies (``section.field`` -> value): at least the
-  hand's sizes, and every limit that differs from the defaults, each with its reason.
+* ``sizes(settings)``: its channels and load cells with these settings; with ``preset`` (every limit
+  that differs from the defaults, each with its reason) the config overrides ``--hand NAME``
+  applies (:func:`preset`).
 
 The default hand is the first by ``order``: the project's own (``flexible``).
 """
@@ -59,8 +60,11 @@ class SimHandModel:
     grip_point_hand: NDArray[np.float64] = np.zeros(3)
     #: contact attributes every tool geom touching this hand takes beyond the scene's own
     tool_contact: dict[str, Any] = {}
-    #: config overrides of ``--hand NAME`` (``section.field`` -> value)
+    #: config overrides of ``--hand NAME`` beyond its sizes (``section.field`` -> value); a hand
+    #: whose sizes do not depend on its settings may give them here (``hand.n_muscles``, ``hand.n_loadcells``)
     preset: dict[str, Any] = {}
+    #: modules the hand needs beyond mujoco (checked before a command starts, with the pip extra)
+    needs: tuple[str, ...] = ()
     #: the grasp: the targets close at this speed until each channel pulls the tool's grasp tension
     #: for ``grasp_hold_s`` (0: the first step it does)
     grasp_rate_m_s: float = 0.05
@@ -69,6 +73,10 @@ class SimHandModel:
     def settings(self, hands_cfg: dict[str, Any] | None = None) -> Any:
         """The hand's own settings from the config's ``hands.<name>`` section (default: none)."""
         return None
+
+    def sizes(self, settings: Any = None) -> tuple[int, int]:
+        """(channels, load cells) with ``settings`` (default: the preset's ``hand`` sizes)."""
+        return int(self.preset["hand.n_muscles"]), int(self.preset["hand.n_loadcells"])
 
     def spec(self, settings: Any = None) -> Any:
         """The hand in its world, an uncompiled ``mujoco.MjSpec`` (see the module doc)."""
@@ -102,9 +110,12 @@ def default() -> str:
     return names()[0]
 
 
-def preset(name: str) -> dict[str, Any]:
-    """``--hand NAME``'s config overrides, with ``sim_hand.hand`` itself."""
-    return {**get(name).preset, "sim_hand.hand": name}
+def preset(name: str, hands_cfg: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``--hand NAME``'s config overrides: its preset, its sizes with the settings of the config's
+    ``hands`` sections (``hands_cfg``), and ``sim_hand.hand`` itself."""
+    hand = get(name)
+    n, n_cells = hand.sizes(hand.settings(hands_cfg or {}))
+    return {**hand.preset, "hand.n_muscles": n, "hand.n_loadcells": n_cells, "sim_hand.hand": name}
 
 
 # every module of this package is a hand file: importing it registers its hand

@@ -16,11 +16,14 @@ LOADCELLS = ("C_index", "C_middle", "C_ring", "C_little", "C_thumb", "C_palm0", 
 
 
 class FlexibleHand(SimHandModel):
+    """The project's hand (the default): ``assets/hand.xml`` as it is."""
+
     name = "flexible"
     order = 0
     description = "the project's hand after the paper's: 4 muscles (position servos on tendon length), 9 load cells"
     #: in front of the palm pads
     grip_point_hand = np.array([0.0295, 0.0, 0.060])
+    preset = {"hand.n_muscles": len(MUSCLES), "hand.n_loadcells": len(LOADCELLS)}  # the config's defaults
 
     def spec(self, settings: Any = None) -> Any:
         import mujoco

@@ -7,9 +7,10 @@ What this file does to it, and why:
   channel's state is the mean muscle-tendon length and velocity of its muscles and their summed
   force. The other muscles hold a tone (:class:`Settings.tone`).
 * **A length servo per channel**, as a musculoskeletal robot's low-level muscle controller: every
-  physics step, the channel pulls ``k (l - l_target)`` newtons (pull only, capped at what its
-  muscles can give), sent to its muscles as excitation ``F / sum(F_max)``. ``k`` is the project's
-  hand's servo stiffness (4000 N/m), so that one millimetre of u means the same newtons on both.
+  physics step, the channel asks ``k (l - l_target)`` newtons (pull only, capped at what its
+  muscles can give) of its muscles as excitation ``F / sum(F_max)``; what they pull then follows
+  their activation and force-length-velocity curves. ``k`` is the project's hand's servo
+  stiffness (4000 N/m), so that a millimetre of u asks about the same newtons on both hands.
 * **The wrist is locked** (``pro_sup_r``, ``deviation_r``, ``flexion_r`` deleted): the finger flexors
   cross the wrist and would flex it away from the tool, and the scripted arm stands for the
   robot's wrist. The muscles that then span no joint (wrist and forearm) are deleted: they could
@@ -23,8 +24,8 @@ What this file does to it, and why:
   collide with nothing: the scripted arm is the robot's, not part of the hand (the project's hand
   has no forearm either).
 * **Solver**: MyoHand's 2 ms step; elliptic cones, impratio 1000 and 10 noslip iterations hold a
-  tool at rest (measured, hammer, 30 s at rest: 0.17 deg of turn; impratio 100 without noslip
-  turned 1.9 deg, still turning).
+  tool at rest (measured, hammer at rest: 0.11 deg of turn at 10 s, 0.20 at 30 s; impratio 100
+  with the same noslip: 0.20 and 0.97, still turning); dense Jacobians (32 dofs: faster).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from grasp_stabilizer.services.sim_hand.hands import HandBinding, SimHandModel, register
 
@@ -61,6 +62,7 @@ class Settings(BaseModel):
             "thumb_flexion": ["FPL_r"],
             "thumb_opposition": ["OP_r"],
         },
+        min_length=1,
         description="The controllable inputs u: each a group of MyoHand muscles (the paper's four by default).",
     )
     tone: dict[str, float] = Field(
@@ -99,9 +101,19 @@ class Settings(BaseModel):
             "4mcski_r",
             "5mcskin_r",
         ],
+        min_length=1,
         description="MyoHand collision geoms that carry a load cell (a touch sensor on a site enclosing the geom).",
     )
     loadcell_margin_m: float = Field(0.002, ge=0, description="How far a load cell's site reaches beyond its geom, m.")
+
+    @field_validator("tone")
+    @classmethod
+    def _tone_is_an_excitation(cls, v: dict[str, float]) -> dict[str, float]:
+        bad = {k: x for k, x in v.items() if not 0.0 <= x <= 1.0}
+        if bad:
+            raise ValueError(f"an excitation lies in [0, 1]: {bad}")
+        return v
+
     open_thumb_rad: tuple[float, float] = Field(
         (-0.5, 0.7),
         description="The thumb's pre-grasp posture (cmc_abduction_r, cmc_flexion_r), rad: out of the handle's way.",
@@ -116,6 +128,8 @@ def _rotation() -> np.ndarray:
 
 
 class MyoHand(SimHandModel):
+    """MyoSuite's MyoHand as a simulated hand (see the module doc); its settings: :class:`Settings`."""
+
     name = "myohand"
     order = 10
     description = "MyoSuite's MyoHand (myo-sim): 39 Hill-type muscles, 23 joints; 4 channels of muscles, 19 load cells"
@@ -125,15 +139,16 @@ class MyoHand(SimHandModel):
     tool_contact = {"priority": 1}
     grasp_rate_m_s = 0.02  # slower than the project's hand: MyoHand's light fingers would overshoot
     grasp_hold_s = 0.1  # the tension must hold this long: a free finger's transient is not a grasp
-    preset = {
-        # sizes: 4 channels (the paper's), 19 load cells (Settings.loadcells)
-        "hand.n_muscles": 4,
-        "hand.n_loadcells": 19,
-        # u range, rate limit and unit scales: the project's hand's. The servo has the project's
-        # hand's stiffness, so u = -5 mm pulls ~20 N more on either hand; MyoHand's summed channel
-        # tensions during a grasp (40-120 N) and its load cells (0-20 N) sit in the paper's units
-        # (N/200, N/10) as the project's hand's do.
-    }
+    needs = ("myo_sim",)
+    # the sizes come from the settings (sizes()). The u range, rate limit and unit scales stay the
+    # project's hand's: the servo has the project's hand's stiffness, so u = -5 mm asks ~20 N more
+    # of a channel on either hand; MyoHand's summed channel tensions during a grasp (40-120 N) and
+    # its load cells (0-20 N) sit in the paper's units (N/200, N/10) as the project's hand's do.
+    preset: dict[str, Any] = {}
+
+    def sizes(self, settings: Settings | None = None) -> tuple[int, int]:
+        st = settings or Settings()
+        return len(st.channels), len(st.loadcells)
 
     def settings(self, hands_cfg: dict[str, Any] | None = None) -> Settings:
         return Settings(**(hands_cfg or {}).get(self.name, {}))
@@ -199,7 +214,9 @@ class MyoHand(SimHandModel):
                 raise ValueError(f"hands.myohand.loadcells: MyoHand has no geom {name!r}")
             body = hand.body(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.geom_bodyid[g])))
             size = m.geom_size[g].copy()
-            size[: 3 if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_ELLIPSOID else 2] += st.loadcell_margin_m
+            # capsules and cylinders: radius and half-length; boxes and ellipsoids: all three
+            three = m.geom_type[g] in (mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_BOX)
+            size[: 3 if three else 2] += st.loadcell_margin_m
             site = body.add_site(
                 name=f"lc_{name}",
                 type=mujoco.mjtGeom(int(m.geom_type[g])),
