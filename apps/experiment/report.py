@@ -533,7 +533,7 @@ def summary_table(results: dict[str, Any]) -> list[str]:
                 )
             )
             cols.append(
-                ("hammer turn deg", name, lambda sm: abs(sm["tool_rot_deg"]["mean"]) if sm.get("tool_rot_deg") else None, False)
+                (f"{name} turn deg", name, lambda sm: abs(sm["tool_rot_deg"]["mean"]) if sm.get("tool_rot_deg") else None, False)
             )
             cols.append(
                 (f"{name} tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False)
