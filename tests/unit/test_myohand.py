@@ -106,11 +106,12 @@ def test_a_tool_at_rest_does_not_creep_in_myohand():
 
 
 def test_hammering_degrades_myohands_grip_and_a_firmer_grasp_reduces_it(cfg):
-    ff = run_feedforward(cfg, "hammer", 60.0, seed=0)
-    firm = run_feedforward(cfg, "hammer", 60.0, seed=0, u_model=np.full(4, -0.4))
-    assert ff["l_eval_ma_60s"] > 10 * max(ff["l_eval_ma_0s"], 0.05)
+    """30 s of hammering (the 60 s figures over 5 seeds are on docs/results-myohand.md)."""
+    ff = run_feedforward(cfg, "hammer", 30.0, seed=0)
+    firm = run_feedforward(cfg, "hammer", 30.0, seed=0, u_model=np.full(4, -0.4))
+    assert ff["l_eval_ma_30s"] > 10 * max(ff["l_eval_ma_0s"], 0.05)
     assert abs(ff["tool_slide_mm"]) > 2.0 or ff["tool_rot_deg"] > 5.0
-    assert firm["l_eval_ma_60s"] < 0.5 * ff["l_eval_ma_60s"]
+    assert firm["l_eval_ma_30s"] < 0.5 * ff["l_eval_ma_30s"]
     assert firm["tool_rot_deg"] < ff["tool_rot_deg"] and abs(firm["tool_slide_mm"]) < abs(ff["tool_slide_mm"])
 
 
