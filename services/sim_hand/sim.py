@@ -184,7 +184,7 @@ class HandSim:
             acc_c += d.sensordata[cells]
             if every and k % every == every - 1:
                 loads.append(float(np.linalg.norm(self.hand_force_on_tool_n())))
-                tensions.append(float(np.sum(self.io.tensions(d))))
+                tensions.append(float(np.sum(self.io.tension_n(d))))
         if every:
             self.load_n, self.truth_tension_n = np.array(loads), np.array(tensions)
         self.step_index += 1
@@ -233,15 +233,15 @@ class HandSim:
 
     def _read_lengths(self) -> NDArray[np.float64]:
         self.mj.mj_forward(self.m, self.d)
-        return np.array(self.io.lengths(self.d), dtype=np.float64)
+        return np.array(self.io.length_m(self.d), dtype=np.float64)
 
     def _reading(self, loadcell_n: NDArray[np.float64]) -> RawSensors:
         p, r, d, io = self.params, self.rng, self.d, self.io
         n, n_c = self.n_channels, self.n_loadcells
         return RawSensors(
-            muscle_length_m=io.lengths(d) + r.normal(0, p.noise_length_m, n),
-            muscle_velocity_m_s=io.velocities(d) + r.normal(0, p.noise_velocity_m_s, n),
-            muscle_tension_n=io.tensions(d) + r.normal(0, p.noise_tension_n, n),
+            muscle_length_m=io.length_m(d) + r.normal(0, p.noise_length_m, n),
+            muscle_velocity_m_s=io.velocity_m_s(d) + r.normal(0, p.noise_velocity_m_s, n),
+            muscle_tension_n=io.tension_n(d) + r.normal(0, p.noise_tension_n, n),
             loadcell_n=np.maximum(0.0, loadcell_n + r.normal(0, p.noise_loadcell_n, n_c)),
             hand_time_s=float(self.d.time),
         )
@@ -378,7 +378,7 @@ class HandSim:
         hold_steps = max(1, round(hand.grasp_hold_s / m.opt.timestep))
         rate = hand.grasp_rate_m_s * m.opt.timestep  # slow enough to be quasi-static
         for _ in range(int(4.0 / m.opt.timestep)):
-            tension = io.tensions(d)
+            tension = io.tension_n(d)
             # a channel is closed when it pulls F_grasp (long enough), or its target reaches the range's end
             held = np.where(tension >= F_grasp, held + 1, 0)
             done |= (held >= hold_steps) | (targets - rate < self.ctrl_min_m)

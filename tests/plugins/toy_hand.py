@@ -104,9 +104,9 @@ class Pincer(SimHandModel):
             ctrl_max_m=m.actuator_ctrlrange[:, 1].copy(),
             max_tension_n=-m.actuator_forcerange[:, 0].copy(),
             loadcell_slice=slice(int(first), int(first) + 3),
-            lengths=lambda d: d.ten_length[tendons],
-            velocities=lambda d: d.ten_velocity[tendons],
-            tensions=lambda d: -d.actuator_force.copy(),
+            length_m=lambda d: d.ten_length[tendons],
+            velocity_m_s=lambda d: d.ten_velocity[tendons],
+            tension_n=lambda d: -d.actuator_force.copy(),
             apply=apply,
         )
 

@@ -43,9 +43,9 @@ class HandBinding:
     ctrl_max_m: NDArray[np.float64]
     max_tension_n: NDArray[np.float64]  # what each channel can pull
     loadcell_slice: slice  # the touch sensors in sensordata
-    lengths: Callable[[Any], NDArray[np.float64]]  # (data) -> channel length, m
-    velocities: Callable[[Any], NDArray[np.float64]]  # (data) -> channel length velocity, m/s
-    tensions: Callable[[Any], NDArray[np.float64]]  # (data) -> channel tension, N (pulling positive)
+    length_m: Callable[[Any], NDArray[np.float64]]  # (data) -> each channel's length, m
+    velocity_m_s: Callable[[Any], NDArray[np.float64]]  # (data) -> each channel's length velocity, m/s
+    tension_n: Callable[[Any], NDArray[np.float64]]  # (data) -> each channel's tension, N (pulling positive)
     apply: Callable[[Any, NDArray[np.float64]], None]  # (data, target_m): targets -> controls
     #: True: ``apply`` runs before every physics step (a servo in the driver); False: once a period
     servo_each_step: bool = False

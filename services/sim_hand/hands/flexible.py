@@ -51,9 +51,9 @@ class FlexibleHand(SimHandModel):
             ctrl_max_m=m.actuator_ctrlrange[:, 1].copy(),
             max_tension_n=-m.actuator_forcerange[:, 0].copy(),
             loadcell_slice=slice(int(c_adr[0]), int(c_adr[-1]) + 1),
-            lengths=lambda d: d.sensordata[l_adr],
-            velocities=lambda d: d.sensordata[v_adr],
-            tensions=lambda d: -d.sensordata[f_adr],
+            length_m=lambda d: d.sensordata[l_adr],
+            velocity_m_s=lambda d: d.sensordata[v_adr],
+            tension_n=lambda d: -d.sensordata[f_adr],
             apply=apply,
         )
 

@@ -298,9 +298,9 @@ class MyoHand(SimHandModel):
             ctrl_max_m=hi + st.servo_range_above_m,
             max_tension_n=f_max,
             loadcell_slice=slice(int(c_adr[0]), int(c_adr[-1]) + 1),
-            lengths=lengths,
-            velocities=lambda d: avg @ d.actuator_velocity,
-            tensions=lambda d: -(member @ d.actuator_force),
+            length_m=lengths,
+            velocity_m_s=lambda d: avg @ d.actuator_velocity,
+            tension_n=lambda d: -(member @ d.actuator_force),
             apply=apply,
             servo_each_step=True,
         )
