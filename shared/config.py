@@ -199,6 +199,13 @@ class StabilizerConfig(_Section):
         "call, numba; hands served together share it), 'numpy' (one numpy call per array operation), or "
         "'auto' (fused when numba is installed and dtype is float32).",
     )
+    stack_hands: bool = Field(
+        True,
+        description="Hands served together on one model go through the fused kernel's products "
+        "together (fast; a hand's commands equal its commands alone to float32 rounding, "
+        "docs/scaling.md). False: each hand's own products, bit-identical to the hand alone "
+        "(for runs that compare a hand alone with the same hand in a batch).",
+    )
 
     @model_validator(mode="after")
     def _some_candidates(self) -> "StabilizerConfig":

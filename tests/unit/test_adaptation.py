@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.pipeline import collect_search, synthetic_plant
-from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer, risk_offset
+from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer, risk_offset, risk_offset_bisection
 from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, split_recent, train_model
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.dataset import Episode
@@ -95,6 +95,40 @@ def test_risk_offset_known_answers():
     # symmetric loss (c = 1): the mean error, negated
     r = np.random.default_rng(1).normal(0.1, 0.5, size=(500, 1))
     assert risk_offset(r, 1.0)[0] == pytest.approx(-r.mean(), abs=1e-6)
+
+
+@pytest.mark.parametrize("c_loss", [1.0, 3.0, 10.0, 100.0])
+def test_the_closed_form_risk_offset_is_the_bisections_minimiser(c_loss):
+    """On residuals like the controller's (1000 x 13, skewed, with ties and a constant column), the
+    closed form and a 60-step bisection agree to 1e-9, and the closed form's mu is the minimiser:
+    the expected asymmetric loss is no lower a little to either side."""
+    rng = np.random.default_rng(int(c_loss))
+    r = np.concatenate([rng.gamma(2.0, 0.05, (1000, 5)) - 0.08, rng.normal(0, 0.2, (1000, 6)), np.round(rng.normal(0, 1, (1000, 1)), 1), np.full((1000, 1), 0.25)], axis=1)
+    mu = risk_offset(r, c_loss)
+    assert mu == pytest.approx(risk_offset_bisection(r, c_loss, iters=60), abs=1e-9)
+
+    def expected(m):
+        d = m + r
+        return np.sum(np.where(d < 0, c_loss, 1.0) * d * d, axis=0)
+
+    assert np.all(expected(mu) <= expected(mu + 1e-4)) and np.all(expected(mu) <= expected(mu - 1e-4))
+
+
+def test_the_adaptive_step_time_includes_its_target(cfg, state, monkeypatch):
+    """elapsed_ms runs from the start of the subclass's prepare (window, prediction error, target) to
+    the end of its finish: a slow hook shows in the step's time."""
+    import time
+
+    from grasp_stabilizer.services.optimizer.controllers import adaptive
+
+    s_t, i_t, s_keep = state
+    net = fold(random_model(cfg, seed=2), ModelHeader.from_config(cfg), "float32")
+    st = AdaptiveStabilizer(net, cfg, rng=0)
+    real = adaptive.risk_offset
+    monkeypatch.setattr(adaptive, "risk_offset", lambda r, c: (time.sleep(0.02), real(r, c))[1])  # a slow target
+    for _ in range(cfg.model.horizon_T + 12):
+        res = st.step(s_t, i_t, s_keep)
+    assert res.info["target_offset_l1"] > 0 and res.elapsed_ms >= 20.0
 
 
 def test_the_adaptive_stabilizer_swaps_models_without_restarting_its_plan(cfg, state):

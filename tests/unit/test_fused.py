@@ -90,9 +90,57 @@ def test_fused_equals_the_numpy_core_in_float32(model, weight_per):
         b.u_prev = a.u_prev.copy()  # keep the two on one trajectory (float32 rounding differs)
 
 
-def test_a_hand_gets_the_same_commands_alone_or_batched(model, cfg):
-    """Five hands, each its own seed and states, stepped together for several steps, against each
-    stepped alone: bit-identical, whatever else shares the call."""
+ALONE = ["stabilizer.stack_hands=false"]
+
+
+def test_stacked_hands_get_their_commands_alone_to_float32_rounding(model, cfg):
+    """Sixteen hands on identical inputs, stacked (every blocking the tuner may pick) against each
+    hand alone. BLAS rounds a row differently beside other rows, so the results differ in the last
+    bits: L_opt agrees to 1e-5 relative at every step, and the sequence to 1e-6 except where two
+    candidates tie in L_opt to that rounding and the other one wins (then L_opt still agrees)."""
+    fn = _stab(model, cfg).fused
+    fs = _stab(model, cfg).fused_search
+    assert fn is not None
+    hands, trials, ties, checked = 16, 12, 0, 0
+    for bl in (fused.Blocking(), fused.Blocking(per_call_init=4, per_call_line=4), fused.Blocking(per_call_init=2, per_call_line=8, stack_min=8)):
+        for trial in range(trials):
+            args = fused._synthetic(fn, fs, hands, seed=trial)
+            st = fused._call(fn, fs, *args, bl)
+            al = [fused._call(fn, fs, *(a[h : h + 1] for a in args), fused.Blocking()) for h in range(hands)]
+            for h in range(hands):
+                checked += 1
+                assert np.array_equal(st[3][h], al[h][3][0])  # the same epochs and rows
+                assert abs(st[1][h] - al[h][1][0]) <= 1e-5 * abs(al[h][1][0]), (bl, trial, h)
+                assert abs(st[2][h] - al[h][2][0]) <= 1e-5 * abs(al[h][2][0]), (bl, trial, h)
+                if np.abs(st[0][h] - al[h][0][0]).max() > 1e-6:
+                    ties += 1
+    assert ties <= 0.02 * checked, f"{ties} of {checked} steps took another candidate"
+
+
+def test_stacked_hands_through_step_batch_match_clones_stepped_alone(model, cfg):
+    """The same through the controllers: each step, each hand's clone (the same plan, step and
+    noise) stepped alone gives the batched hand's L_opt to 1e-5 relative."""
+    n, steps = 6, 5
+    states = [_states(cfg, steps, seed=30 + h) for h in range(n)]
+    ctrls = [_stab(model, cfg, seed=h) for h in range(n)]
+    for k in range(steps):
+        noises = [c.draw_noise() for c in ctrls]
+        clones = []
+        for c in ctrls:
+            twin = _stab(model, cfg, seed=0)
+            twin.u_prev, twin.step_index = c.u_prev.copy(), c.step_index
+            clones.append(twin)
+        res = step_batch([(c, (*states[h][k], None, noises[h])) for h, c in enumerate(ctrls)])
+        for h, r in enumerate(res):
+            alone = clones[h].step(*states[h][k], noise=noises[h])
+            assert r.info.get("batch_hands") == n
+            assert abs(r.l_opt - alone.l_opt) <= 1e-5 * abs(alone.l_opt), (h, k)
+
+
+def test_a_hand_gets_the_same_commands_alone_or_batched(model):
+    """With ``stabilizer.stack_hands=false``: five hands, each its own seed and states, stepped
+    together for several steps, against each stepped alone: bit-identical, whatever else shares the call."""
+    cfg = build_config(overrides=ALONE)
     n, steps = 5, 6
     states = [_states(cfg, steps, seed=10 + h) for h in range(n)]
     alone = []
@@ -113,7 +161,8 @@ def test_a_hand_gets_the_same_commands_alone_or_batched(model, cfg):
         assert np.array_equal(r.u_seq, alone[skip][k])
 
 
-def test_a_refused_hand_in_a_batch_leaves_the_others_alone(model, cfg):
+def test_a_refused_hand_in_a_batch_leaves_the_others_alone(model):
+    cfg = build_config(overrides=ALONE)
     (good1, good2) = _states(cfg, 2, seed=5)
     bad = (np.full(13, np.nan), good1[1], good1[2])
     a, b, c = _stab(model, cfg, 1), _stab(model, cfg, 2), _stab(model, cfg, 3)
@@ -145,9 +194,10 @@ def test_a_diverged_model_stops_the_search_as_the_numpy_core_does(model, cfg):
     assert res.u_seq.min() >= cfg.limits.u_min and res.u_seq.max() <= cfg.limits.u_max
 
 
-def test_the_adaptive_stabilizer_batched_keeps_its_window_and_target(model, cfg):
+def test_the_adaptive_stabilizer_batched_keeps_its_window_and_target(model):
     """A subclass adds its work in the step's hooks: stepped in a batch it keeps its window, its
-    model's errors and its risk-aware target, exactly as stepped alone."""
+    model's errors and its risk-aware target, exactly as stepped alone (unstacked, to compare bits)."""
+    cfg = build_config(overrides=ALONE)
     from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer
 
     net = _stab(model, cfg).fused.net

@@ -34,9 +34,32 @@ from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 
 
-def risk_offset(residuals: NDArray[np.float64], c_loss: float, iters: int = 40) -> NDArray[np.float64]:
+def risk_offset(residuals: NDArray[np.float64], c_loss: float) -> NDArray[np.float64]:
     """Per element, ``mu = argmin sum_k w(mu + r_k)(mu + r_k)^2`` with ``w = C_loss`` below zero,
-    1 above (an expectile of ``-r``). ``residuals (K, dim)``; bisection on the monotone derivative."""
+    1 above (an expectile of ``-r``). ``residuals (K, dim)``.
+
+    In closed form: with ``x = -r`` sorted, the derivative on the interval ``[x_(j), x_(j+1)]`` is
+    linear, ``(j mu - S_j) + C_loss ((K - j) mu - (S_K - S_j))`` (``S_j``: the sum of the j smallest),
+    so its zero there is ``mu_j = (S_j + C_loss (S_K - S_j)) / (j + C_loss (K - j))``; the answer is
+    the mu_j of the interval where the derivative crosses zero (it rises with mu). One sort a
+    column instead of a 40-step bisection: ~20x faster at 1000 x 13, and exact."""
+    r = np.asarray(residuals, dtype=np.float64)
+    if r.size == 0:
+        return np.zeros(r.shape[1] if r.ndim == 2 else 0)
+    x = np.sort(-r, axis=0)
+    K, D = x.shape
+    S = np.zeros((K + 1, D))
+    np.cumsum(x, axis=0, out=S[1:])
+    j = np.arange(K + 1, dtype=np.float64)[:, None]
+    mu = (S + c_loss * (S[-1] - S)) / (j + c_loss * (K - j))
+    # the interval: how many sorted points the derivative is still negative at (it rises with mu)
+    g = (j[1:] * x - S[1:]) + c_loss * ((K - j[1:]) * x - (S[-1] - S[1:]))
+    return mu[np.count_nonzero(g < 0.0, axis=0), np.arange(D)]
+
+
+def risk_offset_bisection(residuals: NDArray[np.float64], c_loss: float, iters: int = 40) -> NDArray[np.float64]:
+    """The same minimiser by bisection on the monotone derivative (the reference the closed form is
+    tested against; it was the controller's own until 2026-12-17 and cost ~2 ms a step)."""
     r = np.asarray(residuals, dtype=np.float64)
     span = float(np.max(np.abs(r))) + 1e-9 if r.size else 0.0
     lo, hi = np.full(r.shape[1], -span), np.full(r.shape[1], span)

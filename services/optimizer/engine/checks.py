@@ -40,7 +40,7 @@ def check_step_inputs(
         check_vector("s_t", s_t, h.contact_dim),
         check_vector("i_t", i_t, h.context_control_dim),
         check_vector("s_keep", s_keep, h.contact_dim),
-        np.clip(check_vector("u_sent", u_sent, h.n_muscles), u_min, u_max),
+        np.minimum(np.maximum(check_vector("u_sent", u_sent, h.n_muscles), u_min), u_max),  # np.clip's wrapper costs 2x
     )
 
 

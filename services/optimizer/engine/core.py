@@ -27,6 +27,7 @@ call per shared model, each hand's result exactly what it gets alone.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -150,6 +151,29 @@ class GraspStabilizer:
         super().__init_subclass__(**kw)
         if "step" in cls.__dict__ and "batchable" not in cls.__dict__:
             cls.batchable = False  # its own step would be skipped by a batched search
+        # a subclass's own work in the hooks (a target, a window, a reflex) is part of its step:
+        # elapsed_ms runs from the start of its prepare to the end of its finish
+        if "prepare" in cls.__dict__:
+            inner_prepare = cls.__dict__["prepare"]
+
+            @functools.wraps(inner_prepare)
+            def prepare(self: Any, *a: Any, **k: Any) -> StepJob:
+                t0 = time.perf_counter()
+                job = inner_prepare(self, *a, **k)
+                job.t0 = min(job.t0, t0)
+                return job
+
+            cls.prepare = prepare  # type: ignore[method-assign]
+        if "finish" in cls.__dict__:
+            inner_finish = cls.__dict__["finish"]
+
+            @functools.wraps(inner_finish)
+            def finish(self: Any, job: StepJob) -> StepResult:
+                res = inner_finish(self, job)
+                res.elapsed_ms = (time.perf_counter() - job.t0) * 1e3
+                return res
+
+            cls.finish = finish  # type: ignore[method-assign]
 
     def __init__(
         self,
@@ -244,6 +268,45 @@ class GraspStabilizer:
         if noise is None:
             noise = self.draw_noise()
         return StepJob(t0=t0, s_t=s_t, i_t=i_t, s_keep=s_keep, u_sent=u_sent, noise=noise)
+
+    @staticmethod
+    def prepare_many(ctrls: list["GraspStabilizer"], args: list[tuple[Any, ...]]) -> list["StepJob | BaseException"]:
+        """:meth:`prepare` for many plain stabilizers on the fused kernel at once: the inputs are
+        stacked and checked in one pass (the checks cost a hand more than its share of the search
+        otherwise). Any hand whose inputs are misshapen or not finite sends every hand through
+        :meth:`prepare` on its own, so each refusal says what it says alone."""
+        t0 = time.perf_counter()
+        h = ctrls[0].fused.net.header  # type: ignore[union-attr]
+        dims = (h.contact_dim, h.context_control_dim, h.contact_dim)
+
+        def one_by_one() -> list[StepJob | BaseException]:
+            out: list[StepJob | BaseException] = []
+            for c, a in zip(ctrls, args):
+                try:
+                    out.append(c.prepare(*a))
+                except Exception as err:  # noqa: BLE001 - this hand's step alone fails
+                    out.append(err)
+            return out
+
+        try:
+            stacked = [np.array([a[k] for a in args], dtype=np.float64) for k in range(3)]
+            u_sent = np.array(
+                [a[3] if a[3] is not None else c.u_prev[1] if c.step_index > 0 else np.zeros(c.m) for c, a in zip(ctrls, args)],
+                dtype=np.float64,
+            )
+        except (ValueError, TypeError):
+            return one_by_one()
+        if any(x.shape != (len(ctrls), d) for x, d in zip(stacked, dims)) or u_sent.shape != (len(ctrls), h.n_muscles):
+            return one_by_one()
+        if not all(np.isfinite(x).all() for x in (*stacked, u_sent)):
+            return one_by_one()
+        c0 = ctrls[0]
+        np.minimum(np.maximum(u_sent, c0.u_min), c0.u_max, out=u_sent)
+        s_t, i_t, s_keep = stacked
+        return [
+            StepJob(t0=t0, s_t=s_t[k], i_t=i_t[k], s_keep=s_keep[k], u_sent=u_sent[k], noise=c.draw_noise())
+            for k, c in enumerate(ctrls)
+        ]
 
     def search(self, job: StepJob) -> None:
         """The search over the numpy (or torch) objective, one call per array operation."""
@@ -352,12 +415,16 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
     for group in groups.values():
         fn, fs = group[0][0].fused, group[0][0].fused_search
         assert fn is not None and fs is not None
-        si = np.stack([np.concatenate([j.s_t, j.i_t]) for _, j in group])  # type: ignore[list-item]
-        keep = np.stack([j.s_keep for _, j in group])  # type: ignore[misc]
-        u_prev = np.stack([st.u_prev.reshape(-1) for st, _ in group])
-        u_sent = np.stack([j.u_sent for _, j in group])
-        noise = np.stack([j.noise.reshape(j.noise.shape[0], -1) for _, j in group])
-        u_out, l_out, l0_out, counts = fused_step(fn, fs, si, keep, u_prev, u_sent, noise)
+        H, n_s = len(group), fn.n_s
+        si = np.empty((H, fn.A_si.shape[0]), np.float32)
+        for k, (_, j) in enumerate(group):
+            si[k, :n_s], si[k, n_s:] = j.s_t, j.i_t
+        keep = np.array([j.s_keep for _, j in group], dtype=np.float32)
+        u_prev = np.array([st.u_prev.reshape(-1) for st, _ in group], dtype=np.float32)
+        u_sent = np.array([j.u_sent for _, j in group], dtype=np.float32)
+        noise = np.array([j.noise.reshape(j.noise.shape[0], -1) for _, j in group], dtype=np.float32)
+        stack = all(st.sc.stack_hands for st, _ in group)
+        u_out, l_out, l0_out, counts = fused_step(fn, fs, si, keep, u_prev, u_sent, noise, stack=stack)
         for k, (_, job) in enumerate(group):
             job.u_opt, job.l_opt, job.l_initial = u_out[k], float(l_out[k]), float(l0_out[k])
             job.epochs, job.rows, job.batch = int(counts[k, 0]), int(counts[k, 1] + counts[k, 2]), len(group)
@@ -372,10 +439,14 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
     out: list[StepResult | BaseException | None] = [None] * len(items)
     fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
     fused_idx: list[int] = []
+    plain: dict[int, list[int]] = {}  # plain stabilizers by model: their inputs are checked in one pass
     for k, (ctrl, args) in enumerate(items):
         # batched: a controller that declares it (the stabilizer and its subclasses that add their work
         # in the prepare/finish hooks) and runs on the fused kernel; anything else steps on its own
         if getattr(ctrl, "batchable", False) and getattr(ctrl, "fused", None) is not None:
+            if type(ctrl).prepare is GraspStabilizer.prepare and (len(args) < 5 or args[4] is None):
+                plain.setdefault(id(ctrl.fused), []).append(k)
+                continue
             try:
                 fused_pairs.append((ctrl, ctrl.prepare(*args)))
                 fused_idx.append(k)
@@ -386,6 +457,14 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
             out[k] = ctrl.step(*args)
         except Exception as err:  # noqa: BLE001 - this hand's step alone fails; the others go on
             out[k] = err
+    for ks in plain.values():
+        jobs = GraspStabilizer.prepare_many([items[k][0] for k in ks], [tuple(items[k][1][:4]) + (None,) * (4 - len(items[k][1][:4])) for k in ks])
+        for k, job in zip(ks, jobs):
+            if isinstance(job, BaseException):
+                out[k] = job
+            else:
+                fused_pairs.append((items[k][0], job))
+                fused_idx.append(k)
     if fused_pairs:
         search_fused(fused_pairs)
         for k, (ctrl, job) in zip(fused_idx, fused_pairs):

@@ -20,11 +20,36 @@ numpy core runs and :func:`available` says why.
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+
+def _prefer_wide_vectors() -> None:
+    """On a CPU with AVX-512, LLVM's tuning for most Intel cores still prefers 256-bit vectors (a
+    guard against the clock drop of early AVX-512 parts); the kernel's elementwise loops (tanh, the
+    loss) ran 1.8x faster at 512 bits on an AVX-512 Xeon (docs/scaling.md), and the BLAS beside them
+    uses 512-bit vectors anyway. So numba compiles with ``-prefer-256-bit`` there, unless the user
+    set ``NUMBA_CPU_FEATURES`` or numba was imported before this module."""
+    import sys
+
+    if "NUMBA_CPU_FEATURES" in os.environ or "numba" in sys.modules or os.environ.get("GS_NUMBA_256"):
+        return
+    try:
+        import llvmlite.binding as ll
+
+        features = ll.get_host_cpu_features()
+    except Exception:  # noqa: BLE001 - no llvmlite or no host info: numba's defaults
+        return
+    if features.get("avx512f"):
+        os.environ["NUMBA_CPU_FEATURES"] = features.flatten() + ",-prefer-256-bit"
+
+
+_prefer_wide_vectors()
 
 try:  # numba (and scipy, whose BLAS numba calls for np.dot) are in the `ml` extra
     import numba as _nb
@@ -81,31 +106,63 @@ if _nb is not None:
         return (p * x) / q
 
     @_jit
-    def _forward(
-        U, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step
+    def _matvec(W, v, out):  # pragma: no cover - compiled
+        """out = W @ v, four rows at a time (one pass over v per four rows). At these sizes a
+        matrix-vector product is bound by reading W; BLAS's gemv reads it no faster and its call
+        costs as much as the arithmetic."""
+        K, N = W.shape
+        K4 = K - K % 4
+        for i in range(0, K4, 4):
+            s0 = np.float32(0.0)
+            s1 = np.float32(0.0)
+            s2 = np.float32(0.0)
+            s3 = np.float32(0.0)
+            for j in range(N):
+                x = v[j]
+                s0 += W[i, j] * x
+                s1 += W[i + 1, j] * x
+                s2 += W[i + 2, j] * x
+                s3 += W[i + 3, j] * x
+            out[i], out[i + 1], out[i + 2], out[i + 3] = s0, s1, s2, s3
+        for i in range(K4, K):
+            s = np.float32(0.0)
+            for j in range(N):
+                s += W[i, j] * v[j]
+            out[i] = s
+
+    @_jit
+    def _rows(
+        X, r0, r1, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step
     ):  # pragma: no cover - compiled
-        """L_opt of every row of U; keeps each layer's tanh output in acts[k] (for the gradient), d and neg."""
-        B = U.shape[0]
-        t = np.dot(U, A_u)
-        for i in range(B):
-            for j in range(t.shape[1]):
-                t[i, j] = _tanh(t[i, j] + c1[j])
-        acts[0] = t  # np.dot made a fresh array: keep it, no copy
+        """Rows r0..r1 of X through the network in one product per layer: each layer's tanh output
+        into acts[k][r0:r1] (for the gradient), the deviation d, its penalised part neg and L_opt
+        into loss[r0:r1]. rh[r] is row r's hand (its first-layer offset c1 and s_keep in out_c)."""
+        a = acts[0][r0:r1]
+        np.dot(X[r0:r1], A_u, a)
+        for i in range(r1 - r0):
+            c = c1[rh[r0 + i]]
+            row = a[i]
+            for j in range(row.shape[0]):
+                row[j] = _tanh(row[j] + c[j])
         for k in range(len(hidden_AT)):
+            b = acts[k + 1][r0:r1]
+            np.dot(a, hidden_AT[k], b)
             c = hidden_c[k]
-            t = np.dot(t, hidden_AT[k])
-            for i in range(B):
-                for j in range(t.shape[1]):
-                    t[i, j] = _tanh(t[i, j] + c[j])
-            acts[k + 1] = t
-        y = np.dot(t, out_AT)
+            for i in range(r1 - r0):
+                row = b[i]
+                for j in range(row.shape[0]):
+                    row[j] = _tanh(row[j] + c[j])
+            a = b
+        y = d[r0:r1]
+        np.dot(a, out_AT, y)
         n_out = y.shape[1]
-        n_u = U.shape[1]
+        n_u = X.shape[1]
         w = np.float32(c_loss - 1.0)
-        for i in range(B):
+        for i in range(r0, r1):
+            oc = out_c[rh[i]]
             s_sq = np.float32(0.0)
             for j in range(n_out):
-                v = y[i, j] + out_c[j]
+                v = d[i, j] + oc[j]
                 d[i, j] = v
                 s_sq += v * v
             s_neg = np.float32(0.0)
@@ -127,48 +184,90 @@ if _nb is not None:
             # C_min ||u||^2 + C_adj ||u[k] - u[k+1]||^2 (the quadratic form u^T Q u, without Q)
             s_u = np.float32(0.0)
             for j in range(n_u):
-                s_u += U[i, j] * U[i, j]
+                s_u += X[i, j] * X[i, j]
             s_adj = np.float32(0.0)
             for j in range(n_u - m):
-                e = U[i, j] - U[i, j + m]
+                e = X[i, j] - X[i, j + m]
                 s_adj += e * e
             loss[i] = s_sq + w * s_neg + np.float32(c_min) * s_u + np.float32(c_adj) * s_adj
 
     @_jit
-    def _gradient(b, u, A_u, hidden_AT, out_AT, acts, d, neg, c_loss, c_min, c_adj, m, g):  # pragma: no cover
-        """dL_opt/du at row b of the last _forward (u: that row), into g."""
-        n_out = d.shape[1]
-        delta = np.empty(n_out, d.dtype)
-        w = np.float32(c_loss - 1.0)
-        for j in range(n_out):
-            delta[j] = d[b, j] + w * neg[b, j]
-        g_t = np.dot(out_AT, delta)
-        for k in range(len(hidden_AT), -1, -1):
-            tk = acts[k]
-            for j in range(g_t.shape[0]):
-                x = tk[b, j]
-                g_t[j] = g_t[j] * (np.float32(1.0) - x * x)  # tanh' = 1 - t^2
-            if k > 0:
-                g_t = np.dot(hidden_AT[k - 1], g_t)
-            else:
-                g_t = np.dot(A_u, g_t)
-        n_u = u.shape[0]
-        for j in range(n_u):  # + Q u: C_min u + C_adj D^T D u
-            q = np.float32(c_min) * u[j]
-            if j + m < n_u:
-                q += np.float32(c_adj) * (u[j] - u[j + m])
-            if j - m >= 0:
-                q += np.float32(c_adj) * (u[j] - u[j - m])
-            g[j] = np.float32(2.0) * (g_t[j] + q)
+    def _forward(
+        X, n_hands, per_hand, per_call, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step
+    ):  # pragma: no cover - compiled
+        """The first n_hands * per_hand rows of X (per_hand rows a hand, hand after hand), per_call
+        hands in each product: a call never splits a hand, so a hand alone is one call a layer."""
+        for h0 in range(0, n_hands, per_call):
+            h1 = min(n_hands, h0 + per_call)
+            _rows(X, h0 * per_hand, h1 * per_hand, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step)
 
     @_jit
-    def _search(
+    def _gradients(
+        n, rows, U, hands, A_u, A_uT, hidden_AT, hidden_A, out_AT, out_A, acts, d, neg, gbuf, c_loss, c_min, c_adj, m, stack_min, g
+    ):  # pragma: no cover - compiled
+        """dL_opt/du at rows[:n] of the last forward (U[hands[k]]: row k's sequence) into g[hands[k]].
+        n >= stack_min: the n rows in one product a layer (against the transposed weights A_uT,
+        hidden_A, out_A); fewer: one matrix-vector product a row and layer."""
+        n_out = d.shape[1]
+        n_u = U.shape[1]
+        w = np.float32(c_loss - 1.0)
+        L = len(hidden_AT)
+        if n >= stack_min:
+            delta = gbuf[L + 1][:n]
+            for k in range(n):
+                for j in range(n_out):
+                    delta[k, j] = d[rows[k], j] + w * neg[rows[k], j]
+            cur = gbuf[L][:n]
+            np.dot(delta, out_A, cur)
+            for layer in range(L, -1, -1):
+                tk = acts[layer]
+                for k in range(n):
+                    rk = cur[k]
+                    for j in range(rk.shape[0]):
+                        x = tk[rows[k], j]
+                        rk[j] = rk[j] * (np.float32(1.0) - x * x)  # tanh' = 1 - t^2
+                nxt = gbuf[layer - 1][:n] if layer > 0 else gbuf[L + 2][:n]
+                np.dot(cur, hidden_A[layer - 1] if layer > 0 else A_uT, nxt)
+                cur = nxt
+        else:
+            for k in range(n):
+                b = rows[k]
+                dl = gbuf[L + 1][k]
+                for j in range(n_out):
+                    dl[j] = d[b, j] + w * neg[b, j]
+                cv = gbuf[L][k]
+                _matvec(out_AT, dl, cv)
+                for layer in range(L, -1, -1):
+                    tk = acts[layer][b]
+                    for j in range(cv.shape[0]):
+                        x = tk[j]
+                        cv[j] = cv[j] * (np.float32(1.0) - x * x)
+                    nv = gbuf[layer - 1][k] if layer > 0 else gbuf[L + 2][k]
+                    _matvec(hidden_AT[layer - 1] if layer > 0 else A_u, cv, nv)
+                    cv = nv
+            cur = gbuf[L + 2][:n]
+        for k in range(n):  # + Q u: C_min u + C_adj D^T D u
+            u = U[hands[k]]
+            gk = g[hands[k]]
+            for j in range(n_u):
+                q = np.float32(c_min) * u[j]
+                if j + m < n_u:
+                    q += np.float32(c_adj) * (u[j] - u[j + m])
+                if j - m >= 0:
+                    q += np.float32(c_adj) * (u[j] - u[j - m])
+                gk[j] = np.float32(2.0) * (cur[k, j] + q)
+
+    @_jit
+    def _search_hands(
         A_si,
         A_u,
+        A_uT,
         c_first,
         hidden_AT,
+        hidden_A,
         hidden_c,
         out_AT,
+        out_A,
         out_c0,
         si,
         keep,
@@ -187,176 +286,139 @@ if _nb is not None:
         n_s,
         fix_first,
         per_step,
+        per_call_init,
+        per_call_line,
+        stack_min,
         u_out,
         l_out,
         l0_out,
         counts,
     ):  # pragma: no cover - compiled
-        """One hand's step (see core.GraspStabilizer.step); counts: epochs, forward rows, backward rows."""
-        n_u = u_prev.shape[0]
+        """H hands' steps in lockstep (see core.GraspStabilizer.step): every stage's products go
+        through once for all the hands still searching. counts[h]: epochs, forward rows, backward rows."""
+        H = si.shape[0]
+        n_u = u_prev.shape[1]
         T = n_u // m
         c_const = const_levels.shape[0]
-        c_opt = noise.shape[0]
+        c_opt = noise.shape[1]
         n0 = c_const + c_opt
         c_batch = gammas.shape[0]
-        rows = max(n0, c_batch)
+        rows_max = H * max(n0, c_batch)
         dt = A_u.dtype
-        # the (s_t, i_t) part of the first layer is the same for every candidate: once per step;
-        # the output layer emits d = (s_pred - s_keep) / sqrt(T) directly
-        c1 = np.dot(si, A_si) + c_first
-        out_c = np.empty(out_c0.shape[0], dt)
-        for j in range(out_c.shape[0]):
-            out_c[j] = out_c0[j] - keep[j % n_s] * np.float32(1.0 / np.sqrt(T))
-        acts = [np.empty((0, A_u.shape[1]), dt)]  # per layer, replaced by each _forward
-        for k in range(len(hidden_AT)):
-            acts.append(np.empty((0, hidden_AT[k].shape[1]), dt))
-        d = np.empty((rows, out_AT.shape[1]), dt)
+        n_out = out_AT.shape[1]
+        L = len(hidden_AT)
+        # the (s_t, i_t) part of the first layer is the same for every candidate of a hand: once per
+        # step; the output layer emits d = (s_pred - s_keep) / sqrt(T) directly
+        c1 = np.empty((H, A_u.shape[1]), dt)
+        np.dot(si, A_si, c1)
+        out_c = np.empty((H, n_out), dt)
+        inv_sqrt_t = np.float32(1.0 / np.sqrt(T))
+        for h in range(H):
+            for j in range(c1.shape[1]):
+                c1[h, j] += c_first[j]
+            for j in range(n_out):
+                out_c[h, j] = out_c0[j] - keep[h, j % n_s] * inv_sqrt_t
+        acts = [np.empty((rows_max, A_u.shape[1]), dt)]
+        for k in range(L):
+            acts.append(np.empty((rows_max, hidden_AT[k].shape[1]), dt))
+        gbuf = [np.empty((H, hidden_AT[k].shape[0]), dt) for k in range(L)]  # gradient w.r.t. layer k's output
+        gbuf.append(np.empty((H, out_AT.shape[0]), dt))
+        gbuf.append(np.empty((H, n_out), dt))
+        gbuf.append(np.empty((H, n_u), dt))
+        d = np.empty((rows_max, n_out), dt)
         neg = np.empty_like(d)
-        loss = np.empty(rows, dt)
-        U = np.empty((n0, n_u), dt)
-        for r in range(c_const):
-            U[r, :] = const_levels[r]
-        for r in range(c_opt):  # the previous solution shifted one step (last repeated) + noise
-            for j in range(n_u):
-                src = j + m if j + m < n_u else j
-                U[c_const + r, j] = u_prev[src] + noise[r, j]
-        for r in range(n0):
-            if fix_first:  # u_opt[t] already went out: every candidate starts with it
-                for j in range(m):
-                    U[r, j] = u_sent[j]
-            for j in range(n_u):
-                v = U[r, j]
-                U[r, j] = u_min if v < u_min else (u_max if v > u_max else v)
-        _forward(U, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss[:n0], c_loss, c_min, c_adj, m, n_s, per_step)
-        n_fwd, n_bwd = n0, 0
-        b = 0
-        for r in range(1, n0):  # argmin: the first of equal values
-            if loss[r] < loss[b]:
-                b = r
-        best = loss[b]
-        l0_out[0] = best
-        u_opt = U[b].copy()
-        g = np.empty(n_u, dt)
-        Ug = np.empty((c_batch, n_u), dt)
-        epochs = 0
-        if c_epoch > 0:
-            _gradient(b, u_opt, A_u, hidden_AT, out_AT, acts, d, neg, c_loss, c_min, c_adj, m, g)
-            n_bwd += 1
-        for epoch in range(c_epoch):
-            if fix_first:
-                g[:m] = 0.0
-            norm = np.float32(0.0)
-            for j in range(n_u):
-                norm += g[j] * g[j]
-            norm = np.sqrt(norm)
-            epochs = epoch + 1
-            if not np.isfinite(norm) or norm == 0.0:
-                break  # no descent direction: every gamma gives u_opt itself
-            inv = np.float32(1.0) / norm
-            for r in range(c_batch):
+        loss = np.empty(rows_max, dt)
+        rh = np.empty(rows_max, np.int64)
+        U = np.empty((H * n0, n_u), dt)
+        for h in range(H):
+            for r in range(n0):
+                rh[h * n0 + r] = h
+                row = U[h * n0 + r]
+                if r < c_const:
+                    row[:] = const_levels[r]
+                else:  # the previous solution shifted one step (last repeated) + noise
+                    for j in range(n_u):
+                        src = j + m if j + m < n_u else j
+                        row[j] = u_prev[h, src] + noise[h, r - c_const, j]
+                if fix_first:  # u_opt[t] already went out: every candidate starts with it
+                    for j in range(m):
+                        row[j] = u_sent[h, j]
                 for j in range(n_u):
-                    v = u_opt[j] - gammas[r] * (g[j] * inv)
-                    Ug[r, j] = u_min if v < u_min else (u_max if v > u_max else v)
-            _forward(
-                Ug,
-                A_u,
-                c1,
-                hidden_AT,
-                hidden_c,
-                out_AT,
-                out_c,
-                acts,
-                d,
-                neg,
-                loss[:c_batch],
-                c_loss,
-                c_min,
-                c_adj,
-                m,
-                n_s,
-                per_step,
-            )
-            n_fwd += c_batch
+                    v = row[j]
+                    row[j] = u_min if v < u_min else (u_max if v > u_max else v)
+        _forward(U, H, n0, per_call_init, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step)
+        u_opt = np.empty((H, n_u), dt)
+        best = np.empty(H, dt)
+        rows = np.empty(H, np.int64)
+        hands = np.arange(H)
+        for h in range(H):
             b = 0
-            for r in range(1, c_batch):  # gamma = 0 wins ties: L_opt never rises
-                if loss[r] < loss[b]:
+            for r in range(1, n0):  # argmin: the first of equal values
+                if loss[h * n0 + r] < loss[h * n0 + b]:
                     b = r
-            best = loss[b]
-            u_opt[:] = Ug[b]
+            rows[h] = h * n0 + b
+            best[h] = loss[h * n0 + b]
+            l0_out[h] = best[h]
+            u_opt[h] = U[h * n0 + b]
+            counts[h, 0], counts[h, 1], counts[h, 2] = 0, n0, 0
+        g = np.empty((H, n_u), dt)
+        Ug = np.empty((H * c_batch, n_u), dt)
+        running = np.ones(H, np.bool_)
+        if c_epoch > 0:
+            _gradients(H, rows, u_opt, hands, A_u, A_uT, hidden_AT, hidden_A, out_AT, out_A, acts, d, neg, gbuf, c_loss, c_min, c_adj, m, stack_min, g)
+            for h in range(H):
+                counts[h, 2] += 1
+        for epoch in range(c_epoch):
+            na = 0
+            for h in range(H):
+                if not running[h]:
+                    continue
+                gh = g[h]
+                if fix_first:
+                    gh[:m] = 0.0
+                norm = np.float32(0.0)
+                for j in range(n_u):
+                    norm += gh[j] * gh[j]
+                norm = np.sqrt(norm)
+                counts[h, 0] = epoch + 1
+                if not np.isfinite(norm) or norm == 0.0:
+                    running[h] = False  # no descent direction: every gamma gives u_opt itself
+                    continue
+                inv = np.float32(1.0) / norm
+                for r in range(c_batch):
+                    row = Ug[na * c_batch + r]
+                    rh[na * c_batch + r] = h
+                    for j in range(n_u):
+                        v = u_opt[h, j] - gammas[r] * (gh[j] * inv)
+                        row[j] = u_min if v < u_min else (u_max if v > u_max else v)
+                hands[na] = h
+                na += 1
+            if na == 0:
+                break
+            _forward(Ug, na, c_batch, per_call_line, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step)
+            for a in range(na):
+                h = hands[a]
+                b = 0
+                for r in range(1, c_batch):  # gamma = 0 wins ties: L_opt never rises
+                    if loss[a * c_batch + r] < loss[a * c_batch + b]:
+                        b = r
+                rows[a] = a * c_batch + b
+                best[h] = loss[a * c_batch + b]
+                u_opt[h] = Ug[a * c_batch + b]
+                counts[h, 1] += c_batch
             if epoch + 1 < c_epoch:
-                _gradient(b, u_opt, A_u, hidden_AT, out_AT, acts, d, neg, c_loss, c_min, c_adj, m, g)
-                n_bwd += 1
-        u_out[:] = u_opt
-        l_out[0] = best
-        counts[0], counts[1], counts[2] = epochs, n_fwd, n_bwd
-
-    @_jit
-    def _search_many(
-        A_si,
-        A_u,
-        c_first,
-        hidden_AT,
-        hidden_c,
-        out_AT,
-        out_c0,
-        si,
-        keep,
-        u_prev,
-        u_sent,
-        noise,
-        const_levels,
-        gammas,
-        u_min,
-        u_max,
-        c_loss,
-        c_min,
-        c_adj,
-        c_epoch,
-        m,
-        n_s,
-        fix_first,
-        per_step,
-        u_out,
-        l_out,
-        l0_out,
-        counts,
-    ):  # pragma: no cover - compiled
-        for h in range(si.shape[0]):
-            _search(
-                A_si,
-                A_u,
-                c_first,
-                hidden_AT,
-                hidden_c,
-                out_AT,
-                out_c0,
-                si[h],
-                keep[h],
-                u_prev[h],
-                u_sent[h],
-                noise[h],
-                const_levels,
-                gammas,
-                u_min,
-                u_max,
-                c_loss,
-                c_min,
-                c_adj,
-                c_epoch,
-                m,
-                n_s,
-                fix_first,
-                per_step,
-                u_out[h],
-                l_out[h : h + 1],
-                l0_out[h : h + 1],
-                counts[h],
-            )
+                _gradients(na, rows, u_opt, hands, A_u, A_uT, hidden_AT, hidden_A, out_AT, out_A, acts, d, neg, gbuf, c_loss, c_min, c_adj, m, stack_min, g)
+                for a in range(na):
+                    counts[hands[a], 2] += 1
+        for h in range(H):
+            u_out[h] = u_opt[h]
+            l_out[h] = best[h]
 
 
 class FusedNetwork:
     """A folded network's weights in the kernel's layout (float32, contiguous, output pre-scaled by
-    1/sqrt(T)); built once per model and shared by every hand that runs it."""
+    1/sqrt(T)), with transposed copies for the stacked gradient (so that its products run in the
+    same fast layout as the forward ones); built once per model and shared by every hand on it."""
 
     def __init__(self, net: Any):
         h = net.header
@@ -369,7 +431,15 @@ class FusedNetwork:
         self.hidden_c = tuple(f(c) for c in net.hidden_c)
         self.out_AT = f(net.out_AT * scale)
         self.out_c = f(net.out_c * scale)
+        self.A_uT = f(self.A_u.T)
+        self.hidden_A = tuple(f(a.T) for a in self.hidden_AT)
+        self.out_A = f(self.out_AT.T)
         self.flops_per_row = flops_per_row(self.A_u, self.hidden_AT, self.out_AT)
+
+    @property
+    def shape_key(self) -> tuple[int, ...]:
+        """What the kernel's blocking depends on: the layer sizes."""
+        return (self.A_si.shape[0], self.A_u.shape[0], *[a.shape[0] for a in self.hidden_AT], self.out_AT.shape[0], self.out_AT.shape[1])
 
 
 class FusedSearch:
@@ -384,38 +454,44 @@ class FusedSearch:
         self.fix_first, self.per_step = bool(sc.fix_first_step), sc.weight_per == "step"
 
 
-def fused_step(
-    fn: FusedNetwork,
-    fs: FusedSearch,
-    si: NDArray[Any],
-    keep: NDArray[Any],
-    u_prev: NDArray[Any],
-    u_sent: NDArray[Any],
-    noise: NDArray[Any],
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
-    """H hands' steps in one call, all on the model ``fn``: ``si (H, n_s + n_i)`` the states,
-    ``keep (H, n_s)`` their ``s_keep``, ``u_prev (H, T*m)`` the previous solutions, ``u_sent (H, m)``,
-    ``noise (H, C_opt, T*m)``. Returns ``u_opt (H, T*m)``, ``L_opt (H,)``, the best initial
-    ``L_opt (H,)`` and counts ``(H, 3)``: epochs run, forward rows, backward rows."""
+@dataclass(frozen=True)
+class Blocking:
+    """How the stacked kernel cuts its products, picked by measurement on the CPU it runs on
+    (:func:`tune`): hands per product in the initial batch and in the line search (a product never
+    splits a hand), and the fewest gradient rows stacked into one product a layer (below it, one
+    matrix-vector product a row). A hand alone is blocked the same way whatever these are."""
+
+    per_call_init: int = 1 << 30
+    per_call_line: int = 1 << 30
+    stack_min: int = 2
+    measured: str = "not measured (defaults)"
+
+
+_BLOCKING: dict[tuple[Any, ...], Blocking] = {}
+
+
+def _call(fn: FusedNetwork, fs: FusedSearch, si, keep, u_prev, u_sent, noise, bl: Blocking):  # type: ignore[no-untyped-def]
     H = si.shape[0]
-    f = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     u_out = np.empty((H, fn.T * fn.m), np.float32)
     l_out = np.empty(H, np.float32)
     l0_out = np.empty(H, np.float32)
     counts = np.zeros((H, 3), np.int64)
-    _search_many(
+    _search_hands(
         fn.A_si,
         fn.A_u,
+        fn.A_uT,
         fn.c_first,
         fn.hidden_AT,
+        fn.hidden_A,
         fn.hidden_c,
         fn.out_AT,
+        fn.out_A,
         fn.out_c,
-        f(si),
-        f(keep),
-        f(u_prev),
-        f(u_sent),
-        f(noise),
+        si,
+        keep,
+        u_prev,
+        u_sent,
+        noise,
         fs.const_levels,
         fs.gammas,
         fs.u_min,
@@ -428,12 +504,106 @@ def fused_step(
         fn.n_s,
         fs.fix_first,
         fs.per_step,
+        bl.per_call_init,
+        bl.per_call_line,
+        max(2, bl.stack_min),
         u_out,
         l_out,
         l0_out,
         counts,
     )
     return u_out, l_out, l0_out, counts
+
+
+def _synthetic(fn: FusedNetwork, fs: FusedSearch, H: int, seed: int = 0):  # type: ignore[no-untyped-def]
+    """Inputs of H hands for timing: states around 1, previous solutions and noise in the u range."""
+    rng = np.random.default_rng(seed)
+    n_u = fn.T * fn.m
+    f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+    lo, hi = float(fs.u_min), float(fs.u_max)
+    return (
+        f32(rng.normal(1.0, 0.3, (H, fn.A_si.shape[0]))),
+        f32(rng.uniform(0.2, 1.5, (H, fn.n_s))),
+        f32(rng.uniform(lo, hi, (H, n_u)) * 0.5),
+        f32(rng.uniform(lo, hi, (H, fn.m)) * 0.5),
+        f32(rng.uniform(-0.05, 0.05, (H, fs.c_opt, n_u)) * (hi - lo)),
+    )
+
+
+def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, reps: int = 7) -> Blocking:
+    """Measure the stacked step of ``hands`` hands under each candidate blocking, one setting at a
+    time (line search, initial batch, then the gradient), and keep the fastest (median of ``reps``).
+    BLAS libraries and CPUs differ in which product shapes run fastest (on an AVX-512 Xeon a product
+    of up to ~100 rows took OpenBLAS's small-matrix path and ran faster than one of 208 rows), so
+    the choice is measured where it runs, once per layer sizes. Call under the BLAS thread limit
+    the steps will run under."""
+    import time
+
+    key = (fn.shape_key, len(fs.const_levels) + fs.c_opt, len(fs.gammas), hands)
+    if key in _BLOCKING:
+        return _BLOCKING[key]
+    args = _synthetic(fn, fs, hands)
+    sizes = sorted({1, 2, 4, 8, 16, hands} & set(range(1, hands + 1)))
+
+    def timed(bl: Blocking) -> float:
+        _call(fn, fs, *args, bl)
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            _call(fn, fs, *args, bl)
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts))
+
+    best = Blocking(per_call_init=hands, per_call_line=hands, stack_min=2)
+    notes = []
+    for field_name, options in (
+        ("per_call_line", sizes),
+        ("per_call_init", sizes),
+        ("stack_min", [2, 4, 8, hands + 1]),
+    ):
+        times = {o: timed(dataclasses.replace(best, **{field_name: o})) for o in dict.fromkeys(options)}
+        pick = min(times, key=times.__getitem__)
+        best = dataclasses.replace(best, **{field_name: pick})
+        notes.append(f"{field_name}={pick} ({times[pick] * 1e3 / hands:.3f} ms a hand)")
+    best = dataclasses.replace(best, measured=f"{hands} hands: " + ", ".join(notes))
+    _BLOCKING[key] = best
+    return best
+
+
+def blocking_for(fn: FusedNetwork, fs: FusedSearch) -> Blocking:
+    """The measured blocking of this network's layer sizes, if :func:`tune` ran for them, else the
+    defaults (every hand of a stage in one product)."""
+    for key, bl in _BLOCKING.items():
+        if key[0] == fn.shape_key and key[1] == len(fs.const_levels) + fs.c_opt and key[2] == len(fs.gammas):
+            return bl
+    return Blocking()
+
+
+def fused_step(
+    fn: FusedNetwork,
+    fs: FusedSearch,
+    si: NDArray[Any],
+    keep: NDArray[Any],
+    u_prev: NDArray[Any],
+    u_sent: NDArray[Any],
+    noise: NDArray[Any],
+    stack: bool = True,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
+    """H hands' steps in one call, all on the model ``fn``: ``si (H, n_s + n_i)`` the states,
+    ``keep (H, n_s)`` their ``s_keep``, ``u_prev (H, T*m)`` the previous solutions, ``u_sent (H, m)``,
+    ``noise (H, C_opt, T*m)``. Returns ``u_opt (H, T*m)``, ``L_opt (H,)``, the best initial
+    ``L_opt (H,)`` and counts ``(H, 3)``: epochs run, forward rows, backward rows.
+
+    ``stack``: the hands' products go through together (:class:`Blocking`); a hand's results then
+    equal its results alone to float32 rounding (BLAS rounds a row differently with other rows
+    beside it), not bit for bit. ``stack=False``: each hand's own products, bit-identical to it alone."""
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+    args = (f(si), f(keep), f(u_prev), f(u_sent), f(noise))
+    H = args[0].shape[0]
+    if stack or H == 1:
+        return _call(fn, fs, *args, blocking_for(fn, fs))
+    outs = [_call(fn, fs, *(a[h : h + 1] for a in args), Blocking()) for h in range(H)]
+    return tuple(np.concatenate([o[k] for o in outs]) for k in range(4))  # type: ignore[return-value]
 
 
 def warm_up(n_hidden_layers: int = 3) -> float:
@@ -446,41 +616,33 @@ def warm_up(n_hidden_layers: int = 3) -> float:
     t0 = time.perf_counter()
     if not available()[0]:
         return 0.0
+    fn, fs = _toy(n_hidden_layers)
+    for H in (1, 2):
+        for stack_min in (2, 3):
+            _call(fn, fs, *_synthetic(fn, fs, H), Blocking(stack_min=stack_min))
+    return time.perf_counter() - t0
+
+
+def _toy(n_hidden_layers: int) -> tuple[FusedNetwork, FusedSearch]:
+    """A tiny network and search of the given depth (compiling the kernel needs only the types)."""
+    from types import SimpleNamespace
+
     rng = np.random.default_rng(0)
     T, m, n_s, n_i, w = 2, 1, 1, 1, 3
     A = lambda *s: rng.normal(0, 0.1, s).astype(np.float32)  # noqa: E731
-    hidden = tuple(A(w, w) for _ in range(n_hidden_layers - 1))
-    _search_many(
-        A(n_s + n_i, w),
-        A(T * m, w),
-        A(w),
-        hidden,
-        tuple(A(w) for _ in hidden),
-        A(w, T * n_s),
-        A(T * n_s),
-        A(1, n_s + n_i),
-        A(1, n_s),
-        A(1, T * m),
-        A(1, m),
-        A(1, 1, T * m),
-        np.zeros(1, np.float32),
-        np.zeros(1, np.float32),
-        np.float32(-1),
-        np.float32(1),
-        10.0,
-        0.1,
-        0.1,
-        1,
-        m,
-        n_s,
-        True,
-        False,
-        np.empty((1, T * m), np.float32),
-        np.empty(1, np.float32),
-        np.empty(1, np.float32),
-        np.zeros((1, 3), np.int64),
+    hidden = [A(w, w) for _ in range(n_hidden_layers - 1)]
+    net = SimpleNamespace(
+        header=SimpleNamespace(horizon_T=T, n_muscles=m, contact_dim=n_s),
+        A_si=A(n_s + n_i, w),
+        A_u=A(T * m, w),
+        c_first=A(w),
+        hidden_AT=hidden,
+        hidden_c=[A(w) for _ in hidden],
+        out_AT=A(w, T * n_s),
+        out_c=A(T * n_s),
     )
-    return time.perf_counter() - t0
+    sc = SimpleNamespace(c_const=1, c_opt=1, c_batch=2, gamma_max=0.5, c_loss=10.0, c_min=0.1, c_adj=0.1, c_epoch=2, fix_first_step=True, weight_per="element")
+    return FusedNetwork(net), FusedSearch(sc, -1.0, 1.0)
 
 
 if __name__ == "__main__":  # python -m grasp_stabilizer.services.optimizer.engine.fused: fill numba's cache
