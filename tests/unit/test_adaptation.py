@@ -103,7 +103,15 @@ def test_the_closed_form_risk_offset_is_the_bisections_minimiser(c_loss):
     closed form and a 60-step bisection agree to 1e-9, and the closed form's mu is the minimiser:
     the expected asymmetric loss is no lower a little to either side."""
     rng = np.random.default_rng(int(c_loss))
-    r = np.concatenate([rng.gamma(2.0, 0.05, (1000, 5)) - 0.08, rng.normal(0, 0.2, (1000, 6)), np.round(rng.normal(0, 1, (1000, 1)), 1), np.full((1000, 1), 0.25)], axis=1)
+    r = np.concatenate(
+        [
+            rng.gamma(2.0, 0.05, (1000, 5)) - 0.08,
+            rng.normal(0, 0.2, (1000, 6)),
+            np.round(rng.normal(0, 1, (1000, 1)), 1),
+            np.full((1000, 1), 0.25),
+        ],
+        axis=1,
+    )
     mu = risk_offset(r, c_loss)
     assert mu == pytest.approx(risk_offset_bisection(r, c_loss, iters=60), abs=1e-9)
 

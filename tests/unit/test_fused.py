@@ -102,7 +102,11 @@ def test_stacked_hands_get_their_commands_alone_to_float32_rounding(model, cfg):
     fs = _stab(model, cfg).fused_search
     assert fn is not None
     hands, trials, ties, checked = 16, 12, 0, 0
-    for bl in (fused.Blocking(), fused.Blocking(per_call_init=4, per_call_line=4), fused.Blocking(per_call_init=2, per_call_line=8, stack_min=8)):
+    for bl in (
+        fused.Blocking(),
+        fused.Blocking(per_call_init=4, per_call_line=4),
+        fused.Blocking(per_call_init=2, per_call_line=8, stack_min=8),
+    ):
         for trial in range(trials):
             args = fused._synthetic(fn, fs, hands, seed=trial)
             st = fused._call(fn, fs, *args, bl)

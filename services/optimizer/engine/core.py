@@ -458,7 +458,9 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
         except Exception as err:  # noqa: BLE001 - this hand's step alone fails; the others go on
             out[k] = err
     for ks in plain.values():
-        jobs = GraspStabilizer.prepare_many([items[k][0] for k in ks], [tuple(items[k][1][:4]) + (None,) * (4 - len(items[k][1][:4])) for k in ks])
+        jobs = GraspStabilizer.prepare_many(
+            [items[k][0] for k in ks], [tuple(items[k][1][:4]) + (None,) * (4 - len(items[k][1][:4])) for k in ks]
+        )
         for k, job in zip(ks, jobs):
             if isinstance(job, BaseException):
                 out[k] = job

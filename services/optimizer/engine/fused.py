@@ -193,17 +193,77 @@ if _nb is not None:
 
     @_jit
     def _forward(
-        X, n_hands, per_hand, per_call, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step
+        X,
+        n_hands,
+        per_hand,
+        per_call,
+        rh,
+        A_u,
+        c1,
+        hidden_AT,
+        hidden_c,
+        out_AT,
+        out_c,
+        acts,
+        d,
+        neg,
+        loss,
+        c_loss,
+        c_min,
+        c_adj,
+        m,
+        n_s,
+        per_step,
     ):  # pragma: no cover - compiled
         """The first n_hands * per_hand rows of X (per_hand rows a hand, hand after hand), per_call
         hands in each product: a call never splits a hand, so a hand alone is one call a layer."""
         for h0 in range(0, n_hands, per_call):
             h1 = min(n_hands, h0 + per_call)
-            _rows(X, h0 * per_hand, h1 * per_hand, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step)
+            _rows(
+                X,
+                h0 * per_hand,
+                h1 * per_hand,
+                rh,
+                A_u,
+                c1,
+                hidden_AT,
+                hidden_c,
+                out_AT,
+                out_c,
+                acts,
+                d,
+                neg,
+                loss,
+                c_loss,
+                c_min,
+                c_adj,
+                m,
+                n_s,
+                per_step,
+            )
 
     @_jit
     def _gradients(
-        n, rows, U, hands, A_u, A_uT, hidden_AT, hidden_A, out_AT, out_A, acts, d, neg, gbuf, c_loss, c_min, c_adj, m, stack_min, g
+        n,
+        rows,
+        U,
+        hands,
+        A_u,
+        A_uT,
+        hidden_AT,
+        hidden_A,
+        out_AT,
+        out_A,
+        acts,
+        d,
+        neg,
+        gbuf,
+        c_loss,
+        c_min,
+        c_adj,
+        m,
+        stack_min,
+        g,
     ):  # pragma: no cover - compiled
         """dL_opt/du at rows[:n] of the last forward (U[hands[k]]: row k's sequence) into g[hands[k]].
         n >= stack_min: the n rows in one product a layer (against the transposed weights A_uT,
@@ -346,7 +406,29 @@ if _nb is not None:
                 for j in range(n_u):
                     v = row[j]
                     row[j] = u_min if v < u_min else (u_max if v > u_max else v)
-        _forward(U, H, n0, per_call_init, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step)
+        _forward(
+            U,
+            H,
+            n0,
+            per_call_init,
+            rh,
+            A_u,
+            c1,
+            hidden_AT,
+            hidden_c,
+            out_AT,
+            out_c,
+            acts,
+            d,
+            neg,
+            loss,
+            c_loss,
+            c_min,
+            c_adj,
+            m,
+            n_s,
+            per_step,
+        )
         u_opt = np.empty((H, n_u), dt)
         best = np.empty(H, dt)
         rows = np.empty(H, np.int64)
@@ -365,7 +447,28 @@ if _nb is not None:
         Ug = np.empty((H * c_batch, n_u), dt)
         running = np.ones(H, np.bool_)
         if c_epoch > 0:
-            _gradients(H, rows, u_opt, hands, A_u, A_uT, hidden_AT, hidden_A, out_AT, out_A, acts, d, neg, gbuf, c_loss, c_min, c_adj, m, stack_min, g)
+            _gradients(
+                H,
+                rows,
+                u_opt,
+                hands,
+                A_u,
+                A_uT,
+                hidden_AT,
+                hidden_A,
+                out_AT,
+                out_A,
+                acts,
+                d,
+                neg,
+                gbuf,
+                c_loss,
+                c_min,
+                c_adj,
+                m,
+                stack_min,
+                g,
+            )
             for h in range(H):
                 counts[h, 2] += 1
         for epoch in range(c_epoch):
@@ -395,7 +498,29 @@ if _nb is not None:
                 na += 1
             if na == 0:
                 break
-            _forward(Ug, na, c_batch, per_call_line, rh, A_u, c1, hidden_AT, hidden_c, out_AT, out_c, acts, d, neg, loss, c_loss, c_min, c_adj, m, n_s, per_step)
+            _forward(
+                Ug,
+                na,
+                c_batch,
+                per_call_line,
+                rh,
+                A_u,
+                c1,
+                hidden_AT,
+                hidden_c,
+                out_AT,
+                out_c,
+                acts,
+                d,
+                neg,
+                loss,
+                c_loss,
+                c_min,
+                c_adj,
+                m,
+                n_s,
+                per_step,
+            )
             for a in range(na):
                 h = hands[a]
                 b = 0
@@ -407,7 +532,28 @@ if _nb is not None:
                 u_opt[h] = Ug[a * c_batch + b]
                 counts[h, 1] += c_batch
             if epoch + 1 < c_epoch:
-                _gradients(na, rows, u_opt, hands, A_u, A_uT, hidden_AT, hidden_A, out_AT, out_A, acts, d, neg, gbuf, c_loss, c_min, c_adj, m, stack_min, g)
+                _gradients(
+                    na,
+                    rows,
+                    u_opt,
+                    hands,
+                    A_u,
+                    A_uT,
+                    hidden_AT,
+                    hidden_A,
+                    out_AT,
+                    out_A,
+                    acts,
+                    d,
+                    neg,
+                    gbuf,
+                    c_loss,
+                    c_min,
+                    c_adj,
+                    m,
+                    stack_min,
+                    g,
+                )
                 for a in range(na):
                     counts[hands[a], 2] += 1
         for h in range(H):
@@ -439,7 +585,13 @@ class FusedNetwork:
     @property
     def shape_key(self) -> tuple[int, ...]:
         """What the kernel's blocking depends on: the layer sizes."""
-        return (self.A_si.shape[0], self.A_u.shape[0], *[a.shape[0] for a in self.hidden_AT], self.out_AT.shape[0], self.out_AT.shape[1])
+        return (
+            self.A_si.shape[0],
+            self.A_u.shape[0],
+            *[a.shape[0] for a in self.hidden_AT],
+            self.out_AT.shape[0],
+            self.out_AT.shape[1],
+        )
 
 
 class FusedSearch:
@@ -641,7 +793,18 @@ def _toy(n_hidden_layers: int) -> tuple[FusedNetwork, FusedSearch]:
         out_AT=A(w, T * n_s),
         out_c=A(T * n_s),
     )
-    sc = SimpleNamespace(c_const=1, c_opt=1, c_batch=2, gamma_max=0.5, c_loss=10.0, c_min=0.1, c_adj=0.1, c_epoch=2, fix_first_step=True, weight_per="element")
+    sc = SimpleNamespace(
+        c_const=1,
+        c_opt=1,
+        c_batch=2,
+        gamma_max=0.5,
+        c_loss=10.0,
+        c_min=0.1,
+        c_adj=0.1,
+        c_epoch=2,
+        fix_first_step=True,
+        weight_per="element",
+    )
     return FusedNetwork(net), FusedSearch(sc, -1.0, 1.0)
 
 
