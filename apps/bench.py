@@ -38,17 +38,32 @@ def _random_trained_like_model(cfg: Config, seed: int = 0) -> Any:
 
 
 def sgemm_gflops(n: int = 256, seconds: float = 0.5) -> float:
-    """Single-precision matmul rate of this thread (call under a 1-thread BLAS limit)."""
+    """Single-precision matmul rate of this thread (call under a 1-thread BLAS limit): the best of
+    five windows (a rate limit is a peak; the best window is the one the VM least disturbed)."""
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n), dtype=np.float32)
     b = rng.standard_normal((n, n), dtype=np.float32)
     out = np.empty_like(a)
     np.matmul(a, b, out=out)
-    reps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        np.matmul(a, b, out=out)
-        reps += 1
-    return 2.0 * n**3 * reps / (time.perf_counter() - t0) / 1e9
+    best = 0.0
+    for _ in range(5):
+        reps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / 5:
+            np.matmul(a, b, out=out)
+            reps += 1
+        best = max(best, 2.0 * n**3 * reps / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what platform says."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def eager_torch_step(model: Any, cfg: Config, s_t: Any, i_t: Any, s_keep: Any, u_prev: Any, rng: np.random.Generator) -> Any:
@@ -100,25 +115,58 @@ def _kernel_of(cfg: Config, net: Any) -> str:
     return "fused" if GraspStabilizer(net, cfg).fused is not None else "numpy"
 
 
+class _Ticker:
+    """``hands`` stabilizers on one model, ticked together as the optimizer service does; each call
+    runs more ticks of the same hands (so that timing can be interleaved with the sgemm probe)."""
+
+    def __init__(self, cfg: Config, net: Any, hands: int, seed: int = 0, controller: str = "stabilizer"):
+        from grasp_stabilizer.services.optimizer.service.factory import make_controller
+
+        self.stabs = [make_controller(controller, cfg, net, seed=seed + h) for h in range(hands)]
+        self.s_keep, self.states = _bench_states(cfg, np.random.default_rng(seed + 1))
+        self.k = 0
+
+    def run(self, ticks: int) -> tuple[list[float], list[float], float]:
+        """Tick times (ms, wall), each hand's own elapsed_ms, and the mean FLOPs of one hand's step."""
+        from grasp_stabilizer.services.optimizer.engine.core import step_batch
+
+        times: list[float] = []
+        elapsed: list[float] = []
+        flops: list[int] = []
+        for _ in range(ticks):
+            k = self.k
+            items = [(st, (*self.states[(k + 7 * h) % len(self.states)], self.s_keep, None)) for h, st in enumerate(self.stabs)]
+            t0 = time.perf_counter()
+            res = step_batch(items)
+            times.append((time.perf_counter() - t0) * 1e3)
+            for r in res:
+                if isinstance(r, BaseException):
+                    raise r
+                elapsed.append(r.elapsed_ms)
+            flops.append(res[0].flops)  # type: ignore[union-attr]
+            self.k += 1
+        return times, elapsed, float(np.mean(flops))
+
+
 def time_ticks(cfg: Config, net: Any, hands: int, steps: int, warmup: int, seed: int = 0) -> tuple[list[float], float]:
     """``steps`` ticks of ``hands`` stabilizers on one model, each tick all hands stepped together
     (as the optimizer service does); the tick times in ms and the mean FLOPs of one hand's step.
     Call under a 1-thread BLAS limit."""
-    from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, step_batch
+    t = _Ticker(cfg, net, hands, seed)
+    t.run(warmup)
+    times, _, flops = t.run(steps)
+    return times, flops
 
-    stabs = [GraspStabilizer(net, cfg, rng=seed + h) for h in range(hands)]
-    s_keep, states = _bench_states(cfg, np.random.default_rng(seed + 1))
-    times: list[float] = []
-    flops: list[int] = []
-    for k in range(warmup + steps):
-        items = [(st, (*states[(k + 7 * h) % len(states)], s_keep, None)) for h, st in enumerate(stabs)]
-        t0 = time.perf_counter()
-        res = step_batch(items)
-        dt = (time.perf_counter() - t0) * 1e3
-        if k >= warmup:
-            times.append(dt)
-            flops.append(res[0].flops)  # type: ignore[union-attr]
-    return times, float(np.mean(flops))
+
+def _tune_for(cfg: Config, net: Any, hands: int) -> str:
+    """Measure the stacked kernel's blocking for ``hands`` hands, as the optimizer does at start."""
+    from grasp_stabilizer.services.optimizer.engine import fused
+    from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer
+
+    st = GraspStabilizer(net, cfg)
+    if st.fused is None or hands < 2 or not cfg.stabilizer.stack_hands:
+        return "not stacked"
+    return fused.tune(st.fused, st.fused_search, hands).measured
 
 
 def bench_optimizer(
@@ -129,10 +177,18 @@ def bench_optimizer(
     eager_steps: int = 200,
     hands: int = 1,
     numpy_steps: int = 300,
+    rounds: int = 10,
+    controllers: tuple[str, ...] = ("stabilizer", "adaptive"),
+    controller_steps: int = 400,
 ) -> dict[str, Any]:
     """Time ``steps`` stabilizer ticks of ``hands`` hands on one thread, beside the same step in
     eager PyTorch and as numpy calls (``stabilizer.cpu_kernel=numpy``), in the same run; returns the
-    figures written as JSON."""
+    figures written as JSON.
+
+    The FLOP limit is the step's FLOPs at the single-thread sgemm rate (256 x 256). This VM's speed
+    drifts by tens of percent within seconds, so the timing runs in ``rounds`` blocks, each right
+    after its own sgemm probe: ``per_hand_vs_flop_limit`` is the median of the blocks' ratios.
+    ``controllers``: each one's whole step (elapsed_ms: its hooks included), one hand, interleaved."""
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -149,8 +205,20 @@ def bench_optimizer(
     rng = np.random.default_rng(seed + 1)
     s_keep, states = _bench_states(cfg, rng)
     with threadpool_limits(limits=1):
-        gflops = sgemm_gflops()
-        times, mean_flops = time_ticks(cfg, net, hands, steps, warmup, seed)
+        blocking = _tune_for(cfg, net, hands)
+        ticker = _Ticker(cfg, net, hands, seed)
+        ticker.run(warmup)
+        times: list[float] = []
+        rates: list[float] = []
+        ratios: list[float] = []
+        mean_flops = 0.0
+        per_round = max(1, steps // rounds)
+        for _ in range(rounds):
+            g = sgemm_gflops(seconds=0.1)
+            ts, _, mean_flops = ticker.run(per_round)
+            rates.append(g)
+            times += ts
+            ratios.append(float(np.median(ts)) / hands / (mean_flops / (g * 1e9) * 1e3))
         numpy_times: list[float] = []
         if kernel == "fused" and numpy_steps > 0:  # the same step as one numpy call per array operation
             numpy_times, _ = time_ticks(with_overrides(cfg, {"stabilizer.cpu_kernel": "numpy"}), net, 1, numpy_steps, 20, seed)
@@ -162,8 +230,29 @@ def bench_optimizer(
             u_prev = eager_torch_step(model, cfg, s_t, i_t, s_keep, u_prev, rng)
             if k >= 10:
                 eager.append((time.perf_counter() - t0) * 1e3)
+        ctrl_figs: dict[str, Any] = {}
+        if controllers:
+            tickers = {c: _Ticker(cfg, net, 1, seed, controller=c) for c in controllers}
+            walls: dict[str, list[float]] = {c: [] for c in controllers}
+            own: dict[str, list[float]] = {c: [] for c in controllers}
+            for t in tickers.values():
+                t.run(30)  # past the window an adaptive target needs (T + 10 steps)
+            for _ in range(max(1, controller_steps // 20)):
+                for c, t in tickers.items():
+                    w, e, _ = t.run(20)
+                    walls[c] += w
+                    own[c] += e
+            ctrl_figs = {
+                c: {
+                    "median_ms": float(np.median(own[c])),
+                    "p99_ms": float(np.percentile(own[c], 99)),
+                    "wall_median_ms": float(np.median(walls[c])),
+                }
+                for c in controllers
+            }
     arr = np.array(times)
     per_hand = float(np.median(arr)) / hands
+    gflops = float(np.median(rates))
     limit_ms = mean_flops / (gflops * 1e9) * 1e3
     return {
         "median_ms": float(np.median(arr)),
@@ -171,16 +260,22 @@ def bench_optimizer(
         "mean_ms": float(arr.mean()),
         "hands": hands,
         "per_hand_ms": per_hand,
-        "per_hand_vs_flop_limit": per_hand / limit_ms,
+        "per_hand_vs_flop_limit": float(np.median(ratios)),
+        "per_hand_vs_flop_limit_range": [float(min(ratios)), float(max(ratios))],
         "kernel": kernel,
+        "stacked": kernel == "fused" and hands > 1 and sc.stack_hands,
+        "blocking": blocking,
         "numpy_calls_median_ms": float(np.median(numpy_times)) if numpy_times else None,
         "eager_torch_median_ms": float(np.median(eager)) if eager else None,
         "speedup_vs_eager_torch": float(np.median(eager) / per_hand) if eager else None,
         "flop_limit_ms": limit_ms,
         "step_mflop": mean_flops / 1e6,
         "sgemm_gflops_1thread": gflops,
-        "steps": steps,
+        "sgemm_gflops_range": [float(min(rates)), float(max(rates))],
+        "controllers_whole_step": ctrl_figs,
+        "steps": len(times),
         "threads": 1,
+        "cpu": cpu_model(),
         "params": {
             "T": cfg.model.horizon_T,
             "hidden": list(cfg.model.hidden),
@@ -194,8 +289,45 @@ def bench_optimizer(
             "c_loss": sc.c_loss,
             "dtype": sc.dtype,
         },
-        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+        "machine": {"python": platform.python_version(), "processor": cpu_model(), "cores": os.cpu_count()},
     }
+
+
+def bench_optimizer_device(
+    cfg: Config, device: str, hands: tuple[int, ...] = (1, 16, 256), seconds: float = 2.0, seed: int = 0
+) -> dict[str, Any]:
+    """Per-hand step time on a torch device (``cuda``, ``cpu``) for each number of hands, the hands
+    searched together (torch_search), beside the CPU's fused kernel in the same run."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from grasp_stabilizer.shared.config import with_overrides
+    from grasp_stabilizer.shared.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.torch_model import fold
+
+    torch.set_num_threads(1)
+    net = fold(_random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg), cfg.stabilizer.dtype)
+    on_dev = with_overrides(cfg, {"stabilizer.device": device})
+    rows = []
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    with threadpool_limits(limits=1):
+        for H in hands:
+            row: dict[str, Any] = {"hands": H}
+            for label, c in ((device, on_dev), ("cpu-fused", cfg)):
+                if label == "cpu-fused":
+                    _tune_for(c, net, H)
+                t = _Ticker(c, net, H, seed)
+                t.run(3)
+                sync()
+                probe, _, _ = t.run(3)
+                n = int(np.clip(seconds * 1e3 / max(np.median(probe), 1e-3), 5, 2000))
+                ts, _, _ = t.run(n)
+                sync()
+                row[f"{label}_per_hand_ms"] = float(np.median(ts)) / H
+                row[f"{label}_tick_ms"] = float(np.median(ts))
+            rows.append(row)
+    name = torch.cuda.get_device_name() if device.startswith("cuda") else cpu_model()
+    return {"device": device, "device_name": name, "cpu": cpu_model(), "rows": rows}
 
 
 #: The sweeps of ``bench scaling``: one factor at a time from the paper's settings (hands 1, T 10, width 100).

@@ -884,12 +884,32 @@ def bench_optimizer_cmd(
         1, min=1, help="Hands stepped together each tick (as one optimizer serving them); per_hand_ms is the tick over this."
     ),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+    device: Optional[str] = typer.Option(
+        None,
+        help="A torch device ('cuda', 'cuda:1', 'cpu'): the hands searched together on it (N = 1, 16, 256, "
+        "or --hands), per hand, beside the CPU's fused kernel in the same run.",
+    ),
+    controllers: str = typer.Option(
+        "stabilizer,adaptive", help="Controllers whose whole step (hooks included) is timed in the same run; empty: none."
+    ),
 ) -> None:
-    """The stabilizer step at the paper's settings on one CPU thread, many times, beside eager PyTorch."""
+    """The stabilizer step at the paper's settings on one CPU thread, many times, beside its FLOP
+    limit and eager PyTorch (the CPU model is in the output)."""
     _needs("ml")
-    from grasp_stabilizer.apps.bench import bench_optimizer
+    from grasp_stabilizer.apps.bench import bench_optimizer, bench_optimizer_device
 
-    out = bench_optimizer(_config(config, set_), steps=steps, hands=hands)
+    cfg = _config(config, set_)
+    if device:
+        import torch
+
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            console.print(f"[red]--device {device}: torch sees no CUDA device here[/red]")
+            raise typer.Exit(2)
+        counts = (hands,) if hands > 1 else (1, 16, 256)
+        _emit(bench_optimizer_device(cfg, device, hands=counts), json_path)
+        return
+    names = tuple(c for c in controllers.split(",") if c)
+    out = bench_optimizer(cfg, steps=steps, hands=hands, controllers=names)
     _emit(out, json_path)
 
 

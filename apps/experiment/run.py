@@ -533,7 +533,9 @@ def run_experiment(
     from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
 
     t0 = time.perf_counter()
-    over: dict[str, Any] = {"data_dir": str(cache_dir), "sim_hand.clock": "lockstep"}
+    # stack_hands off: a trial dealt to one of several hands gets the products it gets alone, so its
+    # course depends on its seed alone, never on how many hands the run used (docs/scaling.md)
+    over: dict[str, Any] = {"data_dir": str(cache_dir), "sim_hand.clock": "lockstep", "stabilizer.stack_hands": False}
     if record:
         over.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
     cfg = with_overrides(cfg, over)

@@ -1,6 +1,7 @@
 """One optimizer serving four simulated hands, every service its own process, in lockstep: each
 hand's commands are exactly those a single-hand system gives it with the same seeds, while the
-hands' steps share the optimizer's computation."""
+hands' steps share the optimizer's kernel call (with ``stabilizer.stack_hands=false``, the
+bit-identical per-hand path)."""
 
 from __future__ import annotations
 
@@ -32,7 +33,9 @@ def _run(data_dir, logs, hands, parallel, seeds_of=None):
     """Hammer trials of hands[k] with sim seed 20 + k, all at once when ``parallel``; each hand's
     figures, and the largest number of hands the optimizer stepped together. ``seeds_of``: on a
     single hand, one trial after another for each of these hands' seeds, figures under their names."""
-    base = {"data_dir": str(data_dir), "bus.hand_id": hands[0]}
+    # stack_hands off: the hands' products go through one by one, bit-identical to a hand alone (stacked,
+    # they agree to float32 rounding per step, tests/unit/test_fused.py, and a trial is chaotic in that)
+    base = {"data_dir": str(data_dir), "bus.hand_id": hands[0], "stabilizer.stack_hands": False}
     with launch(base, services=SERVICES, topology="router", log_dir=logs, hands=hands if len(hands) > 1 else ()) as sysp:
         clients = hand_clients(sysp, hands, SERVICES)
         batch = [1]

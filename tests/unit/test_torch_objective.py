@@ -98,3 +98,31 @@ def test_per_step_weight_is_the_plain_loss_with_its_gradient_on_both_devices():
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match="weight_per"):
         LOptObjective(net, 10, 0.1, 0.1, 8, weight_per="vector")
+
+
+def test_hands_on_a_torch_device_are_searched_together_and_match_the_numpy_core():
+    """Five hands on the torch objective (torch's CPU device, float64) stepped in one batched pass
+    (torch_search) against each hand alone on the numpy core: the same commands to 1e-9, and the
+    batch really was one pass."""
+    from grasp_stabilizer.services.optimizer.engine.core import step_batch
+
+    cfg_np = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="numpy"'])
+    cfg_t = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="cpu"'])
+    net = _net(cfg_np, "float64")
+    from grasp_stabilizer.services.optimizer.service.factory import make_controller
+
+    n = 5
+    alone = [make_controller("stabilizer", cfg_np, net, seed=h) for h in range(n)]
+    batched = [make_controller("stabilizer", cfg_t, net, seed=h) for h in range(n)]
+    assert all(c.torch_batch for c in batched)
+    rng = np.random.default_rng(4)
+    keep = [rng.uniform(0.2, 1.5, 13) for _ in range(n)]
+    for _ in range(4):
+        states = [(keep[h] + rng.normal(0, 0.1, 13), rng.uniform(5, 12, 8), keep[h]) for h in range(n)]
+        res = step_batch([(c, (*states[h], None)) for h, c in enumerate(batched)])
+        for h, r in enumerate(res):
+            ref = alone[h].step(*states[h])
+            assert not isinstance(r, BaseException) and r.info.get("batch_hands") == n
+            np.testing.assert_allclose(r.u_seq, ref.u_seq, atol=1e-9)
+            assert r.l_opt == pytest.approx(ref.l_opt, rel=1e-9) and r.epochs_run == ref.epochs_run
+            assert r.rows_evaluated == ref.rows_evaluated

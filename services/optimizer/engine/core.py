@@ -28,6 +28,7 @@ call per shared model, each hand's result exactly what it gets alone.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -41,6 +42,8 @@ from grasp_stabilizer.services.optimizer.engine.fused import available as fused_
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+
+_add_reduce = np.add.reduce
 
 __all__ = [
     "GraspStabilizer",
@@ -211,6 +214,8 @@ class GraspStabilizer:
         self.step_index = 0
         self.fused_search = fused_search_for(cfg)
         self.fused = fused_network_for(net, self.objective, sc)
+        # a torch objective searches many hands in one pass on its device (torch_objective.torch_search)
+        self.torch_batch = bool(getattr(self.objective, "supports_batch", False))
 
     def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
         """Swap the model under a running controller (online adaptation): the previous solution,
@@ -224,6 +229,7 @@ class GraspStabilizer:
             objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
         )
         self.fused = fused_network_for(net, self.objective, sc)
+        self.torch_batch = bool(getattr(self.objective, "supports_batch", False))
 
     def reset(self, u_prev: NDArray[Any] | None = None) -> None:
         """Forget the previous solution (start of a new trial)."""
@@ -260,11 +266,13 @@ class GraspStabilizer:
         t0 = time.perf_counter()
         if u_sent is None:
             u_sent = self.u_prev[1] if self.step_index > 0 else np.zeros(self.m)
-        if self.fused is None:
+        if self.fused is None and not self.torch_batch:
             u_sent = self.objective.begin_step(s_t, i_t, s_keep, u_sent, self.u_min, self.u_max)
             s_t = i_t = s_keep = None  # bound into the objective
         else:
-            s_t, i_t, s_keep, u_sent = check_step_inputs(self.fused.net.header, s_t, i_t, s_keep, u_sent, self.u_min, self.u_max)
+            s_t, i_t, s_keep, u_sent = check_step_inputs(
+                self.objective.net.header, s_t, i_t, s_keep, u_sent, self.u_min, self.u_max
+            )
         if noise is None:
             noise = self.draw_noise()
         return StepJob(t0=t0, s_t=s_t, i_t=i_t, s_keep=s_keep, u_sent=u_sent, noise=noise)
@@ -298,7 +306,9 @@ class GraspStabilizer:
             return one_by_one()
         if any(x.shape != (len(ctrls), d) for x, d in zip(stacked, dims)) or u_sent.shape != (len(ctrls), h.n_muscles):
             return one_by_one()
-        if not all(np.isfinite(x).all() for x in (*stacked, u_sent)):
+        # one reduction an array: a NaN or inf anywhere makes its sum non-finite (a sum that merely
+        # overflowed sends the hands to the exact per-hand check, which clears it)
+        if not all(math.isfinite(_add_reduce(x, axis=None)) for x in (*stacked, u_sent)):
             return one_by_one()
         c0 = ctrls[0]
         np.minimum(np.maximum(u_sent, c0.u_min), c0.u_max, out=u_sent)
@@ -378,7 +388,9 @@ class GraspStabilizer:
         ``noise`` overrides the random draw (tests use it to compare implementations).
         """
         job = self.prepare(s_t, i_t, s_keep, u_sent, noise)
-        if self.fused is None:
+        if self.torch_batch:
+            self.objective.search_many([(self, job)])
+        elif self.fused is None:
             self.search(job)
         else:
             search_fused([(self, job)])
@@ -433,16 +445,25 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
 
 def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | BaseException]:
     """Step many controllers at once: ``items`` are ``(controller, (s_t, i_t, s_keep, u_sent))``.
-    Stabilizers on the fused kernel are searched together (one call per shared model); any other
-    controller steps on its own. A controller whose inputs are refused, or that raises, gets its
+    Stabilizers on the fused kernel are searched together (one call per shared model), and so are
+    stabilizers on a torch device (one pass per model and device); any other controller steps on its own. A controller whose inputs are refused, or that raises, gets its
     exception in its place in the returned list; the others are unaffected."""
     out: list[StepResult | BaseException | None] = [None] * len(items)
     fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
     fused_idx: list[int] = []
     plain: dict[int, list[int]] = {}  # plain stabilizers by model: their inputs are checked in one pass
+    torch_pairs: dict[tuple[Any, ...], list[tuple[int, GraspStabilizer, StepJob]]] = {}  # by model, device, settings
     for k, (ctrl, args) in enumerate(items):
         # batched: a controller that declares it (the stabilizer and its subclasses that add their work
         # in the prepare/finish hooks) and runs on the fused kernel; anything else steps on its own
+        if getattr(ctrl, "batchable", False) and getattr(ctrl, "torch_batch", False):
+            try:
+                torch_pairs.setdefault((id(ctrl.objective.net), ctrl.objective.device_name, id(ctrl.fused_search)), []).append(
+                    (k, ctrl, ctrl.prepare(*args))
+                )
+            except Exception as err:  # noqa: BLE001 - refused input or a faulty controller: this hand's step alone fails
+                out[k] = err
+            continue
         if getattr(ctrl, "batchable", False) and getattr(ctrl, "fused", None) is not None:
             if type(ctrl).prepare is GraspStabilizer.prepare and (len(args) < 5 or args[4] is None):
                 plain.setdefault(id(ctrl.fused), []).append(k)
@@ -467,6 +488,10 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
             else:
                 fused_pairs.append((items[k][0], job))
                 fused_idx.append(k)
+    for group in torch_pairs.values():
+        group[0][1].objective.search_many([(c, j) for _, c, j in group])
+        for k, c, j in group:
+            out[k] = c.finish(j)
     if fused_pairs:
         search_fused(fused_pairs)
         for k, (ctrl, job) in zip(fused_idx, fused_pairs):

@@ -722,6 +722,29 @@ def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, reps: int = 7) -> B
     return best
 
 
+def tune_for(header: Any, hidden: tuple[int, ...], sc: Any, u_min: float, u_max: float, hands: int) -> Blocking:
+    """:func:`tune` for a model of these sizes (``header``: a ModelHeader; ``hidden``: the hidden
+    widths) before any model is there: the optimizer calls it at start for the hands it serves, so
+    that the first tick of many hands never waits on the measurement."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    A = lambda *s: rng.normal(0, 0.1, s).astype(np.float32)  # noqa: E731
+    T, m, n_s = header.horizon_T, header.n_muscles, header.contact_dim
+    w = list(hidden)
+    net = SimpleNamespace(
+        header=SimpleNamespace(horizon_T=T, n_muscles=m, contact_dim=n_s),
+        A_si=A(n_s + header.context_control_dim, w[0]),
+        A_u=A(T * m, w[0]),
+        c_first=A(w[0]),
+        hidden_AT=[A(a, b) for a, b in zip(w[:-1], w[1:])],
+        hidden_c=[A(b) for b in w[1:]],
+        out_AT=A(w[-1], T * n_s),
+        out_c=A(T * n_s),
+    )
+    return tune(FusedNetwork(net), FusedSearch(sc, u_min, u_max), hands)
+
+
 def blocking_for(fn: FusedNetwork, fs: FusedSearch) -> Blocking:
     """The measured blocking of this network's layer sizes, if :func:`tune` ran for them, else the
     defaults (every hand of a stage in one product)."""

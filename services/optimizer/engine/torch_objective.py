@@ -41,7 +41,10 @@ def resolve_device(device: str) -> str:
 
 
 class TorchLOptObjective:
-    """:class:`LOptObjective` on a torch device (see the module doc)."""
+    """:class:`LOptObjective` on a torch device (see the module doc). A stabilizer on it searches
+    with :func:`torch_search`, many hands in one pass (``supports_batch``)."""
+
+    supports_batch = True
 
     def __init__(
         self,
@@ -132,3 +135,96 @@ class TorchLOptObjective:
         n = self.net
         mats = [n.A_u, *n.hidden_AT, n.out_AT, np.empty(tuple(self.Q.shape))]
         return int(sum(2 * a.shape[0] * a.shape[1] for a in mats))
+
+
+def torch_search(pairs: list[tuple[Any, Any]]) -> None:
+    """The stabilizer's search for many hands at once on their torch device: ``pairs`` of
+    (GraspStabilizer, StepJob), every controller on a :class:`TorchLOptObjective` over the same
+    network and settings. The hands go in lockstep as tensors ``(hands, candidates, T*m)``: one
+    product a layer per stage for all of them, no transfer to the host until the end (a hand whose
+    gradient vanishes or is not finite stops searching by a mask, as it would alone). The same
+    algorithm as :meth:`GraspStabilizer.search`; fills each job's results."""
+    st0 = pairs[0][0]
+    obj: TorchLOptObjective = st0.objective
+    torch = obj.torch
+    sc, dev, tdt = st0.sc, obj.device, obj.tdt
+    T, m = obj.T, obj.m
+    H = len(pairs)
+    on = lambda a: torch.as_tensor(np.asarray(a), dtype=tdt, device=dev)  # noqa: E731
+    si = on(np.stack([np.concatenate([j.s_t, j.i_t]) for _, j in pairs]))
+    keep = on(np.stack([np.tile(j.s_keep, T) for _, j in pairs]))
+    u_sent = on(np.stack([j.u_sent for _, j in pairs]))
+    shifted = np.stack([np.concatenate([st.u_prev[1:], st.u_prev[-1:]]) for st, _ in pairs])  # (H, T, m)
+    noise = np.stack([j.noise for _, j in pairs])  # (H, C_opt, T, m)
+    lo, hi = float(st0.u_min), float(st0.u_max)
+    const = np.broadcast_to(st0._const_levels[None, :, None, None], (H, sc.c_const, T, m))
+    U0 = on(np.concatenate([const, shifted[:, None] + noise], axis=1))  # (H, n0, T, m)
+    if sc.fix_first_step:
+        U0[:, :, 0, :] = u_sent[:, None, :]
+    U0 = U0.clamp(lo, hi).reshape(H, -1, T * m)
+    c1 = si @ obj.A_si + obj.c_first  # (H, W)
+    out_c = (on(obj.net.out_c)[None] - keep) / float(np.sqrt(T))
+    w = obj.c_loss - 1.0
+
+    def forward(U: Any) -> tuple[Any, list[Any], Any, Any]:
+        t = torch.tanh(U @ obj.A_u + c1[:, None])
+        acts = [t]
+        for A, c in obj.hidden:
+            t = torch.tanh(t @ A + c)
+            acts.append(t)
+        d = t @ obj.out_AT + out_c[:, None]
+        neg = obj._below(d.reshape(-1, d.shape[-1])).reshape(d.shape)
+        uq = U @ obj.Q
+        loss = (d * d).sum(-1) + w * (neg * neg).sum(-1) + (uq * U).sum(-1)
+        return loss, acts, d + w * neg, uq
+
+    def gradient(b: Any, acts: list[Any], delta: Any, uq: Any) -> Any:
+        idx = torch.arange(H, device=dev)
+        g_t = delta[idx, b] @ obj.out_AT.T
+        for k in range(len(obj.hidden), -1, -1):
+            tk = acts[k][idx, b]
+            g_a = g_t - (g_t * tk) * tk
+            g_t = g_a @ (obj.hidden[k - 1][0] if k > 0 else obj.A_u).T
+        return 2.0 * (g_t + uq[idx, b])
+
+    idx = torch.arange(H, device=dev)
+    loss, acts, delta, uq = forward(U0)
+    b = torch.argmin(loss, dim=1)  # the first of equal values, as numpy's argmin
+    best = loss[idx, b]
+    l_initial = best.clone()
+    u_opt = U0[idx, b]
+    gammas = on(st0._gammas.reshape(-1))[None, :, None]
+    running = torch.ones(H, dtype=torch.bool, device=dev)
+    epochs = torch.zeros(H, dtype=torch.int64, device=dev)
+    n_fwd = torch.full((H,), U0.shape[1], dtype=torch.int64, device=dev)
+    n_bwd = torch.zeros(H, dtype=torch.int64, device=dev)
+    g = gradient(b, acts, delta, uq) if sc.c_epoch > 0 else None
+    if g is not None:
+        n_bwd += 1
+    for epoch in range(sc.c_epoch):
+        assert g is not None
+        if sc.fix_first_step:
+            g[:, :m] = 0.0
+        norm = torch.linalg.vector_norm(g, dim=1)
+        epochs = torch.where(running, epoch + 1, epochs)
+        running = running & torch.isfinite(norm) & (norm > 0)
+        step = torch.where(running[:, None], g / torch.where(running, norm, 1.0)[:, None], 0.0)
+        Ug = (u_opt[:, None] - gammas * step[:, None]).clamp(lo, hi)  # (H, C_batch, T*m); a stopped hand: u_opt
+        loss, acts, delta, uq = forward(Ug)
+        b = torch.argmin(loss, dim=1)  # gamma = 0 wins ties: L_opt never rises
+        best = torch.where(running, loss[idx, b], best)
+        u_opt = torch.where(running[:, None], Ug[idx, b], u_opt)
+        n_fwd += torch.where(running, Ug.shape[1], 0)
+        if epoch + 1 < sc.c_epoch:
+            g = gradient(b, acts, delta, uq)
+            n_bwd += running.to(torch.int64)
+    u_h, best_h, l0_h = u_opt.cpu().numpy(), best.cpu().numpy(), l_initial.cpu().numpy()
+    ep_h, rows_h = epochs.cpu().numpy(), (n_fwd + n_bwd).cpu().numpy()
+    fpr = obj.flops_per_row()
+    for k, (_, job) in enumerate(pairs):
+        job.u_opt, job.l_opt, job.l_initial = u_h[k].astype(obj.dtype), float(best_h[k]), float(l0_h[k])
+        job.epochs, job.rows, job.batch = int(ep_h[k]), int(rows_h[k]), H
+        job.flops = fpr * job.rows
+
+
+TorchLOptObjective.search_many = staticmethod(torch_search)  # type: ignore[attr-defined]

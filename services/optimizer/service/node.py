@@ -75,6 +75,21 @@ class OptimizerNode(WorkerNode):
         ok, why = fused.available()
         if ok and cfg.stabilizer.cpu_kernel != "numpy":
             log.info("fused kernel ready in %.1f s", fused.warm_up(len(cfg.model.hidden)))
+            if self.multi and cfg.stabilizer.stack_hands and len(cfg.model.hidden) > 1:
+                from threadpoolctl import threadpool_limits
+
+                from grasp_stabilizer.shared.predictive_model import ModelHeader
+
+                with threadpool_limits(limits=1):  # the BLAS limit the control steps run under
+                    bl = fused.tune_for(
+                        ModelHeader.from_config(cfg),
+                        tuple(cfg.model.hidden),
+                        cfg.stabilizer,
+                        cfg.limits.u_min,
+                        cfg.limits.u_max,
+                        len(self.hands),
+                    )
+                log.info("stacked kernel's blocking, measured: %s", bl.measured)
         elif cfg.stabilizer.cpu_kernel == "fused":
             raise RuntimeError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
         for hs in self.hands.values():
