@@ -932,6 +932,32 @@ def bench_scaling_cmd(
         console.print(f"plot: {plot_scaling(out, plot)}")
 
 
+@bench_app.command("replay")
+def bench_replay_cmd(
+    config: Optional[Path] = ConfigOpt,
+    set_: list[str] = SetOpt,
+    hands: str = typer.Option("4,8,16,32,64", help="Numbers of hands to try (then searched up from the largest clean one)."),
+    seconds: float = typer.Option(60.0, help="Real-time seconds per number of hands."),
+    rate: float = typer.Option(20.0, help="Control rate, Hz."),
+    search: bool = typer.Option(True, help="Search for the largest number of hands with no deadline miss."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
+) -> None:
+    """One optimizer serving N hands in real time with no physics: recorded hand states replayed
+    for every hand at the control rate; the largest N with no deadline miss, per-hand latencies."""
+    _needs("ml")
+    from grasp_stabilizer.apps.bench import bench_replay
+
+    out = bench_replay(
+        _config(config, set_),
+        hands=tuple(int(x) for x in hands.split(",") if x),
+        seconds=seconds,
+        rate_hz=rate,
+        search=search,
+        log=lambda m: console.print(m),
+    )
+    _emit(out, json_path)
+
+
 @bench_app.command("loop")
 def bench_loop_cmd(
     config: Optional[Path] = ConfigOpt,
