@@ -881,6 +881,12 @@ def bench_soak(
     }
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def bench_replay(
     cfg: Config,
     hands: tuple[int, ...] = (4, 8, 16, 32, 64),
@@ -916,9 +922,15 @@ def bench_replay(
     def run(n: int, tmp: str) -> dict[str, Any]:
         ids = hand_ids("replay0", n)
         version = "replay"
-        save_model(Path(tmp) / "models" / f"{version}.safetensors", _random_trained_like_model(cfg, seed), ModelHeader.from_config(cfg, version=version))
+        save_model(
+            Path(tmp) / "models" / f"{version}.safetensors",
+            _random_trained_like_model(cfg, seed),
+            ModelHeader.from_config(cfg, version=version),
+        )
         base = {"data_dir": tmp, "bus.hand_id": ids[0], "control.rate_hz": rate_hz}
-        with launch(base, services=("optimizer", "trainer"), topology="router", log_dir=Path(tmp) / f"logs{n}", hands=ids) as sysp:
+        with launch(
+            base, services=("optimizer", "trainer"), topology="router", log_dir=Path(tmp) / f"logs{n}", hands=ids
+        ) as sysp:
             clients = hand_clients(sysp, ids, ("optimizer", "trainer"))
             try:
                 for k, c in enumerate(clients.values()):
@@ -935,6 +947,7 @@ def bench_replay(
                             lat[h].append((t - t0) * 1e3)
 
                 subs = [c.bus.subscribe("hand/command", lambda m, h=h: on_cmd(h, m)) for h, c in clients.items()]
+                opt_cpu0 = _cpu_s(sysp.procs["optimizer"].pid)
                 steps = int(seconds * rate_hz)
                 t_start = time.perf_counter() + 0.5
                 for k in range(steps + 1):
@@ -962,6 +975,7 @@ def bench_replay(
                             sent[h][k] = time.perf_counter()
                         c.bus.publish("hand/state", msg)
                 time.sleep(period)  # the last commands' deadline
+                opt_cpu = _cpu_s(sysp.procs["optimizer"].pid) - opt_cpu0
                 del subs
             finally:
                 for c in clients.values():
@@ -983,6 +997,9 @@ def bench_replay(
             "latency_median_ms": float(np.median(allv)) if allv else None,
             "latency_p99_ms": float(np.percentile(allv, 99)) if allv else None,
             "worst_hand_p99_ms": max((p["latency_p99_ms"] or 0.0) for p in per_hand.values()),
+            # the optimizer process's CPU time per answered step (its worker, Zenoh, messages, stats)
+            "optimizer_cpu_ms_per_step": opt_cpu * 1e3 / max(1, len(allv)),
+            "optimizer_cpu_share": opt_cpu / seconds,
             "per_hand": per_hand,
         }
         log(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items() if k != "per_hand"}))

@@ -22,7 +22,8 @@ Two ways to run the same search (``stabilizer.cpu_kernel``): as numpy calls over
 (:meth:`GraspStabilizer.search`; any objective, any device), or compiled whole into one call
 (:mod:`grasp_stabilizer.services.optimizer.engine.fused`, the default where numba is installed: ~5x
 faster at the paper's sizes). :func:`step_batch` steps many hands' controllers together, one kernel
-call per shared model, each hand's result exactly what it gets alone.
+call per shared model with the hands' products stacked (each hand's result its result alone to
+float32 rounding; bit for bit with ``stabilizer.stack_hands=false``).
 """
 
 from __future__ import annotations

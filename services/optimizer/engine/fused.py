@@ -8,11 +8,14 @@ BLAS (sgemm/sgemv through scipy's BLAS, which numba uses for ``np.dot``), everyt
 is compiled loops, and ``tanh`` is a rational approximation the compiler vectorises (Eigen's float
 ``tanh``: max error ~2.4e-7 absolute, below float32 resolution of the values it feeds).
 
-Many hands, one call: ``fused_step`` takes H hands stacked and runs each one's search with exactly
-the calls a single hand makes (the same BLAS shapes on the same data), so a hand's commands are
-bit-identical whether it is stepped alone or beside others - batching changes throughput, never
-results. (Stacking the hands' rows into one large sgemm would be faster still, but BLAS gives a
-row different bits depending on how many rows share the call; see the unit test.)
+Many hands, one call: ``fused_step`` takes H hands stacked and runs their searches in lockstep, so
+every stage's products go through once for all of them (the initial batch, each line search, each
+gradient), cut into products of whole hands by a blocking measured on the CPU it runs on
+(:func:`tune`). BLAS rounds a row differently with other rows beside it, so a hand's results
+then equal its results alone to float32 rounding, not bit for bit (tested per step on identical
+inputs); ``stack=False`` (``stabilizer.stack_hands=false``) runs each hand's own products,
+bit-identical to the hand alone. A hand alone is always one product a layer: its runs repeat
+bit for bit per seed whatever the blocking.
 
 float32 only (the fast path's purpose); float64 configs run the numpy core. Without numba the
 numpy core runs and :func:`available` says why.
