@@ -38,7 +38,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.optimizer.engine.checks import StabilizerInputError, check_step_inputs, check_vector
-from grasp_stabilizer.services.optimizer.engine.fused import FusedNetwork, FusedSearch, fused_step
+from grasp_stabilizer.services.optimizer.engine.fused import FusedNetwork, FusedSearch, blocking_for, fused_step
+from grasp_stabilizer.services.optimizer.engine.fused import _call as fused_call
 from grasp_stabilizer.services.optimizer.engine.fused import available as fused_available
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
@@ -252,7 +253,10 @@ class GraspStabilizer:
     def draw_noise(self) -> NDArray[np.float64]:
         """The noise of the shifted candidates for one step, ``(C_opt, T, m)``; first step zero."""
         sc = self.sc
-        noise = self.rng.uniform(-sc.init_noise, sc.init_noise, size=(sc.c_opt, self.T, self.m))
+        # uniform(-a, a) is -a + 2a * random(): the same values, without uniform's argument handling
+        noise = self.rng.random((sc.c_opt, self.T, self.m))
+        noise *= 2.0 * sc.init_noise
+        noise -= sc.init_noise
         if sc.fix_first_step:
             noise[:, 0, :] = 0.0
         return noise
@@ -297,25 +301,36 @@ class GraspStabilizer:
                     out.append(err)
             return out
 
-        try:
-            stacked = [np.array([a[k] for a in args], dtype=np.float64) for k in range(3)]
-            u_sent = np.array(
-                [a[3] if a[3] is not None else c.u_prev[1] if c.step_index > 0 else np.zeros(c.m) for c, a in zip(ctrls, args)],
-                dtype=np.float64,
-            )
-        except (ValueError, TypeError):
-            return one_by_one()
-        if any(x.shape != (len(ctrls), d) for x, d in zip(stacked, dims)) or u_sent.shape != (len(ctrls), h.n_muscles):
-            return one_by_one()
-        # one reduction an array: a NaN or inf anywhere makes its sum non-finite (a sum that merely
-        # overflowed sends the hands to the exact per-hand check, which clears it)
-        if not all(math.isfinite(_add_reduce(x, axis=None)) for x in (*stacked, u_sent)):
+        n_s, n_i, m = dims[0], dims[1], h.n_muscles
+        o_i, o_k, o_u = n_s, n_s + n_i, 2 * n_s + n_i
+        buf = np.empty((len(ctrls), o_u + m))  # every hand's s_t | i_t | s_keep | u_sent, one row each
+        for k, (c, a) in enumerate(zip(ctrls, args)):
+            u = a[3] if a[3] is not None else c.u_prev[1] if c.step_index > 0 else None
+            # shapes first: an assignment would broadcast a scalar or a (1,) array into a row
+            if (
+                np.shape(a[0]) != (n_s,)
+                or np.shape(a[1]) != (n_i,)
+                or np.shape(a[2]) != (n_s,)
+                or (u is not None and np.shape(u) != (m,))
+            ):
+                return one_by_one()
+            row = buf[k]
+            try:
+                row[:o_i], row[o_i:o_k], row[o_k:o_u] = a[0], a[1], a[2]
+                row[o_u:] = 0.0 if u is None else u
+            except (ValueError, TypeError):
+                return one_by_one()
+        # one reduction: a NaN or inf anywhere makes the sum non-finite (a sum that merely overflowed
+        # sends the hands to the exact per-hand check, which clears it)
+        if not math.isfinite(_add_reduce(buf.ravel())):
             return one_by_one()
         c0 = ctrls[0]
-        np.minimum(np.maximum(u_sent, c0.u_min), c0.u_max, out=u_sent)
-        s_t, i_t, s_keep = stacked
+        us = buf[:, o_u:]
+        np.minimum(np.maximum(us, c0.u_min), c0.u_max, out=us)
         return [
-            StepJob(t0=t0, s_t=s_t[k], i_t=i_t[k], s_keep=s_keep[k], u_sent=u_sent[k], noise=c.draw_noise())
+            StepJob(
+                t0=t0, s_t=buf[k, :o_i], i_t=buf[k, o_i:o_k], s_keep=buf[k, o_k:o_u], u_sent=buf[k, o_u:], noise=c.draw_noise()
+            )
             for k, c in enumerate(ctrls)
         ]
 
@@ -436,8 +451,10 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
         u_prev = np.array([st.u_prev.reshape(-1) for st, _ in group], dtype=np.float32)
         u_sent = np.array([j.u_sent for _, j in group], dtype=np.float32)
         noise = np.array([j.noise.reshape(j.noise.shape[0], -1) for _, j in group], dtype=np.float32)
-        stack = all(st.sc.stack_hands for st, _ in group)
-        u_out, l_out, l0_out, counts = fused_step(fn, fs, si, keep, u_prev, u_sent, noise, stack=stack)
+        if H == 1 or all(st.sc.stack_hands for st, _ in group):  # the arrays are the kernel's already
+            u_out, l_out, l0_out, counts = fused_call(fn, fs, si, keep, u_prev, u_sent, noise, blocking_for(fn, fs))
+        else:
+            u_out, l_out, l0_out, counts = fused_step(fn, fs, si, keep, u_prev, u_sent, noise, stack=False)
         for k, (_, job) in enumerate(group):
             job.u_opt, job.l_opt, job.l_initial = u_out[k], float(l_out[k]), float(l0_out[k])
             job.epochs, job.rows, job.batch = int(counts[k, 0]), int(counts[k, 1] + counts[k, 2]), len(group)

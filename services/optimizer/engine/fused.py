@@ -109,12 +109,14 @@ if _nb is not None:
         return (p * x) / q
 
     @_jit
-    def _matvec(W, v, out):  # pragma: no cover - compiled
-        """out = W @ v, four rows at a time (one pass over v per four rows). At these sizes a
-        matrix-vector product is bound by reading W; BLAS's gemv reads it no faster and its call
+    def _matvec(W, v, out, t, scale):  # pragma: no cover - compiled
+        """out = W @ v, four rows at a time (one pass over v per four rows), each output times
+        (1 - t^2) when ``scale`` (tanh's derivative at the layer's output t, fused in). At these sizes
+        a matrix-vector product is bound by reading W; BLAS's gemv reads it no faster and its call
         costs as much as the arithmetic."""
         K, N = W.shape
         K4 = K - K % 4
+        one = np.float32(1.0)
         for i in range(0, K4, 4):
             s0 = np.float32(0.0)
             s1 = np.float32(0.0)
@@ -126,12 +128,17 @@ if _nb is not None:
                 s1 += W[i + 1, j] * x
                 s2 += W[i + 2, j] * x
                 s3 += W[i + 3, j] * x
+            if scale:
+                s0 *= one - t[i] * t[i]
+                s1 *= one - t[i + 1] * t[i + 1]
+                s2 *= one - t[i + 2] * t[i + 2]
+                s3 *= one - t[i + 3] * t[i + 3]
             out[i], out[i + 1], out[i + 2], out[i + 3] = s0, s1, s2, s3
         for i in range(K4, K):
             s = np.float32(0.0)
             for j in range(N):
                 s += W[i, j] * v[j]
-            out[i] = s
+            out[i] = s * (one - t[i] * t[i]) if scale else s
 
     @_jit
     def _rows(
@@ -299,15 +306,12 @@ if _nb is not None:
                 for j in range(n_out):
                     dl[j] = d[b, j] + w * neg[b, j]
                 cv = gbuf[L][k]
-                _matvec(out_AT, dl, cv)
-                for layer in range(L, -1, -1):
-                    tk = acts[layer][b]
-                    for j in range(cv.shape[0]):
-                        x = tk[j]
-                        cv[j] = cv[j] * (np.float32(1.0) - x * x)
-                    nv = gbuf[layer - 1][k] if layer > 0 else gbuf[L + 2][k]
-                    _matvec(hidden_AT[layer - 1] if layer > 0 else A_u, cv, nv)
+                _matvec(out_AT, dl, cv, acts[L][b], True)  # through the output layer, then tanh'
+                for layer in range(L, 0, -1):
+                    nv = gbuf[layer - 1][k]
+                    _matvec(hidden_AT[layer - 1], cv, nv, acts[layer - 1][b], True)
                     cv = nv
+                _matvec(A_u, cv, gbuf[L + 2][k], dl, False)
             cur = gbuf[L + 2][:n]
         for k in range(n):  # + Q u: C_min u + C_adj D^T D u
             u = U[hands[k]]
@@ -685,13 +689,15 @@ def _synthetic(fn: FusedNetwork, fs: FusedSearch, H: int, seed: int = 0):  # typ
     )
 
 
-def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, reps: int = 7) -> Blocking:
+def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, rounds: int = 7) -> Blocking:
     """Measure the stacked step of ``hands`` hands under each candidate blocking, one setting at a
-    time (line search, initial batch, then the gradient), and keep the fastest (median of ``reps``).
-    BLAS libraries and CPUs differ in which product shapes run fastest (on an AVX-512 Xeon a product
-    of up to ~100 rows took OpenBLAS's small-matrix path and ran faster than one of 208 rows), so
-    the choice is measured where it runs, once per layer sizes. Call under the BLAS thread limit
-    the steps will run under."""
+    time (line search, initial batch, then the gradient), and keep the fastest. BLAS libraries and
+    CPUs differ in which product shapes run fastest (on an AVX-512 Xeon with OpenBLAS, the
+    products alone of 16 hands took 1.24x the FLOP limit as one product a stage and 1.02x as
+    products of 2 hands (initial batch) and 4 (line search)), so the choice is measured where it
+    runs, once per layer sizes. The candidates are timed in interleaved rounds and compared by
+    median, since a VM's speed drifts within seconds. Call under the BLAS thread limit the steps
+    will run under; ~0.5 s for 16 hands."""
     import time
 
     key = (fn.shape_key, len(fs.const_levels) + fs.c_opt, len(fs.gammas), hands)
@@ -700,14 +706,16 @@ def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, reps: int = 7) -> B
     args = _synthetic(fn, fs, hands)
     sizes = sorted({1, 2, 4, 8, 16, hands} & set(range(1, hands + 1)))
 
-    def timed(bl: Blocking) -> float:
-        _call(fn, fs, *args, bl)
-        ts = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
+    def compare(options: list[Blocking]) -> list[float]:
+        for bl in options:
             _call(fn, fs, *args, bl)
-            ts.append(time.perf_counter() - t0)
-        return float(np.median(ts))
+        ts: list[list[float]] = [[] for _ in options]
+        for _ in range(rounds):
+            for k, bl in enumerate(options):
+                t0 = time.perf_counter()
+                _call(fn, fs, *args, bl)
+                ts[k].append(time.perf_counter() - t0)
+        return [float(np.median(t)) for t in ts]
 
     best = Blocking(per_call_init=hands, per_call_line=hands, stack_min=2)
     notes = []
@@ -716,10 +724,11 @@ def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, reps: int = 7) -> B
         ("per_call_init", sizes),
         ("stack_min", [2, 4, 8, hands + 1]),
     ):
-        times = {o: timed(dataclasses.replace(best, **{field_name: o})) for o in dict.fromkeys(options)}
-        pick = min(times, key=times.__getitem__)
-        best = dataclasses.replace(best, **{field_name: pick})
-        notes.append(f"{field_name}={pick} ({times[pick] * 1e3 / hands:.3f} ms a hand)")
+        opts = list(dict.fromkeys(options))
+        times = compare([dataclasses.replace(best, **{field_name: o}) for o in opts])
+        k = int(np.argmin(times))
+        best = dataclasses.replace(best, **{field_name: opts[k]})
+        notes.append(f"{field_name}={opts[k]} ({times[k] * 1e3 / hands:.3f} ms a hand)")
     best = dataclasses.replace(best, measured=f"{hands} hands: " + ", ".join(notes))
     _BLOCKING[key] = best
     return best
@@ -751,10 +760,16 @@ def tune_for(header: Any, hidden: tuple[int, ...], sc: Any, u_min: float, u_max:
 def blocking_for(fn: FusedNetwork, fs: FusedSearch) -> Blocking:
     """The measured blocking of this network's layer sizes, if :func:`tune` ran for them, else the
     defaults (every hand of a stage in one product)."""
-    for key, bl in _BLOCKING.items():
+    cached = fn.__dict__.get("_blocking")
+    if cached is not None and cached[:2] == (len(_BLOCKING), id(fs)):  # no tuning since: still the answer
+        return cached[2]
+    bl = Blocking()
+    for key, b in _BLOCKING.items():
         if key[0] == fn.shape_key and key[1] == len(fs.const_levels) + fs.c_opt and key[2] == len(fs.gammas):
-            return bl
-    return Blocking()
+            bl = b
+            break
+    fn._blocking = (len(_BLOCKING), id(fs), bl)
+    return bl
 
 
 def fused_step(
