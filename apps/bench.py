@@ -313,7 +313,7 @@ def bench_optimizer_device(
     with threadpool_limits(limits=1):
         for H in hands:
             row: dict[str, Any] = {"hands": H}
-            for label, c in ((device, on_dev), ("cpu-fused", cfg)):
+            for label, c in ((f"torch-{device}", on_dev), ("cpu-fused", cfg)):
                 if label == "cpu-fused":
                     _tune_for(c, net, H)
                 t = _Ticker(c, net, H, seed)
@@ -370,9 +370,13 @@ def bench_scaling(
         )
         if (T, width) not in nets:
             nets[(T, width)] = fold(_random_trained_like_model(c, seed), ModelHeader.from_config(c), c.stabilizer.dtype)
+        _tune_for(c, nets[(T, width)], H)  # as the optimizer does at start when it serves several hands
         probe, flops = time_ticks(c, nets[(T, width)], H, 5, 3, seed)
         steps = int(np.clip(target_s * 1e3 / max(np.median(probe), 1e-3), 20, 2000))
+        # the sgemm probe right beside each point: this VM's speed drifts within a run
+        g_before = sgemm_gflops(seconds=0.15)
         times, flops = time_ticks(c, nets[(T, width)], H, steps, 5, seed)
+        gflops = max(g_before, sgemm_gflops(seconds=0.15))
         per_hand = float(np.median(times)) / H
         limit = flops / (gflops * 1e9) * 1e3
         row = {
@@ -386,6 +390,7 @@ def bench_scaling(
             "ratio_to_limit": per_hand / limit,
             "step_mflop": flops / 1e6,
             "ticks": steps,
+            "sgemm_gflops": gflops,
         }
         rows.append(row)
         log(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))

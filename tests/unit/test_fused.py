@@ -165,8 +165,11 @@ def test_a_hand_gets_the_same_commands_alone_or_batched(model):
         assert np.array_equal(r.u_seq, alone[skip][k])
 
 
-def test_a_refused_hand_in_a_batch_leaves_the_others_alone(model):
-    cfg = build_config(overrides=ALONE)
+@pytest.mark.parametrize("stacked", [False, True])
+def test_a_refused_hand_in_a_batch_leaves_the_others_alone(model, stacked):
+    """A hand whose state holds a NaN gets its error; the others get the commands they get alone
+    (stacked, the kernel refuses the call and each hand is searched on its own with its noise)."""
+    cfg = build_config(overrides=[] if stacked else ALONE)
     (good1, good2) = _states(cfg, 2, seed=5)
     bad = (np.full(13, np.nan), good1[1], good1[2])
     a, b, c = _stab(model, cfg, 1), _stab(model, cfg, 2), _stab(model, cfg, 3)

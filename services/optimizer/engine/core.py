@@ -29,7 +29,6 @@ float32 rounding; bit for bit with ``stabilizer.stack_hands=false``).
 from __future__ import annotations
 
 import functools
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -38,14 +37,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.optimizer.engine.checks import StabilizerInputError, check_step_inputs, check_vector
-from grasp_stabilizer.services.optimizer.engine.fused import FusedNetwork, FusedSearch, blocking_for, fused_step
+from grasp_stabilizer.services.optimizer.engine.fused import Blocking, FusedNetwork, FusedSearch, blocking_for
 from grasp_stabilizer.services.optimizer.engine.fused import _call as fused_call
 from grasp_stabilizer.services.optimizer.engine.fused import available as fused_available
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-
-_add_reduce = np.add.reduce
 
 __all__ = [
     "GraspStabilizer",
@@ -320,18 +317,27 @@ class GraspStabilizer:
                 row[o_u:] = 0.0 if u is None else u
             except (ValueError, TypeError):
                 return one_by_one()
-        # one reduction: a NaN or inf anywhere makes the sum non-finite (a sum that merely overflowed
-        # sends the hands to the exact per-hand check, which clears it)
-        if not math.isfinite(_add_reduce(buf.ravel())):
-            return one_by_one()
+        # finiteness and the clipping of u_sent are the kernel's (one pass, compiled): a hand with a
+        # NaN or inf comes back from search_fused refused, and step_batch checks it on its own
         c0 = ctrls[0]
-        us = buf[:, o_u:]
-        np.minimum(np.maximum(us, c0.u_min), c0.u_max, out=us)
+        # every hand's noise from its own stream into one array: uniform draws in [0, 1) that the
+        # kernel scales in place to draw_noise's values (-a + 2a r, the first step zero)
+        sc = c0.sc
+        noise = np.empty((len(ctrls), sc.c_opt, c0.T, c0.m))
+        for k, c in enumerate(ctrls):
+            c.rng.random(out=noise[k])
         return [
             StepJob(
-                t0=t0, s_t=buf[k, :o_i], i_t=buf[k, o_i:o_k], s_keep=buf[k, o_k:o_u], u_sent=buf[k, o_u:], noise=c.draw_noise()
+                t0=t0,
+                s_t=buf[k, :o_i],
+                i_t=buf[k, o_i:o_k],
+                s_keep=buf[k, o_k:o_u],
+                u_sent=buf[k, o_u:],
+                noise=noise[k],
+                bulk=(buf, noise, k),
+                noise_raw=True,
             )
-            for k, c in enumerate(ctrls)
+            for k in range(len(ctrls))
         ]
 
     def search(self, job: StepJob) -> None:
@@ -408,8 +414,8 @@ class GraspStabilizer:
             self.objective.search_many([(self, job)])
         elif self.fused is None:
             self.search(job)
-        else:
-            search_fused([(self, job)])
+        elif search_fused([(self, job)]):  # checked finite above: only a sum that overflowed gets here
+            raise StabilizerInputError("the step's inputs are too large to search (their sum overflows)")
         return self.finish(job)
 
 
@@ -431,11 +437,16 @@ class StepJob:
     flops: int = 0
     rows: int = 0  # forward + backward rows
     batch: int = 1  # how many hands shared the kernel call
+    bulk: Any = None  # (inputs, noise, row): the arrays :meth:`GraspStabilizer.prepare_many` stacked this job into
+    noise_raw: bool = False  # noise still holds the uniform draws in [0, 1) (the kernel scales them)
 
 
-def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
-    """Search every job in one kernel call per (model, settings) group; each hand's result is the
-    one it would get alone (see :mod:`grasp_stabilizer.services.optimizer.engine.fused`)."""
+def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> list[tuple["GraspStabilizer", StepJob]]:
+    """Search every job in one kernel call per (model, settings) group (see
+    :mod:`grasp_stabilizer.services.optimizer.engine.fused`). Returns the pairs of groups the kernel
+    refused (an input not finite: it checks them, and clips u_sent, in one compiled pass); their
+    jobs are not searched."""
+    refused: list[tuple[GraspStabilizer, StepJob]] = []
     groups: dict[tuple[int, int], list[tuple[GraspStabilizer, StepJob]]] = {}
     for st, job in pairs:
         assert st.fused is not None and st.fused_search is not None
@@ -443,22 +454,48 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> None:
     for group in groups.values():
         fn, fs = group[0][0].fused, group[0][0].fused_search
         assert fn is not None and fs is not None
-        H, n_s = len(group), fn.n_s
-        si = np.empty((H, fn.A_si.shape[0]), np.float32)
-        for k, (_, j) in enumerate(group):
-            si[k, :n_s], si[k, n_s:] = j.s_t, j.i_t
-        keep = np.array([j.s_keep for _, j in group], dtype=np.float32)
-        u_prev = np.array([st.u_prev.reshape(-1) for st, _ in group], dtype=np.float32)
-        u_sent = np.array([j.u_sent for _, j in group], dtype=np.float32)
-        noise = np.array([j.noise.reshape(j.noise.shape[0], -1) for _, j in group], dtype=np.float32)
-        if H == 1 or all(st.sc.stack_hands for st, _ in group):  # the arrays are the kernel's already
-            u_out, l_out, l0_out, counts = fused_call(fn, fs, si, keep, u_prev, u_sent, noise, blocking_for(fn, fs))
+        H = len(group)
+        b0 = group[0][1].bulk
+        if (
+            b0 is not None
+            and len(b0[0]) == H
+            and all(j.bulk is not None and j.bulk[0] is b0[0] and j.bulk[2] == k for k, (_, j) in enumerate(group))
+        ):
+            # the group is one prepare_many's batch, in order: the kernel takes its arrays as they are
+            inp, noise = b0[0], b0[1].reshape(H, b0[1].shape[1], -1)
+            a, b = 2.0 * fs.init_noise, -fs.init_noise
         else:
-            u_out, l_out, l0_out, counts = fused_step(fn, fs, si, keep, u_prev, u_sent, noise, stack=False)
-        for k, (_, job) in enumerate(group):
-            job.u_opt, job.l_opt, job.l_initial = u_out[k], float(l_out[k]), float(l0_out[k])
-            job.epochs, job.rows, job.batch = int(counts[k, 0]), int(counts[k, 1] + counts[k, 2]), len(group)
-            job.flops = fn.flops_per_row * job.rows
+            for _, j in group:
+                if j.noise_raw:  # scaled here as the kernel would
+                    j.noise *= 2.0 * fs.init_noise
+                    j.noise -= fs.init_noise
+                    if fs.fix_first:
+                        j.noise[:, 0, :] = 0.0
+                    j.noise_raw = False
+            a, b = 1.0, 0.0
+            inp = np.array([np.concatenate([j.s_t, j.i_t, j.s_keep, j.u_sent]) for _, j in group])  # type: ignore[list-item]
+            noise = np.array([j.noise.reshape(j.noise.shape[0], -1) for _, j in group])
+        u_prev = np.array([st.u_prev.reshape(-1) for st, _ in group])
+        if H == 1 or all(st.sc.stack_hands for st, _ in group):
+            res = fused_call(fn, fs, inp, u_prev, noise, blocking_for(fn, fs), a, b)
+            parts = [(group, res)]
+        else:  # each hand's own products: bit-identical to it alone
+            parts = [
+                ([group[k]], fused_call(fn, fs, inp[k : k + 1], u_prev[k : k + 1], noise[k : k + 1], Blocking(), a, b))
+                for k in range(H)
+            ]
+        for members, res in parts:
+            if res is None:  # an input that is not finite: step_batch checks these hands one by one
+                refused.extend(members)
+                continue
+            u_out, l_out, l0_out, counts = res
+            l_h, l0_h, c_h = l_out.tolist(), l0_out.tolist(), counts.tolist()
+            for k, (_, job) in enumerate(members):
+                job.noise_raw = False  # the kernel scaled it
+                job.u_opt, job.l_opt, job.l_initial = u_out[k], l_h[k], l0_h[k]
+                job.epochs, job.rows, job.batch = c_h[k][0], c_h[k][1] + c_h[k][2], H
+                job.flops = fn.flops_per_row * job.rows
+    return refused
 
 
 def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | BaseException]:
@@ -511,7 +548,19 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
         for k, c, j in group:
             out[k] = c.finish(j)
     if fused_pairs:
-        search_fused(fused_pairs)
+        refused = {id(j) for _, j in search_fused(fused_pairs)}
         for k, (ctrl, job) in zip(fused_idx, fused_pairs):
-            out[k] = ctrl.finish(job)
+            if id(job) not in refused:
+                out[k] = ctrl.finish(job)
+                continue
+            # the kernel found an input not finite in this hand's group: this hand's job searched alone
+            # (its prepare hooks ran once, its noise is drawn); refused again, the exact check says why
+            if not search_fused([(ctrl, job)]):
+                out[k] = ctrl.finish(job)
+                continue
+            try:
+                check_step_inputs(ctrl.objective.net.header, job.s_t, job.i_t, job.s_keep, job.u_sent, ctrl.u_min, ctrl.u_max)
+                out[k] = StabilizerInputError("the step's inputs are too large to search (their sum overflows)")
+            except StabilizerInputError as err:
+                out[k] = err
     return out  # type: ignore[return-value]

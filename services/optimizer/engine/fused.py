@@ -336,11 +336,11 @@ if _nb is not None:
         out_AT,
         out_A,
         out_c0,
-        si,
-        keep,
+        inp,
         u_prev,
-        u_sent,
         noise,
+        noise_a,
+        noise_b,
         const_levels,
         gammas,
         u_min,
@@ -362,9 +362,40 @@ if _nb is not None:
         counts,
     ):  # pragma: no cover - compiled
         """H hands' steps in lockstep (see core.GraspStabilizer.step): every stage's products go
-        through once for all the hands still searching. counts[h]: epochs, forward rows, backward rows."""
-        H = si.shape[0]
+        through once for all the hands still searching. counts[h]: epochs, forward rows, backward rows.
+
+        inp (H, n_s + n_i + n_s + m), float64: each hand's s_t | i_t | s_keep | u_sent, as they came;
+        u_sent is clipped to [u_min, u_max] here, in place. noise (H, C_opt, T*m), float64: becomes
+        noise_a * noise + noise_b in place (uniform draws in [0, 1) scaled to [-a, a]: a = 2 a, b = -a;
+        noise already scaled: 1, 0), its first step zero when fix_first. Returns False, searching
+        nothing, when any input of any hand is not finite (the caller finds which, one by one)."""
+        H = inp.shape[0]
         n_u = u_prev.shape[1]
+        n_si = A_si.shape[0]
+        tot = 0.0
+        for h in range(H):
+            for j in range(inp.shape[1]):
+                tot += inp[h, j]
+            for j in range(n_u):
+                tot += u_prev[h, j]
+        if not np.isfinite(tot):  # a NaN or inf anywhere (or a sum that overflowed: the caller checks exactly)
+            return False
+        si = np.empty((H, n_si), A_u.dtype)
+        keep = np.empty((H, n_s), A_u.dtype)
+        u_sent = np.empty((H, m), A_u.dtype)
+        for h in range(H):
+            for j in range(n_si):
+                si[h, j] = inp[h, j]
+            for j in range(n_s):
+                keep[h, j] = inp[h, n_si + j]
+            for j in range(m):
+                v = inp[h, n_si + n_s + j]
+                v = u_min if v < u_min else (u_max if v > u_max else v)
+                inp[h, n_si + n_s + j] = v
+                u_sent[h, j] = v
+            for r in range(noise.shape[1]):
+                for j in range(n_u):
+                    noise[h, r, j] = np.float64(0.0) if fix_first and j < m else noise_a * noise[h, r, j] + noise_b
         T = n_u // m
         c_const = const_levels.shape[0]
         c_opt = noise.shape[1]
@@ -406,7 +437,7 @@ if _nb is not None:
                 else:  # the previous solution shifted one step (last repeated) + noise
                     for j in range(n_u):
                         src = j + m if j + m < n_u else j
-                        row[j] = u_prev[h, src] + noise[h, r - c_const, j]
+                        row[j] = u_prev[h, src] + noise[h, r - c_const, j]  # in float64, rounded once
                 if fix_first:  # u_opt[t] already went out: every candidate starts with it
                     for j in range(m):
                         row[j] = u_sent[h, j]
@@ -564,8 +595,10 @@ if _nb is not None:
                 for a in range(na):
                     counts[hands[a], 2] += 1
         for h in range(H):
-            u_out[h] = u_opt[h]
+            for j in range(n_u):
+                u_out[h, j] = u_opt[h, j]
             l_out[h] = best[h]
+        return True
 
 
 class FusedNetwork:
@@ -610,6 +643,7 @@ class FusedSearch:
         self.u_min, self.u_max = np.float32(u_min), np.float32(u_max)
         self.c_loss, self.c_min, self.c_adj = float(sc.c_loss), float(sc.c_min), float(sc.c_adj)
         self.c_epoch, self.c_opt = int(sc.c_epoch), int(sc.c_opt)
+        self.init_noise = float(getattr(sc, "init_noise", 0.1))
         self.fix_first, self.per_step = bool(sc.fix_first_step), sc.weight_per == "step"
 
 
@@ -629,13 +663,17 @@ class Blocking:
 _BLOCKING: dict[tuple[Any, ...], Blocking] = {}
 
 
-def _call(fn: FusedNetwork, fs: FusedSearch, si, keep, u_prev, u_sent, noise, bl: Blocking):  # type: ignore[no-untyped-def]
-    H = si.shape[0]
-    u_out = np.empty((H, fn.T * fn.m), np.float32)
+def _call(fn: FusedNetwork, fs: FusedSearch, inp, u_prev, noise, bl: Blocking, noise_a=1.0, noise_b=0.0):  # type: ignore[no-untyped-def]
+    """The kernel on H hands: ``inp (H, n_s + n_i + n_s + m)`` (s_t | i_t | s_keep | u_sent),
+    ``u_prev (H, T*m)``, ``noise (H, C_opt, T*m)``, all float64 and contiguous (see _search_hands:
+    u_sent is clipped and noise scaled in place). Returns u_opt (float64), L_opt, the initial L_opt,
+    counts; None when an input is not finite."""
+    H = inp.shape[0]
+    u_out = np.empty((H, fn.T * fn.m), np.float64)
     l_out = np.empty(H, np.float32)
     l0_out = np.empty(H, np.float32)
     counts = np.zeros((H, 3), np.int64)
-    _search_hands(
+    ok = _search_hands(
         fn.A_si,
         fn.A_u,
         fn.A_uT,
@@ -646,11 +684,11 @@ def _call(fn: FusedNetwork, fs: FusedSearch, si, keep, u_prev, u_sent, noise, bl
         fn.out_AT,
         fn.out_A,
         fn.out_c,
-        si,
-        keep,
+        inp,
         u_prev,
-        u_sent,
         noise,
+        float(noise_a),
+        float(noise_b),
         fs.const_levels,
         fs.gammas,
         fs.u_min,
@@ -671,22 +709,19 @@ def _call(fn: FusedNetwork, fs: FusedSearch, si, keep, u_prev, u_sent, noise, bl
         l0_out,
         counts,
     )
-    return u_out, l_out, l0_out, counts
+    return (u_out, l_out, l0_out, counts) if ok else None
 
 
 def _synthetic(fn: FusedNetwork, fs: FusedSearch, H: int, seed: int = 0):  # type: ignore[no-untyped-def]
     """Inputs of H hands for timing: states around 1, previous solutions and noise in the u range."""
     rng = np.random.default_rng(seed)
     n_u = fn.T * fn.m
-    f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     lo, hi = float(fs.u_min), float(fs.u_max)
-    return (
-        f32(rng.normal(1.0, 0.3, (H, fn.A_si.shape[0]))),
-        f32(rng.uniform(0.2, 1.5, (H, fn.n_s))),
-        f32(rng.uniform(lo, hi, (H, n_u)) * 0.5),
-        f32(rng.uniform(lo, hi, (H, fn.m)) * 0.5),
-        f32(rng.uniform(-0.05, 0.05, (H, fs.c_opt, n_u)) * (hi - lo)),
+    inp = np.concatenate(
+        [rng.normal(1.0, 0.3, (H, fn.A_si.shape[0])), rng.uniform(0.2, 1.5, (H, fn.n_s)), rng.uniform(lo, hi, (H, fn.m)) * 0.5],
+        axis=1,
     )
+    return inp, rng.uniform(lo, hi, (H, n_u)) * 0.5, rng.uniform(-0.05, 0.05, (H, fs.c_opt, n_u)) * (hi - lo)
 
 
 def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, rounds: int = 7) -> Blocking:
@@ -790,13 +825,18 @@ def fused_step(
     ``stack``: the hands' products go through together (:class:`Blocking`); a hand's results then
     equal its results alone to float32 rounding (BLAS rounds a row differently with other rows
     beside it), not bit for bit. ``stack=False``: each hand's own products, bit-identical to it alone."""
-    f = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
-    args = (f(si), f(keep), f(u_prev), f(u_sent), f(noise))
-    H = args[0].shape[0]
-    if stack or H == 1:
-        return _call(fn, fs, *args, blocking_for(fn, fs))
-    outs = [_call(fn, fs, *(a[h : h + 1] for a in args), Blocking()) for h in range(H)]
-    return tuple(np.concatenate([o[k] for o in outs]) for k in range(4))  # type: ignore[return-value]
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    inp = np.concatenate([f(si), f(keep), f(u_sent)], axis=1)
+    noise = np.array(noise, dtype=np.float64)  # a copy: the kernel sets its first step in place
+    args = (inp, f(u_prev), noise)
+    H = inp.shape[0]
+    out = _call(fn, fs, *args, blocking_for(fn, fs)) if stack or H == 1 else None
+    if not (stack or H == 1):
+        outs = [_call(fn, fs, *(a[h : h + 1] for a in args), Blocking()) for h in range(H)]
+        out = None if any(o is None for o in outs) else tuple(np.concatenate([o[k] for o in outs]) for k in range(4))  # type: ignore[index]
+    if out is None:
+        raise ValueError("fused_step: an input is not finite")
+    return out  # type: ignore[return-value]
 
 
 def warm_up(n_hidden_layers: int = 3) -> float:
