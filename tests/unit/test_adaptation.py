@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.pipeline import collect_search, synthetic_plant
-from grasp_stabilizer.services.optimizer.controllers.adaptive import AdaptiveStabilizer, risk_offset, risk_offset_bisection
+from grasp_stabilizer.services.optimizer.controllers.adaptive import (
+    AdaptiveStabilizer,
+    risk_offset,
+    risk_offset_bisection,
+    risk_offset_newton,
+)
 from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, split_recent, train_model
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.dataset import Episode
@@ -114,6 +119,9 @@ def test_the_closed_form_risk_offset_is_the_bisections_minimiser(c_loss):
     )
     mu = risk_offset(r, c_loss)
     assert mu == pytest.approx(risk_offset_bisection(r, c_loss, iters=60), abs=1e-9)
+    # Newton's method, from nothing and from a nearby start (the controller's previous offset)
+    assert risk_offset_newton(r, c_loss) == pytest.approx(mu, abs=1e-9)
+    assert risk_offset_newton(r, c_loss, mu + 0.05) == pytest.approx(mu, abs=1e-9)
 
     def expected(m):
         d = m + r
@@ -132,8 +140,8 @@ def test_the_adaptive_step_time_includes_its_target(cfg, state, monkeypatch):
     s_t, i_t, s_keep = state
     net = fold(random_model(cfg, seed=2), ModelHeader.from_config(cfg), "float32")
     st = AdaptiveStabilizer(net, cfg, rng=0)
-    real = adaptive.risk_offset
-    monkeypatch.setattr(adaptive, "risk_offset", lambda r, c: (time.sleep(0.02), real(r, c))[1])  # a slow target
+    real = adaptive.risk_offset_newton
+    monkeypatch.setattr(adaptive, "risk_offset_newton", lambda r, c, m: (time.sleep(0.02), real(r, c, m))[1])  # a slow target
     for _ in range(cfg.model.horizon_T + 12):
         res = st.step(s_t, i_t, s_keep)
     assert res.info["target_offset_l1"] > 0 and res.elapsed_ms >= 20.0

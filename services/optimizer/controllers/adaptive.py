@@ -57,6 +57,28 @@ def risk_offset(residuals: NDArray[np.float64], c_loss: float) -> NDArray[np.flo
     return mu[np.count_nonzero(g < 0.0, axis=0), np.arange(D)]
 
 
+def risk_offset_newton(
+    residuals: NDArray[np.float64], c_loss: float, start: NDArray[np.float64] | None = None, max_iter: int = 30
+) -> NDArray[np.float64]:
+    """:func:`risk_offset` by Newton's method from ``start`` (the previous step's offset: the
+    controller's target moves little from step to step). The objective is a convex piecewise
+    quadratic in each element, so each Newton step lands on the minimiser of the quadratic piece
+    it is on, and once the pieces stop changing the answer is exact: from the previous offset that
+    takes 1-3 passes over the residuals, against a sort a column. Not settled in ``max_iter``
+    passes: the closed form."""
+    r = np.asarray(residuals, dtype=np.float64)
+    mu = np.zeros(r.shape[1]) if start is None else np.array(start, dtype=np.float64)
+    d = np.empty_like(r)
+    for _ in range(max_iter):
+        np.add(r, mu, out=d)
+        w = np.where(d < 0.0, c_loss, 1.0)
+        step = np.einsum("kd,kd->d", w, d) / w.sum(axis=0)
+        mu -= step
+        if np.all(np.abs(step) <= 1e-13 * (1.0 + np.abs(mu))):
+            return mu
+    return risk_offset(r, c_loss)
+
+
 def risk_offset_bisection(residuals: NDArray[np.float64], c_loss: float, iters: int = 40) -> NDArray[np.float64]:
     """The same minimiser by bisection on the monotone derivative (the reference the closed form is
     tested against; it was the controller's own until 2026-12-17 and cost ~2 ms a step)."""
@@ -116,6 +138,9 @@ class AdaptiveStabilizer(GraspStabilizer):
         self.settings: Settings = settings_for(cfg, "adaptive")
         self.history: deque[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = deque(maxlen=ac.window_steps)
         self.residuals: deque[NDArray[np.float64]] = deque(maxlen=self.settings.residual_steps)
+        # the same windows in one array, oldest overwritten (the offset does not depend on their order)
+        self._res = np.empty((self.settings.residual_steps * self.T, cfg.hand.contact_dim))
+        self._res_n = 0
         self.offset = np.zeros(cfg.hand.contact_dim)
 
     def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
@@ -126,6 +151,7 @@ class AdaptiveStabilizer(GraspStabilizer):
         super().reset(u_prev)
         self.history.clear()
         self.residuals.clear()
+        self._res_n = 0
         self.offset = np.zeros_like(self.offset)
 
     def due(self) -> bool:
@@ -153,10 +179,15 @@ class AdaptiveStabilizer(GraspStabilizer):
             # the prediction made T steps back, with the commands that were then applied, against what came
             h = [self.history[k] for k in range(-T - 1, 0)]  # no copy of the whole window per step
             pred = np.asarray(self.net.predict(h[0][0], h[0][1], np.stack([x[2] for x in h[:-1]])), dtype=np.float64)
-            self.residuals.append(np.stack([x[0] for x in h[1:]]) - pred)
+            err = np.stack([x[0] for x in h[1:]]) - pred
+            self.residuals.append(err)
+            slot = (self._res_n % self.settings.residual_steps) * T
+            self._res[slot : slot + T] = err
+            self._res_n += 1
         target = np.asarray(s_keep, dtype=np.float64)
         if self.settings.robust_target and len(self.residuals) >= 10:
-            self.offset = risk_offset(np.concatenate(list(self.residuals)), self.sc.c_loss)
+            n = min(self._res_n, self.settings.residual_steps) * T
+            self.offset = risk_offset_newton(self._res[:n], self.sc.c_loss, self.offset)
             target = target + self.offset
         return super().prepare(s, i, target, u_sent=u_sent, noise=noise)
 
