@@ -119,9 +119,14 @@ def test_the_closed_form_risk_offset_is_the_bisections_minimiser(c_loss):
     )
     mu = risk_offset(r, c_loss)
     assert mu == pytest.approx(risk_offset_bisection(r, c_loss, iters=60), abs=1e-9)
-    # Newton's method, from nothing and from a nearby start (the controller's previous offset)
-    assert risk_offset_newton(r, c_loss) == pytest.approx(mu, abs=1e-9)
-    assert risk_offset_newton(r, c_loss, mu + 0.05) == pytest.approx(mu, abs=1e-9)
+    # Newton's method, from nothing and from a nearby start (the controller's previous offset),
+    # settling on its own: its fallback (the closed form) is not called
+    from grasp_stabilizer.services.optimizer.controllers import adaptive
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(adaptive, "risk_offset", lambda *a: pytest.fail("Newton fell back to the closed form"))
+        assert risk_offset_newton(r, c_loss) == pytest.approx(mu, abs=1e-9)
+        assert risk_offset_newton(r, c_loss, mu + 0.05) == pytest.approx(mu, abs=1e-9)
 
     def expected(m):
         d = m + r

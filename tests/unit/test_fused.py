@@ -122,23 +122,26 @@ def test_stacked_hands_get_their_commands_alone_to_float32_rounding(model, cfg):
 
 
 def test_stacked_hands_through_step_batch_match_clones_stepped_alone(model, cfg):
-    """The same through the controllers: each step, each hand's clone (the same plan, step and
-    noise) stepped alone gives the batched hand's L_opt to 1e-5 relative."""
+    """The same through the controllers, on the service's path (inputs stacked, each hand's noise
+    drawn from its own stream): each step, each hand's clone (the same plan, step and a copy of its
+    random stream) stepped alone gives the batched hand's L_opt to 1e-5 relative."""
+    import copy
+
     n, steps = 6, 5
     states = [_states(cfg, steps, seed=30 + h) for h in range(n)]
     ctrls = [_stab(model, cfg, seed=h) for h in range(n)]
     for k in range(steps):
-        noises = [c.draw_noise() for c in ctrls]
         clones = []
         for c in ctrls:
             twin = _stab(model, cfg, seed=0)
-            twin.u_prev, twin.step_index = c.u_prev.copy(), c.step_index
+            twin.u_prev, twin.step_index, twin.rng = c.u_prev.copy(), c.step_index, copy.deepcopy(c.rng)
             clones.append(twin)
-        res = step_batch([(c, (*states[h][k], None, noises[h])) for h, c in enumerate(ctrls)])
+        res = step_batch([(c, (*states[h][k], None)) for h, c in enumerate(ctrls)])
         for h, r in enumerate(res):
-            alone = clones[h].step(*states[h][k], noise=noises[h])
+            alone = clones[h].step(*states[h][k])
             assert r.info.get("batch_hands") == n
             assert abs(r.l_opt - alone.l_opt) <= 1e-5 * abs(alone.l_opt), (h, k)
+            assert clones[h].rng.bit_generator.state == ctrls[h].rng.bit_generator.state  # the same draws
 
 
 def test_a_hand_gets_the_same_commands_alone_or_batched(model):
@@ -167,17 +170,35 @@ def test_a_hand_gets_the_same_commands_alone_or_batched(model):
 
 @pytest.mark.parametrize("stacked", [False, True])
 def test_a_refused_hand_in_a_batch_leaves_the_others_alone(model, stacked):
-    """A hand whose state holds a NaN gets its error; the others get the commands they get alone
-    (stacked, the kernel refuses the call and each hand is searched on its own with its noise)."""
+    """A hand whose state holds a NaN gets its error, before its random stream moves; the others get
+    the commands they get alone (bit for bit unstacked; stacked, to float32 rounding)."""
     cfg = build_config(overrides=[] if stacked else ALONE)
     (good1, good2) = _states(cfg, 2, seed=5)
     bad = (np.full(13, np.nan), good1[1], good1[2])
     a, b, c = _stab(model, cfg, 1), _stab(model, cfg, 2), _stab(model, cfg, 3)
     out = step_batch([(a, (*good1, None)), (b, (*bad, None)), (c, (*good2, None))])
     assert isinstance(out[1], StabilizerInputError) and "s_t" in str(out[1])
-    assert np.array_equal(out[0].u_seq, _stab(model, cfg, 1).step(*good1).u_seq)
-    assert np.array_equal(out[2].u_seq, _stab(model, cfg, 3).step(*good2).u_seq)
+    for r, (seed, good) in zip((out[0], out[2]), ((1, good1), (3, good2))):
+        alone = _stab(model, cfg, seed).step(*good)
+        if stacked:
+            assert r.info["batch_hands"] == 2 and abs(r.l_opt - alone.l_opt) <= 1e-5 * abs(alone.l_opt)
+        else:
+            assert np.array_equal(r.u_seq, alone.u_seq)
     assert b.step_index == 0  # the refused hand's plan did not move
+    assert b.rng.bit_generator.state == np.random.default_rng(2).bit_generator.state  # nor its random stream
+
+
+def test_a_hand_the_kernel_refuses_is_named_and_the_others_searched_alone(model, cfg):
+    """A non-finite previous solution passes the state checks but not the kernel's: the stacked call
+    is refused, every hand of it is searched on its own with the noise it drew, and the broken one
+    gets an error that says what is wrong."""
+    (g1, g2) = _states(cfg, 2, seed=6)
+    a, b = _stab(model, cfg, 1), _stab(model, cfg, 2)
+    b.reset(np.full((cfg.model.horizon_T, cfg.hand.n_muscles), np.nan))
+    b.step_index = 1
+    out = step_batch([(a, (*g1, None)), (b, (*g2, np.zeros(cfg.hand.n_muscles)))])
+    assert isinstance(out[1], StabilizerInputError) and "previous solution" in str(out[1])
+    assert np.array_equal(out[0].u_seq, _stab(model, cfg, 1).step(*g1).u_seq)  # searched alone: bit for bit
 
 
 def test_hands_on_different_models_are_grouped_per_model(model, cfg):

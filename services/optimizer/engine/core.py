@@ -29,6 +29,7 @@ float32 rounding; bit for bit with ``stabilizer.stack_hands=false``).
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -43,6 +44,8 @@ from grasp_stabilizer.services.optimizer.engine.fused import available as fused_
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+
+_add_reduce = np.add.reduce
 
 __all__ = [
     "GraspStabilizer",
@@ -129,6 +132,7 @@ def fused_search_for(cfg: Config) -> FusedSearch:
         sc.c_adj,
         sc.fix_first_step,
         sc.weight_per,
+        sc.init_noise,
         cfg.limits.u_min,
         cfg.limits.u_max,
     )
@@ -317,15 +321,22 @@ class GraspStabilizer:
                 row[o_u:] = 0.0 if u is None else u
             except (ValueError, TypeError):
                 return one_by_one()
-        # finiteness and the clipping of u_sent are the kernel's (one pass, compiled): a hand with a
-        # NaN or inf comes back from search_fused refused, and step_batch checks it on its own
+        # one reduction before any noise is drawn (a refused hand's random stream must not move): a
+        # NaN or inf anywhere makes the sum non-finite, and a sum that merely overflowed sends the
+        # hands to the exact per-hand check, which clears it. Clipping u_sent is the kernel's.
+        if not math.isfinite(_add_reduce(buf.ravel())):
+            return one_by_one()
         c0 = ctrls[0]
-        # every hand's noise from its own stream into one array: uniform draws in [0, 1) that the
-        # kernel scales in place to draw_noise's values (-a + 2a r, the first step zero)
+        # every hand's noise from its own stream into one array, scaled once with draw_noise's own
+        # operations (so its values are draw_noise's to the bit)
         sc = c0.sc
         noise = np.empty((len(ctrls), sc.c_opt, c0.T, c0.m))
         for k, c in enumerate(ctrls):
             c.rng.random(out=noise[k])
+        noise *= 2.0 * sc.init_noise
+        noise -= sc.init_noise
+        if sc.fix_first_step:
+            noise[:, :, 0, :] = 0.0
         return [
             StepJob(
                 t0=t0,
@@ -335,13 +346,16 @@ class GraspStabilizer:
                 u_sent=buf[k, o_u:],
                 noise=noise[k],
                 bulk=(buf, noise, k),
-                noise_raw=True,
             )
             for k in range(len(ctrls))
         ]
 
     def search(self, job: StepJob) -> None:
-        """The search over the numpy (or torch) objective, one call per array operation."""
+        """The search over the numpy objective, one call per array operation (a torch objective
+        searches with its own batched pass)."""
+        if self.torch_batch:
+            self.objective.search_many([(self, job)])
+            return
         obj = self.objective
         U0 = self.initial_candidates(job.u_sent, job.noise).reshape(self._U0.shape)
         losses = obj.evaluate(U0)
@@ -438,7 +452,6 @@ class StepJob:
     rows: int = 0  # forward + backward rows
     batch: int = 1  # how many hands shared the kernel call
     bulk: Any = None  # (inputs, noise, row): the arrays :meth:`GraspStabilizer.prepare_many` stacked this job into
-    noise_raw: bool = False  # noise still holds the uniform draws in [0, 1) (the kernel scales them)
 
 
 def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> list[tuple["GraspStabilizer", StepJob]]:
@@ -462,26 +475,17 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> list[tuple["
             and all(j.bulk is not None and j.bulk[0] is b0[0] and j.bulk[2] == k for k, (_, j) in enumerate(group))
         ):
             # the group is one prepare_many's batch, in order: the kernel takes its arrays as they are
-            inp, noise = b0[0], b0[1].reshape(H, b0[1].shape[1], -1)
-            a, b = 2.0 * fs.init_noise, -fs.init_noise
+            inp, noise = b0[0], b0[1].reshape(H, b0[1].shape[1], fn.T * fn.m)
         else:
-            for _, j in group:
-                if j.noise_raw:  # scaled here as the kernel would
-                    j.noise *= 2.0 * fs.init_noise
-                    j.noise -= fs.init_noise
-                    if fs.fix_first:
-                        j.noise[:, 0, :] = 0.0
-                    j.noise_raw = False
-            a, b = 1.0, 0.0
             inp = np.array([np.concatenate([j.s_t, j.i_t, j.s_keep, j.u_sent]) for _, j in group])  # type: ignore[list-item]
-            noise = np.array([j.noise.reshape(j.noise.shape[0], -1) for _, j in group])
+            noise = np.array([j.noise.reshape(j.noise.shape[0], fn.T * fn.m) for _, j in group])
         u_prev = np.array([st.u_prev.reshape(-1) for st, _ in group])
         if H == 1 or all(st.sc.stack_hands for st, _ in group):
-            res = fused_call(fn, fs, inp, u_prev, noise, blocking_for(fn, fs), a, b)
+            res = fused_call(fn, fs, inp, u_prev, noise, blocking_for(fn, fs, H))
             parts = [(group, res)]
         else:  # each hand's own products: bit-identical to it alone
             parts = [
-                ([group[k]], fused_call(fn, fs, inp[k : k + 1], u_prev[k : k + 1], noise[k : k + 1], Blocking(), a, b))
+                ([group[k]], fused_call(fn, fs, inp[k : k + 1], u_prev[k : k + 1], noise[k : k + 1], Blocking()))
                 for k in range(H)
             ]
         for members, res in parts:
@@ -491,7 +495,6 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> list[tuple["
             u_out, l_out, l0_out, counts = res
             l_h, l0_h, c_h = l_out.tolist(), l0_out.tolist(), counts.tolist()
             for k, (_, job) in enumerate(members):
-                job.noise_raw = False  # the kernel scaled it
                 job.u_opt, job.l_opt, job.l_initial = u_out[k], l_h[k], l0_h[k]
                 job.epochs, job.rows, job.batch = c_h[k][0], c_h[k][1] + c_h[k][2], H
                 job.flops = fn.flops_per_row * job.rows
@@ -506,7 +509,7 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
     out: list[StepResult | BaseException | None] = [None] * len(items)
     fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
     fused_idx: list[int] = []
-    plain: dict[int, list[int]] = {}  # plain stabilizers by model: their inputs are checked in one pass
+    plain: dict[tuple[int, int], list[int]] = {}  # plain stabilizers by model and settings: inputs checked in one pass
     torch_pairs: dict[tuple[Any, ...], list[tuple[int, GraspStabilizer, StepJob]]] = {}  # by model, device, settings
     for k, (ctrl, args) in enumerate(items):
         # batched: a controller that declares it (the stabilizer and its subclasses that add their work
@@ -521,7 +524,7 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
             continue
         if getattr(ctrl, "batchable", False) and getattr(ctrl, "fused", None) is not None:
             if type(ctrl).prepare is GraspStabilizer.prepare and (len(args) < 5 or args[4] is None):
-                plain.setdefault(id(ctrl.fused), []).append(k)
+                plain.setdefault((id(ctrl.fused), id(ctrl.fused_search)), []).append(k)
                 continue
             try:
                 fused_pairs.append((ctrl, ctrl.prepare(*args)))
@@ -544,9 +547,17 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
                 fused_pairs.append((items[k][0], job))
                 fused_idx.append(k)
     for group in torch_pairs.values():
-        group[0][1].objective.search_many([(c, j) for _, c, j in group])
+        try:
+            group[0][1].objective.search_many([(c, j) for _, c, j in group])
+        except Exception as err:  # noqa: BLE001 - the device failed this pass (out of memory...): these hands' steps fail
+            for k, _, _ in group:
+                out[k] = err
+            continue
         for k, c, j in group:
-            out[k] = c.finish(j)
+            try:
+                out[k] = c.finish(j)
+            except Exception as err:  # noqa: BLE001 - this hand's step alone fails
+                out[k] = err
     if fused_pairs:
         refused = {id(j) for _, j in search_fused(fused_pairs)}
         for k, (ctrl, job) in zip(fused_idx, fused_pairs):
@@ -560,7 +571,10 @@ def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | Ba
                 continue
             try:
                 check_step_inputs(ctrl.objective.net.header, job.s_t, job.i_t, job.s_keep, job.u_sent, ctrl.u_min, ctrl.u_max)
-                out[k] = StabilizerInputError("the step's inputs are too large to search (their sum overflows)")
+                if not np.all(np.isfinite(ctrl.u_prev)):
+                    out[k] = StabilizerInputError("the controller's previous solution is not finite (reset it)")
+                else:
+                    out[k] = StabilizerInputError("the step's inputs are too large to search (their sum overflows)")
             except StabilizerInputError as err:
                 out[k] = err
     return out  # type: ignore[return-value]

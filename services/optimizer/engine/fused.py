@@ -792,18 +792,21 @@ def tune_for(header: Any, hidden: tuple[int, ...], sc: Any, u_min: float, u_max:
     return tune(FusedNetwork(net), FusedSearch(sc, u_min, u_max), hands)
 
 
-def blocking_for(fn: FusedNetwork, fs: FusedSearch) -> Blocking:
-    """The measured blocking of this network's layer sizes, if :func:`tune` ran for them, else the
-    defaults (every hand of a stage in one product)."""
+def blocking_for(fn: FusedNetwork, fs: FusedSearch, hands: int = 1) -> Blocking:
+    """The measured blocking for ``hands`` hands on this network's layer sizes: the one tuned for
+    the most hands up to ``hands`` (else the fewest above), or the defaults (every hand of a stage
+    in one product) where :func:`tune` never ran for these sizes."""
+    key = (len(_BLOCKING), id(fs), hands)
     cached = fn.__dict__.get("_blocking")
-    if cached is not None and cached[:2] == (len(_BLOCKING), id(fs)):  # no tuning since: still the answer
-        return cached[2]
-    bl = Blocking()
-    for key, b in _BLOCKING.items():
-        if key[0] == fn.shape_key and key[1] == len(fs.const_levels) + fs.c_opt and key[2] == len(fs.gammas):
-            bl = b
-            break
-    fn._blocking = (len(_BLOCKING), id(fs), bl)
+    if cached is not None and cached[0] == key:  # nothing tuned since: still the answer
+        return cached[1]  # type: ignore[no-any-return]
+    n0 = len(fs.const_levels) + fs.c_opt
+    tuned = sorted(
+        (k[3], b) for k, b in list(_BLOCKING.items()) if k[0] == fn.shape_key and k[1] == n0 and k[2] == len(fs.gammas)
+    )
+    below = [b for n, b in tuned if n <= hands]
+    bl = below[-1] if below else (tuned[0][1] if tuned else Blocking())
+    fn._blocking = (key, bl)
     return bl
 
 
@@ -830,7 +833,7 @@ def fused_step(
     noise = np.array(noise, dtype=np.float64)  # a copy: the kernel sets its first step in place
     args = (inp, f(u_prev), noise)
     H = inp.shape[0]
-    out = _call(fn, fs, *args, blocking_for(fn, fs)) if stack or H == 1 else None
+    out = _call(fn, fs, *args, blocking_for(fn, fs, H)) if stack or H == 1 else None
     if not (stack or H == 1):
         outs = [_call(fn, fs, *(a[h : h + 1] for a in args), Blocking()) for h in range(H)]
         out = None if any(o is None for o in outs) else tuple(np.concatenate([o[k] for o in outs]) for k in range(4))  # type: ignore[index]
