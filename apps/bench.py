@@ -412,7 +412,7 @@ def bench_scaling(
         "rows": rows,
         "machine": {
             "python": platform.python_version(),
-            "processor": platform.processor() or platform.machine(),
+            "processor": cpu_model(),
             "cores": os.cpu_count(),
         },
     }

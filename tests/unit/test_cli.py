@@ -18,6 +18,23 @@ def test_bench_optimizer_writes_its_figures(tmp_path):
         assert key in data
     assert data["params"]["c_epoch"] == 10 and data["threads"] == 1
     assert 0 < data["flop_limit_ms"] < data["median_ms"]
+    assert data["cpu"] and data["per_hand_vs_flop_limit"] > 1.0 and data["stacked"] is False
+    whole = data["controllers_whole_step"]
+    assert set(whole) == {"stabilizer", "adaptive"}
+    for figs in whole.values():
+        assert 0 < figs["median_ms"] <= figs["p99_ms"]
+
+
+def test_bench_optimizer_stacks_hands_and_runs_a_torch_device(tmp_path):
+    out = tmp_path / "b.json"
+    r = _cli("bench", "optimizer", "--steps", "20", "--hands", "3", "--controllers", "", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    data = json.loads(out.read_text())
+    assert data["stacked"] is True and data["blocking"].startswith("3 hands:") and data["controllers_whole_step"] == {}
+    r = _cli("bench", "optimizer", "--device", "cpu", "--hands", "2", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["hands"] == 2 and row["torch-cpu_per_hand_ms"] > 0 and row["cpu-fused_per_hand_ms"] > 0
 
 
 def test_bench_sim_writes_medians_of_its_runs(tmp_path):
