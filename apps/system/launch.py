@@ -164,6 +164,28 @@ def launch(
         )
 
     out._spawn = spawn
+    try:
+        _spawn_all(out, spawn, cfg, processes, topology, router_endpoint, router_args, per_service, log_path)
+    except BaseException:
+        # interrupted while starting (SIGTERM, Ctrl-C, a bad config): the caller never gets the
+        # Launch to stop, so the processes started so far are stopped here, not left behind
+        out.stop()
+        raise
+    return out
+
+
+def _spawn_all(
+    out: Launch,
+    spawn: Callable[[str, list[str]], None],
+    cfg: Config,
+    processes: list[tuple[str, str, dict[str, Any]]],
+    topology: str,
+    router_endpoint: str | None,
+    router_args: list[str] | None,
+    per_service: dict[str, dict[str, Any]] | None,
+    log_path: Path | None,
+) -> None:
+    """Start the router (if any) and every process of ``processes``."""
     if topology == "router":
         ep = router_endpoint or f"tcp/127.0.0.1:{listen_port()}"
         rt = (
@@ -190,7 +212,6 @@ def launch(
             with_overrides(cfg, {**over, **bus_of(proc), **(per_service or {}).get(proc, {})}), conf_dir / f"{proc}.json"
         )
         spawn(proc, [sys.executable, "-m", f"grasp_stabilizer.services.{service}", "--config", str(path)])
-    return out
 
 
 #: The services that run once per hand, on the robot side of each (the rest serve every hand).

@@ -403,3 +403,36 @@ def test_sigterm_to_an_experiment_stops_the_services_it_launched(tmp_path):
             exp.kill()
         for pid in ours():
             os.kill(pid, signal.SIGKILL)
+
+
+def test_an_interrupt_while_launching_stops_what_was_started(monkeypatch):
+    """SIGTERM (or Ctrl-C) can land while ``launch`` is still starting processes, before the caller
+    holds the Launch to stop: what was started is stopped there, nothing is left running (seen in
+    the full suite under load: a service of an experiment outlived the experiment's SIGTERM)."""
+    import subprocess as sp
+
+    import grasp_stabilizer.apps.system  # noqa: F401 - the package imports its launch module
+
+    launch_mod = sys.modules["grasp_stabilizer.apps.system.launch"]  # the module (the package's name is the function)
+
+    started: list[sp.Popen] = []
+    real_popen, real_save = sp.Popen, launch_mod.save_config
+    calls = {"n": 0}
+
+    def popen(*a, **k):
+        p = real_popen(*a, **k)
+        started.append(p)
+        return p
+
+    def save(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the router and the first service are running: the signal comes now
+            raise KeyboardInterrupt("signal 15")
+        return real_save(*a, **k)
+
+    monkeypatch.setattr(launch_mod.subprocess, "Popen", popen)
+    monkeypatch.setattr(launch_mod, "save_config", save)
+    with pytest.raises(KeyboardInterrupt):
+        launch_mod.launch({"bus.hand_id": f"interrupted{os.getpid()}"}, services=("trainer", "optimizer"), topology="router")
+    assert len(started) == 2  # the router and the trainer
+    assert all(p.poll() is not None for p in started), "a process started before the interrupt is still running"
