@@ -109,8 +109,8 @@ def test_stacked_hands_get_their_commands_alone_to_float32_rounding(model, cfg):
     ):
         for trial in range(trials):
             args = fused._synthetic(fn, fs, hands, seed=trial)
-            st = fused._call(fn, fs, *args, bl)
-            al = [fused._call(fn, fs, *(a[h : h + 1] for a in args), fused.Blocking()) for h in range(hands)]
+            st = fused.search_hands(fn, fs, *args, bl)
+            al = [fused.search_hands(fn, fs, *(a[h : h + 1] for a in args), fused.Blocking()) for h in range(hands)]
             for h in range(hands):
                 checked += 1
                 assert np.array_equal(st[3][h], al[h][3][0])  # the same epochs and rows

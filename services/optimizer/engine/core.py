@@ -39,8 +39,8 @@ from numpy.typing import NDArray
 
 from grasp_stabilizer.services.optimizer.engine.checks import StabilizerInputError, check_step_inputs, check_vector
 from grasp_stabilizer.services.optimizer.engine.fused import Blocking, FusedNetwork, FusedSearch, blocking_for
-from grasp_stabilizer.services.optimizer.engine.fused import _call as fused_call
 from grasp_stabilizer.services.optimizer.engine.fused import available as fused_available
+from grasp_stabilizer.services.optimizer.engine.fused import search_hands as fused_call
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork

@@ -8,12 +8,12 @@ BLAS (sgemm/sgemv through scipy's BLAS, which numba uses for ``np.dot``), everyt
 is compiled loops, and ``tanh`` is a rational approximation the compiler vectorises (Eigen's float
 ``tanh``: max error ~2.4e-7 absolute, below float32 resolution of the values it feeds).
 
-Many hands, one call: ``fused_step`` takes H hands stacked and runs their searches in lockstep, so
+Many hands, one call: :func:`search_hands` takes H hands stacked and runs their searches in lockstep, so
 every stage's products go through once for all of them (the initial batch, each line search, each
 gradient), cut into products of whole hands by a blocking measured on the CPU it runs on
 (:func:`tune`). BLAS rounds a row differently with other rows beside it, so a hand's results
 then equal its results alone to float32 rounding, not bit for bit (tested per step on identical
-inputs); ``stack=False`` (``stabilizer.stack_hands=false``) runs each hand's own products,
+inputs); with ``stabilizer.stack_hands=false`` the caller (core.search_fused) runs each hand's own products,
 bit-identical to the hand alone. A hand alone is always one product a layer: its runs repeat
 bit for bit per seed whatever the blocking.
 
@@ -339,8 +339,6 @@ if _nb is not None:
         inp,
         u_prev,
         noise,
-        noise_a,
-        noise_b,
         const_levels,
         gammas,
         u_min,
@@ -365,10 +363,9 @@ if _nb is not None:
         through once for all the hands still searching. counts[h]: epochs, forward rows, backward rows.
 
         inp (H, n_s + n_i + n_s + m), float64: each hand's s_t | i_t | s_keep | u_sent, as they came;
-        u_sent is clipped to [u_min, u_max] here, in place. noise (H, C_opt, T*m), float64: becomes
-        noise_a * noise + noise_b in place (uniform draws in [0, 1) scaled to [-a, a]: a = 2 a, b = -a;
-        noise already scaled: 1, 0), its first step zero when fix_first. Returns False, searching
-        nothing, when any input of any hand is not finite (the caller finds which, one by one)."""
+        u_sent is clipped to [u_min, u_max] here, in place. noise (H, C_opt, T*m), float64: each
+        hand's draw_noise values. Returns False, searching nothing, when any input of any hand is
+        not finite (the caller finds which, one by one)."""
         H = inp.shape[0]
         n_u = u_prev.shape[1]
         n_si = A_si.shape[0]
@@ -393,9 +390,6 @@ if _nb is not None:
                 v = u_min if v < u_min else (u_max if v > u_max else v)
                 inp[h, n_si + n_s + j] = v
                 u_sent[h, j] = v
-            for r in range(noise.shape[1]):
-                for j in range(n_u):
-                    noise[h, r, j] = np.float64(0.0) if fix_first and j < m else noise_a * noise[h, r, j] + noise_b
         T = n_u // m
         c_const = const_levels.shape[0]
         c_opt = noise.shape[1]
@@ -663,10 +657,10 @@ class Blocking:
 _BLOCKING: dict[tuple[Any, ...], Blocking] = {}
 
 
-def _call(fn: FusedNetwork, fs: FusedSearch, inp, u_prev, noise, bl: Blocking, noise_a=1.0, noise_b=0.0):  # type: ignore[no-untyped-def]
+def search_hands(fn: FusedNetwork, fs: FusedSearch, inp, u_prev, noise, bl: Blocking):  # type: ignore[no-untyped-def]
     """The kernel on H hands: ``inp (H, n_s + n_i + n_s + m)`` (s_t | i_t | s_keep | u_sent),
     ``u_prev (H, T*m)``, ``noise (H, C_opt, T*m)``, all float64 and contiguous (see _search_hands:
-    u_sent is clipped and noise scaled in place). Returns u_opt (float64), L_opt, the initial L_opt,
+    u_sent is clipped in place). Returns u_opt (float64), L_opt, the initial L_opt,
     counts; None when an input is not finite."""
     H = inp.shape[0]
     u_out = np.empty((H, fn.T * fn.m), np.float64)
@@ -687,8 +681,6 @@ def _call(fn: FusedNetwork, fs: FusedSearch, inp, u_prev, noise, bl: Blocking, n
         inp,
         u_prev,
         noise,
-        float(noise_a),
-        float(noise_b),
         fs.const_levels,
         fs.gammas,
         fs.u_min,
@@ -743,12 +735,12 @@ def tune(fn: FusedNetwork, fs: FusedSearch, hands: int = 16, rounds: int = 7) ->
 
     def compare(options: list[Blocking]) -> list[float]:
         for bl in options:
-            _call(fn, fs, *args, bl)
+            search_hands(fn, fs, *args, bl)
         ts: list[list[float]] = [[] for _ in options]
         for _ in range(rounds):
             for k, bl in enumerate(options):
                 t0 = time.perf_counter()
-                _call(fn, fs, *args, bl)
+                search_hands(fn, fs, *args, bl)
                 ts[k].append(time.perf_counter() - t0)
         return [float(np.median(t)) for t in ts]
 
@@ -773,22 +765,7 @@ def tune_for(header: Any, hidden: tuple[int, ...], sc: Any, u_min: float, u_max:
     """:func:`tune` for a model of these sizes (``header``: a ModelHeader; ``hidden``: the hidden
     widths) before any model is there: the optimizer calls it at start for the hands it serves, so
     that the first tick of many hands never waits on the measurement."""
-    from types import SimpleNamespace
-
-    rng = np.random.default_rng(0)
-    A = lambda *s: rng.normal(0, 0.1, s).astype(np.float32)  # noqa: E731
-    T, m, n_s = header.horizon_T, header.n_muscles, header.contact_dim
-    w = list(hidden)
-    net = SimpleNamespace(
-        header=SimpleNamespace(horizon_T=T, n_muscles=m, contact_dim=n_s),
-        A_si=A(n_s + header.context_control_dim, w[0]),
-        A_u=A(T * m, w[0]),
-        c_first=A(w[0]),
-        hidden_AT=[A(a, b) for a, b in zip(w[:-1], w[1:])],
-        hidden_c=[A(b) for b in w[1:]],
-        out_AT=A(w[-1], T * n_s),
-        out_c=A(T * n_s),
-    )
+    net = _random_network(header.horizon_T, header.n_muscles, header.contact_dim, header.context_control_dim, list(hidden))
     return tune(FusedNetwork(net), FusedSearch(sc, u_min, u_max), hands)
 
 
@@ -810,38 +787,6 @@ def blocking_for(fn: FusedNetwork, fs: FusedSearch, hands: int = 1) -> Blocking:
     return bl
 
 
-def fused_step(
-    fn: FusedNetwork,
-    fs: FusedSearch,
-    si: NDArray[Any],
-    keep: NDArray[Any],
-    u_prev: NDArray[Any],
-    u_sent: NDArray[Any],
-    noise: NDArray[Any],
-    stack: bool = True,
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
-    """H hands' steps in one call, all on the model ``fn``: ``si (H, n_s + n_i)`` the states,
-    ``keep (H, n_s)`` their ``s_keep``, ``u_prev (H, T*m)`` the previous solutions, ``u_sent (H, m)``,
-    ``noise (H, C_opt, T*m)``. Returns ``u_opt (H, T*m)``, ``L_opt (H,)``, the best initial
-    ``L_opt (H,)`` and counts ``(H, 3)``: epochs run, forward rows, backward rows.
-
-    ``stack``: the hands' products go through together (:class:`Blocking`); a hand's results then
-    equal its results alone to float32 rounding (BLAS rounds a row differently with other rows
-    beside it), not bit for bit. ``stack=False``: each hand's own products, bit-identical to it alone."""
-    f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    inp = np.concatenate([f(si), f(keep), f(u_sent)], axis=1)
-    noise = np.array(noise, dtype=np.float64)  # a copy: the kernel sets its first step in place
-    args = (inp, f(u_prev), noise)
-    H = inp.shape[0]
-    out = _call(fn, fs, *args, blocking_for(fn, fs, H)) if stack or H == 1 else None
-    if not (stack or H == 1):
-        outs = [_call(fn, fs, *(a[h : h + 1] for a in args), Blocking()) for h in range(H)]
-        out = None if any(o is None for o in outs) else tuple(np.concatenate([o[k] for o in outs]) for k in range(4))  # type: ignore[index]
-    if out is None:
-        raise ValueError("fused_step: an input is not finite")
-    return out  # type: ignore[return-value]
-
-
 def warm_up(n_hidden_layers: int = 3) -> float:
     """Compile the kernel (or load it from numba's cache) for a network with ``n_hidden_layers``
     hidden layers; returns the seconds it took. The optimizer calls this at start, before it says
@@ -855,28 +800,34 @@ def warm_up(n_hidden_layers: int = 3) -> float:
     fn, fs = _toy(n_hidden_layers)
     for H in (1, 2):
         for stack_min in (2, 3):
-            _call(fn, fs, *_synthetic(fn, fs, H), Blocking(stack_min=stack_min))
+            search_hands(fn, fs, *_synthetic(fn, fs, H), Blocking(stack_min=stack_min))
     return time.perf_counter() - t0
+
+
+def _random_network(T: int, m: int, n_s: int, n_i: int, widths: list[int]) -> Any:
+    """A folded network's arrays of these sizes with random weights (all the kernel and its
+    tuning need: the types and the shapes)."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    A = lambda *s: rng.normal(0, 0.1, s).astype(np.float32)  # noqa: E731
+    return SimpleNamespace(
+        header=SimpleNamespace(horizon_T=T, n_muscles=m, contact_dim=n_s),
+        A_si=A(n_s + n_i, widths[0]),
+        A_u=A(T * m, widths[0]),
+        c_first=A(widths[0]),
+        hidden_AT=[A(a, b) for a, b in zip(widths[:-1], widths[1:])],
+        hidden_c=[A(b) for b in widths[1:]],
+        out_AT=A(widths[-1], T * n_s),
+        out_c=A(T * n_s),
+    )
 
 
 def _toy(n_hidden_layers: int) -> tuple[FusedNetwork, FusedSearch]:
     """A tiny network and search of the given depth (compiling the kernel needs only the types)."""
     from types import SimpleNamespace
 
-    rng = np.random.default_rng(0)
-    T, m, n_s, n_i, w = 2, 1, 1, 1, 3
-    A = lambda *s: rng.normal(0, 0.1, s).astype(np.float32)  # noqa: E731
-    hidden = [A(w, w) for _ in range(n_hidden_layers - 1)]
-    net = SimpleNamespace(
-        header=SimpleNamespace(horizon_T=T, n_muscles=m, contact_dim=n_s),
-        A_si=A(n_s + n_i, w),
-        A_u=A(T * m, w),
-        c_first=A(w),
-        hidden_AT=hidden,
-        hidden_c=[A(w) for _ in hidden],
-        out_AT=A(w, T * n_s),
-        out_c=A(T * n_s),
-    )
+    net = _random_network(2, 1, 1, 1, [3] * n_hidden_layers)
     sc = SimpleNamespace(
         c_const=1,
         c_opt=1,
