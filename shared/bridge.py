@@ -30,6 +30,7 @@ import threading
 from typing import Callable
 
 import numpy as np
+from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.driver import ClockMode, HandDriver
 from grasp_stabilizer.shared.msgs import DriverInfo, InfoQuery, TargetsMsg
@@ -81,6 +82,7 @@ class DriverServer:
         # real time, a driver that takes a write while a read waits: targets go out on arrival
         self.write_on_arrival = self.clock == "realtime" and bool(getattr(driver, "concurrent_write", False))
         self._episode_from_step = 0  # the first step of the current episode: older targets are the old grasp's
+        self._held_m: NDArray[np.float64] | None = None  # the last targets written: DriverInfo.target_length_m
 
     # --- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> "DriverServer":
@@ -107,6 +109,7 @@ class DriverServer:
             self.step += 1
             self.episode += 1
             self._episode_from_step = self.step
+            self._held_m = None  # the new grasp holds its own posture
             while not self._todo.empty():  # targets meant for the old grasp never reach the new one
                 self._todo.get_nowait()
             if self.clock == "lockstep":
@@ -137,6 +140,7 @@ class DriverServer:
                 step=self.step,
                 channel_names=list(getattr(lim, "channel_names", ())),
                 loadcell_names=list(getattr(lim, "loadcell_names", ())),
+                target_length_m=[] if self._held_m is None else self._held_m.tolist(),
             )
 
     def _on_info(self, _: InfoQuery) -> DriverInfo:
@@ -164,7 +168,9 @@ class DriverServer:
         if msg.step < self._episode_from_step:
             return False  # answers a reading of the grasp before a re-grasp: never for this one
         try:
-            self.driver.write(np.asarray(msg.target_length_m, dtype=np.float64))
+            target = np.asarray(msg.target_length_m, dtype=np.float64)
+            self.driver.write(target)
+            self._held_m = target
             return True
         except Exception as err:  # invalid targets, a failed link: say so, stay up
             self.on_write_error(self.step, err)

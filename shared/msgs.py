@@ -82,6 +82,12 @@ class DriverInfo(Message):
         default_factory=list, description="The name of each channel (muscle or muscle group) of u, in order; empty: unnamed."
     )
     loadcell_names: list[str] = Field(default_factory=list, description="The name of each load cell, in order; empty: unnamed.")
+    target_length_m: FloatList = Field(
+        default_factory=list,
+        description="The targets the driver holds now, m (the last it was written); empty: none yet (it holds "
+        "the grasp posture) or not told. A hand-IO that (re)binds resumes from them, so a restart of hand-IO or "
+        "of the link never jumps the hand back to the grasp posture.",
+    )
 
 
 # --- the hand as the controllers see it ---------------------------------------------------------

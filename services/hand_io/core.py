@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.shared import units
 from grasp_stabilizer.shared.config import Config
 from grasp_stabilizer.shared.evaluation import keep_steps, s_keep_of
 from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, DriverInfo, HandState, Mode, RawSensorsMsg
@@ -107,17 +108,30 @@ class HandIOCore:
         self.set_driver(info)
 
     def set_driver(self, info: DriverInfo) -> None:
-        """(Re)bind to a driver: new limits and feedforward posture; the command resets to u = 0.
+        """(Re)bind to a driver: new limits and feedforward posture. The command in effect starts
+        from the targets the driver says it holds (``DriverInfo.target_length_m``), so a restart
+        of hand-IO, or a link that comes back, goes on from where the hand is rather than jumping
+        it back to the grasp posture; a driver that holds none (a new grasp) or does not say
+        starts at u = 0, the feedforward grasp.
         Raises :class:`DriverMismatch` (naming the field) for a driver that does not fit."""
         check_info(self.cfg, info)
         self.info = info
         self.l_target_0_m = np.array(info.grasp_posture_m)
         self.min_length_m = np.array(info.min_length_m)
         self.max_length_m = np.array(info.max_length_m)
-        self.u_cur = np.zeros(self.n)  # the command in effect: u = 0 is the feedforward grasp
+        self.u_cur = self.held_u(info)
         self._pending: NDArray[np.float64] | None = None
         self._quiet = 0  # steps without a valid command while a controller is active
         self.watchdog_active = False
+
+    def held_u(self, info: DriverInfo) -> NDArray[np.float64]:
+        """The command (model units) that gives the targets ``info`` says the driver holds, inside
+        [u_min, u_max]; zeros when it holds none or their number does not fit."""
+        held = np.asarray(info.target_length_m, dtype=np.float64)
+        if held.shape != (self.n,) or not np.all(np.isfinite(held)):
+            return np.zeros(self.n)
+        lim = self.cfg.limits
+        return np.clip(units.length_m_to_model(held - self.l_target_0_m), lim.u_min, lim.u_max)
 
     # --- readings ---------------------------------------------------------------------------------
     def on_reading(self, raw: RawSensors, step: int, episode: int = 0) -> HandState:

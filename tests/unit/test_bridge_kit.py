@@ -286,3 +286,72 @@ def test_a_mode_switch_right_after_a_hold_state_went_out_does_not_stall_the_lock
         stop.set()
         node.close()
         server.close()
+
+
+def test_a_restarted_hand_io_resumes_from_the_targets_the_driver_holds():
+    """Found by the chaos run: a hand-IO that restarts (or a link that comes back) must not jump the
+    hand to the grasp posture; the driver says what it holds, hand-IO goes on from there."""
+    bus = InMemoryBus()
+    hand = FakeHand()
+    server = DriverServer(bus, hand, name="fake").start()
+    assert bus.query("hand/raw/info", InfoQuery()).target_length_m == []  # nothing written yet
+    stop = ServiceStop()
+    node = _hand_io(bus, stop)
+    du = node.cfg.hand_io.max_du_per_step
+    u_sent = {"u": [1.5] * 4}
+    try:
+
+        def answer(st: HandState) -> None:
+            if st.mode == "stabilize":
+                cmd = Command(step=st.step, controller="optimizer", u=u_sent["u"])
+                threading.Thread(target=bus.publish, args=("hand/command", cmd)).start()
+
+        bus.subscribe("hand/state", answer)
+        bus.query("hand/control", ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
+        wait_for(lambda: len(hand.writes) > 6, 10, "the hand driven away from the grasp posture")
+    finally:
+        stop.set()
+        node.close()
+    held = bus.query("hand/raw/info", InfoQuery()).target_length_m
+    assert held == pytest.approx(hand.writes[-1].tolist()) and held[0] > L0[0] + 0.01  # 1.5 model units = 15 mm
+    n = len(hand.writes)
+    stop2 = ServiceStop()
+    node2 = _hand_io(bus, stop2)  # a new hand-IO, in hold: it must hold what the hand has
+    try:
+        st = bus.query("hand/control", ControlRequest(op="status"))
+        assert st.mode == "hold" and st.u_applied == pytest.approx([1.5] * 4)
+        u_sent["u"] = [0.0] * 4  # a controller that wants the grasp posture back gets there at the rate limit
+        bus.query("hand/control", ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
+        wait_for(lambda: len(hand.writes) > n + 3, 10, "targets from the new hand-IO")
+        steps = np.array(hand.writes[n - 1 :])
+        assert np.abs(np.diff(steps, axis=0)).max() <= du / 100.0 + 1e-12  # never a jump back to L0
+        assert steps[1] == pytest.approx(np.array(held) - du / 100.0)
+    finally:
+        stop2.set()
+        node2.close()
+    server.replace(FakeHand())  # a re-grasp holds its own posture: nothing to resume
+    assert bus.query("hand/raw/info", InfoQuery()).target_length_m == []
+    server.close()
+
+
+def test_held_targets_outside_the_limits_or_of_another_size_are_not_resumed():
+    from grasp_stabilizer.services.hand_io.core import HandIOCore
+
+    cfg = build_config()
+    lim = DriverLimits(L0 - 0.01, L0 + 0.03, np.full(4, 100.0), 9, 5.0)
+    info = dict(
+        driver="fake",
+        min_length_m=lim.min_length_m.tolist(),
+        max_length_m=lim.max_length_m.tolist(),
+        max_tension_n=[100.0] * 4,
+        n_loadcells=9,
+        rate_hz=5.0,
+        clock="lockstep",
+        grasp_posture_m=L0.tolist(),
+        step=3,
+    )
+    far = (L0 + np.array([0.5, -0.5, 0.001, 0.0])).tolist()  # beyond u_max and u_min, then inside
+    core = HandIOCore(cfg, DriverInfo(**info, target_length_m=far))
+    assert core.u_cur.tolist() == pytest.approx([cfg.limits.u_max, cfg.limits.u_min, 0.1, 0.0])
+    assert HandIOCore(cfg, DriverInfo(**info, target_length_m=[0.1, 0.1])).u_cur.tolist() == [0.0] * 4
+    assert HandIOCore(cfg, DriverInfo(**info)).u_cur.tolist() == [0.0] * 4
