@@ -45,7 +45,7 @@ TABLE: dict[str, KeySpec] = {
     for k in [
         KeySpec("hand/raw/sensors", "pub", msgs.RawSensorsMsg, owners=DRIVERS),
         KeySpec("hand/raw/targets", "pub", msgs.TargetsMsg, owners=("hand_io",)),
-        KeySpec("hand/raw/info", "query", msgs.InfoQuery, msgs.DriverInfo, owners=DRIVERS, queriers=("hand_io",)),
+        KeySpec("hand/raw/info", "query", msgs.InfoQuery, msgs.DriverInfo, owners=DRIVERS, queriers=("hand_io", "operator")),
         KeySpec("hand/state", "pub", msgs.HandState, owners=("hand_io",)),
         KeySpec("hand/command", "pub", msgs.Command, owners=CONTROLLERS),
         KeySpec(
