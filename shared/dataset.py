@@ -84,6 +84,7 @@ class DatasetWriter:
         self._rows: list[tuple[int, float, list[float], list[float], list[float], list[float]]] = []
         self._parts = 0
         self.rows = 0
+        self.written = 0  # rows in whole parts on disk
         if resume and (self.dir / "meta.json").exists():
             # a recording that was cut short: keep every whole part, drop a half-written one,
             # and go on with new parts after them (the old ones are never rewritten)
@@ -93,7 +94,7 @@ class DatasetWriter:
                 tmp.unlink()
             parts = sorted(self.dir.glob("part-*.parquet"))
             self._parts = int(parts[-1].stem.split("-")[1]) + 1 if parts else 0
-            self.rows = sum(pq.read_metadata(p).num_rows for p in parts)
+            self.rows = self.written = sum(pq.read_metadata(p).num_rows for p in parts)
             self.meta = json.loads((self.dir / "meta.json").read_text())
             self.meta.setdefault("resumed_at_rows", []).append(self.rows)
         else:
@@ -134,9 +135,14 @@ class DatasetWriter:
         )
         path = self.dir / f"part-{self._parts:05d}.parquet"
         tmp = path.with_suffix(".tmp")
-        pq.write_table(table, tmp)
+        try:
+            pq.write_table(table, tmp)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # a full disk must not keep half a part (and the space)
+            raise
         tmp.replace(path)  # a part is either whole or absent
         self._parts += 1
+        self.written += len(self._rows)
         self._rows = []
 
     def close(self) -> None:

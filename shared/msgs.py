@@ -308,6 +308,9 @@ class Progress(Message):
     train_loss: float | None = Field(None, description="Training L_origin at this epoch.")
     test_loss: float | None = Field(None, description="Test L_origin at this epoch.")
     result: str = Field("", description="What the job produced (model version).")
+    written: int = Field(
+        0, ge=0, description="Collection: rows in whole parts on disk (a crash loses at most the rows after these)."
+    )
 
 
 class DatasetQuery(Message):

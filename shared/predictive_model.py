@@ -201,7 +201,11 @@ def write_artifact(path: str | Path, header: ModelHeader, tensors: dict[str, NDA
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(blob)
+    try:
+        tmp.write_bytes(blob)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk must not keep half a model (and the space)
+        raise
     tmp.replace(path)
     return path
 

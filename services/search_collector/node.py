@@ -153,6 +153,7 @@ class SearchCollectorNode:
 
     def job(self, req: CollectRequest, dataset_id: str) -> None:
         bus, cfg = self.bus, self.cfg
+        writer: DatasetWriter | None = None
         try:
             search_cfg = cfg.search.model_copy(update={"mode": req.mode, "seed": req.seed})
             limits = cfg.limits
@@ -218,7 +219,9 @@ class SearchCollectorNode:
                 )
                 bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
                 if writer.rows % 10 == 0 or writer.rows == req.steps:
-                    bus.publish("collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps))
+                    bus.publish(
+                        "collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, written=writer.written)
+                    )
             if self.stop.is_set() and writer.rows < req.steps and not released:
                 # shutting down mid-recording: the rows so far go to disk, but it is not complete
                 # (no `done`): `collect --resume` goes on with it
@@ -230,6 +233,7 @@ class SearchCollectorNode:
                         job=dataset_id,
                         done=writer.rows,
                         total=req.steps,
+                        written=writer.written,
                         finished=True,
                         error="interrupted (service stopping); resume it with resume=true",
                     ),
@@ -241,12 +245,25 @@ class SearchCollectorNode:
             self.home(last_step, answer=released)
             bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))
             bus.publish(
-                "collect/progress", Progress(job=dataset_id, done=writer.rows, total=req.steps, finished=True, result=dataset_id)
+                "collect/progress",
+                Progress(
+                    job=dataset_id, done=writer.rows, total=req.steps, written=writer.written, finished=True, result=dataset_id
+                ),
             )
             log.info("recorded %d steps into %s", writer.rows, dataset_id)
         except Exception as err:
             log.exception("collection %s failed", dataset_id)
-            bus.publish("collect/progress", Progress(job=dataset_id, done=0, total=req.steps, finished=True, error=str(err)))
+            bus.publish(
+                "collect/progress",
+                Progress(
+                    job=dataset_id,
+                    done=0,
+                    total=req.steps,
+                    written=0 if writer is None else writer.written,
+                    finished=True,
+                    error=str(err),
+                ),
+            )
         finally:
             self.busy.release()
 
