@@ -28,7 +28,7 @@ DEPLOY_WHEELHOUSE ?=
 DEPLOY_ROUTER ?= auto
 DEPLOY_SCREENSHOT ?= runs/deploy-test/viewer.png
 
-.PHONY: env test demo bench deploy-test clean
+.PHONY: env test demo bench deploy-test chaos-test clean
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -64,6 +64,18 @@ deploy-test: $(STAMP) $(COMPOSE)
 	$(VENV)/bin/grasp-stabilizer deploy-test --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
 	  --base "$(DEPLOY_BASE)" --torch-index "$(DEPLOY_TORCH_INDEX)" --torch-spec "$(DEPLOY_TORCH_SPEC)" \
 	  --wheelhouse "$(DEPLOY_WHEELHOUSE)" --screenshot "$(DEPLOY_SCREENSHOT)"
+
+# make chaos-test: the same deployment kept at work under a seeded schedule of faults for
+# CHAOS_MINUTES (default 60; CHAOS_SEED replays a schedule), with the DEPLOY_* variables above
+# (docs/reliability.md). No Docker engine: it says so and exits 0.
+CHAOS_MINUTES ?= 60
+CHAOS_SEED ?= 0
+CHAOS_REPORT ?= runs/chaos/report.json
+chaos-test: $(STAMP) $(COMPOSE)
+	$(VENV)/bin/grasp-stabilizer deploy-test --chaos $(CHAOS_MINUTES) --seed $(CHAOS_SEED) --report "$(CHAOS_REPORT)" \
+	  --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
+	  --base "$(DEPLOY_BASE)" --torch-index "$(DEPLOY_TORCH_INDEX)" --torch-spec "$(DEPLOY_TORCH_SPEC)" \
+	  --wheelhouse "$(DEPLOY_WHEELHOUSE)"
 
 clean:
 	rm -rf $(VENV) $(COMPOSE_VENV) runs

@@ -435,7 +435,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-start-engine", dest="start_engine", action="store_false", help="never start dockerd")
     ap.add_argument("--json", default=str(ROOT / "runs" / "deploy-test" / "summary.json"), help="the summary's path")
+    from grasp_stabilizer.apps.chaos import add_arguments, main_chaos
+
+    add_arguments(ap)
     args = ap.parse_args(argv)
+    if args.chaos > 0:
+        return main_chaos(args)
     return DeployTest(args).run()
 
 

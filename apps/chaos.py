@@ -1,0 +1,818 @@
+"""``make chaos-test``: the compose deployment kept at work under a seeded schedule of faults.
+
+``grasp-stabilizer deploy-test --chaos MINUTES`` builds the deployment as ``make deploy-test``
+does (secrets, images, the Python router where the official one cannot be pulled), brings it up
+with the viewer profile and the monitor relay on and the compute side dialling the router over
+TLS, and keeps it at work: an operator loop collects, trains and stabilizes again and again,
+first at the shipped rate (5 Hz), then, for the second half, at 20 Hz set by config (a config
+file mounted into every service). Meanwhile a schedule drawn from ``--seed`` strikes every
+20-60 s, sometimes two faults at once:
+
+  kill       SIGKILL of a container's main process (a crash); the restart policy brings it back
+  restart    ``docker restart`` (SIGTERM, then SIGKILL after 10 s)
+  pause      ``docker pause`` for 2-8 s (a frozen process), then unpause
+  partition  ``docker network disconnect`` of one to three compute containers for 5-20 s, then connect
+  fill       the shared data volume (a size-limited tmpfs) filled to the brim for 10-30 s, then freed
+
+Any service container can be hit, the router included. What the run restarts itself: nothing
+that the restart policy (``unless-stopped``) restarts; a container still not running 30 s after
+its fault is started by the run (``docker start``, counted as a supervisor restart) and one not
+back after ``--down-limit`` s is a breach.
+
+An observer on the bus (as the ``operator`` user, from the host) records every target sent to
+the driver, every hand state, command, event, progress report and model announcement; at the
+end of each phase the datasets and models are read back. Checks, each a breach naming the
+fault, the time and the seed when it fails:
+
+  * every target within the driver's limits and, between consecutive steps of one driver
+    session, within the rate limit (``hand_io.max_du_per_step`` a step);
+  * the watchdog: after a controller falls quiet while hand-IO keeps publishing, a ``watchdog``
+    event within ``watchdog_periods`` + 1 steps, and the command held from then on;
+  * recovery after each fault (median, max per kind): the container back (running, healthy),
+    control back (hand-IO accepting the controller's commands again, when control was on), the
+    job going on or failing with its reason (a collection or a training run); a job that neither
+    goes on nor fails within its bound is a breach;
+  * no row the collector reported written (``Progress.written``) is missing when read back, and
+    every dataset reads;
+  * every model announced or named by a command reads back whole and valid;
+  * no service stayed down; memory per container at the start and the end of each phase.
+
+The traffic stays between the deployment's containers and loopback; the run is bounded in time
+and stops by itself; ``compose down -v`` at the end leaves nothing behind. The report (JSON) is
+``runs/chaos/report.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import statistics
+import threading
+import time
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from grasp_stabilizer.apps.deploy_test import (
+    HEALTHY,
+    ROOT,
+    DeployTest,
+    StageFailed,
+    _run,
+    compose_command,
+    docker_engine,
+)
+
+#: Every container the schedule may strike (with the viewer profile on).
+#: The liveliness token each service declares (the viewer has none).
+TOKENS = ("hand_io", "sim_hand", "search_collector", "trainer", "optimizer", "monitor_relay")
+TARGETS = ("router", "hand_io", "sim_hand", "search_collector", "trainer", "optimizer", "viewer", "monitor_relay")
+#: The compute side: what a partition cuts off (it dials the router over TLS).
+COMPUTE = ("search_collector", "trainer", "optimizer")
+KINDS = {"kill": 0.3, "restart": 0.15, "pause": 0.2, "partition": 0.2, "fill": 0.15}
+RATES_HZ = (5.0, 20.0)
+FILLER = "gs-chaos-filler"
+
+
+@dataclass
+class Fault:
+    """One strike of the schedule: when (s from the start of the faults), what, at whom, how long."""
+
+    at_s: float
+    kind: str
+    targets: list[str]
+    hold_s: float = 0.0
+    # filled in when it runs
+    wall_start: float = 0.0
+    wall_end: float = 0.0
+    phase_hz: float = 0.0
+    job: str = ""  # what the operator was doing: collect, train, stabilize
+    error: str = ""
+    recovery: dict[str, float] = field(default_factory=dict)
+    started_at: dict[str, str] = field(default_factory=dict)
+
+
+def schedule(seed: int, seconds: float) -> list[Fault]:
+    """The faults of a run of ``seconds`` from ``seed``: the same seed, the same schedule."""
+    rng = random.Random(seed)
+    out: list[Fault] = []
+    t = rng.uniform(20, 60)
+    kinds, weights = list(KINDS), list(KINDS.values())
+    while t < seconds - 20:
+        n = 2 if rng.random() < 0.25 else 1  # sometimes two at once
+        used: set[str] = set()
+        for _ in range(n):
+            kind = rng.choices(kinds, weights)[0]
+            if kind == "partition":
+                pool = [c for c in COMPUTE if c not in used]
+                who = rng.sample(pool, rng.randint(1, len(pool))) if pool else []
+                hold = rng.uniform(5, 20)
+            elif kind == "fill":
+                who, hold = ["grasp-data"], rng.uniform(10, 30)
+            else:
+                pool = [c for c in TARGETS if c not in used]
+                who = [rng.choice(pool)]
+                hold = rng.uniform(2, 8) if kind == "pause" else 0.0
+            if not who or (kind == "fill" and "grasp-data" in used):
+                continue
+            used.update(who)
+            out.append(Fault(round(t, 2), kind, who, round(hold, 2)))
+        t += rng.uniform(20, 60)
+    return out
+
+
+# --- the observer: what reached the driver, and what the hand-IO said --------------------------
+class Observer:
+    """Records the bus traffic the checks need, as the ``operator`` user (read-only)."""
+
+    def __init__(self, bus_cfg: Any, cfg: Any):
+        self.bus_cfg, self.cfg = bus_cfg, cfg
+        self.lock = threading.Lock()
+        self.targets: list[tuple[float, int, list[float], int]] = []  # (t, step, target, driver session)
+        self.states: list[tuple[float, int, str, str, list[float], int, int]] = []  # t, step, mode, ctrl, u, episode, session
+        self.commands: dict[int, set[str]] = defaultdict(set)  # step -> controllers that answered it
+        self.versions: set[str] = set()  # model versions named by commands or announced
+        self.events: list[tuple[float, int, str]] = []
+        self.progress: list[tuple[float, str, int, int, bool, str, str]] = []  # t, job, done, written, finished, error, result
+        self.status: list[tuple[float, str, str, int]] = []  # t, mode, controller, accepted
+        self.limits: dict[int, tuple[list[float], list[float]]] = {}  # session -> (min, max)
+        self.session = 0  # driver session: +1 whenever the driver's token goes away
+        self.reopens = 0
+        self.bus: Any = None
+        self._stop = threading.Event()
+        self._last_rx = time.monotonic()
+        self._thread = threading.Thread(target=self._loop, name="chaos-observer", daemon=True)
+
+    def start(self) -> "Observer":
+        self._open()
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+        if self.bus is not None:
+            self.bus.close()
+
+    def _open(self) -> None:
+        from grasp_stabilizer.shared.bus import open_bus
+
+        if self.bus is not None:
+            try:
+                self.bus.close()
+            except Exception:  # noqa: BLE001 - a session of a dead router may not close cleanly
+                pass
+            self.reopens += 1
+        bus = open_bus(self.bus_cfg, stop=self._stop)
+        bus.subscribe("hand/raw/targets", self._on_targets)
+        bus.subscribe("hand/state", self._on_state)
+        bus.subscribe("hand/command", self._on_command)
+        bus.subscribe("hand/events", lambda e: self._add(self.events, (time.monotonic(), e.step, e.kind)))
+        for key in ("collect/progress", "train/progress"):
+            bus.subscribe(key, self._on_progress)
+        bus.subscribe("model/announce", lambda a: self.versions.add(a.version))
+        bus.watch_alive(self._on_token)
+        self.bus = bus
+        self._last_rx = time.monotonic()
+
+    def _add(self, where: list[Any], row: tuple[Any, ...]) -> None:
+        with self.lock:
+            where.append(row)
+        self._last_rx = time.monotonic()
+
+    def _on_token(self, service: str, up: bool) -> None:
+        if service == "driver" and not up:
+            with self.lock:
+                self.session += 1
+
+    def _on_targets(self, m: Any) -> None:
+        self._add(self.targets, (time.monotonic(), m.step, list(m.target_length_m), self.session))
+
+    def _on_state(self, st: Any) -> None:
+        self._add(self.states, (time.monotonic(), st.step, st.mode, st.controller, list(st.u_applied), st.episode, self.session))
+
+    def _on_command(self, c: Any) -> None:
+        with self.lock:
+            self.commands[c.step].add(c.controller)
+            if c.model_version:
+                self.versions.add(c.model_version)
+
+    def _on_progress(self, p: Any) -> None:
+        self._add(self.progress, (time.monotonic(), p.job, p.done, p.written, p.finished, p.error, p.result))
+
+    def _loop(self) -> None:
+        from grasp_stabilizer.shared.msgs import ControlRequest, InfoQuery
+
+        next_info = 0.0
+        while not self._stop.wait(0.5):
+            try:
+                rep = self.bus.query("hand/control", ControlRequest(op="status"), timeout_s=2.0)
+                self._add(self.status, (time.monotonic(), rep.mode, rep.controller, int(rep.counters.get("accepted", 0))))
+                with self.lock:
+                    known = self.session in self.limits
+                if not known or time.monotonic() > next_info:
+                    info = self.bus.query("hand/raw/info", InfoQuery(), timeout_s=2.0)
+                    with self.lock:
+                        self.limits[self.session] = (list(info.min_length_m), list(info.max_length_m))
+                    next_info = time.monotonic() + 10.0
+            except Exception:  # noqa: BLE001 - a fault in progress: the next poll tries again
+                pass
+            if time.monotonic() - self._last_rx > 20.0:  # our own link gave up (a router restart): open again
+                try:
+                    self._open()
+                except Exception:  # noqa: BLE001
+                    self._last_rx = time.monotonic()
+
+
+# --- the checks ----------------------------------------------------------------------------------
+@dataclass
+class Breach:
+    """Something the deployment promises that did not hold."""
+
+    what: str
+    at_s: float  # from the start of the run
+    detail: str
+    fault: str = ""  # the fault closest before it
+
+
+def check_targets(obs: Observer, du_m: float, t0: float) -> tuple[list[Breach], dict[str, Any]]:
+    """Every target within its driver session's limits and the rate limit."""
+    breaches: list[Breach] = []
+    with obs.lock:
+        rows = sorted(obs.targets, key=lambda r: (r[3], r[1], r[0]))
+        limits = dict(obs.limits)
+    checked_lim = 0
+    prev: tuple[float, int, list[float], int] | None = None
+    worst_rate = 0.0
+    for t, step, target, sess in rows:
+        lim = limits.get(sess)
+        if lim is not None:
+            checked_lim += 1
+            for k, (x, lo, hi) in enumerate(zip(target, *lim)):
+                if not lo - 1e-9 <= x <= hi + 1e-9:
+                    breaches.append(
+                        Breach("target_out_of_limits", t - t0, f"step {step} channel {k}: {x:.5f} m outside [{lo:.5f}, {hi:.5f}]")
+                    )
+        if prev is not None and prev[3] == sess and step > prev[1]:
+            gap = step - prev[1]
+            d = max(abs(a - b) for a, b in zip(target, prev[2]))
+            worst_rate = max(worst_rate, d / gap / du_m)
+            if d > du_m * gap + 1e-9:
+                breaches.append(
+                    Breach(
+                        "target_rate",
+                        t - t0,
+                        f"step {prev[1]} -> {step}: {d * 1e3:.2f} mm in {gap} step(s), limit {du_m * 1e3:.2f} mm a step",
+                    )
+                )
+        prev = (t, step, target, sess)
+    return breaches, {"targets": len(rows), "checked_against_limits": checked_lim, "worst_rate_fraction": round(worst_rate, 4)}
+
+
+def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach], dict[str, Any]]:
+    """After the active controller falls quiet while states go on, the watchdog within its periods
+    and the command held."""
+    with obs.lock:
+        states = sorted(obs.states, key=lambda r: r[0])
+        answered = {k: set(v) for k, v in obs.commands.items()}
+        events = [(t, step) for t, step, kind in obs.events if kind == "watchdog"]
+    breaches: list[Breach] = []
+    outages = held = 0
+    run: list[tuple[float, int, str, str, list[float], int, int]] = []
+
+    def close_run() -> None:
+        nonlocal outages, held
+        if len(run) <= periods + 1:
+            return
+        outages += 1
+        first = run[0][1]
+        fired = [s for t, s in events if first <= s <= first + periods + 1]
+        if not fired:
+            breaches.append(
+                Breach(
+                    "watchdog_late",
+                    run[0][0] - t0,
+                    f"{run[0][3]} quiet from step {first} for {len(run)} steps; no watchdog event by step {first + periods + 1}",
+                )
+            )
+        us = [r[4] for r in run[1:]]
+        moved = max((max(abs(a - b) for a, b in zip(u, us[0])) for u in us), default=0.0)
+        if moved > 1e-9:
+            breaches.append(
+                Breach(
+                    "watchdog_not_held",
+                    run[0][0] - t0,
+                    f"u moved {moved:.4f} model units while {run[0][3]} was quiet (steps {first}..{run[-1][1]})",
+                )
+            )
+        else:
+            held += 1
+
+    for row in states:
+        _, step, mode, ctrl, _, _, sess = row
+        quiet = mode != "hold" and ctrl and ctrl not in answered.get(step, set())
+        contiguous = run and run[-1][1] == step - 1 and run[-1][6] == sess and run[-1][3] == ctrl and run[-1][2] == mode
+        if quiet and (not run or contiguous):
+            run.append(row)
+            continue
+        close_run()
+        run = [row] if quiet else []
+    close_run()
+    return breaches, {"controller_outages": outages, "held": held, "watchdog_events": len(events)}
+
+
+def recovery(fault: Fault, obs: Observer, job_ends: list[tuple[float, str]]) -> dict[str, float]:
+    """Control back (hand-IO accepting a controller's commands again, when control was on at the
+    fault) and the job going on (its next progress report) or ending (done, or failed with its
+    reason), each from the fault's start."""
+    out: dict[str, float] = {}
+    with obs.lock:
+        status = [r for r in obs.status if r[0] >= fault.wall_start]
+        before = [r for r in obs.status if r[0] < fault.wall_start][-1:]
+        progress = [r[0] for r in obs.progress if r[0] >= fault.wall_end]
+    if fault.job == "stabilize" or (before and before[0][1] != "hold"):
+        prev = before[0] if before else None
+        for r in status:
+            if r[0] >= fault.wall_end and r[1] != "hold" and prev is not None and r[3] > 0:
+                if r[3] > prev[3] or (r[2], r[1]) != (prev[2], prev[1]):
+                    out["control_back_s"] = round(r[0] - fault.wall_start, 2)
+                    break
+            prev = r
+    if fault.job in ("collect", "train"):
+        ends = [t for t, job in job_ends if job == fault.job and t >= fault.wall_start]
+        first = min(progress[:1] + ends[:1], default=None)
+        if first is not None:
+            out["job_on_s"] = round(first - fault.wall_start, 2)
+    return out
+
+
+def summarise(values: list[float]) -> dict[str, float | int]:
+    if not values:
+        return {"n": 0}
+    return {"n": len(values), "median": round(statistics.median(values), 2), "max": round(max(values), 2)}
+
+
+# --- the run -------------------------------------------------------------------------------------
+class ChaosRun(DeployTest):
+    """A deploy-test that stays up: the work loop, the fault schedule, the observer, the checks."""
+
+    def __init__(self, args: argparse.Namespace, log: Callable[[str], None] = print):
+        args.json = args.report
+        super().__init__(args, log)
+        self.seconds = args.chaos * 60.0
+        self.faults = schedule(args.seed, self.seconds)
+        self.breaches: list[Breach] = []
+        self.jobs: list[dict[str, Any]] = []
+        self.current_job = ""
+        self.t0 = 0.0
+        self.config_file = self.work / "compose.json"
+        self.hz = RATES_HZ[0]
+        self.supervisor_restarts = 0
+        self.memory: dict[str, dict[str, float]] = {}
+        self.rows: dict[str, dict[str, int]] = {}
+        self.models_checked: dict[str, str] = {}
+        self.stopping = threading.Event()
+        self.obs: Observer | None = None
+        self.quiet_s, self.quiet_since = 0.0, 0.0
+        self.summary.update({"seed": args.seed, "minutes": args.chaos, "schedule": [asdict(f) for f in self.faults]})
+
+    # compose with the chaos override (size-limited volume, mounted config)
+    def dc(self, *argv: str, env: dict[str, str] | None = None, timeout_s: float = 600, check: bool = True):  # type: ignore[override]
+        e = env or self.env()
+        e.setdefault("GS_CONFIG_FILE", str(self.config_file))
+        e.setdefault("GS_CHAOS_DATA_MB", str(self.args.data_mb))
+        files = ["-f", str(ROOT / "docker-compose.yml")]
+        if self.router == "python":
+            files += ["-f", str(ROOT / "deploy/compose.router-python.yml")]
+        files += ["-f", str(ROOT / "deploy/compose.chaos.yml")]
+        cmd = [*self.compose, *files, "--project-directory", str(ROOT), "--env-file", str(self.env_file), "-p", self.project]
+        cmd += ["--profile", "cpu", "--profile", "viewer", *argv]
+        return _run(cmd, env=e, timeout_s=timeout_s, check=check)
+
+    def now(self) -> float:
+        return round(time.monotonic() - self.t0, 1)
+
+    def cid(self, svc: str) -> str:
+        return self.dc("ps", "-q", svc).stdout.strip()
+
+    def write_config(self, hz: float) -> None:
+        cfg = json.loads((ROOT / "deploy/config/compose.json").read_text())
+        cfg.setdefault("control", {})["rate_hz"] = hz
+        self.config_file.write_text(json.dumps(cfg, indent=2))
+
+    def op_args(self) -> list[str]:
+        return ["--set", f"control.rate_hz={self.hz:g}"]
+
+    # --- bringing a phase up ----------------------------------------------------------------------
+    def s_up_phase(self) -> str:
+        """Robot side over tcp, compute side over TLS, viewer and relay on; every health check healthy."""
+        self.write_config(self.hz)
+        self.dc("up", "-d", "--force-recreate", "router", "hand_io", "sim_hand", "viewer", "monitor_relay", timeout_s=600)
+        tls = self.env(GS_ROUTER="tls/router:7448")
+        self.dc("up", "-d", "--force-recreate", "--no-deps", *COMPUTE, env=tls, timeout_s=600)
+        healthy = self.wait_healthy(HEALTHY, self.args.health_timeout)
+        self.memory[f"{self.hz:g}hz_start"] = self.mem()
+        return f"{self.hz:g} Hz; healthy: " + ", ".join(f"{k} {v:.0f} s" for k, v in healthy.items())
+
+    def mem(self) -> dict[str, float]:
+        r = _run(["docker", "stats", "--no-stream", "--format", "{{.Name}} {{.MemUsage}}"], check=False, timeout_s=60)
+        out = {}
+        for line in r.stdout.splitlines():
+            name, _, use = line.partition(" ")
+            if not name.startswith(self.project + "_"):
+                continue
+            val = use.split("/")[0].strip()
+            num = float("".join(ch for ch in val if ch.isdigit() or ch == ".") or 0)
+            scale = {"KiB": 1 / 1024, "MiB": 1.0, "GiB": 1024.0, "B": 1 / 2**20}
+            unit = next((u for u in ("KiB", "MiB", "GiB", "B") if val.endswith(u)), "MiB")
+            out[name[len(self.project) + 1 :].rsplit("_", 1)[0]] = round(num * scale[unit], 1)
+        return out
+
+    # --- the operator's work ----------------------------------------------------------------------
+    def op(self, kind: str, argv: list[str], bound_s: float) -> str | None:
+        """One operator command; its outcome recorded. A command past its bound is a breach."""
+        self.current_job = kind
+        t = self.now()
+        try:
+            out = self.operator(*argv, *self.op_args(), timeout_s=bound_s)
+            self.jobs.append({"job": kind, "at_s": t, "wall_s": round(self.now() - t, 1), "ok": True, "hz": self.hz})
+            return out
+        except StageFailed as err:
+            msg = str(err)
+            hung = "ran past" in msg
+            self.jobs.append(
+                {"job": kind, "at_s": t, "wall_s": round(self.now() - t, 1), "ok": False, "hz": self.hz, "error": msg[-400:]}
+            )
+            if hung:
+                self.breach("job_hung", f"{kind} neither went on nor failed within {bound_s:.0f} s")
+            return None
+        finally:
+            self.current_job = ""
+
+    def work(self, until_fault_s: float) -> None:
+        """Collect, train, stabilize, again and again, until the phase's share of fault time is up."""
+        datasets: list[str] = []
+        k = 0
+
+        def over() -> bool:
+            return self.fault_clock() >= until_fault_s or self.stopping.is_set()
+
+        while not over():
+            k += 1
+            steps = round(self.args.collect_s * self.hz)
+            out = self.op("collect", ["collect", "--steps", str(steps), "--seed", str(k)], bound_s=self.args.collect_s * 3 + 120)
+            if out:
+                datasets = (datasets + [out.strip().splitlines()[-1]])[-2:]
+            if over() or not datasets:
+                continue
+            self.op("train", ["train", *datasets, "--epochs", str(self.args.epochs)], bound_s=900)
+            if over():
+                continue
+            self.op("stabilize", ["stabilize", "--seconds", str(self.args.stabilize_s)], bound_s=self.args.stabilize_s * 3 + 120)
+
+    # --- the faults -------------------------------------------------------------------------------
+    def breach(self, what: str, detail: str, at_s: float | None = None) -> None:
+        at = self.now() if at_s is None else at_s
+        near = [f for f in self.faults if f.wall_start and f.wall_start - self.t0 <= at]
+        tag = f"{near[-1].kind} {','.join(near[-1].targets)} at {near[-1].wall_start - self.t0:.0f} s" if near else "none"
+        b = Breach(what, at, detail, tag)
+        self.breaches.append(b)
+        self.log(f"[chaos] BREACH {what} at {at:.0f} s (seed {self.args.seed}, fault: {tag}): {detail}")
+
+    def strike(self, f: Fault) -> None:
+        f.phase_hz, f.job = self.hz, self.current_job
+        for svc in f.targets if f.kind in ("kill", "restart") else []:
+            st = json.loads(_run(["docker", "inspect", "-f", "{{json .State}}", self.cid(svc)]).stdout)
+            f.started_at[svc] = st.get("StartedAt", "")
+        f.wall_start = time.monotonic()
+        try:
+            if f.kind == "kill":
+                pid = int(_run(["docker", "inspect", "-f", "{{.State.Pid}}", self.cid(f.targets[0])]).stdout.strip())
+                if pid > 0:
+                    os.kill(pid, signal.SIGKILL)
+            elif f.kind == "restart":
+                _run(["docker", "restart", self.cid(f.targets[0])], timeout_s=120)
+            elif f.kind == "pause":
+                c = self.cid(f.targets[0])
+                _run(["docker", "pause", c])
+                time.sleep(f.hold_s)
+                _run(["docker", "unpause", c])
+            elif f.kind == "partition":
+                net = f"{self.project}_default"
+                ids = [self.cid(s) for s in f.targets]
+                for c in ids:
+                    _run(["docker", "network", "disconnect", net, c])
+                time.sleep(f.hold_s)
+                for svc, c in zip(f.targets, ids):
+                    _run(["docker", "network", "connect", "--alias", svc, net, c])
+            elif f.kind == "fill":
+                self.fill(f.hold_s)
+        except (StageFailed, OSError, ValueError) as err:
+            f.error = str(err)[-300:]
+        f.wall_end = time.monotonic()
+
+    def fill(self, hold_s: float) -> None:
+        """The data volume filled to the brim by a helper container, held, then freed."""
+        vol = f"{self.project}_grasp-data"
+        script = (
+            "import os,time\n"
+            "f=open('/data/.chaos-fill','wb')\n"
+            "try:\n"
+            "    while True: f.write(b'\\0'*(1<<20)); f.flush()\n"
+            "except OSError: pass\n"
+            f"time.sleep({hold_s})\n"
+            "f.close(); os.remove('/data/.chaos-fill')\n"
+        )
+        _run(
+            [
+                "docker",
+                "run",
+                "--rm",
+                "--name",
+                FILLER,
+                "-v",
+                f"{vol}:/data",
+                "grasp-stabilizer-robot:0.1.0",
+                "python",
+                "-c",
+                script,
+            ],
+            timeout_s=hold_s + 120,
+        )
+
+    def supervise(self, f: Fault) -> None:
+        """Every container hit back: running (a new start after a kill or restart) and its
+        liveliness token on the bus again; the run starts one the policy left down after 30 s; one
+        not back after ``--down-limit`` s is a breach."""
+        if f.kind == "fill":
+            return
+        for svc in f.targets:
+            tokens = set(HEALTHY) if svc == "router" else ({svc} if svc in TOKENS else set())
+            started = False
+            while True:
+                c = self.cid(svc)
+                st = json.loads(_run(["docker", "inspect", "-f", "{{json .State}}", c]).stdout) if c else {}
+                running = st.get("Running") and not st.get("Paused") and not st.get("Restarting")
+                fresh = f.kind not in ("kill", "restart") or st.get("StartedAt", "") != f.started_at.get(svc, "")
+                alive = self.alive() if tokens and running and fresh else set()
+                if running and fresh and tokens <= alive:
+                    f.recovery[f"{svc}_back_s"] = round(time.monotonic() - f.wall_start, 2)
+                    break
+                if not st.get("Running") and not st.get("Restarting") and time.monotonic() - f.wall_end > 30 and not started:
+                    _run(["docker", "start", c], check=False)
+                    self.supervisor_restarts += 1
+                    started = True
+                if time.monotonic() > f.wall_start + self.args.down_limit:
+                    self.breach("stayed_down", f"{svc} not back {self.args.down_limit:.0f} s after {f.kind}")
+                    break
+                time.sleep(0.5)
+
+    def alive(self) -> set[str]:
+        try:
+            return set(self.obs.bus.alive(timeout_s=2.0)) if self.obs is not None else set()
+        except Exception:  # noqa: BLE001 - the observer's own link may be down (the router)
+            return set()
+
+    def fault_clock(self) -> float:
+        """Seconds of fault time: the run's time less the quiet spells (a phase change)."""
+        quiet = self.quiet_s + (time.monotonic() - self.quiet_since if self.quiet_since else 0.0)
+        return time.monotonic() - self.t0 - quiet
+
+    def faults_loop(self) -> None:
+        groups: dict[float, list[Fault]] = defaultdict(list)
+        for f in self.faults:
+            groups[f.at_s].append(f)
+        for at_s, same in sorted(groups.items()):
+            while not self.stopping.is_set() and (self.quiet_since or self.fault_clock() < at_s):
+                self.stopping.wait(0.2)
+            if self.stopping.is_set():
+                return
+            threads = [threading.Thread(target=self.strike, args=(g,)) for g in same]
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join()
+            self.log(f"[chaos] {self.now():7.1f} s  " + "; ".join(self.describe(g) for g in same))
+            for g in same:
+                self.supervise(g)
+
+    @staticmethod
+    def describe(g: Fault) -> str:
+        return (
+            f"{g.kind} {','.join(g.targets)}"
+            + (f" {g.hold_s:.0f} s" if g.hold_s else "")
+            + (f" (during {g.job})" if g.job else "")
+            + (f" error: {g.error}" if g.error else "")
+        )
+
+    # --- read back ------------------------------------------------------------------------------
+    def read_back(self, obs: Observer) -> None:
+        """Every dataset the collector reported rows of, and every model seen, read back."""
+        from grasp_stabilizer.shared.dataset import episodes_from_parquet
+        from grasp_stabilizer.shared.msgs import DatasetQuery, ModelQuery
+        from grasp_stabilizer.shared.predictive_model import ModelFormatError, read_artifact
+
+        with obs.lock:
+            written: dict[str, int] = {}
+            for _, job, _done, w, _fin, _err, _res in obs.progress:
+                if job.startswith(("ds", "d-")) or job in written or w > 0:
+                    written[job] = max(written.get(job, 0), w)
+            versions = set(obs.versions)
+        listed = obs.bus.query("dataset/list", DatasetQuery(), timeout_s=30).ids
+        for ds in listed:
+            try:
+                rep = obs.bus.query("dataset/get", DatasetQuery(dataset_id=ds), timeout_s=60)
+                rows = sum(len(e) for e in episodes_from_parquet(rep.parquet)) if rep.ok else -1
+                err = rep.error
+            except Exception as e:  # noqa: BLE001
+                rows, err = -1, str(e)
+            self.rows[ds] = {"reported_written": written.get(ds, 0), "read_back": rows}
+            if rows < 0:
+                self.breach("dataset_unreadable", f"{ds}: {err}")
+            elif rows < written.get(ds, 0):
+                self.breach("rows_lost", f"{ds}: {written[ds]} rows reported written, {rows} read back")
+        for ds, w in written.items():
+            if ds not in self.rows and w > 0:
+                self.rows[ds] = {"reported_written": w, "read_back": 0}
+                self.breach("rows_lost", f"{ds}: {w} rows reported written, the dataset is not listed")
+        for v in sorted(versions - set(self.models_checked)):
+            try:
+                rep = obs.bus.query("model/get", ModelQuery(version=v), timeout_s=60)
+                if not rep.ok:
+                    raise ModelFormatError(rep.error)
+                read_artifact(rep.artifact, obs.cfg)  # header, every tensor's shape, finite values
+                self.models_checked[v] = "ok"
+            except Exception as e:  # noqa: BLE001
+                self.models_checked[v] = str(e)[-200:]
+                self.breach("model_invalid", f"{v}: {e}")
+
+    # --- the whole run ----------------------------------------------------------------------------
+    def s_chaos(self) -> str:
+        from grasp_stabilizer.shared.config import build_config
+        from grasp_stabilizer.shared.units import length_model_to_m
+
+        pw = dict(line.split("=", 1) for line in self.env_file.read_text().splitlines() if "=" in line)["GS_PW_OPERATOR"]
+        os.environ["GRASP_ZENOH_PASSWORD"] = pw
+        self.t0 = time.monotonic()
+        faults = threading.Thread(target=self.faults_loop, name="chaos-faults", daemon=True)
+        phase_s = self.seconds / len(RATES_HZ)
+        checks: dict[str, Any] = {}
+        for n, hz in enumerate(RATES_HZ):
+            self.hz = hz
+            if n > 0:
+                self.stage(f"{hz:g}hz-up", self.s_up_phase)
+                self.quiet_s += time.monotonic() - self.quiet_since
+                self.quiet_since = 0.0
+            cfg = build_config(
+                overrides=[
+                    'bus.mode="client"',
+                    f'bus.connect=["tcp/127.0.0.1:{self.ports["GS_ROUTER_PORT"]}"]',
+                    'bus.user="operator"',
+                    "bus.open_retry_s=120",
+                    f"control.rate_hz={hz:g}",
+                ]
+            )
+            obs = self.obs = Observer(cfg.bus, cfg).start()
+            try:
+                if n == 0:
+                    faults.start()
+                self.work(until_fault_s=(n + 1) * phase_s)
+                # the phase ends: no new fault until the next one is up; the last strikes settle
+                self.quiet_since = time.monotonic()
+                while any(f.wall_start and not f.wall_end for f in self.faults):
+                    time.sleep(0.5)
+                self.log(f"[chaos] {self.now():7.1f} s  {hz:g} Hz phase over; waiting for every service, reading back")
+                self.wait_healthy(HEALTHY, self.args.health_timeout)
+                self.read_back(obs)
+                du_m = float(length_model_to_m(cfg.hand_io.max_du_per_step))
+                tb, tstats = check_targets(obs, du_m, self.t0)
+                wb, wstats = check_watchdog(obs, cfg.hand_io.watchdog_periods, self.t0)
+                for b in tb + wb:
+                    self.breach(b.what, b.detail, b.at_s)
+                ends = [(self.t0 + j["at_s"] + j["wall_s"], j["job"]) for j in self.jobs]
+                for f in self.faults:
+                    if f.wall_start and f.phase_hz == hz:
+                        f.recovery.update(recovery(f, obs, ends))
+                checks[f"{hz:g}hz"] = {**tstats, **wstats, "observer_reopens": obs.reopens, "states": len(obs.states)}
+                self.memory[f"{hz:g}hz_end"] = self.mem()
+            finally:
+                self.obs = None
+                obs.close()
+        self.stopping.set()
+        faults.join(timeout=120)
+        self.summary["checks"] = checks
+        return self.report()
+
+    def report(self) -> str:
+        done = [f for f in self.faults if f.wall_start]
+        counts = Counter(f.kind for f in done)
+        rec: dict[str, dict[str, Any]] = {}
+        for kind in KINDS:
+            groups: dict[str, list[float]] = defaultdict(list)
+            for f in (f for f in done if f.kind == kind):
+                for k, v in f.recovery.items():
+                    groups[k if k in ("control_back_s", "job_on_s") else "service_back_s"].append(v)
+            rec[kind] = {k: summarise(v) for k, v in sorted(groups.items())}
+        growth = {}
+        for phase in (f"{h:g}hz" for h in RATES_HZ):
+            a, b = self.memory.get(f"{phase}_start", {}), self.memory.get(f"{phase}_end", {})
+            growth[phase] = {
+                k: {"start_mib": a[k], "end_mib": b.get(k), "growth_mib": round(b.get(k, a[k]) - a[k], 1)} for k in a
+            }
+        jobs = Counter((j["job"], j["ok"]) for j in self.jobs)
+        self.summary.update(
+            {
+                "faults": [asdict(f) for f in done],
+                "fault_counts": dict(counts),
+                "overlapping": sum(1 for f in done if sum(g.at_s == f.at_s for g in done) > 1),
+                "recovery": rec,
+                "breaches": [asdict(b) for b in self.breaches],
+                "jobs": self.jobs,
+                "job_counts": {f"{k}:{'ok' if ok else 'failed'}": v for (k, ok), v in jobs.items()},
+                "rows": self.rows,
+                "rows_written_total": sum(r["reported_written"] for r in self.rows.values()),
+                "rows_read_back_total": sum(max(r["read_back"], 0) for r in self.rows.values()),
+                "models_checked": self.models_checked,
+                "memory": growth,
+                "supervisor_restarts": self.supervisor_restarts,
+                "restart_by": "the restart policy (unless-stopped); the run starts a container only if it is still down 30 s after its fault",
+            }
+        )
+        if self.breaches:
+            raise StageFailed(
+                f"{len(self.breaches)} breach(es), first: {self.breaches[0].what} at {self.breaches[0].at_s:.0f} s: {self.breaches[0].detail}"
+            )
+        return (
+            f"{len(done)} faults ({', '.join(f'{k} {v}' for k, v in counts.items())}), 0 breaches; "
+            f"jobs {dict(self.summary['job_counts'])}; rows {self.summary['rows_written_total']} written, "
+            f"{self.summary['rows_read_back_total']} read back; {len(self.models_checked)} models valid"
+        )
+
+    def run(self) -> int:  # type: ignore[override]
+        out_dir = Path(self.args.report).parent
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (ROOT / "runs" / "deploy-test").mkdir(parents=True, exist_ok=True)
+        t_all = time.monotonic()
+        engine = docker_engine(self.args.start_engine, self.log)
+        if engine is False:
+            self.log("[chaos] skipped: no Docker engine (install docker.io and start dockerd, or run where one runs)")
+            return 0
+        self.log(
+            f"[chaos] engine   ok (project {self.project}, seed {self.args.seed}, {self.args.chaos:g} min, {len(self.faults)} faults scheduled)"
+        )
+        up, rc = False, 0
+        try:
+            self.compose = compose_command(self.args.compose)
+            self.stage("secrets", self.s_secrets)
+            self.stage("build", self.s_build)
+            up = True
+            self.hz = RATES_HZ[0]
+            self.stage("5hz-up", self.s_up_phase)
+            self.stage("chaos", self.s_chaos)
+        except StageFailed:
+            rc = 1
+            if up:
+                self._dump_logs()
+        except KeyboardInterrupt:
+            rc = 130
+            self.stopping.set()
+        finally:
+            self.stopping.set()
+            _run(["docker", "rm", "-f", FILLER], check=False)
+            if up:
+                try:
+                    self.stage("down", self.s_down)
+                except StageFailed:
+                    rc = rc or 1
+            if not isinstance(engine, bool):
+                engine.terminate()
+            import shutil
+
+            shutil.rmtree(self.work, ignore_errors=True)
+        self.summary["wall_s"] = round(time.monotonic() - t_all, 1)
+        self.summary["ok"] = rc == 0
+        Path(self.args.report).write_text(json.dumps(self.summary, indent=2, default=str))
+        self.log(f"[chaos] {'passed' if rc == 0 else 'FAILED'} in {self.summary['wall_s']:.0f} s; report {self.args.report}")
+        return rc
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument(
+        "--chaos", type=float, default=0.0, metavar="MINUTES", help="keep the deployment under faults this long (make chaos-test)"
+    )
+    ap.add_argument("--seed", type=int, default=0, help="seed of the fault schedule (the same seed replays it)")
+    ap.add_argument("--data-mb", type=int, default=256, help="size of the chaos run's data volume, MB")
+    ap.add_argument("--down-limit", type=float, default=120.0, help="s a container may take to be back after its fault")
+    ap.add_argument("--collect-s", type=float, default=60.0, help="s of each collection")
+    ap.add_argument("--epochs", type=int, default=40, help="epochs of each training run")
+    ap.add_argument("--stabilize-s", type=float, default=45.0, help="s of each stabilized trial")
+    ap.add_argument("--report", default=str(ROOT / "runs" / "chaos" / "report.json"), help="the report's path")
+
+
+def main_chaos(args: argparse.Namespace) -> int:
+    args.project = args.project if args.project != "gs-deploy-test" else "gs-chaos"
+    return ChaosRun(args).run()

@@ -1,0 +1,93 @@
+"""The chaos run's pure parts: the seeded schedule, the checks of what reached the driver, and the
+run where no Docker engine can run (one line, exit 0)."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+
+from grasp_stabilizer.apps import chaos, deploy_test
+
+DU_M = 0.005  # 5 mm a step
+LIM = ([0.10, 0.10], [0.20, 0.20])
+
+
+def test_the_same_seed_gives_the_same_schedule_and_another_seed_another():
+    a, b, c = chaos.schedule(7, 3600), chaos.schedule(7, 3600), chaos.schedule(8, 3600)
+    assert a == b and a != c
+    times = sorted({f.at_s for f in a})
+    gaps = [t1 - t0 for t0, t1 in zip(times, times[1:])]
+    assert 20 <= times[0] <= 60 and all(20 <= g <= 60 for g in gaps)
+    assert {f.kind for f in a} == set(chaos.KINDS)  # an hour strikes every kind
+    assert any(sum(g.at_s == f.at_s for g in a) == 2 for f in a)  # and sometimes two at once
+    for f in a:
+        if f.kind == "partition":
+            assert set(f.targets) <= set(chaos.COMPUTE) and 5 <= f.hold_s <= 20
+        elif f.kind == "pause":
+            assert 2 <= f.hold_s <= 8 and f.targets[0] in chaos.TARGETS
+        elif f.kind == "fill":
+            assert f.targets == ["grasp-data"] and 10 <= f.hold_s <= 30
+    assert any("router" in f.targets for f in a)  # the router is struck too
+    for t in times:  # two faults at once never strike the same container
+        hit = [x for f in a if f.at_s == t for x in f.targets]
+        assert len(hit) == len(set(hit))
+
+
+def _obs(targets=(), states=(), commands=None, events=(), limits=None):
+    o = chaos.Observer.__new__(chaos.Observer)
+    o.lock = threading.Lock()
+    o.targets, o.states, o.events = list(targets), list(states), list(events)
+    o.commands = commands or {}
+    o.limits = {0: LIM, 1: LIM} if limits is None else limits
+    o.status, o.progress = [], []
+    return o
+
+
+def test_targets_within_limits_and_rate_pass_and_each_breach_is_named():
+    ok = [(0.0, k, [0.15 + 0.004 * k, 0.15], 0) for k in range(5)]
+    assert chaos.check_targets(_obs(ok), DU_M, 0.0)[0] == []
+    # a missed message: 2 steps may move twice the limit
+    gap = [(0.0, 0, [0.15, 0.15], 0), (0.4, 2, [0.159, 0.15], 0)]
+    assert chaos.check_targets(_obs(gap), DU_M, 0.0)[0] == []
+    jump = [(0.0, 0, [0.15, 0.15], 0), (0.2, 1, [0.17, 0.15], 0)]
+    (b,) = chaos.check_targets(_obs(jump), DU_M, 0.0)[0]
+    assert b.what == "target_rate" and "20.00 mm in 1 step" in b.detail
+    out = [(0.0, 0, [0.15, 0.205], 0)]
+    (b,) = chaos.check_targets(_obs(out), DU_M, 0.0)[0]
+    assert b.what == "target_out_of_limits" and "channel 1" in b.detail
+    # a new driver session (the driver restarted and grasped anew) starts from its own posture
+    regrasp = [(0.0, 0, [0.15, 0.15], 0), (0.2, 1, [0.19, 0.15], 1)]
+    assert chaos.check_targets(_obs(regrasp), DU_M, 0.0)[0] == []
+
+
+def _states(n, u=lambda k: [0.0, 0.0], mode="stabilize", ctrl="optimizer"):
+    return [(0.2 * k, k, mode, ctrl, u(k), 0, 0) for k in range(n)]
+
+
+def test_a_quiet_controller_needs_the_watchdog_within_its_periods_and_the_command_held():
+    answered = {k: {"optimizer"} for k in range(5)}  # then quiet from step 5 to 14
+    held = _states(15, u=lambda k: [min(k, 5) * 0.1, 0.0])
+    breaches, stats = chaos.check_watchdog(_obs(states=held, commands=answered, events=[(1.4, 8, "watchdog")]), 3, 0.0)
+    assert breaches == [] and stats["controller_outages"] == 1 and stats["held"] == 1
+    late = chaos.check_watchdog(_obs(states=held, commands=answered, events=[(2.4, 12, "watchdog")]), 3, 0.0)[0]
+    assert [b.what for b in late] == ["watchdog_late"]
+    drift = _states(15, u=lambda k: [k * 0.1, 0.0])
+    moved = chaos.check_watchdog(_obs(states=drift, commands=answered, events=[(1.4, 8, "watchdog")]), 3, 0.0)[0]
+    assert [b.what for b in moved] == ["watchdog_not_held"]
+    # in hold nobody is expected to answer
+    assert chaos.check_watchdog(_obs(states=_states(15, mode="hold", ctrl="")), 3, 0.0) == (
+        [],
+        {**stats, "controller_outages": 0, "held": 0, "watchdog_events": 0},
+    )
+    # a gap in what the observer saw (its own link down) is no outage
+    gappy = [s for s in held if not 8 <= s[1] <= 10]  # runs of 3 and 4 quiet states
+    assert chaos.check_watchdog(_obs(states=gappy, commands=answered), 3, 0.0)[1]["controller_outages"] == 0
+
+
+def test_without_an_engine_the_chaos_run_says_skipped_and_exits_0(monkeypatch, tmp_path, capsys):
+    real_which = shutil.which
+    monkeypatch.setattr(deploy_test.shutil, "which", lambda name: None if name in ("docker", "dockerd") else real_which(name))
+    rc = deploy_test.main(["--chaos", "10", "--report", str(tmp_path / "r.json")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "skipped: no Docker engine" in out and "[chaos]" in out
+    assert "build" not in out and not (tmp_path / "r.json").exists()
