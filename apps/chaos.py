@@ -139,6 +139,8 @@ class Observer:
         self.events: list[tuple[float, int, str]] = []
         self.progress: list[tuple[float, str, int, int, bool, str, str]] = []  # t, job, done, written, finished, error, result
         self.status: list[tuple[float, str, str, int]] = []  # t, mode, controller, accepted
+        self.written: dict[str, int] = {}  # dataset -> the most rows it reported in whole parts
+        self.poll_errors: Counter[str] = Counter()
         self.limits: dict[int, tuple[list[float], list[float]]] = {}  # session -> (min, max)
         self.session = 0  # driver session: +1 whenever the driver's token goes away
         self.reopens = 0
@@ -172,8 +174,8 @@ class Observer:
         bus.subscribe("hand/state", self._on_state)
         bus.subscribe("hand/command", self._on_command)
         bus.subscribe("hand/events", lambda e: self._add(self.events, (time.monotonic(), e.step, e.kind)))
-        for key in ("collect/progress", "train/progress"):
-            bus.subscribe(key, self._on_progress)
+        bus.subscribe("collect/progress", self._on_collect)
+        bus.subscribe("train/progress", self._on_progress)
         bus.subscribe("model/announce", lambda a: self.versions.add(a.version))
         bus.watch_alive(self._on_token)
         self.bus = bus
@@ -201,6 +203,11 @@ class Observer:
             if c.model_version:
                 self.versions.add(c.model_version)
 
+    def _on_collect(self, p: Any) -> None:
+        with self.lock:
+            self.written[p.job] = max(self.written.get(p.job, 0), p.written)
+        self._on_progress(p)
+
     def _on_progress(self, p: Any) -> None:
         self._add(self.progress, (time.monotonic(), p.job, p.done, p.written, p.finished, p.error, p.result))
 
@@ -219,8 +226,8 @@ class Observer:
                     with self.lock:
                         self.limits[self.session] = (list(info.min_length_m), list(info.max_length_m))
                     next_info = time.monotonic() + 10.0
-            except Exception:  # noqa: BLE001 - a fault in progress: the next poll tries again
-                pass
+            except Exception as err:  # noqa: BLE001 - a fault in progress: the next poll tries again
+                self.poll_errors[type(err).__name__] += 1
             if time.monotonic() - self._last_rx > 20.0:  # our own link gave up (a router restart): open again
                 try:
                     self._open()
@@ -326,9 +333,9 @@ def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach]
 
 
 def recovery(fault: Fault, obs: Observer, job_ends: list[tuple[float, str]]) -> dict[str, float]:
-    """Control back (hand-IO accepting a controller's commands again, when control was on at the
-    fault) and the job going on (its next progress report) or ending (done, or failed with its
-    reason), each from the fault's start."""
+    """From the fault's start: control back (when control was on: hand-IO accepting a
+    controller's commands again after it stopped; 0 when it never stopped) and the job going on
+    (its next progress report) or ending (done, or failed with its reason)."""
     out: dict[str, float] = {}
     with obs.lock:
         status = [r for r in obs.status if r[0] >= fault.wall_start]
@@ -336,12 +343,23 @@ def recovery(fault: Fault, obs: Observer, job_ends: list[tuple[float, str]]) -> 
         progress = [r[0] for r in obs.progress if r[0] >= fault.wall_end]
     if fault.job == "stabilize" or (before and before[0][1] != "hold"):
         prev = before[0] if before else None
+        lost_at = None
         for r in status:
-            if r[0] >= fault.wall_end and r[1] != "hold" and prev is not None and r[3] > 0:
-                if r[3] > prev[3] or (r[2], r[1]) != (prev[2], prev[1]):
-                    out["control_back_s"] = round(r[0] - fault.wall_start, 2)
-                    break
+            gap = prev is None or r[0] - prev[0] > 1.5  # polls went unanswered
+            same = prev is not None and (r[1], r[2]) == (prev[1], prev[2])
+            accepting = not gap and r[1] != "hold" and r[3] > 0 and (not same or r[3] > prev[3])  # type: ignore[index]
+            if lost_at is None and not accepting:
+                if r[0] > fault.wall_end + 5.0:
+                    break  # it never stopped
+                lost_at = r[0]
+            elif lost_at is not None and accepting:
+                out["control_back_s"] = round(r[0] - fault.wall_start, 2)
+                break
             prev = r
+        if lost_at is None:
+            out["control_back_s"] = 0.0  # control was not interrupted
+        elif "control_back_s" not in out:
+            out["control_not_back"] = 1.0  # not within the phase: the report counts these
     if fault.job in ("collect", "train"):
         ends = [t for t, job in job_ends if job == fault.job and t >= fault.wall_start]
         first = min(progress[:1] + ends[:1], default=None)
@@ -360,6 +378,8 @@ def summarise(values: list[float]) -> dict[str, float | int]:
 class ChaosRun(DeployTest):
     """A deploy-test that stays up: the work loop, the fault schedule, the observer, the checks."""
 
+    TAG = "chaos"
+
     def __init__(self, args: argparse.Namespace, log: Callable[[str], None] = print):
         args.json = args.report
         super().__init__(args, log)
@@ -374,6 +394,7 @@ class ChaosRun(DeployTest):
         self.supervisor_restarts = 0
         self.memory: dict[str, dict[str, float]] = {}
         self.rows: dict[str, dict[str, int]] = {}
+        self.written: dict[str, int] = {}
         self.models_checked: dict[str, str] = {}
         self.stopping = threading.Event()
         self.obs: Observer | None = None
@@ -449,11 +470,12 @@ class ChaosRun(DeployTest):
             )
             if hung:
                 self.breach("job_hung", f"{kind} neither went on nor failed within {bound_s:.0f} s")
+            self.stopping.wait(2.0)  # as an operator would: a moment before trying again
             return None
         finally:
             self.current_job = ""
 
-    def work(self, until_fault_s: float) -> None:
+    def work_loop(self, until_fault_s: float) -> None:
         """Collect, train, stabilize, again and again, until the phase's share of fault time is up."""
         datasets: list[str] = []
         k = 0
@@ -617,10 +639,9 @@ class ChaosRun(DeployTest):
         from grasp_stabilizer.shared.predictive_model import ModelFormatError, read_artifact
 
         with obs.lock:
-            written: dict[str, int] = {}
-            for _, job, _done, w, _fin, _err, _res in obs.progress:
-                if job.startswith(("ds", "d-")) or job in written or w > 0:
-                    written[job] = max(written.get(job, 0), w)
+            for ds, w in obs.written.items():  # across phases: the most any report said
+                self.written[ds] = max(self.written.get(ds, 0), w)
+            written = dict(self.written)
             versions = set(obs.versions)
         listed = obs.bus.query("dataset/list", DatasetQuery(), timeout_s=30).ids
         for ds in listed:
@@ -680,7 +701,7 @@ class ChaosRun(DeployTest):
             try:
                 if n == 0:
                     faults.start()
-                self.work(until_fault_s=(n + 1) * phase_s)
+                self.work_loop(until_fault_s=(n + 1) * phase_s)
                 # the phase ends: no new fault until the next one is up; the last strikes settle
                 self.quiet_since = time.monotonic()
                 while any(f.wall_start and not f.wall_end for f in self.faults):
@@ -697,7 +718,14 @@ class ChaosRun(DeployTest):
                 for f in self.faults:
                     if f.wall_start and f.phase_hz == hz:
                         f.recovery.update(recovery(f, obs, ends))
-                checks[f"{hz:g}hz"] = {**tstats, **wstats, "observer_reopens": obs.reopens, "states": len(obs.states)}
+                checks[f"{hz:g}hz"] = {
+                    **tstats,
+                    **wstats,
+                    "observer_reopens": obs.reopens,
+                    "states": len(obs.states),
+                    "status_polls": len(obs.status),
+                    "poll_errors": dict(obs.poll_errors),
+                }
                 self.memory[f"{hz:g}hz_end"] = self.mem()
             finally:
                 self.obs = None
@@ -715,7 +743,7 @@ class ChaosRun(DeployTest):
             groups: dict[str, list[float]] = defaultdict(list)
             for f in (f for f in done if f.kind == kind):
                 for k, v in f.recovery.items():
-                    groups[k if k in ("control_back_s", "job_on_s") else "service_back_s"].append(v)
+                    groups[k if k in ("control_back_s", "job_on_s", "control_not_back") else "service_back_s"].append(v)
             rec[kind] = {k: summarise(v) for k, v in sorted(groups.items())}
         growth = {}
         for phase in (f"{h:g}hz" for h in RATES_HZ):

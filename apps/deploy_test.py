@@ -105,6 +105,8 @@ def compose_command(given: str | None) -> list[str]:
 class DeployTest:
     """One run of the stages; :meth:`run` returns the summary (also written as JSON)."""
 
+    TAG = "deploy-test"  # what each stage's line starts with
+
     def __init__(self, args: argparse.Namespace, log: Callable[[str], None] = print):
         self.args, self.log = args, log
         self.project = args.project
@@ -164,11 +166,11 @@ class DeployTest:
         except StageFailed as err:
             wall = time.monotonic() - t0
             self.summary["stages"].append({"stage": name, "ok": False, "wall_s": round(wall, 1), "error": str(err)})
-            self.log(f"[deploy-test] {name:<8} FAILED after {wall:6.1f} s: {err}")
+            self.log(f"[{self.TAG}] {name:<8} FAILED after {wall:6.1f} s: {err}")
             raise
         wall = time.monotonic() - t0
         self.summary["stages"].append({"stage": name, "ok": True, "wall_s": round(wall, 1), "detail": detail or ""})
-        self.log(f"[deploy-test] {name:<8} ok {wall:7.1f} s{'  ' + detail if detail else ''}")
+        self.log(f"[{self.TAG}] {name:<8} ok {wall:7.1f} s{'  ' + detail if detail else ''}")
 
     def wait_healthy(self, services: tuple[str, ...], timeout_s: float) -> dict[str, float]:
         """Poll each container's health until all are healthy; the time each one became so."""
