@@ -48,6 +48,7 @@ import argparse
 import json
 import os
 import random
+import re
 import signal
 import statistics
 import threading
@@ -76,6 +77,8 @@ COMPUTE = ("search_collector", "trainer", "optimizer")
 KINDS = {"kill": 0.3, "restart": 0.15, "pause": 0.2, "partition": 0.2, "fill": 0.15}
 RATES_HZ = (5.0, 20.0)
 FILLER = "gs-chaos-filler"
+#: A dataset id in a collector's message: the recording a failed collection was writing.
+DATASET_ID = re.compile(r"ds-\d{8}-\d{6}-[a-z]+-\d+")
 
 
 @dataclass
@@ -460,13 +463,23 @@ class ChaosRun(DeployTest):
         t = self.now()
         try:
             out = self.operator(*argv, *self.op_args(), timeout_s=bound_s)
-            self.jobs.append({"job": kind, "at_s": t, "wall_s": round(self.now() - t, 1), "ok": True, "hz": self.hz})
+            self.jobs.append(
+                {"job": kind, "at_s": t, "wall_s": round(self.now() - t, 1), "ok": True, "hz": self.hz, "argv": argv[1:]}
+            )
             return out
         except StageFailed as err:
             msg = str(err)
             hung = "ran past" in msg
             self.jobs.append(
-                {"job": kind, "at_s": t, "wall_s": round(self.now() - t, 1), "ok": False, "hz": self.hz, "error": msg[-400:]}
+                {
+                    "job": kind,
+                    "at_s": t,
+                    "wall_s": round(self.now() - t, 1),
+                    "ok": False,
+                    "hz": self.hz,
+                    "argv": argv[1:],
+                    "error": msg[-400:],
+                }
             )
             if hung:
                 self.breach("job_hung", f"{kind} neither went on nor failed within {bound_s:.0f} s")
@@ -476,20 +489,29 @@ class ChaosRun(DeployTest):
             self.current_job = ""
 
     def work_loop(self, until_fault_s: float) -> None:
-        """Collect, train, stabilize, again and again, until the phase's share of fault time is up."""
+        """Collect, train, stabilize, again and again, until the phase's share of fault time is up.
+        A recording cut short is resumed (``collect --resume``), as docs/reliability.md tells an
+        operator to, at most three times before a new one is started."""
         datasets: list[str] = []
-        k = 0
+        k, resume, tries = 0, "", 0
 
         def over() -> bool:
             return self.fault_clock() >= until_fault_s or self.stopping.is_set()
 
         while not over():
             k += 1
-            steps = round(self.args.collect_s * self.hz)
-            out = self.op("collect", ["collect", "--steps", str(steps), "--seed", str(k)], bound_s=self.args.collect_s * 3 + 120)
+            argv = ["collect", "--steps", str(round(self.args.collect_s * self.hz)), "--seed", str(k)]
+            if resume:
+                argv += ["--resume", "--dataset", resume]
+            out = self.op("collect", argv, bound_s=self.args.collect_s * 3 + 120)
             if out:
                 datasets = (datasets + [out.strip().splitlines()[-1]])[-2:]
-            if over() or not datasets:
+                resume, tries = "", 0
+            else:
+                cut = DATASET_ID.search(self.jobs[-1].get("error", ""))
+                tries = tries + 1 if cut and cut.group(0) == resume else 1
+                resume = cut.group(0) if cut and tries <= 3 else ""
+            if over() or not datasets or resume:
                 continue
             self.op("train", ["train", *datasets, "--epochs", str(self.args.epochs)], bound_s=900)
             if over():
@@ -811,6 +833,9 @@ class ChaosRun(DeployTest):
         finally:
             self.stopping.set()
             _run(["docker", "rm", "-f", FILLER], check=False)
+            label = f"label=com.docker.compose.project={self.project}"
+            for c in _run(["docker", "ps", "-q", "--filter", label, "--filter", "status=paused"], check=False).stdout.split():
+                _run(["docker", "unpause", c], check=False)  # an interrupted pause: down must stop it
             if up:
                 try:
                     self.stage("down", self.s_down)

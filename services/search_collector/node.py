@@ -35,6 +35,10 @@ from grasp_stabilizer.shared.msgs import (
 
 log = logging.getLogger("grasp.search_collector")
 CONTROLLER = "search_collector"
+#: A recording ends (with its reason) when hand-IO publishes states in another mode this long
+#: (at least this many periods): it restarted, or the operator took the hand.
+LEFT_SEARCH_S = 3.0
+LEFT_SEARCH_PERIODS = 10
 
 
 class SearchCollectorNode:
@@ -114,7 +118,10 @@ class SearchCollectorNode:
     def next_state(self, last_step: int, what: str) -> HandState | None:
         """The next search-mode state after ``last_step``; None when stopping. Short waits: a
         shutdown must reach the flush at once, not after 10 s."""
-        quiet_since = time.monotonic()
+        quiet_since = searched_at = time.monotonic()
+        # states that keep coming in another mode: hand-IO restarted (it starts in hold) or the
+        # operator took the hand; never take it back - the recording ends here, with its reason
+        left_s = max(LEFT_SEARCH_S, LEFT_SEARCH_PERIODS * self.cfg.control.period_s)
         while not self.stop.is_set():
             try:
                 st = self.states.get(timeout=0.2)
@@ -123,8 +130,16 @@ class SearchCollectorNode:
                     raise BusError(f"no hand state for 10 s{what}: is hand_io running?") from None
                 continue
             quiet_since = time.monotonic()
-            if st.mode == "search" and st.step > last_step:
-                return st
+            if st.mode == "search" and st.controller in ("", CONTROLLER):
+                searched_at = quiet_since
+                if st.step > last_step:
+                    return st
+            elif quiet_since - searched_at > left_s:
+                who = f" under {st.controller}" if st.controller else ""
+                raise BusError(
+                    f"hand-IO left search mode{what} (now {st.mode}{who} for {quiet_since - searched_at:.1f} s: "
+                    "it restarted, or the hand was taken over); the recording stops here"
+                )
         return None
 
     def home(self, last_step: int, answer: HandState | None = None) -> None:
@@ -253,6 +268,11 @@ class SearchCollectorNode:
             log.info("recorded %d steps into %s", writer.rows, dataset_id)
         except Exception as err:
             log.exception("collection %s failed", dataset_id)
+            if writer is not None and not isinstance(err, OSError):
+                try:
+                    writer.flush()  # the rows so far are whole: keep them for `collect --resume`
+                except Exception:  # noqa: BLE001 - the disk may be what failed
+                    log.exception("could not keep the last rows of %s", dataset_id)
             bus.publish(
                 "collect/progress",
                 Progress(

@@ -355,3 +355,58 @@ def test_held_targets_outside_the_limits_or_of_another_size_are_not_resumed():
     assert core.u_cur.tolist() == pytest.approx([cfg.limits.u_max, cfg.limits.u_min, 0.1, 0.0])
     assert HandIOCore(cfg, DriverInfo(**info, target_length_m=[0.1, 0.1])).u_cur.tolist() == [0.0] * 4
     assert HandIOCore(cfg, DriverInfo(**info)).u_cur.tolist() == [0.0] * 4
+
+
+def test_a_recording_ends_with_its_reason_when_hand_io_leaves_search_mode(tmp_path):
+    """Found by the chaos run: a hand-IO that restarted (it starts in hold) left the collector
+    waiting for search states for ever. Now the recording ends, says why, and keeps its rows."""
+    from grasp_stabilizer.services.search_collector.node import SearchCollectorNode
+    from grasp_stabilizer.shared.dataset import load_episodes
+    from grasp_stabilizer.shared.msgs import CollectRequest, Progress
+
+    import time
+
+    class RealTimeHand(FakeHand):
+        """A reading every 50 ms whether or not targets come, as a real hand."""
+
+        clock = "realtime"
+
+        def limits(self) -> DriverLimits:
+            return DriverLimits(L0 - 0.01, L0 + 0.03, np.full(4, 100.0), 9, 20.0)
+
+        def read(self, timeout_s=None) -> RawSensors:
+            time.sleep(0.05)
+            self.t += 0.05
+            return RawSensors(self.last, np.zeros(4), 40.0 + 1000.0 * (L0 - self.last), np.ones(9), self.t)
+
+        def write(self, target):
+            self.last = np.asarray(target)
+            return target
+
+    bus = InMemoryBus()
+    server = DriverServer(bus, RealTimeHand(), name="fake").start()
+    stop = ServiceStop()
+    from grasp_stabilizer.services.hand_io.node import HandIONode
+
+    node = HandIONode(bus, build_config(overrides=["control.rate_hz=20"]), stop).start()
+    cfg = build_config(overrides=[f'data_dir="{tmp_path}"', "control.rate_hz=20"])
+    collector = SearchCollectorNode(bus, cfg, stop)
+    progress: list[Progress] = []
+    bus.subscribe("collect/progress", progress.append)
+    try:
+        rep = bus.query("collect", CollectRequest(steps=100_000, seed=1))
+        assert rep.ok
+        wait_for(lambda: any(p.done >= 120 for p in progress), 20, "rows recorded")
+        bus.query("hand/control", ControlRequest(op="set_mode", mode="hold"))  # what a restarted hand-IO is in
+        wait_for(lambda: any(p.finished for p in progress), 10, "the recording to end")
+        end = next(p for p in progress if p.finished)
+        assert "left search mode" in end.error and "now hold" in end.error
+        rows = sum(len(e) for e in load_episodes(tmp_path / "datasets", rep.dataset_id))
+        assert end.written == rows >= 120  # the rows so far kept, whole, for --resume
+        st = bus.query("hand/control", ControlRequest(op="status"))
+        assert st.mode == "hold"  # the operator's hold stands: never taken back
+    finally:
+        stop.set()
+        collector.close() if hasattr(collector, "close") else None
+        node.close()
+        server.close()

@@ -91,3 +91,21 @@ def test_without_an_engine_the_chaos_run_says_skipped_and_exits_0(monkeypatch, t
     out = capsys.readouterr().out
     assert rc == 0 and "skipped: no Docker engine" in out and "[chaos]" in out
     assert "build" not in out and not (tmp_path / "r.json").exists()
+
+
+def test_recovery_is_from_the_fault_to_commands_accepted_again_and_0_when_control_never_stopped():
+    f = chaos.Fault(at_s=10.0, kind="kill", targets=["optimizer"], wall_start=10.0, wall_end=10.1, job="stabilize")
+    # accepted climbs every poll, stalls from 10.5 s (the optimizer is down), climbs again from 13 s
+    acc = [int(2 * t) if t < 10.5 else (21 if t < 13 else 21 + int(2 * (t - 13)) + 1) for t in (x / 2 for x in range(60))]
+    o = _obs()
+    o.status = [(x / 2, "stabilize", "optimizer", a) for x, a in zip(range(60), acc)]
+    assert chaos.recovery(f, o, []) == {"control_back_s": 3.0}
+    steady = _obs()
+    steady.status = [(x / 2, "stabilize", "optimizer", x) for x in range(60)]
+    assert chaos.recovery(f, steady, []) == {"control_back_s": 0.0}
+    # a job: its next progress report, or its end, whichever comes first
+    g = chaos.Fault(at_s=10.0, kind="fill", targets=["grasp-data"], wall_start=10.0, wall_end=30.0, job="collect")
+    j = _obs()
+    j.progress = [(5.0, "ds", 10, 0, False, "", ""), (31.5, "ds", 20, 0, False, "", "")]
+    assert chaos.recovery(g, j, [(12.0, "collect")]) == {"job_on_s": 2.0}
+    assert chaos.recovery(g, j, []) == {"job_on_s": 21.5}
