@@ -360,11 +360,11 @@ def test_held_targets_outside_the_limits_or_of_another_size_are_not_resumed():
 def test_a_recording_ends_with_its_reason_when_hand_io_leaves_search_mode(tmp_path):
     """Found by the chaos run: a hand-IO that restarted (it starts in hold) left the collector
     waiting for search states for ever. Now the recording ends, says why, and keeps its rows."""
+    import time
+
     from grasp_stabilizer.services.search_collector.node import SearchCollectorNode
     from grasp_stabilizer.shared.dataset import load_episodes
     from grasp_stabilizer.shared.msgs import CollectRequest, Progress
-
-    import time
 
     class RealTimeHand(FakeHand):
         """A reading every 50 ms whether or not targets come, as a real hand."""
