@@ -653,6 +653,20 @@ class ChaosRun(DeployTest):
             + (f" error: {g.error}" if g.error else "")
         )
 
+    def ask(self, obs: Observer, key: str, msg: Any, within_s: float = 120.0) -> Any:
+        """A query the settled deployment must answer; retried while its server is still
+        finding the router again after the last fault (a health check lags up to 30 s)."""
+        from grasp_stabilizer.shared.bus import BusError
+
+        deadline = time.monotonic() + within_s
+        while True:
+            try:
+                return obs.bus.query(key, msg, timeout_s=60)
+            except BusError as err:
+                if time.monotonic() > deadline:
+                    raise StageFailed(f"{key}: no answer {within_s:.0f} s after the faults stopped: {err}") from None
+                time.sleep(2.0)
+
     # --- read back ------------------------------------------------------------------------------
     def read_back(self, obs: Observer) -> None:
         """Every dataset the collector reported rows of, and every model seen, read back."""
@@ -665,10 +679,10 @@ class ChaosRun(DeployTest):
                 self.written[ds] = max(self.written.get(ds, 0), w)
             written = dict(self.written)
             versions = set(obs.versions)
-        listed = obs.bus.query("dataset/list", DatasetQuery(), timeout_s=30).ids
+        listed = self.ask(obs, "dataset/list", DatasetQuery()).ids
         for ds in listed:
             try:
-                rep = obs.bus.query("dataset/get", DatasetQuery(dataset_id=ds), timeout_s=60)
+                rep = self.ask(obs, "dataset/get", DatasetQuery(dataset_id=ds))
                 rows = sum(len(e) for e in episodes_from_parquet(rep.parquet)) if rep.ok else -1
                 err = rep.error
             except Exception as e:  # noqa: BLE001
@@ -684,7 +698,7 @@ class ChaosRun(DeployTest):
                 self.breach("rows_lost", f"{ds}: {w} rows reported written, the dataset is not listed")
         for v in sorted(versions - set(self.models_checked)):
             try:
-                rep = obs.bus.query("model/get", ModelQuery(version=v), timeout_s=60)
+                rep = self.ask(obs, "model/get", ModelQuery(version=v))
                 if not rep.ok:
                     raise ModelFormatError(rep.error)
                 read_artifact(rep.artifact, obs.cfg)  # header, every tensor's shape, finite values
@@ -730,6 +744,10 @@ class ChaosRun(DeployTest):
                     time.sleep(0.5)
                 self.log(f"[chaos] {self.now():7.1f} s  {hz:g} Hz phase over; waiting for every service, reading back")
                 self.wait_healthy(HEALTHY, self.args.health_timeout)
+                try:  # and on the bus: a health check can be up to 30 s behind a partition
+                    obs.bus.wait_alive(list(TOKENS), self.args.down_limit)
+                except Exception as err:  # noqa: BLE001
+                    self.breach("stayed_down", f"not every service on the bus after the phase: {err}")
                 self.read_back(obs)
                 du_m = float(length_model_to_m(cfg.hand_io.max_du_per_step))
                 tb, tstats = check_targets(obs, du_m, self.t0)
@@ -758,6 +776,19 @@ class ChaosRun(DeployTest):
         return self.report()
 
     def report(self) -> str:
+        """The summary's figures, and the verdict: any breach fails the run."""
+        done = self.fill_summary()
+        counts = self.summary["fault_counts"]
+        if self.breaches:
+            b = self.breaches[0]
+            raise StageFailed(f"{len(self.breaches)} breach(es), first: {b.what} at {b.at_s:.0f} s: {b.detail}")
+        return (
+            f"{len(done)} faults ({', '.join(f'{k} {v}' for k, v in counts.items())}), 0 breaches; "
+            f"jobs {dict(self.summary['job_counts'])}; rows {self.summary['rows_written_total']} written, "
+            f"{self.summary['rows_read_back_total']} read back; {len(self.models_checked)} models valid"
+        )
+
+    def fill_summary(self) -> list[Fault]:
         done = [f for f in self.faults if f.wall_start]
         counts = Counter(f.kind for f in done)
         rec: dict[str, dict[str, Any]] = {}
@@ -792,15 +823,7 @@ class ChaosRun(DeployTest):
                 "restart_by": "the restart policy (unless-stopped); the run starts a container only if it is still down 30 s after its fault",
             }
         )
-        if self.breaches:
-            raise StageFailed(
-                f"{len(self.breaches)} breach(es), first: {self.breaches[0].what} at {self.breaches[0].at_s:.0f} s: {self.breaches[0].detail}"
-            )
-        return (
-            f"{len(done)} faults ({', '.join(f'{k} {v}' for k, v in counts.items())}), 0 breaches; "
-            f"jobs {dict(self.summary['job_counts'])}; rows {self.summary['rows_written_total']} written, "
-            f"{self.summary['rows_read_back_total']} read back; {len(self.models_checked)} models valid"
-        )
+        return done
 
     def run(self) -> int:  # type: ignore[override]
         out_dir = Path(self.args.report).parent
@@ -827,6 +850,12 @@ class ChaosRun(DeployTest):
             rc = 1
             if up:
                 self._dump_logs()
+        except Exception as err:  # noqa: BLE001 - a fault of the run itself: reported, and still cleaned up
+            rc = 1
+            self.summary["error"] = f"{type(err).__name__}: {err}"
+            self.log(f"[chaos] FAILED: {type(err).__name__}: {err}")
+            if up:
+                self._dump_logs()
         except KeyboardInterrupt:
             rc = 130
             self.stopping.set()
@@ -846,6 +875,8 @@ class ChaosRun(DeployTest):
             import shutil
 
             shutil.rmtree(self.work, ignore_errors=True)
+        if "fault_counts" not in self.summary:
+            self.fill_summary()  # a run cut short still reports what it saw
         self.summary["wall_s"] = round(time.monotonic() - t_all, 1)
         self.summary["ok"] = rc == 0
         Path(self.args.report).write_text(json.dumps(self.summary, indent=2, default=str))
