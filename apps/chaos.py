@@ -335,27 +335,38 @@ def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach]
     return breaches, {"controller_outages": outages, "held": held, "watchdog_events": len(events)}
 
 
-def recovery(fault: Fault, obs: Observer, job_ends: list[tuple[float, str]]) -> dict[str, float]:
-    """From the fault's start: control back (when control was on: hand-IO accepting a
-    controller's commands again after it stopped; 0 when it never stopped) and the job going on
-    (its next progress report) or ending (done, or failed with its reason)."""
+def recovery(fault: Fault, obs: Observer, spans: list[tuple[float, float, str, bool]]) -> dict[str, float]:
+    """From the fault's start: control back and the job going on.
+
+    Control (when it was on): 0 if hand-IO kept accepting the controller's commands for as long
+    as the operator's job at the fault ran (or 5 s past the fault); else the time until it
+    accepts a controller's commands again - the same job's, or, when that job failed, the next
+    one's. The job (a collection or a training run): its next progress report, or its end (done,
+    or failed with its reason). ``spans``: the operator's jobs, (start, end, job, ok).
+    """
     out: dict[str, float] = {}
     with obs.lock:
         status = [r for r in obs.status if r[0] >= fault.wall_start]
         before = [r for r in obs.status if r[0] < fault.wall_start][-1:]
         progress = [r[0] for r in obs.progress if r[0] >= fault.wall_end]
+    span = next((sp for sp in spans if sp[0] <= fault.wall_start <= sp[1]), None)
     if fault.job == "stabilize" or (before and before[0][1] != "hold"):
+        # a job that ended well lets go of the hand just before its command returns
+        watch_until = fault.wall_end + 5.0 if span is None else span[1] - (2.0 if span[3] else 0.0)
+        failed_at = span[1] if span is not None and not span[3] else None
         prev = before[0] if before else None
         lost_at = None
         for r in status:
             gap = prev is None or r[0] - prev[0] > 1.5  # polls went unanswered
             same = prev is not None and (r[1], r[2]) == (prev[1], prev[2])
             accepting = not gap and r[1] != "hold" and r[3] > 0 and (not same or r[3] > prev[3])  # type: ignore[index]
+            if lost_at is None and failed_at is not None and r[0] >= failed_at:
+                lost_at = failed_at  # the job the fault hit failed: control is back with the next one
             if lost_at is None and not accepting:
-                if r[0] > fault.wall_end + 5.0:
-                    break  # it never stopped
+                if r[0] >= watch_until:
+                    break  # it kept control until its job ended by itself
                 lost_at = r[0]
-            elif lost_at is not None and accepting:
+            elif lost_at is not None and accepting and r[0] > lost_at:
                 out["control_back_s"] = round(r[0] - fault.wall_start, 2)
                 break
             prev = r
@@ -364,7 +375,7 @@ def recovery(fault: Fault, obs: Observer, job_ends: list[tuple[float, str]]) -> 
         elif "control_back_s" not in out:
             out["control_not_back"] = 1.0  # not within the phase: the report counts these
     if fault.job in ("collect", "train"):
-        ends = [t for t, job in job_ends if job == fault.job and t >= fault.wall_start]
+        ends = [sp[1] for sp in spans if sp[2] == fault.job and sp[1] >= fault.wall_start]
         first = min(progress[:1] + ends[:1], default=None)
         if first is not None:
             out["job_on_s"] = round(first - fault.wall_start, 2)
@@ -396,6 +407,7 @@ class ChaosRun(DeployTest):
         self.hz = RATES_HZ[0]
         self.supervisor_restarts = 0
         self.memory: dict[str, dict[str, float]] = {}
+        self.memory_timeline: list[dict[str, float]] = []
         self.rows: dict[str, dict[str, int]] = {}
         self.written: dict[str, int] = {}
         self.models_checked: dict[str, str] = {}
@@ -441,6 +453,11 @@ class ChaosRun(DeployTest):
         healthy = self.wait_healthy(HEALTHY, self.args.health_timeout)
         self.memory[f"{self.hz:g}hz_start"] = self.mem()
         return f"{self.hz:g} Hz; healthy: " + ", ".join(f"{k} {v:.0f} s" for k, v in healthy.items())
+
+    def sample_memory(self, every_s: float = 300.0) -> None:
+        """Memory per container every ``every_s``: growth that goes on, not just start and end."""
+        while not self.stopping.wait(every_s):
+            self.memory_timeline.append({"at_s": self.now(), "hz": self.hz, **self.mem()})
 
     def mem(self) -> dict[str, float]:
         r = _run(["docker", "stats", "--no-stream", "--format", "{{.Name}} {{.MemUsage}}"], check=False, timeout_s=60)
@@ -508,9 +525,18 @@ class ChaosRun(DeployTest):
                 datasets = (datasets + [out.strip().splitlines()[-1]])[-2:]
                 resume, tries = "", 0
             else:
-                cut = DATASET_ID.search(self.jobs[-1].get("error", ""))
-                tries = tries + 1 if cut and cut.group(0) == resume else 1
-                resume = cut.group(0) if cut and tries <= 3 else ""
+                err = self.jobs[-1].get("error", "")
+                cut = DATASET_ID.search(err)
+                if resume and "is complete" in err:
+                    # the collector went on with it while the operator's command had given up
+                    # (a partition): the recording is whole
+                    datasets = (datasets + [resume])[-2:]
+                    resume, tries = "", 0
+                elif resume and "to resume" in err:
+                    resume, tries = "", 0  # nothing of it reached the disk (a full volume at its start)
+                else:
+                    tries = tries + 1 if cut and cut.group(0) == resume else 1
+                    resume = cut.group(0) if cut and tries <= 3 else ""
             if over() or not datasets or resume:
                 continue
             self.op("train", ["train", *datasets, "--epochs", str(self.args.epochs)], bound_s=900)
@@ -716,6 +742,7 @@ class ChaosRun(DeployTest):
         os.environ["GRASP_ZENOH_PASSWORD"] = pw
         self.t0 = time.monotonic()
         faults = threading.Thread(target=self.faults_loop, name="chaos-faults", daemon=True)
+        threading.Thread(target=self.sample_memory, name="chaos-memory", daemon=True).start()
         phase_s = self.seconds / len(RATES_HZ)
         checks: dict[str, Any] = {}
         for n, hz in enumerate(RATES_HZ):
@@ -754,10 +781,10 @@ class ChaosRun(DeployTest):
                 wb, wstats = check_watchdog(obs, cfg.hand_io.watchdog_periods, self.t0)
                 for b in tb + wb:
                     self.breach(b.what, b.detail, b.at_s)
-                ends = [(self.t0 + j["at_s"] + j["wall_s"], j["job"]) for j in self.jobs]
+                spans = [(self.t0 + j["at_s"], self.t0 + j["at_s"] + j["wall_s"], j["job"], j["ok"]) for j in self.jobs]
                 for f in self.faults:
                     if f.wall_start and f.phase_hz == hz:
-                        f.recovery.update(recovery(f, obs, ends))
+                        f.recovery.update(recovery(f, obs, spans))
                 checks[f"{hz:g}hz"] = {
                     **tstats,
                     **wstats,
@@ -819,6 +846,7 @@ class ChaosRun(DeployTest):
                 "rows_read_back_total": sum(max(r["read_back"], 0) for r in self.rows.values()),
                 "models_checked": self.models_checked,
                 "memory": growth,
+                "memory_timeline_mib": self.memory_timeline,
                 "supervisor_restarts": self.supervisor_restarts,
                 "restart_by": "the restart policy (unless-stopped); the run starts a container only if it is still down 30 s after its fault",
             }

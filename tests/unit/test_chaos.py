@@ -99,13 +99,22 @@ def test_recovery_is_from_the_fault_to_commands_accepted_again_and_0_when_contro
     acc = [int(2 * t) if t < 10.5 else (21 if t < 13 else 21 + int(2 * (t - 13)) + 1) for t in (x / 2 for x in range(60))]
     o = _obs()
     o.status = [(x / 2, "stabilize", "optimizer", a) for x, a in zip(range(60), acc)]
-    assert chaos.recovery(f, o, []) == {"control_back_s": 3.0}
+    span = [(0.0, 30.0, "stabilize", True)]
+    assert chaos.recovery(f, o, span) == {"control_back_s": 3.0}
     steady = _obs()
     steady.status = [(x / 2, "stabilize", "optimizer", x) for x in range(60)]
-    assert chaos.recovery(f, steady, []) == {"control_back_s": 0.0}
+    assert chaos.recovery(f, steady, span) == {"control_back_s": 0.0}
+    # the trial ends by itself soon after the fault (hold), the next job later: not interrupted
+    ended = _obs()
+    ended.status = [(x / 2, "stabilize" if x < 23 else "hold", "optimizer", x if x < 23 else 0) for x in range(60)]
+    assert chaos.recovery(f, ended, [(0.0, 11.5, "stabilize", True)]) == {"control_back_s": 0.0}
+    # the trial the fault hit failed: control is back when the next job's commands are accepted
+    nxt = _obs()
+    nxt.status = [(x / 2, "stabilize" if x < 23 or x > 40 else "hold", "optimizer", x) for x in range(60)]
+    assert chaos.recovery(f, nxt, [(0.0, 11.5, "stabilize", False)]) == {"control_back_s": 10.5}
     # a job: its next progress report, or its end, whichever comes first
     g = chaos.Fault(at_s=10.0, kind="fill", targets=["grasp-data"], wall_start=10.0, wall_end=30.0, job="collect")
     j = _obs()
     j.progress = [(5.0, "ds", 10, 0, False, "", ""), (31.5, "ds", 20, 0, False, "", "")]
-    assert chaos.recovery(g, j, [(12.0, "collect")]) == {"job_on_s": 2.0}
+    assert chaos.recovery(g, j, [(8.0, 12.0, "collect", False)]) == {"job_on_s": 2.0}
     assert chaos.recovery(g, j, []) == {"job_on_s": 21.5}
