@@ -130,6 +130,7 @@ services:
     image: grasp-stabilizer-compute:0.1.0
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["viewer"]
+    restart: unless-stopped
     # the Rerun server: services stream to rerun+http://viewer:9876/proxy (monitor.sink=grpc),
     # a browser or a desktop viewer connects to it
     command: ["python", "-m", "rerun", "--serve-web", "--bind", "0.0.0.0", "--web-viewer-port", "9090", "--port", "9876", "--server-memory-limit", "25%"]

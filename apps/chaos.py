@@ -137,7 +137,9 @@ class Observer:
         self.lock = threading.Lock()
         self.targets: list[tuple[float, int, list[float], int]] = []  # (t, step, target, driver session)
         self.states: list[tuple[float, int, str, str, list[float], int, int]] = []  # t, step, mode, ctrl, u, episode, session
-        self.commands: dict[int, set[str]] = defaultdict(set)  # step -> controllers that answered it
+        # (driver session, step) -> controllers that answered it; the episode each state went out in
+        self.commands: dict[tuple[int, int], set[str]] = defaultdict(set)
+        self.episode_at: dict[tuple[int, int], int] = {}
         self.versions: set[str] = set()  # model versions named by commands or announced
         self.events: list[tuple[float, int, str]] = []
         self.progress: list[tuple[float, str, int, int, bool, str, str]] = []  # t, job, done, written, finished, error, result
@@ -198,11 +200,13 @@ class Observer:
         self._add(self.targets, (time.monotonic(), m.step, list(m.target_length_m), self.session))
 
     def _on_state(self, st: Any) -> None:
+        with self.lock:
+            self.episode_at[(self.session, st.step)] = st.episode
         self._add(self.states, (time.monotonic(), st.step, st.mode, st.controller, list(st.u_applied), st.episode, self.session))
 
     def _on_command(self, c: Any) -> None:
         with self.lock:
-            self.commands[c.step].add(c.controller)
+            self.commands[(self.session, c.step)].add(c.controller)
             if c.model_version:
                 self.versions.add(c.model_version)
 
@@ -250,13 +254,17 @@ class Breach:
 
 
 def check_targets(obs: Observer, du_m: float, t0: float) -> tuple[list[Breach], dict[str, Any]]:
-    """Every target within its driver session's limits and the rate limit."""
+    """Every target within its driver session's limits, and within the rate limit of the target
+    before it in the same grasp: the same driver session and episode (a re-grasp of the simulated
+    hand starts from its own posture), steps going forward (a step that goes back is a driver that
+    restarted while the observer's own link was down)."""
     breaches: list[Breach] = []
     with obs.lock:
-        rows = sorted(obs.targets, key=lambda r: (r[3], r[1], r[0]))
+        rows = sorted(obs.targets, key=lambda r: r[0])  # as they went out
         limits = dict(obs.limits)
-    checked_lim = 0
-    prev: tuple[float, int, list[float], int] | None = None
+        episode_at = dict(obs.episode_at)
+    checked_lim = checked_rate = unknown = 0
+    prev: tuple[int, list[float], tuple[int, int]] | None = None
     worst_rate = 0.0
     for t, step, target, sess in rows:
         lim = limits.get(sess)
@@ -267,20 +275,34 @@ def check_targets(obs: Observer, du_m: float, t0: float) -> tuple[list[Breach], 
                     breaches.append(
                         Breach("target_out_of_limits", t - t0, f"step {step} channel {k}: {x:.5f} m outside [{lo:.5f}, {hi:.5f}]")
                     )
-        if prev is not None and prev[3] == sess and step > prev[1]:
-            gap = step - prev[1]
-            d = max(abs(a - b) for a, b in zip(target, prev[2]))
+        episode = episode_at.get((sess, step))
+        if episode is None:
+            unknown += 1  # its state was not seen: which grasp it belongs to is unknown
+            prev = None
+            continue
+        grasp = (sess, episode)
+        if prev is not None and prev[2] == grasp and step > prev[0]:
+            gap = step - prev[0]
+            d = max(abs(a - b) for a, b in zip(target, prev[1]))
+            checked_rate += 1
             worst_rate = max(worst_rate, d / gap / du_m)
             if d > du_m * gap + 1e-9:
                 breaches.append(
                     Breach(
                         "target_rate",
                         t - t0,
-                        f"step {prev[1]} -> {step}: {d * 1e3:.2f} mm in {gap} step(s), limit {du_m * 1e3:.2f} mm a step",
+                        f"step {prev[0]} -> {step}: {d * 1e3:.2f} mm in {gap} step(s), limit {du_m * 1e3:.2f} mm a step",
                     )
                 )
-        prev = (t, step, target, sess)
-    return breaches, {"targets": len(rows), "checked_against_limits": checked_lim, "worst_rate_fraction": round(worst_rate, 4)}
+        prev = (step, target, grasp)
+    stats = {
+        "targets": len(rows),
+        "checked_against_limits": checked_lim,
+        "checked_against_rate": checked_rate,
+        "of_unseen_grasp": unknown,
+        "worst_rate_fraction": round(worst_rate, 4),
+    }
+    return breaches, stats
 
 
 def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach], dict[str, Any]]:
@@ -288,7 +310,7 @@ def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach]
     and the command held."""
     with obs.lock:
         states = sorted(obs.states, key=lambda r: r[0])
-        answered = {k: set(v) for k, v in obs.commands.items()}
+        answered = {k: set(v) for k, v in obs.commands.items()}  # (session, step) -> controllers
         events = [(t, step) for t, step, kind in obs.events if kind == "watchdog"]
     breaches: list[Breach] = []
     outages = held = 0
@@ -324,7 +346,7 @@ def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach]
 
     for row in states:
         _, step, mode, ctrl, _, _, sess = row
-        quiet = mode != "hold" and ctrl and ctrl not in answered.get(step, set())
+        quiet = mode != "hold" and ctrl and ctrl not in answered.get((sess, step), set())
         contiguous = run and run[-1][1] == step - 1 and run[-1][6] == sess and run[-1][3] == ctrl and run[-1][2] == mode
         if quiet and (not run or contiguous):
             run.append(row)
@@ -412,6 +434,11 @@ class ChaosRun(DeployTest):
         self.written: dict[str, int] = {}
         self.models_checked: dict[str, str] = {}
         self.stopping = threading.Event()
+        self.striking = threading.Event()  # a fault (and its supervision) in progress
+        self.faults_thread: threading.Thread | None = None
+        self.run_errors: list[str] = []
+        # compose's own spelling of the project name (lower case, [a-z0-9_-]): its labels and names
+        self.project_label = re.sub(r"[^a-z0-9_-]", "", self.project.lower())
         self.obs: Observer | None = None
         self.quiet_s, self.quiet_since = 0.0, 0.0
         self.summary.update({"seed": args.seed, "minutes": args.chaos, "schedule": [asdict(f) for f in self.faults]})
@@ -464,13 +491,13 @@ class ChaosRun(DeployTest):
         out = {}
         for line in r.stdout.splitlines():
             name, _, use = line.partition(" ")
-            if not name.startswith(self.project + "_"):
+            if not name.startswith((self.project_label + "_", self.project_label + "-")):  # compose v1 or v2
                 continue
             val = use.split("/")[0].strip()
             num = float("".join(ch for ch in val if ch.isdigit() or ch == ".") or 0)
             scale = {"KiB": 1 / 1024, "MiB": 1.0, "GiB": 1024.0, "B": 1 / 2**20}
             unit = next((u for u in ("KiB", "MiB", "GiB", "B") if val.endswith(u)), "MiB")
-            out[name[len(self.project) + 1 :].rsplit("_", 1)[0]] = round(num * scale[unit], 1)
+            out[re.sub(r"[-_]\d+$", "", name[len(self.project_label) + 1 :])] = round(num * scale[unit], 1)
         return out
 
     # --- the operator's work ----------------------------------------------------------------------
@@ -561,9 +588,7 @@ class ChaosRun(DeployTest):
         f.wall_start = time.monotonic()
         try:
             if f.kind == "kill":
-                pid = int(_run(["docker", "inspect", "-f", "{{.State.Pid}}", self.cid(f.targets[0])]).stdout.strip())
-                if pid > 0:
-                    os.kill(pid, signal.SIGKILL)
+                self.kill(self.cid(f.targets[0]))
             elif f.kind == "restart":
                 _run(["docker", "restart", self.cid(f.targets[0])], timeout_s=120)
             elif f.kind == "pause":
@@ -572,30 +597,76 @@ class ChaosRun(DeployTest):
                 time.sleep(f.hold_s)
                 _run(["docker", "unpause", c])
             elif f.kind == "partition":
-                net = f"{self.project}_default"
+                net = f"{self.project_label}_default"
                 ids = [self.cid(s) for s in f.targets]
-                for c in ids:
-                    _run(["docker", "network", "disconnect", net, c])
-                time.sleep(f.hold_s)
-                for svc, c in zip(f.targets, ids):
-                    _run(["docker", "network", "connect", "--alias", svc, net, c])
+                cut: list[tuple[str, str]] = []
+                try:
+                    for svc, c in zip(f.targets, ids):
+                        _run(["docker", "network", "disconnect", net, c])
+                        cut.append((svc, c))
+                    time.sleep(f.hold_s)
+                finally:  # whatever failed, nothing stays cut off
+                    for svc, c in cut:
+                        _run(["docker", "network", "connect", "--alias", svc, net, c], check=False)
             elif f.kind == "fill":
                 self.fill(f.hold_s)
         except (StageFailed, OSError, ValueError) as err:
             f.error = str(err)[-300:]
         f.wall_end = time.monotonic()
 
+    def kill(self, cid: str) -> None:
+        """SIGKILL of the container's main process, as a crash: the restart policy applies (a
+        ``docker kill`` counts as an operator's stop). Signalled from here only where this is
+        the engine's own machine and we are root (the PID's cgroup names the container);
+        otherwise ``docker kill -s KILL`` (the run then starts it, after 30 s)."""
+        pid = int(_run(["docker", "inspect", "-f", "{{.State.Pid}}", cid]).stdout.strip() or 0)
+        full = _run(["docker", "inspect", "-f", "{{.Id}}", cid]).stdout.strip()
+        try:
+            mine = os.geteuid() == 0 and pid > 0 and full in Path(f"/proc/{pid}/cgroup").read_text()
+        except OSError:
+            mine = False
+        if mine:
+            os.kill(pid, signal.SIGKILL)
+        else:
+            _run(["docker", "kill", "-s", "KILL", cid])
+
+    def data_volume(self) -> str:
+        """The deployment's data volume, found by its compose labels; refused unless it is the
+        size-limited tmpfs of deploy/compose.chaos.yml (a fill must never reach the host's disk)."""
+        names = _run(
+            [
+                "docker",
+                "volume",
+                "ls",
+                "-q",
+                "--filter",
+                f"label=com.docker.compose.project={self.project_label}",
+                "--filter",
+                "label=com.docker.compose.volume=grasp-data",
+            ]
+        ).stdout.split()
+        if len(names) != 1:
+            raise StageFailed(f"the data volume of {self.project_label} not found ({names})")
+        opts = json.loads(_run(["docker", "volume", "inspect", "-f", "{{json .Options}}", names[0]]).stdout) or {}
+        if opts.get("type") != "tmpfs" or "size=" not in opts.get("o", ""):
+            raise StageFailed(f"{names[0]} is not a size-limited tmpfs ({opts}): not filling it")
+        return names[0]
+
     def fill(self, hold_s: float) -> None:
         """The data volume filled to the brim by a helper container, held, then freed."""
-        vol = f"{self.project}_grasp-data"
+        vol = self.data_volume()
+        # unbuffered writes, the file removed in any case: a full volume is never left behind
         script = (
             "import os,time\n"
-            "f=open('/data/.chaos-fill','wb')\n"
+            "p='/data/.chaos-fill'\n"
+            "f=open(p,'wb',buffering=0)\n"
             "try:\n"
-            "    while True: f.write(b'\\0'*(1<<20)); f.flush()\n"
-            "except OSError: pass\n"
-            f"time.sleep({hold_s})\n"
-            "f.close(); os.remove('/data/.chaos-fill')\n"
+            "    try:\n"
+            "        while True: f.write(b'\\0'*(1<<20))\n"
+            "    except OSError: pass\n"
+            f"    time.sleep({hold_s})\n"
+            "finally:\n"
+            "    os.remove(p); f.close()\n"
         )
         _run(
             [
@@ -661,14 +732,22 @@ class ChaosRun(DeployTest):
                 self.stopping.wait(0.2)
             if self.stopping.is_set():
                 return
-            threads = [threading.Thread(target=self.strike, args=(g,)) for g in same]
-            for th in threads:
-                th.start()
-            for th in threads:
-                th.join()
-            self.log(f"[chaos] {self.now():7.1f} s  " + "; ".join(self.describe(g) for g in same))
-            for g in same:
-                self.supervise(g)
+            self.striking.set()
+            try:
+                threads = [threading.Thread(target=self.strike, args=(g,)) for g in same]
+                for th in threads:
+                    th.start()
+                for th in threads:
+                    th.join()
+                self.log(f"[chaos] {self.now():7.1f} s  " + "; ".join(self.describe(g) for g in same))
+                for g in same:
+                    if not g.error:  # a strike that did not happen has nothing to come back from
+                        self.supervise(g)
+            except Exception as err:  # noqa: BLE001 - the schedule goes on; the run reports it
+                self.run_errors.append(f"{self.now():.0f} s: {type(err).__name__}: {err}")
+                self.log(f"[chaos] the fault schedule hit an error (reported): {err}")
+            finally:
+                self.striking.clear()
 
     @staticmethod
     def describe(g: Fault) -> str:
@@ -678,6 +757,32 @@ class ChaosRun(DeployTest):
             + (f" (during {g.job})" if g.job else "")
             + (f" error: {g.error}" if g.error else "")
         )
+
+    def settled_cycle(self) -> None:
+        """With the faults stopped: one collection, training run and trial must each succeed -
+        a deployment that merely came back up but no longer works is a breach."""
+        n0 = len(self.jobs)
+        out = self.op(
+            "collect",
+            ["collect", "--steps", str(round(self.args.collect_s * self.hz)), "--seed", "999"],
+            bound_s=self.args.collect_s * 3 + 120,
+        )
+        ds = out.strip().splitlines()[-1] if out else ""
+        ok = bool(ds) and self.op("train", ["train", ds, "--epochs", str(self.args.epochs)], bound_s=900) is not None
+        ok = (
+            ok
+            and self.op(
+                "stabilize", ["stabilize", "--seconds", str(self.args.stabilize_s)], bound_s=self.args.stabilize_s * 3 + 120
+            )
+            is not None
+        )
+        for j in self.jobs[n0:]:
+            j["settled"] = True
+        if not ok:
+            self.breach(
+                "not_working_after_faults",
+                f"{self.hz:g} Hz: {self.jobs[-1]['job']} failed with the faults stopped: {self.jobs[-1].get('error', '')[-300:]}",
+            )
 
     def ask(self, obs: Observer, key: str, msg: Any, within_s: float = 120.0) -> Any:
         """A query the settled deployment must answer; retried while its server is still
@@ -714,7 +819,9 @@ class ChaosRun(DeployTest):
             except Exception as e:  # noqa: BLE001
                 rows, err = -1, str(e)
             self.rows[ds] = {"reported_written": written.get(ds, 0), "read_back": rows}
-            if rows < 0:
+            if rows < 0 and written.get(ds, 0) == 0 and "no rows" in err:
+                self.rows[ds]["read_back"] = 0  # cut before its first part: nothing was promised of it
+            elif rows < 0:
                 self.breach("dataset_unreadable", f"{ds}: {err}")
             elif rows < written.get(ds, 0):
                 self.breach("rows_lost", f"{ds}: {written[ds]} rows reported written, {rows} read back")
@@ -741,7 +848,7 @@ class ChaosRun(DeployTest):
         pw = dict(line.split("=", 1) for line in self.env_file.read_text().splitlines() if "=" in line)["GS_PW_OPERATOR"]
         os.environ["GRASP_ZENOH_PASSWORD"] = pw
         self.t0 = time.monotonic()
-        faults = threading.Thread(target=self.faults_loop, name="chaos-faults", daemon=True)
+        faults = self.faults_thread = threading.Thread(target=self.faults_loop, name="chaos-faults", daemon=True)
         threading.Thread(target=self.sample_memory, name="chaos-memory", daemon=True).start()
         phase_s = self.seconds / len(RATES_HZ)
         checks: dict[str, Any] = {}
@@ -749,8 +856,6 @@ class ChaosRun(DeployTest):
             self.hz = hz
             if n > 0:
                 self.stage(f"{hz:g}hz-up", self.s_up_phase)
-                self.quiet_s += time.monotonic() - self.quiet_since
-                self.quiet_since = 0.0
             cfg = build_config(
                 overrides=[
                     'bus.mode="client"',
@@ -761,13 +866,16 @@ class ChaosRun(DeployTest):
                 ]
             )
             obs = self.obs = Observer(cfg.bus, cfg).start()
+            if self.quiet_since:  # the faults go on once the new phase is watched
+                self.quiet_s += time.monotonic() - self.quiet_since
+                self.quiet_since = 0.0
             try:
                 if n == 0:
                     faults.start()
                 self.work_loop(until_fault_s=(n + 1) * phase_s)
                 # the phase ends: no new fault until the next one is up; the last strikes settle
                 self.quiet_since = time.monotonic()
-                while any(f.wall_start and not f.wall_end for f in self.faults):
+                while self.striking.is_set():
                     time.sleep(0.5)
                 self.log(f"[chaos] {self.now():7.1f} s  {hz:g} Hz phase over; waiting for every service, reading back")
                 self.wait_healthy(HEALTHY, self.args.health_timeout)
@@ -775,6 +883,7 @@ class ChaosRun(DeployTest):
                     obs.bus.wait_alive(list(TOKENS), self.args.down_limit)
                 except Exception as err:  # noqa: BLE001
                     self.breach("stayed_down", f"not every service on the bus after the phase: {err}")
+                self.settled_cycle()
                 self.read_back(obs)
                 du_m = float(length_model_to_m(cfg.hand_io.max_du_per_step))
                 tb, tstats = check_targets(obs, du_m, self.t0)
@@ -785,6 +894,12 @@ class ChaosRun(DeployTest):
                 for f in self.faults:
                     if f.wall_start and f.phase_hz == hz:
                         f.recovery.update(recovery(f, obs, spans))
+                        if f.recovery.get("control_not_back"):
+                            self.breach(
+                                "control_not_back",
+                                f"{self.describe(f)}: hand-IO never accepted a controller's commands again in the phase",
+                                f.wall_start - self.t0,
+                            )
                 checks[f"{hz:g}hz"] = {
                     **tstats,
                     **wstats,
@@ -848,6 +963,7 @@ class ChaosRun(DeployTest):
                 "memory": growth,
                 "memory_timeline_mib": self.memory_timeline,
                 "supervisor_restarts": self.supervisor_restarts,
+                "run_errors": self.run_errors,
                 "restart_by": "the restart policy (unless-stopped); the run starts a container only if it is still down 30 s after its fault",
             }
         )
@@ -866,6 +982,13 @@ class ChaosRun(DeployTest):
             f"[chaos] engine   ok (project {self.project}, seed {self.args.seed}, {self.args.chaos:g} min, {len(self.faults)} faults scheduled)"
         )
         up, rc = False, 0
+
+        def interrupted(signum: int, _frame: Any) -> None:
+            self.stopping.set()  # the loops end; the main thread unwinds to the clean-up
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, interrupted)
+        signal.signal(signal.SIGTERM, interrupted)
         try:
             self.compose = compose_command(self.args.compose)
             self.stage("secrets", self.s_secrets)
@@ -884,11 +1007,14 @@ class ChaosRun(DeployTest):
             self.log(f"[chaos] FAILED: {type(err).__name__}: {err}")
             if up:
                 self._dump_logs()
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as sig:
             rc = 130
             self.stopping.set()
+            self.log(f"[chaos] interrupted ({sig}): the faults stop, the deployment comes down")
         finally:
             self.stopping.set()
+            if self.faults_thread is not None:  # a strike in flight ends (a pause, a partition, a fill) first
+                self.faults_thread.join(timeout=240)
             _run(["docker", "rm", "-f", FILLER], check=False)
             label = f"label=com.docker.compose.project={self.project}"
             for c in _run(["docker", "ps", "-q", "--filter", label, "--filter", "status=paused"], check=False).stdout.split():

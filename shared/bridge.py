@@ -140,8 +140,18 @@ class DriverServer:
                 step=self.step,
                 channel_names=list(getattr(lim, "channel_names", ())),
                 loadcell_names=list(getattr(lim, "loadcell_names", ())),
-                target_length_m=[] if self._held_m is None else self._held_m.tolist(),
+                target_length_m=self._held(),
             )
+
+    def _held(self) -> list[float]:
+        """What the hand holds: the driver's own word (an optional ``held_targets_m()``, for a
+        driver that may let go by itself, e.g. back to the grasp posture on a timeout of its own;
+        None: nothing held), else the last targets written."""
+        own = getattr(self.driver, "held_targets_m", None)
+        if own is not None:
+            held = own()
+            return [] if held is None else np.asarray(held, dtype=np.float64).tolist()
+        return [] if self._held_m is None else self._held_m.tolist()
 
     def _on_info(self, _: InfoQuery) -> DriverInfo:
         return self.info()

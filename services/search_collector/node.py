@@ -8,6 +8,7 @@ what is on disk.
 
 from __future__ import annotations
 
+import errno
 import logging
 import queue
 import threading
@@ -268,7 +269,7 @@ class SearchCollectorNode:
             log.info("recorded %d steps into %s", writer.rows, dataset_id)
         except Exception as err:
             log.exception("collection %s failed", dataset_id)
-            if writer is not None and not isinstance(err, OSError):
+            if writer is not None and getattr(err, "errno", None) != errno.ENOSPC:
                 try:
                     writer.flush()  # the rows so far are whole: keep them for `collect --resume`
                 except Exception:  # noqa: BLE001 - the disk may be what failed

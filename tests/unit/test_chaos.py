@@ -33,10 +33,12 @@ def test_the_same_seed_gives_the_same_schedule_and_another_seed_another():
         assert len(hit) == len(set(hit))
 
 
-def _obs(targets=(), states=(), commands=None, events=(), limits=None):
+def _obs(targets=(), states=(), commands=None, events=(), limits=None, episodes=None):
     o = chaos.Observer.__new__(chaos.Observer)
     o.lock = threading.Lock()
     o.targets, o.states, o.events = list(targets), list(states), list(events)
+    # every target's state seen, in episode 0 unless told
+    o.episode_at = {(r[3], r[1]): 0 for r in o.targets} | (episodes or {})
     o.commands = commands or {}
     o.limits = {0: LIM, 1: LIM} if limits is None else limits
     o.status, o.progress = [], []
@@ -56,8 +58,19 @@ def test_targets_within_limits_and_rate_pass_and_each_breach_is_named():
     (b,) = chaos.check_targets(_obs(out), DU_M, 0.0)[0]
     assert b.what == "target_out_of_limits" and "channel 1" in b.detail
     # a new driver session (the driver restarted and grasped anew) starts from its own posture
-    regrasp = [(0.0, 0, [0.15, 0.15], 0), (0.2, 1, [0.19, 0.15], 1)]
-    assert chaos.check_targets(_obs(regrasp), DU_M, 0.0)[0] == []
+    restart = [(0.0, 0, [0.15, 0.15], 0), (0.2, 1, [0.19, 0.15], 1)]
+    assert chaos.check_targets(_obs(restart), DU_M, 0.0)[0] == []
+    # and so does a re-grasp of the same driver: a new episode
+    regrasp = [(0.0, 4, [0.19, 0.15], 0), (0.2, 5, [0.15, 0.15], 0)]
+    assert chaos.check_targets(_obs(regrasp, episodes={(0, 5): 1}), DU_M, 0.0)[0] == []
+    # a step that goes back (a driver restart the observer did not see) starts afresh too
+    back = [(0.0, 40, [0.19, 0.15], 0), (0.2, 3, [0.15, 0.15], 0)]
+    assert chaos.check_targets(_obs(back), DU_M, 0.0)[0] == []
+    # a target whose state was not seen is checked against the limits only
+    unseen = _obs(jump)
+    unseen.episode_at = {(0, 0): 0}
+    b, stats = chaos.check_targets(unseen, DU_M, 0.0)
+    assert b == [] and stats["of_unseen_grasp"] == 1 and stats["checked_against_limits"] == 2
 
 
 def _states(n, u=lambda k: [0.0, 0.0], mode="stabilize", ctrl="optimizer"):
@@ -65,7 +78,7 @@ def _states(n, u=lambda k: [0.0, 0.0], mode="stabilize", ctrl="optimizer"):
 
 
 def test_a_quiet_controller_needs_the_watchdog_within_its_periods_and_the_command_held():
-    answered = {k: {"optimizer"} for k in range(5)}  # then quiet from step 5 to 14
+    answered = {(0, k): {"optimizer"} for k in range(5)}  # then quiet from step 5 to 14
     held = _states(15, u=lambda k: [min(k, 5) * 0.1, 0.0])
     breaches, stats = chaos.check_watchdog(_obs(states=held, commands=answered, events=[(1.4, 8, "watchdog")]), 3, 0.0)
     assert breaches == [] and stats["controller_outages"] == 1 and stats["held"] == 1
