@@ -76,7 +76,6 @@ TARGETS = ("router", "hand_io", "sim_hand", "search_collector", "trainer", "opti
 COMPUTE = ("search_collector", "trainer", "optimizer")
 KINDS = {"kill": 0.3, "restart": 0.15, "pause": 0.2, "partition": 0.2, "fill": 0.15}
 RATES_HZ = (5.0, 20.0)
-FILLER = "gs-chaos-filler"
 #: A dataset id in a collector's message: the recording a failed collection was writing.
 DATASET_ID = re.compile(r"ds-\d{8}-\d{6}-[a-z]+-\d+")
 
@@ -674,7 +673,9 @@ class ChaosRun(DeployTest):
                 "run",
                 "--rm",
                 "--name",
-                FILLER,
+                f"{self.project_label}-filler",
+                "--label",
+                f"com.docker.compose.project={self.project_label}",  # so that down's check would see it left
                 "-v",
                 f"{vol}:/data",
                 "grasp-stabilizer-robot:0.1.0",
@@ -981,6 +982,10 @@ class ChaosRun(DeployTest):
         self.log(
             f"[chaos] engine   ok (project {self.project}, seed {self.args.seed}, {self.args.chaos:g} min, {len(self.faults)} faults scheduled)"
         )
+        busy = self.in_use()
+        if busy:  # never strike, clean up or bring down another run's containers
+            self.log(f"[chaos] refused: {busy}")
+            return 1
         up, rc = False, 0
 
         def interrupted(signum: int, _frame: Any) -> None:
@@ -1015,10 +1020,11 @@ class ChaosRun(DeployTest):
             self.stopping.set()
             if self.faults_thread is not None:  # a strike in flight ends (a pause, a partition, a fill) first
                 self.faults_thread.join(timeout=240)
-            _run(["docker", "rm", "-f", FILLER], check=False)
-            label = f"label=com.docker.compose.project={self.project}"
-            for c in _run(["docker", "ps", "-q", "--filter", label, "--filter", "status=paused"], check=False).stdout.split():
-                _run(["docker", "unpause", c], check=False)  # an interrupted pause: down must stop it
+            if up:  # only what this run started: an interrupted fill, an interrupted pause
+                _run(["docker", "rm", "-f", f"{self.project_label}-filler"], check=False)
+                label = f"label=com.docker.compose.project={self.project_label}"
+                for c in _run(["docker", "ps", "-q", "--filter", label, "--filter", "status=paused"], check=False).stdout.split():
+                    _run(["docker", "unpause", c], check=False)  # down must be able to stop it
             if up:
                 try:
                     self.stage("down", self.s_down)

@@ -27,6 +27,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -219,6 +220,18 @@ class DeployTest:
             raise StageFailed(f"grasp-stabilizer {' '.join(argv)} exited {r.returncode}:\n{r.stderr[-1500:]}")
         return r.stdout
 
+    def in_use(self) -> str:
+        """Why this project must not be touched, or "": another run (or a deployment) of the same
+        project name has containers on this engine - building, bringing up or down would hit it."""
+        label = re.sub(r"[^a-z0-9_-]", "", self.project.lower())
+        r = _run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={label}"], check=False)
+        n = len(r.stdout.split())
+        return (
+            f"project {label!r} has {n} container(s) on this engine already (another run?); pick another with --project"
+            if n
+            else ""
+        )
+
     # --- stages -------------------------------------------------------------------------------------
     def s_secrets(self) -> str:
         env = {**os.environ, "GS_SECRETS_DIR": str(self.work / "secrets"), "GS_ENV_FILE": str(self.env_file)}
@@ -379,6 +392,10 @@ class DeployTest:
             f"[deploy-test] engine   ok (project {self.project}, router port {self.ports['GS_ROUTER_PORT']}, "
             f"viewer http://127.0.0.1:{self.ports['GS_VIEWER_WEB_PORT']})"
         )
+        busy = self.in_use()
+        if busy:
+            self.log(f"[deploy-test] refused: {busy}")
+            return 1
         up = False
         rc = 0
         try:

@@ -131,3 +131,25 @@ def test_recovery_is_from_the_fault_to_commands_accepted_again_and_0_when_contro
     j.progress = [(5.0, "ds", 10, 0, False, "", ""), (31.5, "ds", 20, 0, False, "", "")]
     assert chaos.recovery(g, j, [(8.0, 12.0, "collect", False)]) == {"job_on_s": 2.0}
     assert chaos.recovery(g, j, []) == {"job_on_s": 21.5}
+
+
+def test_a_project_already_on_the_engine_is_never_touched(monkeypatch, tmp_path, capsys):
+    """Found the hard way: a second run of the same project cleaned up (and killed the fill of)
+    the first. Now it refuses before it builds, strikes or brings anything down."""
+    calls: list[list[str]] = []
+
+    class Done:
+        returncode, stdout, stderr = 0, "1f2e3d4c5b6a\n", ""
+
+    def run(cmd, **kw):  # type: ignore[no-untyped-def]
+        calls.append(list(cmd))
+        return Done()
+
+    monkeypatch.setattr(deploy_test.subprocess, "run", run)
+    monkeypatch.setattr(deploy_test, "docker_engine", lambda start, log: True)
+    monkeypatch.setattr(chaos, "docker_engine", lambda start, log: True)
+    for argv in (["--chaos", "10", "--report", str(tmp_path / "r.json")], ["--json", str(tmp_path / "s.json")]):
+        calls.clear()
+        assert deploy_test.main(argv) == 1
+        assert "refused: project" in capsys.readouterr().out
+        assert all(c[:2] == ["docker", "ps"] for c in calls), calls  # nothing but the look
