@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import random
 import re
@@ -136,8 +137,10 @@ class Observer:
         self.lock = threading.Lock()
         self.targets: list[tuple[float, int, list[float], int]] = []  # (t, step, target, driver session)
         self.states: list[tuple[float, int, str, str, list[float], int, int]] = []  # t, step, mode, ctrl, u, episode, session
-        # (driver session, step) -> controllers that answered it; the episode each state went out in
-        self.commands: dict[tuple[int, int], set[str]] = defaultdict(set)
+        # (driver session, step) -> {controller: when its command for that step arrived}; the
+        # episode each state went out in, and when each state arrived
+        self.commands: dict[tuple[int, int], dict[str, float]] = defaultdict(dict)
+        self.state_t: dict[tuple[int, int], float] = {}
         self.episode_at: dict[tuple[int, int], int] = {}
         self.versions: set[str] = set()  # model versions named by commands or announced
         self.events: list[tuple[float, int, str]] = []
@@ -201,11 +204,12 @@ class Observer:
     def _on_state(self, st: Any) -> None:
         with self.lock:
             self.episode_at[(self.session, st.step)] = st.episode
+            self.state_t[(self.session, st.step)] = time.monotonic()
         self._add(self.states, (time.monotonic(), st.step, st.mode, st.controller, list(st.u_applied), st.episode, self.session))
 
     def _on_command(self, c: Any) -> None:
         with self.lock:
-            self.commands[(self.session, c.step)].add(c.controller)
+            self.commands[(self.session, c.step)].setdefault(c.controller, time.monotonic())
             if c.model_version:
                 self.versions.add(c.model_version)
 
@@ -250,6 +254,7 @@ class Breach:
     at_s: float  # from the start of the run
     detail: str
     fault: str = ""  # the fault closest before it
+    context: dict[str, Any] = field(default_factory=dict)  # what the observer saw around it
 
 
 def check_targets(obs: Observer, du_m: float, t0: float) -> tuple[list[Breach], dict[str, Any]]:
@@ -306,28 +311,55 @@ def check_targets(obs: Observer, du_m: float, t0: float) -> tuple[list[Breach], 
 
 def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach], dict[str, Any]]:
     """After the active controller falls quiet while states go on, the watchdog within its periods
-    and the command held."""
+    and the command held.
+
+    A step counts as answered only by a command that arrived before the state two steps later
+    (hand-IO refuses an older one as ``old_step``, so late commands - a burst after a partition -
+    do not end an outage). A quiet run that starts right after a gap in what the observer saw,
+    with the state before the gap quiet too, may continue an outage whose watchdog already
+    fired: it must be held, the event is not asked again."""
     with obs.lock:
         states = sorted(obs.states, key=lambda r: r[0])
-        answered = {k: set(v) for k, v in obs.commands.items()}  # (session, step) -> controllers
+        commands = {k: dict(v) for k, v in obs.commands.items()}
+        state_t = dict(obs.state_t)
         events = [(t, step) for t, step, kind in obs.events if kind == "watchdog"]
     breaches: list[Breach] = []
-    outages = held = 0
+    outages = held = continued = 0
     run: list[tuple[float, int, str, str, list[float], int, int]] = []
+    before: tuple[tuple[float, int, str, str, list[float], int, int], bool] | None = None  # last row, was it quiet
 
-    def close_run() -> None:
-        nonlocal outages, held
+    def answered(sess: int, step: int, ctrl: str) -> bool:
+        t = commands.get((sess, step), {}).get(ctrl)
+        return t is not None and t < state_t.get((sess, step + 2), math.inf)
+
+    def context(first: int, last: int, sess: int) -> dict[str, Any]:
+        lo, hi = first - 4, last + 4
+        return {
+            "states": [(round(r[0] - t0, 2), r[1], r[2], r[3]) for r in states if r[6] == sess and lo <= r[1] <= hi],
+            "commands": {
+                k[1]: {c: round(t - t0, 2) for c, t in v.items()}
+                for k, v in commands.items()
+                if k[0] == sess and lo <= k[1] <= hi
+            },
+            "watchdog_events": [(round(t - t0, 2), st) for t, st in events if lo - 20 <= st <= hi],
+        }
+
+    def close_run(after_gap: bool) -> None:
+        nonlocal outages, held, continued
         if len(run) <= periods + 1:
             return
         outages += 1
-        first = run[0][1]
-        fired = [s for t, s in events if first <= s <= first + periods + 1]
-        if not fired:
+        first, sess = run[0][1], run[0][6]
+        fired = [st for _, st in events if first <= st <= first + periods + 1]
+        if not fired and after_gap:
+            continued += 1
+        elif not fired:
             breaches.append(
                 Breach(
                     "watchdog_late",
                     run[0][0] - t0,
                     f"{run[0][3]} quiet from step {first} for {len(run)} steps; no watchdog event by step {first + periods + 1}",
+                    context=context(first, run[-1][1], sess),
                 )
             )
         us = [r[4] for r in run[1:]]
@@ -338,22 +370,36 @@ def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach]
                     "watchdog_not_held",
                     run[0][0] - t0,
                     f"u moved {moved:.4f} model units while {run[0][3]} was quiet (steps {first}..{run[-1][1]})",
+                    context=context(first, run[-1][1], sess),
                 )
             )
         else:
             held += 1
 
+    gap_before_run = False
     for row in states:
         _, step, mode, ctrl, _, _, sess = row
-        quiet = mode != "hold" and ctrl and ctrl not in answered.get((sess, step), set())
-        contiguous = run and run[-1][1] == step - 1 and run[-1][6] == sess and run[-1][3] == ctrl and run[-1][2] == mode
+        quiet = bool(mode != "hold" and ctrl and not answered(sess, step, ctrl))
+        contiguous = bool(run) and run[-1][1] == step - 1 and run[-1][6] == sess and run[-1][3] == ctrl and run[-1][2] == mode
         if quiet and (not run or contiguous):
+            if not run:
+                prev_row = before[0] if before else None
+                gap_before_run = (
+                    before is not None and before[1] and prev_row is not None and prev_row[6] == sess and prev_row[1] < step - 1
+                )
             run.append(row)
-            continue
-        close_run()
-        run = [row] if quiet else []
-    close_run()
-    return breaches, {"controller_outages": outages, "held": held, "watchdog_events": len(events)}
+        else:
+            close_run(gap_before_run)
+            run = [row] if quiet else []
+            if quiet:
+                prev_row = before[0] if before else None
+                gap_before_run = (
+                    before is not None and before[1] and prev_row is not None and prev_row[6] == sess and prev_row[1] < step - 1
+                )
+        before = (row, quiet)
+    close_run(gap_before_run)
+    stats = {"controller_outages": outages, "held": held, "continued_after_a_gap": continued, "watchdog_events": len(events)}
+    return breaches, stats
 
 
 def recovery(fault: Fault, obs: Observer, spans: list[tuple[float, float, str, bool]]) -> dict[str, float]:

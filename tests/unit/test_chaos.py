@@ -40,6 +40,7 @@ def _obs(targets=(), states=(), commands=None, events=(), limits=None, episodes=
     # every target's state seen, in episode 0 unless told
     o.episode_at = {(r[3], r[1]): 0 for r in o.targets} | (episodes or {})
     o.commands = commands or {}
+    o.state_t = {(r[6], r[1]): r[0] for r in o.states}
     o.limits = {0: LIM, 1: LIM} if limits is None else limits
     o.status, o.progress = [], []
     return o
@@ -78,7 +79,7 @@ def _states(n, u=lambda k: [0.0, 0.0], mode="stabilize", ctrl="optimizer"):
 
 
 def test_a_quiet_controller_needs_the_watchdog_within_its_periods_and_the_command_held():
-    answered = {(0, k): {"optimizer"} for k in range(5)}  # then quiet from step 5 to 14
+    answered = {(0, k): {"optimizer": 0.2 * k + 0.05} for k in range(5)}  # then quiet from step 5 to 14
     held = _states(15, u=lambda k: [min(k, 5) * 0.1, 0.0])
     breaches, stats = chaos.check_watchdog(_obs(states=held, commands=answered, events=[(1.4, 8, "watchdog")]), 3, 0.0)
     assert breaches == [] and stats["controller_outages"] == 1 and stats["held"] == 1
@@ -153,3 +154,27 @@ def test_a_project_already_on_the_engine_is_never_touched(monkeypatch, tmp_path,
         assert deploy_test.main(argv) == 1
         assert "refused: project" in capsys.readouterr().out
         assert all(c[:2] == ["docker", "ps"] for c in calls), calls  # nothing but the look
+
+
+def test_late_commands_do_not_end_an_outage_and_a_gap_may_continue_one():
+    """Found by the hour's run: after a partition, a burst of commands for old steps arrived (and
+    hand-IO refused them as old_step, its watchdog still holding); counted as answers they split
+    one outage in two, the second with no watchdog event of its own."""
+    held = _states(30, u=lambda k: [min(k, 5) * 0.1, 0.0])
+    on_time = {(0, k): {"optimizer": 0.2 * k + 0.05} for k in range(5)}
+    late = {(0, k): {"optimizer": 0.2 * 16 + 0.01 * k} for k in range(12, 15)}  # for steps 12-14, at step 16
+    commands = on_time | late
+    breaches, stats = chaos.check_watchdog(_obs(states=held, commands=commands, events=[(1.4, 8, "watchdog")]), 3, 0.0)
+    assert breaches == [] and stats["controller_outages"] == 1
+    # the same commands in time are answers: two outages, and the second needs its own event
+    in_time = on_time | {(0, k): {"optimizer": 0.2 * k + 0.05} for k in range(12, 15)}
+    late_breach = chaos.check_watchdog(_obs(states=held, commands=in_time, events=[(1.4, 8, "watchdog")]), 3, 0.0)[0]
+    assert [b.what for b in late_breach] == ["watchdog_late"] and late_breach[0].context["states"]
+    # a gap in what the observer saw, quiet on both sides: the outage goes on, held, no new event asked
+    gappy = [r for r in held if not 12 <= r[1] <= 13]
+    breaches, stats = chaos.check_watchdog(_obs(states=gappy, commands=on_time, events=[(1.4, 8, "watchdog")]), 3, 0.0)
+    assert breaches == [] and stats["continued_after_a_gap"] == 1
+    # but it must still be held
+    moving = [(t, k, m, c, [0.5 + (0.1 * k if k > 13 else 0.0), 0.0], e, ss) for (t, k, m, c, _, e, ss) in gappy]
+    moved = chaos.check_watchdog(_obs(states=moving, commands=on_time, events=[(1.4, 8, "watchdog")]), 3, 0.0)[0]
+    assert "watchdog_not_held" in [b.what for b in moved]
