@@ -40,6 +40,8 @@ CONTROLLER = "search_collector"
 #: (at least this many periods): it restarted, or the operator took the hand.
 LEFT_SEARCH_S = 3.0
 LEFT_SEARCH_PERIODS = 10
+#: A state this many steps behind the last one recorded: the driver restarted; the recording ends.
+STEP_BACK_STEPS = 5
 
 
 class SearchCollectorNode:
@@ -135,6 +137,12 @@ class SearchCollectorNode:
                 searched_at = quiet_since
                 if st.step > last_step:
                     return st
+                if last_step - st.step > STEP_BACK_STEPS:
+                    # the driver restarted (its counter begins again): a new grasp, not this recording's
+                    raise BusError(
+                        f"the hand's step went back from {last_step} to {st.step}{what} (the driver restarted); "
+                        "the recording stops here"
+                    )
             elif quiet_since - searched_at > left_s:
                 who = f" under {st.controller}" if st.controller else ""
                 raise BusError(

@@ -4,6 +4,7 @@ DriverServer, hand-IO reading it through the very same link it uses on Zenoh."""
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -357,31 +358,30 @@ def test_held_targets_outside_the_limits_or_of_another_size_are_not_resumed():
     assert HandIOCore(cfg, DriverInfo(**info)).u_cur.tolist() == [0.0] * 4
 
 
+class RealTimeHand(FakeHand):
+    """A reading every 50 ms whether or not targets come, as a real hand."""
+
+    clock = "realtime"
+
+    def limits(self) -> DriverLimits:
+        return DriverLimits(L0 - 0.01, L0 + 0.03, np.full(4, 100.0), 9, 20.0)
+
+    def read(self, timeout_s=None) -> RawSensors:
+        time.sleep(0.05)
+        self.t += 0.05
+        return RawSensors(self.last, np.zeros(4), 40.0 + 1000.0 * (L0 - self.last), np.ones(9), self.t)
+
+    def write(self, target):
+        self.last = np.asarray(target)
+        return target
+
+
 def test_a_recording_ends_with_its_reason_when_hand_io_leaves_search_mode(tmp_path):
     """Found by the chaos run: a hand-IO that restarted (it starts in hold) left the collector
     waiting for search states for ever. Now the recording ends, says why, and keeps its rows."""
-    import time
-
     from grasp_stabilizer.services.search_collector.node import SearchCollectorNode
     from grasp_stabilizer.shared.dataset import load_episodes
     from grasp_stabilizer.shared.msgs import CollectRequest, Progress
-
-    class RealTimeHand(FakeHand):
-        """A reading every 50 ms whether or not targets come, as a real hand."""
-
-        clock = "realtime"
-
-        def limits(self) -> DriverLimits:
-            return DriverLimits(L0 - 0.01, L0 + 0.03, np.full(4, 100.0), 9, 20.0)
-
-        def read(self, timeout_s=None) -> RawSensors:
-            time.sleep(0.05)
-            self.t += 0.05
-            return RawSensors(self.last, np.zeros(4), 40.0 + 1000.0 * (L0 - self.last), np.ones(9), self.t)
-
-        def write(self, target):
-            self.last = np.asarray(target)
-            return target
 
     bus = InMemoryBus()
     server = DriverServer(bus, RealTimeHand(), name="fake").start()
@@ -407,6 +407,36 @@ def test_a_recording_ends_with_its_reason_when_hand_io_leaves_search_mode(tmp_pa
         assert st.mode == "hold"  # the operator's hold stands: never taken back
     finally:
         stop.set()
-        collector.close() if hasattr(collector, "close") else None
+        collector.close()
+        node.close()
+        server.close()
+
+
+def test_a_recording_ends_with_its_reason_when_the_driver_restarts_its_step_counter(tmp_path):
+    """Found by the hour's chaos run: after the simulated hand restarted (its step counter at 0
+    again) a recording waited for a step above its last one - 110 s once - instead of ending."""
+    from grasp_stabilizer.services.hand_io.node import HandIONode
+    from grasp_stabilizer.services.search_collector.node import SearchCollectorNode
+    from grasp_stabilizer.shared.msgs import CollectRequest, Progress
+
+    bus = InMemoryBus()
+    server = DriverServer(bus, RealTimeHand(), name="fake").start()
+    stop = ServiceStop()
+    node = HandIONode(bus, build_config(overrides=["control.rate_hz=20"]), stop).start()
+    collector = SearchCollectorNode(bus, build_config(overrides=[f'data_dir="{tmp_path}"', "control.rate_hz=20"]), stop)
+    progress: list[Progress] = []
+    bus.subscribe("collect/progress", progress.append)
+    try:
+        assert bus.query("collect", CollectRequest(steps=100_000, seed=1)).ok
+        wait_for(lambda: any(p.done >= 120 for p in progress), 20, "rows recorded")
+        server.close()  # the driver restarts: a new process, its counter from 0
+        server = DriverServer(bus, RealTimeHand(), name="fake").start()
+        wait_for(lambda: any(p.finished for p in progress), 15, "the recording to end")
+        end = next(p for p in progress if p.finished)
+        assert "step went back" in end.error and "driver restarted" in end.error
+        assert end.written >= 120
+    finally:
+        stop.set()
+        collector.close()
         node.close()
         server.close()
