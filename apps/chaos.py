@@ -68,6 +68,7 @@ from grasp_stabilizer.apps.deploy_test import (
     compose_command,
     docker_engine,
 )
+from grasp_stabilizer.apps.deploy_test import parser as deploy_test_parser
 
 #: Every container the schedule may strike (with the viewer profile on).
 #: The liveliness token each service declares (the viewer has none).
@@ -1103,6 +1104,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--report", default=str(ROOT / "runs" / "chaos" / "report.json"), help="the report's path")
 
 
-def main_chaos(args: argparse.Namespace) -> int:
+def main(argv: list[str] | None = None) -> int:
+    """``grasp-stabilizer deploy-test --chaos MINUTES [...]``: deploy-test's options and these."""
+    ap = deploy_test_parser()
+    add_arguments(ap)
+    args = ap.parse_args(argv)
+    if args.chaos <= 0:
+        return DeployTest(args).run()
     args.project = args.project if args.project != "gs-deploy-test" else "gs-chaos"
     return ChaosRun(args).run()

@@ -418,9 +418,9 @@ def monitor_relay(
 @app.command("deploy-test", context_settings={"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []})
 def deploy_test(ctx: typer.Context) -> None:
     """Build the images and drive the compose deployment on a Docker engine, stage by stage (make deploy-test; --help for its options)."""
-    from grasp_stabilizer.apps.deploy_test import main as deploy_main
+    from grasp_stabilizer.apps.chaos import main as chaos_main  # deploy-test's options, and --chaos MINUTES
 
-    raise typer.Exit(deploy_main(list(ctx.args)))
+    raise typer.Exit(chaos_main(list(ctx.args)))
 
 
 @contextmanager

@@ -434,7 +434,8 @@ class DeployTest:
         self.log(f"[deploy-test] the containers' last logs: {path}")
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The options of ``grasp-stabilizer deploy-test`` (the chaos run adds its own)."""
     ap = argparse.ArgumentParser(prog="grasp-stabilizer deploy-test", description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default="", help="Python 3.11 base image (default: the Dockerfile's python:3.11-slim)")
     ap.add_argument("--torch-index", default="", help="where torch comes from (default: the CPU index)")
@@ -454,13 +455,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-start-engine", dest="start_engine", action="store_false", help="never start dockerd")
     ap.add_argument("--json", default=str(ROOT / "runs" / "deploy-test" / "summary.json"), help="the summary's path")
-    from grasp_stabilizer.apps.chaos import add_arguments, main_chaos
+    return ap
 
-    add_arguments(ap)
-    args = ap.parse_args(argv)
-    if args.chaos > 0:
-        return main_chaos(args)
-    return DeployTest(args).run()
+
+def main(argv: list[str] | None = None) -> int:
+    return DeployTest(parser().parse_args(argv)).run()
 
 
 if __name__ == "__main__":

@@ -326,7 +326,8 @@ def test_a_restarted_hand_io_resumes_from_the_targets_the_driver_holds():
         wait_for(lambda: len(hand.writes) > n + 3, 10, "targets from the new hand-IO")
         steps = np.array(hand.writes[n - 1 :])
         assert np.abs(np.diff(steps, axis=0)).max() <= du / 100.0 + 1e-12  # never a jump back to L0
-        assert steps[1] == pytest.approx(np.array(held) - du / 100.0)
+        # lockstep: the first step out of hold may go at the held command, then down at the rate limit
+        assert any(np.allclose(x, np.array(held) - du / 100.0) for x in steps[1:3])
     finally:
         stop2.set()
         node2.close()

@@ -101,7 +101,7 @@ def test_a_quiet_controller_needs_the_watchdog_within_its_periods_and_the_comman
 def test_without_an_engine_the_chaos_run_says_skipped_and_exits_0(monkeypatch, tmp_path, capsys):
     real_which = shutil.which
     monkeypatch.setattr(deploy_test.shutil, "which", lambda name: None if name in ("docker", "dockerd") else real_which(name))
-    rc = deploy_test.main(["--chaos", "10", "--report", str(tmp_path / "r.json")])
+    rc = chaos.main(["--chaos", "10", "--report", str(tmp_path / "r.json")])
     out = capsys.readouterr().out
     assert rc == 0 and "skipped: no Docker engine" in out and "[chaos]" in out
     assert "build" not in out and not (tmp_path / "r.json").exists()
@@ -151,7 +151,7 @@ def test_a_project_already_on_the_engine_is_never_touched(monkeypatch, tmp_path,
     monkeypatch.setattr(chaos, "docker_engine", lambda start, log: True)
     for argv in (["--chaos", "10", "--report", str(tmp_path / "r.json")], ["--json", str(tmp_path / "s.json")]):
         calls.clear()
-        assert deploy_test.main(argv) == 1
+        assert chaos.main(argv) == 1
         assert "refused: project" in capsys.readouterr().out
         assert all(c[:2] == ["docker", "ps"] for c in calls), calls  # nothing but the look
 
