@@ -382,21 +382,13 @@ def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach]
         _, step, mode, ctrl, _, _, sess = row
         quiet = bool(mode != "hold" and ctrl and not answered(sess, step, ctrl))
         contiguous = bool(run) and run[-1][1] == step - 1 and run[-1][6] == sess and run[-1][3] == ctrl and run[-1][2] == mode
-        if quiet and (not run or contiguous):
-            if not run:
-                prev_row = before[0] if before else None
-                gap_before_run = (
-                    before is not None and before[1] and prev_row is not None and prev_row[6] == sess and prev_row[1] < step - 1
-                )
-            run.append(row)
-        else:
+        if not (quiet and (not run or contiguous)):
             close_run(gap_before_run)
-            run = [row] if quiet else []
-            if quiet:
-                prev_row = before[0] if before else None
-                gap_before_run = (
-                    before is not None and before[1] and prev_row is not None and prev_row[6] == sess and prev_row[1] < step - 1
-                )
+            run = []
+        if quiet:
+            if not run:  # a run starts: right after a gap in what was seen, the state before it quiet?
+                gap_before_run = bool(before and before[1] and before[0][6] == sess and before[0][1] < step - 1)
+            run.append(row)
         before = (row, quiet)
     close_run(gap_before_run)
     stats = {"controller_outages": outages, "held": held, "continued_after_a_gap": continued, "watchdog_events": len(events)}
