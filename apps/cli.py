@@ -1110,7 +1110,7 @@ def _emit(out: dict, json_path: Optional[Path]) -> None:
 def _expected_failure(err: BaseException) -> int | None:
     """The exit code of a failure a user can act on (one clear line, no traceback), or None for a
     fault of the software (its traceback is what a bug report needs): a router that is not there,
-    refused credentials, no reply, bad input."""
+    refused credentials, no reply, a trial that could not finish, bad input."""
     from grasp_stabilizer.shared.dataset import DatasetError
     from grasp_stabilizer.shared.predictive_model import ModelFormatError
 
@@ -1119,6 +1119,10 @@ def _expected_failure(err: BaseException) -> int | None:
     if isinstance(err, (ConfigError, DatasetError, ModelFormatError)):
         return 2
     if isinstance(err, (BusError, TimeoutError, ConnectionError)):
+        return 1
+    from grasp_stabilizer.apps.system import TrialFailed
+
+    if isinstance(err, TrialFailed):  # its services went away, it stalled, the simulation failed it
         return 1
     try:
         from grasp_stabilizer.apps.experiment import ExperimentError

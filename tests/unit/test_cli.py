@@ -122,3 +122,31 @@ def test_hand_brings_its_preset_over_the_file_and_under_the_sets(tmp_path):
     assert r.returncode == 2 and "unknown hand 'nope'; choose one of flexible, myohand" in r.stderr
     r = _cli("config", "--hand", "myohand", "--set", 'hands.myohand.tone={"EPL_r": 2}')
     assert r.returncode == 2 and "hands.myohand.tone" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_trial_that_cannot_finish_is_one_error_line_not_a_traceback(monkeypatch):
+    """Found by the chaos run: every `stabilize` whose services went away mid-trial printed a
+    traceback; a user acts on the reason, so it is one red line and exit 1."""
+    import contextlib
+
+    from typer.testing import CliRunner
+
+    from grasp_stabilizer.apps import cli
+    from grasp_stabilizer.apps.system import TrialFailed
+
+    class Client:
+        class cfg:
+            class control:
+                rate_hz = 5.0
+
+        def has_simulator(self):
+            return True
+
+        def trial(self, *args, **kwargs):
+            raise TrialFailed("service sim_hand, hand_io went away after 215 of 226 steps")
+
+    monkeypatch.setattr(cli, "_client", lambda config, sets: contextlib.nullcontext(Client()))
+    res = CliRunner().invoke(cli.app, ["stabilize", "--seconds", "45"])
+    assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
+    assert "error: service sim_hand, hand_io went away after 215 of 226 steps" in res.output
+    assert "Traceback" not in res.output
