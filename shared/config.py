@@ -286,6 +286,16 @@ class BusConfig(_Section):
         pattern=r"^[A-Z_][A-Z0-9_]*$",
         description="Environment variable holding the password (never the config file).",
     )
+    probe_period_s: float = Field(
+        10.0,
+        gt=0,
+        description="Client mode: a compute service asks one of its own queryables through the router this often, s (shared.service.BusProbe).",
+    )
+    probe_dead_s: float = Field(
+        60.0,
+        ge=0,
+        description="Client mode: no answer through the router for this long and the service exits for its supervisor to restart it, s (0: no probe).",
+    )
 
     @property
     def prefix(self) -> str:

@@ -68,7 +68,7 @@ TABLE: dict[str, KeySpec] = {
             msgs.DatasetQuery,
             msgs.DatasetReply,
             owners=("search_collector",),
-            queriers=("operator", "trainer"),
+            queriers=("operator", "trainer", "search_collector"),  # the collector: its BusProbe
         ),
         KeySpec(
             "dataset/get",
@@ -89,10 +89,22 @@ TABLE: dict[str, KeySpec] = {
         ),
         KeySpec("train/progress", "pub", msgs.Progress, owners=("trainer",)),
         KeySpec("model/announce", "pub", msgs.ModelAnnouncement, owners=("trainer",)),
-        KeySpec("model/get", "query", msgs.ModelQuery, msgs.ModelReply, owners=("trainer",), queriers=("optimizer", "operator")),
+        KeySpec(
+            "model/get",
+            "query",
+            msgs.ModelQuery,
+            msgs.ModelReply,
+            owners=("trainer",),
+            queriers=("optimizer", "operator", "trainer"),  # the trainer: its BusProbe
+        ),
         KeySpec("optimizer/stats", "pub", msgs.OptimizerStats, owners=("optimizer",)),
         KeySpec(
-            "optimizer/status", "query", msgs.OptimizerQuery, msgs.OptimizerReply, owners=("optimizer",), queriers=("operator",)
+            "optimizer/status",
+            "query",
+            msgs.OptimizerQuery,
+            msgs.OptimizerReply,
+            owners=("optimizer",),
+            queriers=("operator", "optimizer"),  # the optimizer: its BusProbe
         ),
         KeySpec(
             "optimizer/control",

@@ -15,11 +15,14 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Any, Callable
 
 from grasp_stabilizer.shared.bus import BusError, ZenohBus, open_bus
 from grasp_stabilizer.shared.config import Config, ConfigError, load_config
 from grasp_stabilizer.shared.realtime import enter_realtime_and_say
+
+log = logging.getLogger(__name__)
 
 StartFn = Callable[[ZenohBus, Config, threading.Event], Callable[[], None]]
 
@@ -61,6 +64,87 @@ class WorkerNode:
         self.mon.close()
 
 
+class BusProbe:
+    """A liveness probe of a service as its peers reach it: every ``period_s`` a second session
+    (the same user, the same router) asks one of the service's own queryables through the router,
+    and when no reply has come for ``dead_s`` the service fails (:meth:`ServiceStop.fail`: exit 1,
+    its supervisor restarts it). Why: after a partition, a router can keep a link to the service
+    on which queries go out and nothing comes back - its liveliness token is there, every query
+    to it times out, for minutes (found by the chaos run, docs/reliability.md); a fresh process is a
+    fresh link. Any decoded reply counts, a refusal too: it proves the path. A query that hangs
+    past its own timeout counts as no reply."""
+
+    def __init__(
+        self,
+        name: str,
+        request: Any,
+        stop: ServiceStop,
+        query: Callable[[str, Any, float], Any],
+        period_s: float,
+        dead_s: float,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.name, self.request, self.stop, self._query = name, request, stop, query
+        self.period_s, self.dead_s, self.clock = period_s, dead_s, clock
+        self.answered_at = clock()
+        self.last_error = ""
+        self._pending: threading.Thread | None = None
+
+    def _ask(self) -> None:
+        try:
+            self._query(self.name, self.request, min(self.period_s, 10.0))
+        except Exception as err:  # noqa: BLE001 - any failure is "no answer"; its text goes in the reason
+            self.last_error = f"{type(err).__name__}: {err}"
+            return
+        self.answered_at, self.last_error = self.clock(), ""
+
+    def check(self) -> bool:
+        """One probe (or, while the last one hangs, none); False once the service was failed."""
+        if self._pending is None or not self._pending.is_alive():
+            self._pending = threading.Thread(target=self._ask, name="bus-probe-query", daemon=True)
+            self._pending.start()
+            self._pending.join(timeout=min(self.period_s, 10.0) + 5.0)
+        quiet_s = self.clock() - self.answered_at
+        if quiet_s >= self.dead_s:
+            why = self.last_error or "the query hung"
+            self.stop.fail(
+                f"no reply on {self.name} through the router for {quiet_s:.0f} s ({why}): "
+                "its link to the router is stale (bus.probe_dead_s)"
+            )
+            return False
+        return True
+
+    def run(self) -> None:
+        while not self.stop.wait(self.period_s) and self.check():
+            pass
+
+
+def start_probe(name: str, cfg: Config, stop: ServiceStop, probe: tuple[str, Any] | None) -> Callable[[], None]:
+    """Start the :class:`BusProbe` of ``probe`` (a key this service serves, a request) where the
+    service reaches its peers through a router (client mode) and ``bus.probe_dead_s`` > 0; the
+    probe's session opens on its own thread, so a router that is away delays nothing. Returns its closer."""
+    if probe is None or cfg.bus.mode != "client" or cfg.bus.probe_dead_s <= 0:
+        return lambda: None
+    buses: list[ZenohBus] = []
+
+    def run() -> None:
+        try:
+            bus = open_bus(cfg.bus, log_fn=lambda m: log.info("probe: %s", m), stop=stop)
+        except BusError as err:  # the router away for bus.open_retry_s: the service's own session says so too
+            log.warning("probe: no session (%s); not probing", err)
+            return
+        buses.append(bus)
+        BusProbe(probe[0], probe[1], stop, bus.query, cfg.bus.probe_period_s, cfg.bus.probe_dead_s).run()
+
+    threading.Thread(target=run, name=f"{name}-bus-probe", daemon=True).start()
+
+    def close() -> None:
+        for bus in buses:
+            bus.close()
+
+    return close
+
+
 def parse_config(argv: list[str] | None, description: str) -> Config:
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--config", "-c", default=None, help="JSON config file (defaults: the paper's parameters)")
@@ -73,10 +157,18 @@ def parse_config(argv: list[str] | None, description: str) -> Config:
         raise SystemExit(2) from None
 
 
-def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str, ...] = (), realtime_priority: int = 0) -> None:
+def run_service(
+    name: str,
+    start: StartFn,
+    cfg: Config,
+    extra_tokens: tuple[str, ...] = (),
+    realtime_priority: int = 0,
+    probe: tuple[str, Any] | None = None,
+) -> None:
     """Run a node as this process's service (see the module's docstring). ``realtime_priority``:
     the process's threads at that ``SCHED_FIFO`` priority (0: normal scheduling), asked before the
-    bus opens so that zenoh's threads inherit it (:mod:`grasp_stabilizer.shared.realtime`)."""
+    bus opens so that zenoh's threads inherit it (:mod:`grasp_stabilizer.shared.realtime`).
+    ``probe``: (a key the node serves, a request) for its :class:`BusProbe`."""
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
     enter_realtime_and_say(realtime_priority, name)
     stop = ServiceStop()
@@ -99,11 +191,13 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
         # two control periods at 20 Hz - a deadline miss that has nothing to do with the work
         gc.collect()
         gc.freeze()
+        close_probe: Callable[[], None] = lambda: None  # noqa: E731 - replaced once the service is up
         try:
             bus.declare_alive(name)
             for tok in extra_tokens:
                 bus.declare_alive(tok)
             print(f"{name} up (hand {cfg.bus.hand_id}, {cfg.bus.mode})", flush=True)
+            close_probe = start_probe(name, cfg, stop, probe)
             stop.wait()
         finally:
             # a shutdown that hangs (a callback stuck on a dead link) must not leave an orphan
@@ -112,6 +206,7 @@ def run_service(name: str, start: StartFn, cfg: Config, extra_tokens: tuple[str,
             )
             timer.daemon = True
             timer.start()
+            close_probe()
             close()
     if stop.failure is not None:
         print(f"{name}: error: {stop.failure}; exiting so that a supervisor restarts it", file=sys.stderr, flush=True)

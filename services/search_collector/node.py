@@ -305,4 +305,7 @@ def main(argv: list[str] | None = None) -> None:
     from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The search collector: random search through hand-IO, recorded to Parquet")
-    run_service("search_collector", start, cfg)
+    from grasp_stabilizer.shared.msgs import DatasetQuery
+
+    # the probe lists the datasets through the router: a directory listing, no data sent
+    run_service("search_collector", start, cfg, probe=("dataset/list", DatasetQuery()))

@@ -242,4 +242,6 @@ def main(argv: list[str] | None = None) -> None:
     from grasp_stabilizer.shared.service import parse_config, run_service
 
     cfg = parse_config(argv, "The trainer: trains the predictive model on recorded search data")
-    run_service("trainer", start, cfg)
+    # the probe asks for a version that cannot exist (versions are m-<time>): a one-line refusal,
+    # where "latest" would send the whole model every probe
+    run_service("trainer", start, cfg, probe=("model/get", ModelQuery(version="no-such-version")))

@@ -340,4 +340,8 @@ def main(argv: list[str] | None = None) -> None:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    run_service("optimizer", start, cfg, realtime_priority=cfg.control.realtime_priority)
+    from grasp_stabilizer.shared.msgs import OptimizerQuery
+
+    run_service(
+        "optimizer", start, cfg, realtime_priority=cfg.control.realtime_priority, probe=("optimizer/status", OptimizerQuery())
+    )

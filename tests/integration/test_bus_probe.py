@@ -1,0 +1,57 @@
+"""The bus probe through a real router on loopback: a service whose queries go out and never come
+back (the stale link the chaos run found) fails; one that answers does not."""
+
+import threading
+import time
+
+from grasp_stabilizer.apps.system import free_port
+from grasp_stabilizer.shared.bus import ZenohBus
+from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.msgs import DatasetQuery, DatasetReply
+from grasp_stabilizer.shared.service import ServiceStop, start_probe
+
+
+def _probed(handler, seconds: float):
+    ep, hand = f"tcp/127.0.0.1:{free_port()}", f"it{free_port()}"
+    router = ZenohBus(build_config(overrides={"bus.mode": "router", "bus.listen": [ep], "bus.hand_id": hand}).bus)
+    cfg = build_config(
+        overrides={
+            "bus.mode": "client",
+            "bus.connect": [ep],
+            "bus.hand_id": hand,
+            "bus.probe_period_s": 0.2,
+            "bus.probe_dead_s": 1.5,
+        }
+    )
+    service = ZenohBus(cfg.bus)
+    stop = ServiceStop()
+    service.queryable("dataset/list", handler)
+    close = start_probe("search_collector", cfg, stop, ("dataset/list", DatasetQuery()))
+    try:
+        stop.wait(seconds)
+        return stop
+    finally:
+        stop.set()
+        close()
+        service.close()
+        router.close()
+
+
+def test_a_service_that_answers_through_the_router_stays_up():
+    asked = []
+
+    def answer(req):
+        asked.append(time.monotonic())
+        return DatasetReply(ok=True, ids=[])
+
+    stop = _probed(answer, 3.0)
+    assert stop.failure is None and len(asked) >= 5  # probed every 0.2 s, answered each time
+
+
+def test_a_service_whose_queries_never_come_back_fails_within_dead_s():
+    stuck = threading.Event()
+    t0 = time.monotonic()
+    stop = _probed(lambda req: (stuck.wait(30), DatasetReply(ok=True))[1], 20.0)
+    stuck.set()
+    assert stop.failure is not None and "no reply on dataset/list through the router" in stop.failure
+    assert time.monotonic() - t0 < 15.0
