@@ -297,6 +297,14 @@ class BusConfig(_Section):
         description="Client mode: no answer through the router for this long and the service exits for its supervisor to restart it, s (0: no probe).",
     )
 
+    @model_validator(mode="after")
+    def _probe_sees_two_misses(self) -> "BusConfig":
+        if 0 < self.probe_dead_s < 2 * self.probe_period_s:
+            raise ValueError(
+                "bus.probe_dead_s must be 0 (no probe) or at least twice bus.probe_period_s: one missed probe is not a stale link"
+            )
+        return self
+
     @property
     def prefix(self) -> str:
         """The key prefix of this hand."""

@@ -83,9 +83,10 @@ class BusProbe:
         period_s: float,
         dead_s: float,
         clock: Callable[[], float] = time.monotonic,
+        grace_s: float = 5.0,
     ):
         self.name, self.request, self.stop, self._query = name, request, stop, query
-        self.period_s, self.dead_s, self.clock = period_s, dead_s, clock
+        self.period_s, self.dead_s, self.clock, self.grace_s = period_s, dead_s, clock, grace_s
         self.answered_at = clock()
         self.last_error = ""
         self._pending: threading.Thread | None = None
@@ -99,11 +100,15 @@ class BusProbe:
         self.answered_at, self.last_error = self.clock(), ""
 
     def check(self) -> bool:
-        """One probe (or, while the last one hangs, none); False once the service was failed."""
+        """One probe (or, while the last one hangs, none): its query's timeout is
+        ``min(period_s, 10 s)``, and it is waited for that plus ``grace_s``. False once the
+        service was failed, or is stopping anyway."""
         if self._pending is None or not self._pending.is_alive():
             self._pending = threading.Thread(target=self._ask, name="bus-probe-query", daemon=True)
             self._pending.start()
-            self._pending.join(timeout=min(self.period_s, 10.0) + 5.0)
+            self._pending.join(timeout=min(self.period_s, 10.0) + self.grace_s)
+        if self.stop.is_set():  # a clean stop while it waited is not a failure
+            return False
         quiet_s = self.clock() - self.answered_at
         if quiet_s >= self.dead_s:
             why = self.last_error or "the query hung"
@@ -119,28 +124,48 @@ class BusProbe:
             pass
 
 
-def start_probe(name: str, cfg: Config, stop: ServiceStop, probe: tuple[str, Any] | None) -> Callable[[], None]:
-    """Start the :class:`BusProbe` of ``probe`` (a key this service serves, a request) where the
-    service reaches its peers through a router (client mode) and ``bus.probe_dead_s`` > 0; the
-    probe's session opens on its own thread, so a router that is away delays nothing. Returns its closer."""
+def start_probe(
+    name: str, cfg: Config, stop: ServiceStop, probe: tuple[str, Any, str] | tuple[str, Any] | None
+) -> Callable[[], None]:
+    """Start the :class:`BusProbe` of ``probe`` (a key this service serves, a request, and the hand
+    it serves it under: default ``bus.hand_id``) where the service reaches its peers through a
+    router (client mode) and ``bus.probe_dead_s`` > 0. The probe's session opens on its own
+    thread (retried until the stop), so a router that is away delays nothing. Returns its closer."""
     if probe is None or cfg.bus.mode != "client" or cfg.bus.probe_dead_s <= 0:
         return lambda: None
-    buses: list[ZenohBus] = []
+    key, request = probe[0], probe[1]
+    hand = probe[2] if len(probe) > 2 else cfg.bus.hand_id
+    lock, buses, closed = threading.Lock(), [], threading.Event()
 
     def run() -> None:
-        try:
-            bus = open_bus(cfg.bus, log_fn=lambda m: log.info("probe: %s", m), stop=stop)
-        except BusError as err:  # the router away for bus.open_retry_s: the service's own session says so too
-            log.warning("probe: no session (%s); not probing", err)
+        while not stop.is_set():
+            try:
+                bus = open_bus(cfg.bus, log_fn=lambda m: log.info("probe: %s", m), stop=stop)
+                break
+            except BusError as err:  # the router away for bus.open_retry_s: try again, never give up probing
+                log.warning("probe: no session yet (%s)", err)
+                if stop.wait(cfg.bus.probe_period_s):
+                    return
+        else:
             return
-        buses.append(bus)
-        BusProbe(probe[0], probe[1], stop, bus.query, cfg.bus.probe_period_s, cfg.bus.probe_dead_s).run()
+        with lock:  # a stop while the session opened: close it here, close() has run already
+            if closed.is_set():
+                bus.close()
+                return
+            buses.append(bus)
+        try:
+            ask = bus.query if hand == cfg.bus.hand_id else bus.view(hand).query
+            BusProbe(key, request, stop, ask, cfg.bus.probe_period_s, cfg.bus.probe_dead_s).run()
+        except Exception:  # noqa: BLE001 - a fault of the probe must not pass in silence
+            log.exception("probe: stopped by a fault; the service runs on unprobed")
 
     threading.Thread(target=run, name=f"{name}-bus-probe", daemon=True).start()
 
     def close() -> None:
-        for bus in buses:
-            bus.close()
+        with lock:
+            closed.set()
+            for bus in buses:
+                bus.close()
 
     return close
 
@@ -163,12 +188,12 @@ def run_service(
     cfg: Config,
     extra_tokens: tuple[str, ...] = (),
     realtime_priority: int = 0,
-    probe: tuple[str, Any] | None = None,
+    probe: tuple[str, Any, str] | tuple[str, Any] | None = None,
 ) -> None:
     """Run a node as this process's service (see the module's docstring). ``realtime_priority``:
     the process's threads at that ``SCHED_FIFO`` priority (0: normal scheduling), asked before the
     bus opens so that zenoh's threads inherit it (:mod:`grasp_stabilizer.shared.realtime`).
-    ``probe``: (a key the node serves, a request) for its :class:`BusProbe`."""
+    ``probe``: (a key the node serves, a request[, the hand]) for its :class:`BusProbe`."""
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s")
     enter_realtime_and_say(realtime_priority, name)
     stop = ServiceStop()

@@ -53,15 +53,43 @@ def test_no_reply_for_dead_s_fails_the_service_naming_the_key_and_the_last_error
     assert "Timeout" in stop.failure and "bus.probe_dead_s" in stop.failure
 
 
-def test_a_query_that_hangs_counts_as_no_reply():
-    clock, stop, release = Clock(), ServiceStop(), threading.Event()
-    probe = BusProbe("model/get", None, stop, lambda *a: release.wait(), period_s=0.05, dead_s=1.0, clock=clock)
-    clock.t = 2.0
+def test_a_query_that_hangs_counts_as_no_reply_and_is_not_asked_again():
+    clock, stop, release, asked = Clock(), ServiceStop(), threading.Event(), []
+
+    def query(*a):
+        asked.append(a)
+        release.wait()
+
+    probe = BusProbe("model/get", None, stop, query, period_s=0.05, dead_s=1.0, clock=clock, grace_s=0.05)
     try:
-        assert not probe.check()  # waits for the query only its timeout + 5 s... here 5.05 s at most
-        assert "the query hung" in stop.failure
+        clock.t = 0.5
+        assert probe.check()  # the query hangs; quiet 0.5 s of 1 s
+        clock.t = 1.0
+        assert not probe.check()  # still hanging: no second query, and now it is 1 s
+        assert len(asked) == 1 and "the query hung" in stop.failure
     finally:
         release.set()
+
+
+def test_a_clean_stop_while_probing_is_not_a_failure():
+    clock, stop = Clock(), ServiceStop()
+
+    def query(*a):
+        stop.set()  # SIGTERM arrives while the probe waits
+        raise BusError("nothing serves it")
+
+    probe = BusProbe("dataset/list", None, stop, query, period_s=10.0, dead_s=20.0, clock=clock)
+    clock.t = 30.0
+    assert not probe.check() and stop.failure is None
+
+
+def test_a_dead_time_under_two_periods_is_refused():
+    import pytest
+
+    from grasp_stabilizer.shared.config import ConfigError
+
+    with pytest.raises((ConfigError, ValueError), match="probe_dead_s"):
+        build_config({"bus": {"probe_period_s": 10, "probe_dead_s": 15}})
 
 
 def test_no_probe_in_peer_mode_or_when_switched_off():
@@ -72,4 +100,4 @@ def test_no_probe_in_peer_mode_or_when_switched_off():
     ):
         close = start_probe("x", cfg, stop, ("dataset/list", None))
         close()
-        assert threading.active_count() >= 1 and not [t for t in threading.enumerate() if t.name == "x-bus-probe"]
+        assert not [t for t in threading.enumerate() if t.name == "x-bus-probe"]

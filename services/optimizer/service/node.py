@@ -342,6 +342,13 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2) from None
     from grasp_stabilizer.shared.msgs import OptimizerQuery
 
+    # probed under a hand it serves: with optimizer.hands split between processes, the home hand
+    # (bus.hand_id, where models come from) may be another process's
+    served = (cfg.optimizer.hands or (cfg.bus.hand_id,))[0]
     run_service(
-        "optimizer", start, cfg, realtime_priority=cfg.control.realtime_priority, probe=("optimizer/status", OptimizerQuery())
+        "optimizer",
+        start,
+        cfg,
+        realtime_priority=cfg.control.realtime_priority,
+        probe=("optimizer/status", OptimizerQuery(), served),
     )
