@@ -333,6 +333,8 @@ class HandIONode(WorkerNode):
         with cv:
             if not self.driver_present:
                 return  # gone while we waited: nothing to write to
+            if self.stop.is_set() and not core.has_command():
+                return  # stopping: the hand keeps what it holds; a miss written on the way out is no command
             missed = core.counters["missed"]
             due = msg.step if self.lockstep else msg.step - 1
             target, ev = core.advance(due)
@@ -350,6 +352,14 @@ class HandIONode(WorkerNode):
         driver.write(target)
         if self.mon.enabled and msg.step % FLUSH_EVERY_STEPS == 0:
             self.mon.flush_rows()  # now: the command is out, the next state is a period away
+
+    def close(self) -> None:
+        """Stop the loop at once: the stop wakes a wait for a lockstep command (which may last
+        ``hand_io.lockstep_timeout_s``, longer than the join), so the loop never outlives close()."""
+        self.stop.set()
+        with self.cv:
+            self.cv.notify_all()
+        super().close()
 
     def log_state(self, st: HandState) -> None:
         log_hand_state(self.mon, st, self.cfg.hand.n_muscles, self.cfg.stabilizer.c_loss, self.core.counters.get("missed", 0))

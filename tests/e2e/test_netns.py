@@ -1,10 +1,12 @@
 """Two machines in one: the robot side (router, sim_hand, hand_io) in one network namespace, the
 compute side (trainer, optimizer) in another, joined by a veth pair - real network stacks, the
 shipped router and client configs (passwords, access control, TLS across the link). The loop runs
-end to end; then `tc netem` adds 10 ms and 50 ms each way, and hand_io's latency and deadline
-misses are reported at 5 Hz and 20 Hz (written to runs/netns.json and printed).
+end to end; then `tc netem` adds 10 ms and 50 ms each way at 5 Hz, 10 ms and 80 ms at 20 Hz, and
+hand_io's latency and deadline misses are reported (written to runs/netns.json and printed).
 
-Needs root (CI on these machines runs as root); skips with the reason elsewhere.
+Needs root (CI on these machines runs as root); skips with the reason elsewhere. Where the kernel
+has no netem (or ``GS_TEST_NO_NETEM=1``), a delay proxy on the compute side's link stands in; it
+measures its own delay, and the test checks it was never less than stated (docs/testing.md).
 """
 
 from __future__ import annotations
@@ -65,8 +67,9 @@ def link():
             "0ms",
             check=False,
         )
-        netem = r.returncode == 0
-        yield ns, dev, (None if netem else r.stderr.strip())
+        netem = r.returncode == 0 and not os.environ.get("GS_TEST_NO_NETEM")
+        why = r.stderr.strip() if r.returncode != 0 else "GS_TEST_NO_NETEM is set"
+        yield ns, dev, (None if netem else why)
     finally:
         for n in ns.values():
             _sh("ip", "netns", "del", n, check=False)  # takes its end of the veth pair with it
@@ -203,24 +206,40 @@ def test_loop_across_a_real_link_with_delay(link, tmp_path):
                 **json.loads(r.stdout.strip().splitlines()[-1]),
             }
             assert row["steps"] >= seconds * rate
-            if 2 * ms + 5 < 1000.0 / rate:  # the round trip fits in a period: the loop runs across the link
-                assert row["commands_accepted"] >= 0.9 * row["steps"], row
-            else:  # it does not: (nearly) every command arrives after its step, is refused as old, and hand_io holds
-                assert row["commands_accepted"] <= 0.05 * row["steps"] and row["late_commands_refused"] > 0.5 * row["steps"], row
-                assert row["deadline_misses"] >= 0.9 * row["steps"], row
-            return row
         finally:
             sysp.stop()
             assert not sysp.killed, sysp.killed
             if proxy is not None:
                 proxy.terminate()
-                proxy.wait()
+                out, _ = proxy.communicate(timeout=30)
+                measured = json.loads(out.strip().splitlines()[-1])
             if ms and netem_error is None:
                 _delay(ns, dev, 0)
+        if proxy is not None:
+            # the proxy delays as stated: never less (a chunk it reads late goes out late, never early)
+            row["proxy"] = measured
+            assert measured["chunks"] > row["steps"] and measured["delay_ms"]["min"] >= ms - 0.5, measured
+        return row
 
-    for rate in (5.0, 20.0):
-        for ms in (0, 10, 50):
-            rows.append(case(rate, ms))
+    def checked(rate: float, ms: int) -> dict:
+        row = case(rate, ms)
+        period_ms = 1000.0 / rate
+        # In real time a command for step k is accepted until the reading of step k+2 (hand_io
+        # takes one a step late: the method's one-step delay), so its window is two periods.
+        if 2 * ms + 5 < period_ms:  # the round trip fits in a period: the loop runs across the link
+            assert row["commands_accepted"] >= 0.9 * row["steps"], row
+        elif 2 * ms > 2 * period_ms + 40:  # far past the window, beyond any jitter: refused as old, hand_io holds
+            assert row["commands_accepted"] <= 0.05 * row["steps"] and row["late_commands_refused"] > 0.5 * row["steps"], row
+            assert row["deadline_misses"] >= 0.9 * row["steps"], row
+        else:
+            raise AssertionError(f"{ms} ms each way at {rate:g} Hz sits on the gate's window: the outcome is the jitter's")
+        return row
+
+    # 20 Hz: 10 ms fits a 50 ms period; 80 ms each way (160 ms) is far past the 100 ms window. 50 ms
+    # each way would be a 100 ms round trip on a 100 ms window, decided by the machine's jitter.
+    for rate, delays in ((5.0, (0, 10, 50)), (20.0, (0, 10, 80))):
+        for ms in delays:
+            rows.append(checked(rate, ms))
             print(json.dumps(rows[-1]))
     out = ROOT / "runs" / "netns.json"
     out.parent.mkdir(exist_ok=True)

@@ -293,9 +293,13 @@ def test_a_restarted_hand_io_resumes_from_the_targets_the_driver_holds():
     """Found by the chaos run: a hand-IO that restarts (or a link that comes back) must not jump the
     hand to the grasp posture; the driver says what it holds, hand-IO goes on from there."""
     bus = InMemoryBus()
-    hand = FakeHand()
+    hand = SlowWriteHand()
     server = DriverServer(bus, hand, name="fake").start()
     assert bus.query("hand/raw/info", InfoQuery()).target_length_m == []  # nothing written yet
+    sent: list[TargetsMsg] = []
+    readings: list[RawSensorsMsg] = []
+    bus.subscribe("hand/raw/targets", sent.append)
+    bus.subscribe("hand/raw/sensors", readings.append)
     stop = ServiceStop()
     node = _hand_io(bus, stop)
     du = node.cfg.hand_io.max_du_per_step
@@ -313,6 +317,11 @@ def test_a_restarted_hand_io_resumes_from_the_targets_the_driver_holds():
     finally:
         stop.set()
         node.close()
+    # The bridge writes targets on its own thread, from a queue: when hand-IO's close() returns,
+    # the last targets it sent may not be written yet (the slow write makes that the usual case).
+    # The hand has answered them once it publishes the reading that follows them.
+    last = sent[-1].step
+    wait_for(lambda: readings[-1].step > last, 5, "the hand to answer the old hand-IO's last targets")
     held = bus.query("hand/raw/info", InfoQuery()).target_length_m
     assert held == pytest.approx(hand.writes[-1].tolist()) and held[0] > L0[0] + 0.01  # 1.5 model units = 15 mm
     n = len(hand.writes)
@@ -334,6 +343,55 @@ def test_a_restarted_hand_io_resumes_from_the_targets_the_driver_holds():
     server.replace(FakeHand())  # a re-grasp holds its own posture: nothing to resume
     assert bus.query("hand/raw/info", InfoQuery()).target_length_m == []
     server.close()
+
+
+class SlowWriteHand(FakeHand):
+    """A hand whose write takes a while, as a serial link's does."""
+
+    def write(self, target):
+        time.sleep(0.02)
+        return super().write(target)
+
+
+def test_the_bridge_writes_targets_after_they_are_sent_so_a_closed_hand_io_may_have_some_unwritten():
+    """The order the restart test relies on, shown: a target hand-IO sent is written later, on the
+    bridge's own thread; the reading after it is the proof that it was."""
+    bus = InMemoryBus()
+    hand = SlowWriteHand()
+    server = DriverServer(bus, hand, name="fake").start()
+    readings: list[RawSensorsMsg] = []
+    bus.subscribe("hand/raw/sensors", readings.append)
+    try:
+        wait_for(lambda: readings, 5, "the first reading")
+        bus.publish("hand/raw/targets", TargetsMsg(step=readings[-1].step, target_length_m=L0.tolist()))
+        assert hand.writes == []  # sent, not written yet: publish only queued it
+        wait_for(lambda: readings[-1].step == 1, 5, "the reading after the write")
+        assert len(hand.writes) == 1
+    finally:
+        server.close()
+
+
+def test_hand_io_stops_at_once_while_it_waits_for_a_lockstep_command():
+    """A stop wakes the loop: it neither waits out ``lockstep_timeout_s`` (10 s, past close()'s join)
+    nor writes the held command after it was told to stop."""
+    bus = InMemoryBus()
+    hand = FakeHand()
+    server = DriverServer(bus, hand, name="fake").start()
+    states: list[HandState] = []
+    bus.subscribe("hand/state", states.append)
+    stop = ServiceStop()
+    node = _hand_io(bus, stop)
+    try:
+        bus.query("hand/control", ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
+        wait_for(lambda: any(st.mode == "stabilize" for st in states), 5, "a state in stabilize (no one answers it)")
+        n = len(hand.writes)
+        t0 = time.monotonic()
+        node.close()
+        assert time.monotonic() - t0 < 2.0 and not node.worker.is_alive()
+        assert len(hand.writes) == n  # no miss written on the way out
+    finally:
+        stop.set()
+        server.close()
 
 
 def test_held_targets_outside_the_limits_or_of_another_size_are_not_resumed():
