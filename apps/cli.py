@@ -635,10 +635,15 @@ def sim_sweep(
 def experiment_cmd(
     name: str = typer.Argument(
         ...,
-        help="A task (" + TASKS_HELP + "), frontier TASK (the firm curve and T_min), training, "
+        help="A task (" + TASKS_HELP + "), frontier TASK (the firm curve and T_min), heldout (tool variants drawn on "
+        "held-out seeds, each with its firm curve), training, "
         "or all (every task, the tool variants, the firm curves, the training curves).",
     ),
     target: Optional[str] = typer.Argument(None, help="For frontier: the task whose firm curve to measure."),
+    draws: Optional[int] = typer.Option(
+        None, "--draws", help="heldout: tool variants drawn per task (default 12), on held-out seeds (docs/method.md)."
+    ),
+    tasks: Optional[str] = typer.Option(None, "--tasks", help="heldout: comma-separated tasks to draw (default hammer,broom)."),
     config: Optional[Path] = ConfigOpt,
     hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
@@ -734,6 +739,8 @@ def experiment_cmd(
         long_s=long,
         task=target,
         refine_frontier=refine_frontier,
+        draws=draws,
+        tasks=tasks,
     )
     if topology not in ("peer", "router"):
         raise CliError(f"--topology must be peer or router, got {topology!r}")

@@ -26,11 +26,13 @@ from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
 from grasp_stabilizer.services.trainer.core import train_model
+from grasp_stabilizer.shared import seeds
 from grasp_stabilizer.shared.config import Config, build_config, with_overrides
-from grasp_stabilizer.shared.evaluation import load_coupling, one_step_delay
+from grasp_stabilizer.shared.evaluation import one_step_delay
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelHeader
 from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.shared.yardstick import stroke_coupling
 
 
 def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_roll_s: float = 3.0) -> dict[str, float]:  # type: ignore[no-untyped-def]
@@ -72,9 +74,11 @@ def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_rol
         "turn_deg": hand.tool_rot_deg,
         "kept": float(hand.released_at_s is None),
     }
-    c = load_coupling(np.concatenate(load_tension), np.concatenate(load), hand.sim.params.load_every * hand.sim.m.opt.timestep)
+    dt = hand.sim.params.load_every * hand.sim.m.opt.timestep
+    c = stroke_coupling(np.concatenate(load_tension), np.concatenate(load), dt, tool.period_s / tool.speed)
     out.update(
-        lag_s=c["lag_s"] if c["lag_s"] is not None else float("nan"), corr=c["corr"] if c["corr"] is not None else float("nan")
+        lead_s=c["lead_s"] if c["lead_s"] is not None else float("nan"),
+        corr=c["corr"] if c["corr"] is not None else float("nan"),
     )
     hand.close()
     return out
@@ -85,6 +89,12 @@ def main() -> None:
     ap.add_argument("--task", default="hammer")
     ap.add_argument("--bouts", default="10,10", help="WORK,REST seconds of the trials ('' for continuous work).")
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument(
+        "--first-seed",
+        type=int,
+        default=seeds.TUNING.start,
+        help="The first trial seed: a tuning seed (grasp_stabilizer.shared.seeds); evaluation seeds are refused.",
+    )
     ap.add_argument("--levels", default="0,1,2,3,4,5")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--scheduled", type=float, default=3.0, help="scheduled's level, mm.")
@@ -93,6 +103,10 @@ def main() -> None:
     ap.add_argument("--only", default="", help="Comma-separated subset of conditions.")
     ap.add_argument("--cache", default="runs/anticipation-study", help="Where the two models are kept between runs.")
     a = ap.parse_args()
+    try:
+        trial_seeds = seeds.tuning_seeds(a.seeds, a.first_seed)  # a study chooses settings: tuning seeds only
+    except seeds.SeedRangeError as err:
+        ap.error(str(err))
     cfg = build_config(overrides={"train.epochs": a.epochs})
     over = {}
     for kv in a.set:
@@ -135,12 +149,12 @@ def main() -> None:
     for name, make in conds.items():
         if only and name not in only:
             continue
-        rs = [trial(cfg, a.task, tool, 10_000 + s, make(), a.seconds) for s in range(a.seeds)]  # type: ignore[operator]
+        rs = [trial(cfg, a.task, tool, s, make(), a.seconds) for s in trial_seeds]  # type: ignore[operator]
         m = {k: float(np.mean([r[k] for r in rs])) for k in rs[0]}
         rows[name] = m
         print(
             f"{name:<24} tension {m['tension_n']:6.1f} N  slide {m['slide_mm']:6.2f} mm  turn {m['turn_deg']:5.1f} deg  kept {m['kept']:.2f}"
-            f"  load lag {m['lag_s']:+.3f} s (corr {m['corr']:.2f})",
+            f"  lead on the load {m['lead_s']:+.3f} s (corr {m['corr']:.2f})",
             flush=True,
         )
     print(json.dumps(rows))

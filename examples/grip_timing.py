@@ -19,6 +19,7 @@ from grasp_stabilizer.apps.pipeline import capture_s_keep
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
+from grasp_stabilizer.shared import seeds
 from grasp_stabilizer.shared.config import build_config
 from grasp_stabilizer.shared.evaluation import one_step_delay
 from grasp_stabilizer.shared.losses import l_eval, moving_average
@@ -63,14 +64,24 @@ def main() -> None:
     ap.add_argument("--squeeze-mm", type=float, default=3.0)
     ap.add_argument("--delays", default="0,5,15", help="Seconds after the hammering starts at which the squeeze begins.")
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument(
+        "--first-seed",
+        type=int,
+        default=seeds.TUNING.start,
+        help="The first trial seed: a tuning seed (grasp_stabilizer.shared.seeds); evaluation seeds are refused.",
+    )
     a = ap.parse_args()
+    try:
+        trial_seeds = seeds.tuning_seeds(a.seeds, a.first_seed)  # a study chooses settings: tuning seeds only
+    except seeds.SeedRangeError as err:
+        ap.error(str(err))
     print(f"squeeze {a.squeeze_mm:g} mm on every muscle, 3 s pre-roll, 60 s of hammering; mean over {a.seeds} seeds")
     print("squeeze from     slide mm  turn deg  L_eval at the end")
     for d in [float(x) for x in a.delays.split(",")]:
-        rows = [trial(a.squeeze_mm, d, 10_000 + s) for s in range(a.seeds)]
+        rows = [trial(a.squeeze_mm, d, s) for s in trial_seeds]
         m = {k: float(np.mean([abs(r[k]) for r in rows])) for k in rows[0]}
         print(f"{d:5.1f} s in     {m['slide_mm']:8.2f}  {m['turn_deg']:8.1f}  {m['l_eval_end']:8.2f}")
-    rows = [trial(0.0, 0.0, 10_000 + s) for s in range(a.seeds)]
+    rows = [trial(0.0, 0.0, s) for s in trial_seeds]
     m = {k: float(np.mean([abs(r[k]) for r in rows])) for k in rows[0]}
     print(f"never (u = 0)  {m['slide_mm']:8.2f}  {m['turn_deg']:8.1f}  {m['l_eval_end']:8.2f}")
 

@@ -25,6 +25,7 @@ from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
+from grasp_stabilizer.shared import seeds
 from grasp_stabilizer.shared.config import build_config, with_overrides
 from grasp_stabilizer.shared.predictive_model import FoldedNetwork
 from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
@@ -90,15 +91,25 @@ def main() -> None:
     ap.add_argument("--task", default="broom")
     ap.add_argument("--bouts", default="", help="WORK,REST seconds ('' for continuous work).")
     ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument(
+        "--first-seed",
+        type=int,
+        default=seeds.TUNING.start,
+        help="The first trial seed: a tuning seed (grasp_stabilizer.shared.seeds); evaluation seeds are refused.",
+    )
     ap.add_argument("--rates", default="5,25")
     ap.add_argument("--cache", default="runs/anticipation-study")
     a = ap.parse_args()
+    try:
+        trial_seeds = seeds.tuning_seeds(a.seeds, a.first_seed)  # a study chooses settings: tuning seeds only
+    except seeds.SeedRangeError as err:
+        ap.error(str(err))
     cache = Path(a.cache) / f"{a.task}-{physics_digest()}-300-ts2"  # the study's models (examples/anticipation_study.py)
     net = FoldedNetwork.load(cache / "plan.safetensors", dtype="float32")
     bw = [float(x) for x in a.bouts.split(",")] if a.bouts else [0.0, 0.0]
     tool = tool_params(a.task, bout_work_s=bw[0], bout_rest_s=bw[1])
     for r in [float(x) for x in a.rates.split(",")]:
-        rows = [trial(a.task, tool, 10_000 + s, net, r) for s in range(a.seeds)]
+        rows = [trial(a.task, tool, s, net, r) for s in trial_seeds]
         mean = {key: float(np.mean([x[key] for x in rows])) for key in rows[0]}
         print(
             f"reflex at {r:g} Hz: tension {mean['tension_n']:6.1f} N  slide {mean['slide_mm']:6.2f} mm  "

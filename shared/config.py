@@ -1,6 +1,6 @@
 """Configuration: pydantic models whose defaults are exactly the paper's parameters.
 
-Every parameter of METHOD.md lives here, once. Values that cross a boundary carry their unit in
+Every parameter of docs/method.md lives here, once. Values that cross a boundary carry their unit in
 the field name (``u_min_mm``); the model-unit form is a derived property (``u_min``). Choices
 the paper leaves open are marked "(choice)" in the field description.
 

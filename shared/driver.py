@@ -4,7 +4,7 @@ hand-IO talks to a :class:`HandDriver` and cannot tell which is behind it. Readi
 (:class:`grasp_stabilizer.shared.sensing.RawSensors`); targets are muscle lengths in metres; the conversion to model
 units is hand-IO's job. Light: numpy only, no torch, mujoco or rerun.
 
-Clocks (DESIGN.md, "Time"): a driver runs either in **lockstep** - ``write`` advances the hand one
+Clocks (docs/design.md): a driver runs either in **lockstep** - ``write`` advances the hand one
 control period, deterministically, and the next ``read`` is that period's reading - or in **real
 time** - the hand runs at its own rate, ``write`` sets the target held from now on, and ``read``
 waits for the next period's reading. A real-time driver may declare a class attribute

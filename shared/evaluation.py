@@ -129,23 +129,25 @@ def one_step_delay(
         u_cur = u_next
 
 
-# --- holding, effort and the firm curve (docs/anticipation.md) ----------------------------------------
+# --- holding, effort and the firm curve (docs/method.md) -------------------------------------------
 #: The one rule of holding, unless a task declares its own (with the reason, in its task file):
-#: mean |slide| <= 1 mm, mean |turn| <= 15 deg, and the tool kept in every trial.
+#: p95 |slide| <= 1 mm and p95 |turn| <= 15 deg over the task, and the tool kept in every trial.
 HOLD_SLIDE_MM = 1.0
 HOLD_TURN_DEG = 15.0
 
 
 @dataclass(frozen=True)
 class HoldingRule:
-    """When a condition holds the tool: every trial kept, and (where set) the mean |slide| and
-    mean |turn| over the trials within bounds. A task may declare its own (``why`` says why)."""
+    """When a condition holds the tool: every trial kept, and (where set) the p95 of |slide| and
+    of |turn| over the task within bounds (docs/method.md, "The yardstick": the experiment reads
+    them from their intervals). A task may declare its own (``why`` says why)."""
 
     slide_mm: float | None = HOLD_SLIDE_MM
     turn_deg: float | None = HOLD_TURN_DEG
     why: str = ""
 
     def holds(self, kept: int, trials: int, slide_abs_mm: float | None, turn_deg: float | None) -> bool:
+        """On point figures (no interval): every trial kept and the figures within the bounds."""
         if trials == 0 or kept < trials:
             return False
         if self.slide_mm is not None and (slide_abs_mm is None or slide_abs_mm > self.slide_mm):
@@ -153,8 +155,8 @@ class HoldingRule:
         return not (self.turn_deg is not None and (turn_deg is None or turn_deg > self.turn_deg))
 
     def describe(self) -> str:
-        parts = [f"mean |slide| <= {self.slide_mm:g} mm"] if self.slide_mm is not None else []
-        parts += [f"mean |turn| <= {self.turn_deg:g} deg"] if self.turn_deg is not None else []
+        parts = [f"p95 |slide| <= {self.slide_mm:g} mm"] if self.slide_mm is not None else []
+        parts += [f"p95 |turn| <= {self.turn_deg:g} deg"] if self.turn_deg is not None else []
         return ", ".join(parts + ["kept in every trial"]) + (f" ({self.why})" if self.why else "")
 
 
@@ -163,64 +165,3 @@ def effort_figures_n(tension_n: Any) -> tuple[float | None, float | None]:
     controller was in charge (the pre-roll included). RMS weighs peaks as motor heating does."""
     t = np.asarray(tension_n, dtype=np.float64)
     return (float(t.mean()), float(np.sqrt(np.mean(t * t)))) if t.size else (None, None)
-
-
-def t_min(points: list[dict[str, Any]], rule: HoldingRule) -> tuple[float | None, float | None]:
-    """T_min of a firm curve: (mean tension N, level mm) of the lightest constant squeeze that holds
-    under ``rule``; (None, None) when none holds. ``points``: per level ``level_mm``,
-    ``mean_tension_n``, ``tool_slide_mm`` (mean |slide|), ``tool_rot_deg``, ``kept``, ``trials``."""
-    ok = [
-        p
-        for p in points
-        if p.get("mean_tension_n") is not None
-        and rule.holds(p["kept"], p["trials"], p.get("tool_slide_mm"), p.get("tool_rot_deg"))
-    ]
-    if not ok:
-        return None, None
-    best = min(ok, key=lambda p: (p["mean_tension_n"], p["level_mm"]))
-    return float(best["mean_tension_n"]), float(best["level_mm"])
-
-
-#: The window of lags the tension-load coupling is searched over, s.
-COUPLING_WINDOW_S = 0.5
-#: Both series are taken about their moving mean over this long (one hammer stroke): the coupling
-#: within the motion, not the slow drift of a squeeze level, which is uncorrelated with the strokes.
-COUPLING_DETREND_S = 1.0
-
-
-def _detrended(a: NDArray[np.float64], k: int) -> NDArray[np.float64]:
-    if k < 2 or len(a) < k:
-        return a - a.mean()
-    c = np.cumsum(np.concatenate([[0.0], a]))
-    lo = np.clip(np.arange(len(a)) - k // 2, 0, len(a))
-    hi = np.clip(np.arange(len(a)) + k - k // 2, 0, len(a))
-    return a - (c[hi] - c[lo]) / (hi - lo)
-
-
-def load_coupling(
-    tension_n: Any, load_n: Any, dt_s: float, window_s: float = COUPLING_WINDOW_S, detrend_s: float = COUPLING_DETREND_S
-) -> dict[str, float | None]:
-    """How the summed tension follows the tool's load on the hand, sampled every ``dt_s``: the lag
-    (s) within +-``window_s`` at which their correlation peaks, and that correlation. A negative
-    lag means the tension leads the load (it rises before the load does), 0 that it meets it,
-    positive that it follows. Both series are taken about their moving mean over ``detrend_s``
-    (0: their plain means); None when either is flat."""
-    t = np.asarray(tension_n, dtype=np.float64)
-    x = np.asarray(load_n, dtype=np.float64)
-    n = min(len(t), len(x))
-    if n < 3 or dt_s <= 0:
-        return {"lag_s": None, "corr": None}
-    k = int(round(detrend_s / dt_s)) if detrend_s > 0 else 0
-    t, x = _detrended(t[:n], k), _detrended(x[:n], k)
-    st, sx = float(np.sqrt(np.dot(t, t))), float(np.sqrt(np.dot(x, x)))
-    if st == 0 or sx == 0:
-        return {"lag_s": None, "corr": None}
-    K = min(n - 2, int(round(window_s / dt_s)))
-    best_k, best_c = 0, -np.inf
-    for k in range(-K, K + 1):
-        # tension at time i + k against load at time i: k > 0, the tension comes later
-        c = float(np.dot(t[k:], x[: n - k])) if k >= 0 else float(np.dot(t[: n + k], x[-k:]))
-        c /= st * sx
-        if c > best_c:
-            best_k, best_c = k, c
-    return {"lag_s": best_k * dt_s, "corr": best_c}

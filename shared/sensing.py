@@ -1,7 +1,7 @@
 """Raw hand readings (SI units) and their conversion to the model's state (s, i).
 
 A driver - the simulated hand or a real hardware bridge - reports :class:`RawSensors` in SI units;
-converting them to model units is hand-IO's job (DESIGN.md), done here once for everyone.
+converting them to model units is hand-IO's job (docs/design.md), done here once for everyone.
 """
 
 from __future__ import annotations

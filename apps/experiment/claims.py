@@ -14,9 +14,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from grasp_stabilizer.apps.experiment.figures import kept_only, long_run_figures, mean_of, series_of
+from grasp_stabilizer.apps.experiment.figures import effort_key, kept_only, long_run_figures, mean_of, series_of
 from grasp_stabilizer.apps.experiment.plan import SCRIPTED
 from grasp_stabilizer.shared import controllers
+from grasp_stabilizer.shared.yardstick import bootstrap_mean_ci, verdict
 
 Claim = tuple[str, "bool | None", str]  # (the claim, whether it holds here (None: cannot tell), the figures)
 
@@ -24,8 +25,26 @@ Claim = tuple[str, "bool | None", str]  # (the claim, whether it holds here (Non
 HEADLINE_CONDITIONS = ("none", "stabilizer", "adaptive", "reactive", "scheduled", "anticipatory")
 
 
+def paired_diff_ci(res: dict[str, Any], a: str, b: str, key: str) -> tuple[float, tuple[float, float] | None] | None:
+    """Mean of ``a`` minus ``b`` in ``key`` over the trial seeds both ran (every seed runs every
+    condition: a paired comparison), with its bootstrap interval; None without a common trial."""
+    ra = {r["seed"]: r.get(key) for r in res["conditions"].get(a, []) if r["error"] is None}
+    rb = {r["seed"]: r.get(key) for r in res["conditions"].get(b, []) if r["error"] is None}
+    d = [ra[s] - rb[s] for s in ra if s in rb and ra[s] is not None and rb[s] is not None]
+    if not d:
+        return None
+    return float(np.mean(d)), bootstrap_mean_ci(d)
+
+
+def _below(ci: tuple[float, float] | None, bound: float) -> bool | None:
+    """True where the whole interval is at or under ``bound``, False where it is over, None between."""
+    v = verdict(ci, bound)
+    return True if v == "below" else False if v == "above" else None
+
+
 def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
-    """The anticipatory stabilizer's goals (docs/anticipation.md) on every tool and variant."""
+    """The anticipatory stabilizer's goals (docs/anticipation.md) on every tool and variant, by the
+    yardstick: reached (yes) or missed (no) only where the intervals say so, else not shown (-)."""
     out: list[tuple[str, bool | None, str]] = []
     for name, res in results["experiments"].items():
         sm, fr = res["summary"], res.get("frontier") or {}
@@ -34,67 +53,92 @@ def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, 
             continue
         rule_kept_only = kept_only(res)
         m = lambda s, k: None if s is None or s.get(k) is None else s[k]["mean"]  # noqa: E731
-        tn, tl = fr.get("t_min_n"), fr.get("t_min_level_mm")
-        ratio = fr["tension_ratio"].get("anticipatory")
+        tn = fr.get("t_min_n")
         bouts = bool(res["tool_overrides"].get("bout_work_s"))
-        kept = a["held_full"] == a["trials"]
+        verdict_a = a.get("verdict", "not shown")
         if tn is not None:
-            t = sm[f"{controllers.frontier()}:{tl:g}"]
-            sl_ok = rule_kept_only or (
-                m(a, "tool_slide_abs_mm") is not None and m(a, "tool_slide_abs_mm") <= m(t, "tool_slide_abs_mm") + 0.5
-            )
-            tu_ok = rule_kept_only or (m(a, "tool_rot_deg") is not None and m(a, "tool_rot_deg") <= m(t, "tool_rot_deg") + 5.0)
             cap = 0.85 if bouts else 1.0
-            figs = (
-                f"ratio {ratio:.2f} (goal <= {cap:g}); |slide| {m(a, 'tool_slide_abs_mm'):.2f} vs {m(t, 'tool_slide_abs_mm'):.2f} mm, "
-                f"turn {m(a, 'tool_rot_deg'):.1f} vs {m(t, 'tool_rot_deg'):.1f} deg at T_min ({tl:g} mm, {tn:.0f} N); kept {a['held_full']}/{a['trials']}"
-                if m(a, "tool_slide_abs_mm") is not None
-                else f"ratio {ratio:.2f}; kept {a['held_full']}/{a['trials']}, the pose not averaged over drops"
+            ratio, rci = fr["tension_ratio"].get("anticipatory"), (fr.get("tension_ratio_ci") or {}).get("anticipatory")
+            under = _below(rci, cap)
+            ok = (
+                False
+                if verdict_a in ("drops", "slides", "turns") or under is False
+                else (True if verdict_a == "holds" and under else None)
             )
+            rtxt = "-" if ratio is None else f"{ratio:.2f}" + (f" [{rci[0]:.2f}, {rci[1]:.2f}]" if rci else "")
             out.append(
                 (
-                    f"{name}: holds as well as the T_min squeeze at tension_ratio <= {cap:g}",
-                    bool(kept and sl_ok and tu_ok and ratio is not None and ratio <= cap),
-                    figs,
+                    f"{name}: holds by the rule at tension_ratio <= {cap:g}",
+                    ok,
+                    f"{verdict_a}; ratio {rtxt} against T_min {tn:.1f} N; p95 |slide| {m(a, 'slide_p95_mm') or 0:.2f} mm, "
+                    f"p95 |turn| {m(a, 'turn_p95_deg') or 0:.1f} deg; kept {a['held_full']}/{a['trials']}",
                 )
             )
             sch = sm.get(SCRIPTED)
             if bouts and sch is not None and sch["holds"] and a["holds"]:
+                key = effort_key(a)
+                d = paired_diff_ci(res, "anticipatory", SCRIPTED, key)
+                if d is not None:
+                    mean_d, dci = d
+                    out.append(
+                        (
+                            f"{name}: less tension than {SCRIPTED} (both hold; paired by seed)",
+                            None if dci is None else (True if dci[1] < 0 else False if dci[0] >= 0 else None),
+                            f"{mean_d:+.1f} N" + (f" [{dci[0]:+.1f}, {dci[1]:+.1f}]" if dci else ""),
+                        )
+                    )
+        else:
+            pts = [p for p in fr["points"] if p.get("slide_p95_mm") is not None and p.get("turn_p95_deg") is not None]
+            ci = a.get("ci") or {}
+            if pts and not rule_kept_only:
+                least_sl, least_tu = min(p["slide_p95_mm"] for p in pts), min(p["turn_p95_deg"] for p in pts)
+                sl_ci, tu_ci = ci.get("slide_p95_mm"), ci.get("turn_p95_deg")
+                both = [
+                    None if c is None else (True if c[1] < least else False if c[0] >= least else None)
+                    for c, least in ((sl_ci, least_sl), (tu_ci, least_tu))
+                ]
+                ok = False if False in both or verdict_a == "drops" else (True if all(both) else None)
                 out.append(
                     (
-                        f"{name}: no more tension than {SCRIPTED} (both hold)",
-                        m(a, "mean_tension_n") <= m(sch, "mean_tension_n"),
-                        f"{m(a, 'mean_tension_n'):.0f} N vs {m(sch, 'mean_tension_n'):.0f} N",
+                        f"{name}: no squeeze holds; p95 slide and turn below every level of the firm curve",
+                        ok,
+                        f"p95 |slide| {_fmt_ci(m(a, 'slide_p95_mm'), sl_ci, '.2f')} mm, p95 |turn| "
+                        f"{_fmt_ci(m(a, 'turn_p95_deg'), tu_ci, '.1f')} deg; the curve's least: {least_sl:.2f} mm, {least_tu:.1f} deg",
                     )
                 )
-        else:
-            pts = fr["points"]
-            sl, tu = m(a, "tool_slide_abs_mm"), m(a, "tool_rot_deg")
-            ok = (
-                sl is not None
-                and tu is not None
-                and all(sl < p["tool_slide_mm"] and tu < p["tool_rot_deg"] for p in pts if p["tool_slide_mm"] is not None)
-            )
+        if rule_kept_only:
+            kci = (a.get("ci") or {}).get("kept")
             out.append(
                 (
-                    f"{name}: no squeeze holds; slide and turn below every level of the firm curve",
-                    bool(ok and kept),
-                    f"|slide| {sl if sl is None else round(sl, 2)} mm, turn {tu if tu is None else round(tu, 1)} deg; the curve's least: "
-                    f"{min(p['tool_slide_mm'] for p in pts):.2f} mm, {min(p['tool_rot_deg'] for p in pts):.1f} deg",
+                    f"{name}: anticipatory keeps the tool every trial",
+                    a["held_full"] == a["trials"] - a["failed"] and not a["failed"],
+                    f"{a['held_full']}/{a['trials']}" + (f" [{kci[0]:.2f}, {kci[1]:.2f}]" if kci else ""),
                 )
             )
-        if rule_kept_only:
-            out.append((f"{name}: anticipatory keeps the tool every trial", kept, f"{a['held_full']}/{a['trials']}"))
-        if not rule_kept_only and not bouts and a.get("load_lag_s"):
-            lag = a["load_lag_s"]["mean"]
+        c = a.get("coupling")
+        if not rule_kept_only and not bouts and c:
+            lead = c.get("lead_s")
+            ok = None
+            if c["coupled"] == c["trials"] and lead is not None:
+                ok = lead >= 0.0
+            elif c["coupled"] == 0:
+                ok = False
             out.append(
                 (
-                    f"{name}: the tension leads or meets the load (lag <= 0)",
-                    lag <= 0.0,
-                    f"lag {lag:+.3f} s (corr {a['load_corr']['mean']:.2f})",
+                    f"{name}: the grip moves with the load within the stroke, ahead of it or with it (lead >= 0)",
+                    ok,
+                    "no trial's grip moved with the load"
+                    if not c["coupled"]
+                    else f"median lead {lead:+.2f} s, gain {c['gain']:.2f}, r {c['corr']:.2f} in {c['coupled']}/{c['trials']} trials",
                 )
             )
     return out
+
+
+def _fmt_ci(v: float | None, ci: tuple[float, float] | None, f: str) -> str:
+    if v is None:
+        return "-"
+    return f"{v:{f}}" + (f" [{ci[0]:{f}}, {ci[1]:{f}}]" if ci else "")
 
 
 # --- the page ----------------------------------------------------------------------------------------
@@ -119,26 +163,28 @@ def adaptive_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, str]
                     f"{a:.2f}; best other {best_other} {others[best_other]:.2f}" if best_other else f"{a:.2f}",
                 )
             )
-        for key, what in (("tool_slide_mm", "absolute slide"), ("tool_rot_deg", "absolute turn")):
+        # the mean of each trial's p95 |slide| (|turn|) over the task: never the absolute value of a signed mean
+        for key, what in (("slide_p95_mm", "p95 |slide|"), ("turn_p95_deg", "p95 |turn|")):
             va = mean_of(res, "adaptive", key)
             rivals = {c: mean_of(res, c, key) for c in ("none", "stabilizer", "reactive", "mppi") if c in sm}
             rivals = {c: v for c, v in rivals.items() if v is not None}
             if va is not None and rivals:
-                ok = all(abs(va) <= abs(v) for v in rivals.values())
+                ok = all(va <= v for v in rivals.values())
                 out.append(
                     (
                         f"{name}: adaptive's mean {what} at most none's, stabilizer's, reactive's, mppi's",
                         ok,
-                        f"{abs(va):.1f} vs " + ", ".join(f"{c} {abs(v):.1f}" for c, v in rivals.items()),
+                        f"{va:.2f} vs " + ", ".join(f"{c} {v:.2f}" for c, v in rivals.items()),
                     )
                 )
-        ta, tf = mean_of(res, "adaptive", "mean_tension_n"), mean_of(res, controllers.frontier(), "mean_tension_n")
+        ek = effort_key(sm["adaptive"])
+        ta, tf = mean_of(res, "adaptive", ek), mean_of(res, controllers.frontier(), ek)
         if ta is not None and tf is not None:
             out.append((f"{name}: adaptive's mean tension below firm's", ta < tf, f"{ta:.0f} N vs {tf:.0f} N"))
         if kept_only(res):
             out.append(
                 (
-                    f"{name}: adaptive keeps the tool 5/5",
+                    f"{name}: adaptive keeps the tool in every trial",
                     sm["adaptive"]["held_full"] == sm["adaptive"]["trials"],
                     f"{sm['adaptive']['held_full']}/{sm['adaptive']['trials']}",
                 )

@@ -7,15 +7,20 @@ from typing import Any
 import numpy as np
 
 from grasp_stabilizer.shared.evaluation import (
-    COUPLING_DETREND_S,
     EVAL_MARKS_S,
     HoldingRule,
     effort_figures_n,
     l_eval_marks,
     l_eval_phase,
     mark_key,
-    t_min,
     tension_figures_n,
+)
+from grasp_stabilizer.shared.yardstick import (
+    bootstrap_mean_ci,
+    excursion,
+    interpolated_t_min,
+    verdict,
+    wilson_ci,
 )
 
 
@@ -33,17 +38,32 @@ def trial_row(
     tension_n: np.ndarray | None = None,
     pred_error: list[tuple[int, float, float]] | None = None,
     effort_tension_n: np.ndarray | None = None,
-    coupling: dict[str, float | None] | None = None,
+    coupling: dict[str, Any] | None = None,
+    slide_mm: np.ndarray | None = None,
+    turn_deg: np.ndarray | None = None,
+    channel_tension_n: np.ndarray | None = None,
+    arm_amplitude_m: np.ndarray | None = None,
+    rule: HoldingRule | None = None,
 ) -> dict[str, Any]:
     """The per-trial object of the JSON. ``smoothness`` is mean |u[t+1] - u[t]| over steps and
     muscles in mm per step; ``l_eval_ma_<k>s`` is None where the trial was shorter than k s;
     ``l_eval_phase`` is L_eval at the task's phase mark averaged over the cycles of the last 30 s
-    (None without a complete cycle); ``mean_tension_n`` / ``peak_tension_n`` the summed muscle
-    tension over all the time the controller was in charge, the pre-roll included, and its peak;
-    ``rms_tension_n`` its RMS; ``tool_slide_abs_mm`` |slide|; ``load_lag_s`` / ``load_corr`` how
-    the tension follows the tool's load (:func:`~grasp_stabilizer.shared.evaluation.load_coupling`;
-    None without load samples); ``pred_error`` / ``pred_error_T`` the model's mean error predicting
-    the states that came, 1 and T steps ahead (None without a model, or for a controller without one)."""
+    (None without a complete cycle); ``mean_tension_n`` the summed muscle tension over all the time
+    the controller was in charge, the pre-roll included (the effort figure before the yardstick,
+    kept for comparison); ``rms_tension_n`` / ``peak_tension_n`` the RMS and peak of the tension
+    over the task window; ``tool_slide_abs_mm`` |slide| at the end; ``pred_error`` /
+    ``pred_error_T`` the model's mean error predicting the states that came, 1 and T steps ahead
+    (None without a model, or for a controller without one).
+
+    The yardstick's figures (docs/method.md, "The yardstick"), from the per-step series when given:
+    ``slide_p95_mm`` / ``slide_max_mm`` / ``turn_p95_deg`` / ``turn_max_deg`` (|slide| and |turn|
+    over the task, from the motion's start: the pre-roll is not in the series), ``outside_s``
+    (seconds with either over the ``rule``'s bound), ``slide_end_mm`` / ``turn_end_deg`` (the end
+    pose); effort over the task window only: ``task_tension_n`` (mean summed tension),
+    ``work_tension_n`` / ``rest_tension_n`` (while the arm's plan moves it, and while it rests;
+    None where the trial has none), ``channel_tension_n`` (per channel, N); ``coupling``: how the
+    tension follows the tool's load within each stroke
+    (:func:`~grasp_stabilizer.shared.yardstick.stroke_coupling`; None without load samples)."""
     row: dict[str, Any] = {"seed": seed, **l_eval_marks(l_eval, seconds, rate_hz)}
     row["tool_slide_mm"] = float(truth["tool_slide_mm"])
     row["tool_rot_deg"] = float(truth["tool_rot_deg"])
@@ -54,16 +74,73 @@ def trial_row(
     row["opt_p99_ms"] = float(np.percentile(opt_ms, 99)) if opt_ms else None
     row["l_eval_phase"] = l_eval_phase(l_eval, phase_rad, phase_mark_rad, rate_hz) if phase_rad else None
     row["tool_slide_abs_mm"] = abs(row["tool_slide_mm"])
+    # the old effort figure, kept beside the new one for comparison: every controlled step, the pre-roll included
     effort = effort_tension_n if effort_tension_n is not None and len(effort_tension_n) else tension_n
-    row["mean_tension_n"], row["rms_tension_n"] = effort_figures_n(effort if effort is not None else [])
-    row["peak_tension_n"] = tension_figures_n(effort if effort is not None else [])[1]
-    row["load_lag_s"] = (coupling or {}).get("lag_s")
-    row["load_corr"] = (coupling or {}).get("corr")
-    row["load_detrend_s"] = COUPLING_DETREND_S  # the coupling's series taken about their moving mean over this (0: plain means)
+    row["mean_tension_n"] = effort_figures_n(effort if effort is not None else [])[0]
+    # RMS and peak over the task window, as the effort is counted now
+    row["rms_tension_n"] = effort_figures_n(tension_n if tension_n is not None else [])[1]
+    row["peak_tension_n"] = tension_figures_n(tension_n if tension_n is not None else [])[1]
+    row.update(yardstick_figures(slide_mm, turn_deg, tension_n, channel_tension_n, arm_amplitude_m, rate_hz, rule))
+    row["coupling"] = coupling
     row["pred_error"] = float(np.mean([p[1] for p in pred_error])) if pred_error else None
     row["pred_error_T"] = float(np.mean([p[2] for p in pred_error])) if pred_error else None
     row["error"] = None
     return row
+
+
+#: the yardstick's per-trial figures (None in a failed row)
+YARDSTICK_FIGURES = (
+    "slide_p95_mm",
+    "slide_max_mm",
+    "turn_p95_deg",
+    "turn_max_deg",
+    "outside_s",
+    "slide_end_mm",
+    "turn_end_deg",
+    "task_tension_n",
+    "work_tension_n",
+    "rest_tension_n",
+)
+
+
+def yardstick_figures(
+    slide_mm: np.ndarray | None,
+    turn_deg: np.ndarray | None,
+    tension_n: np.ndarray | None,
+    channel_tension_n: np.ndarray | None,
+    arm_amplitude_m: np.ndarray | None,
+    rate_hz: float,
+    rule: HoldingRule | None,
+) -> dict[str, Any]:
+    """The excursions and the task-window effort of one trial (see :func:`trial_row`)."""
+    rule = rule or HoldingRule()
+    out: dict[str, Any] = {k: None for k in YARDSTICK_FIGURES}
+    out["channel_tension_n"] = None
+    dt = 1.0 / rate_hz
+    if slide_mm is not None and len(slide_mm):
+        sl = excursion(slide_mm, dt)
+        out.update(slide_p95_mm=sl["p95"], slide_max_mm=sl["max"], slide_end_mm=sl["end"])
+    if turn_deg is not None and len(turn_deg):
+        tu = excursion(turn_deg, dt)
+        out.update(turn_p95_deg=tu["p95"], turn_max_deg=tu["max"], turn_end_deg=tu["end"])
+    if slide_mm is not None and turn_deg is not None and len(slide_mm) and len(slide_mm) == len(turn_deg):
+        out_mask = np.zeros(len(slide_mm), dtype=bool)
+        if rule.slide_mm is not None:
+            out_mask |= np.abs(slide_mm) > rule.slide_mm
+        if rule.turn_deg is not None:
+            out_mask |= np.abs(turn_deg) > rule.turn_deg
+        out["outside_s"] = float(np.count_nonzero(out_mask) * dt)
+    if tension_n is not None and len(tension_n):
+        t = np.asarray(tension_n, dtype=np.float64)
+        out["task_tension_n"] = float(t.mean())
+        if arm_amplitude_m is not None and len(arm_amplitude_m) == len(t):
+            amp = np.asarray(arm_amplitude_m, dtype=np.float64)
+            work, rest = amp > 0, amp == 0  # NaN (no plan came for the step) is neither
+            out["work_tension_n"] = float(t[work].mean()) if work.any() else None
+            out["rest_tension_n"] = float(t[rest].mean()) if rest.any() else None
+    if channel_tension_n is not None and np.ndim(channel_tension_n) == 2 and len(channel_tension_n):
+        out["channel_tension_n"] = [float(x) for x in np.asarray(channel_tension_n).mean(axis=0)]
+    return out
 
 
 def failed_row(seed: int, error: str) -> dict[str, Any]:
@@ -78,36 +155,95 @@ def failed_row(seed: int, error: str) -> dict[str, Any]:
         rms_tension_n=None,
         peak_tension_n=None,
         tool_slide_abs_mm=None,
-        load_lag_s=None,
-        load_corr=None,
-        load_detrend_s=None,
         pred_error=None,
         pred_error_T=None,
         opt_median_ms=None,
         opt_p99_ms=None,
+        channel_tension_n=None,
+        coupling=None,
         error=error,
     )
+    row.update({k: None for k in YARDSTICK_FIGURES})
     return row
 
 
 #: figures averaged over the trials that kept the tool only: a released tool's pose means nothing
-HELD_ONLY = ("tool_slide_mm", "tool_slide_abs_mm", "tool_rot_deg", "l_eval_phase")
-SUMMARY_FIGURES = [mark_key(m) for m in EVAL_MARKS_S] + [
+HELD_ONLY = (
     "tool_slide_mm",
     "tool_slide_abs_mm",
     "tool_rot_deg",
-    "smoothness",
     "l_eval_phase",
-    "mean_tension_n",
-    "rms_tension_n",
-    "peak_tension_n",
-    "load_lag_s",
-    "load_corr",
-    "pred_error",
-    "pred_error_T",
-    "opt_median_ms",
-    "opt_p99_ms",
-]
+    "slide_p95_mm",
+    "slide_max_mm",
+    "turn_p95_deg",
+    "turn_max_deg",
+    "slide_end_mm",
+    "turn_end_deg",
+)
+SUMMARY_FIGURES = (
+    [mark_key(m) for m in EVAL_MARKS_S]
+    + list(YARDSTICK_FIGURES)
+    + [
+        "tool_slide_mm",
+        "tool_slide_abs_mm",
+        "tool_rot_deg",
+        "smoothness",
+        "l_eval_phase",
+        "mean_tension_n",
+        "rms_tension_n",
+        "peak_tension_n",
+        "pred_error",
+        "pred_error_T",
+        "opt_median_ms",
+        "opt_p99_ms",
+    ]
+)
+
+
+#: figures whose mean gets a bootstrap interval in a condition's summary
+CI_FIGURES = (
+    "slide_p95_mm",
+    "turn_p95_deg",
+    "slide_end_mm",
+    "turn_end_deg",
+    "task_tension_n",
+    "work_tension_n",
+    "rest_tension_n",
+)
+#: a condition's holding verdicts (:func:`holding_verdict`)
+VERDICTS = ("holds", "drops", "slides", "turns", "not shown")
+
+
+def effort_key(s: dict[str, Any]) -> str:
+    """The effort figure of a trial row or a condition's summary: the task window's mean tension,
+    or (results from before it) the old figure over every controlled step, the pre-roll included."""
+    return "task_tension_n" if s.get("task_tension_n") is not None else "mean_tension_n"
+
+
+def holding_verdict(s: dict[str, Any], rule: HoldingRule) -> str:
+    """Whether a condition holds the tool, read from its intervals (docs/method.md):
+
+    * ``"drops"``: a trial dropped the tool (one observed drop disproves "kept in every trial");
+    * ``"slides"`` / ``"turns"``: the whole interval of the mean p95 |slide| (|turn|) is over the bound;
+    * ``"holds"``: every trial ran and kept the tool, and every bounded figure's interval is at or under its bound;
+    * ``"not shown"``: anything else - an interval across a bound, too few trials for one, a failed trial."""
+    ran = s["trials"] - s["failed"]
+    if ran == 0:
+        return "not shown"
+    if s["dropped"]:
+        return "drops"
+    ci = s.get("ci") or {}
+    checks = []
+    if rule.slide_mm is not None:
+        checks.append(("slides", verdict(ci.get("slide_p95_mm"), rule.slide_mm)))
+    if rule.turn_deg is not None:
+        checks.append(("turns", verdict(ci.get("turn_p95_deg"), rule.turn_deg)))
+    for name, v in checks:
+        if v == "above":
+            return name
+    if s["failed"] == 0 and all(v == "below" for _, v in checks):
+        return "holds"
+    return "not shown"
 
 
 def summarize(
@@ -115,7 +251,10 @@ def summarize(
 ) -> dict[str, dict[str, Any]]:
     """Per condition: mean and standard deviation of each figure over the trials that ran (the
     tool's pose over the trials that kept it), how many kept the tool for the whole run, how many
-    dropped it, and whether it holds under the task's ``rule``."""
+    dropped it; 95 % intervals (``ci``: a bootstrap of each :data:`CI_FIGURES` mean, Wilson for
+    the share kept); the grip-load coupling over the trials; the holding ``verdict`` under the
+    task's ``rule`` on the p95 figures (``holds`` is ``verdict == "holds"``), and
+    ``holds_end_pose``, the same rule on the end pose with no interval (the old yardstick)."""
     rule = rule or HoldingRule()
     out: dict[str, dict[str, Any]] = {}
     for name, rows in conditions.items():
@@ -131,15 +270,40 @@ def summarize(
             vals = [r.get(k) for r in (kept if k in HELD_ONLY else ok) if r.get(k) is not None]
             s[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
         s["released_at_s"] = [r["released_at_s"] for r in ok if r["released_at_s"] is not None]
+        s["ci"] = {
+            k: bootstrap_mean_ci([r[k] for r in (kept if k in HELD_ONLY else ok) if r.get(k) is not None]) for k in CI_FIGURES
+        }
+        s["ci"]["kept"] = wilson_ci(len(kept), len(ok))
+        chans = [r["channel_tension_n"] for r in ok if r.get("channel_tension_n")]
+        s["channel_tension_n"] = [float(x) for x in np.mean(chans, axis=0)] if chans else None
+        cps = [r["coupling"] for r in ok if r.get("coupling")]
+        coupled = [c for c in cps if c["coupled"]]
+        s["coupling"] = (
+            {
+                "trials": len(cps),
+                "coupled": len(coupled),
+                **{
+                    k: (float(np.median([c[k] for c in coupled])) if coupled else None)
+                    for k in ("lead_s", "gain", "corr", "tension_std_n")
+                },
+            }
+            if cps
+            else None
+        )
+        s["verdict"] = holding_verdict(s, rule)
+        s["holds"] = s["verdict"] == "holds"
         mean = lambda k: None if s[k] is None else s[k]["mean"]  # noqa: E731
-        s["holds"] = rule.holds(len(kept), len(rows), mean("tool_slide_abs_mm"), mean("tool_rot_deg"))
+        s["holds_end_pose"] = rule.holds(len(kept), len(rows), mean("tool_slide_abs_mm"), mean("tool_rot_deg"))
         out[name] = s
     return out
 
 
 def frontier_of(summary: dict[str, dict[str, Any]], rule: HoldingRule) -> dict[str, Any]:
-    """The firm curve in ``summary`` (its ``firm:<mm>`` conditions): the points, T_min, and every
-    condition's ``tension_ratio`` = mean tension / T_min (None where T_min is None)."""
+    """The firm curve in ``summary`` (its ``firm:<mm>`` conditions): the points (a level meets the
+    rule on the means of its trials' p95 figures), T_min interpolated where the curve crosses the
+    rule (:func:`~grasp_stabilizer.shared.yardstick.interpolated_t_min`) with the sampled level
+    beside it, and every condition's ``tension_ratio`` = mean task tension / T_min with its
+    bootstrap interval (``tension_ratio_ci``; T_min taken as known). None where T_min is None."""
     from grasp_stabilizer.shared import controllers
 
     points = []
@@ -148,26 +312,42 @@ def frontier_of(summary: dict[str, dict[str, Any]], rule: HoldingRule) -> dict[s
         base, _, level = cond.partition(":")
         if base != curve or not level:
             continue
-        mean = lambda k: None if s[k] is None else s[k]["mean"]  # noqa: E731
-        points.append(
-            {
-                "level_mm": float(level),
-                "mean_tension_n": mean("mean_tension_n"),
-                "rms_tension_n": mean("rms_tension_n"),
-                "tool_slide_mm": mean("tool_slide_abs_mm"),
-                "tool_rot_deg": mean("tool_rot_deg"),
-                "kept": s["held_full"],
-                "trials": s["trials"],
-                "holds": s["holds"],
-                "condition": cond,
-            }
-        )
+        mean = lambda k: None if s.get(k) is None else s[k]["mean"]  # noqa: E731
+        p = {
+            "level_mm": float(level),
+            "mean_tension_n": mean(effort_key(s)),
+            "rms_tension_n": mean("rms_tension_n"),
+            "tool_slide_mm": mean("tool_slide_abs_mm"),
+            "tool_rot_deg": mean("tool_rot_deg"),
+            "slide_p95_mm": mean("slide_p95_mm"),
+            "turn_p95_deg": mean("turn_p95_deg"),
+            "kept": s["held_full"],
+            "trials": s["trials"],
+            "condition": cond,
+        }
+        p["holds"] = rule.holds(p["kept"], p["trials"], p["slide_p95_mm"], p["turn_p95_deg"])
+        points.append(p)
     points.sort(key=lambda p: p["level_mm"])
-    tn, tl = t_min(points, rule)
-    ratios = {
-        c: (None if tn is None or s["mean_tension_n"] is None else s["mean_tension_n"]["mean"] / tn) for c, s in summary.items()
+    bounds = {k: b for k, b in (("slide_p95_mm", rule.slide_mm), ("turn_p95_deg", rule.turn_deg)) if b is not None}
+    tm = interpolated_t_min(points, bounds)
+    tn = tm["t_min_n"]
+    ratios: dict[str, float | None] = {}
+    ratio_ci: dict[str, tuple[float, float] | None] = {}
+    for c, s in summary.items():
+        k = effort_key(s)
+        if tn is None or s.get(k) is None:
+            ratios[c], ratio_ci[c] = None, None
+            continue
+        ratios[c] = s[k]["mean"] / tn
+        ci = (s.get("ci") or {}).get(k)
+        ratio_ci[c] = None if ci is None else (ci[0] / tn, ci[1] / tn)
+    return {
+        "points": points,
+        **tm,
+        "rule": rule.describe(),
+        "tension_ratio": ratios,
+        "tension_ratio_ci": ratio_ci,
     }
-    return {"points": points, "t_min_n": tn, "t_min_level_mm": tl, "rule": rule.describe(), "tension_ratio": ratios}
 
 
 # --- reading a saved results object -----------------------------------------------------------------

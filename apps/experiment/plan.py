@@ -19,7 +19,7 @@ CONDITIONS: tuple[str, ...] = conditions_all()
 
 def experiments_all() -> tuple[str, ...]:
     """One experiment per registered task (plug-ins' too), ``training`` and ``all``."""
-    return (*sim_tasks.names(), "frontier", "training", "all")
+    return (*sim_tasks.names(), "frontier", "heldout", "training", "all")
 
 
 #: The hand-scripted baseline: it squeezes at the tool's T_min level, measured on that tool just before.
@@ -103,6 +103,7 @@ class Plan:
     pre_roll_s: float = 3.0  # control runs this long from the grasp before the task motion starts
     refine_frontier: bool = False  # the firm curve at whole mm, refined by the half level below T_min's (all)
     long_s: float = 0.0  # > 0: a long stabilized hammer run, adaptive with and without its online fine-tunes (all: 300 s)
+    draw_seeds: tuple[int, ...] = ()  # heldout: the seed of each tool draw (the held-out range), per task
 
     def describe(self) -> str:
         what = ", ".join(f"{r.name} ({r.seconds:g} s)" for r in self.runs) or "-"
@@ -128,9 +129,12 @@ def make_plan(
     long_s: float | None = None,
     task: str | None = None,
     refine_frontier: bool | None = None,
+    draws: int | None = None,
+    tasks: str | list[str] | tuple[str, ...] | None = None,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
+    asked_conditions = bool(conditions)
     if long_s is not None and not (0.0 <= long_s <= 3600.0):
         raise ExperimentError(f"--long must be between 0 and 3600 s, got {long_s:g}")
     if not (0.0 <= pre_roll_s <= 60.0):
@@ -148,6 +152,30 @@ def make_plan(
         conditions = conditions or list(frontier_conditions())
     elif task is not None:
         raise ExperimentError(f"a second argument ({task!r}) is only for `experiment frontier TASK`")
+    if experiment != "heldout" and (draws is not None or tasks):
+        raise ExperimentError("--draws and --tasks are for `experiment heldout`")
+    draw_tasks: tuple[str, ...] = ()
+    draw_seeds: list[int] = []
+    if experiment == "heldout":
+        from grasp_stabilizer.apps.experiment.heldout import HELDOUT_CONDITIONS, HELDOUT_DRAWS, HELDOUT_TASKS
+        from grasp_stabilizer.shared.seeds import SeedRangeError, heldout_seeds
+
+        if isinstance(tasks, str):
+            tasks = [t.strip() for t in tasks.split(",") if t.strip()]
+        draw_tasks = tuple(tasks or HELDOUT_TASKS)
+        bad = [t for t in draw_tasks if t not in sim_tasks.names()]
+        if bad:
+            raise ExperimentError(f"--tasks: unknown task(s) {', '.join(bad)}; choose from {', '.join(sim_tasks.names())}")
+        n_draws = HELDOUT_DRAWS if draws is None else draws
+        if n_draws < 1:
+            raise ExperimentError(f"--draws must be >= 1, got {n_draws}")
+        try:
+            draw_seeds = heldout_seeds(n_draws, seed)
+        except SeedRangeError as err:
+            raise ExperimentError(f"--draws {n_draws} --seed {seed}: {err}") from None
+        if not conditions:
+            known_now = set(conditions_all())
+            conditions = [c for c in HELDOUT_CONDITIONS if c in known_now] + list(COARSE_FRONTIER)
     if isinstance(conditions, str):
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
     known = conditions_all()
@@ -180,6 +208,13 @@ def make_plan(
         raise ExperimentError(f"--seconds must be in (0, 600], got {seconds!r}")
     if seed < 0:
         raise ExperimentError(f"--seed must be >= 0, got {seed}")
+    if isinstance(trials, int) and not isinstance(trials, bool) and trials >= 1:
+        from grasp_stabilizer.shared.seeds import SeedRangeError, evaluation_seeds
+
+        try:
+            evaluation_seeds(trials, seed)  # an experiment's trials are evaluation seeds, never tuning ones
+        except SeedRangeError as err:
+            raise ExperimentError(f"--seed {seed} with --trials {trials}: {err}") from None
     if training_seeds < 1:
         raise ExperimentError(f"--training-seeds must be >= 1, got {training_seeds}")
     if epochs is not None and epochs < 1:
@@ -192,10 +227,17 @@ def make_plan(
 
     if quick:
         trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
-    tasks = {"all": list(sim_tasks.names()), "training": [], "frontier": [task]}.get(experiment, [experiment])
     runs = []
-    for task in tasks:
-        runs.append(TaskRun(task, task, dict(overrides), float(seconds or task_seconds(task))))
+    if experiment == "heldout":
+        from grasp_stabilizer.apps.experiment.heldout import draw_tool
+
+        for t in draw_tasks:
+            for k, ds in enumerate(draw_seeds):
+                runs.append(TaskRun(f"{t}-draw{k}", t, draw_tool(t, ds), float(seconds or task_seconds(t))))
+    else:
+        names = {"all": list(sim_tasks.names()), "training": [], "frontier": [task]}.get(experiment, [experiment])
+        for t in names:
+            runs.append(TaskRun(t, t, dict(overrides), float(seconds or task_seconds(t))))
     if experiment == "all":
         for name, (task, over) in VARIANTS.items():
             mine = BOUT_CONDITIONS if "bout_work_s" in over else VARIANT_CONDITIONS
@@ -221,7 +263,10 @@ def make_plan(
         training_seeds=training_seeds,
         quick=quick,
         pre_roll_s=float(pre_roll_s),
-        refine_frontier=(experiment == "all" and not conditions) if refine_frontier is None else refine_frontier,
+        refine_frontier=(experiment in ("all", "heldout") and not asked_conditions)
+        if refine_frontier is None
+        else refine_frontier,
+        draw_seeds=tuple(draw_seeds),
         long_s=float(long_s)
         if long_s is not None
         else (LONG_RUN_S if experiment == "all" and not quick and set(LONG_RUN_CONDITIONS) <= set(conds) else 0.0),

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from grasp_stabilizer.apps.experiment import claims
-from grasp_stabilizer.apps.experiment.figures import kept_only, long_run_figures, series_of
+from grasp_stabilizer.apps.experiment.figures import effort_key, kept_only, long_run_figures, series_of
 from grasp_stabilizer.apps.experiment.plan import SCRIPTED, TRAINING_TASK
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.evaluation import EVAL_MARKS_S, mark_key
@@ -253,15 +253,21 @@ def write_plots(results: dict[str, Any], out_dir: str | Path) -> list[Path]:
 
 
 def plot_frontier(res: dict[str, Any], title: str, path: Path) -> Path:
-    """Slide and turn against the mean tension: the firm curve a line, every other condition a
-    point; down and left is better, and a point below the curve holds better for the same effort."""
+    """p95 slide and turn against the mean task tension: the firm curve a line, every other
+    condition a point; down and left is better, and a point below the curve holds better for the
+    same effort. (Results from before the yardstick: the end pose and the old effort.)"""
     plt = _plt()
     fr = res.get("frontier") or {}
     pts = [p for p in fr.get("points", []) if p["mean_tension_n"] is not None]
     fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0))
+    p95 = any(p.get("slide_p95_mm") is not None for p in pts)
     for ax, key, sm_key, label in (
-        (axes[0], "tool_slide_mm", "tool_slide_abs_mm", "mean |slide|, mm"),
-        (axes[1], "tool_rot_deg", "tool_rot_deg", "mean turn, deg"),
+        (axes[0], "slide_p95_mm", "slide_p95_mm", "p95 |slide| over the task, mm")
+        if p95
+        else (axes[0], "tool_slide_mm", "tool_slide_abs_mm", "mean |slide| at the end, mm"),
+        (axes[1], "turn_p95_deg", "turn_p95_deg", "p95 |turn| over the task, deg")
+        if p95
+        else (axes[1], "tool_rot_deg", "tool_rot_deg", "mean turn at the end, deg"),
     ):
         held = [p for p in pts if p[key] is not None]  # a level that dropped the tool in every trial has no pose
         if held:
@@ -278,10 +284,11 @@ def plot_frontier(res: dict[str, Any], title: str, path: Path) -> Path:
                     f"{p['level_mm']:g}", (p["mean_tension_n"], p[key]), fontsize=6, xytext=(2, 2), textcoords="offset points"
                 )
         for cond, s in res["summary"].items():
-            if cond.startswith(controllers.frontier() + ":") or s.get("mean_tension_n") is None or s.get(sm_key) is None:
+            ek = effort_key(s)
+            if cond.startswith(controllers.frontier() + ":") or s.get(ek) is None or s.get(sm_key) is None:
                 continue
             ax.scatter(
-                [s["mean_tension_n"]["mean"]],
+                [s[ek]["mean"]],
                 [s[sm_key]["mean"]],
                 s=40,
                 color=controllers.colour(cond),
@@ -290,81 +297,95 @@ def plot_frontier(res: dict[str, Any], title: str, path: Path) -> Path:
             )
         if fr.get("t_min_n"):
             ax.axvline(fr["t_min_n"], color="k", lw=0.6, ls=":", label="T_min")
-        ax.set_xlabel("effort: mean summed tension, pre-roll included, N")
+        ax.set_xlabel("effort: mean summed tension over the task, N" if p95 else "effort: mean summed tension, N")
         ax.set_ylabel(label)
         ax.set_yscale("symlog", linthresh=1.0)
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=6, ncol=2)
-    fig.suptitle(title + " (o holds, x does not; numbers: squeeze mm)", fontsize=9)
+    fig.suptitle(title + " (o holds, x does not or not shown; numbers: squeeze mm)", fontsize=9)
     _save(fig, path)
     return path
 
 
 # --- holding and effort: the measures in the field's terms -------------------------------------------
+def _ci(mean: float | None, ci: Any, f: str) -> str:
+    """``mean [lo, hi]`` (the interval where there is one)."""
+    if mean is None:
+        return "-"
+    return f"{mean:{f}}" + (f" [{ci[0]:{f}}, {ci[1]:{f}}]" if ci else "")
+
+
+def coupling_text(c: dict[str, Any] | None) -> str:
+    """A condition's grip-load coupling: the median lead, gain and correlation over the trials
+    whose grip moved with the load, and how many of them did; "none" when no trial's did."""
+    if not c:
+        return "-"
+    if not c["coupled"]:
+        return f"none (0/{c['trials']})"
+    return f"{c['lead_s']:+.2f} s, x{c['gain']:.2f}, r {c['corr']:.2f} ({c['coupled']}/{c['trials']})"
+
+
 def holding_table(res: dict[str, Any]) -> list[str]:
-    """Per condition: kept, dropped, |slide|, turn (over the kept trials), effort (mean, RMS), the
-    tension_ratio against T_min, the tension-load coupling, and whether it holds. Only figures of
-    conditions that hold are bolded: the least slide, turn and effort among them."""
+    """Per condition: the holding verdict (from the intervals), kept with its Wilson interval, the
+    p95 |slide| and |turn| over the task with their bootstrap intervals, the end pose, the task
+    window's tension (at work / at rest), the tension_ratio with its interval, and the grip-load
+    coupling within the stroke; then the tension per channel. Only figures of conditions that
+    hold are bolded."""
     summ, fr = res["summary"], res.get("frontier") or {}
-    ratio = fr.get("tension_ratio", {})
+    ratio, ratio_ci = fr.get("tension_ratio", {}), fr.get("tension_ratio_ci", {})
     head = [
         "condition",
         "holds",
-        "kept / dropped",
-        "\\|slide\\| mm",
-        "turn deg",
-        "mean tension N",
-        "RMS tension N",
-        "tension_ratio",
-        "load lag s / corr",
+        "kept [95 % CI]",
+        "p95 \\|slide\\| mm [CI]",
+        "p95 \\|turn\\| deg [CI]",
+        "end \\|slide\\| mm / \\|turn\\| deg",
+        "tension N: task (work / rest)",
+        "tension_ratio [CI]",
+        "coupling: lead, gain, r",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     holders = [c for c, s in summ.items() if s["holds"]]
+    mean = lambda s, k: s[k]["mean"] if s.get(k) else None  # noqa: E731
     best = {
-        k: _best({c: (summ[c][k]["mean"] if summ[c].get(k) else None) for c in holders}) if len(holders) > 1 else set(holders)
-        for k in ("tool_slide_abs_mm", "tool_rot_deg", "mean_tension_n")
+        k: _best({c: mean(summ[c], k) for c in holders}) if len(holders) > 1 else set(holders)
+        for k in ("slide_p95_mm", "turn_p95_deg", "task_tension_n")
     }
     for cond, s in summ.items():
+        ci = s.get("ci") or {}
 
         def fig(k: str, f: str) -> str:
-            v = _ms(s.get(k), f)
+            v = _ci(mean(s, k), ci.get(k), f)
             return f"**{v}**" if cond in best.get(k, set()) else v
 
-        r = ratio.get(cond)
-        lag = s.get("load_lag_s")
-        corr = s.get("load_corr")
+        kci = ci.get("kept")
+        ran = s["trials"] - s["failed"]
+        kept = f"{s['held_full']}/{ran}" + (f" [{kci[0]:.2f}, {kci[1]:.2f}]" if kci else "")
+        end_s, end_t = mean(s, "slide_end_mm"), mean(s, "turn_end_deg")
+        end = "-" if end_s is None else f"{end_s:.2f} / {'-' if end_t is None else f'{end_t:.1f}'}"
+        work, rest = mean(s, "work_tension_n"), mean(s, "rest_tension_n")
+        wr = "" if work is None else f" ({work:.0f} / {'-' if rest is None else f'{rest:.0f}'})"
+        task = mean(s, "task_tension_n")
+        task_txt = "-" if task is None else (f"**{task:.0f}**" if cond in best["task_tension_n"] else f"{task:.0f}")
         cells = [
             f"`{cond}`",
-            "yes" if s["holds"] else "no",
-            f"{s['held_full']} / {s['dropped']}",
-            fig("tool_slide_abs_mm", ".2f"),
-            fig("tool_rot_deg", ".1f"),
-            fig("mean_tension_n", ".0f"),
-            _ms(s.get("rms_tension_n"), ".0f"),
-            "-" if r is None else f"{r:.2f}",
-            "-" if lag is None else f"{lag['mean']:+.3f} / {corr['mean']:.2f}" if corr else f"{lag['mean']:+.3f}",
+            s.get("verdict", "holds" if s["holds"] else "not shown"),
+            kept,
+            fig("slide_p95_mm", ".2f"),
+            fig("turn_p95_deg", ".1f"),
+            end,
+            task_txt + wr,
+            _ci(ratio.get(cond), ratio_ci.get(cond), ".2f"),
+            coupling_text(s.get("coupling")),
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    chans = [(c, s["channel_tension_n"]) for c, s in summ.items() if s.get("channel_tension_n")]
+    if chans:
+        n = len(chans[0][1])
+        lines += ["", "Tension per channel over the task, N:", ""]
+        lines += ["| condition | " + " | ".join(f"channel {k}" for k in range(n)) + " |", "|---|" + "---|" * n]
+        lines += [f"| `{c}` | " + " | ".join(f"{x:.0f}" for x in v) + " |" for c, v in chans if len(v) == n]
     return lines
-
-
-def coupling_basis(results: dict[str, Any]) -> str:
-    """How each tool's run took the tension-load coupling: about the series' moving mean (the trial
-    rows say over how long), or, in a run from before that, about their plain means."""
-    by: dict[str, list[str]] = {}
-    for name, res in results["experiments"].items():
-        d = {r.get("load_detrend_s") for rows in res["conditions"].values() for r in rows} - {None}
-        if d:
-            key = "both series about their moving mean over " + ", ".join(f"{x:g} s" for x in sorted(d))
-        else:
-            key = (
-                "both series about their plain means (a run from before the moving mean over one stroke: about plain means "
-                "the slow drift of a squeeze swamps the strokes, the correlation stays near 0 and the lag means nothing)"
-            )
-        by.setdefault(key, []).append(name)
-    if len(by) == 1:
-        return next(iter(by))
-    return "; ".join(f"for {', '.join(names)} {key}" for key, names in by.items())
 
 
 def _cell(text: str) -> str:
@@ -381,7 +402,7 @@ TABLE_FIGURES: tuple[tuple[str, str, str], ...] = (
     ("l_eval_phase", "L_eval at phase (last 30 s)", ".2f"),
     ("tool_slide_mm", "slide mm", ".1f"),
     ("tool_rot_deg", "turn deg", ".1f"),
-    ("mean_tension_n", "mean tension N", ".0f"),
+    ("task_tension_n", "mean tension N", ".0f"),
     ("peak_tension_n", "peak tension N", ".0f"),
     ("pred_error_T", "pred. error T ahead", ".3f"),
     ("smoothness", "smoothness mm/step", ".3f"),
@@ -407,7 +428,7 @@ def condition_table(res: dict[str, Any]) -> list[str]:
     head = ["condition", *[h for _, h, _ in cols], "kept full run", "opt median / p99 ms"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     summ = res["summary"]
-    holding_only = {"tool_slide_mm", "tool_rot_deg", "mean_tension_n", "peak_tension_n"}
+    holding_only = {"tool_slide_mm", "tool_rot_deg", "task_tension_n", "mean_tension_n", "peak_tension_n"}
     best = {
         k: _best(
             {
@@ -434,12 +455,17 @@ def condition_table(res: dict[str, Any]) -> list[str]:
 
 
 def effort_pairs(res: dict[str, Any]) -> list[tuple[str, float, float]]:
-    """(condition, mean summed tension N, |slide| mm) of every trial that ran."""
+    """(condition, mean summed tension N, p95 |slide| mm) of every trial that ran (the old effort
+    and the end pose for results from before the yardstick)."""
     return [
-        (c, float(r["mean_tension_n"]), abs(float(r["tool_slide_mm"])))
+        (
+            c,
+            float(r[effort_key(r)]),
+            float(r["slide_p95_mm"]) if r.get("slide_p95_mm") is not None else abs(float(r["tool_slide_mm"])),
+        )
         for c, rows in res["conditions"].items()
         for r in rows
-        if r["error"] is None and r.get("mean_tension_n") is not None
+        if r["error"] is None and r.get(effort_key(r)) is not None
     ]
 
 
@@ -454,8 +480,8 @@ def plot_effort(res: dict[str, Any], title: str, path: Path) -> Path:
             m = np.mean(np.array(pts), axis=0)
             ax.scatter([m[0]], [m[1]], s=90, marker="+", color=controllers.colour(cond), lw=2)
     ax.set_yscale("symlog", linthresh=1.0)
-    ax.set_xlabel("grip effort: mean summed muscle tension over the trial, N")
-    ax.set_ylabel("|tool slide| at the end, mm")
+    ax.set_xlabel("grip effort: mean summed muscle tension over the task, N")
+    ax.set_ylabel("p95 |tool slide| over the task, mm")
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
@@ -526,17 +552,22 @@ def summary_table(results: dict[str, Any]) -> list[str]:
         if not kept_only(ex[name]) and name == ex[name]["task"]["name"]:
             cols.append(
                 (
-                    f"{name} slide mm",
+                    f"{name} p95 slide mm",
                     name,
-                    lambda sm: abs(sm["tool_slide_mm"]["mean"]) if sm.get("tool_slide_mm") else None,
+                    lambda sm: sm["slide_p95_mm"]["mean"] if sm.get("slide_p95_mm") else None,
                     False,
                 )
             )
             cols.append(
-                (f"{name} turn deg", name, lambda sm: abs(sm["tool_rot_deg"]["mean"]) if sm.get("tool_rot_deg") else None, False)
+                (f"{name} p95 turn deg", name, lambda sm: sm["turn_p95_deg"]["mean"] if sm.get("turn_p95_deg") else None, False)
             )
             cols.append(
-                (f"{name} tension N", name, lambda sm: sm["mean_tension_n"]["mean"] if sm.get("mean_tension_n") else None, False)
+                (
+                    f"{name} tension N",
+                    name,
+                    lambda sm: sm[effort_key(sm)]["mean"] if sm.get(effort_key(sm)) else None,
+                    False,
+                )
             )
         if kept_only(ex[name]):
             cols.append((f"{name} kept", name, lambda sm: float(sm["held_full"]), True))
@@ -574,6 +605,45 @@ def summary_table(results: dict[str, Any]) -> list[str]:
             cells.append(f"**{txt}**" if c in best[k] else txt)
         lines.append(f"| `{c}` | " + " | ".join(cells) + " |")
     return lines
+
+
+def heldout_section(results: dict[str, Any]) -> list[str]:
+    """The held-out draws' summary: per condition over the draws, the share that holds (with its
+    Wilson interval), the tension_ratio's median and interquartile range over the draws with a
+    T_min, and where no squeeze holds, how often it held and its median p95 slide against the
+    firm curve's best level there; then each draw's tool."""
+    from grasp_stabilizer.shared.yardstick import wilson_ci
+
+    h = results["heldout"]
+    sd = h["seeds"]
+    L = [
+        "## Held-out tools",
+        "",
+        f"Tool variants drawn on held-out seeds ({sd['range_first']}-{sd['range_last']}; these draws: "
+        f"{', '.join(map(str, sd['seeds']))}), each with its own models, firm curve and T_min; the trials on evaluation "
+        "seeds. No setting was chosen on them. The ranges: " + ", ".join(f"{k} {v}" for k, v in h["ranges"].items()) + ".",
+        "",
+        "| condition | holds (draws) [95 % CI] | with a T_min: holds | tension_ratio median [IQR] | "
+        "no T_min: holds | p95 slide mm, median (curve's best) |",
+        "|---|---|---|---|---|---|",
+    ]
+    f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    for c, s in h["summary"].items():
+        ci = wilson_ci(s["holds"], s["draws"])
+        iqr = s["tension_ratio_iqr"]
+        L.append(
+            f"| `{c}` | {s['holds']}/{s['draws']}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "") + " | "
+            f"{s['holds_with_t_min']}/{s['draws_with_t_min']} | {f2(s['tension_ratio_median'])}"
+            + (f" [{iqr[0]:.2f}, {iqr[1]:.2f}]" if iqr else "")
+            + f" | {s['holds_without_t_min']}/{s['draws_without_t_min']} | "
+            f"{f2(s['slide_p95_median_without_t_min'])} ({f2(s['curve_best_slide_p95_median_without_t_min'])}) |"
+        )
+    L += ["", "| draw | task | tool (changed from the default) | T_min |", "|---|---|---|---|"]
+    for name, res in results["experiments"].items():
+        tn = (res.get("frontier") or {}).get("t_min_n")
+        over = ", ".join(f"{k} {v:g}" for k, v in res["tool_overrides"].items())
+        L.append(f"| {name} | {res['task']['name']} | {over} | {'none holds' if tn is None else f'{tn:.1f} N'} |")
+    return L + [""]
 
 
 #: results written before the simulated hands were plug-ins ran on the project's hand
@@ -632,21 +702,32 @@ def write_results_md(
         "",
     ]
     ex = results["experiments"]
+    if results.get("heldout"):
+        L += heldout_section(results)
     if any((r.get("frontier") or {}).get("points") for r in ex.values()):
         L += [
             "## Holding and effort: the firm curve",
             "",
-            "Holding is the tool's slide and turn in the palm and whether it was kept (simulation ground truth); a dropped trial "
-            "is counted apart and its pose is not averaged with the held ones. Effort is the summed muscle tension over all the "
-            "time a controller is in charge, the pre-roll included (mean, and RMS for motor heating). The firm curve is a constant "
-            f"squeeze of every muscle (`{controllers.frontier()}:K`, K mm); **T_min** is the mean tension of the lightest squeeze that holds, and "
-            "`tension_ratio` = mean tension / T_min. The load lag is where the summed tension's correlation with the tool's load on "
-            "the hand peaks within +-0.5 s (negative: the tension leads), "
-            + coupling_basis(results)
-            + ". Only holding figures are bolded.",
+            'Holding is judged over the task, not at its end (docs/method.md, "The yardstick"): per trial the p95 and '
+            "max of the tool's |slide| along the handle and |turn| in the palm from the motion's start (simulation ground "
+            "truth), and the end pose beside them; a dropped trial is counted apart and its pose is not averaged with the "
+            "held ones. A condition **holds** where every trial kept the tool and the 95 % bootstrap interval of its mean "
+            "p95 figures lies under the task's bounds; it **slides** or **turns** where the interval lies over one, **drops** "
+            "where a trial dropped the tool, and is **not shown** otherwise. Effort is the summed muscle tension over the "
+            "task window only (the pre-roll, where conditions differ in what they do, is not counted), at work and at rest "
+            f"apart and per channel. The firm curve is a constant squeeze of every muscle (`{controllers.frontier()}:K`, K mm); "
+            "**T_min** is the least tension at which it meets the holding rule (on its levels' mean p95 figures), interpolated "
+            "between the two levels that bracket the crossing, with the sampled level beside it; `tension_ratio` = mean task "
+            "tension / T_min (its interval from the condition's trials; T_min taken as known). The coupling is how the tension "
+            "moves with the tool's load within each stroke: the lead (positive: the tension moves first), the gain (N of "
+            "tension per N of load) and the correlation at the best lead within half a stroke, over the trials whose grip "
+            "moved with the load; `none` for a grip that does not. Only holding figures are bolded.",
             "",
         ]
-        L += [f"| tool | holding rule | T_min | T_min level | `{SCRIPTED}` squeezes |", "|---|---|---|---|---|"]
+        L += [
+            f"| tool | holding rule | T_min (interpolated) | T_min sampled (level) | `{SCRIPTED}` squeezes |",
+            "|---|---|---|---|---|",
+        ]
         for name, res in ex.items():
             fr = res.get("frontier") or {}
             if fr.get("points"):
@@ -659,8 +740,10 @@ def write_results_md(
                     if sl is None
                     else f"{sl:g} mm (T_min's level)"
                 )
-                t_min_txt = "none holds" if tn is None else f"{tn:.0f} N"
-                L.append(f"| {name} | {_cell(fr['rule'])} | {t_min_txt} | {'-' if tl is None else f'{tl:g} mm'} | {sch} |")
+                t_min_txt = "none holds" if tn is None else f"{tn:.1f} N"
+                ts = fr.get("t_min_sampled_n", tn)
+                sampled = "-" if tl is None else f"{ts:.1f} N ({tl:g} mm)"
+                L.append(f"| {name} | {_cell(fr['rule'])} | {t_min_txt} | {sampled} | {sch} |")
         L.append("")
         L += _claim_tables(results, "frontier")
         for name, res in ex.items():
@@ -843,15 +926,18 @@ def readme_table(results: dict[str, Any]) -> list[str]:
             if s is None:
                 cells.append("-")
                 continue
-            verdict = "holds" if s["holds"] else ("drops" if s["dropped"] else "slides")
+            verdict = s.get("verdict") or ("holds" if s["holds"] else ("drops" if s["dropped"] else "slides"))
             r = (fr.get("tension_ratio") or {}).get(c)
-            cells.append(f"{r:.2f}, {verdict}" if r is not None else verdict)
+            rci = (fr.get("tension_ratio_ci") or {}).get(c)
+            cells.append((_ci(r, rci, ".2f") + f", {verdict}") if r is not None else verdict)
         lines.append("| " + " | ".join(cells) + " |")
     m = results["machine"]
     lines += [
         "",
-        f"Each cell: `tension_ratio` (mean tension / T_min, the pre-roll included) and whether the condition holds the tool "
-        f"({_rules(ex)}). {results['plan']['trials']} trials; "
+        f"Each cell: `tension_ratio` (mean tension over the task / T_min, interpolated; [95 % interval]) and whether the "
+        f"condition holds the tool, read from the intervals: holds, slides, turns, drops, or not shown ({_rules(ex)}). "
+        f"T_min (level): the interpolated least holding tension of the firm curve and the sampled level above it. "
+        f"{results['plan']['trials']} trials on evaluation seeds; "
         f"{m['cpu']}, {m['date']}; `{results.get('command') or 'grasp-stabilizer experiment ' + results['experiment']}`.",
     ]
     return lines

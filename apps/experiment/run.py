@@ -30,11 +30,13 @@ from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import Config, with_overrides
 from grasp_stabilizer.shared.evaluation import (
     EVAL_MARKS_S,
-    load_coupling,
     mark_key,
     trial_steps,
 )
 from grasp_stabilizer.shared.losses import moving_average
+from grasp_stabilizer.shared.seeds import describe as describe_seeds
+from grasp_stabilizer.shared.seeds import evaluation_seeds
+from grasp_stabilizer.shared.yardstick import stroke_coupling
 
 
 # --- running it over the bus ------------------------------------------------------------------------
@@ -110,7 +112,15 @@ class Harness:
             if hit is None:
                 t0 = time.perf_counter()
                 version = self.client.train(base["datasets"], epochs=plan.epochs, seed=train_seed, plan_features=[])
-                hit = {**base, "model_version": version, "mode": mode, "train_s": time.perf_counter() - t0, "search_s": 0.0}
+                # its own curves, from its own artifact: never the plan model's (the data are shared, the model is not)
+                hit = {
+                    **base,
+                    **self._curves(version),
+                    "model_version": version,
+                    "mode": mode,
+                    "train_s": time.perf_counter() - t0,
+                    "search_s": 0.0,
+                }
                 self.cache.put(k, hit)
                 self.made.add(k)
                 self.log(f"{run.name}: {mode} model {version} on the plan model's data, without the plan")
@@ -150,12 +160,7 @@ class Harness:
         version = self.client.train(
             ids, epochs=plan.epochs, seed=train_seed, plan_features=list(HandSim.PLAN_FEATURES) if mode == "plan" else []
         )
-        # the curves from the artifact itself (progress messages may be coalesced on the way)
-        from grasp_stabilizer.shared.predictive_model import read_artifact
-
-        rep = self.client.bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
-        header, _ = read_artifact(rep.artifact)
-        curves = {"train_loss": header.train_curve, "test_loss": header.test_curve, "hold_test_loss": header.hold_test_loss}
+        curves = self._curves(version)
         t_train = time.perf_counter() - t0 - t_search
         entry = {
             "model_version": version,
@@ -182,6 +187,15 @@ class Harness:
             f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})"
         )
         return entry
+
+    def _curves(self, version: str) -> dict[str, Any]:
+        """A trained model's curves, from its artifact itself (progress messages may be coalesced on the way)."""
+        from grasp_stabilizer.shared.msgs import ModelQuery
+        from grasp_stabilizer.shared.predictive_model import read_artifact
+
+        rep = self.client.bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
+        header, _ = read_artifact(rep.artifact)
+        return {"train_loss": header.train_curve, "test_loss": header.test_curve, "hold_test_loss": header.hold_test_loss}
 
     def trial(
         self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any], client: Any = None
@@ -226,11 +240,24 @@ class Harness:
             tension_n=tr.tension_n,
             pred_error=tr.pred_error if which is not None else None,
             effort_tension_n=tr.effort_tension_n,
-            coupling=load_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s),
+            coupling=stroke_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s, self.stroke_s(run)),
+            slide_mm=tr.tool_slide_mm,
+            turn_deg=tr.tool_rot_deg,
+            channel_tension_n=tr.channel_tension_n,
+            arm_amplitude_m=tr.arm_amplitude_m,
+            rule=sim_tasks.get(run.task).holding,
         )
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
+
+    @staticmethod
+    def stroke_s(run: TaskRun) -> float:
+        """One stroke of ``run``'s motion, s: its tool's nominal cycle at its speed (the plan's)."""
+        from grasp_stabilizer.services.sim_hand.scene import tool_params
+
+        tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
+        return float(tp.period_s / tp.speed)
 
     def run_task(self, plan: Plan, run: TaskRun) -> dict[str, Any]:
         """Every trial of every condition on one tool.
@@ -346,7 +373,7 @@ class Harness:
                 except queue.Empty:
                     return
                 try:
-                    trial_seed = 10_000 + plan.seed * 100 + j
+                    trial_seed = evaluation_seeds(plan.trials, plan.seed)[j]
                     if self.before_trial:
                         self.before_trial(self, run.name, cond, j)
                     t1 = time.perf_counter()
@@ -408,7 +435,7 @@ class Harness:
         except Exception as err:  # noqa: BLE001
             out["error"] = f"no task model: {err}"
             return out
-        seed = 10_000 + plan.seed * 100
+        seed = evaluation_seeds(1, plan.seed)[0]
         for cond in LONG_RUN_CONDITIONS:
             algorithm, _ = controllers.conditions()[cond]
             try:
@@ -554,6 +581,8 @@ def run_experiment(
         "sim_hand": {"name": cfg.sim_hand.hand, "n_muscles": cfg.hand.n_muscles, "n_loadcells": cfg.hand.n_loadcells},
         "experiments": {},
         "training": None,
+        # every trial of this run is on these seeds: evaluation seeds, on which no setting was chosen
+        "seeds": describe_seeds("evaluation", evaluation_seeds(plan.trials, plan.seed)),
     }
     ids = hand_ids(cfg.bus.hand_id, hands)
     with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs", hands=ids if hands > 1 else ()) as sysp:
@@ -581,6 +610,14 @@ def run_experiment(
                 results["training"] = h.run_training(plan)
             if plan.long_s:
                 results["long_run"] = h.run_long(plan)
+            if plan.experiment == "heldout":
+                from grasp_stabilizer.apps.experiment.heldout import RANGES, heldout_summary
+
+                results["heldout"] = {
+                    "ranges": RANGES.describe(),
+                    "seeds": describe_seeds("heldout", list(plan.draw_seeds)),
+                    "summary": heldout_summary(results["experiments"], tuple(c for c in plan.conditions if ":" not in c)),
+                }
             results["restarts"] = dict(sysp.restarts)
         finally:
             if h is not None:

@@ -17,6 +17,7 @@ from grasp_stabilizer.shared.evaluation import KEEP_S
 from grasp_stabilizer.shared.keys import SERVICES
 from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
 from grasp_stabilizer.shared.msgs import (
+    ArmPlan,
     CollectRequest,
     Command,
     ControlRequest,
@@ -82,6 +83,10 @@ class TrialFigures(_LEvalSeries):
     load_dt_s: float = 0.0
     plan_steps: int = 0  # steps answered by a controller that takes the arm's plan ...
     plan_fallbacks: int = 0  # ... of which without a fresh plan
+    channel_tension_n: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # per step and channel, N
+    arm_amplitude_m: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # the arm's planned stroke amplitude for each step's period (0: at rest), NaN where no plan came
 
 
 #: How long a client waits for the liveliness history of the running services, s.
@@ -435,6 +440,14 @@ class SystemClient:
                 stats[s.step] = s
                 cv.notify_all()
 
+        amplitude: dict[int, float] = {}
+
+        def on_plan(p: ArmPlan) -> None:
+            # row 0 is the period from this reading to the next: work (amplitude > 0) or rest
+            if "amplitude_m" in p.features and p.values:
+                with cv:
+                    amplitude[p.step] = float(p.values[p.features.index("amplitude_m")])
+
         def on_truth(t: SimTruth) -> None:
             with cv:
                 truths[t.step] = t
@@ -447,6 +460,7 @@ class SystemClient:
             self.bus.subscribe("hand/command", on_cmd),
             self.bus.subscribe("sim/truth", on_truth),
             self.bus.subscribe("optimizer/stats", on_stats),
+            self.bus.subscribe("arm/plan", on_plan),
         ]
         try:
             if pre_roll_steps > 0:
@@ -537,6 +551,8 @@ class SystemClient:
             load_dt,
             plan_use[0],
             plan_use[1],
+            np.array([tension_model_to_n(np.array(r.s[: self.cfg.hand.n_muscles])) for r in rows]),
+            np.array([amplitude.get(r.step, np.nan) for r in rows]),
         )
 
 

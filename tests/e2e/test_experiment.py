@@ -13,6 +13,8 @@ import subprocess
 import sys
 import threading
 
+import pytest
+
 from grasp_stabilizer.apps.experiment import VARIANTS, make_plan, run_experiment
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import build_config
@@ -30,9 +32,18 @@ FIELDS = {
     "mean_tension_n",
     "rms_tension_n",
     "peak_tension_n",
-    "load_lag_s",
-    "load_corr",
-    "load_detrend_s",
+    "coupling",
+    "channel_tension_n",
+    "slide_p95_mm",
+    "slide_max_mm",
+    "turn_p95_deg",
+    "turn_max_deg",
+    "outside_s",
+    "slide_end_mm",
+    "turn_end_deg",
+    "task_tension_n",
+    "work_tension_n",
+    "rest_tension_n",
     "pred_error",
     "pred_error_T",
     "smoothness",
@@ -84,11 +95,19 @@ def test_quick_all_runs_end_to_end_and_writes_json_plots_and_page(tmp_path):
             # the optimiser's time only for a controller that computes (not feedforward, not firm)
             alg, mode, _ = controllers.condition(cond)
             assert (rows[0]["opt_median_ms"] is None) == (not controllers.get(alg).timed)
-            assert rows[0]["mean_tension_n"] > 0 and rows[0]["peak_tension_n"] >= rows[0]["mean_tension_n"]
-            assert rows[0]["rms_tension_n"] >= rows[0]["mean_tension_n"] and rows[0]["load_lag_s"] is not None
+            r0 = rows[0]
+            assert r0["task_tension_n"] > 0 and r0["peak_tension_n"] >= r0["task_tension_n"] and r0["mean_tension_n"] > 0
+            assert r0["rms_tension_n"] >= r0["task_tension_n"] and r0["coupling"] is not None
+            # the yardstick's figures: the p95 within the max, the end pose within the max, the effort per channel
+            assert r0["slide_p95_mm"] <= r0["slide_max_mm"] and r0["slide_end_mm"] <= r0["slide_max_mm"]
+            assert r0["turn_p95_deg"] <= r0["turn_max_deg"] and r0["outside_s"] >= 0.0
+            assert len(r0["channel_tension_n"]) == 4 and sum(r0["channel_tension_n"]) == pytest.approx(r0["task_tension_n"])
+            assert r0["work_tension_n"] is not None  # the hammer works from the motion's start
+            assert r0["seed"] in range(50_000, 60_000)  # an evaluation seed
             # the model's error is scored for a condition that runs over a model, never for one without
             assert (rows[0]["pred_error"] is not None) == (mode is not None), (name, cond)
     assert res["experiments"]["hammer-heavy"]["tool"]["mass_kg"] == 0.5
+    assert res["seeds"]["range"] == "evaluation" and res["seeds"]["seeds"] == [50_000]  # the JSON names its seed range
     assert res["training"]["curves"]["variable"][0]["test_loss"] and res["training"]["curves"]["constant"][0]["test_loss"]
     pngs = {p.name for p in (tmp_path / "plots").iterdir()}
     assert {"l_eval_hammer.png", "bars_vacuum.png", "success_broom.png", "training.png", "l_eval_vs_slide.png"} <= pngs
@@ -192,7 +211,7 @@ def test_trials_dealt_to_two_hands_give_the_rows_of_one(tmp_path):
     assert two["hands"] == 2 and any("from the cache" in x for x in lines)  # the same model, not a new one
     timed = {"opt_median_ms", "opt_p99_ms"}  # wall-clock figures
     for cond, rows in one["conditions"].items():
-        assert [r["seed"] for r in two["conditions"][cond]] == [r["seed"] for r in rows] == [10_000, 10_001]
+        assert [r["seed"] for r in two["conditions"][cond]] == [r["seed"] for r in rows] == [50_000, 50_001]  # evaluation seeds
         for a, b in zip(rows, two["conditions"][cond]):
             assert a["error"] is None and b["error"] is None, (cond, a["error"], b["error"])
             assert {k: v for k, v in a.items() if k not in timed} == {k: v for k, v in b.items() if k not in timed}, cond

@@ -14,7 +14,8 @@ from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
 from grasp_stabilizer.shared import controllers
 from grasp_stabilizer.shared.config import build_config, with_overrides
-from grasp_stabilizer.shared.evaluation import HoldingRule, effort_figures_n, load_coupling, t_min
+from grasp_stabilizer.shared.evaluation import HoldingRule, effort_figures_n
+from grasp_stabilizer.shared.yardstick import interpolated_t_min
 
 
 def _started(tool, seed=0, params=None, settle_steps=3):  # type: ignore[no-untyped-def]
@@ -96,19 +97,6 @@ def test_the_load_of_a_tool_hanging_in_the_grip_is_its_weight():
     assert np.all(sim.truth_tension_n > 0)
 
 
-@pytest.mark.parametrize("shift_s", [-0.2, 0.0, 0.05, 0.3])
-def test_the_coupling_finds_a_known_lag(shift_s):
-    dt = 0.01
-    rng = np.random.default_rng(0)
-    t = np.arange(0, 40, dt)
-    load = np.convolve(rng.normal(size=len(t) + 400), np.ones(20) / 20, mode="same")[200 : 200 + len(t)]  # smooth, not periodic
-    k = int(round(shift_s / dt))
-    tension = 200 + 5 * np.roll(load, k)  # the tension k samples after the load (k < 0: before)
-    out = load_coupling(tension, load, dt)
-    assert out["lag_s"] == pytest.approx(shift_s, abs=1e-9) and out["corr"] > 0.95
-    assert load_coupling(np.ones(50), load[:50], dt) == {"lag_s": None, "corr": None}
-
-
 # --- holding, effort, the firm curve ----------------------------------------------------------------
 def _rows(slide, turn, tension, released=None):  # type: ignore[no-untyped-def]
     return {
@@ -120,12 +108,16 @@ def _rows(slide, turn, tension, released=None):  # type: ignore[no-untyped-def]
         "mean_tension_n": tension,
         "rms_tension_n": tension,
         "peak_tension_n": tension,
+        "slide_p95_mm": slide,
+        "turn_p95_deg": turn,
+        "task_tension_n": tension,
     }
 
 
 def test_t_min_on_a_scripted_plant_with_a_known_answer():
     """A plant whose slide falls 1 mm and turn 10 deg per mm of squeeze, at 20 N per mm: the
-    lightest squeeze that holds (slide <= 1 mm, turn <= 15 deg) is 2.0 mm, at 140 N."""
+    lightest sampled squeeze that holds (p95 slide <= 1 mm, p95 turn <= 15 deg) is 2.0 mm, at
+    140 N; the mean slide (3 - level - 0.01) crosses 1 mm at 1.99 mm, 139.8 N."""
     conds = {}
     for lv in np.arange(0, 5.01, 0.5):
         conds[f"firm:{lv:g}"] = [_rows(max(0.0, 3.0 - lv - 0.01 * j), max(0.0, 30 - 10 * lv), 100 + 20 * lv) for j in range(3)]
@@ -134,9 +126,11 @@ def test_t_min_on_a_scripted_plant_with_a_known_answer():
     rule = HoldingRule()
     summary = summarize(conds, 60.0, rule)
     fr = frontier_of(summary, rule)
-    assert fr["t_min_level_mm"] == 2.0 and fr["t_min_n"] == pytest.approx(140.0)
+    assert fr["t_min_level_mm"] == 2.0 and fr["t_min_sampled_n"] == pytest.approx(140.0)
+    assert fr["t_min_below_level_mm"] == 1.5 and fr["t_min_n"] == pytest.approx(139.8)
     assert [p["level_mm"] for p in fr["points"]] == [0.5 * k for k in range(11)]
-    assert fr["tension_ratio"]["other"] == pytest.approx(119.0 / 140.0)
+    assert fr["tension_ratio"]["other"] == pytest.approx(119.0 / 139.8)
+    assert fr["tension_ratio_ci"]["other"] == pytest.approx((119.0 / 139.8, 119.0 / 139.8))
     assert summary["other"]["holds"] and not summary["firm:1.5"]["holds"]
     # a drop is counted apart, its pose is not averaged with the held trials', and it does not hold
     d = summary["dropper"]
@@ -150,9 +144,9 @@ def test_a_task_may_declare_its_own_holding_rule():
     broom = tasks.get("broom").holding
     assert broom.slide_mm is None and broom.why and broom.holds(5, 5, 40.0, 60.0) and not broom.holds(4, 5, 0.0, 0.0)
     assert tasks.get("hammer").holding == HoldingRule()
-    assert t_min(
-        [{"level_mm": 1.0, "mean_tension_n": 150.0, "tool_slide_mm": 9.0, "tool_rot_deg": 50.0, "kept": 5, "trials": 5}], broom
-    ) == (150.0, 1.0)
+    kept_only = {k: b for k, b in (("slide_p95_mm", broom.slide_mm), ("turn_p95_deg", broom.turn_deg)) if b is not None}
+    pts = [{"level_mm": 1.0, "mean_tension_n": 150.0, "slide_p95_mm": 9.0, "turn_p95_deg": 50.0, "kept": 5, "trials": 5}]
+    assert interpolated_t_min(pts, kept_only)["t_min_n"] == 150.0
 
 
 def test_effort_is_mean_and_rms():

@@ -125,3 +125,35 @@ def _make_targets() -> list[tuple[str, str]]:
 def test_every_make_target_the_docs_show_exists(page, target):
     r = subprocess.run(["make", "-n", target], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 0, f"{page}: make {target}: {r.stderr}"
+
+
+# a file named in a docstring, a comment or a page: a repository path, or a bare page name such as design.md
+_NAMED = re.compile(
+    r"(?<![\w./-])((?:docs|shared|services|apps|tests|examples|deploy|\.ci)/[\w./-]*\w\.(?:md|py|json|json5|yml|yaml|sh|toml|png)"
+    r"|[A-Za-z][\w-]*\.md)(?![\w/])"
+)
+
+
+def _sources() -> list[Path]:
+    files = [*PAGES]
+    for top in ("apps", "services", "shared", "tests", "examples", "deploy"):
+        files += sorted((ROOT / top).rglob("*.py"))
+    return [f for f in files if "__pycache__" not in f.parts]
+
+
+def test_every_file_a_docstring_or_page_names_exists():
+    """A docstring that cites a page outside the repository (one that was never in it) is a dead
+    end for a reader: every path or page name in the code and the docs resolves here."""
+    pages = {p.name for p in ROOT.rglob("*.md") if ".venv" not in p.parts and "runs" not in p.parts}
+    missing = []
+    for f in _sources():
+        for m in _NAMED.finditer(f.read_text()):
+            name = m.group(1).rstrip(".")
+            if "/" in name:
+                # relative to the repository, or (a page's link) to the page's folder
+                ok = (ROOT / name).exists() or (f.parent / name).exists() or "*" in name
+            else:
+                ok = name in pages
+            if not ok:
+                missing.append(f"{f.relative_to(ROOT)}: {name}")
+    assert not missing, "\n".join(sorted(set(missing)))

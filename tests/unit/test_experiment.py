@@ -276,6 +276,9 @@ def _row(seed, slide, turn, phase, tension, released=None):
         l_eval_phase=phase,
         mean_tension_n=tension,
         l_eval_ma_60s=phase,
+        slide_p95_mm=abs(slide),
+        turn_p95_deg=turn,
+        task_tension_n=tension,
     )
     return r
 
@@ -322,11 +325,11 @@ def test_goals_summary_table_and_long_run_have_known_answers():
     assert got["hammer: adaptive has the lowest mean L_eval at phase"][0] is False  # firm's 0.3 is lower
     assert "firm 0.30" in got["hammer: adaptive has the lowest mean L_eval at phase"][1]
     assert (
-        got["hammer: adaptive's mean absolute slide at most none's, stabilizer's, reactive's, mppi's"][0] is False
+        got["hammer: adaptive's mean p95 |slide| at most none's, stabilizer's, reactive's, mppi's"][0] is False
     )  # reactive 4 < 5
-    assert got["hammer: adaptive's mean absolute turn at most none's, stabilizer's, reactive's, mppi's"][0] is True
+    assert got["hammer: adaptive's mean p95 |turn| at most none's, stabilizer's, reactive's, mppi's"][0] is True
     assert got["hammer: adaptive's mean tension below firm's"][0] is True
-    assert got["broom: adaptive keeps the tool 5/5"] == (True, "2/2")
+    assert got["broom: adaptive keeps the tool in every trial"] == (True, "2/2")
     assert got["broom: adaptive has the lowest mean L_eval at phase"][0] is True
     f = figures.long_run_figures(lr)
     assert f["adaptive"]["pred_error_first_60s"] == pytest.approx(0.2) and f["adaptive"]["pred_error_last_60s"] == pytest.approx(
@@ -357,7 +360,7 @@ def test_a_fault_of_the_harness_in_one_lane_stops_the_lanes_and_is_raised():
 
     def trial(run, cond, seed, models, client=None):  # type: ignore[no-untyped-def]
         calls.append((cond, seed, client))
-        if (cond, seed) == ("b", 10_001):
+        if (cond, seed) == ("b", 50_001):  # an evaluation seed: experiments run on those
             raise HarnessFault("a fault of the harness")
         return failed_row(seed, "a trial that failed: a row"), {}
 

@@ -1,5 +1,5 @@
 """The anticipatory stabilizer (``anticipatory``): hold like a squeeze, with less effort, by knowing
-the motion that is coming (METHOD.md, "Anticipation").
+the motion that is coming (docs/method.md, "What the project adds"; docs/anticipation.md).
 
 People set their grip from the motion they plan, without lag, and correct an unexpected slip by
 reflex 60-90 ms later. This controller does the same with what a robot knows:
@@ -43,7 +43,7 @@ from grasp_stabilizer.shared.units import length_mm_to_model, tension_n_to_model
 
 
 class Settings(ControllerSettings):
-    """``controllers.anticipatory`` (METHOD.md "Anticipation"; the ablations share it)."""
+    """``controllers.anticipatory`` (docs/anticipation.md; the ablations share it)."""
 
     c_min: float = Field(
         0.0,

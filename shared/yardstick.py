@@ -1,0 +1,201 @@
+"""How a result is judged (docs/method.md, "The yardstick"): a tool's excursion over the task, the
+least holding tension of a firm curve, how the grip follows the load within a stroke, and the
+intervals every verdict is read from. Pure numpy: the experiment harness, the studies and the
+tests use the same functions.
+
+Why each is what it is:
+
+* **Excursion, not the end pose.** A tool that swings 30 deg mid-task and comes back has not been
+  held. :func:`excursion` gives the p95 and max of |x| over the task and the seconds outside a
+  bound; the holding rule is on the p95 (robust to one sample's chatter at an impact).
+* **T_min interpolated.** The firm curve is sampled every 0.5 mm (~10 N); the least holding tension
+  is where the curve crosses the rule, linear between the two levels that bracket it
+  (:func:`interpolated_t_min`), so a ratio does not move with where a level happens to fall.
+* **Coupling within the stroke.** :func:`stroke_coupling` removes each series' mean over one
+  stroke, searches the lead within half a stroke (beyond that a lead is a lag of the next
+  stroke), and says "no coupling" for a grip that does not move with the load: a constant
+  squeeze cannot pass it.
+* **Intervals.** :func:`bootstrap_mean_ci` (percentile bootstrap of a mean, seeded: the page is
+  reproducible) and :func:`wilson_ci` (a share of trials). A verdict is "holds" or "fails" only
+  where the interval is on one side of the bound (:func:`verdict`); otherwise "not shown".
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+#: The share of the samples the holding figure is taken at: p95 of |x| over the task.
+HOLD_QUANTILE = 0.95
+#: Bootstrap resamples, and the interval's level.
+BOOTSTRAP_N = 4000
+CI_LEVEL = 0.95
+#: Below this within-stroke spread of the tension (N, standard deviation) a grip does not move.
+COUPLING_MIN_STD_N = 0.5
+#: Below this correlation at its best lead, the grip's moves are not the load's.
+COUPLING_MIN_CORR = 0.3
+
+
+# --- the tool's excursion ----------------------------------------------------------------------------
+def excursion(values: Any, dt_s: float, bound: float | None = None, skip_s: float = 0.0) -> dict[str, float | None]:
+    """Of |values| sampled every ``dt_s`` after the first ``skip_s``: ``p95``, ``max``, ``end`` (the
+    last sample, the old end-pose figure) and ``outside_s`` (seconds with |x| > ``bound``; None
+    without a bound). All None for an empty series."""
+    x = np.abs(np.asarray(values, dtype=np.float64))
+    x = x[int(round(skip_s / dt_s)) :] if dt_s > 0 else x
+    if x.size == 0:
+        return {"p95": None, "max": None, "end": None, "outside_s": None}
+    return {
+        "p95": float(np.quantile(x, HOLD_QUANTILE)),
+        "max": float(x.max()),
+        "end": float(x[-1]),
+        "outside_s": None if bound is None else float(np.count_nonzero(x > bound) * dt_s),
+    }
+
+
+# --- intervals ---------------------------------------------------------------------------------------
+def bootstrap_mean_ci(
+    values: Sequence[float], level: float = CI_LEVEL, n: int = BOOTSTRAP_N, seed: int = 0
+) -> tuple[float, float] | None:
+    """Percentile bootstrap interval of the mean of ``values``; None for fewer than 2 values (an
+    interval from one trial is no interval). Seeded: the same values give the same interval."""
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64)
+    if v.size < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, v.size, size=(n, v.size))].mean(axis=1)
+    a = (1.0 - level) / 2.0
+    return float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a))
+
+
+def wilson_ci(k: int, n: int, level: float = CI_LEVEL) -> tuple[float, float] | None:
+    """Wilson score interval of a share ``k`` of ``n``; None for ``n == 0``."""
+    if n <= 0:
+        return None
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(1.0 - (1.0 - level) / 2.0)
+    p = k / n
+    den = 1.0 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def verdict(ci: tuple[float, float] | None, bound: float) -> str:
+    """``"below"`` where the whole interval is at or under ``bound``, ``"above"`` where it is over
+    it, ``"not shown"`` where it straddles it or there is none."""
+    if ci is None:
+        return "not shown"
+    lo, hi = ci
+    if hi <= bound:
+        return "below"
+    if lo > bound:
+        return "above"
+    return "not shown"
+
+
+# --- the least holding tension of a firm curve ----------------------------------------------------------
+def interpolated_t_min(points: list[dict[str, Any]], bounds: dict[str, float]) -> dict[str, float | None]:
+    """Where a firm curve first meets the holding rule, in tension.
+
+    ``points``: per level ``level_mm``, ``mean_tension_n``, ``kept``, ``trials`` and a figure per
+    key of ``bounds`` (e.g. ``{"slide_p95_mm": 1.0, "turn_p95_deg": 15.0}``; the means over the
+    level's trials). A level meets the rule when every trial kept the tool and every figure is
+    at or under its bound. Taken in order of tension, the first level that meets it is the
+    sampled T_min; with a level below it that does not, the crossing is interpolated: for each
+    figure over its bound there, the fraction of the way to the next level at which the line
+    between the two reaches the bound; the largest fraction (every figure must be met), then
+    the tension at that fraction. A level below that dropped the tool gives no line to follow:
+    the sampled level stands. Returns ``t_min_n`` (interpolated), ``t_min_sampled_n``,
+    ``t_min_level_mm`` (the sampled level) and ``t_min_below_level_mm`` (the bracket's lower
+    level; None when the lightest level holds or none does)."""
+    pts = sorted((p for p in points if p.get("mean_tension_n") is not None), key=lambda p: p["mean_tension_n"])
+
+    def meets(p: dict[str, Any]) -> bool:
+        if p["kept"] < p["trials"] or p["trials"] == 0:
+            return False
+        return all(p.get(k) is not None and p[k] <= b for k, b in bounds.items())
+
+    none = {"t_min_n": None, "t_min_sampled_n": None, "t_min_level_mm": None, "t_min_below_level_mm": None}
+    for i, p in enumerate(pts):
+        if not meets(p):
+            continue
+        out = {"t_min_n": float(p["mean_tension_n"]), "t_min_sampled_n": float(p["mean_tension_n"])}
+        out["t_min_level_mm"], out["t_min_below_level_mm"] = float(p["level_mm"]), None
+        if i == 0:
+            return out
+        q = pts[i - 1]
+        out["t_min_below_level_mm"] = float(q["level_mm"])
+        if q["kept"] < q["trials"]:
+            return out
+        frac = 0.0
+        for k, b in bounds.items():
+            xa, xb = q.get(k), p[k]
+            if xa is None or xa <= b:
+                continue
+            frac = max(frac, (xa - b) / (xa - xb))  # xa > b >= xb: in (0, 1]
+        out["t_min_n"] = float(q["mean_tension_n"] + frac * (p["mean_tension_n"] - q["mean_tension_n"]))
+        return out
+    return none
+
+
+# --- grip-load coupling within the stroke ---------------------------------------------------------------
+def _about_moving_mean(a: np.ndarray, k: int) -> np.ndarray:
+    """``a`` less its centred moving mean over ``k`` samples (shrunk at the ends)."""
+    if k < 2 or len(a) < k:
+        return a - a.mean()
+    c = np.concatenate([[0.0], np.cumsum(a)])
+    idx = np.arange(len(a))
+    lo = np.clip(idx - k // 2, 0, len(a))
+    hi = np.clip(idx + k - k // 2, 0, len(a))
+    return a - (c[hi] - c[lo]) / (hi - lo)
+
+
+def stroke_coupling(tension_n: Any, load_n: Any, dt_s: float, stroke_s: float) -> dict[str, Any]:
+    """How the grip's tension moves with the tool's load within each stroke.
+
+    Both series (sampled every ``dt_s``) are taken about their mean over one stroke
+    (``stroke_s``, from the arm's plan), so the squeeze level and its slow drift do not count.
+    The correlation of the two is searched over leads within half a stroke; at the best one,
+    ``gain`` is the tension's change per newton of the load's (the regression slope) and
+    ``corr`` their correlation. ``lead_s`` > 0: the tension moves before the load; < 0: after it.
+    ``coupled`` is False, with ``lead_s``/``gain`` None, for a grip that does not move
+    (within-stroke spread under :data:`COUPLING_MIN_STD_N`) or whose moves are not the load's
+    (best correlation under :data:`COUPLING_MIN_CORR`); ``why`` says which."""
+    t = np.asarray(tension_n, dtype=np.float64)
+    x = np.asarray(load_n, dtype=np.float64)
+    n = min(len(t), len(x))
+    empty = {"coupled": False, "lead_s": None, "gain": None, "corr": None, "tension_std_n": None, "why": "no samples"}
+    if n < 4 or dt_s <= 0 or stroke_s <= 0:
+        return empty
+    k = max(2, int(round(stroke_s / dt_s)))
+    t, x = _about_moving_mean(t[:n], k), _about_moving_mean(x[:n], k)
+    t_std, x_std = float(t.std()), float(x.std())
+    if x_std == 0:
+        return {**empty, "why": "the load does not move"}
+    if t_std < COUPLING_MIN_STD_N:
+        return {**empty, "tension_std_n": t_std, "why": f"the grip does not move (spread {t_std:.2f} N within the stroke)"}
+    K = min(n - 3, k // 2)
+    best = (-np.inf, 0, 0.0)
+    for lag in range(-K, K + 1):
+        # lag > 0: the tension at i + lag against the load at i - the tension comes later
+        a, b = (t[lag:], x[: n - lag]) if lag >= 0 else (t[: n + lag], x[-lag:])
+        a, b = a - a.mean(), b - b.mean()
+        den = float(np.sqrt(np.dot(a, a) * np.dot(b, b)))
+        if den == 0:
+            continue
+        c = float(np.dot(a, b)) / den
+        if c > best[0]:
+            best = (c, lag, float(np.dot(a, b) / np.dot(b, b)))
+    corr, lag, gain = best
+    if not np.isfinite(corr) or corr < COUPLING_MIN_CORR:
+        return {
+            **empty,
+            "corr": None if not np.isfinite(corr) else corr,
+            "tension_std_n": t_std,
+            "why": "its moves are not the load's",
+        }
+    return {"coupled": True, "lead_s": -lag * dt_s, "gain": gain, "corr": corr, "tension_std_n": t_std, "why": ""}

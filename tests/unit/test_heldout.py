@@ -1,0 +1,64 @@
+"""Held-out tools by construction: the draws, their plan and their summary."""
+
+from __future__ import annotations
+
+import pytest
+
+from grasp_stabilizer.apps.experiment import ExperimentError, make_plan
+from grasp_stabilizer.apps.experiment.heldout import RANGES, draw_tool, heldout_summary
+from grasp_stabilizer.services.sim_hand.scene import tool_params
+from grasp_stabilizer.shared import seeds
+
+
+def test_a_draw_is_the_same_for_its_seed_and_inside_the_ranges():
+    base = tool_params("hammer")
+    draws = [draw_tool("hammer", s) for s in seeds.heldout_seeds(40)]
+    assert draw_tool("hammer", seeds.HELDOUT.start) == draws[0]
+    assert draw_tool("broom", seeds.HELDOUT.start) != draws[0]  # each task its own stream
+    for d in draws:
+        tool_params("hammer", **d)  # every draw is a valid tool
+        assert RANGES.mass_scale[0] <= d["mass_kg"] / base.mass_kg <= RANGES.mass_scale[1] + 1e-3
+        assert RANGES.speed[0] <= d["speed"] <= RANGES.speed[1]
+        assert 0.0 <= d["tempo_jitter"] <= 0.2 and 0.0 <= d["amplitude_jitter"] <= 0.2
+        if "bout_work_s" in d:
+            assert 6.0 <= d["bout_work_s"] <= 12.0 and 4.0 <= d["bout_rest_s"] <= 10.0
+    in_bouts = sum("bout_work_s" in d for d in draws)
+    assert 10 <= in_bouts <= 30  # about half
+
+
+def test_the_heldout_plan_draws_per_task_on_heldout_seeds():
+    plan = make_plan("heldout", draws=3, tasks="hammer,broom", trials=2, seed=1)
+    assert [r.name for r in plan.runs] == [f"{t}-draw{k}" for t in ("hammer", "broom") for k in range(3)]
+    assert plan.draw_seeds == (90_100, 90_101, 90_102) and all(s in seeds.HELDOUT for s in plan.draw_seeds)
+    assert plan.refine_frontier and any(c.startswith("firm:") for c in plan.conditions)
+    assert "anticipatory" in plan.conditions and "none" in plan.conditions
+    with pytest.raises(ExperimentError, match="--draws"):
+        make_plan("heldout", draws=0)
+    with pytest.raises(ExperimentError, match="unknown task"):
+        make_plan("heldout", tasks="hammer,spoon")
+    with pytest.raises(ExperimentError, match="heldout"):
+        make_plan("hammer", draws=2)
+
+
+def _res(t_min, ratio, holds, slide, curve_best):
+    return {
+        "summary": {"a": {"holds": holds, "slide_p95_mm": {"mean": slide}}},
+        "frontier": {"t_min_n": t_min, "tension_ratio": {"a": ratio}, "points": [{"slide_p95_mm": curve_best}]},
+    }
+
+
+def test_the_heldout_summary_known_answers():
+    runs = {
+        "d0": _res(200.0, 0.8, True, 0.5, 0.2),
+        "d1": _res(210.0, 0.9, True, 0.6, 0.3),
+        "d2": _res(220.0, 1.0, False, 1.6, 0.4),
+        "d3": _res(None, None, False, 3.0, 2.0),
+        "d4": _res(None, None, True, 0.9, 1.5),
+    }
+    s = heldout_summary(runs, ("a", "missing"))["a"]
+    assert s["draws"] == 5 and s["holds"] == 3 and s["holds_share"] == pytest.approx(0.6)
+    assert s["draws_with_t_min"] == 3 and s["holds_with_t_min"] == 2
+    assert s["tension_ratio_median"] == pytest.approx(0.9) and s["tension_ratio_iqr"] == pytest.approx([0.85, 0.95])
+    assert s["draws_without_t_min"] == 2 and s["holds_without_t_min"] == 1
+    assert s["slide_p95_median_without_t_min"] == pytest.approx(1.95)
+    assert s["curve_best_slide_p95_median_without_t_min"] == pytest.approx(1.75)

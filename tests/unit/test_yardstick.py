@@ -1,0 +1,196 @@
+"""The yardstick's measures against known answers (docs/method.md, "The yardstick")."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from grasp_stabilizer.shared import seeds
+from grasp_stabilizer.shared.yardstick import (
+    bootstrap_mean_ci,
+    excursion,
+    interpolated_t_min,
+    stroke_coupling,
+    verdict,
+    wilson_ci,
+)
+
+BOUNDS = {"slide_p95_mm": 1.0, "turn_p95_deg": 15.0}
+
+
+def _pt(level, tension, slide, turn, kept=5, trials=5):
+    return {
+        "level_mm": level,
+        "mean_tension_n": tension,
+        "slide_p95_mm": slide,
+        "turn_p95_deg": turn,
+        "kept": kept,
+        "trials": trials,
+    }
+
+
+# --- excursion ---------------------------------------------------------------------------------------
+def test_excursion_takes_the_p95_and_max_over_the_task_not_the_end_pose():
+    x = np.concatenate([np.zeros(50), np.linspace(0, 30, 25), np.linspace(30, 0, 25)])  # swings 30 and comes back
+    e = excursion(-x, 0.2, bound=15.0)
+    assert e["end"] == 0.0 and e["max"] == 30.0
+    assert e["p95"] == pytest.approx(np.quantile(x, 0.95))
+    assert e["p95"] > 25.0  # the end pose says "held"; the p95 does not
+    assert e["outside_s"] == pytest.approx(np.count_nonzero(x > 15.0) * 0.2)
+
+
+def test_excursion_known_quantile_and_skip():
+    e = excursion(np.arange(100.0), 0.1, bound=89.5)
+    assert e["p95"] == pytest.approx(94.05) and e["max"] == 99.0 and e["outside_s"] == pytest.approx(1.0)
+    assert excursion(np.arange(100.0), 0.1, skip_s=5.0)["p95"] == pytest.approx(np.quantile(np.arange(50.0, 100.0), 0.95))
+    assert excursion([], 0.1) == {"p95": None, "max": None, "end": None, "outside_s": None}
+
+
+# --- T_min -------------------------------------------------------------------------------------------
+def test_t_min_interpolates_between_the_levels_that_bracket_the_crossing():
+    pts = [_pt(1.5, 190.0, 3.0, 25.0), _pt(2.0, 200.0, 1.5, 12.0), _pt(2.5, 210.0, 0.5, 10.0)]
+    t = interpolated_t_min(pts, BOUNDS)
+    assert t["t_min_sampled_n"] == 210.0 and t["t_min_level_mm"] == 2.5 and t["t_min_below_level_mm"] == 2.0
+    assert t["t_min_n"] == pytest.approx(205.0)  # slide 1.5 -> 0.5 crosses 1.0 half-way
+
+
+def test_t_min_every_figure_must_be_met_the_latest_crossing_counts():
+    # slide crosses at 0.5 of the way, turn at 0.8: both met only from 0.8
+    pts = [_pt(2.0, 200.0, 1.5, 23.0), _pt(2.5, 210.0, 0.5, 13.0)]
+    assert interpolated_t_min(pts, BOUNDS)["t_min_n"] == pytest.approx(208.0)
+
+
+def test_t_min_sampled_where_no_line_can_be_followed():
+    assert (
+        interpolated_t_min([_pt(0.0, 170.0, 0.2, 3.0), _pt(0.5, 180.0, 0.1, 2.0)], BOUNDS)["t_min_n"] == 170.0
+    )  # lightest holds
+    dropped = [_pt(2.0, 200.0, 0.3, 3.0, kept=4), _pt(2.5, 210.0, 0.5, 10.0)]
+    t = interpolated_t_min(dropped, BOUNDS)
+    assert t["t_min_n"] == 210.0 and t["t_min_below_level_mm"] == 2.0  # a drop gives no figure to interpolate
+    assert interpolated_t_min([_pt(2.0, 200.0, 1.5, 3.0)], BOUNDS)["t_min_n"] is None  # none holds
+
+
+# --- coupling ----------------------------------------------------------------------------------------
+DT, STROKE = 0.02, 1.0
+TT = np.arange(0, 60, DT)
+
+
+def _load(t):
+    return 10.0 + 5.0 * np.sin(2 * np.pi * t / STROKE) + 2.0 * np.sin(4 * np.pi * t / STROKE + 0.7)
+
+
+def test_coupling_known_lag_lead_and_gain():
+    lagged = stroke_coupling(200.0 + 2.0 * _load(TT - 0.2), _load(TT), DT, STROKE)
+    assert (
+        lagged["coupled"] and lagged["lead_s"] == pytest.approx(-0.2, abs=DT) and lagged["gain"] == pytest.approx(2.0, rel=0.05)
+    )
+    assert lagged["corr"] > 0.95
+    leading = stroke_coupling(150.0 + 0.5 * _load(TT + 0.14), _load(TT), DT, STROKE)
+    assert (
+        leading["coupled"]
+        and leading["lead_s"] == pytest.approx(0.14, abs=DT)
+        and leading["gain"] == pytest.approx(0.5, rel=0.05)
+    )
+
+
+def test_coupling_a_constant_squeeze_or_noise_is_no_coupling():
+    rng = np.random.default_rng(3)
+    const = stroke_coupling(np.full(TT.size, 226.0) + rng.normal(0, 0.05, TT.size), _load(TT), DT, STROKE)
+    assert not const["coupled"] and const["lead_s"] is None and "does not move" in const["why"]
+    noise = stroke_coupling(200.0 + rng.normal(0, 3.0, TT.size), _load(TT), DT, STROKE)
+    assert not noise["coupled"] and noise["lead_s"] is None and "not the load" in noise["why"]
+    # a squeeze that only drifts slowly (a level change over the trial) is not coupling either
+    drift = stroke_coupling(200.0 + 0.5 * TT, _load(TT), DT, STROKE)
+    assert not drift["coupled"]
+
+
+# --- intervals ---------------------------------------------------------------------------------------
+def test_wilson_known_values():
+    lo, hi = wilson_ci(10, 10)
+    assert lo == pytest.approx(0.7225, abs=1e-3) and hi == 1.0
+    lo, hi = wilson_ci(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-3) and hi == pytest.approx(0.7634, abs=1e-3)
+    assert wilson_ci(0, 0) is None
+
+
+def test_bootstrap_interval_covers_and_shrinks():
+    assert bootstrap_mean_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)
+    assert bootstrap_mean_ci([1.0]) is None
+    rng = np.random.default_rng(0)
+    v = rng.normal(10.0, 2.0, 40)
+    lo, hi = bootstrap_mean_ci(v)
+    assert lo < v.mean() < hi and 2 * 1.96 * 2 / np.sqrt(40) * 0.7 < hi - lo < 2 * 1.96 * 2 / np.sqrt(40) * 1.3
+    assert bootstrap_mean_ci(v) == (lo, hi)  # seeded
+
+
+def test_verdict_only_where_the_interval_is_on_one_side():
+    assert verdict((0.2, 0.9), 1.0) == "below" and verdict((1.1, 2.0), 1.0) == "above"
+    assert verdict((0.8, 1.2), 1.0) == "not shown" and verdict(None, 1.0) == "not shown"
+
+
+# --- seeds -------------------------------------------------------------------------------------------
+def test_seed_ranges_are_disjoint_and_a_study_refuses_an_evaluation_seed():
+    names = list(seeds.RANGES)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            assert not set(seeds.RANGES[a]) & set(seeds.RANGES[b])
+    assert seeds.tuning_seeds(2) == [10_000, 10_001]
+    with pytest.raises(seeds.SeedRangeError, match="evaluation seed"):
+        seeds.tuning_seeds(2, first=seeds.EVALUATION.start)
+    with pytest.raises(seeds.SeedRangeError, match="tuning seeds only"):
+        seeds.tuning_seeds(3, first=seeds.TUNING.stop - 1)
+    assert seeds.evaluation_seeds(3, seed=1) == [50_100, 50_101, 50_102]
+    with pytest.raises(seeds.SeedRangeError):
+        seeds.evaluation_seeds(101)
+
+
+@pytest.mark.parametrize("study", ["anticipation_study.py", "grip_timing.py", "reflex_rate.py"])
+def test_a_study_script_refuses_an_evaluation_seed(study):
+    """Every script that chooses a setting takes tuning seeds only: it stops at once, naming the ranges."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "examples" / study
+    r = subprocess.run(
+        [sys.executable, str(script), "--first-seed", str(seeds.EVALUATION.start + 3)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "is an evaluation seed" in r.stderr and "tuning seeds only" in r.stderr, r.stderr[-2000:]
+
+
+def test_a_condition_holds_slides_or_is_not_shown_by_its_intervals():
+    from grasp_stabilizer.apps.experiment.figures import summarize
+    from grasp_stabilizer.shared.evaluation import HoldingRule
+
+    def rows(slides, turn=3.0, released=None):
+        return [
+            {"error": None, "released_at_s": released if j == 0 else None, "slide_p95_mm": s, "turn_p95_deg": turn, "seed": j}
+            for j, s in enumerate(slides)
+        ]
+
+    s = summarize(
+        {
+            "tight": rows([0.2, 0.3, 0.25, 0.35, 0.3]),
+            "loose": rows([2.0, 2.5, 3.0, 2.2, 2.8]),
+            "across": rows([0.2, 1.9, 0.4, 1.6, 0.3]),  # mean 0.88, interval across 1 mm
+            "turning": rows([0.2, 0.3, 0.2, 0.3, 0.2], turn=40.0),
+            "dropper": rows([0.2, 0.3, 0.2, 0.3, 0.2], released=12.0),
+            "one": rows([0.2]),  # no interval from one trial
+        },
+        60.0,
+        HoldingRule(),
+    )
+    assert [s[c]["verdict"] for c in ("tight", "loose", "across", "turning", "dropper", "one")] == [
+        "holds",
+        "slides",
+        "not shown",
+        "turns",
+        "drops",
+        "not shown",
+    ]
+    assert s["tight"]["holds"] and not s["across"]["holds"]
+    lo, hi = s["dropper"]["ci"]["kept"]
+    assert lo == pytest.approx(0.376, abs=2e-3) and hi == pytest.approx(0.964, abs=2e-3)  # Wilson, 4 of 5
