@@ -245,6 +245,31 @@ register(
 )
 register(
     ControllerSpec(
+        "firm-shaped",
+        "grasp_stabilizer.services.optimizer.controllers.firm_shaped:FirmShaped",
+        "a constant squeeze shaped per channel (controllers.firm-shaped.levels_mm), throughout; no model",
+        needs_model=False,
+        timed=False,
+        conditions={"firm-shaped": None},
+        colours={"firm-shaped": "#c49c94"},
+        settings="grasp_stabilizer.services.optimizer.controllers.firm_shaped:Settings",
+    )
+)
+register(
+    ControllerSpec(
+        "load-coupled",
+        "grasp_stabilizer.services.optimizer.controllers.load_coupled:LoadCoupled",
+        "a squeeze that follows the load the arm's plan predicts (its stroke amplitude ahead), at a margin; relaxed at rest; no model",
+        needs_model=False,
+        timed=False,
+        conditions={"load-coupled": None},
+        colours={"load-coupled": "#aec7e8"},
+        uses_plan=True,
+        settings="grasp_stabilizer.services.optimizer.controllers.load_coupled:Settings",
+    )
+)
+register(
+    ControllerSpec(
         "anticipatory",
         "grasp_stabilizer.services.optimizer.controllers.anticipatory:AnticipatoryStabilizer",
         "the paper's search over a motion-aware model (the arm's plan as input), an effort term on the predicted tension, a reflex on the load cells",

@@ -317,7 +317,7 @@ def _ci(mean: float | None, ci: Any, f: str) -> str:
 
 def coupling_text(c: dict[str, Any] | None) -> str:
     """A condition's grip-load coupling: the median lead, gain and correlation over the trials
-    whose grip moved with the load, and how many of them did; "none" when no trial's did."""
+    whose grip moved with the load, and how many of them did; the word none when no trial's did."""
     if not c:
         return "-"
     if not c["coupled"]:

@@ -57,3 +57,46 @@ def test_mppi_keeps_the_rules_and_the_budget(state):
     b = MPPI(net, cfg, rng=5).step(s_t, i_t, s_keep)
     assert np.array_equal(a.u_seq, b.u_seq)
     assert s.l_opt < s.l_opt_initial
+
+
+# --- the baselines a user would script ----------------------------------------------------------------
+def test_firm_shaped_squeezes_each_channel_its_own_level():
+    from grasp_stabilizer.services.optimizer.controllers.firm_shaped import FirmShaped
+    from grasp_stabilizer.shared.errors import ConfigError
+
+    cfg = build_config(overrides={"controllers.firm-shaped.levels_mm": [1.0, 2.0, 3.0, 5.0]})
+    u = FirmShaped(cfg).step(None, None, None).u_next
+    assert u == pytest.approx([-0.1, -0.2, -0.3, -0.5])  # mm/10, tighter is negative
+    assert FirmShaped(build_config()).step(None, None, None).u_next == pytest.approx([-0.4] * 4)  # uniform 4 mm
+    with pytest.raises(ConfigError, match="levels_mm: 3 levels for the hand's 4 channels"):
+        FirmShaped(build_config(overrides={"controllers.firm-shaped.levels_mm": [1.0, 2.0, 3.0]}))
+
+
+def test_load_coupled_follows_the_planned_amplitude_at_its_margin():
+    from grasp_stabilizer.services.optimizer.controllers.load_coupled import LoadCoupled
+
+    cfg = build_config(overrides={"controllers.load-coupled.work_mm": 3.0, "controllers.load-coupled.margin": 0.2})
+    c = LoadCoupled(cfg)
+    mm = lambda: -10.0 * float(c.step(None, None, None).u_next[0])  # noqa: E731
+    assert mm() == pytest.approx(3.6)  # no plan: the work level with its margin
+    rows = np.zeros((10, 2))
+    c.set_plan(rows)
+    assert mm() == pytest.approx(0.0)  # at rest
+    rows[2:, 0] = 0.05  # a stroke announced within the lead: the reference amplitude
+    c.set_plan(rows)
+    assert mm() == pytest.approx(3.6)
+    rows[2:, 0] = 0.025  # half the amplitude, half the squeeze's rise
+    c.set_plan(rows)
+    assert mm() == pytest.approx(1.8)
+    rows[2:, 0] = 0.5  # ten times: capped at max_scale (5.4 mm), and never past u_min (5 mm)
+    c.set_plan(rows)
+    assert mm() == pytest.approx(5.0)
+    c2 = LoadCoupled(build_config(overrides={"controllers.load-coupled.work_mm": 2.0, "controllers.load-coupled.margin": 0.0}))
+    c2.set_plan(np.full((10, 2), 0.05))  # the first stroke: the reference
+    c2.step(None, None, None)
+    c2.set_plan(np.full((10, 2), 0.5))
+    assert -10.0 * float(c2.step(None, None, None).u_next[0]) == pytest.approx(3.0)  # 2 mm x the cap of 1.5
+    far = np.zeros((10, 2))
+    far[8:, 0] = 0.05  # beyond the lead (0.6 s = 3 steps, +1): still at rest
+    c.set_plan(far)
+    assert mm() == pytest.approx(0.0)
