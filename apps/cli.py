@@ -644,6 +644,9 @@ def experiment_cmd(
         None, "--draws", help="heldout: tool variants drawn per task (default 12), on held-out seeds (docs/method.md)."
     ),
     tasks: Optional[str] = typer.Option(None, "--tasks", help="heldout: comma-separated tasks to draw (default hammer,broom)."),
+    tuning: bool = typer.Option(
+        False, "--tuning", help="Run the trials on tuning seeds, to choose a setting (a page's runs use evaluation seeds)."
+    ),
     config: Optional[Path] = ConfigOpt,
     hand: Optional[str] = HandOpt,
     set_: list[str] = SetOpt,
@@ -741,6 +744,7 @@ def experiment_cmd(
         refine_frontier=refine_frontier,
         draws=draws,
         tasks=tasks,
+        tuning=tuning,
     )
     if topology not in ("peer", "router"):
         raise CliError(f"--topology must be peer or router, got {topology!r}")

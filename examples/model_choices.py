@@ -22,6 +22,7 @@ import numpy as np
 from grasp_stabilizer.apps.pipeline import collect_search, collect_task_search, mujoco_plant
 from grasp_stabilizer.services.sim_hand.scene import tool_params
 from grasp_stabilizer.services.trainer.core import train_model
+from grasp_stabilizer.shared import seeds
 from grasp_stabilizer.shared.config import Config, build_config
 from grasp_stabilizer.shared.dataset import Episode
 from grasp_stabilizer.shared.predictive_model import ModelHeader
@@ -58,6 +59,10 @@ def main() -> None:
     )
     a = ap.parse_args()
     base = 10 * a.seed
+    try:  # a study chooses settings: never on the seeds the pages report
+        seeds.refuse_reported(1000 * base, 1000 * (base + 10), f"--seed {a.seed}")
+    except seeds.SeedRangeError as err:
+        ap.error(str(err))
     cfg = build_config(overrides={"train.epochs": a.epochs})
     T = cfg.model.horizon_T
     static = collect_search(cfg, mujoco_plant(cfg, a.task, tool_params(a.task)), 900, 180, seed=base)

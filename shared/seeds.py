@@ -22,10 +22,14 @@ TUNING = range(10_000, 20_000)
 EVALUATION = range(50_000, 60_000)
 #: Held-out tool variants (``experiment heldout``): the seed of each draw of a tool's parameters.
 HELDOUT = range(90_000, 100_000)
+#: Search recordings (the models' data): ``1000 * seed + episode`` (+500 during the task motion).
+SEARCH = range(0, 10_000)
 #: Seeds a run may use per ``--seed`` step: ``first + 100 * seed + k``.
 PER_SEED = 100
 
 RANGES = {"tuning": TUNING, "evaluation": EVALUATION, "heldout": HELDOUT}
+#: The largest ``--seed`` whose search recordings stay in :data:`SEARCH`.
+MAX_SEARCH_SEED = SEARCH.stop // 1000 - 1
 
 
 class SeedRangeError(ValueError):
@@ -66,6 +70,14 @@ def tuning_seeds(count: int, first: int = TUNING.start) -> list[int]:
     return _take("tuning", first, count)
 
 
+def trial_seeds(name: str, count: int, seed: int = 0) -> list[int]:
+    """The trial seeds of a run with ``--seed seed`` in range ``name`` (tuning or evaluation):
+    ``first + 100 * seed + k``."""
+    if count > PER_SEED:
+        raise SeedRangeError(f"at most {PER_SEED} trials per --seed, got {count}")
+    return _take(name, RANGES[name].start + PER_SEED * seed, count)
+
+
 def evaluation_seeds(count: int, seed: int = 0) -> list[int]:
     """The trial seeds of a reported run with ``--seed seed``: ``EVALUATION.start + 100 * seed + k``."""
     if count > PER_SEED:
@@ -78,6 +90,18 @@ def heldout_seeds(count: int, seed: int = 0) -> list[int]:
     if count > PER_SEED:
         raise SeedRangeError(f"at most {PER_SEED} draws per --seed, got {count}")
     return _take("heldout", HELDOUT.start + PER_SEED * seed, count)
+
+
+def refuse_reported(first: int, stop: int, what: str) -> None:
+    """A study's recordings on seeds ``first`` to ``stop - 1``: :class:`SeedRangeError` if any is
+    an evaluation or held-out seed (a setting chosen on data the pages report)."""
+    for name in ("evaluation", "heldout"):
+        r = RANGES[name]
+        if first < r.stop and stop > r.start:
+            raise SeedRangeError(
+                f"{what} would use seeds {first}-{stop - 1}, which reach the {name} seeds ({_span(r)}); "
+                f"settings are chosen on tuning seeds only: {_span(TUNING)} or the search seeds {_span(SEARCH)}"
+            )
 
 
 def describe(name: str, seeds: list[int]) -> dict[str, Any]:

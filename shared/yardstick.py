@@ -15,8 +15,9 @@ Why each is what it is:
   stroke, searches the lead within half a stroke (beyond that a lead is a lag of the next
   stroke), and says "no coupling" for a grip that does not move with the load: a constant
   squeeze cannot pass it.
-* **Intervals.** :func:`bootstrap_mean_ci` (percentile bootstrap of a mean, seeded: the page is
-  reproducible) and :func:`wilson_ci` (a share of trials). A verdict is "holds" or "fails" only
+* **Intervals.** :func:`bootstrap_mean_ci` (the expanded percentile bootstrap of a mean, as wide
+  as Student's t for few trials; seeded: the page is reproducible) and :func:`wilson_ci` (a share
+  of trials). A verdict is "holds" or "fails" only
   where the interval is on one side of the bound (:func:`verdict`); otherwise "not shown".
 """
 
@@ -29,11 +30,13 @@ import numpy as np
 
 #: The share of the samples the holding figure is taken at: p95 of |x| over the task.
 HOLD_QUANTILE = 0.95
-#: Bootstrap resamples, and the interval's level.
-BOOTSTRAP_N = 4000
+#: Bootstrap resamples (enough for the expanded interval's far tails: ~1e-3 of them at 5 trials, ~20 resamples), and the level.
+BOOTSTRAP_N = 20_000
 CI_LEVEL = 0.95
 #: Below this within-stroke spread of the tension (N, standard deviation) a grip does not move.
 COUPLING_MIN_STD_N = 0.5
+#: Below this within-stroke spread of the commanded squeeze (mm, standard deviation) a grip does not move.
+COUPLING_MIN_SQUEEZE_MM = 0.05
 #: Below this correlation at its best lead, the grip's moves are not the load's.
 COUPLING_MIN_CORR = 0.3
 
@@ -56,18 +59,35 @@ def excursion(values: Any, dt_s: float, bound: float | None = None, skip_s: floa
 
 
 # --- intervals ---------------------------------------------------------------------------------------
+#: Student's t, 97.5 % quantile, by degrees of freedom (a 95 % two-sided interval); beyond 30 the normal's.
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+_T975.update({11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093})
+_T975.update({20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048})
+_T975.update({29: 2.045, 30: 2.042})
+
+
 def bootstrap_mean_ci(
     values: Sequence[float], level: float = CI_LEVEL, n: int = BOOTSTRAP_N, seed: int = 0
 ) -> tuple[float, float] | None:
-    """Percentile bootstrap interval of the mean of ``values``; None for fewer than 2 values (an
-    interval from one trial is no interval). Seeded: the same values give the same interval."""
+    """The expanded percentile bootstrap interval of the mean of ``values`` (Hesterberg 2015):
+    the percentile interval taken at the tail share whose normal quantile is
+    ``sqrt(k / (k - 1)) t_{k-1}``, so that for few trials it is as wide as Student's t interval
+    (the plain percentile interval of 5 trials is about a third narrower: too ready a verdict),
+    and for many it is the plain one. Only the 95 % level (a t table). None for fewer than 2
+    values: an interval from one trial is no interval. Seeded: the same values, the same interval."""
     v = np.asarray([x for x in values if x is not None], dtype=np.float64)
     if v.size < 2:
         return None
+    if abs(level - 0.95) > 1e-9:
+        raise ValueError("bootstrap_mean_ci: only the 95 % level")
+    from statistics import NormalDist
+
+    k = v.size
+    t = _T975.get(k - 1, 1.96)
+    tail = 1.0 - NormalDist().cdf(math.sqrt(k / (k - 1)) * t)
     rng = np.random.default_rng(seed)
-    means = v[rng.integers(0, v.size, size=(n, v.size))].mean(axis=1)
-    a = (1.0 - level) / 2.0
-    return float(np.quantile(means, a)), float(np.quantile(means, 1.0 - a))
+    means = v[rng.integers(0, k, size=(n, k))].mean(axis=1)
+    return float(np.quantile(means, tail)), float(np.quantile(means, 1.0 - tail))
 
 
 def wilson_ci(k: int, n: int, level: float = CI_LEVEL) -> tuple[float, float] | None:
@@ -129,8 +149,8 @@ def interpolated_t_min(points: list[dict[str, Any]], bounds: dict[str, float]) -
             return out
         q = pts[i - 1]
         out["t_min_below_level_mm"] = float(q["level_mm"])
-        if q["kept"] < q["trials"]:
-            return out
+        if q["trials"] == 0 or q["kept"] < q["trials"] or any(q.get(k) is None for k in bounds):
+            return out  # a drop, or a figure missing: no line to follow, the sampled level stands
         frac = 0.0
         for k, b in bounds.items():
             xa, xb = q.get(k), p[k]
@@ -143,6 +163,27 @@ def interpolated_t_min(points: list[dict[str, Any]], bounds: dict[str, float]) -
 
 
 # --- grip-load coupling within the stroke ---------------------------------------------------------------
+def commanded_coupling(u_model: Any, load_n: Any, load_dt_s: float, period_s: float, stroke_s: float) -> dict[str, Any] | None:
+    """:func:`stroke_coupling` of the grip the controller commands: the squeeze (mm, the mean over
+    channels of how much shorter than the grasp posture; tighter is larger) in effect over each
+    control period, against the tool's load averaged over that period. The command applied at
+    step k acts until step k+1, so ``u_model[k]`` meets the load of the period ending at k+1
+    (``load_n`` holds those periods' samples in order, every ``load_dt_s``). A constant squeeze
+    does not move: it cannot pass, whatever its tendons' passive tension does. None without load
+    samples (nothing to say, which is not "no coupling")."""
+    u = np.asarray(u_model, dtype=np.float64)
+    x = np.asarray(load_n, dtype=np.float64)
+    if u.ndim != 2 or len(u) < 2 or x.size == 0 or load_dt_s <= 0:
+        return None
+    per = int(round(period_s / load_dt_s))
+    periods = len(u) - 1
+    if per < 1 or x.size < per * periods:
+        return None
+    load = x[: per * periods].reshape(periods, per).mean(axis=1)
+    squeeze_mm = -10.0 * u[:periods].mean(axis=1)  # model units are mm/10; negative u is tighter
+    return stroke_coupling(squeeze_mm, load, period_s, stroke_s, min_std=COUPLING_MIN_SQUEEZE_MM)
+
+
 def _about_moving_mean(a: np.ndarray, k: int) -> np.ndarray:
     """``a`` less its centred moving mean over ``k`` samples (shrunk at the ends)."""
     if k < 2 or len(a) < k:
@@ -154,17 +195,22 @@ def _about_moving_mean(a: np.ndarray, k: int) -> np.ndarray:
     return a - (c[hi] - c[lo]) / (hi - lo)
 
 
-def stroke_coupling(tension_n: Any, load_n: Any, dt_s: float, stroke_s: float) -> dict[str, Any]:
-    """How the grip's tension moves with the tool's load within each stroke.
+def stroke_coupling(
+    tension_n: Any, load_n: Any, dt_s: float, stroke_s: float, min_std: float = COUPLING_MIN_STD_N
+) -> dict[str, Any]:
+    """How a grip series (the summed tension, or the commanded squeeze) moves with the tool's load
+    within each stroke.
 
     Both series (sampled every ``dt_s``) are taken about their mean over one stroke
     (``stroke_s``, from the arm's plan), so the squeeze level and its slow drift do not count.
-    The correlation of the two is searched over leads within half a stroke; at the best one,
-    ``gain`` is the tension's change per newton of the load's (the regression slope) and
-    ``corr`` their correlation. ``lead_s`` > 0: the tension moves before the load; < 0: after it.
-    ``coupled`` is False, with ``lead_s``/``gain`` None, for a grip that does not move
-    (within-stroke spread under :data:`COUPLING_MIN_STD_N`) or whose moves are not the load's
-    (best correlation under :data:`COUPLING_MIN_CORR`); ``why`` says which."""
+    The correlation of the two is searched over leads within a quarter of a stroke each way
+    (further, a periodic grip in anti-phase with the load would find a lead at which it
+    correlates; ties go to the smallest lead); at the best one, ``gain`` is the grip's change per
+    newton of the load's (the regression slope) and ``corr`` their correlation. ``lead_s`` > 0:
+    the grip moves before the load; < 0: after it. ``coupled`` is False, with ``lead_s``/``gain``
+    None, for a grip that does not move (within-stroke spread under ``min_std``, in the grip
+    series' unit) or whose moves are not the load's (best correlation under
+    :data:`COUPLING_MIN_CORR`); ``why`` says which."""
     t = np.asarray(tension_n, dtype=np.float64)
     x = np.asarray(load_n, dtype=np.float64)
     n = min(len(t), len(x))
@@ -176,11 +222,11 @@ def stroke_coupling(tension_n: Any, load_n: Any, dt_s: float, stroke_s: float) -
     t_std, x_std = float(t.std()), float(x.std())
     if x_std == 0:
         return {**empty, "why": "the load does not move"}
-    if t_std < COUPLING_MIN_STD_N:
-        return {**empty, "tension_std_n": t_std, "why": f"the grip does not move (spread {t_std:.2f} N within the stroke)"}
-    K = min(n - 3, k // 2)
+    if t_std < min_std:
+        return {**empty, "tension_std_n": t_std, "why": f"the grip does not move (spread {t_std:.3g} within the stroke)"}
+    K = min(n - 3, k // 4)
     best = (-np.inf, 0, 0.0)
-    for lag in range(-K, K + 1):
+    for lag in sorted(range(-K, K + 1), key=abs):  # ties: the smallest lead wins (strict > below)
         # lag > 0: the tension at i + lag against the load at i - the tension comes later
         a, b = (t[lag:], x[: n - lag]) if lag >= 0 else (t[: n + lag], x[-lag:])
         a, b = a - a.mean(), b - b.mean()

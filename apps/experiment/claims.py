@@ -70,8 +70,8 @@ def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, 
                 (
                     f"{name}: holds by the rule at tension_ratio <= {cap:g}",
                     ok,
-                    f"{verdict_a}; ratio {rtxt} against T_min {tn:.1f} N; p95 |slide| {m(a, 'slide_p95_mm') or 0:.2f} mm, "
-                    f"p95 |turn| {m(a, 'turn_p95_deg') or 0:.1f} deg; kept {a['held_full']}/{a['trials']}",
+                    f"{verdict_a}; ratio {rtxt} against T_min {tn:.1f} N; p95 |slide| {_fmt_ci(m(a, 'slide_p95_mm'), None, '.2f')} mm, "
+                    f"p95 |turn| {_fmt_ci(m(a, 'turn_p95_deg'), None, '.1f')} deg; kept {a['held_full']}/{a['trials']}",
                 )
             )
             sch = sm.get(SCRIPTED)
@@ -125,7 +125,7 @@ def anticipation_goals(results: dict[str, Any]) -> list[tuple[str, bool | None, 
                 ok = False
             out.append(
                 (
-                    f"{name}: the grip moves with the load within the stroke, ahead of it or with it (lead >= 0)",
+                    f"{name}: the commanded grip moves with the load within the stroke, ahead of it or with it (lead >= 0)",
                     ok,
                     "no trial's grip moved with the load"
                     if not c["coupled"]

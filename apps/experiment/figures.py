@@ -39,6 +39,7 @@ def trial_row(
     pred_error: list[tuple[int, float, float]] | None = None,
     effort_tension_n: np.ndarray | None = None,
     coupling: dict[str, Any] | None = None,
+    tension_coupling: dict[str, Any] | None = None,
     slide_mm: np.ndarray | None = None,
     turn_deg: np.ndarray | None = None,
     channel_tension_n: np.ndarray | None = None,
@@ -62,8 +63,9 @@ def trial_row(
     pose); effort over the task window only: ``task_tension_n`` (mean summed tension),
     ``work_tension_n`` / ``rest_tension_n`` (while the arm's plan moves it, and while it rests;
     None where the trial has none), ``channel_tension_n`` (per channel, N); ``coupling``: how the
-    tension follows the tool's load within each stroke
-    (:func:`~grasp_stabilizer.shared.yardstick.stroke_coupling`; None without load samples)."""
+    commanded squeeze follows the tool's load within each stroke
+    (:func:`~grasp_stabilizer.shared.yardstick.commanded_coupling`; None without load samples),
+    and ``tension_coupling`` the same of the measured tension, the tendons' passive response included."""
     row: dict[str, Any] = {"seed": seed, **l_eval_marks(l_eval, seconds, rate_hz)}
     row["tool_slide_mm"] = float(truth["tool_slide_mm"])
     row["tool_rot_deg"] = float(truth["tool_rot_deg"])
@@ -82,6 +84,7 @@ def trial_row(
     row["peak_tension_n"] = tension_figures_n(tension_n if tension_n is not None else [])[1]
     row.update(yardstick_figures(slide_mm, turn_deg, tension_n, channel_tension_n, arm_amplitude_m, rate_hz, rule))
     row["coupling"] = coupling
+    row["tension_coupling"] = tension_coupling
     row["pred_error"] = float(np.mean([p[1] for p in pred_error])) if pred_error else None
     row["pred_error_T"] = float(np.mean([p[2] for p in pred_error])) if pred_error else None
     row["error"] = None
@@ -161,6 +164,7 @@ def failed_row(seed: int, error: str) -> dict[str, Any]:
         opt_p99_ms=None,
         channel_tension_n=None,
         coupling=None,
+        tension_coupling=None,
         error=error,
     )
     row.update({k: None for k in YARDSTICK_FIGURES})
@@ -179,6 +183,7 @@ HELD_ONLY = (
     "turn_max_deg",
     "slide_end_mm",
     "turn_end_deg",
+    "outside_s",
 )
 SUMMARY_FIGURES = (
     [mark_key(m) for m in EVAL_MARKS_S]
@@ -218,6 +223,17 @@ def effort_key(s: dict[str, Any]) -> str:
     """The effort figure of a trial row or a condition's summary: the task window's mean tension,
     or (results from before it) the old figure over every controlled step, the pre-roll included."""
     return "task_tension_n" if s.get("task_tension_n") is not None else "mean_tension_n"
+
+
+def _coupling_summary(cps: list[dict[str, Any] | None]) -> dict[str, Any] | None:
+    """Over the trials that have a coupling: how many, how many coupled, and the medians of the
+    coupled ones' lead, gain and correlation."""
+    cps = [c for c in cps if c]
+    if not cps:
+        return None
+    coupled = [c for c in cps if c["coupled"]]
+    med = lambda k: float(np.median([c[k] for c in coupled])) if coupled else None  # noqa: E731
+    return {"trials": len(cps), "coupled": len(coupled), **{k: med(k) for k in ("lead_s", "gain", "corr")}}
 
 
 def holding_verdict(s: dict[str, Any], rule: HoldingRule) -> str:
@@ -276,20 +292,12 @@ def summarize(
         s["ci"]["kept"] = wilson_ci(len(kept), len(ok))
         chans = [r["channel_tension_n"] for r in ok if r.get("channel_tension_n")]
         s["channel_tension_n"] = [float(x) for x in np.mean(chans, axis=0)] if chans else None
-        cps = [r["coupling"] for r in ok if r.get("coupling")]
-        coupled = [c for c in cps if c["coupled"]]
-        s["coupling"] = (
-            {
-                "trials": len(cps),
-                "coupled": len(coupled),
-                **{
-                    k: (float(np.median([c[k] for c in coupled])) if coupled else None)
-                    for k in ("lead_s", "gain", "corr", "tension_std_n")
-                },
-            }
-            if cps
-            else None
-        )
+        s["coupling"] = _coupling_summary([r.get("coupling") for r in ok])
+        s["tension_coupling"] = _coupling_summary([r.get("tension_coupling") for r in ok])
+        # each trial by the rule on its own figures, beside the verdict on the means' intervals
+        passing = [r for r in kept if rule.holds(1, 1, r.get("slide_p95_mm"), r.get("turn_p95_deg"))]
+        s["trials_holding"] = len(passing)
+        s["ci"]["trials_holding"] = wilson_ci(len(passing), len(ok))
         s["verdict"] = holding_verdict(s, rule)
         s["holds"] = s["verdict"] == "holds"
         mean = lambda k: None if s[k] is None else s[k]["mean"]  # noqa: E731

@@ -104,6 +104,7 @@ class Plan:
     refine_frontier: bool = False  # the firm curve at whole mm, refined by the half level below T_min's (all)
     long_s: float = 0.0  # > 0: a long stabilized hammer run, adaptive with and without its online fine-tunes (all: 300 s)
     draw_seeds: tuple[int, ...] = ()  # heldout: the seed of each tool draw (the held-out range), per task
+    seed_range: str = "evaluation"  # the trials' seeds: evaluation (what pages report) or tuning (choosing a setting)
 
     def describe(self) -> str:
         what = ", ".join(f"{r.name} ({r.seconds:g} s)" for r in self.runs) or "-"
@@ -131,6 +132,7 @@ def make_plan(
     refine_frontier: bool | None = None,
     draws: int | None = None,
     tasks: str | list[str] | tuple[str, ...] | None = None,
+    tuning: bool = False,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
@@ -208,11 +210,19 @@ def make_plan(
         raise ExperimentError(f"--seconds must be in (0, 600], got {seconds!r}")
     if seed < 0:
         raise ExperimentError(f"--seed must be >= 0, got {seed}")
-    if isinstance(trials, int) and not isinstance(trials, bool) and trials >= 1:
-        from grasp_stabilizer.shared.seeds import SeedRangeError, evaluation_seeds
+    from grasp_stabilizer.shared.seeds import MAX_SEARCH_SEED, SeedRangeError, trial_seeds
 
+    if seed > MAX_SEARCH_SEED:
+        raise ExperimentError(
+            f"--seed must be at most {MAX_SEARCH_SEED}, got {seed}: its search recordings (1000 x seed + episode) "
+            "would land on tuning or evaluation seeds"
+        )
+    if tuning and experiment in ("all", "heldout"):
+        raise ExperimentError(f"--tuning is for choosing a setting; `experiment {experiment}` makes a page, on evaluation seeds")
+    seed_range = "tuning" if tuning else "evaluation"
+    if isinstance(trials, int) and not isinstance(trials, bool) and trials >= 1:
         try:
-            evaluation_seeds(trials, seed)  # an experiment's trials are evaluation seeds, never tuning ones
+            trial_seeds(seed_range, trials, seed)  # a page's trials are evaluation seeds; --tuning: tuning seeds
         except SeedRangeError as err:
             raise ExperimentError(f"--seed {seed} with --trials {trials}: {err}") from None
     if training_seeds < 1:
@@ -267,6 +277,7 @@ def make_plan(
         if refine_frontier is None
         else refine_frontier,
         draw_seeds=tuple(draw_seeds),
+        seed_range=seed_range,
         long_s=float(long_s)
         if long_s is not None
         else (LONG_RUN_S if experiment == "all" and not quick and set(LONG_RUN_CONDITIONS) <= set(conds) else 0.0),

@@ -336,7 +336,7 @@ def holding_table(res: dict[str, Any]) -> list[str]:
     head = [
         "condition",
         "holds",
-        "kept [95 % CI]",
+        "kept [95 % CI]; trials by the rule",
         "p95 \\|slide\\| mm [CI]",
         "p95 \\|turn\\| deg [CI]",
         "end \\|slide\\| mm / \\|turn\\| deg",
@@ -349,7 +349,7 @@ def holding_table(res: dict[str, Any]) -> list[str]:
     mean = lambda s, k: s[k]["mean"] if s.get(k) else None  # noqa: E731
     best = {
         k: _best({c: mean(summ[c], k) for c in holders}) if len(holders) > 1 else set(holders)
-        for k in ("slide_p95_mm", "turn_p95_deg", "task_tension_n")
+        for k in ("slide_p95_mm", "turn_p95_deg", "task_tension_n", "mean_tension_n")
     }
     for cond, s in summ.items():
         ci = s.get("ci") or {}
@@ -361,15 +361,17 @@ def holding_table(res: dict[str, Any]) -> list[str]:
         kci = ci.get("kept")
         ran = s["trials"] - s["failed"]
         kept = f"{s['held_full']}/{ran}" + (f" [{kci[0]:.2f}, {kci[1]:.2f}]" if kci else "")
+        if "trials_holding" in s:
+            kept += f"; {s['trials_holding']} by the rule"
         end_s, end_t = mean(s, "slide_end_mm"), mean(s, "turn_end_deg")
         end = "-" if end_s is None else f"{end_s:.2f} / {'-' if end_t is None else f'{end_t:.1f}'}"
         work, rest = mean(s, "work_tension_n"), mean(s, "rest_tension_n")
         wr = "" if work is None else f" ({work:.0f} / {'-' if rest is None else f'{rest:.0f}'})"
-        task = mean(s, "task_tension_n")
-        task_txt = "-" if task is None else (f"**{task:.0f}**" if cond in best["task_tension_n"] else f"{task:.0f}")
+        task = mean(s, effort_key(s))
+        task_txt = "-" if task is None else (f"**{task:.0f}**" if cond in best[effort_key(s)] else f"{task:.0f}")
         cells = [
             f"`{cond}`",
-            s.get("verdict", "holds" if s["holds"] else "not shown"),
+            s["verdict"] if "verdict" in s else ("holds (end pose)" if s["holds"] else "does not hold (end pose)"),
             kept,
             fig("slide_p95_mm", ".2f"),
             fig("turn_p95_deg", ".1f"),

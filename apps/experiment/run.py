@@ -35,8 +35,8 @@ from grasp_stabilizer.shared.evaluation import (
 )
 from grasp_stabilizer.shared.losses import moving_average
 from grasp_stabilizer.shared.seeds import describe as describe_seeds
-from grasp_stabilizer.shared.seeds import evaluation_seeds
-from grasp_stabilizer.shared.yardstick import stroke_coupling
+from grasp_stabilizer.shared.seeds import trial_seeds
+from grasp_stabilizer.shared.yardstick import commanded_coupling, stroke_coupling
 
 
 # --- running it over the bus ------------------------------------------------------------------------
@@ -240,7 +240,10 @@ class Harness:
             tension_n=tr.tension_n,
             pred_error=tr.pred_error if which is not None else None,
             effort_tension_n=tr.effort_tension_n,
-            coupling=stroke_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s, self.stroke_s(run)),
+            coupling=commanded_coupling(tr.u, tr.load_n, tr.load_dt_s, 1.0 / rate, self.stroke_s(run)),
+            tension_coupling=(
+                stroke_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s, self.stroke_s(run)) if len(tr.load_n) else None
+            ),
             slide_mm=tr.tool_slide_mm,
             turn_deg=tr.tool_rot_deg,
             channel_tension_n=tr.channel_tension_n,
@@ -373,7 +376,7 @@ class Harness:
                 except queue.Empty:
                     return
                 try:
-                    trial_seed = evaluation_seeds(plan.trials, plan.seed)[j]
+                    trial_seed = trial_seeds(plan.seed_range, plan.trials, plan.seed)[j]
                     if self.before_trial:
                         self.before_trial(self, run.name, cond, j)
                     t1 = time.perf_counter()
@@ -435,7 +438,7 @@ class Harness:
         except Exception as err:  # noqa: BLE001
             out["error"] = f"no task model: {err}"
             return out
-        seed = evaluation_seeds(1, plan.seed)[0]
+        seed = trial_seeds(plan.seed_range, 1, plan.seed)[0]
         for cond in LONG_RUN_CONDITIONS:
             algorithm, _ = controllers.conditions()[cond]
             try:
@@ -582,7 +585,8 @@ def run_experiment(
         "experiments": {},
         "training": None,
         # every trial of this run is on these seeds: evaluation seeds, on which no setting was chosen
-        "seeds": describe_seeds("evaluation", evaluation_seeds(plan.trials, plan.seed)),
+        # (or, with --tuning, tuning seeds: a run that chooses a setting)
+        "seeds": describe_seeds(plan.seed_range, trial_seeds(plan.seed_range, plan.trials, plan.seed)),
     }
     ids = hand_ids(cfg.bus.hand_id, hands)
     with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs", hands=ids if hands > 1 else ()) as sysp:

@@ -33,6 +33,7 @@ FIELDS = {
     "rms_tension_n",
     "peak_tension_n",
     "coupling",
+    "tension_coupling",
     "channel_tension_n",
     "slide_p95_mm",
     "slide_max_mm",

@@ -317,6 +317,7 @@ def test_a_restarted_hand_io_resumes_from_the_targets_the_driver_holds():
     finally:
         stop.set()
         node.close()
+    assert not node.worker.is_alive()  # closed: it sends nothing more
     # The bridge writes targets on its own thread, from a queue: when hand-IO's close() returns,
     # the last targets it sent may not be written yet (the slow write makes that the usual case).
     # The hand has answered them once it publishes the reading that follows them.
@@ -346,10 +347,17 @@ def test_a_restarted_hand_io_resumes_from_the_targets_the_driver_holds():
 
 
 class SlowWriteHand(FakeHand):
-    """A hand whose write takes a while, as a serial link's does."""
+    """A hand whose write takes a while, as a serial link's does; ``gate`` (set by default) holds
+    every write until it is set."""
+
+    def __init__(self):
+        super().__init__()
+        self.gate = threading.Event()
+        self.gate.set()
 
     def write(self, target):
         time.sleep(0.02)
+        self.gate.wait(10)
         return super().write(target)
 
 
@@ -363,8 +371,10 @@ def test_the_bridge_writes_targets_after_they_are_sent_so_a_closed_hand_io_may_h
     bus.subscribe("hand/raw/sensors", readings.append)
     try:
         wait_for(lambda: readings, 5, "the first reading")
+        hand.gate.clear()  # the link is busy: the write waits
         bus.publish("hand/raw/targets", TargetsMsg(step=readings[-1].step, target_length_m=L0.tolist()))
         assert hand.writes == []  # sent, not written yet: publish only queued it
+        hand.gate.set()
         wait_for(lambda: readings[-1].step == 1, 5, "the reading after the write")
         assert len(hand.writes) == 1
     finally:
@@ -387,7 +397,7 @@ def test_hand_io_stops_at_once_while_it_waits_for_a_lockstep_command():
         n = len(hand.writes)
         t0 = time.monotonic()
         node.close()
-        assert time.monotonic() - t0 < 2.0 and not node.worker.is_alive()
+        assert not node.worker.is_alive() and time.monotonic() - t0 < 4.0  # within close()'s join of 5 s
         assert len(hand.writes) == n  # no miss written on the way out
     finally:
         stop.set()

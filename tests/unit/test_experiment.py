@@ -367,5 +367,12 @@ def test_a_fault_of_the_harness_in_one_lane_stops_the_lanes_and_is_raised():
     h = Harness(launch=None, client="hand0", cfg=build_config(), cache=None, log=lambda *_: None, lanes=["hand0", "hand1"])
     h.trial = trial  # type: ignore[method-assign]
     with pytest.raises(HarnessFault):
-        h.run_trials(SimpleNamespace(trials=5, seed=0), SimpleNamespace(name="t", seconds=1.0), ("a", "b"), {}, {}, {})
+        h.run_trials(
+            SimpleNamespace(trials=5, seed=0, seed_range="evaluation"),
+            SimpleNamespace(name="t", seconds=1.0),
+            ("a", "b"),
+            {},
+            {},
+            {},
+        )
     assert len(calls) < 10 and {c for _, _, c in calls} <= {"hand0", "hand1"}  # the lanes took no more trials

@@ -161,6 +161,16 @@ def test_a_study_script_refuses_an_evaluation_seed(study):
     assert r.returncode == 2 and "is an evaluation seed" in r.stderr and "tuning seeds only" in r.stderr, r.stderr[-2000:]
 
 
+def test_the_model_study_refuses_recordings_on_evaluation_seeds():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "examples" / "model_choices.py"
+    r = subprocess.run([sys.executable, str(script), "--seed", "5"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "reach the evaluation seeds" in r.stderr, r.stderr[-2000:]
+
+
 def test_a_condition_holds_slides_or_is_not_shown_by_its_intervals():
     from grasp_stabilizer.apps.experiment.figures import summarize
     from grasp_stabilizer.shared.evaluation import HoldingRule
@@ -194,3 +204,51 @@ def test_a_condition_holds_slides_or_is_not_shown_by_its_intervals():
     assert s["tight"]["holds"] and not s["across"]["holds"]
     lo, hi = s["dropper"]["ci"]["kept"]
     assert lo == pytest.approx(0.376, abs=2e-3) and hi == pytest.approx(0.964, abs=2e-3)  # Wilson, 4 of 5
+
+
+def test_coupling_in_anti_phase_is_no_coupling_and_ties_go_to_the_smallest_lead():
+    anti = stroke_coupling(200.0 - 2.0 * _load(TT), _load(TT), DT, STROKE)
+    assert not anti["coupled"]  # a quarter stroke each way never reaches the half-stroke shift
+    same = stroke_coupling(200.0 + 2.0 * _load(TT), _load(TT), DT, STROKE)
+    assert same["coupled"] and same["lead_s"] == 0.0
+
+
+def test_the_commanded_coupling_a_constant_squeeze_cannot_pass():
+    from grasp_stabilizer.shared.yardstick import commanded_coupling
+
+    period, per = 0.2, 16  # the control period and the load samples in it (12.5 ms)
+    load = _load(np.arange(0, 60, period / per))
+    steps = 60 * 5 + 1
+    const = np.full((steps, 4), -0.3)  # 3 mm throughout: its tendons' passive tension may move, the command does not
+    assert not commanded_coupling(const, load, period / per, period, STROKE)["coupled"]
+    # a squeeze that follows the period's mean load, rising 0.1 mm per N: coupled, no lead, gain 0.1
+    per_period = load[: per * (steps - 1)].reshape(steps - 1, per).mean(axis=1)
+    u = np.zeros((steps, 4))
+    u[:-1] = -0.01 * per_period[:, None]  # -0.01 model units = 0.1 mm tighter per N
+    c = commanded_coupling(u, load, period / per, period, STROKE)
+    assert c["coupled"] and c["lead_s"] == 0.0 and c["gain"] == pytest.approx(0.1, rel=1e-6)
+    assert commanded_coupling(u, [], 0.0, period, STROKE) is None  # no load samples: nothing to say
+
+
+def test_t_min_a_missing_figure_below_gives_the_sampled_level():
+    pts = [_pt(2.0, 200.0, None, 20.0), _pt(2.5, 210.0, 0.5, 10.0)]
+    assert interpolated_t_min(pts, BOUNDS)["t_min_n"] == 210.0
+
+
+def test_the_bootstrap_interval_is_as_wide_as_students_for_few_trials():
+    v = [0.2, 0.9, 0.4, 0.7, 0.3]
+    lo, hi = bootstrap_mean_ci(v)
+    s = np.std(v, ddof=1)
+    half_t = 2.776 * s / np.sqrt(5)
+    assert hi - lo == pytest.approx(2 * half_t, rel=0.2)  # the plain percentile interval is ~35 % narrower
+
+
+def test_experiment_runs_on_tuning_seeds_only_when_asked_and_never_for_a_page():
+    from grasp_stabilizer.apps.experiment import ExperimentError, make_plan
+
+    assert make_plan("hammer", trials=2, tuning=True).seed_range == "tuning"
+    assert make_plan("hammer", trials=2).seed_range == "evaluation"
+    with pytest.raises(ExperimentError, match="makes a page"):
+        make_plan("all", tuning=True)
+    with pytest.raises(ExperimentError, match="--seed must be at most 9"):
+        make_plan("hammer", seed=10)
