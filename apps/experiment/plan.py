@@ -24,6 +24,10 @@ def experiments_all() -> tuple[str, ...]:
 
 #: The hand-scripted baseline: it squeezes at the tool's T_min level, measured on that tool just before.
 SCRIPTED = "scheduled"
+#: Baselines whose settings are fitted per tool on tuning seeds (docs/method.md). The harness does
+#: not fit them yet, and at their defaults they are not what they stand for (firm-shaped's default
+#: is the uniform 4 mm of firm:4), so `all` leaves them out; `--conditions` runs them by name.
+FITTED_PER_TOOL = ("firm-shaped", "load-coupled")
 #: The long run (online fine-tunes against the same model frozen) and the training curves: their task.
 LONG_RUN_TASK, LONG_RUN_CONDITIONS = "hammer", ("adaptive", "adaptive-frozen")
 TRAINING_TASK = "hammer"
@@ -177,7 +181,7 @@ def make_plan(
             raise ExperimentError(f"--draws {n_draws} --seed {seed}: {err}") from None
         if not conditions:
             known_now = set(conditions_all())
-            conditions = [c for c in HELDOUT_CONDITIONS if c in known_now] + list(COARSE_FRONTIER)
+            conditions = [c for c in HELDOUT_CONDITIONS if c in known_now and c not in FITTED_PER_TOOL] + list(COARSE_FRONTIER)
     if isinstance(conditions, str):
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
     known = conditions_all()
@@ -187,7 +191,11 @@ def make_plan(
     conds = (
         tuple(conditions)
         if conditions
-        else (tuple(c for c in known if c != "firm") + COARSE_FRONTIER if experiment == "all" else known)
+        else (
+            tuple(c for c in known if c != "firm" and c not in FITTED_PER_TOOL) + COARSE_FRONTIER
+            if experiment == "all"
+            else known
+        )
     )
     unknown = []
     for c in conds:
