@@ -47,8 +47,12 @@ def test_bad_input_is_refused_with_a_clear_message(kwargs, match):
 def test_plans():
     p = make_plan("all")
     assert [r.name for r in p.runs] == ["hammer", "vacuum", "broom", *VARIANTS]
-    # every condition but the 4 mm `firm` (firm:4 of the firm curve is the same), and the curve at whole mm
-    assert p.training and p.trials == 5 and p.conditions == tuple(c for c in CONDITIONS if c != "firm") + COARSE_FRONTIER
+    # every condition but the 4 mm `firm` (firm:4 of the firm curve is the same) and the baselines not
+    # yet fitted per tool, and the curve at whole mm
+    from grasp_stabilizer.apps.experiment.plan import FITTED_PER_TOOL
+
+    want = tuple(c for c in CONDITIONS if c != "firm" and c not in FITTED_PER_TOOL) + COARSE_FRONTIER
+    assert p.training and p.trials == 5 and p.conditions == want and "firm-shaped" in CONDITIONS
     assert {r.name: r.seconds for r in p.runs}["vacuum"] == 70.0  # the paper's vacuuming length
     assert all(len(r.tool) > 0 for r in p.runs[3:])  # the variants change the tool
     h = make_plan("hammer", trials=2, seconds=20, conditions="none, mppi", tool={"mass_kg": 0.5, "speed": None})
