@@ -906,6 +906,49 @@ def write_results_md(
     return path
 
 
+def yardstick_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Old against new, per tool and condition both ran: T_min, each condition's tension_ratio and
+    holding, with the figure that moved against the condition marked. ``old``: a results object
+    from before the yardstick (end pose, effort with the pre-roll, sampled T_min, seeds 10000 on);
+    ``new``: one by it. A verdict that moved from holds to anything else, or a ratio that rose,
+    moved against the condition."""
+    L = [
+        "| tool | T_min old (level) | T_min new: interpolated, sampled (level) | condition | ratio old | ratio new [CI] "
+        "| holds old (end pose) | verdict new (p95, intervals) | against it |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, res in new["experiments"].items():
+        o = old["experiments"].get(name)
+        if o is None:
+            continue
+        fo, fn = o.get("frontier") or {}, res.get("frontier") or {}
+        t_old = "none holds" if fo.get("t_min_n") is None else f"{fo['t_min_n']:.1f} N ({fo['t_min_level_mm']:g} mm)"
+        t_new = (
+            "none holds"
+            if fn.get("t_min_n") is None
+            else f"{fn['t_min_n']:.1f}, {fn.get('t_min_sampled_n', fn['t_min_n']):.1f} N ({fn['t_min_level_mm']:g} mm)"
+        )
+        first = True
+        for c, s in res["summary"].items():
+            if c.startswith(controllers.frontier() + ":") or c not in o["summary"]:
+                continue
+            so = o["summary"][c]
+            ro, rn = (fo.get("tension_ratio") or {}).get(c), (fn.get("tension_ratio") or {}).get(c)
+            rci = (fn.get("tension_ratio_ci") or {}).get(c)
+            against = []
+            if so["holds"] and s.get("verdict") != "holds":
+                against.append("holding")
+            if ro is not None and rn is not None and rn > ro + 0.005:
+                against.append("ratio")
+            L.append(
+                f"| {name if first else ''} | {t_old if first else ''} | {t_new if first else ''} | `{c}` | "
+                f"{'-' if ro is None else f'{ro:.2f}'} | {_ci(rn, rci, '.2f')} | {'yes' if so['holds'] else 'no'} | "
+                f"{s.get('verdict', '-')} | {', '.join(against) or '-'} |"
+            )
+            first = False
+    return L
+
+
 # --- the README's headline table -------------------------------------------------------------------
 README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
 

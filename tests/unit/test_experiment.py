@@ -380,3 +380,34 @@ def test_a_fault_of_the_harness_in_one_lane_stops_the_lanes_and_is_raised():
             {},
         )
     assert len(calls) < 10 and {c for _, _, c in calls} <= {"hand0", "hand1"}  # the lanes took no more trials
+
+
+def test_the_yardstick_changes_mark_what_moved_against_a_condition():
+    old = {
+        "experiments": {
+            "hammer": {
+                "summary": {"a": {"holds": True}, "b": {"holds": False}, "firm:3": {"holds": True}},
+                "frontier": {"t_min_n": 226.0, "t_min_level_mm": 3.0, "tension_ratio": {"a": 0.90, "b": 0.80}},
+            }
+        }
+    }
+    new = {
+        "experiments": {
+            "hammer": {
+                "summary": {"a": {"verdict": "not shown"}, "b": {"verdict": "slides"}, "firm:3": {"verdict": "holds"}},
+                "frontier": {
+                    "t_min_n": 221.5,
+                    "t_min_sampled_n": 226.0,
+                    "t_min_level_mm": 3.0,
+                    "tension_ratio": {"a": 0.95, "b": 0.78},
+                    "tension_ratio_ci": {"a": (0.93, 0.97), "b": None},
+                },
+            }
+        }
+    }
+    rows = report.yardstick_changes(old, new)
+    a = next(r for r in rows if "`a`" in r)
+    b = next(r for r in rows if "`b`" in r)
+    assert a.endswith("| holding, ratio |") and "0.95 [0.93, 0.97]" in a and "221.5, 226.0 N (3 mm)" in a
+    assert b.endswith("| - |")  # it did not hold before either, and its ratio fell
+    assert not any("`firm:3`" in r for r in rows)  # the curve's own levels are not conditions
