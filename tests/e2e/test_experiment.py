@@ -216,3 +216,42 @@ def test_trials_dealt_to_two_hands_give_the_rows_of_one(tmp_path):
         for a, b in zip(rows, two["conditions"][cond]):
             assert a["error"] is None and b["error"] is None, (cond, a["error"], b["error"])
             assert {k: v for k, v in a.items() if k not in timed} == {k: v for k, v in b.items() if k not in timed}, cond
+
+
+def test_heldout_draws_run_end_to_end_with_their_firm_curves(tmp_path):
+    """``experiment heldout --quick``: a drawn tool gets its own models, firm curve and conditions on
+    evaluation seeds; the JSON holds the draw's tool, its frontier and the summary over draws."""
+    out = tmp_path / "heldout.json"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "grasp_stabilizer.apps.cli",
+            "experiment",
+            "heldout",
+            "--quick",
+            "--draws",
+            "1",
+            "--tasks",
+            "hammer",
+            "--cache",
+            str(tmp_path / "cache"),
+            "--json",
+            str(out),
+            "--doc",
+            str(tmp_path / "heldout.md"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert list(res["experiments"]) == ["hammer-draw0"]
+    ex = res["experiments"]["hammer-draw0"]
+    assert ex["tool_overrides"]["mass_kg"] != 0.35 and {"points", "t_min_n", "t_min_level_mm"} <= set(ex["frontier"])
+    assert res["heldout"]["seeds"]["range"] == "heldout" and res["heldout"]["seeds"]["seeds"] == [90_000]
+    assert res["seeds"]["range"] == "evaluation"
+    summ = res["heldout"]["summary"]
+    assert {"none", "anticipatory", "scheduled"} <= set(summ) and summ["none"]["draws"] == 1
+    assert "## Held-out tools" in (tmp_path / "heldout.md").read_text()
