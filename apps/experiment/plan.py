@@ -24,9 +24,8 @@ def experiments_all() -> tuple[str, ...]:
 
 #: The hand-scripted baseline: it squeezes at the tool's T_min level, measured on that tool just before.
 SCRIPTED = "scheduled"
-#: Baselines whose settings are fitted per tool on tuning seeds (docs/method.md). The harness does
-#: not fit them yet, and at their defaults they are not what they stand for (firm-shaped's default
-#: is the uniform 4 mm of firm:4), so `all` leaves them out; `--conditions` runs them by name.
+#: Baselines whose settings are fitted per tool on tuning seeds before its reported trials
+#: (:mod:`.fitting`; ``scheduled``'s level too).
 FITTED_PER_TOOL = ("firm-shaped", "load-coupled")
 #: The long run (online fine-tunes against the same model frozen) and the training curves: their task.
 LONG_RUN_TASK, LONG_RUN_CONDITIONS = "hammer", ("adaptive", "adaptive-frozen")
@@ -59,7 +58,7 @@ VARIANTS: dict[str, tuple[str, dict[str, float]]] = {  # name -> (task, tool ove
 }
 #: What the variants of `all` are there to show, beside the firm curve (the paper's tools run every condition):
 #: the stabilizers and the baselines a user would try first; in bouts also the anticipatory stabilizer's ablations.
-VARIANT_CONDITIONS = ("none", "reactive", "scheduled", "adaptive", "anticipatory")
+VARIANT_CONDITIONS = ("none", "reactive", "scheduled", "load-coupled", "firm-shaped", "adaptive", "anticipatory")
 BOUT_CONDITIONS = VARIANT_CONDITIONS + ("anticipatory-noplan", "anticipatory-noreflex", "anticipatory-noeffort")
 #: The firm curve `all` measures at first (whole mm), refined below the lightest level that holds.
 COARSE_FRONTIER = frontier_conditions(tuple(float(k) for k in range(6)))
@@ -181,7 +180,7 @@ def make_plan(
             raise ExperimentError(f"--draws {n_draws} --seed {seed}: {err}") from None
         if not conditions:
             known_now = set(conditions_all())
-            conditions = [c for c in HELDOUT_CONDITIONS if c in known_now and c not in FITTED_PER_TOOL] + list(COARSE_FRONTIER)
+            conditions = [c for c in HELDOUT_CONDITIONS if c in known_now] + list(COARSE_FRONTIER)
     if isinstance(conditions, str):
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
     known = conditions_all()
@@ -191,11 +190,7 @@ def make_plan(
     conds = (
         tuple(conditions)
         if conditions
-        else (
-            tuple(c for c in known if c != "firm" and c not in FITTED_PER_TOOL) + COARSE_FRONTIER
-            if experiment == "all"
-            else known
-        )
+        else (tuple(c for c in known if c != "firm") + COARSE_FRONTIER if experiment == "all" else known)
     )
     unknown = []
     for c in conds:

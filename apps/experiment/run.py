@@ -15,6 +15,8 @@ import numpy as np
 
 from grasp_stabilizer.apps.experiment.cache import ModelCache, cache_key
 from grasp_stabilizer.apps.experiment.figures import failed_row, frontier_of, summarize, trial_row
+from grasp_stabilizer.apps.experiment.fitting import fit_baselines, shaped_t_min
+from grasp_stabilizer.apps.experiment.jobs import Job
 from grasp_stabilizer.apps.experiment.plan import (
     LONG_RUN_CONDITIONS,
     LONG_RUN_TASK,
@@ -198,17 +200,23 @@ class Harness:
         return {"train_loss": header.train_curve, "test_loss": header.test_curve, "hold_test_loss": header.hold_test_loss}
 
     def trial(
-        self, run: TaskRun, condition: str, trial_seed: int, models: dict[str, Any], client: Any = None
+        self,
+        run: TaskRun,
+        condition: str,
+        trial_seed: int,
+        models: dict[str, Any],
+        client: Any = None,
+        settings: dict[str, Any] | None = None,
     ) -> tuple[dict[str, Any], dict[str, Any]]:
         """One trial of ``condition`` on the hand of ``client`` (default: the first): (the JSON
-        row, the time series for the plots)."""
+        row, the time series for the plots). ``settings``: overrides of the condition's settings
+        (a baseline's, fitted on tuning seeds: :mod:`.fitting`)."""
         from grasp_stabilizer.apps.system import TrialFailed
 
         client = client or self.client
 
-        algorithm, which, settings = controllers.condition(condition)
-        if condition == SCRIPTED and self.scheduled_level_mm is not None:
-            settings = {"controllers.scheduled.level_mm": self.scheduled_level_mm}  # the tool's T_min level, measured just before
+        algorithm, which, own = controllers.condition(condition)
+        settings = {**own, **(settings or {})}
         rate = self.cfg.control.rate_hz
         try:
             self.revive()
@@ -297,7 +305,9 @@ class Harness:
         conditions: dict[str, list[dict[str, Any]]] = {}
         series: dict[str, list[dict[str, Any]]] = {}
         rule = sim_tasks.get(run.task).holding
-        # the firm curve first: T_min's level is then the level of the `scheduled` script on this tool
+        # the baselines' settings first, fitted on tuning seeds (never on the trials that report them)
+        tuning = fit_baselines(self, plan, run, conds, models, free_lanes)
+        fitted = tuning.get("fitted", {})
         curve = controllers.frontier() + ":"
         self.run_trials(plan, run, tuple(c for c in conds if c.startswith(curve)), models, conditions, series, lanes=free_lanes)
         if plan.refine_frontier:
@@ -308,18 +318,15 @@ class Harness:
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
                 self.run_trials(plan, run, (extra,), models, conditions, series, lanes=free_lanes)
-        tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"] if conditions else None
-        self.scheduled_level_mm = tl  # None: no squeeze holds (or no curve measured): controllers.scheduled.level_mm
-        if tl is not None and SCRIPTED in conds:
-            self.log(f"{run.name}: T_min's level is {tl:g} mm: {SCRIPTED} squeezes that much")
+        self.scheduled_level_mm = (fitted.get(SCRIPTED) or {}).get("controllers.scheduled.level_mm")
         rest = tuple(c for c in conds if not c.startswith(curve))
         if maker is None:  # one lane, or nothing to overlap: trial-major over every condition
-            self.run_trials(plan, run, rest, models, conditions, series)
+            self.run_trials(plan, run, rest, models, conditions, series, fitted=fitted)
         else:
             free = tuple(c for c in rest if c not in needs_model)
-            self.run_trials(plan, run, free, models, conditions, series, lanes=free_lanes)
+            self.run_trials(plan, run, free, models, conditions, series, lanes=free_lanes, fitted=fitted)
             maker.join()
-            self.run_trials(plan, run, tuple(c for c in rest if c in needs_model), models, conditions, series)
+            self.run_trials(plan, run, tuple(c for c in rest if c in needs_model), models, conditions, series, fitted=fitted)
         conditions = {c: conditions[c] for c in [*conds, *[c for c in conditions if c not in conds]] if c in conditions}
         series = {c: series[c] for c in conditions}
         models_out = {
@@ -332,13 +339,16 @@ class Harness:
             for m, e in models.items()
         }
         summary = summarize(conditions, run.seconds, rule)
+        frontier = frontier_of(summary, rule)
+        frontier.update(shaped_t_min(summary, frontier))
         return {
             "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
             "tool": tp.resolved(),
             "tool_overrides": run.tool,
             "conditions": conditions,
             "summary": summary,
-            "frontier": frontier_of(summary, rule),
+            "frontier": frontier,
+            "tuning": tuning or None,
             "holding_rule": rule.describe(),
             "models": models_out,
             "series": series,
@@ -355,41 +365,54 @@ class Harness:
         conditions: dict[str, list[dict[str, Any]]],
         series: dict[str, list[dict[str, Any]]],
         lanes: list[Any] | None = None,
+        fitted: dict[str, dict[str, Any]] | None = None,
     ) -> None:
         """Every trial of ``conds`` on one tool, trial-major (each trial seed runs every condition),
         dealt to ``lanes`` (default: all) in that order; the rows go in trial order whichever lane
-        ran them."""
+        ran them. ``fitted``: per condition, the settings fitted on tuning seeds."""
         for c in conds:
             conditions.setdefault(c, [])
             series.setdefault(c, [])
-        jobs = [(j, cond) for j in range(plan.trials) for cond in conds]
-        done: dict[tuple[int, str], tuple[dict[str, Any], dict[str, Any]]] = {}
-        todo: queue.Queue[tuple[int, str]] = queue.Queue()
+        seeds = trial_seeds(plan.seed_range, plan.trials, plan.seed)
+        jobs = [
+            Job((j, cond), cond, seeds[j], j, plan.trials, (fitted or {}).get(cond)) for j in range(plan.trials) for cond in conds
+        ]
+        done = self.deal(run, jobs, models, lanes)
+        for job in jobs:
+            row, ser = done[job.key]
+            conditions[job.condition].append(row)
+            series[job.condition].append(ser)
+
+    def deal(self, run: TaskRun, jobs: list[Job], models: dict[str, Any], lanes: list[Any] | None = None) -> dict[Any, Any]:
+        """Run ``jobs`` on ``lanes`` (default: all), each lane taking the next job when it is free;
+        ``{job.key: (row, series)}``. A trial's failure is its row; a fault of the harness itself
+        stops every lane and is raised."""
+        done: dict[Any, tuple[dict[str, Any], dict[str, Any]]] = {}
+        todo: queue.Queue[Job] = queue.Queue()
         for job in jobs:
             todo.put(job)
-        failed: list[BaseException] = []  # a fault of the harness itself (a trial's failure is its row)
+        failed: list[BaseException] = []
 
         def lane(client: Any) -> None:
             while not (failed or self.closing.is_set()):
                 try:
-                    j, cond = todo.get_nowait()
+                    job = todo.get_nowait()
                 except queue.Empty:
                     return
                 try:
-                    trial_seed = trial_seeds(plan.seed_range, plan.trials, plan.seed)[j]
                     if self.before_trial:
-                        self.before_trial(self, run.name, cond, j)
+                        self.before_trial(self, run.name, job.condition, job.index)
                     t1 = time.perf_counter()
-                    row, ser = self.trial(run, cond, trial_seed, models, client)
-                    done[(j, cond)] = (row, ser)
-                    self._log_trial(plan, run, j, cond, row, time.perf_counter() - t1)
+                    row, ser = self.trial(run, job.condition, job.seed, models, client, settings=job.settings)
+                    done[job.key] = (row, ser)
+                    self._log_trial(job, run, row, time.perf_counter() - t1)
                 except BaseException as err:  # noqa: BLE001 - the other lanes stop, the run raises it
                     failed.append(err)
                     return
 
         lanes = (lanes or self.lanes)[: max(1, len(jobs))]
         if not jobs:
-            return
+            return done
         if len(lanes) == 1:
             lane(lanes[0])
         else:
@@ -406,19 +429,17 @@ class Harness:
             raise failed[0]
         if self.closing.is_set():
             raise KeyboardInterrupt("the experiment is stopping")
-        for job in jobs:
-            row, ser = done[job]
-            conditions[job[1]].append(row)
-            series[job[1]].append(ser)
+        return done
 
-    def _log_trial(self, plan: Plan, run: TaskRun, j: int, cond: str, row: dict[str, Any], wall_s: float) -> None:
+    def _log_trial(self, job: Job, run: TaskRun, row: dict[str, Any], wall_s: float) -> None:
+        j, cond = job.index, job.condition + (f" {job.tag}" if job.tag else "")
         if row["error"]:
-            self.log(f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} [red]failed: {row['error']}[/red]")
+            self.log(f"{run.name} trial {j + 1}/{job.of} {cond:<19} [red]failed: {row['error']}[/red]")
             return
         last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
         rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
         self.log(
-            f"{run.name} trial {j + 1}/{plan.trials} {cond:<19} L_eval@{int(last)}s "
+            f"{run.name} trial {j + 1}/{job.of} {cond:<19} L_eval@{int(last)}s "
             f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm  turn {row['tool_rot_deg']:5.1f} deg  "
             f"tension {row['mean_tension_n']:5.0f} N{rel}  ({wall_s:.1f} s)"
         )

@@ -152,6 +152,8 @@ def test_every_file_a_docstring_or_page_names_exists():
             if "/" in name:
                 # relative to the repository, or (a page's link) to the page's folder
                 ok = (ROOT / name).exists() or (f.parent / name).exists() or "*" in name
+            elif f.suffix == ".py" and not name[:-3].isupper():
+                continue  # in code a lower-case page name is as often a file it writes (a test's page) as one it cites
             else:
                 ok = name in pages
             if not ok:

@@ -47,11 +47,8 @@ def test_bad_input_is_refused_with_a_clear_message(kwargs, match):
 def test_plans():
     p = make_plan("all")
     assert [r.name for r in p.runs] == ["hammer", "vacuum", "broom", *VARIANTS]
-    # every condition but the 4 mm `firm` (firm:4 of the firm curve is the same) and the baselines not
-    # yet fitted per tool, and the curve at whole mm
-    from grasp_stabilizer.apps.experiment.plan import FITTED_PER_TOOL
-
-    want = tuple(c for c in CONDITIONS if c != "firm" and c not in FITTED_PER_TOOL) + COARSE_FRONTIER
+    # every condition but the 4 mm `firm` (firm:4 of the firm curve is the same), and the curve at whole mm
+    want = tuple(c for c in CONDITIONS if c != "firm") + COARSE_FRONTIER
     assert p.training and p.trials == 5 and p.conditions == want and "firm-shaped" in CONDITIONS
     assert {r.name: r.seconds for r in p.runs}["vacuum"] == 70.0  # the paper's vacuuming length
     assert all(len(r.tool) > 0 for r in p.runs[3:])  # the variants change the tool
@@ -362,7 +359,7 @@ def test_a_fault_of_the_harness_in_one_lane_stops_the_lanes_and_is_raised():
 
     calls: list[tuple[str, int, str]] = []
 
-    def trial(run, cond, seed, models, client=None):  # type: ignore[no-untyped-def]
+    def trial(run, cond, seed, models, client=None, settings=None):  # type: ignore[no-untyped-def]
         calls.append((cond, seed, client))
         if (cond, seed) == ("b", 50_001):  # an evaluation seed: experiments run on those
             raise HarnessFault("a fault of the harness")
