@@ -443,9 +443,9 @@ class OptimizerControl(Message):
     )
     model_version: str | None = Field(None, min_length=1, description="Model to use (a version or 'latest'); None: unchanged.")
     seed: int | None = Field(None, ge=0, description="Seed of the candidates' noise, re-applied at every trial; None: unchanged.")
-    settings: dict[str, float] | None = Field(
+    settings: dict[str, float | FloatList] | None = Field(
         None,
-        description="Config overrides the controller is built under (a condition's parameter, e.g. {'controllers.firm.squeeze_mm': 2.5} for firm:2.5); None: unchanged, {}: none.",
+        description="Config overrides the controller is built under (a condition's parameter, e.g. {'controllers.firm.squeeze_mm': 2.5} for firm:2.5; a list for a per-channel setting, e.g. controllers.firm-shaped.levels_mm); None: unchanged, {}: none.",
     )
 
 
