@@ -342,6 +342,7 @@ def holding_table(res: dict[str, Any]) -> list[str]:
         "end \\|slide\\| mm / \\|turn\\| deg",
         "tension N: task (work / rest)",
         "tension_ratio [CI]",
+        "ratio to T_min_shaped",
         "coupling: lead, gain, r",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -378,6 +379,7 @@ def holding_table(res: dict[str, Any]) -> list[str]:
             end,
             task_txt + wr,
             _ci(ratio.get(cond), ratio_ci.get(cond), ".2f"),
+            _ci((fr.get("tension_ratio_shaped") or {}).get(cond), None, ".2f"),
             coupling_text(s.get("coupling")),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -713,22 +715,24 @@ def write_results_md(
             'Holding is judged over the task, not at its end (docs/method.md, "The yardstick"): per trial the p95 and '
             "max of the tool's |slide| along the handle and |turn| in the palm from the motion's start (simulation ground "
             "truth), and the end pose beside them; a dropped trial is counted apart and its pose is not averaged with the "
-            "held ones. A condition **holds** where every trial kept the tool and the 95 % bootstrap interval of its mean "
+            "held ones. A condition **holds** where every trial kept the tool and the 95 % interval (the expanded percentile "
+            "bootstrap, as wide as Student's t for five trials) of its mean "
             "p95 figures lies under the task's bounds; it **slides** or **turns** where the interval lies over one, **drops** "
             "where a trial dropped the tool, and is **not shown** otherwise. Effort is the summed muscle tension over the "
             "task window only (the pre-roll, where conditions differ in what they do, is not counted), at work and at rest "
             f"apart and per channel. The firm curve is a constant squeeze of every muscle (`{controllers.frontier()}:K`, K mm); "
             "**T_min** is the least tension at which it meets the holding rule (on its levels' mean p95 figures), interpolated "
             "between the two levels that bracket the crossing, with the sampled level beside it; `tension_ratio` = mean task "
-            "tension / T_min (its interval from the condition's trials; T_min taken as known). The coupling is how the tension "
-            "moves with the tool's load within each stroke: the lead (positive: the tension moves first), the gain (N of "
-            "tension per N of load) and the correlation at the best lead within half a stroke, over the trials whose grip "
-            "moved with the load; `none` for a grip that does not. Only holding figures are bolded.",
+            "tension / T_min (its interval from the condition's trials; T_min taken as known); T_min_shaped is the tension of "
+            "`firm-shaped`, the per-channel squeeze fitted on tuning seeds, where it holds. The coupling is how the commanded "
+            "squeeze moves with the tool's load within each stroke: the lead (positive: the squeeze moves first), the gain "
+            "(mm of squeeze per N of load) and the correlation at the best lead within a quarter stroke each way, over the "
+            "trials whose squeeze moved with the load; `none` for a squeeze that does not. Only holding figures are bolded.",
             "",
         ]
         L += [
-            f"| tool | holding rule | T_min (interpolated) | T_min sampled (level) | `{SCRIPTED}` squeezes |",
-            "|---|---|---|---|---|",
+            f"| tool | holding rule | T_min (interpolated) | T_min sampled (level) | T_min_shaped | `{SCRIPTED}` squeezes |",
+            "|---|---|---|---|---|---|",
         ]
         for name, res in ex.items():
             fr = res.get("frontier") or {}
@@ -738,14 +742,16 @@ def write_results_md(
                 sch = (
                     "-"
                     if SCRIPTED not in res["summary"]
-                    else "its setting (no T_min)"
+                    else "its setting (no level holds)"
                     if sl is None
-                    else f"{sl:g} mm (T_min's level)"
+                    else f"{sl:g} mm (fitted on tuning seeds)"
                 )
                 t_min_txt = "none holds" if tn is None else f"{tn:.1f} N"
                 ts = fr.get("t_min_sampled_n", tn)
                 sampled = "-" if tl is None else f"{ts:.1f} N ({tl:g} mm)"
-                L.append(f"| {name} | {_cell(fr['rule'])} | {t_min_txt} | {sampled} | {sch} |")
+                tsh = fr.get("t_min_shaped_n")
+                shaped_txt = "-" if "t_min_shaped_n" not in fr else ("not shown to hold" if tsh is None else f"{tsh:.1f} N")
+                L.append(f"| {name} | {_cell(fr['rule'])} | {t_min_txt} | {sampled} | {shaped_txt} | {sch} |")
         L.append("")
         L += _claim_tables(results, "frontier")
         for name, res in ex.items():
