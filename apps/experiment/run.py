@@ -97,9 +97,11 @@ class Harness:
         left out of the search and the cache key, so the tool used in bouts or at an irregular
         tempo runs over the very models of the tool (a user trains once per tool)."""
         if any(k in MOTION_FIELDS for k in run.tool):
+            # (name, task, tool, seconds): the tool's own name when it changes the tool too (a held-out
+            # draw), the task's when only the motion changed; the task is the task either way
             run = TaskRun(
-                run.task,
                 run.task if not {k for k in run.tool if k not in MOTION_FIELDS} else run.name,
+                run.task,
                 {k: v for k, v in run.tool.items() if k not in MOTION_FIELDS},
                 run.seconds,
             )

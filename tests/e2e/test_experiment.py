@@ -250,6 +250,10 @@ def test_heldout_draws_run_end_to_end_with_their_firm_curves(tmp_path):
     assert list(res["experiments"]) == ["hammer-draw0"]
     ex = res["experiments"]["hammer-draw0"]
     assert ex["tool_overrides"]["mass_kg"] != 0.35 and {"points", "t_min_n", "t_min_level_mm"} <= set(ex["frontier"])
+    # every trial ran, the model-based ones over the draw's own models (its tool changes, and its motion)
+    errors = [(c, r["error"]) for c, rows in ex["conditions"].items() for r in rows if r["error"]]
+    assert not errors, errors
+    assert {"plan", "task"} <= set(ex["models"]) and not any("error" in m for m in ex["models"].values())
     assert res["heldout"]["seeds"]["range"] == "heldout" and res["heldout"]["seeds"]["seeds"] == [90_000]
     assert res["seeds"]["range"] == "evaluation"
     summ = res["heldout"]["summary"]
