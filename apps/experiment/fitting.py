@@ -4,6 +4,10 @@ a user would script, given the same chance to tune that the project's controller
 
 * ``scheduled`` and ``load-coupled`` squeeze at the tool's least holding level of the firm curve
   measured on tuning seeds (whole millimetres), ``load-coupled`` at its stated margin above it;
+* ``scheduled``'s rest level and lead, on a tool that works in bouts: the best of a grid
+  (:data:`SCHEDULED_LEADS_S` x :data:`SCHEDULED_RESTS`) at the fitted level, by the same "better"
+  as the shapes below (the default, 0.6 s and 0 mm, wins ties). A tool that works throughout has
+  no rest inside the task window (effort and holding are counted there), so there the defaults stay;
 * ``firm-shaped``: a coordinate search over the channels' levels from that uniform level (the
   tightest, 5 mm, where none holds): each channel 1 mm looser in turn, kept where the shape is
   better; then, if no shape holds yet, each 1 mm tighter. Better is: holding (every trial kept,
@@ -31,6 +35,11 @@ TUNING_TRIALS = 2
 #: The firm-shaped search's step, mm, and its bounds (u_min is -5 mm).
 SHAPE_STEP_MM, SHAPE_MAX_MM = 1.0, 5.0
 SHAPED = "firm-shaped"
+#: ``scheduled``'s grid on a tool in bouts: leads, s, and rest levels, mm (``"half"``: half the
+#: fitted working level, rounded to whole mm; -1 mm is looser than the grasp posture, as
+#: ``anticipatory`` relaxes at rest). The default (0.6 s, 0 mm) comes first: it wins a tie.
+SCHEDULED_LEADS_S = (0.6, 0.3, 1.2)
+SCHEDULED_RESTS: tuple[float | str, ...] = (0.0, -1.0, "half")
 
 
 def _score(s: dict[str, Any], rule: HoldingRule) -> tuple[int, float]:
@@ -75,6 +84,10 @@ def fit_baselines(
         "frontier": {k: fr[k] for k in ("points", "t_min_n", "t_min_sampled_n", "t_min_level_mm")},
         "fitted": fitted,
     }
+    if SCRIPTED in fitted and _in_bouts(run):
+        best, search = scheduled_search(h, run, seeds, models, lanes, rule, float(level), quick=plan.quick)
+        fitted[SCRIPTED] = best
+        out["scheduled_search"] = search
     if SHAPED in want:
         start = level if level is not None else SHAPE_MAX_MM
         shape, search = shaped_search(h, run, seeds, models, lanes, rule, start, max_tries=2 if plan.quick else None)
@@ -82,6 +95,77 @@ def fit_baselines(
         out["firm_shaped_search"] = search
     h.log(f"{run.name}: fitted on tuning seeds {seeds}: {fitted or 'nothing (no squeeze holds)'}")
     return out
+
+
+def _in_bouts(run: TaskRun) -> bool:
+    from grasp_stabilizer.services.sim_hand.scene import tool_params
+
+    return bool(tool_params(run.task, **run.tool).in_bouts)
+
+
+def _tried(
+    h: Any,
+    run: TaskRun,
+    seeds: list[int],
+    models: dict[str, Any],
+    lanes: list[Any],
+    rule: HoldingRule,
+    cond: str,
+    settings: dict[str, Any],
+    tag: str,
+) -> dict[str, Any]:
+    """``cond``'s summary over ``seeds`` (tuning seeds) with ``settings``."""
+    jobs = [Job((cond, k), cond, sd, k, len(seeds), settings, tag) for k, sd in enumerate(seeds)]
+    done = h.deal(run, jobs, models, lanes)
+    return summarize({cond: [done[(cond, k)][0] for k in range(len(seeds))]}, run.seconds, rule)[cond]
+
+
+def _figures(s: dict[str, Any], score: tuple[int, float]) -> dict[str, Any]:
+    mean = lambda k: None if s.get(k) is None else s[k]["mean"]  # noqa: E731
+    return {
+        "holds": score[0] == 0,
+        "tension_n": mean(effort_key(s)),
+        "slide_p95_mm": mean("slide_p95_mm"),
+        "turn_p95_deg": mean("turn_p95_deg"),
+        "kept": s["held_full"],
+        "trials": s["trials"],
+    }
+
+
+def scheduled_search(
+    h: Any,
+    run: TaskRun,
+    seeds: list[int],
+    models: dict[str, Any],
+    lanes: list[Any],
+    rule: HoldingRule,
+    level_mm: float,
+    quick: bool = False,
+) -> tuple[dict[str, float], list[dict[str, Any]]]:
+    """``scheduled``'s best (lead, rest) at ``level_mm`` over the grid of the module's docstring
+    (a quick plan: its first two points): (its settings, every point tried with its figures)."""
+    grid = [
+        (lead, float(round(level_mm / 2.0)) if rest == "half" else float(rest))
+        for rest in SCHEDULED_RESTS
+        for lead in SCHEDULED_LEADS_S
+    ]
+    grid = list(dict.fromkeys(grid))[: 2 if quick else None]
+    best: dict[str, float] | None = None
+    best_score: tuple[int, float] | None = None
+    log: list[dict[str, Any]] = []
+    for lead, rest in grid:
+        st = {
+            "controllers.scheduled.level_mm": level_mm,
+            "controllers.scheduled.rest_mm": rest,
+            "controllers.scheduled.lead_s": lead,
+        }
+        s = _tried(h, run, seeds, models, lanes, rule, SCRIPTED, st, f"(tuning lead {lead:g} s, rest {rest:g} mm)")
+        sc = _score(s, rule)
+        log.append({"lead_s": lead, "rest_mm": rest, **_figures(s, sc)})
+        if best_score is None or sc < best_score:
+            best, best_score = st, sc
+    assert best is not None
+    return best, log
 
 
 def shaped_search(
@@ -103,23 +187,9 @@ def shaped_search(
     def score(shape: tuple[float, ...]) -> tuple[int, float]:
         if shape not in tried:
             st = {"controllers.firm-shaped.levels_mm": list(shape)}
-            tag = "(tuning " + "/".join(f"{x:g}" for x in shape) + ")"
-            jobs = [Job(("shape", k), SHAPED, sd, k, len(seeds), st, tag) for k, sd in enumerate(seeds)]
-            done = h.deal(run, jobs, models, lanes)
-            s = summarize({SHAPED: [done[("shape", k)][0] for k in range(len(seeds))]}, run.seconds, rule)[SHAPED]
+            s = _tried(h, run, seeds, models, lanes, rule, SHAPED, st, "(tuning " + "/".join(f"{x:g}" for x in shape) + ")")
             tried[shape] = _score(s, rule)
-            mean = lambda k: None if s.get(k) is None else s[k]["mean"]  # noqa: E731
-            log.append(
-                {
-                    "levels_mm": list(shape),
-                    "holds": tried[shape][0] == 0,
-                    "tension_n": mean(effort_key(s)),
-                    "slide_p95_mm": mean("slide_p95_mm"),
-                    "turn_p95_deg": mean("turn_p95_deg"),
-                    "kept": s["held_full"],
-                    "trials": s["trials"],
-                }
-            )
+            log.append({"levels_mm": list(shape), **_figures(s, tried[shape])})
         return tried[shape]
 
     best = tuple([float(start_mm)] * m)

@@ -82,6 +82,9 @@ def heldout_summary(runs: dict[str, dict[str, Any]], conditions: tuple[str, ...]
         without = {n: r for n, r in ran.items() if n not in with_t}
         ratios = [r["frontier"]["tension_ratio"].get(c) for r in with_t.values()]
         ratios = [x for x in ratios if x is not None]
+        # against T_min_shaped: over the draws where the fitted per-channel squeeze held
+        shaped = [(r.get("frontier") or {}).get("tension_ratio_shaped", {}).get(c) for r in ran.values()]
+        shaped = [x for x in shaped if x is not None]
         holds = [n for n, r in ran.items() if r["summary"][c]["holds"]]
         slides_none = [
             (r["summary"][c].get("slide_p95_mm") or {}).get("mean")
@@ -101,6 +104,9 @@ def heldout_summary(runs: dict[str, dict[str, Any]], conditions: tuple[str, ...]
             "holds_with_t_min": sum(1 for n in holds if n in with_t),
             "tension_ratio_median": float(np.median(ratios)) if ratios else None,
             "tension_ratio_iqr": [float(np.quantile(ratios, 0.25)), float(np.quantile(ratios, 0.75))] if ratios else None,
+            "draws_with_t_min_shaped": len(shaped),
+            "tension_ratio_shaped_median": float(np.median(shaped)) if shaped else None,
+            "tension_ratio_shaped_iqr": [float(np.quantile(shaped, 0.25)), float(np.quantile(shaped, 0.75))] if shaped else None,
             "draws_without_t_min": len(without),
             "holds_without_t_min": sum(1 for n in holds if n in without),
             "slide_p95_median_without_t_min": float(np.median(slides_none)) if slides_none else None,

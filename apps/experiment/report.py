@@ -628,17 +628,19 @@ def heldout_section(results: dict[str, Any]) -> list[str]:
         "seeds. No setting was chosen on them. The ranges: " + ", ".join(f"{k} {v}" for k, v in h["ranges"].items()) + ".",
         "",
         "| condition | holds (draws) [95 % CI] | with a T_min: holds | tension_ratio median [IQR] | "
-        "no T_min: holds | p95 slide mm, median (curve's best) |",
-        "|---|---|---|---|---|---|",
+        "ratio to T_min_shaped, median [IQR] (draws) | no T_min: holds | p95 slide mm, median (curve's best) |",
+        "|---|---|---|---|---|---|---|",
     ]
     f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for c, s in h["summary"].items():
         ci = wilson_ci(s["holds"], s["draws"])
-        iqr = s["tension_ratio_iqr"]
+        iqr, iqs = s["tension_ratio_iqr"], s.get("tension_ratio_shaped_iqr")
         L.append(
             f"| `{c}` | {s['holds']}/{s['draws']}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "") + " | "
             f"{s['holds_with_t_min']}/{s['draws_with_t_min']} | {f2(s['tension_ratio_median'])}"
             + (f" [{iqr[0]:.2f}, {iqr[1]:.2f}]" if iqr else "")
+            + f" | {f2(s.get('tension_ratio_shaped_median'))}"
+            + (f" [{iqs[0]:.2f}, {iqs[1]:.2f}] ({s['draws_with_t_min_shaped']})" if iqs else "")
             + f" | {s['holds_without_t_min']}/{s['draws_without_t_min']} | "
             f"{f2(s['slide_p95_median_without_t_min'])} ({f2(s['curve_best_slide_p95_median_without_t_min'])}) |"
         )

@@ -82,3 +82,47 @@ def test_t_min_shaped_only_where_the_fitted_shape_holds():
     assert got["t_min_shaped_n"] == 200.0 and got["tension_ratio_shaped"]["anticipatory"] == pytest.approx(0.9)
     summ["firm-shaped"]["verdict"] = "slides"
     assert shaped_t_min(summ, {})["t_min_shaped_n"] is None
+
+
+class ScheduledPlant(ScriptedHarness):
+    """``scheduled`` on a tool in bouts: it slides 3 mm (over the rule) when its squeeze comes less
+    than 1 s before a bout or when it rests looser than the grasp posture; its tension is 150 N
+    plus 5 N per mm at work, 2 N per mm at rest, and 1 N per second of lead (time squeezed early).
+    The known answer: lead 1.2 s, rest 0 mm."""
+
+    def deal(self, run, jobs, models, lanes=None):
+        if not jobs[0].condition == "scheduled":
+            return super().deal(run, jobs, models, lanes)
+        out = {}
+        for job in jobs:
+            self.seen.append(job.seed)
+            st = job.settings
+            lead, rest, level = (
+                st["controllers.scheduled.lead_s"],
+                st["controllers.scheduled.rest_mm"],
+                st["controllers.scheduled.level_mm"],
+            )
+            slide = 3.0 if lead < 1.0 or rest < 0 else 0.2
+            row = {"error": None, "released_at_s": None, "seed": job.seed, "slide_p95_mm": slide, "turn_p95_deg": 5.0}
+            row["task_tension_n"] = 150.0 + 5.0 * level + 2.0 * rest + 1.0 * lead
+            out[job.key] = (row, {})
+        return out
+
+
+def test_scheduled_rest_and_lead_are_fitted_on_a_tool_in_bouts_with_the_known_answer():
+    h = ScheduledPlant()
+    run = SimpleNamespace(name="hb", task="hammer", seconds=60.0, tool={"bout_work_s": 10.0, "bout_rest_s": 10.0})
+    out = fit_baselines(h, make_plan("hammer", trials=5), run, ("scheduled",), {}, [])
+    assert out["fitted"]["scheduled"] == {
+        "controllers.scheduled.level_mm": 3.0,
+        "controllers.scheduled.rest_mm": 0.0,
+        "controllers.scheduled.lead_s": 1.2,
+    }
+    tried = {(t["lead_s"], t["rest_mm"]): t["holds"] for t in out["scheduled_search"]}
+    assert len(tried) == 9 and tried[(1.2, 2.0)] and not tried[(0.6, 0.0)] and not tried[(1.2, -1.0)]
+    assert all(s in seeds.TUNING for s in h.seen)
+    # a tool that works throughout has no rest inside the task window: only the level is fitted
+    cont = fit_baselines(
+        h, make_plan("hammer", trials=5), SimpleNamespace(name="h", task="hammer", seconds=60.0, tool={}), ("scheduled",), {}, []
+    )
+    assert cont["fitted"]["scheduled"] == {"controllers.scheduled.level_mm": 3.0} and "scheduled_search" not in cont

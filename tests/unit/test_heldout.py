@@ -40,17 +40,22 @@ def test_the_heldout_plan_draws_per_task_on_heldout_seeds():
         make_plan("hammer", draws=2)
 
 
-def _res(t_min, ratio, holds, slide, curve_best):
+def _res(t_min, ratio, holds, slide, curve_best, shaped=None):
     return {
         "summary": {"a": {"holds": holds, "slide_p95_mm": {"mean": slide}}},
-        "frontier": {"t_min_n": t_min, "tension_ratio": {"a": ratio}, "points": [{"slide_p95_mm": curve_best}]},
+        "frontier": {
+            "t_min_n": t_min,
+            "tension_ratio": {"a": ratio},
+            "tension_ratio_shaped": {"a": shaped},
+            "points": [{"slide_p95_mm": curve_best}],
+        },
     }
 
 
 def test_the_heldout_summary_known_answers():
     runs = {
-        "d0": _res(200.0, 0.8, True, 0.5, 0.2),
-        "d1": _res(210.0, 0.9, True, 0.6, 0.3),
+        "d0": _res(200.0, 0.8, True, 0.5, 0.2, shaped=0.9),
+        "d1": _res(210.0, 0.9, True, 0.6, 0.3, shaped=1.1),
         "d2": _res(220.0, 1.0, False, 1.6, 0.4),
         "d3": _res(None, None, False, 3.0, 2.0),
         "d4": _res(None, None, True, 0.9, 1.5),
@@ -60,5 +65,8 @@ def test_the_heldout_summary_known_answers():
     assert s["draws_with_t_min"] == 3 and s["holds_with_t_min"] == 2
     assert s["tension_ratio_median"] == pytest.approx(0.9) and s["tension_ratio_iqr"] == pytest.approx([0.85, 0.95])
     assert s["draws_without_t_min"] == 2 and s["holds_without_t_min"] == 1
+    # against T_min_shaped only where the fitted per-channel squeeze held (d0, d1)
+    assert s["draws_with_t_min_shaped"] == 2 and s["tension_ratio_shaped_median"] == pytest.approx(1.0)
+    assert s["tension_ratio_shaped_iqr"] == pytest.approx([0.95, 1.05])
     assert s["slide_p95_median_without_t_min"] == pytest.approx(1.95)
     assert s["curve_best_slide_p95_median_without_t_min"] == pytest.approx(1.75)
