@@ -831,6 +831,12 @@ def report_cmd(
     readme: Optional[Path] = typer.Option(
         None, "--readme", help="Also write the headline table between this file's results markers (e.g. README.md)."
     ),
+    heldout: Optional[list[Path]] = typer.Option(
+        None,
+        "--heldout",
+        help="The JSON of an `experiment heldout` run whose summary the page shows too (repeatable: the runs' draws "
+        "together, e.g. one run per task).",
+    ),
 ) -> None:
     """Make the plots and the results page again from a saved experiment (no simulation)."""
     _needs("viz")
@@ -840,8 +846,24 @@ def report_cmd(
         out = json.loads(json_path.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise CliError(f"cannot read {json_path}: {err}") from None
+    held = None
+    if heldout:
+        from grasp_stabilizer.apps.experiment.heldout import HeldoutMergeError, merge_heldout
+
+        parts = []
+        for p in heldout:
+            try:
+                parts.append(json.loads(p.read_text()))
+            except (OSError, json.JSONDecodeError) as err:
+                raise CliError(f"cannot read {p}: {err}") from None
+            if (parts[-1].get("plan") or {}).get("experiment") != "heldout":
+                raise CliError(f"{p} is not the JSON of an `experiment heldout` run")
+        try:
+            held = merge_heldout(parts)
+        except HeldoutMergeError as err:
+            raise CliError(str(err)) from None
     files = write_plots(out, plots)
-    write_results_md(out, doc, files, json_path)
+    write_results_md(out, doc, files, json_path, heldout=held, heldout_json=", ".join(p.as_posix() for p in heldout or []))
     console.print(f"wrote {doc} and {len(files)} plots in {plots}")
     if readme is not None:
         if not update_readme(readme, out):

@@ -3,8 +3,9 @@
     python examples/merge_results.py BASE.json PART.json [PART.json ...] --out MERGED.json [--name TOOL=NAME ...]
 
 Each part is the JSON of one ``grasp-stabilizer experiment TASK ...`` run. Its conditions replace
-the same conditions of the same tool in the base (a tool the base lacks is added whole), each
-tool's firm curve and ``tension_ratio`` are worked out again from the merged summary, and the
+the same conditions of the same tool in the base (a tool the base lacks is added whole), with
+the settings its baselines were fitted to on tuning seeds; each tool's firm curve,
+``tension_ratio`` and T_min_shaped are worked out again from the merged summary, and the
 part's command and wall time are recorded in ``merged_commands`` / ``merged_from``, which the
 results page prints. Use it to re-run some conditions after a change that touches only them
 (the other conditions' figures then still come from the same code and seeds); the page says so.
@@ -20,6 +21,7 @@ import json
 from pathlib import Path
 
 from grasp_stabilizer.apps.experiment import VARIANTS, frontier_of
+from grasp_stabilizer.apps.experiment.fitting import shaped_t_min
 from grasp_stabilizer.services.sim_hand import tasks
 
 PER_CONDITION = ("conditions", "summary", "series")
@@ -57,6 +59,15 @@ def merge(base: dict, part: dict, name: str | None = None) -> str:  # type: igno
             into.setdefault(key, {}).update(exp.get(key, {}))
         into.setdefault("models", {}).update(exp.get("models", {}))
     into["frontier"] = frontier_of(into["summary"], tasks.get(into["task"]["name"]).holding)
+    into["frontier"].update(shaped_t_min(into["summary"], into["frontier"]))
+    # the part's baselines' settings, fitted on tuning seeds, replace the base's for its conditions
+    fit = (exp.get("tuning") or {}).get("fitted") or {}
+    if into is not exp and fit:
+        tun = into.setdefault("tuning", {})
+        tun.setdefault("fitted", {}).update({c: v for c, v in fit.items() if c in exp["conditions"]})
+        for key in ("scheduled_search", "firm_shaped_search"):
+            if key in exp["tuning"]:
+                tun[key] = exp["tuning"][key]
     base.setdefault("merged_from", {})[f"{name} ({', '.join(exp['conditions'])})"] = part.get("wall_s")
     base.setdefault("merged_commands", []).append(part.get("command", "?"))
     return name

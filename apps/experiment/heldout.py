@@ -113,3 +113,52 @@ def heldout_summary(runs: dict[str, dict[str, Any]], conditions: tuple[str, ...]
             "curve_best_slide_p95_median_without_t_min": float(np.median(best_curve)) if best_curve else None,
         }
     return out
+
+
+class HeldoutMergeError(ValueError):
+    """Held-out runs that cannot be shown as one: other ranges, trials or hands, or a draw twice."""
+
+
+def merge_heldout(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One held-out result from the JSONs of several ``experiment heldout`` runs (for example one
+    per task, ``--tasks hammer`` then ``--tasks broom``: the same seed draws the same tools), or
+    from one run cut short (its checkpoint, ``partial``): the draws together and the summary over
+    them worked out again. Each part's command, machine and wall time are kept in ``parts``."""
+    from grasp_stabilizer.shared.seeds import describe
+
+    if not parts:
+        raise HeldoutMergeError("no held-out run to show")
+    for p in parts:
+        if (p.get("plan") or {}).get("experiment") != "heldout":
+            raise HeldoutMergeError(f"{p.get('command') or 'a file'} is not the JSON of an `experiment heldout` run")
+    first = parts[0]
+    key = lambda p: (p["plan"]["trials"], p["plan"]["seed"], (p.get("sim_hand") or {}).get("name"))  # noqa: E731
+    ranges = lambda p: (p.get("heldout") or {}).get("ranges", RANGES.describe())  # noqa: E731
+    for p in parts[1:]:
+        if key(p) != key(first) or ranges(p) != ranges(first):
+            raise HeldoutMergeError(
+                f"{p.get('command')}: its trials, seed, hand or ranges differ from {first.get('command')}'s: one summary needs one of each"
+            )
+    experiments: dict[str, Any] = {}
+    for p in parts:
+        twice = set(experiments) & set(p["experiments"])
+        if twice:
+            raise HeldoutMergeError(f"draw(s) {', '.join(sorted(twice))} in two runs")
+        experiments.update(p["experiments"])
+    conditions = tuple(dict.fromkeys(c for p in parts for c in p["plan"]["conditions"] if ":" not in c))
+    seeds = sorted({s for p in parts for s in p["plan"].get("draw_seeds", [])})
+    out = dict(first)
+    out["experiments"] = experiments
+    out["wall_s"] = sum(float(p.get("wall_s") or 0.0) for p in parts)
+    out["command"] = "; ".join(str(p.get("command")) for p in parts)
+    out["partial"] = any(p.get("partial") for p in parts)
+    out["parts"] = [
+        {"command": p.get("command"), "machine": p.get("machine"), "wall_s": p.get("wall_s"), "partial": bool(p.get("partial"))}
+        for p in parts
+    ]
+    out["heldout"] = {
+        "ranges": ranges(first),
+        "seeds": describe("heldout", seeds),
+        "summary": heldout_summary(experiments, conditions),
+    }
+    return out

@@ -611,6 +611,69 @@ def summary_table(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _scheduled_cell(res: dict[str, Any]) -> str:
+    """What ``scheduled`` squeezed on a tool: its fitted level, and on a tool in bouts its fitted rest and lead."""
+    if SCRIPTED not in res["summary"]:
+        return "-"
+    fit = ((res.get("tuning") or {}).get("fitted") or {}).get(SCRIPTED) or {}
+    sl = fit.get("controllers.scheduled.level_mm", res.get("scheduled_level_mm"))
+    if sl is None:
+        return "its setting (no level holds)"
+    rest, lead = fit.get("controllers.scheduled.rest_mm"), fit.get("controllers.scheduled.lead_s")
+    extra = "" if rest is None else f", {rest:g} mm at rest, from {lead:g} s before a bout"
+    return f"{sl:g} mm at work{extra} (fitted on tuning seeds)"
+
+
+#: The held-out goals of the anticipatory stabilizer (docs/method.md, "The yardstick").
+HELDOUT_GOAL_HOLDS_SHARE, HELDOUT_GOAL_RATIO, HELDOUT_GOAL_RATIO_SHAPED = 0.90, 0.85, 0.95
+HELDOUT_GOAL_BELOW = ("load-coupled", SCRIPTED)
+
+
+def heldout_goals(summary: dict[str, dict[str, Any]], cond: str = "anticipatory") -> list[tuple[str, bool | None, str]]:
+    """The held-out goals for ``cond`` from :func:`~.heldout.heldout_summary`'s ``summary``:
+    ``(goal, reached or None where not measured, figures)``."""
+    s = summary.get(cond)
+    if s is None:
+        return []
+    f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    out: list[tuple[str, bool | None, str]] = []
+    n_t = s["draws_with_t_min"]
+    share = s["holds_with_t_min"] / n_t if n_t else None
+    out.append(
+        (
+            f"holds in >= {HELDOUT_GOAL_HOLDS_SHARE:.0%} of the draws with a T_min",
+            None if share is None else share >= HELDOUT_GOAL_HOLDS_SHARE,
+            f"{s['holds_with_t_min']}/{n_t}" + ("" if share is None else f" ({share:.0%})"),
+        )
+    )
+    r, rs = s["tension_ratio_median"], s.get("tension_ratio_shaped_median")
+    out.append(
+        (
+            f"median tension_ratio <= {HELDOUT_GOAL_RATIO}",
+            None if r is None else r <= HELDOUT_GOAL_RATIO,
+            f"{f2(r)} over {n_t} draws",
+        )
+    )
+    out.append(
+        (
+            f"median ratio to T_min_shaped <= {HELDOUT_GOAL_RATIO_SHAPED}",
+            None if rs is None else rs <= HELDOUT_GOAL_RATIO_SHAPED,
+            f"{f2(rs)} over {s.get('draws_with_t_min_shaped', 0)} draws",
+        )
+    )
+    for other in HELDOUT_GOAL_BELOW:
+        o = summary.get(other)
+        ro = None if o is None else o["tension_ratio_median"]
+        out.append(
+            (
+                f"median tension_ratio below `{other}`'s",
+                None if r is None or ro is None else r < ro,
+                f"{f2(r)} against {f2(ro)}",
+            )
+        )
+    return out
+
+
 def heldout_section(results: dict[str, Any]) -> list[str]:
     """The held-out draws' summary: per condition over the draws, the share that holds (with its
     Wilson interval), the tension_ratio's median and interquartile range over the draws with a
@@ -644,11 +707,31 @@ def heldout_section(results: dict[str, Any]) -> list[str]:
             + f" | {s['holds_without_t_min']}/{s['draws_without_t_min']} | "
             f"{f2(s['slide_p95_median_without_t_min'])} ({f2(s['curve_best_slide_p95_median_without_t_min'])}) |"
         )
-    L += ["", "| draw | task | tool (changed from the default) | T_min |", "|---|---|---|---|"]
+    goals = heldout_goals(h["summary"])
+    if goals:
+        mark = {True: "reached", False: "not reached", None: "not measured"}
+        L += ["", "The anticipatory stabilizer's held-out goals:", "", "| goal | reached | figures |", "|---|---|---|"]
+        L += [f"| {g} | {mark[ok]} | {fig} |" for g, ok, fig in goals]
+    shown = [c for c in ("anticipatory", "load-coupled", SCRIPTED) if c in h["summary"]]
+    L += [
+        "",
+        "Each draw: its T_min and T_min_shaped, and per controller its verdict and tension_ratio.",
+        "",
+        "| draw | task | tool (changed from the default) | T_min | T_min_shaped | " + " | ".join(f"`{c}`" for c in shown) + " |",
+        "|---|---|---|---|---|" + "---|" * len(shown),
+    ]
     for name, res in results["experiments"].items():
-        tn = (res.get("frontier") or {}).get("t_min_n")
+        fr = res.get("frontier") or {}
+        tn, tsh = fr.get("t_min_n"), fr.get("t_min_shaped_n")
         over = ", ".join(f"{k} {v:g}" for k, v in res["tool_overrides"].items())
-        L.append(f"| {name} | {res['task']['name']} | {over} | {'none holds' if tn is None else f'{tn:.1f} N'} |")
+        cells = []
+        for c in shown:
+            sc, ratio = res["summary"].get(c), (fr.get("tension_ratio") or {}).get(c)
+            cells.append("-" if sc is None else f"{sc['verdict']}" + ("" if ratio is None else f", {ratio:.2f}"))
+        L.append(
+            f"| {name} | {res['task']['name']} | {over} | {'none holds' if tn is None else f'{tn:.1f} N'} | "
+            f"{'-' if tsh is None else f'{tsh:.1f} N'} | " + " | ".join(cells) + " |"
+        )
     return L + [""]
 
 
@@ -662,8 +745,13 @@ def write_results_md(
     plots: list[Path],
     json_path: str | Path | None = None,
     notes: str | Path | None = None,
+    heldout: dict[str, Any] | None = None,
+    heldout_json: str | Path | None = None,
 ) -> Path:
     """``docs/results.md``: the command, the machine, the checks, the tables, the plots.
+
+    ``heldout``: the results of an ``experiment heldout`` run (read from ``heldout_json``) whose
+    summary the page shows beside its own figures, with that run's command, machine and date.
 
     ``notes``: a hand-written discussion (Markdown) to include; by default ``<page>-notes.md``
     beside ``path`` (``results-notes.md`` for ``results.md``) when it exists.
@@ -710,6 +798,20 @@ def write_results_md(
     ex = results["experiments"]
     if results.get("heldout"):
         L += heldout_section(results)
+    elif heldout is not None and heldout.get("heldout"):
+        sec = heldout_section(heldout)
+        runs = []
+        for part in heldout.get("parts") or [heldout]:
+            pm = part["machine"]
+            runs.append(
+                f"`{part.get('command') or 'grasp-stabilizer experiment heldout'}` ({pm['cpu']}, {pm['cores']} cores; "
+                f"{pm['date']}; wall time {float(part['wall_s']) / 60:.1f} min"
+                + ("; cut short: the draws it finished" if part.get("partial") else "")
+                + ")"
+            )
+        head = "_From " + "; and ".join(runs) + f"; {heldout['plan']['trials']} trial(s) per condition"
+        head += (f"; raw figures `{heldout_json}`" if heldout_json else "") + "._"
+        L += sec[:2] + [head, ""] + sec[2:]
     if any((r.get("frontier") or {}).get("points") for r in ex.values()):
         L += [
             "## Holding and effort: the firm curve",
@@ -740,14 +842,7 @@ def write_results_md(
             fr = res.get("frontier") or {}
             if fr.get("points"):
                 tn, tl = fr["t_min_n"], fr["t_min_level_mm"]
-                sl = res.get("scheduled_level_mm")
-                sch = (
-                    "-"
-                    if SCRIPTED not in res["summary"]
-                    else "its setting (no level holds)"
-                    if sl is None
-                    else f"{sl:g} mm (fitted on tuning seeds)"
-                )
+                sch = _scheduled_cell(res)
                 t_min_txt = "none holds" if tn is None else f"{tn:.1f} N"
                 ts = fr.get("t_min_sampled_n", tn)
                 sampled = "-" if tl is None else f"{ts:.1f} N ({tl:g} mm)"

@@ -259,3 +259,15 @@ def test_heldout_draws_run_end_to_end_with_their_firm_curves(tmp_path):
     summ = res["heldout"]["summary"]
     assert {"none", "anticipatory", "scheduled"} <= set(summ) and summ["none"]["draws"] == 1
     assert "## Held-out tools" in (tmp_path / "heldout.md").read_text()
+    # another page shows the held-out summary from this run's JSON, naming the run it came from
+    base = {k: v for k, v in res.items() if k != "heldout"}
+    (tmp_path / "base.json").write_text(json.dumps(base))
+    cli = [sys.executable, "-m", "grasp_stabilizer.apps.cli", "report", str(tmp_path / "base.json")]
+    page_args = ["--doc", str(tmp_path / "page.md"), "--plots", str(tmp_path / "plots")]
+    r = subprocess.run([*cli, *page_args, "--heldout", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    page = (tmp_path / "page.md").read_text()
+    assert "## Held-out tools" in page and "_From `grasp-stabilizer experiment heldout --quick" in page
+    assert "The anticipatory stabilizer's held-out goals" in page
+    r = subprocess.run([*cli, *page_args, "--heldout", str(tmp_path / "base.json")], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "is not the JSON of an `experiment heldout` run" in r.stdout + r.stderr

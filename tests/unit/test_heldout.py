@@ -70,3 +70,71 @@ def test_the_heldout_summary_known_answers():
     assert s["tension_ratio_shaped_iqr"] == pytest.approx([0.95, 1.05])
     assert s["slide_p95_median_without_t_min"] == pytest.approx(1.95)
     assert s["curve_best_slide_p95_median_without_t_min"] == pytest.approx(1.75)
+
+
+def test_the_heldout_goals_known_answers():
+    from grasp_stabilizer.apps.experiment.report import heldout_goals
+
+    def s(ratio, shaped, holds=9, with_t=10):
+        return {
+            "draws_with_t_min": with_t,
+            "holds_with_t_min": holds,
+            "tension_ratio_median": ratio,
+            "tension_ratio_shaped_median": shaped,
+            "draws_with_t_min_shaped": 8,
+        }
+
+    summ = {"anticipatory": s(0.84, 0.96), "load-coupled": s(0.90, 1.0), "scheduled": s(0.83, 0.95)}
+    got = {g: ok for g, ok, _ in heldout_goals(summ)}
+    assert got == {
+        "holds in >= 90% of the draws with a T_min": True,  # 9/10
+        "median tension_ratio <= 0.85": True,
+        "median ratio to T_min_shaped <= 0.95": False,
+        "median tension_ratio below `load-coupled`'s": True,
+        "median tension_ratio below `scheduled`'s": False,
+    }
+    summ["anticipatory"] = s(None, None, holds=0, with_t=0)  # no draw had a T_min: nothing measured
+    assert {ok for _, ok, _ in heldout_goals(summ)} == {None}
+    assert heldout_goals({}) == []
+
+
+def _run(task, draws, trials=3, partial=False):
+    from grasp_stabilizer.shared.seeds import heldout_seeds
+
+    ex = {f"{task}-draw{k}": _res(200.0, 0.8 + 0.1 * k, k % 2 == 0, 0.5, 0.2) for k in range(draws)}
+    out = {
+        "plan": {
+            "experiment": "heldout",
+            "trials": trials,
+            "seed": 0,
+            "conditions": ["a", "firm:1"],
+            "draw_seeds": heldout_seeds(draws, 0),
+        },
+        "command": f"grasp-stabilizer experiment heldout --tasks {task}",
+        "machine": {"cpu": "x"},
+        "wall_s": 60.0,
+        "experiments": ex,
+    }
+    if partial:
+        out["partial"] = True  # a checkpoint: no summary yet
+    else:
+        out["heldout"] = {"ranges": RANGES.describe(), "summary": heldout_summary(ex, ("a",))}
+    return out
+
+
+def test_heldout_runs_merge_into_one_summary_over_their_draws():
+    from grasp_stabilizer.apps.experiment.heldout import HeldoutMergeError, merge_heldout
+
+    m = merge_heldout([_run("hammer", 3), _run("broom", 2, partial=True)])
+    assert set(m["experiments"]) == {"hammer-draw0", "hammer-draw1", "hammer-draw2", "broom-draw0", "broom-draw1"}
+    s = m["heldout"]["summary"]["a"]
+    assert s["draws"] == 5 and s["holds"] == 3  # draw0 and draw2 of the hammer, draw0 of the broom
+    assert s["tension_ratio_median"] == pytest.approx(0.9)  # 0.8, 0.9, 1.0, 0.8, 0.9
+    assert m["partial"] and [p["partial"] for p in m["parts"]] == [False, True] and m["wall_s"] == 120.0
+    assert m["heldout"]["seeds"]["range"] == "heldout"
+    with pytest.raises(HeldoutMergeError, match="two runs"):
+        merge_heldout([_run("hammer", 2), _run("hammer", 1)])
+    with pytest.raises(HeldoutMergeError, match="trials"):
+        merge_heldout([_run("hammer", 2), _run("broom", 2, trials=5)])
+    with pytest.raises(HeldoutMergeError, match="not the JSON"):
+        merge_heldout([{"plan": {"experiment": "all"}}])
