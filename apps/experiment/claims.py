@@ -289,3 +289,55 @@ SECTIONS = (
     ClaimSection("## The paper's claims, checked", "claim", "holds here", "claims", paper_claims),
     ClaimSection("## The adaptive stabilizer's goals, checked", "goal", "reached", "goals", adaptive_goals),
 )
+
+
+#: The held-out goals of the anticipatory stabilizer (docs/method.md, "The yardstick").
+HELDOUT_GOAL_HOLDS_SHARE, HELDOUT_GOAL_RATIO, HELDOUT_GOAL_RATIO_SHAPED = 0.90, 0.85, 0.95
+HELDOUT_GOAL_BELOW = ("load-coupled", SCRIPTED)
+#: The controllers whose verdict and ratio the held-out page gives per draw.
+HELDOUT_SHOWN = ("anticipatory", "load-coupled", SCRIPTED)
+
+
+def heldout_goals(summary: dict[str, dict[str, Any]], cond: str = "anticipatory") -> list[tuple[str, bool | None, str]]:
+    """The held-out goals for ``cond`` from :func:`~.heldout.heldout_summary`'s ``summary``:
+    ``(goal, reached or None where not measured, figures)``."""
+    s = summary.get(cond)
+    if s is None:
+        return []
+    f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    out: list[tuple[str, bool | None, str]] = []
+    n_t = s["draws_with_t_min"]
+    share = s["holds_with_t_min"] / n_t if n_t else None
+    out.append(
+        (
+            f"holds in >= {HELDOUT_GOAL_HOLDS_SHARE:.0%} of the draws with a T_min",
+            None if share is None else share >= HELDOUT_GOAL_HOLDS_SHARE,
+            f"{s['holds_with_t_min']}/{n_t}" + ("" if share is None else f" ({share:.0%})"),
+        )
+    )
+    r, rs = s["tension_ratio_median"], s.get("tension_ratio_shaped_median")
+    out.append(
+        (
+            f"median tension_ratio <= {HELDOUT_GOAL_RATIO}",
+            None if r is None else r <= HELDOUT_GOAL_RATIO,
+            f"{f2(r)} over {n_t} draws",
+        )
+    )
+    out.append(
+        (
+            f"median ratio to T_min_shaped <= {HELDOUT_GOAL_RATIO_SHAPED}",
+            None if rs is None else rs <= HELDOUT_GOAL_RATIO_SHAPED,
+            f"{f2(rs)} over {s.get('draws_with_t_min_shaped', 0)} draws",
+        )
+    )
+    for other in HELDOUT_GOAL_BELOW:
+        o = summary.get(other)
+        ro = None if o is None else o["tension_ratio_median"]
+        out.append(
+            (
+                f"median tension_ratio below `{other}`'s",
+                None if r is None or ro is None else r < ro,
+                f"{f2(r)} against {f2(ro)}",
+            )
+        )
+    return out

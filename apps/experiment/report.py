@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from grasp_stabilizer.apps.experiment import claims
+from grasp_stabilizer.apps.experiment.claims import HELDOUT_SHOWN, heldout_goals
 from grasp_stabilizer.apps.experiment.figures import effort_key, kept_only, long_run_figures, series_of
 from grasp_stabilizer.apps.experiment.plan import SCRIPTED, TRAINING_TASK
 from grasp_stabilizer.shared import controllers
@@ -624,56 +625,6 @@ def _scheduled_cell(res: dict[str, Any]) -> str:
     return f"{sl:g} mm at work{extra} (fitted on tuning seeds)"
 
 
-#: The held-out goals of the anticipatory stabilizer (docs/method.md, "The yardstick").
-HELDOUT_GOAL_HOLDS_SHARE, HELDOUT_GOAL_RATIO, HELDOUT_GOAL_RATIO_SHAPED = 0.90, 0.85, 0.95
-HELDOUT_GOAL_BELOW = ("load-coupled", SCRIPTED)
-
-
-def heldout_goals(summary: dict[str, dict[str, Any]], cond: str = "anticipatory") -> list[tuple[str, bool | None, str]]:
-    """The held-out goals for ``cond`` from :func:`~.heldout.heldout_summary`'s ``summary``:
-    ``(goal, reached or None where not measured, figures)``."""
-    s = summary.get(cond)
-    if s is None:
-        return []
-    f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-    out: list[tuple[str, bool | None, str]] = []
-    n_t = s["draws_with_t_min"]
-    share = s["holds_with_t_min"] / n_t if n_t else None
-    out.append(
-        (
-            f"holds in >= {HELDOUT_GOAL_HOLDS_SHARE:.0%} of the draws with a T_min",
-            None if share is None else share >= HELDOUT_GOAL_HOLDS_SHARE,
-            f"{s['holds_with_t_min']}/{n_t}" + ("" if share is None else f" ({share:.0%})"),
-        )
-    )
-    r, rs = s["tension_ratio_median"], s.get("tension_ratio_shaped_median")
-    out.append(
-        (
-            f"median tension_ratio <= {HELDOUT_GOAL_RATIO}",
-            None if r is None else r <= HELDOUT_GOAL_RATIO,
-            f"{f2(r)} over {n_t} draws",
-        )
-    )
-    out.append(
-        (
-            f"median ratio to T_min_shaped <= {HELDOUT_GOAL_RATIO_SHAPED}",
-            None if rs is None else rs <= HELDOUT_GOAL_RATIO_SHAPED,
-            f"{f2(rs)} over {s.get('draws_with_t_min_shaped', 0)} draws",
-        )
-    )
-    for other in HELDOUT_GOAL_BELOW:
-        o = summary.get(other)
-        ro = None if o is None else o["tension_ratio_median"]
-        out.append(
-            (
-                f"median tension_ratio below `{other}`'s",
-                None if r is None or ro is None else r < ro,
-                f"{f2(r)} against {f2(ro)}",
-            )
-        )
-    return out
-
-
 def heldout_section(results: dict[str, Any]) -> list[str]:
     """The held-out draws' summary: per condition over the draws, the share that holds (with its
     Wilson interval), the tension_ratio's median and interquartile range over the draws with a
@@ -712,7 +663,7 @@ def heldout_section(results: dict[str, Any]) -> list[str]:
         mark = {True: "reached", False: "not reached", None: "not measured"}
         L += ["", "The anticipatory stabilizer's held-out goals:", "", "| goal | reached | figures |", "|---|---|---|"]
         L += [f"| {g} | {mark[ok]} | {fig} |" for g, ok, fig in goals]
-    shown = [c for c in ("anticipatory", "load-coupled", SCRIPTED) if c in h["summary"]]
+    shown = [c for c in HELDOUT_SHOWN if c in h["summary"]]
     L += [
         "",
         "Each draw: its T_min and T_min_shaped, and per controller its verdict and tension_ratio.",

@@ -73,7 +73,7 @@ def test_the_heldout_summary_known_answers():
 
 
 def test_the_heldout_goals_known_answers():
-    from grasp_stabilizer.apps.experiment.report import heldout_goals
+    from grasp_stabilizer.apps.experiment.claims import heldout_goals
 
     def s(ratio, shaped, holds=9, with_t=10):
         return {
