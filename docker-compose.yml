@@ -53,7 +53,7 @@ services:
     build: { context: ., dockerfile: deploy/Dockerfile, target: robot, args: *build_args }
     command: ["python", "-m", "grasp_stabilizer.services.hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_HAND_IO:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health", "hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""] }
     depends_on: [router]
 
   sim_hand:
@@ -62,7 +62,7 @@ services:
     build: { context: ., dockerfile: deploy/Dockerfile, target: sim, args: *build_args }
     command: ["python", "-m", "grasp_stabilizer.services.sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SIM_HAND:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health", "sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\""] }
     depends_on: [router]
 
   search_collector:
@@ -71,7 +71,7 @@ services:
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     command: ["python", "-m", "grasp_stabilizer.services.search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SEARCH_COLLECTOR:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health", "search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\""] }
     depends_on: [router]
 
   trainer:
@@ -81,7 +81,7 @@ services:
     profiles: ["cpu"]
     command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
     depends_on: [router]
 
   optimizer:
@@ -91,7 +91,7 @@ services:
     profiles: ["cpu"]
     command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
     depends_on: [router]
 
   # the same two on an NVIDIA GPU (COMPOSE_PROFILES=gpu instead of the default cpu)
@@ -102,7 +102,7 @@ services:
     profiles: ["gpu"]
     command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "train.device=\"cuda\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_TRAINER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health", "trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\""] }
     deploy: &gpu
       resources:
         reservations:
@@ -119,7 +119,7 @@ services:
     profiles: ["gpu"]
     command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "stabilizer.device=\"cuda\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_OPTIMIZER:?run deploy/make-secrets.sh first}" }
-    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
+    healthcheck: { <<: *health, test: ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health", "optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\""] }
     deploy: *gpu
     depends_on: [router]
 

@@ -169,7 +169,7 @@ class Observer:
             self.bus.close()
 
     def _open(self) -> None:
-        from grasp_stabilizer.shared.bus import open_bus
+        from grasp_stabilizer.shared.runtime.bus import open_bus
 
         if self.bus is not None:
             try:
@@ -223,7 +223,7 @@ class Observer:
         self._add(self.progress, (time.monotonic(), p.job, p.done, p.written, p.finished, p.error, p.result))
 
     def _loop(self) -> None:
-        from grasp_stabilizer.shared.msgs import ControlRequest, InfoQuery
+        from grasp_stabilizer.shared.contracts.msgs import ControlRequest, InfoQuery
 
         next_info = 0.0
         while not self._stop.wait(0.5):
@@ -827,7 +827,7 @@ class ChaosRun(DeployTest):
     def ask(self, obs: Observer, key: str, msg: Any, within_s: float = 120.0) -> Any:
         """A query the settled deployment must answer; retried while its server is still
         finding the router again after the last fault (a health check lags up to 30 s)."""
-        from grasp_stabilizer.shared.bus import BusError
+        from grasp_stabilizer.shared.runtime.bus import BusError
 
         deadline = time.monotonic() + within_s
         while True:
@@ -841,9 +841,9 @@ class ChaosRun(DeployTest):
     # --- read back ------------------------------------------------------------------------------
     def read_back(self, obs: Observer) -> None:
         """Every dataset the collector reported rows of, and every model seen, read back."""
-        from grasp_stabilizer.shared.dataset import episodes_from_parquet
-        from grasp_stabilizer.shared.msgs import DatasetQuery, ModelQuery
-        from grasp_stabilizer.shared.predictive_model import ModelFormatError, read_artifact
+        from grasp_stabilizer.shared.contracts.msgs import DatasetQuery, ModelQuery
+        from grasp_stabilizer.shared.model.dataset import episodes_from_parquet
+        from grasp_stabilizer.shared.model.predictive_model import ModelFormatError, read_artifact
 
         with obs.lock:
             for ds, w in obs.written.items():  # across phases: the most any report said
@@ -882,8 +882,8 @@ class ChaosRun(DeployTest):
 
     # --- the whole run ----------------------------------------------------------------------------
     def s_chaos(self) -> str:
-        from grasp_stabilizer.shared.config import build_config
-        from grasp_stabilizer.shared.units import length_model_to_m
+        from grasp_stabilizer.shared.contracts.config import build_config
+        from grasp_stabilizer.shared.contracts.units import length_model_to_m
 
         pw = dict(line.split("=", 1) for line in self.env_file.read_text().splitlines() if "=" in line)["GS_PW_OPERATOR"]
         os.environ["GRASP_ZENOH_PASSWORD"] = pw

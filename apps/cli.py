@@ -23,10 +23,10 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from grasp_stabilizer.services.sim_hand import tasks as _tasks
-from grasp_stabilizer.shared import controllers as _controllers
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.config import Config, ConfigError, load_config, with_overrides
-from grasp_stabilizer.shared.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
+from grasp_stabilizer.shared.contracts import controllers as _controllers
+from grasp_stabilizer.shared.contracts.config import Config, ConfigError, load_config, with_overrides
+from grasp_stabilizer.shared.model.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
+from grasp_stabilizer.shared.runtime.bus import BusError
 
 #: the tasks this install ships, for the help texts (a plug-in's tasks are known once its config is read)
 TASKS_HELP = ", ".join(_tasks.names()) + ", or a plug-in's"
@@ -348,7 +348,7 @@ def up(
     import threading
 
     from grasp_stabilizer.apps.system import hand_clients, hand_ids, launch
-    from grasp_stabilizer.shared.keys import SERVICES
+    from grasp_stabilizer.shared.contracts.keys import SERVICES
 
     cfg = _config(config, set_, hand)
     names = tuple(only.split(",")) if only else SERVICES
@@ -395,7 +395,7 @@ def run_one(
     _needs(*SERVICE_EXTRAS.get(service, ()))
     import importlib
 
-    from grasp_stabilizer.shared.keys import SERVICES
+    from grasp_stabilizer.shared.contracts.keys import SERVICES
 
     if service not in SERVICES:
         raise CliError(f"unknown service {service!r}; one of {', '.join(SERVICES)}")
@@ -613,8 +613,8 @@ def sim_sweep(
 ) -> None:
     """The feedforward grasp over several seeds: a table of slide, turn, release and L_eval."""
     _needs("sim")
-    from grasp_stabilizer.apps.bench import write_json
     from grasp_stabilizer.apps.sim_run import run_feedforward
+    from grasp_stabilizer.lab.bench import write_json
 
     cfg = _config(config, set_, hand)
     _check_task(task)
@@ -714,8 +714,8 @@ def experiment_cmd(
 ) -> None:
     """The paper's experiments in simulation, over the running services, against the baselines."""
     _needs("ml", "sim", "viz")
-    from grasp_stabilizer.apps.experiment import make_plan, run_experiment
-    from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
+    from grasp_stabilizer.lab.experiment import make_plan, run_experiment
+    from grasp_stabilizer.lab.experiment.report import update_readme, write_plots, write_results_md
 
     cfg = _config(config, set_, hand)
     tool = {
@@ -840,7 +840,7 @@ def report_cmd(
 ) -> None:
     """Make the plots and the results page again from a saved experiment (no simulation)."""
     _needs("viz")
-    from grasp_stabilizer.apps.experiment.report import update_readme, write_plots, write_results_md
+    from grasp_stabilizer.lab.experiment.report import update_readme, write_plots, write_results_md
 
     try:
         out = json.loads(json_path.read_text())
@@ -848,7 +848,7 @@ def report_cmd(
         raise CliError(f"cannot read {json_path}: {err}") from None
     held = None
     if heldout:
-        from grasp_stabilizer.apps.experiment.heldout import HeldoutMergeError, merge_heldout
+        from grasp_stabilizer.lab.experiment.heldout import HeldoutMergeError, merge_heldout
 
         parts = []
         for p in heldout:
@@ -889,7 +889,7 @@ def show_config(config: Optional[Path] = ConfigOpt, hand: Optional[str] = HandOp
     """Print the resolved configuration as JSON, every controller's settings with their defaults,
     and the simulated hand's."""
     from grasp_stabilizer.services.sim_hand import hands
-    from grasp_stabilizer.shared import controllers
+    from grasp_stabilizer.shared.contracts import controllers
 
     cfg = _config(config, set_, hand)
     out = cfg.model_dump(mode="json")
@@ -929,7 +929,7 @@ def bench_optimizer_cmd(
     """The stabilizer step at the paper's settings on one CPU thread, many times, beside its FLOP
     limit and eager PyTorch (the CPU model is in the output)."""
     _needs("ml")
-    from grasp_stabilizer.apps.bench import bench_optimizer, bench_optimizer_device
+    from grasp_stabilizer.lab.bench import bench_optimizer, bench_optimizer_device
 
     cfg = _config(config, set_)
     if device:
@@ -957,7 +957,7 @@ def bench_scaling_cmd(
     """The step against hands (1, 4, 16, 64), horizon T (5, 10, 20, 40) and hidden width (100, 200,
     400), one at a time, on one thread, each beside its FLOP limit."""
     _needs("ml", "viz")
-    from grasp_stabilizer.apps.bench import bench_scaling, plot_scaling, write_json
+    from grasp_stabilizer.lab.bench import bench_scaling, plot_scaling, write_json
 
     out = bench_scaling(_config(config, set_), target_s=seconds, log=lambda m: console.print(m))
     write_json(json_path, out)
@@ -978,7 +978,7 @@ def bench_replay_cmd(
     """One optimizer serving N hands in real time with no physics: recorded hand states replayed
     for every hand at the control rate; the largest N with no deadline miss, per-hand latencies."""
     _needs("ml")
-    from grasp_stabilizer.apps.bench import bench_replay
+    from grasp_stabilizer.lab.bench import bench_replay
 
     out = bench_replay(
         _config(config, set_),
@@ -1018,7 +1018,7 @@ def bench_loop_cmd(
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
     _needs("ml", "sim")
-    from grasp_stabilizer.apps.bench import bench_loop
+    from grasp_stabilizer.lab.bench import bench_loop
 
     if realtime:
         set_ = [*set_, f"control.realtime_priority={realtime}"]
@@ -1046,7 +1046,7 @@ def bench_trial_cmd(
 ) -> None:
     """One lockstep trial over the services (sim_hand, hand_io, optimizer): its wall time and real-time factor."""
     _needs("ml", "sim")
-    from grasp_stabilizer.apps.bench import bench_trial
+    from grasp_stabilizer.lab.bench import bench_trial
 
     _check_task(task)
     out = bench_trial(_config(config, set_, hand), seconds, task, runs=runs, log=lambda m: console.print(m))
@@ -1066,7 +1066,7 @@ def bench_sim_cmd(
 ) -> None:
     """The simulated hand alone on one core: real-time factor over wall and CPU time, and the VM's steal time."""
     _needs("sim")
-    from grasp_stabilizer.apps.bench import bench_sim
+    from grasp_stabilizer.lab.bench import bench_sim
 
     for t in task:
         _check_task(t)
@@ -1083,8 +1083,8 @@ def bench_joined_cmd(
     """Join a running system (the bus settings in --config/--set) and measure its loop: latency
     and deadline misses as hand_io sees them, one JSON line."""
     _needs("ml", "sim")
-    from grasp_stabilizer.apps.bench import measure_stabilized
     from grasp_stabilizer.apps.system import SystemClient
+    from grasp_stabilizer.lab.bench import measure_stabilized
 
     cfg = _config(config, set_)
     client = SystemClient(cfg)
@@ -1108,7 +1108,7 @@ def bench_soak_cmd(
 ) -> None:
     """The closed loop in real time for minutes: deadline misses, memory of every service, queues."""
     _needs("ml", "sim")
-    from grasp_stabilizer.apps.bench import bench_soak, write_json
+    from grasp_stabilizer.lab.bench import bench_soak, write_json
 
     out = bench_soak(_config(config, set_), minutes, rate, sample, log=lambda m: console.print(m))
     write_json(json_path, out)
@@ -1123,7 +1123,7 @@ def bench_train_cmd(
 ) -> None:
     """Training at the paper's settings (900 samples, batch 10, 300 epochs) on synthetic search data."""
     _needs("ml")
-    from grasp_stabilizer.apps.bench import bench_train
+    from grasp_stabilizer.lab.bench import bench_train
 
     cfg = _config(config, set_)
     with _progress() as progress:
@@ -1134,7 +1134,7 @@ def bench_train_cmd(
 
 def _emit(out: dict, json_path: Optional[Path]) -> None:
     """A command's figures: to ``--json`` when given, and to stdout."""
-    from grasp_stabilizer.apps.bench import write_json
+    from grasp_stabilizer.lab.bench import write_json
 
     write_json(json_path, out)
     typer.echo(json.dumps(out, indent=2))
@@ -1144,8 +1144,8 @@ def _expected_failure(err: BaseException) -> int | None:
     """The exit code of a failure a user can act on (one clear line, no traceback), or None for a
     fault of the software (its traceback is what a bug report needs): a router that is not there,
     refused credentials, no reply, a trial that could not finish, bad input."""
-    from grasp_stabilizer.shared.dataset import DatasetError
-    from grasp_stabilizer.shared.predictive_model import ModelFormatError
+    from grasp_stabilizer.shared.model.dataset import DatasetError
+    from grasp_stabilizer.shared.model.predictive_model import ModelFormatError
 
     if isinstance(err, CliError):
         return err.code
@@ -1158,7 +1158,7 @@ def _expected_failure(err: BaseException) -> int | None:
     if isinstance(err, TrialFailed):  # its services went away, it stalled, the simulation failed it
         return 1
     try:
-        from grasp_stabilizer.apps.experiment import ExperimentError
+        from grasp_stabilizer.lab.experiment import ExperimentError
         from grasp_stabilizer.services.sim_hand.scene import ToolError
         from grasp_stabilizer.services.sim_hand.sim import SimulationDiverged
     except ImportError:  # the sim extra is not installed: then none of them can arise

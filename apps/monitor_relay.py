@@ -16,11 +16,11 @@ import sys
 import threading
 from typing import Callable
 
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import HandState
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor, blueprint, log_hand_state
-from grasp_stabilizer.shared.msgs import HandState
-from grasp_stabilizer.shared.service import WorkerNode
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
+from grasp_stabilizer.shared.runtime.service import WorkerNode
 
 
 class MonitorRelayNode(WorkerNode):
@@ -66,7 +66,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "grasp-stabilizer monitor relay: the hand state from the bus into Rerun")
     if cfg.monitor.sink == "none":

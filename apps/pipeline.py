@@ -17,10 +17,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.search_collector.core import RandomSearch
-from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS, Config
-from grasp_stabilizer.shared.dataset import Episode
-from grasp_stabilizer.shared.driver import SimulatedHand
-from grasp_stabilizer.shared.evaluation import (  # noqa: F401 - EVAL_MARKS_S is re-exported for the apps
+from grasp_stabilizer.shared.contracts.config import TASK_SEARCH_MAX_RECORDINGS, Config
+from grasp_stabilizer.shared.hand.driver import SimulatedHand
+from grasp_stabilizer.shared.hand.sensing import contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.model.dataset import Episode
+from grasp_stabilizer.shared.model.evaluation import (  # noqa: F401 - EVAL_MARKS_S is re-exported for the apps
     EVAL_MARKS_S,
     KEEP_S,
     TrialSummary,
@@ -31,8 +32,7 @@ from grasp_stabilizer.shared.evaluation import (  # noqa: F401 - EVAL_MARKS_S is
     s_keep_of,
     trial_steps,
 )
-from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
-from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.model.losses import l_eval, l_eval_ma_at
 
 PlantFactory = Callable[[int, bool], SimulatedHand]  # (seed, with_task) -> a connected-on-demand hand
 
@@ -292,8 +292,8 @@ def run_pipeline(
     """Search -> train -> a hammering trial with and without the stabilizer; returns the figures."""
     from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer
     from grasp_stabilizer.services.trainer.core import train_model
-    from grasp_stabilizer.shared.predictive_model import ModelHeader
-    from grasp_stabilizer.shared.torch_model import fold
+    from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.model.torch_model import fold
 
     plant_factory = plant_factory or synthetic_plant(cfg)
     steps = search_steps or cfg.search.steps

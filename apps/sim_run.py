@@ -10,8 +10,8 @@ from grasp_stabilizer.apps.pipeline import run_trial
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import TaskName, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.evaluation import TrialSummary, l_eval_marks
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.model.evaluation import TrialSummary, l_eval_marks
 
 
 def run_feedforward(

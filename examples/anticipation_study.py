@@ -21,18 +21,18 @@ from pathlib import Path
 import numpy as np
 
 from grasp_stabilizer.apps.pipeline import capture_s_keep, collect_search, collect_task_search, mujoco_plant
+from grasp_stabilizer.lab import seeds
+from grasp_stabilizer.lab.yardstick import stroke_coupling
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
 from grasp_stabilizer.services.trainer.core import train_model
-from grasp_stabilizer.shared import seeds
-from grasp_stabilizer.shared.config import Config, build_config, with_overrides
-from grasp_stabilizer.shared.evaluation import one_step_delay
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelHeader
-from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
-from grasp_stabilizer.shared.torch_model import save_model
-from grasp_stabilizer.shared.yardstick import stroke_coupling
+from grasp_stabilizer.shared.contracts.config import Config, build_config, with_overrides
+from grasp_stabilizer.shared.hand.sensing import contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.model.evaluation import one_step_delay
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork, ModelHeader
+from grasp_stabilizer.shared.model.torch_model import save_model
 
 
 def trial(cfg: Config, task: str, tool, seed: int, ctrl, seconds: float, pre_roll_s: float = 3.0) -> dict[str, float]:  # type: ignore[no-untyped-def]
@@ -93,7 +93,7 @@ def main() -> None:
         "--first-seed",
         type=int,
         default=seeds.TUNING.start,
-        help="The first trial seed: a tuning seed (grasp_stabilizer.shared.seeds); evaluation seeds are refused.",
+        help="The first trial seed: a tuning seed (grasp_stabilizer.lab.seeds); evaluation seeds are refused.",
     )
     ap.add_argument("--levels", default="0,1,2,3,4,5")
     ap.add_argument("--seconds", type=float, default=60.0)

@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 
-from grasp_stabilizer.shared.bridge import run_bridge
-from grasp_stabilizer.shared.driver import DriverLimits
-from grasp_stabilizer.shared.sensing import RawSensors
+from grasp_stabilizer.shared.hand.bridge import run_bridge
+from grasp_stabilizer.shared.hand.driver import DriverLimits
+from grasp_stabilizer.shared.hand.sensing import RawSensors
 
 N_MUSCLES, N_CELLS = 4, 9
 MIN_M, MAX_M, GRASP_M = 0.100, 0.140, 0.120  # per muscle: shortest, longest, grasp posture (u = 0)
@@ -60,7 +60,7 @@ class FakeSerialDevice:
 
 
 class SerialTendonHand:
-    """The driver (:class:`grasp_stabilizer.shared.driver.HandDriver`): what the bridge kit serves on the bus."""
+    """The driver (:class:`grasp_stabilizer.shared.hand.driver.HandDriver`): what the bridge kit serves on the bus."""
 
     name = "fake-serial"
 
@@ -107,7 +107,7 @@ class SerialTendonHand:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config
+    from grasp_stabilizer.shared.runtime.service import parse_config
 
     args = sys.argv[1:] if argv is None else argv
     rate = parse_config(args, "fake serial bridge").control.rate_hz  # the bridge runs at the configured rate

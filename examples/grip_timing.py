@@ -16,15 +16,15 @@ import argparse
 import numpy as np
 
 from grasp_stabilizer.apps.pipeline import capture_s_keep
+from grasp_stabilizer.lab import seeds
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
-from grasp_stabilizer.shared import seeds
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.evaluation import one_step_delay
-from grasp_stabilizer.shared.losses import l_eval, moving_average
-from grasp_stabilizer.shared.sensing import contact_state, target_length_m
-from grasp_stabilizer.shared.units import length_mm_to_model
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.units import length_mm_to_model
+from grasp_stabilizer.shared.hand.sensing import contact_state, target_length_m
+from grasp_stabilizer.shared.model.evaluation import one_step_delay
+from grasp_stabilizer.shared.model.losses import l_eval, moving_average
 
 
 def trial(squeeze_mm: float, delay_s: float, seed: int, seconds: float = 60.0, pre_roll_s: float = 3.0) -> dict[str, float]:
@@ -68,7 +68,7 @@ def main() -> None:
         "--first-seed",
         type=int,
         default=seeds.TUNING.start,
-        help="The first trial seed: a tuning seed (grasp_stabilizer.shared.seeds); evaluation seeds are refused.",
+        help="The first trial seed: a tuning seed (grasp_stabilizer.lab.seeds); evaluation seeds are refused.",
     )
     a = ap.parse_args()
     try:

@@ -20,8 +20,8 @@ import argparse
 import json
 from pathlib import Path
 
-from grasp_stabilizer.apps.experiment import VARIANTS, frontier_of
-from grasp_stabilizer.apps.experiment.fitting import shaped_t_min
+from grasp_stabilizer.lab.experiment import VARIANTS, frontier_of
+from grasp_stabilizer.lab.experiment.fitting import shaped_t_min
 from grasp_stabilizer.services.sim_hand import tasks
 
 PER_CONDITION = ("conditions", "summary", "series")

@@ -20,13 +20,13 @@ import json
 import numpy as np
 
 from grasp_stabilizer.apps.pipeline import collect_search, collect_task_search, mujoco_plant
+from grasp_stabilizer.lab import seeds
 from grasp_stabilizer.services.sim_hand.scene import tool_params
 from grasp_stabilizer.services.trainer.core import train_model
-from grasp_stabilizer.shared import seeds
-from grasp_stabilizer.shared.config import Config, build_config
-from grasp_stabilizer.shared.dataset import Episode
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.shared.contracts.config import Config, build_config
+from grasp_stabilizer.shared.model.dataset import Episode
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import fold
 
 
 def during_task(cfg: Config, task: str, episodes: int, steps: int, seed: int) -> list[Episode]:
@@ -78,7 +78,7 @@ def main() -> None:
         net = fold(train_model(shifted(static + task, k), cfg).model, header)
         out[name] = (held_out_error(net, shifted(hold_task, k), T), held_out_error(net, shifted(hold_static, k), T))
         print(f"{name:<42} held-out L_origin: task {out[name][0]:.5f}  static {out[name][1]:.5f}", flush=True)
-    from grasp_stabilizer.shared import torch_model as tm
+    from grasp_stabilizer.shared.model import torch_model as tm
 
     standardise = tm.PredictiveModel.set_normalisation
 

@@ -24,9 +24,9 @@ def main() -> None:
 
     from grasp_stabilizer.services.optimizer.service.factory import make_controller
     from grasp_stabilizer.services.sim_hand.sim import HandSim
-    from grasp_stabilizer.shared.config import build_config, with_overrides
-    from grasp_stabilizer.shared.predictive_model import ModelHeader
-    from grasp_stabilizer.shared.torch_model import PredictiveModel, fold
+    from grasp_stabilizer.shared.contracts.config import build_config, with_overrides
+    from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.model.torch_model import PredictiveModel, fold
 
     threadpool_limits(1)
     torch.manual_seed(0)

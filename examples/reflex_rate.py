@@ -21,15 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from grasp_stabilizer.apps.pipeline import capture_s_keep
+from grasp_stabilizer.lab import seeds
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
-from grasp_stabilizer.shared import seeds
-from grasp_stabilizer.shared.config import build_config, with_overrides
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.shared.sensing import contact_state, control_state, target_length_m
-from grasp_stabilizer.shared.units import length_mm_to_model
+from grasp_stabilizer.shared.contracts.config import build_config, with_overrides
+from grasp_stabilizer.shared.contracts.units import length_mm_to_model
+from grasp_stabilizer.shared.hand.sensing import contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 def trial(task: str, tool, seed: int, net, rate_hz: float, seconds: float = 60.0, pre_roll_s: float = 3.0) -> dict[str, float]:  # type: ignore[no-untyped-def]
@@ -95,7 +95,7 @@ def main() -> None:
         "--first-seed",
         type=int,
         default=seeds.TUNING.start,
-        help="The first trial seed: a tuning seed (grasp_stabilizer.shared.seeds); evaluation seeds are refused.",
+        help="The first trial seed: a tuning seed (grasp_stabilizer.lab.seeds); evaluation seeds are refused.",
     )
     ap.add_argument("--rates", default="5,25")
     ap.add_argument("--cache", default="runs/anticipation-study")

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import urlparse
 
-from grasp_stabilizer.shared.config import MonitorConfig
+from grasp_stabilizer.shared.contracts.config import MonitorConfig
 
 __all__ = ["Monitor", "MonitorConfig", "blueprint", "log_hand_state", "merge_parts", "new_recording_id"]
 
@@ -251,7 +251,7 @@ def log_hand_state(mon: Monitor, st: Any, n_muscles: int, c_loss: float, missed:
         return
     import numpy as np
 
-    from grasp_stabilizer.shared.losses import l_eval
+    from grasp_stabilizer.shared.model.losses import l_eval
 
     n, k, t = n_muscles, st.step, st.hand_time_s
     mon.row("hand/F", k, t, st.s[:n])

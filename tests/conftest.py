@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.config import Config, build_config
+from grasp_stabilizer.shared.contracts.config import Config, build_config
 
 
 @pytest.fixture
@@ -22,7 +22,7 @@ def random_model(cfg: Config, seed: int = 0):
     """A torch PredictiveModel at cfg's sizes with non-trivial normalisation and BN statistics."""
     import torch
 
-    from grasp_stabilizer.shared.torch_model import PredictiveModel
+    from grasp_stabilizer.shared.model.torch_model import PredictiveModel
 
     torch.manual_seed(seed)
     model = PredictiveModel.from_config(cfg)

@@ -11,12 +11,9 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.apps.system.launch import PER_HAND, Launch
-from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS, Config, build_config, with_overrides
-from grasp_stabilizer.shared.evaluation import KEEP_S
-from grasp_stabilizer.shared.keys import SERVICES
-from grasp_stabilizer.shared.losses import l_eval, l_eval_ma_at
-from grasp_stabilizer.shared.msgs import (
+from grasp_stabilizer.shared.contracts.config import TASK_SEARCH_MAX_RECORDINGS, Config, build_config, with_overrides
+from grasp_stabilizer.shared.contracts.keys import SERVICES
+from grasp_stabilizer.shared.contracts.msgs import (
     ArmPlan,
     CollectRequest,
     Command,
@@ -30,7 +27,10 @@ from grasp_stabilizer.shared.msgs import (
     SimTruth,
     TrainRequest,
 )
-from grasp_stabilizer.shared.units import tension_model_to_n
+from grasp_stabilizer.shared.contracts.units import tension_model_to_n
+from grasp_stabilizer.shared.model.evaluation import KEEP_S
+from grasp_stabilizer.shared.model.losses import l_eval, l_eval_ma_at
+from grasp_stabilizer.shared.runtime.bus import BusError, ZenohBus
 
 
 class TrialFailed(RuntimeError):

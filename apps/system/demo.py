@@ -10,12 +10,12 @@ import numpy as np
 
 from grasp_stabilizer.apps.system.client import SystemClient, client_config
 from grasp_stabilizer.apps.system.launch import launch
-from grasp_stabilizer.shared.config import Config, with_overrides
-from grasp_stabilizer.shared.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
-from grasp_stabilizer.shared.keys import SERVICES
-from grasp_stabilizer.shared.msgs import (
+from grasp_stabilizer.shared.contracts.config import Config, with_overrides
+from grasp_stabilizer.shared.contracts.keys import SERVICES
+from grasp_stabilizer.shared.contracts.msgs import (
     Progress,
 )
+from grasp_stabilizer.shared.model.evaluation import mark_key, marks_within, tension_figures_n, trial_steps
 
 
 def run_demo(

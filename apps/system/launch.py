@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from grasp_stabilizer.shared.config import Config, build_config, save_config, with_overrides
-from grasp_stabilizer.shared.keys import SERVICES
+from grasp_stabilizer.shared.contracts.config import Config, build_config, save_config, with_overrides
+from grasp_stabilizer.shared.contracts.keys import SERVICES
 
 
 def free_port() -> int:
@@ -191,7 +191,9 @@ def _spawn_all(
         rt = (
             ["--realtime-priority", str(cfg.control.realtime_priority)] if cfg.control.realtime_priority else []
         )  # on the control path
-        spawn("router", [sys.executable, "-m", "grasp_stabilizer.shared.router", "--listen", ep, *rt, *(router_args or [])])
+        spawn(
+            "router", [sys.executable, "-m", "grasp_stabilizer.shared.runtime.router", "--listen", ep, *rt, *(router_args or [])]
+        )
         bus_of = lambda name: {"bus.mode": "client", "bus.connect": [ep], "bus.listen": []}  # noqa: E731
         out.client_overrides = {"bus.mode": "client", "bus.connect": [ep]}
     else:

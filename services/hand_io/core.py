@@ -1,6 +1,6 @@
 """hand-IO's pure core: the one gate between controllers and the hand. No zenoh, no torch.
 
-Per control step: a raw reading (SI) becomes a :class:`grasp_stabilizer.shared.msgs.HandState` in model units; the
+Per control step: a raw reading (SI) becomes a :class:`grasp_stabilizer.shared.contracts.msgs.HandState` in model units; the
 active controller's command for that step is validated, clamped to [u_min, u_max], rate-limited
 to ``max_du_per_step`` and turned into target lengths inside the driver's limits. If no valid
 command comes for ``watchdog_periods`` steps while a controller is active, the watchdog holds the
@@ -18,11 +18,19 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared import units
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.evaluation import keep_steps, s_keep_of
-from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, DriverInfo, HandState, Mode, RawSensorsMsg
-from grasp_stabilizer.shared.sensing import RawSensors, contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.contracts import units
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import (
+    Command,
+    ControlReply,
+    ControlRequest,
+    DriverInfo,
+    HandState,
+    Mode,
+    RawSensorsMsg,
+)
+from grasp_stabilizer.shared.hand.sensing import RawSensors, contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.model.evaluation import keep_steps, s_keep_of
 
 
 class DriverMismatch(ValueError):

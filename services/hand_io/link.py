@@ -1,6 +1,6 @@
 """The driver link as hand-IO sees it: whatever publishes ``hand/raw/sensors`` and answers
 ``hand/raw/info`` - the sim_hand service or a hardware bridge (both served by
-:mod:`grasp_stabilizer.shared.bridge`). hand-IO cannot tell which is behind it.
+:mod:`grasp_stabilizer.shared.hand.bridge`). hand-IO cannot tell which is behind it.
 
 This class only receives and sends; deciding what a reading is worth (its shape, its step, a
 restart) is the node's job, so that every refusal is counted and reported in one place.
@@ -14,8 +14,8 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.msgs import DriverInfo, InfoQuery, RawSensorsMsg, TargetsMsg
+from grasp_stabilizer.shared.contracts.msgs import DriverInfo, InfoQuery, RawSensorsMsg, TargetsMsg
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
 
 
 class BusHandDriver:

@@ -24,12 +24,12 @@ import numpy as np
 
 from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
 from grasp_stabilizer.services.hand_io.link import BusHandDriver
-from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
+from grasp_stabilizer.shared.contracts.wire import to_raw
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor, blueprint, log_hand_state
-from grasp_stabilizer.shared.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
-from grasp_stabilizer.shared.service import WorkerNode
-from grasp_stabilizer.shared.wire import to_raw
+from grasp_stabilizer.shared.runtime.bus import BusError, ZenohBus
+from grasp_stabilizer.shared.runtime.service import WorkerNode
 
 log = logging.getLogger("grasp.hand_io")
 LATENCY_WINDOW = 10_000
@@ -370,7 +370,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "hand-IO: the one gate to the hand")
     run_service("hand_io", start, cfg, realtime_priority=cfg.control.realtime_priority)

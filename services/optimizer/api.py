@@ -1,6 +1,6 @@
 """The whole contract between the optimizer service and a controller, in one place.
 
-A controller is a class registered in :mod:`grasp_stabilizer.shared.controllers` (its name, the
+A controller is a class registered in :mod:`grasp_stabilizer.shared.contracts.controllers` (its name, the
 ``module:Class`` to import, whether it needs a model). The optimizer node builds one per trial:
 ``cls(cfg)`` for a model-free controller, ``cls(net, cfg, rng=seed, objective_factory=...)`` for a
 model-based one (the factory gives the objective on the configured device). Every controller has

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.config import LimitsConfig, SearchConfig
+from grasp_stabilizer.shared.contracts.config import LimitsConfig, SearchConfig
 
 
 class RandomSearch:

@@ -19,10 +19,8 @@ from typing import Callable
 import numpy as np
 
 from grasp_stabilizer.services.search_collector.core import RandomSearch
-from grasp_stabilizer.shared.bus import BusError, ZenohBus
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.dataset import DatasetError, DatasetWriter, dataset_bytes, list_datasets
-from grasp_stabilizer.shared.msgs import (
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import (
     ArmPlan,
     CollectReply,
     CollectRequest,
@@ -33,6 +31,8 @@ from grasp_stabilizer.shared.msgs import (
     HandState,
     Progress,
 )
+from grasp_stabilizer.shared.model.dataset import DatasetError, DatasetWriter, dataset_bytes, list_datasets
+from grasp_stabilizer.shared.runtime.bus import BusError, ZenohBus
 
 log = logging.getLogger("grasp.search_collector")
 CONTROLLER = "search_collector"
@@ -302,10 +302,10 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "The search collector: random search through hand-IO, recorded to Parquet")
-    from grasp_stabilizer.shared.msgs import DatasetQuery
+    from grasp_stabilizer.shared.contracts.msgs import DatasetQuery
 
     # the probe lists the datasets through the router: a directory listing, no data sent
     run_service("search_collector", start, cfg, probe=("dataset/list", DatasetQuery()))

@@ -1,4 +1,4 @@
-"""The simulated hand behind the :class:`grasp_stabilizer.shared.driver.HandDriver` protocol, with both clocks.
+"""The simulated hand behind the :class:`grasp_stabilizer.shared.hand.driver.HandDriver` protocol, with both clocks.
 
 * lockstep: ``write`` advances the physics one control period; deterministic, as fast as the CPU.
 * realtime: a worker thread advances one period per wall-clock period, holding the latest target;
@@ -17,8 +17,8 @@ from numpy.typing import NDArray
 
 from grasp_stabilizer.services.sim_hand.scene import TaskName, ToolParams
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams, TargetError
-from grasp_stabilizer.shared.driver import ClockMode, DriverLimits
-from grasp_stabilizer.shared.sensing import RawSensors
+from grasp_stabilizer.shared.hand.driver import ClockMode, DriverLimits
+from grasp_stabilizer.shared.hand.sensing import RawSensors
 
 T = TypeVar("T")
 

@@ -15,11 +15,11 @@ from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
 from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
-from grasp_stabilizer.shared.bridge import DriverServer
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import ArmPlan, SimReply, SimRequest, SimTruth
+from grasp_stabilizer.shared.hand.bridge import DriverServer
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
-from grasp_stabilizer.shared.msgs import ArmPlan, SimReply, SimRequest, SimTruth
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
 
 log = logging.getLogger("grasp.sim_hand")
 
@@ -203,7 +203,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "The simulated (MuJoCo) hand")
     run_service("sim_hand", start, cfg)

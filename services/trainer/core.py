@@ -17,9 +17,9 @@ from typing import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.dataset import Episode
-from grasp_stabilizer.shared.devices import torch_device
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.model.dataset import Episode
+from grasp_stabilizer.shared.model.devices import torch_device
 
 
 class TrainingDataError(ValueError):
@@ -136,7 +136,7 @@ def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
 class TrainResult:
     """A trained model and the curves a user plots."""
 
-    model: "object"  # grasp_stabilizer.shared.torch_model.PredictiveModel (typed loosely: torch is imported lazily)
+    model: "object"  # grasp_stabilizer.shared.model.torch_model.PredictiveModel (typed loosely: torch is imported lazily)
     train_loss: list[float]  # L_origin per epoch, model units^2
     test_loss: list[float]
     hold_test_loss: float  # L_origin of predicting "no change" on the test windows
@@ -186,7 +186,7 @@ def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn |
     """Train f on ``episodes``; ``progress(epoch, epochs, train_loss, test_loss)`` after each epoch."""
     import torch
 
-    from grasp_stabilizer.shared.torch_model import PredictiveModel
+    from grasp_stabilizer.shared.model.torch_model import PredictiveModel
 
     t_start = time.perf_counter()
     win = make_windows(episodes, cfg)
@@ -290,7 +290,7 @@ def finetune(
     lr: float | None = None,
     margin: float | None = None,
 ) -> FinetuneResult:
-    """Fine-tune a copy of ``base`` (a :class:`~grasp_stabilizer.shared.torch_model.PredictiveModel`)
+    """Fine-tune a copy of ``base`` (a :class:`~grasp_stabilizer.shared.model.torch_model.PredictiveModel`)
     on ``episode`` (one rolling window, oldest step first) and validate it against ``base`` on the
     newest ``holdout_steps``. Defaults from ``cfg.adapt``.
 

@@ -16,11 +16,8 @@ from pathlib import Path
 from typing import Callable
 
 from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, make_windows, train_model
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.dataset import DatasetError, Episode, episodes_from_parquet
-from grasp_stabilizer.shared.monitor import Monitor
-from grasp_stabilizer.shared.msgs import (
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import (
     DatasetQuery,
     FinetuneReply,
     FinetuneRequest,
@@ -31,6 +28,9 @@ from grasp_stabilizer.shared.msgs import (
     TrainReply,
     TrainRequest,
 )
+from grasp_stabilizer.shared.model.dataset import DatasetError, Episode, episodes_from_parquet
+from grasp_stabilizer.shared.monitor import Monitor
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
 
 log = logging.getLogger("grasp.trainer")
 
@@ -71,8 +71,8 @@ class TrainerNode:
         return episodes
 
     def run(self, req: TrainRequest, run_id: str, episodes: list[Episode], tcfg: Config) -> None:
-        from grasp_stabilizer.shared.predictive_model import ModelHeader
-        from grasp_stabilizer.shared.torch_model import save_model
+        from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+        from grasp_stabilizer.shared.model.torch_model import save_model
 
         bus, mon = self.bus, self.mon
         try:
@@ -159,7 +159,7 @@ class TrainerNode:
 
     def base_model(self, version: str) -> object:
         """The torch module of a stored version (the last one is kept: it is usually the next base)."""
-        from grasp_stabilizer.shared.torch_model import load_torch_model
+        from grasp_stabilizer.shared.model.torch_model import load_torch_model
 
         if self._torch_cache is not None and self._torch_cache[0] == version:
             return self._torch_cache[1]
@@ -179,8 +179,8 @@ class TrainerNode:
     def on_finetune(self, req: FinetuneRequest) -> FinetuneReply:
         import numpy as np
 
-        from grasp_stabilizer.shared.predictive_model import ModelHeader
-        from grasp_stabilizer.shared.torch_model import save_model
+        from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+        from grasp_stabilizer.shared.model.torch_model import save_model
 
         cfg = self.cfg
         with self.tuning:
@@ -239,7 +239,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "The trainer: trains the predictive model on recorded search data")
     # the probe asks for a version that cannot exist (versions are m-<time>): a one-line refusal,

@@ -23,10 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples"))
 
 from fake_serial_bridge import SerialTendonHand  # noqa: E402
 
-from grasp_stabilizer.shared.bridge import DriverServer  # noqa: E402
-from grasp_stabilizer.shared.msgs import RawSensorsMsg  # noqa: E402
-from grasp_stabilizer.shared.service import parse_config, run_service  # noqa: E402
-from grasp_stabilizer.shared.wire import to_msg  # noqa: E402
+from grasp_stabilizer.shared.contracts.msgs import RawSensorsMsg  # noqa: E402
+from grasp_stabilizer.shared.contracts.wire import to_msg  # noqa: E402
+from grasp_stabilizer.shared.hand.bridge import DriverServer  # noqa: E402
+from grasp_stabilizer.shared.runtime.service import parse_config, run_service  # noqa: E402
 
 
 class FaultyServer(DriverServer):

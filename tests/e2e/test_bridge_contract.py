@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
-from grasp_stabilizer.shared.msgs import HandState
+from grasp_stabilizer.shared.contracts.msgs import HandState
 
 ROOT = Path(__file__).resolve().parents[2]
 RATE = 50.0

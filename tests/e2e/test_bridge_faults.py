@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
-from grasp_stabilizer.shared.msgs import Command, HandEvent, HandState, TargetsMsg
+from grasp_stabilizer.shared.contracts.msgs import Command, HandEvent, HandState, TargetsMsg
 from tests.e2e.test_faults import _report
 
 pytestmark = pytest.mark.fault

@@ -15,9 +15,9 @@ import threading
 
 import pytest
 
-from grasp_stabilizer.apps.experiment import VARIANTS, make_plan, run_experiment
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.lab.experiment import VARIANTS, make_plan, run_experiment
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import build_config
 
 FIELDS = {
     "seed",

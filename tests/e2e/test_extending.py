@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from grasp_stabilizer.apps.experiment import make_plan, run_experiment
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.msgs import HandState
+from grasp_stabilizer.lab.experiment import make_plan, run_experiment
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.msgs import HandState
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -29,7 +29,7 @@ def clean_registries():
     import sys
 
     from grasp_stabilizer.services.sim_hand import tasks
-    from grasp_stabilizer.shared import controllers
+    from grasp_stabilizer.shared.contracts import controllers
 
     saved = dict(controllers.REGISTRY), dict(tasks.TASKS)
     yield

@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.system import SystemClient, client_config, free_port, launch
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.dataset import DatasetWriter, dataset_bytes
-from grasp_stabilizer.shared.msgs import Command, HandEvent, InfoQuery, ModelQuery, TargetsMsg
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.msgs import Command, HandEvent, InfoQuery, ModelQuery, TargetsMsg
+from grasp_stabilizer.shared.model.dataset import DatasetWriter, dataset_bytes
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import save_model
 from tests.conftest import random_model
 
 pytestmark = pytest.mark.fault
@@ -115,7 +115,7 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
         client.close()
         sysp.stop()
     lim = cfg.limits
-    from grasp_stabilizer.shared.units import length_m_to_model
+    from grasp_stabilizer.shared.contracts.units import length_m_to_model
 
     u = np.array([length_m_to_model(np.array(m.target_length_m) - l0) for _, m in targets])  # what reached the driver
     assert u.min() >= lim.u_min - 1e-6 and u.max() <= lim.u_max + 1e-6, "a target outside [u_min, u_max] reached the driver"
@@ -158,7 +158,7 @@ def test_search_collector_killed_mid_search_keeps_its_rows_and_resumes(tmp_path)
                 ev.set()
 
         client.bus.subscribe("collect/progress", lambda p: on_progress(p) if p.job == "cut" else None)
-        from grasp_stabilizer.shared.msgs import CollectRequest
+        from grasp_stabilizer.shared.contracts.msgs import CollectRequest
 
         assert client.bus.query("collect", CollectRequest(steps=400, dataset_id="cut")).ok
         assert ev.wait(120)
@@ -206,7 +206,7 @@ def test_trainer_killed_mid_training_never_serves_a_partial_model(tmp_path):
         v1 = client.train(["d1"], epochs=2)
         started = threading.Event()
         client.bus.subscribe("train/progress", lambda p: started.set() if p.job != v1 and p.done >= 1 else None)
-        from grasp_stabilizer.shared.msgs import TrainRequest
+        from grasp_stabilizer.shared.contracts.msgs import TrainRequest
 
         rep = client.bus.query("train", TrainRequest(dataset_ids=["d1"], epochs=5000))
         assert rep.ok and started.wait(60)
@@ -261,7 +261,7 @@ def test_up_stops_cleanly_and_flushes(tmp_path, sig):
         client = SystemClient(cfg)
         try:
             client.wait_up(timeout_s=90)
-            from grasp_stabilizer.shared.msgs import CollectRequest
+            from grasp_stabilizer.shared.contracts.msgs import CollectRequest
 
             def on_progress(p):
                 seen[0] = max(seen[0], p.done)

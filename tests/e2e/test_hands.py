@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from grasp_stabilizer.apps.experiment import make_plan, run_experiment
+from grasp_stabilizer.lab.experiment import make_plan, run_experiment
 from grasp_stabilizer.services.sim_hand import hands
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.contracts.config import build_config
 
 ROOT = Path(__file__).resolve().parents[2]
 

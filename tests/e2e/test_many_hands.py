@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.system import hand_clients, hand_ids, launch
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import save_model
 from tests.conftest import random_model
 
 HANDS = hand_ids("mh0", 4)

@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 
 from grasp_stabilizer.apps.system import launch
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import save_model
 from tests.conftest import random_model
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pytest
 
-from grasp_stabilizer.apps.bench import measure_stabilized
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
-from grasp_stabilizer.shared import realtime
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.lab.bench import measure_stabilized
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import save_model
+from grasp_stabilizer.shared.runtime import realtime
 from tests.conftest import random_model
 
 PRIO = 20

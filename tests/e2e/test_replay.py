@@ -4,8 +4,8 @@ its own keys, with the optimizer's CPU time per step."""
 
 from __future__ import annotations
 
-from grasp_stabilizer.apps.bench import bench_replay
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.lab.bench import bench_replay
+from grasp_stabilizer.shared.contracts.config import build_config
 
 
 def test_one_optimizer_answers_every_replayed_hand_in_real_time():

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.dataset import episodes_from_parquet
-from grasp_stabilizer.shared.msgs import DatasetQuery, TrainRequest
+from grasp_stabilizer.shared.contracts.msgs import DatasetQuery, TrainRequest
+from grasp_stabilizer.shared.model.dataset import episodes_from_parquet
+from grasp_stabilizer.shared.runtime.bus import BusError
 
 
 @pytest.fixture(scope="module")
@@ -167,8 +167,8 @@ def test_the_arms_plan_reaches_the_recordings_and_the_optimizer_and_anticipatory
     bouts: motion and rest), a motion-aware model trained on it, and the anticipatory stabilizer
     over that model given the plan at every step (no fallback) - deterministic in lockstep."""
     from grasp_stabilizer.services.sim_hand.sim import HandSim
-    from grasp_stabilizer.shared.msgs import ModelQuery
-    from grasp_stabilizer.shared.predictive_model import read_artifact
+    from grasp_stabilizer.shared.contracts.msgs import ModelQuery
+    from grasp_stabilizer.shared.model.predictive_model import read_artifact
 
     _, client = system
     tool = {"bout_work_s": 3.0, "bout_rest_s": 2.0}

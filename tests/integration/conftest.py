@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from grasp_stabilizer.apps.system import free_port
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
 
 
 @pytest.fixture

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 
 from grasp_stabilizer.apps.system import free_port, launch
-from grasp_stabilizer.shared.bus import BusError, RouterUnreachable, ZenohBus, open_bus
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.keys import USERS
-from grasp_stabilizer.shared.msgs import Command, ControlRequest, HandState
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.keys import USERS
+from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, HandState
+from grasp_stabilizer.shared.runtime.bus import BusError, RouterUnreachable, ZenohBus, open_bus
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -169,7 +169,7 @@ def test_least_privilege_on_every_key_for_every_user(secured):
     owners' own traffic still flows. (Raw zenoh sessions, under a hand id of their own.)"""
     import zenoh
 
-    from grasp_stabilizer.shared.keys import TABLE, TOKENS
+    from grasp_stabilizer.shared.contracts.keys import TABLE, TOKENS
 
     session, _ = secured
     hand = "perkey"

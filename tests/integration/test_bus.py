@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from grasp_stabilizer.shared import msgs
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.keys import TABLE
+from grasp_stabilizer.shared.contracts import msgs
+from grasp_stabilizer.shared.contracts.keys import TABLE
+from grasp_stabilizer.shared.runtime.bus import BusError
 
 F4 = [0.1, -0.2, 0.3, 0.0]
 
@@ -134,7 +134,7 @@ def test_malformed_and_wrong_schema_payloads_are_dropped_and_counted(bus_pair):
     b.subscribe("hand/command", lambda m: (got.append(m), good.set()))
     b.declare_alive("listener")
     a.wait_alive(["listener"], timeout_s=10)
-    from grasp_stabilizer.shared.codec import encode
+    from grasp_stabilizer.shared.contracts.codec import encode
 
     for _ in range(3):
         a.publish_raw("hand/command", b"\x00garbage")

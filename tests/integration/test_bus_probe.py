@@ -5,10 +5,10 @@ import threading
 import time
 
 from grasp_stabilizer.apps.system import free_port
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.msgs import DatasetQuery, DatasetReply
-from grasp_stabilizer.shared.service import ServiceStop, start_probe
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.msgs import DatasetQuery, DatasetReply
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
+from grasp_stabilizer.shared.runtime.service import ServiceStop, start_probe
 
 
 def _probed(handler, seconds: float, release: threading.Event | None = None):

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from grasp_stabilizer.shared.msgs import Command, ControlRequest, HandEvent, HandState
+from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, HandEvent, HandState
 from tests.integration.conftest import start_hand
 
 

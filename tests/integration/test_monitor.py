@@ -6,8 +6,8 @@ from __future__ import annotations
 import threading
 
 from grasp_stabilizer.apps.plots import read_recording
+from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, HandState
 from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
-from grasp_stabilizer.shared.msgs import Command, ControlRequest, HandState
 from tests.conftest import start_process_group, stop_process_group
 from tests.integration.conftest import start_hand
 

@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.sim_hand.tasks import register as register_task
 from grasp_stabilizer.services.sim_hand.tasks.hammer import Hammer
-from grasp_stabilizer.shared.controllers import ControllerSettings, ControllerSpec, register, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, register, settings_for
 
 
 class Settings(ControllerSettings):

@@ -1,6 +1,6 @@
 """A plain, obviously-correct reference of the paper's optimiser (§III-E) in torch autograd.
 
-One candidate at a time, the unfolded torch model, grasp_stabilizer.shared.losses-style formulas written out:
+One candidate at a time, the unfolded torch model, grasp_stabilizer.shared.model.losses-style formulas written out:
 slow, and meant to be. The fast core must make the same choice from the same inputs and noise.
 """
 

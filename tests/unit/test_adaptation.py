@@ -14,10 +14,10 @@ from grasp_stabilizer.services.optimizer.controllers.adaptive import (
     risk_offset_newton,
 )
 from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, split_recent, train_model
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.dataset import Episode
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.dataset import Episode
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import fold
 from tests.conftest import random_model
 
 
@@ -180,10 +180,10 @@ def test_the_trainer_serves_fine_tunes_keeps_the_better_and_refuses_bad_windows(
     import threading
 
     from grasp_stabilizer.services.trainer.node import TrainerNode
-    from grasp_stabilizer.shared.bus import InMemoryBus
-    from grasp_stabilizer.shared.msgs import FinetuneRequest, ModelQuery
-    from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-    from grasp_stabilizer.shared.torch_model import save_model
+    from grasp_stabilizer.shared.contracts.msgs import FinetuneRequest, ModelQuery
+    from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
+    from grasp_stabilizer.shared.model.torch_model import save_model
+    from grasp_stabilizer.shared.runtime.bus import InMemoryBus
 
     cfg, base, window = base_and_task
     cfg = cfg.model_copy(update={"data_dir": str(tmp_path)})

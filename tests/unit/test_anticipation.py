@@ -6,16 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_stabilizer.apps.experiment import ExperimentError, frontier_of, make_plan, summarize
+from grasp_stabilizer.lab.experiment import ExperimentError, frontier_of, make_plan, summarize
+from grasp_stabilizer.lab.yardstick import interpolated_t_min
 from grasp_stabilizer.services.optimizer.controllers.anticipatory import AnticipatoryStabilizer, PlanInput
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.sim_hand import tasks
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.config import build_config, with_overrides
-from grasp_stabilizer.shared.evaluation import HoldingRule, effort_figures_n
-from grasp_stabilizer.shared.yardstick import interpolated_t_min
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import build_config, with_overrides
+from grasp_stabilizer.shared.model.evaluation import HoldingRule, effort_figures_n
 
 
 def _started(tool, seed=0, params=None, settle_steps=3):  # type: ignore[no-untyped-def]
@@ -188,8 +188,8 @@ def test_the_frontier_plan_sweeps_0_to_5_mm_and_names_its_task():
 def plan_net():
     import torch
 
-    from grasp_stabilizer.shared.predictive_model import ModelHeader
-    from grasp_stabilizer.shared.torch_model import PredictiveModel, fold
+    from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.model.torch_model import PredictiveModel, fold
 
     cfg = with_overrides(build_config(), {"model.plan_features": list(HandSim.PLAN_FEATURES)})
     torch.manual_seed(0)
@@ -293,8 +293,8 @@ def test_a_motion_aware_model_predicts_held_out_bouts_better_than_the_same_model
     prediction error."""
     from grasp_stabilizer.apps.pipeline import collect_search, collect_task_search, mujoco_plant
     from grasp_stabilizer.services.trainer.core import train_model
-    from grasp_stabilizer.shared.predictive_model import ModelHeader
-    from grasp_stabilizer.shared.torch_model import fold
+    from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.model.torch_model import fold
 
     cfg = with_overrides(build_config(), {"train.epochs": 60})
     pcfg = with_overrides(cfg, {"model.plan_features": list(HandSim.PLAN_FEATURES)})

@@ -7,9 +7,9 @@ import pytest
 from grasp_stabilizer.services.optimizer.controllers.mppi import MPPI
 from grasp_stabilizer.services.optimizer.controllers.reactive import ReactiveGrip
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StabilizerInputError
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import fold
 from tests.conftest import random_model
 
 
@@ -62,7 +62,7 @@ def test_mppi_keeps_the_rules_and_the_budget(state):
 # --- the baselines a user would script ----------------------------------------------------------------
 def test_firm_shaped_squeezes_each_channel_its_own_level():
     from grasp_stabilizer.services.optimizer.controllers.firm_shaped import FirmShaped
-    from grasp_stabilizer.shared.errors import ConfigError
+    from grasp_stabilizer.shared.contracts.errors import ConfigError
 
     cfg = build_config(overrides={"controllers.firm-shaped.levels_mm": [1.0, 2.0, 3.0, 5.0]})
     u = FirmShaped(cfg).step(None, None, None).u_next

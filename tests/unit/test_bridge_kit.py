@@ -9,13 +9,21 @@ import time
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.bridge import DriverServer
-from grasp_stabilizer.shared.bus import InMemoryBus, wait_for
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.driver import DriverLimits
-from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo, HandState, InfoQuery, RawSensorsMsg, TargetsMsg
-from grasp_stabilizer.shared.sensing import RawSensors
-from grasp_stabilizer.shared.service import ServiceStop
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.msgs import (
+    Command,
+    ControlRequest,
+    DriverInfo,
+    HandState,
+    InfoQuery,
+    RawSensorsMsg,
+    TargetsMsg,
+)
+from grasp_stabilizer.shared.hand.bridge import DriverServer
+from grasp_stabilizer.shared.hand.driver import DriverLimits
+from grasp_stabilizer.shared.hand.sensing import RawSensors
+from grasp_stabilizer.shared.runtime.bus import InMemoryBus, wait_for
+from grasp_stabilizer.shared.runtime.service import ServiceStop
 
 L0 = np.array([0.12, 0.12, 0.056, 0.013])
 
@@ -130,7 +138,7 @@ def test_hand_io_recovers_from_a_failing_step_and_exits_when_it_keeps_failing(mo
 
 def test_a_driver_that_does_not_fit_is_refused_at_connect_naming_the_field():
     from grasp_stabilizer.services.hand_io.node import HandIONode
-    from grasp_stabilizer.shared.bus import BusError
+    from grasp_stabilizer.shared.runtime.bus import BusError
 
     class FiveCells(FakeHand):
         def limits(self) -> DriverLimits:
@@ -449,8 +457,8 @@ def test_a_recording_ends_with_its_reason_when_hand_io_leaves_search_mode(tmp_pa
     """Found by the chaos run: a hand-IO that restarted (it starts in hold) left the collector
     waiting for search states for ever. Now the recording ends, says why, and keeps its rows."""
     from grasp_stabilizer.services.search_collector.node import SearchCollectorNode
-    from grasp_stabilizer.shared.dataset import load_episodes
-    from grasp_stabilizer.shared.msgs import CollectRequest, Progress
+    from grasp_stabilizer.shared.contracts.msgs import CollectRequest, Progress
+    from grasp_stabilizer.shared.model.dataset import load_episodes
 
     bus = InMemoryBus()
     server = DriverServer(bus, RealTimeHand(), name="fake").start()
@@ -486,7 +494,7 @@ def test_a_recording_ends_with_its_reason_when_the_driver_restarts_its_step_coun
     again) a recording waited for a step above its last one - 110 s once - instead of ending."""
     from grasp_stabilizer.services.hand_io.node import HandIONode
     from grasp_stabilizer.services.search_collector.node import SearchCollectorNode
-    from grasp_stabilizer.shared.msgs import CollectRequest, Progress
+    from grasp_stabilizer.shared.contracts.msgs import CollectRequest, Progress
 
     bus = InMemoryBus()
     server = DriverServer(bus, RealTimeHand(), name="fake").start()

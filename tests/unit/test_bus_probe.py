@@ -3,9 +3,9 @@ restarted by its supervisor) instead of looking alive for ever."""
 
 import threading
 
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.service import BusProbe, ServiceStop, start_probe
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.runtime.bus import BusError
+from grasp_stabilizer.shared.runtime.service import BusProbe, ServiceStop, start_probe
 
 
 class Clock:
@@ -86,7 +86,7 @@ def test_a_clean_stop_while_probing_is_not_a_failure():
 def test_a_dead_time_under_two_periods_is_refused():
     import pytest
 
-    from grasp_stabilizer.shared.config import ConfigError
+    from grasp_stabilizer.shared.contracts.config import ConfigError
 
     with pytest.raises((ConfigError, ValueError), match="probe_dead_s"):
         build_config({"bus": {"probe_period_s": 10, "probe_dead_s": 15}})

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from grasp_stabilizer.shared.config import ConfigError, build_config, load_config
+from grasp_stabilizer.shared.contracts.config import ConfigError, build_config, load_config
 
 
 def test_defaults_are_the_papers_parameters():

@@ -10,8 +10,8 @@ import sys
 import pytest
 
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.config import ConfigError, build_config
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import ConfigError, build_config
 
 
 def test_a_controller_reads_its_own_section_with_its_defaults():
@@ -63,7 +63,7 @@ def test_a_moved_setting_is_refused_under_its_old_name_with_the_new_one(old, new
 
 def test_the_light_side_checks_a_section_without_importing_the_controller():
     code = (
-        "import sys; from grasp_stabilizer.shared.config import build_config; "
+        "import sys; from grasp_stabilizer.shared.contracts.config import build_config; "
         "build_config(overrides=['controllers.mppi.samples=0']); "
         "bad = [m for m in sys.modules if m.startswith('grasp_stabilizer.services.optimizer')]; print(bad); sys.exit(1 if bad else 0)"
     )

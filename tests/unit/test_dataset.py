@@ -6,7 +6,7 @@ import errno
 
 import pytest
 
-from grasp_stabilizer.shared import dataset as ds
+from grasp_stabilizer.shared.model import dataset as ds
 
 
 def _rows(writer: ds.DatasetWriter, n: int, start: int = 0) -> None:
@@ -49,9 +49,9 @@ def test_a_full_disk_leaves_no_half_part_and_the_parts_before_it_whole(tmp_path,
 def test_a_full_disk_leaves_no_half_model(tmp_path, monkeypatch):
     from pathlib import Path
 
-    from grasp_stabilizer.shared.config import build_config
-    from grasp_stabilizer.shared.predictive_model import ModelHeader
-    from grasp_stabilizer.shared.torch_model import save_model
+    from grasp_stabilizer.shared.contracts.config import build_config
+    from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+    from grasp_stabilizer.shared.model.torch_model import save_model
     from tests.conftest import random_model
 
     cfg = build_config()

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from grasp_stabilizer.shared.config import load_config
+from grasp_stabilizer.shared.contracts.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SECRETS = {f"GS_PW_{u}": "x" for u in ("HAND_IO", "SIM_HAND", "SEARCH_COLLECTOR", "TRAINER", "OPTIMIZER", "MONITOR_RELAY")}
@@ -126,10 +126,10 @@ def test_every_service_is_an_entry_point_with_a_valid_config():
             assert cfg.bus.user == name.removesuffix("-gpu")  # its own credentials
             assert svc["environment"]["GRASP_ZENOH_PASSWORD"] == "x"
             health = svc["healthcheck"]["test"]
-            assert health[:4] == ["CMD", "python", "-m", "grasp_stabilizer.shared.health"] and health[4] == cfg.bus.user
+            assert health[:4] == ["CMD", "python", "-m", "grasp_stabilizer.shared.runtime.health"] and health[4] == cfg.bus.user
             h_module, h_cfg = _entry(health[1:4] + health[5:])
             assert (
-                h_module == "grasp_stabilizer.shared.health"
+                h_module == "grasp_stabilizer.shared.runtime.health"
                 and callable(importlib.import_module(h_module).main)
                 and h_cfg.bus == cfg.bus
             )
@@ -212,8 +212,8 @@ def test_zenoh_configs_load():
 
 
 def test_the_router_config_is_the_one_generated_from_the_key_table():
-    from grasp_stabilizer.shared.acl import render
+    from grasp_stabilizer.shared.runtime.acl import render
 
     assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), (
-        "run `python -m grasp_stabilizer.shared.acl > deploy/zenoh/router.json5`"
+        "run `python -m grasp_stabilizer.shared.runtime.acl > deploy/zenoh/router.json5`"
     )

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.evaluation import (
+from grasp_stabilizer.shared.model.evaluation import (
     EVAL_MARKS_S,
     l_eval_marks,
     l_eval_phase,

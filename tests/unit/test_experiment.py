@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from grasp_stabilizer.apps.experiment import (  # noqa: I001
+from grasp_stabilizer.lab.experiment import (  # noqa: I001
     COARSE_FRONTIER,
     CONDITIONS,
     VARIANTS,
@@ -20,7 +20,7 @@ from grasp_stabilizer.apps.experiment import (  # noqa: I001
     summarize,
     trial_row,
 )
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.contracts.config import build_config
 
 
 @pytest.mark.parametrize(
@@ -96,7 +96,7 @@ def test_cache_key_follows_what_the_model_depends_on():
 def test_the_task_search_format_keys_the_task_models_only(monkeypatch):
     """A change to what the search during the task records (its rows filled over re-grasps) makes
     the task, plan and plan-blind models anew; the static Variable and Constant models stay."""
-    from grasp_stabilizer.apps.experiment import cache as cache_mod
+    from grasp_stabilizer.lab.experiment import cache as cache_mod
 
     cfg = build_config()
     k = {m: cache_key(cfg, "broom", {}, m, 0, 5, 180, 0, None) for m in ("variable", "constant", "task", "plan", "plan-blind")}
@@ -114,7 +114,7 @@ def test_the_search_during_the_task_fills_its_rows_over_re_grasps(monkeypatch, l
     from grasp_stabilizer.apps.pipeline import collect_task_search
     from grasp_stabilizer.services.sim_hand import driver
     from grasp_stabilizer.services.sim_hand.scene import tool_params
-    from grasp_stabilizer.shared.config import TASK_SEARCH_MAX_RECORDINGS
+    from grasp_stabilizer.shared.contracts.config import TASK_SEARCH_MAX_RECORDINGS
 
     left = iter(lost_after)
 
@@ -352,7 +352,7 @@ def test_a_fault_of_the_harness_in_one_lane_stops_the_lanes_and_is_raised():
     be lost (the run would end on a KeyError for the missing row): the lanes stop, it is raised."""
     from types import SimpleNamespace
 
-    from grasp_stabilizer.apps.experiment.run import Harness
+    from grasp_stabilizer.lab.experiment.run import Harness
 
     class HarnessFault(Exception):
         pass

@@ -6,10 +6,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from grasp_stabilizer.apps.experiment import make_plan
-from grasp_stabilizer.apps.experiment.fitting import fit_baselines, shaped_t_min
-from grasp_stabilizer.shared import seeds
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.lab import seeds
+from grasp_stabilizer.lab.experiment import make_plan
+from grasp_stabilizer.lab.experiment.fitting import fit_baselines, shaped_t_min
+from grasp_stabilizer.shared.contracts.config import build_config
 
 
 class ScriptedHarness:

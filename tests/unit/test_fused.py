@@ -6,9 +6,9 @@ import pytest
 
 from grasp_stabilizer.services.optimizer.engine import fused
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StabilizerInputError, step_batch
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import fold
 from tests.conftest import random_model
 from tests.unit.reference_stabilizer import reference_step
 

@@ -19,10 +19,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from grasp_stabilizer.services.hand_io.core import HandIOCore
-from grasp_stabilizer.shared import msgs
-from grasp_stabilizer.shared.codec import DecodeError, decode, encode
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo
+from grasp_stabilizer.shared.contracts import msgs
+from grasp_stabilizer.shared.contracts.codec import DecodeError, decode, encode
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, DriverInfo
 
 pytestmark = pytest.mark.fault
 ROOT = Path(__file__).resolve().parents[2]
@@ -113,7 +113,7 @@ def test_bad_fields_are_refused(cls, data):
 
 
 def test_huge_payload_is_refused_before_parsing():
-    from grasp_stabilizer.shared.codec import MAX_PAYLOAD
+    from grasp_stabilizer.shared.contracts.codec import MAX_PAYLOAD
 
     TRIED["huge_payload"] += 1
     with pytest.raises(DecodeError) as e:
@@ -148,7 +148,7 @@ def _core():
 def test_what_decodes_but_does_not_fit_never_reaches_the_hand(u, step_offset, controller):
     TRIED["gate"] += 1
     cfg, core = _core()
-    from grasp_stabilizer.shared.sensing import RawSensors
+    from grasp_stabilizer.shared.hand.sensing import RawSensors
 
     raw = RawSensors(
         muscle_length_m=np.full(4, 0.15),

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.msgs import Command, ControlRequest, DriverInfo
-from grasp_stabilizer.shared.sensing import RawSensors
-from grasp_stabilizer.shared.wire import to_msg
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, DriverInfo
+from grasp_stabilizer.shared.contracts.wire import to_msg
+from grasp_stabilizer.shared.hand.sensing import RawSensors
 
 L0 = [0.12, 0.12, 0.056, 0.013]
 
@@ -156,7 +156,7 @@ def test_a_driver_info_of_an_older_bridge_without_names_still_decodes_and_fits()
     (the payload below is what it sends) and is still accepted."""
     import msgpack
 
-    from grasp_stabilizer.shared.codec import decode, encode
+    from grasp_stabilizer.shared.contracts.codec import decode, encode
 
     old = _info().model_dump(mode="python")
     del old["channel_names"], old["loadcell_names"]
@@ -186,8 +186,8 @@ def test_hand_io_imports_no_heavy_dependency():
     import sys
 
     code = (
-        "import sys; import grasp_stabilizer.services.hand_io.node, grasp_stabilizer.services.hand_io.core, grasp_stabilizer.services.hand_io.link, grasp_stabilizer.shared.bus, grasp_stabilizer.shared.service, "
-        "grasp_stabilizer.shared.bridge, grasp_stabilizer.shared.wire, grasp_stabilizer.shared.acl; "
+        "import sys; import grasp_stabilizer.services.hand_io.node, grasp_stabilizer.services.hand_io.core, grasp_stabilizer.services.hand_io.link, grasp_stabilizer.shared.runtime.bus, grasp_stabilizer.shared.runtime.service, "
+        "grasp_stabilizer.shared.hand.bridge, grasp_stabilizer.shared.contracts.wire, grasp_stabilizer.shared.runtime.acl; "
         "heavy = [m for m in ('torch', 'mujoco', 'rerun', 'pyarrow') if m in sys.modules]; print(heavy); sys.exit(1 if heavy else 0)"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

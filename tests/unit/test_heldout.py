@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from grasp_stabilizer.apps.experiment import ExperimentError, make_plan
-from grasp_stabilizer.apps.experiment.heldout import RANGES, draw_tool, heldout_summary
+from grasp_stabilizer.lab import seeds
+from grasp_stabilizer.lab.experiment import ExperimentError, make_plan
+from grasp_stabilizer.lab.experiment.heldout import RANGES, draw_tool, heldout_summary
 from grasp_stabilizer.services.sim_hand.scene import tool_params
-from grasp_stabilizer.shared import seeds
 
 
 def test_a_draw_is_the_same_for_its_seed_and_inside_the_ranges():
@@ -73,7 +73,7 @@ def test_the_heldout_summary_known_answers():
 
 
 def test_the_heldout_goals_known_answers():
-    from grasp_stabilizer.apps.experiment.report import heldout_goals
+    from grasp_stabilizer.lab.experiment.report import heldout_goals
 
     def s(ratio, shaped, holds=9, with_t=10):
         return {
@@ -99,7 +99,7 @@ def test_the_heldout_goals_known_answers():
 
 
 def _run(task, draws, trials=3, partial=False):
-    from grasp_stabilizer.shared.seeds import heldout_seeds
+    from grasp_stabilizer.lab.seeds import heldout_seeds
 
     ex = {f"{task}-draw{k}": _res(200.0, 0.8 + 0.1 * k, k % 2 == 0, 0.5, 0.2) for k in range(draws)}
     out = {
@@ -123,7 +123,7 @@ def _run(task, draws, trials=3, partial=False):
 
 
 def test_heldout_runs_merge_into_one_summary_over_their_draws():
-    from grasp_stabilizer.apps.experiment.heldout import HeldoutMergeError, merge_heldout
+    from grasp_stabilizer.lab.experiment.heldout import HeldoutMergeError, merge_heldout
 
     m = merge_heldout([_run("hammer", 3), _run("broom", 2, partial=True)])
     assert set(m["experiments"]) == {"hammer-draw0", "hammer-draw1", "hammer-draw2", "broom-draw0", "broom-draw1"}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared.losses import asymmetric_weight, l_eval, l_grasp, l_opt, moving_average, u_regularisers
+from grasp_stabilizer.shared.model.losses import asymmetric_weight, l_eval, l_grasp, l_opt, moving_average, u_regularisers
 
 
 def test_below_s_keep_costs_c_loss_times_more():

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import HEADER_KEY, FoldedNetwork, ModelFormatError, ModelHeader, read_artifact
-from grasp_stabilizer.shared.torch_model import PredictiveModel, fold, load_torch_model, save_model
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import HEADER_KEY, FoldedNetwork, ModelFormatError, ModelHeader, read_artifact
+from grasp_stabilizer.shared.model.torch_model import PredictiveModel, fold, load_torch_model, save_model
 from tests.conftest import random_model
 
 

@@ -6,9 +6,9 @@ import msgpack
 import pytest
 from pydantic import ValidationError
 
-from grasp_stabilizer.shared.codec import DecodeError, decode, encode
-from grasp_stabilizer.shared.keys import TABLE, key
-from grasp_stabilizer.shared.msgs import ALL_MESSAGES, Command, HandState, Message
+from grasp_stabilizer.shared.contracts.codec import DecodeError, decode, encode
+from grasp_stabilizer.shared.contracts.keys import TABLE, key
+from grasp_stabilizer.shared.contracts.msgs import ALL_MESSAGES, Command, HandState, Message
 
 
 def test_every_message_field_is_described():

@@ -12,8 +12,8 @@ from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.hands.myohand import MYO_SIM_VERSION
 from grasp_stabilizer.services.sim_hand.sim import HandSim
 from grasp_stabilizer.services.sim_hand.viz import part_of_geoms, scene_arrays
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.driver import HandDriver, SimulatedHand
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.hand.driver import HandDriver, SimulatedHand
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_other_channels_change_every_size():
     """Five channels (the thumb's extensor as its own): the preset's sizes, the driver's readings
     and limits follow, and hand-IO accepts the driver under the config the preset made."""
     from grasp_stabilizer.services.hand_io.core import check_info
-    from grasp_stabilizer.shared.msgs import DriverInfo
+    from grasp_stabilizer.shared.contracts.msgs import DriverInfo
 
     settings = hands.get("myohand").settings({}).model_dump()
     settings["channels"]["thumb_extension"] = ["EPL_r"]

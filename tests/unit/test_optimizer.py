@@ -6,9 +6,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, LOptObjective, StabilizerInputError
-from grasp_stabilizer.shared.losses import l_opt
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.shared.model.losses import l_opt
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import fold
 from tests.conftest import random_model
 from tests.unit.reference_stabilizer import reference_step
 
@@ -102,7 +102,7 @@ def test_first_step_defaults_to_what_the_last_step_sent(model, cfg, state):
     sent=st.lists(st.floats(-5.0, 5.0), min_size=4, max_size=4),
 )
 def test_every_output_lies_within_limits_and_never_worse_than_the_start(shift, scale, seed, sent):
-    from grasp_stabilizer.shared.config import build_config
+    from grasp_stabilizer.shared.contracts.config import build_config
 
     cfg = build_config()
     stab = GraspStabilizer(_net(_MODEL_CACHE.setdefault("m", random_model(cfg, 5)), cfg, "float32"), cfg, rng=seed)

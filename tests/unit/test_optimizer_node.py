@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.services.optimizer.service import node
-from grasp_stabilizer.shared.bus import InMemoryBus, wait_for
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.msgs import Command, HandState, ModelAnnouncement, ModelReply, OptimizerQuery
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import save_model
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.msgs import Command, HandState, ModelAnnouncement, ModelReply, OptimizerQuery
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import save_model
+from grasp_stabilizer.shared.runtime.bus import InMemoryBus, wait_for
 from tests.conftest import random_model
 
 
@@ -133,7 +133,7 @@ def _commands_for_trial(bus, keep_id, n=3):
 
 
 def test_control_picks_algorithm_model_and_seed(served):
-    from grasp_stabilizer.shared.msgs import OptimizerControl
+    from grasp_stabilizer.shared.contracts.msgs import OptimizerControl
 
     cfg, files = served
     files = {**files, "v4": files["v1"]}
@@ -180,7 +180,7 @@ def test_one_optimizer_serves_several_hands_each_on_its_own_keys(served):
     """Three hands (the home hand and two more) through one node: each hand's commands on its own
     prefix, equal to what a single-hand optimizer gives it; per-hand seed and status; a refused
     state on one hand leaves the others answered; a hand with its own trainer takes its models."""
-    from grasp_stabilizer.shared.msgs import OptimizerControl
+    from grasp_stabilizer.shared.contracts.msgs import OptimizerControl
 
     cfg, files = served
     home = InMemoryBus("grasp/h0/")
@@ -249,7 +249,7 @@ class Exploding:
 
 
 def _exploding_registered() -> None:
-    from grasp_stabilizer.shared import controllers
+    from grasp_stabilizer.shared.contracts import controllers
 
     if "exploding" not in controllers.names():
         controllers.register(
@@ -262,7 +262,7 @@ def _exploding_registered() -> None:
 def test_a_plug_in_that_raises_fails_its_own_hand_alone(served):
     """Two hands through one optimizer: h1 runs a plug-in that raises on every step. h0's commands
     are the ones it gets alone (the batching path's promise); h1 gets none, its failures counted."""
-    from grasp_stabilizer.shared.msgs import OptimizerControl
+    from grasp_stabilizer.shared.contracts.msgs import OptimizerControl
 
     _exploding_registered()
     cfg, files = served
@@ -308,7 +308,7 @@ def test_a_plug_in_that_raises_fails_its_own_hand_alone(served):
 def test_a_controls_bad_or_moved_settings_are_refused_with_the_field_named(served):
     """optimizer/control with settings that do not validate is refused at once (the field named),
     and the controller in use is unchanged; good settings are taken."""
-    from grasp_stabilizer.shared.msgs import OptimizerControl
+    from grasp_stabilizer.shared.contracts.msgs import OptimizerControl
 
     cfg, _ = served
     bus = InMemoryBus()
@@ -333,7 +333,7 @@ def test_a_model_announced_mid_trial_leaves_a_controller_that_uses_none_as_it_is
     """A trainer's announcement reaches every hand that takes its models; a model-free controller
     (``reactive``: a PI loop, with state) must go on as it is, not be rebuilt mid-trial - else its
     commands would depend on when another hand's training ended."""
-    from grasp_stabilizer.shared.msgs import OptimizerControl
+    from grasp_stabilizer.shared.contracts.msgs import OptimizerControl
 
     cfg, files = served
 

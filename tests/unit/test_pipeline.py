@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.pipeline import run_pipeline, run_trial, synthetic_plant
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.contracts.config import build_config
 
 
 def test_feedforward_hammering_degrades_and_firmer_grip_helps():

@@ -10,8 +10,8 @@ import threading
 
 import pytest
 
-from grasp_stabilizer.shared import realtime
-from grasp_stabilizer.shared.config import ConfigError, build_config
+from grasp_stabilizer.shared.contracts.config import ConfigError, build_config
+from grasp_stabilizer.shared.runtime import realtime
 
 
 def _in_thread(fn):  # noqa: ANN001, ANN202
@@ -93,7 +93,7 @@ def test_config_bounds():
 
 def test_router_refuses_a_priority_out_of_range():
     r = subprocess.run(
-        [sys.executable, "-m", "grasp_stabilizer.shared.router", "--realtime-priority", "99"],
+        [sys.executable, "-m", "grasp_stabilizer.shared.runtime.router", "--realtime-priority", "99"],
         capture_output=True,
         text=True,
         timeout=60,

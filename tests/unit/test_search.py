@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.services.search_collector.core import RandomSearch
-from grasp_stabilizer.shared.config import build_config
+from grasp_stabilizer.shared.contracts.config import build_config
 
 
 def _steps(mode, n=400, seeds=range(60), wide=True):

@@ -11,8 +11,8 @@ from grasp_stabilizer.apps.sim_run import run_feedforward
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import HAND_XML, ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimulationDiverged, TargetError
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.driver import HandDriver, SimulatedHand
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.hand.driver import HandDriver, SimulatedHand
 
 
 @pytest.fixture(scope="module")

@@ -89,17 +89,17 @@ def test_services_holds_the_five_services_only():
 
 def test_the_results_page_and_the_cli_name_no_condition_and_no_tool():
     """Conditions, tools and each task's holding rule come from the registries and the results;
-    the study's claims (apps/experiment/claims.py) and plan (plan.py) are the places that name
+    the study's claims (lab/experiment/claims.py) and plan (plan.py) are the places that name
     them, so a plug-in's condition or task gets the same tables, plots and help."""
     import re
 
     from grasp_stabilizer.services.sim_hand import tasks
-    from grasp_stabilizer.shared import controllers
+    from grasp_stabilizer.shared.contracts import controllers
 
     names = [*controllers.conditions(), *tasks.names()]
     root = Path(__file__).resolve().parents[2]
     found = []
-    for rel in ("apps/experiment/report.py", "apps/experiment/figures.py", "apps/experiment/run.py", "apps/cli.py"):
+    for rel in ("lab/experiment/report.py", "lab/experiment/figures.py", "lab/experiment/run.py", "apps/cli.py"):
         src = (root / rel).read_text()
         for name in names:
             for m in re.finditer(rf"""["']{re.escape(name)}[:"']""", src):

@@ -17,7 +17,7 @@ from grasp_stabilizer.services.sim_hand.scene import ToolError, build_scene, too
 @pytest.fixture
 def toy():
     saved = dict(tasks.TASKS)
-    from grasp_stabilizer.shared import controllers
+    from grasp_stabilizer.shared.contracts import controllers
 
     saved_c = dict(controllers.REGISTRY)
     sys.modules.pop("tests.plugins.toy", None)

@@ -6,9 +6,9 @@ import pytest
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, LOptObjective
 from grasp_stabilizer.services.optimizer.engine.torch_objective import TorchLOptObjective, resolve_device
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import fold
 from tests.conftest import random_model
 
 pytest.importorskip("torch")

@@ -5,8 +5,8 @@ import pytest
 
 from grasp_stabilizer.apps.pipeline import collect_search, synthetic_plant
 from grasp_stabilizer.services.trainer.core import TrainingDataError, make_windows, resolve_device, split_labels, train_model
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.dataset import Episode
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.dataset import Episode
 
 
 def _episode(n, seed=0):

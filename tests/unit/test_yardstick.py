@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared import seeds
-from grasp_stabilizer.shared.yardstick import (
+from grasp_stabilizer.lab import seeds
+from grasp_stabilizer.lab.yardstick import (
     bootstrap_mean_ci,
     excursion,
     interpolated_t_min,
@@ -172,8 +172,8 @@ def test_the_model_study_refuses_recordings_on_evaluation_seeds():
 
 
 def test_a_condition_holds_slides_or_is_not_shown_by_its_intervals():
-    from grasp_stabilizer.apps.experiment.figures import summarize
-    from grasp_stabilizer.shared.evaluation import HoldingRule
+    from grasp_stabilizer.lab.experiment.figures import summarize
+    from grasp_stabilizer.shared.model.evaluation import HoldingRule
 
     def rows(slides, turn=3.0, released=None):
         return [
@@ -214,7 +214,7 @@ def test_coupling_in_anti_phase_is_no_coupling_and_ties_go_to_the_smallest_lead(
 
 
 def test_the_commanded_coupling_a_constant_squeeze_cannot_pass():
-    from grasp_stabilizer.shared.yardstick import commanded_coupling
+    from grasp_stabilizer.lab.yardstick import commanded_coupling
 
     period, per = 0.2, 16  # the control period and the load samples in it (12.5 ms)
     load = _load(np.arange(0, 60, period / per))
@@ -244,7 +244,7 @@ def test_the_bootstrap_interval_is_as_wide_as_students_for_few_trials():
 
 
 def test_experiment_runs_on_tuning_seeds_only_when_asked_and_never_for_a_page():
-    from grasp_stabilizer.apps.experiment import ExperimentError, make_plan
+    from grasp_stabilizer.lab.experiment import ExperimentError, make_plan
 
     assert make_plan("hammer", trials=2, tuning=True).seed_range == "tuning"
     assert make_plan("hammer", trials=2).seed_range == "evaluation"

@@ -1,1 +1,1 @@
-"""The controllers the optimizer runs, one file each (registered in shared/controllers.py by name)."""
+"""The controllers the optimizer runs, one file each (registered in shared/contracts/controllers.py by name)."""

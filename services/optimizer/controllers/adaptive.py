@@ -29,9 +29,9 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 def risk_offset(residuals: NDArray[np.float64], c_loss: float) -> NDArray[np.float64]:

@@ -36,10 +36,10 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
-from grasp_stabilizer.shared.config import Config, with_overrides
-from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
-from grasp_stabilizer.shared.units import length_mm_to_model, tension_n_to_model
+from grasp_stabilizer.shared.contracts.config import Config, with_overrides
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.units import length_mm_to_model, tension_n_to_model
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 class Settings(ControllerSettings):

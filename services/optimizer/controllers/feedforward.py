@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.contracts.config import Config
 
 
 class Feedforward:

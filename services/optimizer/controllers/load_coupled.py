@@ -16,9 +16,9 @@ import numpy as np
 from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
-from grasp_stabilizer.shared.units import length_mm_to_model
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.units import length_mm_to_model
 
 
 class Settings(ControllerSettings):

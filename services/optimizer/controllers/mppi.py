@@ -13,9 +13,9 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 class Settings(ControllerSettings):

@@ -13,8 +13,8 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.checks import check_vector
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
 
 
 class Settings(ControllerSettings):

@@ -1,7 +1,7 @@
 """The grasping stabilizer (paper §III-E) as a fast, pure numpy core: no zenoh, no rerun, no torch.
 
 Per control step, with the predictive model f folded into a few matrices
-(:class:`grasp_stabilizer.shared.predictive_model.FoldedNetwork`):
+(:class:`grasp_stabilizer.shared.model.predictive_model.FoldedNetwork`):
 
 1. Initial batch: ``C_const`` constant sequences evenly spaced in [u_min, u_max] and ``C_opt``
    copies of the previous solution shifted one step (last step repeated) plus uniform noise in
@@ -42,8 +42,8 @@ from grasp_stabilizer.services.optimizer.engine.fused import Blocking, FusedNetw
 from grasp_stabilizer.services.optimizer.engine.fused import available as fused_available
 from grasp_stabilizer.services.optimizer.engine.fused import search_hands as fused_call
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 _add_reduce = np.add.reduce
 

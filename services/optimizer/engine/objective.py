@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, penalty_matrix
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 class LOptObjective:

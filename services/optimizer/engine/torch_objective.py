@@ -18,15 +18,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, penalty_matrix
-from grasp_stabilizer.shared.devices import torch_device
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.model.devices import torch_device
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 @lru_cache(maxsize=None)
 def resolve_device(device: str) -> str:
     """The optimizer's device (``stabilizer.device``): ``numpy`` (the fast CPU core) as is;
     ``auto``: ``cuda`` when torch sees a GPU, else ``numpy``; any other string must be a torch
-    device that exists (:func:`grasp_stabilizer.shared.devices.torch_device`)."""
+    device that exists (:func:`grasp_stabilizer.shared.model.devices.torch_device`)."""
     if device == "numpy":
         return device
     if device == "auto":

@@ -1,7 +1,7 @@
 """The one place controllers and objectives are made: every model-based controller gets its
 objective from :func:`make_objective`, so ``stabilizer.device`` applies to all of them alike.
 
-A controller is any class registered in :mod:`grasp_stabilizer.shared.controllers` with
+A controller is any class registered in :mod:`grasp_stabilizer.shared.contracts.controllers` with
 ``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()`` (the whole contract, the
 capabilities a controller may declare included: :mod:`grasp_stabilizer.services.optimizer.api`); a model-based one is built as
 ``cls(net, cfg, rng=seed, objective_factory=...)``, a model-free one as ``cls(cfg)``.
@@ -15,9 +15,9 @@ from typing import Any
 from grasp_stabilizer.services.optimizer.api import Controller
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.services.optimizer.engine.torch_objective import TorchLOptObjective, resolve_device
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 def make_objective(net: FoldedNetwork, cfg: Config, max_batch: int) -> Any:

@@ -10,10 +10,10 @@ from typing import Any, Callable
 
 from grasp_stabilizer.services.optimizer.service.factory import make_objective
 from grasp_stabilizer.services.optimizer.service.hands import ServedHand
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.msgs import FinetuneRequest, HandState
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import FinetuneRequest, HandState
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.runtime.bus import BusError
 
 log = logging.getLogger("grasp.optimizer")
 

@@ -8,8 +8,8 @@ from typing import Any
 
 from grasp_stabilizer.services.optimizer.api import Controller
 from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
-from grasp_stabilizer.shared.msgs import ArmPlan, HandState
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts.msgs import ArmPlan, HandState
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
 @dataclass

@@ -9,11 +9,11 @@ import threading
 from typing import Any
 
 from grasp_stabilizer.services.optimizer.service.hands import ServedHand
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.msgs import ModelQuery
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import ModelQuery
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.runtime.bus import BusError
 
 log = logging.getLogger("grasp.optimizer")
 

@@ -9,7 +9,7 @@ with its state's step. A state that went stale while the worker was busy is skip
 queued; a hand that is slow or silent is simply absent from a tick, so it never delays the others. Models are fetched on announcement
 and hot-swapped only once validated against the hand's dims; the old one runs until then.
 
-``optimizer/control`` picks the algorithm (any registered controller, :mod:`grasp_stabilizer.shared.controllers`:
+``optimizer/control`` picks the algorithm (any registered controller, :mod:`grasp_stabilizer.shared.contracts.controllers`:
 the paper's stabilizer, feedforward, the baselines MPPI and reactive PI, plug-ins - so that
 experiments compare them through the same service and bus), the model version and the seed. Every trial (a new ``s_keep`` capture) starts a fresh controller from that
 seed: the same seed gives the same commands.
@@ -34,11 +34,9 @@ from grasp_stabilizer.services.optimizer.service.finetune import FineTuneLoop
 from grasp_stabilizer.services.optimizer.service.hands import OptimizerState, ServedHand
 from grasp_stabilizer.services.optimizer.service.models import ModelSource
 from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import Config, ConfigError, with_overrides
-from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
-from grasp_stabilizer.shared.msgs import (
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import Config, ConfigError, with_overrides
+from grasp_stabilizer.shared.contracts.msgs import (
     ArmPlan,
     Command,
     HandState,
@@ -46,7 +44,9 @@ from grasp_stabilizer.shared.msgs import (
     OptimizerReply,
     OptimizerStats,
 )
-from grasp_stabilizer.shared.service import WorkerNode
+from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
+from grasp_stabilizer.shared.runtime.service import WorkerNode
 
 log = logging.getLogger("grasp.optimizer")
 CONTROLLER = "optimizer"
@@ -78,7 +78,7 @@ class OptimizerNode(WorkerNode):
             if self.multi and cfg.stabilizer.stack_hands and len(cfg.model.hidden) > 1:
                 from threadpoolctl import threadpool_limits
 
-                from grasp_stabilizer.shared.predictive_model import ModelHeader
+                from grasp_stabilizer.shared.model.predictive_model import ModelHeader
 
                 with threadpool_limits(limits=1):  # the BLAS limit the control steps run under
                     bl = fused.tune_for(
@@ -330,17 +330,17 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "The optimizer: the grasping stabilizer")
-    from grasp_stabilizer.shared.controllers import check_sections
+    from grasp_stabilizer.shared.contracts.controllers import check_sections
 
     try:  # every controller's settings, checked at start (a bad one would otherwise fail at its first use)
         check_sections(cfg, validate=True)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    from grasp_stabilizer.shared.msgs import OptimizerQuery
+    from grasp_stabilizer.shared.contracts.msgs import OptimizerQuery
 
     # probed under a hand it serves: with optimizer.hands split between processes, the home hand
     # (bus.hand_id, where models come from) may be another process's

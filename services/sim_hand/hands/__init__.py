@@ -30,7 +30,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.registry import Registry
+from grasp_stabilizer.shared.contracts.registry import Registry
 
 
 @dataclass

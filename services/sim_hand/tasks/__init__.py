@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.shared.evaluation import HoldingRule
-from grasp_stabilizer.shared.registry import Registry
+from grasp_stabilizer.shared.contracts.registry import Registry
+from grasp_stabilizer.shared.model.evaluation import HoldingRule
 
 STICK_TILT_DEG = 35.0  # how steeply a stick (vacuum, broom) points down to the floor from the hand, degrees
 

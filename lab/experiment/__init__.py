@@ -1,0 +1,88 @@
+"""The paper's experiments, redone in simulation over the running services (lockstep clock).
+
+``grasp-stabilizer experiment {hammer,vacuum,broom,training,all}``: for every tool, Variable and
+Constant Search data are collected through hand-IO and a model is trained on each (made once per
+tool and cached on disk by everything they depend on); then every trial grasps, captures
+``s_keep`` and runs the task under each condition from the same seed:
+
+* ``none`` - feedforward only (the grasp posture ``l_target_0``, u = 0);
+* ``stabilizer`` - the paper's optimiser over the model trained on Variable Search data;
+* ``stabilizer-constant`` - the same over the model trained on Constant Search data;
+* ``reactive`` - PI on the summed load cells, one common tightening (no model);
+* ``mppi`` - a sampling optimiser over the Variable model and the same loss, same budget;
+* ``firm`` - the grasp posture squeezed by ``controllers.firm.squeeze_mm`` throughout (no model);
+* ``adaptive`` - the project's stabilizer (:mod:`grasp_stabilizer.services.optimizer.controllers.adaptive`)
+  over a model trained on the static Variable Search mixed with search during the task motion
+  (``task`` models), fine-tuned online while it runs.
+
+Every condition runs through the optimizer service (``optimizer/control`` picks the algorithm,
+model and seed), so every figure is measured through the same bus, gate and clock.
+
+The plan (:func:`make_plan`) is validated before any service starts; a trial that fails is
+reported with its reason and the others still run.
+
+The package: :mod:`.plan` (conditions, tools, the plan), :mod:`.cache` (datasets and models),
+:mod:`.figures` (a trial's figures, summaries, the firm curve), :mod:`.run` (over the bus),
+:mod:`.report` (the results page and plots, from the saved JSON alone) and :mod:`.claims` (this
+study's claims and goals: the one part of the page that names conditions and tools).
+"""
+
+from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key
+from grasp_stabilizer.lab.experiment.figures import HELD_ONLY, SUMMARY_FIGURES, failed_row, frontier_of, summarize, trial_row
+from grasp_stabilizer.lab.experiment.plan import (
+    BOUT_CONDITIONS,
+    CACHE_FORMAT,
+    COARSE_FRONTIER,
+    CONDITIONS,
+    EXPERIMENTS,
+    FRONTIER_LEVELS_MM,
+    LONG_RUN_S,
+    MOTION_FIELDS,
+    TASK_MODES,
+    TASK_SEARCH_FORMAT,
+    VARIANT_CONDITIONS,
+    VARIANTS,
+    ExperimentError,
+    Plan,
+    TaskRun,
+    conditions_all,
+    experiments_all,
+    frontier_conditions,
+    make_plan,
+    task_seconds,
+)
+from grasp_stabilizer.lab.experiment.run import Harness, machine, run_experiment
+
+__all__ = [
+    "BOUT_CONDITIONS",
+    "CACHE_FORMAT",
+    "COARSE_FRONTIER",
+    "CONDITIONS",
+    "EXPERIMENTS",
+    "FRONTIER_LEVELS_MM",
+    "HELD_ONLY",
+    "LONG_RUN_S",
+    "MOTION_FIELDS",
+    "SUMMARY_FIGURES",
+    "TASK_MODES",
+    "TASK_SEARCH_FORMAT",
+    "VARIANTS",
+    "VARIANT_CONDITIONS",
+    "ExperimentError",
+    "Harness",
+    "ModelCache",
+    "Plan",
+    "TaskRun",
+    "cache_key",
+    "conditions_all",
+    "experiments_all",
+    "failed_row",
+    "frontier_conditions",
+    "frontier_of",
+    "machine",
+    "make_plan",
+    "run_experiment",
+    "summarize",
+    "task_seconds",
+    "trial_row",
+]

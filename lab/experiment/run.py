@@ -1,0 +1,660 @@
+"""Running an experiment over the bus: the services launched, models made or taken from the cache, every trial of every condition."""
+
+from __future__ import annotations
+
+import os
+import platform
+import queue
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key
+from grasp_stabilizer.lab.experiment.figures import failed_row, frontier_of, summarize, trial_row
+from grasp_stabilizer.lab.experiment.fitting import fit_baselines, shaped_t_min
+from grasp_stabilizer.lab.experiment.jobs import Job
+from grasp_stabilizer.lab.experiment.plan import (
+    LONG_RUN_CONDITIONS,
+    LONG_RUN_TASK,
+    MOTION_FIELDS,
+    SCRIPTED,
+    TRAINING_TASK,
+    Plan,
+    TaskRun,
+    task_seconds,
+)
+from grasp_stabilizer.lab.seeds import describe as describe_seeds
+from grasp_stabilizer.lab.seeds import trial_seeds
+from grasp_stabilizer.lab.yardstick import commanded_coupling, stroke_coupling
+from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import Config, with_overrides
+from grasp_stabilizer.shared.model.evaluation import (
+    EVAL_MARKS_S,
+    mark_key,
+    trial_steps,
+)
+from grasp_stabilizer.shared.model.losses import moving_average
+
+
+# --- running it over the bus ------------------------------------------------------------------------
+@dataclass
+class Harness:
+    """What a running experiment needs: the processes, the client, the cache, where to log.
+
+    ``lanes``: one client per simulated hand of the launch (``client`` is the first). Searches
+    and training run on the first; trials are dealt to every lane at once. A lockstep trial's
+    course depends on its seed alone (the optimizer serves each hand on its own, and its batched
+    path equals the unbatched one), so lanes change the wall time, not a figure.
+    """
+
+    launch: Any
+    client: Any
+    cfg: Config
+    cache: ModelCache
+    log: Callable[[str], None] = print
+    fresh: bool = False
+    before_trial: Callable[["Harness", str, str, int], None] | None = None  # (self, run name, condition, trial): a test hook
+    made: set[str] = field(default_factory=set)  # cache keys made by this run
+    pre_roll_s: float = 0.0  # control from the grasp this long before the task motion
+    scheduled_level_mm: float | None = None  # the running tool's T_min level, once its firm curve is measured
+    lanes: list[Any] = field(default_factory=list)  # one client per hand; [client] when empty
+    #: set when the run ends (done, failed, Ctrl-C): lanes take no more trials, nothing is restarted
+    closing: threading.Event = field(default_factory=threading.Event)
+    _revive_lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.lanes = self.lanes or [self.client]
+
+    def revive(self) -> None:
+        """Restart whatever service died (a failed trial must not take the next ones with it)."""
+        from grasp_stabilizer.apps.system.client import lane_services
+
+        with self._revive_lock:  # lanes: one restart, the others wait for it
+            dead = self.launch.dead()
+            if not dead or self.closing.is_set():  # (while the run stops, its services go: not a death)
+                return
+            self.log(f"restarting {', '.join(dead)} (exited)")
+            for k, lane in enumerate(self.lanes):
+                # process "sim_hand@hand1" is hand1's sim_hand: its token is on that lane's keys
+                h = lane.cfg.bus.hand_id
+                mine = tuple(n.split("@")[0] for n in dead if (k == 0 and "@" not in n) or n.endswith("@" + h))
+                try:
+                    lane.wait_gone(mine, timeout_s=15.0)  # so that "up" below is the new process
+                except TimeoutError:
+                    pass
+            self.launch.revive()
+            for k, lane in enumerate(self.lanes):
+                lane.wait_up(lane_services(k), timeout_s=60.0)
+
+    def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:
+        """Search data and a trained model for ``run``'s tool (from the cache when it has them).
+        Models are per tool, not per motion schedule: a tool's motion fields (bouts, jitter) are
+        left out of the search and the cache key, so the tool used in bouts or at an irregular
+        tempo runs over the very models of the tool (a user trains once per tool)."""
+        if any(k in MOTION_FIELDS for k in run.tool):
+            # (name, task, tool, seconds): the tool's own name when it changes the tool too (a held-out
+            # draw), the task's when only the motion changed; the task is the task either way
+            run = TaskRun(
+                run.task if not {k for k in run.tool if k not in MOTION_FIELDS} else run.name,
+                run.task,
+                {k: v for k, v in run.tool.items() if k not in MOTION_FIELDS},
+                run.seconds,
+            )
+        from grasp_stabilizer.shared.contracts.msgs import ModelQuery
+
+        if mode == "plan-blind":  # the motion-aware model's very data, trained without the plan: the ablation
+            base = self.model(plan, run, "plan", search_seed, train_seed)
+            k = cache_key(
+                self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs
+            )
+            hit = self.cache.get(k) if (not self.fresh or k in self.made) else None
+            if hit is None:
+                t0 = time.perf_counter()
+                version = self.client.train(base["datasets"], epochs=plan.epochs, seed=train_seed, plan_features=[])
+                # its own curves, from its own artifact: never the plan model's (the data are shared, the model is not)
+                hit = {
+                    **base,
+                    **self._curves(version),
+                    "model_version": version,
+                    "mode": mode,
+                    "train_s": time.perf_counter() - t0,
+                    "search_s": 0.0,
+                }
+                self.cache.put(k, hit)
+                self.made.add(k)
+                self.log(f"{run.name}: {mode} model {version} on the plan model's data, without the plan")
+            return hit
+        k = cache_key(
+            self.cfg, run.task, run.tool, mode, search_seed, plan.search_episodes, plan.episode_steps, train_seed, plan.epochs
+        )
+        # --fresh ignores what earlier runs made, not what this run made a moment ago
+        hit = self.cache.get(k) if (not self.fresh or k in self.made) else None
+        if hit is not None:
+            try:
+                rep = self.client.bus.query("model/get", ModelQuery(version=hit["model_version"]), timeout_s=30.0)
+                if rep.ok:
+                    self.log(f"{run.name}: {mode} model {hit['model_version']} from the cache ({k})")
+                    return hit
+            except Exception:  # noqa: BLE001 - a stale cache entry: make it again
+                pass
+        t0 = time.perf_counter()
+        self.revive()
+        ids = []
+        # "task": the static Variable Search mixed with search during the task motion (the adaptive model)
+        static_mode = "variable" if mode in ("task", "plan") else mode
+        for e in range(plan.search_episodes):
+            sim_seed = search_seed * 1000 + e
+            self.client.control(op="set_mode", mode="hold")
+            self.client.reset(seed=sim_seed, task=run.task, tool=run.tool)
+            ids.append(self.client.collect(plan.episode_steps, mode=static_mode, seed=sim_seed, tool=run.name))
+        if mode in ("task", "plan"):
+            n_task = 2 if plan.quick else self.cfg.search.task_episodes
+            tool = dict(run.tool)
+            if mode == "plan" and not tool.get("bout_work_s"):  # the plan model's search runs in bouts
+                tool.update(bout_work_s=self.cfg.search.plan_bouts_s[0], bout_rest_s=self.cfg.search.plan_bouts_s[1])
+            ids += self.client.collect_during_task(n_task, plan.episode_steps, search_seed, run.task, tool, run.name)
+        t_search = time.perf_counter() - t0
+        from grasp_stabilizer.services.sim_hand.sim import HandSim
+
+        version = self.client.train(
+            ids, epochs=plan.epochs, seed=train_seed, plan_features=list(HandSim.PLAN_FEATURES) if mode == "plan" else []
+        )
+        curves = self._curves(version)
+        t_train = time.perf_counter() - t0 - t_search
+        entry = {
+            "model_version": version,
+            "datasets": ids,
+            "mode": mode,
+            "task": run.task,
+            "tool": run.tool,
+            "search_seed": search_seed,
+            "train_seed": train_seed,
+            **curves,
+            "search_s": t_search,
+            "train_s": t_train,
+        }
+        self.cache.put(k, entry)
+        self.made.add(k)
+        searched = (
+            f"variable search {plan.search_episodes} x {plan.episode_steps} steps + {len(ids) - plan.search_episodes} "
+            f"episodes during the task motion" + (" (in bouts, the arm's plan recorded)" if mode == "plan" else "")
+            if mode in ("task", "plan")
+            else f"{mode} search {plan.search_episodes} x {plan.episode_steps} steps"
+        )
+        self.log(
+            f"{run.name}: {searched} in {t_search:.1f} s, "
+            f"model {version} in {t_train:.1f} s (test L_origin {curves['test_loss'][-1] if curves['test_loss'] else float('nan'):.4f})"
+        )
+        return entry
+
+    def _curves(self, version: str) -> dict[str, Any]:
+        """A trained model's curves, from its artifact itself (progress messages may be coalesced on the way)."""
+        from grasp_stabilizer.shared.contracts.msgs import ModelQuery
+        from grasp_stabilizer.shared.model.predictive_model import read_artifact
+
+        rep = self.client.bus.query("model/get", ModelQuery(version=version), timeout_s=30.0)
+        header, _ = read_artifact(rep.artifact)
+        return {"train_loss": header.train_curve, "test_loss": header.test_curve, "hold_test_loss": header.hold_test_loss}
+
+    def trial(
+        self,
+        run: TaskRun,
+        condition: str,
+        trial_seed: int,
+        models: dict[str, Any],
+        client: Any = None,
+        settings: dict[str, Any] | None = None,
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """One trial of ``condition`` on the hand of ``client`` (default: the first): (the JSON
+        row, the time series for the plots). ``settings``: overrides of the condition's settings
+        (a baseline's, fitted on tuning seeds: :mod:`.fitting`)."""
+        from grasp_stabilizer.apps.system import TrialFailed
+
+        client = client or self.client
+
+        algorithm, which, own = controllers.condition(condition)
+        settings = {**own, **(settings or {})}
+        rate = self.cfg.control.rate_hz
+        try:
+            self.revive()
+            # every condition runs through the optimizer service, its registered controller over
+            # the model its condition names (if any)
+            version = None
+            if which is not None:
+                entry = models.get(which)
+                if isinstance(entry, Exception) or entry is None:
+                    raise TrialFailed(f"no {which} model: {entry}")
+                version = entry["model_version"]
+            client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings)
+            steps = trial_steps(run.seconds, rate)
+            tr = client.trial(
+                steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool, pre_roll_steps=round(self.pre_roll_s * rate)
+            )
+        except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
+            return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
+        row = trial_row(
+            trial_seed,
+            tr.l_eval,
+            tr.u,
+            tr.truth,
+            tr.opt_ms if controllers.get(algorithm).timed else [],
+            run.seconds,
+            rate,
+            phase_rad=tr.phase_rad,
+            phase_mark_rad=sim_tasks.get(run.task).phase_mark,
+            tension_n=tr.tension_n,
+            pred_error=tr.pred_error if which is not None else None,
+            effort_tension_n=tr.effort_tension_n,
+            coupling=commanded_coupling(tr.u, tr.load_n, tr.load_dt_s, 1.0 / rate, self.stroke_s(run)),
+            tension_coupling=(
+                stroke_coupling(tr.load_tension_n, tr.load_n, tr.load_dt_s, self.stroke_s(run)) if len(tr.load_n) else None
+            ),
+            slide_mm=tr.tool_slide_mm,
+            turn_deg=tr.tool_rot_deg,
+            channel_tension_n=tr.channel_tension_n,
+            arm_amplitude_m=tr.arm_amplitude_m,
+            rule=sim_tasks.get(run.task).holding,
+        )
+        ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
+        series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
+        return row, series
+
+    @staticmethod
+    def stroke_s(run: TaskRun) -> float:
+        """One stroke of ``run``'s motion, s: its tool's nominal cycle at its speed (the plan's)."""
+        from grasp_stabilizer.services.sim_hand.scene import tool_params
+
+        tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
+        return float(tp.period_s / tp.speed)
+
+    def run_task(self, plan: Plan, run: TaskRun) -> dict[str, Any]:
+        """Every trial of every condition on one tool.
+
+        With several lanes, the tool's models are made on the first (its search, then training:
+        about one core) while the conditions that need no model - the firm curve first, then the
+        others - run on the rest; then every lane runs the conditions over the models."""
+        from grasp_stabilizer.services.sim_hand.scene import tool_params
+
+        t0 = time.perf_counter()
+        tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
+        conds = run.conditions or plan.conditions
+        models: dict[str, Any] = {}
+
+        def make_models() -> None:
+            for mode in sorted({controllers.condition(c)[1] for c in conds} - {None}):  # type: ignore[type-var]
+                if self.closing.is_set():
+                    return
+                try:
+                    models[mode] = self.model(plan, run, mode, search_seed=plan.seed)
+                except Exception as err:  # noqa: BLE001 - the trials that need it report it
+                    self.log(f"[red]{run.name}: {mode} model failed: {err}[/red]")
+                    models[mode] = err
+
+        needs_model = {c for c in conds if controllers.condition(c)[1] is not None}
+        maker = None
+        free_lanes = self.lanes
+        if len(self.lanes) > 1 and needs_model and len(needs_model) < len(conds):
+            maker = threading.Thread(target=make_models, name="models", daemon=True)
+            maker.start()
+            free_lanes = self.lanes[1:]  # the first searches and trains meanwhile
+        else:
+            make_models()
+        conditions: dict[str, list[dict[str, Any]]] = {}
+        series: dict[str, list[dict[str, Any]]] = {}
+        rule = sim_tasks.get(run.task).holding
+        # the baselines' settings first, fitted on tuning seeds (never on the trials that report them)
+        tuning = fit_baselines(self, plan, run, conds, models, free_lanes)
+        fitted = tuning.get("fitted", {})
+        curve = controllers.frontier() + ":"
+        self.run_trials(plan, run, tuple(c for c in conds if c.startswith(curve)), models, conditions, series, lanes=free_lanes)
+        if plan.refine_frontier:
+            # the firm curve at 1 mm, then the half level below the lightest that holds: T_min to
+            # 0.5 mm for 7 levels' trials instead of 11 (the curve falls with the level)
+            tl = frontier_of(summarize(conditions, run.seconds, rule), rule)["t_min_level_mm"]
+            extra = f"{curve}{tl - 0.5:g}" if tl is not None and tl >= 0.5 and f"{curve}{tl - 0.5:g}" not in conditions else None
+            if extra:
+                self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
+                self.run_trials(plan, run, (extra,), models, conditions, series, lanes=free_lanes)
+        self.scheduled_level_mm = (fitted.get(SCRIPTED) or {}).get("controllers.scheduled.level_mm")
+        rest = tuple(c for c in conds if not c.startswith(curve))
+        if maker is None:  # one lane, or nothing to overlap: trial-major over every condition
+            self.run_trials(plan, run, rest, models, conditions, series, fitted=fitted)
+        else:
+            free = tuple(c for c in rest if c not in needs_model)
+            self.run_trials(plan, run, free, models, conditions, series, lanes=free_lanes, fitted=fitted)
+            maker.join()
+            self.run_trials(plan, run, tuple(c for c in rest if c in needs_model), models, conditions, series, fitted=fitted)
+        conditions = {c: conditions[c] for c in [*conds, *[c for c in conditions if c not in conds]] if c in conditions}
+        series = {c: series[c] for c in conditions}
+        models_out = {
+            m: (
+                {"error": str(e)}
+                if isinstance(e, Exception)
+                else {k: e[k] for k in ("model_version", "datasets", "search_s", "train_s")}
+                | {"final_test_loss": e["test_loss"][-1] if e["test_loss"] else None}
+            )
+            for m, e in models.items()
+        }
+        summary = summarize(conditions, run.seconds, rule)
+        frontier = frontier_of(summary, rule)
+        frontier.update(shaped_t_min(summary, frontier))
+        return {
+            "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
+            "tool": tp.resolved(),
+            "tool_overrides": run.tool,
+            "conditions": conditions,
+            "summary": summary,
+            "frontier": frontier,
+            "tuning": tuning or None,
+            "holding_rule": rule.describe(),
+            "models": models_out,
+            "series": series,
+            "scheduled_level_mm": self.scheduled_level_mm if SCRIPTED in conditions else None,
+            "wall_s": time.perf_counter() - t0,
+        }
+
+    def run_trials(
+        self,
+        plan: Plan,
+        run: TaskRun,
+        conds: tuple[str, ...],
+        models: dict[str, Any],
+        conditions: dict[str, list[dict[str, Any]]],
+        series: dict[str, list[dict[str, Any]]],
+        lanes: list[Any] | None = None,
+        fitted: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
+        """Every trial of ``conds`` on one tool, trial-major (each trial seed runs every condition),
+        dealt to ``lanes`` (default: all) in that order; the rows go in trial order whichever lane
+        ran them. ``fitted``: per condition, the settings fitted on tuning seeds."""
+        for c in conds:
+            conditions.setdefault(c, [])
+            series.setdefault(c, [])
+        seeds = trial_seeds(plan.seed_range, plan.trials, plan.seed)
+        jobs = [
+            Job((j, cond), cond, seeds[j], j, plan.trials, (fitted or {}).get(cond)) for j in range(plan.trials) for cond in conds
+        ]
+        done = self.deal(run, jobs, models, lanes)
+        for job in jobs:
+            row, ser = done[job.key]
+            conditions[job.condition].append(row)
+            series[job.condition].append(ser)
+
+    def deal(self, run: TaskRun, jobs: list[Job], models: dict[str, Any], lanes: list[Any] | None = None) -> dict[Any, Any]:
+        """Run ``jobs`` on ``lanes`` (default: all), each lane taking the next job when it is free;
+        ``{job.key: (row, series)}``. A trial's failure is its row; a fault of the harness itself
+        stops every lane and is raised."""
+        done: dict[Any, tuple[dict[str, Any], dict[str, Any]]] = {}
+        todo: queue.Queue[Job] = queue.Queue()
+        for job in jobs:
+            todo.put(job)
+        failed: list[BaseException] = []
+
+        def lane(client: Any) -> None:
+            while not (failed or self.closing.is_set()):
+                try:
+                    job = todo.get_nowait()
+                except queue.Empty:
+                    return
+                try:
+                    if self.before_trial:
+                        self.before_trial(self, run.name, job.condition, job.index)
+                    t1 = time.perf_counter()
+                    row, ser = self.trial(run, job.condition, job.seed, models, client, settings=job.settings)
+                    done[job.key] = (row, ser)
+                    self._log_trial(job, run, row, time.perf_counter() - t1)
+                except BaseException as err:  # noqa: BLE001 - the other lanes stop, the run raises it
+                    failed.append(err)
+                    return
+
+        lanes = (lanes or self.lanes)[: max(1, len(jobs))]
+        if not jobs:
+            return done
+        if len(lanes) == 1:
+            lane(lanes[0])
+        else:
+            threads = [threading.Thread(target=lane, args=(c,), name=f"lane-{k}", daemon=True) for k, c in enumerate(lanes)]
+            for t in threads:
+                t.start()
+            try:
+                for t in threads:
+                    t.join()
+            except BaseException:  # Ctrl-C: the lanes finish the trial they are in, take no more
+                self.closing.set()
+                raise
+        if failed:
+            raise failed[0]
+        if self.closing.is_set():
+            raise KeyboardInterrupt("the experiment is stopping")
+        return done
+
+    def _log_trial(self, job: Job, run: TaskRun, row: dict[str, Any], wall_s: float) -> None:
+        j, cond = job.index, job.condition + (f" {job.tag}" if job.tag else "")
+        if row["error"]:
+            self.log(f"{run.name} trial {j + 1}/{job.of} {cond:<19} [red]failed: {row['error']}[/red]")
+            return
+        last = max((m for m in EVAL_MARKS_S if m <= run.seconds), default=0.0)
+        rel = "" if row["released_at_s"] is None else f"  released at {row['released_at_s']:.1f} s"
+        self.log(
+            f"{run.name} trial {j + 1}/{job.of} {cond:<19} L_eval@{int(last)}s "
+            f"{row[mark_key(last)]:6.3f}  slide {row['tool_slide_mm']:7.2f} mm  turn {row['tool_rot_deg']:5.1f} deg  "
+            f"tension {row['mean_tension_n']:5.0f} N{rel}  ({wall_s:.1f} s)"
+        )
+
+    def run_long(self, plan: Plan) -> dict[str, Any]:
+        """A ``plan.long_s`` stabilized run of ``LONG_RUN_TASK`` (the hammer), ``adaptive`` and
+        ``adaptive-frozen`` from the same seed over the same task model: the prediction error and
+        L_eval over time, with and without the online fine-tunes."""
+        from grasp_stabilizer.apps.system import TrialFailed
+
+        t0 = time.perf_counter()
+        run = TaskRun(LONG_RUN_TASK, LONG_RUN_TASK, {}, plan.long_s)
+        rate = self.cfg.control.rate_hz
+        out: dict[str, Any] = {"task": LONG_RUN_TASK, "seconds": plan.long_s, "rate_hz": rate, "conditions": {}}
+        try:
+            entry = self.model(plan, run, "task", search_seed=plan.seed)
+        except Exception as err:  # noqa: BLE001
+            out["error"] = f"no task model: {err}"
+            return out
+        seed = trial_seeds(plan.seed_range, 1, plan.seed)[0]
+        for cond in LONG_RUN_CONDITIONS:
+            algorithm, _ = controllers.conditions()[cond]
+            try:
+                self.revive()
+                self.client.configure_optimizer(algorithm=algorithm, model_version=entry["model_version"], seed=seed % 2**31)
+                tr = self.client.trial(
+                    trial_steps(plan.long_s, rate),
+                    "optimizer",
+                    seed=seed,
+                    task=LONG_RUN_TASK,
+                    pre_roll_steps=round(self.pre_roll_s * rate),
+                )
+            except (TrialFailed, Exception) as err:  # noqa: BLE001 - reported, the page says so
+                out["conditions"][cond] = {"error": f"{type(err).__name__}: {err}"}
+                continue
+            named = [v for v in tr.version_per_step if v]  # a state answered after the trial ended has no command
+            swaps = sum(1 for a, b in zip(named, named[1:]) if a != b)
+            ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
+            first = tr.steps[0]
+            out["conditions"][cond] = {
+                "error": None,
+                "swaps": swaps,
+                "tool_slide_mm": float(tr.truth["tool_slide_mm"]),
+                "tool_rot_deg": float(tr.truth["tool_rot_deg"]),
+                "released_at_s": tr.truth.get("released_at_s"),
+                "l_eval_ma": [round(float(x), 5) for x in ma],
+                # (seconds since the motion started, error T steps ahead), from the optimizer's live figures
+                "pred_error_T": [[round((k - first) / rate, 2), round(float(eT), 6)] for k, _, eT in tr.pred_error],
+            }
+            self.log(
+                f"long run {cond}: {plan.long_s:g} s, {swaps} model swaps, slide {tr.truth['tool_slide_mm']:.2f} mm, "
+                f"L_eval (2 s avg) at the end {ma[-1]:.3f}"
+            )
+        out["wall_s"] = time.perf_counter() - t0
+        return out
+
+    def run_training(self, plan: Plan) -> dict[str, Any]:
+        """Test L_origin per epoch, Variable vs Constant Search data, over seeds (on ``TRAINING_TASK``)."""
+        from grasp_stabilizer.services.sim_hand.scene import tool_params
+
+        t0 = time.perf_counter()
+        run = TaskRun(TRAINING_TASK, TRAINING_TASK, {}, task_seconds(TRAINING_TASK))
+        curves: dict[str, list[dict[str, Any]]] = {"variable": [], "constant": []}
+        for k in range(plan.training_seeds):
+            for mode in curves:
+                try:
+                    e = self.model(plan, run, mode, search_seed=plan.seed + k, train_seed=k)
+                    curves[mode].append(
+                        {"seed": plan.seed + k, "train_loss": e["train_loss"], "test_loss": e["test_loss"], "error": None}
+                    )
+                except Exception as err:  # noqa: BLE001
+                    curves[mode].append(
+                        {"seed": plan.seed + k, "train_loss": [], "test_loss": [], "error": f"{type(err).__name__}: {err}"}
+                    )
+        final = {}
+        for mode, rs in curves.items():
+            vals = [r["test_loss"][-1] for r in rs if r["test_loss"]]
+            final[mode] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
+        return {
+            "task": TRAINING_TASK,
+            "tool": tool_params(TRAINING_TASK).resolved(),
+            "epochs": plan.epochs or self.cfg.train.epochs,
+            "curves": curves,
+            "final_test_loss": final,
+            "wall_s": time.perf_counter() - t0,
+        }
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        mem_gib = None
+    versions = {}
+    for mod in ("torch", "mujoco", "zenoh", "numpy"):
+        try:
+            from importlib.metadata import version as _v
+
+            versions[mod] = _v({"zenoh": "eclipse-zenoh"}.get(mod, mod))
+        except Exception:  # noqa: BLE001
+            versions[mod] = None
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "memory_gib": round(mem_gib, 1) if mem_gib else None,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "versions": versions,
+        "date": time.strftime("%Y-%m-%d %H:%M %Z"),
+    }
+
+
+def run_experiment(
+    plan: Plan,
+    cfg: Config,
+    cache_dir: str | Path,
+    log: Callable[[str], None] = print,
+    topology: str = "peer",
+    fresh: bool = False,
+    record: str | Path | None = None,
+    before_trial: Callable[[Harness, str, str, int], None] | None = None,
+    command: str = "",
+    checkpoint: Callable[[dict[str, Any]], None] | None = None,
+    hands: int = 1,
+) -> dict[str, Any]:
+    """Start the services (lockstep), run ``plan``, stop them; the results object.
+
+    ``hands``: simulated hands to deal the trials to (each its own sim_hand and hand_io, one
+    optimizer serving them all); one trial keeps about one core busy."""
+    from grasp_stabilizer.apps.system import launch
+    from grasp_stabilizer.apps.system.client import hand_clients
+    from grasp_stabilizer.apps.system.launch import hand_ids
+    from grasp_stabilizer.shared.monitor import merge_parts, new_recording_id
+
+    t0 = time.perf_counter()
+    # stack_hands off: a trial dealt to one of several hands gets the products it gets alone, so its
+    # course depends on its seed alone, never on how many hands the run used (docs/scaling.md)
+    over: dict[str, Any] = {"data_dir": str(cache_dir), "sim_hand.clock": "lockstep", "stabilizer.stack_hands": False}
+    if record:
+        over.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
+    cfg = with_overrides(cfg, over)
+    if record and hands > 1:
+        # a recording holds one hand's entity tree (a second hand's hand_io would log onto the same paths)
+        log(f"--record: the trials run on one hand, not {hands}")
+        hands = 1
+    log(plan.describe())
+    results: dict[str, Any] = {
+        "experiment": plan.experiment,
+        "plan": {**asdict(plan), "runs": [asdict(r) for r in plan.runs]},
+        "command": command,
+        "machine": machine(),
+        "hands": hands,
+        # which simulated hand, and its sizes (the results of one hand are never merged with another's)
+        "sim_hand": {"name": cfg.sim_hand.hand, "n_muscles": cfg.hand.n_muscles, "n_loadcells": cfg.hand.n_loadcells},
+        "experiments": {},
+        "training": None,
+        # every trial of this run is on these seeds: evaluation seeds, on which no setting was chosen
+        # (or, with --tuning, tuning seeds: a run that chooses a setting)
+        "seeds": describe_seeds(plan.seed_range, trial_seeds(plan.seed_range, plan.trials, plan.seed)),
+    }
+    ids = hand_ids(cfg.bus.hand_id, hands)
+    with launch(cfg, topology=topology, log_dir=Path(cache_dir) / "logs", hands=ids if hands > 1 else ()) as sysp:
+        lanes = list(hand_clients(sysp, ids).values())
+        client = lanes[0]
+        h: Harness | None = None
+        try:
+            h = Harness(
+                sysp,
+                client,
+                cfg,
+                ModelCache(cache_dir),
+                log=log,
+                fresh=fresh,
+                before_trial=before_trial,
+                pre_roll_s=plan.pre_roll_s,
+                lanes=lanes,
+            )
+            log(f"services up in {time.perf_counter() - t0:.1f} s")
+            for run in plan.runs:
+                results["experiments"][run.name] = h.run_task(plan, run)
+                if checkpoint:  # what is done so far, in case the run is cut short
+                    checkpoint({**results, "wall_s": time.perf_counter() - t0, "partial": True})
+            if plan.training:
+                results["training"] = h.run_training(plan)
+            if plan.long_s:
+                results["long_run"] = h.run_long(plan)
+            if plan.experiment == "heldout":
+                from grasp_stabilizer.lab.experiment.heldout import RANGES, heldout_summary
+
+                results["heldout"] = {
+                    "ranges": RANGES.describe(),
+                    "seeds": describe_seeds("heldout", list(plan.draw_seeds)),
+                    "summary": heldout_summary(results["experiments"], tuple(c for c in plan.conditions if ":" not in c)),
+                }
+            results["restarts"] = dict(sysp.restarts)
+        finally:
+            if h is not None:
+                h.closing.set()  # before the clients go: no lane takes a trial, nothing is restarted
+            for c in lanes:
+                c.close()
+    results["wall_s"] = time.perf_counter() - t0
+    if record:
+        merge_parts(record)
+    if plan.experiment != "all" and len(plan.runs) == 1:
+        # one task: its figures at the top level too (the shape `sim run` users expect)
+        results.update({k: results["experiments"][plan.runs[0].name][k] for k in ("task", "tool", "conditions", "summary")})
+    return results

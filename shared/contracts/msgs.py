@@ -1,0 +1,538 @@
+"""Every message on the bus: pydantic v2 models, frozen, strict, every field described.
+
+Each type carries a versioned schema name (``SCHEMA``); :mod:`grasp_stabilizer.shared.contracts.codec` writes it beside the
+data and checks it first on decode. Arrays travel as lists of floats, validated for finiteness
+(and, where the size is fixed by the hand, by the receiver against its config). Units are in the
+field names: SI on the raw driver link (``_m``, ``_n``), model units on the hand state.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, ClassVar, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: Every vector on the bus; bounded so that a hostile payload cannot make a receiver allocate
+#: without limit (the largest real one is a model's 130 outputs).
+MAX_VECTOR = 4096
+FloatList = Annotated[list[float], Field(max_length=MAX_VECTOR)]
+
+
+class Message(BaseModel):
+    """Base of every bus message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    SCHEMA: ClassVar[str] = ""
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _finite(cls, v: object, info: object) -> object:
+        # every float anywhere in a message must be finite: NaN never reaches the hand
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError("must be finite")
+        if isinstance(v, list) and any(isinstance(x, float) and not math.isfinite(x) for x in v):
+            raise ValueError("must hold only finite values")
+        return v
+
+
+# --- the driver link (hand_io <-> sim_hand or a hardware bridge) ----------------------------------
+class RawSensorsMsg(Message):
+    """One reading of the hand's sensors, SI units, as a driver publishes it."""
+
+    SCHEMA: ClassVar[str] = "grasp.RawSensors/1"
+    step: int = Field(..., ge=0, description="Control step of the hand this reading ends.")
+    episode: int = Field(0, ge=0, description="Increments when the hand is re-grasped (sim reset): l_target_0 may change.")
+    hand_time_s: float = Field(..., ge=0, description="The hand's own clock, s.")
+    muscle_length_m: FloatList = Field(..., description="Muscle lengths l, m.")
+    muscle_velocity_m_s: FloatList = Field(..., description="Muscle length velocities l_dot, m/s.")
+    muscle_tension_n: FloatList = Field(..., description="Muscle tensions F, N, pulling positive.")
+    loadcell_n: FloatList = Field(..., description="Load cells C, N: fingertips, then palm zones.")
+
+
+class TargetsMsg(Message):
+    """Actuator targets from hand_io to the driver: held from ``step`` to ``step + 1``."""
+
+    SCHEMA: ClassVar[str] = "grasp.Targets/1"
+    step: int = Field(..., ge=0, description="The step these targets answer (the reading's step).")
+    target_length_m: FloatList = Field(..., description="Target muscle lengths, m.")
+
+
+class InfoQuery(Message):
+    """Ask a driver for its :class:`DriverInfo` (``hand/raw/info``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.InfoQuery/1"
+
+
+class DriverInfo(Message):
+    """What a driver tells hand_io at connect (reply on ``hand/raw/info``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.DriverInfo/1"
+    driver: str = Field(..., description="Which driver: 'sim' or a hardware bridge's name.")
+    min_length_m: FloatList = Field(..., description="Shortest target length per muscle, m.")
+    max_length_m: FloatList = Field(..., description="Longest target length per muscle, m.")
+    max_tension_n: FloatList = Field(..., description="Tension limit per muscle, N.")
+    n_loadcells: int = Field(..., ge=1, description="Number of load cells.")
+    rate_hz: float = Field(..., gt=0, description="Control rate of the hand, Hz.")
+    clock: Literal["lockstep", "realtime"] = Field(..., description="How the driver's time advances.")
+    grasp_posture_m: FloatList = Field(..., description="The tool's feedforward posture l_target_0, m.")
+    step: int = Field(..., ge=0, description="Step of the newest reading.")
+    # added after the first bridges: optional, so a DriverInfo/1 without them still decodes
+    channel_names: list[str] = Field(
+        default_factory=list, description="The name of each channel (muscle or muscle group) of u, in order; empty: unnamed."
+    )
+    loadcell_names: list[str] = Field(default_factory=list, description="The name of each load cell, in order; empty: unnamed.")
+    target_length_m: FloatList = Field(
+        default_factory=list,
+        description="The targets the driver holds now, m (the last it was written); empty: none yet (it holds "
+        "the grasp posture) or not told. A hand-IO that (re)binds resumes from them, so a restart of hand-IO or "
+        "of the link never jumps the hand back to the grasp posture.",
+    )
+
+
+# --- the hand as the controllers see it ---------------------------------------------------------
+Mode = Literal["hold", "search", "stabilize"]
+
+
+class HandState(Message):
+    """The hand's state in model units, published by hand_io once per control step."""
+
+    SCHEMA: ClassVar[str] = "grasp.HandState/1"
+    step: int = Field(..., ge=0, description="Control step index; a command answering it names it.")
+    hand_time_s: float = Field(..., ge=0, description="The hand's clock, s.")
+    s: FloatList = Field(..., description="Contact state (F [N/200], C [N/10]).")
+    i: FloatList = Field(..., description="Control state (l [mm/10], l_dot [mm/10/s]).")
+    u_applied: FloatList = Field(..., description="The command in effect from this step to the next, model units.")
+    mode: Mode = Field(..., description="Which controller hand_io listens to.")
+    controller: str = Field(
+        "", description="The active controller (the only one whose command for this step counts); empty in hold."
+    )
+    s_keep: FloatList | None = Field(None, description="The captured contact state to keep, model units; None before capture.")
+    keep_id: int = Field(0, ge=0, description="Increments on every s_keep capture: a new trial for the controllers.")
+    episode: int = Field(0, ge=0, description="The driver's grasp episode (increments when the hand re-grasps).")
+    lockstep: bool = Field(
+        False,
+        description="The hand advances only when answered (lockstep clock): a controller may take its time, deterministically.",
+    )
+
+
+class Command(Message):
+    """A controller's command for the next step, in model units (difference from l_target_0)."""
+
+    SCHEMA: ClassVar[str] = "grasp.Command/1"
+    step: int = Field(..., ge=0, description="The HandState step this command answers.")
+    controller: str = Field(..., min_length=1, description="Who sends it: must be hand_io's active controller.")
+    u: FloatList = Field(..., description="u[t+1], model units (mm/10 from l_target_0).")
+    model_version: str = Field("", description="Version of the model that produced it (optimizer).")
+
+
+class ControlRequest(Message):
+    """A request to hand_io's ``hand/control`` queryable."""
+
+    SCHEMA: ClassVar[str] = "grasp.ControlRequest/1"
+    op: Literal["set_mode", "capture_keep", "status"] = Field(..., description="What to do.")
+    mode: Mode | None = Field(None, description="For set_mode: the new mode.")
+    controller: str | None = Field(None, description="For set_mode: the controller to listen to.")
+    keep_s: float = Field(1.0, gt=0, le=30, description="For capture_keep: seconds to average s over.")
+
+
+class ControlReply(Message):
+    """hand_io's answer: the state of arbitration and the counters."""
+
+    SCHEMA: ClassVar[str] = "grasp.ControlReply/1"
+    ok: bool = Field(..., description="Whether the request was carried out.")
+    error: str = Field("", description="Why not, when not ok.")
+    mode: Mode = Field(..., description="Current mode.")
+    controller: str = Field("", description="Current active controller.")
+    step: int = Field(..., ge=0, description="Current step.")
+    keep_id: int = Field(0, ge=0, description="Current s_keep capture counter.")
+    s_keep: FloatList | None = Field(None, description="Current s_keep.")
+    counters: dict[str, int] = Field(
+        default_factory=dict,
+        description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), callback_error:<key>, loop_error.",
+    )
+    latency_median_ms: float | None = Field(
+        None,
+        description="State published -> accepted command received, median over the last 10,000 accepted commands since the last set_mode, ms.",
+    )
+    latency_p99_ms: float | None = Field(None, description="The same, 99th percentile, ms.")
+    latency_samples: int = Field(0, ge=0, description="Commands the latency figures are over.")
+    u_applied: FloatList = Field(
+        default_factory=list, description="The command in effect now, model units (u = 0: the grasp posture)."
+    )
+    driver_present: bool = Field(
+        True, description="Whether a driver that fits the hand is publishing readings now (false: gone silent, or refused)."
+    )
+    driver: str = Field("", description="The driver's name, from its DriverInfo.")
+    driver_error: str = Field(
+        "",
+        description="Why the driver is not in use, when driver_present is false (silence, or the DriverInfo field that does not fit).",
+    )
+
+
+class HandEvent(Message):
+    """Something safety-relevant happened at hand_io (watchdog, refusals), published once per kind."""
+
+    SCHEMA: ClassVar[str] = "grasp.HandEvent/1"
+    step: int = Field(..., ge=0, description="Step at which it happened.")
+    kind: str = Field(
+        ...,
+        description="watchdog | refused:<reason> | decode:<reason> | reading:<reason> | driver_lost | driver_back | driver_restart | driver_refused | loop_error.",
+    )
+    detail: str = Field("", description="Human-readable detail.")
+
+
+# --- the simulator's own control ------------------------------------------------------------------
+class SimRequest(Message):
+    """A request to sim_hand's ``sim/control`` queryable."""
+
+    SCHEMA: ClassVar[str] = "grasp.SimRequest/1"
+    op: Literal["reset", "start_task", "truth"] = Field(..., description="reset: new grasp; start_task; truth: ground truth.")
+    task: str | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        description="For reset: a task registered in the simulator (hammer, vacuum, broom, plug-ins); it refuses an unknown one.",
+    )
+    seed: int | None = Field(None, description="For reset: the seed.")
+    tool: dict[str, float] = Field(default_factory=dict, description="For reset: tool overrides (ToolParams fields).")
+    at_step: int | None = Field(
+        None, ge=0, description="For start_task: start when the hand reaches this step (deterministic in lockstep); None: now."
+    )
+
+
+class SimReply(Message):
+    """sim_hand's answer, with ground truth the real robot never has."""
+
+    SCHEMA: ClassVar[str] = "grasp.SimReply/1"
+    ok: bool = Field(..., description="Whether the request was carried out.")
+    error: str = Field("", description="Why not.")
+    step: int = Field(..., ge=0, description="The hand's current step.")
+    task: str = Field(..., description="Current task.")
+    episode: int = Field(0, ge=0, description="Current grasp episode.")
+    tool_slide_mm: float = Field(0.0, description="Tool slide along the handle since the grasp, mm.")
+    tool_rot_deg: float = Field(0.0, description="Tool rotation since the grasp, deg.")
+    released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
+    tool: dict[str, float] = Field(default_factory=dict, description="The resolved tool parameters.")
+
+
+class SimTruth(Message):
+    """Ground truth of the simulated hand at a step (published with that step's reading)."""
+
+    SCHEMA: ClassVar[str] = "grasp.SimTruth/1"
+    step: int = Field(..., ge=0, description="The reading's step.")
+    episode: int = Field(..., ge=0, description="The grasp episode.")
+    tool_slide_mm: float = Field(..., description="Tool slide along the handle since the grasp, mm.")
+    tool_rot_deg: float = Field(..., description="Tool rotation since the grasp, deg.")
+    released_at_s: float | None = Field(None, description="When the tool left the hand, s after the task start.")
+    phase_rad: float | None = Field(
+        None, ge=0, description="The task motion's phase at this reading, radians in [0, 2 pi); None before the task starts."
+    )
+    error: str = Field("", description="Non-empty when the simulation failed at this step (diverged): the trial is lost.")
+    load_n: FloatList = Field(
+        default_factory=list,
+        description="The tool's load on the hand (|net force of the hand's contacts on the tool|) within the period this reading ends, sampled every load_dt_s, N; empty when not recorded.",
+    )
+    tension_n: FloatList = Field(
+        default_factory=list, description="The summed muscle tension at the same samples (no sensor noise), N."
+    )
+    load_dt_s: float = Field(0.0, ge=0, description="The interval between those samples, s (0: not recorded).")
+
+
+class ArmPlan(Message):
+    """The arm's planned motion ahead (``arm/plan``), published by whoever moves the arm (the
+    simulated task, or a real robot's arm controller through its bridge) once per control step,
+    before or with that step's reading. Row k describes the control period that starts k periods
+    after the reading of ``step`` (row 0: from that reading to the next). Only what the robot
+    knows in advance: its own plan, nothing of the tool. docs/bridge.md has the contract."""
+
+    SCHEMA: ClassVar[str] = "grasp.ArmPlan/1"
+    step: int = Field(..., ge=0, description="The reading (control step) the plan starts at.")
+    episode: int = Field(0, ge=0, description="The grasp episode (as the raw readings').")
+    hand_time_s: float = Field(..., ge=0, description="The hand's clock at that reading, s.")
+    period_s: float = Field(..., gt=0, description="The control period each row covers, s.")
+    features: list[str] = Field(
+        ..., min_length=1, max_length=16, description="The name (with its unit) of each column, e.g. amplitude_m, offset_m."
+    )
+    values: FloatList = Field(..., description="The rows, flattened row-major: len = rows x len(features).")
+
+    @model_validator(mode="after")
+    def _whole_rows(self) -> "ArmPlan":
+        if len(self.values) % len(self.features):
+            raise ValueError(f"values ({len(self.values)}) are not whole rows of {len(self.features)} features")
+        return self
+
+    @property
+    def rows(self) -> int:
+        return len(self.values) // len(self.features)
+
+
+# --- search collection ------------------------------------------------------------------------------
+class CollectRequest(Message):
+    """Ask the search collector to run a random search through hand_io and record it."""
+
+    SCHEMA: ClassVar[str] = "grasp.CollectRequest/1"
+    steps: int = Field(..., ge=1, le=1_000_000, description="Control steps to record.")
+    mode: Literal["variable", "constant"] = Field("variable", description="Variable or Constant Search.")
+    seed: int = Field(0, description="Seed of the search.")
+    tool: str = Field("", description="Name of the tool in hand (metadata).")
+    dataset_id: str = Field("", description="Id to record under; empty: assigned.")
+    resume: bool = Field(
+        False,
+        description="Go on with an unfinished recording of this id (new parts after the old ones) until it holds `steps` rows.",
+    )
+    during_task: bool = Field(
+        False,
+        description="The tool is in use (the task motion runs): search in the narrower range search.task_u_min..task_u_max, and end the recording when the grip is lost (summed load cells below search.release_fraction of their start), so that a re-grasp follows and no window spans it.",
+    )
+
+
+class CollectReply(Message):
+    """The collector's answer: the dataset id, and whether it started."""
+
+    SCHEMA: ClassVar[str] = "grasp.CollectReply/1"
+    ok: bool = Field(..., description="Started.")
+    error: str = Field("", description="Why not.")
+    dataset_id: str = Field("", description="Where the data goes.")
+
+
+class Progress(Message):
+    """Progress of a long job (collection or training)."""
+
+    SCHEMA: ClassVar[str] = "grasp.Progress/1"
+    job: str = Field(..., description="Dataset id or training run id.")
+    done: int = Field(..., ge=0, description="Steps or epochs done.")
+    total: int = Field(..., ge=0, description="Steps or epochs in all.")
+    finished: bool = Field(False, description="The job ended (see error).")
+    error: str = Field("", description="Why it failed, if it did.")
+    train_loss: float | None = Field(None, description="Training L_origin at this epoch.")
+    test_loss: float | None = Field(None, description="Test L_origin at this epoch.")
+    result: str = Field("", description="What the job produced (model version).")
+    written: int = Field(
+        0, ge=0, description="Collection: rows in whole parts on disk (a crash loses at most the rows after these)."
+    )
+
+
+class DatasetQuery(Message):
+    """List datasets (empty id) or fetch one (``dataset/get``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.DatasetQuery/1"
+    dataset_id: str = Field("", description="Which dataset; empty lists them all.")
+
+
+class DatasetReply(Message):
+    """Datasets known to the collector, or one dataset's Parquet bytes."""
+
+    SCHEMA: ClassVar[str] = "grasp.DatasetReply/1"
+    ok: bool = Field(..., description="Found.")
+    error: str = Field("", description="Why not.")
+    ids: list[str] = Field(default_factory=list, description="For a listing: every dataset id.")
+    rows: int = Field(0, ge=0, description="Rows of the fetched dataset.")
+    parquet: bytes = Field(b"", description="The dataset file (Parquet), for a fetch.")
+
+
+# --- training and models ------------------------------------------------------------------------------
+class TrainRequest(Message):
+    """Start training on datasets."""
+
+    SCHEMA: ClassVar[str] = "grasp.TrainRequest/1"
+    dataset_ids: list[str] = Field(..., min_length=1, description="Datasets to train on (their episodes).")
+    epochs: int | None = Field(None, ge=1, description="Override of train.epochs.")
+    seed: int | None = Field(None, description="Seed of initialisation and shuffling; None: train.seed of the trainer's config.")
+    plan_features: list[str] | None = Field(
+        None,
+        max_length=16,
+        description="Train a motion-aware model on these features of the arm's plan (as recorded with the datasets); None: model.plan_features of the trainer's config.",
+    )
+
+
+class TrainReply(Message):
+    """The trainer's answer to a start request."""
+
+    SCHEMA: ClassVar[str] = "grasp.TrainReply/1"
+    ok: bool = Field(..., description="Started.")
+    error: str = Field("", description="Why not (unknown dataset, too short).")
+    run_id: str = Field("", description="Id of the run; progress is published under it.")
+
+
+class FinetuneRequest(Message):
+    """Fine-tune a model on a rolling window of the task's own steps (``train/finetune``, online
+    adaptation): the newest ``holdout_steps`` are held out and the fine-tuned model is kept only
+    if it predicts them better than ``base_version``. Rows are consecutive steps, oldest first."""
+
+    SCHEMA: ClassVar[str] = "grasp.FinetuneRequest/1"
+    base_version: str = Field(..., min_length=1, description="The model in use, fine-tuned from.")
+    s: list[FloatList] = Field(..., min_length=1, description="Contact states of the window, model units.")
+    i: list[FloatList] = Field(..., min_length=1, description="Control states of the window, model units.")
+    u: list[FloatList] = Field(
+        ..., min_length=1, description="u_applied of each step (in effect from it to the next), model units."
+    )
+    seed: int = Field(0, ge=0, description="Seed of the fine-tune's shuffling (the same window and seed give the same model).")
+    holdout_steps: int | None = Field(
+        None, ge=11, description="Newest steps held out for validation; None: adapt.holdout_steps of the trainer."
+    )
+
+
+class FinetuneReply(Message):
+    """The outcome of a fine-tune: the new version and its artifact if accepted, both held-out errors either way."""
+
+    SCHEMA: ClassVar[str] = "grasp.FinetuneReply/1"
+    ok: bool = Field(..., description="The fine-tune ran (accepted or not).")
+    error: str = Field("", description="Why it could not run.")
+    accepted: bool = Field(False, description="The new model predicts the held-out steps better than the base (by adapt.margin).")
+    version: str = Field("", description="The new model's version (accepted only; stored and served on model/get).")
+    artifact: bytes = Field(b"", description="The new model's safetensors file (accepted only).")
+    base_error: float | None = Field(None, description="L_origin of the base model on the held-out steps, model units^2.")
+    new_error: float | None = Field(None, description="L_origin of the fine-tuned model on them, model units^2.")
+    seconds: float = Field(0.0, ge=0, description="Wall time of the fine-tune, s.")
+
+
+class ModelAnnouncement(Message):
+    """A new model version exists (published on ``model/announce``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.ModelAnnouncement/1"
+    version: str = Field(..., min_length=1, description="Model version.")
+    data_id: str = Field(..., description="Datasets it was trained on.")
+    test_loss: float = Field(..., description="Final test L_origin.")
+
+
+class ModelQuery(Message):
+    """Fetch a model by version, or ``latest``."""
+
+    SCHEMA: ClassVar[str] = "grasp.ModelQuery/1"
+    version: str = Field("latest", description="A version, or 'latest'.")
+
+
+class ModelReply(Message):
+    """A model artifact: safetensors bytes with the JSON header inside."""
+
+    SCHEMA: ClassVar[str] = "grasp.ModelReply/1"
+    ok: bool = Field(..., description="Found.")
+    error: str = Field("", description="Why not.")
+    version: str = Field("", description="The version sent.")
+    artifact: bytes = Field(b"", description="The safetensors file.")
+
+
+class OptimizerQuery(Message):
+    """Ask the optimizer for its status (``optimizer/status``)."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerQuery/1"
+
+
+def _registered(name: str | None) -> str | None:
+    """An algorithm name must be a registered controller (shared.controllers; plug-ins included)."""
+    from grasp_stabilizer.shared.contracts import controllers
+
+    if name is not None and name not in controllers.REGISTRY:
+        raise ValueError(f"unknown algorithm {name!r}; registered: {', '.join(controllers.names())}")
+    return name
+
+
+Algorithm = Annotated[str, Field(min_length=1, max_length=64), AfterValidator(_registered)]
+
+
+class OptimizerControl(Message):
+    """Configure the optimizer (``optimizer/control``): which algorithm commands, over which model,
+    from which seed. Takes effect at the next trial (the next ``s_keep`` capture); a model that is
+    not loaded yet is fetched in the background: wait until the status names it."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerControl/1"
+    algorithm: Algorithm | None = Field(
+        None,
+        description="A registered controller (shared.controllers: feedforward, stabilizer, reactive, mppi, plug-ins); None: unchanged.",
+    )
+    model_version: str | None = Field(None, min_length=1, description="Model to use (a version or 'latest'); None: unchanged.")
+    seed: int | None = Field(None, ge=0, description="Seed of the candidates' noise, re-applied at every trial; None: unchanged.")
+    settings: dict[str, float | FloatList] | None = Field(
+        None,
+        description="Config overrides the controller is built under (a condition's parameter, e.g. {'controllers.firm.squeeze_mm': 2.5} for firm:2.5; a list for a per-channel setting, e.g. controllers.firm-shaped.levels_mm); None: unchanged, {}: none.",
+    )
+
+
+class OptimizerReply(Message):
+    """The optimizer's status."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerReply/1"
+    ok: bool = Field(True, description="Whether a control request was carried out.")
+    error: str = Field("", description="Why not; or the last model that failed to load.")
+    model_version: str = Field("", description="The model in use; empty before one is loaded.")
+    algorithm: Algorithm = Field("stabilizer", description="Which algorithm commands.")
+    seed: int = Field(0, ge=0, description="The seed re-applied at every trial.")
+    steps: int = Field(0, ge=0, description="Commands sent.")
+    skipped: int = Field(0, ge=0, description="Stale states skipped.")
+    refused_models: int = Field(0, ge=0, description="Models refused (bad header or file).")
+    adapt_swaps: int = Field(0, ge=0, description="Online adaptation: fine-tuned models swapped in (since start).")
+    adapt_refused: int = Field(
+        0, ge=0, description="Online adaptation: fine-tunes refused (no better on the held-out steps) or failed."
+    )
+    hands: list[str] = Field(
+        default_factory=list, description="Every hand this optimizer serves (hand_id); the figures above are this hand's."
+    )
+    step_errors: int = Field(
+        0,
+        ge=0,
+        description="Steps of this hand that got no command: its state was refused or its controller raised (the others' go on).",
+    )
+
+
+class OptimizerStats(Message):
+    """Per-step figures of the optimizer."""
+
+    SCHEMA: ClassVar[str] = "grasp.OptimizerStats/1"
+    step: int = Field(..., ge=0, description="The state step optimised.")
+    latency_ms: float = Field(..., ge=0, description="State received -> command published, ms.")
+    opt_ms: float = Field(..., ge=0, description="The optimisation itself, ms.")
+    l_opt: float | None = Field(
+        ..., description="L_opt of the chosen sequence; None for a controller without a model (reactive)."
+    )
+    algorithm: Algorithm = Field("stabilizer", description="Which algorithm produced the command.")
+    skipped: int = Field(0, ge=0, description="Stale states skipped so far (latest-value semantics).")
+    model_version: str = Field("", description="The model in use.")
+    pred_error_1: float | None = Field(
+        None,
+        ge=0,
+        description="The model's error predicting this state from the state 1 step back under the commands applied, RMS over s, model units; None without a model or history.",
+    )
+    pred_error_T: float | None = Field(
+        None, ge=0, description="The same, predicting this state T steps ahead (from the state T steps back)."
+    )
+    batch_hands: int = Field(
+        1, ge=1, description="How many hands' steps shared this step's computation (one optimizer serving several hands)."
+    )
+    plan_fallback: bool | None = Field(
+        None,
+        description="For a controller that takes the arm's plan: whether this step ran without a fresh one (none came in time, or it was refused); None for the others.",
+    )
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    RawSensorsMsg,
+    TargetsMsg,
+    InfoQuery,
+    DriverInfo,
+    HandState,
+    Command,
+    ControlRequest,
+    ControlReply,
+    HandEvent,
+    SimRequest,
+    SimReply,
+    SimTruth,
+    ArmPlan,
+    CollectRequest,
+    CollectReply,
+    Progress,
+    DatasetQuery,
+    DatasetReply,
+    TrainRequest,
+    TrainReply,
+    FinetuneRequest,
+    FinetuneReply,
+    ModelAnnouncement,
+    ModelQuery,
+    ModelReply,
+    OptimizerQuery,
+    OptimizerControl,
+    OptimizerReply,
+    OptimizerStats,
+)
