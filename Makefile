@@ -34,7 +34,7 @@ $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_PIN)"
-	$(PY) -m pip install -q -e ".[ml,sim,viz,dev]"
+	$(PY) -m pip install -q -e ".[lab,dev]"
 	@# compile the stabilizer's kernel once into numba's cache (~10 s), not on a service's first start
 	$(PY) -m grasp_stabilizer.services.optimizer.engine.fused
 	@touch $(STAMP)
@@ -61,7 +61,7 @@ bench: $(STAMP)
 	$(VENV)/bin/grasp-stabilizer bench optimizer --json runs/bench_optimizer.json
 
 deploy-test: $(STAMP) $(COMPOSE)
-	$(VENV)/bin/grasp-stabilizer deploy-test --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
+	$(PY) -m devtools.deploy_test --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
 	  --base "$(DEPLOY_BASE)" --torch-index "$(DEPLOY_TORCH_INDEX)" --torch-spec "$(DEPLOY_TORCH_SPEC)" \
 	  --wheelhouse "$(DEPLOY_WHEELHOUSE)" --screenshot "$(DEPLOY_SCREENSHOT)"
 
@@ -72,7 +72,7 @@ CHAOS_MINUTES ?= 60
 CHAOS_SEED ?= 0
 CHAOS_REPORT ?= runs/chaos/report.json
 chaos-test: $(STAMP) $(COMPOSE)
-	$(VENV)/bin/grasp-stabilizer deploy-test --chaos $(CHAOS_MINUTES) --seed $(CHAOS_SEED) --report "$(CHAOS_REPORT)" \
+	$(PY) -m devtools.chaos --chaos $(CHAOS_MINUTES) --seed $(CHAOS_SEED) --report "$(CHAOS_REPORT)" \
 	  --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
 	  --base "$(DEPLOY_BASE)" --torch-index "$(DEPLOY_TORCH_INDEX)" --torch-spec "$(DEPLOY_TORCH_SPEC)" \
 	  --wheelhouse "$(DEPLOY_WHEELHOUSE)"

@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 
 from grasp_stabilizer.services.search_collector.core import RandomSearch
 from grasp_stabilizer.shared.contracts.config import TASK_SEARCH_MAX_RECORDINGS, Config
+from grasp_stabilizer.shared.contracts.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.hand.driver import SimulatedHand
-from grasp_stabilizer.shared.hand.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.model.dataset import Episode
 from grasp_stabilizer.shared.model.evaluation import (  # noqa: F401 - EVAL_MARKS_S is re-exported for the apps
     EVAL_MARKS_S,
@@ -60,18 +60,9 @@ def synthetic_plant(cfg: Config) -> PlantFactory:
 def mujoco_plant(cfg: Config, task: str = "hammer", tool: Any = None) -> PlantFactory:
     """Factory of MuJoCo hands (lockstep) holding ``tool`` for ``task``."""
     from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
-    from grasp_stabilizer.services.sim_hand.sim import SimParams
 
     def make(seed: int, with_task: bool) -> SimulatedHand:
-        return SimHandDriver(
-            task,
-            tool,
-            seed=seed,
-            clock="lockstep",
-            params=SimParams(rate_hz=cfg.control.rate_hz),
-            hand=cfg.sim_hand.hand,
-            hand_settings=cfg.hands.get(cfg.sim_hand.hand),
-        )  # type: ignore[arg-type]
+        return SimHandDriver.from_config(cfg, task, tool, seed, in_process=True)  # type: ignore[arg-type, return-value]
 
     return make
 
@@ -131,7 +122,6 @@ def collect_task_search(cfg: Config, task: str, tool: Any, episodes: int, steps:
     rows are in (at most ``TASK_SEARCH_MAX_RECORDINGS * episodes``). The in-process twin of the
     collector's ``during_task`` recordings (``SystemClient.collect_during_task``)."""
     from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
-    from grasp_stabilizer.services.sim_hand.sim import SimParams
 
     lim = cfg.limits.model_copy(update={"u_min": cfg.search.task_u_min, "u_max": cfg.search.task_u_max})
     out: list[Episode] = []
@@ -139,15 +129,7 @@ def collect_task_search(cfg: Config, task: str, tool: Any, episodes: int, steps:
         if sum(len(ep.s) for ep in out) >= episodes * steps:
             break
         ep_seed = seed * 1000 + 500 + e
-        hand = SimHandDriver(
-            task,
-            tool,
-            seed=ep_seed,
-            clock="lockstep",
-            params=SimParams(rate_hz=cfg.control.rate_hz),
-            hand=cfg.sim_hand.hand,
-            hand_settings=cfg.hands.get(cfg.sim_hand.hand),
-        )  # type: ignore[arg-type]
+        hand = SimHandDriver.from_config(cfg, task, tool, ep_seed, in_process=True)  # type: ignore[arg-type]
         hand.connect()
         l0 = hand.grasp_posture_m()
         search = RandomSearch(cfg.search, lim, cfg.hand.n_muscles, seed=ep_seed)

@@ -9,7 +9,6 @@ import numpy as np
 from grasp_stabilizer.apps.pipeline import run_trial
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import TaskName, tool_params
-from grasp_stabilizer.services.sim_hand.sim import SimParams
 from grasp_stabilizer.shared.contracts.config import Config
 from grasp_stabilizer.shared.model.evaluation import TrialSummary, l_eval_marks
 
@@ -19,15 +18,7 @@ def run_feedforward(
 ) -> dict[str, Any]:
     """Grasp, then run ``task`` for ``seconds`` holding ``l_target_0 + u`` (u = 0 by default)."""
     tool = tool_params(task, **tool_overrides)
-    hand = SimHandDriver(
-        task,
-        tool,
-        seed=seed,
-        clock="lockstep",
-        params=SimParams(rate_hz=cfg.control.rate_hz),
-        hand=cfg.sim_hand.hand,
-        hand_settings=cfg.hands.get(cfg.sim_hand.hand),
-    )
+    hand = SimHandDriver.from_config(cfg, task, tool, seed, in_process=True)
     tr = run_trial(cfg, hand, seconds, None, u_hold=None if u_model is None else np.asarray(u_model))  # the one trial loop
     n = len(tr.l_eval)
     return {

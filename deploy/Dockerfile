@@ -40,6 +40,7 @@ COPY pyproject.toml README.md ./
 COPY shared ./shared
 COPY services ./services
 COPY apps ./apps
+COPY lab ./lab
 COPY deploy/config ./deploy/config
 COPY deploy/zenoh ./deploy/zenoh
 

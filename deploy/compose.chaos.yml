@@ -1,4 +1,4 @@
-# An override for `make chaos-test` (grasp-stabilizer deploy-test --chaos MINUTES): the shared
+# An override for `make chaos-test` (python -m devtools.chaos --chaos MINUTES): the shared
 # data volume is size-limited (a tmpfs of GS_CHAOS_DATA_MB, default 256) so that filling it to
 # the brim never fills the host's disk; it lives while any container uses it, so it survives
 # a container's restart. The services read their config from GS_CONFIG_FILE (default: the

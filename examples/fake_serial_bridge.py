@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 from grasp_stabilizer.shared.hand.bridge import run_bridge
 from grasp_stabilizer.shared.hand.driver import DriverLimits
-from grasp_stabilizer.shared.hand.sensing import RawSensors
 
 N_MUSCLES, N_CELLS = 4, 9
 MIN_M, MAX_M, GRASP_M = 0.100, 0.140, 0.120  # per muscle: shortest, longest, grasp posture (u = 0)

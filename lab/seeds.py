@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-#: Trials a setting is chosen on (studies, tuning runs, examples/ that compare settings).
+#: Trials a setting is chosen on (the studies in lab/studies/, tuning runs).
 TUNING = range(10_000, 20_000)
 #: Trials the pages report (``experiment``): no setting is ever chosen on them.
 EVALUATION = range(50_000, 60_000)

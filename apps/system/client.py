@@ -1,93 +1,33 @@
-"""The operator's side of a running system: a client that collects, trains, configures the optimizer and runs trials over the bus, and the figures of a trial."""
+"""The operator's side of a running system: a client that collects, trains, configures the optimizer
+and runs trials over the bus (their recording and figures: :mod:`.trial`)."""
 
 from __future__ import annotations
 
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 
 from grasp_stabilizer.apps.system.launch import PER_HAND, Launch
+from grasp_stabilizer.apps.system.trial import HandTrialFigures, TrialFailed, TrialFigures, TrialRecording, summed_tension_n
 from grasp_stabilizer.shared.contracts.config import TASK_SEARCH_MAX_RECORDINGS, Config, build_config, with_overrides
 from grasp_stabilizer.shared.contracts.keys import SERVICES
 from grasp_stabilizer.shared.contracts.msgs import (
-    ArmPlan,
     CollectRequest,
     Command,
     ControlRequest,
     HandState,
     OptimizerControl,
     OptimizerQuery,
-    OptimizerStats,
     Progress,
     SimRequest,
-    SimTruth,
     TrainRequest,
 )
-from grasp_stabilizer.shared.contracts.units import tension_model_to_n
 from grasp_stabilizer.shared.model.evaluation import KEEP_S
-from grasp_stabilizer.shared.model.losses import l_eval, l_eval_ma_at
+from grasp_stabilizer.shared.model.losses import l_eval
 from grasp_stabilizer.shared.runtime.bus import BusError, ZenohBus
-
-
-class TrialFailed(RuntimeError):
-    """A trial could not run to its end (a service died, the simulation diverged, it stalled)."""
-
-
-class _LEvalSeries:
-    """What a trial's L_eval series answers: its 2 s average at a mark."""
-
-    l_eval: np.ndarray
-
-    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
-        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
-
-
-def summed_tension_n(states: list[HandState], n_muscles: int) -> np.ndarray:
-    """The summed muscle tension of each state, N (the grip effort)."""
-    return np.array([float(np.sum(tension_model_to_n(np.array(r.s[:n_muscles])))) for r in states])
-
-
-@dataclass
-class TrialFigures(_LEvalSeries):
-    """A trial seen from the bus: L_eval per step, the commands, ground truth."""
-
-    l_eval: np.ndarray
-    u: np.ndarray
-    steps: list[int]
-    truth: dict[str, Any]
-    command_steps_ok: bool
-    model_versions: set[str]
-    tool_slide_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ground truth per step of the trial
-    tool_rot_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    opt_ms: list[float] = field(default_factory=list)  # the optimiser's time per step, when it commanded
-    phase_rad: list[float | None] = field(default_factory=list)  # the task motion's phase per step (ground truth)
-    tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
-    pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
-    version_per_step: list[str] = field(default_factory=list)  # the model behind each step's command (online adaptation swaps it)
-    commands: list[list[float] | None] = field(
-        default_factory=list
-    )  # the controller's command answering each step (None: none came)
-    effort_tension_n: np.ndarray = field(
-        default_factory=lambda: np.zeros(0)
-    )  # summed tension per step over all controlled steps (pre-roll included), N
-    load_n: np.ndarray = field(
-        default_factory=lambda: np.zeros(0)
-    )  # the tool's load on the hand over the trial, every load_dt_s (ground truth)
-    load_tension_n: np.ndarray = field(
-        default_factory=lambda: np.zeros(0)
-    )  # the summed tension at the same samples (no sensor noise)
-    load_dt_s: float = 0.0
-    plan_steps: int = 0  # steps answered by a controller that takes the arm's plan ...
-    plan_fallbacks: int = 0  # ... of which without a fresh plan
-    channel_tension_n: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # per step and channel, N
-    arm_amplitude_m: np.ndarray = field(
-        default_factory=lambda: np.zeros(0)
-    )  # the arm's planned stroke amplitude for each step's period (0: at rest), NaN where no plan came
-
 
 #: How long a client waits for the liveliness history of the running services, s.
 HISTORY_WAIT_S = 10.0
@@ -403,65 +343,8 @@ class SystemClient:
         self.reset(seed=seed, task=task, tool=tool)
         keep = self.control(op="capture_keep", keep_s=KEEP_S)
         s_keep = np.array(keep.s_keep)
-        rows: list[HandState] = []
-        cmds: list[Command] = []
-        done = threading.Event()
-        own = controller == "feedforward"
-        cv = threading.Condition()
-        failure: list[str] = []
-        truths: dict[int, SimTruth] = {}
-
-        def on_state(st: HandState) -> None:
-            if st.mode != "stabilize" or done.is_set():
-                return
-            with cv:
-                rows.append(st)
-                cv.notify_all()
-            if own:
-                self.bus.publish(
-                    "hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.cfg.hand.n_muscles)
-                )
-            if len(rows) >= pre_roll_steps + steps:
-                done.set()
-
-        def on_cmd(c: Command) -> None:
-            # kept after the last state too: the command answering the last-but-one state reaches
-            # this subscriber on its own path, and may come after the state it caused
-            with cv:
-                cmds.append(c)
-                cv.notify_all()
-
-        stats: dict[int, OptimizerStats] = {}
-
-        def on_stats(s: OptimizerStats) -> None:
-            # by step, kept after the last state too (they come on their own path, after the
-            # command): the trial's figures are then those of its steps, whenever each arrived
-            with cv:
-                stats[s.step] = s
-                cv.notify_all()
-
-        amplitude: dict[int, float] = {}
-
-        def on_plan(p: ArmPlan) -> None:
-            # row 0 is the period from this reading to the next: work (amplitude > 0) or rest
-            if "amplitude_m" in p.features and p.values:
-                with cv:
-                    amplitude[p.step] = float(p.values[p.features.index("amplitude_m")])
-
-        def on_truth(t: SimTruth) -> None:
-            with cv:
-                truths[t.step] = t
-                if t.error and not failure:
-                    failure.append(f"simulation failed at step {t.step}: {t.error}")
-                cv.notify_all()
-
-        subs = [
-            self.bus.subscribe("hand/state", on_state),
-            self.bus.subscribe("hand/command", on_cmd),
-            self.bus.subscribe("sim/truth", on_truth),
-            self.bus.subscribe("optimizer/stats", on_stats),
-            self.bus.subscribe("arm/plan", on_plan),
-        ]
+        rec = TrialRecording(self.bus, self.cfg.hand.n_muscles, pre_roll_steps + steps, own=controller == "feedforward")
+        subs = rec.subscribe()
         try:
             if pre_roll_steps > 0:
                 # the hand holds at step keep.step; the first controlled state is the next one
@@ -469,103 +352,43 @@ class SystemClient:
             else:
                 self.sim("start_task")
             self.control(op="set_mode", mode="stabilize", controller=controller)
-            with cv:
-                last_n, last_t = -1, time.monotonic()
-                while not done.is_set():
-                    if failure:
-                        raise TrialFailed(failure[0])
-                    with self._pcv:
-                        gone = [n for n in needs if n not in self._up and self._downs[n] > downs0[n]]
-                    if gone:
-                        raise TrialFailed(f"service {', '.join(gone)} went away after {len(rows)} of {steps} steps")
-                    if len(rows) != last_n:
-                        last_n, last_t = len(rows), time.monotonic()
-                    elif time.monotonic() - last_t > stall_s:
-                        raise TrialFailed(f"trial stalled after {len(rows)} of {steps} steps (no new state for {stall_s:.0f} s)")
-                    cv.wait(timeout=0.25)
+            self._wait_trial(rec, needs, downs0, steps, stall_s)
             self.control(op="set_mode", mode="hold")
-            controlled = rows[: pre_roll_steps + steps]  # all the time the controller was in charge: its effort
-            rows = rows[pre_roll_steps : pre_roll_steps + steps]  # from the task motion's start
+            controlled = rec.rows[: pre_roll_steps + steps]  # all the time the controller was in charge: its effort
+            rows = rec.rows[pre_roll_steps : pre_roll_steps + steps]  # from the task motion's start
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
-            with cv:
-                if not cv.wait_for(lambda: last in truths, timeout=10.0):
-                    raise TrialFailed(f"no ground truth for step {last}")
-                if failure:
-                    raise TrialFailed(failure[0])
-            answered = {r.step for r in rows[1:-1]}
-            with cv:  # every controlled step's command, or as many as come within a few seconds
-                cv.wait_for(lambda: answered <= {c.step for c in cmds if c.controller == controller}, timeout=5.0)
-                mine = [c for c in cmds if c.controller == controller and c.step < last]  # the trial's, not the hold's
-                if controller == "optimizer":  # and the stats the optimizer sent after each of them
-                    cv.wait_for(lambda: {c.step for c in mine} <= set(stats), timeout=5.0)
-                first_controlled = controlled[0].step if controlled else last
-                ours = [stats[k] for k in sorted(stats) if first_controlled <= k < last]
-            opt_ms: list[float] = [x.opt_ms for x in ours]
-            plan_use = [sum(x.plan_fallback is not None for x in ours), sum(bool(x.plan_fallback) for x in ours)]
-            pred: list[tuple[int, float, float]] = [  # (step, error 1 step ahead, T steps ahead)
-                (x.step, x.pred_error_1, x.pred_error_T)
-                for x in ours
-                if x.pred_error_1 is not None and x.pred_error_T is not None
-            ]
-            truth = truths[last].model_dump()
-            missing = [r.step for r in rows if r.step not in truths]
-            if missing:
-                raise TrialFailed(f"no ground truth for {len(missing)} steps (first {missing[0]})")
-            slide = np.array([truths[r.step].tool_slide_mm for r in rows])
-            rot = np.array([truths[r.step].tool_rot_deg for r in rows])
-            phase = [truths[r.step].phase_rad for r in rows]
-            # the load samples of the trial's periods: reading k's truth holds the period ending at k
-            load = np.concatenate([truths[r.step].load_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
-            load_t = np.concatenate([truths[r.step].tension_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
-            load_dt = truths[last].load_dt_s
+            rec.wait_truth(last)
+            mine, ours = rec.wait_answers(rows, controlled, controller, last)
+            gt = rec.ground_truth(rows, last)
         finally:
             for sub in subs:
                 sub.undeclare()
-        c_loss = self.cfg.stabilizer.c_loss
-        le = np.array([l_eval(np.array(r.s), s_keep, c_loss) for r in rows])
-        by_step = {c.step for c in mine}
-        ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
-        versions = {c.model_version for c in mine}
-        by_version = {c.step: c.model_version for c in mine}
-        tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
-        by_u = {c.step: list(c.u) for c in mine}
-        return TrialFigures(
-            le,
-            np.array([r.u_applied for r in rows]),
-            [r.step for r in rows],
-            truth,
-            ok,
-            versions,
-            slide,
-            rot,
-            opt_ms if not own else [],
-            phase,
-            tension,
-            [p for p in pred if p[0] >= rows[0].step],
-            [by_version.get(r.step, "") for r in rows],
-            [by_u.get(r.step) for r in rows],
-            summed_tension_n(controlled, self.cfg.hand.n_muscles),
-            load,
-            load_t,
-            load_dt,
-            plan_use[0],
-            plan_use[1],
-            np.array([tension_model_to_n(np.array(r.s[: self.cfg.hand.n_muscles])) for r in rows]),
-            np.array([amplitude.get(r.step, np.nan) for r in rows]),
-        )
+        return rec.figures(rows, controlled, mine, ours, gt, s_keep, self.cfg.stabilizer.c_loss)
 
+    def _gone(self, needs: tuple[str, ...], downs0: dict[str, int]) -> list[str]:
+        """The services of ``needs`` whose liveliness token was withdrawn since ``downs0`` and is not back."""
+        with self._pcv:
+            return [n for n in needs if n not in self._up and self._downs[n] > downs0[n]]
 
-@dataclass
-class HandTrialFigures(_LEvalSeries):
-    """A stabilized run on a hand without a simulator: what the hand state alone tells."""
-
-    l_eval: np.ndarray
-    u: np.ndarray
-    steps: list[int]
-    tension_n: np.ndarray  # summed muscle tension per step, N
-    counters: dict[str, int]
-    model_versions: set[str]
+    def _wait_trial(
+        self, rec: TrialRecording, needs: tuple[str, ...], downs0: dict[str, int], steps: int, stall_s: float
+    ) -> None:
+        """Until ``rec`` has its states; :class:`TrialFailed` as soon as the simulation reports a
+        failure, a service of ``needs`` goes away, or no new state arrives for ``stall_s``."""
+        with rec.cv:
+            last_n, last_t = -1, time.monotonic()
+            while not rec.done.is_set():
+                if rec.failure:
+                    raise TrialFailed(rec.failure[0])
+                gone = self._gone(needs, downs0)
+                if gone:
+                    raise TrialFailed(f"service {', '.join(gone)} went away after {len(rec.rows)} of {steps} steps")
+                if len(rec.rows) != last_n:
+                    last_n, last_t = len(rec.rows), time.monotonic()
+                elif time.monotonic() - last_t > stall_s:
+                    raise TrialFailed(f"trial stalled after {len(rec.rows)} of {steps} steps (no new state for {stall_s:.0f} s)")
+                rec.cv.wait(timeout=0.25)
 
 
 def client_config(launch_: Launch, base: Config | dict[str, Any] | None = None) -> Config:

@@ -22,9 +22,10 @@ The plan (:func:`make_plan`) is validated before any service starts; a trial tha
 reported with its reason and the others still run.
 
 The package: :mod:`.plan` (conditions, tools, the plan), :mod:`.cache` (datasets and models),
-:mod:`.figures` (a trial's figures, summaries, the firm curve), :mod:`.run` (over the bus),
-:mod:`.report` (the results page and plots, from the saved JSON alone) and :mod:`.claims` (this
-study's claims and goals: the one part of the page that names conditions and tools).
+:mod:`.figures` (a trial's figures, summaries, the firm curve), :mod:`.run` (over the bus) with
+:mod:`.side_runs` (the long run and the training curves), :mod:`.report` (the results page, from
+the saved JSON alone) with :mod:`.tables` (its Markdown tables) and :mod:`.plots` (its plots), and
+:mod:`.claims` (this study's claims and goals: the one part of the page that names conditions and tools).
 """
 
 from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key

@@ -140,12 +140,56 @@ def make_plan(
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
     with a clear message otherwise (before any service starts or any simulation runs)."""
     asked_conditions = bool(conditions)
+    _check_durations(long_s, pre_roll_s)
+    _check_experiment(experiment, task, draws, tasks)
+    draw_tasks: tuple[str, ...] = ()
+    draw_seeds: list[int] = []
+    if experiment == "frontier":
+        conditions = conditions or list(frontier_conditions())
+    elif experiment == "heldout":
+        draw_tasks, draw_seeds = _heldout_draws(tasks, draws, seed)
+        conditions = conditions or _heldout_conditions()
+    conds = _choose_conditions(experiment, conditions)
+    seed_range = _check_counts(experiment, trials, seconds, seed, training_seeds, epochs, tuning)
+    overrides = _tool_overrides(experiment, tool)
+    if quick:
+        trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
+    runs = _build_runs(experiment, task, overrides, seconds, conds, draw_tasks, draw_seeds)
+    return Plan(
+        experiment=experiment,
+        runs=runs,
+        training=experiment in ("training", "all"),
+        trials=trials,
+        seed=seed,
+        conditions=conds,
+        search_episodes=2 if quick else 5,
+        episode_steps=120 if quick else 180,
+        epochs=epochs,
+        training_seeds=training_seeds,
+        quick=quick,
+        pre_roll_s=float(pre_roll_s),
+        refine_frontier=(experiment in ("all", "heldout") and not asked_conditions)
+        if refine_frontier is None
+        else refine_frontier,
+        draw_seeds=tuple(draw_seeds),
+        seed_range=seed_range,
+        long_s=_long_seconds(experiment, long_s, quick, conds),
+    )
+
+
+def _check_durations(long_s: float | None, pre_roll_s: float) -> None:
+    """The long run's and the pre-roll's lengths within their bounds."""
     if long_s is not None and not (0.0 <= long_s <= 3600.0):
         raise ExperimentError(f"--long must be between 0 and 3600 s, got {long_s:g}")
     if not (0.0 <= pre_roll_s <= 60.0):
         raise ExperimentError(f"--pre-roll must be between 0 and 60 s, got {pre_roll_s:g}")
-    from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 
+
+def _check_experiment(
+    experiment: str, task: str | None, draws: int | None, tasks: str | list[str] | tuple[str, ...] | None
+) -> None:
+    """A known experiment, with the arguments that go with it only: a task for ``frontier``, the
+    draws and their tasks for ``heldout``."""
     if experiment not in experiments_all():
         raise ExperimentError(f"unknown experiment {experiment!r}; choose one of {', '.join(experiments_all())}")
     if experiment == "frontier":
@@ -154,37 +198,48 @@ def make_plan(
                 f"experiment frontier needs a task: `experiment frontier TASK`, one of {', '.join(sim_tasks.names())}"
                 + (f" (got {task!r})" if task else "")
             )
-        conditions = conditions or list(frontier_conditions())
     elif task is not None:
         raise ExperimentError(f"a second argument ({task!r}) is only for `experiment frontier TASK`")
     if experiment != "heldout" and (draws is not None or tasks):
         raise ExperimentError("--draws and --tasks are for `experiment heldout`")
-    draw_tasks: tuple[str, ...] = ()
-    draw_seeds: list[int] = []
-    if experiment == "heldout":
-        from grasp_stabilizer.lab.experiment.heldout import HELDOUT_CONDITIONS, HELDOUT_DRAWS, HELDOUT_TASKS
-        from grasp_stabilizer.lab.seeds import SeedRangeError, heldout_seeds
 
-        if isinstance(tasks, str):
-            tasks = [t.strip() for t in tasks.split(",") if t.strip()]
-        draw_tasks = tuple(tasks or HELDOUT_TASKS)
-        bad = [t for t in draw_tasks if t not in sim_tasks.names()]
-        if bad:
-            raise ExperimentError(f"--tasks: unknown task(s) {', '.join(bad)}; choose from {', '.join(sim_tasks.names())}")
-        n_draws = HELDOUT_DRAWS if draws is None else draws
-        if n_draws < 1:
-            raise ExperimentError(f"--draws must be >= 1, got {n_draws}")
-        try:
-            draw_seeds = heldout_seeds(n_draws, seed)
-        except SeedRangeError as err:
-            raise ExperimentError(f"--draws {n_draws} --seed {seed}: {err}") from None
-        if not conditions:
-            known_now = set(conditions_all())
-            conditions = [c for c in HELDOUT_CONDITIONS if c in known_now] + list(COARSE_FRONTIER)
+
+def _heldout_draws(
+    tasks: str | list[str] | tuple[str, ...] | None, draws: int | None, seed: int
+) -> tuple[tuple[str, ...], list[int]]:
+    """``heldout``: the tasks to draw tools for and the seed of each draw (the held-out range)."""
+    from grasp_stabilizer.lab.experiment.heldout import HELDOUT_DRAWS, HELDOUT_TASKS
+    from grasp_stabilizer.lab.seeds import SeedRangeError, heldout_seeds
+
+    if isinstance(tasks, str):
+        tasks = [t.strip() for t in tasks.split(",") if t.strip()]
+    draw_tasks = tuple(tasks or HELDOUT_TASKS)
+    bad = [t for t in draw_tasks if t not in sim_tasks.names()]
+    if bad:
+        raise ExperimentError(f"--tasks: unknown task(s) {', '.join(bad)}; choose from {', '.join(sim_tasks.names())}")
+    n_draws = HELDOUT_DRAWS if draws is None else draws
+    if n_draws < 1:
+        raise ExperimentError(f"--draws must be >= 1, got {n_draws}")
+    try:
+        return draw_tasks, heldout_seeds(n_draws, seed)
+    except SeedRangeError as err:
+        raise ExperimentError(f"--draws {n_draws} --seed {seed}: {err}") from None
+
+
+def _heldout_conditions() -> list[str]:
+    """``heldout``'s conditions by default: its controllers that are registered, and the coarse firm curve."""
+    from grasp_stabilizer.lab.experiment.heldout import HELDOUT_CONDITIONS
+
+    known_now = set(conditions_all())
+    return [c for c in HELDOUT_CONDITIONS if c in known_now] + list(COARSE_FRONTIER)
+
+
+def _choose_conditions(experiment: str, conditions: str | list[str] | tuple[str, ...] | None) -> tuple[str, ...]:
+    """The conditions asked for (a comma-separated string or a list), or by default every
+    registered one; each known and named once."""
     if isinstance(conditions, str):
         conditions = [c.strip() for c in conditions.split(",") if c.strip()]
     known = conditions_all()
-    # `all` runs the firm curve on every tool beside the conditions, so each gets its tension_ratio
     # `all` runs the firm curve on every tool beside the conditions (firm:4 stands for the 4 mm `firm`),
     # so each gets its tension_ratio
     conds = (
@@ -207,6 +262,20 @@ def make_plan(
         )
     if len(set(conds)) != len(conds):
         raise ExperimentError(f"a condition is named twice: {', '.join(conds)}")
+    return conds
+
+
+def _check_counts(
+    experiment: str,
+    trials: int,
+    seconds: float | None,
+    seed: int,
+    training_seeds: int,
+    epochs: int | None,
+    tuning: bool,
+) -> str:
+    """The trials, trial length, seed, training seeds and epochs within their bounds, the trials'
+    seeds inside their range; that range: ``tuning`` (choosing a setting) or ``evaluation``."""
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise ExperimentError(f"--trials must be a whole number >= 1, got {trials!r}")
     if seconds is not None and not (0 < seconds <= 600):
@@ -223,23 +292,40 @@ def make_plan(
     if tuning and experiment in ("all", "heldout"):
         raise ExperimentError(f"--tuning is for choosing a setting; `experiment {experiment}` makes a page, on evaluation seeds")
     seed_range = "tuning" if tuning else "evaluation"
-    if isinstance(trials, int) and not isinstance(trials, bool) and trials >= 1:
-        try:
-            trial_seeds(seed_range, trials, seed)  # a page's trials are evaluation seeds; --tuning: tuning seeds
-        except SeedRangeError as err:
-            raise ExperimentError(f"--seed {seed} with --trials {trials}: {err}") from None
+    try:
+        trial_seeds(seed_range, trials, seed)  # a page's trials are evaluation seeds; --tuning: tuning seeds
+    except SeedRangeError as err:
+        raise ExperimentError(f"--seed {seed} with --trials {trials}: {err}") from None
     if training_seeds < 1:
         raise ExperimentError(f"--training-seeds must be >= 1, got {training_seeds}")
     if epochs is not None and epochs < 1:
         raise ExperimentError(f"--epochs must be >= 1, got {epochs}")
+    return seed_range
+
+
+def _tool_overrides(experiment: str, tool: dict[str, float | None] | None) -> dict[str, float]:
+    """The tool fields asked for (None: the default); one task's only (`all` runs its own variants)."""
     overrides = {k: v for k, v in (tool or {}).items() if v is not None}
     if overrides and experiment == "all":
         raise ExperimentError(
             "tool overrides go with one task (e.g. `experiment hammer --tool-mass 0.5`); `all` runs its own variants"
         )
+    return overrides
 
-    if quick:
-        trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
+
+def _build_runs(
+    experiment: str,
+    task: str | None,
+    overrides: dict[str, float],
+    seconds: float | None,
+    conds: tuple[str, ...],
+    draw_tasks: tuple[str, ...],
+    draw_seeds: list[int],
+) -> tuple[TaskRun, ...]:
+    """The tools the experiment runs: each held-out draw, or each task it names (`all`: every
+    task, then its variants with the conditions each is there for); each a valid tool."""
+    from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
+
     runs = []
     if experiment == "heldout":
         from grasp_stabilizer.lab.experiment.heldout import draw_tool
@@ -252,36 +338,31 @@ def make_plan(
         for t in names:
             runs.append(TaskRun(t, t, dict(overrides), float(seconds or task_seconds(t))))
     if experiment == "all":
-        for name, (task, over) in VARIANTS.items():
-            mine = BOUT_CONDITIONS if "bout_work_s" in over else VARIANT_CONDITIONS
-            if name in ("hammer-heavy", "hammer-slick"):
-                mine = mine + ("stabilizer",)
-            mine = tuple(c for c in conds if c in mine or c.startswith("firm:"))
-            runs.append(TaskRun(name, task, dict(over), float(seconds or task_seconds(task)), mine))
+        runs += _variant_runs(seconds, conds)
     for r in runs:
         try:
             tool_params(r.task, **r.tool)  # type: ignore[arg-type]
         except (ToolError, TypeError) as err:
             raise ExperimentError(f"{r.name}: {err}") from None
-    return Plan(
-        experiment=experiment,
-        runs=tuple(runs),
-        training=experiment in ("training", "all"),
-        trials=trials,
-        seed=seed,
-        conditions=conds,
-        search_episodes=2 if quick else 5,
-        episode_steps=120 if quick else 180,
-        epochs=epochs,
-        training_seeds=training_seeds,
-        quick=quick,
-        pre_roll_s=float(pre_roll_s),
-        refine_frontier=(experiment in ("all", "heldout") and not asked_conditions)
-        if refine_frontier is None
-        else refine_frontier,
-        draw_seeds=tuple(draw_seeds),
-        seed_range=seed_range,
-        long_s=float(long_s)
-        if long_s is not None
-        else (LONG_RUN_S if experiment == "all" and not quick and set(LONG_RUN_CONDITIONS) <= set(conds) else 0.0),
-    )
+    return tuple(runs)
+
+
+def _variant_runs(seconds: float | None, conds: tuple[str, ...]) -> list[TaskRun]:
+    """`all`'s variants, each with the conditions it is there for (in bouts also the
+    anticipatory stabilizer's ablations; a changed tool also the stabilizer) and the firm curve."""
+    runs = []
+    for name, (task, over) in VARIANTS.items():
+        mine = BOUT_CONDITIONS if "bout_work_s" in over else VARIANT_CONDITIONS
+        if name in ("hammer-heavy", "hammer-slick"):
+            mine = mine + ("stabilizer",)
+        mine = tuple(c for c in conds if c in mine or c.startswith("firm:"))
+        runs.append(TaskRun(name, task, dict(over), float(seconds or task_seconds(task)), mine))
+    return runs
+
+
+def _long_seconds(experiment: str, long_s: float | None, quick: bool, conds: tuple[str, ...]) -> float:
+    """The long run's length: as asked, or by default ``LONG_RUN_S`` for a full `all` that runs
+    its conditions (none otherwise)."""
+    if long_s is not None:
+        return float(long_s)
+    return LONG_RUN_S if experiment == "all" and not quick and set(LONG_RUN_CONDITIONS) <= set(conds) else 0.0

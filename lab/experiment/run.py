@@ -11,22 +11,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
-
 from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key
 from grasp_stabilizer.lab.experiment.figures import failed_row, frontier_of, summarize, trial_row
 from grasp_stabilizer.lab.experiment.fitting import fit_baselines, shaped_t_min
 from grasp_stabilizer.lab.experiment.jobs import Job
-from grasp_stabilizer.lab.experiment.plan import (
-    LONG_RUN_CONDITIONS,
-    LONG_RUN_TASK,
-    MOTION_FIELDS,
-    SCRIPTED,
-    TRAINING_TASK,
-    Plan,
-    TaskRun,
-    task_seconds,
-)
+from grasp_stabilizer.lab.experiment.plan import MOTION_FIELDS, SCRIPTED, Plan, TaskRun
+from grasp_stabilizer.lab.experiment.side_runs import run_long, run_training
 from grasp_stabilizer.lab.seeds import describe as describe_seeds
 from grasp_stabilizer.lab.seeds import trial_seeds
 from grasp_stabilizer.lab.yardstick import commanded_coupling, stroke_coupling
@@ -446,89 +436,6 @@ class Harness:
             f"tension {row['mean_tension_n']:5.0f} N{rel}  ({wall_s:.1f} s)"
         )
 
-    def run_long(self, plan: Plan) -> dict[str, Any]:
-        """A ``plan.long_s`` stabilized run of ``LONG_RUN_TASK`` (the hammer), ``adaptive`` and
-        ``adaptive-frozen`` from the same seed over the same task model: the prediction error and
-        L_eval over time, with and without the online fine-tunes."""
-        from grasp_stabilizer.apps.system import TrialFailed
-
-        t0 = time.perf_counter()
-        run = TaskRun(LONG_RUN_TASK, LONG_RUN_TASK, {}, plan.long_s)
-        rate = self.cfg.control.rate_hz
-        out: dict[str, Any] = {"task": LONG_RUN_TASK, "seconds": plan.long_s, "rate_hz": rate, "conditions": {}}
-        try:
-            entry = self.model(plan, run, "task", search_seed=plan.seed)
-        except Exception as err:  # noqa: BLE001
-            out["error"] = f"no task model: {err}"
-            return out
-        seed = trial_seeds(plan.seed_range, 1, plan.seed)[0]
-        for cond in LONG_RUN_CONDITIONS:
-            algorithm, _ = controllers.conditions()[cond]
-            try:
-                self.revive()
-                self.client.configure_optimizer(algorithm=algorithm, model_version=entry["model_version"], seed=seed % 2**31)
-                tr = self.client.trial(
-                    trial_steps(plan.long_s, rate),
-                    "optimizer",
-                    seed=seed,
-                    task=LONG_RUN_TASK,
-                    pre_roll_steps=round(self.pre_roll_s * rate),
-                )
-            except (TrialFailed, Exception) as err:  # noqa: BLE001 - reported, the page says so
-                out["conditions"][cond] = {"error": f"{type(err).__name__}: {err}"}
-                continue
-            named = [v for v in tr.version_per_step if v]  # a state answered after the trial ended has no command
-            swaps = sum(1 for a, b in zip(named, named[1:]) if a != b)
-            ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
-            first = tr.steps[0]
-            out["conditions"][cond] = {
-                "error": None,
-                "swaps": swaps,
-                "tool_slide_mm": float(tr.truth["tool_slide_mm"]),
-                "tool_rot_deg": float(tr.truth["tool_rot_deg"]),
-                "released_at_s": tr.truth.get("released_at_s"),
-                "l_eval_ma": [round(float(x), 5) for x in ma],
-                # (seconds since the motion started, error T steps ahead), from the optimizer's live figures
-                "pred_error_T": [[round((k - first) / rate, 2), round(float(eT), 6)] for k, _, eT in tr.pred_error],
-            }
-            self.log(
-                f"long run {cond}: {plan.long_s:g} s, {swaps} model swaps, slide {tr.truth['tool_slide_mm']:.2f} mm, "
-                f"L_eval (2 s avg) at the end {ma[-1]:.3f}"
-            )
-        out["wall_s"] = time.perf_counter() - t0
-        return out
-
-    def run_training(self, plan: Plan) -> dict[str, Any]:
-        """Test L_origin per epoch, Variable vs Constant Search data, over seeds (on ``TRAINING_TASK``)."""
-        from grasp_stabilizer.services.sim_hand.scene import tool_params
-
-        t0 = time.perf_counter()
-        run = TaskRun(TRAINING_TASK, TRAINING_TASK, {}, task_seconds(TRAINING_TASK))
-        curves: dict[str, list[dict[str, Any]]] = {"variable": [], "constant": []}
-        for k in range(plan.training_seeds):
-            for mode in curves:
-                try:
-                    e = self.model(plan, run, mode, search_seed=plan.seed + k, train_seed=k)
-                    curves[mode].append(
-                        {"seed": plan.seed + k, "train_loss": e["train_loss"], "test_loss": e["test_loss"], "error": None}
-                    )
-                except Exception as err:  # noqa: BLE001
-                    curves[mode].append(
-                        {"seed": plan.seed + k, "train_loss": [], "test_loss": [], "error": f"{type(err).__name__}: {err}"}
-                    )
-        final = {}
-        for mode, rs in curves.items():
-            vals = [r["test_loss"][-1] for r in rs if r["test_loss"]]
-            final[mode] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)} if vals else None
-        return {
-            "task": TRAINING_TASK,
-            "tool": tool_params(TRAINING_TASK).resolved(),
-            "epochs": plan.epochs or self.cfg.train.epochs,
-            "curves": curves,
-            "final_test_loss": final,
-            "wall_s": time.perf_counter() - t0,
-        }
-
 
 def machine() -> dict[str, Any]:
     """What the figures were measured on."""
@@ -634,9 +541,9 @@ def run_experiment(
                 if checkpoint:  # what is done so far, in case the run is cut short
                     checkpoint({**results, "wall_s": time.perf_counter() - t0, "partial": True})
             if plan.training:
-                results["training"] = h.run_training(plan)
+                results["training"] = run_training(h, plan)
             if plan.long_s:
-                results["long_run"] = h.run_long(plan)
+                results["long_run"] = run_long(h, plan)
             if plan.experiment == "heldout":
                 from grasp_stabilizer.lab.experiment.heldout import RANGES, heldout_summary
 

@@ -29,7 +29,7 @@ from grasp_stabilizer.shared.contracts.msgs import (
     Mode,
     RawSensorsMsg,
 )
-from grasp_stabilizer.shared.hand.sensing import RawSensors, contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.contracts.sensing import RawSensors, contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.model.evaluation import keep_steps, s_keep_of
 
 

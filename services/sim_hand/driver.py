@@ -17,8 +17,8 @@ from numpy.typing import NDArray
 
 from grasp_stabilizer.services.sim_hand.scene import TaskName, ToolParams
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams, TargetError
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 from grasp_stabilizer.shared.hand.driver import ClockMode, DriverLimits
-from grasp_stabilizer.shared.hand.sensing import RawSensors
 
 T = TypeVar("T")
 
@@ -70,6 +70,27 @@ class SimHandDriver:
         self._stop = threading.Event()
         self._error: BaseException | None = None
         self.overruns = 0
+
+    @classmethod
+    def from_config(
+        cls, cfg: Any, task: TaskName, tool: ToolParams | None, seed: int = 0, *, in_process: bool = False
+    ) -> SimHandDriver:
+        """The simulated hand the config describes (``sim_hand``: which hand and its ``hands.<name>``
+        section, its clock and phase, whether it records the tool's load; ``control.rate_hz``) holding
+        ``tool`` for ``task``: the one place a simulated hand is built from a config. ``in_process``:
+        driven by a loop in this process (the pipeline, ``sim run``), so lockstep whatever the
+        config's clock says."""
+        sc = cfg.sim_hand
+        return cls(
+            task,
+            tool,
+            seed=seed,
+            clock="lockstep" if in_process else sc.clock,
+            params=SimParams(rate_hz=cfg.control.rate_hz, record_load=sc.record_load),
+            phase=0.0 if in_process else sc.clock_phase,
+            hand=sc.hand,
+            hand_settings=cfg.hands.get(sc.hand),
+        )
 
     # --- HandDriver ---------------------------------------------------------------------------
     def connect(self) -> DriverLimits:

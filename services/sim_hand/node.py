@@ -13,7 +13,6 @@ from typing import Any, Callable
 
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
-from grasp_stabilizer.services.sim_hand.sim import SimParams
 from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
 from grasp_stabilizer.shared.contracts.config import Config
 from grasp_stabilizer.shared.contracts.msgs import ArmPlan, SimReply, SimRequest, SimTruth
@@ -50,16 +49,7 @@ class SimHandNode:
         )
 
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
-        return SimHandDriver(
-            task,
-            tool_params(task, **tool),
-            seed=seed,
-            clock=self.sc.clock,  # type: ignore[arg-type]
-            params=SimParams(rate_hz=self.cfg.control.rate_hz, record_load=self.sc.record_load),
-            phase=self.sc.clock_phase,
-            hand=self.sc.hand,
-            hand_settings=self.cfg.hands.get(self.sc.hand),
-        )
+        return SimHandDriver.from_config(self.cfg, task, tool_params(task, **tool), seed)  # type: ignore[arg-type]
 
     @property
     def driver(self) -> SimHandDriver:

@@ -6,7 +6,7 @@ and, for the broom, the other hand. Nothing in it injects force, slip or release
 to the grip comes from contacts, friction and the tendons.
 
 The hand is a plug-in (:mod:`grasp_stabilizer.services.sim_hand.hands`): the project's hand by
-default, or another (MyoHand). Readings are SI (:class:`grasp_stabilizer.shared.hand.sensing.RawSensors`),
+default, or another (MyoHand). Readings are SI (:class:`grasp_stabilizer.shared.contracts.sensing.RawSensors`),
 per channel: length (m), length velocity (m/s), tension (N, pulling positive), and the hand's touch
 sensors (N), the touch sensors averaged over the control period (they chatter at impacts), all with
 seeded Gaussian noise.
@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from grasp_stabilizer.services.sim_hand import tasks
 from grasp_stabilizer.services.sim_hand.scene import HandName, Scene, TaskName, ToolParams, build_scene, tool_params
-from grasp_stabilizer.shared.hand.sensing import RawSensors
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 
 
 class SimulationDiverged(RuntimeError):

@@ -18,7 +18,7 @@ slip), and a firmer command (shorter target lengths) both restores contact and r
 the controller has something to work with. Load cells: five fingertips (index and middle share
 muscle 1 by a pulley, ring and little muscle 2, the thumb muscles 3 and 4) and four palm zones,
 averaged over the control period, with seeded Gaussian noise. Readings are SI
-(:class:`grasp_stabilizer.shared.hand.sensing.RawSensors`); the plant never sees model units.
+(:class:`grasp_stabilizer.shared.contracts.sensing.RawSensors`); the plant never sees model units.
 
 Other sizes (``n_muscles``, ``n_loadcells``: a hand of another shape, for the tests that every size
 comes from the hand): the per-muscle constants repeat in order, each muscle drives two finger
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 from grasp_stabilizer.shared.hand.driver import DriverLimits
-from grasp_stabilizer.shared.hand.sensing import RawSensors
 
 N_MUSCLES = 4
 N_LOADCELLS = 9

@@ -5,8 +5,8 @@ the field name (``u_min_mm``); the model-unit form is a derived property (``u_mi
 the paper leaves open are marked "(choice)" in the field description.
 
 A config is loaded from an optional JSON file plus ``section.field=value`` overrides
-(:func:`load_config`); an out-of-range value is refused with a :class:`ConfigError` that names
-the field.
+(:func:`load_config`; the overrides set and moved settings refused by :mod:`.overrides`); an
+out-of-range value is refused with a :class:`ConfigError` that names the field.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from grasp_stabilizer.shared.contracts import units
 from grasp_stabilizer.shared.contracts.errors import ConfigError
+from grasp_stabilizer.shared.contracts.overrides import config_tree
 
 
 class _Section(BaseModel):
@@ -489,83 +490,12 @@ def _format_validation_error(err: ValidationError) -> str:
     return "invalid configuration: " + "; ".join(parts)
 
 
-def _parse_value(text: str) -> Any:
-    """Parse an override value as JSON when it is JSON (numbers, bools, lists), else as a string."""
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-#: Settings that moved: the old dotted name -> the new one (refused under the old name, with the
-#: new one in the message). A whole old section maps by its prefix.
-MOVED: dict[str, str] = {
-    "baselines.firm_squeeze_mm": "controllers.firm.squeeze_mm",
-    "baselines.reactive_kp": "controllers.reactive.kp",
-    "baselines.reactive_ki": "controllers.reactive.ki",
-    "baselines.mppi_samples": "controllers.mppi.samples",
-    "baselines.mppi_iters": "controllers.mppi.iters",
-    "baselines.mppi_lambda": "controllers.mppi.temperature",
-    "baselines.mppi_sigma": "controllers.mppi.sigma",
-    "adapt.robust_target": "controllers.adaptive.robust_target",
-    "adapt.residual_steps": "controllers.adaptive.residual_steps",
-    "adapt.c_min": "controllers.adaptive.c_min",
-    "anticipation.": "controllers.anticipatory.",
-    "scheduled.": "controllers.scheduled.",
-}
-
-
-def _moved(tree: Mapping[str, Any]) -> list[str]:
-    """The moved settings that ``tree`` still names, as "old -> new" (leaf keys only)."""
-    out = []
-
-    def walk(node: Mapping[str, Any], prefix: str) -> None:
-        for k, v in node.items():
-            key = f"{prefix}{k}"
-            if isinstance(v, Mapping) and v and key not in MOVED:
-                walk(v, key + ".")
-                continue
-            new = MOVED.get(key) or next(
-                (n + key[len(o) :] for o, n in MOVED.items() if o.endswith(".") and key.startswith(o)), None
-            )
-            if new is not None:
-                out.append(f"{key} is now {new}")
-
-    walk(tree, "")
-    return out
-
-
-def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
-    keys = dotted.split(".")
-    node = tree
-    for k in keys[:-1]:
-        child = node.setdefault(k, {})
-        if not isinstance(child, dict):
-            raise ConfigError(f"invalid configuration: {dotted}: {k} is not a section")
-        node = child
-    node[keys[-1]] = value
-
-
 def build_config(data: Mapping[str, Any] | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> Config:
     """Validate a config from a mapping plus overrides (``"stabilizer.c_epoch=5"`` or a dict).
 
     Raises :class:`ConfigError` naming every offending field.
     """
-    tree: dict[str, Any] = json.loads(json.dumps(dict(data or {})))  # deep copy, plain types
-    items = overrides.items() if isinstance(overrides, Mapping) else None
-    if items is None:
-        pairs = []
-        for ov in overrides:
-            if "=" not in ov:
-                raise ConfigError(f"invalid configuration: override {ov!r} is not section.field=value")
-            key, _, val = ov.partition("=")
-            pairs.append((key.strip(), _parse_value(val.strip())))
-        items = pairs
-    for key, val in items:
-        _set_dotted(tree, key, val)
-    moved = _moved(tree)
-    if moved:
-        raise ConfigError("invalid configuration: moved settings: " + "; ".join(moved))
+    tree = config_tree(data, overrides)
     try:
         cfg = Config.model_validate(tree)
     except ValidationError as err:

@@ -6,20 +6,29 @@ model from Variable or from Constant Search), the plots' colours and the CLI's h
 implementation lives in the optimizer service and is imported only there (``impl``), so the
 registry is light: hand-IO and the clients read it without importing numpy-heavy code or torch.
 
-Adding a controller (docs/extending.md): one file in ``services/optimizer/controllers/`` with a
-class that has ``step(s_t, i_t, s_keep, u_sent) -> StepResult`` and ``reset()`` and, if it has
-settings, a pydantic model of them (a :class:`ControllerSettings`); plus one ``register(...)`` call
-that names both - here, or in a plug-in module named in the config's ``plugins`` (imported by every
-process at start, so that every process knows the name). Its settings are the config's
-``controllers.<name>`` section, validated against its model where the controller is built (the
-optimizer, at start) and printed by ``grasp-stabilizer config``; the light processes (hand-IO, the
-clients) check only that the section names a registered controller.
+Controllers are found where they live, as tasks and hands are: each file of
+``services/optimizer/controllers/`` (:data:`IN_TREE`) declares its own ``CONTROLLER =
+ControllerSpec(...)`` (or ``CONTROLLERS = (...)`` for several), and the registry reads it from
+the file's source (its keywords are literals) without importing the file, so knowing the names
+loads no engine. A plug-in module named in the config's ``plugins`` does the same (it is imported,
+in every process at start, and its ``CONTROLLER``/``CONTROLLERS`` registered). ``impl`` and
+``settings`` name a class of the file itself (``"Firm"``) or any ``"module:Class"``.
+
+A controller's settings are the config's ``controllers.<name>`` section, validated against its
+model where the controller is built (the optimizer, at start) and printed by ``grasp-stabilizer
+config``; the light processes (hand-IO, the clients) check only that the section names a
+registered controller (docs/extending.md).
 """
 
 from __future__ import annotations
 
+import ast
+import dataclasses
 import importlib
+import importlib.util
+import pkgutil
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -60,15 +69,22 @@ class ControllerSpec:
     #: its levels (``firm:K``, through ``param``) make the firm curve, against which the results
     #: page measures every other condition's effort (T_min, ``tension_ratio``); one controller is
     frontier: bool = False
+    #: where it is listed (conditions, tables, help): the shipped ones in the paper's order, a plug-in's after
+    order: int = 100
 
     @property
     def settings_section(self) -> str:
         return self.section or self.name
 
 
-_CONTROLLERS: Registry[ControllerSpec] = Registry("controller", lambda a, b: a == b)
-REGISTRY = _CONTROLLERS.items  # name -> spec, for reading
+_CONTROLLERS: Registry[ControllerSpec] = Registry("controller", lambda a, b: a == b, order=lambda s: s.order)
+REGISTRY = _CONTROLLERS.items  # name -> spec, in their order, for reading
 get, names = _CONTROLLERS.get, _CONTROLLERS.names
+
+#: The package whose files are the shipped controllers (named, never imported here).
+IN_TREE = "grasp_stabilizer.services.optimizer.controllers"
+#: The names a controller file declares its registration under.
+DECLARED = ("CONTROLLER", "CONTROLLERS")
 
 
 def register(spec: ControllerSpec) -> ControllerSpec:
@@ -77,7 +93,59 @@ def register(spec: ControllerSpec) -> ControllerSpec:
     clash = {c for c in spec.conditions for s in REGISTRY.values() if s.name != spec.name and c in s.conditions}
     if clash:
         raise ValueError(f"condition(s) {', '.join(sorted(clash))} of {spec.name!r} belong to another controller")
-    return _CONTROLLERS.register(spec)
+    out = _CONTROLLERS.register(spec)
+    ordered = sorted(REGISTRY.items(), key=lambda kv: kv[1].order)  # in place: readers hold this dict
+    REGISTRY.clear()
+    REGISTRY.update(ordered)
+    return out
+
+
+def qualified(spec: ControllerSpec, module: str) -> ControllerSpec:
+    """``spec`` with ``impl`` and ``settings`` given as a class of ``module`` made ``"module:Class"``."""
+    q = lambda ref: ref if ref is None or ":" in ref else f"{module}:{ref}"  # noqa: E731
+    return dataclasses.replace(spec, impl=q(spec.impl), settings=q(spec.settings))
+
+
+class DeclarationError(ValueError):
+    """A controller file whose ``CONTROLLER`` is not a ``ControllerSpec(...)`` of literals."""
+
+
+def declared_in_source(source: str, where: str = "<source>") -> list[ControllerSpec]:
+    """The ``ControllerSpec`` calls a module's source assigns to ``CONTROLLER``/``CONTROLLERS`` at
+    its top level, read without running it: every argument must be a literal."""
+    out: list[ControllerSpec] = []
+    for node in ast.parse(source, filename=where).body:
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AnnAssign) else []
+        if not any(isinstance(t, ast.Name) and t.id in DECLARED for t in targets) or node.value is None:
+            continue
+        calls = node.value.elts if isinstance(node.value, (ast.Tuple, ast.List)) else [node.value]
+        for call in calls:
+            if not (isinstance(call, ast.Call) and getattr(call.func, "id", None) == "ControllerSpec"):
+                raise DeclarationError(f"{where}:{call.lineno}: a controller is declared as ControllerSpec(...)")
+            try:
+                args = [ast.literal_eval(a) for a in call.args]
+                kwargs = {k.arg: ast.literal_eval(k.value) for k in call.keywords if k.arg}
+            except ValueError:
+                raise DeclarationError(
+                    f"{where}:{call.lineno}: ControllerSpec(...) takes literals only (it is read, not run)"
+                ) from None
+            out.append(ControllerSpec(*args, **kwargs))
+    return out
+
+
+def discover(package: str = IN_TREE) -> list[ControllerSpec]:
+    """Register every controller declared by a file of ``package`` (read, not imported)."""
+    spec = importlib.util.find_spec(package)  # imports its parents only (light __init__ files)
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    found = []
+    for info in pkgutil.iter_modules(spec.submodule_search_locations):
+        path = Path(info.module_finder.path) / f"{info.name}.py"  # type: ignore[union-attr]
+        if info.ispkg or not path.exists():
+            continue
+        for s in declared_in_source(path.read_text(), str(path)):
+            found.append(register(qualified(s, f"{package}.{info.name}")))
+    return found
 
 
 def conditions() -> dict[str, tuple[str, str | None]]:
@@ -173,165 +241,18 @@ def check_sections(cfg: Any, validate: bool = False) -> None:
             settings_for(cfg, sec)
 
 
-# --- the controllers that ship ----------------------------------------------------------------------
-register(
-    ControllerSpec(
-        "feedforward",
-        "grasp_stabilizer.services.optimizer.controllers.feedforward:Feedforward",
-        "the grasp posture only (u = 0), no model",
-        needs_model=False,
-        timed=False,
-        conditions={"none": None},
-        colours={"none": "#7f7f7f"},
-    )
-)
-register(
-    ControllerSpec(
-        "stabilizer",
-        "grasp_stabilizer.services.optimizer.engine.core:GraspStabilizer",
-        "the paper's grasping stabilizer (gradient search over L_opt)",
-        conditions={"stabilizer": "variable", "stabilizer-constant": "constant"},
-        colours={"stabilizer": "#d62728", "stabilizer-constant": "#1f77b4"},
-    )
-)
-register(
-    ControllerSpec(
-        "adaptive",
-        "grasp_stabilizer.services.optimizer.controllers.adaptive:AdaptiveStabilizer",
-        "the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
-        conditions={"adaptive": "task"},
-        settings="grasp_stabilizer.services.optimizer.controllers.adaptive:Settings",
-        colours={"adaptive": "#ff7f0e"},
-    )
-)
-register(
-    ControllerSpec(
-        "adaptive-frozen",
-        "grasp_stabilizer.services.optimizer.controllers.adaptive:FrozenAdaptive",
-        "the adaptive stabilizer without its online fine-tunes (the ablation)",
-        conditions={"adaptive-frozen": "task"},
-        settings="grasp_stabilizer.services.optimizer.controllers.adaptive:Settings",
-        section="adaptive",
-        colours={"adaptive-frozen": "#e6b800"},
-    )
-)
-register(
-    ControllerSpec(
-        "firm",
-        "grasp_stabilizer.services.optimizer.controllers.firm:Firm",
-        "the grasp posture squeezed by controllers.firm.squeeze_mm (4 mm; firm:K for K mm) throughout, no model",
-        needs_model=False,
-        timed=False,
-        conditions={"firm": None},
-        colours={"firm": "#8c564b"},
-        param="controllers.firm.squeeze_mm",
-        settings="grasp_stabilizer.services.optimizer.controllers.firm:Settings",
-        frontier=True,
-    )
-)
-register(
-    ControllerSpec(
-        "scheduled",
-        "grasp_stabilizer.services.optimizer.controllers.scheduled:Scheduled",
-        "the firm squeeze (controllers.scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
-        needs_model=False,
-        timed=False,
-        conditions={"scheduled": None},
-        colours={"scheduled": "#17becf"},
-        param="controllers.scheduled.level_mm",
-        uses_plan=True,
-        settings="grasp_stabilizer.services.optimizer.controllers.scheduled:Settings",
-    )
-)
-register(
-    ControllerSpec(
-        "firm-shaped",
-        "grasp_stabilizer.services.optimizer.controllers.firm_shaped:FirmShaped",
-        "a constant squeeze shaped per channel (controllers.firm-shaped.levels_mm), throughout; no model",
-        needs_model=False,
-        timed=False,
-        conditions={"firm-shaped": None},
-        colours={"firm-shaped": "#c49c94"},
-        settings="grasp_stabilizer.services.optimizer.controllers.firm_shaped:Settings",
-    )
-)
-register(
-    ControllerSpec(
-        "load-coupled",
-        "grasp_stabilizer.services.optimizer.controllers.load_coupled:LoadCoupled",
-        "a squeeze that follows the load the arm's plan predicts (its stroke amplitude ahead), at a margin; relaxed at rest; no model",
-        needs_model=False,
-        timed=False,
-        conditions={"load-coupled": None},
-        colours={"load-coupled": "#aec7e8"},
-        uses_plan=True,
-        settings="grasp_stabilizer.services.optimizer.controllers.load_coupled:Settings",
-    )
-)
-register(
-    ControllerSpec(
-        "anticipatory",
-        "grasp_stabilizer.services.optimizer.controllers.anticipatory:AnticipatoryStabilizer",
-        "the paper's search over a motion-aware model (the arm's plan as input), an effort term on the predicted tension, a reflex on the load cells",
-        conditions={"anticipatory": "plan", "anticipatory-noplan": "plan-blind"},
-        colours={"anticipatory": "#e377c2", "anticipatory-noplan": "#c5b0d5"},
-        uses_plan=True,
-        settings="grasp_stabilizer.services.optimizer.controllers.anticipatory:Settings",
-    )
-)
-register(
-    ControllerSpec(
-        "anticipatory-noreflex",
-        "grasp_stabilizer.services.optimizer.controllers.anticipatory:AnticipatoryNoReflex",
-        "the anticipatory stabilizer without its reflex (the ablation)",
-        conditions={"anticipatory-noreflex": "plan"},
-        colours={"anticipatory-noreflex": "#f7b6d2"},
-        uses_plan=True,
-        settings="grasp_stabilizer.services.optimizer.controllers.anticipatory:Settings",
-        section="anticipatory",
-    )
-)
-register(
-    ControllerSpec(
-        "anticipatory-noeffort",
-        "grasp_stabilizer.services.optimizer.controllers.anticipatory:AnticipatoryNoEffort",
-        "the anticipatory stabilizer without its effort term (the ablation)",
-        conditions={"anticipatory-noeffort": "plan"},
-        colours={"anticipatory-noeffort": "#bcbd22"},
-        uses_plan=True,
-        settings="grasp_stabilizer.services.optimizer.controllers.anticipatory:Settings",
-        section="anticipatory",
-    )
-)
-register(
-    ControllerSpec(
-        "reactive",
-        "grasp_stabilizer.services.optimizer.controllers.reactive:ReactiveGrip",
-        "PI on the summed load cells, no model",
-        needs_model=False,
-        conditions={"reactive": None},
-        settings="grasp_stabilizer.services.optimizer.controllers.reactive:Settings",
-        colours={"reactive": "#2ca02c"},
-    )
-)
-register(
-    ControllerSpec(
-        "mppi",
-        "grasp_stabilizer.services.optimizer.controllers.mppi:MPPI",
-        "sampling (MPPI) over the same model and L_opt",
-        conditions={"mppi": "variable"},
-        settings="grasp_stabilizer.services.optimizer.controllers.mppi:Settings",
-        colours={"mppi": "#9467bd"},
-    )
-)
-
-
 def load_plugins(modules: list[str] | tuple[str, ...]) -> None:
-    """Import plug-in modules (each registers its controllers or tasks when imported)."""
-    import importlib
-
+    """Import plug-in modules: each registers its tasks or hands when imported, and the
+    controllers it declares (``CONTROLLER``/``CONTROLLERS``) are registered here."""
     for m in modules:
         try:
-            importlib.import_module(m)
+            mod = importlib.import_module(m)
         except ImportError as err:
             raise ImportError(f"plug-in module {m!r} (config plugins) cannot be imported: {err}") from None
+        for name in DECLARED:
+            decl = getattr(mod, name, None)
+            for s in decl if isinstance(decl, (tuple, list)) else [decl] if decl is not None else []:
+                register(qualified(s, m))
+
+
+discover()

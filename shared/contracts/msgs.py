@@ -36,6 +36,14 @@ class Message(BaseModel):
         return v
 
 
+class Reply(Message):
+    """Base of every answer to a request: whether it was carried out, and why not. Each reply type
+    says in its docstring what ``ok`` means for its request."""
+
+    ok: bool = Field(..., description="Whether the request was carried out (each reply type says what that means).")
+    error: str = Field("", description="Why not, when not ok.")
+
+
 # --- the driver link (hand_io <-> sim_hand or a hardware bridge) ----------------------------------
 class RawSensorsMsg(Message):
     """One reading of the hand's sensors, SI units, as a driver publishes it."""
@@ -136,12 +144,10 @@ class ControlRequest(Message):
     keep_s: float = Field(1.0, gt=0, le=30, description="For capture_keep: seconds to average s over.")
 
 
-class ControlReply(Message):
+class ControlReply(Reply):
     """hand_io's answer: the state of arbitration and the counters."""
 
     SCHEMA: ClassVar[str] = "grasp.ControlReply/1"
-    ok: bool = Field(..., description="Whether the request was carried out.")
-    error: str = Field("", description="Why not, when not ok.")
     mode: Mode = Field(..., description="Current mode.")
     controller: str = Field("", description="Current active controller.")
     step: int = Field(..., ge=0, description="Current step.")
@@ -201,12 +207,10 @@ class SimRequest(Message):
     )
 
 
-class SimReply(Message):
+class SimReply(Reply):
     """sim_hand's answer, with ground truth the real robot never has."""
 
     SCHEMA: ClassVar[str] = "grasp.SimReply/1"
-    ok: bool = Field(..., description="Whether the request was carried out.")
-    error: str = Field("", description="Why not.")
     step: int = Field(..., ge=0, description="The hand's current step.")
     task: str = Field(..., description="Current task.")
     episode: int = Field(0, ge=0, description="Current grasp episode.")
@@ -287,12 +291,10 @@ class CollectRequest(Message):
     )
 
 
-class CollectReply(Message):
-    """The collector's answer: the dataset id, and whether it started."""
+class CollectReply(Reply):
+    """The collector's answer: the dataset id, and whether it started. ``ok``: the collection started."""
 
     SCHEMA: ClassVar[str] = "grasp.CollectReply/1"
-    ok: bool = Field(..., description="Started.")
-    error: str = Field("", description="Why not.")
     dataset_id: str = Field("", description="Where the data goes.")
 
 
@@ -320,12 +322,10 @@ class DatasetQuery(Message):
     dataset_id: str = Field("", description="Which dataset; empty lists them all.")
 
 
-class DatasetReply(Message):
-    """Datasets known to the collector, or one dataset's Parquet bytes."""
+class DatasetReply(Reply):
+    """Datasets known to the collector, or one dataset's Parquet bytes. ``ok``: the dataset was found."""
 
     SCHEMA: ClassVar[str] = "grasp.DatasetReply/1"
-    ok: bool = Field(..., description="Found.")
-    error: str = Field("", description="Why not.")
     ids: list[str] = Field(default_factory=list, description="For a listing: every dataset id.")
     rows: int = Field(0, ge=0, description="Rows of the fetched dataset.")
     parquet: bytes = Field(b"", description="The dataset file (Parquet), for a fetch.")
@@ -346,12 +346,10 @@ class TrainRequest(Message):
     )
 
 
-class TrainReply(Message):
-    """The trainer's answer to a start request."""
+class TrainReply(Reply):
+    """The trainer's answer to a start request. ``ok``: training started (``error``: an unknown dataset, too short)."""
 
     SCHEMA: ClassVar[str] = "grasp.TrainReply/1"
-    ok: bool = Field(..., description="Started.")
-    error: str = Field("", description="Why not (unknown dataset, too short).")
     run_id: str = Field("", description="Id of the run; progress is published under it.")
 
 
@@ -373,12 +371,10 @@ class FinetuneRequest(Message):
     )
 
 
-class FinetuneReply(Message):
-    """The outcome of a fine-tune: the new version and its artifact if accepted, both held-out errors either way."""
+class FinetuneReply(Reply):
+    """The outcome of a fine-tune: the new version and its artifact if accepted, both held-out errors either way. ``ok``: the fine-tune ran, whether its model was accepted or not."""
 
     SCHEMA: ClassVar[str] = "grasp.FinetuneReply/1"
-    ok: bool = Field(..., description="The fine-tune ran (accepted or not).")
-    error: str = Field("", description="Why it could not run.")
     accepted: bool = Field(False, description="The new model predicts the held-out steps better than the base (by adapt.margin).")
     version: str = Field("", description="The new model's version (accepted only; stored and served on model/get).")
     artifact: bytes = Field(b"", description="The new model's safetensors file (accepted only).")
@@ -403,12 +399,10 @@ class ModelQuery(Message):
     version: str = Field("latest", description="A version, or 'latest'.")
 
 
-class ModelReply(Message):
-    """A model artifact: safetensors bytes with the JSON header inside."""
+class ModelReply(Reply):
+    """A model artifact: safetensors bytes with the JSON header inside. ``ok``: the model was found."""
 
     SCHEMA: ClassVar[str] = "grasp.ModelReply/1"
-    ok: bool = Field(..., description="Found.")
-    error: str = Field("", description="Why not.")
     version: str = Field("", description="The version sent.")
     artifact: bytes = Field(b"", description="The safetensors file.")
 
@@ -449,11 +443,11 @@ class OptimizerControl(Message):
     )
 
 
-class OptimizerReply(Message):
+class OptimizerReply(Reply):
     """The optimizer's status."""
 
     SCHEMA: ClassVar[str] = "grasp.OptimizerReply/1"
-    ok: bool = Field(True, description="Whether a control request was carried out.")
+    ok: bool = Field(True, description="Whether a control request was carried out (a status reply: true).")
     error: str = Field("", description="Why not; or the last model that failed to load.")
     model_version: str = Field("", description="The model in use; empty before one is loaded.")
     algorithm: Algorithm = Field("stabilizer", description="Which algorithm commands.")

@@ -1,4 +1,4 @@
-"""The driver link's wire conversion: :class:`grasp_stabilizer.shared.hand.sensing.RawSensors` <-> ``RawSensorsMsg``.
+"""The driver link's wire conversion: :class:`grasp_stabilizer.shared.contracts.sensing.RawSensors` <-> ``RawSensorsMsg``.
 
 One place for both directions, used by the bridge kit (the sending side) and hand-IO (the
 receiving side). Light: numpy and the message types only.
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from grasp_stabilizer.shared.contracts.msgs import RawSensorsMsg
-from grasp_stabilizer.shared.hand.sensing import RawSensors
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 
 
 def to_raw(msg: RawSensorsMsg) -> RawSensors:

@@ -1,7 +1,7 @@
 """The one protocol every hand speaks: the simulated hand and a real hardware bridge alike.
 
 hand-IO talks to a :class:`HandDriver` and cannot tell which is behind it. Readings are SI
-(:class:`grasp_stabilizer.shared.hand.sensing.RawSensors`); targets are muscle lengths in metres; the conversion to model
+(:class:`grasp_stabilizer.shared.contracts.sensing.RawSensors`); targets are muscle lengths in metres; the conversion to model
 units is hand-IO's job. Light: numpy only, no torch, mujoco or rerun.
 
 Clocks (docs/design.md): a driver runs either in **lockstep** - ``write`` advances the hand one
@@ -20,7 +20,7 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.shared.hand.sensing import RawSensors
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 
 ClockMode = Literal["lockstep", "realtime"]
 

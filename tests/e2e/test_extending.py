@@ -85,3 +85,70 @@ def test_a_hand_is_one_driver_file_served_by_the_kit(tmp_path):
         os.killpg(bridge.pid, signal.SIGINT)
         bridge.wait(timeout=20)
         sysp.stop()
+
+
+IN_TREE_CONTROLLER = '''"""A controller added in-tree by one file (tests/e2e/test_extending.py writes it, runs it, removes it)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from grasp_stabilizer.services.optimizer.engine.core import StepResult
+from grasp_stabilizer.shared.contracts.controllers import ControllerSpec
+
+CONTROLLER = ControllerSpec(
+    name="one-file-squeeze",
+    impl="OneFileSqueeze",
+    summary="1.5 mm tighter than the grasp, throughout; no model",
+    needs_model=False,
+    conditions={"one-file-squeeze": None},
+)
+
+
+class OneFileSqueeze:
+    """1.5 mm tighter than the grasp posture on every channel the hand has."""
+
+    def __init__(self, cfg):
+        self.m = cfg.hand.n_muscles
+
+    def reset(self):
+        pass
+
+    def step(self, s_t, i_t, s_keep, u_sent=None):
+        return StepResult.model_free(np.full(self.m, -0.15), time.perf_counter())
+'''
+
+
+def _git_status() -> list[str] | None:
+    try:
+        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=ROOT, capture_output=True, text=True)
+    except FileNotFoundError:
+        return None
+    return sorted(r.stdout.splitlines()) if r.returncode == 0 else None
+
+
+def test_an_in_tree_controller_is_one_file_and_nothing_else(tmp_path):
+    """docs/extending.md's in-tree recipe: one file in services/optimizer/controllers/, nothing
+    else touched, and every process knows it: the experiment runs it over the services."""
+    before = _git_status()
+    if before is None:
+        pytest.skip("not a git checkout: cannot show that nothing else changed")
+    path = ROOT / "services" / "optimizer" / "controllers" / "one_file_squeeze.py"
+    assert not path.exists()
+    path.write_text(IN_TREE_CONTROLLER)
+    try:
+        assert _git_status() == sorted(before + [f"?? {path.relative_to(ROOT).as_posix()}"])
+        out = tmp_path / "r.json"
+        cmd = [sys.executable, "-m", "grasp_stabilizer.apps.cli", "experiment", "hammer", "--quick", "--seconds", "2"]
+        cmd += ["--conditions", "none,one-file-squeeze", "--cache", str(tmp_path / "cache"), "--json", str(out)]
+        cmd += ["--doc", str(tmp_path / "r.md"), "--plots", str(tmp_path / "plots")]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        rows = json.loads(out.read_text())["experiments"]["hammer"]["conditions"]
+        assert all(row["error"] is None for rs in rows.values() for row in rs), rows
+        assert rows["one-file-squeeze"][0]["mean_tension_n"] > rows["none"][0]["mean_tension_n"]  # it really squeezed
+    finally:
+        path.unlink()
+    assert _git_status() == before

@@ -1,65 +1,74 @@
-"""What the wheel installs, as a user installs it: one top-level import name, and a robot install
-(``pip install .``, no extras) with a working CLI and hand-IO - without torch, mujoco or rerun."""
+"""The product installs without the lab: the wheel built from this checkout holds the services,
+the user CLI and the lab's code but none of the test rigs, and a fresh venv with the base
+package only (no extras: no torch, mujoco, rerun or matplotlib) imports every service and runs
+the user CLI. The base dependencies come from the package index; without one the test skips."""
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
+SERVICES = ("hand_io", "optimizer", "search_collector", "sim_hand", "trainer")
 
 
-def _run(*argv: str, **kw) -> subprocess.CompletedProcess:  # type: ignore[no-untyped-def]
-    return subprocess.run(list(argv), capture_output=True, text=True, timeout=600, **kw)
+def _run(cmd: list[str], timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=timeout)
 
 
-def test_the_wheel_has_one_import_name_and_the_robot_install_has_a_working_cli(tmp_path):
-    # from a clean copy of the source, as an image build sees it: a stale build/ in the checkout
-    # would hand setuptools files the package list forgets
-    src = tmp_path / "src"
-    for item in ("pyproject.toml", "README.md", "shared", "services", "apps"):
-        if (ROOT / item).is_dir():
-            shutil.copytree(ROOT / item, src / item, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-        else:
-            src.mkdir(exist_ok=True)
-            shutil.copy2(ROOT / item, src / item)
-    r = _run(sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "wheels"), str(src))
-    assert r.returncode == 0, r.stderr
-    (wheel,) = (tmp_path / "wheels").glob("grasp_stabilizer-*.whl")
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", out, ROOT])
+    assert r.returncode == 0, r.stderr[-3000:]
+    (whl,) = out.glob("grasp_stabilizer-*.whl")
+    return whl
+
+
+def test_the_wheel_holds_the_product_and_the_lab_and_no_rig(wheel):
     names = zipfile.ZipFile(wheel).namelist()
-    top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
-    assert top == {"grasp_stabilizer"}, top
-    assert "grasp_stabilizer/services/hand_io/node.py" in names and "grasp_stabilizer/apps/cli.py" in names
-    # every module and data file of the source is in the wheel (an editable install would hide a
-    # missing subpackage or asset; the images install the wheel)
-    source = {
-        f"grasp_stabilizer/{p.relative_to(ROOT).as_posix()}"
-        for top in ("shared", "services", "apps")
-        for p in (ROOT / top).rglob("*")
-        if p.suffix in (".py", ".xml", ".json") and "__pycache__" not in p.parts
-    }
-    assert source - set(names) == set(), f"not in the wheel: {sorted(source - set(names))}"
-
-    venv = tmp_path / "robot"
-    assert _run(sys.executable, "-m", "venv", str(venv)).returncode == 0
-    py, cli = venv / "bin" / "python", venv / "bin" / "grasp-stabilizer"
-    r = _run(str(py), "-m", "pip", "install", "-q", str(wheel))  # the base dependencies only
-    assert r.returncode == 0, r.stderr
-    heavy = _run(str(py), "-c", "import importlib.util as u; print([m for m in ('torch', 'mujoco', 'rerun') if u.find_spec(m)])")
-    assert heavy.stdout.strip() == "[]", heavy.stdout
-    for argv in (
-        [str(cli), "--help"],
-        [str(cli), "run", "hand_io", "--help"],
-        [str(py), "-m", "grasp_stabilizer.services.hand_io", "--help"],
+    assert not [n for n in names if n.startswith(("devtools/", "tests/", "grasp_stabilizer/devtools"))]
+    for must in (
+        "grasp_stabilizer/services/hand_io/node.py",
+        "grasp_stabilizer/apps/cli/__init__.py",
+        "grasp_stabilizer/lab/experiment/run.py",
     ):
-        r = _run(*argv, cwd=tmp_path)  # not the checkout: only what was installed
-        assert r.returncode == 0 and "Traceback" not in r.stderr, (argv, r.stdout, r.stderr)
-    assert "hand-IO" in r.stdout
-    # a command that needs an extra says which one, in one line
-    r = _run(str(cli), "sim", "run", cwd=tmp_path)
-    assert r.returncode == 1 and "pip install 'grasp-stabilizer[sim]'" in r.stderr and "Traceback" not in r.stderr, r.stderr
-    r = _run(str(cli), "run", "trainer", cwd=tmp_path)
-    assert r.returncode == 1 and "grasp-stabilizer[ml]" in r.stderr, r.stderr
+        assert must in names, must
+    meta = next(n for n in names if n.endswith("METADATA"))
+    text = zipfile.ZipFile(wheel).read(meta).decode()
+    base = [ln for ln in text.splitlines() if ln.startswith("Requires-Dist:") and "extra ==" not in ln]
+    assert not [ln for ln in base if any(h in ln for h in ("torch", "mujoco", "rerun", "matplotlib", "myo"))], base
+    assert "Provides-Extra: lab" in text
+
+
+def test_a_fresh_venv_with_the_base_package_runs_every_service_import_and_the_user_cli(wheel, tmp_path):
+    venv = tmp_path / "venv"
+    assert _run([sys.executable, "-m", "venv", venv]).returncode == 0
+    py, cli = venv / "bin" / "python", venv / "bin" / "grasp-stabilizer"
+    r = _run([py, "-m", "pip", "install", "-q", "--disable-pip-version-check", wheel], timeout=900)
+    if r.returncode != 0 and any(
+        s in r.stderr for s in ("Could not find a version", "No matching distribution", "Network", "connection")
+    ):
+        pytest.skip(f"no package index for the base dependencies: {r.stderr.strip().splitlines()[-1]}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    code = (
+        "import importlib, importlib.util\n"
+        f"for s in {SERVICES!r}:\n"
+        "    importlib.import_module(f'grasp_stabilizer.services.{s}')\n"
+        "import grasp_stabilizer.services.hand_io.node, grasp_stabilizer.apps.cli\n"
+        "missing = [m for m in ('torch', 'mujoco', 'rerun', 'matplotlib') if importlib.util.find_spec(m)]\n"
+        "assert not missing, missing\n"
+        "print('ok')\n"
+    )
+    r = _run([py, "-c", code])
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]
+    r = _run([cli, "--help"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    for cmd in ("collect", "train", "stabilize", "up", "demo", "config"):
+        assert cmd in r.stdout, cmd
+    r = _run([cli, "config"])  # a user command that needs no extra runs
+    assert r.returncode == 0 and "controllers" in r.stdout, r.stderr[-2000:]

@@ -2,7 +2,7 @@
 headless Chromium, while the services, each its own process, stream a run into it.
 
 The viewer draws on one canvas, so the panels are read from the screenshot's pixels
-(:mod:`grasp_stabilizer.apps.viewer_shot`): the 3D view and the time series must show colour (data;
+(:mod:`devtools.viewer_shot`): the 3D view and the time series must show colour (data;
 the UI is grey), and the picture must change while the run streams (live, not a still).
 Skipped, with the reason, where Chromium or playwright is missing.
 """
@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from devtools.viewer_shot import DRAWS_DATA, ViewerPage, browser_available, panel_stats, viewer_url
 from grasp_stabilizer.apps.system import free_port
-from grasp_stabilizer.apps.viewer_shot import DRAWS_DATA, ViewerPage, browser_available, panel_stats, viewer_url
 from tests.conftest import start_process_group, stop_process_group
 
 WHY = browser_available()

@@ -14,7 +14,7 @@ import pytest
 
 from grasp_stabilizer.apps.system import free_port, launch
 from grasp_stabilizer.shared.contracts.config import build_config
-from grasp_stabilizer.shared.contracts.keys import USERS
+from grasp_stabilizer.shared.contracts.keys import TABLE, TOKENS, USERS
 from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, HandState
 from grasp_stabilizer.shared.runtime.bus import BusError, RouterUnreachable, ZenohBus, open_bus
 
@@ -163,121 +163,155 @@ def test_an_unreachable_router_is_retried_with_backoff_then_reported():
         ZenohBus(cfg.bus)
 
 
+#: The hand id of the least-privilege test: keys of its own.
+PERKEY = "perkey"
+
+
+def _key(name: str) -> str:
+    return f"grasp/{PERKEY}/{name}"
+
+
+class _Seen:
+    """What the listener's subscribers and the queryables saw, under one condition."""
+
+    def __init__(self) -> None:
+        self.got: dict[str, list[bytes]] = {}  # key name -> the payloads published on it
+        self.asked: dict[str, list[bytes]] = {}  # "who:name" -> the payloads of the queries it served
+        self.cv = threading.Condition()
+
+    def keep(self, name):  # type: ignore[no-untyped-def]
+        def on(sample):  # type: ignore[no-untyped-def]
+            with self.cv:
+                self.got.setdefault(name, []).append(sample.payload.to_bytes())
+                self.cv.notify_all()
+
+        return on
+
+    def serve(self, name, who):  # type: ignore[no-untyped-def]
+        def on(query):  # type: ignore[no-untyped-def]
+            with query:
+                with self.cv:
+                    self.asked.setdefault(f"{who}:{name}", []).append(query.payload.to_bytes() if query.payload else b"")
+                query.reply(query.key_expr, f"{who}:{name}".encode())
+
+        return on
+
+
+def _replies_but_its_own(z, user: str, name: str) -> list[bytes]:  # type: ignore[no-untyped-def]
+    """The replies to ``user``'s query on key ``name`` from every queryable, less the one of its own
+    (forged) queryable: that one answers it locally, inside its own session."""
+    import zenoh
+
+    replies = [
+        r.ok.payload.to_bytes()
+        for r in z.get(
+            _key(name),
+            payload=f"from:{user}".encode(),
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=5.0,
+        )
+        if r.ok is not None
+    ]
+    return [r for r in replies if r != f"forged:{user}:{name}".encode()]
+
+
+def _declare_queryables(zs, queries, seen: _Seen, decl: list) -> int:  # type: ignore[no-untyped-def]
+    """Every user declares every query key's queryable; how many were not the owners' (refused)."""
+    refused = 0
+    for spec in queries:
+        for u in USERS:  # owners serve; everyone else tries to
+            decl.append(
+                zs[u].declare_queryable(_key(spec.name), seen.serve(spec.name, "owner" if u in spec.owners else f"forged:{u}"))
+            )
+            refused += u not in spec.owners
+    return refused
+
+
+def _declare_tokens(zs, tokens: set[str], decl: list) -> int:  # type: ignore[no-untyped-def]
+    """Every user declares every service's liveliness token; how many were another's (refused)."""
+    refused = 0
+    for u in USERS:
+        for t in tokens:
+            decl.append(zs[u].liveliness().declare_token(_key(f"alive/{t}")))
+            refused += t not in TOKENS[u]
+    return refused
+
+
+def _forge_publications(zs, pubs) -> int:  # type: ignore[no-untyped-def]
+    """Every user that does not own a published key publishes on it; how many (refused)."""
+    refused = 0
+    for spec in pubs:
+        for u in USERS:
+            if u not in spec.owners:
+                zs[u].put(_key(spec.name), f"forged:{u}".encode())
+                refused += 1
+    return refused
+
+
+def _forge_queries(zs, queries) -> int:  # type: ignore[no-untyped-def]
+    """Every user not allowed to query a key queries it, and gets no reply but its own; how many (refused)."""
+    refused = 0
+    for spec in queries:
+        for u in USERS:
+            if u not in spec.queriers and u not in spec.owners:
+                # its own (forged) queryable answers it locally, inside its own session: nothing else may
+                others = _replies_but_its_own(zs[u], u, spec.name)
+                assert not others, f"{u} got replies on {spec.name}: {others}"
+                refused += 1
+    return refused
+
+
+def _check_owners_traffic(zs, pubs, queries, seen: _Seen) -> None:  # type: ignore[no-untyped-def]
+    """The owners' own traffic flows, and only theirs arrives."""
+    for spec in pubs:
+        for u in spec.owners:
+            zs[u].put(_key(spec.name), f"owner:{u}".encode())
+    with seen.cv:
+        assert seen.cv.wait_for(lambda: all(len(seen.got.get(s.name, [])) >= len(s.owners) for s in pubs), timeout=20), seen.got
+    for spec in queries:
+        q = spec.queriers[0]
+        replies = _replies_but_its_own(zs[q], q, spec.name)  # its own, answered inside its session
+        assert f"owner:{spec.name}".encode() in replies and all(r == f"owner:{spec.name}".encode() for r in replies), (
+            spec.name,
+            replies,
+        )
+    with seen.cv:
+        for spec in pubs:
+            assert all(p.startswith(b"owner:") for p in seen.got[spec.name]), (spec.name, seen.got[spec.name])
+        for spec in queries:  # only the allowed queriers' queries reached the owner's queryable
+            mine = seen.asked.get(f"owner:{spec.name}", [])
+            assert mine and all(p.decode().split(":")[1] in spec.queriers for p in mine), (spec.name, mine)
+
+
 def test_least_privilege_on_every_key_for_every_user(secured):
     """For every key and every user that is not its owner: publishing it, declaring its queryable,
     querying it where not allowed, and declaring another's liveliness token reach nobody; the
     owners' own traffic still flows. (Raw zenoh sessions, under a hand id of their own.)"""
-    import zenoh
-
-    from grasp_stabilizer.shared.contracts.keys import TABLE, TOKENS
-
     session, _ = secured
-    hand = "perkey"
-    k = lambda name: f"grasp/{hand}/{name}"  # noqa: E731
     sessions = {u: session(u) for u in USERS}
     listener = session("operator")  # a session of its own: a session sees its own puts locally
-    got: dict[str, list[bytes]] = {}
-    cv = threading.Condition()
-
-    def keep(name):  # type: ignore[no-untyped-def]
-        def on(sample):  # type: ignore[no-untyped-def]
-            with cv:
-                got.setdefault(name, []).append(sample.payload.to_bytes())
-                cv.notify_all()
-
-        return on
-
+    seen = _Seen()
     zs = {u: b.session for u, b in sessions.items()}
-    decl = []
+    decl: list = []
     refused = {"publish": 0, "serve": 0, "query": 0, "token": 0}
     pubs = [s for s in TABLE.values() if s.kind == "pub"]
     queries = [s for s in TABLE.values() if s.kind == "query"]
     try:
         for spec in pubs:
-            decl.append(listener.session.declare_subscriber(k(spec.name), keep(spec.name)))
-        asked: dict[str, list[bytes]] = {}
-
-        def serve(name, who):  # type: ignore[no-untyped-def]
-            def on(query):  # type: ignore[no-untyped-def]
-                with query:
-                    with cv:
-                        asked.setdefault(f"{who}:{name}", []).append(query.payload.to_bytes() if query.payload else b"")
-                    query.reply(query.key_expr, f"{who}:{name}".encode())
-
-            return on
-
-        for spec in queries:
-            for u in USERS:  # owners serve; everyone else tries to
-                decl.append(
-                    zs[u].declare_queryable(k(spec.name), serve(spec.name, "owner" if u in spec.owners else f"forged:{u}"))
-                )
-                refused["serve"] += u not in spec.owners
+            decl.append(listener.session.declare_subscriber(_key(spec.name), seen.keep(spec.name)))
+        refused["serve"] = _declare_queryables(zs, queries, seen, decl)
         tokens = {t for ts in TOKENS.values() for t in ts}
-        for u in USERS:
-            for t in tokens:
-                decl.append(zs[u].liveliness().declare_token(k(f"alive/{t}")))
-                refused["token"] += t not in TOKENS[u]
-        for spec in pubs:
-            for u in USERS:
-                if u not in spec.owners:
-                    zs[u].put(k(spec.name), f"forged:{u}".encode())
-                    refused["publish"] += 1
-        for spec in queries:
-            for u in USERS:
-                if u not in spec.queriers and u not in spec.owners:
-                    replies = list(
-                        zs[u].get(
-                            k(spec.name),
-                            payload=f"from:{u}".encode(),
-                            target=zenoh.QueryTarget.ALL,
-                            consolidation=zenoh.ConsolidationMode.NONE,
-                            timeout=5.0,
-                        )
-                    )
-                    # its own (forged) queryable answers it locally, inside its own session: nothing else may
-                    others = [
-                        r.ok.payload.to_bytes()
-                        for r in replies
-                        if r.ok is not None and r.ok.payload.to_bytes() != f"forged:{u}:{spec.name}".encode()
-                    ]
-                    assert not others, f"{u} got replies on {spec.name}: {others}"
-                    refused["query"] += 1
+        refused["token"] = _declare_tokens(zs, tokens, decl)
+        refused["publish"] = _forge_publications(zs, pubs)
+        refused["query"] = _forge_queries(zs, queries)
         for b in sessions.values():
             b.alive()  # a round trip through the router: it has dealt with each session's attempts
 
-        # the owners' own traffic flows, and only theirs arrives
-        for spec in pubs:
-            for u in spec.owners:
-                zs[u].put(k(spec.name), f"owner:{u}".encode())
-        with cv:
-            assert cv.wait_for(lambda: all(len(got.get(s.name, [])) >= len(s.owners) for s in pubs), timeout=20), got
-        for spec in queries:
-            q = spec.queriers[0]
-            replies = [
-                r.ok.payload.to_bytes()
-                for r in zs[q].get(
-                    k(spec.name),
-                    payload=f"from:{q}".encode(),
-                    target=zenoh.QueryTarget.ALL,
-                    consolidation=zenoh.ConsolidationMode.NONE,
-                    timeout=5.0,
-                )
-                if r.ok is not None
-            ]
-            replies = [r for r in replies if r != f"forged:{q}:{spec.name}".encode()]  # its own, answered inside its session
-            assert f"owner:{spec.name}".encode() in replies and all(r == f"owner:{spec.name}".encode() for r in replies), (
-                spec.name,
-                replies,
-            )
-        with cv:
-            for spec in pubs:
-                assert all(p.startswith(b"owner:") for p in got[spec.name]), (spec.name, got[spec.name])
-            for spec in queries:  # only the allowed queriers' queries reached the owner's queryable
-                mine = asked.get(f"owner:{spec.name}", [])
-                assert mine and all(p.decode().split(":")[1] in spec.queriers for p in mine), (spec.name, mine)
+        _check_owners_traffic(zs, pubs, queries, seen)
         alive = {
             str(r.ok.key_expr).rsplit("/", 1)[-1]
-            for r in listener.session.liveliness().get(k("alive/**"), timeout=5.0)
+            for r in listener.session.liveliness().get(_key("alive/**"), timeout=5.0)
             if r.ok is not None
         }
         assert alive == tokens  # each declared by its owner; the forged declarations never arrived

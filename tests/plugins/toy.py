@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.sim_hand.tasks import register as register_task
 from grasp_stabilizer.services.sim_hand.tasks.hammer import Hammer
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, register, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 
 
 class Settings(ControllerSettings):
@@ -39,17 +39,17 @@ class Squeeze:
         return StepResult.model_free(np.full(self.m, -self.st.squeeze_mm / 10.0 * share), t0)
 
 
-register(
-    ControllerSpec(
-        "squeeze",
-        "tests.plugins.toy:Squeeze",
-        "controllers.squeeze.squeeze_mm tighter than the grasp (squeeze:K for K mm)",
-        needs_model=False,
-        conditions={"squeeze": None},
-        colours={"squeeze": "#ff7f0e"},
-        param="controllers.squeeze.squeeze_mm",
-        settings="tests.plugins.toy:Settings",
-    )
+#: The controller this module declares: registered when the config's plug-ins are loaded (its
+#: ``impl`` and ``settings`` name classes of this module).
+CONTROLLER = ControllerSpec(
+    name="squeeze",
+    impl="Squeeze",
+    summary="controllers.squeeze.squeeze_mm tighter than the grasp (squeeze:K for K mm)",
+    needs_model=False,
+    conditions={"squeeze": None},
+    colours={"squeeze": "#ff7f0e"},
+    param="controllers.squeeze.squeeze_mm",
+    settings="Settings",
 )
 
 

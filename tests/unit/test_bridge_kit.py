@@ -19,9 +19,9 @@ from grasp_stabilizer.shared.contracts.msgs import (
     RawSensorsMsg,
     TargetsMsg,
 )
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 from grasp_stabilizer.shared.hand.bridge import DriverServer
 from grasp_stabilizer.shared.hand.driver import DriverLimits
-from grasp_stabilizer.shared.hand.sensing import RawSensors
 from grasp_stabilizer.shared.runtime.bus import InMemoryBus, wait_for
 from grasp_stabilizer.shared.runtime.service import ServiceStop
 

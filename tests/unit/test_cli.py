@@ -132,6 +132,7 @@ def test_a_trial_that_cannot_finish_is_one_error_line_not_a_traceback(monkeypatc
     from typer.testing import CliRunner
 
     from grasp_stabilizer.apps import cli
+    from grasp_stabilizer.apps.cli import hand
     from grasp_stabilizer.apps.system import TrialFailed
 
     class Client:
@@ -145,7 +146,7 @@ def test_a_trial_that_cannot_finish_is_one_error_line_not_a_traceback(monkeypatc
         def trial(self, *args, **kwargs):
             raise TrialFailed("service sim_hand, hand_io went away after 215 of 226 steps")
 
-    monkeypatch.setattr(cli, "_client", lambda config, sets: contextlib.nullcontext(Client()))
+    monkeypatch.setattr(hand, "_client", lambda config, sets: contextlib.nullcontext(Client()))
     res = CliRunner().invoke(cli.app, ["stabilize", "--seconds", "45"])
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit), res.exception
     assert "error: service sim_hand, hand_io went away after 215 of 226 steps" in res.output

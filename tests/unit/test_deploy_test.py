@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import shutil
 
-from grasp_stabilizer.apps import deploy_test
+from devtools import deploy_test
 
 
 def test_without_an_engine_it_says_skipped_and_exits_0(monkeypatch, tmp_path, capsys):

@@ -16,8 +16,10 @@ from grasp_stabilizer.lab.experiment import (  # noqa: I001
     failed_row,
     figures,
     make_plan,
+    plots,
     report,
     summarize,
+    tables,
     trial_row,
 )
 from grasp_stabilizer.shared.contracts.config import build_config
@@ -237,7 +239,7 @@ def test_report_checks_plots_and_page(tmp_path):
     assert got["hammer: stabilizer's mean L_eval at 60 s below none's"] is True
     assert got["broom: the stabilizer keeps the broom the full run in more trials than none"] is True
     assert got["training: final test L_origin on Variable Search data at or below Constant's"] is True
-    files = report.write_plots(res, tmp_path / "plots")
+    files = plots.write_plots(res, tmp_path / "plots")
     names = {f.name for f in files}
     assert {
         "l_eval_hammer.png",
@@ -261,9 +263,9 @@ def test_report_checks_plots_and_page(tmp_path):
 
 
 def test_spearman():
-    assert report.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert report.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
-    assert report.spearman([1, 2], [1, 2]) is None
+    assert tables.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert tables.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert tables.spearman([1, 2], [1, 2]) is None
 
 
 def _row(seed, slide, turn, phase, tension, released=None):
@@ -339,7 +341,7 @@ def test_goals_summary_table_and_long_run_have_known_answers():
     assert f["adaptive"]["l_eval_60_120s"] == pytest.approx(4.0) and f["adaptive"]["l_eval_last_60s"] == pytest.approx(4.0)
     long_goals = {g: ok for g, ok, _ in claims.adaptive_goals(res) if g.startswith("long")}
     assert all(long_goals.values()) and len(long_goals) == 2
-    table = report.summary_table(res)
+    table = tables.summary_table(res)
     firm = next(line for line in table if line.startswith("| `firm`"))
     assert "**0.30**" in firm and "**0.5**" in firm  # the lowest L_eval at phase and slide of the hammer columns
     # the least effort among the conditions that hold (firm alone): none's 170 N slides the hammer 10 mm
@@ -402,7 +404,7 @@ def test_the_yardstick_changes_mark_what_moved_against_a_condition():
             }
         }
     }
-    rows = report.yardstick_changes(old, new)
+    rows = tables.yardstick_changes(old, new)
     a = next(r for r in rows if "`a`" in r)
     b = next(r for r in rows if "`b`" in r)
     assert a.endswith("| holding, ratio |") and "0.95 [0.93, 0.97]" in a and "221.5, 226.0 N (3 mm)" in a

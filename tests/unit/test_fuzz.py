@@ -148,7 +148,7 @@ def _core():
 def test_what_decodes_but_does_not_fit_never_reaches_the_hand(u, step_offset, controller):
     TRIED["gate"] += 1
     cfg, core = _core()
-    from grasp_stabilizer.shared.hand.sensing import RawSensors
+    from grasp_stabilizer.shared.contracts.sensing import RawSensors
 
     raw = RawSensors(
         muscle_length_m=np.full(4, 0.15),

@@ -6,8 +6,8 @@ import pytest
 from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
 from grasp_stabilizer.shared.contracts.config import build_config
 from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, DriverInfo
+from grasp_stabilizer.shared.contracts.sensing import RawSensors
 from grasp_stabilizer.shared.contracts.wire import to_msg
-from grasp_stabilizer.shared.hand.sensing import RawSensors
 
 L0 = [0.12, 0.12, 0.056, 0.013]
 

@@ -6,7 +6,7 @@ import sys
 
 def test_shared_contracts_import_no_heavy_dependency():
     code = (
-        "import sys; import grasp_stabilizer.shared, grasp_stabilizer.shared.contracts.config, grasp_stabilizer.shared.contracts.units, grasp_stabilizer.shared.model.losses, grasp_stabilizer.shared.hand.sensing, "
+        "import sys; import grasp_stabilizer.shared, grasp_stabilizer.shared.contracts.config, grasp_stabilizer.shared.contracts.units, grasp_stabilizer.shared.model.losses, grasp_stabilizer.shared.contracts.sensing, "
         "grasp_stabilizer.shared.model.dataset, grasp_stabilizer.shared.model.predictive_model, grasp_stabilizer.services.search_collector.core; "
         "heavy = [m for m in ('torch', 'mujoco', 'rerun') if m in sys.modules]; "
         "print(heavy); sys.exit(1 if heavy else 0)"

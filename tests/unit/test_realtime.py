@@ -107,7 +107,7 @@ def test_whole_process_takes_the_threads_started_before():
         pytest.skip("no SCHED_FIFO on this platform")
     code = (
         "import os, threading, time\n"
-        "from grasp_stabilizer.shared import realtime\n"
+        "from grasp_stabilizer.shared.runtime import realtime\n"
         "ev = threading.Event(); t = threading.Thread(target=ev.wait); t.start()  # a thread from before\n"
         "took = realtime.enter_realtime(5, 'test', warn=lambda m: None)\n"
         "pol = {os.sched_getscheduler(int(x)) for x in os.listdir('/proc/self/task')}\n"

@@ -99,7 +99,19 @@ def test_the_results_page_and_the_cli_name_no_condition_and_no_tool():
     names = [*controllers.conditions(), *tasks.names()]
     root = Path(__file__).resolve().parents[2]
     found = []
-    for rel in ("lab/experiment/report.py", "lab/experiment/figures.py", "lab/experiment/run.py", "apps/cli.py"):
+    cli = [p.relative_to(root).as_posix() for p in sorted((root / "apps" / "cli").glob("*.py"))]
+    assert cli, "apps/cli/ has no modules"
+    for rel in (
+        "lab/experiment/report.py",
+        "lab/experiment/figures.py",
+        "lab/experiment/run.py",
+        "lab/experiment/tables.py",
+        "lab/experiment/plots.py",
+        "lab/experiment/side_runs.py",
+        *cli,
+        "lab/cli.py",
+        "lab/bench_cli.py",
+    ):
         src = (root / rel).read_text()
         for name in names:
             for m in re.finditer(rf"""["']{re.escape(name)}[:"']""", src):

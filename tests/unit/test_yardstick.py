@@ -144,16 +144,14 @@ def test_seed_ranges_are_disjoint_and_a_study_refuses_an_evaluation_seed():
         seeds.evaluation_seeds(101)
 
 
-@pytest.mark.parametrize("study", ["anticipation_study.py", "grip_timing.py", "reflex_rate.py"])
+@pytest.mark.parametrize("study", ["anticipation_study", "grip_timing", "reflex_rate"])
 def test_a_study_script_refuses_an_evaluation_seed(study):
     """Every script that chooses a setting takes tuning seeds only: it stops at once, naming the ranges."""
     import subprocess
     import sys
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "examples" / study
     r = subprocess.run(
-        [sys.executable, str(script), "--first-seed", str(seeds.EVALUATION.start + 3)],
+        [sys.executable, "-m", f"grasp_stabilizer.lab.studies.{study}", "--first-seed", str(seeds.EVALUATION.start + 3)],
         capture_output=True,
         text=True,
         timeout=120,
@@ -164,10 +162,13 @@ def test_a_study_script_refuses_an_evaluation_seed(study):
 def test_the_model_study_refuses_recordings_on_evaluation_seeds():
     import subprocess
     import sys
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "examples" / "model_choices.py"
-    r = subprocess.run([sys.executable, str(script), "--seed", "5"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "grasp_stabilizer.lab.studies.model_choices", "--seed", "5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "reach the evaluation seeds" in r.stderr, r.stderr[-2000:]
 
 

@@ -30,8 +30,32 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
+
+#: This file's controllers, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLERS = (
+    ControllerSpec(
+        name="adaptive",
+        impl="AdaptiveStabilizer",
+        summary="the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
+        conditions={"adaptive": "task"},
+        settings="Settings",
+        colours={"adaptive": "#ff7f0e"},
+        order=20,
+    ),
+    ControllerSpec(
+        name="adaptive-frozen",
+        impl="FrozenAdaptive",
+        summary="the adaptive stabilizer without its online fine-tunes (the ablation)",
+        conditions={"adaptive-frozen": "task"},
+        settings="Settings",
+        section="adaptive",
+        colours={"adaptive-frozen": "#e6b800"},
+        order=21,
+    ),
+)
 
 
 def risk_offset(residuals: NDArray[np.float64], c_loss: float) -> NDArray[np.float64]:

@@ -37,9 +37,46 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
 from grasp_stabilizer.shared.contracts.config import Config, with_overrides
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 from grasp_stabilizer.shared.contracts.units import length_mm_to_model, tension_n_to_model
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
+
+#: This file's controllers, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLERS = (
+    ControllerSpec(
+        name="anticipatory",
+        impl="AnticipatoryStabilizer",
+        summary="the paper's search over a motion-aware model (the arm's plan as input), an effort term on the predicted tension, a reflex on the load cells",
+        conditions={"anticipatory": "plan", "anticipatory-noplan": "plan-blind"},
+        colours={"anticipatory": "#e377c2", "anticipatory-noplan": "#c5b0d5"},
+        uses_plan=True,
+        settings="Settings",
+        order=70,
+    ),
+    ControllerSpec(
+        name="anticipatory-noreflex",
+        impl="AnticipatoryNoReflex",
+        summary="the anticipatory stabilizer without its reflex (the ablation)",
+        conditions={"anticipatory-noreflex": "plan"},
+        colours={"anticipatory-noreflex": "#f7b6d2"},
+        uses_plan=True,
+        settings="Settings",
+        section="anticipatory",
+        order=71,
+    ),
+    ControllerSpec(
+        name="anticipatory-noeffort",
+        impl="AnticipatoryNoEffort",
+        summary="the anticipatory stabilizer without its effort term (the ablation)",
+        conditions={"anticipatory-noeffort": "plan"},
+        colours={"anticipatory-noeffort": "#bcbd22"},
+        uses_plan=True,
+        settings="Settings",
+        section="anticipatory",
+        order=72,
+    ),
+)
 
 
 class Settings(ControllerSettings):

@@ -12,6 +12,20 @@ import numpy as np
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.controllers import ControllerSpec
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="feedforward",
+    impl="Feedforward",
+    summary="the grasp posture only (u = 0), no model",
+    needs_model=False,
+    timed=False,
+    conditions={"none": None},
+    colours={"none": "#7f7f7f"},
+    order=0,
+)
 
 
 class Feedforward:

@@ -12,8 +12,24 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 from grasp_stabilizer.shared.contracts.units import length_mm_to_model
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="firm",
+    impl="Firm",
+    summary="the grasp posture squeezed by controllers.firm.squeeze_mm (4 mm; firm:K for K mm) throughout, no model",
+    needs_model=False,
+    timed=False,
+    conditions={"firm": None},
+    colours={"firm": "#8c564b"},
+    param="controllers.firm.squeeze_mm",
+    settings="Settings",
+    frontier=True,
+    order=30,
+)
 
 
 class Settings(ControllerSettings):

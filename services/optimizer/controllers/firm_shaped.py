@@ -13,9 +13,23 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 from grasp_stabilizer.shared.contracts.errors import ConfigError
 from grasp_stabilizer.shared.contracts.units import length_mm_to_model
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="firm-shaped",
+    impl="FirmShaped",
+    summary="a constant squeeze shaped per channel (controllers.firm-shaped.levels_mm), throughout; no model",
+    needs_model=False,
+    timed=False,
+    conditions={"firm-shaped": None},
+    colours={"firm-shaped": "#c49c94"},
+    settings="Settings",
+    order=50,
+)
 
 
 class Settings(ControllerSettings):

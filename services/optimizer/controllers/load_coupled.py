@@ -17,8 +17,23 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 from grasp_stabilizer.shared.contracts.units import length_mm_to_model
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="load-coupled",
+    impl="LoadCoupled",
+    summary="a squeeze that follows the load the arm's plan predicts (its stroke amplitude ahead), at a margin; relaxed at rest; no model",
+    needs_model=False,
+    timed=False,
+    conditions={"load-coupled": None},
+    colours={"load-coupled": "#aec7e8"},
+    uses_plan=True,
+    settings="Settings",
+    order=60,
+)
 
 
 class Settings(ControllerSettings):

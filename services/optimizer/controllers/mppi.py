@@ -14,8 +14,20 @@ from pydantic import Field
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="mppi",
+    impl="MPPI",
+    summary="sampling (MPPI) over the same model and L_opt",
+    conditions={"mppi": "variable"},
+    settings="Settings",
+    colours={"mppi": "#9467bd"},
+    order=90,
+)
 
 
 class Settings(ControllerSettings):

@@ -14,7 +14,20 @@ from pydantic import Field
 from grasp_stabilizer.services.optimizer.engine.checks import check_vector
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="reactive",
+    impl="ReactiveGrip",
+    summary="PI on the summed load cells, no model",
+    needs_model=False,
+    conditions={"reactive": None},
+    settings="Settings",
+    colours={"reactive": "#2ca02c"},
+    order=80,
+)
 
 
 class Settings(ControllerSettings):

@@ -17,8 +17,24 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, settings_for
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
 from grasp_stabilizer.shared.contracts.units import length_mm_to_model
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="scheduled",
+    impl="Scheduled",
+    summary="the firm squeeze (controllers.scheduled.level_mm; scheduled:K for K mm) while the arm's plan says it works, from a lead time before each bout; relaxed at rest; no model",
+    needs_model=False,
+    timed=False,
+    conditions={"scheduled": None},
+    colours={"scheduled": "#17becf"},
+    param="controllers.scheduled.level_mm",
+    uses_plan=True,
+    settings="Settings",
+    order=40,
+)
 
 
 class Settings(ControllerSettings):

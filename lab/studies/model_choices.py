@@ -5,7 +5,7 @@
 * the loss's units: training minimises MSE on standardised outputs; the paper's ``L_origin`` is
   MSE in model units. Trained on model units instead?
 
-    python examples/model_choices.py [--task hammer] [--epochs 300] [--seed 0]
+    python -m grasp_stabilizer.lab.studies.model_choices [--task hammer] [--epochs 300] [--seed 0]
 
 Data: 900 steps of static Variable Search plus search during the task motion (as the adaptive
 model's); held out: two more episodes during the motion and one static episode, never trained on.

@@ -1,6 +1,6 @@
 """Where does each controller lie against the firm curve? One process, MuJoCo hand, no bus.
 
-    python examples/anticipation_study.py [--task hammer] [--bouts 10,10] [--seeds 2] [--levels 0,1,2,3,4,5]
+    python -m grasp_stabilizer.lab.studies.anticipation_study [--task hammer] [--bouts 10,10] [--seeds 2] [--levels 0,1,2,3,4,5]
 
 Trains a motion-aware model (the arm's plan as input) and the same model without the plan on the
 same data (900 steps of static Variable Search + search during the task motion in bouts), then
@@ -29,7 +29,7 @@ from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams
 from grasp_stabilizer.services.trainer.core import train_model
 from grasp_stabilizer.shared.contracts.config import Config, build_config, with_overrides
-from grasp_stabilizer.shared.hand.sensing import contact_state, control_state, target_length_m
+from grasp_stabilizer.shared.contracts.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.model.evaluation import one_step_delay
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork, ModelHeader
 from grasp_stabilizer.shared.model.torch_model import save_model

@@ -7,7 +7,7 @@ show is read from the pixels. The UI itself is grey; data is colour (series line
 tendons, the tool, contact arrows), so the share of coloured pixels in each panel of the project's
 blueprint (the 3D view on the left half, the time series on the right) says whether it draws data.
 
-    python -m grasp_stabilizer.apps.viewer_shot --web-port 9090 --grpc-port 9876 -o viewer.png
+    python -m devtools.viewer_shot --web-port 9090 --grpc-port 9876 -o viewer.png
 """
 
 from __future__ import annotations

@@ -319,7 +319,7 @@ class DeployTest:
         """A thread with a browser on the deployment's viewer that photographs the trial."""
         if not self.args.screenshot:
             return None
-        from grasp_stabilizer.apps.viewer_shot import DRAWS_STABILIZING, ViewerPage, browser_available, viewer_url
+        from devtools.viewer_shot import DRAWS_STABILIZING, ViewerPage, browser_available, viewer_url
 
         why = browser_available()
         if why:
@@ -435,8 +435,8 @@ class DeployTest:
 
 
 def parser() -> argparse.ArgumentParser:
-    """The options of ``grasp-stabilizer deploy-test`` (the chaos run adds its own)."""
-    ap = argparse.ArgumentParser(prog="grasp-stabilizer deploy-test", description=__doc__.split("\n\n")[0])
+    """The options of ``python -m devtools.deploy_test`` (make deploy-test) (the chaos run adds its own)."""
+    ap = argparse.ArgumentParser(prog="python -m devtools.deploy_test", description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default="", help="Python 3.11 base image (default: the Dockerfile's python:3.11-slim)")
     ap.add_argument("--torch-index", default="", help="where torch comes from (default: the CPU index)")
     ap.add_argument("--torch-spec", default="", help='which torch, e.g. "torch==2.13.0" (default: "torch")')

@@ -1,6 +1,6 @@
 """Merge the figures of single-tool experiments into a saved ``experiment all`` JSON.
 
-    python examples/merge_results.py BASE.json PART.json [PART.json ...] --out MERGED.json [--name TOOL=NAME ...]
+    python -m grasp_stabilizer.lab.studies.merge_results BASE.json PART.json [PART.json ...] --out MERGED.json [--name TOOL=NAME ...]
 
 Each part is the JSON of one ``grasp-stabilizer experiment TASK ...`` run. Its conditions replace
 the same conditions of the same tool in the base (a tool the base lacks is added whole), with

@@ -1,7 +1,7 @@
 """When must a hammer grip be firm? A constant squeeze of every muscle, applied at the hammering's
 start or some seconds after it, in the MuJoCo hand, in one process (no bus).
 
-    python examples/grip_timing.py [--squeeze-mm 3] [--delays 0,5,15] [--seeds 2]
+    python -m grasp_stabilizer.lab.studies.grip_timing [--squeeze-mm 3] [--delays 0,5,15] [--seeds 2]
 
 It prints, per delay, the hammer's slide and turn in the palm and L_eval at the end (mean over
 seeds). docs/results.md quotes its output: the same squeeze holds the worse the later it comes
@@ -21,8 +21,8 @@ from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
 from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.contracts.sensing import contact_state, target_length_m
 from grasp_stabilizer.shared.contracts.units import length_mm_to_model
-from grasp_stabilizer.shared.hand.sensing import contact_state, target_length_m
 from grasp_stabilizer.shared.model.evaluation import one_step_delay
 from grasp_stabilizer.shared.model.losses import l_eval, moving_average
 

@@ -1,6 +1,6 @@
 """What rate does the anticipatory stabilizer's reflex need? One process, MuJoCo hand, no bus.
 
-    python examples/reflex_rate.py [--task broom] [--bouts ''] [--seeds 4] [--rates 5,25]
+    python -m grasp_stabilizer.lab.studies.reflex_rate [--task broom] [--bouts ''] [--seeds 4] [--rates 5,25]
 
 The model steps at its own 5 Hz in every run; only the reflex's loop rate changes. At R Hz the hand
 reports every 1/R s; every (R/5)-th reading the search runs on the 5 Hz state (the tensions and
@@ -10,7 +10,7 @@ compares the load cells with that prediction and squeezes by the shortfall at on
 the next reading. Its steady gain and its time constant are the 5 Hz reflex's
 (``controllers.anticipatory.reflex_gain`` / ``reflex_decay`` per 200 ms), so the runs differ only in how soon
 it acts: 200 ms at 5 Hz, 40 ms at 25 Hz (people correct an unexpected slip in 60-90 ms). Uses
-the models ``examples/anticipation_study.py`` trained (run it first for the task).
+the models ``lab/studies/anticipation_study.py`` trained (run it first for the task).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import physics_digest, tool_params
 from grasp_stabilizer.services.sim_hand.sim import SimParams
 from grasp_stabilizer.shared.contracts.config import build_config, with_overrides
+from grasp_stabilizer.shared.contracts.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.contracts.units import length_mm_to_model
-from grasp_stabilizer.shared.hand.sensing import contact_state, control_state, target_length_m
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
@@ -104,7 +104,7 @@ def main() -> None:
         trial_seeds = seeds.tuning_seeds(a.seeds, a.first_seed)  # a study chooses settings: tuning seeds only
     except seeds.SeedRangeError as err:
         ap.error(str(err))
-    cache = Path(a.cache) / f"{a.task}-{physics_digest()}-300-ts2"  # the study's models (examples/anticipation_study.py)
+    cache = Path(a.cache) / f"{a.task}-{physics_digest()}-300-ts2"  # the study's models (lab/studies/anticipation_study.py)
     net = FoldedNetwork.load(cache / "plan.safetensors", dtype="float32")
     bw = [float(x) for x in a.bouts.split(",")] if a.bouts else [0.0, 0.0]
     tool = tool_params(a.task, bout_work_s=bw[0], bout_rest_s=bw[1])

@@ -2,7 +2,7 @@
 anticipatory stabilizer over a motion-aware one, one BLAS thread, random models at the paper's
 sizes (the cost does not depend on the weights).
 
-    python examples/plan_cost.py [--steps 2000]
+    python -m grasp_stabilizer.lab.studies.plan_cost [--steps 2000]
 
 Prints the median step time of each (after 500 steps of warm-up).
 """

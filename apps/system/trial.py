@@ -1,0 +1,251 @@
+"""A trial seen from the bus: what its subscribers record while it runs (:class:`TrialRecording`),
+and the figures of a trial (:class:`TrialFigures`; :class:`HandTrialFigures` for a hand without a
+simulator). :class:`grasp_stabilizer.apps.system.client.SystemClient` runs the trials."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from grasp_stabilizer.shared.contracts.msgs import ArmPlan, Command, HandState, OptimizerStats, SimTruth
+from grasp_stabilizer.shared.contracts.units import tension_model_to_n
+from grasp_stabilizer.shared.model.losses import l_eval, l_eval_ma_at
+
+
+class TrialFailed(RuntimeError):
+    """A trial could not run to its end (a service died, the simulation diverged, it stalled)."""
+
+
+class _LEvalSeries:
+    """What a trial's L_eval series answers: its 2 s average at a mark."""
+
+    l_eval: np.ndarray
+
+    def l_eval_ma_at(self, seconds: float, rate_hz: float) -> float:
+        return l_eval_ma_at(self.l_eval, seconds, rate_hz)
+
+
+def summed_tension_n(states: list[HandState], n_muscles: int) -> np.ndarray:
+    """The summed muscle tension of each state, N (the grip effort)."""
+    return np.array([float(np.sum(tension_model_to_n(np.array(r.s[:n_muscles])))) for r in states])
+
+
+@dataclass
+class TrialFigures(_LEvalSeries):
+    """A trial seen from the bus: L_eval per step, the commands, ground truth."""
+
+    l_eval: np.ndarray
+    u: np.ndarray
+    steps: list[int]
+    truth: dict[str, Any]
+    command_steps_ok: bool
+    model_versions: set[str]
+    tool_slide_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ground truth per step of the trial
+    tool_rot_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    opt_ms: list[float] = field(default_factory=list)  # the optimiser's time per step, when it commanded
+    phase_rad: list[float | None] = field(default_factory=list)  # the task motion's phase per step (ground truth)
+    tension_n: np.ndarray = field(default_factory=lambda: np.zeros(0))  # summed muscle tension per step, N
+    pred_error: list[tuple[int, float, float]] = field(default_factory=list)  # (step, 1 step ahead, T ahead): the model's error
+    version_per_step: list[str] = field(default_factory=list)  # the model behind each step's command (online adaptation swaps it)
+    commands: list[list[float] | None] = field(
+        default_factory=list
+    )  # the controller's command answering each step (None: none came)
+    effort_tension_n: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # summed tension per step over all controlled steps (pre-roll included), N
+    load_n: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # the tool's load on the hand over the trial, every load_dt_s (ground truth)
+    load_tension_n: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # the summed tension at the same samples (no sensor noise)
+    load_dt_s: float = 0.0
+    plan_steps: int = 0  # steps answered by a controller that takes the arm's plan ...
+    plan_fallbacks: int = 0  # ... of which without a fresh plan
+    channel_tension_n: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # per step and channel, N
+    arm_amplitude_m: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # the arm's planned stroke amplitude for each step's period (0: at rest), NaN where no plan came
+
+
+@dataclass
+class HandTrialFigures(_LEvalSeries):
+    """A stabilized run on a hand without a simulator: what the hand state alone tells."""
+
+    l_eval: np.ndarray
+    u: np.ndarray
+    steps: list[int]
+    tension_n: np.ndarray  # summed muscle tension per step, N
+    counters: dict[str, int]
+    model_versions: set[str]
+
+
+@dataclass
+class GroundTruth:
+    """The simulator's ground truth over a trial's steps."""
+
+    truth: dict[str, Any]  # at the trial's last step
+    slide_mm: np.ndarray
+    rot_deg: np.ndarray
+    phase_rad: list[float | None]
+    load_n: np.ndarray
+    load_tension_n: np.ndarray
+    load_dt_s: float
+
+
+class TrialRecording:
+    """What a simulated trial's subscribers record, by step: the controlled states, every command,
+    the optimizer's stats, the arm's planned amplitude and the ground truth; the first failure the
+    simulation reports. Done once ``wanted`` controlled states are in. ``own``: this client answers
+    every state itself with u = 0 (feedforward, so the lockstep hand runs at full speed)."""
+
+    def __init__(self, bus: Any, n_muscles: int, wanted: int, own: bool):
+        self.bus, self.n_muscles, self.wanted, self.own = bus, n_muscles, wanted, own
+        self.rows: list[HandState] = []
+        self.cmds: list[Command] = []
+        self.stats: dict[int, OptimizerStats] = {}
+        self.amplitude: dict[int, float] = {}
+        self.truths: dict[int, SimTruth] = {}
+        self.failure: list[str] = []
+        self.done = threading.Event()
+        self.cv = threading.Condition()
+
+    def subscribe(self) -> list[Any]:
+        """The trial's subscribers (undeclare each when the trial ends)."""
+        return [
+            self.bus.subscribe("hand/state", self.on_state),
+            self.bus.subscribe("hand/command", self.on_cmd),
+            self.bus.subscribe("sim/truth", self.on_truth),
+            self.bus.subscribe("optimizer/stats", self.on_stats),
+            self.bus.subscribe("arm/plan", self.on_plan),
+        ]
+
+    def on_state(self, st: HandState) -> None:
+        if st.mode != "stabilize" or self.done.is_set():
+            return
+        with self.cv:
+            self.rows.append(st)
+            self.cv.notify_all()
+        if self.own:
+            self.bus.publish("hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.n_muscles))
+        if len(self.rows) >= self.wanted:
+            self.done.set()
+
+    def on_cmd(self, c: Command) -> None:
+        # kept after the last state too: the command answering the last-but-one state reaches
+        # this subscriber on its own path, and may come after the state it caused
+        with self.cv:
+            self.cmds.append(c)
+            self.cv.notify_all()
+
+    def on_stats(self, s: OptimizerStats) -> None:
+        # by step, kept after the last state too (they come on their own path, after the
+        # command): the trial's figures are then those of its steps, whenever each arrived
+        with self.cv:
+            self.stats[s.step] = s
+            self.cv.notify_all()
+
+    def on_plan(self, p: ArmPlan) -> None:
+        # row 0 is the period from this reading to the next: work (amplitude > 0) or rest
+        if "amplitude_m" in p.features and p.values:
+            with self.cv:
+                self.amplitude[p.step] = float(p.values[p.features.index("amplitude_m")])
+
+    def on_truth(self, t: SimTruth) -> None:
+        with self.cv:
+            self.truths[t.step] = t
+            if t.error and not self.failure:
+                self.failure.append(f"simulation failed at step {t.step}: {t.error}")
+            self.cv.notify_all()
+
+    def wait_truth(self, last: int) -> None:
+        """Until the ground truth of step ``last`` is in; :class:`TrialFailed` if it does not come,
+        or the simulation failed."""
+        with self.cv:
+            if not self.cv.wait_for(lambda: last in self.truths, timeout=10.0):
+                raise TrialFailed(f"no ground truth for step {last}")
+            if self.failure:
+                raise TrialFailed(self.failure[0])
+
+    def wait_answers(
+        self, rows: list[HandState], controlled: list[HandState], controller: str, last: int
+    ) -> tuple[list[Command], list[OptimizerStats]]:
+        """``controller``'s commands of the trial (before step ``last``), and the optimizer's stats
+        of the controlled steps."""
+        answered = {r.step for r in rows[1:-1]}
+        with self.cv:  # every controlled step's command, or as many as come within a few seconds
+            self.cv.wait_for(lambda: answered <= {c.step for c in self.cmds if c.controller == controller}, timeout=5.0)
+            mine = [c for c in self.cmds if c.controller == controller and c.step < last]  # the trial's, not the hold's
+            if controller == "optimizer":  # and the stats the optimizer sent after each of them
+                self.cv.wait_for(lambda: {c.step for c in mine} <= set(self.stats), timeout=5.0)
+            first_controlled = controlled[0].step if controlled else last
+            ours = [self.stats[k] for k in sorted(self.stats) if first_controlled <= k < last]
+        return mine, ours
+
+    def ground_truth(self, rows: list[HandState], last: int) -> GroundTruth:
+        """The ground truth of every step of ``rows``; :class:`TrialFailed` where a step has none."""
+        truths = self.truths
+        truth = truths[last].model_dump()
+        missing = [r.step for r in rows if r.step not in truths]
+        if missing:
+            raise TrialFailed(f"no ground truth for {len(missing)} steps (first {missing[0]})")
+        slide = np.array([truths[r.step].tool_slide_mm for r in rows])
+        rot = np.array([truths[r.step].tool_rot_deg for r in rows])
+        phase = [truths[r.step].phase_rad for r in rows]
+        # the load samples of the trial's periods: reading k's truth holds the period ending at k
+        load = np.concatenate([truths[r.step].load_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
+        load_t = np.concatenate([truths[r.step].tension_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
+        return GroundTruth(truth, slide, rot, phase, load, load_t, truths[last].load_dt_s)
+
+    def figures(
+        self,
+        rows: list[HandState],
+        controlled: list[HandState],
+        mine: list[Command],
+        ours: list[OptimizerStats],
+        gt: GroundTruth,
+        s_keep: np.ndarray,
+        c_loss: float,
+    ) -> TrialFigures:
+        """The trial's figures: ``rows`` from the task motion's start, ``controlled`` all the
+        controller's steps (its effort), ``mine`` its commands, ``ours`` the optimizer's stats."""
+        n = self.n_muscles
+        opt_ms: list[float] = [x.opt_ms for x in ours]
+        plan_use = [sum(x.plan_fallback is not None for x in ours), sum(bool(x.plan_fallback) for x in ours)]
+        pred: list[tuple[int, float, float]] = [  # (step, error 1 step ahead, T steps ahead)
+            (x.step, x.pred_error_1, x.pred_error_T) for x in ours if x.pred_error_1 is not None and x.pred_error_T is not None
+        ]
+        le = np.array([l_eval(np.array(r.s), s_keep, c_loss) for r in rows])
+        by_step = {c.step for c in mine}
+        ok = all(r.step in by_step for r in rows[1:-1])  # every step answered by a command naming it
+        versions = {c.model_version for c in mine}
+        by_version = {c.step: c.model_version for c in mine}
+        tension = summed_tension_n(rows, n)
+        by_u = {c.step: list(c.u) for c in mine}
+        return TrialFigures(
+            le,
+            np.array([r.u_applied for r in rows]),
+            [r.step for r in rows],
+            gt.truth,
+            ok,
+            versions,
+            gt.slide_mm,
+            gt.rot_deg,
+            opt_ms if not self.own else [],
+            gt.phase_rad,
+            tension,
+            [p for p in pred if p[0] >= rows[0].step],
+            [by_version.get(r.step, "") for r in rows],
+            [by_u.get(r.step) for r in rows],
+            summed_tension_n(controlled, n),
+            gt.load_n,
+            gt.load_tension_n,
+            gt.load_dt_s,
+            plan_use[0],
+            plan_use[1],
+            np.array([tension_model_to_n(np.array(r.s[:n])) for r in rows]),
+            np.array([self.amplitude.get(r.step, np.nan) for r in rows]),
+        )
