@@ -8,13 +8,15 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass, field
 
-#: Every container the schedule may strike (with the viewer profile on).
 #: The liveliness token each service declares (the viewer has none).
 TOKENS = ("hand_io", "sim_hand", "search_collector", "trainer", "optimizer", "monitor_relay")
+#: Every container the schedule may strike (with the viewer profile on).
 TARGETS = ("router", "hand_io", "sim_hand", "search_collector", "trainer", "optimizer", "viewer", "monitor_relay")
 #: The compute side: what a partition cuts off (it dials the router over TLS).
 COMPUTE = ("search_collector", "trainer", "optimizer")
+#: Each kind of fault and how often it is drawn.
 KINDS = {"kill": 0.3, "restart": 0.15, "pause": 0.2, "partition": 0.2, "fill": 0.15}
+#: The control rate of each phase of the run: the shipped rate, then 20 Hz set by config.
 RATES_HZ = (5.0, 20.0)
 
 

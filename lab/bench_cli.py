@@ -48,7 +48,7 @@ def bench_optimizer_cmd(
     """The stabilizer step at the paper's settings on one CPU thread, many times, beside its FLOP
     limit and eager PyTorch (the CPU model is in the output)."""
     _needs("ml")
-    from grasp_stabilizer.lab.bench import bench_optimizer, bench_optimizer_device
+    from grasp_stabilizer.lab.bench.optimizer import bench_optimizer, bench_optimizer_device
 
     cfg = _config(config, set_)
     if device:
@@ -76,7 +76,8 @@ def bench_scaling_cmd(
     """The step against hands (1, 4, 16, 64), horizon T (5, 10, 20, 40) and hidden width (100, 200,
     400), one at a time, on one thread, each beside its FLOP limit."""
     _needs("ml", "viz")
-    from grasp_stabilizer.lab.bench import bench_scaling, plot_scaling, write_json
+    from grasp_stabilizer.lab.bench.common import write_json
+    from grasp_stabilizer.lab.bench.scaling import bench_scaling, plot_scaling
 
     out = bench_scaling(_config(config, set_), target_s=seconds, log=lambda m: console.print(m))
     write_json(json_path, out)
@@ -97,7 +98,7 @@ def bench_replay_cmd(
     """One optimizer serving N hands in real time with no physics: recorded hand states replayed
     for every hand at the control rate; the largest N with no deadline miss, per-hand latencies."""
     _needs("ml")
-    from grasp_stabilizer.lab.bench import bench_replay
+    from grasp_stabilizer.lab.bench.replay import bench_replay
 
     out = bench_replay(
         _config(config, set_),
@@ -137,7 +138,7 @@ def bench_loop_cmd(
 ) -> None:
     """The closed loop over Zenoh in real time at rising control rates: latency and deadline misses."""
     _needs("ml", "sim")
-    from grasp_stabilizer.lab.bench import bench_loop
+    from grasp_stabilizer.lab.bench.loop import bench_loop
 
     if realtime:
         set_ = [*set_, f"control.realtime_priority={realtime}"]
@@ -165,7 +166,7 @@ def bench_trial_cmd(
 ) -> None:
     """One lockstep trial over the services (sim_hand, hand_io, optimizer): its wall time and real-time factor."""
     _needs("ml", "sim")
-    from grasp_stabilizer.lab.bench import bench_trial
+    from grasp_stabilizer.lab.bench.loop import bench_trial
 
     _check_task(task)
     out = bench_trial(_config(config, set_, hand), seconds, task, runs=runs, log=lambda m: console.print(m))
@@ -185,7 +186,7 @@ def bench_sim_cmd(
 ) -> None:
     """The simulated hand alone on one core: real-time factor over wall and CPU time, and the VM's steal time."""
     _needs("sim")
-    from grasp_stabilizer.lab.bench import bench_sim
+    from grasp_stabilizer.lab.bench.sim import bench_sim
 
     for t in task:
         _check_task(t)
@@ -203,7 +204,7 @@ def bench_joined_cmd(
     and deadline misses as hand_io sees them, one JSON line."""
     _needs("ml", "sim")
     from grasp_stabilizer.apps.system import SystemClient
-    from grasp_stabilizer.lab.bench import measure_stabilized
+    from grasp_stabilizer.lab.bench.system import measure_stabilized
 
     cfg = _config(config, set_)
     client = SystemClient(cfg)
@@ -227,7 +228,8 @@ def bench_soak_cmd(
 ) -> None:
     """The closed loop in real time for minutes: deadline misses, memory of every service, queues."""
     _needs("ml", "sim")
-    from grasp_stabilizer.lab.bench import bench_soak, write_json
+    from grasp_stabilizer.lab.bench.common import write_json
+    from grasp_stabilizer.lab.bench.soak import bench_soak
 
     out = bench_soak(_config(config, set_), minutes, rate, sample, log=lambda m: console.print(m))
     write_json(json_path, out)
@@ -242,7 +244,7 @@ def bench_train_cmd(
 ) -> None:
     """Training at the paper's settings (900 samples, batch 10, 300 epochs) on synthetic search data."""
     _needs("ml")
-    from grasp_stabilizer.lab.bench import bench_train
+    from grasp_stabilizer.lab.bench.train import bench_train
 
     cfg = _config(config, set_)
     with _progress() as progress:

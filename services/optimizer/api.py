@@ -3,7 +3,8 @@
 A controller is a class registered in :mod:`grasp_stabilizer.shared.contracts.controllers` (its name, the
 ``module:Class`` to import, whether it needs a model). The optimizer node builds one per trial:
 ``cls(cfg)`` for a model-free controller, ``cls(net, cfg, rng=seed, objective_factory=...)`` for a
-model-based one (the factory gives the objective on the configured device). Every controller has
+model-based one (``objective_factory(max_batch, cfg)`` gives the objective on the configured
+device, under the controller's own config). Every controller has
 :class:`Controller`'s two methods; the others are capabilities it declares, each with a default
 the node assumes when it is absent:
 
@@ -11,7 +12,8 @@ the node assumes when it is absent:
 capability             what the node does with it
 =====================  =======================================================================
 ``configure(cfg)``     a static method: the config the controller and its objective run under
-                       (e.g. its own ``C_min``); default: the service's config
+                       (e.g. its own ``C_min``), applied once by the stabilizer's constructor;
+                       default: the service's config
 ``uses_plan``          ``True``: the node calls ``set_plan(rows, features)`` before each step
                        with the arm's plan from the state's step on, or ``(None, None)`` when
                        none came in time (:class:`PlanTaker`); default ``False``

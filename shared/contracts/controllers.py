@@ -133,13 +133,21 @@ def declared_in_source(source: str, where: str = "<source>") -> list[ControllerS
     return out
 
 
+def _package_dirs(package: str) -> list[str]:
+    """Where ``package``'s files are, importing none of its own packages: the location of its
+    top-level subpackage (``grasp_stabilizer.services``) and the folders below it."""
+    parts = package.split(".")
+    top = importlib.util.find_spec(".".join(parts[:2]))  # imports grasp_stabilizer's namespace only
+    if top is None or not top.submodule_search_locations:
+        return []
+    dirs = [str(Path(loc, *parts[2:])) for loc in top.submodule_search_locations]
+    return [d for d in dirs if Path(d).is_dir()]
+
+
 def discover(package: str = IN_TREE) -> list[ControllerSpec]:
     """Register every controller declared by a file of ``package`` (read, not imported)."""
-    spec = importlib.util.find_spec(package)  # imports its parents only (light __init__ files)
-    if spec is None or not spec.submodule_search_locations:
-        return []
     found = []
-    for info in pkgutil.iter_modules(spec.submodule_search_locations):
+    for info in pkgutil.iter_modules(_package_dirs(package)):
         path = Path(info.module_finder.path) / f"{info.name}.py"  # type: ignore[union-attr]
         if info.ispkg or not path.exists():
             continue

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
-from grasp_stabilizer.lab.bench import measure_stabilized
+from grasp_stabilizer.lab.bench.system import measure_stabilized
 from grasp_stabilizer.shared.contracts.config import build_config
 from grasp_stabilizer.shared.model.predictive_model import ModelHeader
 from grasp_stabilizer.shared.model.torch_model import save_model

@@ -4,7 +4,7 @@ its own keys, with the optimizer's CPU time per step."""
 
 from __future__ import annotations
 
-from grasp_stabilizer.lab.bench import bench_replay
+from grasp_stabilizer.lab.bench.replay import bench_replay
 from grasp_stabilizer.shared.contracts.config import build_config
 
 

@@ -152,10 +152,10 @@ class AdaptiveStabilizer(GraspStabilizer):
         net: FoldedNetwork,
         cfg: Config,
         rng: np.random.Generator | int | None = 0,
-        objective_factory: Callable[[int], Any] | None = None,
+        objective_factory: Callable[[int, Config], Any] | None = None,
     ):
-        cfg = self.configure(cfg)
         super().__init__(net, cfg, rng, objective_factory)
+        cfg = self.cfg  # as configure() made it
         self.net = net
         ac = cfg.adapt
         self.ac = ac
@@ -167,7 +167,7 @@ class AdaptiveStabilizer(GraspStabilizer):
         self._res_n = 0
         self.offset = np.zeros(cfg.hand.contact_dim)
 
-    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int, Config], Any] | None = None) -> None:
         super().use_model(net, objective_factory)
         self.net = net
 

@@ -186,10 +186,10 @@ class AnticipatoryStabilizer(GraspStabilizer):
         net: FoldedNetwork,
         cfg: Config,
         rng: np.random.Generator | int | None = 0,
-        objective_factory: Callable[[int], Any] | None = None,
+        objective_factory: Callable[[int, Config], Any] | None = None,
     ):
-        cfg = self.configure(cfg)
         super().__init__(net, cfg, rng, objective_factory)
+        cfg = self.cfg  # as configure() made it
         self.net = net
         self.ac: Settings = settings_for(cfg, "anticipatory")
         self.plan = PlanInput(net.header.plan_features)
@@ -209,7 +209,7 @@ class AnticipatoryStabilizer(GraspStabilizer):
         self._amp_ref = 0.0  # the largest stroke amplitude planned so far this trial
         self._ctx: NDArray[np.float64] | None = None
 
-    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int, Config], Any] | None = None) -> None:
         super().use_model(net, objective_factory)
         self.net = net
 

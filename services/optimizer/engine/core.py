@@ -186,10 +186,12 @@ class GraspStabilizer:
         net: FoldedNetwork,
         cfg: Config,
         rng: np.random.Generator | int | None = 0,
-        objective_factory: Callable[[int], Any] | None = None,
+        objective_factory: Callable[[int, Config], Any] | None = None,
     ):
-        """``objective_factory(max_batch)`` gives the objective (the optimizer service passes the
-        one factory's, on the configured device); by default the numpy core's."""
+        """``objective_factory(max_batch, cfg)`` gives the objective under the controller's own
+        config (the optimizer service passes the one factory's, on the configured device); by
+        default the numpy core's. ``cfg`` is taken through :meth:`configure` here, once."""
+        cfg = self.configure(cfg)
         h = net.header
         if h.n_muscles != cfg.hand.n_muscles or h.contact_dim != cfg.hand.contact_dim or h.horizon_T != cfg.model.horizon_T:
             raise ValueError("model does not match the configured hand (n_muscles, contact_dim, T)")
@@ -206,7 +208,7 @@ class GraspStabilizer:
         batch = max(n_init, sc.c_batch)
         # on any device the algorithm below is unchanged: only the objective moves
         self.objective: Any = (
-            objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+            objective_factory(batch, cfg) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
         )
         self.device = getattr(self.objective, "device_name", "numpy")
         self._gammas = np.linspace(0.0, sc.gamma_max, sc.c_batch).astype(self.dtype)[:, None]
@@ -220,7 +222,13 @@ class GraspStabilizer:
         # a torch objective searches many hands in one pass on its device (torch_objective.torch_search)
         self.torch_batch = bool(getattr(self.objective, "supports_batch", False))
 
-    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+    @staticmethod
+    def configure(cfg: Config) -> Config:
+        """The config this controller and its objective run under (a subclass's hook: e.g. its own
+        ``C_min``); the service's config as it is here."""
+        return cfg
+
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int, Config], Any] | None = None) -> None:
         """Swap the model under a running controller (online adaptation): the previous solution,
         the step count and the random stream go on, so a swap does not restart the plan."""
         h = net.header
@@ -229,7 +237,7 @@ class GraspStabilizer:
         sc = self.sc
         batch = max(sc.c_const + sc.c_opt, sc.c_batch)
         self.objective = (
-            objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+            objective_factory(batch, self.cfg) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
         )
         self.fused = fused_network_for(net, self.objective, sc)
         self.torch_batch = bool(getattr(self.objective, "supports_batch", False))

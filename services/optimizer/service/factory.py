@@ -42,6 +42,6 @@ def make_controller(name: str, cfg: Config, net: FoldedNetwork | None, seed: int
         return cls(cfg)  # type: ignore[no-any-return]
     if net is None:
         return None
-    # a controller may run under its own settings (the adaptive one: its C_min): its objective too
-    cfg = getattr(cls, "configure", lambda c: c)(cfg)
-    return cls(net, cfg, rng=seed, objective_factory=lambda batch: make_objective(net, cfg, batch))  # type: ignore[no-any-return]
+    # a controller may run under its own settings (the adaptive one: its C_min): it applies them
+    # (configure) and hands them to its objective
+    return cls(net, cfg, rng=seed, objective_factory=lambda batch, c: make_objective(net, c, batch))  # type: ignore[no-any-return]

@@ -56,7 +56,7 @@ class FineTuneLoop:
             if net is None:
                 st.adapt_refused += 1
             elif st.ctrl is ctrl and st.version == base:
-                ctrl.use_model(net, lambda batch: make_objective(net, ctrl.cfg, batch))
+                ctrl.use_model(net, lambda batch, c: make_objective(net, c, batch))
                 st.net, st.version = net, rep.version
                 st.adapt_swaps += 1
         verdict = f"swapped in {rep.version}" if net is not None else "refused"
