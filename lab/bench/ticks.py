@@ -38,7 +38,7 @@ class Ticker:
 
     def run(self, ticks: int) -> tuple[list[float], list[float], float]:
         """Tick times (ms, wall), each hand's own elapsed_ms, and the mean FLOPs of one hand's step."""
-        from grasp_stabilizer.services.optimizer.engine.core import step_batch
+        from grasp_stabilizer.services.optimizer.engine.batch import step_batch
 
         times: list[float] = []
         elapsed: list[float] = []

@@ -5,6 +5,7 @@ the user CLI. The base dependencies come from the package index; without one the
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -23,7 +24,11 @@ def _run(cmd: list[str], timeout: float = 600) -> subprocess.CompletedProcess[st
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
-    r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", out, ROOT])
+    # built from a copy: setuptools writes build/ and *.egg-info beside the sources it builds
+    src = tmp_path_factory.mktemp("src") / "checkout"
+    junk = shutil.ignore_patterns(".git", ".venv*", "runs", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache")
+    shutil.copytree(ROOT, src, ignore=junk)
+    r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", out, src])
     assert r.returncode == 0, r.stderr[-3000:]
     (whl,) = out.glob("grasp_stabilizer-*.whl")
     return whl

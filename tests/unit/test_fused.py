@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from grasp_stabilizer.services.optimizer.engine import fused
-from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StabilizerInputError, step_batch
+from grasp_stabilizer.services.optimizer.engine.batch import step_batch
+from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StabilizerInputError
 from grasp_stabilizer.shared.contracts.config import build_config
 from grasp_stabilizer.shared.model.predictive_model import ModelHeader
 from grasp_stabilizer.shared.model.torch_model import fold

@@ -104,7 +104,7 @@ def test_hands_on_a_torch_device_are_searched_together_and_match_the_numpy_core(
     """Five hands on the torch objective (torch's CPU device, float64) stepped in one batched pass
     (torch_search) against each hand alone on the numpy core: the same commands to 1e-9, and the
     batch really was one pass."""
-    from grasp_stabilizer.services.optimizer.engine.core import step_batch
+    from grasp_stabilizer.services.optimizer.engine.batch import step_batch
 
     cfg_np = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="numpy"'])
     cfg_t = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="cpu"'])

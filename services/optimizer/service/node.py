@@ -27,7 +27,7 @@ import numpy as np
 
 from grasp_stabilizer.services.optimizer.api import Controller
 from grasp_stabilizer.services.optimizer.engine import fused
-from grasp_stabilizer.services.optimizer.engine.core import step_batch
+from grasp_stabilizer.services.optimizer.engine.batch import step_batch
 from grasp_stabilizer.services.optimizer.engine.torch_objective import resolve_device
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.optimizer.service.finetune import FineTuneLoop
