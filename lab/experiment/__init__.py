@@ -25,13 +25,13 @@ The package: :mod:`.plan` (conditions, tools, the plan), :mod:`.cache` (datasets
 :mod:`.figures` (a trial's figures, summaries, the firm curve), :mod:`.run` (over the bus) with
 :mod:`.side_runs` (the long run and the training curves), :mod:`.report` (the results page, from
 the saved JSON alone) with :mod:`.tables` (its Markdown tables) and :mod:`.plots` (its plots), and
-:mod:`.claims` (this study's claims and goals: the one part of the page that names conditions and tools).
+:mod:`.claims` (this study's claims and goals) with :mod:`.study` (its tools and conditions): the
+only modules that name conditions and tools.
 """
 
 from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key
 from grasp_stabilizer.lab.experiment.figures import HELD_ONLY, SUMMARY_FIGURES, failed_row, frontier_of, summarize, trial_row
 from grasp_stabilizer.lab.experiment.plan import (
-    BOUT_CONDITIONS,
     CACHE_FORMAT,
     COARSE_FRONTIER,
     CONDITIONS,
@@ -41,8 +41,6 @@ from grasp_stabilizer.lab.experiment.plan import (
     MOTION_FIELDS,
     TASK_MODES,
     TASK_SEARCH_FORMAT,
-    VARIANT_CONDITIONS,
-    VARIANTS,
     ExperimentError,
     Plan,
     TaskRun,
@@ -53,6 +51,7 @@ from grasp_stabilizer.lab.experiment.plan import (
     task_seconds,
 )
 from grasp_stabilizer.lab.experiment.run import Harness, machine, run_experiment
+from grasp_stabilizer.lab.experiment.study import BOUT_CONDITIONS, VARIANT_CONDITIONS, VARIANTS
 
 __all__ = [
     "BOUT_CONDITIONS",

@@ -15,7 +15,7 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.lab.experiment.figures import effort_key, kept_only, long_run_figures, mean_of, series_of
-from grasp_stabilizer.lab.experiment.plan import SCRIPTED
+from grasp_stabilizer.lab.experiment.study import SCRIPTED
 from grasp_stabilizer.lab.yardstick import bootstrap_mean_ci, verdict
 from grasp_stabilizer.shared.contracts import controllers
 

@@ -25,7 +25,8 @@ import numpy as np
 
 from grasp_stabilizer.lab.experiment.figures import effort_key, frontier_of, summarize
 from grasp_stabilizer.lab.experiment.jobs import Job
-from grasp_stabilizer.lab.experiment.plan import COARSE_FRONTIER, FITTED_PER_TOOL, SCRIPTED, Plan, TaskRun
+from grasp_stabilizer.lab.experiment.plan import COARSE_FRONTIER, Plan, TaskRun
+from grasp_stabilizer.lab.experiment.study import FITTED_PER_TOOL, LOAD_COUPLED, SCRIPTED, SHAPED
 from grasp_stabilizer.lab.seeds import PER_SEED, TUNING, describe, tuning_seeds
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.model.evaluation import HoldingRule
@@ -34,7 +35,6 @@ from grasp_stabilizer.shared.model.evaluation import HoldingRule
 TUNING_TRIALS = 2
 #: The firm-shaped search's step, mm, and its bounds (u_min is -5 mm).
 SHAPE_STEP_MM, SHAPE_MAX_MM = 1.0, 5.0
-SHAPED = "firm-shaped"
 #: ``scheduled``'s grid on a tool in bouts: leads, s, and rest levels, mm (``"half"``: half the
 #: fitted working level, rounded to whole mm; -1 mm is looser than the grasp posture, as
 #: ``anticipatory`` relaxes at rest). The default (0.6 s, 0 mm) comes first: it wins a tie.
@@ -77,8 +77,8 @@ def fit_baselines(
     if level is not None:
         if SCRIPTED in want:
             fitted[SCRIPTED] = {"controllers.scheduled.level_mm": level}
-        if "load-coupled" in want:
-            fitted["load-coupled"] = {"controllers.load-coupled.work_mm": level}
+        if LOAD_COUPLED in want:
+            fitted[LOAD_COUPLED] = {f"controllers.{LOAD_COUPLED}.work_mm": level}
     out: dict[str, Any] = {
         "seeds": describe("tuning", seeds),
         "frontier": {k: fr[k] for k in ("points", "t_min_n", "t_min_sampled_n", "t_min_level_mm")},

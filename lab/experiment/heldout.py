@@ -15,14 +15,6 @@ from typing import Any
 
 import numpy as np
 
-#: The held-out draws' conditions: the stabilizers and the baselines a user would script (those
-#: the registry knows; the firm curve is measured on every draw beside them).
-HELDOUT_CONDITIONS = ("none", "reactive", "scheduled", "adaptive", "anticipatory", "load-coupled", "firm-shaped")
-#: The tasks drawn by default: the hammer family and the broom.
-HELDOUT_TASKS = ("hammer", "broom")
-#: Draws per task by default.
-HELDOUT_DRAWS = 12
-
 
 @dataclass(frozen=True)
 class DrawRanges:

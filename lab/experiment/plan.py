@@ -1,9 +1,20 @@
-"""What an experiment runs: its conditions (from the controller registry), tools and variants, and the validated plan."""
+"""What an experiment runs, validated: its conditions (from the controller registry), its tools
+(the study's, :mod:`.study`) and the plan. It names no condition or tool itself."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from grasp_stabilizer.lab.experiment.study import (
+    BOUT_CONDITIONS,
+    HELDOUT_CONDITIONS,
+    HELDOUT_DRAWS,
+    HELDOUT_TASKS,
+    LONG_RUN_CONDITIONS,
+    VARIANT_CONDITIONS,
+    VARIANT_EXTRA,
+    VARIANTS,
+)
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.contracts import controllers
 
@@ -22,15 +33,6 @@ def experiments_all() -> tuple[str, ...]:
     return (*sim_tasks.names(), "frontier", "heldout", "training", "all")
 
 
-#: The hand-scripted baseline: it squeezes at the tool's T_min level, measured on that tool just before.
-SCRIPTED = "scheduled"
-#: Baselines whose settings are fitted per tool on tuning seeds before its reported trials
-#: (:mod:`.fitting`; ``scheduled``'s level too).
-FITTED_PER_TOOL = ("firm-shaped", "load-coupled")
-#: The long run (online fine-tunes against the same model frozen) and the training curves: their task.
-LONG_RUN_TASK, LONG_RUN_CONDITIONS = "hammer", ("adaptive", "adaptive-frozen")
-TRAINING_TASK = "hammer"
-
 #: The firm curve's levels: a constant squeeze from 0 to 5 mm (u_min is -5 mm) in 0.5 mm steps.
 FRONTIER_LEVELS_MM: tuple[float, ...] = tuple(round(0.5 * k, 1) for k in range(11))
 
@@ -46,20 +48,6 @@ def task_seconds(task: str) -> float:
 
 
 EXPERIMENTS: tuple[str, ...] = experiments_all()
-#: Tools the stabilizer was not tuned for, run by ``experiment all`` on the hammer task.
-VARIANTS: dict[str, tuple[str, dict[str, float]]] = {  # name -> (task, tool overrides)
-    "hammer-heavy": ("hammer", {"mass_kg": 0.5}),  # +43 % mass
-    "hammer-slick": ("hammer", {"grip_friction": 0.5}),  # a smoother handle (0.7 by default)
-    # tool use in bouts, and an irregular rhythm (no controller can win by learning one)
-    "hammer-bouts": ("hammer", {"bout_work_s": 10.0, "bout_rest_s": 10.0}),
-    "hammer-irregular": ("hammer", {"tempo_jitter": 0.2, "amplitude_jitter": 0.2}),
-    "broom-bouts": ("broom", {"bout_work_s": 10.0, "bout_rest_s": 10.0}),
-    "broom-irregular": ("broom", {"tempo_jitter": 0.2, "amplitude_jitter": 0.2}),
-}
-#: What the variants of `all` are there to show, beside the firm curve (the paper's tools run every condition):
-#: the stabilizers and the baselines a user would try first; in bouts also the anticipatory stabilizer's ablations.
-VARIANT_CONDITIONS = ("none", "reactive", "scheduled", "load-coupled", "firm-shaped", "adaptive", "anticipatory")
-BOUT_CONDITIONS = VARIANT_CONDITIONS + ("anticipatory-noplan", "anticipatory-noreflex", "anticipatory-noeffort")
 #: The firm curve `all` measures at first (whole mm), refined below the lightest level that holds.
 COARSE_FRONTIER = frontier_conditions(tuple(float(k) for k in range(6)))
 
@@ -208,7 +196,6 @@ def _heldout_draws(
     tasks: str | list[str] | tuple[str, ...] | None, draws: int | None, seed: int
 ) -> tuple[tuple[str, ...], list[int]]:
     """``heldout``: the tasks to draw tools for and the seed of each draw (the held-out range)."""
-    from grasp_stabilizer.lab.experiment.heldout import HELDOUT_DRAWS, HELDOUT_TASKS
     from grasp_stabilizer.lab.seeds import SeedRangeError, heldout_seeds
 
     if isinstance(tasks, str):
@@ -228,8 +215,6 @@ def _heldout_draws(
 
 def _heldout_conditions() -> list[str]:
     """``heldout``'s conditions by default: its controllers that are registered, and the coarse firm curve."""
-    from grasp_stabilizer.lab.experiment.heldout import HELDOUT_CONDITIONS
-
     known_now = set(conditions_all())
     return [c for c in HELDOUT_CONDITIONS if c in known_now] + list(COARSE_FRONTIER)
 
@@ -245,7 +230,7 @@ def _choose_conditions(experiment: str, conditions: str | list[str] | tuple[str,
     conds = (
         tuple(conditions)
         if conditions
-        else (tuple(c for c in known if c != "firm") + COARSE_FRONTIER if experiment == "all" else known)
+        else (tuple(c for c in known if c != controllers.frontier()) + COARSE_FRONTIER if experiment == "all" else known)
     )
     unknown = []
     for c in conds:
@@ -352,10 +337,8 @@ def _variant_runs(seconds: float | None, conds: tuple[str, ...]) -> list[TaskRun
     anticipatory stabilizer's ablations; a changed tool also the stabilizer) and the firm curve."""
     runs = []
     for name, (task, over) in VARIANTS.items():
-        mine = BOUT_CONDITIONS if "bout_work_s" in over else VARIANT_CONDITIONS
-        if name in ("hammer-heavy", "hammer-slick"):
-            mine = mine + ("stabilizer",)
-        mine = tuple(c for c in conds if c in mine or c.startswith("firm:"))
+        mine = (BOUT_CONDITIONS if "bout_work_s" in over else VARIANT_CONDITIONS) + VARIANT_EXTRA.get(name, ())
+        mine = tuple(c for c in conds if c in mine or c.startswith(controllers.frontier() + ":"))
         runs.append(TaskRun(name, task, dict(over), float(seconds or task_seconds(task)), mine))
     return runs
 

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from grasp_stabilizer.lab.experiment.figures import effort_key, kept_only, series_of
-from grasp_stabilizer.lab.experiment.plan import TRAINING_TASK
+from grasp_stabilizer.lab.experiment.study import TRAINING_TASK
 from grasp_stabilizer.lab.experiment.tables import MARKS, grip_pairs, per_run_spearman
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.model.evaluation import mark_key

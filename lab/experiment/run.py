@@ -15,8 +15,9 @@ from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key
 from grasp_stabilizer.lab.experiment.figures import failed_row, frontier_of, summarize, trial_row
 from grasp_stabilizer.lab.experiment.fitting import fit_baselines, shaped_t_min
 from grasp_stabilizer.lab.experiment.jobs import Job
-from grasp_stabilizer.lab.experiment.plan import MOTION_FIELDS, SCRIPTED, Plan, TaskRun
+from grasp_stabilizer.lab.experiment.plan import MOTION_FIELDS, Plan, TaskRun
 from grasp_stabilizer.lab.experiment.side_runs import run_long, run_training
+from grasp_stabilizer.lab.experiment.study import SCRIPTED
 from grasp_stabilizer.lab.seeds import describe as describe_seeds
 from grasp_stabilizer.lab.seeds import trial_seeds
 from grasp_stabilizer.lab.yardstick import commanded_coupling, stroke_coupling

@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from grasp_stabilizer.lab.experiment.plan import LONG_RUN_CONDITIONS, LONG_RUN_TASK, TRAINING_TASK, Plan, TaskRun, task_seconds
+from grasp_stabilizer.lab.experiment.plan import Plan, TaskRun, task_seconds
+from grasp_stabilizer.lab.experiment.study import LONG_RUN_CONDITIONS, LONG_RUN_TASK, TRAINING_TASK
 from grasp_stabilizer.lab.seeds import trial_seeds
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.model.evaluation import trial_steps

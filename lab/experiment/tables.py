@@ -13,7 +13,7 @@ import numpy as np
 from grasp_stabilizer.lab.experiment import claims
 from grasp_stabilizer.lab.experiment.claims import HELDOUT_SHOWN, heldout_goals
 from grasp_stabilizer.lab.experiment.figures import effort_key, kept_only, long_run_figures
-from grasp_stabilizer.lab.experiment.plan import SCRIPTED
+from grasp_stabilizer.lab.experiment.study import SCRIPTED
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.model.evaluation import EVAL_MARKS_S, mark_key
 

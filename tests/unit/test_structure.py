@@ -89,7 +89,7 @@ def test_services_holds_the_five_services_only():
 
 def test_the_results_page_and_the_cli_name_no_condition_and_no_tool():
     """Conditions, tools and each task's holding rule come from the registries and the results;
-    the study's claims (lab/experiment/claims.py) and plan (plan.py) are the places that name
+    the study's claims (lab/experiment/claims.py) and choices (study.py) are the places that name
     them, so a plug-in's condition or task gets the same tables, plots and help."""
     import re
 
@@ -108,6 +108,9 @@ def test_the_results_page_and_the_cli_name_no_condition_and_no_tool():
         "lab/experiment/tables.py",
         "lab/experiment/plots.py",
         "lab/experiment/side_runs.py",
+        "lab/experiment/plan.py",
+        "lab/experiment/fitting.py",
+        "lab/experiment/heldout.py",
         *cli,
         "lab/cli.py",
         "lab/bench_cli.py",
