@@ -26,9 +26,8 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.services.optimizer.api import Controller
-from grasp_stabilizer.services.optimizer.engine import fused
 from grasp_stabilizer.services.optimizer.engine.batch import step_batch
-from grasp_stabilizer.services.optimizer.engine.torch_objective import resolve_device
+from grasp_stabilizer.services.optimizer.engine.prepare import prepare_engine
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.optimizer.service.finetune import FineTuneLoop
 from grasp_stabilizer.services.optimizer.service.hands import OptimizerState, ServedHand
@@ -69,36 +68,21 @@ class OptimizerNode(WorkerNode):
         self.models = ModelSource(bus, cfg, self.hands, self.home, self.cv, self.mon)
         self.finetune = FineTuneLoop(bus, cfg, self.cv, self.mon, self.models.source)
         self.report_errors = 0  # steps whose figures could not be reported (logged, counted)
-        # choose the device now (it may import torch, ~1 s) and compile the kernel (or load it from
-        # the cache): never on the first control step
-        log.info("optimizer device: %s; serving %s", resolve_device(cfg.stabilizer.device), ", ".join(self.hands))
-        ok, why = fused.available()
-        if ok and cfg.stabilizer.cpu_kernel != "numpy":
-            log.info("fused kernel ready in %.1f s", fused.warm_up(len(cfg.model.hidden)))
-            if self.multi and cfg.stabilizer.stack_hands and len(cfg.model.hidden) > 1:
-                from threadpoolctl import threadpool_limits
+        # the device chosen and the kernel compiled (or loaded from the cache) now: never on the first control step
+        for line in prepare_engine(cfg, len(self.hands)):
+            log.info("%s", line)
+        log.info("serving %s", ", ".join(self.hands))
+        self._wire()
 
-                from grasp_stabilizer.shared.model.predictive_model import ModelHeader
-
-                with threadpool_limits(limits=1):  # the BLAS limit the control steps run under
-                    bl = fused.tune_for(
-                        ModelHeader.from_config(cfg),
-                        tuple(cfg.model.hidden),
-                        cfg.stabilizer,
-                        cfg.limits.u_min,
-                        cfg.limits.u_max,
-                        len(self.hands),
-                    )
-                log.info("stacked kernel's blocking, measured: %s", bl.measured)
-        elif cfg.stabilizer.cpu_kernel == "fused":
-            raise RuntimeError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
+    def _wire(self) -> None:
+        """Every hand's subscriptions and queryables, and the model sources' announcements."""
         for hs in self.hands.values():
             hs.bus.subscribe("hand/state", lambda m, hs=hs: self.on_state(hs, m))
             hs.bus.subscribe("arm/plan", lambda m, hs=hs: self.on_plan(hs, m))
             hs.bus.queryable("optimizer/status", lambda q, hs=hs: self.status(hs))
             hs.bus.queryable("optimizer/control", lambda r, hs=hs: self.on_control(hs, r))
         for src in {*self.hands, self.home}:
-            view = bus.view(src)
+            view = self.bus.view(src)
             view.subscribe("model/announce", lambda a, src=src: self.models.load_in_background(src, a.version))
             view.watch_alive(lambda service, up, src=src: self.models.on_alive(src, service, up))
 
