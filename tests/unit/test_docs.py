@@ -129,14 +129,14 @@ def test_every_make_target_the_docs_show_exists(page, target):
 
 # a file named in a docstring, a comment or a page: a repository path, or a bare page name such as design.md
 _NAMED = re.compile(
-    r"(?<![\w./-])((?:docs|shared|services|apps|tests|examples|deploy|\.ci)/[\w./-]*\w\.(?:md|py|json|json5|yml|yaml|sh|toml|png)"
+    r"(?<![\w./-])((?:docs|shared|services|apps|lab|devtools|tests|examples|deploy|\.ci)/[\w./-]*\w\.(?:md|py|json|json5|yml|yaml|sh|toml|png)"
     r"|[A-Za-z][\w-]*\.md)(?![\w/])"
 )
 
 
 def _sources() -> list[Path]:
     files = [*PAGES]
-    for top in ("apps", "services", "shared", "tests", "examples", "deploy"):
+    for top in ("apps", "services", "shared", "lab", "devtools", "tests", "examples", "deploy"):
         files += sorted((ROOT / top).rglob("*.py"))
     return [f for f in files if "__pycache__" not in f.parts]
 
