@@ -261,6 +261,7 @@ def test_heldout_draws_run_end_to_end_with_their_firm_curves(tmp_path):
     assert "## Held-out tools" in (tmp_path / "heldout.md").read_text()
     # another page shows the held-out summary from this run's JSON, naming the run it came from
     base = {k: v for k, v in res.items() if k != "heldout"}
+    base["plan"] = {**base["plan"], "experiment": "hammer"}  # a page of its own, not a held-out run
     (tmp_path / "base.json").write_text(json.dumps(base))
     cli = [sys.executable, "-m", "grasp_stabilizer.apps.cli", "report", str(tmp_path / "base.json")]
     page_args = ["--doc", str(tmp_path / "page.md"), "--plots", str(tmp_path / "plots")]
