@@ -284,12 +284,14 @@ class SystemClient:
         rows: list[HandState] = []
         cmds: list[Command] = []
         cv = threading.Condition()
+        closed = [False]  # set once the run is over: a callback still in flight then adds nothing
 
         def on_state(st: HandState) -> None:
             if st.mode == "stabilize" and st.controller == controller:
                 with cv:
-                    rows.append(st)
-                    cv.notify_all()
+                    if not closed[0]:
+                        rows.append(st)
+                        cv.notify_all()
 
         subs = [self.bus.subscribe("hand/state", on_state), self.bus.subscribe("hand/command", cmds.append)]
         try:
@@ -306,8 +308,10 @@ class SystemClient:
         finally:
             self.control(op="set_mode", mode="hold")
             for sub in subs:
-                sub.undeclare()
-        rows = rows[:steps]
+                sub.undeclare()  # a callback already running may still land after this
+            with cv:
+                closed[0] = True
+                rows = rows[:steps]
         le = np.array([l_eval(np.array(r.s), s_keep, self.cfg.stabilizer.c_loss) for r in rows])
         tension = summed_tension_n(rows, self.cfg.hand.n_muscles)
         versions = {c.model_version for c in cmds if c.controller == controller}
