@@ -13,13 +13,12 @@ from typing import Any, Callable
 
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
-from grasp_stabilizer.services.sim_hand.sim import SimParams
 from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
-from grasp_stabilizer.shared.bridge import DriverServer
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import Config
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import ArmPlan, SimReply, SimRequest, SimTruth
+from grasp_stabilizer.shared.hand.bridge import DriverServer
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
-from grasp_stabilizer.shared.msgs import ArmPlan, SimReply, SimRequest, SimTruth
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
 
 log = logging.getLogger("grasp.sim_hand")
 
@@ -50,16 +49,7 @@ class SimHandNode:
         )
 
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
-        return SimHandDriver(
-            task,
-            tool_params(task, **tool),
-            seed=seed,
-            clock=self.sc.clock,  # type: ignore[arg-type]
-            params=SimParams(rate_hz=self.cfg.control.rate_hz, record_load=self.sc.record_load),
-            phase=self.sc.clock_phase,
-            hand=self.sc.hand,
-            hand_settings=self.cfg.hands.get(self.sc.hand),
-        )
+        return SimHandDriver.from_config(self.cfg, task, tool_params(task, **tool), seed)  # type: ignore[arg-type]
 
     @property
     def driver(self) -> SimHandDriver:
@@ -203,7 +193,7 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "The simulated (MuJoCo) hand")
     run_service("sim_hand", start, cfg)

@@ -10,8 +10,8 @@ import threading
 
 import pytest
 
-from grasp_stabilizer.shared import realtime
-from grasp_stabilizer.shared.config import ConfigError, build_config
+from grasp_stabilizer.shared.contracts.config import ConfigError, build_config
+from grasp_stabilizer.shared.runtime import realtime
 
 
 def _in_thread(fn):  # noqa: ANN001, ANN202
@@ -93,7 +93,7 @@ def test_config_bounds():
 
 def test_router_refuses_a_priority_out_of_range():
     r = subprocess.run(
-        [sys.executable, "-m", "grasp_stabilizer.shared.router", "--realtime-priority", "99"],
+        [sys.executable, "-m", "grasp_stabilizer.shared.runtime.router", "--realtime-priority", "99"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -107,7 +107,7 @@ def test_whole_process_takes_the_threads_started_before():
         pytest.skip("no SCHED_FIFO on this platform")
     code = (
         "import os, threading, time\n"
-        "from grasp_stabilizer.shared import realtime\n"
+        "from grasp_stabilizer.shared.runtime import realtime\n"
         "ev = threading.Event(); t = threading.Thread(target=ev.wait); t.start()  # a thread from before\n"
         "took = realtime.enter_realtime(5, 'test', warn=lambda m: None)\n"
         "pol = {os.sched_getscheduler(int(x)) for x in os.listdir('/proc/self/task')}\n"

@@ -6,9 +6,9 @@ import pytest
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, LOptObjective
 from grasp_stabilizer.services.optimizer.engine.torch_objective import TorchLOptObjective, resolve_device
-from grasp_stabilizer.shared.config import build_config
-from grasp_stabilizer.shared.predictive_model import ModelHeader
-from grasp_stabilizer.shared.torch_model import fold
+from grasp_stabilizer.shared.contracts.config import build_config
+from grasp_stabilizer.shared.model.predictive_model import ModelHeader
+from grasp_stabilizer.shared.model.torch_model import fold
 from tests.conftest import random_model
 
 pytest.importorskip("torch")
@@ -104,7 +104,7 @@ def test_hands_on_a_torch_device_are_searched_together_and_match_the_numpy_core(
     """Five hands on the torch objective (torch's CPU device, float64) stepped in one batched pass
     (torch_search) against each hand alone on the numpy core: the same commands to 1e-9, and the
     batch really was one pass."""
-    from grasp_stabilizer.services.optimizer.engine.core import step_batch
+    from grasp_stabilizer.services.optimizer.engine.batch import step_batch
 
     cfg_np = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="numpy"'])
     cfg_t = build_config(overrides=['stabilizer.dtype="float64"', 'stabilizer.device="cpu"'])

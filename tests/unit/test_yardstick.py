@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grasp_stabilizer.shared import seeds
-from grasp_stabilizer.shared.yardstick import (
+from grasp_stabilizer.lab import seeds
+from grasp_stabilizer.lab.yardstick import (
     bootstrap_mean_ci,
     excursion,
     interpolated_t_min,
@@ -144,16 +144,14 @@ def test_seed_ranges_are_disjoint_and_a_study_refuses_an_evaluation_seed():
         seeds.evaluation_seeds(101)
 
 
-@pytest.mark.parametrize("study", ["anticipation_study.py", "grip_timing.py", "reflex_rate.py"])
+@pytest.mark.parametrize("study", ["anticipation_study", "grip_timing", "reflex_rate"])
 def test_a_study_script_refuses_an_evaluation_seed(study):
     """Every script that chooses a setting takes tuning seeds only: it stops at once, naming the ranges."""
     import subprocess
     import sys
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "examples" / study
     r = subprocess.run(
-        [sys.executable, str(script), "--first-seed", str(seeds.EVALUATION.start + 3)],
+        [sys.executable, "-m", f"grasp_stabilizer.lab.studies.{study}", "--first-seed", str(seeds.EVALUATION.start + 3)],
         capture_output=True,
         text=True,
         timeout=120,
@@ -164,16 +162,19 @@ def test_a_study_script_refuses_an_evaluation_seed(study):
 def test_the_model_study_refuses_recordings_on_evaluation_seeds():
     import subprocess
     import sys
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "examples" / "model_choices.py"
-    r = subprocess.run([sys.executable, str(script), "--seed", "5"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "grasp_stabilizer.lab.studies.model_choices", "--seed", "5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "reach the evaluation seeds" in r.stderr, r.stderr[-2000:]
 
 
 def test_a_condition_holds_slides_or_is_not_shown_by_its_intervals():
-    from grasp_stabilizer.apps.experiment.figures import summarize
-    from grasp_stabilizer.shared.evaluation import HoldingRule
+    from grasp_stabilizer.lab.experiment.figures import summarize
+    from grasp_stabilizer.shared.model.evaluation import HoldingRule
 
     def rows(slides, turn=3.0, released=None):
         return [
@@ -214,7 +215,7 @@ def test_coupling_in_anti_phase_is_no_coupling_and_ties_go_to_the_smallest_lead(
 
 
 def test_the_commanded_coupling_a_constant_squeeze_cannot_pass():
-    from grasp_stabilizer.shared.yardstick import commanded_coupling
+    from grasp_stabilizer.lab.yardstick import commanded_coupling
 
     period, per = 0.2, 16  # the control period and the load samples in it (12.5 ms)
     load = _load(np.arange(0, 60, period / per))
@@ -244,7 +245,7 @@ def test_the_bootstrap_interval_is_as_wide_as_students_for_few_trials():
 
 
 def test_experiment_runs_on_tuning_seeds_only_when_asked_and_never_for_a_page():
-    from grasp_stabilizer.apps.experiment import ExperimentError, make_plan
+    from grasp_stabilizer.lab.experiment import ExperimentError, make_plan
 
     assert make_plan("hammer", trials=2, tuning=True).seed_range == "tuning"
     assert make_plan("hammer", trials=2).seed_range == "evaluation"

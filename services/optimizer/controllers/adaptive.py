@@ -29,9 +29,33 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
+
+#: This file's controllers, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLERS = (
+    ControllerSpec(
+        name="adaptive",
+        impl="AdaptiveStabilizer",
+        summary="the project's best: the paper's optimiser over a model that saw the task, fine-tuned online, aiming at a risk-aware target",
+        conditions={"adaptive": "task"},
+        settings="Settings",
+        colours={"adaptive": "#ff7f0e"},
+        order=20,
+    ),
+    ControllerSpec(
+        name="adaptive-frozen",
+        impl="FrozenAdaptive",
+        summary="the adaptive stabilizer without its online fine-tunes (the ablation)",
+        conditions={"adaptive-frozen": "task"},
+        settings="Settings",
+        section="adaptive",
+        colours={"adaptive-frozen": "#e6b800"},
+        order=21,
+    ),
+)
 
 
 def risk_offset(residuals: NDArray[np.float64], c_loss: float) -> NDArray[np.float64]:
@@ -128,10 +152,10 @@ class AdaptiveStabilizer(GraspStabilizer):
         net: FoldedNetwork,
         cfg: Config,
         rng: np.random.Generator | int | None = 0,
-        objective_factory: Callable[[int], Any] | None = None,
+        objective_factory: Callable[[int, Config], Any] | None = None,
     ):
-        cfg = self.configure(cfg)
         super().__init__(net, cfg, rng, objective_factory)
+        cfg = self.cfg  # as configure() made it
         self.net = net
         ac = cfg.adapt
         self.ac = ac
@@ -143,7 +167,7 @@ class AdaptiveStabilizer(GraspStabilizer):
         self._res_n = 0
         self.offset = np.zeros(cfg.hand.contact_dim)
 
-    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int, Config], Any] | None = None) -> None:
         super().use_model(net, objective_factory)
         self.net = net
 

@@ -13,9 +13,21 @@ from pydantic import Field
 
 from grasp_stabilizer.services.optimizer.engine.core import StepResult
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.controllers import ControllerSettings, settings_for
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
+
+#: This file's controller, as the registry reads it from the source without importing the file
+#: (literals only: shared/contracts/controllers.py).
+CONTROLLER = ControllerSpec(
+    name="mppi",
+    impl="MPPI",
+    summary="sampling (MPPI) over the same model and L_opt",
+    conditions={"mppi": "variable"},
+    settings="Settings",
+    colours={"mppi": "#9467bd"},
+    order=90,
+)
 
 
 class Settings(ControllerSettings):
@@ -37,7 +49,7 @@ class MPPI:
         net: FoldedNetwork,
         cfg: Config,
         rng: np.random.Generator | int | None = 0,
-        objective_factory: Callable[[int], Any] | None = None,
+        objective_factory: Callable[[int, Config], Any] | None = None,
     ):
         sc, st = cfg.stabilizer, settings_for(cfg, "mppi")
         h = net.header
@@ -48,7 +60,9 @@ class MPPI:
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         # from the one factory in the service: on the configured device, as the stabilizer's
         self.objective = (
-            objective_factory(self.K + 1) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
+            objective_factory(self.K + 1, cfg)
+            if objective_factory
+            else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
         )
         self.dtype = net.A_u.dtype
         self.mean = np.zeros((self.T, self.m))

@@ -1,7 +1,7 @@
 """The grasping stabilizer (paper §III-E) as a fast, pure numpy core: no zenoh, no rerun, no torch.
 
 Per control step, with the predictive model f folded into a few matrices
-(:class:`grasp_stabilizer.shared.predictive_model.FoldedNetwork`):
+(:class:`grasp_stabilizer.shared.model.predictive_model.FoldedNetwork`):
 
 1. Initial batch: ``C_const`` constant sequences evenly spaced in [u_min, u_max] and ``C_opt``
    copies of the previous solution shifted one step (last step repeated) plus uniform noise in
@@ -42,15 +42,14 @@ from grasp_stabilizer.services.optimizer.engine.fused import Blocking, FusedNetw
 from grasp_stabilizer.services.optimizer.engine.fused import available as fused_available
 from grasp_stabilizer.services.optimizer.engine.fused import search_hands as fused_call
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 _add_reduce = np.add.reduce
 
 __all__ = [
     "GraspStabilizer",
     "StepJob",
-    "step_batch",
     "search_fused",
     "LOptObjective",
     "StabilizerInputError",
@@ -186,10 +185,12 @@ class GraspStabilizer:
         net: FoldedNetwork,
         cfg: Config,
         rng: np.random.Generator | int | None = 0,
-        objective_factory: Callable[[int], Any] | None = None,
+        objective_factory: Callable[[int, Config], Any] | None = None,
     ):
-        """``objective_factory(max_batch)`` gives the objective (the optimizer service passes the
-        one factory's, on the configured device); by default the numpy core's."""
+        """``objective_factory(max_batch, cfg)`` gives the objective under the controller's own
+        config (the optimizer service passes the one factory's, on the configured device); by
+        default the numpy core's. ``cfg`` is taken through :meth:`configure` here, once."""
+        cfg = self.configure(cfg)
         h = net.header
         if h.n_muscles != cfg.hand.n_muscles or h.contact_dim != cfg.hand.contact_dim or h.horizon_T != cfg.model.horizon_T:
             raise ValueError("model does not match the configured hand (n_muscles, contact_dim, T)")
@@ -206,7 +207,7 @@ class GraspStabilizer:
         batch = max(n_init, sc.c_batch)
         # on any device the algorithm below is unchanged: only the objective moves
         self.objective: Any = (
-            objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+            objective_factory(batch, cfg) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
         )
         self.device = getattr(self.objective, "device_name", "numpy")
         self._gammas = np.linspace(0.0, sc.gamma_max, sc.c_batch).astype(self.dtype)[:, None]
@@ -220,7 +221,13 @@ class GraspStabilizer:
         # a torch objective searches many hands in one pass on its device (torch_objective.torch_search)
         self.torch_batch = bool(getattr(self.objective, "supports_batch", False))
 
-    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int], Any] | None = None) -> None:
+    @staticmethod
+    def configure(cfg: Config) -> Config:
+        """The config this controller and its objective run under (a subclass's hook: e.g. its own
+        ``C_min``); the service's config as it is here."""
+        return cfg
+
+    def use_model(self, net: FoldedNetwork, objective_factory: Callable[[int, Config], Any] | None = None) -> None:
         """Swap the model under a running controller (online adaptation): the previous solution,
         the step count and the random stream go on, so a swap does not restart the plan."""
         h = net.header
@@ -229,7 +236,7 @@ class GraspStabilizer:
         sc = self.sc
         batch = max(sc.c_const + sc.c_opt, sc.c_batch)
         self.objective = (
-            objective_factory(batch) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+            objective_factory(batch, self.cfg) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
         )
         self.fused = fused_network_for(net, self.objective, sc)
         self.torch_batch = bool(getattr(self.objective, "supports_batch", False))
@@ -499,82 +506,3 @@ def search_fused(pairs: list[tuple["GraspStabilizer", StepJob]]) -> list[tuple["
                 job.epochs, job.rows, job.batch = c_h[k][0], c_h[k][1] + c_h[k][2], H
                 job.flops = fn.flops_per_row * job.rows
     return refused
-
-
-def step_batch(items: list[tuple[Any, tuple[Any, ...]]]) -> list[StepResult | BaseException]:
-    """Step many controllers at once: ``items`` are ``(controller, (s_t, i_t, s_keep, u_sent))``.
-    Stabilizers on the fused kernel are searched together (one call per shared model), and so are
-    stabilizers on a torch device (one pass per model and device); any other controller steps on its own. A controller whose inputs are refused, or that raises, gets its
-    exception in its place in the returned list; the others are unaffected."""
-    out: list[StepResult | BaseException | None] = [None] * len(items)
-    fused_pairs: list[tuple[GraspStabilizer, StepJob]] = []
-    fused_idx: list[int] = []
-    plain: dict[tuple[int, int], list[int]] = {}  # plain stabilizers by model and settings: inputs checked in one pass
-    torch_pairs: dict[tuple[Any, ...], list[tuple[int, GraspStabilizer, StepJob]]] = {}  # by model, device, settings
-    for k, (ctrl, args) in enumerate(items):
-        # batched: a controller that declares it (the stabilizer and its subclasses that add their work
-        # in the prepare/finish hooks) and runs on the fused kernel; anything else steps on its own
-        if getattr(ctrl, "batchable", False) and getattr(ctrl, "torch_batch", False):
-            try:
-                torch_pairs.setdefault((id(ctrl.objective.net), ctrl.objective.device_name, id(ctrl.fused_search)), []).append(
-                    (k, ctrl, ctrl.prepare(*args))
-                )
-            except Exception as err:  # noqa: BLE001 - refused input or a faulty controller: this hand's step alone fails
-                out[k] = err
-            continue
-        if getattr(ctrl, "batchable", False) and getattr(ctrl, "fused", None) is not None:
-            if type(ctrl).prepare is GraspStabilizer.prepare and (len(args) < 5 or args[4] is None):
-                plain.setdefault((id(ctrl.fused), id(ctrl.fused_search)), []).append(k)
-                continue
-            try:
-                fused_pairs.append((ctrl, ctrl.prepare(*args)))
-                fused_idx.append(k)
-            except Exception as err:  # noqa: BLE001 - refused input or a faulty controller: this hand's step alone fails
-                out[k] = err
-            continue
-        try:
-            out[k] = ctrl.step(*args)
-        except Exception as err:  # noqa: BLE001 - this hand's step alone fails; the others go on
-            out[k] = err
-    for ks in plain.values():
-        jobs = GraspStabilizer.prepare_many(
-            [items[k][0] for k in ks], [tuple(items[k][1][:4]) + (None,) * (4 - len(items[k][1][:4])) for k in ks]
-        )
-        for k, job in zip(ks, jobs):
-            if isinstance(job, BaseException):
-                out[k] = job
-            else:
-                fused_pairs.append((items[k][0], job))
-                fused_idx.append(k)
-    for group in torch_pairs.values():
-        try:
-            group[0][1].objective.search_many([(c, j) for _, c, j in group])
-        except Exception as err:  # noqa: BLE001 - the device failed this pass (out of memory...): these hands' steps fail
-            for k, _, _ in group:
-                out[k] = err
-            continue
-        for k, c, j in group:
-            try:
-                out[k] = c.finish(j)
-            except Exception as err:  # noqa: BLE001 - this hand's step alone fails
-                out[k] = err
-    if fused_pairs:
-        refused = {id(j) for _, j in search_fused(fused_pairs)}
-        for k, (ctrl, job) in zip(fused_idx, fused_pairs):
-            if id(job) not in refused:
-                out[k] = ctrl.finish(job)
-                continue
-            # the kernel found an input not finite in this hand's group: this hand's job searched alone
-            # (its prepare hooks ran once, its noise is drawn); refused again, the exact check says why
-            if not search_fused([(ctrl, job)]):
-                out[k] = ctrl.finish(job)
-                continue
-            try:
-                check_step_inputs(ctrl.objective.net.header, job.s_t, job.i_t, job.s_keep, job.u_sent, ctrl.u_min, ctrl.u_max)
-                if not np.all(np.isfinite(ctrl.u_prev)):
-                    out[k] = StabilizerInputError("the controller's previous solution is not finite (reset it)")
-                else:
-                    out[k] = StabilizerInputError("the step's inputs are too large to search (their sum overflows)")
-            except StabilizerInputError as err:
-                out[k] = err
-    return out  # type: ignore[return-value]

@@ -10,10 +10,10 @@ from typing import Any, Callable
 
 from grasp_stabilizer.services.optimizer.service.factory import make_objective
 from grasp_stabilizer.services.optimizer.service.hands import ServedHand
-from grasp_stabilizer.shared.bus import BusError
-from grasp_stabilizer.shared.config import Config
-from grasp_stabilizer.shared.msgs import FinetuneRequest, HandState
-from grasp_stabilizer.shared.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.msgs import FinetuneRequest, HandState
+from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork, ModelFormatError
+from grasp_stabilizer.shared.runtime.bus import BusError
 
 log = logging.getLogger("grasp.optimizer")
 
@@ -56,7 +56,7 @@ class FineTuneLoop:
             if net is None:
                 st.adapt_refused += 1
             elif st.ctrl is ctrl and st.version == base:
-                ctrl.use_model(net, lambda batch: make_objective(net, ctrl.cfg, batch))
+                ctrl.use_model(net, lambda batch, c: make_objective(net, c, batch))
                 st.net, st.version = net, rep.version
                 st.adapt_swaps += 1
         verdict = f"swapped in {rep.version}" if net is not None else "refused"

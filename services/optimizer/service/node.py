@@ -9,7 +9,7 @@ with its state's step. A state that went stale while the worker was busy is skip
 queued; a hand that is slow or silent is simply absent from a tick, so it never delays the others. Models are fetched on announcement
 and hot-swapped only once validated against the hand's dims; the old one runs until then.
 
-``optimizer/control`` picks the algorithm (any registered controller, :mod:`grasp_stabilizer.shared.controllers`:
+``optimizer/control`` picks the algorithm (any registered controller, :mod:`grasp_stabilizer.shared.contracts.controllers`:
 the paper's stabilizer, feedforward, the baselines MPPI and reactive PI, plug-ins - so that
 experiments compare them through the same service and bus), the model version and the seed. Every trial (a new ``s_keep`` capture) starts a fresh controller from that
 seed: the same seed gives the same commands.
@@ -26,19 +26,16 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.services.optimizer.api import Controller
-from grasp_stabilizer.services.optimizer.engine import fused
-from grasp_stabilizer.services.optimizer.engine.core import step_batch
-from grasp_stabilizer.services.optimizer.engine.torch_objective import resolve_device
+from grasp_stabilizer.services.optimizer.engine.batch import step_batch
+from grasp_stabilizer.services.optimizer.engine.prepare import prepare_engine
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.optimizer.service.finetune import FineTuneLoop
 from grasp_stabilizer.services.optimizer.service.hands import OptimizerState, ServedHand
 from grasp_stabilizer.services.optimizer.service.models import ModelSource
 from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
-from grasp_stabilizer.shared import controllers
-from grasp_stabilizer.shared.bus import ZenohBus
-from grasp_stabilizer.shared.config import Config, ConfigError, with_overrides
-from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
-from grasp_stabilizer.shared.msgs import (
+from grasp_stabilizer.shared.contracts import controllers
+from grasp_stabilizer.shared.contracts.config import Config, ConfigError, with_overrides
+from grasp_stabilizer.shared.contracts.msgs import (
     ArmPlan,
     Command,
     HandState,
@@ -46,7 +43,9 @@ from grasp_stabilizer.shared.msgs import (
     OptimizerReply,
     OptimizerStats,
 )
-from grasp_stabilizer.shared.service import WorkerNode
+from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
+from grasp_stabilizer.shared.runtime.bus import ZenohBus
+from grasp_stabilizer.shared.runtime.service import WorkerNode
 
 log = logging.getLogger("grasp.optimizer")
 CONTROLLER = "optimizer"
@@ -69,36 +68,21 @@ class OptimizerNode(WorkerNode):
         self.models = ModelSource(bus, cfg, self.hands, self.home, self.cv, self.mon)
         self.finetune = FineTuneLoop(bus, cfg, self.cv, self.mon, self.models.source)
         self.report_errors = 0  # steps whose figures could not be reported (logged, counted)
-        # choose the device now (it may import torch, ~1 s) and compile the kernel (or load it from
-        # the cache): never on the first control step
-        log.info("optimizer device: %s; serving %s", resolve_device(cfg.stabilizer.device), ", ".join(self.hands))
-        ok, why = fused.available()
-        if ok and cfg.stabilizer.cpu_kernel != "numpy":
-            log.info("fused kernel ready in %.1f s", fused.warm_up(len(cfg.model.hidden)))
-            if self.multi and cfg.stabilizer.stack_hands and len(cfg.model.hidden) > 1:
-                from threadpoolctl import threadpool_limits
+        # the device chosen and the kernel compiled (or loaded from the cache) now: never on the first control step
+        for line in prepare_engine(cfg, len(self.hands)):
+            log.info("%s", line)
+        log.info("serving %s", ", ".join(self.hands))
+        self._wire()
 
-                from grasp_stabilizer.shared.predictive_model import ModelHeader
-
-                with threadpool_limits(limits=1):  # the BLAS limit the control steps run under
-                    bl = fused.tune_for(
-                        ModelHeader.from_config(cfg),
-                        tuple(cfg.model.hidden),
-                        cfg.stabilizer,
-                        cfg.limits.u_min,
-                        cfg.limits.u_max,
-                        len(self.hands),
-                    )
-                log.info("stacked kernel's blocking, measured: %s", bl.measured)
-        elif cfg.stabilizer.cpu_kernel == "fused":
-            raise RuntimeError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
+    def _wire(self) -> None:
+        """Every hand's subscriptions and queryables, and the model sources' announcements."""
         for hs in self.hands.values():
             hs.bus.subscribe("hand/state", lambda m, hs=hs: self.on_state(hs, m))
             hs.bus.subscribe("arm/plan", lambda m, hs=hs: self.on_plan(hs, m))
             hs.bus.queryable("optimizer/status", lambda q, hs=hs: self.status(hs))
             hs.bus.queryable("optimizer/control", lambda r, hs=hs: self.on_control(hs, r))
         for src in {*self.hands, self.home}:
-            view = bus.view(src)
+            view = self.bus.view(src)
             view.subscribe("model/announce", lambda a, src=src: self.models.load_in_background(src, a.version))
             view.watch_alive(lambda service, up, src=src: self.models.on_alive(src, service, up))
 
@@ -330,17 +314,17 @@ def start(bus: ZenohBus, cfg: Config, stop: threading.Event) -> Callable[[], Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    from grasp_stabilizer.shared.service import parse_config, run_service
+    from grasp_stabilizer.shared.runtime.service import parse_config, run_service
 
     cfg = parse_config(argv, "The optimizer: the grasping stabilizer")
-    from grasp_stabilizer.shared.controllers import check_sections
+    from grasp_stabilizer.shared.contracts.controllers import check_sections
 
     try:  # every controller's settings, checked at start (a bad one would otherwise fail at its first use)
         check_sections(cfg, validate=True)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    from grasp_stabilizer.shared.msgs import OptimizerQuery
+    from grasp_stabilizer.shared.contracts.msgs import OptimizerQuery
 
     # probed under a hand it serves: with optimizer.hands split between processes, the home hand
     # (bus.hand_id, where models come from) may be another process's
