@@ -61,7 +61,7 @@ from devtools.chaos_checks import check_targets, check_watchdog, recovery, summa
 from devtools.chaos_faults import FaultRun
 from devtools.chaos_observer import Observer
 from devtools.chaos_schedule import COMPUTE, KINDS, RATES_HZ, TOKENS, Fault
-from devtools.deploy_test import HEALTHY, ROOT, DeployTest, StageFailed, _run, compose_command, docker_engine
+from devtools.deploy_test import HEALTHY, ROOT, DeployTest, StageFailed, _run, compose_command
 from devtools.deploy_test import parser as deploy_test_parser
 
 #: A dataset id in a collector's message: the recording a failed collection was writing.
@@ -407,19 +407,12 @@ class ChaosRun(FaultRun):
 
     def run(self) -> int:  # type: ignore[override]
         Path(self.args.report).parent.mkdir(parents=True, exist_ok=True)
-        (ROOT / "runs" / "deploy-test").mkdir(parents=True, exist_ok=True)
         t_all = time.monotonic()
-        engine = docker_engine(self.args.start_engine, self.log)
-        if engine is False:
-            self.log("[chaos] skipped: no Docker engine (install docker.io and start dockerd, or run where one runs)")
-            return 0
-        self.log(
-            f"[chaos] engine   ok (project {self.project}, seed {self.args.seed}, {self.args.chaos:g} min, {len(self.faults)} faults scheduled)"
+        engine, rc_now = self.open_engine(
+            f"project {self.project}, seed {self.args.seed}, {self.args.chaos:g} min, {len(self.faults)} faults scheduled"
         )
-        busy = self.in_use()
-        if busy:  # never strike, clean up or bring down another run's containers
-            self.log(f"[chaos] refused: {busy}")
-            return 1
+        if rc_now is not None:
+            return rc_now
         up, rc = False, 0
         self.stop_on_signals()
         try:

@@ -381,21 +381,30 @@ class DeployTest:
         return "no container, network or volume left"
 
     # --- the whole run ------------------------------------------------------------------------------
-    def run(self) -> int:
+    def open_engine(self, what: str) -> tuple[Any, int | None]:
+        """The Docker engine (started if asked), or the exit code to end with: 0 where there is no
+        engine (said in one line), 1 where another run's containers hold the project. ``what``:
+        the run, for the log."""
         (ROOT / "runs" / "deploy-test").mkdir(parents=True, exist_ok=True)
-        t_all = time.monotonic()
         engine = docker_engine(self.args.start_engine, self.log)
         if engine is False:
-            self.log("[deploy-test] skipped: no Docker engine (install docker.io and start dockerd, or run where one runs)")
-            return 0
-        self.log(
-            f"[deploy-test] engine   ok (project {self.project}, router port {self.ports['GS_ROUTER_PORT']}, "
-            f"viewer http://127.0.0.1:{self.ports['GS_VIEWER_WEB_PORT']})"
-        )
+            self.log(f"[{self.TAG}] skipped: no Docker engine (install docker.io and start dockerd, or run where one runs)")
+            return None, 0
+        self.log(f"[{self.TAG}] engine   ok ({what})")
         busy = self.in_use()
-        if busy:
-            self.log(f"[deploy-test] refused: {busy}")
-            return 1
+        if busy:  # never strike, clean up or bring down another run's containers
+            self.log(f"[{self.TAG}] refused: {busy}")
+            return engine, 1
+        return engine, None
+
+    def run(self) -> int:
+        t_all = time.monotonic()
+        engine, rc_now = self.open_engine(
+            f"project {self.project}, router port {self.ports['GS_ROUTER_PORT']}, "
+            f"viewer http://127.0.0.1:{self.ports['GS_VIEWER_WEB_PORT']}"
+        )
+        if rc_now is not None:
+            return rc_now
         up = False
         rc = 0
         try:

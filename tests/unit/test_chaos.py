@@ -148,7 +148,6 @@ def test_a_project_already_on_the_engine_is_never_touched(monkeypatch, tmp_path,
 
     monkeypatch.setattr(deploy_test.subprocess, "run", run)
     monkeypatch.setattr(deploy_test, "docker_engine", lambda start, log: True)
-    monkeypatch.setattr(chaos, "docker_engine", lambda start, log: True)
     for argv in (["--chaos", "10", "--report", str(tmp_path / "r.json")], ["--json", str(tmp_path / "s.json")]):
         calls.clear()
         assert chaos.main(argv) == 1
