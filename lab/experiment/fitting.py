@@ -19,6 +19,7 @@ Nothing here sees an evaluation seed: the seeds come from :func:`grasp_stabilize
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -68,6 +69,7 @@ def fit_baselines(
     n = 1 if plan.quick else TUNING_TRIALS
     seeds = tuning_seeds(n, TUNING.start + PER_SEED * plan.seed)
     rule = sim_tasks.get(run.task).holding
+    tuner = Tuner(h, run, seeds, models, lanes, rule)
     jobs = [Job(("curve", c, k), c, sd, k, n, None, "(tuning)") for k, sd in enumerate(seeds) for c in COARSE_FRONTIER]
     done = h.deal(run, jobs, models, lanes)
     rows = {c: [done[("curve", c, k)][0] for k in range(n)] for c in COARSE_FRONTIER}
@@ -85,12 +87,12 @@ def fit_baselines(
         "fitted": fitted,
     }
     if SCRIPTED in fitted and _in_bouts(run):
-        best, search = scheduled_search(h, run, seeds, models, lanes, rule, float(level), quick=plan.quick)
+        best, search = scheduled_search(tuner, float(level), quick=plan.quick)
         fitted[SCRIPTED] = best
         out["scheduled_search"] = search
     if SHAPED in want:
         start = level if level is not None else SHAPE_MAX_MM
-        shape, search = shaped_search(h, run, seeds, models, lanes, rule, start, max_tries=2 if plan.quick else None)
+        shape, search = shaped_search(tuner, start, max_tries=2 if plan.quick else None)
         fitted[SHAPED] = {"controllers.firm-shaped.levels_mm": shape}
         out["firm_shaped_search"] = search
     h.log(f"{run.name}: fitted on tuning seeds {seeds}: {fitted or 'nothing (no squeeze holds)'}")
@@ -103,21 +105,24 @@ def _in_bouts(run: TaskRun) -> bool:
     return bool(tool_params(run.task, **run.tool).in_bouts)
 
 
-def _tried(
-    h: Any,
-    run: TaskRun,
-    seeds: list[int],
-    models: dict[str, Any],
-    lanes: list[Any],
-    rule: HoldingRule,
-    cond: str,
-    settings: dict[str, Any],
-    tag: str,
-) -> dict[str, Any]:
-    """``cond``'s summary over ``seeds`` (tuning seeds) with ``settings``."""
-    jobs = [Job((cond, k), cond, sd, k, len(seeds), settings, tag) for k, sd in enumerate(seeds)]
-    done = h.deal(run, jobs, models, lanes)
-    return summarize({cond: [done[(cond, k)][0] for k in range(len(seeds))]}, run.seconds, rule)[cond]
+@dataclass(frozen=True)
+class Tuner:
+    """Trials of one tool on its tuning seeds, dealt to ``lanes`` by the harness ``h``."""
+
+    h: Any
+    run: TaskRun
+    seeds: list[int]
+    models: dict[str, Any]
+    lanes: list[Any]
+    rule: HoldingRule
+
+    def tried(self, cond: str, settings: dict[str, Any], tag: str) -> tuple[dict[str, Any], tuple[int, float]]:
+        """``cond`` with ``settings`` over the tuning seeds: its summary and its score (:func:`_score`)."""
+        n = len(self.seeds)
+        jobs = [Job((cond, k), cond, sd, k, n, settings, tag) for k, sd in enumerate(self.seeds)]
+        done = self.h.deal(self.run, jobs, self.models, self.lanes)
+        s = summarize({cond: [done[(cond, k)][0] for k in range(n)]}, self.run.seconds, self.rule)[cond]
+        return s, _score(s, self.rule)
 
 
 def _figures(s: dict[str, Any], score: tuple[int, float]) -> dict[str, Any]:
@@ -132,16 +137,7 @@ def _figures(s: dict[str, Any], score: tuple[int, float]) -> dict[str, Any]:
     }
 
 
-def scheduled_search(
-    h: Any,
-    run: TaskRun,
-    seeds: list[int],
-    models: dict[str, Any],
-    lanes: list[Any],
-    rule: HoldingRule,
-    level_mm: float,
-    quick: bool = False,
-) -> tuple[dict[str, float], list[dict[str, Any]]]:
+def scheduled_search(t: Tuner, level_mm: float, quick: bool = False) -> tuple[dict[str, float], list[dict[str, Any]]]:
     """``scheduled``'s best (lead, rest) at ``level_mm`` over the grid of the module's docstring
     (a quick plan: its first two points): (its settings, every point tried with its figures)."""
     grid = [
@@ -159,8 +155,7 @@ def scheduled_search(
             "controllers.scheduled.rest_mm": rest,
             "controllers.scheduled.lead_s": lead,
         }
-        s = _tried(h, run, seeds, models, lanes, rule, SCRIPTED, st, f"(tuning lead {lead:g} s, rest {rest:g} mm)")
-        sc = _score(s, rule)
+        s, sc = t.tried(SCRIPTED, st, f"(tuning lead {lead:g} s, rest {rest:g} mm)")
         log.append({"lead_s": lead, "rest_mm": rest, **_figures(s, sc)})
         if best_score is None or sc < best_score:
             best, best_score = st, sc
@@ -168,27 +163,17 @@ def scheduled_search(
     return best, log
 
 
-def shaped_search(
-    h: Any,
-    run: TaskRun,
-    seeds: list[int],
-    models: dict[str, Any],
-    lanes: list[Any],
-    rule: HoldingRule,
-    start_mm: float,
-    max_tries: int | None = None,
-) -> tuple[list[float], list[dict[str, Any]]]:
+def shaped_search(t: Tuner, start_mm: float, max_tries: int | None = None) -> tuple[list[float], list[dict[str, Any]]]:
     """The coordinate search of the module's docstring: (the best shape, every shape tried with
     its figures). ``max_tries``: at most this many shapes (a quick plan's check of the harness)."""
-    m = h.cfg.hand.n_muscles
+    m = t.h.cfg.hand.n_muscles
     tried: dict[tuple[float, ...], tuple[int, float]] = {}
     log: list[dict[str, Any]] = []
 
     def score(shape: tuple[float, ...]) -> tuple[int, float]:
         if shape not in tried:
             st = {"controllers.firm-shaped.levels_mm": list(shape)}
-            s = _tried(h, run, seeds, models, lanes, rule, SHAPED, st, "(tuning " + "/".join(f"{x:g}" for x in shape) + ")")
-            tried[shape] = _score(s, rule)
+            s, tried[shape] = t.tried(SHAPED, st, "(tuning " + "/".join(f"{x:g}" for x in shape) + ")")
             log.append({"levels_mm": list(shape), **_figures(s, tried[shape])})
         return tried[shape]
 
