@@ -52,7 +52,6 @@ class Harness:
     before_trial: Callable[["Harness", str, str, int], None] | None = None  # (self, run name, condition, trial): a test hook
     made: set[str] = field(default_factory=set)  # cache keys made by this run
     pre_roll_s: float = 0.0  # control from the grasp this long before the task motion
-    scheduled_level_mm: float | None = None  # the running tool's T_min level, once its firm curve is measured
     lanes: list[Any] = field(default_factory=list)  # one client per hand; [client] when empty
     #: set when the run ends (done, failed, Ctrl-C): lanes take no more trials, nothing is restarted
     closing: threading.Event = field(default_factory=threading.Event)
@@ -311,7 +310,6 @@ class Harness:
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
                 self.run_trials(plan, run, (extra,), models, conditions, series, lanes=free_lanes)
-        self.scheduled_level_mm = (fitted.get(SCRIPTED) or {}).get("controllers.scheduled.level_mm")
         rest = tuple(c for c in conds if not c.startswith(curve))
         if maker is None:  # one lane, or nothing to overlap: trial-major over every condition
             self.run_trials(plan, run, rest, models, conditions, series, fitted=fitted)
@@ -345,7 +343,10 @@ class Harness:
             "holding_rule": rule.describe(),
             "models": models_out,
             "series": series,
-            "scheduled_level_mm": self.scheduled_level_mm if SCRIPTED in conditions else None,
+            # the level scheduled was fitted to (also under tuning.fitted), for pages that read it here
+            "scheduled_level_mm": (fitted.get(SCRIPTED) or {}).get("controllers.scheduled.level_mm")
+            if SCRIPTED in conditions
+            else None,
             "wall_s": time.perf_counter() - t0,
         }
 
