@@ -1,19 +1,12 @@
 """The paper's experiments, redone in simulation over the running services (lockstep clock).
 
-``grasp-stabilizer experiment {hammer,vacuum,broom,training,all}``: for every tool, Variable and
-Constant Search data are collected through hand-IO and a model is trained on each (made once per
-tool and cached on disk by everything they depend on); then every trial grasps, captures
-``s_keep`` and runs the task under each condition from the same seed:
-
-* ``none`` - feedforward only (the grasp posture ``l_target_0``, u = 0);
-* ``stabilizer`` - the paper's optimiser over the model trained on Variable Search data;
-* ``stabilizer-constant`` - the same over the model trained on Constant Search data;
-* ``reactive`` - PI on the summed load cells, one common tightening (no model);
-* ``mppi`` - a sampling optimiser over the Variable model and the same loss, same budget;
-* ``firm`` - the grasp posture squeezed by ``controllers.firm.squeeze_mm`` throughout (no model);
-* ``adaptive`` - the project's stabilizer (:mod:`grasp_stabilizer.services.optimizer.controllers.adaptive`)
-  over a model trained on the static Variable Search mixed with search during the task motion
-  (``task`` models), fine-tuned online while it runs.
+``grasp-stabilizer experiment {TASK,frontier,heldout,training,all}``: for every tool, the search
+data and the models its conditions need are collected through hand-IO and trained (once per tool,
+cached on disk by everything they depend on); the baselines a user would script are fitted on
+tuning seeds (:mod:`.fitting`); then every trial grasps, captures ``s_keep`` and runs the task
+under each condition from the same evaluation seed. The conditions are the controller registry's
+(``grasp-stabilizer experiment --help`` lists them; docs/experiments.md says what each is), the
+tools and which conditions run on each are the study's (:mod:`.study`).
 
 Every condition runs through the optimizer service (``optimizer/control`` picks the algorithm,
 model and seed), so every figure is measured through the same bus, gate and clock.
