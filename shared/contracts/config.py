@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from grasp_stabilizer.shared.contracts import units
 from grasp_stabilizer.shared.contracts.errors import ConfigError
+from grasp_stabilizer.shared.contracts.holding import check_layout
 from grasp_stabilizer.shared.contracts.overrides import config_tree
 
 
@@ -31,6 +32,17 @@ class HandDims(_Section):
 
     n_muscles: int = Field(4, ge=1, le=64, description="Controlled muscles (tendons): the size of u.")
     n_loadcells: int = Field(9, ge=1, le=256, description="Load cells C: five fingertips and four palm zones.")
+    loadcell_pos_mm: list[tuple[float, float, float]] | None = Field(
+        None,
+        description="Each load cell's place at the grasp, hand frame, mm from the grip point (palm +x, fingers +z, "
+        "handle axis y): what the holding quantities are computed from (shared/contracts/holding.py). "
+        "A simulated hand's preset gives it; none: no holding quantities.",
+    )
+
+    @model_validator(mode="after")
+    def _layout_fits(self) -> "HandDims":
+        check_layout(self.loadcell_pos_mm, self.n_loadcells)
+        return self
 
     @property
     def contact_dim(self) -> int:

@@ -12,7 +12,8 @@ A :class:`SimHandModel` gives the simulator the hand in its world and how to tal
   velocity, tension, SI), the load cells (touch sensors, declared consecutively), the target range,
   and how a channel's target length becomes actuator controls (once a control period for a
   position actuator, or every physics step for a muscle servo).
-* ``sizes(settings)``: its channels and load cells with these settings; with ``preset`` (every limit
+* ``sizes(settings)``: its channels and load cells with these settings; ``loadcell_pos_mm(settings)``
+  where its load cells sit around the handle at the grasp (the holding quantities' layout); with ``preset`` (every limit
   that differs from the defaults, each with its reason) the config overrides ``--hand NAME``
   applies (:func:`preset`).
 
@@ -78,6 +79,11 @@ class SimHandModel:
         """(channels, load cells) with ``settings`` (default: the preset's ``hand`` sizes)."""
         return int(self.preset["hand.n_muscles"]), int(self.preset["hand.n_loadcells"])
 
+    def loadcell_pos_mm(self, settings: Any = None) -> list[list[float]] | None:
+        """Each load cell's place at a power grasp, hand frame, mm from ``grip_point_hand`` (the
+        layout the holding quantities come from: shared/contracts/holding.py); None: not declared."""
+        return None
+
     def spec(self, settings: Any = None) -> Any:
         """The hand in its world, an uncompiled ``mujoco.MjSpec`` (see the module doc)."""
         raise NotImplementedError
@@ -114,8 +120,11 @@ def preset(name: str, hands_cfg: dict[str, Any] | None = None) -> dict[str, Any]
     """``--hand NAME``'s config overrides: its preset, its sizes with the settings of the config's
     ``hands`` sections (``hands_cfg``), and ``sim_hand.hand`` itself."""
     hand = get(name)
-    n, n_cells = hand.sizes(hand.settings(hands_cfg or {}))
-    return {**hand.preset, "hand.n_muscles": n, "hand.n_loadcells": n_cells, "sim_hand.hand": name}
+    settings = hand.settings(hands_cfg or {})
+    n, n_cells = hand.sizes(settings)
+    out = {**hand.preset, "hand.n_muscles": n, "hand.n_loadcells": n_cells, "sim_hand.hand": name}
+    layout = hand.loadcell_pos_mm(settings)
+    return out if layout is None else {**out, "hand.loadcell_pos_mm": layout}
 
 
 # every module of this package is a hand file: importing it registers its hand

@@ -15,6 +15,21 @@ MUSCLES = ("m1", "m2", "m3", "m4")
 LOADCELLS = ("C_index", "C_middle", "C_ring", "C_little", "C_thumb", "C_palm0", "C_palm1", "C_palm2", "C_palm3")
 
 
+#: the load cells' places at a power grasp, hand frame, mm from the grip point (the mean over the
+#: hammer, vacuum and broom grasps; the fingertips move ~9 mm between them): the holding layout
+LOADCELL_POS_MM = (
+    (24.9, 33.7, 12.4),
+    (24.9, 11.3, 12.4),
+    (24.9, -11.2, 12.4),
+    (24.9, -33.7, 12.4),
+    (24.0, -26.3, -14.6),
+    (-16.5, 33.7, 0.0),
+    (-16.5, 11.2, 0.0),
+    (-16.5, -11.2, 0.0),
+    (-16.5, -33.7, 0.0),
+)
+
+
 class FlexibleHand(SimHandModel):
     """The project's hand (the default): ``assets/hand.xml`` as it is."""
 
@@ -24,6 +39,9 @@ class FlexibleHand(SimHandModel):
     #: in front of the palm pads
     grip_point_hand = np.array([0.0295, 0.0, 0.060])
     preset = {"hand.n_muscles": len(MUSCLES), "hand.n_loadcells": len(LOADCELLS)}  # the config's defaults
+
+    def loadcell_pos_mm(self, settings: Any = None) -> list[list[float]]:
+        return [list(p) for p in LOADCELL_POS_MM]
 
     def spec(self, settings: Any = None) -> Any:
         import mujoco

@@ -120,6 +120,32 @@ class Settings(BaseModel):
     )
 
 
+#: where each default load cell's geom sits at a power grasp, hand frame, mm from the grip point
+#: (the mean over the hammer, vacuum and broom grasps; a finger's cells move up to ~20 mm between
+#: them): the holding layout (shared/contracts/holding.py). A cell outside it leaves the hand without one.
+LOADCELL_POS_MM: dict[str, tuple[float, float, float]] = {
+    "proxph2_coll_r": (-15.4, 23.7, 20.7),
+    "midph2_coll_r": (12.6, 22.0, 16.0),
+    "distph2_coll_r": (20.4, 18.1, -0.7),
+    "proxph3_coll_r": (-20.7, 4.3, 23.9),
+    "midph3_coll_r": (8.9, 0.7, 18.7),
+    "distph3_coll_r": (18.4, -2.9, -1.0),
+    "proxph4_coll_r": (-20.7, -11.5, 20.7),
+    "midph4_coll_r": (6.6, -14.6, 18.2),
+    "distph4_coll_r": (16.9, -15.7, 1.4),
+    "5proxph_coll_r": (-17.7, -25.1, 14.9),
+    "5midph_coll_r": (5.3, -27.3, 16.2),
+    "5distph_coll_r": (17.0, -26.9, 3.2),
+    "proximal_thumb_coll_r": (-21.5, 55.1, -2.2),
+    "distal_thumb_coll_r": (-14.5, 59.3, 16.7),
+    "1mcskin_r": (-18.5, 31.6, -28.9),
+    "2mcskin_coll_r": (-34.4, 17.8, -11.6),
+    "3mcskin_coll_r": (-40.3, 4.6, -10.0),
+    "4mcski_r": (-39.5, -7.5, -10.8),
+    "5mcskin_r": (-33.7, -19.2, -16.8),
+}
+
+
 def _rotation() -> np.ndarray:
     """Rows: the hand frame's axes in MyoHand's built frame (x palm normal, y across the palm, z the fingers)."""
     y = np.array([0.0, np.cos(_PALM_TILT_RAD), np.sin(_PALM_TILT_RAD)])
@@ -152,6 +178,12 @@ class MyoHand(SimHandModel):
 
     def settings(self, hands_cfg: dict[str, Any] | None = None) -> Settings:
         return Settings(**(hands_cfg or {}).get(self.name, {}))
+
+    def loadcell_pos_mm(self, settings: Settings | None = None) -> list[list[float]] | None:
+        cells = (settings or Settings()).loadcells
+        if not all(c in LOADCELL_POS_MM for c in cells):
+            return None
+        return [list(LOADCELL_POS_MM[c]) for c in cells]
 
     def placement_weld(self, eq: Any) -> None:
         set_weld_at_origin(eq)
