@@ -192,6 +192,13 @@ class StabilizerConfig(_Section):
         "element",
         description="(choice) Where C_loss applies: each sensor element below s_keep (default), or a whole predicted step whose summed deviation is below (the paper writes w_i per time step).",
     )
+    holding_weight: float = Field(
+        0.0,
+        ge=0,
+        le=1000,
+        description="(ours) Weight of the holding term in L_opt: the predicted net load-cell force across the handle and its "
+        "moment, each step, against s_keep's (shared/contracts/holding.py; needs hand.loadcell_pos_mm). 0: none, the paper's L_opt.",
+    )
     init_noise: float = Field(0.1, ge=0, description="Half-width of the uniform noise on shifted candidates (paper: 0.1).")
     fix_first_step: bool = Field(
         True,
@@ -476,6 +483,10 @@ class Config(_Section):
             raise ValueError(
                 f"train.split_block_steps ({self.train.split_block_steps}) must exceed model.horizon_T "
                 f"({self.model.horizon_T}): a window spans T+1 steps of one block"
+            )
+        if self.stabilizer.holding_weight > 0 and self.hand.loadcell_pos_mm is None:
+            raise ValueError(
+                "stabilizer.holding_weight > 0 needs the load cells' layout, hand.loadcell_pos_mm (a simulated hand's preset gives it)"
             )
         return self
 

@@ -24,7 +24,8 @@ commands stay the search's, inside ``[u_min, u_max]``; hand-IO clamps and rate-l
 command.
 
 Ablations are conditions too (docs/results.md): ``anticipatory-noplan`` (the same over a model
-without the plan), ``anticipatory-noreflex`` and ``anticipatory-noeffort``.
+without the plan), ``anticipatory-noreflex`` and ``anticipatory-noeffort``; and ``anticipatory-hold:W``,
+the same with the holding term of weight W in its objective (services/optimizer/engine/holding.py).
 """
 
 from __future__ import annotations
@@ -53,6 +54,18 @@ CONTROLLERS = (
         uses_plan=True,
         settings="Settings",
         order=70,
+    ),
+    ControllerSpec(
+        name="anticipatory-hold",
+        impl="AnticipatoryStabilizer",
+        summary="the anticipatory stabilizer with the holding term in its objective (anticipatory-hold:W for weight W)",
+        conditions={"anticipatory-hold": "plan"},
+        colours={"anticipatory-hold": "#7b4173"},
+        uses_plan=True,
+        param="controllers.anticipatory.holding_weight",
+        settings="Settings",
+        section="anticipatory",
+        order=73,
     ),
     ControllerSpec(
         name="anticipatory-noreflex",
@@ -116,6 +129,13 @@ class Settings(ControllerSettings):
     )
     reflex_decay: float = Field(0.9, ge=0, lt=1, description="Reflex: share of the extra squeeze still there a step later.")
     reflex_max_mm: float = Field(3.0, ge=0, le=20, description="Reflex: the most extra squeeze, mm.")
+    holding_weight: float = Field(
+        0.0,
+        ge=0,
+        le=1000,
+        description="The holding term's weight in its L_opt (stabilizer.holding_weight: the predicted net load-cell force "
+        "across the handle and its moment against s_keep's; needs hand.loadcell_pos_mm). 0: none.",
+    )
     slew_mm_per_s: float = Field(
         2.5,
         ge=0,
@@ -177,9 +197,11 @@ class AnticipatoryStabilizer(GraspStabilizer):
 
     @staticmethod
     def configure(cfg: Config) -> Config:
-        """Its objective's ``C_min`` is its settings' ``c_min``."""
-        c_min = settings_for(cfg, "anticipatory").c_min
-        return cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": c_min})})
+        """Its objective's ``C_min`` and holding weight are its settings'."""
+        ac = settings_for(cfg, "anticipatory")
+        return cfg.model_copy(
+            update={"stabilizer": cfg.stabilizer.model_copy(update={"c_min": ac.c_min, "holding_weight": ac.holding_weight})}
+        )
 
     def __init__(
         self,

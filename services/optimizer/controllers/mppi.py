@@ -51,7 +51,7 @@ class MPPI:
         rng: np.random.Generator | int | None = 0,
         objective_factory: Callable[[int, Config], Any] | None = None,
     ):
-        sc, st = cfg.stabilizer, settings_for(cfg, "mppi")
+        st = settings_for(cfg, "mppi")
         h = net.header
         self.cfg = cfg
         self.T, self.m = h.horizon_T, h.n_muscles
@@ -60,9 +60,7 @@ class MPPI:
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         # from the one factory in the service: on the configured device, as the stabilizer's
         self.objective = (
-            objective_factory(self.K + 1, cfg)
-            if objective_factory
-            else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, self.K + 1)
+            objective_factory(self.K + 1, cfg) if objective_factory else LOptObjective.for_config(net, cfg, self.K + 1)
         )
         self.dtype = net.A_u.dtype
         self.mean = np.zeros((self.T, self.m))

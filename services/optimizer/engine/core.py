@@ -108,11 +108,12 @@ def fused_network_for(net: FoldedNetwork, objective: Any, sc: Any) -> FusedNetwo
         if sc.cpu_kernel == "fused":
             raise ValueError(f"stabilizer.cpu_kernel=fused cannot run: {why}")
         return None
+    net = objective.net  # the network the objective searches over (with the holding rows, if any)
     hit = _FUSED_NETS.get(id(net))
     if hit is None or hit[0] is not net:
         while len(_FUSED_NETS) >= 8:
             _FUSED_NETS.pop(next(iter(_FUSED_NETS)))
-        hit = _FUSED_NETS[id(net)] = (net, FusedNetwork(net))
+        hit = _FUSED_NETS[id(net)] = (net, FusedNetwork(net, objective.keep_map))
     return hit[1]
 
 
@@ -206,9 +207,7 @@ class GraspStabilizer:
         n_init = sc.c_const + sc.c_opt
         batch = max(n_init, sc.c_batch)
         # on any device the algorithm below is unchanged: only the objective moves
-        self.objective: Any = (
-            objective_factory(batch, cfg) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
-        )
+        self.objective: Any = objective_factory(batch, cfg) if objective_factory else LOptObjective.for_config(net, cfg, batch)
         self.device = getattr(self.objective, "device_name", "numpy")
         self._gammas = np.linspace(0.0, sc.gamma_max, sc.c_batch).astype(self.dtype)[:, None]
         self._const_levels = np.linspace(self.u_min, self.u_max, sc.c_const)
@@ -236,7 +235,7 @@ class GraspStabilizer:
         sc = self.sc
         batch = max(sc.c_const + sc.c_opt, sc.c_batch)
         self.objective = (
-            objective_factory(batch, self.cfg) if objective_factory else LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, batch)
+            objective_factory(batch, self.cfg) if objective_factory else LOptObjective.for_config(net, self.cfg, batch)
         )
         self.fused = fused_network_for(net, self.objective, sc)
         self.torch_batch = bool(getattr(self.objective, "supports_batch", False))

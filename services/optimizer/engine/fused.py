@@ -336,6 +336,7 @@ if _nb is not None:
         out_AT,
         out_A,
         out_c0,
+        keep_map,
         inp,
         u_prev,
         noise,
@@ -405,11 +406,20 @@ if _nb is not None:
         np.dot(si, A_si, c1)
         out_c = np.empty((H, n_out), dt)
         inv_sqrt_t = np.float32(1.0 / np.sqrt(T))
+        # a step's s_keep as the output extends it (the holding rows: engine/holding.py; else I)
+        n_o = keep_map.shape[0]
+        keep_o = np.zeros((H, n_o), dt)
+        for h in range(H):
+            for r in range(n_o):
+                acc = np.float32(0.0)
+                for e in range(n_s):
+                    acc += keep_map[r, e] * keep[h, e]
+                keep_o[h, r] = acc
         for h in range(H):
             for j in range(c1.shape[1]):
                 c1[h, j] += c_first[j]
             for j in range(n_out):
-                out_c[h, j] = out_c0[j] - keep[h, j % n_s] * inv_sqrt_t
+                out_c[h, j] = out_c0[j] - keep_o[h, j % n_o] * inv_sqrt_t
         acts = [np.empty((rows_max, A_u.shape[1]), dt)]
         for k in range(L):
             acts.append(np.empty((rows_max, hidden_AT[k].shape[1]), dt))
@@ -458,7 +468,7 @@ if _nb is not None:
             c_min,
             c_adj,
             m,
-            n_s,
+            n_o,
             per_step,
         )
         u_opt = np.empty((H, n_u), dt)
@@ -550,7 +560,7 @@ if _nb is not None:
                 c_min,
                 c_adj,
                 m,
-                n_s,
+                n_o,
                 per_step,
             )
             for a in range(na):
@@ -600,11 +610,14 @@ class FusedNetwork:
     1/sqrt(T)), with transposed copies for the stacked gradient (so that its products run in the
     same fast layout as the forward ones); built once per model and shared by every hand on it."""
 
-    def __init__(self, net: Any):
+    def __init__(self, net: Any, keep_map: Any = None):
+        """``keep_map (n_o, n_s)``: how a step's ``s_keep`` maps to the output (the holding term's:
+        engine/holding.py); None: the output is ``s`` (the identity)."""
         h = net.header
         f = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
         self.net = net
         self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
+        self.keep_map = f(np.eye(self.n_s) if keep_map is None else keep_map)
         scale = np.float32(1.0 / np.sqrt(self.T))
         self.A_si, self.A_u, self.c_first = f(net.A_si), f(net.A_u), f(net.c_first)
         self.hidden_AT = tuple(f(a) for a in net.hidden_AT)
@@ -678,6 +691,7 @@ def search_hands(fn: FusedNetwork, fs: FusedSearch, inp, u_prev, noise, bl: Bloc
         fn.out_AT,
         fn.out_A,
         fn.out_c,
+        fn.keep_map,
         inp,
         u_prev,
         noise,

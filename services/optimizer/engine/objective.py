@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.services.optimizer.engine import holding
 from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, penalty_matrix
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
@@ -30,41 +31,63 @@ class LOptObjective:
     """
 
     def __init__(
-        self, net: FoldedNetwork, c_loss: float, c_min: float, c_adj: float, max_batch: int, weight_per: str = "element"
+        self,
+        net: FoldedNetwork,
+        c_loss: float,
+        c_min: float,
+        c_adj: float,
+        max_batch: int,
+        weight_per: str = "element",
+        keep_map: NDArray[Any] | None = None,
     ):
         """``weight_per``: where ``L_grasp``'s ``C_loss`` applies - ``element`` (each sensor below
         ``s_keep``: the project's reading) or ``step`` (a whole predicted step, when its summed
-        deviation is below: the paper's text, ``w_i`` per time step)."""
+        deviation is below: the paper's text, ``w_i`` per time step). ``keep_map (n_o, n_s)``: the
+        map of a step's ``s_keep`` to the network's extended output (the holding term,
+        :mod:`.holding`: ``net`` is then the augmented network); None: the output is ``s``."""
         if weight_per not in ("element", "step"):
             raise ValueError(f"weight_per must be 'element' or 'step', got {weight_per!r}")
         self.per_step = weight_per == "step"
         h = net.header
         self.net = net
         self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
+        self.keep_map = None if keep_map is None else np.asarray(keep_map, dtype=np.float64)
+        n_out = net.out_AT.shape[1]
+        self.n_o = n_out // self.T  # output elements per step: s, and the holding rows if any
+        if n_out != self.T * (self.n_s if self.keep_map is None else len(self.keep_map)):
+            raise ValueError(f"the network emits {n_out} values, not T x {self.n_s if keep_map is None else len(keep_map)}")
         self.c_loss, self.c_min, self.c_adj = float(c_loss), float(c_min), float(c_adj)
         dt = net.A_u.dtype
         self.dtype = dt
         n_u = self.T * self.m
         widths = [net.A_u.shape[1]] + [a.shape[1] for a in net.hidden_AT]
         self._t = [np.empty((max_batch, w), dt) for w in widths]  # tanh activations per layer
-        self._d = np.empty((max_batch, h.output_dim), dt)
-        self._neg = np.empty((max_batch, h.output_dim), dt)
+        self._d = np.empty((max_batch, n_out), dt)
+        self._neg = np.empty((max_batch, n_out), dt)
         self._uq = np.empty((max_batch, n_u), dt)
         self._c1 = np.empty(widths[0], dt)
         scale = 1.0 / np.sqrt(self.T)
         self._out_AT = np.ascontiguousarray(net.out_AT * scale, dtype=dt)
-        self._out_c = np.empty(h.output_dim, dt)
+        self._out_c = np.empty(n_out, dt)
         self.Q = np.ascontiguousarray(penalty_matrix(self.T, self.m, self.c_min, self.c_adj), dtype=dt)
         self._U: NDArray[Any] | None = None
         self._B = 0
         self.n_forward_rows = 0  # candidates evaluated since the last reset (for FLOP accounting)
         self.n_backward = 0
 
+    @classmethod
+    def for_config(cls, net: FoldedNetwork, cfg: Any, max_batch: int) -> "LOptObjective":
+        """``L_opt`` over ``net`` as ``cfg.stabilizer`` sets it, the holding term included."""
+        sc = cfg.stabilizer
+        net_o, keep_map = holding.for_objective(net, cfg)
+        return cls(net_o, sc.c_loss, sc.c_min, sc.c_adj, max_batch, sc.weight_per, keep_map)
+
     def bind(self, s_t: NDArray[Any], i_t: NDArray[Any], s_keep: NDArray[Any]) -> None:
         si = np.concatenate([s_t, i_t]).astype(self.dtype)
         # The (s_t, i_t) part of the first layer is the same for every candidate: once per step.
         np.add(si @ self.net.A_si, self.net.c_first, out=self._c1)
-        keep = np.tile(np.asarray(s_keep, dtype=np.float64), self.T)
+        keep = np.asarray(s_keep, dtype=np.float64)
+        keep = np.tile(keep if self.keep_map is None else self.keep_map @ keep, self.T)
         self._out_c[:] = (self.net.out_c - keep) / np.sqrt(self.T)
 
     def evaluate(self, U: NDArray[Any]) -> NDArray[Any]:
@@ -86,8 +109,8 @@ class LOptObjective:
         d += self._out_c
         neg = self._neg[:B]
         if self.per_step:  # the whole step counts as below when its summed deviation is
-            dv = d.reshape(B, self.T, self.n_s)
-            np.multiply(dv, dv.sum(axis=2, keepdims=True) < 0.0, out=neg.reshape(B, self.T, self.n_s))
+            dv = d.reshape(B, self.T, self.n_o)
+            np.multiply(dv, dv.sum(axis=2, keepdims=True) < 0.0, out=neg.reshape(B, self.T, self.n_o))
         else:
             np.minimum(d, 0.0, out=neg)
         loss = np.einsum("ij,ij->i", d, d)

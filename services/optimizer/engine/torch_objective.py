@@ -55,6 +55,7 @@ class TorchLOptObjective:
         max_batch: int,
         device: str,
         weight_per: str = "element",
+        keep_map: NDArray[Any] | None = None,
     ):
         import torch
 
@@ -76,6 +77,7 @@ class TorchLOptObjective:
         self.hidden = [(on(a), on(c)) for a, c in zip(net.hidden_AT, net.hidden_c)]
         self.out_AT = on(net.out_AT / np.sqrt(self.T))
         self.Q = on(penalty_matrix(self.T, self.m, c_min, c_adj))
+        self.keep_map = None if keep_map is None else np.asarray(keep_map, dtype=np.float64)  # the holding term's (.holding)
         self._c1: Any = None
         self._out_c: Any = None
         self._acts: list[Any] = []
@@ -91,9 +93,13 @@ class TorchLOptObjective:
         torch = self.torch
         si = torch.as_tensor(np.concatenate([s_t, i_t]), dtype=self.tdt, device=self.device)
         self._c1 = si @ self.A_si + self.c_first
-        keep = torch.as_tensor(np.tile(s_keep, self.T), dtype=self.tdt, device=self.device)
+        keep = torch.as_tensor(np.tile(self.keep_of(s_keep), self.T), dtype=self.tdt, device=self.device)
         self._out_c = (torch.as_tensor(self.net.out_c, dtype=self.tdt, device=self.device) - keep) / float(np.sqrt(self.T))
         return u
+
+    def keep_of(self, s_keep: NDArray[Any]) -> NDArray[Any]:
+        """A step's ``s_keep`` as the network's output extends it (the holding term: :mod:`.holding`)."""
+        return s_keep if self.keep_map is None else self.keep_map @ s_keep
 
     def evaluate(self, U: NDArray[Any]) -> NDArray[Any]:
         torch = self.torch
@@ -152,7 +158,7 @@ def torch_search(pairs: list[tuple[Any, Any]]) -> None:
     H = len(pairs)
     on = lambda a: torch.as_tensor(np.asarray(a), dtype=tdt, device=dev)  # noqa: E731
     si = on(np.stack([np.concatenate([j.s_t, j.i_t]) for _, j in pairs]))
-    keep = on(np.stack([np.tile(j.s_keep, T) for _, j in pairs]))
+    keep = on(np.stack([np.tile(obj.keep_of(j.s_keep), T) for _, j in pairs]))
     u_sent = on(np.stack([j.u_sent for _, j in pairs]))
     shifted = np.stack([np.concatenate([st.u_prev[1:], st.u_prev[-1:]]) for st, _ in pairs])  # (H, T, m)
     noise = np.stack([j.noise for _, j in pairs])  # (H, C_opt, T, m)

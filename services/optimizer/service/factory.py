@@ -13,6 +13,7 @@ import importlib
 from typing import Any
 
 from grasp_stabilizer.services.optimizer.api import Controller
+from grasp_stabilizer.services.optimizer.engine import holding
 from grasp_stabilizer.services.optimizer.engine.objective import LOptObjective
 from grasp_stabilizer.services.optimizer.engine.torch_objective import TorchLOptObjective, resolve_device
 from grasp_stabilizer.shared.contracts import controllers
@@ -25,8 +26,9 @@ def make_objective(net: FoldedNetwork, cfg: Config, max_batch: int) -> Any:
     sc = cfg.stabilizer
     device = resolve_device(sc.device)
     if device == "numpy":
-        return LOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch, sc.weight_per)
-    return TorchLOptObjective(net, sc.c_loss, sc.c_min, sc.c_adj, max_batch, device, sc.weight_per)
+        return LOptObjective.for_config(net, cfg, max_batch)
+    net_o, keep_map = holding.for_objective(net, cfg)
+    return TorchLOptObjective(net_o, sc.c_loss, sc.c_min, sc.c_adj, max_batch, device, sc.weight_per, keep_map)
 
 
 def controller_class(name: str) -> type:
