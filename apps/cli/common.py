@@ -100,7 +100,10 @@ def _config(path: Optional[Path], sets: list[str], hand: Optional[str] = None) -
     if missing:
         raise CliError(f"the hand {name} needs {', '.join(missing)}: pip install 'grasp-stabilizer[sim]'", code=1)
     try:
-        preset = [f"{k}={json.dumps(v)}" for k, v in hands.preset(name, cfg.hands).items()]
+        values = hands.preset(name, cfg.hands)
+        if any(s.startswith("hand.n_loadcells=") for s in sets) and not any(s.startswith("hand.loadcell_pos_mm=") for s in sets):
+            values.pop("hand.loadcell_pos_mm", None)  # the hand's layout no longer describes the cells set
+        preset = [f"{k}={json.dumps(v)}" for k, v in values.items()]
     except ValueError as err:  # the hand's own settings (hands.NAME) are refused, each field named
         from pydantic import ValidationError
 

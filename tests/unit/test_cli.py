@@ -113,11 +113,16 @@ def test_hand_brings_its_preset_over_the_file_and_under_the_sets(tmp_path):
         )
     )
     got = cfg("--config", str(f), "--hand", "myohand")
-    assert got["sim_hand"]["hand"] == "myohand" and got["hand"] == {"n_muscles": 4, "n_loadcells": 1}
+    sizes = lambda h: {k: h[k] for k in ("n_muscles", "n_loadcells")}  # noqa: E731
+    assert got["sim_hand"]["hand"] == "myohand" and sizes(got["hand"]) == {"n_muscles": 4, "n_loadcells": 1}
+    assert got["hand"]["loadcell_pos_mm"] == [[-40.3, 4.6, -10.0]]  # the one cell's place, from the hand's table
     assert got["stabilizer"]["c_epoch"] == 3
-    assert cfg("--hand", "myohand", "--set", "hand.n_loadcells=7")["hand"]["n_loadcells"] == 7
-    assert cfg("--set", "sim_hand.hand=myohand")["hand"] == {"n_muscles": 4, "n_loadcells": 19}  # named in the config
-    assert cfg("--hand", "flexible")["hand"] == {"n_muscles": 4, "n_loadcells": 9}
+    # a --set of the cell count wins; the hand's layout, which no longer describes the cells, goes
+    seven = cfg("--hand", "myohand", "--set", "hand.n_loadcells=7")["hand"]
+    assert seven["n_loadcells"] == 7 and seven["loadcell_pos_mm"] is None
+    assert sizes(cfg("--set", "sim_hand.hand=myohand")["hand"]) == {"n_muscles": 4, "n_loadcells": 19}  # named in the config
+    flex = cfg("--hand", "flexible")["hand"]
+    assert sizes(flex) == {"n_muscles": 4, "n_loadcells": 9} and len(flex["loadcell_pos_mm"]) == 9
     r = _cli("config", "--hand", "nope")
     assert r.returncode == 2 and "unknown hand 'nope'; choose one of flexible, myohand" in r.stderr
     r = _cli("config", "--hand", "myohand", "--set", 'hands.myohand.tone={"EPL_r": 2}')
