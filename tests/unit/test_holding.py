@@ -52,7 +52,9 @@ def test_layout_is_checked_by_the_config():
         load_config(None, ["hand.n_loadcells=3", "hand.loadcell_pos_mm=[[0,0,0],[1,1,1]]"])
     with pytest.raises(ConfigError, match="holding_weight"):
         load_config(None, ["stabilizer.holding_weight=1"])  # the defaults declare no layout
-    cfg = load_config(None, ["hand.n_loadcells=3", f"hand.loadcell_pos_mm={json.dumps(LAYOUT_MM)}", "stabilizer.holding_weight=1"])
+    cfg = load_config(
+        None, ["hand.n_loadcells=3", f"hand.loadcell_pos_mm={json.dumps(LAYOUT_MM)}", "stabilizer.holding_weight=1"]
+    )
     assert HoldingLayout.from_config(cfg.hand).n_cells == 3
 
 
@@ -117,7 +119,9 @@ def test_fused_and_torch_steps_match_numpy_with_the_holding_term():
     s_keep = rng.uniform(0.2, 1.5, cfg.hand.contact_dim)
     s_t = s_keep + rng.normal(0, 0.1, cfg.hand.contact_dim)
     i_t = rng.normal(9.0, 0.3, cfg.hand.control_dim)
-    plain = GraspStabilizer(net, cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"cpu_kernel": "numpy"})}), rng=0)
+    plain = GraspStabilizer(
+        net, cfg.model_copy(update={"stabilizer": cfg.stabilizer.model_copy(update={"cpu_kernel": "numpy"})}), rng=0
+    )
     noise = plain.draw_noise()
     ref = plain.step(s_t, i_t, s_keep, np.zeros(2), noise=noise)
     if fused_available()[0]:
