@@ -17,7 +17,9 @@ from typing import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from grasp_stabilizer.shared.contracts import units
 from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.holding import HoldingLayout, holding_band
 from grasp_stabilizer.shared.model.dataset import Episode
 from grasp_stabilizer.shared.model.devices import torch_device
 
@@ -145,6 +147,8 @@ class TrainResult:
     seconds: float
     device: str
     extra: dict[str, float] = field(default_factory=dict)
+    #: the grip forecast's calibration from these recordings (holding.holding_band); None: no layout
+    holding_band: list[tuple[float, float]] | None = None
 
 
 def resolve_device(name: str) -> str:
@@ -236,7 +240,18 @@ def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn |
         seconds=time.perf_counter() - t_start,
         device=device,
         extra={"batches_per_epoch": float(n_batches)},
+        holding_band=recorded_holding_band(episodes, cfg),
     )
+
+
+def recorded_holding_band(episodes: Sequence[Episode], cfg: Config) -> list[tuple[float, float]] | None:
+    """The range the holding quantities moved in ``episodes`` (the grip forecast's calibration:
+    shared/contracts/holding.py), None where the hand declares no load-cell layout."""
+    layout = HoldingLayout.from_config(cfg.hand)
+    if layout is None:
+        return None
+    n_m = cfg.hand.n_muscles
+    return holding_band(layout, [units.loadcell_model_to_n(e.s[:, n_m:]) for e in episodes])
 
 
 # --- online adaptation: fine-tune on what the hand did, keep it only if it predicts better ---------

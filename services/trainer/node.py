@@ -88,6 +88,7 @@ class TrainerNode:
                 train_loss=res.train_loss[-1],
                 test_loss=res.test_loss[-1],
                 hold_test_loss=res.hold_test_loss,
+                holding_band=res.holding_band,
                 train_curve=list(res.train_loss),
                 test_curve=list(res.test_loss),
             )

@@ -426,6 +426,11 @@ class OptimizerServiceConfig(_Section):
         "waits for the plan of its state's step (it goes out ahead of the reading, on another path); "
         "real time never waits: a late plan is a missing one.",
     )
+    forecast: bool = Field(
+        True,
+        description="Publish the grip forecast (grip/forecast) every step of a model-based controller, "
+        "where the hand declares its load-cell layout (hand.loadcell_pos_mm); it costs one more forward pass.",
+    )
 
     @field_validator("hands")
     @classmethod

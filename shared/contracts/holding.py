@@ -93,6 +93,33 @@ class HoldingLayout:
         return np.concatenate([cop[..., None], lin], axis=-1)
 
 
+def holding_band(
+    layout: HoldingLayout, episodes_loadcell_n: Sequence[ArrayLike], percentiles: tuple[float, float] = (0.5, 99.5)
+) -> list[tuple[float, float]] | None:
+    """The range in which the linear holding quantities (:data:`LINEAR`) moved in recorded task
+    data: each quantity's change from its episode's first reading (the grasp the episode starts
+    from), between the two ``percentiles`` over every step of every episode. The grip forecast
+    calls a predicted grip inside it one the tool held in (the recordings are of the tool held
+    under the task: an episode ends where the hand lost it). None without a reading."""
+    dev = [layout.quantities(np.asarray(c, dtype=np.float64))[:, 1:] for c in episodes_loadcell_n if len(c)]
+    dev = [d - d[:1] for d in dev]
+    if not dev:
+        return None
+    lo, hi = np.percentile(np.concatenate(dev), percentiles, axis=0)
+    return [(float(a), float(b)) for a, b in zip(lo, hi)]
+
+
+def band_margin(deviation: ArrayLike, band: Sequence[tuple[float, float]]) -> float:
+    """How much of the band ``deviation (..., 4)`` of the linear quantities uses at most: 0 at the
+    grasp's, 1 on an edge, above 1 outside (each side against its own edge)."""
+    d = np.asarray(deviation, dtype=np.float64)
+    lo = np.array([b[0] for b in band])
+    hi = np.array([b[1] for b in band])
+    eps = 1e-9
+    use = np.where(d >= 0, d / np.maximum(hi, eps), d / np.minimum(lo, -eps))
+    return float(np.max(use)) if use.size else 0.0
+
+
 def check_layout(pos_mm: Sequence[Sequence[float]] | None, n_loadcells: int) -> None:
     """Refuse a layout that does not give one (x, y, z) per load cell (a config check)."""
     if pos_mm is None:

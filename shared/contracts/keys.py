@@ -98,6 +98,7 @@ TABLE: dict[str, KeySpec] = {
             queriers=("optimizer", "operator", "trainer"),  # the trainer: its BusProbe
         ),
         KeySpec("optimizer/stats", "pub", msgs.OptimizerStats, owners=("optimizer",)),
+        KeySpec("grip/forecast", "pub", msgs.GripForecast, owners=("optimizer",)),
         KeySpec(
             "optimizer/status",
             "query",

@@ -499,6 +499,44 @@ class OptimizerStats(Message):
     )
 
 
+class GripForecast(Message):
+    """What the optimizer's model predicts of the grip over the plan's horizon under the commands
+    it just chose (``grip/forecast``, once per control step, after the command): the holding
+    quantities (shared/contracts/holding.py) per step ahead, and whether they stay inside the
+    range in which this tool held in the model's own recordings. What a robot's arm controller may
+    subscribe to, to slow a stroke the grip will not survive: docs/bridge.md has the contract."""
+
+    SCHEMA: ClassVar[str] = "grasp.GripForecast/1"
+    step: int = Field(..., ge=0, description="The state step the forecast starts from (row k: k+1 periods after it).")
+    hand_time_s: float = Field(..., ge=0, description="The hand's clock at that state, s.")
+    period_s: float = Field(..., gt=0, description="The control period each row covers, s.")
+    model_version: str = Field(..., description="The model that made it.")
+    quantities: list[str] = Field(
+        ..., min_length=1, max_length=16, description="The name (with its unit) of each column: cop_along_mm, net_x_n, ..."
+    )
+    values: FloatList = Field(..., description="Predicted holding quantities, rows x quantities, flattened row-major.")
+    deviation: FloatList = Field(
+        ..., description="The linear ones (all but cop_along_mm) minus s_keep's, rows x (quantities - 1), flattened."
+    )
+    band: FloatList | None = Field(
+        None,
+        description="The calibrated range of that deviation, (low, high) per linear quantity, flattened; None: uncalibrated.",
+    )
+    margin: float | None = Field(
+        None, description="The largest share of the band the forecast uses (0 at the grasp's, 1 on an edge); None: uncalibrated."
+    )
+    holds: bool | None = Field(None, description="Whether the forecast stays inside the band (margin <= 1); None: uncalibrated.")
+
+    @model_validator(mode="after")
+    def _whole_rows(self) -> "GripForecast":
+        n = len(self.quantities)
+        if len(self.values) % n or len(self.deviation) != len(self.values) // n * (n - 1):
+            raise ValueError(
+                f"values ({len(self.values)}) and deviation ({len(self.deviation)}) are not whole rows of {n} quantities"
+            )
+        return self
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     RawSensorsMsg,
     TargetsMsg,
@@ -529,4 +567,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     OptimizerControl,
     OptimizerReply,
     OptimizerStats,
+    GripForecast,
 )

@@ -61,6 +61,11 @@ class ModelHeader(BaseModel):
     hold_test_loss: float | None = Field(
         None, description="Test L_origin of predicting 'no change' (the bar to beat), model units^2."
     )
+    holding_band: list[tuple[float, float]] | None = Field(
+        None,
+        description="The range the linear holding quantities moved in the training recordings, (low, high) each, "
+        "from the episode's grasp (shared/contracts/holding.py): the grip forecast's calibration; None: none (no layout).",
+    )
     train_curve: list[float] = Field(default_factory=list, description="Training L_origin per epoch.")
     test_curve: list[float] = Field(default_factory=list, description="Test L_origin per epoch.")
 

@@ -7,10 +7,13 @@ name the problem, and no process is left behind.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
 from grasp_stabilizer.apps.system import SystemClient, client_config, launch
+from grasp_stabilizer.services.sim_hand.hands.flexible import LOADCELL_POS_MM
 from grasp_stabilizer.shared.contracts.msgs import DatasetQuery, TrainRequest
 from grasp_stabilizer.shared.model.dataset import episodes_from_parquet
 from grasp_stabilizer.shared.runtime.bus import BusError
@@ -29,6 +32,9 @@ def system(tmp_path_factory):
         "adapt.window_steps": 60,
         "adapt.holdout_steps": 15,
         "adapt.epochs": 5,
+        # where the project's hand's load cells sit (its preset's): the models carry the grip
+        # forecast's calibration and the optimizer publishes grip/forecast
+        "hand.loadcell_pos_mm": [list(p) for p in LOADCELL_POS_MM],
     }
     sysp = launch(base, topology="router", log_dir=tmp_path_factory.mktemp("logs"))
     client = SystemClient(client_config(sysp, base))
@@ -180,11 +186,29 @@ def test_the_arms_plan_reaches_the_recordings_and_the_optimizer_and_anticipatory
     version = client.train(during + [static], epochs=5, seed=0, plan_features=list(HandSim.PLAN_FEATURES))
     header, _ = read_artifact(client.bus.query("model/get", ModelQuery(version=version)).artifact)
     assert header.plan_dim == 2 and header.plan_features == HandSim.PLAN_FEATURES
-    runs = []
+    assert header.holding_band is not None and len(header.holding_band) == 4  # calibrated on its recordings
+    runs, forecasts, seen = [], {}, threading.Event()
+    want: set[int] = set()
+
+    def on_forecast(f):
+        forecasts[f.step] = f
+        if want and want <= set(forecasts):
+            seen.set()
+
+    sub = client.bus.subscribe("grip/forecast", on_forecast)
     for _ in range(2):
         client.configure_optimizer(algorithm="anticipatory", model_version=version, seed=4)
         runs.append(client.trial(40, "optimizer", seed=6, tool=tool, pre_roll_steps=5))
     a, b = runs
+    # a forecast for every state the optimizer answered, from the model in use, calibrated
+    want.update(b.steps[:-1])
+    if want <= set(forecasts):  # they may all be in already
+        seen.set()
+    assert seen.wait(15.0), sorted(want - set(forecasts))[:5]
+    sub.undeclare()
+    f = forecasts[b.steps[-2]]
+    assert f.model_version == version and f.band == [x for lo_hi in header.holding_band for x in lo_hi]
+    assert len(f.values) == client.cfg.model.horizon_T * len(f.quantities) and isinstance(f.holds, bool)
     assert a.command_steps_ok and a.model_versions == {version}
     assert a.plan_steps >= 40 and a.plan_fallbacks == 0, (a.plan_steps, a.plan_fallbacks)
     assert a.commands == b.commands and np.array_equal(a.l_eval, b.l_eval)

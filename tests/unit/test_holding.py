@@ -4,6 +4,7 @@ on which the search prefers the grip shape that holds."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -13,9 +14,12 @@ import pytest
 from grasp_stabilizer.services.optimizer.engine import holding as hold_term
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, LOptObjective
 from grasp_stabilizer.services.optimizer.engine.fused import available as fused_available
+from grasp_stabilizer.services.optimizer.service.forecast import GripForecaster
+from grasp_stabilizer.shared.contracts.codec import decode, encode
 from grasp_stabilizer.shared.contracts.config import load_config
 from grasp_stabilizer.shared.contracts.errors import ConfigError
-from grasp_stabilizer.shared.contracts.holding import NAMES, HoldingLayout
+from grasp_stabilizer.shared.contracts.holding import NAMES, HoldingLayout, band_margin, holding_band
+from grasp_stabilizer.shared.contracts.msgs import GripForecast
 from grasp_stabilizer.shared.model.losses import l_opt
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork, ModelHeader
 from grasp_stabilizer.shared.model.torch_model import fold
@@ -148,7 +152,14 @@ def _linear_plant(cfg, B: np.ndarray, s0: np.ndarray, eps: float = 1e-3) -> Fold
     n_s = cfg.hand.contact_dim
     n_u = T * m
     header = SimpleNamespace(
-        horizon_T=T, n_muscles=m, contact_dim=n_s, context_control_dim=cfg.hand.control_dim, plan_features=(), plan_dim=0
+        horizon_T=T,
+        n_muscles=m,
+        contact_dim=n_s,
+        context_control_dim=cfg.hand.control_dim,
+        plan_features=(),
+        plan_dim=0,
+        holding_band=None,
+        version="plant",
     )
     out = np.zeros((n_u, T * n_s))
     for t in range(T):
@@ -222,3 +233,43 @@ def test_a_hands_declared_layout_is_where_its_cells_sit_at_the_grasp(hand):
     at_grasp = np.array([(Rh.T @ (d.site_xpos[site] - ph) - sim.hand.grip_point_hand) * 1e3 for _, site in cells])
     assert at_grasp.shape == declared.shape
     assert np.max(np.linalg.norm(at_grasp - declared, axis=1)) < 15.0
+
+
+def test_the_band_is_where_the_recorded_quantities_moved_from_their_grasp():
+    lay = HoldingLayout(np.array(LAYOUT_MM))
+    # two episodes: the palm's cell alone moves, 0..10 N above its first reading and 0..4 N below
+    e1 = np.column_stack([np.full(101, 10.0), np.full(101, 10.0), 20.0 + np.linspace(0.0, 10.0, 101)])
+    e2 = np.column_stack([np.full(101, 5.0), np.full(101, 5.0), 10.0 - np.linspace(0.0, 4.0, 101)])
+    band = holding_band(lay, [e1, e2], percentiles=(0.0, 100.0))
+    assert band[0] == pytest.approx((-4.0, 10.0))  # net_x: the palm pushes +x
+    assert band[1] == pytest.approx((0.0, 0.0)) and band[3] == pytest.approx((0.0, 0.0))
+    assert holding_band(lay, []) is None
+    # the margin: the share of its own side's edge a deviation uses
+    assert band_margin([[5.0, 0, 0, 0]], [(-4.0, 10.0)] + [(-1.0, 1.0)] * 3) == pytest.approx(0.5)
+    assert band_margin([[-6.0, 0, 0, 0]], [(-4.0, 10.0)] + [(-1.0, 1.0)] * 3) == pytest.approx(1.5)
+
+
+def test_the_forecast_says_whether_the_predicted_grip_stays_in_its_band():
+    """The scripted plant of the test above: under no command its prediction keeps the stroke's
+    loss of load, and the forecast reads that off the predicted cells."""
+    cfg = _cfg(0.0)
+    B = np.zeros((5, 2))
+    B[2:, :] = -np.array([[1.0, 0.2], [0.2, 1.0], [0.2, 0.2]])
+    s_keep = np.array([0.5, 0.5, 1.0, 1.0, 2.0])
+    s0 = s_keep + np.array([0.0, 0.0, -0.3, 0.0, -0.2])
+    net = _linear_plant(cfg, B, s0)
+    fc = GripForecaster.for_config(cfg)
+    assert GripForecaster.for_config(load_config(None, [])) is None  # no layout, no forecast
+    T = cfg.model.horizon_T
+    u = np.zeros((T, 2))
+    lay = HoldingLayout(np.array(LAYOUT_MM))
+    want = lay.quantities(s0[2:] * 10.0)[1:] - lay.quantities(s_keep[2:] * 10.0)[1:]  # net_x = -(-3) + (-2) = +1 N
+    assert want[0] == pytest.approx(1.0)
+    uncal = fc.forecast(7, 1.4, net, s0, np.zeros(4), u, s_keep)
+    assert uncal.holds is None and uncal.band is None and len(uncal.values) == T * len(NAMES)
+    assert np.allclose(np.reshape(uncal.deviation, (T, 4)), want, atol=1e-3)
+    for band, holds in (([(-2.0, 2.0)] * 4, True), ([(-0.5, 0.5)] * 4, False)):
+        net_b = dataclasses.replace(net, header=SimpleNamespace(**{**vars(net.header), "holding_band": band, "version": "v"}))
+        got = fc.forecast(7, 1.4, net_b, s0, np.zeros(4), u, s_keep)
+        assert got.holds is holds and got.margin == pytest.approx(abs(want).max() / (2.0 if holds else 0.5), rel=1e-3)
+        assert decode(encode(got), GripForecast) == got  # what the arm's side reads off the bus

@@ -30,6 +30,7 @@ from grasp_stabilizer.services.optimizer.engine.batch import step_batch
 from grasp_stabilizer.services.optimizer.engine.prepare import prepare_engine
 from grasp_stabilizer.services.optimizer.service.factory import make_controller
 from grasp_stabilizer.services.optimizer.service.finetune import FineTuneLoop
+from grasp_stabilizer.services.optimizer.service.forecast import GripForecaster
 from grasp_stabilizer.services.optimizer.service.hands import OptimizerState, ServedHand
 from grasp_stabilizer.services.optimizer.service.models import ModelSource
 from grasp_stabilizer.services.optimizer.service.prediction import PredictionTracker
@@ -68,6 +69,8 @@ class OptimizerNode(WorkerNode):
         self.models = ModelSource(bus, cfg, self.hands, self.home, self.cv, self.mon)
         self.finetune = FineTuneLoop(bus, cfg, self.cv, self.mon, self.models.source)
         self.report_errors = 0  # steps whose figures could not be reported (logged, counted)
+        # the grip forecast for the arm's side (grip/forecast), where the hand declares its layout
+        self.forecaster = GripForecaster.for_config(cfg) if cfg.optimizer.forecast else None
         # the device chosen and the kernel compiled (or loaded from the cache) now: never on the first control step
         for line in prepare_engine(cfg, len(self.hands)):
             log.info("%s", line)
@@ -276,6 +279,11 @@ class OptimizerNode(WorkerNode):
                 plan_fallback=None if "plan_fallback" not in res.info else bool(res.info["plan_fallback"]),
             ),
         )
+        if self.forecaster is not None and res.u_seq is not None and net is not None and state.s_keep is not None:
+            fc = self.forecaster.forecast(state.step, state.hand_time_s, net, state.s, state.i, res.u_seq, state.s_keep, plan_w)
+            hs.bus.publish("grip/forecast", fc)
+            if mon.enabled and fc.margin is not None:
+                mon.row(f"{hs.hand_id}/grip/margin" if self.multi else "grip/margin", state.step, state.hand_time_s, fc.margin)
         if not mon.enabled:
             return
         k, t = state.step, state.hand_time_s

@@ -1,0 +1,54 @@
+"""The grip forecast (``grip/forecast``): what the model predicts of the grip under the commands
+the controller just chose, over the plan's horizon, for the arm's side to act on.
+
+Pure: no bus. The optimizer node calls :meth:`GripForecaster.forecast` after a step's command went
+out and publishes the message; the calibration is the model's own (``ModelHeader.holding_band``:
+the range the holding quantities moved in the recordings it was trained on).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from grasp_stabilizer.shared.contracts import holding, units
+from grasp_stabilizer.shared.contracts.holding import HoldingLayout
+from grasp_stabilizer.shared.contracts.msgs import GripForecast
+
+
+class GripForecaster:
+    """The forecast for one hand's layout (``hand.loadcell_pos_mm``); None from :meth:`for_config`
+    where the hand declares none."""
+
+    def __init__(self, layout: HoldingLayout, n_muscles: int, period_s: float):
+        self.layout, self.n_m, self.period_s = layout, int(n_muscles), float(period_s)
+
+    @classmethod
+    def for_config(cls, cfg: Any) -> "GripForecaster | None":
+        layout = HoldingLayout.from_config(cfg.hand)
+        return None if layout is None else cls(layout, cfg.hand.n_muscles, 1.0 / cfg.control.rate_hz)
+
+    def forecast(
+        self, step: int, hand_time_s: float, net: Any, s_t: Any, i_t: Any, u_seq: Any, s_keep: Any, plan: Any = None
+    ) -> GripForecast:
+        """The forecast from state ``(s_t, i_t)`` under ``u_seq (T, m)`` (and the arm's ``plan``
+        window for a motion-aware model), against ``s_keep``'s grip."""
+        pred = np.asarray(net.predict(s_t, i_t, u_seq, plan=plan), dtype=np.float64).reshape(-1, len(s_keep))
+        q = self.layout.quantities(units.loadcell_model_to_n(pred[:, self.n_m :]))
+        q_keep = self.layout.quantities(units.loadcell_model_to_n(np.asarray(s_keep, dtype=np.float64)[self.n_m :]))
+        dev = q[:, 1:] - q_keep[1:]
+        band = net.header.holding_band
+        margin = None if band is None else holding.band_margin(dev, band)
+        return GripForecast(
+            step=step,
+            hand_time_s=hand_time_s,
+            period_s=self.period_s,
+            model_version=net.header.version,
+            quantities=list(holding.NAMES),
+            values=q.ravel().tolist(),
+            deviation=dev.ravel().tolist(),
+            band=None if band is None else [x for b in band for x in b],
+            margin=margin,
+            holds=None if margin is None else bool(margin <= 1.0),
+        )
