@@ -245,3 +245,63 @@ def stroke_coupling(
             "why": "its moves are not the load's",
         }
     return {"coupled": True, "lead_s": -lag * dt_s, "gain": gain, "corr": corr, "tension_std_n": t_std, "why": ""}
+
+
+def strokes_of(phase_rad: Sequence[float | None]) -> list[list[int]]:
+    """The task's strokes as lists of step indices: a stroke ends where the motion's phase wraps
+    (falls by more than pi) or the arm rests (phase None)."""
+    out: list[list[int]] = []
+    cur: list[int] = []
+    prev: float | None = None
+    for k, ph in enumerate(phase_rad):
+        if ph is None:
+            if cur:
+                out.append(cur)
+            cur, prev = [], None
+            continue
+        if prev is not None and ph < prev - math.pi and cur:
+            out.append(cur)
+            cur = []
+        cur.append(k)
+        prev = ph
+    if cur:
+        out.append(cur)
+    return out
+
+
+def forecast_hits(
+    holds: Sequence[bool | None],
+    phase_rad: Sequence[float | None],
+    slide_mm: Any,
+    turn_deg: Any,
+    slide_bound_mm: float | None,
+    turn_bound_deg: float | None,
+) -> dict[str, Any] | None:
+    """How often the grip forecast was right, per stroke: a stroke *held* where |slide| and |turn|
+    stayed within the bounds over all its steps (the task's holding rule, stroke by stroke); the
+    forecast *said it holds* where every forecast made in it did (one warning is a warning). All
+    series per task step, aligned; a step without a forecast is None. Strokes without any
+    forecast are left out; None without a stroke."""
+    sl, tu = np.abs(np.asarray(slide_mm, dtype=np.float64)), np.abs(np.asarray(turn_deg, dtype=np.float64))
+    n = min(len(holds), len(phase_rad), len(sl), len(tu))
+    said, held = [], []
+    for st in strokes_of(list(phase_rad[:n])):
+        h = [holds[k] for k in st if holds[k] is not None]
+        if not h:
+            continue
+        ok = (slide_bound_mm is None or float(sl[st].max()) <= slide_bound_mm) and (
+            turn_bound_deg is None or float(tu[st].max()) <= turn_bound_deg
+        )
+        said.append(all(h))
+        held.append(ok)
+    if not said:
+        return None
+    s, t = np.array(said), np.array(held)
+    return {
+        "strokes": int(len(s)),
+        "hit_rate": float(np.mean(s == t)),
+        "said_holds": float(np.mean(s)),
+        "held": float(np.mean(t)),
+        "missed": int(np.sum(s & ~t)),  # said it holds, and it did not
+        "false_alarms": int(np.sum(~s & t)),  # warned, and it held
+    }

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.shared.contracts.msgs import ArmPlan, Command, HandState, OptimizerStats, SimTruth
+from grasp_stabilizer.shared.contracts.msgs import ArmPlan, Command, GripForecast, HandState, OptimizerStats, SimTruth
 from grasp_stabilizer.shared.contracts.units import tension_model_to_n
 from grasp_stabilizer.shared.model.losses import l_eval, l_eval_ma_at
 
@@ -69,6 +69,9 @@ class TrialFigures(_LEvalSeries):
     arm_amplitude_m: np.ndarray = field(
         default_factory=lambda: np.zeros(0)
     )  # the arm's planned stroke amplitude for each step's period (0: at rest), NaN where no plan came
+    forecast_holds: list[bool | None] = field(
+        default_factory=list
+    )  # the grip forecast made at each step: whether it said the grip holds (None: no or an uncalibrated forecast)
 
 
 @dataclass
@@ -108,6 +111,7 @@ class TrialRecording:
         self.cmds: list[Command] = []
         self.stats: dict[int, OptimizerStats] = {}
         self.amplitude: dict[int, float] = {}
+        self.forecast: dict[int, bool | None] = {}
         self.truths: dict[int, SimTruth] = {}
         self.failure: list[str] = []
         self.done = threading.Event()
@@ -121,6 +125,7 @@ class TrialRecording:
             self.bus.subscribe("sim/truth", self.on_truth),
             self.bus.subscribe("optimizer/stats", self.on_stats),
             self.bus.subscribe("arm/plan", self.on_plan),
+            self.bus.subscribe("grip/forecast", self.on_forecast),
         ]
 
     def on_state(self, st: HandState) -> None:
@@ -153,6 +158,10 @@ class TrialRecording:
         if "amplitude_m" in p.features and p.values:
             with self.cv:
                 self.amplitude[p.step] = float(p.values[p.features.index("amplitude_m")])
+
+    def on_forecast(self, f: GripForecast) -> None:
+        with self.cv:  # by step, like the stats: it comes after its command, on its own path
+            self.forecast[f.step] = f.holds
 
     def on_truth(self, t: SimTruth) -> None:
         with self.cv:
@@ -248,4 +257,5 @@ class TrialRecording:
             plan_use[1],
             np.array([tension_model_to_n(np.array(r.s[:n])) for r in rows]),
             np.array([self.amplitude.get(r.step, np.nan) for r in rows]),
+            [self.forecast.get(r.step) for r in rows],
         )

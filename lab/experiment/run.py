@@ -20,7 +20,7 @@ from grasp_stabilizer.lab.experiment.side_runs import run_long, run_training
 from grasp_stabilizer.lab.experiment.study import SCRIPTED
 from grasp_stabilizer.lab.seeds import describe as describe_seeds
 from grasp_stabilizer.lab.seeds import trial_seeds
-from grasp_stabilizer.lab.yardstick import commanded_coupling, stroke_coupling
+from grasp_stabilizer.lab.yardstick import commanded_coupling, forecast_hits, stroke_coupling
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.contracts.config import Config, with_overrides
@@ -249,6 +249,11 @@ class Harness:
             channel_tension_n=tr.channel_tension_n,
             arm_amplitude_m=tr.arm_amplitude_m,
             rule=sim_tasks.get(run.task).holding,
+        )
+        rule = sim_tasks.get(run.task).holding
+        # how often the grip forecast (grip/forecast) was right, stroke by stroke (None without one)
+        row["forecast"] = forecast_hits(
+            tr.forecast_holds, tr.phase_rad, tr.tool_slide_mm, tr.tool_rot_deg, rule.slide_mm, rule.turn_deg
         )
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}

@@ -9,8 +9,10 @@ from grasp_stabilizer.lab import seeds
 from grasp_stabilizer.lab.yardstick import (
     bootstrap_mean_ci,
     excursion,
+    forecast_hits,
     interpolated_t_min,
     stroke_coupling,
+    strokes_of,
     verdict,
     wilson_ci,
 )
@@ -253,3 +255,31 @@ def test_experiment_runs_on_tuning_seeds_only_when_asked_and_never_for_a_page():
         make_plan("all", tuning=True)
     with pytest.raises(ExperimentError, match="--seed must be at most 9"):
         make_plan("hammer", seed=10)
+
+
+def test_strokes_split_where_the_phase_wraps_or_the_arm_rests():
+    ph = [0.0, 2.0, 4.0, 6.0, 0.5, 3.0, None, None, 1.0, 5.0, 0.2]
+    assert strokes_of(ph) == [[0, 1, 2, 3], [4, 5], [8, 9], [10]]
+    assert strokes_of([None, None]) == []
+
+
+def test_forecast_hits_count_strokes_the_forecast_called_right():
+    ph = [0.0, 3.0, 6.0] * 4  # four strokes of three steps
+    slide = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 2.0, 2.1, 2.2, 2.3, 2.4]  # strokes 3 and 4 pass 1 mm
+    turn = [0.0] * 12
+    holds = [True, True, True, True, None, True, True, False, True, None, None, None]
+    got = forecast_hits(holds, ph, slide, turn, 1.0, 15.0)
+    # stroke 1 said holds, held; 2 said holds (the None is no forecast), held; 3 warned, did not
+    # hold; 4 has no forecast: left out
+    assert got == {
+        "strokes": 3,
+        "hit_rate": 1.0,
+        "said_holds": pytest.approx(2 / 3),
+        "held": pytest.approx(2 / 3),
+        "missed": 0,
+        "false_alarms": 0,
+    }
+    holds[7] = True  # now stroke 3 said it holds and slid past the bound: a miss
+    got = forecast_hits(holds, ph, slide, turn, 1.0, 15.0)
+    assert got["missed"] == 1 and got["hit_rate"] == pytest.approx(2 / 3)
+    assert forecast_hits([None] * 12, ph, slide, turn, 1.0, 15.0) is None
