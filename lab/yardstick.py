@@ -247,9 +247,11 @@ def stroke_coupling(
     return {"coupled": True, "lead_s": -lag * dt_s, "gain": gain, "corr": corr, "tension_std_n": t_std, "why": ""}
 
 
-def strokes_of(phase_rad: Sequence[float | None]) -> list[list[int]]:
+def strokes_of(phase_rad: Sequence[float | None], amplitude_m: Any = None) -> list[list[int]]:
     """The task's strokes as lists of step indices: a stroke ends where the motion's phase wraps
-    (falls by more than pi) or the arm rests (phase None)."""
+    (falls by more than pi) or the phase is unknown (None: before the task). With the arm's
+    planned ``amplitude_m`` per step, a cycle planned at rest (amplitude 0 over all its steps: a
+    pause between bouts, whose phase runs on) is no stroke."""
     out: list[list[int]] = []
     cur: list[int] = []
     prev: float | None = None
@@ -266,6 +268,10 @@ def strokes_of(phase_rad: Sequence[float | None]) -> list[list[int]]:
         prev = ph
     if cur:
         out.append(cur)
+    if amplitude_m is not None:
+        amp = np.asarray(amplitude_m, dtype=np.float64)
+        # a step without a plan (NaN) is not known to be at rest
+        out = [st for st in out if not np.all(np.nan_to_num(amp[[k for k in st if k < len(amp)]], nan=1.0) <= 0.0)]
     return out
 
 
@@ -274,25 +280,36 @@ def forecast_hits(
     phase_rad: Sequence[float | None],
     slide_mm: Any,
     turn_deg: Any,
+    horizon_steps: int,
     slide_bound_mm: float | None,
     turn_bound_deg: float | None,
+    released_index: int | None = None,
+    amplitude_m: Any = None,
 ) -> dict[str, Any] | None:
-    """How often the grip forecast was right, per stroke: a stroke *held* where |slide| and |turn|
-    stayed within the bounds over all its steps (the task's holding rule, stroke by stroke); the
-    forecast *said it holds* where every forecast made in it did (one warning is a warning). All
-    series per task step, aligned; a step without a forecast is None. Strokes without any
-    forecast are left out; None without a stroke."""
-    sl, tu = np.abs(np.asarray(slide_mm, dtype=np.float64)), np.abs(np.asarray(turn_deg, dtype=np.float64))
+    """How often the grip forecast was right, stroke by stroke. At each stroke's first step that
+    has a forecast (the one an arm would act on for what comes next), the forecast *said it holds*
+    or not; the grip *held* over the forecast's own horizon (the ``horizon_steps`` after it) if the
+    tool stayed in the hand (released after ``released_index``, a step index, if at all) and moved
+    by no more than the bounds: |slide| and |turn| changed from their values at that step by at
+    most ``slide_bound_mm`` and ``turn_bound_deg`` (each None: not judged). The turn is the angle
+    from the grasp, so its change is a lower bound of the rotation over the horizon. All series
+    per task step, aligned; a step without a calibrated forecast is None. A stroke whose horizon
+    runs past the series, or without any forecast, is left out; None without a stroke."""
+    sl, tu = np.asarray(slide_mm, dtype=np.float64), np.asarray(turn_deg, dtype=np.float64)
     n = min(len(holds), len(phase_rad), len(sl), len(tu))
     said, held = [], []
-    for st in strokes_of(list(phase_rad[:n])):
-        h = [holds[k] for k in st if holds[k] is not None]
-        if not h:
+    for st in strokes_of(list(phase_rad[:n]), amplitude_m):
+        with_fc = [k for k in st if holds[k] is not None]
+        if not with_fc or with_fc[0] + horizon_steps >= n:
             continue
-        ok = (slide_bound_mm is None or float(sl[st].max()) <= slide_bound_mm) and (
-            turn_bound_deg is None or float(tu[st].max()) <= turn_bound_deg
-        )
-        said.append(all(h))
+        k = with_fc[0]
+        win = slice(k + 1, k + horizon_steps + 1)
+        ok = released_index is None or released_index > k + horizon_steps
+        if slide_bound_mm is not None:
+            ok = ok and float(np.max(np.abs(sl[win] - sl[k]))) <= slide_bound_mm
+        if turn_bound_deg is not None:
+            ok = ok and float(np.max(np.abs(tu[win] - tu[k]))) <= turn_bound_deg
+        said.append(bool(holds[k]))
         held.append(ok)
     if not said:
         return None

@@ -162,6 +162,7 @@ class TrialRecording:
     def on_forecast(self, f: GripForecast) -> None:
         with self.cv:  # by step, like the stats: it comes after its command, on its own path
             self.forecast[f.step] = f.holds
+            self.cv.notify_all()
 
     def on_truth(self, t: SimTruth) -> None:
         with self.cv:
@@ -190,6 +191,8 @@ class TrialRecording:
             mine = [c for c in self.cmds if c.controller == controller and c.step < last]  # the trial's, not the hold's
             if controller == "optimizer":  # and the stats the optimizer sent after each of them
                 self.cv.wait_for(lambda: {c.step for c in mine} <= set(self.stats), timeout=5.0)
+                if self.forecast:  # an optimizer that forecasts sends one after each step's stats
+                    self.cv.wait_for(lambda: {c.step for c in mine} <= set(self.forecast), timeout=5.0)
             first_controlled = controlled[0].step if controlled else last
             ours = [self.stats[k] for k in sorted(self.stats) if first_controlled <= k < last]
         return mine, ours

@@ -227,6 +227,7 @@ class Harness:
             )
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
+        rule = sim_tasks.get(run.task).holding
         row = trial_row(
             trial_seed,
             tr.l_eval,
@@ -248,12 +249,20 @@ class Harness:
             turn_deg=tr.tool_rot_deg,
             channel_tension_n=tr.channel_tension_n,
             arm_amplitude_m=tr.arm_amplitude_m,
-            rule=sim_tasks.get(run.task).holding,
+            rule=rule,
         )
-        rule = sim_tasks.get(run.task).holding
         # how often the grip forecast (grip/forecast) was right, stroke by stroke (None without one)
+        released = tr.truth.get("released_at_s")
         row["forecast"] = forecast_hits(
-            tr.forecast_holds, tr.phase_rad, tr.tool_slide_mm, tr.tool_rot_deg, rule.slide_mm, rule.turn_deg
+            tr.forecast_holds,
+            tr.phase_rad,
+            tr.tool_slide_mm,
+            tr.tool_rot_deg,
+            self.cfg.model.horizon_T,
+            rule.slide_mm,
+            rule.turn_deg,
+            released_index=None if released is None else int(released * rate),
+            amplitude_m=tr.arm_amplitude_m,
         )
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}

@@ -171,6 +171,13 @@ class TrainerNode:
         self._torch_cache = (version, model)
         return model
 
+    def band_of(self, version: str) -> list[tuple[float, float]] | None:
+        """The grip forecast's calibration a stored model carries (``ModelHeader.holding_band``)."""
+        from grasp_stabilizer.shared.model.predictive_model import read_artifact
+
+        header, _ = read_artifact((self.models / f"{version}.safetensors").read_bytes(), self.cfg)
+        return header.holding_band
+
     def prune_finetunes(self, keep: int = 50) -> None:
         """Fine-tunes pile up (one every few seconds of stabilizing): keep the newest ``keep``."""
         tuned = sorted(self.models.glob("*+a*.safetensors"), key=lambda p: p.stat().st_mtime_ns)
@@ -203,7 +210,12 @@ class TrainerNode:
             if res.accepted:
                 version = f"{req.base_version.split('+')[0]}+a{time.time_ns() % 10**9:09d}"
                 header = ModelHeader.from_config(
-                    cfg, data_id=f"finetune:{req.base_version}:{len(ep)} steps", version=version, test_loss=res.new_error
+                    cfg,
+                    data_id=f"finetune:{req.base_version}:{len(ep)} steps",
+                    version=version,
+                    test_loss=res.new_error,
+                    # the grip forecast's calibration is the base's: a window of steps is no recording of the task
+                    holding_band=self.band_of(req.base_version),
                 )
                 path = save_model(self.models / f"{version}.safetensors", res.model, header)  # type: ignore[arg-type]
                 self._torch_cache = (version, res.model)

@@ -98,15 +98,16 @@ def holding_band(
 ) -> list[tuple[float, float]] | None:
     """The range in which the linear holding quantities (:data:`LINEAR`) moved in recorded task
     data: each quantity's change from its episode's first reading (the grasp the episode starts
-    from), between the two ``percentiles`` over every step of every episode. The grip forecast
-    calls a predicted grip inside it one the tool held in (the recordings are of the tool held
-    under the task: an episode ends where the hand lost it). None without a reading."""
+    from), between the two ``percentiles`` over every step of every episode, widened to hold 0
+    (the grasp itself). The grip forecast calls a predicted grip inside it one like those
+    recorded. The steps are not labelled: an episode ends where the hand lost the tool, but the
+    tool may have slid before that, and the band then holds sliding too. None without a reading."""
     dev = [layout.quantities(np.asarray(c, dtype=np.float64))[:, 1:] for c in episodes_loadcell_n if len(c)]
     dev = [d - d[:1] for d in dev]
     if not dev:
         return None
     lo, hi = np.percentile(np.concatenate(dev), percentiles, axis=0)
-    return [(float(a), float(b)) for a, b in zip(lo, hi)]
+    return [(min(float(a), 0.0), max(float(b), 0.0)) for a, b in zip(lo, hi)]
 
 
 def band_margin(deviation: ArrayLike, band: Sequence[tuple[float, float]]) -> float:

@@ -503,8 +503,9 @@ class GripForecast(Message):
     """What the optimizer's model predicts of the grip over the plan's horizon under the commands
     it just chose (``grip/forecast``, once per control step, after the command): the holding
     quantities (shared/contracts/holding.py) per step ahead, and whether they stay inside the
-    range in which this tool held in the model's own recordings. What a robot's arm controller may
-    subscribe to, to slow a stroke the grip will not survive: docs/bridge.md has the contract."""
+    range they moved in during the model's own recordings of the task (not labelled held or not:
+    docs/holding.md). What a robot's arm controller may subscribe to, to slow a stroke the grip
+    will not survive: docs/bridge.md has the contract."""
 
     SCHEMA: ClassVar[str] = "grasp.GripForecast/1"
     step: int = Field(..., ge=0, description="The state step the forecast starts from (row k: k+1 periods after it).")
@@ -525,7 +526,10 @@ class GripForecast(Message):
     margin: float | None = Field(
         None, description="The largest share of the band the forecast uses (0 at the grasp's, 1 on an edge); None: uncalibrated."
     )
-    holds: bool | None = Field(None, description="Whether the forecast stays inside the band (margin <= 1); None: uncalibrated.")
+    holds: bool | None = Field(
+        None,
+        description="Whether the forecast stays inside the band (margin <= 1): a grip like those recorded; None: uncalibrated.",
+    )
 
     @model_validator(mode="after")
     def _whole_rows(self) -> "GripForecast":

@@ -197,6 +197,7 @@ def test_the_arms_plan_reaches_the_recordings_and_the_optimizer_and_anticipatory
 
     sub = client.bus.subscribe("grip/forecast", on_forecast)
     for _ in range(2):
+        forecasts.clear()  # run b's alone are checked below
         client.configure_optimizer(algorithm="anticipatory", model_version=version, seed=4)
         runs.append(client.trial(40, "optimizer", seed=6, tool=tool, pre_roll_steps=5))
     a, b = runs

@@ -5,6 +5,7 @@ on which the search prefers the grip shape that holds."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 from types import SimpleNamespace
 
@@ -116,8 +117,9 @@ def test_every_engine_computes_the_same_holding_term(weight_per):
     assert np.allclose(g, (obj.evaluate(u + E) - obj.evaluate(u - E)) / 2e-6, rtol=1e-5, atol=1e-7)
 
 
-def test_fused_and_torch_steps_match_numpy_with_the_holding_term():
-    cfg = _cfg(5.0)
+@pytest.mark.parametrize("weight_per", ["element", "step"])
+def test_fused_and_torch_steps_match_numpy_with_the_holding_term(weight_per):
+    cfg = _cfg(5.0, **{"stabilizer.weight_per": weight_per})
     net = fold(random_model(cfg, seed=4), ModelHeader.from_config(cfg), "float32")
     rng = np.random.default_rng(3)
     s_keep = rng.uniform(0.2, 1.5, cfg.hand.contact_dim)
@@ -128,7 +130,8 @@ def test_fused_and_torch_steps_match_numpy_with_the_holding_term():
     )
     noise = plain.draw_noise()
     ref = plain.step(s_t, i_t, s_keep, np.zeros(2), noise=noise)
-    if fused_available()[0]:
+    if importlib.util.find_spec("numba") is not None:  # where numba is installed the kernel must run
+        assert fused_available()[0], fused_available()[1]
         fused = GraspStabilizer(net, cfg, rng=0)
         assert fused.fused is not None and fused.fused.keep_map.shape == (2 + 3 + 8, 5)
         res = fused.step(s_t, i_t, s_keep, np.zeros(2), noise=noise)
@@ -244,6 +247,9 @@ def test_the_band_is_where_the_recorded_quantities_moved_from_their_grasp():
     assert band[0] == pytest.approx((-4.0, 10.0))  # net_x: the palm pushes +x
     assert band[1] == pytest.approx((0.0, 0.0)) and band[3] == pytest.approx((0.0, 0.0))
     assert holding_band(lay, []) is None
+    # a band holds the grasp itself (0) even where the recordings drifted one way only
+    assert holding_band(lay, [e1], percentiles=(0.0, 100.0))[0] == pytest.approx((0.0, 10.0))
+    assert holding_band(lay, [e1[10:]], percentiles=(0.0, 100.0))[0][0] == 0.0
     # the margin: the share of its own side's edge a deviation uses
     assert band_margin([[5.0, 0, 0, 0]], [(-4.0, 10.0)] + [(-1.0, 1.0)] * 3) == pytest.approx(0.5)
     assert band_margin([[-6.0, 0, 0, 0]], [(-4.0, 10.0)] + [(-1.0, 1.0)] * 3) == pytest.approx(1.5)

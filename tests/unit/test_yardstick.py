@@ -257,29 +257,38 @@ def test_experiment_runs_on_tuning_seeds_only_when_asked_and_never_for_a_page():
         make_plan("hammer", seed=10)
 
 
-def test_strokes_split_where_the_phase_wraps_or_the_arm_rests():
+def test_strokes_split_where_the_phase_wraps_and_skip_the_pauses():
     ph = [0.0, 2.0, 4.0, 6.0, 0.5, 3.0, None, None, 1.0, 5.0, 0.2]
     assert strokes_of(ph) == [[0, 1, 2, 3], [4, 5], [8, 9], [10]]
     assert strokes_of([None, None]) == []
+    # in bouts the phase runs on at rest: a cycle planned at amplitude 0 is no stroke (NaN: no plan, kept)
+    amp = [0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0, np.nan, 0.0, 0.1]
+    assert strokes_of(ph, amp) == [[0, 1, 2, 3], [8, 9], [10]]
 
 
-def test_forecast_hits_count_strokes_the_forecast_called_right():
-    ph = [0.0, 3.0, 6.0] * 4  # four strokes of three steps
-    slide = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 2.0, 2.1, 2.2, 2.3, 2.4]  # strokes 3 and 4 pass 1 mm
-    turn = [0.0] * 12
-    holds = [True, True, True, True, None, True, True, False, True, None, None, None]
-    got = forecast_hits(holds, ph, slide, turn, 1.0, 15.0)
-    # stroke 1 said holds, held; 2 said holds (the None is no forecast), held; 3 warned, did not
-    # hold; 4 has no forecast: left out
+def test_forecast_hits_judge_each_strokes_forecast_on_its_own_horizon():
+    ph = [0.0, 3.0, 6.0] * 5  # five strokes of three steps, starting at 0, 3, 6, 9, 12
+    # the tool slips 2 mm between steps 7 and 8, then stays: only horizons that span 7 -> 8 move
+    slide = [0.0] * 8 + [2.0] * 7
+    turn = [0.0] * 15
+    holds = [True, None, None, False, None, None, True, None, None, True, None, None, True, None, None]
+    got = forecast_hits(holds, ph, slide, turn, 2, 1.0, 15.0)
+    # stroke at 0 (horizon 1-2): said holds, held; at 3 (4-5): warned, held (a false alarm); at 6
+    # (7-8): said holds, slipped (a miss); at 9 (10-11): said holds, held; at 12: its horizon
+    # (13-14) is inside the series: said holds, held
     assert got == {
-        "strokes": 3,
-        "hit_rate": 1.0,
-        "said_holds": pytest.approx(2 / 3),
-        "held": pytest.approx(2 / 3),
-        "missed": 0,
-        "false_alarms": 0,
+        "strokes": 5,
+        "hit_rate": pytest.approx(3 / 5),
+        "said_holds": pytest.approx(4 / 5),
+        "held": pytest.approx(4 / 5),
+        "missed": 1,
+        "false_alarms": 1,
     }
-    holds[7] = True  # now stroke 3 said it holds and slid past the bound: a miss
-    got = forecast_hits(holds, ph, slide, turn, 1.0, 15.0)
-    assert got["missed"] == 1 and got["hit_rate"] == pytest.approx(2 / 3)
-    assert forecast_hits([None] * 12, ph, slide, turn, 1.0, 15.0) is None
+    # a release within a horizon, or before it, is a grip that did not hold, whatever the bounds
+    # (the broom's rule has none): released at step 5, only the stroke at 0 (horizon 1-2) held; the
+    # one at 3 warned (right), those at 6, 9 and 12 said it holds (three misses)
+    got = forecast_hits(holds, ph, [0.0] * 15, turn, 2, None, None, released_index=5)
+    assert got["held"] == pytest.approx(1 / 5) and got["missed"] == 3 and got["hit_rate"] == pytest.approx(2 / 5)
+    # a horizon past the series' end is not judged; no forecast at all: None
+    assert forecast_hits(holds, ph, slide, turn, 3, 1.0, 15.0)["strokes"] == 4
+    assert forecast_hits([None] * 15, ph, slide, turn, 2, 1.0, 15.0) is None

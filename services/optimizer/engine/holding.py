@@ -4,15 +4,22 @@
 little even when it pushes the tool out of the fist or tips it. The holding term adds, each
 predicted step, ``holding_weight * ||R (s_pred - s_keep)||^2``, where ``R`` maps the load cells to the
 linear holding quantities of :mod:`grasp_stabilizer.shared.contracts.holding` (the net force across
-the handle and its moment), in load-cell model units (N/10; the moments per the cells' mean lever).
+the handle and its moment), in load-cell model units (N/10; the moments per the cells' RMS lever).
+``s_keep`` is the target the controller hands the search: the anticipatory stabilizer's is
+``s_keep`` scaled by its margin or relaxation, so the term keeps the net force at that target's.
 
 It is folded into the network, so every engine (the numpy core, the fused kernel, torch) runs it
 unchanged: the output layer gains, per step, the rows ``a R`` and ``-a R`` after the contact state's,
 and the step's ``s_keep`` is mapped the same way (``keep_map = [I; a R; -a R]``). ``C_loss``'s
 asymmetric weight then sees each holding quantity once from either side, so the term is symmetric:
-with ``a = sqrt(w / (C_loss + 1))`` it weighs exactly ``w`` (``weight_per=element``; per step, a
-step below ``s_keep`` weighs it as ``L_grasp`` weighs the step). A plus and a minus row sum to zero,
-so a step's summed deviation is the contact state's alone.
+with ``a = sqrt(w / (C_loss + 1))`` it weighs exactly ``w`` with ``weight_per=element``. With
+``weight_per=step`` a step weighs its rows as ``L_grasp`` weighs the step: ``2 w / (C_loss + 1)``
+on a step above ``s_keep``, ``2 w C_loss / (C_loss + 1)`` on one below (0.18 w and 1.8 w at the
+paper's C_loss of 10). A plus and a minus row sum to zero, so a step's summed deviation is the
+contact state's alone.
+
+The augmented network keeps the model's header (its input is the model's), so its ``output_dim``
+is not its output layer's width: it is for the objectives, never for ``predict``.
 """
 
 from __future__ import annotations
