@@ -63,3 +63,23 @@ def test_myohand_runs_through_the_experiment_harness(tmp_path):
     cfg = build_config(overrides={"bus.hand_id": "myohand", **hands.preset("myohand")})
     ex = _run(cfg, tmp_path, "none,stabilizer", (4, 19))
     assert ex["summary"]["stabilizer"]["opt_median_ms"] is not None
+
+
+def test_a_hand_plugin_with_weighted_channel_groups_records_trains_and_stabilizes(tmp_path, clean_hands):
+    """A plug-in that declares its channels as weighted groups of muscles (tests/plugins/grouped_hand.py:
+    MyoHand's flexors in three grip directions), no arm's plan: its 3 channels reach every service, a
+    search is recorded and a model trained on them, and the stabilizer commands them."""
+    import sys
+
+    base = {"plugins": ["tests.plugins.grouped_hand"], "bus.hand_id": "grouped"}
+    build_config(overrides=base)
+    try:
+        cfg = build_config(overrides={**base, **hands.preset("myohand-grouped")})
+        assert (cfg.hand.n_muscles, cfg.hand.n_loadcells) == (3, 19) and cfg.hand.loadcell_pos_mm is not None
+        ex = _run(cfg, tmp_path, "none,firm,stabilizer", (3, 19))
+        assert ex["models"], "a model was trained on the grouped channels"
+        (none,), (firm,) = ex["conditions"]["none"], ex["conditions"]["firm"]
+        assert firm["mean_tension_n"] > none["mean_tension_n"]  # the squeeze reached the weighted groups
+        assert ex["summary"]["stabilizer"]["opt_median_ms"] is not None
+    finally:
+        sys.modules.pop("tests.plugins.grouped_hand", None)

@@ -3,9 +3,10 @@
 
 What this file does to it, and why:
 
-* **Channels**: groups of muscles (:class:`Settings.channels`) are the controllable inputs u. A
-  channel's state is the mean muscle-tendon length and velocity of its muscles and their summed
-  force. The other muscles hold a tone (:class:`Settings.tone`).
+* **Channels**: groups of muscles (:class:`Settings.channels`) are the controllable inputs u, each
+  muscle with a weight (1 each by default): a grip direction rather than one tendon. A channel's
+  state is the weighted mean muscle-tendon length and velocity of its muscles and their summed
+  force; its servo asks each muscle for its weight's share of the pull. The other muscles hold a tone (:class:`Settings.tone`).
 * **A length servo per channel**, as a musculoskeletal robot's low-level muscle controller: every
   physics step, the channel asks ``k (l - l_target)`` newtons (pull only, capped at what its
   muscles can give) of its muscles as excitation ``F / sum(F_max)``; what they pull then follows
@@ -55,7 +56,7 @@ class Settings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    channels: dict[str, list[str]] = Field(
+    channels: dict[str, list[str] | dict[str, float]] = Field(
         default_factory=lambda: {
             "index_middle_flexion": ["FDS2_r", "FDS3_r", "FDP2_r", "FDP3_r"],
             "ring_little_flexion": ["FDS4_r", "FDS5_r", "FDP4_r", "FDP5_r"],
@@ -63,7 +64,8 @@ class Settings(BaseModel):
             "thumb_opposition": ["OP_r"],
         },
         min_length=1,
-        description="The controllable inputs u: each a group of MyoHand muscles (the paper's four by default).",
+        description="The controllable inputs u: each a group of MyoHand muscles (the paper's four by default), a list "
+        "(each muscle alike) or muscle -> weight (> 0): its share of the channel's pull and of its length.",
     )
     tone: dict[str, float] = Field(
         default_factory=lambda: dict.fromkeys(
@@ -278,19 +280,23 @@ class MyoHand(SimHandModel):
         act = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"myo/{n}")  # noqa: E731
         names = tuple(st.channels)
         n = len(names)
-        avg = np.zeros((n, m.nu))  # channel mean over its muscles
+        avg = np.zeros((n, m.nu))  # channel mean over its muscles (weighted)
         member = np.zeros((n, m.nu))  # 1 where a muscle belongs to a channel
+        weight = np.zeros((n, m.nu))  # its share of the channel's pull (1 each in a list)
         for k, ms in enumerate(st.channels.values()):
             if not ms:
                 raise ValueError(f"hands.myohand.channels.{names[k]}: a channel needs at least one muscle")
-            for mus in ms:
+            ws = ms if isinstance(ms, dict) else dict.fromkeys(ms, 1.0)
+            for mus, w in ws.items():
                 a = act(mus)
                 if a < 0:
                     raise ValueError(f"hands.myohand.channels.{names[k]}: MyoHand has no muscle {mus!r}")
                 if member[:, a].any():
                     raise ValueError(f"hands.myohand.channels.{names[k]}: muscle {mus!r} is in two channels")
-                avg[k, a] = 1.0 / len(ms)
-                member[k, a] = 1.0
+                if not w > 0:
+                    raise ValueError(f"hands.myohand.channels.{names[k]}: muscle {mus!r} has weight {w}; a weight is > 0")
+                member[k, a], weight[k, a] = 1.0, float(w)
+            avg[k] = weight[k] / weight[k].sum()
         in_channel = member.sum(axis=0) > 0
         tone = np.zeros(m.nu)
         for mus, level in st.tone.items():
@@ -298,7 +304,10 @@ class MyoHand(SimHandModel):
             if a < 0:
                 raise ValueError(f"hands.myohand.tone: MyoHand has no muscle {mus!r}")
             tone[a] = level
-        f_max = member @ m.actuator_gainprm[:, 2]  # each channel's summed peak isometric force, N
+        # a channel asks each muscle for excitation w * pull / sum(w F_max): it pulls the most when its
+        # heaviest-weighted muscle is fully excited (each muscle alike: the summed peak isometric force)
+        drive = weight @ m.actuator_gainprm[:, 2]
+        f_max = drive / weight.max(axis=1)
         lo = avg @ m.actuator_lengthrange[:, 0]
         hi = avg @ m.actuator_lengthrange[:, 1]
         k_servo = st.servo_stiffness_n_per_m
@@ -310,6 +319,7 @@ class MyoHand(SimHandModel):
 
         idx = np.flatnonzero(in_channel)  # the channels' muscles ...
         of = np.argmax(member[:, idx], axis=0)  # ... and the channel of each
+        w_idx = weight[of, idx]
         ctrl = tone.copy()  # the others keep their tone
         pull = np.zeros(n)
 
@@ -319,8 +329,8 @@ class MyoHand(SimHandModel):
             np.subtract(pull, target_m, out=pull)
             np.multiply(pull, k_servo, out=pull)
             np.clip(pull, 0.0, f_max, out=pull)
-            np.divide(pull, f_max, out=pull)
-            ctrl[idx] = pull[of]
+            np.divide(pull, drive, out=pull)
+            ctrl[idx] = w_idx * pull[of]
             d.ctrl[:] = ctrl
 
         return HandBinding(
