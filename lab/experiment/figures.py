@@ -87,6 +87,7 @@ def trial_row(
     row["tension_coupling"] = tension_coupling
     row["pred_error"] = float(np.mean([p[1] for p in pred_error])) if pred_error else None
     row["pred_error_T"] = float(np.mean([p[2] for p in pred_error])) if pred_error else None
+    row["forecast"] = None  # the grip forecast's stroke hit rate, where the harness has it (lab/yardstick.forecast_hits)
     row["error"] = None
     return row
 
@@ -165,6 +166,7 @@ def failed_row(seed: int, error: str) -> dict[str, Any]:
         channel_tension_n=None,
         coupling=None,
         tension_coupling=None,
+        forecast=None,
         error=error,
     )
     row.update({k: None for k in YARDSTICK_FIGURES})

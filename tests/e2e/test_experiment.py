@@ -50,6 +50,7 @@ FIELDS = {
     "smoothness",
     "opt_median_ms",
     "opt_p99_ms",
+    "forecast",
     "error",
 }
 

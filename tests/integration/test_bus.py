@@ -66,6 +66,18 @@ EXAMPLES: dict[type, msgs.Message] = {
     msgs.OptimizerControl: msgs.OptimizerControl(algorithm="mppi", model_version="m1", seed=3),
     msgs.OptimizerReply: msgs.OptimizerReply(model_version="m1", steps=3),
     msgs.OptimizerStats: msgs.OptimizerStats(step=4, latency_ms=0.5, opt_ms=0.4, l_opt=1.2, model_version="m1"),
+    msgs.GripForecast: msgs.GripForecast(
+        step=4,
+        hand_time_s=0.8,
+        period_s=0.2,
+        model_version="m1",
+        quantities=["cop_along_mm", "net_x_n", "net_z_n", "tilt_x_nm", "tilt_z_nm"],
+        values=[1.0, 0.5, -0.5, 0.01, 0.02] * 2,
+        deviation=[0.5, -0.5, 0.01, 0.02] * 2,
+        band=[-1.0, 1.0] * 4,
+        margin=0.5,
+        holds=True,
+    ),
 }
 
 
