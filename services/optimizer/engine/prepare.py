@@ -26,6 +26,8 @@ def prepare_engine(cfg: Config, n_hands: int) -> list[str]:
 
         from grasp_stabilizer.shared.model.predictive_model import ModelHeader
 
+        # measured for the model's own output width: a controller with the holding term
+        # (engine/holding.py) searches a wider output layer, whose blocking is the default one
         with threadpool_limits(limits=1):  # the BLAS limit the control steps run under
             bl = fused.tune_for(
                 ModelHeader.from_config(cfg), tuple(cfg.model.hidden), cfg.stabilizer, cfg.limits.u_min, cfg.limits.u_max, n_hands
