@@ -44,6 +44,20 @@ def check_step_inputs(
     )
 
 
+def per_step_of(weight_per: str) -> bool:
+    """Whether ``L_grasp``'s ``C_loss`` weighs whole steps (``step``) or elements (``element``);
+    anything else is refused (every objective reads the setting through here)."""
+    if weight_per not in ("element", "step"):
+        raise ValueError(f"weight_per must be 'element' or 'step', got {weight_per!r}")
+    return weight_per == "step"
+
+
+def keep_of(keep_map: NDArray[np.float64] | None, s_keep: NDArray[Any]) -> NDArray[Any]:
+    """A step's ``s_keep`` as the network's output extends it (the holding term's ``keep_map``:
+    engine/holding.py), or ``s_keep`` itself without one."""
+    return s_keep if keep_map is None else keep_map @ s_keep
+
+
 def penalty_matrix(T: int, m: int, c_min: float, c_adj: float) -> NDArray[np.float64]:
     """``Q = C_min I + C_adj D^T D`` over a flattened step-major ``u_seq`` (D: step differences):
     ``u^T Q u`` is L_opt's two command penalties in one quadratic form."""

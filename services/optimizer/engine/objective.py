@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.optimizer.engine import holding
-from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, penalty_matrix
+from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, keep_of, penalty_matrix, per_step_of
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 
@@ -45,9 +45,7 @@ class LOptObjective:
         deviation is below: the paper's text, ``w_i`` per time step). ``keep_map (n_o, n_s)``: the
         map of a step's ``s_keep`` to the network's extended output (the holding term,
         :mod:`.holding`: ``net`` is then the augmented network); None: the output is ``s``."""
-        if weight_per not in ("element", "step"):
-            raise ValueError(f"weight_per must be 'element' or 'step', got {weight_per!r}")
-        self.per_step = weight_per == "step"
+        self.per_step = per_step_of(weight_per)
         h = net.header
         self.net = net
         self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
@@ -86,8 +84,7 @@ class LOptObjective:
         si = np.concatenate([s_t, i_t]).astype(self.dtype)
         # The (s_t, i_t) part of the first layer is the same for every candidate: once per step.
         np.add(si @ self.net.A_si, self.net.c_first, out=self._c1)
-        keep = np.asarray(s_keep, dtype=np.float64)
-        keep = np.tile(keep if self.keep_map is None else self.keep_map @ keep, self.T)
+        keep = np.tile(keep_of(self.keep_map, np.asarray(s_keep, dtype=np.float64)), self.T)
         self._out_c[:] = (self.net.out_c - keep) / np.sqrt(self.T)
 
     def evaluate(self, U: NDArray[Any]) -> NDArray[Any]:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, penalty_matrix
+from grasp_stabilizer.services.optimizer.engine.checks import check_step_inputs, keep_of, penalty_matrix, per_step_of
 from grasp_stabilizer.shared.model.devices import torch_device
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
@@ -66,9 +66,7 @@ class TorchLOptObjective:
         self.device_name = str(self.device)
         self.T, self.m, self.n_s = h.horizon_T, h.n_muscles, h.contact_dim
         self.c_loss = float(c_loss)
-        if weight_per not in ("element", "step"):
-            raise ValueError(f"weight_per must be 'element' or 'step', got {weight_per!r}")
-        self.per_step = weight_per == "step"
+        self.per_step = per_step_of(weight_per)
         self.dtype = net.A_u.dtype
         tdt = torch.float32 if self.dtype == np.float32 else torch.float64
         self.tdt = tdt
@@ -93,13 +91,9 @@ class TorchLOptObjective:
         torch = self.torch
         si = torch.as_tensor(np.concatenate([s_t, i_t]), dtype=self.tdt, device=self.device)
         self._c1 = si @ self.A_si + self.c_first
-        keep = torch.as_tensor(np.tile(self.keep_of(s_keep), self.T), dtype=self.tdt, device=self.device)
+        keep = torch.as_tensor(np.tile(keep_of(self.keep_map, s_keep), self.T), dtype=self.tdt, device=self.device)
         self._out_c = (torch.as_tensor(self.net.out_c, dtype=self.tdt, device=self.device) - keep) / float(np.sqrt(self.T))
         return u
-
-    def keep_of(self, s_keep: NDArray[Any]) -> NDArray[Any]:
-        """A step's ``s_keep`` as the network's output extends it (the holding term: :mod:`.holding`)."""
-        return s_keep if self.keep_map is None else self.keep_map @ s_keep
 
     def evaluate(self, U: NDArray[Any]) -> NDArray[Any]:
         torch = self.torch
@@ -158,7 +152,7 @@ def torch_search(pairs: list[tuple[Any, Any]]) -> None:
     H = len(pairs)
     on = lambda a: torch.as_tensor(np.asarray(a), dtype=tdt, device=dev)  # noqa: E731
     si = on(np.stack([np.concatenate([j.s_t, j.i_t]) for _, j in pairs]))
-    keep = on(np.stack([np.tile(obj.keep_of(j.s_keep), T) for _, j in pairs]))
+    keep = on(np.stack([np.tile(keep_of(obj.keep_map, j.s_keep), T) for _, j in pairs]))
     u_sent = on(np.stack([j.u_sent for _, j in pairs]))
     shifted = np.stack([np.concatenate([st.u_prev[1:], st.u_prev[-1:]]) for st, _ in pairs])  # (H, T, m)
     noise = np.stack([j.noise for _, j in pairs])  # (H, C_opt, T, m)
