@@ -72,6 +72,9 @@ class TrialFigures(_LEvalSeries):
     forecast_holds: list[bool | None] = field(
         default_factory=list
     )  # the grip forecast made at each step: whether it said the grip holds (None: no or an uncalibrated forecast)
+    stroke_scale: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # the arm's stroke scale at each step (1: as planned; below: slowed, uniformly or by listening)
 
 
 @dataclass
@@ -97,6 +100,7 @@ class GroundTruth:
     load_n: np.ndarray
     load_tension_n: np.ndarray
     load_dt_s: float
+    stroke_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 class TrialRecording:
@@ -210,7 +214,8 @@ class TrialRecording:
         # the load samples of the trial's periods: reading k's truth holds the period ending at k
         load = np.concatenate([truths[r.step].load_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
         load_t = np.concatenate([truths[r.step].tension_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
-        return GroundTruth(truth, slide, rot, phase, load, load_t, truths[last].load_dt_s)
+        scale = np.array([truths[r.step].stroke_scale for r in rows])
+        return GroundTruth(truth, slide, rot, phase, load, load_t, truths[last].load_dt_s, scale)
 
     def figures(
         self,
@@ -261,4 +266,5 @@ class TrialRecording:
             np.array([tension_model_to_n(np.array(r.s[:n])) for r in rows]),
             np.array([self.amplitude.get(r.step, np.nan) for r in rows]),
             [self.forecast.get(r.step) for r in rows],
+            gt.stroke_scale,
         )

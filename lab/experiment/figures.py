@@ -167,6 +167,9 @@ def failed_row(seed: int, error: str) -> dict[str, Any]:
         coupling=None,
         tension_coupling=None,
         forecast=None,
+        arm_path_m=None,
+        work_m=None,
+        stroke_scale_mean=None,
         error=error,
     )
     row.update({k: None for k in YARDSTICK_FIGURES})

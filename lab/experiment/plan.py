@@ -52,7 +52,38 @@ EXPERIMENTS: tuple[str, ...] = experiments_all()
 COARSE_FRONTIER = frontier_conditions(tuple(float(k) for k in range(6)))
 
 #: The tool fields that describe the motion, not the tool: models are shared across them.
-MOTION_FIELDS = ("bout_work_s", "bout_rest_s", "tempo_jitter", "amplitude_jitter")
+MOTION_FIELDS = ("bout_work_s", "bout_rest_s", "tempo_jitter", "amplitude_jitter", "arm_scale", "arm_listens")
+
+#: A condition may name how the simulated arm moves, after an ``@``: ``anticipatory@listen`` (the
+#: arm listens to the grip forecast: services/sim_hand/arm.py), ``anticipatory@arm:0.8`` (every
+#: stroke at 0.8 of its amplitude: the uniformly slowed arm). The controller and its model are the
+#: condition's before the ``@``.
+ARM_LISTENS = "listen"
+ARM_SCALED = "arm"
+
+
+def split_arm(condition: str) -> tuple[str, dict[str, float]]:
+    """(the controller's condition, the tool overrides of its arm) of ``condition``; ValueError
+    for an arm it does not know."""
+    base, sep, arm = condition.partition("@")
+    if not sep:
+        return condition, {}
+    if arm == ARM_LISTENS:
+        return base, {"arm_listens": 1.0}  # (a tool override is a number: 1 is on)
+    name, sep, value = arm.partition(":")
+    if name == ARM_SCALED and sep:
+        try:
+            scale = float(value)
+        except ValueError:
+            raise ValueError(f"condition {condition!r}: {value!r} is not a number") from None
+        if not 0 < scale <= 1:
+            raise ValueError(f"condition {condition!r}: the arm's scale must be in (0, 1], got {scale:g}")
+        return base, {"arm_scale": scale}
+    raise ValueError(
+        f"condition {condition!r}: unknown arm {arm!r} (after @: {ARM_LISTENS}, or {ARM_SCALED}:SCALE for a uniformly slowed arm)"
+    )
+
+
 LONG_RUN_S = 300.0  # the long hammer run of `experiment all`: does online adaptation keep improving the model?
 CACHE_FORMAT = 2  # bump when what a cached dataset or model means changes
 TASK_MODES = ("task", "plan", "plan-blind")  # the models whose data include a search during the task ...
@@ -235,7 +266,7 @@ def _choose_conditions(experiment: str, conditions: str | list[str] | tuple[str,
     unknown = []
     for c in conds:
         try:
-            controllers.condition(c)
+            controllers.condition(split_arm(c)[0])
         except KeyError:
             unknown.append(c)
         except ValueError as err:
@@ -243,7 +274,7 @@ def _choose_conditions(experiment: str, conditions: str | list[str] | tuple[str,
     if unknown:
         raise ExperimentError(
             f"unknown condition(s) {', '.join(map(repr, unknown))}; choose from {', '.join(known)} "
-            f"(a controller with a parameter also as NAME:VALUE, e.g. firm:2.5)"
+            f"(a controller with a parameter also as NAME:VALUE, e.g. firm:2.5; an arm after @, e.g. anticipatory@listen)"
         )
     if len(set(conds)) != len(conds):
         raise ExperimentError(f"a condition is named twice: {', '.join(conds)}")

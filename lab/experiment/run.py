@@ -11,11 +11,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key
 from grasp_stabilizer.lab.experiment.figures import failed_row, frontier_of, summarize, trial_row
 from grasp_stabilizer.lab.experiment.fitting import fit_baselines, shaped_t_min
 from grasp_stabilizer.lab.experiment.jobs import Job
-from grasp_stabilizer.lab.experiment.plan import MOTION_FIELDS, Plan, TaskRun
+from grasp_stabilizer.lab.experiment.plan import MOTION_FIELDS, Plan, TaskRun, split_arm
 from grasp_stabilizer.lab.experiment.side_runs import run_long, run_training
 from grasp_stabilizer.lab.experiment.study import SCRIPTED
 from grasp_stabilizer.lab.seeds import describe as describe_seeds
@@ -207,8 +209,10 @@ class Harness:
 
         client = client or self.client
 
-        algorithm, which, own = controllers.condition(condition)
+        ctrl_condition, arm = split_arm(condition)
+        algorithm, which, own = controllers.condition(ctrl_condition)
         settings = {**own, **(settings or {})}
+        tool = {**run.tool, **arm}
         rate = self.cfg.control.rate_hz
         try:
             self.revive()
@@ -223,7 +227,7 @@ class Harness:
             client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings)
             steps = trial_steps(run.seconds, rate)
             tr = client.trial(
-                steps, "optimizer", seed=trial_seed, task=run.task, tool=run.tool, pre_roll_steps=round(self.pre_roll_s * rate)
+                steps, "optimizer", seed=trial_seed, task=run.task, tool=tool, pre_roll_steps=round(self.pre_roll_s * rate)
             )
         except Exception as err:  # noqa: BLE001 - reported in the JSON, the next trial runs
             return failed_row(trial_seed, f"{type(err).__name__}: {err}"), {}
@@ -264,6 +268,10 @@ class Harness:
             released_index=None if released is None else int(released * rate),
             amplitude_m=tr.arm_amplitude_m,
         )
+        # the task's work, as the task defines it from the arm's path (for an arm that slows)
+        row["arm_path_m"] = float(tr.truth.get("arm_path_m", 0.0))
+        row["work_m"] = sim_tasks.get(run.task).work_m(row["arm_path_m"])
+        row["stroke_scale_mean"] = float(np.mean(tr.stroke_scale)) if len(tr.stroke_scale) else None
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
@@ -290,7 +298,7 @@ class Harness:
         models: dict[str, Any] = {}
 
         def make_models() -> None:
-            for mode in sorted({controllers.condition(c)[1] for c in conds} - {None}):  # type: ignore[type-var]
+            for mode in sorted({controllers.condition(split_arm(c)[0])[1] for c in conds} - {None}):  # type: ignore[type-var]
                 if self.closing.is_set():
                     return
                 try:
@@ -299,7 +307,7 @@ class Harness:
                     self.log(f"[red]{run.name}: {mode} model failed: {err}[/red]")
                     models[mode] = err
 
-        needs_model = {c for c in conds if controllers.condition(c)[1] is not None}
+        needs_model = {c for c in conds if controllers.condition(split_arm(c)[0])[1] is not None}
         maker = None
         free_lanes = self.lanes
         if len(self.lanes) > 1 and needs_model and len(needs_model) < len(conds):

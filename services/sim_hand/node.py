@@ -11,11 +11,12 @@ import logging
 import threading
 from typing import Any, Callable
 
+from grasp_stabilizer.services.sim_hand.arm import ListeningArm
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.msgs import ArmPlan, SimReply, SimRequest, SimTruth
+from grasp_stabilizer.shared.contracts.msgs import ArmPlan, GripForecast, SimReply, SimRequest, SimTruth
 from grasp_stabilizer.shared.hand.bridge import DriverServer
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.runtime.bus import ZenohBus
@@ -38,6 +39,10 @@ class SimHandNode:
         self.pose = (0.0, 0.0)  # the last good (slide mm, rot deg): reported when a step fails
         self.release_logged = False
         self.start_at: int | None = None  # the step at which the task motion starts (start_task at_step)
+        # the arm that listens to the grip forecast (a tool's arm_listens): the latest forecasts by step
+        self.arm: ListeningArm | None = None
+        self._forecasts: dict[int, bool | None] = {}
+        self._fc_cv = threading.Condition()
         self.server = DriverServer(
             bus,
             self._make(self.task, self.sc.seed, {}),
@@ -51,28 +56,61 @@ class SimHandNode:
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
         return SimHandDriver.from_config(self.cfg, task, tool_params(task, **tool), seed)  # type: ignore[arg-type]
 
+    def _new_arm(self) -> None:
+        """The arm of the driver now served: one that listens where its tool says so, with no forecast heard yet."""
+        sim = self.driver.sim
+        listens = sim is not None and sim.tool.arm_listens
+        self.arm = ListeningArm.from_settings(self.sc.listening) if listens else None
+        with self._fc_cv:
+            self._forecasts.clear()
+
     @property
     def driver(self) -> SimHandDriver:
         return self.server.driver  # type: ignore[return-value]
 
     def start(self) -> None:
         self.bus.queryable("sim/control", self.on_control)
+        self.bus.subscribe("grip/forecast", self.on_forecast)
         self.server.start()
+        self._new_arm()
 
     def close(self) -> None:
         self.server.close()
         self.mon.close()
 
-    # --- the arm's plan and ground truth -------------------------------------------------------------
+    # --- the arm's plan, the forecast it may listen to, and ground truth ------------------------------
+    def on_forecast(self, fc: GripForecast) -> None:
+        if self.arm is None:
+            return
+        with self._fc_cv:
+            self._forecasts[fc.step] = fc.holds
+            for old in [s for s in self._forecasts if s < fc.step - 50]:  # only the latest matter
+                del self._forecasts[old]
+            self._fc_cv.notify_all()
+
+    def _listen(self, k: int) -> None:
+        """Reading k is about to go out and the period after it draws a stroke: the arm takes in
+        the forecast made at step k - 1 (the last one a controller can have published), waiting
+        for it up to ``sim_hand.listening.wait_ms`` so that lockstep stays deterministic."""
+        arm, sim = self.arm, self.driver.sim
+        assert arm is not None and sim is not None
+        with self._fc_cv:
+            self._fc_cv.wait_for(lambda: (k - 1) in self._forecasts, timeout=self.sc.listening.wait_ms / 1e3)
+            holds = self._forecasts.get(k - 1)
+        sim.stroke_scale = sim.tool.arm_scale * arm.hear(holds)
+
     def _before_reading(self, k: int, episode: int) -> None:
         """Just before reading k goes out: the task starts if asked for this step (the motion begins
-        with the next period), and the arm's plan from this reading on goes out ahead of it - as a
-        real arm controller publishes its plan before it moves."""
+        with the next period), the arm that listens takes in the forecast where it draws a stroke,
+        and the arm's plan from this reading on goes out ahead of it - as a real arm controller
+        publishes its plan before it moves."""
         drv = self.driver
         if self.start_at is not None and k >= self.start_at:
             self.start_at = None
             drv.start_task()
             self.mon.text("events", "sim_hand: task started", step=k)
+        if self.arm is not None and drv.sim is not None and drv.sim.draws_next_period():
+            self._listen(k)
         if self.sc.plan_steps > 0:
             rows = drv.plan(self.sc.plan_steps)
             self.bus.publish(
@@ -106,6 +144,8 @@ class SimHandNode:
                 load_n=sim.load_n.tolist() if rec else [],
                 tension_n=sim.truth_tension_n.tolist() if rec else [],
                 load_dt_s=sim.params.load_every * float(sim.m.opt.timestep) if rec else 0.0,
+                arm_path_m=sim.arm_path_m,
+                stroke_scale=sim.stroke_scale,
             ),
         )
         mon = self.mon
@@ -176,6 +216,7 @@ class SimHandNode:
                     return self.truth(False, str(err))
                 self.task, self.release_logged, self.start_at = task, False, None
                 self.server.replace(new)
+                self._new_arm()
                 self.mon.text("events", f"sim_hand: re-grasp, task {task}, episode {self.server.episode}", step=self.server.step)
             elif req.op == "start_task" and req.at_step is not None and req.at_step > self.server.step:
                 self.start_at = req.at_step

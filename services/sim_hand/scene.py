@@ -76,6 +76,15 @@ class ToolParams(BaseModel):
     amplitude_jitter: float = Field(
         0.15, ge=0, lt=1, description="Relative jitter of each motion cycle's amplitude (uniform +-)."
     )
+    # the arm: slowed uniformly, or listening to the grip forecast (services/sim_hand/arm.py)
+    arm_scale: float = Field(
+        1.0, gt=0, le=1, description="Every stroke's amplitude x this: a uniformly slowed arm (1: the task as planned)."
+    )
+    arm_listens: bool = Field(
+        False,
+        description="The arm listens to the grip forecast (grip/forecast): each next stroke's amplitude scaled down "
+        "when it says the grip will not hold, back up when it says it will (sim_hand.listening).",
+    )
     task_params: dict[str, float] = Field(
         default_factory=dict,
         description="The task's own tool parameters, with their defaults (its task file declares them: Task.own_tool).",

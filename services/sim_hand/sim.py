@@ -127,6 +127,11 @@ class HandSim:
         self._cycles: list[tuple[float, float, float]] = []  # (start s, period s, amplitude m), the current first
         self._bouts: list[tuple[float, float]] = []  # work windows (start s, end s)
         self._arm_home = self.scene.hand_pos.copy()
+        # the arm's stroke scale: each stroke's amplitude x this when it is drawn (the tool's
+        # arm_scale: a uniformly slowed arm; an arm that listens to the grip forecast sets it per stroke)
+        self.stroke_scale = float(self.tool.arm_scale)
+        self.arm_path_m = 0.0  # the arm's (wrist's) path since the task started, m: the task's work
+        self._arm_last: NDArray[np.float64] | None = None
         self._other_home = self.d.mocap_pos[self._other_mocap].copy() if self._other_mocap >= 0 else None
         self._rel0: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._lost_since: float | None = None
@@ -170,6 +175,8 @@ class HandSim:
         acc_c = np.zeros(self.n_loadcells)
         cells = self._c_slice
         arm, other = self._motion_for_period()
+        if arm is not None:
+            self._add_path(arm)
         mocap = d.mocap_pos
         every = self.params.load_every if self.params.record_load else 0
         loads, tensions = [], []
@@ -258,7 +265,7 @@ class HandSim:
         tl, r = self.tool, self._motion_rng
         period = self._nominal_cycle_s() * (1 + tl.tempo_jitter * r.uniform(-1, 1))
         amp = tl.amplitude_m * (1 + tl.amplitude_jitter * r.uniform(-1, 1))
-        return (start_s, period, amp)
+        return (start_s, period, amp * self.stroke_scale)
 
     def _advance_cycles(self, until_s: float) -> None:
         """Forget the cycles that ended before the period now starting, and know every cycle that
@@ -315,7 +322,7 @@ class HandSim:
         if np.any(beyond):
             nominal = self._nominal_cycle_s()
             phase[beyond] = 2 * np.pi * ((times[beyond] - end_known) / nominal % 1.0)
-            amp[beyond] = self.tool.amplitude_m
+            amp[beyond] = self.tool.amplitude_m * self.stroke_scale
         return phase, amp * self.envelope(times)
 
     def _arm_positions(self, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
@@ -337,6 +344,19 @@ class HandSim:
         times = self.d.time + self.m.opt.timestep * np.arange(self.n_sub)
         self._advance_cycles(float(times[-1]))
         return self._arm_positions(times)
+
+    def _add_path(self, arm: NDArray[np.float64]) -> None:
+        last = self._arm_home if self._arm_last is None else self._arm_last
+        self.arm_path_m += float(np.sum(np.linalg.norm(np.diff(np.vstack([last, arm]), axis=0), axis=1)))
+        self._arm_last = arm[-1].copy()
+
+    def draws_next_period(self) -> bool:
+        """Whether the next control period draws a stroke (a cycle starts in it, and the one after it
+        is drawn then): where an arm that listens takes in the latest forecast. Read only."""
+        if self.task_started_at_s is None or not self._cycles:
+            return False
+        end = float(self.d.time) + self.m.opt.timestep * (self.n_sub - 1)
+        return self._cycles[-1][0] <= end
 
     #: the features of the arm's plan, per control period (see :meth:`plan`)
     PLAN_FEATURES = ("amplitude_m", "offset_m")
@@ -412,7 +432,7 @@ class HandSim:
         """Begin the task's scripted motion from now: the first cycle is the nominal one, the next
         is drawn (one cycle ahead), and so is the bout schedule's first bout."""
         t0 = self.task_started_at_s = float(self.d.time)
-        self._cycles = [(t0, self._nominal_cycle_s(), self.tool.amplitude_m)]
+        self._cycles = [(t0, self._nominal_cycle_s(), self.tool.amplitude_m * self.stroke_scale)]
         self._bouts = []
         self._advance_cycles(t0)
 

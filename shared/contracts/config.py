@@ -355,6 +355,24 @@ class HandIOConfig(_Section):
     )
 
 
+class ListeningConfig(_Section):
+    """The simulated arm that listens to the grip forecast (a tool with ``arm_listens``;
+    services/sim_hand/arm.py): once per stroke it takes in the latest forecast."""
+
+    min_scale: float = Field(0.5, gt=0, le=1, description="The smallest stroke scale it slows to (x the stroke's amplitude).")
+    down_factor: float = Field(
+        0.8, gt=0, lt=1, description="A forecast that the grip will not hold multiplies the next stroke's scale by this."
+    )
+    up_step: float = Field(0.05, ge=0, le=1, description="A forecast that it holds adds this to the scale (to at most 1).")
+    wait_ms: float = Field(
+        200.0,
+        ge=0,
+        le=5000,
+        description="Lockstep: how long the arm waits, where it draws a stroke, for the forecast of the step before "
+        "(so that a trial's course depends on its seed alone); without one it keeps its scale.",
+    )
+
+
 class SimHandConfig(_Section):
     """The simulated hand service."""
 
@@ -382,6 +400,9 @@ class SimHandConfig(_Section):
         True,
         description="Record the tool's load on the hand and the summed tension every 5th physics step (12.5 ms) "
         "(ground truth on sim/truth, for the tension-load coupling; ~10 % of a physics step's time).",
+    )
+    listening: ListeningConfig = Field(
+        default_factory=ListeningConfig, description="The arm that listens to the grip forecast (a tool's arm_listens)."
     )
     clock_phase: float = Field(
         0.0,

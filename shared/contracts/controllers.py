@@ -191,7 +191,7 @@ def frontier() -> str:
 
 
 def colour(condition: str) -> str:
-    condition = condition.partition(":")[0]
+    condition = condition.partition("@")[0].partition(":")[0]  # (after @: the arm an experiment ran it with)
     for s in REGISTRY.values():
         if condition in s.colours:
             return s.colours[condition]

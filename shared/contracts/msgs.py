@@ -241,6 +241,10 @@ class SimTruth(Message):
         default_factory=list, description="The summed muscle tension at the same samples (no sensor noise), N."
     )
     load_dt_s: float = Field(0.0, ge=0, description="The interval between those samples, s (0: not recorded).")
+    arm_path_m: float = Field(0.0, ge=0, description="The arm's (wrist's) path since the task started, m: the task's work.")
+    stroke_scale: float = Field(
+        1.0, gt=0, description="The scale of the arm's last drawn stroke (x its planned amplitude): below 1 when slowed."
+    )
 
 
 class ArmPlan(Message):

@@ -16,7 +16,8 @@ A :class:`Task` answers, for the simulator:
 * ``holding``: when a condition holds this tool (default: mean |slide| <= 1 mm, mean |turn| <=
   15 deg, kept in every trial); a task may declare its own, with the reason;
 
-and for the experiments: ``trial_s``, the paper's trial length.
+and for the experiments: ``trial_s``, the paper's trial length, and ``work_m(arm_path_m)``, the
+task's work from the arm's path (default: the path itself, m), with its name ``work_name``.
 """
 
 from __future__ import annotations
@@ -45,6 +46,11 @@ class Task:
     #: the task's own tool parameters beyond ToolParams' (a pydantic model with defaults, in its
     #: task file): given like any tool field (``--tool NAME=VALUE``), found in ``tool.task_params``
     own_tool: Any = None
+    work_name: str = "the arm's path, m"  # what work_m measures
+
+    def work_m(self, arm_path_m: float) -> float:
+        """The task's work in a trial whose arm travelled ``arm_path_m`` (an arm that slows does less)."""
+        return float(arm_path_m)
 
     def layout(self, tool: Any) -> tuple[np.ndarray, tuple[float, float], bool]:
         """(hand quaternion (w, x, y, z), handle span (y_lo, y_hi) along the tool's axis, m, head on the floor)."""

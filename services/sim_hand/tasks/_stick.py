@@ -15,6 +15,7 @@ class StickTask(Task):
     grip_from_butt_m = 0.15  # where along the handle the hand holds it
     head_half_width_m = 0.10
     phase_mark = np.pi / 2  # a reversal of the sweep (the arm at its farthest)
+    work_name = "the sweep's length (the arm's path), m"
 
     def layout(self, tool: Any) -> tuple[np.ndarray, tuple[float, float], bool]:
         L = tool.handle_length_m

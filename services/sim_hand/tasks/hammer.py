@@ -18,6 +18,10 @@ class Hammer(Task):
     order = 0
     trial_s = 60.0
     phase_mark = 0.0  # the top of the stroke (the strike is at pi)
+    work_name = "the strokes' amplitude summed, m"
+
+    def work_m(self, arm_path_m: float) -> float:
+        return float(arm_path_m) / 2.0  # each stroke goes up and comes down its amplitude
 
     def layout(self, tool: Any) -> tuple[np.ndarray, tuple[float, float], bool]:
         L = tool.handle_length_m
