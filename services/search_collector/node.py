@@ -30,8 +30,9 @@ from grasp_stabilizer.shared.contracts.msgs import (
     DatasetReply,
     HandState,
     Progress,
+    SimTruth,
 )
-from grasp_stabilizer.shared.model.dataset import DatasetError, DatasetWriter, dataset_bytes, list_datasets
+from grasp_stabilizer.shared.model.dataset import TRUTH_FIELDS, DatasetError, DatasetWriter, dataset_bytes, list_datasets
 from grasp_stabilizer.shared.runtime.bus import BusError, ZenohBus
 
 log = logging.getLogger("grasp.search_collector")
@@ -59,6 +60,10 @@ class SearchCollectorNode:
         bus.subscribe("arm/plan", self.on_plan)
         self.plans: dict[tuple[int, int], tuple[list[str], list[float]]] = {}  # (episode, step) -> the plan's first row
         self.plan_cv = threading.Condition()
+        # the tool's pose where the hand has a ground truth (the simulator's sim/truth): recorded
+        # beside each row, it labels the grip forecast's calibration (a real hand records none)
+        bus.subscribe("sim/truth", self.on_truth)
+        self.truths: dict[tuple[int, int], list[float]] = {}  # (episode, step) -> TRUTH_FIELDS
         bus.queryable("collect", self.on_collect)
         bus.queryable("dataset/list", self.on_list)
         bus.queryable("dataset/get", self.on_get)
@@ -79,6 +84,23 @@ class SearchCollectorNode:
             while len(self.plans) > 64:  # only the recent ones are ever asked for
                 self.plans.pop(next(iter(self.plans)))
             self.plan_cv.notify_all()
+
+    def on_truth(self, t: SimTruth) -> None:
+        if t.error:
+            return
+        with self.plan_cv:
+            self.truths[(t.episode, t.step)] = [t.tool_slide_mm, t.tool_rot_deg]  # in TRUTH_FIELDS' order
+            while len(self.truths) > 64:
+                self.truths.pop(next(iter(self.truths)))
+            self.plan_cv.notify_all()
+
+    def truth_for(self, st: HandState) -> list[float] | None:
+        """The ground truth of state ``st``'s step, where the hand publishes one (waited for as the plan is)."""
+        key = (st.episode, st.step)
+        with self.plan_cv:
+            if self.truths and st.lockstep:
+                self.plan_cv.wait_for(lambda: key in self.truths, timeout=self.cfg.optimizer.plan_wait_ms / 1e3)
+            return self.truths.get(key)
 
     def plan_for(self, st: HandState) -> tuple[list[str], list[float]] | None:
         """The plan row recorded with state ``st``: it goes out ahead of the reading but on another
@@ -233,6 +255,9 @@ class SearchCollectorNode:
                 plan = self.plan_for(st)
                 if plan is not None and "plan_features" not in writer.meta:
                     writer.meta["plan_features"] = plan[0]
+                truth = self.truth_for(st)
+                if truth is not None and "truth_fields" not in writer.meta:
+                    writer.meta["truth_fields"] = list(TRUTH_FIELDS)
                 writer.add(
                     st.step,
                     st.hand_time_s,
@@ -240,6 +265,7 @@ class SearchCollectorNode:
                     st.i,
                     st.u_applied,
                     plan[1] if plan is not None and plan[0] == writer.meta.get("plan_features") else None,
+                    truth,
                 )
                 bus.publish("hand/command", Command(step=st.step, controller=CONTROLLER, u=search.next().tolist()))
                 if writer.rows % 10 == 0 or writer.rows == req.steps:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,8 +20,10 @@ from numpy.typing import NDArray
 from grasp_stabilizer.shared.contracts import units
 from grasp_stabilizer.shared.contracts.config import Config
 from grasp_stabilizer.shared.contracts.holding import HoldingLayout, holding_band
+from grasp_stabilizer.shared.model import grip
 from grasp_stabilizer.shared.model.dataset import Episode
 from grasp_stabilizer.shared.model.devices import torch_device
+from grasp_stabilizer.shared.model.grip import GripClassifier
 
 
 class TrainingDataError(ValueError):
@@ -75,14 +77,14 @@ def steps_needed(cfg: Config) -> int:
     return hi
 
 
-def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
-    """Cut training and test windows from ``episodes`` (see the module doc for the split)."""
+def episode_windows(
+    episodes: Sequence[Episode], cfg: Config
+) -> Iterator[tuple[int, NDArray[np.int64], bool, NDArray[np.float64], NDArray[np.float64]]]:
+    """Every window of ``episodes`` under the split (see the module doc): per episode and split,
+    ``(episode index, window starts, in training, x, y)``."""
     T = cfg.model.horizon_T
     dims = (cfg.hand.contact_dim, cfg.hand.control_dim, cfg.hand.n_muscles)
     n_plan = len(cfg.model.plan_features)
-    xs: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
-    ys: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
-    hold: list[NDArray[np.float64]] = []
     offset = 0  # blocks run on across episodes, so short episodes still feed the test split
     for k, ep in enumerate(episodes):
         got = (ep.s.shape[1], ep.i.shape[1], ep.u.shape[1])
@@ -111,10 +113,20 @@ def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
                 parts.append(plan[sel[:, None] + np.arange(T)[None, :]].reshape(len(sel), -1))
             x = np.concatenate([*parts, u_win], axis=1)
             y = ep.s[sel[:, None] + np.arange(1, T + 1)[None, :]].reshape(len(sel), -1)
-            xs[is_train].append(x)
-            ys[is_train].append(y)
-            if not is_train:
-                hold.append(np.tile(ep.s[sel], (1, T)))
+            yield k, sel, is_train, x, y
+
+
+def make_windows(episodes: Sequence[Episode], cfg: Config) -> Windows:
+    """Cut training and test windows from ``episodes`` (see the module doc for the split)."""
+    T = cfg.model.horizon_T
+    xs: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
+    ys: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
+    hold: list[NDArray[np.float64]] = []
+    for k, sel, is_train, x, y in episode_windows(episodes, cfg):
+        xs[is_train].append(x)
+        ys[is_train].append(y)
+        if not is_train:
+            hold.append(np.tile(episodes[k].s[sel], (1, T)))
     n_tr = sum(len(a) for a in xs[True])
     n_te = sum(len(a) for a in xs[False])
     if n_tr < cfg.train.batch_size or n_te < 1:
@@ -149,6 +161,8 @@ class TrainResult:
     extra: dict[str, float] = field(default_factory=dict)
     #: the grip forecast's calibration from these recordings (holding.holding_band); None: no layout
     holding_band: list[tuple[float, float]] | None = None
+    #: ... and its classifier, from their ground truth (shared/model/grip.py); None: none recorded
+    grip_classifier: GripClassifier | None = None
 
 
 def resolve_device(name: str) -> str:
@@ -241,6 +255,7 @@ def train_model(episodes: Sequence[Episode], cfg: Config, progress: ProgressFn |
         device=device,
         extra={"batches_per_epoch": float(n_batches)},
         holding_band=recorded_holding_band(episodes, cfg),
+        grip_classifier=fit_grip_classifier(model, episodes, cfg),
     )
 
 
@@ -252,6 +267,48 @@ def recorded_holding_band(episodes: Sequence[Episode], cfg: Config) -> list[tupl
         return None
     n_m = cfg.hand.n_muscles
     return holding_band(layout, [units.loadcell_model_to_n(e.s[:, n_m:]) for e in episodes])
+
+
+def fit_grip_classifier(model: "object", episodes: Sequence[Episode], cfg: Config) -> GripClassifier | None:
+    """The grip forecast's classifier (shared/model/grip.py), from the windows of ``episodes`` that
+    carry ground truth: the features from ``model``'s own predictions, fitted on the training
+    split and scored on the test split (the model's split). None without a load-cell layout, or
+    with too few labelled windows of either kind."""
+    import torch
+
+    layout = HoldingLayout.from_config(cfg.hand)
+    if layout is None or not any(e.truth is not None for e in episodes):
+        return None
+    T, n_m = cfg.model.horizon_T, cfg.hand.n_muscles
+    tc = cfg.train
+    quantities = lambda s_rows: layout.quantities(units.loadcell_model_to_n(s_rows[..., n_m:]))  # noqa: E731
+    X: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
+    y: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
+    for k, sel, is_train, x, _ in episode_windows(episodes, cfg):
+        ep = episodes[k]
+        if ep.truth is None:
+            continue
+        held = grip.held_labels(ep.truth, T, tc.grip_label_slide_mm, tc.grip_label_turn_deg)[sel]
+        known = np.isfinite(held)
+        if not known.any():
+            continue
+        with torch.no_grad():
+            pred = model(torch.as_tensor(x[known], dtype=torch.float32)).double().numpy()  # type: ignore[operator]
+        q_pred = quantities(pred.reshape(len(pred), T, -1))
+        q_now = quantities(ep.s[sel[known]])
+        q_ref = quantities(ep.s[0])  # the recording's grasp
+        X[is_train].append(grip.features(q_pred, q_now, q_ref))
+        y[is_train].append(held[known])
+    cat = lambda parts: np.concatenate(parts) if parts else np.zeros((0, len(grip.FEATURES)))  # noqa: E731
+    return GripClassifier.fit(
+        cat(X[True]),
+        np.concatenate(y[True]) if y[True] else np.zeros(0),
+        cat(X[False]),
+        np.concatenate(y[False]) if y[False] else np.zeros(0),
+        T,
+        tc.grip_label_slide_mm,
+        tc.grip_label_turn_deg,
+    )
 
 
 # --- online adaptation: fine-tune on what the hand did, keep it only if it predicts better ---------

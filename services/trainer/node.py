@@ -13,7 +13,7 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from grasp_stabilizer.services.trainer.core import TrainingDataError, finetune, make_windows, train_model
 from grasp_stabilizer.shared.contracts.config import Config
@@ -89,6 +89,7 @@ class TrainerNode:
                 test_loss=res.test_loss[-1],
                 hold_test_loss=res.hold_test_loss,
                 holding_band=res.holding_band,
+                grip_classifier=res.grip_classifier,
                 train_curve=list(res.train_loss),
                 test_curve=list(res.test_loss),
             )
@@ -171,12 +172,13 @@ class TrainerNode:
         self._torch_cache = (version, model)
         return model
 
-    def band_of(self, version: str) -> list[tuple[float, float]] | None:
-        """The grip forecast's calibration a stored model carries (``ModelHeader.holding_band``)."""
+    def calibration_of(self, version: str) -> dict[str, Any]:
+        """The grip forecast's calibration a stored model carries (``ModelHeader.holding_band`` and
+        ``grip_classifier``), as header fields."""
         from grasp_stabilizer.shared.model.predictive_model import read_artifact
 
         header, _ = read_artifact((self.models / f"{version}.safetensors").read_bytes(), self.cfg)
-        return header.holding_band
+        return {"holding_band": header.holding_band, "grip_classifier": header.grip_classifier}
 
     def prune_finetunes(self, keep: int = 50) -> None:
         """Fine-tunes pile up (one every few seconds of stabilizing): keep the newest ``keep``."""
@@ -215,7 +217,7 @@ class TrainerNode:
                     version=version,
                     test_loss=res.new_error,
                     # the grip forecast's calibration is the base's: a window of steps is no recording of the task
-                    holding_band=self.band_of(req.base_version),
+                    **self.calibration_of(req.base_version),
                 )
                 path = save_model(self.models / f"{version}.safetensors", res.model, header)  # type: ignore[arg-type]
                 self._torch_cache = (version, res.model)

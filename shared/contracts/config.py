@@ -175,6 +175,13 @@ class TrainConfig(_Section):
         ge=0,
         description="CPU threads for training and fine-tunes; 0 keeps torch's default (all cores). 1 by default: batches of 10 rows gain nothing from more, and on a machine whose cores other processes use, OpenMP's spinning threads made training 20-60x slower (measured on 2 cores: 20 epochs in 42-126 s with 2 threads, 2.0-3.7 s with 1).",
     )
+    # the grip forecast's classifier (shared/model/grip.py), from recordings that carry ground truth
+    grip_label_slide_mm: float = Field(
+        1.0,
+        gt=0,
+        description="A recorded window held if the tool slid by at most this over the horizon, mm (the holding rule's default).",
+    )
+    grip_label_turn_deg: float = Field(15.0, gt=0, description="... and turned by at most this, deg.")
 
 
 class StabilizerConfig(_Section):

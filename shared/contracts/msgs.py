@@ -506,9 +506,9 @@ class OptimizerStats(Message):
 class GripForecast(Message):
     """What the optimizer's model predicts of the grip over the plan's horizon under the commands
     it just chose (``grip/forecast``, once per control step, after the command): the holding
-    quantities (shared/contracts/holding.py) per step ahead, and whether they stay inside the
-    range they moved in during the model's own recordings of the task (not labelled held or not:
-    docs/holding.md). What a robot's arm controller may subscribe to, to slow a stroke the grip
+    quantities (shared/contracts/holding.py) per step ahead, and whether the grip holds: the call of
+    a classifier fitted on the ground truth of the model's own recordings where they carried one,
+    else whether the quantities stay inside the range they moved in there (docs/holding.md). What a robot's arm controller may subscribe to, to slow a stroke the grip
     will not survive: docs/bridge.md has the contract."""
 
     SCHEMA: ClassVar[str] = "grasp.GripForecast/1"
@@ -530,9 +530,17 @@ class GripForecast(Message):
     margin: float | None = Field(
         None, description="The largest share of the band the forecast uses (0 at the grasp's, 1 on an edge); None: uncalibrated."
     )
+    p_slip: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="The probability that the grip will not hold over the horizon, from the model's classifier "
+        "(fitted on its recordings' ground truth); None: the model has none.",
+    )
     holds: bool | None = Field(
         None,
-        description="Whether the forecast stays inside the band (margin <= 1): a grip like those recorded; None: uncalibrated.",
+        description="Whether the grip holds over the horizon: p_slip < 0.5 where the model has a classifier, else the "
+        "forecast stays inside the band (margin <= 1: a grip like those recorded); None: uncalibrated.",
     )
 
     @model_validator(mode="after")

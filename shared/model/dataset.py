@@ -28,6 +28,10 @@ from numpy.typing import NDArray
 
 from grasp_stabilizer.shared.contracts.units import MODEL_UNITS
 
+#: the ground-truth columns a recording may carry per row (``truth``; optional: a simulator's, or a
+#: tracker's on a real hand): the tool's slide along the handle (mm) and its turn (deg) since the grasp
+TRUTH_FIELDS = ("slide_mm", "turn_deg")
+
 
 @dataclass(frozen=True)
 class Episode:
@@ -40,6 +44,10 @@ class Episode:
     #: the arm's plan per step ``(N, plan features)``: row t describes the period t -> t+1 (the
     #: first row of the plan published with reading t); None where none was recorded (no motion)
     plan: NDArray[np.float64] | None = None
+    #: ground truth of the tool's pose per step ``(N, 2)``: :data:`TRUTH_FIELDS` (slide along the
+    #: handle, mm; turn, deg; since the grasp), NaN where none came; None where the hand has none
+    #: (a real hand without a tracker). What labels the grip forecast's calibration (docs/holding.md).
+    truth: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.s)
@@ -47,6 +55,8 @@ class Episode:
             raise ValueError(f"episode arrays differ in length: s {len(self.s)}, i {len(self.i)}, u {len(self.u)}")
         if self.plan is not None and len(self.plan) != n:
             raise ValueError(f"episode plan has {len(self.plan)} rows for {n} steps")
+        if self.truth is not None and self.truth.shape != (n, len(TRUTH_FIELDS)):
+            raise ValueError(f"episode truth has shape {self.truth.shape}, want ({n}, {len(TRUTH_FIELDS)})")
         for name in ("s", "i", "u") + (("plan",) if self.plan is not None else ()):
             a = getattr(self, name)
             if a.ndim != 2:
@@ -81,7 +91,7 @@ class DatasetWriter:
 
         self.dir = Path(root) / check_id(dataset_id)
         self.group_steps = group_steps
-        self._rows: list[tuple[int, float, list[float], list[float], list[float], list[float]]] = []
+        self._rows: list[tuple[int, float, list[float], list[float], list[float], list[float], list[float]]] = []
         self._parts = 0
         self.rows = 0
         self.written = 0  # rows in whole parts on disk
@@ -107,11 +117,29 @@ class DatasetWriter:
         tmp_meta.replace(self.dir / "meta.json")
 
     def add(
-        self, step: int, hand_time_s: float, s: list[float], i: list[float], u: list[float], plan: list[float] | None = None
+        self,
+        step: int,
+        hand_time_s: float,
+        s: list[float],
+        i: list[float],
+        u: list[float],
+        plan: list[float] | None = None,
+        truth: list[float] | None = None,
     ) -> None:
         """One row; ``plan``: the arm's plan for the period this row's ``u`` is in effect (the first
-        row of ``arm/plan`` at this step), or None (no plan came: the reader takes no motion)."""
-        self._rows.append((step, hand_time_s, list(s), list(i), list(u), [] if plan is None else list(plan)))
+        row of ``arm/plan`` at this step), or None (no plan came: the reader takes no motion);
+        ``truth``: the tool's pose at this step (:data:`TRUTH_FIELDS`), or None (none came)."""
+        self._rows.append(
+            (
+                step,
+                hand_time_s,
+                list(s),
+                list(i),
+                list(u),
+                [] if plan is None else list(plan),
+                [] if truth is None else list(truth),
+            )
+        )
         self.rows += 1
         if len(self._rows) >= self.group_steps:
             self.flush()
@@ -131,6 +159,7 @@ class DatasetWriter:
                 "i": pa.array(cols[3], pa.list_(pa.float64())),
                 "u": pa.array(cols[4], pa.list_(pa.float64())),
                 "plan": pa.array(cols[5], pa.list_(pa.float64())),
+                "truth": pa.array(cols[6], pa.list_(pa.float64())),
             }
         )
         path = self.dir / f"part-{self._parts:05d}.parquet"
@@ -204,11 +233,20 @@ def episodes_from_parquet(data: bytes) -> list[Episode]:
     if names and "plan" in table.column_names:  # rows without a plan (none came) are taken as no motion
         rows = table.column("plan").to_pylist()
         plan = np.array([r if r and len(r) == len(names) else [0.0] * len(names) for r in rows], dtype=np.float64)
+    truth = None
+    if meta.get("truth_fields") == list(TRUTH_FIELDS) and "truth" in table.column_names:
+        nan = [float("nan")] * len(TRUTH_FIELDS)
+        truth = np.array([r if r and len(r) == len(nan) else nan for r in table.column("truth").to_pylist()], dtype=np.float64)
     cuts = np.flatnonzero(np.diff(steps) != 1) + 1
     bounds = [0, *cuts.tolist(), len(steps)]
     return [
         Episode(
-            s=s[a:b], i=i[a:b], u=u[a:b], meta={**meta, "first_step": int(steps[a])}, plan=None if plan is None else plan[a:b]
+            s=s[a:b],
+            i=i[a:b],
+            u=u[a:b],
+            meta={**meta, "first_step": int(steps[a])},
+            plan=None if plan is None else plan[a:b],
+            truth=None if truth is None else truth[a:b],
         )
         for a, b in zip(bounds[:-1], bounds[1:])
         if b > a

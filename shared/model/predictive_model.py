@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from grasp_stabilizer.shared.contracts.config import Config
 from grasp_stabilizer.shared.contracts.units import MODEL_UNITS
+from grasp_stabilizer.shared.model.grip import GripClassifier
 
 #: Key under which the JSON header is stored in the safetensors metadata.
 HEADER_KEY = "grasp_stabilizer.header"
@@ -65,6 +66,11 @@ class ModelHeader(BaseModel):
         None,
         description="The range the linear holding quantities moved in the training recordings, (low, high) each, "
         "from the episode's grasp (shared/contracts/holding.py): the grip forecast's calibration; None: none (no layout).",
+    )
+    grip_classifier: GripClassifier | None = Field(
+        None,
+        description="Whether the grip will hold over the horizon, fitted on the training recordings' ground truth "
+        "(shared/model/grip.py): the grip forecast's call; None where they carry none (it falls back to holding_band).",
     )
     train_curve: list[float] = Field(default_factory=list, description="Training L_origin per epoch.")
     test_curve: list[float] = Field(default_factory=list, description="Test L_origin per epoch.")

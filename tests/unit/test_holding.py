@@ -21,6 +21,7 @@ from grasp_stabilizer.shared.contracts.config import load_config
 from grasp_stabilizer.shared.contracts.errors import ConfigError
 from grasp_stabilizer.shared.contracts.holding import NAMES, HoldingLayout, band_margin, holding_band
 from grasp_stabilizer.shared.contracts.msgs import GripForecast
+from grasp_stabilizer.shared.model import grip
 from grasp_stabilizer.shared.model.losses import l_opt
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork, ModelHeader
 from grasp_stabilizer.shared.model.torch_model import fold
@@ -162,6 +163,7 @@ def _linear_plant(cfg, B: np.ndarray, s0: np.ndarray, eps: float = 1e-3) -> Fold
         plan_features=(),
         plan_dim=0,
         holding_band=None,
+        grip_classifier=None,
         version="plant",
     )
     out = np.zeros((n_u, T * n_s))
@@ -279,3 +281,25 @@ def test_the_forecast_says_whether_the_predicted_grip_stays_in_its_band():
         got = fc.forecast(7, 1.4, net_b, s0, np.zeros(4), u, s_keep)
         assert got.holds is holds and got.margin == pytest.approx(abs(want).max() / (2.0 if holds else 0.5), rel=1e-3)
         assert decode(encode(got), GripForecast) == got  # what the arm's side reads off the bus
+    # a model with a classifier: its call, from the features of shared/model/grip.py, over the band's
+    # (the reading now is +1 N of net_x from the grasp's, and the prediction stays there: no change)
+    nf = len(grip.FEATURES)
+    k = grip.FEATURES.index("from_grasp_net_x_n")
+    for w, bias, p in ((0.0, -2.0, 1 / (1 + np.exp(2.0))), (3.0, -2.0, 1 / (1 + np.exp(-1.0)))):
+        weights = [0.0] * nf
+        weights[k] = w
+        clf = grip.GripClassifier(
+            horizon_T=T,
+            slide_mm=1.0,
+            turn_deg=15.0,
+            mean=[0.0] * nf,
+            std=[1.0] * nf,
+            weights=weights,
+            bias=bias,
+            train_windows=100,
+            train_held=0.5,
+        )
+        head = {**vars(net.header), "holding_band": [(-2.0, 2.0)] * 4, "grip_classifier": clf, "version": "v"}
+        got = fc.forecast(7, 1.4, dataclasses.replace(net, header=SimpleNamespace(**head)), s0, np.zeros(4), u, s_keep)
+        assert got.p_slip == pytest.approx(p, rel=1e-3) and got.holds is bool(p < 0.5) and got.margin is not None
+        assert decode(encode(got), GripForecast) == got

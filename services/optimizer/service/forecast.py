@@ -2,8 +2,10 @@
 the controller just chose, over the plan's horizon, for the arm's side to act on.
 
 Pure: no bus. The optimizer node calls :meth:`GripForecaster.forecast` after a step's command went
-out and publishes the message; the calibration is the model's own (``ModelHeader.holding_band``:
-the range the holding quantities moved in the recordings it was trained on).
+out and publishes the message; the calibration is the model's own: its classifier
+(``ModelHeader.grip_classifier``, fitted on the ground truth of the recordings it was trained on:
+shared/model/grip.py) where it has one, else the range the holding quantities moved in those
+recordings (``ModelHeader.holding_band``).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 from grasp_stabilizer.shared.contracts import holding, units
 from grasp_stabilizer.shared.contracts.holding import HoldingLayout
 from grasp_stabilizer.shared.contracts.msgs import GripForecast
+from grasp_stabilizer.shared.model import grip
 
 
 class GripForecaster:
@@ -35,11 +38,19 @@ class GripForecaster:
         """The forecast from state ``(s_t, i_t)`` under ``u_seq (T, m)`` (and the arm's ``plan``
         window for a motion-aware model), against ``s_keep``'s grip."""
         pred = np.asarray(net.predict(s_t, i_t, u_seq, plan=plan), dtype=np.float64).reshape(-1, len(s_keep))
-        q = self.layout.quantities(units.loadcell_model_to_n(pred[:, self.n_m :]))
-        q_keep = self.layout.quantities(units.loadcell_model_to_n(np.asarray(s_keep, dtype=np.float64)[self.n_m :]))
+        quantities = lambda s_rows: self.layout.quantities(
+            units.loadcell_model_to_n(np.asarray(s_rows, np.float64)[..., self.n_m :])
+        )  # noqa: E731
+        q, q_keep = quantities(pred), quantities(s_keep)
         dev = q[:, 1:] - q_keep[1:]
         band = net.header.holding_band
         margin = None if band is None else holding.band_margin(dev, band)
+        holds = None if margin is None else bool(margin <= 1.0)
+        clf = net.header.grip_classifier
+        p_slip = None
+        if clf is not None and clf.horizon_T == len(q):  # the classifier's call, where the model has one
+            p_slip = float(clf.p_slip(grip.features(q[None], quantities(s_t)[None], q_keep))[0])
+            holds = p_slip < 0.5
         return GripForecast(
             step=step,
             hand_time_s=hand_time_s,
@@ -50,5 +61,6 @@ class GripForecaster:
             deviation=dev.ravel().tolist(),
             band=None if band is None else [x for b in band for x in b],
             margin=margin,
-            holds=None if margin is None else bool(margin <= 1.0),
+            p_slip=p_slip,
+            holds=holds,
         )
