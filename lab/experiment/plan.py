@@ -85,7 +85,7 @@ def split_arm(condition: str) -> tuple[str, dict[str, float]]:
 
 
 LONG_RUN_S = 300.0  # the long hammer run of `experiment all`: does online adaptation keep improving the model?
-CACHE_FORMAT = 2  # bump when what a cached dataset or model means changes
+CACHE_FORMAT = 3  # bump when what a cached dataset or model means changes (3: ground truth recorded, the grip classifier)
 TASK_MODES = ("task", "plan", "plan-blind")  # the models whose data include a search during the task ...
 TASK_SEARCH_FORMAT = 2  # ... and what that search records (2: filled to its rows over re-grasps); bump as CACHE_FORMAT
 

@@ -271,14 +271,16 @@ def recorded_holding_band(episodes: Sequence[Episode], cfg: Config) -> list[tupl
 
 def fit_grip_classifier(model: "object", episodes: Sequence[Episode], cfg: Config) -> GripClassifier | None:
     """The grip forecast's classifier (shared/model/grip.py), from the windows of ``episodes`` that
-    carry ground truth: the features from ``model``'s own predictions, fitted on the training
-    split and scored on the test split (the model's split). None without a load-cell layout, or
-    with too few labelled windows of either kind."""
+    carry ground truth (of those recorded during the task, where there are any): the features from
+    ``model``'s own predictions, fitted on the training split and scored on the test split (the
+    model's split). None without a load-cell layout, or with too few labelled windows of either kind."""
     import torch
 
     layout = HoldingLayout.from_config(cfg.hand)
     if layout is None or not any(e.truth is not None for e in episodes):
         return None
+    # the tool's own task data where there is some: the static search's windows hold a tool at rest
+    during = {k for k, e in enumerate(episodes) if e.meta.get("during_task") and e.truth is not None}
     T, n_m = cfg.model.horizon_T, cfg.hand.n_muscles
     tc = cfg.train
     quantities = lambda s_rows: layout.quantities(units.loadcell_model_to_n(s_rows[..., n_m:]))  # noqa: E731
@@ -286,7 +288,7 @@ def fit_grip_classifier(model: "object", episodes: Sequence[Episode], cfg: Confi
     y: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
     for k, sel, is_train, x, _ in episode_windows(episodes, cfg):
         ep = episodes[k]
-        if ep.truth is None:
+        if ep.truth is None or (during and k not in during):
             continue
         held = grip.held_labels(ep.truth, T, tc.grip_label_slide_mm, tc.grip_label_turn_deg)[sel]
         known = np.isfinite(held)
@@ -295,9 +297,10 @@ def fit_grip_classifier(model: "object", episodes: Sequence[Episode], cfg: Confi
         with torch.no_grad():
             pred = model(torch.as_tensor(x[known], dtype=torch.float32)).double().numpy()  # type: ignore[operator]
         q_pred = quantities(pred.reshape(len(pred), T, -1))
-        q_now = quantities(ep.s[sel[known]])
-        q_ref = quantities(ep.s[0])  # the recording's grasp
-        X[is_train].append(grip.features(q_pred, q_now, q_ref))
+        q_all = quantities(ep.s)
+        q_ref = q_all[0]  # the recording's grasp
+        past = grip.past_change(q_all, T)[sel[known]]
+        X[is_train].append(grip.features(q_pred, q_all[sel[known]], q_ref, past))
         y[is_train].append(held[known])
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros((0, len(grip.FEATURES)))  # noqa: E731
     return GripClassifier.fit(

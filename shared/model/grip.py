@@ -5,8 +5,12 @@ The trainer fits it (services/trainer/core.py) and the optimizer applies it (the
 
 * for each of the holding quantities (shared/contracts/holding.py), the largest change the model
   predicts over its horizon from the reading now, ``max_k |q_pred[k] - q_now|``;
-* and how far the reading now already is from the grasp's, ``|q_now - q_ref|`` (the grasp is the
-  recording's first reading, and in a trial ``s_keep``).
+* how far the reading now already is from the grasp's, ``|q_now - q_ref|`` (the grasp is the
+  recording's first reading, and in a trial ``s_keep``);
+* and the largest change the load cells *measured* over the last horizon, ``max_k |q_now - q[-k]|``
+  (a tool that has been moving tends to go on). This one is no prediction: the search chooses its
+  commands to keep the predicted grip at ``s_keep``'s, so the predicted changes under them are
+  small by construction, whatever the tool then does.
 
 A window *held* when the tool's ground truth (a recording's ``truth`` columns: the simulator's, or a
 tracker's) moved by no more than ``slide_mm`` along the handle and ``turn_deg`` over the horizon,
@@ -28,20 +32,35 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from grasp_stabilizer.shared.contracts.holding import NAMES
 
-#: the features, in order: the largest predicted change of each quantity, then its distance from the grasp
-FEATURES: tuple[str, ...] = tuple(f"change_max_{n}" for n in NAMES) + tuple(f"from_grasp_{n}" for n in NAMES)
+#: the features, in order: the largest predicted change of each quantity, its distance from the
+#: grasp, and its largest measured change over the last horizon
+FEATURES: tuple[str, ...] = (
+    tuple(f"change_max_{n}" for n in NAMES)
+    + tuple(f"from_grasp_{n}" for n in NAMES)
+    + tuple(f"past_change_max_{n}" for n in NAMES)
+)
 #: the fewest windows of each kind (held, not held) a classifier is fitted from
 MIN_PER_CLASS = 20
 L2 = 1.0  # the penalty on the standardised weights (a few hundred to thousands of windows: mild)
 
 
-def features(q_pred: ArrayLike, q_now: ArrayLike, q_ref: ArrayLike) -> NDArray[np.float64]:
+def features(q_pred: ArrayLike, q_now: ArrayLike, q_ref: ArrayLike, past_change: ArrayLike) -> NDArray[np.float64]:
     """The classifier's features (:data:`FEATURES`) of windows: ``q_pred (W, T, Q)`` the predicted
     quantities over the horizon, ``q_now (W, Q)`` those of each window's reading, ``q_ref (W, Q)``
-    or ``(Q,)`` the grasp's. ``(W, 2 Q)``."""
-    qp, qn, qr = (np.asarray(a, dtype=np.float64) for a in (q_pred, q_now, q_ref))
+    or ``(Q,)`` the grasp's, ``past_change (W, Q)`` from :func:`past_change`. ``(W, 3 Q)``."""
+    qp, qn, qr, pc = (np.asarray(a, dtype=np.float64) for a in (q_pred, q_now, q_ref, past_change))
     change = np.abs(qp - qn[:, None, :]).max(axis=1)
-    return np.concatenate([change, np.abs(qn - qr)], axis=1)
+    return np.concatenate([change, np.abs(qn - qr), pc], axis=1)
+
+
+def past_change(q: ArrayLike, horizon_T: int) -> NDArray[np.float64]:
+    """Per reading of a series ``q (N, Q)``, the largest change of each quantity from the readings
+    of the last ``horizon_T`` steps, ``max_k |q[t] - q[t-k]|`` (over those there are: 0 at the first)."""
+    qs = np.asarray(q, dtype=np.float64)
+    out = np.zeros_like(qs)
+    for k in range(1, min(horizon_T, len(qs) - 1) + 1):
+        out[k:] = np.maximum(out[k:], np.abs(qs[k:] - qs[:-k]))
+    return out
 
 
 def held_labels(truth: ArrayLike, horizon_T: int, slide_mm: float, turn_deg: float) -> NDArray[np.float64]:
@@ -121,7 +140,9 @@ class GripClassifier(BaseModel):
         if Xf.ndim != 2 or int(np.sum(yf == 1)) < MIN_PER_CLASS or int(np.sum(yf == 0)) < MIN_PER_CLASS:
             return None
         mean, std = Xf.mean(axis=0), Xf.std(axis=0)
-        std = np.where(std > 1e-9, std, 1.0)
+        # a feature that does not vary (to float32's rounding of N, N m, mm) is left unscaled: scaled
+        # up, its rounding noise would pass for a signal
+        std = np.where(std > 1e-5, std, 1.0)
         w, b = fit_logistic((Xf - mean) / std, 1.0 - yf)  # the event is "does not hold"
         out: dict[str, Any] = dict(
             horizon_T=horizon_T,

@@ -181,6 +181,8 @@ def test_the_arms_plan_reaches_the_recordings_and_the_optimizer_and_anticipatory
     during = client.collect_during_task(1, 80, seed=13, task="hammer", tool=tool)
     (ep,) = episodes_from_parquet(client.bus.query("dataset/get", DatasetQuery(dataset_id=during[0])).parquet)
     assert ep.meta["plan_features"] == list(HandSim.PLAN_FEATURES) and ep.plan.shape == (len(ep), 2)
+    # the simulator's ground truth beside every row: the grip forecast's labels
+    assert ep.truth is not None and np.isfinite(ep.truth).all() and np.abs(ep.truth[:, 0]).max() > 0
     assert (ep.plan[:, 0] > 0).any() and (ep.plan[:, 0] == 0).any()  # work and rest
     static = client.collect(60, seed=14, dataset_id="e2e-plan-static")
     version = client.train(during + [static], epochs=5, seed=0, plan_features=list(HandSim.PLAN_FEATURES))
@@ -216,3 +218,8 @@ def test_the_arms_plan_reaches_the_recordings_and_the_optimizer_and_anticipatory
     lim = client.cfg.limits
     assert a.u.min() >= lim.u_min - 1e-9 and a.u.max() <= lim.u_max + 1e-9
     assert len(a.load_n) == 39 * 80 // 5 and a.load_dt_s == pytest.approx(5 * 0.0025)  # every 5th physics step of 2.5 ms
+    # an arm that listens to the forecast: the trial stays deterministic, and the arm did its work
+    listening = {**tool, "arm_listens": 1.0}
+    c, d = (client.trial(40, "optimizer", seed=6, tool=listening, pre_roll_steps=5) for _ in range(2))
+    assert c.commands == d.commands and np.array_equal(c.stroke_scale, d.stroke_scale)
+    assert c.truth["arm_path_m"] > 0 and a.truth["arm_path_m"] > 0 and set(a.stroke_scale) == {1.0}

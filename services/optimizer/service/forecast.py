@@ -10,6 +10,7 @@ recordings (``ModelHeader.holding_band``).
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -26,22 +27,46 @@ class GripForecaster:
 
     def __init__(self, layout: HoldingLayout, n_muscles: int, period_s: float):
         self.layout, self.n_m, self.period_s = layout, int(n_muscles), float(period_s)
+        # per hand, the quantities of the readings it forecast from lately: (step, q), newest last
+        self._seen: dict[str, deque[tuple[int, np.ndarray]]] = {}
 
     @classmethod
     def for_config(cls, cfg: Any) -> "GripForecaster | None":
         layout = HoldingLayout.from_config(cfg.hand)
         return None if layout is None else cls(layout, cfg.hand.n_muscles, 1.0 / cfg.control.rate_hz)
 
+    def past_change(self, hand: str, step: int, q_now: np.ndarray, horizon_T: int) -> np.ndarray:
+        """The largest change of the quantities from the readings of the last ``horizon_T`` steps
+        (grip.past_change, as the classifier was fitted on), and remember this one; a step that does
+        not follow the last (a new trial, a gap) starts the history again."""
+        seen = self._seen.setdefault(hand, deque(maxlen=64))
+        if seen and seen[-1][0] != step - 1:
+            seen.clear()
+        past = [q for k, q in seen if step - k <= horizon_T]
+        seen.append((step, q_now))
+        return np.max(np.abs(q_now - np.array(past)), axis=0) if past else np.zeros_like(q_now)
+
     def forecast(
-        self, step: int, hand_time_s: float, net: Any, s_t: Any, i_t: Any, u_seq: Any, s_keep: Any, plan: Any = None
+        self,
+        step: int,
+        hand_time_s: float,
+        net: Any,
+        s_t: Any,
+        i_t: Any,
+        u_seq: Any,
+        s_keep: Any,
+        plan: Any = None,
+        hand: str = "",
     ) -> GripForecast:
         """The forecast from state ``(s_t, i_t)`` under ``u_seq (T, m)`` (and the arm's ``plan``
-        window for a motion-aware model), against ``s_keep``'s grip."""
+        window for a motion-aware model), against ``s_keep``'s grip; ``hand``: whose (the history
+        of its readings is its own). Called once per controlled step of the hand, in order."""
         pred = np.asarray(net.predict(s_t, i_t, u_seq, plan=plan), dtype=np.float64).reshape(-1, len(s_keep))
         quantities = lambda s_rows: self.layout.quantities(
             units.loadcell_model_to_n(np.asarray(s_rows, np.float64)[..., self.n_m :])
         )  # noqa: E731
-        q, q_keep = quantities(pred), quantities(s_keep)
+        q, q_keep, q_now = quantities(pred), quantities(s_keep), quantities(s_t)
+        past = self.past_change(hand, step, q_now, len(q))
         dev = q[:, 1:] - q_keep[1:]
         band = net.header.holding_band
         margin = None if band is None else holding.band_margin(dev, band)
@@ -49,7 +74,7 @@ class GripForecaster:
         clf = net.header.grip_classifier
         p_slip = None
         if clf is not None and clf.horizon_T == len(q):  # the classifier's call, where the model has one
-            p_slip = float(clf.p_slip(grip.features(q[None], quantities(s_t)[None], q_keep))[0])
+            p_slip = float(clf.p_slip(grip.features(q[None], q_now[None], q_keep, past[None]))[0])
             holds = p_slip < 0.5
         return GripForecast(
             step=step,

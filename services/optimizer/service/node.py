@@ -280,7 +280,9 @@ class OptimizerNode(WorkerNode):
             ),
         )
         if self.forecaster is not None and res.u_seq is not None and net is not None and state.s_keep is not None:
-            fc = self.forecaster.forecast(state.step, state.hand_time_s, net, state.s, state.i, res.u_seq, state.s_keep, plan_w)
+            fc = self.forecaster.forecast(
+                state.step, state.hand_time_s, net, state.s, state.i, res.u_seq, state.s_keep, plan_w, hand=hs.hand_id
+            )
             hs.bus.publish("grip/forecast", fc)
             if mon.enabled and fc.margin is not None:
                 mon.row(f"{hs.hand_id}/grip/margin" if self.multi else "grip/margin", state.step, state.hand_time_s, fc.margin)
