@@ -285,6 +285,7 @@ def forecast_hits(
     turn_bound_deg: float | None,
     released_index: int | None = None,
     amplitude_m: Any = None,
+    p_slip: Sequence[float | None] | None = None,
 ) -> dict[str, Any] | None:
     """How often the grip forecast was right, stroke by stroke. At each stroke's first step that
     has a forecast (the one an arm would act on for what comes next), the forecast *said it holds*
@@ -294,10 +295,13 @@ def forecast_hits(
     most ``slide_bound_mm`` and ``turn_bound_deg`` (each None: not judged). The turn is the angle
     from the grasp, so its change is a lower bound of the rotation over the horizon. All series
     per task step, aligned; a step without a calibrated forecast is None. A stroke whose horizon
-    runs past the series, or without any forecast, is left out; None without a stroke."""
+    runs past the series, or without any forecast, is left out; None without a stroke. With the
+    classifier's ``p_slip`` per step, ``per_stroke`` lists (p_slip, held) of every stroke judged:
+    what another warning threshold would have said (chosen on tuning seeds, never on these)."""
     sl, tu = np.asarray(slide_mm, dtype=np.float64), np.asarray(turn_deg, dtype=np.float64)
     n = min(len(holds), len(phase_rad), len(sl), len(tu))
     said, held = [], []
+    p_at: list[float | None] = []
     for st in strokes_of(list(phase_rad[:n]), amplitude_m):
         with_fc = [k for k in st if holds[k] is not None]
         if not with_fc or with_fc[0] + horizon_steps >= n:
@@ -311,6 +315,7 @@ def forecast_hits(
             ok = ok and float(np.max(np.abs(tu[win] - tu[k]))) <= turn_bound_deg
         said.append(bool(holds[k]))
         held.append(ok)
+        p_at.append(None if p_slip is None or k >= len(p_slip) or p_slip[k] is None else float(p_slip[k]))
     if not said:
         return None
     s, t = np.array(said), np.array(held)
@@ -321,4 +326,5 @@ def forecast_hits(
         "held": float(np.mean(t)),
         "missed": int(np.sum(s & ~t)),  # said it holds, and it did not
         "false_alarms": int(np.sum(~s & t)),  # warned, and it held
+        "per_stroke": [[None if p is None else round(p, 4), bool(h)] for p, h in zip(p_at, held)] if p_slip is not None else None,
     }

@@ -75,6 +75,9 @@ class TrialFigures(_LEvalSeries):
     stroke_scale: np.ndarray = field(
         default_factory=lambda: np.zeros(0)
     )  # the arm's stroke scale at each step (1: as planned; below: slowed, uniformly or by listening)
+    forecast_p_slip: list[float | None] = field(
+        default_factory=list
+    )  # the forecast's classifier's chance that the grip will not hold (None: no classifier)
 
 
 @dataclass
@@ -116,6 +119,7 @@ class TrialRecording:
         self.stats: dict[int, OptimizerStats] = {}
         self.amplitude: dict[int, float] = {}
         self.forecast: dict[int, bool | None] = {}
+        self.p_slip: dict[int, float | None] = {}
         self.truths: dict[int, SimTruth] = {}
         self.failure: list[str] = []
         self.done = threading.Event()
@@ -166,6 +170,7 @@ class TrialRecording:
     def on_forecast(self, f: GripForecast) -> None:
         with self.cv:  # by step, like the stats: it comes after its command, on its own path
             self.forecast[f.step] = f.holds
+            self.p_slip[f.step] = f.p_slip
             self.cv.notify_all()
 
     def on_truth(self, t: SimTruth) -> None:
@@ -267,4 +272,5 @@ class TrialRecording:
             np.array([self.amplitude.get(r.step, np.nan) for r in rows]),
             [self.forecast.get(r.step) for r in rows],
             gt.stroke_scale,
+            [self.p_slip.get(r.step) for r in rows],
         )

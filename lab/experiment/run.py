@@ -267,6 +267,7 @@ class Harness:
             rule.turn_deg,
             released_index=None if released is None else int(released * rate),
             amplitude_m=tr.arm_amplitude_m,
+            p_slip=tr.forecast_p_slip,
         )
         # the task's work, as the task defines it from the arm's path (for an arm that slows)
         row["arm_path_m"] = float(tr.truth.get("arm_path_m", 0.0))

@@ -459,6 +459,13 @@ class OptimizerServiceConfig(_Section):
         description="Publish the grip forecast (grip/forecast) every step of a model-based controller, "
         "where the hand declares its load-cell layout (hand.loadcell_pos_mm); it costs one more forward pass.",
     )
+    forecast_warn_p: float = Field(
+        0.5,
+        gt=0,
+        lt=1,
+        description="The forecast warns (holds false) where its model's classifier puts the chance that the grip will not "
+        "hold over the horizon (p_slip) at this or above (shared/model/grip.py).",
+    )
 
     @field_validator("hands")
     @classmethod

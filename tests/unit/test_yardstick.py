@@ -283,7 +283,12 @@ def test_forecast_hits_judge_each_strokes_forecast_on_its_own_horizon():
         "held": pytest.approx(4 / 5),
         "missed": 1,
         "false_alarms": 1,
+        "per_stroke": None,
     }
+    # with the classifier's p_slip: each judged stroke's, beside whether it held
+    p = [0.1, None, None, 0.7, None, None, 0.2, None, None, 0.3, None, None, None, None, None]
+    got = forecast_hits(holds, ph, slide, turn, 2, 1.0, 15.0, p_slip=p)
+    assert got["per_stroke"] == [[0.1, True], [0.7, True], [0.2, False], [0.3, True], [None, True]]
     # a release within a horizon, or before it, is a grip that did not hold, whatever the bounds
     # (the broom's rule has none): released at step 5, only the stroke at 0 (horizon 1-2) held; the
     # one at 3 warned (right), those at 6, 9 and 12 said it holds (three misses)

@@ -25,15 +25,17 @@ class GripForecaster:
     """The forecast for one hand's layout (``hand.loadcell_pos_mm``); None from :meth:`for_config`
     where the hand declares none."""
 
-    def __init__(self, layout: HoldingLayout, n_muscles: int, period_s: float):
-        self.layout, self.n_m, self.period_s = layout, int(n_muscles), float(period_s)
+    def __init__(self, layout: HoldingLayout, n_muscles: int, period_s: float, warn_p: float = 0.5):
+        self.layout, self.n_m, self.period_s, self.warn_p = layout, int(n_muscles), float(period_s), float(warn_p)
         # per hand, the quantities of the readings it forecast from lately: (step, q), newest last
         self._seen: dict[str, deque[tuple[int, np.ndarray]]] = {}
 
     @classmethod
     def for_config(cls, cfg: Any) -> "GripForecaster | None":
         layout = HoldingLayout.from_config(cfg.hand)
-        return None if layout is None else cls(layout, cfg.hand.n_muscles, 1.0 / cfg.control.rate_hz)
+        return (
+            None if layout is None else cls(layout, cfg.hand.n_muscles, 1.0 / cfg.control.rate_hz, cfg.optimizer.forecast_warn_p)
+        )
 
     def past_change(self, hand: str, step: int, q_now: np.ndarray, horizon_T: int) -> np.ndarray:
         """The largest change of the quantities from the readings of the last ``horizon_T`` steps
@@ -75,7 +77,7 @@ class GripForecaster:
         p_slip = None
         if clf is not None and clf.horizon_T == len(q):  # the classifier's call, where the model has one
             p_slip = float(clf.p_slip(grip.features(q[None], q_now[None], q_keep, past[None]))[0])
-            holds = p_slip < 0.5
+            holds = p_slip < self.warn_p
         return GripForecast(
             step=step,
             hand_time_s=hand_time_s,
