@@ -14,6 +14,7 @@ from typing import Any, Callable
 from grasp_stabilizer.lab.experiment.figures import kept_only
 from grasp_stabilizer.lab.experiment.plots import write_plots
 from grasp_stabilizer.lab.experiment.tables import (
+    arm_forecast_table,
     claim_tables,
     condition_table,
     grip_pairs,
@@ -27,6 +28,7 @@ from grasp_stabilizer.lab.experiment.tables import (
     t_min_table,
     training_table,
 )
+from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.contracts import controllers
 
 __all__ = ["README_BEGIN", "README_END", "update_readme", "write_plots", "write_results_md"]
@@ -267,6 +269,15 @@ def _tool_part(name: str, res: dict[str, Any], img: Images) -> list[str]:
     if models:
         L += [f"Models: {models}.", ""]
     L += condition_table(res) + [""]
+    arm = arm_forecast_table(res)
+    if arm:
+        work = sim_tasks.get(res["task"]["name"]).work_name
+        L += [
+            f"The arm and the grip forecast (work: {work}; the forecast judged per stroke over its horizon, docs/holding.md):",
+            "",
+            *arm,
+            "",
+        ]
     failed = [(c, r) for c, rows in res["conditions"].items() for r in rows if r["error"]]
     for c, r in failed:
         L.append(f"- failed: `{c}` seed {r['seed']}: {r['error']}")

@@ -171,6 +171,37 @@ def condition_table(res: dict[str, Any]) -> list[str]:
     return lines
 
 
+def arm_forecast_table(res: dict[str, Any]) -> list[str]:
+    """Per condition whose arm slowed (``@listen``, ``@arm:S``) or whose optimizer forecast the grip:
+    the task's work (``Task.work_m``, the trials' mean) and its share of the full arm's (the
+    conditions without an ``@`` on the same seeds), the mean stroke scale, and the grip forecast's
+    stroke-level record (lab/yardstick.forecast_hits): right, said it holds, held, strokes. Empty
+    where no condition has either."""
+    conds = res["conditions"]
+    ok = {c: [r for r in rows if not r.get("error")] for c, rows in conds.items()}
+    mean = lambda rows, k: float(np.mean([r[k] for r in rows])) if rows and all(r.get(k) is not None for r in rows) else None  # noqa: E731
+    full = [mean(rows, "work_m") for c, rows in ok.items() if "@" not in c]
+    full_work = next((w for w in full if w), None)
+    shown = [c for c, rows in ok.items() if "@" in c or any(r.get("forecast") for r in rows)]
+    if not shown:
+        return []
+    lines = [
+        "| condition | work, m | work kept | stroke scale | forecast right | said it holds | held | strokes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for c in shown:
+        rows = ok[c]
+        work, scale = mean(rows, "work_m"), mean(rows, "stroke_scale_mean")
+        fcs = [r["forecast"] for r in rows if r.get("forecast")]
+        fm = lambda k: f"{np.mean([f[k] for f in fcs]):.2f}" if fcs else "-"  # noqa: E731
+        lines.append(
+            f"| `{c}` | {'-' if work is None else f'{work:.2f}'} | "
+            f"{'-' if work is None or not full_work else f'{work / full_work:.0%}'} | {'-' if scale is None else f'{scale:.2f}'} | "
+            f"{fm('hit_rate')} | {fm('said_holds')} | {fm('held')} | {sum(f['strokes'] for f in fcs) if fcs else '-'} |"
+        )
+    return lines
+
+
 def claim_tables(results: dict[str, Any], place: str, always: bool = False) -> list[str]:
     """The page's tables of the study's claims (:mod:`.claims`) that go at ``place``; a table
     with no claim to check is left out unless ``always``."""

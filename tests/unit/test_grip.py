@@ -128,3 +128,20 @@ def test_the_forecaster_keeps_each_hands_last_readings_and_starts_again_after_a_
     assert fc.past_change("b", 6, np.array([9.0]), 2)[0] == 0.0  # another hand: its own history
     assert fc.past_change("a", 9, np.array([7.0]), 2)[0] == 0.0  # a gap (a new trial): from scratch
     assert fc.past_change("a", 10, np.array([8.0]), 2)[0] == 1.0
+
+
+def test_the_warning_threshold_is_chosen_per_tool_alike_on_tuning_seeds_only():
+    from grasp_stabilizer.lab.studies import forecast_threshold as ft
+
+    # tool a: slips above p 0.3; tool b: slips above p 0.6 (fewer strokes: it counts the same)
+    per_tool = {
+        "a": [(0.1, True), (0.2, True), (0.35, False), (0.5, False), (0.9, False)] * 4,
+        "b": [(0.1, True), (0.55, True), (0.7, False)],
+    }
+    res = ft.choose(per_tool)
+    assert res["hit_rate"]["0.3"] == {"a": 1.0, "b": pytest.approx(2 / 3)}
+    assert res["hit_rate"]["0.6"] == {"a": pytest.approx(0.6), "b": 1.0}
+    assert 0.3 <= res["chosen"] <= 0.35  # both tools right but b's middle stroke: the nearest 0.5 of them
+    run = {"experiments": {"a": {"conditions": {"c": [{"seed": 50_000, "forecast": {"per_stroke": [[0.1, True]]}}]}}}}
+    with pytest.raises(SystemExit, match="not a tuning seed"):
+        ft.strokes(run)
