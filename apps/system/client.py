@@ -241,9 +241,11 @@ class SystemClient:
         model_version: str | None = None,
         seed: int | None = None,
         settings: dict[str, float] | None = None,
+        grip_classifier: Any = None,
     ) -> Any:
         """Pick the optimizer's algorithm, model, seed and the controller's config overrides
-        (``settings``: a condition's parameter; ``{}`` clears them); returns once the model is in use."""
+        (``settings``: a condition's parameter; ``{}`` clears them), and the grip forecast's
+        classifier calibrated for them (None: the model's own); returns once the model is in use."""
         rep = self.bus.query(
             "optimizer/control",
             OptimizerControl(
@@ -251,6 +253,7 @@ class SystemClient:
                 model_version=model_version,
                 seed=seed,  # type: ignore[arg-type]
                 settings=settings,
+                grip_classifier=grip_classifier,
             ),
             timeout_s=10.0,
         )

@@ -78,6 +78,9 @@ class TrialFigures(_LEvalSeries):
     forecast_p_slip: list[float | None] = field(
         default_factory=list
     )  # the forecast's classifier's chance that the grip will not hold (None: no classifier)
+    forecast_features: list[list[float] | None] = field(
+        default_factory=list
+    )  # the classifier's inputs at each step (None: no forecast), what a calibration fits on
 
 
 @dataclass
@@ -120,6 +123,7 @@ class TrialRecording:
         self.amplitude: dict[int, float] = {}
         self.forecast: dict[int, bool | None] = {}
         self.p_slip: dict[int, float | None] = {}
+        self.features: dict[int, list[float]] = {}
         self.truths: dict[int, SimTruth] = {}
         self.failure: list[str] = []
         self.done = threading.Event()
@@ -171,6 +175,7 @@ class TrialRecording:
         with self.cv:  # by step, like the stats: it comes after its command, on its own path
             self.forecast[f.step] = f.holds
             self.p_slip[f.step] = f.p_slip
+            self.features[f.step] = list(f.features)
             self.cv.notify_all()
 
     def on_truth(self, t: SimTruth) -> None:
@@ -273,4 +278,5 @@ class TrialRecording:
             [self.forecast.get(r.step) for r in rows],
             gt.stroke_scale,
             [self.p_slip.get(r.step) for r in rows],
+            [self.features.get(r.step) for r in rows],
         )

@@ -13,6 +13,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from grasp_stabilizer.lab.experiment import calibration
 from grasp_stabilizer.lab.experiment.cache import ModelCache, cache_key
 from grasp_stabilizer.lab.experiment.figures import failed_row, frontier_of, summarize, trial_row
 from grasp_stabilizer.lab.experiment.fitting import fit_baselines, shaped_t_min
@@ -58,6 +59,12 @@ class Harness:
     #: set when the run ends (done, failed, Ctrl-C): lanes take no more trials, nothing is restarted
     closing: threading.Event = field(default_factory=threading.Event)
     _revive_lock: threading.Lock = field(default_factory=threading.Lock)
+    #: the grip forecast's classifiers calibrated on tracked trials (:mod:`.calibration`), per (tool,
+    #: controller condition, model), for the conditions whose arm listens and their controller without it
+    calibrated: dict[tuple[str, str, str], Any] = field(default_factory=dict)
+    listening: set[tuple[str, str]] = field(default_factory=set)  # (tool, controller condition) to calibrate
+    run_seed: int = 0  # the run's --seed (where its calibration seeds lie)
+    _calibration_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
         self.lanes = self.lanes or [self.client]
@@ -213,6 +220,7 @@ class Harness:
         algorithm, which, own = controllers.condition(ctrl_condition)
         settings = {**own, **(settings or {})}
         tool = {**run.tool, **arm}
+        classifier = None
         rate = self.cfg.control.rate_hz
         try:
             self.revive()
@@ -224,7 +232,11 @@ class Harness:
                 if isinstance(entry, Exception) or entry is None:
                     raise TrialFailed(f"no {which} model: {entry}")
                 version = entry["model_version"]
-            client.configure_optimizer(algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings)
+                if (run.name, ctrl_condition) in self.listening:
+                    classifier = self.calibrate(run, ctrl_condition, version, client, settings)
+            client.configure_optimizer(
+                algorithm=algorithm, model_version=version, seed=trial_seed % 2**31, settings=settings, grip_classifier=classifier
+            )
             steps = trial_steps(run.seconds, rate)
             tr = client.trial(
                 steps, "optimizer", seed=trial_seed, task=run.task, tool=tool, pre_roll_steps=round(self.pre_roll_s * rate)
@@ -277,6 +289,53 @@ class Harness:
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
 
+    def calibrate(self, run: TaskRun, ctrl_condition: str, version: str, client: Any, settings: dict[str, Any]) -> Any:
+        """The grip forecast's classifier for ``ctrl_condition`` over model ``version`` on ``run``'s
+        tool, from tracked trials of it on calibration seeds (:mod:`.calibration`; once per run:
+        the other lanes wait for it); None where they gave none."""
+        key = (run.name, ctrl_condition, version)
+        with self._calibration_lock:
+            if key in self.calibrated:
+                return self.calibrated[key]
+            algorithm = controllers.condition(ctrl_condition)[0]
+            rule = sim_tasks.get(run.task).holding
+            rate = self.cfg.control.rate_hz
+            T = self.cfg.model.horizon_T
+            labelled = []
+            for seed in calibration.calibration_seeds(self.run_seed):
+                client.configure_optimizer(algorithm=algorithm, model_version=version, seed=seed % 2**31, settings=settings)
+                tr = client.trial(
+                    trial_steps(run.seconds, rate),
+                    "optimizer",
+                    seed=seed,
+                    task=run.task,
+                    tool=run.tool,
+                    pre_roll_steps=round(self.pre_roll_s * rate),
+                )
+                released = tr.truth.get("released_at_s")
+                labelled.append(
+                    calibration.labelled_steps(
+                        tr.forecast_features,
+                        tr.tool_slide_mm,
+                        tr.tool_rot_deg,
+                        T,
+                        rule,
+                        released_index=None if released is None else int(released * rate),
+                    )
+                )
+            clf = calibration.fit(labelled, T, rule)
+            self.calibrated[key] = clf
+            if clf is None:
+                self.log(f"{run.name}: {ctrl_condition}: the calibration trials gave no labelled step; the model's own forecast")
+            else:
+                acc = "-" if clf.test_accuracy is None else f"{clf.test_accuracy:.2f}"
+                held = "-" if clf.test_held is None else f"{clf.test_held:.2f}"
+                self.log(
+                    f"{run.name}: {ctrl_condition}: the grip forecast calibrated on {len(labelled)} tracked trials "
+                    f"({clf.train_windows} steps, {clf.train_held:.0%} held); right on {acc} of the last trial's steps ({held} held)"
+                )
+            return clf
+
     @staticmethod
     def stroke_s(run: TaskRun) -> float:
         """One stroke of ``run``'s motion, s: its tool's nominal cycle at its speed (the plan's)."""
@@ -297,6 +356,10 @@ class Harness:
         tp = tool_params(run.task, **run.tool)  # type: ignore[arg-type]
         conds = run.conditions or plan.conditions
         models: dict[str, Any] = {}
+        self.run_seed = plan.seed
+        # a condition whose arm listens gets its forecast calibrated on tracked trials, and so does
+        # its controller without that arm (the same forecast, for a fair record)
+        self.listening |= {(run.name, split_arm(c)[0]) for c in conds if split_arm(c)[1].get("arm_listens")}
 
         def make_models() -> None:
             for mode in sorted({controllers.condition(split_arm(c)[0])[1] for c in conds} - {None}):  # type: ignore[type-var]

@@ -30,14 +30,16 @@ def strokes(run: dict[str, Any]) -> dict[str, list[tuple[float, bool]]]:
     """Per tool of a run, every judged stroke's (p_slip, held) over its conditions' trials."""
     out: dict[str, list[tuple[float, bool]]] = {}
     for name, res in run["experiments"].items():
+        over = res.get("tool_overrides") or {}
+        tool = name + "".join(f" {k}={v:g}" for k, v in over.items())  # a variant run as its task: named by what it changed
         for rows in res["conditions"].values():
             for row in rows:
                 if seeds.range_of(int(row["seed"])) != "tuning":
-                    raise SystemExit(f"{name}: a row on seed {row['seed']}, not a tuning seed: no setting is chosen on it")
+                    raise SystemExit(f"{tool}: a row on seed {row['seed']}, not a tuning seed: no setting is chosen on it")
                 fc = row.get("forecast") or {}
                 for p, held in fc.get("per_stroke") or []:
                     if p is not None:
-                        out.setdefault(name, []).append((float(p), bool(held)))
+                        out.setdefault(tool, []).append((float(p), bool(held)))
     return out
 
 
@@ -71,12 +73,12 @@ def main() -> None:
         raise SystemExit("no stroke carries a p_slip: run a model-based condition with a model that has a classifier")
     res = choose(per_tool)
     tools = sorted(per_tool)
-    print("threshold  " + "  ".join(f"{t:>14s}" for t in tools) + "      mean")
+    print("threshold  " + "  ".join(f"{t:>22s}" for t in tools) + "      mean")
     for k, row in res["hit_rate"].items():
         mark = "  <- chosen" if float(k) == res["chosen"] else ""
-        print(f"{k:>9s}  " + "  ".join(f"{row.get(t, float('nan')):14.3f}" for t in tools) + f"  {res['mean'][k]:8.3f}{mark}")
-    print("held      " + "  ".join(f"{res['held'][t]:14.3f}" for t in tools) + "   (the share of strokes that held)")
-    print("strokes   " + "  ".join(f"{res['strokes'][t]:14d}" for t in tools))
+        print(f"{k:>9s}  " + "  ".join(f"{row.get(t, float('nan')):22.3f}" for t in tools) + f"  {res['mean'][k]:8.3f}{mark}")
+    print("held      " + "  ".join(f"{res['held'][t]:22.3f}" for t in tools) + "   (the share of strokes that held)")
+    print("strokes   " + "  ".join(f"{res['strokes'][t]:22d}" for t in tools))
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
 

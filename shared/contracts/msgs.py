@@ -13,6 +13,8 @@ from typing import Annotated, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from grasp_stabilizer.shared.model.grip import GripClassifier
+
 #: Every vector on the bus; bounded so that a hostile payload cannot make a receiver allocate
 #: without limit (the largest real one is a model's 130 outputs).
 MAX_VECTOR = 4096
@@ -445,6 +447,12 @@ class OptimizerControl(Message):
         None,
         description="Config overrides the controller is built under (a condition's parameter, e.g. {'controllers.firm.squeeze_mm': 2.5} for firm:2.5; a list for a per-channel setting, e.g. controllers.firm-shaped.levels_mm); None: unchanged, {}: none.",
     )
+    grip_classifier: GripClassifier | None = Field(
+        None,
+        description="The grip forecast's classifier for this algorithm over this model, calibrated on tracked trials of it "
+        "(lab: Harness.calibrate); it replaces the model's own for the model and its fine-tunes. A request that names an "
+        "algorithm or a model without one drops it (back to the model's own); None otherwise: unchanged.",
+    )
 
 
 class OptimizerReply(Reply):
@@ -529,6 +537,11 @@ class GripForecast(Message):
     )
     margin: float | None = Field(
         None, description="The largest share of the band the forecast uses (0 at the grasp's, 1 on an edge); None: uncalibrated."
+    )
+    features: FloatList = Field(
+        default_factory=list,
+        description="The classifier's inputs at this step (shared/model/grip.py FEATURES, in order), whether or not the "
+        "model has a classifier: what a calibration on tracked trials fits one from.",
     )
     p_slip: float | None = Field(
         None,

@@ -133,17 +133,24 @@ class GripClassifier(BaseModel):
         horizon_T: int,
         slide_mm: float,
         turn_deg: float,
+        min_per_class: int = MIN_PER_CLASS,
     ) -> "GripClassifier | None":
         """Fitted on the training windows, scored on the test ones; None where either kind of
-        training window is rarer than :data:`MIN_PER_CLASS` (nothing to tell apart)."""
+        training window is rarer than ``min_per_class`` (nothing to tell apart). With
+        ``min_per_class`` 0 and one kind only, the classifier is that kind's constant (its
+        log-odds set by the count, as with one more window of the other kind)."""
         Xf, yf = np.asarray(X_train, dtype=np.float64), np.asarray(held_train, dtype=np.float64)
-        if Xf.ndim != 2 or int(np.sum(yf == 1)) < MIN_PER_CLASS or int(np.sum(yf == 0)) < MIN_PER_CLASS:
+        n_held, n_slip = int(np.sum(yf == 1)), int(np.sum(yf == 0))
+        if Xf.ndim != 2 or len(yf) == 0 or n_held < min_per_class or n_slip < min_per_class:
             return None
         mean, std = Xf.mean(axis=0), Xf.std(axis=0)
         # a feature that does not vary (to float32's rounding of N, N m, mm) is left unscaled: scaled
         # up, its rounding noise would pass for a signal
         std = np.where(std > 1e-5, std, 1.0)
-        w, b = fit_logistic((Xf - mean) / std, 1.0 - yf)  # the event is "does not hold"
+        if n_held == 0 or n_slip == 0:
+            w, b = np.zeros(Xf.shape[1]), float(np.log((n_slip + 0.5) / (n_held + 0.5)))
+        else:
+            w, b = fit_logistic((Xf - mean) / std, 1.0 - yf)  # the event is "does not hold"
         out: dict[str, Any] = dict(
             horizon_T=horizon_T,
             slide_mm=slide_mm,

@@ -59,10 +59,13 @@ class GripForecaster:
         s_keep: Any,
         plan: Any = None,
         hand: str = "",
+        classifier: Any = None,
     ) -> GripForecast:
         """The forecast from state ``(s_t, i_t)`` under ``u_seq (T, m)`` (and the arm's ``plan``
         window for a motion-aware model), against ``s_keep``'s grip; ``hand``: whose (the history
-        of its readings is its own). Called once per controlled step of the hand, in order."""
+        of its readings is its own); ``classifier``: one calibrated for the controller over this
+        model, in place of the model's own (None: the model's). Called once per controlled step of
+        the hand, in order."""
         pred = np.asarray(net.predict(s_t, i_t, u_seq, plan=plan), dtype=np.float64).reshape(-1, len(s_keep))
         quantities = lambda s_rows: self.layout.quantities(
             units.loadcell_model_to_n(np.asarray(s_rows, np.float64)[..., self.n_m :])
@@ -73,10 +76,11 @@ class GripForecaster:
         band = net.header.holding_band
         margin = None if band is None else holding.band_margin(dev, band)
         holds = None if margin is None else bool(margin <= 1.0)
-        clf = net.header.grip_classifier
+        clf = classifier if classifier is not None else net.header.grip_classifier
+        feats = grip.features(q[None], q_now[None], q_keep, past[None])
         p_slip = None
-        if clf is not None and clf.horizon_T == len(q):  # the classifier's call, where the model has one
-            p_slip = float(clf.p_slip(grip.features(q[None], q_now[None], q_keep, past[None]))[0])
+        if clf is not None and clf.horizon_T == len(q):  # the classifier's call, where there is one
+            p_slip = float(clf.p_slip(feats)[0])
             holds = p_slip < self.warn_p
         return GripForecast(
             step=step,
@@ -88,6 +92,7 @@ class GripForecaster:
             deviation=dev.ravel().tolist(),
             band=None if band is None else [x for b in band for x in b],
             margin=margin,
+            features=feats[0].tolist(),
             p_slip=p_slip,
             holds=holds,
         )

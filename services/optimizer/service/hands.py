@@ -25,6 +25,7 @@ class OptimizerState:
     algorithm: str = "stabilizer"
     seed: int = 0
     settings: dict[str, float] | None = None  # config overrides the controller is built under
+    grip_classifier: Any = None  # the grip forecast's classifier calibrated for this algorithm and model (None: the model's own)
     ctrl: Controller | None = None
     keep_id: int | None = None
     gen: int = 0

@@ -112,6 +112,10 @@ class OptimizerNode(WorkerNode):
                 st.seed = req.seed
             if req.settings is not None:
                 st.settings = dict(req.settings) or None
+            if req.grip_classifier is not None:
+                st.grip_classifier = req.grip_classifier
+            elif req.algorithm is not None or req.model_version is not None:
+                st.grip_classifier = None  # calibrated for another algorithm or model: the model's own again
             st.gen += 1
             fetch = req.model_version is not None and req.model_version != st.version
             if req.model_version is not None:
@@ -281,7 +285,16 @@ class OptimizerNode(WorkerNode):
         )
         if self.forecaster is not None and res.u_seq is not None and net is not None and state.s_keep is not None:
             fc = self.forecaster.forecast(
-                state.step, state.hand_time_s, net, state.s, state.i, res.u_seq, state.s_keep, plan_w, hand=hs.hand_id
+                state.step,
+                state.hand_time_s,
+                net,
+                state.s,
+                state.i,
+                res.u_seq,
+                state.s_keep,
+                plan_w,
+                hand=hs.hand_id,
+                classifier=st.grip_classifier,
             )
             hs.bus.publish("grip/forecast", fc)
             if mon.enabled and fc.margin is not None:
