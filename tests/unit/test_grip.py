@@ -145,3 +145,32 @@ def test_the_warning_threshold_is_chosen_per_tool_alike_on_tuning_seeds_only():
     run = {"experiments": {"a": {"conditions": {"c": [{"seed": 50_000, "forecast": {"per_stroke": [[0.1, True]]}}]}}}}
     with pytest.raises(SystemExit, match="not a tuning seed"):
         ft.strokes(run)
+
+
+def test_a_calibration_labels_each_tracked_step_and_fits_on_all_trials_but_the_last():
+    from grasp_stabilizer.lab.experiment import calibration
+    from grasp_stabilizer.shared.model.evaluation import HoldingRule
+
+    nf = len(grip.FEATURES)
+    feats = [None] + [[float(k)] * nf for k in range(1, 8)]  # the first step had no forecast
+    slide = [0.0, 0.0, 0.0, 0.0, 3.0, 3.0, 3.0, 3.0]
+    X, held = calibration.labelled_steps(feats, slide, [0.0] * 8, 2, HoldingRule())
+    # steps 1..5 have a horizon inside the trial: 1 (2, 3) held, 2 and 3 see the slip at 4, 4 and 5 held
+    assert held.tolist() == [1.0, 0.0, 0.0, 1.0, 1.0] and X[:, 0].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
+    # released at step 5: a horizon that reaches it did not hold
+    _, held = calibration.labelled_steps(feats, slide, [0.0] * 8, 2, HoldingRule(), released_index=5)
+    assert held.tolist() == [1.0, 0.0, 0.0, 0.0, 0.0]
+    # the broom's rule has no bounds: kept is held
+    _, held = calibration.labelled_steps(feats, slide, [0.0] * 8, 2, HoldingRule(slide_mm=None, turn_deg=None, why="x"))
+    assert held.tolist() == [1.0] * 5
+    # a tool that held throughout: the constant call "holds", scored on the last trial
+    always = (np.ones((30, nf)), np.ones(30))
+    clf = calibration.fit([always, always, (np.ones((10, nf)), np.r_[np.ones(8), np.zeros(2)])], 10, HoldingRule())
+    assert clf is not None and clf.train_windows == 60 and clf.test_accuracy == pytest.approx(0.8)
+    assert np.all(clf.p_slip(np.ones((3, nf))) < 0.05)
+    assert calibration.fit([], 10, HoldingRule()) is None
+    # its seeds are tuning seeds that the fits of the baselines never take
+    from grasp_stabilizer.lab import seeds
+
+    cs = calibration.calibration_seeds(0)
+    assert all(seeds.range_of(s) == "tuning" for s in cs) and min(cs) >= seeds.TUNING.start + 90

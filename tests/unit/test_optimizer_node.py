@@ -382,3 +382,50 @@ def test_a_model_announced_mid_trial_leaves_a_controller_that_uses_none_as_it_is
     alone = commands(None)
     assert len({tuple(u) for u in alone.values()}) > 2  # the PI moved: its state matters
     assert commands(6) == alone
+
+
+def test_a_calibrated_classifier_makes_the_forecasts_call_until_the_controller_changes(tmp_path):
+    """optimizer/control's grip_classifier: the forecast's call for the algorithm and model it came
+    with (here a constant "it will slip"); a request naming another algorithm drops it."""
+    import json
+
+    from grasp_stabilizer.services.sim_hand import hands
+    from grasp_stabilizer.shared.contracts.config import load_config
+    from grasp_stabilizer.shared.contracts.msgs import GripForecast, OptimizerControl
+    from grasp_stabilizer.shared.model import grip
+
+    cfg = load_config(None, [f"{k}={json.dumps(v)}" for k, v in hands.preset("flexible").items()])
+    art = save_model(tmp_path / "v1.safetensors", random_model(cfg), ModelHeader.from_config(cfg, version="v1")).read_bytes()
+    bus = InMemoryBus()
+    bus.queryable("model/get", lambda q: ModelReply(ok=True, version=q.version, artifact=art))
+    forecasts: list[GripForecast] = []
+    bus.subscribe("grip/forecast", forecasts.append)
+    nf = len(grip.FEATURES)
+    slips = grip.GripClassifier(
+        horizon_T=cfg.model.horizon_T,
+        slide_mm=1,
+        turn_deg=15,
+        mean=[0.0] * nf,
+        std=[1.0] * nf,
+        weights=[0.0] * nf,
+        bias=4.0,
+        train_windows=10,
+        train_held=0.0,
+    )
+    stop = threading.Event()
+    close = node.start(bus, cfg, stop)
+    try:
+        bus.query("optimizer/control", OptimizerControl(algorithm="stabilizer", model_version="v1", grip_classifier=slips))
+        wait_for(lambda: _status(bus).model_version == "v1", 10, "v1 in use")
+        _commands_for_trial(bus, keep_id=1)
+        wait_for(lambda: len(forecasts) == 3, 10, "a forecast per step")
+        assert all(f.holds is False and f.p_slip == pytest.approx(1 / (1 + np.exp(-4.0))) for f in forecasts)
+        assert all(len(f.features) == nf for f in forecasts)
+        forecasts.clear()
+        bus.query("optimizer/control", OptimizerControl(algorithm="anticipatory"))  # another controller: the model's own (none)
+        _commands_for_trial(bus, keep_id=2)
+        wait_for(lambda: len(forecasts) == 3, 10, "a forecast per step")
+        assert all(f.p_slip is None for f in forecasts)
+    finally:
+        close()
+        bus.close()
