@@ -73,7 +73,7 @@ def fit(trials: Sequence[tuple[np.ndarray, np.ndarray]], horizon_T: int, rule: H
     width = len(grip.FEATURES)
     cat_X = lambda ts: np.concatenate([t[0] for t in ts]) if ts else np.zeros((0, width))  # noqa: E731
     cat_y = lambda ts: np.concatenate([t[1] for t in ts]) if ts else np.zeros(0)  # noqa: E731
-    return grip.GripClassifier.fit(
+    return grip.fit_classifier(
         cat_X(fit_on),
         cat_y(fit_on),
         cat_X(score_on),

@@ -303,7 +303,7 @@ def fit_grip_classifier(model: "object", episodes: Sequence[Episode], cfg: Confi
         X[is_train].append(grip.features(q_pred, q_all[sel[known]], q_ref, past))
         y[is_train].append(held[known])
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros((0, len(grip.FEATURES)))  # noqa: E731
-    return GripClassifier.fit(
+    return grip.fit_classifier(
         cat(X[True]),
         np.concatenate(y[True]) if y[True] else np.zeros(0),
         cat(X[False]),

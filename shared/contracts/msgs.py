@@ -13,7 +13,7 @@ from typing import Annotated, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from grasp_stabilizer.shared.model.grip import GripClassifier
+from grasp_stabilizer.shared.contracts.grip import GripClassifier
 
 #: Every vector on the bus; bounded so that a hostile payload cannot make a receiver allocate
 #: without limit (the largest real one is a model's 130 outputs).

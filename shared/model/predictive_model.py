@@ -23,8 +23,8 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.grip import GripClassifier
 from grasp_stabilizer.shared.contracts.units import MODEL_UNITS
-from grasp_stabilizer.shared.model.grip import GripClassifier
 
 #: Key under which the JSON header is stored in the safetensors metadata.
 HEADER_KEY = "grasp_stabilizer.header"

@@ -51,6 +51,9 @@ FIELDS = {
     "opt_median_ms",
     "opt_p99_ms",
     "forecast",
+    "arm_path_m",
+    "work_m",
+    "stroke_scale_mean",
     "error",
 }
 
@@ -217,6 +220,28 @@ def test_trials_dealt_to_two_hands_give_the_rows_of_one(tmp_path):
         for a, b in zip(rows, two["conditions"][cond]):
             assert a["error"] is None and b["error"] is None, (cond, a["error"], b["error"])
             assert {k: v for k, v in a.items() if k not in timed} == {k: v for k, v in b.items() if k not in timed}, cond
+
+
+def test_an_arm_that_listens_gets_a_forecast_calibrated_on_tracked_trials_and_a_slowed_arm_does_less(tmp_path):
+    """``anticipatory@listen``: the harness calibrates the forecast of the controller on tracked
+    trials (tuning seeds) first, and the arm listens to it; ``anticipatory@arm:0.6`` strokes at
+    0.6 of the amplitude, so on the same seed its work is 0.6 of the full arm's."""
+    from grasp_stabilizer.services.sim_hand import hands
+    from grasp_stabilizer.shared.contracts.config import load_config
+
+    cfg = load_config(None, [f"{k}={json.dumps(v)}" for k, v in hands.preset("flexible").items()])
+    plan = make_plan("hammer", quick=True, conditions="anticipatory,anticipatory@listen,anticipatory@arm:0.6", seconds=8.0)
+    lines: list[str] = []
+    res = run_experiment(plan, cfg, tmp_path / "cache", log=lines.append)["experiments"]["hammer"]["conditions"]
+    assert any("calibrated on 3 tracked trials" in x for x in lines), lines
+    full, listen, slow = (res[c][0] for c in ("anticipatory", "anticipatory@listen", "anticipatory@arm:0.6"))
+    assert all(r["error"] is None for r in (full, listen, slow))
+    assert full["work_m"] > 0 and slow["work_m"] == pytest.approx(0.6 * full["work_m"], rel=1e-6)
+    assert slow["stroke_scale_mean"] == pytest.approx(0.6) and full["stroke_scale_mean"] == 1.0
+    assert 0.5 <= listen["stroke_scale_mean"] <= 1.0 and listen["work_m"] <= full["work_m"] + 1e-9
+    # the calibrated forecast's call, stroke by stroke, for the controller with and without the arm
+    for r in (full, listen):
+        assert r["forecast"] and all(p is not None and 0 <= p <= 1 for p, _ in r["forecast"]["per_stroke"])
 
 
 def test_heldout_draws_run_end_to_end_with_their_firm_curves(tmp_path):

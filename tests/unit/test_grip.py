@@ -42,13 +42,13 @@ def test_the_classifier_learns_a_rule_it_can_see_and_scores_itself_on_the_test_s
     nf = len(grip.FEATURES)
     X = rng.normal(size=(1200, nf))
     held = (X[:, 1] + 0.5 * X[:, 6] < 0.3).astype(float)  # some features say it, the rest is noise
-    clf = grip.GripClassifier.fit(X[:800], held[:800], X[800:], held[800:], 10, 1.0, 15.0)
+    clf = grip.fit_classifier(X[:800], held[:800], X[800:], held[800:], 10, 1.0, 15.0)
     assert clf is not None and clf.train_windows == 800 and clf.test_windows == 400
     assert clf.test_accuracy > 0.9 and clf.test_held == pytest.approx(held[800:].mean())
     p = clf.p_slip(X[800:])
     assert np.all((p >= 0) & (p <= 1)) and np.mean((p < 0.5) == (held[800:] == 1)) == clf.test_accuracy
     # nothing to tell apart: no classifier
-    assert grip.GripClassifier.fit(X[:800], np.ones(800), X[800:], held[800:], 10, 1.0, 15.0) is None
+    assert grip.fit_classifier(X[:800], np.ones(800), X[800:], held[800:], 10, 1.0, 15.0) is None
 
 
 def test_a_recording_carries_its_ground_truth_and_reads_it_back(tmp_path):
