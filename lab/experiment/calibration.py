@@ -10,7 +10,10 @@ over the model, the tool's pose tracked; every step's forecast features (``grip/
 them goes to the optimizer with the controller (``OptimizerControl.grip_classifier``).
 
 The trials run on tuning seeds that no other choice uses (:data:`CALIBRATION_K`: the last of each
-``--seed``'s hundred), with the arm not listening, before any trial that reports a figure.
+``--seed``'s hundred), before any trial that reports a figure, with the arm not listening but at
+the strokes a listening arm spans (:func:`arm_scales`: full, its least, and halfway, the last
+scoring the fit): the features carry the arm's planned stroke amplitude, so the classifier learns
+what a gentler stroke does to the grip as well.
 """
 
 from __future__ import annotations
@@ -29,6 +32,12 @@ CALIBRATION_TRIALS = 3
 CALIBRATION_K = 90
 #: a rule without a bound (the broom's: kept is holding) labels by the release alone
 UNBOUNDED = 1e9
+
+
+def arm_scales(min_scale: float) -> tuple[float, ...]:
+    """The arm's stroke scale in each calibration trial: the full stroke, the listening arm's least
+    (``sim_hand.listening.min_scale``) and halfway between (the scored one)."""
+    return (1.0, float(min_scale), round((1.0 + float(min_scale)) / 2, 4))
 
 
 def calibration_seeds(seed: int, count: int = CALIBRATION_TRIALS) -> list[int]:
@@ -59,7 +68,7 @@ def labelled_steps(
         held[max(0, released_index - horizon_T) :] = 0.0
     rows = [k for k in range(len(held)) if features[k] and np.isfinite(held[k])]
     if not rows:
-        return np.zeros((0, len(grip.FEATURES))), np.zeros(0)
+        return np.zeros((0, len(grip.ALL_FEATURES))), np.zeros(0)
     return np.array([features[k] for k in rows], dtype=np.float64), held[rows]
 
 
@@ -70,7 +79,7 @@ def fit(trials: Sequence[tuple[np.ndarray, np.ndarray]], horizon_T: int, rule: H
     if not trials:
         return None
     fit_on, score_on = (trials[:-1], trials[-1:]) if len(trials) > 1 else (trials, [])
-    width = len(grip.FEATURES)
+    width = len(grip.ALL_FEATURES)
     cat_X = lambda ts: np.concatenate([t[0] for t in ts]) if ts else np.zeros((0, width))  # noqa: E731
     cat_y = lambda ts: np.concatenate([t[1] for t in ts]) if ts else np.zeros(0)  # noqa: E731
     return grip.fit_classifier(
@@ -82,4 +91,5 @@ def fit(trials: Sequence[tuple[np.ndarray, np.ndarray]], horizon_T: int, rule: H
         rule.slide_mm if rule.slide_mm is not None else UNBOUNDED,
         rule.turn_deg if rule.turn_deg is not None else UNBOUNDED,
         min_per_class=0,
+        names=grip.ALL_FEATURES,
     )

@@ -302,14 +302,15 @@ class Harness:
             rate = self.cfg.control.rate_hz
             T = self.cfg.model.horizon_T
             labelled = []
-            for seed in calibration.calibration_seeds(self.run_seed):
+            scales = calibration.arm_scales(self.cfg.sim_hand.listening.min_scale)
+            for seed, scale in zip(calibration.calibration_seeds(self.run_seed, len(scales)), scales):
                 client.configure_optimizer(algorithm=algorithm, model_version=version, seed=seed % 2**31, settings=settings)
                 tr = client.trial(
                     trial_steps(run.seconds, rate),
                     "optimizer",
                     seed=seed,
                     task=run.task,
-                    tool=run.tool,
+                    tool={**run.tool, "arm_scale": scale},
                     pre_roll_steps=round(self.pre_roll_s * rate),
                 )
                 released = tr.truth.get("released_at_s")

@@ -8,7 +8,13 @@ grasp_stabilizer.shared.model.grip, which says how. The features, per window of 
   *predicts* over its horizon from the reading now, ``max_k |q_pred[k] - q_now|``;
 * how far the reading now already is from the grasp's, ``|q_now - q_ref|`` (the grasp is the
   recording's first reading, and in a trial ``s_keep``);
-* and the largest change the load cells *measured* over the last horizon, ``max_k |q_now - q[-k]|``.
+* the largest change the load cells *measured* over the last horizon, ``max_k |q_now - q[-k]|``;
+* and, for a calibration on tracked trials (where the arm's strokes vary), the arm's planned stroke
+  amplitude over the horizon (:data:`PLAN_FEATURE`, m; 0 without a plan): how hard the arm will
+  work is half of whether the grip survives it.
+
+Every forecast publishes all of them (:data:`ALL_FEATURES`); a classifier names the ones it takes
+(``GripClassifier.features``), and :func:`select` picks them.
 """
 
 from __future__ import annotations
@@ -26,6 +32,25 @@ FEATURES: tuple[str, ...] = (
     + tuple(f"from_grasp_{n}" for n in NAMES)
     + tuple(f"past_change_max_{n}" for n in NAMES)
 )
+
+
+#: the arm's planned stroke amplitude over the horizon, m (the mean of the plan's ``amplitude_m``)
+PLAN_FEATURE = "plan_amplitude_m"
+#: what every forecast publishes, in order
+ALL_FEATURES: tuple[str, ...] = FEATURES + (PLAN_FEATURE,)
+
+
+def select(all_features: ArrayLike, names: tuple[str, ...] | list[str]) -> NDArray[np.float64]:
+    """The columns ``names`` of rows of :data:`ALL_FEATURES` ``(W, len(ALL_FEATURES))``."""
+    return np.asarray(all_features, dtype=np.float64)[:, [ALL_FEATURES.index(n) for n in names]]
+
+
+def plan_amplitude_m(plan: ArrayLike | None, plan_features: tuple[str, ...] | list[str]) -> float:
+    """:data:`PLAN_FEATURE` of an arm's plan window ``(T, len(plan_features))`` (0 without one)."""
+    if plan is None or "amplitude_m" not in plan_features:
+        return 0.0
+    rows = np.asarray(plan, dtype=np.float64).reshape(-1, len(plan_features))
+    return float(rows[:, list(plan_features).index("amplitude_m")].mean())
 
 
 def features(q_pred: ArrayLike, q_now: ArrayLike, q_ref: ArrayLike, past_change: ArrayLike) -> NDArray[np.float64]:

@@ -30,9 +30,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 # the contract's pieces, here beside the fit for whoever fits or applies one
-from grasp_stabilizer.shared.contracts.grip import FEATURES, GripClassifier, features, past_change
+from grasp_stabilizer.shared.contracts.grip import ALL_FEATURES, FEATURES, GripClassifier, features, past_change
 
-__all__ = ["FEATURES", "GripClassifier", "features", "past_change", "held_labels", "fit_logistic", "fit_classifier"]
+__all__ = [
+    "ALL_FEATURES",
+    "FEATURES",
+    "GripClassifier",
+    "features",
+    "past_change",
+    "held_labels",
+    "fit_logistic",
+    "fit_classifier",
+]
 
 #: the fewest windows of each kind (held, not held) a classifier is fitted from
 MIN_PER_CLASS = 20
@@ -84,6 +93,7 @@ def fit_classifier(
     slide_mm: float,
     turn_deg: float,
     min_per_class: int = MIN_PER_CLASS,
+    names: tuple[str, ...] = FEATURES,
 ) -> GripClassifier | None:
     """Fitted on the training windows, scored on the test ones; None where either kind of
     training window is rarer than ``min_per_class`` (nothing to tell apart). With
@@ -102,6 +112,7 @@ def fit_classifier(
     else:
         w, b = fit_logistic((Xf - mean) / std, 1.0 - yf)  # the event is "does not hold"
     out: dict[str, Any] = dict(
+        features=tuple(names),
         horizon_T=horizon_T,
         slide_mm=slide_mm,
         turn_deg=turn_deg,

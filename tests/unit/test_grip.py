@@ -151,7 +151,7 @@ def test_a_calibration_labels_each_tracked_step_and_fits_on_all_trials_but_the_l
     from grasp_stabilizer.lab.experiment import calibration
     from grasp_stabilizer.shared.model.evaluation import HoldingRule
 
-    nf = len(grip.FEATURES)
+    nf = len(grip.ALL_FEATURES)  # what a forecast publishes
     feats = [None] + [[float(k)] * nf for k in range(1, 8)]  # the first step had no forecast
     slide = [0.0, 0.0, 0.0, 0.0, 3.0, 3.0, 3.0, 3.0]
     X, held = calibration.labelled_steps(feats, slide, [0.0] * 8, 2, HoldingRule())
@@ -167,7 +167,8 @@ def test_a_calibration_labels_each_tracked_step_and_fits_on_all_trials_but_the_l
     always = (np.ones((30, nf)), np.ones(30))
     clf = calibration.fit([always, always, (np.ones((10, nf)), np.r_[np.ones(8), np.zeros(2)])], 10, HoldingRule())
     assert clf is not None and clf.train_windows == 60 and clf.test_accuracy == pytest.approx(0.8)
-    assert np.all(clf.p_slip(np.ones((3, nf))) < 0.05)
+    assert np.all(clf.p_slip(np.ones((3, nf))) < 0.05) and clf.features == grip.ALL_FEATURES
+    assert calibration.arm_scales(0.5) == (1.0, 0.5, 0.75)
     assert calibration.fit([], 10, HoldingRule()) is None
     # its seeds are tuning seeds that the fits of the baselines never take
     from grasp_stabilizer.lab import seeds

@@ -36,7 +36,10 @@ def test_file_is_not_pickle(saved):
     n = int.from_bytes(raw[:8], "little")
     head = json.loads(raw[8 : 8 + n])
     assert HEADER_KEY in head["__metadata__"]
-    assert not raw.startswith(b"\x80")  # pickle protocol marker
+    # safetensors: an 8-byte length (whose first byte may be anything, 0x80 included), then JSON
+    assert raw[8:9] == b"{"
+    # a pickle opens with its protocol marker (0x80, 2-5) and ends with STOP
+    assert not (raw[0] == 0x80 and raw[1] in range(2, 6) and raw.endswith(b"."))
 
 
 def test_folded_network_equals_torch_eval(saved, cfg):

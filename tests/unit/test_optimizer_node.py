@@ -420,7 +420,7 @@ def test_a_calibrated_classifier_makes_the_forecasts_call_until_the_controller_c
         _commands_for_trial(bus, keep_id=1)
         wait_for(lambda: len(forecasts) == 3, 10, "a forecast per step")
         assert all(f.holds is False and f.p_slip == pytest.approx(1 / (1 + np.exp(-4.0))) for f in forecasts)
-        assert all(len(f.features) == nf for f in forecasts)
+        assert all(len(f.features) == len(grip.ALL_FEATURES) for f in forecasts)
         forecasts.clear()
         bus.query("optimizer/control", OptimizerControl(algorithm="anticipatory"))  # another controller: the model's own (none)
         _commands_for_trial(bus, keep_id=2)

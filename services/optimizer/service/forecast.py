@@ -15,10 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.shared.contracts import holding, units
+from grasp_stabilizer.shared.contracts import grip, holding, units
 from grasp_stabilizer.shared.contracts.holding import HoldingLayout
 from grasp_stabilizer.shared.contracts.msgs import GripForecast
-from grasp_stabilizer.shared.model import grip
 
 
 class GripForecaster:
@@ -77,10 +76,11 @@ class GripForecaster:
         margin = None if band is None else holding.band_margin(dev, band)
         holds = None if margin is None else bool(margin <= 1.0)
         clf = classifier if classifier is not None else net.header.grip_classifier
-        feats = grip.features(q[None], q_now[None], q_keep, past[None])
+        amp = grip.plan_amplitude_m(plan, net.header.plan_features)
+        feats = np.append(grip.features(q[None], q_now[None], q_keep, past[None])[0], amp)[None]  # ALL_FEATURES
         p_slip = None
-        if clf is not None and clf.horizon_T == len(q):  # the classifier's call, where there is one
-            p_slip = float(clf.p_slip(feats)[0])
+        if clf is not None and clf.horizon_T == len(q) and set(clf.features) <= set(grip.ALL_FEATURES):
+            p_slip = float(clf.p_slip(grip.select(feats, clf.features))[0])  # the classifier's call
             holds = p_slip < self.warn_p
         return GripForecast(
             step=step,
