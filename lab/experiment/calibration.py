@@ -64,9 +64,11 @@ def labelled_steps(
         rule.slide_mm if rule.slide_mm is not None else UNBOUNDED,
         rule.turn_deg if rule.turn_deg is not None else UNBOUNDED,
     )
+    last = len(held)
     if released_index is not None:
         held[max(0, released_index - horizon_T) :] = 0.0
-    rows = [k for k in range(len(held)) if features[k] and np.isfinite(held[k])]
+        last = min(last, released_index)  # after the release the cells read nothing: no grip to call
+    rows = [k for k in range(last) if features[k] and np.isfinite(held[k])]
     if not rows:
         return np.zeros((0, len(grip.ALL_FEATURES))), np.zeros(0)
     return np.array([features[k] for k in rows], dtype=np.float64), held[rows]

@@ -26,7 +26,7 @@ import numpy as np
 
 from grasp_stabilizer.lab.experiment.figures import effort_key, frontier_of, summarize
 from grasp_stabilizer.lab.experiment.jobs import Job
-from grasp_stabilizer.lab.experiment.plan import COARSE_FRONTIER, Plan, TaskRun
+from grasp_stabilizer.lab.experiment.plan import COARSE_FRONTIER, Plan, TaskRun, split_arm
 from grasp_stabilizer.lab.experiment.study import FITTED_PER_TOOL, LOAD_COUPLED, SCRIPTED, SHAPED
 from grasp_stabilizer.lab.seeds import PER_SEED, TUNING, describe, tuning_seeds
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
@@ -63,7 +63,8 @@ def fit_baselines(
     """The settings of the baselines in ``conds`` for ``run``'s tool, from trials on tuning seeds
     dealt to ``lanes`` by the harness ``h``: ``{"seeds", "frontier", "fitted": {condition:
     settings}, "firm_shaped_search": [...]}``; ``{}`` when ``conds`` has none of them."""
-    want = [c for c in conds if c in (SCRIPTED, *FITTED_PER_TOOL)]
+    # (a baseline with another arm after @ runs at the settings fitted for it)
+    want = list(dict.fromkeys(b for b in (split_arm(c)[0] for c in conds) if b in (SCRIPTED, *FITTED_PER_TOOL)))
     if not want:
         return {}
     n = 1 if plan.quick else TUNING_TRIALS

@@ -61,7 +61,7 @@ class Harness:
     _revive_lock: threading.Lock = field(default_factory=threading.Lock)
     #: the grip forecast's classifiers calibrated on tracked trials (:mod:`.calibration`), per (tool,
     #: controller condition, model), for the conditions whose arm listens and their controller without it
-    calibrated: dict[tuple[str, str, str], Any] = field(default_factory=dict)
+    calibrated: dict[tuple[str, str, str, str], Any] = field(default_factory=dict)
     listening: set[tuple[str, str]] = field(default_factory=set)  # (tool, controller condition) to calibrate
     run_seed: int = 0  # the run's --seed (where its calibration seeds lie)
     _calibration_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -293,7 +293,7 @@ class Harness:
         """The grip forecast's classifier for ``ctrl_condition`` over model ``version`` on ``run``'s
         tool, from tracked trials of it on calibration seeds (:mod:`.calibration`; once per run:
         the other lanes wait for it); None where they gave none."""
-        key = (run.name, ctrl_condition, version)
+        key = (run.name, ctrl_condition, version, repr(sorted(settings.items())))
         with self._calibration_lock:
             if key in self.calibrated:
                 return self.calibrated[key]
@@ -388,7 +388,8 @@ class Harness:
         tuning = fit_baselines(self, plan, run, conds, models, free_lanes)
         fitted = tuning.get("fitted", {})
         curve = controllers.frontier() + ":"
-        self.run_trials(plan, run, tuple(c for c in conds if c.startswith(curve)), models, conditions, series, lanes=free_lanes)
+        on_curve = lambda c: c.startswith(curve) and "@" not in c  # noqa: E731 - a level with another arm is no point of the curve
+        self.run_trials(plan, run, tuple(c for c in conds if on_curve(c)), models, conditions, series, lanes=free_lanes)
         if plan.refine_frontier:
             # the firm curve at 1 mm, then the half level below the lightest that holds: T_min to
             # 0.5 mm for 7 levels' trials instead of 11 (the curve falls with the level)
@@ -397,7 +398,7 @@ class Harness:
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
                 self.run_trials(plan, run, (extra,), models, conditions, series, lanes=free_lanes)
-        rest = tuple(c for c in conds if not c.startswith(curve))
+        rest = tuple(c for c in conds if not on_curve(c))
         if maker is None:  # one lane, or nothing to overlap: trial-major over every condition
             self.run_trials(plan, run, rest, models, conditions, series, fitted=fitted)
         else:
@@ -456,7 +457,10 @@ class Harness:
             series.setdefault(c, [])
         seeds = trial_seeds(plan.seed_range, plan.trials, plan.seed)
         jobs = [
-            Job((j, cond), cond, seeds[j], j, plan.trials, (fitted or {}).get(cond)) for j in range(plan.trials) for cond in conds
+            # a baseline with another arm runs at the settings fitted for it with the task's arm
+            Job((j, cond), cond, seeds[j], j, plan.trials, (fitted or {}).get(split_arm(cond)[0]))
+            for j in range(plan.trials)
+            for cond in conds
         ]
         done = self.deal(run, jobs, models, lanes)
         for job in jobs:

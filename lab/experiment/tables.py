@@ -13,6 +13,7 @@ import numpy as np
 from grasp_stabilizer.lab.experiment import claims
 from grasp_stabilizer.lab.experiment.claims import HELDOUT_SHOWN, heldout_goals
 from grasp_stabilizer.lab.experiment.figures import effort_key, kept_only, long_run_figures
+from grasp_stabilizer.lab.experiment.plan import split_arm
 from grasp_stabilizer.lab.experiment.study import SCRIPTED
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.model.evaluation import EVAL_MARKS_S, mark_key
@@ -173,15 +174,15 @@ def condition_table(res: dict[str, Any]) -> list[str]:
 
 def arm_forecast_table(res: dict[str, Any]) -> list[str]:
     """Per condition whose arm slowed (``@listen``, ``@arm:S``) or whose optimizer forecast the grip:
-    the task's work (``Task.work_m``, the trials' mean) and its share of the full arm's (the
-    conditions without an ``@`` on the same seeds), the mean stroke scale, and the grip forecast's
+    the task's work (``Task.work_m``, the trials' mean) and its share of the full arm's (the same
+    controller's condition without the ``@``, on the same seeds), the mean stroke scale, and the grip forecast's
     stroke-level record (lab/yardstick.forecast_hits): right, said it holds, held, strokes. Empty
     where no condition has either."""
     conds = res["conditions"]
     ok = {c: [r for r in rows if not r.get("error")] for c, rows in conds.items()}
     mean = lambda rows, k: float(np.mean([r[k] for r in rows])) if rows and all(r.get(k) is not None for r in rows) else None  # noqa: E731
-    full = [mean(rows, "work_m") for c, rows in ok.items() if "@" not in c]
-    full_work = next((w for w in full if w), None)
+    full = {c: mean(rows, "work_m") for c, rows in ok.items() if "@" not in c}
+    any_full = next((w for w in full.values() if w), None)
     shown = [c for c, rows in ok.items() if "@" in c or any(r.get("forecast") for r in rows)]
     if not shown:
         return []
@@ -192,6 +193,7 @@ def arm_forecast_table(res: dict[str, Any]) -> list[str]:
     for c in shown:
         rows = ok[c]
         work, scale = mean(rows, "work_m"), mean(rows, "stroke_scale_mean")
+        full_work = full.get(split_arm(c)[0]) or any_full  # the same controller with the task's arm, where it ran
         fcs = [r["forecast"] for r in rows if r.get("forecast")]
         fm = lambda k: f"{np.mean([f[k] for f in fcs]):.2f}" if fcs else "-"  # noqa: E731
         lines.append(

@@ -187,6 +187,17 @@ class SimHandDriver:
     def phase_rad(self) -> float | None:
         return self._sim().phase_rad
 
+    def draws_next_period(self) -> bool:
+        """Whether the next period draws the arm's next stroke (:meth:`HandSim.draws_next_period`)."""
+        with self._lock:
+            return self._sim().draws_next_period()
+
+    def scale_strokes(self, scale: float) -> None:
+        """The arm's strokes drawn from now on at ``scale`` x the tool's ``arm_scale`` (an arm that listens)."""
+        with self._lock:
+            sim = self._sim()
+            sim.stroke_scale = sim.tool.arm_scale * float(scale)
+
     def plan(self, steps: int) -> Any:
         """The arm's planned motion over the next ``steps`` periods (:meth:`HandSim.plan`)."""
         with self._lock:

@@ -43,6 +43,7 @@ class SimHandNode:
         self.arm: ListeningArm | None = None
         self._forecasts: dict[int, bool | None] = {}
         self._fc_cv = threading.Condition()
+        self.listen_misses = 0  # lockstep: strokes drawn without the forecast they waited for
         self.server = DriverServer(
             bus,
             self._make(self.task, self.sc.seed, {}),
@@ -56,9 +57,9 @@ class SimHandNode:
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
         return SimHandDriver.from_config(self.cfg, task, tool_params(task, **tool), seed)  # type: ignore[arg-type]
 
-    def _new_arm(self) -> None:
-        """The arm of the driver now served: one that listens where its tool says so, with no forecast heard yet."""
-        sim = self.driver.sim
+    def _new_arm(self, drv: SimHandDriver) -> None:
+        """The arm of ``drv`` (before it is served): one that listens where its tool says so, with no forecast heard yet."""
+        sim = drv.sim
         listens = sim is not None and sim.tool.arm_listens
         self.arm = ListeningArm.from_settings(self.sc.listening) if listens else None
         with self._fc_cv:
@@ -72,7 +73,7 @@ class SimHandNode:
         self.bus.queryable("sim/control", self.on_control)
         self.bus.subscribe("grip/forecast", self.on_forecast)
         self.server.start()
-        self._new_arm()
+        self._new_arm(self.driver)
 
     def close(self) -> None:
         self.server.close()
@@ -89,15 +90,20 @@ class SimHandNode:
             self._fc_cv.notify_all()
 
     def _listen(self, k: int) -> None:
-        """Reading k is about to go out and the period after it draws a stroke: the arm takes in
-        the forecast made at step k - 1 (the last one a controller can have published), waiting
-        for it up to ``sim_hand.listening.wait_ms`` so that lockstep stays deterministic."""
-        arm, sim = self.arm, self.driver.sim
-        assert arm is not None and sim is not None
+        """Reading k is about to go out: where the period after it draws a stroke, the arm takes in
+        the forecast made at step k - 1 (the last one a controller can have published). Lockstep
+        waits for it up to ``sim_hand.listening.wait_ms``, so a trial's course depends on its seed
+        alone (a wait that runs out is counted: ``listen_misses``); real time takes what is there."""
+        arm, drv = self.arm, self.driver
+        assert arm is not None
+        if not drv.draws_next_period():
+            return
+        wait_s = self.sc.listening.wait_ms / 1e3 if self.server.clock == "lockstep" else 0.0
         with self._fc_cv:
-            self._fc_cv.wait_for(lambda: (k - 1) in self._forecasts, timeout=self.sc.listening.wait_ms / 1e3)
+            if not self._fc_cv.wait_for(lambda: (k - 1) in self._forecasts, timeout=wait_s) and self._forecasts:
+                self.listen_misses += 1  # forecasts come, but this one did not in time
             holds = self._forecasts.get(k - 1)
-        sim.stroke_scale = sim.tool.arm_scale * arm.hear(holds)
+        drv.scale_strokes(arm.hear(holds))
 
     def _before_reading(self, k: int, episode: int) -> None:
         """Just before reading k goes out: the task starts if asked for this step (the motion begins
@@ -109,7 +115,7 @@ class SimHandNode:
             self.start_at = None
             drv.start_task()
             self.mon.text("events", "sim_hand: task started", step=k)
-        if self.arm is not None and drv.sim is not None and drv.sim.draws_next_period():
+        if self.arm is not None and drv.sim is not None:
             self._listen(k)
         if self.sc.plan_steps > 0:
             rows = drv.plan(self.sc.plan_steps)
@@ -215,8 +221,8 @@ class SimHandNode:
                 except ToolError as err:
                     return self.truth(False, str(err))
                 self.task, self.release_logged, self.start_at = task, False, None
+                self._new_arm(new)  # before the new episode's first reading goes out
                 self.server.replace(new)
-                self._new_arm()
                 self.mon.text("events", f"sim_hand: re-grasp, task {task}, episode {self.server.episode}", step=self.server.step)
             elif req.op == "start_task" and req.at_step is not None and req.at_step > self.server.step:
                 self.start_at = req.at_step

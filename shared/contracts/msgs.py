@@ -245,7 +245,7 @@ class SimTruth(Message):
     load_dt_s: float = Field(0.0, ge=0, description="The interval between those samples, s (0: not recorded).")
     arm_path_m: float = Field(0.0, ge=0, description="The arm's (wrist's) path since the task started, m: the task's work.")
     stroke_scale: float = Field(
-        1.0, gt=0, description="The scale of the arm's last drawn stroke (x its planned amplitude): below 1 when slowed."
+        1.0, gt=0, description="The scale of the arm's next drawn stroke (x its planned amplitude): below 1 when slowed."
     )
 
 
@@ -540,20 +540,20 @@ class GripForecast(Message):
     )
     features: FloatList = Field(
         default_factory=list,
-        description="The classifier's inputs at this step (shared/model/grip.py FEATURES, in order), whether or not the "
-        "model has a classifier: what a calibration on tracked trials fits one from.",
+        description="The classifier's inputs at this step (shared/contracts/grip.py ALL_FEATURES, in order), whether or "
+        "not there is a classifier: what a calibration on tracked trials fits one from.",
     )
     p_slip: float | None = Field(
         None,
         ge=0,
         le=1,
-        description="The probability that the grip will not hold over the horizon, from the model's classifier "
-        "(fitted on its recordings' ground truth); None: the model has none.",
+        description="The probability that the grip will not hold over the horizon, from the classifier: one calibrated "
+        "on tracked trials of the controller, else the model's (fitted on its recordings' ground truth); None: neither.",
     )
     holds: bool | None = Field(
         None,
-        description="Whether the grip holds over the horizon: p_slip < 0.5 where the model has a classifier, else the "
-        "forecast stays inside the band (margin <= 1: a grip like those recorded); None: uncalibrated.",
+        description="Whether the grip holds over the horizon: p_slip < optimizer.forecast_warn_p (0.5) where there is a "
+        "classifier, else the forecast stays inside the band (margin <= 1: a grip like those recorded); None: uncalibrated.",
     )
 
     @model_validator(mode="after")

@@ -159,7 +159,7 @@ def test_a_calibration_labels_each_tracked_step_and_fits_on_all_trials_but_the_l
     assert held.tolist() == [1.0, 0.0, 0.0, 1.0, 1.0] and X[:, 0].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
     # released at step 5: a horizon that reaches it did not hold
     _, held = calibration.labelled_steps(feats, slide, [0.0] * 8, 2, HoldingRule(), released_index=5)
-    assert held.tolist() == [1.0, 0.0, 0.0, 0.0, 0.0]
+    assert held.tolist() == [1.0, 0.0, 0.0, 0.0]  # and the steps from the release on are no grip to call
     # the broom's rule has no bounds: kept is held
     _, held = calibration.labelled_steps(feats, slide, [0.0] * 8, 2, HoldingRule(slide_mm=None, turn_deg=None, why="x"))
     assert held.tolist() == [1.0] * 5

@@ -26,7 +26,7 @@ class GripForecaster:
 
     def __init__(self, layout: HoldingLayout, n_muscles: int, period_s: float, warn_p: float = 0.5):
         self.layout, self.n_m, self.period_s, self.warn_p = layout, int(n_muscles), float(period_s), float(warn_p)
-        # per hand, the quantities of the readings it forecast from lately: (step, q), newest last
+        # per hand and trial ("hand/trial"), the quantities of its last readings: (step, q), newest last
         self._seen: dict[str, deque[tuple[int, np.ndarray]]] = {}
 
     @classmethod
@@ -38,13 +38,19 @@ class GripForecaster:
 
     def past_change(self, hand: str, step: int, q_now: np.ndarray, horizon_T: int) -> np.ndarray:
         """The largest change of the quantities from the readings of the last ``horizon_T`` steps
-        (grip.past_change, as the classifier was fitted on), and remember this one; a step that does
-        not follow the last (a new trial, a gap) starts the history again."""
-        seen = self._seen.setdefault(hand, deque(maxlen=64))
+        (grip.past_change, as the classifier was fitted on), and remember this one. ``hand`` names
+        the hand and its trial ("hand/trial": a new trial of a hand forgets the last one's); a step
+        that does not follow the last (a gap) starts the history again."""
+        if hand not in self._seen:
+            self._seen = {k: v for k, v in self._seen.items() if k.split("/")[0] != hand.split("/")[0]}  # its older trials
+            self._seen[hand] = deque()
+        seen = self._seen[hand]
         if seen and seen[-1][0] != step - 1:
             seen.clear()
         past = [q for k, q in seen if step - k <= horizon_T]
         seen.append((step, q_now))
+        while len(seen) > horizon_T:
+            seen.popleft()
         return np.max(np.abs(q_now - np.array(past)), axis=0) if past else np.zeros_like(q_now)
 
     def forecast(

@@ -293,7 +293,7 @@ class OptimizerNode(WorkerNode):
                 res.u_seq,
                 state.s_keep,
                 plan_w,
-                hand=hs.hand_id,
+                hand=f"{hs.hand_id}/{state.keep_id}",  # a trial's own readings: a new s_keep starts the history again
                 classifier=st.grip_classifier,
             )
             hs.bus.publish("grip/forecast", fc)
