@@ -40,6 +40,14 @@ def arm_scales(min_scale: float) -> tuple[float, ...]:
     return (1.0, float(min_scale), round((1.0 + float(min_scale)) / 2, 4))
 
 
+def _bounds(rule: HoldingRule) -> tuple[float, float]:
+    """The rule's (slide mm, turn deg) bounds for labelling; a missing bound is :data:`UNBOUNDED`."""
+    return (
+        rule.slide_mm if rule.slide_mm is not None else UNBOUNDED,
+        rule.turn_deg if rule.turn_deg is not None else UNBOUNDED,
+    )
+
+
 def calibration_seeds(seed: int, count: int = CALIBRATION_TRIALS) -> list[int]:
     """The tuning seeds of a run's calibration trials (run ``--seed`` ``seed``)."""
     return tuning_seeds(count, TUNING.start + PER_SEED * seed + CALIBRATION_K)
@@ -61,8 +69,7 @@ def labelled_steps(
     held = grip.held_labels(
         np.column_stack([sl[:n], tu[:n]]),
         horizon_T,
-        rule.slide_mm if rule.slide_mm is not None else UNBOUNDED,
-        rule.turn_deg if rule.turn_deg is not None else UNBOUNDED,
+        *_bounds(rule),
     )
     last = len(held)
     if released_index is not None:
@@ -90,8 +97,7 @@ def fit(trials: Sequence[tuple[np.ndarray, np.ndarray]], horizon_T: int, rule: H
         cat_X(score_on),
         cat_y(score_on),
         horizon_T,
-        rule.slide_mm if rule.slide_mm is not None else UNBOUNDED,
-        rule.turn_deg if rule.turn_deg is not None else UNBOUNDED,
+        *_bounds(rule),
         min_per_class=0,
         names=grip.ALL_FEATURES,
     )

@@ -283,7 +283,7 @@ def fit_grip_classifier(model: "object", episodes: Sequence[Episode], cfg: Confi
     during = {k for k, e in enumerate(episodes) if e.meta.get("during_task") and e.truth is not None}
     T, n_m = cfg.model.horizon_T, cfg.hand.n_muscles
     tc = cfg.train
-    quantities = lambda s_rows: layout.quantities(units.loadcell_model_to_n(s_rows[..., n_m:]))  # noqa: E731
+    quantities = lambda s_rows: layout.of_states(s_rows, n_m)  # noqa: E731
     X: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
     y: dict[bool, list[NDArray[np.float64]]] = {True: [], False: []}
     for k, sel, is_train, x, _ in episode_windows(episodes, cfg):

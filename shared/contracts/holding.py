@@ -30,6 +30,8 @@ from typing import Final, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from grasp_stabilizer.shared.contracts.units import loadcell_model_to_n
+
 #: the linear holding quantities, in the order of ``HoldingLayout.W``'s rows
 LINEAR: Final[tuple[str, ...]] = ("net_x_n", "net_z_n", "tilt_x_nm", "tilt_z_nm")
 #: every holding quantity a :class:`HoldingLayout` computes, in order
@@ -91,6 +93,11 @@ class HoldingLayout:
         cop = np.where(total > 1e-9, moment / np.where(total > 1e-9, total, 1.0), 0.0)
         lin = c @ self.W.T
         return np.concatenate([cop[..., None], lin], axis=-1)
+
+    def of_states(self, s: ArrayLike, n_muscles: int) -> NDArray[np.float64]:
+        """The holding quantities of contact states ``s (..., n_muscles + n_c)`` in model units
+        (tensions, then the load cells in N/10): what the trainer and the forecast read them from."""
+        return self.quantities(loadcell_model_to_n(np.asarray(s, dtype=np.float64)[..., n_muscles:]))
 
 
 def holding_band(

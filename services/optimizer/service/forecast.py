@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.shared.contracts import grip, holding, units
+from grasp_stabilizer.shared.contracts import grip, holding
 from grasp_stabilizer.shared.contracts.holding import HoldingLayout
 from grasp_stabilizer.shared.contracts.msgs import GripForecast
 
@@ -72,9 +72,7 @@ class GripForecaster:
         model, in place of the model's own (None: the model's). Called once per controlled step of
         the hand, in order."""
         pred = np.asarray(net.predict(s_t, i_t, u_seq, plan=plan), dtype=np.float64).reshape(-1, len(s_keep))
-        quantities = lambda s_rows: self.layout.quantities(
-            units.loadcell_model_to_n(np.asarray(s_rows, np.float64)[..., self.n_m :])
-        )  # noqa: E731
+        quantities = lambda s_rows: self.layout.of_states(s_rows, self.n_m)  # noqa: E731
         q, q_keep, q_now = quantities(pred), quantities(s_keep), quantities(s_t)
         past = self.past_change(hand, step, q_now, len(q))
         dev = q[:, 1:] - q_keep[1:]
