@@ -120,6 +120,18 @@ def experiment_cmd(
         "--readme",
         help="all: write the headline table between this file's results markers (if it has them; the default hand only).",
     ),
+    clock: str = typer.Option(
+        "lockstep",
+        "--clock",
+        help="lockstep (the hand waits for each command: deterministic) or realtime (the hand on the machine's clock, "
+        "every service free-running as deployed; the page goes beside the lockstep one, docs/results-realtime.md for all).",
+    ),
+    settings_from: Optional[Path] = typer.Option(
+        None,
+        "--settings-from",
+        help="The JSON of an earlier run whose fitted settings and firm curve (T_min) this run takes instead of "
+        "choosing its own: real-time trials at the settings a lockstep page chose.",
+    ),
     long: Optional[float] = typer.Option(
         None,
         "--long",
@@ -162,13 +174,22 @@ def experiment_cmd(
     )
     if topology not in ("peer", "router"):
         raise CliError(f"--topology must be peer or router, got {topology!r}")
+    if clock not in ("lockstep", "realtime"):
+        raise CliError(f"--clock must be lockstep or realtime, got {clock!r}")
+    reference = None
+    if settings_from is not None:
+        try:
+            reference = json.loads(settings_from.read_text())
+        except (OSError, ValueError) as err:
+            raise CliError(f"--settings-from {settings_from}: {err}") from None
     from grasp_stabilizer.services.sim_hand import hands as _hands
 
     own_hand = cfg.sim_hand.hand == _hands.default()  # another hand's page never overwrites the project hand's
+    rt = "" if clock == "lockstep" else "-realtime"  # a real-time page goes beside the lockstep one
     if name == "all" and not quick:
-        plots = plots or Path("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}")
-        doc = doc or Path("docs/results.md" if own_hand else f"docs/results-{cfg.sim_hand.hand}.md")
-    on_hand = "" if own_hand else f"-{cfg.sim_hand.hand}"
+        plots = plots or Path(("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}") + rt)
+        doc = doc or Path(("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}") + rt + ".md")
+    on_hand = ("" if own_hand else f"-{cfg.sim_hand.hand}") + rt
     json_path = json_path or Path(
         f"runs/experiment-{name}{'-' + target if target else ''}{on_hand}{'-quick' if quick else ''}.json"
     )
@@ -192,6 +213,8 @@ def experiment_cmd(
         command=command,
         checkpoint=checkpoint,
         hands=hands,
+        clock=clock,
+        reference=reference,
     )
     partial.unlink(missing_ok=True)
     json_path.write_text(json.dumps(out, indent=1) + "\n")
@@ -202,7 +225,7 @@ def experiment_cmd(
     if doc:
         write_results_md(out, doc, files, json_path)
         console.print(f"wrote {doc}")
-    if name == "all" and not quick and own_hand and readme is not None and update_readme(readme, out):
+    if name == "all" and not quick and own_hand and clock == "lockstep" and readme is not None and update_readme(readme, out):
         console.print(f"wrote the results table of {readme}")
     for run_name, res in out["experiments"].items():
         _print_summary(run_name, res)

@@ -328,3 +328,77 @@ def forecast_hits(
         "false_alarms": int(np.sum(~s & t)),  # warned, and it held
         "per_stroke": [[None if p is None else round(p, 4), bool(h)] for p, h in zip(p_at, held)] if p_slip is not None else None,
     }
+
+
+# --- the reflex's latency, on the wall clock ------------------------------------------------------
+#: A slip the reflex should answer (ground truth): the tool sliding along the handle faster than
+#: this, mm/s, or turning in the fist faster than TURN_SPEED_DEG_S - measured over the simulator's
+#: 12.5 ms pose samples. (A 1 mm slide, the holding rule's bound, over one 200 ms period is 5 mm/s;
+#: a slip the grip is losing moves several times faster.)
+SLIP_SPEED_MM_S = 20.0
+TURN_SPEED_DEG_S = 60.0
+#: A new slip begins only after both speeds stayed below their thresholds this long, s.
+SLIP_QUIET_S = 0.25
+#: A reflex squeeze that goes out within this long after a slip's onset answers it, s.
+ANSWER_WINDOW_S = 0.5
+
+
+def slip_onsets(t_s: np.ndarray, slide_mm: np.ndarray, turn_deg: np.ndarray) -> list[int]:
+    """The sample indices at which a slip begins: the tool's slide or turn speed (between a sample
+    and the one before) above its threshold after :data:`SLIP_QUIET_S` below both."""
+    t, a, b = (np.asarray(x, dtype=np.float64) for x in (t_s, slide_mm, turn_deg))
+    if len(t) < 2:
+        return []
+    dt = np.maximum(np.diff(t), 1e-9)
+    fast = (np.abs(np.diff(a)) / dt > SLIP_SPEED_MM_S) | (np.abs(np.diff(b)) / dt > TURN_SPEED_DEG_S)
+    onsets, last_fast = [], -np.inf
+    for i in np.flatnonzero(fast):
+        if t[i + 1] - last_fast > SLIP_QUIET_S:
+            onsets.append(int(i + 1))
+        last_fast = t[i + 1]
+    return onsets
+
+
+def reflex_latency(truths: Sequence[Any], records: Sequence[Any]) -> dict[str, Any] | None:
+    """How fast a reflex answered the trial's slips, on the wall clock (meaningful in real time).
+
+    ``truths``: the trial's ground truth per reading (``SimTruth``: pose samples with their times on
+    the hand's clock, the reading's time and when it went out); a sample's instant on the wall clock
+    is its reading's send time less how long before the reading it was taken, as a real hand's
+    sensors show what happened in the period before a reading. ``records``: the reflex squeezes that
+    went out (``ReflexRecord.at_s``, from hand_io's rule or a controller's). A slip's latency runs
+    from its onset (:func:`slip_onsets`) to the first squeeze within :data:`ANSWER_WINDOW_S`; the
+    sensors' period, the bus and the loop are all part of it. None without pose samples."""
+    t, slide, turn, wall = [], [], [], []
+    for tr in truths:
+        if not getattr(tr, "sample_t_s", None) or tr.sent_s is None or tr.hand_time_s is None:
+            continue
+        for ts, a, b in zip(tr.sample_t_s, tr.slide_samples_mm, tr.rot_samples_deg):
+            t.append(ts), slide.append(a), turn.append(b), wall.append(tr.sent_s - (tr.hand_time_s - ts))
+    if len(t) < 2:
+        return None
+    rises = np.sort(np.array([r.at_s for r in records], dtype=np.float64))
+    lat: list[float] = []
+    onsets = slip_onsets(np.array(t), np.array(slide), np.array(turn))
+    for i in onsets:
+        te = wall[i]
+        j = int(np.searchsorted(rises, te))
+        if j < len(rises) and rises[j] - te <= ANSWER_WINDOW_S:
+            lat.append((rises[j] - te) * 1e3)
+    span = max(wall[-1] - wall[0], 1e-9)
+    a = np.array(lat)
+    return {
+        "slips": len(onsets),
+        "answered": len(lat),
+        "latency_ms": None
+        if not len(a)
+        else {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))},
+        "latencies_ms": [round(x, 2) for x in lat],
+        "squeezes_per_s": float(len(rises) / span),
+        "thresholds": {
+            "slide_mm_s": SLIP_SPEED_MM_S,
+            "turn_deg_s": TURN_SPEED_DEG_S,
+            "quiet_s": SLIP_QUIET_S,
+            "window_s": ANSWER_WINDOW_S,
+        },
+    }

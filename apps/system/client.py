@@ -11,7 +11,14 @@ from typing import Any, Callable
 import numpy as np
 
 from grasp_stabilizer.apps.system.launch import PER_HAND, Launch
-from grasp_stabilizer.apps.system.trial import HandTrialFigures, TrialFailed, TrialFigures, TrialRecording, summed_tension_n
+from grasp_stabilizer.apps.system.trial import (
+    HandTrialFigures,
+    TrialFailed,
+    TrialFigures,
+    TrialRecording,
+    reading_of,
+    summed_tension_n,
+)
 from grasp_stabilizer.shared.contracts.config import TASK_SEARCH_MAX_RECORDINGS, Config, build_config, with_overrides
 from grasp_stabilizer.shared.contracts.keys import SERVICES
 from grasp_stabilizer.shared.contracts.msgs import (
@@ -350,24 +357,39 @@ class SystemClient:
         self.reset(seed=seed, task=task, tool=tool)
         keep = self.control(op="capture_keep", keep_s=KEEP_S)
         s_keep = np.array(keep.s_keep)
-        rec = TrialRecording(self.bus, self.cfg.hand.n_muscles, pre_roll_steps + steps, own=controller == "feedforward")
+        # the trial's states are those of its steps: the first after the hold's (keep.step), then
+        # pre_roll_steps under control before the motion, then ``steps`` (real time may skip one)
+        first = keep.step + 1
+        rec = TrialRecording(
+            self.bus,
+            self.cfg.hand.n_muscles,
+            pre_roll_steps + steps,
+            own=controller == "feedforward",
+            until_step=first + pre_roll_steps + steps - 1,
+        )
         subs = rec.subscribe()
         try:
             if pre_roll_steps > 0:
                 # the hand holds at step keep.step; the first controlled state is the next one
-                self.sim("start_task", at_step=keep.step + pre_roll_steps)
+                k = self.cfg.control.readings_per_step  # the sim counts readings
+                at = keep.reading if keep.reading is not None else keep.step
+                self.sim("start_task", at_step=at + pre_roll_steps * k)
             else:
                 self.sim("start_task")
             self.control(op="set_mode", mode="stabilize", controller=controller)
             self._wait_trial(rec, needs, downs0, steps, stall_s)
             self.control(op="set_mode", mode="hold")
-            controlled = rec.rows[: pre_roll_steps + steps]  # all the time the controller was in charge: its effort
-            rows = rec.rows[pre_roll_steps : pre_roll_steps + steps]  # from the task motion's start
+            end = first + pre_roll_steps + steps
+            # all the time the controller was in charge (its effort), and the trial's steps from the motion's start
+            controlled = [r for r in rec.rows if first <= r.step < end]
+            rows = [r for r in controlled if r.step >= first + pre_roll_steps]
+            if not rows:
+                raise TrialFailed(f"no controlled state in steps {first + pre_roll_steps}..{end - 1}")
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
-            rec.wait_truth(last)
+            rec.wait_truth(reading_of(rows[-1]))
             mine, ours = rec.wait_answers(rows, controlled, controller, last)
-            gt = rec.ground_truth(rows, last)
+            gt = rec.ground_truth(rows, reading_of(rows[-1]))
         finally:
             for sub in subs:
                 sub.undeclare()

@@ -10,7 +10,15 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.shared.contracts.msgs import ArmPlan, Command, GripForecast, HandState, OptimizerStats, SimTruth
+from grasp_stabilizer.shared.contracts.msgs import (
+    ArmPlan,
+    Command,
+    GripForecast,
+    HandState,
+    OptimizerStats,
+    ReflexRecord,
+    SimTruth,
+)
 from grasp_stabilizer.shared.contracts.units import tension_model_to_n
 from grasp_stabilizer.shared.model.losses import l_eval, l_eval_ma_at
 
@@ -81,6 +89,34 @@ class TrialFigures(_LEvalSeries):
     forecast_features: list[list[float] | None] = field(
         default_factory=list
     )  # the classifier's inputs at each step (None: no forecast), what a calibration fits on
+    timing: "StepTiming | None" = None  # per step: the state's age, the command's, the held steps (the wall clock)
+    reflex: list[ReflexRecord] = field(default_factory=list)  # the reflex squeezes that went out during the trial
+    truths: list[SimTruth] = field(default_factory=list)  # every reading's ground truth over the trial, in order
+
+
+@dataclass
+class StepTiming:
+    """A trial's timing per step, on the wall clock: how old each state was when the command
+    answering it was made, how old each command was when the hand first ran on it, and the steps
+    at which the hand held its last command because none came in time."""
+
+    state_age_ms: list[float | None]
+    cmd_age_ms: list[float | None]
+    held: list[bool]
+
+    def summary(self) -> dict[str, Any]:
+        def stats(xs: list[float | None]) -> dict[str, float | None]:
+            a = np.array([x for x in xs if x is not None], dtype=np.float64)
+            if not len(a):
+                return {"median": None, "p95": None, "max": None}
+            return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))}
+
+        return {
+            "state_age_ms": stats(self.state_age_ms),
+            "cmd_age_ms": stats(self.cmd_age_ms),
+            "held_steps": [k for k, h in enumerate(self.held) if h],
+            "held_share": float(np.mean(self.held)) if self.held else 0.0,
+        }
 
 
 @dataclass
@@ -109,14 +145,23 @@ class GroundTruth:
     stroke_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
+def reading_of(st: HandState) -> int:
+    """The driver reading a state ends on (its step where the sensors read at the control rate)."""
+    return st.step if st.reading is None else st.reading
+
+
 class TrialRecording:
     """What a simulated trial's subscribers record, by step: the controlled states, every command,
     the optimizer's stats, the arm's planned amplitude and the ground truth; the first failure the
     simulation reports. Done once ``wanted`` controlled states are in. ``own``: this client answers
     every state itself with u = 0 (feedforward, so the lockstep hand runs at full speed)."""
 
-    def __init__(self, bus: Any, n_muscles: int, wanted: int, own: bool):
+    def __init__(self, bus: Any, n_muscles: int, wanted: int, own: bool, until_step: int | None = None):
+        """``until_step``: done at the first controlled state of that step or later (real time: the
+        hand does not wait, so the count of states in a window of steps may fall short of ``wanted``)."""
         self.bus, self.n_muscles, self.wanted, self.own = bus, n_muscles, wanted, own
+        self.until_step = until_step
+        self.reflex: list[ReflexRecord] = []
         self.rows: list[HandState] = []
         self.cmds: list[Command] = []
         self.stats: dict[int, OptimizerStats] = {}
@@ -138,7 +183,12 @@ class TrialRecording:
             self.bus.subscribe("optimizer/stats", self.on_stats),
             self.bus.subscribe("arm/plan", self.on_plan),
             self.bus.subscribe("grip/forecast", self.on_forecast),
+            self.bus.subscribe("hand/reflex", self.on_reflex),
         ]
+
+    def on_reflex(self, r: ReflexRecord) -> None:
+        with self.cv:
+            self.reflex.append(r)
 
     def on_state(self, st: HandState) -> None:
         if st.mode != "stabilize" or self.done.is_set():
@@ -148,7 +198,9 @@ class TrialRecording:
             self.cv.notify_all()
         if self.own:
             self.bus.publish("hand/command", Command(step=st.step, controller="feedforward", u=[0.0] * self.n_muscles))
-        if len(self.rows) >= self.wanted:
+        if (self.until_step is None and len(self.rows) >= self.wanted) or (
+            self.until_step is not None and st.step >= self.until_step
+        ):
             self.done.set()
 
     def on_cmd(self, c: Command) -> None:
@@ -186,7 +238,7 @@ class TrialRecording:
             self.cv.notify_all()
 
     def wait_truth(self, last: int) -> None:
-        """Until the ground truth of step ``last`` is in; :class:`TrialFailed` if it does not come,
+        """Until the ground truth of reading ``last`` is in; :class:`TrialFailed` if it does not come,
         or the simulation failed."""
         with self.cv:
             if not self.cv.wait_for(lambda: last in self.truths, timeout=10.0):
@@ -215,16 +267,19 @@ class TrialRecording:
         """The ground truth of every step of ``rows``; :class:`TrialFailed` where a step has none."""
         truths = self.truths
         truth = truths[last].model_dump()
-        missing = [r.step for r in rows if r.step not in truths]
+        at = [reading_of(r) for r in rows]
+        missing = [k for k in at if k not in truths]
         if missing:
-            raise TrialFailed(f"no ground truth for {len(missing)} steps (first {missing[0]})")
-        slide = np.array([truths[r.step].tool_slide_mm for r in rows])
-        rot = np.array([truths[r.step].tool_rot_deg for r in rows])
-        phase = [truths[r.step].phase_rad for r in rows]
+            raise TrialFailed(f"no ground truth for {len(missing)} steps (first reading {missing[0]})")
+        slide = np.array([truths[k].tool_slide_mm for k in at])
+        rot = np.array([truths[k].tool_rot_deg for k in at])
+        phase = [truths[k].phase_rad for k in at]
         # the load samples of the trial's periods: reading k's truth holds the period ending at k
-        load = np.concatenate([truths[r.step].load_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
-        load_t = np.concatenate([truths[r.step].tension_n for r in rows[1:]]) if len(rows) > 1 else np.zeros(0)
-        scale = np.array([truths[r.step].stroke_scale for r in rows])
+        # (with the sensors faster than the control rate, every reading between two states)
+        periods = [truths[k] for k in sorted(truths) if at[0] < k <= at[-1]] if len(rows) > 1 else []
+        load = np.concatenate([t.load_n for t in periods]) if periods else np.zeros(0)
+        load_t = np.concatenate([t.tension_n for t in periods]) if periods else np.zeros(0)
+        scale = np.array([truths[k].stroke_scale for k in at])
         return GroundTruth(truth, slide, rot, phase, load, load_t, truths[last].load_dt_s, scale)
 
     def figures(
@@ -252,6 +307,19 @@ class TrialRecording:
         by_version = {c.step: c.model_version for c in mine}
         tension = summed_tension_n(rows, n)
         by_u = {c.step: list(c.u) for c in mine}
+        made = {c.step: c.made_s for c in mine}
+        timing = StepTiming(
+            [
+                None if made.get(r.step) is None or r.sent_s is None else (made[r.step] - r.sent_s) * 1e3  # type: ignore[operator]
+                for r in rows
+            ],
+            [r.cmd_age_ms for r in rows[1:]],
+            [r.held for r in rows[1:]],
+        )
+        first_t, last_k = (rows[0].sent_s or 0.0), reading_of(rows[-1])
+        with self.cv:
+            reflex = [x for x in self.reflex if x.at_s >= first_t and x.reading <= last_k]
+            truths = [self.truths[k] for k in sorted(self.truths) if reading_of(rows[0]) <= k <= last_k]
         return TrialFigures(
             le,
             np.array([r.u_applied for r in rows]),
@@ -279,4 +347,7 @@ class TrialRecording:
             gt.stroke_scale,
             [self.p_slip.get(r.step) for r in rows],
             [self.features.get(r.step) for r in rows],
+            timing,
+            reflex,
+            truths,
         )

@@ -44,6 +44,9 @@ def cache_key(
         "epochs": epochs or cfg.train.epochs,
         "cfg": {k: getattr(cfg, k).model_dump(mode="json") for k in ("hand", "limits", "model", "search", "train", "control")},
     }
+    # the sensors' rate is how the hand is read while it is used, not how the model's data were
+    # recorded (at the control rate, as always): a model serves either
+    material["cfg"]["control"].pop("sensor_rate_hz", None)
     if mode in TASK_MODES:
         # a search during the task fills its rows over several recordings (TASK_SEARCH_MAX_RECORDINGS)
         material["task_search"] = TASK_SEARCH_FORMAT

@@ -20,10 +20,10 @@ from grasp_stabilizer.lab.experiment.fitting import fit_baselines, shaped_t_min
 from grasp_stabilizer.lab.experiment.jobs import Job
 from grasp_stabilizer.lab.experiment.plan import MOTION_FIELDS, Plan, TaskRun, split_arm
 from grasp_stabilizer.lab.experiment.side_runs import run_long, run_training
-from grasp_stabilizer.lab.experiment.study import SCRIPTED
+from grasp_stabilizer.lab.experiment.study import SCRIPTED, SHAPED
 from grasp_stabilizer.lab.seeds import describe as describe_seeds
 from grasp_stabilizer.lab.seeds import trial_seeds
-from grasp_stabilizer.lab.yardstick import commanded_coupling, forecast_hits, stroke_coupling
+from grasp_stabilizer.lab.yardstick import commanded_coupling, forecast_hits, reflex_latency, stroke_coupling
 from grasp_stabilizer.services.sim_hand import tasks as sim_tasks
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.contracts.config import Config, with_overrides
@@ -65,6 +65,9 @@ class Harness:
     listening: set[tuple[str, str]] = field(default_factory=set)  # (tool, controller condition) to calibrate
     run_seed: int = 0  # the run's --seed (where its calibration seeds lie)
     _calibration_lock: threading.Lock = field(default_factory=threading.Lock)
+    #: a saved run (``--settings-from``) whose fitted settings and firm curve this run takes instead of
+    #: choosing its own: the real-time trials of a lockstep page, at the very settings it chose
+    reference: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         self.lanes = self.lanes or [self.client]
@@ -285,6 +288,9 @@ class Harness:
         row["arm_path_m"] = float(tr.truth.get("arm_path_m", 0.0))
         row["work_m"] = sim_tasks.get(run.task).work_m(row["arm_path_m"])
         row["stroke_scale_mean"] = float(np.mean(tr.stroke_scale)) if len(tr.stroke_scale) else None
+        # on the wall clock: the states' and commands' ages, the held steps, the reflex's latency
+        row["timing"] = tr.timing.summary() if tr.timing is not None else None
+        row["reflex"] = reflex_latency(tr.truths, tr.reflex)
         ma = moving_average(tr.l_eval, max(1, round(2.0 * rate)))
         series = {"l_eval_ma": [round(float(x), 5) for x in ma], "tool_slide_mm": [round(float(x), 3) for x in tr.tool_slide_mm]}
         return row, series
@@ -337,6 +343,16 @@ class Harness:
                 )
             return clf
 
+    def reference_of(self, run: TaskRun) -> dict[str, Any] | None:
+        """``run``'s tool in the reference run (``--settings-from``), or None (no reference given);
+        an error where the reference has not run that tool."""
+        if not self.reference:
+            return None
+        exps = self.reference.get("experiments", {})
+        if run.name not in exps:
+            raise ValueError(f"--settings-from: the reference run has no {run.name!r} (it has {', '.join(exps) or 'none'})")
+        return exps[run.name]
+
     @staticmethod
     def stroke_s(run: TaskRun) -> float:
         """One stroke of ``run``'s motion, s: its tool's nominal cycle at its speed (the plan's)."""
@@ -384,8 +400,12 @@ class Harness:
         conditions: dict[str, list[dict[str, Any]]] = {}
         series: dict[str, list[dict[str, Any]]] = {}
         rule = sim_tasks.get(run.task).holding
-        # the baselines' settings first, fitted on tuning seeds (never on the trials that report them)
-        tuning = fit_baselines(self, plan, run, conds, models, free_lanes)
+        # the baselines' settings first, fitted on tuning seeds (never on the trials that report them),
+        # or those a reference run fitted (its firm curve then gives T_min too)
+        ref = self.reference_of(run)
+        tuning = dict(ref.get("tuning") or {}, taken_from=self.reference.get("command", "")) if ref else None  # type: ignore[union-attr]
+        if tuning is None:
+            tuning = fit_baselines(self, plan, run, conds, models, free_lanes)
         fitted = tuning.get("fitted", {})
         curve = controllers.frontier() + ":"
         on_curve = lambda c: c.startswith(curve) and "@" not in c  # noqa: E731 - a level with another arm is no point of the curve
@@ -418,8 +438,18 @@ class Harness:
             for m, e in models.items()
         }
         summary = summarize(conditions, run.seconds, rule)
-        frontier = frontier_of(summary, rule)
-        frontier.update(shaped_t_min(summary, frontier))
+        if ref:
+            # T_min from the reference's firm curve (and T_min_shaped from its firm-shaped), the ratios this run's
+            firm = {c: v for c, v in ref["summary"].items() if c.startswith(curve) and c not in summary}
+            frontier = frontier_of({**firm, **summary}, rule)
+            frontier["t_min_from"] = "reference"
+            theirs = ref["summary"].get(SHAPED)
+            frontier.update(
+                shaped_t_min(summary if SHAPED in summary or theirs is None else {**summary, SHAPED: theirs}, frontier)
+            )
+        else:
+            frontier = frontier_of(summary, rule)
+            frontier.update(shaped_t_min(summary, frontier))
         return {
             "task": {"name": run.task, "seconds": run.seconds, "rate_hz": self.cfg.control.rate_hz},
             "tool": tp.resolved(),
@@ -575,11 +605,16 @@ def run_experiment(
     command: str = "",
     checkpoint: Callable[[dict[str, Any]], None] | None = None,
     hands: int = 1,
+    clock: str = "lockstep",
+    reference: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Start the services (lockstep), run ``plan``, stop them; the results object.
+    """Start the services, run ``plan``, stop them; the results object.
 
     ``hands``: simulated hands to deal the trials to (each its own sim_hand and hand_io, one
-    optimizer serving them all); one trial keeps about one core busy."""
+    optimizer serving them all); one trial keeps about one core busy in lockstep. ``clock``:
+    ``lockstep`` (deterministic: the hand waits for each command) or ``realtime`` (the hand on the
+    machine's clock, nothing waits: as deployed). ``reference``: a saved run whose fitted settings
+    and firm curve this one takes (:attr:`Harness.reference`)."""
     from grasp_stabilizer.apps.system import launch
     from grasp_stabilizer.apps.system.client import hand_clients
     from grasp_stabilizer.apps.system.launch import hand_ids
@@ -588,7 +623,9 @@ def run_experiment(
     t0 = time.perf_counter()
     # stack_hands off: a trial dealt to one of several hands gets the products it gets alone, so its
     # course depends on its seed alone, never on how many hands the run used (docs/scaling.md)
-    over: dict[str, Any] = {"data_dir": str(cache_dir), "sim_hand.clock": "lockstep", "stabilizer.stack_hands": False}
+    if clock not in ("lockstep", "realtime"):
+        raise ValueError(f"clock must be lockstep or realtime, got {clock!r}")
+    over: dict[str, Any] = {"data_dir": str(cache_dir), "sim_hand.clock": clock, "stabilizer.stack_hands": False}
     if record:
         over.update({"monitor.sink": "file", "monitor.path": str(record), "monitor.recording_id": new_recording_id()})
     cfg = with_overrides(cfg, over)
@@ -603,6 +640,9 @@ def run_experiment(
         "command": command,
         "machine": machine(),
         "hands": hands,
+        "clock": clock,
+        "sensor_rate_hz": cfg.control.sensor_hz,
+        "reference": None if reference is None else reference.get("command", ""),
         # which simulated hand, and its sizes (the results of one hand are never merged with another's)
         "sim_hand": {"name": cfg.sim_hand.hand, "n_muscles": cfg.hand.n_muscles, "n_loadcells": cfg.hand.n_loadcells},
         "experiments": {},
@@ -627,6 +667,7 @@ def run_experiment(
                 before_trial=before_trial,
                 pre_roll_s=plan.pre_roll_s,
                 lanes=lanes,
+                reference=reference,
             )
             log(f"services up in {time.perf_counter() - t0:.1f} s")
             for run in plan.runs:

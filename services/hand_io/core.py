@@ -6,6 +6,15 @@ to ``max_du_per_step`` and turned into target lengths inside the driver's limits
 command comes for ``watchdog_periods`` steps while a controller is active, the watchdog holds the
 last safe command (the last one applied) and reports it. Every refusal is counted by reason.
 
+The reflex (``hand_io.reflex``; docs/design.md): a command may carry the load-cell force the model
+expects (``reflex_ref_n``). At every reading until the next command - with the sensors faster than
+the control rate, several per step - a shortfall below it squeezes every channel by
+``gain x shortfall`` (the gain clamped to the gate's own limit), growing at most ``max_step_mm`` a
+reading, to at most ``max_mm``, letting go at ``decay_per_s``; the squeezed command is clamped to
+[u_min, u_max] as every command. It acts only in ``stabilize`` under a live controller: a switch of
+mode keeps the squeeze as the held command, and the watchdog drops it (the last safe command is the
+controller's last, without it).
+
 Arbitration: mode ``hold`` accepts no commands (the hand holds what it has); ``search`` and
 ``stabilize`` accept commands only from the named controller.
 """
@@ -63,11 +72,14 @@ def check_info(cfg: Config, info: DriverInfo) -> None:
         raise DriverMismatch(
             f"DriverInfo.loadcell_names: {len(info.loadcell_names)} names for {n_cells} load cells (hand.n_loadcells)"
         )
-    if abs(info.rate_hz - cfg.control.rate_hz) > 1e-6 * cfg.control.rate_hz:
-        raise DriverMismatch(
-            f"DriverInfo.rate_hz: the driver runs at {info.rate_hz:g} Hz, the configured control rate is "
-            f"{cfg.control.rate_hz:g} Hz (control.rate_hz; the model predicts steps of that period)"
+    want_hz = cfg.control.sensor_hz
+    if abs(info.rate_hz - want_hz) > 1e-6 * want_hz:
+        what = (
+            f"the configured control rate is {want_hz:g} Hz (control.rate_hz; the model predicts steps of that period)"
+            if not cfg.control.sensor_rate_hz
+            else f"the configured sensors' rate is {want_hz:g} Hz (control.sensor_rate_hz)"
         )
+        raise DriverMismatch(f"DriverInfo.rate_hz: the driver runs at {info.rate_hz:g} Hz, {what}")
     lo, hi, l0 = np.array(info.min_length_m), np.array(info.max_length_m), np.array(info.grasp_posture_m)
     if np.any(lo <= 0) or np.any(hi <= lo):
         raise DriverMismatch("DriverInfo.min_length_m/max_length_m: every muscle needs 0 < min_length_m < max_length_m")
@@ -113,6 +125,10 @@ class HandIOCore:
         self._keep_target = 0
         self.step = -1
         self._mode_at: dict[int, tuple[Mode, str]] = {}
+        self.reading = -1  # the last reading's driver step
+        rc = cfg.hand_io.reflex
+        self.rc = rc
+        self._reflex_decay = rc.decay_per_s ** (1.0 / cfg.control.sensor_hz)  # per reading
         self.set_driver(info)
 
     def set_driver(self, info: DriverInfo) -> None:
@@ -129,8 +145,18 @@ class HandIOCore:
         self.max_length_m = np.array(info.max_length_m)
         self.u_cur = self.held_u(info)
         self._pending: NDArray[np.float64] | None = None
+        self._pending_cmd: Command | None = None
         self._quiet = 0  # steps without a valid command while a controller is active
         self.watchdog_active = False
+        self.applied_step = -1  # the step whose command is in effect (-1: none since the last switch)
+        self.applied_made_s: float | None = None  # ... and when it was made (wall clock)
+        self._reset_reflex()
+
+    def _reset_reflex(self) -> None:
+        self.reflex_mm = 0.0  # hand_io's reflex squeeze now, on top of u_cur (common to every channel)
+        self._reflex_ref_n: float | None = None  # the load-cell force the command in effect expects (None: no reflex)
+        self._reflex_gain = 0.0  # mm per N
+        self._ctrl_reflex_mm = 0.0  # the controller's own reflex squeeze in the command in effect
 
     def held_u(self, info: DriverInfo) -> NDArray[np.float64]:
         """The command (model units) that gives the targets ``info`` says the driver holds, inside
@@ -171,6 +197,8 @@ class HandIOCore:
             episode=episode,
             controller=self.controller,
             lockstep=self.info.clock == "lockstep",
+            reading=None if self.reading < 0 or self.reading == step else self.reading,
+            reflex_mm=self.reflex_mm,
         )
 
     # --- commands ---------------------------------------------------------------------------------
@@ -198,6 +226,7 @@ class HandIOCore:
         if not np.array_equal(limited, clamped):
             self.counters["rate_limited"] += 1
         self._pending = limited
+        self._pending_cmd = cmd
         self.counters["accepted"] += 1
         return Verdict(True)
 
@@ -214,10 +243,9 @@ class HandIOCore:
         due = self.step if due_step is None else due_step
         event = None
         if self._pending is not None:
-            self.u_cur = self._pending
-            self._pending = None
-            self._quiet = 0
-            self.watchdog_active = False
+            self.apply_pending()
+        elif self.applied_step >= due:
+            pass  # applied as it arrived (real time): in time
         elif self.awaits_command(due):
             # a miss only if the controller saw this step's state in its mode
             self._quiet += 1
@@ -226,9 +254,56 @@ class HandIOCore:
                 # the controller went quiet: keep the last safe command, say so once
                 self.watchdog_active = True
                 self.counters["watchdog"] += 1
+                self._reset_reflex()  # the last safe command is the controller's last, without a reflex
                 event = "watchdog"
-        target = np.clip(target_length_m(self.u_cur, self.l_target_0_m), self.min_length_m, self.max_length_m)
-        return target, event
+        return self.target(), event
+
+    def apply_pending(self) -> float | None:
+        """The accepted command takes effect now (lockstep: at the step; real time: as it arrives,
+        since the hand holds the latest target); it arms the reflex with its reference. Returns the
+        controller's reflex squeeze (mm) where it rose with this command (for ``hand/reflex``)."""
+        cmd = self._pending_cmd
+        assert self._pending is not None and cmd is not None
+        self.u_cur = self._pending
+        self._pending, self._pending_cmd = None, None
+        self._quiet = 0
+        self.watchdog_active = False
+        self.applied_step, self.applied_made_s = cmd.step, cmd.made_s
+        rc = self.rc
+        if rc.enabled and cmd.reflex_ref_n is not None:
+            self._reflex_ref_n = float(cmd.reflex_ref_n)
+            self._reflex_gain = min(float(cmd.reflex_gain_mm_per_n), rc.max_gain_mm_per_n)
+        else:
+            self._reflex_ref_n, self._reflex_gain = None, 0.0
+        rose = cmd.reflex_mm > self._ctrl_reflex_mm + 1e-9
+        self._ctrl_reflex_mm = cmd.reflex_mm
+        return cmd.reflex_mm if rose else None
+
+    def on_sensors(self, loadcell_n: NDArray[np.float64], reading: int) -> float | None:
+        """Every reading (the sensors' rate): the reflex compares its load cells (N) with the
+        command's reference. Returns the shortfall (N) where the squeeze rose, else None."""
+        self.reading = reading
+        if self.mode != "stabilize" or self.watchdog_active or self._reflex_ref_n is None:
+            self.reflex_mm = 0.0 if self.watchdog_active else self.reflex_mm * self._reflex_decay
+            return None
+        rc = self.rc
+        shortfall = self._reflex_ref_n - float(np.sum(loadcell_n))
+        want = self._reflex_gain * max(0.0, shortfall - rc.deadband_n)
+        new = min(rc.max_mm, max(self._reflex_decay * self.reflex_mm, min(want, self.reflex_mm + rc.max_step_mm)))
+        rose = new > self.reflex_mm + 1e-9
+        self.reflex_mm = new
+        return shortfall if rose else None
+
+    def u_effective(self) -> NDArray[np.float64]:
+        """The command on the hand: the one in effect with the reflex's squeeze, inside [u_min, u_max]."""
+        if self.reflex_mm <= 0.0:
+            return self.u_cur
+        lim = self.cfg.limits
+        return np.clip(self.u_cur - units.length_mm_to_model(self.reflex_mm), lim.u_min, lim.u_max)
+
+    def target(self) -> NDArray[np.float64]:
+        """The target lengths (m) for the command on the hand, inside the driver's limits."""
+        return np.clip(target_length_m(self.u_effective(), self.l_target_0_m), self.min_length_m, self.max_length_m)
 
     def awaits_command(self, step: int) -> bool:
         """Whether a command for ``step`` is due from the active controller: only if that state
@@ -248,11 +323,14 @@ class HandIOCore:
                 return self.reply(False, "set_mode needs a mode")
             if req.mode != "hold" and not req.controller:
                 return self.reply(False, f"mode {req.mode} needs a controller")
+            self.u_cur = self.u_effective()  # the hand holds what it has: a reflex's squeeze becomes the held command
             self.mode = req.mode
             self.controller = req.controller or ""
-            self._pending = None
+            self._pending, self._pending_cmd = None, None
             self._quiet = 0
             self.watchdog_active = False
+            self.applied_step = -1
+            self._reset_reflex()
         elif req.op == "capture_keep":
             self._keep_rows = []
             self._keep_target = keep_steps(req.keep_s, self.cfg.control.rate_hz)
@@ -271,6 +349,7 @@ class HandIOCore:
             step=max(self.step, 0),
             keep_id=self.keep_id,
             s_keep=None if self.s_keep is None else self.s_keep.tolist(),
+            reading=self.reading if self.reading >= 0 else None,
             counters=dict(self.counters),
             u_applied=self.u_cur.tolist(),
         )

@@ -25,7 +25,15 @@ import numpy as np
 from grasp_stabilizer.services.hand_io.core import DriverMismatch, HandIOCore, check_info, check_reading
 from grasp_stabilizer.services.hand_io.link import BusHandDriver
 from grasp_stabilizer.shared.contracts.config import Config
-from grasp_stabilizer.shared.contracts.msgs import Command, ControlReply, ControlRequest, HandEvent, HandState, RawSensorsMsg
+from grasp_stabilizer.shared.contracts.msgs import (
+    Command,
+    ControlReply,
+    ControlRequest,
+    HandEvent,
+    HandState,
+    RawSensorsMsg,
+    ReflexRecord,
+)
 from grasp_stabilizer.shared.contracts.wire import to_raw
 from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor, blueprint, log_hand_state
 from grasp_stabilizer.shared.runtime.bus import BusError, ZenohBus
@@ -60,6 +68,13 @@ class HandIONode(WorkerNode):
         self.reported: set[str] = set()
         self.lockstep = info.clock == "lockstep"
         self.period_s = 1.0 / cfg.control.rate_hz
+        # the sensors may read faster than the control rate: every k-th reading is a control step's
+        # (step = reading // k), the others feed the reflex and the step's load-cell average
+        self.k = cfg.control.readings_per_step
+        self._cells: list[np.ndarray] = []  # the load cells of the readings since the last control step's
+        self._deadline_at: dict[int, float] = {}  # control step -> when the first reading its command drives arrived (wall)
+        self._applied_at: dict[int, float] = {}  # control step -> when its command took effect (wall)
+        self._held_next = False  # lockstep: the period now running was taken at a held command
         silence = cfg.hand_io.driver_timeout_periods * self.period_s
         self.silence_s = max(silence, 2.5) if self.lockstep else silence
         self.link_counters: Counter[str] = Counter()  # since start: never cleared by set_mode
@@ -130,13 +145,36 @@ class HandIONode(WorkerNode):
 
     def on_command(self, cmd: Command) -> None:
         t = time.perf_counter()
+        rec = None
         with self.cv:
-            verdict = self.core.on_command(cmd)
+            core = self.core
+            verdict = core.on_command(cmd)
             if verdict.accepted and cmd.step in self.published:
                 self.latencies.append((t - self.published[cmd.step]) * 1e3)
+            if verdict.accepted and not self.lockstep and self.driver_present:
+                # real time: the hand holds the latest target, so a command acts from its next tick -
+                # written now, not at the next reading (that would add a period of dead time)
+                rose = core.apply_pending()
+                self._applied_at[cmd.step] = time.time()
+                self.driver.write(core.target())
+                if rose is not None:
+                    rec = self._reflex_record(rose, "controller")
             self.cv.notify_all()
+        if rec is not None:
+            self.bus.publish("hand/reflex", rec)
         if not verdict.accepted:
             self.once(f"refused:{verdict.reason}", f"command from {cmd.controller!r} for step {cmd.step}")
+
+    def _reflex_record(self, mm: float, source: str, shortfall_n: float | None = None) -> ReflexRecord:
+        core = self.core
+        return ReflexRecord(
+            step=max(core.step, 0),
+            reading=max(core.reading, 0),
+            at_s=time.time(),
+            reflex_mm=mm,
+            source=source,  # type: ignore[arg-type]
+            shortfall_n=shortfall_n,
+        )
 
     def on_control(self, req: ControlRequest) -> ControlReply:
         core, cv = self.core, self.cv
@@ -295,63 +333,146 @@ class HandIONode(WorkerNode):
         return False
 
     def _publish_and_apply(self, msg: RawSensorsMsg) -> None:
-        core, cv, driver, cfg = self.core, self.cv, self.driver, self.cfg
-        with cv:
-            state = core.on_reading(to_raw(msg), msg.step, msg.episode)
-            # accepted only once it became a state: if that failed, its repeat (lockstep) is tried again
-            driver.accept(msg)
-            cv.notify_all()
-            self.published[msg.step] = time.perf_counter()
-            self.published.pop(msg.step - 50, None)
+        """One reading: the reflex sees it; a control step's reading (every k-th) becomes the state
+        the controllers answer - in lockstep the hand then waits for that answer - and the target
+        goes out."""
+        records = self._sense(msg)
+        if msg.step % self.k:
+            for rec in records:
+                self.bus.publish("hand/reflex", rec)
+            with self.cv:
+                target = self.core.target()
+            self.driver.write(target)  # lockstep: the hand goes on to the next reading; real time: the reflex's squeeze
+            return
+        step = msg.step // self.k
+        state, ev = self._state_of(msg, step)
         self.bus.publish("hand/state", state)
+        for rec in records:
+            self.bus.publish("hand/reflex", rec)
         self.log_state(state)
         if self.lockstep:
-            # lockstep: the hand advances only for a reason - a command from the active
-            # controller (or its timeout, a miss), an s_keep capture, or a switch out of hold
-            # (one step at the held command, so that the controller sees a state in its mode).
-            # In hold, simulated time stands still: a trial's course never depends on wall time.
-            with cv:
-                if core.mode == "hold" and not core.capturing:
-                    # a reading that arrives unasked (a re-grasp) is published at once, so a
-                    # capture of s_keep requested after it always starts after it
-                    while not (core.capturing or core.mode != "hold" or driver.has_new() or self.stop.is_set()):
-                        cv.wait(timeout=0.5)
-                    if driver.has_new() and not core.capturing and core.mode == "hold":
-                        return
-                elif core.awaits_command(msg.step):
-                    # not for a state stamped in another mode (set_mode landed after it went out):
-                    # no one answers it, so that step is taken at the held command at once
-                    cv.wait_for(
-                        lambda: (
-                            core.has_command()
-                            or not core.awaits_command(msg.step)  # a switch meanwhile (hold, or another controller)
-                            or self.stop.is_set()
-                            or not self.driver_present
-                        ),
-                        timeout=cfg.hand_io.lockstep_timeout_s,
-                    )
+            self._answer_lockstep(step)
+            return
+        if ev:
+            self._watchdog(ev)
+        with self.cv:
+            if self.driver_present and not self.stop.is_set():
+                self.driver.write(self.core.target())
+        if self.mon.enabled and step % FLUSH_EVERY_STEPS == 0:
+            self.mon.flush_rows()
+
+    def _sense(self, msg: RawSensorsMsg) -> list[ReflexRecord]:
+        """Every reading: accepted, timed (the first reading a step's command drives), shown to the
+        reflex; a reading between control steps is kept for the step's load-cell average."""
+        core, k = self.core, self.k
+        with self.cv:
+            if msg.step % k:
+                self.driver.accept(msg)  # (a control step's reading once it became a state: its repeat is tried again)
+            if (msg.step - 1) % k == 0:
+                self._deadline_at[(msg.step - 1) // k] = time.time()
+                self._deadline_at.pop((msg.step - 1) // k - 50, None)
+            cells = np.asarray(msg.loadcell_n, dtype=np.float64)
+            rose = core.on_sensors(cells, msg.step)
+            self._cells.append(cells)
+        return [] if rose is None else [self._reflex_record(core.reflex_mm, "hand_io", rose)]
+
+    def _state_of(self, msg: RawSensorsMsg, step: int) -> tuple[HandState, str | None]:
+        """A control step's state: its load cells the mean over its readings (each the mean over its
+        own period), stamped; in real time the command for the step before is settled first - in
+        time, late (held: it came after the first reading it should have driven) or missed."""
+        core, cv = self.core, self.cv
+        if self.k > 1 and len(self._cells) > 1:
+            msg = msg.model_copy(update={"loadcell_n": np.mean(self._cells, axis=0).tolist()})
+        self._cells = []
+        ev = None
+        with cv:
+            held, age = self._held_next, None
+            if not self.lockstep:
+                due = step - 1
+                missed = core.counters["missed"]
+                _, ev = core.advance(due)
+                applied, deadline = self._applied_at.pop(due, None), self._deadline_at.get(due)
+                late = core.awaits_command(due) and applied is not None and deadline is not None and applied > deadline
+                held = core.counters["missed"] > missed or late
+                if core.counters["missed"] > missed:
+                    self._log_miss(due, step)
+                if applied is not None and core.applied_made_s is not None:
+                    age = (applied - core.applied_made_s) * 1e3
+            elif core.applied_made_s is not None and core.applied_step == step - 1 and step - 1 in self._applied_at:
+                age = (self._applied_at[step - 1] - core.applied_made_s) * 1e3
+            state = core.on_reading(to_raw(msg), step, msg.episode).model_copy(
+                update={"sent_s": time.time(), "held": held, "cmd_age_ms": age}
+            )
+            # accepted only once it became a state: if that failed, its repeat (lockstep) is tried again
+            self.driver.accept(msg)
+            cv.notify_all()
+            self.published[step] = time.perf_counter()
+            self.published.pop(step - 50, None)
+        return state, ev
+
+    def _answer_lockstep(self, step: int) -> None:
+        """Lockstep: the hand advances only for a reason - a command from the active controller (or
+        its timeout, a miss), an s_keep capture, or a switch out of hold (one step at the held
+        command, so that the controller sees a state in its mode). In hold, simulated time stands
+        still: a trial's course never depends on wall time."""
+        core, cv, driver = self.core, self.cv, self.driver
+        with cv:
+            if core.mode == "hold" and not core.capturing:
+                # a reading that arrives unasked (a re-grasp) is published at once, so a
+                # capture of s_keep requested after it always starts after it
+                while not (core.capturing or core.mode != "hold" or driver.has_new() or self.stop.is_set()):
+                    cv.wait(timeout=0.5)
+                if driver.has_new() and not core.capturing and core.mode == "hold":
+                    return
+            elif core.awaits_command(step):
+                # not for a state stamped in another mode (set_mode landed after it went out):
+                # no one answers it, so that step is taken at the held command at once
+                cv.wait_for(
+                    lambda: (
+                        core.has_command()
+                        or not core.awaits_command(step)  # a switch meanwhile (hold, or another controller)
+                        or self.stop.is_set()
+                        or not self.driver_present
+                    ),
+                    timeout=self.cfg.hand_io.lockstep_timeout_s,
+                )
+        rec = None
         with cv:
             if not self.driver_present:
                 return  # gone while we waited: nothing to write to
             if self.stop.is_set() and not core.has_command():
                 return  # stopping: the hand keeps what it holds; a miss written on the way out is no command
             missed = core.counters["missed"]
-            due = msg.step if self.lockstep else msg.step - 1
-            target, ev = core.advance(due)
-            if core.counters["missed"] > missed:
-                t_pub = self.published.get(due)
-                log.info(
-                    "deadline miss: no command for step %d by step %d (its state went out %.1f ms ago)",
-                    due,
-                    msg.step,
-                    (time.perf_counter() - t_pub) * 1e3 if t_pub is not None else float("nan"),
-                )
+            if core.has_command():
+                rose = core.apply_pending()
+                self._applied_at[step] = time.time()
+                self._applied_at.pop(step - 50, None)
+                if rose is not None:
+                    rec = self._reflex_record(rose, "controller")
+            target, ev = core.advance(step)
+            self._held_next = core.counters["missed"] > missed
+            if self._held_next:
+                self._log_miss(step, step)
+        if rec is not None:
+            self.bus.publish("hand/reflex", rec)
         if ev:
-            log.warning("watchdog: no valid command for %d periods; holding the last safe command", cfg.hand_io.watchdog_periods)
-            self.event(ev, f"no valid command from {core.controller!r}; holding the last safe command")
+            self._watchdog(ev)
         driver.write(target)
-        if self.mon.enabled and msg.step % FLUSH_EVERY_STEPS == 0:
+        if self.mon.enabled and step % FLUSH_EVERY_STEPS == 0:
             self.mon.flush_rows()  # now: the command is out, the next state is a period away
+
+    def _log_miss(self, due: int, step: int) -> None:
+        t_pub = self.published.get(due)
+        log.info(
+            "deadline miss: no command for step %d by step %d (its state went out %.1f ms ago)",
+            due,
+            step,
+            (time.perf_counter() - t_pub) * 1e3 if t_pub is not None else float("nan"),
+        )
+
+    def _watchdog(self, ev: str) -> None:
+        log.warning("watchdog: no valid command for %d periods; holding the last safe command", self.cfg.hand_io.watchdog_periods)
+        self.event(ev, f"no valid command from {self.core.controller!r}; holding the last safe command")
 
     def close(self) -> None:
         """Stop the loop at once: the stop wakes a wait for a lockstep command (which may last

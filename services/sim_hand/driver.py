@@ -86,7 +86,8 @@ class SimHandDriver:
             tool,
             seed=seed,
             clock="lockstep" if in_process else sc.clock,
-            params=SimParams(rate_hz=cfg.control.rate_hz, record_load=sc.record_load),
+            # the physics reads the sensors at their rate (the control rate unless control.sensor_rate_hz)
+            params=SimParams(rate_hz=cfg.control.sensor_hz, record_load=sc.record_load),
             phase=0.0 if in_process else sc.clock_phase,
             hand=sc.hand,
             hand_settings=cfg.hands.get(sc.hand),
@@ -198,10 +199,10 @@ class SimHandDriver:
             sim = self._sim()
             sim.stroke_scale = sim.tool.arm_scale * float(scale)
 
-    def plan(self, steps: int) -> Any:
-        """The arm's planned motion over the next ``steps`` periods (:meth:`HandSim.plan`)."""
+    def plan(self, steps: int, periods_per_row: int = 1) -> Any:
+        """The arm's planned motion over the next ``steps`` rows of ``periods_per_row`` periods (:meth:`HandSim.plan`)."""
         with self._lock:
-            return self._sim().plan(steps)
+            return self._sim().plan(steps, periods_per_row)
 
     @property
     def plan_features(self) -> tuple[str, ...]:

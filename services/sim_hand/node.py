@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Any, Callable
 
 from grasp_stabilizer.services.sim_hand.arm import ListeningArm
@@ -44,6 +45,7 @@ class SimHandNode:
         self._forecasts: dict[int, bool | None] = {}
         self._fc_cv = threading.Condition()
         self.listen_misses = 0  # lockstep: strokes drawn without the forecast they waited for
+        self.k = cfg.control.readings_per_step  # readings per control step (the sensors may be faster)
         self.server = DriverServer(
             bus,
             self._make(self.task, self.sc.seed, {}),
@@ -52,6 +54,7 @@ class SimHandNode:
             on_published=self._publish_truth,
             before_published=self._before_reading,
             on_write_error=self._on_write_error,
+            readings_per_step=self.k,
         )
 
     def _make(self, task: str, seed: int, tool: dict) -> SimHandDriver:
@@ -98,11 +101,14 @@ class SimHandNode:
         assert arm is not None
         if not drv.draws_next_period():
             return
-        wait_s = self.sc.listening.wait_ms / 1e3 if self.server.clock == "lockstep" else 0.0
+        # (forecasts are by control step; with the sensors faster, reading k is in step k // self.k,
+        # and only a control step's reading waits: the others take the latest)
+        step = k // self.k
+        wait_s = self.sc.listening.wait_ms / 1e3 if self.server.clock == "lockstep" and k % self.k == 0 else 0.0
         with self._fc_cv:
-            if not self._fc_cv.wait_for(lambda: (k - 1) in self._forecasts, timeout=wait_s) and self._forecasts:
+            if not self._fc_cv.wait_for(lambda: (step - 1) in self._forecasts, timeout=wait_s) and self._forecasts:
                 self.listen_misses += 1  # forecasts come, but this one did not in time
-            holds = self._forecasts.get(k - 1)
+            holds = self._forecasts.get(step - 1, self._forecasts[max(self._forecasts)] if self._forecasts else None)
         drv.scale_strokes(arm.hear(holds))
 
     def _before_reading(self, k: int, episode: int) -> None:
@@ -117,12 +123,12 @@ class SimHandNode:
             self.mon.text("events", "sim_hand: task started", step=k)
         if self.arm is not None and drv.sim is not None:
             self._listen(k)
-        if self.sc.plan_steps > 0:
-            rows = drv.plan(self.sc.plan_steps)
+        if self.sc.plan_steps > 0 and k % self.k == 0:  # a plan per control step, its rows per control period
+            rows = drv.plan(self.sc.plan_steps, self.k)
             self.bus.publish(
                 "arm/plan",
                 ArmPlan(
-                    step=k,
+                    step=k // self.k,
                     episode=episode,
                     hand_time_s=drv.sim.time_s,  # type: ignore[union-attr]
                     period_s=1.0 / self.cfg.control.rate_hz,
@@ -152,6 +158,11 @@ class SimHandNode:
                 load_dt_s=sim.params.load_every * float(sim.m.opt.timestep) if rec else 0.0,
                 arm_path_m=sim.arm_path_m,
                 stroke_scale=sim.stroke_scale,
+                sample_t_s=sim.pose_samples[:, 0].tolist() if rec else [],
+                slide_samples_mm=sim.pose_samples[:, 1].tolist() if rec else [],
+                rot_samples_deg=sim.pose_samples[:, 2].tolist() if rec else [],
+                hand_time_s=sim.time_s,
+                sent_s=time.time(),
             ),
         )
         mon = self.mon
@@ -225,7 +236,7 @@ class SimHandNode:
                 self.server.replace(new)
                 self.mon.text("events", f"sim_hand: re-grasp, task {task}, episode {self.server.episode}", step=self.server.step)
             elif req.op == "start_task" and req.at_step is not None and req.at_step > self.server.step:
-                self.start_at = req.at_step
+                self.start_at = req.at_step  # a reading (the hand's step counter)
             elif req.op == "start_task":
                 self.start_at = None
                 self.driver.start_task()

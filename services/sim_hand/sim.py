@@ -109,6 +109,8 @@ class HandSim:
         self._pair_sign[np.ix_(on_hand, on_tool)] = 1.0
         self._pair_sign[np.ix_(on_tool, on_hand)] = -1.0
         self.load_n = np.zeros(0)  # the last period's load samples (record_load), N
+        self.pose_samples = np.zeros((0, 3))  # ... and the tool's (t s, slide mm, turn deg) at the same instants
+        self._substeps = 0  # physics steps since the start (where the load samples fall)
         self.truth_tension_n = np.zeros(0)  # ... and summed muscle tension, N (no sensor noise)
         self._arm_mocap = m.body_mocapid[name(OBJ.mjOBJ_BODY, "arm")]
         other = name(OBJ.mjOBJ_BODY, "other_hand")
@@ -180,6 +182,7 @@ class HandSim:
         mocap = d.mocap_pos
         every = self.params.load_every if self.params.record_load else 0
         loads, tensions = [], []
+        poses: list[tuple[float, float]] = []
         for k in range(self.n_sub):
             if arm is not None:
                 mocap[self._arm_mocap] = arm[k]
@@ -189,11 +192,17 @@ class HandSim:
                 servo(d, targets)
             step(m, d)
             acc_c += d.sensordata[cells]
-            if every and k % every == every - 1:
+            self._substeps += 1
+            # every ``every``-th physics step of the trial (not of the period: evenly spaced whatever the period)
+            if every and self._substeps % every == 0:
                 loads.append(float(np.linalg.norm(self.hand_force_on_tool_n())))
                 tensions.append(float(np.sum(self.io.tension_n(d))))
+                if self._rel0 is not None:
+                    pose = self.tool_pose()
+                    poses.append((float(d.time), pose.slide_mm, pose.rot_deg))
         if every:
             self.load_n, self.truth_tension_n = np.array(loads), np.array(tensions)
+            self.pose_samples = np.array(poses) if poses else np.zeros((0, 3))
         self.step_index += 1
         self._check_diverged()
         raw = self._reading(acc_c / self.n_sub)
@@ -361,7 +370,7 @@ class HandSim:
     #: the features of the arm's plan, per control period (see :meth:`plan`)
     PLAN_FEATURES = ("amplitude_m", "offset_m")
 
-    def plan(self, steps: int) -> NDArray[np.float64]:
+    def plan(self, steps: int, periods_per_row: int = 1) -> NDArray[np.float64]:
         """The arm's planned motion over the next ``steps`` control periods, ``(steps, 2)``: per
         period the mean planned stroke amplitude (m; 0 at rest, faded at a bout's ends) and the
         mean distance of the planned wrist position from its rest pose (m: where in the stroke the
@@ -371,16 +380,20 @@ class HandSim:
 
         (Why not the planned acceleration: the scripted arm jumps where one cycle's amplitude
         meets the next's, and a finite-difference acceleration there is a spike of ~100 m/s^2
-        that swamps the rest; position and amplitude carry the same timing without it.)"""
+        that swamps the rest; position and amplitude carry the same timing without it.)
+
+        ``periods_per_row``: each row covers that many of the simulation's periods (the sensors
+        faster than the control rate: a row per control period)."""
         out = np.zeros((steps, len(self.PLAN_FEATURES)))
         if self.task_started_at_s is None:
             return out
-        times = self.d.time + self.m.opt.timestep * np.arange(steps * self.n_sub)
+        per = self.n_sub * max(1, int(periods_per_row))
+        times = self.d.time + self.m.opt.timestep * np.arange(steps * per)
         self._advance_cycles(float(self.d.time))
         _, amp = self._phase_amp(times)
         arm, _ = self._arm_positions(times)
-        out[:, 0] = amp.reshape(steps, self.n_sub).mean(axis=1)
-        out[:, 1] = np.linalg.norm(arm - self._arm_home, axis=1).reshape(steps, self.n_sub).mean(axis=1)
+        out[:, 0] = amp.reshape(steps, per).mean(axis=1)
+        out[:, 1] = np.linalg.norm(arm - self._arm_home, axis=1).reshape(steps, per).mean(axis=1)
         return out
 
     # --- procedures -------------------------------------------------------------------------

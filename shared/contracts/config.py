@@ -279,10 +279,38 @@ class ControlConfig(_Section):
         "scheduling. Needs CAP_SYS_NICE or an rtprio limit; refused, a service says so and runs normally.",
     )
 
+    sensor_rate_hz: float = Field(
+        0.0,
+        ge=0,
+        le=1000,
+        description="The sensors' rate, Hz: the hand reads (and hand_io's reflex acts) this often, a whole multiple of "
+        "rate_hz; the search, the model's step, recording and training stay at rate_hz. 0: the control rate.",
+    )
+
+    @model_validator(mode="after")
+    def _sensors_a_multiple(self) -> "ControlConfig":
+        if self.sensor_rate_hz:
+            k = self.sensor_rate_hz / self.rate_hz
+            if k < 1 - 1e-9 or abs(k - round(k)) > 1e-6:
+                raise ValueError(
+                    f"control.sensor_rate_hz ({self.sensor_rate_hz:g}) must be a whole multiple of control.rate_hz ({self.rate_hz:g})"
+                )
+        return self
+
     @property
     def period_s(self) -> float:
         """Control period in seconds."""
         return 1.0 / self.rate_hz
+
+    @property
+    def sensor_hz(self) -> float:
+        """The sensors' rate, Hz (the control rate unless ``sensor_rate_hz`` is set)."""
+        return self.sensor_rate_hz or self.rate_hz
+
+    @property
+    def readings_per_step(self) -> int:
+        """Driver readings per control step (1 unless the sensors are faster)."""
+        return max(1, round(self.sensor_hz / self.rate_hz))
 
 
 class BusConfig(_Section):
@@ -338,8 +366,42 @@ class BusConfig(_Section):
         return f"grasp/{self.hand_id}/"
 
 
+class ReflexConfig(_Section):
+    """hand_io's reflex: a bounded rule, not a controller (docs/design.md, 'The reflex at the sensors'
+    rate'). A command that carries a reference (``Command.reflex_ref_n``: the load-cell force the
+    model expects) arms it; at every reading until the next command, a shortfall below the
+    reference squeezes every channel by ``gain x shortfall``, the squeeze letting go at
+    ``decay_per_s``, within these limits. Off in hold, and dropped when the watchdog holds."""
+
+    enabled: bool = Field(
+        True, description="Whether hand_io runs a reflex a command asks for (false: commands' references are ignored)."
+    )
+    max_mm: float = Field(
+        3.0, ge=0, le=20, description="The most extra squeeze, mm (on top of the command, inside [u_min, u_max])."
+    )
+    max_step_mm: float = Field(
+        1.5, gt=0, le=20, description="The most the reflex squeeze may grow from one reading to the next, mm: its own rate limit."
+    )
+    max_gain_mm_per_n: float = Field(
+        0.5, ge=0, le=10, description="The largest gain a command may ask for, mm per N of shortfall."
+    )
+    deadband_n: float = Field(
+        0.0, ge=0, description="A shortfall up to this is no shortfall, N (the load cells' noise and the ripple within a period)."
+    )
+    decay_per_s: float = Field(
+        0.59,
+        gt=0,
+        lt=1,
+        description="The share of the squeeze still there a second later once the shortfall has gone (0.9 per 200 ms).",
+    )
+
+
 class HandIOConfig(_Section):
     """The safety gate at the hand."""
+
+    reflex: ReflexConfig = Field(
+        default_factory=ReflexConfig, description="hand_io's reflex at the sensors' rate (bounded rule)."
+    )
 
     max_du_per_step: float = Field(
         0.5, gt=0, description="Rate limit: largest change of u per control step, model units (0.5 = 5 mm)."

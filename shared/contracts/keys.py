@@ -57,6 +57,7 @@ TABLE: dict[str, KeySpec] = {
             queriers=("operator",) + CONTROLLERS,
         ),
         KeySpec("hand/events", "pub", msgs.HandEvent, owners=("hand_io",)),
+        KeySpec("hand/reflex", "pub", msgs.ReflexRecord, owners=("hand_io",)),
         KeySpec("sim/control", "query", msgs.SimRequest, msgs.SimReply, owners=("sim_hand",), queriers=("operator",)),
         KeySpec("sim/truth", "pub", msgs.SimTruth, owners=("sim_hand",)),
         KeySpec("arm/plan", "pub", msgs.ArmPlan, owners=DRIVERS),

@@ -124,6 +124,28 @@ class HandState(Message):
         False,
         description="The hand advances only when answered (lockstep clock): a controller may take its time, deterministically.",
     )
+    reading: int | None = Field(
+        None,
+        ge=0,
+        description="The driver's reading this state ends on (its step counter; with the sensors faster than the "
+        "control rate, control.sensor_rate_hz, several readings make one control step). None: the same as step.",
+    )
+    sent_s: float | None = Field(
+        None, description="When hand_io published it, s on the wall clock (UNIX time): the start of the state's age."
+    )
+    held: bool = Field(
+        False,
+        description="The period ending at this state ran on a held command: none came for the state before in time "
+        "(a deadline miss; real time).",
+    )
+    reflex_mm: float = Field(
+        0.0, ge=0, description="hand_io's reflex squeeze on top of u_applied at this reading, mm (common to every channel)."
+    )
+    cmd_age_ms: float | None = Field(
+        None,
+        description="Age of the command that drove the period ending at this state when hand_io applied it (wrote it to "
+        "the hand), from when it was made, ms (wall clock; None: no command drove it).",
+    )
 
 
 class Command(Message):
@@ -134,6 +156,42 @@ class Command(Message):
     controller: str = Field(..., min_length=1, description="Who sends it: must be hand_io's active controller.")
     u: FloatList = Field(..., description="u[t+1], model units (mm/10 from l_target_0).")
     model_version: str = Field("", description="Version of the model that produced it (optimizer).")
+    made_s: float | None = Field(
+        None, description="When it was made (published), s on the wall clock (UNIX time): the state's age is made_s - sent_s."
+    )
+    reflex_ref_n: float | None = Field(
+        None,
+        ge=0,
+        description="For hand_io's reflex (docs/design.md, 'The reflex at the sensors' rate'): the summed load-cell force the "
+        "model expects until the next command, N. Every reading that falls short of it squeezes extra, within the "
+        "reflex's own limits (hand_io.reflex). None: no reflex from this command.",
+    )
+    reflex_gain_mm_per_n: float = Field(
+        0.0, ge=0, description="The reflex's extra squeeze per N of shortfall, mm (clamped to hand_io.reflex.max_gain_mm_per_n)."
+    )
+    reflex_mm: float = Field(
+        0.0, ge=0, description="The controller's own reflex squeeze inside u, mm (for the record: the reflex's latency)."
+    )
+
+
+class ReflexRecord(Message):
+    """hand_io's record of a reflex squeeze going out (``hand/reflex``): whenever the reflex's share of
+    the command in effect rises, from hand_io's own reflex at a reading or from a controller's command.
+    The trial harness measures the reflex's latency from these (docs/holding.md)."""
+
+    SCHEMA: ClassVar[str] = "grasp.ReflexRecord/1"
+    step: int = Field(..., ge=0, description="The control step it went out in (the last HandState's).")
+    reading: int = Field(
+        ..., ge=0, description="The driver reading it answers (hand_io's reflex) or the last one in (a controller's)."
+    )
+    at_s: float = Field(..., description="When the targets carrying it went to the hand, s on the wall clock (UNIX time).")
+    reflex_mm: float = Field(..., ge=0, description="The reflex squeeze now in the targets, mm (common to every channel).")
+    source: Literal["hand_io", "controller"] = Field(
+        ..., description="Whose reflex: hand_io's rule at a reading, or the controller's."
+    )
+    shortfall_n: float | None = Field(
+        None, description="hand_io's reflex: how far the reading fell below the expected load-cell force, N."
+    )
 
 
 class ControlRequest(Message):
@@ -155,6 +213,9 @@ class ControlReply(Reply):
     step: int = Field(..., ge=0, description="Current step.")
     keep_id: int = Field(0, ge=0, description="Current s_keep capture counter.")
     s_keep: FloatList | None = Field(None, description="Current s_keep.")
+    reading: int | None = Field(
+        None, ge=0, description="The driver reading of the current step (the sensors faster than the control rate: step x k)."
+    )
     counters: dict[str, int] = Field(
         default_factory=dict,
         description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), callback_error:<key>, loop_error.",
@@ -243,6 +304,15 @@ class SimTruth(Message):
         default_factory=list, description="The summed muscle tension at the same samples (no sensor noise), N."
     )
     load_dt_s: float = Field(0.0, ge=0, description="The interval between those samples, s (0: not recorded).")
+    sample_t_s: FloatList = Field(default_factory=list, description="The hand's clock at the tool's pose samples below, s.")
+    slide_samples_mm: FloatList = Field(
+        default_factory=list, description="The tool's slide at the load samples' instants, mm (the slip's speed at 80 Hz)."
+    )
+    rot_samples_deg: FloatList = Field(default_factory=list, description="The tool's turn at the same instants, deg.")
+    hand_time_s: float | None = Field(None, ge=0, description="The hand's clock at the reading, s.")
+    sent_s: float | None = Field(
+        None, description="When the reading went out, s on the wall clock (UNIX time): the samples' instants on the wall clock."
+    )
     arm_path_m: float = Field(0.0, ge=0, description="The arm's (wrist's) path since the task started, m: the task's work.")
     stroke_scale: float = Field(
         1.0, gt=0, description="The scale of the arm's next drawn stroke (x its planned amplitude): below 1 when slowed."

@@ -63,8 +63,12 @@ class DriverServer:
         on_published: Callable[[int, int], None] | None = None,
         before_published: Callable[[int, int], None] | None = None,
         on_write_error: Callable[[int, Exception], None] | None = None,
+        readings_per_step: int = 1,
     ):
+        """``readings_per_step``: the readings of one control step (control.readings_per_step):
+        a new grasp's first reading then starts a control step (its step counter a multiple of it)."""
         self.bus = bus
+        self.readings_per_step = max(1, int(readings_per_step))
         self.driver = driver
         self.name = name
         self.clock: ClockMode = clock or getattr(driver, "clock", "realtime")
@@ -106,7 +110,8 @@ class DriverServer:
         with self.lock:
             old, self.driver = self.driver, driver
             old.close()
-            self.step += 1
+            k = self.readings_per_step
+            self.step = (self.step // k + 1) * k  # the next control step's first reading (k = 1: the next)
             self.episode += 1
             self._episode_from_step = self.step
             self._held_m = None  # the new grasp holds its own posture

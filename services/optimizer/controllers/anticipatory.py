@@ -39,7 +39,7 @@ from pydantic import Field
 from grasp_stabilizer.services.optimizer.engine.core import GraspStabilizer, StepJob, StepResult
 from grasp_stabilizer.shared.contracts.config import Config, with_overrides
 from grasp_stabilizer.shared.contracts.controllers import ControllerSettings, ControllerSpec, settings_for
-from grasp_stabilizer.shared.contracts.units import length_mm_to_model, tension_n_to_model
+from grasp_stabilizer.shared.contracts.units import length_mm_to_model, loadcell_model_to_n, tension_n_to_model
 from grasp_stabilizer.shared.model.predictive_model import FoldedNetwork
 
 #: This file's controllers, as the registry reads it from the source without importing the file
@@ -77,6 +77,17 @@ CONTROLLERS = (
         settings="Settings",
         section="anticipatory",
         order=71,
+    ),
+    ControllerSpec(
+        name="anticipatory-fastreflex",
+        impl="AnticipatoryFastReflex",
+        summary="the anticipatory stabilizer with its reflex at the hand: hand_io's bounded rule at every reading (the sensors' rate), against the model's expected load",
+        conditions={"anticipatory-fastreflex": "plan"},
+        colours={"anticipatory-fastreflex": "#9e1f63"},
+        uses_plan=True,
+        settings="Settings",
+        section="anticipatory",
+        order=74,
     ),
     ControllerSpec(
         name="anticipatory-noeffort",
@@ -194,6 +205,9 @@ class AnticipatoryStabilizer(GraspStabilizer):
     """The paper's search over a motion-aware model, with an effort term and a reflex (module doc)."""
 
     uses_plan = True  # the optimizer node hands it the arm's plan before each step
+    #: where the reflex runs: here, once per control step (False), or at hand_io, at every reading
+    #: of the sensors (True: each command carries the load the model expects; docs/design.md)
+    reflex_at_hand = False
 
     @staticmethod
     def configure(cfg: Config) -> Config:
@@ -256,7 +270,7 @@ class AnticipatoryStabilizer(GraspStabilizer):
             ctx = np.concatenate([ctx, self.plan.window(self.T).ravel()])
         self._s, self._ctx = s, ctx
         # the reflex: the load cells fell short of what the model predicted for this step
-        if self._c_pred is not None and self.ac.reflex_gain > 0:
+        if self._c_pred is not None and self.ac.reflex_gain > 0 and not self.reflex_at_hand:
             shortfall = max(0.0, self._c_pred - float(np.sum(s[self.n_m :])))
             self.reflex = min(self._reflex_max, self.ac.reflex_decay * self.reflex + self.ac.reflex_gain * shortfall)
         target = np.asarray(s_keep, dtype=np.float64) - self._effort
@@ -291,6 +305,12 @@ class AnticipatoryStabilizer(GraspStabilizer):
         if self.reflex > 0:
             res.u_next = np.clip(res.u_next - self.reflex, self.u_min, self.u_max)
         res.info.update(reflex_mm=float(self.reflex * 10.0), plan_fallback=int(self.plan.age > 0 or self.plan.rows is None))
+        if self.reflex_at_hand and self._c_pred is not None:
+            # the same reference and gain, for hand_io's rule at every reading (u per C in model units
+            # is mm per N: 0.1 u per N/10 = 0.1 mm per N)
+            res.info.update(
+                reflex_ref_n=max(0.0, float(loadcell_model_to_n(self._c_pred))), reflex_gain_mm_per_n=self.ac.reflex_gain
+            )
         return res
 
 
@@ -301,6 +321,13 @@ class AnticipatoryNoReflex(AnticipatoryStabilizer):
     def configure(cfg: Config) -> Config:
         cfg = AnticipatoryStabilizer.configure(cfg)
         return with_overrides(cfg, {"controllers.anticipatory.reflex_gain": 0.0})
+
+
+class AnticipatoryFastReflex(AnticipatoryStabilizer):
+    """The reflex at the hand (``anticipatory-fastreflex``): the search as ``anticipatory``'s, its
+    reflex run by hand_io at every reading against the load the model expects (docs/design.md)."""
+
+    reflex_at_hand = True
 
 
 class AnticipatoryNoEffort(AnticipatoryStabilizer):

@@ -229,8 +229,20 @@ class OptimizerNode(WorkerNode):
                     continue
                 if not controllers.get(alg).needs_model:
                     version = ""  # no model behind this command
+                info = res.info
                 hs.bus.publish(
-                    "hand/command", Command(step=state.step, controller=CONTROLLER, u=res.u_next.tolist(), model_version=version)
+                    "hand/command",
+                    Command(
+                        step=state.step,
+                        controller=CONTROLLER,
+                        u=res.u_next.tolist(),
+                        model_version=version,
+                        made_s=time.time(),
+                        # a controller that hands its reflex to hand_io says what the load cells should read
+                        reflex_ref_n=info.get("reflex_ref_n"),
+                        reflex_gain_mm_per_n=float(info.get("reflex_gain_mm_per_n", 0.0)),
+                        reflex_mm=float(info.get("reflex_mm", 0.0)),
+                    ),
                 )
                 hs.st.steps += 1
                 sent.append((hs, state, recv, res, version, net, alg, tracker, (time.perf_counter() - recv) * 1e3))
