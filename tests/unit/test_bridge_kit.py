@@ -19,7 +19,7 @@ from grasp_stabilizer.shared.contracts.msgs import (
     RawSensorsMsg,
     TargetsMsg,
 )
-from grasp_stabilizer.shared.contracts.sensing import RawSensors
+from grasp_stabilizer.shared.contracts.sensing import RawSensors, target_length_m
 from grasp_stabilizer.shared.hand.bridge import DriverServer
 from grasp_stabilizer.shared.hand.driver import DriverLimits
 from grasp_stabilizer.shared.runtime.bus import InMemoryBus, wait_for
@@ -232,6 +232,46 @@ def test_real_time_targets_reach_a_concurrent_driver_at_once_others_before_the_n
         else:
             assert at == handed + 1
     finally:
+        server.close()
+
+
+def test_real_time_hand_io_writes_a_command_as_it_arrives_not_at_the_next_reading():
+    """The hand holds the latest target: a command answering state k must reach it while the hand
+    is still in period k, or it acts a period late (a period of dead time the lockstep trials never
+    had). Each state says how old its command was when applied and whether the hand held instead."""
+    bus = InMemoryBus()
+    hand = RealtimeHand(period_s=0.4)
+    server = DriverServer(bus, hand, name="rt").start()
+    stop = ServiceStop()
+    states: list[HandState] = []
+
+    def answer(st: HandState) -> None:
+        if st.mode == "stabilize":
+            states.append(st)
+            with hand.cv:
+                handed = hand.readings
+            cmd = Command(step=st.step, controller="optimizer", u=[-0.05 * len(states)] * 4, made_s=time.time())
+            answered.append((st.step, handed))
+            threading.Thread(target=bus.publish, args=("hand/command", cmd)).start()
+
+    answered: list[tuple[int, int]] = []
+    bus.subscribe("hand/state", answer)
+    node = _hand_io(bus, stop, **{"control.rate_hz": 2.5})
+    try:
+        bus.query("hand/control", ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
+        wait_for(lambda: len(states) >= 4, 10, "states")
+        with hand.cv:
+            writes = list(hand.writes)
+        for j, (step, handed) in enumerate(answered[:3]):
+            want = target_length_m(np.full(4, -0.05 * (j + 1)), L0)
+            at = [n for n, w in writes if np.allclose(w, want)]
+            assert at and at[0] == handed, (step, handed, at)  # written before the next reading went out
+        later = states[1:4]
+        assert not any(st.held for st in later)
+        assert all(st.cmd_age_ms is not None and 0 <= st.cmd_age_ms < 200 for st in later)
+    finally:
+        stop.set()
+        node.close()
         server.close()
 
 
