@@ -52,7 +52,19 @@ EXPERIMENTS: tuple[str, ...] = experiments_all()
 COARSE_FRONTIER = frontier_conditions(tuple(float(k) for k in range(6)))
 
 #: The tool fields that describe the motion, not the tool: models are shared across them.
-MOTION_FIELDS = ("bout_work_s", "bout_rest_s", "tempo_jitter", "amplitude_jitter", "arm_scale", "arm_listens")
+MOTION_FIELDS = (
+    "bout_work_s",
+    "bout_rest_s",
+    "tempo_jitter",
+    "amplitude_jitter",
+    "arm_scale",
+    "arm_listens",
+    "plan_late_ms",
+    "plan_amp_error",
+    "plan_time_error_ms",
+    "plan_unannounced",
+    "plan_none",
+)
 
 #: A condition may name how the simulated arm moves, after an ``@``: ``anticipatory@listen`` (the
 #: arm listens to the grip forecast: services/sim_hand/arm.py), ``anticipatory@arm:0.8`` (every
@@ -60,6 +72,16 @@ MOTION_FIELDS = ("bout_work_s", "bout_rest_s", "tempo_jitter", "amplitude_jitter
 #: condition's before the ``@``.
 ARM_LISTENS = "listen"
 ARM_SCALED = "arm"
+#: ... or how its plan differs from what it does (services/sim_hand/plan_errors.py): ``@plan:late``
+#: (each plan up to 200 ms late), ``@plan:off`` (each stroke +-20 % and +-100 ms off its
+#: announcement), ``@plan:unannounced`` (bouts start and stop unannounced), ``@plan:none`` (no plan)
+ARM_PLAN = "plan"
+PLAN_ERRORS: dict[str, dict[str, float]] = {
+    "late": {"plan_late_ms": 200.0},
+    "off": {"plan_amp_error": 0.2, "plan_time_error_ms": 100.0},
+    "unannounced": {"plan_unannounced": 1.0},
+    "none": {"plan_none": 1.0},
+}
 
 
 def split_arm(condition: str) -> tuple[str, dict[str, float]]:
@@ -71,6 +93,10 @@ def split_arm(condition: str) -> tuple[str, dict[str, float]]:
     if arm == ARM_LISTENS:
         return base, {"arm_listens": 1.0}  # (a tool override is a number: 1 is on)
     name, sep, value = arm.partition(":")
+    if name == ARM_PLAN and sep:
+        if value not in PLAN_ERRORS:
+            raise ValueError(f"condition {condition!r}: unknown plan {value!r} (after @plan: {', '.join(PLAN_ERRORS)})")
+        return base, dict(PLAN_ERRORS[value])
     if name == ARM_SCALED and sep:
         try:
             scale = float(value)
@@ -80,7 +106,8 @@ def split_arm(condition: str) -> tuple[str, dict[str, float]]:
             raise ValueError(f"condition {condition!r}: the arm's scale must be in (0, 1], got {scale:g}")
         return base, {"arm_scale": scale}
     raise ValueError(
-        f"condition {condition!r}: unknown arm {arm!r} (after @: {ARM_LISTENS}, or {ARM_SCALED}:SCALE for a uniformly slowed arm)"
+        f"condition {condition!r}: unknown arm {arm!r} (after @: {ARM_LISTENS}, {ARM_SCALED}:SCALE for a uniformly slowed "
+        f"arm, or {ARM_PLAN}:{'|'.join(PLAN_ERRORS)} for a plan that differs from the motion)"
     )
 
 

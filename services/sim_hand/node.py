@@ -12,8 +12,11 @@ import threading
 import time
 from typing import Any, Callable
 
+import numpy as np
+
 from grasp_stabilizer.services.sim_hand.arm import ListeningArm
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
+from grasp_stabilizer.services.sim_hand.plan_errors import LatePlans
 from grasp_stabilizer.services.sim_hand.scene import ToolError, tool_params
 from grasp_stabilizer.services.sim_hand.viz import log_scene, part_of_geoms, scene_arrays
 from grasp_stabilizer.shared.contracts.config import Config
@@ -44,6 +47,7 @@ class SimHandNode:
         self.arm: ListeningArm | None = None
         self._forecasts: dict[int, bool | None] = {}
         self._fc_cv = threading.Condition()
+        self.late: LatePlans | None = None  # the tool's plans that reach the hand late
         self.listen_misses = 0  # lockstep: strokes drawn without the forecast they waited for
         self.k = cfg.control.readings_per_step  # readings per control step (the sensors may be faster)
         self.server = DriverServer(
@@ -65,6 +69,12 @@ class SimHandNode:
         sim = drv.sim
         listens = sim is not None and sim.tool.arm_listens
         self.arm = ListeningArm.from_settings(self.sc.listening) if listens else None
+        late = sim.tool.plan_late_ms if sim is not None else 0.0
+        self.late = (
+            LatePlans(late / 1e3, 1.0 / self.cfg.control.rate_hz, np.random.default_rng([sim.seed, 4]))
+            if late > 0 and sim
+            else None
+        )
         with self._fc_cv:
             self._forecasts.clear()
 
@@ -123,8 +133,12 @@ class SimHandNode:
             self.mon.text("events", "sim_hand: task started", step=k)
         if self.arm is not None and drv.sim is not None:
             self._listen(k)
-        if self.sc.plan_steps > 0 and k % self.k == 0:  # a plan per control step, its rows per control period
+        tool = drv.sim.tool if drv.sim is not None else None
+        if self.sc.plan_steps > 0 and k % self.k == 0 and not (tool is not None and tool.plan_none):
+            # a plan per control step, its rows per control period (late, where the tool's arm says so)
             rows = drv.plan(self.sc.plan_steps, self.k)
+            if self.late is not None:
+                rows = self.late.pass_on(k // self.k, rows)
             self.bus.publish(
                 "arm/plan",
                 ArmPlan(

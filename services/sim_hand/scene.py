@@ -85,6 +85,21 @@ class ToolParams(BaseModel):
         description="The arm listens to the grip forecast (grip/forecast): each next stroke's amplitude scaled down "
         "when it says the grip will not hold, back up when it says it will (sim_hand.listening).",
     )
+    # the plan as a real arm's controller gives it (services/sim_hand/plan_errors.py; all off by default):
+    # what the arm announces on arm/plan against what it does - the motion itself is unchanged
+    plan_late_ms: float = Field(
+        0.0, ge=0, le=2000, description="The arm's plan reaches the hand late, by up to this (uniform per plan), ms."
+    )
+    plan_amp_error: float = Field(
+        0.0, ge=0, lt=1, description="The executed strokes' amplitude off the announced one, +- this fraction (per stroke)."
+    )
+    plan_time_error_ms: float = Field(
+        0.0, ge=0, le=1000, description="The executed strokes' timing off the announced one, +- this, ms (per stroke)."
+    )
+    plan_unannounced: bool = Field(
+        False, description="A bout starts and stops unannounced: the plan goes on as the arm moves now, working or at rest."
+    )
+    plan_none: bool = Field(False, description="No plan is published at all (a controller that takes one goes without).")
     task_params: dict[str, float] = Field(
         default_factory=dict,
         description="The task's own tool parameters, with their defaults (its task file declares them: Task.own_tool).",

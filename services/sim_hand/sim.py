@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp_stabilizer.services.sim_hand import tasks
+from grasp_stabilizer.services.sim_hand.plan_errors import PlanErrors
 from grasp_stabilizer.services.sim_hand.scene import HandName, Scene, TaskName, ToolParams, build_scene, tool_params
 from grasp_stabilizer.shared.contracts.sensing import RawSensors
 
@@ -126,6 +127,9 @@ class HandSim:
         # the motion's own seeded streams: the sensor noise (self.rng) never depends on them
         self._motion_rng = np.random.default_rng([seed, 1])
         self._bout_rng = np.random.default_rng([seed, 2])
+        # the arm's plan errors (off by default), drawn from their own stream: the motion's draws are
+        # the same with them or without
+        self.plan_errors = PlanErrors.of(self.tool, np.random.default_rng([seed, 3]), self._nominal_cycle_s)
         self._cycles: list[tuple[float, float, float]] = []  # (start s, period s, amplitude m), the current first
         self._bouts: list[tuple[float, float]] = []  # work windows (start s, end s)
         self._arm_home = self.scene.hand_pos.copy()
@@ -316,9 +320,13 @@ class HandSim:
             env[inside] = np.minimum(1.0, np.minimum((times[inside] - a) / ramp, (b - times[inside]) / ramp))
         return np.clip(env, 0.0, 1.0)
 
-    def _phase_amp(self, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def _phase_amp(
+        self, times: NDArray[np.float64], envelope_at: float | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Phase (rad) and amplitude (m) of the motion at ``times``; read only. Past the cycles
-        known so far the nominal cycle is assumed (what a plan that far ahead can know)."""
+        known so far the nominal cycle is assumed (what a plan that far ahead can know).
+        ``envelope_at``: the bouts' envelope as it is at that instant throughout (a plan that does
+        not announce a bout's start or stop)."""
         cy = self._cycles
         starts = np.array([c[0] for c in cy])
         periods = np.array([c[1] for c in cy])
@@ -332,10 +340,15 @@ class HandSim:
             nominal = self._nominal_cycle_s()
             phase[beyond] = 2 * np.pi * ((times[beyond] - end_known) / nominal % 1.0)
             amp[beyond] = self.tool.amplitude_m * self.stroke_scale
-        return phase, amp * self.envelope(times)
+        env = self.envelope(times) if envelope_at is None else self.envelope(np.array([envelope_at]))[0]
+        return phase, amp * env
 
-    def _arm_positions(self, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-        phase, amp = self._phase_amp(times)
+    def _arm_positions(
+        self, times: NDArray[np.float64], envelope_at: float | None = None, amp_scale: NDArray[np.float64] | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        phase, amp = self._phase_amp(times, envelope_at)
+        if amp_scale is not None:
+            amp = amp * amp_scale
         arm = np.tile(self._arm_home, (len(times), 1))
         other = None
         if self._other_mocap >= 0 and self._other_home is not None:
@@ -390,8 +403,16 @@ class HandSim:
         per = self.n_sub * max(1, int(periods_per_row))
         times = self.d.time + self.m.opt.timestep * np.arange(steps * per)
         self._advance_cycles(float(self.d.time))
-        _, amp = self._phase_amp(times)
-        arm, _ = self._arm_positions(times)
+        # what the arm announces: its motion, or - with plan errors - the motion off by a stroke's
+        # timing and amplitude error, its bouts' starts and stops left out (the motion is unchanged)
+        errs = self.plan_errors
+        at, scale, env_at = (
+            (times, None, None) if errs is None else errs.announced(times, float(self.d.time), self.task_started_at_s)
+        )
+        _, amp = self._phase_amp(at, env_at)
+        if scale is not None:
+            amp = amp * scale
+        arm, _ = self._arm_positions(at, env_at, scale)
         out[:, 0] = amp.reshape(steps, per).mean(axis=1)
         out[:, 1] = np.linalg.norm(arm - self._arm_home, axis=1).reshape(steps, per).mean(axis=1)
         return out
