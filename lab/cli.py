@@ -58,6 +58,12 @@ def experiment_cmd(
         None, "--draws", help="heldout: tool variants drawn per task (default 12), on held-out seeds (docs/method.md)."
     ),
     tasks: Optional[str] = typer.Option(None, "--tasks", help="heldout: comma-separated tasks to draw (default hammer,broom)."),
+    tools: Optional[str] = typer.Option(
+        None,
+        "--tools",
+        help="all: only these of its tools, comma-separated (e.g. hammer,broom,hammer-bouts), each with every condition "
+        "asked for; no training curves, no long run.",
+    ),
     tuning: bool = typer.Option(
         False, "--tuning", help="Run the trials on tuning seeds, to choose a setting (a page's runs use evaluation seeds)."
     ),
@@ -171,6 +177,7 @@ def experiment_cmd(
         draws=draws,
         tasks=tasks,
         tuning=tuning,
+        only=tools,
     )
     if topology not in ("peer", "router"):
         raise CliError(f"--topology must be peer or router, got {topology!r}")
@@ -186,7 +193,7 @@ def experiment_cmd(
 
     own_hand = cfg.sim_hand.hand == _hands.default()  # another hand's page never overwrites the project hand's
     rt = "" if clock == "lockstep" else "-realtime"  # a real-time page goes beside the lockstep one
-    if name == "all" and not quick:
+    if name == "all" and not quick and not tools:  # (some of its tools: no page by default)
         plots = plots or Path(("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}") + rt)
         doc = doc or Path(("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}") + rt + ".md")
     on_hand = ("" if own_hand else f"-{cfg.sim_hand.hand}") + rt
@@ -225,7 +232,15 @@ def experiment_cmd(
     if doc:
         write_results_md(out, doc, files, json_path)
         console.print(f"wrote {doc}")
-    if name == "all" and not quick and own_hand and clock == "lockstep" and readme is not None and update_readme(readme, out):
+    if (
+        name == "all"
+        and not quick
+        and not tools
+        and own_hand
+        and clock == "lockstep"
+        and readme is not None
+        and update_readme(readme, out)
+    ):
         console.print(f"wrote the results table of {readme}")
     for run_name, res in out["experiments"].items():
         _print_summary(run_name, res)

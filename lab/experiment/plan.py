@@ -182,9 +182,12 @@ def make_plan(
     draws: int | None = None,
     tasks: str | list[str] | tuple[str, ...] | None = None,
     tuning: bool = False,
+    only: str | list[str] | tuple[str, ...] | None = None,
 ) -> Plan:
     """Check everything asked for and resolve it into a :class:`Plan`; :class:`ExperimentError`
-    with a clear message otherwise (before any service starts or any simulation runs)."""
+    with a clear message otherwise (before any service starts or any simulation runs).
+    ``only``: `all`'s tools by name (its tasks and variants, e.g. ``hammer,hammer-bouts``), each
+    with every condition asked for; no training curves and no long run."""
     asked_conditions = bool(conditions)
     _check_durations(long_s, pre_roll_s)
     _check_experiment(experiment, task, draws, tasks)
@@ -201,10 +204,13 @@ def make_plan(
     if quick:
         trials, seconds, training_seeds, epochs = 1, seconds or 3.0, 1, epochs or 3
     runs = _build_runs(experiment, task, overrides, seconds, conds, draw_tasks, draw_seeds)
+    picked = _pick_tools(experiment, runs, only, conds)
+    if picked is not None:
+        runs, long_s = picked, 0.0
     return Plan(
         experiment=experiment,
         runs=runs,
-        training=experiment in ("training", "all"),
+        training=experiment in ("training", "all") and picked is None,
         trials=trials,
         seed=seed,
         conditions=conds,
@@ -388,6 +394,22 @@ def _build_runs(
         except (ToolError, TypeError) as err:
             raise ExperimentError(f"{r.name}: {err}") from None
     return tuple(runs)
+
+
+def _pick_tools(
+    experiment: str, runs: tuple[TaskRun, ...], only: str | list[str] | tuple[str, ...] | None, conds: tuple[str, ...]
+) -> tuple[TaskRun, ...] | None:
+    """`all`'s runs named by ``only``, each with every condition of ``conds``; None without ``only``."""
+    if not only:
+        return None
+    names = [n.strip() for n in (only.split(",") if isinstance(only, str) else only) if n.strip()]
+    if experiment != "all":
+        raise ExperimentError("--tools picks tools of `all` (e.g. `experiment all --tools hammer,hammer-bouts`)")
+    by_name = {r.name: r for r in runs}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise ExperimentError(f"--tools: unknown {', '.join(unknown)} (all's tools: {', '.join(by_name)})")
+    return tuple(TaskRun(r.name, r.task, r.tool, r.seconds) for r in (by_name[n] for n in names))
 
 
 def _variant_runs(seconds: float | None, conds: tuple[str, ...]) -> list[TaskRun]:
