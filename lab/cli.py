@@ -130,7 +130,7 @@ def experiment_cmd(
         "lockstep",
         "--clock",
         help="lockstep (the hand waits for each command: deterministic) or realtime (the hand on the machine's clock, "
-        "every service free-running as deployed; the page goes beside the lockstep one, docs/results-realtime.md for all).",
+        "every service free-running as deployed; all's page goes beside the lockstep one, docs/results-all-realtime.md).",
     ),
     settings_from: Optional[Path] = typer.Option(
         None,
@@ -192,11 +192,13 @@ def experiment_cmd(
     from grasp_stabilizer.services.sim_hand import hands as _hands
 
     own_hand = cfg.sim_hand.hand == _hands.default()  # another hand's page never overwrites the project hand's
-    rt = "" if clock == "lockstep" else "-realtime"  # a real-time page goes beside the lockstep one
+    # a real-time page goes beside the lockstep one (docs/results-realtime.md compares the two: lab/studies/clocks.py)
+    rt = "" if clock == "lockstep" else "-all-realtime"
     if name == "all" and not quick and not tools:  # (some of its tools: no page by default)
-        plots = plots or Path(("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}") + rt)
-        doc = doc or Path(("docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}") + rt + ".md")
-    on_hand = ("" if own_hand else f"-{cfg.sim_hand.hand}") + rt
+        base = "docs/results" if own_hand else f"docs/results-{cfg.sim_hand.hand}"
+        plots = plots or Path(base + rt)
+        doc = doc or Path(base + rt + ".md")
+    on_hand = ("" if own_hand else f"-{cfg.sim_hand.hand}") + ("" if clock == "lockstep" else "-realtime")
     json_path = json_path or Path(
         f"runs/experiment-{name}{'-' + target if target else ''}{on_hand}{'-quick' if quick else ''}.json"
     )

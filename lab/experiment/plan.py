@@ -74,13 +74,13 @@ ARM_LISTENS = "listen"
 ARM_SCALED = "arm"
 #: ... or how its plan differs from what it does (services/sim_hand/plan_errors.py): ``@plan:late``
 #: (each plan up to 200 ms late), ``@plan:off`` (each stroke +-20 % and +-100 ms off its
-#: announcement), ``@plan:unannounced`` (bouts start and stop unannounced), ``@plan:none`` (no plan)
+#: announcement), ``@plan:unannounced`` (bouts start and stop unannounced), ``@plan:missing`` (no plan)
 ARM_PLAN = "plan"
 PLAN_ERRORS: dict[str, dict[str, float]] = {
     "late": {"plan_late_ms": 200.0},
     "off": {"plan_amp_error": 0.2, "plan_time_error_ms": 100.0},
     "unannounced": {"plan_unannounced": 1.0},
-    "none": {"plan_none": 1.0},
+    "missing": {"plan_none": 1.0},
 }
 
 

@@ -350,7 +350,7 @@ class Harness:
             return None
         exps = self.reference.get("experiments", {})
         if run.name not in exps:
-            raise ValueError(f"--settings-from: the reference run has no {run.name!r} (it has {', '.join(exps) or 'none'})")
+            raise ValueError(f"--settings-from: the reference run has no {run.name!r} (it has {', '.join(exps) or 'no tool'})")
         return exps[run.name]
 
     @staticmethod

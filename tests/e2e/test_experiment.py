@@ -54,6 +54,8 @@ FIELDS = {
     "arm_path_m",
     "work_m",
     "stroke_scale_mean",
+    "timing",
+    "reflex",
     "error",
 }
 
@@ -214,7 +216,7 @@ def test_trials_dealt_to_two_hands_give_the_rows_of_one(tmp_path):
     lines: list[str] = []
     two = run_experiment(plan, build_config(), tmp_path / "cache", log=lines.append, hands=2)
     assert two["hands"] == 2 and any("from the cache" in x for x in lines)  # the same model, not a new one
-    timed = {"opt_median_ms", "opt_p99_ms"}  # wall-clock figures
+    timed = {"opt_median_ms", "opt_p99_ms", "timing", "reflex"}  # wall-clock figures
     for cond, rows in one["conditions"].items():
         assert [r["seed"] for r in two["conditions"][cond]] == [r["seed"] for r in rows] == [50_000, 50_001]  # evaluation seeds
         for a, b in zip(rows, two["conditions"][cond]):

@@ -1,0 +1,208 @@
+"""Lockstep against real time: the same tools, seeds, settings and models, side by side.
+
+    python -m grasp_stabilizer.lab.studies.clocks LABEL=RUN.json [LABEL=RUN.json ...] --out docs/results-realtime.md
+        [--json docs/results-realtime/clocks.json] [--reference LABEL]
+
+Each RUN is the JSON of an ``experiment`` run (``--clock lockstep`` or ``realtime``, the sensors at
+their rate, the machine idle or loaded); the first (or ``--reference``) is the one the others are
+read against. Per tool and condition the page gives how often it held and how far the tool went
+(p95 slide and turn, mean over trials with its 95 % interval), the tension against T_min, and for
+the runs on the wall clock how old the states and commands were, the share of held steps and the
+reflex's latency (from a slip's onset to the first squeeze that answers it). A real-time figure
+inside the reference's interval is marked; one outside it is named in the verdicts below the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from grasp_stabilizer.lab.yardstick import bootstrap_mean_ci
+
+HOLDING = ("slide_p95_mm", "turn_p95_deg")
+
+
+def _ci(vals: list[float]) -> tuple[float, tuple[float, float] | None]:
+    a = np.array([v for v in vals if v is not None], dtype=np.float64)
+    return (float(np.mean(a)) if len(a) else float("nan")), (bootstrap_mean_ci(a) if len(a) > 1 else None)
+
+
+def _fmt(m: float, ci: tuple[float, float] | None, f: str = ".2f") -> str:
+    return f"{m:{f}}" + ("" if ci is None else f" [{ci[0]:{f}}, {ci[1]:{f}}]")
+
+
+def _pooled(rows: list[dict[str, Any]], key: str, stat: str) -> float | None:
+    vals = [r["timing"][key][stat] for r in rows if r.get("timing") and r["timing"][key][stat] is not None]
+    return None if not vals else float(np.median(vals) if stat == "median" else np.max(vals))
+
+
+def condition_figures(exp: dict[str, Any], cond: str) -> dict[str, Any]:
+    """One condition's figures on one tool of one run."""
+    rows = [r for r in exp["conditions"].get(cond, []) if r.get("error") is None]
+    fr = exp.get("frontier") or {}
+    out: dict[str, Any] = {"trials": len(exp["conditions"].get(cond, [])), "ok": len(rows)}
+    sm = exp["summary"].get(cond, {})
+    out["held"] = sm.get("trials_holding", sm.get("held_full"))
+    out["verdict"] = sm.get("verdict")
+    for k in HOLDING:
+        out[k] = _ci([r[k] for r in rows])
+    # tension against T_min (the reference's firm curve, with its interval): the page's own figure
+    ratio = (fr.get("tension_ratio") or {}).get(cond)
+    ci = (fr.get("tension_ratio_ci") or {}).get(cond)
+    out["ratio"] = (float("nan"), None) if ratio is None else (ratio, None if ci is None else tuple(ci))
+    timed = [r for r in rows if r.get("timing")]
+    out["state_age_p95_ms"] = _pooled(timed, "state_age_ms", "p95")
+    out["cmd_age_p95_ms"] = _pooled(timed, "cmd_age_ms", "p95")
+    held = [r["timing"]["held_share"] for r in timed]
+    out["held_share"] = float(np.mean(held)) if held else None
+    out["held_steps"] = int(sum(len(r["timing"]["held_steps"]) for r in timed))
+    lat = [x for r in rows if r.get("reflex") for x in r["reflex"]["latencies_ms"]]
+    slips = sum(r["reflex"]["slips"] for r in rows if r.get("reflex"))
+    out["reflex"] = {
+        "slips": slips,
+        "answered": len(lat),
+        "median_ms": float(np.median(lat)) if lat else None,
+        "p95_ms": float(np.percentile(lat, 95)) if lat else None,
+        "max_ms": float(np.max(lat)) if lat else None,
+        "squeezes_per_s": float(np.mean([r["reflex"]["squeezes_per_s"] for r in rows if r.get("reflex")])) if rows else None,
+    }
+    return out
+
+
+def inside(ref: tuple[float, tuple[float, float] | None], val: tuple[float, Any]) -> bool | None:
+    """Whether ``val``'s mean lies inside ``ref``'s interval (None: no interval)."""
+    if ref[1] is None or not np.isfinite(val[0]):
+        return None
+    return bool(ref[1][0] - 1e-9 <= val[0] <= ref[1][1] + 1e-9)
+
+
+def compare(runs: dict[str, dict[str, Any]], reference: str) -> dict[str, Any]:
+    """Every tool and condition of the runs: the figures per run, and against the reference's intervals."""
+    out: dict[str, Any] = {"runs": {}, "tools": {}}
+    for label, res in runs.items():
+        out["runs"][label] = {
+            "command": res.get("command", ""),
+            "clock": res.get("clock", "lockstep"),
+            "sensor_rate_hz": res.get("sensor_rate_hz"),
+            "machine": res.get("machine", {}),
+            "hands": res.get("hands"),
+            "seeds": res.get("seeds"),
+            "wall_s": res.get("wall_s"),
+        }
+    ref = runs[reference]
+    for tool, exp in ref["experiments"].items():
+        conds = list(exp["conditions"])
+        for res in runs.values():
+            conds += [c for c in res["experiments"].get(tool, {}).get("conditions", {}) if c not in conds]
+        per: dict[str, Any] = {}
+        for cond in conds:
+            figs = {
+                lab: condition_figures(res["experiments"][tool], cond)
+                for lab, res in runs.items()
+                if cond in res["experiments"].get(tool, {}).get("conditions", {})
+            }
+            base = figs.get(reference)
+            for lab, f in figs.items():
+                if base is not None and lab != reference:
+                    f["inside"] = {k: inside(base[k], f[k]) for k in (*HOLDING, "ratio")}
+            per[cond] = figs
+        out["tools"][tool] = per
+    return out
+
+
+def page(cmp: dict[str, Any], reference: str) -> str:
+    labels = list(cmp["runs"])
+    lines = [
+        "# Lockstep and real time",
+        "",
+        "Generated by `python -m grasp_stabilizer.lab.studies.clocks`; what it means and why: "
+        "[results-realtime-notes.md](results-realtime-notes.md). The runs:",
+        "",
+        "| run | clock | sensors | hands | machine | wall | command |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for lab, r in cmp["runs"].items():
+        m = r["machine"]
+        lines.append(
+            f"| {lab} | {r['clock']} | {r['sensor_rate_hz'] or '-'} Hz | {r['hands']} | {m.get('cpu', '?')}, {m.get('date', '?')} "
+            f"| {(r['wall_s'] or 0) / 60:.1f} min | `{r['command']}` |"
+        )
+    seeds = cmp["runs"][reference].get("seeds") or {}
+    lines += [
+        "",
+        f"Every run's trials are on the same {seeds.get('range', '?')} seeds {seeds.get('seeds', '')}; no setting was chosen on "
+        "them (the baselines' settings and T_min come from the lockstep page's tuning seeds, `--settings-from`). "
+        "Mean over trials [95 % interval]; a real-time mean outside the reference's interval is marked `!`.",
+        "",
+    ]
+    for tool, per in cmp["tools"].items():
+        lines += [
+            f"## {tool}",
+            "",
+            "| condition | run | held | slide p95 mm | turn p95 deg | tension / T_min | state age p95 ms | command age p95 ms | held steps | reflex: slips answered, median / p95 / max ms |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for cond, figs in per.items():
+            for lab in labels:
+                f = figs.get(lab)
+                if f is None:
+                    continue
+                mark = lambda k: "" if f.get("inside", {}).get(k) in (None, True) else " !"  # noqa: E731
+                rx = f["reflex"]
+                rxs = (
+                    "-"
+                    if not rx["slips"]
+                    else f"{rx['answered']}/{rx['slips']}"
+                    + ("" if rx["median_ms"] is None else f", {rx['median_ms']:.0f} / {rx['p95_ms']:.0f} / {rx['max_ms']:.0f}")
+                )
+                ratio = "-" if not np.isfinite(f["ratio"][0]) else _fmt(*f["ratio"])
+                age = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+                held = "-" if f["held_share"] is None else f"{f['held_steps']} ({100 * f['held_share']:.2f} %)"
+                lines.append(
+                    f"| `{cond}` | {lab} | {f['held']}/{f['trials']} | {_fmt(*f['slide_p95_mm'])}{mark('slide_p95_mm')} "
+                    f"| {_fmt(*f['turn_p95_deg'], '.1f')}{mark('turn_p95_deg')} | {ratio}{mark('ratio')} "
+                    f"| {age(f['state_age_p95_ms'])} | {age(f['cmd_age_p95_ms'])} | {held} | {rxs} |"
+                )
+        lines.append("")
+    out = list(lines)
+    outside = [
+        f"{tool} `{cond}` {lab}: {k}"
+        for tool, per in cmp["tools"].items()
+        for cond, figs in per.items()
+        for lab, f in figs.items()
+        for k, ok in f.get("inside", {}).items()
+        if ok is False
+    ]
+    out += ["## Outside the reference's interval", ""]
+    out += [f"- {x}" for x in outside] or ["- none"]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+", help="LABEL=RUN.json")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--reference", help="The label the others are read against (default: the first).")
+    a = ap.parse_args(argv)
+    runs = {}
+    for spec in a.runs:
+        label, sep, path = spec.partition("=")
+        if not sep:
+            raise SystemExit(f"{spec!r}: give LABEL=RUN.json")
+        runs[label] = json.loads(Path(path).read_text())
+    reference = a.reference or next(iter(runs))
+    cmp = compare(runs, reference)
+    a.out.write_text(page(cmp, reference))
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(cmp, indent=1) + "\n")
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
