@@ -32,12 +32,17 @@ from grasp_stabilizer.shared.contracts.msgs import (
     SimRequest,
     TrainRequest,
 )
-from grasp_stabilizer.shared.model.evaluation import KEEP_S
+from grasp_stabilizer.shared.model.evaluation import KEEP_S, keep_steps
 from grasp_stabilizer.shared.model.losses import l_eval
 from grasp_stabilizer.shared.runtime.bus import BusError, ZenohBus
 
 #: How long a client waits for the liveliness history of the running services, s.
 HISTORY_WAIT_S = 10.0
+
+
+#: Real time: the motion starts this many control steps later than the capture of s_keep and the
+#: pre-roll need after the grasp, for the requests' own time (600 ms at 5 Hz).
+REALTIME_SLACK_STEPS = 3
 
 
 class SystemClient:
@@ -354,37 +359,44 @@ class SystemClient:
         with self._pcv:
             downs0 = {n: self._downs[n] for n in needs}
         self.control(op="set_mode", mode="hold")
-        self.reset(seed=seed, task=task, tool=tool)
+        grasp = self.reset(seed=seed, task=task, tool=tool)
         keep = self.control(op="capture_keep", keep_s=KEEP_S)
         s_keep = np.array(keep.s_keep)
-        # the trial's states are those of its steps: the first after the hold's (keep.step), then
-        # pre_roll_steps under control before the motion, then ``steps`` (real time may skip one)
-        first = keep.step + 1
+        k = self.cfg.control.readings_per_step  # the simulator counts readings
+        # the motion starts before this reading goes out (its period is the motion's first): the
+        # hold's last reading plus the pre-roll. In real time the hand does not stand still while
+        # this client asks, so the motion starts a fixed time after the grasp instead - as long as
+        # the capture could take and a margin - and a trial's course does not depend on how fast
+        # the requests went through.
+        at = (keep.reading if keep.reading is not None else keep.step) + pre_roll_steps * k
+        realtime = self.cfg.sim_hand.clock == "realtime"
+        if realtime:
+            at = max(at, grasp.step + (keep_steps(KEEP_S, self.cfg.control.rate_hz) + pre_roll_steps + REALTIME_SLACK_STEPS) * k)
+        # the trial's states: from the first after the hold's (keep.step) under control, its own
+        # ``steps`` from the motion's first period on (real time may skip one)
+        first, trial_first = keep.step + 1, at // k + 1
         rec = TrialRecording(
             self.bus,
             self.cfg.hand.n_muscles,
             pre_roll_steps + steps,
             own=controller == "feedforward",
-            until_step=first + pre_roll_steps + steps - 1,
+            until_step=trial_first + steps - 1,
         )
         subs = rec.subscribe()
         try:
-            if pre_roll_steps > 0:
-                # the hand holds at step keep.step; the first controlled state is the next one
-                k = self.cfg.control.readings_per_step  # the sim counts readings
-                at = keep.reading if keep.reading is not None else keep.step
-                self.sim("start_task", at_step=at + pre_roll_steps * k)
+            if pre_roll_steps > 0 or realtime:
+                self.sim("start_task", at_step=at)
             else:
                 self.sim("start_task")
             self.control(op="set_mode", mode="stabilize", controller=controller)
             self._wait_trial(rec, needs, downs0, steps, stall_s)
             self.control(op="set_mode", mode="hold")
-            end = first + pre_roll_steps + steps
+            end = trial_first + steps
             # all the time the controller was in charge (its effort), and the trial's steps from the motion's start
             controlled = [r for r in rec.rows if first <= r.step < end]
-            rows = [r for r in controlled if r.step >= first + pre_roll_steps]
+            rows = [r for r in controlled if r.step >= trial_first]
             if not rows:
-                raise TrialFailed(f"no controlled state in steps {first + pre_roll_steps}..{end - 1}")
+                raise TrialFailed(f"no controlled state in steps {trial_first}..{end - 1}")
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
             rec.wait_truth(reading_of(rows[-1]))

@@ -111,9 +111,11 @@ class DriverServer:
             old, self.driver = self.driver, driver
             old.close()
             k = self.readings_per_step
-            self.step = (self.step // k + 1) * k  # the next control step's first reading (k = 1: the next)
+            first = (self.step // k + 1) * k  # the new grasp's first reading starts a control step (k = 1: the next)
+            # (lockstep publishes it below; the real-time loop counts it up as it goes out)
+            self.step = first if self.clock == "lockstep" else first - 1
             self.episode += 1
-            self._episode_from_step = self.step
+            self._episode_from_step = first
             self._held_m = None  # the new grasp holds its own posture
             while not self._todo.empty():  # targets meant for the old grasp never reach the new one
                 self._todo.get_nowait()

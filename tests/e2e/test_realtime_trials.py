@@ -13,7 +13,7 @@ from grasp_stabilizer.lab.experiment import make_plan, run_experiment
 from grasp_stabilizer.lab.yardstick import bootstrap_mean_ci
 from grasp_stabilizer.shared.contracts.config import build_config
 
-CONDITIONS = "none,firm:2"  # no model behind either: the trial path, not a search or a training
+CONDITIONS = "none,reactive"  # no model behind either (a feedforward grasp, a PI loop on the load cells): no search, no training
 
 
 def test_real_time_trials_agree_in_their_statistics_and_carry_their_timing(tmp_path):
