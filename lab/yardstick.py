@@ -387,7 +387,14 @@ def reflex_latency(truths: Sequence[Any], records: Sequence[Any]) -> dict[str, A
             lat.append((rises[j] - te) * 1e3)
     span = max(wall[-1] - wall[0], 1e-9)
     a = np.array(lat)
+    tt = np.array(t)
+    dt = np.maximum(np.diff(tt), 1e-9)
     return {
+        # how fast the tool moved in the fist at its fastest (p99 over the samples): what the thresholds cut
+        "speed_p99": {
+            "slide_mm_s": float(np.percentile(np.abs(np.diff(slide)) / dt, 99)),
+            "turn_deg_s": float(np.percentile(np.abs(np.diff(turn)) / dt, 99)),
+        },
         "slips": len(onsets),
         "answered": len(lat),
         "latency_ms": None

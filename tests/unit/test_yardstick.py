@@ -297,3 +297,50 @@ def test_forecast_hits_judge_each_strokes_forecast_on_its_own_horizon():
     # a horizon past the series' end is not judged; no forecast at all: None
     assert forecast_hits(holds, ph, slide, turn, 3, 1.0, 15.0)["strokes"] == 4
     assert forecast_hits([None] * 15, ph, slide, turn, 2, 1.0, 15.0) is None
+
+
+def test_slip_onsets_need_a_quiet_spell_before_each():
+    from grasp_stabilizer.lab.yardstick import SLIP_QUIET_S, slip_onsets
+
+    t = np.arange(0, 2.0, 0.0125)
+    slide = np.zeros_like(t)
+    slide[t >= 0.5] += (t[t >= 0.5] - 0.5) * 50.0  # 50 mm/s from 0.5 s ...
+    slide[t >= 0.6] = slide[t >= 0.6][0]  # ... for 0.1 s, then still
+    slide[t >= 0.7] += (t[t >= 0.7] - 0.7) * 50.0  # again 0.1 s later: the same slip (within the quiet spell)
+    slide[t >= 0.75] = slide[t >= 0.75][0]
+    slide[t >= 1.5] += (t[t >= 1.5] - 1.5) * 50.0  # a new one after SLIP_QUIET_S of stillness
+    assert 1.5 - 0.75 > SLIP_QUIET_S
+    on = slip_onsets(t, slide, np.zeros_like(t))
+    assert [round(float(t[i]), 4) for i in on] == [0.5125, 1.5125]
+
+
+def test_the_reflex_latency_runs_from_the_slips_onset_on_the_wall_clock_to_the_first_squeeze():
+    from types import SimpleNamespace as NS
+
+    from grasp_stabilizer.lab.yardstick import ANSWER_WINDOW_S, reflex_latency
+
+    # readings every 20 ms (50 Hz), each with its pose samples every 12.5 ms of the hand's clock;
+    # reading r goes out at wall time 1000 + r x 0.020 (its instant on the hand's clock: r x 0.020)
+    samples = np.arange(0.0125, 2.0, 0.0125)
+    slide = np.where(samples >= 1.0, (samples - 1.0) * 100.0, 0.0)  # a slip from 1.0 s
+    truths = []
+    for r in range(1, 101):
+        t_r = r * 0.020
+        mine = (samples > t_r - 0.020) & (samples <= t_r)
+        truths.append(
+            NS(
+                sample_t_s=samples[mine].tolist(),
+                slide_samples_mm=slide[mine].tolist(),
+                rot_samples_deg=[0.0] * int(mine.sum()),
+                hand_time_s=t_r,
+                sent_s=1000.0 + t_r,
+            )
+        )
+    onset_wall = 1000.0 + samples[samples > 1.0][0]  # the first sample that shows the speed
+    rec = [NS(at_s=onset_wall + 0.030), NS(at_s=onset_wall + 0.060)]
+    out = reflex_latency(truths, rec)
+    assert out["slips"] == 1 and out["answered"] == 1
+    assert out["latency_ms"]["median"] == pytest.approx(30.0, abs=1e-6)
+    late = reflex_latency(truths, [NS(at_s=onset_wall + ANSWER_WINDOW_S + 0.1)])
+    assert late["slips"] == 1 and late["answered"] == 0 and late["latency_ms"] is None
+    assert reflex_latency([], rec) is None
