@@ -153,15 +153,16 @@ def page(cmp: dict[str, Any], reference: str) -> str:
                     continue
                 mark = lambda k: "" if f.get("inside", {}).get(k) in (None, True) else " !"  # noqa: E731
                 rx = f["reflex"]
+                walled = cmp["runs"][lab]["clock"] == "realtime"  # lockstep: the hand waits, no latency to measure
                 rxs = (
                     "-"
-                    if not rx["slips"]
+                    if not rx["slips"] or not walled
                     else f"{rx['answered']}/{rx['slips']}"
                     + ("" if rx["median_ms"] is None else f", {rx['median_ms']:.0f} / {rx['p95_ms']:.0f} / {rx['max_ms']:.0f}")
                 )
                 ratio = "-" if not np.isfinite(f["ratio"][0]) else _fmt(*f["ratio"])
                 age = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
-                held = "-" if f["held_share"] is None else f"{f['held_steps']} ({100 * f['held_share']:.2f} %)"
+                held = "-" if f["held_share"] is None or not walled else f"{f['held_steps']} ({100 * f['held_share']:.2f} %)"
                 lines.append(
                     f"| `{cond}` | {lab} | {f['held']}/{f['trials']} | {_fmt(*f['slide_p95_mm'])}{mark('slide_p95_mm')} "
                     f"| {_fmt(*f['turn_p95_deg'], '.1f')}{mark('turn_p95_deg')} | {ratio}{mark('ratio')} "
@@ -182,12 +183,44 @@ def page(cmp: dict[str, Any], reference: str) -> str:
     return "\n".join(out) + "\n"
 
 
+def plan_table(res: dict[str, Any], exact: str = "anticipatory") -> list[str]:
+    """The plan errors of one run (conditions ``exact@plan:...`` beside ``exact``): per tool, how
+    each held and at what tension, and whether its figures lie inside the exact plan's intervals."""
+    lines = [
+        "## The arm's plan as a real arm gives it",
+        "",
+        f"`{res.get('command', '')}` ({res.get('clock', 'lockstep')}; {res.get('machine', {}).get('cpu', '?')}, "
+        f"{res.get('machine', {}).get('date', '?')}). The same motion under every condition; only what the arm announced differs "
+        "(docs/experiments.md). `!`: outside the exact plan's interval.",
+        "",
+    ]
+    for tool, exp in res["experiments"].items():
+        base = condition_figures(exp, exact)
+        lines += [
+            f"### {tool}",
+            "",
+            "| condition | held | slide p95 mm | turn p95 deg | tension / T_min |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for cond in exp["conditions"]:
+            f = condition_figures(exp, cond)
+            mark = lambda k: "" if cond == exact or inside(base[k], f[k]) in (None, True) else " !"  # noqa: E731, B023
+            ratio = "-" if not np.isfinite(f["ratio"][0]) else _fmt(*f["ratio"], ".3f")
+            lines.append(
+                f"| `{cond}` | {f['held']}/{f['trials']} | {_fmt(*f['slide_p95_mm'])}{mark('slide_p95_mm')} "
+                f"| {_fmt(*f['turn_p95_deg'], '.1f')}{mark('turn_p95_deg')} | {ratio}{mark('ratio')} |"
+            )
+        lines.append("")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", help="LABEL=RUN.json")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--reference", help="The label the others are read against (default: the first).")
+    ap.add_argument("--plans", type=Path, help="A run of plan errors (conditions anticipatory@plan:...): its table too.")
     a = ap.parse_args(argv)
     runs = {}
     for spec in a.runs:
@@ -197,7 +230,10 @@ def main(argv: list[str] | None = None) -> None:
         runs[label] = json.loads(Path(path).read_text())
     reference = a.reference or next(iter(runs))
     cmp = compare(runs, reference)
-    a.out.write_text(page(cmp, reference))
+    text = page(cmp, reference)
+    if a.plans:
+        text += "\n" + "\n".join(plan_table(json.loads(a.plans.read_text()))) + "\n"
+    a.out.write_text(text)
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(cmp, indent=1) + "\n")
