@@ -130,7 +130,7 @@ def experiment_cmd(
         "lockstep",
         "--clock",
         help="lockstep (the hand waits for each command: deterministic) or realtime (the hand on the machine's clock, "
-        "every service free-running as deployed; all's page goes beside the lockstep one, docs/results-all-realtime.md).",
+        "every service free-running as deployed; all's page goes beside the lockstep one, its name ending in -all-realtime).",
     ),
     settings_from: Optional[Path] = typer.Option(
         None,

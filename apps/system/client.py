@@ -372,6 +372,7 @@ class SystemClient:
         realtime = self.cfg.sim_hand.clock == "realtime"
         if realtime:
             at = max(at, grasp.step + (keep_steps(KEEP_S, self.cfg.control.rate_hz) + pre_roll_steps + REALTIME_SLACK_STEPS) * k)
+            at = -(-at // k) * k  # on a control step's reading, as in lockstep
         # the trial's states: from the first after the hold's (keep.step) under control, its own
         # ``steps`` from the motion's first period on (real time may skip one)
         first, trial_first = keep.step + 1, at // k + 1

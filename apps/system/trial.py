@@ -103,6 +103,7 @@ class StepTiming:
     state_age_ms: list[float | None]
     cmd_age_ms: list[float | None]
     held: list[bool]
+    steps: list[int] = field(default_factory=list)  # the step of each entry of held (and cmd_age_ms)
 
     def summary(self) -> dict[str, Any]:
         def stats(xs: list[float | None]) -> dict[str, float | None]:
@@ -114,7 +115,7 @@ class StepTiming:
         return {
             "state_age_ms": stats(self.state_age_ms),
             "cmd_age_ms": stats(self.cmd_age_ms),
-            "held_steps": [k for k, h in enumerate(self.held) if h],
+            "held_steps": [self.steps[k] if self.steps else k for k, h in enumerate(self.held) if h],
             "held_share": float(np.mean(self.held)) if self.held else 0.0,
         }
 
@@ -315,6 +316,7 @@ class TrialRecording:
             ],
             [r.cmd_age_ms for r in rows[1:]],
             [r.held for r in rows[1:]],
+            [r.step for r in rows[1:]],
         )
         first_t, last_k = (rows[0].sent_s or 0.0), reading_of(rows[-1])
         with self.cv:

@@ -169,6 +169,30 @@ def page(cmp: dict[str, Any], reference: str) -> str:
                     f"| {age(f['state_age_p95_ms'])} | {age(f['cmd_age_p95_ms'])} | {held} | {rxs} |"
                 )
         lines.append("")
+    lines += [
+        "## The reflex's latency",
+        "",
+        "From each slip's onset (the tool sliding faster than 20 mm/s or turning faster than 60 deg/s, after 0.25 s "
+        "below both) to the first reflex squeeze that went out within 0.5 s, on the wall clock, pooled over the "
+        "trials (`lab/yardstick.py`). `anticipatory`'s reflex runs in the controller once per control step; "
+        "`anticipatory-fastreflex`'s in hand-IO at every reading.",
+        "",
+        "| tool | run | sensors | condition | slips | answered | median ms | p95 ms | max ms | squeezes / s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for tool, per in cmp["tools"].items():
+        for cond, figs in per.items():
+            for lab, f in figs.items():
+                r = cmp["runs"][lab]
+                rx = f["reflex"]
+                if r["clock"] != "realtime" or not (rx["squeezes_per_s"] or 0) > 0:
+                    continue
+                ms = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
+                lines.append(
+                    f"| {tool} | {lab} | {r['sensor_rate_hz'] or '-'} Hz | `{cond}` | {rx['slips']} | {rx['answered']} "
+                    f"| {ms(rx['median_ms'])} | {ms(rx['p95_ms'])} | {ms(rx['max_ms'])} | {rx['squeezes_per_s']:.2f} |"
+                )
+    lines.append("")
     out = list(lines)
     outside = [
         f"{tool} `{cond}` {lab}: {k}"

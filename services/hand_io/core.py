@@ -12,8 +12,10 @@ the control rate, several per step - a shortfall below it squeezes every channel
 ``gain x shortfall`` (the gain clamped to the gate's own limit), growing at most ``max_step_mm`` a
 reading, to at most ``max_mm``, letting go at ``decay_per_s``; the squeezed command is clamped to
 [u_min, u_max] as every command. It acts only in ``stabilize`` under a live controller: a switch of
-mode keeps the squeeze as the held command, and the watchdog drops it (the last safe command is the
-controller's last, without it).
+mode keeps the squeeze as the held command; when the watchdog holds, the reflex takes no new squeeze
+and lets go of the one there at ``decay_per_s`` (the last safe command is the controller's last,
+without it). The most the targets move in a control step is then ``max_du_per_step`` from the
+command plus ``max_mm`` from the reflex.
 
 Arbitration: mode ``hold`` accepts no commands (the hand holds what it has); ``search`` and
 ``stabilize`` accept commands only from the named controller.
@@ -212,6 +214,10 @@ class HandIOCore:
             return self._refuse("future_step")
         if cmd.step < self.step - 1:
             return self._refuse("old_step")
+        if cmd.step <= self.applied_step:
+            # that step is answered already (real time applies a command as it arrives): a second
+            # command for it, or a late one for the step before, never moves the hand again
+            return self._refuse("answered")
         if len(cmd.u) != self.n:
             return self._refuse("shape")
         u = np.asarray(cmd.u, dtype=np.float64)
@@ -254,7 +260,9 @@ class HandIOCore:
                 # the controller went quiet: keep the last safe command, say so once
                 self.watchdog_active = True
                 self.counters["watchdog"] += 1
-                self._reset_reflex()  # the last safe command is the controller's last, without a reflex
+                # the last safe command is the controller's last: the reflex takes no new reference and
+                # lets go of its squeeze at its own rate (decay_per_s), not at once
+                self._reflex_ref_n, self._reflex_gain = None, 0.0
                 event = "watchdog"
         return self.target(), event
 
@@ -284,7 +292,7 @@ class HandIOCore:
         command's reference. Returns the shortfall (N) where the squeeze rose, else None."""
         self.reading = reading
         if self.mode != "stabilize" or self.watchdog_active or self._reflex_ref_n is None:
-            self.reflex_mm = 0.0 if self.watchdog_active else self.reflex_mm * self._reflex_decay
+            self.reflex_mm *= self._reflex_decay  # no new squeeze: what there is lets go
             return None
         rc = self.rc
         shortfall = self._reflex_ref_n - float(np.sum(loadcell_n))

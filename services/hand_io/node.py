@@ -71,7 +71,7 @@ class HandIONode(WorkerNode):
         # the sensors may read faster than the control rate: every k-th reading is a control step's
         # (step = reading // k), the others feed the reflex and the step's load-cell average
         self.k = cfg.control.readings_per_step
-        self._cells: list[np.ndarray] = []  # the load cells of the readings since the last control step's
+        self._cells: dict[int, np.ndarray] = {}  # the load cells of the readings since the last control step's, by reading
         self._deadline_at: dict[int, float] = {}  # control step -> when the first reading its command drives arrived (wall)
         self._applied_at: dict[int, float] = {}  # control step -> when its command took effect (wall)
         self._held_next = False  # lockstep: the period now running was taken at a held command
@@ -156,6 +156,7 @@ class HandIONode(WorkerNode):
                 # written now, not at the next reading (that would add a period of dead time)
                 rose = core.apply_pending()
                 self._applied_at[cmd.step] = time.time()
+                self._applied_at.pop(cmd.step - 50, None)
                 self.driver.write(core.target())
                 if rose is not None:
                     rec = self._reflex_record(rose, "controller")
@@ -180,6 +181,7 @@ class HandIONode(WorkerNode):
         core, cv = self.core, self.cv
         with cv:
             if req.op == "set_mode":
+                self._held_next = False
                 self.latencies.clear()
                 core.counters.clear()
                 self.mon.text("events", f"mode {req.mode} ({req.controller or 'no controller'})", step=max(core.step, 0))
@@ -229,6 +231,7 @@ class HandIONode(WorkerNode):
             return False
         with self.cv:
             self.core.set_driver(info)
+            self._cells, self._held_next = {}, False  # a new grasp's first step averages its own readings only
             self.lockstep = info.clock == "lockstep"
             self.driver.accepted = None
             self.driver_present, self.driver_error, self.needs_info = True, "", False
@@ -340,9 +343,9 @@ class HandIONode(WorkerNode):
         if msg.step % self.k:
             for rec in records:
                 self.bus.publish("hand/reflex", rec)
-            with self.cv:
-                target = self.core.target()
-            self.driver.write(target)  # lockstep: the hand goes on to the next reading; real time: the reflex's squeeze
+            with self.cv:  # (under the lock: a command that arrives meanwhile is never overwritten by an older target)
+                if self.driver_present and not self.stop.is_set():
+                    self.driver.write(self.core.target())  # lockstep: on to the next reading; real time: the reflex's squeeze
             return
         step = msg.step // self.k
         state, ev = self._state_of(msg, step)
@@ -373,7 +376,7 @@ class HandIONode(WorkerNode):
                 self._deadline_at.pop((msg.step - 1) // k - 50, None)
             cells = np.asarray(msg.loadcell_n, dtype=np.float64)
             rose = core.on_sensors(cells, msg.step)
-            self._cells.append(cells)
+            self._cells[msg.step] = cells
         return [] if rose is None else [self._reflex_record(core.reflex_mm, "hand_io", rose)]
 
     def _state_of(self, msg: RawSensorsMsg, step: int) -> tuple[HandState, str | None]:
@@ -382,8 +385,9 @@ class HandIONode(WorkerNode):
         time, late (held: it came after the first reading it should have driven) or missed."""
         core, cv = self.core, self.cv
         if self.k > 1 and len(self._cells) > 1:
-            msg = msg.model_copy(update={"loadcell_n": np.mean(self._cells, axis=0).tolist()})
-        self._cells = []
+            mine = [c for r, c in self._cells.items() if step * self.k - self.k < r <= step * self.k]  # this step's readings
+            msg = msg.model_copy(update={"loadcell_n": np.mean(mine, axis=0).tolist()})
+        self._cells = {}
         ev = None
         with cv:
             held, age = self._held_next, None

@@ -86,8 +86,9 @@ class SimHandDriver:
             tool,
             seed=seed,
             clock="lockstep" if in_process else sc.clock,
-            # the physics reads the sensors at their rate (the control rate unless control.sensor_rate_hz)
-            params=SimParams(rate_hz=cfg.control.sensor_hz, record_load=sc.record_load),
+            # served to hand-IO, the physics reads the sensors at their rate (control.sensor_rate_hz);
+            # a loop in this process reads it once per control step
+            params=SimParams(rate_hz=cfg.control.rate_hz if in_process else cfg.control.sensor_hz, record_load=sc.record_load),
             phase=0.0 if in_process else sc.clock_phase,
             hand=sc.hand,
             hand_settings=cfg.hands.get(sc.hand),

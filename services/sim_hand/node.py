@@ -118,7 +118,10 @@ class SimHandNode:
         with self._fc_cv:
             if not self._fc_cv.wait_for(lambda: (step - 1) in self._forecasts, timeout=wait_s) and self._forecasts:
                 self.listen_misses += 1  # forecasts come, but this one did not in time
-            holds = self._forecasts.get(step - 1, self._forecasts[max(self._forecasts)] if self._forecasts else None)
+            if k % self.k == 0 or not self._forecasts:
+                holds = self._forecasts.get(step - 1)
+            else:  # between control steps: the latest there is
+                holds = self._forecasts[max(self._forecasts)]
         drv.scale_strokes(arm.hear(holds))
 
     def _before_reading(self, k: int, episode: int) -> None:

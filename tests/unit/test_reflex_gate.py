@@ -1,6 +1,6 @@
 """hand-IO's reflex (the bounded rule at the sensors' rate): what a command's reference arms, how
 the gate bounds it - the reflex's own limits, [u_min, u_max] - and that it can never keep the hand
-squeezed once the controller goes quiet (the watchdog drops it and holds the last safe command)."""
+squeezed once the controller goes quiet (under the watchdog it lets go; the last safe command holds)."""
 
 import threading
 
@@ -105,10 +105,19 @@ def test_no_reference_no_reflex_and_none_in_hold():
     _command(core, [0.0] * 4, ref_n=None)
     core.on_sensors(np.zeros(N_CELLS), 1)
     assert core.reflex_mm == 0.0
-    _command(core, [0.0] * 4, step=0)
+    core.on_reading(RawSensors(np.array(L0), np.zeros(4), np.full(4, 45.0), np.zeros(N_CELLS), 0.2), 1)
+    _command(core, [0.0] * 4, step=1)
     core.control(ControlRequest(op="set_mode", mode="hold"))
     core.on_sensors(np.zeros(N_CELLS), 2)
     assert core.reflex_mm == 0.0
+    # a command for a step already answered never moves the hand again (real time applies on arrival)
+    assert core.on_command(Command(step=1, controller="optimizer", u=[0.3] * 4)).reason == "hold_mode"
+    core.control(ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
+    _command(core, [0.1] * 4, step=1)
+    v = core.on_command(Command(step=1, controller="optimizer", u=[0.5] * 4))
+    assert not v.accepted and v.reason == "answered" and core.u_cur == pytest.approx([0.1] * 4)
+    v = core.on_command(Command(step=0, controller="optimizer", u=[0.5] * 4))  # a late one for the step before
+    assert not v.accepted and core.u_cur == pytest.approx([0.1] * 4)
 
 
 def test_a_switch_to_hold_keeps_what_the_hand_has():
@@ -121,10 +130,11 @@ def test_a_switch_to_hold_keeps_what_the_hand_has():
     assert core.reflex_mm == 0.0 and np.allclose(core.target(), before)  # the squeeze became the held command
 
 
-def test_the_watchdog_drops_the_reflex_and_holds_the_last_safe_command():
+def test_under_the_watchdog_the_reflex_lets_go_and_the_last_safe_command_holds():
     """The controller goes quiet while the load cells still read short: after watchdog_periods the
-    gate holds the controller's last command - without the reflex's squeeze - and the reflex stays
-    off, whatever the load cells read, until a valid command comes."""
+    gate holds the controller's last command, the reflex takes no new squeeze whatever the load
+    cells read, and the squeeze there lets go at its own rate (not at once: a sudden loosening as
+    the controller fails could drop the tool) until the hand holds the last safe command."""
     core = _core()
     u_last = [-0.2] * 4
     _command(core, u_last)
@@ -141,11 +151,15 @@ def test_the_watchdog_drops_the_reflex_and_holds_the_last_safe_command():
         _, ev = core.advance(step - 1)
         events.append(ev)
     assert "watchdog" in events and core.watchdog_active
-    assert core.reflex_mm == 0.0 and np.allclose(core.target(), safe)
-    for _ in range(20):  # still short, still quiet: no squeeze comes back
+    # it lets go at its own rate from the moment the watchdog held - never at once, never again up
+    was = core.reflex_mm
+    assert 0 < was <= core.cfg.hand_io.reflex.max_mm
+    for _ in range(15 * 50):  # 15 s at 50 Hz, still short, still quiet
         reading += 1
-        assert core.on_sensors(np.zeros(N_CELLS), reading) is None
-    assert np.allclose(core.target(), safe)
+        assert core.on_sensors(np.zeros(N_CELLS), reading) is None  # no squeeze comes back
+        assert core.reflex_mm <= was + 1e-12
+        was = core.reflex_mm
+    assert core.reflex_mm < 0.01 and np.allclose(core.target(), safe, atol=1e-5)  # (0.59 per s: 3 mm -> 1 um)
 
 
 # --- the same through hand-IO's loop, the sensors at 10 x the control rate --------------------------
