@@ -367,11 +367,12 @@ class BusConfig(_Section):
 
 
 class ReflexConfig(_Section):
-    """hand_io's reflex: a bounded rule, not a controller (docs/design.md, 'The reflex at the sensors'
-    rate'). A command that carries a reference (``Command.reflex_ref_n``: the load-cell force the
+    """hand_io's reflex: a bounded rule, not a controller (docs/design.md, "The clocks, the sensors'
+    rate and where the reflex runs"). A command that carries a reference (``Command.reflex_ref_n``: the load-cell force the
     model expects) arms it; at every reading until the next command, a shortfall below the
     reference squeezes every channel by ``gain x shortfall``, the squeeze letting go at
-    ``decay_per_s``, within these limits. Off in hold, and dropped when the watchdog holds."""
+    ``decay_per_s``, within these limits. Off in hold; under the watchdog it takes no new squeeze
+    and lets go of the one there."""
 
     enabled: bool = Field(
         True, description="Whether hand_io runs a reflex a command asks for (false: commands' references are ignored)."
