@@ -239,3 +239,109 @@ def test_hand_io_runs_the_reflex_between_control_steps_and_publishes_each_squeez
         stop.set()
         node.close()
         server.close()
+
+
+class TickingHand:
+    """Real time at 50 Hz: ``read`` returns once per 20 ms tick; ``write`` swaps the held target at
+    once (``concurrent_write``), noting how many readings had gone out by then."""
+
+    clock = "realtime"
+    concurrent_write = True
+
+    def __init__(self):
+        self.cv = threading.Condition()
+        self.ticks, self.handed, self.cell_n = 0, 0, 10.0
+        self.writes: list[tuple[int, np.ndarray]] = []
+        self.stop = threading.Event()
+        self.target = np.array(L0)
+        self.thread = threading.Thread(target=self._tick, daemon=True)
+
+    def connect(self):
+        if not self.thread.is_alive():
+            self.thread.start()
+        return self.limits()
+
+    def limits(self):
+        from grasp_stabilizer.shared.hand.driver import DriverLimits
+
+        return DriverLimits(np.array(L0) - 0.01, np.array(L0) + 0.03, np.full(4, 100.0), N_CELLS, 50.0)
+
+    def grasp_posture_m(self):
+        return np.array(L0)
+
+    def _tick(self):
+        while not self.stop.wait(0.02):
+            with self.cv:
+                self.ticks += 1
+                self.cv.notify_all()
+
+    def read(self, timeout_s=None):
+        with self.cv:
+            seen = self.ticks
+            if not self.cv.wait_for(lambda: self.ticks > seen, timeout=timeout_s):
+                raise TimeoutError("no tick")
+            self.handed += 1
+            return RawSensors(self.target, np.zeros(4), np.full(4, 40.0), np.full(N_CELLS, self.cell_n), self.ticks * 0.02)
+
+    def write(self, target):
+        with self.cv:
+            self.writes.append((self.handed, np.asarray(target)))
+            self.target = np.asarray(target)
+        return target
+
+    def close(self):
+        self.stop.set()
+
+
+def test_in_real_time_the_reflex_acts_between_control_steps_and_an_answered_step_is_refused():
+    """The sensors at 10 x the control rate on the machine's clock: states go out every 10th
+    reading; a loss of load is answered at the reading that shows it - targets written between
+    control steps, not at the next one - and a second command for a step moves nothing."""
+    from grasp_stabilizer.services.hand_io.node import HandIONode
+    from grasp_stabilizer.shared.contracts.msgs import HandState, ReflexRecord
+    from grasp_stabilizer.shared.hand.bridge import DriverServer
+    from grasp_stabilizer.shared.runtime.bus import InMemoryBus, wait_for
+    from grasp_stabilizer.shared.runtime.service import ServiceStop
+
+    bus = InMemoryBus()
+    hand = TickingHand()
+    server = DriverServer(bus, hand, name="tick", readings_per_step=10).start()
+    stop = ServiceStop()
+    cfg = build_config(overrides={"control.sensor_rate_hz": 50.0})
+    states: list[HandState] = []
+    records: list[ReflexRecord] = []
+    bus.subscribe("hand/reflex", records.append)
+
+    def answer(st: HandState) -> None:
+        if st.mode == "stabilize":
+            states.append(st)
+            cmds = [
+                Command(step=st.step, controller="optimizer", u=[u] * 4, reflex_ref_n=90.0, reflex_gain_mm_per_n=0.1)
+                for u in (0.0, 0.4)  # in this order: the second, for the same step, must be refused
+            ]
+            threading.Thread(target=lambda: [bus.publish("hand/command", c) for c in cmds]).start()
+
+    bus.subscribe("hand/state", answer)
+    node = HandIONode(bus, cfg, stop).start()
+    try:
+        bus.query("hand/control", ControlRequest(op="set_mode", mode="stabilize", controller="optimizer"))
+        wait_for(lambda: len(states) >= 3, 10, "states")
+        assert all(st.reading is None or st.reading == 10 * st.step for st in states)
+        with hand.cv:
+            hand.cell_n = 5.0  # 45 N short of 90, from the next reading on
+            lost_at = hand.handed
+        wait_for(lambda: records and any(r.source == "hand_io" for r in records), 10, "a squeeze")
+        first = next(r for r in records if r.source == "hand_io")
+        assert first.reading <= lost_at + 2  # at the reading that shows it (or the one after: the lock's race)
+        with hand.cv:
+            squeezed = [(n, w) for n, w in hand.writes if n > lost_at and np.max(np.array(L0) - w) > 1e-6]
+        assert squeezed and squeezed[0][0] % 10 != 0  # between control steps
+        st = bus.query("hand/control", ControlRequest(op="status"))
+        assert st.counters.get("refused:answered", 0) >= 1
+        # no target ever carried the refused command's u = 0.4 (4 mm looser than the grasp)
+        assert all(np.max(w - np.array(L0)) < 1e-6 for _, w in hand.writes)
+    finally:
+        stop.set()
+        node.close()
+        server.close()
+        hand.close()
