@@ -143,7 +143,7 @@ def page(cmp: dict[str, Any], reference: str) -> str:
         lines += [
             f"## {tool}",
             "",
-            "| condition | run | held | slide p95 mm | turn p95 deg | tension / T_min | state age p95 ms | command age p95 ms | held steps | reflex: slips answered, median / p95 / max ms |",
+            "| condition | run | held | slide p95 mm | turn p95 deg | tension / T_min | state age p95 ms (worst trial) | command age p95 ms (worst trial) | held steps (share) | reflex: slips answered, median / p95 / max ms |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for cond, figs in per.items():

@@ -258,6 +258,25 @@ def test_the_fallback_plan_is_the_last_one_shifted_by_its_age():
     assert np.array_equal(p.window(4), rows[[2, 3, 4, 4]])
 
 
+def test_without_a_plan_it_never_relaxes_as_if_at_rest(plan_net):
+    """No plan ever, or the last one run out: the motion is unknown, so the work level is 1 (the
+    margin kept), not 0 (the relax that let the hammer slide under ``@plan:missing``); a plan that
+    says rest still relaxes."""
+    cfg, net = plan_net
+    ctrl = make_controller("anticipatory", cfg, net, seed=0)
+    assert not ctrl.plan.known and ctrl.work_level() == 1.0
+    rest = np.zeros((3, 2))
+    ctrl.set_plan(np.tile([0.08, 0.05], (20, 1)), HandSim.PLAN_FEATURES)
+    assert ctrl.plan.known and ctrl.work_level() == 1.0
+    ctrl.set_plan(np.vstack([rest, np.zeros((17, 2))]), HandSim.PLAN_FEATURES)
+    assert ctrl.work_level() == 0.0  # a plan of rest: rest
+    short = np.tile([0.08, 0.05], (2, 1))
+    ctrl.set_plan(short, HandSim.PLAN_FEATURES)
+    for _ in range(2):
+        ctrl.set_plan(None)
+    assert not ctrl.plan.known and ctrl.work_level() == 1.0  # past its end: a guess, not rest
+
+
 def test_the_plan_enters_the_constant_term_only(plan_net):
     """A plan changes the prediction, and the fused search runs a motion-aware model unchanged."""
     cfg, net = plan_net

@@ -19,9 +19,10 @@ reflex 60-90 ms later. This controller does the same with what a robot knows:
   to the shortfall goes out at once, decaying over the next steps.
 
 Without a plan (none published, late, or not for this model) it goes on with the last plan it
-had, shifted by the steps since (dead reckoning), and with none ever, a plan of no motion: the
-commands stay the search's, inside ``[u_min, u_max]``; hand-IO clamps and rate-limits them as every
-command.
+had, shifted by the steps since (dead reckoning), and with none ever, a plan of no motion - but it
+never relaxes on a plan it does not have: with none, or the last one run out, it keeps its margin
+as if the arm worked (``@plan:missing`` slid the hammer with the relax). The commands stay the
+search's, inside ``[u_min, u_max]``; hand-IO clamps and rate-limits them as every command.
 
 Ablations are conditions too (docs/results.md): ``anticipatory-noplan`` (the same over a model
 without the plan), ``anticipatory-noreflex`` and ``anticipatory-noeffort``; and ``anticipatory-hold:W``,
@@ -191,6 +192,12 @@ class PlanInput:
             self.age += 1
             self.used_fallback += 1
 
+    @property
+    def known(self) -> bool:
+        """Whether the controller knows the motion at all now: a plan came, and its rows still
+        reach this step (dead reckoning past its end repeats the last row: a guess)."""
+        return self.rows is not None and self.age < len(self.rows)
+
     def window(self, T: int) -> NDArray[np.float64]:
         """The plan over the horizon: the fresh rows, or the last plan shifted by its age, the last
         row repeated past its end; zeros (no motion) before any plan."""
@@ -284,6 +291,11 @@ class AnticipatoryStabilizer(GraspStabilizer):
         amplitude against the largest planned so far this trial (1 without a plan model: it
         cannot know a pause)."""
         if not self.net.header.plan_dim:
+            return 1.0
+        if not self.plan.known:
+            # no plan (none came, or the last one ran out): the motion is unknown, not at rest -
+            # relaxing then is what lets a working tool slide. Keep the margin, as a model
+            # without the plan does throughout.
             return 1.0
         amp = float(np.max(self.plan.window(self.T)[:, 0]))
         self._amp_ref = max(self._amp_ref, amp)
