@@ -17,7 +17,7 @@ CONDITIONS = "none,reactive"  # no model behind either (a feedforward grasp, a P
 
 
 def test_real_time_trials_agree_in_their_statistics_and_carry_their_timing(tmp_path):
-    plan = dataclasses.replace(make_plan("hammer", conditions=CONDITIONS, seconds=6.0, trials=3, pre_roll_s=1.0), trials=3)
+    plan = dataclasses.replace(make_plan("hammer", conditions=CONDITIONS, seconds=4.0, trials=3, pre_roll_s=0.6), trials=3)
     cfg = build_config()
     runs = [
         run_experiment(plan, cfg, tmp_path / "cache", log=lambda *_: None, hands=3, clock="realtime")["experiments"]["hammer"]
