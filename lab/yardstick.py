@@ -368,7 +368,8 @@ def reflex_latency(truths: Sequence[Any], records: Sequence[Any]) -> dict[str, A
     sensors show what happened in the period before a reading. ``records``: the reflex squeezes that
     went out (``ReflexRecord.at_s``, from hand_io's rule or a controller's). A slip's latency runs
     from its onset (:func:`slip_onsets`) to the first squeeze within :data:`ANSWER_WINDOW_S`; the
-    sensors' period, the bus and the loop are all part of it. None without pose samples."""
+    sensors' period, the bus and the loop are all part of it; ``loop_ms`` is the loop's own share, from
+    the reading a squeeze answers going out to the squeeze going out. None without pose samples."""
     t, slide, turn, wall = [], [], [], []
     for tr in truths:
         if not getattr(tr, "sample_t_s", None) or tr.sent_s is None or tr.hand_time_s is None:
@@ -387,6 +388,9 @@ def reflex_latency(truths: Sequence[Any], records: Sequence[Any]) -> dict[str, A
             lat.append((rises[j] - te) * 1e3)
     span = max(wall[-1] - wall[0], 1e-9)
     a = np.array(lat)
+    # the loop's own share: from the reading a squeeze answers going out to the squeeze going out
+    sent = {int(tr.step): tr.sent_s for tr in truths if getattr(tr, "sent_s", None) is not None}
+    loop = np.array([(r.at_s - sent[r.reading]) * 1e3 for r in records if getattr(r, "reading", None) in sent])
     tt = np.array(t)
     dt = np.maximum(np.diff(tt), 1e-9)
     return {
@@ -402,6 +406,9 @@ def reflex_latency(truths: Sequence[Any], records: Sequence[Any]) -> dict[str, A
         else {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))},
         "latencies_ms": [round(x, 2) for x in lat],
         "squeezes_per_s": float(len(rises) / span),
+        "loop_ms": None
+        if not len(loop)
+        else {"median": float(np.median(loop)), "p95": float(np.percentile(loop, 95)), "max": float(np.max(loop))},
         "thresholds": {
             "slide_mm_s": SLIP_SPEED_MM_S,
             "turn_deg_s": TURN_SPEED_DEG_S,

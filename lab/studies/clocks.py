@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.lab.yardstick import bootstrap_mean_ci
+from grasp_stabilizer.lab.yardstick import ANSWER_WINDOW_S, bootstrap_mean_ci
 
 HOLDING = ("slide_p95_mm", "turn_p95_deg")
 
@@ -70,6 +70,16 @@ def condition_figures(exp: dict[str, Any], cond: str) -> dict[str, Any]:
         "max_ms": float(np.max(lat)) if lat else None,
         "squeezes_per_s": float(np.mean([r["reflex"]["squeezes_per_s"] for r in rows if r.get("reflex")])) if rows else None,
     }
+    loops = [r["reflex"]["loop_ms"] for r in rows if r.get("reflex") and r["reflex"].get("loop_ms")]
+    out["reflex"]["loop_ms"] = (
+        None
+        if not loops
+        else {
+            "median": float(np.median([x["median"] for x in loops])),
+            "p95": float(np.max([x["p95"] for x in loops])),
+            "max": float(np.max([x["max"] for x in loops])),
+        }
+    )
     return out
 
 
@@ -175,10 +185,13 @@ def page(cmp: dict[str, Any], reference: str) -> str:
         "From each slip's onset (the tool sliding faster than 20 mm/s or turning faster than 60 deg/s, after 0.25 s "
         "below both) to the first reflex squeeze that went out within 0.5 s, on the wall clock, pooled over the "
         "trials (`lab/yardstick.py`). `anticipatory`'s reflex runs in the controller once per control step; "
-        "`anticipatory-fastreflex`'s in hand-IO at every reading.",
+        "`anticipatory-fastreflex`'s in hand-IO at every reading. *By chance*: the slips that squeezes going out at "
+        "the same rate but blind to the slips would answer (1 - exp(-rate x 0.5 s) of them). *Loop*: from the reading a "
+        "squeeze answers going out to the squeeze going out (its p95: the worst trial's); the sensing adds up to one "
+        "sensor period before that reading.",
         "",
-        "| tool | run | sensors | condition | slips | answered | median ms | p95 ms | max ms | squeezes / s |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| tool | run | sensors | condition | slips | answered | by chance | median ms | p95 ms | max ms | squeezes / s | loop ms: median / p95 / max |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for tool, per in cmp["tools"].items():
         for cond, figs in per.items():
@@ -188,9 +201,14 @@ def page(cmp: dict[str, Any], reference: str) -> str:
                 if r["clock"] != "realtime" or not (rx["squeezes_per_s"] or 0) > 0:
                     continue
                 ms = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
+                # squeezes that come at that rate regardless of the slips would "answer" this share of them
+                chance = 1.0 - np.exp(-rx["squeezes_per_s"] * ANSWER_WINDOW_S)
+                lp = rx.get("loop_ms")
+                loop = "-" if not lp else f"{lp['median']:.1f} / {lp['p95']:.1f} / {lp['max']:.1f}"
                 lines.append(
                     f"| {tool} | {lab} | {r['sensor_rate_hz'] or '-'} Hz | `{cond}` | {rx['slips']} | {rx['answered']} "
-                    f"| {ms(rx['median_ms'])} | {ms(rx['p95_ms'])} | {ms(rx['max_ms'])} | {rx['squeezes_per_s']:.2f} |"
+                    f"| {chance * rx['slips']:.1f} | {ms(rx['median_ms'])} | {ms(rx['p95_ms'])} | {ms(rx['max_ms'])} "
+                    f"| {rx['squeezes_per_s']:.2f} | {loop} |"
                 )
     lines.append("")
     out = list(lines)

@@ -329,6 +329,7 @@ def test_the_reflex_latency_runs_from_the_slips_onset_on_the_wall_clock_to_the_f
         mine = (samples > t_r - 0.020) & (samples <= t_r)
         truths.append(
             NS(
+                step=r,
                 sample_t_s=samples[mine].tolist(),
                 slide_samples_mm=slide[mine].tolist(),
                 rot_samples_deg=[0.0] * int(mine.sum()),
@@ -337,10 +338,13 @@ def test_the_reflex_latency_runs_from_the_slips_onset_on_the_wall_clock_to_the_f
             )
         )
     onset_wall = 1000.0 + samples[samples > 1.0][0]  # the first sample that shows the speed
-    rec = [NS(at_s=onset_wall + 0.030), NS(at_s=onset_wall + 0.060)]
+    rec = [NS(at_s=onset_wall + 0.030, reading=51), NS(at_s=onset_wall + 0.060, reading=52)]
     out = reflex_latency(truths, rec)
     assert out["slips"] == 1 and out["answered"] == 1
     assert out["latency_ms"]["median"] == pytest.approx(30.0, abs=1e-6)
-    late = reflex_latency(truths, [NS(at_s=onset_wall + ANSWER_WINDOW_S + 0.1)])
+    # the loop's share: from reading 51 (1000 + 1.02 s) and 52 going out to each squeeze
+    want = sorted([(onset_wall + 0.030 - 1001.02) * 1e3, (onset_wall + 0.060 - 1001.04) * 1e3])
+    assert [out["loop_ms"]["median"]] == pytest.approx([float(np.median(want))])
+    late = reflex_latency(truths, [NS(at_s=onset_wall + ANSWER_WINDOW_S + 0.1, reading=None)])
     assert late["slips"] == 1 and late["answered"] == 0 and late["latency_ms"] is None
     assert reflex_latency([], rec) is None
