@@ -83,7 +83,9 @@ class DriverInfo(Message):
     max_length_m: FloatList = Field(..., description="Longest target length per muscle, m.")
     max_tension_n: FloatList = Field(..., description="Tension limit per muscle, N.")
     n_loadcells: int = Field(..., ge=1, description="Number of load cells.")
-    rate_hz: float = Field(..., gt=0, description="Control rate of the hand, Hz.")
+    rate_hz: float = Field(
+        ..., gt=0, description="The rate the driver reads at, Hz: the control rate, or the sensors' (control.sensor_rate_hz)."
+    )
     clock: Literal["lockstep", "realtime"] = Field(..., description="How the driver's time advances.")
     grasp_posture_m: FloatList = Field(..., description="The tool's feedforward posture l_target_0, m.")
     step: int = Field(..., ge=0, description="Step of the newest reading.")
