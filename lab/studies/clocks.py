@@ -1,7 +1,7 @@
 """Lockstep against real time: the same tools, seeds, settings and models, side by side.
 
     python -m grasp_stabilizer.lab.studies.clocks LABEL=RUN.json [LABEL=RUN.json ...] --out docs/results-realtime.md
-        [--json docs/results-realtime/clocks.json] [--reference LABEL]
+        [--json docs/results-realtime/clocks.json] [--reference LABEL] [--plans RUN.json] [--latency-only LABEL=RUN.json ...]
 
 Each RUN is the JSON of an ``experiment`` run (``--clock lockstep`` or ``realtime``, the sensors at
 their rate, the machine idle or loaded); the first (or ``--reference``) is the one the others are
@@ -124,8 +124,10 @@ def compare(runs: dict[str, dict[str, Any]], reference: str) -> dict[str, Any]:
     return out
 
 
-def page(cmp: dict[str, Any], reference: str) -> str:
-    labels = list(cmp["runs"])
+def page(cmp: dict[str, Any], reference: str, latency_only: frozenset[str] = frozenset()) -> str:
+    """The page: the runs, a table per tool (but for the runs in ``latency_only``, which appear in
+    the reflex's latency table only), the reflex's latency, the figures outside the intervals."""
+    labels = [lab for lab in cmp["runs"] if lab not in latency_only]
     lines = [
         "# Lockstep and real time",
         "",
@@ -198,6 +200,8 @@ def page(cmp: dict[str, Any], reference: str) -> str:
             for lab, f in figs.items():
                 r = cmp["runs"][lab]
                 rx = f["reflex"]
+                if lab in latency_only and not rx.get("loop_ms"):
+                    continue
                 if r["clock"] != "realtime" or not (rx["squeezes_per_s"] or 0) > 0:
                     continue
                 ms = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
@@ -218,7 +222,7 @@ def page(cmp: dict[str, Any], reference: str) -> str:
         for cond, figs in per.items()
         for lab, f in figs.items()
         for k, ok in f.get("inside", {}).items()
-        if ok is False
+        if ok is False and lab not in latency_only
     ]
     out += ["## Outside the reference's interval", ""]
     out += [f"- {x}" for x in outside] or ["- none"]
@@ -263,6 +267,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--reference", help="The label the others are read against (default: the first).")
     ap.add_argument("--plans", type=Path, help="A run of plan errors (conditions anticipatory@plan:...): its table too.")
+    ap.add_argument(
+        "--latency-only", action="append", default=[], help="LABEL=RUN.json of a run shown in the reflex's latency table only."
+    )
     a = ap.parse_args(argv)
     runs = {}
     for spec in a.runs:
@@ -270,9 +277,16 @@ def main(argv: list[str] | None = None) -> None:
         if not sep:
             raise SystemExit(f"{spec!r}: give LABEL=RUN.json")
         runs[label] = json.loads(Path(path).read_text())
+    extra = set()
+    for spec in a.latency_only:
+        label, sep, path = spec.partition("=")
+        if not sep:
+            raise SystemExit(f"{spec!r}: give LABEL=RUN.json")
+        runs[label] = json.loads(Path(path).read_text())
+        extra.add(label)
     reference = a.reference or next(iter(runs))
     cmp = compare(runs, reference)
-    text = page(cmp, reference)
+    text = page(cmp, reference, frozenset(extra))
     if a.plans:
         text += "\n" + "\n".join(plan_table(json.loads(a.plans.read_text()))) + "\n"
     a.out.write_text(text)
