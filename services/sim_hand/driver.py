@@ -101,10 +101,16 @@ class SimHandDriver:
             self.sim = HandSim(task, tool, seed, params, *self._hand)
             self._last = self.sim.grasp()
             self._target = self.sim.l_target_0_m.copy()
-            if self.clock == "realtime":
-                self._thread = threading.Thread(target=self._run, name="sim-hand-clock", daemon=True)
-                self._thread.start()
         return self.limits()
+
+    def _start_clock(self) -> None:
+        """Real time: the physics starts on the machine's clock at the first read - so a new grasp's
+        first published reading is its first period however long it waited to be served (a re-grasp
+        is connected before it replaces the old one), and a trial's count of periods is its count
+        of readings."""
+        if self._thread is None and not self._stop.is_set():
+            self._thread = threading.Thread(target=self._run, name="sim-hand-clock", daemon=True)
+            self._thread.start()
 
     def limits(self) -> DriverLimits:
         sim = self._sim()
@@ -128,8 +134,13 @@ class SimHandDriver:
             return self._last
         with self._fresh:
             seen = self._last
-            if not self._fresh.wait_for(lambda: self._last is not seen or self._error is not None, timeout=timeout_s):
+            self._start_clock()
+            if not self._fresh.wait_for(
+                lambda: self._last is not seen or self._error is not None or self._stop.is_set(), timeout=timeout_s
+            ):
                 raise TimeoutError(f"no reading from the simulated hand within {timeout_s} s")
+            if self._stop.is_set() and self._last is seen:
+                raise TimeoutError("the simulated hand was closed")
             if self._error is not None:
                 raise self._error
             assert self._last is not None
@@ -149,6 +160,8 @@ class SimHandDriver:
 
     def close(self) -> None:
         self._stop.set()
+        with self._fresh:  # a read that waits (the bridge's loop on a grasp just replaced) returns at once
+            self._fresh.notify_all()
         if self._thread is not None:
             self._thread.join(timeout=5)
             self._thread = None

@@ -96,8 +96,9 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
                 client.bus.publish("hand/command", Command(step=st.step, controller="optimizer", u=[50.0, -50.0, 50.0, -50.0]))
 
         sub = client.bus.subscribe("hand/state", on_state)
+        # (hand-IO writes a command as it arrives and again at the next reading: up to two targets a step)
         with cv:
-            cv.wait_for(lambda: wild["n"] >= 8 and len(targets) >= held_to + 9, timeout=30)
+            cv.wait_for(lambda: wild["n"] >= 8 and len(targets) >= held_to + 18, timeout=30)
         sub.undeclare()
         t_restart = time.monotonic()
         sysp.revive()
@@ -122,7 +123,7 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
     du = np.abs(np.diff(u, axis=0)).max()
     assert du <= cfg.hand_io.max_du_per_step + 1e-6, f"a step of {du} model units reached the driver"
     assert np.ptp(u[held_from - 1 : held_to], axis=0).max() < 1e-9, "the held command moved"
-    w = u[held_to : held_to + 9]
+    w = u[held_to : held_to + 18]  # the eight wild steps
     assert np.isclose(w.max(), lim.u_max) and np.isclose(w.min(), lim.u_min), "the wild commands were not clamped to the limits"
     assert np.isclose(du, cfg.hand_io.max_du_per_step), "the wild commands were not rate-limited"
     periods_to_hold = ev.step - last_cmd

@@ -42,6 +42,9 @@ EXAMPLES: dict[type, msgs.Message] = {
     msgs.ControlRequest: msgs.ControlRequest(op="set_mode", mode="search", controller="search_collector"),
     msgs.ControlReply: msgs.ControlReply(ok=True, mode="search", controller="search_collector", step=4, counters={"accepted": 3}),
     msgs.HandEvent: msgs.HandEvent(step=4, kind="watchdog", detail="quiet"),
+    msgs.ReflexRecord: msgs.ReflexRecord(
+        step=4, reading=40, at_s=1767000000.5, reflex_mm=1.5, source="hand_io", shortfall_n=12.0
+    ),
     msgs.SimRequest: msgs.SimRequest(op="reset", task="broom", seed=3, tool={"mass_kg": 0.5}),
     msgs.SimReply: msgs.SimReply(ok=True, step=4, task="broom", tool_slide_mm=1.5, released_at_s=None),
     msgs.SimTruth: msgs.SimTruth(step=4, episode=1, tool_slide_mm=-2.5, tool_rot_deg=3.0, released_at_s=12.5),
