@@ -648,6 +648,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     ControlRequest,
     ControlReply,
     HandEvent,
+    ReflexRecord,
     SimRequest,
     SimReply,
     SimTruth,
