@@ -154,17 +154,21 @@ class HandIONode(WorkerNode):
             if verdict.accepted and not self.lockstep and self.driver_present:
                 # real time: the hand holds the latest target, so a command acts from its next tick -
                 # written now, not at the next reading (that would add a period of dead time)
-                rose = core.apply_pending()
-                self._applied_at[cmd.step] = time.time()
-                self._applied_at.pop(cmd.step - 50, None)
+                rec = self._apply_now(cmd.step)
                 self.driver.write(core.target())
-                if rose is not None:
-                    rec = self._reflex_record(rose, "controller")
             self.cv.notify_all()
         if rec is not None:
             self.bus.publish("hand/reflex", rec)
         if not verdict.accepted:
             self.once(f"refused:{verdict.reason}", f"command from {cmd.controller!r} for step {cmd.step}")
+
+    def _apply_now(self, step: int) -> ReflexRecord | None:
+        """The pending command (answering ``step``) takes effect now, timed (called under ``cv``);
+        the record to publish where the controller's reflex squeeze rose with it."""
+        rose = self.core.apply_pending()
+        self._applied_at[step] = time.time()
+        self._applied_at.pop(step - 50, None)
+        return None if rose is None else self._reflex_record(rose, "controller")
 
     def _reflex_record(self, mm: float, source: str, shortfall_n: float | None = None) -> ReflexRecord:
         core = self.core
@@ -448,11 +452,7 @@ class HandIONode(WorkerNode):
                 return  # stopping: the hand keeps what it holds; a miss written on the way out is no command
             missed = core.counters["missed"]
             if core.has_command():
-                rose = core.apply_pending()
-                self._applied_at[step] = time.time()
-                self._applied_at.pop(step - 50, None)
-                if rose is not None:
-                    rec = self._reflex_record(rose, "controller")
+                rec = self._apply_now(step)
             target, ev = core.advance(step)
             self._held_next = core.counters["missed"] > missed
             if self._held_next:
