@@ -2,6 +2,7 @@
 
     python -m grasp_stabilizer.lab.studies.clocks LABEL=RUN.json [LABEL=RUN.json ...] --out docs/results-realtime.md
         [--json docs/results-realtime/clocks.json] [--reference LABEL] [--plans RUN.json] [--latency-only LABEL=RUN.json ...]
+        [--heldout LABEL=HELDOUT.json[,HELDOUT.json ...] ...]
 
 Each RUN is the JSON of an ``experiment`` run (``--clock lockstep`` or ``realtime``, the sensors at
 their rate, the machine idle or loaded); the first (or ``--reference``) is the one the others are
@@ -10,6 +11,9 @@ read against. Per tool and condition the page gives how often it held and how fa
 the runs on the wall clock how old the states and commands were, the share of held steps and the
 reflex's latency (from a slip's onset to the first squeeze that answers it). A real-time figure
 inside the reference's interval is marked; one outside it is named in the verdicts below the table.
+``--heldout`` adds the held-out draws of ``experiment heldout`` runs (one label per clock, its
+tasks' JSONs joined): per task how many draws each condition held and its median tension ratio
+over them on each clock, and per draw the same rows as the tools'.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from grasp_stabilizer.lab.experiment.heldout import heldout_summary, merge_heldout
 from grasp_stabilizer.lab.yardstick import ANSWER_WINDOW_S, bootstrap_mean_ci
 
 HOLDING = ("slide_p95_mm", "turn_p95_deg")
@@ -62,13 +67,14 @@ def condition_figures(exp: dict[str, Any], cond: str) -> dict[str, Any]:
     out["held_steps"] = int(sum(len(r["timing"]["held_steps"]) for r in timed))
     lat = [x for r in rows if r.get("reflex") for x in r["reflex"]["latencies_ms"]]
     slips = sum(r["reflex"]["slips"] for r in rows if r.get("reflex"))
+    rates = [r["reflex"]["squeezes_per_s"] for r in rows if r.get("reflex")]
     out["reflex"] = {
         "slips": slips,
         "answered": len(lat),
         "median_ms": float(np.median(lat)) if lat else None,
         "p95_ms": float(np.percentile(lat, 95)) if lat else None,
         "max_ms": float(np.max(lat)) if lat else None,
-        "squeezes_per_s": float(np.mean([r["reflex"]["squeezes_per_s"] for r in rows if r.get("reflex")])) if rows else None,
+        "squeezes_per_s": float(np.mean(rates)) if rates else None,
     }
     loops = [r["reflex"]["loop_ms"] for r in rows if r.get("reflex") and r["reflex"].get("loop_ms")]
     out["reflex"]["loop_ms"] = (
@@ -124,6 +130,40 @@ def compare(runs: dict[str, dict[str, Any]], reference: str) -> dict[str, Any]:
     return out
 
 
+TOOL_HEADER = [
+    "| condition | run | held | slide p95 mm | turn p95 deg | tension / T_min | state age p95 ms (worst trial) | command age p95 ms (worst trial) | held steps (share) | reflex: slips answered, median / p95 / max ms |",
+    "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+]
+
+
+def _tool_rows(cmp: dict[str, Any], per: dict[str, Any], labels: list[str]) -> list[str]:
+    """One tool's table rows: each condition on each run (a mark ``!``: outside the reference's interval)."""
+    lines: list[str] = []
+    for cond, figs in per.items():
+        for lab in labels:
+            f = figs.get(lab)
+            if f is None:
+                continue
+            mark = lambda k: "" if f.get("inside", {}).get(k) in (None, True) else " !"  # noqa: E731
+            rx = f["reflex"]
+            walled = cmp["runs"][lab]["clock"] == "realtime"  # lockstep: the hand waits, no latency to measure
+            rxs = (
+                "-"
+                if not rx["slips"] or not walled
+                else f"{rx['answered']}/{rx['slips']}"
+                + ("" if rx["median_ms"] is None else f", {rx['median_ms']:.0f} / {rx['p95_ms']:.0f} / {rx['max_ms']:.0f}")
+            )
+            ratio = "-" if not np.isfinite(f["ratio"][0]) else _fmt(*f["ratio"])
+            age = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+            held = "-" if f["held_share"] is None or not walled else f"{f['held_steps']} ({100 * f['held_share']:.2f} %)"
+            lines.append(
+                f"| `{cond}` | {lab} | {f['held']}/{f['trials']} | {_fmt(*f['slide_p95_mm'])}{mark('slide_p95_mm')} "
+                f"| {_fmt(*f['turn_p95_deg'], '.1f')}{mark('turn_p95_deg')} | {ratio}{mark('ratio')} "
+                f"| {age(f['state_age_p95_ms'])} | {age(f['cmd_age_p95_ms'])} | {held} | {rxs} |"
+            )
+    return lines
+
+
 def page(cmp: dict[str, Any], reference: str, latency_only: frozenset[str] = frozenset()) -> str:
     """The page: the runs, a table per tool (but for the runs in ``latency_only``, which appear in
     the reflex's latency table only), the reflex's latency, the figures outside the intervals."""
@@ -155,31 +195,9 @@ def page(cmp: dict[str, Any], reference: str, latency_only: frozenset[str] = fro
         lines += [
             f"## {tool}",
             "",
-            "| condition | run | held | slide p95 mm | turn p95 deg | tension / T_min | state age p95 ms (worst trial) | command age p95 ms (worst trial) | held steps (share) | reflex: slips answered, median / p95 / max ms |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            *TOOL_HEADER,
         ]
-        for cond, figs in per.items():
-            for lab in labels:
-                f = figs.get(lab)
-                if f is None:
-                    continue
-                mark = lambda k: "" if f.get("inside", {}).get(k) in (None, True) else " !"  # noqa: E731
-                rx = f["reflex"]
-                walled = cmp["runs"][lab]["clock"] == "realtime"  # lockstep: the hand waits, no latency to measure
-                rxs = (
-                    "-"
-                    if not rx["slips"] or not walled
-                    else f"{rx['answered']}/{rx['slips']}"
-                    + ("" if rx["median_ms"] is None else f", {rx['median_ms']:.0f} / {rx['p95_ms']:.0f} / {rx['max_ms']:.0f}")
-                )
-                ratio = "-" if not np.isfinite(f["ratio"][0]) else _fmt(*f["ratio"])
-                age = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
-                held = "-" if f["held_share"] is None or not walled else f"{f['held_steps']} ({100 * f['held_share']:.2f} %)"
-                lines.append(
-                    f"| `{cond}` | {lab} | {f['held']}/{f['trials']} | {_fmt(*f['slide_p95_mm'])}{mark('slide_p95_mm')} "
-                    f"| {_fmt(*f['turn_p95_deg'], '.1f')}{mark('turn_p95_deg')} | {ratio}{mark('ratio')} "
-                    f"| {age(f['state_age_p95_ms'])} | {age(f['cmd_age_p95_ms'])} | {held} | {rxs} |"
-                )
+        lines += _tool_rows(cmp, per, labels)
         lines.append("")
     lines += [
         "## The reflex's latency",
@@ -229,6 +247,99 @@ def page(cmp: dict[str, Any], reference: str, latency_only: frozenset[str] = fro
     return "\n".join(out) + "\n"
 
 
+def heldout_section(runs: dict[str, dict[str, Any]], reference: str) -> list[str]:
+    """The held-out draws on each clock (``runs``: label to a merged ``experiment heldout`` result):
+    per task, each condition's draws held and median tension ratio over them; per draw, the tools'
+    rows; and the figures outside the reference's interval."""
+    cmp = compare(runs, reference)
+    labels = list(runs)
+    ref = runs[reference]
+    seeds = (ref.get("heldout") or {}).get("seeds") or {}
+    lines = [
+        "## The held-out draws",
+        "",
+        "Tools drawn on held-out seeds (docs/method.md), each with its firm curve and T_min from the held-out page's "
+        f"lockstep run (`--settings-from`). Draw seeds {seeds.get('seeds', '?')}; trial seeds {(ref.get('seeds') or {}).get('seeds', '?')}.",
+        "",
+        "| run | clock | sensors | hands | machine | wall | command |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for lab, r in cmp["runs"].items():
+        m = r["machine"]
+        lines.append(
+            f"| {lab} | {r['clock']} | {r['sensor_rate_hz'] or '-'} Hz | {r['hands']} | {m.get('cpu', '?')}, {m.get('date', '?')} "
+            f"| {(r['wall_s'] or 0) / 60:.1f} min | `{r['command']}` |"
+        )
+    lines += [
+        "",
+        "### Over the draws",
+        "",
+        "A draw held: every trial kept the tool within the task's rule (the held-out page's verdict). Tension ratio: "
+        "median [interquartile range] over the draws with a T_min.",
+        "",
+        "| task | condition | run | draws held | tension / T_min | state age p95 ms (worst trial) | held steps (share) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    tasks = list(dict.fromkeys(e["task"]["name"] for e in ref["experiments"].values()))
+    for task in tasks:
+        per_run = {
+            lab: heldout_summary(
+                {n: e for n, e in res["experiments"].items() if e["task"]["name"] == task},
+                tuple(dict.fromkeys(c for e in res["experiments"].values() for c in e["summary"] if ":" not in c)),
+            )
+            for lab, res in runs.items()
+        }
+        conds = list(dict.fromkeys(c for sm in per_run.values() for c in sm))
+        for cond in conds:
+            for lab in labels:
+                sm = per_run[lab].get(cond)
+                if sm is None:
+                    continue
+                med, iqr = sm["tension_ratio_median"], sm["tension_ratio_iqr"]
+                ratio = "-" if med is None else f"{med:.2f} [{iqr[0]:.2f}, {iqr[1]:.2f}]"
+                figs = [
+                    cmp["tools"][t][cond][lab]
+                    for t, e in runs[lab]["experiments"].items()
+                    if e["task"]["name"] == task and lab in cmp["tools"].get(t, {}).get(cond, {})
+                ]
+                walled = cmp["runs"][lab]["clock"] == "realtime"
+                ages = [f["state_age_p95_ms"] for f in figs if f["state_age_p95_ms"] is not None]
+                shares = [f["held_share"] for f in figs if f["held_share"] is not None]
+                held = (
+                    "-"
+                    if not walled or not shares
+                    else f"{sum(f['held_steps'] for f in figs)} ({100 * float(np.mean(shares)):.2f} %)"
+                )
+                lines.append(
+                    f"| {task} | `{cond}` | {lab} | {sm['holds']}/{sm['draws']} | {ratio} "
+                    f"| {'-' if not ages else f'{max(ages):.1f}'} | {held} |"
+                )
+    lines.append("")
+    for tool, per in cmp["tools"].items():
+        tp = ref["experiments"][tool].get("tool") or {}
+        lines += [
+            f"### {tool}",
+            "",
+            "Tool: " + ", ".join(f"{k} {v}" for k, v in tp.items()) + ".",
+            "",
+            *TOOL_HEADER,
+            *_tool_rows(cmp, per, labels),
+            "",
+        ]
+    outside = [
+        f"{tool} `{cond}` {lab}: {k}"
+        for tool, per in cmp["tools"].items()
+        for cond, figs in per.items()
+        for lab, f in figs.items()
+        for k, ok in f.get("inside", {}).items()
+        if ok is False
+    ]
+    n_figs = sum(len(f.get("inside", {})) for per in cmp["tools"].values() for figs in per.values() for f in figs.values())
+    lines += ["### The held-out draws outside the reference's interval", "", f"{len(outside)} of {n_figs} figures.", ""]
+    lines += [f"- {x}" for x in outside] or ["- none"]
+    return lines
+
+
 def plan_table(res: dict[str, Any], exact: str = "anticipatory") -> list[str]:
     """The plan errors of one run (conditions ``exact@plan:...`` beside ``exact``): per tool, how
     each held and at what tension, and whether its figures lie inside the exact plan's intervals."""
@@ -270,6 +381,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--latency-only", action="append", default=[], help="LABEL=RUN.json of a run shown in the reflex's latency table only."
     )
+    ap.add_argument(
+        "--heldout",
+        action="append",
+        default=[],
+        help="LABEL=HELDOUT.json[,HELDOUT.json ...]: an `experiment heldout` run on one clock (its tasks' JSONs joined); "
+        "the first label is the reference.",
+    )
     a = ap.parse_args(argv)
     runs = {}
     for spec in a.runs:
@@ -289,6 +407,14 @@ def main(argv: list[str] | None = None) -> None:
     text = page(cmp, reference, frozenset(extra))
     if a.plans:
         text += "\n" + "\n".join(plan_table(json.loads(a.plans.read_text()))) + "\n"
+    if a.heldout:
+        ho = {}
+        for spec in a.heldout:
+            label, sep, paths = spec.partition("=")
+            if not sep:
+                raise SystemExit(f"{spec!r}: give LABEL=HELDOUT.json[,HELDOUT.json ...]")
+            ho[label] = merge_heldout([json.loads(Path(x).read_text()) for x in paths.split(",")])
+        text += "\n" + "\n".join(heldout_section(ho, next(iter(ho)))) + "\n"
     a.out.write_text(text)
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
