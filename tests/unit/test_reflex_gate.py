@@ -163,7 +163,19 @@ def test_under_the_watchdog_the_reflex_lets_go_and_the_last_safe_command_holds()
 
 
 # --- the same through hand-IO's loop, the sensors at 10 x the control rate --------------------------
-class ShortHand:
+class _FakeHand:
+    """What both fake hands share: the limits of a 4-tendon hand at 50 Hz and its grasp posture."""
+
+    def limits(self):
+        from grasp_stabilizer.shared.hand.driver import DriverLimits
+
+        return DriverLimits(np.array(L0) - 0.01, np.array(L0) + 0.03, np.full(4, 100.0), N_CELLS, 50.0)
+
+    def grasp_posture_m(self):
+        return np.array(L0)
+
+
+class ShortHand(_FakeHand):
     """Lockstep at 50 Hz: every reading's load cells read 9 x ``cell_n``; ``write`` advances a reading."""
 
     clock = "lockstep"
@@ -174,14 +186,6 @@ class ShortHand:
 
     def connect(self):
         return self.limits()
-
-    def limits(self):
-        from grasp_stabilizer.shared.hand.driver import DriverLimits
-
-        return DriverLimits(np.array(L0) - 0.01, np.array(L0) + 0.03, np.full(4, 100.0), N_CELLS, 50.0)
-
-    def grasp_posture_m(self):
-        return np.array(L0)
 
     def read(self, timeout_s=None):
         return RawSensors(self.last, np.zeros(4), np.full(4, 40.0), np.full(N_CELLS, self.cell_n), self.t)
@@ -241,7 +245,7 @@ def test_hand_io_runs_the_reflex_between_control_steps_and_publishes_each_squeez
         server.close()
 
 
-class TickingHand:
+class TickingHand(_FakeHand):
     """Real time at 50 Hz: ``read`` returns once per 20 ms tick; ``write`` swaps the held target at
     once (``concurrent_write``), noting how many readings had gone out by then."""
 
@@ -260,14 +264,6 @@ class TickingHand:
         if not self.thread.is_alive():
             self.thread.start()
         return self.limits()
-
-    def limits(self):
-        from grasp_stabilizer.shared.hand.driver import DriverLimits
-
-        return DriverLimits(np.array(L0) - 0.01, np.array(L0) + 0.03, np.full(4, 100.0), N_CELLS, 50.0)
-
-    def grasp_posture_m(self):
-        return np.array(L0)
 
     def _tick(self):
         while not self.stop.wait(0.02):
