@@ -28,6 +28,9 @@ DEPLOY_WHEELHOUSE ?=
 DEPLOY_ROUTER ?= auto
 DEPLOY_SCREENSHOT ?= runs/deploy-test/viewer.png
 
+# make test TEST_WORKERS=0: the suite in one process (pytest-xdist off)
+TEST_WORKERS ?= 2
+
 .PHONY: env test demo bench deploy-test chaos-test clean
 
 $(STAMP): pyproject.toml Makefile
@@ -50,7 +53,7 @@ env: $(STAMP)
 test: $(STAMP) $(COMPOSE)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	GS_COMPOSE=$(COMPOSE) $(PY) -m pytest -q tests
+	GS_COMPOSE=$(COMPOSE) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests
 
 # make demo HAND=myohand: the same story on another simulated hand (docs/hands.md)
 HAND ?=

@@ -46,6 +46,21 @@ def state(cfg: Config):
     return s_t, i_t, s_keep
 
 
+# --- two workers (pytest-xdist, `make test`) --------------------------------------------------------
+#: The modules that touch the source tree's controllers folder or read it while they run: one worker
+#: runs them one after the other (tests/e2e/test_extending.py drops a controller file in for a
+#: minute; an experiment started meanwhile with the default conditions would run it too).
+SOURCE_TREE = "source-tree"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    # each module goes to one worker whole (`--dist loadgroup`): its module fixtures start once, and
+    # a module's tests that read what its earlier tests left (test_fuzz's count) see it
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__ if item.module else item.nodeid))
+
+
 # --- no process left behind ---------------------------------------------------------------------------
 # Every process the suite starts inherits this marker in its environment (so do the processes those
 # start, e.g. the server a `rerun` console script spawns): at the end the suite looks for any still
@@ -59,11 +74,17 @@ _MARK_KEY = "GS_TEST_SESSION"
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    os.environ.setdefault(_MARK_KEY, uuid.uuid4().hex)
+    base = os.environ.setdefault(_MARK_KEY, uuid.uuid4().hex)
+    worker = getattr(config, "workerinput", None)
+    if worker is not None:
+        # a pytest-xdist worker inherits the controller's marker: it gives what it starts a marker of
+        # its own, so that the other worker (and what that one runs) is never taken for its leftover
+        os.environ[_MARK_KEY] = f"{base.split('-')[0]}-{worker['workerid']}"
 
 
-def marked_processes() -> list[tuple[int, str]]:
-    """(pid, command line) of every process but this one whose environment carries the marker."""
+def marked_processes(prefix: bool = False) -> list[tuple[int, str]]:
+    """(pid, command line) of every process but this one whose environment carries the marker
+    (``prefix``: or a worker's marker made from it)."""
     mark = f"{_MARK_KEY}={os.environ.get(_MARK_KEY, '')}".encode()
     out = []
     for d in os.listdir("/proc"):
@@ -71,7 +92,8 @@ def marked_processes() -> list[tuple[int, str]]:
             continue
         try:
             with open(f"/proc/{d}/environ", "rb") as f:
-                if mark not in f.read().split(b"\0"):
+                env = f.read().split(b"\0")
+                if mark not in env and not (prefix and any(e.startswith(mark + b"-") for e in env)):
                     continue
             with open(f"/proc/{d}/cmdline", "rb") as f:
                 cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
@@ -84,18 +106,63 @@ def marked_processes() -> list[tuple[int, str]]:
     return out
 
 
+_WORKERS_LEFT: list[str] = []  # on an xdist controller: what its workers reported left running
+
+
+def _left_running(prefix: bool) -> list[tuple[int, str]]:
+    deadline = time.monotonic() + 10.0  # a process ended at teardown may still be on its way out
+    left = marked_processes(prefix)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.2)
+        left = marked_processes(prefix)
+    return left
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: unknown where it is not installed
+def pytest_testnodedown(node, error) -> None:  # type: ignore[no-untyped-def]
+    """On an xdist controller: a worker's own leftovers (a worker's exit status does not reach the controller)."""
+    _WORKERS_LEFT.extend(getattr(node, "workeroutput", {}).get("left_running", []))
+
+
+@pytest.hookimpl(trylast=True)
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     if not os.path.isdir("/proc"):
         return
-    deadline = time.monotonic() + 10.0  # a process ended at teardown may still be on its way out
-    left = marked_processes()
-    while left and time.monotonic() < deadline:
-        time.sleep(0.2)
-        left = marked_processes()
+    config = session.config
+    worker = hasattr(config, "workerinput")
+    controller = not worker and config.pluginmanager.getplugin("dsession") is not None
+    if controller:
+        # the workers checked their own (and report them by pid); what is left beyond those with a
+        # worker's marker is a crashed worker's
+        told = {x.split(": ", 2)[1] for x in _WORKERS_LEFT}
+        left = _WORKERS_LEFT + [f"pid {p}: {c[:200]}" for p, c in _left_running(prefix=True) if f"pid {p}" not in told]
+    else:
+        left = [f"pid {p}: {c[:200]}" for p, c in _left_running(prefix=False)]
+    if worker:
+        config.workeroutput["left_running"] = [f"{config.workerinput['workerid']}: {x}" for x in left]  # type: ignore[attr-defined]
+        return
     if left:
-        lines = "\n".join(f"  pid {p}: {c[:200]}" for p, c in left)
-        session.config.get_terminal_writer().line(f"\nthe suite left {len(left)} process(es) running:\n{lines}", red=True)
+        lines = "\n".join(f"  {x}" for x in left)
+        config.get_terminal_writer().line(f"\nthe suite left {len(left)} process(es) running:\n{lines}", red=True)
         session.exitstatus = 1
+
+
+def report_figures(name: str, figures: dict) -> None:  # type: ignore[type-arg]
+    """Add ``name``'s figures to runs/faults.json (docs/reliability.md), under a lock: tests that
+    run at once (pytest-xdist workers) must not lose each other's entries or read a half-written file."""
+    import fcntl
+    import json
+    from pathlib import Path
+
+    out = Path(__file__).resolve().parents[1] / "runs" / "faults.json"
+    out.parent.mkdir(exist_ok=True)
+    with open(out.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        data = json.loads(out.read_text()) if out.exists() else {}
+        data[name] = {**figures, "date": time.strftime("%Y-%m-%d %H:%M")}
+        tmp = out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(data, indent=1) + "\n")
+        tmp.replace(out)
 
 
 def start_process_group(cmd: list[str], **kw) -> subprocess.Popen:  # type: ignore[type-arg,no-untyped-def]

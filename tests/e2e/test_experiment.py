@@ -18,6 +18,9 @@ import pytest
 from grasp_stabilizer.lab.experiment import VARIANTS, make_plan, run_experiment
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.contracts.config import build_config
+from tests.conftest import SOURCE_TREE
+
+pytestmark = pytest.mark.xdist_group(SOURCE_TREE)  # reads or writes the source tree while it runs (tests/conftest.py)
 
 FIELDS = {
     "seed",

@@ -18,8 +18,10 @@ from grasp_stabilizer.apps.system import SystemClient, client_config, launch
 from grasp_stabilizer.lab.experiment import make_plan, run_experiment
 from grasp_stabilizer.shared.contracts.config import build_config
 from grasp_stabilizer.shared.contracts.msgs import HandState
+from tests.conftest import SOURCE_TREE
 
 ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.xdist_group(SOURCE_TREE)  # reads or writes the source tree while it runs (tests/conftest.py)
 
 
 @pytest.fixture

@@ -24,18 +24,14 @@ from grasp_stabilizer.shared.contracts.msgs import Command, HandEvent, InfoQuery
 from grasp_stabilizer.shared.model.dataset import DatasetWriter, dataset_bytes
 from grasp_stabilizer.shared.model.predictive_model import ModelHeader
 from grasp_stabilizer.shared.model.torch_model import save_model
-from tests.conftest import random_model
+from tests.conftest import random_model, report_figures
 
 pytestmark = pytest.mark.fault
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _report(name: str, figures: dict) -> None:
-    out = ROOT / "runs" / "faults.json"
-    out.parent.mkdir(exist_ok=True)
-    data = json.loads(out.read_text()) if out.exists() else {}
-    data[name] = {**figures, "date": time.strftime("%Y-%m-%d %H:%M")}
-    out.write_text(json.dumps(data, indent=1) + "\n")
+    report_figures(name, figures)
     print(name, json.dumps(figures))
 
 
@@ -406,7 +402,7 @@ def test_sigterm_to_an_experiment_stops_the_services_it_launched(tmp_path):
             os.kill(pid, signal.SIGKILL)
 
 
-def test_an_interrupt_while_launching_stops_what_was_started(monkeypatch):
+def test_an_interrupt_while_launching_stops_what_was_started(monkeypatch, tmp_path):
     """SIGTERM (or Ctrl-C) can land while ``launch`` is still starting processes, before the caller
     holds the Launch to stop: what was started is stopped there, nothing is left running (seen in
     the full suite under load: a service of an experiment outlived the experiment's SIGTERM)."""
@@ -434,6 +430,10 @@ def test_an_interrupt_while_launching_stops_what_was_started(monkeypatch):
     monkeypatch.setattr(launch_mod.subprocess, "Popen", popen)
     monkeypatch.setattr(launch_mod, "save_config", save)
     with pytest.raises(KeyboardInterrupt):
-        launch_mod.launch({"bus.hand_id": f"interrupted{os.getpid()}"}, services=("trainer", "optimizer"), topology="router")
+        launch_mod.launch(
+            {"bus.hand_id": f"interrupted{os.getpid()}", "data_dir": str(tmp_path)},
+            services=("trainer", "optimizer"),
+            topology="router",
+        )
     assert len(started) == 2  # the router and the trainer
     assert all(p.poll() is not None for p in started), "a process started before the interrupt is still running"

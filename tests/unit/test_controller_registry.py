@@ -13,6 +13,9 @@ import pytest
 
 from grasp_stabilizer.shared.contracts import controllers
 from grasp_stabilizer.shared.contracts.controllers import ControllerSpec, DeclarationError, declared_in_source
+from tests.conftest import SOURCE_TREE
+
+pytestmark = pytest.mark.xdist_group(SOURCE_TREE)  # reads or writes the source tree while it runs (tests/conftest.py)
 
 
 def test_a_declaration_is_read_from_the_source_with_known_answers():

@@ -6,11 +6,8 @@ written to runs/faults.json."""
 
 from __future__ import annotations
 
-import json
 import math
-import time
 from collections import Counter
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -23,9 +20,9 @@ from grasp_stabilizer.shared.contracts import msgs
 from grasp_stabilizer.shared.contracts.codec import DecodeError, decode, encode
 from grasp_stabilizer.shared.contracts.config import build_config
 from grasp_stabilizer.shared.contracts.msgs import Command, ControlRequest, DriverInfo
+from tests.conftest import report_figures
 
 pytestmark = pytest.mark.fault
-ROOT = Path(__file__).resolve().parents[2]
 TRIED: Counter[str] = Counter()
 SETTINGS = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 CLASSES = st.sampled_from(msgs.ALL_MESSAGES)
@@ -170,10 +167,6 @@ def test_what_decodes_but_does_not_fit_never_reaches_the_hand(u, step_offset, co
 
 
 def test_zz_report_cases_tried():
-    out = ROOT / "runs" / "faults.json"
-    out.parent.mkdir(exist_ok=True)
-    data = json.loads(out.read_text()) if out.exists() else {}
-    data["hostile_input"] = {"cases": dict(TRIED), "total": sum(TRIED.values()), "date": time.strftime("%Y-%m-%d %H:%M")}
-    out.write_text(json.dumps(data, indent=1) + "\n")
+    report_figures("hostile_input", {"cases": dict(TRIED), "total": sum(TRIED.values())})
     print("hostile input cases tried:", dict(TRIED), sum(TRIED.values()))
     assert sum(TRIED.values()) > 1000
