@@ -47,9 +47,10 @@ def state(cfg: Config):
 
 
 # --- two workers (pytest-xdist, `make test`) --------------------------------------------------------
-#: The modules that touch the source tree's controllers folder or read it while they run: one worker
-#: runs them one after the other (tests/e2e/test_extending.py drops a controller file in for a
-#: minute; an experiment started meanwhile with the default conditions would run it too).
+#: The modules that touch the source tree or read it while they run: one worker runs them one after
+#: the other (tests/e2e/test_extending.py drops a controller file in for a minute: an experiment
+#: started meanwhile with the default conditions would run it too, and a walk of the sources could
+#: list it and find it gone).
 SOURCE_TREE = "source-tree"
 
 
@@ -58,7 +59,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     # a module's tests that read what its earlier tests left (test_fuzz's count) see it
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
-            item.add_marker(pytest.mark.xdist_group(item.module.__name__ if item.module else item.nodeid))
+            module = getattr(item, "module", None)
+            item.add_marker(pytest.mark.xdist_group(module.__name__ if module is not None else item.nodeid))
 
 
 # --- no process left behind ---------------------------------------------------------------------------

@@ -360,19 +360,24 @@ class SystemClient:
             downs0 = {n: self._downs[n] for n in needs}
         self.control(op="set_mode", mode="hold")
         grasp = self.reset(seed=seed, task=task, tool=tool)
-        keep = self.control(op="capture_keep", keep_s=KEEP_S)
-        s_keep = np.array(keep.s_keep)
         k = self.cfg.control.readings_per_step  # the simulator counts readings
-        # the motion starts before this reading goes out (its period is the motion's first): the
-        # hold's last reading plus the pre-roll. In real time the hand does not stand still while
-        # this client asks, so the motion starts a fixed time after the grasp instead - as long as
-        # the capture could take and a margin - and a trial's course does not depend on how fast
-        # the requests went through.
-        at = (keep.reading if keep.reading is not None else keep.step) + pre_roll_steps * k
         realtime = self.cfg.sim_hand.clock == "realtime"
         if realtime:
-            at = max(at, grasp.step + (keep_steps(KEEP_S, self.cfg.control.rate_hz) + pre_roll_steps + REALTIME_SLACK_STEPS) * k)
-            at = -(-at // k) * k  # on a control step's reading, as in lockstep
+            # the hand does not stand still while this client asks: the motion starts a fixed time
+            # after the grasp - as long as the capture takes, the pre-roll and a margin - on a
+            # control step's reading, and the simulator is told so at once, before the capture. A
+            # trial's course then does not depend on how fast the requests go through (asked after
+            # the capture, a loaded machine could make the request come after that reading, and the
+            # motion start late)
+            at = grasp.step + (keep_steps(KEEP_S, self.cfg.control.rate_hz) + pre_roll_steps + REALTIME_SLACK_STEPS) * k
+            at = -(-at // k) * k
+            self.sim("start_task", at_step=at)
+        keep = self.control(op="capture_keep", keep_s=KEEP_S)
+        s_keep = np.array(keep.s_keep)
+        if not realtime:
+            # the motion starts before this reading goes out (its period is the motion's first):
+            # the hold's last reading plus the pre-roll
+            at = (keep.reading if keep.reading is not None else keep.step) + pre_roll_steps * k
         # the trial's states: from the first after the hold's (keep.step) under control, its own
         # ``steps`` from the motion's first period on (real time may skip one)
         first, trial_first = keep.step + 1, at // k + 1
@@ -385,7 +390,9 @@ class SystemClient:
         )
         subs = rec.subscribe()
         try:
-            if pre_roll_steps > 0 or realtime:
+            if realtime:
+                pass  # asked for above, before the capture
+            elif pre_roll_steps > 0:
                 self.sim("start_task", at_step=at)
             else:
                 self.sim("start_task")

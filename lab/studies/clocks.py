@@ -336,7 +336,14 @@ def heldout_section(runs: dict[str, dict[str, Any]], reference: str) -> list[str
         for k, ok in f.get("inside", {}).items()
         if ok is False
     ]
-    n_figs = sum(len(f.get("inside", {})) for per in cmp["tools"].values() for figs in per.values() for f in figs.values())
+    # the figures that could be read against an interval (a draw with no T_min has no ratio's)
+    n_figs = sum(
+        ok is not None
+        for per in cmp["tools"].values()
+        for figs in per.values()
+        for f in figs.values()
+        for ok in f.get("inside", {}).values()
+    )
     lines += ["### The held-out draws outside the reference's interval", "", f"{len(outside)} of {n_figs} figures.", ""]
     lines += [f"- {x}" for x in outside] or ["- none"]
     return lines

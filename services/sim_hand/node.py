@@ -255,6 +255,10 @@ class SimHandNode:
             elif req.op == "start_task" and req.at_step is not None and req.at_step > self.server.step:
                 self.start_at = req.at_step  # a reading (the hand's step counter)
             elif req.op == "start_task":
+                if req.at_step is not None:  # asked for a reading already gone: the motion starts late
+                    log.warning(
+                        "start_task for reading %d came at reading %d: the task motion starts late", req.at_step, self.server.step
+                    )
                 self.start_at = None
                 self.driver.start_task()
                 self.mon.text("events", "sim_hand: task started", step=self.server.step)

@@ -29,7 +29,18 @@ def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     # built from a copy: setuptools writes build/ and *.egg-info beside the sources it builds
     src = tmp_path_factory.mktemp("src") / "checkout"
-    junk = shutil.ignore_patterns(".git", ".venv*", "runs", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".ruff_cache")
+    junk = shutil.ignore_patterns(
+        ".git",
+        ".venv*",
+        "runs",
+        "build",
+        "*.egg-info",
+        "__pycache__",
+        ".pytest_cache",
+        ".ruff_cache",
+        ".hypothesis",
+        "MUJOCO_LOG.TXT",
+    )
     shutil.copytree(ROOT, src, ignore=junk)
     r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", out, src])
     assert r.returncode == 0, r.stderr[-3000:]

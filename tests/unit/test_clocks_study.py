@@ -97,3 +97,5 @@ def test_the_heldout_section_counts_draws_held_and_held_steps_per_clock() -> Non
     assert "- hammer-draw1 `anticipatory` real time: slide_p95_mm" in text
     assert "- hammer-draw0 `anticipatory` real time: slide_p95_mm" not in text
     assert any(x.startswith("### hammer-draw1") for x in lines)
+    # two draws x three figures, each with an interval: draw 1's slide and its ratio moved out
+    assert "2 of 6 figures." in lines

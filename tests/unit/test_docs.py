@@ -13,7 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import SOURCE_TREE
+
 ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.xdist_group(SOURCE_TREE)  # reads or writes the source tree while it runs (tests/conftest.py)
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"```[a-z]*\n(.*?)```", re.S)

@@ -8,7 +8,12 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
+from tests.conftest import SOURCE_TREE
+
 ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.xdist_group(SOURCE_TREE)  # reads or writes the source tree while it runs (tests/conftest.py)
 PKG = "grasp_stabilizer"
 #: top-level folder -> its import name
 TREES = {
