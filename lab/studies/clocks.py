@@ -167,6 +167,30 @@ def _tool_rows(cmp: dict[str, Any], per: dict[str, Any], labels: list[str]) -> l
     return lines
 
 
+def _runs_table(cmp: dict[str, Any]) -> list[str]:
+    """The table of the runs compared: clock, sensors, hands, machine, wall and command."""
+    lines = ["| run | clock | sensors | hands | machine | wall | command |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for lab, r in cmp["runs"].items():
+        m = r["machine"]
+        lines.append(
+            f"| {lab} | {r['clock']} | {r['sensor_rate_hz'] or '-'} Hz | {r['hands']} | {m.get('cpu', '?')}, {m.get('date', '?')} "
+            f"| {(r['wall_s'] or 0) / 60:.1f} min | `{r['command']}` |"
+        )
+    return lines
+
+
+def _outside(cmp: dict[str, Any], skip: frozenset[str] = frozenset()) -> list[str]:
+    """Each figure of a run (but those in ``skip``) outside the reference's interval: "tool `cond` run: figure"."""
+    return [
+        f"{tool} `{cond}` {lab}: {k}"
+        for tool, per in cmp["tools"].items()
+        for cond, figs in per.items()
+        for lab, f in figs.items()
+        for k, ok in f.get("inside", {}).items()
+        if ok is False and lab not in skip
+    ]
+
+
 def page(cmp: dict[str, Any], reference: str, latency_only: frozenset[str] = frozenset()) -> str:
     """The page: the runs, a table per tool (but for the runs in ``latency_only``, which appear in
     the reflex's latency table only), the reflex's latency, the figures outside the intervals."""
@@ -176,15 +200,8 @@ def page(cmp: dict[str, Any], reference: str, latency_only: frozenset[str] = fro
         "",
         f"{GENERATED_BY}; what it means and why: [results-realtime-notes.md](results-realtime-notes.md). The runs:",
         "",
-        "| run | clock | sensors | hands | machine | wall | command |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        *_runs_table(cmp),
     ]
-    for lab, r in cmp["runs"].items():
-        m = r["machine"]
-        lines.append(
-            f"| {lab} | {r['clock']} | {r['sensor_rate_hz'] or '-'} Hz | {r['hands']} | {m.get('cpu', '?')}, {m.get('date', '?')} "
-            f"| {(r['wall_s'] or 0) / 60:.1f} min | `{r['command']}` |"
-        )
     seeds = cmp["runs"][reference].get("seeds") or {}
     lines += [
         "",
@@ -236,14 +253,7 @@ def page(cmp: dict[str, Any], reference: str, latency_only: frozenset[str] = fro
                 )
     lines.append("")
     out = list(lines)
-    outside = [
-        f"{tool} `{cond}` {lab}: {k}"
-        for tool, per in cmp["tools"].items()
-        for cond, figs in per.items()
-        for lab, f in figs.items()
-        for k, ok in f.get("inside", {}).items()
-        if ok is False and lab not in latency_only
-    ]
+    outside = _outside(cmp, skip=latency_only)
     out += ["## Outside the reference's interval", ""]
     out += [f"- {x}" for x in outside] or ["- none"]
     return "\n".join(out) + "\n"
@@ -263,15 +273,8 @@ def heldout_section(runs: dict[str, dict[str, Any]], reference: str) -> list[str
         "Tools drawn on held-out seeds (docs/method.md), each with its firm curve and T_min from the held-out page's "
         f"lockstep run (`--settings-from`). Draw seeds {seeds.get('seeds', '?')}; trial seeds {(ref.get('seeds') or {}).get('seeds', '?')}.",
         "",
-        "| run | clock | sensors | hands | machine | wall | command |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        *_runs_table(cmp),
     ]
-    for lab, r in cmp["runs"].items():
-        m = r["machine"]
-        lines.append(
-            f"| {lab} | {r['clock']} | {r['sensor_rate_hz'] or '-'} Hz | {r['hands']} | {m.get('cpu', '?')}, {m.get('date', '?')} "
-            f"| {(r['wall_s'] or 0) / 60:.1f} min | `{r['command']}` |"
-        )
     lines += [
         "",
         "### Over the draws",
@@ -328,14 +331,7 @@ def heldout_section(runs: dict[str, dict[str, Any]], reference: str) -> list[str
             *_tool_rows(cmp, per, labels),
             "",
         ]
-    outside = [
-        f"{tool} `{cond}` {lab}: {k}"
-        for tool, per in cmp["tools"].items()
-        for cond, figs in per.items()
-        for lab, f in figs.items()
-        for k, ok in f.get("inside", {}).items()
-        if ok is False
-    ]
+    outside = _outside(cmp)
     # the figures that could be read against an interval (a draw with no T_min has no ratio's)
     n_figs = sum(
         ok is not None
