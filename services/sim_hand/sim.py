@@ -14,6 +14,7 @@ seeded Gaussian noise.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,6 +110,7 @@ class HandSim:
         self._pair_sign = np.zeros((m.ngeom, m.ngeom))
         self._pair_sign[np.ix_(on_hand, on_tool)] = 1.0
         self._pair_sign[np.ix_(on_tool, on_hand)] = -1.0
+        self._first3 = np.arange(3)
         self.load_n = np.zeros(0)  # the last period's load samples (record_load), N
         self.pose_samples = np.zeros((0, 3))  # ... and the tool's (t s, slide mm, turn deg) at the same instants
         self._substeps = 0  # physics steps since the start (where the load samples fall)
@@ -199,11 +201,11 @@ class HandSim:
             self._substeps += 1
             # every ``every``-th physics step of the trial (not of the period: evenly spaced whatever the period)
             if every and self._substeps % every == 0:
-                loads.append(float(np.linalg.norm(self.hand_force_on_tool_n())))
+                f = self.hand_force_on_tool_n()
+                loads.append(math.sqrt(float(f.dot(f))))  # = np.linalg.norm(f), without its checks
                 tensions.append(float(np.sum(self.io.tension_n(d))))
                 if self._rel0 is not None:
-                    pose = self.tool_pose()
-                    poses.append((float(d.time), pose.slide_mm, pose.rot_deg))
+                    poses.append((float(d.time), *self._slide_turn()))
         if every:
             self.load_n, self.truth_tension_n = np.array(loads), np.array(tensions)
             self.pose_samples = np.array(poses) if poses else np.zeros((0, 3))
@@ -225,12 +227,12 @@ class HandSim:
         c = d.contact
         g = c.geom[:n]
         sign = self._pair_sign[g[:, 0], g[:, 1]]
-        k = np.flatnonzero(sign)
+        (k,) = sign.nonzero()
         if not len(k):
             return np.zeros(3)
         # elliptic cones: a contact's first three constraint forces are its normal and two tangential
         # forces in the contact frame (whose rows are the normal, from geom1 to geom2, and the tangents)
-        f = d.efc_force[c.efc_address[k][:, None] + np.arange(3)]
+        f = d.efc_force[c.efc_address[k][:, None] + self._first3]
         return np.einsum("n,ni,nij->j", sign[k], f, c.frame[k].reshape(-1, 3, 3))
 
     def _check_diverged(self) -> None:
@@ -344,9 +346,14 @@ class HandSim:
         return phase, amp * env
 
     def _arm_positions(
-        self, times: NDArray[np.float64], envelope_at: float | None = None, amp_scale: NDArray[np.float64] | None = None
+        self,
+        times: NDArray[np.float64],
+        envelope_at: float | None = None,
+        amp_scale: NDArray[np.float64] | None = None,
+        phase_amp: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-        phase, amp = self._phase_amp(times, envelope_at)
+        """``phase_amp``: :meth:`_phase_amp` at ``times`` when the caller has it already."""
+        phase, amp = self._phase_amp(times, envelope_at) if phase_amp is None else phase_amp
         if amp_scale is not None:
             amp = amp * amp_scale
         arm = np.tile(self._arm_home, (len(times), 1))
@@ -409,10 +416,10 @@ class HandSim:
         at, scale, env_at = (
             (times, None, None) if errs is None else errs.announced(times, float(self.d.time), self.task_started_at_s)
         )
-        _, amp = self._phase_amp(at, env_at)
+        phase, amp = self._phase_amp(at, env_at)
+        arm, _ = self._arm_positions(at, env_at, scale, (phase, amp))
         if scale is not None:
             amp = amp * scale
-        arm, _ = self._arm_positions(at, env_at, scale)
         out[:, 0] = amp.reshape(steps, per).mean(axis=1)
         out[:, 1] = np.linalg.norm(arm - self._arm_home, axis=1).reshape(steps, per).mean(axis=1)
         return out
@@ -477,6 +484,16 @@ class HandSim:
         Rt = d.xmat[self._tool_body].reshape(3, 3)
         p = Rh.T @ (d.xpos[self._tool_body] - d.xpos[self._hand_body])
         return p, Rh.T @ Rt
+
+    def _slide_turn(self) -> tuple[float, float]:
+        """:meth:`tool_pose`'s slide (mm) and turn (deg) alone, the same arithmetic: what the truth
+        record samples every few physics steps, without the grip distance it does not need."""
+        p, R = self._relative_pose()
+        p0, R0 = self._rel0 if self._rel0 is not None else (p, R)
+        slide = float(np.dot(p - p0, R0 @ self.scene.handle_axis_tool))
+        dR = R @ R0.T
+        cos = (float(dR[0, 0] + dR[1, 1] + dR[2, 2]) - 1) / 2  # = (np.trace(dR) - 1) / 2
+        return slide * 1e3, float(np.degrees(np.arccos(min(1.0, max(-1.0, cos)))))
 
     def tool_pose(self) -> ToolPose:
         """The tool's pose in the palm frame relative to where it settled after the grasp."""

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from grasp_stabilizer.apps.sim_run import run_feedforward
 from grasp_stabilizer.services.sim_hand.driver import SimHandDriver
 from grasp_stabilizer.services.sim_hand.scene import HAND_XML, ToolError, tool_params
-from grasp_stabilizer.services.sim_hand.sim import HandSim, SimulationDiverged, TargetError
+from grasp_stabilizer.services.sim_hand.sim import HandSim, SimParams, SimulationDiverged, TargetError
 from grasp_stabilizer.shared.contracts.config import build_config
 from grasp_stabilizer.shared.hand.driver import HandDriver, SimulatedHand
 
@@ -106,6 +106,26 @@ def test_same_seed_same_trajectory_bit_for_bit_different_seeds_differ():
     a, b, c = _trajectory(3), _trajectory(3), _trajectory(4)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_the_truth_record_samples_the_tools_pose_and_load_as_tool_pose_and_the_contact_forces_say():
+    """The per-sample truth (pose_samples, load_n) is a lean path for speed; it must say what the
+    full readers say at the same instant, bit for bit."""
+    sim = HandSim("hammer", seed=2, params=SimParams(record_load=True))
+    sim.grasp()
+    sim.start_task()
+    for _ in range(15):  # into the motion: the tool turns and slides
+        sim.step(sim.l_target_0_m)
+    assert len(sim.pose_samples) and len(sim.load_n)
+    pose = sim.tool_pose()
+    slide_mm, turn_deg = sim._slide_turn()
+    assert (slide_mm, turn_deg) == (pose.slide_mm, pose.rot_deg)
+    assert turn_deg > 0 and slide_mm != 0
+    # the last sample of the period is the physics step just taken
+    every = sim.params.load_every
+    if sim._substeps % every == 0:
+        assert sim.pose_samples[-1, 1:].tolist() == [pose.slide_mm, pose.rot_deg]
+        assert sim.load_n[-1] == float(np.linalg.norm(sim.hand_force_on_tool_n()))
 
 
 @pytest.mark.parametrize(
