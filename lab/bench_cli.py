@@ -96,7 +96,8 @@ def bench_replay_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the figures here."),
 ) -> None:
     """One optimizer serving N hands in real time with no physics: recorded hand states replayed
-    for every hand at the control rate; the largest N with no deadline miss, per-hand latencies."""
+    for every hand at the control rate; the largest N with no deadline miss, per-hand latencies.
+    The optimizer runs at the defaults with the --set settings (e.g. optimizer.stats_every_steps=20)."""
     _needs("ml")
     from grasp_stabilizer.lab.bench.replay import bench_replay
 
@@ -107,6 +108,7 @@ def bench_replay_cmd(
         rate_hz=rate,
         search=search,
         log=lambda m: console.print(m),
+        overrides=tuple(set_),
     )
     _emit(out, json_path)
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from grasp_stabilizer.lab.bench.common import cpu_model, random_trained_like_model
-from grasp_stabilizer.shared.contracts.config import Config
+from grasp_stabilizer.shared.contracts.config import Config, build_config
 
 
 def _cpu_s(pid: int) -> float:
@@ -29,13 +29,15 @@ def bench_replay(
     seed: int = 0,
     log: Any = print,
     search: bool = True,
+    overrides: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """One optimizer (its own process, behind a router) serving N hands in real time, with no
     physics: this process plays N hand-IOs, publishing recorded hand states (a Variable Search on
     the synthetic hand, model units) for every hand at ``rate_hz`` on the hand's own keys, and
     takes each command back. Latency: state published -> command received; a deadline miss: no
     command before the hand's next state. ``search``: after the listed N, if the largest still had
-    no miss, double N until one misses, then bisect between the last clean N and it."""
+    no miss, double N until one misses, then bisect between the last clean N and it. ``overrides``:
+    ``KEY=VALUE`` settings for the optimizer (``optimizer.stats_every_steps=20``)."""
     import tempfile
     import threading
 
@@ -61,7 +63,10 @@ def bench_replay(
             random_trained_like_model(cfg, seed),
             ModelHeader.from_config(cfg, version=version),
         )
-        base = {"data_dir": tmp, "bus.hand_id": ids[0], "control.rate_hz": rate_hz}
+        # the optimizer's config: the defaults (no hand preset: no grip forecast) with the caller's --set
+        base = build_config(
+            overrides=[*overrides, f"data_dir={json.dumps(tmp)}", f"bus.hand_id={ids[0]}", f"control.rate_hz={rate_hz}"]
+        )
         with launch(
             base, services=("optimizer", "trainer"), topology="router", log_dir=Path(tmp) / f"logs{n}", hands=ids
         ) as sysp:
@@ -81,7 +86,10 @@ def bench_replay(
                             lat[h].append((t - t0) * 1e3)
 
                 subs = [c.bus.subscribe("hand/command", lambda m, h=h: on_cmd(h, m)) for h, c in clients.items()]
+                acct0 = next(iter(clients.values())).optimizer_status()  # the worker's own account (optimizer/status)
                 opt_cpu0 = _cpu_s(sysp.procs["optimizer"].pid)
+                router_cpu0 = _cpu_s(sysp.procs["router"].pid)
+                own_cpu0 = time.process_time()
                 steps = int(seconds * rate_hz)
                 t_start = time.perf_counter() + 0.5
                 for k in range(steps + 1):
@@ -110,6 +118,9 @@ def bench_replay(
                         c.bus.publish("hand/state", msg)
                 time.sleep(period)  # the last commands' deadline
                 opt_cpu = _cpu_s(sysp.procs["optimizer"].pid) - opt_cpu0
+                acct1 = next(iter(clients.values())).optimizer_status()
+                router_cpu = _cpu_s(sysp.procs["router"].pid) - router_cpu0
+                own_cpu = time.process_time() - own_cpu0
                 del subs
             finally:
                 for c in clients.values():
@@ -134,6 +145,13 @@ def bench_replay(
             # the optimizer process's CPU time per answered step (its worker, Zenoh, messages, stats)
             "optimizer_cpu_ms_per_step": opt_cpu * 1e3 / max(1, len(allv)),
             "optimizer_cpu_share": opt_cpu / seconds,
+            # of it, the steps' computation (the search, batched per tick) and what is left: messages, runtime, stats
+            "search_cpu_ms_per_step": (acct1.search_s - acct0.search_s) * 1e3 / max(1, len(allv)),
+            "outside_search_cpu_ms_per_step": (opt_cpu - (acct1.search_s - acct0.search_s)) * 1e3 / max(1, len(allv)),
+            "mean_batch_hands": (acct1.batch_steps - acct0.batch_steps) / max(1, acct1.ticks - acct0.ticks),
+            # the rest of the 2 cores' load: the router between them, and this process playing the hands
+            "router_cpu_share": router_cpu / seconds,
+            "hands_cpu_share": own_cpu / seconds,
             "per_hand": per_hand,
         }
         log(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items() if k != "per_hand"}))
@@ -167,4 +185,5 @@ def bench_replay(
         "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "stack_hands": cfg.stabilizer.stack_hands,
+        "optimizer_overrides": list(overrides),
     }

@@ -9,7 +9,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from grasp_stabilizer.shared.model.evaluation import (
     trial_steps,
 )
 from grasp_stabilizer.shared.model.losses import moving_average
+
+#: what a deal's lane puts in the offers' queue when it ends (with its deal's token)
+_LANE_ENDED = object()
 
 
 # --- running it over the bus ------------------------------------------------------------------------
@@ -68,6 +71,7 @@ class Harness:
     #: a saved run (``--settings-from``) whose fitted settings and firm curve this run takes instead of
     #: choosing its own: the real-time trials of a lockstep page, at the very settings it chose
     reference: dict[str, Any] | None = None
+    _offered: queue.Queue[Any] = field(default_factory=queue.Queue)  # lanes come free mid-deal (offer_lane)
 
     def __post_init__(self) -> None:
         self.lanes = self.lanes or [self.client]
@@ -93,20 +97,47 @@ class Harness:
             for k, lane in enumerate(self.lanes):
                 lane.wait_up(lane_services(k), timeout_s=60.0)
 
+    @staticmethod
+    def _model_run(run: TaskRun) -> TaskRun:
+        """The run a tool's models are made for: its motion fields (bouts, jitter) left out."""
+        if not any(k in MOTION_FIELDS for k in run.tool):
+            return run
+        # (name, task, tool, seconds): the tool's own name when it changes the tool too (a held-out
+        # draw), the task's when only the motion changed; the task is the task either way
+        return TaskRun(
+            run.task if not {k for k in run.tool if k not in MOTION_FIELDS} else run.name,
+            run.task,
+            {k: v for k, v in run.tool.items() if k not in MOTION_FIELDS},
+            run.seconds,
+        )
+
+    def models_cached(self, plan: Plan, run: TaskRun, modes: Iterable[str], search_seed: int, train_seed: int = 0) -> bool:
+        """Whether :meth:`model` finds every one of ``modes`` in the cache (a lookup: nothing is
+        made or asked): then making them takes no lane from the trials."""
+        run = self._model_run(run)
+        for mode in modes:
+            for m in ("plan", mode) if mode == "plan-blind" else (mode,):
+                k = cache_key(
+                    self.cfg,
+                    run.task,
+                    run.tool,
+                    m,
+                    search_seed,
+                    plan.search_episodes,
+                    plan.episode_steps,
+                    train_seed,
+                    plan.epochs,
+                )
+                if (self.fresh and k not in self.made) or self.cache.get(k) is None:
+                    return False
+        return True
+
     def model(self, plan: Plan, run: TaskRun, mode: str, search_seed: int, train_seed: int = 0) -> dict[str, Any]:
         """Search data and a trained model for ``run``'s tool (from the cache when it has them).
         Models are per tool, not per motion schedule: a tool's motion fields (bouts, jitter) are
         left out of the search and the cache key, so the tool used in bouts or at an irregular
         tempo runs over the very models of the tool (a user trains once per tool)."""
-        if any(k in MOTION_FIELDS for k in run.tool):
-            # (name, task, tool, seconds): the tool's own name when it changes the tool too (a held-out
-            # draw), the task's when only the motion changed; the task is the task either way
-            run = TaskRun(
-                run.task if not {k for k in run.tool if k not in MOTION_FIELDS} else run.name,
-                run.task,
-                {k: v for k, v in run.tool.items() if k not in MOTION_FIELDS},
-                run.seconds,
-            )
+        run = self._model_run(run)
         from grasp_stabilizer.shared.contracts.msgs import ModelQuery
 
         if mode == "plan-blind":  # the motion-aware model's very data, trained without the plan: the ablation
@@ -378,8 +409,10 @@ class Harness:
         # its controller without that arm (the same forecast, for a fair record)
         self.listening |= {(run.name, split_arm(c)[0]) for c in conds if split_arm(c)[1].get("arm_listens")}
 
+        modes = sorted({controllers.condition(split_arm(c)[0])[1] for c in conds} - {None})  # type: ignore[type-var]
+
         def make_models() -> None:
-            for mode in sorted({controllers.condition(split_arm(c)[0])[1] for c in conds} - {None}):  # type: ignore[type-var]
+            for mode in modes:
                 if self.closing.is_set():
                     return
                 try:
@@ -390,13 +423,32 @@ class Harness:
 
         needs_model = {c for c in conds if controllers.condition(split_arm(c)[0])[1] is not None}
         maker = None
-        free_lanes = self.lanes
-        if len(self.lanes) > 1 and needs_model and len(needs_model) < len(conds):
-            maker = threading.Thread(target=make_models, name="models", daemon=True)
+        made = threading.Event()
+        while not self._offered.empty():  # an offer from an earlier tool's maker that no deal took
+            self._offered.get_nowait()
+
+        def make_then_join() -> None:
+            try:
+                make_models()
+            finally:
+                made.set()
+                self.offer_lane(self.lanes[0])  # a deal running now takes the first lane in as well
+
+        def free_lanes() -> list[Any]:
+            """The lanes the trials may take now: all but the first while it makes the models."""
+            return self.lanes if made.is_set() else self.lanes[1:]
+
+        if (
+            len(self.lanes) > 1
+            and needs_model
+            and len(needs_model) < len(conds)
+            and not self.models_cached(plan, run, modes, plan.seed)  # from the cache in a moment: no lane sits out
+        ):
+            maker = threading.Thread(target=make_then_join, name="models", daemon=True)
             maker.start()
-            free_lanes = self.lanes[1:]  # the first searches and trains meanwhile
         else:
             make_models()
+            made.set()
         conditions: dict[str, list[dict[str, Any]]] = {}
         series: dict[str, list[dict[str, Any]]] = {}
         rule = sim_tasks.get(run.task).holding
@@ -405,11 +457,11 @@ class Harness:
         ref = self.reference_of(run)
         tuning = dict(ref.get("tuning") or {}, taken_from=self.reference.get("command", "")) if ref else None  # type: ignore[union-attr]
         if tuning is None:
-            tuning = fit_baselines(self, plan, run, conds, models, free_lanes)
+            tuning = fit_baselines(self, plan, run, conds, models, free_lanes())
         fitted = tuning.get("fitted", {})
         curve = controllers.frontier() + ":"
         on_curve = lambda c: c.startswith(curve) and "@" not in c  # noqa: E731 - a level with another arm is no point of the curve
-        self.run_trials(plan, run, tuple(c for c in conds if on_curve(c)), models, conditions, series, lanes=free_lanes)
+        self.run_trials(plan, run, tuple(c for c in conds if on_curve(c)), models, conditions, series, lanes=free_lanes())
         if plan.refine_frontier:
             # the firm curve at 1 mm, then the half level below the lightest that holds: T_min to
             # 0.5 mm for 7 levels' trials instead of 11 (the curve falls with the level)
@@ -417,13 +469,13 @@ class Harness:
             extra = f"{curve}{tl - 0.5:g}" if tl is not None and tl >= 0.5 and f"{curve}{tl - 0.5:g}" not in conditions else None
             if extra:
                 self.log(f"{run.name}: the lightest whole-mm squeeze that holds is {tl:g} mm; measuring {extra}")
-                self.run_trials(plan, run, (extra,), models, conditions, series, lanes=free_lanes)
+                self.run_trials(plan, run, (extra,), models, conditions, series, lanes=free_lanes())
         rest = tuple(c for c in conds if not on_curve(c))
         if maker is None:  # one lane, or nothing to overlap: trial-major over every condition
             self.run_trials(plan, run, rest, models, conditions, series, fitted=fitted)
         else:
             free = tuple(c for c in rest if c not in needs_model)
-            self.run_trials(plan, run, free, models, conditions, series, lanes=free_lanes, fitted=fitted)
+            self.run_trials(plan, run, free, models, conditions, series, lanes=free_lanes(), fitted=fitted)
             maker.join()
             self.run_trials(plan, run, tuple(c for c in rest if c in needs_model), models, conditions, series, fitted=fitted)
         conditions = {c: conditions[c] for c in [*conds, *[c for c in conditions if c not in conds]] if c in conditions}
@@ -498,6 +550,30 @@ class Harness:
             conditions[job.condition].append(row)
             series[job.condition].append(ser)
 
+    def offer_lane(self, client: Any) -> None:
+        """Offer a lane that just came free to the deal running now (if any takes it, it runs
+        jobs from that deal's queue; a later deal asks for its lanes itself)."""
+        self._offered.put(client)
+
+    def _run_lanes(self, lanes: list[Any], lane: Callable[[Any], None], todo: queue.Queue[Job], token: object) -> None:
+        """``lane`` on a thread per lane until every one has ended; a lane offered meanwhile (the
+        first, done making a tool's models) starts too while jobs are left in ``todo``."""
+        threads = [threading.Thread(target=lane, args=(c,), name=f"lane-{k}", daemon=True) for k, c in enumerate(lanes)]
+        for t in threads:
+            t.start()
+        running = len(threads)
+        while running:
+            got = self._offered.get()
+            if isinstance(got, tuple) and got and got[0] is _LANE_ENDED:
+                running -= got[1] is token  # (an earlier, interrupted deal's lane ending: not ours)
+            elif all(got is not c for c in lanes) and not todo.empty():
+                lanes.append(got)
+                threads.append(threading.Thread(target=lane, args=(got,), name=f"lane-{len(lanes) - 1}", daemon=True))
+                threads[-1].start()
+                running += 1
+        for t in threads:
+            t.join()
+
     def deal(self, run: TaskRun, jobs: list[Job], models: dict[str, Any], lanes: list[Any] | None = None) -> dict[Any, Any]:
         """Run ``jobs`` on ``lanes`` (default: all), each lane taking the next job when it is free;
         ``{job.key: (row, series)}``. A trial's failure is its row; a fault of the harness itself
@@ -508,38 +584,36 @@ class Harness:
             todo.put(job)
         failed: list[BaseException] = []
 
-        def lane(client: Any) -> None:
-            while not (failed or self.closing.is_set()):
-                try:
-                    job = todo.get_nowait()
-                except queue.Empty:
-                    return
-                try:
-                    if self.before_trial:
-                        self.before_trial(self, run.name, job.condition, job.index)
-                    t1 = time.perf_counter()
-                    row, ser = self.trial(run, job.condition, job.seed, models, client, settings=job.settings)
-                    done[job.key] = (row, ser)
-                    self._log_trial(job, run, row, time.perf_counter() - t1)
-                except BaseException as err:  # noqa: BLE001 - the other lanes stop, the run raises it
-                    failed.append(err)
-                    return
+        token = object()  # this deal's: its lanes say so when they end (in the offers' queue)
 
-        lanes = (lanes or self.lanes)[: max(1, len(jobs))]
+        def lane(client: Any) -> None:
+            try:
+                while not (failed or self.closing.is_set()):
+                    try:
+                        job = todo.get_nowait()
+                    except queue.Empty:
+                        return
+                    try:
+                        if self.before_trial:
+                            self.before_trial(self, run.name, job.condition, job.index)
+                        t1 = time.perf_counter()
+                        row, ser = self.trial(run, job.condition, job.seed, models, client, settings=job.settings)
+                        done[job.key] = (row, ser)
+                        self._log_trial(job, run, row, time.perf_counter() - t1)
+                    except BaseException as err:  # noqa: BLE001 - the other lanes stop, the run raises it
+                        failed.append(err)
+                        return
+            finally:
+                self._offered.put((_LANE_ENDED, token))
+
+        lanes = list((lanes or self.lanes)[: max(1, len(jobs))])
         if not jobs:
             return done
-        if len(lanes) == 1:
-            lane(lanes[0])
-        else:
-            threads = [threading.Thread(target=lane, args=(c,), name=f"lane-{k}", daemon=True) for k, c in enumerate(lanes)]
-            for t in threads:
-                t.start()
-            try:
-                for t in threads:
-                    t.join()
-            except BaseException:  # Ctrl-C: the lanes finish the trial they are in, take no more
-                self.closing.set()
-                raise
+        try:
+            self._run_lanes(lanes, lane, todo, token)
+        except BaseException:  # Ctrl-C: the lanes finish the trial they are in, take no more
+            self.closing.set()
+            raise
         if failed:
             raise failed[0]
         if self.closing.is_set():

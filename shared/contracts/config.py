@@ -324,6 +324,12 @@ class BusConfig(_Section):
         "hand0", min_length=1, pattern=r"^[A-Za-z0-9_-]+$", description="Which hand: keys live under grasp/<hand_id>/."
     )
     connect_timeout_ms: int = Field(5000, ge=0, description="How long a client waits for its router at open.")
+    express: bool = Field(
+        False,
+        description="Send every message in a transport frame of its own at once (Zenoh's express). Off: messages put "
+        "back to back share a frame (an optimizer answering many hands in one tick), which costs a sixth of the CPU "
+        "a message and, measured, no latency: Zenoh flushes a frame as soon as its sender is idle (docs/scaling.md).",
+    )
     open_retry_s: float = Field(
         30.0,
         ge=0,
@@ -516,6 +522,23 @@ class OptimizerServiceConfig(_Section):
         description="Lockstep: how long a controller that takes the arm's plan "
         "waits for the plan of its state's step (it goes out ahead of the reading, on another path); "
         "real time never waits: a late plan is a missing one.",
+    )
+    gather_ms: float = Field(
+        0.0,
+        ge=0,
+        le=1000,
+        description="Serving several hands: after a hand's state arrives, wait up to this long for the others' before "
+        "stepping (every hand's fresh state in one batched search, which costs a hand a third of its search alone); "
+        "0: step at once. Each command is up to this much later; keep it well inside the control period.",
+    )
+    stats_every_steps: int = Field(
+        1,
+        ge=1,
+        le=100_000,
+        description="Publish a hand's step figures (optimizer/stats: latency, opt_ms, L_opt, the model's prediction "
+        "error) every this many steps; 1: every step, which a trial's recorder (the lab's experiments) waits for. A box "
+        "serving many hands sets it higher: the message and the prediction error cost more CPU a hand-step than the "
+        "search (docs/scaling.md).",
     )
     forecast: bool = Field(
         True,

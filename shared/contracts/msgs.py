@@ -8,10 +8,9 @@ field names: SI on the raw driver link (``_m``, ``_n``), model units on the hand
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from grasp_stabilizer.shared.contracts.grip import GripClassifier
 
@@ -24,18 +23,11 @@ FloatList = Annotated[list[float], Field(max_length=MAX_VECTOR)]
 class Message(BaseModel):
     """Base of every bus message."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    # allow_inf_nan=False: every float anywhere in a message (in lists and maps too) must be finite,
+    # NaN never reaches the hand; checked in pydantic's core, not by a Python validator per field
+    # (which cost a HandState's decode 3x its time on the optimizer's hot path)
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
     SCHEMA: ClassVar[str] = ""
-
-    @field_validator("*", mode="after")
-    @classmethod
-    def _finite(cls, v: object, info: object) -> object:
-        # every float anywhere in a message must be finite: NaN never reaches the hand
-        if isinstance(v, float) and not math.isfinite(v):
-            raise ValueError("must be finite")
-        if isinstance(v, list) and any(isinstance(x, float) and not math.isfinite(x) for x in v):
-            raise ValueError("must hold only finite values")
-        return v
 
 
 class Reply(Message):
@@ -550,6 +542,13 @@ class OptimizerReply(Reply):
         0,
         ge=0,
         description="Steps of this hand that got no command: its state was refused or its controller raised (the others' go on).",
+    )
+    ticks: int = Field(0, ge=0, description="The worker's ticks so far, over every hand it serves (each steps a batch of hands).")
+    batch_steps: int = Field(0, ge=0, description="Hand-steps those ticks computed, over every hand (/ ticks: the mean batch).")
+    search_s: float = Field(
+        0.0,
+        ge=0,
+        description="Thread CPU seconds the ticks spent computing the steps (the controllers' search), over every hand.",
     )
 
 

@@ -191,6 +191,7 @@ class ZenohBus(_Base):
 
         super().__init__(cfg.prefix, on_drop)
         self._z = zenoh
+        self._express = cfg.express
         conf = zenoh_config(cfg)
         try:
             self.session = zenoh.open(conf)
@@ -225,11 +226,11 @@ class ZenohBus(_Base):
             raise TypeError(f"{name} carries {spec.msg.__name__}, not {type(msg).__name__}")
         pub = self._pubs.get(name)
         if pub is None:
-            # express: sent at once, never held back to be batched with later messages - every
-            # message here is small and on a control loop's path (a batch can wait up to a
-            # millisecond per hop, and a lockstep step crosses six hops)
+            # express (bus.express) or not: not, messages put back to back share a frame, and a
+            # frame goes out as soon as the sender's queue is idle (no timer: measured, no latency
+            # added), which makes a tick's many commands cheap
             pub = self.session.declare_publisher(
-                key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK, express=True
+                key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK, express=self._express
             )
             self._pubs[name] = pub
         pub.put(encode(msg))

@@ -429,3 +429,70 @@ def test_a_calibrated_classifier_makes_the_forecasts_call_until_the_controller_c
     finally:
         close()
         bus.close()
+
+
+def test_stats_go_out_every_stats_every_steps_and_the_prediction_error_still_spans_the_skipped_steps(served):
+    """A box serving many hands sends a hand's figures every n-th step: the commands still answer
+    every step, and the model's error at a reported step is scored over the T steps before it,
+    the unreported ones included (the tracker keeps them; it skips only the forward pass)."""
+    cfg, files = served
+    cfg = build_config(cfg.model_dump(mode="json"), ["optimizer.stats_every_steps=5"])
+    bus = InMemoryBus()
+    bus.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
+    stop = threading.Event()
+    close = node.start(bus, cfg, stop)
+    try:
+        bus.publish("model/announce", ModelAnnouncement(version="v1", data_id="d", test_loss=0.1))
+        wait_for(lambda: _status(bus).model_version == "v1", 10, "model v1 in use")
+        stats = []
+        bus.subscribe("optimizer/stats", stats.append)
+        T = cfg.model.horizon_T
+        got = _commands_for_trial(bus, keep_id=1, n=2 * T + 2)  # steps 100 .. 100 + 2T + 1, one at a time
+        assert [c.step for c in got] == list(range(100, 100 + 2 * T + 2))
+        wait_for(lambda: any(s.step == 120 for s in stats), 10, "the stats of step 120")
+        assert sorted(s.step for s in stats) == [100, 105, 110, 115, 120]
+        by_step = {s.step: s for s in stats}
+        # T + 1 states of the trial are there from step 100 + T on: scored there, never before
+        assert by_step[100].pred_error_1 is None and by_step[105].pred_error_1 is None
+        assert by_step[110].pred_error_1 is not None and by_step[120].pred_error_T is not None
+    finally:
+        close()
+        bus.close()
+
+
+@pytest.mark.parametrize("gather_ms", [0.0, 1000.0])
+def test_serving_hands_that_tick_apart_gather_steps_them_in_one_batch(served, gather_ms):
+    """Hands tick at their own phases. Stepped as they come (gather_ms 0) each state is its own
+    tick; with a gather window the worker waits for the other hand's state and steps both in one
+    batched search, and optimizer/status accounts for the ticks, the hand-steps and their time."""
+    cfg, files = served
+    home = InMemoryBus("grasp/h0/")
+    home.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
+    multi = build_config(cfg.model_dump(mode="json"), ['optimizer.hands=["h0", "h1"]', f"optimizer.gather_ms={gather_ms}"])
+    stop = threading.Event()
+    close = node.start(home, multi, stop)
+    views = {h: home.view(h) for h in ("h0", "h1")}
+    try:
+        home.declare_alive("trainer")
+        for v in views.values():
+            wait_for(lambda v=v: _status(v).model_version == "v1", 10, "model in use")
+        got: list[str] = []
+        for h, v in views.items():
+            v.subscribe("hand/command", lambda c, h=h: got.append(h))
+        before = _status(home)
+        s = [0.5] * 13
+        st = HandState(step=5, hand_time_s=1.0, s=s, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s, keep_id=1)
+        views["h0"].publish("hand/state", st)
+        if gather_ms == 0:
+            wait_for(lambda: got == ["h0"], 10, "h0 answered at once")
+        else:
+            assert not got  # waiting for h1's state (1 s at most)
+        views["h1"].publish("hand/state", st)
+        wait_for(lambda: len(got) == 2, 10, "both answered")
+        after = _status(home)
+        ticks, steps = after.ticks - before.ticks, after.batch_steps - before.batch_steps
+        assert (ticks, steps) == ((2, 2) if gather_ms == 0 else (1, 2))
+        assert after.search_s > before.search_s
+    finally:
+        close()
+        home.close()

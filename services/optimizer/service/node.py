@@ -69,6 +69,8 @@ class OptimizerNode(WorkerNode):
         self.models = ModelSource(bus, cfg, self.hands, self.home, self.cv, self.mon)
         self.finetune = FineTuneLoop(bus, cfg, self.cv, self.mon, self.models.source)
         self.report_errors = 0  # steps whose figures could not be reported (logged, counted)
+        # the worker's own account, over every hand: what a box's CPU goes to (optimizer/status)
+        self.ticks, self.batch_steps, self.search_s = 0, 0, 0.0
         # the grip forecast for the arm's side (grip/forecast), where the hand declares its layout
         self.forecaster = GripForecaster.for_config(cfg) if cfg.optimizer.forecast else None
         # the device chosen and the kernel compiled (or loaded from the cache) now: never on the first control step
@@ -138,6 +140,9 @@ class OptimizerNode(WorkerNode):
             step_errors=st.step_errors,
             adapt_refused=st.adapt_refused,
             hands=list(self.hands),
+            ticks=self.ticks,
+            batch_steps=self.batch_steps,
+            search_s=self.search_s,
         )
 
     def on_state(self, hs: ServedHand, state: HandState) -> None:
@@ -197,10 +202,28 @@ class OptimizerNode(WorkerNode):
                 ready.append((hs, state, recv, st.ctrl))
         return ready
 
+    def gather(self) -> None:
+        """Under the lock: serving several hands with ``optimizer.gather_ms`` set, wait from the
+        oldest fresh state's arrival up to that long for every hand's, so that one batched search
+        steps them all (hands tick at their own phases: stepped as they come, a box searches one
+        hand at a time at three times the cost a hand)."""
+        wait_s = self.cfg.optimizer.gather_ms / 1e3
+        if wait_s <= 0 or not self.multi:
+            return
+        pending = [h.recv for h in self.hands.values() if h.slot is not None]
+        if not pending:
+            return
+        until = min(pending) + wait_s
+        self.cv.wait_for(
+            lambda: all(h.slot is not None for h in self.hands.values()) or self.stop.is_set(),
+            timeout=max(0.0, until - time.perf_counter()),
+        )
+
     def run(self) -> None:
         while not self.stop.is_set():
             with self.cv:
                 self.cv.wait_for(lambda: any(h.slot is not None for h in self.hands.values()) or self.stop.is_set(), timeout=0.5)
+                self.gather()
                 ready = self.take()
             if not ready:
                 continue
@@ -214,9 +237,12 @@ class OptimizerNode(WorkerNode):
             with self.cv:  # a swap just now counts from this step
                 meta = [(hs.st.version, hs.st.net, hs.st.algorithm, hs.st.tracker) for hs, *_ in ready]
             # every hand with a fresh state in one computation (the fused kernel: one call per model)
+            cpu0 = time.thread_time()
             results = step_batch(
                 [(ctrl, (np.array(s.s), np.array(s.i), np.array(s.s_keep), np.array(s.u_applied))) for _, s, _, ctrl in ready]
             )
+            self.ticks, self.batch_steps = self.ticks + 1, self.batch_steps + len(ready)
+            self.search_s += time.thread_time() - cpu0
             sent = []
             for (hs, state, recv, _), res, (version, net, alg, tracker) in zip(ready, results, meta):
                 if isinstance(res, BaseException):  # refused, or its controller failed: no command, its watchdog holds
@@ -275,26 +301,33 @@ class OptimizerNode(WorkerNode):
     ) -> None:
         """A step's stats on the bus and in the monitor, after the command went out."""
         mon, st = self.mon, hs.st
-        # how well the model predicted the state that just came
+        # the step's figures go out every stats_every_steps steps (and every step to the monitor)
+        stats_due = state.step % self.cfg.optimizer.stats_every_steps == 0
+        # how well the model predicted the state that just came (its forward pass only where it is reported)
         plan_in = getattr(hs.st.ctrl, "plan", None)  # a motion-aware controller's plan at this step
         plan_w = plan_in.window(self.cfg.model.horizon_T) if hasattr(plan_in, "window") else None
-        errs = tracker.add(state.step, state.s, state.i, state.u_applied, net, plan_w) if tracker is not None else None
-        hs.bus.publish(
-            "optimizer/stats",
-            OptimizerStats(
-                step=state.step,
-                latency_ms=latency_ms,
-                opt_ms=res.elapsed_ms,
-                l_opt=res.l_opt,
-                algorithm=alg,
-                skipped=st.skipped,
-                model_version=version,
-                batch_hands=batch,
-                pred_error_1=None if errs is None else errs[0],
-                pred_error_T=None if errs is None else errs[1],
-                plan_fallback=None if "plan_fallback" not in res.info else bool(res.info["plan_fallback"]),
-            ),
+        errs = (
+            tracker.add(state.step, state.s, state.i, state.u_applied, net, plan_w, score=stats_due or mon.enabled)
+            if tracker is not None
+            else None
         )
+        if stats_due:
+            hs.bus.publish(
+                "optimizer/stats",
+                OptimizerStats(
+                    step=state.step,
+                    latency_ms=latency_ms,
+                    opt_ms=res.elapsed_ms,
+                    l_opt=res.l_opt,
+                    algorithm=alg,
+                    skipped=st.skipped,
+                    model_version=version,
+                    batch_hands=batch,
+                    pred_error_1=None if errs is None else errs[0],
+                    pred_error_T=None if errs is None else errs[1],
+                    plan_fallback=None if "plan_fallback" not in res.info else bool(res.info["plan_fallback"]),
+                ),
+            )
         if self.forecaster is not None and res.u_seq is not None and net is not None and state.s_keep is not None:
             fc = self.forecaster.forecast(
                 state.step,

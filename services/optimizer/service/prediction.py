@@ -25,11 +25,14 @@ class PredictionTracker:
     def reset(self) -> None:
         self.history.clear()
 
-    def add(self, step: int, s: Any, i: Any, u_applied: Any, net: Any, plan: Any = None) -> tuple[float, float] | None:
+    def add(
+        self, step: int, s: Any, i: Any, u_applied: Any, net: Any, plan: Any = None, score: bool = True
+    ) -> tuple[float, float] | None:
         """Add state ``step``; (error 1 step ahead, error T steps ahead) of the prediction made
         from the state T steps back, or None until there is one (or without a model). ``plan``:
         the arm's plan ``(T, P)`` the controller acted on at this step (for a motion-aware model;
-        a prediction from a step without one is not scored)."""
+        a prediction from a step without one is not scored). ``score=False``: keep the state
+        for later scores but make no prediction now (None): the forward pass is the cost."""
         if self.history and step != self.history[-1][0] + 1:
             self.history.clear()  # a gap (a skipped state, a new trial): windows never span it
         self.history.append(
@@ -41,7 +44,7 @@ class PredictionTracker:
                 None if plan is None else np.asarray(plan, np.float64),
             )
         )
-        if net is None or len(self.history) < self.T + 1:
+        if not score or net is None or len(self.history) < self.T + 1:
             return None
         h = list(self.history)
         _, s0, i0, _, p0 = h[0]
