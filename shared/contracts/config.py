@@ -325,10 +325,10 @@ class BusConfig(_Section):
     )
     connect_timeout_ms: int = Field(5000, ge=0, description="How long a client waits for its router at open.")
     express: bool = Field(
-        False,
+        True,
         description="Send every message in a transport frame of its own at once (Zenoh's express). Off: messages put "
-        "back to back share a frame (an optimizer answering many hands in one tick), which costs a sixth of the CPU "
-        "a message and, measured, no latency: Zenoh flushes a frame as soon as its sender is idle (docs/scaling.md).",
+        "back to back share a frame (an optimizer answering a batch of hands in one tick): a sixth of the CPU a "
+        "message in a burst, measured; in the loop, no gain and ~0.1 ms more latency (docs/scaling.md).",
     )
     open_retry_s: float = Field(
         30.0,

@@ -226,9 +226,9 @@ class ZenohBus(_Base):
             raise TypeError(f"{name} carries {spec.msg.__name__}, not {type(msg).__name__}")
         pub = self._pubs.get(name)
         if pub is None:
-            # express (bus.express) or not: not, messages put back to back share a frame, and a
-            # frame goes out as soon as the sender's queue is idle (no timer: measured, no latency
-            # added), which makes a tick's many commands cheap
+            # express (bus.express, the default): sent at once in a frame of its own - every message
+            # here is small and on a control loop's path; not express, messages put back to back
+            # share a frame (Zenoh flushes it when the sender's queue is idle, not on a timer)
             pub = self.session.declare_publisher(
                 key(name, self.prefix), congestion_control=self._z.CongestionControl.BLOCK, express=self._express
             )
