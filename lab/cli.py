@@ -6,6 +6,7 @@ experiments in simulation), ``report`` (the results page again from a saved run)
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any, Optional
@@ -104,12 +105,12 @@ def experiment_cmd(
     fresh: bool = typer.Option(False, "--fresh", help="Ignore the cache: search and train again."),
     record: Optional[Path] = typer.Option(None, "--record", help="Write a Rerun recording of the whole run here."),
     topology: str = typer.Option("peer", help="peer or router."),
-    hands: int = typer.Option(
-        2,
+    hands: Optional[int] = typer.Option(
+        None,
         "--hands",
         min=1,
         help="Simulated hands the trials are dealt to, at once (one trial keeps about one core busy; "
-        "the figures do not depend on it; --record runs on one).",
+        "the figures do not depend on it; --record runs on one). Default: the machine's cores (at least 2).",
     ),
     pre_roll: float = typer.Option(
         3.0,
@@ -221,7 +222,7 @@ def experiment_cmd(
         record=record,
         command=command,
         checkpoint=checkpoint,
-        hands=hands,
+        hands=hands if hands is not None else max(2, os.cpu_count() or 2),
         clock=clock,
         reference=reference,
     )

@@ -66,3 +66,13 @@ def write_json(path: str | Path | None, data: dict[str, Any]) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def steal_ticks() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from ``/proc/stat`` (Linux); None elsewhere. Steal is
+    time the hypervisor ran something else while this VM's CPU wanted to run."""
+    try:
+        f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return None
+    return (f[7] if len(f) > 7 else 0), sum(f[:8])

@@ -133,6 +133,14 @@ def bench_optimizer(
                 }
                 for c in controllers
             }
+        # one hand's products (its initial batch and a line search) through every layer: BLAS, as the
+        # kernel calls it, against a compiled small-GEMM on this CPU
+        products = None
+        if kernel == "fused":
+            from grasp_stabilizer.lab.bench.gemm import small_products
+
+            layers = [tuple(np.shape(net.A_u)), *[tuple(np.shape(a)) for a in net.hidden_AT], tuple(np.shape(net.out_AT))]
+            products = small_products((sc.c_const + sc.c_opt, sc.c_batch), layers)  # type: ignore[arg-type]
     arr = np.array(times)
     per_hand = float(np.median(arr)) / hands
     gflops = float(np.median(rates))
@@ -156,6 +164,7 @@ def bench_optimizer(
         "sgemm_gflops_1thread": gflops,
         "sgemm_gflops_range": [float(min(rates)), float(max(rates))],
         "controllers_whole_step": ctrl_figs,
+        "small_products": products,
         "steps": len(times),
         "threads": 1,
         "cpu": cpu_model(),

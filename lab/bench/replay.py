@@ -3,6 +3,7 @@ states replayed for every hand; the largest N with no deadline miss."""
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import time
@@ -11,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from grasp_stabilizer.lab.bench.common import cpu_model, random_trained_like_model
+from grasp_stabilizer.lab.bench.common import cpu_model, random_trained_like_model, steal_ticks
 from grasp_stabilizer.shared.contracts.config import Config, build_config
 
 
@@ -89,8 +90,14 @@ def bench_replay(
                 acct0 = next(iter(clients.values())).optimizer_status()  # the worker's own account (optimizer/status)
                 opt_cpu0 = _cpu_s(sysp.procs["optimizer"].pid)
                 router_cpu0 = _cpu_s(sysp.procs["router"].pid)
+                steal0 = steal_ticks()
                 own_cpu0 = time.process_time()
                 steps = int(seconds * rate_hz)
+                # this process plays the hands: a full collection over what it imported (torch) stalls it
+                # ~0.1 s, and a state it sends late or a command it takes in late counts as a miss of the
+                # optimizer's; the services freeze theirs at start (run_service), so does this
+                gc.collect()
+                gc.freeze()
                 t_start = time.perf_counter() + 0.5
                 for k in range(steps + 1):
                     for j, (h, c) in enumerate(clients.items()):
@@ -117,9 +124,11 @@ def bench_replay(
                             sent[h][k] = time.perf_counter()
                         c.bus.publish("hand/state", msg)
                 time.sleep(period)  # the last commands' deadline
+                gc.unfreeze()
                 opt_cpu = _cpu_s(sysp.procs["optimizer"].pid) - opt_cpu0
                 acct1 = next(iter(clients.values())).optimizer_status()
                 router_cpu = _cpu_s(sysp.procs["router"].pid) - router_cpu0
+                steal1 = steal_ticks()
                 own_cpu = time.process_time() - own_cpu0
                 del subs
             finally:
@@ -151,6 +160,10 @@ def bench_replay(
             "mean_batch_hands": (acct1.batch_steps - acct0.batch_steps) / max(1, acct1.ticks - acct0.ticks),
             # the rest of the 2 cores' load: the router between them, and this process playing the hands
             "router_cpu_share": router_cpu / seconds,
+            # misses that strike every hand at once are the machine's stalls, not the optimizer's load:
+            # the hands that missed, and the VM's steal time over the run (time the hypervisor ran others)
+            "hands_with_misses": sum(1 for p in per_hand.values() if p["misses"]),
+            "steal_share": None if steal0 is None or steal1 is None else (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1]),
             "hands_cpu_share": own_cpu / seconds,
             "per_hand": per_hand,
         }

@@ -6,22 +6,12 @@ from __future__ import annotations
 import json
 import os
 import platform
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from grasp_stabilizer.lab.bench.common import steal_ticks
 from grasp_stabilizer.shared.contracts.config import Config
-
-
-def _steal_ticks() -> tuple[int, int] | None:
-    """(steal, total) jiffies of all CPUs from ``/proc/stat`` (Linux); None elsewhere. Steal is
-    time the hypervisor ran something else while this VM's CPU wanted to run."""
-    try:
-        f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-    except (OSError, ValueError, IndexError):
-        return None
-    return (f[7] if len(f) > 7 else 0), sum(f[:8])
 
 
 def bench_sim(
@@ -37,9 +27,9 @@ def bench_sim(
     for task in tasks:
         each = []
         for k in range(runs):
-            before = _steal_ticks()
+            before = steal_ticks()
             r = run_feedforward(cfg, task, seconds, seed)  # type: ignore[arg-type]
-            after = _steal_ticks()
+            after = steal_ticks()
             steal = (after[0] - before[0]) / max(1, after[1] - before[1]) if before and after else None
             row = {
                 "run": k + 1,

@@ -23,6 +23,13 @@ def test_bench_optimizer_writes_its_figures(tmp_path):
     assert set(whole) == {"stabilizer", "adaptive"}
     for figs in whole.values():
         assert 0 < figs["median_ms"] <= figs["p99_ms"]
+    # one hand's products (26 and 13 rows) through the five layers, BLAS against a compiled small-GEMM
+    sp = data["small_products"]
+    assert [p["shape"] for p in sp["products"]][:2] == ["26x40x100", "26x100x100"] and len(
+        sp["products"]
+    ) == 8  # 26 and 13 rows x four products
+    assert all(p["blas_gflops"] > 0 and p["compiled_gflops"] > 0 for p in sp["products"])
+    assert sp["choice"] in ("BLAS", "compiled small-GEMM") and sp["in_the_kernel"] == "BLAS (np.dot)"
 
 
 def test_bench_optimizer_stacks_hands_and_runs_a_torch_device(tmp_path):
