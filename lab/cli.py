@@ -36,6 +36,16 @@ from grasp_stabilizer.apps.cli.common import (
 from grasp_stabilizer.shared.contracts import controllers as _controllers
 
 
+def default_lanes() -> int:
+    """``experiment --hands``'s default: the cores this process may use (its CPU affinity, which a
+    container's cpuset limits), at least 2 and at most 8 (each lane is a sim_hand and a hand_io)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        cores = os.cpu_count() or 2
+    return min(8, max(2, cores))
+
+
 def register(app: typer.Typer) -> None:
     """Add the lab's commands to ``app`` (the product's), and its bad input (an ExperimentError:
     exit 2) to the expected failures."""
@@ -110,7 +120,7 @@ def experiment_cmd(
         "--hands",
         min=1,
         help="Simulated hands the trials are dealt to, at once (one trial keeps about one core busy; "
-        "the figures do not depend on it; --record runs on one). Default: the machine's cores (at least 2).",
+        "the figures do not depend on it; --record runs on one). Default: the cores this process may use, 2 to 8.",
     ),
     pre_roll: float = typer.Option(
         3.0,
@@ -222,7 +232,7 @@ def experiment_cmd(
         record=record,
         command=command,
         checkpoint=checkpoint,
-        hands=hands if hands is not None else max(2, os.cpu_count() or 2),
+        hands=hands if hands is not None else default_lanes(),
         clock=clock,
         reference=reference,
     )

@@ -25,7 +25,8 @@ def _compiled() -> dict[str, Any]:
     import numba as nb
     import scipy.linalg.cython_blas  # noqa: F401 - numba's np.dot needs it loaded
 
-    jit = nb.njit(fastmath={"nsz", "arcp", "contract", "afn", "reassoc"}, nogil=True, cache=True)
+    # compiled in the process (a few seconds): numba's cache would key `repeat` on the function it takes
+    jit = nb.njit(fastmath={"nsz", "arcp", "contract", "afn", "reassoc"}, nogil=True)
 
     @jit
     def blas(A, B, C):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
@@ -73,7 +74,8 @@ def small_products(rows: tuple[int, ...], widths: list[tuple[int, int]], seed: i
     """Each product of ``rows`` candidate rows through each layer ``(K, N)`` of ``widths``, one
     thread: GFLOP/s as the kernel calls it (BLAS), as a compiled small-GEMM, and as BLAS with the
     operands transposed (``W^T X^T``: the layout a kernel with the candidates as columns would
-    have). The choice: the faster of the first two on most shapes (the kernel is built for BLAS)."""
+    have). The choice: the faster of the first two on most of the shapes (a count, not weighted by
+    time; the kernel is built for BLAS)."""
     fns = _compiled()
     rng = np.random.default_rng(seed)
     out = []

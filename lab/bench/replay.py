@@ -87,17 +87,18 @@ def bench_replay(
                             lat[h].append((t - t0) * 1e3)
 
                 subs = [c.bus.subscribe("hand/command", lambda m, h=h: on_cmd(h, m)) for h, c in clients.items()]
+                # this process plays the hands: a full collection over what it imported (torch) stalls it
+                # ~0.1 s, and a state it sends late or a command it takes in late counts as a miss of the
+                # optimizer's; the services freeze theirs at start (run_service), so does this
+                gc.collect()
+                gc.freeze()
                 acct0 = next(iter(clients.values())).optimizer_status()  # the worker's own account (optimizer/status)
                 opt_cpu0 = _cpu_s(sysp.procs["optimizer"].pid)
                 router_cpu0 = _cpu_s(sysp.procs["router"].pid)
                 steal0 = steal_ticks()
                 own_cpu0 = time.process_time()
                 steps = int(seconds * rate_hz)
-                # this process plays the hands: a full collection over what it imported (torch) stalls it
-                # ~0.1 s, and a state it sends late or a command it takes in late counts as a miss of the
-                # optimizer's; the services freeze theirs at start (run_service), so does this
-                gc.collect()
-                gc.freeze()
+                t_w0 = time.perf_counter()  # the CPU figures' window: from the baselines to the last deadline
                 t_start = time.perf_counter() + 0.5
                 for k in range(steps + 1):
                     for j, (h, c) in enumerate(clients.items()):
@@ -124,14 +125,15 @@ def bench_replay(
                             sent[h][k] = time.perf_counter()
                         c.bus.publish("hand/state", msg)
                 time.sleep(period)  # the last commands' deadline
-                gc.unfreeze()
                 opt_cpu = _cpu_s(sysp.procs["optimizer"].pid) - opt_cpu0
                 acct1 = next(iter(clients.values())).optimizer_status()
+                window = time.perf_counter() - t_w0
                 router_cpu = _cpu_s(sysp.procs["router"].pid) - router_cpu0
                 steal1 = steal_ticks()
                 own_cpu = time.process_time() - own_cpu0
                 del subs
             finally:
+                gc.unfreeze()
                 for c in clients.values():
                     c.close()
         per_hand = {
@@ -153,18 +155,18 @@ def bench_replay(
             "worst_hand_p99_ms": max((p["latency_p99_ms"] or 0.0) for p in per_hand.values()),
             # the optimizer process's CPU time per answered step (its worker, Zenoh, messages, stats)
             "optimizer_cpu_ms_per_step": opt_cpu * 1e3 / max(1, len(allv)),
-            "optimizer_cpu_share": opt_cpu / seconds,
+            "optimizer_cpu_share": opt_cpu / window,
             # of it, the steps' computation (the search, batched per tick) and what is left: messages, runtime, stats
             "search_cpu_ms_per_step": (acct1.search_s - acct0.search_s) * 1e3 / max(1, len(allv)),
             "outside_search_cpu_ms_per_step": (opt_cpu - (acct1.search_s - acct0.search_s)) * 1e3 / max(1, len(allv)),
             "mean_batch_hands": (acct1.batch_steps - acct0.batch_steps) / max(1, acct1.ticks - acct0.ticks),
             # the rest of the 2 cores' load: the router between them, and this process playing the hands
-            "router_cpu_share": router_cpu / seconds,
+            "router_cpu_share": router_cpu / window,
             # misses that strike every hand at once are the machine's stalls, not the optimizer's load:
             # the hands that missed, and the VM's steal time over the run (time the hypervisor ran others)
             "hands_with_misses": sum(1 for p in per_hand.values() if p["misses"]),
             "steal_share": None if steal0 is None or steal1 is None else (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1]),
-            "hands_cpu_share": own_cpu / seconds,
+            "hands_cpu_share": own_cpu / window,
             "per_hand": per_hand,
         }
         log(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items() if k != "per_hand"}))

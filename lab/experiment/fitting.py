@@ -57,9 +57,7 @@ def _score(s: dict[str, Any], rule: HoldingRule) -> tuple[int, float]:
     return 1, excess
 
 
-def fit_baselines(
-    h: Any, plan: Plan, run: TaskRun, conds: tuple[str, ...], models: dict[str, Any], lanes: list[Any]
-) -> dict[str, Any]:
+def fit_baselines(h: Any, plan: Plan, run: TaskRun, conds: tuple[str, ...], models: dict[str, Any], lanes: Any) -> dict[str, Any]:
     """The settings of the baselines in ``conds`` for ``run``'s tool, from trials on tuning seeds
     dealt to ``lanes`` by the harness ``h``: ``{"seeds", "frontier", "fitted": {condition:
     settings}, "firm_shaped_search": [...]}``; ``{}`` when ``conds`` has none of them."""
@@ -114,7 +112,7 @@ class Tuner:
     run: TaskRun
     seeds: list[int]
     models: dict[str, Any]
-    lanes: list[Any]
+    lanes: Any  # a list, or a callable that gives the lanes free now (asked at each deal)
     rule: HoldingRule
 
     def tried(self, cond: str, settings: dict[str, Any], tag: str) -> tuple[dict[str, Any], tuple[int, float]]:

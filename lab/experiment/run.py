@@ -72,6 +72,7 @@ class Harness:
     #: choosing its own: the real-time trials of a lockstep page, at the very settings it chose
     reference: dict[str, Any] | None = None
     _offered: queue.Queue[Any] = field(default_factory=queue.Queue)  # lanes come free mid-deal (offer_lane)
+    _spawn: Any = None  # the thread services are restarted on (revive)
 
     def __post_init__(self) -> None:
         self.lanes = self.lanes or [self.client]
@@ -93,9 +94,20 @@ class Harness:
                     lane.wait_gone(mine, timeout_s=15.0)  # so that "up" below is the new process
                 except TimeoutError:
                     pass
-            self.launch.revive()
+            # spawned on one long-lived thread, never on the lane's or the model maker's: a service
+            # stops with the thread that started it (launch's PR_SET_PDEATHSIG is per thread), and a
+            # lane's thread ends with its deal
+            self._spawner().submit(self.launch.revive).result()
             for k, lane in enumerate(self.lanes):
                 lane.wait_up(lane_services(k), timeout_s=60.0)
+
+    def _spawner(self) -> Any:
+        """The one thread that restarts services for the whole run (it lives until the process ends)."""
+        if self._spawn is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._spawn = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spawner")
+        return self._spawn
 
     @staticmethod
     def _model_run(run: TaskRun) -> TaskRun:
@@ -457,7 +469,7 @@ class Harness:
         ref = self.reference_of(run)
         tuning = dict(ref.get("tuning") or {}, taken_from=self.reference.get("command", "")) if ref else None  # type: ignore[union-attr]
         if tuning is None:
-            tuning = fit_baselines(self, plan, run, conds, models, free_lanes())
+            tuning = fit_baselines(self, plan, run, conds, models, free_lanes)
         fitted = tuning.get("fitted", {})
         curve = controllers.frontier() + ":"
         on_curve = lambda c: c.startswith(curve) and "@" not in c  # noqa: E731 - a level with another arm is no point of the curve
@@ -574,8 +586,11 @@ class Harness:
         for t in threads:
             t.join()
 
-    def deal(self, run: TaskRun, jobs: list[Job], models: dict[str, Any], lanes: list[Any] | None = None) -> dict[Any, Any]:
-        """Run ``jobs`` on ``lanes`` (default: all), each lane taking the next job when it is free;
+    def deal(
+        self, run: TaskRun, jobs: list[Job], models: dict[str, Any], lanes: list[Any] | Callable[[], list[Any]] | None = None
+    ) -> dict[Any, Any]:
+        """Run ``jobs`` on ``lanes`` (default: all; a callable: asked now, the lanes free at this
+        deal's start), each lane taking the next job when it is free;
         ``{job.key: (row, series)}``. A trial's failure is its row; a fault of the harness itself
         stops every lane and is raised."""
         done: dict[Any, tuple[dict[str, Any], dict[str, Any]]] = {}
@@ -606,11 +621,16 @@ class Harness:
             finally:
                 self._offered.put((_LANE_ENDED, token))
 
-        lanes = list((lanes or self.lanes)[: max(1, len(jobs))])
+        lanes = list(((lanes() if callable(lanes) else lanes) or self.lanes)[: max(1, len(jobs))])
         if not jobs:
             return done
         try:
-            self._run_lanes(lanes, lane, todo, token)
+            if len(self.lanes) == 1:  # one lane in the run: nothing can join, the deal runs here
+                lane(lanes[0])
+                while self._offered.get() != (_LANE_ENDED, token):  # its end-of-lane token
+                    pass
+            else:
+                self._run_lanes(lanes, lane, todo, token)
         except BaseException:  # Ctrl-C: the lanes finish the trial they are in, take no more
             self.closing.set()
             raise

@@ -417,7 +417,7 @@ class HandSim:
             (times, None, None) if errs is None else errs.announced(times, float(self.d.time), self.task_started_at_s)
         )
         phase, amp = self._phase_amp(at, env_at)
-        arm, _ = self._arm_positions(at, env_at, scale, (phase, amp))
+        arm, _ = self._arm_positions(at, env_at, scale, (phase, amp.copy()))  # a task's motion() may work in place
         if scale is not None:
             amp = amp * scale
         out[:, 0] = amp.reshape(steps, per).mean(axis=1)
@@ -493,7 +493,8 @@ class HandSim:
         slide = float(np.dot(p - p0, R0 @ self.scene.handle_axis_tool))
         dR = R @ R0.T
         cos = (float(dR[0, 0] + dR[1, 1] + dR[2, 2]) - 1) / 2  # = (np.trace(dR) - 1) / 2
-        return slide * 1e3, float(np.degrees(np.arccos(min(1.0, max(-1.0, cos)))))
+        clipped = cos if cos != cos else min(1.0, max(-1.0, cos))  # np.clip's: a NaN (a diverged state) stays NaN
+        return slide * 1e3, float(np.degrees(np.arccos(clipped)))
 
     def tool_pose(self) -> ToolPose:
         """The tool's pose in the palm frame relative to where it settled after the grasp."""

@@ -529,16 +529,18 @@ class OptimizerServiceConfig(_Section):
         le=1000,
         description="Serving several hands: after a hand's state arrives, wait up to this long for the others' before "
         "stepping (every hand's fresh state in one batched search, which costs a hand a third of its search alone); "
-        "0: step at once. Each command is up to this much later; keep it well inside the control period.",
+        "0: step at once. Each command is up to this much later; keep it well inside the control period. Only hands "
+        "heard from within the last two control periods are waited for.",
     )
     stats_every_steps: int = Field(
         1,
         ge=1,
         le=100_000,
         description="Publish a hand's step figures (optimizer/stats: latency, opt_ms, L_opt, the model's prediction "
-        "error) every this many steps; 1: every step, which a trial's recorder (the lab's experiments) waits for. A box "
-        "serving many hands sets it higher: the message and the prediction error cost more CPU a hand-step than the "
-        "search (docs/scaling.md).",
+        "error) every this many steps, staggered across the hands served; 1: every step, which a trial's recorder (the "
+        "lab's experiments) needs: it waits up to 5 s for a step's figures. A box serving many hands sets it higher: "
+        "the message and the prediction error cost a hand-step about a third of what the rest of its messaging does "
+        "(docs/scaling.md). With the monitor on, the prediction error is still computed every step.",
     )
     forecast: bool = Field(
         True,

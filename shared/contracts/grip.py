@@ -75,7 +75,8 @@ def past_change(q: ArrayLike, horizon_T: int) -> NDArray[np.float64]:
 class GripClassifier(BaseModel):
     """The fitted classifier a model carries (``ModelHeader.grip_classifier``): see the module doc."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # finite throughout, like every message that carries it (OptimizerControl)
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     features: tuple[str, ...] = Field(FEATURES, description="The features, in order (grasp_stabilizer.shared.model.grip).")
     horizon_T: int = Field(..., ge=1, description="The horizon it judges, control steps (the model's).")

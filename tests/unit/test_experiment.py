@@ -384,46 +384,51 @@ def test_a_fault_of_the_harness_in_one_lane_stops_the_lanes_and_is_raised():
 
 def test_a_lane_offered_mid_deal_takes_trials_from_the_same_queue_and_the_rows_stay_in_trial_order():
     """The first lane, done making a tool's models, joins the trials that are running: it takes
-    jobs from the same queue (none twice, none lost), and the rows are in trial order whoever ran them."""
+    jobs from the same queue (none twice, none lost), no lane ever runs two trials at once, and
+    the rows are in trial order whoever ran them."""
+    import time
     from types import SimpleNamespace
 
     from grasp_stabilizer.lab.experiment.run import Harness
 
     joined = threading.Event()
     calls: list[tuple[str, int, str]] = []
+    busy: dict[str, int] = {}
+    overlaps: list[str] = []
+    lock = threading.Lock()
 
     def trial(run, cond, seed, models, client=None, settings=None):  # type: ignore[no-untyped-def]
-        calls.append((cond, seed, client))
-        if client == "hand1" and len(calls) == 2:
+        with lock:
+            calls.append((cond, seed, client))
+            busy[client] = busy.get(client, 0) + 1
+            if busy[client] > 1:
+                overlaps.append(client)  # one client driven by two threads: its trials would mix
+            first = len(calls) == 1
+        if first:
             h.offer_lane("hand0")  # the model maker is done: its lane comes free
         if client == "hand0":
             joined.set()
         else:
             joined.wait(5.0)  # hand1 leaves work for hand0 until it has joined
+        time.sleep(0.02)  # long enough for two threads on one lane to overlap
+        with lock:
+            busy[client] -= 1
         return failed_row(seed, f"ran on {client}"), {}
 
     h = Harness(launch=None, client="hand0", cfg=build_config(), cache=None, log=lambda *_: None, lanes=["hand0", "hand1"])
     h.trial = trial  # type: ignore[method-assign]
     conditions: dict = {}
-    h.run_trials(
-        SimpleNamespace(trials=6, seed=0, seed_range="evaluation"),
-        SimpleNamespace(name="t", seconds=1.0),
-        ("a", "b"),
-        {},
-        conditions,
-        {},
-        lanes=["hand1"],  # the first lane is away, making models
-    )
-    assert joined.is_set() and {c for _, _, c in calls} == {"hand0", "hand1"}
-    assert sorted((c, s) for c, s, _ in calls) == sorted({(c, s) for c, s, _ in calls}) and len(calls) == 12  # each once
-    assert [r["seed"] for r in conditions["a"]] == sorted(r["seed"] for r in conditions["a"])  # trial order
-    # the next deal asks for its lanes itself: an offer no deal took is not taken twice
+    plan = SimpleNamespace(trials=6, seed=0, seed_range="evaluation")
+    run = SimpleNamespace(name="t", seconds=1.0)
+    h.run_trials(plan, run, ("a", "b"), {}, conditions, {}, lanes=["hand1"])  # the first lane is away, making models
+    assert joined.is_set() and {c for _, _, c in calls} == {"hand0", "hand1"} and not overlaps
+    assert len({(c, s) for c, s, _ in calls}) == len(calls) == 12  # every job once
+    assert [r["seed"] for r in conditions["a"]] == [s for c, s, _ in sorted(calls, key=lambda x: x[1]) if c == "a"]
+    # an offer of a lane the deal already has is not taken: never two threads on one client
     h.offer_lane("hand1")
     calls.clear()
-    h.run_trials(
-        SimpleNamespace(trials=2, seed=0, seed_range="evaluation"), SimpleNamespace(name="t", seconds=1.0), ("a",), {}, {}, {}
-    )
-    assert len(calls) == 2
+    h.run_trials(SimpleNamespace(trials=4, seed=0, seed_range="evaluation"), run, ("a",), {}, {}, {})
+    assert len(calls) == 4 and not overlaps
 
 
 def test_the_yardstick_changes_mark_what_moved_against_a_condition():

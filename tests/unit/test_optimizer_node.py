@@ -2,6 +2,7 @@
 their state's step and model, stale states skipped."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -271,7 +272,7 @@ def test_a_plug_in_that_raises_fails_its_own_hand_alone(served):
     multi = cfg.model_copy(update={"optimizer": cfg.optimizer.model_copy(update={"hands": ("h0", "h1")})})
     stop = threading.Event()
     close = node.start(home, multi, stop)
-    views = {h: home.view(h) for h in ("h0", "h1")}
+    views = {h: home.view(h) for h in ("h0", "h1", "h2")}
     try:
         home.declare_alive("trainer")
         for v in views.values():
@@ -468,10 +469,11 @@ def test_serving_hands_that_tick_apart_gather_steps_them_in_one_batch(served, ga
     cfg, files = served
     home = InMemoryBus("grasp/h0/")
     home.queryable("model/get", lambda q: ModelReply(ok=True, version="v1", artifact=files["v1"]))
-    multi = build_config(cfg.model_dump(mode="json"), ['optimizer.hands=["h0", "h1"]', f"optimizer.gather_ms={gather_ms}"])
+    # h2 is served but never speaks: a silent hand is not waited for
+    multi = build_config(cfg.model_dump(mode="json"), ['optimizer.hands=["h0", "h1", "h2"]', f"optimizer.gather_ms={gather_ms}"])
     stop = threading.Event()
     close = node.start(home, multi, stop)
-    views = {h: home.view(h) for h in ("h0", "h1")}
+    views = {h: home.view(h) for h in ("h0", "h1", "h2")}
     try:
         home.declare_alive("trainer")
         for v in views.values():
@@ -479,7 +481,7 @@ def test_serving_hands_that_tick_apart_gather_steps_them_in_one_batch(served, ga
         got: list[str] = []
         for h, v in views.items():
             v.subscribe("hand/command", lambda c, h=h: got.append(h))
-        before = _status(home)
+        before = _status(home)  # (the silent h2 has never sent a state)
         s = [0.5] * 13
         st = HandState(step=5, hand_time_s=1.0, s=s, i=[9.0] * 8, u_applied=[0.0] * 4, mode="stabilize", s_keep=s, keep_id=1)
         views["h0"].publish("hand/state", st)
@@ -487,8 +489,10 @@ def test_serving_hands_that_tick_apart_gather_steps_them_in_one_batch(served, ga
             wait_for(lambda: got == ["h0"], 10, "h0 answered at once")
         else:
             assert not got  # waiting for h1's state (1 s at most)
+        t1 = time.perf_counter()
         views["h1"].publish("hand/state", st)
         wait_for(lambda: len(got) == 2, 10, "both answered")
+        assert time.perf_counter() - t1 < 0.8  # not the window's end: h2, silent, is not waited for
         after = _status(home)
         ticks, steps = after.ticks - before.ticks, after.batch_steps - before.batch_steps
         assert (ticks, steps) == ((2, 2) if gather_ms == 0 else (1, 2))

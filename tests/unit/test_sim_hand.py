@@ -122,10 +122,22 @@ def test_the_truth_record_samples_the_tools_pose_and_load_as_tool_pose_and_the_c
     assert (slide_mm, turn_deg) == (pose.slide_mm, pose.rot_deg)
     assert turn_deg > 0 and slide_mm != 0
     # the last sample of the period is the physics step just taken
-    every = sim.params.load_every
-    if sim._substeps % every == 0:
-        assert sim.pose_samples[-1, 1:].tolist() == [pose.slide_mm, pose.rot_deg]
-        assert sim.load_n[-1] == float(np.linalg.norm(sim.hand_force_on_tool_n()))
+    assert sim._substeps % sim.params.load_every == 0
+    assert sim.pose_samples[-1, 1:].tolist() == [pose.slide_mm, pose.rot_deg]
+    # the load: the hand's contacts on the tool, summed in the world frame by MuJoCo's own reader
+    m, d = sim.m, sim.d
+    tool = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tool")
+    hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand")
+    total, f6 = np.zeros(3), np.zeros(6)
+    side = lambda b: "tool" if b == tool else "hand" if m.body_rootid[b] == hand else ""  # noqa: E731
+    for k in range(d.ncon):
+        side1, side2 = (side(m.geom_bodyid[g]) for g in d.contact.geom[k])
+        if {side1, side2} != {"tool", "hand"}:
+            continue
+        mujoco.mj_contactForce(m, d, k, f6)  # on geom2 from geom1, in the contact frame
+        world = d.contact.frame[k].reshape(3, 3).T @ f6[:3]
+        total += world if side1 == "hand" else -world
+    assert total.any() and sim.load_n[-1] == pytest.approx(float(np.linalg.norm(total)), rel=1e-9)
 
 
 @pytest.mark.parametrize(

@@ -52,3 +52,4 @@ class ServedHand:
     recv: float = 0.0
     own_trainer: bool = False  # a trainer is up under this hand's prefix: its models come from there
     plan: ArmPlan | None = None  # the newest arm/plan of this hand
+    index: int = 0  # its place among the hands served (staggers their stats: optimizer.stats_every_steps)

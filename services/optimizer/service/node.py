@@ -64,7 +64,7 @@ class OptimizerNode(WorkerNode):
         self.cv = threading.Condition()
         self.home = bus.hand_id  # (cfg.bus.hand_id) where models come from for a hand without a trainer of its own
         ids = cfg.optimizer.hands or (self.home,)
-        self.hands = {h: ServedHand(h, bus.view(h), OptimizerState()) for h in ids}
+        self.hands = {h: ServedHand(h, bus.view(h), OptimizerState(), index=k) for k, h in enumerate(ids)}
         self.multi = len(self.hands) > 1
         self.models = ModelSource(bus, cfg, self.hands, self.home, self.cv, self.mon)
         self.finetune = FineTuneLoop(bus, cfg, self.cv, self.mon, self.models.source)
@@ -204,9 +204,10 @@ class OptimizerNode(WorkerNode):
 
     def gather(self) -> None:
         """Under the lock: serving several hands with ``optimizer.gather_ms`` set, wait from the
-        oldest fresh state's arrival up to that long for every hand's, so that one batched search
-        steps them all (hands tick at their own phases: stepped as they come, a box searches one
-        hand at a time at three times the cost a hand)."""
+        oldest fresh state's arrival up to that long for the other hands' states, so that one
+        batched search steps them all (hands tick at their own phases: stepped as they come, a box
+        searches one hand at a time at three times the cost a hand). Only hands heard from within
+        the last two control periods are waited for: a silent hand costs the others nothing."""
         wait_s = self.cfg.optimizer.gather_ms / 1e3
         if wait_s <= 0 or not self.multi:
             return
@@ -214,8 +215,9 @@ class OptimizerNode(WorkerNode):
         if not pending:
             return
         until = min(pending) + wait_s
+        lately = until - wait_s - 2.0 / self.cfg.control.rate_hz
         self.cv.wait_for(
-            lambda: all(h.slot is not None for h in self.hands.values()) or self.stop.is_set(),
+            lambda: all(h.slot is not None or h.recv < lately for h in self.hands.values()) or self.stop.is_set(),
             timeout=max(0.0, until - time.perf_counter()),
         )
 
@@ -302,7 +304,8 @@ class OptimizerNode(WorkerNode):
         """A step's stats on the bus and in the monitor, after the command went out."""
         mon, st = self.mon, hs.st
         # the step's figures go out every stats_every_steps steps (and every step to the monitor)
-        stats_due = state.step % self.cfg.optimizer.stats_every_steps == 0
+        # (staggered by the hand's place: hands on the same step numbers never report on the same tick)
+        stats_due = (state.step + hs.index) % self.cfg.optimizer.stats_every_steps == 0
         # how well the model predicted the state that just came (its forward pass only where it is reported)
         plan_in = getattr(hs.st.ctrl, "plan", None)  # a motion-aware controller's plan at this step
         plan_w = plan_in.window(self.cfg.model.horizon_T) if hasattr(plan_in, "window") else None
