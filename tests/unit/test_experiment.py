@@ -460,3 +460,39 @@ def test_the_yardstick_changes_mark_what_moved_against_a_condition():
     assert a.endswith("| holding, ratio |") and "0.95 [0.93, 0.97]" in a and "221.5, 226.0 N (3 mm)" in a
     assert b.endswith("| - |")  # it did not hold before either, and its ratio fell
     assert not any("`firm:3`" in r for r in rows)  # the curve's own levels are not conditions
+
+
+def test_services_are_restarted_on_one_long_lived_thread_whichever_lane_found_them_dead():
+    """A service stops with the thread that started it (launch sets PR_SET_PDEATHSIG, which
+    Linux fires when the spawning thread ends): a lane's thread ends with its deal, so a restart
+    must never run on it. Every restart runs on the harness's one spawner thread."""
+    from grasp_stabilizer.lab.experiment.run import Harness
+
+    class Launch:
+        def __init__(self):
+            self.deaths, self.threads = 2, []
+
+        def dead(self):
+            return ["optimizer"] if self.deaths else []
+
+        def revive(self):
+            self.deaths -= 1
+            self.threads.append(threading.current_thread())
+
+    class Lane:
+        cfg = build_config()
+
+        def wait_gone(self, names, timeout_s):
+            pass
+
+        def wait_up(self, names, timeout_s):
+            pass
+
+    launch = Launch()
+    h = Harness(launch=launch, client=Lane(), cfg=build_config(), cache=None, log=lambda *_: None)
+    for _ in range(2):  # two lanes' threads, each finding a death and ending
+        t = threading.Thread(target=h.revive)
+        t.start()
+        t.join()
+    a, b = launch.threads
+    assert a is b and a is not threading.main_thread() and a.is_alive()  # the same thread, still there
