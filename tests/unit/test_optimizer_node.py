@@ -272,7 +272,7 @@ def test_a_plug_in_that_raises_fails_its_own_hand_alone(served):
     multi = cfg.model_copy(update={"optimizer": cfg.optimizer.model_copy(update={"hands": ("h0", "h1")})})
     stop = threading.Event()
     close = node.start(home, multi, stop)
-    views = {h: home.view(h) for h in ("h0", "h1", "h2")}
+    views = {h: home.view(h) for h in ("h0", "h1")}
     try:
         home.declare_alive("trainer")
         for v in views.values():
