@@ -31,7 +31,7 @@ DEPLOY_SCREENSHOT ?= runs/deploy-test/viewer.png
 # make test TEST_WORKERS=0: the suite in one process (pytest-xdist off)
 TEST_WORKERS ?= 2
 
-.PHONY: env test demo bench deploy-test chaos-test clean
+.PHONY: env test demo bench deploy-test chaos-test skew-test contracts-snapshot clean
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -79,6 +79,19 @@ chaos-test: $(STAMP) $(COMPOSE)
 	  --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
 	  --base "$(DEPLOY_BASE)" --torch-index "$(DEPLOY_TORCH_INDEX)" --torch-spec "$(DEPLOY_TORCH_SPEC)" \
 	  --wheelhouse "$(DEPLOY_WHEELHOUSE)"
+
+# make skew-test: this release's robot side with the previous release's compute side and the
+# reverse, through a real router; a trial must hold both ways (docs/design.md, "Versioned
+# contracts"). The previous release comes from this repository's history. SKEW_WORK: where it is
+# unpacked (and the logs).
+SKEW_WORK ?= runs/skew
+skew-test: $(STAMP)
+	$(PY) -m devtools.skew_test --work "$(SKEW_WORK)" --json "$(SKEW_WORK)/report.json" --control
+
+# make contracts-snapshot: record a message type's new schema version in
+# shared/contracts/schemas.json after bumping it (refuses a change made without a bump)
+contracts-snapshot: $(STAMP)
+	$(PY) -m grasp_stabilizer.shared.contracts.schemas --write
 
 clean:
 	rm -rf $(VENV) $(COMPOSE_VENV) runs

@@ -5,5 +5,5 @@
 # make deploy-test picks it by itself when the official image cannot be pulled (--router auto).
 services:
   router:
-    image: grasp-stabilizer-robot:0.1.0
+    image: grasp-stabilizer-robot:0.2.0
     command: ["python", "-m", "grasp_stabilizer.shared.runtime.router", "--config", "/etc/zenoh/router.json5"]

@@ -175,7 +175,7 @@ class FaultRun(DeployTest):
                 f"com.docker.compose.project={self.project_label}",  # so that down's check would see it left
                 "-v",
                 f"{vol}:/data",
-                "grasp-stabilizer-robot:0.1.0",
+                "grasp-stabilizer-robot:0.2.0",
                 "python",
                 "-c",
                 script,

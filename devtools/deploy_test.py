@@ -45,9 +45,9 @@ HEALTHY = ("hand_io", "sim_hand", "search_collector", "trainer", "optimizer")
 #: One service per image: building these builds every image.
 BUILD = ("hand_io", "sim_hand", "optimizer")
 IMAGES = {
-    "robot": "grasp-stabilizer-robot:0.1.0",
-    "sim": "grasp-stabilizer-sim:0.1.0",
-    "compute": "grasp-stabilizer-compute:0.1.0",
+    "robot": "grasp-stabilizer-robot:0.2.0",
+    "sim": "grasp-stabilizer-sim:0.2.0",
+    "compute": "grasp-stabilizer-compute:0.2.0",
 }
 OFFICIAL_ROUTER = "eclipse/zenoh"
 #: The longest the browser may take to draw the stabilized trial, s.

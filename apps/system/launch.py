@@ -70,6 +70,14 @@ class Launch:
             self.restarts[name] = self.restarts.get(name, 0) + 1
         return names
 
+    def start(self, name: str, argv: list[str]) -> None:
+        """Start one more process under this launch (its log folder, ``env_of`` and stop rules):
+        e.g. a service of another release (``make skew-test``). ``revive`` restarts it too."""
+        assert self._spawn is not None
+        if name in self.procs and self.procs[name].poll() is None:
+            raise ValueError(f"{name} is running already")
+        self._spawn(name, argv)
+
     def stop(self, timeout_s: float = 10.0) -> None:
         """SIGINT to the services, then to the router (so that their last words still have a
         route); SIGKILL whatever is left after ``timeout_s`` (named in ``killed``)."""

@@ -1,8 +1,11 @@
 """Every message on the bus: pydantic v2 models, frozen, strict, every field described.
 
-Each type carries a versioned schema name (``SCHEMA``); :mod:`grasp_stabilizer.shared.contracts.codec` writes it beside the
-data and checks it first on decode. Arrays travel as lists of floats, validated for finiteness
-(and, where the size is fixed by the hand, by the receiver against its config). Units are in the
+Each type carries a versioned schema name (``SCHEMA``, its major) and a minor version (``MINOR``);
+:mod:`grasp_stabilizer.shared.contracts.codec` writes both beside the data and checks them first on
+decode. A field added or changed bumps the version (docs/design.md, "Versioned contracts";
+tests/unit/test_contract_versions.py compares every type with shared/contracts/schemas.json).
+Arrays travel as lists of floats, validated for finiteness (and, where the size is fixed by the
+hand, by the receiver against its config). Units are in the
 field names: SI on the raw driver link (``_m``, ``_n``), model units on the hand state.
 """
 
@@ -27,7 +30,11 @@ class Message(BaseModel):
     # NaN never reaches the hand; checked in pydantic's core, not by a Python validator per field
     # (which cost a HandState's decode 3x its time on the optimizer's hot path)
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
+    #: ``<name>/<major>``: a reader refuses another name or major (codec.py)
     SCHEMA: ClassVar[str] = ""
+    #: The minor version: bumped by every optional field added; a reader reads a newer one,
+    #: ignoring (and counting) the fields it does not know. The snapshot test keeps it honest.
+    MINOR: ClassVar[int] = 0
 
 
 class Reply(Message):
@@ -212,7 +219,7 @@ class ControlReply(Reply):
     )
     counters: dict[str, int] = Field(
         default_factory=dict,
-        description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), callback_error:<key>, loop_error.",
+        description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), ignored_field:<key>:<field> (fields of a newer minor version, read without), callback_error:<key>, loop_error.",
     )
     latency_median_ms: float | None = Field(
         None,

@@ -24,7 +24,7 @@ import time
 from collections import Counter
 from typing import Any, Callable, TypeVar
 
-from grasp_stabilizer.shared.contracts.codec import DecodeError, decode, encode
+from grasp_stabilizer.shared.contracts.codec import DecodeError, decode, encode, version
 from grasp_stabilizer.shared.contracts.config import BusConfig
 from grasp_stabilizer.shared.contracts.keys import TABLE, alive_key, key
 from grasp_stabilizer.shared.contracts.msgs import Message
@@ -42,6 +42,8 @@ class _Base:
         self.prefix = prefix
         self.dropped: Counter[tuple[str, str]] = Counter()
         self.callback_errors: Counter[str] = Counter()
+        #: fields of a newer minor version this release does not know, dropped on read
+        self.ignored_fields: Counter[tuple[str, str]] = Counter()
         self._reported: set[tuple[str, str]] = set()
         self._on_drop = on_drop
         self._lock = threading.Lock()
@@ -53,11 +55,31 @@ class _Base:
 
     def counters(self) -> dict[str, int]:
         """What the bus refused or saw fail, for a status reply: ``dropped:<key>:<reason>`` per bad
-        payload, ``callback_error:<key>`` per handler that raised."""
+        payload, ``callback_error:<key>`` per handler that raised, ``ignored_field:<key>:<field>`` per
+        message of a newer minor version read without a field this release does not know."""
         with self._lock:
             out = {f"dropped:{k}:{r}": n for (k, r), n in self.dropped.items()}
             out.update({f"callback_error:{k}": n for k, n in self.callback_errors.items()})
+            out.update({f"ignored_field:{k}:{f}": n for (k, f), n in self.ignored_fields.items()})
         return out
+
+    def _decode(self, name: str, payload: bytes, cls: type[M]) -> M:
+        """``decode``, counting the fields of a newer minor that were dropped (logged once each)."""
+        ignored: list[str] = []
+        msg = decode(payload, cls, ignored)
+        if ignored:
+            with self._lock:
+                first = [f for f in ignored if (name, f) not in self.ignored_fields]
+                for f in ignored:
+                    self.ignored_fields[(name, f)] += 1
+            if first:
+                log.warning(
+                    "%s: a newer minor version than this release's %s sent %s; read without them (counted as ignored_field)",
+                    name,
+                    version(cls),
+                    ", ".join(first),
+                )
+        return msg
 
     def on_drop(self, handler: Callable[[str, str, str], None] | None) -> None:
         """Be told ``(key, reason, detail)`` the first time each kind of bad payload is dropped."""
@@ -245,7 +267,7 @@ class ZenohBus(_Base):
 
         def on_sample(sample: Any) -> None:
             try:
-                msg = decode(sample.payload.to_bytes(), cls)
+                msg = self._decode(name, sample.payload.to_bytes(), cls)
             except DecodeError as err:
                 self._drop(name, err)
                 return
@@ -263,7 +285,7 @@ class ZenohBus(_Base):
         def on_query(query: Any) -> None:
             with query:  # always finishes the query
                 try:
-                    req = decode(query.payload.to_bytes() if query.payload is not None else b"", spec.msg)
+                    req = self._decode(name, query.payload.to_bytes() if query.payload is not None else b"", spec.msg)
                 except DecodeError as err:
                     self._drop(name, err)
                     query.reply_err(encode_error(str(err)))
@@ -292,7 +314,7 @@ class ZenohBus(_Base):
                 errors.append(r.err.payload.to_bytes().decode("utf-8", "replace"))
                 continue
             try:
-                return decode(r.ok.payload.to_bytes(), spec.reply)
+                return self._decode(name, r.ok.payload.to_bytes(), spec.reply)
             except DecodeError as err:
                 errors.append(str(err))
         raise query_failure(name, errors, time.monotonic() - t0, timeout_s)
@@ -439,7 +461,7 @@ class InMemoryBus(_Base):
 
         def on_payload(payload: bytes) -> None:
             try:
-                msg = decode(payload, cls)
+                msg = self._decode(name, payload, cls)
             except DecodeError as err:
                 self._drop(name, err)
                 return
@@ -459,7 +481,7 @@ class InMemoryBus(_Base):
         spec = TABLE[name]
 
         def answer(payload: bytes) -> bytes:
-            return encode(handler(decode(payload, spec.msg)))
+            return encode(handler(self._decode(name, payload, spec.msg)))
 
         self._queryables[key(name, self.prefix)] = answer
 
@@ -469,7 +491,7 @@ class InMemoryBus(_Base):
         if k not in self._queryables:
             raise query_failure(name, [], 0.0, timeout_s)
         try:
-            return decode(self._queryables[k](encode(request)), spec.reply)  # type: ignore[arg-type]
+            return self._decode(name, self._queryables[k](encode(request)), spec.reply)  # type: ignore[arg-type]
         except Exception as err:
             raise query_failure(name, [f"{type(err).__name__}: {err}"], 0.0, timeout_s) from None
 

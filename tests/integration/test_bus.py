@@ -161,6 +161,40 @@ def test_malformed_and_wrong_schema_payloads_are_dropped_and_counted(bus_pair):
     assert drops == [("hand/command", "malformed"), ("hand/command", "schema")]  # reported once per kind
 
 
+def test_a_newer_minor_is_read_and_counted_and_a_newer_major_refused_over_zenoh(bus_pair):
+    from typing import ClassVar
+
+    from pydantic import Field
+
+    from grasp_stabilizer.shared.contracts.codec import encode
+
+    class CommandNextMinor(msgs.Command):
+        MINOR: ClassVar[int] = msgs.Command.MINOR + 1
+        urgency: float = Field(0.0, description="A field of a later release.")
+
+    class CommandNextMajor(msgs.Command):
+        SCHEMA: ClassVar[str] = "grasp.Command/2"
+
+    a, b, *_ = bus_pair
+    cmd = EXAMPLES[msgs.Command]
+    got: list = []
+    done = threading.Event()
+    drops: list = []
+    b.on_drop(lambda name, reason, detail: drops.append((name, reason, detail)))
+    b.subscribe("hand/command", lambda m: (got.append(m), len(got) == 3 and done.set()))
+    b.declare_alive("listener")
+    a.wait_alive(["listener"], timeout_s=10)
+    a.publish_raw("hand/command", encode(CommandNextMinor(**cmd.model_dump(), urgency=1.0)))
+    a.publish_raw("hand/command", encode(CommandNextMajor(**cmd.model_dump())))
+    a.publish_raw("hand/command", encode(CommandNextMinor(**cmd.model_dump(), urgency=2.0)))
+    a.publish("hand/command", cmd)  # same link, same order: it arrives last
+    assert done.wait(10)
+    assert got == [cmd, cmd, cmd]
+    assert b.counters() == {"ignored_field:hand/command:urgency": 2, "dropped:hand/command:newer_major": 1}
+    assert [d[:2] for d in drops] == [("hand/command", "newer_major")]
+    assert "grasp.Command/2" in drops[0][2] and "grasp.Command/1.0" in drops[0][2] and "upgrade this service" in drops[0][2]
+
+
 def test_liveliness_token_appears_and_disappears_with_its_service(bus_pair, tmp_path):
     a, _, ep, hand = bus_pair
     events: list = []

@@ -33,7 +33,7 @@ def _refused(payload: bytes, cls: type[msgs.Message], kind: str) -> str:
     try:
         decode(payload, cls)
     except DecodeError as err:
-        assert err.reason in ("too_large", "malformed", "schema", "invalid") and str(err)
+        assert err.reason in ("too_large", "malformed", "schema", "newer_major", "older_major", "invalid") and str(err)
         return err.reason
     raise AssertionError(f"{kind}: decoded {payload[:60]!r} as {cls.__name__}")
 
@@ -107,6 +107,42 @@ def test_bad_fields_are_refused(cls, data):
         _refused(msgpack.packb({"schema": cls.SCHEMA, "data": mutated}, use_bin_type=True, default=str), cls, "bad_field")
         == "invalid"
     )
+
+
+@SETTINGS
+@given(cls=st.sampled_from(list(EXAMPLES)), data=st.data())
+def test_a_newer_minor_drops_only_the_fields_it_adds_and_still_refuses_bad_known_ones(cls, data):
+    good = EXAMPLES[cls].model_dump(mode="python")
+    unknown = data.draw(st.dictionaries(st.text(min_size=1, max_size=8).filter(lambda k: k not in good), json_values, max_size=4))
+    minor = data.draw(st.integers(cls.MINOR + 1, 2**31))
+    payload = {**good, **unknown}
+    ignored: list[str] = []
+    TRIED["newer_minor"] += 1
+    got = decode(msgpack.packb({"schema": cls.SCHEMA, "minor": minor, "data": payload}, use_bin_type=True), cls, ignored)
+    assert got == EXAMPLES[cls] and sorted(ignored) == sorted(unknown)
+    # the same unknown fields under this reader's own minor are refused
+    if unknown:
+        same = msgpack.packb({"schema": cls.SCHEMA, "minor": cls.MINOR, "data": payload}, use_bin_type=True)
+        assert _refused(same, cls, "unknown_field_same_minor") == "invalid"
+    field = data.draw(st.sampled_from(sorted(good)))
+    bad = {**payload, field: data.draw(BAD_VALUES)}
+    try:
+        cls.model_validate({**good, field: bad[field]})
+        return
+    except Exception:
+        pass
+    envelope = {"schema": cls.SCHEMA, "minor": minor, "data": bad}
+    assert _refused(msgpack.packb(envelope, use_bin_type=True, default=str), cls, "bad_field_newer_minor") == "invalid"
+
+
+@SETTINGS
+@given(
+    cls=CLASSES,
+    minor=st.none() | st.booleans() | st.floats() | st.text(max_size=5) | st.integers(min_value=-(2**63), max_value=-1),
+)
+def test_a_minor_that_is_not_a_count_is_refused(cls, minor):
+    envelope = {"schema": cls.SCHEMA, "minor": minor, "data": {}}
+    assert _refused(msgpack.packb(envelope, use_bin_type=True), cls, "bad_minor") == "malformed"
 
 
 def test_huge_payload_is_refused_before_parsing():
