@@ -22,6 +22,9 @@ from grasp_stabilizer.shared.contracts.errors import ConfigError
 from grasp_stabilizer.shared.contracts.holding import check_layout
 from grasp_stabilizer.shared.contracts.overrides import config_tree
 
+#: Zenoh's lease on every link of ours, s (BusConfig.lease_s; the routers' configs say the same)
+LEASE_S = 3.0
+
 
 class _Section(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
@@ -329,6 +332,15 @@ class BusConfig(_Section):
         description="Send every message in a transport frame of its own at once (Zenoh's express). Off: messages put "
         "back to back share a frame (an optimizer answering a batch of hands in one tick): a sixth of the CPU a "
         "message in a burst, measured; in the loop, no gain and ~0.1 ms more latency (docs/scaling.md).",
+    )
+    lease_s: float = Field(
+        LEASE_S,
+        ge=1.0,
+        le=60.0,
+        description="Zenoh's lease on this session's links, s (transport/link/tx/lease; keep-alives go 4 times a lease): "
+        "the other end ends a link it has not heard from for this long. Zenoh's default is 10 s; after a cut that only "
+        "one end saw, the other holds the old link for a lease and refuses the reconnection until then "
+        "(tests/integration/test_stale_link.py).",
     )
     open_retry_s: float = Field(
         30.0,

@@ -122,6 +122,7 @@ def zenoh_config(cfg: BusConfig) -> Any:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(round(cfg.lease_s * 1000)))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     if cfg.connect:

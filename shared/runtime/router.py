@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 
+from grasp_stabilizer.shared.contracts.config import LEASE_S
 from grasp_stabilizer.shared.runtime.realtime import MAX_PRIORITY, enter_realtime_and_say
 
 
@@ -24,6 +25,8 @@ def router_config(config: str | None, listen: list[str], multicast: bool, sets: 
     conf.insert_json5("mode", '"router"')
     if not config or multicast:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if not config:  # (deploy/zenoh/router.json5 says the same)
+        conf.insert_json5("transport/link/tx/lease", json.dumps(round(LEASE_S * 1000)))
     if listen or not config:
         conf.insert_json5("listen/endpoints", json.dumps(listen or ["tcp/127.0.0.1:7447"]))
     for item in sets:
