@@ -219,7 +219,7 @@ class ControlReply(Reply):
     )
     counters: dict[str, int] = Field(
         default_factory=dict,
-        description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), ignored_field:<key>:<field> (fields of a newer minor version, read without), callback_error:<key>, loop_error.",
+        description="Since the last set_mode: accepted, clamped, rate_limited, refused:<reason>, missed, watchdog. Since start: reading:<reason> (refused readings), driver:<event> (lost, back, restart, refused), dropped:<key>:<reason> (undecodable messages), ignored_field:<key>:<field> (fields of a newer minor version, read without), unserved_retry:<key> (a query nobody answered, sent again), callback_error:<key>, loop_error.",
     )
     latency_median_ms: float | None = Field(
         None,

@@ -31,6 +31,8 @@ from grasp_stabilizer.shared.contracts.msgs import Message
 
 log = logging.getLogger("grasp.bus")
 M = TypeVar("M", bound=Message)
+#: A query nobody answered is sent once more after this long, s (ZenohBus.query)
+UNSERVED_RETRY_S = 0.25
 
 
 class BusError(RuntimeError):
@@ -44,6 +46,8 @@ class _Base:
         self.callback_errors: Counter[str] = Counter()
         #: fields of a newer minor version this release does not know, dropped on read
         self.ignored_fields: Counter[tuple[str, str]] = Counter()
+        #: queries nobody answered, sent once more (ZenohBus.query)
+        self.unserved_retries: Counter[str] = Counter()
         self._reported: set[tuple[str, str]] = set()
         self._on_drop = on_drop
         self._lock = threading.Lock()
@@ -56,11 +60,13 @@ class _Base:
     def counters(self) -> dict[str, int]:
         """What the bus refused or saw fail, for a status reply: ``dropped:<key>:<reason>`` per bad
         payload, ``callback_error:<key>`` per handler that raised, ``ignored_field:<key>:<field>`` per
-        message of a newer minor version read without a field this release does not know."""
+        message of a newer minor version read without a field this release does not know,
+        ``unserved_retry:<key>`` per query that nobody answered and was sent once more."""
         with self._lock:
             out = {f"dropped:{k}:{r}": n for (k, r), n in self.dropped.items()}
             out.update({f"callback_error:{k}": n for k, n in self.callback_errors.items()})
             out.update({f"ignored_field:{k}:{f}": n for (k, f), n in self.ignored_fields.items()})
+            out.update({f"unserved_retry:{k}": n for k, n in self.unserved_retries.items()})
         return out
 
     def _decode(self, name: str, payload: bytes, cls: type[M]) -> M:
@@ -305,19 +311,35 @@ class ZenohBus(_Base):
 
     def query(self, name: str, request: Message, timeout_s: float = 10.0) -> Any:
         """Send ``request`` to the queryable ``name``; the first valid reply, else :class:`BusError`
-        saying what came back and after how long (an error reply is reported the moment it arrives)."""
+        saying what came back and after how long (an error reply is reported the moment it arrives).
+
+        A query that nobody answered at all (the reply stream ended at once: no queryable matched)
+        is sent once more after ``UNSERVED_RETRY_S``: right after a queryable comes back, a query
+        can find no route to it for a moment (eclipse-zenoh/zenoh#2767). Nobody received the
+        first, so the second cannot repeat its work."""
         spec = TABLE[name]
         assert spec.kind == "query" and spec.reply is not None
-        errors = []
         t0 = time.monotonic()
-        for r in self.session.get(key(name, self.prefix), payload=encode(request), timeout=timeout_s):
-            if r.ok is None:
-                errors.append(r.err.payload.to_bytes().decode("utf-8", "replace"))
-                continue
-            try:
-                return self._decode(name, r.ok.payload.to_bytes(), spec.reply)
-            except DecodeError as err:
-                errors.append(str(err))
+        errors: list[str] = []
+        for attempt in (0, 1):
+            left = timeout_s - (time.monotonic() - t0)
+            replies = 0
+            for r in self.session.get(key(name, self.prefix), payload=encode(request), timeout=max(left, 0.001)):
+                replies += 1
+                if r.ok is None:
+                    errors.append(r.err.payload.to_bytes().decode("utf-8", "replace"))
+                    continue
+                try:
+                    return self._decode(name, r.ok.payload.to_bytes(), spec.reply)
+                except DecodeError as err:
+                    errors.append(str(err))
+            elapsed = time.monotonic() - t0
+            unserved = replies == 0 and elapsed < timeout_s * 0.9
+            if attempt or not unserved or elapsed + UNSERVED_RETRY_S >= timeout_s * 0.9:
+                break
+            with self._lock:
+                self.unserved_retries[name] += 1
+            time.sleep(UNSERVED_RETRY_S)
         raise query_failure(name, errors, time.monotonic() - t0, timeout_s)
 
     # liveliness -----------------------------------------------------------------------------------
