@@ -49,7 +49,7 @@ services:
 
   hand_io:
     <<: *service
-    image: grasp-stabilizer-robot:0.2.0
+    image: grasp-stabilizer-robot:${GS_ROBOT_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: robot, args: *build_args }
     command: ["python", "-m", "grasp_stabilizer.services.hand_io", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"hand_io\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_HAND_IO:?run deploy/make-secrets.sh first}" }
@@ -58,7 +58,7 @@ services:
 
   sim_hand:
     <<: *service
-    image: grasp-stabilizer-sim:0.2.0
+    image: grasp-stabilizer-sim:${GS_ROBOT_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: sim, args: *build_args }
     command: ["python", "-m", "grasp_stabilizer.services.sim_hand", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"sim_hand\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SIM_HAND:?run deploy/make-secrets.sh first}" }
@@ -67,7 +67,7 @@ services:
 
   search_collector:
     <<: *service
-    image: grasp-stabilizer-compute:0.2.0
+    image: grasp-stabilizer-compute:${GS_COMPUTE_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     command: ["python", "-m", "grasp_stabilizer.services.search_collector", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"search_collector\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
     environment: { <<: *env, GRASP_ZENOH_PASSWORD: "${GS_PW_SEARCH_COLLECTOR:?run deploy/make-secrets.sh first}" }
@@ -76,7 +76,7 @@ services:
 
   trainer:
     <<: *service
-    image: grasp-stabilizer-compute:0.2.0
+    image: grasp-stabilizer-compute:${GS_COMPUTE_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["cpu"]
     command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
@@ -86,7 +86,7 @@ services:
 
   optimizer:
     <<: *service
-    image: grasp-stabilizer-compute:0.2.0
+    image: grasp-stabilizer-compute:${GS_COMPUTE_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["cpu"]
     command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
@@ -97,7 +97,7 @@ services:
   # the same two on an NVIDIA GPU (COMPOSE_PROFILES=gpu instead of the default cpu)
   trainer-gpu:
     <<: *service
-    image: grasp-stabilizer-compute-cuda:0.2.0
+    image: grasp-stabilizer-compute-cuda:${GS_COMPUTE_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { <<: *build_args, TORCH_INDEX: "${GS_TORCH_CUDA_INDEX:-https://download.pytorch.org/whl/cu126}" } }
     profiles: ["gpu"]
     command: ["python", "-m", "grasp_stabilizer.services.trainer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"trainer\"", "--set", "train.device=\"cuda\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
@@ -114,7 +114,7 @@ services:
 
   optimizer-gpu:
     <<: *service
-    image: grasp-stabilizer-compute-cuda:0.2.0
+    image: grasp-stabilizer-compute-cuda:${GS_COMPUTE_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: { <<: *build_args, TORCH_INDEX: "${GS_TORCH_CUDA_INDEX:-https://download.pytorch.org/whl/cu126}" } }
     profiles: ["gpu"]
     command: ["python", "-m", "grasp_stabilizer.services.optimizer", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"optimizer\"", "--set", "stabilizer.device=\"cuda\"", "--set", "monitor.sink=\"${GS_MONITOR_SINK:-none}\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]
@@ -127,7 +127,7 @@ services:
   # trainer and optimizer stream to this viewer; monitor_relay logs the robot's hand state from the
   # bus, since the robot image carries no rerun
   viewer:
-    image: grasp-stabilizer-compute:0.2.0
+    image: grasp-stabilizer-compute:${GS_COMPUTE_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["viewer"]
     restart: unless-stopped
@@ -138,7 +138,7 @@ services:
 
   monitor_relay:
     <<: *service
-    image: grasp-stabilizer-compute:0.2.0
+    image: grasp-stabilizer-compute:${GS_COMPUTE_TAG:-0.2.0}
     build: { context: ., dockerfile: deploy/Dockerfile, target: compute, args: *build_args }
     profiles: ["viewer"]
     command: ["grasp-stabilizer", "monitor-relay", "--config", "/app/deploy/config/compose.json", "--set", "bus.connect=[\"${GS_ROUTER:-tcp/router:7447}\"]", "--set", "bus.user=\"monitor_relay\"", "--set", "monitor.sink=\"grpc\"", "--set", "monitor.url=\"${GS_MONITOR_URL:-rerun+http://viewer:9876/proxy}\"", "--set", "monitor.recording_id=\"${GS_RECORDING_ID:-grasp-stabilizer}\""]

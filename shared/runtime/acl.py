@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from grasp_stabilizer.shared.contracts.config import LEASE_S
 from grasp_stabilizer.shared.contracts.keys import TABLE, TOKENS, USERS
 
 ALL_MESSAGES = [
@@ -48,7 +49,8 @@ HEADER = """\
 // dictionary is made by deploy/make-secrets.sh and never committed); TLS on 7448 for links
 // between machines; access control, deny by default, least privilege on every key: a key's
 // owner alone may publish it or serve its queryable, only the named users may query it, each
-// user may declare only its own liveliness tokens; everyone may subscribe.
+// user may declare only its own liveliness tokens; everyone may subscribe. Every link has the
+// services' lease (bus.lease_s, transport/link/tx/lease).
 """
 
 
@@ -102,10 +104,12 @@ def router_config() -> dict[str, Any]:
         "transport": {
             "auth": {"usrpwd": {"dictionary_file": "/etc/zenoh/secrets/users.txt"}},
             "link": {
+                # the lease on every link, ms (bus.lease_s): see docs/reliability.md, "A cut link"
+                "tx": {"lease": round(LEASE_S * 1000)},
                 "tls": {
                     "listen_private_key": "/etc/zenoh/secrets/router.key",
                     "listen_certificate": "/etc/zenoh/secrets/router.crt",
-                }
+                },
             },
         },
         "access_control": access_control(),

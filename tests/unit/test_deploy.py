@@ -217,3 +217,16 @@ def test_the_router_config_is_the_one_generated_from_the_key_table():
     assert (ROOT / "deploy/zenoh/router.json5").read_text() == render(), (
         "run `python -m grasp_stabilizer.shared.runtime.acl > deploy/zenoh/router.json5`"
     )
+
+
+def test_images_are_tagged_with_the_release_and_each_side_can_move_alone():
+    from grasp_stabilizer.shared.contracts.release import RELEASE
+
+    robot_side = ("hand_io", "sim_hand")
+    images = {n: s["image"] for n, s in _config("cpu,gpu,viewer")["services"].items() if s.get("image", "").startswith("grasp-")}
+    assert images and all(img.endswith(f":{RELEASE}") for img in images.values()), images
+    # a rolling upgrade of the compute side (docs/deploy.md): its images move, the robot's stay
+    moved = {n: s["image"] for n, s in _config("cpu,gpu,viewer", {"GS_COMPUTE_TAG": "9.9.9"})["services"].items() if n in images}
+    assert all(moved[n].endswith(":9.9.9") != (n in robot_side) for n in images), moved
+    moved = {n: s["image"] for n, s in _config("cpu,gpu,viewer", {"GS_ROBOT_TAG": "9.9.9"})["services"].items() if n in images}
+    assert all(moved[n].endswith(":9.9.9") == (n in robot_side) for n in images), moved
