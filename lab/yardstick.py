@@ -28,6 +28,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from grasp_stabilizer.shared.model.evaluation import spread
+
 #: The share of the samples the holding figure is taken at: p95 of |x| over the task.
 HOLD_QUANTILE = 0.95
 #: Bootstrap resamples (enough for the expanded interval's far tails: ~1e-3 of them at 5 trials, ~20 resamples), and the level.
@@ -401,14 +403,10 @@ def reflex_latency(truths: Sequence[Any], records: Sequence[Any]) -> dict[str, A
         },
         "slips": len(onsets),
         "answered": len(lat),
-        "latency_ms": None
-        if not len(a)
-        else {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))},
+        "latency_ms": spread(a) if len(a) else None,
         "latencies_ms": [round(x, 2) for x in lat],
         "squeezes_per_s": float(len(rises) / span),
-        "loop_ms": None
-        if not len(loop)
-        else {"median": float(np.median(loop)), "p95": float(np.percentile(loop, 95)), "max": float(np.max(loop))},
+        "loop_ms": spread(loop) if len(loop) else None,
         "thresholds": {
             "slide_mm_s": SLIP_SPEED_MM_S,
             "turn_deg_s": TURN_SPEED_DEG_S,

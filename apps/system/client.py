@@ -408,7 +408,7 @@ class SystemClient:
             # ground truth at the trial's last step, not whenever the hold landed
             last = rows[-1].step
             rec.wait_truth(reading_of(rows[-1]))
-            mine, ours = rec.wait_answers(rows, controlled, controller, last)
+            mine, ours = rec.wait_answers(rows, controlled, controller, last, self.cfg.optimizer.stats_every_steps)
             gt = rec.ground_truth(rows, reading_of(rows[-1]))
         finally:
             for sub in subs:

@@ -20,6 +20,7 @@ from grasp_stabilizer.shared.contracts.msgs import (
     SimTruth,
 )
 from grasp_stabilizer.shared.contracts.units import tension_model_to_n
+from grasp_stabilizer.shared.model.evaluation import spread
 from grasp_stabilizer.shared.model.losses import l_eval, l_eval_ma_at
 
 
@@ -106,12 +107,7 @@ class StepTiming:
     steps: list[int] = field(default_factory=list)  # the step of each entry of held (and cmd_age_ms)
 
     def summary(self) -> dict[str, Any]:
-        def stats(xs: list[float | None]) -> dict[str, float | None]:
-            a = np.array([x for x in xs if x is not None], dtype=np.float64)
-            if not len(a):
-                return {"median": None, "p95": None, "max": None}
-            return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))}
-
+        stats = spread
         return {
             "state_age_ms": stats(self.state_age_ms),
             "cmd_age_ms": stats(self.cmd_age_ms),
@@ -248,18 +244,25 @@ class TrialRecording:
                 raise TrialFailed(self.failure[0])
 
     def wait_answers(
-        self, rows: list[HandState], controlled: list[HandState], controller: str, last: int
+        self, rows: list[HandState], controlled: list[HandState], controller: str, last: int, stats_every: int = 1
     ) -> tuple[list[Command], list[OptimizerStats]]:
         """``controller``'s commands of the trial (before step ``last``), and the optimizer's stats
-        of the controlled steps."""
+        of the controlled steps. ``stats_every``: the optimizer's ``stats_every_steps`` (it reports
+        one step in that many, at a phase of its own per hand: the wait is for the last report due,
+        not for a report of every step)."""
         answered = {r.step for r in rows[1:-1]}
         with self.cv:  # every controlled step's command, or as many as come within a few seconds
             self.cv.wait_for(lambda: answered <= {c.step for c in self.cmds if c.controller == controller}, timeout=5.0)
             mine = [c for c in self.cmds if c.controller == controller and c.step < last]  # the trial's, not the hold's
             if controller == "optimizer":  # and the stats the optimizer sent after each of them
-                self.cv.wait_for(lambda: {c.step for c in mine} <= set(self.stats), timeout=5.0)
+                steps = {c.step for c in mine}
+                if stats_every <= 1 or not steps:
+                    self.cv.wait_for(lambda: steps <= set(self.stats), timeout=5.0)
+                else:  # a report of one of the last stats_every steps answered is the last one due
+                    due = max(steps) - stats_every
+                    self.cv.wait_for(lambda: any(k > due for k in self.stats), timeout=5.0)
                 if self.forecast:  # an optimizer that forecasts sends one after each step's stats
-                    self.cv.wait_for(lambda: {c.step for c in mine} <= set(self.forecast), timeout=5.0)
+                    self.cv.wait_for(lambda: steps <= set(self.forecast), timeout=5.0)
             first_controlled = controlled[0].step if controlled else last
             ours = [self.stats[k] for k in sorted(self.stats) if first_controlled <= k < last]
         return mine, ours

@@ -160,6 +160,15 @@ class HoldingRule:
         return ", ".join(parts + ["kept in every trial"]) + (f" ({self.why})" if self.why else "")
 
 
+def spread(values: Any) -> dict[str, float | None]:
+    """Median, 95th percentile and max of ``values`` (None entries left out; all None when empty):
+    how the pages report a latency or an age."""
+    a = np.array([x for x in values if x is not None], dtype=np.float64)
+    if not len(a):
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a))}
+
+
 def effort_figures_n(tension_n: Any) -> tuple[float | None, float | None]:
     """(mean, RMS) of the summed muscle tension per step, N: the effort, over all the time a
     controller was in charge (the pre-roll included). RMS weighs peaks as motor heating does."""

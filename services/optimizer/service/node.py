@@ -48,6 +48,10 @@ from grasp_stabilizer.shared.monitor import FLUSH_EVERY_STEPS, Monitor
 from grasp_stabilizer.shared.runtime.bus import ZenohBus
 from grasp_stabilizer.shared.runtime.service import WorkerNode
 
+#: gather waits only for hands heard from within this many control periods: a hand that skipped a
+#: tick (its state late or lost) is still waited for, one gone quiet for longer is not
+GATHER_LATELY_PERIODS = 2.0
+
 log = logging.getLogger("grasp.optimizer")
 CONTROLLER = "optimizer"
 
@@ -215,7 +219,7 @@ class OptimizerNode(WorkerNode):
         if not pending:
             return
         until = min(pending) + wait_s
-        lately = until - wait_s - 2.0 / self.cfg.control.rate_hz
+        lately = until - wait_s - GATHER_LATELY_PERIODS / self.cfg.control.rate_hz
         self.cv.wait_for(
             lambda: all(h.slot is not None or h.recv < lately for h in self.hands.values()) or self.stop.is_set(),
             timeout=max(0.0, until - time.perf_counter()),
