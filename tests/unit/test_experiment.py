@@ -496,3 +496,45 @@ def test_services_are_restarted_on_one_long_lived_thread_whichever_lane_found_th
         t.join()
     a, b = launch.threads
     assert a is b and a is not threading.main_thread() and a.is_alive()  # the same thread, still there
+
+
+@pytest.mark.parametrize("mode", ["variable", "plan-blind"])
+def test_models_cached_looks_up_exactly_the_keys_model_would_take_from_the_cache(mode):
+    from types import SimpleNamespace
+
+    from grasp_stabilizer.lab.experiment.plan import Plan, TaskRun
+    from grasp_stabilizer.lab.experiment.run import Harness
+
+    class Cache:  # every key a hit; records what is asked
+        def __init__(self, hits=True):
+            self.asked, self.hits = [], hits
+
+        def get(self, k):
+            self.asked.append(k)
+            return {"model_version": f"m-{k[:6]}", "datasets": ["d"]} if self.hits else None
+
+        def put(self, k, v):
+            raise AssertionError("nothing is made from a full cache")
+
+    class Client:  # a model/get that finds every version; anything that would make a model fails
+        bus = SimpleNamespace(query=lambda key, req, timeout_s=0: SimpleNamespace(ok=True))
+
+        def __getattr__(self, name):
+            raise AssertionError(f"model() made a model ({name}) although the cache has it")
+
+    plan = Plan(experiment="all", runs=(), training=False, trials=1, seed=0, conditions=("none",))
+    run = TaskRun(
+        "hammer-bouts", "hammer", {"bout_work_s": 10.0, "bout_rest_s": 10.0}, 60.0
+    )  # a motion field: left out of the key
+    via_model, via_lookup = Cache(), Cache()
+    Harness(launch=None, client=Client(), cfg=build_config(), cache=via_model, log=lambda *_: None).model(plan, run, mode, 3)
+    h = Harness(launch=None, client=Client(), cfg=build_config(), cache=via_lookup, log=lambda *_: None)
+    assert h.models_cached(plan, run, [mode], 3)
+    assert set(via_lookup.asked) == set(via_model.asked) and len(set(via_model.asked)) == (2 if mode == "plan-blind" else 1)
+    # an empty cache, or --fresh before this run made them: not cached
+    assert not Harness(launch=None, client=Client(), cfg=build_config(), cache=Cache(hits=False)).models_cached(
+        plan, run, [mode], 3
+    )
+    assert not Harness(launch=None, client=Client(), cfg=build_config(), cache=Cache(), fresh=True).models_cached(
+        plan, run, [mode], 3
+    )
