@@ -72,7 +72,17 @@ class BusProbe:
     on which queries go out and nothing comes back - its liveliness token is there, every query
     to it times out, for minutes (found by the chaos run, docs/reliability.md); a fresh process is a
     fresh link. Any decoded reply counts, a refusal too: it proves the path. A query that hangs
-    past its own timeout counts as no reply."""
+    past its own timeout counts as no reply.
+
+    Silence counts only while it says something of the link: not while the probe's own session
+    sees no router (``router_seen`` false: the router is away, every service waits for it alike, and
+    a restart would only throw away a recording or a training run in progress), and not across a
+    time this process did not run (a pause, a stall of the machine: the loop's own wait overran by
+    more than a probe's time), after which the quiet time starts again."""
+
+    #: a round of the probe's loop this much longer than it can take while the process runs is a
+    #: pause of the process (or a stall of the machine), s
+    STALL_SLACK_S = 5.0
 
     def __init__(
         self,
@@ -84,9 +94,11 @@ class BusProbe:
         dead_s: float,
         clock: Callable[[], float] = time.monotonic,
         grace_s: float = 5.0,
+        router_seen: Callable[[], bool] | None = None,
     ):
         self.name, self.request, self.stop, self._query = name, request, stop, query
         self.period_s, self.dead_s, self.clock, self.grace_s = period_s, dead_s, clock, grace_s
+        self.router_seen = router_seen
         self.answered_at = clock()
         self.last_error = ""
         self._pending: threading.Thread | None = None
@@ -109,6 +121,9 @@ class BusProbe:
             self._pending.join(timeout=min(self.period_s, 10.0) + self.grace_s)
         if self.stop.is_set():  # a clean stop while it waited is not a failure
             return False
+        if self.router_seen is not None and not self._router_seen():
+            self.answered_at = self.clock()  # the router is away: silence says nothing of the link
+            return True
         quiet_s = self.clock() - self.answered_at
         if quiet_s >= self.dead_s:
             why = self.last_error or "the query hung"
@@ -119,9 +134,24 @@ class BusProbe:
             return False
         return True
 
+    def _router_seen(self) -> bool:
+        try:
+            return bool(self.router_seen())  # type: ignore[misc]
+        except Exception:  # noqa: BLE001 - a session being closed: as if away
+            return False
+
     def run(self) -> None:
-        while not self.stop.wait(self.period_s) and self.check():
-            pass
+        # the longest one round of the loop takes while this process runs: its wait, a hung query
+        # and its grace, with room for a loaded machine
+        round_s = 2 * self.period_s + min(self.period_s, 10.0) + self.grace_s + self.STALL_SLACK_S
+        before = time.monotonic()
+        while not self.stop.wait(self.period_s):
+            now = time.monotonic()
+            if now - before > round_s:  # paused or stalled: that time was not the link's silence
+                self.answered_at = self.clock()
+            before = now
+            if not self.check():
+                break
 
 
 def start_probe(
@@ -155,7 +185,8 @@ def start_probe(
             buses.append(bus)
         try:
             ask = bus.query if hand == cfg.bus.hand_id else bus.view(hand).query
-            BusProbe(key, request, stop, ask, cfg.bus.probe_period_s, cfg.bus.probe_dead_s).run()
+            routers = lambda: bool(list(bus.session.info.routers_zid()))  # noqa: E731 - the probe's own session
+            BusProbe(key, request, stop, ask, cfg.bus.probe_period_s, cfg.bus.probe_dead_s, router_seen=routers).run()
         except Exception:  # noqa: BLE001 - a fault of the probe must not pass in silence
             log.exception("probe: stopped by a fault; the service runs on unprobed")
 

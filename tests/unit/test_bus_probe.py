@@ -101,3 +101,68 @@ def test_no_probe_in_peer_mode_or_when_switched_off():
         close = start_probe("x", cfg, stop, ("dataset/list", None))
         close()
         assert not [t for t in threading.enumerate() if t.name == "x-bus-probe"]
+
+
+def test_silence_while_the_probe_sees_no_router_is_not_counted():
+    clock, stop, router = Clock(), ServiceStop(), [False]
+
+    def query(*a):
+        raise BusError("nothing serves it")
+
+    probe = BusProbe("dataset/list", None, stop, query, period_s=10.0, dead_s=60.0, clock=clock, router_seen=lambda: router[0])
+    for _ in range(30):  # the router away for 300 s: every service waits for it, none is restarted
+        clock.t += 10.0
+        assert probe.check()
+    router[0] = True  # back, and the queryable still out of reach: the quiet time counts from now
+    for _ in range(5):
+        clock.t += 10.0
+        assert probe.check()
+    clock.t += 10.0
+    assert not probe.check() and "for 60 s" in stop.failure
+
+
+def test_a_router_seen_that_raises_counts_as_away():
+    clock, stop = Clock(), ServiceStop()
+
+    def gone():
+        raise RuntimeError("session closed")
+
+    probe = BusProbe(
+        "dataset/list", None, stop, lambda *a: (_ for _ in ()).throw(BusError("x")), 10.0, 20.0, clock=clock, router_seen=gone
+    )
+    clock.t = 100.0
+    assert probe.check() and not stop.is_set()
+
+
+def test_a_pause_of_the_process_is_not_the_links_silence():
+    import time
+
+    answered, stalled = threading.Event(), threading.Event()
+
+    class Stop(ServiceStop):
+        calls = 0
+
+        def wait(self, timeout=None):
+            Stop.calls += 1
+            if Stop.calls == 3:  # the process paused: this wait overruns a whole probe round
+                time.sleep(1.5)
+                stalled.set()
+            elif Stop.calls > 6:
+                answered.set()
+                return True  # stop the loop
+            return super().wait(timeout)
+
+    stop = Stop()
+    clock = time.monotonic
+    asked = []
+
+    def query(*a):
+        asked.append(time.monotonic())
+        if len(asked) <= 3:  # silent before the pause and on the first probe after it ...
+            raise BusError("no reply")
+
+    probe = BusProbe("dataset/list", None, stop, query, period_s=0.05, dead_s=1.0, clock=clock, grace_s=0.05)
+    probe.STALL_SLACK_S = 0.2
+    probe.run()
+    # ... where the 1.5 s paused would have made the quiet more than dead_s: not counted, no failure
+    assert stalled.is_set() and answered.is_set() and stop.failure is None and len(asked) >= 4
