@@ -28,7 +28,8 @@ fault, the time and the seed when it fails:
     session, within the rate limit (``hand_io.max_du_per_step`` a step);
   * the watchdog: after a controller falls quiet while hand-IO keeps publishing, a ``watchdog``
     event within ``watchdog_periods`` + 1 steps, and the command held from then on;
-  * recovery after each fault (median, max per kind): the container back (running, healthy),
+  * recovery after each fault (median, p95, max per kind; from the fault's start and, as ``*_after_s``,
+    from its end): the container back (running, healthy),
     control back (hand-IO accepting the controller's commands again, when control was on), the
     job going on or failing with its reason (a collection or a training run); a job that neither
     goes on nor fails within its bound is a breach;
@@ -374,7 +375,9 @@ class ChaosRun(FaultRun):
             groups: dict[str, list[float]] = defaultdict(list)
             for f in (f for f in done if f.kind == kind):
                 for k, v in f.recovery.items():
-                    groups[k if k in ("control_back_s", "job_on_s", "control_not_back") else "service_back_s"].append(v)
+                    own = ("control_back_s", "control_back_after_s", "job_on_s", "job_on_after_s", "control_not_back")
+                    service = "service_back_after_s" if k.endswith("_after_s") else "service_back_s"
+                    groups[k if k in own else service].append(v)
             rec[kind] = {k: summarise(v) for k, v in sorted(groups.items())}
         growth = {}
         for phase in (f"{h:g}hz" for h in RATES_HZ):

@@ -162,7 +162,9 @@ def check_watchdog(obs: Observer, periods: int, t0: float) -> tuple[list[Breach]
 
 
 def recovery(fault: Fault, obs: Observer, spans: list[tuple[float, float, str, bool]]) -> dict[str, float]:
-    """From the fault's start: control back and the job going on.
+    """Control back and the job going on, from the fault's start (``*_s``) and from its end
+    (``*_after_s``, 0 when back before it ended): the time a fault costs, and the time it costs
+    once it is over (what recovery is judged on).
 
     Control (when it was on): 0 if hand-IO kept accepting the controller's commands for as long
     as the operator's job at the fault ran (or 5 s past the fault); else the time until it
@@ -194,10 +196,11 @@ def recovery(fault: Fault, obs: Observer, spans: list[tuple[float, float, str, b
                 lost_at = r[0]
             elif lost_at is not None and accepting and r[0] > lost_at:
                 out["control_back_s"] = round(r[0] - fault.wall_start, 2)
+                out["control_back_after_s"] = round(max(0.0, r[0] - fault.wall_end), 2)
                 break
             prev = r
         if lost_at is None:
-            out["control_back_s"] = 0.0  # control was not interrupted
+            out["control_back_s"] = out["control_back_after_s"] = 0.0  # control was not interrupted
         elif "control_back_s" not in out:
             out["control_not_back"] = 1.0  # not within the phase: the report counts these
     if fault.job in ("collect", "train"):
@@ -205,10 +208,16 @@ def recovery(fault: Fault, obs: Observer, spans: list[tuple[float, float, str, b
         first = min(progress[:1] + ends[:1], default=None)
         if first is not None:
             out["job_on_s"] = round(first - fault.wall_start, 2)
+            out["job_on_after_s"] = round(max(0.0, first - fault.wall_end), 2)
     return out
 
 
 def summarise(values: list[float]) -> dict[str, float | int]:
+    """Count, median, 95th percentile (linear between the order statistics) and max."""
     if not values:
         return {"n": 0}
-    return {"n": len(values), "median": round(statistics.median(values), 2), "max": round(max(values), 2)}
+    v = sorted(values)
+    at = 0.95 * (len(v) - 1)
+    lo = int(at)
+    p95 = v[lo] + (v[min(lo + 1, len(v) - 1)] - v[lo]) * (at - lo)
+    return {"n": len(v), "median": round(statistics.median(v), 2), "p95": round(p95, 2), "max": round(v[-1], 2)}

@@ -200,6 +200,7 @@ class FaultRun(DeployTest):
                 alive = self.alive() if tokens and running and fresh else set()
                 if running and fresh and tokens <= alive:
                     f.recovery[f"{svc}_back_s"] = round(time.monotonic() - f.wall_start, 2)
+                    f.recovery[f"{svc}_back_after_s"] = round(max(0.0, time.monotonic() - f.wall_end), 2)
                     break
                 if not st.get("Running") and not st.get("Restarting") and time.monotonic() - f.wall_end > 30 and not started:
                     _run(["docker", "start", c], check=False)

@@ -114,24 +114,30 @@ def test_recovery_is_from_the_fault_to_commands_accepted_again_and_0_when_contro
     o = _obs()
     o.status = [(x / 2, "stabilize", "optimizer", a) for x, a in zip(range(60), acc)]
     span = [(0.0, 30.0, "stabilize", True)]
-    assert chaos_checks.recovery(f, o, span) == {"control_back_s": 3.0}
+    assert chaos_checks.recovery(f, o, span) == {"control_back_s": 3.0, "control_back_after_s": 2.9}
     steady = _obs()
     steady.status = [(x / 2, "stabilize", "optimizer", x) for x in range(60)]
-    assert chaos_checks.recovery(f, steady, span) == {"control_back_s": 0.0}
+    assert chaos_checks.recovery(f, steady, span) == {"control_back_s": 0.0, "control_back_after_s": 0.0}
     # the trial ends by itself soon after the fault (hold), the next job later: not interrupted
     ended = _obs()
     ended.status = [(x / 2, "stabilize" if x < 23 else "hold", "optimizer", x if x < 23 else 0) for x in range(60)]
-    assert chaos_checks.recovery(f, ended, [(0.0, 11.5, "stabilize", True)]) == {"control_back_s": 0.0}
+    assert chaos_checks.recovery(f, ended, [(0.0, 11.5, "stabilize", True)]) == {
+        "control_back_s": 0.0,
+        "control_back_after_s": 0.0,
+    }
     # the trial the fault hit failed: control is back when the next job's commands are accepted
     nxt = _obs()
     nxt.status = [(x / 2, "stabilize" if x < 23 or x > 40 else "hold", "optimizer", x) for x in range(60)]
-    assert chaos_checks.recovery(f, nxt, [(0.0, 11.5, "stabilize", False)]) == {"control_back_s": 10.5}
+    assert chaos_checks.recovery(f, nxt, [(0.0, 11.5, "stabilize", False)]) == {
+        "control_back_s": 10.5,
+        "control_back_after_s": 10.4,
+    }
     # a job: its next progress report, or its end, whichever comes first
     g = chaos_schedule.Fault(at_s=10.0, kind="fill", targets=["grasp-data"], wall_start=10.0, wall_end=30.0, job="collect")
     j = _obs()
     j.progress = [(5.0, "ds", 10, 0, False, "", ""), (31.5, "ds", 20, 0, False, "", "")]
-    assert chaos_checks.recovery(g, j, [(8.0, 12.0, "collect", False)]) == {"job_on_s": 2.0}
-    assert chaos_checks.recovery(g, j, []) == {"job_on_s": 21.5}
+    assert chaos_checks.recovery(g, j, [(8.0, 12.0, "collect", False)]) == {"job_on_s": 2.0, "job_on_after_s": 0.0}
+    assert chaos_checks.recovery(g, j, []) == {"job_on_s": 21.5, "job_on_after_s": 1.5}
 
 
 def test_a_project_already_on_the_engine_is_never_touched(monkeypatch, tmp_path, capsys):
@@ -177,3 +183,12 @@ def test_late_commands_do_not_end_an_outage_and_a_gap_may_continue_one():
     moving = [(t, k, m, c, [0.5 + (0.1 * k if k > 13 else 0.0), 0.0], e, ss) for (t, k, m, c, _, e, ss) in gappy]
     moved = chaos_checks.check_watchdog(_obs(states=moving, commands=on_time, events=[(1.4, 8, "watchdog")]), 3, 0.0)[0]
     assert "watchdog_not_held" in [b.what for b in moved]
+
+
+def test_the_recovery_table_has_median_p95_and_max():
+    import numpy as np
+
+    vals = [0.5, 1.0, 1.0, 2.0, 3.0, 4.0, 7.5, 9.0, 12.0, 20.0]
+    got = chaos_checks.summarise(vals)
+    assert got == {"n": 10, "median": 3.5, "p95": round(float(np.percentile(vals, 95)), 2), "max": 20.0}
+    assert chaos_checks.summarise([]) == {"n": 0} and chaos_checks.summarise([4.0])["p95"] == 4.0
