@@ -82,8 +82,8 @@ def unpack(release: Release, work: Path, repo: Path = ROOT) -> Path:
     archive = subprocess.run(["git", "-C", str(repo), "archive", "--format=tar", ref, *ROOMS], capture_output=True, check=True)
     tar_path = top / "release.tar"
     tar_path.write_bytes(archive.stdout)
-    with tarfile.open(tar_path) as tar:
-        tar.extractall(tree, filter="data")
+    with tarfile.open(tar_path) as tar:  # our own history's archive; the data filter where Python has it (3.11.4+)
+        tar.extractall(tree, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))  # noqa: S202
     tar_path.unlink()
     (pkg / "grasp_stabilizer").mkdir(parents=True, exist_ok=True)
     for room in ROOMS:

@@ -102,7 +102,7 @@ def _refuse_schema(schema: object, release: object, cls: type[Message]) -> None:
     sender = f"grasp-stabilizer {release}" if isinstance(release, str) and release else "a sender that names no release"
     name, major = _major(schema) if isinstance(schema, str) else ("", None)
     want_name, want_major = _major(cls.SCHEMA)
-    if name != want_name or major is None or want_major is None:
+    if name != want_name or major is None or want_major is None or major == want_major:  # (another spelling: /01)
         raise DecodeError("schema", f"expected {cls.SCHEMA}, got {schema!r}")
     if major > want_major:
         raise DecodeError(

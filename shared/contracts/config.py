@@ -21,9 +21,7 @@ from grasp_stabilizer.shared.contracts import units
 from grasp_stabilizer.shared.contracts.errors import ConfigError
 from grasp_stabilizer.shared.contracts.holding import check_layout
 from grasp_stabilizer.shared.contracts.overrides import config_tree
-
-#: Zenoh's lease on every link of ours, s (BusConfig.lease_s; the routers' configs say the same)
-LEASE_S = 3.0
+from grasp_stabilizer.shared.contracts.transport import LEASE_S
 
 
 class _Section(BaseModel):

@@ -24,7 +24,8 @@ class KeySpec:
 
     ``owners`` alone may publish it (kind ``pub``) or declare its queryable (kind ``query``);
     ``queriers`` alone may send it queries. Everyone authenticated may subscribe (watching is
-    harmless; steering is not).
+    harmless; steering is not). ``reads_only``: a query that only reads (asked twice, it does
+    nothing twice): the bus may send it again when nobody answered.
     """
 
     name: str
@@ -33,6 +34,7 @@ class KeySpec:
     reply: type[msgs.Message] | None = None
     owners: tuple[str, ...] = ()
     queriers: tuple[str, ...] = ()
+    reads_only: bool = False
 
     @property
     def owner(self) -> str:
@@ -45,7 +47,15 @@ TABLE: dict[str, KeySpec] = {
     for k in [
         KeySpec("hand/raw/sensors", "pub", msgs.RawSensorsMsg, owners=DRIVERS),
         KeySpec("hand/raw/targets", "pub", msgs.TargetsMsg, owners=("hand_io",)),
-        KeySpec("hand/raw/info", "query", msgs.InfoQuery, msgs.DriverInfo, owners=DRIVERS, queriers=("hand_io", "operator")),
+        KeySpec(
+            "hand/raw/info",
+            "query",
+            msgs.InfoQuery,
+            msgs.DriverInfo,
+            owners=DRIVERS,
+            queriers=("hand_io", "operator"),
+            reads_only=True,
+        ),
         KeySpec("hand/state", "pub", msgs.HandState, owners=("hand_io",)),
         KeySpec("hand/command", "pub", msgs.Command, owners=CONTROLLERS),
         KeySpec(
@@ -70,6 +80,7 @@ TABLE: dict[str, KeySpec] = {
             msgs.DatasetReply,
             owners=("search_collector",),
             queriers=("operator", "trainer", "search_collector"),  # the collector: its BusProbe
+            reads_only=True,
         ),
         KeySpec(
             "dataset/get",
@@ -78,6 +89,7 @@ TABLE: dict[str, KeySpec] = {
             msgs.DatasetReply,
             owners=("search_collector",),
             queriers=("operator", "trainer"),
+            reads_only=True,
         ),
         KeySpec("train", "query", msgs.TrainRequest, msgs.TrainReply, owners=("trainer",), queriers=("operator",)),
         KeySpec(
@@ -97,6 +109,7 @@ TABLE: dict[str, KeySpec] = {
             msgs.ModelReply,
             owners=("trainer",),
             queriers=("optimizer", "operator", "trainer"),  # the trainer: its BusProbe
+            reads_only=True,
         ),
         KeySpec("optimizer/stats", "pub", msgs.OptimizerStats, owners=("optimizer",)),
         KeySpec("grip/forecast", "pub", msgs.GripForecast, owners=("optimizer",)),
@@ -107,6 +120,7 @@ TABLE: dict[str, KeySpec] = {
             msgs.OptimizerReply,
             owners=("optimizer",),
             queriers=("operator", "optimizer"),  # the optimizer: its BusProbe
+            reads_only=True,
         ),
         KeySpec(
             "optimizer/control",

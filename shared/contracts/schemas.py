@@ -9,6 +9,11 @@ new version after a bump, and refuses to rewrite a version that is already recor
 A field's spec is its JSON schema (pydantic's, references resolved) without the words
 (descriptions, titles) and without the default's value: changing those does not change what a
 reader accepts. Whether the field may be left out is part of the spec.
+
+The specs are pydantic's rendering, so a pydantic release that renders a schema differently
+changes them with no message changed: the `dev` extra (the tests' environment) holds pydantic
+to one minor, and after raising it ``--write --rebaseline`` records the current specs under the versions they
+have (the diff of schemas.json then shows the rendering alone changed; review it as such).
 """
 
 from __future__ import annotations
@@ -28,7 +33,13 @@ def _resolve(node: Any, defs: dict[str, Any]) -> Any:
     if isinstance(node, dict):
         if "$ref" in node:
             return _resolve(defs[node["$ref"].rsplit("/", 1)[-1]], defs)
-        return {k: _resolve(v, defs) for k, v in sorted(node.items()) if k not in _WORDS}
+        out = {}
+        for k, v in sorted(node.items()):
+            if k == "properties" and isinstance(v, dict):  # field names, not schema words: all kept
+                out[k] = {name: _resolve(f, defs) for name, f in sorted(v.items())}
+            elif k not in _WORDS:
+                out[k] = _resolve(v, defs)
+        return out
     if isinstance(node, list):
         return [_resolve(v, defs) for v in node]
     return node
@@ -99,14 +110,17 @@ def check(classes: tuple[type[Message], ...] = ALL_MESSAGES, snapshot: dict | No
     return problems
 
 
-def record(classes: tuple[type[Message], ...] = ALL_MESSAGES, snapshot: dict | None = None) -> dict[str, dict[str, Any]]:
+def record(
+    classes: tuple[type[Message], ...] = ALL_MESSAGES, snapshot: dict | None = None, rebaseline: bool = False
+) -> dict[str, dict[str, Any]]:
     """The snapshot with every type's current version added; raises ValueError if a recorded
-    version would change, or if the result breaks the rule."""
+    version would change, or if the result breaks the rule. ``rebaseline``: the current versions'
+    specs are rewritten (a new rendering of unchanged messages, see the module's docstring)."""
     snap = json.loads(json.dumps(load() if snapshot is None else snapshot))
     for cls in classes:
         versions = snap.setdefault(cls.SCHEMA, {})
         have, rec = spec(cls), versions.get(str(cls.MINOR))
-        if rec is not None and rec != have:
+        if rec is not None and rec != have and not rebaseline:
             raise ValueError(f"{cls.SCHEMA}.{cls.MINOR} is recorded with other fields ({_diff(rec, have)}): bump its version")
         versions[str(cls.MINOR)] = have
     if problems := check(classes, snap):
@@ -115,12 +129,12 @@ def record(classes: tuple[type[Message], ...] = ALL_MESSAGES, snapshot: dict | N
 
 
 def main() -> None:
-    """``python -m grasp_stabilizer.shared.contracts.schemas [--write]``: check, or record new versions."""
+    """``python -m grasp_stabilizer.shared.contracts.schemas [--write [--rebaseline]]``: check, or record new versions."""
     import sys
 
     if "--write" in sys.argv[1:]:
         try:
-            snap = record()
+            snap = record(rebaseline="--rebaseline" in sys.argv[1:])
         except ValueError as err:
             sys.exit(f"not written:\n{err}")
         SNAPSHOT.write_text(json.dumps(snap, indent=1, sort_keys=True) + "\n")

@@ -21,8 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from grasp_stabilizer.shared.contracts.config import LEASE_S
 from grasp_stabilizer.shared.contracts.keys import TABLE, TOKENS, USERS
+from grasp_stabilizer.shared.contracts.transport import LEASE_S
 
 ALL_MESSAGES = [
     "put",

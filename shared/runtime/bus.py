@@ -31,6 +31,8 @@ from grasp_stabilizer.shared.contracts.msgs import Message
 
 log = logging.getLogger("grasp.bus")
 M = TypeVar("M", bound=Message)
+#: fields of a newer minor counted by name (ignored_field): at most this many names a key, this long
+IGNORED_PER_KEY, IGNORED_NAME_CHARS = 16, 64
 #: A query nobody answered is sent once more after this long, s (ZenohBus.query)
 UNSERVED_RETRY_S = 0.25
 
@@ -75,8 +77,16 @@ class _Base:
         msg = decode(payload, cls, ignored)
         if ignored:
             with self._lock:
-                first = [f for f in ignored if (name, f) not in self.ignored_fields]
+                # the names come from the wire: kept short, and a few per key (the rest counted as one)
+                known = {f for k, f in self.ignored_fields if k == name}
+                first = []
                 for f in ignored:
+                    f = f[:IGNORED_NAME_CHARS]
+                    if f not in known:
+                        f = f if len(known) < IGNORED_PER_KEY else "<more>"
+                        if f not in known:
+                            known.add(f)
+                            first.append(f)
                     self.ignored_fields[(name, f)] += 1
             if first:
                 log.warning(
@@ -295,7 +305,8 @@ class ZenohBus(_Base):
                     req = self._decode(name, query.payload.to_bytes() if query.payload is not None else b"", spec.msg)
                 except DecodeError as err:
                     self._drop(name, err)
-                    query.reply_err(encode_error(str(err)))
+                    # said to the querier: whose reading failed (an "upgrade this service" is the server's)
+                    query.reply_err(encode_error(f"{spec.owner} could not read the request: {err}"))
                     return
                 try:
                     reply = handler(req)
@@ -313,10 +324,12 @@ class ZenohBus(_Base):
         """Send ``request`` to the queryable ``name``; the first valid reply, else :class:`BusError`
         saying what came back and after how long (an error reply is reported the moment it arrives).
 
-        A query that nobody answered at all (the reply stream ended at once: no queryable matched)
-        is sent once more after ``UNSERVED_RETRY_S``: right after a queryable comes back, a query
-        can find no route to it for a moment (eclipse-zenoh/zenoh#2767). Nobody received the
-        first, so the second cannot repeat its work."""
+        A query on a key that only reads (``KeySpec.reads_only``) that nobody answered at all (the
+        reply stream ended early, no reply) is sent once more after ``UNSERVED_RETRY_S``: right
+        after a queryable comes back, a query can find no route to it for a moment
+        (eclipse-zenoh/zenoh#2767). Only those: a stream also ends without a reply when the
+        queryable's session closed while it worked, and a request that acts (collect, train, a
+        mode switch) must not be carried out twice."""
         spec = TABLE[name]
         assert spec.kind == "query" and spec.reply is not None
         t0 = time.monotonic()
@@ -335,7 +348,7 @@ class ZenohBus(_Base):
                     errors.append(str(err))
             elapsed = time.monotonic() - t0
             unserved = replies == 0 and elapsed < timeout_s * 0.9
-            if attempt or not unserved or elapsed + UNSERVED_RETRY_S >= timeout_s * 0.9:
+            if attempt or not unserved or not spec.reads_only or elapsed + UNSERVED_RETRY_S >= timeout_s * 0.9:
                 break
             with self._lock:
                 self.unserved_retries[name] += 1

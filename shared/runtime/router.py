@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 
-from grasp_stabilizer.shared.contracts.config import LEASE_S
+from grasp_stabilizer.shared.contracts.transport import LEASE_S
 from grasp_stabilizer.shared.runtime.realtime import MAX_PRIORITY, enter_realtime_and_say
 
 

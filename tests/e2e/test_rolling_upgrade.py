@@ -96,11 +96,12 @@ def test_the_compute_side_upgraded_under_work_while_hand_io_holds_the_hand(previ
             t_start = time.monotonic()
             sysp.start(f"{n}@new", argv(n))
             client.wait_up((n,), timeout_s=120)
-            gaps[n] = {"stopped_s": round(t_start - t_stop, 2), "up_s": round(time.monotonic() - t_start, 2)}
+            t_up = time.monotonic()  # (a late command of the old one, still on its way, comes before)
+            gaps[n] = {"stopped_s": round(t_start - t_stop, 2), "up_s": round(t_up - t_start, 2)}
             if n == "optimizer":
                 with cv:
-                    assert cv.wait_for(lambda: any(t > t_start for t, _ in cmds), timeout=60), "the new optimizer never took over"
-                    t_control = next(t for t, _ in cmds if t > t_start)
+                    assert cv.wait_for(lambda: any(t > t_up for t, _ in cmds), timeout=60), "the new optimizer never took over"
+                    t_control = next(t for t, _ in cmds if t > t_up)
                     n_cmds = len(cmds)
                     assert cv.wait_for(lambda: len(cmds) >= n_cmds + 20, timeout=60)  # and keeps it
                 gaps[n]["control_back_s"] = round(t_control - t_stop, 2)

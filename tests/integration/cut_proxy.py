@@ -27,7 +27,8 @@ class CutProxy:
         started = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(started,), name="cut-proxy", daemon=True)
         self._thread.start()
-        started.wait(10)
+        if not started.wait(30):
+            raise RuntimeError("the cut proxy did not start within 30 s")
 
     def _run(self, started: threading.Event) -> None:
         asyncio.set_event_loop(self._loop)
@@ -90,6 +91,19 @@ class CutProxy:
         self._loop.call_soon_threadsafe(self._open.set)
 
     def close(self) -> None:
-        self._loop.call_soon_threadsafe(self._server.close)
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(5)
+        """Close the listener and every connection (the held ones too), then the loop."""
+
+        async def shut() -> None:
+            self._server.close()
+            for w in [*self._held, *(x for pair in self._pairs for x in pair)]:
+                w.transport.abort()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self._loop.stop()
+
+        self._loop.call_soon_threadsafe(lambda: self._loop.create_task(shut()))
+        self._thread.join(10)
+        if not self._thread.is_alive():
+            self._loop.close()

@@ -1,6 +1,6 @@
 """ZenohBus.query's one retry of a query nobody answered (eclipse-zenoh/zenoh#2767), on a stand-in
-session: the retry comes only when the reply stream ended at once with no reply, never after an
-error reply or a time-out, and is counted."""
+session: only on a key that only reads, only when the reply stream ended early with no reply,
+never after an error reply or a time-out; counted."""
 
 from __future__ import annotations
 
@@ -63,6 +63,15 @@ def test_an_error_reply_or_a_time_out_is_not_retried(first):
     s = Session(first, "ok")
     with pytest.raises(BusError, match="answered with an error" if first == "err" else "within 0.3 s"):
         _bus(s).query("dataset/list", DatasetQuery(), timeout_s=0.3)
+    assert len(s.gets) == 1
+
+
+def test_a_query_that_acts_is_never_sent_twice():
+    from grasp_stabilizer.shared.contracts.msgs import CollectRequest
+
+    s = Session([], "ok")
+    with pytest.raises(BusError, match="nothing serves it"):  # maybe nobody got it, maybe its server died at work
+        _bus(s).query("collect", CollectRequest(steps=10, dataset_id="d"), timeout_s=5.0)
     assert len(s.gets) == 1
 
 

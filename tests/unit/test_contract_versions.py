@@ -149,3 +149,20 @@ def test_the_envelope_says_the_version_and_the_release():
     env = msgpack.unpackb(encode(CMD))
     assert (env["schema"], env["minor"], env["release"]) == ("grasp.Command/1", 0, RELEASE)
     assert version(Command) == "grasp.Command/1.0"
+
+
+def test_the_ignored_field_names_from_the_wire_are_short_and_few():
+    data = {**CMD.model_dump(), **{f"f{k}" + "x" * 100: 1.0 for k in range(40)}}
+    bus = InMemoryBus()
+    got: list[Command] = []
+    bus.subscribe("hand/command", got.append)
+    bus.publish_raw("hand/command", msgpack.packb({"schema": Command.SCHEMA, "minor": 7, "data": data}))
+    names = [k.split(":", 2)[2] for k in bus.counters()]
+    assert got == [CMD] and len(names) == 17 and "<more>" in names and max(map(len, names)) <= 64
+    assert bus.counters()["ignored_field:hand/command:<more>"] == 24
+
+
+def test_another_spelling_of_the_same_major_is_a_wrong_schema_not_an_older_one():
+    with pytest.raises(DecodeError) as err:
+        decode(msgpack.packb({"schema": "grasp.Command/01", "data": CMD.model_dump()}), Command)
+    assert err.value.reason == "schema"
