@@ -53,7 +53,7 @@ env: $(STAMP)
 test: $(STAMP) $(COMPOSE)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	GS_COMPOSE=$(COMPOSE) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests
+	GS_COMPOSE=$(COMPOSE) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=25 tests
 
 # make demo HAND=myohand: the same story on another simulated hand (docs/hands.md)
 HAND ?=
