@@ -62,7 +62,9 @@ class Unavailable(RuntimeError):
 def unpack(release: Release, work: Path, repo: Path = ROOT) -> Path:
     """The release's package rooms under ``work`` (unpacked once); returns the folder to put
     first on ``PYTHONPATH`` (it holds ``grasp_stabilizer/<room>``)."""
-    top = work / f"release-{release.number}"
+    # absolute: the folder goes on other processes' PYTHONPATH, and a relative entry there does not
+    # win over the installed package (found by `make skew-test`, whose --work is relative)
+    top = work.resolve() / f"release-{release.number}"
     pkg = top / "pkg"
     if (top / ".complete").exists():
         return pkg
@@ -110,6 +112,7 @@ def run_direction(
 ) -> dict[str, Any]:
     """One skew: the robot side from ``robot``, the compute side and the client from ``compute``
     (a path from :func:`unpack`, or None: this release). What the client saw, and the verdict."""
+    work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     path_of = {n: robot for n in ROBOT} | {n: compute for n in COMPUTE} | {"client": compute}
     env_of = {n: _env(p) for n, p in path_of.items()}

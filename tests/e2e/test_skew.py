@@ -38,3 +38,13 @@ def test_a_trial_holds_with_the_releases_mixed(previous, tmp_path, robot_is_prev
     assert seen["release"] == (RELEASE if robot_is_previous else skew_test.PREVIOUS.number)
     assert seen["steps"] == 60 and seen["released_at_s"] is None and seen["u_within_limits"]
     assert not any(k.startswith(("dropped:", "ignored_field:")) for k in seen["hand_io_counters"])
+
+
+def test_a_relative_work_folder_is_unpacked_where_other_processes_find_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    try:
+        pkg = skew_test.unpack(skew_test.PREVIOUS, tmp_path.relative_to(tmp_path) / "runs" / "skew")
+    except skew_test.Unavailable as err:
+        pytest.skip(str(err))
+    assert pkg.is_absolute()
+    assert skew_test.code_of(skew_test._env(pkg)).startswith(str(pkg.parent))
