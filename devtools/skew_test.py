@@ -67,7 +67,9 @@ def unpack(release: Release, work: Path, repo: Path = ROOT) -> Path:
     top = work.resolve() / f"release-{release.number}"
     pkg = top / "pkg"
     if (top / ".complete").exists():
-        return pkg
+        if all((pkg / "grasp_stabilizer" / room).resolve().is_dir() for room in ROOMS):
+            return pkg
+        shutil.rmtree(top)  # an unpack whose links do not resolve (moved, or made by an older harness): again
     ref = None
     for cand in (release.tag, release.commit):
         r = subprocess.run(["git", "-C", str(repo), "rev-parse", "-q", "--verify", f"{cand}^{{commit}}"], capture_output=True)

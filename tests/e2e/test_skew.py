@@ -48,3 +48,15 @@ def test_a_relative_work_folder_is_unpacked_where_other_processes_find_it(tmp_pa
         pytest.skip(str(err))
     assert pkg.is_absolute()
     assert skew_test.code_of(skew_test._env(pkg)).startswith(str(pkg.parent))
+
+
+def test_an_unpack_whose_links_do_not_resolve_is_made_again(tmp_path):
+    top = tmp_path / f"release-{skew_test.PREVIOUS.number}"
+    (top / "pkg" / "grasp_stabilizer").mkdir(parents=True)
+    (top / "pkg" / "grasp_stabilizer" / "shared").symlink_to("nowhere/shared")  # as the relative harness left it
+    (top / ".complete").write_text("v0.1.0\n")
+    try:
+        pkg = skew_test.unpack(skew_test.PREVIOUS, tmp_path)
+    except skew_test.Unavailable as err:
+        pytest.skip(str(err))
+    assert all((pkg / "grasp_stabilizer" / r).resolve().is_dir() for r in skew_test.ROOMS)
