@@ -187,3 +187,19 @@ def stop_process_group(p: subprocess.Popen, timeout_s: float = 30.0) -> None:  #
             return
         except subprocess.TimeoutExpired:
             continue
+
+
+def timed_keeper(cv):  # type: ignore[no-untyped-def]
+    """``keep(store)``: a bus callback that appends ``(monotonic time, message)`` to ``store`` under
+    ``cv`` and wakes its waiters (the fault and upgrade tests' records of targets, events, commands)."""
+    import time
+
+    def keep(store):  # type: ignore[no-untyped-def]
+        def cb(m):  # type: ignore[no-untyped-def]
+            with cv:
+                store.append((time.monotonic(), m))
+                cv.notify_all()
+
+        return cb
+
+    return keep

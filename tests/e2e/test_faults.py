@@ -24,7 +24,7 @@ from grasp_stabilizer.shared.contracts.msgs import Command, HandEvent, InfoQuery
 from grasp_stabilizer.shared.model.dataset import DatasetWriter, dataset_bytes
 from grasp_stabilizer.shared.model.predictive_model import ModelHeader
 from grasp_stabilizer.shared.model.torch_model import save_model
-from tests.conftest import random_model, report_figures
+from tests.conftest import random_model, report_figures, timed_keeper
 
 pytestmark = pytest.mark.fault
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,13 +53,7 @@ def test_optimizer_killed_mid_hammering_hand_held_then_resumed(tmp_path):
     cmds: list[tuple[float, Command]] = []
     cv = threading.Condition()
 
-    def keep(store):
-        def cb(m):
-            with cv:
-                store.append((time.monotonic(), m))
-                cv.notify_all()
-
-        return cb
+    keep = timed_keeper(cv)
 
     try:
         client.wait_up(("sim_hand", "hand_io", "trainer", "optimizer"))

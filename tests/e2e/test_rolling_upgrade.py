@@ -25,7 +25,7 @@ from grasp_stabilizer.shared.contracts.msgs import Command, DatasetQuery, HandEv
 from grasp_stabilizer.shared.contracts.units import length_m_to_model
 from grasp_stabilizer.shared.model.predictive_model import ModelHeader
 from grasp_stabilizer.shared.model.torch_model import save_model
-from tests.conftest import random_model, report_figures
+from tests.conftest import random_model, report_figures, timed_keeper
 
 pytestmark = pytest.mark.fault
 COMPUTE = ("search_collector", "trainer", "optimizer")
@@ -62,13 +62,7 @@ def test_the_compute_side_upgraded_under_work_while_hand_io_holds_the_hand(previ
     cmds: list[tuple[float, Command]] = []
     cv = threading.Condition()
 
-    def keep(store):
-        def cb(m):
-            with cv:
-                store.append((time.monotonic(), m))
-                cv.notify_all()
-
-        return cb
+    keep = timed_keeper(cv)
 
     gaps: dict[str, dict[str, float]] = {}
     try:
