@@ -230,3 +230,26 @@ def test_images_are_tagged_with_the_release_and_each_side_can_move_alone():
     assert all(moved[n].endswith(":9.9.9") != (n in robot_side) for n in images), moved
     moved = {n: s["image"] for n, s in _config("cpu,gpu,viewer", {"GS_ROBOT_TAG": "9.9.9"})["services"].items() if n in images}
     assert all(moved[n].endswith(":9.9.9") == (n in robot_side) for n in images), moved
+
+
+def test_every_path_the_dockerfile_copies_is_in_the_build_context():
+    """The build context is what .dockerignore lets through, computed by the docker SDK that
+    docker-compose builds with; a COPY of a folder it leaves out fails only at build time (found
+    when `lab` was added to the Dockerfile and not to .dockerignore)."""
+    exe = Path(_compose()[0]).with_name("python")
+    if not exe.exists():
+        pytest.skip(f"no docker SDK beside {exe.parent} to compute the build context with")
+    sources = []
+    for line in (ROOT / "deploy/Dockerfile").read_text().splitlines():
+        words = line.split()
+        if words[:1] == ["COPY"] and not any(w.startswith("--from") for w in words):
+            sources += [w for w in words[1:-1] if not w.startswith("--")]
+    assert sources, "no COPY read from the Dockerfile"
+    probe = (
+        "import json, sys; from docker.utils.build import exclude_paths; "
+        "pats = [p for p in open(sys.argv[1] + '/.dockerignore').read().splitlines() if p and not p.startswith('#')]; "
+        "print(json.dumps(sorted(exclude_paths(sys.argv[1], pats))))"
+    )
+    context = set(json.loads(subprocess.run([str(exe), "-c", probe, str(ROOT)], capture_output=True, text=True, check=True).stdout))
+    missing = [s for s in sources if s.rstrip("/") not in context]
+    assert not missing, f"the Dockerfile copies {missing}, which .dockerignore leaves out of the build context"
