@@ -31,7 +31,7 @@ DEPLOY_SCREENSHOT ?= runs/deploy-test/viewer.png
 # make test TEST_WORKERS=0: the suite in one process (pytest-xdist off)
 TEST_WORKERS ?= 2
 
-.PHONY: env test demo bench deploy-test chaos-test skew-test contracts-snapshot clean
+.PHONY: env test demo bench deploy-test chaos-test skew-test upgrade-test contracts-snapshot clean
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -83,10 +83,20 @@ chaos-test: $(STAMP) $(COMPOSE)
 # make skew-test: this release's robot side with the previous release's compute side and the
 # reverse, through a real router; a trial must hold both ways (docs/design.md, "Versioned
 # contracts"). The previous release comes from this repository's history. SKEW_WORK: where it is
-# unpacked (and the logs).
+# unpacked (and the logs). Then, where a Docker engine runs, the same both ways in the images:
+# make upgrade-test (skipped, exit 0, where there is none).
 SKEW_WORK ?= runs/skew
-skew-test: $(STAMP)
+skew-test: $(STAMP) $(COMPOSE)
 	$(PY) -m devtools.skew_test --work "$(SKEW_WORK)" --json "$(SKEW_WORK)/report.json" --control
+	$(MAKE) upgrade-test
+
+# make upgrade-test: the previous release's compose deployment, its compute side replaced by this
+# release's images under a stabilized trial while hand-IO holds the hand, then the reverse skew
+# (robot side new, compute side rolled back); the DEPLOY_* variables above
+upgrade-test: $(STAMP) $(COMPOSE)
+	$(PY) -m devtools.upgrade_test --compose $(COMPOSE) --router $(DEPLOY_ROUTER) \
+	  --base "$(DEPLOY_BASE)" --torch-index "$(DEPLOY_TORCH_INDEX)" --torch-spec "$(DEPLOY_TORCH_SPEC)" \
+	  --wheelhouse "$(DEPLOY_WHEELHOUSE)"
 
 # make contracts-snapshot: record a message type's new schema version in
 # shared/contracts/schemas.json after bumping it (refuses a change made without a bump)

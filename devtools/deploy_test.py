@@ -38,17 +38,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 from grasp_stabilizer.apps.system import free_port
+from grasp_stabilizer.shared.contracts.release import RELEASE
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The services `compose up -d` starts with the cpu and viewer profiles, each with a health check.
 HEALTHY = ("hand_io", "sim_hand", "search_collector", "trainer", "optimizer")
 #: One service per image: building these builds every image.
 BUILD = ("hand_io", "sim_hand", "optimizer")
-IMAGES = {
-    "robot": "grasp-stabilizer-robot:0.2.0",
-    "sim": "grasp-stabilizer-sim:0.2.0",
-    "compute": "grasp-stabilizer-compute:0.2.0",
-}
+IMAGES = {side: f"grasp-stabilizer-{side}:{RELEASE}" for side in ("robot", "sim", "compute")}
 OFFICIAL_ROUTER = "eclipse/zenoh"
 #: The longest the browser may take to draw the stabilized trial, s.
 SHOT_TIMEOUT_S = 420.0

@@ -1,0 +1,373 @@
+"""``make upgrade-test``: a rolling upgrade of the compose deployment under work, and the two
+releases side by side in their images, both ways.
+
+Stages, each one line with its wall time (a failure names its stage and exits 1; no Docker
+engine: "skipped: no Docker engine", exit 0):
+
+  secrets   ``deploy/make-secrets.sh`` into a temporary folder
+  unpack    the previous release's whole tree (its tag, else its commit) from this repository
+  build     this release's images, then the previous release's from its own tree
+  up-old    the deployment as the previous release ran it: its compose file, its images, its
+            router config; every health check healthy
+  work-old  the previous release's client collects, trains a model and starts a stabilized trial
+  upgrade   while the trial runs, the compute side (collector, trainer, optimizer, one after the
+            other) is replaced by this release's images with ``up -d --no-deps`` from this
+            release's compose file, as docs/deploy.md says; hand-IO and the hand are not touched.
+            Checked: the hand held (the tool kept), every target within the driver's limits and
+            rate, the watchdog held while the optimizer was away, the new optimizer took over
+            without an operator and runs the model made before, hand-IO's container never
+            restarted, the dataset and the model made before are served by the new collector
+            and trainer
+  skew-back the reverse skew: the robot side moved to this release, the compute side rolled back
+            to the previous one; a stabilized trial by the previous release's client must hold
+  down      ``compose down -v``: nothing of the project is left
+
+The figures go to ``runs/upgrade-test/summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from devtools.chaos_checks import check_targets, check_watchdog
+from devtools.chaos_observer import Observer
+from devtools.deploy_test import BUILD, HEALTHY, ROOT, DeployTest, StageFailed, _run, compose_command
+from devtools.deploy_test import parser as deploy_test_parser
+from devtools.skew_test import PREVIOUS, Release, Unavailable
+from grasp_stabilizer.shared.contracts.release import RELEASE
+
+COMPUTE = ("search_collector", "trainer", "optimizer")
+ROBOT = ("hand_io", "sim_hand")
+SIDES = {"robot": ROBOT, "compute": COMPUTE}
+IMAGE_OF = {"hand_io": "robot", "sim_hand": "sim", **{s: "compute" for s in COMPUTE}}
+
+
+def unpack_tree(release: Release, work: Path, repo: Path = ROOT) -> Path:
+    """The release's whole tree (what a user who checked out its tag has) under ``work``."""
+    ref = None
+    for cand in (release.tag, release.commit):
+        r = subprocess.run(["git", "-C", str(repo), "rev-parse", "-q", "--verify", f"{cand}^{{commit}}"], capture_output=True)
+        if r.returncode == 0:
+            ref = cand
+            break
+    if ref is None:
+        raise Unavailable(
+            f"release {release.number} (tag {release.tag}, commit {release.commit[:12]}) is not in {repo}'s history: "
+            "a full clone of the repository has it (git fetch --unshallow --tags)"
+        )
+    tree = work.resolve() / f"release-{release.number}"
+    shutil.rmtree(tree, ignore_errors=True)
+    tree.mkdir(parents=True)
+    archive = subprocess.run(["git", "-C", str(repo), "archive", "--format=tar", ref], capture_output=True, check=True)
+    tar_path = tree.with_suffix(".tar")
+    tar_path.write_bytes(archive.stdout)
+    with tarfile.open(tar_path) as tar:  # our own history's archive
+        tar.extractall(tree, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))  # noqa: S202
+    tar_path.unlink()
+    return tree
+
+
+class UpgradeTest(DeployTest):
+    """The previous release's deployment, upgraded one side at a time under work."""
+
+    TAG = "upgrade-test"
+
+    def __init__(self, args: argparse.Namespace, log: Callable[[str], None] = print):
+        super().__init__(args, log)
+        self.old = Path()
+        self.obs: Observer | None = None
+        self.patched: list[str] = []
+        self.summary.update({"from": PREVIOUS.number, "to": RELEASE})
+
+    # --- plumbing ---------------------------------------------------------------------------------
+    def dc_in(self, tree: Path, *argv: str, env: dict[str, str] | None = None, timeout_s: float = 600):
+        """compose with ``tree``'s own files (one release's compose file and configs) on this project."""
+        files = ["-f", str(tree / "docker-compose.yml")]
+        if self.router == "python":
+            files += ["-f", str(tree / "deploy/compose.router-python.yml")]
+        cmd = [*self.compose, *files, "--project-directory", str(tree), "--env-file", str(self.env_file), "-p", self.project]
+        return _run([*cmd, "--profile", "cpu", *argv], env=env or self.env(), timeout_s=timeout_s)
+
+    def tags(self, robot: str, compute: str) -> dict[str, str]:
+        return self.env(GS_ROBOT_TAG=robot, GS_COMPUTE_TAG=compute)
+
+    def old_client(self, *argv: str, timeout_s: float = 900) -> str:
+        """A ``grasp-stabilizer`` command of the previous release (its code first on the path)."""
+        pkg = self.work / "client"
+        if not pkg.exists():
+            (pkg / "grasp_stabilizer").mkdir(parents=True)
+            for room in ("shared", "services", "apps", "lab"):
+                (pkg / "grasp_stabilizer" / room).symlink_to(self.old / room, target_is_directory=True)
+        pw = dict(line.split("=", 1) for line in self.env_file.read_text().splitlines() if "=" in line)["GS_PW_OPERATOR"]
+        conn = [
+            "--set",
+            'bus.mode="client"',
+            "--set",
+            f'bus.connect=["tcp/127.0.0.1:{self.ports["GS_ROUTER_PORT"]}"]',
+            "--set",
+            'bus.user="operator"',
+        ]
+        main = "import sys; from grasp_stabilizer.apps.cli import main; sys.exit(main())"
+        env = {**os.environ, "GRASP_ZENOH_PASSWORD": pw, "PYTHONPATH": str(pkg)}
+        try:
+            r = subprocess.run(
+                [sys.executable, "-c", main, *argv, *conn],
+                capture_output=True,
+                text=True,
+                env=env,
+                timeout=timeout_s,
+                cwd=self.work,
+            )
+        except subprocess.TimeoutExpired as err:
+            raise StageFailed(f"{PREVIOUS.number}'s grasp-stabilizer {argv[0]} ran past {timeout_s:.0f} s") from err
+        if r.returncode != 0:
+            raise StageFailed(f"{PREVIOUS.number}'s grasp-stabilizer {' '.join(argv)} exited {r.returncode}:\n{r.stderr[-1500:]}")
+        return r.stdout
+
+    def image_of(self, svc: str) -> str:
+        cid = self.dc("ps", "-q", svc).stdout.strip()
+        return _run(["docker", "inspect", "-f", "{{.Config.Image}}", cid]).stdout.strip()
+
+    def started_at(self, svc: str) -> str:
+        cid = self.dc("ps", "-q", svc).stdout.strip()
+        return _run(["docker", "inspect", "-f", "{{.Id}} {{.State.StartedAt}}", cid]).stdout.strip()
+
+    def expect_images(self, robot: str, compute: str) -> None:
+        want = {s: f"grasp-stabilizer-{IMAGE_OF[s]}:{robot if s in ROBOT else compute}" for s in (*ROBOT, *COMPUTE)}
+        got = {s: self.image_of(s) for s in want}
+        wrong = {s: g for s, g in got.items() if g != want[s]}
+        if wrong:
+            raise StageFailed(f"containers on the wrong images: {wrong}, wanted {want}")
+
+    # --- stages -----------------------------------------------------------------------------------
+    def s_unpack(self) -> str:
+        self.old = unpack_tree(PREVIOUS, self.work)
+        ignore = self.old / ".dockerignore"
+        # 0.1.0's Dockerfile copies lab/, which its .dockerignore leaves out of the build context, so
+        # its images cannot build as tagged; the fix a user of 0.1.0 must make is made here, and said
+        if "!lab" not in ignore.read_text().split():
+            ignore.write_text(ignore.read_text().replace("!apps\n", "!apps\n!lab\n"))
+            self.patched.append(".dockerignore: !lab (the Dockerfile copies lab/)")
+        self.summary["previous_patched"] = self.patched
+        if self.args.wheelhouse:
+            for whl in Path(self.args.wheelhouse).glob("*.whl"):
+                shutil.copy2(whl, self.old / "deploy" / "wheels" / whl.name)
+        return f"{PREVIOUS.tag} in {self.old}" + (f"; patched: {'; '.join(self.patched)}" if self.patched else "")
+
+    def s_build_both(self) -> str:
+        new = self.s_build()
+        self.dc_in(self.old, "build", *BUILD, env=self.tags(PREVIOUS.number, PREVIOUS.number), timeout_s=3600)
+        for side in ("robot", "sim", "compute"):
+            _run(["docker", "image", "inspect", f"grasp-stabilizer-{side}:{PREVIOUS.number}"])
+        return f"{RELEASE}: {new}; {PREVIOUS.number}: built from its tree"
+
+    def s_up_old(self) -> str:
+        self.dc_in(self.old, "up", "-d", env=self.tags(PREVIOUS.number, PREVIOUS.number))
+        healthy = self.wait_healthy(HEALTHY, self.args.health_timeout)
+        self.expect_images(PREVIOUS.number, PREVIOUS.number)
+        return f"{PREVIOUS.number} everywhere; healthy: " + ", ".join(f"{k} {v:.0f} s" for k, v in healthy.items())
+
+    def s_work_old(self) -> str:
+        ds = self.old_client("collect", "--steps", str(self.args.collect_steps)).strip().splitlines()[-1]
+        version = self.old_client("train", ds).strip().splitlines()[-1]
+        self.summary["before"] = {"dataset": ds, "model": version}
+        return f"{PREVIOUS.number}'s client: dataset {ds}, model {version}"
+
+    def observer(self) -> Observer:
+        from grasp_stabilizer.shared.contracts.config import build_config
+
+        pw = dict(line.split("=", 1) for line in self.env_file.read_text().splitlines() if "=" in line)["GS_PW_OPERATOR"]
+        os.environ["GRASP_ZENOH_PASSWORD"] = pw
+        cfg = build_config(
+            overrides=[
+                'bus.mode="client"',
+                f'bus.connect=["tcp/127.0.0.1:{self.ports["GS_ROUTER_PORT"]}"]',
+                'bus.user="operator"',
+                "bus.open_retry_s=60",
+            ]
+        )
+        return Observer(cfg.bus, cfg).start()
+
+    def trial_in_background(self, seconds: float) -> tuple[threading.Thread, dict[str, Any]]:
+        out: dict[str, Any] = {}
+
+        def run() -> None:
+            try:
+                out["trial"] = json.loads(self.old_client("stabilize", "--seconds", f"{seconds:g}", timeout_s=seconds + 300))
+            except (StageFailed, ValueError) as err:
+                out["error"] = str(err)
+
+        t = threading.Thread(target=run, name="trial", daemon=True)
+        t.start()
+        return t, out
+
+    def optimizer_commands(self, obs: Observer) -> list[float]:
+        with obs.lock:
+            return sorted(v["optimizer"] for v in obs.commands.values() if "optimizer" in v)
+
+    def wait_for(self, what: str, cond: Callable[[], bool], timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > deadline:
+                raise StageFailed(f"{what}: not within {timeout_s:.0f} s")
+            time.sleep(0.2)
+
+    def trial_problems(self, out: dict[str, Any], version: str) -> list[str]:
+        if "error" in out:
+            return [out["error"]]
+        trial, p = out["trial"], []
+        if trial.get("released_at_s") is not None:
+            p.append(f"the tool was released at {trial['released_at_s']} s")
+        if version not in trial.get("model_versions", []):
+            p.append(f"the trial ran over {trial.get('model_versions')}, not {version}")
+        return p
+
+    def bus_checks(self, obs: Observer, since: float) -> list[str]:
+        from grasp_stabilizer.shared.contracts.units import length_model_to_m
+
+        cfg = obs.cfg
+        tb, tstats = check_targets(obs, float(length_model_to_m(cfg.hand_io.max_du_per_step)), since)
+        wb, wstats = check_watchdog(obs, cfg.hand_io.watchdog_periods, since)
+        self.summary.setdefault("checks", []).append({**tstats, **wstats})
+        if not tstats["checked_against_limits"]:
+            return ["no target was checked against the limits"]
+        return [f"{b.what} at {b.at_s:.1f} s: {b.detail}" for b in tb + wb]
+
+    def s_upgrade(self) -> str:
+        from grasp_stabilizer.shared.contracts.msgs import DatasetQuery, ModelQuery
+
+        before = self.summary["before"]
+        obs = self.obs = self.observer()
+        t0 = time.monotonic()
+        hand_io_before = self.started_at("hand_io")
+        trial, out = self.trial_in_background(self.args.trial_s)
+        self.wait_for("the previous optimizer in control", lambda: len(self.optimizer_commands(obs)) >= 20, 120)
+        new = self.tags(PREVIOUS.number, RELEASE)
+        gaps: dict[str, dict[str, float]] = {}
+        for svc in COMPUTE:  # one at a time, as docs/deploy.md says
+            t_stop = time.monotonic()
+            self.dc_in(ROOT, "up", "-d", "--no-deps", svc, env=new)
+            t_started = time.monotonic()
+            self.wait_healthy((svc,), self.args.health_timeout)
+            gaps[svc] = {"replaced_s": round(t_started - t_stop, 1), "healthy_s": round(time.monotonic() - t_stop, 1)}
+            if svc == "optimizer":
+                self.wait_for("the new optimizer in control", lambda: self.optimizer_commands(obs)[-1] > t_started, 120)
+                back = next(t for t in self.optimizer_commands(obs) if t > t_started)
+                gaps[svc]["control_back_s"] = round(back - t_stop, 2)
+                with obs.lock:
+                    holds = [t for t, _, kind in obs.events if kind == "watchdog" and t > t_stop]
+                gaps[svc]["watchdog_held_after_s"] = round(holds[0] - t_stop, 2) if holds else None
+        self.summary["upgrade"] = gaps
+        self.expect_images(PREVIOUS.number, RELEASE)
+        trial.join(timeout=self.args.trial_s + 360)
+        problems = self.trial_problems(out, before["model"])
+        if self.started_at("hand_io") != hand_io_before:
+            problems.append("hand-IO's container restarted during the upgrade")
+        if gaps["optimizer"]["watchdog_held_after_s"] is None:
+            problems.append("no watchdog event while the optimizer was away")
+        problems += self.bus_checks(obs, t0)
+        listed = obs.bus.query("dataset/list", DatasetQuery(), timeout_s=30).ids  # this release's collector
+        model = obs.bus.query("model/get", ModelQuery(version=before["model"]), timeout_s=60)  # and trainer
+        if before["dataset"] not in listed:
+            problems.append(f"dataset {before['dataset']} lost: the new collector lists {listed}")
+        if not model.ok:
+            problems.append(f"model {before['model']} lost: {model.error}")
+        self.summary["upgrade_trial"] = out.get("trial")
+        if problems:
+            raise StageFailed("; ".join(problems))
+        t = out["trial"]
+        opt = gaps["optimizer"]
+        return (
+            f"held: trial {self.args.trial_s:g} s, slide {t['tool_slide_mm']:.1f} mm, L_eval_ma@30 {t['l_eval_ma_30s']:.3f}; "
+            f"optimizer replaced in {opt['replaced_s']:.0f} s, watchdog held after {opt['watchdog_held_after_s']:.2f} s, "
+            f"control back {opt['control_back_s']:.1f} s after the stop; {before['dataset']} and {before['model']} served"
+        )
+
+    def s_skew_back(self) -> str:
+        before = self.summary["before"]
+        obs = self.obs
+        assert obs is not None
+        t0 = time.monotonic()
+        self.dc_in(ROOT, "up", "-d", "--no-deps", *ROBOT, env=self.tags(RELEASE, RELEASE))
+        self.dc_in(self.old, "up", "-d", "--no-deps", *COMPUTE, env=self.tags(PREVIOUS.number, PREVIOUS.number))
+        self.wait_healthy(HEALTHY, self.args.health_timeout)
+        self.expect_images(RELEASE, PREVIOUS.number)
+        obs.bus.wait_alive(list(HEALTHY), 120)
+        trial, out = self.trial_in_background(self.args.skew_trial_s)
+        trial.join(timeout=self.args.skew_trial_s + 360)
+        problems = self.trial_problems(out, before["model"]) + self.bus_checks(obs, t0)
+        self.summary["skew_back_trial"] = out.get("trial")
+        if problems:
+            raise StageFailed("; ".join(problems))
+        t = out["trial"]
+        return f"robot {RELEASE}, compute {PREVIOUS.number}: held, slide {t['tool_slide_mm']:.1f} mm, L_eval_ma@30 {t['l_eval_ma_30s']:.3f}"
+
+    # --- the whole run ----------------------------------------------------------------------------
+    def run(self) -> int:
+        t_all = time.monotonic()
+        engine, rc_now = self.open_engine(f"project {self.project}, router port {self.ports['GS_ROUTER_PORT']}")
+        if rc_now is not None:
+            return rc_now
+        up, rc = False, 0
+        try:
+            self.compose = compose_command(self.args.compose)
+            self.stage("secrets", self.s_secrets)
+            self.stage("unpack", self.s_unpack)
+            self.stage("build", self.s_build_both)
+            up = True
+            self.stage("up-old", self.s_up_old)
+            self.stage("work-old", self.s_work_old)
+            self.stage("upgrade", self.s_upgrade)
+            self.stage("skew-back", self.s_skew_back)
+        except (StageFailed, Unavailable) as err:
+            rc = 1
+            if isinstance(err, Unavailable):
+                self.log(f"[{self.TAG}] {err}")
+            if up:
+                self._dump_logs()
+        finally:
+            if self.obs is not None:
+                self.obs.close()
+            if up:
+                try:
+                    self.stage("down", self.s_down)
+                except StageFailed:
+                    rc = 1
+            if not isinstance(engine, bool):
+                engine.terminate()
+            shutil.rmtree(self.work, ignore_errors=True)
+        self.summary["wall_s"] = round(time.monotonic() - t_all, 1)
+        self.summary["ok"] = rc == 0
+        out = Path(self.args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(self.summary, indent=2))
+        self.log(f"[{self.TAG}] {'passed' if rc == 0 else 'FAILED'} in {self.summary['wall_s']:.0f} s; summary {out}")
+        return rc
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = deploy_test_parser()
+    ap.prog, ap.description = "python -m devtools.upgrade_test", __doc__.split("\n\n")[0]
+    ap.set_defaults(project="gs-upgrade-test", json=str(ROOT / "runs" / "upgrade-test" / "summary.json"))
+    ap.add_argument("--collect-steps", type=int, default=600, help="steps the previous release's client collects")
+    ap.add_argument("--trial-s", type=float, default=240.0, help="the trial the upgrade runs under, s")
+    ap.add_argument("--skew-trial-s", type=float, default=60.0, help="the trial of the reverse skew, s")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    return UpgradeTest(parser().parse_args(argv)).run()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
