@@ -271,7 +271,7 @@ class DeployTest:
         ok = _run(["docker", "pull", ref], check=False, timeout_s=300).returncode == 0
         if not ok:
             self.log(
-                f"[deploy-test] note: {ref} cannot be pulled here; the project's Python router stands in (deploy/compose.router-python.yml)"
+                f"[{self.TAG}] note: {ref} cannot be pulled here; the project's Python router stands in (deploy/compose.router-python.yml)"
             )
         return ok
 
