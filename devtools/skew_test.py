@@ -117,7 +117,7 @@ def run_direction(
     work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     path_of = {n: robot for n in ROBOT} | {n: compute for n in COMPUTE} | {"client": compute}
-    env_of = {n: _env(p) for n, p in path_of.items()}
+    env_of = {n: release_env(p) for n, p in path_of.items()}
     t0 = time.monotonic()
     sysp = launch(services=(), topology="router", log_dir=work / "logs", env_of=env_of)
     common = {
@@ -171,7 +171,8 @@ def code_of(env: dict[str, str]) -> str:
     return r.stdout.strip()
 
 
-def _env(pkg: Path | None) -> dict[str, str]:
+def release_env(pkg: Path | None) -> dict[str, str]:
+    """The environment that makes a process run the release unpacked at ``pkg`` (None: this one)."""
     if pkg is None:
         return {"PYTHONPATH": os.environ.get("PYTHONPATH", "")}
     rest = os.environ.get("PYTHONPATH", "")

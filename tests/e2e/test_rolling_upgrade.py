@@ -50,7 +50,7 @@ def test_the_compute_side_upgraded_under_work_while_hand_io_holds_the_hand(previ
     base = {"control.rate_hz": rate, "sim_hand.clock": "realtime", "data_dir": str(tmp_path / "data"), "bus.hand_id": "roll"}
     cfg = build_config(overrides=base)
     save_model(tmp_path / "data" / "models" / "m1.safetensors", random_model(cfg), ModelHeader.from_config(cfg, version="m1"))
-    old, new = skew_test._env(previous), skew_test._env(None)
+    old, new = skew_test.release_env(previous), skew_test.release_env(None)
     names = ("sim_hand", "hand_io", *COMPUTE)
     env_of = {n: old for n in names} | {f"{n}@new": new for n in COMPUTE}
     sysp = launch(services=(), topology="router", log_dir=tmp_path / "logs", env_of=env_of)

@@ -47,7 +47,7 @@ def test_a_relative_work_folder_is_unpacked_where_other_processes_find_it(tmp_pa
     except skew_test.Unavailable as err:
         pytest.skip(str(err))
     assert pkg.is_absolute()
-    assert skew_test.code_of(skew_test._env(pkg)).startswith(str(pkg.parent))
+    assert skew_test.code_of(skew_test.release_env(pkg)).startswith(str(pkg.parent))
 
 
 def test_an_unpack_whose_links_do_not_resolve_is_made_again(tmp_path):
