@@ -11,6 +11,8 @@ link failure block traffic the same way.
 from __future__ import annotations
 
 import asyncio
+import socket
+import struct
 import threading
 
 
@@ -78,9 +80,6 @@ class CutProxy:
                     self._held.add(up)
                     sock = w.get_extra_info("socket")
                     if sock is not None:
-                        import socket
-                        import struct
-
                         sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # RST, not FIN
                     w.transport.abort()
                 self._pairs.clear()
