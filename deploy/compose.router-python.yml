@@ -5,5 +5,5 @@
 # make deploy-test picks it by itself when the official image cannot be pulled (--router auto).
 services:
   router:
-    image: grasp-stabilizer-robot:0.2.0
+    image: grasp-stabilizer-robot:${GS_ROBOT_TAG:-0.2.0}  # the robot side's release
     command: ["python", "-m", "grasp_stabilizer.shared.runtime.router", "--config", "/etc/zenoh/router.json5"]

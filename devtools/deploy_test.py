@@ -160,7 +160,12 @@ class DeployTest:
     def stage(self, name: str, fn: Callable[[], str | None]) -> None:
         t0 = time.monotonic()
         try:
-            detail = fn()
+            try:
+                detail = fn()
+            except StageFailed:
+                raise
+            except Exception as err:  # noqa: BLE001 - a rig's own error fails its stage like any other, on the record
+                raise StageFailed(f"{type(err).__name__}: {err}") from err
         except StageFailed as err:
             wall = time.monotonic() - t0
             self.summary["stages"].append({"stage": name, "ok": False, "wall_s": round(wall, 1), "error": str(err)})
@@ -401,6 +406,7 @@ class DeployTest:
             f"viewer http://127.0.0.1:{self.ports['GS_VIEWER_WEB_PORT']}"
         )
         if rc_now is not None:
+            shutil.rmtree(self.work, ignore_errors=True)
             return rc_now
         up = False
         rc = 0
@@ -435,9 +441,10 @@ class DeployTest:
 
     def _dump_logs(self) -> None:
         r = self.dc("logs", "--tail", "40", check=False, timeout_s=120)
-        path = ROOT / "runs" / "deploy-test" / "compose.log"
+        path = ROOT / "runs" / self.TAG / "compose.log"
+        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(r.stdout + r.stderr)
-        self.log(f"[deploy-test] the containers' last logs: {path}")
+        self.log(f"[{self.TAG}] the containers' last logs: {path}")
 
 
 def parser() -> argparse.ArgumentParser:

@@ -191,7 +191,7 @@ def verdict(seen: dict[str, Any], trial_steps: int) -> list[str]:
     if not seen["u_within_limits"]:
         p.append("a command outside the limits reached the hand")
     for who in ("hand_io_counters", "client_counters"):
-        bad = {k: v for k, v in seen[who].items() if v and _bad_counter(k)}
+        bad = {k: v for k, v in seen[who].items() if v and bad_counter(k)}
         if bad:
             p.append(f"{who.split('_counters')[0]} counted {bad}")
     return p
@@ -202,7 +202,7 @@ def verdict(seen: dict[str, Any], trial_steps: int) -> list[str]:
 ROUTINE_REFUSALS = ("refused:hold_mode", "refused:old_step", "refused:answered")
 
 
-def _bad_counter(name: str) -> bool:
+def bad_counter(name: str) -> bool:
     if name.startswith("refused:"):
         return name not in ROUTINE_REFUSALS
     return name.startswith(("dropped:", "callback_error", "reading:"))

@@ -32,7 +32,7 @@ def _compose() -> list[str]:
     pytest.skip("no compose parser: run `make test` (it installs docker-compose 1.29 into .venv-compose)")
 
 
-def _config(profiles: str = "cpu", env: dict[str, str] | None = None) -> dict:
+def _config(profiles: str = "cpu", env: dict[str, str] | None = None, extra: tuple[str, ...] = ()) -> dict:
     exe = _compose()
     e = {
         **{k: v for k, v in os.environ.items() if not k.startswith(("GS_PW_", "COMPOSE_"))},
@@ -41,7 +41,15 @@ def _config(profiles: str = "cpu", env: dict[str, str] | None = None) -> dict:
         **(env or {}),
     }
     r = subprocess.run(
-        [*exe, "-f", str(ROOT / "docker-compose.yml"), "--project-directory", str(ROOT), "config"],
+        [
+            *exe,
+            "-f",
+            str(ROOT / "docker-compose.yml"),
+            *(a for f in extra for a in ("-f", str(ROOT / f))),
+            "--project-directory",
+            str(ROOT),
+            "config",
+        ],
         capture_output=True,
         text=True,
         env=e,
@@ -230,6 +238,10 @@ def test_images_are_tagged_with_the_release_and_each_side_can_move_alone():
     assert all(moved[n].endswith(":9.9.9") != (n in robot_side) for n in images), moved
     moved = {n: s["image"] for n, s in _config("cpu,gpu,viewer", {"GS_ROBOT_TAG": "9.9.9"})["services"].items() if n in images}
     assert all(moved[n].endswith(":9.9.9") == (n in robot_side) for n in images), moved
+    # the Python router (where eclipse/zenoh cannot be pulled) runs from the robot image: its release
+    py_router = ("deploy/compose.router-python.yml",)
+    assert _config("cpu", extra=py_router)["services"]["router"]["image"] == f"grasp-stabilizer-robot:{RELEASE}"
+    assert _config("cpu", {"GS_ROBOT_TAG": "9.9.9"}, py_router)["services"]["router"]["image"] == "grasp-stabilizer-robot:9.9.9"
 
 
 def test_every_path_the_dockerfile_copies_is_in_the_build_context():
@@ -237,7 +249,7 @@ def test_every_path_the_dockerfile_copies_is_in_the_build_context():
     docker-compose builds with; a COPY of a folder it leaves out fails only at build time (found
     when `lab` was added to the Dockerfile and not to .dockerignore)."""
     exe = Path(_compose()[0]).with_name("python")
-    if not exe.exists():
+    if not exe.exists() or subprocess.run([str(exe), "-c", "import docker.utils.build"], capture_output=True).returncode:
         pytest.skip(f"no docker SDK beside {exe.parent} to compute the build context with")
     sources = []
     for line in (ROOT / "deploy/Dockerfile").read_text().splitlines():
@@ -250,6 +262,8 @@ def test_every_path_the_dockerfile_copies_is_in_the_build_context():
         "pats = [p for p in open(sys.argv[1] + '/.dockerignore').read().splitlines() if p and not p.startswith('#')]; "
         "print(json.dumps(sorted(exclude_paths(sys.argv[1], pats))))"
     )
-    context = set(json.loads(subprocess.run([str(exe), "-c", probe, str(ROOT)], capture_output=True, text=True, check=True).stdout))
+    context = set(
+        json.loads(subprocess.run([str(exe), "-c", probe, str(ROOT)], capture_output=True, text=True, check=True).stdout)
+    )
     missing = [s for s in sources if s.rstrip("/") not in context]
     assert not missing, f"the Dockerfile copies {missing}, which .dockerignore leaves out of the build context"
