@@ -361,6 +361,7 @@ class UpgradeTest(DeployTest):
             self.wait_for("hand-IO accepting the new optimizer", lambda: self.accepted_after(obs, t_started) is not None, 120)
             back = self.accepted_after(obs, t_started)
             assert back is not None
+            self.wait_for("the new optimizer's commands seen", lambda: self.optimizer_commands(obs)[-1] > t_started, 30)
             last_old = max(t for t in self.optimizer_commands(obs) if t < t_started)
             first_new = min(t for t in self.optimizer_commands(obs) if t > t_started)
             with obs.lock:
