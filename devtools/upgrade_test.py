@@ -400,6 +400,10 @@ class UpgradeTest(DeployTest):
             problems.append(
                 f"hand-IO left stabilize under the optimizer after the upgrade: {sorted({(r[1], r[2]) for r in after})}"
             )
+        with obs.lock:  # when the simulator first said the tool was out, against the outage
+            out_at = next((t for t, _, r in self.truth if t >= t0 and r is not None), None)
+        if out_at is not None:
+            gaps["optimizer"]["tool_released_after_last_old_s"] = round(out_at - last_old, 2)
         problems += self.bus_checks(obs, t0, "upgrade")
         listed = obs.bus.query("dataset/list", DatasetQuery(), timeout_s=30).ids  # this release's collector
         model = obs.bus.query("model/get", ModelQuery(version=before["model"]), timeout_s=60)  # and trainer
