@@ -316,9 +316,11 @@ class UpgradeTest(DeployTest):
         refusals = sorted({kind for _, _, kind in view.events if bad_counter(kind)})
         counters = obs.bus.query("hand/control", ControlRequest(op="status"), timeout_s=30).counters
         bad = {k: v for k, v in counters.items() if v and bad_counter(k)}
-        with obs.lock:
-            released = sorted({r for t, _, r in self.truth if t >= t0 and r is not None})
-            truths = sum(1 for t, _, _ in self.truth if t >= t0)
+        with obs.lock:  # the grasps this stage stabilized (an earlier grasp's drop is not this stage's)
+            grasps = {ep for t, _, mode, _, _, ep, _ in obs.states if t >= t0 and mode == "stabilize"}
+            truth = [(t, ep, r) for t, ep, r in self.truth if t >= t0 and ep in grasps]
+        released = sorted({r for _, _, r in truth if r is not None})
+        truths = len(truth)
         self.summary.setdefault("checks", {})[stage] = {
             **tstats,
             **wstats,
@@ -400,8 +402,9 @@ class UpgradeTest(DeployTest):
             problems.append(
                 f"hand-IO left stabilize under the optimizer after the upgrade: {sorted({(r[1], r[2]) for r in after})}"
             )
-        with obs.lock:  # when the simulator first said the tool was out, against the outage
-            out_at = next((t for t, _, r in self.truth if t >= t0 and r is not None), None)
+        with obs.lock:  # when the simulator first said the tool was out of a stabilized grasp, against the outage
+            grasps = {ep for t, _, mode, _, _, ep, _ in obs.states if t >= t0 and mode == "stabilize"}
+            out_at = next((t for t, ep, r in self.truth if t >= t0 and ep in grasps and r is not None), None)
         if out_at is not None:
             gaps["optimizer"]["tool_released_after_last_old_s"] = round(out_at - last_old, 2)
         problems += self.bus_checks(obs, t0, "upgrade")
