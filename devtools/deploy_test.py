@@ -399,6 +399,17 @@ class DeployTest:
             return engine, 1
         return engine, None
 
+    def stages(self) -> tuple[list[tuple[str, Callable[[], str | None]]], list[tuple[str, Callable[[], str | None]]]]:
+        """The stages before the deployment may be up (nothing to bring down if they fail), and after."""
+        return [("secrets", self.s_secrets), ("build", self.s_build)], [
+            ("up", self.s_up),
+            ("drive", self.s_drive),
+            ("split", self.s_split),
+        ]
+
+    def release(self) -> None:
+        """What a run holds besides the deployment, let go at its end before ``down`` (a subclass's)."""
+
     def run(self) -> int:
         t_all = time.monotonic()
         engine, rc_now = self.open_engine(
@@ -412,17 +423,18 @@ class DeployTest:
         rc = 0
         try:
             self.compose = compose_command(self.args.compose)
-            self.stage("secrets", self.s_secrets)
-            self.stage("build", self.s_build)
+            before, after = self.stages()
+            for name, fn in before:
+                self.stage(name, fn)
             up = True
-            self.stage("up", self.s_up)
-            self.stage("drive", self.s_drive)
-            self.stage("split", self.s_split)
+            for name, fn in after:
+                self.stage(name, fn)
         except StageFailed:
             rc = 1
             if up:
                 self._dump_logs()
         finally:
+            self.release()
             if up:
                 try:
                     self.stage("down", self.s_down)
@@ -436,7 +448,7 @@ class DeployTest:
         out = Path(self.args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(self.summary, indent=2))
-        self.log(f"[deploy-test] {'passed' if rc == 0 else 'FAILED'} in {self.summary['wall_s']:.0f} s; summary {out}")
+        self.log(f"[{self.TAG}] {'passed' if rc == 0 else 'FAILED'} in {self.summary['wall_s']:.0f} s; summary {out}")
         return rc
 
     def _dump_logs(self) -> None:

@@ -59,6 +59,18 @@ class Unavailable(RuntimeError):
     """The previous release's code is not in this clone."""
 
 
+def release_ref(release: Release, repo: Path = ROOT) -> str:
+    """The release's tag, else its commit, in ``repo``'s history; :class:`Unavailable` if neither."""
+    for cand in (release.tag, release.commit):
+        r = subprocess.run(["git", "-C", str(repo), "rev-parse", "-q", "--verify", f"{cand}^{{commit}}"], capture_output=True)
+        if r.returncode == 0:
+            return cand
+    raise Unavailable(
+        f"release {release.number} (tag {release.tag}, commit {release.commit[:12]}) is not in {repo}'s history: "
+        "a full clone of the repository has it (git fetch --unshallow --tags)"
+    )
+
+
 def unpack(release: Release, work: Path, repo: Path = ROOT) -> Path:
     """The release's package rooms under ``work`` (unpacked once); returns the folder to put
     first on ``PYTHONPATH`` (it holds ``grasp_stabilizer/<room>``)."""
@@ -70,17 +82,7 @@ def unpack(release: Release, work: Path, repo: Path = ROOT) -> Path:
         if all((pkg / "grasp_stabilizer" / room).resolve().is_dir() for room in ROOMS):
             return pkg
         shutil.rmtree(top)  # an unpack whose links do not resolve (moved, or made by an older harness): again
-    ref = None
-    for cand in (release.tag, release.commit):
-        r = subprocess.run(["git", "-C", str(repo), "rev-parse", "-q", "--verify", f"{cand}^{{commit}}"], capture_output=True)
-        if r.returncode == 0:
-            ref = cand
-            break
-    if ref is None:
-        raise Unavailable(
-            f"release {release.number} (tag {release.tag}, commit {release.commit[:12]}) is not in {repo}'s history: "
-            "a full clone of the repository has it (git fetch --unshallow --tags)"
-        )
+    ref = release_ref(release, repo)
     tree = top / "tree"
     tree.mkdir(parents=True, exist_ok=True)
     archive = subprocess.run(["git", "-C", str(repo), "archive", "--format=tar", ref, *ROOMS], capture_output=True, check=True)

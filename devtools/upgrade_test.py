@@ -44,9 +44,9 @@ from typing import Any, Callable
 
 from devtools.chaos_checks import check_targets, check_watchdog
 from devtools.chaos_observer import Observer
-from devtools.deploy_test import BUILD, HEALTHY, ROOT, DeployTest, StageFailed, _run, compose_command
+from devtools.deploy_test import BUILD, HEALTHY, ROOT, DeployTest, StageFailed, _run
 from devtools.deploy_test import parser as deploy_test_parser
-from devtools.skew_test import PREVIOUS, Release, Unavailable, bad_counter
+from devtools.skew_test import PREVIOUS, Release, bad_counter, release_ref
 from grasp_stabilizer.shared.contracts.release import RELEASE
 
 COMPUTE = ("search_collector", "trainer", "optimizer")
@@ -57,17 +57,7 @@ IMAGE_OF = {"hand_io": "robot", "sim_hand": "sim", **{s: "compute" for s in COMP
 
 def unpack_tree(release: Release, work: Path, repo: Path = ROOT) -> Path:
     """The release's whole tree (what a user who checked out its tag has) under ``work``."""
-    ref = None
-    for cand in (release.tag, release.commit):
-        r = subprocess.run(["git", "-C", str(repo), "rev-parse", "-q", "--verify", f"{cand}^{{commit}}"], capture_output=True)
-        if r.returncode == 0:
-            ref = cand
-            break
-    if ref is None:
-        raise Unavailable(
-            f"release {release.number} (tag {release.tag}, commit {release.commit[:12]}) is not in {repo}'s history: "
-            "a full clone of the repository has it (git fetch --unshallow --tags)"
-        )
+    ref = release_ref(release, repo)
     tree = work.resolve() / f"release-{release.number}"
     shutil.rmtree(tree, ignore_errors=True)
     tree.mkdir(parents=True)
@@ -452,52 +442,22 @@ class UpgradeTest(DeployTest):
         obs.bus.wait_alive(list(HEALTHY), 120)
         return self.skew_trial(f"robot {RELEASE}, compute {PREVIOUS.number}", self.old_client, "skew_back")
 
-    # --- the whole run ----------------------------------------------------------------------------
-    def run(self) -> int:
-        t_all = time.monotonic()
-        engine, rc_now = self.open_engine(f"project {self.project}, router port {self.ports['GS_ROUTER_PORT']}")
-        if rc_now is not None:
-            shutil.rmtree(self.work, ignore_errors=True)
-            return rc_now
-        up, rc = False, 0
-        try:
-            self.compose = compose_command(self.args.compose)
-            self.stage("secrets", self.s_secrets)
-            self.stage("unpack", self.s_unpack)
-            self.stage("build", self.s_build_both)
-            up = True
-            self.stage("up-old", self.s_up_old)
-            self.stage("work-old", self.s_work_old)
-            self.stage("upgrade", self.s_upgrade)
-            self.stage("skew-new", self.s_skew_new_compute)
-            self.stage("skew-back", self.s_skew_back)
-        except (StageFailed, Unavailable) as err:
-            rc = 1
-            if isinstance(err, Unavailable):
-                self.log(f"[{self.TAG}] {err}")
-            if up:
-                self._dump_logs()
-        finally:
-            for p in self.clients:
-                if p.poll() is None:
-                    p.kill()
-            if self.obs is not None:
-                self.obs.close()
-            if up:
-                try:
-                    self.stage("down", self.s_down)
-                except StageFailed:
-                    rc = 1
-            if not isinstance(engine, bool):
-                engine.terminate()
-            shutil.rmtree(self.work, ignore_errors=True)
-        self.summary["wall_s"] = round(time.monotonic() - t_all, 1)
-        self.summary["ok"] = rc == 0
-        out = Path(self.args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(self.summary, indent=2))
-        self.log(f"[{self.TAG}] {'passed' if rc == 0 else 'FAILED'} in {self.summary['wall_s']:.0f} s; summary {out}")
-        return rc
+    # --- the whole run (DeployTest.run) --------------------------------------------------------
+    def stages(self):  # type: ignore[override]
+        return [("secrets", self.s_secrets), ("unpack", self.s_unpack), ("build", self.s_build_both)], [
+            ("up-old", self.s_up_old),
+            ("work-old", self.s_work_old),
+            ("upgrade", self.s_upgrade),
+            ("skew-new", self.s_skew_new_compute),
+            ("skew-back", self.s_skew_back),
+        ]
+
+    def release(self) -> None:
+        for p in self.clients:
+            if p.poll() is None:
+                p.kill()
+        if self.obs is not None:
+            self.obs.close()
 
 
 def parser() -> argparse.ArgumentParser:
