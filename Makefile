@@ -50,7 +50,9 @@ $(COMPOSE):
 
 env: $(STAMP)
 
-test: $(STAMP) $(COMPOSE)
+# the two environments are made side by side (each mostly waits on unpacking and building wheels)
+test:
+	@$(MAKE) --no-print-directory -j2 $(STAMP) $(COMPOSE)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	GS_COMPOSE=$(COMPOSE) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=25 tests

@@ -58,6 +58,7 @@ class SystemClient:
         # "not yet seen" (the subscriber's history of present tokens arrives asynchronously, and
         # through a router it can come after a quick first reply)
         self._downs: Counter[str] = Counter()
+        self._train_downs: dict[str, int] = {}  # per training run started: the trainer's withdrawals then
         self.bus.subscribe("collect/progress", self._on_progress)
         self.bus.subscribe("train/progress", self._on_progress)
         self.bus.watch_alive(self._on_alive)
@@ -88,14 +89,21 @@ class SystemClient:
                 raise TimeoutError(f"{', '.join(sorted(set(services) & self._up))} still up after {timeout_s} s")
 
     def wait_job(
-        self, job: str, on_progress: Callable[[Progress], None] | None = None, timeout_s: float = 3600, needs: str | None = None
+        self,
+        job: str,
+        on_progress: Callable[[Progress], None] | None = None,
+        timeout_s: float = 3600,
+        needs: str | None = None,
+        downs0: int | None = None,
     ) -> Progress:
         """Until ``job`` reports finished; :class:`BusError` if it failed, or if the service
-        ``needs`` (the one running it) loses its liveliness token meanwhile."""
+        ``needs`` (the one running it) loses its liveliness token meanwhile (``downs0``: its count
+        of withdrawals when the job began, if that was before this call)."""
         deadline = time.monotonic() + timeout_s
         seen = -1
         with self._pcv:
-            downs0 = self._downs[needs] if needs is not None else 0
+            if downs0 is None:
+                downs0 = self._downs[needs] if needs is not None else 0
             while True:
                 p = self._progress.get(job)
                 if p is not None and p.done != seen:
@@ -218,12 +226,31 @@ class SystemClient:
         seed: int | None = None,
         plan_features: list[str] | None = None,
     ) -> str:
+        """Train a model on ``dataset_ids`` and return its version once it is stored."""
+        return self.wait_train(self.start_train(dataset_ids, epochs, seed, plan_features), on_progress)
+
+    def start_train(
+        self,
+        dataset_ids: list[str],
+        epochs: int | None = None,
+        seed: int | None = None,
+        plan_features: list[str] | None = None,
+    ) -> str:
+        """Ask the trainer for a run and return its id at once (the trainer runs one at a time): the
+        hand is free meanwhile, e.g. for the next search (:meth:`wait_train` for the model)."""
+        with self._pcv:
+            downs0 = self._downs["trainer"]
         rep = self.bus.query(
             "train", TrainRequest(dataset_ids=dataset_ids, epochs=epochs, seed=seed, plan_features=plan_features), timeout_s=60.0
         )
         if not rep.ok:
             raise BusError(rep.error)
-        return self.wait_job(rep.run_id, on_progress, needs="trainer").result
+        self._train_downs[rep.run_id] = downs0  # a trainer that goes away before wait_train is still seen
+        return rep.run_id
+
+    def wait_train(self, run_id: str, on_progress: Callable[[Progress], None] | None = None) -> str:
+        """Until the training run ``run_id`` ends; the version of its model."""
+        return self.wait_job(run_id, on_progress, needs="trainer", downs0=self._train_downs.pop(run_id, None)).result
 
     def optimizer_status(self) -> Any:
         return self.bus.query("optimizer/status", OptimizerQuery(), timeout_s=5.0)

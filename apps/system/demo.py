@@ -74,37 +74,51 @@ def run_demo(
                 )
             log(f"search: {episodes} x {episode_steps} steps recorded ({time.perf_counter() - t0:.1f} s)")
             prog = lambda what: (lambda p: on_progress(what, p)) if on_progress else None  # noqa: E731
-            version = client.train(ids, epochs=epochs, on_progress=prog("train"))
-            client.wait_model(version)
-            log(f"train: model {version} in use by the optimizer ({time.perf_counter() - t0:.1f} s)")
-            # the adaptive stabilizer's model has also seen the task: search while the tool is in use
-            task_ids = client.collect_during_task(cfg.search.task_episodes, episode_steps, seed, cfg.sim_hand.task)
-            task_version = client.train(ids + task_ids, epochs=epochs, on_progress=prog("train (with the task)"))
-            log(
-                f"search during the task: {len(task_ids)} episodes; model {task_version} trained on both ({time.perf_counter() - t0:.1f} s)"
-            )
-            # the anticipatory stabilizer's model takes the arm's plan: search during the task in bouts
-            # (onsets and pauses, the plan recorded with every step), trained with the plan as input
+            # The trainer and the hand work side by side: while one model trains, the hand records
+            # the next model's data (and the feedforward and paper's trials, which need no new model).
+            # Every job is seeded and the clock lockstep, so the figures are those of one after the
+            # other. The adaptive trial waits for an idle trainer: its fine-tunes run there, and
+            # beside a training run they would share its process's torch seed and threads. On the
+            # machine's clock a trial beside training would lose steps to it: one after the other.
             from grasp_stabilizer.services.sim_hand.sim import HandSim
 
+            side_by_side = cfg.sim_hand.clock == "lockstep"
+
+            def start_train(dataset_ids: list[str], what: str, **kw: Any) -> str:
+                run = client.start_train(dataset_ids, epochs=epochs, **kw)
+                return run if side_by_side else client.wait_train(run, on_progress=prog(what))
+
+            def wait_train(run: str, what: str) -> str:
+                return client.wait_train(run, on_progress=prog(what)) if side_by_side else run
+
+            run = start_train(ids, "train")
+            # the adaptive stabilizer's model has also seen the task: search while the tool is in use
+            task_ids = client.collect_during_task(cfg.search.task_episodes, episode_steps, seed, cfg.sim_hand.task)
+            version = wait_train(run, "train")
+            client.wait_model(version)
+            log(f"train: model {version} in use by the optimizer ({time.perf_counter() - t0:.1f} s)")
+            run = start_train(ids + task_ids, "train (with the task)")
+            # the anticipatory stabilizer's model takes the arm's plan: search during the task in bouts
+            # (onsets and pauses, the plan recorded with every step), trained with the plan as input
             work, rest = cfg.search.plan_bouts_s
             plan_ids = client.collect_during_task(
                 cfg.search.task_episodes, episode_steps, seed + 1, cfg.sim_hand.task, {"bout_work_s": work, "bout_rest_s": rest}
             )
-            plan_version = client.train(
-                ids + plan_ids,
-                epochs=epochs,
-                on_progress=prog("train (with the plan)"),
-                plan_features=list(HandSim.PLAN_FEATURES),
-            )
+            task_version = wait_train(run, "train (with the task)")
             log(
-                f"search during the task in bouts: {len(plan_ids)} episodes; motion-aware model {plan_version} ({time.perf_counter() - t0:.1f} s)"
+                f"search during the task: {len(task_ids)} episodes; model {task_version} trained on both ({time.perf_counter() - t0:.1f} s)"
             )
+            run = start_train(ids + plan_ids, "train (with the plan)", plan_features=list(HandSim.PLAN_FEATURES))
             steps = trial_steps(trial_seconds, cfg.control.rate_hz)
             pre = round(pre_roll_s * cfg.control.rate_hz)
             trials = {"none": client.trial(steps, "feedforward", seed=10_000 + seed, pre_roll_steps=pre)}
+            # the model is named, so the plan model's announcement, if it comes mid-trial, changes nothing
             client.configure_optimizer(algorithm="stabilizer", model_version=version, seed=seed)
             trials["stabilizer"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
+            plan_version = wait_train(run, "train (with the plan)")
+            log(
+                f"search during the task in bouts: {len(plan_ids)} episodes; motion-aware model {plan_version} ({time.perf_counter() - t0:.1f} s)"
+            )
             client.configure_optimizer(algorithm="adaptive", model_version=task_version, seed=seed)
             trials["adaptive"] = client.trial(steps, "optimizer", seed=10_000 + seed, pre_roll_steps=pre)
             swaps = client.optimizer_status().adapt_swaps
