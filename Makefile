@@ -50,7 +50,7 @@ $(COMPOSE):
 
 env: $(STAMP)
 
-# the two environments are made side by side (each mostly waits on unpacking and building wheels)
+# the two environments are made side by side: each pip install keeps one core busy, and there are two
 test:
 	@$(MAKE) --no-print-directory -j2 $(STAMP) $(COMPOSE)
 	$(VENV)/bin/ruff check .
